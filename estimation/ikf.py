@@ -1,0 +1,260 @@
+"""The indirect (error-state) Kalman filter: pure predict/update functions and one pass.
+
+The state is the *error* of the dead-reckoned position,
+
+.. math:: e(k) = x_{dr}(k) - x(k),
+
+a random walk with variance ``Q`` per step (the odometry's error growth). The IR sensor
+gives a position ``x_ir = x + n``, so the measurement
+
+.. math:: z(k) = x_{dr}(k) - x_{ir}(k) = e(k) - n(k)
+
+observes the error with noise variance ``R(k)``. The corrected position is
+``x_hat = x_dr - e_hat``. Per step, with prior ``(e, P)``:
+
+.. math::
+    S = P + R, \\quad K = P / S, \\quad
+    e^+ = e + K (z - e), \\quad P^+ = (1 - K) P, \\qquad
+    e^-_{k+1} = e^+_k, \\quad P^-_{k+1} = P^+_k + Q.
+
+These are the paper's equations (3)-(4) (with its typesetting corrected: ``P``, not
+``x_sensor``, in the covariance lines, and ``Q`` and ``R`` variances, not standard
+deviations). :func:`paper_filter` keeps the paper's own notation reachable.
+
+A step whose ``z`` or ``R`` is not finite is a *missed observation*: predict only
+(``K = 0``). ``R`` may change every step (a leading time axis), which is how the proposed
+filter switches R by voltage bin.
+
+:func:`step` is the one implementation of the arithmetic. :func:`filter_pass` runs it
+over whole arrays, compiled with Numba when Numba is installed (the same function,
+compiled), else in plain Python. The estimator FMU calls :func:`step` directly.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from ikf.checks import check_array
+from ikf.errors import ModelError
+
+
+def predict(err: float, p: float, q: float) -> tuple[float, float]:
+    """Time update of the random-walk error: ``(e, P) -> (e, P + Q)``."""
+    return err, p + q
+
+
+def update(err: float, p: float, z: float, r: float) -> tuple[float, float, float, float, float]:
+    """Measurement update with ``z = e + w``, ``var(w) = R``.
+
+    Returns
+    -------
+    err_post, p_post, gain, innovation, innovation_variance : float
+    """
+    innovation_variance = p + r
+    gain = p / innovation_variance
+    innovation = z - err
+    return err + gain * innovation, (1.0 - gain) * p, gain, innovation, innovation_variance
+
+
+def step(err: float, p: float, z: float, r: float, q: float):
+    """One filter cycle: update with ``z`` (unless missed), then predict to the next step.
+
+    Parameters
+    ----------
+    err, p : float
+        Prior error estimate (m) and variance (m^2) at this step.
+    z : float
+        Measurement ``x_dr - x_ir`` (m); NaN for a missed observation.
+    r : float
+        Measurement noise variance (m^2); NaN or infinite for a missed observation.
+    q : float
+        Process noise variance added by the prediction to the next step (m^2).
+
+    Returns
+    -------
+    tuple
+        ``(err_post, p_post, gain, innovation, innovation_variance, observed,
+        err_next, p_next)``; for a missed step the innovation terms are NaN and the gain 0.
+    """
+    observed = math.isfinite(z) and math.isfinite(r)
+    if observed:
+        err_post, p_post, gain, innovation, innovation_variance = update(err, p, z, r)
+    else:
+        err_post, p_post, gain, innovation, innovation_variance = err, p, 0.0, math.nan, math.nan
+    err_next, p_next = predict(err_post, p_post, q)
+    return err_post, p_post, gain, innovation, innovation_variance, observed, err_next, p_next
+
+
+class FilterResult(NamedTuple):
+    """A whole filter pass; every array has the shape of ``z``: ``(T,)`` or ``(T, B)``.
+
+    The pass stores what cannot be derived (posterior, gain, which steps were observed)
+    with its inputs; priors and innovations are derived on access.
+
+    Attributes
+    ----------
+    err_post, p_post : ndarray
+        Error estimate (m) and variance (m^2) after the update at each step.
+    gain : ndarray
+        Kalman gain K (0 on missed steps).
+    observed : ndarray of bool
+        Whether the step used a measurement.
+    z, r, q : ndarray
+        The measurements, measurement and process noise variances of the pass.
+    err0, p0 : ndarray, shape () or (B,)
+        The prior at step 0.
+    """
+
+    err_post: np.ndarray
+    p_post: np.ndarray
+    gain: np.ndarray
+    observed: np.ndarray
+    z: np.ndarray
+    r: np.ndarray
+    q: np.ndarray
+    err0: np.ndarray
+    p0: np.ndarray
+
+    @property
+    def err_prior(self) -> np.ndarray:
+        """Error estimate before the update at each step, m."""
+        return np.concatenate([self.err0[None], self.err_post[:-1]])
+
+    @property
+    def p_prior(self) -> np.ndarray:
+        """Error variance before the update at each step, m^2."""
+        return np.concatenate([self.p0[None], self.p_post[:-1] + self.q[:-1]])
+
+    @property
+    def innovation(self) -> np.ndarray:
+        """``z - err_prior``, m (NaN on missed steps)."""
+        return np.where(self.observed, self.z - self.err_prior, np.nan)
+
+    @property
+    def innovation_variance(self) -> np.ndarray:
+        """``P_prior + R``, m^2 (NaN on missed steps)."""
+        return np.where(self.observed, self.p_prior + self.r, np.nan)
+
+
+def _make_loop(step_fn):
+    """The pass over a (T, B) array, calling ``step_fn`` per element (Python or compiled)."""
+
+    def loop(z, r, q, err0, p0, out, observed_out):
+        # Outputs are laid out (quantity, run, step) so that each run writes contiguously.
+        n_steps, n_runs = z.shape
+        for b in range(n_runs):
+            err = err0[b]
+            p = p0[b]
+            for k in range(n_steps):
+                (out[0, b, k], out[1, b, k], out[2, b, k], _, _,
+                 observed_out[b, k], err, p) = step_fn(err, p, z[k, b], r[k, b], q[k, b])
+
+    return loop
+
+
+_python_loop = _make_loop(step)
+_compiled_loop = None
+
+
+def _loop():
+    """The compiled pass (built once, on first use) or, without Numba, the Python one."""
+    global _compiled_loop
+    if _compiled_loop is None:
+        try:
+            import numba
+        except ImportError:  # Numba is optional: the same loop runs uncompiled
+            _compiled_loop = _python_loop
+        else:
+            # Rebind the helpers `step` calls to their compiled forms, then compile the loop.
+            compiled = {name: numba.njit(fn) for name, fn in (("predict", predict), ("update", update))}
+            step_globals = dict(step.__globals__, **compiled)
+            step_jit = numba.njit(type(step)(step.__code__, step_globals, step.__name__))
+            _compiled_loop = numba.njit(_make_loop(step_jit))
+    return _compiled_loop
+
+
+def _per_step(name: str, value, shape: tuple[int, int]) -> np.ndarray:
+    """``value`` as a (T, B) float array: a scalar, a (T,) sequence (leading time axis), or (T, B)."""
+    array = np.asarray(value, dtype=float)
+    if array.ndim == 1 and array.shape[0] == shape[0]:
+        array = array[:, None]
+    try:
+        return np.broadcast_to(array, shape)  # a view: constant R or Q costs no copy
+    except ValueError:
+        raise ModelError(f"{name} has shape {array.shape}; expected a scalar, ({shape[0]},) or {shape}") from None
+
+
+def filter_pass(z, r, q, err0=0.0, p0=None, *, compiled: bool = True) -> FilterResult:
+    """Run the indirect Kalman filter over a whole log (or a batch of logs).
+
+    Parameters
+    ----------
+    z : array_like, shape (T,) or (T, B)
+        Measurements ``x_dr - x_ir``, m; NaN marks a missed observation.
+    r : array_like, broadcastable to ``z``
+        Measurement noise variance per step, m^2 (a leading time axis); NaN or inf marks a
+        missed observation; otherwise must be > 0.
+    q : float or array_like, broadcastable to ``z``
+        Process noise variance per step, m^2, > 0.
+    err0 : float or array_like, shape (B,)
+        Prior error estimate at step 0, m.
+    p0 : float or array_like, shape (B,), optional
+        Prior variance at step 0, m^2 (> 0); default: the first finite R.
+    compiled : bool
+        Use the Numba-compiled loop when available (the results are identical).
+
+    Returns
+    -------
+    FilterResult
+    """
+    z = np.asarray(z, dtype=float)
+    if z.ndim not in (1, 2):
+        raise ModelError(f"z must have shape (T,) or (T, B), got {z.shape}")
+    if np.isinf(z).any():
+        k = tuple(int(i) for i in np.argwhere(np.isinf(z))[0])
+        raise ModelError(f"z must be finite or NaN (missed), got {z[k]!r} at step {k[0]}")
+    single = z.ndim == 1
+    z2 = z[:, None] if single else z
+    r_in, q_in = np.asarray(r, dtype=float), np.asarray(q, dtype=float)
+    bad_r = r_in <= 0  # NaN compares False: a missed observation, not an error
+    if bad_r.any():
+        k = np.argwhere(bad_r)[0]
+        raise ModelError(f"R must be > 0 m^2, got {r_in[tuple(k)]!r} at step {int(k[0]) if k.size else 0}")
+    bad_q = ~(q_in > 0) | np.isinf(q_in)
+    if bad_q.any():
+        k = np.argwhere(bad_q)[0]
+        raise ModelError(f"Q must be finite and > 0 m^2, got {q_in[tuple(k)]!r} at step {int(k[0]) if k.size else 0}")
+    r2 = _per_step("R", r_in, z2.shape)
+    q2 = _per_step("Q", q_in, z2.shape)
+    n_runs = z2.shape[1]
+    if p0 is None:
+        finite = np.isfinite(r2) & np.isfinite(z2)
+        first = np.argmax(finite, axis=0)
+        p0 = np.where(finite.any(axis=0), r2[first, np.arange(n_runs)], 1.0)
+    err0 = check_array("err0", np.broadcast_to(np.asarray(err0, dtype=float), (n_runs,)), ndim=1)
+    p0 = check_array("p0", np.broadcast_to(np.asarray(p0, dtype=float), (n_runs,)), ndim=1, positive=True)
+    out = np.empty((3, n_runs, z2.shape[0]))
+    observed = np.empty((n_runs, z2.shape[0]), dtype=np.bool_)
+    loop = _loop() if compiled else _python_loop
+    loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), out, observed)
+    shaped = [a[0] if single else a.T for a in (*out, observed)]
+    inputs = [a[:, 0] if single else a for a in (z2, r2, q2)]
+    return FilterResult(*shaped, *inputs, err0[0] if single else err0, p0[0] if single else p0)
+
+
+def paper_filter(x_encoder, x_sensor, r, q, err0=0.0, p0=None) -> FilterResult:
+    """The paper's equations (2)-(4) in its own notation.
+
+    The paper writes the error as ``err(k) = x_ideal(k) - x_sensor(k)`` with the position
+    ``x_encoder`` from eq. (1) standing in for ``x_ideal``, measures ``z(k) = err(k) +
+    w(k)`` and runs the scalar filter with ``err(k+1|k) = err(k|k)``,
+    ``P(k+1|k) = P(k|k) + Q`` (the seed prints ``x_sensor`` for ``P`` here: corrected),
+    ``K = P(k+1|k) / (P(k+1|k) + R)`` and the usual update. This is exactly
+    :func:`filter_pass` with ``z = x_encoder - x_sensor``; the corrected sensor position
+    is ``x_encoder - err``.
+    """
+    z = np.asarray(x_encoder, dtype=float) - np.asarray(x_sensor, dtype=float)
+    return filter_pass(z, r, q, err0, p0)

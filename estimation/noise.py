@@ -1,0 +1,144 @@
+"""Measurement noise models: voltages -> bins -> an R sequence (m^2) for one filter pass.
+
+Three models behind one interface, :meth:`NoiseModel.r_sequence`:
+
+- :class:`ConstantR`: one R for every reading (the paper's *conventional* filter);
+- :class:`BinnedR`: R switched by the voltage bin of each reading (the paper's
+  *proposed* filter), each bin's R carried from volts into metres through the local
+  slope of the curve at the bin's mean voltage, :math:`\\sigma_L = \\sigma_V / |dV/dL|`;
+- :class:`OracleR`: the true noise variance of each simulated reading (the limit).
+
+A reading outside the table's calibrated voltage span, off the curve's valid branch
+(fold-back, too far) or not finite is a *missed observation*: R is NaN there, and the
+filter only predicts. :func:`observe` finds those once, for every model alike.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+from ikf.checks import check_scalar
+from ikf.errors import ModelError
+from models.noise_table import NoiseTable
+from models.sensor import NOT_FINITE, VALID, SensorCurve
+
+#: Status codes of :class:`Observations` (besides the sensor's region codes 0-3).
+OUT_OF_SPAN = 4
+STATUS_NAMES = {VALID: "used", 1: "too far", 2: "fold-back", NOT_FINITE: "dropped sample",
+                OUT_OF_SPAN: "outside calibrated span"}
+
+
+class Observations(NamedTuple):
+    """What each reading says, shape (T,) or (T, B).
+
+    Attributes
+    ----------
+    distance_m : ndarray
+        IR position on the valid branch, m; NaN where missed.
+    bin : ndarray of int
+        Voltage bin of each reading, -1 where missed.
+    status : ndarray of int8
+        0 used; 1 too far; 2 fold-back; 3 dropped (NaN) sample; 4 outside the table's span.
+    """
+
+    distance_m: np.ndarray
+    bin: np.ndarray
+    status: np.ndarray
+
+    @property
+    def used(self) -> np.ndarray:
+        """Readings the filter may use."""
+        return self.status == VALID
+
+    def missed_counts(self) -> dict[str, int]:
+        """How many readings were missed, by reason."""
+        return {STATUS_NAMES[code]: int((self.status == code).sum())
+                for code in sorted(STATUS_NAMES) if code != VALID and (self.status == code).any()}
+
+
+def observe(voltage_v, sensor: SensorCurve, table: NoiseTable) -> Observations:
+    """Classify readings and invert the valid ones to distances."""
+    voltage = np.asarray(voltage_v, dtype=float)
+    status = sensor.region(voltage)
+    bins = table.bin_index(voltage)
+    status = np.where((status == VALID) & (bins < 0), OUT_OF_SPAN, status).astype(np.int8)
+    used = status == VALID
+    distance = np.where(used, sensor.distance(np.where(used, voltage, np.nan)), np.nan)
+    return Observations(distance, np.where(used, bins, -1), status)
+
+
+def bin_r(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
+    """Each bin's distance-noise variance, m^2: :math:`(\\sigma_V / |dV/dL|)^2` at the bin mean.
+
+    Raises
+    ------
+    ModelError
+        If a bin's mean voltage lies off the sensor's valid branch (a table that does not
+        match the sensor).
+    """
+    distance = sensor.distance(table.mean_v)
+    off = ~np.isfinite(distance)
+    if off.any():
+        k = int(np.argmax(off))
+        v_far, v_near = sensor.voltage_span_v
+        raise ModelError(
+            f"bin {k}'s mean voltage {table.mean_v[k]:.3f} V lies off the sensor curve's valid "
+            f"branch ({v_far:.3f}-{v_near:.3f} V): the noise table does not match the sensor"
+        )
+    return (table.std_v / np.abs(sensor.slope(distance))) ** 2
+
+
+def pooled_r(sensor: SensorCurve, table: NoiseTable) -> float:
+    """The R one characterisation of the whole range gives: the count-weighted mean of
+    the per-bin variances in m^2 (the pooled variance of all calibration samples)."""
+    weights = table.count.astype(float)
+    if weights.sum() <= 0:
+        weights = np.ones(table.n_bins)
+    return float(np.sum(weights * bin_r(sensor, table)) / weights.sum())
+
+
+class NoiseModel(Protocol):
+    """Anything that turns observations into a per-step R sequence (m^2, NaN = missed)."""
+
+    name: str
+
+    def r_sequence(self, observations: Observations) -> np.ndarray:
+        """R for each reading, shape of ``observations.bin``."""
+
+
+class ConstantR(NamedTuple):
+    """The conventional filter: the same R (m^2) for every used reading."""
+
+    r: float
+    name: str = "conventional"
+
+    def r_sequence(self, observations: Observations) -> np.ndarray:
+        r = check_scalar("constant R", self.r, positive=True, error=ModelError)
+        return np.where(observations.used, r, np.nan)
+
+
+class BinnedR(NamedTuple):
+    """The proposed filter: R of each reading's voltage bin (m^2 per bin, shape (n_bins,))."""
+
+    r_bins: np.ndarray
+    name: str = "proposed"
+
+    @classmethod
+    def from_table(cls, sensor: SensorCurve, table: NoiseTable) -> "BinnedR":
+        return cls(bin_r(sensor, table))
+
+    def r_sequence(self, observations: Observations) -> np.ndarray:
+        r_bins = np.asarray(self.r_bins, dtype=float)
+        return np.where(observations.used, r_bins[np.maximum(observations.bin, 0)], np.nan)
+
+
+class OracleR(NamedTuple):
+    """The limit: the true variance of each reading (m^2), known in simulation only."""
+
+    r_true: np.ndarray
+    name: str = "oracle"
+
+    def r_sequence(self, observations: Observations) -> np.ndarray:
+        return np.where(observations.used, self.r_true, np.nan)

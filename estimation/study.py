@@ -1,0 +1,351 @@
+"""Filtering a log, and the paper's simulation study as a Monte Carlo experiment.
+
+:func:`estimate` is the one path from a log to an estimate: readings -> observations
+(bins, missed readings) -> dead reckoning -> ``z`` -> the noise model's R sequence ->
+one :func:`~estimation.ikf.filter_pass`. The command line, the report and the
+co-simulation comparison all go through it.
+
+:func:`run_study` is the paper's Table 1 as a Monte Carlo study: the scenario simulated
+for many seeds, filtered by the conventional (constant R), proposed (R per bin) and
+oracle (true R) filters, plus the best constant R found by a search on the same runs,
+so the proposed filter is measured against the strongest constant-R filter.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy import optimize
+
+from ikf.checks import check_scalar
+from ikf.errors import LogError, ModelError
+from estimation.ikf import FilterResult, filter_pass
+from estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
+from estimation.noise import BinnedR, ConstantR, NoiseModel, Observations, OracleR, bin_r, observe, pooled_r
+from models.log import Log
+from models.noise_table import NoiseTable
+from models.odometry import dead_reckoning, odometry_step_variance
+from models.rig import RigParams, simulate_batch, trajectory
+from models.scenarios import PaperScenario
+from models.sensor import SensorCurve
+
+#: The paper's Table 1 (simulation) and Table 2 (experiment), error values in cm.
+PAPER_TABLE1_CM = {"conventional": -3.1809, "proposed": -0.60322}
+PAPER_TABLE2_CM = {"conventional": -3.4359, "proposed": -1.6644}
+
+
+class Estimate(NamedTuple):
+    """One filter's estimate over a log; arrays of shape (T,) or (T, B).
+
+    Attributes
+    ----------
+    name : str
+    x_hat_m : ndarray
+        Corrected position ``x_dr - err_post``, m.
+    x_dr_m : ndarray
+        Dead-reckoned position, m.
+    result : FilterResult
+        The filter pass (error estimate, covariance, gain, innovations).
+    observations : Observations
+        The readings as the filter saw them.
+    """
+
+    name: str
+    x_hat_m: np.ndarray
+    x_dr_m: np.ndarray
+    result: FilterResult
+    observations: Observations
+
+    @property
+    def sigma_m(self) -> np.ndarray:
+        """The filter's own standard deviation of its position error, m."""
+        return np.sqrt(self.result.p_post)
+
+
+def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2: float,
+             x0_m: float | None = None, p0_m2: float | None = None) -> Estimate:
+    """Filter a log with one noise model.
+
+    Dead reckoning starts from ``x0_m`` at the first step, or, by default, from the
+    first usable IR reading, with the prior variance ``p0_m2`` (default: that reading's
+    R under the model, since the start position is then that reading).
+
+    Raises
+    ------
+    LogError
+        If no reading of a run is usable and no ``x0_m`` is given.
+    """
+    used = observations.used
+    if x0_m is None:
+        if not used.any(axis=0).all():
+            raise LogError("no IR reading is usable (all outside the calibrated span, off the "
+                           "sensor's valid branch or NaN): give the start position x0")
+        anchor = np.argmax(used, axis=0)
+        x0 = observations.distance_m[anchor] if used.ndim == 1 else np.take_along_axis(
+            observations.distance_m, anchor[None], axis=0)[0]
+    else:
+        anchor = 0
+        x0 = check_scalar("x0", x0_m)
+    r = model.r_sequence(observations)
+    if p0_m2 is None:
+        p0 = r[anchor] if r.ndim == 1 else np.take_along_axis(r, np.atleast_1d(anchor)[None], axis=0)[0]
+        p0 = np.where(np.isfinite(p0), p0, np.nanmedian(r))
+    else:
+        p0 = check_scalar("p0", p0_m2, positive=True)
+    x_dr = dead_reckoning(log.time_s, log.v_odo_mps, x0, anchor)
+    result = filter_pass(x_dr - observations.distance_m, r, q_m2, 0.0, p0)
+    return Estimate(model.name, x_dr - result.err_post, x_dr, result, observations)
+
+
+class FilterSummary(NamedTuple):
+    """A filter's figures over the runs of a study (or the one run of a replay).
+
+    Attributes
+    ----------
+    name, description : str
+    r_m2 : float or None
+        The constant R, for constant-R filters.
+    metrics : Metrics
+        Per run.
+    """
+
+    name: str
+    description: str
+    r_m2: float | None
+    metrics: Metrics
+
+    def interval(self, metric: str, confidence: float = 0.95) -> Interval:
+        """Mean over runs of ``metric`` with its confidence interval."""
+        return mean_interval(getattr(self.metrics, metric), confidence)
+
+    def to_json(self) -> dict:
+        """The figures scripts rely on (``METRIC_NAMES``) plus CIs and per-bin RMSE."""
+        out = {name: self.interval(name).mean for name in METRIC_NAMES}
+        out["ci95"] = {name: [self.interval(name).low, self.interval(name).high] for name in METRIC_NAMES}
+        out["per_bin_rmse_m"] = [None if not np.isfinite(x) else float(x) for x in self.metrics.per_bin_rmse_m]
+        out["description"] = self.description
+        if self.r_m2 is not None:
+            out["r_m2"] = self.r_m2
+        return out
+
+
+def summarise(name: str, description: str, est: Estimate, log: Log, n_bins: int,
+              r_m2: float | None = None) -> FilterSummary:
+    """Metrics of an estimate against the log's reference position."""
+    if log.x_ref_m is None:
+        raise LogError("metrics need a reference (truth) position column")
+    metrics = compute_metrics(est.x_hat_m, log.x_ref_m, est.observations.bin, n_bins, est.result.observed)
+    return FilterSummary(name, description, r_m2, metrics)
+
+
+class StudyConfig(NamedTuple):
+    """The Monte Carlo study of the paper's simulation (section 2.4, Table 1).
+
+    Attributes
+    ----------
+    rig : RigParams
+        The simulated rig (its noise table is the sensor's true noise).
+    scenario : PaperScenario
+    runs : int
+        Number of Monte Carlo runs (seeds), default 200.
+    seed : int
+        Root seed; run ``i`` draws from ``noise_generators(seed, i)``.
+    q_m2 : float, optional
+        Process noise per step; default: the odometry model's actual error growth.
+    r_conventional_m2 : float, optional
+        The conventional filter's R; default: the pooled variance of the table.
+    table : NoiseTable, optional
+        The table the filters believe; default: the rig's own (a perfect calibration).
+    initial_std_m : float or None
+        The cart starts homed at the scenario's start: dead reckoning starts there, and
+        the filters' prior standard deviation of that start is ``initial_std_m`` (default
+        1 cm). ``None``: start instead from the first usable IR reading, with its R.
+    """
+
+    rig: RigParams
+    scenario: PaperScenario = PaperScenario()
+    runs: int = 200
+    seed: int = 0
+    q_m2: float | None = None
+    r_conventional_m2: float | None = None
+    table: NoiseTable | None = None
+    initial_std_m: float | None = 0.01
+
+
+class StudyResult(NamedTuple):
+    """What :func:`run_study` found; ``filters`` holds conventional, proposed, oracle."""
+
+    config: StudyConfig
+    q_m2: float
+    q_source: str
+    r_conventional_m2: float
+    r_source: str
+    r_bins_m2: np.ndarray
+    filters: dict[str, FilterSummary]
+    best_constant: FilterSummary
+    best_constant_search: tuple[np.ndarray, np.ndarray]
+    log: Log
+    estimates: dict[str, Estimate]
+
+    def paired_difference(self, metric: str, a: str = "proposed", b: str = "conventional") -> Interval:
+        """Mean over runs of ``metric(a) - metric(b)`` with its 95 % interval (paired runs)."""
+        first = self.best_constant if a == "best_constant" else self.filters[a]
+        second = self.best_constant if b == "best_constant" else self.filters[b]
+        return mean_interval(getattr(first.metrics, metric) - getattr(second.metrics, metric))
+
+    def to_json(self) -> dict:
+        """The study as one JSON-ready object (names fixed for scripts)."""
+        c = self.config
+        return {
+            "filters": {name: s.to_json() for name, s in self.filters.items()},
+            "best_constant": self.best_constant.to_json(),
+            "q_m2": self.q_m2,
+            "q_source": self.q_source,
+            "r_conventional_m2": self.r_conventional_m2,
+            "r_conventional_source": self.r_source,
+            "r_bins_m2": self.r_bins_m2.tolist(),
+            "runs": c.runs,
+            "seed": c.seed,
+            "dt_s": c.scenario.dt_s,
+            "steps": self.log.n_steps,
+            "paired_proposed_minus_conventional": {
+                m: list(self.paired_difference(m)) for m in ("mean_abs_error_m", "rmse_m")},
+            "paper_table1_cm": PAPER_TABLE1_CM,
+        }
+
+
+def default_q(rig: RigParams, scenario: PaperScenario) -> float:
+    """The error growth per step that the odometry model actually produces, m^2."""
+    return odometry_step_variance(rig.odometry.checked(), trajectory(scenario).v_mps, scenario.dt_s)
+
+
+def _constant_rmse(log, observations, q, r, x0, p0):
+    est = estimate(log, observations, ConstantR(float(r)), q, x0, p0)
+    return float(np.sqrt(np.mean((est.x_hat_m - log.x_ref_m) ** 2)))
+
+
+def best_constant_r(log: Log, observations: Observations, q_m2: float, r_bins_m2: np.ndarray,
+                    x0_m: float | None = None, p0_m2: float | None = None, grid: int = 25) -> tuple[float, np.ndarray, np.ndarray]:
+    """The constant R (m^2) with the lowest RMSE over the runs: a log grid, then refined.
+
+    Returns
+    -------
+    best_r : float
+    grid_r, grid_rmse : ndarray, shape (grid,)
+    """
+    grid_r = np.geomspace(r_bins_m2.min() / 10.0, r_bins_m2.max() * 10.0, grid)
+    grid_rmse = np.array([_constant_rmse(log, observations, q_m2, r, x0_m, p0_m2) for r in grid_r])
+    k = int(np.argmin(grid_rmse))
+    lo, hi = np.log(grid_r[max(k - 1, 0)]), np.log(grid_r[min(k + 1, grid - 1)])
+    found = optimize.minimize_scalar(lambda s: _constant_rmse(log, observations, q_m2, np.exp(s), x0_m, p0_m2),
+                                     bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
+    best = float(np.exp(found.x)) if found.fun <= grid_rmse[k] else float(grid_r[k])
+    return best, grid_r, grid_rmse
+
+
+def run_study(config: StudyConfig) -> StudyResult:
+    """The paper's simulation as a Monte Carlo study; see :class:`StudyConfig`."""
+    runs = int(config.runs)
+    if runs < 1:
+        raise ModelError(f"the study needs at least 1 run, got {runs}")
+    rig, scenario = config.rig, config.scenario
+    table = config.table if config.table is not None else rig.table
+    sensor: SensorCurve = rig.sensor
+    if config.q_m2 is None:
+        q, q_source = default_q(rig, scenario), "odometry model's mean-square error growth per step"
+    else:
+        q, q_source = check_scalar("Q", config.q_m2, positive=True, error=ModelError), "given"
+    r_bins = bin_r(sensor, table)
+    if config.r_conventional_m2 is None:
+        r_conv, r_source = pooled_r(sensor, table), "pooled variance of the whole calibration (count-weighted mean of the bins' R)"
+    else:
+        r_conv, r_source = check_scalar("R", config.r_conventional_m2, positive=True, error=ModelError), "given"
+
+    log = simulate_batch(scenario, rig, config.seed, runs)
+    observations = observe(log.voltage_v, sensor, table)
+    models = {
+        "conventional": (ConstantR(r_conv), f"constant R = {r_conv:.4g} m^2 ({r_source})", r_conv),
+        "proposed": (BinnedR(r_bins), "R switched per voltage bin", None),
+        "oracle": (OracleR(log.r_true_m2), "true noise variance of each reading", None),
+    }
+    estimates, filters = {}, {}
+    if config.initial_std_m is None:
+        x0 = p0 = None
+    else:
+        x0 = scenario.start_m
+        p0 = check_scalar("initial_std_m", config.initial_std_m, positive=True, error=ModelError) ** 2
+    for name, (model, description, r_value) in models.items():
+        estimates[name] = estimate(log, observations, model, q, x0, p0)
+        filters[name] = summarise(name, description, estimates[name], log, table.n_bins, r_value)
+    best_r, grid_r, grid_rmse = best_constant_r(log, observations, q, r_bins, x0, p0)
+    best_est = estimate(log, observations, ConstantR(best_r, "best_constant"), q, x0, p0)
+    estimates["best_constant"] = best_est
+    best = summarise("best_constant", f"constant R = {best_r:.4g} m^2 (lowest RMSE on these runs)",
+                     best_est, log, table.n_bins, best_r)
+    return StudyResult(config, q, q_source, r_conv, r_source, r_bins, filters, best,
+                       (grid_r, grid_rmse), log, estimates)
+
+
+class ReplayResult(NamedTuple):
+    """A recorded log through both filters (and dead reckoning, with a truth column)."""
+
+    log: Log
+    q_m2: float
+    q_source: str
+    r_conventional_m2: float
+    r_source: str
+    estimates: dict[str, Estimate]
+    filters: dict[str, FilterSummary] | None
+
+    def to_json(self) -> dict:
+        out = {
+            "q_m2": self.q_m2, "q_source": self.q_source,
+            "r_conventional_m2": self.r_conventional_m2, "r_conventional_source": self.r_source,
+            "steps": self.log.n_steps,
+            "missed_readings": self.estimates["proposed"].observations.missed_counts(),
+            "paper_table2_cm": PAPER_TABLE2_CM,
+        }
+        if self.filters is not None:
+            out["filters"] = {name: s.to_json() for name, s in self.filters.items()}
+        return out
+
+
+def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,
+           r_conventional_m2: float | None = None, x0_m: float | None = None) -> ReplayResult:
+    """Run a recorded log through the conventional and proposed filters.
+
+    Without a truth the odometry's error growth cannot be measured, so Q defaults to the
+    default odometry error model (:class:`~models.odometry.OdometryParams`) applied to
+    the log's own velocities and median time step; R defaults to the pooled variance.
+    """
+    if q_m2 is None:
+        from models.odometry import OdometryParams
+
+        v = log.v_odo_mps
+        q = odometry_step_variance(OdometryParams(), v, float(np.median(np.diff(log.time_s))))
+        q_source = "default odometry error model applied to the log's velocities"
+    else:
+        q, q_source = check_scalar("Q", q_m2, positive=True, error=ModelError), "given"
+    if r_conventional_m2 is None:
+        r_conv, r_source = pooled_r(sensor, table), "pooled variance of the noise table"
+    else:
+        r_conv, r_source = check_scalar("R", r_conventional_m2, positive=True, error=ModelError), "given"
+    observations = observe(log.voltage_v, sensor, table)
+    estimates = {
+        "conventional": estimate(log, observations, ConstantR(r_conv), q, x0_m),
+        "proposed": estimate(log, observations, BinnedR.from_table(sensor, table), q, x0_m),
+    }
+    filters = None
+    if log.x_ref_m is not None:
+        filters = {
+            "conventional": summarise("conventional", f"constant R = {r_conv:.4g} m^2", estimates["conventional"],
+                                      log, table.n_bins, r_conv),
+            "proposed": summarise("proposed", "R switched per voltage bin", estimates["proposed"], log, table.n_bins),
+        }
+        dr = estimates["proposed"]
+        filters["dead_reckoning"] = FilterSummary(
+            "dead_reckoning", "odometry alone, from the same start", None,
+            compute_metrics(dr.x_dr_m, log.x_ref_m, dr.observations.bin, table.n_bins,
+                            np.zeros(log.n_steps, dtype=bool)))
+    return ReplayResult(log, q, q_source, r_conv, r_source, estimates, filters)

@@ -1,0 +1,1 @@
+"""The ``ikf`` command line: argument parsing, messages and exit codes, no logic of its own."""

@@ -1,0 +1,235 @@
+"""``ikf simulate``, ``ikf calibrate`` and ``ikf run``: the paper's study, calibration, replay."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from ikf.cli.text import cm, table, with_interval
+
+
+def add_model_option(parser: argparse.ArgumentParser) -> None:
+    """``--table``: a sensor model file from ``ikf calibrate`` (default: the built-in sensor)."""
+    parser.add_argument("--table", metavar="TABLE.json",
+                        help="sensor model (curve + noise table) from `ikf calibrate`; default: the "
+                             "built-in SHARP GP2Y0A02YK0F with the assumed default noise table")
+
+
+def load_model(path: str | None):
+    """The sensor curve and noise table of ``--table``, or the built-in defaults."""
+    if path is None:
+        from models.defaults import default_noise_table, default_sensor
+
+        return default_sensor(), default_noise_table()
+    from ikf.io import read_model
+
+    return read_model(path)
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return value
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate", help="the paper's simulation as a Monte Carlo study (Table 1 analog)",
+        description="Simulate the paper's scenario (60 cm towards the sensor, 35 cm back) for many "
+                    "seeds and compare the conventional (constant R), proposed (R per voltage bin) "
+                    "and oracle (true R) indirect Kalman filters, and the best constant R.")
+    p.add_argument("--seeds", type=positive_int, default=200, metavar="N", help="Monte Carlo runs (default 200)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="root seed (default 0)")
+    add_model_option(p)
+    p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2 (default: from the odometry model)")
+    p.add_argument("--r", type=positive_float, metavar="R", help="conventional filter's constant R, m^2 (default: pooled variance)")
+    p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    p.set_defaults(handler=simulate_command)
+
+    p = subparsers.add_parser(
+        "calibrate", help="calibration samples -> sensor curve + noise table (JSON)",
+        description="Fit the sensor's voltage-distance curve on its valid far branch and the "
+                    "per-voltage-bin noise table (the paper's section 2.2.1) from a CSV of "
+                    "reference distances (m) and voltages (V).")
+    p.add_argument("data", metavar="DATA.csv")
+    p.add_argument("--distance", required=True, metavar="COL", help="column of reference distances, m")
+    p.add_argument("--voltage", required=True, metavar="COL", help="column of sensor voltages, V")
+    p.add_argument("--bins", type=positive_int, default=10, metavar="N", help="number of voltage bins (default 10)")
+    p.add_argument("--vmin", type=float, default=0.56, metavar="V", help="lowest bin edge, V (default 0.56)")
+    p.add_argument("--vmax", type=float, default=2.44, metavar="V", help="highest bin edge, V (default 2.44)")
+    p.add_argument("--min-distance", type=positive_float, metavar="M", help="use samples from this distance on, m")
+    p.add_argument("--max-distance", type=positive_float, metavar="M", help="use samples up to this distance, m")
+    p.add_argument("--min-count", type=positive_int, default=30, metavar="N",
+                   help="fewest samples a bin may have (default 30)")
+    p.add_argument("-o", "--output", default="sensor-model.json", metavar="TABLE.json",
+                   help="where to write the sensor model (default sensor-model.json)")
+    p.set_defaults(handler=calibrate_command)
+
+    p = subparsers.add_parser(
+        "run", help="replay a recorded log through both filters",
+        description="Replay a recorded experiment (time, odometry velocity, IR voltage and "
+                    "optionally the reference position) through the conventional and proposed "
+                    "filters. Distances in metres, voltages in volts; an empty or NaN voltage is a "
+                    "dropped sample (a missed observation).")
+    p.add_argument("log", metavar="LOG.csv")
+    p.add_argument("--time", required=True, metavar="COL", help="column of sample times, s")
+    p.add_argument("--velocity", required=True, metavar="COL", help="column of odometry velocity, m/s")
+    p.add_argument("--voltage", required=True, metavar="COL", help="column of IR voltage, V")
+    p.add_argument("--truth", metavar="COL", help="column of reference position, m (enables metrics)")
+    add_model_option(p)
+    p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2")
+    p.add_argument("--r", type=positive_float, metavar="R", help="conventional filter's constant R, m^2")
+    p.add_argument("--x0", type=float, metavar="M",
+                   help="start position, m (default: the first usable IR reading)")
+    p.add_argument("-o", "--output", metavar="OUT.csv", help="write the estimates to this CSV")
+    p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    p.set_defaults(handler=run_command)
+
+
+def _filter_rows(summaries: dict, paper: dict | None) -> list[list[str]]:
+    rows = []
+    for name, s in summaries.items():
+        rows.append([name.replace("_", " "),
+                     with_interval(s.interval("mean_error_m"), sign=True),
+                     with_interval(s.interval("mean_abs_error_m")),
+                     with_interval(s.interval("rmse_m")),
+                     with_interval(s.interval("max_abs_error_m")),
+                     f"{100 * s.interval('missed_fraction').mean:.1f} %"]
+                    + ([f"{paper[name]:+.4f}" if name in paper else ""] if paper is not None else []))
+    return rows
+
+
+def _per_bin_rows(summaries: dict, edges) -> list[list[str]]:
+    rows = []
+    for b in range(len(edges) - 1):
+        values = [s.metrics.per_bin_rmse_m[b] for s in summaries.values()]
+        if all(v != v for v in values):  # no step fell in this bin
+            continue
+        rows.append([f"{b}", f"{edges[b]:.3f}-{edges[b + 1]:.3f}"] + [cm(v) for v in values])
+    return rows
+
+
+def simulate_command(args) -> int:
+    from estimation.study import PAPER_TABLE1_CM, StudyConfig, run_study
+    from models.rig import RigParams
+
+    sensor, noise = load_model(args.table)
+    result = run_study(StudyConfig(RigParams(sensor, noise), runs=args.seeds, seed=args.seed,
+                                   q_m2=args.q, r_conventional_m2=args.r))
+    if args.json:
+        print(json.dumps(result.to_json(), indent=2))
+        return 0
+    sc = result.config.scenario
+    start, turn, end = sc.waypoints_m
+    print(f"The paper's scenario: {start:.2f} m -> {turn:.2f} m -> {end:.2f} m from the sensor, "
+          f"{1 / sc.dt_s:.0f} Hz, {result.log.n_steps} steps; {args.seeds} Monte Carlo runs, seed {args.seed}")
+    print(f"sensor:        {sensor.name}")
+    print(f"noise table:   {noise.n_bins} bins over {noise.edges_v[0]:.2f}-{noise.edges_v[-1]:.2f} V; {noise.source}")
+    print(f"Q              {result.q_m2:.3e} m^2 per step ({result.q_source})")
+    print(f"conventional R {result.r_conventional_m2:.3e} m^2 ({result.r_source})")
+    print(f"best constant  {result.best_constant.r_m2:.3e} m^2 (lowest RMSE found by a search on these runs)")
+    print()
+    print("Table 1 analog: error = estimate - reference, cm; mean over runs [95 % confidence interval]")
+    summaries = dict(result.filters, best_constant=result.best_constant)
+    print(table(["filter", "mean error", "mean |error|", "RMSE", "max |error|", "missed", "paper"],
+                _filter_rows(summaries, PAPER_TABLE1_CM)))
+    print("(paper: the mean error of its own MATLAB simulation, whose rig parameters it does not give)")
+    print()
+    for other in ("conventional", "best_constant"):
+        d_abs = result.paired_difference("mean_abs_error_m", "proposed", other)
+        d_rms = result.paired_difference("rmse_m", "proposed", other)
+        verdict = "better" if d_rms.high < 0 else ("worse" if d_rms.low > 0 else "not significantly different")
+        print(f"proposed - {other.replace('_', ' ')}: mean |error| {with_interval(d_abs, sign=True)} cm, "
+              f"RMSE {with_interval(d_rms, sign=True)} cm -> {verdict}")
+    print()
+    print("RMSE per voltage bin of the reading, cm (bins the path visits)")
+    print(table(["bin", "volts"] + [n.replace("_", " ") for n in summaries], _per_bin_rows(summaries, noise.edges_v)))
+    return 0
+
+
+def calibrate_command(args) -> int:
+    from ikf.io import atomic_write_text, model_to_json, read_columns
+    from estimation.noise import bin_r, pooled_r
+    from models.calibration import calibrate
+
+    data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage})
+    found = calibrate(data["distance"], data["voltage"], bins=args.bins, vmin=args.vmin, vmax=args.vmax,
+                      min_distance=args.min_distance, max_distance=args.max_distance,
+                      min_count=args.min_count, name=f"calibrated from {args.data}",
+                      source=f"calibration of {args.data}")
+    sensor, noise = found.sensor, found.table
+    r_bins = bin_r(sensor, noise)
+    extra = {"calibration": {"samples_used": found.samples_used, "outliers_rejected": found.outliers_rejected,
+                             "samples_off_branch": found.samples_off_branch,
+                             "peak_distance_m": None if found.peak_distance_m != found.peak_distance_m
+                             else found.peak_distance_m,
+                             "pooled_r_m2": pooled_r(sensor, noise), "r_bins_m2": r_bins.tolist()}}
+    atomic_write_text(args.output, model_to_json(sensor, noise, extra))
+    d_lo, d_hi = sensor.distance_span_m
+    peak = "none in the samples" if found.peak_distance_m != found.peak_distance_m else f"{found.peak_distance_m:.3f} m"
+    print(f"{args.data}: {found.samples_used} samples used, {found.outliers_rejected} rejected as spikes, "
+          f"{found.samples_off_branch} off the branch or span")
+    print(f"valid branch {d_lo:.3f}-{d_hi:.3f} m ({sensor.voltage_span_v[0]:.3f}-{sensor.voltage_span_v[1]:.3f} V); "
+          f"fold-back peak: {peak}")
+    rows = []
+    for b in range(noise.n_bins):
+        low, high = noise.std_ci_v[b]
+        rows.append([str(b), f"{noise.edges_v[b]:.3f}-{noise.edges_v[b + 1]:.3f}", f"{noise.mean_v[b]:.4f}",
+                     f"{1000 * noise.std_v[b]:.2f} [{1000 * low:.2f}, {1000 * high:.2f}]",
+                     f"{noise.variance_v2[b]:.3e}", str(noise.count[b]), cm(r_bins[b] ** 0.5)])
+    print(table(["bin", "volts", "mean V", "std mV [95 % CI]", "variance V^2", "count", "sigma_L cm"], rows))
+    print(f"pooled R (conventional filter's default) {pooled_r(sensor, noise):.3e} m^2")
+    print(f"wrote {args.output}")
+    return 0
+
+
+def run_command(args) -> int:
+    from estimation.study import PAPER_TABLE2_CM, replay
+    from ikf.io import read_log, write_columns
+
+    sensor, noise = load_model(args.table)
+    log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth)
+    result = replay(log, sensor, noise, q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0)
+    if args.output:
+        conv, prop = result.estimates["conventional"], result.estimates["proposed"]
+        columns = {"time_s": log.time_s, "voltage_v": log.voltage_v, "ir_distance_m": prop.observations.distance_m,
+                   "bin": prop.observations.bin, "observed": prop.result.observed, "x_dr_m": prop.x_dr_m,
+                   "x_hat_conventional_m": conv.x_hat_m, "sigma_conventional_m": conv.sigma_m,
+                   "x_hat_proposed_m": prop.x_hat_m, "sigma_proposed_m": prop.sigma_m,
+                   "gain_conventional": conv.result.gain, "gain_proposed": prop.result.gain}
+        if log.x_ref_m is not None:
+            columns["truth_m"] = log.x_ref_m
+        write_columns(args.output, columns)
+    if args.json:
+        print(json.dumps(result.to_json(), indent=2))
+        return 0
+    missed = result.estimates["proposed"].observations.missed_counts()
+    print(f"{args.log}: {log.n_steps} samples over {log.time_s[-1] - log.time_s[0]:.2f} s; "
+          f"missed readings: {', '.join(f'{v} {k}' for k, v in missed.items()) or 'none'}")
+    print(f"Q              {result.q_m2:.3e} m^2 per step ({result.q_source})")
+    print(f"conventional R {result.r_conventional_m2:.3e} m^2 ({result.r_source})")
+    if result.filters is None:
+        print("no --truth column: estimates only" + ("" if args.output else " (use -o OUT.csv to write them)"))
+    else:
+        print()
+        print("Table 2 analog: error = estimate - truth, cm")
+        print(table(["filter", "mean error", "mean |error|", "RMSE", "max |error|", "missed", "paper"],
+                    _filter_rows(result.filters, PAPER_TABLE2_CM)))
+    if args.output:
+        print(f"wrote {args.output}", file=sys.stderr if args.json else sys.stdout)
+    return 0

@@ -1,0 +1,55 @@
+"""The domain exceptions of ikf, in one place.
+
+Every error a user can cause derives from :class:`IkfError` and from the built-in
+exception a Python user would expect (``ValueError`` or ``TypeError``), so that
+``except ValueError`` keeps working in user code while the command line can turn any
+:class:`IkfError` into a one-line message and a non-zero exit.
+"""
+
+
+class IkfError(Exception):
+    """Base of all ikf errors that a user's input can cause."""
+
+
+class InputValueError(IkfError, ValueError):
+    """A value has the wrong shape, sign, order or is not finite."""
+
+
+class InputTypeError(IkfError, TypeError):
+    """A value is of a type that cannot be used."""
+
+
+class NoiseTableError(InputValueError):
+    """A voltage-binned noise table is inconsistent (edges, variances, counts)."""
+
+
+class SensorModelError(InputValueError):
+    """A sensor curve cannot be built or used as asked."""
+
+
+class CalibrationError(InputValueError):
+    """Calibration samples cannot produce a sensor model and noise table."""
+
+
+class LogError(InputValueError):
+    """A recorded or simulated log is unusable (columns, time axis, NaN rows).
+
+    ``row`` is the 0-based data row the problem is in, where there is one, so that a
+    file reader can name the line.
+    """
+
+    def __init__(self, message: str, row: int | None = None):
+        super().__init__(message)
+        self.row = row
+
+
+class ModelError(InputValueError):
+    """A filter model is unusable (non-positive noise, unstable or undetectable)."""
+
+
+class CosimError(InputValueError):
+    """An FMU, a system description or a co-simulation cannot be run as asked."""
+
+
+class ReportError(InputValueError):
+    """A report cannot be produced from the given inputs."""

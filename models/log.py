@@ -1,0 +1,95 @@
+"""The log: what a run of the rig records, simulated or measured.
+
+The same columns as a recorded experiment: time, odometry velocity, IR voltage and,
+where known, the reference position from the encoder. A simulated log also carries the
+true variance of each reading's distance noise (for the oracle filter). Arrays have a
+leading time axis; a Monte Carlo batch adds a trailing run axis ``(T, B)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ikf.errors import LogError
+
+
+def _column(name: str, value, shape, allow_nan: bool) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.shape != shape:
+        raise LogError(f"column {name!r} has shape {array.shape}, expected {shape}")
+    bad = ~np.isfinite(array) if not allow_nan else np.isinf(array)
+    if bad.any():
+        row = int(np.argwhere(bad)[0][0])
+        raise LogError(f"column {name!r} has a non-finite value {array[tuple(np.argwhere(bad)[0])]!r} in row {row}",
+                       row=row)
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class Log:
+    """One run (arrays of shape ``(T,)``) or a batch of runs (``(T, B)``) of the rig.
+
+    Attributes
+    ----------
+    time_s : ndarray, shape (T,)
+        Strictly increasing sample times, s.
+    v_odo_mps : ndarray, shape (T,) or (T, B)
+        Odometry velocity, m/s.
+    voltage_v : ndarray, same shape
+        IR sensor reading, V. NaN marks a dropped sample: a missed observation.
+    x_ref_m : ndarray, same shape, optional
+        Reference position (encoder on the toothed rail), m: the ground truth.
+    r_true_m2 : ndarray, same shape, optional
+        True variance of each reading's distance noise, m^2 (simulation only).
+    """
+
+    time_s: np.ndarray
+    v_odo_mps: np.ndarray
+    voltage_v: np.ndarray
+    x_ref_m: np.ndarray | None = None
+    r_true_m2: np.ndarray | None = None
+
+    def __post_init__(self):
+        time = np.asarray(self.time_s, dtype=float)
+        if time.ndim != 1 or time.size < 2:
+            raise LogError(f"a log needs at least 2 samples in time, got shape {time.shape}")
+        time = _column("time", time, time.shape, allow_nan=False)
+        steps = np.diff(time)
+        if (steps <= 0).any():
+            k = int(np.argmax(steps <= 0)) + 1
+            kind = "duplicate" if steps[k - 1] == 0 else "decreasing"
+            raise LogError(f"time must increase strictly, but row {k} has a {kind} time {time[k]!r} s "
+                           f"after {time[k - 1]!r} s", row=k)
+        v_odo = np.asarray(self.v_odo_mps, dtype=float)
+        if v_odo.ndim not in (1, 2) or v_odo.shape[0] != time.size:
+            raise LogError(f"odometry velocity has shape {v_odo.shape}, expected ({time.size},) or ({time.size}, B)")
+        shape = v_odo.shape
+        object.__setattr__(self, "time_s", time)
+        object.__setattr__(self, "v_odo_mps", _column("velocity", v_odo, shape, allow_nan=False))
+        object.__setattr__(self, "voltage_v", _column("voltage", self.voltage_v, shape, allow_nan=True))
+        if self.x_ref_m is not None:
+            object.__setattr__(self, "x_ref_m", _column("truth", self.x_ref_m, shape, allow_nan=False))
+        if self.r_true_m2 is not None:
+            object.__setattr__(self, "r_true_m2", _column("true noise variance", self.r_true_m2, shape,
+                                                          allow_nan=True))
+
+    @property
+    def n_steps(self) -> int:
+        """Number of samples T."""
+        return self.time_s.size
+
+    @property
+    def n_runs(self) -> int | None:
+        """B for a batch, None for a single run."""
+        return None if self.v_odo_mps.ndim == 1 else self.v_odo_mps.shape[1]
+
+    def run(self, index: int) -> "Log":
+        """One run of a batch as a single-run log."""
+        if self.n_runs is None:
+            raise LogError("run() needs a batch log")
+        pick = lambda a: None if a is None else a[:, index]  # noqa: E731
+        return Log(self.time_s, self.v_odo_mps[:, index], self.voltage_v[:, index],
+                   pick(self.x_ref_m), pick(self.r_true_m2))
