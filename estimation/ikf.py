@@ -88,6 +88,30 @@ def step(err: float, p: float, z: float, r: float, q: float):
     return err_post, p_post, gain, innovation, innovation_variance, observed, err_next, p_next
 
 
+def predicted_r(x_pred_m: float, distance_edges_m, r_by_bin_m2) -> float:
+    """R (m^2) of the bin that the *predicted* position falls in.
+
+    Choosing the bin from the filter's prediction instead of the current reading keeps R
+    independent of that reading's noise: a bin chosen by the noisy voltage gives readings
+    whose noise raised the voltage into a quieter bin more weight than the others, and
+    biases the estimate (see ``BinnedR`` in :mod:`estimation.noise`).
+
+    Parameters
+    ----------
+    x_pred_m : float
+        Predicted position, m.
+    distance_edges_m : array, shape (n + 1,)
+        Bin edges as distances, increasing (the voltage edges through the sensor curve).
+    r_by_bin_m2 : array, shape (n,)
+        R of each bin in the same (distance) order; beyond the ends the nearest bin's.
+    """
+    n = r_by_bin_m2.shape[0]
+    for j in range(1, n):
+        if x_pred_m < distance_edges_m[j]:
+            return r_by_bin_m2[j - 1]
+    return r_by_bin_m2[n - 1]
+
+
 class FilterResult(NamedTuple):
     """A whole filter pass; every array has the shape of ``z``: ``(T,)`` or ``(T, B)``.
 
@@ -103,7 +127,8 @@ class FilterResult(NamedTuple):
     observed : ndarray of bool
         Whether the step used a measurement.
     z, r, q : ndarray
-        The measurements, measurement and process noise variances of the pass.
+        The measurements, the measurement noise variances used (NaN where missed) and
+        the process noise variances of the pass.
     err0, p0 : ndarray, shape () or (B,)
         The prior at step 0.
     """
@@ -139,23 +164,33 @@ class FilterResult(NamedTuple):
         return np.where(self.observed, self.p_prior + self.r, np.nan)
 
 
-def _make_loop(step_fn):
-    """The pass over a (T, B) array, calling ``step_fn`` per element (Python or compiled)."""
+def _make_loop(step_fn, rule_fn):
+    """The pass over a (T, B) array, calling ``step_fn`` per element (Python or compiled).
 
-    def loop(z, r, q, err0, p0, out, observed_out):
+    With a non-empty ``r_by_bin`` the R of each observed step is ``rule_fn`` of the
+    predicted position ``x_dr - err_prior`` and is written to ``out[3]``.
+    """
+
+    def loop(z, r, q, err0, p0, x_dr, distance_edges, r_by_bin, out, observed_out):
         # Outputs are laid out (quantity, run, step) so that each run writes contiguously.
         n_steps, n_runs = z.shape
+        by_prediction = r_by_bin.shape[0] > 0
         for b in range(n_runs):
             err = err0[b]
             p = p0[b]
             for k in range(n_steps):
+                r_k = r[k, b]
+                if by_prediction:
+                    if r_k == r_k:  # NaN marks a missed reading: keep it missed
+                        r_k = rule_fn(x_dr[k, b] - err, distance_edges, r_by_bin)
+                    out[3, b, k] = r_k
                 (out[0, b, k], out[1, b, k], out[2, b, k], _, _,
-                 observed_out[b, k], err, p) = step_fn(err, p, z[k, b], r[k, b], q[k, b])
+                 observed_out[b, k], err, p) = step_fn(err, p, z[k, b], r_k, q[k, b])
 
     return loop
 
 
-_python_loop = _make_loop(step)
+_python_loop = _make_loop(step, predicted_r)
 _compiled_loop = None
 
 
@@ -172,7 +207,7 @@ def _loop():
             compiled = {name: numba.njit(fn) for name, fn in (("predict", predict), ("update", update))}
             step_globals = dict(step.__globals__, **compiled)
             step_jit = numba.njit(type(step)(step.__code__, step_globals, step.__name__))
-            _compiled_loop = numba.njit(_make_loop(step_jit))
+            _compiled_loop = numba.njit(_make_loop(step_jit, numba.njit(predicted_r)))
     return _compiled_loop
 
 
@@ -187,7 +222,7 @@ def _per_step(name: str, value, shape: tuple[int, int]) -> np.ndarray:
         raise ModelError(f"{name} has shape {array.shape}; expected a scalar, ({shape[0]},) or {shape}") from None
 
 
-def filter_pass(z, r, q, err0=0.0, p0=None, *, compiled: bool = True) -> FilterResult:
+def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: bool = True) -> FilterResult:
     """Run the indirect Kalman filter over a whole log (or a batch of logs).
 
     Parameters
@@ -203,6 +238,11 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, compiled: bool = True) -> FilterR
         Prior error estimate at step 0, m.
     p0 : float or array_like, shape (B,), optional
         Prior variance at step 0, m^2 (> 0); default: the first finite R.
+    r_by_prediction : tuple, optional
+        ``(x_dr, distance_edges_m, r_by_bin_m2)``: choose each observed step's R with
+        :func:`predicted_r` from the predicted position ``x_dr - err_prior`` (``x_dr``
+        shaped like ``z``); ``r`` then only marks missed steps (NaN) and gives ``p0``'s
+        default.
     compiled : bool
         Use the Numba-compiled loop when available (the results are identical).
 
@@ -215,18 +255,18 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, compiled: bool = True) -> FilterR
         raise ModelError(f"z must have shape (T,) or (T, B), got {z.shape}")
     if np.isinf(z).any():
         k = tuple(int(i) for i in np.argwhere(np.isinf(z))[0])
-        raise ModelError(f"z must be finite or NaN (missed), got {z[k]!r} at step {k[0]}")
+        raise ModelError(f"z must be finite or NaN (missed), got {float(z[k])!r} at step {k[0]}")
     single = z.ndim == 1
     z2 = z[:, None] if single else z
     r_in, q_in = np.asarray(r, dtype=float), np.asarray(q, dtype=float)
     bad_r = r_in <= 0  # NaN compares False: a missed observation, not an error
     if bad_r.any():
         k = np.argwhere(bad_r)[0]
-        raise ModelError(f"R must be > 0 m^2, got {r_in[tuple(k)]!r} at step {int(k[0]) if k.size else 0}")
+        raise ModelError(f"R must be > 0 m^2, got {float(r_in[tuple(k)])!r} at step {int(k[0]) if k.size else 0}")
     bad_q = ~(q_in > 0) | np.isinf(q_in)
     if bad_q.any():
         k = np.argwhere(bad_q)[0]
-        raise ModelError(f"Q must be finite and > 0 m^2, got {q_in[tuple(k)]!r} at step {int(k[0]) if k.size else 0}")
+        raise ModelError(f"Q must be finite and > 0 m^2, got {float(q_in[tuple(k)])!r} at step {int(k[0]) if k.size else 0}")
     r2 = _per_step("R", r_in, z2.shape)
     q2 = _per_step("Q", q_in, z2.shape)
     n_runs = z2.shape[1]
@@ -236,11 +276,21 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, compiled: bool = True) -> FilterR
         p0 = np.where(finite.any(axis=0), r2[first, np.arange(n_runs)], 1.0)
     err0 = check_array("err0", np.broadcast_to(np.asarray(err0, dtype=float), (n_runs,)), ndim=1)
     p0 = check_array("p0", np.broadcast_to(np.asarray(p0, dtype=float), (n_runs,)), ndim=1, positive=True)
-    out = np.empty((3, n_runs, z2.shape[0]))
+    if r_by_prediction is None:
+        x_dr, edges, r_by_bin = np.zeros((1, 1)), np.zeros(1), np.zeros(0)
+    else:
+        x_dr, edges, r_by_bin = r_by_prediction
+        x_dr = check_array("x_dr", x_dr, shape=z.shape, error=ModelError).reshape(z2.shape)
+        r_by_bin = check_array("R per bin", r_by_bin, ndim=1, min_size=1, positive=True, error=ModelError)
+        edges = check_array("bin distance edges", edges, shape=(r_by_bin.size + 1,), increasing=True,
+                            error=ModelError)
+    out = np.empty((3 if r_by_prediction is None else 4, n_runs, z2.shape[0]))
     observed = np.empty((n_runs, z2.shape[0]), dtype=np.bool_)
     loop = _loop() if compiled else _python_loop
-    loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), out, observed)
-    shaped = [a[0] if single else a.T for a in (*out, observed)]
+    loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr, edges, r_by_bin, out, observed)
+    if r_by_prediction is not None:
+        r2 = out[3].T
+    shaped = [a[0] if single else a.T for a in (*out[:3], observed)]
     inputs = [a[:, 0] if single else a for a in (z2, r2, q2)]
     return FilterResult(*shaped, *inputs, err0[0] if single else err0, p0[0] if single else p0)
 

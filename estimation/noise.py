@@ -100,7 +100,12 @@ def pooled_r(sensor: SensorCurve, table: NoiseTable) -> float:
 
 
 class NoiseModel(Protocol):
-    """Anything that turns observations into a per-step R sequence (m^2, NaN = missed)."""
+    """Anything that turns observations into a per-step R sequence (m^2, NaN = missed).
+
+    A model may also offer ``prediction_rule``, ``(distance edges, R per bin)``: the
+    filter then picks each step's R from its predicted position (see
+    :func:`estimation.ikf.predicted_r`); ``r_sequence`` still marks the missed steps.
+    """
 
     name: str
 
@@ -120,18 +125,43 @@ class ConstantR(NamedTuple):
 
 
 class BinnedR(NamedTuple):
-    """The proposed filter: R of each reading's voltage bin (m^2 per bin, shape (n_bins,))."""
+    """The proposed filter: R of a voltage bin (m^2 per bin, shape (n_bins,)).
+
+    Attributes
+    ----------
+    r_bins : ndarray, shape (n_bins,)
+        R of each bin, in voltage order.
+    distance_edges_m : ndarray, shape (n_bins + 1,)
+        The bin edges carried to distances through the curve, increasing.
+    by : {"prediction", "reading"}
+        Choose the bin from the predicted position (default) or from the reading.
+    """
 
     r_bins: np.ndarray
+    distance_edges_m: np.ndarray
+    by: str = "prediction"
     name: str = "proposed"
 
     @classmethod
-    def from_table(cls, sensor: SensorCurve, table: NoiseTable) -> "BinnedR":
-        return cls(bin_r(sensor, table))
+    def from_table(cls, sensor: SensorCurve, table: NoiseTable, by: str = "prediction",
+                   name: str = "proposed") -> "BinnedR":
+        if by not in ("prediction", "reading"):
+            raise ModelError(f"the bin is chosen by 'prediction' or 'reading', not {by!r}")
+        v_far, v_near = sensor.voltage_span_v
+        edges = sensor.distance(np.clip(table.edges_v, v_far, v_near))[::-1]
+        return cls(bin_r(sensor, table), edges, by, name)
 
     def r_sequence(self, observations: Observations) -> np.ndarray:
+        """R of each reading's own bin (NaN where missed)."""
         r_bins = np.asarray(self.r_bins, dtype=float)
         return np.where(observations.used, r_bins[np.maximum(observations.bin, 0)], np.nan)
+
+    @property
+    def prediction_rule(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(distance edges, R per bin)`` in distance order for the filter's prediction rule."""
+        if self.by == "reading":
+            return None
+        return np.asarray(self.distance_edges_m, dtype=float), np.asarray(self.r_bins, dtype=float)[::-1]
 
 
 class OracleR(NamedTuple):

@@ -94,7 +94,9 @@ def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2: floa
     else:
         p0 = check_scalar("p0", p0_m2, positive=True)
     x_dr = dead_reckoning(log.time_s, log.v_odo_mps, x0, anchor)
-    result = filter_pass(x_dr - observations.distance_m, r, q_m2, 0.0, p0)
+    rule = getattr(model, "prediction_rule", None)
+    result = filter_pass(x_dr - observations.distance_m, r, q_m2, 0.0, p0,
+                         r_by_prediction=None if rule is None else (x_dr, *rule))
     return Estimate(model.name, x_dr - result.err_post, x_dr, result, observations)
 
 
@@ -266,8 +268,10 @@ def run_study(config: StudyConfig) -> StudyResult:
     observations = observe(log.voltage_v, sensor, table)
     models = {
         "conventional": (ConstantR(r_conv), f"constant R = {r_conv:.4g} m^2 ({r_source})", r_conv),
-        "proposed": (BinnedR(r_bins), "R switched per voltage bin", None),
+        "proposed": (BinnedR.from_table(sensor, table), "R of the voltage bin the filter predicts", None),
         "oracle": (OracleR(log.r_true_m2), "true noise variance of each reading", None),
+        "proposed_by_reading": (BinnedR.from_table(sensor, table, by="reading", name="proposed_by_reading"),
+                                "R of the reading's own voltage bin (the paper's literal rule)", None),
     }
     estimates, filters = {}, {}
     if config.initial_std_m is None:
@@ -335,13 +339,18 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     estimates = {
         "conventional": estimate(log, observations, ConstantR(r_conv), q, x0_m),
         "proposed": estimate(log, observations, BinnedR.from_table(sensor, table), q, x0_m),
+        "proposed_by_reading": estimate(log, observations, BinnedR.from_table(
+            sensor, table, by="reading", name="proposed_by_reading"), q, x0_m),
     }
     filters = None
     if log.x_ref_m is not None:
         filters = {
             "conventional": summarise("conventional", f"constant R = {r_conv:.4g} m^2", estimates["conventional"],
                                       log, table.n_bins, r_conv),
-            "proposed": summarise("proposed", "R switched per voltage bin", estimates["proposed"], log, table.n_bins),
+            "proposed": summarise("proposed", "R of the voltage bin the filter predicts", estimates["proposed"],
+                                  log, table.n_bins),
+            "proposed_by_reading": summarise("proposed_by_reading", "R of the reading's own voltage bin",
+                                             estimates["proposed_by_reading"], log, table.n_bins),
         }
         dr = estimates["proposed"]
         filters["dead_reckoning"] = FilterSummary(

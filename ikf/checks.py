@@ -15,7 +15,7 @@ from ikf.errors import InputTypeError, InputValueError
 def _describe(values: np.ndarray, bad: np.ndarray) -> str:
     index = np.argwhere(bad)[0]
     where = int(index[0]) if index.size == 1 else tuple(int(i) for i in index)
-    return f"{values[tuple(index)]!r} at index {where}"
+    return f"{float(values[tuple(index)])!r} at index {where}"
 
 
 def check_array(
@@ -91,8 +91,8 @@ def check_array(
         if (steps <= 0).any():
             k = int(np.argmax(steps <= 0))
             raise error(
-                f"{name} must be strictly increasing, but value {array[k + 1]!r} at index {k + 1} "
-                f"follows {array[k]!r}"
+                f"{name} must be strictly increasing, but value {float(array[k + 1])!r} at index {k + 1} "
+                f"follows {float(array[k])!r}"
             )
     return array
 

@@ -124,7 +124,7 @@ def calibrate(
     edges_v=None,
     min_distance: float | None = None,
     max_distance: float | None = None,
-    knots: int = 16,
+    knots: int = 32,
     min_count: int = 30,
     confidence: float = 0.95,
     name: str = "calibrated sensor",
@@ -177,7 +177,7 @@ def calibrate(
     edges = check_array("bin edges", edges_v, ndim=1, min_size=2, increasing=True, error=CalibrationError)
     if (distance <= 0).any():
         k = int(np.argmax(distance <= 0))
-        raise CalibrationError(f"distance must be > 0 m, got {distance[k]!r} at row {k}")
+        raise CalibrationError(f"distance must be > 0 m, got {float(distance[k])!r} at row {k}")
 
     keep = np.ones(distance.size, dtype=bool)
     if min_distance is not None:

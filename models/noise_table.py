@@ -59,7 +59,7 @@ class NoiseTable:
         std = check_array("bin standard deviation", self.std_v, shape=(n,), error=NoiseTableError)
         if (std < 0).any():
             k = int(np.argmax(std < 0))
-            raise NoiseTableError(f"bin {k} has a negative standard deviation {std[k]!r} V")
+            raise NoiseTableError(f"bin {k} has a negative standard deviation {float(std[k])!r} V")
         if (std == 0).any():
             k = int(np.argmax(std == 0))
             raise NoiseTableError(
@@ -168,7 +168,7 @@ class NoiseTable:
                                    error=NoiseTableError)
             if (variance < 0).any():
                 k = int(np.argmax(variance < 0))
-                raise NoiseTableError(f"bin {k} has a negative variance {variance[k]!r} V^2")
+                raise NoiseTableError(f"bin {k} has a negative variance {float(variance[k])!r} V^2")
             if not np.allclose(variance, table.variance_v2, rtol=1e-9, atol=0):
                 raise NoiseTableError("the table's variance_v2 does not equal std_v squared")
         return table

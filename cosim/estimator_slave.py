@@ -1,0 +1,230 @@
+"""The estimator FMU: a thin FMI 2.0 co-simulation shell around :func:`estimation.ikf.step`.
+
+Inputs ``v_odo`` (m/s) and ``ir_voltage`` (V). Outputs ``x_hat``, ``err_hat``, ``P``,
+``K``, ``bin``, ``innovation``, ``observed`` (plus ``x_dr``, ``ir_distance``, ``R``).
+
+Timing (a sampled unit with direct feedthrough from the voltage): at communication point
+``t_k`` the state holds the dead-reckoned position ``x_dr(k)`` and the prior ``(e, P)``
+of sample ``k``. The outputs at ``t_k`` are one filter cycle on the *current* inputs,
+computed when they are read: ``z(k) = x_dr(k) - x_ir(k)`` with ``x_ir`` the inverse
+sensor curve of ``ir_voltage(k)``, R from the noise model, then
+:func:`estimation.ikf.step`; ``x_hat(k) = x_dr(k) - e_post(k)``. ``do_step(t_k, h)``
+commits that cycle: ``x_dr(k+1) = x_dr(k) + h v_odo(k)`` (the paper's eq. (1)) and the
+prior of ``k+1`` is ``step``'s prediction (Q is per step). With ``x_dr(0) = x0``, this is
+row by row what :func:`estimation.study.estimate` computes on a log.
+
+The code that runs here needs NumPy only: the filter (:mod:`estimation.ikf`), the noise
+models (:mod:`estimation.noise`), the sensor curve and table (:mod:`models.sensor`,
+:mod:`models.noise_table`) travel in the FMU's resources. The sensor curve and the number
+of bins are fixed at build time; Q, the noise mode, the constant R, and each bin's edges,
+mean and std are parameters (tunable).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pythonfmu import Fmi2Slave
+from pythonfmu.default_experiment import DefaultExperiment
+
+from cosim import fmu_support as fs
+from estimation.ikf import step
+from estimation.noise import BinnedR, ConstantR, bin_r, observe
+from ikf.errors import IkfError
+from models.noise_table import NoiseTable
+from models.sensor import SensorCurve
+
+#: Values of the ``noise_mode`` parameter.
+CONSTANT_R, PER_BIN_R = 0, 1
+
+#: Outputs with direct feedthrough from ``ir_voltage`` (all of them but x_dr).
+_FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "innovation", "observed", "ir_distance", "R")
+
+
+class IkfEstimator(Fmi2Slave):
+    author = "ikf developers"
+    description = ("Indirect (error-state) Kalman filter for an IR range sensor plus odometry, "
+                   "with constant or voltage-binned measurement noise")
+    default_experiment = DefaultExperiment(start_time=0.0, step_size=0.01)
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        config = fs.read_config(self.resources)
+        self._sensor = SensorCurve.from_dict(config["sensor"])
+        table = config["noise_table"]
+        self._count = list(table["count"])
+        # Parameters (start values from the build).
+        self.Q = float(config["q_m2"])
+        self.R_const = float(config["r_m2"])
+        self.noise_mode = PER_BIN_R
+        self.x0 = float(config["x0_m"])
+        self.P0 = float(config["p0_m2"])
+        self.err0 = 0.0
+        self.edges_v = [float(x) for x in table["edges_v"]]
+        self.mean_v = [float(x) for x in table["mean_v"]]
+        self.std_v = [float(x) for x in table["std_v"]]
+        # Inputs: 0 V is below the sensor's range, i.e. no observation until one arrives.
+        self.v_odo = 0.0
+        self.ir_voltage = 0.0
+        # Internal state.
+        self._started = False
+        self._x_dr = self._err = self._p = math.nan
+        self._steps = 0
+        self._config = None  # (table, model) or a list of problems; None: to rebuild
+        self._cycle = None  # the cycle of the current inputs; None: to compute
+
+        reg = fs.register
+        P, I, O = fs.PARAMETER, fs.INPUT, fs.OUTPUT
+        T, F, D, C = fs.TUNABLE, fs.FIXED, fs.DISCRETE, fs.CONTINUOUS
+        reg(self, "Real", "v_odo", causality=I, variability=C, unit="m/s", getter=lambda: self.v_odo,
+            setter=self._input("v_odo"), description="odometry velocity")
+        reg(self, "Real", "ir_voltage", causality=I, variability=C, unit="V", getter=lambda: self.ir_voltage,
+            setter=self._input("ir_voltage"), description="IR sensor output voltage")
+        reg(self, "Real", "Q", causality=P, variability=T, unit="m2", getter=lambda: self.Q,
+            setter=self._parameter("Q"), description="process noise variance per step (> 0)")
+        reg(self, "Integer", "noise_mode", causality=P, variability=T, getter=lambda: self.noise_mode,
+            setter=self._parameter("noise_mode"),
+            description="measurement noise: 0 constant R_const (conventional), 1 R per voltage bin (proposed)")
+        reg(self, "Real", "R_const", causality=P, variability=T, unit="m2", getter=lambda: self.R_const,
+            setter=self._parameter("R_const"), description="constant measurement noise variance (> 0)")
+        reg(self, "Real", "x0", causality=P, variability=F, unit="m", getter=lambda: self.x0,
+            setter=self._parameter("x0"), description="start of dead reckoning (distance from the sensor)")
+        reg(self, "Real", "P0", causality=P, variability=F, unit="m2", getter=lambda: self.P0,
+            setter=self._parameter("P0"), description="prior variance of the error at the start (> 0)")
+        reg(self, "Real", "err0", causality=P, variability=F, unit="m", getter=lambda: self.err0,
+            setter=self._parameter("err0"), description="prior error estimate at the start")
+        for name, values, what in (("edges_v", self.edges_v, "bin edge (strictly increasing)"),
+                                   ("mean_v", self.mean_v, "bin mean voltage"),
+                                   ("std_v", self.std_v, "bin voltage noise std (> 0)")):
+            for i in range(len(values)):
+                reg(self, "Real", f"{name}[{i}]", causality=P, variability=T, unit="V",
+                    getter=lambda values=values, i=i: values[i], setter=self._element(values, i),
+                    description=f"{what} {i}")
+        outputs = (("x_hat", "Real", "m", "corrected position x_dr - err_hat"),
+                   ("err_hat", "Real", "m", "error estimate after the update"),
+                   ("P", "Real", "m2", "error variance after the update"),
+                   ("K", "Real", None, "Kalman gain (0 on a missed observation)"),
+                   ("bin", "Integer", None, "voltage bin of the reading, -1 if missed"),
+                   ("innovation", "Real", "m", "z - prior error (NaN if missed)"),
+                   ("observed", "Boolean", None, "whether the reading was used"),
+                   ("x_dr", "Real", "m", "dead-reckoned position"),
+                   ("ir_distance", "Real", "m", "IR distance from the inverse curve (NaN if missed)"),
+                   ("R", "Real", "m2", "measurement noise variance used (NaN if missed)"))
+        for name, kind, unit, text in outputs:
+            reg(self, kind, name, causality=O, variability=D, unit=unit,
+                getter=lambda name=name: self._output(name), description=text)
+
+    # -- setters: parameters invalidate the configuration, inputs only the cycle ----------
+    def _input(self, name):
+        def setter(value):
+            setattr(self, name, float(value))
+            self._cycle = None
+        return setter
+
+    def _parameter(self, name):
+        def setter(value):
+            setattr(self, name, value)
+            self._config = self._cycle = None
+        return setter
+
+    def _element(self, values, i):
+        def setter(value):
+            values[i] = float(value)
+            self._config = self._cycle = None
+        return setter
+
+    # -- configuration from the parameters, checked by the estimation code itself ----------
+    def _configuration(self):
+        if self._config is None:
+            problems, table, model = [], None, None
+            for name, positive in (("Q", True), ("R_const", True), ("P0", True), ("x0", False), ("err0", False)):
+                value = getattr(self, name)
+                if not math.isfinite(value) or (positive and value <= 0):
+                    unit = "m" if name in ("x0", "err0") else "m^2"
+                    need = "finite and > 0" if positive else "finite"
+                    problems.append(f"parameter {name} must be {need} {unit}, got {value!r}")
+            if self.noise_mode not in (CONSTANT_R, PER_BIN_R):
+                problems.append(f"parameter noise_mode must be {CONSTANT_R} (constant R) or {PER_BIN_R} "
+                                f"(R per bin), got {self.noise_mode!r}")
+            try:
+                table = NoiseTable(edges_v=self.edges_v, mean_v=self.mean_v, std_v=self.std_v,
+                                   count=self._count, source="estimator FMU parameters")
+                r_bins = bin_r(self._sensor, table)
+            except IkfError as exc:
+                problems.append(f"parameters edges_v/mean_v/std_v: {exc}")
+            if problems:
+                self._config = problems
+            else:
+                model = ConstantR(self.R_const) if self.noise_mode == CONSTANT_R else BinnedR(r_bins)
+                self._config = (table, model)
+        return self._config
+
+    def problems(self) -> list[str]:
+        config = self._configuration()
+        fault = [self.__dict__["_fault"]] if "_fault" in self.__dict__ else []
+        return fault + (config if isinstance(config, list) else [])
+
+    # -- the filter cycle of the current inputs ---------------------------------------------
+    def _current_cycle(self):
+        if self._cycle is None:
+            config = self._configuration()
+            if isinstance(config, list):
+                return None
+            table, model = config
+            if self._started:
+                x_dr, err, p = self._x_dr, self._err, self._p
+            else:  # initialisation mode: the start state from the current parameters
+                x_dr, err, p = self.x0, self.err0, self.P0
+            observations = observe(np.array([self.ir_voltage]), self._sensor, table)
+            r = float(model.r_sequence(observations)[0])
+            distance = float(observations.distance_m[0])
+            result = step(err, p, x_dr - distance, r, self.Q)
+            self._cycle = (x_dr, int(observations.bin[0]), distance, r, result)
+        return self._cycle
+
+    def _output(self, name):
+        try:
+            cycle = self._current_cycle()
+        except Exception as exc:  # noqa: BLE001 - an exception in fmi2GetReal would be fmi2Fatal
+            self.__dict__["_fault"] = f"computing the outputs failed: {exc}"
+            cycle = None
+        if cycle is None:
+            return {"bin": -1, "observed": False}.get(name, math.nan)
+        x_dr, bin_, distance, r, (err_post, p_post, gain, innovation, _, observed, _, _) = cycle
+        return {"x_hat": x_dr - err_post, "err_hat": err_post, "P": p_post, "K": gain, "bin": bin_,
+                "innovation": innovation, "observed": observed, "x_dr": x_dr,
+                "ir_distance": distance, "R": r}[name]
+
+    # -- FMI calling sequence ----------------------------------------------------------------
+    def exit_initialization_mode(self):
+        fs.guarded_exit_init(self, self._start)
+
+    def _start(self):
+        self._x_dr, self._err, self._p = float(self.x0), float(self.err0), float(self.P0)
+        self._steps, self._started, self._cycle = 0, True, None
+
+    def do_step(self, current_time, step_size):
+        return fs.guarded_step(self, self._advance, current_time, step_size)
+
+    def _advance(self, current_time, step_size):
+        x_dr, _, _, _, result = self._current_cycle()
+        self._x_dr = x_dr + step_size * self.v_odo  # the paper's eq. (1), forward Euler
+        self._err, self._p = result[6], result[7]
+        self._steps += 1
+        self._cycle = None
+        return True
+
+    def to_xml(self, model_options=dict()):
+        return fs.model_description(self, super().to_xml(model_options),
+                                    {name: ["ir_voltage"] for name in _FEEDTHROUGH})
+
+    def _get_fmu_state(self):
+        return fs.snapshot(self, {"started": self._started, "x_dr": self._x_dr, "err": self._err,
+                                  "p": self._p, "steps": self._steps})
+
+    def _set_fmu_state(self, state):
+        internal = fs.restore(self, state)
+        self._started, self._steps = bool(internal["started"]), int(internal["steps"])
+        self._x_dr, self._err, self._p = (float(internal[k]) for k in ("x_dr", "err", "p"))
+        self._cycle = None

@@ -1,0 +1,193 @@
+"""What the Python FMU slaves share: variable registration with units, the complete
+modelDescription, guarded calls and state snapshots.
+
+This module travels inside every Python FMU (as a resource, beside the slave script), so
+it imports only NumPy and pythonfmu. pythonfmu finds a slave class by the literal line
+``class Name(Fmi2Slave):``, so the slaves cannot share a base class; they share these
+functions instead.
+
+Why the guards: pythonfmu 0.7.0 turns *any* Python exception into ``fmi2Fatal`` and
+releases the Python instance while the C wrapper still points at it, which can crash the
+host later. A slave therefore never lets an exception out: it logs the problem with
+status error (naming the parameter or input) and refuses the step (``do_step`` returns
+False, which pythonfmu reports as ``fmi2Discard``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import traceback
+from pathlib import Path
+from xml.etree.ElementTree import Element, SubElement
+
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Initial, Fmi2Variability, Integer, Real
+from pythonfmu.enums import Fmi2Status
+from pythonfmu.fmi2slave import Fmi2Slave
+
+#: Name of the build-time configuration file in the FMU's resources folder.
+CONFIG_FILE = "ikf_fmu.json"
+
+#: SI base-unit exponents of every unit an ikf FMU uses (FMI 2.0 UnitDefinitions).
+UNITS = {
+    "m": {"m": 1},
+    "s": {"s": 1},
+    "m/s": {"m": 1, "s": -1},
+    "m/s2": {"m": 1, "s": -2},
+    "m2": {"m": 2},
+    "V": {"kg": 1, "m": 2, "s": -3, "A": -1},
+}
+
+PARAMETER = Fmi2Causality.parameter
+INPUT = Fmi2Causality.input
+OUTPUT = Fmi2Causality.output
+FIXED = Fmi2Variability.fixed
+TUNABLE = Fmi2Variability.tunable
+DISCRETE = Fmi2Variability.discrete
+CONTINUOUS = Fmi2Variability.continuous
+
+
+def read_config(resources) -> dict:
+    """The JSON the build wrote into the FMU's resources folder."""
+    return json.loads((Path(resources) / CONFIG_FILE).read_text(encoding="utf-8"))
+
+
+def register(slave: Fmi2Slave, kind: str, name: str, *, causality, variability, getter, setter=None,
+             unit: str | None = None, description: str | None = None) -> None:
+    """Register one scalar variable with explicit getter/setter and remember its unit.
+
+    Outputs get ``initial="calculated"``; parameters ``initial="exact"`` (their start is
+    read from the getter when the model description is written).
+    """
+    cls = {"Real": Real, "Integer": Integer, "Boolean": Boolean}[kind]
+    initial = Fmi2Initial.calculated if causality == OUTPUT else (
+        Fmi2Initial.exact if causality == PARAMETER else None)
+    var = cls(name, causality=causality, variability=variability, initial=initial,
+              description=description, getter=getter, setter=setter)
+    slave.register_variable(var, nested=False)
+    if unit is not None:
+        slave.__dict__.setdefault("_units", {})[name] = unit
+
+
+def model_description(slave: Fmi2Slave, root: Element, dependencies: dict[str, list[str]]) -> Element:
+    """Complete pythonfmu's modelDescription: units, UnitDefinitions and ModelStructure.
+
+    pythonfmu writes neither units nor InitialUnknowns, and lists outputs without their
+    dependencies; a master needs those to order the units at a communication point.
+
+    Parameters
+    ----------
+    slave : Fmi2Slave
+    root : Element
+        What :meth:`Fmi2Slave.to_xml` produced.
+    dependencies : dict
+        ``{output name: [input names its value depends on directly]}``; an output
+        missing here depends on no input (no direct feedthrough).
+    """
+    units = slave.__dict__.get("_units", {})
+    index = {}
+    for i, element in enumerate(root.find("ModelVariables"), start=1):
+        name = element.get("name")
+        index[name] = i
+        if name in units:
+            element[0].set("unit", units[name])
+    used = sorted(set(units.values()))
+    if used:
+        definitions = Element("UnitDefinitions")
+        for unit in used:
+            SubElement(SubElement(definitions, "Unit", name=unit), "BaseUnit",
+                       {k: str(v) for k, v in UNITS[unit].items()})
+        position = list(root).index(root.find("CoSimulation")) + 1
+        root.insert(position, definitions)
+    old = root.find("ModelStructure")
+    root.remove(old)
+    structure = SubElement(root, "ModelStructure")
+    outputs = [v for v in slave.vars.values() if v.causality == OUTPUT]
+    if outputs:
+        node = SubElement(structure, "Outputs")
+        for v in outputs:
+            deps = " ".join(str(index[d]) for d in dependencies.get(v.name, []))
+            SubElement(node, "Unknown", index=str(index[v.name]), dependencies=deps)
+        node = SubElement(structure, "InitialUnknowns")
+        for v in outputs:
+            SubElement(node, "Unknown", index=str(index[v.name]))
+    return root
+
+
+def log_error(slave: Fmi2Slave, message: str) -> None:
+    """Log ``message`` with status error (category logStatusError)."""
+    slave.log(message, Fmi2Status.error)
+
+
+def guarded_step(slave: Fmi2Slave, advance, current_time: float, step_size: float) -> bool:
+    """Run ``advance(current_time, step_size)`` without ever letting an exception out.
+
+    Returns False (``fmi2Discard``) and logs why if the step size is not finite and
+    positive, if the slave holds unresolved parameter problems, or if ``advance`` fails.
+    """
+    if not (math.isfinite(step_size) and step_size > 0):
+        log_error(slave, f"{slave.instance_name}: refuses the step size {step_size!r} s at t = "
+                         f"{current_time!r} s: the communication step must be finite and > 0")
+        return False
+    problems = slave.problems()
+    if problems:
+        for problem in problems:
+            log_error(slave, f"{slave.instance_name}: {problem}")
+        return False
+    try:
+        return bool(advance(current_time, step_size))
+    except Exception as exc:  # noqa: BLE001 - an exception here would be fmi2Fatal (see module doc)
+        log_error(slave, f"{slave.instance_name}: step at t = {current_time!r} s failed: {exc}\n"
+                         + traceback.format_exc(limit=3))
+        return False
+
+
+def guarded_exit_init(slave: Fmi2Slave, start) -> None:
+    """Call ``start()`` (which sets the start state) and log every parameter problem found."""
+    try:
+        start()
+    except Exception as exc:  # noqa: BLE001 - see module doc
+        slave.__dict__["_fault"] = f"initialisation failed: {exc}"
+    for problem in slave.problems():
+        log_error(slave, f"{slave.instance_name}: {problem}")
+
+
+def snapshot(slave: Fmi2Slave, internal: dict) -> dict:
+    """An FMU state: every parameter and input, plus the slave's internal state."""
+    state = {v.name: v.getter() for v in slave.vars.values() if v.causality in (PARAMETER, INPUT)}
+    state["_internal"] = internal
+    return state
+
+
+def restore(slave: Fmi2Slave, state: dict) -> dict:
+    """Set parameters and inputs from :func:`snapshot`'s state; returns its internal part."""
+    by_name = {v.name: v for v in slave.vars.values()}
+    for name, value in state.items():
+        if name != "_internal":
+            by_name[name].setter(value)
+    return state["_internal"]
+
+
+def finite_or_nan(value) -> float:
+    """``float(value)``, NaN for anything that is not a finite number."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return math.nan
+    return value if math.isfinite(value) else math.nan
+
+
+def rng_state(rng) -> dict | None:
+    """The bit generator state of a NumPy Generator (JSON-ready), None for no generator."""
+    return None if rng is None else rng.bit_generator.state
+
+
+def rng_from_state(state: dict | None):
+    """A NumPy Generator continuing exactly from :func:`rng_state`'s state."""
+    if state is None:
+        return None
+    import numpy as np
+
+    bit_generator = getattr(np.random, state["bit_generator"])()
+    bit_generator.state = state
+    return np.random.Generator(bit_generator)

@@ -1,0 +1,253 @@
+"""Everything a report shows, computed once: calibration, study, replay, gains, co-simulation.
+
+:func:`build_content` runs the analyses and returns one immutable
+:class:`ReportContent`; the document only lays it out. Sections whose capability is not
+installed (gain analysis, co-simulation) come back as :class:`Unavailable` with the
+reason, found by importing the module at run time: never a placeholder figure.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+
+from estimation.noise import bin_r
+from estimation.study import ReplayResult, StudyConfig, StudyResult, replay, run_study
+from ikf.errors import CosimError, ModelError, ReportError
+from models.calibration import CalibrationResult, calibrate
+from models.log import Log
+from models.noise_table import NoiseTable
+from models.rig import RigParams, ir_reading
+from models.sensor import SensorCurve
+from reports.provenance import Provenance
+
+#: Second word of the calibration stream's seed entropy: ``SeedSequence([seed, this])``.
+CALIBRATION_STREAM = 0x63616C  # "cal"
+#: Synthetic calibration samples per bin: the paper's 30,000, or fewer with ``--quick``.
+CALIBRATION_SAMPLES = 30_000
+QUICK_CALIBRATION_SAMPLES = 3_000
+#: Monte Carlo runs with ``--quick`` unless ``--seeds`` is given.
+QUICK_RUNS = 20
+#: The fold-back stretch sampled below the branch, as a fraction of its near end.
+FOLDBACK_FRACTION = 0.5
+
+
+class LogInput(NamedTuple):
+    """A recorded log given with ``--log``: the log, its path and the column names."""
+
+    log: Log
+    path: str
+    columns: dict[str, str]
+
+
+class ReportInputs(NamedTuple):
+    """What a report is made from.
+
+    Attributes
+    ----------
+    sensor, table : SensorCurve, NoiseTable
+        The sensor model (built-in or from ``--table``).
+    table_path : str or None
+    log : LogInput or None
+    runs, seed : int
+        Monte Carlo runs and root seed of the study.
+    quick : bool
+        Fewer calibration samples (and runs, unless given).
+    """
+
+    sensor: SensorCurve
+    table: NoiseTable
+    table_path: str | None
+    log: LogInput | None
+    runs: int
+    seed: int
+    quick: bool
+
+
+class CalibrationDemo(NamedTuple):
+    """Synthetic calibration samples and what :func:`models.calibration.calibrate` made of them.
+
+    Attributes
+    ----------
+    distance_m, voltage_v : ndarray, shape (n,)
+        The samples, in the order the cart recorded them (distance increasing).
+    result : CalibrationResult
+    samples_per_bin : int
+    seed_entropy : tuple of int
+        ``numpy.random.SeedSequence`` entropy of the generator that drew them.
+    """
+
+    distance_m: np.ndarray
+    voltage_v: np.ndarray
+    result: CalibrationResult
+    samples_per_bin: int
+    seed_entropy: tuple[int, int]
+
+
+class Unavailable(NamedTuple):
+    """A section that cannot be produced here, and why."""
+
+    reason: str
+
+
+class GainAnalysis(NamedTuple):
+    """Section 6: steady-state gains per bin, switching transients, covariance truthfulness."""
+
+    table: Any
+    transients: np.ndarray
+    truthfulness: Any
+
+
+class Cosimulation(NamedTuple):
+    """Section 7: the co-simulated run, the in-process run it is compared with, the FMUs."""
+
+    result: Any
+    reference: Any
+    identities: tuple[dict, ...]
+    system: Any
+
+
+class ReportContent(NamedTuple):
+    """All the figures and tables of one report, computed."""
+
+    inputs: ReportInputs
+    calibration: CalibrationDemo
+    study: StudyResult
+    replay: ReplayResult | None
+    gains: GainAnalysis | Unavailable
+    cosim: Cosimulation | Unavailable
+    provenance: Provenance
+
+
+def check_model(sensor: SensorCurve, table: NoiseTable, where: str) -> np.ndarray:
+    """Each bin's R (m^2); :class:`ReportError` naming ``where`` if the table misfits the sensor."""
+    try:
+        return bin_r(sensor, table)
+    except ModelError as exc:
+        raise ReportError(f"{where}: {exc}") from None
+
+
+def calibration_distances(sensor: SensorCurve, table: NoiseTable, per_bin: int,
+                          rng: np.random.Generator) -> np.ndarray:
+    """Reference distances (m) of a slow sweep along the rail, ``per_bin`` samples per bin.
+
+    The cart's speed is set per bin so that each voltage bin gets ``per_bin`` samples, as
+    in the paper; the stretches beyond the table's span (to the branch's far end) and
+    below it (into the fold-back region, if the sensor has one) are swept at the speed of
+    the neighbouring bin.
+    """
+    l_min, l_max = sensor.distance_span_m
+    v_far, v_near = sensor.voltage_span_v
+    edges_d = sensor.distance(np.clip(table.edges_v, v_far, v_near))[::-1]  # increasing
+    near = l_min * FOLDBACK_FRACTION if sensor.foldback_distance_m.size else edges_d[0]
+    bounds = np.concatenate([[near], edges_d, [l_max]])
+    density = per_bin / np.diff(edges_d)  # samples per metre, nearest bin first
+    density = np.concatenate([[density[0]], density, [density[-1]]])
+    counts = np.round(np.diff(bounds) * density).astype(int)
+    parts = [rng.uniform(lo, hi, n) for lo, hi, n in zip(bounds[:-1], bounds[1:], counts) if n > 0]
+    return np.sort(np.concatenate(parts))
+
+
+def calibration_demo(sensor: SensorCurve, table: NoiseTable, seed: int, per_bin: int) -> CalibrationDemo:
+    """Synthesise calibration samples from the sensor model and calibrate on them.
+
+    The readings are the rig's IR model (:func:`models.rig.ir_reading`): the curve plus
+    the table's noise. Calibrating on them shows what the paper's procedure recovers.
+    """
+    entropy = (int(seed), CALIBRATION_STREAM)
+    rng = np.random.default_rng(np.random.SeedSequence(list(entropy)))
+    distance = calibration_distances(sensor, table, per_bin, rng)
+    voltage = ir_reading(distance, rng.standard_normal(distance.size), sensor, table)
+    try:
+        result = calibrate(distance, voltage, edges_v=table.edges_v, name="calibrated on synthetic samples",
+                           source="synthetic calibration samples of this report")
+    except ModelError as exc:
+        raise ReportError(f"the synthetic calibration failed: {exc}") from None
+    distance.setflags(write=False)
+    voltage.setflags(write=False)
+    return CalibrationDemo(distance, voltage, result, per_bin, entropy)
+
+
+def study(inputs: ReportInputs) -> StudyResult:
+    """The Monte Carlo study exactly as ``ikf simulate`` runs it (same defaults)."""
+    return run_study(StudyConfig(RigParams(inputs.sensor, inputs.table), runs=inputs.runs, seed=inputs.seed))
+
+
+def replay_log(inputs: ReportInputs) -> ReplayResult | None:
+    """The recorded log through both filters, as ``ikf run`` does; None without ``--log``."""
+    if inputs.log is None:
+        return None
+    return replay(inputs.log.log, inputs.sensor, inputs.table)
+
+
+def gain_analysis(inputs: ReportInputs, result: StudyResult) -> GainAnalysis | Unavailable:
+    """Section 6, if ``estimation.steady_state`` and ``estimation.truthfulness`` are installed."""
+    try:
+        from estimation.steady_state import gain_table, switching_transients
+        from estimation.truthfulness import covariance_truthfulness
+    except ImportError as exc:
+        return Unavailable(f"the gain analysis (estimation.steady_state, estimation.truthfulness) is not "
+                           f"available in this installation: {exc}")
+    gains = gain_table(inputs.sensor, inputs.table, result.q_m2, dt_s=result.config.scenario.dt_s)
+    return GainAnalysis(gains, np.asarray(switching_transients(gains)), covariance_truthfulness(result))
+
+
+def cosimulation(inputs: ReportInputs, result: StudyResult) -> Cosimulation | Unavailable:
+    """Section 7, if the co-simulation master (``cosim.master``) is installed and runs here."""
+    try:
+        from cosim.build import fmu_identity
+        from cosim.master import paper_cosim
+    except ImportError as exc:
+        return Unavailable(f"the co-simulation (cosim.master, cosim.build) is not available in this "
+                           f"installation: {exc}")
+    with tempfile.TemporaryDirectory(prefix="ikf-report-cosim-") as workdir:
+        try:
+            cosim = paper_cosim(inputs.seed, workdir, run=0)
+        except CosimError as exc:
+            return Unavailable(f"the co-simulation could not run here: {exc}")
+        identities = tuple(fmu_identity(path) for path in _fmu_paths(cosim))
+    return Cosimulation(cosim, result, identities, getattr(cosim, "system", None))
+
+
+def _fmu_paths(cosim) -> list:
+    """The FMU files a co-simulation result names (attribute ``fmus``: name -> path)."""
+    fmus = getattr(cosim, "fmus", None) or {}
+    return list(fmus.values()) if isinstance(fmus, dict) else list(fmus)
+
+
+#: The computing steps, in order, with the label the progress bar shows.
+STEPS: tuple[tuple[str, str], ...] = (
+    ("calibration", "synthetic calibration"),
+    ("study", "Monte Carlo study"),
+    ("replay", "replay of the log"),
+    ("gains", "gain analysis"),
+    ("cosim", "co-simulation"),
+)
+
+
+def build_content(inputs: ReportInputs, provenance: Provenance,
+                  tick: Callable[[str], None] = lambda label: None) -> ReportContent:
+    """Run every analysis of the report.
+
+    Parameters
+    ----------
+    inputs : ReportInputs
+    provenance : Provenance
+    tick : callable
+        Called with a label before each step (the progress bar).
+    """
+    check_model(inputs.sensor, inputs.table, inputs.table_path or "the built-in sensor model")
+    per_bin = QUICK_CALIBRATION_SAMPLES if inputs.quick else CALIBRATION_SAMPLES
+    tick(STEPS[0][1])
+    calibration = calibration_demo(inputs.sensor, inputs.table, inputs.seed, per_bin)
+    tick(f"{STEPS[1][1]} ({inputs.runs} runs)")
+    result = study(inputs)
+    tick(STEPS[2][1])
+    replayed = replay_log(inputs)
+    tick(STEPS[3][1])
+    gains = gain_analysis(inputs, result)
+    tick(STEPS[4][1])
+    cosim = cosimulation(inputs, result)
+    return ReportContent(inputs, calibration, result, replayed, gains, cosim, provenance)

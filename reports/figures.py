@@ -1,0 +1,265 @@
+"""The report's figures: each function returns a drawer ``draw(fig, rect)`` for a page.
+
+All figures are vector graphics with labelled axes and units (SI computed, centimetres
+and millivolts shown). A drawer only reads the computed values it is given.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from estimation.noise import pooled_r
+from estimation.study import Estimate, ReplayResult, StudyResult
+from models.noise_table import NoiseTable
+from models.sensor import SensorCurve
+from reports.content import CalibrationDemo
+from reports.layout import Drawer, Rect
+from reports.tables import FILTER_LABELS
+
+COLORS = {"truth": "black", "conventional": "#d62728", "proposed": "#1f77b4", "oracle": "#2ca02c",
+          "best_constant": "#9467bd", "dead_reckoning": "0.45", "ir": "0.6"}
+#: Most calibration samples drawn as points (a stride through all of them).
+MAX_POINTS = 4000
+#: Label margins inside a figure's region, inches.
+PAD = dict(left_in=0.62, bottom_in=0.42, right_in=0.12, top_in=0.22)
+
+
+def _first_run(array: np.ndarray) -> np.ndarray:
+    """Run 0 of a batch array ``(T, B)``, or the array itself ``(T,)``."""
+    return array[:, 0] if array.ndim == 2 else array
+
+
+def _legend(ax, **kwargs) -> None:
+    ax.legend(loc=kwargs.pop("loc", "best"), frameon=True, **kwargs)
+
+
+def sample_stride(n: int, limit: int = MAX_POINTS) -> int:
+    """Stride that draws at most ``limit`` of ``n`` points."""
+    return max(1, math.ceil(n / limit))
+
+
+# -- section 3: sensor characterisation ----------------------------------------------
+def voltage_distance(sensor: SensorCurve, table: NoiseTable, demo: CalibrationDemo) -> Drawer:
+    """The paper's Fig. 2: samples, the sensor's curve, the fitted curve and the bin edges."""
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        ax = fig.add_subplot(rect.inset(**dict(PAD, right_in=0.45)).gridspec(fig)[0])
+        stride = sample_stride(demo.distance_m.size)
+        ax.plot(100 * demo.distance_m[::stride], demo.voltage_v[::stride], ".", ms=1.2, color=COLORS["ir"],
+                label=f"calibration samples (every {stride}th of {demo.distance_m.size:,})", rasterized=False)
+        l_min, l_max = sensor.distance_span_m
+        grid = np.linspace(max(demo.distance_m.min(), 1e-3), l_max, 600)
+        ax.plot(100 * grid, sensor.voltage(grid), color=COLORS["truth"], lw=1.1, label="sensor curve (model)")
+        fitted = demo.result.sensor
+        f_lo, f_hi = fitted.distance_span_m
+        fit_grid = np.linspace(f_lo, f_hi, 400)
+        ax.plot(100 * fit_grid, fitted.voltage(fit_grid), "--", color=COLORS["proposed"], lw=1.0,
+                label="curve fitted by calibrate()")
+        for b, edge in enumerate(table.edges_v):
+            ax.axhline(edge, color="0.3", lw=0.5, ls=":")
+        centres = 0.5 * (table.edges_v[:-1] + table.edges_v[1:])
+        for b, v in enumerate(centres):
+            ax.text(1.01, v, f"bin {b}", transform=ax.get_yaxis_transform(), fontsize=6.5, va="center",
+                    color="0.25", parse_math=False)
+        if sensor.foldback_distance_m.size:
+            ax.axvspan(100 * demo.distance_m.min(), 100 * l_min, color="0.9", zorder=0,
+                       label="fold-back (not inverted)")
+        ax.set_xlabel("distance between sensor and reflector L / cm")
+        ax.set_ylabel("sensor output voltage V / V")
+        ax.set_xlim(100 * demo.distance_m.min(), 100 * l_max)
+        _legend(ax, loc="upper right")
+
+    return draw
+
+
+def bin_noise(sensor: SensorCurve, table: NoiseTable, calibrated: NoiseTable, r_bins_m2: np.ndarray) -> Drawer:
+    """The paper's Fig. 3: per-bin std with confidence intervals, in mV and in cm."""
+    scale = np.sqrt(r_bins_m2) / table.std_v  # m per V at each bin's mean voltage
+    sigma_conv_cm = 100 * math.sqrt(pooled_r(sensor, table))
+    centres = 0.5 * (table.edges_v[:-1] + table.edges_v[1:])
+    level = f"{100 * calibrated.confidence:.0f} %"
+
+    def panel(ax, true, est, ci, unit_scale, ylabel):
+        ax.plot(centres, unit_scale * true, "s", mfc="none", color=COLORS["truth"], ms=5,
+                label="true (the table the rig simulates)")
+        err = np.abs(unit_scale * ci.T - unit_scale * est)
+        ax.errorbar(centres, unit_scale * est, yerr=err, fmt="o", ms=3, color=COLORS["proposed"],
+                    capsize=2.5, lw=0.9, label=f"calibrated, {level} CI")
+        for edge in table.edges_v:
+            ax.axvline(edge, color="0.75", lw=0.5)
+        ax.set_xlabel("bin mean voltage / V")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(bottom=0)
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        gs = rect.inset(**PAD).gridspec(fig, 1, 2, wspace=0.3)
+        ax_v, ax_l = fig.add_subplot(gs[0]), fig.add_subplot(gs[1])
+        panel(ax_v, table.std_v, calibrated.std_v, calibrated.std_ci_v, 1000.0, "voltage noise std σ_V / mV")
+        ax_v.set_title("in volts")
+        panel(ax_l, table.std_v * scale, calibrated.std_v * scale, calibrated.std_ci_v * scale[:, None],
+              100.0, "distance noise std σ_L = σ_V / |dV/dL| / cm")
+        ax_l.axhline(sigma_conv_cm, color=COLORS["conventional"], lw=1.0, ls="--",
+                     label=f"conventional filter's √R = {sigma_conv_cm:.3f} cm")
+        ax_l.set_title("in centimetres")
+        _legend(ax_v, loc="upper right")
+        _legend(ax_l, loc="upper right")
+
+    return draw
+
+
+# -- section 4: simulation -------------------------------------------------------------
+def _low_voltage_window(result: StudyResult, table: NoiseTable) -> tuple[float, float]:
+    """Time span (s) of run 0 in which the readings fall in the lowest voltage bin."""
+    bins = _first_run(result.estimates["proposed"].observations.bin)
+    time = result.log.time_s
+    low = np.flatnonzero(bins == 0)
+    if low.size == 0:
+        return float(time[0]), float(time[min(time.size - 1, time.size // 5)])
+    return float(time[0]), float(time[min(time.size - 1, low[-1] + low.size // 4)])
+
+
+def distance_over_time(result: StudyResult, table: NoiseTable) -> Drawer:
+    """The paper's Fig. 4: true distance, IR readings and the three filters' estimates (run 0)."""
+    time = result.log.time_s
+    truth = 100 * _first_run(result.log.x_ref_m)
+    ir = 100 * _first_run(result.estimates["proposed"].observations.distance_m)
+    names = ("conventional", "proposed", "oracle")
+    t0, t1 = _low_voltage_window(result, table)
+
+    def lines(ax, zoom: bool):
+        ax.plot(time, ir, ".", ms=1.5 if zoom else 0.8, color=COLORS["ir"], label="IR sensor reading")
+        ax.plot(time, truth, color=COLORS["truth"], lw=1.4, label="true (encoder)")
+        for name in names:
+            ax.plot(time, 100 * _first_run(result.estimates[name].x_hat_m), color=COLORS[name], lw=0.9,
+                    label=FILTER_LABELS[name])
+        ax.set_xlabel("time / s")
+        ax.set_ylabel("distance / cm")
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        gs = rect.inset(**PAD).gridspec(fig, 2, 1, hspace=0.38, height_ratios=[1.25, 1])
+        ax, zoom = fig.add_subplot(gs[0]), fig.add_subplot(gs[1])
+        lines(ax, False)
+        ax.set_title("whole run")
+        _legend(ax, loc="upper right", ncol=2)
+        lines(zoom, True)
+        inside = (time >= t0) & (time <= t1)
+        lo, hi = np.nanmin(truth[inside]), np.nanmax(truth[inside])
+        span = max(hi - lo, 1.0)
+        zoom.set_xlim(t0, t1)
+        zoom.set_ylim(lo - 0.15 * span - 2.0, hi + 0.15 * span + 2.0)
+        zoom.set_title("start of the run, readings in the lowest voltage bin (noisiest)")
+
+    return draw
+
+
+def _error_panel(ax, time, est: Estimate, x_ref, name: str, n_runs: int) -> None:
+    """Run 0's error with its own ±2σ band, and the ±2 RMS error over all runs."""
+    error = 100 * (_first_run(est.x_hat_m) - _first_run(x_ref))
+    sigma = 100 * _first_run(est.sigma_m)
+    ax.fill_between(time, -2 * sigma, 2 * sigma, color=COLORS[name], alpha=0.18, lw=0,
+                    label="filter's own ±2σ (run 0)")
+    ax.plot(time, error, color=COLORS[name], lw=0.8, label="error of run 0")
+    if est.x_hat_m.ndim == 2 and n_runs > 1:
+        rms = 100 * np.sqrt(np.mean((est.x_hat_m - x_ref) ** 2, axis=1))
+        ax.plot(time, 2 * rms, "--", color="black", lw=0.7, label=f"±2 × RMS error over {n_runs} runs")
+        ax.plot(time, -2 * rms, "--", color="black", lw=0.7)
+    ax.axhline(0.0, color="0.3", lw=0.5)
+    ax.set_ylabel("error / cm")
+    ax.set_title(FILTER_LABELS.get(name, name), loc="left")
+
+
+def error_over_time(result: StudyResult) -> Drawer:
+    """The paper's Fig. 5: estimate - truth over time, each filter with its 2-sigma band."""
+    names = ("conventional", "proposed", "oracle")
+    time = result.log.time_s
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        gs = rect.inset(**PAD).gridspec(fig, len(names), 1, hspace=0.42)
+        axes = []
+        for k, name in enumerate(names):
+            ax = fig.add_subplot(gs[k], sharex=axes[0] if axes else None, sharey=axes[0] if axes else None)
+            _error_panel(ax, time, result.estimates[name], result.log.x_ref_m, name, result.config.runs)
+            axes.append(ax)
+        limit = max(abs(np.array(ax.get_ylim())).max() for ax in axes)
+        axes[0].set_ylim(-limit, limit)
+        axes[-1].set_xlabel("time / s")
+        _legend(axes[0], loc="upper right", ncol=3)
+
+    return draw
+
+
+def constant_r_search(result: StudyResult) -> Drawer:
+    """RMSE of a constant-R filter against its R, with the conventional, best and proposed marked."""
+    grid_r, grid_rmse = result.best_constant_search
+    conv = result.filters["conventional"]
+    best = result.best_constant
+    prop = result.filters["proposed"].interval("rmse_m").mean
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        ax = fig.add_subplot(rect.inset(**PAD).gridspec(fig)[0])
+        ax.semilogx(grid_r, 100 * grid_rmse, "o-", ms=2.5, color="0.3", label="constant R (search grid)")
+        ax.plot([conv.r_m2], [100 * conv.interval("rmse_m").mean], "s", color=COLORS["conventional"], ms=6,
+                label=f"conventional, R = {conv.r_m2:.3g} m²")
+        ax.plot([best.r_m2], [100 * best.interval("rmse_m").mean], "D", color=COLORS["best_constant"], ms=6,
+                label=f"best constant, R = {best.r_m2:.3g} m²")
+        ax.axhline(100 * prop, color=COLORS["proposed"], lw=1.0, label="proposed (R per bin)")
+        ax.set_xlabel("constant measurement noise variance R / m²")
+        ax.set_ylabel("RMSE over all runs / cm")
+        _legend(ax, loc="upper center")
+
+    return draw
+
+
+# -- section 5: replay -------------------------------------------------------------------
+def replay_distance(replayed: ReplayResult) -> Drawer:
+    """The paper's Fig. 6: the recorded log's readings, truth (if any) and both estimates."""
+    log = replayed.log
+    prop = replayed.estimates["proposed"]
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        ax = fig.add_subplot(rect.inset(**PAD).gridspec(fig)[0])
+        ax.plot(log.time_s, 100 * prop.observations.distance_m, ".", ms=1.0, color=COLORS["ir"],
+                label="IR sensor reading")
+        ax.plot(log.time_s, 100 * prop.x_dr_m, color=COLORS["dead_reckoning"], lw=0.8, ls="--",
+                label="dead reckoning (odometry)")
+        if log.x_ref_m is not None:
+            ax.plot(log.time_s, 100 * log.x_ref_m, color=COLORS["truth"], lw=1.3, label="truth (encoder)")
+        for name in ("conventional", "proposed"):
+            ax.plot(log.time_s, 100 * replayed.estimates[name].x_hat_m, color=COLORS[name], lw=0.9,
+                    label=FILTER_LABELS[name])
+        ax.set_xlabel("time / s")
+        ax.set_ylabel("distance / cm")
+        _legend(ax, loc="upper right", ncol=2)
+
+    return draw
+
+
+def replay_error(replayed: ReplayResult) -> Drawer:
+    """The paper's Fig. 7: each filter's error (or, without truth, its correction) with ±2σ."""
+    log = replayed.log
+    names = ("conventional", "proposed")
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        gs = rect.inset(**PAD).gridspec(fig, len(names), 1, hspace=0.4)
+        axes = []
+        for k, name in enumerate(names):
+            est = replayed.estimates[name]
+            ax = fig.add_subplot(gs[k], sharex=axes[0] if axes else None, sharey=axes[0] if axes else None)
+            if log.x_ref_m is not None:
+                _error_panel(ax, log.time_s, est, log.x_ref_m, name, 1)
+            else:
+                sigma = 100 * est.sigma_m
+                correction = 100 * (est.x_hat_m - est.x_dr_m)
+                ax.fill_between(log.time_s, correction - 2 * sigma, correction + 2 * sigma, color=COLORS[name],
+                                alpha=0.18, lw=0, label="±2σ")
+                ax.plot(log.time_s, correction, color=COLORS[name], lw=0.8, label="estimate - dead reckoning")
+                ax.set_ylabel("correction / cm")
+                ax.set_title(FILTER_LABELS[name], loc="left")
+            axes.append(ax)
+        axes[-1].set_xlabel("time / s")
+        _legend(axes[0], loc="upper right", ncol=2)
+
+    return draw
