@@ -1,0 +1,87 @@
+"""Filter pass speed against filterpy, side by side in one run; Monte Carlo study time.
+
+Run on demand:  python benchmarks/bench_filter.py [--samples N]
+Prints the median time of several passes of ikf's filter over an N-sample log (default
+1,000,000, per-step R switched as by voltage bin, 5 % missed readings), filterpy's
+KalmanFilter predict/update loop over the same data, their ratio, and how long the
+default Monte Carlo study (`ikf simulate`, 200 runs) takes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+
+def log_data(n: int, rng: np.random.Generator):
+    truth = np.cumsum(rng.normal(0, 2e-4, n))
+    r = rng.choice([3e-6, 6e-5, 9e-4, 2.4e-3], n)
+    z = truth + rng.normal(0, np.sqrt(r))
+    z[rng.random(n) < 0.05] = np.nan
+    return z, r
+
+
+def time_ikf(z, r, q, repeats=7):
+    from estimation.ikf import filter_pass
+
+    filter_pass(z[:100], r[:100], q, 0.0, 1e-4)  # compile outside the timing
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = filter_pass(z, r, q, 0.0, 1e-4)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), result
+
+
+def time_filterpy(z, r, q):
+    from filterpy.kalman import KalmanFilter
+
+    kf = KalmanFilter(dim_x=1, dim_z=1)
+    kf.x = np.zeros((1, 1))
+    kf.P = np.array([[1e-4]])
+    kf.F = np.eye(1)
+    kf.H = np.eye(1)
+    kf.Q = np.array([[q]])
+    err = np.empty(z.size)
+    start = time.perf_counter()
+    for k in range(z.size):
+        if z[k] == z[k]:
+            kf.update(z[k], R=r[k])
+        err[k] = kf.x[0, 0]
+        kf.predict()
+    return time.perf_counter() - start, err
+
+
+def time_study():
+    from estimation.study import StudyConfig, run_study
+    from models.defaults import default_noise_table, default_sensor
+    from models.rig import RigParams
+
+    config = StudyConfig(RigParams(default_sensor(), default_noise_table()), runs=200, seed=0)
+    run_study(config._replace(runs=2))  # warm: compile the filter
+    start = time.perf_counter()
+    run_study(config)
+    return time.perf_counter() - start
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=1_000_000)
+    args = parser.parse_args()
+    z, r = log_data(args.samples, np.random.default_rng(0))
+    q = 4e-8
+    ikf_time, result = time_ikf(z, r, q)
+    filterpy_time, filterpy_err = time_filterpy(z, r, q)
+    agree = float(np.max(np.abs(result.err_post - filterpy_err)))
+    print(f"log of {args.samples:,} samples")
+    print(f"  ikf filter_pass (median of 7)   {ikf_time * 1e3:9.1f} ms   {ikf_time / args.samples * 1e9:7.1f} ns/step")
+    print(f"  filterpy KalmanFilter loop      {filterpy_time * 1e3:9.1f} ms   {filterpy_time / args.samples * 1e9:7.1f} ns/step")
+    print(f"  ratio filterpy / ikf            {filterpy_time / ikf_time:9.0f} x   (max |difference| {agree:.1e} m)")
+    print(f"default Monte Carlo study (200 runs, 5 filters + best-constant search): {time_study():.2f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,178 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ikf.cli.main import main
+from ikf.io import read_model
+from models.rig import simulate
+from models.scenarios import PaperScenario
+
+
+def run_cli(capsys, *args):
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def write_csv(path, header, rows):
+    path.write_text(",".join(header) + "\n" + "\n".join(",".join(str(x) for x in row) for row in rows) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def log_csv(tmp_path_factory, rig):
+    log = simulate(PaperScenario(), rig, seed=9)
+    path = tmp_path_factory.mktemp("logs") / "run.csv"
+    rows = zip(log.time_s, log.v_odo_mps, log.voltage_v, log.x_ref_m)
+    return write_csv(path, ["t", "v_odo", "ir_v", "x_enc"], [[repr(float(c)) for c in r] for r in rows])
+
+
+@pytest.fixture(scope="module")
+def calibration_csv(tmp_path_factory, sensor, table):
+    rng = np.random.default_rng(12)
+    distance = sensor.distance(rng.uniform(0.5, 2.5, 40_000))
+    clean = sensor.voltage(distance)
+    voltage = clean + table.nearest_std(clean) * rng.standard_normal(distance.size)
+    path = tmp_path_factory.mktemp("cal") / "cal.csv"
+    return write_csv(path, ["dist_m", "volts"], zip(distance, voltage))
+
+
+def test_simulate_json_has_the_documented_names(capsys):
+    code, out, err = run_cli(capsys, "simulate", "--seeds", "20", "--seed", "3", "--json")
+    assert code == 0
+    data = json.loads(out)
+    for name in ("conventional", "proposed", "oracle"):
+        assert set(data["filters"][name]) >= {"mean_error_m", "mean_abs_error_m", "rmse_m", "max_abs_error_m",
+                                              "missed_fraction"}
+    assert data["best_constant"]["r_m2"] > 0 and data["runs"] == 20 and data["seed"] == 3
+    assert data["r_conventional_m2"] > 0 and data["q_m2"] > 0
+
+
+def test_simulate_prints_the_table_beside_the_papers_figures(capsys):
+    code, out, _ = run_cli(capsys, "simulate", "--seeds", "10")
+    assert code == 0
+    assert "Table 1 analog" in out and "-3.1809" in out and "-0.6032" in out
+    assert "conventional R" in out and "pooled variance" in out and "best constant" in out
+
+
+def test_calibrate_then_run_with_the_table(capsys, tmp_path, calibration_csv, log_csv, sensor):
+    model = tmp_path / "model.json"
+    code, out, err = run_cli(capsys, "calibrate", str(calibration_csv), "--distance", "dist_m",
+                             "--voltage", "volts", "-o", str(model))
+    assert code == 0, err
+    assert f"wrote {model}" in out and "std mV" in out
+    fitted, noise = read_model(model)
+    assert noise.n_bins == 10 and fitted.distance_span_m[0] > 0.19
+    out_csv = tmp_path / "estimates.csv"
+    code, out, err = run_cli(capsys, "run", str(log_csv), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v",
+                             "--truth", "x_enc", "--table", str(model), "-o", str(out_csv), "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert set(data["filters"]) >= {"conventional", "proposed", "dead_reckoning"}
+    assert data["filters"]["proposed"]["rmse_m"] < data["filters"]["dead_reckoning"]["rmse_m"]
+    header = out_csv.read_text().splitlines()[0].split(",")
+    assert {"time_s", "x_hat_proposed_m", "sigma_proposed_m", "x_hat_conventional_m", "truth_m"} <= set(header)
+
+
+def test_run_without_truth_gives_estimates_only(capsys, tmp_path, log_csv):
+    out_csv = tmp_path / "e.csv"
+    code, out, _ = run_cli(capsys, "run", str(log_csv), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v",
+                           "-o", str(out_csv))
+    assert code == 0 and "no --truth column" in out and out_csv.exists()
+    code, out, _ = run_cli(capsys, "run", str(log_csv), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v",
+                           "--json")
+    assert "filters" not in json.loads(out)
+
+
+def test_dropped_voltages_are_missed_observations(capsys, tmp_path):
+    rows = [[0.01 * k, 0.0, "" if k % 3 == 0 else 1.0, 0.611] for k in range(30)]
+    path = write_csv(tmp_path / "gaps.csv", ["t", "v", "V", "x"], rows)
+    code, out, _ = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
+                           "--truth", "x", "--json")
+    assert code == 0
+    data = json.loads(out)
+    assert data["missed_readings"] == {"dropped sample": 10}
+    assert data["filters"]["proposed"]["missed_fraction"] == pytest.approx(10 / 30)
+
+
+def bad_log(tmp_path, kind):
+    header = ["t", "v", "V", "x"]
+    rows = [[0.01 * k, 0.1, 1.0, 0.6] for k in range(10)]
+    if kind == "unsorted":
+        rows[5][0] = 0.01
+    elif kind == "duplicate":
+        rows[5][0] = rows[4][0]
+    elif kind == "nan velocity":
+        rows[6][1] = "nan"
+    elif kind == "text cell":
+        rows[2][2] = "1,2".replace(",", ";")
+    elif kind == "empty":
+        return (tmp_path / "empty.csv").write_text("") or tmp_path / "empty.csv"
+    elif kind == "header only":
+        return write_csv(tmp_path / "h.csv", header, [])
+    return write_csv(tmp_path / f"{kind.replace(' ', '_')}.csv", header, rows)
+
+
+@pytest.mark.parametrize("kind, column, message", [
+    ("missing column", "speed", r"no column 'speed'; the file has columns 't', 'v', 'V', 'x'"),
+    ("unsorted", "v", r"line 7: time must increase strictly, but row 5 has a decreasing time 0\.01 s"),
+    ("duplicate", "v", r"line 7: time must increase strictly, but row 5 has a duplicate time"),
+    ("nan velocity", "v", r"line 8: column 'v' is empty or NaN"),
+    ("text cell", "v", r"line 4: column 'V' holds '1;2', not a number"),
+    ("empty", "v", r"the file is empty"),
+    ("header only", "v", r"has a header but no data rows"),
+])
+def test_bad_logs_end_in_one_line_and_exit_2(capsys, tmp_path, kind, column, message):
+    path = bad_log(tmp_path, kind)
+    code, out, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", column, "--voltage", "V",
+                             "--truth", "x")
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("ikf run: error: ") and "Traceback" not in err
+    assert __import__("re").search(message, err), err
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["noise_table"].update(edges_v=d["noise_table"]["edges_v"][::-1]), "bin edges must be strictly increasing"),
+    (lambda d: d["noise_table"]["variance_v2"].__setitem__(2, -1e-4), "bin 2 has a negative variance"),
+    (lambda d: d.pop("sensor"), "missing section 'sensor'"),
+    (lambda d: d.update(format="something"), "not an ikf sensor model"),
+])
+def test_bad_tables_end_in_one_line(capsys, tmp_path, log_csv, edit, message):
+    from ikf.io import model_to_json
+    from models.defaults import default_noise_table, default_sensor
+
+    document = json.loads(model_to_json(default_sensor(), default_noise_table()))
+    edit(document)
+    path = tmp_path / "table.json"
+    path.write_text(json.dumps(document))
+    code, _, err = run_cli(capsys, "run", str(log_csv), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v",
+                           "--table", str(path))
+    assert code == 2 and message in err and err.count("\n") == 1
+
+
+def test_other_user_mistakes(capsys, tmp_path, log_csv, calibration_csv):
+    code, _, err = run_cli(capsys, "run", str(tmp_path / "nope.csv"), "--time", "t", "--velocity", "v",
+                           "--voltage", "V")
+    assert code == 2 and "no such file" in err
+    (tmp_path / "broken.json").write_text("{not json")
+    code, _, err = run_cli(capsys, "simulate", "--table", str(tmp_path / "broken.json"))
+    assert code == 2 and "not valid JSON" in err
+    code, _, err = run_cli(capsys, "calibrate", str(calibration_csv), "--distance", "dist_m", "--voltage", "volts",
+                           "-o", str(tmp_path / "missing-folder" / "m.json"))
+    assert code == 2 and "folder" in err and "does not exist" in err
+    code, _, err = run_cli(capsys, "calibrate", str(calibration_csv), "--distance", "dist_m", "--voltage", "volts",
+                           "--vmax", "2.7", "--min-count", "5000", "-o", str(tmp_path / "m.json"))
+    assert code == 2 and "too few samples" in err and "bin 9" in err
+    assert not (tmp_path / "m.json").exists()
+    with pytest.raises(SystemExit) as exit_info:
+        main(["simulate", "--seeds", "0"])
+    assert exit_info.value.code == 2
+    assert "expected a number >= 1, got 0" in capsys.readouterr().err
+
+
+def test_console_script_runs():
+    done = subprocess.run([sys.executable, "-m", "ikf.cli.main", "--version"], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.startswith("ikf ")
