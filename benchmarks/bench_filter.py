@@ -3,8 +3,9 @@
 Run on demand:  python benchmarks/bench_filter.py [--samples N]
 Prints the median time of several passes of ikf's filter over an N-sample log (default
 1,000,000, per-step R switched as by voltage bin, 5 % missed readings), filterpy's
-KalmanFilter predict/update loop over the same data, their ratio, and how long the
-default Monte Carlo study (`ikf simulate`, 200 runs) takes.
+KalmanFilter predict/update loop over the same data, their ratio, how long calibration
+of the paper's 10 x 30,000 samples takes, and how long the default Monte Carlo study
+(`ikf simulate`, 200 runs) takes.
 """
 
 from __future__ import annotations
@@ -67,6 +68,22 @@ def time_study():
     return time.perf_counter() - start
 
 
+def time_calibration(per_bin: int = 30_000):
+    """Calibration of the paper's 10 bins x 30,000 samples (plus fold-back targets)."""
+    from models.calibration import calibrate
+    from models.defaults import default_noise_table, default_sensor
+
+    sensor, table = default_sensor(), default_noise_table()
+    rng = np.random.default_rng(1)
+    distance = np.concatenate([sensor.distance(rng.uniform(0.50, 2.50, 11 * per_bin)),
+                               rng.uniform(0.03, 0.19, per_bin)])
+    clean = sensor.voltage(distance)
+    voltage = clean + table.nearest_std(clean) * rng.standard_normal(distance.size)
+    start = time.perf_counter()
+    found = calibrate(distance, voltage)
+    return time.perf_counter() - start, distance.size, found.samples_used
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=1_000_000)
@@ -80,6 +97,8 @@ def main():
     print(f"  ikf filter_pass (median of 7)   {ikf_time * 1e3:9.1f} ms   {ikf_time / args.samples * 1e9:7.1f} ns/step")
     print(f"  filterpy KalmanFilter loop      {filterpy_time * 1e3:9.1f} ms   {filterpy_time / args.samples * 1e9:7.1f} ns/step")
     print(f"  ratio filterpy / ikf            {filterpy_time / ikf_time:9.0f} x   (max |difference| {agree:.1e} m)")
+    seconds, n, used = time_calibration()
+    print(f"calibration of {n:,} samples ({used:,} on the fitted branch and span): {seconds:.2f} s")
     print(f"default Monte Carlo study (200 runs, 5 filters + best-constant search): {time_study():.2f} s")
 
 

@@ -1,7 +1,18 @@
 """The estimator FMU: a thin FMI 2.0 co-simulation shell around :func:`estimation.ikf.step`.
 
 Inputs ``v_odo`` (m/s) and ``ir_voltage`` (V). Outputs ``x_hat``, ``err_hat``, ``P``,
-``K``, ``bin``, ``innovation``, ``observed`` (plus ``x_dr``, ``ir_distance``, ``R``).
+``K``, ``bin`` (the active bin, whose R was used), ``innovation``, ``observed`` (plus
+``reading_bin``, ``x_dr``, ``ir_distance``, ``R``). ``noise_mode``: 0 constant ``R_const``
+(the conventional filter), 1 R of the bin the predicted position falls in (the proposed
+filter of ``ikf simulate``: :func:`estimation.ikf.step_r` on
+``BinnedR.prediction_rule``, as :func:`estimation.ikf.filter_pass` does), 2 R of the
+reading's own bin (the paper's literal rule).
+
+A bad parameter (Q <= 0, decreasing edges, an unknown noise mode, ...) is logged with
+status error at ``fmi2ExitInitializationMode`` (naming it), and every ``fmi2DoStep``
+then returns ``fmi2Discard`` with the same message and the outputs are NaN. (pythonfmu
+0.7.0 can return ``fmi2Error`` only by raising, which it reports as ``fmi2Fatal`` and
+which leaves its wrapper pointing at a released instance: see :mod:`cosim.fmu_support`.)
 
 Timing (a sampled unit with direct feedthrough from the voltage): at communication point
 ``t_k`` the state holds the dead-reckoned position ``x_dr(k)`` and the prior ``(e, P)``
@@ -22,6 +33,7 @@ mean and std are parameters (tunable).
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -29,17 +41,37 @@ from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 
 from cosim import fmu_support as fs
-from estimation.ikf import step
-from estimation.noise import BinnedR, ConstantR, bin_r, observe
+from estimation.ikf import predicted_bin, step, step_r
+from estimation.noise import BinnedR, ConstantR, observe
 from ikf.errors import IkfError
 from models.noise_table import NoiseTable
 from models.sensor import SensorCurve
 
-#: Values of the ``noise_mode`` parameter.
-CONSTANT_R, PER_BIN_R = 0, 1
+#: Values of the ``noise_mode`` parameter: constant R (the conventional filter), R of the
+#: bin the filter predicts (the proposed filter, as ``ikf simulate``), R of the reading's bin
+#: (the paper's literal rule).
+CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING = 0, 1, 2
 
 #: Outputs with direct feedthrough from ``ir_voltage`` (all of them but x_dr).
-_FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "innovation", "observed", "ir_distance", "R")
+#: The last reading each sensor model inverted: several estimators on one sensor (the
+#: conventional and the proposed filter side by side) then solve the inverse curve once.
+#: A memo of a pure function, so instances stay independent.
+_LAST_OBSERVED: dict = {}
+
+
+def _observe(key, voltage: float, sensor, table):
+    """``estimation.noise.observe`` of one reading, memoised on the last reading per model."""
+    last = _LAST_OBSERVED.get(key)
+    if last is not None and last[0] == voltage:  # NaN never matches: recomputed, as it should
+        return last[1]
+    observations = observe(np.array([voltage]), sensor, table)
+    if len(_LAST_OBSERVED) > 16:
+        _LAST_OBSERVED.clear()
+    _LAST_OBSERVED[key] = (voltage, observations)
+    return observations
+
+
+_FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "ir_distance", "R")
 
 
 class IkfEstimator(Fmi2Slave):
@@ -50,8 +82,9 @@ class IkfEstimator(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        config = fs.read_config(self.resources)
+        config = fs.read_config(self)
         self._sensor = SensorCurve.from_dict(config["sensor"])
+        self._sensor_key = json.dumps(config["sensor"], sort_keys=True)
         table = config["noise_table"]
         self._count = list(table["count"])
         # Parameters (start values from the build).
@@ -85,7 +118,7 @@ class IkfEstimator(Fmi2Slave):
             setter=self._parameter("Q"), description="process noise variance per step (> 0)")
         reg(self, "Integer", "noise_mode", causality=P, variability=T, getter=lambda: self.noise_mode,
             setter=self._parameter("noise_mode"),
-            description="measurement noise: 0 constant R_const (conventional), 1 R per voltage bin (proposed)")
+            description="measurement noise: 0 constant R_const (conventional); 1 R of the predicted position's voltage bin (proposed); 2 R of the reading's voltage bin (paper's literal rule)")
         reg(self, "Real", "R_const", causality=P, variability=T, unit="m2", getter=lambda: self.R_const,
             setter=self._parameter("R_const"), description="constant measurement noise variance (> 0)")
         reg(self, "Real", "x0", causality=P, variability=F, unit="m", getter=lambda: self.x0,
@@ -105,7 +138,8 @@ class IkfEstimator(Fmi2Slave):
                    ("err_hat", "Real", "m", "error estimate after the update"),
                    ("P", "Real", "m2", "error variance after the update"),
                    ("K", "Real", None, "Kalman gain (0 on a missed observation)"),
-                   ("bin", "Integer", None, "voltage bin of the reading, -1 if missed"),
+                   ("bin", "Integer", None, "active voltage bin (whose R was used), -1 if missed"),
+                   ("reading_bin", "Integer", None, "voltage bin of the reading, -1 if missed"),
                    ("innovation", "Real", "m", "z - prior error (NaN if missed)"),
                    ("observed", "Boolean", None, "whether the reading was used"),
                    ("x_dr", "Real", "m", "dead-reckoned position"),
@@ -137,27 +171,31 @@ class IkfEstimator(Fmi2Slave):
     # -- configuration from the parameters, checked by the estimation code itself ----------
     def _configuration(self):
         if self._config is None:
-            problems, table, model = [], None, None
+            problems, table, binned = [], None, None
             for name, positive in (("Q", True), ("R_const", True), ("P0", True), ("x0", False), ("err0", False)):
                 value = getattr(self, name)
                 if not math.isfinite(value) or (positive and value <= 0):
                     unit = "m" if name in ("x0", "err0") else "m^2"
                     need = "finite and > 0" if positive else "finite"
                     problems.append(f"parameter {name} must be {need} {unit}, got {value!r}")
-            if self.noise_mode not in (CONSTANT_R, PER_BIN_R):
-                problems.append(f"parameter noise_mode must be {CONSTANT_R} (constant R) or {PER_BIN_R} "
-                                f"(R per bin), got {self.noise_mode!r}")
+            if self.noise_mode not in (CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING):
+                problems.append(f"parameter noise_mode must be {CONSTANT_R} (constant R), {PER_BIN_R} (R of the "
+                                f"predicted bin) or {PER_BIN_BY_READING} (R of the reading's bin), got {self.noise_mode!r}")
             try:
                 table = NoiseTable(edges_v=self.edges_v, mean_v=self.mean_v, std_v=self.std_v,
                                    count=self._count, source="estimator FMU parameters")
-                r_bins = bin_r(self._sensor, table)
+                binned = BinnedR.from_table(self._sensor, table,
+                                            by="reading" if self.noise_mode == PER_BIN_BY_READING else "prediction")
             except IkfError as exc:
                 problems.append(f"parameters edges_v/mean_v/std_v: {exc}")
             if problems:
                 self._config = problems
-            else:
-                model = ConstantR(self.R_const) if self.noise_mode == CONSTANT_R else BinnedR(r_bins)
-                self._config = (table, model)
+                return problems
+            # What the inverse and the bins depend on: the curve and the edges.
+            self._model_key = (self._sensor_key, tuple(self.edges_v))
+            model = ConstantR(self.R_const) if self.noise_mode == CONSTANT_R else binned
+            rule = getattr(model, "prediction_rule", None)
+            self._config = (table, model, rule if rule is not None else (np.zeros(1), np.zeros(0)))
         return self._config
 
     def problems(self) -> list[str]:
@@ -171,16 +209,20 @@ class IkfEstimator(Fmi2Slave):
             config = self._configuration()
             if isinstance(config, list):
                 return None
-            table, model = config
+            table, model, rule = config
             if self._started:
                 x_dr, err, p = self._x_dr, self._err, self._p
             else:  # initialisation mode: the start state from the current parameters
                 x_dr, err, p = self.x0, self.err0, self.P0
-            observations = observe(np.array([self.ir_voltage]), self._sensor, table)
-            r = float(model.r_sequence(observations)[0])
+            observations = _observe(self._model_key, self.ir_voltage, self._sensor, table)
+            edges, r_by_bin = rule
+            r = float(step_r(err, float(model.r_sequence(observations)[0]), x_dr, edges, r_by_bin))
+            active = int(observations.bin[0])
+            if r_by_bin.size and observations.used[0]:  # the bin whose R was used: the predicted one
+                active = table.n_bins - 1 - predicted_bin(x_dr - err, edges)
             distance = float(observations.distance_m[0])
             result = step(err, p, x_dr - distance, r, self.Q)
-            self._cycle = (x_dr, int(observations.bin[0]), distance, r, result)
+            self._cycle = (x_dr, active, int(observations.bin[0]), distance, r, result)
         return self._cycle
 
     def _output(self, name):
@@ -190,9 +232,10 @@ class IkfEstimator(Fmi2Slave):
             self.__dict__["_fault"] = f"computing the outputs failed: {exc}"
             cycle = None
         if cycle is None:
-            return {"bin": -1, "observed": False}.get(name, math.nan)
-        x_dr, bin_, distance, r, (err_post, p_post, gain, innovation, _, observed, _, _) = cycle
+            return {"bin": -1, "reading_bin": -1, "observed": False}.get(name, math.nan)
+        x_dr, bin_, reading_bin, distance, r, (err_post, p_post, gain, innovation, _, observed, _, _) = cycle
         return {"x_hat": x_dr - err_post, "err_hat": err_post, "P": p_post, "K": gain, "bin": bin_,
+                "reading_bin": reading_bin,
                 "innovation": innovation, "observed": observed, "x_dr": x_dr,
                 "ir_distance": distance, "R": r}[name]
 
@@ -208,7 +251,7 @@ class IkfEstimator(Fmi2Slave):
         return fs.guarded_step(self, self._advance, current_time, step_size)
 
     def _advance(self, current_time, step_size):
-        x_dr, _, _, _, result = self._current_cycle()
+        x_dr, *_, result = self._current_cycle()
         self._x_dr = x_dr + step_size * self.v_odo  # the paper's eq. (1), forward Euler
         self._err, self._p = result[6], result[7]
         self._steps += 1

@@ -47,9 +47,12 @@ DISCRETE = Fmi2Variability.discrete
 CONTINUOUS = Fmi2Variability.continuous
 
 
-def read_config(resources) -> dict:
-    """The JSON the build wrote into the FMU's resources folder."""
-    return json.loads((Path(resources) / CONFIG_FILE).read_text(encoding="utf-8"))
+def read_config(slave: Fmi2Slave) -> dict:
+    """The JSON the build wrote into the FMU's resources folder; sets the slave's GUID from it."""
+    config = json.loads((Path(slave.resources) / CONFIG_FILE).read_text(encoding="utf-8"))
+    if "guid" in config:  # deterministic (a digest of the FMU's content), not pythonfmu's uuid1
+        slave.guid = config["guid"]
+    return config
 
 
 def register(slave: Fmi2Slave, kind: str, name: str, *, causality, variability, getter, setter=None,
@@ -85,12 +88,16 @@ def model_description(slave: Fmi2Slave, root: Element, dependencies: dict[str, l
         missing here depends on no input (no direct feedthrough).
     """
     units = slave.__dict__.get("_units", {})
+    by_name = {v.name: v for v in slave.vars.values()}
     index = {}
     for i, element in enumerate(root.find("ModelVariables"), start=1):
         name = element.get("name")
         index[name] = i
         if name in units:
             element[0].set("unit", units[name])
+        if element[0].tag == "Real" and element[0].get("start") is not None:
+            # pythonfmu writes 16 digits; the shortest repr round-trips exactly.
+            element[0].set("start", repr(float(by_name[name].getter())))
     used = sorted(set(units.values()))
     if used:
         definitions = Element("UnitDefinitions")

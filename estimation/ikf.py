@@ -88,13 +88,8 @@ def step(err: float, p: float, z: float, r: float, q: float):
     return err_post, p_post, gain, innovation, innovation_variance, observed, err_next, p_next
 
 
-def predicted_r(x_pred_m: float, distance_edges_m, r_by_bin_m2) -> float:
-    """R (m^2) of the bin that the *predicted* position falls in.
-
-    Choosing the bin from the filter's prediction instead of the current reading keeps R
-    independent of that reading's noise: a bin chosen by the noisy voltage gives readings
-    whose noise raised the voltage into a quieter bin more weight than the others, and
-    biases the estimate (see ``BinnedR`` in :mod:`estimation.noise`).
+def predicted_bin(x_pred_m: float, distance_edges_m) -> int:
+    """Index (in distance order) of the bin that the *predicted* position falls in.
 
     Parameters
     ----------
@@ -102,14 +97,28 @@ def predicted_r(x_pred_m: float, distance_edges_m, r_by_bin_m2) -> float:
         Predicted position, m.
     distance_edges_m : array, shape (n + 1,)
         Bin edges as distances, increasing (the voltage edges through the sensor curve).
-    r_by_bin_m2 : array, shape (n,)
-        R of each bin in the same (distance) order; beyond the ends the nearest bin's.
+        Beyond either end the nearest bin is taken.
     """
-    n = r_by_bin_m2.shape[0]
+    n = distance_edges_m.shape[0] - 1
     for j in range(1, n):
         if x_pred_m < distance_edges_m[j]:
-            return r_by_bin_m2[j - 1]
-    return r_by_bin_m2[n - 1]
+            return j - 1
+    return n - 1
+
+
+def step_r(err_prior: float, r: float, x_dr_m: float, distance_edges_m, r_by_bin_m2) -> float:
+    """The R (m^2) of one step: ``r`` itself, or by the prediction rule if one is given.
+
+    With a non-empty ``r_by_bin_m2`` (in distance order) an observed step (``r`` not NaN)
+    takes the R of the bin of its predicted position ``x_dr - err_prior``. Choosing the bin
+    from the prediction instead of the current reading keeps R independent of that
+    reading's noise: a bin chosen by the noisy voltage gives readings whose noise raised
+    the voltage into a quieter bin more weight than the others, and biases the estimate
+    (see ``BinnedR`` in :mod:`estimation.noise`).
+    """
+    if r_by_bin_m2.shape[0] == 0 or r != r:  # no rule, or a missed reading: keep r
+        return r
+    return r_by_bin_m2[predicted_bin(x_dr_m - err_prior, distance_edges_m)]
 
 
 class FilterResult(NamedTuple):
@@ -164,11 +173,10 @@ class FilterResult(NamedTuple):
         return np.where(self.observed, self.p_prior + self.r, np.nan)
 
 
-def _make_loop(step_fn, rule_fn):
-    """The pass over a (T, B) array, calling ``step_fn`` per element (Python or compiled).
+def _make_loop(step_fn, r_fn):
+    """The pass over a (T, B) array, calling ``r_fn`` and ``step_fn`` per element.
 
-    With a non-empty ``r_by_bin`` the R of each observed step is ``rule_fn`` of the
-    predicted position ``x_dr - err_prior`` and is written to ``out[3]``.
+    With a non-empty ``r_by_bin`` the R actually used is written to ``out[3]``.
     """
 
     def loop(z, r, q, err0, p0, x_dr, distance_edges, r_by_bin, out, observed_out):
@@ -180,9 +188,8 @@ def _make_loop(step_fn, rule_fn):
             p = p0[b]
             for k in range(n_steps):
                 r_k = r[k, b]
-                if by_prediction:
-                    if r_k == r_k:  # NaN marks a missed reading: keep it missed
-                        r_k = rule_fn(x_dr[k, b] - err, distance_edges, r_by_bin)
+                if by_prediction:  # tested here too, so that a plain pass pays no call
+                    r_k = r_fn(err, r_k, x_dr[k, b], distance_edges, r_by_bin)
                     out[3, b, k] = r_k
                 (out[0, b, k], out[1, b, k], out[2, b, k], _, _,
                  observed_out[b, k], err, p) = step_fn(err, p, z[k, b], r_k, q[k, b])
@@ -190,8 +197,15 @@ def _make_loop(step_fn, rule_fn):
     return loop
 
 
-_python_loop = _make_loop(step, predicted_r)
+_python_loop = _make_loop(step, step_r)
 _compiled_loop = None
+
+
+def _jit(numba, fn, **compiled_helpers):
+    """Compile ``fn``, inlined into its callers (no per-call reference counting of array
+    arguments), with the module-level helpers it calls replaced by compiled ones."""
+    return numba.njit(inline="always")(
+        type(fn)(fn.__code__, dict(fn.__globals__, **compiled_helpers), fn.__name__))
 
 
 def _loop():
@@ -203,11 +217,9 @@ def _loop():
         except ImportError:  # Numba is optional: the same loop runs uncompiled
             _compiled_loop = _python_loop
         else:
-            # Rebind the helpers `step` calls to their compiled forms, then compile the loop.
-            compiled = {name: numba.njit(fn) for name, fn in (("predict", predict), ("update", update))}
-            step_globals = dict(step.__globals__, **compiled)
-            step_jit = numba.njit(type(step)(step.__code__, step_globals, step.__name__))
-            _compiled_loop = numba.njit(_make_loop(step_jit, numba.njit(predicted_r)))
+            step_jit = _jit(numba, step, predict=_jit(numba, predict), update=_jit(numba, update))
+            r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
+            _compiled_loop = numba.njit(_make_loop(step_jit, r_jit))
     return _compiled_loop
 
 
@@ -240,7 +252,7 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: b
         Prior variance at step 0, m^2 (> 0); default: the first finite R.
     r_by_prediction : tuple, optional
         ``(x_dr, distance_edges_m, r_by_bin_m2)``: choose each observed step's R with
-        :func:`predicted_r` from the predicted position ``x_dr - err_prior`` (``x_dr``
+        :func:`step_r` from the predicted position ``x_dr - err_prior`` (``x_dr``
         shaped like ``z``); ``r`` then only marks missed steps (NaN) and gives ``p0``'s
         default.
     compiled : bool
@@ -277,7 +289,7 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: b
     err0 = check_array("err0", np.broadcast_to(np.asarray(err0, dtype=float), (n_runs,)), ndim=1)
     p0 = check_array("p0", np.broadcast_to(np.asarray(p0, dtype=float), (n_runs,)), ndim=1, positive=True)
     if r_by_prediction is None:
-        x_dr, edges, r_by_bin = np.zeros((1, 1)), np.zeros(1), np.zeros(0)
+        x_dr, edges, r_by_bin = np.broadcast_to(0.0, z2.shape), np.zeros(1), np.zeros(0)
     else:
         x_dr, edges, r_by_bin = r_by_prediction
         x_dr = check_array("x_dr", x_dr, shape=z.shape, error=ModelError).reshape(z2.shape)

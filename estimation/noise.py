@@ -104,7 +104,7 @@ class NoiseModel(Protocol):
 
     A model may also offer ``prediction_rule``, ``(distance edges, R per bin)``: the
     filter then picks each step's R from its predicted position (see
-    :func:`estimation.ikf.predicted_r`); ``r_sequence`` still marks the missed steps.
+    :func:`estimation.ikf.step_r`); ``r_sequence`` still marks the missed steps.
     """
 
     name: str

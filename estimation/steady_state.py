@@ -113,10 +113,10 @@ def _check_inputs(model: str, q_m2, q_bias, dt_s) -> tuple[float, float, float]:
     if model not in ("random-walk", "drift"):
         raise ModelError(f"unknown error model {model!r}; choose random-walk or drift")
     q = _positive("Q", q_m2, "m^2")
-    dt = check_scalar("dt", dt_s, nonnegative=True, error=ModelError)
+    dt = _nonnegative("dt", dt_s, "s")
     if model == "drift":
-        qb = check_scalar("Q_b (bias random-walk variance)", default_q_bias(dt) if q_bias is None else q_bias,
-                          nonnegative=True, error=ModelError)
+        qb = _nonnegative("Q_b (the bias random-walk variance)", default_q_bias(dt) if q_bias is None else q_bias,
+                          "(m/s)^2")
         # dt = 0 or Q_b = 0 are caught here, with the reason, before any solver sees them.
         check_error_model(*model_matrices(model, q, qb, dt), names=["e", "b"])
     else:
@@ -124,6 +124,16 @@ def _check_inputs(model: str, q_m2, q_bias, dt_s) -> tuple[float, float, float]:
     if dt <= 0:
         raise ModelError(f"dt must be > 0 s, got {dt!r}")
     return q, qb, dt
+
+
+def _nonnegative(name: str, value, unit: str) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ModelError(f"{name} must be a number, got {value!r:.60}") from None
+    if not math.isfinite(x) or x < 0:
+        raise ModelError(f"{name} must be finite and >= 0 {unit}, got {x!r}")
+    return x
 
 
 def _positive(name: str, value, unit: str) -> float:

@@ -13,6 +13,8 @@ from ikf.errors import InputTypeError, InputValueError
 
 
 def _describe(values: np.ndarray, bad: np.ndarray) -> str:
+    if values.ndim == 0:
+        return repr(float(values))
     index = np.argwhere(bad)[0]
     where = int(index[0]) if index.size == 1 else tuple(int(i) for i in index)
     return f"{float(values[tuple(index)])!r} at index {where}"

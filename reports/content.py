@@ -30,6 +30,8 @@ CALIBRATION_SAMPLES = 30_000
 QUICK_CALIBRATION_SAMPLES = 3_000
 #: Monte Carlo runs with ``--quick`` unless ``--seeds`` is given.
 QUICK_RUNS = 20
+#: Filters whose covariance truthfulness section 6 shows.
+TRUTH_FILTERS = ("conventional", "proposed", "oracle")
 #: The fold-back stretch sampled below the branch, as a fraction of its near end.
 FOLDBACK_FRACTION = 0.5
 
@@ -93,7 +95,10 @@ class Unavailable(NamedTuple):
 
 
 class GainAnalysis(NamedTuple):
-    """Section 6: steady-state gains per bin, switching transients, covariance truthfulness."""
+    """Section 6: steady-state gains per bin, switching transients, covariance truthfulness.
+
+    ``truthfulness`` is None for a single run (it needs a Monte Carlo batch).
+    """
 
     table: Any
     transients: np.ndarray
@@ -101,12 +106,16 @@ class GainAnalysis(NamedTuple):
 
 
 class Cosimulation(NamedTuple):
-    """Section 7: the co-simulated run, the in-process run it is compared with, the FMUs."""
+    """Section 7: the co-simulated run and the identity of its FMUs.
+
+    Attributes
+    ----------
+    result : cosim.master.CosimResult
+    identities : tuple of (instance, file name, model name, FMI version, GUID)
+    """
 
     result: Any
-    reference: Any
-    identities: tuple[dict, ...]
-    system: Any
+    identities: tuple[tuple[str, str, str, str, str], ...]
 
 
 class ReportContent(NamedTuple):
@@ -190,12 +199,20 @@ def gain_analysis(inputs: ReportInputs, result: StudyResult) -> GainAnalysis | U
     except ImportError as exc:
         return Unavailable(f"the gain analysis (estimation.steady_state, estimation.truthfulness) is not "
                            f"available in this installation: {exc}")
-    gains = gain_table(inputs.sensor, inputs.table, result.q_m2, dt_s=result.config.scenario.dt_s)
-    return GainAnalysis(gains, np.asarray(switching_transients(gains)), covariance_truthfulness(result))
+    gains = gain_table(inputs.sensor, inputs.table, result.q_m2, dt_s=result.config.scenario.dt_s,
+                       r_conventional_m2=result.r_conventional_m2)
+    truth = None
+    if result.config.runs >= 2:
+        truth = covariance_truthfulness(result, TRUTH_FILTERS)
+    return GainAnalysis(gains, np.asarray(switching_transients(gains)), truth)
 
 
-def cosimulation(inputs: ReportInputs, result: StudyResult) -> Cosimulation | Unavailable:
-    """Section 7, if the co-simulation master (``cosim.master``) is installed and runs here."""
+def cosimulation(inputs: ReportInputs) -> Cosimulation | Unavailable:
+    """Section 7, if the co-simulation master (``cosim.master``) is installed and runs here.
+
+    The FMUs are built into a temporary folder and read back for their identity before
+    it is removed.
+    """
     try:
         from cosim.build import fmu_identity
         from cosim.master import paper_cosim
@@ -204,17 +221,14 @@ def cosimulation(inputs: ReportInputs, result: StudyResult) -> Cosimulation | Un
                            f"installation: {exc}")
     with tempfile.TemporaryDirectory(prefix="ikf-report-cosim-") as workdir:
         try:
-            cosim = paper_cosim(inputs.seed, workdir, run=0)
-        except CosimError as exc:
-            return Unavailable(f"the co-simulation could not run here: {exc}")
-        identities = tuple(fmu_identity(path) for path in _fmu_paths(cosim))
-    return Cosimulation(cosim, result, identities, getattr(cosim, "system", None))
-
-
-def _fmu_paths(cosim) -> list:
-    """The FMU files a co-simulation result names (attribute ``fmus``: name -> path)."""
-    fmus = getattr(cosim, "fmus", None) or {}
-    return list(fmus.values()) if isinstance(fmus, dict) else list(fmus)
+            result = paper_cosim(inputs.seed, workdir, run=0, sensor=inputs.sensor, table=inputs.table)
+        except (CosimError, ImportError) as exc:  # e.g. an FMU whose code cannot import here
+            return Unavailable(f"the co-simulation could not run here: {type(exc).__name__}: {exc}")
+        identities = []
+        for spec in result.system.fmus:
+            found = fmu_identity(spec.path)
+            identities.append((spec.name, spec.path.name, found["model_name"], found["fmi_version"], found["guid"]))
+    return Cosimulation(result, tuple(identities))
 
 
 #: The computing steps, in order, with the label the progress bar shows.
@@ -249,5 +263,5 @@ def build_content(inputs: ReportInputs, provenance: Provenance,
     tick(STEPS[3][1])
     gains = gain_analysis(inputs, result)
     tick(STEPS[4][1])
-    cosim = cosimulation(inputs, result)
+    cosim = cosimulation(inputs)
     return ReportContent(inputs, calibration, result, replayed, gains, cosim, provenance)

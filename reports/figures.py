@@ -20,19 +20,19 @@ from reports.layout import Drawer, Rect
 from reports.tables import FILTER_LABELS
 
 COLORS = {"truth": "black", "conventional": "#d62728", "proposed": "#1f77b4", "oracle": "#2ca02c",
-          "best_constant": "#9467bd", "dead_reckoning": "0.45", "ir": "0.6"}
+          "best_constant": "#9467bd", "proposed_by_reading": "#17becf", "dead_reckoning": "0.45", "ir": "0.6"}
 #: Most calibration samples drawn as points (a stride through all of them).
 MAX_POINTS = 4000
 #: Label margins inside a figure's region, inches.
 PAD = dict(left_in=0.62, bottom_in=0.42, right_in=0.12, top_in=0.22)
 
 
-def _first_run(array: np.ndarray) -> np.ndarray:
+def first_run(array: np.ndarray) -> np.ndarray:
     """Run 0 of a batch array ``(T, B)``, or the array itself ``(T,)``."""
     return array[:, 0] if array.ndim == 2 else array
 
 
-def _legend(ax, **kwargs) -> None:
+def legend(ax, **kwargs) -> None:
     ax.legend(loc=kwargs.pop("loc", "best"), frameon=True, **kwargs)
 
 
@@ -70,7 +70,7 @@ def voltage_distance(sensor: SensorCurve, table: NoiseTable, demo: CalibrationDe
         ax.set_xlabel("distance between sensor and reflector L / cm")
         ax.set_ylabel("sensor output voltage V / V")
         ax.set_xlim(100 * demo.distance_m.min(), 100 * l_max)
-        _legend(ax, loc="upper right")
+        legend(ax, loc="upper right")
 
     return draw
 
@@ -104,28 +104,31 @@ def bin_noise(sensor: SensorCurve, table: NoiseTable, calibrated: NoiseTable, r_
         ax_l.axhline(sigma_conv_cm, color=COLORS["conventional"], lw=1.0, ls="--",
                      label=f"conventional filter's √R = {sigma_conv_cm:.3f} cm")
         ax_l.set_title("in centimetres")
-        _legend(ax_v, loc="upper right")
-        _legend(ax_l, loc="upper right")
+        legend(ax_v, loc="upper right")
+        legend(ax_l, loc="upper right")
 
     return draw
 
 
 # -- section 4: simulation -------------------------------------------------------------
 def _low_voltage_window(result: StudyResult, table: NoiseTable) -> tuple[float, float]:
-    """Time span (s) of run 0 in which the readings fall in the lowest voltage bin."""
-    bins = _first_run(result.estimates["proposed"].observations.bin)
+    """From the start to a little after the cart first leaves the lowest voltage bin, s.
+
+    The bin is the noise-free voltage's at the true position; a fifth of the run if the
+    path starts elsewhere.
+    """
     time = result.log.time_s
-    low = np.flatnonzero(bins == 0)
-    if low.size == 0:
-        return float(time[0]), float(time[min(time.size - 1, time.size // 5)])
-    return float(time[0]), float(time[min(time.size - 1, low[-1] + low.size // 4)])
+    bins = table.bin_index(result.config.rig.sensor.voltage(first_run(result.log.x_ref_m)))
+    leaves = np.flatnonzero(bins != 0)
+    end = leaves[0] if bins[0] == 0 and leaves.size else time.size // 5
+    return float(time[0]), float(time[min(time.size - 1, int(1.25 * end))])
 
 
 def distance_over_time(result: StudyResult, table: NoiseTable) -> Drawer:
     """The paper's Fig. 4: true distance, IR readings and the three filters' estimates (run 0)."""
     time = result.log.time_s
-    truth = 100 * _first_run(result.log.x_ref_m)
-    ir = 100 * _first_run(result.estimates["proposed"].observations.distance_m)
+    truth = 100 * first_run(result.log.x_ref_m)
+    ir = 100 * first_run(result.estimates["proposed"].observations.distance_m)
     names = ("conventional", "proposed", "oracle")
     t0, t1 = _low_voltage_window(result, table)
 
@@ -133,7 +136,7 @@ def distance_over_time(result: StudyResult, table: NoiseTable) -> Drawer:
         ax.plot(time, ir, ".", ms=1.5 if zoom else 0.8, color=COLORS["ir"], label="IR sensor reading")
         ax.plot(time, truth, color=COLORS["truth"], lw=1.4, label="true (encoder)")
         for name in names:
-            ax.plot(time, 100 * _first_run(result.estimates[name].x_hat_m), color=COLORS[name], lw=0.9,
+            ax.plot(time, 100 * first_run(result.estimates[name].x_hat_m), color=COLORS[name], lw=0.9,
                     label=FILTER_LABELS[name])
         ax.set_xlabel("time / s")
         ax.set_ylabel("distance / cm")
@@ -143,25 +146,26 @@ def distance_over_time(result: StudyResult, table: NoiseTable) -> Drawer:
         ax, zoom = fig.add_subplot(gs[0]), fig.add_subplot(gs[1])
         lines(ax, False)
         ax.set_title("whole run")
-        _legend(ax, loc="upper right", ncol=2)
+        legend(ax, loc="upper right", ncol=2)
         lines(zoom, True)
         inside = (time >= t0) & (time <= t1)
         lo, hi = np.nanmin(truth[inside]), np.nanmax(truth[inside])
         span = max(hi - lo, 1.0)
         zoom.set_xlim(t0, t1)
         zoom.set_ylim(lo - 0.15 * span - 2.0, hi + 0.15 * span + 2.0)
-        zoom.set_title("start of the run, readings in the lowest voltage bin (noisiest)")
+        zoom.set_title("start of the run: the cart in the lowest, noisiest voltage bin")
 
     return draw
 
 
 def _error_panel(ax, time, est: Estimate, x_ref, name: str, n_runs: int) -> None:
     """Run 0's error with its own ±2σ band, and the ±2 RMS error over all runs."""
-    error = 100 * (_first_run(est.x_hat_m) - _first_run(x_ref))
-    sigma = 100 * _first_run(est.sigma_m)
+    error = 100 * (first_run(est.x_hat_m) - first_run(x_ref))
+    sigma = 100 * first_run(est.sigma_m)
+    which = " (run 0)" if n_runs > 1 else ""
     ax.fill_between(time, -2 * sigma, 2 * sigma, color=COLORS[name], alpha=0.18, lw=0,
-                    label="filter's own ±2σ (run 0)")
-    ax.plot(time, error, color=COLORS[name], lw=0.8, label="error of run 0")
+                    label=f"filter's own ±2σ{which}")
+    ax.plot(time, error, color=COLORS[name], lw=0.8, label=f"error{which}")
     if est.x_hat_m.ndim == 2 and n_runs > 1:
         rms = 100 * np.sqrt(np.mean((est.x_hat_m - x_ref) ** 2, axis=1))
         ax.plot(time, 2 * rms, "--", color="black", lw=0.7, label=f"±2 × RMS error over {n_runs} runs")
@@ -186,7 +190,7 @@ def error_over_time(result: StudyResult) -> Drawer:
         limit = max(abs(np.array(ax.get_ylim())).max() for ax in axes)
         axes[0].set_ylim(-limit, limit)
         axes[-1].set_xlabel("time / s")
-        _legend(axes[0], loc="upper right", ncol=3)
+        legend(axes[0], loc="upper right", ncol=3)
 
     return draw
 
@@ -206,9 +210,10 @@ def constant_r_search(result: StudyResult) -> Drawer:
         ax.plot([best.r_m2], [100 * best.interval("rmse_m").mean], "D", color=COLORS["best_constant"], ms=6,
                 label=f"best constant, R = {best.r_m2:.3g} m²")
         ax.axhline(100 * prop, color=COLORS["proposed"], lw=1.0, label="proposed (R per bin)")
+        ax.set_ylim(0.9 * 100 * min(prop, float(np.min(grid_rmse))), None)
         ax.set_xlabel("constant measurement noise variance R / m²")
         ax.set_ylabel("RMSE over all runs / cm")
-        _legend(ax, loc="upper center")
+        legend(ax, loc="upper center")
 
     return draw
 
@@ -232,7 +237,7 @@ def replay_distance(replayed: ReplayResult) -> Drawer:
                     label=FILTER_LABELS[name])
         ax.set_xlabel("time / s")
         ax.set_ylabel("distance / cm")
-        _legend(ax, loc="upper right", ncol=2)
+        legend(ax, loc="upper right", ncol=2)
 
     return draw
 
@@ -260,6 +265,6 @@ def replay_error(replayed: ReplayResult) -> Drawer:
                 ax.set_title(FILTER_LABELS[name], loc="left")
             axes.append(ax)
         axes[-1].set_xlabel("time / s")
-        _legend(axes[0], loc="upper right", ncol=2)
+        legend(axes[0], loc="upper right", ncol=2)
 
     return draw

@@ -14,11 +14,11 @@ from functools import lru_cache
 from typing import Callable, NamedTuple, Sequence
 
 import matplotlib
-from matplotlib.backends.backend_agg import RendererAgg  # measuring text only
 from matplotlib.backends.backend_pdf import PdfPages
 from matplotlib.figure import Figure
 from matplotlib.font_manager import FontProperties
 from matplotlib.lines import Line2D
+from matplotlib.textpath import TextToPath
 
 #: A4 portrait, inches.
 PAGE_W_IN, PAGE_H_IN = 8.27, 11.69
@@ -52,32 +52,43 @@ STYLE = {
 
 
 @lru_cache(maxsize=1)
-def _renderer() -> RendererAgg:
-    return RendererAgg(10, 10, 72)
+def _measure() -> TextToPath:
+    return TextToPath()
 
 
-@lru_cache(maxsize=4096)
-def text_width_pt(text: str, size: float, weight: str = "normal", style: str = "normal") -> float:
-    """Width of ``text`` set in the report's font at ``size`` pt, in points."""
+@lru_cache(maxsize=8192)
+def _word_width_pt(word: str, size: float, weight: str, style: str) -> float:
     prop = FontProperties(family=FONT, size=size, weight=weight, style=style)
-    width, _, _ = _renderer().get_text_width_height_descent(text, prop, ismath=False)
+    width, _, _ = _measure().get_text_width_height_descent(word, prop, ismath=False)
     return float(width)
+
+
+def text_width_pt(text: str, size: float, weight: str = "normal", style: str = "normal") -> float:
+    """Width of ``text`` in the report's font at ``size`` pt, in points (unhinted, as in the PDF).
+
+    Words are measured once each and joined by spaces (kerning across a space is ignored).
+    """
+    words = text.split(" ")
+    space = _word_width_pt("a a", size, weight, style) - 2 * _word_width_pt("a", size, weight, style)
+    return sum(_word_width_pt(w, size, weight, style) for w in words if w) + space * (len(words) - 1)
 
 
 def wrap(text: str, size: float, width_pt: float = TEXT_W_PT, weight: str = "normal",
          style: str = "normal") -> list[str]:
     """Greedy word wrap of ``text`` to lines no wider than ``width_pt`` (measured)."""
+    space = text_width_pt("a a", size, weight, style) - 2 * text_width_pt("a", size, weight, style)
     lines = []
     for paragraph in text.split("\n"):
-        line = ""
+        line, used = [], 0.0
         for word in paragraph.split(" "):
-            candidate = word if not line else f"{line} {word}"
-            if line and text_width_pt(candidate, size, weight, style) > width_pt:
-                lines.append(line)
-                line = word
+            width = text_width_pt(word, size, weight, style)
+            if line and used + space + width > width_pt:
+                lines.append(" ".join(line))
+                line, used = [word], width
             else:
-                line = candidate
-        lines.append(line)
+                used += (space if line else 0.0) + width
+                line.append(word)
+        lines.append(" ".join(line))
     return lines
 
 
@@ -148,10 +159,14 @@ class PageWriter:
                        va="baseline", parse_math=False, **kwargs)
 
     # -- blocks ----------------------------------------------------------------------
-    def section(self, title: str) -> None:
-        """A numbered top-level section: a new page with a large heading."""
+    def section(self, title: str, new_page: bool = True) -> None:
+        """A numbered top-level section with a large heading, on a new page by default."""
         self._section = title
-        self.new_page()
+        if new_page or not self._pages:
+            self.new_page()
+        else:
+            self._room(1.2)
+            self._y += 0.2
         self._y += 0.25
         self._text(MARGIN_IN, title, 14.0, weight="bold")
         self._y += 0.3
@@ -195,14 +210,18 @@ class PageWriter:
             self._y += 0.03
         self._y += 0.06
 
+    @staticmethod
+    def _caption_height(text: str) -> float:
+        """Height (inches) of a caption paragraph."""
+        return len(wrap(text, SMALL_PT + 0.5)) * (SMALL_PT + 0.5) * 1.4 / 72 + 0.12
+
     def caption(self, label: str, text: str) -> None:
         """A caption line: bold label, then the text, small."""
         self.paragraph(f"{label}. {text}", size=SMALL_PT + 0.5, color="0.15", after_in=0.12)
 
     def figure(self, height_in: float, draw: Drawer, caption: str) -> None:
         """A vector figure ``height_in`` inches high across the text width, with a caption."""
-        caption_in = len(wrap(caption, SMALL_PT + 0.5)) * (SMALL_PT + 0.5) * 1.4 / 72 + 0.35
-        self._room(height_in + caption_in)
+        self._room(height_in + 0.08 + self._caption_height(f"Figure {self.figure_count + 1}. {caption}"))
         self.figure_count += 1
         top = 1.0 - self._y / PAGE_H_IN
         rect = Rect(MARGIN_IN / PAGE_W_IN, top - height_in / PAGE_H_IN,
@@ -212,51 +231,72 @@ class PageWriter:
         self.caption(f"Figure {self.figure_count}", caption)
 
     def table(self, headers: Sequence[str], rows: Sequence[Sequence[str]], caption: str,
-              left_columns: int = 1, size: float = 8.0) -> None:
-        """A table of text cells with rules; numeric columns right-aligned.
+              left_columns: int = 1, size: float = 8.0, wrap_columns: dict[int, float] | None = None) -> None:
+        """A table of text cells with rules; the first ``left_columns`` left-aligned, the rest right.
 
-        The font shrinks (to 6 pt at least) until the table fits the text width; a long
-        table continues on the next page with its header repeated.
+        Cells of the columns in ``wrap_columns`` (index -> largest width as a fraction of
+        the text width) are word-wrapped. Otherwise the font shrinks (to 6 pt at least)
+        until the table fits the text width. A long table continues on the next page with
+        its header repeated.
         """
         self.table_count += 1
-        cells = [list(map(str, headers))] + [list(map(str, r)) for r in rows]
+        wrap_columns = wrap_columns or {}
         pad = 9.0
         while True:
-            widths = [max(text_width_pt(c[j], size, "bold" if i == 0 else "normal") for i, c in enumerate(cells))
-                      for j in range(len(headers))]
+            cells = [self._cells(row, size, wrap_columns, "bold" if i == 0 else "normal")
+                     for i, row in enumerate([headers, *rows])]
+            widths = [max(max(text_width_pt(line, size, "bold" if i == 0 else "normal") for line in c[j])
+                          for i, c in enumerate(cells)) for j in range(len(headers))]
             if sum(widths) + pad * (len(widths) - 1) <= TEXT_W_PT or size <= 6.0:
                 break
             size -= 0.25
         x = [MARGIN_IN * 72]
         for w in widths[:-1]:
             x.append(x[-1] + w + pad)
-        row_in = size * 1.55 / 72
+        line_in = size * 1.5 / 72
         right_pt = x[-1] + widths[-1]
-        self.caption(f"Table {self.table_count}", caption)
-        self._room(3 * row_in)
-        self._table_header(cells[0], x, widths, left_columns, size, row_in, right_pt)
+        label = f"Table {self.table_count}"
+        header_in = self._caption_height(f"{label}. {caption}") + max(len(c) for c in cells[0]) * line_in + 0.1
+        rows_in = [line_in * max(len(c) for c in row) + 0.02 for row in cells[1:]]
+        whole = header_in + sum(rows_in)
+        # A short table is kept on one page; a long one needs its header and two rows.
+        short = whole <= 0.6 * (PAGE_H_IN - TOP_IN - BOTTOM_IN)
+        self._room(whole if short else header_in + sum(rows_in[:2]))
+        self.caption(label, caption)
+        self._table_header(cells[0], x, widths, left_columns, size, line_in, right_pt)
         for row in cells[1:]:
-            if self._y + row_in > PAGE_H_IN - BOTTOM_IN:
+            height = line_in * max(len(c) for c in row) + 0.02
+            if self._y + height > PAGE_H_IN - BOTTOM_IN:
                 self.new_page()
-                self._table_header(cells[0], x, widths, left_columns, size, row_in, right_pt)
-            self._y += row_in
-            self._row(row, x, widths, left_columns, size)
-        self._rule(x[0], right_pt, self._y + 0.45 * row_in - size / 72, 0.8)
+                self._table_header(cells[0], x, widths, left_columns, size, line_in, right_pt)
+            self._row(row, x, widths, left_columns, size, line_in)
+            self._y += 0.02
+        self._rule(x[0], right_pt, self._y + 0.45 * line_in - size / 72, 0.8)
         self._y += 0.22
 
-    def _table_header(self, header, x, widths, left_columns, size, row_in, right_pt) -> None:
+    @staticmethod
+    def _cells(row, size, wrap_columns, weight) -> list[list[str]]:
+        """Each cell of ``row`` as its lines (wrapped in ``wrap_columns``)."""
+        return [wrap(str(cell), size, wrap_columns[j] * TEXT_W_PT, weight=weight) if j in wrap_columns
+                else str(cell).split("\n") for j, cell in enumerate(row)]
+
+    def _table_header(self, header, x, widths, left_columns, size, line_in, right_pt) -> None:
         self._rule(x[0], right_pt, self._y, 0.8)
-        self._y += row_in
-        self._row(header, x, widths, left_columns, size, weight="bold")
-        self._rule(x[0], right_pt, self._y + 0.45 * row_in - size / 72, 0.5)
+        self._row(header, x, widths, left_columns, size, line_in, weight="bold")
+        self._rule(x[0], right_pt, self._y + 0.45 * line_in - size / 72, 0.5)
         self._y += 0.04
 
-    def _row(self, row, x, widths, left_columns, size, weight="normal") -> None:
-        for j, cell in enumerate(row):
-            if j < left_columns:
-                self._text(x[j] / 72, cell, size, weight=weight, ha="left")
-            else:
-                self._text((x[j] + widths[j]) / 72, cell, size, weight=weight, ha="right")
+    def _row(self, row, x, widths, left_columns, size, line_in, weight="normal") -> None:
+        """Draw one row whose cells are lists of lines; the cursor ends on its last line."""
+        top = self._y
+        for j, lines in enumerate(row):
+            for k, line in enumerate(lines):
+                self._y = top + (k + 1) * line_in
+                if j < left_columns:
+                    self._text(x[j] / 72, line, size, weight=weight, ha="left")
+                else:
+                    self._text((x[j] + widths[j]) / 72, line, size, weight=weight, ha="right")
+        self._y = top + line_in * max(len(lines) for lines in row)
 
     def _rule(self, x0_pt: float, x1_pt: float, y_in: float, width: float) -> None:
         y = 1.0 - (y_in + 0.04) / PAGE_H_IN

@@ -19,7 +19,8 @@ from models.sensor import SensorCurve
 
 #: Display names of the filters, in table order.
 FILTER_LABELS = {"conventional": "conventional", "proposed": "proposed", "oracle": "oracle",
-                 "best_constant": "best constant", "dead_reckoning": "dead reckoning"}
+                 "proposed_by_reading": "proposed (reading's bin)", "best_constant": "best constant",
+                 "dead_reckoning": "dead reckoning"}
 ERROR_HEADERS = ["filter", "mean error", "mean |error|", "RMSE", "max |error|", "missed", "paper"]
 
 
@@ -100,7 +101,7 @@ def per_bin_rmse_rows(result: StudyResult, sensor: SensorCurve, table: NoiseTabl
             continue
         rows.append([str(b), volts(table, b), distances[b], cm(math.sqrt(result.r_bins_m2[b])),
                      f"{100 * share[b]:.1f} %"] + [cm(v) for v in values])
-    headers = ["bin", "volts", "distance cm", "sigma_L cm", "steps"] + [FILTER_LABELS[n] for n in summaries]
+    headers = ["bin", "volts", "distance cm", "sigma_L cm", "steps"] + [FILTER_LABELS.get(n, n) for n in summaries]
     return TableRows(headers, rows)
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from estimation.ikf import filter_pass, predicted_r
+from estimation.ikf import filter_pass, step_r
 from estimation.noise import BinnedR, ConstantR, bin_r, observe, pooled_r
 from estimation.study import StudyConfig, best_constant_r, estimate, run_study
 from ikf.errors import LogError, ModelError
@@ -65,9 +65,11 @@ def test_prediction_rule_picks_the_bin_of_the_predicted_position(sensor, table):
     np.testing.assert_allclose(sensor.voltage(edges[::-1]), table.edges_v, atol=1e-12)
     for b in range(table.n_bins):
         inside = sensor.distance(table.mean_v[b])
-        assert predicted_r(inside, edges, r_by_distance) == bin_r(sensor, table)[b]
-    assert predicted_r(5.0, edges, r_by_distance) == bin_r(sensor, table)[0]  # far beyond: lowest bin
-    assert predicted_r(0.05, edges, r_by_distance) == bin_r(sensor, table)[-1]
+        assert step_r(0.0, 1.0, inside, edges, r_by_distance) == bin_r(sensor, table)[b]
+    assert step_r(0.0, 1.0, 5.0, edges, r_by_distance) == bin_r(sensor, table)[0]  # far beyond: lowest bin
+    assert step_r(0.0, 1.0, 0.05, edges, r_by_distance) == bin_r(sensor, table)[-1]
+    assert np.isnan(step_r(0.0, np.nan, 0.5, edges, r_by_distance))  # a missed reading stays missed
+    assert step_r(0.0, 7.0, 0.5, edges, np.zeros(0)) == 7.0  # no rule: the given R
 
 
 def test_prediction_rule_pass_equals_a_brute_force_loop(rig, sensor, table):
@@ -82,7 +84,7 @@ def test_prediction_rule_pass_equals_a_brute_force_loop(rig, sensor, table):
     z = est.x_dr_m - obs.distance_m
     for k in range(log.n_steps):
         if obs.used[k]:
-            r = predicted_r(est.x_dr_m[k] - err, edges, r_by_distance)
+            r = step_r(err, 1.0, est.x_dr_m[k], edges, r_by_distance)
             gain = p / (p + r)
             err, p = err + gain * (z[k] - err), (1 - gain) * p
             assert est.result.r[k] == r

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from ikf import __version__
 from ikf.errors import IkfError
 
 #: Command modules, in the order their commands are listed by ``ikf --help``.
-COMMAND_MODULES = ("ikf.cli.study",)
+COMMAND_MODULES = ("ikf.cli.study", "ikf.cli.gains", "ikf.cli.report", "ikf.cli.cosim")
 
 EXIT_USAGE = 2
 
@@ -42,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         return int(args.handler(args) or 0)
+    except BrokenPipeError:  # e.g. `ikf simulate | head`: the reader left, nothing to report
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except IkfError as exc:
         print(f"ikf {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

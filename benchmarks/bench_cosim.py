@@ -1,0 +1,97 @@
+"""Benchmark (run on demand, not a test): the estimator FMU under FMPy, and the paper's
+scenario as a co-simulation at 100 Hz.
+
+    python benchmarks/bench_cosim.py [--steps N] [--repeat R]
+
+Prints the estimator FMU's steps per second (set both inputs, read the outputs, doStep:
+one communication step of a master) and the real-time factor (simulated s per wall-clock
+s) of the paper's scenario as a co-simulation, with one and with two estimators (the
+proposed and the conventional filter side by side), with the Python rig and with the
+native C cart as the plant. The first run of each set-up (instantiation and first calls)
+is reported separately. The issue's aim: at least 20x real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cosim.build import build_fmu  # noqa: E402
+from cosim.master import fmi_callbacks, paper_system, run_system  # noqa: E402
+from cosim.system import FmuSpec, Signal  # noqa: E402
+from models.scenarios import PaperScenario  # noqa: E402
+
+
+def estimator_steps_per_second(path: Path, steps: int) -> float:
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
+
+    md = read_model_description(str(path))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(path)),
+                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName="bench")
+    messages = []
+    fmu.instantiate(callbacks=fmi_callbacks(messages))
+    fmu.setupExperiment(startTime=0.0)
+    fmu.enterInitializationMode()
+    fmu.exitInitializationMode()
+    inputs = (fmi2ValueReference * 2)(vr["v_odo"], vr["ir_voltage"])
+    outputs = (fmi2ValueReference * 5)(*[vr[n] for n in ("x_hat", "err_hat", "P", "K", "innovation")])
+    values, out = (fmi2Real * 2)(), (fmi2Real * 5)()
+    rng = np.random.default_rng(0)
+    voltages = rng.uniform(0.7, 2.3, steps)
+    start = time.perf_counter()
+    for k in range(steps):
+        values[0], values[1] = 0.05, voltages[k]
+        fmu.fmi2SetReal(fmu.component, inputs, 2, values)
+        fmu.fmi2GetReal(fmu.component, outputs, 5, out)
+        fmu.fmi2DoStep(fmu.component, k * 0.01, 0.01, 1)
+    elapsed = time.perf_counter() - start
+    fmu.terminate()
+    fmu.freeInstance()
+    return steps / elapsed
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=5000, help="estimator steps to time (default 5000)")
+    parser.add_argument("--repeat", type=int, default=3, help="timed co-simulation runs per set-up (default 3)")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench_cosim_") as tmp:
+        folder = Path(tmp)
+        paths = {kind: build_fmu(kind, folder / f"{kind}.fmu")
+                 for kind in ("rig", "sensor", "odometry", "estimator", "cart_c")}
+        rate = estimator_steps_per_second(paths["estimator"], args.steps)
+        print(f"estimator FMU under FMPy: {rate:,.0f} steps/s "
+              f"(set 2 inputs, get 5 outputs, doStep; {args.steps} steps)")
+        scenario = PaperScenario()
+        two = paper_system(paths, 0, 0, scenario)
+        one = dataclasses.replace(two, fmus=two.fmus[:4], estimates=("proposed",),
+                                  connections=tuple(c for c in two.connections if c.dst_fmu != "conventional"))
+        cart = FmuSpec("rig", paths["cart_c"], {"mode": 1, "x0": scenario.start_m})
+        native = dataclasses.replace(one, fmus=(cart,) + one.fmus[1:], truth=Signal("rig", "x"))
+        print(f"paper scenario: {1 / scenario.dt_s:.0f} Hz, {two.n_steps + 1} communication points, "
+              f"{two.stop_s:.2f} s simulated")
+        for label, system in (("rig + sensor + odometry + 1 estimator", one),
+                              ("rig + sensor + odometry + 2 estimators (paper_cosim)", two),
+                              ("C cart + sensor + odometry + 1 estimator", native)):
+            first = run_system(system)
+            runs = [run_system(system) for _ in range(args.repeat)]
+            best = max(r.real_time_factor for r in runs)
+            median = float(np.median([r.real_time_factor for r in runs]))
+            print(f"  {label}: {median:.1f}x real time (median of {args.repeat}, best {best:.1f}x; "
+                  f"first run {first.real_time_factor:.1f}x); "
+                  f"{(two.n_steps + 1) / float(np.median([r.wall_time_s for r in runs])):,.0f} steps/s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""Building the FMUs: the Python ones with pythonfmu, the native cart from C source.
+
+:func:`build_fmu` is the one entry point. A Python FMU carries, as resources, its slave
+script, :mod:`cosim.fmu_support` and *only* the project modules its code imports (the
+estimator: the filter, the noise models, the sensor curve and table, the checks and
+errors: NumPy only), plus ``ikf_fmu.json`` with what the build fixed (the sensor curve,
+the noise table, default Q, R and start). The native cart (``cart_c``) is a source FMU
+(``sources/cart.c``) whose binary is compiled here by FMPy's CMake project with the
+system compiler; the sources stay in the FMU so that another platform can rebuild it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import sys
+import tempfile
+import uuid
+import zipfile
+from pathlib import Path
+
+from ikf.errors import CosimError
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+#: FMU kinds and their slave script (None: the native C cart).
+KINDS = {"estimator": "estimator_slave.py", "sensor": "sensor_slave.py", "odometry": "odometry_slave.py",
+         "rig": "rig_slave.py", "cart_c": None}
+
+_CORE = ("cosim/__init__.py", "cosim/fmu_support.py", "ikf/__init__.py", "ikf/errors.py", "ikf/checks.py",
+         "models/__init__.py", "models/sensor.py", "models/noise_table.py")
+_READINGS = ("models/readings.py",)  # NumPy only: the sensor and odometry FMUs need no python-control
+_RIG = _READINGS + ("models/rig.py", "models/log.py", "models/odometry.py", "models/scenarios.py")
+#: Project modules bundled into each Python FMU (what its slave imports, transitively).
+BUNDLES = {
+    "estimator": _CORE + ("estimation/__init__.py", "estimation/ikf.py", "estimation/noise.py"),
+    "sensor": _CORE + _READINGS,
+    "odometry": _CORE + _READINGS + ("models/odometry.py",),
+    "rig": _CORE + _RIG,
+}
+#: Build-time parameters each kind accepts through ``**params``.
+BUILD_PARAMS = {
+    "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2"},
+    "sensor": set(),
+    "odometry": {"noise_std_mps", "bias_mps", "scale_error"},
+    "rig": set(),
+    "cart_c": set(),
+}
+_CAPABILITIES = dict(canGetAndSetFMUstate=True, canSerializeFMUstate=True,
+                     canHandleVariableCommunicationStepSize=True)
+
+
+def build_fmu(kind: str, output_path, *, sensor=None, table=None, **params) -> Path:
+    """Build one FMU.
+
+    Parameters
+    ----------
+    kind : {"estimator", "sensor", "odometry", "rig", "cart_c"}
+    output_path : path-like
+        The ``.fmu`` file to write (its folder must exist).
+    sensor : SensorCurve, optional
+    table : NoiseTable, optional
+        The sensor model built into the estimator and sensor FMUs; default: the built-in
+        SHARP GP2Y0A02YK0F and its default noise table.
+    **params
+        Build-time defaults: estimator ``q_m2`` (default: the odometry model's error
+        growth on the paper's scenario), ``r_m2`` (default: the pooled R of the table),
+        ``x0_m`` (default: the scenario's start) and ``p0_m2`` (default (0.01 m)^2);
+        odometry ``noise_std_mps``, ``bias_mps``, ``scale_error``.
+
+    Returns
+    -------
+    Path
+        ``output_path``.
+
+    Raises
+    ------
+    CosimError
+        For an unknown kind or build parameter, an unwritable output, or a failed build.
+    """
+    if kind not in KINDS:
+        raise CosimError(f"unknown FMU kind {kind!r}; choose one of {', '.join(KINDS)}")
+    unknown = sorted(set(params) - BUILD_PARAMS[kind])
+    if unknown:
+        raise CosimError(f"the {kind} FMU has no build parameter {', '.join(map(repr, unknown))}; "
+                         f"it accepts {', '.join(sorted(BUILD_PARAMS[kind])) or 'none'}")
+    output = Path(output_path)
+    if output.suffix != ".fmu":
+        raise CosimError(f"{output}: an FMU file name must end in .fmu")
+    if not output.parent.resolve().is_dir():
+        raise CosimError(f"{output}: cannot write, folder {str(output.parent)!r} does not exist")
+    if kind == "cart_c":
+        return _build_native_cart(output)
+    return _build_python(kind, output, _config(kind, sensor, table, params))
+
+
+def _config(kind: str, sensor, table, params: dict) -> dict:
+    """What the build fixes inside the FMU (``ikf_fmu.json``)."""
+    from models.defaults import default_noise_table, default_sensor
+
+    sensor = default_sensor() if sensor is None else sensor
+    table = default_noise_table() if table is None else table
+    config = {"kind": kind, "sensor": sensor.to_dict(), "noise_table": table.to_dict()}
+    if kind == "estimator":
+        from estimation.noise import pooled_r
+        from estimation.study import default_q
+        from models.rig import RigParams
+        from models.scenarios import PaperScenario
+
+        scenario = PaperScenario()
+        config.update(q_m2=params.get("q_m2", None), r_m2=params.get("r_m2", None),
+                      x0_m=params.get("x0_m", scenario.start_m), p0_m2=params.get("p0_m2", 0.01 ** 2))
+        if config["q_m2"] is None:
+            config["q_m2"] = default_q(RigParams(sensor, table), scenario)
+        if config["r_m2"] is None:
+            config["r_m2"] = pooled_r(sensor, table)
+    elif kind == "odometry":
+        config["odometry"] = {k: float(params[k]) for k in BUILD_PARAMS["odometry"] if k in params}
+    return config
+
+
+def _build_python(kind: str, output: Path, config: dict) -> Path:
+    from pythonfmu import FmuBuilder
+
+    # Import the real modules first, so that the staged copies (a subset of each
+    # package) never shadow them in this process.
+    import cosim.fmu_support  # noqa: F401
+    import estimation.ikf  # noqa: F401
+    import estimation.noise  # noqa: F401
+    import models.readings  # noqa: F401
+    import models.rig  # noqa: F401
+
+    with tempfile.TemporaryDirectory(prefix="ikf_fmu_") as tmp:
+        stage = Path(tmp)
+        script = stage / KINDS[kind]
+        shutil.copy2(HERE / KINDS[kind], script)
+        packages = set()
+        for relative in BUNDLES[kind]:
+            target = stage / relative
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / relative, target)
+            packages.add(stage / Path(relative).parts[0])
+        # A GUID that is a digest of what the FMU carries: the same build, the same GUID.
+        digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
+        for relative in (KINDS[kind],) + BUNDLES[kind]:
+            digest.update((stage / relative).read_bytes())
+        config = dict(config, guid=str(uuid.UUID(bytes=digest.digest()[:16], version=5)))
+        (stage / "ikf_fmu.json").write_text(json.dumps(config, indent=1), encoding="utf-8")
+        added = str(stage) not in sys.path
+        try:
+            FmuBuilder.build_FMU(script, dest=output, project_files=sorted(packages) + [stage / "ikf_fmu.json"],
+                                 **_CAPABILITIES)
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            raise CosimError(f"building the {kind} FMU failed: {exc}") from exc
+        finally:
+            # pythonfmu puts the script's folder on sys.path and imports it as a module.
+            if added and str(stage) in sys.path:
+                sys.path.remove(str(stage))
+    return output
+
+
+def _build_native_cart(output: Path) -> Path:
+    from fmpy.build import build_platform_binary
+
+    import subprocess
+
+    with tempfile.TemporaryDirectory(prefix="ikf_cart_") as tmp:
+        unzipped = Path(tmp) / "fmu"
+        (unzipped / "sources").mkdir(parents=True)
+        shutil.copy2(HERE / "native" / "modelDescription.xml", unzipped / "modelDescription.xml")
+        shutil.copy2(HERE / "native" / "cart.c", unzipped / "sources" / "cart.c")
+        build_dir = Path(tmp) / "build"
+        build_dir.mkdir()
+        try:
+            build_platform_binary(unzipped, build_dir=build_dir, cmake_options={"CMAKE_C_FLAGS:STRING": "-O2"})
+        except (OSError, subprocess.CalledProcessError) as exc:
+            raise CosimError(f"compiling the native cart FMU failed (needs cmake and a C compiler): {exc}") from exc
+        with zipfile.ZipFile(output, "w", zipfile.ZIP_DEFLATED) as archive:
+            for path in sorted(unzipped.rglob("*")):
+                if path.is_file():
+                    archive.write(path, path.relative_to(unzipped).as_posix())
+    return output
+
+
+def fmu_identity(path) -> dict:
+    """``{"model_name", "fmi_version", "guid"}`` of an FMU, read from its modelDescription.
+
+    Raises
+    ------
+    CosimError
+        If the file is missing or not an FMU.
+    """
+    from fmpy import read_model_description
+
+    path = Path(path)
+    if not path.is_file():
+        raise CosimError(f"{path}: no such FMU file")
+    try:
+        description = read_model_description(str(path), validate=False)
+    except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for any unreadable archive
+        raise CosimError(f"{path}: not a readable FMU ({exc})") from None
+    return {"model_name": description.modelName, "fmi_version": description.fmiVersion,
+            "guid": description.guid}

@@ -1,0 +1,341 @@
+"""The system description: which FMUs, their parameters, how they connect, how long to run.
+
+A TOML (or JSON) file such as::
+
+    [system]
+    name = "paper"
+    step = 0.01            # communication step, s
+    stop = 15.6            # stop time, s (start defaults to 0)
+    truth = "rig.x_ref"    # or { var = "plant.x", offset = 0.2, scale = -1.0 }
+
+    [fmus.rig]
+    path = "rig.fmu"                     # relative to the file
+    parameters = { mode = 1 }
+
+    [fmus.sensor]
+    path = "sensor.fmu"
+    parameters = { seed = 3, run = 0 }
+
+    [[connections]]
+    from = "rig.x"
+    to = "sensor.distance"
+    offset = 0.0           # dst = offset + scale * src
+    scale = 1.0
+
+    # or, without options:  connections = ["rig.v -> odometry.v_true", ...]
+
+Connections carry ``dst = offset + scale * src`` (where the sensor sits and which way it
+looks). A source written ``der(x)`` is the master's backward finite difference of output
+``x`` (for a plant without a velocity output). A destination that is a parameter is set
+once, in initialisation mode, from the source's initial value (e.g. the estimator's start
+``x0`` from the plant's initial position). Every problem in a description is collected
+and reported together as one :class:`~ikf.errors.CosimError`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+from ikf.errors import CosimError
+
+
+class Connection(NamedTuple):
+    """``dst_fmu.dst_var = offset + scale * src_fmu.src_var`` at every communication point."""
+
+    src_fmu: str
+    src_var: str
+    dst_fmu: str
+    dst_var: str
+    offset: float = 0.0
+    scale: float = 1.0
+
+    @property
+    def difference_of(self) -> str | None:
+        """The output whose finite difference is the source (``der(x)`` -> ``x``), else None."""
+        if self.src_var.startswith("der(") and self.src_var.endswith(")"):
+            return self.src_var[4:-1]
+        return None
+
+    def __str__(self) -> str:
+        text = f"{self.src_fmu}.{self.src_var} -> {self.dst_fmu}.{self.dst_var}"
+        if self.offset != 0.0 or self.scale != 1.0:
+            text += f" (offset {self.offset:g}, scale {self.scale:g})"
+        return text
+
+
+class FmuSpec(NamedTuple):
+    """One FMU instance: its name in the system, its file, its parameter values."""
+
+    name: str
+    path: Path
+    parameters: dict
+
+
+class Signal(NamedTuple):
+    """A variable seen through ``offset + scale * value`` (the truth of the metrics)."""
+
+    fmu: str
+    var: str
+    offset: float = 0.0
+    scale: float = 1.0
+
+    def __str__(self) -> str:
+        return f"{self.fmu}.{self.var}"
+
+
+@dataclass(frozen=True)
+class System:
+    """A co-simulation set-up; see the module docstring for the file format.
+
+    Attributes
+    ----------
+    name : str
+    fmus : tuple of FmuSpec
+    connections : tuple of Connection
+        ``(src_fmu, src_var, dst_fmu, dst_var, offset, scale)`` each, in file order.
+    step_s, stop_s, start_s : float
+        Communication step, stop and start time, s.
+    truth : Signal or None
+        The reference the estimates are measured against.
+    estimates : tuple of str
+        FMUs whose ``x_hat`` is an estimate; default: every FMU with an ``x_hat`` output.
+    record : tuple of str
+        Extra ``fmu.var`` to record (all outputs and connected inputs always are).
+    """
+
+    name: str
+    fmus: tuple
+    connections: tuple
+    step_s: float
+    stop_s: float
+    start_s: float = 0.0
+    truth: Signal | None = None
+    estimates: tuple | None = None
+    record: tuple = field(default_factory=tuple)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of communication steps from start to stop."""
+        return int(round((self.stop_s - self.start_s) / self.step_s))
+
+    def fmu(self, name: str) -> FmuSpec:
+        for spec in self.fmus:
+            if spec.name == name:
+                return spec
+        raise CosimError(f"the system has no FMU {name!r}; it has {', '.join(s.name for s in self.fmus)}")
+
+    @classmethod
+    def from_dict(cls, data: dict, base_dir=".", source: str = "system") -> "System":
+        """Build and check a system from a parsed TOML/JSON document (paths relative to ``base_dir``)."""
+        problems: list[str] = []
+        base = Path(base_dir)
+        if not isinstance(data, dict):
+            raise CosimError(f"{source}: expected a table at the top level")
+        head = data.get("system", {})
+        if not isinstance(head, dict):
+            problems.append("[system] must be a table")
+            head = {}
+        name = str(head.get("name", Path(source).stem))
+        step = _number(head, "step", problems, "[system] step", positive=True)
+        stop = _number(head, "stop", problems, "[system] stop")
+        start = _number(head, "start", problems, "[system] start", default=0.0)
+        if None not in (step, stop, start) and stop <= start:
+            problems.append(f"[system] stop ({stop} s) must be after start ({start} s)")
+        fmus = []
+        table = data.get("fmus")
+        if not isinstance(table, dict) or not table:
+            problems.append("[fmus] must list at least one FMU, e.g. [fmus.plant] path = \"plant.fmu\"")
+            table = {}
+        for fmu_name, entry in table.items():
+            if not fmu_name.isidentifier():
+                problems.append(f"FMU name {fmu_name!r} must be an identifier (letters, digits, _)")
+            if not isinstance(entry, dict) or "path" not in entry:
+                problems.append(f"[fmus.{fmu_name}] needs a path = \"FILE.fmu\"")
+                continue
+            path = Path(entry["path"])
+            path = path if path.is_absolute() else base / path
+            if not path.is_file():
+                problems.append(f"[fmus.{fmu_name}] path {str(path)!r}: no such file")
+            parameters = entry.get("parameters", {})
+            if not isinstance(parameters, dict):
+                problems.append(f"[fmus.{fmu_name}] parameters must be a table of name = value")
+                parameters = {}
+            for key, value in parameters.items():
+                if not isinstance(value, (bool, int, float, str)):
+                    problems.append(f"[fmus.{fmu_name}] parameter {key!r} has value {value!r}; expected a "
+                                    "number, boolean or string")
+            fmus.append(FmuSpec(fmu_name, path, dict(parameters)))
+        names = {spec.name for spec in fmus} | set(table)
+        connections = []
+        raw = data.get("connections", [])
+        if not isinstance(raw, list):
+            problems.append("connections must be a list")
+            raw = []
+        for i, item in enumerate(raw):
+            connection = _connection(item, i, problems)
+            if connection is None:
+                continue
+            for role, fmu_name in (("source", connection.src_fmu), ("destination", connection.dst_fmu)):
+                if fmu_name not in names:
+                    problems.append(f"connection {i} ({connection}): the {role} FMU {fmu_name!r} is not in [fmus]")
+            connections.append(connection)
+        seen = {}
+        for c in connections:
+            key = (c.dst_fmu, c.dst_var)
+            if key in seen:
+                problems.append(f"{c.dst_fmu}.{c.dst_var} is connected twice ({seen[key]} and {c})")
+            seen[key] = c
+        truth = None
+        if "truth" in head:
+            truth = _signal(head["truth"], "[system] truth", problems)
+            if truth is not None and truth.fmu not in names:
+                problems.append(f"[system] truth {truth}: FMU {truth.fmu!r} is not in [fmus]")
+        estimates = head.get("estimates")
+        if estimates is not None:
+            if not isinstance(estimates, list) or any(e not in names for e in estimates):
+                problems.append(f"[system] estimates must list FMU names from [fmus], got {estimates!r}")
+                estimates = None
+            else:
+                estimates = tuple(estimates)
+        record = head.get("record", [])
+        if not isinstance(record, list) or any(not isinstance(r, str) or "." not in r for r in record):
+            problems.append(f"[system] record must list \"fmu.var\" names, got {record!r}")
+            record = []
+        if problems:
+            raise CosimError(f"{source}: " + "; ".join(problems))
+        return cls(name, tuple(fmus), tuple(connections), step, stop, start, truth, estimates, tuple(record))
+
+    def to_dict(self, relative_to=None) -> dict:
+        """The description as a TOML/JSON-ready document (paths relative to ``relative_to``)."""
+        def path(p: Path) -> str:
+            if relative_to is not None:
+                try:
+                    return Path(p).resolve().relative_to(Path(relative_to).resolve()).as_posix()
+                except ValueError:
+                    pass
+            return str(Path(p).resolve())
+
+        head = {"name": self.name, "step": self.step_s, "stop": self.stop_s, "start": self.start_s}
+        if self.truth is not None:
+            head["truth"] = {"var": str(self.truth), "offset": self.truth.offset, "scale": self.truth.scale}
+        if self.estimates is not None:
+            head["estimates"] = list(self.estimates)
+        if self.record:
+            head["record"] = list(self.record)
+        return {
+            "system": head,
+            "fmus": {s.name: {"path": path(s.path), "parameters": dict(s.parameters)} for s in self.fmus},
+            "connections": [{"from": f"{c.src_fmu}.{c.src_var}", "to": f"{c.dst_fmu}.{c.dst_var}",
+                             "offset": c.offset, "scale": c.scale} for c in self.connections],
+        }
+
+
+def load_system(path) -> System:
+    """Read a system description (``.toml`` or ``.json``)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CosimError(f"{path}: no such system description") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CosimError(f"{path}: cannot be read ({exc})") from None
+    try:
+        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise CosimError(f"{path}: not valid {'JSON' if path.suffix.lower() == '.json' else 'TOML'} ({exc})") from None
+    return System.from_dict(data, path.parent, str(path))
+
+
+def to_toml(document: dict) -> str:
+    """Write :meth:`System.to_dict`'s document as TOML (the subset this format needs)."""
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v) if math.isfinite(v) else ("nan" if v != v else ("inf" if v > 0 else "-inf"))
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{_key(k)} = {value(x)}" for k, x in v.items()) + " }"
+        raise CosimError(f"cannot write {v!r} to TOML")
+
+    lines = ["[system]"] + [f"{_key(k)} = {value(v)}" for k, v in document["system"].items()]
+    for name, entry in document["fmus"].items():
+        lines += ["", f"[fmus.{name}]", f"path = {value(entry['path'])}",
+                  f"parameters = {value(entry['parameters'])}"]
+    for c in document["connections"]:
+        lines += ["", "[[connections]]"] + [f"{k} = {value(v)}" for k, v in c.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _key(k: str) -> str:
+    return k if k.replace("_", "").isalnum() else json.dumps(k)
+
+
+def _number(table: dict, key: str, problems: list, label: str, *, positive=False, default=None):
+    if key not in table:
+        if default is None:
+            problems.append(f"{label} is missing")
+        return default
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        problems.append(f"{label} must be a finite number, got {value!r}")
+        return None
+    if positive and value <= 0:
+        problems.append(f"{label} must be > 0, got {value!r}")
+        return None
+    return float(value)
+
+
+def _split(text, label: str, problems: list):
+    if not isinstance(text, str) or "." not in text:
+        problems.append(f"{label}: expected \"fmu.variable\", got {text!r}")
+        return None
+    fmu, var = text.strip().split(".", 1)
+    if not fmu or not var:
+        problems.append(f"{label}: expected \"fmu.variable\", got {text!r}")
+        return None
+    return fmu, var
+
+
+def _connection(item, i: int, problems: list) -> Connection | None:
+    label = f"connection {i}"
+    if isinstance(item, str):
+        if "->" not in item:
+            problems.append(f"{label}: expected \"src_fmu.var -> dst_fmu.var\", got {item!r}")
+            return None
+        left, right = item.split("->", 1)
+        item = {"from": left.strip(), "to": right.strip()}
+    if not isinstance(item, dict) or "from" not in item or "to" not in item:
+        problems.append(f"{label}: expected a string \"a.x -> b.y\" or a table with from and to, got {item!r}")
+        return None
+    src, dst = _split(item["from"], f"{label} from", problems), _split(item["to"], f"{label} to", problems)
+    offset = _number(item, "offset", problems, f"{label} offset", default=0.0)
+    scale = _number(item, "scale", problems, f"{label} scale", default=1.0)
+    extra = set(item) - {"from", "to", "offset", "scale"}
+    if extra:
+        problems.append(f"{label}: unknown key(s) {', '.join(sorted(extra))} (allowed: from, to, offset, scale)")
+    if src is None or dst is None or offset is None or scale is None:
+        return None
+    return Connection(src[0], src[1], dst[0], dst[1], offset, scale)
+
+
+def _signal(item, label: str, problems: list) -> Signal | None:
+    if isinstance(item, str):
+        item = {"var": item}
+    if not isinstance(item, dict) or "var" not in item:
+        problems.append(f"{label}: expected \"fmu.var\" or {{ var = \"fmu.var\", offset = .., scale = .. }}")
+        return None
+    parts = _split(item["var"], label, problems)
+    offset = _number(item, "offset", problems, f"{label} offset", default=0.0)
+    scale = _number(item, "scale", problems, f"{label} scale", default=1.0)
+    if parts is None or offset is None or scale is None:
+        return None
+    return Signal(parts[0], parts[1], offset, scale)

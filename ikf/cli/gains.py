@@ -1,0 +1,110 @@
+"""``ikf gains``: the steady-state gain analysis per voltage bin (CasADi)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ikf.cli.study import add_model_option, load_model
+from ikf.cli.text import cm, table
+
+MODEL_CHOICES = ("random-walk", "drift")
+
+
+def _number(text: str) -> float:
+    """Any float: the range checks are the analysis's, so the message names the quantity."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "gains", help="steady-state Kalman gain, covariance and settling per voltage bin",
+        description="Solve the indirect Kalman filter's Riccati equation for each voltage bin's R "
+                    "(closed form for the paper's random-walk error model, a CasADi root finder for "
+                    "the two-state drift model) and show per bin the steady covariance, gain, pole, "
+                    "time constant, settling steps, sensitivities (CasADi AD) and the conventional "
+                    "filter's constant-R gain beside it. Variances in m^2; sigma_L in cm.")
+    add_model_option(p)
+    p.add_argument("--q", type=_number, metavar="Q",
+                   help="position-error process noise per step, m^2 (default: the study's, from the "
+                        "odometry model on the paper's scenario at --dt)")
+    p.add_argument("--model", choices=MODEL_CHOICES, default="random-walk",
+                   help="error model: the paper's scalar random walk (default) or drift (position error + "
+                        "odometry velocity bias)")
+    p.add_argument("--dt", type=_number, default=0.01, metavar="T", help="sampling time, s (default 0.01)")
+    p.add_argument("--q-bias", type=_number, metavar="QB",
+                   help="drift model: bias random-walk variance per step, (m/s)^2 "
+                        "(default 1e-6 (m/s)^2/s * dt = 1e-8 at 100 Hz)")
+    p.add_argument("--r", type=_number, metavar="R",
+                   help="the conventional filter's constant R, m^2 (default: pooled variance of the table)")
+    p.add_argument("--json", action="store_true", help="print the table as one JSON object")
+    p.add_argument("-o", "--output", metavar="GAINS.csv", help="write one row per bin to this CSV")
+    p.set_defaults(handler=gains_command)
+
+
+def _e(x: float) -> str:
+    return f"{x:.3e}"
+
+
+def gains_command(args) -> int:
+    from estimation.steady_state import gain_table, switching_transients
+    from estimation.study import default_q
+    from ikf.io import write_columns
+    from models.rig import RigParams
+    from models.scenarios import PaperScenario
+
+    sensor, noise = load_model(args.table)
+    if args.q is None:
+        # Q per step depends on dt; a dt the analysis will refuse gets the scenario's
+        # default so that the refusal (with its reason) comes from the analysis.
+        scenario = PaperScenario(dt_s=args.dt) if args.dt > 0 and args.dt != float("inf") else PaperScenario()
+        q, q_source = default_q(RigParams(sensor, noise), scenario), \
+            "odometry model's error growth on the paper's scenario"
+    else:
+        q, q_source = args.q, "given"
+    gt = gain_table(sensor, noise, q, model=args.model, dt_s=args.dt, q_bias=args.q_bias, r_conventional_m2=args.r)
+    if args.output:
+        write_columns(args.output, gt.csv_columns())
+    if args.json:
+        out = gt.to_json()
+        out["q_source"] = q_source
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"sensor:      {sensor.name}")
+    print(f"noise table: {noise.n_bins} bins over {noise.edges_v[0]:.2f}-{noise.edges_v[-1]:.2f} V; {noise.source}")
+    model_text = "random walk e(k+1) = e(k) + w" if gt.model == "random-walk" else \
+        f"drift e(k+1) = e(k) + dt b(k) + w, b(k+1) = b(k) + w_b, Q_b = {gt.q_bias:.3e} (m/s)^2"
+    print(f"model:       {model_text}; DARE by {gt.method}")
+    print(f"Q            {gt.q:.3e} m^2 per step ({q_source}); dt {gt.dt:g} s")
+    print(f"conventional R {gt.r_conventional:.3e} m^2 for every bin"
+          f"{' (pooled variance of the table)' if args.r is None else ''}")
+    print()
+    rows = []
+    for b in gt.bins:
+        rows.append([str(b.index), f"{b.v_low:.3f}-{b.v_high:.3f}", f"{1000 * b.sigma_v:.1f}", cm(b.sigma_l, 2),
+                     _e(b.r), _e(b.p_prior), _e(b.p_post), f"{b.gain:.4f}", f"{b.pole:.4f}",
+                     f"{b.tau_steps:.0f} / {b.tau_s:.2f}", f"{b.settle_steps_5pct} / {b.settle_steps_1pct}",
+                     f"{b.enbw_hz:.2f}", f"{b.dgain_dr:.3g}", f"{b.dgain_dq:.3g}", f"{100 * b.dgain_std10_rel:+.1f}",
+                     f"{b.gain_conventional:.4f}", f"{100 * b.gain_conventional_error:+.0f}",
+                     f"{b.nees_conventional:.2f}"])
+    print(table(["bin", "volts", "sigma_V mV", "sigma_L cm", "R m^2", "P- m^2", "P+ m^2", "K", "pole",
+                 "tau steps / s", "settle 5%/1%", "ENBW Hz", "dK/dR", "dK/dQ", "dK std+10% %",
+                 "K conv", "K conv err %", "NEES conv"], rows))
+    print("K, P: position-error components; pole: spectral radius of (I - K H) F; settle: steps of the slowest "
+          "mode to 5 % / 1 %;")
+    print("dK std+10%: first-order change of K if the bin's std were 10 % larger; K conv err: the constant-R gain "
+          "against this bin's optimal one;")
+    print("NEES conv: the conventional filter's actual steady error variance over the one it claims, in this bin "
+          "(> 1 over-confident).")
+    transients = switching_transients(gt)
+    print()
+    print("Switching transients: steps for the covariance to come within 1 % of bin j's steady state, "
+          "starting from bin i's")
+    print(table(["from \\ to"] + [str(j) for j in range(gt.n_bins)],
+                [[str(i)] + [str(int(x)) for x in row] for i, row in enumerate(transients)]))
+    if args.output:
+        print(f"wrote {args.output}")
+    return 0

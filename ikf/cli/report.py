@@ -1,0 +1,103 @@
+"""``ikf report``: the whole study on one sensor model, as a PDF for a design review."""
+
+from __future__ import annotations
+
+import os
+import shlex
+from pathlib import Path
+
+from ikf.cli.study import add_model_option, load_model, positive_int
+from ikf.errors import ReportError
+
+DEFAULT_OUTPUT = "ikf-report.pdf"
+LOG_COLUMNS = ("time", "velocity", "voltage", "truth")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "report", help="the whole study as a PDF report (figures, tables, provenance)",
+        description="Run the paper's study on a sensor model (default: the built-in SHARP GP2Y0A02YK0F) "
+                    "and write a PDF for a design review: set-up and assumptions, sensor "
+                    "characterisation, the Monte Carlo simulation (Table 1 analog), the replay of a "
+                    "recorded log (Table 2 analog, with --log), gain analysis, co-simulation and "
+                    "provenance. The same inputs and seed give the same bytes.")
+    p.add_argument("-o", "--output", default=DEFAULT_OUTPUT, metavar="FILE.pdf",
+                   help=f"where to write the report (default {DEFAULT_OUTPUT} in the current folder)")
+    add_model_option(p)
+    p.add_argument("--log", metavar="LOG.csv", help="a recorded experiment to replay (section 5)")
+    p.add_argument("--time", metavar="COL", help="the log's column of sample times, s")
+    p.add_argument("--velocity", metavar="COL", help="the log's column of odometry velocity, m/s")
+    p.add_argument("--voltage", metavar="COL", help="the log's column of IR voltage, V")
+    p.add_argument("--truth", metavar="COL", help="the log's column of reference position, m (enables Table 2)")
+    p.add_argument("--seeds", type=positive_int, metavar="N",
+                   help="Monte Carlo runs (default 200, or 20 with --quick)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="root seed (default 0)")
+    p.add_argument("--quick", action="store_true",
+                   help="fewer runs and calibration samples: a draft in a few seconds")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=report_command)
+
+
+def check_output(path: Path) -> Path:
+    """The output path, if a PDF can be written there; :class:`ReportError` otherwise."""
+    folder = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise ReportError(f"{path}: is a folder; give a file name, e.g. {path / DEFAULT_OUTPUT}")
+    if not folder.is_dir():
+        raise ReportError(f"{path}: cannot write, folder {str(folder)!r} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ReportError(f"{path}: cannot write, folder {str(folder)!r} is not writable")
+    return path
+
+
+def log_columns(args) -> dict[str, str] | None:
+    """The log's column names by role, or None without ``--log``; checks they come together."""
+    given = {role: getattr(args, role) for role in LOG_COLUMNS if getattr(args, role) is not None}
+    if args.log is None:
+        if given:
+            verb = "names a column" if len(given) == 1 else "name columns"
+            raise ReportError(f"--{', --'.join(given)} {verb} of a log: give the log with --log LOG.csv")
+        return None
+    missing = [f"--{role}" for role in LOG_COLUMNS[:3] if role not in given]
+    if missing:
+        raise ReportError(f"--log needs {', '.join(missing)} to name the log's columns")
+    return given
+
+
+def content_command(args, runs: int) -> str:
+    """The command line that decides the report's content (no output path, no --quiet)."""
+    words = ["ikf", "report", "--seed", str(args.seed), "--seeds", str(runs)]
+    if args.quick:
+        words.append("--quick")
+    if args.table is not None:
+        words += ["--table", args.table]
+    if args.log is not None:
+        words += ["--log", args.log]
+        for role in LOG_COLUMNS:
+            if getattr(args, role) is not None:
+                words += [f"--{role}", getattr(args, role)]
+    return shlex.join(words)
+
+
+def report_command(args) -> int:
+    from ikf.io import atomic_write, read_log
+    from reports.build import TOTAL_STEPS, make_report
+    from reports.content import QUICK_RUNS, LogInput, ReportInputs
+    from reports.progress import progress_for
+
+    output = check_output(Path(args.output))
+    columns = log_columns(args)
+    sensor, table = load_model(args.table)
+    log = None
+    if columns is not None:
+        log = LogInput(read_log(args.log, **columns), args.log, columns)
+    runs = args.seeds if args.seeds is not None else (QUICK_RUNS if args.quick else 200)
+    inputs = ReportInputs(sensor, table, args.table, log, runs, args.seed, args.quick)
+    progress = progress_for(TOTAL_STEPS, args.quiet)
+    try:
+        data = make_report(inputs, content_command(args, runs), progress)
+    finally:
+        progress.close()
+    atomic_write(output, lambda handle: handle.write(data))
+    print(output)
+    return 0

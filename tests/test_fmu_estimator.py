@@ -1,0 +1,238 @@
+"""The FMUs themselves: validation, the estimator against the in-process filter, the FMI
+state machinery (get/set/serialize state, reset, two instances) and bad parameters."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.validation import validate_fmu
+
+from cosim.build import build_fmu, fmu_identity
+from estimation.noise import BinnedR, ConstantR, observe, pooled_r
+from estimation.study import default_q, estimate
+from ikf.errors import CosimError
+from models.defaults import default_noise_table, default_sensor
+from models.log import Log
+from models.rig import RigParams, simulate_batch
+from models.scenarios import PaperScenario
+from test_fmu_common import KINDS, Harness, built_fmus
+
+OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "innovation", "observed")
+
+
+@pytest.fixture(scope="session")
+def fmus(tmp_path_factory):
+    return built_fmus(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def log():
+    """A short simulated run with a few dropped and out-of-span readings (missed steps)."""
+    scenario = PaperScenario(rest_s=0.2, dwell_s=0.2, forward_m=0.3, back_m=0.2)
+    sim = simulate_batch(scenario, RigParams(default_sensor(), default_noise_table()), seed=11, runs=1).run(0)
+    voltage = sim.voltage_v.copy()
+    voltage[[5, 40, 41]] = np.nan
+    voltage[60] = 3.0  # above the table's span: missed
+    return Log(sim.time_s, sim.v_odo_mps, voltage, sim.x_ref_m), scenario
+
+
+def run_estimator(path, log, steps=None, **parameters):
+    unit = Harness(path, "estimator").start(**parameters)
+    n = log.n_steps if steps is None else steps
+    out = {name: np.empty(n) for name in OUTPUTS + ("x_dr",)}
+    for k in range(n):
+        unit.set("v_odo", float(log.v_odo_mps[k]))
+        unit.set("ir_voltage", float(log.voltage_v[k]))
+        for name in out:
+            out[name][k] = unit.get(name)
+        if k + 1 < n:
+            unit.fmu.doStep(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
+    unit.free()
+    return out
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_fmu_passes_fmpy_validate_with_a_complete_model_description(fmus, kind):
+    assert validate_fmu(str(fmus[kind])) == []
+    md = read_model_description(str(fmus[kind]))
+    assert md.coSimulation is not None and md.fmiVersion == "2.0"
+    outputs = [v for v in md.modelVariables if v.causality == "output"]
+    assert {u.variable.name for u in md.outputs} == {v.name for v in outputs}
+    assert {u.variable.name for u in md.initialUnknowns} == {v.name for v in outputs}
+    assert all(u.dependencies is not None for u in md.outputs)  # feedthrough declared, not assumed
+    for v in md.modelVariables:
+        if v.causality in ("input", "parameter"):
+            assert v.start is not None, v.name
+    assert fmu_identity(fmus[kind])["guid"] == md.guid
+
+
+def test_estimator_interface_names_units_and_feedthrough(fmus):
+    md = read_model_description(str(fmus["estimator"]))
+    v = {x.name: x for x in md.modelVariables}
+    assert {"v_odo", "ir_voltage"} == {n for n, x in v.items() if x.causality == "input"}
+    for name in OUTPUTS:
+        assert v[name].causality == "output"
+    assert (v["x_hat"].unit, v["P"].unit, v["v_odo"].unit, v["ir_voltage"].unit, v["Q"].unit) == \
+        ("m", "m2", "m/s", "V", "m2")
+    assert v["bin"].type == "Integer" and v["observed"].type == "Boolean"
+    assert v["Q"].variability == "tunable" and v["x0"].variability == "fixed"
+    table = default_noise_table()
+    assert [float(v[f"edges_v[{i}]"].start) for i in range(table.n_bins + 1)] == table.edges_v.tolist()
+    assert [float(v[f"std_v[{i}]"].start) for i in range(table.n_bins)] == table.std_v.tolist()
+    deps = {u.variable.name: {d.name for d in u.dependencies} for u in md.outputs}
+    assert deps["x_hat"] == {"ir_voltage"} and deps["x_dr"] == set()
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2])
+def test_estimator_fmu_equals_the_in_process_filter(fmus, log, mode):
+    log, scenario = log
+    sensor, table = default_sensor(), default_noise_table()
+    q = default_q(RigParams(sensor, table), PaperScenario())
+    models = {0: ConstantR(pooled_r(sensor, table)), 1: BinnedR.from_table(sensor, table),
+              2: BinnedR.from_table(sensor, table, by="reading")}
+    observations = observe(log.voltage_v, sensor, table)
+    oracle = estimate(log, observations, models[mode], q, scenario.start_m, 0.01 ** 2)
+    out = run_estimator(fmus["estimator"], log, noise_mode=mode, x0=scenario.start_m)
+    assert not oracle.result.observed.all() and oracle.result.observed.any()
+    np.testing.assert_allclose(out["x_hat"], oracle.x_hat_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["x_dr"], oracle.x_dr_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["err_hat"], oracle.result.err_post, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["P"], oracle.result.p_post, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(out["K"], oracle.result.gain, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out["observed"].astype(bool), oracle.result.observed)
+    np.testing.assert_allclose(out["innovation"], oracle.result.innovation, rtol=0, atol=1e-12)  # NaN where missed
+    if mode != 1:
+        np.testing.assert_array_equal(out["bin"], observations.bin)
+
+
+def test_state_get_set_and_serialize_restore_error_covariance_and_dead_reckoning(fmus, log):
+    log, scenario = log
+    path = fmus["estimator"]
+    unit = Harness(path, "a").start(x0=scenario.start_m)
+
+    def advance(h, k0, k1):
+        rows = []
+        for k in range(k0, k1):
+            h.set("v_odo", float(log.v_odo_mps[k]))
+            h.set("ir_voltage", float(log.voltage_v[k]))
+            rows.append([h.get(n) for n in ("x_hat", "err_hat", "P", "x_dr")])
+            h.fmu.doStep(float(log.time_s[k]), 0.01)
+        return np.array(rows)
+
+    advance(unit, 0, 30)
+    state = unit.fmu.getFMUstate()
+    blob = unit.fmu.serializeFMUstate(state)
+    first = advance(unit, 30, 60)
+    unit.fmu.setFMUstate(state)
+    again = advance(unit, 30, 60)
+    np.testing.assert_array_equal(first, again)
+    unit.fmu.freeFMUstate(state)
+    other = Harness(path, "b", unzipdir=unit.unzipdir).start()
+    restored = other.fmu.deSerializeFMUstate(blob)
+    other.fmu.setFMUstate(restored)
+    assert other.get("x0") == scenario.start_m  # parameters travel with the state
+    np.testing.assert_array_equal(advance(other, 30, 60), first)
+    other.fmu.freeFMUstate(restored)
+    unit.free()
+    other.free()
+
+
+def test_reset_restores_the_start_state(fmus, log):
+    log, scenario = log
+    unit = Harness(fmus["estimator"], "a").start(x0=0.9, Q=1e-6)
+    for k in range(20):
+        unit.set("v_odo", 0.1)
+        unit.set("ir_voltage", float(log.voltage_v[k]))
+        unit.fmu.doStep(k * 0.01, 0.01)
+    assert unit.get("x_dr") != pytest.approx(0.9)
+    unit.fmu.reset()
+    assert unit.get("x0") == pytest.approx(scenario.start_m) and unit.get("Q") != 1e-6  # start values again
+    unit.start()
+    assert unit.get("x_dr") == scenario.start_m
+    assert unit.get("err_hat") == pytest.approx(0.0) or unit.get("observed")
+    unit.free()
+
+
+def test_two_instances_in_one_process_are_independent(fmus, log):
+    log, scenario = log
+    alone = run_estimator(fmus["estimator"], log, steps=40, x0=scenario.start_m)
+    a = Harness(fmus["estimator"], "a").start(x0=scenario.start_m)
+    b = Harness(fmus["estimator"], "b").start(x0=0.5, noise_mode=0, Q=1e-4)
+    xs = []
+    for k in range(40):
+        for unit, shift in ((a, 0.0), (b, 0.3)):
+            unit.set("v_odo", float(log.v_odo_mps[k]) + shift)
+            unit.set("ir_voltage", float(log.voltage_v[k]) - shift)
+        xs.append(a.get("x_hat"))
+        b.get("x_hat")
+        for unit in (a, b):
+            unit.fmu.doStep(k * 0.01, 0.01)
+    np.testing.assert_array_equal(np.array(xs), alone["x_hat"])
+    a.free()
+    b.free()
+
+
+@pytest.mark.parametrize("name, value, message", [
+    ("Q", -1.0, "parameter Q must be finite and > 0"),
+    ("edges_v[3]", 0.5, "edges_v.*strictly increasing"),
+    ("noise_mode", 7, "parameter noise_mode must be"),
+])
+def test_a_bad_parameter_is_logged_by_name_and_refuses_the_step_without_crashing(fmus, name, value, message):
+    unit = Harness(fmus["estimator"], "est")
+    unit.start(**{name: value})
+    errors = [m for status, m in unit.messages if status == 3]
+    assert any(__import__("re").search(message, m) for m in errors), unit.messages
+    with pytest.raises(FMICallException) as failure:
+        unit.fmu.doStep(0.0, 0.01)
+    assert failure.value.status == 2  # fmi2Discard: pythonfmu cannot return fmi2Error (see cosim.fmu_support)
+    assert math.isnan(unit.get("x_hat"))
+    unit.free()  # and the host goes on
+
+
+def test_native_cart_reports_a_bad_parameter_with_fmi2error(fmus):
+    unit = Harness(fmus["cart_c"], "cart")
+    unit.fmu.setupExperiment(startTime=0.0)
+    unit.set("accel_mps2", -1.0)
+    unit.fmu.enterInitializationMode()
+    with pytest.raises(FMICallException) as failure:
+        unit.fmu.exitInitializationMode()
+    assert failure.value.status == 3
+    assert any("accel_mps2 must be > 0" in m for _, m in unit.messages)
+    unit.free()
+
+
+def test_native_cart_follows_the_paper_profile_and_restores_state(fmus):
+    from models.rig import trajectory
+
+    path = trajectory(PaperScenario())
+    unit = Harness(fmus["cart_c"], "cart").start()
+    x = []
+    for k in range(path.time_s.size):
+        x.append(unit.get("x"))
+        if k == 500:
+            state = unit.fmu.getFMUstate()
+            blob = unit.fmu.serializeFMUstate(state)
+        unit.fmu.doStep(float(path.time_s[k]), 0.01)
+    np.testing.assert_allclose(x, path.x_m, rtol=0, atol=1e-12)
+    unit.fmu.setFMUstate(unit.fmu.deSerializeFMUstate(blob))
+    assert unit.get("x") == x[500]  # back at sample 500
+    unit.free()
+
+
+def test_build_rejects_unknown_kinds_and_parameters(tmp_path):
+    with pytest.raises(CosimError, match="unknown FMU kind 'plant'"):
+        build_fmu("plant", tmp_path / "p.fmu")
+    with pytest.raises(CosimError, match="no build parameter 'speed'"):
+        build_fmu("estimator", tmp_path / "e.fmu", speed=1.0)
+    with pytest.raises(CosimError, match="must end in .fmu"):
+        build_fmu("sensor", tmp_path / "s.zip")
+
+
+def test_a_rebuild_gives_the_same_guid(tmp_path):
+    first = fmu_identity(build_fmu("odometry", tmp_path / "a.fmu"))["guid"]
+    assert fmu_identity(build_fmu("odometry", tmp_path / "b.fmu"))["guid"] == first
+    assert fmu_identity(build_fmu("odometry", tmp_path / "c.fmu", bias_mps=0.0))["guid"] != first

@@ -1,0 +1,275 @@
+"""``ikf report``: the PDF's sections, its Table 1 against ``ikf simulate``, rendering,
+byte-identical reruns, and every bad input a user can give."""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import json
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pypdf
+import pytest
+
+from estimation.metrics import Interval
+from ikf.cli.main import main
+from ikf.cli.text import with_interval
+from ikf.io import model_to_json, write_columns
+from models.noise_table import NoiseTable
+from models.rig import simulate
+from models.scenarios import PaperScenario
+from reports.document import SECTIONS
+from reports.progress import Progress, progress_for
+from reports.provenance import report_date
+from reports.tables import FILTER_LABELS
+
+EPOCH = "1700000000"
+RUNS = "4"
+SEED = "3"
+
+
+def run_cli(args, capsys):
+    """``ikf ARGS`` in-process: exit status, stdout, stderr."""
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def make_report(path, *extra):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SOURCE_DATE_EPOCH", EPOCH)
+        assert main(["report", "--quick", "--quiet", "--seeds", RUNS, "--seed", SEED, "-o", str(path), *extra]) == 0
+    return path
+
+
+def pdf_text(path) -> list[str]:
+    return [page.extract_text() for page in pypdf.PdfReader(str(path)).pages]
+
+
+@pytest.fixture(scope="module")
+def log_csv(tmp_path_factory, rig):
+    """A simulated experiment written as a recorded log with a truth column."""
+    log = simulate(PaperScenario(), rig, seed=11)
+    path = tmp_path_factory.mktemp("log") / "experiment.csv"
+    write_columns(path, {"t_s": log.time_s, "v_odo": log.v_odo_mps, "ir_v": log.voltage_v, "x_enc": log.x_ref_m})
+    return path
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory, log_csv):
+    path = tmp_path_factory.mktemp("report") / "report.pdf"
+    return make_report(path, "--log", str(log_csv), "--time", "t_s", "--velocity", "v_odo",
+                       "--voltage", "ir_v", "--truth", "x_enc")
+
+
+@pytest.fixture(scope="module")
+def pages(report):
+    return pdf_text(report)
+
+
+def test_the_pdf_has_every_section(pages):
+    text = "\n".join(pages)
+    for title in SECTIONS:
+        assert title in text, title
+    assert "Table 1 analog" in text and "Table 2 analog" in text
+    for figure in ("the paper's Fig. 2", "the paper's Fig. 3", "the paper's Fig. 4", "the paper's Fig. 5",
+                   "the paper's Fig. 6", "the paper's Fig. 7"):
+        assert figure in text
+    assert "SHA-256" in text and f"--seed {SEED} --seeds {RUNS} --quick" in text
+
+
+@pytest.mark.parametrize("module, marker", [("estimation.steady_state", "Steady state per bin"),
+                                            ("cosim.master", "FMU")])
+def test_optional_sections_are_present_exactly_when_their_capability_is(pages, module, marker):
+    section = SECTIONS[5] if module.startswith("estimation") else SECTIONS[6]
+    text = "\n".join(pages)
+    body = text.split(section, 2)[-1].split(SECTIONS[SECTIONS.index(section) + 1])[0]
+    if importlib.util.find_spec(module) is None:
+        assert "This section is left out" in body
+    else:
+        assert "This section is left out" not in body and marker in body
+
+
+def _table_row(text: str, label: str) -> str:
+    """The line of the Table 1 analog that starts with the filter's label."""
+    block = text.split("Table 1 analog: error", 1)[1].split("Paired differences", 1)[0]
+    rows = [line for line in block.splitlines() if re.match(re.escape(label) + r" [-+0-9]", line)]
+    assert len(rows) == 1, (label, block)
+    return rows[0]
+
+
+def test_table1_numbers_equal_ikf_simulate_json(pages, capsys):
+    code, out, _ = run_cli(["simulate", "--seeds", RUNS, "--seed", SEED, "--json"], capsys)
+    assert code == 0
+    study = json.loads(out)
+    text = next(p for p in pages if "Table 1 analog: error" in p)
+    figures = dict(study["filters"], best_constant=study["best_constant"])
+    for name, values in figures.items():
+        row = _table_row(text, FILTER_LABELS[name])
+        cells = [with_interval(Interval(values[m], *values["ci95"][m]), sign=(m == "mean_error_m"))
+                 for m in ("mean_error_m", "mean_abs_error_m", "rmse_m", "max_abs_error_m")]
+        assert row == " ".join([FILTER_LABELS[name], *cells, f"{100 * values['missed_fraction']:.1f} %"]
+                               + ([f"{study['paper_table1_cm'][name]:+.5g}"] if name in study["paper_table1_cm"]
+                                  else [])), name
+    assert "-3.1809" in text and "-0.60322" in text
+
+
+def test_table2_numbers_equal_ikf_run_json(pages, log_csv, capsys):
+    code, out, _ = run_cli(["run", str(log_csv), "--time", "t_s", "--velocity", "v_odo", "--voltage", "ir_v",
+                            "--truth", "x_enc", "--json"], capsys)
+    assert code == 0
+    replayed = json.loads(out)
+    text = "\n".join(pages).split("Table 2 analog: error", 1)[1]
+    for name, values in replayed["filters"].items():
+        expected = f"{100 * values['rmse_m']:.3f}"
+        row = next(line for line in text.splitlines() if re.match(re.escape(FILTER_LABELS[name]) + r" [-+0-9]", line))
+        assert expected in row.split(), (name, row)
+    assert "-3.4359" in text and "-1.6644" in text
+
+
+def test_every_page_renders_and_none_is_blank(report, tmp_path):
+    pdftoppm = shutil.which("pdftoppm")
+    assert pdftoppm, "pdftoppm is missing: install Debian's poppler-utils"
+    from matplotlib import image
+
+    subprocess.run([pdftoppm, "-r", "40", "-png", str(report), str(tmp_path / "page")], check=True)
+    pngs = sorted(tmp_path.glob("page-*.png"))
+    assert len(pngs) == len(pypdf.PdfReader(str(report)).pages)
+    for png in pngs:
+        pixels = image.imread(png)[..., :3].mean(axis=2)
+        assert pixels.std() > 0.02, png.name
+    # A figure page has much more ink than a page of text alone.
+    ink = [float((image.imread(p)[..., :3].mean(axis=2) < 0.9).mean()) for p in pngs]
+    assert max(ink) > 3 * min(ink)
+
+
+def test_fonts_are_embedded_truetype(report):
+    reader = pypdf.PdfReader(str(report))
+    fonts = {}
+    for page in reader.pages:
+        for font in page["/Resources"]["/Font"].values():
+            font = font.get_object()
+            fonts[font["/BaseFont"]] = font
+    assert fonts
+    for name, font in fonts.items():
+        assert font["/Subtype"] in ("/TrueType", "/Type0"), name
+        descriptor = font["/FontDescriptor"] if "/FontDescriptor" in font else \
+            font["/DescendantFonts"][0].get_object()["/FontDescriptor"]
+        assert "/FontFile2" in descriptor.get_object(), name
+
+
+def test_same_inputs_and_seed_give_identical_bytes(tmp_path):
+    first = make_report(tmp_path / "a.pdf").read_bytes()
+    assert make_report(tmp_path / "b.pdf").read_bytes() == first
+    assert make_report(tmp_path / "c.pdf", "--seed", "4").read_bytes() != first
+
+
+def test_default_output_is_ikf_report_pdf_in_the_current_folder(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", EPOCH)
+    code, out, _ = run_cli(["report", "--quick", "--quiet", "--seeds", "2"], capsys)
+    assert code == 0
+    assert out.strip() == "ikf-report.pdf"
+    assert (tmp_path / "ikf-report.pdf").read_bytes().startswith(b"%PDF")
+
+
+def _bad(capsys, folder, *args):
+    code, out, err = run_cli(["report", "--quick", "--quiet", "--seeds", "2", *args], capsys)
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1
+    assert not [p for p in folder.iterdir() if p.suffix in (".pdf", ".tmp")], list(folder.iterdir())
+    return err
+
+
+def test_an_unreadable_log_is_one_clear_line_and_no_file(tmp_path, capsys):
+    out = str(tmp_path / "r.pdf")
+    err = _bad(capsys, tmp_path, "-o", out, "--log", str(tmp_path / "missing.csv"), "--time", "t",
+               "--velocity", "v", "--voltage", "u")
+    assert "missing.csv: no such file" in err
+
+
+def test_a_log_without_the_named_column_lists_the_columns(tmp_path, log_csv, capsys):
+    err = _bad(capsys, tmp_path, "-o", str(tmp_path / "r.pdf"), "--log", str(log_csv), "--time", "time",
+               "--velocity", "v_odo", "--voltage", "ir_v")
+    assert "no column 'time'" in err and "'t_s'" in err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--log", "x.csv", "--time", "t"], "--log needs --velocity, --voltage"),
+    (["--time", "t"], "give the log with --log"),
+])
+def test_log_options_must_come_together(tmp_path, capsys, args, message):
+    assert message in _bad(capsys, tmp_path, "-o", str(tmp_path / "r.pdf"), *args)
+
+
+def test_a_table_that_does_not_match_the_sensor_is_refused(tmp_path, sensor, capsys):
+    edges = np.linspace(2.6, 3.4, 5)  # above the branch's highest voltage
+    misfit = NoiseTable(edges, 0.5 * (edges[:-1] + edges[1:]), np.full(4, 0.01), np.full(4, 100))
+    model = tmp_path / "model.json"
+    model.write_text(model_to_json(sensor, misfit))
+    err = _bad(capsys, tmp_path, "-o", str(tmp_path / "r.pdf"), "--table", str(model))
+    assert "model.json" in err and "does not match the sensor" in err
+
+
+def test_a_table_file_that_is_not_json_is_refused(tmp_path, capsys):
+    model = tmp_path / "model.json"
+    model.write_text("{not json")
+    assert "not valid JSON" in _bad(capsys, tmp_path, "-o", str(tmp_path / "r.pdf"), "--table", str(model))
+
+
+def test_an_output_path_that_cannot_be_written_is_refused(tmp_path, capsys):
+    assert "does not exist" in _bad(capsys, tmp_path, "-o", str(tmp_path / "no" / "r.pdf"))
+    assert "is a folder" in _bad(capsys, tmp_path, "-o", str(tmp_path))
+
+
+def test_a_malformed_source_date_epoch_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "yesterday")
+    assert "SOURCE_DATE_EPOCH" in _bad(capsys, tmp_path, "-o", str(tmp_path / "r.pdf"))
+
+
+def test_report_date_comes_from_source_date_epoch_or_the_inputs(tmp_path):
+    f = tmp_path / "input.csv"
+    f.write_text("x\n")
+    date, source = report_date([f], environ={"SOURCE_DATE_EPOCH": EPOCH})
+    assert int(date.timestamp()) == int(EPOCH) and source == "SOURCE_DATE_EPOCH"
+    date, source = report_date([f], environ={})
+    assert int(date.timestamp()) == int(f.stat().st_mtime) and "modification" in source
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_the_progress_bar_shows_only_on_a_terminal_and_not_when_quiet():
+    piped = io.StringIO()
+    bar = progress_for(3, quiet=False, stream=piped)
+    bar("step")
+    bar.close()
+    assert piped.getvalue() == ""
+    quiet = _Terminal()
+    progress_for(3, quiet=True, stream=quiet)("step")
+    assert quiet.getvalue() == ""
+    terminal = _Terminal()
+    bar = Progress(2, enabled=True, stream=terminal)
+    bar("Monte Carlo study")
+    bar.close()
+    assert "Monte Carlo study" in terminal.getvalue() and re.search(r"\[\s*\] 0/2", terminal.getvalue())
+
+
+
+def test_without_the_optional_capabilities_the_sections_say_why_and_bytes_repeat(tmp_path, monkeypatch):
+    # An import that fails (as in an installation without them) leaves sections 6 and 7 out.
+    monkeypatch.setitem(sys.modules, "cosim.master", None)
+    monkeypatch.setitem(sys.modules, "estimation.truthfulness", None)
+    first = make_report(tmp_path / "a.pdf")
+    assert make_report(tmp_path / "b.pdf").read_bytes() == first.read_bytes()
+    text = "\n".join(pdf_text(first))
+    for section, module in ((SECTIONS[5], "estimation.truthfulness"), (SECTIONS[6], "cosim.master")):
+        body = text.split(section, 2)[-1].split(SECTIONS[SECTIONS.index(section) + 1])[0]
+        assert "This section is left out" in body and module in body
+    assert "GUID" not in text
