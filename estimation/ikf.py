@@ -173,39 +173,37 @@ class FilterResult(NamedTuple):
         return np.where(self.observed, self.p_prior + self.r, np.nan)
 
 
-def _make_loop(step_fn, r_fn):
-    """The pass over a (T, B) array, calling ``r_fn`` and ``step_fn`` per element.
+def _filter_loop(z, r, q, err0, p0, x_dr, distance_edges, r_by_bin, out, observed_out):
+    """The pass over (T, B) arrays: :func:`step_r` and :func:`step` per element.
 
-    With a non-empty ``r_by_bin`` the R actually used is written to ``out[3]``.
+    Outputs are laid out (quantity, run, step) so that each run writes contiguously; with
+    a non-empty ``r_by_bin`` the R actually used is written to ``out[3]``.
     """
-
-    def loop(z, r, q, err0, p0, x_dr, distance_edges, r_by_bin, out, observed_out):
-        # Outputs are laid out (quantity, run, step) so that each run writes contiguously.
-        n_steps, n_runs = z.shape
-        by_prediction = r_by_bin.shape[0] > 0
-        for b in range(n_runs):
-            err = err0[b]
-            p = p0[b]
-            for k in range(n_steps):
-                r_k = r[k, b]
-                if by_prediction:  # tested here too, so that a plain pass pays no call
-                    r_k = r_fn(err, r_k, x_dr[k, b], distance_edges, r_by_bin)
-                    out[3, b, k] = r_k
-                (out[0, b, k], out[1, b, k], out[2, b, k], _, _,
-                 observed_out[b, k], err, p) = step_fn(err, p, z[k, b], r_k, q[k, b])
-
-    return loop
+    n_steps, n_runs = z.shape
+    by_prediction = r_by_bin.shape[0] > 0
+    for b in range(n_runs):
+        err = err0[b]
+        p = p0[b]
+        for k in range(n_steps):
+            r_k = r[k, b]
+            if by_prediction:  # tested here too, so that a plain pass pays no call
+                r_k = step_r(err, r_k, x_dr[k, b], distance_edges, r_by_bin)
+                out[3, b, k] = r_k
+            (out[0, b, k], out[1, b, k], out[2, b, k], _, _,
+             observed_out[b, k], err, p) = step(err, p, z[k, b], r_k, q[k, b])
 
 
-_python_loop = _make_loop(step, step_r)
 _compiled_loop = None
 
 
-def _jit(numba, fn, **compiled_helpers):
-    """Compile ``fn``, inlined into its callers (no per-call reference counting of array
-    arguments), with the module-level helpers it calls replaced by compiled ones."""
-    return numba.njit(inline="always")(
-        type(fn)(fn.__code__, dict(fn.__globals__, **compiled_helpers), fn.__name__))
+def _jit(numba, fn, cache=False, **compiled_helpers):
+    """Compile ``fn`` with the module-level functions it calls replaced by compiled ones.
+
+    Helpers are inlined into their callers (no per-call reference counting of array
+    arguments); the loop itself is cached on disk, so a new process does not compile it.
+    """
+    rebound = type(fn)(fn.__code__, dict(fn.__globals__, **compiled_helpers), fn.__name__)
+    return numba.njit(cache=True)(rebound) if cache else numba.njit(inline="always")(rebound)
 
 
 def _loop():
@@ -215,11 +213,11 @@ def _loop():
         try:
             import numba
         except ImportError:  # Numba is optional: the same loop runs uncompiled
-            _compiled_loop = _python_loop
+            _compiled_loop = _filter_loop
         else:
             step_jit = _jit(numba, step, predict=_jit(numba, predict), update=_jit(numba, update))
             r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
-            _compiled_loop = numba.njit(_make_loop(step_jit, r_jit))
+            _compiled_loop = _jit(numba, _filter_loop, cache=True, step=step_jit, step_r=r_jit)
     return _compiled_loop
 
 
@@ -298,7 +296,7 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: b
                             error=ModelError)
     out = np.empty((3 if r_by_prediction is None else 4, n_runs, z2.shape[0]))
     observed = np.empty((n_runs, z2.shape[0]), dtype=np.bool_)
-    loop = _loop() if compiled else _python_loop
+    loop = _loop() if compiled else _filter_loop
     loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr, edges, r_by_bin, out, observed)
     if r_by_prediction is not None:
         r2 = out[3].T

@@ -11,7 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import FancyArrowPatch, FancyBboxPatch
 
-from ikf.cli.text import cm
+from ikf.text import cm
 from reports.figures import COLORS, PAD, first_run, legend
 from reports.layout import PageWriter, Rect
 from reports.tables import FILTER_LABELS, TableRows

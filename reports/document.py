@@ -11,7 +11,7 @@ from typing import Callable
 
 from estimation.study import PAPER_TABLE1_CM, PAPER_TABLE2_CM
 from ikf import __version__
-from ikf.cli.text import cm, with_interval
+from ikf.text import cm, with_interval
 from models.defaults import DEFAULT_TABLE_SOURCE
 from reports import figures, tables
 from reports.content import CALIBRATION_STREAM, ReportContent, Unavailable

@@ -11,7 +11,7 @@ import math
 import numpy as np
 from matplotlib.figure import Figure
 
-from ikf.cli.text import cm
+from ikf.text import cm
 from reports.figures import COLORS, PAD, legend
 from reports.layout import PageWriter, Rect
 from reports.tables import FILTER_LABELS, TableRows

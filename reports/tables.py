@@ -1,7 +1,7 @@
 """The report's tables as rows of strings (no drawing): centimetres at this display edge.
 
 Every number comes from the computed :class:`~reports.content.ReportContent`; the
-formatting primitives are the command line's (:mod:`ikf.cli.text`), so a figure reads the
+formatting primitives are the command line's (:mod:`ikf.text`), so a figure reads the
 same in the PDF as in ``ikf simulate``. NumPy only.
 """
 
@@ -13,7 +13,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from estimation.study import FilterSummary, StudyResult
-from ikf.cli.text import cm, with_interval
+from ikf.text import cm, with_interval
 from models.noise_table import NoiseTable
 from models.sensor import SensorCurve
 

@@ -17,7 +17,7 @@ import pytest
 
 from estimation.metrics import Interval
 from ikf.cli.main import main
-from ikf.cli.text import with_interval
+from ikf.text import with_interval
 from ikf.io import model_to_json, write_columns
 from models.noise_table import NoiseTable
 from models.rig import simulate

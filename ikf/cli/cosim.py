@@ -8,7 +8,7 @@ import sys
 import tempfile
 
 from ikf.cli.study import add_model_option, load_model, positive_float
-from ikf.cli.text import cm, table
+from ikf.text import cm, table
 
 FMU_KINDS = ("estimator", "sensor", "odometry", "rig", "cart_c")
 

@@ -6,7 +6,7 @@ import argparse
 import json
 
 from ikf.cli.study import add_model_option, load_model
-from ikf.cli.text import cm, table
+from ikf.text import cm, table
 
 MODEL_CHOICES = ("random-walk", "drift")
 

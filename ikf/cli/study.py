@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from ikf.cli.text import cm, table, with_interval
+from ikf.text import cm, table
 
 
 def add_model_option(parser: argparse.ArgumentParser) -> None:
@@ -101,32 +101,10 @@ def register(subparsers) -> None:
     p.set_defaults(handler=run_command)
 
 
-def _filter_rows(summaries: dict, paper: dict | None) -> list[list[str]]:
-    rows = []
-    for name, s in summaries.items():
-        rows.append([name.replace("_", " "),
-                     with_interval(s.interval("mean_error_m"), sign=True),
-                     with_interval(s.interval("mean_abs_error_m")),
-                     with_interval(s.interval("rmse_m")),
-                     with_interval(s.interval("max_abs_error_m")),
-                     f"{100 * s.interval('missed_fraction').mean:.1f} %"]
-                    + ([f"{paper[name]:+.4f}" if name in paper else ""] if paper is not None else []))
-    return rows
-
-
-def _per_bin_rows(summaries: dict, edges) -> list[list[str]]:
-    rows = []
-    for b in range(len(edges) - 1):
-        values = [s.metrics.per_bin_rmse_m[b] for s in summaries.values()]
-        if all(v != v for v in values):  # no step fell in this bin
-            continue
-        rows.append([f"{b}", f"{edges[b]:.3f}-{edges[b + 1]:.3f}"] + [cm(v) for v in values])
-    return rows
-
-
 def simulate_command(args) -> int:
     from estimation.study import PAPER_TABLE1_CM, StudyConfig, run_study
     from models.rig import RigParams
+    from reports import tables
 
     sensor, noise = load_model(args.table)
     result = run_study(StudyConfig(RigParams(sensor, noise), runs=args.seeds, seed=args.seed,
@@ -145,20 +123,14 @@ def simulate_command(args) -> int:
     print(f"best constant  {result.best_constant.r_m2:.3e} m^2 (lowest RMSE found by a search on these runs)")
     print()
     print("Table 1 analog: error = estimate - reference, cm; mean over runs [95 % confidence interval]")
-    summaries = dict(result.filters, best_constant=result.best_constant)
-    print(table(["filter", "mean error", "mean |error|", "RMSE", "max |error|", "missed", "paper"],
-                _filter_rows(summaries, PAPER_TABLE1_CM)))
+    print(table(*tables.error_rows(tables.study_summaries(result), PAPER_TABLE1_CM)))
     print("(paper: the mean error of its own MATLAB simulation, whose rig parameters it does not give)")
     print()
-    for other in ("conventional", "best_constant"):
-        d_abs = result.paired_difference("mean_abs_error_m", "proposed", other)
-        d_rms = result.paired_difference("rmse_m", "proposed", other)
-        verdict = "better" if d_rms.high < 0 else ("worse" if d_rms.low > 0 else "not significantly different")
-        print(f"proposed - {other.replace('_', ' ')}: mean |error| {with_interval(d_abs, sign=True)} cm, "
-              f"RMSE {with_interval(d_rms, sign=True)} cm -> {verdict}")
+    print("Paired over the same runs, cm")
+    print(table(*tables.paired_rows(result)))
     print()
     print("RMSE per voltage bin of the reading, cm (bins the path visits)")
-    print(table(["bin", "volts"] + [n.replace("_", " ") for n in summaries], _per_bin_rows(summaries, noise.edges_v)))
+    print(table(*tables.per_bin_rmse_rows(result, sensor, noise)))
     return 0
 
 
@@ -201,6 +173,7 @@ def calibrate_command(args) -> int:
 def run_command(args) -> int:
     from estimation.study import PAPER_TABLE2_CM, replay
     from ikf.io import read_log, write_columns
+    from reports import tables
 
     sensor, noise = load_model(args.table)
     log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth)
@@ -228,8 +201,7 @@ def run_command(args) -> int:
     else:
         print()
         print("Table 2 analog: error = estimate - truth, cm")
-        print(table(["filter", "mean error", "mean |error|", "RMSE", "max |error|", "missed", "paper"],
-                    _filter_rows(result.filters, PAPER_TABLE2_CM)))
+        print(table(*tables.error_rows(result.filters, PAPER_TABLE2_CM)))
     if args.output:
         print(f"wrote {args.output}", file=sys.stderr if args.json else sys.stdout)
     return 0
