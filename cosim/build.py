@@ -11,8 +11,11 @@ system compiler; the sources stay in the FMU so that another platform can rebuil
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -173,15 +176,51 @@ def _build_native_cart(output: Path) -> Path:
         shutil.copy2(HERE / "native" / "cart.c", unzipped / "sources" / "cart.c")
         build_dir = Path(tmp) / "build"
         build_dir.mkdir()
+        transcript = Path(tmp) / "cmake.log"
         try:
-            build_platform_binary(unzipped, build_dir=build_dir, cmake_options={"CMAKE_C_FLAGS:STRING": "-O2"})
+            with _captured_output(transcript):
+                build_platform_binary(unzipped, build_dir=build_dir, cmake_options={"CMAKE_C_FLAGS:STRING": "-O2"})
         except (OSError, subprocess.CalledProcessError) as exc:
-            raise CosimError(f"compiling the native cart FMU failed (needs cmake and a C compiler): {exc}") from exc
+            raise CosimError(f"compiling the native cart FMU failed (needs cmake and a C compiler): "
+                             f"{str(exc).rstrip('.')}{_tail(transcript)}") from exc
         with zipfile.ZipFile(output, "w", zipfile.ZIP_DEFLATED) as archive:
             for path in sorted(unzipped.rglob("*")):
                 if path.is_file():
                     archive.write(path, path.relative_to(unzipped).as_posix())
     return output
+
+
+@contextlib.contextmanager
+def _captured_output(path: Path):
+    """Send this process's stdout and stderr (file descriptors 1 and 2, which CMake inherits) to ``path``."""
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        with open(path, "wb") as sink:
+            os.dup2(sink.fileno(), 1)
+            os.dup2(sink.fileno(), 2)
+            try:
+                with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                    yield
+            finally:
+                for stream in (sys.stdout, sys.stderr):
+                    stream.flush()
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in saved:
+            os.close(fd)
+
+
+def _tail(path: Path, lines: int = 5) -> str:
+    """The last non-blank lines of a build transcript, on one line (`` | `` between them)."""
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return ""
+    last = [line.strip() for line in text.splitlines() if line.strip()][-lines:]
+    return ("; build output ends: " + " | ".join(last)) if last else ""
 
 
 def fmu_identity(path) -> dict:

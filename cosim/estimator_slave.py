@@ -6,7 +6,10 @@ Inputs ``v_odo`` (m/s) and ``ir_voltage`` (V). Outputs ``x_hat``, ``err_hat``, `
 (the conventional filter), 1 R of the bin the predicted position falls in (the proposed
 filter of ``ikf simulate``: :func:`estimation.ikf.step_r` on
 ``BinnedR.prediction_rule``, as :func:`estimation.ikf.filter_pass` does), 2 R of the
-reading's own bin (the paper's literal rule).
+reading's own bin (the paper's literal rule). A reading is missed (``observed`` false,
+``bin`` -1, ``R`` NaN, the prior carried over) when its voltage is unusable or its R is
+not finite (NaN or inf), as :func:`estimation.ikf.step_r` and :func:`estimation.ikf.step`
+decide; ``reading_bin`` still names the bin of a usable voltage.
 
 A bad parameter (Q <= 0, decreasing edges, an unknown noise mode, ...) is logged with
 status error at ``fmi2ExitInitializationMode`` (naming it), and every ``fmi2DoStep``
@@ -52,7 +55,6 @@ from models.sensor import SensorCurve
 #: (the paper's literal rule).
 CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING = 0, 1, 2
 
-#: Outputs with direct feedthrough from ``ir_voltage`` (all of them but x_dr).
 #: The last reading each sensor model inverted: several estimators on one sensor (the
 #: conventional and the proposed filter side by side) then solve the inverse curve once.
 #: A memo of a pure function, so instances stay independent.
@@ -71,6 +73,7 @@ def _observe(key, voltage: float, sensor, table):
     return observations
 
 
+#: Outputs with direct feedthrough from ``ir_voltage`` (all of them but x_dr).
 _FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "ir_distance", "R")
 
 
@@ -188,6 +191,11 @@ class IkfEstimator(Fmi2Slave):
                                             by="reading" if self.noise_mode == PER_BIN_BY_READING else "prediction")
             except IkfError as exc:
                 problems.append(f"parameters edges_v/mean_v/std_v: {exc}")
+            if binned is not None and self.noise_mode == PER_BIN_R and not np.isfinite(binned.r_bins).all():
+                # The prediction rule needs every bin's R (as estimation.ikf.filter_pass checks).
+                k = int(np.argmin(np.isfinite(binned.r_bins)))
+                problems.append(f"parameter std_v[{k}] = {self.std_v[k]!r} V gives bin {k} an R that is not "
+                                "finite; noise_mode 1 needs a finite R in every bin")
             if problems:
                 self._config = problems
                 return problems
@@ -200,8 +208,7 @@ class IkfEstimator(Fmi2Slave):
 
     def problems(self) -> list[str]:
         config = self._configuration()
-        fault = [self.__dict__["_fault"]] if "_fault" in self.__dict__ else []
-        return fault + (config if isinstance(config, list) else [])
+        return fs.faults(self) + (config if isinstance(config, list) else [])
 
     # -- the filter cycle of the current inputs ---------------------------------------------
     def _current_cycle(self):
@@ -216,20 +223,26 @@ class IkfEstimator(Fmi2Slave):
                 x_dr, err, p = self.x0, self.err0, self.P0
             observations = _observe(self._model_key, self.ir_voltage, self._sensor, table)
             edges, r_by_bin = rule
+            # A non-finite R (NaN: no usable reading; inf: a bin with unbounded noise) is a
+            # missed observation, in step_r and step alike.
             r = float(step_r(err, float(model.r_sequence(observations)[0]), x_dr, edges, r_by_bin))
-            active = int(observations.bin[0])
-            if r_by_bin.size and observations.used[0]:  # the bin whose R was used: the predicted one
-                active = table.n_bins - 1 - predicted_bin(x_dr - err, edges)
             distance = float(observations.distance_m[0])
             result = step(err, p, x_dr - distance, r, self.Q)
-            self._cycle = (x_dr, active, int(observations.bin[0]), distance, r, result)
+            reading_bin = int(observations.bin[0])
+            if not result[5]:  # missed: no R was used
+                active, r = -1, math.nan
+            elif r_by_bin.size:  # the bin whose R was used: the predicted position's
+                active = table.n_bins - 1 - predicted_bin(x_dr - err, edges)
+            else:
+                active = reading_bin
+            self._cycle = (x_dr, active, reading_bin, distance, r, result)
         return self._cycle
 
     def _output(self, name):
         try:
             cycle = self._current_cycle()
         except Exception as exc:  # noqa: BLE001 - an exception in fmi2GetReal would be fmi2Fatal
-            self.__dict__["_fault"] = f"computing the outputs failed: {exc}"
+            self.__dict__["_fault"] = f"computing the outputs failed: {fs.one_line(exc)}"
             cycle = None
         if cycle is None:
             return {"bin": -1, "reading_bin": -1, "observed": False}.get(name, math.nan)

@@ -1,5 +1,5 @@
 """What the Python FMU slaves share: variable registration with units, the complete
-modelDescription, guarded calls and state snapshots.
+modelDescription, guarded calls, state snapshots and the seeded noise stream.
 
 This module travels inside every Python FMU (as a resource, beside the slave script), so
 it imports only NumPy and pythonfmu. pythonfmu finds a slave class by the literal line
@@ -144,9 +144,35 @@ def guarded_step(slave: Fmi2Slave, advance, current_time: float, step_size: floa
     try:
         return bool(advance(current_time, step_size))
     except Exception as exc:  # noqa: BLE001 - an exception here would be fmi2Fatal (see module doc)
-        log_error(slave, f"{slave.instance_name}: step at t = {current_time!r} s failed: {exc}\n"
-                         + traceback.format_exc(limit=3))
+        # One line with status error (what a master reports), then the traceback with status
+        # ok: in the FMU's log for whoever debugs the slave, but not in the error message.
+        log_error(slave, f"{slave.instance_name}: step at t = {current_time!r} s failed: {one_line(exc)}")
+        slave.log(f"{slave.instance_name}: {traceback.format_exc(limit=3).rstrip()}", Fmi2Status.ok, "logAll")
         return False
+
+
+def one_line(exc: BaseException) -> str:
+    """``Type: message`` of an exception on one line (a multi-line message joined by spaces)."""
+    last = traceback.format_exception_only(type(exc), exc)[-1]
+    return " ".join(line.strip() for line in last.splitlines() if line.strip()) or type(exc).__name__
+
+
+def faults(slave: Fmi2Slave) -> list[str]:
+    """The slave's recorded fault (a failed output computation or initialisation), as a list."""
+    return [slave.__dict__["_fault"]] if "_fault" in slave.__dict__ else []
+
+
+def guarded_value(slave: Fmi2Slave, what: str, compute) -> float:
+    """``compute()``, or NaN if it fails; the failure becomes the slave's fault.
+
+    For output getters: an exception in ``fmi2GetReal`` would be ``fmi2Fatal`` (see the
+    module doc); the fault is logged and refuses the next step (see :func:`faults`).
+    """
+    try:
+        return compute()
+    except Exception as exc:  # noqa: BLE001 - an exception in fmi2GetReal would be fmi2Fatal
+        slave.__dict__["_fault"] = f"computing {what} failed: {one_line(exc)}"
+        return math.nan
 
 
 def guarded_exit_init(slave: Fmi2Slave, start) -> None:
@@ -154,7 +180,7 @@ def guarded_exit_init(slave: Fmi2Slave, start) -> None:
     try:
         start()
     except Exception as exc:  # noqa: BLE001 - see module doc
-        slave.__dict__["_fault"] = f"initialisation failed: {exc}"
+        slave.__dict__["_fault"] = f"initialisation failed: {one_line(exc)}"
     for problem in slave.problems():
         log_error(slave, f"{slave.instance_name}: {problem}")
 
@@ -198,3 +224,69 @@ def rng_from_state(state: dict | None):
     bit_generator = getattr(np.random, state["bit_generator"])()
     bit_generator.state = state
     return np.random.Generator(bit_generator)
+
+
+class NoiseStream:
+    """One seeded stream of standard normals, one draw per sample, with its ``seed``/``run`` parameters.
+
+    The sensor and odometry FMUs each own one: stream ``index`` of ``generators(seed, run)``
+    (``models.readings.noise_generators``: 0 odometry, 1 IR), so that sample ``k`` of a
+    co-simulation sees the ``k``-th draw, as ``models.rig.simulate_batch`` draws them. The
+    draw of the current sample is made once, when first needed, and consumed by
+    :meth:`advance` whether or not anybody read it. (A helper object, not a base class:
+    pythonfmu needs each slave to be a literal ``class Name(Fmi2Slave):``.)
+    """
+
+    def __init__(self, generators, index: int):
+        self._generators = generators
+        self._index = index
+        self.seed = 0
+        self.run = 0
+        self.steps = 0
+        self._rng = None  # built from (seed, run) when the first draw is needed
+        self._draw = None  # the standard normal of the current sample, drawn once
+
+    def register(self, slave: Fmi2Slave) -> None:
+        """Register the ``seed`` and ``run`` parameters (Integer, fixed) on ``slave``."""
+        for name, text in (("seed", "root seed of the noise (>= 0)"), ("run", "run number within the seed (>= 0)")):
+            register(slave, "Integer", name, causality=PARAMETER, variability=FIXED,
+                     getter=lambda name=name: getattr(self, name),
+                     setter=lambda value, name=name: self._set(name, value), description=text)
+
+    def _set(self, name: str, value) -> None:
+        setattr(self, name, int(value))
+        self._rng = self._draw = None
+
+    def problems(self) -> list[str]:
+        """What is wrong with ``seed`` and ``run`` (each must be >= 0)."""
+        return [f"parameter {name} must be >= 0, got {getattr(self, name)}"
+                for name in ("seed", "run") if getattr(self, name) < 0]
+
+    def normal(self) -> float:
+        """The standard normal of the current sample."""
+        if self._draw is None:
+            if self._rng is None:
+                self._rng = self._generators(self.seed, self.run)[self._index]
+            self._draw = float(self._rng.standard_normal())
+        return self._draw
+
+    def restart(self) -> None:
+        """Back to the first draw (draws made while previewing outputs in initialisation do not count)."""
+        self._rng = self._draw = None
+        self.steps = 0
+
+    def advance(self) -> bool:
+        """End the sample: its draw is consumed even if nobody read it."""
+        self.normal()
+        self._draw = None
+        self.steps += 1
+        return True
+
+    def state(self) -> dict:
+        """The stream's position, JSON-ready (for :func:`snapshot`)."""
+        return {"rng": rng_state(self._rng), "draw": self._draw, "steps": self.steps}
+
+    def restore(self, internal: dict) -> None:
+        """Continue exactly from :meth:`state`'s position."""
+        self._rng = rng_from_state(internal["rng"])
+        self._draw, self.steps = internal["draw"], int(internal["steps"])

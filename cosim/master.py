@@ -37,7 +37,14 @@ from typing import Mapping
 
 import numpy as np
 
-from cosim.system import Connection, FmuSpec, Signal, System
+# Import the whole packages the master uses *before* any FMU is loaded: a Python FMU
+# puts its bundled subset of these packages on sys.path, and a package first imported
+# from there would lack the modules the FMU does not carry (estimation.metrics, ...).
+import estimation.metrics  # noqa: F401
+import estimation.noise  # noqa: F401
+import models.readings  # noqa: F401
+import models.scenarios  # noqa: F401
+from cosim.system import Connection, FmuSpec, Signal, System, connection_label
 from ikf.errors import CosimError
 
 _STATUS = ["ok", "warning", "discard", "error", "fatal", "pending"]
@@ -183,8 +190,9 @@ class _Unit:
             raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}") from None
 
     def _log_tail(self) -> str:
-        worst = [m for s, m in self.messages if s >= 1][-3:]
-        return (": " + " | ".join(m.strip() for m in worst)) if worst else ""
+        # The first line of each: an FMU may log a traceback (the CLI prints one line).
+        worst = [m.strip().splitlines()[0] for s, m in self.messages if s >= 1 and m.strip()][-3:]
+        return (": " + " | ".join(line.strip() for line in worst)) if worst else ""
 
     def buffers(self, names: list[str], kind: str):
         """Value references and a value buffer (with a NumPy view) for ``names`` of ``kind``."""
@@ -251,31 +259,46 @@ def _check(system: System, units: dict[str, _Unit]) -> None:
             elif var.type not in _TYPES or (var.type != "Real" and isinstance(value, float)) \
                     or isinstance(value, str):
                 problems.append(f"{spec.name}.{key} is {var.type}; cannot set it to {value!r}")
-    for c in system.connections:
+    for number, c in enumerate(system.connections, start=1):
+        label = connection_label(number, c)
         src, dst = units[c.src_fmu], units[c.dst_fmu]
         src_name = c.difference_of or c.src_var
         s, d = src.variables.get(src_name), dst.variables.get(c.dst_var)
         if s is None:
-            problems.append(f"connection {c}: {c.src_fmu} has no variable {src_name!r} (outputs: "
+            problems.append(f"{label}: {c.src_fmu} has no variable {src_name!r} (outputs: "
                             f"{', '.join(_names(src, ('output',))) or 'none'})")
         elif s.causality not in ("output", "calculatedParameter", "parameter"):
-            problems.append(f"connection {c}: {c.src_fmu}.{src_name} is an {s.causality}, not an output")
+            problems.append(f"{label}: {c.src_fmu}.{src_name} is an {s.causality}, not an output")
         if d is None:
-            problems.append(f"connection {c}: {c.dst_fmu} has no variable {c.dst_var!r} (inputs: "
+            problems.append(f"{label}: {c.dst_fmu} has no variable {c.dst_var!r} (inputs: "
                             f"{', '.join(_names(dst, ('input',))) or 'none'})")
         elif d.causality not in ("input", "parameter"):
-            problems.append(f"connection {c}: {c.dst_fmu}.{c.dst_var} is an {d.causality}, not an input")
+            problems.append(f"{label}: {c.dst_fmu}.{c.dst_var} is an {d.causality}, not an input")
         if s is not None and d is not None:
             if s.type not in _TYPES or d.type not in _TYPES:
-                problems.append(f"connection {c}: {s.type} and {d.type} variables are not supported")
+                problems.append(f"{label}: {s.type} and {d.type} variables are not supported")
             elif s.type != d.type:
-                problems.append(f"connection {c}: mismatched types, {c.src_fmu}.{src_name} is {s.type} "
+                problems.append(f"{label}: mismatched types, {c.src_fmu}.{src_name} is {s.type} "
                                 f"but {c.dst_fmu}.{c.dst_var} is {d.type}")
             elif s.type != "Real" and (c.offset != 0.0 or c.scale != 1.0 or c.difference_of):
-                problems.append(f"connection {c}: offset, scale and der() apply to Real variables only, "
+                problems.append(f"{label}: offset, scale and der() apply to Real variables only, "
                                 f"{c.src_fmu}.{src_name} is {s.type}")
             elif d.causality == "parameter" and c.difference_of:
-                problems.append(f"connection {c}: a parameter cannot take a finite difference")
+                problems.append(f"{label}: a parameter cannot take a finite difference")
+    # An estimate whose inputs are not fed runs on their start values: garbage, not an error
+    # an FMU can see. (Other FMUs may leave inputs at their start, e.g. the rig's drive.)
+    if system.estimates is not None:
+        for name in system.estimates:
+            if "x_hat" not in units[name].variables:
+                problems.append(f"estimates: {name} has no output 'x_hat'")
+    connected = {(c.dst_fmu, c.dst_var) for c in system.connections}
+    for name in _estimate_names(system, units):
+        missing = [v.name for v in units[name].md.modelVariables
+                   if v.causality == "input" and (name, v.name) not in connected]
+        if missing:
+            problems.append(f"estimate {name}: input{'s' if len(missing) > 1 else ''} "
+                            f"{', '.join(missing)} {'are' if len(missing) > 1 else 'is'} not connected "
+                            f"(add e.g. [[connections]] from = \"FMU.OUTPUT\", to = \"{name}.{missing[0]}\")")
     for label, signal in (("truth", system.truth),):
         if signal is not None:
             var = units[signal.fmu].variables.get(signal.var)
@@ -285,12 +308,15 @@ def _check(system: System, units: dict[str, _Unit]) -> None:
         fmu, var = item.split(".", 1)
         if fmu not in units or var not in units[fmu].variables:
             problems.append(f"record {item!r}: no such FMU variable")
-    if system.estimates is not None:
-        for name in system.estimates:
-            if "x_hat" not in units[name].variables:
-                problems.append(f"estimates: {name} has no output 'x_hat'")
     if problems:
         raise CosimError("the system does not fit its FMUs: " + "; ".join(problems))
+
+
+def _estimate_names(system: System, units: dict[str, _Unit]) -> tuple[str, ...]:
+    """The FMUs whose ``x_hat`` is an estimate: ``system.estimates``, else every FMU with that output."""
+    if system.estimates is not None:
+        return tuple(system.estimates)
+    return tuple(n for n, u in units.items() if "x_hat" in u.variables and u.variables["x_hat"].causality == "output")
 
 
 def _names(unit: _Unit, causalities) -> list[str]:
@@ -489,15 +515,13 @@ def _metrics(system: System, units: dict[str, _Unit], values: dict):
     if key not in values:
         raise CosimError(f"truth {signal}: is not an output of {signal.fmu}")
     truth = signal.offset + signal.scale * values[key]
-    names = system.estimates
-    if names is None:
-        names = tuple(n for n, u in units.items() if "x_hat" in u.variables
-                      and u.variables["x_hat"].causality == "output")
     metrics = {}
-    for name in names:
+    for name in _estimate_names(system, units):
         unit = units[name]
         steps = truth.size
-        bins = values.get(f"{name}.bin", np.full(steps, -1.0)).astype(np.intp)
+        # Per-bin figures by the bin of the *reading*, as estimation.study's metrics: ``bin``
+        # is the bin whose R was used, which for noise_mode 1 is the predicted position's.
+        bins = values.get(f"{name}.reading_bin", values.get(f"{name}.bin", np.full(steps, -1.0))).astype(np.intp)
         observed = values.get(f"{name}.observed", np.ones(steps)).astype(bool)
         n_bins = sum(1 for v in unit.variables if v.startswith("std_v["))
         metrics[name] = compute_metrics(values[f"{name}.x_hat"], truth, bins, n_bins, observed)

@@ -76,7 +76,7 @@ class IkfRig(Fmi2Slave):
                         getter=lambda name=name: self._output(name), description=text)
 
     def problems(self) -> list[str]:
-        fault = [self.__dict__["_fault"]] if "_fault" in self.__dict__ else []
+        fault = fs.faults(self)
         # All parameters are fixed: once started, their problems cannot change.
         if self._problems is not None:
             return fault + self._problems
@@ -110,17 +110,16 @@ class IkfRig(Fmi2Slave):
         return float(accel[self._k]) if self._k < accel.size else 0.0
 
     def _output(self, name):
-        try:
-            if self._state is None:  # initialisation mode: the start state
-                x, v = self.start_m, (self.v0 if self.mode == DRIVE_INPUT else 0.0)
-            else:
-                x, v = float(self._state[0]), float(self._state[1])
-            if name == "x_ref":
-                return float(encoder_reading(x, self.encoder_resolution_m))
-            return {"x": x, "v": v, "a": self._accel() if not self.problems() else math.nan}[name]
-        except Exception as exc:  # noqa: BLE001 - an exception in fmi2GetReal would be fmi2Fatal
-            self.__dict__["_fault"] = f"computing {name} failed: {exc}"
-            return math.nan
+        return fs.guarded_value(self, name, lambda: self._value(name))
+
+    def _value(self, name):
+        if self._state is None:  # initialisation mode: the start state
+            x, v = self.start_m, (self.v0 if self.mode == DRIVE_INPUT else 0.0)
+        else:
+            x, v = float(self._state[0]), float(self._state[1])
+        if name == "x_ref":
+            return float(encoder_reading(x, self.encoder_resolution_m))
+        return {"x": x, "v": v, "a": self._accel() if not self.problems() else math.nan}[name]
 
     def exit_initialization_mode(self):
         fs.guarded_exit_init(self, self._start)

@@ -29,11 +29,15 @@ looks). A source written ``der(x)`` is the master's backward finite difference o
 ``x`` (for a plant without a velocity output). A destination that is a parameter is set
 once, in initialisation mode, from the source's initial value (e.g. the estimator's start
 ``x0`` from the plant's initial position). Every problem in a description is collected
-and reported together as one :class:`~ikf.errors.CosimError`.
+and reported together as one :class:`~ikf.errors.CosimError`; a key the format does not
+know (``stpo``, ``parameter``, ``[[connection]]``) is a problem, at every level, so that a
+misspelling never silently runs a different system. Connections are numbered from 1, in
+file order, in every message.
 """
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import tomllib
@@ -42,6 +46,13 @@ from pathlib import Path
 from typing import NamedTuple
 
 from ikf.errors import CosimError
+
+#: The keys each table of a system description accepts (anything else is refused).
+TOP_KEYS = ("system", "fmus", "connections")
+SYSTEM_KEYS = ("name", "step", "stop", "start", "truth", "estimates", "record")
+FMU_KEYS = ("path", "parameters")
+CONNECTION_KEYS = ("from", "to", "offset", "scale")
+SIGNAL_KEYS = ("var", "offset", "scale")
 
 
 class Connection(NamedTuple):
@@ -136,10 +147,12 @@ class System:
         base = Path(base_dir)
         if not isinstance(data, dict):
             raise CosimError(f"{source}: expected a table at the top level")
+        _unknown_keys(data, TOP_KEYS, "the top level", problems)
         head = data.get("system", {})
         if not isinstance(head, dict):
             problems.append("[system] must be a table")
             head = {}
+        _unknown_keys(head, SYSTEM_KEYS, "[system]", problems)
         name = str(head.get("name", Path(source).stem))
         step = _number(head, "step", problems, "[system] step", positive=True)
         stop = _number(head, "stop", problems, "[system] stop")
@@ -154,8 +167,15 @@ class System:
         for fmu_name, entry in table.items():
             if not fmu_name.isidentifier():
                 problems.append(f"FMU name {fmu_name!r} must be an identifier (letters, digits, _)")
-            if not isinstance(entry, dict) or "path" not in entry:
+            if not isinstance(entry, dict):
+                problems.append(f"[fmus.{fmu_name}] must be a table with path = \"FILE.fmu\"")
+                continue
+            _unknown_keys(entry, FMU_KEYS, f"[fmus.{fmu_name}]", problems)
+            if "path" not in entry:
                 problems.append(f"[fmus.{fmu_name}] needs a path = \"FILE.fmu\"")
+                continue
+            if not isinstance(entry["path"], str):
+                problems.append(f"[fmus.{fmu_name}] path must be a string, got {entry['path']!r}")
                 continue
             path = Path(entry["path"])
             path = path if path.is_absolute() else base / path
@@ -174,22 +194,28 @@ class System:
         connections = []
         raw = data.get("connections", [])
         if not isinstance(raw, list):
-            problems.append("connections must be a list")
+            problems.append("connections must be a list ([[connections]] tables or \"a.x -> b.y\" strings)")
             raw = []
-        for i, item in enumerate(raw):
-            connection = _connection(item, i, problems)
+        for number, item in enumerate(raw, start=1):
+            connection = _connection(item, number, problems)
             if connection is None:
                 continue
             for role, fmu_name in (("source", connection.src_fmu), ("destination", connection.dst_fmu)):
                 if fmu_name not in names:
-                    problems.append(f"connection {i} ({connection}): the {role} FMU {fmu_name!r} is not in [fmus]")
+                    problems.append(f"{connection_label(number, connection)}: the {role} FMU {fmu_name!r} "
+                                    "is not in [fmus]")
             connections.append(connection)
+        if len(table) > 1 and not raw and isinstance(data.get("connections", []), list):
+            problems.append(f"no connections: the {len(table)} FMUs would run unconnected; add "
+                            "[[connections]] tables (from = \"a.x\", to = \"b.y\")")
         seen = {}
-        for c in connections:
+        for number, c in enumerate(connections, start=1):
             key = (c.dst_fmu, c.dst_var)
             if key in seen:
-                problems.append(f"{c.dst_fmu}.{c.dst_var} is connected twice ({seen[key]} and {c})")
-            seen[key] = c
+                problems.append(f"{c.dst_fmu}.{c.dst_var} is connected twice "
+                                f"({connection_label(*seen[key])} and {connection_label(number, c)})")
+            else:
+                seen[key] = (number, c)
         truth = None
         if "truth" in head:
             truth = _signal(head["truth"], "[system] truth", problems)
@@ -275,6 +301,21 @@ def to_toml(document: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def connection_label(number: int, connection) -> str:
+    """``connection N (src -> dst)``: how every message names a connection (N from 1)."""
+    return f"connection {number} ({connection})"
+
+
+def _unknown_keys(table: dict, accepted: tuple, label: str, problems: list) -> None:
+    """Add a problem for every key of ``table`` not in ``accepted`` (naming table, key and the accepted keys)."""
+    for key in table:
+        if key in accepted:
+            continue
+        close = difflib.get_close_matches(str(key), accepted, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        problems.append(f"{label}: unknown key {key!r} (accepted: {', '.join(accepted)}){hint}")
+
+
 def _key(k: str) -> str:
     return k if k.replace("_", "").isalnum() else json.dumps(k)
 
@@ -305,8 +346,10 @@ def _split(text, label: str, problems: list):
     return fmu, var
 
 
-def _connection(item, i: int, problems: list) -> Connection | None:
-    label = f"connection {i}"
+def _connection(item, number: int, problems: list) -> Connection | None:
+    text = item if isinstance(item, str) else (
+        f"{item.get('from', '?')} -> {item.get('to', '?')}" if isinstance(item, dict) else repr(item))
+    label = f"connection {number} ({text})"
     if isinstance(item, str):
         if "->" not in item:
             problems.append(f"{label}: expected \"src_fmu.var -> dst_fmu.var\", got {item!r}")
@@ -314,14 +357,13 @@ def _connection(item, i: int, problems: list) -> Connection | None:
         left, right = item.split("->", 1)
         item = {"from": left.strip(), "to": right.strip()}
     if not isinstance(item, dict) or "from" not in item or "to" not in item:
+        _unknown_keys(item if isinstance(item, dict) else {}, CONNECTION_KEYS, label, problems)
         problems.append(f"{label}: expected a string \"a.x -> b.y\" or a table with from and to, got {item!r}")
         return None
     src, dst = _split(item["from"], f"{label} from", problems), _split(item["to"], f"{label} to", problems)
     offset = _number(item, "offset", problems, f"{label} offset", default=0.0)
     scale = _number(item, "scale", problems, f"{label} scale", default=1.0)
-    extra = set(item) - {"from", "to", "offset", "scale"}
-    if extra:
-        problems.append(f"{label}: unknown key(s) {', '.join(sorted(extra))} (allowed: from, to, offset, scale)")
+    _unknown_keys(item, CONNECTION_KEYS, label, problems)
     if src is None or dst is None or offset is None or scale is None:
         return None
     return Connection(src[0], src[1], dst[0], dst[1], offset, scale)
@@ -333,6 +375,7 @@ def _signal(item, label: str, problems: list) -> Signal | None:
     if not isinstance(item, dict) or "var" not in item:
         problems.append(f"{label}: expected \"fmu.var\" or {{ var = \"fmu.var\", offset = .., scale = .. }}")
         return None
+    _unknown_keys(item, SIGNAL_KEYS, label, problems)
     parts = _split(item["var"], label, problems)
     offset = _number(item, "offset", problems, f"{label} offset", default=0.0)
     scale = _number(item, "scale", problems, f"{label} scale", default=1.0)

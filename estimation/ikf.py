@@ -109,14 +109,14 @@ def predicted_bin(x_pred_m: float, distance_edges_m) -> int:
 def step_r(err_prior: float, r: float, x_dr_m: float, distance_edges_m, r_by_bin_m2) -> float:
     """The R (m^2) of one step: ``r`` itself, or by the prediction rule if one is given.
 
-    With a non-empty ``r_by_bin_m2`` (in distance order) an observed step (``r`` not NaN)
+    With a non-empty ``r_by_bin_m2`` (in distance order) an observed step (finite ``r``)
     takes the R of the bin of its predicted position ``x_dr - err_prior``. Choosing the bin
     from the prediction instead of the current reading keeps R independent of that
     reading's noise: a bin chosen by the noisy voltage gives readings whose noise raised
     the voltage into a quieter bin more weight than the others, and biases the estimate
     (see ``BinnedR`` in :mod:`estimation.noise`).
     """
-    if r_by_bin_m2.shape[0] == 0 or r != r:  # no rule, or a missed reading: keep r
+    if r_by_bin_m2.shape[0] == 0 or not math.isfinite(r):  # no rule, or a missed reading
         return r
     return r_by_bin_m2[predicted_bin(x_dr_m - err_prior, distance_edges_m)]
 
@@ -251,8 +251,8 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: b
     r_by_prediction : tuple, optional
         ``(x_dr, distance_edges_m, r_by_bin_m2)``: choose each observed step's R with
         :func:`step_r` from the predicted position ``x_dr - err_prior`` (``x_dr``
-        shaped like ``z``); ``r`` then only marks missed steps (NaN) and gives ``p0``'s
-        default.
+        shaped like ``z``); ``r`` then only marks missed steps (NaN or inf) and gives
+        ``p0``'s default.
     compiled : bool
         Use the Numba-compiled loop when available (the results are identical).
 
@@ -300,6 +300,8 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: b
     loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr, edges, r_by_bin, out, observed)
     if r_by_prediction is not None:
         r2 = out[3].T
+    out.setflags(write=False)  # results are values: read-only views of what the pass wrote
+    observed.setflags(write=False)
     shaped = [a[0] if single else a.T for a in (*out[:3], observed)]
     inputs = [a[:, 0] if single else a for a in (z2, r2, q2)]
     return FilterResult(*shaped, *inputs, err0[0] if single else err0, p0[0] if single else p0)

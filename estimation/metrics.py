@@ -63,7 +63,7 @@ def compute_metrics(x_hat_m, x_ref_m, bins, n_bins: int, observed) -> Metrics:
     """
     error = np.asarray(x_hat_m, dtype=float) - np.asarray(x_ref_m, dtype=float)
     in_bin = bins[None] == np.arange(n_bins).reshape((n_bins,) + (1,) * error.ndim)
-    return Metrics(
+    return _frozen(Metrics(
         mean_error_m=error.mean(axis=0),
         mean_abs_error_m=np.abs(error).mean(axis=0),
         rmse_m=np.sqrt((error ** 2).mean(axis=0)),
@@ -71,7 +71,17 @@ def compute_metrics(x_hat_m, x_ref_m, bins, n_bins: int, observed) -> Metrics:
         missed_fraction=1.0 - np.asarray(observed, dtype=float).mean(axis=0),
         bin_sq_error_sum_m2=(in_bin * error[None] ** 2).sum(axis=1),
         bin_count=in_bin.sum(axis=1),
-    )
+    ))
+
+
+def _frozen(metrics: Metrics) -> Metrics:
+    """The same metrics with read-only arrays (results are values)."""
+    return Metrics(*(_read_only(np.asarray(a)) for a in metrics))
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
 
 
 class Interval(NamedTuple):

@@ -90,6 +90,25 @@ def bin_r(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
     return (table.std_v / np.abs(sensor.slope(distance))) ** 2
 
 
+def bin_distance_edges(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
+    """The table's voltage bin edges carried to distances through the curve, m (voltage order).
+
+    Raises
+    ------
+    ModelError
+        If an edge lies off the sensor curve's valid branch (the table does not match the
+        sensor): the bins would have no distance there.
+    """
+    v_far, v_near = sensor.voltage_span_v
+    off = (table.edges_v < v_far) | (table.edges_v > v_near)
+    if off.any():
+        k = int(np.argmax(off))
+        raise ModelError(
+            f"bin edge {k} at {table.edges_v[k]:.3f} V lies off the sensor curve's valid branch "
+            f"({v_far:.3f}-{v_near:.3f} V): the noise table does not match the sensor")
+    return sensor.distance(table.edges_v)
+
+
 def pooled_r(sensor: SensorCurve, table: NoiseTable) -> float:
     """The R one characterisation of the whole range gives: the count-weighted mean of
     the per-bin variances in m^2 (the pooled variance of all calibration samples)."""
@@ -147,9 +166,7 @@ class BinnedR(NamedTuple):
                    name: str = "proposed") -> "BinnedR":
         if by not in ("prediction", "reading"):
             raise ModelError(f"the bin is chosen by 'prediction' or 'reading', not {by!r}")
-        v_far, v_near = sensor.voltage_span_v
-        edges = sensor.distance(np.clip(table.edges_v, v_far, v_near))[::-1]
-        return cls(bin_r(sensor, table), edges, by, name)
+        return cls(bin_r(sensor, table), bin_distance_edges(sensor, table)[::-1], by, name)
 
     def r_sequence(self, observations: Observations) -> np.ndarray:
         """R of each reading's own bin (NaN where missed)."""

@@ -43,14 +43,48 @@ def default_q_bias(dt_s: float) -> float:
 
 
 # -- model checks ---------------------------------------------------------------------
-def model_matrices(model: str, q_m2: float, q_bias: float, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``F (n, n), H (1, n), Q_m (n, n)`` of an error model as NumPy arrays (see
-    :mod:`estimation.symbolic` for the equations)."""
-    if model == "random-walk":
-        return np.eye(1), np.eye(1), np.array([[q_m2]])
-    if model == "drift":
-        return np.array([[1.0, dt_s], [0.0, 1.0]]), np.array([[1.0, 0.0]]), np.diag([q_m2, q_bias])
-    raise ModelError(f"unknown error model {model!r}; choose random-walk or drift")
+#: The error models, by the name the command line uses (equations in :mod:`estimation.symbolic`).
+MODELS = ("random-walk", "drift")
+
+
+def check_model(model: str) -> str:
+    """Return ``model`` if it is one of :data:`MODELS`, else raise :class:`ModelError` naming it."""
+    if model not in MODELS:
+        raise ModelError(f"unknown error model {model!r}; choose one of {', '.join(MODELS)}")
+    return model
+
+
+def model_matrices(model: str, q_m2, q_bias, dt_s, array=None):
+    """``F (n, n), H (1, n), Q_m (n, n)`` of an error model.
+
+    The one statement of the two models (equations in :mod:`estimation.symbolic`):
+    random walk ``F = [[1]], H = [[1]], Q_m = [[Q]]``; drift ``F = [[1, dt], [0, 1]],
+    H = [[1, 0]], Q_m = diag(Q, Q_b)``.
+
+    Parameters
+    ----------
+    model : {"random-walk", "drift"}
+    q_m2 : float or symbol
+        Position-error process noise per step, m^2.
+    q_bias : float or symbol
+        Bias random-walk variance per step, (m/s)^2 (unused by the random walk).
+    dt_s : float or symbol
+        Sampling time, s (unused by the random walk).
+    array : callable, optional
+        Builds a matrix from nested lists of entries; default NumPy float arrays.
+        :mod:`estimation.symbolic` passes ``casadi.blockcat`` so that the entries can be
+        CasADi symbols (this module never imports CasADi).
+
+    Returns
+    -------
+    F, H, Q_m
+    """
+    if check_model(model) == "random-walk":
+        rows = ([[1.0]], [[1.0]], [[q_m2]])
+    else:
+        rows = ([[1.0, dt_s], [0.0, 1.0]], [[1.0, 0.0]], [[q_m2, 0.0], [0.0, q_bias]])
+    build = array or (lambda m: np.array(m, dtype=float))
+    return tuple(build(m) for m in rows)
 
 
 def check_error_model(F, H, Qm, names=None) -> None:
@@ -110,40 +144,30 @@ def _null_mode(M: np.ndarray, names) -> str:
 
 
 def _check_inputs(model: str, q_m2, q_bias, dt_s) -> tuple[float, float, float]:
-    if model not in ("random-walk", "drift"):
-        raise ModelError(f"unknown error model {model!r}; choose random-walk or drift")
-    q = _positive("Q", q_m2, "m^2")
-    dt = _nonnegative("dt", dt_s, "s")
+    check_model(model)
+    q = _checked("Q", q_m2, "m^2")
+    # dt first: with dt = 0 the drift model is also undetectable, but the reason is dt.
+    dt = _checked("dt", dt_s, "s")
     if model == "drift":
-        qb = _nonnegative("Q_b (the bias random-walk variance)", default_q_bias(dt) if q_bias is None else q_bias,
-                          "(m/s)^2")
-        # dt = 0 or Q_b = 0 are caught here, with the reason, before any solver sees them.
+        qb = _checked("Q_b (the bias random-walk variance)", default_q_bias(dt) if q_bias is None else q_bias,
+                      "(m/s)^2", strict=False)
+        # Q_b = 0 is caught here, with the reason, before any solver sees it.
         check_error_model(*model_matrices(model, q, qb, dt), names=["e", "b"])
     else:
         qb = 0.0
-    if dt <= 0:
-        raise ModelError(f"dt must be > 0 s, got {dt!r}")
     return q, qb, dt
 
 
-def _nonnegative(name: str, value, unit: str) -> float:
+def _checked(name: str, value, unit: str, *, strict: bool = True) -> float:
+    """:func:`ikf.checks.check_scalar` with one message for every bad value, unit included:
+    ``"NAME must be finite and > 0 UNIT, got VALUE"`` (``>= 0`` unless ``strict``)."""
     try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ModelError(f"{name} must be a number, got {value!r:.60}") from None
-    if not math.isfinite(x) or x < 0:
-        raise ModelError(f"{name} must be finite and >= 0 {unit}, got {x!r}")
-    return x
-
-
-def _positive(name: str, value, unit: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ModelError(f"{name} must be a number, got {value!r:.60}") from None
-    if not math.isfinite(x) or x <= 0:
-        raise ModelError(f"{name} must be finite and > 0 {unit}, got {x!r}")
-    return x
+        return check_scalar(name, value, positive=strict, nonnegative=not strict, error=ModelError)
+    except ModelError:
+        if np.ndim(value) != 0:  # a shape error: check_scalar's own message says it
+            raise
+        raise ModelError(f"{name} must be finite and {'>' if strict else '>='} 0 {unit}, got {float(value)!r}") \
+            from None
 
 
 # -- one R ---------------------------------------------------------------------------
@@ -174,7 +198,7 @@ def steady_state(r_m2, q_m2, *, model: str = "random-walk", dt_s: float = 0.01, 
     from estimation import symbolic
 
     q, qb, dt = _check_inputs(model, q_m2, q_bias, dt_s)
-    r = _positive("R", r_m2, "m^2")
+    r = _checked("R", r_m2, "m^2")
     return symbolic.solve_steady_state(model, r, q, qb, dt, method)
 
 
@@ -482,7 +506,7 @@ def gain_table(sensor: SensorCurve, table: NoiseTable, q_m2: float, *, model: st
         k = int(np.argmax(bad))
         raise ModelError(f"bin {k}'s R must be finite and > 0 m^2, got {r_bins[k]!r}")
     r_conv = pooled_r(sensor, table) if r_conventional_m2 is None else r_conventional_m2
-    r_conv = _positive("the conventional filter's R", r_conv, "m^2")
+    r_conv = _checked("the conventional filter's R", r_conv, "m^2")
     F, H, Qm = model_matrices(model, q, qb, dt)
     conv = symbolic.solve_steady_state(model, r_conv, q, qb, dt, method)
     bins = []

@@ -23,6 +23,7 @@ from ikf.errors import LogError, ModelError
 from estimation.ikf import FilterResult, filter_pass
 from estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
 from estimation.noise import BinnedR, ConstantR, NoiseModel, Observations, OracleR, bin_r, observe, pooled_r
+from models.calibration import check_units
 from models.log import Log
 from models.noise_table import NoiseTable
 from models.odometry import dead_reckoning, odometry_step_variance
@@ -68,8 +69,11 @@ def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2: floa
     """Filter a log with one noise model.
 
     Dead reckoning starts from ``x0_m`` at the first step, or, by default, from the
-    first usable IR reading, with the prior variance ``p0_m2`` (default: that reading's
-    R under the model, since the start position is then that reading).
+    first usable IR reading. In that case the start position *is* that reading: its
+    error variance is the reading's R, which is the prior's default, and the reading
+    itself is not used again as a measurement (that would count it twice). ``p0_m2``
+    sets the prior variance; with a given ``x0_m`` its default is the R of the first
+    usable reading (a start as uncertain as one reading).
 
     Raises
     ------
@@ -88,16 +92,26 @@ def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2: floa
         anchor = 0
         x0 = check_scalar("x0", x0_m)
     r = model.r_sequence(observations)
+    first_used = np.argmax(used, axis=0)
     if p0_m2 is None:
-        p0 = r[anchor] if r.ndim == 1 else np.take_along_axis(r, np.atleast_1d(anchor)[None], axis=0)[0]
+        p0 = r[first_used] if r.ndim == 1 else np.take_along_axis(r, first_used[None], axis=0)[0]
         p0 = np.where(np.isfinite(p0), p0, np.nanmedian(r))
     else:
         p0 = check_scalar("p0", p0_m2, positive=True)
+    if x0_m is None:  # the anchor reading became the start position: not a measurement too
+        r = r.copy()
+        if r.ndim == 1:
+            r[anchor] = np.nan
+        else:
+            r[anchor, np.arange(r.shape[1])] = np.nan
     x_dr = dead_reckoning(log.time_s, log.v_odo_mps, x0, anchor)
     rule = getattr(model, "prediction_rule", None)
     result = filter_pass(x_dr - observations.distance_m, r, q_m2, 0.0, p0,
                          r_by_prediction=None if rule is None else (x_dr, *rule))
-    return Estimate(model.name, x_dr - result.err_post, x_dr, result, observations)
+    x_hat = x_dr - result.err_post
+    for array in (x_hat, x_dr):
+        array.setflags(write=False)
+    return Estimate(model.name, x_hat, x_dr, result, observations)
 
 
 class FilterSummary(NamedTuple):
@@ -176,7 +190,11 @@ class StudyConfig(NamedTuple):
 
 
 class StudyResult(NamedTuple):
-    """What :func:`run_study` found; ``filters`` holds conventional, proposed, oracle."""
+    """What :func:`run_study` found.
+
+    ``filters`` holds conventional, proposed, oracle and proposed_by_reading (the paper's
+    literal bin rule); ``best_constant`` the constant-R filter with the lowest RMSE.
+    """
 
     config: StudyConfig
     q_m2: float
@@ -217,9 +235,34 @@ class StudyResult(NamedTuple):
         }
 
 
-def default_q(rig: RigParams, scenario: PaperScenario) -> float:
-    """The error growth per step that the odometry model actually produces, m^2."""
-    return odometry_step_variance(rig.odometry.checked(), trajectory(scenario).v_mps, scenario.dt_s)
+class FilterSpec(NamedTuple):
+    """A filter to run: its noise model, a description for tables, its constant R if any."""
+
+    model: NoiseModel
+    description: str
+    r_m2: float | None = None
+
+
+def log_filters(sensor: SensorCurve, table: NoiseTable, r_conventional_m2: float,
+                r_source: str) -> dict[str, FilterSpec]:
+    """The filters every log is run through: conventional, proposed, the paper's literal rule."""
+    return {
+        "conventional": FilterSpec(ConstantR(r_conventional_m2),
+                                   f"constant R = {r_conventional_m2:.4g} m^2 ({r_source})", r_conventional_m2),
+        "proposed": FilterSpec(BinnedR.from_table(sensor, table), "R of the voltage bin the filter predicts"),
+        "proposed_by_reading": FilterSpec(
+            BinnedR.from_table(sensor, table, by="reading", name="proposed_by_reading"),
+            "R of the reading's own voltage bin (the paper's literal rule)"),
+    }
+
+
+def default_q(rig: RigParams, scenario: PaperScenario, dt_s: float | None = None) -> float:
+    """The error growth per step that the odometry model actually produces, m^2.
+
+    Over the scenario's velocity profile, per step of ``dt_s`` (default: the scenario's).
+    """
+    dt = scenario.dt_s if dt_s is None else check_scalar("dt", dt_s, positive=True, error=ModelError)
+    return odometry_step_variance(rig.odometry.checked(), trajectory(scenario).v_mps, dt)
 
 
 def _constant_rmse(log, observations, q, r, x0, p0):
@@ -266,22 +309,18 @@ def run_study(config: StudyConfig) -> StudyResult:
 
     log = simulate_batch(scenario, rig, config.seed, runs)
     observations = observe(log.voltage_v, sensor, table)
-    models = {
-        "conventional": (ConstantR(r_conv), f"constant R = {r_conv:.4g} m^2 ({r_source})", r_conv),
-        "proposed": (BinnedR.from_table(sensor, table), "R of the voltage bin the filter predicts", None),
-        "oracle": (OracleR(log.r_true_m2), "true noise variance of each reading", None),
-        "proposed_by_reading": (BinnedR.from_table(sensor, table, by="reading", name="proposed_by_reading"),
-                                "R of the reading's own voltage bin (the paper's literal rule)", None),
-    }
+    specs = log_filters(sensor, table, r_conv, r_source)
+    specs = {"conventional": specs.pop("conventional"), "proposed": specs.pop("proposed"),
+             "oracle": FilterSpec(OracleR(log.r_true_m2), "true noise variance of each reading"), **specs}
     estimates, filters = {}, {}
     if config.initial_std_m is None:
         x0 = p0 = None
     else:
         x0 = scenario.start_m
         p0 = check_scalar("initial_std_m", config.initial_std_m, positive=True, error=ModelError) ** 2
-    for name, (model, description, r_value) in models.items():
-        estimates[name] = estimate(log, observations, model, q, x0, p0)
-        filters[name] = summarise(name, description, estimates[name], log, table.n_bins, r_value)
+    for name, spec in specs.items():
+        estimates[name] = estimate(log, observations, spec.model, q, x0, p0)
+        filters[name] = summarise(name, spec.description, estimates[name], log, table.n_bins, spec.r_m2)
     best_r, grid_r, grid_rmse = best_constant_r(log, observations, q, r_bins, x0, p0)
     best_est = estimate(log, observations, ConstantR(best_r, "best_constant"), q, x0, p0)
     estimates["best_constant"] = best_est
@@ -316,13 +355,15 @@ class ReplayResult(NamedTuple):
 
 
 def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,
-           r_conventional_m2: float | None = None, x0_m: float | None = None) -> ReplayResult:
+           r_conventional_m2: float | None = None, x0_m: float | None = None,
+           p0_m2: float | None = None) -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
     default odometry error model (:class:`~models.odometry.OdometryParams`) applied to
     the log's own velocities and median time step; R defaults to the pooled variance.
     """
+    check_units(log.x_ref_m, log.voltage_v, LogError)
     if q_m2 is None:
         from models.odometry import OdometryParams
 
@@ -336,22 +377,12 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     else:
         r_conv, r_source = check_scalar("R", r_conventional_m2, positive=True, error=ModelError), "given"
     observations = observe(log.voltage_v, sensor, table)
-    estimates = {
-        "conventional": estimate(log, observations, ConstantR(r_conv), q, x0_m),
-        "proposed": estimate(log, observations, BinnedR.from_table(sensor, table), q, x0_m),
-        "proposed_by_reading": estimate(log, observations, BinnedR.from_table(
-            sensor, table, by="reading", name="proposed_by_reading"), q, x0_m),
-    }
+    specs = log_filters(sensor, table, r_conv, r_source)
+    estimates = {name: estimate(log, observations, spec.model, q, x0_m, p0_m2) for name, spec in specs.items()}
     filters = None
     if log.x_ref_m is not None:
-        filters = {
-            "conventional": summarise("conventional", f"constant R = {r_conv:.4g} m^2", estimates["conventional"],
-                                      log, table.n_bins, r_conv),
-            "proposed": summarise("proposed", "R of the voltage bin the filter predicts", estimates["proposed"],
-                                  log, table.n_bins),
-            "proposed_by_reading": summarise("proposed_by_reading", "R of the reading's own voltage bin",
-                                             estimates["proposed_by_reading"], log, table.n_bins),
-        }
+        filters = {name: summarise(name, spec.description, estimates[name], log, table.n_bins, spec.r_m2)
+                   for name, spec in specs.items()}
         dr = estimates["proposed"]
         filters["dead_reckoning"] = FilterSummary(
             "dead_reckoning", "odometry alone, from the same start", None,

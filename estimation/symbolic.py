@@ -45,50 +45,18 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
+from estimation.steady_state import check_model, model_matrices
 from ikf.errors import ModelError
 
-#: The error models, by the name the command line uses.
-MODELS = ("random-walk", "drift")
 #: State names (and units) of each model.
 STATES = {"random-walk": ("e [m]",), "drift": ("e [m]", "b [m/s]")}
 #: Order of the parameter vector ``theta`` of the steady-state functions.
 THETA = ("r", "q", "q_bias", "dt")
 
 
-def _check_model(model: str) -> str:
-    if model not in MODELS:
-        raise ModelError(f"unknown error model {model!r}; choose one of {', '.join(MODELS)}")
-    return model
-
-
 def n_states(model: str) -> int:
     """Number of states of ``model`` (1 or 2)."""
-    return len(STATES[_check_model(model)])
-
-
-def model_matrices(model: str, q, q_bias, dt):
-    """``F, H, Q_m`` of ``model`` (CasADi SX expressions, or numbers if numbers are given).
-
-    Parameters
-    ----------
-    model : {"random-walk", "drift"}
-    q : SX or float
-        Position-error process noise per step, m^2.
-    q_bias : SX or float
-        Bias random-walk variance per step, (m/s)^2 (unused by the random walk).
-    dt : SX or float
-        Sampling time, s (unused by the random walk).
-
-    Returns
-    -------
-    F : (n, n), H : (1, n), Q_m : (n, n)
-    """
-    if _check_model(model) == "random-walk":
-        return ca.SX(1.0) if isinstance(q, ca.SX) else ca.DM(1.0), ca.DM(1.0), q
-    F = ca.vertcat(ca.horzcat(1, dt), ca.horzcat(0, 1))
-    H = ca.DM([[1.0, 0.0]])
-    Qm = ca.diag(ca.vertcat(q, q_bias))
-    return F, H, Qm
+    return len(STATES[check_model(model)])
 
 
 class SymbolicFilter(NamedTuple):
@@ -125,7 +93,7 @@ def symbolic_filter(model: str = "random-walk") -> SymbolicFilter:
     x, P = ca.SX.sym("x", n), ca.SX.sym("P", n, n)
     z, r, q, qb, dt = (ca.SX.sym(s) for s in ("z", "r", "q", "q_bias", "dt"))
     observed = ca.SX.sym("observed")
-    F, H, Qm = model_matrices(model, q, qb, dt)
+    F, H, Qm = model_matrices(model, q, qb, dt, array=ca.blockcat)
 
     s = H @ P @ H.T + r
     gain = P @ H.T / s
@@ -156,20 +124,23 @@ def symbolic_filter(model: str = "random-walk") -> SymbolicFilter:
 
 
 # -- steady state --------------------------------------------------------------------
-def _vech(M: ca.SX, n: int) -> ca.SX:
-    """The lower triangle of a symmetric matrix, column by column."""
-    return ca.vertcat(*[M[i, j] for j in range(n) for i in range(j, n)])
+def _vech(M):
+    """The lower triangle of a symmetric ``(n, n)`` matrix, column by column: a CasADi
+    column for a CasADi matrix, else a NumPy vector of length ``n (n + 1) / 2``."""
+    n = M.shape[0]
+    entries = [M[i, j] for j in range(n) for i in range(j, n)]
+    return ca.vertcat(*entries) if isinstance(M, (ca.SX, ca.MX)) else np.array(entries, dtype=float)
 
 
 def _unvech(v, n: int):
-    """The symmetric matrix of :func:`_vech`'s vector."""
+    """The symmetric ``(n, n)`` matrix of :func:`_vech`'s vector (CasADi in, CasADi out; else NumPy)."""
     rows = [[None] * n for _ in range(n)]
     k = 0
     for j in range(n):
         for i in range(j, n):
             rows[i][j] = rows[j][i] = v[k]
             k += 1
-    return ca.vertcat(*[ca.horzcat(*row) for row in rows])
+    return ca.blockcat(rows) if isinstance(v, (ca.SX, ca.MX)) else np.array(rows, dtype=float)
 
 
 class SteadyStateFunctions(NamedTuple):
@@ -220,7 +191,7 @@ def steady_state_functions(model: str = "random-walk", method: str | None = None
         # mixes entries from 1e-12 to 1e-5 and Newton diverges from ordinary guesses.
         y, scale = ca.SX.sym("y", m), ca.SX.sym("scale", m)
         p_sym = _unvech(y * scale, n)
-        residual = (_vech(f.riccati(p_sym, r, q, qb, dt), n) - y * scale) / scale
+        residual = (_vech(f.riccati(p_sym, r, q, qb, dt)) - y * scale) / scale
         g = ca.Function("dare_residual", [y, ca.vertcat(theta, scale)], [residual])
         finder = ca.rootfinder("dare", "newton", g, {"abstol": 1e-15, "abstolStep": 1e-16,
                                                      "max_iter": 100, "error_on_fail": False,
@@ -229,9 +200,10 @@ def steady_state_functions(model: str = "random-walk", method: str | None = None
         y_sol = finder(guess / scale, ca.vertcat(theta, scale))
         solve = ca.Function("dare_solve", [theta, guess, scale], [y_sol * scale, g(y_sol, ca.vertcat(theta, scale))],
                             ["theta", "guess", "scale"], ["p_prior", "residual"])
-        # The derivative map: the root finder again, started at the solution, so that
-        # AD differentiates theta -> P through the implicit function theorem.
-        p_map = finder(guess / scale, ca.vertcat(theta, scale)) * scale
+        # The same expression is the derivative map: ``derive`` is called with the
+        # solution as the guess, and AD differentiates theta -> P through the root
+        # finder by the implicit function theorem.
+        p_map = y_sol * scale
 
     p_prior = _unvech(p_map, n) if method == "rootfinder" else p_map
     _, p_post, gain, _, s = f.update(ca.SX.zeros(n), p_prior, 0, r)
@@ -315,12 +287,11 @@ def solve_steady_state(model: str, r: float, q: float, q_bias: float = 0.0, dt: 
         # Newton from a few Riccati cycles started at Q_m (any PSD start iterates to the
         # stabilising solution, so enough cycles put Newton in its basin); a root that is
         # not positive definite and stabilising is rejected and the start moved closer.
-        F, H, Qm = (np.asarray(ca.DM(m), dtype=float).reshape(-1, n)
-                    for m in model_matrices(model, q, q_bias, dt))
+        F, H, Qm = model_matrices(model, q, q_bias, dt)
         p_vech, residual = None, math.inf
         for cycles in (20, 200, 2000, 20000):
             start = riccati_iterate(model, Qm, theta, cycles)[-1]
-            candidate = np.array([start[i, j] for j in range(n) for i in range(j, n)])
+            candidate = _vech(start)
             if not np.all(np.isfinite(candidate)):
                 break
             for _ in range(2):  # solve, then polish with the solution's own scale
@@ -349,12 +320,7 @@ def solve_steady_state(model: str, r: float, q: float, q_bias: float = 0.0, dt: 
 
 def _stabilising(p_vech: np.ndarray, F: np.ndarray, H: np.ndarray, r: float, n: int) -> bool:
     """Whether a vech'd prior covariance is positive definite and its filter stable."""
-    P = np.empty((n, n))
-    k = 0
-    for j in range(n):
-        for i in range(j, n):
-            P[i, j] = P[j, i] = p_vech[k]
-            k += 1
+    P = _unvech(p_vech, n)
     if np.any(np.linalg.eigvalsh(P) <= 0):
         return False
     K = P @ H.T / (H @ P @ H.T + r)
@@ -363,15 +329,9 @@ def _stabilising(p_vech: np.ndarray, F: np.ndarray, H: np.ndarray, r: float, n: 
 
 def _scale_of(p_vech: np.ndarray, n: int) -> np.ndarray:
     """Per-entry scale sqrt(|P_ii P_jj|) of a vech'd covariance (never zero)."""
-    diag = np.empty(n)
-    k = 0
-    for j in range(n):
-        for i in range(j, n):
-            if i == j:
-                diag[i] = abs(p_vech[k])
-            k += 1
+    diag = np.abs(np.diag(_unvech(p_vech, n)))
     diag = np.where(diag > 0, diag, max(diag.max(), 1e-300))
-    return np.array([math.sqrt(diag[i] * diag[j]) for j in range(n) for i in range(j, n)])
+    return _vech(np.sqrt(np.outer(diag, diag)))
 
 
 # -- code generation -----------------------------------------------------------------
@@ -388,7 +348,9 @@ class GeneratedC(NamedTuple):
         ``int pass_name(long long T, const double* z, const double* r, const double* q,
         double q_bias, double dt, const double* x0, const double* p0, double* x_post,
         double* p_post, double* gain)`` (arrays row-major, ``(T, n)`` and ``(T, n, n)``;
-        returns 0, or -1 if the work buffers are too small).
+        returns 0; -1 if the CasADi step needs larger work buffers than the driver's;
+        -2 if the CasADi step itself reports a failure at some sample, in which case
+        the outputs hold the samples before it).
     n : int
     """
 

@@ -34,13 +34,17 @@ class CalibrationError(InputValueError):
 class LogError(InputValueError):
     """A recorded or simulated log is unusable (columns, time axis, NaN rows).
 
-    ``row`` is the 0-based data row the problem is in, where there is one, so that a
-    file reader can name the line.
+    ``row`` is the 0-based data row the problem is in, where there is one; the message
+    names it as "(row k)" unless a file reader gives ``where`` (file and line) instead.
     """
 
-    def __init__(self, message: str, row: int | None = None):
-        super().__init__(message)
-        self.row = row
+    def __init__(self, message: str, row: int | None = None, where: str | None = None):
+        self.message, self.row, self.where = message, row, where
+        if where is not None:
+            text = f"{where}: {message}"
+        else:
+            text = message if row is None else f"{message} (row {row})"
+        super().__init__(text)
 
 
 class ModelError(InputValueError):

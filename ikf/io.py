@@ -14,10 +14,11 @@ import math
 import os
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from ikf.errors import InputValueError, LogError, NoiseTableError, SensorModelError
+from ikf.errors import IkfError, InputValueError, LogError, NoiseTableError
 from models.log import Log
 from models.noise_table import NoiseTable
 from models.sensor import SensorCurve
@@ -26,7 +27,14 @@ MODEL_FORMAT = "ikf-sensor-model"
 MODEL_VERSION = 1
 
 
-def read_columns(path, columns: dict[str, str], optional: frozenset[str] = frozenset()) -> dict[str, np.ndarray]:
+class Columns(NamedTuple):
+    """Columns read from a CSV file: ``{role: float array}`` and each data row's line number."""
+
+    values: dict[str, np.ndarray]
+    lines: np.ndarray
+
+
+def read_columns(path, columns: dict[str, str], optional: frozenset[str] = frozenset()) -> Columns:
     """Read named columns of a CSV file with a header row as float arrays.
 
     Parameters
@@ -50,19 +58,23 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         raise LogError(f"{path}: no such file") from None
     except OSError as exc:
         raise LogError(f"{path}: cannot be read ({exc.strerror})") from None
+    header, lines = None, []
+    values = {role: [] for role in columns}
     with handle:
-        reader = csv.reader(row for row in handle if row.strip() and not row.lstrip().startswith("#"))
-        header = next(reader, None)
-        if header is None:
-            raise LogError(f"{path}: the file is empty (expected a header row and data)")
-        header = [h.strip() for h in header]
-        missing = [name for name in columns.values() if name not in header]
-        if missing:
-            raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has columns "
-                           f"{', '.join(map(repr, header))}")
-        index = {role: header.index(name) for role, name in columns.items()}
-        values = {role: [] for role in columns}
-        for line, row in enumerate(reader, start=2):
+        reader = csv.reader(handle)
+        for row in reader:
+            if not "".join(row).strip() or row[0].lstrip().startswith("#"):
+                continue  # blank and comment lines; reader.line_num still counts them
+            if header is None:
+                header = [h.strip() for h in row]
+                missing = [name for name in columns.values() if name not in header]
+                if missing:
+                    raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has columns "
+                                   f"{', '.join(map(repr, header))}")
+                index = {role: header.index(name) for role, name in columns.items()}
+                continue
+            line = reader.line_num
+            lines.append(line)
             for role, col in index.items():
                 cell = row[col].strip() if col < len(row) else ""
                 if cell == "" or cell.lower() == "nan":
@@ -75,9 +87,11 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                 except ValueError:
                     raise LogError(f"{path}, line {line}: column {columns[role]!r} holds {cell!r}, "
                                    "not a number") from None
-    if not values or not next(iter(values.values())):
+    if header is None:
+        raise LogError(f"{path}: the file is empty (expected a header row and data)")
+    if not lines:
         raise LogError(f"{path}: the file has a header but no data rows")
-    return {role: np.array(v) for role, v in values.items()}
+    return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines))
 
 
 def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None) -> Log:
@@ -91,10 +105,11 @@ def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None 
         columns["truth"] = truth
     data = read_columns(path, columns, optional=frozenset({"voltage"}))
     try:
-        return Log(data["time"], data["velocity"], data["voltage"], data.get("truth"))
+        columns = data.values
+        return Log(columns["time"], columns["velocity"], columns["voltage"], columns.get("truth"))
     except LogError as exc:
-        where = f", line {exc.row + 2}" if exc.row is not None else ""
-        raise LogError(f"{path}{where}: {exc}", exc.row) from None
+        where = f"{path}, line {data.lines[exc.row]}" if exc.row is not None else str(path)
+        raise LogError(exc.message, exc.row, where) from None
 
 
 def atomic_write_text(path, text: str) -> Path:
@@ -132,8 +147,11 @@ def atomic_write(path, write) -> Path:
 def write_columns(path, columns: dict[str, np.ndarray]) -> Path:
     """Write equal-length columns as a CSV file with a header (full float precision)."""
     names = list(columns)
-    data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
-    lines = [",".join(names)] + [",".join(repr(float(x)) for x in row) for row in data]
+    arrays = [np.asarray(columns[n]) for n in names]
+    # Whole-number columns (bins, flags) stay whole numbers; floats keep full precision.
+    formats = [(lambda x: str(int(x))) if a.dtype.kind in "iub" else (lambda x: repr(float(x))) for a in arrays]
+    rows = zip(*arrays)
+    lines = [",".join(names)] + [",".join(f(x) for f, x in zip(formats, row)) for row in rows]
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
@@ -164,6 +182,6 @@ def read_model(path) -> tuple[SensorCurve, NoiseTable]:
         table = NoiseTable.from_dict(document["noise_table"])
     except KeyError as exc:
         raise NoiseTableError(f"{path}: missing section {exc}") from None
-    except (SensorModelError, NoiseTableError) as exc:
+    except IkfError as exc:
         raise type(exc)(f"{path}: {exc}") from None
     return sensor, table

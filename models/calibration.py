@@ -27,7 +27,7 @@ from scipy import stats
 
 from ikf.checks import check_array, check_scalar
 from ikf.errors import CalibrationError, SensorModelError
-from models.noise_table import NoiseTable
+from models.noise_table import NoiseTable, bin_of
 from models.sensor import SensorCurve
 
 #: The paper's binning: 10 equal intervals over 0.56-2.44 V.
@@ -100,6 +100,24 @@ def _slice_medians(distance: np.ndarray, voltage: np.ndarray, slices: int):
     parts_v = np.array_split(voltage[order], slices)
     return (np.array([np.median(p) for p in parts_d]), np.array([np.median(p) for p in parts_v]),
             np.array([p[-1] for p in parts_d]))
+
+
+#: Beyond these the numbers are almost surely in cm or mm, and mV: range sensors of this
+#: kind reach a few metres and put out a few volts.
+MAX_PLAUSIBLE_DISTANCE_M = 20.0
+MAX_PLAUSIBLE_VOLTAGE_V = 12.0
+
+
+def check_units(distance_m, voltage_v, error=CalibrationError) -> None:
+    """Refuse distances and voltages whose size says they are not in metres and volts."""
+    for name, values, limit, unit, hint in (
+            ("distance", distance_m, MAX_PLAUSIBLE_DISTANCE_M, "m", "centimetres or millimetres"),
+            ("voltage", voltage_v, MAX_PLAUSIBLE_VOLTAGE_V, "V", "millivolts")):
+        if values is None:
+            continue
+        top = float(np.nanmax(np.abs(values))) if np.size(values) and np.isfinite(values).any() else 0.0
+        if top > limit:
+            raise error(f"{name} values up to {top:g} look like {hint}: ikf expects {unit}")
 
 
 def find_peak(distance_m: np.ndarray, voltage_v: np.ndarray, slices: int = 60) -> float:
@@ -178,6 +196,7 @@ def calibrate(
     if (distance <= 0).any():
         k = int(np.argmax(distance <= 0))
         raise CalibrationError(f"distance must be > 0 m, got {float(distance[k])!r} at row {k}")
+    check_units(distance, voltage, CalibrationError)
 
     keep = np.ones(distance.size, dtype=bool)
     if min_distance is not None:
@@ -212,14 +231,13 @@ def calibrate(
     clean_v = sensor.voltage(branch_d)
     residual = branch_v - clean_v
     n_bins = edges.size - 1
-    bin_of = np.searchsorted(edges, clean_v, side="right") - 1
-    bin_of = np.where(clean_v == edges[-1], n_bins - 1, bin_of)
+    bins = bin_of(edges, clean_v)
     mean_v, std_v, count = np.empty(n_bins), np.empty(n_bins), np.zeros(n_bins, dtype=np.int64)
     rejected = 0
     problems = []
     for b in range(n_bins):
-        r = residual[bin_of == b]
-        v = branch_v[bin_of == b]
+        r = residual[bins == b]
+        v = branch_v[bins == b]
         if r.size >= 2:
             centre = np.median(r)
             scale = _MAD_TO_STD * np.median(np.abs(r - centre))

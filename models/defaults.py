@@ -3,7 +3,7 @@
 The curve is Sharp's own: the "white reflector, 90 %" characteristic read off the vector
 drawing of datasheet sheet E4-A00101EN (Fig. 2, Ta = 25 C, Vcc = 5 V), shipped in
 ``models/data/``. On the far branch (20-150 cm) the curve is a smoothing spline of those
-points (:func:`smoothed_branch`), within 8 mV of each, inside the read-off resolution.
+points (:func:`smoothed_branch`), within about 8 mV of each, inside the read-off resolution.
 
 The noise table is an **assumption**, not a measurement. The paper measured one
 (10 bins over 0.56-2.44 V, 30,000 samples each) but does not print its Fig. 3 values, and
@@ -59,7 +59,7 @@ def smoothed_branch(distance_m: np.ndarray, voltage_v: np.ndarray, knots: int = 
     Read off a drawing, the points carry about 12 mV of error; interpolated exactly,
     that error becomes wiggles in the slope dV/dL (up to 15 % near 80 cm), and every
     per-bin R in metres inherits them. A cubic smoothing spline (penalty
-    :data:`SMOOTHING`) stays within 8 mV of every point and has a slope whose magnitude
+    :data:`SMOOTHING`) stays within about 8 mV of every point and has a slope whose magnitude
     falls steadily with distance, as the physics says it should.
     """
     u = 1.0 / distance_m[::-1]

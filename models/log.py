@@ -22,7 +22,7 @@ def _column(name: str, value, shape, allow_nan: bool) -> np.ndarray:
     bad = ~np.isfinite(array) if not allow_nan else np.isinf(array)
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
-        raise LogError(f"column {name!r} has a non-finite value {float(array[tuple(np.argwhere(bad)[0])])!r} in row {row}",
+        raise LogError(f"column {name!r} has a non-finite value {float(array[tuple(np.argwhere(bad)[0])])!r}",
                        row=row)
     array.setflags(write=False)
     return array
@@ -61,8 +61,8 @@ class Log:
         if (steps <= 0).any():
             k = int(np.argmax(steps <= 0)) + 1
             kind = "duplicate" if steps[k - 1] == 0 else "decreasing"
-            raise LogError(f"time must increase strictly, but row {k} has a {kind} time {float(time[k])!r} s "
-                           f"after {float(time[k - 1])!r} s", row=k)
+            raise LogError(f"time must increase strictly, but {float(time[k])!r} s ({kind}) follows "
+                           f"{float(time[k - 1])!r} s", row=k)
         v_odo = np.asarray(self.v_odo_mps, dtype=float)
         if v_odo.ndim not in (1, 2) or v_odo.shape[0] != time.size:
             raise LogError(f"odometry velocity has shape {v_odo.shape}, expected ({time.size},) or ({time.size}, B)")

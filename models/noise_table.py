@@ -13,8 +13,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ikf.checks import check_array
+from ikf.checks import check_array, check_scalar
 from ikf.errors import NoiseTableError
+
+
+def bin_of(edges_v: np.ndarray, voltage_v) -> np.ndarray:
+    """Bin of each voltage for increasing ``edges_v``: ``0 .. n-1``, or ``-1`` outside or not finite.
+
+    Bin ``i`` is ``[edges[i], edges[i+1])``; the last bin includes its upper edge.
+    """
+    voltage = np.asarray(voltage_v, dtype=float)
+    n_bins = edges_v.size - 1
+    index = np.searchsorted(edges_v, voltage, side="right") - 1
+    index = np.where(voltage == edges_v[-1], n_bins - 1, index)
+    outside = ~np.isfinite(voltage) | (index < 0) | (index >= n_bins)
+    return np.where(outside, -1, index).astype(np.intp)
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,8 +90,10 @@ class NoiseTable:
             if np.any(ci[:, 0] > std) or np.any(ci[:, 1] < std):
                 raise NoiseTableError("each bin's std confidence interval must contain its std")
             ci.setflags(write=False)
-        if not 0 < float(self.confidence) < 1:
-            raise NoiseTableError(f"confidence must lie in (0, 1), got {self.confidence!r}")
+        confidence = check_scalar("confidence", self.confidence, error=NoiseTableError)
+        if not 0 < confidence < 1:
+            raise NoiseTableError(f"confidence must lie in (0, 1), got {confidence!r}")
+        object.__setattr__(self, "confidence", confidence)
         span = None
         if self.distance_span_m is not None:
             span = tuple(float(x) for x in check_array("distance span", self.distance_span_m,
@@ -117,11 +132,7 @@ class NoiseTable:
         -------
         ndarray of int, same shape
         """
-        voltage = np.asarray(voltage_v, dtype=float)
-        index = np.searchsorted(self.edges_v, voltage, side="right") - 1
-        index = np.where(voltage == self.edges_v[-1], self.n_bins - 1, index)
-        outside = ~np.isfinite(voltage) | (index < 0) | (index >= self.n_bins)
-        return np.where(outside, -1, index).astype(np.intp)
+        return bin_of(self.edges_v, voltage_v)
 
     def nearest_std(self, voltage_v) -> np.ndarray:
         """Std (V) of the bin each voltage falls in, the nearest bin's outside the span.
@@ -157,7 +168,7 @@ class NoiseTable:
                 std_v=data["std_v"],
                 count=data["count"],
                 std_ci_v=data.get("std_ci_v"),
-                confidence=float(data.get("confidence", 0.95)),
+                confidence=data.get("confidence", 0.95),
                 source=str(data.get("source", "unspecified")),
                 distance_span_m=data.get("distance_span_m"),
             )

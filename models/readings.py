@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ikf.errors import InputValueError
 from models.noise_table import NoiseTable
 from models.sensor import SensorCurve
 
@@ -18,6 +19,9 @@ def noise_generators(seed: int, run: int) -> tuple[np.random.Generator, np.rando
     One stream per noise source and run, so that a run can be reproduced alone, and by the
     co-simulation's separate sensor and odometry units, drawing one value per step.
     """
+    for name, value in (("seed", seed), ("run", run)):
+        if int(value) != value or value < 0:
+            raise InputValueError(f"{name} must be a whole number >= 0, got {value!r}")
     sequence = np.random.SeedSequence(int(seed), spawn_key=(int(run),))
     odometry_seq, ir_seq = sequence.spawn(2)
     return np.random.default_rng(odometry_seq), np.random.default_rng(ir_seq)

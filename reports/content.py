@@ -13,13 +13,14 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from estimation.noise import bin_r
+from estimation.noise import bin_distance_edges, bin_r
 from estimation.study import ReplayResult, StudyConfig, StudyResult, replay, run_study
-from ikf.errors import CosimError, ModelError, ReportError
+from ikf.errors import CalibrationError, CosimError, ModelError, ReportError
 from models.calibration import CalibrationResult, calibrate
 from models.log import Log
 from models.noise_table import NoiseTable
-from models.rig import RigParams, ir_reading
+from models.readings import ir_reading
+from models.rig import RigParams
 from models.sensor import SensorCurve
 from reports.provenance import Provenance
 
@@ -148,8 +149,7 @@ def calibration_distances(sensor: SensorCurve, table: NoiseTable, per_bin: int,
     the neighbouring bin.
     """
     l_min, l_max = sensor.distance_span_m
-    v_far, v_near = sensor.voltage_span_v
-    edges_d = sensor.distance(np.clip(table.edges_v, v_far, v_near))[::-1]  # increasing
+    edges_d = bin_distance_edges(sensor, table)[::-1]  # increasing
     near = l_min * FOLDBACK_FRACTION if sensor.foldback_distance_m.size else edges_d[0]
     bounds = np.concatenate([[near], edges_d, [l_max]])
     density = per_bin / np.diff(edges_d)  # samples per metre, nearest bin first
@@ -162,7 +162,7 @@ def calibration_distances(sensor: SensorCurve, table: NoiseTable, per_bin: int,
 def calibration_demo(sensor: SensorCurve, table: NoiseTable, seed: int, per_bin: int) -> CalibrationDemo:
     """Synthesise calibration samples from the sensor model and calibrate on them.
 
-    The readings are the rig's IR model (:func:`models.rig.ir_reading`): the curve plus
+    The readings are the rig's IR model (:func:`models.readings.ir_reading`): the curve plus
     the table's noise. Calibrating on them shows what the paper's procedure recovers.
     """
     entropy = (int(seed), CALIBRATION_STREAM)
@@ -172,7 +172,7 @@ def calibration_demo(sensor: SensorCurve, table: NoiseTable, seed: int, per_bin:
     try:
         result = calibrate(distance, voltage, edges_v=table.edges_v, name="calibrated on synthetic samples",
                            source="synthetic calibration samples of this report")
-    except ModelError as exc:
+    except CalibrationError as exc:
         raise ReportError(f"the synthetic calibration failed: {exc}") from None
     distance.setflags(write=False)
     voltage.setflags(write=False)

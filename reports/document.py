@@ -266,7 +266,7 @@ def simulation(writer: PageWriter, content: ReportContent) -> None:
     writer.section(SECTIONS[3])
     writer.paragraph(
         f"The paper's scenario ({_scenario_text(content)}) simulated {result.config.runs} times with "
-        f"independent odometry and IR noise (run i draws from models.rig.noise_generators({result.config.seed}, i)). "
+        f"independent odometry and IR noise (run i draws from models.readings.noise_generators({result.config.seed}, i)). "
         "Each run is filtered by the conventional filter (constant R), the proposed filter (R per voltage bin), "
         "the oracle (the true R of each reading) and the best constant R. Figures 4 and 5 show run 0.")
     writer.figure(5.0, figures.distance_over_time(result, inputs.table),

@@ -12,6 +12,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from estimation.noise import bin_distance_edges
 from estimation.study import FilterSummary, StudyResult
 from ikf.text import cm, with_interval
 from models.noise_table import NoiseTable
@@ -77,8 +78,7 @@ def paired_rows(result: StudyResult) -> TableRows:
 
 def bin_distances_cm(sensor: SensorCurve, table: NoiseTable) -> list[str]:
     """Each bin's distance range on the sensor's branch, cm (far edge first: low voltage)."""
-    v_far, v_near = sensor.voltage_span_v
-    d = sensor.distance(np.clip(table.edges_v, v_far, v_near))
+    d = bin_distance_edges(sensor, table)
     return [f"{100 * d[b]:.1f}-{100 * d[b + 1]:.1f}" for b in range(table.n_bins)]
 
 

@@ -95,7 +95,8 @@ def test_dropped_voltages_are_missed_observations(capsys, tmp_path):
     assert code == 0
     data = json.loads(out)
     assert data["missed_readings"] == {"dropped sample": 10}
-    assert data["filters"]["proposed"]["missed_fraction"] == pytest.approx(10 / 30)
+    # ten dropped, and the first usable reading (row 1) became the start position
+    assert data["filters"]["proposed"]["missed_fraction"] == pytest.approx(11 / 30)
 
 
 def bad_log(tmp_path, kind):
@@ -107,6 +108,11 @@ def bad_log(tmp_path, kind):
         rows[5][0] = rows[4][0]
     elif kind == "nan velocity":
         rows[6][1] = "nan"
+    elif kind == "commented":  # comment and blank lines still count as lines
+        rows[6][1] = "nan"
+        path = write_csv(tmp_path / "commented.csv", header, rows)
+        path.write_text("# rig 3, run 7\n\n" + path.read_text().replace("\n", "\n# a note\n", 1))
+        return path
     elif kind == "text cell":
         rows[2][2] = "1,2".replace(",", ";")
     elif kind == "empty":
@@ -118,8 +124,9 @@ def bad_log(tmp_path, kind):
 
 @pytest.mark.parametrize("kind, column, message", [
     ("missing column", "speed", r"no column 'speed'; the file has columns 't', 'v', 'V', 'x'"),
-    ("unsorted", "v", r"line 7: time must increase strictly, but row 5 has a decreasing time 0\.01 s"),
-    ("duplicate", "v", r"line 7: time must increase strictly, but row 5 has a duplicate time"),
+    ("unsorted", "v", r"line 7: time must increase strictly, but 0\.01 s \(decreasing\) follows 0\.04 s"),
+    ("duplicate", "v", r"line 7: time must increase strictly, but 0\.04 s \(duplicate\) follows 0\.04 s"),
+    ("commented", "v", r"line 11: column 'v' is empty or NaN"),
     ("nan velocity", "v", r"line 8: column 'v' is empty or NaN"),
     ("text cell", "v", r"line 4: column 'V' holds '1;2', not a number"),
     ("empty", "v", r"the file is empty"),
@@ -170,7 +177,7 @@ def test_other_user_mistakes(capsys, tmp_path, log_csv, calibration_csv):
     with pytest.raises(SystemExit) as exit_info:
         main(["simulate", "--seeds", "0"])
     assert exit_info.value.code == 2
-    assert "expected a number >= 1, got 0" in capsys.readouterr().err
+    assert "expected a whole number >= 1, got 0" in capsys.readouterr().err
 
 
 def test_console_script_runs():

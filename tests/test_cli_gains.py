@@ -76,9 +76,18 @@ def test_bad_r(capsys):
     assert "conventional filter's R must be finite and > 0 m^2" in _error(capsys, "--r=0")
 
 
-def test_undetectable_and_unstabilisable_drift(capsys):
+def test_unstabilisable_drift(capsys):
     assert "not stabilisable" in _error(capsys, "--model", "drift", "--q-bias", "0")
-    assert "undetectable" in _error(capsys, "--model", "drift", "--dt", "0")
+
+
+@pytest.mark.parametrize("model", ["random-walk", "drift"])
+@pytest.mark.parametrize("dt", ["0", "-0.01", "nan", "inf"])
+@pytest.mark.parametrize("q", [[], ["--q", "4e-8"]])
+def test_bad_dt_has_one_message(capsys, dt, model, q):
+    """Zero, negative and non-finite dt: the same message naming dt (also for the drift
+    model, which dt = 0 would make undetectable), with the default Q or a given one."""
+    want = f"ikf gains: error: dt must be finite and > 0 s, got {float(dt)!r}\n"
+    assert _error(capsys, f"--dt={dt}", "--model", model, *q) == want
 
 
 def test_table_with_an_empty_bin(tmp_path, capsys, sensor, table):
@@ -96,3 +105,8 @@ def test_the_installed_command(tmp_path):
     assert ok.returncode == 0 and json.loads(ok.stdout)["model"] == "drift"
     bad = subprocess.run([sys.executable, "-m", "ikf.cli.main", "gains", "--q", "0"], capture_output=True, text=True)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and bad.stderr.count("\n") == 1
+
+
+def test_q_bias_needs_the_drift_model(capsys):
+    err = _error(capsys, "--q-bias", "1e-8")
+    assert err == "ikf gains: error: --q-bias 1e-08 is a parameter of the drift model; add --model drift\n"

@@ -11,7 +11,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from cosim.master import paper_system, quick_system, run_system
+from cosim.master import paper_cosim, paper_system, quick_system, run_system
 from cosim.ssp import export_ssp, read_ssp
 from cosim.system import Connection, FmuSpec, Signal, System, load_system, to_toml
 from estimation.metrics import METRIC_NAMES
@@ -98,6 +98,19 @@ def test_paper_scenario_as_cosimulation_reproduces_the_study_run(paper):
     assert set(out["filters"]["proposed"]) == set(METRIC_NAMES)
 
 
+def test_per_bin_rmse_of_the_cosimulation_equals_the_in_process_run(paper, tmp_path):
+    """Per-bin figures are by the bin of the reading (as estimation.study), not the predicted bin."""
+    _, _, study = paper
+    result = paper_cosim(SEED, tmp_path)
+    assert (result.values["proposed.bin"] != result.values["proposed.reading_bin"]).any()  # they differ
+    for name in ("proposed", "conventional"):
+        expected = np.asarray(study.filters[name].metrics.per_bin_rmse_m)  # pooled over the one run
+        got = np.asarray(result.metrics[name].per_bin_rmse_m)
+        assert got.shape == expected.shape
+        np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)  # NaN for a bin without readings
+    assert load_system(tmp_path / "paper.toml").connections == result.system.connections
+
+
 def test_result_is_immutable(paper):
     _, result, _ = paper
     with pytest.raises(ValueError):
@@ -162,6 +175,35 @@ def test_fmu_build_on_the_command_line(tmp_path, capsys):
     assert "fmpy validate: ok" in capsys.readouterr().out
 
 
+def test_fmu_without_a_subcommand_prints_its_own_help(capsys):
+    assert main(["fmu"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: ikf fmu") and "build" in err and "ikf cosim" not in err
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    listing = " ".join(capsys.readouterr().out.split())
+    assert "(estimator, sensor, odometry, rig, cart_c)" in listing
+
+
+def test_building_the_native_cart_keeps_cmake_quiet(tmp_path, capfd):
+    assert main(["fmu", "build", "cart_c", "-o", str(tmp_path / "cart.fmu")]) == 0
+    out, err = capfd.readouterr()
+    assert out.strip().startswith("wrote ") and len(out.strip().splitlines()) == 1 and err == ""
+
+
+def test_a_failing_cmake_shows_the_end_of_its_output_in_one_line(tmp_path, capfd, monkeypatch):
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "cmake").write_text("#!/bin/sh\necho '-- configuring'\necho 'CMake Error: no compiler' >&2\nexit 1\n")
+    (fake / "cmake").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake}:{__import__('os').environ['PATH']}")
+    assert main(["fmu", "build", "cart_c", "-o", str(tmp_path / "cart.fmu")]) == 2
+    out, err = capfd.readouterr()
+    assert out == "" and err.count("\n") == 1
+    assert err.startswith("ikf fmu: error: compiling the native cart FMU failed")
+    assert err.rstrip().endswith("build output ends: -- configuring | CMake Error: no compiler")
+
+
 def test_ssp_export_holds_the_whole_system(paper, spring, tmp_path):
     system, _, _ = paper
     ssp = export_ssp(system, tmp_path / "paper.ssp")
@@ -185,7 +227,9 @@ def _with(system, **changes):
 def test_unknown_variable_names_fmu_and_variable(paper):
     system, _, _ = paper
     wrong = system.connections + (Connection("rig", "position", "sensor", "dist"),)
-    with pytest.raises(CosimError, match=r"rig has no variable 'position'.*sensor has no variable 'dist'"):
+    with pytest.raises(CosimError, match=r"connection 7 \(rig.position -> sensor.dist\): rig has no variable "
+                                         r"'position'.*connection 7 \(rig.position -> sensor.dist\): sensor has "
+                                         r"no variable 'dist'"):
         run_system(_with(system, connections=wrong))
 
 
@@ -244,8 +288,144 @@ def test_system_file_problems_are_collected_together(tmp_path):
     with pytest.raises(CosimError) as failure:
         load_system(tmp_path / "bad.toml")
     message = str(failure.value)
-    for part in ("[system] step is missing", "missing.fmu", "connection 0 to"):
+    for part in ("[system] step is missing", "missing.fmu", "connection 1 (plant.x -> sensor) to"):
         assert part in message
+
+
+def test_unknown_keys_are_refused_at_every_level_all_at_once(fmus, tmp_path):
+    (tmp_path / "typos.toml").write_text(textwrap.dedent(f"""
+        [system]
+        step = 0.01
+        stpo = 5
+        truth = {{ var = "rig.x_ref", ofset = 0.1 }}
+        [fmus.rig]
+        path = {str(fmus["rig"])!r}
+        parameter = {{ mode = 1 }}
+        [fmus.sensor]
+        path = {str(fmus["sensor"])!r}
+        [[connection]]
+        from = "rig.x"
+        to = "sensor.distance"
+    """))
+    with pytest.raises(CosimError) as failure:
+        load_system(tmp_path / "typos.toml")
+    message = str(failure.value)
+    assert "\n" not in message
+    for part in ("[system]: unknown key 'stpo' (accepted: name, step, stop, start, truth, estimates, record); "
+                 "did you mean 'stop'?",
+                 "[system] stop is missing",
+                 "[system] truth: unknown key 'ofset' (accepted: var, offset, scale)",
+                 "[fmus.rig]: unknown key 'parameter' (accepted: path, parameters); did you mean 'parameters'?",
+                 "the top level: unknown key 'connection' (accepted: system, fmus, connections); "
+                 "did you mean 'connections'?",
+                 "no connections: the 2 FMUs would run unconnected"):
+        assert part in message, part
+    (tmp_path / "conn.toml").write_text(textwrap.dedent(f"""
+        [system]
+        step = 0.01
+        stop = 1
+        [fmus.rig]
+        path = {str(fmus["rig"])!r}
+        [fmus.sensor]
+        path = {str(fmus["sensor"])!r}
+        [[connections]]
+        from = "rig.x"
+        to = "sensor.distance"
+        [[connections]]
+        from = "rig.x"
+        too = "sensor.distance"
+        scael = -1
+    """))
+    with pytest.raises(CosimError, match=r"connection 2 \(rig.x -> \?\): unknown key 'too' \(accepted: from, to, "
+                                         r"offset, scale\).*connection 2 .*unknown key 'scael'"):
+        load_system(tmp_path / "conn.toml")
+
+
+def test_connections_are_numbered_from_one_with_their_text(paper, tmp_path):
+    system, _, _ = paper
+    twice = {"system": {"step": 0.01, "stop": 1.0},
+             "fmus": {s.name: {"path": str(s.path)} for s in system.fmus},
+             "connections": ["rig.x -> sensor.distance", "rig.v -> odometry.v_true", "rig.x -> sensor.distance",
+                             "rig.x -> nowhere.y"]}
+    with pytest.raises(CosimError) as failure:
+        System.from_dict(twice, tmp_path)
+    message = str(failure.value)
+    assert "connection 4 (rig.x -> nowhere.y): the destination FMU 'nowhere' is not in [fmus]" in message
+    assert ("sensor.distance is connected twice (connection 1 (rig.x -> sensor.distance) and "
+            "connection 3 (rig.x -> sensor.distance))") in message
+
+
+def test_an_estimate_without_its_inputs_connected_is_refused(paper):
+    system, _, _ = paper
+    cut = tuple(c for c in system.connections if c.dst_fmu != "proposed")
+    with pytest.raises(CosimError, match=r"estimate proposed: inputs v_odo, ir_voltage are not connected"):
+        run_system(_with(system, connections=cut))
+    half = tuple(c for c in system.connections if (c.dst_fmu, c.dst_var) != ("conventional", "ir_voltage"))
+    with pytest.raises(CosimError, match=r"estimate conventional: input ir_voltage is not connected"):
+        run_system(_with(system, connections=half))
+
+
+FAULTY = '''
+from pythonfmu import Fmi2Slave
+from cosim import fmu_support as fs
+
+
+class FaultyUnit(Fmi2Slave):
+    """A unit whose step raises at t >= 0.02 s, through the ikf slaves' guard."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.y = 0.0
+        fs.register(self, "Real", "y", causality=fs.OUTPUT, variability=fs.CONTINUOUS, getter=lambda: self.y)
+
+    def problems(self):
+        return []
+
+    def do_step(self, current_time, step_size):
+        return fs.guarded_step(self, self._advance, current_time, step_size)
+
+    def _advance(self, current_time, step_size):
+        if current_time >= 0.02:
+            raise ValueError("deliberate failure\\nwith a second line")
+        return True
+'''
+
+
+@pytest.fixture(scope="session")
+def faulty(tmp_path_factory):
+    import shutil
+
+    from pythonfmu import FmuBuilder
+
+    import cosim.fmu_support
+
+    folder = tmp_path_factory.mktemp("faulty")
+    (folder / "cosim").mkdir()
+    (folder / "cosim" / "__init__.py").write_text("")
+    shutil.copy(cosim.fmu_support.__file__, folder / "cosim" / "fmu_support.py")
+    script = folder / "faulty_unit.py"
+    script.write_text(FAULTY)
+    return FmuBuilder.build_FMU(script, dest=folder / "faulty.fmu", project_files=[folder / "cosim"])
+
+
+def test_a_failing_step_is_one_line_for_the_user_and_a_traceback_in_the_log(faulty, tmp_path, capsys):
+    from test_fmu_common import Harness
+
+    (tmp_path / "faulty.toml").write_text(f"[system]\nstep = 0.01\nstop = 0.1\n"
+                                          f"[fmus.unit]\npath = {str(faulty)!r}\n")
+    assert main(["cosim", str(tmp_path / "faulty.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith("ikf cosim: error: unit: fmi2DoStep at t = 0.02 s")
+    assert err.rstrip().endswith("step at t = 0.02 s failed: ValueError: deliberate failure with a second line")
+    unit = Harness(faulty, "unit").start()
+    unit.fmu.doStep(0.0, 0.01)
+    unit.fmu.doStep(0.01, 0.01)
+    with pytest.raises(Exception):
+        unit.fmu.doStep(0.02, 0.01)
+    logged = "\n".join(m for _, m in unit.messages)
+    assert "Traceback (most recent call last)" in logged and 'raise ValueError("deliberate failure' in logged
+    unit.free()
 
 
 def test_cli_reports_a_user_error_in_one_line(tmp_path, capsys):

@@ -12,16 +12,18 @@ from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
 from cosim.build import build_fmu, fmu_identity
+from estimation.ikf import predicted_bin
 from estimation.noise import BinnedR, ConstantR, observe, pooled_r
 from estimation.study import default_q, estimate
-from ikf.errors import CosimError
+from ikf.errors import CosimError, IkfError
 from models.defaults import default_noise_table, default_sensor
 from models.log import Log
+from models.noise_table import NoiseTable
 from models.rig import RigParams, simulate_batch
 from models.scenarios import PaperScenario
 from test_fmu_common import KINDS, Harness, built_fmus
 
-OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "innovation", "observed")
+OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "R")
 
 
 @pytest.fixture(scope="session")
@@ -42,6 +44,7 @@ def log():
 
 def run_estimator(path, log, steps=None, **parameters):
     unit = Harness(path, "estimator").start(**parameters)
+    assert not [m for status, m in unit.messages if status >= 2], unit.messages
     n = log.n_steps if steps is None else steps
     out = {name: np.empty(n) for name in OUTPUTS + ("x_dr",)}
     for k in range(n):
@@ -87,6 +90,36 @@ def test_estimator_interface_names_units_and_feedthrough(fmus):
     assert deps["x_hat"] == {"ir_voltage"} and deps["x_dr"] == set()
 
 
+def expected_bins(oracle, observations, model, n_bins):
+    """The bin whose R the in-process filter used at each step (-1 where missed).
+
+    By the prediction rule (noise_mode 1) the bin of the predicted position
+    ``x_dr - err_prior``, in voltage order; otherwise the reading's own bin.
+    """
+    rule = getattr(model, "prediction_rule", None)
+    if rule is None:
+        used = observations.bin
+    else:
+        edges = rule[0]
+        used = np.array([n_bins - 1 - predicted_bin(x - e, edges)
+                         for x, e in zip(oracle.x_dr_m, oracle.result.err_prior)])
+    return np.where(oracle.result.observed, used, -1)
+
+
+def assert_fmu_equals(out, oracle, observations, model, n_bins):
+    result = oracle.result
+    np.testing.assert_allclose(out["x_hat"], oracle.x_hat_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["x_dr"], oracle.x_dr_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["err_hat"], result.err_post, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["P"], result.p_post, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(out["K"], result.gain, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out["observed"].astype(bool), result.observed)
+    np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=1e-12)  # NaN where missed
+    np.testing.assert_allclose(out["R"], np.where(result.observed, result.r, np.nan), rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(out["reading_bin"], observations.bin)
+    np.testing.assert_array_equal(out["bin"], expected_bins(oracle, observations, model, n_bins))
+
+
 @pytest.mark.parametrize("mode", [0, 1, 2])
 def test_estimator_fmu_equals_the_in_process_filter(fmus, log, mode):
     log, scenario = log
@@ -98,15 +131,40 @@ def test_estimator_fmu_equals_the_in_process_filter(fmus, log, mode):
     oracle = estimate(log, observations, models[mode], q, scenario.start_m, 0.01 ** 2)
     out = run_estimator(fmus["estimator"], log, noise_mode=mode, x0=scenario.start_m)
     assert not oracle.result.observed.all() and oracle.result.observed.any()
-    np.testing.assert_allclose(out["x_hat"], oracle.x_hat_m, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(out["x_dr"], oracle.x_dr_m, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(out["err_hat"], oracle.result.err_post, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(out["P"], oracle.result.p_post, rtol=1e-12, atol=0)
-    np.testing.assert_allclose(out["K"], oracle.result.gain, rtol=0, atol=1e-12)
-    np.testing.assert_array_equal(out["observed"].astype(bool), oracle.result.observed)
-    np.testing.assert_allclose(out["innovation"], oracle.result.innovation, rtol=0, atol=1e-12)  # NaN where missed
-    if mode != 1:
-        np.testing.assert_array_equal(out["bin"], observations.bin)
+    assert_fmu_equals(out, oracle, observations, models[mode], table.n_bins)
+    if mode == 1:  # the predicted bin is not always the reading's: the check above tells them apart
+        assert (out["bin"] != out["reading_bin"]).any()
+
+
+def test_a_bin_with_infinite_r_is_a_missed_reading_as_in_process(fmus, log):
+    """A bin whose noise is unbounded (R overflows to inf) is missed, in the FMU as in step_r/step."""
+    log, scenario = log
+    sensor, table = default_sensor(), default_noise_table()
+    observations = observe(log.voltage_v, sensor, table)
+    k = int(np.bincount(observations.bin[observations.bin >= 0]).argmax())  # the busiest bin
+    std = table.std_v.copy()
+    std[k] = 1e200
+    wild = NoiseTable(edges_v=table.edges_v, mean_v=table.mean_v, std_v=std, count=table.count)
+    with np.errstate(over="ignore"):
+        model = BinnedR.from_table(sensor, wild, by="reading")
+        assert np.isinf(model.r_bins[k])
+        q = default_q(RigParams(sensor, table), PaperScenario())
+        oracle = estimate(log, observations, model, q, scenario.start_m, 0.01 ** 2)
+        out = run_estimator(fmus["estimator"], log, noise_mode=2, x0=scenario.start_m, **{f"std_v[{k}]": 1e200})
+    in_bin = observations.bin == k
+    assert in_bin.any() and not oracle.result.observed[in_bin].any()
+    assert oracle.result.observed[~in_bin & (observations.bin >= 0)].all()
+    assert_fmu_equals(out, oracle, observations, model, table.n_bins)
+    # The prediction rule needs every bin's R: the in-process filter and the FMU both refuse.
+    with np.errstate(over="ignore"), pytest.raises(IkfError, match="R per bin"):
+        estimate(log, observations, BinnedR.from_table(sensor, wild), q, scenario.start_m, 0.01 ** 2)
+    unit = Harness(fmus["estimator"], "est")
+    with np.errstate(over="ignore"):
+        unit.start(noise_mode=1, **{f"std_v[{k}]": 1e200})
+    assert any(f"parameter std_v[{k}]" in m and "not finite" in m for status, m in unit.messages if status == 3)
+    with pytest.raises(FMICallException):
+        unit.fmu.doStep(0.0, 0.01)
+    unit.free()
 
 
 def test_state_get_set_and_serialize_restore_error_covariance_and_dead_reckoning(fmus, log):
@@ -153,7 +211,18 @@ def test_reset_restores_the_start_state(fmus, log):
     assert unit.get("x0") == pytest.approx(scenario.start_m) and unit.get("Q") != 1e-6  # start values again
     unit.start()
     assert unit.get("x_dr") == scenario.start_m
-    assert unit.get("err_hat") == pytest.approx(0.0) or unit.get("observed")
+    # The start inputs after a reset: 0 V is no reading, so the outputs are the start prior.
+    assert unit.get("ir_voltage") == 0.0 and not unit.get("observed")
+    assert (unit.get("err_hat"), unit.get("P"), unit.get("K")) == (0.0, 0.01 ** 2, 0.0)
+    # And with a reading, the same cycle as a fresh instance's.
+    fresh = Harness(fmus["estimator"], "fresh").start()
+    for h in (unit, fresh):
+        h.set("v_odo", float(log.v_odo_mps[0]))
+        h.set("ir_voltage", float(log.voltage_v[0]))
+    assert unit.get("observed")
+    for name in OUTPUTS:
+        assert unit.get(name) == fresh.get(name), name
+    fresh.free()
     unit.free()
 
 

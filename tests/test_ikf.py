@@ -87,12 +87,24 @@ def test_prior_and_innovation_views_are_consistent(measurements):
     np.testing.assert_allclose(result.innovation_variance[observed], (result.p_prior + r)[observed], rtol=1e-12)
 
 
-def test_paper_form_is_the_same_filter(rng):
+def test_paper_form_follows_the_papers_equations_literally(rng):
     x_encoder = np.cumsum(rng.normal(0, 1e-3, 200)) + 0.5
     x_sensor = x_encoder + rng.normal(0, 0.01, 200)
-    paper = paper_filter(x_encoder, x_sensor, 1e-4, 1e-6, 0.0, 1e-4)
-    ours = filter_pass(x_encoder - x_sensor, 1e-4, 1e-6, 0.0, 1e-4)
-    np.testing.assert_array_equal(paper.err_post, ours.err_post)
+    r, q = 1e-4, 1e-6
+    paper = paper_filter(x_encoder, x_sensor, r, q, 0.0, 1e-4)
+    # Equations (2)-(4) of the paper, transcribed (P for its misprinted x_sensor):
+    # err(k) = x_ideal(k) - x_sensor(k), z(k) = err(k) + w(k);
+    # err(k+1|k) = err(k|k), P(k+1|k) = P(k|k) + Q; K = P(k+1|k) / (P(k+1|k) + R);
+    # err(k+1|k+1) = err(k+1|k) + K (z(k+1) - err(k+1|k)); P(k+1|k+1) = (1 - K) P(k+1|k).
+    err_pred, p_pred = 0.0, 1e-4
+    for k in range(200):
+        z = x_encoder[k] - x_sensor[k]
+        gain = p_pred / (p_pred + r)
+        err_upd = err_pred + gain * (z - err_pred)
+        p_upd = (1 - gain) * p_pred
+        assert paper.err_post[k] == pytest.approx(err_upd, abs=1e-15)
+        assert paper.p_post[k] == pytest.approx(p_upd, rel=1e-14)
+        err_pred, p_pred = err_upd, p_upd + q
 
 
 @pytest.mark.parametrize("kwargs, message", [

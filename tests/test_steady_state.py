@@ -34,8 +34,28 @@ def gains(request, sensor, table, q_default):
     return gain_table(sensor, table, q_default, model=request.param, dt_s=DT)
 
 
+def _oracle_matrices(model, q, qb, dt):
+    """F, H, Q_m of the documented error models, written out here (not the code's):
+
+    random walk: e(k+1) = e(k) + w, var w = Q; z = e + v.
+    drift: e(k+1) = e(k) + dt b(k) + w_e, b(k+1) = b(k) + w_b, var w_e = Q, var w_b = Q_b;
+    z = e + v.
+    """
+    if model == "random-walk":
+        return np.array([[1.0]]), np.array([[1.0]]), np.array([[q]])
+    assert model == "drift"
+    return np.array([[1.0, dt], [0.0, 1.0]]), np.array([[1.0, 0.0]]), np.array([[q, 0.0], [0.0, qb]])
+
+
 def _matrices(gt):
-    return model_matrices(gt.model, gt.q, gt.q_bias, gt.dt)
+    return _oracle_matrices(gt.model, gt.q, gt.q_bias, gt.dt)
+
+
+@pytest.mark.parametrize("model", ["random-walk", "drift"])
+def test_model_matrices_are_the_documented_models(model):
+    for got, want in zip(model_matrices(model, 4e-8, 1e-8, 0.02), _oracle_matrices(model, 4e-8, 1e-8, 0.02)):
+        assert got.dtype == float
+        np.testing.assert_array_equal(got, want)
 
 
 def test_every_bin_agrees_with_scipy_dare_and_dlqe(gains, sensor, table):
@@ -87,10 +107,23 @@ def test_brute_force_riccati_iteration_converges_to_the_table(gains):
 
 
 def test_settle_steps_by_brute_force(gains):
+    """Run the noise-free error response of the slowest mode, x(k+1) = (I - K H) F x(k),
+    step by step from that mode's eigenvector and count the steps until |x| stays
+    within 1 % / 5 % of where it started."""
+    F, H, _ = _matrices(gains)
     for b in gains.bins:
+        k = np.array(b.gain_vector).reshape(-1, 1)
+        A = (np.eye(k.size) - k @ H) @ F
+        w, V = np.linalg.eig(A)
+        x0 = V[:, np.argmax(np.abs(w))]  # complex for an oscillating pair
+        x, ratio = x0.copy(), [1.0]
+        while ratio[-1] > 1e-4:
+            x = A @ x
+            ratio.append(float(np.linalg.norm(x) / np.linalg.norm(x0)))
+            assert len(ratio) < 100000
         for band, field in ((0.01, "settle_steps_1pct"), (0.05, "settle_steps_5pct")):
-            n = next(n for n in range(1, 100000) if b.pole ** n <= band)
-            assert getattr(b, field) == n
+            last_outside = max(n for n, rho in enumerate(ratio) if rho > band)
+            assert getattr(b, field) == last_outside + 1
 
 
 def test_noise_bandwidth_by_impulse_response(gains):
@@ -108,7 +141,7 @@ def test_noise_bandwidth_by_impulse_response(gains):
 
 
 def _dare_gain(model, r, q, qb, dt):
-    F, H, Qm = model_matrices(model, q, qb, dt)
+    F, H, Qm = _oracle_matrices(model, q, qb, dt)
     p = linalg.solve_discrete_are(F.T, H.T, Qm, np.array([[r]]))
     return p[0, 0], (p @ H.T / ((H @ p @ H.T).item() + r))[0, 0]
 
@@ -229,9 +262,15 @@ def test_drift_without_bias_noise_is_not_stabilisable(sensor, table):
         gain_table(sensor, table, 4e-8, model="drift", q_bias=0.0)
 
 
-def test_drift_with_zero_dt_is_undetectable(sensor, table):
-    with pytest.raises(ModelError, match="undetectable: its mode b .*never reaches the measurement"):
-        gain_table(sensor, table, 4e-8, model="drift", dt_s=0.0)
+@pytest.mark.parametrize("model", ["random-walk", "drift"])
+@pytest.mark.parametrize("dt", [0.0, -0.01, math.nan, math.inf])
+def test_bad_dt_is_named_before_the_model_checks(sensor, table, model, dt):
+    # dt = 0 also makes the drift model undetectable (b never reaches e); the message
+    # names dt, the one message for every bad dt.
+    with pytest.raises(ModelError, match=f"^dt must be finite and > 0 s, got {dt!r}$"):
+        gain_table(sensor, table, 4e-8, model=model, dt_s=dt)
+    with pytest.raises(ModelError, match="^dt must be finite and > 0 s"):
+        steady_state(1e-4, 4e-8, model=model, dt_s=dt)
 
 
 def test_pbh_checks_on_general_models():
@@ -247,15 +286,18 @@ def test_pbh_checks_on_general_models():
         check_error_model(np.eye(1), np.eye(1), [[-1.0]])
 
 
-def test_bad_dt_and_model(sensor, table):
-    with pytest.raises(ModelError, match="dt must be > 0 s"):
-        gain_table(sensor, table, 4e-8, dt_s=0.0)
-    with pytest.raises(ModelError, match="dt must be finite and >= 0 s"):
-        gain_table(sensor, table, 4e-8, dt_s=-0.01)
-    with pytest.raises(ModelError, match="Q_b \\(the bias random-walk variance\\) must be finite and >= 0"):
+def test_bad_q_bias_and_model(sensor, table):
+    with pytest.raises(ModelError, match="Q_b \\(the bias random-walk variance\\) must be finite and >= 0 "
+                                         "\\(m/s\\)\\^2, got -1.0"):
         gain_table(sensor, table, 4e-8, model="drift", q_bias=-1.0)
-    with pytest.raises(ModelError, match="unknown error model"):
+    with pytest.raises(ModelError, match="unknown error model 'ballistic'; choose one of random-walk, drift"):
         gain_table(sensor, table, 4e-8, model="ballistic")
+    with pytest.raises(ModelError, match="unknown error model 'ballistic'"):
+        steady_state(1e-4, 4e-8, model="ballistic")
+    with pytest.raises(ModelError, match="unknown error model 'ballistic'"):
+        model_matrices("ballistic", 4e-8, 1e-8, 0.01)
+    with pytest.raises(ModelError, match="Q must have 0 dimension"):
+        gain_table(sensor, table, [4e-8, 5e-8])
 
 
 def test_default_q_bias_scales_with_dt(sensor, table):

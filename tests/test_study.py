@@ -18,7 +18,9 @@ def test_proposed_beats_conventional_and_oracle_is_no_worse(study):
     for metric in ("mean_abs_error_m", "rmse_m"):
         assert study.paired_difference(metric, "proposed", "conventional").high < 0
         assert study.paired_difference(metric, "oracle", "conventional").high < 0
-        # The oracle knows the true R of every reading: no filter may do better on average.
+        # The oracle knows the true R of every reading. It is not strictly optimal here
+        # (the random-walk Q and the linearised R are approximations), but the proposed
+        # filter must not beat it by more than a hair.
         assert study.paired_difference(metric, "proposed", "oracle").low > -1e-4
     # ...and the proposed filter also beats the best constant R searched on the same runs.
     assert study.paired_difference("rmse_m", "proposed", "best_constant").high < 0
@@ -95,6 +97,32 @@ def test_prediction_rule_pass_equals_a_brute_force_loop(rig, sensor, table):
     np.testing.assert_array_equal(python.err_post, est.result.err_post)
 
 
+def test_starting_from_the_first_reading_does_not_count_it_twice(rig):
+    # Dead reckoning anchored on the first usable reading: the prior is that reading's R,
+    # so the normalised squared error at the start must average 1 for the oracle (true R).
+    # Counting it twice halves P there and doubles this mean (it was 2.0 before the fix).
+    study = run_study(StudyConfig(rig, runs=600, seed=2, initial_std_m=None))
+    for name in ("oracle", "proposed"):
+        est = study.estimates[name]
+        anchor = np.argmax(est.observations.used, axis=0)
+        runs = np.arange(anchor.size)
+        error = (est.x_hat_m - study.log.x_ref_m)[anchor, runs]
+        nees = error ** 2 / est.result.p_post[anchor, runs]
+        assert not est.result.observed[anchor, runs].any()  # the start, not also a measurement
+        # Sampling spread of the mean over 600 runs is +-0.06 (1 sigma); the linearised R
+        # of a reading near the span's edge is itself off by up to ~10 %.
+        assert 0.75 < nees.mean() < 1.3, (name, nees.mean())
+
+
+def test_an_infinite_r_marks_a_missed_step_with_the_prediction_rule_too():
+    z = np.array([0.01, 0.02, 0.0])
+    edges, r_by_bin = np.array([0.2, 0.6, 1.2]), np.array([1e-5, 1e-3])
+    rule = (np.full(3, 0.5), edges, r_by_bin)
+    result = filter_pass(z, [1e-4, np.inf, 1e-4], 1e-6, 0.0, 1e-4, r_by_prediction=rule)
+    np.testing.assert_array_equal(result.observed, [True, False, True])
+    np.testing.assert_array_equal(result.r[[0, 2]], [1e-5, 1e-5])
+
+
 def test_constant_noise_model_and_missed_readings(sensor, table):
     obs = observe(np.array([0.5, 1.0, np.nan, 2.6, 2.0, 0.3]), sensor, table)
     np.testing.assert_array_equal(obs.status, [4, 0, 3, 2, 0, 1])
@@ -119,3 +147,7 @@ def test_table_that_does_not_match_the_sensor_is_refused(sensor, table):
     off = NoiseTable(edges_v=[2.6, 2.8, 3.0], mean_v=[2.7, 2.9], std_v=[0.01, 0.01], count=[10, 10])
     with pytest.raises(ModelError, match="does not match the sensor"):
         bin_r(sensor, off)
+    # Means on the branch but the last edge beyond it: named, not an internal error.
+    beyond = NoiseTable(edges_v=[0.6, 1.5, 2.7], mean_v=[1.0, 2.0], std_v=[0.02, 0.01], count=[10, 10])
+    with pytest.raises(ModelError, match=r"bin edge 2 at 2\.700 V lies off the sensor curve's valid branch"):
+        BinnedR.from_table(sensor, beyond)

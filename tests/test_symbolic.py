@@ -25,7 +25,9 @@ def test_random_walk_step_is_the_numpy_step(rng):
         want = ikf.step(err, p, z, r, q)
         got = _call(f.step, err, p, z, r, q, 0.0, 0.01, 1.0)
         # (x_post, P_post, gain, innovation, S, x_next, P_next) vs the NumPy tuple
-        for g, w in zip(got[:5] + got[5:], [want[0], want[1], want[2], want[3], want[4], want[6], want[7]]):
+        # (err_post, p_post, gain, innovation, S, observed, err_next, p_next)
+        assert len(got) == 7 and len(want) == 8 and bool(want[5])
+        for g, w in zip(got, [want[i] for i in (0, 1, 2, 3, 4, 6, 7)], strict=True):
             assert float(g) == pytest.approx(w, rel=1e-12, abs=1e-18)
 
 

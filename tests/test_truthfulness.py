@@ -24,31 +24,74 @@ def truth(study):
     return covariance_truthfulness(study)
 
 
+def _errors_and_p(study, name):
+    """Estimate error and filter variance as nested Python lists, [step][run]."""
+    est = study.estimates[name]
+    x_hat, x_ref, p = (np.asarray(a).tolist() for a in (est.x_hat_m, study.log.x_ref_m, est.result.p_post))
+    err = [[xh - xr for xh, xr in zip(row_hat, row_ref)] for row_hat, row_ref in zip(x_hat, x_ref)]
+    return err, p
+
+
 def test_per_step_figures_by_hand(study, truth):
+    """Every step's figures and the summaries, from the raw arrays in plain Python loops."""
     assert truth.runs == RUNS and [f.name for f in truth.filters] == ["conventional", "proposed"]
+    low, high = truth.band
     for f in truth.filters:
-        est = study.estimates[f.name]
-        err = est.x_hat_m - study.log.x_ref_m
-        p = est.result.p_post
-        for k in (0, 100, 500, study.log.n_steps - 1):
-            assert f.nees[k] == pytest.approx(np.mean([err[k, i] ** 2 / p[k, i] for i in range(RUNS)]), rel=1e-12)
-            assert f.empirical_mse_m2[k] == pytest.approx(np.mean(err[k] ** 2), rel=1e-12)
-            assert f.mean_p_m2[k] == pytest.approx(np.mean(p[k]), rel=1e-12)
+        err, p = _errors_and_p(study, f.name)
+        steps = len(err)
+        assert steps == study.log.n_steps and f.nees.shape == (steps,)
+        total, inside, above = 0.0, 0, 0
+        for k in range(steps):
+            nees_k = mse_k = p_k = e_k = 0.0
+            for i in range(RUNS):
+                nees_k += err[k][i] ** 2 / p[k][i]
+                mse_k += err[k][i] ** 2
+                p_k += p[k][i]
+                e_k += err[k][i]
+            total += nees_k
+            nees_k /= RUNS
+            inside += low <= nees_k <= high
+            above += nees_k > high
+            assert f.nees[k] == pytest.approx(nees_k, rel=1e-12)
+            assert f.empirical_mse_m2[k] == pytest.approx(mse_k / RUNS, rel=1e-12)
+            assert f.mean_p_m2[k] == pytest.approx(p_k / RUNS, rel=1e-12)
+            assert f.mean_error_m[k] == pytest.approx(e_k / RUNS, rel=1e-12, abs=1e-18)
+        assert f.mean_nees == pytest.approx(total / (steps * RUNS), rel=1e-12)
+        assert f.inside_band == inside / steps and f.above_band == above / steps
         assert f.inside_band + f.above_band <= 1
 
 
 def test_per_bin_figures_by_hand(study, truth, sensor, table):
-    f = truth.filter("conventional")
-    est = study.estimates["conventional"]
-    err = est.x_hat_m - study.log.x_ref_m
-    bins = table.bin_index(sensor.voltage(study.log.x_ref_m))
-    for b in range(table.n_bins):
-        mask = bins == b
-        assert f.per_bin_count[b] == mask.sum()
-        if mask.any():
-            assert f.per_bin_nees[b] == pytest.approx(np.mean(err[mask] ** 2 / est.result.p_post[mask]), rel=1e-12)
-        else:
-            assert np.isnan(f.per_bin_nees[b])
+    """Per-bin NEES, MSE and P from a plain loop over runs and steps; the bin of a sample
+    is found by scanning the table's edges for its noise-free voltage."""
+    np.testing.assert_array_equal(truth.bin_edges_v, table.edges_v)
+    edges = table.edges_v.tolist()
+    n_bins = len(edges) - 1
+    volts = np.asarray(sensor.voltage(study.log.x_ref_m)).tolist()
+    for f in truth.filters:
+        err, p = _errors_and_p(study, f.name)
+        count, nees, mse, mean_p = [0] * n_bins, [0.0] * n_bins, [0.0] * n_bins, [0.0] * n_bins
+        for k, row in enumerate(volts):
+            for i, v in enumerate(row):
+                b = next((j for j in range(n_bins) if edges[j] <= v < edges[j + 1]), -1)
+                if v == edges[-1]:
+                    b = n_bins - 1
+                assert truth.bin_of_step[k, i] == b
+                if b < 0:
+                    continue
+                count[b] += 1
+                nees[b] += err[k][i] ** 2 / p[k][i]
+                mse[b] += err[k][i] ** 2
+                mean_p[b] += p[k][i]
+        assert sum(count) > 0
+        for b in range(n_bins):
+            assert f.per_bin_count[b] == count[b]
+            if count[b]:
+                assert f.per_bin_nees[b] == pytest.approx(nees[b] / count[b], rel=1e-12)
+                assert f.per_bin_mse_m2[b] == pytest.approx(mse[b] / count[b], rel=1e-12)
+                assert f.per_bin_mean_p_m2[b] == pytest.approx(mean_p[b] / count[b], rel=1e-12)
+            else:
+                assert np.isnan(f.per_bin_nees[b]) and np.isnan(f.per_bin_mse_m2[b])
 
 
 def test_chi2_band_by_simulation():

@@ -14,10 +14,10 @@ FMU_KINDS = ("estimator", "sensor", "odometry", "rig", "cart_c")
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "fmu", help="build FMI 2.0 co-simulation FMUs (estimator, sensor, odometry, rig)",
+    fmu = subparsers.add_parser(
+        "fmu", help=f"build FMI 2.0 co-simulation FMUs ({', '.join(FMU_KINDS)})",
         description="Build the toolkit's models as FMI 2.0 co-simulation FMUs.")
-    sub = p.add_subparsers(dest="fmu_command", metavar="SUBCOMMAND")
+    sub = fmu.add_subparsers(dest="fmu_command", metavar="SUBCOMMAND")
     b = sub.add_parser("build", help="build one FMU",
                        description="Build the estimator, the IR sensor, the odometry or the rig (rail cart) "
                                    "as an FMU; cart_c is the same cart in C, compiled with the system compiler.")
@@ -25,7 +25,8 @@ def register(subparsers) -> None:
     add_model_option(b)
     b.add_argument("-o", "--output", metavar="FILE.fmu", help="where to write it (default KIND.fmu)")
     b.set_defaults(handler=fmu_build_command)
-    p.set_defaults(handler=lambda args: (p.print_help(sys.stderr), 2)[1])
+    # Bound now: `p` is the cosim parser by the time a handler runs.
+    fmu.set_defaults(handler=lambda args, parser=fmu: (parser.print_help(sys.stderr), 2)[1])
 
     p = subparsers.add_parser(
         "cosim", help="co-simulate FMUs: a system file, or the estimator around a plant FMU",

@@ -52,16 +52,19 @@ def _e(x: float) -> str:
 def gains_command(args) -> int:
     from estimation.steady_state import gain_table, switching_transients
     from estimation.study import default_q
+    from ikf.errors import ModelError
     from ikf.io import write_columns
     from models.rig import RigParams
     from models.scenarios import PaperScenario
 
     sensor, noise = load_model(args.table)
+    if args.q_bias is not None and args.model != "drift":
+        raise ModelError(f"--q-bias {args.q_bias:g} is a parameter of the drift model; add --model drift")
     if args.q is None:
-        # Q per step depends on dt; a dt the analysis will refuse gets the scenario's
-        # default so that the refusal (with its reason) comes from the analysis.
-        scenario = PaperScenario(dt_s=args.dt) if args.dt > 0 and args.dt != float("inf") else PaperScenario()
-        q, q_source = default_q(RigParams(sensor, noise), scenario), \
+        # Q per step depends on dt (the velocity profile does not); a dt the analysis will
+        # refuse gets the scenario's, so that the refusal (with its reason) is the analysis's.
+        dt = args.dt if 0 < args.dt < float("inf") else None
+        q, q_source = default_q(RigParams(sensor, noise), PaperScenario(), dt), \
             "odometry model's error growth on the paper's scenario"
     else:
         q, q_source = args.q, "given"

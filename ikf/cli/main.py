@@ -2,7 +2,7 @@
 
 Each command group lives in its own module with a ``register(subparsers)`` function;
 modules import their heavy dependencies inside their handlers, so ``ikf simulate`` does
-not pay for CasADi, FMPy or matplotlib. Any :class:`~ikf.errors.IkfError` (and a file
+not pay for CasADi or FMPy. Any :class:`~ikf.errors.IkfError` (and a file
 the system refuses) becomes one line on stderr and exit status 2.
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import sys
 
 from ikf import __version__
@@ -22,14 +23,26 @@ COMMAND_MODULES = ("ikf.cli.study", "ikf.cli.gains", "ikf.cli.report", "ikf.cli.
 EXIT_USAGE = 2
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors, and negative numbers in any float notation as values."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # argparse takes "-1e-8" for an option; these are numbers (argparse's own hook).
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="ikf",
         description="Indirect Kalman filtering for a low-cost range sensor plus odometry: "
                     "the paper's study, sensor calibration, log replay, gain analysis, FMUs and reports.",
     )
     parser.add_argument("--version", action="version", version=f"ikf {__version__}")
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(subparsers)
     return parser
@@ -37,7 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # name the command whose options were mistyped, not the top level
+        commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+        commands.get(args.command, parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     if getattr(args, "handler", None) is None:
         parser.print_help(sys.stderr)
         return EXIT_USAGE

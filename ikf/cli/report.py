@@ -6,7 +6,7 @@ import os
 import shlex
 from pathlib import Path
 
-from ikf.cli.study import add_model_option, load_model, positive_int
+from ikf.cli.study import add_model_option, load_model, positive_int, seed_int
 from ikf.errors import ReportError
 
 DEFAULT_OUTPUT = "ikf-report.pdf"
@@ -31,9 +31,9 @@ def register(subparsers) -> None:
     p.add_argument("--truth", metavar="COL", help="the log's column of reference position, m (enables Table 2)")
     p.add_argument("--seeds", type=positive_int, metavar="N",
                    help="Monte Carlo runs (default 200, or 20 with --quick)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="root seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, metavar="S", help="root seed (default 0)")
     p.add_argument("--quick", action="store_true",
-                   help="fewer runs and calibration samples: a draft in a few seconds")
+                   help="a draft: 20 runs and fewer calibration samples, every section (most of its few seconds go to drawing the pages)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=report_command)
 

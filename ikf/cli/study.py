@@ -27,14 +27,23 @@ def load_model(path: str | None):
     return read_model(path)
 
 
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
-    return value
+def _whole_number(minimum: int, what: str):
+    """An argparse type for whole numbers >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected {what} >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+positive_int = _whole_number(1, "a whole number")
+seed_int = _whole_number(0, "a seed, a whole number")
 
 
 def positive_float(text: str) -> float:
@@ -54,7 +63,7 @@ def register(subparsers) -> None:
                     "seeds and compare the conventional (constant R), proposed (R per voltage bin) "
                     "and oracle (true R) indirect Kalman filters, and the best constant R.")
     p.add_argument("--seeds", type=positive_int, default=200, metavar="N", help="Monte Carlo runs (default 200)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="root seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, metavar="S", help="root seed (default 0)")
     add_model_option(p)
     p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2 (default: from the odometry model)")
     p.add_argument("--r", type=positive_float, metavar="R", help="conventional filter's constant R, m^2 (default: pooled variance)")
@@ -88,14 +97,17 @@ def register(subparsers) -> None:
                     "dropped sample (a missed observation).")
     p.add_argument("log", metavar="LOG.csv")
     p.add_argument("--time", required=True, metavar="COL", help="column of sample times, s")
-    p.add_argument("--velocity", required=True, metavar="COL", help="column of odometry velocity, m/s")
+    p.add_argument("--velocity", required=True, metavar="COL",
+                   help="column of odometry velocity, m/s (positive when moving away from the sensor)")
     p.add_argument("--voltage", required=True, metavar="COL", help="column of IR voltage, V")
     p.add_argument("--truth", metavar="COL", help="column of reference position, m (enables metrics)")
     add_model_option(p)
     p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2")
     p.add_argument("--r", type=positive_float, metavar="R", help="conventional filter's constant R, m^2")
-    p.add_argument("--x0", type=float, metavar="M",
+    p.add_argument("--x0", type=positive_float, metavar="M",
                    help="start position, m (default: the first usable IR reading)")
+    p.add_argument("--p0", type=positive_float, metavar="P0",
+                   help="prior variance of the start position, m^2 (default: the first usable reading's R)")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the estimates to this CSV")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.set_defaults(handler=run_command)
@@ -139,7 +151,7 @@ def calibrate_command(args) -> int:
     from estimation.noise import bin_r, pooled_r
     from models.calibration import calibrate
 
-    data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage})
+    data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage}).values
     found = calibrate(data["distance"], data["voltage"], bins=args.bins, vmin=args.vmin, vmax=args.vmax,
                       min_distance=args.min_distance, max_distance=args.max_distance,
                       min_count=args.min_count, name=f"calibrated from {args.data}",
@@ -177,7 +189,7 @@ def run_command(args) -> int:
 
     sensor, noise = load_model(args.table)
     log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth)
-    result = replay(log, sensor, noise, q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0)
+    result = replay(log, sensor, noise, q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0, p0_m2=args.p0)
     if args.output:
         conv, prop = result.estimates["conventional"], result.estimates["proposed"]
         columns = {"time_s": log.time_s, "voltage_v": log.voltage_v, "ir_distance_m": prop.observations.distance_m,
@@ -193,7 +205,7 @@ def run_command(args) -> int:
         return 0
     missed = result.estimates["proposed"].observations.missed_counts()
     print(f"{args.log}: {log.n_steps} samples over {log.time_s[-1] - log.time_s[0]:.2f} s; "
-          f"missed readings: {', '.join(f'{v} {k}' for k, v in missed.items()) or 'none'}")
+          f"missed readings: {', '.join(f'{k} {v}' for k, v in missed.items()) or 'none'}")
     print(f"Q              {result.q_m2:.3e} m^2 per step ({result.q_source})")
     print(f"conventional R {result.r_conventional_m2:.3e} m^2 ({result.r_source})")
     if result.filters is None:
