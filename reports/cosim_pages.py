@@ -101,8 +101,9 @@ def system_diagram(system, identities) -> callable:
             end = anchor(c.dst_fmu, incoming[c.dst_fmu], c, -1)
             ax.add_patch(FancyArrowPatch(start, end, arrowstyle="-|>", mutation_scale=7, lw=0.7, color="0.25",
                                          shrinkA=1, shrinkB=1))
-            lx, ly = start[0] + 0.7 * (end[0] - start[0]), start[1] + 0.7 * (end[1] - start[1])
-            ax.text(lx, ly + 0.04, f"{c.src_var} → {c.dst_var}", fontsize=5.5, ha="center", va="bottom",
+            # Just before the arrow's head: arrows into one box arrive at distinct heights,
+            # so their labels never sit on each other where arrows cross.
+            ax.text(end[0] - 0.06, end[1], f"{c.src_var} → {c.dst_var}", fontsize=5.5, ha="right", va="center",
                     color="0.15", parse_math=False,
                     bbox=dict(boxstyle="square,pad=0.05", fc="white", ec="none", alpha=0.85))
         xs = [centre(s.name)[0] for s in system.fmus]
