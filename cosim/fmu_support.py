@@ -72,6 +72,16 @@ def register(slave: Fmi2Slave, kind: str, name: str, *, causality, variability, 
         slave.__dict__.setdefault("_units", {})[name] = unit
 
 
+_CAST = {"Real": float, "Integer": int, "Boolean": bool}
+
+
+def register_attribute(slave: Fmi2Slave, kind: str, name: str, **options) -> None:
+    """Register a variable held in the slave attribute of the same name (cast on set)."""
+    cast = _CAST[kind]
+    register(slave, kind, name, getter=lambda: getattr(slave, name),
+             setter=lambda value: setattr(slave, name, cast(value)), **options)
+
+
 def model_description(slave: Fmi2Slave, root: Element, dependencies: dict[str, list[str]]) -> Element:
     """Complete pythonfmu's modelDescription: units, UnitDefinitions and ModelStructure.
 

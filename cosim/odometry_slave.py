@@ -38,12 +38,10 @@ class IkfOdometry(Fmi2Slave):
         for name, unit, text in (("noise_std_mps", "m/s", "white velocity noise std (>= 0)"),
                                  ("bias_mps", "m/s", "constant velocity bias"),
                                  ("scale_error", None, "relative scale-factor error")):
-            fs.register(self, "Real", name, causality=P, variability=fs.TUNABLE, unit=unit,
-                        getter=lambda name=name: getattr(self, name),
-                        setter=lambda v, name=name: setattr(self, name, float(v)), description=text)
-        fs.register(self, "Real", "v_true", causality=I, variability=fs.CONTINUOUS, unit="m/s",
-                    getter=lambda: self.v_true, setter=lambda v: setattr(self, "v_true", float(v)),
-                    description="true velocity")
+            fs.register_attribute(self, "Real", name, causality=P, variability=fs.TUNABLE, unit=unit,
+                                  description=text)
+        fs.register_attribute(self, "Real", "v_true", causality=I, variability=fs.CONTINUOUS, unit="m/s",
+                              description="true velocity")
         fs.register(self, "Real", "v_odo", causality=O, variability=fs.DISCRETE, unit="m/s",
                     getter=self._v_odo, description="odometry velocity (sampled)")
 

@@ -57,17 +57,14 @@ class IkfRig(Fmi2Slave):
         self._k = 0  # profile sample index
         self._problems = None  # cached once started (all parameters are fixed)
         P, I, O = fs.PARAMETER, fs.INPUT, fs.OUTPUT
-        fs.register(self, "Integer", "mode", causality=P, variability=fs.FIXED, getter=lambda: self.mode,
-                    setter=lambda v: setattr(self, "mode", int(v)),
-                    description="0: driven by the drive input; 1: the paper's motion profile")
+        fs.register_attribute(self, "Integer", "mode", causality=P, variability=fs.FIXED,
+                              description="0: driven by the drive input; 1: the paper's motion profile")
         for name, unit, text in _SCENARIO_FIELDS + (("v0", "m/s", "start velocity in drive mode"),
                                                      ("encoder_resolution_m", "m", "encoder quantisation step")):
-            fs.register(self, "Real", name, causality=P, variability=fs.FIXED, unit=unit,
-                        getter=lambda name=name: getattr(self, name),
-                        setter=lambda v, name=name: setattr(self, name, float(v)), description=text)
-        fs.register(self, "Real", "drive", causality=I, variability=fs.CONTINUOUS, unit="m/s2",
-                    getter=lambda: self.drive, setter=lambda v: setattr(self, "drive", float(v)),
-                    description="acceleration command (mode 0), held over the step")
+            fs.register_attribute(self, "Real", name, causality=P, variability=fs.FIXED, unit=unit,
+                                  description=text)
+        fs.register_attribute(self, "Real", "drive", causality=I, variability=fs.CONTINUOUS, unit="m/s2",
+                              description="acceleration command (mode 0), held over the step")
         for name, unit, text in (("x", "m", "distance of the reflector from the sensor"),
                                  ("v", "m/s", "velocity"),
                                  ("x_ref", "m", "encoder position (ground truth)"),

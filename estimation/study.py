@@ -26,7 +26,7 @@ from estimation.noise import BinnedR, ConstantR, NoiseModel, Observations, Oracl
 from models.calibration import check_units
 from models.log import Log
 from models.noise_table import NoiseTable
-from models.odometry import dead_reckoning, odometry_step_variance
+from models.odometry import OdometryParams, dead_reckoning, odometry_step_variance
 from models.rig import RigParams, simulate_batch, trajectory
 from models.scenarios import PaperScenario
 from models.sensor import SensorCurve
@@ -365,10 +365,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     """
     check_units(log.x_ref_m, log.voltage_v, LogError)
     if q_m2 is None:
-        from models.odometry import OdometryParams
-
-        v = log.v_odo_mps
-        q = odometry_step_variance(OdometryParams(), v, float(np.median(np.diff(log.time_s))))
+        q = odometry_step_variance(OdometryParams(), log.v_odo_mps, float(np.median(np.diff(log.time_s))))
         q_source = "default odometry error model applied to the log's velocities"
     else:
         q, q_source = check_scalar("Q", q_m2, positive=True, error=ModelError), "given"

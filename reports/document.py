@@ -6,6 +6,8 @@ run; prose around the numbers says where each came from and what the paper leave
 
 from __future__ import annotations
 
+import importlib
+
 import math
 from typing import Callable
 
@@ -329,24 +331,21 @@ def replay_section(writer: PageWriter, content: ReportContent) -> None:
 
 
 # -- 6, 7: sections that depend on other capabilities ------------------------------------
-def gains_section(writer: PageWriter, content: ReportContent) -> None:
-    writer.section(SECTIONS[5], new_page=not isinstance(content.gains, Unavailable))
-    if isinstance(content.gains, Unavailable):
-        _missing(writer, content.gains)
+def _optional_section(writer: PageWriter, content: ReportContent, index: int, capability, pages: str) -> None:
+    """A section whose capability may be missing: its pages, or one line saying why not."""
+    writer.section(SECTIONS[index], new_page=not isinstance(capability, Unavailable))
+    if isinstance(capability, Unavailable):
+        _missing(writer, capability)
         return
-    from reports import gains_pages
+    importlib.import_module(f"reports.{pages}").write(writer, content)
 
-    gains_pages.write(writer, content)
+
+def gains_section(writer: PageWriter, content: ReportContent) -> None:
+    _optional_section(writer, content, 5, content.gains, "gains_pages")
 
 
 def cosim_section(writer: PageWriter, content: ReportContent) -> None:
-    writer.section(SECTIONS[6], new_page=not isinstance(content.cosim, Unavailable))
-    if isinstance(content.cosim, Unavailable):
-        _missing(writer, content.cosim)
-        return
-    from reports import cosim_pages
-
-    cosim_pages.write(writer, content)
+    _optional_section(writer, content, 6, content.cosim, "cosim_pages")
 
 
 # -- 8 provenance ------------------------------------------------------------------------

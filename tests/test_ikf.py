@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from ikf.errors import ModelError
+
 from estimation.ikf import filter_pass, paper_filter, step
 
 

@@ -3,7 +3,7 @@ import pytest
 
 from estimation.ikf import filter_pass, step_r
 from estimation.noise import BinnedR, ConstantR, bin_r, observe, pooled_r
-from estimation.study import StudyConfig, best_constant_r, estimate, run_study
+from estimation.study import StudyConfig, estimate, run_study
 from ikf.errors import LogError, ModelError
 from models.log import Log
 from models.rig import simulate

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from ikf.text import cm, table
@@ -158,14 +159,13 @@ def calibrate_command(args) -> int:
                       source=f"calibration of {args.data}")
     sensor, noise = found.sensor, found.table
     r_bins = bin_r(sensor, noise)
+    peak_m = None if math.isnan(found.peak_distance_m) else found.peak_distance_m
     extra = {"calibration": {"samples_used": found.samples_used, "outliers_rejected": found.outliers_rejected,
-                             "samples_off_branch": found.samples_off_branch,
-                             "peak_distance_m": None if found.peak_distance_m != found.peak_distance_m
-                             else found.peak_distance_m,
+                             "samples_off_branch": found.samples_off_branch, "peak_distance_m": peak_m,
                              "pooled_r_m2": pooled_r(sensor, noise), "r_bins_m2": r_bins.tolist()}}
     atomic_write_text(args.output, model_to_json(sensor, noise, extra))
     d_lo, d_hi = sensor.distance_span_m
-    peak = "none in the samples" if found.peak_distance_m != found.peak_distance_m else f"{found.peak_distance_m:.3f} m"
+    peak = "none in the samples" if peak_m is None else f"{peak_m:.3f} m"
     print(f"{args.data}: {found.samples_used} samples used, {found.outliers_rejected} rejected as spikes, "
           f"{found.samples_off_branch} off the branch or span")
     print(f"valid branch {d_lo:.3f}-{d_hi:.3f} m ({sensor.voltage_span_v[0]:.3f}-{sensor.voltage_span_v[1]:.3f} V); "
