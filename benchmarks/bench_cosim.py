@@ -24,10 +24,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cosim.build import build_fmu  # noqa: E402
-from cosim.master import fmi_callbacks, paper_system, run_system  # noqa: E402
-from cosim.system import FmuSpec, Signal  # noqa: E402
-from models.scenarios import PaperScenario  # noqa: E402
+from ikf.cosim.build import build_fmu  # noqa: E402
+from ikf.cosim.master import fmi_callbacks, paper_system, run_system  # noqa: E402
+from ikf.cosim.system import FmuSpec, Signal  # noqa: E402
+from ikf.core.scenarios import PaperScenario  # noqa: E402
 
 
 def estimator_steps_per_second(path: Path, steps: int) -> float:

@@ -26,7 +26,7 @@ def log_data(n: int, rng: np.random.Generator):
 
 
 def time_ikf(z, r, q, repeats=7):
-    from estimation.ikf import filter_pass
+    from ikf.estimation.filtering import filter_pass
 
     filter_pass(z[:100], r[:100], q, 0.0, 1e-4)  # compile outside the timing
     times = []
@@ -57,9 +57,9 @@ def time_filterpy(z, r, q):
 
 
 def time_study():
-    from estimation.study import StudyConfig, run_study
-    from models.defaults import default_noise_table, default_sensor
-    from models.rig import RigParams
+    from ikf.estimation.study import StudyConfig, run_study
+    from ikf.models.defaults import default_noise_table, default_sensor
+    from ikf.models.rig import RigParams
 
     config = StudyConfig(RigParams(default_sensor(), default_noise_table()), runs=200, seed=0)
     run_study(config._replace(runs=2))  # warm: compile the filter
@@ -70,8 +70,8 @@ def time_study():
 
 def time_calibration(per_bin: int = 30_000):
     """Calibration of the paper's 10 bins x 30,000 samples (plus fold-back targets)."""
-    from models.calibration import calibrate
-    from models.defaults import default_noise_table, default_sensor
+    from ikf.models.calibration import calibrate
+    from ikf.models.defaults import default_noise_table, default_sensor
 
     sensor, table = default_sensor(), default_noise_table()
     rng = np.random.default_rng(1)

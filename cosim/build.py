@@ -1,10 +1,10 @@
 """Building the FMUs: the Python ones with pythonfmu, the native cart from C source.
 
 :func:`build_fmu` is the one entry point. A Python FMU carries, as resources, its slave
-script, :mod:`cosim.fmu_support` and *only* the project modules its code imports (the
-estimator: the filter, the noise models, the sensor curve and table, the checks and
-errors: NumPy only), plus ``ikf_fmu.json`` with what the build fixed (the sensor curve,
-the noise table, default Q, R and start). The native cart (``cart_c``) is a source FMU
+script and a private copy of the modules that script imports (:mod:`ikf.core`, NumPy
+only, and :mod:`ikf.cosim.fmu_support`), under a name that no host package can have
+(:mod:`ikf.cosim.bundle`), plus ``ikf_fmu.json`` with what the build fixed (the sensor
+curve, the noise table, default Q, R and start). The native cart (``cart_c``) is a source FMU
 (``sources/cart.c``) whose binary is compiled here by FMPy's CMake project with the
 system compiler; the sources stay in the FMU so that another platform can rebuild it.
 """
@@ -23,7 +23,9 @@ import uuid
 import zipfile
 from pathlib import Path
 
-from ikf.errors import CosimError
+from ikf.core.errors import CosimError
+from ikf.cosim.bundle import stage_bundle
+from ikf.cosim.fmu_support import CONFIG_FILE
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -32,17 +34,6 @@ ROOT = HERE.parent
 KINDS = {"estimator": "estimator_slave.py", "sensor": "sensor_slave.py", "odometry": "odometry_slave.py",
          "rig": "rig_slave.py", "cart_c": None}
 
-_CORE = ("cosim/__init__.py", "cosim/fmu_support.py", "ikf/__init__.py", "ikf/errors.py", "ikf/checks.py",
-         "models/__init__.py", "models/sensor.py", "models/noise_table.py")
-_READINGS = ("models/readings.py",)  # NumPy only: the sensor and odometry FMUs need no python-control
-_RIG = _READINGS + ("models/rig.py", "models/log.py", "models/odometry.py", "models/scenarios.py")
-#: Project modules bundled into each Python FMU (what its slave imports, transitively).
-BUNDLES = {
-    "estimator": _CORE + ("estimation/__init__.py", "estimation/ikf.py", "estimation/noise.py"),
-    "sensor": _CORE + _READINGS,
-    "odometry": _CORE + _READINGS + ("models/odometry.py",),
-    "rig": _CORE + _RIG,
-}
 #: Build-time parameters each kind accepts through ``**params``.
 BUILD_PARAMS = {
     "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2"},
@@ -101,16 +92,16 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, **params) -> P
 
 def _config(kind: str, sensor, table, params: dict) -> dict:
     """What the build fixes inside the FMU (``ikf_fmu.json``)."""
-    from models.defaults import default_noise_table, default_sensor
+    from ikf.models.defaults import default_noise_table, default_sensor
 
     sensor = default_sensor() if sensor is None else sensor
     table = default_noise_table() if table is None else table
     config = {"kind": kind, "sensor": sensor.to_dict(), "noise_table": table.to_dict()}
     if kind == "estimator":
-        from estimation.noise import pooled_r
-        from estimation.study import default_q
-        from models.rig import RigParams
-        from models.scenarios import PaperScenario
+        from ikf.core.noise import pooled_r
+        from ikf.estimation.study import default_q
+        from ikf.models.rig import RigParams
+        from ikf.core.scenarios import PaperScenario
 
         scenario = PaperScenario()
         config.update(q_m2=params.get("q_m2", None), r_m2=params.get("r_m2", None),
@@ -127,40 +118,26 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
 def _build_python(kind: str, output: Path, config: dict) -> Path:
     from pythonfmu import FmuBuilder
 
-    # Import the real modules first, so that the staged copies (a subset of each
-    # package) never shadow them in this process.
-    import cosim.fmu_support  # noqa: F401
-    import estimation.ikf  # noqa: F401
-    import estimation.noise  # noqa: F401
-    import models.readings  # noqa: F401
-    import models.rig  # noqa: F401
-
-    with tempfile.TemporaryDirectory(prefix="ikf_fmu_") as tmp:
+    with tempfile.TemporaryDirectory(prefix="ikf_fmu_", dir=output.parent) as tmp:
         stage = Path(tmp)
-        script = stage / KINDS[kind]
-        shutil.copy2(HERE / KINDS[kind], script)
-        packages = set()
-        for relative in BUNDLES[kind]:
-            target = stage / relative
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / relative, target)
-            packages.add(stage / Path(relative).parts[0])
+        bundle = stage_bundle(HERE / KINDS[kind], stage)
         # A GUID that is a digest of what the FMU carries: the same build, the same GUID.
         digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
-        for relative in (KINDS[kind],) + BUNDLES[kind]:
-            digest.update((stage / relative).read_bytes())
+        digest.update(bundle.digest.encode())
         config = dict(config, guid=str(uuid.UUID(bytes=digest.digest()[:16], version=5)))
-        (stage / "ikf_fmu.json").write_text(json.dumps(config, indent=1), encoding="utf-8")
-        added = str(stage) not in sys.path
+        (stage / CONFIG_FILE).write_text(json.dumps(config, indent=1), encoding="utf-8")
         try:
-            FmuBuilder.build_FMU(script, dest=output, project_files=sorted(packages) + [stage / "ikf_fmu.json"],
+            FmuBuilder.build_FMU(bundle.script, dest=output, project_files=[bundle.package, stage / CONFIG_FILE],
                                  **_CAPABILITIES)
-        except (OSError, ValueError, TypeError, KeyError) as exc:
+        except (OSError, ValueError, TypeError, KeyError, ImportError) as exc:
             raise CosimError(f"building the {kind} FMU failed: {exc}") from exc
         finally:
-            # pythonfmu puts the script's folder on sys.path and imports it as a module.
-            if added and str(stage) in sys.path:
+            # pythonfmu imported the staged script (and so the private package) from the
+            # stage's folder: forget them, the folder is about to go.
+            if str(stage) in sys.path:
                 sys.path.remove(str(stage))
+            for name in [m for m in sys.modules if m == bundle.script.stem or m.split(".")[0] == bundle.name]:
+                del sys.modules[name]
     return output
 
 

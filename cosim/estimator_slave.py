@@ -1,35 +1,35 @@
-"""The estimator FMU: a thin FMI 2.0 co-simulation shell around :func:`estimation.ikf.step`.
+"""The estimator FMU: a thin FMI 2.0 co-simulation shell around :func:`ikf.core.kalman.step`.
 
 Inputs ``v_odo`` (m/s) and ``ir_voltage`` (V). Outputs ``x_hat``, ``err_hat``, ``P``,
 ``K``, ``bin`` (the active bin, whose R was used), ``innovation``, ``observed`` (plus
 ``reading_bin``, ``x_dr``, ``ir_distance``, ``R``). ``noise_mode``: 0 constant ``R_const``
 (the conventional filter), 1 R of the bin the predicted position falls in (the proposed
-filter of ``ikf simulate``: :func:`estimation.ikf.step_r` on
-``BinnedR.prediction_rule``, as :func:`estimation.ikf.filter_pass` does), 2 R of the
+filter of ``ikf simulate``: :func:`ikf.core.kalman.step_r` on
+``BinnedR.prediction_rule``, as :func:`ikf.estimation.filtering.filter_pass` does), 2 R of the
 reading's own bin (the paper's literal rule). A reading is missed (``observed`` false,
 ``bin`` -1, ``R`` NaN, the prior carried over) when its voltage is unusable or its R is
-not finite (NaN or inf), as :func:`estimation.ikf.step_r` and :func:`estimation.ikf.step`
+not finite (NaN or inf), as :func:`ikf.core.kalman.step_r` and :func:`ikf.core.kalman.step`
 decide; ``reading_bin`` still names the bin of a usable voltage.
 
 A bad parameter (Q <= 0, decreasing edges, an unknown noise mode, ...) is logged with
 status error at ``fmi2ExitInitializationMode`` (naming it), and every ``fmi2DoStep``
 then returns ``fmi2Discard`` with the same message and the outputs are NaN. (pythonfmu
 0.7.0 can return ``fmi2Error`` only by raising, which it reports as ``fmi2Fatal`` and
-which leaves its wrapper pointing at a released instance: see :mod:`cosim.fmu_support`.)
+which leaves its wrapper pointing at a released instance: see :mod:`ikf.cosim.fmu_support`.)
 
 Timing (a sampled unit with direct feedthrough from the voltage): at communication point
 ``t_k`` the state holds the dead-reckoned position ``x_dr(k)`` and the prior ``(e, P)``
 of sample ``k``. The outputs at ``t_k`` are one filter cycle on the *current* inputs,
 computed when they are read: ``z(k) = x_dr(k) - x_ir(k)`` with ``x_ir`` the inverse
 sensor curve of ``ir_voltage(k)``, R from the noise model, then
-:func:`estimation.ikf.step`; ``x_hat(k) = x_dr(k) - e_post(k)``. ``do_step(t_k, h)``
+:func:`ikf.core.kalman.step`; ``x_hat(k) = x_dr(k) - e_post(k)``. ``do_step(t_k, h)``
 commits that cycle: ``x_dr(k+1) = x_dr(k) + h v_odo(k)`` (the paper's eq. (1)) and the
 prior of ``k+1`` is ``step``'s prediction (Q is per step). With ``x_dr(0) = x0``, this is
-row by row what :func:`estimation.study.estimate` computes on a log.
+row by row what :func:`ikf.estimation.study.estimate` computes on a log.
 
-The code that runs here needs NumPy only: the filter (:mod:`estimation.ikf`), the noise
-models (:mod:`estimation.noise`), the sensor curve and table (:mod:`models.sensor`,
-:mod:`models.noise_table`) travel in the FMU's resources. The sensor curve and the number
+The code that runs here needs NumPy only: the filter (:mod:`ikf.estimation.filtering`), the noise
+models (:mod:`ikf.core.noise`), the sensor curve and table (:mod:`ikf.core.sensor`,
+:mod:`ikf.core.noise_table`) travel in the FMU's resources. The sensor curve and the number
 of bins are fixed at build time; Q, the noise mode, the constant R, and each bin's edges,
 mean and std are parameters (tunable).
 """
@@ -43,12 +43,12 @@ import numpy as np
 from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 
-from cosim import fmu_support as fs
-from estimation.ikf import predicted_bin, step, step_r
-from estimation.noise import BinnedR, ConstantR, observe
-from ikf.errors import IkfError
-from models.noise_table import NoiseTable
-from models.sensor import SensorCurve
+from ikf.cosim import fmu_support as fs
+from ikf.core.kalman import predicted_bin, step, step_r
+from ikf.core.noise import BinnedR, ConstantR, observe
+from ikf.core.errors import IkfError
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import SensorCurve
 
 #: Values of the ``noise_mode`` parameter: constant R (the conventional filter), R of the
 #: bin the filter predicts (the proposed filter, as ``ikf simulate``), R of the reading's bin
@@ -62,7 +62,7 @@ _LAST_OBSERVED: dict = {}
 
 
 def _observe(key, voltage: float, sensor, table):
-    """``estimation.noise.observe`` of one reading, memoised on the last reading per model."""
+    """``ikf.core.noise.observe`` of one reading, memoised on the last reading per model."""
     last = _LAST_OBSERVED.get(key)
     if last is not None and last[0] == voltage:  # NaN never matches: recomputed, as it should
         return last[1]
@@ -192,7 +192,7 @@ class IkfEstimator(Fmi2Slave):
             except IkfError as exc:
                 problems.append(f"parameters edges_v/mean_v/std_v: {exc}")
             if binned is not None and self.noise_mode == PER_BIN_R and not np.isfinite(binned.r_bins).all():
-                # The prediction rule needs every bin's R (as estimation.ikf.filter_pass checks).
+                # The prediction rule needs every bin's R (as ikf.estimation.filtering.filter_pass checks).
                 k = int(np.argmin(np.isfinite(binned.r_bins)))
                 problems.append(f"parameter std_v[{k}] = {self.std_v[k]!r} V gives bin {k} an R that is not "
                                 "finite; noise_mode 1 needs a finite R in every bin")

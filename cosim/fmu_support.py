@@ -240,8 +240,8 @@ class NoiseStream:
     """One seeded stream of standard normals, one draw per sample, with its ``seed``/``run`` parameters.
 
     The sensor and odometry FMUs each own one: stream ``index`` of ``generators(seed, run)``
-    (``models.readings.noise_generators``: 0 odometry, 1 IR), so that sample ``k`` of a
-    co-simulation sees the ``k``-th draw, as ``models.rig.simulate_batch`` draws them. The
+    (``ikf.core.readings.noise_generators``: 0 odometry, 1 IR), so that sample ``k`` of a
+    co-simulation sees the ``k``-th draw, as ``ikf.models.rig.simulate_batch`` draws them. The
     draw of the current sample is made once, when first needed, and consumed by
     :meth:`advance` whether or not anybody read it. (A helper object, not a base class:
     pythonfmu needs each slave to be a literal ``class Name(Fmi2Slave):``.)

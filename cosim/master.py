@@ -5,8 +5,8 @@ Two layers, kept apart:
 - :class:`_Unit`, the thin FMI layer: one FMI 2.0 co-simulation instance (an
   :class:`fmpy.fmi2.FMU2Slave`), preallocated value-reference and value buffers, every
   call's status checked (FMPy raises on anything worse than a warning) and turned into a
-  :class:`~ikf.errors.CosimError` that names the FMU, the call and what the FMU logged.
-- :func:`run_system`, the Pythonic layer: checks a :class:`~cosim.system.System` against
+  :class:`~ikf.core.errors.CosimError` that names the FMU, the call and what the FMU logged.
+- :func:`run_system`, the Pythonic layer: checks a :class:`~ikf.cosim.system.System` against
   the FMUs' model descriptions (every problem collected first), orders the FMUs, runs
   them, and returns an immutable :class:`CosimResult`.
 
@@ -37,15 +37,8 @@ from typing import Mapping
 
 import numpy as np
 
-# Import the whole packages the master uses *before* any FMU is loaded: a Python FMU
-# puts its bundled subset of these packages on sys.path, and a package first imported
-# from there would lack the modules the FMU does not carry (estimation.metrics, ...).
-import estimation.metrics  # noqa: F401
-import estimation.noise  # noqa: F401
-import models.readings  # noqa: F401
-import models.scenarios  # noqa: F401
-from cosim.system import Connection, FmuSpec, Signal, System, connection_label
-from ikf.errors import CosimError
+from ikf.cosim.system import Connection, FmuSpec, Signal, System, connection_label
+from ikf.core.errors import CosimError
 
 _STATUS = ["ok", "warning", "discard", "error", "fatal", "pending"]
 _TYPES = ("Real", "Integer", "Boolean")
@@ -77,6 +70,10 @@ class CosimResult:
     system: System
     wall_time_s: float
 
+    def __reduce__(self):  # picklable (e.g. back from a worker process), values stay read-only
+        return (_result, (self.time_s, dict(self.values), None if self.metrics is None else dict(self.metrics),
+                          self.truth, self.system, self.wall_time_s))
+
     @property
     def real_time_factor(self) -> float:
         """Simulated time over wall-clock time."""
@@ -92,7 +89,7 @@ class CosimResult:
 
     def to_json(self) -> dict:
         """The figures, in the names of ``ikf run --json`` (``filters`` -> name -> metric)."""
-        from estimation.metrics import METRIC_NAMES
+        from ikf.estimation.metrics import METRIC_NAMES
 
         out = {"system": self.system.name, "steps": int(self.time_s.size), "step_s": self.system.step_s,
                "stop_s": self.system.stop_s,
@@ -101,6 +98,14 @@ class CosimResult:
             out["filters"] = {name: {m: float(getattr(metrics, m)) for m in METRIC_NAMES}
                               for name, metrics in self.metrics.items()}
         return out
+
+
+def _result(time_s, values, metrics, truth, system, wall_time_s) -> CosimResult:
+    for array in (time_s, truth, *values.values()):
+        if array is not None:
+            array.setflags(write=False)
+    return CosimResult(time_s, MappingProxyType(values), None if metrics is None else MappingProxyType(metrics),
+                       truth, system, wall_time_s)
 
 
 _ROUTES: dict = {}
@@ -508,7 +513,7 @@ def _metrics(system: System, units: dict[str, _Unit], values: dict):
     """Metrics of every estimate against the truth, as ``ikf run`` computes them."""
     if system.truth is None:
         return None, None
-    from estimation.metrics import compute_metrics
+    from ikf.estimation.metrics import compute_metrics
 
     signal: Signal = system.truth
     key = f"{signal.fmu}.{signal.var}"
@@ -519,7 +524,7 @@ def _metrics(system: System, units: dict[str, _Unit], values: dict):
     for name in _estimate_names(system, units):
         unit = units[name]
         steps = truth.size
-        # Per-bin figures by the bin of the *reading*, as estimation.study's metrics: ``bin``
+        # Per-bin figures by the bin of the *reading*, as ikf.estimation.study's metrics: ``bin``
         # is the bin whose R was used, which for noise_mode 1 is the predicted position's.
         bins = values.get(f"{name}.reading_bin", values.get(f"{name}.bin", np.full(steps, -1.0))).astype(np.intp)
         observed = values.get(f"{name}.observed", np.ones(steps)).astype(bool)
@@ -539,11 +544,11 @@ def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) ->
     bin) and ``conventional`` (constant pooled R), from the scenario's start with
     ``P0 = (0.01 m)^2`` and the odometry model's Q, and writes the set-up as
     ``paper.toml`` there. Run ``run`` of seed ``seed`` equals run ``run`` of
-    ``estimation.study.run_study(StudyConfig(rig, runs > run, seed=seed))``.
+    ``ikf.estimation.study.run_study(StudyConfig(rig, runs > run, seed=seed))``.
     """
-    from cosim.build import build_fmu
-    from cosim.system import to_toml
-    from models.scenarios import PaperScenario
+    from ikf.cosim.build import build_fmu
+    from ikf.cosim.system import to_toml
+    from ikf.core.scenarios import PaperScenario
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -583,7 +588,7 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
     """
     from fmpy import read_model_description
 
-    from cosim.build import build_fmu
+    from ikf.cosim.build import build_fmu
 
     plant = Path(plant)
     if not plant.is_file():

@@ -1,9 +1,9 @@
-"""The odometry FMU: true velocity in, low-cost velocity out, from :mod:`models.odometry`.
+"""The odometry FMU: true velocity in, low-cost velocity out, from :mod:`ikf.core.odometry`.
 
-Output ``v_odo = models.odometry.odometry_velocity(v_true, n_k, params)`` computed when
+Output ``v_odo = ikf.core.odometry.odometry_velocity(v_true, n_k, params)`` computed when
 read from the current input (direct feedthrough), ``n_k`` the k-th standard normal of
-the odometry stream of ``models.readings.noise_generators(seed, run)``, one draw per sample
-(as ``models.rig.simulate_batch`` draws them). The error model's noise std, bias and
+the odometry stream of ``ikf.core.readings.noise_generators(seed, run)``, one draw per sample
+(as ``ikf.models.rig.simulate_batch`` draws them). The error model's noise std, bias and
 scale error are tunable parameters.
 """
 
@@ -14,9 +14,9 @@ import math
 from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 
-from cosim import fmu_support as fs
-from models.odometry import OdometryParams, odometry_velocity
-from models.readings import noise_generators
+from ikf.cosim import fmu_support as fs
+from ikf.core.odometry import OdometryParams, odometry_velocity
+from ikf.core.readings import noise_generators
 
 
 class IkfOdometry(Fmi2Slave):

@@ -1,16 +1,16 @@
-"""The rig FMU: the rail cart of :mod:`models.rig`, with the paper's motion or a drive input.
+"""The rig FMU: the rail cart of :mod:`ikf.models.rig`, with the paper's motion or a drive input.
 
-``mode = 1`` (default): the cart follows :meth:`models.scenarios.PaperScenario.drive`,
+``mode = 1`` (default): the cart follows :meth:`ikf.core.scenarios.PaperScenario.drive`,
 the scenario's per-sample accelerations, through the exact zero-order-hold cart
-``models.rig.cart_system(dt_s)``; a communication step must then be a whole number of
-the scenario's samples (the profile is defined on that grid), anything else is refused.
+(:func:`ikf.core.cart.cart_matrices`, equal to ``ikf.models.rig.cart_system``); a
+communication step must then be a whole number of the scenario's samples (the profile is defined on that grid), anything else is refused.
 ``mode = 0``: the cart is driven by the ``drive`` input (m/s^2, held over the step),
-through ``cart_system(h)`` for the step ``h``.
+through the same cart for the step ``h``.
 
 Outputs at ``t_k`` are the state at ``t_k`` (no direct feedthrough): ``x`` (distance of
 the reflector from the sensor, m), ``v`` (m/s), ``x_ref`` (the encoder's reading, the
 ground truth of the paper) and ``a`` (the acceleration applied over the next step).
-Needs python-control (the cart model), unlike the estimator FMU.
+Needs NumPy only, like the other Python FMUs.
 """
 
 from __future__ import annotations
@@ -21,9 +21,10 @@ import numpy as np
 from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 
-from cosim import fmu_support as fs
-from models.rig import cart_system, encoder_reading
-from models.scenarios import PaperScenario
+from ikf.cosim import fmu_support as fs
+from ikf.core.cart import cart_matrices
+from ikf.core.readings import encoder_reading
+from ikf.core.scenarios import PaperScenario
 
 DRIVE_INPUT, PAPER_PROFILE = 0, 1
 _SCENARIO_FIELDS = (("start_m", "m", "start distance (also the start in drive mode)"),
@@ -96,8 +97,7 @@ class IkfRig(Fmi2Slave):
 
     def _cart(self, step_s: float):
         if step_s not in self._matrices:
-            cart = cart_system(step_s)
-            self._matrices[step_s] = (np.asarray(cart.A), np.asarray(cart.B))
+            self._matrices[step_s] = cart_matrices(step_s)
         return self._matrices[step_s]
 
     def _accel(self) -> float:

@@ -1,10 +1,10 @@
-"""The IR sensor FMU: the sensor curve plus its voltage-binned noise, from :mod:`models.rig`.
+"""The IR sensor FMU: the sensor curve plus its voltage-binned noise, from :mod:`ikf.models.rig`.
 
 Input ``distance`` (m, reflector from the sensor), output ``voltage`` (V), computed when
-read from the current input (direct feedthrough): ``models.readings.ir_reading(distance, n_k,
+read from the current input (direct feedthrough): ``ikf.core.readings.ir_reading(distance, n_k,
 sensor, table)`` with ``n_k`` the k-th standard normal of the IR stream of
-``models.readings.noise_generators(seed, run)``, one draw per sample, so sample ``k`` of a
-co-simulation sees the noise of row ``k`` of ``models.rig.simulate_batch`` for the same
+``ikf.core.readings.noise_generators(seed, run)``, one draw per sample, so sample ``k`` of a
+co-simulation sees the noise of row ``k`` of ``ikf.models.rig.simulate_batch`` for the same
 seed and run. The curve and the table are the build's (``--table``); ``seed`` and ``run``
 are parameters.
 """
@@ -16,10 +16,10 @@ import math
 from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 
-from cosim import fmu_support as fs
-from models.noise_table import NoiseTable
-from models.readings import ir_reading, noise_generators
-from models.sensor import SensorCurve
+from ikf.cosim import fmu_support as fs
+from ikf.core.noise_table import NoiseTable
+from ikf.core.readings import ir_reading, noise_generators
+from ikf.core.sensor import SensorCurve
 
 
 class IkfSensor(Fmi2Slave):

@@ -15,8 +15,8 @@ import zipfile
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement, register_namespace, tostring
 
-from cosim.system import System
-from ikf.errors import CosimError
+from ikf.cosim.system import System
+from ikf.core.errors import CosimError
 
 SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"

@@ -29,7 +29,7 @@ looks). A source written ``der(x)`` is the master's backward finite difference o
 ``x`` (for a plant without a velocity output). A destination that is a parameter is set
 once, in initialisation mode, from the source's initial value (e.g. the estimator's start
 ``x0`` from the plant's initial position). Every problem in a description is collected
-and reported together as one :class:`~ikf.errors.CosimError`; a key the format does not
+and reported together as one :class:`~ikf.core.errors.CosimError`; a key the format does not
 know (``stpo``, ``parameter``, ``[[connection]]``) is a problem, at every level, so that a
 misspelling never silently runs a different system. Connections are numbered from 1, in
 file order, in every message.
@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
-from ikf.errors import CosimError
+from ikf.core.errors import CosimError
 
 #: The keys each table of a system description accepts (anything else is refused).
 TOP_KEYS = ("system", "fmus", "connections")

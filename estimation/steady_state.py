@@ -8,7 +8,7 @@ against what its error variance would actually be with that bin's noise: where t
 paper's argument (a constant R trusts the sensor too much where it is noisy) shows up in
 numbers.
 
-The symbolic work (DARE, automatic differentiation) is in :mod:`estimation.symbolic`;
+The symbolic work (DARE, automatic differentiation) is in :mod:`ikf.estimation.symbolic`;
 this module checks inputs, derives the per-bin figures and keeps them in immutable
 values. Units SI: m, s, m^2; the bias state of the drift model in m/s.
 """
@@ -22,11 +22,11 @@ from typing import NamedTuple
 import numpy as np
 from scipy import linalg
 
-from ikf.checks import check_scalar
-from ikf.errors import ModelError
-from estimation.noise import bin_r, pooled_r
-from models.noise_table import NoiseTable
-from models.sensor import SensorCurve
+from ikf.core.checks import check_scalar
+from ikf.core.errors import ModelError
+from ikf.core.noise import bin_r, pooled_r
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import SensorCurve
 
 #: Default spectral density of the drift model's bias random walk, (m/s)^2 per s: the
 #: per-step variance is this times dt. 1e-6 (m/s)^2/s lets the bias wander about
@@ -43,7 +43,7 @@ def default_q_bias(dt_s: float) -> float:
 
 
 # -- model checks ---------------------------------------------------------------------
-#: The error models, by the name the command line uses (equations in :mod:`estimation.symbolic`).
+#: The error models, by the name the command line uses (equations in :mod:`ikf.estimation.symbolic`).
 MODELS = ("random-walk", "drift")
 
 
@@ -57,7 +57,7 @@ def check_model(model: str) -> str:
 def model_matrices(model: str, q_m2, q_bias, dt_s, array=None):
     """``F (n, n), H (1, n), Q_m (n, n)`` of an error model.
 
-    The one statement of the two models (equations in :mod:`estimation.symbolic`):
+    The one statement of the two models (equations in :mod:`ikf.estimation.symbolic`):
     random walk ``F = [[1]], H = [[1]], Q_m = [[Q]]``; drift ``F = [[1, dt], [0, 1]],
     H = [[1, 0]], Q_m = diag(Q, Q_b)``.
 
@@ -72,7 +72,7 @@ def model_matrices(model: str, q_m2, q_bias, dt_s, array=None):
         Sampling time, s (unused by the random walk).
     array : callable, optional
         Builds a matrix from nested lists of entries; default NumPy float arrays.
-        :mod:`estimation.symbolic` passes ``casadi.blockcat`` so that the entries can be
+        :mod:`ikf.estimation.symbolic` passes ``casadi.blockcat`` so that the entries can be
         CasADi symbols (this module never imports CasADi).
 
     Returns
@@ -159,7 +159,7 @@ def _check_inputs(model: str, q_m2, q_bias, dt_s) -> tuple[float, float, float]:
 
 
 def _checked(name: str, value, unit: str, *, strict: bool = True) -> float:
-    """:func:`ikf.checks.check_scalar` with one message for every bad value, unit included:
+    """:func:`ikf.core.checks.check_scalar` with one message for every bad value, unit included:
     ``"NAME must be finite and > 0 UNIT, got VALUE"`` (``>= 0`` unless ``strict``)."""
     try:
         return check_scalar(name, value, positive=strict, nonnegative=not strict, error=ModelError)
@@ -173,7 +173,7 @@ def _checked(name: str, value, unit: str, *, strict: bool = True) -> float:
 # -- one R ---------------------------------------------------------------------------
 def steady_state(r_m2, q_m2, *, model: str = "random-walk", dt_s: float = 0.01, q_bias=None,
                  method: str | None = None):
-    """Checked steady state of one model for one R: :class:`estimation.symbolic.SteadyState`.
+    """Checked steady state of one model for one R: :class:`ikf.estimation.symbolic.SteadyState`.
 
     Parameters
     ----------
@@ -195,7 +195,7 @@ def steady_state(r_m2, q_m2, *, model: str = "random-walk", dt_s: float = 0.01, 
         Non-positive or non-finite Q, R, dt; a drift model that is undetectable or not
         stabilisable; a root finder that does not converge.
     """
-    from estimation import symbolic
+    from ikf.estimation import symbolic
 
     q, qb, dt = _check_inputs(model, q_m2, q_bias, dt_s)
     r = _checked("R", r_m2, "m^2")
@@ -458,7 +458,7 @@ def gain_table(sensor: SensorCurve, table: NoiseTable, q_m2: float, *, model: st
                method: str | None = None) -> GainTable:
     """Steady-state gain, covariance, pole, settling and sensitivities for every bin.
 
-    Each bin's R is :func:`estimation.noise.bin_r` (m^2): the bin's voltage variance
+    Each bin's R is :func:`ikf.core.noise.bin_r` (m^2): the bin's voltage variance
     carried into distance through the curve's slope at the bin mean.
 
     Parameters
@@ -468,7 +468,7 @@ def gain_table(sensor: SensorCurve, table: NoiseTable, q_m2: float, *, model: st
         Every bin must have samples (``count > 0``).
     q_m2 : float
         Position-error process noise per step, m^2, > 0 (the study's default is
-        :func:`estimation.study.default_q`).
+        :func:`ikf.estimation.study.default_q`).
     model : {"random-walk", "drift"}
         The paper's scalar error model, or the two-state error + velocity-bias model.
     dt_s : float
@@ -477,7 +477,7 @@ def gain_table(sensor: SensorCurve, table: NoiseTable, q_m2: float, *, model: st
         Drift model only: bias random-walk variance per step, (m/s)^2; default
         :func:`default_q_bias`.
     r_conventional_m2 : float, optional
-        The conventional filter's constant R; default :func:`estimation.noise.pooled_r`.
+        The conventional filter's constant R; default :func:`ikf.core.noise.pooled_r`.
     method : {"closed-form", "rootfinder"}, optional
         DARE solver (default: closed form for the random walk, root finder otherwise).
 
@@ -491,7 +491,7 @@ def gain_table(sensor: SensorCurve, table: NoiseTable, q_m2: float, *, model: st
         Q, R or dt not finite and positive; a bin without samples; a drift model that is
         undetectable or not stabilisable.
     """
-    from estimation import symbolic
+    from ikf.estimation import symbolic
 
     q, qb, dt = _check_inputs(model, q_m2, q_bias, dt_s)
     empty = np.flatnonzero(table.count == 0)
@@ -525,13 +525,13 @@ def _prior_sequences(gt: GainTable, j: int, p0: np.ndarray, steps: int) -> np.nd
     """
     r = gt.bins[j].r
     if gt.model == "random-walk":
-        # The scalar recursion is the filter's own (estimation.ikf), run on a zero log.
-        from estimation.ikf import filter_pass
+        # The scalar recursion is the filter's own (ikf.estimation.filtering), run on a zero log.
+        from ikf.estimation.filtering import filter_pass
 
         starts = p0[:, 0, 0]
         res = filter_pass(np.zeros((steps + 1, starts.size)), r, gt.q, 0.0, starts)
         return res.p_prior[:, :, None, None]
-    from estimation import symbolic
+    from ikf.estimation import symbolic
 
     theta = (r, gt.q, gt.q_bias, gt.dt)
     return np.stack([symbolic.riccati_iterate(gt.model, p, theta, steps) for p in p0], axis=1)

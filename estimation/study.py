@@ -2,7 +2,7 @@
 
 :func:`estimate` is the one path from a log to an estimate: readings -> observations
 (bins, missed readings) -> dead reckoning -> ``z`` -> the noise model's R sequence ->
-one :func:`~estimation.ikf.filter_pass`. The command line, the report and the
+one :func:`~ikf.estimation.filtering.filter_pass`. The command line, the report and the
 co-simulation comparison all go through it.
 
 :func:`run_study` is the paper's Table 1 as a Monte Carlo study: the scenario simulated
@@ -18,18 +18,18 @@ from typing import NamedTuple
 import numpy as np
 from scipy import optimize
 
-from ikf.checks import check_scalar
-from ikf.errors import LogError, ModelError
-from estimation.ikf import FilterResult, filter_pass
-from estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
-from estimation.noise import BinnedR, ConstantR, NoiseModel, Observations, OracleR, bin_r, observe, pooled_r
-from models.calibration import check_units
-from models.log import Log
-from models.noise_table import NoiseTable
-from models.odometry import OdometryParams, dead_reckoning, odometry_step_variance
-from models.rig import RigParams, simulate_batch, trajectory
-from models.scenarios import PaperScenario
-from models.sensor import SensorCurve
+from ikf.core.checks import check_scalar
+from ikf.core.errors import LogError, ModelError
+from ikf.estimation.filtering import FilterResult, filter_pass
+from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
+from ikf.core.noise import BinnedR, ConstantR, NoiseModel, Observations, OracleR, bin_r, observe, pooled_r
+from ikf.models.calibration import check_units
+from ikf.models.log import Log
+from ikf.core.noise_table import NoiseTable
+from ikf.core.odometry import OdometryParams, dead_reckoning, odometry_step_variance
+from ikf.models.rig import RigParams, simulate_batch, trajectory
+from ikf.core.scenarios import PaperScenario
+from ikf.core.sensor import SensorCurve
 
 #: The paper's Table 1 (simulation) and Table 2 (experiment), error values in cm.
 PAPER_TABLE1_CM = {"conventional": -3.1809, "proposed": -0.60322}
@@ -360,7 +360,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
-    default odometry error model (:class:`~models.odometry.OdometryParams`) applied to
+    default odometry error model (:class:`~ikf.core.odometry.OdometryParams`) applied to
     the log's own velocities and median time step; R defaults to the pooled variance.
     """
     check_units(log.x_ref_m, log.voltage_v, LogError)

@@ -1,6 +1,6 @@
 """Does the filter's covariance tell the truth? P(k) against the Monte Carlo error variance.
 
-Along the paper's scenario (a :func:`estimation.study.run_study` result, runs on the
+Along the paper's scenario (a :func:`ikf.estimation.study.run_study` result, runs on the
 trailing axis), for each filter:
 
 - the mean over runs of the filter's own posterior variance :math:`\\bar P(k)`;
@@ -25,8 +25,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy import stats
 
-from ikf.checks import check_scalar
-from ikf.errors import ModelError
+from ikf.core.checks import check_scalar
+from ikf.core.errors import ModelError
 
 
 class FilterTruth(NamedTuple):
@@ -142,7 +142,7 @@ def covariance_truthfulness(study_result, filters=("conventional", "proposed"), 
 
     Parameters
     ----------
-    study_result : estimation.study.StudyResult
+    study_result : ikf.estimation.study.StudyResult
         A Monte Carlo study (batch arrays of shape (T, runs)).
     filters : sequence of str
         Names in ``study_result.estimates``.

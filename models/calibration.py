@@ -2,8 +2,8 @@
 
 Input: pairs of reference distance (from the encoder on the toothed rail) and sensor
 voltage, as recorded while the cart moves slowly along the rail. Output: a
-:class:`~models.sensor.SensorCurve` fitted on the valid far branch and a
-:class:`~models.noise_table.NoiseTable` with per-voltage-bin statistics.
+:class:`~ikf.core.sensor.SensorCurve` fitted on the valid far branch and a
+:class:`~ikf.core.noise_table.NoiseTable` with per-voltage-bin statistics.
 
 Real logs contain targets closer than the curve's peak (the fold-back branch) and
 one-sided spikes from the emitter's current bursts, so the fit
@@ -25,10 +25,10 @@ from typing import NamedTuple
 import numpy as np
 from scipy import stats
 
-from ikf.checks import check_array, check_scalar
-from ikf.errors import CalibrationError, SensorModelError
-from models.noise_table import NoiseTable, bin_of
-from models.sensor import SensorCurve
+from ikf.core.checks import check_array, check_scalar
+from ikf.core.errors import CalibrationError, SensorModelError
+from ikf.core.noise_table import NoiseTable, bin_of
+from ikf.core.sensor import SensorCurve
 
 #: The paper's binning: 10 equal intervals over 0.56-2.44 V.
 PAPER_BINS = 10

@@ -24,9 +24,9 @@ from importlib import resources
 import numpy as np
 from scipy import interpolate
 
-from models.calibration import PAPER_BINS, PAPER_VMAX_V, PAPER_VMIN_V, std_confidence_interval
-from models.noise_table import NoiseTable
-from models.sensor import SensorCurve
+from ikf.models.calibration import PAPER_BINS, PAPER_VMAX_V, PAPER_VMIN_V, std_confidence_interval
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import SensorCurve
 
 DATASHEET_FILE = "sharp-gp2y0a02yk0f-datasheet.csv"
 #: Near end of the valid branch on the datasheet (the peak lies at about 15 cm).
@@ -46,7 +46,7 @@ DEFAULT_TABLE_SOURCE = (
 
 def datasheet_points() -> tuple[np.ndarray, np.ndarray]:
     """Distances (m) and white-reflector voltages (V) read off Sharp's datasheet curve."""
-    text = resources.files("models").joinpath("data", DATASHEET_FILE).read_text()
+    text = resources.files("ikf.models").joinpath("data", DATASHEET_FILE).read_text()
     rows = [line.split(",") for line in text.splitlines() if line and not line.startswith(("#", "distance"))]
     distance_cm = np.array([float(r[0]) for r in rows])
     voltage = np.array([float(r[1]) for r in rows])

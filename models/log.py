@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ikf.errors import LogError
+from ikf.core.errors import LogError
 
 
 def _column(name: str, value, shape, allow_nan: bool) -> np.ndarray:

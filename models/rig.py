@@ -9,7 +9,7 @@ Blocks, connected by named signals with :func:`control.interconnect`::
 - **cart**: a discrete-time double integrator (position, velocity) driven by an
   acceleration, the exact zero-order-hold discretisation of :math:`\\ddot x = a`;
 - **encoder**: the ideal position quantised to its resolution;
-- **odometry**: :func:`models.odometry.odometry_velocity`;
+- **odometry**: :func:`ikf.core.odometry.odometry_velocity`;
 - **IR sensor**: the noise-free curve plus voltage noise whose standard deviation is the
   noise table's for the bin the noise-free voltage falls in. The reflector's distance from
   the sensor is the cart's position.
@@ -27,14 +27,14 @@ from typing import NamedTuple
 import control
 import numpy as np
 
-from ikf.checks import check_scalar
-from ikf.errors import InputValueError
-from models.log import Log
-from models.noise_table import NoiseTable
-from models.odometry import OdometryParams, odometry_velocity
-from models.readings import encoder_reading, ir_distance_variance, ir_reading, noise_generators
-from models.scenarios import PaperScenario
-from models.sensor import SensorCurve
+from ikf.core.checks import check_scalar
+from ikf.core.errors import InputValueError
+from ikf.models.log import Log
+from ikf.core.noise_table import NoiseTable
+from ikf.core.odometry import OdometryParams, odometry_velocity
+from ikf.core.readings import encoder_reading, ir_distance_variance, ir_reading, noise_generators
+from ikf.core.scenarios import PaperScenario
+from ikf.core.sensor import SensorCurve
 
 
 class RigParams(NamedTuple):

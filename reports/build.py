@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from importlib import resources
 
-from models.defaults import DATASHEET_FILE
-from reports.content import CALIBRATION_STREAM, STEPS, ReportInputs, build_content
-from reports.progress import Progress
-from reports.provenance import (Provenance, canonical_json_sha256, input_file, package_versions,
+from ikf.models.defaults import DATASHEET_FILE
+from ikf.reports.content import CALIBRATION_STREAM, STEPS, ReportInputs, build_content
+from ikf.reports.progress import Progress
+from ikf.reports.provenance import (Provenance, canonical_json_sha256, input_file, package_versions,
                                 python_description, report_date)
 
 #: Pages' progress steps: one per section and one for writing the file.
@@ -20,7 +20,7 @@ PAGE_STEPS = 9
 
 def builtin_curve_path():
     """The datasheet points the built-in sensor is made from (an input of every default report)."""
-    return resources.files("models").joinpath("data", DATASHEET_FILE)
+    return resources.files("ikf.models").joinpath("data", DATASHEET_FILE)
 
 
 def provenance(inputs: ReportInputs, command: str) -> Provenance:
@@ -61,7 +61,7 @@ def make_report(inputs: ReportInputs, command: str, progress: Progress | None = 
     progress : Progress, optional
         Told about each step (``len(STEPS) + PAGE_STEPS`` of them).
     """
-    from reports.document import render
+    from ikf.reports.document import render
 
     tick = progress if progress is not None else (lambda label: None)
     content = build_content(inputs, provenance(inputs, command), tick)

@@ -1,9 +1,9 @@
 """Everything a report shows, computed once: calibration, study, replay, gains, co-simulation.
 
 :func:`build_content` runs the analyses and returns one immutable
-:class:`ReportContent`; the document only lays it out. Sections whose capability is not
-installed (gain analysis, co-simulation) come back as :class:`Unavailable` with the
-reason, found by importing the module at run time: never a placeholder figure.
+:class:`ReportContent`; the document only lays it out. Every section is computed or
+the report fails with the reason: a co-simulation that cannot run is an error of the
+report (its :class:`~ikf.core.errors.CosimError` message), never a section left out.
 """
 
 from __future__ import annotations
@@ -13,16 +13,16 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from estimation.noise import bin_distance_edges, bin_r
-from estimation.study import ReplayResult, StudyConfig, StudyResult, replay, run_study
-from ikf.errors import CalibrationError, CosimError, ModelError, ReportError
-from models.calibration import CalibrationResult, calibrate
-from models.log import Log
-from models.noise_table import NoiseTable
-from models.readings import ir_reading
-from models.rig import RigParams
-from models.sensor import SensorCurve
-from reports.provenance import Provenance
+from ikf.core.noise import bin_distance_edges, bin_r
+from ikf.estimation.study import ReplayResult, StudyConfig, StudyResult, replay, run_study
+from ikf.core.errors import CalibrationError, CosimError, ModelError, ReportError
+from ikf.models.calibration import CalibrationResult, calibrate
+from ikf.models.log import Log
+from ikf.core.noise_table import NoiseTable
+from ikf.core.readings import ir_reading
+from ikf.models.rig import RigParams
+from ikf.core.sensor import SensorCurve
+from ikf.reports.provenance import Provenance
 
 #: Second word of the calibration stream's seed entropy: ``SeedSequence([seed, this])``.
 CALIBRATION_STREAM = 0x63616C  # "cal"
@@ -70,7 +70,7 @@ class ReportInputs(NamedTuple):
 
 
 class CalibrationDemo(NamedTuple):
-    """Synthetic calibration samples and what :func:`models.calibration.calibrate` made of them.
+    """Synthetic calibration samples and what :func:`ikf.models.calibration.calibrate` made of them.
 
     Attributes
     ----------
@@ -89,12 +89,6 @@ class CalibrationDemo(NamedTuple):
     seed_entropy: tuple[int, int]
 
 
-class Unavailable(NamedTuple):
-    """A section that cannot be produced here, and why."""
-
-    reason: str
-
-
 class GainAnalysis(NamedTuple):
     """Section 6: steady-state gains per bin, switching transients, covariance truthfulness.
 
@@ -111,7 +105,7 @@ class Cosimulation(NamedTuple):
 
     Attributes
     ----------
-    result : cosim.master.CosimResult
+    result : ikf.cosim.master.CosimResult
     identities : tuple of (instance, file name, model name, FMI version, GUID)
     """
 
@@ -126,8 +120,8 @@ class ReportContent(NamedTuple):
     calibration: CalibrationDemo
     study: StudyResult
     replay: ReplayResult | None
-    gains: GainAnalysis | Unavailable
-    cosim: Cosimulation | Unavailable
+    gains: GainAnalysis
+    cosim: Cosimulation
     provenance: Provenance
 
 
@@ -162,7 +156,7 @@ def calibration_distances(sensor: SensorCurve, table: NoiseTable, per_bin: int,
 def calibration_demo(sensor: SensorCurve, table: NoiseTable, seed: int, per_bin: int) -> CalibrationDemo:
     """Synthesise calibration samples from the sensor model and calibrate on them.
 
-    The readings are the rig's IR model (:func:`models.readings.ir_reading`): the curve plus
+    The readings are the rig's IR model (:func:`ikf.core.readings.ir_reading`): the curve plus
     the table's noise. Calibrating on them shows what the paper's procedure recovers.
     """
     entropy = (int(seed), CALIBRATION_STREAM)
@@ -191,14 +185,11 @@ def replay_log(inputs: ReportInputs) -> ReplayResult | None:
     return replay(inputs.log.log, inputs.sensor, inputs.table)
 
 
-def gain_analysis(inputs: ReportInputs, result: StudyResult) -> GainAnalysis | Unavailable:
-    """Section 6, if ``estimation.steady_state`` and ``estimation.truthfulness`` are installed."""
-    try:
-        from estimation.steady_state import gain_table, switching_transients
-        from estimation.truthfulness import covariance_truthfulness
-    except ImportError as exc:
-        return Unavailable(f"the gain analysis (estimation.steady_state, estimation.truthfulness) is not "
-                           f"available in this installation: {exc}")
+def gain_analysis(inputs: ReportInputs, result: StudyResult) -> GainAnalysis:
+    """Section 6: steady-state gains per bin, switching transients, covariance truthfulness."""
+    from ikf.estimation.steady_state import gain_table, switching_transients
+    from ikf.estimation.truthfulness import covariance_truthfulness
+
     gains = gain_table(inputs.sensor, inputs.table, result.q_m2, dt_s=result.config.scenario.dt_s,
                        r_conventional_m2=result.r_conventional_m2)
     truth = None
@@ -207,23 +198,25 @@ def gain_analysis(inputs: ReportInputs, result: StudyResult) -> GainAnalysis | U
     return GainAnalysis(gains, np.asarray(switching_transients(gains)), truth)
 
 
-def cosimulation(inputs: ReportInputs) -> Cosimulation | Unavailable:
-    """Section 7, if the co-simulation master (``cosim.master``) is installed and runs here.
+def cosimulation(inputs: ReportInputs) -> Cosimulation:
+    """Section 7: the paper's scenario as a co-simulation of the FMUs.
 
     The FMUs are built into a temporary folder and read back for their identity before
     it is removed.
+
+    Raises
+    ------
+    ReportError
+        If the co-simulation fails, with its message.
     """
-    try:
-        from cosim.build import fmu_identity
-        from cosim.master import paper_cosim
-    except ImportError as exc:
-        return Unavailable(f"the co-simulation (cosim.master, cosim.build) is not available in this "
-                           f"installation: {exc}")
+    from ikf.cosim.build import fmu_identity
+    from ikf.cosim.master import paper_cosim
+
     with tempfile.TemporaryDirectory(prefix="ikf-report-cosim-") as workdir:
         try:
             result = paper_cosim(inputs.seed, workdir, run=0, sensor=inputs.sensor, table=inputs.table)
-        except (CosimError, ImportError) as exc:  # e.g. an FMU whose code cannot import here
-            return Unavailable(f"the co-simulation could not run here: {type(exc).__name__}: {exc}")
+        except CosimError as exc:
+            raise ReportError(f"the co-simulation section failed: {exc}") from exc
         identities = []
         for spec in result.system.fmus:
             found = fmu_identity(spec.path)

@@ -1,6 +1,6 @@
 """Section 7 of the report: the co-simulation against the in-process run, and its FMUs.
 
-Lays out :class:`~reports.content.Cosimulation` (from :mod:`cosim.master`); imported only
+Lays out :class:`~ikf.reports.content.Cosimulation` (from :mod:`ikf.cosim.master`); imported only
 when that is installed. The in-process reference is run 0 of the section 4 study: the
 co-simulation's units draw the same noise streams (``noise_generators(seed, 0)``).
 """
@@ -12,9 +12,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import FancyArrowPatch, FancyBboxPatch
 
 from ikf.text import cm
-from reports.figures import COLORS, PAD, first_run, legend
-from reports.layout import PageWriter, Rect
-from reports.tables import FILTER_LABELS, TableRows
+from ikf.reports.figures import COLORS, PAD, first_run, legend
+from ikf.reports.layout import PageWriter, Rect
+from ikf.reports.tables import FILTER_LABELS, TableRows
 
 #: Co-simulation variable -> (in-process quantity, unit) compared per estimator.
 COMPARED = {"x_hat": "position estimate, m", "P": "posterior variance, m^2", "K": "gain"}
@@ -151,7 +151,7 @@ def write(writer: PageWriter, content) -> None:
     system = result.system
     writer.paragraph(
         f"The paper's set-up as FMI {cosim.identities[0][3]} co-simulation units, run by the fixed-step master of "
-        f"cosim.master on FMPy: {len(system.fmus)} FMU instances, {len(system.connections)} connections, "
+        f"ikf.cosim.master on FMPy: {len(system.fmus)} FMU instances, {len(system.connections)} connections, "
         f"step {1000 * system.step_s:g} ms to {system.stop_s:g} s ({result.time_s.size} communication points). "
         f"The sensor and odometry units draw the noise of Monte Carlo run 0 of section 4 (seed "
         f"{study.config.seed}), so the estimator FMUs must reproduce that run of the in-process filter.")

@@ -1,6 +1,6 @@
 """The report's eight sections laid out on A4 pages: :func:`render` gives the PDF's bytes.
 
-Every number on a page comes from the :class:`~reports.content.ReportContent` of this
+Every number on a page comes from the :class:`~ikf.reports.content.ReportContent` of this
 run; prose around the numbers says where each came from and what the paper leaves open.
 """
 
@@ -11,13 +11,13 @@ import importlib
 import math
 from typing import Callable
 
-from estimation.study import PAPER_TABLE1_CM, PAPER_TABLE2_CM
+from ikf.estimation.study import PAPER_TABLE1_CM, PAPER_TABLE2_CM
 from ikf import __version__
 from ikf.text import cm, with_interval
-from models.defaults import DEFAULT_TABLE_SOURCE
-from reports import figures, tables
-from reports.content import CALIBRATION_STREAM, ReportContent, Unavailable
-from reports.layout import PageWriter, styled
+from ikf.models.defaults import DEFAULT_TABLE_SOURCE
+from ikf.reports import figures, tables
+from ikf.reports.content import CALIBRATION_STREAM, ReportContent
+from ikf.reports.layout import PageWriter, styled
 
 TITLE = "Indirect Kalman filter with range-binned measurement noise"
 SECTIONS = ("1 Summary", "2 Set-up", "3 Sensor characterisation", "4 Simulation (Table 1 analog)",
@@ -54,10 +54,6 @@ def _scenario_text(content: ReportContent) -> str:
 
 def _rmse(summary) -> str:
     return f"{with_interval(summary.interval('rmse_m'))} cm"
-
-
-def _missing(writer: PageWriter, unavailable: Unavailable) -> None:
-    writer.paragraph(f"This section is left out: {unavailable.reason}.", style="italic")
 
 
 # -- 1 summary ---------------------------------------------------------------------------
@@ -118,8 +114,7 @@ def _summary_text(content: ReportContent) -> str:
 def _contents_line(content: ReportContent, title: str) -> str:
     number = title.split(" ", 1)[0]
     notes = {"5": None if content.replay is not None else "left out: no --log given",
-             "6": content.gains.reason if isinstance(content.gains, Unavailable) else None,
-             "7": content.cosim.reason if isinstance(content.cosim, Unavailable) else None}
+}
     note = notes.get(number)
     return title if note is None else f"{title} ({note.split(':')[0] if number != '5' else note})"
 
@@ -165,7 +160,7 @@ def setup(writer: PageWriter, content: ReportContent) -> None:
          "(sigma_V / |dV/dL|)^2 at each bin's mean voltage"),
         ("proposed filter's bin", result.filters["proposed"].description,
          "also shown: " + result.filters["proposed_by_reading"].description
-         if "proposed_by_reading" in result.filters else "estimation.study"),
+         if "proposed_by_reading" in result.filters else "ikf.estimation.study"),
         ("oracle R", "true distance-noise variance of each reading", "simulation only"),
         ("best constant R", f"{result.best_constant.r_m2:.3e} m^2", "lowest RMSE on these runs (log grid, refined)"),
         ("initial state", f"homed at {100 * sc.start_m:.0f} cm, prior std {cm(cfg.initial_std_m, 1)} cm"
@@ -242,7 +237,7 @@ def characterisation(writer: PageWriter, content: ReportContent) -> None:
         f"{100 * demo.distance_m.max():.0f} cm with its speed set per bin so that every bin gets "
         f"{demo.samples_per_bin:,} samples ({demo.distance_m.size:,} in all), each reading the sensor curve plus "
         f"Gaussian noise of the table's std (the rig's IR model), drawn by a NumPy generator seeded "
-        f"SeedSequence([{demo.seed_entropy[0]}, {CALIBRATION_STREAM:#x}]). models.calibration.calibrate then "
+        f"SeedSequence([{demo.seed_entropy[0]}, {CALIBRATION_STREAM:#x}]). ikf.models.calibration.calibrate then "
         f"treats them as a real log: it found {peak}, used {found.samples_used:,} samples, rejected "
         f"{found.outliers_rejected:,} as spikes and dropped {found.samples_off_branch:,} off the branch or span.")
     writer.paragraph(
@@ -268,7 +263,7 @@ def simulation(writer: PageWriter, content: ReportContent) -> None:
     writer.section(SECTIONS[3])
     writer.paragraph(
         f"The paper's scenario ({_scenario_text(content)}) simulated {result.config.runs} times with "
-        f"independent odometry and IR noise (run i draws from models.readings.noise_generators({result.config.seed}, i)). "
+        f"independent odometry and IR noise (run i draws from ikf.core.readings.noise_generators({result.config.seed}, i)). "
         "Each run is filtered by the conventional filter (constant R), the proposed filter (R per voltage bin), "
         "the oracle (the true R of each reading) and the best constant R. Figures 4 and 5 show run 0.")
     writer.figure(5.0, figures.distance_over_time(result, inputs.table),
@@ -330,22 +325,18 @@ def replay_section(writer: PageWriter, content: ReportContent) -> None:
                  "(one run: no confidence interval); paper: its Table 2, measured on its rig.")
 
 
-# -- 6, 7: sections that depend on other capabilities ------------------------------------
-def _optional_section(writer: PageWriter, content: ReportContent, index: int, capability, pages: str) -> None:
-    """A section whose capability may be missing: its pages, or one line saying why not."""
-    writer.section(SECTIONS[index], new_page=not isinstance(capability, Unavailable))
-    if isinstance(capability, Unavailable):
-        _missing(writer, capability)
-        return
-    importlib.import_module(f"reports.{pages}").write(writer, content)
+# -- 6, 7: gain analysis and co-simulation, laid out by their own modules ----------------
+def _section_pages(writer: PageWriter, content: ReportContent, index: int, pages: str) -> None:
+    writer.section(SECTIONS[index], new_page=True)
+    importlib.import_module(f"ikf.reports.{pages}").write(writer, content)
 
 
 def gains_section(writer: PageWriter, content: ReportContent) -> None:
-    _optional_section(writer, content, 5, content.gains, "gains_pages")
+    _section_pages(writer, content, 5, "gains_pages")
 
 
 def cosim_section(writer: PageWriter, content: ReportContent) -> None:
-    _optional_section(writer, content, 6, content.cosim, "cosim_pages")
+    _section_pages(writer, content, 6, "cosim_pages")
 
 
 # -- 8 provenance ------------------------------------------------------------------------

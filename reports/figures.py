@@ -11,13 +11,13 @@ import math
 import numpy as np
 from matplotlib.figure import Figure
 
-from estimation.noise import pooled_r
-from estimation.study import Estimate, ReplayResult, StudyResult
-from models.noise_table import NoiseTable
-from models.sensor import SensorCurve
-from reports.content import CalibrationDemo
-from reports.layout import Drawer, Rect
-from reports.tables import FILTER_LABELS
+from ikf.core.noise import pooled_r
+from ikf.estimation.study import Estimate, ReplayResult, StudyResult
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import SensorCurve
+from ikf.reports.content import CalibrationDemo
+from ikf.reports.layout import Drawer, Rect
+from ikf.reports.tables import FILTER_LABELS
 
 COLORS = {"truth": "black", "conventional": "#d62728", "proposed": "#1f77b4", "oracle": "#2ca02c",
           "best_constant": "#9467bd", "proposed_by_reading": "#17becf", "dead_reckoning": "0.45", "ir": "0.6"}

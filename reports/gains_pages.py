@@ -1,7 +1,7 @@
 """Section 6 of the report: the steady-state gain analysis per bin and covariance truthfulness.
 
-Lays out :class:`~reports.content.GainAnalysis` (from :mod:`estimation.steady_state` and
-:mod:`estimation.truthfulness`); imported only when those are installed.
+Lays out :class:`~ikf.reports.content.GainAnalysis` (from :mod:`ikf.estimation.steady_state` and
+:mod:`ikf.estimation.truthfulness`); imported only when those are installed.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from ikf.text import cm
-from reports.figures import COLORS, PAD, legend
-from reports.layout import PageWriter, Rect
-from reports.tables import FILTER_LABELS, TableRows
+from ikf.reports.figures import COLORS, PAD, legend
+from ikf.reports.layout import PageWriter, Rect
+from ikf.reports.tables import FILTER_LABELS, TableRows
 
 
 def steady_rows(gains) -> TableRows:
@@ -131,7 +131,7 @@ def write(writer: PageWriter, content) -> None:
         f"What the filter settles to in each voltage bin if the readings stayed in it: the paper's scalar "
         f"{gains.model} error model with Q = {gains.q:.3e} m^2 per step at dt = {1000 * gains.dt:g} ms; each "
         f"bin's R from its voltage noise; the discrete Riccati equation solved {gains.method} "
-        f"(estimation.steady_state), sensitivities by CasADi automatic differentiation. The conventional "
+        f"(ikf.estimation.steady_state), sensitivities by CasADi automatic differentiation. The conventional "
         f"filter's one R = {gains.r_conventional:.3e} m^2 is shown beside every bin.")
     rows = steady_rows(gains)
     writer.table(rows.headers, rows.rows, "Steady state per bin: prior and posterior std of the position "
@@ -147,7 +147,7 @@ def write(writer: PageWriter, content) -> None:
                  "bin's optimum, and its expected NEES there (1 is truthful, above 1 over-confident).")
     writer.figure(3.6, transient_matrix(analysis.transients),
                   "Switching transients: steps for the prior covariance, starting from bin i's steady state, to "
-                  "stay within 1 % of bin j's after the readings move into bin j (estimation.steady_state."
+                  "stay within 1 % of bin j's after the readings move into bin j (ikf.estimation.steady_state."
                   "switching_transients).")
     truth = analysis.truthfulness
     if truth is None:
@@ -163,7 +163,7 @@ def write(writer: PageWriter, content) -> None:
            else "the voltage of the reading."))
     writer.figure(3.0, nees_over_time(truth),
                   "Average normalised estimation error squared over the runs at each step, with the chi-square "
-                  "band of a truthful filter (estimation.truthfulness).")
+                  "band of a truthful filter (ikf.estimation.truthfulness).")
     rows = nees_rows(truth, table)
     writer.table(rows.headers, rows.rows,
                  "Mean NEES per voltage bin over all runs and steps in the bin; the band assumes independent "

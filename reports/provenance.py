@@ -17,7 +17,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import NamedTuple
 
-from ikf.errors import ReportError
+from ikf.core.errors import ReportError
 
 #: Distributions whose versions decide the report's numbers and drawing.
 PACKAGES = ("ikf", "numpy", "scipy", "control", "numba", "casadi", "fmpy", "pythonfmu",

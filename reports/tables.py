@@ -1,6 +1,6 @@
 """The report's tables as rows of strings (no drawing): centimetres at this display edge.
 
-Every number comes from the computed :class:`~reports.content.ReportContent`; the
+Every number comes from the computed :class:`~ikf.reports.content.ReportContent`; the
 formatting primitives are the command line's (:mod:`ikf.text`), so a figure reads the
 same in the PDF as in ``ikf simulate``. NumPy only.
 """
@@ -12,11 +12,11 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from estimation.noise import bin_distance_edges
-from estimation.study import FilterSummary, StudyResult
+from ikf.core.noise import bin_distance_edges
+from ikf.estimation.study import FilterSummary, StudyResult
 from ikf.text import cm, with_interval
-from models.noise_table import NoiseTable
-from models.sensor import SensorCurve
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import SensorCurve
 
 #: Display names of the filters, in table order.
 FILTER_LABELS = {"conventional": "conventional", "proposed": "proposed", "oracle": "oracle",
@@ -109,9 +109,9 @@ def calibration_rows(sensor: SensorCurve, table: NoiseTable, calibrated: NoiseTa
     """Assumed (true) against calibrated per-bin noise, in mV and in cm.
 
     The cm figures carry each std through the *given* sensor curve's slope at the bin's
-    mean voltage (:func:`estimation.noise.bin_r`), so both columns share one conversion.
+    mean voltage (:func:`ikf.core.noise.bin_r`), so both columns share one conversion.
     """
-    from estimation.noise import bin_r
+    from ikf.core.noise import bin_r
 
     scale = np.sqrt(bin_r(sensor, table)) / table.std_v  # m per V at each bin's mean voltage
     distances = bin_distances_cm(sensor, table)

@@ -1,18 +1,19 @@
-"""Shared fixtures: the built-in sensor, its noise table, and a small simulated log."""
+"""Shared fixtures (the built-in sensor, its noise table, the rig), and the rule that no
+test loads a Python FMU into the test process itself (see ``fmu_helpers``)."""
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 
 import numpy as np
 import pytest
+from _pytest.runner import runtestprotocol
 
-from models.defaults import default_noise_table, default_sensor
-from models.rig import RigParams
-
-
-_EXIT_STATUS = pytest.StashKey[int]()
+from ikf.cosim.bundle import PRIVATE_PREFIX
+from ikf.models.defaults import default_noise_table, default_sensor
+from ikf.models.rig import RigParams
 
 
 @pytest.fixture(scope="session")
@@ -35,21 +36,66 @@ def rng():
     return np.random.default_rng(20261212)
 
 
-def pytest_sessionfinish(session, exitstatus):
-    session.config.stash[_EXIT_STATUS] = int(exitstatus)
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item):
+    """A test that loads a Python FMU in the test process itself fails: mark it ``forked``."""
+    result = yield
+    if item.get_closest_marker("forked") is None:
+        loaded = sorted(name for name, module in list(sys.modules.items())
+                        if name.startswith(PRIVATE_PREFIX) or "/resources/pythonfmu/" in str(getattr(module, "__file__", "")))
+        if loaded:
+            pytest.fail(f"{item.nodeid} loaded a Python FMU ({loaded[0]}) in the test process; mark it "
+                        f"@pytest.mark.forked or load the FMU through run_in_fork", pytrace=False)
+    return result
 
 
-@pytest.hookimpl(trylast=True)
-def pytest_unconfigure(config):
-    """End the test process without finalising the interpreter once FMUs ran in it.
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_protocol(item, nextitem):
+    """Run a test marked ``forked`` in a forked child that ends without finalisation.
 
-    PythonFMU's embedded-interpreter library, loaded into this process by the FMU tests,
-    can corrupt the heap while the interpreter finalises after many instances (PythonFMU
-    issue #228, "free(): corrupted unsorted chunks" after a simulation; seen here once as
-    "corrupted double-linked list" after all tests had passed). By now every result is
-    reported, so the status pytest computed is the one the process returns.
+    The child runs the test's whole protocol (setup, call, teardown), sends its reports to
+    this process as JSON through a pipe, and leaves with ``os._exit``: PythonFMU's
+    embedded-interpreter library, loaded by the FMUs a test runs, can corrupt the heap
+    while an interpreter finalises (PythonFMU issue #228), and this way it never does so
+    in the test process. A child that dies without reporting is reported as a failure.
     """
-    if "pythonfmu" in sys.modules or "fmpy" in sys.modules:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(config.stash.get(_EXIT_STATUS, 0))
+    if item.get_closest_marker("forked") is None:
+        return None
+    # Made here, once, so that every child shares them: the session's base temporary folder
+    # (where fmu_helpers keeps the built FMUs) and the cached built-in sensor (about 1 s).
+    item.config._tmp_path_factory.getbasetemp()
+    default_sensor()
+    hook = item.ihook
+    hook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
+    read_end, write_end = os.pipe()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child
+        os.close(read_end)
+        status = 1
+        try:
+            reports = runtestprotocol(item, nextitem=None, log=False)
+            payload = json.dumps([item.config.hook.pytest_report_to_serializable(config=item.config, report=r)
+                                  for r in reports]).encode()
+            with os.fdopen(write_end, "wb") as pipe:
+                pipe.write(payload)
+            status = 0
+        finally:
+            os._exit(status)
+    os.close(write_end)
+    with os.fdopen(read_end, "rb") as pipe:
+        payload = pipe.read()
+    _, wait_status = os.waitpid(pid, 0)
+    if payload:
+        reports = [item.config.hook.pytest_report_from_serializable(config=item.config, data=d)
+                   for d in json.loads(payload)]
+    else:
+        reports = [pytest.TestReport(item.nodeid, item.location, {}, "failed",
+                                     f"the forked test process ended without reporting "
+                                     f"(wait status {wait_status})", "call")]
+    for report in reports:
+        hook.pytest_runtest_logreport(report=report)
+    item.session._setupstate.teardown_exact(nextitem)
+    hook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
+    return True

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from ikf.errors import CalibrationError
-from models.calibration import calibrate, std_confidence_interval
+from ikf.core.errors import CalibrationError
+from ikf.models.calibration import calibrate, std_confidence_interval
 
 
 def synthetic_samples(sensor, table, rng, n=300_000, spikes=0.01, foldback=True):

@@ -7,8 +7,8 @@ import pytest
 
 from ikf.cli.main import main
 from ikf.io import read_model
-from models.rig import simulate
-from models.scenarios import PaperScenario
+from ikf.models.rig import simulate
+from ikf.core.scenarios import PaperScenario
 
 
 def run_cli(capsys, *args):
@@ -149,7 +149,7 @@ def test_bad_logs_end_in_one_line_and_exit_2(capsys, tmp_path, kind, column, mes
 ])
 def test_bad_tables_end_in_one_line(capsys, tmp_path, log_csv, edit, message):
     from ikf.io import model_to_json
-    from models.defaults import default_noise_table, default_sensor
+    from ikf.models.defaults import default_noise_table, default_sensor
 
     document = json.loads(model_to_json(default_sensor(), default_noise_table()))
     edit(document)

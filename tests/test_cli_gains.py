@@ -9,13 +9,13 @@ import sys
 import numpy as np
 import pytest
 
-from estimation.steady_state import gain_table
-from estimation.study import default_q
+from ikf.estimation.steady_state import gain_table
+from ikf.estimation.study import default_q
 from ikf.cli.main import main
 from ikf.io import model_to_json
-from models.noise_table import NoiseTable
-from models.rig import RigParams
-from models.scenarios import PaperScenario
+from ikf.core.noise_table import NoiseTable
+from ikf.models.rig import RigParams
+from ikf.core.scenarios import PaperScenario
 
 REQUIRED = ("v_low", "v_high", "sigma_v", "r", "p_prior", "p_post", "gain", "pole", "tau_steps",
             "settle_steps_1pct", "dgain_dr", "dgain_dq")

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from estimation.study import StudyConfig, run_study
-from estimation.symbolic import generate_c
+from ikf.estimation.study import StudyConfig, run_study
+from ikf.estimation.symbolic import generate_c
 
 CC = shutil.which("cc") or shutil.which("gcc")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler on this system")
@@ -51,7 +51,7 @@ def test_generated_random_walk_pass_matches_filter_pass(tmp_path, study):
     assert gen.step_header.exists() and gen.n == 1
     checked = 0
     for name in ("conventional", "proposed"):
-        res = study.estimates[name].result  # the Python filter (estimation.ikf.filter_pass)
+        res = study.estimates[name].result  # the Python filter (ikf.estimation.filtering.filter_pass)
         for b in range(res.z.shape[1]):
             z, r, q = res.z[:, b], res.r[:, b], res.q[:, b]
             x_post, p_post, gain = _run_c(fn, 1, z, r, q, 0.0, 0.01, [res.err0[b]], [res.p0[b]])
@@ -63,7 +63,7 @@ def test_generated_random_walk_pass_matches_filter_pass(tmp_path, study):
 
 
 def test_generated_pass_handles_missed_readings(tmp_path, rng):
-    from estimation.ikf import filter_pass
+    from ikf.estimation.filtering import filter_pass
 
     _, fn = _build(tmp_path, "random-walk")
     T = 400

@@ -11,17 +11,20 @@ import zipfile
 import numpy as np
 import pytest
 
-from cosim.master import paper_cosim, paper_system, quick_system, run_system
-from cosim.ssp import export_ssp, read_ssp
-from cosim.system import Connection, FmuSpec, Signal, System, load_system, to_toml
-from estimation.metrics import METRIC_NAMES
-from estimation.study import StudyConfig, run_study
+from ikf.cosim.master import paper_cosim, paper_system, quick_system, run_system
+from ikf.cosim.ssp import export_ssp, read_ssp
+from ikf.cosim.system import Connection, FmuSpec, Signal, System, load_system, to_toml
+from ikf.estimation.metrics import METRIC_NAMES
+from ikf.estimation.study import StudyConfig, run_study
 from ikf.cli.main import main
-from ikf.errors import CosimError
-from models.defaults import default_noise_table, default_sensor
-from models.rig import RigParams
-from models.scenarios import PaperScenario
-from test_fmu_common import built_fmus
+from ikf.core.errors import CosimError
+from ikf.models.defaults import default_noise_table, default_sensor
+from ikf.models.rig import RigParams
+from ikf.core.scenarios import PaperScenario
+from fmu_helpers import built_fmus, session_value
+
+# These tests load Python FMUs: each runs in a forked process (see fmu_helpers).
+pytestmark = pytest.mark.forked
 
 SEED = 5
 
@@ -60,22 +63,28 @@ def fmus(tmp_path_factory):
     return built_fmus(tmp_path_factory)
 
 
-@pytest.fixture(scope="session")
-def paper(fmus):
-    scenario = PaperScenario()
-    system = paper_system(fmus, SEED, 0, scenario)
+def _paper(fmus):
+    system = paper_system(fmus, SEED, 0, PaperScenario())
     study = run_study(StudyConfig(RigParams(default_sensor(), default_noise_table()), runs=1, seed=SEED))
     return system, run_system(system), study
+
+
+@pytest.fixture(scope="session")
+def paper(fmus, tmp_path_factory):
+    return session_value(tmp_path_factory, "paper_cosim", lambda: _paper(fmus))
 
 
 @pytest.fixture(scope="session")
 def spring(tmp_path_factory):
     from pythonfmu import FmuBuilder
 
-    folder = tmp_path_factory.mktemp("spring")
-    script = folder / "spring_plant.py"
-    script.write_text(SPRING)
-    return FmuBuilder.build_FMU(script, dest=folder / "spring.fmu")
+    def build():
+        folder = tmp_path_factory.mktemp("spring")
+        script = folder / "spring_plant.py"
+        script.write_text(SPRING)
+        return FmuBuilder.build_FMU(script, dest=folder / "spring.fmu")
+
+    return session_value(tmp_path_factory, "spring_fmu", build)
 
 
 def test_paper_scenario_as_cosimulation_reproduces_the_study_run(paper):
@@ -99,7 +108,7 @@ def test_paper_scenario_as_cosimulation_reproduces_the_study_run(paper):
 
 
 def test_per_bin_rmse_of_the_cosimulation_equals_the_in_process_run(paper, tmp_path):
-    """Per-bin figures are by the bin of the reading (as estimation.study), not the predicted bin."""
+    """Per-bin figures are by the bin of the reading (as ikf.estimation.study), not the predicted bin."""
     _, _, study = paper
     result = paper_cosim(SEED, tmp_path)
     assert (result.values["proposed.bin"] != result.values["proposed.reading_bin"]).any()  # they differ
@@ -367,7 +376,7 @@ def test_an_estimate_without_its_inputs_connected_is_refused(paper):
 
 FAULTY = '''
 from pythonfmu import Fmi2Slave
-from cosim import fmu_support as fs
+from ikf.cosim import fmu_support as fs
 
 
 class FaultyUnit(Fmi2Slave):
@@ -393,23 +402,23 @@ class FaultyUnit(Fmi2Slave):
 
 @pytest.fixture(scope="session")
 def faulty(tmp_path_factory):
-    import shutil
-
+    """A slave of somebody else's, bundled by ikf's own bundler (the shell helpers come along)."""
     from pythonfmu import FmuBuilder
 
-    import cosim.fmu_support
+    from ikf.cosim.bundle import stage_bundle
 
-    folder = tmp_path_factory.mktemp("faulty")
-    (folder / "cosim").mkdir()
-    (folder / "cosim" / "__init__.py").write_text("")
-    shutil.copy(cosim.fmu_support.__file__, folder / "cosim" / "fmu_support.py")
-    script = folder / "faulty_unit.py"
-    script.write_text(FAULTY)
-    return FmuBuilder.build_FMU(script, dest=folder / "faulty.fmu", project_files=[folder / "cosim"])
+    def build():
+        folder = tmp_path_factory.mktemp("faulty")
+        script = folder / "faulty_unit.py"
+        script.write_text(FAULTY)
+        bundle = stage_bundle(script, folder / "stage")
+        return FmuBuilder.build_FMU(bundle.script, dest=folder / "faulty.fmu", project_files=[bundle.package])
+
+    return session_value(tmp_path_factory, "faulty_fmu", build)
 
 
 def test_a_failing_step_is_one_line_for_the_user_and_a_traceback_in_the_log(faulty, tmp_path, capsys):
-    from test_fmu_common import Harness
+    from fmu_helpers import Harness
 
     (tmp_path / "faulty.toml").write_text(f"[system]\nstep = 0.01\nstop = 0.1\n"
                                           f"[fmus.unit]\npath = {str(faulty)!r}\n")

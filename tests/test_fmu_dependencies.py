@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from tests.test_fmu_common import built_fmus
+from fmu_helpers import built_fmus
 
 BLOCKED = ("control", "casadi", "matplotlib", "numba")
 

@@ -11,17 +11,20 @@ from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
-from cosim.build import build_fmu, fmu_identity
-from estimation.ikf import predicted_bin
-from estimation.noise import BinnedR, ConstantR, observe, pooled_r
-from estimation.study import default_q, estimate
-from ikf.errors import CosimError, IkfError
-from models.defaults import default_noise_table, default_sensor
-from models.log import Log
-from models.noise_table import NoiseTable
-from models.rig import RigParams, simulate_batch
-from models.scenarios import PaperScenario
-from test_fmu_common import KINDS, Harness, built_fmus
+from ikf.cosim.build import build_fmu, fmu_identity
+from ikf.core.kalman import predicted_bin
+from ikf.core.noise import BinnedR, ConstantR, observe, pooled_r
+from ikf.estimation.study import default_q, estimate
+from ikf.core.errors import CosimError, IkfError
+from ikf.models.defaults import default_noise_table, default_sensor
+from ikf.models.log import Log
+from ikf.core.noise_table import NoiseTable
+from ikf.models.rig import RigParams, simulate_batch
+from ikf.core.scenarios import PaperScenario
+from fmu_helpers import KINDS, Harness, built_fmus
+
+# These tests load Python FMUs: each runs in a forked process (see fmu_helpers).
+pytestmark = pytest.mark.forked
 
 OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "R")
 
@@ -257,7 +260,7 @@ def test_a_bad_parameter_is_logged_by_name_and_refuses_the_step_without_crashing
     assert any(__import__("re").search(message, m) for m in errors), unit.messages
     with pytest.raises(FMICallException) as failure:
         unit.fmu.doStep(0.0, 0.01)
-    assert failure.value.status == 2  # fmi2Discard: pythonfmu cannot return fmi2Error (see cosim.fmu_support)
+    assert failure.value.status == 2  # fmi2Discard: pythonfmu cannot return fmi2Error (see ikf.cosim.fmu_support)
     assert math.isnan(unit.get("x_hat"))
     unit.free()  # and the host goes on
 
@@ -275,7 +278,7 @@ def test_native_cart_reports_a_bad_parameter_with_fmi2error(fmus):
 
 
 def test_native_cart_follows_the_paper_profile_and_restores_state(fmus):
-    from models.rig import trajectory
+    from ikf.models.rig import trajectory
 
     path = trajectory(PaperScenario())
     unit = Harness(fmus["cart_c"], "cart").start()

@@ -3,7 +3,10 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 
-from estimation.ikf import filter_pass, paper_filter, step
+from ikf.estimation.filtering import filter_pass, paper_filter
+
+
+from ikf.core.kalman import step
 
 
 def filterpy_pass(z, r, q, p0):

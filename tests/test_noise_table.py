@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from ikf.errors import NoiseTableError
-from models.noise_table import NoiseTable
+from ikf.core.errors import NoiseTableError
+from ikf.core.noise_table import NoiseTable
 
 
 def small_table(**changes):

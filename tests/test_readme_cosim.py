@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tests.test_fmu_common import built_fmus
+from fmu_helpers import built_fmus
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 
@@ -19,7 +19,7 @@ def test_the_readme_system_file_runs_in_a_fresh_process(tmp_path_factory, tmp_pa
     fmus = built_fmus(tmp_path_factory)
     for name in re.findall(r'path = "(\w+)\.fmu"', system):
         shutil.copy(fmus[name], tmp_path / f"{name}.fmu")
-    done = subprocess.run([sys.executable, "-m", "ikf.cli.main", "cosim", "system.toml", "--json",
+    done = subprocess.run([sys.executable, "-m", "ikf", "cosim", "system.toml", "--json",
                            "-o", "out.csv"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     metrics = json.loads(done.stdout)["filters"]["proposed"]

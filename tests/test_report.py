@@ -15,17 +15,18 @@ import numpy as np
 import pypdf
 import pytest
 
-from estimation.metrics import Interval
+from ikf.estimation.metrics import Interval
 from ikf.cli.main import main
 from ikf.text import with_interval
 from ikf.io import model_to_json, write_columns
-from models.noise_table import NoiseTable
-from models.rig import simulate
-from models.scenarios import PaperScenario
-from reports.document import SECTIONS
-from reports.progress import Progress, progress_for
-from reports.provenance import report_date
-from reports.tables import FILTER_LABELS
+from ikf.core.noise_table import NoiseTable
+from ikf.models.rig import simulate
+from ikf.core.scenarios import PaperScenario
+from ikf.reports.document import SECTIONS
+from ikf.reports.progress import Progress, progress_for
+from ikf.reports.provenance import report_date
+from ikf.reports.tables import FILTER_LABELS
+from fmu_helpers import run_in_fork
 
 EPOCH = "1700000000"
 RUNS = "4"
@@ -40,9 +41,11 @@ def run_cli(args, capsys):
 
 
 def make_report(path, *extra):
+    """``ikf report --quick ...`` in a forked process (its co-simulation loads Python FMUs)."""
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SOURCE_DATE_EPOCH", EPOCH)
-        assert main(["report", "--quick", "--quiet", "--seeds", RUNS, "--seed", SEED, "-o", str(path), *extra]) == 0
+        args = ["report", "--quick", "--quiet", "--seeds", RUNS, "--seed", SEED, "-o", str(path), *extra]
+        assert run_in_fork(main, args) == 0
     return path
 
 
@@ -82,16 +85,11 @@ def test_the_pdf_has_every_section(pages):
     assert "SHA-256" in text and f"--seed {SEED} --seeds {RUNS} --quick" in text
 
 
-@pytest.mark.parametrize("module, marker", [("estimation.steady_state", "Steady state per bin"),
-                                            ("cosim.master", "FMU")])
-def test_optional_sections_are_present_exactly_when_their_capability_is(pages, module, marker):
-    section = SECTIONS[5] if module.startswith("estimation") else SECTIONS[6]
+def test_gain_analysis_and_cosimulation_sections_have_their_content(pages):
     text = "\n".join(pages)
-    body = text.split(section, 2)[-1].split(SECTIONS[SECTIONS.index(section) + 1])[0]
-    if importlib.util.find_spec(module) is None:
-        assert "This section is left out" in body
-    else:
-        assert "This section is left out" not in body and marker in body
+    for index, marker in ((5, "Steady state per bin"), (6, "FMU")):
+        body = text.split(SECTIONS[index], 2)[-1].split(SECTIONS[index + 1])[0]
+        assert marker in body and "left out" not in body
 
 
 def _table_row(text: str, label: str) -> str:
@@ -168,6 +166,7 @@ def test_same_inputs_and_seed_give_identical_bytes(tmp_path):
     assert make_report(tmp_path / "c.pdf", "--seed", "4").read_bytes() != first
 
 
+@pytest.mark.forked  # the report's co-simulation loads Python FMUs
 def test_default_output_is_ikf_report_pdf_in_the_current_folder(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("SOURCE_DATE_EPOCH", EPOCH)
@@ -262,14 +261,35 @@ def test_the_progress_bar_shows_only_on_a_terminal_and_not_when_quiet():
 
 
 
-def test_without_the_optional_capabilities_the_sections_say_why_and_bytes_repeat(tmp_path, monkeypatch):
-    # An import that fails (as in an installation without them) leaves sections 6 and 7 out.
-    monkeypatch.setitem(sys.modules, "cosim.master", None)
-    monkeypatch.setitem(sys.modules, "estimation.truthfulness", None)
-    first = make_report(tmp_path / "a.pdf")
-    assert make_report(tmp_path / "b.pdf").read_bytes() == first.read_bytes()
-    text = "\n".join(pdf_text(first))
-    for section, module in ((SECTIONS[5], "estimation.truthfulness"), (SECTIONS[6], "cosim.master")):
-        body = text.split(section, 2)[-1].split(SECTIONS[SECTIONS.index(section) + 1])[0]
-        assert "This section is left out" in body and module in body
-    assert "GUID" not in text
+def test_a_failing_cosimulation_fails_the_report_with_its_message(tmp_path, monkeypatch):
+    """The co-simulation stage is never quietly left out: a refused FMU parameter fails it."""
+    import dataclasses
+
+    import ikf.cosim.master as master
+
+    real = master.paper_system
+
+    def with_a_bad_estimator_parameter(*args, **kwargs):
+        system = real(*args, **kwargs)
+        fmus = tuple(f._replace(parameters={**f.parameters, "noise_mode": 7}) if f.name == "proposed"
+                     else f for f in system.fmus)
+        return dataclasses.replace(system, fmus=fmus)
+
+    monkeypatch.setattr(master, "paper_system", with_a_bad_estimator_parameter)
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", EPOCH)
+    out = tmp_path / "r.pdf"
+    code = run_in_fork(_report_status, ["report", "--quick", "--quiet", "--seeds", "2", "-o", str(out)])
+    status, err = code
+    assert status == 2 and not out.exists()
+    assert re.search(r"co-simulation section failed: .*proposed.*noise_mode", err), err
+    assert len(err.strip().splitlines()) == 1
+
+
+def _report_status(args):
+    """``main(args)`` with its stderr captured: ``(status, stderr)``."""
+    import contextlib
+
+    stream = io.StringIO()
+    with contextlib.redirect_stderr(stream):
+        status = main(args)
+    return status, stream.getvalue()

@@ -2,10 +2,10 @@ import control
 import numpy as np
 import pytest
 
-from models.odometry import OdometryParams, dead_reckoning, odometry_step_variance
-from models.rig import (RigParams, cart_system, ir_distance_variance, noise_generators, rig_system, simulate,
+from ikf.core.odometry import OdometryParams, dead_reckoning, odometry_step_variance
+from ikf.models.rig import (RigParams, cart_system, ir_distance_variance, noise_generators, rig_system, simulate,
                         simulate_batch, trajectory)
-from models.scenarios import PaperScenario
+from ikf.core.scenarios import PaperScenario
 
 
 def test_interconnected_rig_equals_the_batch_path(rig):

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 from scipy.interpolate import PchipInterpolator
 
-from ikf.errors import SensorModelError
-from models.defaults import datasheet_points
-from models.sensor import FOLDBACK, NOT_FINITE, TOO_FAR, VALID, SensorCurve
+from ikf.core.errors import SensorModelError
+from ikf.models.defaults import datasheet_points
+from ikf.core.sensor import FOLDBACK, NOT_FINITE, TOO_FAR, VALID, SensorCurve
 
 
 def test_curve_follows_the_datasheet_points_within_read_off_resolution(sensor):

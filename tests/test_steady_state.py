@@ -11,20 +11,20 @@ import numpy as np
 import pytest
 from scipy import linalg
 
-from estimation.noise import bin_r, pooled_r
-from estimation.steady_state import (check_error_model, default_q_bias, gain_table, model_matrices, steady_state,
+from ikf.core.noise import bin_r, pooled_r
+from ikf.estimation.steady_state import (check_error_model, default_q_bias, gain_table, model_matrices, steady_state,
                                      suboptimal_covariance, switching_transients)
-from estimation.study import default_q
-from ikf.errors import ModelError
-from models.noise_table import NoiseTable
-from models.scenarios import PaperScenario
+from ikf.estimation.study import default_q
+from ikf.core.errors import ModelError
+from ikf.core.noise_table import NoiseTable
+from ikf.core.scenarios import PaperScenario
 
 DT = 0.01
 
 
 @pytest.fixture(scope="module")
 def q_default(sensor, table):
-    from models.rig import RigParams
+    from ikf.models.rig import RigParams
 
     return default_q(RigParams(sensor, table), PaperScenario())
 
@@ -244,7 +244,7 @@ def test_bad_r(r):
     with pytest.raises(ModelError, match="R must be finite and > 0 m\\^2"):
         steady_state(r, 4e-8)
     with pytest.raises(ModelError, match="conventional filter's R must be finite and > 0"):
-        from models.defaults import default_noise_table, default_sensor
+        from ikf.models.defaults import default_noise_table, default_sensor
 
         gain_table(default_sensor(), default_noise_table(), 4e-8, r_conventional_m2=r)
 

@@ -1,12 +1,14 @@
 import numpy as np
 import pytest
 
-from estimation.ikf import filter_pass, step_r
-from estimation.noise import BinnedR, ConstantR, bin_r, observe, pooled_r
-from estimation.study import StudyConfig, estimate, run_study
-from ikf.errors import LogError, ModelError
-from models.log import Log
-from models.rig import simulate
+from ikf.estimation.filtering import filter_pass
+
+from ikf.core.kalman import step_r
+from ikf.core.noise import BinnedR, ConstantR, bin_r, observe, pooled_r
+from ikf.estimation.study import StudyConfig, estimate, run_study
+from ikf.core.errors import LogError, ModelError
+from ikf.models.log import Log
+from ikf.models.rig import simulate
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +77,7 @@ def test_prediction_rule_picks_the_bin_of_the_predicted_position(sensor, table):
 
 
 def test_prediction_rule_pass_equals_a_brute_force_loop(rig, sensor, table):
-    from models.scenarios import PaperScenario
+    from ikf.core.scenarios import PaperScenario
 
     log = simulate(PaperScenario(), rig, seed=4)
     obs = observe(log.voltage_v, sensor, table)
@@ -142,7 +144,7 @@ def test_a_log_with_no_usable_reading_asks_for_x0(sensor, table):
 
 
 def test_table_that_does_not_match_the_sensor_is_refused(sensor, table):
-    from models.noise_table import NoiseTable
+    from ikf.core.noise_table import NoiseTable
 
     off = NoiseTable(edges_v=[2.6, 2.8, 3.0], mean_v=[2.7, 2.9], std_v=[0.01, 0.01], count=[10, 10])
     with pytest.raises(ModelError, match="does not match the sensor"):

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from estimation import ikf, symbolic
-from ikf.errors import ModelError
+from ikf.core import kalman
+from ikf.estimation import symbolic
+from ikf.core.errors import ModelError
 
 
 def _call(fn, *args):
@@ -22,7 +23,7 @@ def test_random_walk_step_is_the_numpy_step(rng):
     for _ in range(50):
         err, p, z = rng.normal(0, 0.01), rng.uniform(1e-7, 1e-3), rng.normal(0, 0.02)
         r, q = rng.uniform(1e-6, 1e-2), rng.uniform(1e-9, 1e-6)
-        want = ikf.step(err, p, z, r, q)
+        want = kalman.step(err, p, z, r, q)
         got = _call(f.step, err, p, z, r, q, 0.0, 0.01, 1.0)
         # (x_post, P_post, gain, innovation, S, x_next, P_next) vs the NumPy tuple
         # (err_post, p_post, gain, innovation, S, observed, err_next, p_next)
@@ -34,7 +35,7 @@ def test_random_walk_step_is_the_numpy_step(rng):
 def test_missed_observation_predicts_only():
     f = symbolic.symbolic_filter("random-walk")
     x_post, p_post, gain, _, _, x_next, p_next = _call(f.step, 0.003, 2e-5, math.nan, math.nan, 4e-8, 0.0, 0.01, 0.0)
-    want = ikf.step(0.003, 2e-5, math.nan, math.nan, 4e-8)
+    want = kalman.step(0.003, 2e-5, math.nan, math.nan, 4e-8)
     assert (float(x_post), float(p_post), float(gain)) == (want[0], want[1], 0.0)
     assert float(p_next) == pytest.approx(want[7], rel=1e-15)
     assert np.isfinite([x_next, p_next]).all()

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimation.steady_state import gain_table
-from estimation.study import StudyConfig, run_study
-from estimation.truthfulness import chi2_band, covariance_truthfulness
-from ikf.errors import ModelError
+from ikf.estimation.steady_state import gain_table
+from ikf.estimation.study import StudyConfig, run_study
+from ikf.estimation.truthfulness import chi2_band, covariance_truthfulness
+from ikf.core.errors import ModelError
 
 RUNS = 40
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ikf.checks import check_array, check_scalar
-from ikf.errors import NoiseTableError
+from ikf.core.checks import check_array, check_scalar
+from ikf.core.errors import NoiseTableError
 
 
 def bin_of(edges_v: np.ndarray, voltage_v) -> np.ndarray:

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ikf.checks import check_array
-from ikf.errors import SensorModelError
+from ikf.core.checks import check_array
+from ikf.core.errors import SensorModelError
 
 #: Region codes returned by :meth:`SensorCurve.region`.
 VALID = 0

@@ -51,7 +51,7 @@ def register(subparsers) -> None:
 
 
 def fmu_build_command(args) -> int:
-    from cosim.build import build_fmu, fmu_identity
+    from ikf.cosim.build import build_fmu, fmu_identity
     from fmpy.validation import validate_fmu
 
     sensor, noise = load_model(args.table) if args.kind in ("estimator", "sensor") else (None, None)
@@ -65,9 +65,9 @@ def fmu_build_command(args) -> int:
 
 
 def cosim_command(args) -> int:
-    from cosim.master import quick_system, run_system
-    from cosim.system import load_system
-    from ikf.errors import CosimError
+    from ikf.cosim.master import quick_system, run_system
+    from ikf.cosim.system import load_system
+    from ikf.core.errors import CosimError
     from ikf.io import write_columns
 
     with tempfile.TemporaryDirectory(prefix="ikf_quick_") as workdir:
@@ -85,7 +85,7 @@ def cosim_command(args) -> int:
         else:
             raise CosimError("give a system description SYSTEM.toml, or --plant PLANT.fmu --position VAR")
         if args.ssp:
-            from cosim.ssp import export_ssp
+            from ikf.cosim.ssp import export_ssp
 
             export_ssp(system, args.ssp)
         result = run_system(system)

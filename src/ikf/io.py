@@ -1,7 +1,7 @@
 """Files: CSV logs and calibration samples in, estimates out, the sensor-model JSON.
 
 The edge of the toolkit: the core (``models``, ``estimation``) never touches a file.
-Every problem a user's file can have ends in an :class:`~ikf.errors.IkfError` naming the
+Every problem a user's file can have ends in an :class:`~ikf.core.errors.IkfError` naming the
 file, the column and the line; outputs are written to a temporary file and renamed, so
 a failure never leaves a half-written file behind.
 """
@@ -18,10 +18,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ikf.errors import IkfError, InputValueError, LogError, NoiseTableError
-from models.log import Log
-from models.noise_table import NoiseTable
-from models.sensor import SensorCurve
+from ikf.core.errors import IkfError, InputValueError, LogError, NoiseTableError
+from ikf.models.log import Log
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import SensorCurve
 
 MODEL_FORMAT = "ikf-sensor-model"
 MODEL_VERSION = 1
@@ -95,7 +95,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
 
 
 def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None) -> Log:
-    """A recorded experiment as a :class:`~models.log.Log`.
+    """A recorded experiment as a :class:`~ikf.models.log.Log`.
 
     An empty or NaN voltage is a dropped sample (a missed observation, counted in the
     output); an empty or NaN time, velocity or truth is an error naming its line.
@@ -120,7 +120,7 @@ def atomic_write_text(path, text: str) -> Path:
 def atomic_write(path, write) -> Path:
     """Call ``write(binary_handle)`` on a temporary file, then rename it to ``path``.
 
-    Raises :class:`~ikf.errors.InputValueError` naming the path if it cannot be written;
+    Raises :class:`~ikf.core.errors.InputValueError` naming the path if it cannot be written;
     nothing is left behind on failure.
     """
     path = Path(path)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ikf.checks import check_scalar
+from ikf.core.checks import check_scalar
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ def cm(value_m: float, digits: int = 3, sign: bool = False) -> str:
 
 
 def with_interval(interval, digits: int = 3, sign: bool = False) -> str:
-    """``mean [low, high]`` of a metres :class:`~estimation.metrics.Interval`, in cm."""
+    """``mean [low, high]`` of a metres :class:`~ikf.estimation.metrics.Interval`, in cm."""
     mean, low, high = interval
     if low == high:
         return cm(mean, digits, sign)

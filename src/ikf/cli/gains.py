@@ -50,12 +50,12 @@ def _e(x: float) -> str:
 
 
 def gains_command(args) -> int:
-    from estimation.steady_state import gain_table, switching_transients
-    from estimation.study import default_q
-    from ikf.errors import ModelError
+    from ikf.estimation.steady_state import gain_table, switching_transients
+    from ikf.estimation.study import default_q
+    from ikf.core.errors import ModelError
     from ikf.io import write_columns
-    from models.rig import RigParams
-    from models.scenarios import PaperScenario
+    from ikf.models.rig import RigParams
+    from ikf.core.scenarios import PaperScenario
 
     sensor, noise = load_model(args.table)
     if args.q_bias is not None and args.model != "drift":

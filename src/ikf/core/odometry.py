@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ikf.checks import check_array, check_scalar
+from ikf.core.checks import check_array, check_scalar
 
 
 class OdometryParams(NamedTuple):

@@ -1,7 +1,7 @@
 """One named checker for array shapes and values.
 
 All user-facing functions pass their numeric inputs through :func:`check_array` so that
-a typo ends with an :class:`~ikf.errors.InputValueError` that names the argument and the
+a typo ends with an :class:`~ikf.core.errors.InputValueError` that names the argument and the
 offending value, never with a traceback from deep inside NumPy.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ikf.errors import InputTypeError, InputValueError
+from ikf.core.errors import InputTypeError, InputValueError
 
 
 def _describe(values: np.ndarray, bad: np.ndarray) -> str:
@@ -55,7 +55,7 @@ def check_array(
     min_size : int
         Minimum number of elements.
     error : type
-        The :class:`~ikf.errors.InputValueError` subclass to raise.
+        The :class:`~ikf.core.errors.InputValueError` subclass to raise.
 
     Returns
     -------

@@ -2,7 +2,7 @@
 
 Each command group lives in its own module with a ``register(subparsers)`` function;
 modules import their heavy dependencies inside their handlers, so ``ikf simulate`` does
-not pay for CasADi or FMPy. Any :class:`~ikf.errors.IkfError` (and a file
+not pay for CasADi or FMPy. Any :class:`~ikf.core.errors.IkfError` (and a file
 the system refuses) becomes one line on stderr and exit status 2.
 """
 
@@ -15,7 +15,7 @@ import re
 import sys
 
 from ikf import __version__
-from ikf.errors import IkfError
+from ikf.core.errors import IkfError
 
 #: Command modules, in the order their commands are listed by ``ikf --help``.
 COMMAND_MODULES = ("ikf.cli.study", "ikf.cli.gains", "ikf.cli.report", "ikf.cli.cosim")
@@ -73,5 +73,22 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def run() -> None:
+    """The console entry point: :func:`main`, then exit with its status.
+
+    A process that ran a Python FMU ends without finalising the interpreter: PythonFMU's
+    embedded-interpreter library can corrupt the heap while the interpreter finalises
+    after many FMU instances (PythonFMU issue #228, seen here as "corrupted double-linked
+    list" at exit after correct results). Every output is written and flushed by then;
+    the native FMUs planned for co-simulation remove the need for this.
+    """
+    status = main()
+    if "pythonfmu" in sys.modules:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -20,7 +20,7 @@ def add_model_option(parser: argparse.ArgumentParser) -> None:
 def load_model(path: str | None):
     """The sensor curve and noise table of ``--table``, or the built-in defaults."""
     if path is None:
-        from models.defaults import default_noise_table, default_sensor
+        from ikf.models.defaults import default_noise_table, default_sensor
 
         return default_sensor(), default_noise_table()
     from ikf.io import read_model
@@ -115,9 +115,9 @@ def register(subparsers) -> None:
 
 
 def simulate_command(args) -> int:
-    from estimation.study import PAPER_TABLE1_CM, StudyConfig, run_study
-    from models.rig import RigParams
-    from reports import tables
+    from ikf.estimation.study import PAPER_TABLE1_CM, StudyConfig, run_study
+    from ikf.models.rig import RigParams
+    from ikf.reports import tables
 
     sensor, noise = load_model(args.table)
     result = run_study(StudyConfig(RigParams(sensor, noise), runs=args.seeds, seed=args.seed,
@@ -149,8 +149,8 @@ def simulate_command(args) -> int:
 
 def calibrate_command(args) -> int:
     from ikf.io import atomic_write_text, model_to_json, read_columns
-    from estimation.noise import bin_r, pooled_r
-    from models.calibration import calibrate
+    from ikf.core.noise import bin_r, pooled_r
+    from ikf.models.calibration import calibrate
 
     data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage}).values
     found = calibrate(data["distance"], data["voltage"], bins=args.bins, vmin=args.vmin, vmax=args.vmax,
@@ -183,9 +183,9 @@ def calibrate_command(args) -> int:
 
 
 def run_command(args) -> int:
-    from estimation.study import PAPER_TABLE2_CM, replay
+    from ikf.estimation.study import PAPER_TABLE2_CM, replay
     from ikf.io import read_log, write_columns
-    from reports import tables
+    from ikf.reports import tables
 
     sensor, noise = load_model(args.table)
     log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth)

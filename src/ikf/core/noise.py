@@ -19,10 +19,10 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from ikf.checks import check_scalar
-from ikf.errors import ModelError
-from models.noise_table import NoiseTable
-from models.sensor import NOT_FINITE, VALID, SensorCurve
+from ikf.core.checks import check_scalar
+from ikf.core.errors import ModelError
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import NOT_FINITE, VALID, SensorCurve
 
 #: Status codes of :class:`Observations` (besides the sensor's region codes 0-3).
 OUT_OF_SPAN = 4
@@ -123,7 +123,7 @@ class NoiseModel(Protocol):
 
     A model may also offer ``prediction_rule``, ``(distance edges, R per bin)``: the
     filter then picks each step's R from its predicted position (see
-    :func:`estimation.ikf.step_r`); ``r_sequence`` still marks the missed steps.
+    :func:`ikf.core.kalman.step_r`); ``r_sequence`` still marks the missed steps.
     """
 
     name: str

@@ -1,16 +1,16 @@
 """What the rig's sensors read: noise streams, encoder, IR voltage, the IR's true variance.
 
 NumPy only, so that the sensor and odometry FMUs can carry these functions into any host
-Python; :mod:`models.rig` wires them into python-control blocks.
+Python; :mod:`ikf.models.rig` wires them into python-control blocks.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ikf.errors import InputValueError
-from models.noise_table import NoiseTable
-from models.sensor import SensorCurve
+from ikf.core.errors import InputValueError
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import SensorCurve
 
 
 def noise_generators(seed: int, run: int) -> tuple[np.random.Generator, np.random.Generator]:

@@ -7,7 +7,7 @@ import shlex
 from pathlib import Path
 
 from ikf.cli.study import add_model_option, load_model, positive_int, seed_int
-from ikf.errors import ReportError
+from ikf.core.errors import ReportError
 
 DEFAULT_OUTPUT = "ikf-report.pdf"
 LOG_COLUMNS = ("time", "velocity", "voltage", "truth")
@@ -81,9 +81,9 @@ def content_command(args, runs: int) -> str:
 
 def report_command(args) -> int:
     from ikf.io import atomic_write, read_log
-    from reports.build import TOTAL_STEPS, make_report
-    from reports.content import QUICK_RUNS, LogInput, ReportInputs
-    from reports.progress import progress_for
+    from ikf.reports.build import TOTAL_STEPS, make_report
+    from ikf.reports.content import QUICK_RUNS, LogInput, ReportInputs
+    from ikf.reports.progress import progress_for
 
     output = check_output(Path(args.output))
     columns = log_columns(args)

@@ -1,0 +1,101 @@
+"""Shared by the FMU and co-simulation tests: each FMU built once per test session, and a
+minimal FMPy harness for driving one FMU instance through the FMI 2.0 calling sequence.
+
+The tests that load an FMU run in forked subprocesses (``@pytest.mark.forked``; see
+``conftest.py``), so the FMUs are built into the session's base temporary folder, which
+the forked tests share, and a build made by one is used by every later one.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+
+from ikf.cosim.master import fmi_callbacks
+
+KINDS = ("estimator", "sensor", "odometry", "rig", "cart_c")
+
+
+def session_value(tmp_path_factory, name: str, compute):
+    """``compute()``, computed once per test session and shared with the forked tests.
+
+    A forked test sets up its fixtures in its own process, so a session fixture of forked
+    tests alone would be recomputed by each; this keeps the value (pickled) in the
+    session's base temporary folder instead.
+    """
+    import pickle
+
+    path = tmp_path_factory.getbasetemp() / f"{name}.pickle"
+    if path.exists():
+        return pickle.loads(path.read_bytes())
+    value = compute()
+    partial = path.with_suffix(".partial")
+    partial.write_bytes(pickle.dumps(value))
+    partial.replace(path)
+    return value
+
+
+def built_fmus(tmp_path_factory) -> dict:
+    """``{kind: path}`` of every FMU, built into the session's temporary folder on first use."""
+    from ikf.cosim.build import build_fmu
+
+    folder = tmp_path_factory.getbasetemp() / "fmus"
+    folder.mkdir(exist_ok=True)
+    built = {}
+    for kind in KINDS:
+        path = folder / f"{kind}.fmu"
+        if not path.exists():
+            partial = path.with_suffix(".partial.fmu")
+            build_fmu(kind, partial)
+            partial.replace(path)  # atomic: a reader never sees half an FMU
+        built[kind] = path
+    return built
+
+
+def run_in_fork(function, *args):
+    """``function(*args)`` computed in a forked child process, its (picklable) result returned.
+
+    For session fixtures that load Python FMUs: the child ends without finalising its
+    interpreter (multiprocessing's children do), so PythonFMU's embedded-interpreter library
+    never finalises in the test process (PythonFMU issue #228 corrupts the heap there).
+    """
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        return pool.apply(function, args)
+
+
+class Harness:
+    """One FMU instance under FMPy, with its log messages captured."""
+
+    def __init__(self, path, name="unit", unzipdir=None):
+        self.md = read_model_description(str(path))
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self.types = {v.name: v.type for v in self.md.modelVariables}
+        self.unzipdir = unzipdir or extract(str(path))
+        self.messages = []
+        self.callbacks = fmi_callbacks(self.messages)
+        self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=self.unzipdir,
+                             modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=name)
+        self.fmu.instantiate(callbacks=self.callbacks, loggingOn=True)
+
+    def start(self, **parameters):
+        self.fmu.setupExperiment(startTime=0.0)
+        for name, value in parameters.items():
+            self.set(name, value)
+        self.fmu.enterInitializationMode()
+        self.fmu.exitInitializationMode()
+        return self
+
+    def set(self, name, value):
+        kind = self.types[name]
+        setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger, "Boolean": self.fmu.setBoolean}[kind]
+        setter([self.vr[name]], [value])
+
+    def get(self, name):
+        kind = self.types[name]
+        getter = {"Real": self.fmu.getReal, "Integer": self.fmu.getInteger, "Boolean": self.fmu.getBoolean}[kind]
+        return getter([self.vr[name]])[0]
+
+    def free(self):
+        self.fmu.freeInstance()
