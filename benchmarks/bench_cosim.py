@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from ikf.cosim.build import build_fmu  # noqa: E402
-from ikf.cosim.master import fmi_callbacks, paper_system, run_system  # noqa: E402
-from ikf.cosim.system import FmuSpec, Signal  # noqa: E402
-from ikf.core.scenarios import PaperScenario  # noqa: E402
+from ikf.cosim.build import build_fmu
+from ikf.cosim.fmi import fmi_callbacks
+from ikf.cosim.master import run_system
+from ikf.cosim.setups import paper_system
+from ikf.cosim.system import FmuSpec, Signal
+from ikf.core.scenarios import PaperScenario
 
 
 def estimator_steps_per_second(path: Path, steps: int) -> float:

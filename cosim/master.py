@@ -1,12 +1,9 @@
-"""A fixed-step co-simulation master on FMPy's FMU classes.
+"""The generic fixed-step co-simulation master, on the FMI layer of :mod:`ikf.cosim.fmi`.
 
-Two layers, kept apart:
-
-- :class:`_Unit`, the thin FMI layer: one FMI 2.0 co-simulation instance (an
-  :class:`fmpy.fmi2.FMU2Slave`), preallocated value-reference and value buffers, every
-  call's status checked (FMPy raises on anything worse than a warning) and turned into a
-  :class:`~ikf.core.errors.CosimError` that names the FMU, the call and what the FMU logged.
-- :func:`run_system`, the Pythonic layer: checks a :class:`~ikf.cosim.system.System` against
+Three parts, kept apart: :mod:`ikf.cosim.fmi` (one FMU instance, raw calls, statuses),
+this module, and the project's own set-ups (:mod:`ikf.cosim.setups`: the paper's
+scenario, any plant wired to the sensor, odometry and estimator) and metrics
+(:mod:`ikf.cosim.estimates`). :func:`run_system` checks a :class:`~ikf.cosim.system.System` against
   the FMUs' model descriptions (every problem collected first), orders the FMUs, runs
   them, and returns an immutable :class:`CosimResult`.
 
@@ -25,7 +22,7 @@ an output without a ``dependencies`` attribute is taken to depend on every input
 
 from __future__ import annotations
 
-import ctypes
+import graphlib
 import math
 import shutil
 import tempfile
@@ -37,11 +34,11 @@ from typing import Mapping
 
 import numpy as np
 
-from ikf.cosim.system import Connection, FmuSpec, Signal, System, connection_label
 from ikf.core.errors import CosimError
+from ikf.cosim.estimates import estimate_metrics, estimate_names
+from ikf.cosim.fmi import TYPES, FmuUnit
+from ikf.cosim.system import System, connection_label
 
-_STATUS = ["ok", "warning", "discard", "error", "fatal", "pending"]
-_TYPES = ("Real", "Integer", "Boolean")
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +84,12 @@ class CosimResult:
         out.update(self.values)
         return out
 
+    def to_pandas(self):
+        """:meth:`columns` as a :class:`pandas.DataFrame` indexed by ``time_s`` (needs pandas)."""
+        import pandas
+
+        return pandas.DataFrame(self.columns()).set_index("time_s")
+
     def to_json(self) -> dict:
         """The figures, in the names of ``ikf run --json`` (``filters`` -> name -> metric)."""
         from ikf.estimation.metrics import METRIC_NAMES
@@ -108,148 +111,7 @@ def _result(time_s, values, metrics, truth, system, wall_time_s) -> CosimResult:
                        truth, system, wall_time_s)
 
 
-_ROUTES: dict = {}
-_LOGGER = []
-
-
-def fmi_callbacks(messages: list):
-    """FMI 2.0 callbacks whose logger appends ``(status, message)`` to ``messages``.
-
-    FMPy's native logger proxy (which formats the printf-style messages) forwards to one
-    process-wide Python logger, the last one registered; so all instances share one
-    logger that routes each message by its ``componentEnvironment`` to its own list.
-    """
-    from fmpy.fmi1 import calloc, free
-    from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
-                           fmi2CallbackLoggerTYPE)
-    from fmpy.logging import addLoggerProxy
-
-    if not _LOGGER:
-        def route(env, instance_name, status, category, message):
-            target = _ROUTES.get(env or 0)
-            if target is not None:
-                target.append((status, message.decode("utf-8", "replace") if message else ""))
-
-        _LOGGER.append(fmi2CallbackLoggerTYPE(route))  # kept alive for the process
-    key = id(messages)
-    _ROUTES[key] = messages
-    callbacks = fmi2CallbackFunctions()
-    callbacks.logger = _LOGGER[0]
-    callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-    callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-    callbacks.componentEnvironment = key
-    addLoggerProxy(ctypes.byref(callbacks))
-    return callbacks
-
-
-class _Unit:
-    """One FMU instance behind FMPy's FMU2Slave: the raw FMI calls, each status checked."""
-
-    def __init__(self, spec: FmuSpec, workdir: Path):
-        from fmpy import extract, read_model_description
-
-        self.name = spec.name
-        self.spec = spec
-        try:
-            self.md = read_model_description(str(spec.path), validate=False)
-        except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
-            raise CosimError(f"{self.name}: {spec.path} is not a readable FMU ({exc})") from None
-        if self.md.fmiVersion != "2.0":
-            raise CosimError(f"{self.name}: {spec.path} is an FMI {self.md.fmiVersion} FMU; this master runs FMI 2.0")
-        if self.md.coSimulation is None:
-            raise CosimError(f"{self.name}: {spec.path} is not a co-simulation FMU (it offers model exchange "
-                             "only); export it for co-simulation")
-        self.variables = {v.name: v for v in self.md.modelVariables}
-        self.unzipdir = workdir / self.name
-        extract(str(spec.path), str(self.unzipdir))
-        self.messages: list[tuple[int, str]] = []
-        self.fmu = None
-        self.component = None
-        self.failed = False
-
-    # -- the raw layer --------------------------------------------------------------------
-    def instantiate(self) -> None:
-        from fmpy.fmi2 import FMU2Slave
-
-        callbacks = fmi_callbacks(self.messages)
-        self._callbacks = callbacks  # the FMU keeps a pointer: keep it alive
-        self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzipdir),
-                             modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=self.name)
-        try:
-            self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
-        except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when fmi2Instantiate returns NULL
-            self.fmu = None
-            raise CosimError(f"{self.name}: fmi2Instantiate failed{self._log_tail()}") from None
-        self.component = self.fmu.component
-
-    def call(self, what: str, function, *args, variable: str | None = None):
-        """Call an FMPy method; any failing status becomes a CosimError naming FMU and variable."""
-        from fmpy.fmi1 import FMICallException
-
-        try:
-            return function(*args)
-        except FMICallException as exc:
-            self.failed = exc.status >= 3
-            where = f" ({variable})" if variable else ""
-            label = _STATUS[exc.status] if 0 <= exc.status < len(_STATUS) else str(exc.status)
-            raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}") from None
-
-    def _log_tail(self) -> str:
-        # The first line of each: an FMU may log a traceback (the CLI prints one line).
-        worst = [m.strip().splitlines()[0] for s, m in self.messages if s >= 1 and m.strip()][-3:]
-        return (": " + " | ".join(line.strip() for line in worst)) if worst else ""
-
-    def buffers(self, names: list[str], kind: str):
-        """Value references and a value buffer (with a NumPy view) for ``names`` of ``kind``."""
-        from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
-
-        ctype = {"Real": fmi2Real, "Integer": fmi2Integer, "Boolean": fmi2Boolean}[kind]
-        vrs = (fmi2ValueReference * len(names))(*[self.variables[n].valueReference for n in names])
-        values = (ctype * len(names))()
-        return vrs, values, (np.ctypeslib.as_array(values) if names else np.empty(0))
-
-    def get(self, kind: str, vrs, values) -> None:
-        if len(vrs):
-            function = {"Real": self.fmu.fmi2GetReal, "Integer": self.fmu.fmi2GetInteger,
-                        "Boolean": self.fmu.fmi2GetBoolean}[kind]
-            self.call(f"fmi2Get{kind}", function, self.component, vrs, len(vrs), values)
-
-    def set(self, kind: str, vrs, values, names=None) -> None:
-        if len(vrs):
-            function = {"Real": self.fmu.fmi2SetReal, "Integer": self.fmu.fmi2SetInteger,
-                        "Boolean": self.fmu.fmi2SetBoolean}[kind]
-            self.call(f"fmi2Set{kind}", function, self.component, vrs, len(vrs), values,
-                      variable=", ".join(names) if names else None)
-
-    def set_value(self, name: str, value) -> None:
-        var = self.variables[name]
-        vrs, values, _ = self.buffers([name], var.type)
-        values[0] = value
-        self.set(var.type, vrs, values, [name])
-
-    def get_value(self, name: str) -> float:
-        var = self.variables[name]
-        vrs, values, _ = self.buffers([name], var.type)
-        self.get(var.type, vrs, values)
-        return float(values[0])
-
-    def free(self) -> None:
-        """Terminate (unless failed) and free; errors here are only logged, never raised."""
-        if self.fmu is None:
-            return
-        from fmpy.fmi1 import FMICallException
-
-        try:
-            if not self.failed:
-                self.fmu.terminate()
-        except FMICallException:
-            pass  # a failure to terminate leaves nothing to clean up beyond freeing
-        self.fmu.freeInstance()
-        self.fmu = None
-        _ROUTES.pop(id(self.messages), None)
-
-
-def _check(system: System, units: dict[str, _Unit]) -> None:
+def _check(system: System, units: dict[str, FmuUnit]) -> None:
     """Every mismatch between the system and the FMUs, collected into one CosimError."""
     problems = []
     for spec in system.fmus:
@@ -261,7 +123,7 @@ def _check(system: System, units: dict[str, _Unit]) -> None:
                                 f"{', '.join(_names(unit, ('parameter',))) or 'none'})")
             elif var.causality not in ("parameter", "input"):
                 problems.append(f"{spec.name}.{key} is an {var.causality}, not a parameter")
-            elif var.type not in _TYPES or (var.type != "Real" and isinstance(value, float)) \
+            elif var.type not in TYPES or (var.type != "Real" and isinstance(value, float)) \
                     or isinstance(value, str):
                 problems.append(f"{spec.name}.{key} is {var.type}; cannot set it to {value!r}")
     for number, c in enumerate(system.connections, start=1):
@@ -280,7 +142,7 @@ def _check(system: System, units: dict[str, _Unit]) -> None:
         elif d.causality not in ("input", "parameter"):
             problems.append(f"{label}: {c.dst_fmu}.{c.dst_var} is an {d.causality}, not an input")
         if s is not None and d is not None:
-            if s.type not in _TYPES or d.type not in _TYPES:
+            if s.type not in TYPES or d.type not in TYPES:
                 problems.append(f"{label}: {s.type} and {d.type} variables are not supported")
             elif s.type != d.type:
                 problems.append(f"{label}: mismatched types, {c.src_fmu}.{src_name} is {s.type} "
@@ -297,7 +159,7 @@ def _check(system: System, units: dict[str, _Unit]) -> None:
             if "x_hat" not in units[name].variables:
                 problems.append(f"estimates: {name} has no output 'x_hat'")
     connected = {(c.dst_fmu, c.dst_var) for c in system.connections}
-    for name in _estimate_names(system, units):
+    for name in estimate_names(system, units):
         missing = [v.name for v in units[name].md.modelVariables
                    if v.causality == "input" and (name, v.name) not in connected]
         if missing:
@@ -317,55 +179,54 @@ def _check(system: System, units: dict[str, _Unit]) -> None:
         raise CosimError("the system does not fit its FMUs: " + "; ".join(problems))
 
 
-def _estimate_names(system: System, units: dict[str, _Unit]) -> tuple[str, ...]:
-    """The FMUs whose ``x_hat`` is an estimate: ``system.estimates``, else every FMU with that output."""
-    if system.estimates is not None:
-        return tuple(system.estimates)
-    return tuple(n for n, u in units.items() if "x_hat" in u.variables and u.variables["x_hat"].causality == "output")
-
-
-def _names(unit: _Unit, causalities) -> list[str]:
+def _names(unit: FmuUnit, causalities) -> list[str]:
     return [v.name for v in unit.md.modelVariables if v.causality in causalities]
 
 
-def _order(system: System, units: dict[str, _Unit]) -> list[str]:
-    """FMU names so that an FMU comes after those feeding its direct-feedthrough inputs."""
+def _order(system: System, units: dict[str, FmuUnit]) -> list[str]:
+    """FMU names so that an FMU comes after those feeding its direct-feedthrough inputs.
+
+    A topological order (:mod:`graphlib`); among FMUs that are ready together, the system's
+    own order. A connection from an FMU into its own direct-feedthrough input is a loop too.
+    """
     feeds = {name: set() for name in units}
     for c in system.connections:
         dst = units[c.dst_fmu]
-        if dst.variables[c.dst_var].causality != "input" or c.src_fmu == c.dst_fmu:
+        if dst.variables[c.dst_var].causality != "input":
             continue
         target = dst.variables[c.dst_var]
         for output in dst.md.outputs:
             if output.dependencies is None or target in output.dependencies:
                 feeds[c.dst_fmu].add(c.src_fmu)
                 break
-    order, done = [], set()
-    pending = [spec.name for spec in system.fmus]
-    while pending:
-        ready = [n for n in pending if feeds[n] <= done]
-        if not ready:
-            raise CosimError(f"algebraic loop: {', '.join(pending)} feed each other through direct feedthrough; "
-                             "break the loop with an FMU without feedthrough (e.g. the plant)")
-        for n in ready:
-            order.append(n)
-            done.add(n)
-            pending.remove(n)
+    position = {spec.name: i for i, spec in enumerate(system.fmus)}
+    sorter = graphlib.TopologicalSorter(feeds)
+    try:
+        sorter.prepare()
+    except graphlib.CycleError as exc:
+        cycle = exc.args[1]
+        raise CosimError(f"algebraic loop: {' -> '.join(cycle)} feed each other through direct feedthrough; "
+                         "break the loop with an FMU without feedthrough (e.g. the plant)") from None
+    order = []
+    while sorter.is_active():
+        ready = sorted(sorter.get_ready(), key=position.__getitem__)
+        order.extend(ready)
+        sorter.done(*ready)
     return order
 
 
 class _Plan:
     """Per FMU: buffers for its connected inputs and all its outputs, and where inputs come from."""
 
-    def __init__(self, unit: _Unit, system: System):
+    def __init__(self, unit: FmuUnit, system: System):
         self.unit = unit
-        self.inputs = {kind: [] for kind in _TYPES}  # kind -> [(connection, source name)]
+        self.inputs = {kind: [] for kind in TYPES}  # kind -> [(connection, source name)]
         for c in system.connections:
             if c.dst_fmu == unit.name and unit.variables[c.dst_var].causality == "input":
                 self.inputs[unit.variables[c.dst_var].type].append(c)
         self.in_buffers = {k: unit.buffers([c.dst_var for c in cs], k) for k, cs in self.inputs.items()}
         self.outputs = {k: [v.name for v in unit.md.modelVariables if v.causality == "output" and v.type == k]
-                        for k in _TYPES}
+                        for k in TYPES}
         self.out_buffers = {k: unit.buffers(names, k) for k, names in self.outputs.items()}
 
 
@@ -380,10 +241,10 @@ def run_system(system: System) -> CosimResult:
         FMU, the call, the variable where there is one, and what the FMU logged).
     """
     workdir = Path(tempfile.mkdtemp(prefix="ikf_cosim_"))
-    units: dict[str, _Unit] = {}
+    units: dict[str, FmuUnit] = {}
     try:
         for spec in system.fmus:
-            units[spec.name] = _Unit(spec, workdir)
+            units[spec.name] = FmuUnit(spec, workdir)
         _check(system, units)
         order = _order(system, units)
         started = _time.perf_counter()
@@ -396,7 +257,7 @@ def run_system(system: System) -> CosimResult:
             unit.free()
         shutil.rmtree(workdir, ignore_errors=True)
     time_s, values = result
-    truth, metrics = _metrics(system, units, values)
+    truth, metrics = estimate_metrics(system, units, values)
     frozen = {}
     for key, array in values.items():
         array.setflags(write=False)
@@ -405,7 +266,7 @@ def run_system(system: System) -> CosimResult:
     return CosimResult(time_s, MappingProxyType(frozen), metrics, truth, system, wall)
 
 
-def _simulate(system: System, units: dict[str, _Unit], order: list[str]):
+def _simulate(system: System, units: dict[str, FmuUnit], order: list[str]):
     h, t0, n = system.step_s, system.start_s, system.n_steps
     if n < 1:
         raise CosimError(f"the system runs {system.stop_s - system.start_s} s with step {h} s: no whole step")
@@ -442,13 +303,13 @@ def _simulate(system: System, units: dict[str, _Unit], order: list[str]):
                         value = 0.0 if k == 0 else (value - previous[key]) / h
                     buffer[i] = c.offset + c.scale * value if kind == "Real" else value
                 unit.set(kind, vrs, buffer, [c.dst_var for c in connections])
-            for kind in _TYPES:
+            for kind in TYPES:
                 vrs, buffer, _ = plan.out_buffers[kind]
                 unit.get(kind, vrs, buffer)
         if rows is not None:
             for name in order:
                 plan = plans[name]
-                for kind in _TYPES:
+                for kind in TYPES:
                     if plan.outputs[kind]:
                         rows[name, kind][k] = plan.out_buffers[kind][2]
                     if plan.inputs[kind]:
@@ -465,7 +326,7 @@ def _simulate(system: System, units: dict[str, _Unit], order: list[str]):
         unit.call("fmi2ExitInitializationMode", unit.fmu.exitInitializationMode)
     rows = {}
     for name, plan in plans.items():
-        for kind in _TYPES:
+        for kind in TYPES:
             if plan.outputs[kind]:
                 rows[name, kind] = np.empty((n + 1, len(plan.outputs[kind])))
             if plan.inputs[kind]:
@@ -484,7 +345,7 @@ def _simulate(system: System, units: dict[str, _Unit], order: list[str]):
     values = {}
     for name in order:
         plan = plans[name]
-        for kind in _TYPES:
+        for kind in TYPES:
             for j, var in enumerate(plan.outputs[kind]):
                 values[f"{name}.{var}"] = rows[name, kind][:, j].copy()
             for j, c in enumerate(plan.inputs[kind]):
@@ -495,7 +356,7 @@ def _simulate(system: System, units: dict[str, _Unit], order: list[str]):
 def _reader(plan: _Plan):
     """A function reading the last fetched value of one of the plan's outputs by name."""
     index = {}
-    for kind in _TYPES:
+    for kind in TYPES:
         for j, var in enumerate(plan.outputs[kind]):
             index[var] = (plan.out_buffers[kind][2], j)
     unit = plan.unit
@@ -509,111 +370,3 @@ def _reader(plan: _Plan):
     return value
 
 
-def _metrics(system: System, units: dict[str, _Unit], values: dict):
-    """Metrics of every estimate against the truth, as ``ikf run`` computes them."""
-    if system.truth is None:
-        return None, None
-    from ikf.estimation.metrics import compute_metrics
-
-    signal: Signal = system.truth
-    key = f"{signal.fmu}.{signal.var}"
-    if key not in values:
-        raise CosimError(f"truth {signal}: is not an output of {signal.fmu}")
-    truth = signal.offset + signal.scale * values[key]
-    metrics = {}
-    for name in _estimate_names(system, units):
-        unit = units[name]
-        steps = truth.size
-        # Per-bin figures by the bin of the *reading*, as ikf.estimation.study's metrics: ``bin``
-        # is the bin whose R was used, which for noise_mode 1 is the predicted position's.
-        bins = values.get(f"{name}.reading_bin", values.get(f"{name}.bin", np.full(steps, -1.0))).astype(np.intp)
-        observed = values.get(f"{name}.observed", np.ones(steps)).astype(bool)
-        n_bins = sum(1 for v in unit.variables if v.startswith("std_v["))
-        metrics[name] = compute_metrics(values[f"{name}.x_hat"], truth, bins, n_bins, observed)
-        if "dead_reckoning" not in metrics and f"{name}.x_dr" in values:
-            metrics["dead_reckoning"] = compute_metrics(values[f"{name}.x_dr"], truth, bins, n_bins,
-                                                        np.zeros(steps, dtype=bool))
-    return truth, MappingProxyType(metrics)
-
-
-def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) -> CosimResult:
-    """The paper's scenario as a co-simulation: the rig, sensor, odometry and two estimators.
-
-    Builds the rig (paper motion), sensor and odometry FMUs (``seed``, ``run``) and the
-    estimator FMU into ``workdir``, runs the estimator twice, as ``proposed`` (R per
-    bin) and ``conventional`` (constant pooled R), from the scenario's start with
-    ``P0 = (0.01 m)^2`` and the odometry model's Q, and writes the set-up as
-    ``paper.toml`` there. Run ``run`` of seed ``seed`` equals run ``run`` of
-    ``ikf.estimation.study.run_study(StudyConfig(rig, runs > run, seed=seed))``.
-    """
-    from ikf.cosim.build import build_fmu
-    from ikf.cosim.system import to_toml
-    from ikf.core.scenarios import PaperScenario
-
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    paths = {kind: build_fmu(kind, workdir / f"{kind}.fmu", sensor=sensor, table=table)
-             for kind in ("rig", "sensor", "odometry", "estimator")}
-    system = paper_system(paths, seed, run, PaperScenario())
-    (workdir / "paper.toml").write_text(to_toml(system.to_dict(relative_to=workdir)), encoding="utf-8")
-    return run_system(system)
-
-
-def paper_system(paths: dict, seed: int, run: int, scenario) -> System:
-    """The paper's set-up as a :class:`System` over already built FMUs (``paths[kind]``)."""
-    time_s, _ = scenario.drive()
-    fmus = (FmuSpec("rig", Path(paths["rig"]), {"mode": 1}),
-            FmuSpec("sensor", Path(paths["sensor"]), {"seed": int(seed), "run": int(run)}),
-            FmuSpec("odometry", Path(paths["odometry"]), {"seed": int(seed), "run": int(run)}),
-            FmuSpec("proposed", Path(paths["estimator"]), {"noise_mode": 1, "x0": scenario.start_m}),
-            FmuSpec("conventional", Path(paths["estimator"]), {"noise_mode": 0, "x0": scenario.start_m}))
-    connections = [Connection("rig", "x", "sensor", "distance"), Connection("rig", "v", "odometry", "v_true")]
-    for est in ("proposed", "conventional"):
-        connections += [Connection("odometry", "v_odo", est, "v_odo"),
-                        Connection("sensor", "voltage", est, "ir_voltage")]
-    return System("paper", fmus, tuple(connections), scenario.dt_s, float(time_s[-1]), 0.0,
-                  Signal("rig", "x_ref"), ("proposed", "conventional"))
-
-
-def quick_system(plant, position: str, workdir, *, velocity: str | None = None, offset: float = 0.0,
-                 scale: float = 1.0, stop: float | None = None, step: float | None = None, seed: int = 0,
-                 table=None, sensor=None) -> System:
-    """Wire the sensor, odometry and estimator around any plant FMU with a position output.
-
-    ``distance = offset + scale * position`` feeds the sensor; the velocity output (or,
-    without one, the position's backward finite difference), times ``scale``, feeds the
-    odometry; the estimator starts at the plant's initial distance and is measured
-    against that same distance. Stop time and step default to the plant's
-    DefaultExperiment (else 10 s and 0.01 s).
-    """
-    from fmpy import read_model_description
-
-    from ikf.cosim.build import build_fmu
-
-    plant = Path(plant)
-    if not plant.is_file():
-        raise CosimError(f"{plant}: no such plant FMU")
-    try:
-        md = read_model_description(str(plant), validate=False)
-    except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
-        raise CosimError(f"plant: {plant} is not a readable FMU ({exc})") from None
-    experiment = md.defaultExperiment
-    if stop is None:
-        stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0
-    if step is None:
-        step = float(experiment.stepSize) if experiment is not None and experiment.stepSize else 0.01
-    workdir = Path(workdir)
-    paths = {kind: build_fmu(kind, workdir / f"{kind}.fmu", sensor=sensor, table=table)
-             for kind in ("sensor", "odometry", "estimator")}
-    fmus = (FmuSpec("plant", plant, {}),
-            FmuSpec("sensor", paths["sensor"], {"seed": int(seed)}),
-            FmuSpec("odometry", paths["odometry"], {"seed": int(seed)}),
-            FmuSpec("estimator", paths["estimator"], {}))
-    speed = velocity if velocity is not None else f"der({position})"
-    connections = (Connection("plant", position, "sensor", "distance", offset, scale),
-                   Connection("plant", speed, "odometry", "v_true", 0.0, scale),
-                   Connection("plant", position, "estimator", "x0", offset, scale),
-                   Connection("odometry", "v_odo", "estimator", "v_odo"),
-                   Connection("sensor", "voltage", "estimator", "ir_voltage"))
-    return System("quick", fmus, connections, float(step), float(stop), 0.0,
-                  Signal("plant", position, offset, scale), ("estimator",))

@@ -401,6 +401,12 @@ class GainTable:
                     cols[f"p_post_{i}{j}"] = np.array([b.p_post_matrix[i][j] for b in self.bins])
         return cols
 
+    def to_pandas(self):
+        """:meth:`csv_columns` as a :class:`pandas.DataFrame`, one row per bin (needs pandas)."""
+        import pandas
+
+        return pandas.DataFrame(self.csv_columns())
+
 
 def _impulse_figures(F, H, K, dt) -> tuple[float, float]:
     """``(sum h^2, ENBW Hz)`` of z -> position-error estimate, :math:`h_k = H A^k K`."""

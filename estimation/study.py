@@ -234,6 +234,22 @@ class StudyResult(NamedTuple):
             "paper_table1_cm": PAPER_TABLE1_CM,
         }
 
+    def to_columns(self) -> dict[str, np.ndarray]:
+        """Per filter and run, the metrics (long form: one row per filter and run)."""
+        summaries = {**self.filters, "best_constant": self.best_constant}
+        runs = self.config.runs
+        columns = {"filter": np.repeat(list(summaries), runs), "run": np.tile(np.arange(runs), len(summaries))}
+        for metric in METRIC_NAMES:
+            columns[metric] = np.concatenate([np.broadcast_to(getattr(s.metrics, metric), (runs,))
+                                              for s in summaries.values()])
+        return columns
+
+    def to_pandas(self):
+        """:meth:`to_columns` as a :class:`pandas.DataFrame` (needs pandas)."""
+        import pandas
+
+        return pandas.DataFrame(self.to_columns())
+
 
 class FilterSpec(NamedTuple):
     """A filter to run: its noise model, a description for tables, its constant R if any."""
@@ -352,6 +368,26 @@ class ReplayResult(NamedTuple):
         if self.filters is not None:
             out["filters"] = {name: s.to_json() for name, s in self.filters.items()}
         return out
+
+    def to_columns(self) -> dict[str, np.ndarray]:
+        """Per step: the readings as the filters saw them and each filter's estimate (``ikf run -o``)."""
+        log, prop = self.log, self.estimates["proposed"]
+        columns = {"time_s": log.time_s, "voltage_v": log.voltage_v, "ir_distance_m": prop.observations.distance_m,
+                   "bin": prop.observations.bin, "observed": prop.result.observed, "x_dr_m": prop.x_dr_m}
+        for name in ("conventional", "proposed"):
+            columns[f"x_hat_{name}_m"] = self.estimates[name].x_hat_m
+            columns[f"sigma_{name}_m"] = self.estimates[name].sigma_m
+        for name in ("conventional", "proposed"):
+            columns[f"gain_{name}"] = self.estimates[name].result.gain
+        if log.x_ref_m is not None:
+            columns["truth_m"] = log.x_ref_m
+        return columns
+
+    def to_pandas(self):
+        """:meth:`to_columns` as a :class:`pandas.DataFrame` indexed by ``time_s`` (needs pandas)."""
+        import pandas
+
+        return pandas.DataFrame(self.to_columns()).set_index("time_s")
 
 
 def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,

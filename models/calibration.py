@@ -67,6 +67,17 @@ class CalibrationResult(NamedTuple):
     outliers_rejected: int
     samples_off_branch: int
 
+    def to_pandas(self):
+        """The noise table, one row per voltage bin (needs pandas)."""
+        import pandas
+
+        table = self.table
+        columns = {"v_low": table.edges_v[:-1], "v_high": table.edges_v[1:], "mean_v": table.mean_v,
+                   "std_v": table.std_v, "variance_v2": table.variance_v2, "count": table.count}
+        if table.std_ci_v is not None:
+            columns["std_ci_low_v"], columns["std_ci_high_v"] = table.std_ci_v[:, 0], table.std_ci_v[:, 1]
+        return pandas.DataFrame(columns)
+
 
 def std_confidence_interval(std, count, confidence: float = 0.95) -> np.ndarray:
     """Chi-square confidence interval on a Gaussian sample standard deviation.

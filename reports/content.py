@@ -210,7 +210,7 @@ def cosimulation(inputs: ReportInputs) -> Cosimulation:
         If the co-simulation fails, with its message.
     """
     from ikf.cosim.build import fmu_identity
-    from ikf.cosim.master import paper_cosim
+    from ikf.cosim.setups import paper_cosim
 
     with tempfile.TemporaryDirectory(prefix="ikf-report-cosim-") as workdir:
         try:

@@ -1,6 +1,6 @@
 """Section 7 of the report: the co-simulation against the in-process run, and its FMUs.
 
-Lays out :class:`~ikf.reports.content.Cosimulation` (from :mod:`ikf.cosim.master`); imported only
+Lays out :class:`~ikf.reports.content.Cosimulation` (from :mod:`ikf.cosim.setups`); imported only
 when that is installed. The in-process reference is run 0 of the section 4 study: the
 co-simulation's units draw the same noise streams (``noise_generators(seed, 0)``).
 """

@@ -12,7 +12,7 @@ import math
 from typing import Callable
 
 from ikf.estimation.study import PAPER_TABLE1_CM, PAPER_TABLE2_CM
-from ikf import __version__
+from ikf.version import __version__
 from ikf.text import cm, with_interval
 from ikf.models.defaults import DEFAULT_TABLE_SOURCE
 from ikf.reports import figures, tables

@@ -13,7 +13,7 @@ import multiprocessing
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
-from ikf.cosim.master import fmi_callbacks
+from ikf.cosim.fmi import fmi_callbacks
 
 KINDS = ("estimator", "sensor", "odometry", "rig", "cart_c")
 

@@ -11,7 +11,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from ikf.cosim.master import paper_cosim, paper_system, quick_system, run_system
+from ikf.cosim.master import run_system
+from ikf.cosim.setups import paper_cosim, paper_system, quick_system
 from ikf.cosim.ssp import export_ssp, read_ssp
 from ikf.cosim.system import Connection, FmuSpec, Signal, System, load_system, to_toml
 from ikf.estimation.metrics import METRIC_NAMES

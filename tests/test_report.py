@@ -3,13 +3,11 @@ byte-identical reruns, and every bad input a user can give."""
 
 from __future__ import annotations
 
-import importlib.util
 import io
 import json
 import re
 import shutil
 import subprocess
-import sys
 
 import numpy as np
 import pypdf
@@ -265,7 +263,7 @@ def test_a_failing_cosimulation_fails_the_report_with_its_message(tmp_path, monk
     """The co-simulation stage is never quietly left out: a refused FMU parameter fails it."""
     import dataclasses
 
-    import ikf.cosim.master as master
+    import ikf.cosim.setups as master
 
     real = master.paper_system
 

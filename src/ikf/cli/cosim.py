@@ -65,7 +65,8 @@ def fmu_build_command(args) -> int:
 
 
 def cosim_command(args) -> int:
-    from ikf.cosim.master import quick_system, run_system
+    from ikf.cosim.master import run_system
+    from ikf.cosim.setups import quick_system
     from ikf.cosim.system import load_system
     from ikf.core.errors import CosimError
     from ikf.io import write_columns

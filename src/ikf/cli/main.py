@@ -14,7 +14,7 @@ import os
 import re
 import sys
 
-from ikf import __version__
+from ikf.version import __version__
 from ikf.core.errors import IkfError
 
 #: Command modules, in the order their commands are listed by ``ikf --help``.

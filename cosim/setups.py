@@ -1,0 +1,93 @@
+"""The project's co-simulation set-ups: the paper's scenario, and any plant FMU wired to
+the ikf sensor, odometry and estimator FMUs (``ikf cosim --plant``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ikf.core.errors import CosimError
+from ikf.cosim.master import CosimResult, run_system
+from ikf.cosim.system import Connection, FmuSpec, Signal, System
+
+
+def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) -> CosimResult:
+    """The paper's scenario as a co-simulation: the rig, sensor, odometry and two estimators.
+
+    Builds the rig (paper motion), sensor and odometry FMUs (``seed``, ``run``) and the
+    estimator FMU into ``workdir``, runs the estimator twice, as ``proposed`` (R per
+    bin) and ``conventional`` (constant pooled R), from the scenario's start with
+    ``P0 = (0.01 m)^2`` and the odometry model's Q, and writes the set-up as
+    ``paper.toml`` there. Run ``run`` of seed ``seed`` equals run ``run`` of
+    ``ikf.estimation.study.run_study(StudyConfig(rig, runs > run, seed=seed))``.
+    """
+    from ikf.cosim.build import build_fmu
+    from ikf.cosim.system import to_toml
+    from ikf.core.scenarios import PaperScenario
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    paths = {kind: build_fmu(kind, workdir / f"{kind}.fmu", sensor=sensor, table=table)
+             for kind in ("rig", "sensor", "odometry", "estimator")}
+    system = paper_system(paths, seed, run, PaperScenario())
+    (workdir / "paper.toml").write_text(to_toml(system.to_dict(relative_to=workdir)), encoding="utf-8")
+    return run_system(system)
+
+
+def paper_system(paths: dict, seed: int, run: int, scenario) -> System:
+    """The paper's set-up as a :class:`System` over already built FMUs (``paths[kind]``)."""
+    time_s, _ = scenario.drive()
+    fmus = (FmuSpec("rig", Path(paths["rig"]), {"mode": 1}),
+            FmuSpec("sensor", Path(paths["sensor"]), {"seed": int(seed), "run": int(run)}),
+            FmuSpec("odometry", Path(paths["odometry"]), {"seed": int(seed), "run": int(run)}),
+            FmuSpec("proposed", Path(paths["estimator"]), {"noise_mode": 1, "x0": scenario.start_m}),
+            FmuSpec("conventional", Path(paths["estimator"]), {"noise_mode": 0, "x0": scenario.start_m}))
+    connections = [Connection("rig", "x", "sensor", "distance"), Connection("rig", "v", "odometry", "v_true")]
+    for est in ("proposed", "conventional"):
+        connections += [Connection("odometry", "v_odo", est, "v_odo"),
+                        Connection("sensor", "voltage", est, "ir_voltage")]
+    return System("paper", fmus, tuple(connections), scenario.dt_s, float(time_s[-1]), 0.0,
+                  Signal("rig", "x_ref"), ("proposed", "conventional"))
+
+
+def quick_system(plant, position: str, workdir, *, velocity: str | None = None, offset: float = 0.0,
+                 scale: float = 1.0, stop: float | None = None, step: float | None = None, seed: int = 0,
+                 table=None, sensor=None) -> System:
+    """Wire the sensor, odometry and estimator around any plant FMU with a position output.
+
+    ``distance = offset + scale * position`` feeds the sensor; the velocity output (or,
+    without one, the position's backward finite difference), times ``scale``, feeds the
+    odometry; the estimator starts at the plant's initial distance and is measured
+    against that same distance. Stop time and step default to the plant's
+    DefaultExperiment (else 10 s and 0.01 s).
+    """
+    from fmpy import read_model_description
+
+    from ikf.cosim.build import build_fmu
+
+    plant = Path(plant)
+    if not plant.is_file():
+        raise CosimError(f"{plant}: no such plant FMU")
+    try:
+        md = read_model_description(str(plant), validate=False)
+    except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
+        raise CosimError(f"plant: {plant} is not a readable FMU ({exc})") from None
+    experiment = md.defaultExperiment
+    if stop is None:
+        stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0
+    if step is None:
+        step = float(experiment.stepSize) if experiment is not None and experiment.stepSize else 0.01
+    workdir = Path(workdir)
+    paths = {kind: build_fmu(kind, workdir / f"{kind}.fmu", sensor=sensor, table=table)
+             for kind in ("sensor", "odometry", "estimator")}
+    fmus = (FmuSpec("plant", plant, {}),
+            FmuSpec("sensor", paths["sensor"], {"seed": int(seed)}),
+            FmuSpec("odometry", paths["odometry"], {"seed": int(seed)}),
+            FmuSpec("estimator", paths["estimator"], {}))
+    speed = velocity if velocity is not None else f"der({position})"
+    connections = (Connection("plant", position, "sensor", "distance", offset, scale),
+                   Connection("plant", speed, "odometry", "v_true", 0.0, scale),
+                   Connection("plant", position, "estimator", "x0", offset, scale),
+                   Connection("odometry", "v_odo", "estimator", "v_odo"),
+                   Connection("sensor", "voltage", "estimator", "ir_voltage"))
+    return System("quick", fmus, connections, float(step), float(stop), 0.0,
+                  Signal("plant", position, offset, scale), ("estimator",))

@@ -1,0 +1,280 @@
+"""The Python API: what an analysis script needs, as functions and result objects.
+
+Every ``ikf`` command is a thin layer over one of these functions, so a script gets
+exactly the numbers the command prints::
+
+    import ikf
+
+    model = ikf.load_model()                      # built-in sensor; or ikf.load_model("my.json")
+    gains = ikf.gain_table(model)                 # steady-state gain per voltage bin
+    study = ikf.simulate(model, runs=50, seed=1)  # the paper's Monte Carlo study
+    print(gains.to_pandas())                      # like python-control's TimeResponseData
+
+Results are immutable and carry ``to_json()`` (strict JSON-ready dicts, the names of
+``--json``) and ``to_pandas()`` (a :class:`pandas.DataFrame`; needs pandas). Inputs are
+SI (m, s, V, m^2); errors are :class:`~ikf.core.errors.IkfError` subclasses, which are
+also ``ValueError``/``TypeError``.
+"""
+
+from __future__ import annotations
+
+from os import PathLike
+from pathlib import Path
+from typing import TYPE_CHECKING, Mapping, NamedTuple
+
+from ikf.core.errors import InputTypeError
+from ikf.core.noise_table import NoiseTable
+from ikf.core.sensor import SensorCurve
+
+if TYPE_CHECKING:  # the heavy modules are imported by the functions that need them
+    from ikf.cosim.master import CosimResult
+    from ikf.cosim.system import System
+    from ikf.estimation.steady_state import GainTable
+    from ikf.estimation.study import ReplayResult, StudyResult
+    from ikf.models.calibration import CalibrationResult
+    from ikf.models.log import Log
+
+
+class SensorModel(NamedTuple):
+    """A sensor curve and its voltage-binned noise table (what ``ikf calibrate`` writes).
+
+    Attributes
+    ----------
+    sensor : SensorCurve
+    table : NoiseTable
+    path : str or None
+        The model file it was read from; ``None`` for the built-in model.
+    """
+
+    sensor: SensorCurve
+    table: NoiseTable
+    path: str | None = None
+
+
+def load_model(path: str | PathLike | None = None) -> SensorModel:
+    """The sensor model in ``path`` (a JSON file from ``ikf calibrate``), or the built-in one.
+
+    The built-in model is Sharp's GP2Y0A02YK0F datasheet curve with the assumed default
+    noise table (see the README's assumptions).
+    """
+    if path is None:
+        from ikf.models.defaults import default_noise_table, default_sensor
+
+        return SensorModel(default_sensor(), default_noise_table(), None)
+    from ikf.io import read_model
+
+    sensor, table = read_model(path)
+    return SensorModel(sensor, table, str(path))
+
+
+def _model(model: SensorModel | str | PathLike | None) -> SensorModel:
+    if model is None or isinstance(model, (str, PathLike)):
+        return load_model(model)
+    if isinstance(model, SensorModel):
+        return model
+    raise InputTypeError(f"model must be a SensorModel, a model file path or None, got {type(model).__name__}")
+
+
+def calibrate(data, *, distance: str | None = None, voltage: str | None = None, **options) -> CalibrationResult:
+    """Calibration samples -> sensor curve and noise table (``ikf calibrate``).
+
+    Parameters
+    ----------
+    data : path-like or mapping
+        A CSV file with the columns named by ``distance`` and ``voltage``; or a mapping
+        with arrays under ``"distance"`` (m) and ``"voltage"`` (V).
+    distance, voltage : str
+        Column names in the CSV (required with a file).
+    **options
+        Passed to :func:`ikf.models.calibration.calibrate` (``bins``, ``vmin``, ``vmax``,
+        ``min_distance``, ``max_distance``, ``min_count``, ...).
+
+    Returns
+    -------
+    CalibrationResult
+        ``.sensor`` and ``.table`` make a :class:`SensorModel`; save it with
+        :func:`save_model`.
+    """
+    from ikf.models.calibration import calibrate as fit
+
+    if isinstance(data, Mapping):
+        samples = {"distance": data["distance"], "voltage": data["voltage"]}
+        where = "calibration samples"
+    else:
+        from ikf.io import read_columns
+
+        if distance is None or voltage is None:
+            raise InputTypeError("calibrate(FILE, distance=COLUMN, voltage=COLUMN): name both columns of the file")
+        samples = read_columns(data, {"distance": distance, "voltage": voltage}).values
+        where = str(data)
+        options.setdefault("name", f"calibrated from {where}")
+        options.setdefault("source", f"calibration of {where}")
+    return fit(samples["distance"], samples["voltage"], **options)
+
+
+def save_model(path: str | PathLike, model, extra: dict | None = None) -> Path:
+    """Write a sensor model (a :class:`SensorModel` or a calibration result) as JSON, atomically."""
+    from ikf.io import atomic_write_text, model_to_json
+
+    return atomic_write_text(path, model_to_json(model.sensor, model.table, extra))
+
+
+def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: int = 0,
+             q_m2: float | None = None, r_m2: float | None = None) -> StudyResult:
+    """The paper's scenario as a Monte Carlo study (``ikf simulate``).
+
+    Parameters
+    ----------
+    model : SensorModel, path or None
+        The simulated sensor and the filters' noise table (default: built-in).
+    runs, seed : int
+        Monte Carlo runs and root seed.
+    q_m2, r_m2 : float, optional
+        Process noise per step and the conventional filter's constant R, m^2 (defaults:
+        the odometry model's error growth and the table's pooled variance).
+
+    Returns
+    -------
+    StudyResult
+    """
+    from ikf.estimation.study import StudyConfig, run_study
+    from ikf.models.rig import RigParams
+
+    m = _model(model)
+    return run_study(StudyConfig(RigParams(m.sensor, m.table), runs=runs, seed=seed, q_m2=q_m2,
+                                 r_conventional_m2=r_m2))
+
+
+def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, truth: str | None = None) -> Log:
+    """A recorded experiment from a CSV, by the names of its columns (SI units)."""
+    from ikf.io import read_log as read
+
+    return read(path, time=time, velocity=velocity, voltage=voltage, truth=truth)
+
+
+def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
+           x0_m: float | None = None, p0_m2: float | None = None, **columns) -> ReplayResult:
+    """A recorded log through the conventional and proposed filters (``ikf run``).
+
+    Parameters
+    ----------
+    log : Log or path-like
+        A :class:`~ikf.models.log.Log`, or a CSV file whose columns are named by
+        ``time=``, ``velocity=``, ``voltage=`` and optionally ``truth=``.
+    model : SensorModel, path or None
+    q_m2, r_m2, x0_m, p0_m2 : float, optional
+        As the options of ``ikf run``.
+
+    Returns
+    -------
+    ReplayResult
+    """
+    from ikf.estimation.study import replay as run
+    from ikf.models.log import Log
+
+    if not isinstance(log, Log):
+        log = read_log(log, **columns)
+    elif columns:
+        raise InputTypeError(f"column names ({', '.join(sorted(columns))}) go with a file, not with a Log")
+    m = _model(model)
+    return run(log, m.sensor, m.table, q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2)
+
+
+class GainQ(NamedTuple):
+    """The process noise a gain analysis used, and where it came from."""
+
+    q_m2: float
+    source: str
+
+
+def default_gain_q(model: SensorModel, dt_s: float) -> GainQ:
+    """Q per step for the gain analysis: the odometry model's error growth on the paper's scenario."""
+    from ikf.core.scenarios import PaperScenario
+    from ikf.estimation.study import default_q
+    from ikf.models.rig import RigParams
+
+    # Q per step depends on dt (the velocity profile does not); a dt the analysis will
+    # refuse gets the scenario's, so that the refusal (with its reason) is the analysis's.
+    dt = dt_s if 0 < dt_s < float("inf") else None
+    return GainQ(default_q(RigParams(model.sensor, model.table), PaperScenario(), dt),
+                 "odometry model's error growth on the paper's scenario")
+
+
+def gain_table(model: SensorModel | str | None = None, *, q_m2: float | None = None,
+               error_model: str = "random-walk", dt_s: float = 0.01, q_bias: float | None = None,
+               r_m2: float | None = None) -> GainTable:
+    """Steady-state gain, covariance, pole and settling per voltage bin (``ikf gains``).
+
+    Parameters
+    ----------
+    model : SensorModel, path or None
+    q_m2 : float, optional
+        Process noise per step, m^2 (default: :func:`default_gain_q`).
+    error_model : {"random-walk", "drift"}
+        The error-state model (``--model``).
+    dt_s, q_bias, r_m2 : float
+        Step, the drift model's bias noise, the conventional filter's constant R.
+
+    Returns
+    -------
+    GainTable
+    """
+    from ikf.estimation.steady_state import gain_table as table
+
+    m = _model(model)
+    q = default_gain_q(m, dt_s).q_m2 if q_m2 is None else q_m2
+    return table(m.sensor, m.table, q, model=error_model, dt_s=dt_s, q_bias=q_bias, r_conventional_m2=r_m2)
+
+
+def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None = None, **params) -> Path:
+    """Build an FMU (``ikf fmu build``): ``estimator``, ``sensor``, ``odometry``, ``rig`` or ``cart_c``."""
+    from ikf.cosim.build import build_fmu as build
+
+    m = _model(model)
+    return build(kind, path, sensor=m.sensor, table=m.table, **params)
+
+
+def run_system(system: System | str | PathLike) -> CosimResult:
+    """Run a co-simulation (``ikf cosim``) of a :class:`~ikf.cosim.system.System` or a TOML file."""
+    from ikf.cosim.master import run_system as run
+    from ikf.cosim.system import System, load_system
+
+    return run(system if isinstance(system, System) else load_system(system))
+
+
+def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | None = None, *,
+           log: Log | None = None, log_columns: Mapping[str, str] | None = None, log_path: str | None = None,
+           runs: int | None = None, seed: int = 0, quick: bool = False, command: str | None = None,
+           progress=None) -> Path:
+    """The whole study as a PDF (``ikf report``), written atomically to ``path``.
+
+    Parameters
+    ----------
+    path : path-like
+    model : SensorModel, path or None
+    log : Log, optional
+        A recorded experiment to add (section 5); ``log_path`` and ``log_columns`` name it
+        in the report.
+    runs, seed, quick :
+        Monte Carlo runs (default 200, or the quick count with ``quick``), root seed, and
+        the quick variant (fewer calibration samples).
+    command : str, optional
+        The command line recorded in the provenance (default: the equivalent ``ikf report``).
+    progress : callable, optional
+        Called with a label at each step.
+    """
+    import shlex
+
+    from ikf.io import atomic_write
+    from ikf.reports.build import make_report
+    from ikf.reports.content import QUICK_RUNS, LogInput, ReportInputs
+
+    m = _model(model)
+    runs = runs if runs is not None else (QUICK_RUNS if quick else 200)
+    log_input = None if log is None else LogInput(log, log_path or "log", dict(log_columns or {}))
+    if command is None:
+        words = ["ikf", "report", "--seed", str(seed), "--seeds", str(runs)] + (["--quick"] if quick else [])
+        command = shlex.join(words + (["--table", m.path] if m.path else []))
+    inputs = ReportInputs(m.sensor, m.table, m.path, log_input, runs, seed, quick)
+    data = make_report(inputs, command, progress)
+    return atomic_write(path, lambda handle: handle.write(data))
