@@ -47,6 +47,10 @@ def make_report(path, *extra):
     return path
 
 
+def report_log_args(log_csv) -> list[str]:
+    return ["--log", str(log_csv), "--time", "t_s", "--velocity", "v_odo", "--voltage", "ir_v", "--truth", "x_enc"]
+
+
 def pdf_text(path) -> list[str]:
     return [page.extract_text() for page in pypdf.PdfReader(str(path)).pages]
 
@@ -63,8 +67,7 @@ def log_csv(tmp_path_factory, rig):
 @pytest.fixture(scope="module")
 def report(tmp_path_factory, log_csv):
     path = tmp_path_factory.mktemp("report") / "report.pdf"
-    return make_report(path, "--log", str(log_csv), "--time", "t_s", "--velocity", "v_odo",
-                       "--voltage", "ir_v", "--truth", "x_enc")
+    return make_report(path, *report_log_args(log_csv))
 
 
 @pytest.fixture(scope="module")
@@ -158,10 +161,10 @@ def test_fonts_are_embedded_truetype(report):
         assert "/FontFile2" in descriptor.get_object(), name
 
 
-def test_same_inputs_and_seed_give_identical_bytes(tmp_path):
-    first = make_report(tmp_path / "a.pdf").read_bytes()
-    assert make_report(tmp_path / "b.pdf").read_bytes() == first
-    assert make_report(tmp_path / "c.pdf", "--seed", "4").read_bytes() != first
+def test_same_inputs_and_seed_give_identical_bytes(report, log_csv, tmp_path):
+    again = make_report(tmp_path / "again.pdf", *report_log_args(log_csv))
+    assert again.read_bytes() == report.read_bytes()
+    assert make_report(tmp_path / "c.pdf", "--seed", "4", *report_log_args(log_csv)).read_bytes() != again.read_bytes()
 
 
 @pytest.mark.forked  # the report's co-simulation loads Python FMUs
