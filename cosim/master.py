@@ -37,7 +37,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ikf.cosim.system import Connection, FmuSpec, Signal, System, connection_label
+from ikf.cosim.system import Connection, FmuSpec, Signal, System, connection_label, whole_steps_problem
 from ikf.core.errors import CosimError
 
 _STATUS = ["ok", "warning", "discard", "error", "fatal", "pending"]
@@ -261,9 +261,10 @@ def _check(system: System, units: dict[str, _Unit]) -> None:
                                 f"{', '.join(_names(unit, ('parameter',))) or 'none'})")
             elif var.causality not in ("parameter", "input"):
                 problems.append(f"{spec.name}.{key} is an {var.causality}, not a parameter")
-            elif var.type not in _TYPES or (var.type != "Real" and isinstance(value, float)) \
-                    or isinstance(value, str):
-                problems.append(f"{spec.name}.{key} is {var.type}; cannot set it to {value!r}")
+            elif not _fits(var.type, value):
+                problems.append(f"{spec.name}.{key} is {var.type}; cannot set it to {value!r}"
+                                + (" (an FMI Integer has 32 bits)" if var.type == "Integer" and type(value) is int
+                                   else ""))
     for number, c in enumerate(system.connections, start=1):
         label = connection_label(number, c)
         src, dst = units[c.src_fmu], units[c.dst_fmu]
@@ -317,6 +318,19 @@ def _check(system: System, units: dict[str, _Unit]) -> None:
         raise CosimError("the system does not fit its FMUs: " + "; ".join(problems))
 
 
+#: What a parameter value of each FMI type may be (bool is an int in Python: kept apart).
+_INTEGER_RANGE = (-2 ** 31, 2 ** 31 - 1)
+
+
+def _fits(kind: str, value) -> bool:
+    """Whether ``value`` from a system file can be set to an FMI variable of ``kind`` unchanged."""
+    if kind == "Real":
+        return type(value) in (int, float)
+    if kind == "Integer":
+        return type(value) is int and _INTEGER_RANGE[0] <= value <= _INTEGER_RANGE[1]
+    return kind == "Boolean" and type(value) is bool
+
+
 def _estimate_names(system: System, units: dict[str, _Unit]) -> tuple[str, ...]:
     """The FMUs whose ``x_hat`` is an estimate: ``system.estimates``, else every FMU with that output."""
     if system.estimates is not None:
@@ -331,11 +345,18 @@ def _names(unit: _Unit, causalities) -> list[str]:
 def _order(system: System, units: dict[str, _Unit]) -> list[str]:
     """FMU names so that an FMU comes after those feeding its direct-feedthrough inputs."""
     feeds = {name: set() for name in units}
-    for c in system.connections:
+    for number, c in enumerate(system.connections, start=1):
         dst = units[c.dst_fmu]
-        if dst.variables[c.dst_var].causality != "input" or c.src_fmu == c.dst_fmu:
+        if dst.variables[c.dst_var].causality != "input":
             continue
         target = dst.variables[c.dst_var]
+        if c.src_fmu == c.dst_fmu:  # a loop inside one FMU: only through its own feedthrough
+            source = dst.variables[c.difference_of or c.src_var]
+            output = next((o for o in dst.md.outputs if o.variable is source), None)
+            if output is not None and (output.dependencies is None or target in output.dependencies):
+                raise CosimError(f"algebraic loop: {connection_label(number, c)} feeds {c.src_fmu}'s output "
+                                 f"{source.name} back into its input {target.name}, on which it depends directly")
+            continue
         for output in dst.md.outputs:
             if output.dependencies is None or target in output.dependencies:
                 feeds[c.dst_fmu].add(c.src_fmu)
@@ -602,6 +623,9 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
         stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0
     if step is None:
         step = float(experiment.stepSize) if experiment is not None and experiment.stepSize else 0.01
+    problem = whole_steps_problem(0.0, float(stop), float(step))
+    if problem:
+        raise CosimError(f"--stop/--step: {problem}")
     workdir = Path(workdir)
     paths = {kind: build_fmu(kind, workdir / f"{kind}.fmu", sensor=sensor, table=table)
              for kind in ("sensor", "odometry", "estimator")}

@@ -159,6 +159,8 @@ class System:
         start = _number(head, "start", problems, "[system] start", default=0.0)
         if None not in (step, stop, start) and stop <= start:
             problems.append(f"[system] stop ({stop} s) must be after start ({start} s)")
+        elif None not in (step, stop, start):
+            problems += [f"[system] {p}" for p in [whole_steps_problem(start, stop, step)] if p]
         fmus = []
         table = data.get("fmus")
         if not isinstance(table, dict) or not table:
@@ -261,18 +263,36 @@ class System:
         }
 
 
+def whole_steps_problem(start: float, stop: float, step: float) -> str | None:
+    """Why ``stop`` is not ``start`` plus a whole number of steps, or None if it is.
+
+    The master runs whole steps only; a stop between two would silently end earlier.
+    """
+    steps = (stop - start) / step
+    n = round(steps)
+    if n >= 1 and abs(steps - n) <= 1e-9 * max(n, 1):
+        return None
+    below, above = start + max(math.floor(steps), 1) * step, start + max(math.ceil(steps), 1) * step
+    return (f"stop {stop:g} s is not a whole number of steps of {step:g} s from {start:g} s "
+            f"({steps:.6g} steps); use stop = {below:.10g} or {above:.10g}")
+
+
 def load_system(path) -> System:
     """Read a system description (``.toml`` or ``.json``)."""
     path = Path(path)
+    from ikf.io import decoding_problem, loads_strict
+
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise CosimError(f"{path}: no such system description") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CosimError(f"{path}: cannot be read ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise CosimError(decoding_problem(path, exc)) from None
+    except OSError as exc:
+        raise CosimError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        data = loads_strict(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, ValueError, RecursionError) as exc:
         raise CosimError(f"{path}: not valid {'JSON' if path.suffix.lower() == '.json' else 'TOML'} ({exc})") from None
     return System.from_dict(data, path.parent, str(path))
 

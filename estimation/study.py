@@ -279,18 +279,52 @@ def best_constant_r(log: Log, observations: Observations, q_m2: float, r_bins_m2
     best_r : float
     grid_r, grid_rmse : ndarray, shape (grid,)
     """
-    grid_r = np.geomspace(r_bins_m2.min() / 10.0, r_bins_m2.max() * 10.0, grid)
-    grid_rmse = np.array([_constant_rmse(log, observations, q_m2, r, x0_m, p0_m2) for r in grid_r])
-    k = int(np.argmin(grid_rmse))
+    grid_r = constant_r_grid(r_bins_m2, grid)
+    rmse = lambda r: _constant_rmse(log, observations, q_m2, r, x0_m, p0_m2)  # noqa: E731
+    grid_rmse = np.array([rmse(r) for r in grid_r])
+    return _refine_constant_r(rmse, grid_r, grid_rmse), grid_r, grid_rmse
+
+
+def constant_r_grid(r_bins_m2: np.ndarray, grid: int = 25) -> np.ndarray:
+    """The log grid :func:`best_constant_r` searches first: a decade beyond the bins' R each way, m^2."""
+    return np.geomspace(r_bins_m2.min() / 10.0, r_bins_m2.max() * 10.0, grid)
+
+
+def _refine_constant_r(rmse, grid_r: np.ndarray, grid_rmse: np.ndarray) -> float:
+    """The best R of the grid, refined between its neighbours by a bounded scalar search."""
+    k, grid = int(np.argmin(grid_rmse)), grid_r.size
     lo, hi = np.log(grid_r[max(k - 1, 0)]), np.log(grid_r[min(k + 1, grid - 1)])
-    found = optimize.minimize_scalar(lambda s: _constant_rmse(log, observations, q_m2, np.exp(s), x0_m, p0_m2),
-                                     bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
-    best = float(np.exp(found.x)) if found.fun <= grid_rmse[k] else float(grid_r[k])
-    return best, grid_r, grid_rmse
+    found = optimize.minimize_scalar(lambda s: rmse(np.exp(s)), bounds=(lo, hi), method="bounded",
+                                     options={"xatol": 1e-3})
+    return float(np.exp(found.x)) if found.fun <= grid_rmse[k] else float(grid_r[k])
 
 
-def run_study(config: StudyConfig) -> StudyResult:
-    """The paper's simulation as a Monte Carlo study; see :class:`StudyConfig`."""
+#: Runs simulated and filtered at a time: a study's memory is bounded whatever its number
+#: of runs (per-run figures are a few numbers each; the runs' time series are not kept).
+CHUNK_RUNS = 250
+#: Typical number of evaluations of the bounded refinement (for the progress bar's total).
+REFINE_PASSES = 12
+
+
+def _joined(parts: list[Metrics]) -> Metrics:
+    """Per-run metrics of consecutive chunks as one set, runs in order (read-only)."""
+    if len(parts) == 1:
+        return parts[0]
+    joined = Metrics(*(np.concatenate([np.asarray(p[i]) for p in parts], axis=-1) for i in range(len(Metrics._fields))))
+    for array in joined:
+        array.setflags(write=False)
+    return joined
+
+
+def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) -> StudyResult:
+    """The paper's simulation as a Monte Carlo study; see :class:`StudyConfig`.
+
+    The runs are simulated and filtered ``chunk_runs`` at a time, so memory does not grow
+    with ``config.runs``; every figure covers all runs (the same per-run values as one
+    batch gives). ``log`` and ``estimates`` of the result hold the first chunk's runs (all
+    runs, up to ``chunk_runs``). ``progress(done, total)``, if given, is called after each
+    chunk of each pass over the runs.
+    """
     runs = int(config.runs)
     if runs < 1:
         raise ModelError(f"the study needs at least 1 run, got {runs}")
@@ -306,28 +340,90 @@ def run_study(config: StudyConfig) -> StudyResult:
         r_conv, r_source = pooled_r(sensor, table), "pooled variance of the whole calibration (count-weighted mean of the bins' R)"
     else:
         r_conv, r_source = check_scalar("R", config.r_conventional_m2, positive=True, error=ModelError), "given"
-
-    log = simulate_batch(scenario, rig, config.seed, runs)
-    observations = observe(log.voltage_v, sensor, table)
-    specs = log_filters(sensor, table, r_conv, r_source)
-    specs = {"conventional": specs.pop("conventional"), "proposed": specs.pop("proposed"),
-             "oracle": FilterSpec(OracleR(log.r_true_m2), "true noise variance of each reading"), **specs}
-    estimates, filters = {}, {}
     if config.initial_std_m is None:
         x0 = p0 = None
     else:
         x0 = scenario.start_m
         p0 = check_scalar("initial_std_m", config.initial_std_m, positive=True, error=ModelError) ** 2
-    for name, spec in specs.items():
-        estimates[name] = estimate(log, observations, spec.model, q, x0, p0)
-        filters[name] = summarise(name, spec.description, estimates[name], log, table.n_bins, spec.r_m2)
-    best_r, grid_r, grid_rmse = best_constant_r(log, observations, q, r_bins, x0, p0)
-    best_est = estimate(log, observations, ConstantR(best_r, "best_constant"), q, x0, p0)
-    estimates["best_constant"] = best_est
-    best = summarise("best_constant", f"constant R = {best_r:.4g} m^2 (lowest RMSE on these runs)",
-                     best_est, log, table.n_bins, best_r)
+
+    size = int(chunk_runs)
+    if size < 1:
+        raise ModelError(f"chunk_runs must be at least 1, got {chunk_runs!r}")
+    chunks = [(first, min(first + size, runs)) for first in range(0, runs, size)]
+    kept = []  # the first chunk's (log, observations): all of a study that fits in one
+
+    def chunk(first: int, stop: int) -> tuple[Log, Observations]:
+        if first == 0 and kept:
+            return kept[0]
+        log = simulate_batch(scenario, rig, config.seed, stop - first, first=first)
+        return log, observe(log.voltage_v, sensor, table)
+
+    def specs_for(log: Log) -> dict[str, FilterSpec]:
+        specs = log_filters(sensor, table, r_conv, r_source)
+        return {"conventional": specs.pop("conventional"), "proposed": specs.pop("proposed"),
+                "oracle": FilterSpec(OracleR(log.r_true_m2), "true noise variance of each reading"), **specs}
+
+    grid_r = constant_r_grid(r_bins)
+    grid_sq = np.zeros(grid_r.size)
+    # Passes over the chunks: the filters with the grid, then the refinement's (about a
+    # dozen; the bar's total is an estimate), then the best constant R's figures.
+    total = len(chunks) * (2 + REFINE_PASSES) if len(chunks) > 1 else 1
+    done = [0]
+
+    def tick():
+        done[0] += 1
+        if progress is not None:
+            progress(min(done[0], total - 1), total)
+
+    def squared_error(log, observations, r, name="constant") -> tuple[float, Estimate]:
+        est = estimate(log, observations, ConstantR(float(r), name), q, x0, p0)
+        return np.sum((est.x_hat_m - log.x_ref_m) ** 2), est
+
+    parts: dict[str, list[Metrics]] = {}
+    estimates: dict[str, Estimate] = {}
+    for first, stop in chunks:
+        log, observations = chunk(first, stop)
+        if first == 0:
+            kept.append((log, observations))
+        for name, spec in specs_for(log).items():
+            est = estimate(log, observations, spec.model, q, x0, p0)
+            parts.setdefault(name, []).append(compute_metrics(est.x_hat_m, log.x_ref_m, est.observations.bin,
+                                                              table.n_bins, est.result.observed))
+            if first == 0:
+                estimates[name] = est
+        grid_sq += [squared_error(log, observations, r)[0] for r in grid_r]
+        tick()
+    specs = specs_for(kept[0][0])
+    filters = {name: FilterSummary(name, spec.description, spec.r_m2, _joined(parts[name]))
+               for name, spec in specs.items()}
+    n_values = kept[0][0].n_steps * runs
+
+    def rmse(r: float) -> float:  # over all runs, one chunk at a time
+        total_sq = 0.0
+        for first, stop in chunks:
+            total_sq += squared_error(*chunk(first, stop), r)[0]
+            if len(chunks) > 1:
+                tick()
+        return float(np.sqrt(total_sq / n_values))
+
+    grid_rmse = np.sqrt(grid_sq / n_values)
+    best_r = _refine_constant_r(rmse, grid_r, grid_rmse)
+    best_parts = []
+    for first, stop in chunks:
+        log, observations = chunk(first, stop)
+        est = squared_error(log, observations, best_r, "best_constant")[1]
+        best_parts.append(compute_metrics(est.x_hat_m, log.x_ref_m, est.observations.bin, table.n_bins,
+                                          est.result.observed))
+        if first == 0:
+            estimates["best_constant"] = est
+        if len(chunks) > 1:
+            tick()
+    if progress is not None:
+        progress(total, total)
+    best = FilterSummary("best_constant", f"constant R = {best_r:.4g} m^2 (lowest RMSE on these runs)", best_r,
+                         _joined(best_parts))
     return StudyResult(config, q, q_source, r_conv, r_source, r_bins, filters, best,
-                       (grid_r, grid_rmse), log, estimates)
+                       (grid_r, grid_rmse), kept[0][0], estimates)
 
 
 class ReplayResult(NamedTuple):

@@ -23,7 +23,7 @@ def _column(name: str, value, shape, allow_nan: bool) -> np.ndarray:
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
         raise LogError(f"column {name!r} has a non-finite value {float(array[tuple(np.argwhere(bad)[0])])!r}",
-                       row=row)
+                       row=row, column=name)
     array.setflags(write=False)
     return array
 
@@ -62,7 +62,7 @@ class Log:
             k = int(np.argmax(steps <= 0)) + 1
             kind = "duplicate" if steps[k - 1] == 0 else "decreasing"
             raise LogError(f"time must increase strictly, but {float(time[k])!r} s ({kind}) follows "
-                           f"{float(time[k - 1])!r} s", row=k)
+                           f"{float(time[k - 1])!r} s", row=k, column="time")
         v_odo = np.asarray(self.v_odo_mps, dtype=float)
         if v_odo.ndim not in (1, 2) or v_odo.shape[0] != time.size:
             raise LogError(f"odometry velocity has shape {v_odo.shape}, expected ({time.size},) or ({time.size}, B)")
@@ -93,3 +93,27 @@ class Log:
         pick = lambda a: None if a is None else a[:, index]  # noqa: E731
         return Log(self.time_s, self.v_odo_mps[:, index], self.voltage_v[:, index],
                    pick(self.x_ref_m), pick(self.r_true_m2))
+
+
+#: Beyond these a log's numbers are almost surely cm/s and ms: a cart on a lab rail moves
+#: far slower, and a range sensor of this kind is sampled far more often.
+MAX_PLAUSIBLE_SPEED_MPS = 10.0
+MAX_PLAUSIBLE_STEP_S = 1.0
+
+
+def check_motion_units(log: Log) -> None:
+    """Refuse velocities and time steps whose size says they are not in m/s and s.
+
+    The counterpart of :func:`ikf.models.calibration.check_units` for distance and
+    voltage; raises :class:`LogError` naming the row and column.
+    """
+    speed = np.abs(log.v_odo_mps).max(axis=-1) if log.v_odo_mps.ndim == 2 else np.abs(log.v_odo_mps)
+    k = int(np.argmax(speed))
+    if speed[k] > MAX_PLAUSIBLE_SPEED_MPS:
+        raise LogError(f"velocity {float(speed[k]):g} looks like cm/s or mm/s: ikf expects m/s "
+                       f"(at most {MAX_PLAUSIBLE_SPEED_MPS:g} m/s; --trust-units accepts it)", row=k,
+                       column="velocity")
+    step = float(np.median(np.diff(log.time_s)))
+    if step > MAX_PLAUSIBLE_STEP_S:
+        raise LogError(f"time steps of {step:g} (median) look like milliseconds: ikf expects s "
+                       f"(at most {MAX_PLAUSIBLE_STEP_S:g} s; --trust-units accepts them)", row=1, column="time")

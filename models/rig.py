@@ -135,13 +135,13 @@ def trajectory(scenario: PaperScenario) -> Trajectory:
     return Trajectory(time, response.outputs[0], response.outputs[1])
 
 
-def simulate_batch(scenario: PaperScenario, params: RigParams, seed: int, runs: int) -> Log:
-    """Runs ``0 .. runs-1`` of a study seeded ``seed``, as one batch log of shape (T, runs)."""
+def simulate_batch(scenario: PaperScenario, params: RigParams, seed: int, runs: int, first: int = 0) -> Log:
+    """Runs ``first .. first+runs-1`` of a study seeded ``seed``, as one batch log of shape (T, runs)."""
     runs = int(runs)
     if runs < 1:
         raise InputValueError(f"runs must be at least 1, got {runs}")
     path = trajectory(scenario)
-    odo_noise, ir_noise = _unit_noise(seed, range(runs), path.time_s.size)
+    odo_noise, ir_noise = _unit_noise(seed, range(first, first + runs), path.time_s.size)
     x = np.repeat(path.x_m[:, None], runs, axis=1)
     v = path.v_mps[:, None]
     return Log(

@@ -271,7 +271,7 @@ def simulation(writer: PageWriter, content: ReportContent) -> None:
                   "three filters' estimates; below, the start of the run, where the readings are noisiest.")
     writer.figure(5.6, figures.error_over_time(result),
                   "Error over time (the paper's Fig. 5), run 0: estimate - truth with the filter's own "
-                  f"2-sigma band (shaded), and twice the RMS error over all {result.config.runs} runs at each "
+                  f"2-sigma band (shaded), and twice the RMS error over {_kept_runs(result)} runs at each "
                   "step (dashed): where the dashed line leaves the band, the filter claims more accuracy than "
                   "it has.")
     rows = tables.error_rows(tables.study_summaries(result), PAPER_TABLE1_CM)
@@ -353,3 +353,9 @@ def provenance_section(writer: PageWriter, content: ReportContent) -> None:
                  "Derived inputs, as canonical JSON (sorted keys, no spaces).", left_columns=2)
     writer.table(["stream", "seed"], [list(s) for s in p.seeds], "Random streams.", left_columns=2)
     writer.table(["package", "version"], [list(v) for v in p.packages], "Software.", left_columns=2)
+
+
+def _kept_runs(result) -> str:
+    """Which runs the time-series figures show: all, or the first chunk of a long study."""
+    kept = result.log.n_runs or 1
+    return f"all {kept}" if kept == result.config.runs else f"the first {kept} of the {result.config.runs}"

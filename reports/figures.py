@@ -185,7 +185,7 @@ def error_over_time(result: StudyResult) -> Drawer:
         axes = []
         for k, name in enumerate(names):
             ax = fig.add_subplot(gs[k], sharex=axes[0] if axes else None, sharey=axes[0] if axes else None)
-            _error_panel(ax, time, result.estimates[name], result.log.x_ref_m, name, result.config.runs)
+            _error_panel(ax, time, result.estimates[name], result.log.x_ref_m, name, result.log.n_runs or 1)
             axes.append(ax)
         limit = max(abs(np.array(ax.get_ylim())).max() for ax in axes)
         axes[0].set_ylim(-limit, limit)

@@ -21,25 +21,35 @@ class Progress:
     stream : text stream
     """
 
-    def __init__(self, total: int, enabled: bool, stream: TextIO | None = None):
+    def __init__(self, total: int, enabled: bool, stream: TextIO | None = None, delay_s: float = 0.0):
         self._total = max(int(total), 1)
         self._done = 0
         self._enabled = enabled
         self._stream = sys.stderr if stream is None else stream
         self._start = time.monotonic()
+        self._delay = delay_s
         self._width = 0
 
     def __call__(self, label: str) -> None:
         """Mark the start of the next step, called ``label``."""
-        if not self._enabled:
+        self._draw(label)
+        self._done = min(self._done + 1, self._total)
+
+    def show(self, done: int, total: int, label: str) -> None:
+        """Show ``done`` of ``total`` steps (for a job that counts its own steps)."""
+        self._done, self._total = int(done), max(int(total), 1)
+        self._draw(label)
+
+    def _draw(self, label: str) -> None:
+        elapsed = time.monotonic() - self._start
+        if not self._enabled or elapsed < self._delay:  # a quick job shows no bar at all
             return
         filled = round(BAR_WIDTH * self._done / self._total)
         line = (f"[{'#' * filled}{' ' * (BAR_WIDTH - filled)}] {self._done}/{self._total} {label}"
-                f"  {time.monotonic() - self._start:.1f} s")
+                f"  {elapsed:.1f} s")
         self._stream.write("\r" + line.ljust(self._width))
         self._stream.flush()
         self._width = len(line)
-        self._done = min(self._done + 1, self._total)
 
     def close(self) -> None:
         """Clear the bar's line."""
@@ -48,7 +58,8 @@ class Progress:
             self._stream.flush()
 
 
-def progress_for(total: int, quiet: bool, stream: TextIO | None = None) -> Progress:
-    """A :class:`Progress` that draws only when ``stream`` (default stderr) is a terminal."""
+def progress_for(total: int, quiet: bool, stream: TextIO | None = None, delay_s: float = 0.0) -> Progress:
+    """A :class:`Progress` that draws only when ``stream`` (default stderr) is a terminal,
+    and only once ``delay_s`` seconds have passed."""
     stream = sys.stderr if stream is None else stream
-    return Progress(total, enabled=not quiet and stream.isatty(), stream=stream)
+    return Progress(total, enabled=not quiet and stream.isatty(), stream=stream, delay_s=delay_s)

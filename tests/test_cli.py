@@ -124,8 +124,8 @@ def bad_log(tmp_path, kind):
 
 @pytest.mark.parametrize("kind, column, message", [
     ("missing column", "speed", r"no column 'speed'; the file has columns 't', 'v', 'V', 'x'"),
-    ("unsorted", "v", r"line 7: time must increase strictly, but 0\.01 s \(decreasing\) follows 0\.04 s"),
-    ("duplicate", "v", r"line 7: time must increase strictly, but 0\.04 s \(duplicate\) follows 0\.04 s"),
+    ("unsorted", "v", r"line 7: column 't': time must increase strictly, but 0\.01 s \(decreasing\) follows 0\.04 s"),
+    ("duplicate", "v", r"line 7: column 't': time must increase strictly, but 0\.04 s \(duplicate\) follows 0\.04 s"),
     ("commented", "v", r"line 11: column 'v' is empty or NaN"),
     ("nan velocity", "v", r"line 8: column 'v' is empty or NaN"),
     ("text cell", "v", r"line 4: column 'V' holds '1;2', not a number"),

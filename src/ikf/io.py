@@ -8,8 +8,12 @@ a failure never leaves a half-written file behind.
 
 from __future__ import annotations
 
+import bz2
 import csv
+import gzip
+import io
 import json
+import lzma
 import math
 import os
 import tempfile
@@ -19,9 +23,10 @@ from typing import NamedTuple
 import numpy as np
 
 from ikf.core.errors import IkfError, InputValueError, LogError, NoiseTableError
-from ikf.models.log import Log
+from ikf.models.log import Log, check_motion_units
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
+from ikf.text import NUMBER, parse_number
 
 MODEL_FORMAT = "ikf-sensor-model"
 MODEL_VERSION = 1
@@ -34,12 +39,62 @@ class Columns(NamedTuple):
     lines: np.ndarray
 
 
+#: Compressed CSV is read transparently, recognised by its first bytes (not its name).
+_COMPRESSED = ((b"\x1f\x8b", "gzip", gzip.open), (b"BZh", "bzip2", bz2.open),
+               (b"\xfd7zXZ\x00", "xz", lzma.open))
+
+
+def open_text(path, error: type[IkfError] = LogError):
+    """``path`` opened as UTF-8 text (BOM allowed), decompressing gzip, bzip2 or xz.
+
+    Raises ``error`` naming the file if it is missing or cannot be read; decoding
+    problems surface while reading and are named by :func:`decoding_problem`.
+    """
+    path = Path(path)
+    try:
+        with path.open("rb") as raw:
+            magic = raw.read(6)
+    except FileNotFoundError:
+        raise error(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a folder, not a file") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot be read ({exc.strerror})") from None
+    opener = next((o for m, _, o in _COMPRESSED if magic.startswith(m)), None)
+    if opener is None:
+        return path.open(newline="", encoding="utf-8-sig")
+    return io.TextIOWrapper(opener(path, "rb"), encoding="utf-8-sig", newline="")
+
+
+def _compression(path) -> str | None:
+    """The compression of ``path`` by its first bytes (``"gzip"``, ...), or None."""
+    try:
+        with Path(path).open("rb") as raw:
+            magic = raw.read(6)
+    except OSError:
+        return None
+    return next((name for m, name, _ in _COMPRESSED if magic.startswith(m)), None)
+
+
+def decoding_problem(path, exc: Exception) -> str:
+    """One line naming the file and why its bytes are not (compressed) UTF-8 text."""
+    if isinstance(exc, UnicodeDecodeError):
+        byte = exc.object[exc.start:exc.start + 1].hex()
+        hint = "UTF-16 (save it as UTF-8)" if exc.object[:2] in (b"\xff\xfe", b"\xfe\xff") else \
+            "save it as UTF-8, or compress it with gzip, bzip2 or xz"
+        return f"{path}: not UTF-8 text (byte 0x{byte} at offset {exc.start} of its text); {hint}"
+    kind = _compression(path)
+    what = f"a damaged {kind} file" if kind else "not readable text"
+    return f"{path}: {what} ({str(exc) or type(exc).__name__})"
+
+
 def read_columns(path, columns: dict[str, str], optional: frozenset[str] = frozenset()) -> Columns:
     """Read named columns of a CSV file with a header row as float arrays.
 
     Parameters
     ----------
     path : path-like
+        A UTF-8 CSV file, plain or compressed with gzip, bzip2 or xz.
     columns : dict
         ``{role: column name in the file}``, e.g. ``{"time": "t_s"}``.
     optional : set of str
@@ -48,45 +103,44 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     Raises
     ------
     LogError
-        On a missing file, an empty file, a missing column (the message lists the columns
-        the file has), or a cell that is not a number (the message names line and column).
+        On a missing, empty or undecodable file, a missing or duplicated column (the
+        message lists the columns the file has), a row with more cells than the header,
+        or a cell that is not a finite number (the message names line and column).
     """
     path = Path(path)
-    try:
-        handle = path.open(newline="", encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise LogError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise LogError(f"{path}: cannot be read ({exc.strerror})") from None
+    handle = open_text(path)
     header, lines = None, []
     values = {role: [] for role in columns}
-    with handle:
-        reader = csv.reader(handle)
-        for row in reader:
-            if not "".join(row).strip() or row[0].lstrip().startswith("#"):
-                continue  # blank and comment lines; reader.line_num still counts them
-            if header is None:
-                header = [h.strip() for h in row]
-                missing = [name for name in columns.values() if name not in header]
-                if missing:
-                    raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has columns "
-                                   f"{', '.join(map(repr, header))}")
-                index = {role: header.index(name) for role, name in columns.items()}
-                continue
-            line = reader.line_num
-            lines.append(line)
-            for role, col in index.items():
-                cell = row[col].strip() if col < len(row) else ""
-                if cell == "" or cell.lower() == "nan":
-                    if role not in optional:
-                        raise LogError(f"{path}, line {line}: column {columns[role]!r} is empty or NaN")
-                    values[role].append(math.nan)
+    try:
+        with handle:
+            reader = csv.reader(handle)
+            for row in reader:
+                if not "".join(row).strip() or row[0].lstrip().startswith("#"):
+                    continue  # blank and comment lines; reader.line_num still counts them
+                line = reader.line_num
+                if header is None:
+                    header = [h.strip() for h in row]
+                    twice = sorted({h for h in header if h and header.count(h) > 1})
+                    if twice:
+                        raise LogError(f"{path}, line {line}: column {', '.join(map(repr, twice))} appears "
+                                       "more than once in the header")
+                    missing = [name for name in columns.values() if name not in header]
+                    if missing:
+                        raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has "
+                                       f"columns {', '.join(map(repr, header))}")
+                    index = {role: header.index(name) for role, name in columns.items()}
                     continue
-                try:
-                    values[role].append(float(cell))
-                except ValueError:
-                    raise LogError(f"{path}, line {line}: column {columns[role]!r} holds {cell!r}, "
-                                   "not a number") from None
+                if len(row) > len(header) and "".join(row[len(header):]).strip():
+                    raise LogError(f"{path}, line {line}: {len(row)} cells, but the header names "
+                                   f"{len(header)} columns")
+                lines.append(line)
+                for role, col in index.items():
+                    values[role].append(_cell(row[col].strip() if col < len(row) else "", role in optional,
+                                              f"{path}, line {line}: column {columns[role]!r}"))
+    except (UnicodeDecodeError, EOFError, OSError, lzma.LZMAError) as exc:
+        raise LogError(decoding_problem(path, exc)) from None
+    except csv.Error as exc:
+        raise LogError(f"{path}, line {reader.line_num}: not readable as CSV ({exc})") from None
     if header is None:
         raise LogError(f"{path}: the file is empty (expected a header row and data)")
     if not lines:
@@ -94,22 +148,115 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines))
 
 
-def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None) -> Log:
+def _cell(cell: str, optional: bool, where: str) -> float:
+    """One cell as a finite float; empty or NaN is NaN where ``optional``, else an error."""
+    if cell == "" or cell.lower() == "nan":
+        if not optional:
+            raise LogError(f"{where} is empty or NaN")
+        return math.nan
+    try:
+        return parse_number(cell)
+    except ValueError:
+        kind = "not a number" if NUMBER.fullmatch(cell) is None else "too large for a float"
+        raise LogError(f"{where} holds {cell!r:.40}, {kind}") from None
+
+
+def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None,
+             check_units: bool = True) -> Log:
     """A recorded experiment as a :class:`~ikf.models.log.Log`.
 
     An empty or NaN voltage is a dropped sample (a missed observation, counted in the
-    output); an empty or NaN time, velocity or truth is an error naming its line.
+    output); an empty or NaN time, velocity or truth is an error naming its line. With
+    ``check_units``, velocities and time steps that look like cm/s or ms are refused
+    (:func:`~ikf.models.log.check_motion_units`).
     """
     columns = {"time": time, "velocity": velocity, "voltage": voltage}
     if truth is not None:
         columns["truth"] = truth
     data = read_columns(path, columns, optional=frozenset({"voltage"}))
     try:
-        columns = data.values
-        return Log(columns["time"], columns["velocity"], columns["voltage"], columns.get("truth"))
+        values = data.values
+        log = Log(values["time"], values["velocity"], values["voltage"], values.get("truth"))
+        if check_units:
+            check_motion_units(log)
+        return log
     except LogError as exc:
         where = f"{path}, line {data.lines[exc.row]}" if exc.row is not None else str(path)
+        if exc.column in columns:  # the column as the user named it, not its role
+            where += f": column {columns[exc.column]!r}"
         raise LogError(exc.message, exc.row, where) from None
+
+
+def check_outputs(outputs: dict, inputs=()) -> None:
+    """Refuse, before any work starts, outputs that cannot be written or would overwrite an input.
+
+    Parameters
+    ----------
+    outputs : dict
+        ``{option: path or None}``, e.g. ``{"-o": "out.csv", "--ssp": None}``.
+    inputs : iterable of path-like or None
+        Files the command reads; an output may be none of them (by resolved path or inode).
+
+    Raises
+    ------
+    InputValueError
+        Naming the option and the path: a folder, a missing or read-only folder, an
+        input file, or the same file as another output.
+    """
+    given = {option: Path(p) for option, p in outputs.items() if p is not None}
+    sources = [Path(p) for p in inputs if p is not None]
+    seen: dict[Path, str] = {}
+    for option, path in given.items():
+        folder = path.parent if str(path.parent) else Path(".")
+        if path.is_dir():
+            raise InputValueError(f"{path}: {option} is a folder; give a file name in it")
+        if not folder.is_dir():
+            raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} does not exist")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} is not writable")
+        for source in sources:
+            if _same_file(path, source):
+                raise InputValueError(f"{path}: {option} would overwrite the input {source}; give another "
+                                      "output file")
+        resolved = path.resolve()
+        if resolved in seen:
+            raise InputValueError(f"{path}: {option} and {seen[resolved]} name the same file")
+        seen[resolved] = option
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)  # same inode: hard links, symbolic links, ../ detours
+    except OSError:  # one of them does not exist (yet)
+        return a.resolve() == b.resolve()
+
+
+def json_text(document) -> str:
+    """Strict JSON (RFC 8259): a NaN or infinity becomes ``null``, never bare ``NaN``."""
+    return json.dumps(_finite_or_null(document), indent=2, allow_nan=False)
+
+
+def _finite_or_null(value):
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _finite_or_null(value.tolist())
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not JSON (write null)")
+
+
+def loads_strict(text: str):
+    """``json.loads`` that refuses the non-standard ``NaN``, ``Infinity`` and ``-Infinity``."""
+    return json.loads(text, parse_constant=_refuse_constant)
 
 
 def atomic_write_text(path, text: str) -> Path:
@@ -144,15 +291,25 @@ def atomic_write(path, write) -> Path:
     return path
 
 
+#: Rows formatted at a time when writing a CSV: memory stays bounded whatever the length.
+WRITE_CHUNK_ROWS = 10_000
+
+
 def write_columns(path, columns: dict[str, np.ndarray]) -> Path:
-    """Write equal-length columns as a CSV file with a header (full float precision)."""
+    """Write equal-length columns as a CSV file with a header (full float precision), streamed."""
     names = list(columns)
     arrays = [np.asarray(columns[n]) for n in names]
     # Whole-number columns (bins, flags) stay whole numbers; floats keep full precision.
     formats = [(lambda x: str(int(x))) if a.dtype.kind in "iub" else (lambda x: repr(float(x))) for a in arrays]
-    rows = zip(*arrays)
-    lines = [",".join(names)] + [",".join(f(x) for f, x in zip(formats, row)) for row in rows]
-    return atomic_write_text(path, "\n".join(lines) + "\n")
+    rows = len(arrays[0]) if arrays else 0
+
+    def write(handle):
+        handle.write((",".join(names) + "\n").encode("utf-8"))
+        for start in range(0, rows, WRITE_CHUNK_ROWS):
+            chunk = zip(*(a[start:start + WRITE_CHUNK_ROWS].tolist() for a in arrays))
+            handle.write("".join(",".join(f(x) for f, x in zip(formats, row)) + "\n" for row in chunk).encode("utf-8"))
+
+    return atomic_write(path, write)
 
 
 def model_to_json(sensor: SensorCurve, table: NoiseTable, extra: dict | None = None) -> str:
@@ -168,20 +325,45 @@ def read_model(path) -> tuple[SensorCurve, NoiseTable]:
     """Read a sensor model file written by ``ikf calibrate`` (or :func:`model_to_json`)."""
     path = Path(path)
     try:
-        document = json.loads(path.read_text(encoding="utf-8"))
+        document = loads_strict(path.read_text(encoding="utf-8-sig"))
     except FileNotFoundError:
         raise NoiseTableError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise NoiseTableError(f"{path}: cannot be read ({exc})") from None
+    except IsADirectoryError:
+        raise NoiseTableError(f"{path}: is a folder, not a file") from None
+    except UnicodeDecodeError as exc:
+        raise NoiseTableError(decoding_problem(path, exc)) from None
+    except OSError as exc:
+        raise NoiseTableError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     except json.JSONDecodeError as exc:
         raise NoiseTableError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(document, dict) or document.get("format") != MODEL_FORMAT:
-        raise NoiseTableError(f"{path}: not an ikf sensor model (expected \"format\": \"{MODEL_FORMAT}\")")
+    except (ValueError, RecursionError) as exc:  # NaN/Infinity (loads_strict), absurd nesting
+        raise NoiseTableError(f"{path}: not valid JSON ({exc})") from None
+    check_model_document(path, document)
     try:
         sensor = SensorCurve.from_dict(document["sensor"])
         table = NoiseTable.from_dict(document["noise_table"])
-    except KeyError as exc:
-        raise NoiseTableError(f"{path}: missing section {exc}") from None
     except IkfError as exc:
         raise type(exc)(f"{path}: {exc}") from None
+    # A noise std wider than the whole binned voltage span is not a noise (often millivolts).
+    span = float(table.edges_v[-1] - table.edges_v[0])
+    if table.std_v.max() > span:
+        k = int(np.argmax(table.std_v))
+        raise NoiseTableError(f"{path}: noise_table std_v of bin {k} is {float(table.std_v[k]):g} V, wider than "
+                              f"the bins' whole span ({span:g} V): not a noise std in volts (millivolts?)")
     return sensor, table
+
+
+def check_model_document(path, document) -> None:
+    """Refuse a parsed model file that is not this format's, version or shape (before reading values)."""
+    if not isinstance(document, dict) or document.get("format") != MODEL_FORMAT:
+        raise NoiseTableError(f"{path}: not an ikf sensor model (expected \"format\": \"{MODEL_FORMAT}\")")
+    version = document.get("version")
+    if type(version) is not int or version != MODEL_VERSION:
+        raise NoiseTableError(f"{path}: \"version\" is {json.dumps(version)}; this ikf reads version "
+                              f"{MODEL_VERSION} (write it again with this ikf's `ikf calibrate`)")
+    for section in ("sensor", "noise_table"):
+        if section not in document:
+            raise NoiseTableError(f"{path}: missing section '{section}'")
+        if not isinstance(document[section], dict):
+            raise NoiseTableError(f"{path}: \"{section}\" must be an object {{...}}, got "
+                                  f"{json.dumps(document[section])[:40]}")

@@ -3,6 +3,22 @@
 from __future__ import annotations
 
 import math
+import re
+
+#: A number as a data file or a command line writes it: ASCII digits, optional sign, point
+#: and exponent (``float`` alone would also take ``1_0`` as 10, ``inf`` and non-ASCII digits).
+NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?", re.ASCII)
+
+
+def parse_number(text: str) -> float:
+    """``text`` as a finite float, strictly (see :data:`NUMBER`); ``ValueError`` otherwise."""
+    text = text.strip()
+    if NUMBER.fullmatch(text) is None:
+        raise ValueError(f"not a number: {text!r:.40}")
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"too large for a float: {text!r:.40}")
+    return value
 
 
 def cm(value_m: float, digits: int = 3, sign: bool = False) -> str:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
+import math
 import sys
 import tempfile
 
-from ikf.cli.study import add_model_option, load_model, positive_float
+from ikf.cli.study import add_model_option, finite_float, fmu_seed_int, load_model, positive_float
 from ikf.text import cm, table
 
 FMU_KINDS = ("estimator", "sensor", "odometry", "rig", "cart_c")
@@ -37,12 +37,13 @@ def register(subparsers) -> None:
     p.add_argument("--position", metavar="VAR", help="quick form: the plant's position output, m")
     p.add_argument("--velocity", metavar="VAR",
                    help="quick form: the plant's velocity output, m/s (default: the position's finite difference)")
-    p.add_argument("--offset", type=float, default=0.0, metavar="M", help="quick form: sensor offset, m (default 0)")
-    p.add_argument("--scale", type=float, default=1.0, metavar="S",
+    p.add_argument("--offset", type=finite_float, default=0.0, metavar="M", help="quick form: sensor offset, m (default 0)")
+    p.add_argument("--scale", type=finite_float, default=1.0, metavar="S",
                    help="quick form: sign/scale from position to distance (default 1)")
     p.add_argument("--stop", type=positive_float, metavar="T", help="quick form: stop time, s (default: the plant's)")
     p.add_argument("--step", type=positive_float, metavar="H", help="quick form: step, s (default: the plant's or 0.01)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="quick form: noise seed (default 0)")
+    p.add_argument("--seed", type=fmu_seed_int, default=0, metavar="S",
+                   help="quick form: noise seed (default 0, at most 2^31-1: an FMI Integer)")
     add_model_option(p)
     p.add_argument("--ssp", metavar="OUT.ssp", help="also export the system as an SSP file")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write every recorded variable to this CSV")
@@ -52,10 +53,12 @@ def register(subparsers) -> None:
 
 def fmu_build_command(args) -> int:
     from ikf.cosim.build import build_fmu, fmu_identity
+    from ikf.io import check_outputs
     from fmpy.validation import validate_fmu
 
-    sensor, noise = load_model(args.table) if args.kind in ("estimator", "sensor") else (None, None)
     output = args.output or f"{args.kind}.fmu"
+    check_outputs({"-o": output}, [args.table])
+    sensor, noise = load_model(args.table) if args.kind in ("estimator", "sensor") else (None, None)
     path = build_fmu(args.kind, output, sensor=sensor, table=noise)
     identity = fmu_identity(path)
     problems = validate_fmu(str(path))
@@ -68,8 +71,10 @@ def cosim_command(args) -> int:
     from ikf.cosim.master import quick_system, run_system
     from ikf.cosim.system import load_system
     from ikf.core.errors import CosimError
-    from ikf.io import write_columns
+    from ikf.io import check_outputs, json_text, write_columns
 
+    outputs = {"-o": args.output, "--ssp": args.ssp}
+    check_outputs(outputs, [args.system, args.plant, args.table])
     with tempfile.TemporaryDirectory(prefix="ikf_quick_") as workdir:
         if args.plant is not None:
             if args.system is not None:
@@ -84,6 +89,7 @@ def cosim_command(args) -> int:
             system = load_system(args.system)
         else:
             raise CosimError("give a system description SYSTEM.toml, or --plant PLANT.fmu --position VAR")
+        check_outputs(outputs, [spec.path for spec in system.fmus])
         if args.ssp:
             from ikf.cosim.ssp import export_ssp
 
@@ -91,11 +97,16 @@ def cosim_command(args) -> int:
         result = run_system(system)
     if args.output:
         write_columns(args.output, result.columns())
+    if result.metrics is not None:  # after writing: the recorded values show where it went wrong
+        for name, metrics in result.metrics.items():
+            if not math.isfinite(float(metrics.rmse_m)):
+                raise CosimError(f"{name}: the estimate is not finite, so it has no error figures"
+                                 + (f"; the recorded values are in {args.output}" if args.output else ""))
     if args.json:
-        print(json.dumps(result.to_json(), indent=2))
+        print(json_text(result.to_json()))
     else:
         print(f"{system.name}: {len(system.fmus)} FMUs, {len(system.connections)} connections, "
-              f"{result.time_s.size} communication points of {system.step_s:g} s to {system.stop_s:g} s; "
+              f"{result.time_s.size} communication points of {system.step_s:g} s to {result.time_s[-1]:g} s; "
               f"{result.real_time_factor:.1f}x real time")
         if result.metrics is not None:
             rows = [[name.replace("_", " "), cm(float(m.mean_error_m), sign=True), cm(float(m.mean_abs_error_m)),

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import os
 import shlex
 from pathlib import Path
 
-from ikf.cli.study import add_model_option, load_model, positive_int, seed_int
+from ikf.cli.study import add_model_option, add_trust_units_option, fmu_seed_int, load_model, positive_int
 from ikf.core.errors import ReportError
 
 DEFAULT_OUTPUT = "ikf-report.pdf"
@@ -31,23 +30,13 @@ def register(subparsers) -> None:
     p.add_argument("--truth", metavar="COL", help="the log's column of reference position, m (enables Table 2)")
     p.add_argument("--seeds", type=positive_int, metavar="N",
                    help="Monte Carlo runs (default 200, or 20 with --quick)")
-    p.add_argument("--seed", type=seed_int, default=0, metavar="S", help="root seed (default 0)")
+    p.add_argument("--seed", type=fmu_seed_int, default=0, metavar="S",
+                   help="root seed (default 0; at most 2^31-1, as it also seeds the co-simulation's FMUs)")
+    add_trust_units_option(p)
     p.add_argument("--quick", action="store_true",
                    help="a draft: 20 runs and fewer calibration samples, every section (most of its few seconds go to drawing the pages)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=report_command)
-
-
-def check_output(path: Path) -> Path:
-    """The output path, if a PDF can be written there; :class:`ReportError` otherwise."""
-    folder = path.parent if str(path.parent) else Path(".")
-    if path.is_dir():
-        raise ReportError(f"{path}: is a folder; give a file name, e.g. {path / DEFAULT_OUTPUT}")
-    if not folder.is_dir():
-        raise ReportError(f"{path}: cannot write, folder {str(folder)!r} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise ReportError(f"{path}: cannot write, folder {str(folder)!r} is not writable")
-    return path
 
 
 def log_columns(args) -> dict[str, str] | None:
@@ -76,21 +65,24 @@ def content_command(args, runs: int) -> str:
         for role in LOG_COLUMNS:
             if getattr(args, role) is not None:
                 words += [f"--{role}", getattr(args, role)]
+        if args.trust_units:
+            words.append("--trust-units")
     return shlex.join(words)
 
 
 def report_command(args) -> int:
-    from ikf.io import atomic_write, read_log
+    from ikf.io import atomic_write, check_outputs, read_log
     from ikf.reports.build import TOTAL_STEPS, make_report
     from ikf.reports.content import QUICK_RUNS, LogInput, ReportInputs
     from ikf.reports.progress import progress_for
 
-    output = check_output(Path(args.output))
+    output = Path(args.output)
+    check_outputs({"-o": output}, [args.table, args.log])
     columns = log_columns(args)
     sensor, table = load_model(args.table)
     log = None
     if columns is not None:
-        log = LogInput(read_log(args.log, **columns), args.log, columns)
+        log = LogInput(read_log(args.log, **columns, check_units=not args.trust_units), args.log, columns)
     runs = args.seeds if args.seeds is not None else (QUICK_RUNS if args.quick else 200)
     inputs = ReportInputs(sensor, table, args.table, log, runs, args.seed, args.quick)
     progress = progress_for(TOTAL_STEPS, args.quiet)

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
-from ikf.text import cm, table
+import numpy as np
+
+from ikf.text import cm, parse_number, table
 
 
 def add_model_option(parser: argparse.ArgumentParser) -> None:
@@ -28,31 +29,66 @@ def load_model(path: str | None):
     return read_model(path)
 
 
-def _whole_number(minimum: int, what: str):
-    """An argparse type for whole numbers >= ``minimum``."""
+def _whole_number(minimum: int, what: str, maximum: int | None = None):
+    """An argparse type for whole numbers >= ``minimum`` (and <= ``maximum``)."""
 
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r:.40}") from None
         if value < minimum:
             raise argparse.ArgumentTypeError(f"expected {what} >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"expected {what} <= {maximum}, got {value}")
         return value
 
     return parse
 
 
 positive_int = _whole_number(1, "a whole number")
+#: numpy's SeedSequence uses a seed whole, however large.
 seed_int = _whole_number(0, "a seed, a whole number")
+#: A seed that reaches an FMU travels as an FMI Integer (32 bits): larger ones would wrap.
+FMU_SEED_MAX = 2 ** 31 - 1
+fmu_seed_int = _whole_number(0, "a seed, a whole number", FMU_SEED_MAX)
+
+
+#: A study shows its progress bar once it has run this long, s.
+PROGRESS_DELAY_S = 2.0
+
+
+def add_trust_units_option(parser: argparse.ArgumentParser) -> None:
+    """``--trust-units``: accept a log's velocity and time that look like cm/s or ms."""
+    parser.add_argument("--trust-units", action="store_true",
+                        help="accept velocities above 10 (m/s) and time steps above 1 (s), which are "
+                             "otherwise refused as likely cm/s or ms")
+
+
+def check_finite_estimates(result, time_s) -> None:
+    """A filter whose estimate is not finite is an error (its arithmetic overflowed), never dashes."""
+    from ikf.core.errors import ModelError
+
+    for name, est in result.estimates.items():
+        bad = ~np.isfinite(est.x_hat_m)
+        if bad.any():
+            k = int(np.argwhere(bad)[0][0])
+            raise ModelError(f"the {name} filter's estimate is not finite from time {float(time_s[k]):g} s on "
+                             f"(Q = {result.q_m2:g} m^2, R = {result.r_conventional_m2:g} m^2): its arithmetic "
+                             "overflowed; give a smaller --q or --r")
+
+
+def finite_float(text: str) -> float:
+    """An argparse type for finite numbers, written as data files write them (no ``1_0``, ``nan``)."""
+    try:
+        return parse_number(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r:.40}") from None
 
 
 def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
+    value = finite_float(text)
+    if not value > 0:
         raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
     return value
 
@@ -69,6 +105,7 @@ def register(subparsers) -> None:
     p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2 (default: from the odometry model)")
     p.add_argument("--r", type=positive_float, metavar="R", help="conventional filter's constant R, m^2 (default: pooled variance)")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (shown on a terminal for a long study)")
     p.set_defaults(handler=simulate_command)
 
     p = subparsers.add_parser(
@@ -80,8 +117,8 @@ def register(subparsers) -> None:
     p.add_argument("--distance", required=True, metavar="COL", help="column of reference distances, m")
     p.add_argument("--voltage", required=True, metavar="COL", help="column of sensor voltages, V")
     p.add_argument("--bins", type=positive_int, default=10, metavar="N", help="number of voltage bins (default 10)")
-    p.add_argument("--vmin", type=float, default=0.56, metavar="V", help="lowest bin edge, V (default 0.56)")
-    p.add_argument("--vmax", type=float, default=2.44, metavar="V", help="highest bin edge, V (default 2.44)")
+    p.add_argument("--vmin", type=finite_float, default=0.56, metavar="V", help="lowest bin edge, V (default 0.56)")
+    p.add_argument("--vmax", type=finite_float, default=2.44, metavar="V", help="highest bin edge, V (default 2.44)")
     p.add_argument("--min-distance", type=positive_float, metavar="M", help="use samples from this distance on, m")
     p.add_argument("--max-distance", type=positive_float, metavar="M", help="use samples up to this distance, m")
     p.add_argument("--min-count", type=positive_int, default=30, metavar="N",
@@ -109,6 +146,7 @@ def register(subparsers) -> None:
                    help="start position, m (default: the first usable IR reading)")
     p.add_argument("--p0", type=positive_float, metavar="P0",
                    help="prior variance of the start position, m^2 (default: the first usable reading's R)")
+    add_trust_units_option(p)
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the estimates to this CSV")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.set_defaults(handler=run_command)
@@ -117,13 +155,22 @@ def register(subparsers) -> None:
 def simulate_command(args) -> int:
     from ikf.estimation.study import PAPER_TABLE1_CM, StudyConfig, run_study
     from ikf.models.rig import RigParams
+    from ikf.io import json_text
     from ikf.reports import tables
 
+    from ikf.reports.progress import progress_for
+
     sensor, noise = load_model(args.table)
-    result = run_study(StudyConfig(RigParams(sensor, noise), runs=args.seeds, seed=args.seed,
-                                   q_m2=args.q, r_conventional_m2=args.r))
+    bar = progress_for(1, args.quiet, delay_s=PROGRESS_DELAY_S)
+    try:
+        result = run_study(StudyConfig(RigParams(sensor, noise), runs=args.seeds, seed=args.seed,
+                                       q_m2=args.q, r_conventional_m2=args.r),
+                           progress=lambda done, total: bar.show(done, total, "Monte Carlo runs"))
+    finally:
+        bar.close()
+    check_finite_estimates(result, result.log.time_s)
     if args.json:
-        print(json.dumps(result.to_json(), indent=2))
+        print(json_text(result.to_json()))
         return 0
     sc = result.config.scenario
     start, turn, end = sc.waypoints_m
@@ -148,10 +195,11 @@ def simulate_command(args) -> int:
 
 
 def calibrate_command(args) -> int:
-    from ikf.io import atomic_write_text, model_to_json, read_columns
+    from ikf.io import atomic_write_text, check_outputs, model_to_json, read_columns
     from ikf.core.noise import bin_r, pooled_r
     from ikf.models.calibration import calibrate
 
+    check_outputs({"-o": args.output}, [args.data])
     data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage}).values
     found = calibrate(data["distance"], data["voltage"], bins=args.bins, vmin=args.vmin, vmax=args.vmax,
                       min_distance=args.min_distance, max_distance=args.max_distance,
@@ -184,12 +232,15 @@ def calibrate_command(args) -> int:
 
 def run_command(args) -> int:
     from ikf.estimation.study import PAPER_TABLE2_CM, replay
-    from ikf.io import read_log, write_columns
+    from ikf.io import check_outputs, json_text, read_log, write_columns
     from ikf.reports import tables
 
+    check_outputs({"-o": args.output}, [args.log, args.table])
     sensor, noise = load_model(args.table)
-    log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth)
+    log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth,
+                   check_units=not args.trust_units)
     result = replay(log, sensor, noise, q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0, p0_m2=args.p0)
+    check_finite_estimates(result, log.time_s)
     if args.output:
         conv, prop = result.estimates["conventional"], result.estimates["proposed"]
         columns = {"time_s": log.time_s, "voltage_v": log.voltage_v, "ir_distance_m": prop.observations.distance_m,
@@ -201,7 +252,7 @@ def run_command(args) -> int:
             columns["truth_m"] = log.x_ref_m
         write_columns(args.output, columns)
     if args.json:
-        print(json.dumps(result.to_json(), indent=2))
+        print(json_text(result.to_json()))
         return 0
     missed = result.estimates["proposed"].observations.missed_counts()
     print(f"{args.log}: {log.n_steps} samples over {log.time_s[-1] - log.time_s[0]:.2f} s; "

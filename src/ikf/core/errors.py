@@ -36,10 +36,13 @@ class LogError(InputValueError):
 
     ``row`` is the 0-based data row the problem is in, where there is one; the message
     names it as "(row k)" unless a file reader gives ``where`` (file and line) instead.
+    ``column`` is the role of the column at fault (``"time"``, ``"velocity"``, ...), so
+    that a file reader can name the column as its file does.
     """
 
-    def __init__(self, message: str, row: int | None = None, where: str | None = None):
-        self.message, self.row, self.where = message, row, where
+    def __init__(self, message: str, row: int | None = None, where: str | None = None,
+                 column: str | None = None):
+        self.message, self.row, self.where, self.column = message, row, where, column
         if where is not None:
             text = f"{where}: {message}"
         else:

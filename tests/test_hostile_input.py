@@ -1,0 +1,356 @@
+"""Careless and hostile input (issue 13): a one-line error naming file, column and line,
+never a traceback, never a lost or overwritten file, never a silent wrong answer."""
+
+from __future__ import annotations
+
+import bz2
+import dataclasses
+import gzip
+import json
+import lzma
+import os
+import re
+
+import numpy as np
+import pytest
+
+from ikf.cli.main import main
+from ikf.core.errors import CosimError, LogError, NoiseTableError
+from ikf.core.scenarios import PaperScenario
+from ikf.io import (WRITE_CHUNK_ROWS, atomic_write, json_text, loads_strict, model_to_json, read_columns,
+                    read_log, read_model, write_columns)
+from ikf.models.rig import simulate
+
+from fmu_helpers import built_fmus
+
+
+def run_cli(capsys, *args):
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as stop:  # argparse's usage errors
+        code = stop.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(code, err, *parts):
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    for part in parts:
+        assert re.search(part, err), err
+
+
+@pytest.fixture(scope="module")
+def log_text(rig):
+    log = simulate(PaperScenario(), rig, seed=4)
+    rows = zip(log.time_s, log.v_odo_mps, log.voltage_v, log.x_ref_m)
+    return "t,v_odo,ir_v,x_enc\n" + "".join(",".join(repr(float(c)) for c in r) + "\n" for r in rows)
+
+
+RUN = ("--time", "t", "--velocity", "v_odo", "--voltage", "ir_v", "--truth", "x_enc")
+
+
+# -- 1: encodings and compression ----------------------------------------------------------
+
+@pytest.mark.parametrize("suffix, compress", [(".gz", gzip.compress), (".bz2", bz2.compress),
+                                              (".xz", lzma.compress)])
+def test_compressed_csv_is_read_like_the_plain_file(capsys, tmp_path, log_text, suffix, compress):
+    plain = tmp_path / "run.csv"
+    plain.write_text(log_text)
+    packed = tmp_path / f"run.csv{suffix}"
+    packed.write_bytes(compress(log_text.encode()))
+    code, expected, err = run_cli(capsys, "run", plain, *RUN, "--json")
+    assert code == 0, err
+    code, out, err = run_cli(capsys, "run", packed, *RUN, "--json")
+    assert code == 0, err
+    assert json.loads(out) == json.loads(expected)
+
+
+@pytest.mark.parametrize("encoding, message", [
+    ("latin-1", r"not UTF-8 text \(byte 0xe9 at offset \d+ of its text\); save it as UTF-8"),
+    ("utf-16", r"not UTF-8 text .*UTF-16 \(save it as UTF-8\)"),
+])
+def test_text_that_is_not_utf8_is_one_line_naming_the_file(capsys, tmp_path, log_text, encoding, message):
+    path = tmp_path / "accents.csv"
+    path.write_bytes(("# mesuré le 3 mai\n" + log_text).encode(encoding))
+    for command in (["run", path, *RUN], ["calibrate", path, "--distance", "x_enc", "--voltage", "ir_v",
+                                         "-o", tmp_path / "m.json"],
+                    ["report", "--log", path, *RUN, "-o", tmp_path / "r.pdf"]):
+        code, _, err = run_cli(capsys, *command)
+        assert_one_line_error(code, err, re.escape(str(path)), message)
+    assert not (tmp_path / "m.json").exists() and not (tmp_path / "r.pdf").exists()
+
+
+def test_a_damaged_compressed_file_is_named_as_such(tmp_path, log_text):
+    path = tmp_path / "cut.csv.gz"
+    path.write_bytes(gzip.compress(log_text.encode())[:500])
+    with pytest.raises(LogError, match=r"cut.csv.gz: a damaged gzip file"):
+        read_columns(path, {"t": "t"})
+
+
+# -- 2: outputs that would destroy inputs, checked before the work -------------------------
+
+def test_an_output_that_is_an_input_is_refused_and_the_input_kept(capsys, tmp_path, log_text):
+    path = tmp_path / "run.csv"
+    path.write_text(log_text)
+    os.link(path, tmp_path / "hard.csv")
+    (tmp_path / "soft.csv").symlink_to(path)
+    (tmp_path / "sub").mkdir()
+    for output in (path, tmp_path / "hard.csv", tmp_path / "soft.csv", tmp_path / "sub" / ".." / "run.csv"):
+        code, _, err = run_cli(capsys, "run", path, *RUN, "-o", output)
+        assert_one_line_error(code, err, r"-o would overwrite the input")
+        code, _, err = run_cli(capsys, "calibrate", path, "--distance", "x_enc", "--voltage", "ir_v", "-o", output)
+        assert_one_line_error(code, err, r"-o would overwrite the input")
+    assert path.read_text() == log_text
+
+
+def test_outputs_are_checked_before_any_work(capsys, tmp_path):
+    # The system file does not even exist: the output is refused first, in no time.
+    code, _, err = run_cli(capsys, "cosim", tmp_path / "none.toml", "-o", tmp_path / "missing" / "x.csv")
+    assert_one_line_error(code, err, r"folder '.*missing' does not exist")
+    code, _, err = run_cli(capsys, "cosim", tmp_path / "none.toml", "-o", tmp_path / "x", "--ssp", tmp_path / "x")
+    assert_one_line_error(code, err, r"-o and --ssp name the same file|--ssp and -o name the same file")
+    code, _, err = run_cli(capsys, "fmu", "build", "sensor", "-o", tmp_path)
+    assert_one_line_error(code, err, r"is a folder")
+
+
+def test_the_temporary_file_lives_in_the_outputs_folder_and_vanishes(tmp_path):
+    folder = tmp_path / "out"
+    folder.mkdir()
+    seen = []
+
+    def write(handle):
+        seen.extend(p.name for p in folder.iterdir())
+        handle.write(b"half")
+        raise KeyboardInterrupt  # interrupted mid-write
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(folder / "result.csv", write)
+    assert len(seen) == 1 and seen[0].startswith(".result.csv.")
+    assert list(folder.iterdir()) == []
+
+
+# -- 7: a long output is streamed, byte-exact at the chunk boundaries ------------------------
+
+def test_written_columns_read_back_exactly_across_chunks(tmp_path, rng):
+    n = 2 * WRITE_CHUNK_ROWS + 7
+    values = {"a": rng.standard_normal(n) * 10.0 ** rng.integers(-300, 300, n), "k": rng.integers(-5, 5, n)}
+    path = write_columns(tmp_path / "big.csv", values)
+    back = read_columns(path, {"a": "a", "k": "k"})
+    np.testing.assert_array_equal(back.values["a"], values["a"])
+    np.testing.assert_array_equal(back.values["k"], values["k"])
+    assert back.lines[-1] == n + 1
+
+
+# -- 8: strict JSON; a result that is not finite is an error ---------------------------------
+
+def test_json_is_strict_null_not_nan():
+    text = json_text({"a": float("nan"), "b": [np.float64(np.inf), 1.5], "c": np.int64(3)})
+    assert loads_strict(text) == {"a": None, "b": [None, 1.5], "c": 3}
+    with pytest.raises(ValueError, match="NaN is not JSON"):
+        loads_strict('{"a": NaN}')
+
+
+def test_simulate_json_parses_as_strict_json(capsys):
+    code, out, err = run_cli(capsys, "simulate", "--seeds", "3", "--json")
+    assert code == 0, err
+    data = loads_strict(out)
+    assert None in data["filters"]["proposed"]["per_bin_rmse_m"]  # bins the path never visits
+
+
+@pytest.mark.parametrize("command", [["simulate", "--seeds", "3"], ["simulate", "--seeds", "3", "--json"],
+                                     ["run", "LOG", *RUN, "--p0", "1e308", "-o", "OUT"]])
+def test_an_overflowing_filter_is_an_error_not_dashes(capsys, tmp_path, log_text, command):
+    (tmp_path / "run.csv").write_text(log_text)
+    places = {"LOG": tmp_path / "run.csv", "OUT": tmp_path / "out.csv"}
+    code, out, err = run_cli(capsys, *[places.get(c, c) for c in command], "--q", "1e308")
+    assert_one_line_error(code, err, r"estimate is not finite from time .* s on \(Q = 1e\+308 m\^2")
+    assert out == "" and not (tmp_path / "out.csv").exists()
+
+
+def test_a_model_file_with_nan_is_refused(tmp_path, sensor, table):
+    path = tmp_path / "m.json"
+    path.write_text(model_to_json(sensor, table).replace('"confidence": 0.95', '"confidence": NaN'))
+    with pytest.raises(NoiseTableError, match=r"m.json: not valid JSON \(NaN is not JSON"):
+        read_model(path)
+
+
+# -- 9: seeds are used whole or refused --------------------------------------------------------
+
+def test_a_large_seed_is_used_whole_by_the_study(capsys):
+    figures = []
+    for seed in ("0", str(2 ** 32), str(2 ** 64 + 1)):
+        code, out, err = run_cli(capsys, "simulate", "--seeds", "2", "--seed", seed, "--json")
+        assert code == 0, err
+        figures.append(json.loads(out)["filters"]["proposed"]["rmse_m"])
+    assert len(set(figures)) == 3
+
+
+@pytest.mark.parametrize("command", [["cosim", "--plant", "p.fmu", "--position", "x"], ["report"]])
+def test_a_seed_an_fmu_cannot_hold_is_refused(capsys, command):
+    code, _, err = run_cli(capsys, *command, "--seed", str(2 ** 32))
+    assert_one_line_error(code, err, r"expected a seed, a whole number <= 2147483647, got 4294967296")
+    code, _, err = run_cli(capsys, *command, "--seed", "-1")
+    assert_one_line_error(code, err, r">= 0, got -1")
+
+
+# -- 10: velocity and time in the wrong unit -------------------------------------------------
+
+def _scaled(log_text, column, factor):
+    lines = log_text.splitlines()
+    out = [lines[0]]
+    for line in lines[1:]:
+        cells = line.split(",")
+        cells[column] = repr(float(cells[column]) * factor)
+        out.append(",".join(cells))
+    return "\n".join(out) + "\n"
+
+
+@pytest.mark.parametrize("column, factor, message", [
+    (1, 100.0, r"line \d+: column 'v_odo': velocity [\d.]+ looks like cm/s or mm/s: ikf expects m/s"),
+    (0, 1000.0, r"line 3: column 't': time steps of 10 \(median\) look like milliseconds: ikf expects s"),
+])
+def test_velocity_and_time_in_the_wrong_unit_are_refused_unless_trusted(capsys, tmp_path, log_text, column,
+                                                                         factor, message):
+    path = tmp_path / "units.csv"
+    path.write_text(_scaled(log_text, column, factor))
+    code, _, err = run_cli(capsys, "run", path, *RUN)
+    assert_one_line_error(code, err, re.escape(str(path)), message, "--trust-units")
+    code, out, err = run_cli(capsys, "run", path, *RUN, "--trust-units", "--json")
+    assert code == 0, err and json.loads(out)["steps"] > 0
+
+
+# -- 13: one rule for locations, strict cells and headers, model files -----------------------
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda rows: rows.__setitem__(3, "1_0,0.1,1.0,0.6"), r"line 4: column 't' holds '1_0', not a number"),
+    (lambda rows: rows.__setitem__(3, "inf,0.1,1.0,0.6"), r"line 4: column 't' holds 'inf', not a number"),
+    (lambda rows: rows.__setitem__(3, "0.03,0.1,1e999,0.6"), r"line 4: column 'ir_v' holds '1e999', too large"),
+    (lambda rows: rows.__setitem__(3, "0.03,٣,1.0,0.6"), r"line 4: column 'v_odo' holds '٣', not a number"),
+    (lambda rows: rows.__setitem__(3, "0.03,0.1,1.0,0.6,7"), r"line 4: 5 cells, but the header names 4 columns"),
+    (lambda rows: rows.__setitem__(0, "t,v_odo,ir_v,t"), r"line 1: column 't' appears more than once"),
+    (lambda rows: rows.__setitem__(3, "0.03,0.1\x00,1.0,0.6"), r"line 4: column 'v_odo' holds '0.1\\x00', not"),
+])
+def test_cells_and_headers_are_read_strictly(capsys, tmp_path, edit, message):
+    rows = ["t,v_odo,ir_v,x_enc"] + [f"{0.01 * k:.2f},0.1,1.0,0.6" for k in range(10)]
+    edit(rows)
+    path = tmp_path / "strict.csv"
+    path.write_text("\n".join(rows) + "\n", encoding="utf-8")
+    code, _, err = run_cli(capsys, "run", path, *RUN)
+    assert_one_line_error(code, err, re.escape(f"{path}, ") + message)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d.update(version=99), r'"version" is 99; this ikf reads version 1'),
+    (lambda d: d.update(version=True), r'"version" is true'),
+    (lambda d: d.pop("version"), r'"version" is null'),
+    (lambda d: d.update(sensor="x"), r'"sensor" must be an object \{\.\.\.\}, got "x"'),
+    (lambda d: d.update(noise_table=[1, 2]), r'"noise_table" must be an object'),
+    (lambda d: d["noise_table"].update(std_v=[1000.0] * len(d["noise_table"]["std_v"]),
+                                       variance_v2=[1e6] * len(d["noise_table"]["std_v"]),
+                                       std_ci_v=[[900.0, 1100.0]] * len(d["noise_table"]["std_v"])),
+     r"std_v of bin 0 is 1000 V, wider than the bins' whole span"),
+])
+def test_model_files_out_of_format_or_reason_are_refused(capsys, tmp_path, sensor, table, edit, message):
+    document = json.loads(model_to_json(sensor, table))
+    edit(document)
+    path = tmp_path / "model.json"
+    path.write_text(json.dumps(document))
+    code, _, err = run_cli(capsys, "simulate", "--seeds", "2", "--table", path)
+    assert_one_line_error(code, err, re.escape(str(path)), message)
+
+
+def test_log_errors_name_the_users_column_and_physical_line(tmp_path):
+    path = tmp_path / "back.csv"
+    path.write_text("# exported\nt_s,v,V\n0.0,0.1,1.0\n\n0.2,0.1,1.0\n0.1,0.1,1.0\n")
+    with pytest.raises(LogError, match=r"back.csv, line 6: column 't_s': time must increase strictly"):
+        read_log(path, time="t_s", velocity="v", voltage="V")
+
+
+# -- 11: system files and FMUs ---------------------------------------------------------------
+
+def test_a_stop_between_two_steps_is_refused(tmp_path):
+    from ikf.cosim.system import load_system
+
+    (tmp_path / "p.fmu").write_bytes(b"")
+    (tmp_path / "s.toml").write_text('[system]\nstep = 0.01\nstop = 12.305\n[fmus.p]\npath = "p.fmu"\n')
+    with pytest.raises(CosimError, match=r"stop 12.305 s is not a whole number of steps of 0.01 s from 0 s "
+                                         r"\(1230.5 steps\); use stop = 12.3 or 12.31"):
+        load_system(tmp_path / "s.toml")
+    (tmp_path / "ok.toml").write_text('[system]\nstep = 0.01\nstop = 15.6\n[fmus.p]\npath = "p.fmu"\n')
+    assert load_system(tmp_path / "ok.toml").n_steps == 1560
+
+
+@pytest.fixture(scope="module")
+def paper_setup(tmp_path_factory):
+    from ikf.cosim.master import paper_system
+
+    return paper_system(built_fmus(tmp_path_factory), 0, 0, PaperScenario())
+
+
+def _parameters(system, name, **values):
+    return dataclasses.replace(system, fmus=tuple(
+        s._replace(parameters=dict(s.parameters, **values)) if s.name == name else s
+        for s in system.fmus))
+
+
+@pytest.mark.parametrize("name, values, message", [
+    ("proposed", {"noise_mode": True}, r"proposed.noise_mode is Integer; cannot set it to True"),
+    ("sensor", {"seed": 2 ** 32}, r"sensor.seed is Integer; cannot set it to 4294967296 \(an FMI Integer has 32 bits\)"),
+    ("proposed", {"x0": True}, r"proposed.x0 is Real; cannot set it to True"),
+])
+def test_parameter_values_must_fit_their_fmi_type(paper_setup, name, values, message):
+    from ikf.cosim.master import run_system
+
+    with pytest.raises(CosimError, match=message):
+        run_system(_parameters(paper_setup, name, **values))
+
+
+def test_a_feedthrough_loop_inside_one_fmu_is_refused(paper_setup):
+    from ikf.cosim.master import run_system
+    from ikf.cosim.system import Connection
+
+    looped = tuple(c for c in paper_setup.connections if (c.dst_fmu, c.dst_var) != ("proposed", "ir_voltage"))
+    looped += (Connection("proposed", "x_hat", "proposed", "ir_voltage"),)
+    with pytest.raises(CosimError, match=r"algebraic loop: connection \d+ \(proposed.x_hat -> proposed.ir_voltage\) "
+                                         r"feeds proposed's output x_hat back into its input ir_voltage"):
+        run_system(dataclasses.replace(paper_setup, connections=looped))
+
+
+def test_a_line_break_in_a_users_name_stays_on_one_line(capsys, tmp_path):
+    (tmp_path / "s.toml").write_text('[system]\nstep = 0.1\nstop = 1.0\n[fmus."a\\nb"]\npath = 3\n')
+    code, _, err = run_cli(capsys, "cosim", tmp_path / "s.toml")
+    assert_one_line_error(code, err, r"\[fmus.a\\nb\] path must be a string")
+
+
+# -- 5: a Monte Carlo study in chunks gives the same figures as one batch ---------------------
+
+def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
+    from ikf.core.noise import BinnedR, observe
+    from ikf.estimation.metrics import compute_metrics
+    from ikf.estimation.study import StudyConfig, estimate, run_study
+    from ikf.models.rig import simulate_batch
+
+    config = StudyConfig(rig, runs=7, seed=5)
+    whole = run_study(config)
+    # A study that fits one chunk computes exactly what one batch of all runs gives.
+    batch = simulate_batch(config.scenario, rig, 5, 7)
+    observations = observe(batch.voltage_v, rig.sensor, rig.table)
+    est = estimate(batch, observations, BinnedR.from_table(rig.sensor, rig.table), whole.q_m2, 1.0 * config.scenario.start_m,
+                   config.initial_std_m ** 2)
+    direct = compute_metrics(est.x_hat_m, batch.x_ref_m, est.observations.bin, rig.table.n_bins, est.result.observed)
+    for a, b in zip(whole.filters["proposed"].metrics, direct):
+        np.testing.assert_array_equal(a, b)
+    calls = []
+    chunked = run_study(config, progress=lambda done, total: calls.append((done, total)), chunk_runs=3)
+    for name in whole.filters:  # the same runs; sums over time may round differently per chunk width
+        for field, a, b in zip(whole.filters[name].metrics._fields, whole.filters[name].metrics,
+                               chunked.filters[name].metrics):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=0, err_msg=f"{name} {field}")
+    np.testing.assert_allclose(chunked.best_constant_search[1], whole.best_constant_search[1], rtol=1e-12)
+    np.testing.assert_allclose(chunked.best_constant.r_m2, whole.best_constant.r_m2, rtol=5e-3)
+    assert chunked.log.n_runs == 3 and whole.log.n_runs == 7
+    np.testing.assert_allclose(chunked.estimates["proposed"].x_hat_m, whole.estimates["proposed"].x_hat_m[:, :3],
+                               rtol=1e-13, atol=0)
+    assert calls[-1][0] == calls[-1][1] and all(d <= t for d, t in calls)
+    assert [d for d, _ in calls] == sorted(d for d, _ in calls)
