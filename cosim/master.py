@@ -123,9 +123,10 @@ def _check(system: System, units: dict[str, FmuUnit]) -> None:
                                 f"{', '.join(_names(unit, ('parameter',))) or 'none'})")
             elif var.causality not in ("parameter", "input"):
                 problems.append(f"{spec.name}.{key} is an {var.causality}, not a parameter")
-            elif var.type not in TYPES or (var.type != "Real" and isinstance(value, float)) \
-                    or isinstance(value, str):
-                problems.append(f"{spec.name}.{key} is {var.type}; cannot set it to {value!r}")
+            elif not _fits(var.type, value):
+                problems.append(f"{spec.name}.{key} is {var.type}; cannot set it to {value!r}"
+                                + (" (an FMI Integer has 32 bits)" if var.type == "Integer" and type(value) is int
+                                   else ""))
     for number, c in enumerate(system.connections, start=1):
         label = connection_label(number, c)
         src, dst = units[c.src_fmu], units[c.dst_fmu]
@@ -179,6 +180,19 @@ def _check(system: System, units: dict[str, FmuUnit]) -> None:
         raise CosimError("the system does not fit its FMUs: " + "; ".join(problems))
 
 
+#: What a parameter value of each FMI type may be (bool is an int in Python: kept apart).
+_INTEGER_RANGE = (-2 ** 31, 2 ** 31 - 1)
+
+
+def _fits(kind: str, value) -> bool:
+    """Whether ``value`` from a system file can be set to an FMI variable of ``kind`` unchanged."""
+    if kind == "Real":
+        return type(value) in (int, float)
+    if kind == "Integer":
+        return type(value) is int and _INTEGER_RANGE[0] <= value <= _INTEGER_RANGE[1]
+    return kind == "Boolean" and type(value) is bool
+
+
 def _names(unit: FmuUnit, causalities) -> list[str]:
     return [v.name for v in unit.md.modelVariables if v.causality in causalities]
 
@@ -187,14 +201,22 @@ def _order(system: System, units: dict[str, FmuUnit]) -> list[str]:
     """FMU names so that an FMU comes after those feeding its direct-feedthrough inputs.
 
     A topological order (:mod:`graphlib`); among FMUs that are ready together, the system's
-    own order. A connection from an FMU into its own direct-feedthrough input is a loop too.
+    own order. A connection from an FMU's output into one of its own inputs that the output
+    depends on directly is a loop too.
     """
     feeds = {name: set() for name in units}
-    for c in system.connections:
+    for number, c in enumerate(system.connections, start=1):
         dst = units[c.dst_fmu]
         if dst.variables[c.dst_var].causality != "input":
             continue
         target = dst.variables[c.dst_var]
+        if c.src_fmu == c.dst_fmu:  # a loop inside one FMU: only through its own feedthrough
+            source = dst.variables[c.difference_of or c.src_var]
+            output = next((o for o in dst.md.outputs if o.variable is source), None)
+            if output is not None and (output.dependencies is None or target in output.dependencies):
+                raise CosimError(f"algebraic loop: {connection_label(number, c)} feeds {c.src_fmu}'s output "
+                                 f"{source.name} back into its input {target.name}, on which it depends directly")
+            continue
         for output in dst.md.outputs:
             if output.dependencies is None or target in output.dependencies:
                 feeds[c.dst_fmu].add(c.src_fmu)

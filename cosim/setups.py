@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ikf.core.errors import CosimError
 from ikf.cosim.master import CosimResult, run_system
-from ikf.cosim.system import Connection, FmuSpec, Signal, System
+from ikf.cosim.system import Connection, FmuSpec, Signal, System, whole_steps_problem
 
 
 def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) -> CosimResult:
@@ -76,6 +76,9 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
         stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0
     if step is None:
         step = float(experiment.stepSize) if experiment is not None and experiment.stepSize else 0.01
+    problem = whole_steps_problem(0.0, float(stop), float(step))
+    if problem:
+        raise CosimError(f"--stop/--step: {problem}")
     workdir = Path(workdir)
     paths = {kind: build_fmu(kind, workdir / f"{kind}.fmu", sensor=sensor, table=table)
              for kind in ("sensor", "odometry", "estimator")}
