@@ -24,7 +24,7 @@ import numpy as np
 
 from ikf.cosim.build import build_fmu
 from ikf.cosim.fmi import fmi_callbacks
-from ikf.cosim.master import run_system
+from ikf.cosim.estimates import run_with_metrics
 from ikf.cosim.setups import paper_system
 from ikf.cosim.system import FmuSpec, Signal
 from ikf.core.scenarios import PaperScenario
@@ -83,8 +83,8 @@ def main() -> int:
         for label, system in (("rig + sensor + odometry + 1 estimator", one),
                               ("rig + sensor + odometry + 2 estimators (paper_cosim)", two),
                               ("C cart + sensor + odometry + 1 estimator", native)):
-            first = run_system(system)
-            runs = [run_system(system) for _ in range(args.repeat)]
+            first = run_with_metrics(system)
+            runs = [run_with_metrics(system) for _ in range(args.repeat)]
             best = max(r.real_time_factor for r in runs)
             median = float(np.median([r.real_time_factor for r in runs]))
             print(f"  {label}: {median:.1f}x real time (median of {args.repeat}, best {best:.1f}x; "

@@ -19,6 +19,8 @@ from __future__ import annotations
 import ast
 import hashlib
 import importlib.util
+import io
+import tokenize
 from pathlib import Path
 from typing import NamedTuple
 
@@ -67,20 +69,43 @@ def _is_module(name: str) -> bool:
 
 
 def _ikf_imports(source: str, filename: str) -> list[tuple[ast.stmt, list[str]]]:
-    """The ``import`` statements of ``source`` that name ikf, with the modules each needs."""
+    """The ``import`` statements of ``source`` that name ikf, with the modules each needs.
+
+    ``from ikf.a import b`` needs ``ikf.a.b`` if that is a module, and ``ikf.a`` itself for
+    any name that is not (a name defined in the package or module ``ikf.a``).
+
+    Raises
+    ------
+    CosimError
+        For a relative import, or ``import ikf.x`` without ``as`` (its code would refer to
+        ``ikf.x.name``, and no ``ikf`` exists inside the FMU).
+    """
+    try:
+        tree = ast.parse(source, filename=filename)
+    except SyntaxError as exc:
+        raise CosimError(f"{filename}, line {exc.lineno}: not valid Python ({exc.msg})") from None
     found = []
-    for node in ast.walk(ast.parse(source, filename=filename)):
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names = [alias.name for alias in node.names if alias.name.split(".")[0] == ROOT]
+            names = [alias for alias in node.names if alias.name.split(".")[0] == ROOT]
+            for alias in names:
+                if alias.asname is None:
+                    raise CosimError(f"{filename}, line {node.lineno}: 'import {alias.name}' cannot be bundled "
+                                     f"(no module named {ROOT} exists inside an FMU); write "
+                                     f"'from {alias.name.rpartition('.')[0] or ROOT} import "
+                                     f"{alias.name.rpartition('.')[2]}' or 'import {alias.name} as NAME'")
             if names:
-                found.append((node, names))
+                found.append((node, [alias.name for alias in names]))
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 raise CosimError(f"{filename}, line {node.lineno}: a module bundled into an FMU must use "
                                  f"absolute imports, not relative ones")
             if node.module and node.module.split(".")[0] == ROOT:
-                submodules = [f"{node.module}.{a.name}" for a in node.names if _is_module(f"{node.module}.{a.name}")]
-                found.append((node, submodules or [node.module]))
+                needed = []
+                for alias in node.names:
+                    submodule = f"{node.module}.{alias.name}"
+                    needed.append(submodule if _is_module(submodule) else node.module)
+                found.append((node, sorted(set(needed))))
     return found
 
 
@@ -111,30 +136,52 @@ def module_closure(script: Path) -> tuple[str, ...]:
     return tuple(sorted(seen))
 
 
+def _module_name_starts(node: ast.stmt, tokens: list[tokenize.TokenInfo]) -> list[tuple[int, int]]:
+    """Where each module name of an import statement starts, as tokenize positions."""
+    inside = [tok for tok in tokens if (node.lineno, node.col_offset) <= tok.start
+              and tok.end <= (node.end_lineno, node.end_col_offset)]
+    starts, expect, depth = [], False, 0
+    for tok in inside:
+        if tok.type == tokenize.OP and tok.string in "()":
+            depth += 1 if tok.string == "(" else -1
+        elif tok.type == tokenize.NAME and tok.string in ("from", "import") and depth == 0 and not starts \
+                and (tok.string == "from" or isinstance(node, ast.Import)):
+            expect = True
+        elif tok.type == tokenize.NAME and expect:
+            starts.append(tok.start)
+            expect = False
+        elif isinstance(node, ast.Import) and tok.type == tokenize.OP and tok.string == "," and depth == 0:
+            expect = True
+        if isinstance(node, ast.ImportFrom) and starts:
+            break  # the names after "import" are not module names
+    return starts
+
+
 def rewrite_imports(source: str, filename: str, private: str) -> str:
-    """``source`` with every ``ikf`` in an import statement's module names replaced by ``private``."""
-    lines = source.splitlines(keepends=True)
-    for node, _ in _ikf_imports(source, filename):
-        # An import statement's module names all stand on its first line in this project's
-        # style; rewrite that line's ``ikf.``/``ikf `` tokens after the keyword only.
-        i = node.lineno - 1
-        line = lines[i]
-        head, body = line[:node.col_offset], line[node.col_offset:]
-        if isinstance(node, ast.ImportFrom):
-            keyword, rest = body.split(" ", 1)
-            module, tail = rest.split(" ", 1)
-            body = f"{keyword} {private}{module[len(ROOT):]} {tail}"
-        else:
-            keyword, rest = body.split(" ", 1)
-            parts = [part if part.strip().split(".")[0] != ROOT else part.replace(ROOT, private, 1)
-                     for part in rest.split(",")]
-            body = f"{keyword} {','.join(parts)}"
-        lines[i] = head + body
-    rewritten = "".join(lines)
+    """``source`` with the leading ``ikf`` of every module name in its imports replaced by ``private``.
+
+    The statements are found by :mod:`ast` and their module names by :mod:`tokenize`, so
+    any layout (several statements on a line, parentheses, continuation lines, odd white
+    space) is rewritten exactly; nothing else in the source (strings, comments) changes.
+    """
+    nodes = [node for node, _ in _ikf_imports(source, filename)]
+    if not nodes:
+        return source
+    lines = io.StringIO(source).readlines()
+    offsets = [0]
+    for line in lines:
+        offsets.append(offsets[-1] + len(line))
+    tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
+    positions = sorted(offsets[row - 1] + col for node in nodes for row, col in _module_name_starts(node, tokens)
+                       if source.startswith(ROOT, offsets[row - 1] + col))
+    out, last = [], 0
+    for position in positions:
+        out += [source[last:position], private]
+        last = position + len(ROOT)
+    rewritten = "".join(out) + source[last:]
     left = [n for n, _ in _ikf_imports(rewritten, filename)]
-    if left:
-        raise CosimError(f"{filename}, line {left[0].lineno}: an ikf import spread over several lines cannot be "
-                         f"bundled; keep the module name on the statement's first line")
+    if left:  # cannot happen for valid Python; a guard against a tokenizer surprise
+        raise CosimError(f"{filename}, line {left[0].lineno}: could not rewrite this ikf import for the FMU")
     return rewritten
 
 
@@ -161,7 +208,8 @@ def stage_bundle(script: Path, stage: Path) -> Bundle:
             target = package.joinpath(*parts[:-1], parts[-1] + ".py")
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(rewrite_imports(sources[module], module, name), encoding="utf-8")
-    # Every package level gets an empty __init__: the copies import modules, never packages.
+    # A package level not in the closure gets an empty __init__: nothing imports a name from
+    # it (a name imported from a package puts the package itself in the closure).
     for folder in [package, *(p for p in package.rglob("*") if p.is_dir())]:
         init = folder / "__init__.py"
         if not init.exists():

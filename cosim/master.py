@@ -30,12 +30,11 @@ import time as _time
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Mapping
+from typing import Mapping, Protocol
 
 import numpy as np
 
 from ikf.core.errors import CosimError
-from ikf.cosim.estimates import estimate_metrics, estimate_names
 from ikf.cosim.fmi import TYPES, FmuUnit
 from ikf.cosim.system import System, connection_label
 
@@ -111,7 +110,7 @@ def _result(time_s, values, metrics, truth, system, wall_time_s) -> CosimResult:
                        truth, system, wall_time_s)
 
 
-def _check(system: System, units: dict[str, FmuUnit]) -> None:
+def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | None) -> None:
     """Every mismatch between the system and the FMUs, collected into one CosimError."""
     problems = []
     for spec in system.fmus:
@@ -153,20 +152,6 @@ def _check(system: System, units: dict[str, FmuUnit]) -> None:
                                 f"{c.src_fmu}.{src_name} is {s.type}")
             elif d.causality == "parameter" and c.difference_of:
                 problems.append(f"{label}: a parameter cannot take a finite difference")
-    # An estimate whose inputs are not fed runs on their start values: garbage, not an error
-    # an FMU can see. (Other FMUs may leave inputs at their start, e.g. the rig's drive.)
-    if system.estimates is not None:
-        for name in system.estimates:
-            if "x_hat" not in units[name].variables:
-                problems.append(f"estimates: {name} has no output 'x_hat'")
-    connected = {(c.dst_fmu, c.dst_var) for c in system.connections}
-    for name in estimate_names(system, units):
-        missing = [v.name for v in units[name].md.modelVariables
-                   if v.causality == "input" and (name, v.name) not in connected]
-        if missing:
-            problems.append(f"estimate {name}: input{'s' if len(missing) > 1 else ''} "
-                            f"{', '.join(missing)} {'are' if len(missing) > 1 else 'is'} not connected "
-                            f"(add e.g. [[connections]] from = \"FMU.OUTPUT\", to = \"{name}.{missing[0]}\")")
     for label, signal in (("truth", system.truth),):
         if signal is not None:
             var = units[signal.fmu].variables.get(signal.var)
@@ -176,6 +161,8 @@ def _check(system: System, units: dict[str, FmuUnit]) -> None:
         fmu, var = item.split(".", 1)
         if fmu not in units or var not in units[fmu].variables:
             problems.append(f"record {item!r}: no such FMU variable")
+    if evaluation is not None:
+        problems += evaluation.problems(system, _variables(units))
     if problems:
         raise CosimError("the system does not fit its FMUs: " + "; ".join(problems))
 
@@ -252,8 +239,34 @@ class _Plan:
         self.out_buffers = {k: unit.buffers(names, k) for k, names in self.outputs.items()}
 
 
-def run_system(system: System) -> CosimResult:
+class Evaluation(Protocol):
+    """What a caller measures in a run: the problems it sees in a system, and its figures.
+
+    ``variables`` maps each FMU's name to its model variables by name (FMPy's
+    ``ScalarVariable``); ``values`` maps ``"fmu.var"`` to the recorded values.
+    """
+
+    def problems(self, system: System, variables: Mapping[str, Mapping]) -> list[str]: ...
+
+    def evaluate(self, system: System, variables: Mapping[str, Mapping], values: Mapping[str, np.ndarray]
+                 ) -> tuple[np.ndarray | None, Mapping | None]: ...
+
+
+def _variables(units: dict[str, FmuUnit]) -> dict[str, Mapping]:
+    return {name: MappingProxyType(unit.variables) for name, unit in units.items()}
+
+
+def run_system(system: System, evaluation: Evaluation | None = None) -> CosimResult:
     """Run a co-simulation (fixed step) and return what it recorded.
+
+    Parameters
+    ----------
+    system : System
+    evaluation : Evaluation, optional
+        Checked with the system before the run (its problems are reported with the
+        others) and asked for ``(truth, metrics)`` after it; without one the result's
+        ``truth`` and ``metrics`` are None. :mod:`ikf.cosim.estimates` measures the
+        estimates against the truth.
 
     Raises
     ------
@@ -267,7 +280,7 @@ def run_system(system: System) -> CosimResult:
     try:
         for spec in system.fmus:
             units[spec.name] = FmuUnit(spec, workdir)
-        _check(system, units)
+        _check(system, units, evaluation)
         order = _order(system, units)
         started = _time.perf_counter()
         for spec in system.fmus:
@@ -279,7 +292,7 @@ def run_system(system: System) -> CosimResult:
             unit.free()
         shutil.rmtree(workdir, ignore_errors=True)
     time_s, values = result
-    truth, metrics = estimate_metrics(system, units, values)
+    truth, metrics = (None, None) if evaluation is None else evaluation.evaluate(system, _variables(units), values)
     frozen = {}
     for key, array in values.items():
         array.setflags(write=False)

@@ -6,7 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ikf.core.errors import CosimError
-from ikf.cosim.master import CosimResult, run_system
+from ikf.cosim.estimates import run_with_metrics
+from ikf.cosim.master import CosimResult
 from ikf.cosim.system import Connection, FmuSpec, Signal, System, whole_steps_problem
 
 
@@ -30,7 +31,7 @@ def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) ->
              for kind in ("rig", "sensor", "odometry", "estimator")}
     system = paper_system(paths, seed, run, PaperScenario())
     (workdir / "paper.toml").write_text(to_toml(system.to_dict(relative_to=workdir)), encoding="utf-8")
-    return run_system(system)
+    return run_with_metrics(system)
 
 
 def paper_system(paths: dict, seed: int, run: int, scenario) -> System:

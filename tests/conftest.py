@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import select
+import signal
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -49,6 +52,25 @@ def pytest_runtest_call(item):
     return result
 
 
+#: A forked test still running after this long is killed and reported as failed (a child
+#: forked from a process with threads could in principle block on an inherited lock).
+FORKED_TIMEOUT_S = 600.0
+
+
+def _read_all(fd: int, timeout_s: float) -> tuple[bytes, bool]:
+    """Everything written to the pipe ``fd`` until its writer closes it, or until the timeout."""
+    chunks, deadline = [], time.monotonic() + timeout_s
+    with os.fdopen(fd, "rb", buffering=0) as pipe:
+        while True:
+            ready, _, _ = select.select([pipe], [], [], max(0.0, deadline - time.monotonic()))
+            if not ready:
+                return b"".join(chunks), True
+            chunk = pipe.read(1 << 16)
+            if not chunk:
+                return b"".join(chunks), False
+            chunks.append(chunk)
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_protocol(item, nextitem):
     """Run a test marked ``forked`` in a forked child that ends without finalisation.
@@ -84,16 +106,18 @@ def pytest_runtest_protocol(item, nextitem):
         finally:
             os._exit(status)
     os.close(write_end)
-    with os.fdopen(read_end, "rb") as pipe:
-        payload = pipe.read()
+    payload, timed_out = _read_all(read_end, FORKED_TIMEOUT_S)
+    if timed_out:
+        os.kill(pid, signal.SIGKILL)
     _, wait_status = os.waitpid(pid, 0)
     if payload:
         reports = [item.config.hook.pytest_report_from_serializable(config=item.config, data=d)
                    for d in json.loads(payload)]
     else:
+        why = (f"took more than {FORKED_TIMEOUT_S:.0f} s and was killed" if timed_out
+               else f"ended without reporting (wait status {wait_status})")
         reports = [pytest.TestReport(item.nodeid, item.location, {}, "failed",
-                                     f"the forked test process ended without reporting "
-                                     f"(wait status {wait_status})", "call")]
+                                     f"the forked test process {why}", "call")]
     for report in reports:
         hook.pytest_runtest_logreport(report=report)
     item.session._setupstate.teardown_exact(nextitem)

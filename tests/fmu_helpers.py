@@ -38,19 +38,31 @@ def session_value(tmp_path_factory, name: str, compute):
 
 
 def built_fmus(tmp_path_factory) -> dict:
-    """``{kind: path}`` of every FMU, built into the session's temporary folder on first use."""
+    """``{kind: path}`` of every FMU, built on first use into a folder the whole run shares.
+
+    The folder is the run's (beside the workers' base folders under pytest-xdist), so that
+    the test processes of one run (the workers, the forked tests) share it; a file lock
+    makes one of them build while the others wait.
+    """
+    import fcntl
+    import os
+
     from ikf.cosim.build import build_fmu
 
-    folder = tmp_path_factory.getbasetemp() / "fmus"
+    base = tmp_path_factory.getbasetemp()
+    # Under pytest-xdist each worker's base folder lies in the run's own folder.
+    folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "ikf-fmus"
     folder.mkdir(exist_ok=True)
     built = {}
-    for kind in KINDS:
-        path = folder / f"{kind}.fmu"
-        if not path.exists():
-            partial = path.with_suffix(".partial.fmu")
-            build_fmu(kind, partial)
-            partial.replace(path)  # atomic: a reader never sees half an FMU
-        built[kind] = path
+    with open(folder / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        for kind in KINDS:
+            path = folder / f"{kind}.fmu"
+            if not path.exists():
+                partial = path.with_suffix(".partial.fmu")
+                build_fmu(kind, partial)
+                partial.replace(path)  # atomic: a reader never sees half an FMU
+            built[kind] = path
     return built
 
 

@@ -11,7 +11,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from ikf.cosim.master import run_system
+from ikf.cosim.estimates import run_with_metrics
 from ikf.cosim.setups import paper_cosim, paper_system, quick_system
 from ikf.cosim.ssp import export_ssp, read_ssp
 from ikf.cosim.system import Connection, FmuSpec, Signal, System, load_system, to_toml
@@ -67,7 +67,7 @@ def fmus(tmp_path_factory):
 def _paper(fmus):
     system = paper_system(fmus, SEED, 0, PaperScenario())
     study = run_study(StudyConfig(RigParams(default_sensor(), default_noise_table()), runs=1, seed=SEED))
-    return system, run_system(system), study
+    return system, run_with_metrics(system), study
 
 
 @pytest.fixture(scope="session")
@@ -135,7 +135,7 @@ def test_against_the_native_c_plant(paper, fmus):
     system, reference, _ = paper
     cart = FmuSpec("rig", fmus["cart_c"], {"mode": 1, "x0": PaperScenario().start_m})
     native = dataclasses.replace(system, fmus=(cart,) + system.fmus[1:], truth=Signal("rig", "x"))
-    result = run_system(native)
+    result = run_with_metrics(native)
     # Same motion as the python-control cart, same noise seeds: the same estimate.
     np.testing.assert_allclose(result.values["rig.x"], reference.values["rig.x"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(result.values["proposed.x_hat"], reference.values["proposed.x_hat"],
@@ -147,7 +147,7 @@ def test_against_the_native_c_plant(paper, fmus):
 def test_against_a_plant_from_another_model_without_a_velocity_output(spring, tmp_path):
     # The sensor sits 1.4 m along the axis and looks back: distance = 1.4 - y.
     system = quick_system(spring, "y", tmp_path, offset=1.4, scale=-1.0, seed=2)
-    result = run_system(system)
+    result = run_with_metrics(system)
     y = result.values["plant.y"]
     np.testing.assert_allclose(result.values["sensor.distance"], 1.4 - y, rtol=0, atol=1e-15)
     np.testing.assert_allclose(result.truth, 1.4 - y, rtol=0, atol=1e-15)
@@ -240,7 +240,7 @@ def test_unknown_variable_names_fmu_and_variable(paper):
     with pytest.raises(CosimError, match=r"connection 7 \(rig.position -> sensor.dist\): rig has no variable "
                                          r"'position'.*connection 7 \(rig.position -> sensor.dist\): sensor has "
                                          r"no variable 'dist'"):
-        run_system(_with(system, connections=wrong))
+        run_with_metrics(_with(system, connections=wrong))
 
 
 def test_mismatched_types_are_refused(paper):
@@ -248,7 +248,7 @@ def test_mismatched_types_are_refused(paper):
     wrong = tuple(c for c in system.connections if c.dst_var != "distance") + (
         Connection("proposed", "bin", "sensor", "distance"),)
     with pytest.raises(CosimError, match=r"mismatched types, proposed.bin is Integer but sensor.distance is Real"):
-        run_system(_with(system, connections=wrong))
+        run_with_metrics(_with(system, connections=wrong))
 
 
 def test_a_model_exchange_fmu_is_refused(paper, fmus, tmp_path):
@@ -264,13 +264,13 @@ def test_a_model_exchange_fmu_is_refused(paper, fmus, tmp_path):
                 data = data.replace(b'canRunAsynchronuously="false"', b"")
             out.writestr(item, data)
     with pytest.raises(CosimError, match=r"rig: .*me_only.fmu is not a co-simulation FMU"):
-        run_system(_with(system, fmus=(FmuSpec("rig", me, {}),) + system.fmus[1:]))
+        run_with_metrics(_with(system, fmus=(FmuSpec("rig", me, {}),) + system.fmus[1:]))
 
 
 def test_a_refused_step_size_names_the_fmu(paper):
     system, _, _ = paper
     with pytest.raises(CosimError, match=r"rig: fmi2DoStep .*step size 0.015.*refuses the step size 0.015"):
-        run_system(_with(system, step_s=0.015, stop_s=0.3))
+        run_with_metrics(_with(system, step_s=0.015, stop_s=0.3))
 
 
 def test_a_bad_parameter_names_the_fmu_and_the_parameter(paper):
@@ -278,11 +278,11 @@ def test_a_bad_parameter_names_the_fmu_and_the_parameter(paper):
     bad = tuple(FmuSpec(s.name, s.path, dict(s.parameters, Q=-1.0)) if s.name == "proposed" else s
                 for s in system.fmus)
     with pytest.raises(CosimError, match=r"proposed: .*parameter Q must be finite and > 0"):
-        run_system(_with(system, fmus=bad))
+        run_with_metrics(_with(system, fmus=bad))
     unknown = tuple(FmuSpec(s.name, s.path, dict(s.parameters, gain=1.0)) if s.name == "sensor" else s
                     for s in system.fmus)
     with pytest.raises(CosimError, match=r"sensor: no variable 'gain'"):
-        run_system(_with(system, fmus=unknown))
+        run_with_metrics(_with(system, fmus=unknown))
 
 
 def test_system_file_problems_are_collected_together(tmp_path):
@@ -369,10 +369,10 @@ def test_an_estimate_without_its_inputs_connected_is_refused(paper):
     system, _, _ = paper
     cut = tuple(c for c in system.connections if c.dst_fmu != "proposed")
     with pytest.raises(CosimError, match=r"estimate proposed: inputs v_odo, ir_voltage are not connected"):
-        run_system(_with(system, connections=cut))
+        run_with_metrics(_with(system, connections=cut))
     half = tuple(c for c in system.connections if (c.dst_fmu, c.dst_var) != ("conventional", "ir_voltage"))
     with pytest.raises(CosimError, match=r"estimate conventional: input ir_voltage is not connected"):
-        run_system(_with(system, connections=half))
+        run_with_metrics(_with(system, connections=half))
 
 
 FAULTY = '''

@@ -1,5 +1,5 @@
-"""The estimator, sensor and odometry FMUs run in a host Python without python-control,
-CasADi, matplotlib or Numba: each is loaded in a fresh interpreter where importing those
+"""The estimator, sensor, odometry and rig FMUs run in a host Python without SciPy,
+python-control, CasADi, matplotlib, Numba or pandas: each is loaded in a fresh interpreter where importing those
 fails, and stepped through FMPy."""
 
 import subprocess
@@ -10,7 +10,7 @@ import pytest
 
 from fmu_helpers import built_fmus
 
-BLOCKED = ("control", "casadi", "matplotlib", "numba")
+BLOCKED = ("control", "casadi", "matplotlib", "numba", "scipy", "pandas")
 
 SCRIPT = textwrap.dedent("""
     import sys
@@ -20,6 +20,9 @@ SCRIPT = textwrap.dedent("""
     result = simulate_fmu({path!r}, stop_time=0.05, output_interval=0.01, start_values={start!r})
     loaded = sorted(m for m in {blocked!r} if sys.modules.get(m) is not None)
     print(len(result), loaded)
+    sys.stdout.flush()
+    import os
+    os._exit(0)  # no interpreter finalisation after a Python FMU ran (PythonFMU issue #228)
 """)
 
 
@@ -27,6 +30,7 @@ SCRIPT = textwrap.dedent("""
     ("estimator", {"ir_voltage": 1.0, "v_odo": 0.05}),
     ("sensor", {"distance": 0.6}),
     ("odometry", {"v_true": 0.1}),
+    ("rig", {"drive": 0.1}),
 ])
 def test_fmu_needs_numpy_at_most(tmp_path_factory, kind, start):
     path = str(built_fmus(tmp_path_factory)[kind])

@@ -300,21 +300,21 @@ def _parameters(system, name, **values):
     ("proposed", {"x0": True}, r"proposed.x0 is Real; cannot set it to True"),
 ])
 def test_parameter_values_must_fit_their_fmi_type(paper_setup, name, values, message):
-    from ikf.cosim.master import run_system
+    from ikf.cosim.estimates import run_with_metrics
 
     with pytest.raises(CosimError, match=message):
-        run_system(_parameters(paper_setup, name, **values))
+        run_with_metrics(_parameters(paper_setup, name, **values))
 
 
 def test_a_feedthrough_loop_inside_one_fmu_is_refused(paper_setup):
-    from ikf.cosim.master import run_system
+    from ikf.cosim.estimates import run_with_metrics
     from ikf.cosim.system import Connection
 
     looped = tuple(c for c in paper_setup.connections if (c.dst_fmu, c.dst_var) != ("proposed", "ir_voltage"))
     looped += (Connection("proposed", "x_hat", "proposed", "ir_voltage"),)
     with pytest.raises(CosimError, match=r"algebraic loop: connection \d+ \(proposed.x_hat -> proposed.ir_voltage\) "
                                          r"feeds proposed's output x_hat back into its input ir_voltage"):
-        run_system(dataclasses.replace(paper_setup, connections=looped))
+        run_with_metrics(dataclasses.replace(paper_setup, connections=looped))
 
 
 def test_a_line_break_in_a_users_name_stays_on_one_line(capsys, tmp_path):

@@ -235,8 +235,11 @@ def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None =
 
 
 def run_system(system: System | str | PathLike) -> CosimResult:
-    """Run a co-simulation (``ikf cosim``) of a :class:`~ikf.cosim.system.System` or a TOML file."""
-    from ikf.cosim.master import run_system as run
+    """Run a co-simulation (``ikf cosim``) of a :class:`~ikf.cosim.system.System` or a TOML file.
+
+    Every estimate (an FMU with an ``x_hat`` output) is measured against the system's truth.
+    """
+    from ikf.cosim.estimates import run_with_metrics as run
     from ikf.cosim.system import System, load_system
 
     return run(system if isinstance(system, System) else load_system(system))

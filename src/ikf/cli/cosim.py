@@ -68,7 +68,7 @@ def fmu_build_command(args) -> int:
 
 
 def cosim_command(args) -> int:
-    from ikf.cosim.master import run_system
+    from ikf.cosim.estimates import run_with_metrics
     from ikf.cosim.setups import quick_system
     from ikf.cosim.system import load_system
     from ikf.core.errors import CosimError
@@ -95,7 +95,7 @@ def cosim_command(args) -> int:
             from ikf.cosim.ssp import export_ssp
 
             export_ssp(system, args.ssp)
-        result = run_system(system)
+        result = run_with_metrics(system)
     if args.output:
         write_columns(args.output, result.columns())
     if result.metrics is not None:  # after writing: the recorded values show where it went wrong
