@@ -28,7 +28,6 @@ from ikf.cosim.bundle import stage_bundle
 from ikf.cosim.fmu_support import CONFIG_FILE
 
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
 
 #: FMU kinds and their slave script (None: the native C cart).
 KINDS = {"estimator": "estimator_slave.py", "sensor": "sensor_slave.py", "odometry": "odometry_slave.py",

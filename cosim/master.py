@@ -75,7 +75,7 @@ class CosimResult:
         """Simulated time over wall-clock time."""
         return (self.time_s[-1] - self.time_s[0]) / self.wall_time_s if self.wall_time_s > 0 else math.inf
 
-    def columns(self) -> dict[str, np.ndarray]:
+    def to_columns(self) -> dict[str, np.ndarray]:
         """``time_s``, the truth (if mapped) and every recorded variable, for a CSV."""
         out = {"time_s": self.time_s}
         if self.truth is not None:
@@ -84,10 +84,10 @@ class CosimResult:
         return out
 
     def to_pandas(self):
-        """:meth:`columns` as a :class:`pandas.DataFrame` indexed by ``time_s`` (needs pandas)."""
+        """:meth:`to_columns` as a :class:`pandas.DataFrame` indexed by ``time_s`` (needs pandas)."""
         import pandas
 
-        return pandas.DataFrame(self.columns()).set_index("time_s")
+        return pandas.DataFrame(self.to_columns()).set_index("time_s")
 
     def to_json(self) -> dict:
         """The figures, in the names of ``ikf run --json`` (``filters`` -> name -> metric)."""

@@ -1,4 +1,4 @@
-"""The IR sensor FMU: the sensor curve plus its voltage-binned noise, from :mod:`ikf.models.rig`.
+"""The IR sensor FMU: the sensor curve plus its voltage-binned noise (:mod:`ikf.core.readings`).
 
 Input ``distance`` (m, reflector from the sensor), output ``voltage`` (V), computed when
 read from the current input (direct feedthrough): ``ikf.core.readings.ir_reading(distance, n_k,

@@ -20,6 +20,7 @@ one-sided spikes from the emitter's current bursts, so the fit
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -66,6 +67,13 @@ class CalibrationResult(NamedTuple):
     samples_used: int
     outliers_rejected: int
     samples_off_branch: int
+
+    def to_json(self) -> dict:
+        """What the calibration found, JSON-ready (the model file holds the curve and table)."""
+        return {"sensor": self.sensor.to_dict(), "noise_table": self.table.to_dict(),
+                "peak_distance_m": None if math.isnan(self.peak_distance_m) else self.peak_distance_m,
+                "samples_used": self.samples_used, "outliers_rejected": self.outliers_rejected,
+                "samples_off_branch": self.samples_off_branch}
 
     def to_pandas(self):
         """The noise table, one row per voltage bin (needs pandas)."""

@@ -97,7 +97,7 @@ def cosim_command(args) -> int:
             export_ssp(system, args.ssp)
         result = run_with_metrics(system)
     if args.output:
-        write_columns(args.output, result.columns())
+        write_columns(args.output, result.to_columns())
     if result.metrics is not None:  # after writing: the recorded values show where it went wrong
         for name, metrics in result.metrics.items():
             if not math.isfinite(float(metrics.rmse_m)):
