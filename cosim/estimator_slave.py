@@ -86,6 +86,7 @@ class IkfEstimator(Fmi2Slave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         config = fs.read_config(self)
+        fs.enter_state(self, fs.INSTANTIATED, 0.0)  # fmi2SetupExperiment may set another start
         self._sensor = SensorCurve.from_dict(config["sensor"])
         self._sensor_key = json.dumps(config["sensor"], sort_keys=True)
         table = config["noise_table"]
@@ -253,8 +254,18 @@ class IkfEstimator(Fmi2Slave):
                 "ir_distance": distance, "R": r}[name]
 
     # -- FMI calling sequence ----------------------------------------------------------------
+    def setup_experiment(self, start_time, stop_time, tolerance):
+        fs.enter_state(self, fs.INSTANTIATED, start_time)
+
+    def enter_initialization_mode(self):
+        fs.enter_state(self, fs.INITIALISATION)
+
     def exit_initialization_mode(self):
+        fs.enter_state(self, fs.STEPPING)
         fs.guarded_exit_init(self, self._start)
+
+    def terminate(self):
+        fs.enter_state(self, fs.TERMINATED)
 
     def _start(self):
         self._x_dr, self._err, self._p = float(self.x0), float(self.err0), float(self.P0)

@@ -136,12 +136,50 @@ def log_error(slave: Fmi2Slave, message: str) -> None:
     slave.log(message, Fmi2Status.error)
 
 
+#: The FMI 2.0 co-simulation states (FMI 2.0.4, section 4.2.4) a slave that calls
+#: :func:`enter_state` tracks; ``fmi2DoStep`` is allowed in STEPPING only.
+INSTANTIATED, INITIALISATION, STEPPING, TERMINATED = ("instantiated", "initialisation mode", "stepping",
+                                                      "terminated")
+_NOT_YET = {INSTANTIATED: "before fmi2EnterInitializationMode", INITIALISATION: "in initialisation mode "
+            "(call fmi2ExitInitializationMode first)", TERMINATED: "after fmi2Terminate"}
+
+
+def enter_state(slave: Fmi2Slave, state: str, time: float | None = None) -> None:
+    """Note the slave's calling-sequence state (and, from fmi2SetupExperiment, its time, s)."""
+    slave.__dict__["_fmi_state"] = state
+    if time is not None:
+        slave.__dict__["_fmi_time"] = float(time)
+
+
+def sequence_problem(slave: Fmi2Slave, current_time: float) -> str | None:
+    """Why ``fmi2DoStep(current_time)`` is out of the FMI calling sequence, or None.
+
+    A slave that never called :func:`enter_state` is not checked.
+    """
+    state = slave.__dict__.get("_fmi_state")
+    if state is None:
+        return None
+    if state != STEPPING:
+        return f"fmi2DoStep {_NOT_YET[state]} is not allowed by the FMI 2.0 calling sequence"
+    own = slave.__dict__["_fmi_time"]
+    if not math.isclose(current_time, own, rel_tol=1e-9, abs_tol=1e-12):
+        return (f"fmi2DoStep at currentCommunicationPoint {current_time!r} s, but the FMU is at t = {own!r} s "
+                "(each step must start where the last one ended)")
+    return None
+
+
 def guarded_step(slave: Fmi2Slave, advance, current_time: float, step_size: float) -> bool:
     """Run ``advance(current_time, step_size)`` without ever letting an exception out.
 
-    Returns False (``fmi2Discard``) and logs why if the step size is not finite and
+    Returns False (``fmi2Discard``: pythonfmu lets a slave return no stronger status
+    without dropping the instance) and logs why, with status error, if the call is out of
+    the calling sequence (:func:`sequence_problem`), if the step size is not finite and
     positive, if the slave holds unresolved parameter problems, or if ``advance`` fails.
     """
+    problem = sequence_problem(slave, current_time)
+    if problem is not None:
+        log_error(slave, f"{slave.instance_name}: {problem}")
+        return False
     if not (math.isfinite(step_size) and step_size > 0):
         log_error(slave, f"{slave.instance_name}: refuses the step size {step_size!r} s at t = "
                          f"{current_time!r} s: the communication step must be finite and > 0")
@@ -152,7 +190,10 @@ def guarded_step(slave: Fmi2Slave, advance, current_time: float, step_size: floa
             log_error(slave, f"{slave.instance_name}: {problem}")
         return False
     try:
-        return bool(advance(current_time, step_size))
+        done = bool(advance(current_time, step_size))
+        if done and "_fmi_time" in slave.__dict__:
+            slave.__dict__["_fmi_time"] = current_time + step_size
+        return done
     except Exception as exc:  # noqa: BLE001 - an exception here would be fmi2Fatal (see module doc)
         # One line with status error (what a master reports), then the traceback with status
         # ok: in the FMU's log for whoever debugs the slave, but not in the error message.
@@ -199,6 +240,7 @@ def snapshot(slave: Fmi2Slave, internal: dict) -> dict:
     """An FMU state: every parameter and input, plus the slave's internal state."""
     state = {v.name: v.getter() for v in slave.vars.values() if v.causality in (PARAMETER, INPUT)}
     state["_internal"] = internal
+    state["_sequence"] = {k: slave.__dict__[k] for k in ("_fmi_state", "_fmi_time") if k in slave.__dict__}
     return state
 
 
@@ -206,8 +248,9 @@ def restore(slave: Fmi2Slave, state: dict) -> dict:
     """Set parameters and inputs from :func:`snapshot`'s state; returns its internal part."""
     by_name = {v.name: v for v in slave.vars.values()}
     for name, value in state.items():
-        if name != "_internal":
+        if name not in ("_internal", "_sequence"):
             by_name[name].setter(value)
+    slave.__dict__.update(state.get("_sequence", {}))
     return state["_internal"]
 
 

@@ -28,7 +28,9 @@ from __future__ import annotations
 import ctypes
 import math
 import shutil
+import signal
 import tempfile
+import threading
 import time as _time
 from dataclasses import dataclass
 from pathlib import Path
@@ -407,10 +409,12 @@ def run_system(system: System) -> CosimResult:
             units[spec.name] = _Unit(spec, workdir)
         _check(system, units)
         order = _order(system, units)
+        _check_size(system, units)
         started = _time.perf_counter()
-        for spec in system.fmus:
-            units[spec.name].instantiate()
-        result = _simulate(system, units, order)
+        with _Interrupts() as interrupts:
+            for spec in system.fmus:
+                units[spec.name].instantiate()
+            result = _simulate(system, units, order, interrupts.check)
         wall = _time.perf_counter() - started
     finally:
         for unit in units.values():
@@ -426,7 +430,52 @@ def run_system(system: System) -> CosimResult:
     return CosimResult(time_s, MappingProxyType(frozen), metrics, truth, system, wall)
 
 
-def _simulate(system: System, units: dict[str, _Unit], order: list[str]):
+#: The most values a run records in memory (float64): 2 GiB.
+MAX_RECORDED_VALUES = 2 ** 28
+
+
+def _check_size(system: System, units: dict[str, _Unit]) -> None:
+    """Refuse, before any FMU runs, a run whose recording would not fit :data:`MAX_RECORDED_VALUES`."""
+    per_point = sum(1 for u in units.values() for v in u.md.modelVariables if v.causality == "output")
+    per_point += sum(1 for c in system.connections if units[c.dst_fmu].variables[c.dst_var].causality == "input")
+    points = system.n_steps + 1
+    if points * max(per_point, 1) > MAX_RECORDED_VALUES:
+        raise CosimError(f"{system.n_steps:.4g} steps of {system.step_s:g} s from {system.start_s:g} s to "
+                         f"{system.stop_s:g} s would record {points * per_point:.3g} values "
+                         f"({points * per_point * 8 / 2 ** 30:.3g} GiB), more than the "
+                         f"{MAX_RECORDED_VALUES * 8 / 2 ** 30:g} GiB a run may hold: use a larger step or an "
+                         "earlier stop")
+
+
+class _Interrupts:
+    """Ctrl-C during a run, noted by a signal handler and acted on by the master between steps.
+
+    Python's default handler raises KeyboardInterrupt wherever the interpreter is, which in
+    a co-simulation is mostly inside a Python FMU's code: its guards catch it and the run
+    goes on (or pythonfmu releases the instance under the C wrapper). The master raises it
+    itself, from its own loop, so the FMUs are terminated and freed in order.
+    """
+
+    def __enter__(self):
+        self.pending, self.previous = False, None
+        if threading.current_thread() is threading.main_thread() \
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self.previous = signal.signal(signal.SIGINT, self._note)
+        return self
+
+    def _note(self, signum, frame) -> None:
+        self.pending = True
+
+    def check(self) -> None:
+        if self.pending:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc) -> None:
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+
+
+def _simulate(system: System, units: dict[str, _Unit], order: list[str], interrupted=lambda: None):
     h, t0, n = system.step_s, system.start_s, system.n_steps
     if n < 1:
         raise CosimError(f"the system runs {system.stop_s - system.start_s} s with step {h} s: no whole step")
@@ -495,6 +544,7 @@ def _simulate(system: System, units: dict[str, _Unit], order: list[str]):
     step_order = [units[name] for name in order]
     for k in range(n + 1):
         t = t0 + k * h
+        interrupted()
         propagate(k, rows)
         if k == n:
             break

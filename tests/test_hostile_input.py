@@ -354,3 +354,92 @@ def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
                                rtol=1e-13, atol=0)
     assert calls[-1][0] == calls[-1][1] and all(d <= t for d, t in calls)
     assert [d for d, _ in calls] == sorted(d for d, _ in calls)
+
+
+# -- 6 and 3: a co-simulation too large to record, and Ctrl-C during one -----------------------
+
+def test_a_cosimulation_too_large_to_record_is_refused_before_it_starts(paper_setup):
+    from ikf.cosim.master import run_system
+
+    with pytest.raises(CosimError, match=r"1e\+15 steps of 1e-12 s from 0 s to 1000 s would record .* GiB\), more "
+                                         r"than the 2 GiB a run may hold"):
+        run_system(dataclasses.replace(paper_setup, step_s=1e-12, stop_s=1000.0))
+
+
+def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(paper_setup, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from ikf.cosim.system import to_toml
+
+    long_run = dataclasses.replace(paper_setup, stop_s=5000.0)  # minutes of stepping if not stopped
+    (tmp_path / "long.toml").write_text(to_toml(long_run.to_dict()))
+    (tmp_path / "tmp").mkdir()
+    child = subprocess.Popen([sys.executable, "-m", "ikf", "cosim", tmp_path / "long.toml", "-o", tmp_path / "out.csv"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env=dict(os.environ, TMPDIR=str(tmp_path / "tmp")))
+    try:
+        for _ in range(600):  # the FMUs are unpacked: the run is about to start
+            if any(p.name.startswith("ikf_cosim_") and len(list(p.iterdir())) == 5 for p in (tmp_path / "tmp").iterdir()):
+                break
+            time.sleep(0.1)
+        time.sleep(2.0)  # well into the stepping loop
+        assert child.poll() is None, child.communicate()
+        child.send_signal(signal.SIGINT)
+        out, err = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert child.returncode == 130, err
+    assert err == "ikf cosim: interrupted\n" and out == ""
+    assert not (tmp_path / "out.csv").exists()
+
+
+# -- 12: the estimator FMU refuses calls out of the FMI calling sequence -----------------------
+
+@pytest.mark.forked
+def test_the_estimator_fmu_refuses_steps_out_of_the_calling_sequence(tmp_path_factory):
+    from fmpy.fmi1 import FMICallException
+
+    from fmu_helpers import Harness
+
+    path = built_fmus(tmp_path_factory)["estimator"]
+
+    def refused(unit, time, pattern):
+        before = len(unit.messages)
+        with pytest.raises(FMICallException):
+            unit.fmu.doStep(time, 0.01)
+        assert any(status == 3 and re.search(pattern, m) for status, m in unit.messages[before:]), unit.messages
+
+    unit = Harness(path, "seq")
+    unit.fmu.setupExperiment(startTime=0.0)
+    refused(unit, 0.0, r"seq: fmi2DoStep before fmi2EnterInitializationMode is not allowed")
+    unit.fmu.enterInitializationMode()
+    refused(unit, 0.0, r"fmi2DoStep in initialisation mode")
+    unit.fmu.exitInitializationMode()
+    unit.set("ir_voltage", 1.0)
+    unit.set("v_odo", 0.5)
+    unit.fmu.doStep(0.0, 0.01)
+    x_dr = unit.get("x_dr")
+    refused(unit, 0.5, r"currentCommunicationPoint 0.5 s, but the FMU is at t = 0.01 s")
+    assert unit.get("x_dr") == x_dr  # a refused step does not move the state
+    unit.fmu.doStep(0.01, 0.01)
+    unit.fmu.terminate()
+    refused(unit, 0.02, r"fmi2DoStep after fmi2Terminate")
+    unit.free()
+
+
+def test_calibration_and_replay_problems_name_the_file_and_line(capsys, tmp_path, log_text):
+    samples = tmp_path / "cal.csv"
+    samples.write_text("d,v\n" + "".join(f"{0.2 + 0.001 * k},{1.0 + 0.001 * k}\n" for k in range(50))
+                       + "-0.5,1.0\n")
+    code, _, err = run_cli(capsys, "calibrate", samples, "--distance", "d", "--voltage", "v", "-o", tmp_path / "m.json")
+    assert_one_line_error(code, err, re.escape(f"{samples}, line 52: column 'd' holds '-0.5'; it must be > 0"))
+    samples.write_text("d,v\n" + "".join(f"{20 + 0.1 * k},{1.0 + 0.001 * k}\n" for k in range(50)))
+    code, _, err = run_cli(capsys, "calibrate", samples, "--distance", "d", "--voltage", "v", "-o", tmp_path / "m.json")
+    assert_one_line_error(code, err, re.escape(f"{samples}: distance values up to 24.9 look like centimetres"))
+    log = tmp_path / "mv.csv"
+    log.write_text(_scaled(log_text, 2, 1000.0))
+    code, _, err = run_cli(capsys, "run", log, *RUN)
+    assert_one_line_error(code, err, re.escape(f"{log}: voltage values up to"), "look like millivolts")

@@ -88,7 +88,8 @@ def decoding_problem(path, exc: Exception) -> str:
     return f"{path}: {what} ({str(exc) or type(exc).__name__})"
 
 
-def read_columns(path, columns: dict[str, str], optional: frozenset[str] = frozenset()) -> Columns:
+def read_columns(path, columns: dict[str, str], optional: frozenset[str] = frozenset(),
+                 positive: frozenset[str] = frozenset()) -> Columns:
     """Read named columns of a CSV file with a header row as float arrays.
 
     Parameters
@@ -99,6 +100,8 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         ``{role: column name in the file}``, e.g. ``{"time": "t_s"}``.
     optional : set of str
         Roles whose empty cells become NaN instead of an error (e.g. a dropped voltage).
+    positive : set of str
+        Roles whose values must be > 0 (e.g. a reference distance).
 
     Raises
     ------
@@ -135,8 +138,11 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                                    f"{len(header)} columns")
                 lines.append(line)
                 for role, col in index.items():
-                    values[role].append(_cell(row[col].strip() if col < len(row) else "", role in optional,
-                                              f"{path}, line {line}: column {columns[role]!r}"))
+                    where = f"{path}, line {line}: column {columns[role]!r}"
+                    value = _cell(row[col].strip() if col < len(row) else "", role in optional, where)
+                    if role in positive and not value > 0:
+                        raise LogError(f"{where} holds {row[col].strip()!r:.40}; it must be > 0")
+                    values[role].append(value)
     except (UnicodeDecodeError, EOFError, OSError, lzma.LZMAError) as exc:
         raise LogError(decoding_problem(path, exc)) from None
     except csv.Error as exc:

@@ -195,16 +195,21 @@ def simulate_command(args) -> int:
 
 
 def calibrate_command(args) -> int:
+    from ikf.core.errors import CalibrationError
     from ikf.io import atomic_write_text, check_outputs, model_to_json, read_columns
     from ikf.core.noise import bin_r, pooled_r
     from ikf.models.calibration import calibrate
 
     check_outputs({"-o": args.output}, [args.data])
-    data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage}).values
-    found = calibrate(data["distance"], data["voltage"], bins=args.bins, vmin=args.vmin, vmax=args.vmax,
-                      min_distance=args.min_distance, max_distance=args.max_distance,
-                      min_count=args.min_count, name=f"calibrated from {args.data}",
-                      source=f"calibration of {args.data}")
+    data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage},
+                        positive=frozenset({"distance"})).values
+    try:
+        found = calibrate(data["distance"], data["voltage"], bins=args.bins, vmin=args.vmin, vmax=args.vmax,
+                          min_distance=args.min_distance, max_distance=args.max_distance,
+                          min_count=args.min_count, name=f"calibrated from {args.data}",
+                          source=f"calibration of {args.data}")
+    except CalibrationError as exc:  # about the samples as a whole: name the file they came from
+        raise CalibrationError(f"{args.data}: {exc}") from None
     sensor, noise = found.sensor, found.table
     r_bins = bin_r(sensor, noise)
     peak_m = None if math.isnan(found.peak_distance_m) else found.peak_distance_m
@@ -231,6 +236,7 @@ def calibrate_command(args) -> int:
 
 
 def run_command(args) -> int:
+    from ikf.core.errors import LogError
     from ikf.estimation.study import PAPER_TABLE2_CM, replay
     from ikf.io import check_outputs, json_text, read_log, write_columns
     from ikf.reports import tables
@@ -239,7 +245,10 @@ def run_command(args) -> int:
     sensor, noise = load_model(args.table)
     log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth,
                    check_units=not args.trust_units)
-    result = replay(log, sensor, noise, q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0, p0_m2=args.p0)
+    try:
+        result = replay(log, sensor, noise, q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0, p0_m2=args.p0)
+    except LogError as exc:  # about the log as a whole (units, no usable reading): name its file
+        raise LogError(f"{args.log}: {exc}") from None
     check_finite_estimates(result, log.time_s)
     if args.output:
         conv, prop = result.estimates["conventional"], result.estimates["proposed"]
