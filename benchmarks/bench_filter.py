@@ -2,7 +2,8 @@
 
 Run on demand:  python benchmarks/bench_filter.py [--samples N]
 Prints the median time of several passes of ikf's filter over an N-sample log (default
-1,000,000, per-step R switched as by voltage bin, 5 % missed readings), filterpy's
+1,000,000, per-step R switched as by voltage bin, 5 % missed readings), the same pass with
+the innovation gate and its cost ratio, filterpy's
 KalmanFilter predict/update loop over the same data, their ratio, how long calibration
 of the paper's 10 x 30,000 samples takes, and how long the default Monte Carlo study
 (`ikf simulate`, 200 runs) takes.
@@ -25,14 +26,14 @@ def log_data(n: int, rng: np.random.Generator):
     return z, r
 
 
-def time_ikf(z, r, q, repeats=7):
+def time_ikf(z, r, q, repeats=7, gate=0.0):
     from ikf.estimation.filtering import filter_pass
 
-    filter_pass(z[:100], r[:100], q, 0.0, 1e-4)  # compile outside the timing
+    filter_pass(z[:100], r[:100], q, 0.0, 1e-4, gate=gate)  # compile outside the timing
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        result = filter_pass(z, r, q, 0.0, 1e-4)
+        result = filter_pass(z, r, q, 0.0, 1e-4, gate=gate)
         times.append(time.perf_counter() - start)
     return statistics.median(times), result
 
@@ -97,6 +98,10 @@ def main():
     print(f"  ikf filter_pass (median of 7)   {ikf_time * 1e3:9.1f} ms   {ikf_time / args.samples * 1e9:7.1f} ns/step")
     print(f"  filterpy KalmanFilter loop      {filterpy_time * 1e3:9.1f} ms   {filterpy_time / args.samples * 1e9:7.1f} ns/step")
     print(f"  ratio filterpy / ikf            {filterpy_time / ikf_time:9.0f} x   (max |difference| {agree:.1e} m)")
+    gated_time, gated = time_ikf(z, r, q, gate=9.0)
+    print(f"  ikf filter_pass, gate 9         {gated_time * 1e3:9.1f} ms   {gated_time / args.samples * 1e9:7.1f} ns/step"
+          f"   ({int((gated.status == 5).sum()):,} rejected)")
+    print(f"  ratio gate / no gate            {gated_time / ikf_time:9.2f} x   (target < 2 x)")
     seconds, n, used = time_calibration()
     print(f"calibration of {n:,} samples ({used:,} on the fitted branch and span): {seconds:.2f} s")
     print(f"default Monte Carlo study (200 runs, 5 filters + best-constant search): {time_study():.2f} s")

@@ -9,7 +9,13 @@ filter of ``ikf simulate``: :func:`ikf.core.kalman.step_r` on
 reading's own bin (the paper's literal rule). A reading is missed (``observed`` false,
 ``bin`` -1, ``R`` NaN, the prior carried over) when its voltage is unusable or its R is
 not finite (NaN or inf), as :func:`ikf.core.kalman.step_r` and :func:`ikf.core.kalman.step`
-decide; ``reading_bin`` still names the bin of a usable voltage.
+decide; ``reading_bin`` still names the bin of a usable voltage. Readings are screened by
+:func:`ikf.core.kalman.screen` as :func:`ikf.estimation.filtering.filter_pass` does:
+``accept`` 1 (default) decides whether the sensor observes from the predicted position
+(fold-back resolved by it; ``ir_distance`` then extrapolates beyond the curve's far end),
+0 by the reading (the paper's rule); ``gate`` > 0 (default 9) rejects a reading whose
+normalised innovation squared exceeds it, and after a run of rejections the next
+re-acquires. ``status`` says which (:data:`ikf.core.kalman.SCREEN_NAMES`).
 
 A bad parameter (Q <= 0, decreasing edges, an unknown noise mode, ...) is logged with
 status error at ``fmi2ExitInitializationMode`` (naming it), and every ``fmi2DoStep``
@@ -44,8 +50,8 @@ from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 
 from ikf.cosim import fmu_support as fs
-from ikf.core.kalman import predicted_bin, step, step_r
-from ikf.core.noise import BinnedR, ConstantR, observe
+from ikf.core.kalman import DEFAULT_GATE, DEFAULT_PATIENCE, USED, predicted_bin, screen, step, step_r
+from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe
 from ikf.core.errors import IkfError
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
@@ -54,6 +60,9 @@ from ikf.core.sensor import SensorCurve
 #: bin the filter predicts (the proposed filter, as ``ikf simulate``), R of the reading's bin
 #: (the paper's literal rule).
 CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING = 0, 1, 2
+#: Values of the ``accept`` parameter: a reading is used when it lies on the branch inside
+#: the table's span (the paper's rule), or when the predicted position does.
+BY_READING, BY_PREDICTION = 0, 1
 
 #: The last reading each sensor model inverted: several estimators on one sensor (the
 #: conventional and the proposed filter side by side) then solve the inverse curve once.
@@ -62,11 +71,13 @@ _LAST_OBSERVED: dict = {}
 
 
 def _observe(key, voltage: float, sensor, table):
-    """``ikf.core.noise.observe`` of one reading, memoised on the last reading per model."""
+    """``observe`` and ``branch_readings`` (:mod:`ikf.core.noise`) of one reading, memoised
+    on the last reading per model."""
     last = _LAST_OBSERVED.get(key)
     if last is not None and last[0] == voltage:  # NaN never matches: recomputed, as it should
         return last[1]
-    observations = observe(np.array([voltage]), sensor, table)
+    reading = np.array([voltage])
+    observations = (observe(reading, sensor, table), branch_readings(reading, sensor, table))
     if len(_LAST_OBSERVED) > 16:
         _LAST_OBSERVED.clear()
     _LAST_OBSERVED[key] = (voltage, observations)
@@ -74,7 +85,8 @@ def _observe(key, voltage: float, sensor, table):
 
 
 #: Outputs with direct feedthrough from ``ir_voltage`` (all of them but x_dr).
-_FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "ir_distance", "R")
+_FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "ir_distance", "R",
+                "status")
 
 
 class IkfEstimator(Fmi2Slave):
@@ -97,6 +109,8 @@ class IkfEstimator(Fmi2Slave):
         self.x0 = float(config["x0_m"])
         self.P0 = float(config["p0_m2"])
         self.err0 = 0.0
+        self.gate = DEFAULT_GATE
+        self.accept = BY_PREDICTION
         self.edges_v = [float(x) for x in table["edges_v"]]
         self.mean_v = [float(x) for x in table["mean_v"]]
         self.std_v = [float(x) for x in table["std_v"]]
@@ -107,6 +121,7 @@ class IkfEstimator(Fmi2Slave):
         self._started = False
         self._x_dr = self._err = self._p = math.nan
         self._steps = 0
+        self._run = 0  # consecutive gate rejections
         self._config = None  # (table, model) or a list of problems; None: to rebuild
         self._cycle = None  # the cycle of the current inputs; None: to compute
 
@@ -124,6 +139,12 @@ class IkfEstimator(Fmi2Slave):
             description="measurement noise: 0 constant R_const (conventional); 1 R of the predicted position's voltage bin (proposed); 2 R of the reading's voltage bin (paper's literal rule)")
         reg(self, "Real", "R_const", causality=P, variability=T, unit="m2", getter=lambda: self.R_const,
             setter=self._parameter("R_const"), description="constant measurement noise variance (> 0)")
+        reg(self, "Real", "gate", causality=P, variability=T, getter=lambda: self.gate,
+            setter=self._parameter("gate"),
+            description="innovation gate: chi-square threshold on the normalised innovation squared (0 = off)")
+        reg(self, "Integer", "accept", causality=P, variability=T, getter=lambda: self.accept,
+            setter=self._parameter("accept"),
+            description="0: use a reading that lies in the table's span (the paper's rule); 1: use the sensor when the predicted position lies in the span, fold-back resolved by the prediction")
         reg(self, "Real", "x0", causality=P, variability=F, unit="m", getter=lambda: self.x0,
             setter=self._parameter("x0"), description="start of dead reckoning (distance from the sensor)")
         reg(self, "Real", "P0", causality=P, variability=F, unit="m2", getter=lambda: self.P0,
@@ -147,7 +168,9 @@ class IkfEstimator(Fmi2Slave):
                    ("observed", "Boolean", None, "whether the reading was used"),
                    ("x_dr", "Real", "m", "dead-reckoned position"),
                    ("ir_distance", "Real", "m", "IR distance from the inverse curve (NaN if missed)"),
-                   ("R", "Real", "m2", "measurement noise variance used (NaN if missed)"))
+                   ("R", "Real", "m2", "measurement noise variance used (NaN if missed)"),
+                   ("status", "Integer", None, "0 used, 1 missed, 2 not observable by prediction, 3 off the "
+                    "branch while predicted inside, 4 fold-back resolved, 5 rejected by the gate"))
         for name, kind, unit, text in outputs:
             reg(self, kind, name, causality=O, variability=D, unit=unit,
                 getter=lambda name=name: self._output(name), description=text)
@@ -175,6 +198,11 @@ class IkfEstimator(Fmi2Slave):
     def _configuration(self):
         if self._config is None:
             problems, table, binned = [], None, None
+            if self.accept not in (BY_READING, BY_PREDICTION):
+                problems.append(f"parameter accept must be {BY_READING} (by the reading) or {BY_PREDICTION} "
+                                f"(by the prediction), got {self.accept!r}")
+            if not (math.isfinite(self.gate) and self.gate >= 0):
+                problems.append(f"parameter gate must be finite and >= 0 (0 = off), got {self.gate!r}")
             for name, positive in (("Q", True), ("R_const", True), ("P0", True), ("x0", False), ("err0", False)):
                 value = getattr(self, name)
                 if not math.isfinite(value) or (positive and value <= 0):
@@ -221,13 +249,21 @@ class IkfEstimator(Fmi2Slave):
                 x_dr, err, p = self._x_dr, self._err, self._p
             else:  # initialisation mode: the start state from the current parameters
                 x_dr, err, p = self.x0, self.err0, self.P0
-            observations = _observe(self._model_key, self.ir_voltage, self._sensor, table)
+            observations, branch = _observe(self._model_key, self.ir_voltage, self._sensor, table)
+            accepting = self.accept == BY_PREDICTION
+            readings = branch.observations if accepting else observations
             edges, r_by_bin = rule
             # A non-finite R (NaN: no usable reading; inf: a bin with unbounded noise) is a
             # missed observation, in step_r and step alike.
-            r = float(step_r(err, float(model.r_sequence(observations)[0]), x_dr, edges, r_by_bin))
-            distance = float(observations.distance_m[0])
-            result = step(err, p, x_dr - distance, r, self.Q)
+            r = float(step_r(err, float(model.r_sequence(readings)[0]), x_dr, edges, r_by_bin))
+            distance = float(readings.distance_m[0])
+            # The screening of filter_pass: by prediction and fold-back (accept 1), the gate.
+            lo, hi = branch.span_m
+            status, added, run = screen(err, p, x_dr - distance, r, not math.isfinite(self.ir_voltage), x_dr,
+                                        x_dr - float(branch.near_distance_m[0]), accepting, lo, hi,
+                                        float(self.gate), self._run, DEFAULT_PATIENCE)
+            z = x_dr - distance if status == USED else math.nan
+            result = step(err, p + added, z, r, self.Q)
             reading_bin = int(observations.bin[0])
             if not result[5]:  # missed: no R was used
                 active, r = -1, math.nan
@@ -235,7 +271,7 @@ class IkfEstimator(Fmi2Slave):
                 active = table.n_bins - 1 - predicted_bin(x_dr - err, edges)
             else:
                 active = reading_bin
-            self._cycle = (x_dr, active, reading_bin, distance, r, result)
+            self._cycle = (x_dr, active, reading_bin, distance, r, result, run, status)
         return self._cycle
 
     def _output(self, name):
@@ -245,12 +281,12 @@ class IkfEstimator(Fmi2Slave):
             self.__dict__["_fault"] = f"computing the outputs failed: {fs.one_line(exc)}"
             cycle = None
         if cycle is None:
-            return {"bin": -1, "reading_bin": -1, "observed": False}.get(name, math.nan)
-        x_dr, bin_, reading_bin, distance, r, (err_post, p_post, gain, innovation, _, observed, _, _) = cycle
+            return {"bin": -1, "reading_bin": -1, "observed": False, "status": 1}.get(name, math.nan)
+        x_dr, bin_, reading_bin, distance, r, (err_post, p_post, gain, innovation, _, observed, _, _), _, status = cycle
         return {"x_hat": x_dr - err_post, "err_hat": err_post, "P": p_post, "K": gain, "bin": bin_,
                 "reading_bin": reading_bin,
                 "innovation": innovation, "observed": observed, "x_dr": x_dr,
-                "ir_distance": distance, "R": r}[name]
+                "ir_distance": distance, "R": r, "status": status}[name]
 
     # -- FMI calling sequence ----------------------------------------------------------------
     def exit_initialization_mode(self):
@@ -258,15 +294,15 @@ class IkfEstimator(Fmi2Slave):
 
     def _start(self):
         self._x_dr, self._err, self._p = float(self.x0), float(self.err0), float(self.P0)
-        self._steps, self._started, self._cycle = 0, True, None
+        self._steps, self._started, self._cycle, self._run = 0, True, None, 0
 
     def do_step(self, current_time, step_size):
         return fs.guarded_step(self, self._advance, current_time, step_size)
 
     def _advance(self, current_time, step_size):
-        x_dr, *_, result = self._current_cycle()
+        x_dr, *_, result, run, _ = self._current_cycle()
         self._x_dr = x_dr + step_size * self.v_odo  # the paper's eq. (1), forward Euler
-        self._err, self._p = result[6], result[7]
+        self._err, self._p, self._run = result[6], result[7], run
         self._steps += 1
         self._cycle = None
         return True
@@ -277,10 +313,11 @@ class IkfEstimator(Fmi2Slave):
 
     def _get_fmu_state(self):
         return fs.snapshot(self, {"started": self._started, "x_dr": self._x_dr, "err": self._err,
-                                  "p": self._p, "steps": self._steps})
+                                  "p": self._p, "steps": self._steps, "run": self._run})
 
     def _set_fmu_state(self, state):
         internal = fs.restore(self, state)
         self._started, self._steps = bool(internal["started"]), int(internal["steps"])
+        self._run = int(internal.get("run", 0))
         self._x_dr, self._err, self._p = (float(internal[k]) for k in ("x_dr", "err", "p"))
         self._cycle = None

@@ -11,9 +11,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ikf.core.checks import check_array
+from ikf.core.checks import check_array, check_scalar
 from ikf.core.errors import ModelError
-from ikf.core.kalman import predict, predicted_bin, step, step_r, update
+from ikf.core.kalman import (DEFAULT_PATIENCE, USED, normalised_innovation_squared, predict, predicted_bin,
+                             screen, step, step_r, update)
 
 
 class FilterResult(NamedTuple):
@@ -35,6 +36,11 @@ class FilterResult(NamedTuple):
         the process noise variances of the pass.
     err0, p0 : ndarray, shape () or (B,)
         The prior at step 0.
+    status : ndarray of int8, optional
+        How :func:`ikf.core.kalman.screen` decided each step (:data:`~ikf.core.kalman.USED`,
+        ...); None for a pass without screening (then ``observed`` says it all).
+    p_added : ndarray, optional
+        Variance added to the prior by a re-acquisition after a run of gate rejections, m^2.
     """
 
     err_post: np.ndarray
@@ -46,6 +52,8 @@ class FilterResult(NamedTuple):
     q: np.ndarray
     err0: np.ndarray
     p0: np.ndarray
+    status: np.ndarray | None = None
+    p_added: np.ndarray | None = None
 
     @property
     def err_prior(self) -> np.ndarray:
@@ -55,7 +63,8 @@ class FilterResult(NamedTuple):
     @property
     def p_prior(self) -> np.ndarray:
         """Error variance before the update at each step, m^2."""
-        return np.concatenate([self.p0[None], self.p_post[:-1] + self.q[:-1]])
+        prior = np.concatenate([self.p0[None], self.p_post[:-1] + self.q[:-1]])
+        return prior if self.p_added is None else prior + self.p_added
 
     @property
     def innovation(self) -> np.ndarray:
@@ -67,25 +76,47 @@ class FilterResult(NamedTuple):
         """``P_prior + R``, m^2 (NaN on missed steps)."""
         return np.where(self.observed, self.p_prior + self.r, np.nan)
 
+    @property
+    def nis(self) -> np.ndarray:
+        """Normalised innovation squared of each used reading (NaN elsewhere)."""
+        return normalised_innovation_squared(self.innovation, self.innovation_variance)
 
-def _filter_loop(z, r, q, err0, p0, x_dr, distance_edges, r_by_bin, out, observed_out):
-    """The pass over (T, B) arrays: :func:`step_r` and :func:`step` per element.
+
+def _filter_loop(z, r, q, err0, p0, x_dr, distance_edges, r_by_bin, z_near, dropped, span, gate, patience,
+                 out, observed_out, status_out):
+    """The pass over (T, B) arrays: :func:`step_r`, :func:`screen` and :func:`step` per element.
 
     Outputs are laid out (quantity, run, step) so that each run writes contiguously; with
-    a non-empty ``r_by_bin`` the R actually used is written to ``out[3]``.
+    a non-empty ``r_by_bin`` the R actually used is written to ``out[3]``; with screening
+    (a non-empty ``span`` or ``gate > 0``) the status goes to ``status_out`` and the
+    variance added by a re-acquisition to ``out[4]``.
     """
     n_steps, n_runs = z.shape
     by_prediction = r_by_bin.shape[0] > 0
+    accepting = span.shape[0] > 0
+    screening = accepting or gate > 0.0
+    lo = span[0] if accepting else 0.0
+    hi = span[1] if accepting else 0.0
     for b in range(n_runs):
         err = err0[b]
         p = p0[b]
+        run = 0
         for k in range(n_steps):
             r_k = r[k, b]
+            z_k = z[k, b]
             if by_prediction:  # tested here too, so that a plain pass pays no call
                 r_k = step_r(err, r_k, x_dr[k, b], distance_edges, r_by_bin)
                 out[3, b, k] = r_k
+            if screening:
+                status, added, run = screen(err, p, z_k, r_k, dropped[k, b], x_dr[k, b], z_near[k, b],
+                                            accepting, lo, hi, gate, run, patience)
+                status_out[b, k] = status
+                out[4, b, k] = added
+                if status != USED:
+                    z_k = np.nan
+                p += added
             (out[0, b, k], out[1, b, k], out[2, b, k], _, _,
-             observed_out[b, k], err, p) = step(err, p, z[k, b], r_k, q[k, b])
+             observed_out[b, k], err, p) = step(err, p, z_k, r_k, q[k, b])
 
 
 _compiled_loop = None
@@ -112,7 +143,8 @@ def _loop():
         else:
             step_jit = _jit(numba, step, predict=_jit(numba, predict), update=_jit(numba, update))
             r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
-            _compiled_loop = _jit(numba, _filter_loop, cache=True, step=step_jit, step_r=r_jit)
+            _compiled_loop = _jit(numba, _filter_loop, cache=True, step=step_jit, step_r=r_jit,
+                                  screen=_jit(numba, screen))
     return _compiled_loop
 
 
@@ -127,7 +159,31 @@ def _per_step(name: str, value, shape: tuple[int, int]) -> np.ndarray:
         raise ModelError(f"{name} has shape {array.shape}; expected a scalar, ({shape[0]},) or {shape}") from None
 
 
-def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: bool = True) -> FilterResult:
+class Acceptance(NamedTuple):
+    """What acceptance by prediction needs, arrays shaped like ``z``.
+
+    Attributes
+    ----------
+    x_dr_m : ndarray
+        Dead-reckoned position, m (the prediction is ``x_dr - err_prior``).
+    z_near : ndarray
+        ``x_dr - x_near`` for the fold-back branch's distance of the same voltage, m; NaN
+        where the voltage has no fold-back pre-image.
+    dropped : ndarray of bool
+        Samples that are missing altogether (NaN voltage).
+    span_m : tuple of float
+        ``(lo, hi)``: the valid range of the sensor, m; the sensor observes when the
+        prediction lies inside.
+    """
+
+    x_dr_m: np.ndarray
+    z_near: np.ndarray
+    dropped: np.ndarray
+    span_m: tuple[float, float]
+
+
+def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance: Acceptance | None = None,
+                gate: float = 0.0, patience: int = DEFAULT_PATIENCE, compiled: bool = True) -> FilterResult:
     """Run the indirect Kalman filter over a whole log (or a batch of logs).
 
     Parameters
@@ -148,6 +204,13 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: b
         :func:`step_r` from the predicted position ``x_dr - err_prior`` (``x_dr``
         shaped like ``z``); ``r`` then only marks missed steps (NaN or inf) and gives
         ``p0``'s default.
+    acceptance : Acceptance, optional
+        Decide whether the sensor observes from the prediction (see
+        :func:`ikf.core.kalman.screen`); ``z`` NaN where a reading is off the branch.
+    gate : float
+        Chi-square threshold of the innovation gate on the NIS; 0 (default) turns it off.
+    patience : int
+        Consecutive gate rejections after which the next reading re-acquires.
     compiled : bool
         Use the Numba-compiled loop when available (the results are identical).
 
@@ -189,17 +252,31 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, compiled: b
         r_by_bin = check_array("R per bin", r_by_bin, ndim=1, min_size=1, positive=True, error=ModelError)
         edges = check_array("bin distance edges", edges, shape=(r_by_bin.size + 1,), increasing=True,
                             error=ModelError)
-    out = np.empty((3 if r_by_prediction is None else 4, n_runs, z2.shape[0]))
+    gate = check_scalar("gate", gate, nonnegative=True, error=ModelError)
+    screening = acceptance is not None or gate > 0
+    if acceptance is None:
+        z_near, dropped, span = np.broadcast_to(np.nan, z2.shape), ~np.isfinite(z2), np.zeros(0)
+        if screening and r_by_prediction is None:
+            x_dr = np.broadcast_to(0.0, z2.shape)
+    else:
+        x_dr = check_array("x_dr", acceptance.x_dr_m, shape=z.shape, error=ModelError).reshape(z2.shape)
+        z_near = np.asarray(acceptance.z_near, dtype=float).reshape(z2.shape)
+        dropped = np.asarray(acceptance.dropped, dtype=np.bool_).reshape(z2.shape)
+        span = check_array("valid range", acceptance.span_m, shape=(2,), increasing=True, error=ModelError)
+    out = np.zeros((5 if screening else 3 if r_by_prediction is None else 4, n_runs, z2.shape[0]))
     observed = np.empty((n_runs, z2.shape[0]), dtype=np.bool_)
+    status = np.zeros((n_runs, z2.shape[0]), dtype=np.int8)
     loop = _loop() if compiled else _filter_loop
-    loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr, edges, r_by_bin, out, observed)
+    loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr, edges, r_by_bin,
+         z_near, dropped, span, float(gate), int(patience), out, observed, status)
     if r_by_prediction is not None:
         r2 = out[3].T
-    out.setflags(write=False)  # results are values: read-only views of what the pass wrote
-    observed.setflags(write=False)
+    for array in (out, observed, status):
+        array.setflags(write=False)  # results are values: read-only views of what the pass wrote
     shaped = [a[0] if single else a.T for a in (*out[:3], observed)]
     inputs = [a[:, 0] if single else a for a in (z2, r2, q2)]
-    return FilterResult(*shaped, *inputs, err0[0] if single else err0, p0[0] if single else p0)
+    extra = [None, None] if not screening else [a[0] if single else a.T for a in (status, out[4])]
+    return FilterResult(*shaped, *inputs, err0[0] if single else err0, p0[0] if single else p0, *extra)
 
 
 def paper_filter(x_encoder, x_sensor, r, q, err0=0.0, p0=None) -> FilterResult:

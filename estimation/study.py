@@ -20,15 +20,19 @@ from scipy import optimize
 
 from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
-from ikf.estimation.filtering import FilterResult, filter_pass
+from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, FOLDBACK, GATED, NOT_OBSERVABLE, OFF_BRANCH,
+                             USED, process_noise)
+from ikf.estimation.filtering import Acceptance, FilterResult, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
-from ikf.core.noise import BinnedR, ConstantR, NoiseModel, Observations, OracleR, bin_r, observe, pooled_r
+from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, bin_r,
+                            branch_readings, observe, pooled_r)
 from ikf.models.calibration import check_units
 from ikf.models.log import Log
 from ikf.core.noise_table import NoiseTable
 from ikf.core.odometry import OdometryParams, dead_reckoning, odometry_step_variance
+from ikf.core.readings import ir_distance_variance, noise_generators
 from ikf.models.rig import RigParams, simulate_batch, trajectory
-from ikf.core.scenarios import PaperScenario
+from ikf.core.scenarios import PaperScenario, RobotScenario
 from ikf.core.sensor import SensorCurve
 
 #: The paper's Table 1 (simulation) and Table 2 (experiment), error values in cm.
@@ -63,17 +67,159 @@ class Estimate(NamedTuple):
         """The filter's own standard deviation of its position error, m."""
         return np.sqrt(self.result.p_post)
 
+    def counts(self) -> dict:
+        """How the readings were used: used, rejected by the gate, not observable by
+        prediction, fold-back resolved, off the branch while predicted inside; mean NIS."""
+        status = self.result.status
+        out = {"readings_used": int(self.result.observed.sum())}
+        for key, code in (("rejected_by_gate", GATED), ("not_observable_by_prediction", NOT_OBSERVABLE),
+                          ("foldback_resolved", FOLDBACK), ("off_branch_outliers", OFF_BRANCH)):
+            out[key] = 0 if status is None else int((status == code).sum())
+        nis = self.result.nis
+        out["mean_nis"] = float(np.nanmean(nis)) if np.isfinite(nis).any() else None
+        return out
 
-def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2: float,
-             x0_m: float | None = None, p0_m2: float | None = None) -> Estimate:
+
+class Start(NamedTuple):
+    """Where dead reckoning starts, per run (shape () or (B,)), and how sure that is.
+
+    Attributes
+    ----------
+    x0_m, p0_m2 : ndarray
+        Start position (m) at step 0 and its prior variance (m^2).
+    agreeing : ndarray
+        Fraction of the window's readings that agree with the start.
+    warnings : tuple of str
+        Why the start is ambiguous, if it is (one line each).
+    """
+
+    x0_m: np.ndarray
+    p0_m2: np.ndarray
+    agreeing: np.ndarray
+    warnings: tuple[str, ...]
+
+
+#: The robust start's window: the readings of the first seconds (at least a few).
+START_WINDOW_S = 5.0
+START_MIN_READINGS = 5
+#: Readings agree with the start when within this many of their own standard deviations,
+#: plus :data:`START_SCALE_ERROR` of the travel that carries them back to the start.
+START_AGREE_SIGMA = 3.0
+START_SCALE_ERROR = 0.2
+
+
+def _mad_sigma(values: np.ndarray) -> float:
+    """Robust standard deviation: 1.4826 times the median absolute deviation."""
+    return float(1.4826 * np.median(np.abs(values - np.median(values))))
+
+
+def robust_start(log: Log, observations: Observations, r_m2: np.ndarray,
+                 near_distance_m: np.ndarray | None = None) -> Start:
+    """The default start: the robust median of the first readings that agree, not one reading.
+
+    The rule: take the usable readings of the first :data:`START_WINDOW_S` seconds (at
+    least :data:`START_MIN_READINGS`), carry each back to step 0 through the odometry's
+    travel, take their median and robust spread (MAD), keep those within
+    :data:`START_AGREE_SIGMA` of the readings' own noise (plus :data:`START_SCALE_ERROR`
+    of the travel carried back) and start at their median, with a wide prior: one
+    reading's variance plus their spread. When the
+    same voltages read on the fold-back branch agree much better (a target that starts
+    closer than the branch and moves), that branch is taken. The start is *ambiguous*
+    (a warning) when fewer than half the readings agree, or when the window shows too
+    little motion to tell the fold-back branch from the valid one.
+
+    Parameters
+    ----------
+    log : Log
+    observations : Observations
+        The readings (valid branch, inside the table's span).
+    r_m2 : ndarray
+        Each reading's R, m^2 (NaN where missed).
+    near_distance_m : ndarray, optional
+        Each voltage's distance on the fold-back branch, m (NaN: none).
+
+    Raises
+    ------
+    LogError
+        If a run has no usable reading.
+    """
+    used = observations.used
+    if not used.any(axis=0).all():
+        raise LogError("no IR reading is usable (all outside the calibrated span, off the "
+                       "sensor's valid branch or NaN): give the start position x0")
+    travel = dead_reckoning(log.time_s, log.v_odo_mps, 0.0, 0)
+    batch = used.ndim == 2
+    cols = range(used.shape[1]) if batch else [None]
+    x0, p0, agree_frac, warnings = [], [], [], []
+    elapsed = log.time_s - log.time_s[0]
+    for b in cols:
+        pick = (lambda a: a[:, b]) if batch else (lambda a: a)
+        steps = np.flatnonzero(pick(used))
+        window = steps[elapsed[steps] <= START_WINDOW_S]
+        if window.size < START_MIN_READINGS:
+            window = steps[:START_MIN_READINGS]
+        shift = pick(travel)[window]
+        far = pick(observations.distance_m)[window] - shift
+        r = pick(r_m2)[window]
+        noise = float(np.sqrt(np.nanmedian(r))) if np.isfinite(r).any() else 0.0
+        spread = max(_mad_sigma(far), noise)
+        chosen = far
+        if near_distance_m is not None:
+            near_d = pick(near_distance_m)[window]
+            if np.isfinite(near_d).mean() > 0.5:
+                near = near_d[np.isfinite(near_d)] - shift[np.isfinite(near_d)]
+                near_spread = max(_mad_sigma(near), noise)
+                moved = float(np.ptp(shift))
+                if near_spread < 0.5 * spread and moved > START_AGREE_SIGMA * noise:
+                    chosen, spread = near, near_spread
+                    warnings.append(f"the start readings agree on the fold-back branch: starting at "
+                                    f"{np.median(near):.3f} m, closer than the valid branch")
+                elif moved <= START_AGREE_SIGMA * max(noise, 0.01):
+                    warnings.append(f"the start is ambiguous: the first readings ({np.median(far):.3f} m) could "
+                                    f"also be a target at {np.median(near):.3f} m on the fold-back branch; "
+                                    "give --x0 if it starts that close")
+        centre = float(np.median(chosen))
+        tolerance = START_AGREE_SIGMA * noise + START_SCALE_ERROR * np.abs(shift[:chosen.size])
+        agree = np.abs(chosen - centre) <= np.maximum(tolerance, 1e-3)
+        frac = float(agree.mean())
+        if frac < 0.5:
+            warnings.append(f"the start is ambiguous: only {100 * frac:.0f} % of the first readings agree "
+                            f"on {centre:.3f} m; give --x0")
+        kept = chosen[agree] if agree.any() else chosen
+        x0.append(float(np.median(kept)))
+        p0.append(_mad_sigma(kept) ** 2 + noise ** 2)
+        agree_frac.append(frac)
+    shape = (lambda v: np.array(v)) if batch else (lambda v: np.array(v[0]))
+    return Start(shape(x0), shape(p0), shape(agree_frac), tuple(dict.fromkeys(warnings)))
+
+
+def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2,
+             x0_m: float | None = None, p0_m2: float | None = None, *, gate: float = 0.0,
+             patience: int = DEFAULT_PATIENCE, branch: BranchReadings | None = None,
+             start: Start | None = None) -> Estimate:
     """Filter a log with one noise model.
 
-    Dead reckoning starts from ``x0_m`` at the first step, or, by default, from the
-    first usable IR reading. In that case the start position *is* that reading: its
-    error variance is the reading's R, which is the prior's default, and the reading
-    itself is not used again as a measurement (that would count it twice). ``p0_m2``
-    sets the prior variance; with a given ``x0_m`` its default is the R of the first
-    usable reading (a start as uncertain as one reading).
+    Dead reckoning starts from ``x0_m`` at the first step; or from ``start`` (see
+    :func:`robust_start`); or, by default, from the first usable IR reading. In that
+    last case the start position *is* that reading: its error variance is the reading's
+    R, which is the prior's default, and the reading itself is not used again as a
+    measurement (that would count it twice). ``p0_m2`` sets the prior variance; with a
+    given ``x0_m`` its default is the R of the first usable reading (a start as
+    uncertain as one reading).
+
+    Parameters
+    ----------
+    q_m2 : float or ndarray
+        Process noise per step, m^2: a scalar or an array with a leading time axis.
+    gate : float
+        Innovation gate (chi-square threshold on the NIS); 0: off.
+    patience : int
+        Consecutive gate rejections after which a reading re-acquires.
+    branch : BranchReadings, optional
+        Accept by prediction: the sensor observes when the predicted position lies in
+        ``branch.span_m``, readings are taken from ``branch.observations`` (the span's
+        edges extrapolated) and the fold-back branch is resolved by the prediction.
+        ``observations`` still decides the start and the per-bin metrics.
 
     Raises
     ------
@@ -81,37 +227,100 @@ def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2: floa
         If no reading of a run is usable and no ``x0_m`` is given.
     """
     used = observations.used
-    if x0_m is None:
+    readings = observations if branch is None else branch.observations
+    r = model.r_sequence(readings)
+    if x0_m is None and start is None:
         if not used.any(axis=0).all():
             raise LogError("no IR reading is usable (all outside the calibrated span, off the "
                            "sensor's valid branch or NaN): give the start position x0")
         anchor = np.argmax(used, axis=0)
         x0 = observations.distance_m[anchor] if used.ndim == 1 else np.take_along_axis(
             observations.distance_m, anchor[None], axis=0)[0]
-    else:
-        anchor = 0
-        x0 = check_scalar("x0", x0_m)
-    r = model.r_sequence(observations)
-    first_used = np.argmax(used, axis=0)
-    if p0_m2 is None:
-        p0 = r[first_used] if r.ndim == 1 else np.take_along_axis(r, first_used[None], axis=0)[0]
-        p0 = np.where(np.isfinite(p0), p0, np.nanmedian(r))
-    else:
-        p0 = check_scalar("p0", p0_m2, positive=True)
-    if x0_m is None:  # the anchor reading became the start position: not a measurement too
-        r = r.copy()
+        r_own = model.r_sequence(observations)
+        p0 = r_own[anchor] if r.ndim == 1 else np.take_along_axis(r_own, anchor[None], axis=0)[0]
+        p0 = np.where(np.isfinite(p0), p0, np.nanmedian(r_own))
+        r = r.copy()  # the anchor reading became the start position: not a measurement too
         if r.ndim == 1:
             r[anchor] = np.nan
         else:
             r[anchor, np.arange(r.shape[1])] = np.nan
+    elif x0_m is None:
+        anchor, x0, p0 = 0, start.x0_m, start.p0_m2
+    else:
+        anchor = 0
+        x0 = check_scalar("x0", x0_m)
+        first_used = np.argmax(used, axis=0)
+        r_own = model.r_sequence(observations)
+        p0 = r_own[first_used] if r.ndim == 1 else np.take_along_axis(r_own, first_used[None], axis=0)[0]
+        p0 = np.where(np.isfinite(p0), p0, np.nanmedian(r_own))
+    if p0_m2 is not None:
+        p0 = check_scalar("p0", p0_m2, positive=True)
     x_dr = dead_reckoning(log.time_s, log.v_odo_mps, x0, anchor)
     rule = getattr(model, "prediction_rule", None)
-    result = filter_pass(x_dr - observations.distance_m, r, q_m2, 0.0, p0,
-                         r_by_prediction=None if rule is None else (x_dr, *rule))
+    acceptance = None if branch is None else Acceptance(
+        x_dr, x_dr - branch.near_distance_m, branch.dropped, branch.span_m)
+    result = filter_pass(x_dr - readings.distance_m, r, q_m2, 0.0, p0,
+                         r_by_prediction=None if rule is None else (x_dr, *rule),
+                         acceptance=acceptance, gate=gate, patience=patience)
     x_hat = x_dr - result.err_post
     for array in (x_hat, x_dr):
         array.setflags(write=False)
     return Estimate(model.name, x_hat, x_dr, result, observations)
+
+
+#: Default speed-dependent process noise ``Q = q0 + q1 (v dt)^2`` of a log's odometry:
+#: ``q0`` from the default odometer's white velocity noise, ``q1`` for a velocity whose
+#: scale may be off by a few tens of percent (a commanded velocity), the error of each step
+#: counted as random (it is not: the random walk needs the larger q1 to keep up with a
+#: systematic drift; chosen on the robot scenario's Monte Carlo study).
+DEFAULT_Q1 = 3.0
+
+
+def speed_q(v_odo_mps, time_s, q0_m2: float | None = None, q1: float = DEFAULT_Q1) -> np.ndarray:
+    """Per-step Q (m^2) with a leading time axis: ``q0 + q1 (v dt)^2`` (see :func:`process_noise`)."""
+    v = np.asarray(v_odo_mps, dtype=float)
+    dt = np.diff(np.asarray(time_s, dtype=float))
+    dt = np.append(dt, dt[-1] if dt.size else 0.0).reshape((-1,) + (1,) * (v.ndim - 1))
+    if q0_m2 is None:
+        q0_m2 = float(np.median(dt) ** 2 * OdometryParams().noise_std_mps ** 2)
+    return process_noise(v * dt, q0_m2, q1)
+
+
+def simulate_robot(scenario: RobotScenario, sensor: SensorCurve, table: NoiseTable, seed: int,
+                   runs: int, noise_scale: float = 1.0) -> Log:
+    """Runs ``0 .. runs-1`` of the robot scenario as one batch log of shape (T, runs).
+
+    Run ``i`` draws its speed scale from its odometry stream and the IR noise, spikes
+    and dropouts from its sensor stream (:func:`~ikf.core.readings.noise_generators`).
+    The odometry column is the command, the same for every run.
+    """
+    runs = int(runs)
+    if runs < 1:
+        raise ModelError(f"runs must be at least 1, got {runs}")
+    time, command = scenario.command()
+    n = time.size
+    dt = scenario.dt_s
+    alpha = dt / (scenario.lag_s + dt)
+    lagged = np.empty(n)
+    state = 0.0
+    for k in range(n):  # first-order lag of the drive
+        lagged[k] = state
+        state += alpha * (command[k] - state)
+    x = np.empty((n, runs))
+    voltage = np.empty((n, runs))
+    low, high = scenario.scale_range
+    for b in range(runs):
+        odo_rng, ir_rng = noise_generators(seed, b)
+        scale = odo_rng.uniform(low, high)
+        x[:, b] = np.maximum(scenario.start_m + np.concatenate([[0.0], np.cumsum(dt * scale * lagged[:-1])]), 0.02)
+        clean = sensor.voltage(x[:, b])
+        v = clean + noise_scale * table.nearest_std(clean) * ir_rng.standard_normal(n)
+        spikes = ir_rng.random(n) < scenario.spike_probability
+        v = np.where(spikes, v + scenario.spike_scale_v * ir_rng.standard_cauchy(n), v)
+        v = np.clip(np.round(v / scenario.adc_step_v) * scenario.adc_step_v, 0.0, 5.0)
+        voltage[:, b] = np.where(ir_rng.random(n) < scenario.dropout_probability, np.nan, v)
+    r_true = noise_scale ** 2 * ir_distance_variance(x, sensor, table)
+    return Log(time, np.repeat(command[:, None], runs, axis=1), voltage, x, r_true)
 
 
 class FilterSummary(NamedTuple):
@@ -130,6 +339,7 @@ class FilterSummary(NamedTuple):
     description: str
     r_m2: float | None
     metrics: Metrics
+    counts: dict | None = None
 
     def interval(self, metric: str, confidence: float = 0.95) -> Interval:
         """Mean over runs of ``metric`` with its confidence interval."""
@@ -143,6 +353,8 @@ class FilterSummary(NamedTuple):
         out["description"] = self.description
         if self.r_m2 is not None:
             out["r_m2"] = self.r_m2
+        if self.counts is not None:
+            out["counts"] = self.counts
         return out
 
 
@@ -152,7 +364,7 @@ def summarise(name: str, description: str, est: Estimate, log: Log, n_bins: int,
     if log.x_ref_m is None:
         raise LogError("metrics need a reference (truth) position column")
     metrics = compute_metrics(est.x_hat_m, log.x_ref_m, est.observations.bin, n_bins, est.result.observed)
-    return FilterSummary(name, description, r_m2, metrics)
+    return FilterSummary(name, description, r_m2, metrics, est.counts())
 
 
 class StudyConfig(NamedTuple):
@@ -177,6 +389,16 @@ class StudyConfig(NamedTuple):
         The cart starts homed at the scenario's start: dead reckoning starts there, and
         the filters' prior standard deviation of that start is ``initial_std_m`` (default
         1 cm). ``None``: start instead from the first usable IR reading, with its R.
+    gate : float
+        The filters' innovation gate (chi-square threshold; 0: off). With a gate the
+        conventional, proposed and oracle filters are also run without it
+        (``<name>_no_gate``), so that its value is measured on the same runs.
+    by_prediction : bool
+        Decide whether the sensor observes from the predicted position (default).
+
+    The scenario may be a :class:`~ikf.core.scenarios.RobotScenario` (commanded velocity,
+    fold-back, spikes, dropouts, quantisation); its Q is then speed-dependent
+    (:func:`speed_q`) unless ``q_m2`` is given.
     """
 
     rig: RigParams
@@ -187,6 +409,8 @@ class StudyConfig(NamedTuple):
     r_conventional_m2: float | None = None
     table: NoiseTable | None = None
     initial_std_m: float | None = 0.01
+    gate: float = DEFAULT_GATE
+    by_prediction: bool = True
 
 
 class StudyResult(NamedTuple):
@@ -265,14 +489,17 @@ def default_q(rig: RigParams, scenario: PaperScenario, dt_s: float | None = None
     return odometry_step_variance(rig.odometry.checked(), trajectory(scenario).v_mps, dt)
 
 
-def _constant_rmse(log, observations, q, r, x0, p0):
-    est = estimate(log, observations, ConstantR(float(r)), q, x0, p0)
+def _constant_rmse(log, observations, q, r, x0, p0, screen):
+    est = estimate(log, observations, ConstantR(float(r)), q, x0, p0, **screen)
     return float(np.sqrt(np.mean((est.x_hat_m - log.x_ref_m) ** 2)))
 
 
 def best_constant_r(log: Log, observations: Observations, q_m2: float, r_bins_m2: np.ndarray,
-                    x0_m: float | None = None, p0_m2: float | None = None, grid: int = 25) -> tuple[float, np.ndarray, np.ndarray]:
+                    x0_m: float | None = None, p0_m2: float | None = None, grid: int = 25,
+                    **screen) -> tuple[float, np.ndarray, np.ndarray]:
     """The constant R (m^2) with the lowest RMSE over the runs: a log grid, then refined.
+
+    ``screen``: the keyword options of :func:`estimate` (gate, branch) the search uses.
 
     Returns
     -------
@@ -280,10 +507,10 @@ def best_constant_r(log: Log, observations: Observations, q_m2: float, r_bins_m2
     grid_r, grid_rmse : ndarray, shape (grid,)
     """
     grid_r = np.geomspace(r_bins_m2.min() / 10.0, r_bins_m2.max() * 10.0, grid)
-    grid_rmse = np.array([_constant_rmse(log, observations, q_m2, r, x0_m, p0_m2) for r in grid_r])
+    grid_rmse = np.array([_constant_rmse(log, observations, q_m2, r, x0_m, p0_m2, screen) for r in grid_r])
     k = int(np.argmin(grid_rmse))
     lo, hi = np.log(grid_r[max(k - 1, 0)]), np.log(grid_r[min(k + 1, grid - 1)])
-    found = optimize.minimize_scalar(lambda s: _constant_rmse(log, observations, q_m2, np.exp(s), x0_m, p0_m2),
+    found = optimize.minimize_scalar(lambda s: _constant_rmse(log, observations, q_m2, np.exp(s), x0_m, p0_m2, screen),
                                      bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
     best = float(np.exp(found.x)) if found.fun <= grid_rmse[k] else float(grid_r[k])
     return best, grid_r, grid_rmse
@@ -297,18 +524,24 @@ def run_study(config: StudyConfig) -> StudyResult:
     rig, scenario = config.rig, config.scenario
     table = config.table if config.table is not None else rig.table
     sensor: SensorCurve = rig.sensor
-    if config.q_m2 is None:
-        q, q_source = default_q(rig, scenario), "odometry model's mean-square error growth per step"
-    else:
+    robot = isinstance(scenario, RobotScenario)
+    log = simulate_robot(scenario, rig.sensor, rig.table, config.seed, runs) if robot else \
+        simulate_batch(scenario, rig, config.seed, runs)
+    if config.q_m2 is not None:
         q, q_source = check_scalar("Q", config.q_m2, positive=True, error=ModelError), "given"
+    elif robot:
+        q, q_source = speed_q(log.v_odo_mps, log.time_s), f"q0 + q1 (v dt)^2 with q1 = {DEFAULT_Q1:g}"
+    else:
+        q, q_source = default_q(rig, scenario), "odometry model's mean-square error growth per step"
     r_bins = bin_r(sensor, table)
     if config.r_conventional_m2 is None:
         r_conv, r_source = pooled_r(sensor, table), "pooled variance of the whole calibration (count-weighted mean of the bins' R)"
     else:
         r_conv, r_source = check_scalar("R", config.r_conventional_m2, positive=True, error=ModelError), "given"
 
-    log = simulate_batch(scenario, rig, config.seed, runs)
     observations = observe(log.voltage_v, sensor, table)
+    gate = check_scalar("gate", config.gate, nonnegative=True, error=ModelError)
+    screen = {"gate": gate, "branch": branch_readings(log.voltage_v, sensor, table) if config.by_prediction else None}
     specs = log_filters(sensor, table, r_conv, r_source)
     specs = {"conventional": specs.pop("conventional"), "proposed": specs.pop("proposed"),
              "oracle": FilterSpec(OracleR(log.r_true_m2), "true noise variance of each reading"), **specs}
@@ -318,20 +551,37 @@ def run_study(config: StudyConfig) -> StudyResult:
     else:
         x0 = scenario.start_m
         p0 = check_scalar("initial_std_m", config.initial_std_m, positive=True, error=ModelError) ** 2
-    for name, spec in specs.items():
-        estimates[name] = estimate(log, observations, spec.model, q, x0, p0)
+    runs_of = [(name, spec, screen) for name, spec in specs.items()]
+    if gate > 0:
+        runs_of += [(f"{name}_no_gate", specs[name]._replace(description=specs[name].description + ", no gate"),
+                     dict(screen, gate=0.0)) for name in ("conventional", "proposed", "oracle")]
+    for name, spec, options in runs_of:
+        estimates[name] = estimate(log, observations, spec.model, q, x0, p0, **options)
         filters[name] = summarise(name, spec.description, estimates[name], log, table.n_bins, spec.r_m2)
-    best_r, grid_r, grid_rmse = best_constant_r(log, observations, q, r_bins, x0, p0)
-    best_est = estimate(log, observations, ConstantR(best_r, "best_constant"), q, x0, p0)
+    filters["dead_reckoning"] = dead_reckoning_summary(estimates["proposed"], log, table.n_bins)
+    best_r, grid_r, grid_rmse = best_constant_r(log, observations, q, r_bins, x0, p0, **screen)
+    best_est = estimate(log, observations, ConstantR(best_r, "best_constant"), q, x0, p0, **screen)
     estimates["best_constant"] = best_est
     best = summarise("best_constant", f"constant R = {best_r:.4g} m^2 (lowest RMSE on these runs)",
                      best_est, log, table.n_bins, best_r)
-    return StudyResult(config, q, q_source, r_conv, r_source, r_bins, filters, best,
+    return StudyResult(config, float(np.median(q)), q_source, r_conv, r_source, r_bins, filters, best,
                        (grid_r, grid_rmse), log, estimates)
 
 
+def dead_reckoning_summary(est: Estimate, log: Log, n_bins: int) -> "FilterSummary":
+    """Odometry alone from the same start as ``est``, as a filter summary."""
+    return FilterSummary("dead_reckoning", "odometry alone, from the same start", None,
+                         compute_metrics(est.x_dr_m, log.x_ref_m, est.observations.bin, n_bins,
+                                         np.zeros(est.x_dr_m.shape, dtype=bool)))
+
+
 class ReplayResult(NamedTuple):
-    """A recorded log through both filters (and dead reckoning, with a truth column)."""
+    """A recorded log through both filters (and dead reckoning, with a truth column).
+
+    ``warnings`` say what the log looks like it needs (an ambiguous start, a velocity
+    that points the wrong way), one line each; ``start`` is the robust start used (None
+    when ``x0`` was given).
+    """
 
     log: Log
     q_m2: float
@@ -340,6 +590,9 @@ class ReplayResult(NamedTuple):
     r_source: str
     estimates: dict[str, Estimate]
     filters: dict[str, FilterSummary] | None
+    warnings: tuple[str, ...] = ()
+    start: Start | None = None
+    gate: float = DEFAULT_GATE
 
     def to_json(self) -> dict:
         out = {
@@ -347,26 +600,61 @@ class ReplayResult(NamedTuple):
             "r_conventional_m2": self.r_conventional_m2, "r_conventional_source": self.r_source,
             "steps": self.log.n_steps,
             "missed_readings": self.estimates["proposed"].observations.missed_counts(),
+            "gate": self.gate or None,
+            "counts": {name: e.counts() for name, e in self.estimates.items()},
+            "warnings": list(self.warnings),
             "paper_table2_cm": PAPER_TABLE2_CM,
         }
+        if self.start is not None:
+            out["start"] = {"x0_m": float(self.start.x0_m), "p0_m2": float(self.start.p0_m2),
+                            "agreeing": float(self.start.agreeing)}
         if self.filters is not None:
             out["filters"] = {name: s.to_json() for name, s in self.filters.items()}
         return out
 
 
+#: A velocity whose integral correlates with the sensor's range below this points the wrong way.
+WRONG_DIRECTION_CORRELATION = -0.5
+
+
+def direction_warning(log: Log, observations: Observations) -> str | None:
+    """A warning when the odometry's integral is anti-correlated with the range the sensor sees.
+
+    Over the usable readings: a correlation below :data:`WRONG_DIRECTION_CORRELATION`
+    (the robot moves away while the velocity says towards, or the other way) means the
+    velocity's sign is wrong for the sensor's axis.
+    """
+    travel = dead_reckoning(log.time_s, log.v_odo_mps, 0.0, 0)
+    used = observations.used
+    if used.ndim != 1 or used.sum() < 10:
+        return None
+    a, b = travel[used], observations.distance_m[used]
+    if np.std(a) == 0 or np.std(b) == 0:
+        return None
+    corr = float(np.corrcoef(a, b)[0, 1])
+    if corr < WRONG_DIRECTION_CORRELATION:
+        return (f"the velocity points the wrong way: its integral is anti-correlated with the IR range "
+                f"(correlation {corr:.2f}); use --velocity-scale -1 if it is positive towards the sensor")
+    return None
+
+
 def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,
            r_conventional_m2: float | None = None, x0_m: float | None = None,
-           p0_m2: float | None = None) -> ReplayResult:
+           p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
+           q1: float = DEFAULT_Q1, q0_m2: float | None = None) -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
-    default odometry error model (:class:`~ikf.core.odometry.OdometryParams`) applied to
-    the log's own velocities and median time step; R defaults to the pooled variance.
+    speed-dependent ``q0 + q1 (v dt)^2`` (:func:`speed_q`: ``q0`` from the default
+    odometer's velocity noise at the log's median step, ``q1`` for a commanded velocity's
+    scale error); R defaults to the pooled variance. Without ``x0_m`` the start is
+    :func:`robust_start`'s. Readings are screened by the prediction and, with ``gate`` > 0,
+    by the innovation gate.
     """
     check_units(log.x_ref_m, log.voltage_v, LogError)
     if q_m2 is None:
-        q = odometry_step_variance(OdometryParams(), log.v_odo_mps, float(np.median(np.diff(log.time_s))))
-        q_source = "default odometry error model applied to the log's velocities"
+        q = speed_q(log.v_odo_mps, log.time_s, q0_m2, check_scalar("q1", q1, nonnegative=True, error=ModelError))
+        q_source = f"q0 + q1 (v dt)^2, q0 = {float(q.min()):.3g} m^2, q1 = {q1:g}"
     else:
         q, q_source = check_scalar("Q", q_m2, positive=True, error=ModelError), "given"
     if r_conventional_m2 is None:
@@ -374,15 +662,23 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     else:
         r_conv, r_source = check_scalar("R", r_conventional_m2, positive=True, error=ModelError), "given"
     observations = observe(log.voltage_v, sensor, table)
+    branch = branch_readings(log.voltage_v, sensor, table) if by_prediction else None
+    warnings = []
+    start = None
+    if x0_m is None:
+        start = robust_start(log, observations, BinnedR.from_table(sensor, table).r_sequence(observations),
+                             None if branch is None else branch.near_distance_m)
+        warnings += start.warnings
+    wrong = direction_warning(log, observations)
+    if wrong:
+        warnings.append(wrong)
     specs = log_filters(sensor, table, r_conv, r_source)
-    estimates = {name: estimate(log, observations, spec.model, q, x0_m, p0_m2) for name, spec in specs.items()}
+    estimates = {name: estimate(log, observations, spec.model, q, x0_m, p0_m2, gate=gate, branch=branch,
+                                start=start) for name, spec in specs.items()}
     filters = None
     if log.x_ref_m is not None:
         filters = {name: summarise(name, spec.description, estimates[name], log, table.n_bins, spec.r_m2)
                    for name, spec in specs.items()}
-        dr = estimates["proposed"]
-        filters["dead_reckoning"] = FilterSummary(
-            "dead_reckoning", "odometry alone, from the same start", None,
-            compute_metrics(dr.x_dr_m, log.x_ref_m, dr.observations.bin, table.n_bins,
-                            np.zeros(log.n_steps, dtype=bool)))
-    return ReplayResult(log, q, q_source, r_conv, r_source, estimates, filters)
+        filters["dead_reckoning"] = dead_reckoning_summary(estimates["proposed"], log, table.n_bins)
+    return ReplayResult(log, float(np.median(q)), q_source, r_conv, r_source, estimates, filters,
+                        tuple(warnings), start, gate)

@@ -21,7 +21,8 @@ from ikf.core.sensor import SensorCurve
 #: Display names of the filters, in table order.
 FILTER_LABELS = {"conventional": "conventional", "proposed": "proposed", "oracle": "oracle",
                  "proposed_by_reading": "proposed (reading's bin)", "best_constant": "best constant",
-                 "dead_reckoning": "dead reckoning"}
+                 "dead_reckoning": "dead reckoning", "conventional_no_gate": "conventional, no gate",
+                 "proposed_no_gate": "proposed, no gate", "oracle_no_gate": "oracle, no gate"}
 ERROR_HEADERS = ["filter", "mean error", "mean |error|", "RMSE", "max |error|", "missed", "paper"]
 
 

@@ -72,7 +72,11 @@ def test_calibrate_then_run_with_the_table(capsys, tmp_path, calibration_csv, lo
     assert code == 0, err
     data = json.loads(out)
     assert set(data["filters"]) >= {"conventional", "proposed", "dead_reckoning"}
-    assert data["filters"]["proposed"]["rmse_m"] < data["filters"]["dead_reckoning"]["rmse_m"]
+    # The calibrated model does about as well as the true one (the built-in table) on the same log.
+    code, out, err = run_cli(capsys, "run", str(log_csv), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v",
+                             "--truth", "x_enc", "--json")
+    builtin = json.loads(out)["filters"]["proposed"]["rmse_m"]
+    assert data["filters"]["proposed"]["rmse_m"] < 1.5 * builtin
     header = out_csv.read_text().splitlines()[0].split(",")
     assert {"time_s", "x_hat_proposed_m", "sigma_proposed_m", "x_hat_conventional_m", "truth_m"} <= set(header)
 
@@ -87,6 +91,12 @@ def test_run_without_truth_gives_estimates_only(capsys, tmp_path, log_csv):
     assert "filters" not in json.loads(out)
 
 
+def sensor_distance_of_one_volt():
+    from ikf.models.defaults import default_sensor
+
+    return default_sensor().distance(1.0)
+
+
 def test_dropped_voltages_are_missed_observations(capsys, tmp_path):
     rows = [[0.01 * k, 0.0, "" if k % 3 == 0 else 1.0, 0.611] for k in range(30)]
     path = write_csv(tmp_path / "gaps.csv", ["t", "v", "V", "x"], rows)
@@ -95,8 +105,9 @@ def test_dropped_voltages_are_missed_observations(capsys, tmp_path):
     assert code == 0
     data = json.loads(out)
     assert data["missed_readings"] == {"dropped sample": 10}
-    # ten dropped, and the first usable reading (row 1) became the start position
-    assert data["filters"]["proposed"]["missed_fraction"] == pytest.approx(11 / 30)
+    # ten dropped; the robust start takes the median of the first readings, all still measurements
+    assert data["filters"]["proposed"]["missed_fraction"] == pytest.approx(10 / 30)
+    assert data["start"]["x0_m"] == pytest.approx(float(sensor_distance_of_one_volt()), abs=1e-9)
 
 
 def bad_log(tmp_path, kind):
@@ -183,3 +194,77 @@ def test_other_user_mistakes(capsys, tmp_path, log_csv, calibration_csv):
 def test_console_script_runs():
     done = subprocess.run([sys.executable, "-m", "ikf.cli.main", "--version"], capture_output=True, text=True)
     assert done.returncode == 0 and done.stdout.startswith("ikf ")
+
+
+def test_run_counts_per_filter_and_the_gate_option(capsys, log_csv):
+    base = ["run", str(log_csv), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v", "--truth", "x_enc", "--json"]
+    code, out, _ = run_cli(capsys, *base)
+    gated = json.loads(out)
+    counts = gated["counts"]["proposed"]
+    assert set(counts) == {"readings_used", "rejected_by_gate", "not_observable_by_prediction", "foldback_resolved",
+                           "off_branch_outliers", "mean_nis"}
+    assert gated["filters"]["proposed"]["counts"] == counts and gated["gate"] == 9.0
+    code, out, _ = run_cli(capsys, *base, "--gate", "off")
+    off = json.loads(out)
+    assert code == 0 and off["gate"] is None and off["counts"]["proposed"]["rejected_by_gate"] == 0
+    assert off["counts"]["proposed"]["readings_used"] >= counts["readings_used"]
+    with pytest.raises(SystemExit) as exit_info:
+        main(base + ["--gate", "-3"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.count("\n") == 1 and "--gate" in err
+
+
+def test_velocity_scale_undoes_a_flipped_column_and_the_warning_names_it(capsys, tmp_path, log_csv):
+    lines = log_csv.read_text().splitlines()
+    flipped = [lines[0]] + [",".join([r.split(",")[0], repr(-float(r.split(",")[1])), *r.split(",")[2:]])
+                            for r in lines[1:]]
+    path = tmp_path / "flipped.csv"
+    path.write_text("\n".join(flipped) + "\n")
+    base = ["run", str(path), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v", "--truth", "x_enc", "--json"]
+    code, out, err = run_cli(capsys, *base)
+    assert code == 0 and "wrong way" in err and "--velocity-scale -1" in err
+    code, out, err = run_cli(capsys, *base, "--velocity-scale", "-1")
+    fixed = json.loads(out)
+    code, out, _ = run_cli(capsys, "run", str(log_csv), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v",
+                           "--truth", "x_enc", "--json")
+    assert "wrong way" not in err
+    assert fixed["filters"]["proposed"]["rmse_m"] == pytest.approx(json.loads(out)["filters"]["proposed"]["rmse_m"],
+                                                                    rel=1e-12)
+
+
+def test_simulate_robot_scenario_and_noise_scale(capsys):
+    code, out, err = run_cli(capsys, "simulate", "--scenario", "robot", "--seeds", "3", "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert {"proposed_no_gate", "conventional_no_gate", "dead_reckoning"} <= set(data["filters"])
+    assert data["filters"]["proposed"]["rmse_m"] < data["filters"]["dead_reckoning"]["rmse_m"]
+    code, out, _ = run_cli(capsys, "simulate", "--seeds", "3", "--noise-scale", "4", "--gate", "off", "--json")
+    noisy = json.loads(out)
+    code, out, _ = run_cli(capsys, "simulate", "--seeds", "3", "--gate", "off", "--json")
+    # four times the voltage noise: sixteen times every bin's R
+    np.testing.assert_allclose(noisy["r_bins_m2"], 16 * np.array(json.loads(out)["r_bins_m2"]), rtol=1e-12)
+
+
+def test_tune_then_run_with_the_tuned_noise(capsys, tmp_path):
+    from ikf.core.scenarios import RobotScenario
+    from ikf.estimation.study import simulate_robot
+    from ikf.models.defaults import default_noise_table, default_sensor
+
+    log = simulate_robot(RobotScenario(), default_sensor(), default_noise_table(), seed=2, runs=1).run(0)
+    rows = zip(log.time_s, log.v_odo_mps, log.voltage_v, log.x_ref_m)
+    path = write_csv(tmp_path / "robot.csv", ["t", "v", "V", "x"],
+                     [[repr(float(c)) if np.isfinite(c) else "" for c in r] for r in rows])
+    tuned = tmp_path / "tuned.json"
+    code, out, err = run_cli(capsys, "tune", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
+                             "--x0", repr(float(log.x_ref_m[0])), "-o", str(tuned))
+    assert code == 0, err
+    fit = json.loads(tuned.read_text())
+    assert fit["neg_log_likelihood"] <= fit["default_neg_log_likelihood"]
+    code, out, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
+                             "--truth", "x", "--x0", repr(float(log.x_ref_m[0])), "--tuned", str(tuned))
+    assert code == 0, err and "tuned" in out and "default" in out
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"q0_m2": -1}')
+    code, _, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
+                           "--tuned", str(bad))
+    assert code == 2 and err.count("\n") == 1 and "ikf tune" in err

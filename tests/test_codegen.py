@@ -53,7 +53,9 @@ def test_generated_random_walk_pass_matches_filter_pass(tmp_path, study):
     for name in ("conventional", "proposed"):
         res = study.estimates[name].result  # the Python filter (ikf.estimation.filtering.filter_pass)
         for b in range(res.z.shape[1]):
-            z, r, q = res.z[:, b], res.r[:, b], res.q[:, b]
+            # the readings the screening let through (the generated pass has no screening)
+            z, r, q = np.where(res.observed[:, b], res.z[:, b], np.nan), res.r[:, b], res.q[:, b]
+            assert not res.p_added[:, b].any()
             x_post, p_post, gain = _run_c(fn, 1, z, r, q, 0.0, 0.01, [res.err0[b]], [res.p0[b]])
             np.testing.assert_allclose(x_post[:, 0], res.err_post[:, b], rtol=1e-12, atol=1e-15)
             np.testing.assert_allclose(p_post[:, 0, 0], res.p_post[:, b], rtol=1e-12, atol=0)

@@ -159,6 +159,30 @@ def test_against_a_plant_from_another_model_without_a_velocity_output(spring, tm
     assert result.time_s[-1] == pytest.approx(6.0)
 
 
+def test_a_plant_at_rest_beyond_the_span_is_no_worse_than_dead_reckoning(tmp_path):
+    """The issue's external-plant case: a target at rest 3 cm beyond the table's far span
+    edge. Accepted by the reading, the estimator kept only readings pulled inside the span
+    and drifted; accepted by the prediction (the default) it dead-reckons and says so."""
+    from pythonfmu import FmuBuilder
+
+    from ikf.core.noise import branch_readings
+
+    script = tmp_path / "rest_plant.py"
+    script.write_text(SPRING.replace("self.amplitude = 0.25", "self.amplitude = 0.0")
+                      .replace("self.y0 = 0.55", "self.y0 = 0.0").replace("stop_time=6.0", "stop_time=30.0"))
+    plant = FmuBuilder.build_FMU(script, dest=tmp_path / "rest.fmu")
+    sensor, table = default_sensor(), default_noise_table()
+    far = branch_readings(np.array([1.0]), sensor, table).span_m[1]
+    result = run_system(quick_system(plant, "y", tmp_path, offset=far + 0.03, seed=3))
+    error = result.values["estimator.x_hat"] - result.truth
+    dr_error = result.values["estimator.x_dr"] - result.truth
+    assert float(result.metrics["estimator"].rmse_m) <= float(result.metrics["dead_reckoning"].rmse_m) + 1e-9
+    assert np.all(np.abs(error) <= np.abs(dr_error) + 1e-9)
+    sigma = np.sqrt(result.values["estimator.P"])
+    assert np.mean(np.abs(error) < 3 * sigma) > 0.99
+    assert np.mean(result.values["estimator.status"] == 2) > 0.99  # not observable by prediction
+
+
 def test_system_file_round_trip_and_cli(paper, tmp_path, capsys):
     system, reference, _ = paper
     (tmp_path / "paper.toml").write_text(to_toml(system.to_dict()))

@@ -13,7 +13,8 @@ from fmpy.validation import validate_fmu
 
 from ikf.cosim.build import build_fmu, fmu_identity
 from ikf.core.kalman import predicted_bin
-from ikf.core.noise import BinnedR, ConstantR, observe, pooled_r
+from ikf.core.kalman import DEFAULT_GATE
+from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe, pooled_r
 from ikf.estimation.study import default_q, estimate
 from ikf.core.errors import CosimError, IkfError
 from ikf.models.defaults import default_noise_table, default_sensor
@@ -26,7 +27,7 @@ from fmu_helpers import KINDS, Harness, built_fmus
 # These tests load Python FMUs: each runs in a forked process (see fmu_helpers).
 pytestmark = pytest.mark.forked
 
-OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "R")
+OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "R", "status")
 
 
 @pytest.fixture(scope="session")
@@ -131,8 +132,11 @@ def test_estimator_fmu_equals_the_in_process_filter(fmus, log, mode):
     models = {0: ConstantR(pooled_r(sensor, table)), 1: BinnedR.from_table(sensor, table),
               2: BinnedR.from_table(sensor, table, by="reading")}
     observations = observe(log.voltage_v, sensor, table)
-    oracle = estimate(log, observations, models[mode], q, scenario.start_m, 0.01 ** 2)
+    # The FMU's defaults (accept 1, gate 9) are the in-process defaults of run and simulate.
+    oracle = estimate(log, observations, models[mode], q, scenario.start_m, 0.01 ** 2, gate=DEFAULT_GATE,
+                      branch=branch_readings(log.voltage_v, sensor, table))
     out = run_estimator(fmus["estimator"], log, noise_mode=mode, x0=scenario.start_m)
+    np.testing.assert_array_equal(out["status"], oracle.result.status)
     assert not oracle.result.observed.all() and oracle.result.observed.any()
     assert_fmu_equals(out, oracle, observations, models[mode], table.n_bins)
     if mode == 1:  # the predicted bin is not always the reading's: the check above tells them apart
@@ -153,7 +157,8 @@ def test_a_bin_with_infinite_r_is_a_missed_reading_as_in_process(fmus, log):
         assert np.isinf(model.r_bins[k])
         q = default_q(RigParams(sensor, table), PaperScenario())
         oracle = estimate(log, observations, model, q, scenario.start_m, 0.01 ** 2)
-        out = run_estimator(fmus["estimator"], log, noise_mode=2, x0=scenario.start_m, **{f"std_v[{k}]": 1e200})
+        out = run_estimator(fmus["estimator"], log, noise_mode=2, x0=scenario.start_m, accept=0, gate=0.0,
+                            **{f"std_v[{k}]": 1e200})
     in_bin = observations.bin == k
     assert in_bin.any() and not oracle.result.observed[in_bin].any()
     assert oracle.result.observed[~in_bin & (observations.bin >= 0)].all()

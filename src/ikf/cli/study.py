@@ -7,7 +7,8 @@ import json
 import math
 import sys
 
-from ikf.text import cm, table
+from ikf.core.errors import InputValueError
+from ikf.text import cm, table, with_interval
 
 
 def add_model_option(parser: argparse.ArgumentParser) -> None:
@@ -57,6 +58,58 @@ def positive_float(text: str) -> float:
     return value
 
 
+def gate_value(text: str) -> float:
+    """``--gate``: a chi-square threshold > 0 on the normalised innovation squared, or ``off``."""
+    if text.strip().lower() == "off":
+        return 0.0
+    return positive_float(text)
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or value == 0:
+        raise argparse.ArgumentTypeError(f"expected a finite non-zero number, got {text}")
+    return value
+
+
+def add_gate_option(parser: argparse.ArgumentParser) -> None:
+    from ikf.core.kalman import DEFAULT_GATE
+
+    parser.add_argument("--gate", type=gate_value, default=DEFAULT_GATE, metavar="G",
+                        help=f"innovation gate: reject a reading whose normalised innovation squared exceeds G "
+                             f"(chi-square, default {DEFAULT_GATE:g}); 'off' turns it off")
+
+
+def add_log_options(p: argparse.ArgumentParser) -> None:
+    """The columns of a recorded log, the sensor model, the start, the gate, the velocity scale."""
+    p.add_argument("log", metavar="LOG.csv")
+    p.add_argument("--time", required=True, metavar="COL", help="column of sample times, s")
+    p.add_argument("--velocity", required=True, metavar="COL",
+                   help="column of odometry velocity, m/s (positive when moving away from the sensor)")
+    p.add_argument("--voltage", required=True, metavar="COL", help="column of IR voltage, V")
+    p.add_argument("--truth", metavar="COL", help="column of reference position, m (enables metrics)")
+    add_model_option(p)
+    p.add_argument("--x0", type=positive_float, metavar="M",
+                   help="start position, m (default: the robust median of the first readings that agree)")
+    add_gate_option(p)
+    p.add_argument("--velocity-scale", type=finite_float, default=1.0, metavar="S",
+                   help="multiply the velocity column by S (e.g. -1 for the other direction, 0.01 for cm/s)")
+
+
+def read_run_log(args):
+    """The log of :func:`add_log_options`, its velocity scaled by ``--velocity-scale``."""
+    from ikf.io import read_log
+    from ikf.models.log import Log
+
+    log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth)
+    if args.velocity_scale != 1.0:
+        log = Log(log.time_s, args.velocity_scale * log.v_odo_mps, log.voltage_v, log.x_ref_m, log.r_true_m2)
+    return log
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "simulate", help="the paper's simulation as a Monte Carlo study (Table 1 analog)",
@@ -68,6 +121,13 @@ def register(subparsers) -> None:
     add_model_option(p)
     p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2 (default: from the odometry model)")
     p.add_argument("--r", type=positive_float, metavar="R", help="conventional filter's constant R, m^2 (default: pooled variance)")
+    p.add_argument("--scenario", choices=("paper", "robot"), default="paper",
+                   help="paper: the paper's rail (default); robot: a robot driven by a commanded velocity "
+                        "(0.8-0.9 scale error, lag), visiting the fold-back region, with spikes, dropouts and "
+                        "ADC quantisation")
+    p.add_argument("--noise-scale", type=positive_float, default=1.0, metavar="K",
+                   help="multiply the noise table's std by K (the simulated sensor's and the filters' alike)")
+    add_gate_option(p)
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.set_defaults(handler=simulate_command)
 
@@ -96,17 +156,12 @@ def register(subparsers) -> None:
                     "optionally the reference position) through the conventional and proposed "
                     "filters. Distances in metres, voltages in volts; an empty or NaN voltage is a "
                     "dropped sample (a missed observation).")
-    p.add_argument("log", metavar="LOG.csv")
-    p.add_argument("--time", required=True, metavar="COL", help="column of sample times, s")
-    p.add_argument("--velocity", required=True, metavar="COL",
-                   help="column of odometry velocity, m/s (positive when moving away from the sensor)")
-    p.add_argument("--voltage", required=True, metavar="COL", help="column of IR voltage, V")
-    p.add_argument("--truth", metavar="COL", help="column of reference position, m (enables metrics)")
-    add_model_option(p)
+    add_log_options(p)
     p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2")
     p.add_argument("--r", type=positive_float, metavar="R", help="conventional filter's constant R, m^2")
-    p.add_argument("--x0", type=positive_float, metavar="M",
-                   help="start position, m (default: the first usable IR reading)")
+    p.add_argument("--q1", type=float, default=None, metavar="Q1",
+                   help="speed term of the process noise q0 + q1 (v dt)^2 (default 3)")
+    p.add_argument("--tuned", metavar="T.json", help="q0, q1 and the R scale fitted by `ikf tune`")
     p.add_argument("--p0", type=positive_float, metavar="P0",
                    help="prior variance of the start position, m^2 (default: the first usable reading's R)")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the estimates to this CSV")
@@ -119,16 +174,25 @@ def simulate_command(args) -> int:
     from ikf.models.rig import RigParams
     from ikf.reports import tables
 
+    from ikf.core.scenarios import PaperScenario, RobotScenario
+    from ikf.estimation.tuning import scaled_table
+
     sensor, noise = load_model(args.table)
-    result = run_study(StudyConfig(RigParams(sensor, noise), runs=args.seeds, seed=args.seed,
-                                   q_m2=args.q, r_conventional_m2=args.r))
+    noise = scaled_table(noise, args.noise_scale ** 2)
+    scenario = RobotScenario() if args.scenario == "robot" else PaperScenario()
+    result = run_study(StudyConfig(RigParams(sensor, noise), scenario=scenario, runs=args.seeds, seed=args.seed,
+                                   q_m2=args.q, r_conventional_m2=args.r, gate=args.gate))
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
         return 0
     sc = result.config.scenario
-    start, turn, end = sc.waypoints_m
-    print(f"The paper's scenario: {start:.2f} m -> {turn:.2f} m -> {end:.2f} m from the sensor, "
-          f"{1 / sc.dt_s:.0f} Hz, {result.log.n_steps} steps; {args.seeds} Monte Carlo runs, seed {args.seed}")
+    if args.scenario == "robot":
+        print(f"The robot scenario: {' -> '.join(f'{w:.2f}' for w in sc.waypoints_m)} m from the sensor, "
+              f"{1 / sc.dt_s:.0f} Hz, {result.log.n_steps} steps; {args.seeds} Monte Carlo runs, seed {args.seed}")
+    else:
+        start, turn, end = sc.waypoints_m
+        print(f"The paper's scenario: {start:.2f} m -> {turn:.2f} m -> {end:.2f} m from the sensor, "
+              f"{1 / sc.dt_s:.0f} Hz, {result.log.n_steps} steps; {args.seeds} Monte Carlo runs, seed {args.seed}")
     print(f"sensor:        {sensor.name}")
     print(f"noise table:   {noise.n_bins} bins over {noise.edges_v[0]:.2f}-{noise.edges_v[-1]:.2f} V; {noise.source}")
     print(f"Q              {result.q_m2:.3e} m^2 per step ({result.q_source})")
@@ -142,9 +206,34 @@ def simulate_command(args) -> int:
     print("Paired over the same runs, cm")
     print(table(*tables.paired_rows(result)))
     print()
+    print(f"RMSE, cm; gate {args.gate:g} (chi-square on the NIS; 0 = off); mean [95 % CI], paired difference to dead reckoning")
+    print(table(*rmse_rows(result)))
+    print()
     print("RMSE per voltage bin of the reading, cm (bins the path visits)")
     print(table(*tables.per_bin_rmse_rows(result, sensor, noise)))
     return 0
+
+
+def count_rows(estimates) -> tuple[list[str], list[list[str]]]:
+    """Per filter: readings used, rejected by the gate, not observable by prediction, fold-back, NIS."""
+    rows = []
+    for name, est in estimates.items():
+        c = est.counts()
+        rows.append([name, str(c["readings_used"]), str(c["rejected_by_gate"]), str(c["not_observable_by_prediction"]),
+                     str(c["foldback_resolved"]), str(c["off_branch_outliers"]),
+                     "-" if c["mean_nis"] is None else f"{c['mean_nis']:.2f}"])
+    return ["filter", "used", "gated", "not observable", "fold-back", "off branch", "mean NIS"], rows
+
+
+def rmse_rows(result) -> tuple[list[str], list[list[str]]]:
+    """RMSE of every filter of a study with its CI and the paired difference to dead reckoning."""
+    rows = []
+    for name in [*result.filters, "best_constant"]:
+        summary = result.best_constant if name == "best_constant" else result.filters[name]
+        d = result.paired_difference("rmse_m", name, "dead_reckoning")
+        rows.append([name, with_interval(summary.interval("rmse_m"), 2),
+                     "-" if name == "dead_reckoning" else with_interval(d, 2, sign=True)])
+    return ["filter", "RMSE", "minus dead reckoning"], rows
 
 
 def calibrate_command(args) -> int:
@@ -184,12 +273,25 @@ def calibrate_command(args) -> int:
 
 def run_command(args) -> int:
     from ikf.estimation.study import PAPER_TABLE2_CM, replay
-    from ikf.io import read_log, write_columns
+    from ikf.estimation.study import DEFAULT_Q1
+    from ikf.estimation.tuning import read_tuned, scaled_table
+    from ikf.io import write_columns
     from ikf.reports import tables
 
     sensor, noise = load_model(args.table)
-    log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth)
-    result = replay(log, sensor, noise, q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0, p0_m2=args.p0)
+    log = read_run_log(args)
+    if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
+        raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
+    options = dict(q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate)
+    default_options = dict(options, q1=DEFAULT_Q1 if args.q1 is None else args.q1)
+    if args.tuned:
+        tuned = read_tuned(args.tuned)
+        result = replay(log, sensor, scaled_table(noise, tuned.r_scale),
+                        **dict(options, q0_m2=tuned.q0_m2, q1=tuned.q1))
+    else:
+        result = replay(log, sensor, noise, **default_options)
+    for warning in result.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     if args.output:
         conv, prop = result.estimates["conventional"], result.estimates["proposed"]
         columns = {"time_s": log.time_s, "voltage_v": log.voltage_v, "ir_distance_m": prop.observations.distance_m,
@@ -203,6 +305,7 @@ def run_command(args) -> int:
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
         return 0
+    print(table(*count_rows(result.estimates)))
     missed = result.estimates["proposed"].observations.missed_counts()
     print(f"{args.log}: {log.n_steps} samples over {log.time_s[-1] - log.time_s[0]:.2f} s; "
           f"missed readings: {', '.join(f'{k} {v}' for k, v in missed.items()) or 'none'}")
@@ -214,6 +317,13 @@ def run_command(args) -> int:
         print()
         print("Table 2 analog: error = estimate - truth, cm")
         print(table(*tables.error_rows(result.filters, PAPER_TABLE2_CM)))
+        if args.tuned:
+            default = replay(log, sensor, noise, **default_options)
+            print()
+            print(f"tuned ({args.tuned}) against the default Q and R, RMSE cm")
+            print(table(["filter", "tuned", "default"],
+                        [[name, cm(result.filters[name].interval("rmse_m").mean),
+                          cm(default.filters[name].interval("rmse_m").mean)] for name in ("conventional", "proposed")]))
     if args.output:
         print(f"wrote {args.output}", file=sys.stderr if args.json else sys.stdout)
     return 0

@@ -114,3 +114,100 @@ def step_r(err_prior: float, r: float, x_dr_m: float, distance_edges_m, r_by_bin
     if r_by_bin_m2.shape[0] == 0 or not math.isfinite(r):  # no rule, or a missed reading
         return r
     return r_by_bin_m2[predicted_bin(x_dr_m - err_prior, distance_edges_m)]
+
+
+# -- screening: whether a reading is used (acceptance by prediction, fold-back, gate) --------
+
+#: Status of a step, as :func:`screen` decides it.
+USED = 0  # the reading updated the filter
+MISSED = 1  # no reading (dropped sample, or an R that is not finite)
+NOT_OBSERVABLE = 2  # the predicted position lies outside the sensor's valid range
+OFF_BRANCH = 3  # the prediction is inside but the reading is off the branch: an outlier
+FOLDBACK = 4  # the fold-back branch explains the reading better than the valid one: rejected
+GATED = 5  # the normalised innovation squared exceeded the gate: an outlier
+SCREEN_NAMES = {USED: "used", MISSED: "missed", NOT_OBSERVABLE: "not observable by prediction",
+                OFF_BRANCH: "off the branch while predicted inside", FOLDBACK: "fold-back resolved (rejected)",
+                GATED: "rejected by the gate"}
+#: Default gate: the chi-square threshold of the normalised innovation squared (1 degree of
+#: freedom: 9 is 3 sigma, a 0.27 % false rejection rate; robot_localization's Mahalanobis
+#: threshold is the anchor), and how many consecutive rejections re-acquire.
+DEFAULT_GATE = 9.0
+DEFAULT_PATIENCE = 10
+
+
+def normalised_innovation_squared(innovation: float, innovation_variance: float) -> float:
+    """NIS ``nu^2 / S``: chi-square with one degree of freedom for a consistent filter."""
+    return innovation * innovation / innovation_variance
+
+
+def screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
+           accepting: bool, lo_m: float, hi_m: float, gate: float, run: int, patience: int):
+    """Decide whether a reading is used, before :func:`step`.
+
+    Parameters
+    ----------
+    err, p : float
+        Prior error estimate (m) and variance (m^2).
+    z : float
+        ``x_dr - x_ir`` of the reading on the valid branch, m (NaN: none).
+    r : float
+        Its R, m^2 (after :func:`step_r`); not finite: missed.
+    dropped : bool
+        The sample itself is missing (NaN voltage).
+    x_dr_m : float
+        Dead-reckoned position, m.
+    z_near : float
+        ``x_dr - x_near`` for the fold-back branch's reading of the same voltage, m
+        (NaN: the voltage has no fold-back pre-image).
+    accepting : bool
+        Decide observability by the prediction ``x_dr - err`` lying in ``[lo_m, hi_m]``
+        (the sensor's valid range). Off: a reading without ``z`` is simply missed.
+    gate : float
+        Chi-square threshold on the NIS; ``<= 0`` turns the gate off.
+    run : int
+        Consecutive gate rejections so far.
+    patience : int
+        After this many consecutive rejections the next reading re-acquires: the prior
+        variance is raised to its squared innovation (so its NIS is below 1), which lets a
+        filter locked out by a wrong estimate recover. ``<= 0``: never.
+
+    Returns
+    -------
+    status : int
+        :data:`USED`, :data:`MISSED`, :data:`NOT_OBSERVABLE`, :data:`OFF_BRANCH`,
+        :data:`FOLDBACK` or :data:`GATED`.
+    p_added : float
+        Variance added to the prior before the update (re-acquisition), m^2.
+    run : int
+        The updated count of consecutive rejections.
+    """
+    if dropped:
+        return MISSED, 0.0, run
+    if accepting:
+        x_pred = x_dr_m - err
+        if not (lo_m <= x_pred <= hi_m):
+            return NOT_OBSERVABLE, 0.0, run
+        if not math.isfinite(z):
+            return OFF_BRANCH, 0.0, run
+        if math.isfinite(z_near) and abs(z_near - err) < abs(z - err):
+            return FOLDBACK, 0.0, run
+    elif not math.isfinite(z):
+        return MISSED, 0.0, run
+    if not math.isfinite(r):
+        return MISSED, 0.0, run
+    if gate > 0.0:
+        nu2 = (z - err) * (z - err)
+        if nu2 > gate * (p + r):
+            if patience <= 0 or run + 1 < patience:
+                return GATED, 0.0, run + 1
+            return USED, nu2 - p, 0  # re-acquire on this reading
+    return USED, 0.0, 0
+
+
+def process_noise(step_m, q0_m2: float, q1: float):
+    """Speed-dependent process noise per step, m^2: ``Q = q0 + q1 (v dt)^2``.
+
+    A commanded velocity's scale error makes the dead-reckoning error grow with the
+    distance travelled per step ``v dt`` (m, any shape), not only with time (``q0``).
+    """
+    return q0_m2 + q1 * step_m * step_m

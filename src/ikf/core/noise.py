@@ -189,3 +189,79 @@ class OracleR(NamedTuple):
 
     def r_sequence(self, observations: Observations) -> np.ndarray:
         return np.where(observations.used, self.r_true, np.nan)
+
+
+class BranchReadings(NamedTuple):
+    """Readings as acceptance by prediction sees them, shape (T,) or (T, B).
+
+    Attributes
+    ----------
+    observations : Observations
+        Each reading on the valid branch, the curve's far end *extrapolated* (the linear
+        continuation in ``1/L`` the forward model uses) and the noise bin the nearest one
+        outside the table's span: near a span edge the noise model is extrapolated, not
+        cut. ``used`` marks every reading with a distance; ``status`` keeps why a reading
+        is off the table's span (for reporting).
+    near_distance_m : ndarray
+        The fold-back branch's distance of the same voltage (the largest pre-image below
+        the branch), m; NaN where there is none (or the curve has no fold-back knots).
+    dropped : ndarray of bool
+        Samples that are not finite.
+    span_m : tuple of float
+        The table's span as distances ``(near, far)``: the range in which the sensor
+        observes, decided from the predicted position.
+    """
+
+    observations: Observations
+    near_distance_m: np.ndarray
+    dropped: np.ndarray
+    span_m: tuple[float, float]
+
+
+def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable,
+                    max_extrapolation: float = 2.0) -> BranchReadings:
+    """Invert every reading for acceptance by prediction (see :class:`BranchReadings`).
+
+    A voltage below the curve's far end is inverted on the linear continuation of the
+    branch in ``u = 1/L`` up to ``max_extrapolation`` times the far end; a voltage above
+    the branch's near end has no valid distance (NaN).
+    """
+    voltage = np.asarray(voltage_v, dtype=float)
+    plain = observe(voltage, sensor, table)
+    l_min, l_max = sensor.distance_span_m
+    v_far, v_near = sensor.voltage_span_v
+    dv_du = -float(sensor.slope(l_max)) * l_max ** 2  # dV/du at the far end (> 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = 1.0 / l_max + (voltage - v_far) / dv_du
+        beyond = np.where((voltage < v_far) & (u >= 1.0 / (max_extrapolation * l_max)), 1.0 / u, np.nan)
+        on_branch = sensor.distance(voltage)
+    distance = np.where(np.isfinite(on_branch), on_branch, beyond)
+    has = np.isfinite(distance)
+    edges = table.edges_v
+    nearest = np.clip(np.searchsorted(edges, voltage, side="right") - 1, 0, table.n_bins - 1)
+    extended = Observations(distance, np.where(has, nearest, -1), np.where(has, VALID, plain.status).astype(np.int8))
+    span = bin_distance_edges(sensor, table)
+    return BranchReadings(extended, foldback_distance(voltage, sensor), ~np.isfinite(voltage),
+                          (float(span.min()), float(span.max())))
+
+
+def foldback_distance(voltage_v, sensor: SensorCurve) -> np.ndarray:
+    """The largest distance below the valid branch whose fold-back voltage is ``voltage_v``, m.
+
+    The fold-back knots joined to the branch's near end, interpolated linearly (as
+    :meth:`SensorCurve.voltage` draws them); NaN where no fold-back segment reaches the
+    voltage or the curve has no fold-back knots.
+    """
+    voltage = np.asarray(voltage_v, dtype=float)
+    result = np.full(voltage.shape, np.nan)
+    if sensor.foldback_distance_m.size == 0:
+        return result
+    d = np.append(sensor.foldback_distance_m, sensor.distance_span_m[0])
+    v = np.append(sensor.foldback_voltage_v, sensor.knot_voltage_v[0])
+    for i in range(d.size - 1):  # later (farther) segments overwrite earlier ones
+        lo, hi = min(v[i], v[i + 1]), max(v[i], v[i + 1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inside = (voltage >= lo) & (voltage <= hi)
+            t = np.where(v[i + 1] != v[i], (voltage - v[i]) / (v[i + 1] - v[i]), 1.0)
+        result = np.where(inside, d[i] + t * (d[i + 1] - d[i]), result)
+    return result

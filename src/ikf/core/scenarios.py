@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ikf.core.checks import check_scalar
+from ikf.core.errors import InputValueError
 
 
 @dataclass(frozen=True)
@@ -88,3 +89,84 @@ class PaperScenario:
         accel = np.concatenate([rest, self._leg(self.forward_m, -1.0), dwell,
                                 self._leg(self.back_m, +1.0), rest, [0.0]])
         return np.arange(accel.size) * self.dt_s, accel
+
+
+@dataclass(frozen=True)
+class RobotScenario:
+    """A robot driven along a line towards a wall and back, as on a real log.
+
+    The robot follows a *commanded* velocity (what the log records as odometry): it
+    answers with a first-order lag and runs at a scale of the command drawn per run from
+    ``scale_range`` (real drives reach 0.8-0.9 of their commanded speed). The legs visit
+    the sensor's fold-back region (closer than its peak). The IR reading carries the
+    table's noise, heavy-tailed spikes, dropouts (NaN) and ADC quantisation.
+
+    Attributes
+    ----------
+    waypoints_m : tuple of float
+        Distances the robot stops at (the first is the start), m; nominal: a robot at
+        the middle of ``scale_range`` reaches them.
+    speed_mps, accel_mps2 : float
+        Commanded cruise speed and acceleration.
+    dt_s : float
+        Sampling time (default 0.02 s, 50 Hz).
+    rest_s : float
+        Standstill at each waypoint.
+    lag_s : float
+        Time constant of the drive's response to the command.
+    scale_range : tuple of float
+        Range of the true-to-commanded speed ratio, drawn uniformly per run.
+    spike_probability, spike_scale_v : float
+        Chance of a spike per reading and the scale of its Cauchy-distributed size, V.
+    dropout_probability : float
+        Chance that a reading is missing.
+    adc_step_v : float
+        Quantisation step of the voltage (default 5 V / 1024).
+    """
+
+    waypoints_m: tuple = (1.00, 0.35, 1.30, 0.10, 0.70, 1.45, 0.25, 0.12, 0.90, 0.50, 1.20)
+    speed_mps: float = 0.20
+    accel_mps2: float = 0.40
+    dt_s: float = 0.02
+    rest_s: float = 8.0
+    lag_s: float = 0.3
+    scale_range: tuple = (0.8, 0.9)
+    spike_probability: float = 0.01
+    spike_scale_v: float = 0.3
+    dropout_probability: float = 0.02
+    adc_step_v: float = 5.0 / 1024
+
+    def __post_init__(self):
+        for name in ("speed_mps", "accel_mps2", "dt_s", "adc_step_v", "spike_scale_v"):
+            check_scalar(name, getattr(self, name), positive=True)
+        for name in ("rest_s", "lag_s", "spike_probability", "dropout_probability"):
+            check_scalar(name, getattr(self, name), nonnegative=True)
+        low, high = (check_scalar("scale_range", s, positive=True) for s in self.scale_range)
+        if low > high or len(self.waypoints_m) < 2:
+            raise InputValueError(f"scale_range must be (low, high) with low <= high and at least two "
+                                  f"waypoints, got {self.scale_range} and {self.waypoints_m}")
+
+    @property
+    def start_m(self) -> float:
+        """Where the robot starts, m."""
+        return float(self.waypoints_m[0])
+
+    @property
+    def nominal_scale(self) -> float:
+        return 0.5 * (self.scale_range[0] + self.scale_range[1])
+
+    def command(self) -> tuple[np.ndarray, np.ndarray]:
+        """Time (s) and commanded velocity (m/s), shape (T,): trapezoidal legs between waypoints."""
+        dt = self.dt_s
+        parts = [np.zeros(round(self.rest_s / dt))]
+        for a, b in zip(self.waypoints_m[:-1], self.waypoints_m[1:]):
+            distance = abs(b - a) / self.nominal_scale
+            ramp = max(1, round(self.speed_mps / self.accel_mps2 / dt))
+            cruise = max(0, round(distance / (self.speed_mps * dt)) - ramp)
+            speed = distance / (dt * (ramp + cruise))
+            profile = np.concatenate([np.linspace(speed / ramp, speed, ramp), np.full(cruise, speed),
+                                      np.linspace(speed, 0.0, ramp + 1)[1:]])
+            profile *= distance / (dt * profile.sum())
+            parts += [np.sign(b - a) * profile, np.zeros(round(self.rest_s / dt))]
+        command = np.concatenate(parts)
+        return np.arange(command.size) * dt, command
