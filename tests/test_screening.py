@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from ikf.core.kalman import (FOLDBACK, GATED, MISSED, NOT_OBSERVABLE, OFF_BRANCH, USED, process_noise,
-                             screen)
+from ikf.core.kalman import (FOLDBACK, GATED, MISSED, NEAR_MARGIN_SIGMA, NOT_OBSERVABLE, OFF_BRANCH, USED,
+                             process_noise, screen)
 from ikf.core.noise import BinnedR, branch_readings, foldback_distance, observe
 from ikf.core.odometry import OdometryParams, odometry_velocity
 from ikf.core.readings import ir_distance_variance, ir_reading, noise_generators
@@ -35,6 +35,10 @@ def test_screen_decides_by_the_prediction_then_the_gate():
     # the third consecutive rejection re-acquires: the prior grows to the squared innovation
     status, added, run = screen(0.0, 1e-4, 0.05, 1e-4, False, z_near=math.nan, **dict(args, run=2))
     assert (status, run) == (USED, 0) and added == pytest.approx(0.05 ** 2 - 1e-4)
+    # near the near end (fold-back side) the prediction must be inside by NEAR_MARGIN_SIGMA prior sigmas
+    near_end = dict(args, x_dr_m=0.2 + 1.5 * NEAR_MARGIN_SIGMA * 0.01)
+    assert screen(0.0, 1e-4, 0.0, 1e-4, False, z_near=math.nan, **near_end)[0] == USED
+    assert screen(0.0, 4e-4, 0.0, 1e-4, False, z_near=math.nan, **near_end)[0] == NOT_OBSERVABLE
     off = dict(args, gate=0.0, accepting=False)
     assert screen(-0.3, 1e-4, 0.5, 1e-4, False, z_near=0.1, **off)[0] == USED
 

@@ -133,6 +133,11 @@ SCREEN_NAMES = {USED: "used", MISSED: "missed", NOT_OBSERVABLE: "not observable 
 #: threshold is the anchor), and how many consecutive rejections re-acquire.
 DEFAULT_GATE = 9.0
 DEFAULT_PATIENCE = 10
+#: The prediction must lie this many prior standard deviations inside the near end of the
+#: valid range: there the fold-back branch gives voltages of the valid one (a target just
+#: closer than the peak reads as one just beyond it), and a prediction that might be on
+#: either side cannot tell them apart.
+NEAR_MARGIN_SIGMA = 2.0
 
 
 def normalised_innovation_squared(innovation: float, innovation_variance: float) -> float:
@@ -161,7 +166,8 @@ def screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: floa
         (NaN: the voltage has no fold-back pre-image).
     accepting : bool
         Decide observability by the prediction ``x_dr - err`` lying in ``[lo_m, hi_m]``
-        (the sensor's valid range). Off: a reading without ``z`` is simply missed.
+        (the sensor's valid range), at least :data:`NEAR_MARGIN_SIGMA` prior standard
+        deviations above ``lo_m``. Off: a reading without ``z`` is simply missed.
     gate : float
         Chi-square threshold on the NIS; ``<= 0`` turns the gate off.
     run : int
@@ -185,7 +191,7 @@ def screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: floa
         return MISSED, 0.0, run
     if accepting:
         x_pred = x_dr_m - err
-        if not (lo_m <= x_pred <= hi_m):
+        if not (lo_m + NEAR_MARGIN_SIGMA * math.sqrt(p) <= x_pred <= hi_m):
             return NOT_OBSERVABLE, 0.0, run
         if not math.isfinite(z):
             return OFF_BRANCH, 0.0, run
