@@ -549,6 +549,25 @@ CHUNK_RUNS = 250
 REFINE_PASSES = 12
 
 
+def _chunk_counts(est: Estimate) -> tuple[dict, float, int]:
+    """:meth:`Estimate.counts` of one chunk of runs, with its NIS sum and count (to pool the mean)."""
+    nis = est.result.nis
+    finite = np.isfinite(nis)
+    return ({k: v for k, v in est.counts().items() if k != "mean_nis"}, float(np.sum(nis[finite])),
+            int(finite.sum()))
+
+
+def _joined_counts(chunks: list[tuple[dict, float, int]]) -> dict:
+    """The counts of consecutive chunks of runs: sums, and the mean NIS over all of them."""
+    total: dict = {}
+    for counts, _, _ in chunks:
+        for key, value in counts.items():
+            total[key] = total.get(key, 0) + value
+    n_nis = sum(n for _, _, n in chunks)
+    total["mean_nis"] = sum(s for _, s, _ in chunks) / n_nis if n_nis else None
+    return total
+
+
 def _joined(parts: list[Metrics]) -> Metrics:
     """Per-run metrics of consecutive chunks as one set, runs in order (read-only)."""
     if len(parts) == 1:
@@ -641,7 +660,7 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
 
     parts: dict[str, list[Metrics]] = {}
     estimates: dict[str, Estimate] = {}
-    descriptions = {}
+    descriptions, counts = {}, {}
     for first, stop in chunks:
         part = chunk(first, stop)
         log = part.log
@@ -656,6 +675,7 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
             est = estimate(log, part.observations, spec.model, part.q, x0, p0, **options)
             parts.setdefault(name, []).append(compute_metrics(est.x_hat_m, log.x_ref_m, est.observations.bin,
                                                               table.n_bins, est.result.observed))
+            counts.setdefault(name, []).append(_chunk_counts(est))
             descriptions[name] = (spec.description, spec.r_m2)
             if name == "proposed":  # dead reckoning from the same start
                 parts.setdefault("dead_reckoning", []).append(dead_reckoning_summary(est, log, table.n_bins).metrics)
@@ -663,7 +683,8 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
                 estimates[name] = est
         grid_sq += [squared_error(part, r)[0] for r in grid_r]
         tick()
-    filters = {name: FilterSummary(name, *descriptions[name], _joined(parts[name])) for name in descriptions}
+    filters = {name: FilterSummary(name, *descriptions[name], _joined(parts[name]), _joined_counts(counts[name]))
+               for name in descriptions}
     filters["dead_reckoning"] = FilterSummary("dead_reckoning", "odometry alone, from the same start", None,
                                               _joined(parts["dead_reckoning"]))
     n_values = kept[0].log.n_steps * runs

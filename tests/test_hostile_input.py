@@ -326,7 +326,7 @@ def test_a_line_break_in_a_users_name_stays_on_one_line(capsys, tmp_path):
 # -- 5: a Monte Carlo study in chunks gives the same figures as one batch ---------------------
 
 def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
-    from ikf.core.noise import BinnedR, observe
+    from ikf.core.noise import BinnedR, branch_readings, observe
     from ikf.estimation.metrics import compute_metrics
     from ikf.estimation.study import StudyConfig, estimate, run_study
     from ikf.models.rig import simulate_batch
@@ -337,7 +337,8 @@ def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
     batch = simulate_batch(config.scenario, rig, 5, 7)
     observations = observe(batch.voltage_v, rig.sensor, rig.table)
     est = estimate(batch, observations, BinnedR.from_table(rig.sensor, rig.table), whole.q_m2, 1.0 * config.scenario.start_m,
-                   config.initial_std_m ** 2)
+                   config.initial_std_m ** 2, gate=config.gate,
+                   branch=branch_readings(batch.voltage_v, rig.sensor, rig.table))
     direct = compute_metrics(est.x_hat_m, batch.x_ref_m, est.observations.bin, rig.table.n_bins, est.result.observed)
     for a, b in zip(whole.filters["proposed"].metrics, direct):
         np.testing.assert_array_equal(a, b)
@@ -348,6 +349,12 @@ def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
                                chunked.filters[name].metrics):
             np.testing.assert_allclose(a, b, rtol=1e-13, atol=0, err_msg=f"{name} {field}")
     np.testing.assert_allclose(chunked.best_constant_search[1], whole.best_constant_search[1], rtol=1e-12)
+    for name in whole.filters:  # the readings' fates, pooled over the chunks
+        a, b = whole.filters[name].counts, chunked.filters[name].counts
+        assert (a is None) == (b is None), name
+        if a is not None:
+            assert {k: v for k, v in a.items() if k != "mean_nis"} == {k: v for k, v in b.items() if k != "mean_nis"}
+            assert b["mean_nis"] == pytest.approx(a["mean_nis"], rel=1e-12)
     np.testing.assert_allclose(chunked.best_constant.r_m2, whole.best_constant.r_m2, rtol=5e-3)
     assert chunked.log.n_runs == 3 and whole.log.n_runs == 7
     np.testing.assert_allclose(chunked.estimates["proposed"].x_hat_m, whole.estimates["proposed"].x_hat_m[:, :3],

@@ -31,7 +31,7 @@ errors_m = st.floats(min_value=-10.0, max_value=10.0, allow_nan=False)
 def test_update_gain_is_a_fraction_and_shrinks_the_variance(err, p, z, r):
     err_post, p_post, gain, innovation, s = update(err, p, z, r)
     assert 0.0 < gain < 1.0 or (gain == 1.0 and r / p < 1e-15) or (gain == 0.0 and p / r < 1e-15)
-    assert p_post <= min(p, r) * (1 + 1e-12)
+    assert p_post <= min(p, r) * (1 + 4e-16)  # a rounding of the product at most
     assert s == p + r and innovation == z - err
     # The posterior lies between the prior and the measurement.
     assert min(err, z) - 1e-12 <= err_post <= max(err, z) + 1e-12
@@ -52,7 +52,8 @@ def noise_tables(draw):
     widths = draw(st.lists(st.floats(min_value=0.01, max_value=0.5), min_size=n, max_size=n))
     edges = low + np.concatenate([[0.0], np.cumsum(widths)])
     mean = edges[:-1] + 0.5 * np.diff(edges)
-    std = np.array(draw(st.lists(st.floats(min_value=1e-4, max_value=0.2), min_size=n, max_size=n)))
+    # A std below the bin's width (a model file with a wider one is refused as millivolts).
+    std = np.array([draw(st.floats(min_value=1e-4, max_value=0.9 * w)) for w in widths])
     count = np.array(draw(st.lists(st.integers(min_value=2, max_value=10**6), min_size=n, max_size=n)))
     return NoiseTable(edges_v=edges, mean_v=mean, std_v=std, count=count, source=draw(st.text(max_size=20)))
 

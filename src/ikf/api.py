@@ -22,7 +22,7 @@ from os import PathLike
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping, NamedTuple
 
-from ikf.core.errors import InputTypeError
+from ikf.core.errors import InputTypeError, InputValueError
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
 
@@ -120,8 +120,9 @@ def save_model(path: str | PathLike, model, extra: dict | None = None) -> Path:
 
 
 def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: int = 0,
-             q_m2: float | None = None, r_m2: float | None = None) -> StudyResult:
-    """The paper's scenario as a Monte Carlo study (``ikf simulate``).
+             q_m2: float | None = None, r_m2: float | None = None, scenario: str = "paper",
+             gate: float | None = None, noise_scale: float = 1.0, progress=None) -> StudyResult:
+    """The paper's scenario (or the robot's) as a Monte Carlo study (``ikf simulate``).
 
     Parameters
     ----------
@@ -132,28 +133,56 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
     q_m2, r_m2 : float, optional
         Process noise per step and the conventional filter's constant R, m^2 (defaults:
         the odometry model's error growth and the table's pooled variance).
+    scenario : {"paper", "robot"}
+        The paper's rail cart, or a robot on a commanded velocity with scale error, lag,
+        fold-back visits, spikes, dropouts and ADC quantisation.
+    gate : float, optional
+        The innovation gate's chi-square threshold (0: off; default: the filters' default).
+    noise_scale : float
+        Scales the sensor's voltage noise (the table's std) for the simulation and the filters.
+    progress : callable, optional
+        ``progress(done, total)`` after each chunk of runs.
 
     Returns
     -------
     StudyResult
     """
+    from ikf.core.kalman import DEFAULT_GATE
+    from ikf.core.scenarios import PaperScenario, RobotScenario
     from ikf.estimation.study import StudyConfig, run_study
+    from ikf.estimation.tuning import scaled_table
     from ikf.models.rig import RigParams
 
+    scenarios = {"paper": PaperScenario, "robot": RobotScenario}
+    if scenario not in scenarios:
+        raise InputValueError(f"scenario must be one of {', '.join(scenarios)}, got {scenario!r}")
     m = _model(model)
-    return run_study(StudyConfig(RigParams(m.sensor, m.table), runs=runs, seed=seed, q_m2=q_m2,
-                                 r_conventional_m2=r_m2))
+    table = scaled_table(m.table, noise_scale ** 2)
+    config = StudyConfig(RigParams(m.sensor, table), scenario=scenarios[scenario](), runs=runs, seed=seed, q_m2=q_m2,
+                         r_conventional_m2=r_m2, gate=DEFAULT_GATE if gate is None else gate)
+    return run_study(config, progress=progress)
 
 
-def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, truth: str | None = None) -> Log:
-    """A recorded experiment from a CSV, by the names of its columns (SI units)."""
+def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, truth: str | None = None,
+             velocity_scale: float = 1.0, check_units: bool = True) -> Log:
+    """A recorded experiment from a CSV, by the names of its columns (SI units).
+
+    ``velocity_scale`` multiplies the velocity column (``--velocity-scale``: -1 for a
+    velocity that points the wrong way, 0.01 for cm/s); ``check_units=False`` accepts
+    values that look like the wrong unit (``--trust-units``).
+    """
     from ikf.io import read_log as read
+    from ikf.models.log import Log
 
-    return read(path, time=time, velocity=velocity, voltage=voltage, truth=truth)
+    log = read(path, time=time, velocity=velocity, voltage=voltage, truth=truth, check_units=check_units)
+    if velocity_scale != 1.0:
+        log = Log(log.time_s, velocity_scale * log.v_odo_mps, log.voltage_v, log.x_ref_m, log.r_true_m2)
+    return log
 
 
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
-           x0_m: float | None = None, p0_m2: float | None = None, **columns) -> ReplayResult:
+           x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
+           q1: float | None = None, tuned: str | PathLike | None = None, **columns) -> ReplayResult:
     """A recorded log through the conventional and proposed filters (``ikf run``).
 
     Parameters
@@ -163,13 +192,22 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
         ``time=``, ``velocity=``, ``voltage=`` and optionally ``truth=``.
     model : SensorModel, path or None
     q_m2, r_m2, x0_m, p0_m2 : float, optional
-        As the options of ``ikf run``.
+        As the options of ``ikf run`` (``--q``, ``--r``, ``--x0``, ``--p0``).
+    gate : float, optional
+        The innovation gate (0: off; default: the filters' default).
+    q1 : float, optional
+        The speed term of ``Q = q0 + q1 (v dt)^2`` (``--q1``).
+    tuned : path-like, optional
+        A fit from ``ikf tune`` (``--tuned``): its q0, q1 and R scale.
 
     Returns
     -------
     ReplayResult
     """
+    from ikf.core.kalman import DEFAULT_GATE
+    from ikf.estimation.study import DEFAULT_Q1
     from ikf.estimation.study import replay as run
+    from ikf.estimation.tuning import read_tuned, scaled_table
     from ikf.models.log import Log
 
     if not isinstance(log, Log):
@@ -177,7 +215,12 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     elif columns:
         raise InputTypeError(f"column names ({', '.join(sorted(columns))}) go with a file, not with a Log")
     m = _model(model)
-    return run(log, m.sensor, m.table, q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2)
+    options = dict(q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2,
+                   gate=DEFAULT_GATE if gate is None else gate)
+    if tuned is not None:
+        fit = read_tuned(tuned)
+        return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1)
+    return run(log, m.sensor, m.table, **options, q1=DEFAULT_Q1 if q1 is None else q1)
 
 
 class GainQ(NamedTuple):

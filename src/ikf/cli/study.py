@@ -20,14 +20,11 @@ def add_model_option(parser: argparse.ArgumentParser) -> None:
 
 
 def load_model(path: str | None):
-    """The sensor curve and noise table of ``--table``, or the built-in defaults."""
-    if path is None:
-        from ikf.models.defaults import default_noise_table, default_sensor
+    """The sensor curve and noise table of ``--table``, or the built-in defaults (:func:`ikf.api.load_model`)."""
+    from ikf.api import load_model as load
 
-        return default_sensor(), default_noise_table()
-    from ikf.io import read_model
-
-    return read_model(path)
+    model = load(path)
+    return model.sensor, model.table
 
 
 def _whole_number(minimum: int, what: str, maximum: int | None = None):
@@ -71,7 +68,9 @@ def check_finite_estimates(result, time_s) -> None:
     from ikf.core.errors import ModelError
 
     for name, est in result.estimates.items():
-        bad = ~np.isfinite(est.x_hat_m)
+        # Its variance too: a filter whose P overflowed falls back on dead reckoning, with
+        # a finite estimate and an infinite claimed uncertainty.
+        bad = ~(np.isfinite(est.x_hat_m) & np.isfinite(est.result.p_post))
         if bad.any():
             k = int(np.argwhere(bad)[0][0])
             raise ModelError(f"the {name} filter's estimate is not finite from time {float(time_s[k]):g} s on "
@@ -135,15 +134,11 @@ def add_log_options(p: argparse.ArgumentParser) -> None:
 
 
 def read_run_log(args):
-    """The log of :func:`add_log_options`, its velocity scaled by ``--velocity-scale``."""
-    from ikf.io import read_log
-    from ikf.models.log import Log
+    """The log of :func:`add_log_options` (:func:`ikf.api.read_log`)."""
+    from ikf.api import read_log
 
-    log = read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth,
-                   check_units=not args.trust_units)
-    if args.velocity_scale != 1.0:
-        log = Log(log.time_s, args.velocity_scale * log.v_odo_mps, log.voltage_v, log.x_ref_m, log.r_true_m2)
-    return log
+    return read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth,
+                    velocity_scale=args.velocity_scale, check_units=not args.trust_units)
 
 
 def register(subparsers) -> None:
@@ -207,25 +202,21 @@ def register(subparsers) -> None:
 
 
 def simulate_command(args) -> int:
-    from ikf.estimation.study import PAPER_TABLE1_CM, StudyConfig, run_study
-    from ikf.models.rig import RigParams
+    from ikf import api
+    from ikf.estimation.study import PAPER_TABLE1_CM
     from ikf.io import json_text
     from ikf.reports import tables
-
-    from ikf.core.scenarios import PaperScenario, RobotScenario
-    from ikf.estimation.tuning import scaled_table
     from ikf.reports.progress import progress_for
 
-    sensor, noise = load_model(args.table)
-    noise = scaled_table(noise, args.noise_scale ** 2)
-    scenario = RobotScenario() if args.scenario == "robot" else PaperScenario()
     bar = progress_for(1, args.quiet, delay_s=PROGRESS_DELAY_S)
     try:
-        result = run_study(StudyConfig(RigParams(sensor, noise), scenario=scenario, runs=args.seeds, seed=args.seed,
-                                       q_m2=args.q, r_conventional_m2=args.r, gate=args.gate),
-                           progress=lambda done, total: bar.show(done, total, "Monte Carlo runs"))
+        result = api.simulate(api.SensorModel(*load_model(args.table), args.table), runs=args.seeds, seed=args.seed,
+                              q_m2=args.q, r_m2=args.r, scenario=args.scenario, gate=args.gate,
+                              noise_scale=args.noise_scale,
+                              progress=lambda done, total: bar.show(done, total, "Monte Carlo runs"))
     finally:
         bar.close()
+    sensor, noise = result.config.rig.sensor, result.config.rig.table
     check_finite_estimates(result, result.log.time_s)
     if args.json:
         print(json_text(result.to_json()))
@@ -323,42 +314,27 @@ def calibrate_command(args) -> int:
 
 
 def run_command(args) -> int:
+    from ikf import api
     from ikf.core.errors import LogError
-    from ikf.estimation.study import PAPER_TABLE2_CM, replay
-    from ikf.estimation.study import DEFAULT_Q1
-    from ikf.estimation.tuning import read_tuned, scaled_table
+    from ikf.estimation.study import PAPER_TABLE2_CM
     from ikf.io import check_outputs, json_text, write_columns
     from ikf.reports import tables
 
     check_outputs({"-o": args.output}, [args.log, args.table])
-    sensor, noise = load_model(args.table)
+    model = api.SensorModel(*load_model(args.table), args.table)
     log = read_run_log(args)
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
-    options = dict(q_m2=args.q, r_conventional_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate)
-    default_options = dict(options, q1=DEFAULT_Q1 if args.q1 is None else args.q1)
+    options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1)
     try:
-        if args.tuned:
-            tuned = read_tuned(args.tuned)
-            result = replay(log, sensor, scaled_table(noise, tuned.r_scale),
-                            **dict(options, q0_m2=tuned.q0_m2, q1=tuned.q1))
-        else:
-            result = replay(log, sensor, noise, **default_options)
+        result = api.replay(log, model, **options, tuned=args.tuned)
     except LogError as exc:  # about the log as a whole (units, no usable reading): name its file
         raise LogError(f"{args.log}: {exc}") from None
     check_finite_estimates(result, log.time_s)
     for warning in result.warnings:
         print(f"warning: {warning}", file=sys.stderr)
     if args.output:
-        conv, prop = result.estimates["conventional"], result.estimates["proposed"]
-        columns = {"time_s": log.time_s, "voltage_v": log.voltage_v, "ir_distance_m": prop.observations.distance_m,
-                   "bin": prop.observations.bin, "observed": prop.result.observed, "x_dr_m": prop.x_dr_m,
-                   "x_hat_conventional_m": conv.x_hat_m, "sigma_conventional_m": conv.sigma_m,
-                   "x_hat_proposed_m": prop.x_hat_m, "sigma_proposed_m": prop.sigma_m,
-                   "gain_conventional": conv.result.gain, "gain_proposed": prop.result.gain}
-        if log.x_ref_m is not None:
-            columns["truth_m"] = log.x_ref_m
-        write_columns(args.output, columns)
+        write_columns(args.output, result.to_columns())
     if args.json:
         print(json_text(result.to_json()))
         return 0
@@ -375,7 +351,7 @@ def run_command(args) -> int:
         print("Table 2 analog: error = estimate - truth, cm")
         print(table(*tables.error_rows(result.filters, PAPER_TABLE2_CM)))
         if args.tuned:
-            default = replay(log, sensor, noise, **default_options)
+            default = api.replay(log, model, **options)
             print()
             print(f"tuned ({args.tuned}) against the default Q and R, RMSE cm")
             print(table(["filter", "tuned", "default"],

@@ -51,7 +51,9 @@ def update(err: float, p: float, z: float, r: float) -> tuple[float, float, floa
     innovation_variance = p + r
     gain = p / innovation_variance
     innovation = z - err
-    return err + gain * innovation, (1.0 - gain) * p, gain, innovation, innovation_variance
+    # P+ = (1 - K) P = K R: the product form has no cancellation when R << P (1 - K would
+    # lose its digits), so P+ <= min(P, R) holds in floating point too.
+    return err + gain * innovation, gain * r, gain, innovation, innovation_variance
 
 
 def step(err: float, p: float, z: float, r: float, q: float):
