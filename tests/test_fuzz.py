@@ -80,7 +80,8 @@ def broken_logs(draw):
     if kind == "cell":  # a required cell that is not a finite number
         k = draw(st.integers(0, len(rows) - 1))
         column = draw(st.sampled_from([0, 1, 3]))
-        bad = draw(cell_text.filter(lambda c: not _finite_ascii_number(c)))
+        bad = draw(cell_text.filter(lambda c: not _finite_ascii_number(c)
+                                    and not (column == 0 and c.lstrip().startswith("#"))))  # a comment line
         rows[k][column] = '"' + bad.replace('"', '""') + '"'
     elif kind == "time order":
         k = draw(st.integers(1, len(rows) - 1))

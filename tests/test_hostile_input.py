@@ -67,7 +67,7 @@ def test_compressed_csv_is_read_like_the_plain_file(capsys, tmp_path, log_text, 
 
 
 @pytest.mark.parametrize("encoding, message", [
-    ("latin-1", r"not UTF-8 text \(byte 0xe9 at offset \d+ of its text\); save it as UTF-8"),
+    ("latin-1", r"not UTF-8 text \(it holds the byte 0xe9, which UTF-8 cannot decode there\); save it as UTF-8"),
     ("utf-16", r"not UTF-8 text .*UTF-16 \(save it as UTF-8\)"),
 ])
 def test_text_that_is_not_utf8_is_one_line_naming_the_file(capsys, tmp_path, log_text, encoding, message):

@@ -52,28 +52,23 @@ def open_text(path, error: type[IkfError] = LogError):
     """
     path = Path(path)
     try:
-        with path.open("rb") as raw:
-            magic = raw.read(6)
+        found = _compression(path)
     except FileNotFoundError:
         raise error(f"{path}: no such file") from None
     except IsADirectoryError:
         raise error(f"{path}: is a folder, not a file") from None
     except OSError as exc:
         raise error(f"{path}: cannot be read ({exc.strerror})") from None
-    opener = next((o for m, _, o in _COMPRESSED if magic.startswith(m)), None)
-    if opener is None:
+    if found is None:
         return path.open(newline="", encoding="utf-8-sig")
-    return io.TextIOWrapper(opener(path, "rb"), encoding="utf-8-sig", newline="")
+    return io.TextIOWrapper(found[1](path, "rb"), encoding="utf-8-sig", newline="")
 
 
-def _compression(path) -> str | None:
-    """The compression of ``path`` by its first bytes (``"gzip"``, ...), or None."""
-    try:
-        with Path(path).open("rb") as raw:
-            magic = raw.read(6)
-    except OSError:
-        return None
-    return next((name for m, name, _ in _COMPRESSED if magic.startswith(m)), None)
+def _compression(path: Path):
+    """``(name, open function)`` of the compression ``path``'s first bytes show, or None."""
+    with path.open("rb") as raw:
+        magic = raw.read(6)
+    return next(((name, opener) for m, name, opener in _COMPRESSED if magic.startswith(m)), None)
 
 
 def decoding_problem(path, exc: Exception) -> str:
@@ -82,9 +77,12 @@ def decoding_problem(path, exc: Exception) -> str:
         byte = exc.object[exc.start:exc.start + 1].hex()
         hint = "UTF-16 (save it as UTF-8)" if exc.object[:2] in (b"\xff\xfe", b"\xfe\xff") else \
             "save it as UTF-8, or compress it with gzip, bzip2 or xz"
-        return f"{path}: not UTF-8 text (byte 0x{byte} at offset {exc.start} of its text); {hint}"
-    kind = _compression(path)
-    what = f"a damaged {kind} file" if kind else "not readable text"
+        return f"{path}: not UTF-8 text (it holds the byte 0x{byte}, which UTF-8 cannot decode there); {hint}"
+    try:
+        found = _compression(Path(path))
+    except OSError:
+        found = None
+    what = f"a damaged {found[0]} file" if found else "not readable text"
     return f"{path}: {what} ({str(exc) or type(exc).__name__})"
 
 

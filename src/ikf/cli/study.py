@@ -66,16 +66,24 @@ def add_trust_units_option(parser: argparse.ArgumentParser) -> None:
 
 
 def check_finite_estimates(result, time_s) -> None:
-    """A filter whose estimate is not finite is an error (its arithmetic overflowed), never dashes."""
+    """A filter whose estimate is not finite is an error (its arithmetic overflowed), never dashes.
+
+    Checks the estimates ``result`` keeps, and the per-run figures of every run.
+    """
     from ikf.core.errors import ModelError
 
-    for name, est in result.estimates.items():
-        bad = ~np.isfinite(est.x_hat_m)
-        if bad.any():
-            k = int(np.argwhere(bad)[0][0])
-            raise ModelError(f"the {name} filter's estimate is not finite from time {float(time_s[k]):g} s on "
-                             f"(Q = {result.q_m2:g} m^2, R = {result.r_conventional_m2:g} m^2): its arithmetic "
-                             "overflowed; give a smaller --q or --r")
+    summaries = dict(result.filters or {})
+    if getattr(result, "best_constant", None) is not None:
+        summaries["best_constant"] = result.best_constant
+    where = {name: f"from time {float(time_s[np.argwhere(~np.isfinite(est.x_hat_m))[0][0]]):g} s on"
+             for name, est in result.estimates.items() if not np.isfinite(est.x_hat_m).all()}
+    where.update({name: f"in run {int(np.argmax(~np.isfinite(s.metrics.rmse_m)))}" for name, s in summaries.items()
+                  if name not in where and not np.isfinite(s.metrics.rmse_m).all()})
+    if where:
+        name, text = next(iter(where.items()))
+        raise ModelError(f"the {name} filter's estimate is not finite {text} (Q = {result.q_m2:g} m^2, "
+                         f"R = {result.r_conventional_m2:g} m^2): its arithmetic overflowed; give a smaller "
+                         "--q or --r")
 
 
 def finite_float(text: str) -> float:
@@ -157,7 +165,6 @@ def simulate_command(args) -> int:
     from ikf.models.rig import RigParams
     from ikf.io import json_text
     from ikf.reports import tables
-
     from ikf.reports.progress import progress_for
 
     sensor, noise = load_model(args.table)
