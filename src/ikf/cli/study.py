@@ -64,18 +64,26 @@ def add_trust_units_option(parser: argparse.ArgumentParser) -> None:
 
 
 def check_finite_estimates(result, time_s) -> None:
-    """A filter whose estimate is not finite is an error (its arithmetic overflowed), never dashes."""
+    """A filter whose estimate is not finite is an error (its arithmetic overflowed), never dashes.
+
+    Checks the estimates ``result`` keeps, and the per-run figures of every run.
+    """
     from ikf.core.errors import ModelError
 
-    for name, est in result.estimates.items():
-        # Its variance too: a filter whose P overflowed falls back on dead reckoning, with
-        # a finite estimate and an infinite claimed uncertainty.
-        bad = ~(np.isfinite(est.x_hat_m) & np.isfinite(est.result.p_post))
-        if bad.any():
-            k = int(np.argwhere(bad)[0][0])
-            raise ModelError(f"the {name} filter's estimate is not finite from time {float(time_s[k]):g} s on "
-                             f"(Q = {result.q_m2:g} m^2, R = {result.r_conventional_m2:g} m^2): its arithmetic "
-                             "overflowed; give a smaller --q or --r")
+    summaries = dict(result.filters or {})
+    if getattr(result, "best_constant", None) is not None:
+        summaries["best_constant"] = result.best_constant
+    # The variance too: a filter whose P overflowed falls back on dead reckoning, with a
+    # finite estimate and an infinite claimed uncertainty.
+    bad = {name: ~(np.isfinite(est.x_hat_m) & np.isfinite(est.result.p_post)) for name, est in result.estimates.items()}
+    where = {name: f"from time {float(time_s[np.argwhere(b)[0][0]]):g} s on" for name, b in bad.items() if b.any()}
+    where.update({name: f"in run {int(np.argmax(~np.isfinite(s.metrics.rmse_m)))}" for name, s in summaries.items()
+                  if name not in where and not np.isfinite(s.metrics.rmse_m).all()})
+    if where:
+        name, text = next(iter(where.items()))
+        raise ModelError(f"the {name} filter's estimate is not finite {text} (Q = {result.q_m2:g} m^2, "
+                         f"R = {result.r_conventional_m2:g} m^2): its arithmetic overflowed; give a smaller "
+                         "--q or --r")
 
 
 def finite_float(text: str) -> float:
