@@ -1,21 +1,28 @@
 """Sensor characterisation (the paper's section 2.2.1): samples -> curve + noise table.
 
-Input: pairs of reference distance (from the encoder on the toothed rail) and sensor
-voltage, as recorded while the cart moves slowly along the rail. Output: a
-:class:`~ikf.core.sensor.SensorCurve` fitted on the valid far branch and a
-:class:`~ikf.core.noise_table.NoiseTable` with per-voltage-bin statistics.
+Input: pairs of reference distance and sensor reading (a voltage for an IR sensor, the
+ranger's own unit for a linear one), as recorded while a rig drives along a line. Output:
+a :class:`~ikf.core.sensor.SensorCurve` fitted on the valid branch and a
+:class:`~ikf.core.noise_table.NoiseTable` with per-bin statistics and a continuous noise
+fit. Real logs have NaN cells, rows in any order, repeated distances (the rig stops),
+targets closer than the curve's peak (the fold-back branch), a far end where the output
+flattens into its noise, and heavy-tailed spikes. With defaults only, the fit
 
-Real logs contain targets closer than the curve's peak (the fold-back branch) and
-one-sided spikes from the emitter's current bursts, so the fit
-
-1. finds the peak of the median voltage against distance and keeps the far side only
-   (``min_distance``/``max_distance`` restrict the span further);
-2. places curve knots at the medians of distance slices (for a monotone curve the median
-   of ``V(L)`` is ``V(median L)``, and medians ignore spikes);
-3. bins the residuals by the *noise-free* voltage of each sample, rejects outliers
-   beyond five robust standard deviations (MAD), and reports the remaining samples'
-   mean voltage, standard deviation, variance and count, with a chi-square confidence
-   interval on each standard deviation.
+1. drops rows with a non-finite or non-positive cell and sorts by distance;
+2. finds the valid branch at both ends: from the peak of the chunk medians (the fold-back
+   peak, or the end of a ranger's dead zone) to the distance beyond which the readings no
+   longer fall significantly (a one-sided Kendall test on the samples beyond, at
+   :data:`BRANCH_P_VALUE`); ``min_distance``/``max_distance`` restrict this further;
+3. fits the curve by robust nonlinear least squares (``soft_l1`` loss, residuals scaled by
+   the local noise): the Sharp form ``V = a/(L + b) + c``, a monotone PCHIP spline, or a
+   line; ``auto`` picks the simplest form whose 5-fold cross-validated residual is within
+   :data:`AUTO_TOLERANCE` of the best;
+4. bins the samples by their noise-free reading over the branch's span (equal width, or
+   equal count), rejects spikes beyond :data:`OUTLIER_SIGMAS` robust standard deviations
+   (iterated, with the truncation's consistency factor), and reports per bin the mean
+   reading, standard deviation with a chi-square confidence interval, variance, count and
+   spike fraction; then fits a smooth std against the reading (distance for a linear
+   sensor).
 """
 
 from __future__ import annotations
@@ -23,20 +30,99 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy import stats
+from scipy import optimize, stats
 
 from ikf.core.checks import check_array, check_scalar
 from ikf.core.errors import CalibrationError, SensorModelError
-from ikf.core.noise_table import NoiseTable, bin_of
-from ikf.core.sensor import SensorCurve
+from ikf.core.noise_table import NoiseFit, NoiseTable, bin_of
+from ikf.core.sensor import SensorCurve, linear_reading, sharp_voltage
 
-#: The paper's binning: 10 equal intervals over 0.56-2.44 V.
+#: The paper's binning: 10 equal intervals over 0.56-2.44 V (the built-in sensor's table).
 PAPER_BINS = 10
 PAPER_VMIN_V = 0.56
 PAPER_VMAX_V = 2.44
 #: Residuals further than this many robust standard deviations from the bin median are spikes.
-OUTLIER_SIGMAS = 5.0
+OUTLIER_SIGMAS = 4.0
 _MAD_TO_STD = 1.4826
+#: Parameters of the quadratic in distance taken out of each bin's residuals (what is left
+#: of the curve's misfit inside one bin); the std's degrees of freedom are count minus these.
+TREND_PARAMETERS = 3
+#: The choices of ``curve``; ``auto`` tries the others, simplest first.
+CURVES = ("auto", "sharp", "spline", "linear")
+_SIMPLEST_FIRST = ("linear", "sharp", "spline")
+#: ``auto`` keeps the simplest form whose cross-validated residual is within this fraction of the best.
+AUTO_TOLERANCE = 0.01
+CV_FOLDS = 5
+#: One-sided Kendall test level for "the readings still fall" at the branch ends.
+BRANCH_P_VALUE = 1e-5
+#: Number of equal-count chunks of the sorted samples the branch search works on.
+CHUNKS = 100
+#: Most samples a fit or a test uses (a deterministic stride through the sorted samples beyond).
+MAX_FIT_SAMPLES = 20_000
+MAX_TEST_SAMPLES = 3000
+#: Chunks before the last significant fall that the far end's hinge fit sees.
+KNEE_CHUNKS = 4
+BINS_BY = ("auto", "width", "count")
+
+
+class Branch(NamedTuple):
+    """The valid branch :func:`find_branch` found.
+
+    Attributes
+    ----------
+    near_m, far_m : float
+        Its ends, m.
+    peak_m : float
+        Distance of the chunk-median peak (fold-back peak or end of a dead zone), m; NaN
+        when the readings fall from the first sample on.
+    dropped_near, dropped_far : int
+        Samples closer than ``near_m`` and farther than ``far_m``.
+    rising : bool
+        Whether the reading rises with distance (a linear ranger) rather than falling.
+    """
+
+    near_m: float
+    far_m: float
+    peak_m: float
+    dropped_near: int
+    dropped_far: int
+    rising: bool
+
+
+class CurveChoice(NamedTuple):
+    """Which curve form was fitted and why.
+
+    Attributes
+    ----------
+    form : str
+    reason : str
+        One line: asked for, or the cross-validated residuals ``auto`` compared.
+    cv_residual : dict
+        ``{form: cross-validated residual RMS in local noise stds}`` (``auto`` only; 1.0
+        means the curve is exact within the noise).
+    """
+
+    form: str
+    reason: str
+    cv_residual: dict
+
+
+class CalibrationSamples(NamedTuple):
+    """The usable samples, sorted by distance, and what became of each (for plots).
+
+    Attributes
+    ----------
+    distance_m, reading : ndarray, shape (n,)
+    on_branch : ndarray of bool, shape (n,)
+        Inside the valid branch, the distance overrides and the bins' span.
+    spike : ndarray of bool, shape (n,)
+        Rejected as a spike.
+    """
+
+    distance_m: np.ndarray
+    reading: np.ndarray
+    on_branch: np.ndarray
+    spike: np.ndarray
 
 
 class CalibrationResult(NamedTuple):
@@ -45,61 +131,109 @@ class CalibrationResult(NamedTuple):
     Attributes
     ----------
     sensor : SensorCurve
-        The fitted far branch.
+        The fitted valid branch.
     table : NoiseTable
-        Per-voltage-bin noise statistics.
-    peak_distance_m : float
-        Distance of the curve's peak (start of the fold-back region), m; NaN when the
-        samples show no peak.
+        Per-bin noise statistics and the continuous fit.
+    branch : Branch
+    curve : CurveChoice
+    spike_fraction : ndarray, shape (n_bins,)
+        Fraction of each bin's samples rejected as spikes.
+    samples_total, samples_not_finite : int
+        Rows given, and rows dropped for a non-finite or non-positive cell.
     samples_used : int
-        Samples on the fitted branch inside the voltage span, after outlier rejection.
+        Samples behind the noise table (on the branch, in the bins, not spikes).
     outliers_rejected : int
         Samples rejected as spikes.
     samples_off_branch : int
-        Samples dropped because they lay on the fold-back branch or outside the distance
-        or voltage span.
+        Usable samples dropped because they lay off the branch or outside the overrides
+        or the bins' span.
+    bins_by : str
+        ``"width"`` or ``"count"`` (or ``"given"`` for explicit edges or vmin/vmax).
+    samples : CalibrationSamples
     """
 
     sensor: SensorCurve
     table: NoiseTable
-    peak_distance_m: float
+    branch: Branch
+    curve: CurveChoice
+    spike_fraction: np.ndarray
+    samples_total: int
+    samples_not_finite: int
     samples_used: int
     outliers_rejected: int
     samples_off_branch: int
+    bins_by: str
+    samples: CalibrationSamples
+
+    @property
+    def peak_distance_m(self) -> float:
+        """Distance of the fold-back peak, m (NaN if none in the samples)."""
+        return self.branch.peak_m
+
+    @property
+    def sensor_kind(self) -> str:
+        """``"linear"`` for a linear curve, else ``"ir"`` (a Sharp-type analog IR ranger)."""
+        return "linear" if self.curve.form == "linear" else "ir"
+
+    def to_json(self) -> dict:
+        """The model file's ``"calibration"`` section (JSON-ready; NaN becomes None)."""
+        b = self.branch
+        return {
+            "sensor_kind": self.sensor_kind,
+            "reading_unit": self.sensor.unit,
+            "curve_form": self.curve.form,
+            "curve_parameters": list(self.sensor.parameters),
+            "curve_choice": self.curve.reason,
+            "cv_residual_noise_stds": self.curve.cv_residual,
+            "valid_branch": {"near_m": b.near_m, "far_m": b.far_m,
+                             "peak_distance_m": None if np.isnan(b.peak_m) else b.peak_m,
+                             "samples_dropped_near": b.dropped_near, "samples_dropped_far": b.dropped_far,
+                             "reading_rises_with_distance": b.rising},
+            "bins": {"count": self.table.n_bins, "by": self.bins_by, "edges": self.table.edges_v.tolist()},
+            "spike_fraction": self.spike_fraction.tolist(),
+            "samples": {"total": self.samples_total, "dropped_not_finite": self.samples_not_finite,
+                        "used": self.samples_used, "rejected_as_spikes": self.outliers_rejected,
+                        "off_branch": self.samples_off_branch},
+            # kept for files of version 1
+            "samples_used": self.samples_used, "outliers_rejected": self.outliers_rejected,
+            "samples_off_branch": self.samples_off_branch,
+            "peak_distance_m": None if np.isnan(b.peak_m) else b.peak_m,
+        }
 
 
-def std_confidence_interval(std, count, confidence: float = 0.95) -> np.ndarray:
+def std_confidence_interval(std, count, confidence: float = 0.95, fitted: int = 1, kurtosis=None) -> np.ndarray:
     """Chi-square confidence interval on a Gaussian sample standard deviation.
 
     .. math::
-        \\left[ s\\sqrt{\\frac{n-1}{\\chi^2_{1-\\alpha/2,\\,n-1}}},\\;
-               s\\sqrt{\\frac{n-1}{\\chi^2_{\\alpha/2,\\,n-1}}} \\right]
+        \\left[ s\\sqrt{\\frac{\\nu}{\\chi^2_{1-\\alpha/2,\\,\\nu}}},\\;
+               s\\sqrt{\\frac{\\nu}{\\chi^2_{\\alpha/2,\\,\\nu}}} \\right], \\quad \\nu = n - \\text{fitted}
 
     Parameters
     ----------
     std : array_like, shape (n_bins,)
-    count : array_like, shape (n_bins,), each >= 2
+    count : array_like, shape (n_bins,), each > ``fitted``
     confidence : float
+    fitted : int
+        Parameters fitted to the samples before the std (1: their mean; 3: a quadratic).
+    kurtosis : array_like, shape (n_bins,), optional
+        Sample kurtosis of each bin's residuals. Heavier tails than a Gaussian's (3) make a
+        sample variance vary more, ``var(ln s^2) ~ (kurtosis - 1) / n``: the interval then
+        uses the chi-square with ``2 (n - 1) / (kurtosis - 1)`` degrees of freedom (never
+        more than the Gaussian's).
 
     Returns
     -------
     ndarray, shape (n_bins, 2)
     """
     std = np.asarray(std, dtype=float)
-    dof = np.asarray(count, dtype=float) - 1.0
+    dof = np.asarray(count, dtype=float) - fitted
+    if kurtosis is not None:
+        excess = np.maximum(np.asarray(kurtosis, dtype=float) - 1.0, 2.0)
+        dof = np.minimum(dof, 2.0 * (np.asarray(count, dtype=float) - 1.0) / excess)
     alpha = 1.0 - confidence
     low = std * np.sqrt(dof / stats.chi2.ppf(1.0 - alpha / 2.0, dof))
     high = std * np.sqrt(dof / stats.chi2.ppf(alpha / 2.0, dof))
     return np.column_stack([low, high])
-
-
-def _slice_medians(distance: np.ndarray, voltage: np.ndarray, slices: int):
-    """Median distance and voltage in ``slices`` equal-count slices of sorted distance."""
-    order = np.argsort(distance, kind="stable")
-    parts_d = np.array_split(distance[order], slices)
-    parts_v = np.array_split(voltage[order], slices)
-    return (np.array([np.median(p) for p in parts_d]), np.array([np.median(p) for p in parts_v]),
-            np.array([p[-1] for p in parts_d]))
 
 
 #: Beyond these the numbers are almost surely in cm or mm, and mV: range sensors of this
@@ -120,56 +254,411 @@ def check_units(distance_m, voltage_v, error=CalibrationError) -> None:
             raise error(f"{name} values up to {top:g} look like {hint}: ikf expects {unit}")
 
 
-def find_peak(distance_m: np.ndarray, voltage_v: np.ndarray, slices: int = 60) -> float:
-    """Distance (m) beyond which the median voltage only falls: the start of the far branch.
+# -- noise scale and the branch ----------------------------------------------------------
+def local_noise(reading: np.ndarray, chunks: int = CHUNKS) -> np.ndarray:
+    """Robust noise std (reading's unit) near each sample of distance-sorted ``reading``.
 
-    Returns NaN if the median voltage falls from the first slice on (no fold-back in the
-    samples).
+    From the differences of consecutive samples (the curve barely moves between them),
+    per equal-count chunk: 1.4826 MAD / sqrt(2), then interpolated to every sample.
     """
-    slices = int(max(3, min(slices, distance_m.size // 50)))
-    _, median_v, slice_end = _slice_medians(distance_m, voltage_v, slices)
-    peak = int(np.argmax(median_v))
-    return float("nan") if peak == 0 else float(slice_end[peak])
+    n = reading.size
+    parts = np.array_split(np.arange(n), max(1, min(chunks, n // 20)))
+    centre, scale = [], []
+    for part in parts:
+        d = np.diff(reading[part])
+        s = _MAD_TO_STD * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0) if d.size else 0.0
+        centre.append(part.mean())
+        scale.append(s)
+    scale = np.array(scale)
+    positive = scale > 0
+    if not positive.any():  # a quantised, noiseless signal: one quantisation step
+        steps = np.diff(np.unique(reading))
+        return np.full(n, steps.min() / np.sqrt(12.0) if steps.size else 1.0)
+    return np.interp(np.arange(n), np.array(centre)[positive], scale[positive])
+
+
+def _still_falls(distance: np.ndarray, y: np.ndarray) -> bool:
+    """One-sided Kendall test: does ``y`` fall with ``distance`` at :data:`BRANCH_P_VALUE`?"""
+    if y.size < 60:  # too few to tell a fall from chance
+        return False
+    stride = max(1, y.size // MAX_TEST_SAMPLES)
+    test = stats.kendalltau(distance[::stride], y[::stride], alternative="less")
+    return bool(np.isfinite(test.pvalue) and test.pvalue < BRANCH_P_VALUE)
+
+
+def _knee(distance: np.ndarray, y: np.ndarray, start: int, stop: int, limit: float, near: bool) -> int:
+    """Index of the knee between a falling stretch and a flat one in ``[start, stop)``.
+
+    Least-squares hinge ``y = c + s (1/L - 1/K)+`` (flat beyond the knee ``K``; mirrored
+    when ``near``: flat before it), a ramp in ``1/L`` because the Sharp curve is nearly
+    straight there, on medians of ten-sample chunks so spikes do not count; ``K`` searched
+    over the chunk distances beyond ``limit`` (before it when ``near``).
+    """
+    parts = np.array_split(np.arange(start, stop), max(3, (stop - start) // 10))
+    d = np.array([np.median(distance[q]) for q in parts])
+    v = np.array([np.median(y[q]) for q in parts])
+    w = np.sqrt([q.size for q in parts])
+    candidates = d[d <= limit] if near else d[d >= limit]
+    best, best_sse = (candidates[0] if candidates.size else limit), np.inf
+    for knee in candidates:
+        ramp = np.maximum(1.0 / knee - 1.0 / d, 0.0) if near else np.maximum(1.0 / d - 1.0 / knee, 0.0)
+        design = np.column_stack([np.ones(d.size), ramp]) * w[:, None]
+        coef, *_ = np.linalg.lstsq(design, v * w, rcond=None)
+        sse = float(np.sum((design @ coef - v * w) ** 2))
+        if sse < best_sse:
+            best, best_sse = knee, sse
+    return int(np.clip(np.searchsorted(distance, best), start, stop - 1))
+
+
+def _vertex(distance: np.ndarray, medians: np.ndarray, bounds: np.ndarray, p: int) -> int:
+    """Index of the peak: the vertex of a parabola through the chunk medians around chunk ``p``
+    (the median distance of chunk ``p`` if they do not bend down)."""
+    chunks = np.arange(max(0, p - 3), min(medians.size, p + 4))
+    x = np.array([np.median(distance[bounds[k]:bounds[k + 1]]) for k in chunks])
+    peak = float(np.median(distance[bounds[p]:bounds[p + 1]]))
+    if np.unique(x).size >= 3:  # a stop of the rig can put several chunks at one distance
+        t = (x - x.mean()) / np.ptp(x)
+        a, b, _ = np.polyfit(t, medians[chunks], 2)
+        if a < 0:
+            peak = float(np.clip(x.mean() - b / (2.0 * a) * np.ptp(x), x.min(), x.max()))
+    return int(np.searchsorted(distance, peak))
+
+
+def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
+    """The valid branch of distance-sorted samples: where the readings fall (or rise) significantly.
+
+    The near end is the peak of the chunk medians (smoothed over five chunks), or, past a
+    flat start, the knee where the readings start to fall; the far end is the knee after
+    the last chunk beyond which they still fall significantly (see :func:`_knee`). For a sensor whose reading rises with
+    distance, "falls" means "rises".
+
+    Raises
+    ------
+    CalibrationError
+        If the readings do not change significantly with distance at all.
+    """
+    n = distance_m.size
+    bounds = np.linspace(0, n, min(CHUNKS, n // 10) + 1).astype(int)
+    medians = np.array([np.median(reading[a:b]) for a, b in zip(bounds[:-1], bounds[1:])])
+    rising = stats.kendalltau(np.arange(medians.size), medians).statistic > 0
+    y = -reading if rising else reading
+    m = -medians if rising else medians
+    smooth = np.array([np.median(m[max(0, k - 2):k + 3]) for k in range(m.size)])
+    p = int(np.argmax(smooth))
+    p = max(0, p - 2) + int(np.argmax(m[max(0, p - 2):p + 3]))  # the peak chunk itself, inside the smoothed peak
+    # Past a flat start (a ranger's dead zone, a clipped peak) the first chunk that starts a fall.
+    j = p + 1
+    while j < m.size and not _still_falls(distance_m[bounds[p]:bounds[j]], y[bounds[p]:bounds[j]]):
+        j += 1
+    if j >= m.size:
+        raise CalibrationError(
+            f"the readings do not {'rise' if rising else 'fall'} significantly with distance anywhere "
+            f"beyond {distance_m[bounds[p]]:.3f} m: check --distance and --voltage name the right columns")
+    peak_index = _vertex(distance_m, m, bounds, p) if p else 0
+    near_index = peak_index
+    # A fold-back branch before the peak: some chunk there lies far (5 standard errors) below it.
+    se = 1.2533 * np.median(local_noise(y)) / np.sqrt(max(1.0, n / m.size))
+    rises_before = p > 0 and m[p] - m[:p].min() > 5.0 * se
+    if not rises_before:  # no fold-back: the fall starts at the knee after a flat start (a dead zone), if any
+        near_index = max(peak_index, _knee(distance_m, y, bounds[p], bounds[min(j + 10, m.size)],
+                                           distance_m[bounds[j] - 1], near=True))
+    k = m.size - 1
+    while k > p and not _still_falls(distance_m[bounds[k]:], y[bounds[k]:]):
+        k -= 1
+    if k == m.size - 1:
+        far_index = n - 1
+    else:  # the fall goes on past chunk k: place its end by a hinge fit
+        far_index = _knee(distance_m, y, bounds[max(p, k - KNEE_CHUNKS)], n, distance_m[bounds[k]], near=False)
+    far_index = max(far_index, near_index + 1)
+    peak = float("nan") if p == 0 else float(distance_m[peak_index])
+    near_m, far_m = float(distance_m[near_index]), float(distance_m[far_index])
+    return Branch(near_m, far_m, peak, int(np.sum(distance_m < near_m)), int(np.sum(distance_m > far_m)),
+                  bool(rising))
+
+
+# -- curve forms -------------------------------------------------------------------------
+def _stride(size: int) -> slice:
+    return slice(None, None, max(1, size // MAX_FIT_SAMPLES))
+
+
+def _robust_fit(residual, x0, jac, bounds=(-np.inf, np.inf)) -> np.ndarray:
+    """Robust least squares: ``soft_l1`` loss on residuals already scaled by the local noise."""
+    fit = optimize.least_squares(residual, x0, jac=jac, loss="soft_l1", f_scale=1.0, bounds=bounds,
+                                 x_scale="jac")
+    return fit.x
+
+
+def _fit_sharp(distance, reading, scale, span, rising=False):
+    """Sharp form ``a/(L+b)+c``, monotone falling by construction (a > 0, L + b > 0)."""
+    if rising:
+        raise CalibrationError("the readings rise with distance, which the sharp curve V = a/(L+b)+c "
+                               "cannot: set --curve linear (or spline)")
+    l_min, l_max = span
+    a0, c0 = np.polyfit(1.0 / distance, reading, 1)
+    if not a0 > 0:
+        raise CalibrationError("the readings do not fall with distance: the sharp curve cannot fit them; "
+                               "set --curve linear or spline")
+    def jac(p):
+        inverse = 1.0 / (distance + p[1])
+        return np.column_stack([inverse, -p[0] * inverse ** 2, np.ones(distance.size)]) / scale[:, None]
+
+    x = _robust_fit(lambda p: (sharp_voltage(distance, *p) - reading) / scale, [a0, 0.0, c0], jac,
+                    bounds=([1e-12, -0.99 * l_min, -np.inf], [np.inf, 10.0 * l_max, np.inf]))
+    return lambda name, unit: SensorCurve.sharp(*x, span, name=name, unit=unit), \
+        lambda d: sharp_voltage(d, *x)
+
+
+def _fit_linear(distance, reading, scale, span, rising=False):
+    """``reading = g L + o`` (either direction)."""
+    g0, o0 = np.polyfit(distance, reading, 1)
+    design = np.column_stack([distance, np.ones(distance.size)]) / scale[:, None]
+    x = _robust_fit(lambda p: (linear_reading(distance, *p) - reading) / scale, [g0, o0], lambda p: design)
+    if x[0] == 0:
+        raise CalibrationError("the readings do not change with distance: a line cannot describe them")
+    return lambda name, unit: SensorCurve.linear(*x, span, name=name, unit=unit), \
+        lambda d: linear_reading(d, *x)
+
+
+def spline_knots(distance: np.ndarray, span) -> np.ndarray:
+    """Knot distances (m) from the data's density and the curve's bend.
+
+    About ``sqrt(n) / 4`` knots (4 to 32: the more samples, the finer the curve they can
+    tell from their noise); ends at the branch's ends, and never two knots
+    closer than 1/30 of the branch in ``1/L`` (a stop of the rig puts many samples at one
+    distance).
+    """
+    knots = int(np.clip(np.sqrt(distance.size) / 4.0, 4, 32))
+    # Two thirds at equal-count quantiles (where the data are), a third evenly in 1/L (where a
+    # Sharp curve bends: its near end).
+    by_count = np.quantile(distance, np.linspace(0, 1, knots - knots // 3 + 2)[1:-1])
+    by_u = 1.0 / np.linspace(1.0 / span[0], 1.0 / span[1], knots // 3 + 2)[1:-1]
+    inner = np.sort(np.concatenate([by_count, by_u]))
+    candidates = np.unique(np.concatenate([[span[0]], inner, [span[1]]]))
+    u = 1.0 / candidates
+    keep = [0]
+    gap = (u[0] - u[-1]) / 30.0
+    for i in range(1, candidates.size - 1):
+        if u[keep[-1]] - u[i] >= gap and u[i] - u[-1] >= gap:
+            keep.append(i)
+    keep.append(candidates.size - 1)
+    return candidates[keep]
+
+
+#: Huber threshold (noise stds) of the spline's iteratively reweighted fit, and its iterations.
+_HUBER = 2.0
+_IRLS_ITERATIONS = 6
+#: PCHIP knots stored per B-spline knot interval.
+_PCHIP_PER_INTERVAL = 4
+
+
+def _bounded_lsq(basis, transform: np.ndarray, target: np.ndarray, weight: np.ndarray,
+                 lower: np.ndarray) -> np.ndarray:
+    """Weighted least squares ``basis @ transform @ x ~ target`` with lower bounds on ``x``.
+
+    Solved on the Cholesky factor of the normal equations, built from the sparse B-spline
+    basis (a small square problem instead of the tall one).
+    """
+    weighted = basis.multiply(weight[:, None]).tocsr()
+    gram = transform.T @ (basis.T @ weighted).toarray() @ transform
+    gram[np.diag_indices_from(gram)] += 1e-12 * np.trace(gram)
+    factor = np.linalg.cholesky(gram)
+    rhs = np.linalg.solve(factor, transform.T @ (weighted.T @ target))
+    return optimize.lsq_linear(factor.T, rhs, bounds=(lower, np.inf), method="bvls").x
+
+
+def _fit_spline(distance, reading, scale, span, rising=False):
+    """Monotone cubic B-spline in ``u = 1/L`` fitted robustly, stored as a dense PCHIP.
+
+    The B-spline's coefficients are the first plus non-negative increments, which makes
+    the curve monotone by construction (bounded linear least squares), reweighted with a
+    Huber weight so spikes do not pull it; the model file keeps a PCHIP through the
+    B-spline at :data:`_PCHIP_PER_INTERVAL` points per knot interval.
+    """
+    from scipy.interpolate import BSpline
+
+    sign = 1.0 if rising else -1.0  # the reading's direction along u = 1/L is -direction along L
+    knot_d = spline_knots(distance, span)
+    breaks = np.sort(1.0 / knot_d)
+    t = np.concatenate([[breaks[0]] * 3, breaks, [breaks[-1]] * 3])
+    n_coef = t.size - 4
+    u = np.clip(1.0 / distance, breaks[0], breaks[-1])
+    basis = BSpline.design_matrix(u, t, 3)
+    # coefficient c_k = c_0 - sign * sum of increments (increasing in u for a falling curve)
+    cumulative = np.tril(np.ones((n_coef, n_coef)))
+    cumulative[:, 1:] *= -sign
+    floor = 1e-6 * (np.ptp(reading) + 1e-12)
+    lower = np.r_[-np.inf, np.full(n_coef - 1, floor)]
+    weight = 1.0 / scale
+    for _ in range(_IRLS_ITERATIONS):
+        x = _bounded_lsq(basis, cumulative, reading, weight ** 2, lower)
+        z = np.abs(basis @ (cumulative @ x) - reading) / scale
+        weight = np.minimum(1.0, _HUBER / np.maximum(z, 1e-12)) ** 0.5 / scale
+    spline = BSpline(t, cumulative @ x, 3)
+    u_knots = np.unique(np.concatenate([np.linspace(a, b, _PCHIP_PER_INTERVAL + 1)
+                                        for a, b in zip(breaks[:-1], breaks[1:])]))
+    knot_dense = np.sort(1.0 / u_knots)
+    knot_v = spline(1.0 / knot_dense)
+    return lambda name, unit: SensorCurve(knot_dense, knot_v, name=name, unit=unit), \
+        lambda d: spline(np.clip(1.0 / np.asarray(d, dtype=float), breaks[0], breaks[-1]))
+
+
+_FITTERS = {"sharp": _fit_sharp, "linear": _fit_linear, "spline": _fit_spline}
+
+
+def _fit(form, distance, reading, scale, span, rising):
+    """``(build(name, unit) -> SensorCurve, predict(distance) -> reading)`` of a fitted form."""
+    return _FITTERS[form](distance, reading, scale, span, rising)
+
+
+def choose_curve(distance, reading, scale, span, rising) -> CurveChoice:
+    """The simplest curve form whose 5-fold cross-validated residual is near the best.
+
+    The folds interleave the distance-sorted samples; the residual is the RMS of held-out
+    residuals in local noise stds, each clipped at :data:`OUTLIER_SIGMAS` so spikes do not
+    decide.
+    """
+    forms = [f for f in _SIMPLEST_FIRST if not (f == "sharp" and rising)]
+    sub = _stride(distance.size)
+    d, r, s = distance[sub], reading[sub], scale[sub]
+    fold = np.arange(d.size) % CV_FOLDS
+    scores = {}
+    for form in forms:
+        held_out = []
+        try:
+            for k in range(CV_FOLDS):
+                train = fold != k
+                _, predict = _fit(form, d[train], r[train], s[train], span, rising)
+                held_out.append((predict(d[~train]) - r[~train]) / s[~train])
+        except (CalibrationError, SensorModelError, ValueError, np.linalg.LinAlgError):
+            continue
+        z = np.clip(np.concatenate(held_out), -OUTLIER_SIGMAS, OUTLIER_SIGMAS)
+        scores[form] = float(np.sqrt(np.mean(z ** 2)))
+    if not scores:
+        raise CalibrationError("no curve form fits the branch; set --curve and check the columns")
+    best = min(scores.values())
+    form = next(f for f in forms if f in scores and scores[f] <= best * (1.0 + AUTO_TOLERANCE))
+    listed = ", ".join(f"{f} {v:.3f}" for f, v in scores.items())
+    reason = (f"auto: {form} is the simplest form within {100 * AUTO_TOLERANCE:.0f} % of the best "
+              f"cross-validated residual ({listed} noise stds)")
+    return CurveChoice(form, reason, scores)
+
+
+# -- noise ---------------------------------------------------------------------------------
+def _truncation_factor(k: float) -> float:
+    """Variance of a unit normal truncated to [-k, k]."""
+    inside = 1.0 - 2.0 * stats.norm.sf(k)
+    return 1.0 - 2.0 * k * stats.norm.pdf(k) / inside
+
+
+def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_SIGMAS):
+    """Spike-robust std of a bin's residuals about the curve.
+
+    About a quadratic in distance fitted to the bin's residuals (what is left of the
+    curve's misfit inside one bin is taken out, at the cost of :data:`TREND_PARAMETERS`
+    degrees of freedom), iterated ``k``-sigma clipping made consistent for a Gaussian (the clipped
+    variance divided by the truncated normal's).
+
+    Returns
+    -------
+    (std, inlier mask, kurtosis of the inliers' detrended residuals)
+    """
+    inlier = np.ones(residual.size, dtype=bool)
+    if residual.size <= TREND_PARAMETERS + 1:
+        return 0.0, inlier, 3.0
+    x = distance - distance.mean()
+    x = x / (np.abs(x).max() or 1.0)
+    design = np.column_stack([np.ones(x.size), x, x * x])
+    centre = np.full(x.size, np.median(residual))
+    scale = _MAD_TO_STD * np.median(np.abs(residual - centre))
+    if not scale > 0:
+        return float(residual.std(ddof=1)), inlier, 3.0
+    factor = _truncation_factor(k)
+    for _ in range(6):
+        new = np.abs(residual - centre) <= k * scale
+        if new.sum() <= TREND_PARAMETERS + 1:
+            break
+        inlier = new
+        coef, *_ = np.linalg.lstsq(design[inlier], residual[inlier], rcond=None)
+        centre = design @ coef
+        scale = float(np.sqrt(np.sum((residual[inlier] - centre[inlier]) ** 2) / (inlier.sum() - TREND_PARAMETERS) / factor))
+    z = residual[inlier] - centre[inlier]
+    kurtosis = float(np.mean(z ** 4) / np.mean(z ** 2) ** 2) if np.any(z) else 3.0
+    return scale, inlier, kurtosis
+
+
+def fit_continuous_std(x: np.ndarray, std: np.ndarray, count: np.ndarray, variable: str) -> NoiseFit:
+    """Smooth noise std against ``x`` (bin mean reading or distance): ``log std`` a polynomial
+    of degree up to 2 (fewer with fewer bins), weighted by ``count - 1`` (the inverse
+    variance of a log sample std)."""
+    lo, hi = float(np.min(x)), float(np.max(x))
+    if not hi > lo:
+        hi = lo + 1e-9
+    t = (2.0 * x - lo - hi) / (hi - lo)
+    degree = int(min(2, x.size - 1))
+    coefficients = np.polyfit(t, np.log(std), degree, w=np.sqrt(np.maximum(count - 1, 1)))
+    return NoiseFit(tuple(coefficients), (lo, hi), variable)
+
+
+# -- the whole calibration -------------------------------------------------------------------
+def _usable(distance: np.ndarray, reading: np.ndarray):
+    """Rows with finite cells and a positive distance; an error if most distances are not positive."""
+    finite = np.isfinite(distance) & np.isfinite(reading)
+    bad_sign = finite & (distance <= 0)
+    if bad_sign.sum() > 0.5 * finite.sum():
+        k = int(np.argmax(bad_sign))
+        raise CalibrationError(f"distance must be > 0 m, got {float(distance[k])!r} at row {k} "
+                               f"(and in {int(bad_sign.sum())} of {distance.size} rows)")
+    return finite & ~bad_sign
 
 
 def calibrate(
     distance_m,
     voltage_v,
     *,
+    curve: str = "auto",
     bins: int = PAPER_BINS,
-    vmin: float = PAPER_VMIN_V,
-    vmax: float = PAPER_VMAX_V,
+    bins_by: str = "auto",
+    vmin: float | None = None,
+    vmax: float | None = None,
     edges_v=None,
     min_distance: float | None = None,
     max_distance: float | None = None,
-    knots: int = 32,
     min_count: int = 30,
     confidence: float = 0.95,
     name: str = "calibrated sensor",
     source: str = "calibration samples",
+    unit: str | None = None,
 ) -> CalibrationResult:
-    """Fit a sensor curve and a voltage-binned noise table to calibration samples.
+    """Fit a sensor curve and a binned noise table to calibration samples.
 
     Parameters
     ----------
     distance_m : array_like, shape (n,)
-        Reference distances, m.
+        Reference distances, m. Rows with a NaN or non-positive distance are dropped.
     voltage_v : array_like, shape (n,)
-        Sensor readings, V.
-    bins, vmin, vmax : int, float, float
-        Equal bins over ``[vmin, vmax]`` V (the paper: 10 over 0.56-2.44 V). Ignored when
-        ``edges_v`` is given.
+        Sensor readings (V; a linear sensor's own unit). NaN rows are dropped.
+    curve : {"auto", "sharp", "spline", "linear"}
+    bins : int
+        Number of bins over the branch's span of noise-free readings.
+    bins_by : {"auto", "width", "count"}
+        Equal-width bins (the paper's way), equal numbers of samples, or ``auto``: equal
+        width if every bin then holds ``min_count`` samples, else equal count.
+    vmin, vmax : float, optional
+        Lowest and highest bin edge instead of the branch's span (equal width between).
     edges_v : array_like, shape (bins + 1,), optional
-        Explicit, strictly increasing bin edges, V.
+        Explicit, strictly increasing bin edges.
     min_distance, max_distance : float, optional
-        Restrict the fit to this distance span, m (the fold-back branch is found and
-        dropped automatically either way).
-    knots : int
-        Number of curve knots on the branch (at least 3; fewer for sparse data).
+        Restrict the fit to this distance span, m (the branch is found inside it either way).
     min_count : int
         A bin with fewer samples is an error.
     confidence : float
         Level of the confidence interval on each bin's standard deviation.
+    name, source : str
+        Recorded in the curve and the table.
+    unit : str, optional
+        Unit of the reading; default "V", or "m" for a linear sensor whose reading grows
+        0.5-2 per metre (a ranger that reports its distance) or is larger than a voltage
+        can be.
 
     Returns
     -------
@@ -178,88 +667,183 @@ def calibrate(
     Raises
     ------
     CalibrationError
-        On mismatched, non-finite or too few samples, a non-monotone branch, or a bin
-        with fewer than ``min_count`` samples (the message names the bin).
+        On mismatched or too few samples, readings that do not change with distance, or a
+        bin with fewer than ``min_count`` samples (the message names the bin).
     """
-    distance = check_array("distance", distance_m, ndim=1, min_size=10, error=CalibrationError)
-    voltage = check_array("voltage", voltage_v, shape=(distance.size,), error=CalibrationError)
-    if edges_v is None:
-        bins = int(bins)
-        if bins < 1:
-            raise CalibrationError(f"bins must be at least 1, got {bins}")
-        vmin = check_scalar("vmin", vmin, error=CalibrationError)
-        vmax = check_scalar("vmax", vmax, error=CalibrationError)
-        if not vmax > vmin:
-            raise CalibrationError(f"vmax ({vmax} V) must exceed vmin ({vmin} V)")
-        edges_v = np.linspace(vmin, vmax, bins + 1)
-    edges = check_array("bin edges", edges_v, ndim=1, min_size=2, increasing=True, error=CalibrationError)
-    if (distance <= 0).any():
-        k = int(np.argmax(distance <= 0))
-        raise CalibrationError(f"distance must be > 0 m, got {float(distance[k])!r} at row {k}")
-    check_units(distance, voltage, CalibrationError)
+    if curve not in CURVES:
+        raise CalibrationError(f"curve must be one of {', '.join(CURVES)}, got {curve!r}")
+    if bins_by not in BINS_BY:
+        raise CalibrationError(f"bins_by must be one of {', '.join(BINS_BY)}, got {bins_by!r}")
+    distance = check_array("distance", distance_m, ndim=1, finite=False, error=CalibrationError)
+    voltage = check_array("voltage", voltage_v, shape=(distance.size,), finite=False, error=CalibrationError)
+    if distance.size < 10:
+        raise CalibrationError(f"calibration needs at least 10 samples, got {distance.size}")
+    usable = _usable(distance, voltage)
+    not_finite = int(distance.size - usable.sum())
+    if usable.sum() < 10:
+        raise CalibrationError(f"only {int(usable.sum())} of {distance.size} rows have a finite voltage and a "
+                               "distance > 0 m; calibration needs at least 10")
+    # Units from the typical (90th percentile) value: a few sentinel rows must not decide.
+    typical_d = np.quantile(distance[usable], [0.9])
+    typical_v = np.quantile(np.abs(voltage[usable]), [0.9])
+    check_units(typical_d, None, CalibrationError)
+    big_readings = bool(typical_v[0] > MAX_PLAUSIBLE_VOLTAGE_V)
+    if big_readings and curve in ("sharp", "spline"):
+        check_units(None, typical_v, CalibrationError)
+    order = np.argsort(distance[usable], kind="stable")
+    distance, voltage = distance[usable][order], voltage[usable][order]
 
     keep = np.ones(distance.size, dtype=bool)
     if min_distance is not None:
         keep &= distance >= check_scalar("min_distance", min_distance, positive=True, error=CalibrationError)
     if max_distance is not None:
         keep &= distance <= check_scalar("max_distance", max_distance, positive=True, error=CalibrationError)
-    if keep.sum() < 10:
-        raise CalibrationError(
-            f"only {int(keep.sum())} samples lie between min_distance and max_distance; need at least 10"
-        )
-    peak = find_peak(distance[keep], voltage[keep])
-    if np.isfinite(peak):
-        keep &= distance > peak
-    branch_d, branch_v = distance[keep], voltage[keep]
-    n_knots = int(max(3, min(knots, branch_d.size // 100)))
-    if branch_d.size < 3 * n_knots:
-        raise CalibrationError(f"only {branch_d.size} samples on the far branch; need at least {3 * n_knots}")
-    knot_d, knot_v, _ = _slice_medians(branch_d, branch_v, n_knots)
-    try:
-        sensor = SensorCurve(knot_d, knot_v, name=name)
-    except SensorModelError as exc:  # the slice medians are not monotone
-        raise CalibrationError(
-            f"the median voltage does not fall steadily with distance ({exc}); the readings are "
-            "too noisy for the number of knots, or the span still includes the fold-back "
-            "branch: set --min-distance above the peak"
-        ) from exc
+    if keep.sum() < 30:
+        raise CalibrationError(f"only {int(keep.sum())} usable samples lie between --min-distance and "
+                               "--max-distance; need at least 30")
+    branch = find_branch(distance[keep], voltage[keep])
+    on_branch = keep & (distance >= branch.near_m) & (distance <= branch.far_m)
+    span = (branch.near_m, branch.far_m)
+    scale_all = local_noise(voltage)
+    d_b, v_b, s_b = distance[on_branch], voltage[on_branch], scale_all[on_branch]
+    if d_b.size < 30:
+        raise CalibrationError(f"only {d_b.size} samples lie on the valid branch "
+                               f"{span[0]:.3f}-{span[1]:.3f} m; need at least 30")
 
-    # Noise: residuals about the curve, binned by each sample's noise-free voltage.
+    if curve == "auto":
+        if big_readings:
+            choice = CurveChoice("linear", "auto: readings above 12 cannot be volts; a linear sensor", {})
+        else:
+            choice = choose_curve(d_b, v_b, s_b, span, branch.rising)
+    else:
+        choice = CurveChoice(curve, f"asked for with --curve {curve}", {})
+    sub = _stride(d_b.size)
+    build, predict = _fit(choice.form, d_b[sub], v_b[sub], s_b[sub], span, branch.rising)
+    if unit is None:  # a linear reading that grows about one for one with distance is a distance
+        gain = (predict(span[1]) - predict(span[0])) / (span[1] - span[0])
+        unit = "m" if big_readings or (choice.form == "linear" and 0.5 < gain < 2.0) else "V"
+    try:
+        sensor = build(name, unit)
+    except SensorModelError as exc:
+        raise CalibrationError(f"the {choice.form} curve fitted to the branch is unusable ({exc}); "
+                               "try another --curve") from None
+
+    # Bins over the noise-free readings of the branch.
+    clean = sensor.voltage(distance)
+    low, high = sensor.voltage_span_v
+    bins = int(bins)
+    if bins < 1:
+        raise CalibrationError(f"bins must be at least 1, got {bins}")
+    given = edges_v is not None or vmin is not None or vmax is not None
+    if given:
+        bins_by = "given"
+    if edges_v is None:
+        lo = low if vmin is None else check_scalar("vmin", vmin, error=CalibrationError)
+        hi = high if vmax is None else check_scalar("vmax", vmax, error=CalibrationError)
+        if not hi > lo:
+            raise CalibrationError(f"vmax ({hi} {unit}) must exceed vmin ({lo} {unit})")
+        edges_v = np.linspace(lo, hi, bins + 1)
+    edges = check_array("bin edges", edges_v, ndim=1, min_size=2, increasing=True, error=CalibrationError)
+    x_of = distance if choice.form == "linear" else clean
+    if bins_by in ("auto", "width"):
+        stats_ = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count)
+        if not stats_.problems:
+            bins_by = "width"
+        elif bins_by == "width":
+            _too_few(stats_, edges, min_count, sensor, unit)
+    if bins_by in ("auto", "count"):
+        edges = equal_count_edges(clean[on_branch], bins, low, high)
+        bins_by = "count"
+    if bins_by in ("count", "given"):
+        stats_ = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count)
+        if stats_.problems:
+            _too_few(stats_, edges, min_count, sensor, unit)
     d_lo, d_hi = sensor.distance_span_m
-    on_curve = (branch_d >= d_lo) & (branch_d <= d_hi)
-    branch_d, branch_v = branch_d[on_curve], branch_v[on_curve]
-    clean_v = sensor.voltage(branch_d)
-    residual = branch_v - clean_v
+    count = stats_.count
+    continuous = fit_continuous_std(stats_.centre_x, stats_.std_v, count,
+                                    "distance" if choice.form == "linear" else "reading")
+    table = NoiseTable(
+        edges_v=edges, mean_v=stats_.mean_v, std_v=stats_.std_v, count=count,
+        std_ci_v=std_confidence_interval(stats_.std_v, count, confidence, fitted=TREND_PARAMETERS,
+                                        kurtosis=stats_.kurtosis), confidence=confidence,
+        source=source, distance_span_m=(d_lo, d_hi), continuous=continuous,
+    )
+    in_bins = stats_.bin_index >= 0
+    used = int(count.sum())
+    rejected = int(stats_.spike.sum())
+    samples = CalibrationSamples(distance, voltage, in_bins, stats_.spike)
+    return CalibrationResult(sensor, table, branch, choice, stats_.spike_fraction, int(np.size(distance_m)),
+                             not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples)
+
+
+def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) -> np.ndarray:
+    """Edges of ``bins`` bins holding about equal numbers of ``values``, from ``low`` to ``high``.
+
+    Each inner edge lies halfway between two neighbouring distinct values next to its
+    quantile, so that a stop of the rig (many samples at one reading) stays in one bin.
+    """
+    v = np.sort(values)
+    edges = [low]
+    for k in range(1, bins):
+        i = int(round(k * v.size / bins))
+        after = int(np.searchsorted(v, v[i], side="right"))  # first value above the tie at i
+        before = int(np.searchsorted(v, v[i], side="left"))  # first of the tie at i
+        j = after if (after - i <= i - before or before == 0) and after < v.size else before
+        edge = 0.5 * (v[j - 1] + v[j]) if 0 < j < v.size else None
+        if edge is not None and edges[-1] < edge < high:
+            edges.append(float(edge))
+    return np.array(edges + [high])
+
+
+class BinStatistics(NamedTuple):
+    """Per-bin figures of :func:`bin_statistics` (arrays of shape (n_bins,) unless noted).
+
+    ``problems`` lists the bins with too few samples (empty when all are usable);
+    ``bin_index`` (shape (n,)) is each sample's bin or -1, ``spike`` (shape (n,)) marks the
+    rejected samples; ``centre_x`` is the mean noise-free reading (distance for a linear
+    sensor) of each bin's inliers, ``kurtosis`` that of their detrended residuals.
+    """
+
+    mean_v: np.ndarray
+    std_v: np.ndarray
+    count: np.ndarray
+    spike_fraction: np.ndarray
+    centre_x: np.ndarray
+    kurtosis: np.ndarray
+    bin_index: np.ndarray
+    spike: np.ndarray
+    problems: list
+
+
+def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count) -> BinStatistics:
+    """Noise statistics of the branch's samples binned by their noise-free reading."""
     n_bins = edges.size - 1
-    bins = bin_of(edges, clean_v)
-    mean_v, std_v, count = np.empty(n_bins), np.empty(n_bins), np.zeros(n_bins, dtype=np.int64)
-    rejected = 0
+    bin_index = np.where(on_branch, bin_of(edges, clean), -1)
+    residual = reading - clean
+    mean_v, std_v, centre_x = np.full(n_bins, np.nan), np.full(n_bins, np.nan), np.full(n_bins, np.nan)
+    count, spikes, kurtosis = np.zeros(n_bins, dtype=np.int64), np.zeros(n_bins), np.full(n_bins, 3.0)
+    spike = np.zeros(distance.size, dtype=bool)
     problems = []
     for b in range(n_bins):
-        r = residual[bins == b]
-        v = branch_v[bins == b]
-        if r.size >= 2:
-            centre = np.median(r)
-            scale = _MAD_TO_STD * np.median(np.abs(r - centre))
-            inlier = np.abs(r - centre) <= OUTLIER_SIGMAS * scale if scale > 0 else np.ones(r.size, bool)
-            rejected += int(r.size - inlier.sum())
-            r, v = r[inlier], v[inlier]
-        count[b] = r.size
-        if r.size < max(min_count, 2):
-            problems.append(f"bin {b} ({edges[b]:.3f}-{edges[b + 1]:.3f} V) has {r.size} samples")
+        members = np.flatnonzero(bin_index == b)
+        std_b, inlier, kurtosis[b] = clipped_std(residual[members], distance[members])
+        spike[members[~inlier]] = True
+        count[b] = int(inlier.sum())
+        spikes[b] = (members.size - count[b]) / members.size if members.size else 0.0
+        if count[b] < max(min_count, 4) or not std_b > 0:
+            problems.append(b)
             continue
-        mean_v[b] = v.mean()
-        std_v[b] = r.std(ddof=1)
-    if problems:
-        raise CalibrationError(
-            "too few samples (minimum " + str(min_count) + "): " + "; ".join(problems)
-            + f". The fitted branch spans {d_lo:.3f}-{d_hi:.3f} m, "
-            f"{float(sensor.voltage(d_hi)):.3f}-{float(sensor.voltage(d_lo)):.3f} V"
-        )
-    table = NoiseTable(
-        edges_v=edges, mean_v=mean_v, std_v=std_v, count=count,
-        std_ci_v=std_confidence_interval(std_v, count, confidence), confidence=confidence,
-        source=source, distance_span_m=(d_lo, d_hi),
-    )
-    used = int(count.sum())
-    return CalibrationResult(sensor, table, peak, used, rejected, int(distance.size - used - rejected))
+        used = members[inlier]
+        mean_v[b], std_v[b], centre_x[b] = reading[used].mean(), std_b, x_of[used].mean()
+    return BinStatistics(mean_v, std_v, count, spikes, centre_x, kurtosis, bin_index, spike, problems)
+
+
+def _too_few(found: BinStatistics, edges, min_count, sensor: SensorCurve, unit: str):
+    d_lo, d_hi = sensor.distance_span_m
+    low, high = sensor.voltage_span_v
+    named = "; ".join(f"bin {b} ({edges[b]:.3f}-{edges[b + 1]:.3f} {unit}) has {found.count[b]} samples"
+                      for b in found.problems)
+    raise CalibrationError(
+        f"too few samples (--min-count {min_count}): {named}. The valid branch spans {d_lo:.3f}-{d_hi:.3f} m, "
+        f"{low:.3f}-{high:.3f} {unit}: record more samples there, or set fewer --bins, --bins-by count, "
+        "or a lower --min-count")

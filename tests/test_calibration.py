@@ -21,22 +21,27 @@ def synthetic_samples(sensor, table, rng, n=300_000, spikes=0.01, foldback=True)
 
 def test_recovers_known_std_within_its_confidence_intervals(sensor, table, rng):
     distance, voltage = synthetic_samples(sensor, table, rng)
-    found = calibrate(distance, voltage, confidence=0.999)
+    found = calibrate(distance, voltage, edges_v=table.edges_v, confidence=0.999)
     low, high = found.table.std_ci_v.T
     assert np.all((low <= table.std_v) & (table.std_v <= high)), (found.table.std_v, table.std_v)
     # The spikes were rejected, the fold-back samples dropped, the branch found.
     assert found.outliers_rejected >= 0.9 * 0.01 * (found.samples_used + found.outliers_rejected)
     assert 0.15 < found.peak_distance_m < 0.23
-    assert found.sensor.distance_span_m[0] > found.peak_distance_m
+    assert found.sensor.distance_span_m[0] >= found.peak_distance_m
     np.testing.assert_array_equal(found.table.count >= 30, True)
-    # The fitted curve follows the true one closely on its span.
-    span = np.linspace(*found.sensor.distance_span_m, 2000)
+    # The fitted curve follows the true one closely on the built-in's own branch (from
+    # 0.2 m; below it the built-in joins its fold-back knots with a kink), and within the
+    # noise everywhere on its span.
+    span = np.linspace(0.2, found.sensor.distance_span_m[1], 2000)
     assert np.abs(found.sensor.voltage(span) - sensor.voltage(span)).max() < 0.005
+    span = np.linspace(*found.sensor.distance_span_m, 2000)
+    error = np.abs(found.sensor.voltage(span) - sensor.voltage(span))
+    assert np.all(error < table.nearest_std(sensor.voltage(span)))
 
 
 def test_mean_voltage_and_variance_per_bin(sensor, table, rng):
     distance, voltage = synthetic_samples(sensor, table, rng, spikes=0.0, foldback=False)
-    found = calibrate(distance, voltage)
+    found = calibrate(distance, voltage, edges_v=table.edges_v)
     centres = 0.5 * (table.edges_v[1:] + table.edges_v[:-1])
     np.testing.assert_allclose(found.table.mean_v, centres, atol=0.01)  # uniform in voltage
     np.testing.assert_allclose(found.table.variance_v2, found.table.std_v ** 2)
@@ -64,14 +69,16 @@ def test_a_sparse_bin_is_named(sensor, table, rng):
     distance, voltage = synthetic_samples(sensor, table, rng, n=20_000)
     keep = voltage < 2.25  # leaves the top bin (2.252-2.440 V) nearly empty
     with pytest.raises(CalibrationError, match=r"bin 9 \(2\.252-2\.440 V\) has \d+ samples"):
-        calibrate(distance[keep], voltage[keep], min_count=100)
+        calibrate(distance[keep], voltage[keep], edges_v=table.edges_v, min_count=100)
 
 
 @pytest.mark.parametrize("distance, voltage, message", [
     (np.linspace(0.2, 1, 50), np.linspace(2, 1, 49), r"voltage must have shape \(50,\)"),
-    (np.r_[np.linspace(0.2, 1, 49), np.nan], np.linspace(2, 1, 50), "distance must be finite, got nan at index 49"),
-    (np.linspace(-0.1, 1, 50), np.linspace(2, 1, 50), "distance must be > 0 m"),
-    (np.linspace(0.2, 1, 5), np.linspace(2, 1, 5), "needs at least 10"),
+    (np.r_[np.linspace(0.2, 1, 5), np.full(45, np.nan)], np.linspace(2, 1, 50),
+     "only 5 of 50 rows have a finite voltage and a distance > 0 m"),
+    (np.linspace(-1.0, 0.1, 50), np.linspace(2, 1, 50), r"distance must be > 0 m, got -1\.0 at row 0"),
+    (np.linspace(0.2, 1, 5), np.linspace(2, 1, 5), "needs at least 10 samples, got 5"),
+    (np.linspace(0.2, 1, 200), np.full(200, 1.0), "do not fall significantly with distance anywhere"),
 ])
 def test_bad_samples_are_refused(distance, voltage, message):
     with pytest.raises(CalibrationError, match=message):

@@ -183,3 +183,66 @@ def test_other_user_mistakes(capsys, tmp_path, log_csv, calibration_csv):
 def test_console_script_runs():
     done = subprocess.run([sys.executable, "-m", "ikf.cli.main", "--version"], capture_output=True, text=True)
     assert done.returncode == 0 and done.stdout.startswith("ikf ")
+
+
+def sweep_csv(tmp_path, kind, seed=0):
+    """A synthetic sweep as a user's log: time order, empty cells where readings dropped."""
+    from ikf.models.sweeps import sweep
+
+    sw = sweep(kind, np.random.default_rng([seed, len(kind)]))
+    rows = [(f"{i / 17:.3f}", f"{d:.4f}", "" if np.isnan(v) else f"{v:.4f}")
+            for i, (d, v) in enumerate(zip(sw.distance_m, sw.reading))]
+    return write_csv(tmp_path / f"{kind}.csv", ["t_s", "laser_m", "sensor"], rows)
+
+
+@pytest.mark.parametrize("kind", ["GP2Y0A02YK0F", "GP2Y0A21YK", "GP2Y0A41SK", "GP2Y0A710K0F", "ultrasonic"])
+def test_calibrate_with_defaults_succeeds_on_every_sensor_kind(capsys, tmp_path, kind):
+    data = sweep_csv(tmp_path, kind)
+    model = tmp_path / "model.json"
+    code, out, err = run_cli(capsys, "calibrate", str(data), "--distance", "laser_m", "--voltage", "sensor",
+                             "-o", str(model))
+    assert code == 0, err
+    assert "valid branch" in out and "curve:" in out and "spikes %" in out
+    document = json.loads(model.read_text())
+    section = document["calibration"]
+    assert section["sensor_kind"] == ("linear" if kind == "ultrasonic" else "ir")
+    assert section["curve_form"] == document["sensor"]["form"]
+    assert section["command"].startswith(f"ikf calibrate {data} --distance laser_m --voltage sensor")
+    assert section["samples"]["dropped_not_finite"] > 0
+    assert len(section["spike_fraction"]) == len(document["noise_table"]["std_v"])
+    assert document["noise_table"]["continuous_std"]["form"] == "exp-polynomial"
+    sensor, noise = read_model(model)
+    assert sensor.distance_span_m == pytest.approx((section["valid_branch"]["near_m"],
+                                                    section["valid_branch"]["far_m"]))
+
+
+def test_calibrate_draws_its_plot_and_the_model_runs(capsys, tmp_path, log_csv):
+    data = sweep_csv(tmp_path, "GP2Y0A02YK0F")
+    model, png, pdf = tmp_path / "m.json", tmp_path / "cal.png", tmp_path / "cal.pdf"
+    for plot, magic in ((png, b"\x89PNG"), (pdf, b"%PDF")):
+        code, out, err = run_cli(capsys, "calibrate", str(data), "--distance", "laser_m", "--voltage", "sensor",
+                                 "--curve", "sharp", "--plot", str(plot), "-o", str(model))
+        assert code == 0, err
+        assert plot.read_bytes()[:4] == magic and f"drew {plot}" in out
+    assert read_model(model)[0].form == "sharp"
+    code, out, err = run_cli(capsys, "run", str(log_csv), "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v",
+                             "--truth", "x_enc", "--table", str(model), "--json")
+    assert code == 0, err
+    code, _, err = run_cli(capsys, "calibrate", str(data), "--distance", "laser_m", "--voltage", "sensor",
+                           "--plot", str(tmp_path / "cal.svg"), "-o", str(model))
+    assert code == 2 and "--plot" in err and ".png or .pdf" in err and err.count("\n") == 1
+
+
+def test_a_version_1_model_file_still_loads(tmp_path, sensor, table):
+    old = {"format": "ikf-sensor-model", "version": 1,
+           "sensor": {"name": "old", "knot_distance_m": sensor.knot_distance_m.tolist(),
+                      "knot_voltage_v": sensor.knot_voltage_v.tolist()},
+           "noise_table": {key: value for key, value in table.to_dict().items() if key != "continuous_std"}}
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(old))
+    loaded, noise = read_model(path)
+    assert loaded.form == "spline" and noise.continuous is None
+    np.testing.assert_array_equal(noise.std_v, table.std_v)
+    path.write_text(json.dumps(old | {"version": 99}))
+    with pytest.raises(ValueError, match="version 99 is newer"):
+        read_model(path)

@@ -50,3 +50,18 @@ def test_round_trip_and_variance_checks_on_load(table):
         NoiseTable.from_dict(bad)
     with pytest.raises(NoiseTableError, match="lacks or mistypes 'std_v'"):
         NoiseTable.from_dict({k: v for k, v in data.items() if k != "std_v"})
+
+
+def test_continuous_noise_fit_is_positive_clipped_and_round_trips(table):
+    from ikf.core.noise_table import NoiseFit
+
+    fit = NoiseFit((0.1, -0.2, np.log(0.02)), (0.5, 2.5))
+    t = (2 * np.array([0.5, 1.5, 2.5]) - 3.0) / 2.0
+    np.testing.assert_allclose(fit.std([0.5, 1.5, 2.5]), np.exp(np.polyval(fit.coefficients, t)))
+    assert fit.std(0.1) == fit.std(0.5) and fit.std(9.0) == fit.std(2.5)
+    with_fit = NoiseTable(table.edges_v, table.mean_v, table.std_v, table.count, continuous=fit)
+    copy = NoiseTable.from_dict(with_fit.to_dict())
+    assert copy.continuous.coefficients == fit.coefficients and copy.continuous.span == fit.span
+    assert NoiseTable.from_dict(table.to_dict()).continuous is None
+    with pytest.raises(NoiseTableError, match="'reading' or 'distance'"):
+        NoiseFit((0.0,), (0.5, 2.5), "time")

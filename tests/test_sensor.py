@@ -62,7 +62,7 @@ def test_beyond_the_far_end_the_curve_keeps_falling(sensor):
     assert np.all(sensor.region(voltage[1:]) == TOO_FAR)
 
 
-def test_a_rising_curve_is_refused_with_the_offending_knot():
+def test_a_non_monotone_curve_is_refused_with_the_offending_knot():
     with pytest.raises(SensorModelError, match=r"1\.2 V at 1 m does not fall below 1\.2 V at 0\.5 m"):
         SensorCurve([0.2, 0.5, 1.0], [2.0, 1.2, 1.2])
     with pytest.raises(SensorModelError, match="strictly increasing"):
@@ -78,3 +78,51 @@ def test_round_trip_through_a_dict(sensor):
     np.testing.assert_array_equal(copy.voltage(distance), sensor.voltage(distance))
     with pytest.raises(SensorModelError, match="knot_voltage_v"):
         SensorCurve.from_dict({"knot_distance_m": [0.2, 0.5, 1.0]})
+
+
+def test_sharp_form_matches_its_closed_form_and_inverts():
+    a, b, c = 0.30, 0.03, 0.06
+    curve = SensorCurve.sharp(a, b, c, (0.08, 0.80), name="GP2Y0A21YK-like")
+    distance = np.linspace(0.08, 0.80, 2001)
+    np.testing.assert_allclose(curve.voltage(distance), a / (distance + b) + c, rtol=1e-14)
+    np.testing.assert_allclose(curve.distance(curve.voltage(distance)), distance, rtol=1e-12)
+    h = 1e-7
+    numeric = (curve.voltage(distance[1:-1] + h) - curve.voltage(distance[1:-1] - h)) / (2 * h)
+    np.testing.assert_allclose(curve.slope(distance[1:-1]), numeric, rtol=1e-6)
+    v_far, v_near = curve.voltage_span_v
+    assert v_far == pytest.approx(a / 0.83 + c) and v_near == pytest.approx(a / 0.11 + c)
+    np.testing.assert_array_equal(curve.region([v_near + 0.01, v_far - 0.01, np.nan, 1.0]),
+                                  [FOLDBACK, TOO_FAR, NOT_FINITE, VALID])
+    copy = SensorCurve.from_dict(curve.to_dict())
+    assert copy.form == "sharp" and copy.parameters == curve.parameters
+    with pytest.raises(SensorModelError, match="pole"):
+        SensorCurve.sharp(0.3, -0.1, 0.0, (0.08, 0.8))
+
+
+def test_a_rising_linear_ranger_flags_both_ends_the_right_way_round():
+    gain, offset = 1.01, 0.006
+    ranger = SensorCurve.linear(gain, offset, (0.12, 3.0), unit="m")
+    assert ranger.rising and ranger.voltage_span_v == (pytest.approx(gain * 0.12 + offset),
+                                                       pytest.approx(gain * 3.0 + offset))
+    reading = np.array([0.05, 1.0, 3.2])
+    np.testing.assert_array_equal(ranger.region(reading), [FOLDBACK, VALID, TOO_FAR])
+    np.testing.assert_allclose(ranger.distance(1.0), (1.0 - offset) / gain)
+    np.testing.assert_allclose(ranger.slope([0.5, 2.0]), gain)
+    copy = SensorCurve.from_dict(ranger.to_dict())
+    assert copy.unit == "m" and copy.parameters == ranger.parameters
+    # A rising spline inverts like a falling one (oracle: the line it interpolates).
+    spline = SensorCurve([0.2, 1.0, 2.0, 3.0], linear_reading_of([0.2, 1.0, 2.0, 3.0]), unit="m")
+    assert spline.rising
+    np.testing.assert_allclose(spline.distance(spline.voltage([0.5, 2.5])), [0.5, 2.5], rtol=1e-12)
+
+
+def linear_reading_of(distance):
+    return 1.01 * np.asarray(distance) + 0.006
+
+
+def test_an_old_curve_description_without_a_form_loads_as_a_spline(sensor):
+    old = {"name": "old", "knot_distance_m": sensor.knot_distance_m.tolist(),
+           "knot_voltage_v": sensor.knot_voltage_v.tolist()}
+    copy = SensorCurve.from_dict(old)
+    assert copy.form == "spline"
+    np.testing.assert_array_equal(copy.voltage([0.3, 1.0]), sensor.voltage([0.3, 1.0]))

@@ -24,7 +24,9 @@ from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
 
 MODEL_FORMAT = "ikf-sensor-model"
-MODEL_VERSION = 1
+#: 2 added the curve form (sharp, linear) and the continuous noise fit; version 1 files
+#: (spline curves, step-function noise) still load.
+MODEL_VERSION = 2
 
 
 class Columns(NamedTuple):
@@ -156,7 +158,10 @@ def write_columns(path, columns: dict[str, np.ndarray]) -> Path:
 
 
 def model_to_json(sensor: SensorCurve, table: NoiseTable, extra: dict | None = None) -> str:
-    """The sensor model file: curve and noise table in one JSON document."""
+    """The sensor model file: curve (form and parameters, valid branch) and noise table
+    (bins, per-bin figures, continuous fit) in one JSON document; ``extra`` adds sections
+    (``ikf calibrate`` adds ``"calibration"``: sensor kind, the branch search, sample
+    counts, spike fractions and the command)."""
     document = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
                 "sensor": sensor.to_dict(), "noise_table": table.to_dict()}
     if extra:
@@ -177,6 +182,10 @@ def read_model(path) -> tuple[SensorCurve, NoiseTable]:
         raise NoiseTableError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     if not isinstance(document, dict) or document.get("format") != MODEL_FORMAT:
         raise NoiseTableError(f"{path}: not an ikf sensor model (expected \"format\": \"{MODEL_FORMAT}\")")
+    version = document.get("version", 1)
+    if not isinstance(version, int) or version > MODEL_VERSION:
+        raise NoiseTableError(f"{path}: sensor model version {version!r} is newer than this ikf reads "
+                              f"({MODEL_VERSION}); update ikf or recalibrate with `ikf calibrate`")
     try:
         sensor = SensorCurve.from_dict(document["sensor"])
         table = NoiseTable.from_dict(document["noise_table"])

@@ -73,19 +73,30 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser(
         "calibrate", help="calibration samples -> sensor curve + noise table (JSON)",
-        description="Fit the sensor's voltage-distance curve on its valid far branch and the "
-                    "per-voltage-bin noise table (the paper's section 2.2.1) from a CSV of "
-                    "reference distances (m) and voltages (V).")
+        description="Fit the sensor's reading-distance curve on its valid branch and the "
+                    "per-bin noise table (the paper's section 2.2.1) from a CSV of reference "
+                    "distances (m) and readings (V, or a linear ranger's own unit). Rows with an "
+                    "empty or NaN cell are dropped; the rows may come in any order. The valid "
+                    "branch is found at both ends (fold-back peak, far-end noise floor), the "
+                    "curve form and the bins are chosen from the data.")
     p.add_argument("data", metavar="DATA.csv")
     p.add_argument("--distance", required=True, metavar="COL", help="column of reference distances, m")
-    p.add_argument("--voltage", required=True, metavar="COL", help="column of sensor voltages, V")
-    p.add_argument("--bins", type=positive_int, default=10, metavar="N", help="number of voltage bins (default 10)")
-    p.add_argument("--vmin", type=float, default=0.56, metavar="V", help="lowest bin edge, V (default 0.56)")
-    p.add_argument("--vmax", type=float, default=2.44, metavar="V", help="highest bin edge, V (default 2.44)")
+    p.add_argument("--voltage", required=True, metavar="COL", help="column of sensor readings, V (or m for a ranger)")
+    p.add_argument("--curve", choices=("auto", "sharp", "spline", "linear"), default="auto",
+                   help="curve form: sharp V = a/(L+b)+c (IR), monotone spline, linear (ultrasonic); "
+                        "default auto: the simplest whose cross-validated residual is within 1 %% of the best")
+    p.add_argument("--bins", type=positive_int, default=10, metavar="N", help="number of bins (default 10)")
+    p.add_argument("--bins-by", choices=("auto", "width", "count"), default="auto",
+                   help="equal-width bins (the paper's), equal sample counts, or auto (default): "
+                        "equal width if every bin gets --min-count samples, else equal count")
+    p.add_argument("--vmin", type=float, metavar="V", help="lowest bin edge (default: the valid branch's lowest reading)")
+    p.add_argument("--vmax", type=float, metavar="V", help="highest bin edge (default: the valid branch's highest reading)")
     p.add_argument("--min-distance", type=positive_float, metavar="M", help="use samples from this distance on, m")
     p.add_argument("--max-distance", type=positive_float, metavar="M", help="use samples up to this distance, m")
     p.add_argument("--min-count", type=positive_int, default=30, metavar="N",
                    help="fewest samples a bin may have (default 30)")
+    p.add_argument("--plot", metavar="CAL.png", help="draw the calibration (samples, curve, branch, bins, noise) "
+                                                     "to this .png or .pdf")
     p.add_argument("-o", "--output", default="sensor-model.json", metavar="TABLE.json",
                    help="where to write the sensor model (default sensor-model.json)")
     p.set_defaults(handler=calibrate_command)
@@ -148,36 +159,60 @@ def simulate_command(args) -> int:
 
 
 def calibrate_command(args) -> int:
-    from ikf.io import atomic_write_text, model_to_json, read_columns
+    import shlex
+
+    from ikf.core.errors import InputValueError
     from ikf.core.noise import bin_r, pooled_r
+    from ikf.io import atomic_write_text, model_to_json, read_columns
     from ikf.models.calibration import calibrate
 
-    data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage}).values
-    found = calibrate(data["distance"], data["voltage"], bins=args.bins, vmin=args.vmin, vmax=args.vmax,
-                      min_distance=args.min_distance, max_distance=args.max_distance,
-                      min_count=args.min_count, name=f"calibrated from {args.data}",
-                      source=f"calibration of {args.data}")
+    if args.plot is not None and not args.plot.lower().endswith((".png", ".pdf")):
+        raise InputValueError(f"--plot {args.plot}: the figure is written as .png or .pdf; name the file so")
+    data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage},
+                        optional=frozenset({"distance", "voltage"})).values
+    found = calibrate(data["distance"], data["voltage"], curve=args.curve, bins=args.bins, bins_by=args.bins_by,
+                      vmin=args.vmin, vmax=args.vmax, min_distance=args.min_distance,
+                      max_distance=args.max_distance, min_count=args.min_count,
+                      name=f"calibrated from {args.data}", source=f"calibration of {args.data}")
     sensor, noise = found.sensor, found.table
     r_bins = bin_r(sensor, noise)
-    peak_m = None if math.isnan(found.peak_distance_m) else found.peak_distance_m
-    extra = {"calibration": {"samples_used": found.samples_used, "outliers_rejected": found.outliers_rejected,
-                             "samples_off_branch": found.samples_off_branch, "peak_distance_m": peak_m,
-                             "pooled_r_m2": pooled_r(sensor, noise), "r_bins_m2": r_bins.tolist()}}
+    command = ["ikf", "calibrate", args.data, "--distance", args.distance, "--voltage", args.voltage,
+               "--curve", args.curve, "--bins", str(args.bins), "--bins-by", args.bins_by,
+               "--min-count", str(args.min_count)]
+    for option, value in (("--vmin", args.vmin), ("--vmax", args.vmax), ("--min-distance", args.min_distance),
+                          ("--max-distance", args.max_distance), ("--plot", args.plot)):
+        if value is not None:
+            command += [option, str(value)]
+    extra = {"calibration": found.to_json() | {"pooled_r_m2": pooled_r(sensor, noise), "r_bins_m2": r_bins.tolist(),
+                                              "command": shlex.join(command + ["-o", args.output])}}
+    if args.plot is not None:
+        from ikf.reports.calibration_plot import save_calibration_plot
+
+        save_calibration_plot(found, args.plot)
     atomic_write_text(args.output, model_to_json(sensor, noise, extra))
-    d_lo, d_hi = sensor.distance_span_m
-    peak = "none in the samples" if peak_m is None else f"{peak_m:.3f} m"
-    print(f"{args.data}: {found.samples_used} samples used, {found.outliers_rejected} rejected as spikes, "
+    b = found.branch
+    unit = sensor.unit
+    print(f"{args.data}: {found.samples_total} rows, {found.samples_not_finite} dropped (empty, NaN or distance <= 0); "
+          f"{found.samples_used} samples used, {found.outliers_rejected} rejected as spikes, "
           f"{found.samples_off_branch} off the branch or span")
-    print(f"valid branch {d_lo:.3f}-{d_hi:.3f} m ({sensor.voltage_span_v[0]:.3f}-{sensor.voltage_span_v[1]:.3f} V); "
-          f"fold-back peak: {peak}")
+    peak = "none in the samples" if math.isnan(b.peak_m) else f"{b.peak_m:.3f} m"
+    print(f"valid branch {b.near_m:.3f}-{b.far_m:.3f} m ({sensor.voltage_span_v[0]:.3f}-{sensor.voltage_span_v[1]:.3f} "
+          f"{unit}), found in the data: near end {b.dropped_near} samples dropped (fold-back peak: {peak}), "
+          f"far end {b.dropped_far} dropped (no significant {'rise' if b.rising else 'fall'} beyond)")
+    print(f"curve: {found.curve.form} ({found.curve.reason})")
+    print(f"bins: {noise.n_bins}, {found.bins_by}")
     rows = []
-    for b in range(noise.n_bins):
-        low, high = noise.std_ci_v[b]
-        rows.append([str(b), f"{noise.edges_v[b]:.3f}-{noise.edges_v[b + 1]:.3f}", f"{noise.mean_v[b]:.4f}",
-                     f"{1000 * noise.std_v[b]:.2f} [{1000 * low:.2f}, {1000 * high:.2f}]",
-                     f"{noise.variance_v2[b]:.3e}", str(noise.count[b]), cm(r_bins[b] ** 0.5)])
-    print(table(["bin", "volts", "mean V", "std mV [95 % CI]", "variance V^2", "count", "sigma_L cm"], rows))
+    for k in range(noise.n_bins):
+        low, high = noise.std_ci_v[k]
+        rows.append([str(k), f"{noise.edges_v[k]:.3f}-{noise.edges_v[k + 1]:.3f}", f"{noise.mean_v[k]:.4f}",
+                     f"{1000 * noise.std_v[k]:.2f} [{1000 * low:.2f}, {1000 * high:.2f}]",
+                     f"{noise.variance_v2[k]:.3e}", str(noise.count[k]), f"{100 * found.spike_fraction[k]:.1f}",
+                     cm(r_bins[k] ** 0.5)])
+    print(table(["bin", unit, f"mean {unit}", f"std m{unit} [95 % CI]", f"variance {unit}^2", "count", "spikes %",
+                 "sigma_L cm"], rows))
     print(f"pooled R (conventional filter's default) {pooled_r(sensor, noise):.3e} m^2")
+    if args.plot is not None:
+        print(f"drew {args.plot}")
     print(f"wrote {args.output}")
     return 0
 

@@ -31,6 +31,55 @@ def bin_of(edges_v: np.ndarray, voltage_v) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
+class NoiseFit:
+    """A smooth noise std: ``std(x) = exp(p(t))``, ``p`` a polynomial of ``t`` in [-1, 1].
+
+    ``t = (2 x - lo - hi) / (hi - lo)`` maps the fitted span ``(lo, hi)`` of ``x`` (the
+    noise-free reading, or the distance in m for a linear sensor) onto [-1, 1]; beyond the
+    span the std stays at its value at the nearer end. Positive by construction.
+
+    Parameters
+    ----------
+    coefficients : sequence of float
+        Of ``p``, highest power first (as :func:`numpy.polyval`), natural log of the std.
+    span : tuple of float
+        ``(lo, hi)``, the fitted span of ``x``.
+    variable : {"reading", "distance"}
+        What ``x`` is.
+    """
+
+    coefficients: tuple
+    span: tuple
+    variable: str = "reading"
+
+    def __post_init__(self):
+        coefficients = check_array("noise fit coefficients", self.coefficients, ndim=1, min_size=1,
+                                   error=NoiseTableError)
+        span = check_array("noise fit span", self.span, shape=(2,), increasing=True, error=NoiseTableError)
+        if self.variable not in ("reading", "distance"):
+            raise NoiseTableError(f"noise fit variable must be 'reading' or 'distance', got {self.variable!r}")
+        object.__setattr__(self, "coefficients", tuple(float(c) for c in coefficients))
+        object.__setattr__(self, "span", (float(span[0]), float(span[1])))
+
+    def std(self, x) -> np.ndarray:
+        """Noise std at ``x`` (same unit as the reading)."""
+        lo, hi = self.span
+        t = (2.0 * np.clip(np.asarray(x, dtype=float), lo, hi) - lo - hi) / (hi - lo)
+        return np.exp(np.polyval(self.coefficients, t))
+
+    def to_dict(self) -> dict:
+        return {"form": "exp-polynomial", "coefficients": list(self.coefficients), "span": list(self.span),
+                "variable": self.variable}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "NoiseFit":
+        try:
+            return cls(tuple(data["coefficients"]), tuple(data["span"]), str(data.get("variable", "reading")))
+        except (KeyError, TypeError) as exc:
+            raise NoiseTableError(f"continuous noise fit lacks or mistypes {exc}") from exc
+
+
+@dataclass(frozen=True, eq=False)
 class NoiseTable:
     """Per-voltage-bin noise statistics of a sensor.
 
@@ -53,6 +102,8 @@ class NoiseTable:
         Where the figures come from (a calibration file, or a stated assumption).
     distance_span_m : tuple of float, optional
         The distances the table was fitted on.
+    continuous : NoiseFit, optional
+        A smooth fit of the std across the span, beside the per-bin step function.
     """
 
     edges_v: np.ndarray
@@ -63,6 +114,7 @@ class NoiseTable:
     confidence: float = 0.95
     source: str = "unspecified"
     distance_span_m: tuple[float, float] | None = None
+    continuous: NoiseFit | None = None
 
     def __post_init__(self):
         edges = check_array("bin edges", self.edges_v, ndim=1, min_size=2, increasing=True,
@@ -104,6 +156,8 @@ class NoiseTable:
             object.__setattr__(self, attr, value)
         object.__setattr__(self, "std_ci_v", ci)
         object.__setattr__(self, "distance_span_m", span)
+        if self.continuous is not None and not isinstance(self.continuous, NoiseFit):
+            raise NoiseTableError(f"continuous must be a NoiseFit, got {type(self.continuous).__name__}")
 
     @property
     def n_bins(self) -> int:
@@ -156,6 +210,7 @@ class NoiseTable:
             "source": self.source,
             "distance_span_m": None if self.distance_span_m is None else list(self.distance_span_m),
             "voltage_span_v": list(self.voltage_span_v),
+            "continuous_std": None if self.continuous is None else self.continuous.to_dict(),
         }
 
     @classmethod
@@ -171,6 +226,7 @@ class NoiseTable:
                 confidence=data.get("confidence", 0.95),
                 source=str(data.get("source", "unspecified")),
                 distance_span_m=data.get("distance_span_m"),
+                continuous=None if data.get("continuous_std") is None else NoiseFit.from_dict(data["continuous_std"]),
             )
         except (KeyError, TypeError) as exc:
             raise NoiseTableError(f"noise table lacks or mistypes {exc}") from exc

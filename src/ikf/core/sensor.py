@@ -1,15 +1,24 @@
-"""The IR range sensor's voltage-distance curve: forward, inverse, slope and regions.
+"""A range sensor's reading-distance curve: forward, inverse, slope and regions.
 
 A Sharp analog ranger's output voltage falls nonlinearly with distance on its valid
 (far) branch and *folds back* below the peak (about 15 cm for the GP2Y0A02YK0F): closer
 targets give lower voltages again, so one voltage maps to two distances there. This
-module models the far branch as a strictly monotone, C1-smooth curve and refuses to
-invert anything outside it.
+module models the valid branch as a strictly monotone, C1-smooth curve and refuses to
+invert anything outside it. Three curve forms share one interface (:class:`SensorCurve`):
 
-The curve is a monotone piecewise-cubic Hermite interpolant (PCHIP, Fritsch-Carlson
-slopes) of voltage against inverse distance ``u = 1/L``, in which the Sharp curve is
-nearly straight. It is written with NumPy only, so that the estimator FMU can use it in
-any host Python. Units: metres and volts.
+``spline``
+    A monotone piecewise-cubic Hermite interpolant (PCHIP, Fritsch-Carlson slopes) of
+    the reading against inverse distance ``u = 1/L``, in which the Sharp curve is nearly
+    straight.
+``sharp``
+    The standard Sharp form ``V = a / (L + b) + c``.
+``linear``
+    ``reading = g L + o`` (ultrasonic rangers and other linear sensors; the reading in
+    its own unit, m or V).
+
+Only evaluation and inversion live here (NumPy only, so that the estimator FMU can use
+the curve in any host Python); fitting is :mod:`ikf.models.calibration`. Units: metres
+and volts (or the linear sensor's own unit).
 """
 
 from __future__ import annotations
@@ -23,9 +32,11 @@ from ikf.core.errors import SensorModelError
 
 #: Region codes returned by :meth:`SensorCurve.region`.
 VALID = 0
-TOO_FAR = 1  # voltage below the far end of the branch (target beyond range or absent)
-FOLDBACK = 2  # voltage above the near end of the branch: near the peak or folded back
+TOO_FAR = 1  # reading beyond the far end of the branch (target beyond range or absent)
+FOLDBACK = 2  # reading beyond the near end of the branch: near the peak, folded back, too near
 NOT_FINITE = 3  # NaN or infinite reading (a dropped sample)
+#: The curve forms of :class:`SensorCurve` and how many parameters each has (spline: knots).
+CURVE_FORMS = {"spline": None, "sharp": 3, "linear": 2}
 REGION_NAMES = {VALID: "valid", TOO_FAR: "too far", FOLDBACK: "fold-back", NOT_FINITE: "not finite"}
 
 
@@ -86,52 +97,91 @@ def _hermite(x: np.ndarray, y: np.ndarray, d: np.ndarray, t_of: np.ndarray, inde
     return value, dvalue_dt / h
 
 
+def sharp_voltage(distance_m, a: float, b: float, c: float) -> np.ndarray:
+    """The Sharp form ``V = a / (L + b) + c`` (V), ``a`` in V m, ``b`` in m, ``c`` in V."""
+    return a / (np.asarray(distance_m, dtype=float) + b) + c
+
+
+def linear_reading(distance_m, gain: float, offset: float) -> np.ndarray:
+    """The linear form ``reading = gain L + offset`` (the reading in its own unit)."""
+    return gain * np.asarray(distance_m, dtype=float) + offset
+
+
 @dataclass(frozen=True, eq=False)
 class SensorCurve:
-    """Voltage-distance curve of an analog range sensor on its valid (far) branch.
+    """Reading-distance curve of a range sensor on its valid branch.
+
+    Build a spline from knots with the constructor, the parametric forms with
+    :meth:`sharp` and :meth:`linear`; every form has the same methods.
 
     Parameters
     ----------
     knot_distance_m : array_like, shape (n,)
         Strictly increasing distances (m) of the curve's knots, from the near end of the
-        valid branch ``L_min`` to its far end ``L_max``; ``n >= 3``.
+        valid branch ``L_min`` to its far end ``L_max``; ``n >= 3`` for a spline, exactly
+        the two ends for a parametric form.
     knot_voltage_v : array_like, shape (n,)
-        Output voltage (V) at each knot; must fall strictly with distance.
+        Reading at each knot; strictly monotone with distance (falling for an IR sensor).
+        For a parametric form it is computed from ``parameters``.
     name : str
         What the curve describes (sensor, reflector, where it came from).
     foldback_distance_m, foldback_voltage_v : array_like, shape (m,)
         Optional knots below ``L_min`` (increasing distances, all ``< L_min``) used only by
         the *forward* model, so that a simulated target closer than the branch gives the
         folded-back voltage a real sensor gives. They are never inverted.
+    form : {"spline", "sharp", "linear"}
+        The curve form (see the module's description).
+    parameters : tuple of float
+        ``(a, b, c)`` for ``sharp``, ``(gain, offset)`` for ``linear``, empty for a spline.
+    unit : str
+        Unit of the reading ("V", or e.g. "m" for a ranger that reports distance).
 
     Notes
     -----
-    The branch is :math:`V = f(u)`, :math:`u = 1/L`, with ``f`` the monotone PCHIP of the
-    knots. The slope on the branch is
-
-    .. math:: \\frac{dV}{dL} = -\\frac{f'(u)}{L^2}.
-
-    Beyond ``L_max`` the forward model continues ``f`` linearly in ``u``.
+    The spline branch is :math:`V = f(u)`, :math:`u = 1/L`, with ``f`` the monotone PCHIP
+    of the knots; its slope is :math:`dV/dL = -f'(u)/L^2`, and beyond ``L_max`` the forward
+    model continues ``f`` linearly in ``u``. The parametric forms continue themselves.
     """
 
     knot_distance_m: np.ndarray
-    knot_voltage_v: np.ndarray
+    knot_voltage_v: np.ndarray = None
     name: str = "sensor"
     foldback_distance_m: np.ndarray = field(default_factory=lambda: np.empty(0))
     foldback_voltage_v: np.ndarray = field(default_factory=lambda: np.empty(0))
+    form: str = "spline"
+    parameters: tuple = ()
+    unit: str = "V"
 
     def __post_init__(self):
-        distance = check_array("knot_distance_m", self.knot_distance_m, ndim=1, min_size=3,
+        if self.form not in CURVE_FORMS:
+            raise SensorModelError(f"curve form must be one of {', '.join(CURVE_FORMS)}, got {self.form!r}")
+        spline = self.form == "spline"
+        distance = check_array("knot_distance_m", self.knot_distance_m, ndim=1, min_size=3 if spline else 2,
                                positive=True, increasing=True, error=SensorModelError)
-        voltage = check_array("knot_voltage_v", self.knot_voltage_v, shape=(distance.size,),
-                              error=SensorModelError)
-        rises = np.diff(voltage) >= 0
-        if rises.any():
-            k = int(np.argmax(rises))
+        if spline:
+            params = ()
+            voltage = check_array("knot_voltage_v", self.knot_voltage_v, shape=(distance.size,),
+                                  error=SensorModelError)
+        else:
+            if distance.size != 2:
+                raise SensorModelError(f"a {self.form} curve's knots are its branch's two ends, got {distance.size}")
+            params = tuple(float(x) for x in check_array(
+                f"{self.form} curve parameters", self.parameters, shape=(CURVE_FORMS[self.form],),
+                error=SensorModelError))
+            if self.form == "sharp" and distance[0] + params[1] <= 0:
+                raise SensorModelError(f"the sharp curve's b = {params[1]:.4g} m puts its pole at or beyond "
+                                       f"the branch's near end {distance[0]:.4g} m")
+            voltage = (sharp_voltage if self.form == "sharp" else linear_reading)(distance, *params)
+        steps = np.diff(voltage)
+        falling = voltage[-1] <= voltage[0]
+        wrong = steps >= 0 if falling else steps <= 0
+        if wrong.any():
+            k = int(np.argmax(wrong))
+            verb = "fall below" if falling else "rise above"
             raise SensorModelError(
-                f"the curve must fall strictly with distance on its valid branch, but "
-                f"{voltage[k + 1]:.4g} V at {distance[k + 1]:.4g} m does not fall below "
-                f"{voltage[k]:.4g} V at {distance[k]:.4g} m"
+                f"the curve must be strictly monotone with distance on its valid branch, but "
+                f"{voltage[k + 1]:.4g} {self.unit} at {distance[k + 1]:.4g} m does not {verb} "
+                f"{voltage[k]:.4g} {self.unit} at {distance[k]:.4g} m"
             )
         fold_d = check_array("foldback_distance_m", self.foldback_distance_m, ndim=1,
                              nonnegative=True, error=SensorModelError)
@@ -146,12 +196,27 @@ class SensorCurve:
                             ("foldback_distance_m", fold_d), ("foldback_voltage_v", fold_v)):
             value.setflags(write=False)
             object.__setattr__(self, attr, value)
-        # The branch in u = 1/L is increasing: store it in that order once.
-        u = (1.0 / distance)[::-1]
-        v = voltage[::-1]
-        object.__setattr__(self, "_u", u)
-        object.__setattr__(self, "_v", v)
-        object.__setattr__(self, "_d", pchip_slopes(u, v))
+        object.__setattr__(self, "parameters", params)
+        object.__setattr__(self, "unit", str(self.unit))
+        # Work on a falling curve internally: sign +1 for a falling curve, -1 for a rising one.
+        sign = 1.0 if falling else -1.0
+        object.__setattr__(self, "_sign", sign)
+        if spline:  # the branch in u = 1/L is increasing: store it in that order once
+            u = (1.0 / distance)[::-1]
+            v = sign * voltage[::-1]
+            object.__setattr__(self, "_u", u)
+            object.__setattr__(self, "_v", v)
+            object.__setattr__(self, "_d", pchip_slopes(u, v))
+
+    @classmethod
+    def sharp(cls, a: float, b: float, c: float, distance_span_m, **kwargs) -> "SensorCurve":
+        """The Sharp form ``V = a / (L + b) + c`` on ``distance_span_m = (L_min, L_max)``."""
+        return cls(distance_span_m, None, form="sharp", parameters=(a, b, c), **kwargs)
+
+    @classmethod
+    def linear(cls, gain: float, offset: float, distance_span_m, **kwargs) -> "SensorCurve":
+        """``reading = gain L + offset`` on ``distance_span_m = (L_min, L_max)``."""
+        return cls(distance_span_m, None, form="linear", parameters=(gain, offset), **kwargs)
 
     # -- the branch ------------------------------------------------------------------
     @property
@@ -161,8 +226,17 @@ class SensorCurve:
 
     @property
     def voltage_span_v(self) -> tuple[float, float]:
-        """``(V(L_max), V(L_min))``: the voltages the branch can be inverted on, V."""
-        return float(self.knot_voltage_v[-1]), float(self.knot_voltage_v[0])
+        """``(lowest, highest)`` reading on the branch, the span it can be inverted on.
+
+        For a falling (IR) curve this is ``(V(L_max), V(L_min))``.
+        """
+        ends = self.knot_voltage_v[[0, -1]]
+        return float(ends.min()), float(ends.max())
+
+    @property
+    def rising(self) -> bool:
+        """Whether the reading rises with distance (a linear ranger) instead of falling."""
+        return self._sign < 0
 
     def _branch(self, u: np.ndarray):
         index = np.clip(np.searchsorted(self._u, u, side="right") - 1, 0, self._u.size - 2)
@@ -170,19 +244,28 @@ class SensorCurve:
         return _hermite(self._u, self._v, self._d, t, index)
 
     def voltage(self, distance_m) -> np.ndarray:
-        """Noise-free output voltage (V) at ``distance_m`` (m), any distance >= 0.
+        """Noise-free reading (V or the curve's unit) at ``distance_m`` (m), any distance >= 0.
 
-        On the branch: the PCHIP curve; beyond ``L_max``: its linear continuation in
-        ``1/L``; below ``L_min``: the fold-back knots (if any) joined to the branch's
-        near end, which is what a real sensor shows for a target that is too close.
+        On the branch: the curve; beyond ``L_max``: a spline's linear continuation in
+        ``1/L``, a parametric form itself; below ``L_min``: the fold-back knots (if any)
+        joined to the branch's near end, which is what a real sensor shows for a target
+        that is too close.
         """
         distance = np.asarray(distance_m, dtype=float)
         l_min, l_max = self.distance_span_m
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = 1.0 / np.clip(distance, l_min, None)
-        on_branch, _ = self._branch(np.clip(u, self._u[0], self._u[-1]))
-        beyond = self._v[0] + self._d[0] * (u - self._u[0])
-        result = np.where(distance > l_max, beyond, on_branch)
+        if self.form == "sharp":
+            a, b, c = self.parameters
+            with np.errstate(divide="ignore", invalid="ignore"):
+                result = sharp_voltage(np.maximum(distance, l_min) if self.foldback_distance_m.size
+                                       else distance, a, b, c)
+        elif self.form == "linear":
+            result = linear_reading(distance, *self.parameters)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = 1.0 / np.clip(distance, l_min, None)
+            on_branch, _ = self._branch(np.clip(u, self._u[0], self._u[-1]))
+            beyond = self._v[0] + self._d[0] * (u - self._u[0])
+            result = self._sign * np.where(distance > l_max, beyond, on_branch)
         if self.foldback_distance_m.size:
             fold_d = np.append(self.foldback_distance_m, l_min)
             fold_v = np.append(self.foldback_voltage_v, self.knot_voltage_v[0])
@@ -191,34 +274,50 @@ class SensorCurve:
         return result
 
     def slope(self, distance_m) -> np.ndarray:
-        """Local slope dV/dL of the branch (V/m, negative) at ``distance_m`` on the branch."""
-        distance = np.asarray(distance_m, dtype=float)
+        """Local slope dV/dL of the branch (V/m; negative for an IR sensor) at ``distance_m`` on the branch."""
+        distance = np.clip(np.asarray(distance_m, dtype=float), *self.distance_span_m)
+        if self.form == "sharp":
+            a, b, _ = self.parameters
+            return -a / (distance + b) ** 2
+        if self.form == "linear":
+            return np.full(distance.shape, self.parameters[0])
         u = 1.0 / distance
-        _, dv_du = self._branch(np.clip(u, self._u[0], self._u[-1]))
-        return -dv_du * u * u
+        _, dv_du = self._branch(u)
+        return -self._sign * dv_du * u * u
 
     def region(self, voltage_v) -> np.ndarray:
-        """Classify readings: :data:`VALID`, :data:`TOO_FAR`, :data:`FOLDBACK`, :data:`NOT_FINITE`."""
+        """Classify readings: :data:`VALID`, :data:`TOO_FAR`, :data:`FOLDBACK`, :data:`NOT_FINITE`.
+
+        Beyond the far end's reading is :data:`TOO_FAR`, beyond the near end's
+        :data:`FOLDBACK` (for an IR sensor: above the near end's voltage).
+        """
         voltage = np.asarray(voltage_v, dtype=float)
-        v_far, v_near = self.voltage_span_v
+        v_near, v_far = self.knot_voltage_v[0], self.knot_voltage_v[-1]
         codes = np.full(voltage.shape, VALID, dtype=np.int8)
         with np.errstate(invalid="ignore"):
-            codes[voltage < v_far] = TOO_FAR
-            codes[voltage > v_near] = FOLDBACK
+            codes[self._sign * (voltage - v_far) < 0] = TOO_FAR
+            codes[self._sign * (voltage - v_near) > 0] = FOLDBACK
         codes[~np.isfinite(voltage)] = NOT_FINITE
         return codes
 
     def distance(self, voltage_v) -> np.ndarray:
-        """Distance (m) on the valid branch for ``voltage_v`` (V); NaN off the branch.
+        """Distance (m) on the valid branch for ``voltage_v``; NaN off the branch.
 
-        Readings above the branch's near-end voltage (near the peak or folded back) and
-        below its far-end voltage are returned as NaN, never silently inverted; see
-        :meth:`region` for why. Solved per piece by bracketed Newton iteration to
-        machine precision.
+        Readings beyond the branch's near end (near the peak or folded back) and beyond
+        its far end are returned as NaN, never silently inverted; see :meth:`region` for
+        why. The parametric forms invert in closed form; a spline is solved per piece by
+        bracketed Newton iteration to machine precision.
         """
         voltage = np.asarray(voltage_v, dtype=float)
         valid = self.region(voltage) == VALID
-        v = np.where(valid, voltage, self._v[0])
+        v = np.where(valid, voltage, self.knot_voltage_v[0])
+        if self.form == "sharp":
+            a, b, c = self.parameters
+            return np.where(valid, a / (v - c) - b, np.nan)
+        if self.form == "linear":
+            gain, offset = self.parameters
+            return np.where(valid, (v - offset) / gain, np.nan)
+        v = self._sign * v
         index = np.clip(np.searchsorted(self._v, v, side="right") - 1, 0, self._u.size - 2)
         y0, y1 = self._v[index], self._v[index + 1]
         lo, hi = np.zeros(v.shape), np.ones(v.shape)
@@ -243,24 +342,27 @@ class SensorCurve:
     # -- serialisation ---------------------------------------------------------------
     def to_dict(self) -> dict:
         """Plain JSON-ready form; :meth:`from_dict` restores it exactly."""
-        return {
-            "name": self.name,
-            "knot_distance_m": self.knot_distance_m.tolist(),
-            "knot_voltage_v": self.knot_voltage_v.tolist(),
-            "foldback_distance_m": self.foldback_distance_m.tolist(),
-            "foldback_voltage_v": self.foldback_voltage_v.tolist(),
-        }
+        data = {"name": self.name, "form": self.form, "unit": self.unit}
+        if self.form == "spline":
+            data.update(knot_distance_m=self.knot_distance_m.tolist(), knot_voltage_v=self.knot_voltage_v.tolist())
+        else:
+            data.update(parameters=list(self.parameters), distance_span_m=list(self.distance_span_m))
+        data.update(foldback_distance_m=self.foldback_distance_m.tolist(),
+                    foldback_voltage_v=self.foldback_voltage_v.tolist())
+        return data
 
     @classmethod
     def from_dict(cls, data: dict) -> "SensorCurve":
-        """Build from :meth:`to_dict`'s form; a missing key is a :class:`SensorModelError`."""
+        """Build from :meth:`to_dict`'s form (a file without ``form`` is a spline); a missing
+        key is a :class:`SensorModelError`."""
         try:
-            return cls(
-                knot_distance_m=data["knot_distance_m"],
-                knot_voltage_v=data["knot_voltage_v"],
-                name=str(data.get("name", "sensor")),
-                foldback_distance_m=data.get("foldback_distance_m", []),
-                foldback_voltage_v=data.get("foldback_voltage_v", []),
-            )
+            form = str(data.get("form", "spline"))
+            common = dict(name=str(data.get("name", "sensor")), unit=str(data.get("unit", "V")),
+                          foldback_distance_m=data.get("foldback_distance_m", []),
+                          foldback_voltage_v=data.get("foldback_voltage_v", []))
+            if form == "spline":
+                return cls(knot_distance_m=data["knot_distance_m"], knot_voltage_v=data["knot_voltage_v"], **common)
+            return cls(knot_distance_m=data["distance_span_m"], form=form, parameters=tuple(data["parameters"]),
+                       **common)
         except (KeyError, TypeError) as exc:
             raise SensorModelError(f"sensor curve description lacks or mistypes {exc}") from exc

@@ -1,0 +1,78 @@
+"""Calibration with defaults over repeated realistic sweeps: branch, curve, noise coverage.
+
+Run on demand:  python benchmarks/bench_calibration.py [--sweeps N] [--samples N]
+For each sensor kind of :mod:`ikf.models.sweeps` (default 40 sweeps of 3,000 samples,
+seeds ``[2026, kind, sweep]``) prints: failures; the detected branch ends against the
+true ones in % of the true branch length (mean, worst, fraction within 5 %); the curve
+error against the true curve in noise stds (median RMS, worst max); the fraction of
+sweeps in which each bin's 95 % CI covers the truth (worst bin, mean over bins, all bins
+at once); the curve forms ``auto`` chose; and the median time per calibration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from ikf.core.errors import CalibrationError
+from ikf.models.calibration import calibrate
+from ikf.models.sweeps import sweep, sweep_models, true_bin_std
+
+
+def measure(kind: str, index: int, sweeps: int, samples: int) -> dict:
+    ends, rms, worst, covered, forms, seconds, failures = [], [], [], [], {}, [], []
+    for r in range(sweeps):
+        sw = sweep(kind, np.random.default_rng([2026, index, r]), samples)
+        start = time.perf_counter()
+        try:
+            found = calibrate(sw.distance_m, sw.reading)
+        except CalibrationError as exc:
+            failures.append(str(exc))
+            continue
+        seconds.append(time.perf_counter() - start)
+        near, far = sw.model.branch_m
+        length = far - near
+        ends.append([(found.branch.near_m - near) / length, (found.branch.far_m - far) / length])
+        d = np.linspace(max(near, found.branch.near_m), min(far, found.branch.far_m), 500)
+        truth = sw.model.clean(d)
+        ratio = np.abs(found.sensor.voltage(d) - truth) / sw.model.noise_std(truth)
+        rms.append(float(np.sqrt(np.mean(ratio ** 2))))
+        worst.append(float(ratio.max()))
+        std = true_bin_std(sw, found.branch[:2], found.sensor, found.table)
+        low, high = found.table.std_ci_v.T
+        covered.append((low <= std) & (std <= high))
+        forms[found.curve.form] = forms.get(found.curve.form, 0) + 1
+    ends, covered = 100 * np.array(ends), np.array(covered)
+    return {"failures": failures, "ends": ends, "rms": rms, "worst": worst, "covered": covered,
+            "forms": forms, "seconds": seconds}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sweeps", type=int, default=40)
+    parser.add_argument("--samples", type=int, default=3000)
+    args = parser.parse_args()
+    print(f"{args.sweeps} sweeps of {args.samples:,} samples per kind, calibrate() with defaults")
+    for index, kind in enumerate(sweep_models()):
+        m = measure(kind, index, args.sweeps, args.samples)
+        e, c = m["ends"], m["covered"]
+        within = np.mean(np.max(np.abs(e), axis=1) <= 5.0)
+        print(f"{kind}: {len(m['failures'])} failed; forms {m['forms']}; "
+              f"{statistics.median(m['seconds']):.2f} s per calibration (median)")
+        print(f"  branch near end {e[:, 0].mean():+.1f} % (worst {np.abs(e[:, 0]).max():.1f}), far end "
+              f"{e[:, 1].mean():+.1f} % (worst {np.abs(e[:, 1]).max():.1f}); both within 5 %: {100 * within:.0f} % "
+              "of sweeps")
+        print(f"  curve error / noise std: RMS median {statistics.median(m['rms']):.2f}, max worst "
+              f"{max(m['worst']):.2f}")
+        per_bin = c.mean(axis=0)
+        print(f"  95 % CI covers the true bin std: per bin {np.array2string(per_bin, precision=2)}; worst bin "
+              f"{per_bin.min():.2f}, mean {c.mean():.3f}, all bins at once {c.all(axis=1).mean():.2f}")
+        for message in m["failures"][:3]:
+            print(f"  failure: {message}")
+
+
+if __name__ == "__main__":
+    main()

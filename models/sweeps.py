@@ -1,0 +1,241 @@
+"""Realistic synthetic calibration sweeps of range sensors, for tests and demonstrations.
+
+A calibration sweep is what a rig records while a target (or the sensor) is driven along
+a line towards and away from a wall: the reference distance and the sensor's reading at
+about 17 Hz. Real sweeps, unlike the uniform-in-voltage samples of
+:mod:`ikf.reports.content`, have
+
+- the sweep starting inside the fold-back region (closer than the curve's peak);
+- a far end where the output flattens into the noise floor (or keeps falling too slowly
+  to tell from the noise);
+- noise of 20-150 mV depending on the model, changing along the curve;
+- 1-3 % heavy-tailed spikes, one-sided (the IR emitter's current bursts) or two-sided;
+- 10-bit ADC quantisation (5 V / 1023 = 4.9 mV steps);
+- non-uniform sample density: the rig speeds up, slows down and stops;
+- a few dropped readings (NaN cells), rows in time order, not sorted by distance.
+
+The curve shapes are the Sharp datasheets' typical white-reflector curves (white 90 %
+Kodak R-27 card, Vcc = 5 V, 25 deg C), far branch and fold-back, as tabulated below; the
+GP2Y0A02YK0F is the built-in curve (:func:`ikf.models.defaults.default_sensor`). Noise
+levels, spike rates and the floor distances are this module's assumptions, chosen within
+what public material reports (noise "< 200 mV", 50-100 mV on knock-offs, spikes one-sided
+and coinciding with the LED pulses). NumPy only; every random draw comes from the
+:class:`numpy.random.Generator` passed in.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from ikf.core.errors import InputValueError
+from ikf.core.sensor import SensorCurve
+
+#: 10-bit ADC over 0-5 V: one step, V.
+ADC_STEP_V = 5.0 / 1023.0
+#: Readings per second of the rig (the public course log the sweeps imitate).
+SAMPLE_RATE_HZ = 17.0
+#: Fraction of readings dropped (NaN cells in the log).
+DROPOUT_FRACTION = 0.003
+
+# Datasheet points (distance m, voltage V), white reflector. Read by pymupdf/raster
+# digitising from the datasheets in zoubworldArduino/ZSharpIR @ a4c6554e, extras/:
+# GP2Y0A21YK0F sheet E4-A00201EN p. 5 Fig. 2 (peak 3.140 V at 5.73 cm);
+# GP2Y0A41SK0F sheet OP13008EN p. 4 (peak 3.033 V at 3.0 cm);
+# GP2Y0A710K0F sheet E4-A00301EN p. 5 Fig. 2 (flat 3.075 V from 50 to 60 cm; the 1.25 m
+# and 1.75 m rows are interpolated linearly in 1/L between plotted vertices).
+GP2Y0A21YK_FAR = ((0.0573, 3.140), (0.06, 3.104), (0.07, 2.937), (0.08, 2.694), (0.09, 2.451),
+                  (0.10, 2.307), (0.15, 1.648), (0.20, 1.310), (0.25, 1.083), (0.30, 0.929),
+                  (0.40, 0.738), (0.50, 0.609), (0.60, 0.515), (0.70, 0.447), (0.80, 0.418))
+GP2Y0A21YK_NEAR = ((0.0009, 0.007), (0.0095, 0.472), (0.0161, 0.941), (0.0237, 1.446),
+                   (0.0308, 1.944), (0.0407, 2.592), (0.0459, 3.009), (0.0473, 3.083))
+GP2Y0A41SK_FAR = ((0.030, 3.033), (0.035, 2.998), (0.040, 2.721), (0.050, 2.336), (0.060, 2.019),
+                  (0.070, 1.763), (0.080, 1.562), (0.090, 1.397), (0.100, 1.268), (0.120, 1.061),
+                  (0.140, 0.928), (0.160, 0.813), (0.180, 0.738), (0.200, 0.659), (0.250, 0.524),
+                  (0.300, 0.426), (0.350, 0.371), (0.400, 0.311))
+GP2Y0A41SK_NEAR = ((0.000, 0.031), (0.005, 1.377), (0.010, 1.852), (0.020, 2.217), (0.025, 2.739))
+GP2Y0A710K_FAR = ((0.60, 3.075), (0.70, 3.012), (0.80, 2.825), (0.90, 2.637), (1.00, 2.487),
+                  (1.25, 2.225), (1.50, 2.050), (1.75, 1.910), (2.00, 1.805), (2.50, 1.659),
+                  (3.00, 1.561), (3.50, 1.500), (4.00, 1.450), (4.50, 1.413), (5.00, 1.401),
+                  (5.50, 1.376))
+GP2Y0A710K_NEAR = ((0.10, 1.561), (0.20, 1.914), (0.30, 2.487), (0.40, 3.012), (0.50, 3.075))
+
+
+class SweepModel(NamedTuple):
+    """One sensor kind as the sweep generator simulates it.
+
+    Attributes
+    ----------
+    name : str
+    curve : SensorCurve
+        The noise-free reading on the valid branch (and the fold-back below it).
+    branch_m : tuple of float
+        The true valid branch ``(near end, far end)``, m: the curve's peak and the floor
+        distance beyond which the reading stays at its value there.
+    sweep_m : tuple of float
+        The span the rig drives over, m.
+    noise : tuple of float
+        Noise std at the near and at the far end of the branch, in the reading's unit;
+        linear in the noise-free reading between them.
+    spike_fraction : float
+    two_sided : bool
+        Spikes in both directions (else upwards only).
+    step : float
+        Quantisation step of the reading (the ADC's 4.9 mV, or the ranger's resolution).
+    """
+
+    name: str
+    curve: SensorCurve
+    branch_m: tuple[float, float]
+    sweep_m: tuple[float, float]
+    noise: tuple[float, float]
+    spike_fraction: float
+    two_sided: bool
+    step: float = ADC_STEP_V
+
+    def clean(self, distance_m) -> np.ndarray:
+        """Noise-free reading at ``distance_m``: the curve, flat beyond the floor distance."""
+        return self.curve.voltage(np.minimum(np.asarray(distance_m, dtype=float), self.branch_m[1]))
+
+    def noise_std(self, clean) -> np.ndarray:
+        """True noise std at each noise-free reading (linear between the branch ends)."""
+        near, far = self.noise
+        v_near, v_far = self.curve.voltage(np.array(self.branch_m))
+        t = np.clip((np.asarray(clean, dtype=float) - v_far) / (v_near - v_far), 0.0, 1.0)
+        return far + t * (near - far)
+
+
+def _datasheet_curve(name: str, far, near) -> SensorCurve:
+    far, near = np.array(far), np.array(near)
+    return SensorCurve(far[:, 0], far[:, 1], name=name, foldback_distance_m=near[:, 0],
+                       foldback_voltage_v=near[:, 1])
+
+
+def sweep_models() -> dict[str, SweepModel]:
+    """The sensor kinds the generator knows, by name."""
+    from ikf.models.defaults import default_sensor
+
+    return {
+        "GP2Y0A02YK0F": SweepModel("GP2Y0A02YK0F", default_sensor(), (0.1522, 1.50), (0.07, 2.0),
+                                   (0.025, 0.045), 0.01, False),
+        "GP2Y0A21YK": SweepModel("GP2Y0A21YK", _datasheet_curve("GP2Y0A21YK0F datasheet", GP2Y0A21YK_FAR,
+                                                                GP2Y0A21YK_NEAR),
+                                 (0.0573, 0.80), (0.03, 1.30), (0.040, 0.025), 0.02, False),
+        "GP2Y0A41SK": SweepModel("GP2Y0A41SK", _datasheet_curve("GP2Y0A41SK0F datasheet", GP2Y0A41SK_FAR,
+                                                                GP2Y0A41SK_NEAR),
+                                 (0.030, 0.35), (0.015, 0.55), (0.060, 0.030), 0.03, True),
+        # As in the public log the issue describes, the unit's output stops falling well
+        # inside the datasheet's 5.5 m (here at 3 m), in 110-140 mV of noise.
+        "GP2Y0A710K0F": SweepModel("GP2Y0A710K0F", _datasheet_curve("GP2Y0A710K0F datasheet", GP2Y0A710K_FAR,
+                                                                    GP2Y0A710K_NEAR),
+                                   (0.60, 3.00), (0.30, 3.60), (0.110, 0.140), 0.015, False),
+        # An echo ranger reporting metres (1 mm resolution): 1.2 % speed-of-sound scale
+        # error and 6 mm offset; below 12 cm it reads its minimum, beyond 3 m its maximum.
+        "ultrasonic": SweepModel("ultrasonic", SensorCurve.linear(1.012, 0.006, (0.12, 3.0), unit="m",
+                                                                  foldback_distance_m=[0.0, 0.119],
+                                                                  foldback_voltage_v=[0.127, 0.127]),
+                                 (0.12, 3.0), (0.05, 3.30), (0.0035, 0.015), 0.02, True, 0.001),
+    }
+
+
+def rig_track(n: int, span_m: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+    """Reference distances (m) of ``n`` readings at 17 Hz of a rig driving back and forth.
+
+    About 1.5 passes over ``span_m``; the speed changes every few seconds (0.2-2 times
+    its mean) and the rig stops now and then, so the density of samples along the span
+    is far from uniform.
+    """
+    lo, hi = span_m
+    dt = 1.0 / SAMPLE_RATE_HZ
+    speed = np.empty(n)
+    k = 0
+    while k < n:
+        length = int(rng.integers(10, 80))
+        speed[k:k + length] = 0.0 if rng.random() < 0.15 else rng.uniform(0.2, 2.0)
+        k += length
+    travel = np.cumsum(speed) * dt
+    travel *= 3.0 * (hi - lo) / travel[-1]  # 1.5 round trips in all
+    phase = np.mod(travel, 2.0 * (hi - lo))
+    return lo + np.where(phase <= hi - lo, phase, 2.0 * (hi - lo) - phase)
+
+
+class Sweep(NamedTuple):
+    """One synthetic calibration sweep, rows in time order.
+
+    Attributes
+    ----------
+    distance_m : ndarray, shape (n,)
+        Reference distances, m.
+    reading : ndarray, shape (n,)
+        The sensor's readings (V, or m for the ranger), quantised; NaN where dropped.
+    clean : ndarray, shape (n,)
+        Noise-free readings.
+    std : ndarray, shape (n,)
+        True noise std of each reading (before quantisation).
+    spike : ndarray of bool, shape (n,)
+        Which readings carry a spike.
+    model : SweepModel
+    """
+
+    distance_m: np.ndarray
+    reading: np.ndarray
+    clean: np.ndarray
+    std: np.ndarray
+    spike: np.ndarray
+    model: SweepModel
+
+
+def sweep(kind: str, rng: np.random.Generator, n: int = 3000) -> Sweep:
+    """A calibration sweep of sensor ``kind`` (a key of :func:`sweep_models`).
+
+    Parameters
+    ----------
+    kind : str
+    rng : numpy.random.Generator
+    n : int
+        Number of readings.
+
+    Returns
+    -------
+    Sweep
+    """
+    models = sweep_models()
+    if kind not in models:
+        raise InputValueError(f"unknown sensor kind {kind!r}; known: {', '.join(models)}")
+    model = models[kind]
+    distance = rig_track(n, model.sweep_m, rng)
+    clean = model.clean(distance)
+    std = model.noise_std(clean)
+    reading = clean + std * rng.standard_normal(n)
+    spike = rng.random(n) < model.spike_fraction
+    # Heavy-tailed spike sizes: 6 noise stds and up, with a Student-t (1.5 dof) tail.
+    size = std[spike] * (6.0 + 4.0 * np.abs(rng.standard_t(1.5, spike.sum())))
+    sign = np.where(rng.random(spike.sum()) < 0.5, -1.0, 1.0) if model.two_sided else 1.0
+    reading[spike] += sign * size
+    # The ADC clips at its rails; the ranger reports 0 to 4 m.
+    reading = np.clip(reading, 0.0, 5.0 if model.step == ADC_STEP_V else 4.0)
+    reading = np.round(reading / model.step) * model.step
+    reading[rng.random(n) < DROPOUT_FRACTION] = np.nan
+    return Sweep(distance, reading, clean, std, spike, model)
+
+
+def true_bin_std(sw: Sweep, branch_m, sensor: SensorCurve, table) -> np.ndarray:
+    """The truth a calibration's per-bin std estimates, from the generator's own noise.
+
+    Each bin's RMS of the true noise std of its non-spike samples, with the quantisation's
+    ``step^2 / 12``, the samples binned as calibration bins them: on ``branch_m`` by the
+    fitted ``sensor``'s noise-free reading into ``table``'s bins.
+
+    Returns
+    -------
+    ndarray, shape (table.n_bins,)
+        In the reading's unit; NaN for a bin without samples.
+    """
+    ok = np.isfinite(sw.reading) & ~sw.spike
+    d = sw.distance_m[ok]
+    on = (d >= branch_m[0]) & (d <= branch_m[1])
+    index = np.where(on, table.bin_index(sensor.voltage(d)), -1)
+    variance = sw.std[ok] ** 2 + sw.model.step ** 2 / 12.0
+    return np.array([np.sqrt(variance[index == k].mean()) if np.any(index == k) else np.nan
+                     for k in range(table.n_bins)])

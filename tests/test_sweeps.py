@@ -1,0 +1,149 @@
+"""Realistic synthetic sweeps (ikf.models.sweeps) and calibration with defaults on each kind.
+
+The oracle is the generator itself: the true branch, the noise-free curve and each
+sample's true noise std. A longer coverage measurement is ``benchmarks/bench_calibration.py``.
+"""
+
+import re
+
+import numpy as np
+import pytest
+
+from ikf.core.errors import CalibrationError, InputValueError
+from ikf.models.calibration import calibrate
+from ikf.models.sweeps import ADC_STEP_V, sweep, sweep_models, true_bin_std
+
+KINDS = list(sweep_models())
+#: Sweeps per kind behind the coverage figure (a few seconds in all).
+REPEATS = 4
+
+
+@pytest.fixture(scope="module")
+def calibrated():
+    """``{kind: [(sweep, calibration with defaults), ...]}`` over REPEATS seeds each."""
+    out = {}
+    for i, kind in enumerate(KINDS):
+        runs = []
+        for r in range(REPEATS):
+            sw = sweep(kind, np.random.default_rng([9, i, r]))
+            runs.append((sw, calibrate(sw.distance_m, sw.reading)))
+        out[kind] = runs
+    return out
+
+
+def test_sweeps_look_like_real_logs():
+    for i, kind in enumerate(KINDS):
+        sw = sweep(kind, np.random.default_rng([1, i]))
+        model = sw.model
+        assert 2000 <= sw.distance_m.size <= 5000
+        near, far = model.branch_m
+        assert sw.distance_m.min() < near  # starts inside the fold-back / dead zone
+        # Rows in time order: the rig goes back and forth and stops (repeated distances).
+        assert np.sum(np.diff(np.sign(np.diff(sw.distance_m))) != 0) >= 2
+        assert np.unique(sw.distance_m).size < 0.97 * sw.distance_m.size
+        finite = np.isfinite(sw.reading)
+        assert 0 < np.sum(~finite) < 0.02 * finite.size
+        steps = sw.reading[finite] / model.step
+        np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+        f, n = model.spike_fraction, sw.spike.size
+        assert 0.01 <= f <= 0.03 and abs(sw.spike.mean() - f) <= 4 * np.sqrt(f * (1 - f) / n)
+        if model.step == ADC_STEP_V:
+            assert 0.020 <= sw.std.min() and sw.std.max() <= 0.150
+        # The far end: beyond the floor (or the end of the track) the reading stays put.
+        beyond = sw.distance_m > far
+        if beyond.any():
+            assert np.ptp(sw.clean[beyond]) == 0.0
+    one_sided = sweep("GP2Y0A21YK", np.random.default_rng(2))
+    spikes = one_sided.reading[one_sided.spike] - one_sided.clean[one_sided.spike]
+    assert np.all(spikes[np.isfinite(spikes)] > 0)
+    two_sided = sweep("GP2Y0A41SK", np.random.default_rng(2))
+    spikes = two_sided.reading[two_sided.spike] - two_sided.clean[two_sided.spike]
+    assert (spikes > 0).any() and (spikes < 0).any()
+
+
+def test_sweeps_come_from_the_generator_given():
+    a = sweep("ultrasonic", np.random.default_rng(5))
+    b = sweep("ultrasonic", np.random.default_rng(5))
+    c = sweep("ultrasonic", np.random.default_rng(6))
+    np.testing.assert_array_equal(a.reading, b.reading)
+    assert not np.array_equal(a.distance_m, c.distance_m)
+    with pytest.raises(InputValueError, match="unknown sensor kind 'GP2D12'"):
+        sweep("GP2D12", np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_defaults_find_the_branch_and_fit_the_curve_within_its_noise(calibrated, kind):
+    within = []
+    for sw, found in calibrated[kind]:
+        near, far = sw.model.branch_m
+        length = far - near
+        error = max(abs(found.branch.near_m - near), abs(found.branch.far_m - far)) / length
+        assert error <= 0.10, (found.branch, sw.model.branch_m)
+        within.append(error <= 0.05)
+        # The curve within its noise where both the detected and the true branch hold:
+        # RMS under a third of the noise std, nowhere beyond 1.5 of it (the worst is the peak).
+        d = np.linspace(max(near, found.branch.near_m), min(far, found.branch.far_m), 500)
+        truth = sw.model.clean(d)
+        ratio = np.abs(found.sensor.voltage(d) - truth) / sw.model.noise_std(truth)
+        assert np.sqrt(np.mean(ratio ** 2)) <= 1 / 3 and ratio.max() <= 1.5, ratio.max()
+        assert found.sensor_kind == ("linear" if kind == "ultrasonic" else "ir")
+        assert found.outliers_rejected <= 1.5 * sw.spike.sum()
+    # Both ends within 5 % of the true branch's length in most sweeps (measured over many
+    # in benchmarks/bench_calibration.py).
+    assert np.mean(within) >= 0.75, within
+
+
+def test_bin_std_ci_covers_the_truth_over_repeated_sweeps(calibrated):
+    covered = []
+    for kind in KINDS:
+        for sw, found in calibrated[kind]:
+            truth = true_bin_std(sw, found.branch[:2], found.sensor, found.table)
+            low, high = found.table.std_ci_v.T
+            covered.append((low <= truth) & (truth <= high))
+    coverage = np.mean(covered)
+    # Nominal 95 %; with 200 bin-sweeps a binomial standard error is 1.5 points.
+    assert coverage >= 0.90, coverage
+
+
+def test_continuous_noise_fit_follows_the_true_noise(calibrated):
+    for kind in ("GP2Y0A21YK", "GP2Y0A710K0F", "ultrasonic"):
+        sw, found = calibrated[kind][0]
+        fit = found.table.continuous
+        d = np.linspace(found.branch.near_m, found.branch.far_m, 200)
+        clean = found.sensor.voltage(d)
+        x = d if fit.variable == "distance" else clean
+        truth = np.sqrt(sw.model.noise_std(sw.model.clean(d)) ** 2 + sw.model.step ** 2 / 12.0)
+        assert np.all(np.abs(fit.std(x) / truth - 1.0) < 0.2), kind
+
+
+def test_a_truly_sparse_bin_is_still_named():
+    sw = sweep("GP2Y0A710K0F", np.random.default_rng(3))
+    assert calibrate(sw.distance_m, sw.reading, bins=5, bins_by="width").bins_by == "width"
+    gap = (sw.distance_m > 1.3) & (sw.distance_m < 1.9)  # the rig never stood there
+    distance, reading = sw.distance_m[~gap], sw.reading[~gap]
+    with pytest.raises(CalibrationError, match=r"too few samples \(--min-count 30\): bin") as info:
+        calibrate(distance, reading, bins=5, bins_by="width")
+    # The named bins lie where the samples are missing (V(1.9 m) .. V(1.3 m) on the true curve).
+    v_lo, v_hi = sw.model.clean(np.array([1.9, 1.3]))
+    named = re.findall(r"bin \d+ \((\d\.\d+)-(\d\.\d+) V\)", str(info.value))
+    assert named
+    for lo, hi in named:
+        assert float(hi) > v_lo and float(lo) < v_hi
+    assert "--bins-by count" in str(info.value)
+    # By default the bins fall back to equal counts, and say so.
+    assert calibrate(distance, reading, bins=5).bins_by == "count"
+    # Too few samples in all is an error whatever the bins.
+    few = np.arange(sw.reading.size) < 250
+    with pytest.raises(CalibrationError, match=r"bin \d+ \(.* V\) has \d+ samples"):
+        calibrate(sw.distance_m[few], sw.reading[few])
+
+
+def test_row_order_and_nan_cells_do_not_matter():
+    sw = sweep("GP2Y0A41SK", np.random.default_rng(4))
+    found = calibrate(sw.distance_m, sw.reading)
+    order = np.random.default_rng(0).permutation(sw.distance_m.size)
+    shuffled = calibrate(sw.distance_m[order], sw.reading[order])
+    assert found.samples_not_finite == np.sum(~np.isfinite(sw.reading)) == shuffled.samples_not_finite
+    assert shuffled.branch.near_m == pytest.approx(found.branch.near_m, rel=0.05)
+    assert shuffled.branch.far_m == pytest.approx(found.branch.far_m, rel=0.05)
+    np.testing.assert_allclose(shuffled.table.std_v, found.table.std_v, rtol=0.1)
