@@ -29,7 +29,9 @@ from ikf.core.sensor import SensorCurve
 from ikf.text import NUMBER, parse_number
 
 MODEL_FORMAT = "ikf-sensor-model"
-MODEL_VERSION = 1
+#: 2 added the curve form (sharp, linear) and the continuous noise fit; version 1 files
+#: (spline curves, step-function noise) still load.
+MODEL_VERSION = 2
 
 
 class Columns(NamedTuple):
@@ -317,7 +319,10 @@ def write_columns(path, columns: dict[str, np.ndarray]) -> Path:
 
 
 def model_to_json(sensor: SensorCurve, table: NoiseTable, extra: dict | None = None) -> str:
-    """The sensor model file: curve and noise table in one JSON document."""
+    """The sensor model file: curve (form and parameters, valid branch) and noise table
+    (bins, per-bin figures, continuous fit) in one JSON document; ``extra`` adds sections
+    (``ikf calibrate`` adds ``"calibration"``: sensor kind, the branch search, sample
+    counts, spike fractions and the command)."""
     document = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
                 "sensor": sensor.to_dict(), "noise_table": table.to_dict()}
     if extra:
@@ -362,8 +367,8 @@ def check_model_document(path, document) -> None:
     if not isinstance(document, dict) or document.get("format") != MODEL_FORMAT:
         raise NoiseTableError(f"{path}: not an ikf sensor model (expected \"format\": \"{MODEL_FORMAT}\")")
     version = document.get("version")
-    if type(version) is not int or version != MODEL_VERSION:
-        raise NoiseTableError(f"{path}: \"version\" is {json.dumps(version)}; this ikf reads version "
+    if type(version) is not int or not 1 <= version <= MODEL_VERSION:
+        raise NoiseTableError(f"{path}: \"version\" is {json.dumps(version)}; this ikf reads versions 1 to "
                               f"{MODEL_VERSION} (write it again with this ikf's `ikf calibrate`)")
     for section in ("sensor", "noise_table"):
         if section not in document:
