@@ -1,12 +1,16 @@
 """Whole filter passes: :func:`filter_pass` runs :func:`ikf.core.kalman.step` over a log.
 
 The pass is compiled with Numba (the same step functions, compiled and inlined; the loop
-cached on disk) and falls back to plain Python where Numba cannot be imported; the
-results are identical. :func:`paper_filter` keeps the paper's own notation reachable.
+cached on disk, keyed by the code it compiles); ``compiled=False`` runs the same loop in
+plain Python, with identical results (the tests hold them equal). :func:`paper_filter`
+keeps the paper's own notation reachable.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -132,19 +136,41 @@ def _jit(numba, fn, cache=False, **compiled_helpers):
     return numba.njit(cache=True)(rebound) if cache else numba.njit(inline="always")(rebound)
 
 
+def _cache_dir(numba) -> str:
+    """Where the compiled loop is cached: a folder named by a digest of the code it compiles.
+
+    Numba keys its disk cache on the decorated function's own file only, so a change to
+    :mod:`ikf.core.kalman` alone (the step it inlines) would load a stale loop; a folder per
+    digest of both sources (and of Numba's version) cannot. Under ``NUMBA_CACHE_DIR`` if
+    set, else beside this module if writable, else in the user's cache folder.
+    """
+    from ikf.core import kalman
+
+    digest = hashlib.sha256(numba.__version__.encode())
+    for module_file in (kalman.__file__, __file__):
+        digest.update(Path(module_file).read_bytes())
+    here = Path(__file__).parent / "__pycache__"
+    base = os.environ.get("NUMBA_CACHE_DIR") or (
+        str(here) if os.access(here if here.exists() else here.parent, os.W_OK)
+        else str(Path.home() / ".cache" / "ikf"))
+    return os.path.join(base, f"ikf-numba-{digest.hexdigest()[:16]}")
+
+
 def _loop():
-    """The compiled pass (built once, on first use) or, without Numba, the Python one."""
+    """The compiled pass, built once per process on first use (cached on disk across processes)."""
     global _compiled_loop
     if _compiled_loop is None:
+        import numba
+
+        step_jit = _jit(numba, step, predict=_jit(numba, predict), update=_jit(numba, update))
+        r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
+        saved = numba.config.CACHE_DIR
+        numba.config.CACHE_DIR = _cache_dir(numba)  # read when the dispatcher is made
         try:
-            import numba
-        except ImportError:  # Numba is optional: the same loop runs uncompiled
-            _compiled_loop = _filter_loop
-        else:
-            step_jit = _jit(numba, step, predict=_jit(numba, predict), update=_jit(numba, update))
-            r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
             _compiled_loop = _jit(numba, _filter_loop, cache=True, step=step_jit, step_r=r_jit,
                                   screen=_jit(numba, screen))
+        finally:
+            numba.config.CACHE_DIR = saved
     return _compiled_loop
 
 

@@ -27,7 +27,6 @@ flattens into its noise, and heavy-tailed spikes. With defaults only, the fit
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np

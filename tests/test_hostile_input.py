@@ -241,7 +241,7 @@ def test_cells_and_headers_are_read_strictly(capsys, tmp_path, edit, message):
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda d: d.update(version=99), r'"version" is 99; this ikf reads version 1'),
+    (lambda d: d.update(version=99), r'"version" is 99; this ikf reads versions 1 to'),
     (lambda d: d.update(version=True), r'"version" is true'),
     (lambda d: d.pop("version"), r'"version" is null'),
     (lambda d: d.update(sensor="x"), r'"sensor" must be an object \{\.\.\.\}, got "x"'),
@@ -445,7 +445,8 @@ def test_calibration_and_replay_problems_name_the_file_and_line(capsys, tmp_path
     assert_one_line_error(code, err, re.escape(f"{samples}, line 52: column 'd' holds '-0.5'; it must be > 0"))
     samples.write_text("d,v\n" + "".join(f"{20 + 0.1 * k},{1.0 + 0.001 * k}\n" for k in range(50)))
     code, _, err = run_cli(capsys, "calibrate", samples, "--distance", "d", "--voltage", "v", "-o", tmp_path / "m.json")
-    assert_one_line_error(code, err, re.escape(f"{samples}: distance values up to 24.9 look like centimetres"))
+    # (judged on the typical, 90th-percentile value: a few sentinel rows must not decide)
+    assert_one_line_error(code, err, re.escape(f"{samples}: distance values up to ") + r"2\d\.\d+ look like centimetres")
     log = tmp_path / "mv.csv"
     log.write_text(_scaled(log_text, 2, 1000.0))
     code, _, err = run_cli(capsys, "run", log, *RUN)
