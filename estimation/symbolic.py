@@ -1,20 +1,10 @@
-"""The indirect Kalman filter written once in CasADi: step, Riccati map, steady state, C code.
+"""The indirect Kalman filter written once in CasADi: step, Riccati map, derivatives, C code.
 
-This is the only module that imports CasADi. It states the filter symbolically, for two
-error models of the dead-reckoned position, with the noise variances and the sampling
-time as symbols:
-
-``"random-walk"`` (the paper's model, one state, the error ``e`` in m)
-    .. math:: e_{k+1} = e_k + w_k, \\quad \\operatorname{var} w = Q, \\qquad z_k = e_k + v_k,
-              \\quad \\operatorname{var} v = R.
-
-``"drift"`` (two states: the error ``e`` in m and the odometry's velocity bias ``b`` in
-m/s, so dead reckoning drifts)
-    .. math:: e_{k+1} = e_k + \\Delta t\\, b_k + w_{e,k}, \\quad b_{k+1} = b_k + w_{b,k},
-              \\quad z_k = e_k + v_k,
-
-    with :math:`\\operatorname{var} w_e = Q` (m^2) and :math:`\\operatorname{var} w_b =
-    Q_b` ((m/s)^2).
+This is the only module that imports CasADi. It states the filter symbolically, for the
+two error models of :mod:`ikf.estimation.model` (the random walk of the paper and the
+drift model with a velocity-bias state; their matrices come from
+:func:`ikf.estimation.model.model_matrices`), with the noise variances and the sampling
+time as symbols.
 
 With :math:`F`, :math:`H = [1, 0, ...]` and :math:`Q_m = \\operatorname{diag}(Q, Q_b)` the
 update and prediction are the textbook ones,
@@ -24,20 +14,19 @@ update and prediction are the textbook ones,
     P^+ = (I - K H) P, \\qquad x^-_{k+1} = F x^+_k, \\quad P^-_{k+1} = F P^+_k F^T + Q_m,
 
 which for the random walk are exactly :func:`ikf.core.kalman.step` (tests check it to
-1e-12). Every other symbolic object here (the Riccati map, its steady state, the
-sensitivities, the generated C step) is built by composing these two functions.
+1e-12). Every other symbolic object here (the Riccati map, its partial derivatives, the
+generated C step) is built by composing these two functions.
 
-Steady state: the prior covariance solves the filtering DARE
-:math:`P = F (P - P H^T S^{-1} H P) F^T + Q_m`. For the random walk it has the closed form
-:math:`P^- = (Q + \\sqrt{Q^2 + 4 Q R}) / 2`; otherwise it is found by a CasADi Newton
-root finder on the scaled unknowns (covariances of the drift model span many decades).
-CasADi's automatic differentiation through either (through the root finder by the
-implicit function theorem) gives the sensitivities of P and K to R, Q and Q_b.
+The steady state itself (the filtering DARE :math:`P = F (P - P H^T S^{-1} H P) F^T + Q_m`)
+is solved in :mod:`ikf.estimation.steady_state` (closed form for the random walk,
+``scipy.linalg.solve_discrete_are`` otherwise); its sensitivities come from the implicit
+function theorem there, with the partial derivatives of one covariance cycle from
+:func:`cycle_partials` here (CasADi's automatic differentiation). This module never imports
+:mod:`ikf.estimation.steady_state`.
 """
 
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 from pathlib import Path
 from typing import NamedTuple
@@ -45,18 +34,11 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
-from ikf.estimation.steady_state import check_model, model_matrices
 from ikf.core.errors import ModelError
+from ikf.estimation.model import model_matrices, n_states
 
-#: State names (and units) of each model.
-STATES = {"random-walk": ("e [m]",), "drift": ("e [m]", "b [m/s]")}
-#: Order of the parameter vector ``theta`` of the steady-state functions.
+#: Order of the parameter vector ``theta`` of :func:`cycle_partials` and the steady state.
 THETA = ("r", "q", "q_bias", "dt")
-
-
-def n_states(model: str) -> int:
-    """Number of states of ``model`` (1 or 2)."""
-    return len(STATES[check_model(model)])
 
 
 class SymbolicFilter(NamedTuple):
@@ -123,125 +105,74 @@ def symbolic_filter(model: str = "random-walk") -> SymbolicFilter:
     return SymbolicFilter(model, n, update, predict, step, riccati)
 
 
-# -- steady state --------------------------------------------------------------------
-def _vech(M):
-    """The lower triangle of a symmetric ``(n, n)`` matrix, column by column: a CasADi
-    column for a CasADi matrix, else a NumPy vector of length ``n (n + 1) / 2``."""
-    n = M.shape[0]
-    entries = [M[i, j] for j in range(n) for i in range(j, n)]
-    return ca.vertcat(*entries) if isinstance(M, (ca.SX, ca.MX)) else np.array(entries, dtype=float)
+# -- partial derivatives for the steady state ------------------------------------------
+class CyclePartials(NamedTuple):
+    """Partial derivatives of one covariance cycle and of the update at a point (NumPy).
 
+    With ``theta = (r, q, q_bias, dt)`` and matrices vectorised column-major (``vec``):
 
-def _unvech(v, n: int):
-    """The symmetric ``(n, n)`` matrix of :func:`_vech`'s vector (CasADi in, CasADi out; else NumPy)."""
-    rows = [[None] * n for _ in range(n)]
-    k = 0
-    for j in range(n):
-        for i in range(j, n):
-            rows[i][j] = rows[j][i] = v[k]
-            k += 1
-    return ca.blockcat(rows) if isinstance(v, (ca.SX, ca.MX)) else np.array(rows, dtype=float)
-
-
-class SteadyStateFunctions(NamedTuple):
-    """CasADi functions of the steady state of one model (see :func:`steady_state_functions`).
-
-    ``solve(theta, guess, scale) -> (p_prior_vech, residual)`` with ``theta = (r, q,
-    q_bias, dt)``; ``derive(theta, p_prior_vech) -> (P_prior, P_post, gain, S, dK/dtheta,
-    dPprior/dtheta, dPpost/dtheta)`` where the derivatives are of the column-major
-    vectorised matrices, shape ``(n*n, 4)`` and ``(n, 4)`` for the gain. ``derive`` is
-    evaluated at the solution but differentiates the *solution map* theta -> P (closed
-    form or root finder), not the point.
+    Attributes
+    ----------
+    gain : ndarray, shape (n,)
+    p_post : ndarray, shape (n, n)
+    innovation_variance : float
+    dcycle_dp : ndarray, shape (n*n, n*n)
+        :math:`\\partial\\, \\mathrm{vec}\\, \\mathcal{R}(P) / \\partial\\, \\mathrm{vec}\\, P` of the
+        Riccati map :attr:`SymbolicFilter.riccati`; equals :math:`\\bar A \\otimes \\bar A`
+        with :math:`\\bar A = F (I - K H)` (tests check it).
+    dcycle_dtheta : ndarray, shape (n*n, 4)
+    dgain_dp, dgain_dtheta : ndarray, shapes (n, n*n), (n, 4)
+    dpost_dp, dpost_dtheta : ndarray, shapes (n*n, n*n), (n*n, 4)
     """
 
-    method: str
-    solve: ca.Function | None
-    derive: ca.Function
+    gain: np.ndarray
+    p_post: np.ndarray
+    innovation_variance: float
+    dcycle_dp: np.ndarray
+    dcycle_dtheta: np.ndarray
+    dgain_dp: np.ndarray
+    dgain_dtheta: np.ndarray
+    dpost_dp: np.ndarray
+    dpost_dtheta: np.ndarray
 
 
 @lru_cache(maxsize=None)
-def steady_state_functions(model: str = "random-walk", method: str | None = None) -> SteadyStateFunctions:
-    """Steady-state solution map and its derivatives as CasADi functions.
+def _partials_function(model: str) -> ca.Function:
+    f = symbolic_filter(model)
+    n = f.n
+    P, theta = ca.SX.sym("P", n, n), ca.SX.sym("theta", 4)
+    r, q, qb, dt = (theta[i] for i in range(4))
+    cycle = ca.vec(f.riccati(P, r, q, qb, dt))
+    _, p_post, gain, _, s = f.update(ca.SX.zeros(n), P, 0, r)
+    post = ca.vec(p_post)
+    return ca.Function("ikf_cycle_partials", [P, theta],
+                       [gain, p_post, s, ca.jacobian(cycle, P), ca.jacobian(cycle, theta),
+                        ca.jacobian(gain, P), ca.jacobian(gain, theta), ca.jacobian(post, P),
+                        ca.jacobian(post, theta)])
+
+
+def cycle_partials(model: str, p_prior, theta) -> CyclePartials:
+    """CasADi's partial derivatives of the covariance cycle and the update at ``p_prior``.
+
+    These are what the implicit function theorem needs to differentiate the steady state
+    (:mod:`ikf.estimation.steady_state` does that with a discrete Lyapunov solve): the
+    fixed point :math:`P = \\mathcal{R}(P, \\theta)` gives :math:`dP = \\bar A\\, dP\\,
+    \\bar A^T + \\partial_\\theta \\mathcal{R}\\, d\\theta`.
 
     Parameters
     ----------
     model : {"random-walk", "drift"}
-    method : {"closed-form", "rootfinder"}, optional
-        Default: the closed form for the random walk (the only model that has one), the
-        root finder otherwise. The root finder works for the random walk too (tests
-        compare the two).
+    p_prior : array_like, shape (n, n)
+    theta : sequence of 4 floats
+        ``(r, q, q_bias, dt)``.
     """
-    f = symbolic_filter(model)
-    n = f.n
-    method = method or ("closed-form" if model == "random-walk" else "rootfinder")
-    if method == "closed-form" and model != "random-walk":
-        raise ModelError(f"the {model} model's Riccati equation has no closed form here; use the root finder")
-    if method not in ("closed-form", "rootfinder"):
-        raise ModelError(f"unknown steady-state method {method!r}")
-    theta = ca.SX.sym("theta", 4)
-    r, q, qb, dt = (theta[i] for i in range(4))
-    m = n * (n + 1) // 2
-
-    if method == "closed-form":
-        # Positive root of P^2 - Q P - Q R = 0 (the scalar DARE).
-        p_map = (q + ca.sqrt(q * q + 4 * q * r)) / 2
-        solve = None
-    else:
-        # Newton on y with P = scale .* y, residual scaled alike: unscaled, the Jacobian
-        # mixes entries from 1e-12 to 1e-5 and Newton diverges from ordinary guesses.
-        y, scale = ca.SX.sym("y", m), ca.SX.sym("scale", m)
-        p_sym = _unvech(y * scale, n)
-        residual = (_vech(f.riccati(p_sym, r, q, qb, dt)) - y * scale) / scale
-        g = ca.Function("dare_residual", [y, ca.vertcat(theta, scale)], [residual])
-        finder = ca.rootfinder("dare", "newton", g, {"abstol": 1e-15, "abstolStep": 1e-16,
-                                                     "max_iter": 100, "error_on_fail": False,
-                                                     "show_eval_warnings": False})
-        guess = ca.SX.sym("guess", m)
-        y_sol = finder(guess / scale, ca.vertcat(theta, scale))
-        solve = ca.Function("dare_solve", [theta, guess, scale], [y_sol * scale, g(y_sol, ca.vertcat(theta, scale))],
-                            ["theta", "guess", "scale"], ["p_prior", "residual"])
-        # The same expression is the derivative map: ``derive`` is called with the
-        # solution as the guess, and AD differentiates theta -> P through the root
-        # finder by the implicit function theorem.
-        p_map = y_sol * scale
-
-    p_prior = _unvech(p_map, n) if method == "rootfinder" else p_map
-    _, p_post, gain, _, s = f.update(ca.SX.zeros(n), p_prior, 0, r)
-    inputs = [theta] if method == "closed-form" else [theta, guess, scale]
-    outs = [p_prior, p_post, gain, s,
-            ca.jacobian(ca.vec(gain), theta), ca.jacobian(ca.vec(p_prior), theta),
-            ca.jacobian(ca.vec(p_post), theta)]
-    derive = ca.Function("dare_derive", inputs, outs)
-    return SteadyStateFunctions(method, solve, derive)
-
-
-class SteadyState(NamedTuple):
-    """Steady state of one model for one R (NumPy, SI units).
-
-    Attributes
-    ----------
-    p_prior, p_post : ndarray, shape (n, n)
-        Steady prior and posterior covariance (m^2; bias entries m^2/s and (m/s)^2).
-    gain : ndarray, shape (n,)
-        Kalman gain (filter form, applied to the innovation at the same step).
-    innovation_variance : float
-        ``H P- H^T + R``, m^2.
-    dgain, dp_prior, dp_post : ndarray, shapes (n, 4), (n, n, 4), (n, n, 4)
-        Derivatives with respect to ``theta = (r, q, q_bias, dt)``.
-    method : str
-    residual : float
-        Largest scaled residual of the DARE (0 for the closed form).
-    """
-
-    p_prior: np.ndarray
-    p_post: np.ndarray
-    gain: np.ndarray
-    innovation_variance: float
-    dgain: np.ndarray
-    dp_prior: np.ndarray
-    dp_post: np.ndarray
-    method: str
-    residual: float
+    n = n_states(model)
+    out = [np.asarray(v, dtype=float) for v in _partials_function(model)(
+        np.asarray(p_prior, dtype=float).reshape(n, n), np.asarray(theta, dtype=float))]
+    gain, p_post, s, dc_dp, dc_dth, dk_dp, dk_dth, dpo_dp, dpo_dth = out
+    return CyclePartials(gain.reshape(n), p_post.reshape(n, n), float(s.ravel()[0]), dc_dp.reshape(n * n, n * n),
+                         dc_dth.reshape(n * n, 4), dk_dp.reshape(n, n * n), dk_dth.reshape(n, 4),
+                         dpo_dp.reshape(n * n, n * n), dpo_dth.reshape(n * n, 4))
 
 
 def riccati_iterate(model: str, p0, theta, steps: int) -> np.ndarray:
@@ -265,73 +196,6 @@ def riccati_iterate(model: str, p0, theta, steps: int) -> np.ndarray:
     out = np.asarray(cycle.mapaccum(int(steps))(np.asarray(p0, dtype=float).reshape(f.n, f.n)))
     seq = out.reshape(f.n, int(steps), f.n).transpose(1, 0, 2) if f.n > 1 else out.reshape(int(steps), 1, 1)
     return np.concatenate([np.asarray(p0, dtype=float).reshape(1, f.n, f.n), seq])
-
-
-def solve_steady_state(model: str, r: float, q: float, q_bias: float = 0.0, dt: float = 0.01,
-                       method: str | None = None) -> SteadyState:
-    """The DARE's stabilising solution and its sensitivities for one R (no input checks;
-    :func:`ikf.estimation.steady_state.steady_state` is the checked entry point).
-
-    Raises
-    ------
-    ModelError
-        If the root finder does not converge to a positive-definite, stabilising solution.
-    """
-    fns = steady_state_functions(model, method)
-    theta = np.array([r, q, q_bias, dt], dtype=float)
-    n = n_states(model)
-    if fns.method == "closed-form":
-        args = [theta]
-        residual = 0.0
-    else:
-        # Newton from a few Riccati cycles started at Q_m (any PSD start iterates to the
-        # stabilising solution, so enough cycles put Newton in its basin); a root that is
-        # not positive definite and stabilising is rejected and the start moved closer.
-        F, H, Qm = model_matrices(model, q, q_bias, dt)
-        p_vech, residual = None, math.inf
-        for cycles in (20, 200, 2000, 20000):
-            start = riccati_iterate(model, Qm, theta, cycles)[-1]
-            candidate = _vech(start)
-            if not np.all(np.isfinite(candidate)):
-                break
-            for _ in range(2):  # solve, then polish with the solution's own scale
-                scale = _scale_of(candidate, n)
-                sol, res = fns.solve(theta, candidate, scale)
-                candidate = np.asarray(sol, dtype=float).ravel()
-                if not np.all(np.isfinite(candidate)):
-                    break
-            if np.all(np.isfinite(candidate)) and _stabilising(candidate, F, H, r, n):
-                p_vech, residual = candidate, float(np.max(np.abs(np.asarray(res))))
-                break
-        if p_vech is None or residual > 1e-9:
-            raise ModelError(f"the Riccati equation's root finder found no stabilising solution for "
-                             f"R = {r:.4g} m^2, Q = {q:.4g} m^2, Q_b = {q_bias:.4g} (m/s)^2, dt = {dt:.4g} s")
-        args = [theta, p_vech, scale]
-    p_prior, p_post, gain, s, dk, dpp, dpo = (np.asarray(v, dtype=float) for v in fns.derive(*args))
-    p_prior = p_prior.reshape(n, n)
-    return SteadyState(
-        p_prior=p_prior, p_post=p_post.reshape(n, n), gain=gain.reshape(n),
-        innovation_variance=float(s.ravel()[0]),
-        dgain=dk.reshape(n, 4),
-        # ca.vec is column-major; a symmetric matrix makes the order immaterial.
-        dp_prior=dpp.reshape(n, n, 4), dp_post=dpo.reshape(n, n, 4),
-        method=fns.method, residual=residual)
-
-
-def _stabilising(p_vech: np.ndarray, F: np.ndarray, H: np.ndarray, r: float, n: int) -> bool:
-    """Whether a vech'd prior covariance is positive definite and its filter stable."""
-    P = _unvech(p_vech, n)
-    if np.any(np.linalg.eigvalsh(P) <= 0):
-        return False
-    K = P @ H.T / (H @ P @ H.T + r)
-    return bool(np.max(np.abs(np.linalg.eigvals((np.eye(n) - K @ H) @ F))) < 1.0)
-
-
-def _scale_of(p_vech: np.ndarray, n: int) -> np.ndarray:
-    """Per-entry scale sqrt(|P_ii P_jj|) of a vech'd covariance (never zero)."""
-    diag = np.abs(np.diag(_unvech(p_vech, n)))
-    diag = np.where(diag > 0, diag, max(diag.max(), 1e-300))
-    return _vech(np.sqrt(np.outer(diag, diag)))
 
 
 # -- code generation -----------------------------------------------------------------

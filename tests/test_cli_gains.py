@@ -110,3 +110,60 @@ def test_the_installed_command(tmp_path):
 def test_q_bias_needs_the_drift_model(capsys):
     err = _error(capsys, "--q-bias", "1e-8")
     assert err == "ikf gains: error: --q-bias 1e-08 is a parameter of the drift model; add --model drift\n"
+
+
+# -- extreme parameters (issue 13, item 4): bounded work, one-line reasons ----------------
+@pytest.mark.parametrize("argv, reason", [
+    # too slow a filter: once 31 PiB, 9.75 GiB and 1.6 TiB of switching transients
+    (["--q", "1e-30"], "the process noise is too small against the measurement noise (R = 0.000315 m^2, "
+                       "Q = 1e-30 m^2): the filter would take 1.77e+13 steps to forget an error"),
+    (["--dt", "1e-9"], "bin 0: the process noise is too small against the measurement noise (R = 0.002245 m^2, "
+                       "Q = 4.003e-22 m^2): the filter would take 2.37e+09 steps"),
+    # too fast a filter: once "math domain error" and LinAlgError
+    (["--q", "1e30"], "the conventional filter: the process noise is too large against the measurement noise"),
+    (["--dt", "1e9"], "the process noise is too large against the measurement noise (R = 0.000315 m^2, "
+                      "Q = 4.003e+14 m^2)"),
+    # once LinAlgError: magnitudes whose products leave double precision
+    (["--q", "1e308"], "Q = 1e+308 m^2 is out of range: the gain analysis takes variances and sampling times "
+                       "between 1e-150 and 1e+150 (SI units), so that their products stay within double precision"),
+    (["--r", "1e300"], "the conventional filter's R = 1e+300 m^2 is out of range: the gain analysis takes "
+                       "variances and sampling times between 1e-150 and 1e+150"),
+    # once blamed a bias mode "driven by no process noise"
+    (["--model", "drift", "--q", "1e30"], "the conventional filter: the process noise is too large against the "
+                                          "measurement noise (R = 0.000315 m^2, Q = 1e+30 m^2, Q_b = 1e-08"),
+    (["--model", "drift", "--q-bias", "1e-300"], "Q_b = 1e-300 (m/s)^2 is out of range"),
+    (["--model", "drift", "--dt", "1e-12"], "too small against the measurement noise"),
+    (["--dt", "1e-300"], "dt = 1e-300 s is out of range: the odometry model's error growth per step, the default "
+                         "Q, comes out as 0.0 m^2"),
+])
+def test_parameters_out_of_range(capsys, argv, reason):
+    err = _error(capsys, *argv)
+    assert reason in err and "stabilisable" not in err
+
+
+def test_out_of_range_with_the_default_q_says_where_q_came_from(capsys):
+    err = _error(capsys, "--dt", "1e9")
+    assert err.endswith("(Q = 4.003e+14 m^2 is the odometry model's error growth per step of dt = 1e+09 s "
+                        "(set it with --q))\n")
+    err = _error(capsys, "--model", "drift", "--dt", "1e-12")
+    assert "(set it with --q); Q_b is the default 1e-6 (m/s)^2/s * dt (set it with --q-bias))" in err
+    assert "set it with" not in _error(capsys, "--q", "1e30")
+
+
+@pytest.mark.parametrize("argv", [["--q", "1e-16"], ["--model", "drift", "--q", "1e-30"],
+                                  ["--model", "drift", "--dt", "1e-9"]])
+def test_slow_filters_inside_the_range_are_computed_in_closed_form(capsys, argv):
+    """Once allocations of GiB (switching transients by iteration); now closed forms,
+    whatever the step counts."""
+    doc = _json(capsys, *argv)
+    assert len(doc["bins"]) == 10 and all(0 < b["pole"] < 1 for b in doc["bins"])
+    assert main(["gains", *argv]) == 0
+    out = capsys.readouterr().out
+    assert "Switching transients" in out
+
+
+def test_extreme_values_through_the_installed_command():
+    """No traceback and one line on stderr through the real entry point."""
+    for argv in (["--q", "1e-30"], ["--q", "1e308"], ["--r", "1e300"], ["--model", "drift", "--q", "1e30"]):
+        run = subprocess.run([sys.executable, "-m", "ikf.cli.main", "gains", *argv], capture_output=True, text=True)
+        assert run.returncode == 2 and "Traceback" not in run.stderr and run.stderr.count("\n") == 1, argv

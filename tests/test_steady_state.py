@@ -1,5 +1,5 @@
 """Per-bin steady state against independent solvers: closed form, control.dlqe,
-scipy's DARE, finite differences and brute-force iteration."""
+scipy's DARE, finite differences and brute-force iteration; parameters out of range."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ import pytest
 from scipy import linalg
 
 from ikf.core.noise import bin_r, pooled_r
-from ikf.estimation.steady_state import (check_error_model, default_q_bias, gain_table, model_matrices, steady_state,
-                                     suboptimal_covariance, switching_transients)
+from ikf.estimation.model import check_error_model, default_q_bias, model_matrices
+from ikf.estimation.steady_state import (RESOLUTION, OutOfRange, gain_table, steady_state, suboptimal_covariance,
+                                         switching_transients)
 from ikf.estimation.study import default_q
 from ikf.core.errors import ModelError
 from ikf.core.noise_table import NoiseTable
@@ -162,6 +163,61 @@ def test_sensitivities_match_central_differences_of_scipy(gains):
         assert b.dgain_std10_rel == pytest.approx(b.dgain_std10 / b.gain, rel=1e-12)
 
 
+def _dare_all(model, r, q, qb, dt):
+    """P-, K and P+ of scipy's DARE (the oracle), the posterior from its definition."""
+    F, H, Qm = _oracle_matrices(model, q, qb, dt)
+    p = linalg.solve_discrete_are(F.T, H.T, Qm, np.array([[r]]))
+    k = p @ H.T / ((H @ p @ H.T).item() + r)
+    return p, k.ravel(), (np.eye(k.size) - k @ H) @ p
+
+
+@pytest.mark.parametrize("model, qb, dt", [("random-walk", 0.0, 0.01), ("drift", 1e-8, 0.01), ("drift", 2e-8, 0.02),
+                                           ("drift", 1e-4, 0.001)])
+@pytest.mark.parametrize("r", [3.5e-6, 1e-4, 2.2e-3])
+def test_ift_sensitivities_match_central_differences_of_solve_discrete_are(model, qb, dt, r):
+    """Every derivative the implicit function theorem gives (full matrices of P- and P+,
+    the gain vector; with respect to R, Q and, for the drift model, Q_b and dt) against
+    central differences of scipy.linalg.solve_discrete_are."""
+    q = 4e-8
+    ss = steady_state(r, q, model=model, dt_s=dt, q_bias=qb if model == "drift" else None)
+    theta = {"r": r, "q": q, "qb": qb, "dt": dt}
+    names = ("r", "q", "qb", "dt") if model == "drift" else ("r", "q")
+    for index, name in enumerate(("r", "q", "qb", "dt")):
+        if name not in names:
+            # the random walk has no Q_b, and dt does not enter it
+            assert np.all(ss.dgain[:, index] == 0) and np.all(ss.dp_prior[..., index] == 0)
+            continue
+        h = 1e-4 * theta[name]
+        hi = _dare_all(model, **{**theta, name: theta[name] + h})
+        lo = _dare_all(model, **{**theta, name: theta[name] - h})
+        for got, (a, b) in zip((ss.dp_prior[..., index], ss.dgain[:, index], ss.dp_post[..., index]),
+                               zip(hi, lo)):
+            fd = (a - b) / (2 * h)
+            # scipy's own answers are good to about 1e-13 relative at worst here, which limits
+            # the differences (not the derivatives: those match a 60-digit reference to 1e-12).
+            np.testing.assert_allclose(got, fd, rtol=1e-5, atol=1e-8 * np.abs(fd).max(),
+                                       err_msg=f"d/d{name}")
+
+
+def test_dare_solver_agrees_with_the_closed_form():
+    for r in (3e-6, 1e-4, 2e-3):
+        closed = steady_state(r, 4e-8)
+        dare = steady_state(r, 4e-8, method="solve_discrete_are")
+        assert closed.method == "closed-form" and dare.method == "solve_discrete_are"
+        np.testing.assert_allclose(dare.p_prior, closed.p_prior, rtol=1e-12)
+        np.testing.assert_allclose(dare.gain, closed.gain, rtol=1e-12)
+        np.testing.assert_allclose(dare.dgain, closed.dgain, rtol=1e-9)
+        np.testing.assert_allclose(dare.dp_post, closed.dp_post, rtol=1e-9)
+        assert dare.residual < 1e-12 and closed.residual == 0.0
+
+
+def test_unknown_and_impossible_methods():
+    with pytest.raises(ModelError, match="no closed form"):
+        steady_state(1e-4, 4e-8, model="drift", method="closed-form")
+    with pytest.raises(ModelError, match="unknown steady-state method 'newton'"):
+        steady_state(1e-4, 4e-8, method="newton")
+
+
 def test_conventional_columns(gains, sensor, table):
     r_conv = pooled_r(sensor, table)
     assert gains.r_conventional == pytest.approx(r_conv, rel=1e-15)
@@ -214,6 +270,69 @@ def test_switching_transients_by_brute_force(gains):
     assert np.all(np.diag(matrix) == 0)
     for i, j in ((0, 9), (9, 0), (2, 5), (5, 4)):
         assert matrix[i, j] == _brute_switch(gains, i, j)
+
+
+def _brute_all(gt, steps):
+    """Brute-force switching matrix: the Riccati recursion from every bin's steady state
+    with every bin's R at once, for ``steps`` cycles."""
+    F, H, Qm = _matrices(gt)
+    P = np.array([np.array(b.p_prior_matrix) for b in gt.bins])
+    r = np.array([b.r for b in gt.bins])
+    n = P.shape[-1]
+    w, v = np.linalg.eigh(P)
+    m = (v * w[:, None, :] ** -0.5) @ np.swapaxes(v, -1, -2)
+    p = np.broadcast_to(P[:, None], (len(r), len(r), n, n)).copy()  # [i, j]: from i, with j's R
+    last = np.zeros((len(r), len(r)), dtype=int)
+    for k in range(steps):
+        x = m[None] @ p @ m[None] - np.eye(n)
+        dev = np.max(np.abs(np.linalg.eigvalsh(x)), axis=-1)
+        last = np.where(dev > 0.01, k + 1, last)
+        ph = p @ H.T
+        s = (H @ ph)[..., 0, 0] + r[None, :]
+        p = F @ (p - ph @ np.swapaxes(ph, -1, -2) / s[..., None, None]) @ F.T + Qm
+    return last
+
+
+def test_switching_transients_on_every_pair_by_brute_force(gains):
+    want = _brute_all(gains, 4000)
+    assert want.max() < 3000  # the brute force ran well past every transient
+    np.testing.assert_array_equal(switching_transients(gains), want)
+
+
+def test_long_transients_by_brute_force(sensor, table):
+    """A slow filter (Q/R ~ 1e-7: tens of thousands of steps): still the brute-force counts."""
+    gt = gain_table(sensor, table, 1e-10)
+    got = switching_transients(gt)
+    assert got.max() > 10_000
+    np.testing.assert_array_equal(got, _brute_all(gt, int(got.max()) + 100))
+
+
+def _scalar_switch(p_from, p_to, r, q, band=0.01):
+    """Random walk's switching steps from the scalar Riccati recursion's own closed form
+    (a Mobius map): with e = p - P, 1/e(k+1) = mu / e(k) + c, mu = ((P + r) / r)^2,
+    c = (P + r) / r^2, so 1/e(k) = mu^k (1/e0 + c/(mu - 1)) - c/(mu - 1); |e| shrinks
+    monotonically, so the count is the first k with |e(k)| <= band P."""
+    e0 = p_from - p_to
+    if abs(e0) <= band * p_to:
+        return 0
+    log_mu = -2 * math.log1p(-p_to / (p_to + r))
+    b = (p_to + r) / r ** 2 / math.expm1(log_mu)
+    a = 1 / e0 + b
+    target = (1 / (band * p_to) + b) / a if e0 > 0 else (1 / (band * p_to) - b) / -a
+    return math.ceil(math.log(target) / log_mu)
+
+
+def test_switching_transients_of_a_very_slow_filter_match_the_scalar_closed_form(sensor, table):
+    """Near the slow end of the range (time constants ~ 1e8 steps, counts ~ 1e9, which no
+    iteration could reach), against the scalar recursion's own closed form."""
+    q = 1e-19
+    gt = gain_table(sensor, table, q)
+    assert max(b.tau_steps for b in gt.bins) > 1e8
+    got = switching_transients(gt)
+    for i, bi in enumerate(gt.bins):
+        for j, bj in enumerate(gt.bins):
+            want = 0 if i == j else _scalar_switch(bi.p_prior, bj.p_prior, bj.r, q)
+            assert abs(int(got[i, j]) - want) <= max(1, 1e-9 * want), (i, j)
 
 
 def test_gain_table_is_immutable_and_serialises(gains):
@@ -273,6 +392,14 @@ def test_bad_dt_is_named_before_the_model_checks(sensor, table, model, dt):
         steady_state(1e-4, 4e-8, model=model, dt_s=dt)
 
 
+def test_pbh_checks_are_structural_not_scale_bound():
+    """A bias noise 38 decades below the position noise still drives the bias mode."""
+    F, H, _ = model_matrices("drift", 1e30, 1e-8, 0.01)
+    check_error_model(F, H, np.diag([1e30, 1e-8]), names=["e", "b"])
+    with pytest.raises(ModelError, match="not stabilisable: its mode b"):
+        check_error_model(F, H, np.diag([1e30, 0.0]), names=["e", "b"])
+
+
 def test_pbh_checks_on_general_models():
     # measuring only the bias leaves the position error's integrator unseen
     with pytest.raises(ModelError, match="undetectable"):
@@ -303,3 +430,42 @@ def test_bad_q_bias_and_model(sensor, table):
 def test_default_q_bias_scales_with_dt(sensor, table):
     gt = gain_table(sensor, table, 4e-8, model="drift", dt_s=0.02)
     assert gt.q_bias == default_q_bias(0.02) == pytest.approx(2e-8)
+
+
+# -- out of range -------------------------------------------------------------------
+@pytest.mark.parametrize("model, q, qb, match", [
+    ("random-walk", 1e-30, None, "too small against the measurement noise .* 4.69e\\+13 steps to forget an error"),
+    ("random-walk", 1e-22, None, "too small against the measurement noise .* 4.69e\\+09 steps"),
+    ("drift", 1e-30, 1e-40, "too small against the measurement noise .* steps to forget an error .* raise Q or Q_b"),
+    ("random-walk", 1e12, None, "too large against the measurement noise .* gain at least 1 - 2.2e-15"),
+    ("drift", 1e30, None, "too large against the measurement noise .* gain at least 1 - "),
+    ("drift", 4e-8, 1e100, "too large against the measurement noise"),
+])
+def test_parameters_out_of_range_are_refused_with_the_reason(model, q, qb, match):
+    with pytest.raises(OutOfRange, match=f"^the steady state: the process noise is {match}"):
+        steady_state(2.2e-3, q, model=model, q_bias=qb)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(q_m2=1e-300), "^Q = 1e-300 m\\^2 is out of range"),
+    (dict(q_m2=1e308), "^Q = 1e\\+308 m\\^2 is out of range"),
+    (dict(r_m2=1e300), "^R = 1e\\+300 m\\^2 is out of range"),
+    (dict(dt_s=5e-324), "^dt = 4.941e-324 s is out of range"),
+    (dict(model="drift", q_bias=1e200), "^Q_b = 1e\\+200 \\(m/s\\)\\^2 is out of range"),
+])
+def test_magnitudes_out_of_range(kwargs, match):
+    args = {"r_m2": 1e-4, "q_m2": 4e-8, **kwargs}
+    with pytest.raises(OutOfRange, match=match + ": the gain analysis takes variances and sampling times between"):
+        steady_state(args.pop("r_m2"), args.pop("q_m2"), **args)
+
+
+def test_the_range_edges(sensor, table):
+    """Just inside the range the table is computed; its slowest and fastest filters sit
+    within the resolution."""
+    slow = gain_table(sensor, table, 1e-16)
+    assert max(b.tau_steps for b in slow.bins) < 1 / RESOLUTION
+    fast = gain_table(sensor, table, 1e3)
+    assert all(b.r / b.innovation_variance > RESOLUTION for b in fast.bins)
+    assert all(0 < b.pole < 1 for b in slow.bins + fast.bins)
+    for gt in (slow, fast):
+        assert np.all(np.isfinite(np.concatenate(list(gt.csv_columns().values()))))

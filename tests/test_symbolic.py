@@ -79,19 +79,58 @@ def test_riccati_iterate_is_the_brute_force_recursion(model):
         p = F @ (p - K @ H @ p) @ F.T + Qm
 
 
-def test_rootfinder_agrees_with_the_closed_form():
-    for r in (3e-6, 1e-4, 2e-3):
-        closed = symbolic.solve_steady_state("random-walk", r, 4e-8)
-        root = symbolic.solve_steady_state("random-walk", r, 4e-8, method="rootfinder")
-        assert closed.method == "closed-form" and root.method == "rootfinder"
-        np.testing.assert_allclose(root.p_prior, closed.p_prior, rtol=1e-12)
-        np.testing.assert_allclose(root.gain, closed.gain, rtol=1e-12)
-        # AD through the root finder (implicit function theorem) against AD of the closed form
-        np.testing.assert_allclose(root.dgain[:, :2], closed.dgain[:, :2], rtol=1e-8)
+@pytest.mark.parametrize("model", ["random-walk", "drift"])
+def test_cycle_partials_against_their_closed_forms(model, rng):
+    """CasADi's partial derivatives of one covariance cycle at an arbitrary P against the
+    textbook ones: d vec R / d vec P = A (x) A with A = F (I - K H) (what lets the steady
+    state's implicit-function derivative be a discrete Lyapunov solve), dR/dr = F K K^T F^T,
+    dR/dq = e1 e1^T, dR/dq_b = e2 e2^T, and dR/ddt from F' = [[0, 1], [0, 0]]."""
+    n = symbolic.n_states(model)
+    r, q, qb, dt = 1e-4, 4e-8, 1e-8, 0.01
+    L = rng.normal(size=(n, n)) * 1e-3
+    P = L @ L.T + np.eye(n) * 1e-6
+    cp = symbolic.cycle_partials(model, P, (r, q, qb, dt))
+    F = np.array([[1.0, dt], [0.0, 1.0]])[:n, :n]
+    H = np.eye(1, n)
+    s = (H @ P @ H.T).item() + r
+    K = P @ H.T / s
+    A = F @ (np.eye(n) - K @ H)
+    post = P - K @ H @ P
+    np.testing.assert_allclose(cp.gain, K.ravel(), rtol=1e-13)
+    np.testing.assert_allclose(cp.p_post, post, rtol=1e-12, atol=1e-20)
+    assert cp.innovation_variance == pytest.approx(s, rel=1e-15)
+    np.testing.assert_allclose(cp.dcycle_dp, np.kron(A, A), rtol=1e-12, atol=1e-15)
+    unvec = [cp.dcycle_dtheta[:, i].reshape(n, n, order="F") for i in range(4)]
+    np.testing.assert_allclose(unvec[0], F @ K @ K.T @ F.T, rtol=1e-12)
+    np.testing.assert_allclose(unvec[1], np.eye(n)[:, :1] @ np.eye(n)[:1], atol=1e-15)
+    if n == 2:
+        np.testing.assert_allclose(unvec[2], np.diag([0.0, 1.0]), atol=1e-15)
+        dF = np.array([[0.0, 1.0], [0.0, 0.0]])
+        np.testing.assert_allclose(unvec[3], dF @ post @ F.T + F @ post @ dF.T, rtol=1e-12)
+    else:
+        np.testing.assert_array_equal(unvec[2], 0.0)
+        np.testing.assert_array_equal(unvec[3], 0.0)
+    # the gain's partials: dK/dr = -K / S, and along a direction X of P
+    np.testing.assert_allclose(cp.dgain_dtheta[:, 0], -K.ravel() / s, rtol=1e-12)
+    X = rng.normal(size=(n, n))
+    X = X + X.T
+    want = (X @ H.T - K * (H @ X @ H.T).item()) / s
+    np.testing.assert_allclose(cp.dgain_dp @ X.reshape(-1, order="F"), want.ravel(), rtol=1e-10, atol=1e-15)
 
 
-def test_unknown_model_and_method():
+def test_unknown_model():
     with pytest.raises(ModelError, match="unknown error model 'ballistic'"):
         symbolic.symbolic_filter("ballistic")
-    with pytest.raises(ModelError, match="no closed form"):
-        symbolic.steady_state_functions("drift", "closed-form")
+    with pytest.raises(ModelError, match="unknown error model 'ballistic'"):
+        symbolic.cycle_partials("ballistic", np.eye(1), (1e-4, 4e-8, 0.0, 0.01))
+
+
+def test_symbolic_does_not_import_the_steady_state():
+    """The model statement is a leaf both import; symbolic never imports steady_state."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ikf.estimation.symbolic; "
+            "print('ikf.estimation.steady_state' in sys.modules, 'ikf.estimation.model' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True"]

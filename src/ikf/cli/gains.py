@@ -23,10 +23,13 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "gains", help="steady-state Kalman gain, covariance and settling per voltage bin",
         description="Solve the indirect Kalman filter's Riccati equation for each voltage bin's R "
-                    "(closed form for the paper's random-walk error model, a CasADi root finder for "
+                    "(closed form for the paper's random-walk error model, scipy's DARE solver for "
                     "the two-state drift model) and show per bin the steady covariance, gain, pole, "
-                    "time constant, settling steps, sensitivities (CasADi AD) and the conventional "
-                    "filter's constant-R gain beside it. Variances in m^2; sigma_L in cm.")
+                    "time constant, settling steps, sensitivities (implicit function theorem with "
+                    "CasADi's partial derivatives) and the conventional filter's constant-R gain beside "
+                    "it. Variances in m^2; sigma_L in cm. Parameters whose steady state double "
+                    "precision cannot resolve (time constant over 1e9 steps, or a gain within 1e-9 "
+                    "of 1) are refused with the reason.")
     add_model_option(p)
     p.add_argument("--q", type=_number, metavar="Q",
                    help="position-error process noise per step, m^2 (default: the study's, from the "
@@ -49,8 +52,19 @@ def _e(x: float) -> str:
     return f"{x:.3e}"
 
 
+def _defaults_note(args, q: float) -> str:
+    """What an out-of-range message should add about parameters the user did not give."""
+    notes = []
+    if args.q is None:
+        notes.append(f"Q = {q:.4g} m^2 is the odometry model's error growth per step of dt = {args.dt:g} s "
+                     "(set it with --q)")
+    if args.model == "drift" and args.q_bias is None:
+        notes.append("Q_b is the default 1e-6 (m/s)^2/s * dt (set it with --q-bias)")
+    return f" ({'; '.join(notes)})" if notes else ""
+
+
 def gains_command(args) -> int:
-    from ikf.estimation.steady_state import gain_table, switching_transients
+    from ikf.estimation.steady_state import OutOfRange, gain_table, switching_transients
     from ikf.estimation.study import default_q
     from ikf.core.errors import ModelError
     from ikf.io import write_columns
@@ -66,9 +80,16 @@ def gains_command(args) -> int:
         dt = args.dt if 0 < args.dt < float("inf") else None
         q, q_source = default_q(RigParams(sensor, noise), PaperScenario(), dt), \
             "odometry model's error growth on the paper's scenario"
+        if dt is not None and not 0 < q < float("inf"):
+            raise OutOfRange(f"dt = {args.dt:g} s is out of range: the odometry model's error growth per step, "
+                             f"the default Q, comes out as {q!r} m^2 in double precision; set Q with --q")
     else:
         q, q_source = args.q, "given"
-    gt = gain_table(sensor, noise, q, model=args.model, dt_s=args.dt, q_bias=args.q_bias, r_conventional_m2=args.r)
+    try:
+        gt = gain_table(sensor, noise, q, model=args.model, dt_s=args.dt, q_bias=args.q_bias,
+                        r_conventional_m2=args.r)
+    except OutOfRange as exc:
+        raise OutOfRange(f"{exc}{_defaults_note(args, q)}") from None
     if args.output:
         write_columns(args.output, gt.csv_columns())
     if args.json:
