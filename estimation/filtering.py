@@ -263,9 +263,9 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance:
         z_near = np.asarray(acceptance.z_near, dtype=float).reshape(z2.shape)
         dropped = np.asarray(acceptance.dropped, dtype=np.bool_).reshape(z2.shape)
         span = check_array("valid range", acceptance.span_m, shape=(2,), increasing=True, error=ModelError)
-    out = np.zeros((5 if screening else 3 if r_by_prediction is None else 4, n_runs, z2.shape[0]))
+    out = np.empty((5 if screening else 3 if r_by_prediction is None else 4, n_runs, z2.shape[0]))
     observed = np.empty((n_runs, z2.shape[0]), dtype=np.bool_)
-    status = np.zeros((n_runs, z2.shape[0]), dtype=np.int8)
+    status = np.empty((n_runs if screening else 0, z2.shape[0]), dtype=np.int8)
     loop = _loop() if compiled else _filter_loop
     loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr, edges, r_by_bin,
          z_near, dropped, span, float(gate), int(patience), out, observed, status)

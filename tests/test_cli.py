@@ -78,7 +78,8 @@ def test_calibrate_then_run_with_the_table(capsys, tmp_path, calibration_csv, lo
     builtin = json.loads(out)["filters"]["proposed"]["rmse_m"]
     assert data["filters"]["proposed"]["rmse_m"] < 1.5 * builtin
     header = out_csv.read_text().splitlines()[0].split(",")
-    assert {"time_s", "x_hat_proposed_m", "sigma_proposed_m", "x_hat_conventional_m", "truth_m"} <= set(header)
+    assert {"time_s", "x_hat_proposed_m", "sigma_proposed_m", "x_hat_conventional_m", "truth_m",
+            "status_proposed"} <= set(header)
 
 
 def test_run_without_truth_gives_estimates_only(capsys, tmp_path, log_csv):

@@ -232,3 +232,23 @@ def test_replay_of_a_robot_log_with_only_columns_is_better_than_dead_reckoning(s
     dr = result.filters["dead_reckoning"].interval("rmse_m").mean
     for name in ("conventional", "proposed"):
         assert result.filters[name].interval("rmse_m").mean < 0.5 * dr, name
+
+
+def test_the_inverted_reading_is_debiased_for_the_curves_convexity(sensor, table):
+    """Brute force: the mean of many noisy voltages inverted through the curve is biased
+    (the curve is convex); the second-order correction removes most of it."""
+    from ikf.core.noise import inversion_bias
+
+    from ikf.estimation.tuning import scaled_table
+
+    rng = np.random.default_rng(0)
+    noisy = scaled_table(table, 16.0)
+    for d in (0.5, 0.7):  # inside the span, where no reading falls off the branch
+        clean = float(sensor.voltage(d))
+        v = clean + float(noisy.nearest_std(clean)) * rng.standard_normal(400_000)
+        raw_bias = np.mean(sensor.distance(v)) - d
+        corrected = np.mean(branch_readings(v, sensor, noisy).observations.distance_m) - d
+        assert abs(raw_bias) > 0.0015  # millimetres at four times the table's noise
+        assert abs(corrected) < 0.25 * abs(raw_bias)
+        # second order: the right size (higher orders matter at this noise)
+        assert float(inversion_bias(np.array([clean]), sensor, noisy)[0]) == pytest.approx(raw_bias, rel=0.4)

@@ -299,6 +299,9 @@ def run_command(args) -> int:
                    "x_hat_conventional_m": conv.x_hat_m, "sigma_conventional_m": conv.sigma_m,
                    "x_hat_proposed_m": prop.x_hat_m, "sigma_proposed_m": prop.sigma_m,
                    "gain_conventional": conv.result.gain, "gain_proposed": prop.result.gain}
+        for name, est in (("conventional", conv), ("proposed", prop)):
+            if est.result.status is not None:  # 0 used, 1 missed, 2 not observable, 3 off branch, 4 fold-back, 5 gated
+                columns[f"status_{name}"] = est.result.status
         if log.x_ref_m is not None:
             columns["truth_m"] = log.x_ref_m
         write_columns(args.output, columns)

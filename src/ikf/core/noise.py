@@ -235,7 +235,7 @@ def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable,
         u = 1.0 / l_max + (voltage - v_far) / dv_du
         beyond = np.where((voltage < v_far) & (u >= 1.0 / (max_extrapolation * l_max)), 1.0 / u, np.nan)
         on_branch = sensor.distance(voltage)
-    distance = np.where(np.isfinite(on_branch), on_branch, beyond)
+    distance = np.where(np.isfinite(on_branch), on_branch, beyond) - inversion_bias(voltage, sensor, table)
     has = np.isfinite(distance)
     edges = table.edges_v
     nearest = np.clip(np.searchsorted(edges, voltage, side="right") - 1, 0, table.n_bins - 1)
@@ -243,6 +243,22 @@ def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable,
     span = bin_distance_edges(sensor, table)
     return BranchReadings(extended, foldback_distance(voltage, sensor), ~np.isfinite(voltage),
                           (float(span.min()), float(span.max())))
+
+
+def inversion_bias(voltage_v, sensor: SensorCurve, table: NoiseTable, step_v: float = 0.01) -> np.ndarray:
+    """Mean error (m) of a distance inverted from a noisy voltage through the convex curve.
+
+    To second order, :math:`E[L(V + n)] - L(V) = \\tfrac12 L''(V) \\sigma_V^2` with the
+    bin's ``sigma_V`` (the nearest bin's outside the span); ``L''`` by central differences
+    of :meth:`SensorCurve.distance` over ``step_v``. Zero where the difference cannot be
+    taken on the branch (its ends, off the branch).
+    """
+    voltage = np.asarray(voltage_v, dtype=float)
+    with np.errstate(invalid="ignore"):
+        second = (sensor.distance(voltage + step_v) - 2.0 * sensor.distance(voltage)
+                  + sensor.distance(voltage - step_v)) / step_v ** 2
+        bias = 0.5 * second * table.nearest_std(np.where(np.isfinite(voltage), voltage, 0.0)) ** 2
+    return np.where(np.isfinite(bias), bias, 0.0)
 
 
 def foldback_distance(voltage_v, sensor: SensorCurve) -> np.ndarray:
