@@ -771,6 +771,10 @@ class ReplayResult(NamedTuple):
             columns[f"sigma_{name}_m"] = self.estimates[name].sigma_m
         for name in ("conventional", "proposed"):
             columns[f"gain_{name}"] = self.estimates[name].result.gain
+        for name in ("conventional", "proposed"):
+            status = self.estimates[name].result.status
+            if status is not None:  # 0 used, 1 missed, 2 not observable, 3 off branch, 4 fold-back, 5 gated
+                columns[f"status_{name}"] = status
         if log.x_ref_m is not None:
             columns["truth_m"] = log.x_ref_m
         return columns
