@@ -443,3 +443,17 @@ def test_calibration_and_replay_problems_name_the_file_and_line(capsys, tmp_path
     log.write_text(_scaled(log_text, 2, 1000.0))
     code, _, err = run_cli(capsys, "run", log, *RUN)
     assert_one_line_error(code, err, re.escape(f"{log}: voltage values up to"), "look like millivolts")
+
+
+def test_a_pipe_is_read_whole_and_a_device_is_refused(tmp_path, log_text):
+    import threading
+
+    fifo = tmp_path / "log.pipe"
+    os.mkfifo(fifo)
+    writer = threading.Thread(target=lambda: fifo.write_bytes(gzip.compress(log_text.encode())))
+    writer.start()
+    piped = read_columns(fifo, {"t": "t"})  # the compression is recognised without consuming the pipe
+    writer.join()
+    assert piped.values["t"].size == log_text.count("\n") - 1
+    with pytest.raises(LogError, match=r"/dev/zero: is not a regular file"):
+        read_columns("/dev/zero", {"t": "t"})

@@ -16,6 +16,7 @@ import json
 import lzma
 import math
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import NamedTuple
@@ -47,42 +48,38 @@ _COMPRESSED = ((b"\x1f\x8b", "gzip", gzip.open), (b"BZh", "bzip2", bz2.open),
 def open_text(path, error: type[IkfError] = LogError):
     """``path`` opened as UTF-8 text (BOM allowed), decompressing gzip, bzip2 or xz.
 
-    Raises ``error`` naming the file if it is missing or cannot be read; decoding
-    problems surface while reading and are named by :func:`decoding_problem`.
+    Returns ``(text stream, compression name or None)``. A pipe works too (the first bytes
+    are peeked, not consumed); a device such as ``/dev/zero`` is refused. Raises ``error``
+    naming the file if it cannot be opened; decoding problems surface while reading and
+    are named by :func:`decoding_problem`.
     """
     path = Path(path)
     try:
-        found = _compression(path)
+        mode = path.stat().st_mode
+        if stat.S_ISDIR(mode):
+            raise error(f"{path}: is a folder, not a file")
+        if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):
+            raise error(f"{path}: is not a regular file (a device?)")
+        raw = path.open("rb")
     except FileNotFoundError:
         raise error(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise error(f"{path}: is a folder, not a file") from None
     except OSError as exc:
         raise error(f"{path}: cannot be read ({exc.strerror})") from None
+    magic = raw.peek(6)[:6]
+    found = next(((name, opener) for m, name, opener in _COMPRESSED if magic.startswith(m)), None)
     if found is None:
-        return path.open(newline="", encoding="utf-8-sig")
-    return io.TextIOWrapper(found[1](path, "rb"), encoding="utf-8-sig", newline="")
+        return io.TextIOWrapper(raw, encoding="utf-8-sig", newline=""), None
+    return io.TextIOWrapper(found[1](raw, "rb"), encoding="utf-8-sig", newline=""), found[0]
 
 
-def _compression(path: Path):
-    """``(name, open function)`` of the compression ``path``'s first bytes show, or None."""
-    with path.open("rb") as raw:
-        magic = raw.read(6)
-    return next(((name, opener) for m, name, opener in _COMPRESSED if magic.startswith(m)), None)
-
-
-def decoding_problem(path, exc: Exception) -> str:
-    """One line naming the file and why its bytes are not (compressed) UTF-8 text."""
+def decoding_problem(path, exc: Exception, compression: str | None = None) -> str:
+    """One line naming the file and why its bytes are not (``compression``-compressed) UTF-8 text."""
     if isinstance(exc, UnicodeDecodeError):
         byte = exc.object[exc.start:exc.start + 1].hex()
         hint = "UTF-16 (save it as UTF-8)" if exc.object[:2] in (b"\xff\xfe", b"\xfe\xff") else \
             "save it as UTF-8, or compress it with gzip, bzip2 or xz"
         return f"{path}: not UTF-8 text (it holds the byte 0x{byte}, which UTF-8 cannot decode there); {hint}"
-    try:
-        found = _compression(Path(path))
-    except OSError:
-        found = None
-    what = f"a damaged {found[0]} file" if found else "not readable text"
+    what = f"a damaged {compression} file" if compression else "not readable text"
     return f"{path}: {what} ({str(exc) or type(exc).__name__})"
 
 
@@ -109,7 +106,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         or a cell that is not a finite number (the message names line and column).
     """
     path = Path(path)
-    handle = open_text(path)
+    handle, compression = open_text(path)
     header, lines = None, []
     values = {role: [] for role in columns}
     try:
@@ -142,7 +139,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                         raise LogError(f"{where} holds {row[col].strip()!r:.40}; it must be > 0")
                     values[role].append(value)
     except (UnicodeDecodeError, EOFError, OSError, lzma.LZMAError) as exc:
-        raise LogError(decoding_problem(path, exc)) from None
+        raise LogError(decoding_problem(path, exc, compression)) from None
     except csv.Error as exc:
         raise LogError(f"{path}, line {reader.line_num}: not readable as CSV ({exc})") from None
     if header is None:
