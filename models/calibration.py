@@ -53,6 +53,9 @@ _SIMPLEST_FIRST = ("linear", "sharp", "spline")
 #: ``auto`` keeps the simplest form whose cross-validated residual is within this fraction of the best.
 AUTO_TOLERANCE = 0.01
 CV_FOLDS = 5
+#: A curve asked for with ``curve`` whose residual RMS exceeds this many local noise stds
+#: (each residual clipped at OUTLIER_SIGMAS) does not describe the sensor: an error.
+MAX_MISFIT = 2.0
 #: One-sided Kendall test level for "the readings still fall" at the branch ends.
 BRANCH_P_VALUE = 1e-5
 #: Number of equal-count chunks of the sorted samples the branch search works on.
@@ -255,20 +258,23 @@ def check_units(distance_m, voltage_v, error=CalibrationError) -> None:
 
 
 # -- noise scale and the branch ----------------------------------------------------------
-def local_noise(reading: np.ndarray, chunks: int = CHUNKS) -> np.ndarray:
-    """Robust noise std (reading's unit) near each sample of distance-sorted ``reading``.
+def local_noise(reading: np.ndarray, distance: np.ndarray, chunks: int = CHUNKS) -> np.ndarray:
+    """Robust noise std (reading's unit) near each sample of distance-sorted readings.
 
-    From the differences of consecutive samples (the curve barely moves between them),
-    per equal-count chunk: 1.4826 MAD / sqrt(2), then interpolated to every sample.
+    Per equal-count chunk, 1.4826 MAD of the residuals about a least-squares line in
+    distance (the curve is nearly straight over a chunk; a line, not neighbour
+    differences, so that a sensor sampled faster than it updates still shows its noise),
+    then interpolated to every sample.
     """
     n = reading.size
     parts = np.array_split(np.arange(n), max(1, min(chunks, n // 20)))
     centre, scale = [], []
     for part in parts:
-        d = np.diff(reading[part])
-        s = _MAD_TO_STD * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0) if d.size else 0.0
+        x, y = distance[part] - distance[part].mean(), reading[part]
+        slope = np.dot(x, y - y.mean()) / np.dot(x, x) if np.any(x) else 0.0
+        r = y - y.mean() - slope * x
         centre.append(part.mean())
-        scale.append(s)
+        scale.append(_MAD_TO_STD * np.median(np.abs(r - np.median(r))))
     scale = np.array(scale)
     positive = scale > 0
     if not positive.any():  # a quantised, noiseless signal: one quantisation step
@@ -357,7 +363,7 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
     peak_index = _vertex(distance_m, m, bounds, p) if p else 0
     near_index = peak_index
     # A fold-back branch before the peak: some chunk there lies far (5 standard errors) below it.
-    se = 1.2533 * np.median(local_noise(y)) / np.sqrt(max(1.0, n / m.size))
+    se = 1.2533 * np.median(local_noise(y, distance_m)) / np.sqrt(max(1.0, n / m.size))
     rises_before = p > 0 and m[p] - m[:p].min() > 5.0 * se
     if not rises_before:  # no fold-back: the fall starts at the knee after a flat start (a dead zone), if any
         near_index = max(peak_index, _knee(distance_m, y, bounds[p], bounds[min(j + 10, m.size)],
@@ -704,7 +710,7 @@ def calibrate(
     branch = find_branch(distance[keep], voltage[keep])
     on_branch = keep & (distance >= branch.near_m) & (distance <= branch.far_m)
     span = (branch.near_m, branch.far_m)
-    scale_all = local_noise(voltage)
+    scale_all = local_noise(voltage, distance)
     d_b, v_b, s_b = distance[on_branch], voltage[on_branch], scale_all[on_branch]
     if d_b.size < 30:
         raise CalibrationError(f"only {d_b.size} samples lie on the valid branch "
@@ -719,6 +725,11 @@ def calibrate(
         choice = CurveChoice(curve, f"asked for with --curve {curve}", {})
     sub = _stride(d_b.size)
     build, predict = _fit(choice.form, d_b[sub], v_b[sub], s_b[sub], span, branch.rising)
+    misfit = float(np.sqrt(np.mean(np.clip((predict(d_b) - v_b) / s_b, -OUTLIER_SIGMAS, OUTLIER_SIGMAS) ** 2)))
+    if curve != "auto" and misfit > MAX_MISFIT:
+        raise CalibrationError(
+            f"the {choice.form} curve does not fit the readings on the branch {span[0]:.3f}-{span[1]:.3f} m "
+            f"(residual {misfit:.1f} noise stds, {MAX_MISFIT:g} at most): set another --curve, or --curve auto")
     if unit is None:  # a linear reading that grows about one for one with distance is a distance
         gain = (predict(span[1]) - predict(span[0])) / (span[1] - span[0])
         unit = "m" if big_readings or (choice.form == "linear" and 0.5 < gain < 2.0) else "V"
@@ -842,7 +853,9 @@ def _too_few(found: BinStatistics, edges, min_count, sensor: SensorCurve, unit: 
     d_lo, d_hi = sensor.distance_span_m
     low, high = sensor.voltage_span_v
     named = "; ".join(f"bin {b} ({edges[b]:.3f}-{edges[b + 1]:.3f} {unit}) has {found.count[b]} samples"
-                      for b in found.problems)
+                      for b in found.problems[:10])
+    if len(found.problems) > 10:
+        named += f"; and {len(found.problems) - 10} more bins"
     raise CalibrationError(
         f"too few samples (--min-count {min_count}): {named}. The valid branch spans {d_lo:.3f}-{d_hi:.3f} m, "
         f"{low:.3f}-{high:.3f} {unit}: record more samples there, or set fewer --bins, --bins-by count, "
