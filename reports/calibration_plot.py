@@ -43,9 +43,9 @@ def calibration_figure(found: CalibrationResult) -> Figure:
     ax.plot(100.0 * grid, sensor.voltage(grid), color="black", lw=1.6, label=f"fitted curve ({found.curve.form})")
     for limit, what in ((branch.near_m, "near end"), (branch.far_m, "far end")):
         ax.axvline(100.0 * limit, color="#2ca02c", lw=1.0, ls="--")
-        ax.annotate(f"{what} {100 * limit:.1f} cm", (100.0 * limit, 1.0), xycoords=("data", "axes fraction"),
-                    xytext=(3, -10), textcoords="offset points", fontsize=7, color="#2ca02c", rotation=90,
-                    va="top")
+        ax.annotate(f"{what} {100 * limit:.1f} cm", (100.0 * limit, 0.0), xycoords=("data", "axes fraction"),
+                    xytext=(3, 6), textcoords="offset points", fontsize=7, color="#2ca02c", rotation=90,
+                    va="bottom")
     for edge in table.edges_v:
         ax.axhline(edge, color="#ff7f0e", lw=0.5, alpha=0.6)
     ax.plot([], [], color="#ff7f0e", lw=0.5, label=f"bin edges ({table.n_bins}, {found.bins_by})")
