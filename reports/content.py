@@ -143,7 +143,7 @@ def calibration_distances(sensor: SensorCurve, table: NoiseTable, per_bin: int,
     the neighbouring bin.
     """
     l_min, l_max = sensor.distance_span_m
-    edges_d = bin_distance_edges(sensor, table)[::-1]  # increasing
+    edges_d = np.sort(bin_distance_edges(sensor, table))  # increasing
     near = l_min * FOLDBACK_FRACTION if sensor.foldback_distance_m.size else edges_d[0]
     bounds = np.concatenate([[near], edges_d, [l_max]])
     density = per_bin / np.diff(edges_d)  # samples per metre, nearest bin first

@@ -93,3 +93,16 @@ def test_calibrate_save_and_load_round_trip(tmp_path, sensor):
         ikf.calibrate(tmp_path / "m.json")
     with pytest.raises(ikf.InputTypeError, match="model must be a SensorModel"):
         ikf.simulate(42)
+
+
+def test_a_linear_rangers_model_runs_through_the_filters(tmp_path):
+    """An ultrasonic ranger (reading rising with distance) calibrates and filters like an IR sensor."""
+    from ikf.models.sweeps import sweep
+
+    sw = sweep("ultrasonic", np.random.default_rng(3))
+    found = ikf.calibrate({"distance": sw.distance_m, "voltage": sw.reading})
+    assert found.sensor.rising and found.sensor.form == "linear"
+    path = ikf.save_model(tmp_path / "sonar.json", found)
+    figures = ikf.simulate(path, runs=3, seed=1).to_json()["filters"]
+    assert figures["proposed"]["rmse_m"] < figures["dead_reckoning"]["rmse_m"]
+    assert figures["proposed"]["rmse_m"] <= 1.05 * figures["oracle"]["rmse_m"]

@@ -154,19 +154,25 @@ class BinnedR(NamedTuple):
         The bin edges carried to distances through the curve, increasing.
     by : {"prediction", "reading"}
         Choose the bin from the predicted position (default) or from the reading.
+    rising : bool
+        The reading rises with distance (a linear ranger): voltage order is distance order.
+        Otherwise (an IR curve) the highest voltage bin is the nearest.
     """
 
     r_bins: np.ndarray
     distance_edges_m: np.ndarray
     by: str = "prediction"
     name: str = "proposed"
+    rising: bool = False
 
     @classmethod
     def from_table(cls, sensor: SensorCurve, table: NoiseTable, by: str = "prediction",
                    name: str = "proposed") -> "BinnedR":
         if by not in ("prediction", "reading"):
             raise ModelError(f"the bin is chosen by 'prediction' or 'reading', not {by!r}")
-        return cls(bin_r(sensor, table), bin_distance_edges(sensor, table)[::-1], by, name)
+        edges = bin_distance_edges(sensor, table)
+        rising = bool(sensor.rising)
+        return cls(bin_r(sensor, table), edges if rising else edges[::-1], by, name, rising)
 
     def r_sequence(self, observations: Observations) -> np.ndarray:
         """R of each reading's own bin (NaN where missed)."""
@@ -178,7 +184,8 @@ class BinnedR(NamedTuple):
         """``(distance edges, R per bin)`` in distance order for the filter's prediction rule."""
         if self.by == "reading":
             return None
-        return np.asarray(self.distance_edges_m, dtype=float), np.asarray(self.r_bins, dtype=float)[::-1]
+        r_bins = np.asarray(self.r_bins, dtype=float)
+        return np.asarray(self.distance_edges_m, dtype=float), r_bins if self.rising else r_bins[::-1]
 
 
 class OracleR(NamedTuple):
