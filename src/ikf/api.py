@@ -95,21 +95,24 @@ def calibrate(data, *, distance: str | None = None, voltage: str | None = None, 
         ``.sensor`` and ``.table`` make a :class:`SensorModel`; save it with
         :func:`save_model`.
     """
+    from ikf.core.errors import CalibrationError
     from ikf.models.calibration import calibrate as fit
 
     if isinstance(data, Mapping):
-        samples = {"distance": data["distance"], "voltage": data["voltage"]}
-        where = "calibration samples"
-    else:
-        from ikf.io import read_columns
+        return fit(data["distance"], data["voltage"], **options)
+    from ikf.io import read_columns
 
-        if distance is None or voltage is None:
-            raise InputTypeError("calibrate(FILE, distance=COLUMN, voltage=COLUMN): name both columns of the file")
-        samples = read_columns(data, {"distance": distance, "voltage": voltage}).values
-        where = str(data)
-        options.setdefault("name", f"calibrated from {where}")
-        options.setdefault("source", f"calibration of {where}")
-    return fit(samples["distance"], samples["voltage"], **options)
+    if distance is None or voltage is None:
+        raise InputTypeError("calibrate(FILE, distance=COLUMN, voltage=COLUMN): name both columns of the file")
+    # Empty cells are dropped readings; a distance must be > 0 (its line is named).
+    samples = read_columns(data, {"distance": distance, "voltage": voltage}, optional=frozenset({"distance", "voltage"}),
+                           positive=frozenset({"distance"})).values
+    options.setdefault("name", f"calibrated from {data}")
+    options.setdefault("source", f"calibration of {data}")
+    try:
+        return fit(samples["distance"], samples["voltage"], **options)
+    except CalibrationError as exc:  # about the samples as a whole: name the file they came from
+        raise CalibrationError(f"{data}: {exc}") from None
 
 
 def save_model(path: str | PathLike, model, extra: dict | None = None) -> Path:
@@ -231,16 +234,26 @@ class GainQ(NamedTuple):
 
 
 def default_gain_q(model: SensorModel, dt_s: float) -> GainQ:
-    """Q per step for the gain analysis: the odometry model's error growth on the paper's scenario."""
+    """Q per step for the gain analysis: the odometry model's error growth on the paper's scenario.
+
+    Raises
+    ------
+    ModelError
+        (``OutOfRange``) if that error growth per step of ``dt_s`` is not a positive double.
+    """
     from ikf.core.scenarios import PaperScenario
+    from ikf.estimation.steady_state import OutOfRange
     from ikf.estimation.study import default_q
     from ikf.models.rig import RigParams
 
     # Q per step depends on dt (the velocity profile does not); a dt the analysis will
     # refuse gets the scenario's, so that the refusal (with its reason) is the analysis's.
     dt = dt_s if 0 < dt_s < float("inf") else None
-    return GainQ(default_q(RigParams(model.sensor, model.table), PaperScenario(), dt),
-                 "odometry model's error growth on the paper's scenario")
+    q = default_q(RigParams(model.sensor, model.table), PaperScenario(), dt)
+    if dt is not None and not 0 < q < float("inf"):
+        raise OutOfRange(f"dt = {dt_s:g} s is out of range: the odometry model's error growth per step, "
+                         f"the default Q, comes out as {q!r} m^2 in double precision; set Q with --q")
+    return GainQ(q, "odometry model's error growth on the paper's scenario")
 
 
 def gain_table(model: SensorModel | str | None = None, *, q_m2: float | None = None,
@@ -262,9 +275,12 @@ def gain_table(model: SensorModel | str | None = None, *, q_m2: float | None = N
     -------
     GainTable
     """
+    from ikf.core.errors import ModelError
     from ikf.estimation.steady_state import gain_table as table
 
     m = _model(model)
+    if q_bias is not None and error_model != "drift":
+        raise ModelError(f"--q-bias {q_bias:g} is a parameter of the drift model; add --model drift")
     q = default_gain_q(m, dt_s).q_m2 if q_m2 is None else q_m2
     return table(m.sensor, m.table, q, model=error_model, dt_s=dt_s, q_bias=q_bias, r_conventional_m2=r_m2)
 
@@ -322,5 +338,5 @@ def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | N
         words = ["ikf", "report", "--seed", str(seed), "--seeds", str(runs)] + (["--quick"] if quick else [])
         command = shlex.join(words + (["--table", m.path] if m.path else []))
     inputs = ReportInputs(m.sensor, m.table, m.path, log_input, runs, seed, quick)
-    data = make_report(inputs, command, progress)
+    data = make_report(inputs, command, progress)  # everything is computed before the file is touched
     return atomic_write(path, lambda handle: handle.write(data))

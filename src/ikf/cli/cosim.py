@@ -52,14 +52,15 @@ def register(subparsers) -> None:
 
 
 def fmu_build_command(args) -> int:
-    from ikf.cosim.build import build_fmu, fmu_identity
+    from ikf import api
+    from ikf.cosim.build import fmu_identity
     from ikf.io import check_outputs
     from fmpy.validation import validate_fmu
 
     output = args.output or f"{args.kind}.fmu"
     check_outputs({"-o": output}, [args.table])
-    sensor, noise = load_model(args.table) if args.kind in ("estimator", "sensor") else (None, None)
-    path = build_fmu(args.kind, output, sensor=sensor, table=noise)
+    model = api.SensorModel(*load_model(args.table), args.table)
+    path = api.build_fmu(args.kind, output, model)
     identity = fmu_identity(path)
     problems = validate_fmu(str(path))
     print(f"wrote {path}: {identity['model_name']} (FMI {identity['fmi_version']} co-simulation, "
@@ -68,7 +69,7 @@ def fmu_build_command(args) -> int:
 
 
 def cosim_command(args) -> int:
-    from ikf.cosim.estimates import run_with_metrics
+    from ikf import api
     from ikf.cosim.setups import quick_system
     from ikf.cosim.system import load_system
     from ikf.core.errors import CosimError
@@ -95,7 +96,7 @@ def cosim_command(args) -> int:
             from ikf.cosim.ssp import export_ssp
 
             export_ssp(system, args.ssp)
-        result = run_with_metrics(system)
+        result = api.run_system(system)
     if args.output:
         write_columns(args.output, result.to_columns())
     if result.metrics is not None:  # after writing: the recorded values show where it went wrong

@@ -64,32 +64,21 @@ def _defaults_note(args, q: float) -> str:
 
 
 def gains_command(args) -> int:
-    from ikf.estimation.steady_state import OutOfRange, gain_table, switching_transients
-    from ikf.estimation.study import default_q
-    from ikf.core.errors import ModelError
+    from ikf import api
+    from ikf.estimation.steady_state import OutOfRange, switching_transients
     from ikf.io import write_columns
-    from ikf.models.rig import RigParams
-    from ikf.core.scenarios import PaperScenario
 
-    sensor, noise = load_model(args.table)
-    if args.q_bias is not None and args.model != "drift":
-        raise ModelError(f"--q-bias {args.q_bias:g} is a parameter of the drift model; add --model drift")
+    model = api.SensorModel(*load_model(args.table), args.table)
     if args.q is None:
-        # Q per step depends on dt (the velocity profile does not); a dt the analysis will
-        # refuse gets the scenario's, so that the refusal (with its reason) is the analysis's.
-        dt = args.dt if 0 < args.dt < float("inf") else None
-        q, q_source = default_q(RigParams(sensor, noise), PaperScenario(), dt), \
-            "odometry model's error growth on the paper's scenario"
-        if dt is not None and not 0 < q < float("inf"):
-            raise OutOfRange(f"dt = {args.dt:g} s is out of range: the odometry model's error growth per step, "
-                             f"the default Q, comes out as {q!r} m^2 in double precision; set Q with --q")
+        q, q_source = api.default_gain_q(model, args.dt) if args.q_bias is None or args.model == "drift" \
+            else (None, None)
     else:
         q, q_source = args.q, "given"
     try:
-        gt = gain_table(sensor, noise, q, model=args.model, dt_s=args.dt, q_bias=args.q_bias,
-                        r_conventional_m2=args.r)
+        gt = api.gain_table(model, q_m2=q, error_model=args.model, dt_s=args.dt, q_bias=args.q_bias, r_m2=args.r)
     except OutOfRange as exc:
         raise OutOfRange(f"{exc}{_defaults_note(args, q)}") from None
+    sensor, noise = model.sensor, model.table
     if args.output:
         write_columns(args.output, gt.csv_columns())
     if args.json:

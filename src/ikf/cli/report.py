@@ -71,25 +71,23 @@ def content_command(args, runs: int) -> str:
 
 
 def report_command(args) -> int:
-    from ikf.io import atomic_write, check_outputs, read_log
-    from ikf.reports.build import TOTAL_STEPS, make_report
-    from ikf.reports.content import QUICK_RUNS, LogInput, ReportInputs
+    from ikf import api
+    from ikf.io import check_outputs
+    from ikf.reports.build import TOTAL_STEPS
+    from ikf.reports.content import QUICK_RUNS
     from ikf.reports.progress import progress_for
 
     output = Path(args.output)
     check_outputs({"-o": output}, [args.table, args.log])
     columns = log_columns(args)
-    sensor, table = load_model(args.table)
-    log = None
-    if columns is not None:
-        log = LogInput(read_log(args.log, **columns, check_units=not args.trust_units), args.log, columns)
+    model = api.SensorModel(*load_model(args.table), args.table)
+    log = None if columns is None else api.read_log(args.log, **columns, check_units=not args.trust_units)
     runs = args.seeds if args.seeds is not None else (QUICK_RUNS if args.quick else 200)
-    inputs = ReportInputs(sensor, table, args.table, log, runs, args.seed, args.quick)
     progress = progress_for(TOTAL_STEPS, args.quiet)
     try:
-        data = make_report(inputs, content_command(args, runs), progress)
+        api.report(output, model, log=log, log_columns=columns, log_path=args.log, runs=runs, seed=args.seed,
+                   quick=args.quick, command=content_command(args, runs), progress=progress)
     finally:
         progress.close()
-    atomic_write(output, lambda handle: handle.write(data))
     print(output)
     return 0

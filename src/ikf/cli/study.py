@@ -294,23 +294,17 @@ def rmse_rows(result) -> tuple[list[str], list[list[str]]]:
 def calibrate_command(args) -> int:
     import shlex
 
-    from ikf.core.errors import CalibrationError, InputValueError
+    from ikf import api
+    from ikf.core.errors import InputValueError
     from ikf.core.noise import bin_r, pooled_r
-    from ikf.io import atomic_write_text, check_outputs, model_to_json, read_columns
-    from ikf.models.calibration import calibrate
+    from ikf.io import atomic_write_text, check_outputs, model_to_json
 
     if args.plot is not None and not args.plot.lower().endswith((".png", ".pdf")):
         raise InputValueError(f"--plot {args.plot}: the figure is written as .png or .pdf; name the file so")
     check_outputs({"-o": args.output, "--plot": args.plot}, [args.data])
-    data = read_columns(args.data, {"distance": args.distance, "voltage": args.voltage},
-                        optional=frozenset({"distance", "voltage"}), positive=frozenset({"distance"})).values
-    try:
-        found = calibrate(data["distance"], data["voltage"], curve=args.curve, bins=args.bins, bins_by=args.bins_by,
-                          vmin=args.vmin, vmax=args.vmax, min_distance=args.min_distance,
-                          max_distance=args.max_distance, min_count=args.min_count,
-                          name=f"calibrated from {args.data}", source=f"calibration of {args.data}")
-    except CalibrationError as exc:  # about the samples as a whole: name the file they came from
-        raise CalibrationError(f"{args.data}: {exc}") from None
+    found = api.calibrate(args.data, distance=args.distance, voltage=args.voltage, curve=args.curve, bins=args.bins,
+                          bins_by=args.bins_by, vmin=args.vmin, vmax=args.vmax, min_distance=args.min_distance,
+                          max_distance=args.max_distance, min_count=args.min_count)
     sensor, noise = found.sensor, found.table
     r_bins = bin_r(sensor, noise)
     command = ["ikf", "calibrate", args.data, "--distance", args.distance, "--voltage", args.voltage,
