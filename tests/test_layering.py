@@ -28,4 +28,4 @@ def test_import_contracts_hold(tmp_path):
     done = subprocess.run([str(lint), "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "PYTHONPATH": str(tmp_path)})
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
-    assert "0 broken" in done.stdout and "Contracts: 6 kept" in done.stdout, done.stdout[-2000:]
+    assert "0 broken" in done.stdout and "Contracts: 7 kept" in done.stdout, done.stdout[-2000:]
