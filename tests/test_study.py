@@ -103,7 +103,7 @@ def test_starting_from_the_first_reading_does_not_count_it_twice(rig):
     # Dead reckoning anchored on the first usable reading: the prior is that reading's R,
     # so the normalised squared error at the start must average 1 for the oracle (true R).
     # Counting it twice halves P there and doubles this mean (it was 2.0 before the fix).
-    study = run_study(StudyConfig(rig, runs=600, seed=2, initial_std_m=None))
+    study = run_study(StudyConfig(rig, runs=600, seed=2, initial_std_m=None), chunk_runs=600)  # one chunk: no re-simulation
     for name in ("oracle", "proposed"):
         est = study.estimates[name]
         anchor = np.argmax(est.observations.used, axis=0)
