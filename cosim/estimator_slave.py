@@ -77,11 +77,13 @@ def _observe(key, voltage: float, sensor, table):
     if last is not None and last[0] == voltage:  # NaN never matches: recomputed, as it should
         return last[1]
     reading = np.array([voltage])
-    observations = (observe(reading, sensor, table), branch_readings(reading, sensor, table))
+    plain = observe(reading, sensor, table)
+    # The span depends on the model only: the last reading's, once there was one.
+    branch = branch_readings(reading, sensor, table, plain=plain, span_m=last[1][1].span_m if last else None)
     if len(_LAST_OBSERVED) > 16:
         _LAST_OBSERVED.clear()
-    _LAST_OBSERVED[key] = (voltage, observations)
-    return observations
+    _LAST_OBSERVED[key] = (voltage, (plain, branch))
+    return plain, branch
 
 
 #: Outputs with direct feedthrough from ``ir_voltage`` (all of them but x_dr).

@@ -59,7 +59,7 @@ def fmu_build_command(args) -> int:
 
     output = args.output or f"{args.kind}.fmu"
     check_outputs({"-o": output}, [args.table])
-    model = api.SensorModel(*load_model(args.table), args.table)
+    model = load_model(args.table)
     path = api.build_fmu(args.kind, output, model)
     identity = fmu_identity(path)
     problems = validate_fmu(str(path))
@@ -83,7 +83,7 @@ def cosim_command(args) -> int:
                 raise CosimError("give either SYSTEM.toml or --plant, not both")
             if args.position is None:
                 raise CosimError("--plant needs --position VAR (the plant's position output)")
-            sensor, noise = load_model(args.table)
+            sensor, noise, _ = load_model(args.table)
             system = quick_system(args.plant, args.position, workdir, velocity=args.velocity, offset=args.offset,
                                   scale=args.scale, stop=args.stop, step=args.step, seed=args.seed,
                                   table=noise, sensor=sensor)

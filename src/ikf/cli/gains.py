@@ -68,7 +68,7 @@ def gains_command(args) -> int:
     from ikf.estimation.steady_state import OutOfRange, switching_transients
     from ikf.io import write_columns
 
-    model = api.SensorModel(*load_model(args.table), args.table)
+    model = load_model(args.table)
     if args.q is None:
         q, q_source = api.default_gain_q(model, args.dt) if args.q_bias is None or args.model == "drift" \
             else (None, None)

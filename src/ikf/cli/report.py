@@ -80,7 +80,7 @@ def report_command(args) -> int:
     output = Path(args.output)
     check_outputs({"-o": output}, [args.table, args.log])
     columns = log_columns(args)
-    model = api.SensorModel(*load_model(args.table), args.table)
+    model = load_model(args.table)
     log = None if columns is None else api.read_log(args.log, **columns, check_units=not args.trust_units)
     runs = args.seeds if args.seeds is not None else (QUICK_RUNS if args.quick else 200)
     progress = progress_for(TOTAL_STEPS, args.quiet)

@@ -20,11 +20,10 @@ def add_model_option(parser: argparse.ArgumentParser) -> None:
 
 
 def load_model(path: str | None):
-    """The sensor curve and noise table of ``--table``, or the built-in defaults (:func:`ikf.api.load_model`)."""
+    """The :class:`~ikf.api.SensorModel` of ``--table``, or the built-in one (:func:`ikf.api.load_model`)."""
     from ikf.api import load_model as load
 
-    model = load(path)
-    return model.sensor, model.table
+    return load(path)
 
 
 def _whole_number(minimum: int, what: str, maximum: int | None = None):
@@ -229,7 +228,7 @@ def simulate_command(args) -> int:
 
     bar = progress_for(1, args.quiet, delay_s=PROGRESS_DELAY_S)
     try:
-        result = api.simulate(api.SensorModel(*load_model(args.table), args.table), runs=args.seeds, seed=args.seed,
+        result = api.simulate(load_model(args.table), runs=args.seeds, seed=args.seed,
                               q_m2=args.q, r_m2=args.r, scenario=args.scenario, gate=args.gate,
                               noise_scale=args.noise_scale,
                               progress=lambda done, total: bar.show(done, total, "Monte Carlo runs"))
@@ -356,7 +355,7 @@ def run_command(args) -> int:
     from ikf.reports import tables
 
     check_outputs({"-o": args.output}, [args.log, args.table])
-    model = api.SensorModel(*load_model(args.table), args.table)
+    model = load_model(args.table)
     log = read_run_log(args)
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")

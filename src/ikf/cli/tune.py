@@ -24,7 +24,7 @@ def tune_command(args) -> int:
     from ikf.estimation.tuning import tune
     from ikf.io import atomic_write_text
 
-    sensor, noise = load_model(args.table)
+    sensor, noise, _ = load_model(args.table)
     log = read_run_log(args)
     tuned = tune(log, sensor, noise, x0_m=args.x0, gate=args.gate)
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")

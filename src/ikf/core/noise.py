@@ -225,16 +225,19 @@ class BranchReadings(NamedTuple):
     span_m: tuple[float, float]
 
 
-def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable,
-                    max_extrapolation: float = 2.0) -> BranchReadings:
+def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable, max_extrapolation: float = 2.0, *,
+                    plain: Observations | None = None, span_m: tuple[float, float] | None = None) -> BranchReadings:
     """Invert every reading for acceptance by prediction (see :class:`BranchReadings`).
 
     A voltage below the curve's far end is inverted on the linear continuation of the
     branch in ``u = 1/L`` up to ``max_extrapolation`` times the far end; a voltage above
-    the branch's near end has no valid distance (NaN).
+    the branch's near end has no valid distance (NaN). A caller that has them already
+    (the FMU, one reading per step) passes ``observe(voltage_v, ...)`` as ``plain`` and
+    the model's ``span_m``, which depends on the model only.
     """
     voltage = np.asarray(voltage_v, dtype=float)
-    plain = observe(voltage, sensor, table)
+    if plain is None:
+        plain = observe(voltage, sensor, table)
     l_min, l_max = sensor.distance_span_m
     v_far, v_near = sensor.voltage_span_v
     dv_du = -float(sensor.slope(l_max)) * l_max ** 2  # dV/du at the far end (> 0)
@@ -247,9 +250,10 @@ def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable,
     edges = table.edges_v
     nearest = np.clip(np.searchsorted(edges, voltage, side="right") - 1, 0, table.n_bins - 1)
     extended = Observations(distance, np.where(has, nearest, -1), np.where(has, VALID, plain.status).astype(np.int8))
-    span = bin_distance_edges(sensor, table)
-    return BranchReadings(extended, foldback_distance(voltage, sensor), ~np.isfinite(voltage),
-                          (float(span.min()), float(span.max())))
+    if span_m is None:
+        edges_m = bin_distance_edges(sensor, table)
+        span_m = (float(edges_m.min()), float(edges_m.max()))
+    return BranchReadings(extended, foldback_distance(voltage, sensor), ~np.isfinite(voltage), span_m)
 
 
 def inversion_bias(voltage_v, sensor: SensorCurve, table: NoiseTable, step_v: float = 0.01) -> np.ndarray:
