@@ -17,8 +17,16 @@ import numpy as np
 
 from ikf.core.checks import check_array, check_scalar
 from ikf.core.errors import ModelError
-from ikf.core.kalman import (DEFAULT_PATIENCE, USED, normalised_innovation_squared, predict, predicted_bin,
-                             screen, step, step_r, update)
+from ikf.core.kalman import (
+    DEFAULT_PATIENCE,
+    normalised_innovation_squared,
+    predict,
+    predicted_bin,
+    screen,
+    sensor_update,
+    step_r,
+    update,
+)
 
 
 class FilterResult(NamedTuple):
@@ -86,41 +94,34 @@ class FilterResult(NamedTuple):
         return normalised_innovation_squared(self.innovation, self.innovation_variance)
 
 
-def _filter_loop(z, r, q, err0, p0, x_dr, distance_edges, r_by_bin, z_near, dropped, span, gate, patience,
-                 out, observed_out, status_out):
-    """The pass over (T, B) arrays: :func:`step_r`, :func:`screen` and :func:`step` per element.
+def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_bin, spans, gates, patience,
+                 state_out, sensor_out, observed_out, status_out):
+    """The pass over (T, S, B) arrays: per step, :func:`sensor_update` for each sensor, then one prediction.
 
-    Outputs are laid out (quantity, run, step) so that each run writes contiguously; with
-    a non-empty ``r_by_bin`` the R actually used is written to ``out[3]``; with screening
-    (a non-empty ``span`` or ``gate > 0``) the status goes to ``status_out`` and the
-    variance added by a re-acquisition to ``out[4]``.
+    ``edges``/``r_by_bin`` hold each sensor's per-bin rule padded to the longest
+    (``n_bins[s]`` bins; 0: R as given); ``spans[s]`` its valid range (NaN: no acceptance
+    by prediction); ``gates[s]`` its gate. Outputs are laid out (quantity, [sensor,] run,
+    step), so that each run writes contiguously: ``state_out`` the posterior error and
+    variance, ``sensor_out`` the gain, R used, variance added by a re-acquisition,
+    innovation and its variance of each reading.
     """
-    n_steps, n_runs = z.shape
-    by_prediction = r_by_bin.shape[0] > 0
-    accepting = span.shape[0] > 0
-    screening = accepting or gate > 0.0
-    lo = span[0] if accepting else 0.0
-    hi = span[1] if accepting else 0.0
+    n_steps, n_sensors, n_runs = z.shape
     for b in range(n_runs):
         err = err0[b]
         p = p0[b]
-        run = 0
+        runs = np.zeros(n_sensors, dtype=np.int64)
         for k in range(n_steps):
-            r_k = r[k, b]
-            z_k = z[k, b]
-            if by_prediction:  # tested here too, so that a plain pass pays no call
-                r_k = step_r(err, r_k, x_dr[k, b], distance_edges, r_by_bin)
-                out[3, b, k] = r_k
-            if screening:
-                status, added, run = screen(err, p, z_k, r_k, dropped[k, b], x_dr[k, b], z_near[k, b],
-                                            accepting, lo, hi, gate, run, patience)
-                status_out[b, k] = status
-                out[4, b, k] = added
-                if status != USED:
-                    z_k = np.nan
-                p += added
-            (out[0, b, k], out[1, b, k], out[2, b, k], _, _,
-             observed_out[b, k], err, p) = step(err, p, z_k, r_k, q[k, b])
+            for s in range(n_sensors):
+                n = n_bins[s]
+                (err, p, sensor_out[0, s, b, k], sensor_out[3, s, b, k], sensor_out[4, s, b, k],
+                 sensor_out[1, s, b, k], status, sensor_out[2, s, b, k], runs[s]) = sensor_update(
+                    err, p, z[k, s, b], r[k, s, b], dropped[k, s, b], x_dr[k, s, b], z_near[k, s, b],
+                    spans[s, 0], spans[s, 1], gates[s], runs[s], patience, edges[s, :n + 1], r_by_bin[s, :n])
+                status_out[s, b, k] = status
+                observed_out[s, b, k] = sensor_out[0, s, b, k] > 0.0  # P > 0: a used reading has K > 0
+            state_out[0, b, k] = err
+            state_out[1, b, k] = p
+            err, p = predict(err, p, q[k, b])
 
 
 _compiled_loop = None
@@ -162,13 +163,14 @@ def _loop():
     if _compiled_loop is None:
         import numba
 
-        step_jit = _jit(numba, step, predict=_jit(numba, predict), update=_jit(numba, update))
         r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
+        update_jit = _jit(numba, sensor_update, step_r=r_jit, screen=_jit(numba, screen),
+                          update=_jit(numba, update))
         saved = numba.config.CACHE_DIR
         numba.config.CACHE_DIR = _cache_dir(numba)  # read when the dispatcher is made
         try:
-            _compiled_loop = _jit(numba, _filter_loop, cache=True, step=step_jit, step_r=r_jit,
-                                  screen=_jit(numba, screen))
+            _compiled_loop = _jit(numba, _fusion_loop, cache=True, sensor_update=update_jit,
+                                  predict=_jit(numba, predict))
         finally:
             numba.config.CACHE_DIR = saved
     return _compiled_loop
@@ -208,9 +210,202 @@ class Acceptance(NamedTuple):
     span_m: tuple[float, float]
 
 
+class Channel(NamedTuple):
+    """One sensor's part of a fused pass; arrays shaped like the pass's ``(T,)`` or ``(T, B)``.
+
+    Attributes
+    ----------
+    z : ndarray
+        Measurements ``x_dr - x_sensor``, m (NaN: missed), against this sensor's own
+        dead-reckoned position (delayed by its lag).
+    r : ndarray
+        Measurement noise variance per step, m^2 (NaN or inf: missed), broadcastable to ``z``.
+    r_by_prediction : tuple, optional
+        ``(x_dr, distance_edges_m, r_by_bin_m2)``, as :func:`filter_pass`'s.
+    acceptance : Acceptance, optional
+        As :func:`filter_pass`'s.
+    gate : float
+        This sensor's chi-square gate; 0: off.
+    """
+
+    z: np.ndarray
+    r: np.ndarray
+    r_by_prediction: tuple | None = None
+    acceptance: Acceptance | None = None
+    gate: float = 0.0
+
+
+class FusionResult(NamedTuple):
+    """A fused pass over S sensors: the shared state ``(T,)``/``(T, B)``, the sensors' ``(T, S)``/``(T, S, B)``.
+
+    Attributes
+    ----------
+    err_post, p_post : ndarray
+        Error estimate (m) and variance (m^2) after all of a step's updates.
+    gain, innovation, innovation_variance, r, p_added : ndarray
+        Per sensor and step: the gain (0 where not used), innovation (m) and its variance
+        (m^2) (NaN where not used), the R chosen (m^2) and the variance added by a
+        re-acquisition (m^2).
+    observed : ndarray of bool
+        Whether each sensor's reading updated the filter.
+    status : ndarray of int8
+        How :func:`ikf.core.kalman.screen` decided each reading.
+    z, q, err0, p0 : ndarray
+        The measurements, the process noise and the prior at step 0.
+    """
+
+    err_post: np.ndarray
+    p_post: np.ndarray
+    gain: np.ndarray
+    innovation: np.ndarray
+    innovation_variance: np.ndarray
+    r: np.ndarray
+    p_added: np.ndarray
+    observed: np.ndarray
+    status: np.ndarray
+    z: np.ndarray
+    q: np.ndarray
+    err0: np.ndarray
+    p0: np.ndarray
+
+    @property
+    def nis(self) -> np.ndarray:
+        """Normalised innovation squared of each used reading (NaN elsewhere), per sensor."""
+        return normalised_innovation_squared(self.innovation, self.innovation_variance)
+
+
+def _channel_arrays(index: int, channel: Channel, shape: tuple[int, int]):
+    """One channel's (T, B) inputs to the loop: z, r, x_dr, z_near, dropped, rule, span."""
+    where = f"sensor {index}: " if index >= 0 else ""
+    z = np.asarray(channel.z, dtype=float)
+    z2 = z.reshape(shape) if z.size == shape[0] * shape[1] else None
+    if z2 is None or z.ndim not in (1, 2):
+        raise ModelError(f"{where}z must have shape {shape[:1] if shape[1] == 1 else shape}, got {z.shape}")
+    if np.isinf(z2).any():
+        k = tuple(int(i) for i in np.argwhere(np.isinf(z2))[0])
+        raise ModelError(f"{where}z must be finite or NaN (missed), got {float(z2[k])!r} at step {k[0]}")
+    r_in = np.asarray(channel.r, dtype=float)
+    bad_r = r_in <= 0  # NaN compares False: a missed observation, not an error
+    if bad_r.any():
+        k = np.argwhere(bad_r)[0]
+        raise ModelError(f"{where}R must be > 0 m^2, got {float(r_in[tuple(k)])!r} at step {int(k[0]) if k.size else 0}")
+    r2 = _per_step("R", r_in, shape)
+    if channel.r_by_prediction is None:
+        x_dr, edges, r_by_bin = None, np.zeros(1), np.zeros(0)
+    else:
+        x_dr, edges, r_by_bin = channel.r_by_prediction
+        x_dr = check_array("x_dr", x_dr, shape=z.shape, error=ModelError).reshape(shape)
+        r_by_bin = check_array("R per bin", r_by_bin, ndim=1, min_size=1, positive=True, error=ModelError)
+        edges = check_array("bin distance edges", edges, shape=(r_by_bin.size + 1,), increasing=True,
+                            error=ModelError)
+    gate = check_scalar("gate", channel.gate, nonnegative=True, error=ModelError)
+    acceptance = channel.acceptance
+    if acceptance is None:
+        z_near, dropped, span = np.broadcast_to(np.nan, shape), ~np.isfinite(z2), (np.nan, np.nan)
+    else:
+        x_dr = check_array("x_dr", acceptance.x_dr_m, shape=z.shape, error=ModelError).reshape(shape)
+        z_near = np.asarray(acceptance.z_near, dtype=float).reshape(shape)
+        dropped = np.asarray(acceptance.dropped, dtype=np.bool_).reshape(shape)
+        span = tuple(check_array("valid range", acceptance.span_m, shape=(2,), increasing=True, error=ModelError))
+    if x_dr is None:
+        x_dr = np.broadcast_to(0.0, shape)
+    return z2, r2, x_dr, z_near, dropped, edges, r_by_bin, span, gate
+
+
+def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIENCE,
+                compiled: bool = True) -> FusionResult:
+    """Run the indirect Kalman filter over a log with several range sensors.
+
+    Every sensor measures the same error state (its position minus the dead-reckoned
+    one); at each step each sensor's reading is screened and used in turn
+    (:func:`ikf.core.kalman.sensor_update`, in the order given), then the state is
+    predicted once. The sequential scalar updates equal the stacked update (the noises
+    are independent) and let each sensor keep its own R rule, gate and acceptance.
+
+    Parameters
+    ----------
+    channels : sequence of Channel
+        The sensors, at least one; their arrays all shaped ``(T,)`` or ``(T, B)``.
+    q : float or array_like, broadcastable to ``(T,)`` / ``(T, B)``
+        Process noise variance per step, m^2, > 0.
+    err0, p0 : float or array_like, shape (B,)
+        Prior at step 0 (m, m^2); ``p0`` defaults to the smallest finite R of the first
+        step at which any sensor has a reading.
+    patience : int
+        Consecutive gate rejections (per sensor) after which the next reading re-acquires.
+    compiled : bool
+        Use the Numba-compiled loop when available (the results are identical).
+
+    Returns
+    -------
+    FusionResult
+    """
+    channels = list(channels)
+    if not channels:
+        raise ModelError("a fused pass needs at least one sensor")
+    z_first = np.asarray(channels[0].z, dtype=float)
+    if z_first.ndim not in (1, 2):
+        raise ModelError(f"z must have shape (T,) or (T, B), got {z_first.shape}")
+    single = z_first.ndim == 1
+    shape = (z_first.shape[0], 1 if single else z_first.shape[1])
+    parts = [_channel_arrays(i if len(channels) > 1 else -1, c, shape) for i, c in enumerate(channels)]
+    n_steps, n_runs = shape
+    n_sensors = len(parts)
+    def stack(i, dtype=float):  # (T, S, B); with one sensor a view (a broadcast constant stays uncopied)
+        if n_sensors == 1:
+            return np.asarray(parts[0][i], dtype=dtype)[:, None, :]
+        return np.stack([np.asarray(part[i], dtype=dtype) for part in parts], axis=1)
+
+    z3, r3, x_dr3, z_near3, dropped3 = stack(0), stack(1), stack(2), stack(3), stack(4, np.bool_)
+    n_bins = np.array([part[6].size for part in parts], dtype=np.int64)
+    width = int(n_bins.max())
+    edges = np.zeros((n_sensors, width + 1))
+    r_by_bin = np.zeros((n_sensors, max(width, 1)))
+    for s, part in enumerate(parts):
+        edges[s, :n_bins[s] + 1] = part[5][:n_bins[s] + 1]
+        r_by_bin[s, :n_bins[s]] = part[6]
+    spans = np.array([part[7] for part in parts], dtype=float)
+    gates = np.array([part[8] for part in parts], dtype=float)
+    q_in = np.asarray(q, dtype=float)
+    bad_q = ~(q_in > 0) | np.isinf(q_in)
+    if bad_q.any():
+        k = np.argwhere(bad_q)[0]
+        raise ModelError(f"Q must be finite and > 0 m^2, got {float(q_in[tuple(k)])!r} at step {int(k[0]) if k.size else 0}")
+    q2 = _per_step("Q", q_in, shape)
+    if p0 is None:
+        finite = np.isfinite(r3) & np.isfinite(z3)  # (T, S, B)
+        any_step = finite.any(axis=1)
+        first = np.argmax(any_step, axis=0)
+        at_first = np.where(finite[first, :, np.arange(n_runs)], r3[first, :, np.arange(n_runs)], np.inf)
+        p0 = np.where(any_step.any(axis=0), at_first.min(axis=1), 1.0)
+    err0 = check_array("err0", np.broadcast_to(np.asarray(err0, dtype=float), (n_runs,)), ndim=1)
+    p0 = check_array("p0", np.broadcast_to(np.asarray(p0, dtype=float), (n_runs,)), ndim=1, positive=True)
+    state = np.empty((2, n_runs, n_steps))
+    per_sensor = np.empty((5, n_sensors, n_runs, n_steps))
+    observed = np.empty((n_sensors, n_runs, n_steps), dtype=np.bool_)
+    status = np.empty((n_sensors, n_runs, n_steps), dtype=np.int8)
+    loop = _loop() if compiled else _fusion_loop
+    loop(z3, r3, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr3, z_near3, dropped3, edges, n_bins,
+         r_by_bin, spans, gates, int(patience), state, per_sensor, observed, status)
+    for array in (state, per_sensor, observed, status):
+        array.setflags(write=False)  # results are values: read-only views of what the pass wrote
+
+    def shared(a):  # (B, T) -> (T,) or (T, B)
+        return a[0] if single else a.T
+
+    def sensors(a):  # (S, B, T) -> (T, S) or (T, S, B)
+        return a[:, 0].T if single else a.transpose(2, 0, 1)
+
+    return FusionResult(shared(state[0]), shared(state[1]), *(sensors(per_sensor[i]) for i in (0, 3, 4, 1, 2)),
+                        sensors(observed), sensors(status), z3[:, :, 0] if single else z3,
+                        q2[:, 0] if single else q2, err0[0] if single else err0, p0[0] if single else p0)
+
+
 def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance: Acceptance | None = None,
                 gate: float = 0.0, patience: int = DEFAULT_PATIENCE, compiled: bool = True) -> FilterResult:
-    """Run the indirect Kalman filter over a whole log (or a batch of logs).
+    """Run the indirect Kalman filter over a whole log (or a batch of logs) with one sensor.
+
+    The one-sensor case of :func:`fusion_pass`.
 
     Parameters
     ----------
@@ -247,62 +442,14 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance:
     z = np.asarray(z, dtype=float)
     if z.ndim not in (1, 2):
         raise ModelError(f"z must have shape (T,) or (T, B), got {z.shape}")
-    if np.isinf(z).any():
-        k = tuple(int(i) for i in np.argwhere(np.isinf(z))[0])
-        raise ModelError(f"z must be finite or NaN (missed), got {float(z[k])!r} at step {k[0]}")
-    single = z.ndim == 1
-    z2 = z[:, None] if single else z
-    r_in, q_in = np.asarray(r, dtype=float), np.asarray(q, dtype=float)
-    bad_r = r_in <= 0  # NaN compares False: a missed observation, not an error
-    if bad_r.any():
-        k = np.argwhere(bad_r)[0]
-        raise ModelError(f"R must be > 0 m^2, got {float(r_in[tuple(k)])!r} at step {int(k[0]) if k.size else 0}")
-    bad_q = ~(q_in > 0) | np.isinf(q_in)
-    if bad_q.any():
-        k = np.argwhere(bad_q)[0]
-        raise ModelError(f"Q must be finite and > 0 m^2, got {float(q_in[tuple(k)])!r} at step {int(k[0]) if k.size else 0}")
-    r2 = _per_step("R", r_in, z2.shape)
-    q2 = _per_step("Q", q_in, z2.shape)
-    n_runs = z2.shape[1]
-    if p0 is None:
-        finite = np.isfinite(r2) & np.isfinite(z2)
-        first = np.argmax(finite, axis=0)
-        p0 = np.where(finite.any(axis=0), r2[first, np.arange(n_runs)], 1.0)
-    err0 = check_array("err0", np.broadcast_to(np.asarray(err0, dtype=float), (n_runs,)), ndim=1)
-    p0 = check_array("p0", np.broadcast_to(np.asarray(p0, dtype=float), (n_runs,)), ndim=1, positive=True)
-    if r_by_prediction is None:
-        x_dr, edges, r_by_bin = np.broadcast_to(0.0, z2.shape), np.zeros(1), np.zeros(0)
-    else:
-        x_dr, edges, r_by_bin = r_by_prediction
-        x_dr = check_array("x_dr", x_dr, shape=z.shape, error=ModelError).reshape(z2.shape)
-        r_by_bin = check_array("R per bin", r_by_bin, ndim=1, min_size=1, positive=True, error=ModelError)
-        edges = check_array("bin distance edges", edges, shape=(r_by_bin.size + 1,), increasing=True,
-                            error=ModelError)
     gate = check_scalar("gate", gate, nonnegative=True, error=ModelError)
+    fused = fusion_pass([Channel(z, r, r_by_prediction, acceptance, gate)], q, err0, p0, patience=patience,
+                        compiled=compiled)
     screening = acceptance is not None or gate > 0
-    if acceptance is None:
-        z_near, dropped, span = np.broadcast_to(np.nan, z2.shape), ~np.isfinite(z2), np.zeros(0)
-        if screening and r_by_prediction is None:
-            x_dr = np.broadcast_to(0.0, z2.shape)
-    else:
-        x_dr = check_array("x_dr", acceptance.x_dr_m, shape=z.shape, error=ModelError).reshape(z2.shape)
-        z_near = np.asarray(acceptance.z_near, dtype=float).reshape(z2.shape)
-        dropped = np.asarray(acceptance.dropped, dtype=np.bool_).reshape(z2.shape)
-        span = check_array("valid range", acceptance.span_m, shape=(2,), increasing=True, error=ModelError)
-    out = np.empty((5 if screening else 3 if r_by_prediction is None else 4, n_runs, z2.shape[0]))
-    observed = np.empty((n_runs, z2.shape[0]), dtype=np.bool_)
-    status = np.empty((n_runs if screening else 0, z2.shape[0]), dtype=np.int8)
-    loop = _loop() if compiled else _filter_loop
-    loop(z2, r2, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr, edges, r_by_bin,
-         z_near, dropped, span, float(gate), int(patience), out, observed, status)
-    if r_by_prediction is not None:
-        r2 = out[3].T
-    for array in (out, observed, status):
-        array.setflags(write=False)  # results are values: read-only views of what the pass wrote
-    shaped = [a[0] if single else a.T for a in (*out[:3], observed)]
-    inputs = [a[:, 0] if single else a for a in (z2, r2, q2)]
-    extra = [None, None] if not screening else [a[0] if single else a.T for a in (status, out[4])]
-    return FilterResult(*shaped, *inputs, err0[0] if single else err0, p0[0] if single else p0, *extra)
+    one = (lambda a: a[:, 0])  # the sensor axis of one sensor
+    return FilterResult(fused.err_post, fused.p_post, one(fused.gain), one(fused.observed), fused.z[:, 0],
+                        one(fused.r), fused.q, fused.err0, fused.p0,
+                        one(fused.status) if screening else None, one(fused.p_added) if screening else None)
 
 
 def paper_filter(x_encoder, x_sensor, r, q, err0=0.0, p0=None) -> FilterResult:

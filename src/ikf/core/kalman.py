@@ -35,7 +35,6 @@ from __future__ import annotations
 import math
 
 
-
 def predict(err: float, p: float, q: float) -> tuple[float, float]:
     """Time update of the random-walk error: ``(e, P) -> (e, P + Q)``."""
     return err, p + q
@@ -219,3 +218,55 @@ def process_noise(step_m, q0_m2: float, q1: float):
     distance travelled per step ``v dt`` (m, any shape), not only with time (``q0``).
     """
     return q0_m2 + q1 * step_m * step_m
+
+
+# -- several sensors: each reading screened and used in turn, one prediction per step --------
+
+def sensor_update(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
+                  lo_m: float, hi_m: float, gate: float, run: int, patience: int, distance_edges_m,
+                  r_by_bin_m2):
+    """One sensor's reading at one step: its R rule, its screening and its update (no prediction).
+
+    The sequential form of the multi-sensor update: the sensors' noises are independent,
+    so updating with each scalar reading in turn (each seeing the posterior of the one
+    before) equals the stacked update of all of them, with no matrix inverse, and each
+    reading keeps its own R rule, gate and acceptance. With one sensor, this followed by
+    :func:`predict` is exactly :func:`step_r`, :func:`screen` and :func:`step`.
+
+    Parameters
+    ----------
+    err, p : float
+        Error estimate (m) and variance (m^2) before this reading.
+    z, r, dropped, z_near : float, float, bool, float
+        As :func:`screen` (``z`` and ``z_near`` against this sensor's own dead-reckoned
+        position ``x_dr_m``, delayed by its lag).
+    lo_m, hi_m : float
+        The sensor's valid range; NaN: no acceptance by prediction.
+    gate : float
+        This sensor's chi-square gate; ``<= 0``: off.
+    run, patience : int
+        This sensor's consecutive gate rejections, and the re-acquisition count.
+    distance_edges_m, r_by_bin_m2 : ndarray
+        Its per-bin R rule (see :func:`step_r`); an empty ``r_by_bin_m2``: ``r`` as given.
+
+    Returns
+    -------
+    tuple
+        ``(err, p, gain, innovation, innovation_variance, r_used, status, p_added, run)``:
+        the state after the reading, what the update used (gain 0 and NaN innovation when
+        not used), the :func:`screen` status, the variance added by a re-acquisition and
+        the new rejection count.
+    """
+    r_used = step_r(err, r, x_dr_m, distance_edges_m, r_by_bin_m2)
+    accepting = math.isfinite(lo_m) and math.isfinite(hi_m)
+    status, added = USED, 0.0
+    if accepting or gate > 0.0:
+        status, added, run = screen(err, p, z, r_used, dropped, x_dr_m, z_near, accepting, lo_m, hi_m, gate,
+                                    run, patience)
+    elif not (math.isfinite(z) and math.isfinite(r_used)):
+        status = MISSED
+    p += added
+    if status == USED and math.isfinite(z) and math.isfinite(r_used):
+        err, p, gain, innovation, innovation_variance = update(err, p, z, r_used)
+        return err, p, gain, innovation, innovation_variance, r_used, status, added, run
+    return err, p, 0.0, math.nan, math.nan, r_used, status, added, run
