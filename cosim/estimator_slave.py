@@ -125,6 +125,7 @@ class IkfEstimator(Fmi2Slave):
         self._x_dr = self._err = self._p = math.nan
         self._steps = 0
         self._run = 0  # consecutive gate rejections
+        self._z_last = math.nan  # z of the last rejected reading
         self._config = None  # (table, model) or a list of problems; None: to rebuild
         self._cycle = None  # the cycle of the current inputs; None: to compute
 
@@ -262,9 +263,9 @@ class IkfEstimator(Fmi2Slave):
             distance = float(readings.distance_m[0])
             # The screening of filter_pass: by prediction and fold-back (accept 1), the gate.
             lo, hi = branch.span_m
-            status, added, run = screen(err, p, x_dr - distance, r, not math.isfinite(self.ir_voltage), x_dr,
-                                        x_dr - float(branch.near_distance_m[0]), accepting, lo, hi,
-                                        float(self.gate), self._run, DEFAULT_PATIENCE)
+            status, added, run, z_last = screen(err, p, x_dr - distance, r, not math.isfinite(self.ir_voltage),
+                                                x_dr, x_dr - float(branch.near_distance_m[0]), accepting, lo, hi,
+                                                float(self.gate), self._run, DEFAULT_PATIENCE, self._z_last)
             z = x_dr - distance if status == USED else math.nan
             result = step(err, p + added, z, r, self.Q)
             reading_bin = int(observations.bin[0])
@@ -274,7 +275,7 @@ class IkfEstimator(Fmi2Slave):
                 active = table.n_bins - 1 - predicted_bin(x_dr - err, edges)
             else:
                 active = reading_bin
-            self._cycle = (x_dr, active, reading_bin, distance, r, result, run, status)
+            self._cycle = (x_dr, active, reading_bin, distance, r, result, (run, z_last), status)
         return self._cycle
 
     def _output(self, name):
@@ -307,15 +308,15 @@ class IkfEstimator(Fmi2Slave):
 
     def _start(self):
         self._x_dr, self._err, self._p = float(self.x0), float(self.err0), float(self.P0)
-        self._steps, self._started, self._cycle, self._run = 0, True, None, 0
+        self._steps, self._started, self._cycle, self._run, self._z_last = 0, True, None, 0, math.nan
 
     def do_step(self, current_time, step_size):
         return fs.guarded_step(self, self._advance, current_time, step_size)
 
     def _advance(self, current_time, step_size):
-        x_dr, *_, result, run, _ = self._current_cycle()
+        x_dr, *_, result, (run, z_last), _ = self._current_cycle()
         self._x_dr = x_dr + step_size * self.v_odo  # the paper's eq. (1), forward Euler
-        self._err, self._p, self._run = result[6], result[7], run
+        self._err, self._p, self._run, self._z_last = result[6], result[7], run, z_last
         self._steps += 1
         self._cycle = None
         return True
@@ -326,11 +327,12 @@ class IkfEstimator(Fmi2Slave):
 
     def _get_fmu_state(self):
         return fs.snapshot(self, {"started": self._started, "x_dr": self._x_dr, "err": self._err,
-                                  "p": self._p, "steps": self._steps, "run": self._run})
+                                  "p": self._p, "steps": self._steps, "run": self._run, "z_last": self._z_last})
 
     def _set_fmu_state(self, state):
         internal = fs.restore(self, state)
         self._started, self._steps = bool(internal["started"]), int(internal["steps"])
         self._run = int(internal.get("run", 0))
+        self._z_last = float(internal.get("z_last", math.nan))
         self._x_dr, self._err, self._p = (float(internal[k]) for k in ("x_dr", "err", "p"))
         self._cycle = None

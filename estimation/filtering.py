@@ -110,13 +110,15 @@ def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_b
         err = err0[b]
         p = p0[b]
         runs = np.zeros(n_sensors, dtype=np.int64)
+        z_last = np.full(n_sensors, np.nan)
         for k in range(n_steps):
             for s in range(n_sensors):
                 n = n_bins[s]
                 (err, p, sensor_out[0, s, b, k], sensor_out[3, s, b, k], sensor_out[4, s, b, k],
-                 sensor_out[1, s, b, k], status, sensor_out[2, s, b, k], runs[s]) = sensor_update(
+                 sensor_out[1, s, b, k], status, sensor_out[2, s, b, k], runs[s], z_last[s]) = sensor_update(
                     err, p, z[k, s, b], r[k, s, b], dropped[k, s, b], x_dr[k, s, b], z_near[k, s, b],
-                    spans[s, 0], spans[s, 1], gates[s], runs[s], patience, edges[s, :n + 1], r_by_bin[s, :n])
+                    spans[s, 0], spans[s, 1], gates[s], runs[s], patience, z_last[s], edges[s, :n + 1],
+                    r_by_bin[s, :n])
                 status_out[s, b, k] = status
                 observed_out[s, b, k] = sensor_out[0, s, b, k] > 0.0  # P > 0: a used reading has K > 0
             state_out[0, b, k] = err

@@ -17,6 +17,7 @@ sensor curve, noise table, noise models, the filter step; what runs inside an FM
 from ikf.version import __version__
 
 _API = ("SensorModel", "load_model", "calibrate", "save_model", "simulate", "read_log", "replay",
+        "FusedSensor", "replay_fused", "simulate_fused",
         "gain_table", "default_gain_q", "build_fmu", "run_system", "report")
 _ERRORS = ("IkfError", "InputValueError", "InputTypeError", "NoiseTableError", "SensorModelError",
            "CalibrationError", "LogError", "ModelError", "CosimError", "ReportError")

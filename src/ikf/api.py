@@ -226,6 +226,95 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     return run(log, m.sensor, m.table, **options, q1=DEFAULT_Q1 if q1 is None else q1)
 
 
+class FusedSensor(NamedTuple):
+    """One sensor of a fused replay: its name, its log column, its model and its lag.
+
+    Attributes
+    ----------
+    name : str
+    column : str
+        The log's column of its readings (empty cells: no reading).
+    model : SensorModel, path or None
+        Its model from ``ikf calibrate`` (None: the built-in model).
+    lag_s : float
+        How long ago the position it reads was, s.
+    """
+
+    name: str
+    column: str
+    model: SensorModel | str | PathLike | None = None
+    lag_s: float = 0.0
+
+
+def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None = None, truth: str | None = None,
+                 x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
+                 q_m2: float | None = None, q1: float | None = None, velocity_scale: float = 1.0,
+                 check_units: bool = True, search: bool = True):
+    """A log with several range sensors through the fused filters (``ikf run --sensor ...``).
+
+    Parameters
+    ----------
+    log : path-like or FusedLog
+        A CSV file (with ``time=``, ``velocity=`` and optionally ``truth=`` column names),
+        or a :class:`~ikf.estimation.fusion.FusedLog`.
+    sensors : sequence of FusedSensor
+    x0_m, p0_m2, gate, q_m2, q1 : optional
+        As for :func:`replay`.
+    search : bool
+        With a truth, also search the best constant R per sensor.
+
+    Returns
+    -------
+    ikf.estimation.fusion.FusedResult
+    """
+    from ikf.core.kalman import DEFAULT_GATE
+    from ikf.estimation import fusion
+    from ikf.estimation.study import DEFAULT_Q1, speed_q
+
+    sensors = [s if isinstance(s, FusedSensor) else FusedSensor(*s) for s in sensors]
+    channels = fusion.check_channels(
+        fusion.SensorChannel(s.name, *_model(s.model)[:2], float(s.lag_s)) for s in sensors)
+    if not isinstance(log, fusion.FusedLog):
+        if time is None or velocity is None:
+            raise InputValueError("a log file needs the names of its time and velocity columns (time=, velocity=)")
+        log = fusion.read_fused_log(log, time=time, velocity=velocity, sensors={s.name: s.column for s in sensors},
+                                    truth=truth, velocity_scale=velocity_scale, check_units=check_units)
+    q = q_m2 if q_m2 is not None else speed_q(log.v_odo_mps, log.time_s, None, DEFAULT_Q1 if q1 is None else q1)
+    return fusion.fuse(log, channels, q_m2=q, x0_m=x0_m, p0_m2=p0_m2, gate=DEFAULT_GATE if gate is None else gate,
+                       search=search)
+
+
+def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: float | None = None,
+                   search: bool = True):
+    """The multi-sensor robot course as a Monte Carlo study (``ikf simulate --sensor NAME=KIND ...``).
+
+    Parameters
+    ----------
+    sensor_set : sequence of (name, kind, lag_s), optional
+        The simulated sensors: kinds of :func:`ikf.models.sweeps.sweep_models`; default
+        three Sharp IR models and an ultrasonic ranger lagging 0.3 s. Each is calibrated
+        from its own simulated sweep with ``ikf calibrate``'s defaults.
+    runs, seed : int
+    gate : float, optional
+
+    Returns
+    -------
+    ikf.estimation.fusion.FusedResult
+        ``filters`` hold per-run metrics: ``conventional``, ``proposed``, ``oracle``,
+        ``best_constant``, ``alone:<name>`` and ``dead_reckoning``.
+    """
+    from ikf.core.kalman import DEFAULT_GATE
+    from ikf.estimation import fusion
+    from ikf.estimation.study import speed_q
+
+    sensor_set = tuple(fusion.DEFAULT_SENSOR_SET if sensor_set is None else sensor_set)
+    channels = fusion.calibrated_channels(sensor_set, seed)
+    log = fusion.simulate_course(sensor_set, seed, runs)
+    q = speed_q(log.v_odo_mps, log.time_s)
+    return fusion.fuse(log, channels, q_m2=q, x0_m=log.x_ref_m[0], p0_m2=1e-4,
+                       gate=DEFAULT_GATE if gate is None else gate, oracle=True, search=search)
+
+
 class GainQ(NamedTuple):
     """The process noise a gain analysis used, and where it came from."""
 

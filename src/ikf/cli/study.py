@@ -123,13 +123,21 @@ def add_gate_option(parser: argparse.ArgumentParser) -> None:
                              f"(chi-square, default {DEFAULT_GATE:g}); 'off' turns it off")
 
 
-def add_log_options(p: argparse.ArgumentParser) -> None:
-    """The columns of a recorded log, the sensor model, the start, the gate, the velocity scale."""
+def add_log_options(p: argparse.ArgumentParser, fused: bool = False) -> None:
+    """The columns of a recorded log, the sensor model, the start, the gate, the velocity scale.
+
+    ``fused``: ``--voltage`` may be replaced by one ``--sensor`` per sensor (``ikf run``).
+    """
     p.add_argument("log", metavar="LOG.csv")
     p.add_argument("--time", required=True, metavar="COL", help="column of sample times, s")
     p.add_argument("--velocity", required=True, metavar="COL",
                    help="column of odometry velocity, m/s (positive when moving away from the sensor)")
-    p.add_argument("--voltage", required=True, metavar="COL", help="column of IR voltage, V")
+    p.add_argument("--voltage", required=not fused, metavar="COL",
+                   help="column of IR voltage, V" + (" (one sensor; or give --sensor)" if fused else ""))
+    if fused:
+        from ikf.cli import fusion
+
+        fusion.add_options(p, fusion.RUN_SENSOR_HELP)
     p.add_argument("--truth", metavar="COL", help="column of reference position, m (enables metrics)")
     add_model_option(p)
     p.add_argument("--x0", type=positive_float, metavar="M",
@@ -154,7 +162,8 @@ def register(subparsers) -> None:
         description="Simulate the paper's scenario (60 cm towards the sensor, 35 cm back) for many "
                     "seeds and compare the conventional (constant R), proposed (R per voltage bin) "
                     "and oracle (true R) indirect Kalman filters, and the best constant R.")
-    p.add_argument("--seeds", type=positive_int, default=200, metavar="N", help="Monte Carlo runs (default 200)")
+    p.add_argument("--seeds", type=positive_int, default=None, metavar="N",
+                   help="Monte Carlo runs (default 200; 20 with --sensor)")
     p.add_argument("--seed", type=seed_int, default=0, metavar="S", help="root seed (default 0)")
     add_model_option(p)
     p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2 (default: from the odometry model)")
@@ -166,6 +175,9 @@ def register(subparsers) -> None:
     p.add_argument("--noise-scale", type=positive_float, default=1.0, metavar="K",
                    help="multiply the noise table's std by K (the simulated sensor's and the filters' alike)")
     add_gate_option(p)
+    from ikf.cli import fusion
+
+    fusion.add_options(p, fusion.SIMULATE_SENSOR_HELP)
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar (shown on a terminal for a long study)")
     p.set_defaults(handler=simulate_command)
@@ -206,7 +218,7 @@ def register(subparsers) -> None:
                     "optionally the reference position) through the conventional and proposed "
                     "filters. Distances in metres, voltages in volts; an empty or NaN voltage is a "
                     "dropped sample (a missed observation).")
-    add_log_options(p)
+    add_log_options(p, fused=True)
     p.add_argument("--q", type=positive_float, metavar="Q", help="process noise per step, m^2")
     p.add_argument("--r", type=positive_float, metavar="R", help="conventional filter's constant R, m^2")
     p.add_argument("--q1", type=float, default=None, metavar="Q1",
@@ -221,6 +233,14 @@ def register(subparsers) -> None:
 
 def simulate_command(args) -> int:
     from ikf import api
+
+    args.seeds_given = args.seeds is not None
+    if args.sensor:
+        from ikf.cli.fusion import simulate_fused
+
+        return simulate_fused(args)
+    if args.seeds is None:
+        args.seeds = 200
     from ikf.estimation.study import PAPER_TABLE1_CM
     from ikf.io import json_text
     from ikf.reports import tables
@@ -354,6 +374,13 @@ def run_command(args) -> int:
     from ikf.io import check_outputs, json_text, write_columns
     from ikf.reports import tables
 
+    if args.sensor:
+        from ikf.cli.fusion import run_fused
+
+        return run_fused(args)
+    if args.voltage is None:
+        raise InputValueError("give the sensor's column with --voltage COL (one sensor) or each sensor with "
+                              "--sensor NAME=COLUMN:MODEL.json")
     check_outputs({"-o": args.output}, [args.log, args.table])
     model = load_model(args.table)
     log = read_run_log(args)

@@ -147,7 +147,7 @@ def normalised_innovation_squared(innovation: float, innovation_variance: float)
 
 
 def screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
-           accepting: bool, lo_m: float, hi_m: float, gate: float, run: int, patience: int):
+           accepting: bool, lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float):
     """Decide whether a reading is used, before :func:`step`.
 
     Parameters
@@ -177,6 +177,11 @@ def screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: floa
         After this many consecutive rejections the next reading re-acquires: the prior
         variance is raised to its squared innovation (so its NIS is below 1), which lets a
         filter locked out by a wrong estimate recover. ``<= 0``: never.
+    z_last : float
+        ``z`` of the last rejected reading (NaN: none). A reading re-acquires only if it
+        agrees with it (their difference within the gate of its variance ``2 R``): a run
+        of rejections from a lost track agrees with itself, a spike after it does not,
+        and a filter must not re-acquire on a spike.
 
     Returns
     -------
@@ -187,28 +192,32 @@ def screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: floa
         Variance added to the prior before the update (re-acquisition), m^2.
     run : int
         The updated count of consecutive rejections.
+    z_last : float
+        ``z`` of the last rejected reading, updated.
     """
     if dropped:
-        return MISSED, 0.0, run
+        return MISSED, 0.0, run, z_last
     if accepting:
         x_pred = x_dr_m - err
         if not (lo_m + NEAR_MARGIN_SIGMA * math.sqrt(p) <= x_pred <= hi_m):
-            return NOT_OBSERVABLE, 0.0, run
+            return NOT_OBSERVABLE, 0.0, run, z_last
         if not math.isfinite(z):
-            return OFF_BRANCH, 0.0, run
+            return OFF_BRANCH, 0.0, run, z_last
         if math.isfinite(z_near) and abs(z_near - err) < abs(z - err):
-            return FOLDBACK, 0.0, run
+            return FOLDBACK, 0.0, run, z_last
     elif not math.isfinite(z):
-        return MISSED, 0.0, run
+        return MISSED, 0.0, run, z_last
     if not math.isfinite(r):
-        return MISSED, 0.0, run
+        return MISSED, 0.0, run, z_last
     if gate > 0.0:
         nu2 = (z - err) * (z - err)
         if nu2 > gate * (p + r):
             if patience <= 0 or run + 1 < patience:
-                return GATED, 0.0, run + 1
-            return USED, nu2 - p, 0  # re-acquire on this reading
-    return USED, 0.0, 0
+                return GATED, 0.0, run + 1, z
+            if not ((z - z_last) * (z - z_last) <= gate * 2.0 * r):  # NaN z_last: no agreement yet
+                return GATED, 0.0, run, z  # a spike, not a lost track: keep waiting
+            return USED, nu2 - p, 0, z  # re-acquire on this reading
+    return USED, 0.0, 0, z_last
 
 
 def process_noise(step_m, q0_m2: float, q1: float):
@@ -223,8 +232,8 @@ def process_noise(step_m, q0_m2: float, q1: float):
 # -- several sensors: each reading screened and used in turn, one prediction per step --------
 
 def sensor_update(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
-                  lo_m: float, hi_m: float, gate: float, run: int, patience: int, distance_edges_m,
-                  r_by_bin_m2):
+                  lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float,
+                  distance_edges_m, r_by_bin_m2):
     """One sensor's reading at one step: its R rule, its screening and its update (no prediction).
 
     The sequential form of the multi-sensor update: the sensors' noises are independent,
@@ -244,29 +253,30 @@ def sensor_update(err: float, p: float, z: float, r: float, dropped: bool, x_dr_
         The sensor's valid range; NaN: no acceptance by prediction.
     gate : float
         This sensor's chi-square gate; ``<= 0``: off.
-    run, patience : int
-        This sensor's consecutive gate rejections, and the re-acquisition count.
+    run, patience, z_last : int, int, float
+        This sensor's consecutive gate rejections, the re-acquisition count and its last
+        rejected ``z`` (see :func:`screen`).
     distance_edges_m, r_by_bin_m2 : ndarray
         Its per-bin R rule (see :func:`step_r`); an empty ``r_by_bin_m2``: ``r`` as given.
 
     Returns
     -------
     tuple
-        ``(err, p, gain, innovation, innovation_variance, r_used, status, p_added, run)``:
-        the state after the reading, what the update used (gain 0 and NaN innovation when
-        not used), the :func:`screen` status, the variance added by a re-acquisition and
-        the new rejection count.
+        ``(err, p, gain, innovation, innovation_variance, r_used, status, p_added, run,
+        z_last)``: the state after the reading, what the update used (gain 0 and NaN
+        innovation when not used), the :func:`screen` status, the variance added by a
+        re-acquisition and the new screening state.
     """
     r_used = step_r(err, r, x_dr_m, distance_edges_m, r_by_bin_m2)
     accepting = math.isfinite(lo_m) and math.isfinite(hi_m)
     status, added = USED, 0.0
     if accepting or gate > 0.0:
-        status, added, run = screen(err, p, z, r_used, dropped, x_dr_m, z_near, accepting, lo_m, hi_m, gate,
-                                    run, patience)
+        status, added, run, z_last = screen(err, p, z, r_used, dropped, x_dr_m, z_near, accepting, lo_m, hi_m,
+                                            gate, run, patience, z_last)
     elif not (math.isfinite(z) and math.isfinite(r_used)):
         status = MISSED
     p += added
     if status == USED and math.isfinite(z) and math.isfinite(r_used):
         err, p, gain, innovation, innovation_variance = update(err, p, z, r_used)
-        return err, p, gain, innovation, innovation_variance, r_used, status, added, run
-    return err, p, 0.0, math.nan, math.nan, r_used, status, added, run
+        return err, p, gain, innovation, innovation_variance, r_used, status, added, run, z_last
+    return err, p, 0.0, math.nan, math.nan, r_used, status, added, run, z_last

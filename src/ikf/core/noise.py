@@ -238,12 +238,8 @@ def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable, max_extra
     voltage = np.asarray(voltage_v, dtype=float)
     if plain is None:
         plain = observe(voltage, sensor, table)
-    l_min, l_max = sensor.distance_span_m
-    v_far, v_near = sensor.voltage_span_v
-    dv_du = -float(sensor.slope(l_max)) * l_max ** 2  # dV/du at the far end (> 0)
+    beyond = far_extrapolation(voltage, sensor, max_extrapolation)
     with np.errstate(invalid="ignore", divide="ignore"):
-        u = 1.0 / l_max + (voltage - v_far) / dv_du
-        beyond = np.where((voltage < v_far) & (u >= 1.0 / (max_extrapolation * l_max)), 1.0 / u, np.nan)
         on_branch = sensor.distance(voltage)
     distance = np.where(np.isfinite(on_branch), on_branch, beyond) - inversion_bias(voltage, sensor, table)
     has = np.isfinite(distance)
@@ -254,6 +250,32 @@ def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable, max_extra
         edges_m = bin_distance_edges(sensor, table)
         span_m = (float(edges_m.min()), float(edges_m.max()))
     return BranchReadings(extended, foldback_distance(voltage, sensor), ~np.isfinite(voltage), span_m)
+
+
+def far_extrapolation(voltage_v, sensor: SensorCurve, max_extrapolation: float = 2.0) -> np.ndarray:
+    """Distance (m) of a reading beyond the branch's *far* end, on the curve's continuation; NaN elsewhere.
+
+    The continuation the forward model draws: linear in ``u = 1/L`` for a spline, the
+    form itself for ``sharp`` and ``linear``; up to ``max_extrapolation`` times the far
+    end. Beyond the far end means below its reading for a falling (IR) curve, above it for
+    a rising one (a ranger).
+    """
+    voltage = np.asarray(voltage_v, dtype=float)
+    l_max = sensor.distance_span_m[1]
+    v_end = float(sensor.knot_voltage_v[-1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        past = voltage > v_end if sensor.rising else voltage < v_end
+        if sensor.form == "sharp":
+            a, b, c = sensor.parameters
+            distance = a / (voltage - c) - b
+        elif sensor.form == "linear":
+            gain, offset = sensor.parameters
+            distance = (voltage - offset) / gain
+        else:
+            dv_du = -float(sensor.slope(l_max)) * l_max ** 2  # dV/du at the far end
+            distance = 1.0 / (1.0 / l_max + (voltage - v_end) / dv_du)
+        keep = past & (distance >= l_max) & (distance <= max_extrapolation * l_max)
+    return np.where(keep, distance, np.nan)
 
 
 def inversion_bias(voltage_v, sensor: SensorCurve, table: NoiseTable, step_v: float = 0.01) -> np.ndarray:

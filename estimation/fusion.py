@@ -1,0 +1,601 @@
+"""Several range sensors in one filter: fused replay of a log and the multi-sensor robot study.
+
+Every sensor measures the same error state, the dead-reckoned position minus the true one,
+so fusing them is the one-sensor filter with more readings per step
+(:func:`~ikf.estimation.filtering.fusion_pass`): each reading is screened and used in
+turn with its *own* R rule (constant, per bin, continuous), gate and acceptance by
+prediction. A sensor that lags by ``lag_s`` measures where the robot *was*: its reading is
+compared with the dead-reckoned position at ``t - lag_s`` (the error state changes slowly,
+so ``x_dr(t - lag) - x_sensor(t)`` still measures the error at ``t``), which removes the
+lag's error at a turn without a delayed-state filter.
+
+The conventional baseline is the same fusion with one constant R per sensor (its pooled
+variance); the best constant R per sensor is searched on the same runs (coordinate
+descent over a log grid of each sensor's R), so the comparison stays fair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from ikf.estimation.filtering import Acceptance, Channel, FusionResult, fusion_pass
+from ikf.estimation.metrics import Interval, Metrics, compute_metrics, mean_interval
+from ikf.models.log import Log
+
+from ikf.core.checks import check_scalar
+from ikf.core.errors import InputValueError, LogError, ModelError
+from ikf.core.kalman import (
+    DEFAULT_GATE,
+    DEFAULT_PATIENCE,
+    FOLDBACK,
+    GATED,
+    NOT_OBSERVABLE,
+    OFF_BRANCH,
+    USED,
+)
+from ikf.core.noise import (
+    BinnedR,
+    ConstantR,
+    NoiseModel,
+    OracleR,
+    branch_readings,
+    observe,
+    pooled_r,
+)
+from ikf.core.noise_table import NoiseTable
+from ikf.core.odometry import dead_reckoning
+from ikf.core.sensor import SensorCurve
+
+#: Distance spans of the contribution table and the per-span metrics, m.
+DEFAULT_SPAN_EDGES_M = (0.0, 0.15, 0.3, 0.5, 0.8, 1.2, 1.6, 2.0, 2.5, 3.0, 4.0, 6.0)
+#: Multipliers of each sensor's pooled R tried by the best-constant search (log grid).
+CONSTANT_R_FACTORS = tuple(float(f) for f in np.geomspace(1 / 64, 64, 13))
+
+
+class SensorChannel(NamedTuple):
+    """One sensor of a fused filter.
+
+    Attributes
+    ----------
+    name : str
+        How outputs name it (``--sensor NAME=...``).
+    sensor : SensorCurve
+    table : NoiseTable
+    lag_s : float
+        The reading describes the position this long ago, s (>= 0).
+    """
+
+    name: str
+    sensor: SensorCurve
+    table: NoiseTable
+    lag_s: float = 0.0
+
+
+def check_channels(channels) -> tuple[SensorChannel, ...]:
+    """At least one sensor, unique names, lags finite and >= 0."""
+    channels = tuple(channels)
+    if not channels:
+        raise InputValueError("a fused filter needs at least one sensor")
+    names = [c.name for c in channels]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise InputValueError(f"sensor names must be unique, {', '.join(map(repr, repeated))} repeats")
+    for c in channels:
+        check_scalar(f"lag of sensor {c.name!r}", c.lag_s, nonnegative=True)
+    return channels
+
+
+@dataclass(frozen=True, eq=False)
+class FusedLog:
+    """A log with several sensors: time, odometry, each sensor's readings, optionally the truth.
+
+    Attributes
+    ----------
+    time_s : ndarray, shape (T,)
+    v_odo_mps : ndarray, shape (T,) or (T, B)
+    readings : dict of str to ndarray
+        Each sensor's readings (V, or its own unit), shaped like ``v_odo_mps``; NaN: none.
+    x_ref_m : ndarray, optional
+        Reference position, m.
+    r_true_m2 : dict of str to ndarray, optional
+        True distance-noise variance of each reading (simulation only), m^2.
+    """
+
+    time_s: np.ndarray
+    v_odo_mps: np.ndarray
+    readings: dict
+    x_ref_m: np.ndarray | None = None
+    r_true_m2: dict | None = None
+
+    def __post_init__(self):
+        if not self.readings:
+            raise LogError("a fused log needs at least one sensor's readings")
+        for name in self.readings:  # Log checks each column as it would alone
+            try:
+                self.sensor_log(name)
+            except LogError as exc:
+                column = f"sensor:{name}" if exc.column == "voltage" else exc.column
+                raise LogError(exc.message.replace("'voltage'", repr(name)), exc.row, exc.where, column) from None
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self.readings)
+
+    @property
+    def n_steps(self) -> int:
+        return int(np.asarray(self.time_s).size)
+
+    def sensor_log(self, name: str) -> Log:
+        """The one-sensor :class:`~ikf.models.log.Log` of sensor ``name``."""
+        r_true = None if self.r_true_m2 is None else self.r_true_m2.get(name)
+        return Log(self.time_s, self.v_odo_mps, self.readings[name], self.x_ref_m, r_true)
+
+
+def delayed(time_s: np.ndarray, values: np.ndarray, lag_s: float) -> np.ndarray:
+    """``values`` (shape (T,) or (T, B)) at ``t - lag_s``, linearly interpolated; held at the first sample."""
+    if lag_s == 0.0:
+        return values
+    t = np.asarray(time_s, dtype=float)
+    back = t - lag_s
+    index = np.clip(np.searchsorted(t, back, side="right") - 1, 0, t.size - 2)
+    w = np.clip((back - t[index]) / (t[index + 1] - t[index]), 0.0, 1.0)
+    if values.ndim == 2:
+        w = w[:, None]
+    return (1.0 - w) * values[index] + w * values[index + 1]
+
+
+class FusedEstimate(NamedTuple):
+    """One fused filter's estimate; state arrays (T,) or (T, B), per-sensor ones (T, S[, B]).
+
+    Attributes
+    ----------
+    name : str
+    names : tuple of str
+        The sensors, in update order.
+    x_hat_m, x_dr_m : ndarray
+        Corrected and dead-reckoned position, m.
+    result : FusionResult
+    """
+
+    name: str
+    names: tuple
+    x_hat_m: np.ndarray
+    x_dr_m: np.ndarray
+    result: FusionResult
+
+    @property
+    def sigma_m(self) -> np.ndarray:
+        return np.sqrt(self.result.p_post)
+
+    @property
+    def observed(self) -> np.ndarray:
+        """Steps at which any sensor's reading was used."""
+        return self.result.observed.any(axis=1)
+
+    def counts(self) -> dict:
+        """Per sensor: readings used, rejected by the gate, not observable by prediction,
+        fold-back resolved, off the branch while predicted inside; mean NIS."""
+        status, nis = self.result.status, self.result.nis
+        out = {}
+        for s, name in enumerate(self.names):
+            st = status[:, s]
+            c = {key: int((st == code).sum()) for key, code in (
+                ("used", USED), ("gated", GATED), ("not_observable", NOT_OBSERVABLE),
+                ("foldback_resolved", FOLDBACK), ("off_branch_outliers", OFF_BRANCH))}
+            values = nis[:, s][np.isfinite(nis[:, s])]
+            c["mean_nis"] = float(values.mean()) if values.size else None
+            out[name] = c
+        return out
+
+    def contributions(self, edges_m=DEFAULT_SPAN_EDGES_M) -> dict:
+        """Each sensor's share of the information the filter took in, per distance span.
+
+        A used reading with R adds ``1/R`` to the information ``1/P`` (scalar updates);
+        per span of the estimated position, each sensor's share is its sum of ``1/R``
+        over the total. Also per span: the steps spent there and each sensor's readings
+        used and rejected (by the gate, or as fold-back or off-branch outliers).
+        """
+        edges = np.asarray(edges_m, dtype=float)
+        where = np.clip(np.searchsorted(edges, self.x_hat_m, side="right") - 1, 0, edges.size - 2)
+        sensors_last = (lambda a: a) if self.x_hat_m.ndim == 1 else (lambda a: np.moveaxis(a, 1, -1))
+        observed = sensors_last(self.result.observed)  # (T, S) or (T, B, S): indexed by a step mask
+        info = np.where(observed, 1.0 / np.where(observed, sensors_last(self.result.r), 1.0), 0.0)
+        rejected = np.isin(sensors_last(self.result.status), (GATED, FOLDBACK, OFF_BRANCH))
+        spans = []
+        for j in range(edges.size - 1):
+            here = where == j
+            if not here.any():
+                continue
+            total = float(info[here].sum())
+            span = {"from_m": float(edges[j]), "to_m": float(edges[j + 1]), "steps": int(here.sum()), "sensors": {}}
+            for s, name in enumerate(self.names):
+                share = float(info[here][:, s].sum()) / total if total > 0 else 0.0
+                span["sensors"][name] = {"information_share": share, "used": int(observed[here][:, s].sum()),
+                                         "rejected": int(rejected[here][:, s].sum())}
+            spans.append(span)
+        return {"spans": spans}
+
+
+def _readings(log: FusedLog, channel: SensorChannel):
+    voltage = log.readings[channel.name]
+    plain = observe(voltage, channel.sensor, channel.table)
+    return plain, branch_readings(voltage, channel.sensor, channel.table, plain=plain)
+
+
+def fused_estimate(log: FusedLog, channels, models, q_m2, x0_m, p0_m2=None, *, gate: float = DEFAULT_GATE,
+                   patience: int = DEFAULT_PATIENCE, name: str = "proposed", prepared=None) -> FusedEstimate:
+    """Filter a fused log with one noise model per sensor, from a given start.
+
+    Parameters
+    ----------
+    log : FusedLog
+    channels : sequence of SensorChannel
+    models : sequence of NoiseModel
+        Each sensor's R rule, in the order of ``channels``.
+    q_m2 : float or ndarray
+        Process noise per step (leading time axis), m^2.
+    x0_m : float or ndarray, shape (B,)
+        Start position (dead reckoning starts there), m.
+    p0_m2 : float or ndarray, optional
+        Prior variance of the start, m^2; default: the smallest R of the first readings.
+    gate : float
+        Every sensor's chi-square gate (0: off).
+    prepared : list, optional
+        ``[(observations, branch), ...]`` per channel, from an earlier call (a search
+        filters the same readings many times).
+    """
+    channels = check_channels(channels)
+    x_dr = dead_reckoning(log.time_s, log.v_odo_mps, x0_m, 0)
+    parts = []
+    for i, (channel, model) in enumerate(zip(channels, models)):
+        _plain, branch = prepared[i] if prepared is not None else _readings(log, channel)
+        x_dr_s = delayed(log.time_s, x_dr, channel.lag_s)
+        r = model.r_sequence(branch.observations)
+        rule = getattr(model, "prediction_rule", None)
+        acceptance = Acceptance(x_dr_s, x_dr_s - branch.near_distance_m, branch.dropped, branch.span_m)
+        parts.append(Channel(x_dr_s - branch.observations.distance_m, r,
+                             None if rule is None else (x_dr_s, *rule), acceptance, gate))
+    result = fusion_pass(parts, q_m2, 0.0, p0_m2, patience=patience)
+    x_hat = x_dr - result.err_post
+    for array in (x_hat, x_dr):
+        array.setflags(write=False)
+    return FusedEstimate(name, tuple(c.name for c in channels), x_hat, x_dr, result)
+
+
+def prepare(log: FusedLog, channels) -> list:
+    """Each channel's readings as the filters see them (see :func:`fused_estimate`'s ``prepared``)."""
+    return [_readings(log, c) for c in check_channels(channels)]
+
+
+def fused_start(log: FusedLog, channels, prepared) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """The default start of a fused filter: each sensor's robust start, the most precise agreeing one.
+
+    Per run, among the sensors whose first readings agree (at least half of them, see
+    :func:`ikf.estimation.study.robust_start`), the start with the smallest variance.
+    """
+    from ikf.estimation.study import robust_start
+
+    candidates, warnings = [], []
+    for channel, (plain, branch) in zip(channels, prepared):
+        if not plain.used.any(axis=0).all():
+            continue
+        r = BinnedR.from_table(channel.sensor, channel.table).r_sequence(plain)
+        start = robust_start(log.sensor_log(channel.name), plain, r, branch.near_distance_m)
+        candidates.append(start)
+    if not candidates:
+        raise LogError("no sensor has a usable reading in every run: give the start position x0")
+    x0 = np.array([np.broadcast_to(c.x0_m, np.shape(candidates[0].x0_m)) for c in candidates], dtype=float)
+    p0 = np.array([np.broadcast_to(c.p0_m2, np.shape(candidates[0].x0_m)) for c in candidates], dtype=float)
+    agree = np.array([np.broadcast_to(c.agreeing, np.shape(candidates[0].x0_m)) for c in candidates], dtype=float)
+    score = np.where(agree >= 0.5, p0, np.inf)
+    best = np.argmin(np.where(np.isfinite(score).any(axis=0), score, p0), axis=0)
+    pick = lambda a: np.take_along_axis(a, np.asarray(best)[None], axis=0)[0]
+    if np.isfinite(score).any(axis=0).all():
+        warnings = []
+    else:
+        warnings = [w for c in candidates for w in c.warnings]
+    return pick(x0), pick(p0), tuple(dict.fromkeys(warnings))
+
+
+def fused_models(channels, kind: str, r_true: dict | None = None, factors=None) -> list[NoiseModel]:
+    """Each sensor's R rule for a fused filter ``kind``: conventional, proposed, oracle or constant."""
+    if kind == "proposed":
+        return [BinnedR.from_table(c.sensor, c.table) for c in channels]
+    if kind == "conventional":
+        return [ConstantR(pooled_r(c.sensor, c.table)) for c in channels]
+    if kind == "constant":
+        return [ConstantR(f * pooled_r(c.sensor, c.table)) for c, f in zip(channels, factors)]
+    if kind == "oracle":
+        return [OracleR(r_true[c.name]) for c in channels]
+    raise ModelError(f"unknown fused filter {kind!r}")
+
+
+class FusedSummary(NamedTuple):
+    """A fused filter's figures against the truth (per run for a batch)."""
+
+    name: str
+    description: str
+    metrics: Metrics
+    counts: dict | None = None
+
+    def interval(self, metric: str, confidence: float = 0.95) -> Interval:
+        return mean_interval(np.atleast_1d(getattr(self.metrics, metric)), confidence)
+
+    def to_json(self) -> dict:
+        out = {"description": self.description}
+        for metric in ("mean_error_m", "mean_abs_error_m", "rmse_m", "max_abs_error_m"):
+            interval = self.interval(metric)
+            out[metric] = float(interval.mean)
+            out[f"{metric}_ci95"] = [float(interval.low), float(interval.high)]
+        if self.counts is not None:
+            out["counts"] = self.counts
+        return out
+
+
+def summarise_fused(name: str, description: str, x_hat_m, log: FusedLog, observed, counts=None,
+                    edges_m=DEFAULT_SPAN_EDGES_M) -> FusedSummary:
+    """Metrics of an estimate against the log's truth, per distance span of the truth."""
+    edges = np.asarray(edges_m, dtype=float)
+    spans = np.clip(np.searchsorted(edges, log.x_ref_m, side="right") - 1, 0, edges.size - 2)
+    return FusedSummary(name, description, compute_metrics(x_hat_m, log.x_ref_m, spans, edges.size - 1, observed),
+                        counts)
+
+
+def best_constant_factors(log: FusedLog, channels, prepared, q_m2, x0_m, p0_m2, gate: float,
+                          rounds: int = 2) -> tuple[np.ndarray, float]:
+    """The constant R per sensor with the lowest RMSE over all runs: coordinate descent on a log grid.
+
+    Returns the multipliers of each sensor's pooled R and the RMSE they reach (m).
+    """
+    factors = np.ones(len(channels))
+
+    def rmse(f) -> float:
+        est = fused_estimate(log, channels, fused_models(channels, "constant", factors=f), q_m2, x0_m, p0_m2,
+                             gate=gate, prepared=prepared)
+        return float(np.sqrt(np.mean((est.x_hat_m - log.x_ref_m) ** 2)))
+
+    best = rmse(factors)
+    for _ in range(rounds):
+        for s in range(len(channels)):
+            for f in CONSTANT_R_FACTORS:
+                trial = factors.copy()
+                trial[s] = f
+                value = rmse(trial)
+                if value < best:
+                    best, factors = value, trial
+    return factors, best
+
+
+class FusedResult(NamedTuple):
+    """Fused filters over a log (one run, or a batch of simulated runs).
+
+    Attributes
+    ----------
+    log : FusedLog
+    channels : tuple of SensorChannel
+    q_m2 : float
+        Median Q per step, m^2.
+    estimates : dict of str to FusedEstimate
+        ``conventional`` and ``proposed`` (and ``oracle`` in simulation) fused, and
+        ``alone:<sensor>``: the proposed filter with that sensor only.
+    filters : dict of str to FusedSummary or None
+        Their metrics, plus ``best_constant`` and ``dead_reckoning``, with a truth.
+    best_constant_r_m2 : dict of str to float or None
+        The searched constant R of each sensor.
+    warnings : tuple of str
+    """
+
+    log: FusedLog
+    channels: tuple
+    q_m2: float
+    estimates: dict
+    filters: dict | None
+    best_constant_r_m2: dict | None
+    warnings: tuple = ()
+    gate: float = DEFAULT_GATE
+
+    def paired_difference(self, metric: str, a: str = "proposed", b: str = "conventional") -> Interval:
+        """Mean over runs of ``metric(a) - metric(b)`` with its 95 % interval (paired runs)."""
+        return mean_interval(np.atleast_1d(getattr(self.filters[a].metrics, metric)
+                                           - getattr(self.filters[b].metrics, metric)))
+
+    def to_json(self) -> dict:
+        fused = self.estimates["proposed"]
+        out = {"sensors": {c.name: {"lag_s": c.lag_s, "curve": c.sensor.form, "unit": c.sensor.unit,
+                                    "span_m": list(c.sensor.distance_span_m)} for c in self.channels},
+               "steps": self.log.n_steps, "q_m2": self.q_m2, "gate": self.gate or None,
+               "counts": {name: e.counts() for name, e in self.estimates.items()},
+               "contributions": fused.contributions(), "warnings": list(self.warnings)}
+        if self.filters is not None:
+            out["filters"] = {name: s.to_json() for name, s in self.filters.items()}
+            out["best_constant_r_m2"] = self.best_constant_r_m2
+            if np.ndim(self.filters["proposed"].metrics.rmse_m) > 0:
+                out["paired_proposed_minus"] = {
+                    other: list(map(float, self.paired_difference("rmse_m", "proposed", other)))
+                    for other in self.filters if other != "proposed"}
+        return out
+
+    def to_columns(self) -> dict:
+        """Per step: each sensor's reading and status, each fused filter's estimate and sigma."""
+        columns = {"time_s": self.log.time_s}
+        fused = self.estimates["proposed"]
+        for s, name in enumerate(fused.names):
+            columns[f"{name}_reading"] = self.log.readings[name]
+            columns[f"{name}_status"] = fused.result.status[:, s]
+            columns[f"{name}_gain"] = fused.result.gain[:, s]
+        columns["x_dr_m"] = fused.x_dr_m
+        for name in ("conventional", "proposed"):
+            columns[f"x_hat_{name}_m"] = self.estimates[name].x_hat_m
+            columns[f"sigma_{name}_m"] = self.estimates[name].sigma_m
+        if self.log.x_ref_m is not None:
+            columns["truth_m"] = self.log.x_ref_m
+        return columns
+
+
+def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = DEFAULT_GATE,
+         oracle: bool = False, search: bool = True) -> FusedResult:
+    """Fused conventional and proposed filters (and each sensor alone) over a log.
+
+    Without ``x0_m`` the start is :func:`fused_start`'s. With a truth the figures include
+    dead reckoning and, with ``search``, the best constant R per sensor.
+    """
+    channels = check_channels(channels)
+    missing = [c.name for c in channels if c.name not in log.readings]
+    if missing:
+        raise InputValueError(f"the log has no readings for sensor(s) {', '.join(missing)}")
+    prepared = prepare(log, channels)
+    warnings: tuple = ()
+    if x0_m is None:
+        x0_m, start_p0, warnings = fused_start(log, channels, prepared)
+        p0_m2 = start_p0 if p0_m2 is None else p0_m2
+    gate = check_scalar("gate", gate, nonnegative=True)
+    kinds = ["conventional", "proposed"] + (["oracle"] if oracle else [])
+    estimates = {kind: fused_estimate(log, channels, fused_models(channels, kind, log.r_true_m2), q_m2, x0_m, p0_m2,
+                                      gate=gate, name=kind, prepared=prepared) for kind in kinds}
+    if len(channels) > 1:
+        for i, c in enumerate(channels):
+            estimates[f"alone:{c.name}"] = fused_estimate(log, [c], fused_models([c], "proposed"), q_m2, x0_m,
+                                                          p0_m2, gate=gate, name=f"alone:{c.name}",
+                                                          prepared=[prepared[i]])
+    filters, best_r = None, None
+    if log.x_ref_m is not None:
+        descriptions = {"conventional": "fused, one constant R per sensor (its pooled variance)",
+                        "proposed": "fused, each sensor's R by the bin the filter predicts",
+                        "oracle": "fused, each reading's true R"}
+        filters = {name: summarise_fused(name, descriptions.get(name, f"{name[6:]} alone, R by predicted bin"),
+                                         e.x_hat_m, log, e.observed, e.counts()) for name, e in estimates.items()}
+        if search:
+            factors, _ = best_constant_factors(log, channels, prepared, q_m2, x0_m, p0_m2, gate)
+            best = fused_estimate(log, channels, fused_models(channels, "constant", factors=factors), q_m2, x0_m,
+                                  p0_m2, gate=gate, name="best_constant", prepared=prepared)
+            best_r = {c.name: float(f * pooled_r(c.sensor, c.table)) for c, f in zip(channels, factors)}
+            filters["best_constant"] = summarise_fused("best_constant", "fused, the best constant R per sensor "
+                                                       "(searched on these runs)", best.x_hat_m, log, best.observed)
+        dr = estimates["proposed"].x_dr_m
+        filters["dead_reckoning"] = summarise_fused("dead_reckoning", "odometry alone from the start", dr, log,
+                                                    np.zeros(dr.shape, dtype=bool))
+    return FusedResult(log, channels, float(np.median(q_m2)), estimates, filters, best_r, warnings, gate)
+
+
+# -- the multi-sensor robot course in simulation ---------------------------------------------
+
+#: A course like the public rig's: a robot driven to and from a wall between about 0.1 and
+#: 3.1 m, sampled at 17 Hz, commanded velocity with a lag and a 0.8-0.9 scale error.
+COURSE_WAYPOINTS_M = (1.2, 0.3, 2.6, 0.12, 1.8, 3.1, 0.6, 2.2, 0.15, 1.0, 2.9, 0.4, 1.5)
+#: The default sensor set: three Sharp IR models and an ultrasonic ranger that lags (name, kind, lag s).
+DEFAULT_SENSOR_SET = (("ir_short", "GP2Y0A21YK", 0.0), ("ir_mid", "GP2Y0A02YK0F", 0.0),
+                      ("ir_far", "GP2Y0A710K0F", 0.0), ("sonar", "ultrasonic", 0.3))
+#: Readings missing at random, per sensor.
+COURSE_DROPOUT = 0.01
+
+
+def course_scenario():
+    """The :class:`~ikf.core.scenarios.RobotScenario` of the multi-sensor course."""
+    from ikf.core.scenarios import RobotScenario
+
+    return RobotScenario(waypoints_m=COURSE_WAYPOINTS_M, speed_mps=0.25, accel_mps2=0.5, dt_s=1.0 / 17.0,
+                         rest_s=3.0)
+
+
+def calibrated_channels(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0) -> tuple[SensorChannel, ...]:
+    """Each sensor of the set calibrated as a user would: a realistic sweep, ``ikf calibrate``'s defaults.
+
+    Sensor ``i`` sweeps with its own stream of ``seed`` (so the filters' models carry a
+    real calibration's errors, not the generator's truth).
+    """
+    from ikf.models.calibration import calibrate
+    from ikf.models.sweeps import sweep, sweep_models
+
+    known = sweep_models()
+    channels = []
+    for i, (name, kind, lag) in enumerate(sensor_set):
+        if kind not in known:
+            raise InputValueError(f"sensor {name!r}: unknown kind {kind!r}; known: {', '.join(known)}")
+        sw = sweep(kind, np.random.default_rng([seed, i, 1]))
+        keep = np.isfinite(sw.reading)
+        cal = calibrate(sw.distance_m[keep], sw.reading[keep], name=f"{kind} (simulated sweep)")
+        channels.append(SensorChannel(name, cal.sensor, cal.table, float(lag)))
+    return tuple(channels)
+
+
+def simulate_course(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20, scenario=None,
+                    first: int = 0) -> FusedLog:
+    """Runs ``first .. first+runs-1`` of the course with the sensor set, as one batch (T, runs).
+
+    Each sensor is the generator's *true* sensor (:mod:`ikf.models.sweeps`: the datasheet
+    curve with its fold-back, its floor, its noise, one- or two-sided heavy-tailed spikes,
+    its quantisation), reading the position ``lag`` seconds ago, with readings missing at
+    random. The odometry is the command (the robot answers with a lag, at a scale drawn
+    per run).
+    """
+    from ikf.models.sweeps import sweep_models
+
+    scenario = course_scenario() if scenario is None else scenario
+    runs = int(runs)
+    if runs < 1:
+        raise ModelError(f"runs must be at least 1, got {runs}")
+    time, command = scenario.command()
+    dt = scenario.dt_s
+    alpha = dt / (scenario.lag_s + dt)
+    lagged = np.empty(time.size)
+    state = 0.0
+    for k in range(time.size):  # first-order lag of the drive
+        lagged[k] = state
+        state += alpha * (command[k] - state)
+    known = sweep_models()
+    x = np.empty((time.size, runs))
+    for b in range(runs):
+        scale = np.random.default_rng([seed, first + b, 0]).uniform(*scenario.scale_range)
+        x[:, b] = np.maximum(scenario.start_m + np.concatenate([[0.0], np.cumsum(dt * scale * lagged[:-1])]), 0.02)
+    readings, r_true = {}, {}
+    for i, (name, kind, lag) in enumerate(sensor_set):
+        model = known[kind]
+        seen = delayed(time, x, float(lag))
+        values = np.empty_like(x)
+        for b in range(runs):
+            rng = np.random.default_rng([seed, first + b, 2 + i])
+            clean = model.clean(seen[:, b])
+            std = model.noise_std(clean)
+            v = clean + std * rng.standard_normal(time.size)
+            spike = rng.random(time.size) < model.spike_fraction
+            size = std[spike] * (6.0 + 4.0 * np.abs(rng.standard_t(1.5, spike.sum())))
+            v[spike] += np.where(rng.random(spike.sum()) < 0.5, -1.0, 1.0) * size if model.two_sided else size
+            v = np.round(np.clip(v, 0.0, 5.0 if model.step != 0.001 else 4.0) / model.step) * model.step
+            values[:, b] = np.where(rng.random(time.size) < COURSE_DROPOUT, np.nan, v)
+        readings[name] = values
+        lo, hi = model.branch_m
+        with np.errstate(divide="ignore"):
+            variance = (model.noise_std(model.clean(seen)) / model.curve.slope(seen)) ** 2
+        r_true[name] = np.where((seen >= lo) & (seen <= hi) & np.isfinite(variance), variance, np.nan)
+    return FusedLog(time, np.repeat(command[:, None], runs, axis=1), readings, x, r_true)
+
+
+def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str | None = None,
+                   velocity_scale: float = 1.0, check_units: bool = True) -> FusedLog:
+    """A recorded log with several sensors: ``sensors`` maps each sensor's name to its column.
+
+    Empty or NaN cells of a sensor's column are readings it did not give (missed); time,
+    velocity and truth must be complete. Velocity and time are checked for units as in
+    :func:`ikf.io.read_log`.
+    """
+    from ikf.io import read_columns
+    from ikf.models.log import check_motion_units
+
+    columns = {"time": time, "velocity": velocity, **{f"sensor:{n}": c for n, c in sensors.items()}}
+    if truth is not None:
+        columns["truth"] = truth
+    data = read_columns(path, columns, optional=frozenset(f"sensor:{n}" for n in sensors))
+    values = data.values
+    v = values["velocity"] * velocity_scale
+    try:
+        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, values.get("truth"))
+        if check_units:
+            check_motion_units(log.sensor_log(next(iter(sensors))))
+    except LogError as exc:
+        where = f"{path}, line {data.lines[exc.row]}" if exc.row is not None else str(path)
+        if exc.column in columns:
+            where += f": column {columns[exc.column]!r}"
+        raise LogError(exc.message, exc.row, where) from None
+    return log
