@@ -1,0 +1,178 @@
+"""Several sensors in one filter: the fused pass against a stacked Kalman filter, the course study, the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ikf.core.errors import InputValueError, ModelError
+from ikf.estimation import fusion
+from ikf.estimation.filtering import Acceptance, Channel, filter_pass, fusion_pass
+
+
+def stacked_kalman(z, r, q, err0, p0):
+    """Brute force: all readings of a step stacked into one vector update (matrix inverse), then predict."""
+    n_steps, n_sensors = z.shape
+    err, p = err0, p0
+    post = np.empty((n_steps, 2))
+    for k in range(n_steps):
+        seen = np.isfinite(z[k])
+        if seen.any():
+            h = np.ones((seen.sum(), 1))
+            s = h @ h.T * p + np.diag(r[k, seen])
+            gain = p * h.T @ np.linalg.inv(s)
+            err = err + (gain @ (z[k, seen] - err)).item()
+            p = (p - gain @ h * p).item()
+        post[k] = err, p
+        p += q
+    return post
+
+
+def test_sequential_updates_equal_the_stacked_update():
+    rng = np.random.default_rng(11)
+    n, sensors = 400, 3
+    z = rng.normal(0.0, 0.05, (n, sensors))
+    z[rng.random((n, sensors)) < 0.3] = np.nan
+    r = rng.uniform(1e-4, 5e-3, (n, sensors))
+    fused = fusion_pass([Channel(z[:, s], r[:, s]) for s in range(sensors)], 2e-5, 0.01, 1e-3)
+    brute = stacked_kalman(z, r, 2e-5, 0.01, 1e-3)
+    np.testing.assert_allclose(fused.err_post, brute[:, 0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fused.p_post, brute[:, 1], rtol=1e-10)
+    assert fused.observed.sum() == np.isfinite(z).sum()
+
+
+def test_one_sensor_fused_pass_is_the_filter_pass_and_compiled_equals_python():
+    rng = np.random.default_rng(5)
+    n, runs = 600, 3
+    z = rng.normal(0, 0.05, (n, runs))
+    z[rng.random((n, runs)) < 0.1] = np.nan
+    x_dr = 0.8 + np.cumsum(rng.normal(0, 0.01, (n, runs)), axis=0)
+    near = np.where(rng.random((n, runs)) < 0.2, rng.normal(0, 0.3, (n, runs)), np.nan)
+    accept = Acceptance(x_dr, near, ~np.isfinite(z), (0.3, 1.2))
+    rule = (x_dr, np.array([0.2, 0.5, 0.9, 1.4]), np.array([1e-4, 1e-3, 5e-3]))
+    one = filter_pass(z, 3e-3, 1e-5, r_by_prediction=rule, acceptance=accept, gate=4.0)
+    fused = fusion_pass([Channel(z, np.full((n, runs), 3e-3), rule, accept, 4.0)], 1e-5)
+    np.testing.assert_array_equal(one.err_post, fused.err_post)
+    np.testing.assert_array_equal(one.status, fused.status[:, 0])
+    # Two sensors with screening: the compiled loop and the plain-Python loop agree exactly.
+    other = Channel(z[::-1].copy(), np.full((n, runs), 1e-3), None, accept, 9.0)
+    channels = [Channel(z, np.full((n, runs), 3e-3), rule, accept, 4.0), other]
+    compiled, plain = fusion_pass(channels, 1e-5), fusion_pass(channels, 1e-5, compiled=False)
+    for a, b in zip(compiled, plain):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_fused_pass_names_the_sensor_at_fault():
+    good = Channel(np.zeros(5), np.full(5, 1e-3))
+    with pytest.raises(ModelError, match="sensor 1: R must be > 0"):
+        fusion_pass([good, Channel(np.zeros(5), np.full(5, -1.0))], 1e-5)
+    with pytest.raises(ModelError, match="at least one sensor"):
+        fusion_pass([], 1e-5)
+    with pytest.raises(InputValueError, match="'a' repeats"):
+        fusion.check_channels([fusion.SensorChannel("a", None, None), fusion.SensorChannel("a", None, None)])
+
+
+@pytest.fixture(scope="module")
+def course():
+    from ikf import api
+
+    return api.simulate_fused(runs=6, seed=3)
+
+
+def test_fused_proposed_beats_every_sensor_alone_and_dead_reckoning(course):
+    for other in ("alone:ir_short", "alone:ir_mid", "alone:ir_far", "alone:sonar", "dead_reckoning"):
+        low, high = course.paired_difference("rmse_m", "proposed", other)[1:]
+        assert high < 0, (other, low, high)
+    # Within 10 % of the oracle (here the oracle knows the true curve's noise, not the calibrated one's).
+    assert course.filters["proposed"].interval("rmse_m").mean <= 1.1 * course.filters["oracle"].interval("rmse_m").mean
+
+
+def test_contributions_add_up_and_follow_each_sensors_range(course):
+    spans = course.estimates["proposed"].contributions()["spans"]
+    for span in spans:
+        shares = [s["information_share"] for s in span["sensors"].values()]
+        assert sum(shares) == pytest.approx(1.0) or sum(shares) == 0.0
+    far = [s for s in spans if s["from_m"] >= 1.6]
+    assert far and all(s["sensors"]["ir_short"]["used"] == 0 for s in far)  # its branch ends at 0.8 m
+    json.dumps(course.to_json(), allow_nan=False)
+
+
+def test_modelling_the_lag_beats_ignoring_it():
+    sensor_set = (("sonar", "ultrasonic", 0.4),)
+    channels = fusion.calibrated_channels(sensor_set, seed=1)
+    log = fusion.simulate_course(sensor_set, seed=1, runs=4)
+    from ikf.estimation.study import speed_q
+
+    q = speed_q(log.v_odo_mps, log.time_s)
+    rmse = {}
+    for lag in (0.0, 0.4):
+        est = fusion.fused_estimate(log, [channels[0]._replace(lag_s=lag)], fusion.fused_models(channels, "proposed"),
+                                    q, log.x_ref_m[0], 1e-4)
+        rmse[lag] = np.sqrt(np.mean((est.x_hat_m - log.x_ref_m) ** 2, axis=0))
+    assert (rmse[0.4] < rmse[0.0]).all(), rmse
+
+
+def _write_course_csv(path, log, run=0):
+    names = log.names
+    with open(path, "w") as f:
+        f.write("t,v,truth," + ",".join(names) + "\n")
+        for k in range(log.n_steps):
+            cells = [f"{log.readings[n][k, run]:.4f}" if np.isfinite(log.readings[n][k, run]) else "" for n in names]
+            f.write(f"{log.time_s[k]:.4f},{log.v_odo_mps[k, run]:.5f},{log.x_ref_m[k, run]:.5f}," + ",".join(cells) + "\n")
+
+
+def ikf(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "ikf", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_run_fuses_sensors_from_a_csv(tmp_path):
+    from ikf.io import model_to_json
+
+    sensor_set = (("near", "GP2Y0A02YK0F", 0.0), ("sonar", "ultrasonic", 0.3))
+    channels = fusion.calibrated_channels(sensor_set, seed=2)
+    for c in channels:
+        (tmp_path / f"{c.name}.json").write_text(model_to_json(c.sensor, c.table))
+    log = fusion.simulate_course(sensor_set, seed=2, runs=1)
+    _write_course_csv(tmp_path / "log.csv", log)
+    start = float(log.x_ref_m[0, 0])
+    done = ikf("run", "log.csv", "--time", "t", "--velocity", "v", "--truth", "truth", "--x0", start,
+               "--sensor", "near=near:near.json", "--sensor", "sonar=sonar:sonar.json", "--lag", "sonar=0.3",
+               "--json", "-o", "est.csv", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert set(out["sensors"]) == {"near", "sonar"} and out["sensors"]["sonar"]["lag_s"] == 0.3
+    filters = out["filters"]
+    assert filters["proposed"]["rmse_m"] < filters["dead_reckoning"]["rmse_m"]
+    assert filters["proposed"]["rmse_m"] < filters["alone:near"]["rmse_m"]
+    # The same through the API, from the same file: the CLI is a thin layer.
+    from ikf import api
+
+    again = api.replay_fused(tmp_path / "log.csv", [api.FusedSensor("near", "near", tmp_path / "near.json"),
+                                                   api.FusedSensor("sonar", "sonar", tmp_path / "sonar.json", 0.3)],
+                             time="t", velocity="v", truth="truth", x0_m=start)
+    assert again.filters["proposed"].metrics.rmse_m == pytest.approx(filters["proposed"]["rmse_m"], rel=1e-12)
+    header = (tmp_path / "est.csv").read_text().splitlines()[0]
+    assert "sonar_status" in header and "x_hat_proposed_m" in header
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--sensor", "near=near:near.json", "--lag", "sonr=0.3"], "--lag names no sensor: 'sonr'"),
+    (["--sensor", "near=nosuch:near.json"], "no column 'nosuch'"),
+    (["--sensor", "near=near:near.json", "--voltage", "near"], "--sensor replaces --voltage"),
+    (["--sensor", "near"], "expected NAME=..."),
+    (["--lag", "near=-1", "--sensor", "near=near:near.json"], "lag must be a finite number"),
+    ([], "give the sensor's column with --voltage COL"),
+])
+def test_cli_run_sensor_mistakes_are_one_line_errors(tmp_path, extra, message):
+    from ikf.io import model_to_json
+
+    c = fusion.calibrated_channels((("near", "GP2Y0A02YK0F", 0.0),), seed=2)[0]
+    (tmp_path / "near.json").write_text(model_to_json(c.sensor, c.table))
+    (tmp_path / "log.csv").write_text("t,v,near\n0,0,1.2\n0.1,0,\n0.2,0,1.3\n")
+    done = ikf("run", "log.csv", "--time", "t", "--velocity", "v", *extra, cwd=tmp_path)
+    assert done.returncode == 2
+    assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
