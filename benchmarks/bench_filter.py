@@ -3,7 +3,7 @@
 Run on demand:  python benchmarks/bench_filter.py [--samples N]
 Prints the median time of several passes of ikf's filter over an N-sample log (default
 1,000,000, per-step R switched as by voltage bin, 5 % missed readings), the same pass with
-the innovation gate and its cost ratio, filterpy's
+the innovation gate and its cost ratio, a fused pass over one and over six sensors, filterpy's
 KalmanFilter predict/update loop over the same data, their ratio, how long calibration
 of the paper's 10 x 30,000 samples takes, and how long the default Monte Carlo study
 (`ikf simulate`, 200 runs) takes.
@@ -36,6 +36,20 @@ def time_ikf(z, r, q, repeats=7, gate=0.0):
         result = filter_pass(z, r, q, 0.0, 1e-4, gate=gate)
         times.append(time.perf_counter() - start)
     return statistics.median(times), result
+
+
+def time_fused(z, r, q, sensors: int, repeats=5):
+    """A fused pass over ``sensors`` sensors (each a shifted copy of the log's readings, R per step, gate 9)."""
+    from ikf.estimation.filtering import Channel, fusion_pass
+
+    channels = [Channel(np.roll(z, 7 * s), np.roll(r, 7 * s), gate=9.0) for s in range(sensors)]
+    fusion_pass([Channel(c.z[:100], c.r[:100], gate=9.0) for c in channels], q, 0.0, 1e-4)  # compile
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fusion_pass(channels, q, 0.0, 1e-4)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
 
 
 def time_filterpy(z, r, q):
@@ -102,6 +116,9 @@ def main():
     print(f"  ikf filter_pass, gate 9         {gated_time * 1e3:9.1f} ms   {gated_time / args.samples * 1e9:7.1f} ns/step"
           f"   ({int((gated.status == 5).sum()):,} rejected)")
     print(f"  ratio gate / no gate            {gated_time / ikf_time:9.2f} x   (target < 2 x)")
+    one, six = time_fused(z, r, q, 1), time_fused(z, r, q, 6)
+    print(f"  fused pass, 1 sensor, gate 9    {one * 1e3:9.1f} ms")
+    print(f"  fused pass, 6 sensors, gate 9   {six * 1e3:9.1f} ms   ratio {six / one:.2f} x   (target < 250 ms)")
     seconds, n, used = time_calibration()
     print(f"calibration of {n:,} samples ({used:,} on the fitted branch and span): {seconds:.2f} s")
     print(f"default Monte Carlo study (200 runs, 5 filters + best-constant search): {time_study():.2f} s")

@@ -303,14 +303,12 @@ def _channel_arrays(index: int, channel: Channel, shape: tuple[int, int]):
     gate = check_scalar("gate", channel.gate, nonnegative=True, error=ModelError)
     acceptance = channel.acceptance
     if acceptance is None:
-        z_near, dropped, span = np.broadcast_to(np.nan, shape), ~np.isfinite(z2), (np.nan, np.nan)
+        z_near, dropped, span = None, ~np.isfinite(z2), (np.nan, np.nan)
     else:
         x_dr = check_array("x_dr", acceptance.x_dr_m, shape=z.shape, error=ModelError).reshape(shape)
         z_near = np.asarray(acceptance.z_near, dtype=float).reshape(shape)
         dropped = np.asarray(acceptance.dropped, dtype=np.bool_).reshape(shape)
         span = tuple(check_array("valid range", acceptance.span_m, shape=(2,), increasing=True, error=ModelError))
-    if x_dr is None:
-        x_dr = np.broadcast_to(0.0, shape)
     return z2, r2, x_dr, z_near, dropped, edges, r_by_bin, span, gate
 
 
@@ -353,12 +351,15 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
     parts = [_channel_arrays(i if len(channels) > 1 else -1, c, shape) for i, c in enumerate(channels)]
     n_steps, n_runs = shape
     n_sensors = len(parts)
-    def stack(i, dtype=float):  # (T, S, B); with one sensor a view (a broadcast constant stays uncopied)
-        if n_sensors == 1:
-            return np.asarray(parts[0][i], dtype=dtype)[:, None, :]
-        return np.stack([np.asarray(part[i], dtype=dtype) for part in parts], axis=1)
 
-    z3, r3, x_dr3, z_near3, dropped3 = stack(0), stack(1), stack(2), stack(3), stack(4, np.bool_)
+    def stack(i, dtype=float, absent=0.0):  # (T, S, B): an input no sensor has stays an uncopied constant
+        given = [part[i] for part in parts]
+        if all(a is None for a in given):
+            return np.broadcast_to(np.asarray(absent, dtype=dtype), (n_steps, n_sensors, n_runs))
+        given = [np.broadcast_to(absent, shape) if a is None else np.asarray(a, dtype=dtype) for a in given]
+        return given[0][:, None, :] if n_sensors == 1 else np.stack(given, axis=1)
+
+    z3, r3, x_dr3, z_near3, dropped3 = stack(0), stack(1), stack(2), stack(3, absent=np.nan), stack(4, np.bool_)
     n_bins = np.array([part[6].size for part in parts], dtype=np.int64)
     width = int(n_bins.max())
     edges = np.zeros((n_sensors, width + 1))
