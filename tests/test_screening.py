@@ -23,18 +23,21 @@ from ikf.models.rig import RigParams
 
 
 def test_screen_decides_by_the_prediction_then_the_gate():
-    args = dict(x_dr_m=1.0, accepting=True, lo_m=0.2, hi_m=1.2, gate=9.0, run=0, patience=3)
+    args = dict(x_dr_m=1.0, accepting=True, lo_m=0.2, hi_m=1.2, gate=9.0, run=0, patience=3, z_last=math.nan)
     # prior err 0 -> prediction 1.0 m, inside; R 1e-4, P 1e-4: S = 2e-4, gate at 3 sigma = 0.0424 m
     assert screen(0.0, 1e-4, 0.01, 1e-4, False, z_near=math.nan, **args)[0] == USED
-    assert screen(0.0, 1e-4, 0.05, 1e-4, False, z_near=math.nan, **args) == (GATED, 0.0, 1)
+    assert screen(0.0, 1e-4, 0.05, 1e-4, False, z_near=math.nan, **args) == (GATED, 0.0, 1, 0.05)
     assert screen(-0.3, 1e-4, 0.01, 1e-4, False, z_near=math.nan, **args)[0] == NOT_OBSERVABLE  # predicted 1.3 m
     assert screen(0.0, 1e-4, math.nan, 1e-4, False, z_near=math.nan, **args)[0] == OFF_BRANCH
     assert screen(0.0, 1e-4, 0.01, 1e-4, True, z_near=math.nan, **args)[0] == MISSED
     # reading 0.5 m on the valid branch or 0.9 m on the fold-back one: the prediction (1.0 m) says fold-back
     assert screen(0.0, 1e-4, 0.5, 1e-4, False, z_near=0.1, **args)[0] == FOLDBACK
-    # the third consecutive rejection re-acquires: the prior grows to the squared innovation
-    status, added, run = screen(0.0, 1e-4, 0.05, 1e-4, False, z_near=math.nan, **dict(args, run=2))
+    # the third consecutive rejection re-acquires if it agrees with the last rejected reading: the
+    # prior grows to the squared innovation
+    status, added, run, _ = screen(0.0, 1e-4, 0.05, 1e-4, False, z_near=math.nan, **dict(args, run=2, z_last=0.052))
     assert (status, run) == (USED, 0) and added == pytest.approx(0.05 ** 2 - 1e-4)
+    # ... but not on a reading that disagrees with it (a spike after a lost track): it keeps waiting
+    assert screen(0.0, 1e-4, 0.5, 1e-4, False, z_near=math.nan, **dict(args, run=2, z_last=0.052)) == (GATED, 0.0, 2, 0.5)
     # near the near end (fold-back side) the prediction must be inside by NEAR_MARGIN_SIGMA prior sigmas
     near_end = dict(args, x_dr_m=0.2 + 1.5 * NEAR_MARGIN_SIGMA * 0.01)
     assert screen(0.0, 1e-4, 0.0, 1e-4, False, z_near=math.nan, **near_end)[0] == USED
@@ -60,18 +63,19 @@ def gated_filterpy(z, r, q, p0, gate, patience):
     """An independent gated filter: filterpy's KalmanFilter, the rule written out."""
     kf = KalmanFilter(dim_x=1, dim_z=1)
     kf.x, kf.P, kf.F, kf.H, kf.Q = np.zeros((1, 1)), np.array([[p0]]), np.eye(1), np.eye(1), np.array([[q]])
-    run, err = 0, np.empty(z.size)
+    run, last, err = 0, math.nan, np.empty(z.size)
     for k in range(z.size):
         nu = z[k] - kf.x[0, 0]
         if nu * nu <= gate * (kf.P[0, 0] + r[k]):
             kf.update(z[k], R=r[k])
             run = 0
-        elif run + 1 >= patience:
-            kf.P = np.array([[nu * nu]])
+        elif run + 1 >= patience and abs(z[k] - last) <= math.sqrt(gate * 2 * r[k]):
+            kf.P = np.array([[nu * nu]])  # re-acquire: this reading agrees with the last rejected one
             kf.update(z[k], R=r[k])
             run = 0
         else:
-            run += 1
+            run = min(run + 1, patience - 1) if patience > 0 else run + 1
+            last = z[k]
         err[k] = kf.x[0, 0]
         kf.predict()
     return err
