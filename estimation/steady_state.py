@@ -592,7 +592,7 @@ def gain_table(sensor: SensorCurve, table: NoiseTable, q_m2: float, *, model: st
     """Steady-state gain, covariance, pole, settling and sensitivities for every bin.
 
     Each bin's R is :func:`ikf.core.noise.bin_r` (m^2): the bin's voltage variance
-    carried into distance through the curve's slope at the bin mean.
+    carried into distance through the curve's slope, averaged over the bin's distance span.
 
     Parameters
     ----------

@@ -69,14 +69,27 @@ def observe(voltage_v, sensor: SensorCurve, table: NoiseTable) -> Observations:
     return Observations(distance, np.where(used, bins, -1), status)
 
 
+#: Gauss-Legendre points over each bin's distance span for its mean distance-noise variance.
+BIN_QUADRATURE_POINTS = 8
+
+
 def bin_r(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
-    """Each bin's distance-noise variance, m^2: :math:`(\\sigma_V / |dV/dL|)^2` at the bin mean.
+    """Each bin's distance-noise variance, m^2: the mean of :math:`(\\sigma_V / |dV/dL|)^2` over the bin.
+
+    .. math:: R_j = \\frac{1}{L_b - L_a} \\int_{L_a}^{L_b} \\frac{\\sigma_{V,j}^2}{h'(L)^2}\\, dL,
+
+    over the bin's distance span ``[L_a, L_b]`` (its voltage edges through the curve), by
+    :data:`BIN_QUADRATURE_POINTS`-point Gauss-Legendre quadrature. Taking the slope at the
+    bin's mean voltage alone trusts a bin that holds a flat part of the curve (the
+    fold-back peak of a long-range sensor, where the slope goes to zero) as if it were
+    steep: its readings then pin the estimate to the peak's distance while the target is
+    elsewhere. On a smooth, narrow bin both agree to a fraction of a percent.
 
     Raises
     ------
     ModelError
-        If a bin's mean voltage lies off the sensor's valid branch (a table that does not
-        match the sensor).
+        If a bin's mean voltage or an edge lies off the sensor's valid branch (a table that
+        does not match the sensor).
     """
     distance = sensor.distance(table.mean_v)
     off = ~np.isfinite(distance)
@@ -87,7 +100,13 @@ def bin_r(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
             f"bin {k}'s mean voltage {table.mean_v[k]:.3f} V lies off the sensor curve's valid "
             f"branch ({v_far:.3f}-{v_near:.3f} V): the noise table does not match the sensor"
         )
-    return (table.std_v / np.abs(sensor.slope(distance))) ** 2
+    edges = bin_distance_edges(sensor, table)
+    lo, hi = np.minimum(edges[:-1], edges[1:]), np.maximum(edges[:-1], edges[1:])
+    nodes, weights = np.polynomial.legendre.leggauss(BIN_QUADRATURE_POINTS)
+    points = lo[:, None] + (hi - lo)[:, None] * (nodes[None] + 1.0) / 2.0
+    with np.errstate(divide="ignore"):
+        local = (table.std_v[:, None] / np.abs(sensor.slope(points))) ** 2
+    return np.sum(local * weights[None], axis=1) / 2.0
 
 
 def bin_distance_edges(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:

@@ -48,5 +48,6 @@ def ir_distance_variance(distance_m, sensor: SensorCurve, table: NoiseTable) -> 
     distance = np.asarray(distance_m, dtype=float)
     l_min, l_max = sensor.distance_span_m
     sigma_v = table.nearest_std(sensor.voltage(distance))
-    variance = (sigma_v / sensor.slope(distance)) ** 2
+    with np.errstate(divide="ignore"):  # a flat part of the curve (its peak): unbounded noise
+        variance = (sigma_v / sensor.slope(distance)) ** 2
     return np.where((distance >= l_min) & (distance <= l_max), variance, np.nan)
