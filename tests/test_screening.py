@@ -256,3 +256,31 @@ def test_the_inverted_reading_is_debiased_for_the_curves_convexity(sensor, table
         assert abs(corrected) < 0.25 * abs(raw_bias)
         # second order: the right size (higher orders matter at this noise)
         assert float(inversion_bias(np.array([clean]), sensor, noisy)[0]) == pytest.approx(raw_bias, rel=0.4)
+
+
+def test_a_bins_r_is_the_mean_local_variance_over_its_distance_span():
+    from ikf.core.noise import bin_distance_edges, bin_r
+    from ikf.models.defaults import default_noise_table, default_sensor
+
+    sensor, table = default_sensor(), default_noise_table()
+    edges = bin_distance_edges(sensor, table)
+    brute = []
+    for j in range(table.n_bins):  # brute force: the midpoint rule on 200,000 points
+        lo, hi = sorted(edges[j:j + 2])
+        mid = lo + (hi - lo) * (np.arange(200_000) + 0.5) / 200_000
+        brute.append(np.mean((table.std_v[j] / sensor.slope(mid)) ** 2))
+    np.testing.assert_allclose(bin_r(sensor, table), brute, rtol=5e-3)  # 8-point Gauss-Legendre
+
+
+def test_a_bin_holding_a_flat_curve_peak_is_not_trusted_as_steep():
+    from ikf.core.noise import bin_r
+    from ikf.core.noise_table import NoiseTable
+    from ikf.models.sweeps import sweep_models
+
+    curve = sweep_models()["GP2Y0A710K0F"].curve  # datasheet: flat 3.075 V from 0.5 to 0.6 m, then falling
+    v_far, v_near = curve.voltage_span_v
+    edges = np.linspace(v_far, v_near, 6)
+    table = NoiseTable(edges, 0.5 * (edges[:-1] + edges[1:]), np.full(5, 0.12), np.full(5, 100))
+    at_mean = (0.12 / np.abs(curve.slope(curve.distance(table.mean_v)))) ** 2
+    r = bin_r(curve, table)
+    assert r[-1] > 3 * at_mean[-1]  # the nearest bin reaches into the flat top
