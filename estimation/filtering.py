@@ -17,16 +17,8 @@ import numpy as np
 
 from ikf.core.checks import check_array, check_scalar
 from ikf.core.errors import ModelError
-from ikf.core.kalman import (
-    DEFAULT_PATIENCE,
-    normalised_innovation_squared,
-    predict,
-    predicted_bin,
-    screen,
-    sensor_update,
-    step_r,
-    update,
-)
+from ikf.core.kalman import (DEFAULT_PATIENCE, USED, normalised_innovation_squared, predict, predict_drift,
+                             predicted_bin, screen, sensor_screen, sensor_update, step_r, update, update_drift)
 
 
 class FilterResult(NamedTuple):
@@ -53,6 +45,10 @@ class FilterResult(NamedTuple):
         ...); None for a pass without screening (then ``observed`` says it all).
     p_added : ndarray, optional
         Variance added to the prior by a re-acquisition after a run of gate rejections, m^2.
+    drift : FusionResult, optional
+        A two-state pass (see :class:`Drift`): the whole fused result, whose ``drift_post``
+        is the drift estimate and whose innovations are the priors' (the position error's
+        prior is no longer the previous posterior).
     """
 
     err_post: np.ndarray
@@ -66,26 +62,35 @@ class FilterResult(NamedTuple):
     p0: np.ndarray
     status: np.ndarray | None = None
     p_added: np.ndarray | None = None
+    drift: "FusionResult | None" = None
 
     @property
     def err_prior(self) -> np.ndarray:
         """Error estimate before the update at each step, m."""
+        if self.drift is not None:  # e' = e + g d: not derivable from the position error alone
+            return np.where(self.observed, self.z - self.drift.innovation[:, 0], np.nan)
         return np.concatenate([self.err0[None], self.err_post[:-1]])
 
     @property
     def p_prior(self) -> np.ndarray:
-        """Error variance before the update at each step, m^2."""
+        """Error variance before the update at each step, m^2 (NaN on missed steps of a two-state pass)."""
+        if self.drift is not None:
+            return self.drift.innovation_variance[:, 0] - self.r
         prior = np.concatenate([self.p0[None], self.p_post[:-1] + self.q[:-1]])
         return prior if self.p_added is None else prior + self.p_added
 
     @property
     def innovation(self) -> np.ndarray:
         """``z - err_prior``, m (NaN on missed steps)."""
+        if self.drift is not None:
+            return self.drift.innovation[:, 0]
         return np.where(self.observed, self.z - self.err_prior, np.nan)
 
     @property
     def innovation_variance(self) -> np.ndarray:
         """``P_prior + R``, m^2 (NaN on missed steps)."""
+        if self.drift is not None:
+            return self.drift.innovation_variance[:, 0]
         return np.where(self.observed, self.p_prior + self.r, np.nan)
 
     @property
@@ -126,7 +131,49 @@ def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_b
             err, p = predict(err, p, q[k, b])
 
 
+def _fusion_loop_drift(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_bin, spans, gates, patience,
+                       g, q_drift, drift0, p_drift0, state_out, sensor_out, observed_out, status_out):
+    """:func:`_fusion_loop` with the two-state error ``(e, d)``: each reading screened on ``P00``,
+    updated with :func:`update_drift`, one :func:`predict_drift` per step (``g``, ``q_drift``: (T, B)).
+
+    ``state_out`` holds the posterior ``e``, ``P00``, ``d``, ``P01`` and ``P11``.
+    """
+    n_steps, n_sensors, n_runs = z.shape
+    for b in range(n_runs):
+        err, drift = err0[b], drift0[b]
+        p00, p01, p11 = p0[b], 0.0, p_drift0[b]
+        runs = np.zeros(n_sensors, dtype=np.int64)
+        z_last = np.full(n_sensors, np.nan)
+        for k in range(n_steps):
+            for s in range(n_sensors):
+                n = n_bins[s]
+                z_k = z[k, s, b]
+                r_used, status, added, runs[s], z_last[s] = sensor_screen(
+                    err, p00, z_k, r[k, s, b], dropped[k, s, b], x_dr[k, s, b], z_near[k, s, b], spans[s, 0],
+                    spans[s, 1], gates[s], runs[s], patience, z_last[s], edges[s, :n + 1], r_by_bin[s, :n])
+                p00 += added
+                sensor_out[1, s, b, k] = r_used
+                sensor_out[2, s, b, k] = added
+                used = status == USED and z_k == z_k and r_used == r_used and r_used < np.inf
+                if used:
+                    (err, drift, p00, p01, p11, sensor_out[0, s, b, k], sensor_out[3, s, b, k],
+                     sensor_out[4, s, b, k]) = update_drift(err, drift, p00, p01, p11, z_k, r_used)
+                else:
+                    sensor_out[0, s, b, k] = 0.0
+                    sensor_out[3, s, b, k] = np.nan
+                    sensor_out[4, s, b, k] = np.nan
+                status_out[s, b, k] = status
+                observed_out[s, b, k] = used
+            state_out[0, b, k] = err
+            state_out[1, b, k] = p00
+            state_out[2, b, k] = drift
+            state_out[3, b, k] = p01
+            state_out[4, b, k] = p11
+            err, drift, p00, p01, p11 = predict_drift(err, drift, p00, p01, p11, g[k, b], q[k, b], q_drift[k, b])
+
+
 _compiled_loop = None
+_compiled_drift_loop = None
 
 
 def _jit(numba, fn, cache=False, **compiled_helpers):
@@ -159,23 +206,29 @@ def _cache_dir(numba) -> str:
     return os.path.join(base, f"ikf-numba-{digest.hexdigest()[:16]}")
 
 
-def _loop():
-    """The compiled pass, built once per process on first use (cached on disk across processes)."""
-    global _compiled_loop
-    if _compiled_loop is None:
+def _loop(drift: bool = False):
+    """The compiled pass (``drift``: the two-state one), built once per process on first use
+    (cached on disk across processes)."""
+    global _compiled_loop, _compiled_drift_loop
+    if (_compiled_drift_loop if drift else _compiled_loop) is None:
         import numba
 
         r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
-        update_jit = _jit(numba, sensor_update, step_r=r_jit, screen=_jit(numba, screen),
-                          update=_jit(numba, update))
+        screen_jit = _jit(numba, sensor_screen, step_r=r_jit, screen=_jit(numba, screen))
         saved = numba.config.CACHE_DIR
         numba.config.CACHE_DIR = _cache_dir(numba)  # read when the dispatcher is made
         try:
-            _compiled_loop = _jit(numba, _fusion_loop, cache=True, sensor_update=update_jit,
-                                  predict=_jit(numba, predict))
+            if drift:
+                _compiled_drift_loop = _jit(numba, _fusion_loop_drift, cache=True, sensor_screen=screen_jit,
+                                            update_drift=_jit(numba, update_drift),
+                                            predict_drift=_jit(numba, predict_drift))
+            else:
+                update_jit = _jit(numba, sensor_update, sensor_screen=screen_jit, update=_jit(numba, update))
+                _compiled_loop = _jit(numba, _fusion_loop, cache=True, sensor_update=update_jit,
+                                      predict=_jit(numba, predict))
         finally:
             numba.config.CACHE_DIR = saved
-    return _compiled_loop
+    return _compiled_drift_loop if drift else _compiled_loop
 
 
 def _per_step(name: str, value, shape: tuple[int, int]) -> np.ndarray:
@@ -237,6 +290,28 @@ class Channel(NamedTuple):
     gate: float = 0.0
 
 
+class Drift(NamedTuple):
+    """The second error state of the two-state model: a drift ``d`` of the odometry.
+
+    ``e(k+1) = e(k) + g(k) d(k)``, ``d`` a random walk. Arrays broadcast to ``(T,)`` or ``(T, B)``.
+
+    Attributes
+    ----------
+    g : array_like
+        What the drift multiplies per step: ``dt`` (s) for a velocity bias (m/s), the
+        commanded travel ``v dt`` (m) for a scale error (the fraction not travelled).
+    q_drift : float or array_like
+        Random-walk variance of ``d`` per step (> 0).
+    d0, p_drift0 : float or array_like, shape (B,)
+        Prior of the drift: mean and variance (> 0).
+    """
+
+    g: np.ndarray
+    q_drift: float
+    d0: float = 0.0
+    p_drift0: float = 0.04
+
+
 class FusionResult(NamedTuple):
     """A fused pass over S sensors: the shared state ``(T,)``/``(T, B)``, the sensors' ``(T, S)``/``(T, S, B)``.
 
@@ -254,6 +329,9 @@ class FusionResult(NamedTuple):
         How :func:`ikf.core.kalman.screen` decided each reading.
     z, q, err0, p0 : ndarray
         The measurements, the process noise and the prior at step 0.
+    drift_post, p_drift_post, p_cross_post : ndarray, optional
+        With a :class:`Drift`: the drift estimate, its variance and its covariance with
+        the position error after each step's updates; None otherwise.
     """
 
     err_post: np.ndarray
@@ -269,6 +347,9 @@ class FusionResult(NamedTuple):
     q: np.ndarray
     err0: np.ndarray
     p0: np.ndarray
+    drift_post: np.ndarray | None = None
+    p_drift_post: np.ndarray | None = None
+    p_cross_post: np.ndarray | None = None
 
     @property
     def nis(self) -> np.ndarray:
@@ -312,7 +393,7 @@ def _channel_arrays(index: int, channel: Channel, shape: tuple[int, int]):
     return z2, r2, x_dr, z_near, dropped, edges, r_by_bin, span, gate
 
 
-def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIENCE,
+def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIENCE, drift: Drift | None = None,
                 compiled: bool = True) -> FusionResult:
     """Run the indirect Kalman filter over a log with several range sensors.
 
@@ -333,6 +414,9 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
         step at which any sensor has a reading.
     patience : int
         Consecutive gate rejections (per sensor) after which the next reading re-acquires.
+    drift : Drift, optional
+        Run the two-state error model (position error and an odometry drift) instead of
+        the random walk.
     compiled : bool
         Use the Numba-compiled loop when available (the results are identical).
 
@@ -383,13 +467,26 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
         p0 = np.where(any_step.any(axis=0), at_first.min(axis=1), 1.0)
     err0 = check_array("err0", np.broadcast_to(np.asarray(err0, dtype=float), (n_runs,)), ndim=1)
     p0 = check_array("p0", np.broadcast_to(np.asarray(p0, dtype=float), (n_runs,)), ndim=1, positive=True)
-    state = np.empty((2, n_runs, n_steps))
+    state = np.empty((2 if drift is None else 5, n_runs, n_steps))
     per_sensor = np.empty((5, n_sensors, n_runs, n_steps))
     observed = np.empty((n_sensors, n_runs, n_steps), dtype=np.bool_)
     status = np.empty((n_sensors, n_runs, n_steps), dtype=np.int8)
-    loop = _loop() if compiled else _fusion_loop
-    loop(z3, r3, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr3, z_near3, dropped3, edges, n_bins,
-         r_by_bin, spans, gates, int(patience), state, per_sensor, observed, status)
+    common = (z3, r3, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr3, z_near3, dropped3, edges,
+              n_bins, r_by_bin, spans, gates, int(patience))
+    if drift is None:
+        (_loop() if compiled else _fusion_loop)(*common, state, per_sensor, observed, status)
+    else:
+        g = _per_step("drift g", check_array("drift g", drift.g, finite=True, error=ModelError), shape)
+        q_drift = _per_step("drift Q", np.asarray(drift.q_drift, dtype=float), shape)
+        if not (np.all(q_drift > 0) and np.all(np.isfinite(q_drift))):
+            raise ModelError(f"the drift's Q must be finite and > 0, got {float(np.min(q_drift))!r}")
+        d0 = check_array("drift d0", np.broadcast_to(np.asarray(drift.d0, dtype=float), (n_runs,)), ndim=1,
+                         finite=True, error=ModelError)
+        pd0 = check_array("drift p_drift0", np.broadcast_to(np.asarray(drift.p_drift0, dtype=float), (n_runs,)),
+                          ndim=1, positive=True, error=ModelError)
+        (_loop(drift=True) if compiled else _fusion_loop_drift)(
+            *common, g, q_drift, np.ascontiguousarray(d0), np.ascontiguousarray(pd0), state, per_sensor, observed,
+            status)
     for array in (state, per_sensor, observed, status):
         array.setflags(write=False)  # results are values: read-only views of what the pass wrote
 
@@ -399,13 +496,15 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
     def sensors(a):  # (S, B, T) -> (T, S) or (T, S, B)
         return a[:, 0].T if single else a.transpose(2, 0, 1)
 
+    extra = () if drift is None else (shared(state[2]), shared(state[4]), shared(state[3]))
     return FusionResult(shared(state[0]), shared(state[1]), *(sensors(per_sensor[i]) for i in (0, 3, 4, 1, 2)),
                         sensors(observed), sensors(status), z3[:, :, 0] if single else z3,
-                        q2[:, 0] if single else q2, err0[0] if single else err0, p0[0] if single else p0)
+                        q2[:, 0] if single else q2, err0[0] if single else err0, p0[0] if single else p0, *extra)
 
 
 def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance: Acceptance | None = None,
-                gate: float = 0.0, patience: int = DEFAULT_PATIENCE, compiled: bool = True) -> FilterResult:
+                gate: float = 0.0, patience: int = DEFAULT_PATIENCE, drift: Drift | None = None,
+                compiled: bool = True) -> FilterResult:
     """Run the indirect Kalman filter over a whole log (or a batch of logs) with one sensor.
 
     The one-sensor case of :func:`fusion_pass`.
@@ -435,6 +534,8 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance:
         Chi-square threshold of the innovation gate on the NIS; 0 (default) turns it off.
     patience : int
         Consecutive gate rejections after which the next reading re-acquires.
+    drift : Drift, optional
+        The two-state error model (see :func:`fusion_pass`).
     compiled : bool
         Use the Numba-compiled loop when available (the results are identical).
 
@@ -447,12 +548,13 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance:
         raise ModelError(f"z must have shape (T,) or (T, B), got {z.shape}")
     gate = check_scalar("gate", gate, nonnegative=True, error=ModelError)
     fused = fusion_pass([Channel(z, r, r_by_prediction, acceptance, gate)], q, err0, p0, patience=patience,
-                        compiled=compiled)
+                        drift=drift, compiled=compiled)
     screening = acceptance is not None or gate > 0
     one = (lambda a: a[:, 0])  # the sensor axis of one sensor
     return FilterResult(fused.err_post, fused.p_post, one(fused.gain), one(fused.observed), fused.z[:, 0],
                         one(fused.r), fused.q, fused.err0, fused.p0,
-                        one(fused.status) if screening else None, one(fused.p_added) if screening else None)
+                        one(fused.status) if screening else None, one(fused.p_added) if screening else None,
+                        None if drift is None else fused)
 
 
 def paper_filter(x_encoder, x_sensor, r, q, err0=0.0, p0=None) -> FilterResult:

@@ -225,7 +225,8 @@ def _readings(log: FusedLog, channel: SensorChannel):
 
 
 def fused_estimate(log: FusedLog, channels, models, q_m2, x0_m, p0_m2=None, *, gate: float = DEFAULT_GATE,
-                   patience: int = DEFAULT_PATIENCE, name: str = "proposed", prepared=None) -> FusedEstimate:
+                   patience: int = DEFAULT_PATIENCE, name: str = "proposed", prepared=None,
+                   drift=None) -> FusedEstimate:
     """Filter a fused log with one noise model per sensor, from a given start.
 
     Parameters
@@ -245,6 +246,8 @@ def fused_estimate(log: FusedLog, channels, models, q_m2, x0_m, p0_m2=None, *, g
     prepared : list, optional
         ``[(observations, branch), ...]`` per channel, from an earlier call (a search
         filters the same readings many times).
+    drift : Drift, optional
+        The two-state error model (see :func:`ikf.estimation.study.drift_model`).
     """
     channels = check_channels(channels)
     x_dr = dead_reckoning(log.time_s, log.v_odo_mps, x0_m, 0)
@@ -257,7 +260,7 @@ def fused_estimate(log: FusedLog, channels, models, q_m2, x0_m, p0_m2=None, *, g
         acceptance = Acceptance(x_dr_s, x_dr_s - branch.near_distance_m, branch.dropped, branch.span_m)
         parts.append(Channel(x_dr_s - branch.observations.distance_m, r,
                              None if rule is None else (x_dr_s, *rule), acceptance, gate))
-    result = fusion_pass(parts, q_m2, 0.0, p0_m2, patience=patience)
+    result = fusion_pass(parts, q_m2, 0.0, p0_m2, patience=patience, drift=drift)
     x_hat = x_dr - result.err_post
     for array in (x_hat, x_dr):
         array.setflags(write=False)
@@ -435,7 +438,7 @@ class FusedResult(NamedTuple):
 
 
 def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = DEFAULT_GATE,
-         oracle: bool = False, search: bool = True) -> FusedResult:
+         oracle: bool = False, search: bool = True, error_model: str = "random-walk") -> FusedResult:
     """Fused conventional and proposed filters (and each sensor alone) over a log.
 
     Without ``x0_m`` the start is :func:`fused_start`'s. With a truth the figures include
@@ -451,14 +454,17 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
         x0_m, start_p0, warnings = fused_start(log, channels, prepared)
         p0_m2 = start_p0 if p0_m2 is None else p0_m2
     gate = check_scalar("gate", gate, nonnegative=True)
+    from ikf.estimation.study import drift_model
+
+    drift = drift_model(log.sensor_log(channels[0].name), error_model)
     kinds = ["conventional", "proposed"] + (["oracle"] if oracle else [])
     estimates = {kind: fused_estimate(log, channels, fused_models(channels, kind, log.r_true_m2), q_m2, x0_m, p0_m2,
-                                      gate=gate, name=kind, prepared=prepared) for kind in kinds}
+                                      gate=gate, name=kind, prepared=prepared, drift=drift) for kind in kinds}
     if len(channels) > 1:
         for i, c in enumerate(channels):
             estimates[f"alone:{c.name}"] = fused_estimate(log, [c], fused_models([c], "proposed"), q_m2, x0_m,
                                                           p0_m2, gate=gate, name=f"alone:{c.name}",
-                                                          prepared=[prepared[i]])
+                                                          prepared=[prepared[i]], drift=drift)
     filters, best_r = None, None
     if log.x_ref_m is not None:
         descriptions = {"conventional": "fused, one constant R per sensor (its pooled variance)",

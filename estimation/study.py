@@ -22,7 +22,7 @@ from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
 from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, FOLDBACK, GATED, NOT_OBSERVABLE, OFF_BRANCH,
                              USED, process_noise)
-from ikf.estimation.filtering import Acceptance, FilterResult, filter_pass
+from ikf.estimation.filtering import Acceptance, Drift, FilterResult, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
 from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, bin_r,
                             branch_readings, observe, pooled_r)
@@ -193,10 +193,31 @@ def robust_start(log: Log, observations: Observations, r_m2: np.ndarray,
     return Start(shape(x0), shape(p0), shape(agree_frac), tuple(dict.fromkeys(warnings)))
 
 
+#: The error models of ``ikf run --model``: the paper's random walk, or the position error
+#: plus a drift of the odometry, a scale error of the (commanded) velocity or a velocity bias.
+ERROR_MODELS = ("random-walk", "scale", "bias")
+#: The drift's random-walk variance per second and its prior std: a scale error (fraction
+#: of the command not travelled) of up to some 20 %, or a bias of a few cm/s, that wander slowly.
+DRIFT_PRIORS = {"scale": (1e-6, 0.2), "bias": (1e-6, 0.05)}
+
+
+def drift_model(log: Log, error_model: str) -> Drift | None:
+    """The :class:`~ikf.estimation.filtering.Drift` of ``error_model`` for a log (None: random walk)."""
+    if error_model not in ERROR_MODELS:
+        raise ModelError(f"the error model must be one of {', '.join(ERROR_MODELS)}, got {error_model!r}")
+    if error_model == "random-walk":
+        return None
+    dt = np.diff(log.time_s)
+    dt = np.append(dt, dt[-1]).reshape((-1,) + (1,) * (log.v_odo_mps.ndim - 1))
+    per_second, prior_std = DRIFT_PRIORS[error_model]
+    g = log.v_odo_mps * dt if error_model == "scale" else np.broadcast_to(dt, log.v_odo_mps.shape)
+    return Drift(g, per_second * np.broadcast_to(dt, log.v_odo_mps.shape), 0.0, prior_std ** 2)
+
+
 def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2,
              x0_m: float | None = None, p0_m2: float | None = None, *, gate: float = 0.0,
              patience: int = DEFAULT_PATIENCE, branch: BranchReadings | None = None,
-             start: Start | None = None) -> Estimate:
+             start: Start | None = None, drift: Drift | None = None) -> Estimate:
     """Filter a log with one noise model.
 
     Dead reckoning starts from ``x0_m`` at the first step; or from ``start`` (see
@@ -261,7 +282,7 @@ def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2,
         x_dr, x_dr - branch.near_distance_m, branch.dropped, branch.span_m)
     result = filter_pass(x_dr - readings.distance_m, r, q_m2, 0.0, p0,
                          r_by_prediction=None if rule is None else (x_dr, *rule),
-                         acceptance=acceptance, gate=gate, patience=patience)
+                         acceptance=acceptance, gate=gate, patience=patience, drift=drift)
     x_hat = x_dr - result.err_post
     for array in (x_hat, x_dr):
         array.setflags(write=False)
@@ -742,9 +763,17 @@ class ReplayResult(NamedTuple):
     warnings: tuple[str, ...] = ()
     start: Start | None = None
     gate: float = DEFAULT_GATE
+    error_model: str = "random-walk"
+
+    def final_drift(self) -> dict | None:
+        """With a two-state error model: each filter's drift estimate at the end of the log."""
+        if self.error_model == "random-walk":
+            return None
+        return {name: float(np.asarray(e.result.drift.drift_post)[-1]) for name, e in self.estimates.items()}
 
     def to_json(self) -> dict:
         out = {
+            "error_model": self.error_model,
             "q_m2": self.q_m2, "q_source": self.q_source,
             "r_conventional_m2": self.r_conventional_m2, "r_conventional_source": self.r_source,
             "steps": self.log.n_steps,
@@ -754,6 +783,8 @@ class ReplayResult(NamedTuple):
             "warnings": list(self.warnings),
             "paper_table2_cm": PAPER_TABLE2_CM,
         }
+        if self.final_drift() is not None:
+            out["final_drift"] = self.final_drift()
         if self.start is not None:
             out["start"] = {"x0_m": float(self.start.x0_m), "p0_m2": float(self.start.p0_m2),
                             "agreeing": float(self.start.agreeing)}
@@ -814,7 +845,7 @@ def direction_warning(log: Log, observations: Observations) -> str | None:
 def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
-           q1: float = DEFAULT_Q1, q0_m2: float | None = None) -> ReplayResult:
+           q1: float = DEFAULT_Q1, q0_m2: float | None = None, error_model: str = "random-walk") -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
@@ -822,7 +853,9 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     odometer's velocity noise at the log's median step, ``q1`` for a commanded velocity's
     scale error); R defaults to the pooled variance. Without ``x0_m`` the start is
     :func:`robust_start`'s. Readings are screened by the prediction and, with ``gate`` > 0,
-    by the innovation gate.
+    by the innovation gate. ``error_model`` (``--model``) adds a drift state to the error
+    (:data:`ERROR_MODELS`); the paper's random walk is the default because it did best on
+    the robot scenario's Monte Carlo study (a drive's lag is not a scale error).
     """
     check_units(log.x_ref_m, log.voltage_v, LogError)
     if q_m2 is None:
@@ -846,12 +879,13 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     if wrong:
         warnings.append(wrong)
     specs = log_filters(sensor, table, r_conv, r_source)
+    drift = drift_model(log, error_model)
     estimates = {name: estimate(log, observations, spec.model, q, x0_m, p0_m2, gate=gate, branch=branch,
-                                start=start) for name, spec in specs.items()}
+                                start=start, drift=drift) for name, spec in specs.items()}
     filters = None
     if log.x_ref_m is not None:
         filters = {name: summarise(name, spec.description, estimates[name], log, table.n_bins, spec.r_m2)
                    for name, spec in specs.items()}
         filters["dead_reckoning"] = dead_reckoning_summary(estimates["proposed"], log, table.n_bins)
     return ReplayResult(log, float(np.median(q)), q_source, r_conv, r_source, estimates, filters,
-                        tuple(warnings), start, gate)
+                        tuple(warnings), start, gate, error_model)

@@ -176,3 +176,31 @@ def test_cli_run_sensor_mistakes_are_one_line_errors(tmp_path, extra, message):
     done = ikf("run", "log.csv", "--time", "t", "--velocity", "v", *extra, cwd=tmp_path)
     assert done.returncode == 2
     assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+
+
+def test_the_two_state_pass_equals_filterpy_and_finds_the_scale_error():
+    from filterpy.kalman import KalmanFilter
+
+    from ikf.estimation.filtering import Drift
+
+    rng = np.random.default_rng(2)
+    n, dt = 2000, 0.05
+    g = 0.25 * np.sin(np.arange(n) / 50) * dt  # commanded travel per step
+    z = np.cumsum(0.15 * g) + rng.normal(0, 0.02, n)  # the robot travels 85 % of the command
+    z[rng.random(n) < 0.2] = np.nan
+    r = np.full(n, 4e-4)
+    kf = KalmanFilter(2, 1)
+    kf.x, kf.P, kf.H = np.zeros((2, 1)), np.diag([1e-3, 0.04]), np.array([[1.0, 0.0]])
+    brute = np.empty((n, 2))
+    for k in range(n):
+        if np.isfinite(z[k]):
+            kf.update(z[k], R=r[k])
+        brute[k] = kf.x[:, 0]
+        kf.F, kf.Q = np.array([[1.0, g[k]], [0.0, 1.0]]), np.diag([1e-6, 1e-8])
+        kf.predict()
+    for compiled in (True, False):
+        result = filter_pass(z, r, 1e-6, 0.0, 1e-3, drift=Drift(g, 1e-8, 0.0, 0.04), compiled=compiled)
+        np.testing.assert_allclose(result.err_post, brute[:, 0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(result.drift.drift_post, brute[:, 1], rtol=0, atol=1e-12)
+    assert result.drift.drift_post[-1] == pytest.approx(0.15, abs=0.02)
+    assert np.nanmean(result.nis) == pytest.approx(1.0, abs=0.15)  # the priors' innovations, not the posteriors'

@@ -185,7 +185,8 @@ def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, tr
 
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
            x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
-           q1: float | None = None, tuned: str | PathLike | None = None, **columns) -> ReplayResult:
+           q1: float | None = None, tuned: str | PathLike | None = None, error_model: str = "random-walk",
+           **columns) -> ReplayResult:
     """A recorded log through the conventional and proposed filters (``ikf run``).
 
     Parameters
@@ -202,6 +203,9 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
         The speed term of ``Q = q0 + q1 (v dt)^2`` (``--q1``).
     tuned : path-like, optional
         A fit from ``ikf tune`` (``--tuned``): its q0, q1 and R scale.
+    error_model : {"random-walk", "scale", "bias"}
+        ``--model``: the paper's random-walk error, or with a drift state (a scale error of
+        the velocity, or a velocity bias) estimated alongside.
 
     Returns
     -------
@@ -219,7 +223,7 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
         raise InputTypeError(f"column names ({', '.join(sorted(columns))}) go with a file, not with a Log")
     m = _model(model)
     options = dict(q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2,
-                   gate=DEFAULT_GATE if gate is None else gate)
+                   gate=DEFAULT_GATE if gate is None else gate, error_model=error_model)
     if tuned is not None:
         fit = read_tuned(tuned)
         return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1)
@@ -249,7 +253,7 @@ class FusedSensor(NamedTuple):
 def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None = None, truth: str | None = None,
                  x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
                  q_m2: float | None = None, q1: float | None = None, velocity_scale: float = 1.0,
-                 check_units: bool = True, search: bool = True):
+                 check_units: bool = True, search: bool = True, error_model: str = "random-walk"):
     """A log with several range sensors through the fused filters (``ikf run --sensor ...``).
 
     Parameters
@@ -262,6 +266,8 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
         As for :func:`replay`.
     search : bool
         With a truth, also search the best constant R per sensor.
+    error_model : {"random-walk", "scale", "bias"}
+        As for :func:`replay`.
 
     Returns
     -------
@@ -281,7 +287,7 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
                                     truth=truth, velocity_scale=velocity_scale, check_units=check_units)
     q = q_m2 if q_m2 is not None else speed_q(log.v_odo_mps, log.time_s, None, DEFAULT_Q1 if q1 is None else q1)
     return fusion.fuse(log, channels, q_m2=q, x0_m=x0_m, p0_m2=p0_m2, gate=DEFAULT_GATE if gate is None else gate,
-                       search=search)
+                       search=search, error_model=error_model)
 
 
 def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: float | None = None,

@@ -224,6 +224,10 @@ def register(subparsers) -> None:
     p.add_argument("--q1", type=float, default=None, metavar="Q1",
                    help="speed term of the process noise q0 + q1 (v dt)^2 (default 3)")
     p.add_argument("--tuned", metavar="T.json", help="q0, q1 and the R scale fitted by `ikf tune`")
+    p.add_argument("--model", choices=("random-walk", "scale", "bias"), default="random-walk",
+                   help="error model: the paper's random walk (default; best on the robot scenario's study), "
+                        "or with a drift state estimated alongside: a scale error of the velocity (a commanded "
+                        "velocity the robot does not quite reach) or a velocity bias")
     p.add_argument("--p0", type=positive_float, metavar="P0",
                    help="prior variance of the start position, m^2 (default: the first usable reading's R)")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the estimates to this CSV")
@@ -386,7 +390,8 @@ def run_command(args) -> int:
     log = read_run_log(args)
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
-    options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1)
+    options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1,
+                   error_model=args.model)
     try:
         result = api.replay(log, model, **options, tuned=args.tuned)
     except LogError as exc:  # about the log as a whole (units, no usable reading): name its file
@@ -405,6 +410,10 @@ def run_command(args) -> int:
           f"missed readings: {', '.join(f'{k} {v}' for k, v in missed.items()) or 'none'}")
     print(f"Q              {result.q_m2:.3e} m^2 per step ({result.q_source})")
     print(f"conventional R {result.r_conventional_m2:.3e} m^2 ({result.r_source})")
+    if result.final_drift() is not None:
+        unit = "of the commanded travel not travelled" if args.model == "scale" else "m/s of velocity bias"
+        print(f"drift at the end ({args.model}): " + ", ".join(
+            f"{name} {value:+.4f}" for name, value in result.final_drift().items()) + f" ({unit})")
     if result.filters is None:
         print("no --truth column: estimates only" + ("" if args.output else " (use -o OUT.csv to write them)"))
     else:

@@ -231,6 +231,28 @@ def process_noise(step_m, q0_m2: float, q1: float):
 
 # -- several sensors: each reading screened and used in turn, one prediction per step --------
 
+def sensor_screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
+                  lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float,
+                  distance_edges_m, r_by_bin_m2):
+    """One sensor's reading at one step: its R rule and its screening (see :func:`sensor_update`).
+
+    Returns
+    -------
+    tuple
+        ``(r_used, status, p_added, run, z_last)``; the reading updates the filter when
+        ``status`` is :data:`USED` and both ``z`` and ``r_used`` are finite.
+    """
+    r_used = step_r(err, r, x_dr_m, distance_edges_m, r_by_bin_m2)
+    accepting = math.isfinite(lo_m) and math.isfinite(hi_m)
+    status, added = USED, 0.0
+    if accepting or gate > 0.0:
+        status, added, run, z_last = screen(err, p, z, r_used, dropped, x_dr_m, z_near, accepting, lo_m, hi_m,
+                                            gate, run, patience, z_last)
+    elif not (math.isfinite(z) and math.isfinite(r_used)):
+        status = MISSED
+    return r_used, status, added, run, z_last
+
+
 def sensor_update(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
                   lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float,
                   distance_edges_m, r_by_bin_m2):
@@ -267,16 +289,43 @@ def sensor_update(err: float, p: float, z: float, r: float, dropped: bool, x_dr_
         innovation when not used), the :func:`screen` status, the variance added by a
         re-acquisition and the new screening state.
     """
-    r_used = step_r(err, r, x_dr_m, distance_edges_m, r_by_bin_m2)
-    accepting = math.isfinite(lo_m) and math.isfinite(hi_m)
-    status, added = USED, 0.0
-    if accepting or gate > 0.0:
-        status, added, run, z_last = screen(err, p, z, r_used, dropped, x_dr_m, z_near, accepting, lo_m, hi_m,
-                                            gate, run, patience, z_last)
-    elif not (math.isfinite(z) and math.isfinite(r_used)):
-        status = MISSED
+    r_used, status, added, run, z_last = sensor_screen(err, p, z, r, dropped, x_dr_m, z_near, lo_m, hi_m, gate,
+                                                       run, patience, z_last, distance_edges_m, r_by_bin_m2)
     p += added
     if status == USED and math.isfinite(z) and math.isfinite(r_used):
         err, p, gain, innovation, innovation_variance = update(err, p, z, r_used)
         return err, p, gain, innovation, innovation_variance, r_used, status, added, run, z_last
     return err, p, 0.0, math.nan, math.nan, r_used, status, added, run, z_last
+
+
+# -- the two-state error model: position error and a drift of the odometry ----------------
+
+def update_drift(err: float, drift: float, p00: float, p01: float, p11: float, z: float, r: float):
+    """Measurement update of the two-state error ``(e, d)`` with ``z = e + w``, ``var(w) = R``.
+
+    .. math:: S = P_{00} + R, \quad K = (P_{00}, P_{01}) / S, \quad
+              (e, d) \mathrel{+}= K (z - e), \quad P^+ = P - K K^T S.
+
+    Returns
+    -------
+    tuple
+        ``(err, drift, p00, p01, p11, gain, innovation, innovation_variance)`` (``gain``: the
+        position error's).
+    """
+    s = p00 + r
+    k0 = p00 / s
+    k1 = p01 / s
+    nu = z - err
+    # P00+ = K0 R (as update): no cancellation when R << P00.
+    return (err + k0 * nu, drift + k1 * nu, k0 * r, p01 * (1.0 - k0), p11 - k1 * p01, k0, nu, s)
+
+
+def predict_drift(err: float, drift: float, p00: float, p01: float, p11: float, g: float, q: float,
+                  q_drift: float):
+    """Time update of the two-state error: ``e' = e + g d``, ``d' = d`` (a random walk of variance ``q_drift``).
+
+    ``g`` is what the drift multiplies over the step: ``dt`` for a velocity bias ``d``
+    (m/s), the commanded travel ``v dt`` for a velocity scale error ``d`` (the fraction of
+    the command the robot does not travel). ``q`` is the position error's own noise.
+    """
+    return (err + g * drift, drift, p00 + 2.0 * g * p01 + g * g * p11 + q, p01 + g * p11, p11 + q_drift)
