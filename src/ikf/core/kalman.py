@@ -303,8 +303,8 @@ def sensor_update(err: float, p: float, z: float, r: float, dropped: bool, x_dr_
 def update_drift(err: float, drift: float, p00: float, p01: float, p11: float, z: float, r: float):
     """Measurement update of the two-state error ``(e, d)`` with ``z = e + w``, ``var(w) = R``.
 
-    .. math:: S = P_{00} + R, \quad K = (P_{00}, P_{01}) / S, \quad
-              (e, d) \mathrel{+}= K (z - e), \quad P^+ = P - K K^T S.
+    .. math:: S = P_{00} + R, \\quad K = (P_{00}, P_{01}) / S, \\quad
+              (e, d) \\mathrel{+}= K (z - e), \\quad P^+ = P - K K^T S.
 
     Returns
     -------
