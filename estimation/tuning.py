@@ -124,3 +124,132 @@ def read_tuned(path) -> Tuned:
         if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (name != "q1" and value == 0):
             raise LogError(f"{path}: {name} must be a finite number > 0, got {value!r}")
     return tuned
+
+
+# -- several sensors: Q, each sensor's R scale and its lag ------------------------------------
+
+#: Lags tried for each sensor by :func:`tune_fused`, s.
+LAG_GRID_S = tuple(np.round(np.arange(0.0, 0.81, 0.04), 2))
+
+
+class TunedFused(NamedTuple):
+    """A fitted process noise, and each sensor's R scale and lag, for a fused filter.
+
+    Attributes
+    ----------
+    q0_m2, q1 : float
+        As :class:`Tuned`'s.
+    r_scale, lag_s : dict of str to float
+        Per sensor: the factor on its R and its lag (s).
+    neg_log_likelihood, default_neg_log_likelihood : float
+    readings : int
+    """
+
+    q0_m2: float
+    q1: float
+    r_scale: dict
+    lag_s: dict
+    neg_log_likelihood: float
+    default_neg_log_likelihood: float
+    readings: int
+
+    def to_json(self) -> dict:
+        return {"kind": "fused", **self._asdict()}
+
+
+def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, x0_m, p0_m2=None,
+              gate: float = DEFAULT_GATE) -> tuple[float, int]:
+    """``-log L`` of a fused log's innovations under the proposed fused filter (see the module).
+
+    A reading the gate rejected counts as if it sat on the gate, with the variance it
+    would have had (its R plus the step's posterior variance).
+    """
+    from ikf.estimation import fusion
+
+    chans = [c._replace(lag_s=float(lag), table=scaled_table(c.table, float(s)))
+             for c, s, lag in zip(channels, r_scales, lags)]
+    est = fusion.fused_estimate(log, chans, fusion.fused_models(chans, "proposed"),
+                                speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m, p0_m2, gate=gate,
+                                prepared=prepared)
+    res = est.result
+    used = res.status == USED
+    gated = res.status == GATED
+    p_post = res.p_post[:, None] if res.p_post.ndim == 1 else res.p_post[:, None, :]
+    s = np.where(used, res.innovation_variance, res.r + p_post)
+    nis = np.where(used, res.innovation ** 2 / np.where(used, res.innovation_variance, 1.0), gate)
+    weighed = used | (gated & np.isfinite(s))
+    value = 0.5 * np.sum((np.log(2 * np.pi * s) + np.minimum(nis, gate if gate > 0 else np.inf))[weighed])
+    return float(value), int(weighed.sum())
+
+
+def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, rounds: int = 2,
+               fit: str = "all") -> TunedFused:
+    """Fit ``q0``, ``q1``, each sensor's R scale and lag by the innovation likelihood (no truth).
+
+    Alternates a grid search of each sensor's lag over :data:`LAG_GRID_S` with a
+    Nelder-Mead fit of ``log q0, log q1`` and the log R scales, from the defaults (R
+    scale 1, the channels' own lags); keeps the defaults if nothing beats them.
+    """
+    from ikf.estimation import fusion
+
+    channels = fusion.check_channels(channels)
+    prepared = fusion.prepare(log, channels)
+    n = len(channels)
+    q0_default = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])
+    lags = np.array([c.lag_s for c in channels], dtype=float)
+    theta = np.log([q0_default, DEFAULT_Q1, *([1.0] * n)])
+
+    free = {"all": slice(0, None), "r": slice(2, None), "lag": slice(0, 0)}[fit]
+
+    def nll(th, lag):
+        q0, q1, *scales = np.exp(np.clip(th, -60, 30))
+        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate)[0]
+
+    def nll_free(sub, lag):
+        th = theta.copy()
+        th[free] = sub
+        return nll(th, lag)
+
+    default = nll(theta, lags)
+    best = default
+    for _ in range(rounds):
+        for s in range(n):
+            for lag in LAG_GRID_S:
+                trial = lags.copy()
+                trial[s] = lag
+                value = nll(theta, trial)
+                if value < best:
+                    best, lags = value, trial
+        if theta[free].size:
+            found = optimize.minimize(lambda sub: nll_free(sub, lags), theta[free], method="Nelder-Mead",
+                                      options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 150 * (2 + n)})
+            if found.fun < best:
+                best = float(found.fun)
+                theta = theta.copy()
+                theta[free] = found.x
+    q0, q1, *scales = (float(v) for v in np.exp(theta))
+    final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate)
+    names = [c.name for c in channels]
+    return TunedFused(q0, q1, dict(zip(names, scales)), dict(zip(names, map(float, lags))), final, default,
+                      readings)
+
+
+def read_tuned_fused(path) -> TunedFused:
+    """A :class:`TunedFused` written by ``ikf tune --sensor ...``; a bad file is one LogError line."""
+    import json
+
+    try:
+        with open(path, encoding="utf-8") as handle:
+            data = json.load(handle)
+        tuned = TunedFused(**{name: data[name] for name in TunedFused._fields})
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise LogError(f"{path}: not a file from `ikf tune --sensor` ({type(exc).__name__}: {exc})") from None
+    values = [("q0_m2", tuned.q0_m2), ("q1", tuned.q1)] + [(f"r_scale of {k!r}", v) for k, v in
+                                                          dict(tuned.r_scale).items()] + [
+        (f"lag_s of {k!r}", v) for k, v in dict(tuned.lag_s).items()]
+    for name, value in values:
+        if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+            raise LogError(f"{path}: {name} must be a finite number >= 0, got {value!r}")
+    return tuned

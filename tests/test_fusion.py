@@ -204,3 +204,25 @@ def test_the_two_state_pass_equals_filterpy_and_finds_the_scale_error():
         np.testing.assert_allclose(result.drift.drift_post, brute[:, 1], rtol=0, atol=1e-12)
     assert result.drift.drift_post[-1] == pytest.approx(0.15, abs=0.02)
     assert np.nanmean(result.nis) == pytest.approx(1.0, abs=0.15)  # the priors' innovations, not the posteriors'
+
+
+def test_cli_tune_finds_a_lag_and_run_tuned_uses_it(tmp_path):
+    from ikf.io import model_to_json
+
+    sensor_set = (("near", "GP2Y0A02YK0F", 0.0), ("sonar", "ultrasonic", 0.4))
+    for c in fusion.calibrated_channels(sensor_set, seed=4):
+        (tmp_path / f"{c.name}.json").write_text(model_to_json(c.sensor, c.table))
+    log = fusion.simulate_course(sensor_set, seed=4, runs=1)
+    _write_course_csv(tmp_path / "log.csv", log)
+    common = ["log.csv", "--time", "t", "--velocity", "v", "--x0", float(log.x_ref_m[0, 0]),
+              "--sensor", "near=near:near.json", "--sensor", "sonar=sonar:sonar.json"]
+    done = ikf("tune", *common, "-o", "fit.json", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    fit = json.loads((tmp_path / "fit.json").read_text())
+    assert fit["lag_s"]["sonar"] == pytest.approx(0.4, abs=0.12) and fit["lag_s"]["near"] <= 0.12
+    rmse = {}
+    for label, extra in (("default", []), ("tuned", ["--tuned", "fit.json"])):
+        done = ikf("run", *common, "--truth", "truth", "--json", *extra, cwd=tmp_path)
+        assert done.returncode == 0, done.stderr
+        rmse[label] = json.loads(done.stdout)["filters"]["proposed"]["rmse_m"]
+    assert rmse["tuned"] < 0.8 * rmse["default"], rmse  # the sonar's lag, found from the log alone

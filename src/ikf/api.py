@@ -253,7 +253,8 @@ class FusedSensor(NamedTuple):
 def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None = None, truth: str | None = None,
                  x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
                  q_m2: float | None = None, q1: float | None = None, velocity_scale: float = 1.0,
-                 check_units: bool = True, search: bool = True, error_model: str = "random-walk"):
+                 check_units: bool = True, search: bool = True, error_model: str = "random-walk", tuned=None,
+                 lags_given=None):
     """A log with several range sensors through the fused filters (``ikf run --sensor ...``).
 
     Parameters
@@ -268,6 +269,9 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
         With a truth, also search the best constant R per sensor.
     error_model : {"random-walk", "scale", "bias"}
         As for :func:`replay`.
+    tuned : TunedFused or path-like, optional
+        A fit from ``ikf tune --sensor ...``: its q0, q1, each sensor's R scale and lag
+        (a lag in ``lags_given``, the sensors given on the command line, wins).
 
     Returns
     -------
@@ -277,15 +281,25 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     from ikf.estimation import fusion
     from ikf.estimation.study import DEFAULT_Q1, speed_q
 
+    from ikf.estimation.tuning import TunedFused, read_tuned_fused, scaled_table
+
     sensors = [s if isinstance(s, FusedSensor) else FusedSensor(*s) for s in sensors]
     channels = fusion.check_channels(
         fusion.SensorChannel(s.name, *_model(s.model)[:2], float(s.lag_s)) for s in sensors)
+    q0 = None
+    if tuned is not None:
+        fit = tuned if isinstance(tuned, TunedFused) else read_tuned_fused(tuned)
+        given = lags_given or {}
+        channels = tuple(c._replace(table=scaled_table(c.table, fit.r_scale.get(c.name, 1.0)),
+                                    lag_s=float(given.get(c.name, fit.lag_s.get(c.name, c.lag_s))))
+                         for c in channels)
+        q0, q1 = fit.q0_m2, fit.q1 if q1 is None else q1
     if not isinstance(log, fusion.FusedLog):
         if time is None or velocity is None:
             raise InputValueError("a log file needs the names of its time and velocity columns (time=, velocity=)")
         log = fusion.read_fused_log(log, time=time, velocity=velocity, sensors={s.name: s.column for s in sensors},
                                     truth=truth, velocity_scale=velocity_scale, check_units=check_units)
-    q = q_m2 if q_m2 is not None else speed_q(log.v_odo_mps, log.time_s, None, DEFAULT_Q1 if q1 is None else q1)
+    q = q_m2 if q_m2 is not None else speed_q(log.v_odo_mps, log.time_s, q0, DEFAULT_Q1 if q1 is None else q1)
     return fusion.fuse(log, channels, q_m2=q, x0_m=x0_m, p0_m2=p0_m2, gate=DEFAULT_GATE if gate is None else gate,
                        search=search, error_model=error_model)
 

@@ -6,6 +6,8 @@ import argparse
 import math
 import sys
 
+import numpy as np
+
 from ikf.core.errors import InputValueError
 from ikf.text import cm, table
 
@@ -88,13 +90,16 @@ def simulate_set(args):
 def filter_rows(result) -> tuple[list[str], list[list[str]]]:
     """RMSE, mean error and mean |error| per filter, cm, with 95 % CIs over runs."""
     rows = []
+    runs = np.ndim(next(iter(result.filters.values())).metrics.rmse_m) > 0
+
+    def shown(interval):
+        return f"{cm(interval.mean)} [{cm(interval.low)}, {cm(interval.high)}]" if runs else cm(interval.mean)
+
     for name, summary in result.filters.items():
-        rmse = summary.interval("rmse_m")
-        mean = summary.interval("mean_error_m")
-        rows.append([name, f"{cm(rmse.mean)} [{cm(rmse.low)}, {cm(rmse.high)}]",
-                     f"{cm(mean.mean)} [{cm(mean.low)}, {cm(mean.high)}]",
-                     cm(summary.interval("mean_abs_error_m").mean)])
-    return ["filter", "RMSE cm [95 % CI]", "mean error cm [95 % CI]", "mean |error| cm"], rows
+        rows.append([name, shown(summary.interval("rmse_m")), shown(summary.interval("mean_error_m")),
+                     cm(summary.interval("mean_abs_error_m").mean), cm(summary.interval("max_abs_error_m").mean)])
+    ci = " [95 % CI]" if runs else ""
+    return ["filter", f"RMSE cm{ci}", f"mean error cm{ci}", "mean |error| cm", "max |error| cm"], rows
 
 
 def count_rows(result) -> tuple[list[str], list[list[str]]]:
@@ -128,7 +133,7 @@ def print_fused(result, heading: str) -> None:
     print(table(*contribution_rows(result)))
     if result.filters is not None:
         print()
-        print("error = estimate - truth, cm; mean over runs [95 % CI]")
+        print("error = estimate - truth, cm" + ("; mean over runs [95 % CI]" if result.log.v_odo_mps.ndim > 1 else ""))
         print(table(*filter_rows(result)))
         if result.best_constant_r_m2:
             print("best constant R per sensor (m^2): " + ", ".join(
@@ -143,16 +148,25 @@ def run_fused(args) -> int:
     from ikf.core.errors import LogError
     from ikf.io import check_outputs, json_text, write_columns
 
-    if args.voltage is not None or args.table is not None or args.tuned is not None:
-        raise InputValueError("--sensor replaces --voltage and --table (and --tuned takes one sensor): give "
-                              "every sensor as --sensor NAME=COLUMN:MODEL.json")
+    if args.voltage is not None or args.table is not None:
+        raise InputValueError("--sensor replaces --voltage and --table: give every sensor as "
+                              "--sensor NAME=COLUMN:MODEL.json")
     sensors = run_sensors(args)
-    check_outputs({"-o": args.output}, [args.log, *(s.model for s in sensors)])
+    check_outputs({"-o": args.output}, [args.log, args.tuned, *(s.model for s in sensors)])
+    tuned = None
+    if args.tuned is not None:
+        from ikf.estimation.tuning import read_tuned_fused
+
+        tuned = read_tuned_fused(args.tuned)
+        missing = [s.name for s in sensors if s.name not in tuned.r_scale]
+        if missing:
+            raise InputValueError(f"{args.tuned} has no fit for sensor(s) {', '.join(map(repr, missing))}: run "
+                                  "`ikf tune` with the same --sensor options")
     try:
         result = api.replay_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
                                   x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q_m2=args.q, q1=args.q1,
                                   velocity_scale=args.velocity_scale, check_units=not args.trust_units,
-                                  error_model=args.model)
+                                  error_model=args.model, tuned=tuned, lags_given=dict(args.lag))
     except LogError as exc:
         raise LogError(f"{args.log}: {exc}") if str(args.log) not in str(exc) else exc from None
     if args.output:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 from ikf.cli.study import add_log_options, load_model, read_run_log
 from ikf.text import table
@@ -14,7 +15,7 @@ def register(subparsers) -> None:
         description="Fit the speed-dependent process noise Q = q0 + q1 (v dt)^2 and a scale on every "
                     "bin's R by maximising the innovation likelihood of the proposed filter on the log "
                     "(no truth needed); `ikf run --tuned T.json` uses the result.")
-    add_log_options(p)
+    add_log_options(p, fused=True)
     p.add_argument("-o", "--output", default="tuned.json", metavar="T.json",
                    help="where to write the fit (default tuned.json)")
     p.set_defaults(handler=tune_command)
@@ -24,6 +25,14 @@ def tune_command(args) -> int:
     from ikf.estimation.tuning import tune
     from ikf.io import atomic_write_text
 
+    if args.sensor:
+        return tune_fused_command(args)
+    if args.voltage is None:
+        from ikf.core.errors import InputValueError
+
+        raise InputValueError("give the sensor's column with --voltage COL (one sensor) or each sensor with "
+                              "--sensor NAME=COLUMN:MODEL.json")
+
     sensor, noise, _ = load_model(args.table)
     log = read_run_log(args)
     tuned = tune(log, sensor, noise, x0_m=args.x0, gate=args.gate)
@@ -32,4 +41,34 @@ def tune_command(args) -> int:
                 [["tuned", f"{tuned.q0_m2:.3e}", f"{tuned.q1:.3g}", f"{tuned.r_scale:.3g}", f"{tuned.neg_log_likelihood:.1f}"],
                  ["default", "", "", "1", f"{tuned.default_neg_log_likelihood:.1f}"]]))
     print(f"{tuned.readings} readings in the likelihood; wrote {args.output}")
+    return 0
+
+
+def tune_fused_command(args) -> int:
+    """``ikf tune LOG --sensor ...``: Q, each sensor's R scale and its lag."""
+    from ikf import api
+    from ikf.cli.fusion import run_sensors
+    from ikf.estimation import fusion
+    from ikf.estimation.tuning import tune_fused
+    from ikf.io import atomic_write_text, check_outputs
+
+    sensors = run_sensors(args)
+    check_outputs({"-o": args.output}, [args.log, *(s.model for s in sensors)])
+    channels = fusion.check_channels(fusion.SensorChannel(s.name, *api.load_model(s.model)[:2], s.lag_s)
+                                     for s in sensors)
+    log = fusion.read_fused_log(args.log, time=args.time, velocity=args.velocity,
+                                sensors={s.name: s.column for s in sensors}, truth=args.truth,
+                                velocity_scale=args.velocity_scale, check_units=not args.trust_units)
+    x0, p0 = args.x0, None
+    if x0 is None:
+        x0, p0, warnings = fusion.fused_start(log, channels, fusion.prepare(log, channels))
+        for warning in warnings:
+            print(f"warning: {warning}", file=sys.stderr)
+    tuned = tune_fused(log, channels, x0, p0, gate=args.gate)
+    atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
+    print(f"Q = q0 + q1 (v dt)^2: q0 {tuned.q0_m2:.3e} m^2, q1 {tuned.q1:.3g}")
+    print(table(["sensor", "R scale", "lag s"],
+                [[name, f"{tuned.r_scale[name]:.3g}", f"{tuned.lag_s[name]:.2f}"] for name in tuned.r_scale]))
+    print(f"-log L {tuned.neg_log_likelihood:.1f} (defaults {tuned.default_neg_log_likelihood:.1f}) over "
+          f"{tuned.readings} readings; wrote {args.output}")
     return 0
