@@ -605,3 +605,72 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
             where += f": column {columns[exc.column]!r}"
         raise LogError(exc.message, exc.row, where) from None
     return log
+
+
+# -- steady-state gains of the fusion ------------------------------------------------------------
+
+class SpanGain(NamedTuple):
+    """The fused filter's steady state over one distance span (the random-walk error model).
+
+    Attributes
+    ----------
+    from_m, to_m : float
+        The span; the sensors' R are taken at its middle.
+    r_m2 : dict of str to float
+        Each sensor that observes there (its valid branch holds the middle): its R, m^2.
+    r_combined_m2 : float
+        ``1 / sum(1 / R_s)``: a step's readings together, m^2.
+    p_prior_m2, p_post_m2 : float
+        Steady prior and posterior variance, m^2.
+    gain : float
+        The total gain ``P- / (P- + R_combined)``.
+    sensor_gain : dict of str to float
+        Each sensor's gain in the stacked update, ``P+ / R_s`` (they sum to ``gain``).
+    """
+
+    from_m: float
+    to_m: float
+    r_m2: dict
+    r_combined_m2: float
+    p_prior_m2: float
+    p_post_m2: float
+    gain: float
+    sensor_gain: dict
+
+    def to_json(self) -> dict:
+        return self._asdict()
+
+
+def span_gains(channels, q_m2: float, edges_m=DEFAULT_SPAN_EDGES_M) -> list[SpanGain]:
+    """Steady-state gain and covariance per distance span with every sensor that observes there.
+
+    A sensor observes a span when the span's middle lies on its valid branch and in its
+    table's span; its R there is its bin's (:class:`~ikf.core.noise.BinnedR`'s prediction
+    rule). The readings of one step together are one update with the combined information
+    ``sum(1 / R_s)``, so the span's steady state is the scalar random walk's with
+    ``R = 1 / sum(1 / R_s)`` (:func:`ikf.estimation.steady_state.steady_state`, closed form).
+    A span no sensor observes is left out.
+    """
+    from ikf.core.kalman import predicted_bin
+    from ikf.estimation.steady_state import steady_state
+
+    channels = check_channels(channels)
+    edges = np.asarray(edges_m, dtype=float)
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        middle = 0.5 * (lo + hi)
+        r = {}
+        for c in channels:
+            rule = BinnedR.from_table(c.sensor, c.table)
+            bin_edges, r_bins = rule.prediction_rule
+            if bin_edges[0] <= middle <= bin_edges[-1]:
+                r[c.name] = float(r_bins[predicted_bin(middle, bin_edges)])
+        finite = {k: v for k, v in r.items() if np.isfinite(v)}
+        if not finite:
+            continue
+        r_c = 1.0 / sum(1.0 / v for v in finite.values())
+        ss = steady_state(r_c, q_m2)
+        p_post = float(ss.p_post[0, 0])
+        out.append(SpanGain(float(lo), float(hi), r, r_c, float(ss.p_prior[0, 0]), p_post, float(ss.gain[0]),
+                            {k: (p_post / v if np.isfinite(v) else 0.0) for k, v in r.items()}))
+    return out

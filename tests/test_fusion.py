@@ -226,3 +226,34 @@ def test_cli_tune_finds_a_lag_and_run_tuned_uses_it(tmp_path):
         assert done.returncode == 0, done.stderr
         rmse[label] = json.loads(done.stdout)["filters"]["proposed"]["rmse_m"]
     assert rmse["tuned"] < 0.8 * rmse["default"], rmse  # the sonar's lag, found from the log alone
+
+
+def test_span_gains_equal_control_dlqe_with_the_stacked_sensors():
+    import control
+
+    channels = fusion.calibrated_channels((("near", "GP2Y0A02YK0F", 0.0), ("sonar", "ultrasonic", 0.0)), seed=2)
+    q = 4e-8
+    gains = fusion.span_gains(channels, q)
+    both = [g for g in gains if len(g.r_m2) == 2]
+    assert both and any(len(g.r_m2) == 1 for g in gains)
+    for g in both:
+        r = np.diag([g.r_m2["near"], g.r_m2["sonar"]])
+        gain, p_prior, _ = control.dlqe(np.eye(1), np.eye(1), np.ones((2, 1)), q, r)
+        # dlqe's L is the predictor gain A P- C^T (C P- C^T + R)^-1, which with A = 1 is the filter gain
+        np.testing.assert_allclose([g.sensor_gain["near"], g.sensor_gain["sonar"]], np.ravel(gain), rtol=1e-9)
+        assert g.p_prior_m2 == pytest.approx(float(p_prior[0, 0]), rel=1e-9)
+
+
+def test_cli_gains_with_several_sensors(tmp_path):
+    from ikf.io import model_to_json
+
+    for c in fusion.calibrated_channels((("near", "GP2Y0A02YK0F", 0.0), ("sonar", "ultrasonic", 0.0)), seed=2):
+        (tmp_path / f"{c.name}.json").write_text(model_to_json(c.sensor, c.table))
+    done = ikf("gains", "--sensor", "near=near.json", "--sensor", "sonar=sonar.json", "--json", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert out["sensors"] == ["near", "sonar"] and out["spans"]
+    for span in out["spans"]:
+        assert sum(span["sensor_gain"].values()) == pytest.approx(span["gain"], rel=1e-9)
+    bad = ikf("gains", "--sensor", "near=near.json", "--model", "drift", cwd=tmp_path)
+    assert bad.returncode == 2 and "--sensor takes each sensor's model" in bad.stderr

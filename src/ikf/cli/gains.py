@@ -43,9 +43,63 @@ def register(subparsers) -> None:
                         "(default 1e-6 (m/s)^2/s * dt = 1e-8 at 100 Hz)")
     p.add_argument("--r", type=_number, metavar="R",
                    help="the conventional filter's constant R, m^2 (default: pooled variance of the table)")
+    p.add_argument("--sensor", action="append", metavar="NAME=MODEL.json",
+                   help="a sensor of a fused filter (repeatable): the steady state per distance span with every "
+                        "sensor that observes there")
     p.add_argument("--json", action="store_true", help="print the table as one JSON object")
     p.add_argument("-o", "--output", metavar="GAINS.csv", help="write one row per bin to this CSV")
     p.set_defaults(handler=gains_command)
+
+
+def fused_gains_command(args) -> int:
+    """``ikf gains --sensor NAME=MODEL.json ...``: the fused filter's steady state per distance span."""
+    from ikf import api
+    from ikf.cli.fusion import sensor_spec
+    from ikf.core.errors import InputValueError
+    from ikf.estimation import fusion
+    from ikf.io import json_text, write_columns
+
+    if args.table is not None or args.model != "random-walk" or args.r is not None:
+        raise InputValueError("--sensor takes each sensor's model itself; --table, --model drift and --r go with "
+                              "the one-sensor analysis")
+    specs = []
+    for text in args.sensor:
+        try:
+            specs.append(sensor_spec(text))
+        except argparse.ArgumentTypeError as exc:
+            raise InputValueError(f"--sensor: {exc}") from None
+    channels = fusion.check_channels(fusion.SensorChannel(name, *api.load_model(path)[:2]) for name, path in specs)
+    if args.q is None:
+        q, q_source = api.default_gain_q(api.load_model(None), args.dt)
+    else:
+        q, q_source = args.q, "given"
+    gains = fusion.span_gains(channels, q)
+    names = [c.name for c in channels]
+    if args.output:
+        columns = {"from_m": [g.from_m for g in gains], "to_m": [g.to_m for g in gains]}
+        for n in names:
+            columns[f"r_{n}_m2"] = [g.r_m2.get(n, float("nan")) for g in gains]
+            columns[f"gain_{n}"] = [g.sensor_gain.get(n, 0.0) for g in gains]
+        for key in ("r_combined_m2", "p_prior_m2", "p_post_m2", "gain"):
+            columns[key] = [getattr(g, key) for g in gains]
+        import numpy as np
+
+        write_columns(args.output, {k: np.asarray(v, dtype=float) for k, v in columns.items()})
+    if args.json:
+        print(json_text({"q_m2": q, "q_source": q_source, "dt_s": args.dt, "sensors": names,
+                         "spans": [g.to_json() for g in gains]}))
+        return 0
+    print(f"Q {q:.3e} m^2 per step ({q_source}); dt {args.dt:g} s; random-walk error model")
+    rows = [[f"{g.from_m:.2f}-{g.to_m:.2f}", *(cm(g.r_m2[n] ** 0.5, 2) if n in g.r_m2 else "-" for n in names),
+             cm(g.r_combined_m2 ** 0.5, 3), cm(g.p_post_m2 ** 0.5, 3), f"{g.gain:.4f}",
+             *(f"{g.sensor_gain[n]:.4f}" if n in g.sensor_gain else "-" for n in names)] for g in gains]
+    print(table(["span m", *(f"sigma {n} cm" for n in names), "sigma fused cm", "sigma P+ cm", "K",
+                 *(f"K {n}" for n in names)], rows))
+    print("sigma: each sensor's R at the span's middle (its bin's), '-' where it does not observe; fused: "
+          "1/sum(1/R); K n: each sensor's share of the gain, P+/R_n")
+    if args.output:
+        print(f"wrote {args.output}")
+    return 0
 
 
 def _e(x: float) -> str:
@@ -65,6 +119,9 @@ def _defaults_note(args, q: float) -> str:
 
 def gains_command(args) -> int:
     from ikf import api
+
+    if args.sensor:
+        return fused_gains_command(args)
     from ikf.estimation.steady_state import OutOfRange, switching_transients
     from ikf.io import write_columns
 
