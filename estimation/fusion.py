@@ -133,6 +133,14 @@ class FusedLog:
         return Log(self.time_s, self.v_odo_mps, self.readings[name], self.x_ref_m, r_true)
 
 
+def with_drive_lag(log: FusedLog, drive_lag_s: float) -> FusedLog:
+    """The log with its velocity passed through the drive's lag (:func:`~ikf.core.odometry.lagged_velocity`)."""
+    from ikf.core.odometry import lagged_velocity
+
+    return FusedLog(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag_s), log.readings, log.x_ref_m,
+                    log.r_true_m2)
+
+
 def delayed(time_s: np.ndarray, values: np.ndarray, lag_s: float) -> np.ndarray:
     """``values`` (shape (T,) or (T, B)) at ``t - lag_s``, linearly interpolated; held at the first sample."""
     if lag_s == 0.0:
@@ -438,13 +446,18 @@ class FusedResult(NamedTuple):
 
 
 def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = DEFAULT_GATE,
-         oracle: bool = False, search: bool = True, error_model: str = "random-walk") -> FusedResult:
+         oracle: bool = False, search: bool = True, error_model: str = "random-walk",
+         drive_lag_s: float = 0.0) -> FusedResult:
     """Fused conventional and proposed filters (and each sensor alone) over a log.
 
     Without ``x0_m`` the start is :func:`fused_start`'s. With a truth the figures include
-    dead reckoning and, with ``search``, the best constant R per sensor.
+    dead reckoning and, with ``search``, the best constant R per sensor. ``drive_lag_s``:
+    the velocity is a command the drive follows with this lag (see
+    :func:`~ikf.core.odometry.lagged_velocity`).
     """
     channels = check_channels(channels)
+    if drive_lag_s:
+        log = with_drive_lag(log, drive_lag_s)
     missing = [c.name for c in channels if c.name not in log.readings]
     if missing:
         raise InputValueError(f"the log has no readings for sensor(s) {', '.join(missing)}")

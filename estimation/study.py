@@ -29,7 +29,7 @@ from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Obse
 from ikf.models.calibration import check_units
 from ikf.models.log import Log
 from ikf.core.noise_table import NoiseTable
-from ikf.core.odometry import OdometryParams, dead_reckoning, odometry_step_variance
+from ikf.core.odometry import OdometryParams, dead_reckoning, lagged_velocity, odometry_step_variance
 from ikf.core.readings import ir_distance_variance, noise_generators
 from ikf.models.rig import RigParams, simulate_batch, trajectory
 from ikf.core.scenarios import PaperScenario, RobotScenario
@@ -845,7 +845,8 @@ def direction_warning(log: Log, observations: Observations) -> str | None:
 def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
-           q1: float = DEFAULT_Q1, q0_m2: float | None = None, error_model: str = "random-walk") -> ReplayResult:
+           q1: float = DEFAULT_Q1, q0_m2: float | None = None, error_model: str = "random-walk",
+           drive_lag_s: float = 0.0) -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
@@ -856,8 +857,13 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     by the innovation gate. ``error_model`` (``--model``) adds a drift state to the error
     (:data:`ERROR_MODELS`); the paper's random walk is the default because it did best on
     the robot scenario's Monte Carlo study (a drive's lag is not a scale error).
+    ``drive_lag_s`` (``--drive-lag``) passes a commanded velocity through the drive's
+    first-order lag before dead reckoning (:func:`~ikf.core.odometry.lagged_velocity`).
     """
     check_units(log.x_ref_m, log.voltage_v, LogError)
+    if drive_lag_s:
+        log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag_s), log.voltage_v, log.x_ref_m,
+                  log.r_true_m2)
     if q_m2 is None:
         q = speed_q(log.v_odo_mps, log.time_s, q0_m2, check_scalar("q1", q1, nonnegative=True, error=ModelError))
         q_source = f"q0 + q1 (v dt)^2, q0 = {float(q.min()):.3g} m^2, q1 = {q1:g}"

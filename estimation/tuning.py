@@ -43,6 +43,8 @@ class Tuned(NamedTuple):
         ``-log L`` at the fit and at the defaults.
     readings : int
         Readings in the likelihood.
+    drive_lag_s : float
+        The lag with which the drive follows the logged (commanded) velocity, s.
     """
 
     q0_m2: float
@@ -51,6 +53,7 @@ class Tuned(NamedTuple):
     neg_log_likelihood: float
     default_neg_log_likelihood: float
     readings: int
+    drive_lag_s: float = 0.0
 
     def to_json(self) -> dict:
         return self._asdict()
@@ -88,23 +91,52 @@ def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: floa
     return float(0.5 * np.sum(np.log(2 * np.pi * s) + nis)), int(weighed.sum())
 
 
+def drive_lag_nll(log: Log, sensor: SensorCurve, table: NoiseTable, lags=None, x0_m: float | None = None,
+                  gate: float = DEFAULT_GATE, q0_m2: float | None = None, q1: float = DEFAULT_Q1) -> tuple[float, np.ndarray]:
+    """The drive lag (s) of :data:`LAG_GRID_S` whose dead reckoning gives the log's innovations the
+    highest likelihood (the other parameters fixed), and ``-log L`` of each lag tried."""
+    from ikf.core.odometry import lagged_velocity
+
+    lags = np.asarray(LAG_GRID_S if lags is None else lags, dtype=float)
+    values = np.empty(lags.size)
+    if q0_m2 is None:
+        q0_m2 = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])
+    for i, lag in enumerate(lags):
+        lagged = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, lag), log.voltage_v, log.x_ref_m)
+        values[i] = innovation_nll(lagged, sensor, table, q0_m2, q1, 1.0, x0_m, gate)[0]
+    return float(lags[int(np.argmin(values))]), values
+
+
 def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = None,
          gate: float = DEFAULT_GATE) -> Tuned:
-    """Fit ``q0``, ``q1`` and the R scale by maximising the innovation likelihood of the log."""
+    """Fit the drive's lag, ``q0``, ``q1`` and the R scale by maximising the innovation likelihood.
+
+    The drive lag first (:func:`drive_lag_nll`, at the default Q), then ``log q0, log q1,
+    log R scale`` by Nelder-Mead from the defaults; ``q0`` is kept above 1e-4 of its
+    default (a Q of zero at standstill would claim a perfect odometer).
+    """
+    from ikf.core.odometry import lagged_velocity
+
     q0_default = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])  # the default q0
     start = np.log([q0_default, DEFAULT_Q1, 1.0])
+    low = np.array([np.log(1e-4 * q0_default), -60.0, -60.0])
+    default_nll, _ = innovation_nll(log, sensor, table, q0_default, DEFAULT_Q1, 1.0, x0_m, gate)
+    drive_lag, values = drive_lag_nll(log, sensor, table, None, x0_m, gate)
+    if values.min() < default_nll:
+        log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag), log.voltage_v, log.x_ref_m)
+    else:
+        drive_lag = 0.0
 
     def objective(theta):
-        q0, q1, scale = np.exp(np.clip(theta, -60, 30))
+        q0, q1, scale = np.exp(np.clip(theta, low, 30))
         return innovation_nll(log, sensor, table, q0, q1, scale, x0_m, gate)[0]
 
-    default_nll, _ = innovation_nll(log, sensor, table, q0_default, DEFAULT_Q1, 1.0, x0_m, gate)
     found = optimize.minimize(objective, start, method="Nelder-Mead",
                               options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400})
-    theta = found.x if found.fun <= default_nll else start
+    theta = np.clip(found.x, low, 30) if found.fun <= objective(start) else start
     q0, q1, scale = (float(v) for v in np.exp(theta))
     nll, n = innovation_nll(log, sensor, table, q0, q1, scale, x0_m, gate)
-    return Tuned(q0, q1, scale, nll, default_nll, n)
+    return Tuned(q0, q1, scale, nll, default_nll, n, drive_lag)
 
 
 def read_tuned(path) -> Tuned:
@@ -114,14 +146,16 @@ def read_tuned(path) -> Tuned:
     try:
         with open(path, encoding="utf-8") as handle:
             data = json.load(handle)
-        tuned = Tuned(**{name: data[name] for name in Tuned._fields})
+        tuned = Tuned(**{name: data[name] for name in Tuned._fields if name != "drive_lag_s"},
+                      drive_lag_s=data.get("drive_lag_s", 0.0))
     except OSError as exc:
         raise LogError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
     except (ValueError, KeyError, TypeError) as exc:
         raise LogError(f"{path}: not a file from `ikf tune` ({type(exc).__name__}: {exc})") from None
-    for name in ("q0_m2", "q1", "r_scale"):
+    for name in ("q0_m2", "q1", "r_scale", "drive_lag_s"):
         value = getattr(tuned, name)
-        if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (name != "q1" and value == 0):
+        if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (
+                name in ("q0_m2", "r_scale") and value == 0):
             raise LogError(f"{path}: {name} must be a finite number > 0, got {value!r}")
     return tuned
 
@@ -143,6 +177,8 @@ class TunedFused(NamedTuple):
         Per sensor: the factor on its R and its lag (s).
     neg_log_likelihood, default_neg_log_likelihood : float
     readings : int
+    drive_lag_s : float
+        The lag with which the drive follows the logged (commanded) velocity, s.
     """
 
     q0_m2: float
@@ -152,6 +188,7 @@ class TunedFused(NamedTuple):
     neg_log_likelihood: float
     default_neg_log_likelihood: float
     readings: int
+    drive_lag_s: float = 0.0
 
     def to_json(self) -> dict:
         return {"kind": "fused", **self._asdict()}
@@ -186,14 +223,17 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
                fit: str = "all") -> TunedFused:
     """Fit ``q0``, ``q1``, each sensor's R scale and lag by the innovation likelihood (no truth).
 
-    Alternates a grid search of each sensor's lag over :data:`LAG_GRID_S` with a
-    Nelder-Mead fit of ``log q0, log q1`` and the log R scales, from the defaults (R
-    scale 1, the channels' own lags); keeps the defaults if nothing beats them.
+    Alternates a grid search of the drive's lag and of each sensor's lag over
+    :data:`LAG_GRID_S` with a Nelder-Mead fit of ``log q0, log q1`` and the log R scales,
+    from the defaults (R scale 1, the channels' own lags, no drive lag); keeps the
+    defaults if nothing beats them.
     """
     from ikf.estimation import fusion
 
     channels = fusion.check_channels(channels)
     prepared = fusion.prepare(log, channels)
+    original = log
+    drive_lag = 0.0
     n = len(channels)
     q0_default = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])
     lags = np.array([c.lag_s for c in channels], dtype=float)
@@ -201,8 +241,10 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
 
     free = {"all": slice(0, None), "r": slice(2, None), "lag": slice(0, 0)}[fit]
 
+    low = np.array([np.log(1e-4 * q0_default)] + [-60.0] * (1 + n))  # q0 above 1e-4 of its default
+
     def nll(th, lag):
-        q0, q1, *scales = np.exp(np.clip(th, -60, 30))
+        q0, q1, *scales = np.exp(np.clip(th, low, 30))
         return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate)[0]
 
     def nll_free(sub, lag):
@@ -213,6 +255,12 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
     default = nll(theta, lags)
     best = default
     for _ in range(rounds):
+        for lag in LAG_GRID_S:  # the drive's lag: the dead reckoning changes, the readings do not
+            trial_log = fusion.with_drive_lag(original, lag) if lag else original
+            q0, q1, *scales = np.exp(np.clip(theta, low, 30))
+            value = fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate)[0]
+            if value < best:
+                best, drive_lag, log = value, float(lag), trial_log
         for s in range(n):
             for lag in LAG_GRID_S:
                 trial = lags.copy()
@@ -227,11 +275,11 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
                 best = float(found.fun)
                 theta = theta.copy()
                 theta[free] = found.x
-    q0, q1, *scales = (float(v) for v in np.exp(theta))
+    q0, q1, *scales = (float(v) for v in np.exp(np.clip(theta, low, 30)))  # as the objective saw them
     final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate)
     names = [c.name for c in channels]
     return TunedFused(q0, q1, dict(zip(names, scales)), dict(zip(names, map(float, lags))), final, default,
-                      readings)
+                      readings, drive_lag)
 
 
 def read_tuned_fused(path) -> TunedFused:
@@ -241,14 +289,15 @@ def read_tuned_fused(path) -> TunedFused:
     try:
         with open(path, encoding="utf-8") as handle:
             data = json.load(handle)
-        tuned = TunedFused(**{name: data[name] for name in TunedFused._fields})
+        tuned = TunedFused(**{name: data[name] for name in TunedFused._fields if name != "drive_lag_s"},
+                           drive_lag_s=data.get("drive_lag_s", 0.0))
     except OSError as exc:
         raise LogError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
     except (ValueError, KeyError, TypeError) as exc:
         raise LogError(f"{path}: not a file from `ikf tune --sensor` ({type(exc).__name__}: {exc})") from None
     values = [("q0_m2", tuned.q0_m2), ("q1", tuned.q1)] + [(f"r_scale of {k!r}", v) for k, v in
                                                           dict(tuned.r_scale).items()] + [
-        (f"lag_s of {k!r}", v) for k, v in dict(tuned.lag_s).items()]
+        (f"lag_s of {k!r}", v) for k, v in dict(tuned.lag_s).items()] + [("drive_lag_s", tuned.drive_lag_s)]
     for name, value in values:
         if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
             raise LogError(f"{path}: {name} must be a finite number >= 0, got {value!r}")

@@ -220,6 +220,7 @@ def test_cli_tune_finds_a_lag_and_run_tuned_uses_it(tmp_path):
     assert done.returncode == 0, done.stderr
     fit = json.loads((tmp_path / "fit.json").read_text())
     assert fit["lag_s"]["sonar"] == pytest.approx(0.4, abs=0.12) and fit["lag_s"]["near"] <= 0.12
+    assert fit["drive_lag_s"] == pytest.approx(fusion.course_scenario().lag_s, abs=0.1)  # the drive's, 0.3 s
     rmse = {}
     for label, extra in (("default", []), ("tuned", ["--tuned", "fit.json"])):
         done = ikf("run", *common, "--truth", "truth", "--json", *extra, cwd=tmp_path)
@@ -257,3 +258,16 @@ def test_cli_gains_with_several_sensors(tmp_path):
         assert sum(span["sensor_gain"].values()) == pytest.approx(span["gain"], rel=1e-9)
     bad = ikf("gains", "--sensor", "near=near.json", "--model", "drift", cwd=tmp_path)
     assert bad.returncode == 2 and "--sensor takes each sensor's model" in bad.stderr
+
+
+def test_the_drive_lag_is_the_exact_first_order_step_response():
+    from ikf.core.odometry import lagged_velocity
+
+    t = np.arange(0, 3, 0.05)
+    v = np.where(t >= 0.5, 0.2, 0.0)
+    y = lagged_velocity(t, v, 0.3)
+    after = t >= 0.55  # the drive answers the command of the step before
+    expected = 0.2 * (1 - np.exp(-(t[after] - 0.5) / 0.3))
+    np.testing.assert_allclose(y[after], expected, rtol=1e-12, atol=1e-15)
+    assert (y[t < 0.55] == 0).all()
+    np.testing.assert_array_equal(lagged_velocity(t, v, 0.0), v)

@@ -186,7 +186,7 @@ def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, tr
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
            x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
            q1: float | None = None, tuned: str | PathLike | None = None, error_model: str = "random-walk",
-           **columns) -> ReplayResult:
+           drive_lag_s: float | None = None, **columns) -> ReplayResult:
     """A recorded log through the conventional and proposed filters (``ikf run``).
 
     Parameters
@@ -206,6 +206,9 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     error_model : {"random-walk", "scale", "bias"}
         ``--model``: the paper's random-walk error, or with a drift state (a scale error of
         the velocity, or a velocity bias) estimated alongside.
+    drive_lag_s : float, optional
+        ``--drive-lag``: the drive follows the logged velocity with this first-order lag, s
+        (default: the tuned fit's, else 0).
 
     Returns
     -------
@@ -226,8 +229,9 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
                    gate=DEFAULT_GATE if gate is None else gate, error_model=error_model)
     if tuned is not None:
         fit = read_tuned(tuned)
-        return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1)
-    return run(log, m.sensor, m.table, **options, q1=DEFAULT_Q1 if q1 is None else q1)
+        return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1,
+                   drive_lag_s=fit.drive_lag_s if drive_lag_s is None else drive_lag_s)
+    return run(log, m.sensor, m.table, **options, q1=DEFAULT_Q1 if q1 is None else q1, drive_lag_s=drive_lag_s or 0.0)
 
 
 class FusedSensor(NamedTuple):
@@ -254,7 +258,7 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
                  x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
                  q_m2: float | None = None, q1: float | None = None, velocity_scale: float = 1.0,
                  check_units: bool = True, search: bool = True, error_model: str = "random-walk", tuned=None,
-                 lags_given=None):
+                 lags_given=None, drive_lag_s: float | None = None):
     """A log with several range sensors through the fused filters (``ikf run --sensor ...``).
 
     Parameters
@@ -271,7 +275,10 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
         As for :func:`replay`.
     tuned : TunedFused or path-like, optional
         A fit from ``ikf tune --sensor ...``: its q0, q1, each sensor's R scale and lag
-        (a lag in ``lags_given``, the sensors given on the command line, wins).
+        (a lag in ``lags_given``, the sensors given on the command line, wins) and the drive's lag.
+    drive_lag_s : float, optional
+        The drive follows the logged velocity with this first-order lag, s (default: the
+        tuned fit's, else 0).
 
     Returns
     -------
@@ -286,14 +293,14 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     sensors = [s if isinstance(s, FusedSensor) else FusedSensor(*s) for s in sensors]
     channels = fusion.check_channels(
         fusion.SensorChannel(s.name, *_model(s.model)[:2], float(s.lag_s)) for s in sensors)
-    q0 = None
+    q0, tuned_drive_lag = None, 0.0
     if tuned is not None:
         fit = tuned if isinstance(tuned, TunedFused) else read_tuned_fused(tuned)
         given = lags_given or {}
         channels = tuple(c._replace(table=scaled_table(c.table, fit.r_scale.get(c.name, 1.0)),
                                     lag_s=float(given.get(c.name, fit.lag_s.get(c.name, c.lag_s))))
                          for c in channels)
-        q0, q1 = fit.q0_m2, fit.q1 if q1 is None else q1
+        q0, q1, tuned_drive_lag = fit.q0_m2, fit.q1 if q1 is None else q1, fit.drive_lag_s
     if not isinstance(log, fusion.FusedLog):
         if time is None or velocity is None:
             raise InputValueError("a log file needs the names of its time and velocity columns (time=, velocity=)")
@@ -301,7 +308,8 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
                                     truth=truth, velocity_scale=velocity_scale, check_units=check_units)
     q = q_m2 if q_m2 is not None else speed_q(log.v_odo_mps, log.time_s, q0, DEFAULT_Q1 if q1 is None else q1)
     return fusion.fuse(log, channels, q_m2=q, x0_m=x0_m, p0_m2=p0_m2, gate=DEFAULT_GATE if gate is None else gate,
-                       search=search, error_model=error_model)
+                       search=search, error_model=error_model,
+                       drive_lag_s=tuned_drive_lag if drive_lag_s is None else drive_lag_s)
 
 
 def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: float | None = None,

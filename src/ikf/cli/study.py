@@ -107,6 +107,13 @@ def gate_value(text: str) -> float:
     return positive_float(text)
 
 
+def nonnegative_float(text: str) -> float:
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
 def nonzero_float(text: str) -> float:
     """An argparse type for finite numbers other than 0 (a scale)."""
     value = finite_float(text)
@@ -224,6 +231,9 @@ def register(subparsers) -> None:
     p.add_argument("--q1", type=float, default=None, metavar="Q1",
                    help="speed term of the process noise q0 + q1 (v dt)^2 (default 3)")
     p.add_argument("--tuned", metavar="T.json", help="q0, q1 and the R scale fitted by `ikf tune`")
+    p.add_argument("--drive-lag", type=nonnegative_float, metavar="S",
+                   help="the drive follows the logged (commanded) velocity with a first-order lag of S s "
+                        "(default: the --tuned fit's, else 0; `ikf tune` estimates it)")
     p.add_argument("--model", choices=("random-walk", "scale", "bias"), default="random-walk",
                    help="error model: the paper's random walk (default; best on the robot scenario's study), "
                         "or with a drift state estimated alongside: a scale error of the velocity (a commanded "
@@ -391,7 +401,7 @@ def run_command(args) -> int:
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
     options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1,
-                   error_model=args.model)
+                   error_model=args.model, drive_lag_s=args.drive_lag)
     try:
         result = api.replay(log, model, **options, tuned=args.tuned)
     except LogError as exc:  # about the log as a whole (units, no usable reading): name its file

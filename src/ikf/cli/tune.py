@@ -37,9 +37,10 @@ def tune_command(args) -> int:
     log = read_run_log(args)
     tuned = tune(log, sensor, noise, x0_m=args.x0, gate=args.gate)
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
-    print(table(["", "q0 m^2", "q1", "R scale", "-log L"],
-                [["tuned", f"{tuned.q0_m2:.3e}", f"{tuned.q1:.3g}", f"{tuned.r_scale:.3g}", f"{tuned.neg_log_likelihood:.1f}"],
-                 ["default", "", "", "1", f"{tuned.default_neg_log_likelihood:.1f}"]]))
+    print(table(["", "q0 m^2", "q1", "R scale", "drive lag s", "-log L"],
+                [["tuned", f"{tuned.q0_m2:.3e}", f"{tuned.q1:.3g}", f"{tuned.r_scale:.3g}", f"{tuned.drive_lag_s:.2f}",
+                  f"{tuned.neg_log_likelihood:.1f}"],
+                 ["default", "", "3", "1", "0", f"{tuned.default_neg_log_likelihood:.1f}"]]))
     print(f"{tuned.readings} readings in the likelihood; wrote {args.output}")
     return 0
 
@@ -66,7 +67,7 @@ def tune_fused_command(args) -> int:
             print(f"warning: {warning}", file=sys.stderr)
     tuned = tune_fused(log, channels, x0, p0, gate=args.gate)
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
-    print(f"Q = q0 + q1 (v dt)^2: q0 {tuned.q0_m2:.3e} m^2, q1 {tuned.q1:.3g}")
+    print(f"Q = q0 + q1 (v dt)^2: q0 {tuned.q0_m2:.3e} m^2, q1 {tuned.q1:.3g}; drive lag {tuned.drive_lag_s:.2f} s")
     print(table(["sensor", "R scale", "lag s"],
                 [[name, f"{tuned.r_scale[name]:.3g}", f"{tuned.lag_s[name]:.2f}"] for name in tuned.r_scale]))
     print(f"-log L {tuned.neg_log_likelihood:.1f} (defaults {tuned.default_neg_log_likelihood:.1f}) over "

@@ -87,3 +87,32 @@ def odometry_step_variance(params: OdometryParams, v_true_mps, dt_s: float) -> f
     v = check_array("true velocity", v_true_mps, ndim=1, min_size=1)
     systematic = params.scale_error * v + params.bias_mps
     return float(dt_s ** 2 * (params.noise_std_mps ** 2 + np.mean(systematic ** 2)))
+
+
+def lagged_velocity(time_s, v_odo_mps, lag_s: float) -> np.ndarray:
+    """A commanded velocity as the drive follows it: a first-order lag of time constant ``lag_s``.
+
+    A robot's log often records the *command*; the wheels reach it with a lag, so dead
+    reckoning on the command runs ahead at every start and behind at every stop (``v tau``,
+    6 cm at 0.2 m/s and 0.3 s). The lag is discretised exactly for each step
+    (``alpha = 1 - exp(-dt / tau)``), starting at the first command; ``lag_s = 0``
+    returns the velocity itself.
+
+    Parameters
+    ----------
+    time_s : array_like, shape (T,)
+    v_odo_mps : array_like, shape (T,) or (T, B)
+    lag_s : float
+        Time constant, s (>= 0).
+    """
+    lag = check_scalar("drive lag", lag_s, nonnegative=True)
+    v = np.asarray(v_odo_mps, dtype=float)
+    if lag == 0.0:
+        return v
+    dt = np.diff(np.asarray(time_s, dtype=float))
+    alpha = 1.0 - np.exp(-dt / lag)
+    out = np.empty_like(v)
+    out[0] = v[0]
+    for k in range(1, v.shape[0]):  # y(k) = y(k-1) + alpha (v(k-1) - y(k-1)): the drive answers the last command
+        out[k] = out[k - 1] + alpha[k - 1] * (v[k - 1] - out[k - 1])
+    return out
