@@ -139,24 +139,36 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
     return Tuned(q0, q1, scale, nll, default_nll, n, drive_lag)
 
 
-def read_tuned(path) -> Tuned:
-    """A :class:`Tuned` written by ``ikf tune``; a bad file is one :class:`~ikf.core.errors.LogError` line."""
+def read_tuned(path, kind: type | None = None):
+    """A fit written by ``ikf tune``: a :class:`Tuned` (one sensor) or a :class:`TunedFused`
+    (``--sensor ...``), as its ``kind`` field says; ``kind`` insists on one. A bad file is one
+    :class:`~ikf.core.errors.LogError` line naming what is wrong.
+    """
     import json
 
     try:
         with open(path, encoding="utf-8") as handle:
             data = json.load(handle)
-        tuned = Tuned(**{name: data[name] for name in Tuned._fields if name != "drive_lag_s"},
-                      drive_lag_s=data.get("drive_lag_s", 0.0))
+        found = TunedFused if isinstance(data, dict) and data.get("kind") == "fused" else Tuned
+        fields = {name: data[name] for name in found._fields if name != "drive_lag_s"}
+        tuned = found(**fields, drive_lag_s=data.get("drive_lag_s", 0.0))
     except OSError as exc:
         raise LogError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
     except (ValueError, KeyError, TypeError) as exc:
         raise LogError(f"{path}: not a file from `ikf tune` ({type(exc).__name__}: {exc})") from None
-    for name in ("q0_m2", "q1", "r_scale", "drive_lag_s"):
-        value = getattr(tuned, name)
-        if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (
-                name in ("q0_m2", "r_scale") and value == 0):
-            raise LogError(f"{path}: {name} must be a finite number > 0, got {value!r}")
+    if kind is not None and found is not kind:
+        made = "with --sensor" if found is TunedFused else "for one sensor (--voltage)"
+        raise LogError(f"{path}: this fit was made by `ikf tune` {made}; tune again with the options of this run")
+    values = [("q0_m2", tuned.q0_m2), ("q1", tuned.q1), ("drive_lag_s", tuned.drive_lag_s)]
+    if found is TunedFused:
+        values += [(f"r_scale of {k!r}", v) for k, v in dict(tuned.r_scale).items()]
+        values += [(f"lag_s of {k!r}", v) for k, v in dict(tuned.lag_s).items()]
+    else:
+        values.append(("r_scale", tuned.r_scale))
+    for name, value in values:
+        positive = name.startswith(("q0_m2", "r_scale"))
+        if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (positive and value == 0):
+            raise LogError(f"{path}: {name} must be a finite number {'>' if positive else '>='} 0, got {value!r}")
     return tuned
 
 
@@ -280,25 +292,3 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
     names = [c.name for c in channels]
     return TunedFused(q0, q1, dict(zip(names, scales)), dict(zip(names, map(float, lags))), final, default,
                       readings, drive_lag)
-
-
-def read_tuned_fused(path) -> TunedFused:
-    """A :class:`TunedFused` written by ``ikf tune --sensor ...``; a bad file is one LogError line."""
-    import json
-
-    try:
-        with open(path, encoding="utf-8") as handle:
-            data = json.load(handle)
-        tuned = TunedFused(**{name: data[name] for name in TunedFused._fields if name != "drive_lag_s"},
-                           drive_lag_s=data.get("drive_lag_s", 0.0))
-    except OSError as exc:
-        raise LogError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
-    except (ValueError, KeyError, TypeError) as exc:
-        raise LogError(f"{path}: not a file from `ikf tune --sensor` ({type(exc).__name__}: {exc})") from None
-    values = [("q0_m2", tuned.q0_m2), ("q1", tuned.q1)] + [(f"r_scale of {k!r}", v) for k, v in
-                                                          dict(tuned.r_scale).items()] + [
-        (f"lag_s of {k!r}", v) for k, v in dict(tuned.lag_s).items()] + [("drive_lag_s", tuned.drive_lag_s)]
-    for name, value in values:
-        if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
-            raise LogError(f"{path}: {name} must be a finite number >= 0, got {value!r}")
-    return tuned

@@ -217,7 +217,7 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.estimation.study import DEFAULT_Q1
     from ikf.estimation.study import replay as run
-    from ikf.estimation.tuning import read_tuned, scaled_table
+    from ikf.estimation.tuning import Tuned, read_tuned, scaled_table
     from ikf.models.log import Log
 
     if not isinstance(log, Log):
@@ -228,7 +228,7 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     options = dict(q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2,
                    gate=DEFAULT_GATE if gate is None else gate, error_model=error_model)
     if tuned is not None:
-        fit = read_tuned(tuned)
+        fit = read_tuned(tuned, Tuned)
         return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1,
                    drive_lag_s=fit.drive_lag_s if drive_lag_s is None else drive_lag_s)
     return run(log, m.sensor, m.table, **options, q1=DEFAULT_Q1 if q1 is None else q1, drive_lag_s=drive_lag_s or 0.0)
@@ -288,14 +288,14 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     from ikf.estimation import fusion
     from ikf.estimation.study import DEFAULT_Q1, speed_q
 
-    from ikf.estimation.tuning import TunedFused, read_tuned_fused, scaled_table
+    from ikf.estimation.tuning import TunedFused, read_tuned, scaled_table
 
     sensors = [s if isinstance(s, FusedSensor) else FusedSensor(*s) for s in sensors]
     channels = fusion.check_channels(
         fusion.SensorChannel(s.name, *_model(s.model)[:2], float(s.lag_s)) for s in sensors)
     q0, tuned_drive_lag = None, 0.0
     if tuned is not None:
-        fit = tuned if isinstance(tuned, TunedFused) else read_tuned_fused(tuned)
+        fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
         given = lags_given or {}
         channels = tuple(c._replace(table=scaled_table(c.table, fit.r_scale.get(c.name, 1.0)),
                                     lag_s=float(given.get(c.name, fit.lag_s.get(c.name, c.lag_s))))

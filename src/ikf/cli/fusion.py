@@ -155,9 +155,9 @@ def run_fused(args) -> int:
     check_outputs({"-o": args.output}, [args.log, args.tuned, *(s.model for s in sensors)])
     tuned = None
     if args.tuned is not None:
-        from ikf.estimation.tuning import read_tuned_fused
+        from ikf.estimation.tuning import TunedFused, read_tuned
 
-        tuned = read_tuned_fused(args.tuned)
+        tuned = read_tuned(args.tuned, TunedFused)
         missing = [s.name for s in sensors if s.name not in tuned.r_scale]
         if missing:
             raise InputValueError(f"{args.tuned} has no fit for sensor(s) {', '.join(map(repr, missing))}: run "

@@ -402,6 +402,10 @@ def run_command(args) -> int:
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
     options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1,
                    error_model=args.model, drive_lag_s=args.drive_lag)
+    if args.tuned is not None:  # its own file's errors, before the log's
+        from ikf.estimation.tuning import Tuned, read_tuned
+
+        read_tuned(args.tuned, Tuned)
     try:
         result = api.replay(log, model, **options, tuned=args.tuned)
     except LogError as exc:  # about the log as a whole (units, no usable reading): name its file
