@@ -9,13 +9,13 @@ from __future__ import annotations
 from importlib import resources
 
 from ikf.models.defaults import DATASHEET_FILE
-from ikf.reports.content import CALIBRATION_STREAM, STEPS, ReportInputs, build_content
+from ikf.reports.content import CALIBRATION_STREAM, ROBOT_RUNS, STEPS, ReportInputs, build_content
 from ikf.reports.progress import Progress
 from ikf.reports.provenance import (Provenance, canonical_json_sha256, input_file, package_versions,
                                 python_description, report_date)
 
 #: Pages' progress steps: one per section and one for writing the file.
-PAGE_STEPS = 9
+PAGE_STEPS = 11
 
 
 def builtin_curve_path():
@@ -41,6 +41,10 @@ def provenance(inputs: ReportInputs, command: str) -> Provenance:
     seeds = (
         ("Monte Carlo run i: odometry and IR noise",
          f"numpy SeedSequence({inputs.seed}, spawn_key=(i,)).spawn(2), i = 0..{inputs.runs - 1}"),
+        ("section 5, noise level K, run i", f"the streams of Monte Carlo run i, i = 0..{inputs.runs - 1}; the IR "
+                                            "noise's std times K"),
+        ("section 6, robot run i: speed scale and IR noise, spikes, dropouts",
+         f"numpy SeedSequence({inputs.seed}, spawn_key=(i,)).spawn(2), i = 0..{min(inputs.runs, ROBOT_RUNS) - 1}"),
         ("synthetic calibration samples", f"numpy SeedSequence([{inputs.seed}, {CALIBRATION_STREAM:#x}])"),
         ("co-simulation", f"run 0 of root seed {inputs.seed} (the same streams as Monte Carlo run 0)"),
     )

@@ -13,8 +13,10 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from ikf.core.noise import bin_distance_edges, bin_r
-from ikf.estimation.study import ReplayResult, StudyConfig, StudyResult, replay, run_study
+from ikf.core.noise import bin_distance_edges, bin_r, branch_readings
+from ikf.core.scenarios import PaperScenario, RobotScenario
+from ikf.estimation.study import FilterSummary, ReplayResult, StudyConfig, StudyResult, replay, run_study
+from ikf.estimation.tuning import scaled_table
 from ikf.core.errors import CalibrationError, CosimError, ModelError, ReportError
 from ikf.models.calibration import CalibrationResult, calibrate
 from ikf.models.log import Log
@@ -31,10 +33,18 @@ CALIBRATION_SAMPLES = 30_000
 QUICK_CALIBRATION_SAMPLES = 3_000
 #: Monte Carlo runs with ``--quick`` unless ``--seeds`` is given.
 QUICK_RUNS = 20
-#: Filters whose covariance truthfulness section 6 shows.
+#: Filters whose covariance truthfulness section 8 shows.
 TRUTH_FILTERS = ("conventional", "proposed", "oracle")
 #: The fold-back stretch sampled below the branch, as a fraction of its near end.
 FOLDBACK_FRACTION = 0.5
+#: Monte Carlo runs of the robot scenario (section 6): the study's runs, at most this many
+#: (a run is 6,800 steps; 100 runs put the paired RMSE differences' 95 % intervals near
+#: +-0.05 cm, and cost about 4 s).
+ROBOT_RUNS = 100
+#: Noise scales of section 5 (the noise table's std times each), with the study's runs each.
+NOISE_SCALES = (1.0, 2.0, 3.0, 4.0)
+#: Filters whose run 0 section 6's figure draws, the last on top (the proposed filter's screening marks the readings).
+ROBOT_TRACE_FILTERS = ("conventional", "proposed_no_gate", "proposed")
 
 
 class LogInput(NamedTuple):
@@ -89,8 +99,63 @@ class CalibrationDemo(NamedTuple):
     seed_entropy: tuple[int, int]
 
 
+class RunTrace(NamedTuple):
+    """Run 0 of a study as a figure draws it: arrays of shape (T,), SI.
+
+    Attributes
+    ----------
+    time_s, truth_m, dead_reckoning_m : ndarray
+    reading_m : ndarray
+        Each reading inverted as acceptance by prediction sees it (valid branch, its far
+        end extrapolated), m; NaN where there is none (dropped, or above the branch).
+    status : ndarray of int8
+        How the proposed filter (with its gate) screened each reading
+        (:data:`ikf.core.kalman.USED`, :data:`~ikf.core.kalman.GATED`, ...).
+    estimates_m, sigma_m : dict of str to ndarray
+        Position estimate and the filter's own standard deviation of its error, per filter.
+    """
+
+    time_s: np.ndarray
+    truth_m: np.ndarray
+    dead_reckoning_m: np.ndarray
+    reading_m: np.ndarray
+    status: np.ndarray
+    estimates_m: dict[str, np.ndarray]
+    sigma_m: dict[str, np.ndarray]
+
+
+class RobotStudy(NamedTuple):
+    """Section 6: the robot scenario's Monte Carlo study and its run 0.
+
+    ``result`` is the study as ``ikf simulate --scenario robot`` computes it, without the
+    time series of its runs (its ``estimates`` are left out: run 0's are in ``trace``).
+    """
+
+    result: StudyResult
+    trace: RunTrace
+
+
+class NoiseLevel(NamedTuple):
+    """Section 5: the paper's study with the noise table's std scaled by ``scale``.
+
+    Attributes
+    ----------
+    scale : float
+    std_v : tuple of float
+        The scaled table's lowest and highest std, V.
+    filters : dict of str to FilterSummary
+        The study's filters (as ``ikf simulate --noise-scale`` gives them).
+    runs : int
+    """
+
+    scale: float
+    std_v: tuple[float, float]
+    filters: dict[str, FilterSummary]
+    runs: int
+
+
 class GainAnalysis(NamedTuple):
-    """Section 6: steady-state gains per bin, switching transients, covariance truthfulness.
+    """Section 8: steady-state gains per bin, switching transients, covariance truthfulness.
 
     ``truthfulness`` is None for a single run (it needs a Monte Carlo batch).
     """
@@ -101,7 +166,7 @@ class GainAnalysis(NamedTuple):
 
 
 class Cosimulation(NamedTuple):
-    """Section 7: the co-simulated run and the identity of its FMUs.
+    """Section 9: the co-simulated run and the identity of its FMUs.
 
     Attributes
     ----------
@@ -119,6 +184,8 @@ class ReportContent(NamedTuple):
     inputs: ReportInputs
     calibration: CalibrationDemo
     study: StudyResult
+    noise_levels: tuple[NoiseLevel, ...]
+    robot: RobotStudy
     replay: ReplayResult | None
     gains: GainAnalysis
     cosim: Cosimulation
@@ -173,9 +240,46 @@ def calibration_demo(sensor: SensorCurve, table: NoiseTable, seed: int, per_bin:
     return CalibrationDemo(distance, voltage, result, per_bin, entropy)
 
 
-def study(inputs: ReportInputs) -> StudyResult:
-    """The Monte Carlo study exactly as ``ikf simulate`` runs it (same defaults)."""
-    return run_study(StudyConfig(RigParams(inputs.sensor, inputs.table), runs=inputs.runs, seed=inputs.seed))
+def study(inputs: ReportInputs, scenario: PaperScenario | RobotScenario = PaperScenario(),
+          runs: int | None = None, noise_scale: float = 1.0) -> StudyResult:
+    """A Monte Carlo study exactly as ``ikf simulate`` runs it (same defaults).
+
+    ``scenario``, ``runs`` (default: the report's) and ``noise_scale`` as ``ikf simulate
+    --scenario``, ``--seeds`` and ``--noise-scale`` take them.
+    """
+    table = scaled_table(inputs.table, noise_scale ** 2)
+    return run_study(StudyConfig(RigParams(inputs.sensor, table), scenario=scenario,
+                                 runs=inputs.runs if runs is None else runs, seed=inputs.seed))
+
+
+def noise_levels(inputs: ReportInputs, paper: StudyResult) -> tuple[NoiseLevel, ...]:
+    """Section 5: the paper's study at each of :data:`NOISE_SCALES` (x1 is ``paper`` itself)."""
+    levels = []
+    for scale in NOISE_SCALES:
+        result = paper if scale == 1.0 else study(inputs, noise_scale=scale)
+        std = result.config.rig.table.std_v
+        levels.append(NoiseLevel(scale, (float(std.min()), float(std.max())), result.filters, result.config.runs))
+    return tuple(levels)
+
+
+def run_trace(result: StudyResult, names: tuple[str, ...] = ROBOT_TRACE_FILTERS) -> RunTrace:
+    """Run 0 of ``result`` for a figure (see :class:`RunTrace`)."""
+    log, rig = result.log, result.config.rig
+    run0 = (lambda a: a[:, 0]) if log.n_runs is not None else (lambda a: a)
+    table = result.config.table if result.config.table is not None else rig.table
+    readings = branch_readings(run0(log.voltage_v), rig.sensor, table).observations.distance_m
+    proposed = result.estimates["proposed"]
+    status = proposed.result.status
+    return RunTrace(log.time_s, run0(log.x_ref_m), run0(proposed.x_dr_m), readings,
+                    run0(status) if status is not None else np.zeros(log.n_steps, dtype=np.int8),
+                    {name: run0(result.estimates[name].x_hat_m) for name in names},
+                    {name: run0(result.estimates[name].sigma_m) for name in names})
+
+
+def robot_study(inputs: ReportInputs) -> RobotStudy:
+    """Section 6: ``ikf simulate --scenario robot`` with the report's seed and at most :data:`ROBOT_RUNS` runs."""
+    result = study(inputs, RobotScenario(), runs=min(inputs.runs, ROBOT_RUNS))
+    return RobotStudy(result._replace(estimates={}), run_trace(result))
 
 
 def replay_log(inputs: ReportInputs) -> ReplayResult | None:
@@ -228,6 +332,8 @@ def cosimulation(inputs: ReportInputs) -> Cosimulation:
 STEPS: tuple[tuple[str, str], ...] = (
     ("calibration", "synthetic calibration"),
     ("study", "Monte Carlo study"),
+    ("noise", "Table 1 analog by noise level"),
+    ("robot", "robot scenario"),
     ("replay", "replay of the log"),
     ("gains", "gain analysis"),
     ("cosim", "co-simulation"),
@@ -251,10 +357,14 @@ def build_content(inputs: ReportInputs, provenance: Provenance,
     calibration = calibration_demo(inputs.sensor, inputs.table, inputs.seed, per_bin)
     tick(f"{STEPS[1][1]} ({inputs.runs} runs)")
     result = study(inputs)
-    tick(STEPS[2][1])
-    replayed = replay_log(inputs)
-    tick(STEPS[3][1])
-    gains = gain_analysis(inputs, result)
+    tick(f"{STEPS[2][1]} (x{', x'.join(f'{k:g}' for k in NOISE_SCALES[1:])}, {inputs.runs} runs each)")
+    levels = noise_levels(inputs, result)
+    tick(f"{STEPS[3][1]} ({min(inputs.runs, ROBOT_RUNS)} runs)")
+    robot = robot_study(inputs)
     tick(STEPS[4][1])
+    replayed = replay_log(inputs)
+    tick(STEPS[5][1])
+    gains = gain_analysis(inputs, result)
+    tick(STEPS[6][1])
     cosim = cosimulation(inputs)
-    return ReportContent(inputs, calibration, result, replayed, gains, cosim, provenance)
+    return ReportContent(inputs, calibration, result, levels, robot, replayed, gains, cosim, provenance)

@@ -11,18 +11,23 @@ import importlib
 import math
 from typing import Callable
 
+import numpy as np
+
+from ikf.core.kalman import DEFAULT_PATIENCE, FOLDBACK, GATED, NOT_OBSERVABLE
+from ikf.core.noise import bin_distance_edges
 from ikf.estimation.study import PAPER_TABLE1_CM, PAPER_TABLE2_CM
 from ikf.version import __version__
 from ikf.text import cm, with_interval
 from ikf.models.defaults import DEFAULT_TABLE_SOURCE
 from ikf.reports import figures, tables
-from ikf.reports.content import CALIBRATION_STREAM, ReportContent
+from ikf.reports.content import CALIBRATION_STREAM, ROBOT_RUNS, ReportContent
 from ikf.reports.layout import PageWriter, styled
 
 TITLE = "Indirect Kalman filter with range-binned measurement noise"
 SECTIONS = ("1 Summary", "2 Set-up", "3 Sensor characterisation", "4 Simulation (Table 1 analog)",
-            "5 Replay of a recorded experiment (Table 2 analog)", "6 Gain analysis per bin",
-            "7 Co-simulation", "8 Provenance")
+            "5 The paper's Table 1, explained by noise level", "6 Robot scenario: a realistic simulation",
+            "7 Replay of a recorded experiment (Table 2 analog)", "8 Gain analysis per bin",
+            "9 Co-simulation", "10 Provenance")
 
 
 def render(content: ReportContent, tick: Callable[[str], None] = lambda label: None) -> bytes:
@@ -31,7 +36,8 @@ def render(content: ReportContent, tick: Callable[[str], None] = lambda label: N
     def build() -> bytes:
         writer = PageWriter(f"ikf {__version__} report")
         for section, label in ((summary, "summary"), (setup, "set-up"), (characterisation, "sensor"),
-                               (simulation, "simulation"), (replay_section, "replay"),
+                               (simulation, "simulation"), (noise_section, "noise levels"),
+                               (robot_section, "robot scenario"), (replay_section, "replay"),
                                (gains_section, "gains"), (cosim_section, "co-simulation"),
                                (provenance_section, "provenance")):
             tick(f"pages: {label}")
@@ -104,6 +110,17 @@ def _summary_text(content: ReportContent) -> str:
             f"beside the paper's {tables.paper_value(PAPER_TABLE1_CM['conventional'])} and "
             f"{tables.paper_value(PAPER_TABLE1_CM['proposed'])} cm from a simulation whose parameters it "
             "does not give: compare the ordering and the order of magnitude, not the values.")
+    top = content.noise_levels[-1]
+    robot = content.robot.result
+    r_rmse = {name: tables.study_summaries(robot)[name].interval("rmse_m").mean
+              for name in ("proposed", "dead_reckoning", "conventional", "oracle")}
+    text += (f" Section 5 repeats the study with the noise table's std times {top.scale:g}: the mean signed errors "
+             f"become {cm(top.filters['conventional'].interval('mean_error_m').mean, 2, sign=True)} and "
+             f"{cm(top.filters['proposed'].interval('mean_error_m').mean, 2, sign=True)} cm. On a realistic robot "
+             f"scenario (section 6: commanded velocity with a scale error, fold-back, spikes; {robot.config.runs} "
+             f"runs) the proposed filter with its innovation gate reaches an RMSE of {cm(r_rmse['proposed'], 2)} cm "
+             f"against {cm(r_rmse['dead_reckoning'], 2)} cm for dead reckoning, {cm(r_rmse['conventional'], 2)} cm "
+             f"for the conventional filter and {cm(r_rmse['oracle'], 2)} cm for the oracle.")
     if content.replay is not None and content.replay.filters is not None:
         f = content.replay.filters
         text += (f" The recorded log {content.inputs.log.path} gives an RMSE of {cm(f['conventional'].metrics.rmse_m)} "
@@ -113,10 +130,8 @@ def _summary_text(content: ReportContent) -> str:
 
 def _contents_line(content: ReportContent, title: str) -> str:
     number = title.split(" ", 1)[0]
-    notes = {"5": None if content.replay is not None else "left out: no --log given",
-}
-    note = notes.get(number)
-    return title if note is None else f"{title} ({note.split(':')[0] if number != '5' else note})"
+    note = "left out: no --log given" if number == "7" and content.replay is None else None
+    return title if note is None else f"{title} ({note})"
 
 
 # -- 2 set-up ----------------------------------------------------------------------------
@@ -292,10 +307,244 @@ def simulation(writer: PageWriter, content: ReportContent) -> None:
                  "bin's distance-noise std; steps: share of observed steps in the bin.")
 
 
-# -- 5 replay ----------------------------------------------------------------------------
+# -- 5 the Table 1 analog by noise level -------------------------------------------------
+def _mean_error(level, name: str):
+    return level.filters[name].interval("mean_error_m")
+
+
+def _signs_as_paper(level) -> bool:
+    """Both mean errors significantly negative, the conventional one further from zero (the paper's pattern)."""
+    conv, prop = _mean_error(level, "conventional"), _mean_error(level, "proposed")
+    return conv.high < 0 and prop.high < 0 and conv.mean < prop.mean
+
+
+def noise_section(writer: PageWriter, content: ReportContent) -> None:
+    levels, first = content.noise_levels, content.noise_levels[0]
+    paper = PAPER_TABLE1_CM
+    paper_ratio = paper["conventional"] / paper["proposed"]
+    writer.section(SECTIONS[4])
+    writer.paragraph(
+        f"The paper's Table 1 gives a mean error of {paper['conventional']:+.2f} cm for the conventional filter and "
+        f"{paper['proposed']:+.2f} cm for the proposed one: the proposed filter {paper_ratio:.1f} times closer to "
+        f"zero, both negative. With this report's noise table (sigma_V {1000 * first.std_v[0]:.0f}-"
+        f"{1000 * first.std_v[1]:.0f} mV) section 4 finds {with_interval(_mean_error(first, 'conventional'), sign=True)} "
+        f"and {with_interval(_mean_error(first, 'proposed'), sign=True)} cm. Whether that gap belongs to the filters "
+        "or to the sensor's noise is measured here: the paper's study is repeated with every bin's std multiplied "
+        "by " + ", ".join(f"{level.scale:g}" for level in levels[1:]) + " (the simulated sensor's noise and the "
+        f"filters' table alike, as `ikf simulate --noise-scale K` does), {first.runs} Monte Carlo runs at each level "
+        f"with the same root seed {content.study.config.seed}, so every level sees the same odometry and the same "
+        "standard-normal draws, scaled (x1 is section 4's study itself). Both filters run with their innovation "
+        "gate, as everywhere in this report; the same runs without it are in the second table.")
+    writer.figure(3.1, figures.noise_levels(levels, paper),
+                  "The Table 1 analog against the noise level: mean signed error (left; solid with the gate, dashed "
+                  "without it, dotted: the paper's Table 1) and RMSE (right) of the conventional and proposed filters "
+                  f"and the oracle, mean over {first.runs} runs with its 95 % confidence interval, cm.")
+    rows = tables.noise_level_rows(levels, paper)
+    writer.table(rows.headers, rows.rows,
+                 f"The Table 1 analog by noise level: error = estimate - truth, cm, mean over {first.runs} Monte Carlo "
+                 "runs [95 % confidence interval]; sigma_V: the scaled table's lowest and highest std; ratio: "
+                 "conventional over proposed mean error, where both differ significantly from zero with the same "
+                 "sign; paper: its Table 1.")
+    gate_rows = tables.noise_gate_rows(levels)
+    writer.table(gate_rows.headers, gate_rows.rows,
+                 "The same runs with the gate off: mean signed error, cm [95 % confidence interval]; gated: the "
+                 "share of the readings that reached the gate (used or rejected) that each filter's gate rejected.")
+    writer.paragraph(_noise_conclusion(content))
+
+
+def _noise_conclusion(content: ReportContent) -> str:
+    levels, paper = content.noise_levels, PAPER_TABLE1_CM
+    top = levels[-1]
+    conv, prop = _mean_error(top, "conventional"), _mean_error(top, "proposed")
+    paper_ratio = paper["conventional"] / paper["proposed"]
+    matching = [level for level in levels if _signs_as_paper(level)]
+    if matching:
+        text = (f"The paper's pattern, both mean errors significantly negative with the conventional one further "
+                f"from zero, appears from x{matching[0].scale:g} on" if matching == list(levels[levels.index(matching[0]):])
+                else "The paper's pattern, both mean errors significantly negative with the conventional one further "
+                     "from zero, appears at " + ", ".join(f"x{level.scale:g}" for level in matching))
+    else:
+        text = "At no noise level here are both mean errors significantly negative with the conventional one " \
+               "further from zero, as in the paper"
+    ratio = tables.error_ratio(conv, prop)
+    text += (f". At x{top.scale:g} (sigma_V up to {1000 * top.std_v[1]:.0f} mV, about what a real long-range unit "
+             f"shows) the conventional filter's mean error is {with_interval(conv, sign=True)} cm and the proposed "
+             f"filter's {with_interval(prop, sign=True)} cm: "
+             + (f"a ratio of {float(ratio):.1f} (the paper's {paper_ratio:.1f}), the paper's values still "
+                f"{paper['conventional'] / (100 * conv.mean):.1f} and {paper['proposed'] / (100 * prop.mean):.1f} "
+                "times larger. " if ratio != "-" else
+                f"no ratio to compare with the paper's {paper_ratio:.1f} (one of them is not significantly "
+                "different from zero, or they differ in sign). "))
+    no_gate = [abs(_mean_error(level, name).mean) for level in levels for name in ("conventional_no_gate",
+                                                                                   "proposed_no_gate")]
+    rmse = [level.filters["conventional"].interval("rmse_m").mean / level.filters["proposed"].interval("rmse_m").mean
+            for level in levels]
+    if max(no_gate) < 0.25 * abs(conv.mean):
+        text += (f"Without the gate both filters' mean errors stay within {100 * max(no_gate):.2f} cm of zero at "
+                 "every level: the negative error is made by what the gate rejects. A voltage's noise carried "
+                 "through the convex curve is skewed (a long tail away from the sensor), and a gate cuts that tail "
+                 "more often than the near one, so the readings it keeps lean towards the sensor; the conventional "
+                 "filter's single R is too small for the noisy far bins, so its gate rejects many more readings "
+                 "(second table) and its estimate leans further. The paper does not say how its filter treated "
+                 "outlying or out-of-span readings; any rule that drops them cuts the same way. ")
+    else:
+        text += (f"Without the gate the mean errors reach {100 * max(no_gate):.2f} cm: the gate is not the only "
+                 "source of the signed error here. ")
+    text += (f"The RMSE, which a sign cannot hide, tells the same story at every level: the conventional filter's "
+             f"is {rmse[0]:.1f} times the proposed filter's at x{levels[0].scale:g} and {rmse[-1]:.1f} times at "
+             f"x{top.scale:g}. The paper's result is what a noisy sensor gives; with a quiet one the mean signed "
+             "error cannot tell the filters apart.")
+    return text
+
+
+# -- 6 the robot scenario ------------------------------------------------------------------
+#: The robot section's error table: the proposed filter with and without its gate and what it is measured against.
+ROBOT_TABLE_FILTERS = ("proposed", "proposed_no_gate", "conventional", "conventional_no_gate", "best_constant",
+                       "oracle", "dead_reckoning")
+
+
+def robot_section(writer: PageWriter, content: ReportContent) -> None:
+    robot, inputs = content.robot, content.inputs
+    result, trace = robot.result, robot.trace
+    cfg, sc = result.config, result.config.scenario
+    sensor, table = cfg.rig.sensor, cfg.rig.table
+    span = bin_distance_edges(sensor, table)
+    near_cm = 100 * sensor.distance_span_m[0]
+    runs = cfg.runs
+    writer.section(SECTIONS[5], new_page=False)
+    stops = " -> ".join(f"{100 * w:.0f}" for w in sc.waypoints_m)
+    folded = sum(w < sensor.distance_span_m[0] for w in sc.waypoints_m)
+    beyond = [w for w in sc.waypoints_m if w > span.max()]
+    half = result.paired_difference("rmse_m", "proposed", "conventional")
+    writer.paragraph(
+        "The paper's rail cart is kinder than a real robot. This scenario has what real logs have: a robot driven "
+        f"along a line to a wall and back, stopping for {sc.rest_s:g} s at {stops} cm from the sensor "
+        f"({result.log.n_steps:,} steps of {1000 * sc.dt_s:.0f} ms, {result.log.n_steps * sc.dt_s:.0f} s). Its "
+        "odometry is the commanded velocity: the drive follows it with a first-order lag of "
+        f"{sc.lag_s:g} s and at {sc.scale_range[0]:g}-{sc.scale_range[1]:g} of the commanded speed (drawn per run), "
+        f"so dead reckoning drifts. {folded} of its stops lie closer than the valid branch's near end "
+        f"({near_cm:.0f} cm), where the output folds back and looks like a far reading"
+        + (f"; {len(beyond)} lie beyond the noise table's span ({100 * span.min():.1f}-{100 * span.max():.1f} cm)"
+           if beyond else "") + ". The IR readings carry the table's noise, "
+        f"heavy-tailed spikes (probability {sc.spike_probability:g} per reading, Cauchy-distributed of scale "
+        f"{1000 * sc.spike_scale_v:.0f} mV), dropouts ({100 * sc.dropout_probability:g} %) and "
+        f"{1000 * sc.adc_step_v:.2f} mV ADC quantisation.")
+    writer.paragraph(
+        f"{runs} Monte Carlo runs (this report's --seeds, at most {ROBOT_RUNS}: with {runs} runs the paired RMSE "
+        f"difference to the conventional filter is known to +-{cm(half.high - half.mean, 2)} cm, 95 %) with root "
+        f"seed {cfg.seed}; run i draws its speed "
+        f"scale and its IR noise from noise_generators({cfg.seed}, i), exactly as `ikf simulate --scenario robot "
+        f"--seeds {runs} --seed {cfg.seed}`. Filters: the proposed filter (R of the predicted bin) with its "
+        f"innovation gate (a reading whose normalised innovation squared exceeds {cfg.gate:g} is rejected; after "
+        f"{DEFAULT_PATIENCE} rejections in a row the next reading re-acquires) and without it; the conventional "
+        "filter (the pooled constant R) with and without the gate; the best constant R (searched on the same runs, "
+        f"with the gate; R = {result.best_constant.r_m2:.3g} m^2); the oracle (the true R of each reading); and "
+        "dead reckoning of the command from the same start. Every filter decides whether the sensor observes from "
+        f"its predicted position and resolves fold-back by the prediction. Q = {result.q_source} (median "
+        f"{result.q_m2:.3g} m^2 per step); the robot starts homed at {100 * sc.start_m:.0f} cm with a prior std of "
+        f"{cm(cfg.initial_std_m, 1)} cm.")
+    rows = tables.error_rows({name: _robot_summary(result, name) for name in ROBOT_TABLE_FILTERS}, None)
+    writer.table(rows.headers, rows.rows,
+                 f"The robot scenario: error = estimate - truth, cm, mean over {runs} Monte Carlo runs [95 % "
+                 "confidence interval]; missed: share of readings not used.")
+    paired = tables.robot_paired_rows(result)
+    writer.table(paired.headers, paired.rows,
+                 "The proposed filter with its gate against each other filter, paired over the same runs: RMSE "
+                 "difference, cm [95 % confidence interval] (negative: the proposed filter is better), and the "
+                 "ratio of the mean RMSEs.")
+    writer.paragraph(_robot_verdict(result))
+    screened = tables.screening_rows({name: result.filters[name] for name in ROBOT_TABLE_FILTERS
+                                      if name in result.filters and result.filters[name].counts is not None}, runs)
+    writer.table(screened.headers, screened.rows,
+                 f"How each filter screened the {result.log.n_steps:,} readings of a run (mean count per run over "
+                 f"{runs} runs): used to update; gated: rejected by the innovation gate; not observable: the "
+                 "predicted position outside the span, so the reading is not asked; fold-back resolved: the "
+                 "fold-back branch explains the voltage better, given the prediction (rejected); off branch: no "
+                 "valid distance while the prediction is inside. The rest are dropouts. Mean NIS: of the used "
+                 "readings, 1 for a filter whose Q and R fit.")
+    writer.paragraph(_robot_screening_text(result))
+    writer.figure(5.4, figures.robot_run(trace, sensor, table),
+                  "Run 0 of the robot scenario. Top: the true position, dead reckoning of the commanded velocity, "
+                  "the estimates, and every reading inverted on the sensor's valid branch, marked by how the "
+                  "proposed filter (with its gate) screened it; shaded: the fold-back region. Middle: the first "
+                  "visit to the fold-back region, enlarged. Bottom: estimate - truth.")
+    writer.paragraph(_robot_reading_guide(content))
+
+
+def _robot_summary(result, name: str):
+    return result.best_constant if name == "best_constant" else result.filters[name]
+
+
+def _robot_reading_guide(content: ReportContent) -> str:
+    trace, result = content.robot.trace, content.robot.result
+    sensor = result.config.rig.sensor
+    dt = result.config.scenario.dt_s
+    near = sensor.distance_span_m[0]
+    folded = trace.truth_m < near
+    counts = {code: int((trace.status == code).sum()) for code in (GATED, FOLDBACK, NOT_OBSERVABLE)}
+    dr_end = 100 * (trace.dead_reckoning_m[-1] - trace.truth_m[-1])
+    worst = {name: 100 * float(np.max(np.abs(x - trace.truth_m))) for name, x in trace.estimates_m.items()}
+    signed = (trace.reading_m - trace.truth_m)[folded]
+    signed = signed[np.isfinite(signed)]
+    off = 100 * float(np.median(np.abs(signed))) if signed.size else float("nan")
+    side = ", every one of them farther than the truth" if signed.size and (signed > 0).all() else ""
+    return (f"What the figure shows. In run 0 the robot spends {folded.sum() * dt:.0f} s ({100 * folded.mean():.0f} %) "
+            f"closer than {100 * near:.0f} cm; there its readings, inverted on the valid branch, lie a median "
+            f"{off:.1f} cm from the truth{side}. The prediction decides what to do with them: "
+            f"{counts[FOLDBACK]} readings of run 0 were resolved as fold-back and rejected, "
+            f"{counts[NOT_OBSERVABLE]} were not asked because the predicted position lay outside the span, and the "
+            f"gate rejected {counts[GATED]}. Dead reckoning of the command ends "
+            f"{dr_end:+.1f} cm off; the largest error of the proposed filter with its gate is {worst['proposed']:.1f} cm"
+            + (f", without it {worst['proposed_no_gate']:.1f} cm" if "proposed_no_gate" in worst else "")
+            + (f", of the conventional filter {worst['conventional']:.1f} cm." if "conventional" in worst else "."))
+
+
+def _robot_verdict(result) -> str:
+    diff = {other: result.paired_difference("rmse_m", "proposed", other)
+            for other in ("dead_reckoning", "conventional", "best_constant", "oracle", "proposed_no_gate")}
+    rmse = {name: _robot_summary(result, name).interval("rmse_m").mean
+            for name in ("proposed", "oracle", "proposed_no_gate", "dead_reckoning", "conventional")}
+
+    def beats(interval) -> str:
+        return "beats" if interval.high < 0 else ("loses to" if interval.low > 0 else "does not significantly differ from")
+
+    text = (f"With its gate the proposed filter {beats(diff['dead_reckoning'])} dead reckoning (RMSE "
+            f"{cm(rmse['proposed'], 2)} against {cm(rmse['dead_reckoning'], 2)} cm), "
+            f"{beats(diff['conventional'])} the conventional filter ({with_interval(diff['conventional'], sign=True)} "
+            f"cm) and {beats(diff['best_constant'])} the best constant R "
+            f"({with_interval(diff['best_constant'], sign=True)} cm); its RMSE is "
+            f"{100 * (rmse['proposed'] / rmse['oracle'] - 1):+.1f} % from the oracle's "
+            f"({'within' if rmse['proposed'] <= 1.1 * rmse['oracle'] else 'outside'} 10 %). ")
+    no_gate = result.paired_difference("rmse_m", "proposed_no_gate", "dead_reckoning")
+    d_gate = diff["proposed_no_gate"]
+    text += (f"Without the gate the proposed filter's RMSE is {cm(rmse['proposed_no_gate'], 2)} cm "
+             f"({100 * (rmse['proposed_no_gate'] / rmse['oracle'] - 1):+.1f} % from the oracle, "
+             f"{'still below' if no_gate.high < 0 else 'not below'} dead reckoning); the gate's value, paired over "
+             f"the same runs, is {with_interval(d_gate, sign=True)} cm of RMSE: "
+             + ("the gate helps, significantly." if d_gate.high < 0 else
+                "the gate hurts, significantly." if d_gate.low > 0 else "no significant difference."))
+    conv_gain = result.paired_difference("rmse_m", "conventional", "conventional_no_gate")
+    text += (f" For the conventional filter, whose constant R fits no bin, the gate changes the RMSE by "
+             f"{with_interval(conv_gain, sign=True)} cm.")
+    return text
+
+
+def _robot_screening_text(result) -> str:
+    f, runs = result.filters, result.config.runs
+    prop, prop_ng = f["proposed"].counts, f["proposed_no_gate"].counts
+    return (f"The proposed filter's gate rejects {prop['rejected_by_gate'] / runs:.0f} readings per run, "
+            f"{100 * prop['rejected_by_gate'] / (prop['readings_used'] + prop['rejected_by_gate']):.1f} % of those it "
+            f"sees, and brings its mean NIS from {prop_ng['mean_nis']:.2f} without the gate (the spikes' heavy "
+            f"tail) to {prop['mean_nis']:.2f}; the conventional filter's gate rejects "
+            f"{f['conventional'].counts['rejected_by_gate'] / runs:.0f} per run"
+            + (", more: its single R is too small for the far, noisy bins." if
+               f["conventional"].counts["rejected_by_gate"] > prop["rejected_by_gate"] else "."))
+
+
+# -- 7 replay ----------------------------------------------------------------------------
 def replay_section(writer: PageWriter, content: ReportContent) -> None:
     replayed, log_input = content.replay, content.inputs.log
-    writer.section(SECTIONS[4], new_page=replayed is not None)
+    writer.section(SECTIONS[6], new_page=replayed is not None)
     if replayed is None:
         writer.paragraph("This section is left out: no recorded log was given. Add one with `ikf report --log "
                          "LOG.csv --time COL --velocity COL --voltage COL [--truth COL]` (times in s, odometry "
@@ -325,24 +574,24 @@ def replay_section(writer: PageWriter, content: ReportContent) -> None:
                  "(one run: no confidence interval); paper: its Table 2, measured on its rig.")
 
 
-# -- 6, 7: gain analysis and co-simulation, laid out by their own modules ----------------
+# -- 8, 9: gain analysis and co-simulation, laid out by their own modules ----------------
 def _section_pages(writer: PageWriter, content: ReportContent, index: int, pages: str) -> None:
     writer.section(SECTIONS[index], new_page=True)
     importlib.import_module(f"ikf.reports.{pages}").write(writer, content)
 
 
 def gains_section(writer: PageWriter, content: ReportContent) -> None:
-    _section_pages(writer, content, 5, "gains_pages")
+    _section_pages(writer, content, 7, "gains_pages")
 
 
 def cosim_section(writer: PageWriter, content: ReportContent) -> None:
-    _section_pages(writer, content, 6, "cosim_pages")
+    _section_pages(writer, content, 8, "cosim_pages")
 
 
-# -- 8 provenance ------------------------------------------------------------------------
+# -- 10 provenance ------------------------------------------------------------------------
 def provenance_section(writer: PageWriter, content: ReportContent) -> None:
     p = content.provenance
-    writer.section(SECTIONS[7])
+    writer.section(SECTIONS[9])
     writer.paragraph(f"Command: {p.command}")
     writer.paragraph(f"To regenerate these bytes with the same software: {p.regenerate}")
     writer.paragraph(f"Date: {p.date:%Y-%m-%d %H:%M:%S} UTC, from the {p.date_source}. Python: {p.python}.")

@@ -11,16 +11,18 @@ import math
 import numpy as np
 from matplotlib.figure import Figure
 
-from ikf.core.noise import pooled_r
+from ikf.core.kalman import FOLDBACK, GATED, NOT_OBSERVABLE, OFF_BRANCH, USED
+from ikf.core.noise import bin_distance_edges, pooled_r
 from ikf.estimation.study import Estimate, ReplayResult, StudyResult
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
-from ikf.reports.content import CalibrationDemo
+from ikf.reports.content import CalibrationDemo, NoiseLevel, RunTrace
 from ikf.reports.layout import Drawer, Rect
 from ikf.reports.tables import FILTER_LABELS
 
 COLORS = {"truth": "black", "conventional": "#d62728", "proposed": "#1f77b4", "oracle": "#2ca02c",
-          "best_constant": "#9467bd", "proposed_by_reading": "#17becf", "dead_reckoning": "0.45", "ir": "0.6"}
+          "best_constant": "#9467bd", "proposed_by_reading": "#17becf", "dead_reckoning": "0.45", "ir": "0.6",
+          "proposed_no_gate": "#17becf", "conventional_no_gate": "#ff9896", "foldback": "#fdd9b5"}
 #: Most calibration samples drawn as points (a stride through all of them).
 MAX_POINTS = 4000
 #: Label margins inside a figure's region, inches.
@@ -266,5 +268,141 @@ def replay_error(replayed: ReplayResult) -> Drawer:
             axes.append(ax)
         axes[-1].set_xlabel("time / s")
         legend(axes[0], loc="upper right", ncol=2)
+
+    return draw
+
+
+# -- section 5: the Table 1 analog by noise level ----------------------------------------
+def noise_levels(levels: tuple[NoiseLevel, ...], paper_cm: dict[str, float]) -> Drawer:
+    """Mean signed error (with and without the gate) and RMSE of both filters against the noise scale."""
+    scales = np.array([level.scale for level in levels])
+
+    def series(name: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+        values = np.array([tuple(level.filters[name].interval(metric)) for level in levels])  # mean, low, high
+        return 100 * values[:, 0], 100 * np.abs(values[:, 1:].T - values[:, 0])
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        gs = rect.inset(**dict(PAD, top_in=0.3)).gridspec(fig, 1, 2, wspace=0.28)
+        ax_e, ax_r = fig.add_subplot(gs[0]), fig.add_subplot(gs[1])
+        for k, name in enumerate(("conventional", "proposed")):
+            offset = 0.04 * (2 * k - 1)
+            mean, err = series(name, "mean_error_m")
+            ax_e.errorbar(scales + offset, mean, yerr=err, fmt="o-", ms=4, capsize=2.5, color=COLORS[name],
+                          label=f"{FILTER_LABELS[name]}, gate")
+            mean, err = series(f"{name}_no_gate", "mean_error_m")
+            ax_e.errorbar(scales + offset, mean, yerr=err, fmt="o--", ms=4, mfc="white", capsize=2.5,
+                          color=COLORS[name], lw=0.8, label=f"{FILTER_LABELS[name]}, no gate")
+            ax_e.axhline(paper_cm[name], color=COLORS[name], lw=0.8, ls=":",
+                         label=f"paper's Table 1, {FILTER_LABELS[name]}: {paper_cm[name]:+.2f} cm")
+            mean, err = series(name, "rmse_m")
+            ax_r.errorbar(scales + offset, mean, yerr=err, fmt="o-", ms=4, capsize=2.5, color=COLORS[name],
+                          label=FILTER_LABELS[name])
+        mean, err = series("oracle", "rmse_m")
+        ax_r.errorbar(scales, mean, yerr=err, fmt="s-", ms=3, capsize=2.5, color=COLORS["oracle"], lw=0.8,
+                      label=FILTER_LABELS["oracle"])
+        ax_e.axhline(0.0, color="0.3", lw=0.5)
+        for ax in (ax_e, ax_r):
+            ax.set_xticks(scales)
+            ax.set_xticklabels([f"x{k:g}" for k in scales])
+            ax.set_xlabel("noise table's std times")
+        ax_e.set_ylabel("mean signed error (estimate - truth) / cm")
+        ax_e.set_title("mean signed error (the paper's \"error value\")")
+        ax_r.set_ylabel("RMSE / cm")
+        ax_r.set_ylim(bottom=0)
+        ax_r.set_title("RMSE")
+        ax_e.set_ylim(1.12 * min(paper_cm.values()), None)
+        legend(ax_e, loc="lower left", fontsize=6.0, bbox_to_anchor=(0.0, 0.07))
+        legend(ax_r, loc="upper left")
+
+    return draw
+
+
+# -- section 6: the robot scenario ----------------------------------------------------------
+#: How the readings are marked by the proposed filter's screening: marker, colour, size, label.
+SCREEN_MARKS = {
+    USED: (".", "0.55", 1.6, "reading, used"),
+    NOT_OBSERVABLE: (".", "0.82", 1.6, "reading, not observable (prediction outside the span)"),
+    GATED: ("x", "#7b1fa2", 3.0, "reading rejected by the gate"),
+    FOLDBACK: ("^", "#e65100", 3.0, "fold-back resolved (rejected)"),
+    OFF_BRANCH: ("s", "#2e7d32", 2.2, "off the branch while predicted inside"),
+}
+
+
+#: Room below the robot figure's axes for its legend, inches.
+LEGEND_IN = 0.95
+
+
+def _first_visit(trace: RunTrace, below_m: float, margin_s: float = 6.0) -> tuple[float, float]:
+    """The time window around the first stretch the truth spends closer than ``below_m``, s."""
+    time = trace.time_s
+    inside = np.flatnonzero(trace.truth_m < below_m)
+    if not inside.size:
+        return float(time[0]), float(time[-1])
+    start = inside[0]
+    gaps = np.flatnonzero(np.diff(inside) > 1)
+    stop = inside[gaps[0]] if gaps.size else inside[-1]
+    return max(float(time[start]) - margin_s, float(time[0])), min(float(time[stop]) + margin_s, float(time[-1]))
+
+
+def robot_run(trace: RunTrace, sensor: SensorCurve, table: NoiseTable) -> Drawer:
+    """Run 0 of the robot scenario: truth, dead reckoning, estimates, and the readings as screened."""
+    time = trace.time_s
+    near_m = sensor.distance_span_m[0]
+    edges = bin_distance_edges(sensor, table)
+    span_cm = 100 * float(edges.min()), 100 * float(edges.max())
+    top_cm = 100 * max(float(np.max(trace.truth_m)), max(float(np.max(x)) for x in trace.estimates_m.values())) + 15
+    t0, t1 = _first_visit(trace, near_m)
+
+    def lines(ax, zoom: bool) -> None:
+        ax.axhspan(0.0, 100 * near_m, color=COLORS["foldback"], lw=0, zorder=0,
+                   label=f"fold-back region (closer than {100 * near_m:.0f} cm)")
+        for edge in span_cm:
+            ax.axhline(edge, color="0.4", lw=0.6, ls=":", zorder=1)
+        scale = 1.6 if zoom else 1.0
+        for code, (marker, color, size, label) in SCREEN_MARKS.items():
+            pick = (trace.status == code) & np.isfinite(trace.reading_m)
+            if pick.any():
+                ax.plot(time[pick], 100 * trace.reading_m[pick], marker, ms=size * scale if marker != "." else size,
+                        mew=0.6, color=color, ls="none", label=label, zorder=2 if code in (USED, NOT_OBSERVABLE) else 4)
+        ax.plot(time, 100 * trace.truth_m, color=COLORS["truth"], lw=1.3, label="true position", zorder=3)
+        ax.plot(time, 100 * trace.dead_reckoning_m, color=COLORS["dead_reckoning"], lw=0.9, ls="--",
+                label="dead reckoning", zorder=3)
+        for name, x in trace.estimates_m.items():
+            ax.plot(time, 100 * x, color=COLORS[name], lw=0.9, label=FILTER_LABELS[name], zorder=3)
+        ax.set_ylabel("distance / cm")
+
+    def draw(fig: Figure, rect: Rect) -> None:
+        gs = rect.inset(**dict(PAD, top_in=0.25, bottom_in=LEGEND_IN)).gridspec(fig, 3, 1, hspace=0.72,
+                                                                               height_ratios=[1.3, 1.1, 0.9])
+        ax, zoom, err = (fig.add_subplot(gs[k]) for k in range(3))
+        lines(ax, False)
+        ax.set_ylim(0, top_cm)
+        ax.set_xlim(time[0], time[-1])
+        ax.set_title("whole run 0 (dotted: the table's span, where the sensor observes)")
+        handles, labels = ax.get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=6.3, frameon=True,
+                   bbox_to_anchor=(rect.left + rect.width / 2, rect.bottom), bbox_transform=fig.transFigure)
+        lines(zoom, True)
+        inside = (time >= t0) & (time <= t1)
+        zoom.set_xlim(t0, t1)
+        zoom.set_ylim(0, 100 * float(np.max(trace.truth_m[inside])) + 25)
+        zoom.set_title("the first visit to the fold-back region")
+        zoom.set_xlabel("time / s")
+        for name, x in trace.estimates_m.items():
+            if name == "proposed":
+                sigma = 100 * trace.sigma_m[name]
+                e = 100 * (x - trace.truth_m)
+                err.fill_between(time, e - 2 * sigma, e + 2 * sigma, color=COLORS[name], alpha=0.18, lw=0)
+        limit = 1.25 * max(float(np.max(np.abs(x - trace.truth_m))) for x in trace.estimates_m.values()) * 100
+        err.plot(time, 100 * (trace.dead_reckoning_m - trace.truth_m), color=COLORS["dead_reckoning"], lw=0.9,
+                 ls="--")
+        for name, x in trace.estimates_m.items():
+            err.plot(time, 100 * (x - trace.truth_m), color=COLORS[name], lw=0.8)
+        err.axhline(0.0, color="0.3", lw=0.5)
+        err.set_ylim(-limit, limit)
+        err.set_xlim(time[0], time[-1])
+        err.set_ylabel("error / cm")
+        err.set_xlabel("time / s")
+        err.set_title("estimate - truth (shaded: the proposed filter's own ±2σ; dashed: dead reckoning)")
 
     return draw

@@ -38,8 +38,11 @@ def paper_value(value_cm: float | None) -> str:
     return "" if value_cm is None else f"{value_cm:+.5g}"
 
 
-def error_rows(summaries: dict[str, FilterSummary], paper_cm: dict[str, float]) -> TableRows:
-    """The Table 1 / Table 2 analog: error = estimate - reference, cm, mean [95 % CI] over runs."""
+def error_rows(summaries: dict[str, FilterSummary], paper_cm: dict[str, float] | None) -> TableRows:
+    """The Table 1 / Table 2 analog: error = estimate - reference, cm, mean [95 % CI] over runs.
+
+    ``paper_cm`` None: no paper column (a scenario the paper does not have).
+    """
     rows = []
     for name, s in summaries.items():
         rows.append([FILTER_LABELS.get(name, name),
@@ -47,9 +50,9 @@ def error_rows(summaries: dict[str, FilterSummary], paper_cm: dict[str, float]) 
                      with_interval(s.interval("mean_abs_error_m")),
                      with_interval(s.interval("rmse_m")),
                      with_interval(s.interval("max_abs_error_m")),
-                     f"{100 * s.interval('missed_fraction').mean:.1f} %",
-                     paper_value(paper_cm.get(name))])
-    return TableRows(list(ERROR_HEADERS), rows)
+                     f"{100 * s.interval('missed_fraction').mean:.1f} %"]
+                    + ([] if paper_cm is None else [paper_value(paper_cm.get(name))]))
+    return TableRows(list(ERROR_HEADERS) if paper_cm is not None else ERROR_HEADERS[:-1], rows)
 
 
 def study_summaries(result: StudyResult) -> dict[str, FilterSummary]:
@@ -75,6 +78,82 @@ def paired_rows(result: StudyResult) -> TableRows:
         rows.append([f"proposed - {FILTER_LABELS[other]}", with_interval(d_abs, sign=True),
                      with_interval(d_rms, sign=True), verdict(d_rms)])
     return TableRows(["comparison", "mean |error| difference", "RMSE difference", "RMSE of proposed"], rows)
+
+
+#: What the robot scenario's proposed filter (with its gate) is measured against, in order.
+ROBOT_COMPARISONS = ("dead_reckoning", "conventional", "best_constant", "oracle", "proposed_no_gate")
+
+
+def robot_paired_rows(result: StudyResult, others: Sequence[str] = ROBOT_COMPARISONS) -> TableRows:
+    """The proposed filter with its gate minus each other filter, paired over the same runs, cm.
+
+    ``ratio``: the proposed filter's mean RMSE over the other's.
+    """
+    summaries = study_summaries(result)
+    proposed = summaries["proposed"].interval("rmse_m").mean
+    rows = []
+    for other in others:
+        d_rms = result.paired_difference("rmse_m", "proposed", other)
+        rows.append([f"proposed - {FILTER_LABELS[other]}", with_interval(d_rms, sign=True),
+                     f"{proposed / summaries[other].interval('rmse_m').mean:.3f}", verdict(d_rms)])
+    return TableRows(["comparison", "RMSE difference", "RMSE ratio", "RMSE of proposed"], rows)
+
+
+#: Screening counts of :meth:`ikf.estimation.study.Estimate.counts`, with their column names.
+SCREENING_COUNTS = (("readings_used", "used"), ("rejected_by_gate", "gated"),
+                    ("not_observable_by_prediction", "not observable"), ("foldback_resolved", "fold-back resolved"),
+                    ("off_branch_outliers", "off branch"))
+
+
+def screening_rows(summaries: dict[str, FilterSummary], runs: int) -> TableRows:
+    """How each filter screened the readings: mean count per run of each outcome, and the mean NIS."""
+    rows = []
+    for name, s in summaries.items():
+        c = s.counts
+        rows.append([FILTER_LABELS.get(name, name)] + [f"{c[key] / runs:,.1f}" for key, _ in SCREENING_COUNTS]
+                    + ["-" if c["mean_nis"] is None else f"{c['mean_nis']:.3f}"])
+    return TableRows(["filter"] + [label for _, label in SCREENING_COUNTS] + ["mean NIS"], rows)
+
+
+def error_ratio(a, b) -> str:
+    """``a / b`` of two mean errors (Intervals, or printed values), or "-" unless both are
+    significantly different from zero with the same sign (a ratio of noise means nothing)."""
+    a, b = (x if isinstance(x, tuple) else (x, x, x) for x in (a, b))
+    same_side = (a[2] < 0 and b[2] < 0) or (a[1] > 0 and b[1] > 0)
+    return f"{a[0] / b[0]:.2f}" if same_side else "-"
+
+
+def noise_level_rows(levels, paper_cm: dict[str, float]) -> TableRows:
+    """The Table 1 analog against the noise scale: mean signed error and RMSE, cm, and the paper's figures.
+
+    ``levels``: :class:`~ikf.reports.content.NoiseLevel` objects.
+    """
+    rows = []
+    for level in levels:
+        conv, prop = level.filters["conventional"], level.filters["proposed"]
+        rows.append([f"x{level.scale:g}", f"{1000 * level.std_v[0]:.0f}-{1000 * level.std_v[1]:.0f}",
+                     with_interval(conv.interval("mean_error_m"), sign=True),
+                     with_interval(prop.interval("mean_error_m"), sign=True),
+                     error_ratio(conv.interval("mean_error_m"), prop.interval("mean_error_m")),
+                     with_interval(conv.interval("rmse_m")), with_interval(prop.interval("rmse_m"))])
+    rows.append(["paper", "-", paper_value(paper_cm["conventional"]), paper_value(paper_cm["proposed"]),
+                 error_ratio(paper_cm["conventional"], paper_cm["proposed"]), "-", "-"])
+    return TableRows(["noise", "sigma_V mV", "conventional mean error", "proposed mean error", "ratio",
+                      "conventional RMSE", "proposed RMSE"], rows)
+
+
+def noise_gate_rows(levels) -> TableRows:
+    """The same runs without the gate: mean signed error, cm, and the share of readings each gate rejected."""
+    rows = []
+    for level in levels:
+        f = level.filters
+        shares = [f[name].counts["rejected_by_gate"] / (f[name].counts["readings_used"] + f[name].counts["rejected_by_gate"])
+                  for name in ("conventional", "proposed")]
+        rows.append([f"x{level.scale:g}", with_interval(f["conventional_no_gate"].interval("mean_error_m"), sign=True),
+                     with_interval(f["proposed_no_gate"].interval("mean_error_m"), sign=True)]
+                    + [f"{100 * x:.1f} %" for x in shares])
+    return TableRows(["noise", "conventional, no gate", "proposed, no gate", "gated: conventional",
+                      "gated: proposed"], rows)
 
 
 def bin_distances_cm(sensor: SensorCurve, table: NoiseTable) -> list[str]:
