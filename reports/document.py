@@ -66,7 +66,7 @@ def _rmse(summary) -> str:
 def summary(writer: PageWriter, content: ReportContent) -> None:
     inputs, result, p = content.inputs, content.study, content.provenance
     writer.new_page()
-    writer.space(0.6)
+    writer.space(0.3)
     writer.title_block([(TITLE, 18.0, "bold"),
                         ("Design-review report: the paper's study regenerated and extended", 12.0, "normal")])
     writer.paragraph(f"Sensor: {inputs.sensor.name}. Noise table: {inputs.table_path or 'built-in default'}.",
@@ -114,13 +114,12 @@ def _summary_text(content: ReportContent) -> str:
     robot = content.robot.result
     r_rmse = {name: tables.study_summaries(robot)[name].interval("rmse_m").mean
               for name in ("proposed", "dead_reckoning", "conventional", "oracle")}
-    text += (f" Section 5 repeats the study with the noise table's std times {top.scale:g}: the mean signed errors "
-             f"become {cm(top.filters['conventional'].interval('mean_error_m').mean, 2, sign=True)} and "
+    text += (f" With the noise table's std x{top.scale:g} (section 5) the mean signed errors become "
+             f"{cm(top.filters['conventional'].interval('mean_error_m').mean, 2, sign=True)} and "
              f"{cm(top.filters['proposed'].interval('mean_error_m').mean, 2, sign=True)} cm. On a realistic robot "
-             f"scenario (section 6: commanded velocity with a scale error, fold-back, spikes; {robot.config.runs} "
-             f"runs) the proposed filter with its innovation gate reaches an RMSE of {cm(r_rmse['proposed'], 2)} cm "
-             f"against {cm(r_rmse['dead_reckoning'], 2)} cm for dead reckoning, {cm(r_rmse['conventional'], 2)} cm "
-             f"for the conventional filter and {cm(r_rmse['oracle'], 2)} cm for the oracle.")
+             f"(section 6, {robot.config.runs} runs) the RMSE is {cm(r_rmse['proposed'], 2)} cm for the proposed "
+             f"filter with its gate, {cm(r_rmse['dead_reckoning'], 2)} cm for dead reckoning, "
+             f"{cm(r_rmse['conventional'], 2)} cm conventional, {cm(r_rmse['oracle'], 2)} cm oracle.")
     if content.replay is not None and content.replay.filters is not None:
         f = content.replay.filters
         text += (f" The recorded log {content.inputs.log.path} gives an RMSE of {cm(f['conventional'].metrics.rmse_m)} "
@@ -327,8 +326,9 @@ def noise_section(writer: PageWriter, content: ReportContent) -> None:
         f"The paper's Table 1 gives a mean error of {paper['conventional']:+.2f} cm for the conventional filter and "
         f"{paper['proposed']:+.2f} cm for the proposed one: the proposed filter {paper_ratio:.1f} times closer to "
         f"zero, both negative. With this report's noise table (sigma_V {1000 * first.std_v[0]:.0f}-"
-        f"{1000 * first.std_v[1]:.0f} mV) section 4 finds {with_interval(_mean_error(first, 'conventional'), sign=True)} "
-        f"and {with_interval(_mean_error(first, 'proposed'), sign=True)} cm. Whether that gap belongs to the filters "
+        f"{1000 * first.std_v[1]:.0f} mV) section 4 finds "
+        f"{with_interval(_mean_error(first, 'conventional'), sign=True)} and "
+        f"{with_interval(_mean_error(first, 'proposed'), sign=True)} cm. Whether that gap belongs to the filters "
         "or to the sensor's noise is measured here: the paper's study is repeated with every bin's std multiplied "
         "by " + ", ".join(f"{level.scale:g}" for level in levels[1:]) + " (the simulated sensor's noise and the "
         f"filters' table alike, as `ikf simulate --noise-scale K` does), {first.runs} Monte Carlo runs at each level "
@@ -358,11 +358,12 @@ def _noise_conclusion(content: ReportContent) -> str:
     conv, prop = _mean_error(top, "conventional"), _mean_error(top, "proposed")
     paper_ratio = paper["conventional"] / paper["proposed"]
     matching = [level for level in levels if _signs_as_paper(level)]
+    pattern = ("The paper's pattern, both mean errors significantly negative with the conventional one further "
+               "from zero,")
     if matching:
-        text = (f"The paper's pattern, both mean errors significantly negative with the conventional one further "
-                f"from zero, appears from x{matching[0].scale:g} on" if matching == list(levels[levels.index(matching[0]):])
-                else "The paper's pattern, both mean errors significantly negative with the conventional one further "
-                     "from zero, appears at " + ", ".join(f"x{level.scale:g}" for level in matching))
+        onwards = matching == list(levels[levels.index(matching[0]):])
+        text = (f"{pattern} appears from x{matching[0].scale:g} on" if onwards
+                else f"{pattern} appears at " + ", ".join(f"x{level.scale:g}" for level in matching))
     else:
         text = "At no noise level here are both mean errors significantly negative with the conventional one " \
                "further from zero, as in the paper"
@@ -404,8 +405,7 @@ ROBOT_TABLE_FILTERS = ("proposed", "proposed_no_gate", "conventional", "conventi
 
 
 def robot_section(writer: PageWriter, content: ReportContent) -> None:
-    robot, inputs = content.robot, content.inputs
-    result, trace = robot.result, robot.trace
+    result, trace = content.robot.result, content.robot.trace
     cfg, sc = result.config, result.config.scenario
     sensor, table = cfg.rig.sensor, cfg.rig.table
     span = bin_distance_edges(sensor, table)
@@ -494,7 +494,8 @@ def _robot_reading_guide(content: ReportContent) -> str:
             f"{counts[FOLDBACK]} readings of run 0 were resolved as fold-back and rejected, "
             f"{counts[NOT_OBSERVABLE]} were not asked because the predicted position lay outside the span, and the "
             f"gate rejected {counts[GATED]}. Dead reckoning of the command ends "
-            f"{dr_end:+.1f} cm off; the largest error of the proposed filter with its gate is {worst['proposed']:.1f} cm"
+            f"{dr_end:+.1f} cm off; the largest error of the proposed filter with its gate is "
+            f"{worst['proposed']:.1f} cm"
             + (f", without it {worst['proposed_no_gate']:.1f} cm" if "proposed_no_gate" in worst else "")
             + (f", of the conventional filter {worst['conventional']:.1f} cm." if "conventional" in worst else "."))
 
@@ -506,7 +507,9 @@ def _robot_verdict(result) -> str:
             for name in ("proposed", "oracle", "proposed_no_gate", "dead_reckoning", "conventional")}
 
     def beats(interval) -> str:
-        return "beats" if interval.high < 0 else ("loses to" if interval.low > 0 else "does not significantly differ from")
+        if interval.high < 0:
+            return "beats"
+        return "loses to" if interval.low > 0 else "does not significantly differ from"
 
     text = (f"With its gate the proposed filter {beats(diff['dead_reckoning'])} dead reckoning (RMSE "
             f"{cm(rmse['proposed'], 2)} against {cm(rmse['dead_reckoning'], 2)} cm), "

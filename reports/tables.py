@@ -147,7 +147,8 @@ def noise_gate_rows(levels) -> TableRows:
     rows = []
     for level in levels:
         f = level.filters
-        shares = [f[name].counts["rejected_by_gate"] / (f[name].counts["readings_used"] + f[name].counts["rejected_by_gate"])
+        shares = [f[name].counts["rejected_by_gate"] / (f[name].counts["readings_used"]
+                                                        + f[name].counts["rejected_by_gate"])
                   for name in ("conventional", "proposed")]
         rows.append([f"x{level.scale:g}", with_interval(f["conventional_no_gate"].interval("mean_error_m"), sign=True),
                      with_interval(f["proposed_no_gate"].interval("mean_error_m"), sign=True)]

@@ -88,7 +88,7 @@ def test_the_pdf_has_every_section(pages):
 
 def test_gain_analysis_and_cosimulation_sections_have_their_content(pages):
     text = "\n".join(pages)
-    for index, marker in ((5, "Steady state per bin"), (6, "FMU")):
+    for index, marker in ((7, "Steady state per bin"), (8, "FMU")):
         body = text.split(SECTIONS[index], 2)[-1].split(SECTIONS[index + 1])[0]
         assert marker in body and "left out" not in body
 
@@ -115,6 +115,88 @@ def test_table1_numbers_equal_ikf_simulate_json(pages, capsys):
                                + ([f"{study['paper_table1_cm'][name]:+.5g}"] if name in study["paper_table1_cm"]
                                   else [])), name
     assert "-3.1809" in text and "-0.60322" in text
+
+
+def _block(text: str, start: str, end: str) -> list[str]:
+    """The lines of ``text`` between the first ``start`` and the next ``end``."""
+    assert start in text, start
+    block = text.split(start, 1)[1]
+    assert end in block, end
+    return block.split(end, 1)[0].splitlines()
+
+
+def _row(lines: list[str], label: str) -> str:
+    """The one line that starts with ``label`` and then a number."""
+    rows = [line for line in lines if re.match(re.escape(label) + r" [-+0-9]", line)]
+    assert len(rows) == 1, (label, lines)
+    return rows[0]
+
+
+def _same_side_ratio(a: Interval, b: Interval) -> str:
+    """a / b where both intervals lie on the same side of zero, else "-" (as the table's caption says)."""
+    same = (a.high < 0 and b.high < 0) or (a.low > 0 and b.low > 0)
+    return f"{a.mean / b.mean:.2f}" if same else "-"
+
+
+def test_the_noise_level_tables_equal_ikf_simulate_noise_scale(pages):
+    from ikf import api
+    from ikf.reports.content import NOISE_SCALES
+
+    text = "\n".join(pages)
+    table = _block(text, "The Table 1 analog by noise level: error", "The same runs with the gate off")
+    no_gate = _block(text, "The same runs with the gate off", SECTIONS[5])
+    model = api.load_model()
+    for scale in NOISE_SCALES:
+        study = api.simulate(model, runs=int(RUNS), seed=int(SEED), noise_scale=scale)
+        f = study.filters
+        conv, prop = f["conventional"].interval("mean_error_m"), f["proposed"].interval("mean_error_m")
+        std_mv = 1000 * scale * model.table.std_v
+        expected = [f"x{scale:g}", f"{std_mv.min():.0f}-{std_mv.max():.0f}", with_interval(conv, sign=True),
+                    with_interval(prop, sign=True), _same_side_ratio(conv, prop),
+                    with_interval(f["conventional"].interval("rmse_m")), with_interval(f["proposed"].interval("rmse_m"))]
+        assert _row(table, f"x{scale:g}") == " ".join(expected), scale
+        gated = [f[n].counts["rejected_by_gate"] / (f[n].counts["rejected_by_gate"] + f[n].counts["readings_used"])
+                 for n in ("conventional", "proposed")]
+        expected = [f"x{scale:g}", with_interval(f["conventional_no_gate"].interval("mean_error_m"), sign=True),
+                    with_interval(f["proposed_no_gate"].interval("mean_error_m"), sign=True)] + \
+            [f"{100 * g:.1f} %" for g in gated]
+        assert _row(no_gate, f"x{scale:g}") == " ".join(expected), scale
+    paper = next(line for line in table if line.startswith("paper "))
+    assert paper.split()[1:] == ["-", "-3.1809", "-0.60322", f"{-3.1809 / -0.60322:.2f}", "-", "-"]
+    assert "The Table 1 analog against the noise level" in text
+
+
+def test_the_robot_section_equals_ikf_simulate_scenario_robot(pages):
+    from ikf import api
+    from ikf.reports.content import ROBOT_RUNS
+    from ikf.reports.document import ROBOT_TABLE_FILTERS
+
+    text = "\n".join(pages)
+    runs = min(int(RUNS), ROBOT_RUNS)
+    study = api.simulate(runs=runs, seed=int(SEED), scenario="robot")
+    summaries = dict(study.filters, best_constant=study.best_constant)
+    errors = _block(text, "The robot scenario: error = estimate - truth", "The proposed filter with its gate against")
+    for name in ROBOT_TABLE_FILTERS:
+        s = summaries[name]
+        cells = [with_interval(s.interval(m), sign=(m == "mean_error_m"))
+                 for m in ("mean_error_m", "mean_abs_error_m", "rmse_m", "max_abs_error_m")]
+        assert _row(errors, FILTER_LABELS[name]) == " ".join(
+            [FILTER_LABELS[name], *cells, f"{100 * s.interval('missed_fraction').mean:.1f} %"]), name
+    paired = _block(text, "The proposed filter with its gate against", "How each filter screened")
+    for other in ("dead_reckoning", "conventional", "best_constant", "oracle", "proposed_no_gate"):
+        d = study.paired_difference("rmse_m", "proposed", other)
+        ratio = summaries["proposed"].interval("rmse_m").mean / summaries[other].interval("rmse_m").mean
+        row = _row(paired, f"proposed - {FILTER_LABELS[other]}")
+        assert row.startswith(f"proposed - {FILTER_LABELS[other]} {with_interval(d, sign=True)} {ratio:.3f} "), row
+    screened = _block(text, "How each filter screened", "Run 0 of the robot scenario")
+    for name in ROBOT_TABLE_FILTERS:
+        c = summaries[name].counts
+        if c is None:  # dead reckoning and the best constant R have no screening of their own
+            continue
+        cells = [f"{c[k] / runs:,.1f}" for k in ("readings_used", "rejected_by_gate", "not_observable_by_prediction",
+                                                  "foldback_resolved", "off_branch_outliers")]
+        assert _row(screened, FILTER_LABELS[name]) == " ".join([FILTER_LABELS[name], *cells, f"{c['mean_nis']:.3f}"])
+    assert f"{runs} Monte Carlo runs" in text.split(SECTIONS[5], 2)[-1]
 
 
 def test_table2_numbers_equal_ikf_run_json(pages, log_csv, capsys):
