@@ -1,4 +1,4 @@
-"""The report's eight sections laid out on A4 pages: :func:`render` gives the PDF's bytes.
+"""The report's ten sections laid out on A4 pages: :func:`render` gives the PDF's bytes.
 
 Every number on a page comes from the :class:`~ikf.reports.content.ReportContent` of this
 run; prose around the numbers says where each came from and what the paper leaves open.
@@ -272,6 +272,10 @@ def characterisation(writer: PageWriter, content: ReportContent) -> None:
 
 
 # -- 4 simulation ------------------------------------------------------------------------
+#: The per-bin table's filters (all of them do not fit the page's width).
+PER_BIN_FILTERS = ("conventional", "proposed", "oracle", "proposed_by_reading", "best_constant")
+
+
 def simulation(writer: PageWriter, content: ReportContent) -> None:
     result, inputs = content.study, content.inputs
     writer.section(SECTIONS[3])
@@ -300,7 +304,7 @@ def simulation(writer: PageWriter, content: ReportContent) -> None:
     writer.figure(2.9, figures.constant_r_search(result),
                   "RMSE of a constant-R filter against its R on the same runs: the conventional filter's pooled "
                   "R, the best constant R, and the proposed filter's RMSE for comparison.")
-    per_bin = tables.per_bin_rmse_rows(result, inputs.sensor, inputs.table)
+    per_bin = tables.per_bin_rmse_rows(result, inputs.sensor, inputs.table, PER_BIN_FILTERS)
     writer.table(per_bin.headers, per_bin.rows,
                  "RMSE per voltage bin of the reading, cm, pooled over runs (bins the path visits); sigma_L: the "
                  "bin's distance-noise std; steps: share of observed steps in the bin.")
@@ -321,7 +325,7 @@ def noise_section(writer: PageWriter, content: ReportContent) -> None:
     levels, first = content.noise_levels, content.noise_levels[0]
     paper = PAPER_TABLE1_CM
     paper_ratio = paper["conventional"] / paper["proposed"]
-    writer.section(SECTIONS[4])
+    writer.section(SECTIONS[4], new_page=False)
     writer.paragraph(
         f"The paper's Table 1 gives a mean error of {paper['conventional']:+.2f} cm for the conventional filter and "
         f"{paper['proposed']:+.2f} cm for the proposed one: the proposed filter {paper_ratio:.1f} times closer to "
@@ -335,16 +339,16 @@ def noise_section(writer: PageWriter, content: ReportContent) -> None:
         f"with the same root seed {content.study.config.seed}, so every level sees the same odometry and the same "
         "standard-normal draws, scaled (x1 is section 4's study itself). Both filters run with their innovation "
         "gate, as everywhere in this report; the same runs without it are in the second table.")
-    writer.figure(3.1, figures.noise_levels(levels, paper),
-                  "The Table 1 analog against the noise level: mean signed error (left; solid with the gate, dashed "
-                  "without it, dotted: the paper's Table 1) and RMSE (right) of the conventional and proposed filters "
-                  f"and the oracle, mean over {first.runs} runs with its 95 % confidence interval, cm.")
     rows = tables.noise_level_rows(levels, paper)
     writer.table(rows.headers, rows.rows,
                  f"The Table 1 analog by noise level: error = estimate - truth, cm, mean over {first.runs} Monte Carlo "
                  "runs [95 % confidence interval]; sigma_V: the scaled table's lowest and highest std; ratio: "
                  "conventional over proposed mean error, where both differ significantly from zero with the same "
                  "sign; paper: its Table 1.")
+    writer.figure(3.1, figures.noise_levels(levels, paper),
+                  "The Table 1 analog against the noise level: mean signed error (left; solid with the gate, dashed "
+                  "without it, dotted: the paper's Table 1) and RMSE (right) of the conventional and proposed filters "
+                  f"and the oracle, mean over {first.runs} runs with its 95 % confidence interval, cm.")
     gate_rows = tables.noise_gate_rows(levels)
     writer.table(gate_rows.headers, gate_rows.rows,
                  "The same runs with the gate off: mean signed error, cm [95 % confidence interval]; gated: the "
@@ -393,12 +397,19 @@ def _noise_conclusion(content: ReportContent) -> str:
                  "source of the signed error here. ")
     text += (f"The RMSE, which a sign cannot hide, tells the same story at every level: the conventional filter's "
              f"is {rmse[0]:.1f} times the proposed filter's at x{levels[0].scale:g} and {rmse[-1]:.1f} times at "
-             f"x{top.scale:g}. The paper's result is what a noisy sensor gives; with a quiet one the mean signed "
-             "error cannot tell the filters apart.")
+             f"x{top.scale:g}.")
+    quiet = levels[0]
+    worst = max(abs(_mean_error(quiet, name).mean) for name in ("conventional", "proposed"))
+    if worst < 0.25 * quiet.filters["conventional"].interval("rmse_m").mean:
+        text += (f" The paper's result is what a noisy sensor gives; at x{quiet.scale:g} both mean signed errors are "
+                 f"within {cm(worst, 2)} cm of zero, a quarter of the RMSE or less, and say little about the filters.")
     return text
 
 
 # -- 6 the robot scenario ------------------------------------------------------------------
+#: A largest error this soon after the truth left the fold-back region is told as caused by the visit, s.
+WORST_AFTER_FOLDBACK_S = 3.0
+
 #: The robot section's error table: the proposed filter with and without its gate and what it is measured against.
 ROBOT_TABLE_FILTERS = ("proposed", "proposed_no_gate", "conventional", "conventional_no_gate", "best_constant",
                        "oracle", "dead_reckoning")
@@ -491,13 +502,25 @@ def _robot_reading_guide(content: ReportContent) -> str:
     return (f"What the figure shows. In run 0 the robot spends {folded.sum() * dt:.0f} s ({100 * folded.mean():.0f} %) "
             f"closer than {100 * near:.0f} cm; there its readings, inverted on the valid branch, lie a median "
             f"{off:.1f} cm from the truth{side}. The prediction decides what to do with them: "
-            f"{counts[FOLDBACK]} readings of run 0 were resolved as fold-back and rejected, "
-            f"{counts[NOT_OBSERVABLE]} were not asked because the predicted position lay outside the span, and the "
-            f"gate rejected {counts[GATED]}. Dead reckoning of the command ends "
+            f"{counts[FOLDBACK]:,} readings of run 0 were resolved as fold-back and rejected, "
+            f"{counts[NOT_OBSERVABLE]:,} were not asked because the predicted position lay outside the span, and the "
+            f"gate rejected {counts[GATED]:,}. Dead reckoning of the command ends "
             f"{dr_end:+.1f} cm off; the largest error of the proposed filter with its gate is "
             f"{worst['proposed']:.1f} cm"
             + (f", without it {worst['proposed_no_gate']:.1f} cm" if "proposed_no_gate" in worst else "")
-            + (f", of the conventional filter {worst['conventional']:.1f} cm." if "conventional" in worst else "."))
+            + (f", of the conventional filter {worst['conventional']:.1f} cm." if "conventional" in worst else ".")
+            + _worst_moment(trace, folded, dt))
+
+
+def _worst_moment(trace, folded: np.ndarray, dt: float) -> str:
+    """Where the proposed filter's largest error of run 0 falls, if at the end of a fold-back visit."""
+    k = int(np.argmax(np.abs(trace.estimates_m["proposed"] - trace.truth_m)))
+    since = np.flatnonzero(folded[:k + 1])
+    if not since.size or (k - since[-1]) * dt > WORST_AFTER_FOLDBACK_S:
+        return ""
+    return (f" That largest error, at {trace.time_s[k]:.1f} s, comes as the robot leaves a fold-back visit: there "
+            "the sensor is not asked, the estimate is dead reckoning alone and its own 2-sigma band widens "
+            "(bottom panel) until the first readings inside the span pull it back.")
 
 
 def _robot_verdict(result) -> str:

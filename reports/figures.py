@@ -220,7 +220,7 @@ def constant_r_search(result: StudyResult) -> Drawer:
     return draw
 
 
-# -- section 5: replay -------------------------------------------------------------------
+# -- section 7: replay -------------------------------------------------------------------
 def replay_distance(replayed: ReplayResult) -> Drawer:
     """The paper's Fig. 6: the recorded log's readings, truth (if any) and both estimates."""
     log = replayed.log

@@ -1,4 +1,4 @@
-"""Section 6 of the report: the steady-state gain analysis per bin and covariance truthfulness.
+"""Section 8 of the report: the steady-state gain analysis per bin and covariance truthfulness.
 
 Lays out :class:`~ikf.reports.content.GainAnalysis` (from :mod:`ikf.estimation.steady_state` and
 :mod:`ikf.estimation.truthfulness`); imported only when those are installed.
@@ -124,7 +124,7 @@ def nees_over_time(truth):
 
 
 def write(writer: PageWriter, content) -> None:
-    """Lay out section 6 (the writer is already on the section's first page)."""
+    """Lay out section 8 (the writer is already on the section's first page)."""
     analysis = content.gains
     gains, table = analysis.table, content.inputs.table
     writer.paragraph(

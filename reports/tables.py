@@ -168,9 +168,15 @@ def volts(table: NoiseTable, b: int) -> str:
     return f"{table.edges_v[b]:.3f}-{table.edges_v[b + 1]:.3f}"
 
 
-def per_bin_rmse_rows(result: StudyResult, sensor: SensorCurve, table: NoiseTable) -> TableRows:
-    """RMSE per voltage bin of the reading (bins the path visits), cm, pooled over runs."""
+def per_bin_rmse_rows(result: StudyResult, sensor: SensorCurve, table: NoiseTable,
+                      names: Sequence[str] | None = None) -> TableRows:
+    """RMSE per voltage bin of the reading (bins the path visits), cm, pooled over runs.
+
+    ``names``: the filters to show, in order (default: all of the study's and the best constant R).
+    """
     summaries = study_summaries(result)
+    if names is not None:
+        summaries = {name: summaries[name] for name in names if name in summaries}
     counts = result.filters["proposed"].metrics.bin_count
     counts = counts.sum(axis=1) if counts.ndim == 2 else counts
     share = counts / max(int(counts.sum()), 1)

@@ -315,7 +315,7 @@ def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | N
     path : path-like
     model : SensorModel, path or None
     log : Log, optional
-        A recorded experiment to add (section 5); ``log_path`` and ``log_columns`` name it
+        A recorded experiment to add (section 7); ``log_path`` and ``log_columns`` name it
         in the report.
     runs, seed, quick :
         Monte Carlo runs (default 200, or the quick count with ``quick``), root seed, and

@@ -23,7 +23,7 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", default=DEFAULT_OUTPUT, metavar="FILE.pdf",
                    help=f"where to write the report (default {DEFAULT_OUTPUT} in the current folder)")
     add_model_option(p)
-    p.add_argument("--log", metavar="LOG.csv", help="a recorded experiment to replay (section 5)")
+    p.add_argument("--log", metavar="LOG.csv", help="a recorded experiment to replay (section 7)")
     p.add_argument("--time", metavar="COL", help="the log's column of sample times, s")
     p.add_argument("--velocity", metavar="COL", help="the log's column of odometry velocity, m/s")
     p.add_argument("--voltage", metavar="COL", help="the log's column of IR voltage, V")
