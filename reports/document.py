@@ -13,8 +13,9 @@ from typing import Callable
 
 import numpy as np
 
-from ikf.core.kalman import DEFAULT_PATIENCE, FOLDBACK, GATED, NOT_OBSERVABLE
+from ikf.core.kalman import DEFAULT_PATIENCE, FOLDBACK, GATED, NEAR_MARGIN_SIGMA, NOT_OBSERVABLE
 from ikf.core.noise import bin_distance_edges
+from ikf.estimation.metrics import mean_interval
 from ikf.estimation.study import PAPER_TABLE1_CM, PAPER_TABLE2_CM
 from ikf.version import __version__
 from ikf.text import cm, with_interval
@@ -321,6 +322,19 @@ def _signs_as_paper(level) -> bool:
     return conv.high < 0 and prop.high < 0 and conv.mean < prop.mean
 
 
+def _gated_share(level, name: str) -> float:
+    """The share of the readings that reached ``name``'s gate that it rejected."""
+    c = level.filters[name].counts
+    return c["rejected_by_gate"] / max(c["rejected_by_gate"] + c["readings_used"], 1)
+
+
+def _convex(sensor) -> bool:
+    """Whether the distance is a convex function of the reading over the valid branch."""
+    v_far, v_near = sensor.voltage_span_v
+    distance = sensor.distance(np.linspace(v_far, v_near, 200))
+    return bool(np.all(np.diff(distance, 2) >= 0))
+
+
 def noise_section(writer: PageWriter, content: ReportContent) -> None:
     levels, first = content.noise_levels, content.noise_levels[0]
     paper = PAPER_TABLE1_CM
@@ -386,18 +400,28 @@ def _noise_conclusion(content: ReportContent) -> str:
             for level in levels]
     if max(no_gate) < 0.25 * abs(conv.mean):
         text += (f"Without the gate both filters' mean errors stay within {100 * max(no_gate):.2f} cm of zero at "
-                 "every level: the negative error is made by what the gate rejects. A voltage's noise carried "
-                 "through the convex curve is skewed (a long tail away from the sensor), and a gate cuts that tail "
-                 "more often than the near one, so the readings it keeps lean towards the sensor; the conventional "
-                 "filter's single R is too small for the noisy far bins, so its gate rejects many more readings "
-                 "(second table) and its estimate leans further. The paper does not say how its filter treated "
-                 "outlying or out-of-span readings; any rule that drops them cuts the same way. ")
+                 "every level: the signed error is made by what the gate rejects. ")
+        if _convex(content.inputs.sensor):
+            text += ("A voltage's noise carried through the sensor's convex curve is skewed in distance (a long tail "
+                     "away from the sensor), and a gate cuts that tail more often than the near one, so the readings "
+                     "it keeps lean towards the sensor. ")
+        shares = [_gated_share(top, name) for name in ("conventional", "proposed")]
+        if shares[0] > 2 * shares[1]:
+            text += (f"The conventional filter's single R is too small for the noisy bins, so its gate rejects "
+                     f"{100 * shares[0]:.1f} % of the readings against the proposed filter's {100 * shares[1]:.1f} % "
+                     f"(x{top.scale:g}) and its estimate leans further. ")
+        text += ("The paper does not say how its filter treated outlying or out-of-span readings; any rule that "
+                 "drops them cuts the same way. ")
     else:
         text += (f"Without the gate the mean errors reach {100 * max(no_gate):.2f} cm: the gate is not the only "
                  "source of the signed error here. ")
-    text += (f"The RMSE, which a sign cannot hide, tells the same story at every level: the conventional filter's "
-             f"is {rmse[0]:.1f} times the proposed filter's at x{levels[0].scale:g} and {rmse[-1]:.1f} times at "
-             f"x{top.scale:g}.")
+    paired = [mean_interval(level.filters["conventional"].metrics.rmse_m - level.filters["proposed"].metrics.rmse_m)
+              for level in levels]
+    text += ("The RMSE, which a sign cannot hide, "
+             + ("is significantly higher for the conventional filter at every level: " if all(d.low > 0 for d in paired)
+                else "compares the filters at each level: ")
+             + f"the conventional filter's is {rmse[0]:.1f} times the proposed filter's at x{levels[0].scale:g} and "
+               f"{rmse[-1]:.1f} times at x{top.scale:g}.")
     quiet = levels[0]
     worst = max(abs(_mean_error(quiet, name).mean) for name in ("conventional", "proposed"))
     if worst < 0.25 * quiet.filters["conventional"].interval("rmse_m").mean:
@@ -423,6 +447,7 @@ def robot_section(writer: PageWriter, content: ReportContent) -> None:
     near_cm = 100 * sensor.distance_span_m[0]
     runs = cfg.runs
     writer.section(SECTIONS[5], new_page=False)
+    region = figures.near_region(sensor)
     stops = " -> ".join(f"{100 * w:.0f}" for w in sc.waypoints_m)
     folded = sum(w < sensor.distance_span_m[0] for w in sc.waypoints_m)
     beyond = [w for w in sc.waypoints_m if w > span.max()]
@@ -434,7 +459,8 @@ def robot_section(writer: PageWriter, content: ReportContent) -> None:
         "odometry is the commanded velocity: the drive follows it with a first-order lag of "
         f"{sc.lag_s:g} s and at {sc.scale_range[0]:g}-{sc.scale_range[1]:g} of the commanded speed (drawn per run), "
         f"so dead reckoning drifts. {folded} of its stops lie closer than the valid branch's near end "
-        f"({near_cm:.0f} cm), where the output folds back and looks like a far reading"
+        f"({near_cm:.0f} cm)" + (", where the output folds back and looks like a far reading"
+                                 if sensor.foldback_distance_m.size else "")
         + (f"; {len(beyond)} lie beyond the noise table's span ({100 * span.min():.1f}-{100 * span.max():.1f} cm)"
            if beyond else "") + ". The IR readings carry the table's noise, "
         f"heavy-tailed spikes (probability {sc.spike_probability:g} per reading, Cauchy-distributed of scale "
@@ -469,7 +495,8 @@ def robot_section(writer: PageWriter, content: ReportContent) -> None:
     writer.table(screened.headers, screened.rows,
                  f"How each filter screened the {result.log.n_steps:,} readings of a run (mean count per run over "
                  f"{runs} runs): used to update; gated: rejected by the innovation gate; not observable: the "
-                 "predicted position outside the span, so the reading is not asked; fold-back resolved: the "
+                 f"predicted position outside the span (or within {NEAR_MARGIN_SIGMA:g} prior standard deviations of "
+                 "its near end), so the reading is not asked; fold-back resolved: the "
                  "fold-back branch explains the voltage better, given the prediction (rejected); off branch: no "
                  "valid distance while the prediction is inside. The rest are dropouts. Mean NIS: of the used "
                  "readings, 1 for a filter whose Q and R fit.")
@@ -477,8 +504,8 @@ def robot_section(writer: PageWriter, content: ReportContent) -> None:
     writer.figure(5.4, figures.robot_run(trace, sensor, table),
                   "Run 0 of the robot scenario. Top: the true position, dead reckoning of the commanded velocity, "
                   "the estimates, and every reading inverted on the sensor's valid branch, marked by how the "
-                  "proposed filter (with its gate) screened it; shaded: the fold-back region. Middle: the first "
-                  "visit to the fold-back region, enlarged. Bottom: estimate - truth.")
+                  f"proposed filter (with its gate) screened it; shaded: the {region}. Middle: the first "
+                  f"visit to the {region}, enlarged. Bottom: estimate - truth.")
     writer.paragraph(_robot_reading_guide(content))
 
 
@@ -497,11 +524,14 @@ def _robot_reading_guide(content: ReportContent) -> str:
     worst = {name: 100 * float(np.max(np.abs(x - trace.truth_m))) for name, x in trace.estimates_m.items()}
     signed = (trace.reading_m - trace.truth_m)[folded]
     signed = signed[np.isfinite(signed)]
-    off = 100 * float(np.median(np.abs(signed))) if signed.size else float("nan")
-    side = ", every one of them farther than the truth" if signed.size and (signed > 0).all() else ""
+    if signed.size:
+        side = ", every one of them farther than the truth" if (signed > 0).all() else ""
+        there = (f"there its readings, inverted on the valid branch, lie a median "
+                 f"{100 * float(np.median(np.abs(signed))):.1f} cm from the truth{side}")
+    else:
+        there = "there no reading has a distance on the valid branch"
     return (f"What the figure shows. In run 0 the robot spends {folded.sum() * dt:.0f} s ({100 * folded.mean():.0f} %) "
-            f"closer than {100 * near:.0f} cm; there its readings, inverted on the valid branch, lie a median "
-            f"{off:.1f} cm from the truth{side}. The prediction decides what to do with them: "
+            f"closer than {100 * near:.0f} cm; {there}. The prediction decides what to do with the readings: "
             f"{counts[FOLDBACK]:,} readings of run 0 were resolved as fold-back and rejected, "
             f"{counts[NOT_OBSERVABLE]:,} were not asked because the predicted position lay outside the span, and the "
             f"gate rejected {counts[GATED]:,}. Dead reckoning of the command ends "
@@ -509,16 +539,16 @@ def _robot_reading_guide(content: ReportContent) -> str:
             f"{worst['proposed']:.1f} cm"
             + (f", without it {worst['proposed_no_gate']:.1f} cm" if "proposed_no_gate" in worst else "")
             + (f", of the conventional filter {worst['conventional']:.1f} cm." if "conventional" in worst else ".")
-            + _worst_moment(trace, folded, dt))
+            + _worst_moment(trace, folded, dt, figures.near_region(sensor)))
 
 
-def _worst_moment(trace, folded: np.ndarray, dt: float) -> str:
-    """Where the proposed filter's largest error of run 0 falls, if at the end of a fold-back visit."""
+def _worst_moment(trace, folded: np.ndarray, dt: float, region: str) -> str:
+    """Where the proposed filter's largest error of run 0 falls, if just after a visit to ``region``."""
     k = int(np.argmax(np.abs(trace.estimates_m["proposed"] - trace.truth_m)))
     since = np.flatnonzero(folded[:k + 1])
     if not since.size or (k - since[-1]) * dt > WORST_AFTER_FOLDBACK_S:
         return ""
-    return (f" That largest error, at {trace.time_s[k]:.1f} s, comes as the robot leaves a fold-back visit: there "
+    return (f" That largest error, at {trace.time_s[k]:.1f} s, comes as the robot leaves the {region}: there "
             "the sensor is not asked, the estimate is dead reckoning alone and its own 2-sigma band widens "
             "(bottom panel) until the first readings inside the span pull it back.")
 

@@ -332,6 +332,11 @@ SCREEN_MARKS = {
 LEGEND_IN = 0.95
 
 
+def near_region(sensor: SensorCurve) -> str:
+    """What the stretch closer than the valid branch is called: fold-back where the curve folds back."""
+    return "fold-back region" if sensor.foldback_distance_m.size else "region closer than the valid branch"
+
+
 def _first_visit(trace: RunTrace, below_m: float, margin_s: float = 6.0) -> tuple[float, float]:
     """The time window around the first stretch the truth spends closer than ``below_m``, s."""
     time = trace.time_s
@@ -355,7 +360,7 @@ def robot_run(trace: RunTrace, sensor: SensorCurve, table: NoiseTable) -> Drawer
 
     def lines(ax, zoom: bool) -> None:
         ax.axhspan(0.0, 100 * near_m, color=COLORS["foldback"], lw=0, zorder=0,
-                   label=f"fold-back region (closer than {100 * near_m:.0f} cm)")
+                   label=f"{near_region(sensor)} (closer than {100 * near_m:.0f} cm)")
         for edge in span_cm:
             ax.axhline(edge, color="0.4", lw=0.6, ls=":", zorder=1)
         scale = 1.6 if zoom else 1.0
@@ -386,7 +391,7 @@ def robot_run(trace: RunTrace, sensor: SensorCurve, table: NoiseTable) -> Drawer
         inside = (time >= t0) & (time <= t1)
         zoom.set_xlim(t0, t1)
         zoom.set_ylim(0, 100 * float(np.max(trace.truth_m[inside])) + 25)
-        zoom.set_title("the first visit to the fold-back region")
+        zoom.set_title(f"the first visit to the {near_region(sensor)}")
         zoom.set_xlabel("time / s")
         for name, x in trace.estimates_m.items():
             if name == "proposed":
