@@ -1,4 +1,4 @@
-"""Everything a report shows, computed once: calibration, study, replay, gains, co-simulation.
+"""Everything a report shows, computed once: calibration, study, noise levels, robot, replay, gains, co-simulation.
 
 :func:`build_content` runs the analyses and returns one immutable
 :class:`ReportContent`; the document only lays it out. Every section is computed or
