@@ -172,7 +172,7 @@ def setup(writer: PageWriter, content: ReportContent) -> None:
          result.r_source),
         ("proposed R per bin", f"{r_bins.min():.3e}-{r_bins.max():.3e} m^2 "
                                f"(sqrt: {cm(math.sqrt(r_bins.min()))}-{cm(math.sqrt(r_bins.max()))} cm)",
-         "(sigma_V / |dV/dL|)^2 at each bin's mean voltage"),
+         "(sigma_V / |dV/dL|)^2 averaged over each bin's distance span"),
         ("proposed filter's bin", result.filters["proposed"].description,
          "also shown: " + result.filters["proposed_by_reading"].description
          if "proposed_by_reading" in result.filters else "ikf.estimation.study"),
@@ -215,8 +215,9 @@ def _assumptions(content: ReportContent) -> list[str]:
         "m^2, what one characterisation of the whole range gives. The best constant R found by a search on the "
         "same runs is reported too, so that the proposed filter is measured against the strongest "
         "constant-R filter, not only against a default.",
-        "Each bin's R is its voltage std carried into metres through the curve's local slope at the bin's "
-        "mean voltage, sigma_L = sigma_V / |dV/dL|.",
+        "Each bin's R is its voltage std carried into metres through the curve's local slope, "
+        "sigma_L = sigma_V / |dV/dL|, its square averaged over the bin's distance span (so that a bin holding "
+        "a flat stretch of the curve, such as a long-range sensor's peak, is as untrusted as its readings are).",
         "Which bin's R applies: the paper takes the interval of the current reading; here the proposed filter "
         "takes the bin of its own predicted position, which keeps R independent of that reading's noise (a bin "
         "chosen by the noisy voltage weights readings whose noise pushed them into a quieter bin more, and "
@@ -265,7 +266,7 @@ def characterisation(writer: PageWriter, content: ReportContent) -> None:
     writer.figure(3.2, figures.bin_noise(sensor, table, found.table, content.study.r_bins_m2),
                   "Standard deviation per voltage bin (the paper's Fig. 3), true and calibrated with its "
                   "chi-square confidence interval; left in millivolts, right carried into centimetres, "
-                  "sigma_L = sigma_V / |dV/dL| at the bin's mean voltage, beside the conventional filter's "
+                  "sigma_L = sigma_V / |dV/dL| (its square averaged over the bin), beside the conventional filter's "
                   "single sqrt(R).")
     rows = tables.calibration_rows(sensor, table, found.table)
     writer.table(rows.headers, rows.rows, "Noise per voltage bin: the table's (true) std and the one "

@@ -79,7 +79,7 @@ def voltage_distance(sensor: SensorCurve, table: NoiseTable, demo: CalibrationDe
 
 def bin_noise(sensor: SensorCurve, table: NoiseTable, calibrated: NoiseTable, r_bins_m2: np.ndarray) -> Drawer:
     """The paper's Fig. 3: per-bin std with confidence intervals, in mV and in cm."""
-    scale = np.sqrt(r_bins_m2) / table.std_v  # m per V at each bin's mean voltage
+    scale = np.sqrt(r_bins_m2) / table.std_v  # m per V, the bin's rms over its span
     sigma_conv_cm = 100 * math.sqrt(pooled_r(sensor, table))
     centres = 0.5 * (table.edges_v[:-1] + table.edges_v[1:])
     level = f"{100 * calibrated.confidence:.0f} %"

@@ -195,12 +195,12 @@ def per_bin_rmse_rows(result: StudyResult, sensor: SensorCurve, table: NoiseTabl
 def calibration_rows(sensor: SensorCurve, table: NoiseTable, calibrated: NoiseTable) -> TableRows:
     """Assumed (true) against calibrated per-bin noise, in mV and in cm.
 
-    The cm figures carry each std through the *given* sensor curve's slope at the bin's
-    mean voltage (:func:`ikf.core.noise.bin_r`), so both columns share one conversion.
+    The cm figures carry each std through the *given* sensor curve's slope, averaged over
+    the bin (:func:`ikf.core.noise.bin_r`), so both columns share one conversion.
     """
     from ikf.core.noise import bin_r
 
-    scale = np.sqrt(bin_r(sensor, table)) / table.std_v  # m per V at each bin's mean voltage
+    scale = np.sqrt(bin_r(sensor, table)) / table.std_v  # m per V, the bin's rms over its span
     distances = bin_distances_cm(sensor, table)
     rows = []
     for b in range(table.n_bins):

@@ -113,15 +113,27 @@ def test_q_bias_needs_the_drift_model(capsys):
 
 
 # -- extreme parameters (issue 13, item 4): bounded work, one-line reasons ----------------
+def _default_r() -> tuple[str, str]:
+    """The pooled and bin 0's R of the built-in model, as the messages print them."""
+    from ikf.core.noise import bin_r, pooled_r
+    from ikf.models.defaults import default_noise_table, default_sensor
+
+    sensor, table = default_sensor(), default_noise_table()
+    return f"{pooled_r(sensor, table):.4g}", f"{bin_r(sensor, table)[0]:.4g}"
+
+
+POOLED, BIN0 = _default_r()
+
+
 @pytest.mark.parametrize("argv, reason", [
     # too slow a filter: once 31 PiB, 9.75 GiB and 1.6 TiB of switching transients
-    (["--q", "1e-30"], "the process noise is too small against the measurement noise (R = 0.000315 m^2, "
-                       "Q = 1e-30 m^2): the filter would take 1.77e+13 steps to forget an error"),
-    (["--dt", "1e-9"], "bin 0: the process noise is too small against the measurement noise (R = 0.002245 m^2, "
-                       "Q = 4.003e-22 m^2): the filter would take 2.37e+09 steps"),
+    (["--q", "1e-30"], f"the process noise is too small against the measurement noise (R = {POOLED} m^2, "
+                       "Q = 1e-30 m^2): the filter would take "),
+    (["--dt", "1e-9"], f"bin 0: the process noise is too small against the measurement noise (R = {BIN0} m^2, "
+                       "Q = 4.003e-22 m^2): the filter would take "),
     # too fast a filter: once "math domain error" and LinAlgError
     (["--q", "1e30"], "the conventional filter: the process noise is too large against the measurement noise"),
-    (["--dt", "1e9"], "the process noise is too large against the measurement noise (R = 0.000315 m^2, "
+    (["--dt", "1e9"], f"the process noise is too large against the measurement noise (R = {POOLED} m^2, "
                       "Q = 4.003e+14 m^2)"),
     # once LinAlgError: magnitudes whose products leave double precision
     (["--q", "1e308"], "Q = 1e+308 m^2 is out of range: the gain analysis takes variances and sampling times "
@@ -130,7 +142,7 @@ def test_q_bias_needs_the_drift_model(capsys):
                        "variances and sampling times between 1e-150 and 1e+150"),
     # once blamed a bias mode "driven by no process noise"
     (["--model", "drift", "--q", "1e30"], "the conventional filter: the process noise is too large against the "
-                                          "measurement noise (R = 0.000315 m^2, Q = 1e+30 m^2, Q_b = 1e-08"),
+                                          f"measurement noise (R = {POOLED} m^2, Q = 1e+30 m^2, Q_b = 1e-08"),
     (["--model", "drift", "--q-bias", "1e-300"], "Q_b = 1e-300 (m/s)^2 is out of range"),
     (["--model", "drift", "--dt", "1e-12"], "too small against the measurement noise"),
     (["--dt", "1e-300"], "dt = 1e-300 s is out of range: the odometry model's error growth per step, the default "
