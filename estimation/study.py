@@ -860,7 +860,8 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     ``drive_lag_s`` (``--drive-lag``) passes a commanded velocity through the drive's
     first-order lag before dead reckoning (:func:`~ikf.core.odometry.lagged_velocity`).
     """
-    check_units(log.x_ref_m, log.voltage_v, LogError)
+    # A linear ranger's readings are in its own unit (m, cm, counts): only a voltage is checked as one.
+    check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" else None, LogError)
     if drive_lag_s:
         log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag_s), log.voltage_v, log.x_ref_m,
                   log.r_true_m2)
