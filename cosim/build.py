@@ -30,12 +30,15 @@ from ikf.cosim.fmu_support import CONFIG_FILE
 HERE = Path(__file__).resolve().parent
 
 #: FMU kinds and their slave script (None: the native C cart).
-KINDS = {"estimator": "estimator_slave.py", "sensor": "sensor_slave.py", "odometry": "odometry_slave.py",
-         "rig": "rig_slave.py", "cart_c": None}
+KINDS = {"estimator": None, "estimator_py": "estimator_slave.py", "sensor": "sensor_slave.py",
+         "odometry": "odometry_slave.py", "rig": "rig_slave.py", "cart_c": None}
+#: FMI versions each kind can be built for.
+FMI_VERSIONS = {kind: (2, 3) if kind == "estimator" else (2,) for kind in KINDS}
 
 #: Build-time parameters each kind accepts through ``**params``.
 BUILD_PARAMS = {
     "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2"},
+    "estimator_py": {"q_m2", "r_m2", "x0_m", "p0_m2"},
     "sensor": set(),
     "odometry": {"noise_std_mps", "bias_mps", "scale_error"},
     "rig": set(),
@@ -45,18 +48,23 @@ _CAPABILITIES = dict(canGetAndSetFMUstate=True, canSerializeFMUstate=True,
                      canHandleVariableCommunicationStepSize=True)
 
 
-def build_fmu(kind: str, output_path, *, sensor=None, table=None, **params) -> Path:
+def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, **params) -> Path:
     """Build one FMU.
 
     Parameters
     ----------
-    kind : {"estimator", "sensor", "odometry", "rig", "cart_c"}
+    kind : {"estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c"}
+        ``estimator`` is the native C estimator (:mod:`ikf.cosim.native_build`: no Python
+        inside); ``estimator_py`` the same estimator as a Python FMU (the reference shell
+        around :mod:`ikf.core`, for hosts without a C compiler).
     output_path : path-like
         The ``.fmu`` file to write (its folder must exist).
     sensor : SensorCurve, optional
     table : NoiseTable, optional
         The sensor model built into the estimator and sensor FMUs; default: the built-in
         SHARP GP2Y0A02YK0F and its default noise table.
+    fmi : {2, 3}
+        FMI version (3 only for the native estimator).
     **params
         Build-time defaults: estimator ``q_m2`` (default: the odometry model's error
         growth on the paper's scenario), ``r_m2`` (default: the pooled R of the table),
@@ -84,9 +92,19 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, **params) -> P
         raise CosimError(f"{output}: an FMU file name must end in .fmu")
     if not output.parent.resolve().is_dir():
         raise CosimError(f"{output}: cannot write, folder {str(output.parent)!r} does not exist")
+    if fmi not in FMI_VERSIONS[kind]:
+        raise CosimError(f"the {kind} FMU is built for FMI {' or '.join(map(str, FMI_VERSIONS[kind]))}, not {fmi!r}")
     if kind == "cart_c":
         return _build_native_cart(output)
-    return _build_python(kind, output, _config(kind, sensor, table, params))
+    config = _config(kind, sensor, table, params)
+    if kind == "estimator":
+        from ikf.core.noise_table import NoiseTable
+        from ikf.core.sensor import SensorCurve
+        from ikf.cosim.native_build import build_native_estimator
+
+        return build_native_estimator(output, config, SensorCurve.from_dict(config["sensor"]),
+                                      NoiseTable.from_dict(config["noise_table"]), fmi)
+    return _build_python(kind, output, config)
 
 
 def _config(kind: str, sensor, table, params: dict) -> dict:
@@ -96,7 +114,7 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
     sensor = default_sensor() if sensor is None else sensor
     table = default_noise_table() if table is None else table
     config = {"kind": kind, "sensor": sensor.to_dict(), "noise_table": table.to_dict()}
-    if kind == "estimator":
+    if kind in ("estimator", "estimator_py"):
         from ikf.core.noise import pooled_r
         from ikf.estimation.study import default_q
         from ikf.models.rig import RigParams

@@ -323,6 +323,10 @@ class SensorCurve:
         lo, hi = np.zeros(v.shape), np.ones(v.shape)
         t = np.clip((v - y0) / (y1 - y0), 0.0, 1.0)
         h = self._u[index + 1] - self._u[index]
+        # Each reading stops where it converged (the others iterating on do not move it):
+        # a reading's distance does not depend on the readings inverted beside it, so a
+        # whole log and the estimator FMU's one reading per step give the same bits.
+        done = np.zeros(v.shape, dtype=bool)
         for _ in range(60):
             value, dv_du = _hermite(self._u, self._v, self._d, t, index)
             residual = value - v
@@ -333,8 +337,9 @@ class SensorCurve:
             inside = (newton > lo) & (newton < hi)
             t_next = np.where(inside, newton, 0.5 * (lo + hi))
             converged = np.abs(t_next - t) <= 1e-15
-            t = t_next
-            if converged.all():
+            t = np.where(done, t, t_next)
+            done |= converged
+            if done.all():
                 break
         u = self._u[index] + t * h
         return np.where(valid, 1.0 / u, np.nan)

@@ -1,0 +1,664 @@
+/*
+ * The ikf estimator as a native FMU (C99): FMI 2.0 co-simulation, or FMI 3.0
+ * co-simulation when compiled with -DIKF_FMI3, from this one source.
+ *
+ * Only the FMU shell is written here: the variables, the calling sequence, the FMU
+ * state and the log. The arithmetic of a filter cycle (the reading's inverse through
+ * the sensor curve, its bins, R, the screening, the update and the prediction) is
+ * ikf_generated.c, which CasADi generated from ikf.core.kalman and the sensor model
+ * (ikf.estimation.codegen); ikf_model.h (written by ikf.cosim.native_build) holds the
+ * value references, the start values and the build's constants.
+ *
+ * Timing is that of the Python estimator FMU (ikf.cosim.estimator_slave): at
+ * communication point t_k the outputs are one filter cycle on the current inputs
+ * (direct feedthrough from ir_voltage), and fmi*DoStep commits it: the dead-reckoned
+ * position moves by h * v_odo (accumulated as x0 + sum(h v), the sum
+ * ikf.core.odometry.dead_reckoning takes) and the prior becomes the prediction.
+ */
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifdef IKF_FMI3
+#include "fmi3Functions.h"
+#else
+#include "fmi2Functions.h"
+#endif
+
+#include "ikf_model.h"
+#include "ikf_generated.h"
+
+typedef enum { INSTANTIATED, INITIALIZATION, STEPPING, TERMINATED } Phase;
+static const char *PHASE_TEXT[] = {"before EnterInitializationMode", "in initialisation mode "
+                                   "(call ExitInitializationMode first)", "", "after Terminate"};
+
+#define N_UPDATE_OUT 12
+enum { U_STATUS, U_P_ADDED, U_RUN, U_R, U_ERR_POST, U_P_POST, U_GAIN, U_INNOVATION, U_S, U_OBSERVED, U_BIN,
+       U_DISTANCE };
+enum { O_PLAIN_DISTANCE, O_PLAIN_BIN, O_BRANCH_DISTANCE, O_BRANCH_BIN, O_NEAR, N_OBSERVE_OUT };
+
+/* Everything an FMU state holds: parameters, inputs, the calling-sequence state and the filter's. */
+typedef struct {
+    unsigned magic;
+    double real[IKF_N_REAL_IN];   /* inputs and real parameters, by value reference */
+    int integer[IKF_N_INT_IN];    /* noise_mode, accept */
+    double time;
+    Phase phase;
+    int started;
+    double x_start, travelled;    /* x_dr = x_start + travelled */
+    double err, p;                /* the prior of the current sample */
+    double run;                   /* consecutive gate rejections */
+    long long steps;
+} State;
+
+#define STATE_MAGIC 0x696b6631u
+
+typedef struct {
+    double edges_m[IKF_N_BINS + 1], mean_m[IKF_N_BINS], r_bins[IKF_N_BINS];
+    double rule_edges[IKF_N_BINS + 1], rule_r[IKF_N_BINS], lo, hi;
+} Config;
+
+typedef struct {
+    State state;
+    Config config;
+    int config_valid, n_problems;
+    int cycle_valid;
+    double x_dr, plain_bin, out[N_UPDATE_OUT];
+    char *name;
+    int logging;
+#ifdef IKF_FMI3
+    fmi3InstanceEnvironment env;
+    fmi3LogMessageCallback logger;
+#else
+    fmi2CallbackFunctions callbacks;
+#endif
+    /* work memory of the generated functions */
+    const double *arg[IKF_ARG];
+    double *res[IKF_RES];
+    long long iw[IKF_IW];
+    double w[IKF_WORK];
+} Instance;
+
+enum { LOG_OK, LOG_ERROR };
+
+static void log_message(Instance *inst, int error, const char *format, ...) {
+    char buffer[1024];
+    va_list args;
+    if (!error && !inst->logging) return;
+    va_start(args, format);
+    vsnprintf(buffer, sizeof buffer, format, args);
+    va_end(args);
+#ifdef IKF_FMI3
+    if (inst->logger)
+        inst->logger(inst->env, error ? fmi3Error : fmi3OK, error ? "logStatusError" : "logAll", buffer);
+#else
+    if (inst->callbacks.logger)
+        inst->callbacks.logger(inst->callbacks.componentEnvironment, inst->name, error ? fmi2Error : fmi2OK,
+                               error ? "logStatusError" : "logAll", "%s", buffer);
+#endif
+}
+
+static void set_start(State *s) {
+    static const double REAL_START[IKF_N_REAL_IN] = IKF_REAL_START;
+    static const int INT_START[IKF_N_INT_IN] = IKF_INT_START;
+    memset(s, 0, sizeof *s);
+    s->magic = STATE_MAGIC;
+    memcpy(s->real, REAL_START, sizeof REAL_START);
+    memcpy(s->integer, INT_START, sizeof INT_START);
+    s->phase = INSTANTIATED;
+    s->err = s->p = s->x_start = NAN;
+}
+
+static int work_fits(int (*work)(long long *, long long *, long long *, long long *)) {
+    long long n_arg, n_res, n_iw, n_w;
+    (void)work(&n_arg, &n_res, &n_iw, &n_w);
+    return n_arg <= IKF_ARG && n_res <= IKF_RES && n_iw <= IKF_IW && n_w <= IKF_WORK;
+}
+
+/* ---- the configuration: the bins as distances, each bin's R, the checks ------------------- */
+
+static int problem(Instance *inst, const char *format, ...) {
+    char buffer[768];
+    va_list args;
+    va_start(args, format);
+    vsnprintf(buffer, sizeof buffer, format, args);
+    va_end(args);
+    log_message(inst, LOG_ERROR, "%s: %s", inst->name, buffer);
+    return 1;
+}
+
+/* Check every parameter, log each problem (naming the parameter), return how many. */
+static int check_parameters(Instance *inst, int quiet) {
+    const State *s = &inst->state;
+    const double *r = s->real;
+    Config *c = &inst->config;
+    int n = 0, k;
+#define PROBLEM(...) (n += quiet ? 1 : problem(inst, __VA_ARGS__))
+    if (s->integer[IKF_INT_ACCEPT] != 0 && s->integer[IKF_INT_ACCEPT] != 1)
+        PROBLEM("parameter accept must be 0 (by the reading) or 1 (by the prediction), got %d",
+                s->integer[IKF_INT_ACCEPT]);
+    if (!(isfinite(r[IKF_VR_GATE]) && r[IKF_VR_GATE] >= 0))
+        PROBLEM("parameter gate must be finite and >= 0 (0 = off), got %.17g", r[IKF_VR_GATE]);
+    if (!(isfinite(r[IKF_VR_Q]) && r[IKF_VR_Q] > 0))
+        PROBLEM("parameter Q must be finite and > 0 m^2, got %.17g", r[IKF_VR_Q]);
+    if (!(isfinite(r[IKF_VR_R_CONST]) && r[IKF_VR_R_CONST] > 0))
+        PROBLEM("parameter R_const must be finite and > 0 m^2, got %.17g", r[IKF_VR_R_CONST]);
+    if (!(isfinite(r[IKF_VR_P0]) && r[IKF_VR_P0] > 0))
+        PROBLEM("parameter P0 must be finite and > 0 m^2, got %.17g", r[IKF_VR_P0]);
+    if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %.17g", r[IKF_VR_X0]);
+    if (!isfinite(r[IKF_VR_ERR0])) PROBLEM("parameter err0 must be finite m, got %.17g", r[IKF_VR_ERR0]);
+    if (s->integer[IKF_INT_NOISE_MODE] < 0 || s->integer[IKF_INT_NOISE_MODE] > 2)
+        PROBLEM("parameter noise_mode must be 0 (constant R), 1 (R of the predicted bin) or 2 (R of the "
+                "reading's bin), got %d", s->integer[IKF_INT_NOISE_MODE]);
+    {
+        int table_ok = 1;
+        const double *edges = r + IKF_VR_EDGES_V, *mean = r + IKF_VR_MEAN_V, *std = r + IKF_VR_STD_V;
+        for (k = 0; k <= IKF_N_BINS; k++) {
+            if (!isfinite(edges[k])) { PROBLEM("parameter edges_v[%d] must be finite V, got %.17g", k, edges[k]); table_ok = 0; }
+            else if (k > 0 && !(edges[k] > edges[k - 1])) {
+                PROBLEM("parameter edges_v[%d] = %.17g V must be above edges_v[%d] = %.17g V (the bin edges "
+                        "strictly increase)", k, edges[k], k - 1, edges[k - 1]);
+                table_ok = 0;
+            }
+        }
+        for (k = 0; k < IKF_N_BINS; k++) {
+            if (!isfinite(mean[k])) { PROBLEM("parameter mean_v[%d] must be finite V, got %.17g", k, mean[k]); table_ok = 0; }
+            if (!(isfinite(std[k]) && std[k] > 0)) {
+                PROBLEM("parameter std_v[%d] must be finite and > 0 V (a bin without noise cannot be weighed "
+                        "by a Kalman filter), got %.17g", k, std[k]);
+                table_ok = 0;
+            }
+        }
+        if (table_ok) {
+            inst->arg[0] = edges; inst->arg[1] = mean; inst->arg[2] = std;
+            inst->res[0] = c->edges_m; inst->res[1] = c->mean_m; inst->res[2] = c->r_bins;
+            inst->res[3] = c->rule_edges; inst->res[4] = c->rule_r; inst->res[5] = &c->lo; inst->res[6] = &c->hi;
+            if (ikf_configure(inst->arg, inst->res, inst->iw, inst->w, 0)) PROBLEM("the generated configure failed");
+            for (k = 0; k <= IKF_N_BINS; k++)
+                if (!isfinite(c->edges_m[k]))
+                    PROBLEM("parameter edges_v[%d] = %.17g V lies off the sensor curve's valid branch "
+                            "(%.6g-%.6g V): the noise table does not match the sensor", k, edges[k],
+                            IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
+            for (k = 0; k < IKF_N_BINS; k++)
+                if (!isfinite(c->mean_m[k]))
+                    PROBLEM("parameter mean_v[%d] = %.17g V lies off the sensor curve's valid branch "
+                            "(%.6g-%.6g V): the noise table does not match the sensor", k, mean[k],
+                            IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
+            if (n == 0 && s->integer[IKF_INT_NOISE_MODE] == 1)
+                for (k = 0; k < IKF_N_BINS; k++)
+                    if (!isfinite(c->r_bins[k])) {
+                        PROBLEM("parameter std_v[%d] = %.17g V gives bin %d an R that is not finite; noise_mode 1 "
+                                "needs a finite R in every bin", k, std[k], k);
+                        break;
+                    }
+        }
+    }
+#undef PROBLEM
+    return n;
+}
+
+static int configured(Instance *inst) {
+    if (!inst->config_valid) {
+        inst->n_problems = check_parameters(inst, 1);
+        inst->config_valid = 1;
+    }
+    return inst->n_problems == 0;
+}
+
+/* ---- one filter cycle on the current inputs (generated arithmetic) --------------------- */
+
+static void cycle(Instance *inst) {
+    State *s = &inst->state;
+    double obs[N_OBSERVE_OUT], err, p, x_dr, mode, accept;
+    int i;
+    if (inst->cycle_valid) return;
+    inst->cycle_valid = 1;
+    if (!configured(inst)) {
+        inst->x_dr = NAN; inst->plain_bin = -1;
+        for (i = 0; i < N_UPDATE_OUT; i++) inst->out[i] = NAN;
+        inst->out[U_STATUS] = 1; inst->out[U_OBSERVED] = 0; inst->out[U_BIN] = -1;
+        return;
+    }
+    if (s->started) { x_dr = s->x_start + s->travelled; err = s->err; p = s->p; }
+    else { x_dr = s->real[IKF_VR_X0]; err = s->real[IKF_VR_ERR0]; p = s->real[IKF_VR_P0]; }
+    inst->x_dr = x_dr;
+    inst->arg[0] = &s->real[IKF_VR_IR_VOLTAGE]; inst->arg[1] = s->real + IKF_VR_EDGES_V; inst->arg[2] = s->real + IKF_VR_STD_V;
+    for (i = 0; i < N_OBSERVE_OUT; i++) inst->res[i] = obs + i;
+    (void)ikf_observe(inst->arg, inst->res, inst->iw, inst->w, 0);
+    inst->plain_bin = obs[O_PLAIN_BIN];
+    mode = s->integer[IKF_INT_NOISE_MODE];
+    accept = s->integer[IKF_INT_ACCEPT];
+    {
+        const double *a[19];
+        a[0] = &err; a[1] = &p; a[2] = &x_dr; a[3] = &s->real[IKF_VR_IR_VOLTAGE];
+        a[4] = obs + O_PLAIN_DISTANCE; a[5] = obs + O_PLAIN_BIN; a[6] = obs + O_BRANCH_DISTANCE;
+        a[7] = obs + O_BRANCH_BIN; a[8] = obs + O_NEAR; a[9] = &mode; a[10] = &accept;
+        a[11] = &s->real[IKF_VR_R_CONST]; a[12] = &s->real[IKF_VR_GATE]; a[13] = &s->run;
+        a[14] = inst->config.r_bins; a[15] = inst->config.rule_edges; a[16] = inst->config.rule_r;
+        a[17] = &inst->config.lo; a[18] = &inst->config.hi;
+        for (i = 0; i < 19; i++) inst->arg[i] = a[i];
+        for (i = 0; i < N_UPDATE_OUT; i++) inst->res[i] = inst->out + i;
+        (void)ikf_update(inst->arg, inst->res, inst->iw, inst->w, 0);
+    }
+}
+
+static double output_real(Instance *inst, unsigned vr) {
+    cycle(inst);
+    switch (vr) {
+    case IKF_VR_X_HAT: return inst->x_dr - inst->out[U_ERR_POST];
+    case IKF_VR_ERR_HAT: return inst->out[U_ERR_POST];
+    case IKF_VR_P: return inst->out[U_P_POST];
+    case IKF_VR_K: return inst->out[U_GAIN];
+    case IKF_VR_INNOVATION: return inst->out[U_INNOVATION];
+    case IKF_VR_X_DR: return inst->x_dr;
+    case IKF_VR_IR_DISTANCE: return inst->out[U_DISTANCE];
+    default: return inst->out[U_R]; /* IKF_VR_R */
+    }
+}
+
+static int output_int(Instance *inst, unsigned vr) {
+    cycle(inst);
+    if (vr == IKF_VR_BIN) return (int)inst->out[U_BIN];
+    if (vr == IKF_VR_READING_BIN) return (int)inst->plain_bin;
+    return (int)inst->out[U_STATUS];
+}
+
+/* ---- the calling sequence, shared by both FMI versions --------------------------------- */
+
+static Instance *instantiate(const char *name, int logging) {
+    Instance *inst = (Instance *)calloc(1, sizeof(Instance));
+    if (!inst) return NULL;
+    inst->name = (char *)malloc(strlen(name ? name : "") + 1);
+    if (!inst->name) { free(inst); return NULL; }
+    strcpy(inst->name, name ? name : "");
+    inst->logging = logging;
+    set_start(&inst->state);
+    return inst;
+}
+
+static void free_instance(Instance *inst) {
+    if (!inst) return;
+    free(inst->name);
+    free(inst);
+}
+
+static void invalidate(Instance *inst, int parameters) {
+    inst->cycle_valid = 0;
+    if (parameters) inst->config_valid = 0;
+}
+
+static int exit_initialization(Instance *inst) {
+    State *s = &inst->state;
+    int n;
+    if (s->phase != INITIALIZATION) {
+        log_message(inst, LOG_ERROR, "%s: ExitInitializationMode %s is not allowed by the FMI calling sequence",
+                    inst->name, PHASE_TEXT[s->phase]);
+        return 0;
+    }
+    invalidate(inst, 1);
+    n = check_parameters(inst, 0);
+    if (n) return 0;
+    s->x_start = s->real[IKF_VR_X0];
+    s->travelled = 0.0;
+    s->err = s->real[IKF_VR_ERR0];
+    s->p = s->real[IKF_VR_P0];
+    s->run = 0;
+    s->steps = 0;
+    s->started = 1;
+    s->phase = STEPPING;
+    invalidate(inst, 1);
+    return 1;
+}
+
+static int do_step(Instance *inst, double t, double h) {
+    State *s = &inst->state;
+    double next[2];
+    if (s->phase != STEPPING) {
+        log_message(inst, LOG_ERROR, "%s: DoStep %s is not allowed by the FMI calling sequence", inst->name,
+                    PHASE_TEXT[s->phase]);
+        return 0;
+    }
+    if (!(fabs(t - s->time) <= fmax(1e-9 * fmax(fabs(t), fabs(s->time)), 1e-12))) {
+        log_message(inst, LOG_ERROR, "%s: DoStep at currentCommunicationPoint %.17g s, but the FMU is at t = "
+                    "%.17g s (each step must start where the last one ended)", inst->name, t, s->time);
+        return 0;
+    }
+    if (!(isfinite(h) && h > 0)) {
+        log_message(inst, LOG_ERROR, "%s: refuses the step size %.17g s at t = %.17g s: the communication step "
+                    "must be finite and > 0", inst->name, h, t);
+        return 0;
+    }
+    if (!configured(inst)) {
+        (void)check_parameters(inst, 0);
+        return 0;
+    }
+    cycle(inst);
+    inst->arg[0] = &inst->out[U_ERR_POST]; inst->arg[1] = &inst->out[U_P_POST]; inst->arg[2] = &s->real[IKF_VR_Q];
+    inst->res[0] = next; inst->res[1] = next + 1;
+    (void)ikf_predict(inst->arg, inst->res, inst->iw, inst->w, 0);
+    s->travelled += h * s->real[IKF_VR_V_ODO];  /* the paper's eq. (1), as dead_reckoning sums it */
+    s->err = next[0];
+    s->p = next[1];
+    s->run = inst->out[U_RUN];
+    s->steps++;
+    s->time = t + h;
+    invalidate(inst, 0);
+    return 1;
+}
+
+static int set_real(Instance *inst, unsigned vr, double value) {
+    State *s = &inst->state;
+    if (vr >= IKF_N_REAL_IN) {
+        log_message(inst, LOG_ERROR, "%s: variable %u is an output and cannot be set", inst->name, vr);
+        return 0;
+    }
+    if (s->phase == STEPPING && (vr == IKF_VR_X0 || vr == IKF_VR_P0 || vr == IKF_VR_ERR0)) {
+        log_message(inst, LOG_ERROR, "%s: parameter %s is fixed after initialisation", inst->name,
+                    vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : "err0");
+        return 0;
+    }
+    s->real[vr] = value;
+    invalidate(inst, vr > IKF_VR_IR_VOLTAGE);
+    return 1;
+}
+
+static int get_real(Instance *inst, unsigned vr, double *value) {
+    if (vr < IKF_N_REAL_IN) *value = inst->state.real[vr];
+    else if (vr < IKF_N_REAL) *value = output_real(inst, vr);
+    else if (vr == IKF_VR_TIME) *value = inst->state.time;
+    else return 0;
+    return 1;
+}
+
+static int set_int(Instance *inst, unsigned vr, int value) {
+    if (vr != IKF_VR_NOISE_MODE && vr != IKF_VR_ACCEPT) return 0;
+    inst->state.integer[vr - IKF_VR_NOISE_MODE] = value;
+    invalidate(inst, 1);
+    return 1;
+}
+
+static int get_int(Instance *inst, unsigned vr, int *value) {
+    if (vr == IKF_VR_NOISE_MODE || vr == IKF_VR_ACCEPT) *value = inst->state.integer[vr - IKF_VR_NOISE_MODE];
+    else if (vr == IKF_VR_BIN || vr == IKF_VR_READING_BIN || vr == IKF_VR_STATUS) *value = output_int(inst, vr);
+    else return 0;
+    return 1;
+}
+
+static int get_bool(Instance *inst, unsigned vr, int *value) {
+    if (vr != IKF_VR_OBSERVED) return 0;
+    cycle(inst);
+    *value = inst->out[U_OBSERVED] != 0;
+    return 1;
+}
+
+static int bad_reference(Instance *inst, const char *function, unsigned vr) {
+    log_message(inst, LOG_ERROR, "%s: %s: no variable with value reference %u of that type (or not settable)",
+                inst->name, function, vr);
+    return 0;
+}
+
+static void *get_state(Instance *inst) {
+    State *copy = (State *)malloc(sizeof(State));
+    if (copy) *copy = inst->state;
+    return copy;
+}
+
+static int set_state(Instance *inst, const void *state) {
+    const State *s = (const State *)state;
+    if (!s || s->magic != STATE_MAGIC) {
+        log_message(inst, LOG_ERROR, "%s: not a state of this FMU", inst->name);
+        return 0;
+    }
+    inst->state = *s;
+    invalidate(inst, 1);
+    return 1;
+}
+
+static void *deserialize(Instance *inst, const char *bytes, size_t size) {
+    State *copy;
+    if (size != sizeof(State) || ((const State *)(const void *)bytes)->magic != STATE_MAGIC) {
+        log_message(inst, LOG_ERROR, "%s: a serialized state of this FMU has %u bytes, got %u (or not ours)",
+                    inst->name, (unsigned)sizeof(State), (unsigned)size);
+        return NULL;
+    }
+    copy = (State *)malloc(sizeof(State));
+    if (copy) memcpy(copy, bytes, sizeof(State));
+    return copy;
+}
+
+static int generated_fits(void) {
+    return work_fits(ikf_observe_work) && work_fits(ikf_update_work) && work_fits(ikf_configure_work)
+        && work_fits(ikf_predict_work);
+}
+
+#ifndef IKF_FMI3
+/* ==== FMI 2.0 co-simulation ================================================================ */
+
+#define INST ((Instance *)c)
+#define STATUS(ok) ((ok) ? fmi2OK : fmi2Error)
+
+const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
+const char *fmi2GetVersion(void) { return fmi2Version; }
+
+fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t n, const fmi2String categories[]) {
+    (void)n; (void)categories;
+    INST->logging = loggingOn;
+    return fmi2OK;
+}
+
+fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String resources,
+                              const fmi2CallbackFunctions *functions, fmi2Boolean visible, fmi2Boolean loggingOn) {
+    Instance *inst;
+    (void)resources; (void)visible;
+    if (!functions || !functions->logger) return NULL;
+    if (type != fmi2CoSimulation) {
+        functions->logger(functions->componentEnvironment, name, fmi2Error, "logStatusError",
+                          "%s: this FMU supports co-simulation only", name);
+        return NULL;
+    }
+    if (!guid || strcmp(guid, IKF_GUID) != 0) {
+        functions->logger(functions->componentEnvironment, name, fmi2Error, "logStatusError",
+                          "%s: GUID %s does not match this FMU's %s", name, guid ? guid : "(null)", IKF_GUID);
+        return NULL;
+    }
+    if (!generated_fits()) {
+        functions->logger(functions->componentEnvironment, name, fmi2Error, "logStatusError",
+                          "%s: the generated code needs more work memory than the shell has", name);
+        return NULL;
+    }
+    inst = instantiate(name, loggingOn);
+    if (!inst) return NULL;
+    inst->callbacks = *functions;
+    return inst;
+}
+
+void fmi2FreeInstance(fmi2Component c) { free_instance(INST); }
+
+fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
+                               fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
+    (void)toleranceDefined; (void)tolerance; (void)stopTimeDefined; (void)stopTime;
+    if (INST->state.phase != INSTANTIATED) {
+        log_message(INST, LOG_ERROR, "%s: fmi2SetupExperiment is allowed only after fmi2Instantiate", INST->name);
+        return fmi2Error;
+    }
+    INST->state.time = startTime;
+    return fmi2OK;
+}
+
+fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
+    if (INST->state.phase != INSTANTIATED) {
+        log_message(INST, LOG_ERROR, "%s: fmi2EnterInitializationMode %s is not allowed", INST->name,
+                    PHASE_TEXT[INST->state.phase]);
+        return fmi2Error;
+    }
+    INST->state.phase = INITIALIZATION;
+    invalidate(INST, 1);
+    return fmi2OK;
+}
+
+fmi2Status fmi2ExitInitializationMode(fmi2Component c) { return STATUS(exit_initialization(INST)); }
+
+fmi2Status fmi2Terminate(fmi2Component c) {
+    INST->state.phase = TERMINATED;
+    return fmi2OK;
+}
+
+fmi2Status fmi2Reset(fmi2Component c) {
+    set_start(&INST->state);
+    invalidate(INST, 1);
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
+    size_t i;
+    for (i = 0; i < nvr; i++)
+        if (!get_real(INST, vr[i], &value[i])) return STATUS(bad_reference(INST, "fmi2GetReal", vr[i]));
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
+    size_t i;
+    for (i = 0; i < nvr; i++) {
+        int v;
+        if (!get_int(INST, vr[i], &v)) return STATUS(bad_reference(INST, "fmi2GetInteger", vr[i]));
+        value[i] = v;
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
+    size_t i;
+    for (i = 0; i < nvr; i++) {
+        int v;
+        if (!get_bool(INST, vr[i], &v)) return STATUS(bad_reference(INST, "fmi2GetBoolean", vr[i]));
+        value[i] = v;
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
+    (void)value;
+    return nvr ? STATUS(bad_reference(INST, "fmi2GetString", vr[0])) : fmi2OK;
+}
+
+fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
+    size_t i;
+    for (i = 0; i < nvr; i++)
+        if (!set_real(INST, vr[i], value[i])) return fmi2Error;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
+    size_t i;
+    for (i = 0; i < nvr; i++)
+        if (!set_int(INST, vr[i], value[i])) return STATUS(bad_reference(INST, "fmi2SetInteger", vr[i]));
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
+    (void)value;
+    return nvr ? STATUS(bad_reference(INST, "fmi2SetBoolean", vr[0])) : fmi2OK;
+}
+
+fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
+    (void)value;
+    return nvr ? STATUS(bad_reference(INST, "fmi2SetString", vr[0])) : fmi2OK;
+}
+
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    *FMUstate = get_state(INST);
+    return *FMUstate ? fmi2OK : fmi2Error;
+}
+
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) { return STATUS(set_state(INST, FMUstate)); }
+
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    (void)c;
+    if (FMUstate) { free(*FMUstate); *FMUstate = NULL; }
+    return fmi2OK;
+}
+
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
+    (void)c; (void)FMUstate;
+    *size = sizeof(State);
+    return fmi2OK;
+}
+
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte bytes[], size_t size) {
+    if (size != sizeof(State) || !FMUstate) {
+        log_message(INST, LOG_ERROR, "%s: a serialized state needs %u bytes", INST->name, (unsigned)sizeof(State));
+        return fmi2Error;
+    }
+    memcpy(bytes, FMUstate, sizeof(State));
+    return fmi2OK;
+}
+
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte bytes[], size_t size, fmi2FMUstate *FMUstate) {
+    *FMUstate = deserialize(INST, bytes, size);
+    return *FMUstate ? fmi2OK : fmi2Error;
+}
+
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
+                                        const fmi2ValueReference vKnown_ref[], size_t nKnown,
+                                        const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
+    (void)vUnknown_ref; (void)nUnknown; (void)vKnown_ref; (void)nKnown; (void)dvKnown; (void)dvUnknown;
+    log_message(INST, LOG_ERROR, "%s: directional derivatives are not provided", INST->name);
+    return fmi2Error;
+}
+
+fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                       const fmi2Integer order[], const fmi2Real value[]) {
+    (void)vr; (void)nvr; (void)order; (void)value;
+    log_message(INST, LOG_ERROR, "%s: input derivatives are not used", INST->name);
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                        const fmi2Integer order[], fmi2Real value[]) {
+    (void)vr; (void)nvr; (void)order; (void)value;
+    log_message(INST, LOG_ERROR, "%s: output derivatives are not provided", INST->name);
+    return fmi2Error;
+}
+
+fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
+                      fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
+    (void)noSetFMUStatePriorToCurrentPoint;
+    return STATUS(do_step(INST, currentCommunicationPoint, communicationStepSize));
+}
+
+fmi2Status fmi2CancelStep(fmi2Component c) {
+    log_message(INST, LOG_ERROR, "%s: fmi2CancelStep: steps are never asynchronous", INST->name);
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
+    (void)s; (void)value;
+    log_message(INST, LOG_ERROR, "%s: fmi2GetStatus: steps are never asynchronous", INST->name);
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
+    if (s == fmi2LastSuccessfulTime) { *value = INST->state.time; return fmi2OK; }
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
+    (void)c; (void)s; (void)value;
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
+    (void)c; (void)s; (void)value;
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
+    (void)c; (void)s; (void)value;
+    return fmi2Error;
+}
+
+#else
+#include "estimator_fmi3.inc"
+#endif

@@ -1,0 +1,308 @@
+"""Building the native estimator FMU: generated C, the hand-written shell, compiled here.
+
+:func:`build_native_estimator` writes an FMI 2.0 or FMI 3.0 co-simulation FMU with no
+Python inside: ``sources/`` holds the FMU shell (``native/estimator.c``, plus
+``native/estimator_fmi3.inc`` for FMI 3.0), the filter cycle CasADi generated from
+:mod:`ikf.core.kalman` and the sensor model (:func:`ikf.estimation.codegen.generate_estimator_c`)
+and ``ikf_model.h`` with the value references, start values and constants of this build
+(both written here, from :data:`variables` so the model description and the C agree);
+the linux64 binary is compiled with the system C compiler (``cc``), without
+floating-point contraction, so that it computes what the NumPy statement computes. FMI
+3.0's ``buildDescription.xml`` says how to compile the sources elsewhere.
+
+The variables, units, parameters, noise modes and outputs are those of the Python
+estimator FMU (:mod:`ikf.cosim.estimator_slave`); a bad parameter makes
+``ExitInitializationMode`` (or, for a tunable one set later, ``DoStep``) return Error with
+a log message naming it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import tempfile
+import uuid
+import zipfile
+from pathlib import Path
+from typing import NamedTuple
+from xml.sax.saxutils import quoteattr
+
+from ikf.core.errors import CosimError
+from ikf.core.kalman import DEFAULT_GATE
+from ikf.cosim.fmu_support import UNITS
+
+HERE = Path(__file__).resolve().parent
+MODEL_IDENTIFIER = "IkfEstimator"
+#: Compiler flags: C99, optimised, no fused multiply-add (the generated arithmetic must
+#: round as NumPy's does).
+CFLAGS = ("-std=c99", "-O2", "-fPIC", "-ffp-contract=off")
+#: Binary folder of this platform per FMI version.
+PLATFORM = {2: "linux64", 3: "x86_64-linux"}
+
+
+class Variable(NamedTuple):
+    """One variable of the estimator FMU (value references are unique across types)."""
+
+    name: str
+    kind: str  # "Real", "Integer", "Boolean"
+    causality: str
+    variability: str
+    unit: str | None
+    start: float | int | None
+    description: str
+    vr: int
+
+
+def variables(n_bins: int, config: dict) -> list[Variable]:
+    """The estimator's variables in value-reference order (the C shell's layout).
+
+    Reals first (inputs, parameters, the table's bins, outputs), then the integers, then
+    the Boolean ``observed``: ``ikf_model.h`` numbers them the same way.
+    """
+    table = config["noise_table"]
+    real = [("v_odo", "input", "continuous", "m/s", 0.0, "odometry velocity"),
+            ("ir_voltage", "input", "continuous", "V", 0.0, "IR sensor output voltage"),
+            ("Q", "parameter", "tunable", "m2", float(config["q_m2"]), "process noise variance per step (> 0)"),
+            ("R_const", "parameter", "tunable", "m2", float(config["r_m2"]),
+             "constant measurement noise variance (> 0)"),
+            ("gate", "parameter", "tunable", None, DEFAULT_GATE,
+             "innovation gate: chi-square threshold on the normalised innovation squared (0 = off)"),
+            ("x0", "parameter", "fixed", "m", float(config["x0_m"]),
+             "start of dead reckoning (distance from the sensor)"),
+            ("P0", "parameter", "fixed", "m2", float(config["p0_m2"]),
+             "prior variance of the error at the start (> 0)"),
+            ("err0", "parameter", "fixed", "m", 0.0, "prior error estimate at the start")]
+    for name, values, what in (("edges_v", table["edges_v"], "bin edge (strictly increasing)"),
+                               ("mean_v", table["mean_v"], "bin mean voltage"),
+                               ("std_v", table["std_v"], "bin voltage noise std (> 0)")):
+        real += [(f"{name}[{i}]", "parameter", "tunable", "V", float(v), f"{what} {i}") for i, v in enumerate(values)]
+    real += [("x_hat", "output", "discrete", "m", None, "corrected position x_dr - err_hat"),
+             ("err_hat", "output", "discrete", "m", None, "error estimate after the update"),
+             ("P", "output", "discrete", "m2", None, "error variance after the update"),
+             ("K", "output", "discrete", None, None, "Kalman gain (0 on a missed observation)"),
+             ("innovation", "output", "discrete", "m", None, "z - prior error (NaN if missed)"),
+             ("x_dr", "output", "discrete", "m", None, "dead-reckoned position"),
+             ("ir_distance", "output", "discrete", "m", None, "IR distance from the inverse curve (NaN if missed)"),
+             ("R", "output", "discrete", "m2", None, "measurement noise variance used (NaN if missed)")]
+    integer = [("noise_mode", "parameter", "tunable", None, 1,
+                "measurement noise: 0 constant R_const (conventional); 1 R of the predicted position's voltage bin "
+                "(proposed); 2 R of the reading's voltage bin (paper's literal rule)"),
+               ("accept", "parameter", "tunable", None, 1,
+                "0: use a reading that lies in the table's span (the paper's rule); 1: use the sensor when the "
+                "predicted position lies in the span, fold-back resolved by the prediction"),
+               ("bin", "output", "discrete", None, None, "active voltage bin (whose R was used), -1 if missed"),
+               ("reading_bin", "output", "discrete", None, None, "voltage bin of the reading, -1 if missed"),
+               ("status", "output", "discrete", None, None,
+                "0 used, 1 missed, 2 not observable by prediction, 3 off the branch while predicted inside, "
+                "4 fold-back resolved, 5 rejected by the gate")]
+    boolean = [("observed", "output", "discrete", None, None, "whether the reading was used")]
+    out, vr = [], 0
+    for kind, rows in (("Real", real), ("Integer", integer), ("Boolean", boolean)):
+        for row in rows:
+            out.append(Variable(row[0], kind, *row[1:], vr=vr))
+            vr += 1
+    return out
+
+
+def _c_name(name: str) -> str:
+    return name.split("[")[0].upper()
+
+
+def model_header(n_bins: int, config: dict, guid: str, functions: dict, sensor) -> str:
+    """``ikf_model.h``: the value references, start values and sizes the shell uses."""
+    var = variables(n_bins, config)
+    real = [v for v in var if v.kind == "Real"]
+    inputs = [v for v in real if v.causality != "output"]
+    ints = [v for v in var if v.kind == "Integer"]
+    lines = ["/* Written by ikf.cosim.native_build for one build of the estimator FMU. */",
+             "#ifndef IKF_MODEL_H", "#define IKF_MODEL_H", f"#define IKF_GUID \"{guid}\"",
+             f"#define IKF_N_BINS {n_bins}", f"#define IKF_N_REAL_IN {len(inputs)}", f"#define IKF_N_REAL {len(real)}",
+             f"#define IKF_N_INT_IN {sum(v.causality != 'output' for v in ints)}"]
+    seen = set()
+    for v in var:
+        c = _c_name(v.name)
+        if c not in seen:  # arrays: the first element's reference
+            seen.add(c)
+            lines.append(f"#define IKF_VR_{c} {v.vr}")
+    lines.append(f"#define IKF_VR_TIME {len(var)}")
+    lines += ["#define IKF_INT_NOISE_MODE 0", "#define IKF_INT_ACCEPT 1",
+              "#define IKF_REAL_START {" + ", ".join(repr(float(v.start)) for v in inputs) + "}",
+              "#define IKF_INT_START {" + ", ".join(str(int(v.start)) for v in ints if v.causality != "output") + "}"]
+    v_lo, v_hi = sensor.voltage_span_v
+    lines += [f"#define IKF_V_BRANCH_LO {v_lo!r}", f"#define IKF_V_BRANCH_HI {v_hi!r}"]
+    sizes = {"ARG": max(f.sz_arg() for f in functions.values()), "RES": max(f.sz_res() for f in functions.values()),
+             "IW": max(1, max(f.sz_iw() for f in functions.values())),
+             "WORK": max(1, max(f.sz_w() for f in functions.values()))}
+    lines += [f"#define IKF_{k} {v}" for k, v in sizes.items()] + ["#endif", ""]
+    return "\n".join(lines)
+
+
+def _attributes(**items) -> str:
+    return " ".join(f"{k}={quoteattr(str(v))}" for k, v in items.items() if v is not None)
+
+
+def _start(v: Variable, fmi: int) -> str | None:
+    if v.start is None:
+        return None
+    if v.kind == "Boolean":
+        return "true" if v.start else "false"
+    return repr(float(v.start)) if v.kind == "Real" else str(int(v.start))
+
+
+def model_description(n_bins: int, config: dict, guid: str, fmi: int, sources: list[str]) -> str:
+    """The modelDescription.xml of the estimator FMU for FMI ``fmi`` (2 or 3)."""
+    var = variables(n_bins, config)
+    units = sorted({v.unit for v in var if v.unit} | ({"s"} if fmi == 3 else set()))
+    index = {v.name: i for i, v in enumerate(var, start=1)}
+    common = dict(modelName=MODEL_IDENTIFIER, description="Indirect (error-state) Kalman filter for an IR range "
+                  "sensor plus odometry, with constant or voltage-binned measurement noise (native C, generated by "
+                  "CasADi from ikf's filter)", author="ikf developers",
+                  generationTool="ikf cosim.native_build (CasADi-generated C, compiled with the system compiler)",
+                  variableNamingConvention="structured")
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>']
+    feed = " ".join(str(index["ir_voltage"]) if fmi == 2 else str(var[index["ir_voltage"] - 1].vr) for _ in [0])
+    if fmi == 2:
+        lines.append(f"<fmiModelDescription {_attributes(fmiVersion='2.0', guid=guid, **common)} "
+                     "numberOfEventIndicators=\"0\">")
+        lines.append(f"  <CoSimulation {_attributes(modelIdentifier=MODEL_IDENTIFIER)} needsExecutionTool=\"false\" "
+                     "canHandleVariableCommunicationStepSize=\"true\" canInterpolateInputs=\"false\" "
+                     "maxOutputDerivativeOrder=\"0\" canRunAsynchronuously=\"false\" "
+                     "canBeInstantiatedOnlyOncePerProcess=\"false\" canNotUseMemoryManagementFunctions=\"true\" "
+                     "canGetAndSetFMUstate=\"true\" canSerializeFMUstate=\"true\" "
+                     "providesDirectionalDerivative=\"false\">")
+        lines.append("    <SourceFiles>")
+        lines += [f"      <File name={quoteattr(s)}/>" for s in sources if s.endswith(".c")]
+        lines += ["    </SourceFiles>", "  </CoSimulation>"]
+        lines.append("  <UnitDefinitions>")
+        for u in units:
+            base = " ".join(f'{k}="{e}"' for k, e in UNITS[u].items())
+            lines.append(f"    <Unit name={quoteattr(u)}><BaseUnit {base}/></Unit>")
+        lines += ["  </UnitDefinitions>", "  <LogCategories>",
+                  '    <Category name="logStatusError" description="Log messages with fmi2Error status."/>',
+                  '    <Category name="logAll" description="Every other log message."/>', "  </LogCategories>",
+                  '  <DefaultExperiment startTime="0" stepSize="0.01"/>', "  <ModelVariables>"]
+        for v in var:
+            initial = "calculated" if v.causality == "output" else "exact" if v.causality == "parameter" else None
+            head = _attributes(name=v.name, valueReference=v.vr, description=v.description, causality=v.causality,
+                               variability=v.variability, initial=initial)
+            lines.append(f"    <ScalarVariable {head}><{v.kind} {_attributes(unit=v.unit, start=_start(v, 2))}/>"
+                         "</ScalarVariable>")
+        lines += ["  </ModelVariables>", "  <ModelStructure>", "    <Outputs>"]
+        outputs = [v for v in var if v.causality == "output"]
+        for v in outputs:
+            lines.append(f'      <Unknown index="{index[v.name]}" dependencies="{"" if v.name == "x_dr" else feed}"/>')
+        lines += ["    </Outputs>", "    <InitialUnknowns>"]
+        lines += [f'      <Unknown index="{index[v.name]}"/>' for v in outputs]
+        lines += ["    </InitialUnknowns>", "  </ModelStructure>", "</fmiModelDescription>", ""]
+        return "\n".join(lines)
+    token = "{" + guid.strip("{}") + "}"
+    lines.append(f"<fmiModelDescription {_attributes(fmiVersion='3.0', instantiationToken=token, **common)}>")
+    lines.append(f"  <CoSimulation {_attributes(modelIdentifier=MODEL_IDENTIFIER)} "
+                 "canHandleVariableCommunicationStepSize=\"true\" canGetAndSetFMUState=\"true\" "
+                 "canSerializeFMUState=\"true\" providesIntermediateUpdate=\"false\" "
+                 "hasEventMode=\"false\" canReturnEarlyAfterIntermediateUpdate=\"false\"/>")
+    lines.append("  <UnitDefinitions>")
+    for u in units:
+        base = " ".join(f'{k}="{e}"' for k, e in UNITS[u].items())
+        lines.append(f"    <Unit name={quoteattr(u)}><BaseUnit {base}/></Unit>")
+    lines += ["  </UnitDefinitions>", "  <LogCategories>",
+              '    <Category name="logStatusError" description="Log messages with fmi3Error status."/>',
+              '    <Category name="logAll" description="Every other log message."/>', "  </LogCategories>",
+              '  <DefaultExperiment startTime="0" stepSize="0.01"/>', "  <ModelVariables>"]
+    tag = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean"}
+    lines.append(f'    <Float64 name="time" valueReference="{len(var)}" causality="independent" '
+                 'variability="continuous" unit="s" description="simulation time"/>')
+    for v in var:
+        initial = "calculated" if v.causality == "output" else "exact" if v.causality == "parameter" else None
+        lines.append(f"    <{tag[v.kind]} " + _attributes(
+            name=v.name, valueReference=v.vr, description=v.description, causality=v.causality,
+            variability=v.variability, initial=initial, unit=v.unit, start=_start(v, 3)) + "/>")
+    lines += ["  </ModelVariables>", "  <ModelStructure>"]
+    outputs = [v for v in var if v.causality == "output"]
+    for v in outputs:
+        deps = "" if v.name == "x_dr" else feed
+        lines.append(f'    <Output valueReference="{v.vr}" dependencies="{deps}"/>')
+    for v in outputs:
+        lines.append(f'    <InitialUnknown valueReference="{v.vr}"/>')
+    lines += ["  </ModelStructure>", "</fmiModelDescription>", ""]
+    return "\n".join(lines)
+
+
+def build_description(sources: list[str]) -> str:
+    """FMI 3.0's ``sources/buildDescription.xml``: compile every .c file with these defines."""
+    files = "\n".join(f"      <SourceFile name={quoteattr(s)}/>" for s in sources if s.endswith(".c"))
+    return ('<?xml version="1.0" encoding="UTF-8"?>\n<fmiBuildDescription fmiVersion="3.0">\n'
+            f'  <BuildConfiguration modelIdentifier="{MODEL_IDENTIFIER}" '
+            'description="C99; link with the math library (-lm); no floating-point contraction (-ffp-contract=off)">\n'
+            f'    <SourceFileSet language="C99" compiler="cc" compilerOptions="-O2 -ffp-contract=off">\n{files}\n'
+            '      <PreprocessorDefinition name="IKF_FMI3"/>\n'
+            '    </SourceFileSet>\n    <Library name="m"/>\n  </BuildConfiguration>\n</fmiBuildDescription>\n')
+
+
+def _headers() -> Path:
+    import fmpy
+
+    return Path(fmpy.__file__).resolve().parent / "c-code"
+
+
+def build_native_estimator(output: Path, config: dict, sensor, table, fmi: int = 2) -> Path:
+    """Write the native estimator FMU (FMI ``fmi``: 2 or 3) to ``output``.
+
+    Parameters
+    ----------
+    output : Path
+    config : dict
+        What the build fixed (``ikf.cosim.build``'s configuration: ``q_m2``, ``r_m2``,
+        ``x0_m``, ``p0_m2``, ``noise_table``).
+    sensor : SensorCurve
+    table : NoiseTable
+    fmi : {2, 3}
+
+    Raises
+    ------
+    CosimError
+        If there is no C compiler or the compilation fails (with the compiler's message).
+    """
+    from ikf.estimation.codegen import generate_estimator_c
+
+    if fmi not in (2, 3):
+        raise CosimError(f"the native estimator FMU is built for FMI 2 or 3, not {fmi!r}")
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise CosimError("building the native estimator FMU needs a C compiler (cc or gcc) on the PATH")
+    with tempfile.TemporaryDirectory(prefix="ikf_native_") as tmp:
+        root = Path(tmp) / "fmu"
+        src = root / "sources"
+        src.mkdir(parents=True)
+        generated = generate_estimator_c(src, sensor, table.n_bins)
+        shutil.copy2(HERE / "native" / "estimator.c", src / "estimator.c")
+        if fmi == 3:
+            shutil.copy2(HERE / "native" / "estimator_fmi3.inc", src / "estimator_fmi3.inc")
+        digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
+        for path in sorted(src.iterdir()):
+            digest.update(path.name.encode() + path.read_bytes())
+        digest.update(str(fmi).encode())
+        guid = "{" + str(uuid.UUID(bytes=digest.digest()[:16], version=5)) + "}"
+        (src / "ikf_model.h").write_text(model_header(table.n_bins, config, guid, generated.functions, sensor),
+                                         encoding="utf-8")
+        sources = sorted(p.name for p in src.iterdir())
+        (root / "modelDescription.xml").write_text(model_description(table.n_bins, config, guid, fmi, sources),
+                                                   encoding="utf-8")
+        if fmi == 3:
+            (src / "buildDescription.xml").write_text(build_description(sources), encoding="utf-8")
+        binary = root / "binaries" / PLATFORM[fmi] / f"{MODEL_IDENTIFIER}.so"
+        binary.parent.mkdir(parents=True)
+        command = [cc, *CFLAGS, "-shared", *(["-DIKF_FMI3"] if fmi == 3 else []), f"-I{_headers()}", f"-I{src}",
+                   str(src / "estimator.c"), str(src / "ikf_generated.c"), "-o", str(binary), "-lm"]
+        try:
+            subprocess.run(command, check=True, capture_output=True, text=True)
+        except subprocess.CalledProcessError as exc:
+            tail = " | ".join(line for line in exc.stderr.strip().splitlines()[-5:])
+            raise CosimError(f"compiling the native estimator FMU failed: {tail}") from None
+        with zipfile.ZipFile(output, "w", zipfile.ZIP_DEFLATED) as archive:
+            for path in sorted(root.rglob("*")):
+                if path.is_file():
+                    archive.write(path, path.relative_to(root).as_posix())
+    return output
