@@ -15,7 +15,9 @@ from fmpy.fmi2 import FMU2Slave
 
 from ikf.cosim.fmi import fmi_callbacks
 
-KINDS = ("estimator", "sensor", "odometry", "rig", "cart_c")
+KINDS = ("estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c")
+#: The builds the tests share: a kind, or a kind built for FMI 3.0.
+BUILDS = {**{kind: (kind, {}) for kind in KINDS}, "estimator_fmi3": ("estimator", {"fmi": 3})}
 
 
 def session_value(tmp_path_factory, name: str, compute):
@@ -56,11 +58,11 @@ def built_fmus(tmp_path_factory) -> dict:
     built = {}
     with open(folder / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        for kind in KINDS:
+        for kind, (build_kind, options) in BUILDS.items():
             path = folder / f"{kind}.fmu"
             if not path.exists():
                 partial = path.with_suffix(".partial.fmu")
-                build_fmu(kind, partial)
+                build_fmu(build_kind, partial, **options)
                 partial.replace(path)  # atomic: a reader never sees half an FMU
             built[kind] = path
     return built

@@ -78,7 +78,7 @@ def test_every_fmu_passes_fmpy_validate_with_a_complete_model_description(fmus, 
 
 
 def test_estimator_interface_names_units_and_feedthrough(fmus):
-    md = read_model_description(str(fmus["estimator"]))
+    md = read_model_description(str(fmus["estimator_py"]))
     v = {x.name: x for x in md.modelVariables}
     assert {"v_odo", "ir_voltage"} == {n for n, x in v.items() if x.causality == "input"}
     for name in OUTPUTS:
@@ -135,7 +135,7 @@ def test_estimator_fmu_equals_the_in_process_filter(fmus, log, mode):
     # The FMU's defaults (accept 1, gate 9) are the in-process defaults of run and simulate.
     oracle = estimate(log, observations, models[mode], q, scenario.start_m, 0.01 ** 2, gate=DEFAULT_GATE,
                       branch=branch_readings(log.voltage_v, sensor, table))
-    out = run_estimator(fmus["estimator"], log, noise_mode=mode, x0=scenario.start_m)
+    out = run_estimator(fmus["estimator_py"], log, noise_mode=mode, x0=scenario.start_m)
     np.testing.assert_array_equal(out["status"], oracle.result.status)
     assert not oracle.result.observed.all() and oracle.result.observed.any()
     assert_fmu_equals(out, oracle, observations, models[mode], table.n_bins)
@@ -157,7 +157,7 @@ def test_a_bin_with_infinite_r_is_a_missed_reading_as_in_process(fmus, log):
         assert np.isinf(model.r_bins[k])
         q = default_q(RigParams(sensor, table), PaperScenario())
         oracle = estimate(log, observations, model, q, scenario.start_m, 0.01 ** 2)
-        out = run_estimator(fmus["estimator"], log, noise_mode=2, x0=scenario.start_m, accept=0, gate=0.0,
+        out = run_estimator(fmus["estimator_py"], log, noise_mode=2, x0=scenario.start_m, accept=0, gate=0.0,
                             **{f"std_v[{k}]": 1e200})
     in_bin = observations.bin == k
     assert in_bin.any() and not oracle.result.observed[in_bin].any()
@@ -166,7 +166,7 @@ def test_a_bin_with_infinite_r_is_a_missed_reading_as_in_process(fmus, log):
     # The prediction rule needs every bin's R: the in-process filter and the FMU both refuse.
     with np.errstate(over="ignore"), pytest.raises(IkfError, match="R per bin"):
         estimate(log, observations, BinnedR.from_table(sensor, wild), q, scenario.start_m, 0.01 ** 2)
-    unit = Harness(fmus["estimator"], "est")
+    unit = Harness(fmus["estimator_py"], "est")
     with np.errstate(over="ignore"):
         unit.start(noise_mode=1, **{f"std_v[{k}]": 1e200})
     assert any(f"parameter std_v[{k}]" in m and "not finite" in m for status, m in unit.messages if status == 3)
@@ -177,7 +177,7 @@ def test_a_bin_with_infinite_r_is_a_missed_reading_as_in_process(fmus, log):
 
 def test_state_get_set_and_serialize_restore_error_covariance_and_dead_reckoning(fmus, log):
     log, scenario = log
-    path = fmus["estimator"]
+    path = fmus["estimator_py"]
     unit = Harness(path, "a").start(x0=scenario.start_m)
 
     def advance(h, k0, k1):
@@ -209,7 +209,7 @@ def test_state_get_set_and_serialize_restore_error_covariance_and_dead_reckoning
 
 def test_reset_restores_the_start_state(fmus, log):
     log, scenario = log
-    unit = Harness(fmus["estimator"], "a").start(x0=0.9, Q=1e-6)
+    unit = Harness(fmus["estimator_py"], "a").start(x0=0.9, Q=1e-6)
     for k in range(20):
         unit.set("v_odo", 0.1)
         unit.set("ir_voltage", float(log.voltage_v[k]))
@@ -223,7 +223,7 @@ def test_reset_restores_the_start_state(fmus, log):
     assert unit.get("ir_voltage") == 0.0 and not unit.get("observed")
     assert (unit.get("err_hat"), unit.get("P"), unit.get("K")) == (0.0, 0.01 ** 2, 0.0)
     # And with a reading, the same cycle as a fresh instance's.
-    fresh = Harness(fmus["estimator"], "fresh").start()
+    fresh = Harness(fmus["estimator_py"], "fresh").start()
     for h in (unit, fresh):
         h.set("v_odo", float(log.v_odo_mps[0]))
         h.set("ir_voltage", float(log.voltage_v[0]))
@@ -236,9 +236,9 @@ def test_reset_restores_the_start_state(fmus, log):
 
 def test_two_instances_in_one_process_are_independent(fmus, log):
     log, scenario = log
-    alone = run_estimator(fmus["estimator"], log, steps=40, x0=scenario.start_m)
-    a = Harness(fmus["estimator"], "a").start(x0=scenario.start_m)
-    b = Harness(fmus["estimator"], "b").start(x0=0.5, noise_mode=0, Q=1e-4)
+    alone = run_estimator(fmus["estimator_py"], log, steps=40, x0=scenario.start_m)
+    a = Harness(fmus["estimator_py"], "a").start(x0=scenario.start_m)
+    b = Harness(fmus["estimator_py"], "b").start(x0=0.5, noise_mode=0, Q=1e-4)
     xs = []
     for k in range(40):
         for unit, shift in ((a, 0.0), (b, 0.3)):
@@ -259,7 +259,7 @@ def test_two_instances_in_one_process_are_independent(fmus, log):
     ("noise_mode", 7, "parameter noise_mode must be"),
 ])
 def test_a_bad_parameter_is_logged_by_name_and_refuses_the_step_without_crashing(fmus, name, value, message):
-    unit = Harness(fmus["estimator"], "est")
+    unit = Harness(fmus["estimator_py"], "est")
     unit.start(**{name: value})
     errors = [m for status, m in unit.messages if status == 3]
     assert any(__import__("re").search(message, m) for m in errors), unit.messages

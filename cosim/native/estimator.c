@@ -30,9 +30,15 @@
 #include "ikf_model.h"
 #include "ikf_generated.h"
 
+#ifdef IKF_FMI3
+#define FMI "fmi3"
+#else
+#define FMI "fmi2"
+#endif
+
 typedef enum { INSTANTIATED, INITIALIZATION, STEPPING, TERMINATED } Phase;
-static const char *PHASE_TEXT[] = {"before EnterInitializationMode", "in initialisation mode "
-                                   "(call ExitInitializationMode first)", "", "after Terminate"};
+static const char *PHASE_TEXT[] = {"before " FMI "EnterInitializationMode", "in initialisation mode "
+                                   "(call " FMI "ExitInitializationMode first)", "", "after " FMI "Terminate"};
 
 #define N_UPDATE_OUT 12
 enum { U_STATUS, U_P_ADDED, U_RUN, U_R, U_ERR_POST, U_P_POST, U_GAIN, U_INNOVATION, U_S, U_OBSERVED, U_BIN,
@@ -68,6 +74,8 @@ typedef struct {
     double x_dr, plain_bin, out[N_UPDATE_OUT];
     char *name;
     int logging;
+    char numbers[8][32];
+    int next_number;
 #ifdef IKF_FMI3
     fmi3InstanceEnvironment env;
     fmi3LogMessageCallback logger;
@@ -82,6 +90,18 @@ typedef struct {
 } Instance;
 
 enum { LOG_OK, LOG_ERROR };
+
+/* The shortest "%g" form of x that reads back as x (what Python's repr shows), in one of
+ * the instance's rotating buffers (a message may show several numbers). */
+static const char *num(Instance *inst, double x) {
+    char *buffer = inst->numbers[inst->next_number++ % 8];
+    int digits;
+    for (digits = 1; digits <= 17; digits++) {
+        snprintf(buffer, 32, "%.*g", digits, x);
+        if (!isfinite(x) || strtod(buffer, NULL) == x) break;
+    }
+    return buffer;
+}
 
 static void log_message(Instance *inst, int error, const char *format, ...) {
     char buffer[1024];
@@ -140,15 +160,15 @@ static int check_parameters(Instance *inst, int quiet) {
         PROBLEM("parameter accept must be 0 (by the reading) or 1 (by the prediction), got %d",
                 s->integer[IKF_INT_ACCEPT]);
     if (!(isfinite(r[IKF_VR_GATE]) && r[IKF_VR_GATE] >= 0))
-        PROBLEM("parameter gate must be finite and >= 0 (0 = off), got %.17g", r[IKF_VR_GATE]);
+        PROBLEM("parameter gate must be finite and >= 0 (0 = off), got %s", num(inst, r[IKF_VR_GATE]));
     if (!(isfinite(r[IKF_VR_Q]) && r[IKF_VR_Q] > 0))
-        PROBLEM("parameter Q must be finite and > 0 m^2, got %.17g", r[IKF_VR_Q]);
+        PROBLEM("parameter Q must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_Q]));
     if (!(isfinite(r[IKF_VR_R_CONST]) && r[IKF_VR_R_CONST] > 0))
-        PROBLEM("parameter R_const must be finite and > 0 m^2, got %.17g", r[IKF_VR_R_CONST]);
+        PROBLEM("parameter R_const must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_R_CONST]));
     if (!(isfinite(r[IKF_VR_P0]) && r[IKF_VR_P0] > 0))
-        PROBLEM("parameter P0 must be finite and > 0 m^2, got %.17g", r[IKF_VR_P0]);
-    if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %.17g", r[IKF_VR_X0]);
-    if (!isfinite(r[IKF_VR_ERR0])) PROBLEM("parameter err0 must be finite m, got %.17g", r[IKF_VR_ERR0]);
+        PROBLEM("parameter P0 must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_P0]));
+    if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %s", num(inst, r[IKF_VR_X0]));
+    if (!isfinite(r[IKF_VR_ERR0])) PROBLEM("parameter err0 must be finite m, got %s", num(inst, r[IKF_VR_ERR0]));
     if (s->integer[IKF_INT_NOISE_MODE] < 0 || s->integer[IKF_INT_NOISE_MODE] > 2)
         PROBLEM("parameter noise_mode must be 0 (constant R), 1 (R of the predicted bin) or 2 (R of the "
                 "reading's bin), got %d", s->integer[IKF_INT_NOISE_MODE]);
@@ -156,18 +176,18 @@ static int check_parameters(Instance *inst, int quiet) {
         int table_ok = 1;
         const double *edges = r + IKF_VR_EDGES_V, *mean = r + IKF_VR_MEAN_V, *std = r + IKF_VR_STD_V;
         for (k = 0; k <= IKF_N_BINS; k++) {
-            if (!isfinite(edges[k])) { PROBLEM("parameter edges_v[%d] must be finite V, got %.17g", k, edges[k]); table_ok = 0; }
+            if (!isfinite(edges[k])) { PROBLEM("parameter edges_v[%d] must be finite V, got %s", k, num(inst, edges[k])); table_ok = 0; }
             else if (k > 0 && !(edges[k] > edges[k - 1])) {
-                PROBLEM("parameter edges_v[%d] = %.17g V must be above edges_v[%d] = %.17g V (the bin edges "
-                        "strictly increase)", k, edges[k], k - 1, edges[k - 1]);
+                PROBLEM("parameter edges_v[%d] = %s V must be above edges_v[%d] = %s V (the bin edges "
+                        "strictly increase)", k, num(inst, edges[k]), k - 1, num(inst, edges[k - 1]));
                 table_ok = 0;
             }
         }
         for (k = 0; k < IKF_N_BINS; k++) {
-            if (!isfinite(mean[k])) { PROBLEM("parameter mean_v[%d] must be finite V, got %.17g", k, mean[k]); table_ok = 0; }
+            if (!isfinite(mean[k])) { PROBLEM("parameter mean_v[%d] must be finite V, got %s", k, num(inst, mean[k])); table_ok = 0; }
             if (!(isfinite(std[k]) && std[k] > 0)) {
                 PROBLEM("parameter std_v[%d] must be finite and > 0 V (a bin without noise cannot be weighed "
-                        "by a Kalman filter), got %.17g", k, std[k]);
+                        "by a Kalman filter), got %s", k, num(inst, std[k]));
                 table_ok = 0;
             }
         }
@@ -178,19 +198,17 @@ static int check_parameters(Instance *inst, int quiet) {
             if (ikf_configure(inst->arg, inst->res, inst->iw, inst->w, 0)) PROBLEM("the generated configure failed");
             for (k = 0; k <= IKF_N_BINS; k++)
                 if (!isfinite(c->edges_m[k]))
-                    PROBLEM("parameter edges_v[%d] = %.17g V lies off the sensor curve's valid branch "
-                            "(%.6g-%.6g V): the noise table does not match the sensor", k, edges[k],
-                            IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
+                    PROBLEM("parameter edges_v[%d] = %s V lies off the sensor curve's valid branch "
+                            "(%.6g-%.6g V): the noise table does not match the sensor", k, num(inst, edges[k]), IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
             for (k = 0; k < IKF_N_BINS; k++)
                 if (!isfinite(c->mean_m[k]))
-                    PROBLEM("parameter mean_v[%d] = %.17g V lies off the sensor curve's valid branch "
-                            "(%.6g-%.6g V): the noise table does not match the sensor", k, mean[k],
-                            IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
+                    PROBLEM("parameter mean_v[%d] = %s V lies off the sensor curve's valid branch "
+                            "(%.6g-%.6g V): the noise table does not match the sensor", k, num(inst, mean[k]), IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
             if (n == 0 && s->integer[IKF_INT_NOISE_MODE] == 1)
                 for (k = 0; k < IKF_N_BINS; k++)
                     if (!isfinite(c->r_bins[k])) {
-                        PROBLEM("parameter std_v[%d] = %.17g V gives bin %d an R that is not finite; noise_mode 1 "
-                                "needs a finite R in every bin", k, std[k], k);
+                        PROBLEM("parameter std_v[%d] = %s V gives bin %d an R that is not finite; noise_mode 1 "
+                                "needs a finite R in every bin", k, num(inst, std[k]), k);
                         break;
                     }
         }
@@ -293,7 +311,7 @@ static int exit_initialization(Instance *inst) {
     State *s = &inst->state;
     int n;
     if (s->phase != INITIALIZATION) {
-        log_message(inst, LOG_ERROR, "%s: ExitInitializationMode %s is not allowed by the FMI calling sequence",
+        log_message(inst, LOG_ERROR, "%s: " FMI "ExitInitializationMode %s is not allowed by the FMI calling sequence",
                     inst->name, PHASE_TEXT[s->phase]);
         return 0;
     }
@@ -316,18 +334,18 @@ static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
     double next[2];
     if (s->phase != STEPPING) {
-        log_message(inst, LOG_ERROR, "%s: DoStep %s is not allowed by the FMI calling sequence", inst->name,
+        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep %s is not allowed by the FMI calling sequence", inst->name,
                     PHASE_TEXT[s->phase]);
         return 0;
     }
     if (!(fabs(t - s->time) <= fmax(1e-9 * fmax(fabs(t), fabs(s->time)), 1e-12))) {
-        log_message(inst, LOG_ERROR, "%s: DoStep at currentCommunicationPoint %.17g s, but the FMU is at t = "
-                    "%.17g s (each step must start where the last one ended)", inst->name, t, s->time);
+        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep at currentCommunicationPoint %s s, but the FMU is at t = "
+                    "%s s (each step must start where the last one ended)", inst->name, num(inst, t), num(inst, s->time));
         return 0;
     }
     if (!(isfinite(h) && h > 0)) {
-        log_message(inst, LOG_ERROR, "%s: refuses the step size %.17g s at t = %.17g s: the communication step "
-                    "must be finite and > 0", inst->name, h, t);
+        log_message(inst, LOG_ERROR, "%s: refuses the step size %s s at t = %s s: the communication step "
+                    "must be finite and > 0", inst->name, num(inst, h), num(inst, t));
         return 0;
     }
     if (!configured(inst)) {

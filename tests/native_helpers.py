@@ -1,0 +1,111 @@
+"""A harness for the native FMUs under FMPy that speaks FMI 2.0 and FMI 3.0 alike, with the
+FMU's log captured (no Python FMU is loaded, so these tests need no fork)."""
+
+from __future__ import annotations
+
+from fmpy import extract, read_model_description
+
+from ikf.cosim.fmi import fmi_callbacks
+
+
+class Native:
+    """One instance of a native FMU: ``start``, ``set``/``get`` by name, ``step``, state calls."""
+
+    def __init__(self, path, name="unit", unzipdir=None, start_time=0.0):
+        self.md = read_model_description(str(path))
+        self.version = int(self.md.fmiVersion[0])
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self.types = {v.name: v.type for v in self.md.modelVariables}
+        self.unzipdir = unzipdir or extract(str(path))
+        self.messages: list[tuple[int, str]] = []
+        self.start_time = start_time
+        identifier = self.md.coSimulation.modelIdentifier
+        if self.version == 2:
+            from fmpy.fmi2 import FMU2Slave
+
+            self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=self.unzipdir, modelIdentifier=identifier,
+                                 instanceName=name)
+            self._callbacks = fmi_callbacks(self.messages)
+        else:
+            from fmpy.fmi3 import FMU3Slave
+
+            messages = self.messages
+
+            def log(env, status, category, message):
+                messages.append((int(status), message.decode("utf-8", "replace") if message else ""))
+
+            self._log = log
+            self.fmu = FMU3Slave(guid=self.md.guid, unzipDirectory=self.unzipdir, modelIdentifier=identifier,
+                                 instanceName=name)
+        self.instantiate()
+
+    def instantiate(self):
+        """A new instance in the same loaded library (after :meth:`free`)."""
+        if self.version == 2:
+            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
+        else:
+            self.fmu.instantiate(loggingOn=True, logMessage=self._log)
+
+    def enter(self):
+        if self.version == 2:
+            self.fmu.setupExperiment(startTime=self.start_time)
+            self.fmu.enterInitializationMode()
+        else:
+            self.fmu.enterInitializationMode(startTime=self.start_time)
+
+    def start(self, **parameters):
+        if self.version == 2:
+            self.fmu.setupExperiment(startTime=self.start_time)
+        for name, value in parameters.items():
+            self.set(name, value)
+        if self.version == 2:
+            self.fmu.enterInitializationMode()
+        else:
+            self.fmu.enterInitializationMode(startTime=self.start_time)
+        self.fmu.exitInitializationMode()
+        return self
+
+    def _calls(self, kind):
+        names = {2: {"Real": "Real", "Integer": "Integer", "Boolean": "Boolean"},
+                 3: {"Float64": "Float64", "Int32": "Int32", "Boolean": "Boolean"}}[self.version]
+        return names[kind]
+
+    def set(self, name, value):
+        kind = self._calls(self.types[name])
+        getattr(self.fmu, f"set{kind}")([self.vr[name]], [value])
+
+    def get(self, name):
+        kind = self._calls(self.types[name])
+        return getattr(self.fmu, f"get{kind}")([self.vr[name]])[0]
+
+    def step(self, t, h):
+        return self.fmu.doStep(t, h)
+
+    def get_state(self):
+        return self.fmu.getFMUstate() if self.version == 2 else self.fmu.getFMUState()
+
+    def set_state(self, state):
+        return self.fmu.setFMUstate(state) if self.version == 2 else self.fmu.setFMUState(state)
+
+    def free_state(self, state):
+        return self.fmu.freeFMUstate(state) if self.version == 2 else self.fmu.freeFMUState(state)
+
+    def serialize(self, state):
+        return self.fmu.serializeFMUstate(state) if self.version == 2 else self.fmu.serializeFMUState(state)
+
+    def deserialize(self, blob):
+        return self.fmu.deSerializeFMUstate(blob) if self.version == 2 else self.fmu.deserializeFMUState(blob)
+
+    def errors(self):
+        return [m for status, m in self.messages if status >= 3]
+
+    def free_instance(self):
+        """fmi2FreeInstance / fmi3FreeInstance alone, the library staying loaded."""
+        if self.version == 2:
+            self.fmu.fmi2FreeInstance(self.fmu.component)
+        else:
+            self.fmu.fmi3FreeInstance(self.fmu.component)
+
+    def free(self):
+        """Free the instance (FMPy also unloads the library; :meth:`instantiate` loads it again)."""
+        self.fmu.freeInstance()

@@ -1,0 +1,436 @@
+"""The native estimator FMU (FMI 2.0 and 3.0, CasADi-generated C) against the in-process
+filter, bit for bit, and its FMI machinery: validation, calling sequence, reset, state,
+two instances, bad parameters, instantiate/free cycles. No Python FMU is loaded here."""
+
+from __future__ import annotations
+
+import ctypes
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.validation import validate_fmu
+
+from ikf.core import kalman
+from ikf.core.kalman import DEFAULT_GATE
+from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe, pooled_r
+from ikf.core.noise_table import NoiseTable
+from ikf.cosim.build import build_fmu
+from ikf.estimation.study import default_q, estimate
+from ikf.models.defaults import default_noise_table, default_sensor
+from ikf.models.log import Log
+from ikf.models.rig import RigParams, simulate_batch
+from ikf.core.scenarios import PaperScenario
+from fmu_helpers import built_fmus
+from native_helpers import Native
+
+VERSIONS = {2: "estimator", 3: "estimator_fmi3"}
+OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "x_dr", "ir_distance", "R",
+           "status")
+
+
+@pytest.fixture(scope="session")
+def fmus(tmp_path_factory):
+    return built_fmus(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def log():
+    """A run with dropped and out-of-span readings, a target closer than the branch, outliers."""
+    scenario = PaperScenario(rest_s=0.2, dwell_s=0.2, forward_m=0.9, back_m=0.5)
+    sim = simulate_batch(scenario, RigParams(default_sensor(), default_noise_table()), seed=5, runs=1).run(0)
+    voltage = sim.voltage_v.copy()
+    voltage[[5, 40, 41]] = np.nan
+    voltage[60] = 3.0  # above the table's span
+    voltage[300:305] = 2.6  # fold-back
+    voltage[400:420] += 0.5  # a burst of outliers: the gate rejects, then re-acquires
+    return Log(sim.time_s, sim.v_odo_mps, voltage, sim.x_ref_m), scenario
+
+
+def run_native(path, log, **parameters):
+    unit = Native(path, "estimator").start(**parameters)
+    assert not unit.errors(), unit.messages
+    n = log.n_steps
+    out = {name: np.empty(n) for name in OUTPUTS}
+    for k in range(n):
+        unit.set("v_odo", float(log.v_odo_mps[k]))
+        unit.set("ir_voltage", float(log.voltage_v[k]))
+        for name in OUTPUTS:
+            out[name][k] = unit.get(name)
+        if k + 1 < n:
+            unit.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
+    unit.free()
+    return out
+
+
+def in_process(log, scenario, mode, accept, gate):
+    """``estimate`` (what ``ikf run`` computes) with the FMU's parameters."""
+    sensor, table = default_sensor(), default_noise_table()
+    q = default_q(RigParams(sensor, table), PaperScenario())
+    model = {0: ConstantR(pooled_r(sensor, table)), 1: BinnedR.from_table(sensor, table),
+             2: BinnedR.from_table(sensor, table, by="reading")}[mode]
+    observations = observe(log.voltage_v, sensor, table)
+    branch = branch_readings(log.voltage_v, sensor, table) if accept else None
+    return estimate(log, observations, model, q, scenario.start_m, 0.01 ** 2, gate=gate, branch=branch), \
+        observations, model, table.n_bins
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+@pytest.mark.parametrize("mode, accept, gate", [(0, 1, DEFAULT_GATE), (1, 1, DEFAULT_GATE), (2, 1, DEFAULT_GATE),
+                                                (0, 0, 0.0), (1, 0, 0.0), (2, 0, DEFAULT_GATE)])
+def test_the_native_estimator_is_bit_identical_to_the_in_process_filter(fmus, log, fmi, mode, accept, gate):
+    log, scenario = log
+    oracle, observations, model, n_bins = in_process(log, scenario, mode, accept, gate)
+    out = run_native(fmus[VERSIONS[fmi]], log, noise_mode=mode, accept=accept, gate=gate, x0=scenario.start_m)
+    result = oracle.result
+    same = np.testing.assert_array_equal  # NaN where NaN, every other value to the bit
+    same(out["x_dr"], oracle.x_dr_m)
+    same(out["x_hat"], oracle.x_hat_m)
+    same(out["err_hat"], result.err_post)
+    same(out["P"], result.p_post)
+    same(out["K"], result.gain)
+    same(out["observed"].astype(bool), result.observed)
+    same(out["innovation"], result.innovation)
+    same(out["R"], np.where(result.observed, result.r, np.nan))
+    same(out["reading_bin"], observations.bin)
+    if result.status is not None:
+        same(out["status"], result.status)
+        assert {kalman.USED, kalman.MISSED} <= set(result.status.tolist())
+    if accept and gate:
+        assert {kalman.GATED, kalman.NOT_OBSERVABLE, kalman.OFF_BRANCH} <= set(result.status.tolist())
+    rule = getattr(model, "prediction_rule", None)
+    if rule is None:
+        bins = observations.bin
+    else:
+        bins = np.array([n_bins - 1 - kalman.predicted_bin(x - e, rule[0])
+                         for x, e in zip(oracle.x_dr_m, result.err_prior)])
+    same(out["bin"], np.where(result.observed, bins, -1))
+    assert result.observed.any() and not result.observed.all()
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_the_native_fmus_pass_fmpy_validate_with_their_sources(fmus, fmi):
+    path = fmus[VERSIONS[fmi]]
+    assert validate_fmu(str(path)) == []
+    md = read_model_description(str(path))
+    assert md.fmiVersion == f"{fmi}.0" and md.coSimulation is not None
+    import zipfile
+
+    names = zipfile.ZipFile(path).namelist()
+    assert {"sources/estimator.c", "sources/ikf_generated.c", "sources/ikf_generated.h", "sources/ikf_model.h"} <= \
+        set(names)
+    assert f"binaries/{'linux64' if fmi == 2 else 'x86_64-linux'}/IkfEstimator.so" in names
+    assert not [n for n in names if n.endswith(".py")]  # no Python inside
+    if fmi == 3:
+        assert "sources/buildDescription.xml" in names and "sources/estimator_fmi3.inc" in names
+
+
+def test_the_native_fmu_has_the_python_fmus_variables_units_and_starts(fmus):
+    native = {v.name: v for v in read_model_description(str(fmus["estimator"])).modelVariables}
+    python = {v.name: v for v in read_model_description(str(fmus["estimator_py"])).modelVariables}
+    assert set(native) == set(python)
+    for name, v in python.items():
+        w = native[name]
+        assert (w.type, w.causality, w.variability, w.unit) == (v.type, v.causality, v.variability, v.unit), name
+        if v.start is not None:
+            assert float(w.start) == float(v.start), name
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_calling_sequence_errors_are_refused_with_a_message(fmus, fmi):
+    f = f"fmi{fmi}"
+    unit = Native(fmus[VERSIONS[fmi]], "seq")
+
+    def refused(time, pattern):
+        before = len(unit.messages)
+        with pytest.raises(FMICallException) as failure:
+            unit.step(time, 0.01)
+        assert failure.value.status == 3  # fmi2Error / fmi3Error
+        assert any(re.search(pattern, m) for m in unit.errors()[before:] if m), unit.messages
+
+    refused(0.0, rf"seq: {f}DoStep before {f}EnterInitializationMode is not allowed")
+    unit.enter()
+    refused(0.0, rf"{f}DoStep in initialisation mode")
+    unit.fmu.exitInitializationMode()
+    unit.set("ir_voltage", 1.0)
+    unit.set("v_odo", 0.5)
+    unit.step(0.0, 0.01)
+    x_dr = unit.get("x_dr")
+    refused(0.5, r"currentCommunicationPoint 0.5 s, but the FMU is at t = 0.01 s")
+    assert unit.get("x_dr") == x_dr  # a refused step does not move the state
+    with pytest.raises(FMICallException):
+        unit.step(0.01, -0.01)
+    assert "step size -0.01 s" in unit.errors()[-1]
+    unit.step(0.01, 0.01)
+    with pytest.raises(FMICallException):
+        unit.set("x0", 0.3)  # fixed after initialisation
+    assert "parameter x0 is fixed" in unit.errors()[-1]
+    unit.fmu.terminate()
+    refused(0.02, rf"{f}DoStep after {f}Terminate")
+    unit.free()
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_state_get_set_and_serialize_restore_estimate_covariance_and_dead_reckoning(fmus, log, fmi):
+    log, scenario = log
+    path = fmus[VERSIONS[fmi]]
+    unit = Native(path, "a").start(x0=scenario.start_m)
+
+    def advance(h, k0, k1):
+        rows = []
+        for k in range(k0, k1):
+            h.set("v_odo", float(log.v_odo_mps[k]))
+            h.set("ir_voltage", float(log.voltage_v[k]))
+            rows.append([h.get(n) for n in ("x_hat", "err_hat", "P", "K", "x_dr", "status")])
+            h.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
+        return np.array(rows)
+
+    advance(unit, 0, 400)
+    state = unit.get_state()
+    blob = unit.serialize(state)
+    first = advance(unit, 400, 460)  # through the outlier burst: the gate's run count is state too
+    unit.set_state(state)
+    np.testing.assert_array_equal(advance(unit, 400, 460), first)
+    unit.free_state(state)
+    other = Native(path, "b", unzipdir=unit.unzipdir).start(x0=0.3, Q=1e-3)
+    restored = other.deserialize(blob)
+    other.set_state(restored)
+    assert other.get("x0") == scenario.start_m and other.get("Q") != 1e-3  # parameters travel with the state
+    np.testing.assert_array_equal(advance(other, 400, 460), first)
+    other.free_state(restored)
+    with pytest.raises(FMICallException):
+        other.deserialize(blob[:-8])
+    assert "serialized state" in other.errors()[-1]
+    unit.free()
+    other.free()
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_reset_restores_the_start_and_two_instances_are_independent(fmus, log, fmi):
+    log, scenario = log
+    path = fmus[VERSIONS[fmi]]
+    unit = Native(path, "a").start(x0=0.9, Q=1e-6)
+    for k in range(20):
+        unit.set("v_odo", 0.1)
+        unit.set("ir_voltage", float(log.voltage_v[k]))
+        unit.step(k * 0.01, 0.01)
+    unit.fmu.reset()
+    assert unit.get("x0") == scenario.start_m and unit.get("Q") != 1e-6
+    unit.start()
+    assert unit.get("x_dr") == scenario.start_m
+    assert unit.get("ir_voltage") == 0.0 and not unit.get("observed")
+    assert (unit.get("err_hat"), unit.get("P"), unit.get("K")) == (0.0, 0.01 ** 2, 0.0)
+    unit.free()
+    alone = run_native(path, log, x0=scenario.start_m)
+    a = Native(path, "a").start(x0=scenario.start_m)
+    b = Native(path, "b").start(x0=0.5, noise_mode=0, Q=1e-4)
+    xs = []
+    for k in range(200):
+        for u, shift in ((a, 0.0), (b, 0.3)):
+            u.set("v_odo", float(log.v_odo_mps[k]) + shift)
+            u.set("ir_voltage", float(log.voltage_v[k]) - shift)
+        xs.append(a.get("x_hat"))
+        b.get("x_hat")
+        for u in (a, b):
+            u.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
+    np.testing.assert_array_equal(np.array(xs), alone["x_hat"][:200])
+    a.free()
+    b.free()
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+@pytest.mark.parametrize("name, value, message", [
+    ("Q", -1.0, r"parameter Q must be finite and > 0 m\^2, got -1"),
+    ("edges_v[3]", 0.5, r"parameter edges_v\[3\] = 0.5 V must be above edges_v\[2\]"),
+    ("noise_mode", 7, r"parameter noise_mode must be 0 .* got 7"),
+    ("accept", 3, r"parameter accept must be 0 .* got 3"),
+    ("gate", -2.0, r"parameter gate must be finite and >= 0"),
+    ("std_v[4]", 0.0, r"parameter std_v\[4\] must be finite and > 0 V"),
+    ("mean_v[2]", 3.5, r"parameter mean_v\[2\] = 3.5 V lies off the sensor curve's valid branch"),
+    ("edges_v[0]", 0.1, r"parameter edges_v\[0\] = 0.1 V lies off the sensor curve's valid branch"),
+    ("std_v[6]", 1e200, r"parameter std_v\[6\] = 1e\+200 V gives bin 6 an R that is not finite"),
+])
+def test_a_bad_parameter_is_an_error_naming_it(fmus, fmi, name, value, message):
+    unit = Native(fmus[VERSIONS[fmi]], "est")
+    if unit.version == 2:
+        unit.fmu.setupExperiment(startTime=0.0)
+    unit.set(name, value)
+    unit.enter()
+    with pytest.raises(FMICallException) as failure:
+        unit.fmu.exitInitializationMode()
+    assert failure.value.status == 3
+    assert any(re.search(message, m) for m in unit.errors()), unit.messages
+    unit.free()
+
+
+def test_a_bad_tunable_parameter_set_while_stepping_refuses_the_step(fmus):
+    unit = Native(fmus["estimator"], "est").start()
+    unit.set("ir_voltage", 1.0)
+    unit.step(0.0, 0.01)
+    unit.set("R_const", float("nan"))
+    assert np.isnan(unit.get("x_hat"))
+    with pytest.raises(FMICallException) as failure:
+        unit.step(0.01, 0.01)
+    assert failure.value.status == 3 and "parameter R_const must be finite and > 0" in unit.errors()[-1]
+    unit.set("R_const", 1e-4)
+    unit.step(0.01, 0.01)  # mended, it goes on
+    assert np.isfinite(unit.get("x_hat"))
+    unit.free()
+
+
+def _rss_kib() -> int:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * 4
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_200_instantiate_free_cycles_do_not_grow_the_memory(fmus, fmi):
+    unit = Native(fmus[VERSIONS[fmi]], "cycled")
+    unit.free_instance()
+
+    def cycle(k):
+        unit.instantiate()
+        unit.start()
+        unit.set("ir_voltage", 1.0)
+        unit.step(0.0, 0.01)
+        state = unit.get_state()
+        unit.serialize(state)
+        unit.free_state(state)
+        unit.free_instance()
+
+    for k in range(20):
+        cycle(k)
+    before = _rss_kib()
+    for k in range(200):
+        cycle(k)
+    grown = _rss_kib() - before
+    unit.instantiate()
+    unit.free()
+    # One instance holds the generated code's work memory (kilobytes): 200 leaked ones
+    # would be megabytes.
+    assert grown < 512, f"resident memory grew by {grown} KiB over 200 cycles"
+
+
+# -- the generated functions alone, against the NumPy statement -----------------------------
+
+CC = shutil.which("cc") or shutil.which("gcc")
+
+
+class _CFunction:
+    """A CasADi-generated C function called through ctypes."""
+
+    def __init__(self, lib, fn):
+        LL, D = ctypes.c_longlong, ctypes.POINTER(ctypes.c_double)
+        self.fn, self.c = fn, getattr(lib, fn.name())
+        self.arg, self.res = (D * fn.sz_arg())(), (D * fn.sz_res())()
+        self.iw, self.w = (LL * max(1, fn.sz_iw()))(), (ctypes.c_double * max(1, fn.sz_w()))()
+        self.D = D
+
+    def __call__(self, *args):
+        ins = [np.ascontiguousarray(np.atleast_1d(np.asarray(a, dtype=float))) for a in args]
+        for k, a in enumerate(ins):
+            self.arg[k] = a.ctypes.data_as(self.D)
+        outs = [np.empty(self.fn.nnz_out(k)) for k in range(self.fn.n_out())]
+        for k, o in enumerate(outs):
+            self.res[k] = o.ctypes.data_as(self.D)
+        assert self.c(self.arg, self.res, self.iw, self.w, 0) == 0
+        return [o[0] if o.size == 1 else o for o in outs]
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    from ikf.estimation.codegen import generate_estimator_c
+
+    if CC is None:
+        pytest.skip("no C compiler")
+    folder = tmp_path_factory.mktemp("generated")
+    sensor, table = default_sensor(), default_noise_table()
+    gen = generate_estimator_c(folder, sensor, table.n_bins)
+    lib = folder / "libikf.so"
+    subprocess.run([CC, "-shared", "-fPIC", "-O2", "-std=c99", "-ffp-contract=off", str(gen.source), "-o", str(lib),
+                    "-lm"], check=True, capture_output=True)
+    so = ctypes.CDLL(str(lib))
+    return {role: _CFunction(so, fn) for role, fn in gen.functions.items()}, sensor, table
+
+
+def test_the_generated_inverse_and_bins_equal_the_sensor_model_to_the_bit(generated, rng):
+    functions, sensor, table = generated
+    voltage = np.concatenate([rng.uniform(0.0, 3.5, 4000), np.linspace(0.3, 2.8, 2001), table.edges_v,
+                              sensor.knot_voltage_v, [np.nan, np.inf, -np.inf, 0.0]])
+    plain = observe(voltage, sensor, table)
+    branch = branch_readings(voltage, sensor, table, plain=plain)
+    got = np.array([functions["observe"](v, table.edges_v, table.std_v) for v in voltage])
+    for column, expected in enumerate((plain.distance_m, plain.bin, branch.observations.distance_m,
+                                       branch.observations.bin, branch.near_distance_m)):
+        np.testing.assert_array_equal(got[:, column], expected)
+    edges_m, mean_m, r_bins, rule_edges, rule_r, lo, hi = functions["configure"](table.edges_v, table.mean_v,
+                                                                                   table.std_v)
+    model = BinnedR.from_table(sensor, table)
+    np.testing.assert_array_equal(edges_m, sensor.distance(table.edges_v))
+    np.testing.assert_array_equal(r_bins, model.r_bins)
+    np.testing.assert_array_equal(rule_edges, model.prediction_rule[0])
+    np.testing.assert_array_equal(rule_r, model.prediction_rule[1])
+    assert (lo, hi) == branch.span_m
+
+
+def test_the_generated_update_is_screen_and_step_of_the_kalman_module(generated, rng):
+    """Random priors, readings and parameters (every status, NaN and inf R included)."""
+    functions, sensor, table = generated
+    model = BinnedR.from_table(sensor, table)
+    edges, r_by_bin = model.prediction_rule
+    lo, hi = float(edges.min()), float(edges.max())
+    seen = set()
+    for _ in range(3000):
+        err, p = rng.normal(0, 0.05), 10 ** rng.uniform(-6, -2)
+        x_dr = rng.uniform(0.1, 1.6)
+        voltage = rng.choice([rng.uniform(0.3, 2.7), np.nan])
+        plain_d, plain_bin, branch_d, branch_bin, near = (
+            rng.choice([rng.uniform(0.2, 1.5), np.nan]), float(rng.integers(-1, 10)),
+            rng.choice([x_dr - err + rng.normal(0, 0.05), rng.uniform(0.2, 1.5), np.nan]),
+            float(rng.integers(-1, 10)), rng.choice([rng.uniform(0.05, 0.2), np.nan]))
+        mode, accept = int(rng.integers(0, 3)), int(rng.integers(0, 2))
+        r_const, gate, run = 10 ** rng.uniform(-5, -3), rng.choice([0.0, 9.0, 1.0]), float(rng.integers(0, 12))
+        r_bins = np.where(rng.random(10) < 0.05, np.inf, model.r_bins)
+        got = functions["update"](err, p, x_dr, voltage, plain_d, plain_bin, branch_d, branch_bin, near, mode,
+                                  accept, r_const, gate, run, r_bins, edges,
+                                  r_bins[::-1] if mode == 1 else r_by_bin, lo, hi)
+        # The NumPy statement, as the estimator FMU composes it.
+        distance, reading_bin = (branch_d, branch_bin) if accept else (plain_d, plain_bin)
+        used = np.isfinite(distance)
+        r = (r_const if mode == 0 else r_bins[max(int(reading_bin), 0)]) if used else np.nan
+        if mode == 1:
+            r = kalman.step_r(err, r, x_dr, edges, r_bins[::-1])
+        status, added, run_next = kalman.screen(err, p, x_dr - distance, r, not np.isfinite(voltage), x_dr,
+                                                x_dr - near, bool(accept), lo, hi, gate, int(run),
+                                                kalman.DEFAULT_PATIENCE)
+        z = x_dr - distance if status == kalman.USED else np.nan
+        err_post, p_post, gain, innovation, s, observed, _, _ = kalman.step(err, p + added, z, r, 0.0)
+        expected = [status, added, run_next, r if observed else np.nan, err_post, p_post, gain, innovation, s,
+                    float(observed)]
+        np.testing.assert_array_equal(np.array(got[:10], dtype=float), np.array(expected, dtype=float))
+        assert got[11] == distance or (np.isnan(got[11]) and np.isnan(distance))
+        seen.add(status)
+    assert seen == set(kalman.SCREEN_NAMES)
+    assert functions["predict"](0.25, 1e-4, 3e-7) == list(kalman.predict(0.25, 1e-4, 3e-7))
+
+
+def test_fmi3_only_for_the_native_estimator(tmp_path):
+    from ikf.core.errors import CosimError
+
+    with pytest.raises(CosimError, match="the sensor FMU is built for FMI 2, not 3"):
+        build_fmu("sensor", tmp_path / "s.fmu", fmi=3)
+
+
+def test_a_table_of_another_size_builds_and_runs(tmp_path):
+    table = default_noise_table()
+    five = NoiseTable(edges_v=table.edges_v[::2], mean_v=0.5 * (table.edges_v[:-2:2] + table.edges_v[2::2]),
+                      std_v=table.std_v[::2], count=table.count[::2])
+    path = build_fmu("estimator", tmp_path / "five.fmu", table=five)
+    unit = Native(path, "five").start(noise_mode=2, accept=0, gate=0.0)
+    unit.set("ir_voltage", 1.3)
+    assert unit.get("observed") and unit.get("reading_bin") == int(five.bin_index(1.3))
+    unit.free()
