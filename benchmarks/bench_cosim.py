@@ -1,14 +1,15 @@
 """Benchmark (run on demand, not a test): the estimator FMU under FMPy, and the paper's
-scenario as a co-simulation at 100 Hz.
+scenario as a co-simulation at 100 Hz, native FMUs side by side with the Python ones.
 
     python benchmarks/bench_cosim.py [--steps N] [--repeat R]
 
-Prints the estimator FMU's steps per second (set both inputs, read the outputs, doStep:
-one communication step of a master) and the real-time factor (simulated s per wall-clock
-s) of the paper's scenario as a co-simulation, with one and with two estimators (the
-proposed and the conventional filter side by side), with the Python rig and with the
-native C cart as the plant. The first run of each set-up (instantiation and first calls)
-is reported separately. The issue's aim: at least 20x real time.
+Prints the steps per second of the native estimator FMU and of the Python one (set both
+inputs, read the outputs, doStep: one communication step of a master) and their ratio,
+and the real-time factor (simulated s per wall-clock s) of the paper's scenario as a
+co-simulation with the Python FMUs and with the native ones (one and two estimators),
+with the ratios. The first run of each set-up (instantiation and first calls) is
+reported separately. Issue 12's aims: the estimator alone at 50,000 steps/s, the
+four-FMU scenario at 200x real time.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ikf.cosim.build import build_fmu
+from ikf.cosim.build import KINDS, build_fmu
 from ikf.cosim.fmi import fmi_callbacks
 from ikf.cosim.estimates import run_with_metrics
 from ikf.cosim.setups import paper_system
@@ -67,29 +68,48 @@ def main() -> int:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_cosim_") as tmp:
         folder = Path(tmp)
-        paths = {kind: build_fmu(kind, folder / f"{kind}.fmu")
-                 for kind in ("rig", "sensor", "odometry", "estimator", "cart_c")}
-        rate = estimator_steps_per_second(paths["estimator"], args.steps)
-        print(f"estimator FMU under FMPy: {rate:,.0f} steps/s "
-              f"(set 2 inputs, get 5 outputs, doStep; {args.steps} steps)")
+        kinds = ("rig", "sensor", "odometry", "estimator", "estimator_py", "cart_c", "sensor_c", "odometry_c")
+        paths = {kind: build_fmu(kind, folder / f"{kind}.fmu") for kind in kinds if kind in KINDS}
+        rates = {kind: max(estimator_steps_per_second(paths[kind], args.steps) for _ in range(args.repeat))
+                 for kind in ("estimator", "estimator_py")}
+        print(f"estimator FMU under FMPy (set 2 inputs, get 5 outputs, doStep; best of {args.repeat} x "
+              f"{args.steps} steps): native {rates['estimator']:,.0f} steps/s, Python "
+              f"{rates['estimator_py']:,.0f} steps/s: {rates['estimator'] / rates['estimator_py']:.1f}x")
         scenario = PaperScenario()
-        two = paper_system(paths, 0, 0, scenario)
-        one = dataclasses.replace(two, fmus=two.fmus[:4], estimates=("proposed",),
-                                  connections=tuple(c for c in two.connections if c.dst_fmu != "conventional"))
-        cart = FmuSpec("rig", paths["cart_c"], {"mode": 1, "x0": scenario.start_m})
-        native = dataclasses.replace(one, fmus=(cart,) + one.fmus[1:], truth=Signal("rig", "x"))
-        print(f"paper scenario: {1 / scenario.dt_s:.0f} Hz, {two.n_steps + 1} communication points, "
-              f"{two.stop_s:.2f} s simulated")
-        for label, system in (("rig + sensor + odometry + 1 estimator", one),
-                              ("rig + sensor + odometry + 2 estimators (paper_cosim)", two),
-                              ("C cart + sensor + odometry + 1 estimator", native)):
+        python_paths = dict(paths, estimator=paths["estimator_py"])
+        native_paths = dict(paths, rig=paths["cart_c"], sensor=paths.get("sensor_c", paths["sensor"]),
+                            odometry=paths.get("odometry_c", paths["odometry"]))
+        native_only = "sensor_c" in paths and "odometry_c" in paths
+
+        def one_estimator(system):
+            return dataclasses.replace(system, fmus=system.fmus[:4], estimates=("proposed",),
+                                       connections=tuple(c for c in system.connections if c.dst_fmu != "conventional"))
+
+        def natively(system):
+            cart = FmuSpec("rig", paths["cart_c"], {"mode": 1, "x0": scenario.start_m})
+            return dataclasses.replace(system, fmus=(cart,) + system.fmus[1:], truth=Signal("rig", "x"))
+
+        two_py = paper_system(python_paths, 0, 0, scenario)
+        two_c = natively(paper_system(native_paths, 0, 0, scenario))
+        print(f"paper scenario: {1 / scenario.dt_s:.0f} Hz, {two_py.n_steps + 1} communication points, "
+              f"{two_py.stop_s:.2f} s simulated; native: the C cart, "
+              + ("sensor, odometry" if native_only else "the Python sensor and odometry (no native ones built)")
+              + " and estimator")
+        factors = {}
+        for label, system in (("4 FMUs (rig, sensor, odometry, 1 estimator), Python", one_estimator(two_py)),
+                              ("4 FMUs (rig, sensor, odometry, 1 estimator), native", one_estimator(two_c)),
+                              ("5 FMUs (2 estimators, paper_cosim), Python", two_py),
+                              ("5 FMUs (2 estimators, paper_cosim), native", two_c)):
             first = run_with_metrics(system)
             runs = [run_with_metrics(system) for _ in range(args.repeat)]
             best = max(r.real_time_factor for r in runs)
             median = float(np.median([r.real_time_factor for r in runs]))
+            factors[label] = median
             print(f"  {label}: {median:.1f}x real time (median of {args.repeat}, best {best:.1f}x; "
                   f"first run {first.real_time_factor:.1f}x); "
-                  f"{(two.n_steps + 1) / float(np.median([r.wall_time_s for r in runs])):,.0f} steps/s")
+                  f"{(system.n_steps + 1) / float(np.median([r.wall_time_s for r in runs])):,.0f} steps/s")
+        for n in ("4 FMUs (rig, sensor, odometry, 1 estimator)", "5 FMUs (2 estimators, paper_cosim)"):
+            print(f"  {n}: native / Python = {factors[n + ', native'] / factors[n + ', Python']:.1f}x")
     return 0
 
 

@@ -31,7 +31,8 @@ HERE = Path(__file__).resolve().parent
 
 #: FMU kinds and their slave script (None: the native C cart).
 KINDS = {"estimator": None, "estimator_py": "estimator_slave.py", "sensor": "sensor_slave.py",
-         "odometry": "odometry_slave.py", "rig": "rig_slave.py", "cart_c": None}
+         "odometry": "odometry_slave.py", "rig": "rig_slave.py", "cart_c": None, "sensor_c": None,
+         "odometry_c": None}
 #: FMI versions each kind can be built for.
 FMI_VERSIONS = {kind: (2, 3) if kind == "estimator" else (2,) for kind in KINDS}
 
@@ -43,6 +44,8 @@ BUILD_PARAMS = {
     "odometry": {"noise_std_mps", "bias_mps", "scale_error"},
     "rig": set(),
     "cart_c": set(),
+    "sensor_c": set(),
+    "odometry_c": {"noise_std_mps", "bias_mps", "scale_error"},
 }
 _CAPABILITIES = dict(canGetAndSetFMUstate=True, canSerializeFMUstate=True,
                      canHandleVariableCommunicationStepSize=True)
@@ -53,8 +56,9 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
 
     Parameters
     ----------
-    kind : {"estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c"}
-        ``estimator`` is the native C estimator (:mod:`ikf.cosim.native_build`: no Python
+    kind : {"estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c", "sensor_c", "odometry_c"}
+        ``sensor_c`` and ``odometry_c`` are the native sensor and odometry FMUs (their noise
+        from :mod:`ikf.core.counter_noise`, not NumPy's streams). ``estimator`` is the native C estimator (:mod:`ikf.cosim.native_build`: no Python
         inside); ``estimator_py`` the same estimator as a Python FMU (the reference shell
         around :mod:`ikf.core`, for hosts without a C compiler).
     output_path : path-like
@@ -104,6 +108,13 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
 
         return build_native_estimator(output, config, SensorCurve.from_dict(config["sensor"]),
                                       NoiseTable.from_dict(config["noise_table"]), fmi)
+    if kind in ("sensor_c", "odometry_c"):
+        from ikf.core.noise_table import NoiseTable
+        from ikf.core.sensor import SensorCurve
+        from ikf.cosim.native_build import build_native_unit
+
+        return build_native_unit(kind, output, config, SensorCurve.from_dict(config["sensor"]),
+                                 NoiseTable.from_dict(config["noise_table"]))
     return _build_python(kind, output, config)
 
 
@@ -127,7 +138,7 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
             config["q_m2"] = default_q(RigParams(sensor, table), scenario)
         if config["r_m2"] is None:
             config["r_m2"] = pooled_r(sensor, table)
-    elif kind == "odometry":
+    elif kind in ("odometry", "odometry_c"):
         config["odometry"] = {k: float(params[k]) for k in BUILD_PARAMS["odometry"] if k in params}
     return config
 

@@ -478,3 +478,83 @@ def generate_estimator_c(directory, sensor: SensorCurve, n_bins: int, prefix: st
         gen.add(fn)
     gen.generate(str(directory) + "/")
     return GeneratedEstimator(directory, directory / f"{name}.c", directory / f"{name}.h", functions)
+
+
+# -- the sensor and odometry FMUs ----------------------------------------------------------
+def _interp(x, xp, fp):
+    """``numpy.interp(x, xp, fp)`` of one value (NumPy's own arithmetic, slope first)."""
+    n = len(xp)
+    result = float(fp[-1])  # beyond the last knot (and at it)
+    for j in range(n - 2, -1, -1):
+        slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+        inner = ca.if_else(x == float(xp[j]), float(fp[j]), slope * (x - float(xp[j])) + float(fp[j]))
+        result = ca.if_else(ca.logic_and(x >= float(xp[j]), x < float(xp[j + 1])), inner, result)
+    return ca.if_else(x < float(xp[0]), float(fp[0]), result)
+
+
+def _at_least(x, lo):
+    """``numpy.clip(x, lo, None)``: NaN stays NaN."""
+    return ca.if_else(x < lo, lo, x)
+
+
+def _voltage(sensor: SensorCurve, distance):
+    """:meth:`SensorCurve.voltage` of one distance."""
+    l_min, l_max = sensor.distance_span_m
+    if sensor.form == "sharp":
+        a, b, c = sensor.parameters
+        x = _at_least(distance, l_min) if sensor.foldback_distance_m.size else distance
+        result = a / (x + b) + c
+    elif sensor.form == "linear":
+        gain, offset = sensor.parameters
+        result = gain * distance + offset
+    else:
+        u_k, v_k, d_k = sensor._u, sensor._v, sensor._d
+        u = 1.0 / _at_least(distance, l_min)
+        w = ca.if_else(u > float(u_k[-1]), float(u_k[-1]), _at_least(u, float(u_k[0])))
+        index = _clip(_count_le(u_k, w) - 1, 0, u_k.size - 2)
+        u0, u1 = _pick(u_k[:-1], index), _pick(u_k[1:], index)
+        piece = (np.array([u0, u1], dtype=object), np.array([_pick(v_k[:-1], index), _pick(v_k[1:], index)],
+                                                            dtype=object),
+                 np.array([_pick(d_k[:-1], index), _pick(d_k[1:], index)], dtype=object))
+        on_branch, _ = _hermite(*piece, (w - u0) / _keep(u1 - u0), 0)
+        beyond = float(v_k[0]) + float(d_k[0]) * (u - float(u_k[0]))
+        result = float(sensor._sign) * ca.if_else(distance > l_max, beyond, on_branch)
+    if sensor.foldback_distance_m.size:
+        fold_d = np.append(sensor.foldback_distance_m, l_min)
+        fold_v = np.append(sensor.foldback_voltage_v, sensor.knot_voltage_v[0])
+        result = ca.if_else(distance < l_min, _interp(distance, fold_d, fold_v), result)
+    return result
+
+
+def sensor_functions(sensor: SensorCurve, table, prefix: str = "ikf") -> dict[str, ca.Function]:
+    """The sensor and odometry FMUs' arithmetic as CasADi functions.
+
+    ``{prefix}_sensor_voltage(distance, n) -> voltage``:
+    :func:`ikf.core.readings.ir_reading` (the curve and the nearest bin's noise, the
+    table's figures as constants); ``{prefix}_odometry_velocity(v_true, n, noise_std,
+    bias, scale_error) -> v_odo``: :func:`ikf.core.odometry.odometry_velocity`.
+    """
+    distance, n = ca.SX.sym("distance"), ca.SX.sym("n")
+    clean = _voltage(sensor, distance)
+    sigma = _pick([float(s) for s in table.std_v], _nearest([float(e) for e in table.edges_v], clean))
+    voltage = ca.Function(f"{prefix}_sensor_voltage", [distance, n], [clean + sigma * n], ["distance", "n"],
+                          ["voltage"])
+    v, std, bias, scale = (ca.SX.sym(s) for s in ("v_true", "noise_std", "bias", "scale_error"))
+    velocity = ca.Function(f"{prefix}_odometry_velocity", [v, n, std, bias, scale],
+                           [(1.0 + scale) * v + bias + std * n], ["v_true", "n", "noise_std", "bias", "scale_error"],
+                           ["v_odo"])
+    return {"sensor": voltage, "odometry": velocity}
+
+
+def generate_sensor_c(directory, sensor: SensorCurve, table, prefix: str = "ikf") -> GeneratedEstimator:
+    """Write ``{prefix}_units.c/.h``: :func:`sensor_functions` as C."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ModelError(f"{directory}: cannot write generated C code, not a folder")
+    functions = sensor_functions(sensor, table, prefix)
+    name = f"{prefix}_units"
+    gen = ca.CodeGenerator(f"{name}.c", {"with_header": True, "casadi_real": "double", "casadi_int": "long long"})
+    for fn in functions.values():
+        gen.add(fn)
+    gen.generate(str(directory) + "/")
+    return GeneratedEstimator(directory, directory / f"{name}.c", directory / f"{name}.h", functions)

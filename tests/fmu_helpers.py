@@ -15,7 +15,7 @@ from fmpy.fmi2 import FMU2Slave
 
 from ikf.cosim.fmi import fmi_callbacks
 
-KINDS = ("estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c")
+KINDS = ("estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c", "sensor_c", "odometry_c")
 #: The builds the tests share: a kind, or a kind built for FMI 3.0.
 BUILDS = {**{kind: (kind, {}) for kind in KINDS}, "estimator_fmi3": ("estimator", {"fmi": 3})}
 
