@@ -229,7 +229,8 @@ def _tail(path: Path, lines: int = 5) -> str:
 
 
 def fmu_identity(path) -> dict:
-    """``{"model_name", "fmi_version", "guid"}`` of an FMU, read from its modelDescription.
+    """``{"model_name", "fmi_version", "guid", "native"}`` of an FMU, from its modelDescription;
+    ``native``: the FMU carries no Python (a compiled binary, no ``.py`` resource).
 
     Raises
     ------
@@ -243,7 +244,10 @@ def fmu_identity(path) -> dict:
         raise CosimError(f"{path}: no such FMU file")
     try:
         description = read_model_description(str(path), validate=False)
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
     except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for any unreadable archive
         raise CosimError(f"{path}: not a readable FMU ({exc})") from None
+    native = not any(name.endswith(".py") for name in names) and any(name.startswith("binaries/") for name in names)
     return {"model_name": description.modelName, "fmi_version": description.fmiVersion,
-            "guid": description.guid}
+            "guid": description.guid, "native": native}

@@ -14,9 +14,11 @@ from ikf.cosim.system import Connection, FmuSpec, Signal, System, whole_steps_pr
 def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) -> CosimResult:
     """The paper's scenario as a co-simulation: the rig, sensor, odometry and two estimators.
 
-    Builds the rig (paper motion), sensor and odometry FMUs (``seed``, ``run``) and the
-    estimator FMU into ``workdir``, runs the estimator twice, as ``proposed`` (R per
-    bin) and ``conventional`` (constant pooled R), from the scenario's start with
+    Builds the rig (paper motion), sensor and odometry FMUs (``seed``, ``run``; Python
+    FMUs, whose noise is NumPy's stream of that run) and the native estimator FMU (C
+    generated from the filter, no Python inside) into ``workdir``, runs the estimator
+    twice, as ``proposed`` (R per bin) and ``conventional`` (constant pooled R), from the
+    scenario's start with
     ``P0 = (0.01 m)^2`` and the odometry model's Q, and writes the set-up as
     ``paper.toml`` there. Run ``run`` of seed ``seed`` equals run ``run`` of
     ``ikf.estimation.study.run_study(StudyConfig(rig, runs > run, seed=seed))``.

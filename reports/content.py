@@ -220,7 +220,8 @@ def cosimulation(inputs: ReportInputs) -> Cosimulation:
         identities = []
         for spec in result.system.fmus:
             found = fmu_identity(spec.path)
-            identities.append((spec.name, spec.path.name, found["model_name"], found["fmi_version"], found["guid"]))
+            model = f"{found['model_name']} ({'native C' if found['native'] else 'Python'})"
+            identities.append((spec.name, spec.path.name, model, found["fmi_version"], found["guid"]))
     return Cosimulation(result, tuple(identities))
 
 

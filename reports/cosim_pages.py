@@ -144,6 +144,19 @@ def cosim_against_in_process(result, study) -> callable:
     return draw
 
 
+def _native_sentence(identities) -> str:
+    """Which units are native C FMUs (no Python inside) and which are Python FMUs, and why."""
+    native = [item[0] for item in identities if item[2].endswith("(native C)")]
+    python = [item[0] for item in identities if not item[2].endswith("(native C)")]
+    text = (f"Native C FMUs, no Python inside: {', '.join(native) or 'none'} (the estimator's filter cycle "
+            "is C that CasADi generated from the toolkit's filter statement, bit-identical to it).")
+    if python:
+        text += (f" Python FMUs: {', '.join(python)}, whose noise is NumPy's stream of that run; the native "
+                 "sensor and odometry FMUs draw a counter-based stream instead (ikf.core.counter_noise) and "
+                 "run this scenario with no Python FMU at all, but not with this run's noise.")
+    return text
+
+
 def write(writer: PageWriter, content) -> None:
     """Lay out section 7 (the writer is already on the section's first page)."""
     cosim, study = content.cosim, content.study
@@ -154,7 +167,8 @@ def write(writer: PageWriter, content) -> None:
         f"ikf.cosim.master on FMPy: {len(system.fmus)} FMU instances, {len(system.connections)} connections, "
         f"step {1000 * system.step_s:g} ms to {system.stop_s:g} s ({result.time_s.size} communication points). "
         f"The sensor and odometry units draw the noise of Monte Carlo run 0 of section 4 (seed "
-        f"{study.config.seed}), so the estimator FMUs must reproduce that run of the in-process filter.")
+        f"{study.config.seed}), so the estimator FMUs must reproduce that run of the in-process filter. "
+        + _native_sentence(cosim.identities))
     writer.figure(2.5, system_diagram(system, cosim.identities),
                   "The co-simulated system: FMU instances (name, model, file) and their connections "
                   "(output → input); columns follow the direct-feedthrough order.")

@@ -285,12 +285,14 @@ def gain_table(model: SensorModel | str | None = None, *, q_m2: float | None = N
     return table(m.sensor, m.table, q, model=error_model, dt_s=dt_s, q_bias=q_bias, r_conventional_m2=r_m2)
 
 
-def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None = None, **params) -> Path:
-    """Build an FMU (``ikf fmu build``): ``estimator``, ``sensor``, ``odometry``, ``rig`` or ``cart_c``."""
+def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None = None, *, fmi: int = 2,
+              **params) -> Path:
+    """Build an FMU (``ikf fmu build``): ``estimator`` (native C; FMI 2 or, ``fmi=3``, FMI 3),
+    ``estimator_py``, ``sensor``, ``odometry``, ``rig``, ``cart_c``, ``sensor_c`` or ``odometry_c``."""
     from ikf.cosim.build import build_fmu as build
 
     m = _model(model)
-    return build(kind, path, sensor=m.sensor, table=m.table, **params)
+    return build(kind, path, sensor=m.sensor, table=m.table, fmi=fmi, **params)
 
 
 def run_system(system: System | str | PathLike) -> CosimResult:
