@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import tempfile
 import time
@@ -31,7 +32,8 @@ from ikf.cosim.system import FmuSpec, Signal
 from ikf.core.scenarios import PaperScenario
 
 
-def estimator_steps_per_second(path: Path, steps: int) -> float:
+def estimator_steps_per_second(path: Path, steps: int) -> tuple[float, float]:
+    """Steps per wall-clock second and per CPU second of this process."""
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
 
@@ -49,16 +51,23 @@ def estimator_steps_per_second(path: Path, steps: int) -> float:
     values, out = (fmi2Real * 2)(), (fmi2Real * 5)()
     rng = np.random.default_rng(0)
     voltages = rng.uniform(0.7, 2.3, steps)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for k in range(steps):
         values[0], values[1] = 0.05, voltages[k]
         fmu.fmi2SetReal(fmu.component, inputs, 2, values)
         fmu.fmi2GetReal(fmu.component, outputs, 5, out)
         fmu.fmi2DoStep(fmu.component, k * 0.01, 0.01, 1)
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     fmu.terminate()
     fmu.freeInstance()
-    return steps / elapsed
+    return steps / elapsed, steps / cpu
+
+
+def timed(system):
+    """``run_with_metrics(system)`` and the CPU seconds this process spent on it."""
+    cpu = time.process_time()
+    result = run_with_metrics(system)
+    return result, time.process_time() - cpu
 
 
 def main() -> int:
@@ -70,11 +79,15 @@ def main() -> int:
         folder = Path(tmp)
         kinds = ("rig", "sensor", "odometry", "estimator", "estimator_py", "cart_c", "sensor_c", "odometry_c")
         paths = {kind: build_fmu(kind, folder / f"{kind}.fmu") for kind in kinds if kind in KINDS}
-        rates = {kind: max(estimator_steps_per_second(paths[kind], args.steps) for _ in range(args.repeat))
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (wall-clock figures drop under load; "
+              "the CPU-time figures much less)")
+        steps = {"estimator": args.steps, "estimator_py": max(200, args.steps // 20)}
+        rates = {kind: max(estimator_steps_per_second(paths[kind], steps[kind]) for _ in range(args.repeat))
                  for kind in ("estimator", "estimator_py")}
-        print(f"estimator FMU under FMPy (set 2 inputs, get 5 outputs, doStep; best of {args.repeat} x "
-              f"{args.steps} steps): native {rates['estimator']:,.0f} steps/s, Python "
-              f"{rates['estimator_py']:,.0f} steps/s: {rates['estimator'] / rates['estimator_py']:.1f}x")
+        (wall_c, cpu_c), (wall_py, cpu_py) = rates["estimator"], rates["estimator_py"]
+        print(f"estimator FMU under FMPy (set 2 inputs, get 5 outputs, doStep; best of {args.repeat}): native "
+              f"{wall_c:,.0f} steps/s ({cpu_c:,.0f} per CPU s), Python {wall_py:,.0f} steps/s ({cpu_py:,.0f} per "
+              f"CPU s): native / Python = {wall_c / wall_py:.1f}x ({cpu_c / cpu_py:.1f}x in CPU time)")
         scenario = PaperScenario()
         python_paths = dict(paths, estimator=paths["estimator_py"])
         native_paths = dict(paths, rig=paths["cart_c"], sensor=paths.get("sensor_c", paths["sensor"]),
@@ -100,14 +113,15 @@ def main() -> int:
                               ("4 FMUs (rig, sensor, odometry, 1 estimator), native", one_estimator(two_c)),
                               ("5 FMUs (2 estimators, paper_cosim), Python", two_py),
                               ("5 FMUs (2 estimators, paper_cosim), native", two_c)):
-            first = run_with_metrics(system)
-            runs = [run_with_metrics(system) for _ in range(args.repeat)]
-            best = max(r.real_time_factor for r in runs)
-            median = float(np.median([r.real_time_factor for r in runs]))
+            first, _ = timed(system)
+            runs = [timed(system) for _ in range(args.repeat)]
+            best = max(r.real_time_factor for r, _ in runs)
+            median = float(np.median([r.real_time_factor for r, _ in runs]))
+            cpu = float(np.median([system.stop_s / c for _, c in runs]))
             factors[label] = median
             print(f"  {label}: {median:.1f}x real time (median of {args.repeat}, best {best:.1f}x; "
-                  f"first run {first.real_time_factor:.1f}x); "
-                  f"{(system.n_steps + 1) / float(np.median([r.wall_time_s for r in runs])):,.0f} steps/s")
+                  f"first run {first.real_time_factor:.1f}x; {cpu:.1f}x per CPU s); "
+                  f"{(system.n_steps + 1) / float(np.median([r.wall_time_s for r, _ in runs])):,.0f} steps/s")
         for n in ("4 FMUs (rig, sensor, odometry, 1 estimator)", "5 FMUs (2 estimators, paper_cosim)"):
             print(f"  {n}: native / Python = {factors[n + ', native'] / factors[n + ', Python']:.1f}x")
     return 0

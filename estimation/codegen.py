@@ -95,7 +95,7 @@ class Traced:
     comparison) asks the path being traced which way to go.
     """
 
-    __slots__ = ("sx", "path")
+    __slots__ = ("path", "sx")
 
     def __init__(self, sx, path):
         self.sx, self.path = sx, path
@@ -219,6 +219,12 @@ def _keep(x):
     return _KEEP.call([x], False, True)[0]
 
 
+def _piece(sensor: SensorCurve, index):
+    """The spline piece ``index`` (symbolic) as ``_hermite``'s arrays: knots, values, slopes."""
+    u_k, v_k, d_k = sensor._u, sensor._v, sensor._d
+    return tuple(np.array([_pick(a[:-1], index), _pick(a[1:], index)], dtype=object) for a in (u_k, v_k, d_k))
+
+
 def _clip(x, lo, hi):
     return ca.fmin(ca.fmax(x, lo), hi)
 
@@ -260,12 +266,9 @@ class _Curve:
                 gain, offset = sensor.parameters
                 d = (v - offset) / gain
             return ca.Function(name, [voltage], [ca.if_else(valid, d, np.nan)], ["V"], ["distance"])
-        u_k, v_k, d_k = sensor._u, sensor._v, sensor._d
         v = self.sign * v
-        index = _clip(_count_le(v_k, v) - 1, 0, u_k.size - 2)
-        u0, u1 = _pick(u_k[:-1], index), _pick(u_k[1:], index)
-        y0, y1 = _pick(v_k[:-1], index), _pick(v_k[1:], index)
-        d0, d1 = _pick(d_k[:-1], index), _pick(d_k[1:], index)
+        index = _clip(_count_le(sensor._v, v) - 1, 0, sensor._u.size - 2)
+        (u0, u1), (y0, y1), (d0, d1) = _piece(sensor, index)
         t0 = _clip((v - y0) / (y1 - y0), 0.0, 1.0)
         # state: t, lo, hi, done, v, u0, u1, y0, y1, d0, d1
         start = ca.vertcat(t0, 0.0, 1.0, 0.0, v, u0, u1, y0, y1, d0, d1)
@@ -305,13 +308,10 @@ class _Curve:
         elif sensor.form == "linear":
             slope = ca.SX(float(sensor.parameters[0]))
         else:
-            u_k, v_k, d_k = sensor._u, sensor._v, sensor._d
             u = _keep(1.0 / distance)
-            index = _clip(_count_le(u_k, u) - 1, 0, u_k.size - 2)
-            u0, u1 = _pick(u_k[:-1], index), _pick(u_k[1:], index)
-            piece = (np.array([u0, u1], dtype=object),
-                     np.array([_pick(v_k[:-1], index), _pick(v_k[1:], index)], dtype=object),
-                     np.array([_pick(d_k[:-1], index), _pick(d_k[1:], index)], dtype=object))
+            index = _clip(_count_le(sensor._u, u) - 1, 0, sensor._u.size - 2)
+            piece = _piece(sensor, index)
+            u0, u1 = piece[0]
             t = (u - u0) / (u1 - u0)
             _, dv_du = _hermite(*piece, t, 0)
             slope = -self.sign * dv_du * u * u
@@ -347,7 +347,7 @@ def _foldback_distance(sensor: SensorCurve, v):
     return result
 
 
-def _observe_expressions(curve: "_Curve", n_bins: int, max_extrapolation: float = 2.0, step_v: float = 0.01):
+def _observe_expressions(curve: _Curve, n_bins: int, max_extrapolation: float = 2.0, step_v: float = 0.01):
     sensor = curve.sensor
     voltage = ca.MX.sym("V")
     edges, std = ca.MX.sym("edges_v", n_bins + 1), ca.MX.sym("std_v", n_bins)
@@ -359,7 +359,7 @@ def _observe_expressions(curve: "_Curve", n_bins: int, max_extrapolation: float 
     plain_distance = ca.if_else(used, on_branch, np.nan)
     plain_bin = ca.if_else(used, bins, -1)
     # branch_readings(): the far end extrapolated in 1/L, the convexity bias removed
-    l_min, l_max = sensor.distance_span_m
+    l_max = sensor.distance_span_m[1]
     v_far, _ = sensor.voltage_span_v
     dv_du = -float(sensor.slope(l_max)) * l_max ** 2
     u = 1.0 / l_max + (voltage - v_far) / dv_du
@@ -377,7 +377,7 @@ def _observe_expressions(curve: "_Curve", n_bins: int, max_extrapolation: float 
                                         "near_distance"])
 
 
-def _configure_expressions(curve: "_Curve", n_bins: int):
+def _configure_expressions(curve: _Curve, n_bins: int):
     sensor = curve.sensor
     edges, mean, std = ca.MX.sym("edges_v", n_bins + 1), ca.MX.sym("mean_v", n_bins), ca.MX.sym("std_v", n_bins)
     edges_m = [curve.distance(edges[i]) for i in range(n_bins + 1)]
@@ -512,10 +512,8 @@ def _voltage(sensor: SensorCurve, distance):
         u = 1.0 / _at_least(distance, l_min)
         w = ca.if_else(u > float(u_k[-1]), float(u_k[-1]), _at_least(u, float(u_k[0])))
         index = _clip(_count_le(u_k, w) - 1, 0, u_k.size - 2)
-        u0, u1 = _pick(u_k[:-1], index), _pick(u_k[1:], index)
-        piece = (np.array([u0, u1], dtype=object), np.array([_pick(v_k[:-1], index), _pick(v_k[1:], index)],
-                                                            dtype=object),
-                 np.array([_pick(d_k[:-1], index), _pick(d_k[1:], index)], dtype=object))
+        piece = _piece(sensor, index)
+        u0, u1 = piece[0]
         on_branch, _ = _hermite(*piece, (w - u0) / _keep(u1 - u0), 0)
         beyond = float(v_k[0]) + float(d_k[0]) * (u - float(u_k[0]))
         result = float(sensor._sign) * ca.if_else(distance > l_max, beyond, on_branch)

@@ -4,7 +4,6 @@ FMU's log captured (no Python FMU is loaded, so these tests need no fork)."""
 from __future__ import annotations
 
 from fmpy import extract, read_model_description
-
 from ikf.cosim.fmi import fmi_callbacks
 
 

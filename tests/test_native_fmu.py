@@ -341,14 +341,30 @@ class _CFunction:
         return [o[0] if o.size == 1 else o for o in outs]
 
 
-@pytest.fixture(scope="module")
-def generated(tmp_path_factory):
+def _other_models():
+    """A Sharp-form curve with fold-back knots, and a rising linear ranger, with tables."""
+    from ikf.core.sensor import SensorCurve
+
+    sharp = SensorCurve.sharp(0.6, 0.01, 0.2, (0.2, 1.5), foldback_distance_m=[0.0, 0.1],
+                              foldback_voltage_v=[0.3, 2.0])
+    linear = SensorCurve.linear(1.0, 0.02, (0.05, 4.0), unit="m")
+    out = {}
+    for name, curve, edges in (("sharp", sharp, np.linspace(0.7, 2.9, 6)), ("linear", linear, np.linspace(0.1, 3.9, 8))):
+        n = edges.size - 1
+        out[name] = (curve, NoiseTable(edges_v=edges, mean_v=0.5 * (edges[1:] + edges[:-1]),
+                                       std_v=np.linspace(0.01, 0.03, n), count=np.full(n, 100)))
+    return out
+
+
+@pytest.fixture(scope="module", params=["default", "sharp", "linear"])
+def generated(request, tmp_path_factory):
     from ikf.estimation.codegen import generate_estimator_c
 
     if CC is None:
         pytest.skip("no C compiler")
     folder = tmp_path_factory.mktemp("generated")
-    sensor, table = default_sensor(), default_noise_table()
+    sensor, table = (default_sensor(), default_noise_table()) if request.param == "default" else \
+        _other_models()[request.param]
     gen = generate_estimator_c(folder, sensor, table.n_bins)
     lib = folder / "libikf.so"
     subprocess.run([CC, "-shared", "-fPIC", "-O2", "-std=c99", "-ffp-contract=off", str(gen.source), "-o", str(lib),
@@ -359,7 +375,7 @@ def generated(tmp_path_factory):
 
 def test_the_generated_inverse_and_bins_equal_the_sensor_model_to_the_bit(generated, rng):
     functions, sensor, table = generated
-    voltage = np.concatenate([rng.uniform(0.0, 3.5, 4000), np.linspace(0.3, 2.8, 2001), table.edges_v,
+    voltage = np.concatenate([rng.uniform(0.0, 4.5, 4000), np.linspace(0.3, 2.8, 2001), table.edges_v,
                               sensor.knot_voltage_v, [np.nan, np.inf, -np.inf, 0.0]])
     plain = observe(voltage, sensor, table)
     branch = branch_readings(voltage, sensor, table, plain=plain)
@@ -371,6 +387,7 @@ def test_the_generated_inverse_and_bins_equal_the_sensor_model_to_the_bit(genera
                                                                                    table.std_v)
     model = BinnedR.from_table(sensor, table)
     np.testing.assert_array_equal(edges_m, sensor.distance(table.edges_v))
+    np.testing.assert_array_equal(mean_m, sensor.distance(table.mean_v))
     np.testing.assert_array_equal(r_bins, model.r_bins)
     np.testing.assert_array_equal(rule_edges, model.prediction_rule[0])
     np.testing.assert_array_equal(rule_r, model.prediction_rule[1])
@@ -381,29 +398,30 @@ def test_the_generated_update_is_screen_and_step_of_the_kalman_module(generated,
     """Random priors, readings and parameters (every status, NaN and inf R included)."""
     functions, sensor, table = generated
     model = BinnedR.from_table(sensor, table)
-    edges, r_by_bin = model.prediction_rule
+    edges = model.prediction_rule[0]
     lo, hi = float(edges.min()), float(edges.max())
+    n_bins = table.n_bins
     seen = set()
     for _ in range(3000):
         err, p = rng.normal(0, 0.05), 10 ** rng.uniform(-6, -2)
         x_dr = rng.uniform(0.1, 1.6)
         voltage = rng.choice([rng.uniform(0.3, 2.7), np.nan])
         plain_d, plain_bin, branch_d, branch_bin, near = (
-            rng.choice([rng.uniform(0.2, 1.5), np.nan]), float(rng.integers(-1, 10)),
+            rng.choice([rng.uniform(0.2, 1.5), np.nan]), float(rng.integers(-1, n_bins)),
             rng.choice([x_dr - err + rng.normal(0, 0.05), rng.uniform(0.2, 1.5), np.nan]),
-            float(rng.integers(-1, 10)), rng.choice([rng.uniform(0.05, 0.2), np.nan]))
+            float(rng.integers(-1, n_bins)), rng.choice([rng.uniform(0.05, 0.2), np.nan]))
         mode, accept = int(rng.integers(0, 3)), int(rng.integers(0, 2))
         r_const, gate, run = 10 ** rng.uniform(-5, -3), rng.choice([0.0, 9.0, 1.0]), float(rng.integers(0, 12))
-        r_bins = np.where(rng.random(10) < 0.05, np.inf, model.r_bins)
+        r_bins = np.where(rng.random(n_bins) < 0.05, np.inf, model.r_bins)
+        rule_r = r_bins if sensor.rising else r_bins[::-1]
         got = functions["update"](err, p, x_dr, voltage, plain_d, plain_bin, branch_d, branch_bin, near, mode,
-                                  accept, r_const, gate, run, r_bins, edges,
-                                  r_bins[::-1] if mode == 1 else r_by_bin, lo, hi)
+                                  accept, r_const, gate, run, r_bins, edges, rule_r, lo, hi)
         # The NumPy statement, as the estimator FMU composes it.
         distance, reading_bin = (branch_d, branch_bin) if accept else (plain_d, plain_bin)
         used = np.isfinite(distance)
         r = (r_const if mode == 0 else r_bins[max(int(reading_bin), 0)]) if used else np.nan
         if mode == 1:
-            r = kalman.step_r(err, r, x_dr, edges, r_bins[::-1])
+            r = kalman.step_r(err, r, x_dr, edges, rule_r)
         status, added, run_next = kalman.screen(err, p, x_dr - distance, r, not np.isfinite(voltage), x_dr,
                                                 x_dr - near, bool(accept), lo, hi, gate, int(run),
                                                 kalman.DEFAULT_PATIENCE)
@@ -414,7 +432,8 @@ def test_the_generated_update_is_screen_and_step_of_the_kalman_module(generated,
         np.testing.assert_array_equal(np.array(got[:10], dtype=float), np.array(expected, dtype=float))
         assert got[11] == distance or (np.isnan(got[11]) and np.isnan(distance))
         seen.add(status)
-    assert seen == set(kalman.SCREEN_NAMES)
+    if not sensor.rising:  # the ranges above are the IR curve's
+        assert seen == set(kalman.SCREEN_NAMES)
     assert functions["predict"](0.25, 1e-4, 3e-7) == list(kalman.predict(0.25, 1e-4, 3e-7))
 
 

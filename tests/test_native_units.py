@@ -179,3 +179,28 @@ def test_the_paper_scenario_runs_with_native_fmus_only_and_equals_the_in_process
         np.testing.assert_array_equal(result.values[f"{name}.status"], oracle.result.status)
         np.testing.assert_allclose(result.values[f"{name}.P"], oracle.result.p_post, rtol=1e-13, atol=0)
     assert float(result.metrics["proposed"].rmse_m) < float(result.metrics["dead_reckoning"].rmse_m)
+
+
+@pytest.mark.parametrize("which", ["default", "sharp", "linear"])
+def test_the_generated_forward_model_is_the_sensor_models_to_the_bit(tmp_path, which):
+    from ikf.estimation.codegen import generate_sensor_c
+    from test_native_fmu import _CFunction, _other_models
+
+    if CC is None:
+        pytest.skip("no C compiler")
+    sensor, table = (default_sensor(), default_noise_table()) if which == "default" else _other_models()[which]
+    gen = generate_sensor_c(tmp_path, sensor, table)
+    subprocess.run([CC, "-shared", "-fPIC", "-O2", "-std=c99", "-ffp-contract=off", str(gen.source), "-o",
+                    str(tmp_path / "libunits.so"), "-lm"], check=True, capture_output=True)
+    lib = ctypes.CDLL(str(tmp_path / "libunits.so"))
+    voltage, velocity = _CFunction(lib, gen.functions["sensor"]), _CFunction(lib, gen.functions["odometry"])
+    rng = np.random.default_rng(4)
+    distance = np.concatenate([rng.uniform(0.0, 5.0, 3000), sensor.knot_distance_m, sensor.foldback_distance_m,
+                               [0.0, np.inf]])
+    n = rng.normal(size=distance.size)
+    np.testing.assert_array_equal([voltage(d, x)[0] for d, x in zip(distance, n)],
+                                  ir_reading(distance, n, sensor, table))
+    params = OdometryParams(0.01, 0.002, -0.03)
+    v = rng.uniform(-1, 1, 500)
+    np.testing.assert_array_equal([velocity(a, x, *params)[0] for a, x in zip(v, n)],
+                                  odometry_velocity(v, n[:500], params))
