@@ -216,7 +216,9 @@ def test_fmu_without_a_subcommand_prints_its_own_help(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     listing = " ".join(capsys.readouterr().out.split())
-    assert "(estimator, sensor, odometry, rig, cart_c)" in listing
+    from ikf.cli.cosim import FMU_KINDS
+
+    assert f"({', '.join(FMU_KINDS)})" in listing and "sensor_c" in FMU_KINDS
 
 
 def test_building_the_native_cart_keeps_cmake_quiet(tmp_path, capfd):

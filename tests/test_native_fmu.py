@@ -453,3 +453,15 @@ def test_a_table_of_another_size_builds_and_runs(tmp_path):
     unit.set("ir_voltage", 1.3)
     assert unit.get("observed") and unit.get("reading_bin") == int(five.bin_index(1.3))
     unit.free()
+
+
+def test_fmu_build_estimator_fmi3_on_the_command_line(tmp_path, capsys):
+    from ikf.cli.main import main
+
+    assert main(["fmu", "build", "estimator", "--fmi", "3", "-o", str(tmp_path / "e3.fmu")]) == 0
+    out = capsys.readouterr().out
+    assert "FMI 3.0 co-simulation" in out and "fmpy validate: ok" in out
+    assert main(["fmu", "build", "sensor", "--fmi", "3", "-o", str(tmp_path / "s.fmu")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ikf fmu build: error: --fmi 3: only the native estimator") and "Traceback" not in err
+    assert not (tmp_path / "s.fmu").exists()
