@@ -1,6 +1,7 @@
 """The indirect Kalman filter written once in CasADi: step, Riccati map, derivatives, C code.
 
-This is the only module that imports CasADi. It states the filter symbolically, for the
+With :mod:`ikf.estimation.codegen` (the native FMUs' C, traced from :mod:`ikf.core.kalman`)
+the only module that imports CasADi. It states the filter symbolically, for the
 two error models of :mod:`ikf.estimation.model` (the random walk of the paper and the
 drift model with a velocity-bias state; their matrices come from
 :func:`ikf.estimation.model.model_matrices`), with the noise variances and the sampling
