@@ -444,11 +444,16 @@ def test_fmi3_only_for_the_native_estimator(tmp_path):
         build_fmu("sensor", tmp_path / "s.fmu", fmi=3)
 
 
-def test_a_table_of_another_size_builds_and_runs(tmp_path):
+def test_a_table_of_another_size_builds_and_runs_and_a_rebuild_keeps_the_guid(fmus, tmp_path):
     table = default_noise_table()
     five = NoiseTable(edges_v=table.edges_v[::2], mean_v=0.5 * (table.edges_v[:-2:2] + table.edges_v[2::2]),
                       std_v=table.std_v[::2], count=table.count[::2])
     path = build_fmu("estimator", tmp_path / "five.fmu", table=five)
+    from ikf.cosim.build import fmu_identity
+
+    identity = fmu_identity(path)
+    assert identity["native"] and identity["guid"] != fmu_identity(fmus["estimator"])["guid"]
+    assert fmu_identity(build_fmu("estimator", tmp_path / "again.fmu", table=five))["guid"] == identity["guid"]
     unit = Native(path, "five").start(noise_mode=2, accept=0, gate=0.0)
     unit.set("ir_voltage", 1.3)
     assert unit.get("observed") and unit.get("reading_bin") == int(five.bin_index(1.3))
