@@ -1,20 +1,22 @@
 """Benchmark (run on demand, not a test): the estimator FMU under FMPy, and the paper's
-scenario as a co-simulation at 100 Hz.
+scenario as a co-simulation at 100 Hz, native FMUs side by side with the Python ones.
 
     python benchmarks/bench_cosim.py [--steps N] [--repeat R]
 
-Prints the estimator FMU's steps per second (set both inputs, read the outputs, doStep:
-one communication step of a master) and the real-time factor (simulated s per wall-clock
-s) of the paper's scenario as a co-simulation, with one and with two estimators (the
-proposed and the conventional filter side by side), with the Python rig and with the
-native C cart as the plant. The first run of each set-up (instantiation and first calls)
-is reported separately. The issue's aim: at least 20x real time.
+Prints the steps per second of the native estimator FMU and of the Python one (set both
+inputs, read the outputs, doStep: one communication step of a master) and their ratio,
+and the real-time factor (simulated s per wall-clock s) of the paper's scenario as a
+co-simulation with the Python FMUs and with the native ones (one and two estimators),
+with the ratios. The first run of each set-up (instantiation and first calls) is
+reported separately. Issue 12's aims: the estimator alone at 50,000 steps/s, the
+four-FMU scenario at 200x real time.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import tempfile
 import time
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ikf.cosim.build import build_fmu
+from ikf.cosim.build import KINDS, build_fmu
 from ikf.cosim.fmi import fmi_callbacks
 from ikf.cosim.estimates import run_with_metrics
 from ikf.cosim.setups import paper_system
@@ -30,7 +32,8 @@ from ikf.cosim.system import FmuSpec, Signal
 from ikf.core.scenarios import PaperScenario
 
 
-def estimator_steps_per_second(path: Path, steps: int) -> float:
+def estimator_steps_per_second(path: Path, steps: int) -> tuple[float, float]:
+    """Steps per wall-clock second and per CPU second of this process."""
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
 
@@ -48,16 +51,23 @@ def estimator_steps_per_second(path: Path, steps: int) -> float:
     values, out = (fmi2Real * 2)(), (fmi2Real * 5)()
     rng = np.random.default_rng(0)
     voltages = rng.uniform(0.7, 2.3, steps)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for k in range(steps):
         values[0], values[1] = 0.05, voltages[k]
         fmu.fmi2SetReal(fmu.component, inputs, 2, values)
         fmu.fmi2GetReal(fmu.component, outputs, 5, out)
         fmu.fmi2DoStep(fmu.component, k * 0.01, 0.01, 1)
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     fmu.terminate()
     fmu.freeInstance()
-    return steps / elapsed
+    return steps / elapsed, steps / cpu
+
+
+def timed(system):
+    """``run_with_metrics(system)`` and the CPU seconds this process spent on it."""
+    cpu = time.process_time()
+    result = run_with_metrics(system)
+    return result, time.process_time() - cpu
 
 
 def main() -> int:
@@ -67,29 +77,53 @@ def main() -> int:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_cosim_") as tmp:
         folder = Path(tmp)
-        paths = {kind: build_fmu(kind, folder / f"{kind}.fmu")
-                 for kind in ("rig", "sensor", "odometry", "estimator", "cart_c")}
-        rate = estimator_steps_per_second(paths["estimator"], args.steps)
-        print(f"estimator FMU under FMPy: {rate:,.0f} steps/s "
-              f"(set 2 inputs, get 5 outputs, doStep; {args.steps} steps)")
+        kinds = ("rig", "sensor", "odometry", "estimator", "estimator_py", "cart_c", "sensor_c", "odometry_c")
+        paths = {kind: build_fmu(kind, folder / f"{kind}.fmu") for kind in kinds if kind in KINDS}
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (wall-clock figures drop under load; "
+              "the CPU-time figures much less)")
+        steps = {"estimator": args.steps, "estimator_py": max(200, args.steps // 20)}
+        rates = {kind: max(estimator_steps_per_second(paths[kind], steps[kind]) for _ in range(args.repeat))
+                 for kind in ("estimator", "estimator_py")}
+        (wall_c, cpu_c), (wall_py, cpu_py) = rates["estimator"], rates["estimator_py"]
+        print(f"estimator FMU under FMPy (set 2 inputs, get 5 outputs, doStep; best of {args.repeat}): native "
+              f"{wall_c:,.0f} steps/s ({cpu_c:,.0f} per CPU s), Python {wall_py:,.0f} steps/s ({cpu_py:,.0f} per "
+              f"CPU s): native / Python = {wall_c / wall_py:.1f}x ({cpu_c / cpu_py:.1f}x in CPU time)")
         scenario = PaperScenario()
-        two = paper_system(paths, 0, 0, scenario)
-        one = dataclasses.replace(two, fmus=two.fmus[:4], estimates=("proposed",),
-                                  connections=tuple(c for c in two.connections if c.dst_fmu != "conventional"))
-        cart = FmuSpec("rig", paths["cart_c"], {"mode": 1, "x0": scenario.start_m})
-        native = dataclasses.replace(one, fmus=(cart,) + one.fmus[1:], truth=Signal("rig", "x"))
-        print(f"paper scenario: {1 / scenario.dt_s:.0f} Hz, {two.n_steps + 1} communication points, "
-              f"{two.stop_s:.2f} s simulated")
-        for label, system in (("rig + sensor + odometry + 1 estimator", one),
-                              ("rig + sensor + odometry + 2 estimators (paper_cosim)", two),
-                              ("C cart + sensor + odometry + 1 estimator", native)):
-            first = run_with_metrics(system)
-            runs = [run_with_metrics(system) for _ in range(args.repeat)]
-            best = max(r.real_time_factor for r in runs)
-            median = float(np.median([r.real_time_factor for r in runs]))
+        python_paths = dict(paths, estimator=paths["estimator_py"])
+        native_paths = dict(paths, rig=paths["cart_c"], sensor=paths.get("sensor_c", paths["sensor"]),
+                            odometry=paths.get("odometry_c", paths["odometry"]))
+        native_only = "sensor_c" in paths and "odometry_c" in paths
+
+        def one_estimator(system):
+            return dataclasses.replace(system, fmus=system.fmus[:4], estimates=("proposed",),
+                                       connections=tuple(c for c in system.connections if c.dst_fmu != "conventional"))
+
+        def natively(system):
+            cart = FmuSpec("rig", paths["cart_c"], {"mode": 1, "x0": scenario.start_m})
+            return dataclasses.replace(system, fmus=(cart,) + system.fmus[1:], truth=Signal("rig", "x"))
+
+        two_py = paper_system(python_paths, 0, 0, scenario)
+        two_c = natively(paper_system(native_paths, 0, 0, scenario))
+        print(f"paper scenario: {1 / scenario.dt_s:.0f} Hz, {two_py.n_steps + 1} communication points, "
+              f"{two_py.stop_s:.2f} s simulated; native: the C cart, "
+              + ("sensor, odometry" if native_only else "the Python sensor and odometry (no native ones built)")
+              + " and estimator")
+        factors = {}
+        for label, system in (("4 FMUs (rig, sensor, odometry, 1 estimator), Python", one_estimator(two_py)),
+                              ("4 FMUs (rig, sensor, odometry, 1 estimator), native", one_estimator(two_c)),
+                              ("5 FMUs (2 estimators, paper_cosim), Python", two_py),
+                              ("5 FMUs (2 estimators, paper_cosim), native", two_c)):
+            first, _ = timed(system)
+            runs = [timed(system) for _ in range(args.repeat)]
+            best = max(r.real_time_factor for r, _ in runs)
+            median = float(np.median([r.real_time_factor for r, _ in runs]))
+            cpu = float(np.median([system.stop_s / c for _, c in runs]))
+            factors[label] = median
             print(f"  {label}: {median:.1f}x real time (median of {args.repeat}, best {best:.1f}x; "
-                  f"first run {first.real_time_factor:.1f}x); "
-                  f"{(two.n_steps + 1) / float(np.median([r.wall_time_s for r in runs])):,.0f} steps/s")
+                  f"first run {first.real_time_factor:.1f}x; {cpu:.1f}x per CPU s); "
+                  f"{(system.n_steps + 1) / float(np.median([r.wall_time_s for r, _ in runs])):,.0f} steps/s")
+        for n in ("4 FMUs (rig, sensor, odometry, 1 estimator)", "5 FMUs (2 estimators, paper_cosim)"):
+            print(f"  {n}: native / Python = {factors[n + ', native'] / factors[n + ', Python']:.1f}x")
     return 0
 
 

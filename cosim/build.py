@@ -30,33 +30,45 @@ from ikf.cosim.fmu_support import CONFIG_FILE
 HERE = Path(__file__).resolve().parent
 
 #: FMU kinds and their slave script (None: the native C cart).
-KINDS = {"estimator": "estimator_slave.py", "sensor": "sensor_slave.py", "odometry": "odometry_slave.py",
-         "rig": "rig_slave.py", "cart_c": None}
+KINDS = {"estimator": None, "estimator_py": "estimator_slave.py", "sensor": "sensor_slave.py",
+         "odometry": "odometry_slave.py", "rig": "rig_slave.py", "cart_c": None, "sensor_c": None,
+         "odometry_c": None}
+#: FMI versions each kind can be built for.
+FMI_VERSIONS = {kind: (2, 3) if kind == "estimator" else (2,) for kind in KINDS}
 
 #: Build-time parameters each kind accepts through ``**params``.
 BUILD_PARAMS = {
     "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2"},
+    "estimator_py": {"q_m2", "r_m2", "x0_m", "p0_m2"},
     "sensor": set(),
     "odometry": {"noise_std_mps", "bias_mps", "scale_error"},
     "rig": set(),
     "cart_c": set(),
+    "sensor_c": set(),
+    "odometry_c": {"noise_std_mps", "bias_mps", "scale_error"},
 }
 _CAPABILITIES = dict(canGetAndSetFMUstate=True, canSerializeFMUstate=True,
                      canHandleVariableCommunicationStepSize=True)
 
 
-def build_fmu(kind: str, output_path, *, sensor=None, table=None, **params) -> Path:
+def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, **params) -> Path:
     """Build one FMU.
 
     Parameters
     ----------
-    kind : {"estimator", "sensor", "odometry", "rig", "cart_c"}
+    kind : {"estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c", "sensor_c", "odometry_c"}
+        ``sensor_c`` and ``odometry_c`` are the native sensor and odometry FMUs (their noise
+        from :mod:`ikf.core.counter_noise`, not NumPy's streams). ``estimator`` is the native C estimator (:mod:`ikf.cosim.native_build`: no Python
+        inside); ``estimator_py`` the same estimator as a Python FMU (the reference shell
+        around :mod:`ikf.core`, for hosts without a C compiler).
     output_path : path-like
         The ``.fmu`` file to write (its folder must exist).
     sensor : SensorCurve, optional
     table : NoiseTable, optional
         The sensor model built into the estimator and sensor FMUs; default: the built-in
         SHARP GP2Y0A02YK0F and its default noise table.
+    fmi : {2, 3}
+        FMI version (3 only for the native estimator).
     **params
         Build-time defaults: estimator ``q_m2`` (default: the odometry model's error
         growth on the paper's scenario), ``r_m2`` (default: the pooled R of the table),
@@ -84,9 +96,26 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, **params) -> P
         raise CosimError(f"{output}: an FMU file name must end in .fmu")
     if not output.parent.resolve().is_dir():
         raise CosimError(f"{output}: cannot write, folder {str(output.parent)!r} does not exist")
+    if fmi not in FMI_VERSIONS[kind]:
+        raise CosimError(f"the {kind} FMU is built for FMI {' or '.join(map(str, FMI_VERSIONS[kind]))}, not {fmi!r}")
     if kind == "cart_c":
         return _build_native_cart(output)
-    return _build_python(kind, output, _config(kind, sensor, table, params))
+    config = _config(kind, sensor, table, params)
+    if kind == "estimator":
+        from ikf.core.noise_table import NoiseTable
+        from ikf.core.sensor import SensorCurve
+        from ikf.cosim.native_build import build_native_estimator
+
+        return build_native_estimator(output, config, SensorCurve.from_dict(config["sensor"]),
+                                      NoiseTable.from_dict(config["noise_table"]), fmi)
+    if kind in ("sensor_c", "odometry_c"):
+        from ikf.core.noise_table import NoiseTable
+        from ikf.core.sensor import SensorCurve
+        from ikf.cosim.native_build import build_native_unit
+
+        return build_native_unit(kind, output, config, SensorCurve.from_dict(config["sensor"]),
+                                 NoiseTable.from_dict(config["noise_table"]))
+    return _build_python(kind, output, config)
 
 
 def _config(kind: str, sensor, table, params: dict) -> dict:
@@ -96,7 +125,7 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
     sensor = default_sensor() if sensor is None else sensor
     table = default_noise_table() if table is None else table
     config = {"kind": kind, "sensor": sensor.to_dict(), "noise_table": table.to_dict()}
-    if kind == "estimator":
+    if kind in ("estimator", "estimator_py"):
         from ikf.core.noise import pooled_r
         from ikf.estimation.study import default_q
         from ikf.models.rig import RigParams
@@ -109,7 +138,7 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
             config["q_m2"] = default_q(RigParams(sensor, table), scenario)
         if config["r_m2"] is None:
             config["r_m2"] = pooled_r(sensor, table)
-    elif kind == "odometry":
+    elif kind in ("odometry", "odometry_c"):
         config["odometry"] = {k: float(params[k]) for k in BUILD_PARAMS["odometry"] if k in params}
     return config
 
@@ -200,7 +229,8 @@ def _tail(path: Path, lines: int = 5) -> str:
 
 
 def fmu_identity(path) -> dict:
-    """``{"model_name", "fmi_version", "guid"}`` of an FMU, read from its modelDescription.
+    """``{"model_name", "fmi_version", "guid", "native"}`` of an FMU, from its modelDescription;
+    ``native``: the FMU carries no Python (a compiled binary, no ``.py`` resource).
 
     Raises
     ------
@@ -214,7 +244,10 @@ def fmu_identity(path) -> dict:
         raise CosimError(f"{path}: no such FMU file")
     try:
         description = read_model_description(str(path), validate=False)
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
     except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for any unreadable archive
         raise CosimError(f"{path}: not a readable FMU ({exc})") from None
+    native = not any(name.endswith(".py") for name in names) and any(name.startswith("binaries/") for name in names)
     return {"model_name": description.modelName, "fmi_version": description.fmiVersion,
-            "guid": description.guid}
+            "guid": description.guid, "native": native}
