@@ -47,6 +47,7 @@ import numpy as np
 
 from ikf.core import kalman
 from ikf.core.errors import ModelError
+from ikf.core.noise import far_continuation, mean_distance_variance
 from ikf.core.sensor import SensorCurve, _hermite
 
 #: Largest finite double: ``|x| <= DBL_MAX`` is ``isfinite(x)`` (false for NaN and inf).
@@ -358,12 +359,13 @@ def _observe_expressions(curve: _Curve, n_bins: int, max_extrapolation: float = 
     used = ca.logic_and(curve.valid(voltage), bins >= 0)
     plain_distance = ca.if_else(used, on_branch, np.nan)
     plain_bin = ca.if_else(used, bins, -1)
-    # branch_readings(): the far end extrapolated in 1/L, the convexity bias removed
+    # branch_readings(): the far end extrapolated (far_extrapolation), the convexity bias removed
     l_max = sensor.distance_span_m[1]
-    v_far, _ = sensor.voltage_span_v
-    dv_du = -float(sensor.slope(l_max)) * l_max ** 2
-    u = 1.0 / l_max + (voltage - v_far) / dv_du
-    beyond = ca.if_else(ca.logic_and(voltage < v_far, u >= 1.0 / (max_extrapolation * l_max)), 1.0 / u, np.nan)
+    v_end = float(sensor.knot_voltage_v[-1])
+    past = voltage > v_end if sensor.rising else voltage < v_end
+    continued = far_continuation(voltage, sensor)
+    keep = ca.logic_and(past, ca.logic_and(continued >= l_max, continued <= max_extrapolation * l_max))
+    beyond = ca.if_else(keep, continued, np.nan)
     second = (curve.distance(voltage + step_v) - 2.0 * on_branch + curve.distance(voltage - step_v)) / step_v ** 2
     sigma = _pick([std[i] for i in range(n_bins)], _nearest(e, ca.if_else(finite(voltage), voltage, 0.0)))
     bias = 0.5 * second * (sigma * sigma)
@@ -382,10 +384,8 @@ def _configure_expressions(curve: _Curve, n_bins: int):
     edges, mean, std = ca.MX.sym("edges_v", n_bins + 1), ca.MX.sym("mean_v", n_bins), ca.MX.sym("std_v", n_bins)
     edges_m = [curve.distance(edges[i]) for i in range(n_bins + 1)]
     mean_m = [curve.distance(mean[i]) for i in range(n_bins)]
-    r_bins = []
-    for i in range(n_bins):
-        ratio = std[i] / ca.fabs(curve.slope(mean_m[i]))
-        r_bins.append(ratio * ratio)
+    r_bins = [mean_distance_variance(std[i], ca.fmin(edges_m[i], edges_m[i + 1]), ca.fmax(edges_m[i], edges_m[i + 1]),
+                                     curve.slope) for i in range(n_bins)]
     rising = bool(sensor.rising)
     rule_edges = edges_m if rising else edges_m[::-1]
     rule_r = r_bins if rising else r_bins[::-1]
@@ -400,9 +400,9 @@ def _configure_expressions(curve: _Curve, n_bins: int):
 #: Inputs and outputs of the generated ``update`` (one sensor's part of a cycle).
 UPDATE_IN = ("err", "p", "x_dr", "V", "plain_distance", "plain_bin", "branch_distance", "branch_bin",
              "near_distance", "noise_mode", "accept", "r_const", "gate", "run", "r_bins", "rule_edges", "rule_r",
-             "lo", "hi")
+             "lo", "hi", "z_last")
 UPDATE_OUT = ("status", "p_added", "run_next", "r", "err_post", "p_post", "gain", "innovation",
-              "innovation_variance", "observed", "bin", "ir_distance")
+              "innovation_variance", "observed", "bin", "ir_distance", "z_last_next")
 
 
 def _update_expressions(n_bins: int, patience: int):
@@ -423,16 +423,16 @@ def _update_expressions(n_bins: int, patience: int):
     (r_rule,) = trace(kalman.step_r, err, r_seq, x_dr, rule_edges, rule_r)
     r = ca.if_else(mode == PER_BIN_R, r_rule, r_seq)
     z = x_dr - distance
-    status, added, run = trace(kalman.screen, err, p, z, r, ca.logic_not(finite(voltage)), x_dr,
-                               x_dr - sym["near_distance"], accepting, sym["lo"], sym["hi"], sym["gate"],
-                               sym["run"], int(patience))
+    status, added, run, z_last = trace(kalman.screen, err, p, z, r, ca.logic_not(finite(voltage)), x_dr,
+                                       x_dr - sym["near_distance"], accepting, sym["lo"], sym["hi"], sym["gate"],
+                                       sym["run"], int(patience), sym["z_last"])
     z = ca.if_else(status == kalman.USED, z, np.nan)
     err_post, p_post, gain, innovation, s, observed, _, _ = trace(kalman.step, err, p + added, z, r, 0.0)
     (predicted,) = trace(kalman.predicted_bin, x_dr - err, rule_edges)
     active = ca.if_else(mode == PER_BIN_R, n_bins - 1 - predicted, sym["plain_bin"])
     active = ca.if_else(observed, active, -1)
     r_used = ca.if_else(observed, r, np.nan)
-    outs = [status, added, run, r_used, err_post, p_post, gain, innovation, s, observed, active, distance]
+    outs = [status, added, run, r_used, err_post, p_post, gain, innovation, s, observed, active, distance, z_last]
     return [sym[n] for n in UPDATE_IN], outs, list(UPDATE_IN), list(UPDATE_OUT)
 
 

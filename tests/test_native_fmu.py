@@ -412,25 +412,29 @@ def test_the_generated_update_is_screen_and_step_of_the_kalman_module(generated,
             float(rng.integers(-1, n_bins)), rng.choice([rng.uniform(0.05, 0.2), np.nan]))
         mode, accept = int(rng.integers(0, 3)), int(rng.integers(0, 2))
         r_const, gate, run = 10 ** rng.uniform(-5, -3), rng.choice([0.0, 9.0, 1.0]), float(rng.integers(0, 12))
+        # the last rejected reading: none, one that agrees with this one, or another
+        z_last = rng.choice([np.nan, x_dr - (branch_d if accept else plain_d) + rng.normal(0, 1e-3),
+                             rng.uniform(-0.5, 0.5)])
         r_bins = np.where(rng.random(n_bins) < 0.05, np.inf, model.r_bins)
         rule_r = r_bins if sensor.rising else r_bins[::-1]
         got = functions["update"](err, p, x_dr, voltage, plain_d, plain_bin, branch_d, branch_bin, near, mode,
-                                  accept, r_const, gate, run, r_bins, edges, rule_r, lo, hi)
+                                  accept, r_const, gate, run, r_bins, edges, rule_r, lo, hi, z_last)
         # The NumPy statement, as the estimator FMU composes it.
         distance, reading_bin = (branch_d, branch_bin) if accept else (plain_d, plain_bin)
         used = np.isfinite(distance)
         r = (r_const if mode == 0 else r_bins[max(int(reading_bin), 0)]) if used else np.nan
         if mode == 1:
             r = kalman.step_r(err, r, x_dr, edges, rule_r)
-        status, added, run_next = kalman.screen(err, p, x_dr - distance, r, not np.isfinite(voltage), x_dr,
-                                                x_dr - near, bool(accept), lo, hi, gate, int(run),
-                                                kalman.DEFAULT_PATIENCE)
+        status, added, run_next, z_last_next = kalman.screen(err, p, x_dr - distance, r, not np.isfinite(voltage),
+                                                             x_dr, x_dr - near, bool(accept), lo, hi, gate, int(run),
+                                                             kalman.DEFAULT_PATIENCE, z_last)
         z = x_dr - distance if status == kalman.USED else np.nan
         err_post, p_post, gain, innovation, s, observed, _, _ = kalman.step(err, p + added, z, r, 0.0)
         expected = [status, added, run_next, r if observed else np.nan, err_post, p_post, gain, innovation, s,
                     float(observed)]
         np.testing.assert_array_equal(np.array(got[:10], dtype=float), np.array(expected, dtype=float))
         assert got[11] == distance or (np.isnan(got[11]) and np.isnan(distance))
+        assert got[12] == z_last_next or (np.isnan(got[12]) and np.isnan(z_last_next))
         seen.add(status)
     if not sensor.rising:  # the ranges above are the IR curve's
         assert seen == set(kalman.SCREEN_NAMES)

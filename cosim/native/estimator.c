@@ -40,9 +40,9 @@ typedef enum { INSTANTIATED, INITIALIZATION, STEPPING, TERMINATED } Phase;
 static const char *PHASE_TEXT[] = {"before " FMI "EnterInitializationMode", "in initialisation mode "
                                    "(call " FMI "ExitInitializationMode first)", "", "after " FMI "Terminate"};
 
-#define N_UPDATE_OUT 12
+#define N_UPDATE_OUT 13
 enum { U_STATUS, U_P_ADDED, U_RUN, U_R, U_ERR_POST, U_P_POST, U_GAIN, U_INNOVATION, U_S, U_OBSERVED, U_BIN,
-       U_DISTANCE };
+       U_DISTANCE, U_Z_LAST };
 enum { O_PLAIN_DISTANCE, O_PLAIN_BIN, O_BRANCH_DISTANCE, O_BRANCH_BIN, O_NEAR, N_OBSERVE_OUT };
 
 /* Everything an FMU state holds: parameters, inputs, the calling-sequence state and the filter's. */
@@ -56,6 +56,7 @@ typedef struct {
     double x_start, travelled;    /* x_dr = x_start + travelled */
     double err, p;                /* the prior of the current sample */
     double run;                   /* consecutive gate rejections */
+    double z_last;                /* z of the last rejected reading (NaN: none) */
     long long steps;
 } State;
 
@@ -128,7 +129,7 @@ static void set_start(State *s) {
     memcpy(s->real, REAL_START, sizeof REAL_START);
     memcpy(s->integer, INT_START, sizeof INT_START);
     s->phase = INSTANTIATED;
-    s->err = s->p = s->x_start = NAN;
+    s->err = s->p = s->x_start = s->z_last = NAN;
 }
 
 static int work_fits(int (*work)(long long *, long long *, long long *, long long *)) {
@@ -249,14 +250,14 @@ static void cycle(Instance *inst) {
     mode = s->integer[IKF_INT_NOISE_MODE];
     accept = s->integer[IKF_INT_ACCEPT];
     {
-        const double *a[19];
+        const double *a[20];
         a[0] = &err; a[1] = &p; a[2] = &x_dr; a[3] = &s->real[IKF_VR_IR_VOLTAGE];
         a[4] = obs + O_PLAIN_DISTANCE; a[5] = obs + O_PLAIN_BIN; a[6] = obs + O_BRANCH_DISTANCE;
         a[7] = obs + O_BRANCH_BIN; a[8] = obs + O_NEAR; a[9] = &mode; a[10] = &accept;
         a[11] = &s->real[IKF_VR_R_CONST]; a[12] = &s->real[IKF_VR_GATE]; a[13] = &s->run;
         a[14] = inst->config.r_bins; a[15] = inst->config.rule_edges; a[16] = inst->config.rule_r;
-        a[17] = &inst->config.lo; a[18] = &inst->config.hi;
-        for (i = 0; i < 19; i++) inst->arg[i] = a[i];
+        a[17] = &inst->config.lo; a[18] = &inst->config.hi; a[19] = &s->z_last;
+        for (i = 0; i < 20; i++) inst->arg[i] = a[i];
         for (i = 0; i < N_UPDATE_OUT; i++) inst->res[i] = inst->out + i;
         (void)ikf_update(inst->arg, inst->res, inst->iw, inst->w, 0);
     }
@@ -323,6 +324,7 @@ static int exit_initialization(Instance *inst) {
     s->err = s->real[IKF_VR_ERR0];
     s->p = s->real[IKF_VR_P0];
     s->run = 0;
+    s->z_last = NAN;
     s->steps = 0;
     s->started = 1;
     s->phase = STEPPING;
@@ -360,6 +362,7 @@ static int do_step(Instance *inst, double t, double h) {
     s->err = next[0];
     s->p = next[1];
     s->run = inst->out[U_RUN];
+    s->z_last = inst->out[U_Z_LAST];
     s->steps++;
     s->time = t + h;
     invalidate(inst, 0);

@@ -71,6 +71,21 @@ def observe(voltage_v, sensor: SensorCurve, table: NoiseTable) -> Observations:
 
 #: Gauss-Legendre points over each bin's distance span for its mean distance-noise variance.
 BIN_QUADRATURE_POINTS = 8
+_NODES, _WEIGHTS = (tuple(float(x) for x in a) for a in np.polynomial.legendre.leggauss(BIN_QUADRATURE_POINTS))
+
+
+def mean_distance_variance(std_v, lo_m, hi_m, slope):
+    """Mean of ``(std_v / |slope(L)|)^2`` over ``[lo_m, hi_m]``, m^2 (Gauss-Legendre).
+
+    Summed node by node in a fixed order, on NumPy arrays or on symbols alike: the native
+    estimator's generated C (:mod:`ikf.estimation.codegen`) runs this very statement, so
+    both add in the same order. ``slope`` is the curve's ``dV/dL`` (a callable).
+    """
+    total = 0.0
+    for node, weight in zip(_NODES, _WEIGHTS):
+        ratio = std_v / abs(slope(lo_m + (hi_m - lo_m) * (node + 1.0) / 2.0))
+        total = total + weight * (ratio * ratio)
+    return total / 2.0
 
 
 def bin_r(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
@@ -102,11 +117,8 @@ def bin_r(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
         )
     edges = bin_distance_edges(sensor, table)
     lo, hi = np.minimum(edges[:-1], edges[1:]), np.maximum(edges[:-1], edges[1:])
-    nodes, weights = np.polynomial.legendre.leggauss(BIN_QUADRATURE_POINTS)
-    points = lo[:, None] + (hi - lo)[:, None] * (nodes[None] + 1.0) / 2.0
     with np.errstate(divide="ignore"):
-        local = (table.std_v[:, None] / np.abs(sensor.slope(points))) ** 2
-    return np.sum(local * weights[None], axis=1) / 2.0
+        return mean_distance_variance(table.std_v, lo, hi, sensor.slope)
 
 
 def bin_distance_edges(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
@@ -271,28 +283,38 @@ def branch_readings(voltage_v, sensor: SensorCurve, table: NoiseTable, max_extra
     return BranchReadings(extended, foldback_distance(voltage, sensor), ~np.isfinite(voltage), span_m)
 
 
+def far_continuation(voltage, sensor: SensorCurve):
+    """The distance (m) at which the curve's continuation beyond its far end reads ``voltage``.
+
+    The continuation the forward model draws: linear in ``u = 1/L`` for a spline, the form
+    itself for ``sharp`` and ``linear``. Arithmetic only, so that it runs on NumPy arrays
+    and on the native estimator's symbols alike (:mod:`ikf.estimation.codegen`); where it
+    applies is :func:`far_extrapolation`'s.
+    """
+    if sensor.form == "sharp":
+        a, b, c = sensor.parameters
+        return a / (voltage - c) - b
+    if sensor.form == "linear":
+        gain, offset = sensor.parameters
+        return (voltage - offset) / gain
+    l_max = sensor.distance_span_m[1]
+    dv_du = -float(sensor.slope(l_max)) * l_max ** 2  # dV/du at the far end
+    return 1.0 / (1.0 / l_max + (voltage - float(sensor.knot_voltage_v[-1])) / dv_du)
+
+
 def far_extrapolation(voltage_v, sensor: SensorCurve, max_extrapolation: float = 2.0) -> np.ndarray:
     """Distance (m) of a reading beyond the branch's *far* end, on the curve's continuation; NaN elsewhere.
 
-    The continuation the forward model draws: linear in ``u = 1/L`` for a spline, the
-    form itself for ``sharp`` and ``linear``; up to ``max_extrapolation`` times the far
-    end. Beyond the far end means below its reading for a falling (IR) curve, above it for
-    a rising one (a ranger).
+    :func:`far_continuation`, up to ``max_extrapolation`` times the far end. Beyond the far
+    end means below its reading for a falling (IR) curve, above it for a rising one (a
+    ranger).
     """
     voltage = np.asarray(voltage_v, dtype=float)
     l_max = sensor.distance_span_m[1]
     v_end = float(sensor.knot_voltage_v[-1])
     with np.errstate(invalid="ignore", divide="ignore"):
         past = voltage > v_end if sensor.rising else voltage < v_end
-        if sensor.form == "sharp":
-            a, b, c = sensor.parameters
-            distance = a / (voltage - c) - b
-        elif sensor.form == "linear":
-            gain, offset = sensor.parameters
-            distance = (voltage - offset) / gain
-        else:
-            dv_du = -float(sensor.slope(l_max)) * l_max ** 2  # dV/du at the far end
-            distance = 1.0 / (1.0 / l_max + (voltage - v_end) / dv_du)
+        distance = far_continuation(voltage, sensor)
         keep = past & (distance >= l_max) & (distance <= max_extrapolation * l_max)
     return np.where(keep, distance, np.nan)
 
