@@ -117,7 +117,7 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
 def _build_python(kind: str, output: Path, config: dict) -> Path:
     from pythonfmu import FmuBuilder
 
-    with tempfile.TemporaryDirectory(prefix="ikf_fmu_", dir=output.parent) as tmp:
+    with tempfile.TemporaryDirectory(prefix=".ikf_fmu_", dir=output.parent) as tmp:
         stage = Path(tmp)
         bundle = stage_bundle(HERE / KINDS[kind], stage)
         # A GUID that is a digest of what the FMU carries: the same build, the same GUID.
@@ -125,9 +125,12 @@ def _build_python(kind: str, output: Path, config: dict) -> Path:
         digest.update(bundle.digest.encode())
         config = dict(config, guid=str(uuid.UUID(bytes=digest.digest()[:16], version=5)))
         (stage / CONFIG_FILE).write_text(json.dumps(config, indent=1), encoding="utf-8")
+        built = stage / "built" / output.name  # renamed into place once whole: no half-written FMU
         try:
-            FmuBuilder.build_FMU(bundle.script, dest=output, project_files=[bundle.package, stage / CONFIG_FILE],
-                                 **_CAPABILITIES)
+            with _temporary_files_in(stage):  # pythonfmu stages its files with tempfile's default folder
+                FmuBuilder.build_FMU(bundle.script, dest=built, project_files=[bundle.package, stage / CONFIG_FILE],
+                                     **_CAPABILITIES)
+            os.replace(built, output)
         except (OSError, ValueError, TypeError, KeyError, ImportError) as exc:
             raise CosimError(f"building the {kind} FMU failed: {exc}") from exc
         finally:
@@ -145,7 +148,7 @@ def _build_native_cart(output: Path) -> Path:
 
     import subprocess
 
-    with tempfile.TemporaryDirectory(prefix="ikf_cart_") as tmp:
+    with tempfile.TemporaryDirectory(prefix=".ikf_cart_", dir=output.parent) as tmp:
         unzipped = Path(tmp) / "fmu"
         (unzipped / "sources").mkdir(parents=True)
         shutil.copy2(HERE / "native" / "modelDescription.xml", unzipped / "modelDescription.xml")
@@ -154,16 +157,31 @@ def _build_native_cart(output: Path) -> Path:
         build_dir.mkdir()
         transcript = Path(tmp) / "cmake.log"
         try:
-            with _captured_output(transcript):
-                build_platform_binary(unzipped, build_dir=build_dir, cmake_options={"CMAKE_C_FLAGS:STRING": "-O2"})
+            with _captured_output(transcript):  # -pipe: no compiler files in the system's temporary folder
+                build_platform_binary(unzipped, build_dir=build_dir,
+                                      cmake_options={"CMAKE_C_FLAGS:STRING": "-O2 -pipe"})
         except (OSError, subprocess.CalledProcessError) as exc:
             raise CosimError(f"compiling the native cart FMU failed (needs cmake and a C compiler): "
                              f"{str(exc).rstrip('.')}{_tail(transcript)}") from exc
-        with zipfile.ZipFile(output, "w", zipfile.ZIP_DEFLATED) as archive:
+        built = Path(tmp) / output.name  # renamed into place once whole: no half-written FMU
+        with zipfile.ZipFile(built, "w", zipfile.ZIP_DEFLATED) as archive:
             for path in sorted(unzipped.rglob("*")):
                 if path.is_file():
                     archive.write(path, path.relative_to(unzipped).as_posix())
+        os.replace(built, output)
     return output
+
+
+@contextlib.contextmanager
+def _temporary_files_in(folder: Path):
+    """Make :mod:`tempfile`'s default folder ``folder`` for the block (for pythonfmu's builder,
+    which stages the FMU there), so that a build writes nothing outside its output's folder."""
+    saved = tempfile.tempdir
+    tempfile.tempdir = str(folder)
+    try:
+        yield
+    finally:
+        tempfile.tempdir = saved
 
 
 @contextlib.contextmanager

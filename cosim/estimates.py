@@ -41,42 +41,65 @@ def estimate_problems(system: System, variables: Mapping[str, Mapping]) -> list[
     return problems
 
 
-def estimate_metrics(system: System, variables: Mapping[str, Mapping], values: Mapping[str, np.ndarray]):
-    """Metrics of every estimate against the truth, as ``ikf run`` computes them."""
-    if system.truth is None:
-        return None, None
-    from ikf.estimation.metrics import compute_metrics
+class EstimateTracker:
+    """Every estimate's running :class:`~ikf.estimation.metrics.MetricSums` against the truth,
+    fed chunk by chunk (the :class:`~ikf.cosim.master.Tracker` of ikf's own figures)."""
 
-    signal: Signal = system.truth
-    key = f"{signal.fmu}.{signal.var}"
-    if key not in values:
-        raise CosimError(f"truth {signal}: is not an output of {signal.fmu}")
-    truth = signal.offset + signal.scale * values[key]
-    metrics = {}
-    for name in estimate_names(system, variables):
+    def __init__(self, system: System, variables: Mapping[str, Mapping]):
+        self.system = system
+        self.names = estimate_names(system, variables)
+        self.n_bins = {name: sum(1 for v in variables[name] if v.startswith("std_v[")) for name in self.names}
+        # Dead reckoning as the first estimate with an x_dr output computes it.
+        self.dead_reckoning = next((name for name in self.names if "x_dr" in variables[name]
+                                    and variables[name]["x_dr"].causality == "output"), None)
+        self.sums: dict = {}
+
+    def add(self, values: Mapping[str, np.ndarray]) -> np.ndarray | None:
+        """Take the next rows; return their truth, m (None without a truth)."""
+        from ikf.estimation.metrics import add_sums, metric_sums
+
+        signal: Signal | None = self.system.truth
+        if signal is None:
+            return None
+        key = f"{signal.fmu}.{signal.var}"
+        if key not in values:
+            raise CosimError(f"truth {signal}: is not an output of {signal.fmu}")
+        truth = signal.offset + signal.scale * values[key]
         steps = truth.size
-        # Per-bin figures by the bin of the *reading*, as ikf.estimation.study's metrics: ``bin``
-        # is the bin whose R was used, which for noise_mode 1 is the predicted position's.
-        bins = values.get(f"{name}.reading_bin", values.get(f"{name}.bin", np.full(steps, -1.0))).astype(np.intp)
-        observed = values.get(f"{name}.observed", np.ones(steps)).astype(bool)
-        n_bins = sum(1 for v in variables[name] if v.startswith("std_v["))
-        metrics[name] = compute_metrics(values[f"{name}.x_hat"], truth, bins, n_bins, observed)
-        if "dead_reckoning" not in metrics and f"{name}.x_dr" in values:
-            metrics["dead_reckoning"] = compute_metrics(values[f"{name}.x_dr"], truth, bins, n_bins,
-                                                        np.zeros(steps, dtype=bool))
-    return truth, MappingProxyType(metrics)
+        for name in self.names:
+            # Per-bin figures by the bin of the *reading*, as ikf.estimation.study's metrics: ``bin``
+            # is the bin whose R was used, which for noise_mode 1 is the predicted position's.
+            bins = values.get(f"{name}.reading_bin", values.get(f"{name}.bin", np.full(steps, -1.0))).astype(np.intp)
+            observed = values.get(f"{name}.observed", np.ones(steps)).astype(bool)
+            n_bins = self.n_bins[name]
+            parts = {name: metric_sums(values[f"{name}.x_hat"], truth, bins, n_bins, observed)}
+            if name == self.dead_reckoning:
+                parts["dead_reckoning"] = metric_sums(values[f"{name}.x_dr"], truth, bins, n_bins,
+                                                      np.zeros(steps, dtype=bool))
+            for label, part in parts.items():
+                self.sums[label] = add_sums(self.sums.get(label), part)
+        return truth
+
+    def result(self) -> Mapping | None:
+        """Metrics of every estimate (and ``dead_reckoning``) over the rows given, or None without a truth."""
+        from ikf.estimation.metrics import metrics_from_sums
+
+        if self.system.truth is None:
+            return None
+        return MappingProxyType({label: metrics_from_sums(sums) for label, sums in self.sums.items()})
 
 
 class _Estimates:
     """The :class:`~ikf.cosim.master.Evaluation` of ikf's own figures."""
 
     problems = staticmethod(estimate_problems)
-    evaluate = staticmethod(estimate_metrics)
+    tracker = EstimateTracker
 
 
 ESTIMATES = _Estimates()
 
 
-def run_with_metrics(system: System) -> CosimResult:
-    """:func:`~ikf.cosim.master.run_system` with every estimate measured against the truth."""
-    return run_system(system, ESTIMATES)
+def run_with_metrics(system: System, **options) -> CosimResult:
+    """:func:`~ikf.cosim.master.run_system` with every estimate measured against the truth
+    (``options``: those of ``run_system``: ``output``, ``record``, ``workdir``, ...)."""
+    return run_system(system, ESTIMATES, **options)

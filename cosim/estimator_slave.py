@@ -91,6 +91,7 @@ _FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation"
                 "status")
 
 
+@fs.follows_calling_sequence
 class IkfEstimator(Fmi2Slave):
     author = "ikf developers"
     description = ("Indirect (error-state) Kalman filter for an IR range sensor plus odometry, "
@@ -100,7 +101,6 @@ class IkfEstimator(Fmi2Slave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         config = fs.read_config(self)
-        fs.enter_state(self, fs.INSTANTIATED, 0.0)  # fmi2SetupExperiment may set another start
         self._sensor = SensorCurve.from_dict(config["sensor"])
         self._sensor_key = json.dumps(config["sensor"], sort_keys=True)
         table = config["noise_table"]
@@ -291,19 +291,9 @@ class IkfEstimator(Fmi2Slave):
                 "innovation": innovation, "observed": observed, "x_dr": x_dr,
                 "ir_distance": distance, "R": r, "status": status}[name]
 
-    # -- FMI calling sequence ----------------------------------------------------------------
-    def setup_experiment(self, start_time, stop_time, tolerance):
-        fs.enter_state(self, fs.INSTANTIATED, start_time)
-
-    def enter_initialization_mode(self):
-        fs.enter_state(self, fs.INITIALISATION)
-
+    # -- FMI calling sequence (checked: fs.follows_calling_sequence) ------------------------
     def exit_initialization_mode(self):
-        fs.enter_state(self, fs.STEPPING)
         fs.guarded_exit_init(self, self._start)
-
-    def terminate(self):
-        fs.enter_state(self, fs.TERMINATED)
 
     def _start(self):
         self._x_dr, self._err, self._p = float(self.x0), float(self.err0), float(self.P0)

@@ -4,7 +4,8 @@ modelDescription, guarded calls, state snapshots and the seeded noise stream.
 This module travels inside every Python FMU (as a resource, beside the slave script), so
 it imports only NumPy and pythonfmu. pythonfmu finds a slave class by the literal line
 ``class Name(Fmi2Slave):``, so the slaves cannot share a base class; they share these
-functions instead.
+functions instead, and the FMI calling-sequence state machine as a class decorator
+(:func:`follows_calling_sequence`).
 
 Why the guards: pythonfmu 0.7.0 turns *any* Python exception into ``fmi2Fatal`` and
 releases the Python instance while the C wrapper still points at it, which can crash the
@@ -15,6 +16,7 @@ False, which pythonfmu reports as ``fmi2Discard``).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import traceback
@@ -136,32 +138,82 @@ def log_error(slave: Fmi2Slave, message: str) -> None:
     slave.log(message, Fmi2Status.error)
 
 
-#: The FMI 2.0 co-simulation states (FMI 2.0.4, section 4.2.4) a slave that calls
-#: :func:`enter_state` tracks; ``fmi2DoStep`` is allowed in STEPPING only.
+#: The FMI 2.0 co-simulation states (FMI 2.0.4, section 4.2.4) of a slave class decorated
+#: with :func:`follows_calling_sequence`; ``fmi2DoStep`` is allowed in STEPPING only.
 INSTANTIATED, INITIALISATION, STEPPING, TERMINATED = ("instantiated", "initialisation mode", "stepping",
                                                       "terminated")
 _NOT_YET = {INSTANTIATED: "before fmi2EnterInitializationMode", INITIALISATION: "in initialisation mode "
             "(call fmi2ExitInitializationMode first)", TERMINATED: "after fmi2Terminate"}
 
 
-def enter_state(slave: Fmi2Slave, state: str, time: float | None = None) -> None:
-    """Note the slave's calling-sequence state (and, from fmi2SetupExperiment, its time, s)."""
+def follows_calling_sequence(cls):
+    """Class decorator: the FMI 2.0 calling sequence, checked, on a slave class.
+
+    The slave's state starts as INSTANTIATED at t = 0 s; ``setup_experiment`` sets its
+    start time, ``enter_initialization_mode`` and the class's own
+    ``exit_initialization_mode`` (wrapped) move it to initialisation mode and stepping,
+    ``terminate`` ends it. A call out of that order is logged with status error and
+    changes nothing; :func:`guarded_step` refuses a ``fmi2DoStep`` outside stepping or
+    whose ``currentCommunicationPoint`` is not the slave's own time. (A decorator, not a
+    base class: pythonfmu needs each slave to be a literal ``class Name(Fmi2Slave):``.)
+    """
+    own_exit = cls.exit_initialization_mode
+
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        if _expect(self, INSTANTIATED, "fmi2SetupExperiment"):
+            _set_state(self, INSTANTIATED, start_time)
+
+    def enter_initialization_mode(self):
+        if _expect(self, INSTANTIATED, "fmi2EnterInitializationMode"):
+            _set_state(self, INITIALISATION)
+
+    @functools.wraps(own_exit)
+    def exit_initialization_mode(self):
+        if _expect(self, INITIALISATION, "fmi2ExitInitializationMode"):
+            _set_state(self, STEPPING)
+            own_exit(self)
+
+    def terminate(self):
+        _set_state(self, TERMINATED)
+
+    cls.setup_experiment = setup_experiment
+    cls.enter_initialization_mode = enter_initialization_mode
+    cls.exit_initialization_mode = exit_initialization_mode
+    cls.terminate = terminate
+    cls._fmi_sequence = True
+    return cls
+
+
+def _state(slave: Fmi2Slave) -> tuple[str, float]:
+    return slave.__dict__.get("_fmi_state", INSTANTIATED), slave.__dict__.get("_fmi_time", 0.0)
+
+
+def _set_state(slave: Fmi2Slave, state: str, time: float | None = None) -> None:
     slave.__dict__["_fmi_state"] = state
     if time is not None:
         slave.__dict__["_fmi_time"] = float(time)
 
 
+def _expect(slave: Fmi2Slave, state: str, call: str) -> bool:
+    """Whether the slave is in ``state``; if not, log why ``call`` is out of the sequence."""
+    current = _state(slave)[0]
+    if current == state:
+        return True
+    log_error(slave, f"{slave.instance_name}: {call} {_NOT_YET.get(current, 'after fmi2ExitInitializationMode')} "
+                     "is not allowed by the FMI 2.0 calling sequence; ignored")
+    return False
+
+
 def sequence_problem(slave: Fmi2Slave, current_time: float) -> str | None:
     """Why ``fmi2DoStep(current_time)`` is out of the FMI calling sequence, or None.
 
-    A slave that never called :func:`enter_state` is not checked.
+    A slave whose class is not decorated with :func:`follows_calling_sequence` is not checked.
     """
-    state = slave.__dict__.get("_fmi_state")
-    if state is None:
+    if not getattr(slave, "_fmi_sequence", False):
         return None
+    state, own = _state(slave)
     if state != STEPPING:
         return f"fmi2DoStep {_NOT_YET[state]} is not allowed by the FMI 2.0 calling sequence"
-    own = slave.__dict__["_fmi_time"]
     if not math.isclose(current_time, own, rel_tol=1e-9, abs_tol=1e-12):
         return (f"fmi2DoStep at currentCommunicationPoint {current_time!r} s, but the FMU is at t = {own!r} s "
                 "(each step must start where the last one ended)")
@@ -191,7 +243,7 @@ def guarded_step(slave: Fmi2Slave, advance, current_time: float, step_size: floa
         return False
     try:
         done = bool(advance(current_time, step_size))
-        if done and "_fmi_time" in slave.__dict__:
+        if done:
             slave.__dict__["_fmi_time"] = current_time + step_size
         return done
     except Exception as exc:  # noqa: BLE001 - an exception here would be fmi2Fatal (see module doc)

@@ -7,6 +7,16 @@ scenario, any plant wired to the sensor, odometry and estimator) and metrics
   the FMUs' model descriptions (every problem collected first), orders the FMUs, runs
   them, and returns an immutable :class:`CosimResult`.
 
+A run streams: rows are handed on in chunks of :data:`CHUNK_ROWS` communication points,
+to the output CSV (written beside its final name and renamed when the run succeeds, so
+an interrupted or failed run leaves no file), to the evaluation's running sums, and, only
+when asked to (``record=True``, the default of the Python API), to arrays kept in
+memory (refused up front beyond :data:`MAX_RECORDED_VALUES`). Without recording, the
+memory a run takes does not depend on its number of steps. A run that would take longer
+than ``max_wall_s`` (default :data:`MAX_WALL_S`) is refused: before any FMU runs if even
+the fastest master step (:data:`MIN_STEP_COST_S` per FMU) would take that long, else
+after its first half second of stepping, from the measured pace.
+
 The calling sequence is FMI 2.0's: instantiate, setup experiment, set parameters, enter
 initialisation mode, initial values of parameter connections and inputs, exit
 initialisation mode; then per communication point ``t_k = start + k h``: for each FMU in
@@ -22,24 +32,39 @@ an output without a ``dependencies`` attribute is taken to depend on every input
 
 from __future__ import annotations
 
+import contextlib
 import graphlib
 import math
-import shutil
 import signal
-import tempfile
 import threading
 import time as _time
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Mapping, Protocol
+from typing import Callable, Mapping, Protocol
 
 import numpy as np
 
 from ikf.core.errors import CosimError
 from ikf.cosim.fmi import TYPES, FmuUnit
 from ikf.cosim.system import System, connection_label
+from ikf.text import duration
 
+#: Communication points held in memory at a time before they go on to the file, the
+#: evaluation and (when recorded) the result's arrays.
+CHUNK_ROWS = 1024
+#: The most values a recorded run holds in memory (float64): 2 GiB.
+MAX_RECORDED_VALUES = 2 ** 28
+#: The longest run accepted by default (wall clock), s: a day.
+MAX_WALL_S = 86400.0
+#: Below any master step measured here, per FMU (a native FMU's doStep and get/set through
+#: FMPy with this master's bookkeeping take several times this): the floor of the
+#: estimate made before any FMU runs, s.
+MIN_STEP_COST_S = 2e-6
+#: Wall time of stepping after which the pace is measured and the run's length projected, s.
+PROBE_S = 0.5
+#: A projected run longer than this is announced (``notice``), s.
+NOTICE_S = 60.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,37 +73,51 @@ class CosimResult:
 
     Attributes
     ----------
-    time_s : ndarray, shape (T,)
-        Communication points, s (``T = n_steps + 1``, start and stop included).
+    time_s : ndarray, shape (T,), or None
+        Communication points, s (``T = n_steps + 1``, start and stop included); None for
+        a run that was not recorded in memory (``record=False``).
     values : Mapping[str, ndarray]
-        ``"fmu.var"`` -> values at each communication point, shape (T,); read-only.
+        ``"fmu.var"`` -> values at each communication point, shape (T,); read-only; empty
+        for a run that was not recorded.
     metrics : Mapping[str, Metrics] or None
         Per estimate (and ``dead_reckoning``), against the truth, when one is mapped.
     truth : ndarray or None
-        The truth signal (``offset + scale * var``), m.
+        The truth signal (``offset + scale * var``), m (None if not recorded).
     system : System
     wall_time_s : float
         Wall-clock time of the run (initialisation to termination), s.
+    points : int
+        Communication points run (``T``).
+    end_s : float
+        The last communication point, s.
+    output : Path or None
+        The CSV the rows were streamed to.
     """
 
-    time_s: np.ndarray
+    time_s: np.ndarray | None
     values: Mapping[str, np.ndarray]
     metrics: Mapping | None
     truth: np.ndarray | None
     system: System
     wall_time_s: float
+    points: int
+    end_s: float
+    output: Path | None = None
 
     def __reduce__(self):  # picklable (e.g. back from a worker process), values stay read-only
         return (_result, (self.time_s, dict(self.values), None if self.metrics is None else dict(self.metrics),
-                          self.truth, self.system, self.wall_time_s))
+                          self.truth, self.system, self.wall_time_s, self.points, self.end_s, self.output))
 
     @property
     def real_time_factor(self) -> float:
         """Simulated time over wall-clock time."""
-        return (self.time_s[-1] - self.time_s[0]) / self.wall_time_s if self.wall_time_s > 0 else math.inf
+        return (self.end_s - self.system.start_s) / self.wall_time_s if self.wall_time_s > 0 else math.inf
 
     def to_columns(self) -> dict[str, np.ndarray]:
         """``time_s``, the truth (if mapped) and every recorded variable, for a CSV."""
+        if self.time_s is None:
+            raise CosimError("the run was not recorded in memory (record=False)"
+                             + (f"; its rows are in {self.output}" if self.output is not None else ""))
         out = {"time_s": self.time_s}
         if self.truth is not None:
             out["truth_m"] = self.truth
@@ -95,7 +134,7 @@ class CosimResult:
         """The figures, in the names of ``ikf run --json`` (``filters`` -> name -> metric)."""
         from ikf.estimation.metrics import METRIC_NAMES
 
-        out = {"system": self.system.name, "steps": int(self.time_s.size), "step_s": self.system.step_s,
+        out = {"system": self.system.name, "steps": int(self.points), "step_s": self.system.step_s,
                "stop_s": self.system.stop_s,
                "truth": None if self.system.truth is None else str(self.system.truth)}
         if self.metrics is not None:
@@ -104,12 +143,12 @@ class CosimResult:
         return out
 
 
-def _result(time_s, values, metrics, truth, system, wall_time_s) -> CosimResult:
+def _result(time_s, values, metrics, truth, system, wall_time_s, points, end_s, output=None) -> CosimResult:
     for array in (time_s, truth, *values.values()):
         if array is not None:
             array.setflags(write=False)
     return CosimResult(time_s, MappingProxyType(values), None if metrics is None else MappingProxyType(metrics),
-                       truth, system, wall_time_s)
+                       truth, system, wall_time_s, points, end_s, output)
 
 
 def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | None) -> None:
@@ -241,72 +280,195 @@ class _Plan:
         self.out_buffers = {k: unit.buffers(names, k) for k, names in self.outputs.items()}
 
 
+class Tracker(Protocol):
+    """An evaluation's running figures over one run, fed chunk by chunk."""
+
+    def add(self, values: Mapping[str, np.ndarray]) -> np.ndarray | None:
+        """Take the next rows (``"fmu.var"`` -> values); return their truth, m (or None)."""
+
+    def result(self) -> Mapping | None:
+        """The figures of the whole run."""
+
+
 class Evaluation(Protocol):
     """What a caller measures in a run: the problems it sees in a system, and its figures.
 
     ``variables`` maps each FMU's name to its model variables by name (FMPy's
-    ``ScalarVariable``); ``values`` maps ``"fmu.var"`` to the recorded values.
+    ``ScalarVariable``). The figures are running sums (a :class:`Tracker`), so that a run
+    of any length is measured in bounded memory.
     """
 
     def problems(self, system: System, variables: Mapping[str, Mapping]) -> list[str]: ...
 
-    def evaluate(self, system: System, variables: Mapping[str, Mapping], values: Mapping[str, np.ndarray]
-                 ) -> tuple[np.ndarray | None, Mapping | None]: ...
+    def tracker(self, system: System, variables: Mapping[str, Mapping]) -> Tracker: ...
 
 
 def _variables(units: dict[str, FmuUnit]) -> dict[str, Mapping]:
     return {name: MappingProxyType(unit.variables) for name, unit in units.items()}
 
 
-def run_system(system: System, evaluation: Evaluation | None = None) -> CosimResult:
-    """Run a co-simulation (fixed step) and return what it recorded.
+def run_system(system: System, evaluation: Evaluation | None = None, *, output=None, record: bool = True,
+               workdir=None, max_wall_s: float | None = MAX_WALL_S,
+               notice: Callable[[str], None] | None = None) -> CosimResult:
+    """Run a co-simulation (fixed step), streaming its rows, and return what it produced.
 
     Parameters
     ----------
     system : System
     evaluation : Evaluation, optional
         Checked with the system before the run (its problems are reported with the
-        others) and asked for ``(truth, metrics)`` after it; without one the result's
-        ``truth`` and ``metrics`` are None. :mod:`ikf.cosim.estimates` measures the
-        estimates against the truth.
+        others) and fed every row; without one the result's ``truth`` and ``metrics``
+        are None. :mod:`ikf.cosim.estimates` measures the estimates against the truth.
+    output : path-like, optional
+        A CSV for every row (``time_s``, ``truth_m`` if there is a truth, then each
+        ``fmu.var``), written as the run goes to a temporary file in the output's own
+        folder and renamed when the run has succeeded.
+    record : bool
+        Keep every value in memory too (the result's ``time_s``, ``values``, ``truth``).
+        With False the memory the run takes does not grow with its number of steps.
+    workdir : path-like, optional
+        Where the FMUs are unpacked, in a temporary folder removed at the end; default:
+        the output's folder, else :func:`ikf.io.cache_folder` (never the system's
+        temporary folder).
+    max_wall_s : float or None
+        Refuse a run projected to take longer, s (None: no limit).
+    notice : callable, optional
+        Called once with a one-line message when the run is projected to take more than
+        :data:`NOTICE_S`.
 
     Raises
     ------
     CosimError
         For a system that does not fit its FMUs (all problems listed), an FMU that is not
-        FMI 2.0 co-simulation, an algebraic loop, or any FMI call that fails (naming the
-        FMU, the call, the variable where there is one, and what the FMU logged).
+        FMI 2.0 co-simulation, an algebraic loop, a run too long (``max_wall_s``) or too
+        large to record, or any FMI call that fails (naming the FMU, the call, the
+        variable where there is one, and what the FMU logged).
     """
-    workdir = Path(tempfile.mkdtemp(prefix="ikf_cosim_"))
+    from ikf.io import atomic_open, scratch_folder
+
+    if system.n_steps < 1:
+        raise CosimError(f"the system runs {system.stop_s - system.start_s} s with step {system.step_s} s: "
+                         "no whole step")
+    if workdir is None and output is not None:
+        workdir = Path(output).parent
     units: dict[str, FmuUnit] = {}
-    try:
-        for spec in system.fmus:
-            units[spec.name] = FmuUnit(spec, workdir)
-        _check(system, units, evaluation)
-        order = _order(system, units)
-        _check_size(system, units)
-        started = _time.perf_counter()
-        with _Interrupts() as interrupts:
+    with scratch_folder(workdir, "ikf_cosim_") as unpacked:
+        try:
             for spec in system.fmus:
-                units[spec.name].instantiate()
-            result = _simulate(system, units, order, interrupts.check)
-        wall = _time.perf_counter() - started
-    finally:
-        for unit in units.values():
-            unit.free()
-        shutil.rmtree(workdir, ignore_errors=True)
-    time_s, values = result
-    truth, metrics = (None, None) if evaluation is None else evaluation.evaluate(system, _variables(units), values)
-    frozen = {}
-    for key, array in values.items():
-        array.setflags(write=False)
-        frozen[key] = array
-    time_s.setflags(write=False)
-    return CosimResult(time_s, MappingProxyType(frozen), metrics, truth, system, wall)
+                units[spec.name] = FmuUnit(spec, unpacked)
+            _check(system, units, evaluation)
+            order = _order(system, units)
+            _check_duration(system, len(units), max_wall_s)
+            if record:
+                _check_size(system, units)
+            tracker = None if evaluation is None else evaluation.tracker(system, _variables(units))
+            with atomic_open(output) if output is not None else contextlib.nullcontext() as handle:
+                sink = _Sink(system, tracker, handle, record)
+                started = _time.perf_counter()
+                with _Interrupts() as interrupts:
+                    pace = _Pace(system, max_wall_s, notice)
+
+                    def before_step(k: int) -> None:
+                        interrupts.check()
+                        pace.check(k)
+
+                    for spec in system.fmus:
+                        units[spec.name].instantiate()
+                    _simulate(system, units, order, sink, before_step)
+                wall = _time.perf_counter() - started
+                metrics = None if tracker is None else tracker.result()
+        finally:
+            for unit in units.values():
+                unit.free()
+    time_s, values, truth = sink.recorded()
+    return _result(time_s, values, metrics, truth, system, wall, sink.points, sink.end_s,
+                   None if output is None else Path(output))
 
 
-#: The most values a run records in memory (float64): 2 GiB.
-MAX_RECORDED_VALUES = 2 ** 28
+class _Sink:
+    """Where the chunks of a run go: the evaluation, the CSV, and (when recording) memory."""
+
+    def __init__(self, system: System, tracker: Tracker | None, handle, record: bool):
+        self.system, self.tracker, self.handle, self.record = system, tracker, handle, record
+        self.csv = None
+        self.points, self.end_s = 0, system.start_s
+        self._arrays = None  # name -> full-length array, when recording
+
+    def __call__(self, time_s: np.ndarray, values: dict[str, np.ndarray]) -> None:
+        truth = None if self.tracker is None else self.tracker.add(values)
+        columns = {"time_s": time_s}
+        if truth is not None:
+            columns["truth_m"] = truth
+        columns.update(values)
+        if self.handle is not None:
+            if self.csv is None:
+                from ikf.io import CsvStream
+
+                self.csv = CsvStream(self.handle, columns)
+            self.csv.write(list(columns.values()))
+        if self.record:
+            if self._arrays is None:
+                size = self.system.n_steps + 1
+                self._arrays = {name: np.empty(size, dtype=a.dtype) for name, a in columns.items()}
+            for name, a in columns.items():
+                self._arrays[name][self.points:self.points + a.size] = a
+        self.points += time_s.size
+        self.end_s = float(time_s[-1])
+
+    def recorded(self):
+        """``(time_s, values, truth)`` recorded in memory, or ``(None, {}, None)``."""
+        if self._arrays is None:
+            return None, {}, None
+        arrays = dict(self._arrays)
+        time_s, truth = arrays.pop("time_s"), arrays.pop("truth_m", None)
+        return time_s, arrays, truth
+
+
+def _check_duration(system: System, n_fmus: int, max_wall_s: float | None) -> None:
+    """Refuse, before any FMU runs, a run that even the fastest master step would not finish in time."""
+    floor = system.n_steps * max(n_fmus, 1) * MIN_STEP_COST_S
+    if max_wall_s is not None and floor > max_wall_s:
+        raise CosimError(f"{_extent(system)} would take at least {duration(floor)} "
+                         f"({n_fmus} FMU{'s' if n_fmus != 1 else ''} at {MIN_STEP_COST_S * 1e6:g} us each a step, "
+                         f"faster than any run measured), more than the {duration(max_wall_s)} a run may take: "
+                         "use a larger step or an earlier stop, or raise the limit (ikf cosim --max-hours)")
+
+
+def _extent(system: System) -> str:
+    return (f"{system.n_steps:.4g} steps of {system.step_s:g} s from {system.start_s:g} s to "
+            f"{system.stop_s:g} s")
+
+
+class _Pace:
+    """The run's measured pace: after :data:`PROBE_S` of stepping, its projected length is
+    refused beyond ``max_wall_s`` or announced beyond :data:`NOTICE_S`."""
+
+    def __init__(self, system: System, max_wall_s: float | None, notice):
+        self.system, self.max_wall_s, self.notice = system, max_wall_s, notice
+        self.started = None
+        self.next = 8  # steps at which the clock is read: 8, 16, 32, ... until PROBE_S has passed
+
+    def check(self, k: int) -> None:
+        """Before step ``k`` (``k`` steps done)."""
+        if k < self.next:
+            if k == 0:
+                self.started = _time.perf_counter()
+            return
+        elapsed = _time.perf_counter() - self.started
+        if elapsed < PROBE_S:
+            self.next *= 2
+            return
+        self.next = math.inf  # decided once
+        per_step = elapsed / k
+        total = per_step * self.system.n_steps
+        if self.max_wall_s is not None and total > self.max_wall_s:
+            raise CosimError(f"{_extent(self.system)} would take about {duration(total)} "
+                             f"({per_step * 1e3:.3g} ms a step, measured on the first {k} steps), more than "
+                             f"the {duration(self.max_wall_s)} a run may take: use a larger step or an earlier "
+                             "stop, or raise the limit (ikf cosim --max-hours)")
+        if self.notice is not None and total > NOTICE_S:
+            self.notice(f"{_extent(self.system)}: about {duration(total - elapsed)} to go "
+                        f"({per_step * 1e3:.3g} ms a step); Ctrl-C stops it")
 
 
 def _check_size(system: System, units: dict[str, FmuUnit]) -> None:
@@ -315,11 +477,10 @@ def _check_size(system: System, units: dict[str, FmuUnit]) -> None:
     per_point += sum(1 for c in system.connections if units[c.dst_fmu].variables[c.dst_var].causality == "input")
     points = system.n_steps + 1
     if points * max(per_point, 1) > MAX_RECORDED_VALUES:
-        raise CosimError(f"{system.n_steps:.4g} steps of {system.step_s:g} s from {system.start_s:g} s to "
-                         f"{system.stop_s:g} s would record {points * per_point:.3g} values "
+        raise CosimError(f"{_extent(system)} would record {points * per_point:.3g} values "
                          f"({points * per_point * 8 / 2 ** 30:.3g} GiB), more than the "
-                         f"{MAX_RECORDED_VALUES * 8 / 2 ** 30:g} GiB a run may hold: use a larger step or an "
-                         "earlier stop")
+                         f"{MAX_RECORDED_VALUES * 8 / 2 ** 30:g} GiB a run may hold in memory: stream it to a "
+                         "file instead (ikf cosim -o, or record=False), use a larger step or an earlier stop")
 
 
 class _Interrupts:
@@ -350,10 +511,10 @@ class _Interrupts:
             signal.signal(signal.SIGINT, self.previous)
 
 
-def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], interrupted=lambda: None):
+def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink, before_step=lambda k: None):
+    """Initialise the instantiated FMUs and step them to the stop, handing ``sink(time_s, values)``
+    each chunk of at most :data:`CHUNK_ROWS` communication points as it is complete."""
     h, t0, n = system.step_s, system.start_s, system.n_steps
-    if n < 1:
-        raise CosimError(f"the system runs {system.stop_s - system.start_s} s with step {h} s: no whole step")
     for spec in system.fmus:
         unit = units[spec.name]
         unit.call("fmi2SetupExperiment", unit.fmu.setupExperiment, None, t0, system.stop_s)
@@ -391,13 +552,14 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], inter
                 vrs, buffer, _ = plan.out_buffers[kind]
                 unit.get(kind, vrs, buffer)
         if rows is not None:
+            row = k % CHUNK_ROWS
             for name in order:
                 plan = plans[name]
                 for kind in TYPES:
                     if plan.outputs[kind]:
-                        rows[name, kind][k] = plan.out_buffers[kind][2]
+                        rows[name, kind][row] = plan.out_buffers[kind][2]
                     if plan.inputs[kind]:
-                        rows[name, "in" + kind][k] = plan.in_buffers[kind][2]
+                        rows[name, "in" + kind][row] = plan.in_buffers[kind][2]
         for c in system.connections:
             if c.difference_of is not None:
                 previous[c.src_fmu, c.difference_of] = plans[c.src_fmu].value(c.difference_of)
@@ -412,30 +574,36 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], inter
     for name, plan in plans.items():
         for kind in TYPES:
             if plan.outputs[kind]:
-                rows[name, kind] = np.empty((n + 1, len(plan.outputs[kind])))
+                rows[name, kind] = np.empty((CHUNK_ROWS, len(plan.outputs[kind])))
             if plan.inputs[kind]:
-                rows[name, "in" + kind] = np.empty((n + 1, len(plan.inputs[kind])))
+                rows[name, "in" + kind] = np.empty((CHUNK_ROWS, len(plan.inputs[kind])))
+
+    def flush(k: int) -> None:  # rows of the points up to k, since the last flush
+        first = k - k % CHUNK_ROWS
+        size = k - first + 1
+        values = {}
+        for name in order:
+            plan = plans[name]
+            for kind in TYPES:
+                for j, var in enumerate(plan.outputs[kind]):
+                    values[f"{name}.{var}"] = rows[name, kind][:size, j].copy()
+                for j, c in enumerate(plan.inputs[kind]):
+                    values[f"{name}.{c.dst_var}"] = rows[name, "in" + kind][:size, j].copy()
+        sink(t0 + np.arange(first, k + 1) * h, values)
+
     previous.clear()
     step_order = [units[name] for name in order]
     for k in range(n + 1):
         t = t0 + k * h
-        interrupted()
+        before_step(k)
         propagate(k, rows)
+        if k == n or k % CHUNK_ROWS == CHUNK_ROWS - 1:
+            flush(k)
         if k == n:
             break
         for unit in step_order:
             unit.call(f"fmi2DoStep at t = {t:.6g} s with step size {h:g} s", unit.fmu.fmi2DoStep,
                       unit.component, t, h, 1)
-    time_s = t0 + np.arange(n + 1) * h
-    values = {}
-    for name in order:
-        plan = plans[name]
-        for kind in TYPES:
-            for j, var in enumerate(plan.outputs[kind]):
-                values[f"{name}.{var}"] = rows[name, kind][:, j].copy()
-            for j, c in enumerate(plan.inputs[kind]):
-                values[f"{name}.{c.dst_var}"] = rows[name, "in" + kind][:, j].copy()
-    return time_s, values
 
 
 def _reader(plan: _Plan):

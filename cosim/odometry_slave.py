@@ -19,6 +19,7 @@ from ikf.core.odometry import OdometryParams, odometry_velocity
 from ikf.core.readings import noise_generators
 
 
+@fs.follows_calling_sequence
 class IkfOdometry(Fmi2Slave):
     author = "ikf developers"
     description = "Low-cost odometry: (1 + scale_error) v + bias + white noise, seeded"

@@ -37,6 +37,7 @@ _SCENARIO_FIELDS = (("start_m", "m", "start distance (also the start in drive mo
                     ("dwell_s", "s", "standstill between the legs"))
 
 
+@fs.follows_calling_sequence
 class IkfRig(Fmi2Slave):
     author = "ikf developers"
     description = "Rail cart of the paper's rig (double integrator), paper motion profile or drive input"

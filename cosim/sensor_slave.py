@@ -22,6 +22,7 @@ from ikf.core.readings import ir_reading, noise_generators
 from ikf.core.sensor import SensorCurve
 
 
+@fs.follows_calling_sequence
 class IkfSensor(Fmi2Slave):
     author = "ikf developers"
     description = "IR range sensor (voltage-distance curve) with voltage-binned noise, seeded"

@@ -18,7 +18,7 @@ def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) ->
     estimator FMU into ``workdir``, runs the estimator twice, as ``proposed`` (R per
     bin) and ``conventional`` (constant pooled R), from the scenario's start with
     ``P0 = (0.01 m)^2`` and the odometry model's Q, and writes the set-up as
-    ``paper.toml`` there. Run ``run`` of seed ``seed`` equals run ``run`` of
+    ``paper.toml`` there (the FMUs are unpacked there too). Run ``run`` of seed ``seed`` equals run ``run`` of
     ``ikf.estimation.study.run_study(StudyConfig(rig, runs > run, seed=seed))``.
     """
     from ikf.cosim.build import build_fmu
@@ -31,7 +31,7 @@ def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) ->
              for kind in ("rig", "sensor", "odometry", "estimator")}
     system = paper_system(paths, seed, run, PaperScenario())
     (workdir / "paper.toml").write_text(to_toml(system.to_dict(relative_to=workdir)), encoding="utf-8")
-    return run_with_metrics(system)
+    return run_with_metrics(system, workdir=workdir)
 
 
 def paper_system(paths: dict, seed: int, run: int, scenario) -> System:

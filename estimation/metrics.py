@@ -61,16 +61,72 @@ def compute_metrics(x_hat_m, x_ref_m, bins, n_bins: int, observed) -> Metrics:
     observed : ndarray of bool
         Steps whose reading was used.
     """
+    return metrics_from_sums(metric_sums(x_hat_m, x_ref_m, bins, n_bins, observed))
+
+
+class MetricSums(NamedTuple):
+    """What :class:`Metrics` is made of, summed over time: parts of a run add up (:func:`add_sums`).
+
+    For a run produced piece by piece (a co-simulation streaming to its file), each piece's
+    sums are added and :func:`metrics_from_sums` gives the run's metrics in bounded memory.
+
+    Attributes
+    ----------
+    steps : int
+    error_sum_m, abs_error_sum_m, sq_error_sum_m2, max_abs_error_m, observed_count : ndarray, shape () or (B,)
+    bin_sq_error_sum_m2, bin_count : ndarray, shape (n_bins,) or (n_bins, B)
+    """
+
+    steps: int
+    error_sum_m: np.ndarray
+    abs_error_sum_m: np.ndarray
+    sq_error_sum_m2: np.ndarray
+    max_abs_error_m: np.ndarray
+    observed_count: np.ndarray
+    bin_sq_error_sum_m2: np.ndarray
+    bin_count: np.ndarray
+
+
+def metric_sums(x_hat_m, x_ref_m, bins, n_bins: int, observed) -> MetricSums:
+    """The sums of :class:`MetricSums` over the steps given (same arguments as :func:`compute_metrics`)."""
     error = np.asarray(x_hat_m, dtype=float) - np.asarray(x_ref_m, dtype=float)
+    if error.shape[0] == 0:
+        raise ValueError("no steps to measure")
     in_bin = bins[None] == np.arange(n_bins).reshape((n_bins,) + (1,) * error.ndim)
-    return _frozen(Metrics(
-        mean_error_m=error.mean(axis=0),
-        mean_abs_error_m=np.abs(error).mean(axis=0),
-        rmse_m=np.sqrt((error ** 2).mean(axis=0)),
-        max_abs_error_m=np.abs(error).max(axis=0),
-        missed_fraction=1.0 - np.asarray(observed, dtype=float).mean(axis=0),
+    absolute = np.abs(error)
+    return MetricSums(
+        steps=int(error.shape[0]),
+        error_sum_m=error.sum(axis=0),
+        abs_error_sum_m=absolute.sum(axis=0),
+        sq_error_sum_m2=(error ** 2).sum(axis=0),
+        max_abs_error_m=absolute.max(axis=0),
+        observed_count=np.asarray(observed, dtype=float).sum(axis=0),
         bin_sq_error_sum_m2=(in_bin * error[None] ** 2).sum(axis=1),
         bin_count=in_bin.sum(axis=1),
+    )
+
+
+def add_sums(a: MetricSums | None, b: MetricSums) -> MetricSums:
+    """The sums of two consecutive parts of one run (``a`` None: just ``b``)."""
+    if a is None:
+        return b
+    return MetricSums(a.steps + b.steps, a.error_sum_m + b.error_sum_m, a.abs_error_sum_m + b.abs_error_sum_m,
+                      a.sq_error_sum_m2 + b.sq_error_sum_m2, np.maximum(a.max_abs_error_m, b.max_abs_error_m),
+                      a.observed_count + b.observed_count, a.bin_sq_error_sum_m2 + b.bin_sq_error_sum_m2,
+                      a.bin_count + b.bin_count)
+
+
+def metrics_from_sums(sums: MetricSums) -> Metrics:
+    """The :class:`Metrics` of a run from its :class:`MetricSums`."""
+    n = sums.steps
+    return _frozen(Metrics(
+        mean_error_m=sums.error_sum_m / n,
+        mean_abs_error_m=sums.abs_error_sum_m / n,
+        rmse_m=np.sqrt(sums.sq_error_sum_m2 / n),
+        max_abs_error_m=sums.max_abs_error_m,
+        missed_fraction=1.0 - sums.observed_count / n,
+        bin_sq_error_sum_m2=sums.bin_sq_error_sum_m2,
+        bin_count=sums.bin_count,
     ))
 
 

@@ -8,7 +8,6 @@ report (its :class:`~ikf.core.errors.CosimError` message), never a section left 
 
 from __future__ import annotations
 
-import tempfile
 from typing import Any, Callable, NamedTuple
 
 import numpy as np
@@ -58,6 +57,9 @@ class ReportInputs(NamedTuple):
         Monte Carlo runs and root seed of the study.
     quick : bool
         Fewer calibration samples (and runs, unless given).
+    workdir : str or None
+        Where the co-simulation's FMUs are built and unpacked, in a temporary folder removed
+        afterwards (the report's own folder); None: :func:`ikf.io.cache_folder`. Not content.
     """
 
     sensor: SensorCurve
@@ -67,6 +69,7 @@ class ReportInputs(NamedTuple):
     runs: int
     seed: int
     quick: bool
+    workdir: str | None = None
 
 
 class CalibrationDemo(NamedTuple):
@@ -201,8 +204,8 @@ def gain_analysis(inputs: ReportInputs, result: StudyResult) -> GainAnalysis:
 def cosimulation(inputs: ReportInputs) -> Cosimulation:
     """Section 7: the paper's scenario as a co-simulation of the FMUs.
 
-    The FMUs are built into a temporary folder and read back for their identity before
-    it is removed.
+    The FMUs are built into a temporary folder in ``inputs.workdir`` (else the cache
+    folder) and read back for their identity before it is removed.
 
     Raises
     ------
@@ -212,7 +215,9 @@ def cosimulation(inputs: ReportInputs) -> Cosimulation:
     from ikf.cosim.build import fmu_identity
     from ikf.cosim.setups import paper_cosim
 
-    with tempfile.TemporaryDirectory(prefix="ikf-report-cosim-") as workdir:
+    from ikf.io import scratch_folder
+
+    with scratch_folder(inputs.workdir, "ikf-report-cosim-") as workdir:
         try:
             result = paper_cosim(inputs.seed, workdir, run=0, sensor=inputs.sensor, table=inputs.table)
         except CosimError as exc:

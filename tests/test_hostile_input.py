@@ -363,14 +363,112 @@ def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
     assert [d for d, _ in calls] == sorted(d for d, _ in calls)
 
 
-# -- 6 and 3: a co-simulation too large to record, and Ctrl-C during one -----------------------
+# -- 6 and 3: co-simulations stream, say how long they take, and stop on Ctrl-C ----------------
 
-def test_a_cosimulation_too_large_to_record_is_refused_before_it_starts(paper_setup):
+def _cart_system(fmus, steps: int, step_s: float = 0.01):
+    """The native cart alone (no Python FMU: it runs in the test process), ``steps`` steps."""
+    from ikf.cosim.system import FmuSpec, System
+
+    return System("cart", (FmuSpec("cart", fmus["cart_c"], {"mode": 0}),), (), step_s, steps * step_s)
+
+
+@pytest.mark.parametrize("edit, message", [
+    ({"stop_s": 1e12}, (r"1e\+14 steps of 0.01 s from 0 s to 1e\+12 s would take at least 31.7 years \(5 FMUs at "
+                        r"2 us each a step, faster than any run measured\), more than the 1 day a run may take")),
+    ({"step_s": 1e-12, "stop_s": 16.0}, r"1.6e\+13 steps of 1e-12 s .* would take at least 5.07 years"),
+])
+def test_a_cosimulation_that_would_take_years_is_refused_before_any_fmu_runs(capsys, paper_setup, tmp_path, edit,
+                                                                              message):
+    from ikf.cosim.system import to_toml
+
+    (tmp_path / "long.toml").write_text(to_toml(dataclasses.replace(paper_setup, **edit).to_dict()))
+    code, _, err = run_cli(capsys, "cosim", tmp_path / "long.toml", "-o", tmp_path / "out.csv")
+    assert_one_line_error(code, err, message, r"raise the limit \(ikf cosim --max-hours\)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.toml"]  # no output, no working folder left
+    # --max-hours moves the limit (here below even the fastest master's estimate).
+    code, _, err = run_cli(capsys, "cosim", tmp_path / "long.toml", "--max-hours", "1e-9")
+    assert_one_line_error(code, err, r"more than the 3.6e-06 s a run may take")
+
+
+@pytest.mark.forked
+def test_a_cosimulation_projected_too_long_from_its_pace_is_refused_early(paper_setup, tmp_path):
     from ikf.cosim.estimates import run_with_metrics
 
-    with pytest.raises(CosimError, match=r"1e\+15 steps of 1e-12 s from 0 s to 1000 s would record .* GiB\), more "
-                                         r"than the 2 GiB a run may hold"):
-        run_with_metrics(dataclasses.replace(paper_setup, step_s=1e-12, stop_s=1000.0))
+    # 1e5 steps: at least 1 s by the floor, far longer at the Python FMUs' measured pace.
+    long_run = dataclasses.replace(paper_setup, stop_s=1000.0)
+    with pytest.raises(CosimError, match=r"1e\+05 steps of 0.01 s from 0 s to 1000 s would take about .* ms a step, "
+                                         r"measured on the first \d+ steps\), more than the 20 s a run may take"):
+        run_with_metrics(long_run, output=tmp_path / "out.csv", max_wall_s=20.0, record=False)
+    assert list(tmp_path.iterdir()) == []  # the partial file is gone
+
+
+def test_a_long_cosimulation_announces_how_long_it_will_take(tmp_path_factory, tmp_path, monkeypatch):
+    from ikf.cosim import master
+
+    monkeypatch.setattr(master, "NOTICE_S", 0.0)  # every run counts as long
+    monkeypatch.setattr(master, "PROBE_S", 0.0)  # measured at once
+    notes = []
+    master.run_system(_cart_system(built_fmus(tmp_path_factory), 100), record=False, notice=notes.append,
+                      workdir=tmp_path)
+    assert len(notes) == 1 and re.fullmatch(r"100 steps of 0.01 s from 0 s to 1 s: about .* to go \(.* ms a step\); "
+                                            r"Ctrl-C stops it", notes[0]), notes
+
+
+def test_a_streamed_cosimulation_holds_no_more_memory_for_more_steps(tmp_path_factory, tmp_path):
+    import tracemalloc
+
+    from ikf.cosim.master import CHUNK_ROWS, run_system
+
+    fmus = built_fmus(tmp_path_factory)
+
+    def peak(steps, **options):
+        run_system(_cart_system(fmus, 50), workdir=tmp_path, **options)  # imports and caches, once
+        tracemalloc.start()
+        try:
+            result = run_system(_cart_system(fmus, steps), workdir=tmp_path, **options)
+            return tracemalloc.get_traced_memory()[1], result
+        finally:
+            tracemalloc.stop()
+
+    short, _ = peak(4 * CHUNK_ROWS, record=False, output=tmp_path / "short.csv")
+    long, result = peak(40 * CHUNK_ROWS, record=False, output=tmp_path / "long.csv")
+    assert result.points == 40 * CHUNK_ROWS + 1 and result.time_s is None and not result.values
+    assert sum(1 for _ in (tmp_path / "long.csv").open()) == 40 * CHUNK_ROWS + 2  # header and every point
+    # Ten times the steps, the same memory (within 100 kB; a row of time and the cart's three
+    # outputs is 32 B, so keeping the 40 chunks takes 1.3 MB, as the recorded run shows).
+    assert long < short + 100_000, (short, long)
+    recorded, kept = peak(40 * CHUNK_ROWS, record=True)
+    assert recorded > long + 4 * 8 * 30 * CHUNK_ROWS, (long, recorded)
+    # The streamed file holds exactly what the recorded run kept.
+    write_columns(tmp_path / "kept.csv", kept.to_columns())
+    assert (tmp_path / "kept.csv").read_bytes() == (tmp_path / "long.csv").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.csv", "long.csv", "short.csv"]
+
+
+def test_recording_a_run_too_large_for_memory_is_refused_and_streaming_it_is_not(paper_setup):
+    from ikf.cosim.estimates import run_with_metrics
+
+    huge = dataclasses.replace(paper_setup, stop_s=1e5)  # 1e7 steps: minutes at the floor, GiB to record
+    with pytest.raises(CosimError, match=r"1e\+07 steps of 0.01 s from 0 s to 1e\+05 s would record .* GiB\), more "
+                                         r"than the 2 GiB a run may hold in memory: stream it to a file instead"):
+        run_with_metrics(huge)
+
+
+@pytest.mark.forked
+def test_metrics_summed_chunk_by_chunk_equal_those_of_the_whole_run(paper_setup, tmp_path):
+    from ikf.cosim.estimates import run_with_metrics
+    from ikf.cosim.master import CHUNK_ROWS
+    from ikf.estimation.metrics import compute_metrics
+
+    result = run_with_metrics(paper_setup, workdir=tmp_path)
+    assert result.points > CHUNK_ROWS  # more than one chunk
+    for name in ("proposed", "conventional"):
+        v = result.values
+        whole = compute_metrics(v[f"{name}.x_hat"], result.truth, v[f"{name}.reading_bin"].astype(np.intp), 10,
+                                v[f"{name}.observed"].astype(bool))
+        for field, a, b in zip(whole._fields, whole, result.metrics[name]):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-15, err_msg=f"{name} {field}")
+    assert list(tmp_path.iterdir()) == []  # the unpacked FMUs are gone
 
 
 def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(paper_setup, tmp_path):
@@ -384,23 +482,27 @@ def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(pap
     long_run = dataclasses.replace(paper_setup, stop_s=5000.0)  # minutes of stepping if not stopped
     (tmp_path / "long.toml").write_text(to_toml(long_run.to_dict()))
     (tmp_path / "tmp").mkdir()
-    child = subprocess.Popen([sys.executable, "-m", "ikf", "cosim", tmp_path / "long.toml", "-o", tmp_path / "out.csv"],
+    (tmp_path / "out").mkdir()
+    child = subprocess.Popen([sys.executable, "-m", "ikf", "cosim", tmp_path / "long.toml", "-o",
+                              tmp_path / "out" / "out.csv"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              env=dict(os.environ, TMPDIR=str(tmp_path / "tmp")))
     try:
-        for _ in range(600):  # the FMUs are unpacked: the run is about to start
-            if any(p.name.startswith("ikf_cosim_") and len(list(p.iterdir())) == 5 for p in (tmp_path / "tmp").iterdir()):
+        for _ in range(600):  # rows are being written: the run is under way
+            if any(p.name.startswith(".out.csv.") and p.stat().st_size > 0 for p in (tmp_path / "out").iterdir()):
                 break
             time.sleep(0.1)
-        time.sleep(2.0)  # well into the stepping loop
         assert child.poll() is None, child.communicate()
+        unpacked = [p for p in (tmp_path / "out").glob(".ikf_quick_*/.ikf_cosim_*/*")]
+        assert sorted(p.name for p in unpacked) == ["conventional", "odometry", "proposed", "rig", "sensor"]
         child.send_signal(signal.SIGINT)
         out, err = child.communicate(timeout=60)
     finally:
         child.kill()
     assert child.returncode == 130, err
-    assert err == "ikf cosim: interrupted\n" and out == ""
-    assert not (tmp_path / "out.csv").exists()
+    assert err.endswith("ikf cosim: interrupted\n") and "Traceback" not in err and out == ""
+    # No output, no partial file, no working folder; nothing in the system's temporary folder.
+    assert list((tmp_path / "out").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
 
 
 # -- 12: the estimator FMU refuses calls out of the FMI calling sequence -----------------------

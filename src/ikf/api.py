@@ -293,15 +293,17 @@ def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None =
     return build(kind, path, sensor=m.sensor, table=m.table, **params)
 
 
-def run_system(system: System | str | PathLike) -> CosimResult:
+def run_system(system: System | str | PathLike, **options) -> CosimResult:
     """Run a co-simulation (``ikf cosim``) of a :class:`~ikf.cosim.system.System` or a TOML file.
 
     Every estimate (an FMU with an ``x_hat`` output) is measured against the system's truth.
+    ``options`` are :func:`ikf.cosim.master.run_system`'s: ``output`` (a CSV the rows stream
+    to), ``record`` (False: nothing kept in memory), ``workdir``, ``max_wall_s``, ``notice``.
     """
     from ikf.cosim.estimates import run_with_metrics as run
     from ikf.cosim.system import System, load_system
 
-    return run(system if isinstance(system, System) else load_system(system))
+    return run(system if isinstance(system, System) else load_system(system), **options)
 
 
 def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | None = None, *,
@@ -337,6 +339,6 @@ def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | N
     if command is None:
         words = ["ikf", "report", "--seed", str(seed), "--seeds", str(runs)] + (["--quick"] if quick else [])
         command = shlex.join(words + (["--table", m.path] if m.path else []))
-    inputs = ReportInputs(m.sensor, m.table, m.path, log_input, runs, seed, quick)
+    inputs = ReportInputs(m.sensor, m.table, m.path, log_input, runs, seed, quick, str(Path(path).parent))
     data = make_report(inputs, command, progress)  # everything is computed before the file is touched
     return atomic_write(path, lambda handle: handle.write(data))

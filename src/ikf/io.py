@@ -9,6 +9,7 @@ a failure never leaves a half-written file behind.
 from __future__ import annotations
 
 import bz2
+import contextlib
 import csv
 import gzip
 import io
@@ -16,6 +17,7 @@ import json
 import lzma
 import math
 import os
+import shutil
 import stat
 import tempfile
 from pathlib import Path
@@ -273,6 +275,24 @@ def atomic_write(path, write) -> Path:
     Raises :class:`~ikf.core.errors.InputValueError` naming the path if it cannot be written;
     nothing is left behind on failure.
     """
+    with atomic_open(path) as handle:
+        write(handle)
+    return Path(path)
+
+
+@contextlib.contextmanager
+def atomic_open(path):
+    """A binary handle on a temporary file beside ``path``, renamed to ``path`` when the block ends.
+
+    The temporary file lives in ``path``'s own folder (a hidden ``.NAME.*.tmp``), so the
+    rename is atomic and nothing is written elsewhere; if the block raises (Ctrl-C
+    included), the temporary file is removed and ``path`` is left as it was.
+
+    Raises
+    ------
+    InputValueError
+        Naming the path, if its folder is missing or the file cannot be created.
+    """
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
@@ -283,7 +303,7 @@ def atomic_write(path, write) -> Path:
         raise InputValueError(f"{path}: cannot write ({exc.strerror})") from None
     try:
         with os.fdopen(fd, "wb") as handle:
-            write(handle)
+            yield handle
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions of a new file
@@ -291,28 +311,82 @@ def atomic_write(path, write) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path
 
 
 #: Rows formatted at a time when writing a CSV: memory stays bounded whatever the length.
 WRITE_CHUNK_ROWS = 10_000
 
 
-def write_columns(path, columns: dict[str, np.ndarray]) -> Path:
-    """Write equal-length columns as a CSV file with a header (full float precision), streamed."""
-    names = list(columns)
-    arrays = [np.asarray(columns[n]) for n in names]
-    # Whole-number columns (bins, flags) stay whole numbers; floats keep full precision.
-    formats = [(lambda x: str(int(x))) if a.dtype.kind in "iub" else (lambda x: repr(float(x))) for a in arrays]
-    rows = len(arrays[0]) if arrays else 0
+class CsvStream:
+    """A CSV with a header, written chunk by chunk on a binary handle (full float precision).
 
-    def write(handle):
-        handle.write((",".join(names) + "\n").encode("utf-8"))
+    Whole-number columns (integer or boolean arrays: bins, flags) are written as whole
+    numbers, floats with ``repr`` (they read back exactly).
+    """
+
+    def __init__(self, handle, names):
+        self._handle = handle
+        self.names = list(names)
+        handle.write((",".join(self.names) + "\n").encode("utf-8"))
+
+    def write(self, arrays) -> None:
+        """Append rows: one array per column, all of one length."""
+        arrays = [np.asarray(a) for a in arrays]
+        if len(arrays) != len(self.names):
+            raise ValueError(f"{len(arrays)} columns for a header of {len(self.names)}")
+        formats = [(lambda x: str(int(x))) if a.dtype.kind in "iub" else (lambda x: repr(float(x)))
+                   for a in arrays]
+        rows = len(arrays[0]) if arrays else 0
         for start in range(0, rows, WRITE_CHUNK_ROWS):
             chunk = zip(*(a[start:start + WRITE_CHUNK_ROWS].tolist() for a in arrays))
-            handle.write("".join(",".join(f(x) for f, x in zip(formats, row)) + "\n" for row in chunk).encode("utf-8"))
+            self._handle.write("".join(",".join(f(x) for f, x in zip(formats, row)) + "\n"
+                                       for row in chunk).encode("utf-8"))
 
-    return atomic_write(path, write)
+
+def write_columns(path, columns: dict[str, np.ndarray]) -> Path:
+    """Write equal-length columns as a CSV file with a header (full float precision), streamed."""
+    with atomic_open(path) as handle:
+        CsvStream(handle, columns).write(list(columns.values()))
+    return Path(path)
+
+
+def cache_folder() -> Path:
+    """The folder where ikf may keep working files that belong to no output file.
+
+    ``$IKF_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/ikf``, else ``~/.cache/ikf``
+    (created when needed). ``ikf cosim`` without ``-o`` unpacks its FMUs here, in a
+    temporary folder removed when the run ends; with an output, they go beside it.
+    """
+    explicit = os.environ.get("IKF_CACHE_DIR")
+    if explicit:
+        folder = Path(explicit)
+    else:
+        base = os.environ.get("XDG_CACHE_HOME")
+        folder = (Path(base) if base else Path.home() / ".cache") / "ikf"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputValueError(f"{folder}: cannot create the cache folder ({exc.strerror}); set IKF_CACHE_DIR "
+                              "to a writable folder") from None
+    return folder
+
+
+@contextlib.contextmanager
+def scratch_folder(parent=None, prefix: str = "ikf_"):
+    """A hidden temporary folder (``.PREFIX*``) in ``parent``, removed when the block ends (Ctrl-C included).
+
+    ``parent`` is an output's own folder; None: :func:`cache_folder`. Never the system's
+    temporary folder.
+    """
+    parent = (cache_folder() if parent is None else Path(parent)).resolve()  # FMPy needs absolute paths
+    try:
+        folder = Path(tempfile.mkdtemp(prefix=f".{prefix}", dir=parent))
+    except OSError as exc:
+        raise InputValueError(f"{parent}: cannot make a working folder there ({exc.strerror})") from None
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def model_to_json(sensor: SensorCurve, table: NoiseTable, extra: dict | None = None) -> str:

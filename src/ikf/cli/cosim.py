@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
-import tempfile
+from pathlib import Path
 
 from ikf.cli.study import add_model_option, finite_float, fmu_seed_int, load_model, positive_float
 from ikf.text import cm, table
@@ -48,6 +48,10 @@ def register(subparsers) -> None:
     p.add_argument("--ssp", metavar="OUT.ssp", help="also export the system as an SSP file")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write every recorded variable to this CSV")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    p.add_argument("--max-hours", type=positive_float, default=24.0, metavar="H",
+                   help="refuse a run projected to take longer than this (default 24): before it starts if even "
+                        "the fastest master could not finish in time, else after its first half second, from its "
+                        "measured pace; a run projected beyond a minute says how long on stderr")
     p.set_defaults(handler=cosim_command)
 
 
@@ -73,11 +77,14 @@ def cosim_command(args) -> int:
     from ikf.cosim.setups import quick_system
     from ikf.cosim.system import load_system
     from ikf.core.errors import CosimError
-    from ikf.io import check_outputs, json_text, write_columns
+    from ikf.io import check_outputs, json_text, scratch_folder
 
     outputs = {"-o": args.output, "--ssp": args.ssp}
     check_outputs(outputs, [args.system, args.plant, args.table])
-    with tempfile.TemporaryDirectory(prefix="ikf_quick_") as workdir:
+    # Working files (the quick form's FMUs, the unpacked FMUs) go beside the output, else
+    # into the cache folder: never into the system's temporary folder.
+    beside = args.output or args.ssp
+    with scratch_folder(None if beside is None else Path(beside).parent, "ikf_quick_") as workdir:
         if args.plant is not None:
             if args.system is not None:
                 raise CosimError("give either SYSTEM.toml or --plant, not both")
@@ -96,9 +103,10 @@ def cosim_command(args) -> int:
             from ikf.cosim.ssp import export_ssp
 
             export_ssp(system, args.ssp)
-        result = api.run_system(system)
-    if args.output:
-        write_columns(args.output, result.to_columns())
+        # Streamed: the rows go to the file as they are made, nothing grows with the steps.
+        result = api.run_system(system, output=args.output, record=False, workdir=workdir,
+                                max_wall_s=args.max_hours * 3600.0,
+                                notice=lambda message: print(f"ikf cosim: {message}", file=sys.stderr, flush=True))
     if result.metrics is not None:  # after writing: the recorded values show where it went wrong
         for name, metrics in result.metrics.items():
             if not math.isfinite(float(metrics.rmse_m)):
@@ -108,7 +116,7 @@ def cosim_command(args) -> int:
         print(json_text(result.to_json()))
     else:
         print(f"{system.name}: {len(system.fmus)} FMUs, {len(system.connections)} connections, "
-              f"{result.time_s.size} communication points of {system.step_s:g} s to {result.time_s[-1]:g} s; "
+              f"{result.points} communication points of {system.step_s:g} s to {result.end_s:g} s; "
               f"{result.real_time_factor:.1f}x real time")
         if result.metrics is not None:
             rows = [[name.replace("_", " "), cm(float(m.mean_error_m), sign=True), cm(float(m.mean_abs_error_m)),
