@@ -505,15 +505,28 @@ def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(pap
     assert list((tmp_path / "out").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
 
 
-# -- 12: the estimator FMU refuses calls out of the FMI calling sequence -----------------------
+# -- 12: every Python FMU refuses calls out of the FMI calling sequence -----------------------
+
+#: Per FMU kind: parameters, inputs to set once stepping, and an output that moves with a
+#: step (a noise draw, the state) and so shows whether a refused step left the FMU where it was.
+SEQUENCE_CASES = {
+    "estimator": ({}, {"ir_voltage": 1.0, "v_odo": 0.5}, "x_dr"),
+    "sensor": ({}, {"distance": 0.8}, "voltage"),
+    "odometry": ({}, {"v_true": 0.3}, "v_odo"),
+    "rig": ({"mode": 0}, {"drive": 1.0}, "x"),  # driven: it moves from the first step
+}
+
 
 @pytest.mark.forked
-def test_the_estimator_fmu_refuses_steps_out_of_the_calling_sequence(tmp_path_factory):
+@pytest.mark.parametrize("kind", sorted(SEQUENCE_CASES))
+def test_every_python_fmu_refuses_steps_out_of_the_calling_sequence(tmp_path_factory, tmp_path, kind):
+    from fmpy import extract
     from fmpy.fmi1 import FMICallException
 
     from fmu_helpers import Harness
 
-    path = built_fmus(tmp_path_factory)["estimator"]
+    parameters, inputs, moving = SEQUENCE_CASES[kind]
+    path = built_fmus(tmp_path_factory)[kind]
 
     def refused(unit, time, pattern):
         before = len(unit.messages)
@@ -521,21 +534,33 @@ def test_the_estimator_fmu_refuses_steps_out_of_the_calling_sequence(tmp_path_fa
             unit.fmu.doStep(time, 0.01)
         assert any(status == 3 and re.search(pattern, m) for status, m in unit.messages[before:]), unit.messages
 
-    unit = Harness(path, "seq")
-    unit.fmu.setupExperiment(startTime=0.0)
+    def logged(unit, call, pattern):
+        before = len(unit.messages)
+        call()  # pythonfmu cannot return an error here without dropping the instance: logged, ignored
+        assert any(status == 3 and re.search(pattern, m) for status, m in unit.messages[before:]), unit.messages
+
+    unit = Harness(path, "seq", unzipdir=extract(str(path), str(tmp_path / "unpacked")))
     refused(unit, 0.0, r"seq: fmi2DoStep before fmi2EnterInitializationMode is not allowed")
+    logged(unit, unit.fmu.exitInitializationMode, r"seq: fmi2ExitInitializationMode before "
+                                                   r"fmi2EnterInitializationMode is not allowed .*; ignored")
+    unit.fmu.setupExperiment(startTime=2.0)
+    for name, value in parameters.items():
+        unit.set(name, value)
     unit.fmu.enterInitializationMode()
-    refused(unit, 0.0, r"fmi2DoStep in initialisation mode")
+    refused(unit, 2.0, r"fmi2DoStep in initialisation mode")
+    logged(unit, unit.fmu.enterInitializationMode, r"fmi2EnterInitializationMode in initialisation mode")
     unit.fmu.exitInitializationMode()
-    unit.set("ir_voltage", 1.0)
-    unit.set("v_odo", 0.5)
-    unit.fmu.doStep(0.0, 0.01)
-    x_dr = unit.get("x_dr")
-    refused(unit, 0.5, r"currentCommunicationPoint 0.5 s, but the FMU is at t = 0.01 s")
-    assert unit.get("x_dr") == x_dr  # a refused step does not move the state
-    unit.fmu.doStep(0.01, 0.01)
+    for name, value in inputs.items():
+        unit.set(name, value)
+    refused(unit, 0.0, r"currentCommunicationPoint 0.0 s, but the FMU is at t = 2.0 s")  # its own start time
+    unit.fmu.doStep(2.0, 0.01)
+    value = unit.get(moving)
+    refused(unit, 2.5, r"currentCommunicationPoint 2.5 s, but the FMU is at t = 2.01 s")
+    assert unit.get(moving) == value  # a refused step does not move the state (nor draw noise)
+    unit.fmu.doStep(2.01, 0.01)
+    assert unit.get(moving) != value  # an accepted one does
     unit.fmu.terminate()
-    refused(unit, 0.02, r"fmi2DoStep after fmi2Terminate")
+    refused(unit, 2.02, r"fmi2DoStep after fmi2Terminate")
     unit.free()
 
 
