@@ -13,9 +13,10 @@ an interrupted or failed run leaves no file), to the evaluation's running sums, 
 when asked to (``record=True``, the default of the Python API), to arrays kept in
 memory (refused up front beyond :data:`MAX_RECORDED_VALUES`). Without recording, the
 memory a run takes does not depend on its number of steps. A run that would take longer
-than ``max_wall_s`` (default :data:`MAX_WALL_S`) is refused: before any FMU runs if even
-the fastest master step (:data:`MIN_STEP_COST_S` per FMU) would take that long, else
-after its first half second of stepping, from the measured pace.
+than ``max_wall_s`` (default :data:`ikf.core.pace.MAX_WALL_S`, a day) is refused: before
+any FMU runs if even the fastest master step (:data:`MIN_STEP_COST_S` per FMU) would
+take that long, else after its first half second of stepping, from the measured pace
+(:class:`ikf.core.pace.Pace`).
 
 The calling sequence is FMI 2.0's: instantiate, setup experiment, set parameters, enter
 initialisation mode, initial values of parameter connections and inputs, exit
@@ -48,23 +49,19 @@ import numpy as np
 from ikf.core.errors import CosimError
 from ikf.cosim.fmi import TYPES, FmuUnit
 from ikf.cosim.system import System, connection_label
-from ikf.text import duration
+from ikf.core.pace import MAX_WALL_S, Pace, check_floor
 
 #: Communication points held in memory at a time before they go on to the file, the
 #: evaluation and (when recorded) the result's arrays.
 CHUNK_ROWS = 1024
 #: The most values a recorded run holds in memory (float64): 2 GiB.
 MAX_RECORDED_VALUES = 2 ** 28
-#: The longest run accepted by default (wall clock), s: a day.
-MAX_WALL_S = 86400.0
 #: Below any master step measured here, per FMU (a native FMU's doStep and get/set through
 #: FMPy with this master's bookkeeping take several times this): the floor of the
 #: estimate made before any FMU runs, s.
 MIN_STEP_COST_S = 2e-6
-#: Wall time of stepping after which the pace is measured and the run's length projected, s.
-PROBE_S = 0.5
-#: A projected run longer than this is announced (``notice``), s.
-NOTICE_S = 60.0
+#: What to change when a run is refused as too long.
+_TOO_LONG = "use a larger step or an earlier stop, or raise the limit (ikf cosim --max-hours)"
 
 
 @dataclass(frozen=True, eq=False)
@@ -334,7 +331,7 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
         Refuse a run projected to take longer, s (None: no limit).
     notice : callable, optional
         Called once with a one-line message when the run is projected to take more than
-        :data:`NOTICE_S`.
+        :data:`ikf.core.pace.NOTICE_S`.
 
     Raises
     ------
@@ -358,7 +355,10 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
                 units[spec.name] = FmuUnit(spec, unpacked)
             _check(system, units, evaluation)
             order = _order(system, units)
-            _check_duration(system, len(units), max_wall_s)
+            n = max(len(units), 1)
+            check_floor(_extent(system), system.n_steps * n * MIN_STEP_COST_S, max_wall_s,
+                        f"{n} FMU{'s' if n > 1 else ''} at {MIN_STEP_COST_S * 1e6:g} us each a step, faster than "
+                        "any run measured", _TOO_LONG, CosimError)
             if record:
                 _check_size(system, units)
             tracker = None if evaluation is None else evaluation.tracker(system, _variables(units))
@@ -366,11 +366,11 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
                 sink = _Sink(system, tracker, handle, record)
                 started = _time.perf_counter()
                 with _Interrupts() as interrupts:
-                    pace = _Pace(system, max_wall_s, notice)
+                    pace = Pace(_extent(system), max_wall_s, _TOO_LONG, notice, CosimError)
 
                     def before_step(k: int) -> None:
                         interrupts.check()
-                        pace.check(k)
+                        pace.update(k, system.n_steps)  # measured from the first step
 
                     for spec in system.fmus:
                         units[spec.name].instantiate()
@@ -424,51 +424,9 @@ class _Sink:
         return time_s, arrays, truth
 
 
-def _check_duration(system: System, n_fmus: int, max_wall_s: float | None) -> None:
-    """Refuse, before any FMU runs, a run that even the fastest master step would not finish in time."""
-    floor = system.n_steps * max(n_fmus, 1) * MIN_STEP_COST_S
-    if max_wall_s is not None and floor > max_wall_s:
-        raise CosimError(f"{_extent(system)} would take at least {duration(floor)} "
-                         f"({n_fmus} FMU{'s' if n_fmus != 1 else ''} at {MIN_STEP_COST_S * 1e6:g} us each a step, "
-                         f"faster than any run measured), more than the {duration(max_wall_s)} a run may take: "
-                         "use a larger step or an earlier stop, or raise the limit (ikf cosim --max-hours)")
-
-
 def _extent(system: System) -> str:
     return (f"{system.n_steps:.4g} steps of {system.step_s:g} s from {system.start_s:g} s to "
             f"{system.stop_s:g} s")
-
-
-class _Pace:
-    """The run's measured pace: after :data:`PROBE_S` of stepping, its projected length is
-    refused beyond ``max_wall_s`` or announced beyond :data:`NOTICE_S`."""
-
-    def __init__(self, system: System, max_wall_s: float | None, notice):
-        self.system, self.max_wall_s, self.notice = system, max_wall_s, notice
-        self.started = None
-        self.next = 8  # steps at which the clock is read: 8, 16, 32, ... until PROBE_S has passed
-
-    def check(self, k: int) -> None:
-        """Before step ``k`` (``k`` steps done)."""
-        if k < self.next:
-            if k == 0:
-                self.started = _time.perf_counter()
-            return
-        elapsed = _time.perf_counter() - self.started
-        if elapsed < PROBE_S:
-            self.next *= 2
-            return
-        self.next = math.inf  # decided once
-        per_step = elapsed / k
-        total = per_step * self.system.n_steps
-        if self.max_wall_s is not None and total > self.max_wall_s:
-            raise CosimError(f"{_extent(self.system)} would take about {duration(total)} "
-                             f"({per_step * 1e3:.3g} ms a step, measured on the first {k} steps), more than "
-                             f"the {duration(self.max_wall_s)} a run may take: use a larger step or an earlier "
-                             "stop, or raise the limit (ikf cosim --max-hours)")
-        if self.notice is not None and total > NOTICE_S:
-            self.notice(f"{_extent(self.system)}: about {duration(total - elapsed)} to go "
-                        f"({per_step * 1e3:.3g} ms a step); Ctrl-C stops it")
 
 
 def _check_size(system: System, units: dict[str, FmuUnit]) -> None:

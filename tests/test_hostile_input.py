@@ -374,7 +374,7 @@ def _cart_system(fmus, steps: int, step_s: float = 0.01):
 
 @pytest.mark.parametrize("edit, message", [
     ({"stop_s": 1e12}, (r"1e\+14 steps of 0.01 s from 0 s to 1e\+12 s would take at least 31.7 years \(5 FMUs at "
-                        r"2 us each a step, faster than any run measured\), more than the 1 day a run may take")),
+                        r"2 us each a step, faster than any run measured\), more than the 1 day allowed")),
     ({"step_s": 1e-12, "stop_s": 16.0}, r"1.6e\+13 steps of 1e-12 s .* would take at least 5.07 years"),
 ])
 def test_a_cosimulation_that_would_take_years_is_refused_before_any_fmu_runs(capsys, paper_setup, tmp_path, edit,
@@ -387,7 +387,7 @@ def test_a_cosimulation_that_would_take_years_is_refused_before_any_fmu_runs(cap
     assert sorted(p.name for p in tmp_path.iterdir()) == ["long.toml"]  # no output, no working folder left
     # --max-hours moves the limit (here below even the fastest master's estimate).
     code, _, err = run_cli(capsys, "cosim", tmp_path / "long.toml", "--max-hours", "1e-9")
-    assert_one_line_error(code, err, r"more than the 3.6e-06 s a run may take")
+    assert_one_line_error(code, err, r"more than the 3.6e-06 s allowed")
 
 
 @pytest.mark.forked
@@ -396,22 +396,22 @@ def test_a_cosimulation_projected_too_long_from_its_pace_is_refused_early(paper_
 
     # 1e5 steps: at least 1 s by the floor, far longer at the Python FMUs' measured pace.
     long_run = dataclasses.replace(paper_setup, stop_s=1000.0)
-    with pytest.raises(CosimError, match=r"1e\+05 steps of 0.01 s from 0 s to 1000 s would take about .* ms a step, "
-                                         r"measured on the first \d+ steps\), more than the 20 s a run may take"):
+    with pytest.raises(CosimError, match=r"1e\+05 steps of 0.01 s from 0 s to 1000 s would take about .* \(from the "
+                                         r"pace of .* s of it\), more than the 20 s allowed: use a larger step"):
         run_with_metrics(long_run, output=tmp_path / "out.csv", max_wall_s=20.0, record=False)
     assert list(tmp_path.iterdir()) == []  # the partial file is gone
 
 
 def test_a_long_cosimulation_announces_how_long_it_will_take(tmp_path_factory, tmp_path, monkeypatch):
-    from ikf.cosim import master
+    from ikf.core import pace
+    from ikf.cosim.master import run_system
 
-    monkeypatch.setattr(master, "NOTICE_S", 0.0)  # every run counts as long
-    monkeypatch.setattr(master, "PROBE_S", 0.0)  # measured at once
+    monkeypatch.setattr(pace, "NOTICE_S", 0.0)  # every run counts as long
+    monkeypatch.setattr(pace, "PROBE_S", 0.0)  # measured at once
     notes = []
-    master.run_system(_cart_system(built_fmus(tmp_path_factory), 100), record=False, notice=notes.append,
-                      workdir=tmp_path)
-    assert len(notes) == 1 and re.fullmatch(r"100 steps of 0.01 s from 0 s to 1 s: about .* to go \(.* ms a step\); "
-                                            r"Ctrl-C stops it", notes[0]), notes
+    run_system(_cart_system(built_fmus(tmp_path_factory), 100), record=False, notice=notes.append, workdir=tmp_path)
+    assert len(notes) == 1 and re.fullmatch(r"100 steps of 0.01 s from 0 s to 1 s: about .* to go; Ctrl-C stops it",
+                                            notes[0]), notes
 
 
 def test_a_streamed_cosimulation_holds_no_more_memory_for_more_steps(tmp_path_factory, tmp_path):
@@ -445,11 +445,19 @@ def test_a_streamed_cosimulation_holds_no_more_memory_for_more_steps(tmp_path_fa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.csv", "long.csv", "short.csv"]
 
 
-def test_recording_a_run_too_large_for_memory_is_refused_and_streaming_it_is_not(paper_setup):
+def test_a_study_that_would_take_years_is_refused_after_its_first_chunks(capsys):
+    code, out, err = run_cli(capsys, "simulate", "--seeds", 10 ** 9, "--json", "--quiet")
+    assert_one_line_error(code, err, r"1000000000 Monte Carlo runs would take about [\d.]+ years \(from the pace of "
+                                     r".* s of it\), more than the 1 day allowed: give fewer --seeds, or raise the "
+                                     r"limit \(--max-hours\)")
+    assert out == ""
+
+
+def test_recording_a_run_too_large_for_memory_is_refused_before_it_starts(paper_setup):
     from ikf.cosim.estimates import run_with_metrics
 
     huge = dataclasses.replace(paper_setup, stop_s=1e5)  # 1e7 steps: minutes at the floor, GiB to record
-    with pytest.raises(CosimError, match=r"1e\+07 steps of 0.01 s from 0 s to 1e\+05 s would record .* GiB\), more "
+    with pytest.raises(CosimError, match=r"1e\+07 steps of 0.01 s from 0 s to 100000 s would record .* GiB\), more "
                                          r"than the 2 GiB a run may hold in memory: stream it to a file instead"):
         run_with_metrics(huge)
 

@@ -212,12 +212,15 @@ def check_outputs(outputs: dict, inputs=()) -> None:
     sources = [Path(p) for p in inputs if p is not None]
     seen: dict[Path, str] = {}
     for option, path in given.items():
-        folder = path.parent if str(path.parent) else Path(".")
+        folder = _final(path).parent
         if path.is_dir():
             raise InputValueError(f"{path}: {option} is a folder; give a file name in it")
-        if not folder.is_dir():
+        if _is_stream(path):  # a device or a pipe (/dev/null, /dev/stdout): written in place
+            if not os.access(path, os.W_OK):
+                raise InputValueError(f"{path}: cannot write, {option} is not writable")
+        elif not folder.is_dir():
             raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} does not exist")
-        if not os.access(folder, os.W_OK | os.X_OK):
+        elif not os.access(folder, os.W_OK | os.X_OK):
             raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} is not writable")
         for source in sources:
             if _same_file(path, source):
@@ -294,23 +297,58 @@ def atomic_open(path):
         Naming the path, if its folder is missing or the file cannot be created.
     """
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
+    if _is_stream(path):  # a device or a pipe: nothing to rename (and /dev/null must stay a device)
+        try:
+            with open(path, "wb") as handle:
+                yield _Named(handle, path)
+        except OSError as exc:
+            raise InputValueError(f"{path}: cannot write ({exc.strerror or exc})") from None
+        return
+    final = _final(path)  # through a symbolic link: the file it names is replaced, the link kept
+    folder = final.parent
     if not folder.is_dir():
         raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} does not exist")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=folder)
     except OSError as exc:
         raise InputValueError(f"{path}: cannot write ({exc.strerror})") from None
     try:
         with os.fdopen(fd, "wb") as handle:
-            yield handle
+            yield _Named(handle, path)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions of a new file
-        os.replace(tmp, path)
+        os.replace(tmp, final)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _is_stream(path: Path) -> bool:
+    """Whether ``path`` exists and is neither a regular file nor a folder (a device, a pipe)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def _final(path: Path) -> Path:
+    """``path`` with symbolic links followed (the file a write must replace)."""
+    return Path(os.path.realpath(path)) if os.path.islink(path) else path
+
+
+class _Named:
+    """A binary handle whose write errors (a full disk) name the output file, as InputValueError."""
+
+    def __init__(self, handle, path: Path):
+        self._handle, self._path = handle, path
+
+    def write(self, data) -> int:
+        try:
+            return self._handle.write(data)
+        except OSError as exc:
+            raise InputValueError(f"{self._path}: cannot write ({exc.strerror or exc})") from None
 
 
 #: Rows formatted at a time when writing a CSV: memory stays bounded whatever the length.

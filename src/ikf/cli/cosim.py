@@ -6,7 +6,8 @@ import math
 import sys
 from pathlib import Path
 
-from ikf.cli.study import add_model_option, finite_float, fmu_seed_int, load_model, positive_float
+from ikf.cli.study import (add_max_hours_option, add_model_option, finite_float, fmu_seed_int, load_model,
+                            notice, positive_float)
 from ikf.text import cm, table
 
 FMU_KINDS = ("estimator", "sensor", "odometry", "rig", "cart_c")
@@ -48,10 +49,7 @@ def register(subparsers) -> None:
     p.add_argument("--ssp", metavar="OUT.ssp", help="also export the system as an SSP file")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write every recorded variable to this CSV")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
-    p.add_argument("--max-hours", type=positive_float, default=24.0, metavar="H",
-                   help="refuse a run projected to take longer than this (default 24): before it starts if even "
-                        "the fastest master could not finish in time, else after its first half second, from its "
-                        "measured pace; a run projected beyond a minute says how long on stderr")
+    add_max_hours_option(p, "run (before it starts if even the fastest master step could not finish in time)")
     p.set_defaults(handler=cosim_command)
 
 
@@ -106,7 +104,7 @@ def cosim_command(args) -> int:
         # Streamed: the rows go to the file as they are made, nothing grows with the steps.
         result = api.run_system(system, output=args.output, record=False, workdir=workdir,
                                 max_wall_s=args.max_hours * 3600.0,
-                                notice=lambda message: print(f"ikf cosim: {message}", file=sys.stderr, flush=True))
+                                notice=notice("cosim"))
     if result.metrics is not None:  # after writing: the recorded values show where it went wrong
         for name, metrics in result.metrics.items():
             if not math.isfinite(float(metrics.rmse_m)):

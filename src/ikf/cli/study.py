@@ -19,6 +19,18 @@ def add_model_option(parser: argparse.ArgumentParser) -> None:
                              "built-in SHARP GP2Y0A02YK0F with the assumed default noise table")
 
 
+def add_max_hours_option(parser: argparse.ArgumentParser, work: str) -> None:
+    """``--max-hours``: refuse work projected (from its first half second) to take longer."""
+    parser.add_argument("--max-hours", type=positive_float, default=24.0, metavar="H",
+                        help=f"refuse a {work} projected to take longer than this (default 24), judged from the pace "
+                             "of its first half second; one projected beyond a minute says how long on stderr")
+
+
+def notice(command: str):
+    """A one-line note on stderr from ``ikf COMMAND`` (e.g. how long a run will take)."""
+    return lambda message: print(f"ikf {command}: {message}", file=sys.stderr, flush=True)
+
+
 def load_model(path: str | None):
     """The :class:`~ikf.api.SensorModel` of ``--table``, or the built-in one (:func:`ikf.api.load_model`)."""
     from ikf.api import load_model as load
@@ -168,6 +180,7 @@ def register(subparsers) -> None:
     add_gate_option(p)
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar (shown on a terminal for a long study)")
+    add_max_hours_option(p, "study")
     p.set_defaults(handler=simulate_command)
 
     p = subparsers.add_parser(
@@ -224,14 +237,22 @@ def simulate_command(args) -> int:
     from ikf.estimation.study import PAPER_TABLE1_CM
     from ikf.io import json_text
     from ikf.reports import tables
+    from ikf.core.errors import ModelError
+    from ikf.core.pace import Pace
     from ikf.reports.progress import progress_for
 
     bar = progress_for(1, args.quiet, delay_s=PROGRESS_DELAY_S)
+    pace = Pace(f"{args.seeds} Monte Carlo runs", args.max_hours * 3600.0, "give fewer --seeds, or raise the limit "
+                "(--max-hours)", notice("simulate"), ModelError)
+
+    def progress(done, total):
+        pace.update(done, total)
+        bar.show(done, total, "Monte Carlo runs")
+
     try:
         result = api.simulate(load_model(args.table), runs=args.seeds, seed=args.seed,
                               q_m2=args.q, r_m2=args.r, scenario=args.scenario, gate=args.gate,
-                              noise_scale=args.noise_scale,
-                              progress=lambda done, total: bar.show(done, total, "Monte Carlo runs"))
+                              noise_scale=args.noise_scale, progress=progress)
     finally:
         bar.close()
     sensor, noise = result.config.rig.sensor, result.config.rig.table
