@@ -130,6 +130,41 @@ def test_the_temporary_file_lives_in_the_outputs_folder_and_vanishes(tmp_path):
     assert list(folder.iterdir()) == []
 
 
+def test_an_output_that_is_a_pipe_is_written_into_never_replaced(capsys, tmp_path, log_text):
+    import stat
+    import threading
+
+    (tmp_path / "run.csv").write_text(log_text)
+    pipe = tmp_path / "pipe"  # as /dev/stdout or /dev/null are: renaming a file over one replaces it
+    os.mkfifo(pipe)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(pipe.read_bytes()), daemon=True)
+    reader.start()
+    code, out, err = run_cli(capsys, "run", tmp_path / "run.csv", *RUN, "-o", pipe)
+    reader.join(timeout=60)
+    assert code == 0, err
+    assert stat.S_ISFIFO(os.stat(pipe).st_mode) and got[0].startswith(b"time_s,") and got[0].count(b"\n") == 1232
+    # A reader that leaves early: one line naming the output.
+    reader = threading.Thread(target=lambda: open(pipe, "rb").close(), daemon=True)
+    reader.start()
+    code, _, err = run_cli(capsys, "run", tmp_path / "run.csv", *RUN, "-o", pipe)
+    reader.join(timeout=60)
+    assert_one_line_error(code, err, rf"{re.escape(str(pipe))}: cannot write \(Broken pipe\)")
+    assert stat.S_ISFIFO(os.stat(pipe).st_mode)
+
+
+def test_an_output_through_a_symbolic_link_replaces_its_target_and_keeps_the_link(capsys, tmp_path, log_text):
+    (tmp_path / "run.csv").write_text(log_text)
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "real.csv").write_text("old\n")
+    (tmp_path / "link.csv").symlink_to(tmp_path / "results" / "real.csv")
+    code, _, err = run_cli(capsys, "run", tmp_path / "run.csv", *RUN, "-o", tmp_path / "link.csv")
+    assert code == 0, err
+    assert (tmp_path / "link.csv").is_symlink()
+    assert (tmp_path / "results" / "real.csv").read_text().startswith("time_s,")
+    assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["real.csv"]
+
+
 # -- 7: a long output is streamed, byte-exact at the chunk boundaries ------------------------
 
 def test_written_columns_read_back_exactly_across_chunks(tmp_path, rng):
