@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import optimize
 
-from ikf.core.errors import LogError
+from ikf.core.errors import ModelError
 from ikf.core.kalman import DEFAULT_GATE, GATED, USED
 from ikf.core.noise import BinnedR, branch_readings, observe
 from ikf.core.noise_table import NoiseTable
@@ -108,19 +108,26 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
 
 
 def read_tuned(path) -> Tuned:
-    """A :class:`Tuned` written by ``ikf tune``; a bad file is one :class:`~ikf.core.errors.LogError` line."""
+    """A :class:`Tuned` written by ``ikf tune``; a bad file is one :class:`~ikf.core.errors.ModelError` line
+    (a problem of the noise model, not of the log it is used on)."""
     import json
 
     try:
         with open(path, encoding="utf-8") as handle:
             data = json.load(handle)
-        tuned = Tuned(**{name: data[name] for name in Tuned._fields})
     except OSError as exc:
-        raise LogError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
-    except (ValueError, KeyError, TypeError) as exc:
-        raise LogError(f"{path}: not a file from `ikf tune` ({type(exc).__name__}: {exc})") from None
+        raise ModelError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"{path}: not a file from `ikf tune` (not valid JSON: {exc.msg} at line {exc.lineno})") from None
+    except ValueError as exc:  # not UTF-8 text
+        raise ModelError(f"{path}: not a file from `ikf tune` ({exc})") from None
+    missing = [name for name in Tuned._fields if name not in data] if isinstance(data, dict) else None
+    if missing is None or missing:
+        what = f"it lacks {', '.join(map(repr, missing))}" if missing else "it is not a JSON object"
+        raise ModelError(f"{path}: not a file from `ikf tune` ({what})")
+    tuned = Tuned(**{name: data[name] for name in Tuned._fields})
     for name in ("q0_m2", "q1", "r_scale"):
         value = getattr(tuned, name)
         if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (name != "q1" and value == 0):
-            raise LogError(f"{path}: {name} must be a finite number > 0, got {value!r}")
+            raise ModelError(f"{path}: {name} must be a finite number > 0, got {value!r}")
     return tuned

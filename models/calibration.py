@@ -756,6 +756,10 @@ def calibrate(
     bins = int(bins)
     if bins < 1:
         raise CalibrationError(f"bins must be at least 1, got {bins}")
+    usable = int(np.count_nonzero(on_branch))
+    if bins * max(int(min_count), 1) > usable:  # no binning can give every bin its samples
+        raise CalibrationError(f"--bins {bins} with --min-count {min_count} needs at least {bins * min_count} samples "
+                               f"on the valid branch, the data has {usable}: set fewer --bins or a lower --min-count")
     given = edges_v is not None or vmin is not None or vmax is not None
     if given:
         bins_by = "given"
@@ -807,7 +811,7 @@ def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) ->
     v = np.sort(values)
     edges = [low]
     for k in range(1, bins):
-        i = int(round(k * v.size / bins))
+        i = min(int(round(k * v.size / bins)), v.size - 1)
         after = int(np.searchsorted(v, v[i], side="right"))  # first value above the tie at i
         before = int(np.searchsorted(v, v[i], side="left"))  # first of the tie at i
         j = after if (after - i <= i - before or before == 0) and after < v.size else before

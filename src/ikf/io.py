@@ -11,6 +11,7 @@ from __future__ import annotations
 import bz2
 import contextlib
 import csv
+import errno
 import gzip
 import io
 import json
@@ -300,12 +301,14 @@ def atomic_open(path):
     if _is_stream(path):  # a device or a pipe: nothing to rename (and /dev/null must stay a device)
         try:
             with open(path, "wb") as handle:
-                yield _Named(handle, path)
+                yield handle
         except OSError as exc:
-            raise InputValueError(f"{path}: cannot write ({exc.strerror or exc})") from None
+            _raise_write_error(path, exc)
         return
     final = _final(path)  # through a symbolic link: the file it names is replaced, the link kept
     folder = final.parent
+    if final.is_dir():
+        raise InputValueError(f"{path}: is a folder; give a file name in it")
     if not folder.is_dir():
         raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} does not exist")
     try:
@@ -314,13 +317,15 @@ def atomic_open(path):
         raise InputValueError(f"{path}: cannot write ({exc.strerror})") from None
     try:
         with os.fdopen(fd, "wb") as handle:
-            yield _Named(handle, path)
+            yield handle
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions of a new file
         os.replace(tmp, final)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            _raise_write_error(path, exc)
         raise
 
 
@@ -338,17 +343,15 @@ def _final(path: Path) -> Path:
     return Path(os.path.realpath(path)) if os.path.islink(path) else path
 
 
-class _Named:
-    """A binary handle whose write errors (a full disk) name the output file, as InputValueError."""
+#: What a failing write says (a full disk, a quota, a reader that left): named as the output's.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EPIPE, errno.EFBIG, errno.EDQUOT, errno.EIO}
 
-    def __init__(self, handle, path: Path):
-        self._handle, self._path = handle, path
 
-    def write(self, data) -> int:
-        try:
-            return self._handle.write(data)
-        except OSError as exc:
-            raise InputValueError(f"{self._path}: cannot write ({exc.strerror or exc})") from None
+def _raise_write_error(path: Path, exc: OSError):
+    """Re-raise a failed write to ``path`` as one line naming it (other OSErrors unchanged)."""
+    if exc.errno in _WRITE_ERRNOS and exc.filename is None:
+        raise InputValueError(f"{path}: cannot write ({exc.strerror})") from None
+    raise exc
 
 
 #: Rows formatted at a time when writing a CSV: memory stays bounded whatever the length.

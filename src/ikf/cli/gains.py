@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from ikf.cli.study import add_model_option, load_model
 from ikf.text import cm, table
@@ -66,8 +65,9 @@ def _defaults_note(args, q: float) -> str:
 def gains_command(args) -> int:
     from ikf import api
     from ikf.estimation.steady_state import OutOfRange, switching_transients
-    from ikf.io import write_columns
+    from ikf.io import check_outputs, json_text, write_columns
 
+    check_outputs({"-o": args.output}, [args.table])
     model = load_model(args.table)
     if args.q is None:
         q, q_source = api.default_gain_q(model, args.dt) if args.q_bias is None or args.model == "drift" \
@@ -84,7 +84,7 @@ def gains_command(args) -> int:
     if args.json:
         out = gt.to_json()
         out["q_source"] = q_source
-        print(json.dumps(out, indent=2))
+        print(json_text(out))
         return 0
     print(f"sensor:      {sensor.name}")
     print(f"noise table: {noise.n_bins} bins over {noise.edges_v[0]:.2f}-{noise.edges_v[-1]:.2f} V; {noise.source}")

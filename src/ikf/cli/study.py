@@ -375,7 +375,7 @@ def run_command(args) -> int:
     from ikf.io import check_outputs, json_text, write_columns
     from ikf.reports import tables
 
-    check_outputs({"-o": args.output}, [args.log, args.table])
+    check_outputs({"-o": args.output}, [args.log, args.table, args.tuned])
     model = load_model(args.table)
     log = read_run_log(args)
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):

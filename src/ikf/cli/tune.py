@@ -22,8 +22,9 @@ def register(subparsers) -> None:
 
 def tune_command(args) -> int:
     from ikf.estimation.tuning import tune
-    from ikf.io import atomic_write_text
+    from ikf.io import atomic_write_text, check_outputs
 
+    check_outputs({"-o": args.output}, [args.log, args.table])
     sensor, noise, _ = load_model(args.table)
     log = read_run_log(args)
     tuned = tune(log, sensor, noise, x0_m=args.x0, gate=args.gate)
