@@ -182,7 +182,8 @@ class System:
             path = Path(entry["path"])
             path = path if path.is_absolute() else base / path
             if not path.is_file():
-                problems.append(f"[fmus.{fmu_name}] path {str(path)!r}: no such file")
+                problems.append(f"[fmus.{fmu_name}] path {str(path)!r}: "
+                                + ("is a folder, not an FMU file" if path.is_dir() else "no such file"))
             parameters = entry.get("parameters", {})
             if not isinstance(parameters, dict):
                 problems.append(f"[fmus.{fmu_name}] parameters must be a table of name = value")

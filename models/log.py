@@ -99,6 +99,10 @@ class Log:
 #: far slower, and a range sensor of this kind is sampled far more often.
 MAX_PLAUSIBLE_SPEED_MPS = 10.0
 MAX_PLAUSIBLE_STEP_S = 1.0
+#: A time step this many times the median (and over :data:`MAX_PLAUSIBLE_STEP_S`) is a break
+#: in the log (two recordings joined, a clock reset): dead reckoning across it would carry
+#: one velocity sample over the whole gap.
+MAX_GAP_STEPS = 100
 
 
 def check_motion_units(log: Log) -> None:
@@ -117,3 +121,10 @@ def check_motion_units(log: Log) -> None:
     if step > MAX_PLAUSIBLE_STEP_S:
         raise LogError(f"time steps of {step:g} (median) look like milliseconds: ikf expects s "
                        f"(at most {MAX_PLAUSIBLE_STEP_S:g} s; --trust-units accepts them)", row=1, column="time")
+    steps = np.diff(log.time_s)
+    k = int(np.argmax(steps))
+    if steps[k] > max(MAX_GAP_STEPS * step, MAX_PLAUSIBLE_STEP_S):
+        raise LogError(f"a gap of {float(steps[k]):g} s in time after {float(log.time_s[k]):g} s, {steps[k] / step:.0f} "
+                       f"times the median step ({step:g} s): a break in the log (recordings joined?) that dead "
+                       "reckoning cannot bridge; split the log there (--trust-units accepts it)", row=k + 1,
+                       column="time")

@@ -111,12 +111,19 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         or a cell that is not a finite number (the message names line and column).
     """
     path = Path(path)
+    named = {}
+    for role, name in columns.items():
+        if name in named:
+            raise LogError(f"{path}: column {name!r} is given for both {named[name]} and {role} (--{named[name]} "
+                           f"and --{role}); give each its own column")
+        named[name] = role
     handle, compression = open_text(path)
     header, lines = None, []
     values = {role: [] for role in columns}
     try:
         with handle:
-            reader = csv.reader(handle)
+            lines_in, dialect = _delimited(handle)
+            reader = csv.reader(lines_in, **dialect)
             for row in reader:
                 if not "".join(row).strip() or row[0].lstrip().startswith("#"):
                     continue  # blank and comment lines; reader.line_num still counts them
@@ -154,6 +161,23 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines))
 
 
+def _delimited(handle):
+    """``(lines, dialect options)`` for :class:`csv.reader`: commas, or the semicolons or tabs
+    that the header line shows (as spreadsheets in many locales write CSV)."""
+    import itertools
+
+    head = []
+    for line in handle:
+        head.append(line)
+        if line.strip() and not line.lstrip().startswith("#"):
+            break
+    header = head[-1] if head else ""
+    delimiter = ","
+    if "," not in header:
+        delimiter = max(";\t", key=header.count) if any(c in header for c in ";\t") else ","
+    return itertools.chain(head, handle), {"delimiter": delimiter, "skipinitialspace": True}
+
+
 def _cell(cell: str, optional: bool, where: str) -> float:
     """One cell as a finite float; empty or NaN is NaN where ``optional``, else an error."""
     if cell == "" or cell.lower() == "nan":
@@ -164,6 +188,8 @@ def _cell(cell: str, optional: bool, where: str) -> float:
         return parse_number(cell)
     except ValueError:
         kind = "not a number" if NUMBER.fullmatch(cell) is None else "too large for a float"
+        if NUMBER.fullmatch(cell.replace(",", ".", 1)) is not None:
+            kind += " (a decimal comma? write numbers with a decimal point)"
         raise LogError(f"{where} holds {cell!r:.40}, {kind}") from None
 
 

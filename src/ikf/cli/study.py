@@ -71,7 +71,7 @@ def add_trust_units_option(parser: argparse.ArgumentParser) -> None:
     """``--trust-units``: accept a log's velocity and time that look like cm/s or ms."""
     parser.add_argument("--trust-units", action="store_true",
                         help="accept velocities above 10 (m/s) and time steps above 1 (s), which are "
-                             "otherwise refused as likely cm/s or ms")
+                             "otherwise refused as likely cm/s or ms, and gaps in time over 100 steps")
 
 
 def check_finite_estimates(result, time_s) -> None:
