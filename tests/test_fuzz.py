@@ -125,7 +125,7 @@ def test_a_broken_log_is_refused_in_one_line_and_touches_no_output(capsys, tmp_p
     folder = scratch(tmp_path)
     log = folder / "log.csv"
     log.write_bytes(data)
-    out = folder / "out.file"
+    out = folder / ("out.pdf" if command == "report" else "out.file")
     argv = {"run": ["run", log, *RUN_COLUMNS, "-o", out],
             "calibrate": ["calibrate", log, "--distance", "x_enc", "--voltage", "ir_v", "-o", out],
             "report": ["report", "--log", log, *RUN_COLUMNS, "--quiet", "-o", out]}[command]

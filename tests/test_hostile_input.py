@@ -672,3 +672,119 @@ def test_a_pipe_is_read_whole_and_a_device_is_refused(tmp_path, log_text):
     assert piped.values["t"].size == log_text.count("\n") - 1
     with pytest.raises(LogError, match=r"/dev/zero: is not a regular file"):
         read_columns("/dev/zero", {"t": "t"})
+
+
+# -- more careless input: outputs named like inputs, columns, separators, gaps, bins -----------
+
+def _tuned_file(folder):
+    path = folder / "t.json"
+    path.write_text(json.dumps({"q0_m2": 4e-8, "q1": 3.0, "r_scale": 1.0, "neg_log_likelihood": 0.0,
+                                "default_neg_log_likelihood": 0.0, "readings": 10}))
+    return path
+
+
+@pytest.mark.parametrize("argv, victim", [
+    (lambda f: ["gains", "--table", f / "model.json", "-o", f / "model.json"], "model.json"),
+    (lambda f: ["tune", f / "run.csv", *RUN, "-o", f / "run.csv"], "run.csv"),
+    (lambda f: ["run", f / "run.csv", *RUN, "--tuned", f / "t.json", "-o", f / "t.json"], "t.json"),
+])
+def test_every_command_refuses_an_output_that_is_one_of_its_inputs(capsys, tmp_path, log_text, sensor, table, argv,
+                                                                   victim):
+    (tmp_path / "run.csv").write_text(log_text)
+    (tmp_path / "model.json").write_text(model_to_json(sensor, table))
+    _tuned_file(tmp_path)
+    before = (tmp_path / victim).read_bytes()
+    code, out, err = run_cli(capsys, *argv(tmp_path))
+    assert_one_line_error(code, err, rf"{victim}: -o would overwrite the input .*{victim}; give another output file")
+    assert (tmp_path / victim).read_bytes() == before and out == ""
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["gains", "-o", "DIR"], r"DIR: -o is a folder; give a file name in it"),
+    (["report", "-o", "run.pdf.csv"], r"run.pdf.csv: the report is a PDF; give -o a name ending in .pdf"),
+    (["run", "RUN", "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v", "--truth", "ir_v"],
+     r"column 'ir_v' is given for both voltage and truth \(--voltage and --truth\); give each its own column"),
+    (["calibrate", "RUN", "--distance", "x_enc", "--voltage", "x_enc", "-o", "m.json"],
+     r"column 'x_enc' is given for both distance and voltage"),
+    (["run", "RUN", *RUN, "--tuned", "DIR"], r"DIR: cannot read the tuned noise \(Is a directory\)"),
+    (["run", "RUN", *RUN, "--tuned", "EMPTY"], r"EMPTY: not a file from `ikf tune` \(not valid JSON: Expecting value "
+                                               r"at line 1\)$"),
+    (["run", "RUN", *RUN, "--tuned", "LIST"], r"LIST: not a file from `ikf tune` \(it is not a JSON object\)$"),
+    (["run", "RUN", *RUN, "--tuned", "MODEL"], r"MODEL: not a file from `ikf tune` \(it lacks 'q0_m2', 'q1', "),
+])
+def test_careless_options_are_one_line_naming_the_file(capsys, tmp_path, log_text, sensor, table, argv, message):
+    (tmp_path / "DIR").mkdir()
+    (tmp_path / "RUN").write_text(log_text)
+    (tmp_path / "EMPTY").write_text("")
+    (tmp_path / "LIST").write_text("[1, 2]")
+    (tmp_path / "MODEL").write_text(model_to_json(sensor, table))
+    before = sorted(p.name for p in tmp_path.iterdir())
+    names = {"DIR", "RUN", "EMPTY", "LIST", "MODEL", "run.pdf.csv", "m.json"}
+    code, out, err = run_cli(capsys, *[tmp_path / a if a in names else a for a in argv])
+    assert_one_line_error(code, err, message.replace("DIR", re.escape(str(tmp_path / "DIR")))
+                          if message.startswith("DIR") else message)
+    assert "Traceback" not in err and out == "" and sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("separator", [";", "\t", ", "])
+def test_semicolon_tab_and_spaced_csv_read_as_the_comma_file(capsys, tmp_path, log_text, separator):
+    (tmp_path / "comma.csv").write_text(log_text)
+    (tmp_path / "other.csv").write_text(log_text.replace(",", separator))
+    results = []
+    for name in ("comma.csv", "other.csv"):
+        code, out, err = run_cli(capsys, "run", tmp_path / name, *RUN, "--json")
+        assert code == 0, err
+        results.append(json.loads(out))
+    assert results[0] == results[1]
+
+
+def test_a_decimal_comma_is_named(capsys, tmp_path, log_text):
+    rows = log_text.splitlines()
+    euro = [rows[0].replace(",", ";")] + [";".join(c.replace(".", ",") for c in r.split(",")) for r in rows[1:]]
+    (tmp_path / "euro.csv").write_text("\n".join(euro) + "\n")
+    code, _, err = run_cli(capsys, "run", tmp_path / "euro.csv", *RUN)
+    assert_one_line_error(code, err, r"euro.csv, line 2: column 't' holds '0,0', not a number \(a decimal comma\? "
+                                     r"write numbers with a decimal point\)")
+
+
+def test_a_break_in_the_time_axis_is_refused_unless_trusted(capsys, tmp_path, log_text):
+    rows = log_text.splitlines()
+    joined = rows[:601] + [",".join([repr(float(r.split(",")[0]) + 100.0)] + r.split(",")[1:]) for r in rows[601:]]
+    (tmp_path / "joined.csv").write_text("\n".join(joined) + "\n")
+    code, _, err = run_cli(capsys, "run", tmp_path / "joined.csv", *RUN)
+    assert_one_line_error(code, err, r"joined.csv, line 602: column 't': a gap of 100.01 s in time after 5.99 s, "
+                                     r"10001 times the median step \(0.01 s\): a break in the log", "--trust-units")
+    code, out, err = run_cli(capsys, "run", tmp_path / "joined.csv", *RUN, "--trust-units", "--json")
+    assert code == 0 and json.loads(out)["steps"] == len(rows) - 1, err
+    # A dropout of a few samples is no break.
+    dropped = rows[:300] + rows[305:]
+    (tmp_path / "dropout.csv").write_text("\n".join(dropped) + "\n")
+    code, out, err = run_cli(capsys, "run", tmp_path / "dropout.csv", *RUN, "--json")
+    assert code == 0, err
+
+
+@pytest.mark.parametrize("bins, message", [
+    ("1000000", r"--bins 1000000 with --min-count 30 needs at least 30000000 samples on the valid branch, the data "
+                r"has \d+: set fewer --bins or a lower --min-count"),
+    ("1000000 --min-count 1", r"--bins 1000000 with --min-count 1 needs at least 1000000 samples"),
+])
+def test_more_bins_than_the_samples_can_fill_are_refused(capsys, tmp_path, sensor, table, rng, bins, message):
+    from ikf.core.readings import ir_reading
+
+    distance = np.repeat(np.linspace(0.2, 1.5, 40), 25)
+    voltage = ir_reading(distance, rng.standard_normal(distance.size), sensor, table)
+    write_columns(tmp_path / "cal.csv", {"d": distance, "v": voltage})
+    code, _, err = run_cli(capsys, "calibrate", tmp_path / "cal.csv", "--distance", "d", "--voltage", "v",
+                           "--bins", *bins.split(), "-o", tmp_path / "m.json")
+    assert_one_line_error(code, err, message)
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_equal_count_edges_with_more_bins_than_values_stay_inside_the_values():
+    from ikf.models.calibration import equal_count_edges
+
+    values = np.linspace(0.5, 2.5, 7)
+    edges = equal_count_edges(values, 50, 0.4, 2.6)
+    assert edges[0] == 0.4 and edges[-1] == 2.6 and np.all(np.diff(edges) > 0)
+    # Every inner edge lies halfway between two neighbouring values: at most one per gap.
+    np.testing.assert_allclose(edges[1:-1], (values[:-1] + values[1:]) / 2)

@@ -242,7 +242,7 @@ def check_outputs(outputs: dict, inputs=()) -> None:
         folder = _final(path).parent
         if path.is_dir():
             raise InputValueError(f"{path}: {option} is a folder; give a file name in it")
-        if _is_stream(path):  # a device or a pipe (/dev/null, /dev/stdout): written in place
+        if is_stream(path):  # a device or a pipe (/dev/null, /dev/stdout): written in place
             if not os.access(path, os.W_OK):
                 raise InputValueError(f"{path}: cannot write, {option} is not writable")
         elif not folder.is_dir():
@@ -324,7 +324,7 @@ def atomic_open(path):
         Naming the path, if its folder is missing or the file cannot be created.
     """
     path = Path(path)
-    if _is_stream(path):  # a device or a pipe: nothing to rename (and /dev/null must stay a device)
+    if is_stream(path):  # a device or a pipe: nothing to rename (and /dev/null must stay a device)
         try:
             with open(path, "wb") as handle:
                 yield handle
@@ -355,8 +355,9 @@ def atomic_open(path):
         raise
 
 
-def _is_stream(path: Path) -> bool:
-    """Whether ``path`` exists and is neither a regular file nor a folder (a device, a pipe)."""
+def is_stream(path) -> bool:
+    """Whether ``path`` exists and is neither a regular file nor a folder (a device, a pipe:
+    written in place, never replaced)."""
     try:
         mode = os.stat(path).st_mode
     except OSError:

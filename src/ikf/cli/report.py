@@ -72,12 +72,14 @@ def content_command(args, runs: int) -> str:
 
 def report_command(args) -> int:
     from ikf import api
-    from ikf.io import check_outputs
+    from ikf.io import check_outputs, is_stream
     from ikf.reports.build import TOTAL_STEPS
     from ikf.reports.content import QUICK_RUNS
     from ikf.reports.progress import progress_for
 
     output = Path(args.output)
+    if output.suffix.lower() != ".pdf" and not is_stream(output):  # e.g. -o run.csv: a data file, not a report
+        raise ReportError(f"{output}: the report is a PDF; give -o a name ending in .pdf")
     check_outputs({"-o": output}, [args.table, args.log])
     columns = log_columns(args)
     model = load_model(args.table)
