@@ -68,6 +68,32 @@ def scaled_table(table: NoiseTable, r_scale: float) -> NoiseTable:
     return NoiseTable.from_dict(data)
 
 
+def check_std_scale(table: NoiseTable, factor: float, what: str = "the noise scale") -> None:
+    """Refuse a factor on every bin's noise std that leaves no sensor noise model.
+
+    The scaled std must stay within the bins' whole voltage span (wider, no reading tells
+    anything: the bound :func:`ikf.io.read_model` puts on a model file) and have a variance
+    above zero in double precision.
+
+    Raises
+    ------
+    ModelError
+        Naming ``what``, the factor and the bin.
+    """
+    if not (np.isfinite(factor) and factor > 0):
+        raise ModelError(f"{what} must be a finite number > 0, got {factor!r}")
+    std = factor * np.asarray(table.std_v, dtype=float)
+    span = float(table.edges_v[-1] - table.edges_v[0])
+    k = int(np.argmax(std))
+    if std[k] > span:
+        raise ModelError(f"{what} {factor:g} makes the noise std of bin {k} {std[k]:.3g} V, wider than the bins' "
+                         f"whole span ({span:g} V): no reading would tell anything")
+    k = int(np.argmin(std))
+    if not std[k] ** 2 > 0:
+        raise ModelError(f"{what} {factor:g} makes the noise of bin {k} vanish ({std[k]:.3g} V, a variance of 0 in "
+                         "double precision)")
+
+
 def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: float, q1: float,
                    r_scale: float = 1.0, x0_m: float | None = None, gate: float = DEFAULT_GATE) -> tuple[float, int]:
     """``-log L`` of the log's innovations under the proposed filter, and the readings counted."""

@@ -757,9 +757,9 @@ def calibrate(
     if bins < 1:
         raise CalibrationError(f"bins must be at least 1, got {bins}")
     usable = int(np.count_nonzero(on_branch))
-    if bins * max(int(min_count), 1) > usable:  # no binning can give every bin its samples
-        raise CalibrationError(f"--bins {bins} with --min-count {min_count} needs at least {bins * min_count} samples "
-                               f"on the valid branch, the data has {usable}: set fewer --bins or a lower --min-count")
+    if bins > usable:  # not even one sample a bin (and a million empty bins take long to list)
+        raise CalibrationError(f"--bins {bins} is more bins than the {usable} samples on the valid branch: set "
+                               "fewer --bins")
     given = edges_v is not None or vmin is not None or vmax is not None
     if given:
         bins_by = "given"

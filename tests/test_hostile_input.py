@@ -764,9 +764,9 @@ def test_a_break_in_the_time_axis_is_refused_unless_trusted(capsys, tmp_path, lo
 
 
 @pytest.mark.parametrize("bins, message", [
-    ("1000000", r"--bins 1000000 with --min-count 30 needs at least 30000000 samples on the valid branch, the data "
-                r"has \d+: set fewer --bins or a lower --min-count"),
-    ("1000000 --min-count 1", r"--bins 1000000 with --min-count 1 needs at least 1000000 samples"),
+    ("1000000", r"--bins 1000000 is more bins than the \d+ samples on the valid branch: set fewer --bins"),
+    ("1001 --bins-by count --min-count 1", r"--bins 1001 is more bins than the \d+ samples"),
+    ("50", r"too few samples \(--min-count 30\): bin 0 .* has \d+ samples; .*; and \d+ more bins"),
 ])
 def test_more_bins_than_the_samples_can_fill_are_refused(capsys, tmp_path, sensor, table, rng, bins, message):
     from ikf.core.readings import ir_reading

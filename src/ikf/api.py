@@ -153,13 +153,14 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.core.scenarios import PaperScenario, RobotScenario
     from ikf.estimation.study import StudyConfig, run_study
-    from ikf.estimation.tuning import scaled_table
+    from ikf.estimation.tuning import check_std_scale, scaled_table
     from ikf.models.rig import RigParams
 
     scenarios = {"paper": PaperScenario, "robot": RobotScenario}
     if scenario not in scenarios:
         raise InputValueError(f"scenario must be one of {', '.join(scenarios)}, got {scenario!r}")
     m = _model(model)
+    check_std_scale(m.table, noise_scale, "noise_scale (--noise-scale)")
     table = scaled_table(m.table, noise_scale ** 2)
     config = StudyConfig(RigParams(m.sensor, table), scenario=scenarios[scenario](), runs=runs, seed=seed, q_m2=q_m2,
                          r_conventional_m2=r_m2, gate=DEFAULT_GATE if gate is None else gate)

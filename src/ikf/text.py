@@ -48,13 +48,3 @@ def table(headers: list[str], rows: list[list[str]], right: set[int] | None = No
     rule = "  ".join("-" * w for w in widths)
     return "\n".join([line(headers), rule] + [line(r) for r in rows])
 
-
-def duration(seconds: float) -> str:
-    """A wall-clock duration in the largest fitting unit: ``40 s``, ``12 min``, ``2.3 h``, ``5.1 days``."""
-    if not math.isfinite(seconds):
-        return "forever"
-    for unit, size in (("year", 365.25 * 86400), ("day", 86400), ("h", 3600), ("min", 60)):
-        if seconds >= size:
-            number = f"{seconds / size:.3g}"
-            return f"{number} {unit}{'s' if unit in ('year', 'day') and number != '1' else ''}"
-    return f"{seconds:.2g} s"

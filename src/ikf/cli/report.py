@@ -78,9 +78,9 @@ def report_command(args) -> int:
     from ikf.reports.progress import progress_for
 
     output = Path(args.output)
+    check_outputs({"-o": output}, [args.table, args.log])
     if output.suffix.lower() != ".pdf" and not is_stream(output):  # e.g. -o run.csv: a data file, not a report
         raise ReportError(f"{output}: the report is a PDF; give -o a name ending in .pdf")
-    check_outputs({"-o": output}, [args.table, args.log])
     columns = log_columns(args)
     model = load_model(args.table)
     log = None if columns is None else api.read_log(args.log, **columns, check_units=not args.trust_units)

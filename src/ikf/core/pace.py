@@ -10,11 +10,11 @@ announces the time to go once.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable
 
 from ikf.core.errors import IkfError
-from ikf.text import duration
 
 #: Wall time after which the pace is measured and the work's length projected, s.
 PROBE_S = 0.5
@@ -81,3 +81,14 @@ def check_floor(what: str, floor_s: float, limit_s: float | None, how: str, advi
     if limit_s is not None and floor_s > limit_s:
         raise error(f"{what} would take at least {duration(floor_s)} ({how}), more than the "
                     f"{duration(limit_s)} allowed: {advice}")
+
+
+def duration(seconds: float) -> str:
+    """A wall-clock duration in the largest fitting unit: ``40 s``, ``12 min``, ``2.3 h``, ``5.1 days``."""
+    if not math.isfinite(seconds):
+        return "forever"
+    for unit, size in (("year", 365.25 * 86400), ("day", 86400), ("h", 3600), ("min", 60)):
+        if seconds >= size:
+            number = f"{seconds / size:.3g}"
+            return f"{number} {unit}{'s' if unit in ('year', 'day') and number != '1' else ''}"
+    return f"{seconds:.2g} s"
