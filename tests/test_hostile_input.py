@@ -788,3 +788,13 @@ def test_equal_count_edges_with_more_bins_than_values_stay_inside_the_values():
     assert edges[0] == 0.4 and edges[-1] == 2.6 and np.all(np.diff(edges) > 0)
     # Every inner edge lies halfway between two neighbouring values: at most one per gap.
     np.testing.assert_allclose(edges[1:-1], (values[:-1] + values[1:]) / 2)
+
+
+@pytest.mark.parametrize("scale, message", [
+    ("1e300", r"--noise-scale\) 1e\+300 makes the noise std of bin \d+ 3e\+298 V, wider than the bins' whole span"),
+    ("1e-300", r"--noise-scale\) 1e-300 makes the noise of bin \d+ vanish \(.* V, a variance of 0 in double"),
+])
+def test_a_noise_scale_that_leaves_no_noise_model_is_refused(capsys, scale, message):
+    code, out, err = run_cli(capsys, "simulate", "--seeds", "2", "--quiet", "--noise-scale", scale)
+    assert_one_line_error(code, err, message)
+    assert out == ""
