@@ -190,6 +190,12 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
                                 f"{c.src_fmu}.{src_name} is {s.type}")
             elif d.causality == "parameter" and c.difference_of:
                 problems.append(f"{label}: a parameter cannot take a finite difference")
+            elif c.offset == 0.0 and c.scale == 1.0 and s.type == "Real":  # no conversion: the units must agree
+                unit = _derivative_unit(s.unit) if c.difference_of else s.unit
+                if unit and d.unit and unit != d.unit:
+                    what = f"der({src_name})" if c.difference_of else src_name
+                    problems.append(f"{label}: {c.src_fmu}.{what} is in {unit} but {c.dst_fmu}.{c.dst_var} takes "
+                                    f"{d.unit}; connect a variable of that unit (or convert with offset and scale)")
     truth = system.truth
     if truth is not None:
         var = units[truth.fmu].variables.get(truth.var)
@@ -203,6 +209,13 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
         problems += evaluation.problems(system, _variables(units))
     if problems:
         raise CosimError("the system does not fit its FMUs: " + "; ".join(problems))
+
+
+def _derivative_unit(unit: str | None) -> str | None:
+    """The unit of a variable's time derivative (``m`` -> ``m/s``, ``m/s`` -> ``m/s2``)."""
+    if not unit:
+        return None
+    return unit[:-2] + "/s2" if unit.endswith("/s") else f"{unit}/s"
 
 
 #: What a parameter value of each FMI type may be (bool is an int in Python: kept apart).

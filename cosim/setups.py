@@ -72,6 +72,12 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
         md = read_model_description(str(plant), validate=False)
     except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
         raise CosimError(f"plant: {plant} is not a readable FMU ({exc})") from None
+    variables = {v.name: v for v in md.modelVariables}
+    for option, name, unit in (("--position", position, "m"), ("--velocity", velocity, "m/s")):
+        declared = getattr(variables.get(name), "unit", None) if name is not None else None
+        if declared and declared != unit:
+            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; give the plant's "
+                             f"{'position' if unit == 'm' else 'velocity'} output in {unit}")
     experiment = md.defaultExperiment
     if stop is None:
         stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0

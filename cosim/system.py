@@ -25,8 +25,8 @@ A TOML (or JSON) file such as::
     # or, without options:  connections = ["rig.v -> odometry.v_true", ...]
 
 Connections carry ``dst = offset + scale * src`` (where the sensor sits and which way it
-looks). A source written ``der(x)`` is the master's backward finite difference of output
-``x`` (for a plant without a velocity output). A destination that is a parameter is set
+looks). A source written ``rig.der(x)`` (or ``der(rig.x)``) is the master's backward finite
+difference of output ``x`` (for a plant without a velocity output). A destination that is a parameter is set
 once, in initialisation mode, from the source's initial value (e.g. the estimator's start
 ``x0`` from the plant's initial position). Every problem in a description is collected
 and reported together as one :class:`~ikf.core.errors.CosimError`; a key the format does not
@@ -360,7 +360,12 @@ def _split(text, label: str, problems: list):
     if not isinstance(text, str) or "." not in text:
         problems.append(f"{label}: expected \"fmu.variable\", got {text!r}")
         return None
-    fmu, var = text.strip().split(".", 1)
+    text = text.strip()
+    if text.startswith("der(") and text.endswith(")") and "." in text[4:-1]:  # der(rig.x) is rig.der(x)
+        fmu, var = text[4:-1].split(".", 1)
+        var = f"der({var})"
+    else:
+        fmu, var = text.split(".", 1)
     if not fmu or not var:
         problems.append(f"{label}: expected \"fmu.variable\", got {text!r}")
         return None

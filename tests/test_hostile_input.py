@@ -798,3 +798,61 @@ def test_a_noise_scale_that_leaves_no_noise_model_is_refused(capsys, scale, mess
     code, out, err = run_cli(capsys, "simulate", "--seeds", "2", "--quiet", "--noise-scale", scale)
     assert_one_line_error(code, err, message)
     assert out == ""
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["noise_table"]["std_v"].__setitem__(0, "1_0e-3"), r"\"noise_table\".\"std_v\" holds \"1_0e-3\", not a "
+                                                                   r"number \(write numbers without quotes\)"),
+    (lambda d: d["noise_table"]["mean_v"].__setitem__(2, True), r"\"noise_table\".\"mean_v\" holds true, not a number"),
+    (lambda d: d["noise_table"]["std_v"].__setitem__(0, [0.03]), r"noise table: bin standard deviation must be numeric"),
+    (lambda d: d["noise_table"].__setitem__("edges_v", [v + 100 for v in d["noise_table"]["edges_v"]]),
+     r"bin edge 0 at 100.\d+ V lies off the sensor curve's valid branch .*: the noise table does not match the sensor"),
+])
+def test_a_model_file_with_quoted_numbers_or_a_table_off_its_sensor_is_refused_by_every_command(
+        capsys, tmp_path, sensor, table, edit, message):
+    document = json.loads(model_to_json(sensor, table))
+    edit(document)
+    path = tmp_path / "model.json"
+    path.write_text(json.dumps(document))
+    for command in (["gains"], ["fmu", "build", "sensor", "-o", tmp_path / "s.fmu"]):
+        code, _, err = run_cli(capsys, *command, "--table", path)
+        assert_one_line_error(code, err, re.escape(str(path)) + ": " , message)
+    assert not (tmp_path / "s.fmu").exists()
+
+
+@pytest.mark.parametrize("source, message", [
+    ("rig.v", r"connection 1 \(rig.v -> sensor.distance\): rig.v is in m/s but sensor.distance takes m; connect a "
+              r"variable of that unit \(or convert with offset and scale\)"),
+    ("der(rig.x)", r"connection 1 \(rig.der\(x\) -> sensor.distance\): rig.der\(x\) is in m/s but sensor.distance "
+                   r"takes m"),
+])
+def test_a_connection_between_variables_of_different_units_is_refused(paper_setup, source, message):
+    from ikf.cosim.estimates import run_with_metrics
+    from ikf.cosim.system import System
+
+    document = paper_setup.to_dict()
+    document["connections"] = [f"{source} -> sensor.distance"] + [
+        c for c in document["connections"] if c["to"] != "sensor.distance"]
+    with pytest.raises(CosimError, match=message):
+        run_with_metrics(System.from_dict(document))
+
+
+def test_der_of_an_fmu_variable_reads_either_way():
+    from ikf.cosim.system import _connection
+
+    problems = []
+    assert _connection("der(rig.x) -> odometry.v_true", 1, problems) == _connection("rig.der(x) -> odometry.v_true", 1,
+                                                                                    problems)
+    assert problems == []
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--position", "v"], r"--position v: the plant declares it in m/s, not m; give the plant's position output in m"),
+    (["--position", "x", "--velocity", "a"], r"--velocity a: the plant declares it in m/s2, not m/s"),
+])
+def test_the_quick_form_refuses_a_position_or_velocity_in_another_unit(capsys, tmp_path_factory, tmp_path, options,
+                                                                       message):
+    plant = built_fmus(tmp_path_factory)["cart_c"]
+    code, out, err = run_cli(capsys, "cosim", "--plant", plant, *options, "--stop", "1", "-o", tmp_path / "o.csv")
+    assert_one_line_error(code, err, message)
+    assert list(tmp_path.iterdir()) == []

@@ -28,6 +28,7 @@ import numpy as np
 
 from ikf.core.errors import IkfError, InputValueError, LogError, NoiseTableError
 from ikf.models.log import Log, check_motion_units
+from ikf.core.noise import bin_distance_edges, bin_r
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
 from ikf.text import NUMBER, parse_number
@@ -490,6 +491,9 @@ def read_model(path) -> tuple[SensorCurve, NoiseTable]:
     try:
         sensor = SensorCurve.from_dict(document["sensor"])
         table = NoiseTable.from_dict(document["noise_table"])
+        # The table must fit the curve (bins on its valid branch), or every command fails later.
+        bin_distance_edges(sensor, table)
+        bin_r(sensor, table)
     except IkfError as exc:
         raise type(exc)(f"{path}: {exc}") from None
     # A noise std wider than the whole binned voltage span is not a noise (often millivolts).
@@ -515,3 +519,20 @@ def check_model_document(path, document) -> None:
         if not isinstance(document[section], dict):
             raise NoiseTableError(f"{path}: \"{section}\" must be an object {{...}}, got "
                                   f"{json.dumps(document[section])[:40]}")
+        for key, value in document[section].items():  # lists of numbers hold JSON numbers only
+            bad = _not_number(value) if isinstance(value, list) else None
+            if bad is not None:
+                raise NoiseTableError(f"{path}: \"{section}\".\"{key}\" holds {json.dumps(bad)[:40]}, not a "
+                                      "number (write numbers without quotes)")
+
+
+def _not_number(value):
+    """The first leaf of a (nested) JSON list that is a string or a Boolean, else None."""
+    for item in value:
+        if isinstance(item, list):
+            found = _not_number(item)
+            if found is not None:
+                return found
+        elif isinstance(item, (str, bool)):
+            return item
+    return None

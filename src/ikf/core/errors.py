@@ -60,3 +60,11 @@ class CosimError(InputValueError):
 
 class ReportError(InputValueError):
     """A report cannot be produced from the given inputs."""
+
+
+def field_problem(what: str, exc: Exception) -> str:
+    """What is wrong with a description read from a file (``what``: "noise table", ...), given the
+    KeyError or TypeError that building it raised: a key missing, or the checker's own words."""
+    if isinstance(exc, IkfError):  # e.g. "bin standard deviation must be numeric, got ..."
+        return f"{what}: {exc}"
+    return f"{what} lacks or mistypes {exc}"

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ikf.core.checks import check_array, check_scalar
-from ikf.core.errors import NoiseTableError
+from ikf.core.errors import NoiseTableError, field_problem
 
 
 def bin_of(edges_v: np.ndarray, voltage_v) -> np.ndarray:
@@ -76,7 +76,7 @@ class NoiseFit:
         try:
             return cls(tuple(data["coefficients"]), tuple(data["span"]), str(data.get("variable", "reading")))
         except (KeyError, TypeError) as exc:
-            raise NoiseTableError(f"continuous noise fit lacks or mistypes {exc}") from exc
+            raise NoiseTableError(field_problem("continuous noise fit", exc)) from exc
 
 
 @dataclass(frozen=True, eq=False)
@@ -229,7 +229,7 @@ class NoiseTable:
                 continuous=None if data.get("continuous_std") is None else NoiseFit.from_dict(data["continuous_std"]),
             )
         except (KeyError, TypeError) as exc:
-            raise NoiseTableError(f"noise table lacks or mistypes {exc}") from exc
+            raise NoiseTableError(field_problem("noise table", exc)) from exc
         if "variance_v2" in data:
             variance = check_array("bin variance", data["variance_v2"], shape=(table.n_bins,),
                                    error=NoiseTableError)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ikf.core.checks import check_array
-from ikf.core.errors import SensorModelError
+from ikf.core.errors import SensorModelError, field_problem
 
 #: Region codes returned by :meth:`SensorCurve.region`.
 VALID = 0
@@ -365,4 +365,4 @@ class SensorCurve:
             return cls(knot_distance_m=data["distance_span_m"], form=form, parameters=tuple(data["parameters"]),
                        **common)
         except (KeyError, TypeError) as exc:
-            raise SensorModelError(f"sensor curve description lacks or mistypes {exc}") from exc
+            raise SensorModelError(field_problem("sensor curve description", exc)) from exc
