@@ -261,16 +261,17 @@ bad_seeds = st.one_of(st.sampled_from(["-1", "1.0", "", "x", "4294967296", str(2
 @st.composite
 def bad_options(draw):
     """A command with one option given a value it must refuse (before any work)."""
-    which = draw(st.sampled_from(["simulate-q", "simulate-r", "simulate-seeds", "run-x0", "run-p0", "cosim-step",
-                                  "cosim-stop", "cosim-seed", "report-seed", "calibrate-bins", "simulate-seed"]))
-    command, option = which.split("-")
-    value = draw({"q": bad_numbers, "r": bad_numbers, "x0": bad_numbers, "p0": bad_numbers,
-                  "step": bad_numbers, "stop": bad_numbers, "seeds": bad_counts, "bins": bad_counts,
+    which = draw(st.sampled_from(["simulate:q", "simulate:r", "simulate:seeds", "run:x0", "run:p0", "cosim:step",
+                                  "cosim:stop", "cosim:seed", "report:seed", "calibrate:bins", "simulate:seed",
+                                  "simulate:noise-scale", "simulate:max-hours", "cosim:max-hours", "gains:dt",
+                                  "gains:q", "gains:r"]))
+    command, option = which.split(":")
+    value = draw({"seeds": bad_counts, "bins": bad_counts,
                   "seed": bad_seeds if command in ("cosim", "report") else bad_counts.filter(lambda v: v != "0")}
-                 [option])
+                 .get(option, bad_numbers))
     base = {"simulate": ["simulate"], "run": ["run", "LOG", *RUN_COLUMNS], "cosim": ["cosim", "SYS"],
             "report": ["report", "--quiet"], "calibrate": ["calibrate", "LOG", "--distance", "x_enc",
-                                                           "--voltage", "ir_v"]}[command]
+                                                           "--voltage", "ir_v"], "gains": ["gains"]}[command]
     return base + ["-o", "OUT"] * (command != "simulate") + [f"--{option}={value}"]
 
 

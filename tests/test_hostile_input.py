@@ -856,3 +856,14 @@ def test_the_quick_form_refuses_a_position_or_velocity_in_another_unit(capsys, t
     code, out, err = run_cli(capsys, "cosim", "--plant", plant, *options, "--stop", "1", "-o", tmp_path / "o.csv")
     assert_one_line_error(code, err, message)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", "--q=--"], r"argument --q: expected a value, got '--'"),  # argparse passed an empty list on
+    (["gains", "--dt", "1_0e-3"], r"argument --dt: expected a number, got '1_0e-3'"),  # float() read it as 0.01
+    (["gains", "--q", "\u0661e-8"], r"argument --q: expected a number"),  # a non-ASCII digit
+])
+def test_option_values_are_read_as_strictly_as_cells(capsys, argv, message):
+    code, out, err = run_cli(capsys, *argv)
+    assert_one_line_error(code, err, message)
+    assert out == ""

@@ -5,17 +5,18 @@ from __future__ import annotations
 import argparse
 
 from ikf.cli.study import add_model_option, load_model
-from ikf.text import cm, table
+from ikf.text import NUMBER, cm, table
 
 MODEL_CHOICES = ("random-walk", "drift")
 
 
 def _number(text: str) -> float:
-    """Any float: the range checks are the analysis's, so the message names the quantity."""
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    """Any number, written as data files write them (not ``1_0``), or ``nan``/``inf``: the range
+    checks are the analysis's, so the message names the quantity."""
+    word = text.strip()
+    if NUMBER.fullmatch(word) is None and word.lower() not in ("nan", "inf", "+inf", "-inf"):
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r:.40}")
+    return float(word)
 
 
 def register(subparsers) -> None:
