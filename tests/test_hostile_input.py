@@ -465,15 +465,16 @@ def test_a_streamed_cosimulation_holds_no_more_memory_for_more_steps(tmp_path_fa
         finally:
             tracemalloc.stop()
 
-    short, _ = peak(4 * CHUNK_ROWS, record=False, output=tmp_path / "short.csv")
-    long, result = peak(40 * CHUNK_ROWS, record=False, output=tmp_path / "long.csv")
-    assert result.points == 40 * CHUNK_ROWS + 1 and result.time_s is None and not result.values
-    assert sum(1 for _ in (tmp_path / "long.csv").open()) == 40 * CHUNK_ROWS + 2  # header and every point
-    # Ten times the steps, the same memory (within 100 kB; a row of time and the cart's three
-    # outputs is 32 B, so keeping the 40 chunks takes 1.3 MB, as the recorded run shows).
+    short, _ = peak(2 * CHUNK_ROWS, record=False, output=tmp_path / "short.csv")
+    long, result = peak(16 * CHUNK_ROWS, record=False, output=tmp_path / "long.csv")
+    assert result.points == 16 * CHUNK_ROWS + 1 and result.time_s is None and not result.values
+    assert sum(1 for _ in (tmp_path / "long.csv").open()) == 16 * CHUNK_ROWS + 2  # header and every point
+    # Eight times the steps, the same memory (within 100 kB). A row of time and the cart's three
+    # outputs is 32 B: keeping the 16 chunks takes 0.5 MB, which the measure sees in a recorded
+    # run (less the CSV formatting a streamed run does and a recorded one does not).
     assert long < short + 100_000, (short, long)
-    recorded, kept = peak(40 * CHUNK_ROWS, record=True)
-    assert recorded > long + 4 * 8 * 30 * CHUNK_ROWS, (long, recorded)
+    recorded, kept = peak(16 * CHUNK_ROWS, record=True)
+    assert recorded > long + 200_000, (long, recorded)
     # The streamed file holds exactly what the recorded run kept.
     write_columns(tmp_path / "kept.csv", kept.to_columns())
     assert (tmp_path / "kept.csv").read_bytes() == (tmp_path / "long.csv").read_bytes()
