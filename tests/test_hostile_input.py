@@ -140,7 +140,7 @@ def test_an_output_that_is_a_pipe_is_written_into_never_replaced(capsys, tmp_pat
     got = []
     reader = threading.Thread(target=lambda: got.append(pipe.read_bytes()), daemon=True)
     reader.start()
-    code, out, err = run_cli(capsys, "run", tmp_path / "run.csv", *RUN, "-o", pipe)
+    code, _, err = run_cli(capsys, "run", tmp_path / "run.csv", *RUN, "-o", pipe)
     reader.join(timeout=60)
     assert code == 0, err
     assert stat.S_ISFIFO(os.stat(pipe).st_mode) and got[0].startswith(b"time_s,") and got[0].count(b"\n") == 1232
@@ -346,9 +346,10 @@ def test_a_feedthrough_loop_inside_one_fmu_is_refused(paper_setup):
     from ikf.cosim.system import Connection
 
     looped = tuple(c for c in paper_setup.connections if (c.dst_fmu, c.dst_var) != ("proposed", "ir_voltage"))
-    looped += (Connection("proposed", "x_hat", "proposed", "ir_voltage"),)
-    with pytest.raises(CosimError, match=r"algebraic loop: connection \d+ \(proposed.x_hat -> proposed.ir_voltage\) "
-                                         r"feeds proposed's output x_hat back into its input ir_voltage"):
+    looped += (Connection("proposed", "x_hat", "proposed", "ir_voltage", 0.0, 2.0),)  # scaled: no unit mismatch
+    with pytest.raises(CosimError, match=r"algebraic loop: connection \d+ \(proposed.x_hat -> proposed.ir_voltage "
+                                         r"\(offset 0, scale 2\)\) feeds proposed's output x_hat back into its "
+                                         r"input ir_voltage"):
         run_with_metrics(dataclasses.replace(paper_setup, connections=looped))
 
 

@@ -61,9 +61,10 @@ def load_model(path: str | PathLike | None = None) -> SensorModel:
         from ikf.models.defaults import default_noise_table, default_sensor
 
         return SensorModel(default_sensor(), default_noise_table(), None)
-    from ikf.io import read_model
+    from ikf.io import check_model_fit, read_model
 
     sensor, table = read_model(path)
+    check_model_fit(path, sensor, table)
     return SensorModel(sensor, table, str(path))
 
 

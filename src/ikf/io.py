@@ -491,9 +491,6 @@ def read_model(path) -> tuple[SensorCurve, NoiseTable]:
     try:
         sensor = SensorCurve.from_dict(document["sensor"])
         table = NoiseTable.from_dict(document["noise_table"])
-        # The table must fit the curve (bins on its valid branch), or every command fails later.
-        bin_distance_edges(sensor, table)
-        bin_r(sensor, table)
     except IkfError as exc:
         raise type(exc)(f"{path}: {exc}") from None
     # A noise std wider than the whole binned voltage span is not a noise (often millivolts).
@@ -503,6 +500,16 @@ def read_model(path) -> tuple[SensorCurve, NoiseTable]:
         raise NoiseTableError(f"{path}: noise_table std_v of bin {k} is {float(table.std_v[k]):g} V, wider than "
                               f"the bins' whole span ({span:g} V): not a noise std in volts (millivolts?)")
     return sensor, table
+
+
+def check_model_fit(path, sensor: SensorCurve, table: NoiseTable) -> None:
+    """Refuse a model whose noise table does not fit its curve (bins off the valid branch),
+    naming the file: every command would fail on it later, or (``gains``) run on nonsense."""
+    try:
+        bin_distance_edges(sensor, table)
+        bin_r(sensor, table)
+    except IkfError as exc:
+        raise NoiseTableError(f"{path}: {exc}") from None
 
 
 def check_model_document(path, document) -> None:
