@@ -20,7 +20,7 @@ def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) ->
     twice, as ``proposed`` (R per bin) and ``conventional`` (constant pooled R), from the
     scenario's start with
     ``P0 = (0.01 m)^2`` and the odometry model's Q, and writes the set-up as
-    ``paper.toml`` there. Run ``run`` of seed ``seed`` equals run ``run`` of
+    ``paper.toml`` there (the FMUs are unpacked there too). Run ``run`` of seed ``seed`` equals run ``run`` of
     ``ikf.estimation.study.run_study(StudyConfig(rig, runs > run, seed=seed))``.
     """
     from ikf.cosim.build import build_fmu
@@ -33,7 +33,7 @@ def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) ->
              for kind in ("rig", "sensor", "odometry", "estimator")}
     system = paper_system(paths, seed, run, PaperScenario())
     (workdir / "paper.toml").write_text(to_toml(system.to_dict(relative_to=workdir)), encoding="utf-8")
-    return run_with_metrics(system)
+    return run_with_metrics(system, workdir=workdir)
 
 
 def paper_system(paths: dict, seed: int, run: int, scenario) -> System:
@@ -74,6 +74,12 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
         md = read_model_description(str(plant), validate=False)
     except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
         raise CosimError(f"plant: {plant} is not a readable FMU ({exc})") from None
+    variables = {v.name: v for v in md.modelVariables}
+    for option, name, unit in (("--position", position, "m"), ("--velocity", velocity, "m/s")):
+        declared = getattr(variables.get(name), "unit", None) if name is not None else None
+        if declared and declared != unit:
+            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; give the plant's "
+                             f"{'position' if unit == 'm' else 'velocity'} output in {unit}")
     experiment = md.defaultExperiment
     if stop is None:
         stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import optimize
 
-from ikf.core.errors import LogError
+from ikf.core.errors import ModelError
 from ikf.core.kalman import DEFAULT_GATE, GATED, USED
 from ikf.core.noise import BinnedR, branch_readings, observe
 from ikf.core.noise_table import NoiseTable
@@ -69,6 +69,32 @@ def scaled_table(table: NoiseTable, r_scale: float) -> NoiseTable:
     data.pop("std_ci_v", None)
     data["source"] = f"{table.source}; R x {r_scale:.4g}"
     return NoiseTable.from_dict(data)
+
+
+def check_std_scale(table: NoiseTable, factor: float, what: str = "the noise scale") -> None:
+    """Refuse a factor on every bin's noise std that leaves no sensor noise model.
+
+    The scaled std must stay within the bins' whole voltage span (wider, no reading tells
+    anything: the bound :func:`ikf.io.read_model` puts on a model file) and have a variance
+    above zero in double precision.
+
+    Raises
+    ------
+    ModelError
+        Naming ``what``, the factor and the bin.
+    """
+    if not (np.isfinite(factor) and factor > 0):
+        raise ModelError(f"{what} must be a finite number > 0, got {factor!r}")
+    std = factor * np.asarray(table.std_v, dtype=float)
+    span = float(table.edges_v[-1] - table.edges_v[0])
+    k = int(np.argmax(std))
+    if std[k] > span:
+        raise ModelError(f"{what} {factor:g} makes the noise std of bin {k} {std[k]:.3g} V, wider than the bins' "
+                         f"whole span ({span:g} V): no reading would tell anything")
+    k = int(np.argmin(std))
+    if not std[k] ** 2 > 0:
+        raise ModelError(f"{what} {factor:g} makes the noise of bin {k} vanish ({std[k]:.3g} V, a variance of 0 in "
+                         "double precision)")
 
 
 def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: float, q1: float,
@@ -142,33 +168,43 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
 def read_tuned(path, kind: type | None = None):
     """A fit written by ``ikf tune``: a :class:`Tuned` (one sensor) or a :class:`TunedFused`
     (``--sensor ...``), as its ``kind`` field says; ``kind`` insists on one. A bad file is one
-    :class:`~ikf.core.errors.LogError` line naming what is wrong.
+    :class:`~ikf.core.errors.ModelError` line naming what is wrong (a problem of the noise
+    model, not of the log it is used on).
     """
     import json
 
     try:
         with open(path, encoding="utf-8") as handle:
             data = json.load(handle)
-        found = TunedFused if isinstance(data, dict) and data.get("kind") == "fused" else Tuned
-        fields = {name: data[name] for name in found._fields if name != "drive_lag_s"}
-        tuned = found(**fields, drive_lag_s=data.get("drive_lag_s", 0.0))
     except OSError as exc:
-        raise LogError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
-    except (ValueError, KeyError, TypeError) as exc:
-        raise LogError(f"{path}: not a file from `ikf tune` ({type(exc).__name__}: {exc})") from None
+        raise ModelError(f"{path}: cannot read the tuned noise ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"{path}: not a file from `ikf tune` (not valid JSON: {exc.msg} at line {exc.lineno})") from None
+    except ValueError as exc:  # not UTF-8 text
+        raise ModelError(f"{path}: not a file from `ikf tune` ({exc})") from None
+    found = TunedFused if isinstance(data, dict) and data.get("kind") == "fused" else Tuned
+    needed = [name for name in found._fields if name != "drive_lag_s"]
+    missing = [name for name in needed if name not in data] if isinstance(data, dict) else None
+    if missing is None or missing:
+        what = f"it lacks {', '.join(map(repr, missing))}" if missing else "it is not a JSON object"
+        raise ModelError(f"{path}: not a file from `ikf tune` ({what})")
     if kind is not None and found is not kind:
         made = "with --sensor" if found is TunedFused else "for one sensor (--voltage)"
-        raise LogError(f"{path}: this fit was made by `ikf tune` {made}; tune again with the options of this run")
+        raise ModelError(f"{path}: this fit was made by `ikf tune` {made}; tune again with the options of this run")
+    if found is TunedFused and not all(isinstance(data[k], dict) for k in ("r_scale", "lag_s")):
+        raise ModelError(f"{path}: not a file from `ikf tune --sensor` (r_scale and lag_s must map sensors to numbers)")
+    tuned = found(**{name: data[name] for name in needed}, drive_lag_s=data.get("drive_lag_s", 0.0))
     values = [("q0_m2", tuned.q0_m2), ("q1", tuned.q1), ("drive_lag_s", tuned.drive_lag_s)]
     if found is TunedFused:
-        values += [(f"r_scale of {k!r}", v) for k, v in dict(tuned.r_scale).items()]
-        values += [(f"lag_s of {k!r}", v) for k, v in dict(tuned.lag_s).items()]
+        values += [(f"r_scale of {k!r}", v) for k, v in tuned.r_scale.items()]
+        values += [(f"lag_s of {k!r}", v) for k, v in tuned.lag_s.items()]
     else:
         values.append(("r_scale", tuned.r_scale))
     for name, value in values:
         positive = name.startswith(("q0_m2", "r_scale"))
-        if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (positive and value == 0):
-            raise LogError(f"{path}: {name} must be a finite number {'>' if positive else '>='} 0, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (
+                positive and value == 0):
+            raise ModelError(f"{path}: {name} must be a finite number {'>' if positive else '>='} 0, got {value!r}")
     return tuned
 
 

@@ -130,6 +130,41 @@ def test_the_temporary_file_lives_in_the_outputs_folder_and_vanishes(tmp_path):
     assert list(folder.iterdir()) == []
 
 
+def test_an_output_that_is_a_pipe_is_written_into_never_replaced(capsys, tmp_path, log_text):
+    import stat
+    import threading
+
+    (tmp_path / "run.csv").write_text(log_text)
+    pipe = tmp_path / "pipe"  # as /dev/stdout or /dev/null are: renaming a file over one replaces it
+    os.mkfifo(pipe)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(pipe.read_bytes()), daemon=True)
+    reader.start()
+    code, _, err = run_cli(capsys, "run", tmp_path / "run.csv", *RUN, "-o", pipe)
+    reader.join(timeout=60)
+    assert code == 0, err
+    assert stat.S_ISFIFO(os.stat(pipe).st_mode) and got[0].startswith(b"time_s,") and got[0].count(b"\n") == 1232
+    # A reader that leaves early: one line naming the output.
+    reader = threading.Thread(target=lambda: open(pipe, "rb").close(), daemon=True)
+    reader.start()
+    code, _, err = run_cli(capsys, "run", tmp_path / "run.csv", *RUN, "-o", pipe)
+    reader.join(timeout=60)
+    assert_one_line_error(code, err, rf"{re.escape(str(pipe))}: cannot write \(Broken pipe\)")
+    assert stat.S_ISFIFO(os.stat(pipe).st_mode)
+
+
+def test_an_output_through_a_symbolic_link_replaces_its_target_and_keeps_the_link(capsys, tmp_path, log_text):
+    (tmp_path / "run.csv").write_text(log_text)
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "real.csv").write_text("old\n")
+    (tmp_path / "link.csv").symlink_to(tmp_path / "results" / "real.csv")
+    code, _, err = run_cli(capsys, "run", tmp_path / "run.csv", *RUN, "-o", tmp_path / "link.csv")
+    assert code == 0, err
+    assert (tmp_path / "link.csv").is_symlink()
+    assert (tmp_path / "results" / "real.csv").read_text().startswith("time_s,")
+    assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["real.csv"]
+
+
 # -- 7: a long output is streamed, byte-exact at the chunk boundaries ------------------------
 
 def test_written_columns_read_back_exactly_across_chunks(tmp_path, rng):
@@ -311,9 +346,10 @@ def test_a_feedthrough_loop_inside_one_fmu_is_refused(paper_setup):
     from ikf.cosim.system import Connection
 
     looped = tuple(c for c in paper_setup.connections if (c.dst_fmu, c.dst_var) != ("proposed", "ir_voltage"))
-    looped += (Connection("proposed", "x_hat", "proposed", "ir_voltage"),)
-    with pytest.raises(CosimError, match=r"algebraic loop: connection \d+ \(proposed.x_hat -> proposed.ir_voltage\) "
-                                         r"feeds proposed's output x_hat back into its input ir_voltage"):
+    looped += (Connection("proposed", "x_hat", "proposed", "ir_voltage", 0.0, 2.0),)  # scaled: no unit mismatch
+    with pytest.raises(CosimError, match=r"algebraic loop: connection \d+ \(proposed.x_hat -> proposed.ir_voltage "
+                                         r"\(offset 0, scale 2\)\) feeds proposed's output x_hat back into its "
+                                         r"input ir_voltage"):
         run_with_metrics(dataclasses.replace(paper_setup, connections=looped))
 
 
@@ -363,14 +399,121 @@ def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
     assert [d for d, _ in calls] == sorted(d for d, _ in calls)
 
 
-# -- 6 and 3: a co-simulation too large to record, and Ctrl-C during one -----------------------
+# -- 6 and 3: co-simulations stream, say how long they take, and stop on Ctrl-C ----------------
 
-def test_a_cosimulation_too_large_to_record_is_refused_before_it_starts(paper_setup):
+def _cart_system(fmus, steps: int, step_s: float = 0.01):
+    """The native cart alone (no Python FMU: it runs in the test process), ``steps`` steps."""
+    from ikf.cosim.system import FmuSpec, System
+
+    return System("cart", (FmuSpec("cart", fmus["cart_c"], {"mode": 0}),), (), step_s, steps * step_s)
+
+
+@pytest.mark.parametrize("edit, message", [
+    ({"stop_s": 1e12}, (r"1e\+14 steps of 0.01 s from 0 s to 1e\+12 s would take at least 31.7 years \(5 FMUs at "
+                        r"2 us each a step, faster than any run measured\), more than the 1 day allowed")),
+    ({"step_s": 1e-12, "stop_s": 16.0}, r"1.6e\+13 steps of 1e-12 s .* would take at least 5.07 years"),
+])
+def test_a_cosimulation_that_would_take_years_is_refused_before_any_fmu_runs(capsys, paper_setup, tmp_path, edit,
+                                                                              message):
+    from ikf.cosim.system import to_toml
+
+    (tmp_path / "long.toml").write_text(to_toml(dataclasses.replace(paper_setup, **edit).to_dict()))
+    code, _, err = run_cli(capsys, "cosim", tmp_path / "long.toml", "-o", tmp_path / "out.csv")
+    assert_one_line_error(code, err, message, r"raise the limit \(ikf cosim --max-hours\)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.toml"]  # no output, no working folder left
+    # --max-hours moves the limit (here below even the fastest master's estimate).
+    code, _, err = run_cli(capsys, "cosim", tmp_path / "long.toml", "--max-hours", "1e-9")
+    assert_one_line_error(code, err, r"more than the 3.6e-06 s allowed")
+
+
+@pytest.mark.forked
+def test_a_cosimulation_projected_too_long_from_its_pace_is_refused_early(paper_setup, tmp_path):
     from ikf.cosim.estimates import run_with_metrics
 
-    with pytest.raises(CosimError, match=r"1e\+15 steps of 1e-12 s from 0 s to 1000 s would record .* GiB\), more "
-                                         r"than the 2 GiB a run may hold"):
-        run_with_metrics(dataclasses.replace(paper_setup, step_s=1e-12, stop_s=1000.0))
+    # 1e5 steps: at least 1 s by the floor, far longer at the Python FMUs' measured pace.
+    long_run = dataclasses.replace(paper_setup, stop_s=1000.0)
+    with pytest.raises(CosimError, match=r"1e\+05 steps of 0.01 s from 0 s to 1000 s would take about .* \(from the "
+                                         r"pace of .* s of it\), more than the 20 s allowed: use a larger step"):
+        run_with_metrics(long_run, output=tmp_path / "out.csv", max_wall_s=20.0, record=False)
+    assert list(tmp_path.iterdir()) == []  # the partial file is gone
+
+
+def test_a_long_cosimulation_announces_how_long_it_will_take(tmp_path_factory, tmp_path, monkeypatch):
+    from ikf.core import pace
+    from ikf.cosim.master import run_system
+
+    monkeypatch.setattr(pace, "NOTICE_S", 0.0)  # every run counts as long
+    monkeypatch.setattr(pace, "PROBE_S", 0.0)  # measured at once
+    notes = []
+    run_system(_cart_system(built_fmus(tmp_path_factory), 100), record=False, notice=notes.append, workdir=tmp_path)
+    assert len(notes) == 1 and re.fullmatch(r"100 steps of 0.01 s from 0 s to 1 s: about .* to go; Ctrl-C stops it",
+                                            notes[0]), notes
+
+
+def test_a_streamed_cosimulation_holds_no_more_memory_for_more_steps(tmp_path_factory, tmp_path):
+    import tracemalloc
+
+    from ikf.cosim.master import CHUNK_ROWS, run_system
+
+    fmus = built_fmus(tmp_path_factory)
+
+    def peak(steps, **options):
+        run_system(_cart_system(fmus, 50), workdir=tmp_path, **options)  # imports and caches, once
+        tracemalloc.start()
+        try:
+            result = run_system(_cart_system(fmus, steps), workdir=tmp_path, **options)
+            return tracemalloc.get_traced_memory()[1], result
+        finally:
+            tracemalloc.stop()
+
+    short, _ = peak(2 * CHUNK_ROWS, record=False, output=tmp_path / "short.csv")
+    long, result = peak(16 * CHUNK_ROWS, record=False, output=tmp_path / "long.csv")
+    assert result.points == 16 * CHUNK_ROWS + 1 and result.time_s is None and not result.values
+    assert sum(1 for _ in (tmp_path / "long.csv").open()) == 16 * CHUNK_ROWS + 2  # header and every point
+    # Eight times the steps, the same memory (within 100 kB). A row of time and the cart's three
+    # outputs is 32 B: keeping the 16 chunks takes 0.5 MB, which the measure sees in a recorded
+    # run (less the CSV formatting a streamed run does and a recorded one does not).
+    assert long < short + 100_000, (short, long)
+    recorded, kept = peak(16 * CHUNK_ROWS, record=True)
+    assert recorded > long + 200_000, (long, recorded)
+    # The streamed file holds exactly what the recorded run kept.
+    write_columns(tmp_path / "kept.csv", kept.to_columns())
+    assert (tmp_path / "kept.csv").read_bytes() == (tmp_path / "long.csv").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.csv", "long.csv", "short.csv"]
+
+
+def test_a_study_that_would_take_years_is_refused_after_its_first_chunks(capsys):
+    code, out, err = run_cli(capsys, "simulate", "--seeds", 10 ** 9, "--json", "--quiet")
+    assert_one_line_error(code, err, r"1000000000 Monte Carlo runs would take about [\d.]+ years \(from the pace of "
+                                     r".* s of it\), more than the 1 day allowed: give fewer --seeds, or raise the "
+                                     r"limit \(--max-hours\)")
+    assert out == ""
+
+
+def test_recording_a_run_too_large_for_memory_is_refused_before_it_starts(paper_setup):
+    from ikf.cosim.estimates import run_with_metrics
+
+    huge = dataclasses.replace(paper_setup, stop_s=1e5)  # 1e7 steps: minutes at the floor, GiB to record
+    with pytest.raises(CosimError, match=r"1e\+07 steps of 0.01 s from 0 s to 100000 s would record .* GiB\), more "
+                                         r"than the 2 GiB a run may hold in memory: stream it to a file instead"):
+        run_with_metrics(huge)
+
+
+@pytest.mark.forked
+def test_metrics_summed_chunk_by_chunk_equal_those_of_the_whole_run(paper_setup, tmp_path):
+    from ikf.cosim.estimates import run_with_metrics
+    from ikf.cosim.master import CHUNK_ROWS
+    from ikf.estimation.metrics import compute_metrics
+
+    result = run_with_metrics(paper_setup, workdir=tmp_path)
+    assert result.points > CHUNK_ROWS  # more than one chunk
+    for name in ("proposed", "conventional"):
+        v = result.values
+        whole = compute_metrics(v[f"{name}.x_hat"], result.truth, v[f"{name}.reading_bin"].astype(np.intp), 10,
+                                v[f"{name}.observed"].astype(bool))
+        for field, a, b in zip(whole._fields, whole, result.metrics[name]):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-15, err_msg=f"{name} {field}")
+    assert list(tmp_path.iterdir()) == []  # the unpacked FMUs are gone
 
 
 def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(paper_setup, tmp_path):
@@ -384,34 +527,88 @@ def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(pap
     long_run = dataclasses.replace(paper_setup, stop_s=5000.0)  # minutes of stepping if not stopped
     (tmp_path / "long.toml").write_text(to_toml(long_run.to_dict()))
     (tmp_path / "tmp").mkdir()
-    child = subprocess.Popen([sys.executable, "-m", "ikf", "cosim", tmp_path / "long.toml", "-o", tmp_path / "out.csv"],
+    (tmp_path / "out").mkdir()
+    child = subprocess.Popen([sys.executable, "-m", "ikf", "cosim", tmp_path / "long.toml", "-o",
+                              tmp_path / "out" / "out.csv"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              env=dict(os.environ, TMPDIR=str(tmp_path / "tmp")))
     try:
-        for _ in range(600):  # the FMUs are unpacked: the run is about to start
-            if any(p.name.startswith("ikf_cosim_") and len(list(p.iterdir())) == 5 for p in (tmp_path / "tmp").iterdir()):
+        for _ in range(600):  # rows are being written: the run is under way
+            if any(p.name.startswith(".out.csv.") and p.stat().st_size > 0 for p in (tmp_path / "out").iterdir()):
                 break
             time.sleep(0.1)
-        time.sleep(2.0)  # well into the stepping loop
         assert child.poll() is None, child.communicate()
+        unpacked = [p for p in (tmp_path / "out").glob(".ikf_quick_*/.ikf_cosim_*/*")]
+        assert sorted(p.name for p in unpacked) == ["conventional", "odometry", "proposed", "rig", "sensor"]
         child.send_signal(signal.SIGINT)
         out, err = child.communicate(timeout=60)
     finally:
         child.kill()
     assert child.returncode == 130, err
-    assert err == "ikf cosim: interrupted\n" and out == ""
-    assert not (tmp_path / "out.csv").exists()
+    assert err.endswith("ikf cosim: interrupted\n") and "Traceback" not in err and out == ""
+    # No output, no partial file, no working folder; nothing in the system's temporary folder.
+    assert list((tmp_path / "out").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
 
 
-# -- 12: the estimator FMU refuses calls out of the FMI calling sequence -----------------------
+def _run_watching(args, folder, watched):
+    """``python -m ikf ARGS`` in ``folder`` with ``TMPDIR=watched``: (exit status, stderr,
+    every name seen in ``watched`` while it ran, polled every 10 ms)."""
+    import subprocess
+    import sys
+    import time
+
+    child = subprocess.Popen([sys.executable, "-m", "ikf", *map(str, args)], cwd=folder, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True,
+                             env=dict(os.environ, TMPDIR=str(watched), SOURCE_DATE_EPOCH="1700000000"))
+    seen = set()
+    try:
+        while child.poll() is None:
+            seen.update(p.name for p in watched.iterdir())
+            time.sleep(0.01)
+        seen.update(p.name for p in watched.iterdir())
+        return child.returncode, child.stderr.read(), seen
+    finally:
+        child.kill()
+        child.stderr.close()
+
+
+def test_cosim_and_report_make_no_file_outside_the_outputs_folder(tmp_path_factory, tmp_path):
+    fmus = built_fmus(tmp_path_factory)
+    watched, out = tmp_path / "tmp", tmp_path / "out dir"  # a space in the output's path, too
+    watched.mkdir()
+    out.mkdir()
+    # The quick form builds three Python FMUs and unpacks four; the report builds and unpacks its own.
+    code, err, seen = _run_watching(["cosim", "--plant", fmus["cart_c"], "--position", "x", "--stop", "1",
+                                     "-o", out / "run.csv"], tmp_path, watched)
+    assert code == 0 and not seen, (err, seen)
+    code, err, seen = _run_watching(["report", "--quick", "--quiet", "--seeds", "2", "-o", out / "r.pdf"],
+                                    tmp_path, watched)
+    assert code == 0 and not seen, (err, seen)
+    assert sorted(p.name for p in out.iterdir()) == ["r.pdf", "run.csv"]
+
+
+# -- 12: every Python FMU refuses calls out of the FMI calling sequence -----------------------
+
+#: Per FMU kind: parameters, inputs to set once stepping, and an output that moves with a
+#: step (a noise draw, the state) and so shows whether a refused step left the FMU where it was.
+SEQUENCE_CASES = {
+    "estimator": ({}, {"ir_voltage": 1.0, "v_odo": 0.5}, "x_dr"),
+    "sensor": ({}, {"distance": 0.8}, "voltage"),
+    "odometry": ({}, {"v_true": 0.3}, "v_odo"),
+    "rig": ({"mode": 0}, {"drive": 1.0}, "x"),  # driven: it moves from the first step
+}
+
 
 @pytest.mark.forked
-def test_the_estimator_fmu_refuses_steps_out_of_the_calling_sequence(tmp_path_factory):
+@pytest.mark.parametrize("kind", sorted(SEQUENCE_CASES))
+def test_every_python_fmu_refuses_steps_out_of_the_calling_sequence(tmp_path_factory, tmp_path, kind):
+    from fmpy import extract
     from fmpy.fmi1 import FMICallException
 
     from fmu_helpers import Harness
 
-    path = built_fmus(tmp_path_factory)["estimator"]
+    parameters, inputs, moving = SEQUENCE_CASES[kind]
+    path = built_fmus(tmp_path_factory)[kind]
 
     def refused(unit, time, pattern):
         before = len(unit.messages)
@@ -419,21 +616,33 @@ def test_the_estimator_fmu_refuses_steps_out_of_the_calling_sequence(tmp_path_fa
             unit.fmu.doStep(time, 0.01)
         assert any(status == 3 and re.search(pattern, m) for status, m in unit.messages[before:]), unit.messages
 
-    unit = Harness(path, "seq")
-    unit.fmu.setupExperiment(startTime=0.0)
+    def logged(unit, call, pattern):
+        before = len(unit.messages)
+        call()  # pythonfmu cannot return an error here without dropping the instance: logged, ignored
+        assert any(status == 3 and re.search(pattern, m) for status, m in unit.messages[before:]), unit.messages
+
+    unit = Harness(path, "seq", unzipdir=extract(str(path), str(tmp_path / "unpacked")))
     refused(unit, 0.0, r"seq: fmi2DoStep before fmi2EnterInitializationMode is not allowed")
+    logged(unit, unit.fmu.exitInitializationMode, r"seq: fmi2ExitInitializationMode before "
+                                                   r"fmi2EnterInitializationMode is not allowed .*; ignored")
+    unit.fmu.setupExperiment(startTime=2.0)
+    for name, value in parameters.items():
+        unit.set(name, value)
     unit.fmu.enterInitializationMode()
-    refused(unit, 0.0, r"fmi2DoStep in initialisation mode")
+    refused(unit, 2.0, r"fmi2DoStep in initialisation mode")
+    logged(unit, unit.fmu.enterInitializationMode, r"fmi2EnterInitializationMode in initialisation mode")
     unit.fmu.exitInitializationMode()
-    unit.set("ir_voltage", 1.0)
-    unit.set("v_odo", 0.5)
-    unit.fmu.doStep(0.0, 0.01)
-    x_dr = unit.get("x_dr")
-    refused(unit, 0.5, r"currentCommunicationPoint 0.5 s, but the FMU is at t = 0.01 s")
-    assert unit.get("x_dr") == x_dr  # a refused step does not move the state
-    unit.fmu.doStep(0.01, 0.01)
+    for name, value in inputs.items():
+        unit.set(name, value)
+    refused(unit, 0.0, r"currentCommunicationPoint 0.0 s, but the FMU is at t = 2.0 s")  # its own start time
+    unit.fmu.doStep(2.0, 0.01)
+    value = unit.get(moving)
+    refused(unit, 2.5, r"currentCommunicationPoint 2.5 s, but the FMU is at t = 2.01 s")
+    assert unit.get(moving) == value  # a refused step does not move the state (nor draw noise)
+    unit.fmu.doStep(2.01, 0.01)
+    assert unit.get(moving) != value  # an accepted one does
     unit.fmu.terminate()
-    refused(unit, 0.02, r"fmi2DoStep after fmi2Terminate")
+    refused(unit, 2.02, r"fmi2DoStep after fmi2Terminate")
     unit.free()
 
 
@@ -465,3 +674,198 @@ def test_a_pipe_is_read_whole_and_a_device_is_refused(tmp_path, log_text):
     assert piped.values["t"].size == log_text.count("\n") - 1
     with pytest.raises(LogError, match=r"/dev/zero: is not a regular file"):
         read_columns("/dev/zero", {"t": "t"})
+
+
+# -- more careless input: outputs named like inputs, columns, separators, gaps, bins -----------
+
+def _tuned_file(folder):
+    path = folder / "t.json"
+    path.write_text(json.dumps({"q0_m2": 4e-8, "q1": 3.0, "r_scale": 1.0, "neg_log_likelihood": 0.0,
+                                "default_neg_log_likelihood": 0.0, "readings": 10}))
+    return path
+
+
+@pytest.mark.parametrize("argv, victim", [
+    (lambda f: ["gains", "--table", f / "model.json", "-o", f / "model.json"], "model.json"),
+    (lambda f: ["tune", f / "run.csv", *RUN, "-o", f / "run.csv"], "run.csv"),
+    (lambda f: ["run", f / "run.csv", *RUN, "--tuned", f / "t.json", "-o", f / "t.json"], "t.json"),
+])
+def test_every_command_refuses_an_output_that_is_one_of_its_inputs(capsys, tmp_path, log_text, sensor, table, argv,
+                                                                   victim):
+    (tmp_path / "run.csv").write_text(log_text)
+    (tmp_path / "model.json").write_text(model_to_json(sensor, table))
+    _tuned_file(tmp_path)
+    before = (tmp_path / victim).read_bytes()
+    code, out, err = run_cli(capsys, *argv(tmp_path))
+    assert_one_line_error(code, err, rf"{victim}: -o would overwrite the input .*{victim}; give another output file")
+    assert (tmp_path / victim).read_bytes() == before and out == ""
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["gains", "-o", "DIR"], r"DIR: -o is a folder; give a file name in it"),
+    (["report", "-o", "run.pdf.csv"], r"run.pdf.csv: the report is a PDF; give -o a name ending in .pdf"),
+    (["run", "RUN", "--time", "t", "--velocity", "v_odo", "--voltage", "ir_v", "--truth", "ir_v"],
+     r"column 'ir_v' is given for both voltage and truth \(--voltage and --truth\); give each its own column"),
+    (["calibrate", "RUN", "--distance", "x_enc", "--voltage", "x_enc", "-o", "m.json"],
+     r"column 'x_enc' is given for both distance and voltage"),
+    (["run", "RUN", *RUN, "--tuned", "DIR"], r"DIR: cannot read the tuned noise \(Is a directory\)"),
+    (["run", "RUN", *RUN, "--tuned", "EMPTY"], r"EMPTY: not a file from `ikf tune` \(not valid JSON: Expecting value "
+                                               r"at line 1\)$"),
+    (["run", "RUN", *RUN, "--tuned", "LIST"], r"LIST: not a file from `ikf tune` \(it is not a JSON object\)$"),
+    (["run", "RUN", *RUN, "--tuned", "MODEL"], r"MODEL: not a file from `ikf tune` \(it lacks 'q0_m2', 'q1', "),
+])
+def test_careless_options_are_one_line_naming_the_file(capsys, tmp_path, log_text, sensor, table, argv, message):
+    (tmp_path / "DIR").mkdir()
+    (tmp_path / "RUN").write_text(log_text)
+    (tmp_path / "EMPTY").write_text("")
+    (tmp_path / "LIST").write_text("[1, 2]")
+    (tmp_path / "MODEL").write_text(model_to_json(sensor, table))
+    before = sorted(p.name for p in tmp_path.iterdir())
+    names = {"DIR", "RUN", "EMPTY", "LIST", "MODEL", "run.pdf.csv", "m.json"}
+    code, out, err = run_cli(capsys, *[tmp_path / a if a in names else a for a in argv])
+    assert_one_line_error(code, err, message.replace("DIR", re.escape(str(tmp_path / "DIR")))
+                          if message.startswith("DIR") else message)
+    assert "Traceback" not in err and out == "" and sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("separator", [";", "\t", ", "])
+def test_semicolon_tab_and_spaced_csv_read_as_the_comma_file(capsys, tmp_path, log_text, separator):
+    (tmp_path / "comma.csv").write_text(log_text)
+    (tmp_path / "other.csv").write_text(log_text.replace(",", separator))
+    results = []
+    for name in ("comma.csv", "other.csv"):
+        code, out, err = run_cli(capsys, "run", tmp_path / name, *RUN, "--json")
+        assert code == 0, err
+        results.append(json.loads(out))
+    assert results[0] == results[1]
+
+
+def test_a_decimal_comma_is_named(capsys, tmp_path, log_text):
+    rows = log_text.splitlines()
+    euro = [rows[0].replace(",", ";")] + [";".join(c.replace(".", ",") for c in r.split(",")) for r in rows[1:]]
+    (tmp_path / "euro.csv").write_text("\n".join(euro) + "\n")
+    code, _, err = run_cli(capsys, "run", tmp_path / "euro.csv", *RUN)
+    assert_one_line_error(code, err, r"euro.csv, line 2: column 't' holds '0,0', not a number \(a decimal comma\? "
+                                     r"write numbers with a decimal point\)")
+
+
+def test_a_break_in_the_time_axis_is_refused_unless_trusted(capsys, tmp_path, log_text):
+    rows = log_text.splitlines()
+    joined = rows[:601] + [",".join([repr(float(r.split(",")[0]) + 100.0)] + r.split(",")[1:]) for r in rows[601:]]
+    (tmp_path / "joined.csv").write_text("\n".join(joined) + "\n")
+    code, _, err = run_cli(capsys, "run", tmp_path / "joined.csv", *RUN)
+    assert_one_line_error(code, err, r"joined.csv, line 602: column 't': a gap of 100.01 s in time after 5.99 s, "
+                                     r"10001 times the median step \(0.01 s\): a break in the log", "--trust-units")
+    code, out, err = run_cli(capsys, "run", tmp_path / "joined.csv", *RUN, "--trust-units", "--json")
+    assert code == 0 and json.loads(out)["steps"] == len(rows) - 1, err
+    # A dropout of a few samples is no break.
+    dropped = rows[:300] + rows[305:]
+    (tmp_path / "dropout.csv").write_text("\n".join(dropped) + "\n")
+    code, out, err = run_cli(capsys, "run", tmp_path / "dropout.csv", *RUN, "--json")
+    assert code == 0, err
+
+
+@pytest.mark.parametrize("bins, message", [
+    ("1000000", r"--bins 1000000 is more bins than the \d+ samples on the valid branch: set fewer --bins"),
+    ("1001 --bins-by count --min-count 1", r"--bins 1001 is more bins than the \d+ samples"),
+    ("50", r"too few samples \(--min-count 30\): bin 0 .* has \d+ samples; .*; and \d+ more bins"),
+])
+def test_more_bins_than_the_samples_can_fill_are_refused(capsys, tmp_path, sensor, table, rng, bins, message):
+    from ikf.core.readings import ir_reading
+
+    distance = np.repeat(np.linspace(0.2, 1.5, 40), 25)
+    voltage = ir_reading(distance, rng.standard_normal(distance.size), sensor, table)
+    write_columns(tmp_path / "cal.csv", {"d": distance, "v": voltage})
+    code, _, err = run_cli(capsys, "calibrate", tmp_path / "cal.csv", "--distance", "d", "--voltage", "v",
+                           "--bins", *bins.split(), "-o", tmp_path / "m.json")
+    assert_one_line_error(code, err, message)
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_equal_count_edges_with_more_bins_than_values_stay_inside_the_values():
+    from ikf.models.calibration import equal_count_edges
+
+    values = np.linspace(0.5, 2.5, 7)
+    edges = equal_count_edges(values, 50, 0.4, 2.6)
+    assert edges[0] == 0.4 and edges[-1] == 2.6 and np.all(np.diff(edges) > 0)
+    # Every inner edge lies halfway between two neighbouring values: at most one per gap.
+    np.testing.assert_allclose(edges[1:-1], (values[:-1] + values[1:]) / 2)
+
+
+@pytest.mark.parametrize("scale, message", [
+    ("1e300", r"--noise-scale\) 1e\+300 makes the noise std of bin \d+ 3e\+298 V, wider than the bins' whole span"),
+    ("1e-300", r"--noise-scale\) 1e-300 makes the noise of bin \d+ vanish \(.* V, a variance of 0 in double"),
+])
+def test_a_noise_scale_that_leaves_no_noise_model_is_refused(capsys, scale, message):
+    code, out, err = run_cli(capsys, "simulate", "--seeds", "2", "--quiet", "--noise-scale", scale)
+    assert_one_line_error(code, err, message)
+    assert out == ""
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["noise_table"]["std_v"].__setitem__(0, "1_0e-3"), r"\"noise_table\".\"std_v\" holds \"1_0e-3\", not a "
+                                                                   r"number \(write numbers without quotes\)"),
+    (lambda d: d["noise_table"]["mean_v"].__setitem__(2, True), r"\"noise_table\".\"mean_v\" holds true, not a number"),
+    (lambda d: d["noise_table"]["std_v"].__setitem__(0, [0.03]), r"noise table: bin standard deviation must be numeric"),
+    (lambda d: d["noise_table"].__setitem__("edges_v", [v + 100 for v in d["noise_table"]["edges_v"]]),
+     r"bin edge 0 at 100.\d+ V lies off the sensor curve's valid branch .*: the noise table does not match the sensor"),
+])
+def test_a_model_file_with_quoted_numbers_or_a_table_off_its_sensor_is_refused_by_every_command(
+        capsys, tmp_path, sensor, table, edit, message):
+    document = json.loads(model_to_json(sensor, table))
+    edit(document)
+    path = tmp_path / "model.json"
+    path.write_text(json.dumps(document))
+    for command in (["gains"], ["fmu", "build", "sensor", "-o", tmp_path / "s.fmu"]):
+        code, _, err = run_cli(capsys, *command, "--table", path)
+        assert_one_line_error(code, err, re.escape(str(path)) + ": " , message)
+    assert not (tmp_path / "s.fmu").exists()
+
+
+@pytest.mark.parametrize("source, message", [
+    ("rig.v", r"connection 1 \(rig.v -> sensor.distance\): rig.v is in m/s but sensor.distance takes m; connect a "
+              r"variable of that unit \(or convert with offset and scale\)"),
+    ("der(rig.x)", r"connection 1 \(rig.der\(x\) -> sensor.distance\): rig.der\(x\) is in m/s but sensor.distance "
+                   r"takes m"),
+])
+def test_a_connection_between_variables_of_different_units_is_refused(paper_setup, source, message):
+    from ikf.cosim.estimates import run_with_metrics
+    from ikf.cosim.system import System
+
+    document = paper_setup.to_dict()
+    document["connections"] = [f"{source} -> sensor.distance"] + [
+        c for c in document["connections"] if c["to"] != "sensor.distance"]
+    with pytest.raises(CosimError, match=message):
+        run_with_metrics(System.from_dict(document))
+
+
+def test_der_of_an_fmu_variable_reads_either_way():
+    from ikf.cosim.system import _connection
+
+    problems = []
+    assert _connection("der(rig.x) -> odometry.v_true", 1, problems) == _connection("rig.der(x) -> odometry.v_true", 1,
+                                                                                    problems)
+    assert problems == []
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--position", "v"], r"--position v: the plant declares it in m/s, not m; give the plant's position output in m"),
+    (["--position", "x", "--velocity", "a"], r"--velocity a: the plant declares it in m/s2, not m/s"),
+])
+def test_the_quick_form_refuses_a_position_or_velocity_in_another_unit(capsys, tmp_path_factory, tmp_path, options,
+                                                                       message):
+    plant = built_fmus(tmp_path_factory)["cart_c"]
+    code, out, err = run_cli(capsys, "cosim", "--plant", plant, *options, "--stop", "1", "-o", tmp_path / "o.csv")
+    assert_one_line_error(code, err, message)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", "--q=--"], r"argument --q: expected a value, got '--'"),  # argparse passed an empty list on
+    (["gains", "--dt", "1_0e-3"], r"argument --dt: expected a number, got '1_0e-3'"),  # float() read it as 0.01
+    (["gains", "--q", "\u0661e-8"], r"argument --q: expected a number"),  # a non-ASCII digit
+])
+def test_option_values_are_read_as_strictly_as_cells(capsys, argv, message):
+    code, out, err = run_cli(capsys, *argv)
+    assert_one_line_error(code, err, message)
+    assert out == ""

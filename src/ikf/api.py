@@ -61,9 +61,10 @@ def load_model(path: str | PathLike | None = None) -> SensorModel:
         from ikf.models.defaults import default_noise_table, default_sensor
 
         return SensorModel(default_sensor(), default_noise_table(), None)
-    from ikf.io import read_model
+    from ikf.io import check_model_fit, read_model
 
     sensor, table = read_model(path)
+    check_model_fit(path, sensor, table)
     return SensorModel(sensor, table, str(path))
 
 
@@ -153,13 +154,14 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.core.scenarios import PaperScenario, RobotScenario
     from ikf.estimation.study import StudyConfig, run_study
-    from ikf.estimation.tuning import scaled_table
+    from ikf.estimation.tuning import check_std_scale, scaled_table
     from ikf.models.rig import RigParams
 
     scenarios = {"paper": PaperScenario, "robot": RobotScenario}
     if scenario not in scenarios:
         raise InputValueError(f"scenario must be one of {', '.join(scenarios)}, got {scenario!r}")
     m = _model(model)
+    check_std_scale(m.table, noise_scale, "noise_scale (--noise-scale)")
     table = scaled_table(m.table, noise_scale ** 2)
     config = StudyConfig(RigParams(m.sensor, table), scenario=scenarios[scenario](), runs=runs, seed=seed, q_m2=q_m2,
                          r_conventional_m2=r_m2, gate=DEFAULT_GATE if gate is None else gate)
@@ -412,15 +414,17 @@ def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None =
     return build(kind, path, sensor=m.sensor, table=m.table, fmi=fmi, **params)
 
 
-def run_system(system: System | str | PathLike) -> CosimResult:
+def run_system(system: System | str | PathLike, **options) -> CosimResult:
     """Run a co-simulation (``ikf cosim``) of a :class:`~ikf.cosim.system.System` or a TOML file.
 
     Every estimate (an FMU with an ``x_hat`` output) is measured against the system's truth.
+    ``options`` are :func:`ikf.cosim.master.run_system`'s: ``output`` (a CSV the rows stream
+    to), ``record`` (False: nothing kept in memory), ``workdir``, ``max_wall_s``, ``notice``.
     """
     from ikf.cosim.estimates import run_with_metrics as run
     from ikf.cosim.system import System, load_system
 
-    return run(system if isinstance(system, System) else load_system(system))
+    return run(system if isinstance(system, System) else load_system(system), **options)
 
 
 def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | None = None, *,
@@ -456,6 +460,6 @@ def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | N
     if command is None:
         words = ["ikf", "report", "--seed", str(seed), "--seeds", str(runs)] + (["--quick"] if quick else [])
         command = shlex.join(words + (["--table", m.path] if m.path else []))
-    inputs = ReportInputs(m.sensor, m.table, m.path, log_input, runs, seed, quick)
+    inputs = ReportInputs(m.sensor, m.table, m.path, log_input, runs, seed, quick, str(Path(path).parent))
     data = make_report(inputs, command, progress)  # everything is computed before the file is touched
     return atomic_write(path, lambda handle: handle.write(data))

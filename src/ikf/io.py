@@ -9,13 +9,16 @@ a failure never leaves a half-written file behind.
 from __future__ import annotations
 
 import bz2
+import contextlib
 import csv
+import errno
 import gzip
 import io
 import json
 import lzma
 import math
 import os
+import shutil
 import stat
 import tempfile
 from pathlib import Path
@@ -25,6 +28,7 @@ import numpy as np
 
 from ikf.core.errors import IkfError, InputValueError, LogError, NoiseTableError
 from ikf.models.log import Log, check_motion_units
+from ikf.core.noise import bin_distance_edges, bin_r
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
 from ikf.text import NUMBER, parse_number
@@ -108,12 +112,19 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         or a cell that is not a finite number (the message names line and column).
     """
     path = Path(path)
+    named = {}
+    for role, name in columns.items():
+        if name in named:
+            raise LogError(f"{path}: column {name!r} is given for both {named[name]} and {role} (--{named[name]} "
+                           f"and --{role}); give each its own column")
+        named[name] = role
     handle, compression = open_text(path)
     header, lines = None, []
     values = {role: [] for role in columns}
     try:
         with handle:
-            reader = csv.reader(handle)
+            lines_in, dialect = _delimited(handle)
+            reader = csv.reader(lines_in, **dialect)
             for row in reader:
                 if not "".join(row).strip() or row[0].lstrip().startswith("#"):
                     continue  # blank and comment lines; reader.line_num still counts them
@@ -151,6 +162,23 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines))
 
 
+def _delimited(handle):
+    """``(lines, dialect options)`` for :class:`csv.reader`: commas, or the semicolons or tabs
+    that the header line shows (as spreadsheets in many locales write CSV)."""
+    import itertools
+
+    head = []
+    for line in handle:
+        head.append(line)
+        if line.strip() and not line.lstrip().startswith("#"):
+            break
+    header = head[-1] if head else ""
+    delimiter = ","
+    if "," not in header:
+        delimiter = max(";\t", key=header.count) if any(c in header for c in ";\t") else ","
+    return itertools.chain(head, handle), {"delimiter": delimiter, "skipinitialspace": True}
+
+
 def _cell(cell: str, optional: bool, where: str) -> float:
     """One cell as a finite float; empty or NaN is NaN where ``optional``, else an error."""
     if cell == "" or cell.lower() == "nan":
@@ -161,6 +189,8 @@ def _cell(cell: str, optional: bool, where: str) -> float:
         return parse_number(cell)
     except ValueError:
         kind = "not a number" if NUMBER.fullmatch(cell) is None else "too large for a float"
+        if NUMBER.fullmatch(cell.replace(",", ".", 1)) is not None:
+            kind += " (a decimal comma? write numbers with a decimal point)"
         raise LogError(f"{where} holds {cell!r:.40}, {kind}") from None
 
 
@@ -210,12 +240,15 @@ def check_outputs(outputs: dict, inputs=()) -> None:
     sources = [Path(p) for p in inputs if p is not None]
     seen: dict[Path, str] = {}
     for option, path in given.items():
-        folder = path.parent if str(path.parent) else Path(".")
+        folder = _final(path).parent
         if path.is_dir():
             raise InputValueError(f"{path}: {option} is a folder; give a file name in it")
-        if not folder.is_dir():
+        if is_stream(path):  # a device or a pipe (/dev/null, /dev/stdout): written in place
+            if not os.access(path, os.W_OK):
+                raise InputValueError(f"{path}: cannot write, {option} is not writable")
+        elif not folder.is_dir():
             raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} does not exist")
-        if not os.access(folder, os.W_OK | os.X_OK):
+        elif not os.access(folder, os.W_OK | os.X_OK):
             raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} is not writable")
         for source in sources:
             if _same_file(path, source):
@@ -273,46 +306,156 @@ def atomic_write(path, write) -> Path:
     Raises :class:`~ikf.core.errors.InputValueError` naming the path if it cannot be written;
     nothing is left behind on failure.
     """
+    with atomic_open(path) as handle:
+        write(handle)
+    return Path(path)
+
+
+@contextlib.contextmanager
+def atomic_open(path):
+    """A binary handle on a temporary file beside ``path``, renamed to ``path`` when the block ends.
+
+    The temporary file lives in ``path``'s own folder (a hidden ``.NAME.*.tmp``), so the
+    rename is atomic and nothing is written elsewhere; if the block raises (Ctrl-C
+    included), the temporary file is removed and ``path`` is left as it was.
+
+    Raises
+    ------
+    InputValueError
+        Naming the path, if its folder is missing or the file cannot be created.
+    """
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
+    if is_stream(path):  # a device or a pipe: nothing to rename (and /dev/null must stay a device)
+        try:
+            with open(path, "wb") as handle:
+                yield handle
+        except OSError as exc:
+            _raise_write_error(path, exc)
+        return
+    final = _final(path)  # through a symbolic link: the file it names is replaced, the link kept
+    folder = final.parent
+    if final.is_dir():
+        raise InputValueError(f"{path}: is a folder; give a file name in it")
     if not folder.is_dir():
         raise InputValueError(f"{path}: cannot write, folder {str(folder)!r} does not exist")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=folder)
     except OSError as exc:
         raise InputValueError(f"{path}: cannot write ({exc.strerror})") from None
     try:
         with os.fdopen(fd, "wb") as handle:
-            write(handle)
+            yield handle
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions of a new file
-        os.replace(tmp, path)
-    except BaseException:
+        os.replace(tmp, final)
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            _raise_write_error(path, exc)
         raise
-    return path
+
+
+def is_stream(path) -> bool:
+    """Whether ``path`` exists and is neither a regular file nor a folder (a device, a pipe:
+    written in place, never replaced)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def _final(path: Path) -> Path:
+    """``path`` with symbolic links followed (the file a write must replace)."""
+    return Path(os.path.realpath(path)) if os.path.islink(path) else path
+
+
+#: What a failing write says (a full disk, a quota, a reader that left): named as the output's.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EPIPE, errno.EFBIG, errno.EDQUOT, errno.EIO}
+
+
+def _raise_write_error(path: Path, exc: OSError):
+    """Re-raise a failed write to ``path`` as one line naming it (other OSErrors unchanged)."""
+    if exc.errno in _WRITE_ERRNOS and exc.filename is None:
+        raise InputValueError(f"{path}: cannot write ({exc.strerror})") from None
+    raise exc
 
 
 #: Rows formatted at a time when writing a CSV: memory stays bounded whatever the length.
 WRITE_CHUNK_ROWS = 10_000
 
 
-def write_columns(path, columns: dict[str, np.ndarray]) -> Path:
-    """Write equal-length columns as a CSV file with a header (full float precision), streamed."""
-    names = list(columns)
-    arrays = [np.asarray(columns[n]) for n in names]
-    # Whole-number columns (bins, flags) stay whole numbers; floats keep full precision.
-    formats = [(lambda x: str(int(x))) if a.dtype.kind in "iub" else (lambda x: repr(float(x))) for a in arrays]
-    rows = len(arrays[0]) if arrays else 0
+class CsvStream:
+    """A CSV with a header, written chunk by chunk on a binary handle (full float precision).
 
-    def write(handle):
-        handle.write((",".join(names) + "\n").encode("utf-8"))
+    Whole-number columns (integer or boolean arrays: bins, flags) are written as whole
+    numbers, floats with ``repr`` (they read back exactly).
+    """
+
+    def __init__(self, handle, names):
+        self._handle = handle
+        self.names = list(names)
+        handle.write((",".join(self.names) + "\n").encode("utf-8"))
+
+    def write(self, arrays) -> None:
+        """Append rows: one array per column, all of one length."""
+        arrays = [np.asarray(a) for a in arrays]
+        if len(arrays) != len(self.names):
+            raise ValueError(f"{len(arrays)} columns for a header of {len(self.names)}")
+        formats = [(lambda x: str(int(x))) if a.dtype.kind in "iub" else (lambda x: repr(float(x)))
+                   for a in arrays]
+        rows = len(arrays[0]) if arrays else 0
         for start in range(0, rows, WRITE_CHUNK_ROWS):
             chunk = zip(*(a[start:start + WRITE_CHUNK_ROWS].tolist() for a in arrays))
-            handle.write("".join(",".join(f(x) for f, x in zip(formats, row)) + "\n" for row in chunk).encode("utf-8"))
+            self._handle.write("".join(",".join(f(x) for f, x in zip(formats, row)) + "\n"
+                                       for row in chunk).encode("utf-8"))
 
-    return atomic_write(path, write)
+
+def write_columns(path, columns: dict[str, np.ndarray]) -> Path:
+    """Write equal-length columns as a CSV file with a header (full float precision), streamed."""
+    with atomic_open(path) as handle:
+        CsvStream(handle, columns).write(list(columns.values()))
+    return Path(path)
+
+
+def cache_folder() -> Path:
+    """The folder where ikf may keep working files that belong to no output file.
+
+    ``$IKF_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/ikf``, else ``~/.cache/ikf``
+    (created when needed). ``ikf cosim`` without ``-o`` unpacks its FMUs here, in a
+    temporary folder removed when the run ends; with an output, they go beside it.
+    """
+    explicit = os.environ.get("IKF_CACHE_DIR")
+    if explicit:
+        folder = Path(explicit)
+    else:
+        base = os.environ.get("XDG_CACHE_HOME")
+        folder = (Path(base) if base else Path.home() / ".cache") / "ikf"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputValueError(f"{folder}: cannot create the cache folder ({exc.strerror}); set IKF_CACHE_DIR "
+                              "to a writable folder") from None
+    return folder
+
+
+@contextlib.contextmanager
+def scratch_folder(parent=None, prefix: str = "ikf_"):
+    """A hidden temporary folder (``.PREFIX*``) in ``parent``, removed when the block ends (Ctrl-C included).
+
+    ``parent`` is an output's own folder; None: :func:`cache_folder`. Never the system's
+    temporary folder.
+    """
+    parent = (cache_folder() if parent is None else Path(parent)).resolve()  # FMPy needs absolute paths
+    try:
+        folder = Path(tempfile.mkdtemp(prefix=f".{prefix}", dir=parent))
+    except OSError as exc:
+        raise InputValueError(f"{parent}: cannot make a working folder there ({exc.strerror})") from None
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def model_to_json(sensor: SensorCurve, table: NoiseTable, extra: dict | None = None) -> str:
@@ -359,6 +502,16 @@ def read_model(path) -> tuple[SensorCurve, NoiseTable]:
     return sensor, table
 
 
+def check_model_fit(path, sensor: SensorCurve, table: NoiseTable) -> None:
+    """Refuse a model whose noise table does not fit its curve (bins off the valid branch),
+    naming the file: every command would fail on it later, or (``gains``) run on nonsense."""
+    try:
+        bin_distance_edges(sensor, table)
+        bin_r(sensor, table)
+    except IkfError as exc:
+        raise NoiseTableError(f"{path}: {exc}") from None
+
+
 def check_model_document(path, document) -> None:
     """Refuse a parsed model file that is not this format's, version or shape (before reading values)."""
     if not isinstance(document, dict) or document.get("format") != MODEL_FORMAT:
@@ -373,3 +526,20 @@ def check_model_document(path, document) -> None:
         if not isinstance(document[section], dict):
             raise NoiseTableError(f"{path}: \"{section}\" must be an object {{...}}, got "
                                   f"{json.dumps(document[section])[:40]}")
+        for key, value in document[section].items():  # lists of numbers hold JSON numbers only
+            bad = _not_number(value) if isinstance(value, list) else None
+            if bad is not None:
+                raise NoiseTableError(f"{path}: \"{section}\".\"{key}\" holds {json.dumps(bad)[:40]}, not a "
+                                      "number (write numbers without quotes)")
+
+
+def _not_number(value):
+    """The first leaf of a (nested) JSON list that is a string or a Boolean, else None."""
+    for item in value:
+        if isinstance(item, list):
+            found = _not_number(item)
+            if found is not None:
+                return found
+        elif isinstance(item, (str, bool)):
+            return item
+    return None

@@ -47,3 +47,4 @@ def table(headers: list[str], rows: list[list[str]], right: set[int] | None = No
 
     rule = "  ".join("-" * w for w in widths)
     return "\n".join([line(headers), rule] + [line(r) for r in rows])
+

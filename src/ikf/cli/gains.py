@@ -3,20 +3,20 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from ikf.cli.study import add_model_option, load_model
-from ikf.text import cm, table
+from ikf.text import NUMBER, cm, table
 
 MODEL_CHOICES = ("random-walk", "drift")
 
 
 def _number(text: str) -> float:
-    """Any float: the range checks are the analysis's, so the message names the quantity."""
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    """Any number, written as data files write them (not ``1_0``), or ``nan``/``inf``: the range
+    checks are the analysis's, so the message names the quantity."""
+    word = text.strip()
+    if NUMBER.fullmatch(word) is None and word.lower() not in ("nan", "inf", "+inf", "-inf"):
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r:.40}")
+    return float(word)
 
 
 def register(subparsers) -> None:
@@ -123,8 +123,9 @@ def gains_command(args) -> int:
     if args.sensor:
         return fused_gains_command(args)
     from ikf.estimation.steady_state import OutOfRange, switching_transients
-    from ikf.io import write_columns
+    from ikf.io import check_outputs, json_text, write_columns
 
+    check_outputs({"-o": args.output}, [args.table])
     model = load_model(args.table)
     if args.q is None:
         q, q_source = api.default_gain_q(model, args.dt) if args.q_bias is None or args.model == "drift" \
@@ -141,7 +142,7 @@ def gains_command(args) -> int:
     if args.json:
         out = gt.to_json()
         out["q_source"] = q_source
-        print(json.dumps(out, indent=2))
+        print(json_text(out))
         return 0
     print(f"sensor:      {sensor.name}")
     print(f"noise table: {noise.n_bins} bins over {noise.edges_v[0]:.2f}-{noise.edges_v[-1]:.2f} V; {noise.source}")

@@ -72,13 +72,15 @@ def content_command(args, runs: int) -> str:
 
 def report_command(args) -> int:
     from ikf import api
-    from ikf.io import check_outputs
+    from ikf.io import check_outputs, is_stream
     from ikf.reports.build import TOTAL_STEPS
     from ikf.reports.content import QUICK_RUNS
     from ikf.reports.progress import progress_for
 
     output = Path(args.output)
     check_outputs({"-o": output}, [args.table, args.log])
+    if output.suffix.lower() != ".pdf" and not is_stream(output):  # e.g. -o run.csv: a data file, not a report
+        raise ReportError(f"{output}: the report is a PDF; give -o a name ending in .pdf")
     columns = log_columns(args)
     model = load_model(args.table)
     log = None if columns is None else api.read_log(args.log, **columns, check_units=not args.trust_units)

@@ -23,7 +23,7 @@ def register(subparsers) -> None:
 
 def tune_command(args) -> int:
     from ikf.estimation.tuning import tune
-    from ikf.io import atomic_write_text
+    from ikf.io import atomic_write_text, check_outputs
 
     if args.sensor:
         return tune_fused_command(args)
@@ -33,6 +33,7 @@ def tune_command(args) -> int:
         raise InputValueError("give the sensor's column with --voltage COL (one sensor) or each sensor with "
                               "--sensor NAME=COLUMN:MODEL.json")
 
+    check_outputs({"-o": args.output}, [args.log, args.table])
     sensor, noise, _ = load_model(args.table)
     log = read_run_log(args)
     tuned = tune(log, sensor, noise, x0_m=args.x0, gate=args.gate)
