@@ -54,9 +54,12 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweeps", type=int, default=40)
     parser.add_argument("--samples", type=int, default=3000)
+    parser.add_argument("--kinds", default=",".join(sweep_models()), help="comma-separated sensor kinds")
     args = parser.parse_args()
     print(f"{args.sweeps} sweeps of {args.samples:,} samples per kind, calibrate() with defaults")
     for index, kind in enumerate(sweep_models()):
+        if kind not in args.kinds.split(","):
+            continue
         m = measure(kind, index, args.sweeps, args.samples)
         e, c = m["ends"], m["covered"]
         within = np.mean(np.max(np.abs(e), axis=1) <= 5.0)
@@ -68,8 +71,11 @@ def main():
         print(f"  curve error / noise std: RMS median {statistics.median(m['rms']):.2f}, max worst "
               f"{max(m['worst']):.2f}")
         per_bin = c.mean(axis=0)
+        # A bin whose true coverage is 95 % falls below this in a run this long 1 time in 40.
+        low = 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / c.shape[0])
         print(f"  95 % CI covers the true bin std: per bin {np.array2string(per_bin, precision=2)}; worst bin "
-              f"{per_bin.min():.2f}, mean {c.mean():.3f}, all bins at once {c.all(axis=1).mean():.2f}")
+              f"{per_bin.min():.3f}, mean {c.mean():.3f}, all bins at once {c.all(axis=1).mean():.2f}; bins below "
+              f"{low:.3f} (95 % binomial bound at {c.shape[0]} sweeps): {int(np.sum(per_bin < low))}")
         for message in m["failures"][:3]:
             print(f"  failure: {message}")
 

@@ -12,7 +12,8 @@ flattens into its noise, and heavy-tailed spikes. With defaults only, the fit
 2. finds the valid branch at both ends: from the peak of the chunk medians (the fold-back
    peak, or the end of a ranger's dead zone) to the distance beyond which the readings no
    longer fall significantly (a one-sided Kendall test on the samples beyond, at
-   :data:`BRANCH_P_VALUE`); ``min_distance``/``max_distance`` restrict this further;
+   :data:`BRANCH_P_VALUE`), each end placed by a profile fit of a knee into a flat stretch
+   (:func:`find_branch`); ``min_distance``/``max_distance`` restrict this further;
 3. fits the curve by robust nonlinear least squares (``soft_l1`` loss, residuals scaled by
    the local noise): the Sharp form ``V = a/(L + b) + c``, a monotone PCHIP spline, or a
    line; ``auto`` picks the simplest form whose 5-fold cross-validated residual is within
@@ -63,8 +64,11 @@ CHUNKS = 100
 #: Most samples a fit or a test uses (a deterministic stride through the sorted samples beyond).
 MAX_FIT_SAMPLES = 20_000
 MAX_TEST_SAMPLES = 3000
-#: Chunks before the last significant fall that the far end's hinge fit sees.
-KNEE_CHUNKS = 4
+#: Most knee distances the branch ends' profile fit tries.
+KINK_CANDIDATES = 100
+#: Where the far end's knee fit starts, as fractions of the way from the near end to the
+#: last significant fall; the widest window whose fit is as good as the narrowest's wins.
+FAR_WINDOWS = (0.0, 0.25, 0.5)
 BINS_BY = ("auto", "width", "count")
 
 
@@ -303,28 +307,68 @@ def _still_falls(distance: np.ndarray, y: np.ndarray) -> bool:
     return bool(np.isfinite(test.pvalue) and test.pvalue < BRANCH_P_VALUE)
 
 
-def _knee(distance: np.ndarray, y: np.ndarray, start: int, stop: int, limit: float, near: bool) -> int:
-    """Index of the knee between a falling stretch and a flat one in ``[start, stop)``.
+def _kink(distance: np.ndarray, y: np.ndarray, scale: np.ndarray, window: tuple[int, int],
+          candidates: tuple[float, float], near: bool, phi, degree: int) -> tuple[int, float, int]:
+    """Index of the knee between a flat stretch and a falling one: a profile least-squares fit.
 
-    Least-squares hinge ``y = c + s (1/L - 1/K)+`` (flat beyond the knee ``K``; mirrored
-    when ``near``: flat before it), a ramp in ``1/L`` because the Sharp curve is nearly
-    straight there, on medians of ten-sample chunks so spikes do not count; ``K`` searched
-    over the chunk distances beyond ``limit`` (before it when ``near``).
+    On the samples ``window`` (index range) of distance-sorted readings ``y`` (flipped so
+    that they fall), the model is flat beyond the knee ``K`` (before it when ``near``) and a
+    polynomial of ``degree`` in ``phi(L) - phi(K)`` on the falling side, residuals weighted
+    by the local noise ``scale``. ``K`` runs over the sample distances in ``candidates``;
+    the one with the least weighted squared residual wins. Two passes: the second without
+    the samples further than :data:`OUTLIER_SIGMAS` local stds from the first fit (spikes).
+
+    Returns
+    -------
+    (index of the knee, reduced chi-square of its fit, samples behind it)
     """
-    parts = np.array_split(np.arange(start, stop), max(3, (stop - start) // 10))
-    d = np.array([np.median(distance[q]) for q in parts])
-    v = np.array([np.median(y[q]) for q in parts])
-    w = np.sqrt([q.size for q in parts])
-    candidates = d[d <= limit] if near else d[d >= limit]
-    best, best_sse = (candidates[0] if candidates.size else limit), np.inf
-    for knee in candidates:
-        ramp = np.maximum(1.0 / knee - 1.0 / d, 0.0) if near else np.maximum(1.0 / d - 1.0 / knee, 0.0)
-        design = np.column_stack([np.ones(d.size), ramp]) * w[:, None]
-        coef, *_ = np.linalg.lstsq(design, v * w, rcond=None)
-        sse = float(np.sum((design @ coef - v * w) ** 2))
-        if sse < best_sse:
-            best, best_sse = knee, sse
-    return int(np.clip(np.searchsorted(distance, best), start, stop - 1))
+    start, stop = window
+    stride = max(1, (stop - start) // MAX_TEST_SAMPLES)
+    d, v, w = distance[start:stop:stride], y[start:stop:stride], 1.0 / scale[start:stop:stride]
+    lo, hi = candidates
+    grid = np.unique(d[(d >= lo) & (d <= hi)])
+    if grid.size == 0:
+        return int(np.clip(np.searchsorted(distance, lo), start, stop - 1)), np.inf, 0
+    if grid.size > KINK_CANDIDATES:
+        grid = grid[np.linspace(0, grid.size - 1, KINK_CANDIDATES).astype(int)]
+    span = abs(phi(d[-1]) - phi(d[0])) or 1.0
+    m = np.maximum(d[None, :], grid[:, None]) if near else np.minimum(d[None, :], grid[:, None])
+    t = (phi(m) - phi(grid)[:, None]) / span  # shape (knees, samples)
+    powers = [np.ones_like(t)]
+    for _ in range(2 * degree):
+        powers.append(powers[-1] * t)
+    keep = np.ones(d.size, dtype=bool)
+    for _ in range(2):  # normal equations, one small system per knee
+        ww = np.where(keep, w * w, 0.0)
+        moments = np.column_stack([p @ ww for p in powers])
+        gram = np.stack([moments[:, i:i + degree + 1] for i in range(degree + 1)], axis=1)
+        rhs = np.column_stack([p @ (ww * v) for p in powers[:degree + 1]])
+        coef = np.linalg.solve(gram + 1e-12 * np.eye(degree + 1), rhs[..., None])[..., 0]
+        sse = float(ww @ (v * v)) - np.einsum("kt,kt->k", coef, rhs)
+        g = int(np.argmin(sse))
+        best, best_sse = grid[g], float(sse[g])
+        resid = (sum(c * p[g] for c, p in zip(coef[g], powers)) - v) * w
+        keep = np.abs(resid) <= OUTLIER_SIGMAS
+    index = int(np.clip(np.searchsorted(distance, best), start, stop - 1))
+    return index, best_sse / max(1, keep.sum() - degree - 2), int(keep.sum())
+
+
+def _shape(distance, y, scale, rising):
+    """``phi(L)`` in which the falling readings ``y`` are nearly straight: ``1/(L + b)`` with
+    the Sharp form's ``b`` fitted robustly to the samples given, or ``L`` for a rising
+    (linear) sensor."""
+    if rising:
+        return lambda L: L
+    sub = slice(None, None, max(1, distance.size // MAX_TEST_SAMPLES))
+    d, v, s = distance[sub], y[sub], scale[sub]
+    try:
+        a0, c0 = np.polyfit(1.0 / d, v, 1)
+        x = _robust_fit(lambda p: (sharp_voltage(d, *p) - v) / s, [max(a0, 1e-9), 0.0, c0], "2-point",
+                        bounds=([1e-12, -0.99 * d.min(), -np.inf], [np.inf, 10.0 * d.max(), np.inf]))
+        b = float(x[1])
+    except (ValueError, np.linalg.LinAlgError):
+        b = 0.0
+    return lambda L: 1.0 / (L + b)
 
 
 def _vertex(distance: np.ndarray, medians: np.ndarray, bounds: np.ndarray, p: int) -> int:
@@ -344,10 +388,15 @@ def _vertex(distance: np.ndarray, medians: np.ndarray, bounds: np.ndarray, p: in
 def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
     """The valid branch of distance-sorted samples: where the readings fall (or rise) significantly.
 
-    The near end is the peak of the chunk medians (smoothed over five chunks), or, past a
-    flat start, the knee where the readings start to fall; the far end is the knee after
-    the last chunk beyond which they still fall significantly (see :func:`_knee`). For a sensor whose reading rises with
-    distance, "falls" means "rises".
+    The near end is the knee (see :func:`_kink`) where the readings start to fall after the
+    peak of the chunk medians (smoothed over five chunks; the fold-back peak, a flat top or
+    a ranger's dead zone). The far end is the knee into the flat stretch beyond the last
+    chunk from which the readings still fall significantly (one-sided Kendall test at
+    :data:`BRANCH_P_VALUE`), fitted on the windows :data:`FAR_WINDOWS` with the curve
+    straightened by the Sharp form's ``1/(L + b)``: the widest window whose fit is within
+    three standard errors of the narrowest's reduced chi-square wins (a wide window pins
+    the knee better, unless the form stops describing the curve there). For a sensor whose
+    reading rises with distance, "falls" means "rises".
 
     Raises
     ------
@@ -372,20 +421,27 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
             f"the readings do not {'rise' if rising else 'fall'} significantly with distance anywhere "
             f"beyond {distance_m[bounds[p]]:.3f} m: check --distance and --voltage name the right columns")
     peak_index = _vertex(distance_m, m, bounds, p) if p else 0
-    near_index = peak_index
-    # A fold-back branch before the peak: some chunk there lies far (5 standard errors) below it.
-    se = 1.2533 * np.median(local_noise(y, distance_m)) / np.sqrt(max(1.0, n / m.size))
-    rises_before = p > 0 and m[p] - m[:p].min() > 5.0 * se
-    if not rises_before:  # no fold-back: the fall starts at the knee after a flat start (a dead zone), if any
-        near_index = max(peak_index, _knee(distance_m, y, bounds[p], bounds[min(j + 10, m.size)],
-                                           distance_m[bounds[j] - 1], near=True))
+    scale = local_noise(y, distance_m)
+    # The fall starts at the knee after the peak (a flat top, a ranger's dead zone, a
+    # clipped peak), somewhere before the first chunk that makes the fall significant.
+    near_index = _kink(distance_m, y, scale, (peak_index, bounds[min(j + 10, m.size)]),
+                       (distance_m[peak_index], distance_m[bounds[j] - 1]), True,
+                       (lambda L: L) if rising else (lambda L: 1.0 / L), 2)[0]
+    near_index = max(near_index, peak_index)
     k = m.size - 1
     while k > p and not _still_falls(distance_m[bounds[k]:], y[bounds[k]:]):
         k -= 1
     if k == m.size - 1:
         far_index = n - 1
-    else:  # the fall goes on past chunk k: place its end by a hinge fit
-        far_index = _knee(distance_m, y, bounds[max(p, k - KNEE_CHUNKS)], n, distance_m[bounds[k]], near=False)
+    else:  # the fall goes on past chunk k: place its end by a knee fit over the far half
+        d_k, d_near = distance_m[bounds[k]], distance_m[near_index]
+        fits = []
+        for fraction in FAR_WINDOWS:
+            start = min(int(np.searchsorted(distance_m, d_near + fraction * (d_k - d_near))), bounds[k] - 1)
+            phi = _shape(distance_m[start:bounds[k]], y[start:bounds[k]], scale[start:bounds[k]], rising)
+            fits.append(_kink(distance_m, y, scale, (start, n), (d_k, distance_m[-1]), False, phi, 2))
+        floor = fits[-1][1]
+        far_index = next(index for index, chi2, dof in fits if chi2 <= floor + 3.0 * np.sqrt(2.0 / max(dof, 1)))
     far_index = max(far_index, near_index + 1)
     peak = float("nan") if p == 0 else float(distance_m[peak_index])
     near_m, far_m = float(distance_m[near_index]), float(distance_m[far_index])

@@ -292,3 +292,78 @@ def foldback_distance(voltage_v, sensor: SensorCurve) -> np.ndarray:
             t = np.where(v[i + 1] != v[i], (voltage - v[i]) / (v[i + 1] - v[i]), 1.0)
         result = np.where(inside, d[i] + t * (d[i + 1] - d[i]), result)
     return result
+
+
+#: Fine distance bins of :func:`continuous_r` over the table's span.
+CONTINUOUS_BINS = 150
+
+
+class ContinuousR(BinnedR):
+    """The continuous noise fit as a prediction rule: :class:`BinnedR` on fine distance bins.
+
+    ``r_bins`` and ``distance_edges_m`` are in distance order (``rising`` is the sensor's
+    direction, kept for the record); the filter pass picks each step's R from its predicted
+    position exactly as for the per-bin rule. :meth:`r_sequence` gives each reading the R
+    of the fine bin of its own distance.
+    """
+
+    def r_sequence(self, observations: Observations) -> np.ndarray:
+        edges = np.asarray(self.distance_edges_m, dtype=float)
+        r_bins = np.asarray(self.r_bins, dtype=float)
+        distance = np.where(observations.used, observations.distance_m, edges[0])
+        index = np.clip(np.searchsorted(edges, distance, side="right") - 1, 0, r_bins.size - 1)
+        return np.where(observations.used, r_bins[index], np.nan)
+
+    @property
+    def prediction_rule(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(distance edges, R per fine bin)`` in distance order."""
+        if self.by == "reading":
+            return None
+        return np.asarray(self.distance_edges_m, dtype=float), np.asarray(self.r_bins, dtype=float)
+
+
+def continuous_r(sensor: SensorCurve, table: NoiseTable, bins: int = CONTINUOUS_BINS, by: str = "prediction",
+                 name: str = "continuous") -> ContinuousR:
+    """The table's continuous noise fit as a per-prediction R rule (m^2), for the filter pass.
+
+    The table's span (its outer voltage edges carried to distances, as for
+    :meth:`BinnedR.from_table`) is cut into ``bins`` equal distance bins; each bin's R is
+    :math:`(\\sigma(x) / |dV/dL|)^2` at the bin's centre ``L``, with ``x`` the noise-free
+    reading ``V(L)`` (or ``L`` itself for a fit against distance) and ``sigma`` the
+    table's :class:`~ikf.core.noise_table.NoiseFit`.
+
+    Parameters
+    ----------
+    sensor : SensorCurve
+    table : NoiseTable
+        With a ``continuous`` fit (model files of version 2).
+    bins : int
+        Number of fine bins.
+    by : {"prediction", "reading"}
+    name : str
+
+    Returns
+    -------
+    ContinuousR
+        ``r_bins`` shape (bins,), ``distance_edges_m`` shape (bins + 1,), both in distance order.
+
+    Raises
+    ------
+    ModelError
+        If the table has no continuous fit, ``bins`` is below 1, or the table does not
+        match the sensor.
+    """
+    if by not in ("prediction", "reading"):
+        raise ModelError(f"the bin is chosen by 'prediction' or 'reading', not {by!r}")
+    fit = table.continuous
+    if fit is None:
+        raise ModelError("the noise table has no continuous noise fit (a model file of version 1): "
+                         "recalibrate with ikf calibrate, or use the per-bin R rule")
+    if int(bins) != bins or bins < 1:
+        raise ModelError(f"the continuous R rule needs at least 1 fine bin, got {bins!r}")
+    outer = bin_distance_edges(sensor, table)
+    edges = np.linspace(float(outer.min()), float(outer.max()), int(bins) + 1)
+    centre = 0.5 * (edges[1:] + edges[:-1])
+    x = centre if fit.variable == "distance" else sensor.voltage(centre)
+    r_bins = (fit.std(x) / np.abs(sensor.slope(centre))) ** 2
+    return ContinuousR(r_bins, edges, by, name, bool(sensor.rising))
