@@ -22,10 +22,25 @@ from ikf.models.calibration import calibrate
 from ikf.models.sweeps import sweep, sweep_models, true_bin_std
 
 
-def measure(kind: str, index: int, sweeps: int, samples: int) -> dict:
+#: Generator settings beyond each kind's defaults (``--robustness``): noise 20-150 mV (in
+#: the ranger's unit: 2-15 mm), 1 and 3 % spikes, one- and two-sided, 2,000 and 6,000 samples.
+VARIANTS = {
+    "noise 20 mV": {"noise": (0.020, 0.020)},
+    "noise 150 mV": {"noise": (0.150, 0.150)},
+    "spikes 1 %, two-sided": {"spike_fraction": 0.01, "two_sided": True},
+    "spikes 3 %, one-sided": {"spike_fraction": 0.03, "two_sided": False},
+    "2,000 samples": {"samples": 2000},
+    "6,000 samples": {"samples": 6000},
+}
+
+
+def measure(kind: str, index: int, sweeps: int, samples: int, **changes) -> dict:
     ends, rms, worst, covered, forms, seconds, failures = [], [], [], [], {}, [], []
+    samples = changes.pop("samples", samples)
+    if kind == "ultrasonic" and "noise" in changes:  # the ranger's unit is m: 2-15 mm
+        changes["noise"] = tuple(0.1 * x for x in changes["noise"])
     for r in range(sweeps):
-        sw = sweep(kind, np.random.default_rng([2026, index, r]), samples)
+        sw = sweep(kind, np.random.default_rng([2026, index, r]), samples, **changes)
         start = time.perf_counter()
         try:
             found = calibrate(sw.distance_m, sw.reading)
@@ -55,7 +70,12 @@ def main():
     parser.add_argument("--sweeps", type=int, default=40)
     parser.add_argument("--samples", type=int, default=3000)
     parser.add_argument("--kinds", default=",".join(sweep_models()), help="comma-separated sensor kinds")
+    parser.add_argument("--robustness", action="store_true",
+                        help="instead: branch and coverage under each of VARIANTS, one line each")
     args = parser.parse_args()
+    if args.robustness:
+        robustness(args)
+        return
     print(f"{args.sweeps} sweeps of {args.samples:,} samples per kind, calibrate() with defaults")
     for index, kind in enumerate(sweep_models()):
         if kind not in args.kinds.split(","):
@@ -78,6 +98,23 @@ def main():
               f"{low:.3f} (95 % binomial bound at {c.shape[0]} sweeps): {int(np.sum(per_bin < low))}")
         for message in m["failures"][:3]:
             print(f"  failure: {message}")
+
+
+def robustness(args):
+    print(f"{args.sweeps} sweeps per kind and variant, calibrate() with defaults")
+    for index, kind in enumerate(sweep_models()):
+        if kind not in args.kinds.split(","):
+            continue
+        for label, changes in VARIANTS.items():
+            m = measure(kind, index, args.sweeps, args.samples, **dict(changes))
+            e, c = m["ends"], m["covered"]
+            within = np.mean(np.max(np.abs(e), axis=1) <= 5.0) if len(e) else float("nan")
+            coverage = f"{c.mean():.3f}" if c.size else "-"
+            print(f"{kind:13s} {label:22s} failed {len(m['failures']):2d}; both ends within 5 %: "
+                  f"{100 * within:3.0f} %; worst near {np.abs(e[:, 0]).max():4.1f} %, far {np.abs(e[:, 1]).max():4.1f} %; "
+                  f"CI coverage {coverage}", flush=True)
+            for message in m["failures"][:2]:
+                print(f"    failure: {message}")
 
 
 if __name__ == "__main__":

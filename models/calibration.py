@@ -67,8 +67,9 @@ MAX_TEST_SAMPLES = 3000
 #: Most knee distances the branch ends' profile fit tries.
 KINK_CANDIDATES = 100
 #: Where the far end's knee fit starts, as fractions of the way from the near end to the
-#: last significant fall; the widest window whose fit is as good as the narrowest's wins.
-FAR_WINDOWS = (0.0, 0.25, 0.5)
+#: last significant fall; the widest window whose fit near the knee (on the narrowest
+#: window's samples) is as good as the narrowest's wins.
+FAR_WINDOWS = (0.1, 0.3, 0.5, 0.7)
 BINS_BY = ("auto", "width", "count")
 
 
@@ -308,7 +309,8 @@ def _still_falls(distance: np.ndarray, y: np.ndarray) -> bool:
 
 
 def _kink(distance: np.ndarray, y: np.ndarray, scale: np.ndarray, window: tuple[int, int],
-          candidates: tuple[float, float], near: bool, phi, degree: int) -> tuple[int, float, int]:
+          candidates: tuple[float, float], near: bool, phi, degree: int,
+          region_m: float | None = None) -> tuple[int, float, int]:
     """Index of the knee between a flat stretch and a falling one: a profile least-squares fit.
 
     On the samples ``window`` (index range) of distance-sorted readings ``y`` (flipped so
@@ -320,7 +322,8 @@ def _kink(distance: np.ndarray, y: np.ndarray, scale: np.ndarray, window: tuple[
 
     Returns
     -------
-    (index of the knee, reduced chi-square of its fit, samples behind it)
+    (index of the knee, mean squared weighted residual of its fit, samples behind it)
+        The last two over the samples beyond ``region_m`` only, if given.
     """
     start, stop = window
     stride = max(1, (stop - start) // MAX_TEST_SAMPLES)
@@ -350,15 +353,16 @@ def _kink(distance: np.ndarray, y: np.ndarray, scale: np.ndarray, window: tuple[
         resid = (sum(c * p[g] for c, p in zip(coef[g], powers)) - v) * w
         keep = np.abs(resid) <= OUTLIER_SIGMAS
     index = int(np.clip(np.searchsorted(distance, best), start, stop - 1))
+    if region_m is not None:  # the fit judged on the samples beyond region_m only
+        inside = keep & (d >= region_m)
+        return index, float(np.sum(resid[inside] ** 2)) / max(1, inside.sum()), int(inside.sum())
     return index, best_sse / max(1, keep.sum() - degree - 2), int(keep.sum())
 
 
-def _shape(distance, y, scale, rising):
+def _shape(distance, y, scale):
     """``phi(L)`` in which the falling readings ``y`` are nearly straight: ``1/(L + b)`` with
-    the Sharp form's ``b`` fitted robustly to the samples given, or ``L`` for a rising
-    (linear) sensor."""
-    if rising:
-        return lambda L: L
+    the Sharp form's ``b`` fitted robustly to the samples given (a large ``b`` for a line:
+    ``y`` is flipped for a rising sensor, so it always falls)."""
     sub = slice(None, None, max(1, distance.size // MAX_TEST_SAMPLES))
     d, v, s = distance[sub], y[sub], scale[sub]
     try:
@@ -393,9 +397,10 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
     a ranger's dead zone). The far end is the knee into the flat stretch beyond the last
     chunk from which the readings still fall significantly (one-sided Kendall test at
     :data:`BRANCH_P_VALUE`), fitted on the windows :data:`FAR_WINDOWS` with the curve
-    straightened by the Sharp form's ``1/(L + b)``: the widest window whose fit is within
-    three standard errors of the narrowest's reduced chi-square wins (a wide window pins
-    the knee better, unless the form stops describing the curve there). For a sensor whose
+    straightened by the Sharp form's ``1/(L + b)``: the widest window whose mean squared
+    residual on the narrowest window's samples is within three standard errors of the
+    narrowest's wins (a wide window pins the knee better, unless the form stops describing
+    the curve near the knee). For a sensor whose
     reading rises with distance, "falls" means "rises".
 
     Raises
@@ -418,8 +423,9 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
         j += 1
     if j >= m.size:
         raise CalibrationError(
-            f"the readings do not {'rise' if rising else 'fall'} significantly with distance anywhere "
-            f"beyond {distance_m[bounds[p]]:.3f} m: check --distance and --voltage name the right columns")
+            f"the readings do not fall or rise significantly with distance anywhere in "
+            f"{distance_m[bounds[p]]:.3f}-{distance_m[-1]:.3f} m (flat, or noise only): check that --distance and "
+            "--voltage name the right columns and that the sweep covers the sensor's range")
     peak_index = _vertex(distance_m, m, bounds, p) if p else 0
     scale = local_noise(y, distance_m)
     # The fall starts at the knee after the peak (a flat top, a ranger's dead zone, a
@@ -436,12 +442,14 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
     else:  # the fall goes on past chunk k: place its end by a knee fit over the far half
         d_k, d_near = distance_m[bounds[k]], distance_m[near_index]
         fits = []
+        region = distance_m[min(int(np.searchsorted(distance_m, d_near + FAR_WINDOWS[-1] * (d_k - d_near))),
+                                bounds[k] - 1)]
         for fraction in FAR_WINDOWS:
             start = min(int(np.searchsorted(distance_m, d_near + fraction * (d_k - d_near))), bounds[k] - 1)
-            phi = _shape(distance_m[start:bounds[k]], y[start:bounds[k]], scale[start:bounds[k]], rising)
-            fits.append(_kink(distance_m, y, scale, (start, n), (d_k, distance_m[-1]), False, phi, 2))
-        floor = fits[-1][1]
-        far_index = next(index for index, chi2, dof in fits if chi2 <= floor + 3.0 * np.sqrt(2.0 / max(dof, 1)))
+            phi = _shape(distance_m[start:bounds[k]], y[start:bounds[k]], scale[start:bounds[k]])
+            fits.append(_kink(distance_m, y, scale, (start, n), (d_k, distance_m[-1]), False, phi, 2, region))
+        floor = fits[-1][1]  # mean squared residual (local noise stds) near the knee, narrowest window
+        far_index = next(index for index, chi2, count in fits if chi2 <= floor + 3.0 * np.sqrt(2.0 / max(count, 1)))
     far_index = max(far_index, near_index + 1)
     peak = float("nan") if p == 0 else float(distance_m[peak_index])
     near_m, far_m = float(distance_m[near_index]), float(distance_m[far_index])
@@ -684,6 +692,34 @@ def _usable(distance: np.ndarray, reading: np.ndarray):
     return finite & ~bad_sign
 
 
+#: Rows in time order: a reference distance whose row-to-row change (relative to its
+#: spread) exceeds the reading's this many times is a sensor reading, not a reference.
+SWAPPED_ROUGHNESS = 4.0
+
+
+def _roughness(values: np.ndarray) -> float:
+    """Mean row-to-row change over the 10-90 % spread (0 for a constant column)."""
+    spread = float(np.subtract(*np.quantile(values, [0.9, 0.1])))
+    return float(np.mean(np.abs(np.diff(values)))) / spread if spread > 0 else 0.0
+
+
+def _check_not_swapped(distance: np.ndarray, reading: np.ndarray) -> None:
+    """Refuse a distance column that is noisy from row to row while the readings are smooth.
+
+    A rig moves its reference distance smoothly between readings (rows in time order, or
+    sorted by distance), while the sensor's reading carries its noise on every row: when
+    it is the other way round the two columns were given swapped. Rows sorted by the
+    reading, and constant readings, cannot be told apart and pass.
+    """
+    if distance.size < 100:
+        return
+    rough_d, rough_v = _roughness(distance), _roughness(reading)
+    if rough_v > 0 and rough_d > SWAPPED_ROUGHNESS * rough_v:
+        raise CalibrationError(
+            f"the distance column changes from row to row {rough_d / rough_v:.0f}x more than the voltage column (a reference "
+            "distance moves smoothly, a sensor reading is noisy): --distance and --voltage look swapped")
+
+
 def calibrate(
     distance_m,
     voltage_v,
@@ -763,6 +799,7 @@ def calibrate(
     big_readings = bool(typical_v[0] > MAX_PLAUSIBLE_VOLTAGE_V)
     if big_readings and curve in ("sharp", "spline"):
         check_units(None, typical_v, CalibrationError)
+    _check_not_swapped(distance[usable], voltage[usable])
     order = np.argsort(distance[usable], kind="stable")
     distance, voltage = distance[usable][order], voltage[usable][order]
 

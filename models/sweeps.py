@@ -71,8 +71,14 @@ class SweepModel(NamedTuple):
     curve : SensorCurve
         The noise-free reading on the valid branch (and the fold-back below it).
     branch_m : tuple of float
-        The true valid branch ``(near end, far end)``, m: the curve's peak and the floor
-        distance beyond which the reading stays at its value there.
+        The true valid branch ``(near end, far end)``, m: where the noise-free reading
+        starts to fall (the curve's peak, or the end of its flat top: the GP2Y0A710K0F's
+        datasheet curve is flat from 0.5 to 0.6 m; the end of a ranger's dead zone) and the
+        floor distance beyond which it stays at its value there. The far end is where the
+        reading stops falling, whatever the noise: how well a calibration can place it
+        depends on the slope there against the noise (the GP2Y0A21YK's datasheet curve
+        flattens over its last 10 cm to about 0.2 V/m, in 25 mV of noise; the
+        GP2Y0A710K0F's falls 0.15 V/m into its floor at 3 m, in 140 mV).
     sweep_m : tuple of float
         The span the rig drives over, m.
     noise : tuple of float
@@ -186,7 +192,7 @@ class Sweep(NamedTuple):
     model: SweepModel
 
 
-def sweep(kind: str, rng: np.random.Generator, n: int = 3000) -> Sweep:
+def sweep(kind: str, rng: np.random.Generator, n: int = 3000, **changes) -> Sweep:
     """A calibration sweep of sensor ``kind`` (a key of :func:`sweep_models`).
 
     Parameters
@@ -195,6 +201,9 @@ def sweep(kind: str, rng: np.random.Generator, n: int = 3000) -> Sweep:
     rng : numpy.random.Generator
     n : int
         Number of readings.
+    **changes
+        Fields of the kind's :class:`SweepModel` to replace (``noise``, ``spike_fraction``,
+        ``two_sided``, ``step``, ``sweep_m``), to try a calibration beyond the defaults.
 
     Returns
     -------
@@ -203,7 +212,10 @@ def sweep(kind: str, rng: np.random.Generator, n: int = 3000) -> Sweep:
     models = sweep_models()
     if kind not in models:
         raise InputValueError(f"unknown sensor kind {kind!r}; known: {', '.join(models)}")
-    model = models[kind]
+    unknown = set(changes) - {"noise", "spike_fraction", "two_sided", "step", "sweep_m"}
+    if unknown:
+        raise InputValueError(f"sweep() cannot change {', '.join(sorted(unknown))}")
+    model = models[kind]._replace(**changes)
     distance = rig_track(n, model.sweep_m, rng)
     clean = model.clean(distance)
     std = model.noise_std(clean)

@@ -78,7 +78,7 @@ def test_a_sparse_bin_is_named(sensor, table, rng):
      "only 5 of 50 rows have a finite voltage and a distance > 0 m"),
     (np.linspace(-1.0, 0.1, 50), np.linspace(2, 1, 50), r"distance must be > 0 m, got -1\.0 at row 0"),
     (np.linspace(0.2, 1, 5), np.linspace(2, 1, 5), "needs at least 10 samples, got 5"),
-    (np.linspace(0.2, 1, 200), np.full(200, 1.0), "do not fall significantly with distance anywhere"),
+    (np.linspace(0.2, 1, 200), np.full(200, 1.0), "do not fall or rise significantly with distance anywhere"),
 ])
 def test_bad_samples_are_refused(distance, voltage, message):
     with pytest.raises(CalibrationError, match=message):

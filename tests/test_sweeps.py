@@ -147,3 +147,48 @@ def test_row_order_and_nan_cells_do_not_matter():
     assert shuffled.branch.near_m == pytest.approx(found.branch.near_m, rel=0.05)
     assert shuffled.branch.far_m == pytest.approx(found.branch.far_m, rel=0.05)
     np.testing.assert_allclose(shuffled.table.std_v, found.table.std_v, rtol=0.1)
+
+
+def test_generator_settings_beyond_the_defaults():
+    base = sweep("GP2Y0A21YK", np.random.default_rng(8))
+    loud = sweep("GP2Y0A21YK", np.random.default_rng(8), 2000, noise=(0.15, 0.15), two_sided=True,
+                 spike_fraction=0.03)
+    assert loud.distance_m.size == 2000 and np.allclose(loud.std, 0.15)
+    assert abs(loud.spike.mean() - 0.03) < 0.015 and base.model.two_sided is False
+    spikes = loud.reading[loud.spike] - loud.clean[loud.spike]
+    assert (spikes[np.isfinite(spikes)] < 0).any()
+    with pytest.raises(InputValueError, match="cannot change curve"):
+        sweep("GP2Y0A21YK", np.random.default_rng(8), curve=None)
+
+
+@pytest.mark.parametrize("case, message", [
+    ("swapped", r"changes from row to row \d+x more than the voltage column .*look swapped"),
+    ("noise only", r"do not fall or rise significantly with distance anywhere in .*--distance and --voltage"),
+    ("plateau only", r"do not fall or rise significantly .* the sweep covers the sensor's range"),
+    ("too few", r"too few samples \(--min-count 30\): bin \d+ \(.* V\) has \d+ samples.* --bins-by count"),
+])
+def test_deliberately_bad_sweeps_say_what_and_which_option(case, message):
+    sw = sweep("GP2Y0A21YK", np.random.default_rng(12))
+    d, v = sw.distance_m, sw.reading
+    if case == "swapped":
+        d, v = v, d
+    elif case == "noise only":
+        v = np.round(np.random.default_rng(1).normal(1.0, 0.1, d.size) / ADC_STEP_V) * ADC_STEP_V
+    elif case == "plateau only":
+        d, v = d[d > 0.85], v[d > 0.85]
+    else:
+        d, v = d[::8], v[::8]
+    with pytest.raises(CalibrationError, match=message) as info:
+        calibrate(d, v)
+    assert "\n" not in str(info.value)
+
+
+def test_sweeps_without_a_foldback_or_with_a_rising_output_still_calibrate():
+    sw = sweep("GP2Y0A21YK", np.random.default_rng(13))
+    past_peak = sw.distance_m > 0.1
+    found = calibrate(sw.distance_m[past_peak], sw.reading[past_peak])
+    assert np.isnan(found.peak_distance_m) or found.peak_distance_m < 0.11
+    assert found.branch.near_m < 0.11 and abs(found.branch.far_m - 0.8) < 0.1
+    rising = calibrate(sw.distance_m, 3.3 - sw.reading)  # an output that rises with distance
+    assert rising.branch.rising and rising.sensor.rising
+    assert abs(rising.branch.far_m - found.branch.far_m) < 0.05
