@@ -36,7 +36,6 @@ VARIANTS = {
 
 def measure(kind: str, index: int, sweeps: int, samples: int, **changes) -> dict:
     ends, rms, worst, covered, forms, seconds, failures = [], [], [], [], {}, [], []
-    samples = changes.pop("samples", samples)
     if kind == "ultrasonic" and "noise" in changes:  # the ranger's unit is m: 2-15 mm
         changes["noise"] = tuple(0.1 * x for x in changes["noise"])
     for r in range(sweeps):
@@ -106,7 +105,8 @@ def robustness(args):
         if kind not in args.kinds.split(","):
             continue
         for label, changes in VARIANTS.items():
-            m = measure(kind, index, args.sweeps, args.samples, **dict(changes))
+            changes = dict(changes)
+            m = measure(kind, index, args.sweeps, changes.pop("samples", args.samples), **changes)
             e, c = m["ends"], m["covered"]
             within = np.mean(np.max(np.abs(e), axis=1) <= 5.0) if len(e) else float("nan")
             coverage = f"{c.mean():.3f}" if c.size else "-"
