@@ -64,6 +64,9 @@ CHUNKS = 100
 #: Most samples a fit or a test uses (a deterministic stride through the sorted samples beyond).
 MAX_FIT_SAMPLES = 20_000
 MAX_TEST_SAMPLES = 3000
+#: Most evaluations of the Sharp fit that straightens the curve for the far end's knee
+#: fit (only its ``b`` is used, roughly; a line runs ``b`` to its bound slowly).
+SHAPE_EVALUATIONS = 40
 #: Most knee distances the branch ends' profile fit tries.
 KINK_CANDIDATES = 100
 #: Where the far end's knee fit starts, as fractions of the way from the near end to the
@@ -366,11 +369,8 @@ def _shape(distance, y, scale):
     sub = slice(None, None, max(1, distance.size // MAX_TEST_SAMPLES))
     d, v, s = distance[sub], y[sub], scale[sub]
     try:
-        a0, c0 = np.polyfit(1.0 / d, v, 1)
-        x = _robust_fit(lambda p: (sharp_voltage(d, *p) - v) / s, [max(a0, 1e-9), 0.0, c0], "2-point",
-                        bounds=([1e-12, -0.99 * d.min(), -np.inf], [np.inf, 10.0 * d.max(), np.inf]))
-        b = float(x[1])
-    except (ValueError, np.linalg.LinAlgError):
+        b = float(_sharp_parameters(d, v, s, (d.min(), d.max()), max_nfev=SHAPE_EVALUATIONS)[1])
+    except (CalibrationError, ValueError, np.linalg.LinAlgError):
         b = 0.0
     return lambda L: 1.0 / (L + b)
 
@@ -462,11 +462,27 @@ def _stride(size: int) -> slice:
     return slice(None, None, max(1, size // MAX_FIT_SAMPLES))
 
 
-def _robust_fit(residual, x0, jac, bounds=(-np.inf, np.inf)) -> np.ndarray:
+def _robust_fit(residual, x0, jac, bounds=(-np.inf, np.inf), max_nfev=None) -> np.ndarray:
     """Robust least squares: ``soft_l1`` loss on residuals already scaled by the local noise."""
     fit = optimize.least_squares(residual, x0, jac=jac, loss="soft_l1", f_scale=1.0, bounds=bounds,
-                                 x_scale="jac")
+                                 x_scale="jac", max_nfev=max_nfev)
     return fit.x
+
+
+def _sharp_parameters(distance, reading, scale, span, max_nfev=None) -> np.ndarray:
+    """``(a, b, c)`` of the Sharp form ``a/(L+b)+c`` fitted robustly (a > 0, L + b > 0)."""
+    l_min, l_max = span
+    a0, c0 = np.polyfit(1.0 / distance, reading, 1)
+    if not a0 > 0:
+        raise CalibrationError("the readings do not fall with distance: the sharp curve cannot fit them; "
+                               "set --curve linear or spline")
+
+    def jac(p):
+        inverse = 1.0 / (distance + p[1])
+        return np.column_stack([inverse, -p[0] * inverse ** 2, np.ones(distance.size)]) / scale[:, None]
+
+    return _robust_fit(lambda p: (sharp_voltage(distance, *p) - reading) / scale, [a0, 0.0, c0], jac,
+                       bounds=([1e-12, -0.99 * l_min, -np.inf], [np.inf, 10.0 * l_max, np.inf]), max_nfev=max_nfev)
 
 
 def _fit_sharp(distance, reading, scale, span, rising=False):
@@ -474,17 +490,7 @@ def _fit_sharp(distance, reading, scale, span, rising=False):
     if rising:
         raise CalibrationError("the readings rise with distance, which the sharp curve V = a/(L+b)+c "
                                "cannot: set --curve linear (or spline)")
-    l_min, l_max = span
-    a0, c0 = np.polyfit(1.0 / distance, reading, 1)
-    if not a0 > 0:
-        raise CalibrationError("the readings do not fall with distance: the sharp curve cannot fit them; "
-                               "set --curve linear or spline")
-    def jac(p):
-        inverse = 1.0 / (distance + p[1])
-        return np.column_stack([inverse, -p[0] * inverse ** 2, np.ones(distance.size)]) / scale[:, None]
-
-    x = _robust_fit(lambda p: (sharp_voltage(distance, *p) - reading) / scale, [a0, 0.0, c0], jac,
-                    bounds=([1e-12, -0.99 * l_min, -np.inf], [np.inf, 10.0 * l_max, np.inf]))
+    x = _sharp_parameters(distance, reading, scale, span)
     return lambda name, unit: SensorCurve.sharp(*x, span, name=name, unit=unit), \
         lambda d: sharp_voltage(d, *x)
 
