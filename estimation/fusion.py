@@ -310,10 +310,14 @@ def fused_start(log: FusedLog, channels, prepared) -> tuple[np.ndarray, np.ndarr
     return pick(x0), pick(p0), tuple(dict.fromkeys(warnings))
 
 
-def fused_models(channels, kind: str, r_true: dict | None = None, factors=None) -> list[NoiseModel]:
-    """Each sensor's R rule for a fused filter ``kind``: conventional, proposed, oracle or constant."""
+def fused_models(channels, kind: str, r_true: dict | None = None, factors=None,
+                 r_rule: str = "per-bin") -> list[NoiseModel]:
+    """Each sensor's R rule for a fused filter ``kind``: conventional, proposed (by ``r_rule``,
+    see :data:`ikf.estimation.study.R_RULES`), oracle or constant."""
     if kind == "proposed":
-        return [BinnedR.from_table(c.sensor, c.table) for c in channels]
+        from ikf.estimation.study import proposed_model
+
+        return [proposed_model(c.sensor, c.table, r_rule) for c in channels]
     if kind == "conventional":
         return [ConstantR(pooled_r(c.sensor, c.table)) for c in channels]
     if kind == "constant":
@@ -447,7 +451,7 @@ class FusedResult(NamedTuple):
 
 def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = DEFAULT_GATE,
          oracle: bool = False, search: bool = True, error_model: str = "random-walk",
-         drive_lag_s: float = 0.0) -> FusedResult:
+         drive_lag_s: float = 0.0, r_rule: str = "per-bin") -> FusedResult:
     """Fused conventional and proposed filters (and each sensor alone) over a log.
 
     Without ``x0_m`` the start is :func:`fused_start`'s. With a truth the figures include
@@ -471,11 +475,13 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
 
     drift = drift_model(log.sensor_log(channels[0].name), error_model)
     kinds = ["conventional", "proposed"] + (["oracle"] if oracle else [])
-    estimates = {kind: fused_estimate(log, channels, fused_models(channels, kind, log.r_true_m2), q_m2, x0_m, p0_m2,
-                                      gate=gate, name=kind, prepared=prepared, drift=drift) for kind in kinds}
+    estimates = {kind: fused_estimate(log, channels, fused_models(channels, kind, log.r_true_m2, r_rule=r_rule), q_m2,
+                                      x0_m, p0_m2, gate=gate, name=kind, prepared=prepared, drift=drift)
+                 for kind in kinds}
     if len(channels) > 1:
         for i, c in enumerate(channels):
-            estimates[f"alone:{c.name}"] = fused_estimate(log, [c], fused_models([c], "proposed"), q_m2, x0_m,
+            estimates[f"alone:{c.name}"] = fused_estimate(log, [c], fused_models([c], "proposed", r_rule=r_rule),
+                                                          q_m2, x0_m,
                                                           p0_m2, gate=gate, name=f"alone:{c.name}",
                                                           prepared=[prepared[i]], drift=drift)
     filters, best_r = None, None

@@ -25,7 +25,7 @@ from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, FOLDBACK, GATED, NO
 from ikf.estimation.filtering import Acceptance, Drift, FilterResult, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
 from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, bin_r,
-                            branch_readings, observe, pooled_r)
+                            branch_readings, continuous_r, observe, pooled_r)
 from ikf.models.calibration import check_units
 from ikf.models.log import Log
 from ikf.core.noise_table import NoiseTable
@@ -504,13 +504,27 @@ class FilterSpec(NamedTuple):
     r_m2: float | None = None
 
 
+#: The proposed filter's R rules (``ikf run --r-rule``): the paper's step function per voltage
+#: bin, or the calibration's continuous noise fit (on fine distance bins).
+R_RULES = ("per-bin", "continuous")
+
+
+def proposed_model(sensor: SensorCurve, table: NoiseTable, r_rule: str = "per-bin") -> BinnedR:
+    """The proposed filter's noise model by its R rule (:data:`R_RULES`), choosing by the prediction."""
+    if r_rule not in R_RULES:
+        raise ModelError(f"the R rule must be one of {', '.join(R_RULES)}, got {r_rule!r}")
+    return BinnedR.from_table(sensor, table) if r_rule == "per-bin" else continuous_r(sensor, table, name="proposed")
+
+
 def log_filters(sensor: SensorCurve, table: NoiseTable, r_conventional_m2: float,
-                r_source: str) -> dict[str, FilterSpec]:
+                r_source: str, r_rule: str = "per-bin") -> dict[str, FilterSpec]:
     """The filters every log is run through: conventional, proposed, the paper's literal rule."""
+    what = ("R of the voltage bin the filter predicts" if r_rule == "per-bin" else
+            "R of the continuous noise fit at the position the filter predicts")
     return {
         "conventional": FilterSpec(ConstantR(r_conventional_m2),
                                    f"constant R = {r_conventional_m2:.4g} m^2 ({r_source})", r_conventional_m2),
-        "proposed": FilterSpec(BinnedR.from_table(sensor, table), "R of the voltage bin the filter predicts"),
+        "proposed": FilterSpec(proposed_model(sensor, table, r_rule), what),
         "proposed_by_reading": FilterSpec(
             BinnedR.from_table(sensor, table, by="reading", name="proposed_by_reading"),
             "R of the reading's own voltage bin (the paper's literal rule)"),
@@ -846,7 +860,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
            q1: float = DEFAULT_Q1, q0_m2: float | None = None, error_model: str = "random-walk",
-           drive_lag_s: float = 0.0) -> ReplayResult:
+           drive_lag_s: float = 0.0, r_rule: str = "per-bin") -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
@@ -858,7 +872,8 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     (:data:`ERROR_MODELS`); the paper's random walk is the default because it did best on
     the robot scenario's Monte Carlo study (a drive's lag is not a scale error).
     ``drive_lag_s`` (``--drive-lag``) passes a commanded velocity through the drive's
-    first-order lag before dead reckoning (:func:`~ikf.core.odometry.lagged_velocity`).
+    first-order lag before dead reckoning (:func:`~ikf.core.odometry.lagged_velocity`);
+    ``r_rule`` (``--r-rule``) is the proposed filter's R rule (:data:`R_RULES`).
     """
     # A linear ranger's readings are in its own unit (m, cm, counts): only a voltage is checked as one.
     check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" else None, LogError)
@@ -885,7 +900,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     wrong = direction_warning(log, observations)
     if wrong:
         warnings.append(wrong)
-    specs = log_filters(sensor, table, r_conv, r_source)
+    specs = log_filters(sensor, table, r_conv, r_source, r_rule)
     drift = drift_model(log, error_model)
     estimates = {name: estimate(log, observations, spec.model, q, x0_m, p0_m2, gate=gate, branch=branch,
                                 start=start, drift=drift) for name, spec in specs.items()}

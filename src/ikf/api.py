@@ -188,7 +188,7 @@ def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, tr
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
            x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
            q1: float | None = None, tuned: str | PathLike | None = None, error_model: str = "random-walk",
-           drive_lag_s: float | None = None, **columns) -> ReplayResult:
+           drive_lag_s: float | None = None, r_rule: str = "per-bin", **columns) -> ReplayResult:
     """A recorded log through the conventional and proposed filters (``ikf run``).
 
     Parameters
@@ -211,6 +211,9 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     drive_lag_s : float, optional
         ``--drive-lag``: the drive follows the logged velocity with this first-order lag, s
         (default: the tuned fit's, else 0).
+    r_rule : {"per-bin", "continuous"}
+        ``--r-rule``: the proposed filter's R, the paper's per-bin step function or the
+        calibration's continuous noise fit.
 
     Returns
     -------
@@ -228,7 +231,7 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
         raise InputTypeError(f"column names ({', '.join(sorted(columns))}) go with a file, not with a Log")
     m = _model(model)
     options = dict(q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2,
-                   gate=DEFAULT_GATE if gate is None else gate, error_model=error_model)
+                   gate=DEFAULT_GATE if gate is None else gate, error_model=error_model, r_rule=r_rule)
     if tuned is not None:
         fit = read_tuned(tuned, Tuned)
         return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1,
@@ -260,7 +263,7 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
                  x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
                  q_m2: float | None = None, q1: float | None = None, velocity_scale: float = 1.0,
                  check_units: bool = True, search: bool = True, error_model: str = "random-walk", tuned=None,
-                 lags_given=None, drive_lag_s: float | None = None):
+                 lags_given=None, drive_lag_s: float | None = None, r_rule: str = "per-bin"):
     """A log with several range sensors through the fused filters (``ikf run --sensor ...``).
 
     Parameters
@@ -311,7 +314,7 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     q = q_m2 if q_m2 is not None else speed_q(log.v_odo_mps, log.time_s, q0, DEFAULT_Q1 if q1 is None else q1)
     return fusion.fuse(log, channels, q_m2=q, x0_m=x0_m, p0_m2=p0_m2, gate=DEFAULT_GATE if gate is None else gate,
                        search=search, error_model=error_model,
-                       drive_lag_s=tuned_drive_lag if drive_lag_s is None else drive_lag_s)
+                       drive_lag_s=tuned_drive_lag if drive_lag_s is None else drive_lag_s, r_rule=r_rule)
 
 
 def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: float | None = None,

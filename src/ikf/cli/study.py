@@ -247,6 +247,10 @@ def register(subparsers) -> None:
     p.add_argument("--drive-lag", type=nonnegative_float, metavar="S",
                    help="the drive follows the logged (commanded) velocity with a first-order lag of S s "
                         "(default: the --tuned fit's, else 0; `ikf tune` estimates it)")
+    p.add_argument("--r-rule", choices=("per-bin", "continuous"), default="per-bin",
+                   help="the proposed filter's R: the paper's step function per voltage bin (default), or the "
+                        "calibration's continuous noise fit at the predicted position (model files from this "
+                        "version's `ikf calibrate`)")
     p.add_argument("--model", choices=("random-walk", "scale", "bias"), default="random-walk",
                    help="error model: the paper's random walk (default; best on the robot scenario's study), "
                         "or with a drift state estimated alongside: a scale error of the velocity (a commanded "
@@ -422,7 +426,7 @@ def run_command(args) -> int:
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
     options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1,
-                   error_model=args.model, drive_lag_s=args.drive_lag)
+                   error_model=args.model, drive_lag_s=args.drive_lag, r_rule=args.r_rule)
     if args.tuned is not None:  # its own file's errors, before the log's
         from ikf.estimation.tuning import Tuned, read_tuned
 
