@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import os
 import subprocess
 import tempfile
 import uuid
@@ -283,7 +284,7 @@ def build_native_estimator(output: Path, config: dict, sensor, table, fmi: int =
 
     if fmi not in (2, 3):
         raise CosimError(f"the native estimator FMU is built for FMI 2 or 3, not {fmi!r}")
-    with tempfile.TemporaryDirectory(prefix="ikf_native_") as tmp:
+    with tempfile.TemporaryDirectory(prefix=".ikf_native_", dir=output.parent) as tmp:
         root = Path(tmp) / "fmu"
         src = root / "sources"
         src.mkdir(parents=True)
@@ -317,10 +318,12 @@ def _compile_and_pack(root: Path, identifier: str, fmi: int, sources: list[str],
     src = root / "sources"
     binary = root / "binaries" / PLATFORM[fmi] / f"{identifier}.so"
     binary.parent.mkdir(parents=True)
-    command = [cc, *CFLAGS, "-shared", *defines, f"-I{_headers()}", f"-I{src}", *(str(src / f) for f in sources),
-               "-o", str(binary), "-lm"]
+    command = [cc, *CFLAGS, "-pipe", "-shared", *defines, f"-I{_headers()}", f"-I{src}",
+               *(str(src / f) for f in sources), "-o", str(binary), "-lm"]
+    # The compiler's own temporary files go beside the build, never to the system's TMPDIR.
+    environment = {**os.environ, "TMPDIR": str(root)}
     try:
-        subprocess.run(command, check=True, capture_output=True, text=True)
+        subprocess.run(command, check=True, capture_output=True, text=True, env=environment)
     except subprocess.CalledProcessError as exc:
         tail = " | ".join(line for line in exc.stderr.strip().splitlines()[-5:])
         raise CosimError(f"compiling the native {identifier} FMU failed: {tail}") from None
@@ -363,7 +366,7 @@ def build_native_unit(kind: str, output: Path, config: dict, sensor, table) -> P
     from ikf.estimation.codegen import generate_sensor_c
 
     identifier, description, define = UNITS_BUILT[kind]
-    with tempfile.TemporaryDirectory(prefix="ikf_native_") as tmp:
+    with tempfile.TemporaryDirectory(prefix=".ikf_native_", dir=output.parent) as tmp:
         root = Path(tmp) / "fmu"
         src = root / "sources"
         src.mkdir(parents=True)

@@ -592,7 +592,7 @@ def test_cosim_and_report_make_no_file_outside_the_outputs_folder(tmp_path_facto
 #: Per FMU kind: parameters, inputs to set once stepping, and an output that moves with a
 #: step (a noise draw, the state) and so shows whether a refused step left the FMU where it was.
 SEQUENCE_CASES = {
-    "estimator": ({}, {"ir_voltage": 1.0, "v_odo": 0.5}, "x_dr"),
+    "estimator_py": ({}, {"ir_voltage": 1.0, "v_odo": 0.5}, "x_dr"),  # the native one: tests/test_native_fmu.py
     "sensor": ({}, {"distance": 0.8}, "voltage"),
     "odometry": ({}, {"v_true": 0.3}, "v_odo"),
     "rig": ({"mode": 0}, {"drive": 1.0}, "x"),  # driven: it moves from the first step
