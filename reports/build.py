@@ -8,14 +8,15 @@ from __future__ import annotations
 
 from importlib import resources
 
+from ikf.estimation.fusion import DEFAULT_SENSOR_SET
 from ikf.models.defaults import DATASHEET_FILE
-from ikf.reports.content import CALIBRATION_STREAM, ROBOT_RUNS, STEPS, ReportInputs, build_content
+from ikf.reports.content import CALIBRATION_STREAM, FUSED_RUNS, ROBOT_RUNS, STEPS, ReportInputs, build_content
 from ikf.reports.progress import Progress
 from ikf.reports.provenance import (Provenance, canonical_json_sha256, input_file, package_versions,
                                 python_description, report_date)
 
 #: Pages' progress steps: one per section and one for writing the file.
-PAGE_STEPS = 11
+PAGE_STEPS = 12
 
 
 def builtin_curve_path():
@@ -47,6 +48,10 @@ def provenance(inputs: ReportInputs, command: str) -> Provenance:
          f"numpy SeedSequence({inputs.seed}, spawn_key=(i,)).spawn(2), i = 0..{min(inputs.runs, ROBOT_RUNS) - 1}"),
         ("synthetic calibration samples", f"numpy SeedSequence([{inputs.seed}, {CALIBRATION_STREAM:#x}])"),
         ("co-simulation", f"run 0 of root seed {inputs.seed} (the same streams as Monte Carlo run 0)"),
+        ("section 10, calibration sweep of sensor s", f"numpy default_rng([{inputs.seed}, s, 1]), s = 0..{len(DEFAULT_SENSOR_SET) - 1}"),
+        ("section 10, course run i: speed scale; readings of sensor s",
+         f"numpy default_rng([{inputs.seed}, i, 0]); default_rng([{inputs.seed}, i, 2 + s]), "
+         f"i = 0..{min(inputs.runs, FUSED_RUNS) - 1}"),
     )
     digests = (("noise table (NoiseTable.to_dict)", canonical_json_sha256(inputs.table.to_dict())),
                ("sensor curve (SensorCurve.to_dict)", canonical_json_sha256(inputs.sensor.to_dict())))

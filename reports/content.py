@@ -1,4 +1,5 @@
-"""Everything a report shows, computed once: calibration, study, noise levels, robot, replay, gains, co-simulation.
+"""Everything a report shows, computed once: calibration, study, noise levels, robot, replay, gains, co-simulation,
+several sensors in one filter.
 
 :func:`build_content` runs the analyses and returns one immutable
 :class:`ReportContent`; the document only lays it out. Every section is computed or
@@ -43,6 +44,10 @@ FOLDBACK_FRACTION = 0.5
 ROBOT_RUNS = 100
 #: Noise scales of section 5 (the noise table's std times each), with the study's runs each.
 NOISE_SCALES = (1.0, 2.0, 3.0, 4.0)
+#: Monte Carlo runs of the multi-sensor course (section 10): the study's runs, at most this many
+#: (a run is 2,451 steps with four sensors; 20 runs, with the best constant R per sensor
+#: searched on them, cost about 4 s).
+FUSED_RUNS = 20
 #: Filters whose run 0 section 6's figure draws, the last on top (the proposed filter's screening marks the readings).
 ROBOT_TRACE_FILTERS = ("conventional", "proposed_no_gate", "proposed")
 
@@ -178,6 +183,74 @@ class Cosimulation(NamedTuple):
     identities: tuple[tuple[str, str, str, str, str], ...]
 
 
+class FusedTrace(NamedTuple):
+    """Run 0 of the multi-sensor course as a figure draws it: arrays (T,) or (T, S), SI.
+
+    Attributes
+    ----------
+    time_s, truth_m, dead_reckoning_m, estimate_m, sigma_m : ndarray, shape (T,)
+        The fused proposed filter's estimate and its own standard deviation, m.
+    reading_m : ndarray, shape (T, S)
+        Each sensor's readings inverted as acceptance by prediction sees them, m (NaN: none).
+    status : ndarray of int8, shape (T, S)
+        How the fused proposed filter screened each reading.
+    """
+
+    time_s: np.ndarray
+    truth_m: np.ndarray
+    dead_reckoning_m: np.ndarray
+    estimate_m: np.ndarray
+    sigma_m: np.ndarray
+    reading_m: np.ndarray
+    status: np.ndarray
+
+
+class LagFit(NamedTuple):
+    """Section 10's lags: ``tune_fused`` on run 0 of the course, no truth used.
+
+    Attributes
+    ----------
+    fit : ikf.estimation.tuning.TunedFused
+        The lags fitted (``fit="lag"``: the drive's and each sensor's, Q and R at their defaults).
+    true_drive_lag_s : float
+        The simulated drive's lag, s.
+    true_lag_s : dict of str to float
+        Each simulated sensor's lag, s.
+    default, tuned : ikf.estimation.fusion.FusedResult
+        Run 0 replayed as ``ikf run --sensor ...`` does: every lag 0 (no ``--lag``), and
+        with the fit (``--tuned``); both from the default start, no best-constant search.
+    """
+
+    fit: Any
+    true_drive_lag_s: float
+    true_lag_s: dict
+    default: Any
+    tuned: Any
+
+
+class FusedCourse(NamedTuple):
+    """Section 10: the multi-sensor course (``ikf simulate --sensor default``), run 0, gains, lags.
+
+    Attributes
+    ----------
+    result : ikf.estimation.fusion.FusedResult
+        The Monte Carlo study exactly as :func:`ikf.api.simulate_fused` computes it.
+    runs, seed : int
+        Its Monte Carlo runs and root seed.
+    trace : FusedTrace
+    gains : list of ikf.estimation.fusion.SpanGain
+        Steady state per distance span at the study's median Q.
+    lags : LagFit
+    """
+
+    result: Any
+    runs: int
+    seed: int
+    trace: FusedTrace
+    gains: list
+    lags: LagFit
+
+
 class ReportContent(NamedTuple):
     """All the figures and tables of one report, computed."""
 
@@ -189,6 +262,7 @@ class ReportContent(NamedTuple):
     replay: ReplayResult | None
     gains: GainAnalysis
     cosim: Cosimulation
+    fusion: FusedCourse
     provenance: Provenance
 
 
@@ -328,6 +402,67 @@ def cosimulation(inputs: ReportInputs) -> Cosimulation:
     return Cosimulation(result, tuple(identities))
 
 
+def fused_trace(result) -> FusedTrace:
+    """Run 0 of a fused study for a figure (see :class:`FusedTrace`)."""
+    from ikf.estimation.fusion import prepare
+
+    log, fused = result.log, result.estimates["proposed"]
+    run0 = (lambda a: a[..., 0]) if log.v_odo_mps.ndim == 2 else (lambda a: a)
+    readings = np.stack([branch.observations.distance_m for _, branch in prepare(log, result.channels)], axis=1)
+    return FusedTrace(log.time_s, run0(log.x_ref_m), run0(fused.x_dr_m), run0(fused.x_hat_m), run0(fused.sigma_m),
+                      run0(readings), run0(fused.result.status))
+
+
+def run_of(log, run: int):
+    """Run ``run`` of a batch :class:`~ikf.estimation.fusion.FusedLog` as a one-run log (a recorded log's shape)."""
+    from ikf.estimation.fusion import FusedLog
+
+    pick = (lambda d: None if d is None else {k: v[:, run] for k, v in d.items()})
+    return FusedLog(log.time_s, log.v_odo_mps[:, run], pick(log.readings), log.x_ref_m[:, run], pick(log.r_true_m2))
+
+
+def lag_fit(log, channels, sensor_set) -> LagFit:
+    """Section 10's lags: run 0 of ``log`` as a user's log, its lags fitted by ``tune_fused`` (see :class:`LagFit`)."""
+    from ikf.core.kalman import DEFAULT_GATE
+    from ikf.estimation import fusion
+    from ikf.estimation.study import speed_q
+    from ikf.estimation.tuning import tune_fused
+
+    one = run_of(log, 0)
+    plain = tuple(c._replace(lag_s=0.0) for c in channels)  # `ikf run --sensor ...` without --lag
+    x0, p0, _ = fusion.fused_start(one, plain, fusion.prepare(one, plain))  # as `ikf tune` starts
+    fit = tune_fused(one, plain, x0, p0, gate=DEFAULT_GATE, fit="lag")
+    default = fusion.fuse(one, plain, q_m2=speed_q(one.v_odo_mps, one.time_s), search=False)
+    tuned_channels = tuple(c._replace(table=scaled_table(c.table, fit.r_scale[c.name]), lag_s=fit.lag_s[c.name])
+                           for c in plain)
+    tuned = fusion.fuse(one, tuned_channels, q_m2=speed_q(one.v_odo_mps, one.time_s, fit.q0_m2, fit.q1),
+                        search=False, drive_lag_s=fit.drive_lag_s)
+    return LagFit(fit, float(fusion.course_scenario().lag_s), {name: float(lag) for name, _, lag in sensor_set},
+                  default, tuned)
+
+
+def fused_course(inputs: ReportInputs) -> FusedCourse:
+    """Section 10: ``ikf simulate --sensor default`` with the report's seed and at most :data:`FUSED_RUNS` runs.
+
+    The same study as :func:`ikf.api.simulate_fused` (which the report may not import):
+    each sensor of the default set calibrated from its own simulated sweep, the course's
+    runs, the start known (the truth's, prior variance 1e-4 m^2), the oracle and the best constant R
+    per sensor.
+    """
+    from ikf.core.kalman import DEFAULT_GATE
+    from ikf.estimation import fusion
+    from ikf.estimation.study import speed_q
+
+    runs = min(inputs.runs, FUSED_RUNS)
+    sensor_set = fusion.DEFAULT_SENSOR_SET
+    channels = fusion.calibrated_channels(sensor_set, inputs.seed)
+    log = fusion.simulate_course(sensor_set, inputs.seed, runs)
+    result = fusion.fuse(log, channels, q_m2=speed_q(log.v_odo_mps, log.time_s), x0_m=log.x_ref_m[0], p0_m2=1e-4,
+                         gate=DEFAULT_GATE, oracle=True, search=True)
+    return FusedCourse(result, runs, inputs.seed, fused_trace(result), fusion.span_gains(channels, result.q_m2),
+                       lag_fit(log, channels, sensor_set))
+
+
 #: The computing steps, in order, with the label the progress bar shows.
 STEPS: tuple[tuple[str, str], ...] = (
     ("calibration", "synthetic calibration"),
@@ -337,6 +472,7 @@ STEPS: tuple[tuple[str, str], ...] = (
     ("replay", "replay of the log"),
     ("gains", "gain analysis"),
     ("cosim", "co-simulation"),
+    ("fusion", "several sensors in one filter"),
 )
 
 
@@ -367,4 +503,6 @@ def build_content(inputs: ReportInputs, provenance: Provenance,
     gains = gain_analysis(inputs, result)
     tick(STEPS[6][1])
     cosim = cosimulation(inputs)
-    return ReportContent(inputs, calibration, result, levels, robot, replayed, gains, cosim, provenance)
+    tick(f"{STEPS[7][1]} ({min(inputs.runs, FUSED_RUNS)} runs, lags tuned on run 0)")
+    fused = fused_course(inputs)
+    return ReportContent(inputs, calibration, result, levels, robot, replayed, gains, cosim, fused, provenance)

@@ -1,4 +1,4 @@
-"""The report's ten sections laid out on A4 pages: :func:`render` gives the PDF's bytes.
+"""The report's eleven sections laid out on A4 pages: :func:`render` gives the PDF's bytes.
 
 Every number on a page comes from the :class:`~ikf.reports.content.ReportContent` of this
 run; prose around the numbers says where each came from and what the paper leaves open.
@@ -28,7 +28,7 @@ TITLE = "Indirect Kalman filter with range-binned measurement noise"
 SECTIONS = ("1 Summary", "2 Set-up", "3 Sensor characterisation", "4 Simulation (Table 1 analog)",
             "5 The paper's Table 1, explained by noise level", "6 Robot scenario: a realistic simulation",
             "7 Replay of a recorded experiment (Table 2 analog)", "8 Gain analysis per bin",
-            "9 Co-simulation", "10 Provenance")
+            "9 Co-simulation", "10 Several sensors in one filter", "11 Provenance")
 
 
 def render(content: ReportContent, tick: Callable[[str], None] = lambda label: None) -> bytes:
@@ -40,7 +40,7 @@ def render(content: ReportContent, tick: Callable[[str], None] = lambda label: N
                                (simulation, "simulation"), (noise_section, "noise levels"),
                                (robot_section, "robot scenario"), (replay_section, "replay"),
                                (gains_section, "gains"), (cosim_section, "co-simulation"),
-                               (provenance_section, "provenance")):
+                               (fusion_section, "several sensors"), (provenance_section, "provenance")):
             tick(f"pages: {label}")
             section(writer, content)
         tick("writing the PDF")
@@ -121,6 +121,13 @@ def _summary_text(content: ReportContent) -> str:
              f"(section 6, {robot.config.runs} runs) the RMSE is {cm(r_rmse['proposed'], 2)} cm for the proposed "
              f"filter with its gate, {cm(r_rmse['dead_reckoning'], 2)} cm for dead reckoning, "
              f"{cm(r_rmse['conventional'], 2)} cm conventional, {cm(r_rmse['oracle'], 2)} cm oracle.")
+    fused = content.fusion.result.filters
+    alone = min((name for name in fused if name.startswith("alone:")), key=lambda n: fused[n].interval("rmse_m").mean)
+    text += (f" With {len(content.fusion.result.channels)} range sensors in one filter (section 10, "
+             f"{content.fusion.runs} runs of a simulated course) the fused proposed filter's RMSE is "
+             f"{cm(fused['proposed'].interval('rmse_m').mean, 2)} cm, the best sensor alone ({alone[6:]}) "
+             f"{cm(fused[alone].interval('rmse_m').mean, 2)} cm, dead reckoning "
+             f"{cm(fused['dead_reckoning'].interval('rmse_m').mean, 2)} cm.")
     if content.replay is not None and content.replay.filters is not None:
         f = content.replay.filters
         text += (f" The recorded log {content.inputs.log.path} gives an RMSE of {cm(f['conventional'].metrics.rmse_m)} "
@@ -631,7 +638,7 @@ def replay_section(writer: PageWriter, content: ReportContent) -> None:
                  "(one run: no confidence interval); paper: its Table 2, measured on its rig.")
 
 
-# -- 8, 9: gain analysis and co-simulation, laid out by their own modules ----------------
+# -- 8, 9, 10: gain analysis, co-simulation, several sensors, laid out by their own modules ----------------
 def _section_pages(writer: PageWriter, content: ReportContent, index: int, pages: str) -> None:
     writer.section(SECTIONS[index], new_page=True)
     importlib.import_module(f"ikf.reports.{pages}").write(writer, content)
@@ -645,10 +652,14 @@ def cosim_section(writer: PageWriter, content: ReportContent) -> None:
     _section_pages(writer, content, 8, "cosim_pages")
 
 
-# -- 10 provenance ------------------------------------------------------------------------
+def fusion_section(writer: PageWriter, content: ReportContent) -> None:
+    _section_pages(writer, content, 9, "fusion_pages")
+
+
+# -- 11 provenance ------------------------------------------------------------------------
 def provenance_section(writer: PageWriter, content: ReportContent) -> None:
     p = content.provenance
-    writer.section(SECTIONS[9])
+    writer.section(SECTIONS[10])
     writer.paragraph(f"Command: {p.command}")
     writer.paragraph(f"To regenerate these bytes with the same software: {p.regenerate}")
     writer.paragraph(f"Date: {p.date:%Y-%m-%d %H:%M:%S} UTC, from the {p.date_source}. Python: {p.python}.")
