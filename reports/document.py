@@ -123,11 +123,9 @@ def _summary_text(content: ReportContent) -> str:
              f"{cm(r_rmse['conventional'], 2)} cm conventional, {cm(r_rmse['oracle'], 2)} cm oracle.")
     fused = content.fusion.result.filters
     alone = min((name for name in fused if name.startswith("alone:")), key=lambda n: fused[n].interval("rmse_m").mean)
-    text += (f" With {len(content.fusion.result.channels)} range sensors in one filter (section 10, "
-             f"{content.fusion.runs} runs of a simulated course) the fused proposed filter's RMSE is "
-             f"{cm(fused['proposed'].interval('rmse_m').mean, 2)} cm, the best sensor alone ({alone[6:]}) "
-             f"{cm(fused[alone].interval('rmse_m').mean, 2)} cm, dead reckoning "
-             f"{cm(fused['dead_reckoning'].interval('rmse_m').mean, 2)} cm.")
+    text += (f" {len(content.fusion.result.channels)} sensors fused (section 10): RMSE "
+             f"{cm(fused['proposed'].interval('rmse_m').mean, 2)} cm; {alone[6:]} alone "
+             f"{cm(fused[alone].interval('rmse_m').mean, 2)} cm.")
     if content.replay is not None and content.replay.filters is not None:
         f = content.replay.filters
         text += (f" The recorded log {content.inputs.log.path} gives an RMSE of {cm(f['conventional'].metrics.rmse_m)} "

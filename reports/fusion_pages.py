@@ -224,8 +224,10 @@ def _contribution_text(course) -> str:
              + " of the information)" for top, first, last, shares in runs]
     text = "The largest share per span: " + "; ".join(parts) + "."
     if useless:
-        text += (f" {', '.join(useless)} never give{'s' if len(useless) == 1 else ''} as much as 5 % of a span's "
-                 "information: they could be dropped, but need not be, as their noise model down-weights them.")
+        one = len(useless) == 1
+        text += (f" {', '.join(useless)} never give{'s' if one else ''} as much as 5 % of a span's information: "
+                 + ("it could be dropped, but need not be, as its noise model down-weights it." if one else
+                    "they could be dropped, but need not be, as their noise models down-weight them."))
     return text
 
 

@@ -376,3 +376,104 @@ def _report_status(args):
     with contextlib.redirect_stderr(stream):
         status = main(args)
     return status, stream.getvalue()
+
+
+# -- section 10: several sensors in one filter ---------------------------------------------
+def _flat(text: str) -> str:
+    """``text`` with every run of whitespace one space (a paragraph's line breaks are spaces)."""
+    return " ".join(text.split())
+
+
+def _section_text(pages, index: int) -> str:
+    """The pages of section ``index`` (from its heading to the next section's), joined."""
+    start = next(i for i, p in enumerate(pages) if f"{SECTIONS[index]}\n" in p and "Contents" not in p)
+    end = next(i for i, p in enumerate(pages) if i > start and f"{SECTIONS[index + 1]}\n" in p)
+    return "\n".join(pages[start:end])
+
+
+@pytest.fixture(scope="module")
+def fused_study():
+    from ikf import api
+    from ikf.reports.content import FUSED_RUNS
+
+    return api.simulate_fused(runs=min(int(RUNS), FUSED_RUNS), seed=int(SEED))
+
+
+def test_the_fused_section_equals_ikf_simulate_sensor_default(pages, fused_study):
+    from ikf.reports.fusion_pages import filter_label
+
+    text = _section_text(pages, 9)
+    study = fused_study
+    assert f"{study.log.v_odo_mps.shape[1]} Monte Carlo runs" in text
+    rows = _block(text, "The multi-sensor course: error = estimate - truth", "The fused proposed filter reaches")
+    names = ["proposed", "conventional", "best_constant", "oracle", *(f"alone:{c.name}" for c in study.channels),
+             "dead_reckoning"]
+    assert set(names) == set(study.filters)
+    for name in names:
+        s = study.filters[name]
+        cells = [with_interval(s.interval("rmse_m")), with_interval(s.interval("max_abs_error_m"))]
+        if name == "proposed":
+            cells.append("-")
+        else:
+            d = study.paired_difference("rmse_m", "proposed", name)
+            cells.append(with_interval(d, sign=True))
+            cells.append("lower (significant)" if d.high < 0 else "higher (significant)" if d.low > 0
+                         else "not significantly different")
+        assert _row(rows, filter_label(name)) == " ".join([filter_label(name), *cells]), name
+    # Per span: steps, each sensor's share of the information and its rejections (the same runs' counts).
+    spans = study.estimates["proposed"].contributions()["spans"]
+    lines = _block(text, "Which sensor is useful where", "The largest share per span")
+    for span in spans:
+        cells = [f"{100 * span['from_m']:.0f}-{100 * span['to_m']:.0f}", f"{span['steps']:,}"]
+        for c in study.channels:
+            s = span["sensors"][c.name]
+            seen = s["used"] + s["rejected"]
+            cells += ([f"{100 * s['information_share']:.1f}", f"{s['rejected']:,}",
+                       f"({100 * s['rejected'] / seen:.0f}", "%)"] if seen else ["-", "-"])
+        assert " ".join(cells) in lines, cells
+    assert "Run 0 of the multi-sensor course" in text
+
+
+def test_the_fused_gains_equal_span_gains_and_the_closed_form(pages, fused_study):
+    from ikf.estimation import fusion
+
+    text = _section_text(pages, 9)
+    lines = _block(text, "Steady state per distance span", "Lags from the log alone")
+    gains = fusion.span_gains(fused_study.channels, fused_study.q_m2)
+    assert f"{fused_study.q_m2:.3e} m^2 per step" in _flat("\n".join(lines))
+    names = [c.name for c in fused_study.channels]
+    for g in gains:
+        # the random walk's steady state in closed form: P- = (Q + sqrt(Q^2 + 4 Q R)) / 2, K = P- / (P- + R)
+        q, r = fused_study.q_m2, 1.0 / sum(1.0 / v for v in g.r_m2.values() if np.isfinite(v))
+        prior = 0.5 * (q + np.sqrt(q * q + 4 * q * r))
+        gain = prior / (prior + r)
+        assert g.gain == pytest.approx(gain, rel=1e-9)
+        cells = [f"{100 * g.from_m:.0f}-{100 * g.to_m:.0f}", f"{100 * np.sqrt(r):.3f}",
+                 f"{100 * np.sqrt(gain * r):.3f}", f"{gain:.4f}"]
+        cells += [f"{g.sensor_gain[n]:.3g}" if n in g.sensor_gain else "-" for n in names]
+        assert _row(lines, cells[0]) == " ".join(cells), cells
+
+
+def test_the_lag_paragraph_equals_tune_and_replay_through_the_api(pages, fused_study):
+    from ikf import api
+    from ikf.estimation import fusion
+    from ikf.estimation.tuning import tune_fused
+
+    text = _flat(_section_text(pages, 9).split("Lags from the log alone", 1)[1])
+    log = fused_study.log
+    one = fusion.FusedLog(log.time_s, log.v_odo_mps[:, 0], {k: v[:, 0] for k, v in log.readings.items()},
+                          log.x_ref_m[:, 0])
+    sensors = [api.FusedSensor(c.name, c.name, api.SensorModel(c.sensor, c.table)) for c in fused_study.channels]
+    default = api.replay_fused(one, sensors, search=False)  # `ikf run --sensor ...`: no lags, the default start
+    plain = default.channels
+    x0, p0, _ = fusion.fused_start(one, plain, fusion.prepare(one, plain))
+    fit = tune_fused(one, plain, x0, p0, fit="lag")
+    tuned = api.replay_fused(one, sensors, search=False, tuned=fit)
+    true_lag = {name: lag for name, _, lag in fusion.DEFAULT_SENSOR_SET}
+    assert f"finds a drive lag of {fit.drive_lag_s:.2f} s (simulated {fusion.course_scenario().lag_s:g} s)" in text
+    assert f"the sonar's {fit.lag_s['sonar']:.2f} s (simulated {true_lag['sonar']:g} s)" in text
+    assert (f"falls from {100 * default.filters['proposed'].metrics.rmse_m:.2f} cm with every lag 0 to "
+            f"{100 * tuned.filters['proposed'].metrics.rmse_m:.2f} cm with the fitted lags") in text
+    assert (f"conventional {100 * default.filters['conventional'].metrics.rmse_m:.2f} -> "
+            f"{100 * tuned.filters['conventional'].metrics.rmse_m:.2f} cm") in text
+    assert f"from {fit.default_neg_log_likelihood:.0f} to {fit.neg_log_likelihood:.0f}" in text
