@@ -48,7 +48,8 @@ def provenance(inputs: ReportInputs, command: str) -> Provenance:
          f"numpy SeedSequence({inputs.seed}, spawn_key=(i,)).spawn(2), i = 0..{min(inputs.runs, ROBOT_RUNS) - 1}"),
         ("synthetic calibration samples", f"numpy SeedSequence([{inputs.seed}, {CALIBRATION_STREAM:#x}])"),
         ("co-simulation", f"run 0 of root seed {inputs.seed} (the same streams as Monte Carlo run 0)"),
-        ("section 10, calibration sweep of sensor s", f"numpy default_rng([{inputs.seed}, s, 1]), s = 0..{len(DEFAULT_SENSOR_SET) - 1}"),
+        ("section 10, calibration sweep of sensor s",
+         f"numpy default_rng([{inputs.seed}, s, 1]), s = 0..{len(DEFAULT_SENSOR_SET) - 1}"),
         ("section 10, course run i: speed scale; readings of sensor s",
          f"numpy default_rng([{inputs.seed}, i, 0]); default_rng([{inputs.seed}, i, 2 + s]), "
          f"i = 0..{min(inputs.runs, FUSED_RUNS) - 1}"),

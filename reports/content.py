@@ -237,6 +237,8 @@ class FusedCourse(NamedTuple):
         The Monte Carlo study exactly as :func:`ikf.api.simulate_fused` computes it.
     runs, seed : int
         Its Monte Carlo runs and root seed.
+    sensor_set : tuple of (name, kind, lag_s)
+        The simulated sensors (:data:`ikf.estimation.fusion.DEFAULT_SENSOR_SET`).
     trace : FusedTrace
     gains : list of ikf.estimation.fusion.SpanGain
         Steady state per distance span at the study's median Q.
@@ -246,6 +248,7 @@ class FusedCourse(NamedTuple):
     result: Any
     runs: int
     seed: int
+    sensor_set: tuple
     trace: FusedTrace
     gains: list
     lags: LagFit
@@ -459,7 +462,8 @@ def fused_course(inputs: ReportInputs) -> FusedCourse:
     log = fusion.simulate_course(sensor_set, inputs.seed, runs)
     result = fusion.fuse(log, channels, q_m2=speed_q(log.v_odo_mps, log.time_s), x0_m=log.x_ref_m[0], p0_m2=1e-4,
                          gate=DEFAULT_GATE, oracle=True, search=True)
-    return FusedCourse(result, runs, inputs.seed, fused_trace(result), fusion.span_gains(channels, result.q_m2),
+    return FusedCourse(result, runs, inputs.seed, tuple(sensor_set), fused_trace(result),
+                       fusion.span_gains(channels, result.q_m2),
                        lag_fit(log, channels, sensor_set))
 
 

@@ -17,7 +17,7 @@ from ikf.core.kalman import DEFAULT_GATE, FOLDBACK, GATED, OFF_BRANCH, USED
 from ikf.text import cm, with_interval
 from ikf.reports.content import FUSED_RUNS
 from ikf.reports.figures import COLORS, PAD
-from ikf.reports.layout import PageWriter, Rect
+from ikf.reports.layout import Drawer, PageWriter, Rect
 from ikf.reports.tables import TableRows, verdict
 
 #: The fused study's filters in table order: name -> label (each sensor alone follows the oracle).
@@ -55,8 +55,8 @@ def filter_rows(result) -> TableRows:
         else:
             d = result.paired_difference("rmse_m", "proposed", name)
             paired, said = with_interval(d, sign=True), verdict(d)
-        rows.append([filter_label(name), with_interval(s.interval("rmse_m")), with_interval(s.interval("max_abs_error_m")),
-                     paired, said])
+        rows.append([filter_label(name), with_interval(s.interval("rmse_m")),
+                     with_interval(s.interval("max_abs_error_m")), paired, said])
     return TableRows(["filter", "RMSE cm", "max |error| cm", "proposed - this, RMSE cm", "proposed is"], rows)
 
 
@@ -99,20 +99,22 @@ def sensor_rows(course) -> TableRows:
 
     result = course.result
     counts = result.estimates["proposed"].counts()
+    kinds = {name: kind for name, kind, _ in course.sensor_set}
     rows = []
     for c in result.channels:
         lo, hi = c.sensor.distance_span_m
         n = counts[c.name]
-        rows.append([c.name, c.sensor.name.split(" ")[0], f"{100 * lo:.0f}-{100 * hi:.0f}",
+        rows.append([c.name, kinds[c.name], f"{100 * lo:.0f}-{100 * hi:.0f}",
                      f"{course.lags.true_lag_s[c.name]:g}", f"{c.lag_s:g}", cm(math.sqrt(pooled_r(c.sensor, c.table))),
                      cm(math.sqrt(result.best_constant_r_m2[c.name])),
-                     f"{n['used'] / course.runs:,.0f}", f"{sum(n[k] for k in ('gated', 'foldback_resolved', 'off_branch_outliers')) / course.runs:,.0f}",
+                     f"{n['used'] / course.runs:,.0f}",
+                     f"{sum(n[k] for k in ('gated', 'foldback_resolved', 'off_branch_outliers')) / course.runs:,.0f}",
                      "-" if n["mean_nis"] is None else f"{n['mean_nis']:.2f}"])
     return TableRows(["sensor", "kind", "valid cm", "lag s", "lag given s", "pooled sqrt R cm", "best sqrt R cm",
                       "used / run", "rejected / run", "mean NIS"], rows)
 
 
-def course_run(trace, names) -> callable:
+def course_run(trace, names) -> Drawer:
     """Figure: run 0 with every sensor's readings (rejected ones marked), truth, dead reckoning, the fused estimate."""
     time = trace.time_s
     top_cm = 100 * float(np.nanmax(trace.truth_m)) + 40
@@ -120,7 +122,7 @@ def course_run(trace, names) -> callable:
     def draw(fig: Figure, rect: Rect) -> None:
         gs = rect.inset(**dict(PAD, top_in=0.25, bottom_in=LEGEND_IN + 0.42)).gridspec(
             fig, 2, 1, hspace=0.42, height_ratios=[1.6, 1.0])
-        ax, err = fig.add_subplot(gs[0]), fig.add_subplot(gs[1], sharex=None)
+        ax, err = fig.add_subplot(gs[0]), fig.add_subplot(gs[1])
         for s, name in enumerate(names):
             color = SENSOR_COLORS[s % len(SENSOR_COLORS)]
             reading = 100 * trace.reading_m[:, s]
@@ -167,7 +169,8 @@ def _intro(course) -> str:
     result, runs = course.result, course.runs
     log = result.log
     dt = float(log.time_s[1] - log.time_s[0])
-    sensors = ", ".join(f"{c.name} ({c.sensor.name.split(' ')[0]}"
+    kinds = {name: kind for name, kind, _ in course.sensor_set}
+    sensors = ", ".join(f"{c.name} ({kinds[c.name]}"
                         + (f", lagging {course.lags.true_lag_s[c.name]:g} s" if course.lags.true_lag_s[c.name] else "")
                         + ")" for c in result.channels)
     return (f"A robot driven to and from a wall between {100 * float(np.min(log.x_ref_m)):.0f} and "
@@ -194,7 +197,8 @@ def _verdict(course) -> str:
     rmse = {name: f[name].interval("rmse_m").mean for name in f}
     alone = {name: value for name, value in rmse.items() if name.startswith("alone:")}
     best_alone = min(alone, key=alone.get)
-    beaten = [name for name in f if name != "proposed" and result.paired_difference("rmse_m", "proposed", name).high < 0]
+    beaten = [name for name in f
+              if name != "proposed" and result.paired_difference("rmse_m", "proposed", name).high < 0]
     not_beaten = [filter_label(name) for name in f if name != "proposed" and name not in beaten]
     text = (f"The fused proposed filter reaches an RMSE of {with_interval(f['proposed'].interval('rmse_m'))} cm; the "
             f"best single sensor, {best_alone[6:]}, alone {with_interval(f[best_alone].interval('rmse_m'))} cm, dead "
@@ -220,7 +224,8 @@ def _contribution_text(course) -> str:
             runs.append([top, span, span, [shares[top]]])
     useless = [n for n in names if max(span["sensors"][n]["information_share"] for span in spans) < 0.05]
     parts = [f"{top} from {100 * first['from_m']:.0f} to {100 * last['to_m']:.0f} cm ("
-             + (f"{100 * shares[0]:.0f} %" if len(shares) == 1 else f"{100 * min(shares):.0f}-{100 * max(shares):.0f} %")
+             + (f"{100 * shares[0]:.0f} %" if len(shares) == 1
+                else f"{100 * min(shares):.0f}-{100 * max(shares):.0f} %")
              + " of the information)" for top, first, last, shares in runs]
     text = "The largest share per span: " + "; ".join(parts) + "."
     if useless:
@@ -261,7 +266,8 @@ def write(writer: PageWriter, content) -> None:
     writer.paragraph(_intro(course))
     rows = sensor_rows(course)
     writer.table(rows.headers, rows.rows, left_columns=2, caption=
-                 "The sensor set: kind, valid branch of its calibrated curve, simulated lag and the lag the filters are "
+                 "The sensor set: kind, valid branch of its calibrated curve, simulated lag and the lag the filters "
+                 "are "
                  "given; its pooled noise and the searched best constant noise as a standard deviation; and how the "
                  f"fused proposed filter screened its readings (mean per run over {course.runs} runs; rejected: by "
                  "the gate, as fold-back or off the branch). Mean NIS: of the used readings.")
@@ -281,8 +287,9 @@ def write(writer: PageWriter, content) -> None:
     writer.figure(4.8, course_run(course.trace, names),
                   "Run 0 of the multi-sensor course. Top: the true position, dead reckoning of the commanded "
                   "velocity, the fused proposed estimate, and every sensor's readings inverted on its valid branch, "
-                  "coloured by sensor; x: readings the fused filter rejected; faint: readings it did not ask (the predicted "
-                  "position outside that sensor's span, where its inverted reading means nothing). Bottom: estimate - truth with the "
+                  "coloured by sensor; x: readings the fused filter rejected; faint: readings it did not ask (the "
+                  "predicted position outside that sensor's span, where its inverted reading means nothing). Bottom: "
+                  "estimate - truth with the "
                   "filter's own ±2σ band.")
     rows = gain_rows(course.gains, names)
     writer.table(rows.headers, rows.rows,
