@@ -243,17 +243,20 @@ class TunedFused(NamedTuple):
 
 
 def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, x0_m, p0_m2=None,
-              gate: float = DEFAULT_GATE) -> tuple[float, int]:
+              gate: float = DEFAULT_GATE, models=None) -> tuple[float, int]:
     """``-log L`` of a fused log's innovations under the proposed fused filter (see the module).
 
     A reading the gate rejected counts as if it sat on the gate, with the variance it
-    would have had (its R plus the step's posterior variance).
+    would have had (its R plus the step's posterior variance). ``models``: the channels'
+    proposed models, computed once by a caller that evaluates many scales (each bin's R
+    is then multiplied by its sensor's scale, as :func:`scaled_table` would give it).
     """
     from ikf.estimation import fusion
 
-    chans = [c._replace(lag_s=float(lag), table=scaled_table(c.table, float(s)))
-             for c, s, lag in zip(channels, r_scales, lags)]
-    est = fusion.fused_estimate(log, chans, fusion.fused_models(chans, "proposed"),
+    chans = [c._replace(lag_s=float(lag)) for c, lag in zip(channels, lags)]
+    base = fusion.fused_models(chans, "proposed") if models is None else models
+    scaled = [m._replace(r_bins=np.asarray(m.r_bins) * float(f)) for m, f in zip(base, r_scales)]
+    est = fusion.fused_estimate(log, chans, scaled,
                                 speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m, p0_m2, gate=gate,
                                 prepared=prepared)
     res = est.result
@@ -291,9 +294,11 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
 
     low = np.array([np.log(1e-4 * q0_default)] + [-60.0] * (1 + n))  # q0 above 1e-4 of its default
 
+    models = fusion.fused_models(channels, "proposed")
+
     def nll(th, lag):
         q0, q1, *scales = np.exp(np.clip(th, low, 30))
-        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate)[0]
+        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate, models)[0]
 
     def nll_free(sub, lag):
         th = theta.copy()
@@ -306,7 +311,7 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
         for lag in LAG_GRID_S:  # the drive's lag: the dead reckoning changes, the readings do not
             trial_log = fusion.with_drive_lag(original, lag) if lag else original
             q0, q1, *scales = np.exp(np.clip(theta, low, 30))
-            value = fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate)[0]
+            value = fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models)[0]
             if value < best:
                 best, drive_lag, log = value, float(lag), trial_log
         for s in range(n):
@@ -324,7 +329,7 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
                 theta = theta.copy()
                 theta[free] = found.x
     q0, q1, *scales = (float(v) for v in np.exp(np.clip(theta, low, 30)))  # as the objective saw them
-    final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate)
+    final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models)
     names = [c.name for c in channels]
     return TunedFused(q0, q1, dict(zip(names, scales)), dict(zip(names, map(float, lags))), final, default,
                       readings, drive_lag)
