@@ -35,6 +35,9 @@ KINDS = {"estimator": None, "estimator_py": "estimator_slave.py", "sensor": "sen
          "odometry_c": None}
 #: FMI versions each kind can be built for.
 FMI_VERSIONS = {kind: (2, 3) if kind == "estimator" else (2,) for kind in KINDS}
+#: The estimator with several sensors (``sensors=``, a Python FMU): its slave script and build parameters.
+FUSED_SCRIPT = "fused_estimator_slave.py"
+FUSED_PARAMS = {"q_m2", "x0_m", "p0_m2"}
 
 #: Build-time parameters each kind accepts through ``**params``.
 BUILD_PARAMS = {
@@ -51,7 +54,7 @@ _CAPABILITIES = dict(canGetAndSetFMUstate=True, canSerializeFMUstate=True,
                      canHandleVariableCommunicationStepSize=True)
 
 
-def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, **params) -> Path:
+def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, sensors=None, **params) -> Path:
     """Build one FMU.
 
     Parameters
@@ -69,6 +72,11 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
         SHARP GP2Y0A02YK0F and its default noise table.
     fmi : {2, 3}
         FMI version (3 only for the native estimator).
+    sensors : sequence of SensorChannel, optional
+        The estimator (``estimator`` or ``estimator_py``) with several sensors, a Python FMU
+        (:mod:`ikf.cosim.fused_estimator_slave`, FMI 2.0): each ``(name, sensor, table,
+        lag_s)``, its input named ``NAME_voltage``; replaces ``sensor`` and ``table``. Build
+        parameters ``q_m2``, ``x0_m``, ``p0_m2``.
     **params
         Build-time defaults: estimator ``q_m2`` (default: the odometry model's error
         growth on the paper's scenario), ``r_m2`` (default: the pooled R of the table),
@@ -87,10 +95,18 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
     """
     if kind not in KINDS:
         raise CosimError(f"unknown FMU kind {kind!r}; choose one of {', '.join(KINDS)}")
-    unknown = sorted(set(params) - BUILD_PARAMS[kind])
+    if sensors is not None:
+        if kind not in ("estimator", "estimator_py") or sensor is not None or table is not None:
+            raise CosimError("several sensors (sensors=) go with the estimator FMU alone, without sensor= and table=")
+        if fmi != 2:
+            raise CosimError(f"the estimator FMU with several sensors is built for FMI 2, not {fmi!r}")
+        accepted = FUSED_PARAMS
+    else:
+        accepted = BUILD_PARAMS[kind]
+    unknown = sorted(set(params) - accepted)
     if unknown:
         raise CosimError(f"the {kind} FMU has no build parameter {', '.join(map(repr, unknown))}; "
-                         f"it accepts {', '.join(sorted(BUILD_PARAMS[kind])) or 'none'}")
+                         f"it accepts {', '.join(sorted(accepted)) or 'none'}")
     output = Path(output_path)
     if output.suffix != ".fmu":
         raise CosimError(f"{output}: an FMU file name must end in .fmu")
@@ -100,6 +116,10 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
         raise CosimError(f"the {kind} FMU is built for FMI {' or '.join(map(str, FMI_VERSIONS[kind]))}, not {fmi!r}")
     if kind == "cart_c":
         return _build_native_cart(output)
+    if sensors is not None:
+        from ikf.cosim.fused_estimator import fused_config
+
+        return _build_python(kind, output, fused_config(sensors, params), FUSED_SCRIPT)
     config = _config(kind, sensor, table, params)
     if kind == "estimator":
         from ikf.core.noise_table import NoiseTable
@@ -143,12 +163,12 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
     return config
 
 
-def _build_python(kind: str, output: Path, config: dict) -> Path:
+def _build_python(kind: str, output: Path, config: dict, script: str | None = None) -> Path:
     from pythonfmu import FmuBuilder
 
     with tempfile.TemporaryDirectory(prefix=".ikf_fmu_", dir=output.parent) as tmp:
         stage = Path(tmp)
-        bundle = stage_bundle(HERE / KINDS[kind], stage)
+        bundle = stage_bundle(HERE / (script or KINDS[kind]), stage)
         # A GUID that is a digest of what the FMU carries: the same build, the same GUID.
         digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
         digest.update(bundle.digest.encode())

@@ -25,6 +25,7 @@ from ikf.estimation.metrics import Interval, Metrics, compute_metrics, mean_inte
 from ikf.models.log import Log
 
 from ikf.core.checks import check_scalar
+from ikf.core.delay import delayed
 from ikf.core.errors import InputValueError, LogError, ModelError
 from ikf.core.kalman import (
     DEFAULT_GATE,
@@ -139,19 +140,6 @@ def with_drive_lag(log: FusedLog, drive_lag_s: float) -> FusedLog:
 
     return FusedLog(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag_s), log.readings, log.x_ref_m,
                     log.r_true_m2)
-
-
-def delayed(time_s: np.ndarray, values: np.ndarray, lag_s: float) -> np.ndarray:
-    """``values`` (shape (T,) or (T, B)) at ``t - lag_s``, linearly interpolated; held at the first sample."""
-    if lag_s == 0.0:
-        return values
-    t = np.asarray(time_s, dtype=float)
-    back = t - lag_s
-    index = np.clip(np.searchsorted(t, back, side="right") - 1, 0, t.size - 2)
-    w = np.clip((back - t[index]) / (t[index + 1] - t[index]), 0.0, 1.0)
-    if values.ndim == 2:
-        w = w[:, None]
-    return (1.0 - w) * values[index] + w * values[index + 1]
 
 
 class FusedEstimate(NamedTuple):
