@@ -408,11 +408,26 @@ def gain_table(model: SensorModel | str | None = None, *, q_m2: float | None = N
 
 
 def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None = None, *, fmi: int = 2,
-              **params) -> Path:
+              sensors=None, **params) -> Path:
     """Build an FMU (``ikf fmu build``): ``estimator`` (native C; FMI 2 or, ``fmi=3``, FMI 3),
-    ``estimator_py``, ``sensor``, ``odometry``, ``rig``, ``cart_c``, ``sensor_c`` or ``odometry_c``."""
+    ``estimator_py``, ``sensor``, ``odometry``, ``rig``, ``cart_c``, ``sensor_c`` or ``odometry_c``.
+
+    ``sensors``: the estimator with several sensors (``ikf fmu build estimator --sensor
+    NAME=MODEL.json ...``, a Python FMU, FMI 2), a sequence of ``(name, model)`` or ``(name,
+    model, lag_s)`` (``model`` a SensorModel, a model file path or None for the built-in
+    one); it replaces ``model``. Its FMU has an input ``NAME_voltage`` per sensor.
+    """
     from ikf.cosim.build import build_fmu as build
 
+    if sensors is not None:
+        from ikf.core.errors import InputValueError
+        from ikf.estimation import fusion
+
+        if model is not None:
+            raise InputValueError("give either one model or several sensors, not both")
+        channels = fusion.check_channels(
+            fusion.SensorChannel(name, *_model(m)[:2], float(lag[0]) if lag else 0.0) for name, m, *lag in sensors)
+        return build(kind, path, sensors=channels, fmi=fmi, **params)
     m = _model(model)
     return build(kind, path, sensor=m.sensor, table=m.table, fmi=fmi, **params)
 

@@ -6,8 +6,10 @@ import math
 import sys
 from pathlib import Path
 
+from ikf.cli.fusion import lag_spec, sensor_spec
 from ikf.cli.study import (add_max_hours_option, add_model_option, finite_float, fmu_seed_int, load_model,
                             notice, positive_float)
+from ikf.core.errors import InputValueError
 from ikf.text import cm, table
 
 FMU_KINDS = ("estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c", "sensor_c", "odometry_c")
@@ -29,6 +31,11 @@ def register(subparsers) -> None:
     b.add_argument("--fmi", type=int, choices=(2, 3), default=2,
                    help="FMI version (default 2; 3 for the native estimator only)")
     add_model_option(b)
+    b.add_argument("--sensor", action="append", type=sensor_spec, metavar="NAME=MODEL.json",
+                   help="estimator only: a sensor of a fused estimator (repeatable; MODEL from `ikf calibrate`), "
+                        "its input named NAME_voltage; replaces --table")
+    b.add_argument("--lag", action="append", type=lag_spec, default=[], metavar="NAME=S",
+                   help="the sensor NAME reads the position S seconds ago (the FMU's NAME.lag; default 0)")
     b.add_argument("-o", "--output", metavar="FILE.fmu", help="where to write it (default KIND.fmu)")
     b.set_defaults(handler=fmu_build_command)
     # Bound now: `p` is the cosim parser by the time a handler runs.
@@ -66,18 +73,47 @@ def fmu_build_command(args) -> int:
     from fmpy.validation import validate_fmu
 
     output = args.output or f"{args.kind}.fmu"
-    check_outputs({"-o": output}, [args.table])
-    model = load_model(args.table)
-    if args.fmi != 2 and args.kind != "estimator":
-        print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator is built for FMI 3.0; "
-              f"{args.kind} is FMI 2.0 only", file=sys.stderr)
-        return 2
-    path = api.build_fmu(args.kind, output, model, fmi=args.fmi)
+    if args.sensor:
+        if args.fmi != 2:
+            print(f"ikf fmu build: error: --fmi {args.fmi}: the estimator with several sensors is a Python FMU, "
+                  "FMI 2.0 only", file=sys.stderr)
+            return 2
+        path = _build_fused(args, output)
+    else:
+        if args.lag:
+            raise InputValueError("--lag goes with --sensor NAME=MODEL.json")
+        check_outputs({"-o": output}, [args.table])
+        model = load_model(args.table)
+        if args.fmi != 2 and args.kind != "estimator":
+            print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator is built for FMI 3.0; "
+                  f"{args.kind} is FMI 2.0 only", file=sys.stderr)
+            return 2
+        path = api.build_fmu(args.kind, output, model, fmi=args.fmi)
     identity = fmu_identity(path)
     problems = validate_fmu(str(path))
     print(f"wrote {path}: {identity['model_name']} (FMI {identity['fmi_version']} co-simulation, "
           f"guid {identity['guid']}); fmpy validate: {'ok' if not problems else '; '.join(problems)}")
     return 0 if not problems else 2
+
+
+def _build_fused(args, output: str):
+    """``ikf fmu build estimator --sensor NAME=MODEL.json ... [--lag NAME=S]``."""
+    from ikf import api
+    from ikf.cli.fusion import lags
+    from ikf.io import check_outputs
+
+    if args.kind not in ("estimator", "estimator_py"):
+        raise InputValueError(f"--sensor builds the estimator FMU with several sensors, not the {args.kind} FMU")
+    if args.table is not None:
+        raise InputValueError("--sensor replaces --table: give every sensor as --sensor NAME=MODEL.json")
+    names = [name for name, _ in args.sensor]
+    given = lags(args, names)
+    check_outputs({"-o": output}, [model for _, model in args.sensor])
+    models = {}
+    for name, model in args.sensor:  # read each file once, with a one-line error naming it
+        models[model] = models.get(model) or load_model(model)
+    return api.build_fmu(args.kind, output, sensors=[(name, models[model], given.get(name, 0.0))
+                                                     for name, model in args.sensor])
 
 
 def cosim_command(args) -> int:
