@@ -96,6 +96,7 @@ class _Sensor:
         return branch.observations, float(branch.near_distance_m[0]), bool(branch.dropped[0]), lo, hi
 
 
+@fs.follows_calling_sequence
 class IkfFusedEstimator(Fmi2Slave):
     author = "ikf developers"
     description = ("Indirect (error-state) Kalman filter fusing several range sensors with odometry, "
@@ -105,7 +106,6 @@ class IkfFusedEstimator(Fmi2Slave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         config = fs.read_config(self)
-        fs.enter_state(self, fs.INSTANTIATED, 0.0)  # fmi2SetupExperiment may set another start
         self._sensors = tuple(_Sensor(spec) for spec in config["sensors"])
         n = len(self._sensors)
         # Parameters (start values from the build).
@@ -275,19 +275,9 @@ class IkfFusedEstimator(Fmi2Slave):
         status, r, gain, innovation, _, _ = cycle[3][s]
         return {"status": status, "R": r, "K": gain, "innovation": innovation}[suffix]
 
-    # -- FMI calling sequence ----------------------------------------------------------------
-    def setup_experiment(self, start_time, stop_time, tolerance):
-        fs.enter_state(self, fs.INSTANTIATED, start_time)
-
-    def enter_initialization_mode(self):
-        fs.enter_state(self, fs.INITIALISATION)
-
+    # -- FMI calling sequence (checked: fs.follows_calling_sequence) ------------------------
     def exit_initialization_mode(self):
-        fs.enter_state(self, fs.STEPPING)
         fs.guarded_exit_init(self, self._start)
-
-    def terminate(self):
-        fs.enter_state(self, fs.TERMINATED)
 
     def _start(self):
         n = len(self._sensors)
