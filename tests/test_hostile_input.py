@@ -531,7 +531,7 @@ def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(pap
     child = subprocess.Popen([sys.executable, "-m", "ikf", "cosim", tmp_path / "long.toml", "-o",
                               tmp_path / "out" / "out.csv"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             env=dict(os.environ, TMPDIR=str(tmp_path / "tmp")))
+                             env=dict(os.environ, TMPDIR=str(tmp_path / "tmp"), PYTHONFAULTHANDLER="1"))
     try:
         for _ in range(600):  # rows are being written: the run is under way
             if any(p.name.startswith(".out.csv.") and p.stat().st_size > 0 for p in (tmp_path / "out").iterdir()):
@@ -541,7 +541,12 @@ def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(pap
         unpacked = [p for p in (tmp_path / "out").glob(".ikf_quick_*/.ikf_cosim_*/*")]
         assert sorted(p.name for p in unpacked) == ["conventional", "odometry", "proposed", "rig", "sensor"]
         child.send_signal(signal.SIGINT)
-        out, err = child.communicate(timeout=60)
+        try:
+            out, err = child.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # say where it hangs: faulthandler dumps every thread on SIGABRT
+            child.send_signal(signal.SIGABRT)
+            _, err = child.communicate(timeout=30)
+            pytest.fail(f"the co-simulation did not stop within 60 s of Ctrl-C; where it was:\n{err[-4000:]}")
     finally:
         child.kill()
     assert child.returncode == 130, err
