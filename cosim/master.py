@@ -465,8 +465,10 @@ class _Interrupts:
 
     def __enter__(self):
         self.pending, self.previous = False, None
-        if threading.current_thread() is threading.main_thread() \
-                and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        # Any Python-level handler is replaced for the run (and restored after); an ignored
+        # SIGINT (a background job's) stays ignored.
+        current = signal.getsignal(signal.SIGINT)
+        if threading.current_thread() is threading.main_thread() and current is not signal.SIG_IGN:
             self.previous = signal.signal(signal.SIGINT, self._note)
         return self
 

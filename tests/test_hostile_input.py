@@ -531,7 +531,9 @@ def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(pap
     child = subprocess.Popen([sys.executable, "-m", "ikf", "cosim", tmp_path / "long.toml", "-o",
                               tmp_path / "out" / "out.csv"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             env=dict(os.environ, TMPDIR=str(tmp_path / "tmp"), PYTHONFAULTHANDLER="1"))
+                             env=dict(os.environ, TMPDIR=str(tmp_path / "tmp"), PYTHONFAULTHANDLER="1"),
+                             # as from a terminal: Ctrl-C not ignored, whatever this test process inherited
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         for _ in range(600):  # rows are being written: the run is under way
             if any(p.name.startswith(".out.csv.") and p.stat().st_size > 0 for p in (tmp_path / "out").iterdir()):
