@@ -551,12 +551,7 @@ def simulate_course(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20
         raise ModelError(f"runs must be at least 1, got {runs}")
     time, command = scenario.command()
     dt = scenario.dt_s
-    alpha = dt / (scenario.lag_s + dt)
-    lagged = np.empty(time.size)
-    state = 0.0
-    for k in range(time.size):  # first-order lag of the drive
-        lagged[k] = state
-        state += alpha * (command[k] - state)
+    lagged = scenario.response(command)
     known = sweep_models()
     x = np.empty((time.size, runs))
     for b in range(runs):
@@ -569,14 +564,7 @@ def simulate_course(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20
         values = np.empty_like(x)
         for b in range(runs):
             rng = np.random.default_rng([seed, first + b, 2 + i])
-            clean = model.clean(seen[:, b])
-            std = model.noise_std(clean)
-            v = clean + std * rng.standard_normal(time.size)
-            spike = rng.random(time.size) < model.spike_fraction
-            size = std[spike] * (6.0 + 4.0 * np.abs(rng.standard_t(1.5, spike.sum())))
-            v[spike] += np.where(rng.random(spike.sum()) < 0.5, -1.0, 1.0) * size if model.two_sided else size
-            v = np.round(np.clip(v, 0.0, 5.0 if model.step != 0.001 else 4.0) / model.step) * model.step
-            values[:, b] = np.where(rng.random(time.size) < COURSE_DROPOUT, np.nan, v)
+            values[:, b] = model.read(model.clean(seen[:, b]), rng, COURSE_DROPOUT)[0]
         readings[name] = values
         lo, hi = model.branch_m
         with np.errstate(divide="ignore"):

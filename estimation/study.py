@@ -321,12 +321,7 @@ def simulate_robot(scenario: RobotScenario, sensor: SensorCurve, table: NoiseTab
     time, command = scenario.command()
     n = time.size
     dt = scenario.dt_s
-    alpha = dt / (scenario.lag_s + dt)
-    lagged = np.empty(n)
-    state = 0.0
-    for k in range(n):  # first-order lag of the drive
-        lagged[k] = state
-        state += alpha * (command[k] - state)
+    lagged = scenario.response(command)
     x = np.empty((n, runs))
     voltage = np.empty((n, runs))
     low, high = scenario.scale_range

@@ -104,6 +104,31 @@ class SweepModel(NamedTuple):
         """Noise-free reading at ``distance_m``: the curve, flat beyond the floor distance."""
         return self.curve.voltage(np.minimum(np.asarray(distance_m, dtype=float), self.branch_m[1]))
 
+    def read(self, clean, rng: np.random.Generator, dropout: float):
+        """What the sensor reports for noise-free readings ``clean`` (shape (n,)): its noise,
+        heavy-tailed spikes, the rails, quantisation and a share ``dropout`` of missing (NaN)
+        readings, drawn from ``rng`` in that order.
+
+        Returns
+        -------
+        reading, std : ndarray, shape (n,)
+            The readings, and the true noise std of each (before quantisation).
+        spike : ndarray of bool, shape (n,)
+        """
+        n = clean.size
+        std = self.noise_std(clean)
+        reading = clean + std * rng.standard_normal(n)
+        spike = rng.random(n) < self.spike_fraction
+        # Heavy-tailed spike sizes: 6 noise stds and up, with a Student-t (1.5 dof) tail.
+        size = std[spike] * (6.0 + 4.0 * np.abs(rng.standard_t(1.5, spike.sum())))
+        sign = np.where(rng.random(spike.sum()) < 0.5, -1.0, 1.0) if self.two_sided else 1.0
+        reading[spike] += sign * size
+        # The ADC clips at its rails; the ranger reports 0 to 4 m.
+        reading = np.clip(reading, 0.0, 5.0 if self.step == ADC_STEP_V else 4.0)
+        reading = np.round(reading / self.step) * self.step
+        reading[rng.random(n) < dropout] = np.nan
+        return reading, std, spike
+
     def noise_std(self, clean) -> np.ndarray:
         """True noise std at each noise-free reading (linear between the branch ends)."""
         near, far = self.noise
@@ -218,17 +243,7 @@ def sweep(kind: str, rng: np.random.Generator, n: int = 3000, **changes) -> Swee
     model = models[kind]._replace(**changes)
     distance = rig_track(n, model.sweep_m, rng)
     clean = model.clean(distance)
-    std = model.noise_std(clean)
-    reading = clean + std * rng.standard_normal(n)
-    spike = rng.random(n) < model.spike_fraction
-    # Heavy-tailed spike sizes: 6 noise stds and up, with a Student-t (1.5 dof) tail.
-    size = std[spike] * (6.0 + 4.0 * np.abs(rng.standard_t(1.5, spike.sum())))
-    sign = np.where(rng.random(spike.sum()) < 0.5, -1.0, 1.0) if model.two_sided else 1.0
-    reading[spike] += sign * size
-    # The ADC clips at its rails; the ranger reports 0 to 4 m.
-    reading = np.clip(reading, 0.0, 5.0 if model.step == ADC_STEP_V else 4.0)
-    reading = np.round(reading / model.step) * model.step
-    reading[rng.random(n) < DROPOUT_FRACTION] = np.nan
+    reading, std, spike = model.read(clean, rng, DROPOUT_FRACTION)
     return Sweep(distance, reading, clean, std, spike, model)
 
 

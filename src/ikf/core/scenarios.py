@@ -170,3 +170,14 @@ class RobotScenario:
             parts += [np.sign(b - a) * profile, np.zeros(round(self.rest_s / dt))]
         command = np.concatenate(parts)
         return np.arange(command.size) * dt, command
+
+    def response(self, command) -> np.ndarray:
+        """The drive's velocity (m/s) for the command, shape (T,): a first-order lag of ``lag_s``
+        (backward Euler), the robot at rest before the first step."""
+        alpha = self.dt_s / (self.lag_s + self.dt_s)
+        lagged = np.empty(len(command))
+        state = 0.0
+        for k in range(lagged.size):
+            lagged[k] = state
+            state += alpha * (command[k] - state)
+        return lagged
