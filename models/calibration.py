@@ -21,9 +21,11 @@ flattens into its noise, and heavy-tailed spikes. With defaults only, the fit
 4. bins the samples by their noise-free reading over the branch's span (equal width, or
    equal count), rejects spikes beyond :data:`OUTLIER_SIGMAS` robust standard deviations
    (iterated, with the truncation's consistency factor), and reports per bin the mean
-   reading, standard deviation with a chi-square confidence interval, variance, count and
-   spike fraction; then fits a smooth std against the reading (distance for a linear
-   sensor).
+   reading, standard deviation (the sum of squares divided by the degrees of freedom left
+   after the bin's quadratic trend and the curve's own share, :func:`curve_dof`) with
+   Bonett's kurtosis-adjusted confidence interval (valid for non-normal samples), variance,
+   count and spike fraction; then fits a smooth std against the reading (distance for a
+   linear sensor).
 """
 
 from __future__ import annotations
@@ -74,6 +76,18 @@ KINK_CANDIDATES = 100
 #: window's samples) is as good as the narrowest's wins.
 FAR_WINDOWS = (0.1, 0.3, 0.5, 0.7)
 BINS_BY = ("auto", "width", "count")
+#: The readings' lowest (highest) value is a rail where the converter saturates if at least
+#: this share of the rows, and at least 10, read exactly it, :data:`RAIL_RATIO` times as many
+#: as read any of the ten values next to it.
+RAIL_SHARE = 0.005
+RAIL_RATIO = 5.0
+#: Stretches of distance (of the :data:`CHUNKS` equal-count chunks) with more than
+#: RAIL_CORE_SHARE of their readings at a rail are saturated, and so are the chunks next to
+#: them with more than RAIL_CHUNK_SHARE: the readings there that are not at the rail are
+#: censored too (their mean biased, their spread too small). A spike clipped at a rail
+#: elsewhere cuts nothing.
+RAIL_CORE_SHARE = 0.1
+RAIL_CHUNK_SHARE = 0.01
 
 
 class Branch(NamedTuple):
@@ -161,6 +175,10 @@ class CalibrationResult(NamedTuple):
     bins_by : str
         ``"width"`` or ``"count"`` (or ``"given"`` for explicit edges or vmin/vmax).
     samples : CalibrationSamples
+    rails : tuple of float
+        ``(low, high)`` reading at which the converter saturated, NaN for none (:func:`saturation`).
+    samples_at_rail : int
+        Samples reading exactly a rail (counted in ``samples_off_branch``).
     """
 
     sensor: SensorCurve
@@ -175,6 +193,8 @@ class CalibrationResult(NamedTuple):
     samples_off_branch: int
     bins_by: str
     samples: CalibrationSamples
+    rails: tuple = (float("nan"), float("nan"))
+    samples_at_rail: int = 0
 
     @property
     def peak_distance_m(self) -> float:
@@ -204,7 +224,8 @@ class CalibrationResult(NamedTuple):
             "spike_fraction": self.spike_fraction.tolist(),
             "samples": {"total": self.samples_total, "dropped_not_finite": self.samples_not_finite,
                         "used": self.samples_used, "rejected_as_spikes": self.outliers_rejected,
-                        "off_branch": self.samples_off_branch},
+                        "off_branch": self.samples_off_branch, "at_rail": self.samples_at_rail},
+            "rails": [None if np.isnan(r) else r for r in self.rails],
             # kept for files of version 1
             "samples_used": self.samples_used, "outliers_rejected": self.outliers_rejected,
             "samples_off_branch": self.samples_off_branch,
@@ -223,38 +244,52 @@ class CalibrationResult(NamedTuple):
         return pandas.DataFrame(columns)
 
 
-def std_confidence_interval(std, count, confidence: float = 0.95, fitted: int = 1, kurtosis=None) -> np.ndarray:
-    """Chi-square confidence interval on a Gaussian sample standard deviation.
+def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurtosis=None) -> np.ndarray:
+    """Confidence interval on a sample standard deviation, Gaussian or not.
+
+    With ``nu = count - fitted`` degrees of freedom: for Gaussian samples (``kurtosis``
+    not given) the exact chi-square interval
 
     .. math::
-        \\left[ s\\sqrt{\\frac{\\nu}{\\chi^2_{1-\\alpha/2,\\,\\nu}}},\\;
-               s\\sqrt{\\frac{\\nu}{\\chi^2_{\\alpha/2,\\,\\nu}}} \\right], \\quad \\nu = n - \\text{fitted}
+        \\left[ s\\sqrt{\\nu / \\chi^2_{1-\\alpha/2,\\,\\nu}},\\;
+               s\\sqrt{\\nu / \\chi^2_{\\alpha/2,\\,\\nu}} \\right];
+
+    given each bin's sample ``kurtosis``, Bonett's (2006) interval, valid for non-normal
+    samples (a bin's mixture of noise levels, quantisation, what is left of the spikes):
+    ``ln(c s^2) +- z se`` with ``se = c sqrt((kurtosis - (n - 3)/n) / (n - 1))``,
+    ``c = n / (n - z)``, ``n = nu + 1``, ``z`` the normal quantile (D. G. Bonett,
+    Computational Statistics & Data Analysis 50 (2006) 775-782).
 
     Parameters
     ----------
     std : array_like, shape (n_bins,)
     count : array_like, shape (n_bins,), each > ``fitted``
     confidence : float
-    fitted : int
-        Parameters fitted to the samples before the std (1: their mean; 3: a quadratic).
+    fitted : float or array_like, shape (n_bins,)
+        Degrees of freedom taken before the std (1: the mean; 3 plus the curve's share: a
+        quadratic trend about a curve fitted to the same samples).
     kurtosis : array_like, shape (n_bins,), optional
-        Sample kurtosis of each bin's residuals. Heavier tails than a Gaussian's (3) make a
-        sample variance vary more, ``var(ln s^2) ~ (kurtosis - 1) / n``: the interval then
-        uses the chi-square with ``2 (n - 1) / (kurtosis - 1)`` degrees of freedom (never
-        more than the Gaussian's).
+        Sample kurtosis (3 for a Gaussian) of each bin's residuals.
 
     Returns
     -------
     ndarray, shape (n_bins, 2)
+        Always containing ``std``.
     """
     std = np.asarray(std, dtype=float)
-    dof = np.asarray(count, dtype=float) - fitted
-    if kurtosis is not None:
-        excess = np.maximum(np.asarray(kurtosis, dtype=float) - 1.0, 2.0)
-        dof = np.minimum(dof, 2.0 * (np.asarray(count, dtype=float) - 1.0) / excess)
+    dof = np.maximum(np.asarray(count, dtype=float) - np.asarray(fitted, dtype=float), 1.0)
     alpha = 1.0 - confidence
-    low = std * np.sqrt(dof / stats.chi2.ppf(1.0 - alpha / 2.0, dof))
-    high = std * np.sqrt(dof / stats.chi2.ppf(alpha / 2.0, dof))
+    if kurtosis is None:
+        low = std * np.sqrt(dof / stats.chi2.ppf(1.0 - alpha / 2.0, dof))
+        high = std * np.sqrt(dof / stats.chi2.ppf(alpha / 2.0, dof))
+        return np.column_stack([low, high])
+    z = stats.norm.ppf(1.0 - alpha / 2.0)
+    n = dof + 1.0
+    c = n / np.maximum(n - z, 1.0)
+    se = c * np.sqrt(np.maximum(np.asarray(kurtosis, dtype=float) - (n - 3.0) / n, 1.0 / n) / (n - 1.0))
+    centre = 0.5 * np.log(c)
+    low = std * np.exp(np.minimum(centre - 0.5 * z * se, 0.0))
+    high = std * np.exp(np.maximum(centre + 0.5 * z * se, 0.0))
     return np.column_stack([low, high])
 
 
@@ -277,6 +312,71 @@ def check_units(distance_m, voltage_v, error=CalibrationError) -> None:
 
 
 # -- noise scale and the branch ----------------------------------------------------------
+class Saturation(NamedTuple):
+    """Where distance-sorted readings saturate at a rail (:func:`saturation`).
+
+    Attributes
+    ----------
+    keep : ndarray of bool, shape (n,)
+        Samples on the stretch of distance free of the rails.
+    rails : tuple of float
+        ``(low, high)`` rail value, NaN for none.
+    at_rail : int
+        Samples reading exactly a rail.
+    """
+
+    keep: np.ndarray
+    rails: tuple
+    at_rail: int
+
+
+def _rail(reading: np.ndarray, low: bool) -> float:
+    """The lowest (``low``) or highest reading if it is a rail (see :data:`RAIL_SHARE`), else NaN
+    (also for fewer than three distinct readings: a constant is no rail, it is no signal)."""
+    values, counts = np.unique(reading, return_counts=True)
+    count, neighbours = (counts[0], counts[1:11]) if low else (counts[-1], counts[-11:-1])
+    if values.size < 3 or count < max(10, RAIL_SHARE * reading.size) or count < RAIL_RATIO * neighbours.max():
+        return float("nan")
+    return float(values[0] if low else values[-1])
+
+
+def saturation(distance: np.ndarray, reading: np.ndarray) -> Saturation:
+    """The stretch of distance-sorted readings that no rail censors.
+
+    A real rig's converter saturates: beyond some distance a Sharp ranger's output falls
+    below the ADC's lowest code, or a ranger reports its maximum. Readings at a rail say
+    only "beyond"; the others near it are censored. The stretch kept is the run of chunks
+    with at most :data:`RAIL_CORE_SHARE` of their readings at a rail around the chunk whose
+    median lies farthest from the rails, less the chunks at its saturated ends with more
+    than :data:`RAIL_CHUNK_SHARE`.
+    """
+    n = reading.size
+    rails = (_rail(reading, True), _rail(reading, False))
+    at = np.isin(reading, [r for r in rails if np.isfinite(r)])
+    if not at.any():
+        return Saturation(np.ones(n, dtype=bool), rails, 0)
+    bounds = np.linspace(0, n, max(2, min(CHUNKS, n // 10)) + 1).astype(int)
+    share = np.array([at[a:b].mean() for a, b in zip(bounds[:-1], bounds[1:])])
+    medians = np.array([np.median(reading[a:b]) for a, b in zip(bounds[:-1], bounds[1:])])
+    room = np.min([np.abs(medians - r) for r in rails if np.isfinite(r)], axis=0)
+    # Saturated stretches: chunks mostly at a rail; spikes clipped at a rail are scattered.
+    free = share <= RAIL_CORE_SHARE
+    centre = int(np.argmax(np.where(free, room, -np.inf)))
+    first = last = centre
+    while first > 0 and free[first - 1]:
+        first -= 1
+    while last < free.size - 1 and free[last + 1]:
+        last += 1
+    # Next to a saturated stretch, the censored readings: chunks still touching the rail.
+    while first < centre and first > 0 and share[first] > RAIL_CHUNK_SHARE:
+        first += 1
+    while last > centre and last < free.size - 1 and share[last] > RAIL_CHUNK_SHARE:
+        last -= 1
+    keep = np.zeros(n, dtype=bool)
+    keep[bounds[first]:bounds[last + 1]] = True
+    return Saturation(keep & ~at, rails, int(at.sum()))
+
+
 def local_noise(reading: np.ndarray, distance: np.ndarray, chunks: int = CHUNKS) -> np.ndarray:
     """Robust noise std (reading's unit) near each sample of distance-sorted readings.
 
@@ -349,7 +449,7 @@ def _kink(distance: np.ndarray, y: np.ndarray, scale: np.ndarray, window: tuple[
         moments = np.column_stack([p @ ww for p in powers])
         gram = np.stack([moments[:, i:i + degree + 1] for i in range(degree + 1)], axis=1)
         rhs = np.column_stack([p @ (ww * v) for p in powers[:degree + 1]])
-        coef = np.linalg.solve(gram + 1e-12 * np.eye(degree + 1), rhs[..., None])[..., 0]
+        coef = (np.linalg.pinv(gram) @ rhs[..., None])[..., 0]  # singular where spikes or a rail leave too few samples
         sse = float(ww @ (v * v)) - np.einsum("kt,kt->k", coef, rhs)
         g = int(np.argmin(sse))
         best, best_sse = grid[g], float(sse[g])
@@ -462,6 +562,16 @@ def _stride(size: int) -> slice:
     return slice(None, None, max(1, size // MAX_FIT_SAMPLES))
 
 
+class Fitted(NamedTuple):
+    """A fitted curve form: ``build(name, unit) -> SensorCurve``, ``predict(distance) -> reading``
+    and ``jacobian(distance) -> ndarray (n, p)``, the reading's derivative with respect to the
+    form's free parameters at the solution (for the degrees of freedom the fit takes)."""
+
+    build: object
+    predict: object
+    jacobian: object
+
+
 def _robust_fit(residual, x0, jac, bounds=(-np.inf, np.inf), max_nfev=None) -> np.ndarray:
     """Robust least squares: ``soft_l1`` loss on residuals already scaled by the local noise."""
     fit = optimize.least_squares(residual, x0, jac=jac, loss="soft_l1", f_scale=1.0, bounds=bounds,
@@ -491,8 +601,13 @@ def _fit_sharp(distance, reading, scale, span, rising=False):
         raise CalibrationError("the readings rise with distance, which the sharp curve V = a/(L+b)+c "
                                "cannot: set --curve linear (or spline)")
     x = _sharp_parameters(distance, reading, scale, span)
-    return lambda name, unit: SensorCurve.sharp(*x, span, name=name, unit=unit), \
-        lambda d: sharp_voltage(d, *x)
+
+    def jacobian(d):
+        inverse = 1.0 / (np.asarray(d, dtype=float) + x[1])
+        return np.column_stack([inverse, -x[0] * inverse ** 2, np.ones(inverse.size)])
+
+    return Fitted(lambda name, unit: SensorCurve.sharp(*x, span, name=name, unit=unit),
+                  lambda d: sharp_voltage(d, *x), jacobian)
 
 
 def _fit_linear(distance, reading, scale, span, rising=False):
@@ -502,8 +617,9 @@ def _fit_linear(distance, reading, scale, span, rising=False):
     x = _robust_fit(lambda p: (linear_reading(distance, *p) - reading) / scale, [g0, o0], lambda p: design)
     if x[0] == 0:
         raise CalibrationError("the readings do not change with distance: a line cannot describe them")
-    return lambda name, unit: SensorCurve.linear(*x, span, name=name, unit=unit), \
-        lambda d: linear_reading(d, *x)
+    return Fitted(lambda name, unit: SensorCurve.linear(*x, span, name=name, unit=unit),
+                  lambda d: linear_reading(d, *x),
+                  lambda d: np.column_stack([np.asarray(d, dtype=float), np.ones(np.size(d))]))
 
 
 def spline_knots(distance: np.ndarray, span) -> np.ndarray:
@@ -585,15 +701,22 @@ def _fit_spline(distance, reading, scale, span, rising=False):
                                         for a, b in zip(breaks[:-1], breaks[1:])]))
     knot_dense = np.sort(1.0 / u_knots)
     knot_v = spline(1.0 / knot_dense)
-    return lambda name, unit: SensorCurve(knot_dense, knot_v, name=name, unit=unit), \
-        lambda d: spline(np.clip(1.0 / np.asarray(d, dtype=float), breaks[0], breaks[-1]))
+    # The free directions at the solution: the first coefficient and the increments off their bound.
+    free = np.r_[True, x[1:] > lower[1:] + 1e-9 * (np.abs(x[1:]).max() + floor)]
+
+    def jacobian(d):
+        u_d = np.clip(1.0 / np.asarray(d, dtype=float), breaks[0], breaks[-1])
+        return BSpline.design_matrix(u_d, t, 3) @ cumulative[:, free]
+
+    return Fitted(lambda name, unit: SensorCurve(knot_dense, knot_v, name=name, unit=unit),
+                  lambda d: spline(np.clip(1.0 / np.asarray(d, dtype=float), breaks[0], breaks[-1])), jacobian)
 
 
 _FITTERS = {"sharp": _fit_sharp, "linear": _fit_linear, "spline": _fit_spline}
 
 
-def _fit(form, distance, reading, scale, span, rising):
-    """``(build(name, unit) -> SensorCurve, predict(distance) -> reading)`` of a fitted form."""
+def _fit(form, distance, reading, scale, span, rising) -> Fitted:
+    """Fit curve ``form`` (one of :data:`_FITTERS`) to the branch's samples."""
     return _FITTERS[form](distance, reading, scale, span, rising)
 
 
@@ -614,7 +737,7 @@ def choose_curve(distance, reading, scale, span, rising) -> CurveChoice:
         try:
             for k in range(CV_FOLDS):
                 train = fold != k
-                _, predict = _fit(form, d[train], r[train], s[train], span, rising)
+                predict = _fit(form, d[train], r[train], s[train], span, rising).predict
                 held_out.append((predict(d[~train]) - r[~train]) / s[~train])
         except (CalibrationError, SensorModelError, ValueError, np.linalg.LinAlgError):
             continue
@@ -637,13 +760,15 @@ def _truncation_factor(k: float) -> float:
     return 1.0 - 2.0 * k * stats.norm.pdf(k) / inside
 
 
-def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_SIGMAS):
+def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_SIGMAS, curve_dof: float = 0.0):
     """Spike-robust std of a bin's residuals about the curve.
 
     About a quadratic in distance fitted to the bin's residuals (what is left of the
     curve's misfit inside one bin is taken out, at the cost of :data:`TREND_PARAMETERS`
     degrees of freedom), iterated ``k``-sigma clipping made consistent for a Gaussian (the clipped
-    variance divided by the truncated normal's).
+    variance divided by the truncated normal's). ``curve_dof`` is what the curve, fitted to
+    the same samples, took from this bin beyond the quadratic (:func:`curve_dof`): the sum
+    of squares is divided by ``count - TREND_PARAMETERS - curve_dof``.
 
     Returns
     -------
@@ -667,10 +792,19 @@ def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_S
         inlier = new
         coef, *_ = np.linalg.lstsq(design[inlier], residual[inlier], rcond=None)
         centre = design @ coef
-        scale = float(np.sqrt(np.sum((residual[inlier] - centre[inlier]) ** 2) / (inlier.sum() - TREND_PARAMETERS) / factor))
+        dof = max(inlier.sum() - TREND_PARAMETERS - curve_dof, 1.0)
+        scale = float(np.sqrt(np.sum((residual[inlier] - centre[inlier]) ** 2) / dof / factor))
     z = residual[inlier] - centre[inlier]
     kurtosis = float(np.mean(z ** 4) / np.mean(z ** 2) ** 2) if np.any(z) else 3.0
     return scale, inlier, kurtosis
+
+
+def bin_kurtosis(kurtosis: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """The kurtosis each bin's confidence interval uses: the count-weighted mean over the
+    bins (the noise's shape is the sensor's; one bin's own estimate from ~100 samples is
+    off by +-0.5), or the bin's own where it is larger (heavier tails there)."""
+    pooled = float(np.sum(kurtosis * count) / max(np.sum(count), 1))
+    return np.maximum(kurtosis, pooled)
 
 
 def fit_continuous_std(x: np.ndarray, std: np.ndarray, count: np.ndarray, variable: str) -> NoiseFit:
@@ -809,7 +943,13 @@ def calibrate(
     order = np.argsort(distance[usable], kind="stable")
     distance, voltage = distance[usable][order], voltage[usable][order]
 
-    keep = np.ones(distance.size, dtype=bool)
+    saturated = saturation(distance, voltage)
+    if saturated.keep.sum() < 30:
+        rail = ", ".join(f"{r:g}" for r in saturated.rails if np.isfinite(r))
+        raise CalibrationError(f"{saturated.at_rail} of {distance.size} readings sit at the converter's rail ({rail}) and "
+                               f"only {int(saturated.keep.sum())} lie on a stretch free of it: check that --voltage "
+                               "names the sensor's column and that the sensor saw the target")
+    keep = saturated.keep.copy()
     if min_distance is not None:
         keep &= distance >= check_scalar("min_distance", min_distance, positive=True, error=CalibrationError)
     if max_distance is not None:
@@ -834,7 +974,9 @@ def calibrate(
     else:
         choice = CurveChoice(curve, f"asked for with --curve {curve}", {})
     sub = _stride(d_b.size)
-    build, predict = _fit(choice.form, d_b[sub], v_b[sub], s_b[sub], span, branch.rising)
+    fitted = _fit(choice.form, d_b[sub], v_b[sub], s_b[sub], span, branch.rising)
+    build, predict = fitted.build, fitted.predict
+    leverage = curve_leverage(fitted, d_b[sub], s_b[sub], sub.step)
     misfit = float(np.sqrt(np.mean(np.clip((predict(d_b) - v_b) / s_b, -OUTLIER_SIGMAS, OUTLIER_SIGMAS) ** 2)))
     if curve != "auto" and misfit > MAX_MISFIT:
         raise CalibrationError(
@@ -871,7 +1013,7 @@ def calibrate(
     edges = check_array("bin edges", edges_v, ndim=1, min_size=2, increasing=True, error=CalibrationError)
     x_of = distance if choice.form == "linear" else clean
     if bins_by in ("auto", "width"):
-        stats_ = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count)
+        stats_ = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage)
         if not stats_.problems:
             bins_by = "width"
         elif bins_by == "width":
@@ -880,7 +1022,7 @@ def calibrate(
         edges = equal_count_edges(clean[on_branch], bins, low, high)
         bins_by = "count"
     if bins_by in ("count", "given"):
-        stats_ = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count)
+        stats_ = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage)
         if stats_.problems:
             _too_few(stats_, edges, min_count, sensor, unit)
     d_lo, d_hi = sensor.distance_span_m
@@ -889,8 +1031,10 @@ def calibrate(
                                     "distance" if choice.form == "linear" else "reading")
     table = NoiseTable(
         edges_v=edges, mean_v=stats_.mean_v, std_v=stats_.std_v, count=count,
-        std_ci_v=std_confidence_interval(stats_.std_v, count, confidence, fitted=TREND_PARAMETERS,
-                                        kurtosis=stats_.kurtosis), confidence=confidence,
+        std_ci_v=std_confidence_interval(stats_.std_v, count, confidence,
+                                        fitted=TREND_PARAMETERS + stats_.curve_dof,
+                                        kurtosis=bin_kurtosis(stats_.kurtosis, count)),
+        confidence=confidence,
         source=source, distance_span_m=(d_lo, d_hi), continuous=continuous,
     )
     in_bins = stats_.bin_index >= 0
@@ -898,7 +1042,8 @@ def calibrate(
     rejected = int(stats_.spike.sum())
     samples = CalibrationSamples(distance, voltage, in_bins, stats_.spike)
     return CalibrationResult(sensor, table, branch, choice, stats_.spike_fraction, int(np.size(distance_m)),
-                             not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples)
+                             not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples,
+                             saturated.rails, saturated.at_rail)
 
 
 def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) -> np.ndarray:
@@ -926,7 +1071,8 @@ class BinStatistics(NamedTuple):
     ``problems`` lists the bins with too few samples (empty when all are usable);
     ``bin_index`` (shape (n,)) is each sample's bin or -1, ``spike`` (shape (n,)) marks the
     rejected samples; ``centre_x`` is the mean noise-free reading (distance for a linear
-    sensor) of each bin's inliers, ``kurtosis`` that of their detrended residuals.
+    sensor) of each bin's inliers, ``kurtosis`` that of their detrended residuals and
+    ``curve_dof`` the degrees of freedom the fitted curve took from each bin (:func:`curve_dof`).
     """
 
     mean_v: np.ndarray
@@ -935,23 +1081,77 @@ class BinStatistics(NamedTuple):
     spike_fraction: np.ndarray
     centre_x: np.ndarray
     kurtosis: np.ndarray
+    curve_dof: np.ndarray
     bin_index: np.ndarray
     spike: np.ndarray
     problems: list
 
 
-def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count) -> BinStatistics:
-    """Noise statistics of the branch's samples binned by their noise-free reading."""
+class CurveLeverage(NamedTuple):
+    """What a fitted curve knows of its own degrees of freedom (for :func:`curve_dof`).
+
+    Attributes
+    ----------
+    jacobian : callable
+        ``jacobian(distance) -> ndarray (n, p)`` at the solution.
+    covariance : ndarray, shape (p, p)
+        ``(J^T W J)^-1`` over the fitted samples, ``W`` the inverse squared local noise.
+    stride : int
+        The fit used every ``stride``-th sample of the branch.
+    """
+
+    jacobian: object
+    covariance: np.ndarray
+    stride: int
+
+
+def curve_leverage(fitted: Fitted, distance: np.ndarray, scale: np.ndarray, stride: int) -> CurveLeverage:
+    """The :class:`CurveLeverage` of ``fitted`` on its samples ``distance`` (local noise ``scale``)."""
+    jac = fitted.jacobian(distance) / scale[:, None]
+    return CurveLeverage(fitted.jacobian, np.linalg.pinv(jac.T @ jac), int(stride))
+
+
+def curve_dof(leverage: CurveLeverage | None, distance: np.ndarray, scale: np.ndarray) -> float:
+    """Degrees of freedom a curve fitted to the same samples takes from one bin's residuals,
+    beyond the bin's own quadratic trend.
+
+    The residual of a least-squares fit is short of the noise by the fit's leverage: in a
+    bin ``B``, ``E sum r^2 = sigma^2 (n_B - 3) - tr(Q G Q^T)``, ``Q`` the curve's Jacobian
+    on ``B`` less its projection on the bin's quadratic in distance and ``G`` the fit's
+    parameter covariance (:class:`CurveLeverage`); this returns ``tr(Q G Q^T) / sigma^2``
+    (a few parameters of a spline whose knots lie inside the bin; about 0 for the Sharp
+    form or a line, which a quadratic follows across one bin).
+    """
+    if leverage is None or distance.size <= TREND_PARAMETERS:
+        return 0.0
+    x = distance - distance.mean()
+    x = x / (np.abs(x).max() or 1.0)
+    design = np.column_stack([np.ones(x.size), x, x * x])
+    jac = leverage.jacobian(distance)
+    q = jac - design @ np.linalg.lstsq(design, jac, rcond=None)[0]
+    return float(np.einsum("ij,jk,ik->", q, leverage.covariance, q) / np.mean(scale ** 2) / leverage.stride)
+
+
+def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, scale=None,
+                   leverage: CurveLeverage | None = None) -> BinStatistics:
+    """Noise statistics of the branch's samples binned by their noise-free reading.
+
+    ``scale`` (shape (n,)) is the local noise and ``leverage`` the curve's (both optional:
+    without them no degrees of freedom are charged to the curve).
+    """
     n_bins = edges.size - 1
     bin_index = np.where(on_branch, bin_of(edges, clean), -1)
     residual = reading - clean
     mean_v, std_v, centre_x = np.full(n_bins, np.nan), np.full(n_bins, np.nan), np.full(n_bins, np.nan)
     count, spikes, kurtosis = np.zeros(n_bins, dtype=np.int64), np.zeros(n_bins), np.full(n_bins, 3.0)
+    lost = np.zeros(n_bins)
     spike = np.zeros(distance.size, dtype=bool)
     problems = []
     for b in range(n_bins):
         members = np.flatnonzero(bin_index == b)
-        std_b, inlier, kurtosis[b] = clipped_std(residual[members], distance[members])
+        if scale is not None:
+            lost[b] = curve_dof(leverage, distance[members], scale[members])
+        std_b, inlier, kurtosis[b] = clipped_std(residual[members], distance[members], curve_dof=lost[b])
         spike[members[~inlier]] = True
         count[b] = int(inlier.sum())
         spikes[b] = (members.size - count[b]) / members.size if members.size else 0.0
@@ -960,7 +1160,7 @@ def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count) 
             continue
         used = members[inlier]
         mean_v[b], std_v[b], centre_x[b] = reading[used].mean(), std_b, x_of[used].mean()
-    return BinStatistics(mean_v, std_v, count, spikes, centre_x, kurtosis, bin_index, spike, problems)
+    return BinStatistics(mean_v, std_v, count, spikes, centre_x, kurtosis, lost, bin_index, spike, problems)
 
 
 def _too_few(found: BinStatistics, edges, min_count, sensor: SensorCurve, unit: str):

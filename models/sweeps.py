@@ -89,6 +89,10 @@ class SweepModel(NamedTuple):
         Spikes in both directions (else upwards only).
     step : float
         Quantisation step of the reading (the ADC's 4.9 mV, or the ranger's resolution).
+    floor : float
+        Lowest reading the converter reports: readings below it read it (0 by default, the
+        ADC's lowest code; raised, the far end saturates there, as with a rig whose ADC
+        reference or offset puts the sensor's floor below code 0).
     """
 
     name: str
@@ -99,6 +103,7 @@ class SweepModel(NamedTuple):
     spike_fraction: float
     two_sided: bool
     step: float = ADC_STEP_V
+    floor: float = 0.0
 
     def clean(self, distance_m) -> np.ndarray:
         """Noise-free reading at ``distance_m``: the curve, flat beyond the floor distance."""
@@ -124,7 +129,7 @@ class SweepModel(NamedTuple):
         sign = np.where(rng.random(spike.sum()) < 0.5, -1.0, 1.0) if self.two_sided else 1.0
         reading[spike] += sign * size
         # The ADC clips at its rails; the ranger reports 0 to 4 m.
-        reading = np.clip(reading, 0.0, 5.0 if self.step == ADC_STEP_V else 4.0)
+        reading = np.clip(reading, self.floor, 5.0 if self.step == ADC_STEP_V else 4.0)
         reading = np.round(reading / self.step) * self.step
         reading[rng.random(n) < dropout] = np.nan
         return reading, std, spike
@@ -170,12 +175,17 @@ def sweep_models() -> dict[str, SweepModel]:
     }
 
 
-def rig_track(n: int, span_m: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+#: One-way passes over the span of a sweep by default (1.5 round trips).
+PASSES = 3.0
+
+
+def rig_track(n: int, span_m: tuple[float, float], rng: np.random.Generator,
+              passes: float = PASSES) -> np.ndarray:
     """Reference distances (m) of ``n`` readings at 17 Hz of a rig driving back and forth.
 
-    About 1.5 passes over ``span_m``; the speed changes every few seconds (0.2-2 times
-    its mean) and the rig stops now and then, so the density of samples along the span
-    is far from uniform.
+    ``passes`` one-way passes over ``span_m`` (3: 1.5 round trips); the speed changes
+    every few seconds (0.2-2 times its mean) and the rig stops now and then, so the
+    density of samples along the span is far from uniform.
     """
     lo, hi = span_m
     dt = 1.0 / SAMPLE_RATE_HZ
@@ -186,7 +196,7 @@ def rig_track(n: int, span_m: tuple[float, float], rng: np.random.Generator) -> 
         speed[k:k + length] = 0.0 if rng.random() < 0.15 else rng.uniform(0.2, 2.0)
         k += length
     travel = np.cumsum(speed) * dt
-    travel *= 3.0 * (hi - lo) / travel[-1]  # 1.5 round trips in all
+    travel *= passes * (hi - lo) / travel[-1]
     phase = np.mod(travel, 2.0 * (hi - lo))
     return lo + np.where(phase <= hi - lo, phase, 2.0 * (hi - lo) - phase)
 
@@ -217,7 +227,7 @@ class Sweep(NamedTuple):
     model: SweepModel
 
 
-def sweep(kind: str, rng: np.random.Generator, n: int = 3000, **changes) -> Sweep:
+def sweep(kind: str, rng: np.random.Generator, n: int = 3000, passes: float = PASSES, **changes) -> Sweep:
     """A calibration sweep of sensor ``kind`` (a key of :func:`sweep_models`).
 
     Parameters
@@ -226,9 +236,11 @@ def sweep(kind: str, rng: np.random.Generator, n: int = 3000, **changes) -> Swee
     rng : numpy.random.Generator
     n : int
         Number of readings.
+    passes : float
+        One-way passes of the rig over the span (:func:`rig_track`).
     **changes
         Fields of the kind's :class:`SweepModel` to replace (``noise``, ``spike_fraction``,
-        ``two_sided``, ``step``, ``sweep_m``), to try a calibration beyond the defaults.
+        ``two_sided``, ``step``, ``sweep_m``, ``floor``), to try a calibration beyond the defaults.
 
     Returns
     -------
@@ -237,11 +249,13 @@ def sweep(kind: str, rng: np.random.Generator, n: int = 3000, **changes) -> Swee
     models = sweep_models()
     if kind not in models:
         raise InputValueError(f"unknown sensor kind {kind!r}; known: {', '.join(models)}")
-    unknown = set(changes) - {"noise", "spike_fraction", "two_sided", "step", "sweep_m"}
+    unknown = set(changes) - {"noise", "spike_fraction", "two_sided", "step", "sweep_m", "floor"}
     if unknown:
         raise InputValueError(f"sweep() cannot change {', '.join(sorted(unknown))}")
     model = models[kind]._replace(**changes)
-    distance = rig_track(n, model.sweep_m, rng)
+    if not passes >= 1.0:
+        raise InputValueError(f"passes must be at least 1 (one drive over the span), got {passes!r}")
+    distance = rig_track(n, model.sweep_m, rng, passes)
     clean = model.clean(distance)
     reading, std, spike = model.read(clean, rng, DROPOUT_FRACTION)
     return Sweep(distance, reading, clean, std, spike, model)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from ikf.core.errors import CalibrationError
-from ikf.models.calibration import calibrate, std_confidence_interval
+from ikf.models.calibration import CurveLeverage, calibrate, curve_dof, std_confidence_interval
 
 
 def synthetic_samples(sensor, table, rng, n=300_000, spikes=0.01, foldback=True):
@@ -55,6 +55,65 @@ def test_std_interval_matches_a_brute_force_coverage(rng):
     ci = std_confidence_interval(samples.std(axis=1, ddof=1), np.full(trials, n), 0.9)
     coverage = np.mean((ci[:, 0] <= sigma) & (sigma <= ci[:, 1]))
     assert abs(coverage - 0.9) < 0.02
+
+
+def _kurtosis(z):
+    z = z - z.mean(axis=1, keepdims=True)
+    return np.mean(z ** 4, axis=1) / np.mean(z ** 2, axis=1) ** 2
+
+
+@pytest.mark.parametrize("shape", ["normal", "laplace", "scale mixture"])
+def test_kurtosis_adjusted_interval_covers_non_normal_stds(shape, rng):
+    # Brute force: the coverage of the interval given each sample's own kurtosis, over
+    # samples as heavy-tailed as a bin's mixture can be. The chi-square interval, which
+    # assumes normal samples, covers the Laplace's std in only about 80 % of trials.
+    n, trials = 150, 4000
+    if shape == "normal":
+        samples, sigma = rng.normal(0.0, 0.03, (trials, n)), 0.03
+    elif shape == "laplace":
+        samples, sigma = rng.laplace(0.0, 0.02, (trials, n)), 0.02 * np.sqrt(2.0)
+    else:  # half the samples 1.5x noisier than the other half, shuffled
+        scale = np.where(rng.random((trials, n)) < 0.5, 0.02, 0.03)
+        samples, sigma = rng.normal(0.0, 1.0, (trials, n)) * scale, np.sqrt(0.5 * (0.02 ** 2 + 0.03 ** 2))
+    std = samples.std(axis=1, ddof=1)
+    ci = std_confidence_interval(std, np.full(trials, n), 0.95, kurtosis=_kurtosis(samples))
+    coverage = np.mean((ci[:, 0] <= sigma) & (sigma <= ci[:, 1]))
+    assert 0.93 <= coverage <= 0.97, coverage
+    gaussian = std_confidence_interval(std, np.full(trials, n), 0.95)
+    gaussian_coverage = np.mean((gaussian[:, 0] <= sigma) & (sigma <= gaussian[:, 1]))
+    if shape == "laplace":
+        assert gaussian_coverage < 0.88, gaussian_coverage
+
+
+def test_curve_dof_matches_a_monte_carlo_of_the_residuals(rng):
+    # A curve with knots inside the bins (a cubic B-spline, knots every 5 cm) fitted by
+    # weighted least squares to all samples leaves each bin's residuals about its own
+    # quadratic short of the noise; the mean sum of squares over many noise draws is the oracle.
+    from scipy.interpolate import BSpline
+
+    distance = np.sort(rng.uniform(0.2, 1.5, 800))
+    scale = 0.02 + 0.02 * distance  # local noise std
+    knots = np.r_[[0.2] * 3, np.linspace(0.2, 1.5, 27), [1.5] * 3]
+
+    def basis(d):
+        return BSpline.design_matrix(np.asarray(d, dtype=float), knots, 3).toarray()
+
+    weighted = basis(distance) / scale[:, None]
+    leverage = CurveLeverage(basis, np.linalg.inv(weighted.T @ weighted), 1)
+    noise = rng.standard_normal((2000, distance.size)) * scale
+    coef = np.linalg.lstsq(weighted, (noise / scale).T, rcond=None)[0]
+    residual = noise - (basis(distance) @ coef).T
+    for lo, hi in [(0.2, 0.3), (0.5, 0.8), (1.2, 1.5)]:
+        b = (distance >= lo) & (distance < hi)
+        x = distance[b] - distance[b].mean()
+        x = x / np.abs(x).max()
+        quadratic = np.column_stack([np.ones(x.size), x, x * x])
+        r = residual[:, b] - (quadratic @ np.linalg.lstsq(quadratic, residual[:, b].T, rcond=None)[0]).T
+        # Each residual scaled by its own noise std: the sum then counts degrees of freedom.
+        dof = np.mean(np.sum((r / scale[b]) ** 2, axis=1))
+        lost = curve_dof(leverage, distance[b], scale[b])
+        assert lost > 0.5  # the test has power: the knots inside the bin take their share
+        assert dof == pytest.approx(b.sum() - 3 - lost, abs=0.1 * lost + 0.5), (lo, dof, b.sum(), lost)
 
 
 def test_distance_limits_restrict_the_fit(sensor, table, rng):
