@@ -6,7 +6,10 @@ seeds ``[2026, kind, sweep]``) prints: failures; the detected branch ends agains
 true ones in % of the true branch length (mean, worst, fraction within 5 %); the curve
 error against the true curve in noise stds (median RMS, worst max); the fraction of
 sweeps in which each bin's 95 % CI covers the truth (worst bin, mean over bins, all bins
-at once); the curve forms ``auto`` chose; and the median time per calibration.
+at once; beside it, what an exact 95 % interval's worst bin would read in as many sweeps);
+the curve forms ``auto`` chose; and the median time per calibration. ``--robustness``
+repeats the branch and coverage figures under generator settings beyond the defaults,
+among them 8 passes of the rig and a converter floor the far end saturates at.
 """
 
 from __future__ import annotations
@@ -31,13 +34,20 @@ VARIANTS = {
     "spikes 3 %, one-sided": {"spike_fraction": 0.03, "two_sided": False},
     "2,000 samples": {"samples": 2000},
     "6,000 samples": {"samples": 6000},
+    "8 passes": {"passes": 8},
+    "floor (ADC saturates)": {"floor": None},
 }
+#: The ``floor`` variant: the converter's lowest reading, above each kind's far-end reading
+#: (the ranger, reporting metres, has none).
+FLOORS = {"GP2Y0A02YK0F": 0.50, "GP2Y0A21YK": 0.45, "GP2Y0A41SK": 0.40, "GP2Y0A710K0F": 1.60}
 
 
 def measure(kind: str, index: int, sweeps: int, samples: int, **changes) -> dict:
     ends, rms, worst, covered, forms, seconds, failures = [], [], [], [], {}, [], []
     if kind == "ultrasonic" and "noise" in changes:  # the ranger's unit is m: 2-15 mm
         changes["noise"] = tuple(0.1 * x for x in changes["noise"])
+    if "floor" in changes:
+        changes["floor"] = FLOORS.get(kind, 0.0)
     for r in range(sweeps):
         sw = sweep(kind, np.random.default_rng([2026, index, r]), samples, **changes)
         start = time.perf_counter()
@@ -48,6 +58,9 @@ def measure(kind: str, index: int, sweeps: int, samples: int, **changes) -> dict
             continue
         seconds.append(time.perf_counter() - start)
         near, far = sw.model.branch_m
+        if sw.model.floor > 0:  # the far end is then where the noise-free reading meets the floor
+            d = np.linspace(near, far, 10_000)
+            far = float(d[np.argmax(sw.model.clean(d) <= sw.model.floor)]) if sw.model.clean(far) <= sw.model.floor else far
         length = far - near
         ends.append([(found.branch.near_m - near) / length, (found.branch.far_m - far) / length])
         d = np.linspace(max(near, found.branch.near_m), min(far, found.branch.far_m), 500)
@@ -92,6 +105,11 @@ def main():
         per_bin = c.mean(axis=0)
         # A bin whose true coverage is 95 % falls below this in a run this long 1 time in 40.
         low = 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / c.shape[0])
+        # What an exact 95 % interval would show as its worst of these bins (median over
+        # 2,000 simulated runs of as many sweeps): the measured worst is to be judged against it.
+        exact = np.random.default_rng(0).binomial(c.shape[0], 0.95, (2000, c.shape[1])).min(axis=1)
+        print(f"  an exact 95 % interval's worst bin over {c.shape[0]} sweeps: median "
+              f"{np.median(exact) / c.shape[0]:.3f}, 5th percentile {np.quantile(exact, 0.05) / c.shape[0]:.3f}")
         print(f"  95 % CI covers the true bin std: per bin {np.array2string(per_bin, precision=2)}; worst bin "
               f"{per_bin.min():.3f}, mean {c.mean():.3f}, all bins at once {c.all(axis=1).mean():.2f}; bins below "
               f"{low:.3f} (95 % binomial bound at {c.shape[0]} sweeps): {int(np.sum(per_bin < low))}")

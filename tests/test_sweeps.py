@@ -101,8 +101,9 @@ def test_bin_std_ci_covers_the_truth_over_repeated_sweeps(calibrated):
             low, high = found.table.std_ci_v.T
             covered.append((low <= truth) & (truth <= high))
     coverage = np.mean(covered)
-    # Nominal 95 %; with 200 bin-sweeps a binomial standard error is 1.5 points.
-    assert coverage >= 0.90, coverage
+    # Nominal 95 %; with 200 bin-sweeps a binomial standard error is 1.5 points. An interval
+    # a third too narrow covers about 85 %, one twice too wide all but never misses.
+    assert 0.90 <= coverage <= 0.99, coverage
 
 
 def test_continuous_noise_fit_follows_the_true_noise(calibrated):
@@ -192,3 +193,50 @@ def test_sweeps_without_a_foldback_or_with_a_rising_output_still_calibrate():
     rising = calibrate(sw.distance_m, 3.3 - sw.reading)  # an output that rises with distance
     assert rising.branch.rising and rising.sensor.rising
     assert abs(rising.branch.far_m - found.branch.far_m) < 0.05
+
+
+def _reversals(distance):
+    step = np.diff(distance)
+    step = step[step != 0]  # the rig's stops
+    return int(np.sum(np.diff(np.sign(step)) != 0))
+
+
+def test_generator_passes_and_a_saturating_floor():
+    one = sweep("GP2Y0A21YK", np.random.default_rng(21), passes=1)
+    many = sweep("GP2Y0A21YK", np.random.default_rng(21), passes=8)
+    assert _reversals(one.distance_m) == 0 and _reversals(many.distance_m) == 7
+    floored = sweep("GP2Y0A21YK", np.random.default_rng(21), floor=0.45)
+    finite = np.isfinite(floored.reading)
+    assert floored.reading[finite].min() == pytest.approx(0.45, abs=ADC_STEP_V)
+    at_floor = floored.reading[finite] <= 0.45 + 1e-9
+    # Beyond the distance where the noise-free reading crosses the floor most readings sit on it.
+    assert at_floor[floored.clean[finite] < 0.43].mean() > 0.7
+    with pytest.raises(InputValueError, match="passes must be at least 1"):
+        sweep("GP2Y0A21YK", np.random.default_rng(21), passes=0.5)
+
+
+@pytest.mark.parametrize("kind, floor", [("GP2Y0A21YK", 0.45), ("GP2Y0A710K0F", 1.60)])
+def test_defaults_handle_real_log_habits(kind, floor):
+    # Several passes back and forth, a far end saturating at the converter's floor, rows
+    # shuffled and a tenth of the readings missing: defaults still calibrate, and the
+    # noise table is the noise's, not the censored readings' (each bin's std within 25 %
+    # of the truth; a bin that kept the censored readings reads up to half the noise).
+    rng = np.random.default_rng([22, len(kind)])
+    passes = sweep(kind, rng, passes=8)
+    found = calibrate(passes.distance_m, passes.reading)
+    near, far = passes.model.branch_m
+    assert abs(found.branch.near_m - near) <= 0.1 * (far - near)
+    assert abs(found.branch.far_m - far) <= 0.1 * (far - near)
+    sw = sweep(kind, rng, floor=floor)
+    reading = sw.reading.copy()
+    reading[rng.random(reading.size) < 0.1] = np.nan
+    order = rng.permutation(reading.size)
+    found = calibrate(sw.distance_m[order], reading[order])
+    assert found.rails[0] == pytest.approx(floor, abs=ADC_STEP_V) and np.isnan(found.rails[1])
+    assert found.samples_at_rail > 0.05 * reading.size
+    d = np.linspace(near, far, 10_000)
+    crossing = d[np.argmax(sw.model.clean(d) <= floor)]  # where the noise-free reading meets the floor
+    assert near + 0.5 * (crossing - near) < found.branch.far_m < crossing
+    truth = true_bin_std(sw, found.branch[:2], found.sensor, found.table)
+    np.testing.assert_array_less(np.abs(np.log(found.table.std_v / truth)), np.log(1.25))
+    assert found.to_json()["samples"]["at_rail"] == found.samples_at_rail
