@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -21,6 +22,8 @@ from ikf.cosim.system import FmuSpec
 STATUS = ["ok", "warning", "discard", "error", "fatal", "pending"]
 #: The variable types the master connects and records.
 TYPES = ("Real", "Integer", "Boolean")
+#: Their C types in FMI 2.0 (fmi2Real, fmi2Integer, fmi2Boolean).
+CTYPES = {"Real": ctypes.c_double, "Integer": ctypes.c_int, "Boolean": ctypes.c_int}
 
 _ROUTES: dict = {}
 _LOGGER = []
@@ -103,23 +106,41 @@ class FmuUnit:
         try:
             return function(*args)
         except FMICallException as exc:
-            self.failed = exc.status >= 3
-            where = f" ({variable})" if variable else ""
-            label = STATUS[exc.status] if 0 <= exc.status < len(STATUS) else str(exc.status)
-            raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}") from None
+            self.fail(what, exc.status, variable)
+
+    def fail(self, what: str, status: int, variable: str | None = None) -> NoReturn:
+        """Raise the CosimError of a call ``what`` that returned ``status`` (worse than warning)."""
+        self.failed = status >= 3
+        where = f" ({variable})" if variable else ""
+        label = STATUS[status] if 0 <= status < len(STATUS) else str(status)
+        raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}") from None
+
+    def raw(self, function: str, argtypes=None):
+        """The FMU's C function ``function`` returning its status as an int, for a caller that
+        checks it (``> 1``: :meth:`fail`).
+
+        A function object of its own (FMPy's keeps FMPy's argument types). Without
+        ``argtypes`` the caller passes ctypes objects of the C parameter types (pointers as
+        ctypes arrays or ``c_void_p``, sizes as ``c_size_t``): no conversion per call, which
+        is what the master's stepping loop does with its precomputed arguments.
+        """
+        handle = self.fmu.dll[function]
+        handle.argtypes, handle.restype = argtypes, ctypes.c_int
+        return handle
 
     def _log_tail(self) -> str:
         # The first line of each: an FMU may log a traceback (the CLI prints one line).
         worst = [m.strip().splitlines()[0] for s, m in self.messages if s >= 1 and m.strip()][-3:]
         return (": " + " | ".join(line.strip() for line in worst)) if worst else ""
 
-    def buffers(self, names: list[str], kind: str):
-        """Value references and a value buffer (with a NumPy view) for ``names`` of ``kind``."""
-        from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
+    def buffers(self, names: list[str], kind: str, memory=None, offset: int = 0):
+        """Value references and a value buffer (with a NumPy view) for ``names`` of ``kind``;
+        the buffer at byte ``offset`` of the ctypes object ``memory`` if given."""
+        from fmpy.fmi2 import fmi2ValueReference
 
-        ctype = {"Real": fmi2Real, "Integer": fmi2Integer, "Boolean": fmi2Boolean}[kind]
+        ctype = CTYPES[kind]
         vrs = (fmi2ValueReference * len(names))(*[self.variables[n].valueReference for n in names])
-        values = (ctype * len(names))()
+        values = (ctype * len(names))() if memory is None else (ctype * len(names)).from_buffer(memory, offset)
         return vrs, values, (np.ctypeslib.as_array(values) if names else np.empty(0))
 
     def get(self, kind: str, vrs, values) -> None:

@@ -34,6 +34,7 @@ an output without a ``dependencies`` attribute is taken to depend on every input
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import graphlib
 import math
 import signal
@@ -47,7 +48,7 @@ from typing import Callable, Mapping, Protocol
 import numpy as np
 
 from ikf.core.errors import CosimError
-from ikf.cosim.fmi import TYPES, FmuUnit
+from ikf.cosim.fmi import CTYPES, TYPES, FmuUnit
 from ikf.cosim.system import System, connection_label
 from ikf.core.pace import MAX_WALL_S, Pace, check_floor
 
@@ -276,18 +277,87 @@ def _order(system: System, units: dict[str, FmuUnit]) -> list[str]:
 
 
 class _Plan:
-    """Per FMU: buffers for its connected inputs and all its outputs, and where inputs come from."""
+    """Per FMU: its connected inputs and its outputs by type, their value buffers, and (for the
+    stepping loop, :meth:`bind`) one raw call per type for all its connected inputs
+    (``sets``) and one for all its outputs (``gets``), with precomputed arguments."""
 
     def __init__(self, unit: FmuUnit, system: System):
         self.unit = unit
-        self.inputs = {kind: [] for kind in TYPES}  # kind -> [(connection, source name)]
+        self.inputs = {kind: [] for kind in TYPES}  # kind -> [connection]
         for c in system.connections:
             if c.dst_fmu == unit.name and unit.variables[c.dst_var].causality == "input":
                 self.inputs[unit.variables[c.dst_var].type].append(c)
-        self.in_buffers = {k: unit.buffers([c.dst_var for c in cs], k) for k, cs in self.inputs.items()}
         self.outputs = {k: [v.name for v in unit.md.modelVariables if v.causality == "output" and v.type == k]
                         for k in TYPES}
-        self.out_buffers = {k: unit.buffers(names, k) for k, names in self.outputs.items()}
+        self.in_buffers, self.out_buffers = {}, {}  # kind -> (value references, values, NumPy view)
+        self.index = {}  # output -> (values, position)
+
+    def place(self, kind: str, frame, offset: int, inputs: bool) -> int:
+        """Put the buffer of the inputs (or outputs) of ``kind`` at byte ``offset`` of ``frame``;
+        return the bytes it takes."""
+        names = [c.dst_var for c in self.inputs[kind]] if inputs else self.outputs[kind]
+        buffers = self.unit.buffers(names, kind, frame, offset)
+        if inputs:
+            self.in_buffers[kind] = buffers
+        else:
+            self.out_buffers[kind] = buffers
+            self.index.update((var, (buffers[1], j)) for j, var in enumerate(names))
+        return ctypes.sizeof(buffers[1])
+
+    def value(self, name: str):
+        """The last fetched value of output ``name`` (a parameter used as a source: read now)."""
+        if name in self.index:
+            array, j = self.index[name]
+            return array[j]
+        return self.unit.get_value(name)
+
+    def bind(self, plans: dict[str, _Plan]) -> None:
+        """The raw calls of the stepping loop (the FMU instantiated, every plan placed)."""
+        unit = self.unit
+        self.component = ctypes.c_void_p(unit.component)
+        self.sets, self.gets = [], []
+        for kind in TYPES:
+            connections = self.inputs[kind]
+            if connections:
+                vrs, buffer, _ = self.in_buffers[kind]
+                plain, special = [], []
+                for i, c in enumerate(connections):
+                    source = plans[c.src_fmu]
+                    if c.difference_of is None and c.src_var in source.index:
+                        array, j = source.index[c.src_var]
+                        plain.append((i, array, j, c.offset, c.scale))
+                    else:  # a finite difference, or a parameter as the source
+                        special.append((i, c, source))
+                self.sets.append((kind == "Real", plain, special, buffer, unit.raw(f"fmi2Set{kind}"), vrs,
+                                  ctypes.c_size_t(len(vrs)), f"fmi2Set{kind}", ", ".join(c.dst_var for c in connections)))
+            vrs, buffer, _ = self.out_buffers[kind]
+            if len(vrs):
+                self.gets.append((unit.raw(f"fmi2Get{kind}"), vrs, ctypes.c_size_t(len(vrs)), buffer, f"fmi2Get{kind}"))
+        self.do_step = unit.raw("fmi2DoStep")
+
+
+def _frame(plans: dict[str, _Plan], order: list[str]):
+    """One block of memory for every value buffer of every FMU (Reals first), so that a
+    communication point is recorded by copying it whole; ``(frame, columns)``, with
+    ``columns`` listing ``(name, byte offset, dtype)`` in the order of the result's values."""
+    places = [(name, kind, inputs) for kind in TYPES for name in order for inputs in (False, True)]
+    size = sum((len(plans[n].inputs[k]) if i else len(plans[n].outputs[k])) * ctypes.sizeof(CTYPES[k])
+               for n, k, i in places)
+    frame = (ctypes.c_double * max(1, -(-size // 8)))()
+    offsets, at = {}, 0
+    for name, kind, inputs in places:
+        offsets[name, kind, inputs] = at
+        at += plans[name].place(kind, frame, at, inputs)
+    columns = []
+    for name in order:
+        plan = plans[name]
+        for kind in TYPES:
+            dtype, width = np.dtype(CTYPES[kind]), ctypes.sizeof(CTYPES[kind])
+            columns += [(f"{name}.{var}", offsets[name, kind, False] + j * width, dtype)
+                        for j, var in enumerate(plan.outputs[kind])]
+            columns += [(f"{name}.{c.dst_var}", offsets[name, kind, True] + j * width, dtype)
+                        for j, c in enumerate(plan.inputs[kind])]
+    return frame, columns
 
 
 class Tracker(Protocol):
@@ -381,9 +451,11 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
                 with _Interrupts() as interrupts:
                     pace = Pace(_extent(system), max_wall_s, _TOO_LONG, notice, CosimError)
 
+                    total = system.n_steps
+
                     def before_step(k: int) -> None:
                         interrupts.check()
-                        pace.update(k, system.n_steps)  # measured from the first step
+                        pace.update(k, total)  # measured from the first step
 
                     for spec in system.fmus:
                         units[spec.name].instantiate()
@@ -495,6 +567,7 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink,
             unit.set_value(key, value)
         unit.call("fmi2EnterInitializationMode", unit.fmu.enterInitializationMode)
     plans = {name: _Plan(units[name], system) for name in order}
+    frame, columns = _frame(plans, order)
     # Parameter connections: set once, in initialisation mode, in dependency order.
     for name in order:
         for c in system.connections:
@@ -502,97 +575,70 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink,
                 value = units[c.src_fmu].get_value(c.src_var)
                 units[name].set_value(c.dst_var, c.offset + c.scale * value if units[name].variables[
                     c.dst_var].type == "Real" else value)
+    for plan in plans.values():
+        plan.bind(plans)
+    ordered = [plans[name] for name in order]
     previous: dict[tuple[str, str], float] = {}
+    differences = {(c.src_fmu, c.difference_of): plans[c.src_fmu] for c in system.connections
+                   if c.difference_of is not None}
 
-    def propagate(k: int, rows: dict | None):
-        for name in order:
-            plan = plans[name]
-            unit = plan.unit
-            for kind, connections in plan.inputs.items():
-                if not connections:
-                    continue
-                vrs, buffer, view = plan.in_buffers[kind]
-                for i, c in enumerate(connections):
-                    source = plans[c.src_fmu]
+    def propagate(k: int) -> None:
+        for plan in ordered:
+            component = plan.component
+            for real, plain, special, buffer, function, vrs, count, what, names in plan.sets:
+                if real:
+                    for i, array, j, offset, scale in plain:
+                        buffer[i] = offset + scale * array[j]
+                else:  # Integer, Boolean: no conversion (checked)
+                    for i, array, j, _, _ in plain:
+                        buffer[i] = array[j]
+                for i, c, source in special:
                     diff = c.difference_of
                     value = source.value(diff or c.src_var)
                     if diff is not None:  # backward difference: causal, 0 at the first point
-                        key = (c.src_fmu, diff)
-                        value = 0.0 if k == 0 else (value - previous[key]) / h
-                    buffer[i] = c.offset + c.scale * value if kind == "Real" else value
-                unit.set(kind, vrs, buffer, [c.dst_var for c in connections])
-            for kind in TYPES:
-                vrs, buffer, _ = plan.out_buffers[kind]
-                unit.get(kind, vrs, buffer)
-        if rows is not None:
-            row = k % CHUNK_ROWS
-            for name in order:
-                plan = plans[name]
-                for kind in TYPES:
-                    if plan.outputs[kind]:
-                        rows[name, kind][row] = plan.out_buffers[kind][2]
-                    if plan.inputs[kind]:
-                        rows[name, "in" + kind][row] = plan.in_buffers[kind][2]
-        for c in system.connections:
-            if c.difference_of is not None:
-                previous[c.src_fmu, c.difference_of] = plans[c.src_fmu].value(c.difference_of)
+                        value = 0.0 if k == 0 else (value - previous[c.src_fmu, diff]) / h
+                    buffer[i] = c.offset + c.scale * value if real else int(value)
+                status = function(component, vrs, count, buffer)
+                if status > 1:
+                    plan.unit.fail(what, status, names)
+            for function, vrs, count, buffer, what in plan.gets:
+                status = function(component, vrs, count, buffer)
+                if status > 1:
+                    plan.unit.fail(what, status)
+        for key, source in differences.items():
+            previous[key] = source.value(key[1])
 
-    for plan in plans.values():
-        plan.value = _reader(plan)
-    propagate(0, None)  # initial values of the inputs, in initialisation mode
+    propagate(0)  # initial values of the inputs, in initialisation mode
     for name in order:
         unit = units[name]
         unit.call("fmi2ExitInitializationMode", unit.fmu.exitInitializationMode)
-    rows = {}
-    for name, plan in plans.items():
-        for kind in TYPES:
-            if plan.outputs[kind]:
-                rows[name, kind] = np.empty((CHUNK_ROWS, len(plan.outputs[kind])))
-            if plan.inputs[kind]:
-                rows[name, "in" + kind] = np.empty((CHUNK_ROWS, len(plan.inputs[kind])))
+    # A chunk of communication points: each point a copy of the frame (all values).
+    width = ctypes.sizeof(frame)
+    chunk = np.zeros((CHUNK_ROWS, width), dtype=np.uint8)
+    base, source, memmove = chunk.ctypes.data, ctypes.addressof(frame), ctypes.memmove
 
     def flush(k: int) -> None:  # rows of the points up to k, since the last flush
         first = k - k % CHUNK_ROWS
         size = k - first + 1
-        values = {}
-        for name in order:
-            plan = plans[name]
-            for kind in TYPES:
-                for j, var in enumerate(plan.outputs[kind]):
-                    values[f"{name}.{var}"] = rows[name, kind][:size, j].copy()
-                for j, c in enumerate(plan.inputs[kind]):
-                    values[f"{name}.{c.dst_var}"] = rows[name, "in" + kind][:size, j].copy()
+        values = {name: chunk[:size, at:at + dtype.itemsize].view(dtype)[:, 0].astype(np.float64)
+                  for name, at, dtype in columns}
         sink(t0 + np.arange(first, k + 1) * h, values)
 
     previous.clear()
-    step_order = [units[name] for name in order]
+    steppers = [(plan.do_step, plan.component, plan.unit) for plan in ordered]
+    step, no_set_state_prior = ctypes.c_double(h), ctypes.c_int(1)
     for k in range(n + 1):
         t = t0 + k * h
         before_step(k)
-        propagate(k, rows)
-        if k == n or k % CHUNK_ROWS == CHUNK_ROWS - 1:
+        propagate(k)
+        row = k % CHUNK_ROWS
+        memmove(base + row * width, source, width)
+        if k == n or row == CHUNK_ROWS - 1:
             flush(k)
         if k == n:
             break
-        for unit in step_order:
-            unit.call(f"fmi2DoStep at t = {t:.6g} s with step size {h:g} s", unit.fmu.fmi2DoStep,
-                      unit.component, t, h, 1)
-
-
-def _reader(plan: _Plan):
-    """A function reading the last fetched value of one of the plan's outputs by name."""
-    index = {}
-    for kind in TYPES:
-        for j, var in enumerate(plan.outputs[kind]):
-            index[var] = (plan.out_buffers[kind][2], j)
-    unit = plan.unit
-
-    def value(name):
-        if name in index:
-            array, j = index[name]
-            return float(array[j])
-        return unit.get_value(name)  # a parameter used as a source
-
-    return value
-
-
+        now = ctypes.c_double(t)
+        for do_step, component, unit in steppers:
+            status = do_step(component, now, step, no_set_state_prior)
+            if status > 1:
+                unit.fail(f"fmi2DoStep at t = {t:.6g} s with step size {h:g} s", status)
