@@ -5,7 +5,7 @@ script and a private copy of the modules that script imports (:mod:`ikf.core`, N
 only, and :mod:`ikf.cosim.fmu_support`), under a name that no host package can have
 (:mod:`ikf.cosim.bundle`), plus ``ikf_fmu.json`` with what the build fixed (the sensor
 curve, the noise table, default Q, R and start). The native cart (``cart_c``) is a source FMU
-(``sources/cart.c``) whose binary is compiled here by FMPy's CMake project with the
+(``sources/cart.c`` on ``sources/fmi_shell.h``) whose binary is compiled here by FMPy's CMake project with the
 system compiler; the sources stay in the FMU so that another platform can rebuild it.
 """
 
@@ -34,7 +34,7 @@ KINDS = {"estimator": None, "estimator_py": "estimator_slave.py", "sensor": "sen
          "odometry": "odometry_slave.py", "rig": "rig_slave.py", "cart_c": None, "sensor_c": None,
          "odometry_c": None}
 #: FMI versions each kind can be built for.
-FMI_VERSIONS = {kind: (2, 3) if kind == "estimator" else (2,) for kind in KINDS}
+FMI_VERSIONS = {kind: (2, 3) if kind in ("estimator", "sensor_c", "odometry_c") else (2,) for kind in KINDS}
 #: The estimator with several sensors (``sensors=``, a Python FMU): its slave script and build parameters.
 FUSED_SCRIPT = "fused_estimator_slave.py"
 FUSED_PARAMS = {"q_m2", "x0_m", "p0_m2"}
@@ -71,7 +71,7 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
         The sensor model built into the estimator and sensor FMUs; default: the built-in
         SHARP GP2Y0A02YK0F and its default noise table.
     fmi : {2, 3}
-        FMI version (3 only for the native estimator).
+        FMI version (3 for the native estimator, sensor and odometry only).
     sensors : sequence of SensorChannel, optional
         The estimator (``estimator`` or ``estimator_py``) with several sensors, a Python FMU
         (:mod:`ikf.cosim.fused_estimator_slave`, FMI 2.0): each ``(name, sensor, table,
@@ -134,7 +134,7 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
         from ikf.cosim.native_build import build_native_unit
 
         return build_native_unit(kind, output, config, SensorCurve.from_dict(config["sensor"]),
-                                 NoiseTable.from_dict(config["noise_table"]))
+                                 NoiseTable.from_dict(config["noise_table"]), fmi)
     return _build_python(kind, output, config)
 
 
@@ -201,7 +201,8 @@ def _build_native_cart(output: Path) -> Path:
         unzipped = Path(tmp) / "fmu"
         (unzipped / "sources").mkdir(parents=True)
         shutil.copy2(HERE / "native" / "modelDescription.xml", unzipped / "modelDescription.xml")
-        shutil.copy2(HERE / "native" / "cart.c", unzipped / "sources" / "cart.c")
+        for name in ("cart.c", "fmi_shell.h"):
+            shutil.copy2(HERE / "native" / name, unzipped / "sources" / name)
         build_dir = Path(tmp) / "build"
         build_dir.mkdir()
         transcript = Path(tmp) / "cmake.log"

@@ -209,6 +209,39 @@ def fmi2_description(identifier: str, description: str, guid: str, var: list[Var
     return "\n".join(lines)
 
 
+def fmi3_description(identifier: str, description: str, guid: str, var: list[Variable],
+                     feedthrough: dict[str, str]) -> str:
+    """An FMI 3.0 co-simulation modelDescription.xml of a native FMU (with FMI 3.0's independent
+    ``time``, value reference ``len(var)``).
+
+    ``feedthrough`` maps each output with direct feedthrough to the input it depends on.
+    """
+    refs = {v.name: v.vr for v in var}
+    token = "{" + guid.strip("{}") + "}"
+    tag = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean"}
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>',
+             f"<fmiModelDescription {_attributes(fmiVersion='3.0', instantiationToken=token, **_common(identifier, description))}>",
+             f"  <CoSimulation {_attributes(modelIdentifier=identifier)} canHandleVariableCommunicationStepSize=\"true\" "
+             "canGetAndSetFMUState=\"true\" canSerializeFMUState=\"true\" providesIntermediateUpdate=\"false\" "
+             "hasEventMode=\"false\" canReturnEarlyAfterIntermediateUpdate=\"false\"/>"]
+    lines += _unit_lines(sorted({v.unit for v in var if v.unit} | {"s"}), "fmi3Error") + ["  <ModelVariables>"]
+    lines.append(f'    <Float64 name="time" valueReference="{len(var)}" causality="independent" '
+                 'variability="continuous" unit="s" description="simulation time"/>')
+    for v in var:
+        initial = "calculated" if v.causality == "output" else "exact" if v.causality == "parameter" else None
+        lines.append(f"    <{tag[v.kind]} " + _attributes(
+            name=v.name, valueReference=v.vr, description=v.description, causality=v.causality,
+            variability=v.variability, initial=initial, unit=v.unit, start=_start(v)) + "/>")
+    lines += ["  </ModelVariables>", "  <ModelStructure>"]
+    outputs = [v for v in var if v.causality == "output"]
+    for v in outputs:
+        deps = str(refs[feedthrough[v.name]]) if v.name in feedthrough else ""
+        lines.append(f'    <Output valueReference="{v.vr}" dependencies="{deps}"/>')
+    lines += [f'    <InitialUnknown valueReference="{v.vr}"/>' for v in outputs]
+    lines += ["  </ModelStructure>", "</fmiModelDescription>", ""]
+    return "\n".join(lines)
+
+
 def model_description(n_bins: int, config: dict, guid: str, fmi: int, sources: list[str]) -> str:
     """The modelDescription.xml of the estimator FMU for FMI ``fmi`` (2 or 3)."""
     var = variables(n_bins, config)
@@ -245,14 +278,15 @@ def model_description(n_bins: int, config: dict, guid: str, fmi: int, sources: l
     return "\n".join(lines)
 
 
-def build_description(sources: list[str]) -> str:
+def build_description(sources: list[str], identifier: str = MODEL_IDENTIFIER, defines=("IKF_FMI3",)) -> str:
     """FMI 3.0's ``sources/buildDescription.xml``: compile every .c file with these defines."""
     files = "\n".join(f"      <SourceFile name={quoteattr(s)}/>" for s in sources if s.endswith(".c"))
+    definitions = "".join(f"      <PreprocessorDefinition name={quoteattr(d)}/>\n" for d in defines)
     return ('<?xml version="1.0" encoding="UTF-8"?>\n<fmiBuildDescription fmiVersion="3.0">\n'
-            f'  <BuildConfiguration modelIdentifier="{MODEL_IDENTIFIER}" '
+            f'  <BuildConfiguration modelIdentifier="{identifier}" '
             'description="C99; link with the math library (-lm); no floating-point contraction (-ffp-contract=off)">\n'
             f'    <SourceFileSet language="C99" compiler="cc" compilerOptions="-O2 -ffp-contract=off">\n{files}\n'
-            '      <PreprocessorDefinition name="IKF_FMI3"/>\n'
+            f'{definitions}'
             '    </SourceFileSet>\n    <Library name="m"/>\n  </BuildConfiguration>\n</fmiBuildDescription>\n')
 
 
@@ -361,19 +395,22 @@ def unit_variables(kind: str, config: dict) -> list[Variable]:
     return [Variable(*row, vr=i) for i, row in enumerate(rows + seeds)]
 
 
-def build_native_unit(kind: str, output: Path, config: dict, sensor, table) -> Path:
-    """Write the native sensor (``sensor_c``) or odometry (``odometry_c``) FMU to ``output`` (FMI 2.0)."""
+def build_native_unit(kind: str, output: Path, config: dict, sensor, table, fmi: int = 2) -> Path:
+    """Write the native sensor (``sensor_c``) or odometry (``odometry_c``) FMU to ``output``
+    (FMI ``fmi``: 2 or 3, from the same source: ``native/noise_unit.c`` on ``native/fmi_shell.h``)."""
     from ikf.estimation.codegen import generate_sensor_c
 
+    if fmi not in (2, 3):
+        raise CosimError(f"the native {kind} FMU is built for FMI 2 or 3, not {fmi!r}")
     identifier, description, define = UNITS_BUILT[kind]
     with tempfile.TemporaryDirectory(prefix=".ikf_native_", dir=output.parent) as tmp:
         root = Path(tmp) / "fmu"
         src = root / "sources"
         src.mkdir(parents=True)
         generated = generate_sensor_c(src, sensor, table)
-        for name in ("noise_unit.c", "ikf_noise.h"):
+        for name in ("noise_unit.c", "ikf_noise.h", "fmi_shell.h"):
             shutil.copy2(HERE / "native" / name, src / name)
-        digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode() + kind.encode())
+        digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode() + kind.encode() + str(fmi).encode())
         for path in sorted(src.iterdir()):
             digest.update(path.name.encode() + path.read_bytes())
         guid = "{" + str(uuid.UUID(bytes=digest.digest()[:16], version=5)) + "}"
@@ -388,11 +425,18 @@ def build_native_unit(kind: str, output: Path, config: dict, sensor, table) -> P
             f"#define IKF_UNIT_RES {max(f.sz_res() for f in functions)}",
             f"#define IKF_UNIT_IW {max(1, max(f.sz_iw() for f in functions))}",
             f"#define IKF_UNIT_WORK {max(1, max(f.sz_w() for f in functions))}", "#endif", ""]), encoding="utf-8")
-        sources = sorted(p.name for p in src.iterdir())
-        out_name, in_name = (var[1].name, var[0].name)
-        (root / "modelDescription.xml").write_text(
-            fmi2_description(identifier, description, guid, var, sources, {out_name: in_name}), encoding="utf-8")
-        (src / "README.txt").write_text(f"Compile noise_unit.c and ikf_units.c with {define} (C99, -lm, "
-                                        "-ffp-contract=off) against the FMI 2.0 headers.\n", encoding="utf-8")
-        _compile_and_pack(root, identifier, 2, ["noise_unit.c", "ikf_units.c"], [define], output)
+        defines = [define] + (["-DIKF_FMI3"] if fmi == 3 else [])
+        feedthrough = {var[1].name: var[0].name}
+        if fmi == 3:
+            (src / "buildDescription.xml").write_text(
+                build_description(sorted(p.name for p in src.iterdir()), identifier, [d[2:] for d in defines]),
+                encoding="utf-8")
+            text = fmi3_description(identifier, description, guid, var, feedthrough)
+        else:
+            (src / "README.txt").write_text(f"Compile noise_unit.c and ikf_units.c with {define} (C99, -lm, "
+                                            "-ffp-contract=off) against the FMI 2.0 headers.\n", encoding="utf-8")
+            text = fmi2_description(identifier, description, guid, var, sorted(p.name for p in src.iterdir()),
+                                    feedthrough)
+        (root / "modelDescription.xml").write_text(text, encoding="utf-8")
+        _compile_and_pack(root, identifier, fmi, ["noise_unit.c", "ikf_units.c"], defines, output)
     return output

@@ -472,5 +472,5 @@ def test_fmu_build_estimator_fmi3_on_the_command_line(tmp_path, capsys):
     assert "FMI 3.0 co-simulation" in out and "fmpy validate: ok" in out
     assert main(["fmu", "build", "sensor", "--fmi", "3", "-o", str(tmp_path / "s.fmu")]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("ikf fmu build: error: --fmi 3: only the native estimator") and "Traceback" not in err
+    assert err.startswith("ikf fmu build: error: --fmi 3: only the native estimator, sensor_c and odometry_c") and "Traceback" not in err
     assert not (tmp_path / "s.fmu").exists()

@@ -204,3 +204,149 @@ def test_the_generated_forward_model_is_the_sensor_models_to_the_bit(tmp_path, w
     v = rng.uniform(-1, 1, 500)
     np.testing.assert_array_equal([velocity(a, x, *params)[0] for a, x in zip(v, n)],
                                   odometry_velocity(v, n[:500], params))
+
+
+@pytest.fixture(scope="module")
+def fmi3_units(tmp_path_factory):
+    """The native sensor and odometry FMUs built for FMI 3.0 (the same source as FMI 2.0's)."""
+    from ikf.cosim.build import build_fmu
+
+    folder = tmp_path_factory.mktemp("fmi3_units")
+    return {kind: build_fmu(kind, folder / f"{kind}.fmu", fmi=3) for kind in ("sensor_c", "odometry_c")}
+
+
+@pytest.mark.parametrize("kind", ["sensor_c", "odometry_c"])
+def test_the_fmi3_units_pass_fmpy_validate_and_carry_their_sources(fmus, fmi3_units, kind):
+    import zipfile
+
+    from fmpy import read_model_description
+
+    path = fmi3_units[kind]
+    assert validate_fmu(str(path)) == []
+    md = read_model_description(str(path))
+    assert md.fmiVersion == "3.0" and md.coSimulation is not None and md.modelExchange is None
+    names = set(zipfile.ZipFile(path).namelist())
+    identifier = md.coSimulation.modelIdentifier
+    assert {"sources/noise_unit.c", "sources/fmi_shell.h", "sources/ikf_noise.h", "sources/ikf_units.c",
+            "sources/buildDescription.xml", f"binaries/x86_64-linux/{identifier}.so"} <= names
+    assert not [n for n in names if n.endswith(".py")]
+    build = zipfile.ZipFile(path).read("sources/buildDescription.xml").decode()
+    define = "IKF_UNIT_SENSOR" if kind == "sensor_c" else "IKF_UNIT_ODOMETRY"
+    assert f'<PreprocessorDefinition name="{define}"/>' in build and '<PreprocessorDefinition name="IKF_FMI3"/>' in build
+    two = {v.name: v for v in read_model_description(str(fmus[kind])).modelVariables}
+    three = {v.name: v for v in md.modelVariables if v.causality != "independent"}
+    assert set(two) == set(three)
+    kinds = {"Real": "Float64", "Integer": "Int32"}
+    for name, v in two.items():
+        w = three[name]
+        assert (kinds[v.type], v.causality, v.variability, v.unit, v.valueReference) == \
+            (w.type, w.causality, w.variability, w.unit, w.valueReference), name
+
+
+def test_the_fmi3_sensor_is_the_fmi2_one_and_the_python_model_bit_for_bit(fmus, fmi3_units):
+    sensor, table = default_sensor(), default_noise_table()
+    distance = np.concatenate([np.linspace(0.0, 2.5, 600), np.random.default_rng(5).uniform(0, 3, 400)])
+    three = Native(fmi3_units["sensor_c"], "ir3").start(seed=4, run=2)
+    assert three.version == 3
+    got = _drive(three, distance, "distance", "voltage")
+    two = Native(fmus["sensor_c"], "ir2").start(seed=4, run=2)
+    np.testing.assert_array_equal(got, _drive(two, distance, "distance", "voltage"))
+    np.testing.assert_array_equal(got, ir_reading(distance, cn.normals(4, 2, cn.IR, distance.size), sensor, table))
+    assert three.get("seed") == 4 and three.get("run") == 2
+    three.free()
+    two.free()
+
+
+def test_the_fmi3_odometry_is_the_fmi2_one_and_the_python_model_bit_for_bit(fmus, fmi3_units):
+    params = OdometryParams(noise_std_mps=0.03, bias_mps=-0.001, scale_error=0.02)
+    v = np.sin(np.linspace(0, 6, 800)) * 0.2
+    chosen = {"seed": 9, "run": 3, "noise_std_mps": 0.03, "bias_mps": -0.001, "scale_error": 0.02}
+    three = Native(fmi3_units["odometry_c"], "odo3").start(**chosen)
+    got = _drive(three, v, "v_true", "v_odo")
+    two = Native(fmus["odometry_c"], "odo2").start(**chosen)
+    np.testing.assert_array_equal(got, _drive(two, v, "v_true", "v_odo"))
+    np.testing.assert_array_equal(got, odometry_velocity(v, cn.normals(9, 3, cn.ODOMETRY, v.size), params))
+    three.free()
+    two.free()
+
+
+def test_the_fmi3_units_restore_and_serialize_their_state(fmi3_units):
+    unit = Native(fmi3_units["odometry_c"], "odo3").start(seed=2, noise_std_mps=0.05)
+    _drive(unit, np.full(30, 0.1), "v_true", "v_odo")
+    state = unit.get_state()
+    blob = unit.serialize(state)
+    ahead = _drive(unit, np.full(25, 0.1), "v_true", "v_odo", k0=30)
+    unit.set_state(state)  # back to sample 30 in the same instance
+    np.testing.assert_array_equal(_drive(unit, np.full(25, 0.1), "v_true", "v_odo", k0=30), ahead)
+    unit.free_state(state)
+    other = Native(fmi3_units["odometry_c"], "other", unzipdir=unit.unzipdir).start()
+    other.set_state(other.deserialize(blob))
+    assert other.get("seed") == 2 and other.get("noise_std_mps") == 0.05
+    np.testing.assert_array_equal(_drive(other, np.full(25, 0.1), "v_true", "v_odo", k0=30), ahead)
+    with pytest.raises(FMICallException) as failure:
+        other.deserialize(blob[:-8])
+    assert failure.value.status == 3 and any("a serialized state of this FMU has" in m for m in other.errors())
+    unit.free()
+    other.free()
+
+
+@pytest.mark.parametrize("kind, name, value, message", [
+    ("odometry_c", "noise_std_mps", -1.0, r"^unit: parameter noise_std_mps must be finite and >= 0, got -1$"),
+    ("odometry_c", "bias_mps", math.inf, r"^unit: parameter bias_mps must be finite, got inf$"),
+    ("sensor_c", "seed", -3, r"^unit: parameter seed must be >= 0, got -3$"),
+    ("sensor_c", "run", -1, r"^unit: parameter run must be >= 0, got -1$")])
+def test_a_bad_parameter_of_an_fmi3_unit_is_fmi3error_naming_it(fmi3_units, kind, name, value, message):
+    bad = Native(fmi3_units[kind], "unit")
+    bad.enter()
+    bad.set(name, value)
+    with pytest.raises(FMICallException) as failure:
+        bad.fmu.exitInitializationMode()
+    assert failure.value.status == 3  # fmi3Error
+    assert any(re.search(message, m) for m in bad.errors()), bad.messages
+    bad.free()
+
+
+def test_an_fmi3_unit_refuses_the_wrong_calling_sequence_and_a_fixed_parameter_later(fmi3_units):
+    unit = Native(fmi3_units["sensor_c"], "ir")
+    with pytest.raises(FMICallException):
+        unit.step(0.0, 0.01)
+    assert any("ir: fmi3DoStep before fmi3EnterInitializationMode is not allowed" in m for m in unit.errors())
+    unit.enter()
+    unit.fmu.exitInitializationMode()
+    unit.step(0.0, 0.01)
+    with pytest.raises(FMICallException):
+        unit.step(0.5, 0.01)
+    assert any("fmi3DoStep at currentCommunicationPoint 0.5 s, but the FMU is at t = 0.01 s" in m for m in unit.errors())
+    with pytest.raises(FMICallException):
+        unit.set("seed", 3)
+    assert any("parameter seed is fixed after initialisation" in m for m in unit.errors())
+    with pytest.raises(FMICallException):
+        unit.fmu.getFloat32([0])
+    assert any("fmi3GetFloat32 is not supported by this FMU" in m for m in unit.errors())
+    assert unit.fmu.getFloat64([unit.vr["time"]])[0] == 0.0 + 0.01  # FMI 3.0's independent variable
+    unit.free()
+
+
+def test_the_fmi3_unit_compiles_from_its_sources_and_build_description_alone(fmi3_units, tmp_path):
+    """FMPy's build of an FMU's sources (CMake, from buildDescription.xml) in another folder
+    gives the same outputs as the shipped binary."""
+    import zipfile
+
+    from fmpy.build import build_platform_binary
+
+    if shutil.which("cmake") is None or CC is None:
+        pytest.skip("no cmake or C compiler")
+    unzipped = tmp_path / "sensor"
+    with zipfile.ZipFile(fmi3_units["sensor_c"]) as archive:
+        archive.extractall(unzipped)
+    shipped = unzipped / "binaries" / "x86_64-linux" / "IkfSensor.so"
+    shipped.unlink()
+    (tmp_path / "build").mkdir()
+    build_platform_binary(unzipped, build_dir=tmp_path / "build")
+    assert shipped.is_file()
+    distance = np.linspace(0.1, 2.0, 300)
+    rebuilt = Native(fmi3_units["sensor_c"], "ir", unzipdir=str(unzipped)).start(seed=7)
+    np.testing.assert_array_equal(_drive(rebuilt, distance, "distance", "voltage"),
+                                  ir_reading(distance, cn.normals(7, 0, cn.IR, distance.size), default_sensor(),
+                                             default_noise_table()))
+    rebuilt.free()

@@ -18,7 +18,8 @@ FMU_KINDS = ("estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c",
 def register(subparsers) -> None:
     fmu = subparsers.add_parser(
         "fmu", help=f"build FMI co-simulation FMUs ({', '.join(FMU_KINDS)})",
-        description="Build the toolkit's models as FMI 2.0 co-simulation FMUs (the estimator also as FMI 3.0).")
+        description="Build the toolkit's models as FMI 2.0 co-simulation FMUs (the native estimator, "
+                    "sensor_c and odometry_c also as FMI 3.0).")
     sub = fmu.add_subparsers(dest="fmu_command", metavar="SUBCOMMAND")
     b = sub.add_parser("build", help="build one FMU",
                        description="Build the estimator, the IR sensor, the odometry or the rig (rail cart) "
@@ -29,7 +30,7 @@ def register(subparsers) -> None:
                                    "odometry in C (their noise: ikf.core.counter_noise, seeded).")
     b.add_argument("kind", choices=FMU_KINDS)
     b.add_argument("--fmi", type=int, choices=(2, 3), default=2,
-                   help="FMI version (default 2; 3 for the native estimator only)")
+                   help="FMI version (default 2; 3 for the native estimator, sensor_c and odometry_c)")
     add_model_option(b)
     b.add_argument("--sensor", action="append", type=sensor_spec, metavar="NAME=MODEL.json",
                    help="estimator only: a sensor of a fused estimator (repeatable; MODEL from `ikf calibrate`), "
@@ -68,7 +69,7 @@ def register(subparsers) -> None:
 
 def fmu_build_command(args) -> int:
     from ikf import api
-    from ikf.cosim.build import fmu_identity
+    from ikf.cosim.build import FMI_VERSIONS, fmu_identity
     from ikf.io import check_outputs
     from fmpy.validation import validate_fmu
 
@@ -84,9 +85,9 @@ def fmu_build_command(args) -> int:
             raise InputValueError("--lag goes with --sensor NAME=MODEL.json")
         check_outputs({"-o": output}, [args.table])
         model = load_model(args.table)
-        if args.fmi != 2 and args.kind != "estimator":
-            print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator is built for FMI 3.0; "
-                  f"{args.kind} is FMI 2.0 only", file=sys.stderr)
+        if args.fmi not in FMI_VERSIONS[args.kind]:
+            print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator, sensor_c and odometry_c are "
+                  f"built for FMI 3.0; {args.kind} is FMI 2.0 only", file=sys.stderr)
             return 2
         path = api.build_fmu(args.kind, output, model, fmi=args.fmi)
     identity = fmu_identity(path)
