@@ -63,6 +63,47 @@ def estimator_steps_per_second(path: Path, steps: int) -> tuple[float, float]:
     return steps / elapsed, steps / cpu
 
 
+def fmi_calls_alone(system, points: int) -> dict[str, float]:
+    """CPU seconds per communication point of the FMI calls the master makes for each FMU of
+    ``system`` (one set per type of its connected inputs, one get per type of its outputs, a
+    doStep; raw ctypes calls, no master around them), per FMU: where a point's time goes."""
+    import ctypes
+
+    from ikf.cosim.fmi import FmuUnit, TYPES
+
+    costs = {}
+    with tempfile.TemporaryDirectory(prefix="bench_fmi_") as tmp:
+        for spec in system.fmus:
+            unit = FmuUnit(spec, Path(tmp))
+            unit.instantiate()
+            unit.fmu.setupExperiment(startTime=system.start_s)
+            for key, value in spec.parameters.items():
+                unit.set_value(key, value)
+            unit.fmu.enterInitializationMode()
+            unit.fmu.exitInitializationMode()
+            calls = []
+            for kind in TYPES:
+                inputs = [c.dst_var for c in system.connections if c.dst_fmu == spec.name
+                          and unit.variables[c.dst_var].causality == "input" and unit.variables[c.dst_var].type == kind]
+                outputs = [v.name for v in unit.md.modelVariables if v.causality == "output" and v.type == kind]
+                for names, call in ((inputs, f"fmi2Set{kind}"), (outputs, f"fmi2Get{kind}")):
+                    if names:
+                        vrs, values, view = unit.buffers(names, kind)
+                        if call.startswith("fmi2Set"):
+                            view[:] = [unit.variables[n].start or 0 for n in names]
+                        calls.append((unit.raw(call), vrs, ctypes.c_size_t(len(names)), values))
+            component, do_step = ctypes.c_void_p(unit.component), unit.raw("fmi2DoStep")
+            h, flag = ctypes.c_double(system.step_s), ctypes.c_int(1)
+            cpu = time.process_time()
+            for k in range(points):
+                for function, vrs, count, values in calls:
+                    assert function(component, vrs, count, values) <= 1
+                assert do_step(component, ctypes.c_double(system.start_s + k * system.step_s), h, flag) <= 1
+            costs[spec.name] = (time.process_time() - cpu) / points
+            unit.free()
+    return costs
+
+
 def timed(system):
     """``run_with_metrics(system)`` and the CPU seconds this process spent on it."""
     cpu = time.process_time()
@@ -108,7 +149,7 @@ def main() -> int:
               f"{two_py.stop_s:.2f} s simulated; native: the C cart, "
               + ("sensor, odometry" if native_only else "the Python sensor and odometry (no native ones built)")
               + " and estimator")
-        factors = {}
+        factors, cpu_per_point = {}, {}
         for label, system in (("4 FMUs (rig, sensor, odometry, 1 estimator), Python", one_estimator(two_py)),
                               ("4 FMUs (rig, sensor, odometry, 1 estimator), native", one_estimator(two_c)),
                               ("5 FMUs (2 estimators, paper_cosim), Python", two_py),
@@ -119,11 +160,20 @@ def main() -> int:
             median = float(np.median([r.real_time_factor for r, _ in runs]))
             cpu = float(np.median([system.stop_s / c for _, c in runs]))
             factors[label] = median
+            cpu_per_point[label] = float(np.median([c for _, c in runs])) / (system.n_steps + 1)
             print(f"  {label}: {median:.1f}x real time (median of {args.repeat}, best {best:.1f}x; "
                   f"first run {first.real_time_factor:.1f}x; {cpu:.1f}x per CPU s); "
                   f"{(system.n_steps + 1) / float(np.median([r.wall_time_s for r, _ in runs])):,.0f} steps/s")
         for n in ("4 FMUs (rig, sensor, odometry, 1 estimator)", "5 FMUs (2 estimators, paper_cosim)"):
             print(f"  {n}: native / Python = {factors[n + ', native'] / factors[n + ', Python']:.1f}x")
+        four = one_estimator(two_c)
+        costs = fmi_calls_alone(four, four.n_steps + 1)
+        alone = sum(costs.values())
+        print(f"where a point of the native 4-FMU run goes: its FMI calls alone (raw, no master) take "
+              f"{alone * 1e6:.1f} us of CPU ({four.step_s / alone:.0f}x real time if nothing else ran): "
+              + ", ".join(f"{name} {c * 1e6:.1f} us" for name, c in costs.items())
+              + f"; the whole run (master, FMI calls, set-up) "
+              f"{cpu_per_point['4 FMUs (rig, sensor, odometry, 1 estimator), native'] * 1e6:.1f} us of CPU a point")
     return 0
 
 

@@ -10,6 +10,10 @@ the linux64 binary is compiled with the system C compiler (``cc``), without
 floating-point contraction, so that it computes what the NumPy statement computes. FMI
 3.0's ``buildDescription.xml`` says how to compile the sources elsewhere.
 
+:func:`build_native_unit` writes the native sensor and odometry FMUs the same way (FMI 2.0
+or 3.0): ``native/noise_unit.c`` on the FMI shell ``native/fmi_shell.h`` (shared with the
+native cart), with CasADi's code of the sensor model and the odometry.
+
 The variables, units, parameters, noise modes and outputs are those of the Python
 estimator FMU (:mod:`ikf.cosim.estimator_slave`); a bad parameter makes
 ``ExitInitializationMode`` (or, for a tunable one set later, ``DoStep``) return Error with
