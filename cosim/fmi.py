@@ -162,11 +162,12 @@ class FmuUnit:
         values[0] = value
         self.set(var.type, vrs, values, [name])
 
-    def get_value(self, name: str) -> float:
+    def get_value(self, name: str) -> float | int:
+        """The value of variable ``name`` (a float for a Real, an int for an Integer or Boolean)."""
         var = self.variables[name]
         vrs, values, _ = self.buffers([name], var.type)
         self.get(var.type, vrs, values)
-        return float(values[0])
+        return values[0]
 
     def free(self) -> None:
         """Terminate (unless failed) and free; errors here are only logged, never raised."""

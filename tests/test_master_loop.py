@@ -56,7 +56,9 @@ def plain_loop(system: System, workdir: Path) -> dict[str, np.ndarray]:
     for spec in system.fmus:
         for c in system.connections:
             if c.dst_fmu == spec.name and var[c.dst_fmu][c.dst_var].causality == "parameter":
-                put(c.dst_fmu, c.dst_var, c.offset + c.scale * get(c.src_fmu, c.src_var))
+                value = get(c.src_fmu, c.src_var)
+                put(c.dst_fmu, c.dst_var, c.offset + c.scale * value if var[c.dst_fmu][c.dst_var].type == "Real"
+                    else value)
     outputs = {s.name: [v.name for v in md[s.name].modelVariables if v.causality == "output"] for s in system.fmus}
     rows: dict[str, list] = {}
     last: dict[tuple[str, str], float] = {}
@@ -123,24 +125,31 @@ def test_the_paper_scenario_equals_a_per_variable_fmpy_loop_bit_for_bit(fmus, tm
 
 def test_differences_parameter_sources_scales_and_parameter_connections_equal_the_plain_loop(fmus, tmp_path):
     """A cart driven by another cart's acceleration (scaled), a sensor reading a parameter, the
-    odometry on a finite difference, the estimator's start from a parameter connection."""
+    odometry on a finite difference, the estimator's start from a parameter connection, a
+    second estimator's (Integer) noise mode from the first's."""
     cart, sensor, odometry = Path(fmus["cart_c"]), Path(fmus["sensor_c"]), Path(fmus["odometry_c"])
     system = System("mixed", (FmuSpec("cmd", cart, {"mode": 1, "speed_mps": 0.2}),
                               FmuSpec("rig", cart, {"mode": 0, "x0": 1.2, "v0": -0.05}),
                               FmuSpec("ir2", sensor, {"seed": 5}),
                               FmuSpec("ir", sensor, {"seed": 4}),
                               FmuSpec("odo", odometry, {"seed": 1, "bias_mps": 0.01}),
-                              FmuSpec("est", Path(fmus["estimator"]), {"noise_mode": 2})),
+                              FmuSpec("est", Path(fmus["estimator"]), {"noise_mode": 2}),
+                              FmuSpec("est2", Path(fmus["estimator"]), {"noise_mode": 0})),
                     (Connection("cmd", "a", "rig", "drive", 0.0, -0.5),
                      Connection("cmd", "x0", "ir2", "distance", 0.3, 1.0),
                      Connection("rig", "x", "ir", "distance"),
                      Connection("rig", "der(x)", "odo", "v_true", 0.01, 2.0),
                      Connection("rig", "x0", "est", "x0"),
                      Connection("odo", "v_odo", "est", "v_odo"),
-                     Connection("ir", "voltage", "est", "ir_voltage")),
+                     Connection("ir", "voltage", "est", "ir_voltage"),
+                     Connection("est", "noise_mode", "est2", "noise_mode"),
+                     Connection("odo", "v_odo", "est2", "v_odo"),
+                     Connection("ir", "voltage", "est2", "ir_voltage")),
                     0.02, 30.0, 0.0, Signal("rig", "x"), ("est",))
     expected = plain_loop(system, tmp_path)
     result = run_system(system, output=tmp_path / "mixed.csv", record=True)
     _same(result, expected)
     assert np.all(result.values["ir2.distance"] == 1.05 + 0.3)  # cmd.x0's start, read every point
     assert result.values["odo.v_true"][0] == 0.01 and np.ptp(result.values["odo.v_true"]) > 0
+    r = result.values["est2.R"]
+    assert np.unique(r[np.isfinite(r)]).size > 1  # R of the bins (noise mode 2), not mode 0's one constant R
