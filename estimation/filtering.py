@@ -101,33 +101,45 @@ class FilterResult(NamedTuple):
 
 def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_bin, spans, gates, patience,
                  state_out, sensor_out, observed_out, status_out):
-    """The pass over (T, S, B) arrays: per step, :func:`sensor_update` for each sensor, then one prediction.
+    """The pass over (S, T, B) inputs: per step, :func:`sensor_update` for each sensor, then one prediction.
 
     ``edges``/``r_by_bin`` hold each sensor's per-bin rule padded to the longest
     (``n_bins[s]`` bins; 0: R as given); ``spans[s]`` its valid range (NaN: no acceptance
-    by prediction); ``gates[s]`` its gate. Outputs are laid out (quantity, [sensor,] run,
-    step), so that each run writes contiguously: ``state_out`` the posterior error and
+    by prediction); ``gates[s]`` its gate. Inputs are laid out (sensor, step, run), each
+    sensor's a contiguous copy (or view) of its own; outputs (run, step, [sensor,]
+    quantity), so that a step writes one contiguous block (a handful of write streams
+    instead of one per sensor and quantity): ``state_out`` the posterior error and
     variance, ``sensor_out`` the gain, R used, variance added by a re-acquisition,
     innovation and its variance of each reading.
     """
-    n_steps, n_sensors, n_runs = z.shape
+    n_sensors, n_steps, n_runs = z.shape
+    no_edges, no_r = np.zeros(1), np.zeros(0)  # the per-bin rule of a sensor without one
     for b in range(n_runs):
         err = err0[b]
         p = p0[b]
         runs = np.zeros(n_sensors, dtype=np.int64)
         z_last = np.full(n_sensors, np.nan)
         for k in range(n_steps):
+            out = sensor_out[b, k]
             for s in range(n_sensors):
                 n = n_bins[s]
-                (err, p, sensor_out[0, s, b, k], sensor_out[3, s, b, k], sensor_out[4, s, b, k],
-                 sensor_out[1, s, b, k], status, sensor_out[2, s, b, k], runs[s], z_last[s]) = sensor_update(
-                    err, p, z[k, s, b], r[k, s, b], dropped[k, s, b], x_dr[k, s, b], z_near[k, s, b],
-                    spans[s, 0], spans[s, 1], gates[s], runs[s], patience, z_last[s], edges[s, :n + 1],
-                    r_by_bin[s, :n])
-                status_out[s, b, k] = status
-                observed_out[s, b, k] = sensor_out[0, s, b, k] > 0.0  # P > 0: a used reading has K > 0
-            state_out[0, b, k] = err
-            state_out[1, b, k] = p
+                if n > 0:  # a view only where there is a rule
+                    sensor_edges, sensor_r = edges[s, :n + 1], r_by_bin[s, :n]
+                else:
+                    sensor_edges, sensor_r = no_edges, no_r
+                (err, p, gain, innovation, innovation_variance, r_used, status, added, runs[s],
+                 z_last[s]) = sensor_update(err, p, z[s, k, b], r[s, k, b], dropped[s, k, b], x_dr[s, k, b],
+                                            z_near[s, k, b], spans[s, 0], spans[s, 1], gates[s], runs[s],
+                                            patience, z_last[s], sensor_edges, sensor_r)
+                out[s, 0] = gain
+                out[s, 1] = r_used
+                out[s, 2] = added
+                out[s, 3] = innovation
+                out[s, 4] = innovation_variance
+                status_out[b, k, s] = status
+                observed_out[b, k, s] = gain > 0.0  # P > 0: a used reading has K > 0
+            state_out[b, k, 0] = err
+            state_out[b, k, 1] = p
             err, p = predict(err, p, q[k, b])
 
 
@@ -138,37 +150,43 @@ def _fusion_loop_drift(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, 
 
     ``state_out`` holds the posterior ``e``, ``P00``, ``d``, ``P01`` and ``P11``.
     """
-    n_steps, n_sensors, n_runs = z.shape
+    n_sensors, n_steps, n_runs = z.shape
+    no_edges, no_r = np.zeros(1), np.zeros(0)
     for b in range(n_runs):
         err, drift = err0[b], drift0[b]
         p00, p01, p11 = p0[b], 0.0, p_drift0[b]
         runs = np.zeros(n_sensors, dtype=np.int64)
         z_last = np.full(n_sensors, np.nan)
         for k in range(n_steps):
+            out = sensor_out[b, k]
             for s in range(n_sensors):
                 n = n_bins[s]
-                z_k = z[k, s, b]
+                if n > 0:
+                    sensor_edges, sensor_r = edges[s, :n + 1], r_by_bin[s, :n]
+                else:
+                    sensor_edges, sensor_r = no_edges, no_r
+                z_k = z[s, k, b]
                 r_used, status, added, runs[s], z_last[s] = sensor_screen(
-                    err, p00, z_k, r[k, s, b], dropped[k, s, b], x_dr[k, s, b], z_near[k, s, b], spans[s, 0],
-                    spans[s, 1], gates[s], runs[s], patience, z_last[s], edges[s, :n + 1], r_by_bin[s, :n])
+                    err, p00, z_k, r[s, k, b], dropped[s, k, b], x_dr[s, k, b], z_near[s, k, b], spans[s, 0],
+                    spans[s, 1], gates[s], runs[s], patience, z_last[s], sensor_edges, sensor_r)
                 p00 += added
-                sensor_out[1, s, b, k] = r_used
-                sensor_out[2, s, b, k] = added
+                out[s, 1] = r_used
+                out[s, 2] = added
                 used = status == USED and z_k == z_k and r_used == r_used and r_used < np.inf
                 if used:
-                    (err, drift, p00, p01, p11, sensor_out[0, s, b, k], sensor_out[3, s, b, k],
-                     sensor_out[4, s, b, k]) = update_drift(err, drift, p00, p01, p11, z_k, r_used)
+                    (err, drift, p00, p01, p11, out[s, 0], out[s, 3],
+                     out[s, 4]) = update_drift(err, drift, p00, p01, p11, z_k, r_used)
                 else:
-                    sensor_out[0, s, b, k] = 0.0
-                    sensor_out[3, s, b, k] = np.nan
-                    sensor_out[4, s, b, k] = np.nan
-                status_out[s, b, k] = status
-                observed_out[s, b, k] = used
-            state_out[0, b, k] = err
-            state_out[1, b, k] = p00
-            state_out[2, b, k] = drift
-            state_out[3, b, k] = p01
-            state_out[4, b, k] = p11
+                    out[s, 0] = 0.0
+                    out[s, 3] = np.nan
+                    out[s, 4] = np.nan
+                status_out[b, k, s] = status
+                observed_out[b, k, s] = used
+            state_out[b, k, 0] = err
+            state_out[b, k, 1] = p00
+            state_out[b, k, 2] = drift
+            state_out[b, k, 3] = p01
+            state_out[b, k, 4] = p11
             err, drift, p00, p01, p11 = predict_drift(err, drift, p00, p01, p11, g[k, b], q[k, b], q_drift[k, b])
 
 
@@ -384,7 +402,8 @@ def _channel_arrays(index: int, channel: Channel, shape: tuple[int, int]):
     gate = check_scalar("gate", channel.gate, nonnegative=True, error=ModelError)
     acceptance = channel.acceptance
     if acceptance is None:
-        z_near, dropped, span = None, ~np.isfinite(z2), (np.nan, np.nan)
+        # No acceptance: a NaN z is missed whether or not it is marked dropped (screen), so nothing to mark.
+        z_near, dropped, span = None, None, (np.nan, np.nan)
     else:
         x_dr = check_array("x_dr", acceptance.x_dr_m, shape=z.shape, error=ModelError).reshape(shape)
         z_near = np.asarray(acceptance.z_near, dtype=float).reshape(shape)
@@ -436,12 +455,12 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
     n_steps, n_runs = shape
     n_sensors = len(parts)
 
-    def stack(i, dtype=float, absent=0.0):  # (T, S, B): an input no sensor has stays an uncopied constant
+    def stack(i, dtype=float, absent=0.0):  # (S, T, B): an input no sensor has stays an uncopied constant
         given = [part[i] for part in parts]
         if all(a is None for a in given):
-            return np.broadcast_to(np.asarray(absent, dtype=dtype), (n_steps, n_sensors, n_runs))
+            return np.broadcast_to(np.asarray(absent, dtype=dtype), (n_sensors, n_steps, n_runs))
         given = [np.broadcast_to(absent, shape) if a is None else np.asarray(a, dtype=dtype) for a in given]
-        return given[0][:, None, :] if n_sensors == 1 else np.stack(given, axis=1)
+        return given[0][None] if n_sensors == 1 else np.stack(given)  # one contiguous copy per sensor
 
     z3, r3, x_dr3, z_near3, dropped3 = stack(0), stack(1), stack(2), stack(3, absent=np.nan), stack(4, np.bool_)
     n_bins = np.array([part[6].size for part in parts], dtype=np.int64)
@@ -460,17 +479,17 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
         raise ModelError(f"Q must be finite and > 0 m^2, got {float(q_in[tuple(k)])!r} at step {int(k[0]) if k.size else 0}")
     q2 = _per_step("Q", q_in, shape)
     if p0 is None:
-        finite = np.isfinite(r3) & np.isfinite(z3)  # (T, S, B)
-        any_step = finite.any(axis=1)
+        finite = np.isfinite(r3) & np.isfinite(z3)  # (S, T, B)
+        any_step = finite.any(axis=0)
         first = np.argmax(any_step, axis=0)
-        at_first = np.where(finite[first, :, np.arange(n_runs)], r3[first, :, np.arange(n_runs)], np.inf)
+        at_first = np.where(finite[:, first, np.arange(n_runs)], r3[:, first, np.arange(n_runs)], np.inf).T
         p0 = np.where(any_step.any(axis=0), at_first.min(axis=1), 1.0)
     err0 = check_array("err0", np.broadcast_to(np.asarray(err0, dtype=float), (n_runs,)), ndim=1)
     p0 = check_array("p0", np.broadcast_to(np.asarray(p0, dtype=float), (n_runs,)), ndim=1, positive=True)
-    state = np.empty((2 if drift is None else 5, n_runs, n_steps))
-    per_sensor = np.empty((5, n_sensors, n_runs, n_steps))
-    observed = np.empty((n_sensors, n_runs, n_steps), dtype=np.bool_)
-    status = np.empty((n_sensors, n_runs, n_steps), dtype=np.int8)
+    state = np.empty((n_runs, n_steps, 2 if drift is None else 5))
+    per_sensor = np.empty((n_runs, n_steps, n_sensors, 5))
+    observed = np.empty((n_runs, n_steps, n_sensors), dtype=np.bool_)
+    status = np.empty((n_runs, n_steps, n_sensors), dtype=np.int8)
     common = (z3, r3, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr3, z_near3, dropped3, edges,
               n_bins, r_by_bin, spans, gates, int(patience))
     if drift is None:
@@ -493,12 +512,13 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
     def shared(a):  # (B, T) -> (T,) or (T, B)
         return a[0] if single else a.T
 
-    def sensors(a):  # (S, B, T) -> (T, S) or (T, S, B)
-        return a[:, 0].T if single else a.transpose(2, 0, 1)
+    def sensors(a):  # (B, T, S) -> (T, S) or (T, S, B)
+        return a[0] if single else a.transpose(1, 2, 0)
 
-    extra = () if drift is None else (shared(state[2]), shared(state[4]), shared(state[3]))
-    return FusionResult(shared(state[0]), shared(state[1]), *(sensors(per_sensor[i]) for i in (0, 3, 4, 1, 2)),
-                        sensors(observed), sensors(status), z3[:, :, 0] if single else z3,
+    extra = () if drift is None else (shared(state[..., 2]), shared(state[..., 4]), shared(state[..., 3]))
+    return FusionResult(shared(state[..., 0]), shared(state[..., 1]),
+                        *(sensors(per_sensor[..., i]) for i in (0, 3, 4, 1, 2)),
+                        sensors(observed), sensors(status), z3[:, :, 0].T if single else z3.transpose(1, 0, 2),
                         q2[:, 0] if single else q2, err0[0] if single else err0, p0[0] if single else p0, *extra)
 
 
