@@ -17,8 +17,10 @@ import numpy as np
 
 from ikf.core.checks import check_array, check_scalar
 from ikf.core.errors import ModelError
-from ikf.core.kalman import (DEFAULT_PATIENCE, USED, normalised_innovation_squared, predict, predict_drift,
-                             predicted_bin, screen, sensor_screen, sensor_update, step_r, update, update_drift)
+from ikf.core.kalman import (DEFAULT_PATIENCE, USED, linearised_reading, normalised_innovation_squared, predict,
+                             predict_drift, predicted_bin, screen, screen_reading, sensor_screen, sensor_update,
+                             sensor_update_voltage, step_r, update, update_drift, update_voltage)
+from ikf.core.sensor import SensorCurve, _hermite, branch_reading
 
 
 class FilterResult(NamedTuple):
@@ -100,6 +102,7 @@ class FilterResult(NamedTuple):
 
 
 def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_bin, spans, gates, patience,
+                 voltage, curve_form, curve_params, curve_knots, n_knots, curve_ends,
                  state_out, sensor_out, observed_out, status_out):
     """The pass over (S, T, B) inputs: per step, :func:`sensor_update` for each sensor, then one prediction.
 
@@ -111,6 +114,12 @@ def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_b
     instead of one per sensor and quantity): ``state_out`` the posterior error and
     variance, ``sensor_out`` the gain, R used, variance added by a re-acquisition,
     innovation and its variance of each reading.
+
+    A sensor with ``curve_form[s] >= 0`` is updated in its own units
+    (:func:`sensor_update_voltage`, its ``r_by_bin`` the reading's variance) with its
+    reading ``voltage[s]``, the curve linearised at each prediction by
+    :func:`branch_reading`: ``curve_params[s]``, ``curve_knots[s, :, :n_knots[s]]`` (u, v,
+    d) and ``curve_ends[s]`` (``l_min, l_max, sign``) as :class:`~ikf.core.sensor.BranchArrays`.
     """
     n_sensors, n_steps, n_runs = z.shape
     no_edges, no_r = np.zeros(1), np.zeros(0)  # the per-bin rule of a sensor without one
@@ -127,10 +136,22 @@ def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_b
                     sensor_edges, sensor_r = edges[s, :n + 1], r_by_bin[s, :n]
                 else:
                     sensor_edges, sensor_r = no_edges, no_r
-                (err, p, gain, innovation, innovation_variance, r_used, status, added, runs[s],
-                 z_last[s]) = sensor_update(err, p, z[s, k, b], r[s, k, b], dropped[s, k, b], x_dr[s, k, b],
-                                            z_near[s, k, b], spans[s, 0], spans[s, 1], gates[s], runs[s],
-                                            patience, z_last[s], sensor_edges, sensor_r)
+                if curve_form[s] < 0:
+                    (err, p, gain, innovation, innovation_variance, r_used, status, added, runs[s],
+                     z_last[s]) = sensor_update(err, p, z[s, k, b], r[s, k, b], dropped[s, k, b], x_dr[s, k, b],
+                                                z_near[s, k, b], spans[s, 0], spans[s, 1], gates[s], runs[s],
+                                                patience, z_last[s], sensor_edges, sensor_r)
+                else:
+                    m = n_knots[s]
+                    h, slope = branch_reading(x_dr[s, k, b] - err, curve_form[s], curve_params[s, 0],
+                                              curve_params[s, 1], curve_params[s, 2], curve_knots[s, 0, :m],
+                                              curve_knots[s, 1, :m], curve_knots[s, 2, :m], curve_ends[s, 2],
+                                              curve_ends[s, 0], curve_ends[s, 1])
+                    (err, p, gain, innovation, innovation_variance, r_used, status, added, runs[s],
+                     z_last[s]) = sensor_update_voltage(
+                        err, p, z[s, k, b], r[s, k, b], dropped[s, k, b], x_dr[s, k, b], z_near[s, k, b], spans[s, 0],
+                        spans[s, 1], gates[s], runs[s], patience, z_last[s], sensor_edges, sensor_r,
+                        voltage[s, k, b], h, slope)
                 out[s, 0] = gain
                 out[s, 1] = r_used
                 out[s, 2] = added
@@ -212,10 +233,10 @@ def _cache_dir(numba) -> str:
     digest of both sources (and of Numba's version) cannot. Under ``NUMBA_CACHE_DIR`` if
     set, else beside this module if writable, else in the user's cache folder.
     """
-    from ikf.core import kalman
+    from ikf.core import kalman, sensor
 
     digest = hashlib.sha256(numba.__version__.encode())
-    for module_file in (kalman.__file__, __file__):
+    for module_file in (kalman.__file__, sensor.__file__, __file__):
         digest.update(Path(module_file).read_bytes())
     here = Path(__file__).parent / "__pycache__"
     base = os.environ.get("NUMBA_CACHE_DIR") or (
@@ -232,7 +253,8 @@ def _loop(drift: bool = False):
         import numba
 
         r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
-        screen_jit = _jit(numba, sensor_screen, step_r=r_jit, screen=_jit(numba, screen))
+        reading_jit = _jit(numba, screen_reading, screen=_jit(numba, screen))
+        screen_jit = _jit(numba, sensor_screen, step_r=r_jit, screen_reading=reading_jit)
         saved = numba.config.CACHE_DIR
         numba.config.CACHE_DIR = _cache_dir(numba)  # read when the dispatcher is made
         try:
@@ -242,8 +264,12 @@ def _loop(drift: bool = False):
                                             predict_drift=_jit(numba, predict_drift))
             else:
                 update_jit = _jit(numba, sensor_update, sensor_screen=screen_jit, update=_jit(numba, update))
+                voltage_jit = _jit(numba, sensor_update_voltage, step_r=r_jit, screen_reading=reading_jit,
+                                   linearised_reading=_jit(numba, linearised_reading),
+                                   update_voltage=_jit(numba, update_voltage))
                 _compiled_loop = _jit(numba, _fusion_loop, cache=True, sensor_update=update_jit,
-                                      predict=_jit(numba, predict))
+                                      sensor_update_voltage=voltage_jit, predict=_jit(numba, predict),
+                                      branch_reading=_jit(numba, branch_reading, _hermite=_jit(numba, _hermite)))
         finally:
             numba.config.CACHE_DIR = saved
     return _compiled_drift_loop if drift else _compiled_loop
@@ -283,6 +309,26 @@ class Acceptance(NamedTuple):
     span_m: tuple[float, float]
 
 
+class VoltageUpdate(NamedTuple):
+    """The update in the sensor's own units for a channel (see :func:`ikf.core.kalman.update_voltage`).
+
+    The channel's ``r_by_prediction`` then gives the *reading's* noise variance per bin
+    (V^2, or the ranger's unit squared), chosen by the predicted position, and its ``z``
+    (the distance form's reading) only says which readings lie on the valid branch and
+    starts the prior.
+
+    Attributes
+    ----------
+    voltage_v : ndarray
+        The readings (V), shaped like the channel's ``z``.
+    curve : SensorCurve
+        The sensor's curve, linearised at each prediction.
+    """
+
+    voltage_v: np.ndarray
+    curve: SensorCurve
+
+
 class Channel(NamedTuple):
     """One sensor's part of a fused pass; arrays shaped like the pass's ``(T,)`` or ``(T, B)``.
 
@@ -299,6 +345,8 @@ class Channel(NamedTuple):
         As :func:`filter_pass`'s.
     gate : float
         This sensor's chi-square gate; 0: off.
+    voltage : VoltageUpdate, optional
+        Update in the sensor's own units (needs ``r_by_prediction``, in those units).
     """
 
     z: np.ndarray
@@ -306,6 +354,7 @@ class Channel(NamedTuple):
     r_by_prediction: tuple | None = None
     acceptance: Acceptance | None = None
     gate: float = 0.0
+    voltage: VoltageUpdate | None = None
 
 
 class Drift(NamedTuple):
@@ -409,7 +458,17 @@ def _channel_arrays(index: int, channel: Channel, shape: tuple[int, int]):
         z_near = np.asarray(acceptance.z_near, dtype=float).reshape(shape)
         dropped = np.asarray(acceptance.dropped, dtype=np.bool_).reshape(shape)
         span = tuple(check_array("valid range", acceptance.span_m, shape=(2,), increasing=True, error=ModelError))
-    return z2, r2, x_dr, z_near, dropped, edges, r_by_bin, span, gate
+    if channel.voltage is None:
+        voltage = None
+    else:
+        if channel.r_by_prediction is None:
+            raise ModelError(f"{where}the update in volts needs the reading's noise per bin by prediction "
+                             "(r_by_prediction)")
+        voltage = np.asarray(channel.voltage.voltage_v, dtype=float)
+        if voltage.shape != z.shape:
+            raise ModelError(f"{where}the readings have shape {voltage.shape}, z {z.shape}")
+        voltage = voltage.reshape(shape)
+    return z2, r2, x_dr, z_near, dropped, edges, r_by_bin, span, gate, voltage
 
 
 def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIENCE, drift: Drift | None = None,
@@ -472,6 +531,21 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
         r_by_bin[s, :n_bins[s]] = part[6]
     spans = np.array([part[7] for part in parts], dtype=float)
     gates = np.array([part[8] for part in parts], dtype=float)
+    voltage3 = stack(9, absent=np.nan)
+    branches = [None if c.voltage is None else c.voltage.curve.branch_arrays() for c in channels]
+    n_knots = np.array([2 if a is None else a.u.size for a in branches], dtype=np.int64)
+    curve_form = np.array([-1 if a is None else a.form for a in branches], dtype=np.int64)
+    curve_params = np.zeros((n_sensors, 3))
+    curve_knots = np.zeros((n_sensors, 3, int(n_knots.max())))
+    curve_ends = np.zeros((n_sensors, 3))
+    for s, a in enumerate(branches):
+        if a is not None:
+            curve_params[s] = a.params
+            curve_knots[s, :, :a.u.size] = (a.u, a.v, a.d)
+            curve_ends[s] = (a.l_min, a.l_max, a.sign)
+    if drift is not None and (curve_form >= 0).any():
+        raise ModelError("the update in volts is for the random-walk error model; use the distance form "
+                         "with a drift state")
     q_in = np.asarray(q, dtype=float)
     bad_q = ~(q_in > 0) | np.isinf(q_in)
     if bad_q.any():
@@ -493,7 +567,8 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
     common = (z3, r3, q2, np.ascontiguousarray(err0), np.ascontiguousarray(p0), x_dr3, z_near3, dropped3, edges,
               n_bins, r_by_bin, spans, gates, int(patience))
     if drift is None:
-        (_loop() if compiled else _fusion_loop)(*common, state, per_sensor, observed, status)
+        (_loop() if compiled else _fusion_loop)(*common, voltage3, curve_form, curve_params, curve_knots, n_knots,
+                                                curve_ends, state, per_sensor, observed, status)
     else:
         g = _per_step("drift g", check_array("drift g", drift.g, finite=True, error=ModelError), shape)
         q_drift = _per_step("drift Q", np.asarray(drift.q_drift, dtype=float), shape)
@@ -524,7 +599,7 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
 
 def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance: Acceptance | None = None,
                 gate: float = 0.0, patience: int = DEFAULT_PATIENCE, drift: Drift | None = None,
-                compiled: bool = True) -> FilterResult:
+                voltage: VoltageUpdate | None = None, compiled: bool = True) -> FilterResult:
     """Run the indirect Kalman filter over a whole log (or a batch of logs) with one sensor.
 
     The one-sensor case of :func:`fusion_pass`.
@@ -556,6 +631,11 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance:
         Consecutive gate rejections after which the next reading re-acquires.
     drift : Drift, optional
         The two-state error model (see :func:`fusion_pass`).
+    voltage : VoltageUpdate, optional
+        Update in the sensor's own units (:func:`ikf.core.kalman.update_voltage`):
+        ``r_by_prediction`` then gives the reading's variance per bin (V^2), ``z`` only
+        which readings are on the branch; the result's ``z`` is the linearised reading
+        (:func:`ikf.core.kalman.linearised_reading`) where used.
     compiled : bool
         Use the Numba-compiled loop when available (the results are identical).
 
@@ -567,11 +647,15 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance:
     if z.ndim not in (1, 2):
         raise ModelError(f"z must have shape (T,) or (T, B), got {z.shape}")
     gate = check_scalar("gate", gate, nonnegative=True, error=ModelError)
-    fused = fusion_pass([Channel(z, r, r_by_prediction, acceptance, gate)], q, err0, p0, patience=patience,
+    fused = fusion_pass([Channel(z, r, r_by_prediction, acceptance, gate, voltage)], q, err0, p0, patience=patience,
                         drift=drift, compiled=compiled)
     screening = acceptance is not None or gate > 0
     one = (lambda a: a[:, 0])  # the sensor axis of one sensor
-    return FilterResult(fused.err_post, fused.p_post, one(fused.gain), one(fused.observed), fused.z[:, 0],
+    z_used = fused.z[:, 0]
+    if voltage is not None:  # the linearised reading: its innovation against the prior is the pass's
+        prior = np.concatenate([fused.err0[None], fused.err_post[:-1]])
+        z_used = np.where(one(fused.observed), prior + one(fused.innovation), z_used)
+    return FilterResult(fused.err_post, fused.p_post, one(fused.gain), one(fused.observed), z_used,
                         one(fused.r), fused.q, fused.err0, fused.p0,
                         one(fused.status) if screening else None, one(fused.p_added) if screening else None,
                         None if drift is None else fused)

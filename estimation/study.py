@@ -22,10 +22,10 @@ from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
 from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, FOLDBACK, GATED, NOT_OBSERVABLE, OFF_BRANCH,
                              USED, process_noise)
-from ikf.estimation.filtering import Acceptance, Drift, FilterResult, filter_pass
+from ikf.estimation.filtering import Acceptance, Drift, FilterResult, VoltageUpdate, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
-from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, bin_r,
-                            branch_readings, continuous_r, observe, pooled_r)
+from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, ReadingRule, bin_r,
+                            branch_readings, continuous_r, observe, pooled_r, reading_rule)
 from ikf.models.calibration import check_units
 from ikf.models.log import Log
 from ikf.core.noise_table import NoiseTable
@@ -217,7 +217,7 @@ def drift_model(log: Log, error_model: str) -> Drift | None:
 def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2,
              x0_m: float | None = None, p0_m2: float | None = None, *, gate: float = 0.0,
              patience: int = DEFAULT_PATIENCE, branch: BranchReadings | None = None,
-             start: Start | None = None, drift: Drift | None = None) -> Estimate:
+             start: Start | None = None, drift: Drift | None = None, voltage: ReadingRule | None = None) -> Estimate:
     """Filter a log with one noise model.
 
     Dead reckoning starts from ``x0_m`` at the first step; or from ``start`` (see
@@ -241,6 +241,11 @@ def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2,
         ``branch.span_m``, readings are taken from ``branch.observations`` (the span's
         edges extrapolated) and the fold-back branch is resolved by the prediction.
         ``observations`` still decides the start and the per-bin metrics.
+    voltage : ReadingRule, optional
+        Update in the sensor's own units (``--update voltage``): the reading's noise by
+        this rule, the curve linearised at each prediction
+        (:func:`ikf.core.kalman.update_voltage`); ``model`` still marks the missed
+        readings and gives the prior's default.
 
     Raises
     ------
@@ -280,9 +285,12 @@ def estimate(log: Log, observations: Observations, model: NoiseModel, q_m2,
     rule = getattr(model, "prediction_rule", None)
     acceptance = None if branch is None else Acceptance(
         x_dr, x_dr - branch.near_distance_m, branch.dropped, branch.span_m)
+    if voltage is not None:
+        rule = (voltage.distance_edges_m, voltage.var_by_bin)
     result = filter_pass(x_dr - readings.distance_m, r, q_m2, 0.0, p0,
                          r_by_prediction=None if rule is None else (x_dr, *rule),
-                         acceptance=acceptance, gate=gate, patience=patience, drift=drift)
+                         acceptance=acceptance, gate=gate, patience=patience, drift=drift,
+                         voltage=None if voltage is None else VoltageUpdate(log.voltage_v, voltage.curve))
     x_hat = x_dr - result.err_post
     for array in (x_hat, x_dr):
         array.setflags(write=False)
@@ -411,6 +419,9 @@ class StudyConfig(NamedTuple):
         (``<name>_no_gate``), so that its value is measured on the same runs.
     by_prediction : bool
         Decide whether the sensor observes from the predicted position (default).
+    update : {"distance", "voltage"}
+        The proposed filter's update (:data:`UPDATES`): the paper's, on the distance
+        inverted from the reading, or in the sensor's own units.
 
     The scenario may be a :class:`~ikf.core.scenarios.RobotScenario` (commanded velocity,
     fold-back, spikes, dropouts, quantisation); its Q is then speed-dependent
@@ -427,6 +438,7 @@ class StudyConfig(NamedTuple):
     initial_std_m: float | None = 0.01
     gate: float = DEFAULT_GATE
     by_prediction: bool = True
+    update: str = "distance"
 
 
 class StudyResult(NamedTuple):
@@ -472,6 +484,7 @@ class StudyResult(NamedTuple):
             "paired_proposed_minus_conventional": {
                 m: list(self.paired_difference(m)) for m in ("mean_abs_error_m", "rmse_m")},
             "paper_table1_cm": PAPER_TABLE1_CM,
+            "update": c.update,
         }
 
     def to_columns(self) -> dict[str, np.ndarray]:
@@ -502,6 +515,17 @@ class FilterSpec(NamedTuple):
 #: The proposed filter's R rules (``ikf run --r-rule``): the paper's step function per voltage
 #: bin, or the calibration's continuous noise fit (on fine distance bins).
 R_RULES = ("per-bin", "continuous")
+#: The proposed filter's updates (``--update``): the paper's, on the distance inverted from the
+#: reading with R in m^2, or in the sensor's own units, linearised at the prediction with the
+#: table's sigma_V^2 (the default by the Monte Carlo studies: see the README).
+UPDATES = ("distance", "voltage")
+
+
+def voltage_rule(sensor: SensorCurve, table: NoiseTable, update: str, r_rule: str = "per-bin") -> ReadingRule | None:
+    """The proposed filter's :class:`~ikf.core.noise.ReadingRule` for ``update`` (None: the distance form)."""
+    if update not in UPDATES:
+        raise ModelError(f"the update must be one of {', '.join(UPDATES)}, got {update!r}")
+    return reading_rule(sensor, table, r_rule) if update == "voltage" else None
 
 
 def proposed_model(sensor: SensorCurve, table: NoiseTable, r_rule: str = "per-bin") -> BinnedR:
@@ -645,6 +669,7 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
     else:
         r_conv, r_source = check_scalar("R", config.r_conventional_m2, positive=True, error=ModelError), "given"
     gate = check_scalar("gate", config.gate, nonnegative=True, error=ModelError)
+    in_volts = voltage_rule(sensor, table, config.update)
     if config.initial_std_m is None:
         x0 = p0 = None
     else:
@@ -702,7 +727,8 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
             runs_of += [(f"{name}_no_gate", specs[name]._replace(description=specs[name].description + ", no gate"),
                          dict(part.screen, gate=0.0)) for name in ("conventional", "proposed", "oracle")]
         for name, spec, options in runs_of:
-            est = estimate(log, part.observations, spec.model, part.q, x0, p0, **options)
+            est = estimate(log, part.observations, spec.model, part.q, x0, p0, **options,
+                           voltage=in_volts if name in ("proposed", "proposed_no_gate") else None)
             parts.setdefault(name, []).append(compute_metrics(est.x_hat_m, log.x_ref_m, est.observations.bin,
                                                               table.n_bins, est.result.observed))
             counts.setdefault(name, []).append(_chunk_counts(est))
@@ -773,6 +799,7 @@ class ReplayResult(NamedTuple):
     start: Start | None = None
     gate: float = DEFAULT_GATE
     error_model: str = "random-walk"
+    update: str = "distance"
 
     def final_drift(self) -> dict | None:
         """With a two-state error model: each filter's drift estimate at the end of the log."""
@@ -783,6 +810,7 @@ class ReplayResult(NamedTuple):
     def to_json(self) -> dict:
         out = {
             "error_model": self.error_model,
+            "update": self.update,
             "q_m2": self.q_m2, "q_source": self.q_source,
             "r_conventional_m2": self.r_conventional_m2, "r_conventional_source": self.r_source,
             "steps": self.log.n_steps,
@@ -855,7 +883,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
            q1: float = DEFAULT_Q1, q0_m2: float | None = None, error_model: str = "random-walk",
-           drive_lag_s: float = 0.0, r_rule: str = "per-bin") -> ReplayResult:
+           drive_lag_s: float = 0.0, r_rule: str = "per-bin", update: str = "distance") -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
@@ -868,7 +896,8 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     the robot scenario's Monte Carlo study (a drive's lag is not a scale error).
     ``drive_lag_s`` (``--drive-lag``) passes a commanded velocity through the drive's
     first-order lag before dead reckoning (:func:`~ikf.core.odometry.lagged_velocity`);
-    ``r_rule`` (``--r-rule``) is the proposed filter's R rule (:data:`R_RULES`).
+    ``r_rule`` (``--r-rule``) is the proposed filter's R rule (:data:`R_RULES`); ``update``
+    (``--update``) its update (:data:`UPDATES`).
     """
     # A linear ranger's readings are in its own unit (m, cm, counts): only a voltage is checked as one.
     check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" else None, LogError)
@@ -897,12 +926,14 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
         warnings.append(wrong)
     specs = log_filters(sensor, table, r_conv, r_source, r_rule)
     drift = drift_model(log, error_model)
+    in_volts = voltage_rule(sensor, table, update, r_rule)
     estimates = {name: estimate(log, observations, spec.model, q, x0_m, p0_m2, gate=gate, branch=branch,
-                                start=start, drift=drift) for name, spec in specs.items()}
+                                start=start, drift=drift, voltage=in_volts if name == "proposed" else None)
+                 for name, spec in specs.items()}
     filters = None
     if log.x_ref_m is not None:
         filters = {name: summarise(name, spec.description, estimates[name], log, table.n_bins, spec.r_m2)
                    for name, spec in specs.items()}
         filters["dead_reckoning"] = dead_reckoning_summary(estimates["proposed"], log, table.n_bins)
     return ReplayResult(log, float(np.median(q)), q_source, r_conv, r_source, estimates, filters,
-                        tuple(warnings), start, gate, error_model)
+                        tuple(warnings), start, gate, error_model, update)

@@ -231,6 +231,27 @@ def process_noise(step_m, q0_m2: float, q1: float):
 
 # -- several sensors: each reading screened and used in turn, one prediction per step --------
 
+def screen_reading(err: float, p: float, z: float, r_used: float, dropped: bool, x_dr_m: float, z_near: float,
+                   lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float):
+    """One sensor's screening of a reading whose R is chosen: acceptance (if ``lo_m``, ``hi_m``
+    are finite) and the gate (if ``gate > 0``) by :func:`screen`, else missed when ``z`` or
+    ``r_used`` is not finite.
+
+    Returns
+    -------
+    tuple
+        ``(status, p_added, run, z_last)`` as :func:`screen`.
+    """
+    accepting = math.isfinite(lo_m) and math.isfinite(hi_m)
+    status, added = USED, 0.0
+    if accepting or gate > 0.0:
+        status, added, run, z_last = screen(err, p, z, r_used, dropped, x_dr_m, z_near, accepting, lo_m, hi_m,
+                                            gate, run, patience, z_last)
+    elif not (math.isfinite(z) and math.isfinite(r_used)):
+        status = MISSED
+    return status, added, run, z_last
+
+
 def sensor_screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
                   lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float,
                   distance_edges_m, r_by_bin_m2):
@@ -243,13 +264,8 @@ def sensor_screen(err: float, p: float, z: float, r: float, dropped: bool, x_dr_
         ``status`` is :data:`USED` and both ``z`` and ``r_used`` are finite.
     """
     r_used = step_r(err, r, x_dr_m, distance_edges_m, r_by_bin_m2)
-    accepting = math.isfinite(lo_m) and math.isfinite(hi_m)
-    status, added = USED, 0.0
-    if accepting or gate > 0.0:
-        status, added, run, z_last = screen(err, p, z, r_used, dropped, x_dr_m, z_near, accepting, lo_m, hi_m,
-                                            gate, run, patience, z_last)
-    elif not (math.isfinite(z) and math.isfinite(r_used)):
-        status = MISSED
+    status, added, run, z_last = screen_reading(err, p, z, r_used, dropped, x_dr_m, z_near, lo_m, hi_m, gate, run,
+                                                patience, z_last)
     return r_used, status, added, run, z_last
 
 
@@ -296,6 +312,102 @@ def sensor_update(err: float, p: float, z: float, r: float, dropped: bool, x_dr_
         err, p, gain, innovation, innovation_variance = update(err, p, z, r_used)
         return err, p, gain, innovation, innovation_variance, r_used, status, added, run, z_last
     return err, p, 0.0, math.nan, math.nan, r_used, status, added, run, z_last
+
+
+# -- the update in the sensor's own units (volts), linearised at the prediction ----------------
+
+def update_voltage(err: float, p: float, v: float, h: float, slope: float, r_v: float):
+    """EKF update of the error state with the reading itself (volts, or a ranger's own unit).
+
+    With ``x = x_dr - e`` the reading is ``V = h(x) + n``, ``var(n) = R_V``; linearised at
+    the prediction ``x_pred = x_dr - e``: ``h(x) ~ h(x_pred) - h'(x_pred) (e_true - e)``, so
+
+    .. math:: \\nu = V - h(x_{pred}), \\quad H = -h'(x_{pred}), \\quad S = H^2 P + R_V, \\quad
+              K = P H / S, \\quad e^+ = e + K \\nu, \\quad P^+ = P R_V / S.
+
+    No inverse of the curve is needed; ``R_V`` is the voltage noise variance the paper's
+    table gives directly. ``P+`` in the product form ``(1 - K H) P = P R_V / S`` has no
+    cancellation when ``R_V << H^2 P``.
+
+    Parameters
+    ----------
+    err, p : float
+        Prior error (m) and variance (m^2).
+    v : float
+        The reading (V).
+    h, slope : float
+        ``h(x_pred)`` (V) and ``h'(x_pred)`` (V/m), nonzero.
+    r_v : float
+        The reading's noise variance, V^2.
+
+    Returns
+    -------
+    tuple
+        ``(err_post, p_post, gain, innovation, innovation_variance)`` as :func:`update`,
+        the last three in the distance form's terms (so that every pass reports alike):
+        the gain ``K H`` (dimensionless), the innovation ``nu / H`` (m) and its variance
+        ``S / H^2`` (m^2); the NIS ``nu^2 / S`` is the same in either unit.
+    """
+    big_h = -slope
+    innovation = v - h
+    s = big_h * big_h * p + r_v
+    gain = p * big_h / s
+    return err + gain * innovation, p * r_v / s, gain * big_h, innovation / big_h, s / (big_h * big_h)
+
+
+def linearised_reading(err: float, v: float, h: float, slope: float, r_v: float) -> tuple[float, float]:
+    """The reading of :func:`update_voltage` as a distance measurement, for the screening.
+
+    ``z = e + nu / H`` (m) and ``R = R_V / H^2`` (m^2): the update of :func:`update` with
+    them is the voltage update, and their NIS against the prior is the NIS in volts, so
+    acceptance, fold-back resolution, the gate and re-acquisition decide alike in both
+    units. NaN for a flat curve (``h' = 0``: the reading says nothing about the position).
+    """
+    if slope == 0.0 or not (math.isfinite(slope) and math.isfinite(h)):
+        return math.nan, math.nan
+    big_h = -slope
+    return err + (v - h) / big_h, r_v / (big_h * big_h)
+
+
+def sensor_update_voltage(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
+                          lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float,
+                          distance_edges_m, r_by_bin_v2, v: float, h: float, slope: float):
+    """:func:`sensor_update` with the update in the sensor's own units (:func:`update_voltage`).
+
+    The same screening as the distance form: a reading with no distance on the valid
+    branch (``z`` NaN) is missed or off the branch as there; otherwise acceptance, the
+    fold-back comparison with ``z_near``, the gate and re-acquisition see the
+    :func:`linearised_reading`, whose NIS is the NIS in volts.
+
+    Parameters
+    ----------
+    err, p, z, r, dropped, x_dr_m, z_near, lo_m, hi_m, gate, run, patience, z_last
+        As :func:`sensor_update`.
+    distance_edges_m, r_by_bin_v2 : ndarray
+        The per-bin rule of the *reading's* noise variance (V^2, distance order): the
+        bin of the predicted position (:func:`step_r`).
+    v : float
+        The reading (V).
+    h, slope : float
+        The curve's reading ``h(x_pred)`` and slope ``h'(x_pred)`` at the prediction
+        ``x_pred = x_dr_m - err`` (:func:`ikf.core.sensor.branch_reading`).
+
+    Returns
+    -------
+    tuple
+        As :func:`sensor_update`; ``r_used`` is the linearised reading's R (m^2).
+    """
+    r_v = step_r(err, r, x_dr_m, distance_edges_m, r_by_bin_v2)
+    z_lin, r_lin = math.nan, math.nan
+    if math.isfinite(z) and math.isfinite(v) and math.isfinite(r_v):
+        z_lin, r_lin = linearised_reading(err, v, h, slope, r_v)
+    status, added, run, z_last = screen_reading(err, p, z_lin, r_lin, dropped, x_dr_m, z_near, lo_m, hi_m, gate,
+                                                run, patience, z_last)
+    p += added
+    if status == USED and math.isfinite(z_lin) and math.isfinite(r_lin):
+        err, p, gain, innovation, innovation_variance = update_voltage(err, p, v, h, slope, r_v)
+        return err, p, gain, innovation, innovation_variance, r_lin, status, added, run, z_last
+    return err, p, 0.0, math.nan, math.nan, r_lin, status, added, run, z_last
 
 
 # -- the two-state error model: position error and a drift of the odometry ----------------

@@ -418,6 +418,13 @@ def continuous_r(sensor: SensorCurve, table: NoiseTable, bins: int = CONTINUOUS_
     """
     if by not in ("prediction", "reading"):
         raise ModelError(f"the bin is chosen by 'prediction' or 'reading', not {by!r}")
+    edges, centre, std = _continuous_std(sensor, table, bins)
+    r_bins = (std / np.abs(sensor.slope(centre))) ** 2
+    return ContinuousR(r_bins, edges, by, name, bool(sensor.rising))
+
+
+def _continuous_std(sensor: SensorCurve, table: NoiseTable, bins: int):
+    """The table's span in ``bins`` equal distance bins: ``(edges, centres, the reading's std at each centre)``."""
     fit = table.continuous
     if fit is None:
         raise ModelError("the noise table has no continuous noise fit (a model file of version 1): "
@@ -428,5 +435,40 @@ def continuous_r(sensor: SensorCurve, table: NoiseTable, bins: int = CONTINUOUS_
     edges = np.linspace(float(outer.min()), float(outer.max()), int(bins) + 1)
     centre = 0.5 * (edges[1:] + edges[:-1])
     x = centre if fit.variable == "distance" else sensor.voltage(centre)
-    r_bins = (fit.std(x) / np.abs(sensor.slope(centre))) ** 2
-    return ContinuousR(r_bins, edges, by, name, bool(sensor.rising))
+    return edges, centre, fit.std(x)
+
+
+class ReadingRule(NamedTuple):
+    """The reading's own noise variance by the predicted position, for the update in volts.
+
+    Attributes
+    ----------
+    curve : SensorCurve
+        The sensor's curve (linearised at each prediction by the filter).
+    distance_edges_m : ndarray, shape (n + 1,)
+        Bin edges as distances, increasing.
+    var_by_bin : ndarray, shape (n,)
+        The reading's noise variance per bin, V^2 (or the ranger's unit squared), in
+        distance order: the table's ``std_v`` squared, no slope involved.
+    """
+
+    curve: SensorCurve
+    distance_edges_m: np.ndarray
+    var_by_bin: np.ndarray
+
+
+def reading_rule(sensor: SensorCurve, table: NoiseTable, r_rule: str = "per-bin",
+                 bins: int = CONTINUOUS_BINS) -> ReadingRule:
+    """The proposed filter's noise in the sensor's own units: per voltage bin, or the continuous fit.
+
+    ``per-bin``: each bin's ``sigma_V^2`` on the bins of :meth:`BinnedR.from_table`;
+    ``continuous``: the fit's ``sigma^2`` at the centres of :func:`continuous_r`'s fine bins.
+    """
+    if r_rule == "per-bin":
+        edges = bin_distance_edges(sensor, table)
+        var = np.asarray(table.std_v, dtype=float) ** 2
+        return ReadingRule(sensor, edges if sensor.rising else edges[::-1], var if sensor.rising else var[::-1])
+    if r_rule == "continuous":
+        edges, _, std = _continuous_std(sensor, table, bins)
+        return ReadingRule(sensor, edges, std ** 2)
+    raise ModelError(f"the R rule must be 'per-bin' or 'continuous', got {r_rule!r}")

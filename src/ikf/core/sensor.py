@@ -24,6 +24,7 @@ and volts (or the linear sensor's own unit).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -105,6 +106,67 @@ def sharp_voltage(distance_m, a: float, b: float, c: float) -> np.ndarray:
 def linear_reading(distance_m, gain: float, offset: float) -> np.ndarray:
     """The linear form ``reading = gain L + offset`` (the reading in its own unit)."""
     return gain * np.asarray(distance_m, dtype=float) + offset
+
+
+#: Codes of the curve forms in :class:`BranchArrays` (for compiled loops).
+FORM_CODES = {"spline": 0, "sharp": 1, "linear": 2}
+
+
+class BranchArrays(NamedTuple):
+    """A curve's valid branch as plain numbers and arrays, for :func:`branch_reading`.
+
+    Attributes
+    ----------
+    form : int
+        :data:`FORM_CODES` of the curve form.
+    params : ndarray, shape (3,)
+        ``(a, b, c)`` of ``sharp``, ``(gain, offset, 0)`` of ``linear``, zeros for a spline.
+    u, v, d : ndarray, shape (n,)
+        A spline's knots in ``u = 1/L`` (increasing), its readings times ``sign`` and their
+        PCHIP slopes (empty arrays of size 2 for a parametric form).
+    sign : float
+        +1 for a falling curve (IR), -1 for a rising one.
+    l_min, l_max : float
+        The branch's distance span, m.
+    """
+
+    form: int
+    params: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    d: np.ndarray
+    sign: float
+    l_min: float
+    l_max: float
+
+
+def branch_reading(x_m: float, form: int, a: float, b: float, c: float, u_knots, v_knots, d_knots, sign: float,
+                   l_min: float, l_max: float) -> tuple[float, float]:
+    """Noise-free reading ``h(x)`` and slope ``h'(x)`` of the valid branch at one position (scalars).
+
+    The arithmetic of :meth:`SensorCurve.voltage` and :meth:`SensorCurve.slope` on the
+    branch, for one position, in plain Python that compiles with Numba (a filter
+    linearising the curve at its prediction, step by step). Beyond either end of the
+    branch the curve is continued by its tangent at that end (the slope is the end's).
+    The arguments are :class:`BranchArrays`' (``a, b, c``: its ``params``).
+    """
+    xc = min(max(x_m, l_min), l_max)
+    if form == 1:
+        value = a / (xc + b) + c
+        slope = -a / ((xc + b) * (xc + b))
+    elif form == 2:
+        value = a * xc + b
+        slope = a
+    else:
+        u = 1.0 / xc
+        index = 0
+        while index < u_knots.shape[0] - 2 and u_knots[index + 1] <= u:
+            index += 1
+        t = (u - u_knots[index]) / (u_knots[index + 1] - u_knots[index])
+        on_branch, dv_du = _hermite(u_knots, v_knots, d_knots, t, index)
+        value = sign * on_branch
+        slope = -sign * dv_du * u * u
+    return value + slope * (x_m - xc), slope
 
 
 @dataclass(frozen=True, eq=False)
@@ -237,6 +299,17 @@ class SensorCurve:
     def rising(self) -> bool:
         """Whether the reading rises with distance (a linear ranger) instead of falling."""
         return self._sign < 0
+
+    def branch_arrays(self) -> BranchArrays:
+        """The valid branch as :class:`BranchArrays`, for :func:`branch_reading`."""
+        params = np.zeros(3)
+        params[:len(self.parameters)] = self.parameters
+        if self.form == "spline":
+            u, v, d = self._u, self._v, self._d
+        else:
+            u = v = d = np.zeros(2)
+        l_min, l_max = self.distance_span_m
+        return BranchArrays(FORM_CODES[self.form], params, u, v, d, float(self._sign), l_min, l_max)
 
     def _branch(self, u: np.ndarray):
         index = np.clip(np.searchsorted(self._u, u, side="right") - 1, 0, self._u.size - 2)
