@@ -3,9 +3,11 @@
 Run on demand:  python benchmarks/bench_filter.py [--samples N]
 Prints the median time of several passes of ikf's filter over an N-sample log (default
 1,000,000, per-step R switched as by voltage bin, 5 % missed readings), the same pass with
-the innovation gate and its cost ratio, a fused pass over one and over six sensors, filterpy's
-KalmanFilter predict/update loop over the same data, their ratio, how long calibration
-of the paper's 10 x 30,000 samples takes, and how long the default Monte Carlo study
+the innovation gate and its cost ratio, a fused pass over one and over six sensors (both
+timed in this run, their ratio printed), the one-sensor pass with the update in volts
+(the curve linearised at every prediction) against the distance form on the same simulated
+readings, filterpy's KalmanFilter predict/update loop over the same data, their ratio, how
+long calibration of the paper's 10 x 30,000 samples takes, and how long the default Monte Carlo study
 (`ikf simulate`, 200 runs) takes.
 """
 
@@ -50,6 +52,39 @@ def time_fused(z, r, q, sensors: int, repeats=5):
         fusion_pass(channels, q, 0.0, 1e-4)
         times.append(time.perf_counter() - start)
     return statistics.median(times)
+
+
+def time_voltage(n: int, rng: np.random.Generator, repeats=5):
+    """The one-sensor pass on the built-in sensor's readings: the distance form, then the update in volts."""
+    from ikf.core.noise import BinnedR, observe, reading_rule
+    from ikf.estimation.filtering import VoltageUpdate, filter_pass
+    from ikf.models.defaults import default_noise_table, default_sensor
+
+    sensor, table = default_sensor(), default_noise_table()
+    x = 0.7 + 0.4 * np.sin(np.arange(n) * 2e-4)
+    x_dr = x + np.cumsum(rng.normal(0, 2e-4, n))
+    clean = sensor.voltage(x)
+    voltage = clean + table.nearest_std(clean) * rng.standard_normal(n)
+    obs = observe(voltage, sensor, table)
+    model, rule = BinnedR.from_table(sensor, table), reading_rule(sensor, table)
+    z, r = x_dr - obs.distance_m, model.r_sequence(obs)
+
+    def options(form, k):  # the first k steps
+        if form == "distance":
+            return dict(r_by_prediction=(x_dr[:k], *model.prediction_rule))
+        return dict(r_by_prediction=(x_dr[:k], rule.distance_edges_m, rule.var_by_bin),
+                    voltage=VoltageUpdate(voltage[:k], sensor))
+
+    times = {}
+    for form in ("distance", "voltage"):
+        filter_pass(z[:100], r[:100], 4e-8, 0.0, 1e-4, gate=9.0, **options(form, 100))  # compile
+        runs = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            filter_pass(z, r, 4e-8, 0.0, 1e-4, gate=9.0, **options(form, n))
+            runs.append(time.perf_counter() - start)
+        times[form] = statistics.median(runs)
+    return times
 
 
 def time_filterpy(z, r, q):
@@ -118,7 +153,11 @@ def main():
     print(f"  ratio gate / no gate            {gated_time / ikf_time:9.2f} x   (target < 2 x)")
     one, six = time_fused(z, r, q, 1), time_fused(z, r, q, 6)
     print(f"  fused pass, 1 sensor, gate 9    {one * 1e3:9.1f} ms")
-    print(f"  fused pass, 6 sensors, gate 9   {six * 1e3:9.1f} ms   ratio {six / one:.2f} x   (target < 250 ms)")
+    print(f"  fused pass, 6 sensors, gate 9   {six * 1e3:9.1f} ms   ratio 6/1 sensors {six / one:.2f} x   "
+          f"(target < 250 ms)")
+    forms = time_voltage(args.samples, np.random.default_rng(1))
+    print(f"  built-in sensor, R by predicted bin, gate 9: distance form {forms['distance'] * 1e3:.1f} ms, "
+          f"update in volts {forms['voltage'] * 1e3:.1f} ms   ratio {forms['voltage'] / forms['distance']:.2f} x")
     seconds, n, used = time_calibration()
     print(f"calibration of {n:,} samples ({used:,} on the fitted branch and span): {seconds:.2f} s")
     print(f"default Monte Carlo study (200 runs, 5 filters + best-constant search): {time_study():.2f} s")

@@ -20,8 +20,8 @@ from scipy import optimize
 
 from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
-from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, FOLDBACK, GATED, NOT_OBSERVABLE, OFF_BRANCH,
-                             USED, process_noise)
+from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, FOLDBACK, GATED, NOT_OBSERVABLE,
+                             OFF_BRANCH, UPDATES, USED, process_noise)
 from ikf.estimation.filtering import Acceptance, Drift, FilterResult, VoltageUpdate, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
 from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, ReadingRule, bin_r,
@@ -438,7 +438,7 @@ class StudyConfig(NamedTuple):
     initial_std_m: float | None = 0.01
     gate: float = DEFAULT_GATE
     by_prediction: bool = True
-    update: str = "distance"
+    update: str = DEFAULT_UPDATE
 
 
 class StudyResult(NamedTuple):
@@ -515,10 +515,6 @@ class FilterSpec(NamedTuple):
 #: The proposed filter's R rules (``ikf run --r-rule``): the paper's step function per voltage
 #: bin, or the calibration's continuous noise fit (on fine distance bins).
 R_RULES = ("per-bin", "continuous")
-#: The proposed filter's updates (``--update``): the paper's, on the distance inverted from the
-#: reading with R in m^2, or in the sensor's own units, linearised at the prediction with the
-#: table's sigma_V^2 (the default by the Monte Carlo studies: see the README).
-UPDATES = ("distance", "voltage")
 
 
 def voltage_rule(sensor: SensorCurve, table: NoiseTable, update: str, r_rule: str = "per-bin") -> ReadingRule | None:
@@ -536,10 +532,13 @@ def proposed_model(sensor: SensorCurve, table: NoiseTable, r_rule: str = "per-bi
 
 
 def log_filters(sensor: SensorCurve, table: NoiseTable, r_conventional_m2: float,
-                r_source: str, r_rule: str = "per-bin") -> dict[str, FilterSpec]:
-    """The filters every log is run through: conventional, proposed, the paper's literal rule."""
+                r_source: str, r_rule: str = "per-bin", update: str = "distance") -> dict[str, FilterSpec]:
+    """The filters every log is run through: conventional, proposed, the paper's literal rule
+    (``update``: the proposed filter's, as it is described)."""
     what = ("R of the voltage bin the filter predicts" if r_rule == "per-bin" else
             "R of the continuous noise fit at the position the filter predicts")
+    if update == "voltage":
+        what = what.replace("R of", "sigma_V^2 of") + ", updated in volts"
     return {
         "conventional": FilterSpec(ConstantR(r_conventional_m2),
                                    f"constant R = {r_conventional_m2:.4g} m^2 ({r_source})", r_conventional_m2),
@@ -693,7 +692,7 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
                      screen)
 
     def specs_for(log: Log) -> dict[str, FilterSpec]:
-        specs = log_filters(sensor, table, r_conv, r_source)
+        specs = log_filters(sensor, table, r_conv, r_source, update=config.update)
         return {"conventional": specs.pop("conventional"), "proposed": specs.pop("proposed"),
                 "oracle": FilterSpec(OracleR(log.r_true_m2), "true noise variance of each reading"), **specs}
 
@@ -799,7 +798,7 @@ class ReplayResult(NamedTuple):
     start: Start | None = None
     gate: float = DEFAULT_GATE
     error_model: str = "random-walk"
-    update: str = "distance"
+    update: str = DEFAULT_UPDATE
 
     def final_drift(self) -> dict | None:
         """With a two-state error model: each filter's drift estimate at the end of the log."""
@@ -883,7 +882,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
            q1: float = DEFAULT_Q1, q0_m2: float | None = None, error_model: str = "random-walk",
-           drive_lag_s: float = 0.0, r_rule: str = "per-bin", update: str = "distance") -> ReplayResult:
+           drive_lag_s: float = 0.0, r_rule: str = "per-bin", update: str = DEFAULT_UPDATE) -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
@@ -924,7 +923,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     wrong = direction_warning(log, observations)
     if wrong:
         warnings.append(wrong)
-    specs = log_filters(sensor, table, r_conv, r_source, r_rule)
+    specs = log_filters(sensor, table, r_conv, r_source, r_rule, update)
     drift = drift_model(log, error_model)
     in_volts = voltage_rule(sensor, table, update, r_rule)
     estimates = {name: estimate(log, observations, spec.model, q, x0_m, p0_m2, gate=gate, branch=branch,

@@ -180,10 +180,14 @@ class Cosimulation(NamedTuple):
     ----------
     result : ikf.cosim.master.CosimResult
     identities : tuple of (instance, file name, model name, FMI version, GUID)
+    reference : StudyResult
+        Run 0 of the section 4 study in process, with the estimator FMU's update (on the
+        distance, the paper's form), for the comparison.
     """
 
     result: Any
     identities: tuple[tuple[str, str, str, str, str], ...]
+    reference: Any = None
 
 
 class FusedTrace(NamedTuple):
@@ -408,7 +412,10 @@ def cosimulation(inputs: ReportInputs) -> Cosimulation:
             found = fmu_identity(spec.path)
             model = f"{found['model_name']} ({'native C' if found['native'] else 'Python'})"
             identities.append((spec.name, spec.path.name, model, found["fmi_version"], found["guid"]))
-    return Cosimulation(result, tuple(identities))
+    # The estimator FMU updates on the distance (the paper's form): its in-process twin is that run.
+    reference = run_study(StudyConfig(RigParams(inputs.sensor, inputs.table), runs=1, seed=inputs.seed,
+                                      update="distance"))
+    return Cosimulation(result, tuple(identities), reference)
 
 
 def fused_trace(result) -> FusedTrace:

@@ -1,7 +1,8 @@
 """Section 7 of the report: the co-simulation against the in-process run, and its FMUs.
 
 Lays out :class:`~ikf.reports.content.Cosimulation` (from :mod:`ikf.cosim.setups`); imported only
-when that is installed. The in-process reference is run 0 of the section 4 study: the
+when that is installed. The in-process reference is run 0 of the section 4 study, with the
+estimator FMU's update on the distance (the paper's form; ``cosim.reference``): the
 co-simulation's units draw the same noise streams (``noise_generators(seed, 0)``).
 """
 
@@ -159,7 +160,7 @@ def _native_sentence(identities) -> str:
 
 def write(writer: PageWriter, content) -> None:
     """Lay out section 7 (the writer is already on the section's first page)."""
-    cosim, study = content.cosim, content.study
+    cosim, study = content.cosim, content.cosim.reference
     result = cosim.result
     system = result.system
     writer.paragraph(
@@ -167,7 +168,8 @@ def write(writer: PageWriter, content) -> None:
         f"ikf.cosim.master on FMPy: {len(system.fmus)} FMU instances, {len(system.connections)} connections, "
         f"step {1000 * system.step_s:g} ms to {system.stop_s:g} s ({result.time_s.size} communication points). "
         f"The sensor and odometry units draw the noise of Monte Carlo run 0 of section 4 (seed "
-        f"{study.config.seed}), so the estimator FMUs must reproduce that run of the in-process filter. "
+        f"{study.config.seed}), so the estimator FMUs must reproduce that run of the in-process filter with "
+        f"their update on the distance (the paper's form; run and simulate default to the update in volts). "
         + _native_sentence(cosim.identities))
     writer.figure(2.5, system_diagram(system, cosim.identities),
                   "The co-simulated system: FMU instances (name, model, file) and their connections "

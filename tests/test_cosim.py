@@ -66,7 +66,9 @@ def fmus(tmp_path_factory):
 
 def _paper(fmus):
     system = paper_system(fmus, SEED, 0, PaperScenario())
-    study = run_study(StudyConfig(RigParams(default_sensor(), default_noise_table()), runs=1, seed=SEED))
+    # The estimator FMU updates on the distance (the paper's form): its in-process twin is that form too.
+    study = run_study(StudyConfig(RigParams(default_sensor(), default_noise_table()), runs=1, seed=SEED,
+                                  update="distance"))
     return system, run_with_metrics(system), study
 
 

@@ -125,7 +125,8 @@ def save_model(path: str | PathLike, model, extra: dict | None = None) -> Path:
 
 def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: int = 0,
              q_m2: float | None = None, r_m2: float | None = None, scenario: str = "paper",
-             gate: float | None = None, noise_scale: float = 1.0, progress=None) -> StudyResult:
+             gate: float | None = None, noise_scale: float = 1.0, update: str | None = None,
+             progress=None) -> StudyResult:
     """The paper's scenario (or the robot's) as a Monte Carlo study (``ikf simulate``).
 
     Parameters
@@ -144,6 +145,10 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
         The innovation gate's chi-square threshold (0: off; default: the filters' default).
     noise_scale : float
         Scales the sensor's voltage noise (the table's std) for the simulation and the filters.
+    update : {"distance", "voltage"}, optional
+        ``--update``: the proposed filter's update, on the distance inverted from the reading
+        (the paper's) or in the sensor's own units (default: ``DEFAULT_UPDATE`` of
+        :mod:`ikf.core.kalman`).
     progress : callable, optional
         ``progress(done, total)`` after each chunk of runs.
 
@@ -153,6 +158,7 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
     """
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.core.scenarios import PaperScenario, RobotScenario
+    from ikf.core.kalman import DEFAULT_UPDATE
     from ikf.estimation.study import StudyConfig, run_study
     from ikf.estimation.tuning import check_std_scale, scaled_table
     from ikf.models.rig import RigParams
@@ -164,7 +170,8 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
     check_std_scale(m.table, noise_scale, "noise_scale (--noise-scale)")
     table = scaled_table(m.table, noise_scale ** 2)
     config = StudyConfig(RigParams(m.sensor, table), scenario=scenarios[scenario](), runs=runs, seed=seed, q_m2=q_m2,
-                         r_conventional_m2=r_m2, gate=DEFAULT_GATE if gate is None else gate)
+                         r_conventional_m2=r_m2, gate=DEFAULT_GATE if gate is None else gate,
+                         update=DEFAULT_UPDATE if update is None else update)
     return run_study(config, progress=progress)
 
 
@@ -188,7 +195,8 @@ def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, tr
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
            x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
            q1: float | None = None, tuned: str | PathLike | None = None, error_model: str = "random-walk",
-           drive_lag_s: float | None = None, r_rule: str = "per-bin", **columns) -> ReplayResult:
+           drive_lag_s: float | None = None, r_rule: str = "per-bin", update: str | None = None,
+           **columns) -> ReplayResult:
     """A recorded log through the conventional and proposed filters (``ikf run``).
 
     Parameters
@@ -214,12 +222,17 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     r_rule : {"per-bin", "continuous"}
         ``--r-rule``: the proposed filter's R, the paper's per-bin step function or the
         calibration's continuous noise fit.
+    update : {"distance", "voltage"}, optional
+        ``--update``: the proposed filter's update, on the distance inverted from the reading
+        (the paper's) or in the sensor's own units (default: ``DEFAULT_UPDATE`` of
+        :mod:`ikf.core.kalman`).
 
     Returns
     -------
     ReplayResult
     """
     from ikf.core.kalman import DEFAULT_GATE
+    from ikf.core.kalman import DEFAULT_UPDATE
     from ikf.estimation.study import DEFAULT_Q1
     from ikf.estimation.study import replay as run
     from ikf.estimation.tuning import Tuned, read_tuned, scaled_table
@@ -231,7 +244,8 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
         raise InputTypeError(f"column names ({', '.join(sorted(columns))}) go with a file, not with a Log")
     m = _model(model)
     options = dict(q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2,
-                   gate=DEFAULT_GATE if gate is None else gate, error_model=error_model, r_rule=r_rule)
+                   gate=DEFAULT_GATE if gate is None else gate, error_model=error_model, r_rule=r_rule,
+                   update=DEFAULT_UPDATE if update is None else update)
     if tuned is not None:
         fit = read_tuned(tuned, Tuned)
         return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1,

@@ -142,6 +142,28 @@ def add_gate_option(parser: argparse.ArgumentParser) -> None:
                              f"(chi-square, default {DEFAULT_GATE:g}); 'off' turns it off")
 
 
+def add_update_option(parser: argparse.ArgumentParser) -> None:
+    from ikf.core.kalman import DEFAULT_UPDATE, UPDATES
+
+    parser.add_argument("--update", choices=UPDATES, default=None,
+                        help="the proposed filter's update: 'distance', the paper's, on the distance inverted "
+                             "from the reading with R in m^2; 'voltage', in the sensor's own units, linearised at "
+                             "the prediction with the table's sigma_V^2 (no inverse; default "
+                             f"{DEFAULT_UPDATE}, chosen by the Monte Carlo studies: see the README); one sensor only")
+
+
+#: How the run and simulate commands name each ``--update``.
+UPDATE_WORDS = {"distance": "on the distance inverted from the reading (the paper's form)",
+                "voltage": "in volts, linearised at the prediction (sigma_V^2 of the predicted bin)"}
+
+
+def refuse_fused_update(args) -> None:
+    """``--update`` is the one-sensor filter's: refused with ``--sensor`` (the fused filter's is the distance form)."""
+    if args.update is not None:
+        raise InputValueError("--update is for one sensor (--voltage, or the paper's simulation); with --sensor "
+                              "the fused filter updates on each sensor's distance")
+
+
 def add_log_options(p: argparse.ArgumentParser, fused: bool = False) -> None:
     """The columns of a recorded log, the sensor model, the start, the gate, the velocity scale.
 
@@ -194,6 +216,7 @@ def register(subparsers) -> None:
     p.add_argument("--noise-scale", type=positive_float, default=1.0, metavar="K",
                    help="multiply the noise table's std by K (the simulated sensor's and the filters' alike)")
     add_gate_option(p)
+    add_update_option(p)
     from ikf.cli import fusion
 
     fusion.add_options(p, fusion.SIMULATE_SENSOR_HELP)
@@ -251,6 +274,7 @@ def register(subparsers) -> None:
                    help="the proposed filter's R: the paper's step function per voltage bin (default), or the "
                         "calibration's continuous noise fit at the predicted position (model files from this "
                         "version's `ikf calibrate`)")
+    add_update_option(p)
     p.add_argument("--model", choices=("random-walk", "scale", "bias"), default="random-walk",
                    help="error model: the paper's random walk (default; best on the robot scenario's study), "
                         "or with a drift state estimated alongside: a scale error of the velocity (a commanded "
@@ -269,6 +293,7 @@ def simulate_command(args) -> int:
     if args.sensor:
         from ikf.cli.fusion import simulate_fused
 
+        refuse_fused_update(args)
         return simulate_fused(args)
     if args.seeds is None:
         args.seeds = 200
@@ -290,7 +315,7 @@ def simulate_command(args) -> int:
     try:
         result = api.simulate(load_model(args.table), runs=args.seeds, seed=args.seed,
                               q_m2=args.q, r_m2=args.r, scenario=args.scenario, gate=args.gate,
-                              noise_scale=args.noise_scale, progress=progress)
+                              noise_scale=args.noise_scale, update=args.update, progress=progress)
     finally:
         bar.close()
     sensor, noise = result.config.rig.sensor, result.config.rig.table
@@ -311,6 +336,7 @@ def simulate_command(args) -> int:
     print(f"Q              {result.q_m2:.3e} m^2 per step ({result.q_source})")
     print(f"conventional R {result.r_conventional_m2:.3e} m^2 ({result.r_source})")
     print(f"best constant  {result.best_constant.r_m2:.3e} m^2 (lowest RMSE found by a search on these runs)")
+    print(f"update         proposed filter: {UPDATE_WORDS[result.config.update]}")
     print()
     print("Table 1 analog: error = estimate - reference, cm; mean over runs [95 % confidence interval]")
     print(table(*tables.error_rows(tables.study_summaries(result), PAPER_TABLE1_CM)))
@@ -416,6 +442,7 @@ def run_command(args) -> int:
     if args.sensor:
         from ikf.cli.fusion import run_fused
 
+        refuse_fused_update(args)
         return run_fused(args)
     if args.voltage is None:
         raise InputValueError("give the sensor's column with --voltage COL (one sensor) or each sensor with "
@@ -426,7 +453,7 @@ def run_command(args) -> int:
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
     options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1,
-                   error_model=args.model, drive_lag_s=args.drive_lag, r_rule=args.r_rule)
+                   error_model=args.model, drive_lag_s=args.drive_lag, r_rule=args.r_rule, update=args.update)
     if args.tuned is not None:  # its own file's errors, before the log's
         from ikf.estimation.tuning import Tuned, read_tuned
 
@@ -449,6 +476,7 @@ def run_command(args) -> int:
           f"missed readings: {', '.join(f'{k} {v}' for k, v in missed.items()) or 'none'}")
     print(f"Q              {result.q_m2:.3e} m^2 per step ({result.q_source})")
     print(f"conventional R {result.r_conventional_m2:.3e} m^2 ({result.r_source})")
+    print(f"update         proposed filter: {UPDATE_WORDS[result.update]}")
     if result.final_drift() is not None:
         unit = "of the commanded travel not travelled" if args.model == "scale" else "m/s of velocity bias"
         print(f"drift at the end ({args.model}): " + ", ".join(

@@ -316,6 +316,14 @@ def sensor_update(err: float, p: float, z: float, r: float, dropped: bool, x_dr_
 
 # -- the update in the sensor's own units (volts), linearised at the prediction ----------------
 
+#: The proposed filter's updates (``--update``): the paper's, on the distance inverted from the
+#: reading with R in m^2, or in the sensor's own units, linearised at the prediction with the
+#: table's sigma_V^2 (:func:`update_voltage`). The default is chosen by the Monte Carlo
+#: studies (see the README).
+UPDATES = ("distance", "voltage")
+DEFAULT_UPDATE = "voltage"
+
+
 def update_voltage(err: float, p: float, v: float, h: float, slope: float, r_v: float):
     """EKF update of the error state with the reading itself (volts, or a ranger's own unit).
 

@@ -159,9 +159,13 @@ def branch_reading(x_m: float, form: int, a: float, b: float, c: float, u_knots,
         slope = a
     else:
         u = 1.0 / xc
-        index = 0
-        while index < u_knots.shape[0] - 2 and u_knots[index + 1] <= u:
-            index += 1
+        index, top = 0, u_knots.shape[0] - 2  # the last piece starting at or below u (bisection)
+        while index < top:
+            middle = (index + top + 1) // 2
+            if u_knots[middle] <= u:
+                index = middle
+            else:
+                top = middle - 1
         t = (u - u_knots[index]) / (u_knots[index + 1] - u_knots[index])
         on_branch, dv_du = _hermite(u_knots, v_knots, d_knots, t, index)
         value = sign * on_branch
