@@ -93,13 +93,18 @@ def predicted_bin(x_pred_m: float, distance_edges_m) -> int:
         Predicted position, m.
     distance_edges_m : array, shape (n + 1,)
         Bin edges as distances, increasing (the voltage edges through the sensor curve).
-        Beyond either end the nearest bin is taken.
+        Beyond either end the nearest bin is taken (the last one for a NaN position).
     """
-    n = distance_edges_m.shape[0] - 1
-    for j in range(1, n):
-        if x_pred_m < distance_edges_m[j]:
-            return j - 1
-    return n - 1
+    # The first interior edge above x_pred, by bisection: x_pred < edges[j] is False, then
+    # True, along the increasing edges (always False for NaN: the last bin).
+    low, high = 1, distance_edges_m.shape[0] - 1
+    while low < high:
+        middle = (low + high) // 2
+        if x_pred_m < distance_edges_m[middle]:
+            high = middle
+        else:
+            low = middle + 1
+    return low - 1
 
 
 def step_r(err_prior: float, r: float, x_dr_m: float, distance_edges_m, r_by_bin_m2) -> float:
