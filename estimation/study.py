@@ -882,7 +882,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
            q1: float = DEFAULT_Q1, q0_m2: float | None = None, error_model: str = "random-walk",
-           drive_lag_s: float = 0.0, r_rule: str = "per-bin", update: str = DEFAULT_UPDATE) -> ReplayResult:
+           drive_lag_s: float = 0.0, r_rule: str = "per-bin", update: str | None = None) -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
@@ -896,8 +896,11 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     ``drive_lag_s`` (``--drive-lag``) passes a commanded velocity through the drive's
     first-order lag before dead reckoning (:func:`~ikf.core.odometry.lagged_velocity`);
     ``r_rule`` (``--r-rule``) is the proposed filter's R rule (:data:`R_RULES`); ``update``
-    (``--update``) its update (:data:`UPDATES`).
+    (``--update``) its update (:data:`UPDATES`; default :data:`DEFAULT_UPDATE` with the random
+    walk, the distance form with a drift state, the one the two-state model has).
     """
+    if update is None:
+        update = DEFAULT_UPDATE if error_model == "random-walk" else "distance"
     # A linear ranger's readings are in its own unit (m, cm, counts): only a voltage is checked as one.
     check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" else None, LogError)
     if drive_lag_s:

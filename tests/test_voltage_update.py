@@ -204,6 +204,7 @@ def test_the_voltage_update_refuses_what_it_cannot_do(rig, sensor, table):
         replay(log, sensor, table, x0_m=1.05, update="volts")
     with pytest.raises(ModelError, match="random-walk error model"):
         replay(log, sensor, table, x0_m=1.05, update="voltage", error_model="scale")
+    assert replay(log, sensor, table, x0_m=1.05, error_model="scale").update == "distance"  # its default there
 
 
 def test_cli_run_and_simulate_take_the_update(tmp_path, rig, sensor, table):

@@ -225,14 +225,14 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     update : {"distance", "voltage"}, optional
         ``--update``: the proposed filter's update, on the distance inverted from the reading
         (the paper's) or in the sensor's own units (default: ``DEFAULT_UPDATE`` of
-        :mod:`ikf.core.kalman`).
+        :mod:`ikf.core.kalman` with the random-walk error model, the distance form with a
+        drift state).
 
     Returns
     -------
     ReplayResult
     """
     from ikf.core.kalman import DEFAULT_GATE
-    from ikf.core.kalman import DEFAULT_UPDATE
     from ikf.estimation.study import DEFAULT_Q1
     from ikf.estimation.study import replay as run
     from ikf.estimation.tuning import Tuned, read_tuned, scaled_table
@@ -245,7 +245,7 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     m = _model(model)
     options = dict(q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2,
                    gate=DEFAULT_GATE if gate is None else gate, error_model=error_model, r_rule=r_rule,
-                   update=DEFAULT_UPDATE if update is None else update)
+                   update=update)
     if tuned is not None:
         fit = read_tuned(tuned, Tuned)
         return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1,

@@ -149,7 +149,8 @@ def add_update_option(parser: argparse.ArgumentParser) -> None:
                         help="the proposed filter's update: 'distance', the paper's, on the distance inverted "
                              "from the reading with R in m^2; 'voltage', in the sensor's own units, linearised at "
                              "the prediction with the table's sigma_V^2 (no inverse; default "
-                             f"{DEFAULT_UPDATE}, chosen by the Monte Carlo studies: see the README); one sensor only")
+                             f"{DEFAULT_UPDATE}, chosen by the Monte Carlo studies: see the README; the distance "
+                             "form with --model scale or bias); one sensor only")
 
 
 #: How the run and simulate commands name each ``--update``.
