@@ -129,19 +129,11 @@ def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_b
         runs = np.zeros(n_sensors, dtype=np.int64)
         z_last = np.full(n_sensors, np.nan)
         for k in range(n_steps):
-            out = sensor_out[b, k]
             for s in range(n_sensors):
+                # Arrays are passed as expressions, never assigned to a variable in the loop:
+                # each assignment counts references (atomically), which cost more than the step.
                 n = n_bins[s]
-                if n > 0:  # a view only where there is a rule
-                    sensor_edges, sensor_r = edges[s, :n + 1], r_by_bin[s, :n]
-                else:
-                    sensor_edges, sensor_r = no_edges, no_r
-                if curve_form[s] < 0:
-                    (err, p, gain, innovation, innovation_variance, r_used, status, added, runs[s],
-                     z_last[s]) = sensor_update(err, p, z[s, k, b], r[s, k, b], dropped[s, k, b], x_dr[s, k, b],
-                                                z_near[s, k, b], spans[s, 0], spans[s, 1], gates[s], runs[s],
-                                                patience, z_last[s], sensor_edges, sensor_r)
-                else:
+                if curve_form[s] >= 0:  # the update in volts (always with a rule)
                     m = n_knots[s]
                     h, slope = branch_reading(x_dr[s, k, b] - err, curve_form[s], curve_params[s, 0],
                                               curve_params[s, 1], curve_params[s, 2], curve_knots[s, 0, :m],
@@ -150,13 +142,23 @@ def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_b
                     (err, p, gain, innovation, innovation_variance, r_used, status, added, runs[s],
                      z_last[s]) = sensor_update_voltage(
                         err, p, z[s, k, b], r[s, k, b], dropped[s, k, b], x_dr[s, k, b], z_near[s, k, b], spans[s, 0],
-                        spans[s, 1], gates[s], runs[s], patience, z_last[s], sensor_edges, sensor_r,
+                        spans[s, 1], gates[s], runs[s], patience, z_last[s], edges[s, :n + 1], r_by_bin[s, :n],
                         voltage[s, k, b], h, slope)
-                out[s, 0] = gain
-                out[s, 1] = r_used
-                out[s, 2] = added
-                out[s, 3] = innovation
-                out[s, 4] = innovation_variance
+                elif n > 0:  # a view of the per-bin rule only where there is one
+                    (err, p, gain, innovation, innovation_variance, r_used, status, added, runs[s],
+                     z_last[s]) = sensor_update(err, p, z[s, k, b], r[s, k, b], dropped[s, k, b], x_dr[s, k, b],
+                                                z_near[s, k, b], spans[s, 0], spans[s, 1], gates[s], runs[s],
+                                                patience, z_last[s], edges[s, :n + 1], r_by_bin[s, :n])
+                else:
+                    (err, p, gain, innovation, innovation_variance, r_used, status, added, runs[s],
+                     z_last[s]) = sensor_update(err, p, z[s, k, b], r[s, k, b], dropped[s, k, b], x_dr[s, k, b],
+                                                z_near[s, k, b], spans[s, 0], spans[s, 1], gates[s], runs[s],
+                                                patience, z_last[s], no_edges, no_r)
+                sensor_out[b, k, s, 0] = gain
+                sensor_out[b, k, s, 1] = r_used
+                sensor_out[b, k, s, 2] = added
+                sensor_out[b, k, s, 3] = innovation
+                sensor_out[b, k, s, 4] = innovation_variance
                 status_out[b, k, s] = status
                 observed_out[b, k, s] = gain > 0.0  # P > 0: a used reading has K > 0
             state_out[b, k, 0] = err
@@ -179,28 +181,28 @@ def _fusion_loop_drift(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, 
         runs = np.zeros(n_sensors, dtype=np.int64)
         z_last = np.full(n_sensors, np.nan)
         for k in range(n_steps):
-            out = sensor_out[b, k]
             for s in range(n_sensors):
                 n = n_bins[s]
-                if n > 0:
-                    sensor_edges, sensor_r = edges[s, :n + 1], r_by_bin[s, :n]
-                else:
-                    sensor_edges, sensor_r = no_edges, no_r
                 z_k = z[s, k, b]
-                r_used, status, added, runs[s], z_last[s] = sensor_screen(
-                    err, p00, z_k, r[s, k, b], dropped[s, k, b], x_dr[s, k, b], z_near[s, k, b], spans[s, 0],
-                    spans[s, 1], gates[s], runs[s], patience, z_last[s], sensor_edges, sensor_r)
+                if n > 0:  # arrays as expressions, not variables (see _fusion_loop)
+                    r_used, status, added, runs[s], z_last[s] = sensor_screen(
+                        err, p00, z_k, r[s, k, b], dropped[s, k, b], x_dr[s, k, b], z_near[s, k, b], spans[s, 0],
+                        spans[s, 1], gates[s], runs[s], patience, z_last[s], edges[s, :n + 1], r_by_bin[s, :n])
+                else:
+                    r_used, status, added, runs[s], z_last[s] = sensor_screen(
+                        err, p00, z_k, r[s, k, b], dropped[s, k, b], x_dr[s, k, b], z_near[s, k, b], spans[s, 0],
+                        spans[s, 1], gates[s], runs[s], patience, z_last[s], no_edges, no_r)
                 p00 += added
-                out[s, 1] = r_used
-                out[s, 2] = added
+                sensor_out[b, k, s, 1] = r_used
+                sensor_out[b, k, s, 2] = added
                 used = status == USED and z_k == z_k and r_used == r_used and r_used < np.inf
                 if used:
-                    (err, drift, p00, p01, p11, out[s, 0], out[s, 3],
-                     out[s, 4]) = update_drift(err, drift, p00, p01, p11, z_k, r_used)
+                    (err, drift, p00, p01, p11, sensor_out[b, k, s, 0], sensor_out[b, k, s, 3],
+                     sensor_out[b, k, s, 4]) = update_drift(err, drift, p00, p01, p11, z_k, r_used)
                 else:
-                    out[s, 0] = 0.0
-                    out[s, 3] = np.nan
-                    out[s, 4] = np.nan
+                    sensor_out[b, k, s, 0] = 0.0
+                    sensor_out[b, k, s, 3] = np.nan
+                    sensor_out[b, k, s, 4] = np.nan
                 status_out[b, k, s] = status
                 observed_out[b, k, s] = used
             state_out[b, k, 0] = err
