@@ -7,7 +7,7 @@ import pytest
 from filterpy.kalman import ExtendedKalmanFilter
 
 from ikf.core.kalman import DEFAULT_UPDATE, GATED, USED, linearised_reading, update, update_voltage
-from ikf.core.noise import BinnedR, ConstantR, branch_readings, inversion_bias, observe, reading_rule
+from ikf.core.noise import BinnedR, ConstantR, inversion_bias, observe, reading_rule
 from ikf.core.noise_table import NoiseTable
 from ikf.core.scenarios import PaperScenario
 from ikf.core.sensor import SensorCurve, branch_reading
@@ -173,10 +173,9 @@ def test_the_inverted_reading_is_biased_in_mean_not_in_median(sensor, table):
 
 def _study(scenario, scale, update, runs):
     from ikf.core.scenarios import RobotScenario
-    from ikf.models.defaults import default_noise_table
+    from ikf.models.defaults import default_noise_table, default_sensor
 
-    table = scaled_table(default_noise_table(), scale ** 2)
-    rig = RigParams(__import__("ikf.models.defaults", fromlist=["x"]).default_sensor(), table)
+    rig = RigParams(default_sensor(), scaled_table(default_noise_table(), scale ** 2))
     return run_study(StudyConfig(rig, scenario=PaperScenario() if scenario == "paper" else RobotScenario(),
                                  runs=runs, seed=0, update=update))
 
