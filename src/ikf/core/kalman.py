@@ -25,6 +25,12 @@ A step whose ``z`` or ``R`` is not finite is a *missed observation*: predict onl
 (``K = 0``). ``R`` may change every step (a leading time axis), which is how the proposed
 filter switches R by voltage bin.
 
+The update may also be made in the sensor's own units (:func:`update_voltage`, the
+extended Kalman update on the error state with ``V = h(x_dr - e) + n``, linearised at the
+prediction, ``R = sigma_V^2``; :func:`sensor_update_voltage` with its screening): no
+inverse of the curve, Gaussian innovations. Its gain, innovation and R are reported as the
+distance form's equivalents (:func:`linearised_reading`).
+
 :func:`step` is the one implementation of the arithmetic: the estimator FMU calls it
 directly and :func:`ikf.estimation.filtering.filter_pass` runs it, compiled with Numba,
 over whole arrays. This module needs NumPy at most (it runs inside the FMUs).
