@@ -364,7 +364,7 @@ def test_a_line_break_in_a_users_name_stays_on_one_line(capsys, tmp_path):
 def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
     from ikf.core.noise import BinnedR, branch_readings, observe
     from ikf.estimation.metrics import compute_metrics
-    from ikf.estimation.study import StudyConfig, estimate, run_study
+    from ikf.estimation.study import StudyConfig, estimate, run_study, voltage_rule
     from ikf.models.rig import simulate_batch
 
     config = StudyConfig(rig, runs=7, seed=5)
@@ -374,7 +374,8 @@ def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
     observations = observe(batch.voltage_v, rig.sensor, rig.table)
     est = estimate(batch, observations, BinnedR.from_table(rig.sensor, rig.table), whole.q_m2, 1.0 * config.scenario.start_m,
                    config.initial_std_m ** 2, gate=config.gate,
-                   branch=branch_readings(batch.voltage_v, rig.sensor, rig.table))
+                   branch=branch_readings(batch.voltage_v, rig.sensor, rig.table),
+                   voltage=voltage_rule(rig.sensor, rig.table, config.update))  # the study's update
     direct = compute_metrics(est.x_hat_m, batch.x_ref_m, est.observations.bin, rig.table.n_bins, est.result.observed)
     for a, b in zip(whole.filters["proposed"].metrics, direct):
         np.testing.assert_array_equal(a, b)
