@@ -395,3 +395,66 @@ class NoiseStream:
         """Continue exactly from :meth:`state`'s position."""
         self._rng = rng_from_state(internal["rng"])
         self._draw, self.steps = internal["draw"], int(internal["steps"])
+
+
+# -- setters that invalidate what the slave computed from the values they set ---------------
+
+def attribute_setter(slave: Fmi2Slave, name: str, forget: tuple, cast=None):
+    """A setter of the slave attribute ``name`` (cast by ``cast``, if given) that sets the
+    attributes ``forget`` (the slave's caches of what depends on it) to None."""
+    def setter(value):
+        setattr(slave, name, value if cast is None else cast(value))
+        for attribute in forget:
+            setattr(slave, attribute, None)
+    return setter
+
+
+def element_setter(slave: Fmi2Slave, values: list, i: int, forget: tuple):
+    """A setter of ``values[i]`` (a float) that sets the attributes ``forget`` to None."""
+    def setter(value):
+        values[i] = float(value)
+        for attribute in forget:
+            setattr(slave, attribute, None)
+    return setter
+
+
+# -- the fused estimator's noise modes (the Python and the native fused FMUs alike) -----------
+
+#: Values of the fused estimator's ``noise_mode``: each sensor's pooled R (the conventional
+#: filter), each sensor's R of the voltage bin its predicted position falls in (the
+#: proposed filter), each sensor's continuous noise fit at its predicted position.
+FUSED_CONSTANT_R, FUSED_PER_BIN_R, FUSED_CONTINUOUS_R = 0, 1, 2
+FUSED_NOISE_MODE_TEXT = ("measurement noise: 0 each sensor's pooled R (conventional); 1 each sensor's R of the bin "
+                         "its predicted position falls in (proposed); 2 each sensor's continuous noise fit at its "
+                         "predicted position (proposed, continuous R rule)")
+
+
+def fused_noise_models(curve, table) -> tuple[dict, dict]:
+    """One sensor's R rule in each noise mode of the fused estimator, and why it cannot run the others.
+
+    Returns
+    -------
+    models : dict of int to NoiseModel
+        ``ConstantR`` (pooled R), ``BinnedR`` and ``ContinuousR``
+        (:func:`ikf.core.noise.continuous_r`), for the modes the sensor's model allows.
+    problems : dict of int to str
+        For the modes it does not: why (a bin whose R is not finite, no continuous fit).
+    """
+    import numpy as np
+
+    from ikf.core.errors import IkfError
+    from ikf.core.noise import BinnedR, ConstantR, continuous_r, pooled_r
+
+    models, problems = {FUSED_CONSTANT_R: ConstantR(pooled_r(curve, table))}, {}
+    for mode, make in ((FUSED_PER_BIN_R, lambda: BinnedR.from_table(curve, table)),
+                       (FUSED_CONTINUOUS_R, lambda: continuous_r(curve, table, name="proposed"))):
+        try:
+            model = make()
+        except IkfError as exc:
+            problems[mode] = str(exc)
+            continue
+        if not np.isfinite(model.r_bins).all():
+            problems[mode] = "a bin's R is not finite"
+        else:
+            models[mode] = model
+    return models, problems

@@ -289,9 +289,7 @@ def build_native_estimator(output: Path, config: dict, sensor, table, fmi: int =
         src = root / "sources"
         src.mkdir(parents=True)
         generated = generate_estimator_c(src, sensor, table.n_bins)
-        shutil.copy2(HERE / "native" / "estimator.c", src / "estimator.c")
-        if fmi == 3:
-            shutil.copy2(HERE / "native" / "estimator_fmi3.inc", src / "estimator_fmi3.inc")
+        _copy_shell(src, "estimator.c", fmi)
         digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
         for path in sorted(src.iterdir()):
             digest.update(path.name.encode() + path.read_bytes())
@@ -307,6 +305,16 @@ def build_native_estimator(output: Path, config: dict, sensor, table, fmi: int =
         _compile_and_pack(root, MODEL_IDENTIFIER, fmi, ["estimator.c", "ikf_generated.c"],
                           ["-DIKF_FMI3"] if fmi == 3 else [], output)
     return output
+
+
+#: The hand-written shell of the native estimators (``estimator_fmi3.inc``: FMI 3.0 only).
+SHELL_SOURCES = ("estimator_shell.h", "estimator_shell.inc")
+
+
+def _copy_shell(src: Path, model: str, fmi: int) -> None:
+    """Copy the estimator's model source ``model`` and the shared FMI shell into ``src``."""
+    for name in (model, *SHELL_SOURCES, *(("estimator_fmi3.inc",) if fmi == 3 else ())):
+        shutil.copy2(HERE / "native" / name, src / name)
 
 
 def _compile_and_pack(root: Path, identifier: str, fmi: int, sources: list[str], defines: list[str],

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from types import FunctionType
 from typing import NamedTuple
 
 import casadi as ca
@@ -47,7 +48,7 @@ import numpy as np
 
 from ikf.core import kalman
 from ikf.core.errors import ModelError
-from ikf.core.noise import far_continuation, mean_distance_variance
+from ikf.core.noise import BinnedR, ConstantR, ContinuousR, far_continuation, mean_distance_variance
 from ikf.core.sensor import SensorCurve, _hermite
 
 #: Largest finite double: ``|x| <= DBL_MAX`` is ``isfinite(x)`` (false for NaN and inf).
@@ -65,12 +66,18 @@ def finite(x):
 
 # -- tracing plain Python through its branches -------------------------------------------
 class _Path:
-    """The decisions of one path: a prefix to follow, then True for every new decision."""
+    """The decisions of one path: a prefix to follow, then True for every new decision.
 
-    def __init__(self, prefix):
+    ``conditions`` is shared by the paths of one trace: the condition of each prefix of
+    decisions, so that paths with a common prefix share its expression (a chain of ``n``
+    comparisons, as :func:`ikf.core.kalman.predicted_bin` makes, costs ``n`` nodes, not ``n^2``).
+    """
+
+    def __init__(self, prefix, conditions=None):
         self.prefix = list(prefix)
         self.decisions: list[tuple[ca.SX, bool]] = []
         self._known: dict[str, bool] = {}
+        self._conditions = {} if conditions is None else conditions
 
     def decide(self, condition: ca.SX) -> bool:
         key = str(condition)
@@ -83,9 +90,12 @@ class _Path:
         return taken
 
     def condition(self) -> ca.SX:
-        cond = ca.SX(1)
+        cond, taken_so_far = ca.SX(1), ()
         for c, taken in self.decisions:
-            cond = ca.logic_and(cond, c if taken else ca.logic_not(c))
+            taken_so_far += (taken,)
+            if taken_so_far not in self._conditions:
+                self._conditions[taken_so_far] = ca.logic_and(cond, c if taken else ca.logic_not(c))
+            cond = self._conditions[taken_so_far]
         return cond
 
 
@@ -145,12 +155,57 @@ class _TracedMath:
         return x._wrap(ca.sqrt(x.sx)) if isinstance(x, Traced) else math.sqrt(x)
 
 
-def _rebound(fn):
-    """``fn`` with ``math`` in its globals replaced by :class:`_TracedMath`."""
-    return type(fn)(fn.__code__, dict(fn.__globals__, math=_TracedMath), fn.__name__, fn.__defaults__)
+def _rebound(fn, apart=()):
+    """``fn`` with ``math`` in its globals replaced by :class:`_TracedMath`, and so the
+    functions of its module that it calls; those in ``apart`` are traced on their own
+    (:func:`_traced_apart`)."""
+    module = fn.__globals__
+    names = dict(module, math=_TracedMath)
+    for name, value in module.items():
+        if isinstance(value, FunctionType) and value.__module__ == fn.__module__:
+            names[name] = FunctionType(value.__code__, names, value.__name__, value.__defaults__)
+    for other in apart:
+        names[other.__name__] = _traced_apart(other)
+    return FunctionType(fn.__code__, names, fn.__name__, fn.__defaults__)
 
 
-def trace(fn, *args, n_out: int | None = None):
+def _flat(args):
+    return [a for arg in args for a in (arg if isinstance(arg, np.ndarray) else [arg])]
+
+
+def _traced_apart(fn):
+    """``fn`` as its callers see it when they are traced: its paths enumerated apart from theirs.
+
+    A caller's path sees one branch-free value per output, not ``fn``'s branches, so a
+    chain of calls costs the sum of their paths, not the product. Only for a function
+    whose outputs its callers do not need as Python numbers (such as the R of
+    :func:`ikf.core.kalman.step_r`). The same arguments give the same expression.
+    """
+    done = {}
+
+    def call(*args):
+        traced = [a for a in _flat(args) if isinstance(a, Traced)]
+        if not traced:
+            return fn(*args)
+        plain = [_unwrap(a) for a in args]
+        key = tuple(str(a) for a in _flat(plain))
+        if key not in done:
+            done[key] = trace(fn, *plain)
+        out = [Traced(o, traced[0].path) for o in done[key]]
+        return out[0] if len(out) == 1 else tuple(out)
+
+    return call
+
+
+def _unwrap(arg):
+    if isinstance(arg, Traced):
+        return arg.sx
+    if isinstance(arg, np.ndarray) and arg.dtype == object:
+        return np.array([_unwrap(a) for a in arg], dtype=object)
+    return arg
+
+
+def trace(fn, *args, apart=()):
     """The outputs of the plain Python function ``fn`` as CasADi expressions of ``args``.
 
     Parameters
@@ -158,19 +213,23 @@ def trace(fn, *args, n_out: int | None = None):
     fn : callable
         Arithmetic, comparisons, ``if``/``and``/``or``/``not``, ``abs``, ``math.isfinite``
         and ``math.sqrt`` on its arguments (and constants); it may index arrays with
-        integers that it computes by branching (such as :func:`ikf.core.kalman.predicted_bin`).
+        integers that it computes by branching (such as :func:`ikf.core.kalman.predicted_bin`)
+        and call the other functions of its module, which are traced with it.
     *args
         CasADi scalars (``SX``), object arrays of them, or Python constants.
+    apart : sequence of callable
+        Functions of ``fn``'s module that it calls, to trace on their own (see
+        :func:`_traced_apart`).
 
     Returns
     -------
     list of casadi.SX
         One per output (a scalar result is a list of one).
     """
-    fn = _rebound(fn)
-    stack, combined = [[]], None
+    fn = _rebound(fn, apart)
+    stack, combined, conditions = [[]], None, {}
     while stack:
-        path = _Path(stack.pop())
+        path = _Path(stack.pop(), conditions)
         wrapped = [_wrap_arg(a, path) for a in args]
         out = fn(*wrapped)
         out = list(out) if isinstance(out, tuple) else [out]
@@ -452,7 +511,7 @@ def estimator_functions(sensor: SensorCurve, n_bins: int, prefix: str = "ikf",
 
 
 class GeneratedEstimator(NamedTuple):
-    """The generated C of the estimator: ``source`` and ``header`` under ``directory``."""
+    """Generated C: ``source`` and ``header`` under ``directory``, and the functions in them."""
 
     directory: Path
     source: Path
@@ -460,8 +519,8 @@ class GeneratedEstimator(NamedTuple):
     functions: dict
 
 
-def generate_estimator_c(directory, sensor: SensorCurve, n_bins: int, prefix: str = "ikf") -> GeneratedEstimator:
-    """Write ``{prefix}_generated.c/.h``: the estimator's functions (:func:`estimator_functions`).
+def _write_c(directory, name: str, functions: dict) -> GeneratedEstimator:
+    """Write ``name.c`` and ``name.h`` under ``directory``: ``functions`` (a dict by role) as C.
 
     Raises
     ------
@@ -471,13 +530,161 @@ def generate_estimator_c(directory, sensor: SensorCurve, n_bins: int, prefix: st
     directory = Path(directory)
     if not directory.is_dir():
         raise ModelError(f"{directory}: cannot write generated C code, not a folder")
-    functions = estimator_functions(sensor, n_bins, prefix)
-    name = f"{prefix}_generated"
     gen = ca.CodeGenerator(f"{name}.c", {"with_header": True, "casadi_real": "double", "casadi_int": "long long"})
     for fn in functions.values():
         gen.add(fn)
     gen.generate(str(directory) + "/")
     return GeneratedEstimator(directory, directory / f"{name}.c", directory / f"{name}.h", functions)
+
+
+def generate_estimator_c(directory, sensor: SensorCurve, n_bins: int, prefix: str = "ikf") -> GeneratedEstimator:
+    """Write ``{prefix}_generated.c/.h``: the estimator's functions (:func:`estimator_functions`)."""
+    return _write_c(directory, f"{prefix}_generated", estimator_functions(sensor, n_bins, prefix))
+
+
+# -- several sensors: the fused estimator --------------------------------------------------
+#: Inputs and outputs of the generated ``{prefix}_cycle_m{mode}``: one communication point of the
+#: fused estimator (``V``, ``x_dr``, ``run``, ``z_last``: one entry per sensor, in update order).
+FUSED_CYCLE_IN = ("err", "p", "V", "x_dr", "accept", "gate", "run", "z_last")
+FUSED_CYCLE_OUT = ("err_post", "p_post", "gain", "innovation", "r", "status", "run_next", "z_last_next")
+_SENSOR_UPDATE_IN = ("err", "p", "z", "r", "dropped", "x_dr", "z_near", "lo", "hi", "gate", "run", "z_last")
+
+
+class FusedSensor(NamedTuple):
+    """One sensor of the fused estimator as the generated code sees it.
+
+    Attributes
+    ----------
+    sensor : SensorCurve
+    table : NoiseTable
+    models : dict of int to NoiseModel
+        The R rule of each noise mode this sensor runs (``ConstantR``, ``BinnedR``, ``ContinuousR``).
+    span_m : tuple of float
+        The table's span as distances (:attr:`ikf.core.noise.BranchReadings.span_m`).
+    """
+
+    sensor: SensorCurve
+    table: object
+    models: dict
+    span_m: tuple
+
+
+def _sensor_update_function(n_bins: int, patience: int, prefix: str) -> ca.Function:
+    """:func:`ikf.core.kalman.sensor_update` traced, with a prediction rule of ``n_bins`` bins (0: none)."""
+    sym = [ca.SX.sym(name) for name in _SENSOR_UPDATE_IN]
+    names = list(_SENSOR_UPDATE_IN)
+    if n_bins:
+        edges, r_by_bin = ca.SX.sym("edges_m", n_bins + 1), ca.SX.sym("r_by_bin", n_bins)
+        rule = (np.array([edges[i] for i in range(n_bins + 1)], dtype=object),
+                np.array([r_by_bin[i] for i in range(n_bins)], dtype=object))
+        sym, names = sym + [edges, r_by_bin], names + ["edges_m", "r_by_bin"]
+    else:
+        rule = (np.zeros(1), np.zeros(0))
+    (err, p, z, r, dropped, x_dr, z_near, lo, hi, gate, run, z_last) = sym[:12]
+    outs = trace(kalman.sensor_update, err, p, z, r, dropped, x_dr, z_near, lo, hi, gate, run, int(patience),
+                 z_last, *rule, apart=(kalman.step_r,))
+    out_names = ["err_post", "p_post", "gain", "innovation", "innovation_variance", "r_used", "status", "p_added",
+                 "run_next", "z_last_next"]
+    return ca.Function(f"{prefix}_sensor_update_{n_bins}", sym, outs, names, out_names)
+
+
+def _r_of_reading(model, used, reading_bin, distance):
+    """``model.r_sequence`` of one reading (:class:`~ikf.core.noise.ConstantR`,
+    :class:`~ikf.core.noise.BinnedR` or :class:`~ikf.core.noise.ContinuousR`)."""
+    if isinstance(model, ContinuousR):
+        edges, r_bins = (np.asarray(a, dtype=float) for a in (model.distance_edges_m, model.r_bins))
+        where = ca.if_else(used, distance, float(edges[0]))
+        r = _pick([float(x) for x in r_bins], _clip(_count_le([float(e) for e in edges], where) - 1, 0, r_bins.size - 1))
+    elif isinstance(model, BinnedR):
+        r = _pick([float(x) for x in np.asarray(model.r_bins, dtype=float)], ca.fmax(reading_bin, 0))
+    elif isinstance(model, ConstantR):
+        r = float(model.r)
+    else:
+        raise ModelError(f"the native estimator has no R rule {type(model).__name__}")
+    return ca.if_else(used, r, np.nan)
+
+
+def _fused_sensor_function(name: str, fused: FusedSensor, mode: int, observe: ca.Function, updates: dict,
+                           patience: int, prefix: str) -> ca.Function:
+    """One sensor's part of a fused cycle in noise mode ``mode``: its reading as the Python
+    fused estimator reads it (:mod:`ikf.cosim.fused_estimator_slave`), its R, and
+    :func:`ikf.core.kalman.sensor_update`."""
+    err, p, voltage, x_dr, accept, gate, run, z_last = (ca.MX.sym(n) for n in FUSED_CYCLE_IN)
+    table, model = fused.table, fused.models[mode]
+    plain_d, plain_bin, branch_d, branch_bin, near = observe(voltage, ca.DM(table.edges_v), ca.DM(table.std_v))
+    by_prediction = accept == 1
+    distance = ca.if_else(by_prediction, branch_d, plain_d)
+    reading_bin = ca.if_else(by_prediction, branch_bin, plain_bin)
+    used = finite(distance)
+    r = _r_of_reading(model, used, reading_bin, distance)
+    z_near = ca.if_else(by_prediction, x_dr - near, np.nan)
+    dropped = ca.if_else(by_prediction, ca.logic_not(finite(voltage)), ca.logic_not(used))
+    lo = ca.if_else(by_prediction, float(fused.span_m[0]), np.nan)
+    hi = ca.if_else(by_prediction, float(fused.span_m[1]), np.nan)
+    rule = getattr(model, "prediction_rule", None)
+    arrays = [] if rule is None else [ca.DM(np.asarray(a, dtype=float)) for a in rule]
+    n_bins = 0 if rule is None else int(np.size(rule[1]))
+    if n_bins not in updates:
+        updates[n_bins] = _sensor_update_function(n_bins, patience, prefix)
+    out = updates[n_bins](err, p, x_dr - distance, r, dropped, x_dr, z_near, lo, hi, gate, run, z_last, *arrays)
+    err_post, p_post, gain, innovation, _s, r_used, status, _added, run_next, z_last_next = out
+    r_out = ca.if_else(gain > 0.0, r_used, np.nan)  # as the fused pass counts a used reading
+    return ca.Function(name, [err, p, voltage, x_dr, accept, gate, run, z_last],
+                       [err_post, p_post, gain, innovation, r_out, status, run_next, z_last_next],
+                       list(FUSED_CYCLE_IN), list(FUSED_CYCLE_OUT))
+
+
+def _lag_expressions():
+    """:func:`ikf.core.delay.value_at` between two samples: ``x`` at ``at`` from ``(t0, x0)``, ``(t1, x1)``."""
+    t0, t1, x0, x1, at = (ca.SX.sym(n) for n in ("t0", "t1", "x0", "x1", "at"))
+    w = _clip((at - t0) / (t1 - t0), 0.0, 1.0)
+    return [t0, t1, x0, x1, at], [(1.0 - w) * x0 + w * x1], ["t0", "t1", "x0", "x1", "at"], ["x"]
+
+
+def fused_functions(sensors, modes, prefix: str = "ikf",
+                    patience: int = kalman.DEFAULT_PATIENCE) -> dict[str, ca.Function]:
+    """The CasADi functions of the native fused estimator, by role.
+
+    ``cycle_m{mode}`` for every mode in ``modes`` (each sensor must have its model):
+    inputs :data:`FUSED_CYCLE_IN`, outputs :data:`FUSED_CYCLE_OUT`; each sensor's reading
+    is inverted (its own ``observe``, the one-sensor estimator's), given its R and used
+    by :func:`ikf.core.kalman.sensor_update` in turn, as
+    :func:`ikf.estimation.filtering.fusion_pass` does. ``predict``: :func:`ikf.core.kalman.predict`;
+    ``lag``: :func:`ikf.core.delay.value_at` between two samples.
+    """
+    sensors = list(sensors)
+    observes = []
+    for i, fused in enumerate(sensors):
+        ins, outs, names_in, names_out = _observe_expressions(_Curve(fused.sensor, f"{prefix}_s{i}"),
+                                                              fused.table.n_bins)
+        observes.append(ca.Function(f"{prefix}_s{i}_observe", ins, outs, names_in, names_out))
+    updates: dict = {}
+    functions = {}
+    n = len(sensors)
+    for mode in modes:
+        parts = [_fused_sensor_function(f"{prefix}_s{i}_m{mode}", fused, mode, observes[i], updates, patience,
+                                        prefix) for i, fused in enumerate(sensors)]
+        err, p, accept, gate = (ca.MX.sym(k) for k in ("err", "p", "accept", "gate"))
+        voltage, x_dr, run, z_last = (ca.MX.sym(k, n) for k in ("V", "x_dr", "run", "z_last"))
+        per_sensor = [[] for _ in range(6)]
+        state = (err, p)
+        for i, part in enumerate(parts):
+            out = part(state[0], state[1], voltage[i], x_dr[i], accept, gate, run[i], z_last[i])
+            state = (out[0], out[1])
+            for column, value in zip(per_sensor, out[2:]):
+                column.append(value)
+        functions[f"cycle_m{mode}"] = ca.Function(
+            f"{prefix}_cycle_m{mode}", [err, p, voltage, x_dr, accept, gate, run, z_last],
+            [state[0], state[1], *(ca.vertcat(*column) for column in per_sensor)],
+            list(FUSED_CYCLE_IN), list(FUSED_CYCLE_OUT))
+    for role, (ins, outs, names_in, names_out) in (("predict", _predict_expressions()), ("lag", _lag_expressions())):
+        functions[role] = ca.Function(f"{prefix}_{role}", ins, outs, names_in, names_out)
+    return functions
+
+
+def generate_fused_c(directory, sensors, modes, prefix: str = "ikf") -> GeneratedEstimator:
+    """Write ``{prefix}_generated.c/.h``: the fused estimator's functions (:func:`fused_functions`)."""
+    return _write_c(directory, f"{prefix}_generated", fused_functions(sensors, modes, prefix))
 
 
 # -- the sensor and odometry FMUs ----------------------------------------------------------
@@ -546,13 +753,4 @@ def sensor_functions(sensor: SensorCurve, table, prefix: str = "ikf") -> dict[st
 
 def generate_sensor_c(directory, sensor: SensorCurve, table, prefix: str = "ikf") -> GeneratedEstimator:
     """Write ``{prefix}_units.c/.h``: :func:`sensor_functions` as C."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise ModelError(f"{directory}: cannot write generated C code, not a folder")
-    functions = sensor_functions(sensor, table, prefix)
-    name = f"{prefix}_units"
-    gen = ca.CodeGenerator(f"{name}.c", {"with_header": True, "casadi_real": "double", "casadi_int": "long long"})
-    for fn in functions.values():
-        gen.add(fn)
-    gen.generate(str(directory) + "/")
-    return GeneratedEstimator(directory, directory / f"{name}.c", directory / f"{name}.h", functions)
+    return _write_c(directory, f"{prefix}_units", sensor_functions(sensor, table, prefix))

@@ -1,0 +1,60 @@
+/*
+ * The FMI shell the native estimator FMUs share (C99): the one-sensor estimator
+ * (estimator.c) and the fused estimator of several sensors (fused_estimator.c). Each
+ * defines its struct State (an FMU state: flat, with members magic, phase and time) and
+ * its struct Instance (members state and IKF_SHELL_FIELDS), with STATE_MAGIC, and the
+ * model functions declared below; estimator_shell.inc, included at its end, writes the
+ * rest: logging, instances, FMU-state copies, and the FMI 2.0 interface (or FMI 3.0's,
+ * estimator_fmi3.inc, when compiled with -DIKF_FMI3).
+ */
+#ifndef IKF_ESTIMATOR_SHELL_H
+#define IKF_ESTIMATOR_SHELL_H
+
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifdef IKF_FMI3
+#include "fmi3Functions.h"
+#define FMI "fmi3"
+#else
+#include "fmi2Functions.h"
+#define FMI "fmi2"
+#endif
+
+typedef enum { INSTANTIATED, INITIALIZATION, STEPPING, TERMINATED } Phase;
+static const char *PHASE_TEXT[] = {"before " FMI "EnterInitializationMode", "in initialisation mode "
+                                   "(call " FMI "ExitInitializationMode first)", "", "after " FMI "Terminate"};
+
+#ifdef IKF_FMI3
+#define IKF_HOST_FIELDS fmi3InstanceEnvironment env; fmi3LogMessageCallback logger;
+#else
+#define IKF_HOST_FIELDS fmi2CallbackFunctions callbacks;
+#endif
+/* What the shell keeps in every instance. */
+#define IKF_SHELL_FIELDS char *name; int logging; char numbers[8][32]; int next_number; IKF_HOST_FIELDS
+
+typedef struct State State;       /* defined by the model: an FMU state */
+typedef struct Instance Instance; /* defined by the model */
+enum { LOG_OK, LOG_ERROR };
+
+/* The shell's, for the model. */
+static const char *num(Instance *inst, double x);
+static void log_message(Instance *inst, int error, const char *format, ...);
+static int problem(Instance *inst, const char *format, ...);
+
+/* The model's, for the shell: 1 on success, 0 on an error (already logged). */
+static void set_start(State *s);
+static void invalidate(Instance *inst, int parameters);
+static int exit_initialization(Instance *inst);
+static int do_step(Instance *inst, double t, double h);
+static int set_real(Instance *inst, unsigned vr, double value);
+static int get_real(Instance *inst, unsigned vr, double *value);
+static int set_int(Instance *inst, unsigned vr, int value);
+static int get_int(Instance *inst, unsigned vr, int *value);
+static int get_bool(Instance *inst, unsigned vr, int *value);
+static int generated_fits(void);
+
+#endif
