@@ -35,7 +35,7 @@ KINDS = {"estimator": None, "estimator_py": "estimator_slave.py", "sensor": "sen
          "odometry_c": None}
 #: FMI versions each kind can be built for.
 FMI_VERSIONS = {kind: (2, 3) if kind == "estimator" else (2,) for kind in KINDS}
-#: The estimator with several sensors (``sensors=``, a Python FMU): its slave script and build parameters.
+#: The estimator with several sensors (``sensors=``): the Python FMU's slave script, the build parameters.
 FUSED_SCRIPT = "fused_estimator_slave.py"
 FUSED_PARAMS = {"q_m2", "x0_m", "p0_m2"}
 
@@ -73,10 +73,11 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
     fmi : {2, 3}
         FMI version (3 only for the native estimator).
     sensors : sequence of SensorChannel, optional
-        The estimator (``estimator`` or ``estimator_py``) with several sensors, a Python FMU
-        (:mod:`ikf.cosim.fused_estimator_slave`, FMI 2.0): each ``(name, sensor, table,
-        lag_s)``, its input named ``NAME_voltage``; replaces ``sensor`` and ``table``. Build
-        parameters ``q_m2``, ``x0_m``, ``p0_m2``.
+        The estimator with several sensors: each ``(name, sensor, table, lag_s)``, its input
+        named ``NAME_voltage``; replaces ``sensor`` and ``table``. ``estimator``: native C
+        (:func:`ikf.cosim.native_build.build_native_fused`, FMI 2.0 or 3.0);
+        ``estimator_py``: the Python FMU (:mod:`ikf.cosim.fused_estimator_slave`, FMI 2.0).
+        Build parameters ``q_m2``, ``x0_m``, ``p0_m2``.
     **params
         Build-time defaults: estimator ``q_m2`` (default: the odometry model's error
         growth on the paper's scenario), ``r_m2`` (default: the pooled R of the table),
@@ -98,8 +99,8 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
     if sensors is not None:
         if kind not in ("estimator", "estimator_py") or sensor is not None or table is not None:
             raise CosimError("several sensors (sensors=) go with the estimator FMU alone, without sensor= and table=")
-        if fmi != 2:
-            raise CosimError(f"the estimator FMU with several sensors is built for FMI 2, not {fmi!r}")
+        if kind == "estimator_py" and fmi != 2:
+            raise CosimError(f"the Python estimator FMU with several sensors is built for FMI 2, not {fmi!r}")
         accepted = FUSED_PARAMS
     else:
         accepted = BUILD_PARAMS[kind]
@@ -119,7 +120,12 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
     if sensors is not None:
         from ikf.cosim.fused_estimator import fused_config
 
-        return _build_python(kind, output, fused_config(sensors, params), FUSED_SCRIPT)
+        config = fused_config(sensors, params)
+        if kind == "estimator":
+            from ikf.cosim.native_build import build_native_fused
+
+            return build_native_fused(output, config, fmi)
+        return _build_python(kind, output, config, FUSED_SCRIPT)
     config = _config(kind, sensor, table, params)
     if kind == "estimator":
         from ikf.core.noise_table import NoiseTable

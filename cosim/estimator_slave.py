@@ -86,6 +86,8 @@ def _observe(key, voltage: float, sensor, table):
     return plain, branch
 
 
+#: What the setters of parameters make the slave recompute (inputs: the cycle only).
+_PARAMETER_CACHES = ("_config", "_cycle")
 #: Outputs with direct feedthrough from ``ir_voltage`` (all of them but x_dr).
 _FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "ir_distance", "R",
                 "status")
@@ -133,34 +135,34 @@ class IkfEstimator(Fmi2Slave):
         P, I, O = fs.PARAMETER, fs.INPUT, fs.OUTPUT
         T, F, D, C = fs.TUNABLE, fs.FIXED, fs.DISCRETE, fs.CONTINUOUS
         reg(self, "Real", "v_odo", causality=I, variability=C, unit="m/s", getter=lambda: self.v_odo,
-            setter=self._input("v_odo"), description="odometry velocity")
+            setter=fs.attribute_setter(self, "v_odo", ("_cycle",), float), description="odometry velocity")
         reg(self, "Real", "ir_voltage", causality=I, variability=C, unit="V", getter=lambda: self.ir_voltage,
-            setter=self._input("ir_voltage"), description="IR sensor output voltage")
+            setter=fs.attribute_setter(self, "ir_voltage", ("_cycle",), float), description="IR sensor output voltage")
         reg(self, "Real", "Q", causality=P, variability=T, unit="m2", getter=lambda: self.Q,
-            setter=self._parameter("Q"), description="process noise variance per step (> 0)")
+            setter=fs.attribute_setter(self, "Q", _PARAMETER_CACHES), description="process noise variance per step (> 0)")
         reg(self, "Integer", "noise_mode", causality=P, variability=T, getter=lambda: self.noise_mode,
-            setter=self._parameter("noise_mode"),
+            setter=fs.attribute_setter(self, "noise_mode", _PARAMETER_CACHES),
             description="measurement noise: 0 constant R_const (conventional); 1 R of the predicted position's voltage bin (proposed); 2 R of the reading's voltage bin (paper's literal rule)")
         reg(self, "Real", "R_const", causality=P, variability=T, unit="m2", getter=lambda: self.R_const,
-            setter=self._parameter("R_const"), description="constant measurement noise variance (> 0)")
+            setter=fs.attribute_setter(self, "R_const", _PARAMETER_CACHES), description="constant measurement noise variance (> 0)")
         reg(self, "Real", "gate", causality=P, variability=T, getter=lambda: self.gate,
-            setter=self._parameter("gate"),
+            setter=fs.attribute_setter(self, "gate", _PARAMETER_CACHES),
             description="innovation gate: chi-square threshold on the normalised innovation squared (0 = off)")
         reg(self, "Integer", "accept", causality=P, variability=T, getter=lambda: self.accept,
-            setter=self._parameter("accept"),
+            setter=fs.attribute_setter(self, "accept", _PARAMETER_CACHES),
             description="0: use a reading that lies in the table's span (the paper's rule); 1: use the sensor when the predicted position lies in the span, fold-back resolved by the prediction")
         reg(self, "Real", "x0", causality=P, variability=F, unit="m", getter=lambda: self.x0,
-            setter=self._parameter("x0"), description="start of dead reckoning (distance from the sensor)")
+            setter=fs.attribute_setter(self, "x0", _PARAMETER_CACHES), description="start of dead reckoning (distance from the sensor)")
         reg(self, "Real", "P0", causality=P, variability=F, unit="m2", getter=lambda: self.P0,
-            setter=self._parameter("P0"), description="prior variance of the error at the start (> 0)")
+            setter=fs.attribute_setter(self, "P0", _PARAMETER_CACHES), description="prior variance of the error at the start (> 0)")
         reg(self, "Real", "err0", causality=P, variability=F, unit="m", getter=lambda: self.err0,
-            setter=self._parameter("err0"), description="prior error estimate at the start")
+            setter=fs.attribute_setter(self, "err0", _PARAMETER_CACHES), description="prior error estimate at the start")
         for name, values, what in (("edges_v", self.edges_v, "bin edge (strictly increasing)"),
                                    ("mean_v", self.mean_v, "bin mean voltage"),
                                    ("std_v", self.std_v, "bin voltage noise std (> 0)")):
             for i in range(len(values)):
                 reg(self, "Real", f"{name}[{i}]", causality=P, variability=T, unit="V",
-                    getter=lambda values=values, i=i: values[i], setter=self._element(values, i),
+                    getter=lambda values=values, i=i: values[i], setter=fs.element_setter(self, values, i, _PARAMETER_CACHES),
                     description=f"{what} {i}")
         outputs = (("x_hat", "Real", "m", "corrected position x_dr - err_hat"),
                    ("err_hat", "Real", "m", "error estimate after the update"),
@@ -180,24 +182,6 @@ class IkfEstimator(Fmi2Slave):
                 getter=lambda name=name: self._output(name), description=text)
 
     # -- setters: parameters invalidate the configuration, inputs only the cycle ----------
-    def _input(self, name):
-        def setter(value):
-            setattr(self, name, float(value))
-            self._cycle = None
-        return setter
-
-    def _parameter(self, name):
-        def setter(value):
-            setattr(self, name, value)
-            self._config = self._cycle = None
-        return setter
-
-    def _element(self, values, i):
-        def setter(value):
-            values[i] = float(value)
-            self._config = self._cycle = None
-        return setter
-
     # -- configuration from the parameters, checked by the estimation code itself ----------
     def _configuration(self):
         if self._config is None:

@@ -429,6 +429,19 @@ FUSED_NOISE_MODE_TEXT = ("measurement noise: 0 each sensor's pooled R (conventio
                          "predicted position (proposed, continuous R rule)")
 
 
+#: The fused estimator's per-sensor outputs: (suffix, FMI type, unit, description).
+FUSED_SENSOR_OUTPUTS = (("status", "Integer", None, "0 used, 1 missed, 2 not observable by prediction, 3 off the "
+                         "branch while predicted inside, 4 fold-back resolved, 5 rejected by the gate"),
+                        ("R", "Real", "m2", "measurement noise variance used (NaN if not used)"),
+                        ("K", "Real", None, "Kalman gain of this reading (0 if not used)"),
+                        ("innovation", "Real", "m", "z - error estimate before this reading (NaN if not used)"))
+
+
+def fused_input_text(name: str, curve) -> str:
+    """The description of the fused estimator's input ``NAME_voltage``."""
+    return f"output of sensor {name} ({curve.name}), {curve.unit}"
+
+
 def fused_noise_models(curve, table) -> tuple[dict, dict]:
     """One sensor's R rule in each noise mode of the fused estimator, and why it cannot run the others.
 

@@ -17,7 +17,8 @@ from a bounded history of ``(t, x_dr)`` by :func:`ikf.core.delay.value_at`, the 
 :func:`ikf.core.delay.delayed`.
 
 Parameters: ``Q`` (process noise per step, m^2), ``noise_mode`` (0 conventional: each
-sensor's pooled R; 1 proposed: each sensor's R of the bin its prediction falls in),
+sensor's pooled R; 1 proposed: each sensor's R of the bin its prediction falls in; 2 the
+continuous noise fit at the prediction, the ``--r-rule continuous`` of ``ikf run``),
 ``gate`` (chi-square threshold, 0 = off), ``accept`` (0 by the reading, 1 by the
 prediction), ``x0``, ``P0``, ``err0`` and per sensor ``NAME.lag`` (s, fixed). The sensor
 curves and noise tables are fixed at build time (``ikf_fmu.json`` in the resources).
@@ -43,44 +44,30 @@ from pythonfmu.default_experiment import DefaultExperiment
 
 from ikf.cosim import fmu_support as fs
 from ikf.core.delay import value_at
-from ikf.core.errors import IkfError
 from ikf.core.kalman import DEFAULT_GATE, DEFAULT_PATIENCE, predict, sensor_update
-from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe, pooled_r
+from ikf.core.noise import branch_readings, observe
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
 
-#: Values of ``noise_mode``: each sensor's pooled R (the conventional filter), each sensor's
-#: R of the bin its predicted position falls in (the proposed filter).
-CONSTANT_R, PER_BIN_R = 0, 1
+#: Values of ``noise_mode`` (see :data:`ikf.cosim.fmu_support.FUSED_NOISE_MODE_TEXT`).
+CONSTANT_R, PER_BIN_R, CONTINUOUS_R = fs.FUSED_CONSTANT_R, fs.FUSED_PER_BIN_R, fs.FUSED_CONTINUOUS_R
 #: Values of ``accept``: a reading is used when it lies on the branch inside the table's
 #: span (the paper's rule), or when the predicted position does.
 BY_READING, BY_PREDICTION = 0, 1
-#: Per-sensor outputs: (suffix, FMI type, unit, description).
-SENSOR_OUTPUTS = (("status", "Integer", None, "0 used, 1 missed, 2 not observable by prediction, 3 off the branch "
-                   "while predicted inside, 4 fold-back resolved, 5 rejected by the gate"),
-                  ("R", "Real", "m2", "measurement noise variance used (NaN if not used)"),
-                  ("K", "Real", None, "Kalman gain of this reading (0 if not used)"),
-                  ("innovation", "Real", "m", "z - error estimate before this reading (NaN if not used)"))
 _NO_RULE = (np.zeros(1), np.zeros(0))
+#: What the setters of parameters make the slave recompute, and of inputs.
+_PARAMETER_CACHES, _INPUT_CACHES = ("_problems", "_cycle"), ("_cycle",)
 
 
 class _Sensor:
-    """One sensor's build-time model: curve, table, both R rules and the branch span."""
+    """One sensor's build-time model: curve, table, each noise mode's R rule and the branch span."""
 
     def __init__(self, spec: dict):
         self.name = str(spec["name"])
         self.curve = SensorCurve.from_dict(spec["sensor"])
         self.table = NoiseTable.from_dict(spec["noise_table"])
         self.unit = self.curve.unit
-        self.models = {CONSTANT_R: ConstantR(pooled_r(self.curve, self.table))}
-        self.problem = None
-        try:
-            binned = BinnedR.from_table(self.curve, self.table)
-            self.models[PER_BIN_R] = binned
-            if not np.isfinite(binned.r_bins).all():
-                self.problem = "a bin's R is not finite"
-        except IkfError as exc:
-            self.problem = str(exc)
+        self.models, self.problems = fs.fused_noise_models(self.curve, self.table)
         self.rules = {mode: getattr(model, "prediction_rule", None) or _NO_RULE for mode, model in self.models.items()}
         self.span_m = branch_readings(np.array([np.nan]), self.curve, self.table).span_m
 
@@ -135,38 +122,37 @@ class IkfFusedEstimator(Fmi2Slave):
         P, I, O = fs.PARAMETER, fs.INPUT, fs.OUTPUT
         T, F, D, C = fs.TUNABLE, fs.FIXED, fs.DISCRETE, fs.CONTINUOUS
         reg(self, "Real", "v_odo", causality=I, variability=C, unit="m/s", getter=lambda: self.v_odo,
-            setter=self._input_v, description="odometry velocity")
+            setter=fs.attribute_setter(self, "v_odo", (), float), description="odometry velocity")
         for s, sensor in enumerate(self._sensors):
             unit = sensor.unit
             reg(self, "Real", f"{sensor.name}_voltage", causality=I, variability=C,
                 unit=unit if unit in fs.UNITS else None, getter=lambda s=s: self._voltage[s],
-                setter=lambda value, s=s: self._input_voltage(s, value),
-                description=f"output of sensor {sensor.name} ({sensor.curve.name}), {unit}")
+                setter=fs.element_setter(self, self._voltage, s, _INPUT_CACHES),
+                description=fs.fused_input_text(sensor.name, sensor.curve))
             if unit not in fs.UNITS:
                 self.__dict__.setdefault("_own_units", {})[f"{sensor.name}_voltage"] = unit
         reg(self, "Real", "Q", causality=P, variability=T, unit="m2", getter=lambda: self.Q,
-            setter=self._parameter("Q"), description="process noise variance per step (> 0)")
+            setter=fs.attribute_setter(self, "Q", _PARAMETER_CACHES), description="process noise variance per step (> 0)")
         reg(self, "Integer", "noise_mode", causality=P, variability=T, getter=lambda: self.noise_mode,
-            setter=self._parameter("noise_mode"),
-            description="measurement noise: 0 each sensor's pooled R (conventional); 1 each sensor's R of the "
-                        "bin its predicted position falls in (proposed)")
+            setter=fs.attribute_setter(self, "noise_mode", _PARAMETER_CACHES),
+            description=fs.FUSED_NOISE_MODE_TEXT)
         reg(self, "Real", "gate", causality=P, variability=T, getter=lambda: self.gate,
-            setter=self._parameter("gate"),
+            setter=fs.attribute_setter(self, "gate", _PARAMETER_CACHES),
             description="innovation gate of every sensor: chi-square threshold on the normalised innovation "
                         "squared (0 = off)")
         reg(self, "Integer", "accept", causality=P, variability=T, getter=lambda: self.accept,
-            setter=self._parameter("accept"),
+            setter=fs.attribute_setter(self, "accept", _PARAMETER_CACHES),
             description="0: use a reading that lies in its table's span (the paper's rule); 1: use a sensor when "
                         "the predicted position lies in its span, fold-back resolved by the prediction")
         reg(self, "Real", "x0", causality=P, variability=F, unit="m", getter=lambda: self.x0,
-            setter=self._parameter("x0"), description="start of dead reckoning (distance from the sensors)")
+            setter=fs.attribute_setter(self, "x0", _PARAMETER_CACHES), description="start of dead reckoning (distance from the sensors)")
         reg(self, "Real", "P0", causality=P, variability=F, unit="m2", getter=lambda: self.P0,
-            setter=self._parameter("P0"), description="prior variance of the error at the start (> 0)")
+            setter=fs.attribute_setter(self, "P0", _PARAMETER_CACHES), description="prior variance of the error at the start (> 0)")
         reg(self, "Real", "err0", causality=P, variability=F, unit="m", getter=lambda: self.err0,
-            setter=self._parameter("err0"), description="prior error estimate at the start")
+            setter=fs.attribute_setter(self, "err0", _PARAMETER_CACHES), description="prior error estimate at the start")
         for s, sensor in enumerate(self._sensors):
             reg(self, "Real", f"{sensor.name}.lag", causality=P, variability=F, unit="s",
-                getter=lambda s=s: self._lag[s], setter=lambda value, s=s: self._set_lag(s, value),
+                getter=lambda s=s: self._lag[s], setter=fs.element_setter(self, self._lag, s, _PARAMETER_CACHES),
                 description=f"sensor {sensor.name} reads the position this long ago, s (>= 0)")
         for name, kind, unit, text in (("x_hat", "Real", "m", "corrected position x_dr - err_hat"),
                                        ("err_hat", "Real", "m", "error estimate after the step's updates"),
@@ -175,28 +161,10 @@ class IkfFusedEstimator(Fmi2Slave):
             reg(self, kind, name, causality=O, variability=D, unit=unit,
                 getter=lambda name=name: self._output(name), description=text)
         for s, sensor in enumerate(self._sensors):
-            for suffix, kind, unit, text in SENSOR_OUTPUTS:
+            for suffix, kind, unit, text in fs.FUSED_SENSOR_OUTPUTS:
                 reg(self, kind, f"{sensor.name}_{suffix}", causality=O, variability=D, unit=unit,
                     getter=lambda s=s, suffix=suffix: self._sensor_output(s, suffix),
                     description=f"sensor {sensor.name}: {text}")
-
-    # -- setters: parameters invalidate the checks and the cycle, inputs only the cycle -----
-    def _input_v(self, value):
-        self.v_odo = float(value)
-
-    def _input_voltage(self, s, value):
-        self._voltage[s] = float(value)
-        self._cycle = None
-
-    def _parameter(self, name):
-        def setter(value):
-            setattr(self, name, value)
-            self._problems = self._cycle = None
-        return setter
-
-    def _set_lag(self, s, value):
-        self._lag[s] = float(value)
-        self._problems = self._cycle = None
 
     # -- parameter checks ------------------------------------------------------------------
     def problems(self) -> list[str]:
@@ -205,9 +173,10 @@ class IkfFusedEstimator(Fmi2Slave):
             if self.accept not in (BY_READING, BY_PREDICTION):
                 problems.append(f"parameter accept must be {BY_READING} (by the reading) or {BY_PREDICTION} "
                                 f"(by the prediction), got {self.accept!r}")
-            if self.noise_mode not in (CONSTANT_R, PER_BIN_R):
-                problems.append(f"parameter noise_mode must be {CONSTANT_R} (each sensor's pooled R) or "
-                                f"{PER_BIN_R} (each sensor's R of the predicted bin), got {self.noise_mode!r}")
+            if self.noise_mode not in (CONSTANT_R, PER_BIN_R, CONTINUOUS_R):
+                problems.append(f"parameter noise_mode must be {CONSTANT_R} (each sensor's pooled R), {PER_BIN_R} "
+                                f"(each sensor's R of the predicted bin) or {CONTINUOUS_R} (each sensor's continuous "
+                                f"noise fit), got {self.noise_mode!r}")
             if not (math.isfinite(self.gate) and self.gate >= 0):
                 problems.append(f"parameter gate must be finite and >= 0 (0 = off), got {self.gate!r}")
             for name, positive, unit in (("Q", True, "m^2"), ("P0", True, "m^2"), ("x0", False, "m"),
@@ -223,9 +192,9 @@ class IkfFusedEstimator(Fmi2Slave):
                 elif self._lag_started is not None and lag != self._lag_started[s]:
                     problems.append(f"parameter {sensor.name}.lag is fixed: it was {self._lag_started[s]!r} s at "
                                     f"initialisation, got {lag!r} s")
-                if self.noise_mode == PER_BIN_R and sensor.problem is not None:
-                    problems.append(f"sensor {sensor.name}: noise_mode {PER_BIN_R} needs a finite R in every bin "
-                                    f"of its noise table ({sensor.problem})")
+                if self.noise_mode in sensor.problems:
+                    problems.append(f"sensor {sensor.name}: noise_mode {self.noise_mode} cannot run with its model: "
+                                    f"{sensor.problems[self.noise_mode]}")
             self._problems = problems
         return fs.faults(self) + self._problems
 
@@ -312,7 +281,7 @@ class IkfFusedEstimator(Fmi2Slave):
         inputs = [f"{sensor.name}_voltage" for sensor in self._sensors]
         dependencies = {name: inputs for name in ("x_hat", "err_hat", "P")}
         for s, sensor in enumerate(self._sensors):  # a sensor's update sees the sensors before it
-            for suffix, *_ in SENSOR_OUTPUTS:
+            for suffix, *_ in fs.FUSED_SENSOR_OUTPUTS:
                 dependencies[f"{sensor.name}_{suffix}"] = inputs[:s + 1]
         root = fs.model_description(self, super().to_xml(model_options), dependencies)
         own = self.__dict__.get("_own_units", {})

@@ -133,10 +133,7 @@ def model_header(n_bins: int, config: dict, guid: str, functions: dict, sensor) 
               "#define IKF_INT_START {" + ", ".join(str(int(v.start)) for v in ints if v.causality != "output") + "}"]
     v_lo, v_hi = sensor.voltage_span_v
     lines += [f"#define IKF_V_BRANCH_LO {v_lo!r}", f"#define IKF_V_BRANCH_HI {v_hi!r}"]
-    sizes = {"ARG": max(f.sz_arg() for f in functions.values()), "RES": max(f.sz_res() for f in functions.values()),
-             "IW": max(1, max(f.sz_iw() for f in functions.values())),
-             "WORK": max(1, max(f.sz_w() for f in functions.values()))}
-    lines += [f"#define IKF_{k} {v}" for k, v in sizes.items()] + ["#endif", ""]
+    lines += [f"#define IKF_{k} {v}" for k, v in _work_sizes(functions.values()).items()] + ["#endif", ""]
     return "\n".join(lines)
 
 
@@ -165,6 +162,9 @@ def _common(identifier: str, description: str) -> dict:
 def _unit_lines(units, status: str) -> list[str]:
     lines = ["  <UnitDefinitions>"]
     for u in units:
+        if u not in UNITS:  # a ranger's own unit (cm, us, ...): declared, without SI base units
+            lines.append(f"    <Unit name={quoteattr(u)}/>")
+            continue
         base = " ".join(f'{k}="{e}"' for k, e in UNITS[u].items())
         lines.append(f"    <Unit name={quoteattr(u)}><BaseUnit {base}/></Unit>")
     return lines + ["  </UnitDefinitions>", "  <LogCategories>",
@@ -177,7 +177,8 @@ def fmi2_description(identifier: str, description: str, guid: str, var: list[Var
                      feedthrough: dict[str, str]) -> str:
     """An FMI 2.0 co-simulation modelDescription.xml of a native FMU.
 
-    ``feedthrough`` maps each output with direct feedthrough to the input it depends on.
+    ``feedthrough`` maps each output with direct feedthrough to the input it depends on
+    (or a list of them).
     """
     index = {v.name: i for i, v in enumerate(var, start=1)}
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
@@ -201,7 +202,7 @@ def fmi2_description(identifier: str, description: str, guid: str, var: list[Var
     lines += ["  </ModelVariables>", "  <ModelStructure>", "    <Outputs>"]
     outputs = [v for v in var if v.causality == "output"]
     for v in outputs:
-        deps = str(index[feedthrough[v.name]]) if v.name in feedthrough else ""
+        deps = " ".join(str(index[name]) for name in _inputs_of(feedthrough, v.name))
         lines.append(f'      <Unknown index="{index[v.name]}" dependencies="{deps}"/>')
     lines += ["    </Outputs>", "    <InitialUnknowns>"]
     lines += [f'      <Unknown index="{index[v.name]}"/>' for v in outputs]
@@ -209,19 +210,24 @@ def fmi2_description(identifier: str, description: str, guid: str, var: list[Var
     return "\n".join(lines)
 
 
-def model_description(n_bins: int, config: dict, guid: str, fmi: int, sources: list[str]) -> str:
-    """The modelDescription.xml of the estimator FMU for FMI ``fmi`` (2 or 3)."""
-    var = variables(n_bins, config)
-    if fmi == 2:
-        feed = {v.name: "ir_voltage" for v in var if v.causality == "output" and v.name != "x_dr"}
-        return fmi2_description(MODEL_IDENTIFIER, _DESCRIPTION, guid, var, sources, feed)
-    common = _common(MODEL_IDENTIFIER, _DESCRIPTION)
-    feed = str(next(v.vr for v in var if v.name == "ir_voltage"))
+def _inputs_of(feedthrough: dict, output: str) -> list[str]:
+    deps = feedthrough.get(output, [])
+    return [deps] if isinstance(deps, str) else list(deps)
+
+
+def fmi3_description(identifier: str, description: str, guid: str, var: list[Variable],
+                     feedthrough: dict) -> str:
+    """An FMI 3.0 co-simulation modelDescription.xml of a native estimator (``time`` after ``var``).
+
+    ``feedthrough`` as :func:`fmi2_description`'s.
+    """
+    vr = {v.name: v.vr for v in var}
+    common = _common(identifier, description)
     units = sorted({v.unit for v in var if v.unit} | {"s"})
     lines = ['<?xml version="1.0" encoding="UTF-8"?>']
     token = "{" + guid.strip("{}") + "}"
     lines.append(f"<fmiModelDescription {_attributes(fmiVersion='3.0', instantiationToken=token, **common)}>")
-    lines.append(f"  <CoSimulation {_attributes(modelIdentifier=MODEL_IDENTIFIER)} "
+    lines.append(f"  <CoSimulation {_attributes(modelIdentifier=identifier)} "
                  "canHandleVariableCommunicationStepSize=\"true\" canGetAndSetFMUState=\"true\" "
                  "canSerializeFMUState=\"true\" providesIntermediateUpdate=\"false\" "
                  "hasEventMode=\"false\" canReturnEarlyAfterIntermediateUpdate=\"false\"/>")
@@ -237,7 +243,7 @@ def model_description(n_bins: int, config: dict, guid: str, fmi: int, sources: l
     lines += ["  </ModelVariables>", "  <ModelStructure>"]
     outputs = [v for v in var if v.causality == "output"]
     for v in outputs:
-        deps = "" if v.name == "x_dr" else feed
+        deps = " ".join(str(vr[name]) for name in _inputs_of(feedthrough, v.name))
         lines.append(f'    <Output valueReference="{v.vr}" dependencies="{deps}"/>')
     for v in outputs:
         lines.append(f'    <InitialUnknown valueReference="{v.vr}"/>')
@@ -245,11 +251,20 @@ def model_description(n_bins: int, config: dict, guid: str, fmi: int, sources: l
     return "\n".join(lines)
 
 
-def build_description(sources: list[str]) -> str:
+def model_description(n_bins: int, config: dict, guid: str, fmi: int, sources: list[str]) -> str:
+    """The modelDescription.xml of the estimator FMU for FMI ``fmi`` (2 or 3)."""
+    var = variables(n_bins, config)
+    feed = {v.name: "ir_voltage" for v in var if v.causality == "output" and v.name != "x_dr"}
+    if fmi == 2:
+        return fmi2_description(MODEL_IDENTIFIER, _DESCRIPTION, guid, var, sources, feed)
+    return fmi3_description(MODEL_IDENTIFIER, _DESCRIPTION, guid, var, feed)
+
+
+def build_description(sources: list[str], identifier: str = MODEL_IDENTIFIER) -> str:
     """FMI 3.0's ``sources/buildDescription.xml``: compile every .c file with these defines."""
     files = "\n".join(f"      <SourceFile name={quoteattr(s)}/>" for s in sources if s.endswith(".c"))
     return ('<?xml version="1.0" encoding="UTF-8"?>\n<fmiBuildDescription fmiVersion="3.0">\n'
-            f'  <BuildConfiguration modelIdentifier="{MODEL_IDENTIFIER}" '
+            f'  <BuildConfiguration modelIdentifier="{identifier}" '
             'description="C99; link with the math library (-lm); no floating-point contraction (-ffp-contract=off)">\n'
             f'    <SourceFileSet language="C99" compiler="cc" compilerOptions="-O2 -ffp-contract=off">\n{files}\n'
             '      <PreprocessorDefinition name="IKF_FMI3"/>\n'
@@ -282,29 +297,186 @@ def build_native_estimator(output: Path, config: dict, sensor, table, fmi: int =
     """
     from ikf.estimation.codegen import generate_estimator_c
 
+    var = variables(table.n_bins, config)
+    feed = {v.name: "ir_voltage" for v in var if v.causality == "output" and v.name != "x_dr"}
+    return _build_estimator(output, config, fmi, MODEL_IDENTIFIER, _DESCRIPTION, "estimator.c", var, feed,
+                            lambda src: generate_estimator_c(src, sensor, table.n_bins),
+                            lambda guid, functions: model_header(table.n_bins, config, guid, functions, sensor))
+
+
+def _build_estimator(output: Path, config: dict, fmi: int, identifier: str, description: str, model_source: str,
+                     var: list[Variable], feedthrough: dict, generate, header) -> Path:
+    """Generate, describe, compile and pack a native estimator FMU (the one-sensor or the fused one).
+
+    ``generate(folder)`` writes the generated C there (a :class:`~ikf.estimation.codegen.GeneratedEstimator`);
+    ``header(guid, functions)`` is the text of ``ikf_model.h``.
+    """
     if fmi not in (2, 3):
         raise CosimError(f"the native estimator FMU is built for FMI 2 or 3, not {fmi!r}")
     with tempfile.TemporaryDirectory(prefix=".ikf_native_", dir=output.parent) as tmp:
         root = Path(tmp) / "fmu"
         src = root / "sources"
         src.mkdir(parents=True)
-        generated = generate_estimator_c(src, sensor, table.n_bins)
-        _copy_shell(src, "estimator.c", fmi)
+        generated = generate(src)
+        _copy_shell(src, model_source, fmi)
         digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
         for path in sorted(src.iterdir()):
             digest.update(path.name.encode() + path.read_bytes())
         digest.update(str(fmi).encode())
         guid = "{" + str(uuid.UUID(bytes=digest.digest()[:16], version=5)) + "}"
-        (src / "ikf_model.h").write_text(model_header(table.n_bins, config, guid, generated.functions, sensor),
-                                         encoding="utf-8")
+        (src / "ikf_model.h").write_text(header(guid, generated.functions), encoding="utf-8")
         sources = sorted(p.name for p in src.iterdir())
-        (root / "modelDescription.xml").write_text(model_description(table.n_bins, config, guid, fmi, sources),
-                                                   encoding="utf-8")
+        text = (fmi2_description(identifier, description, guid, var, sources, feedthrough) if fmi == 2 else
+                fmi3_description(identifier, description, guid, var, feedthrough))
+        (root / "modelDescription.xml").write_text(text, encoding="utf-8")
         if fmi == 3:
-            (src / "buildDescription.xml").write_text(build_description(sources), encoding="utf-8")
-        _compile_and_pack(root, MODEL_IDENTIFIER, fmi, ["estimator.c", "ikf_generated.c"],
+            (src / "buildDescription.xml").write_text(build_description(sources, identifier), encoding="utf-8")
+        _compile_and_pack(root, identifier, fmi, [model_source, generated.source.name],
                           ["-DIKF_FMI3"] if fmi == 3 else [], output)
     return output
+
+
+def _work_sizes(functions) -> dict:
+    """The generated functions' largest work memory (the shell's arrays)."""
+    functions = list(functions)
+    return {"ARG": max(f.sz_arg() for f in functions), "RES": max(f.sz_res() for f in functions),
+            "IW": max(1, max(f.sz_iw() for f in functions)), "WORK": max(1, max(f.sz_w() for f in functions))}
+
+
+# -- the fused estimator: several sensors -------------------------------------------------------
+FUSED_IDENTIFIER = "IkfFusedEstimator"
+_FUSED_DESCRIPTION = ("Indirect (error-state) Kalman filter fusing several range sensors with odometry, each sensor "
+                      "with its own calibrated noise, gate and lag (native C, generated by CasADi from ikf's filter)")
+#: Samples of the dead-reckoned position the fused FMU keeps for the sensors' lags.
+HISTORY = 4096
+
+
+def fused_variables(config: dict) -> list[Variable]:
+    """The fused estimator's variables in value-reference order (the C shell's layout).
+
+    The names, units, starts and descriptions of the Python fused FMU
+    (:mod:`ikf.cosim.fused_estimator_slave`); Reals first (inputs and parameters, then the
+    outputs, each per-sensor quantity for every sensor in turn), then the integers.
+    """
+    from ikf.core.sensor import SensorCurve
+    from ikf.cosim.fmu_support import FUSED_NOISE_MODE_TEXT, FUSED_SENSOR_OUTPUTS, fused_input_text
+
+    sensors = config["sensors"]
+    curves = [SensorCurve.from_dict(spec["sensor"]) for spec in sensors]
+    real = [("v_odo", "input", "continuous", "m/s", 0.0, "odometry velocity")]
+    real += [(f"{spec['name']}_voltage", "input", "continuous", curve.unit, 0.0, fused_input_text(spec["name"], curve))
+             for spec, curve in zip(sensors, curves)]
+    real += [("Q", "parameter", "tunable", "m2", float(config["q_m2"]), "process noise variance per step (> 0)"),
+             ("gate", "parameter", "tunable", None, DEFAULT_GATE,
+              "innovation gate of every sensor: chi-square threshold on the normalised innovation squared (0 = off)"),
+             ("x0", "parameter", "fixed", "m", float(config["x0_m"]), "start of dead reckoning (distance from the sensors)"),
+             ("P0", "parameter", "fixed", "m2", float(config["p0_m2"]), "prior variance of the error at the start (> 0)"),
+             ("err0", "parameter", "fixed", "m", 0.0, "prior error estimate at the start")]
+    real += [(f"{spec['name']}.lag", "parameter", "fixed", "s", float(spec["lag_s"]),
+              f"sensor {spec['name']} reads the position this long ago, s (>= 0)") for spec in sensors]
+    real += [("x_hat", "output", "discrete", "m", None, "corrected position x_dr - err_hat"),
+             ("err_hat", "output", "discrete", "m", None, "error estimate after the step's updates"),
+             ("P", "output", "discrete", "m2", None, "error variance after the step's updates"),
+             ("x_dr", "output", "discrete", "m", None, "dead-reckoned position")]
+    outputs = {suffix: (unit, text) for suffix, _, unit, text in FUSED_SENSOR_OUTPUTS}
+    for suffix in ("R", "K", "innovation"):
+        unit, text = outputs[suffix]
+        real += [(f"{spec['name']}_{suffix}", "output", "discrete", unit, None, f"sensor {spec['name']}: {text}")
+                 for spec in sensors]
+    integer = [("noise_mode", "parameter", "tunable", None, 1, FUSED_NOISE_MODE_TEXT),
+               ("accept", "parameter", "tunable", None, 1,
+                "0: use a reading that lies in its table's span (the paper's rule); 1: use a sensor when the predicted "
+                "position lies in its span, fold-back resolved by the prediction")]
+    integer += [(f"{spec['name']}_status", "output", "discrete", None, None, f"sensor {spec['name']}: "
+                 f"{outputs['status'][1]}") for spec in sensors]
+    out, vr = [], 0
+    for kind, rows in (("Real", real), ("Integer", integer)):
+        for row in rows:
+            out.append(Variable(row[0], kind, *row[1:], vr=vr))
+            vr += 1
+    return out
+
+
+def _fused_feedthrough(config: dict) -> dict:
+    """Each output's inputs: the state's all the sensors', a sensor's those before it and its own."""
+    inputs = [f"{spec['name']}_voltage" for spec in config["sensors"]]
+    feed = {name: inputs for name in ("x_hat", "err_hat", "P")}
+    for s, spec in enumerate(config["sensors"]):
+        for suffix in ("status", "R", "K", "innovation"):
+            feed[f"{spec['name']}_{suffix}"] = inputs[:s + 1]
+    return feed
+
+
+def _c_string(text: str | None) -> str:
+    return "NULL" if text is None else json.dumps(text)
+
+
+def fused_header(config: dict, guid: str, functions: dict, modes, problems) -> str:
+    """``ikf_model.h`` of a fused build: value references, starts, sensor names, the generated cycles."""
+    var = fused_variables(config)
+    names = [spec["name"] for spec in config["sensors"]]
+    n = len(names)
+    real = [v for v in var if v.kind == "Real"]
+    inputs = [v for v in real if v.causality != "output"]
+    first = {name: next(v.vr for v in var if v.name == name) for name in
+             ("v_odo", "Q", "gate", "x0", "P0", "err0", "x_hat", "err_hat", "P", "x_dr", "noise_mode", "accept")}
+    first.update({"voltage": first["v_odo"] + 1, "lag": first["err0"] + 1, "R": first["x_dr"] + 1,
+                  "K": first["x_dr"] + 1 + n, "innovation": first["x_dr"] + 1 + 2 * n, "status": first["accept"] + 1})
+    lines = ["/* Written by ikf.cosim.native_build for one build of the fused estimator FMU. */",
+             "#ifndef IKF_MODEL_H", "#define IKF_MODEL_H", f"#define IKF_GUID \"{guid}\"",
+             f"#define IKF_N_SENSORS {n}", f"#define IKF_N_REAL_IN {len(inputs)}", f"#define IKF_N_REAL {len(real)}",
+             "#define IKF_N_INT_IN 2", "#define IKF_INT_NOISE_MODE 0", "#define IKF_INT_ACCEPT 1",
+             f"#define IKF_HISTORY {HISTORY}"]
+    lines += [f"#define IKF_VR_{name.upper()} {vr}" for name, vr in first.items()]
+    lines += [f"#define IKF_VR_TIME {len(var)}",
+              "#define IKF_REAL_START {" + ", ".join(repr(float(v.start)) for v in inputs) + "}",
+              "#define IKF_INT_START {1, 1}",
+              "#define IKF_SENSOR_NAMES {" + ", ".join(json.dumps(name) for name in names) + "}",
+              "#define IKF_CYCLES {" + ", ".join(f"ikf_cycle_m{m}" if m in modes else "NULL" for m in range(3)) + "}",
+              "#define IKF_CYCLE_WORK {" + ", ".join(f"ikf_cycle_m{m}_work" if m in modes else "NULL"
+                                                    for m in range(3)) + "}",
+              "#define IKF_MODE_PROBLEMS {" + ", ".join(
+                  "{" + ", ".join(_c_string(p.get(m)) for m in range(3)) + "}" for p in problems) + "}"]
+    lines += [f"#define IKF_{k} {v}" for k, v in _work_sizes(functions.values()).items()] + ["#endif", ""]
+    return "\n".join(lines)
+
+
+def build_native_fused(output: Path, config: dict, fmi: int = 2) -> Path:
+    """Write the native fused estimator FMU (several sensors; FMI ``fmi``: 2 or 3) to ``output``.
+
+    Parameters
+    ----------
+    output : Path
+    config : dict
+        :func:`ikf.cosim.fused_estimator.fused_config`'s: each sensor's name, curve, noise
+        table and lag, and the filter's ``q_m2``, ``x0_m``, ``p0_m2``.
+    fmi : {2, 3}
+
+    Raises
+    ------
+    CosimError
+        If there is no C compiler or the compilation fails (with the compiler's message).
+    """
+    import numpy as np
+
+    from ikf.core.noise import branch_readings
+    from ikf.core.noise_table import NoiseTable
+    from ikf.core.sensor import SensorCurve
+    from ikf.cosim.fmu_support import fused_noise_models
+    from ikf.estimation.codegen import FusedSensor, generate_fused_c
+
+    sensors, problems = [], []
+    for spec in config["sensors"]:
+        curve, table = SensorCurve.from_dict(spec["sensor"]), NoiseTable.from_dict(spec["noise_table"])
+        models, why = fused_noise_models(curve, table)
+        span = branch_readings(np.array([np.nan]), curve, table).span_m
+        sensors.append(FusedSensor(curve, table, models, span))
+        problems.append(why)
+    modes = [m for m in range(3) if all(m in f.models for f in sensors)]
+    return _build_estimator(output, config, fmi, FUSED_IDENTIFIER, _FUSED_DESCRIPTION, "fused_estimator.c",
+                            fused_variables(config), _fused_feedthrough(config),
+                            lambda src: generate_fused_c(src, sensors, modes),
+                            lambda guid, functions: fused_header(config, guid, functions, modes, problems))
 
 
 #: The hand-written shell of the native estimators (``estimator_fmi3.inc``: FMI 3.0 only).

@@ -1,0 +1,357 @@
+/*
+ * The ikf estimator of several range sensors as a native FMU (C99): FMI 2.0
+ * co-simulation, or FMI 3.0 co-simulation when compiled with -DIKF_FMI3.
+ *
+ * Only the FMU's model side is written here: its variables, its state (with the lag
+ * history), its parameter checks and the calling sequence of a filter cycle; the FMI
+ * interface, the log and the FMU-state copies are the shell the estimators share
+ * (estimator_shell.h/.inc). The arithmetic is ikf_generated.c, which CasADi generated
+ * (ikf.estimation.codegen.fused_functions): ikf_cycle_m<mode> is one communication point,
+ * every sensor's reading inverted through its own curve, given its R and screened and
+ * used in turn by ikf.core.kalman.sensor_update, as ikf.estimation.filtering.fusion_pass
+ * does; ikf_predict the prediction; ikf_lag the interpolation of ikf.core.delay.value_at.
+ * ikf_model.h (written by ikf.cosim.native_build) holds the value references, the start
+ * values, the sensor names and the build's constants.
+ *
+ * Timing is that of the Python fused estimator FMU (ikf.cosim.fused_estimator_slave):
+ * at t_k the outputs are one filter cycle on the current inputs, and fmi*DoStep commits
+ * it: the dead-reckoned position moves by h * v_odo (accumulated as x0 + sum(h v), the
+ * sum ikf.core.odometry.dead_reckoning takes) and the prior becomes the prediction. A
+ * sensor that lags by L s compares its reading with the dead-reckoned position at t - L,
+ * from a history of (t, x_dr) kept back to the longest lag (IKF_HISTORY samples at most).
+ */
+#include "ikf_model.h"
+#include "ikf_generated.h"
+#include "estimator_shell.h"
+
+#define S IKF_N_SENSORS
+
+/* Everything an FMU state holds: parameters, inputs, the calling-sequence state, the filter's
+ * and the lag history (a ring of IKF_HISTORY samples, oldest at `head`). */
+struct State {
+    unsigned magic;
+    double real[IKF_N_REAL_IN];   /* inputs and real parameters, by value reference */
+    int integer[IKF_N_INT_IN];    /* noise_mode, accept */
+    double time;
+    Phase phase;
+    int started;
+    double x_start, travelled;    /* x_dr = x_start + travelled */
+    double err, p;                /* the prior of the current sample */
+    double run[S];                /* each sensor's consecutive gate rejections */
+    double z_last[S];             /* each sensor's z of its last rejected reading (NaN: none) */
+    double max_lag;               /* the longest lag, fixed at initialisation */
+    int head, count;
+    double history_t[IKF_HISTORY], history_x[IKF_HISTORY];
+    long long steps;
+};
+
+#define STATE_MAGIC 0x696b6632u
+
+typedef int (*Generated)(const double **arg, double **res, long long *iw, double *w, int mem);
+typedef int (*Work)(long long *n_arg, long long *n_res, long long *n_iw, long long *n_w);
+static const Generated CYCLES[3] = IKF_CYCLES;
+static const Work CYCLE_WORK[3] = IKF_CYCLE_WORK;
+static const char *SENSOR_NAME[S] = IKF_SENSOR_NAMES;
+/* Why a sensor cannot run a noise mode (NULL: it can), by sensor and mode. */
+static const char *MODE_PROBLEM[S][3] = IKF_MODE_PROBLEMS;
+
+/* What one cycle gives (the generated cycle's outputs). */
+typedef struct {
+    double err, p, gain[S], innovation[S], r[S], status[S], run[S], z_last[S];
+} Cycle;
+
+struct Instance {
+    State state;
+    IKF_SHELL_FIELDS
+    int config_valid, n_problems;
+    int cycle_valid;
+    double x_dr;
+    Cycle out;
+    /* work memory of the generated functions */
+    const double *arg[IKF_ARG];
+    double *res[IKF_RES];
+    long long iw[IKF_IW];
+    double w[IKF_WORK];
+};
+
+static void set_start(State *s) {
+    static const double REAL_START[IKF_N_REAL_IN] = IKF_REAL_START;
+    static const int INT_START[IKF_N_INT_IN] = IKF_INT_START;
+    int i;
+    memset(s, 0, sizeof *s);
+    s->magic = STATE_MAGIC;
+    memcpy(s->real, REAL_START, sizeof REAL_START);
+    memcpy(s->integer, INT_START, sizeof INT_START);
+    s->phase = INSTANTIATED;
+    s->err = s->p = s->x_start = NAN;
+    for (i = 0; i < S; i++) s->z_last[i] = NAN;
+}
+
+static int work_fits(Work work) {
+    long long n_arg, n_res, n_iw, n_w;
+    (void)work(&n_arg, &n_res, &n_iw, &n_w);
+    return n_arg <= IKF_ARG && n_res <= IKF_RES && n_iw <= IKF_IW && n_w <= IKF_WORK;
+}
+
+static int generated_fits(void) {
+    int m;
+    for (m = 0; m < 3; m++)
+        if (CYCLE_WORK[m] && !work_fits(CYCLE_WORK[m])) return 0;
+    return work_fits(ikf_predict_work) && work_fits(ikf_lag_work);
+}
+
+/* ---- the parameter checks ------------------------------------------------------------------ */
+
+/* Check every parameter, log each problem (naming the parameter), return how many. */
+static int check_parameters(Instance *inst, int quiet) {
+    const State *s = &inst->state;
+    const double *r = s->real;
+    int n = 0, k, mode = s->integer[IKF_INT_NOISE_MODE];
+#define PROBLEM(...) (n += quiet ? 1 : problem(inst, __VA_ARGS__))
+    if (s->integer[IKF_INT_ACCEPT] != 0 && s->integer[IKF_INT_ACCEPT] != 1)
+        PROBLEM("parameter accept must be 0 (by the reading) or 1 (by the prediction), got %d",
+                s->integer[IKF_INT_ACCEPT]);
+    if (mode < 0 || mode > 2)
+        PROBLEM("parameter noise_mode must be 0 (each sensor's pooled R), 1 (each sensor's R of the predicted "
+                "bin) or 2 (each sensor's continuous noise fit), got %d", mode);
+    if (!(isfinite(r[IKF_VR_GATE]) && r[IKF_VR_GATE] >= 0))
+        PROBLEM("parameter gate must be finite and >= 0 (0 = off), got %s", num(inst, r[IKF_VR_GATE]));
+    if (!(isfinite(r[IKF_VR_Q]) && r[IKF_VR_Q] > 0))
+        PROBLEM("parameter Q must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_Q]));
+    if (!(isfinite(r[IKF_VR_P0]) && r[IKF_VR_P0] > 0))
+        PROBLEM("parameter P0 must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_P0]));
+    if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %s", num(inst, r[IKF_VR_X0]));
+    if (!isfinite(r[IKF_VR_ERR0])) PROBLEM("parameter err0 must be finite m, got %s", num(inst, r[IKF_VR_ERR0]));
+    for (k = 0; k < S; k++) {
+        double lag = r[IKF_VR_LAG + k];
+        if (!(isfinite(lag) && lag >= 0))
+            PROBLEM("parameter %s.lag must be finite and >= 0 s, got %s", SENSOR_NAME[k], num(inst, lag));
+        if (mode >= 0 && mode <= 2 && MODE_PROBLEM[k][mode])
+            PROBLEM("sensor %s: noise_mode %d cannot run with its model: %s", SENSOR_NAME[k], mode,
+                    MODE_PROBLEM[k][mode]);
+    }
+#undef PROBLEM
+    return n;
+}
+
+static int configured(Instance *inst) {
+    if (!inst->config_valid) {
+        inst->n_problems = check_parameters(inst, 1);
+        inst->config_valid = 1;
+    }
+    return inst->n_problems == 0;
+}
+
+/* ---- one filter cycle on the current inputs (generated arithmetic) --------------------- */
+
+/* The dead-reckoned position at `at`, as ikf.core.delay.value_at takes it from the history
+ * (the interval found here, the interpolation generated). */
+static double position_at(Instance *inst, double at) {
+    const State *s = &inst->state;
+    int lo = 0, hi = s->count, i;
+    double t0, t1, x0, x1, x;
+    if (s->count == 1) return s->history_x[s->head];
+    while (lo < hi) {  /* how many samples are at or before `at` (numpy.searchsorted, side right) */
+        int mid = (lo + hi) / 2;
+        if (s->history_t[(s->head + mid) % IKF_HISTORY] <= at) lo = mid + 1;
+        else hi = mid;
+    }
+    i = lo - 1 < 0 ? 0 : lo - 1 > s->count - 2 ? s->count - 2 : lo - 1;
+    t0 = s->history_t[(s->head + i) % IKF_HISTORY]; t1 = s->history_t[(s->head + i + 1) % IKF_HISTORY];
+    x0 = s->history_x[(s->head + i) % IKF_HISTORY]; x1 = s->history_x[(s->head + i + 1) % IKF_HISTORY];
+    inst->arg[0] = &t0; inst->arg[1] = &t1; inst->arg[2] = &x0; inst->arg[3] = &x1; inst->arg[4] = &at;
+    inst->res[0] = &x;
+    (void)ikf_lag(inst->arg, inst->res, inst->iw, inst->w, 0);
+    return x;
+}
+
+static void cycle(Instance *inst) {
+    State *s = &inst->state;
+    double err, p, x_dr, x_dr_s[S], run[S], z_last[S], accept;
+    int i, mode;
+    if (inst->cycle_valid) return;
+    inst->cycle_valid = 1;
+    if (!configured(inst)) {
+        inst->x_dr = inst->out.err = inst->out.p = NAN;
+        for (i = 0; i < S; i++) {
+            inst->out.gain[i] = inst->out.innovation[i] = inst->out.r[i] = NAN;
+            inst->out.status[i] = 1;
+        }
+        return;
+    }
+    if (s->started) {
+        x_dr = s->x_start + s->travelled; err = s->err; p = s->p;
+        for (i = 0; i < S; i++) {
+            double lag = s->real[IKF_VR_LAG + i];
+            x_dr_s[i] = lag == 0.0 ? x_dr : position_at(inst, s->time - lag);
+            run[i] = s->run[i]; z_last[i] = s->z_last[i];
+        }
+    } else {  /* initialisation mode: the start from the current parameters, a history of one sample */
+        x_dr = s->real[IKF_VR_X0]; err = s->real[IKF_VR_ERR0]; p = s->real[IKF_VR_P0];
+        for (i = 0; i < S; i++) { x_dr_s[i] = x_dr; run[i] = 0; z_last[i] = NAN; }
+    }
+    inst->x_dr = x_dr;
+    mode = s->integer[IKF_INT_NOISE_MODE];
+    accept = s->integer[IKF_INT_ACCEPT];
+    inst->arg[0] = &err; inst->arg[1] = &p; inst->arg[2] = s->real + IKF_VR_VOLTAGE; inst->arg[3] = x_dr_s;
+    inst->arg[4] = &accept; inst->arg[5] = &s->real[IKF_VR_GATE]; inst->arg[6] = run; inst->arg[7] = z_last;
+    inst->res[0] = &inst->out.err; inst->res[1] = &inst->out.p; inst->res[2] = inst->out.gain;
+    inst->res[3] = inst->out.innovation; inst->res[4] = inst->out.r; inst->res[5] = inst->out.status;
+    inst->res[6] = inst->out.run; inst->res[7] = inst->out.z_last;
+    (void)CYCLES[mode](inst->arg, inst->res, inst->iw, inst->w, 0);
+}
+
+/* ---- the calling sequence -------------------------------------------------------------- */
+
+static void invalidate(Instance *inst, int parameters) {
+    inst->cycle_valid = 0;
+    if (parameters) inst->config_valid = 0;
+}
+
+static int exit_initialization(Instance *inst) {
+    State *s = &inst->state;
+    int i;
+    if (s->phase != INITIALIZATION) {
+        log_message(inst, LOG_ERROR, "%s: " FMI "ExitInitializationMode %s is not allowed by the FMI calling sequence",
+                    inst->name, PHASE_TEXT[s->phase]);
+        return 0;
+    }
+    invalidate(inst, 1);
+    if (check_parameters(inst, 0)) return 0;
+    s->x_start = s->real[IKF_VR_X0];
+    s->travelled = 0.0;
+    s->err = s->real[IKF_VR_ERR0];
+    s->p = s->real[IKF_VR_P0];
+    s->max_lag = 0.0;
+    for (i = 0; i < S; i++) {
+        s->run[i] = 0;
+        s->z_last[i] = NAN;
+        if (s->real[IKF_VR_LAG + i] > s->max_lag) s->max_lag = s->real[IKF_VR_LAG + i];
+    }
+    s->head = 0;
+    s->count = 1;
+    s->history_t[0] = s->time;
+    s->history_x[0] = s->x_start;
+    s->steps = 0;
+    s->started = 1;
+    s->phase = STEPPING;
+    invalidate(inst, 1);
+    return 1;
+}
+
+static int do_step(Instance *inst, double t, double h) {
+    State *s = &inst->state;
+    double next[2], time, horizon;
+    int i, drop = 0;
+    if (s->phase != STEPPING) {
+        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep %s is not allowed by the FMI calling sequence", inst->name,
+                    PHASE_TEXT[s->phase]);
+        return 0;
+    }
+    if (!(fabs(t - s->time) <= fmax(1e-9 * fmax(fabs(t), fabs(s->time)), 1e-12))) {
+        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep at currentCommunicationPoint %s s, but the FMU is at t = "
+                    "%s s (each step must start where the last one ended)", inst->name, num(inst, t), num(inst, s->time));
+        return 0;
+    }
+    if (!(isfinite(h) && h > 0)) {
+        log_message(inst, LOG_ERROR, "%s: refuses the step size %s s at t = %s s: the communication step "
+                    "must be finite and > 0", inst->name, num(inst, h), num(inst, t));
+        return 0;
+    }
+    if (!configured(inst)) {
+        (void)check_parameters(inst, 0);
+        return 0;
+    }
+    /* The history after this step: later steps look back to t - lag or later, so a sample
+     * whose successor is that old is never needed again (as the Python fused FMU keeps it). */
+    time = t + h;
+    horizon = time - s->max_lag;
+    while (s->count - drop >= 2 && s->history_t[(s->head + drop + 1) % IKF_HISTORY] <= horizon) drop++;
+    if (s->count - drop >= IKF_HISTORY) {
+        log_message(inst, LOG_ERROR, "%s: the longest sensor lag, %s s, spans more than %d communication steps "
+                    "of %s s: the native FMU keeps %d samples of the dead-reckoned position (take longer steps)",
+                    inst->name, num(inst, s->max_lag), IKF_HISTORY - 1, num(inst, h), IKF_HISTORY);
+        return 0;
+    }
+    cycle(inst);
+    inst->arg[0] = &inst->out.err; inst->arg[1] = &inst->out.p; inst->arg[2] = &s->real[IKF_VR_Q];
+    inst->res[0] = next; inst->res[1] = next + 1;
+    (void)ikf_predict(inst->arg, inst->res, inst->iw, inst->w, 0);
+    s->travelled += h * s->real[IKF_VR_V_ODO];  /* the paper's eq. (1), as dead_reckoning sums it */
+    s->err = next[0];
+    s->p = next[1];
+    for (i = 0; i < S; i++) { s->run[i] = inst->out.run[i]; s->z_last[i] = inst->out.z_last[i]; }
+    s->head = (s->head + drop) % IKF_HISTORY;
+    s->count -= drop;
+    s->history_t[(s->head + s->count) % IKF_HISTORY] = time;
+    s->history_x[(s->head + s->count) % IKF_HISTORY] = s->x_start + s->travelled;
+    s->count++;
+    while (s->count >= 2 && s->history_t[(s->head + 1) % IKF_HISTORY] <= horizon) {
+        s->head = (s->head + 1) % IKF_HISTORY;
+        s->count--;
+    }
+    s->steps++;
+    s->time = time;
+    invalidate(inst, 0);
+    return 1;
+}
+
+/* ---- the variables ----------------------------------------------------------------------- */
+
+static int set_real(Instance *inst, unsigned vr, double value) {
+    State *s = &inst->state;
+    if (vr >= IKF_N_REAL_IN) {
+        log_message(inst, LOG_ERROR, "%s: variable %u is an output and cannot be set", inst->name, vr);
+        return 0;
+    }
+    if (s->phase == STEPPING && (vr == IKF_VR_X0 || vr == IKF_VR_P0 || vr == IKF_VR_ERR0 || vr >= IKF_VR_LAG)) {
+        if (vr >= IKF_VR_LAG)
+            log_message(inst, LOG_ERROR, "%s: parameter %s.lag is fixed after initialisation", inst->name,
+                        SENSOR_NAME[vr - IKF_VR_LAG]);
+        else
+            log_message(inst, LOG_ERROR, "%s: parameter %s is fixed after initialisation", inst->name,
+                        vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : "err0");
+        return 0;
+    }
+    s->real[vr] = value;
+    invalidate(inst, vr >= IKF_VR_Q);
+    return 1;
+}
+
+static int get_real(Instance *inst, unsigned vr, double *value) {
+    if (vr < IKF_N_REAL_IN) { *value = inst->state.real[vr]; return 1; }
+    if (vr == IKF_VR_TIME) { *value = inst->state.time; return 1; }
+    if (vr >= IKF_N_REAL) return 0;
+    cycle(inst);
+    if (vr == IKF_VR_X_HAT) *value = inst->x_dr - inst->out.err;
+    else if (vr == IKF_VR_ERR_HAT) *value = inst->out.err;
+    else if (vr == IKF_VR_P) *value = inst->out.p;
+    else if (vr == IKF_VR_X_DR) *value = inst->x_dr;
+    else if (vr < IKF_VR_R + S) *value = inst->out.r[vr - IKF_VR_R];
+    else if (vr < IKF_VR_K + S) *value = inst->out.gain[vr - IKF_VR_K];
+    else *value = inst->out.innovation[vr - IKF_VR_INNOVATION];
+    return 1;
+}
+
+static int set_int(Instance *inst, unsigned vr, int value) {
+    if (vr != IKF_VR_NOISE_MODE && vr != IKF_VR_ACCEPT) return 0;
+    inst->state.integer[vr - IKF_VR_NOISE_MODE] = value;
+    invalidate(inst, 1);
+    return 1;
+}
+
+static int get_int(Instance *inst, unsigned vr, int *value) {
+    if (vr == IKF_VR_NOISE_MODE || vr == IKF_VR_ACCEPT) *value = inst->state.integer[vr - IKF_VR_NOISE_MODE];
+    else if (vr >= IKF_VR_STATUS && vr < IKF_VR_STATUS + S) {
+        cycle(inst);
+        *value = (int)inst->out.status[vr - IKF_VR_STATUS];
+    } else return 0;
+    return 1;
+}
+
+static int get_bool(Instance *inst, unsigned vr, int *value) {
+    (void)inst; (void)vr; (void)value;
+    return 0;  /* no Boolean variables */
+}
+
+#include "estimator_shell.inc"
