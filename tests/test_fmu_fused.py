@@ -1,5 +1,6 @@
-"""The fused estimator FMU (``ikf fmu build estimator --sensor NAME=MODEL.json ...``): the FMU
-against the in-process fused filter, its FMI state, its parameter checks, and the CLI."""
+"""The Python fused estimator FMU (``ikf fmu build estimator_py --sensor NAME=MODEL.json ...``):
+the FMU against the in-process fused filter, its FMI state, its parameter checks, and the CLI
+(whose ``estimator --sensor`` builds the native one, tests/test_native_fused.py)."""
 
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ def fused_fmu(tmp_path_factory, count):
     """The FMU of sensor set ``count`` (Q = Q_M2), built once per test session into its base temporary folder."""
     def compute():
         channels, _ = subset(*course(tmp_path_factory), SETS[count])
-        return build_fmu("estimator", tmp_path_factory.getbasetemp() / f"fused{count}.fmu", sensors=channels,
+        return build_fmu("estimator_py", tmp_path_factory.getbasetemp() / f"fused{count}.fmu", sensors=channels,
                          q_m2=Q_M2)
     return session_value(tmp_path_factory, f"fused_fmu_{count}", compute)
 
@@ -104,14 +105,14 @@ def test_fused_fmu_equals_fused_estimate_in_both_modes_with_lag_and_gate(tmp_pat
     path = fused_fmu(tmp_path_factory, count)
     assert validate_fmu(str(path)) == []
     x0 = float(log.x_ref_m[0])
-    for mode, kind in ((1, "proposed"), (0, "conventional")):
-        oracle = fused_estimate(log, channels, fused_models(channels, kind), Q_M2, x0, P0_M2, gate=9.0)
+    for mode, kind, rule in ((1, "proposed", "per-bin"), (0, "conventional", "per-bin"), (2, "proposed", "continuous")):
+        oracle = fused_estimate(log, channels, fused_models(channels, kind, r_rule=rule), Q_M2, x0, P0_M2, gate=9.0)
         out = run_fused(path, log, names, noise_mode=mode, x0=x0, P0=P0_M2, gate=9.0)
         np.testing.assert_allclose(out["x_hat"], oracle.x_hat_m, rtol=0, atol=1e-12)
         assert_equal_to_pass(out, oracle.x_dr_m, oracle.result, names)
         status = oracle.result.status
         assert (status == USED).any(axis=0).all()  # every sensor observed somewhere
-        if count == 6 and kind == "proposed":
+        if count == 6 and mode == 1:
             assert (status == GATED).any()  # the gate was at work
     if count > 1:
         # The lags are exercised: without them the same readings give another estimate.
@@ -182,7 +183,7 @@ def test_state_save_and_restore_reproduce_the_continuation(tmp_path_factory):
 @pytest.mark.forked
 @pytest.mark.parametrize("name, value, message", [
     ("Q", -1.0, "parameter Q must be finite and > 0"),
-    ("noise_mode", 2, "parameter noise_mode must be"),
+    ("noise_mode", 3, "parameter noise_mode must be"),
     ("accept", 5, "parameter accept must be"),
     ("gate", -1.0, "parameter gate must be"),
     ("P0", 0.0, "parameter P0 must be finite and > 0"),

@@ -74,9 +74,9 @@ def fmu_build_command(args) -> int:
 
     output = args.output or f"{args.kind}.fmu"
     if args.sensor:
-        if args.fmi != 2:
-            print(f"ikf fmu build: error: --fmi {args.fmi}: the estimator with several sensors is a Python FMU, "
-                  "FMI 2.0 only", file=sys.stderr)
+        if args.fmi != 2 and args.kind != "estimator":
+            print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator is built for FMI 3.0; "
+                  f"{args.kind} is FMI 2.0 only", file=sys.stderr)
             return 2
         path = _build_fused(args, output)
     else:
@@ -113,7 +113,7 @@ def _build_fused(args, output: str):
     for name, model in args.sensor:  # read each file once, with a one-line error naming it
         models[model] = models.get(model) or load_model(model)
     return api.build_fmu(args.kind, output, sensors=[(name, models[model], given.get(name, 0.0))
-                                                     for name, model in args.sensor])
+                                                     for name, model in args.sensor], fmi=args.fmi)
 
 
 def cosim_command(args) -> int:
