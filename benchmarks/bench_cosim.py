@@ -5,6 +5,7 @@ scenario as a co-simulation at 100 Hz, native FMUs side by side with the Python 
 
 Prints the steps per second of the native estimator FMU and of the Python one (set both
 inputs, read the outputs, doStep: one communication step of a master) and their ratio,
+the same for the fused estimator with six sensors (native and Python),
 and the real-time factor (simulated s per wall-clock s) of the paper's scenario as a
 co-simulation with the Python FMUs and with the native ones (one and two estimators),
 with the ratios. The first run of each set-up (instantiation and first calls) is
@@ -32,11 +33,18 @@ from ikf.cosim.system import FmuSpec, Signal
 from ikf.core.scenarios import PaperScenario
 
 
-def estimator_steps_per_second(path: Path, steps: int) -> tuple[float, float]:
-    """Steps per wall-clock second and per CPU second of this process."""
+def estimator_steps_per_second(path: Path, steps: int, inputs: dict | None = None,
+                               outputs=("x_hat", "err_hat", "P", "K", "innovation")) -> tuple[float, float]:
+    """Steps per wall-clock second and per CPU second of this process.
+
+    ``inputs``: each input's value per step (cycled); default ``v_odo`` 0.05 m/s and
+    uniform ``ir_voltage`` readings.
+    """
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
 
+    if inputs is None:
+        inputs = {"v_odo": np.full(steps, 0.05), "ir_voltage": np.random.default_rng(0).uniform(0.7, 2.3, steps)}
     md = read_model_description(str(path))
     vr = {v.name: v.valueReference for v in md.modelVariables}
     fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(path)),
@@ -46,21 +54,39 @@ def estimator_steps_per_second(path: Path, steps: int) -> tuple[float, float]:
     fmu.setupExperiment(startTime=0.0)
     fmu.enterInitializationMode()
     fmu.exitInitializationMode()
-    inputs = (fmi2ValueReference * 2)(vr["v_odo"], vr["ir_voltage"])
-    outputs = (fmi2ValueReference * 5)(*[vr[n] for n in ("x_hat", "err_hat", "P", "K", "innovation")])
-    values, out = (fmi2Real * 2)(), (fmi2Real * 5)()
-    rng = np.random.default_rng(0)
-    voltages = rng.uniform(0.7, 2.3, steps)
+    n_in, n_out = len(inputs), len(outputs)
+    refs_in = (fmi2ValueReference * n_in)(*[vr[n] for n in inputs])
+    refs_out = (fmi2ValueReference * n_out)(*[vr[n] for n in outputs])
+    table = np.stack([np.resize(np.asarray(v, dtype=float), steps) for v in inputs.values()], axis=1)
+    rows = [(fmi2Real * n_in)(*row) for row in table]
+    out = (fmi2Real * n_out)()
     start, cpu = time.perf_counter(), time.process_time()
     for k in range(steps):
-        values[0], values[1] = 0.05, voltages[k]
-        fmu.fmi2SetReal(fmu.component, inputs, 2, values)
-        fmu.fmi2GetReal(fmu.component, outputs, 5, out)
+        fmu.fmi2SetReal(fmu.component, refs_in, n_in, rows[k])
+        fmu.fmi2GetReal(fmu.component, refs_out, n_out, out)
         fmu.fmi2DoStep(fmu.component, k * 0.01, 0.01, 1)
     elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     fmu.terminate()
     fmu.freeInstance()
     return steps / elapsed, steps / cpu
+
+
+def fused_rates(folder: Path, steps: int, repeat: int) -> dict:
+    """The native and the Python fused estimator FMUs with six sensors (four IR, two lagging
+    ultrasonic rangers) on a run of the multi-sensor course: best steps/s of ``repeat``."""
+    from ikf.estimation.fusion import calibrated_channels, simulate_course
+
+    six = (("ir_tiny", "GP2Y0A41SK", 0.0), ("ir_short", "GP2Y0A21YK", 0.0), ("ir_mid", "GP2Y0A02YK0F", 0.0),
+           ("ir_far", "GP2Y0A710K0F", 0.0), ("sonar", "ultrasonic", 0.3), ("sonar_slow", "ultrasonic", 0.44))
+    channels = calibrated_channels(six, seed=3)
+    log = simulate_course(six, seed=5, runs=1)
+    inputs = {"v_odo": log.v_odo_mps[:, 0], **{f"{c.name}_voltage": log.readings[c.name][:, 0] for c in channels}}
+    outputs = ("x_hat", "err_hat", "P", *(f"{c.name}_K" for c in channels))
+    rates = {}
+    for kind, n in (("estimator", steps), ("estimator_py", max(200, steps // 20))):
+        path = build_fmu(kind, folder / f"fused_{kind}.fmu", sensors=channels)
+        rates[kind] = max(estimator_steps_per_second(path, n, inputs, outputs) for _ in range(repeat))
+    return rates
 
 
 def timed(system):
@@ -86,6 +112,11 @@ def main() -> int:
                  for kind in ("estimator", "estimator_py")}
         (wall_c, cpu_c), (wall_py, cpu_py) = rates["estimator"], rates["estimator_py"]
         print(f"estimator FMU under FMPy (set 2 inputs, get 5 outputs, doStep; best of {args.repeat}): native "
+              f"{wall_c:,.0f} steps/s ({cpu_c:,.0f} per CPU s), Python {wall_py:,.0f} steps/s ({cpu_py:,.0f} per "
+              f"CPU s): native / Python = {wall_c / wall_py:.1f}x ({cpu_c / cpu_py:.1f}x in CPU time)")
+        fused = fused_rates(folder, args.steps, args.repeat)
+        (wall_c, cpu_c), (wall_py, cpu_py) = fused["estimator"], fused["estimator_py"]
+        print(f"fused estimator FMU, 6 sensors (set 7 inputs, get 9 outputs, doStep; best of {args.repeat}): native "
               f"{wall_c:,.0f} steps/s ({cpu_c:,.0f} per CPU s), Python {wall_py:,.0f} steps/s ({cpu_py:,.0f} per "
               f"CPU s): native / Python = {wall_c / wall_py:.1f}x ({cpu_c / cpu_py:.1f}x in CPU time)")
         scenario = PaperScenario()
