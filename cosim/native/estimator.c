@@ -51,8 +51,6 @@ typedef struct {
 struct Instance {
     State state;
     Config config;
-    int config_valid, n_problems;
-    int cycle_valid;
     double x_dr, plain_bin, out[N_UPDATE_OUT];
     IKF_SHELL_FIELDS
     /* work memory of the generated functions */
@@ -71,12 +69,6 @@ static void set_start(State *s) {
     memcpy(s->integer, INT_START, sizeof INT_START);
     s->phase = INSTANTIATED;
     s->err = s->p = s->x_start = s->z_last = NAN;
-}
-
-static int work_fits(int (*work)(long long *, long long *, long long *, long long *)) {
-    long long n_arg, n_res, n_iw, n_w;
-    (void)work(&n_arg, &n_res, &n_iw, &n_w);
-    return n_arg <= IKF_ARG && n_res <= IKF_RES && n_iw <= IKF_IW && n_w <= IKF_WORK;
 }
 
 /* ---- the configuration: the bins as distances, each bin's R, the checks ------------------- */
@@ -149,14 +141,6 @@ static int check_parameters(Instance *inst, int quiet) {
     return n;
 }
 
-static int configured(Instance *inst) {
-    if (!inst->config_valid) {
-        inst->n_problems = check_parameters(inst, 1);
-        inst->config_valid = 1;
-    }
-    return inst->n_problems == 0;
-}
-
 /* ---- one filter cycle on the current inputs (generated arithmetic) --------------------- */
 
 static void cycle(Instance *inst) {
@@ -217,22 +201,9 @@ static int output_int(Instance *inst, unsigned vr) {
 
 /* ---- the calling sequence, shared by both FMI versions --------------------------------- */
 
-static void invalidate(Instance *inst, int parameters) {
-    inst->cycle_valid = 0;
-    if (parameters) inst->config_valid = 0;
-}
-
 static int exit_initialization(Instance *inst) {
     State *s = &inst->state;
-    int n;
-    if (s->phase != INITIALIZATION) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "ExitInitializationMode %s is not allowed by the FMI calling sequence",
-                    inst->name, PHASE_TEXT[s->phase]);
-        return 0;
-    }
-    invalidate(inst, 1);
-    n = check_parameters(inst, 0);
-    if (n) return 0;
+    if (!exit_allowed(inst)) return 0;
     s->x_start = s->real[IKF_VR_X0];
     s->travelled = 0.0;
     s->err = s->real[IKF_VR_ERR0];
@@ -249,25 +220,7 @@ static int exit_initialization(Instance *inst) {
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
     double next[2];
-    if (s->phase != STEPPING) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep %s is not allowed by the FMI calling sequence", inst->name,
-                    PHASE_TEXT[s->phase]);
-        return 0;
-    }
-    if (!(fabs(t - s->time) <= fmax(1e-9 * fmax(fabs(t), fabs(s->time)), 1e-12))) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep at currentCommunicationPoint %s s, but the FMU is at t = "
-                    "%s s (each step must start where the last one ended)", inst->name, num(inst, t), num(inst, s->time));
-        return 0;
-    }
-    if (!(isfinite(h) && h > 0)) {
-        log_message(inst, LOG_ERROR, "%s: refuses the step size %s s at t = %s s: the communication step "
-                    "must be finite and > 0", inst->name, num(inst, h), num(inst, t));
-        return 0;
-    }
-    if (!configured(inst)) {
-        (void)check_parameters(inst, 0);
-        return 0;
-    }
+    if (!step_allowed(inst, t, h)) return 0;
     cycle(inst);
     inst->arg[0] = &inst->out[U_ERR_POST]; inst->arg[1] = &inst->out[U_P_POST]; inst->arg[2] = &s->real[IKF_VR_Q];
     inst->res[0] = next; inst->res[1] = next + 1;

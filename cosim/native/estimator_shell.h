@@ -33,21 +33,32 @@ static const char *PHASE_TEXT[] = {"before " FMI "EnterInitializationMode", "in 
 #else
 #define IKF_HOST_FIELDS fmi2CallbackFunctions callbacks;
 #endif
-/* What the shell keeps in every instance. */
-#define IKF_SHELL_FIELDS char *name; int logging; char numbers[8][32]; int next_number; IKF_HOST_FIELDS
+/* What the shell keeps in every instance: its name and log, and whether the parameters
+ * were checked since they last changed (and found n_problems) and the outputs computed
+ * since an input or a parameter last changed. */
+#define IKF_SHELL_FIELDS char *name; int logging; char numbers[8][32]; int next_number; \
+    int config_valid, n_problems, cycle_valid; IKF_HOST_FIELDS
 
 typedef struct State State;       /* defined by the model: an FMU state */
 typedef struct Instance Instance; /* defined by the model */
 enum { LOG_OK, LOG_ERROR };
 
+/* A generated function's work-memory query (CasADi's *_work). */
+typedef int (*Work)(long long *n_arg, long long *n_res, long long *n_iw, long long *n_w);
+
 /* The shell's, for the model. */
 static const char *num(Instance *inst, double x);
 static void log_message(Instance *inst, int error, const char *format, ...);
 static int problem(Instance *inst, const char *format, ...);
+static void invalidate(Instance *inst, int parameters);
+static int configured(Instance *inst);
+static int exit_allowed(Instance *inst);
+static int step_allowed(Instance *inst, double t, double h);
+static int work_fits(Work work);
 
 /* The model's, for the shell: 1 on success, 0 on an error (already logged). */
 static void set_start(State *s);
-static void invalidate(Instance *inst, int parameters);
+static int check_parameters(Instance *inst, int quiet); /* how many problems; logged unless quiet */
 static int exit_initialization(Instance *inst);
 static int do_step(Instance *inst, double t, double h);
 static int set_real(Instance *inst, unsigned vr, double value);

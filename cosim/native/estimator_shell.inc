@@ -40,6 +40,62 @@ static int problem(Instance *inst, const char *format, ...) {
     return 1;
 }
 
+static int work_fits(Work work) {
+    long long n_arg, n_res, n_iw, n_w;
+    (void)work(&n_arg, &n_res, &n_iw, &n_w);
+    return n_arg <= IKF_ARG && n_res <= IKF_RES && n_iw <= IKF_IW && n_w <= IKF_WORK;
+}
+
+static void invalidate(Instance *inst, int parameters) {
+    inst->cycle_valid = 0;
+    if (parameters) inst->config_valid = 0;
+}
+
+static int configured(Instance *inst) {
+    if (!inst->config_valid) {
+        inst->n_problems = check_parameters(inst, 1);
+        inst->config_valid = 1;
+    }
+    return inst->n_problems == 0;
+}
+
+/* Whether ExitInitializationMode may start the filter: the calling sequence and the parameters. */
+static int exit_allowed(Instance *inst) {
+    if (inst->state.phase != INITIALIZATION) {
+        log_message(inst, LOG_ERROR, "%s: " FMI "ExitInitializationMode %s is not allowed by the FMI calling sequence",
+                    inst->name, PHASE_TEXT[inst->state.phase]);
+        return 0;
+    }
+    invalidate(inst, 1);
+    return check_parameters(inst, 0) == 0;
+}
+
+/* Whether a step from t by h may be taken: the calling sequence, the time, the step size and
+ * the parameters (each problem logged). */
+static int step_allowed(Instance *inst, double t, double h) {
+    const State *s = &inst->state;
+    if (s->phase != STEPPING) {
+        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep %s is not allowed by the FMI calling sequence", inst->name,
+                    PHASE_TEXT[s->phase]);
+        return 0;
+    }
+    if (!(fabs(t - s->time) <= fmax(1e-9 * fmax(fabs(t), fabs(s->time)), 1e-12))) {
+        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep at currentCommunicationPoint %s s, but the FMU is at t = "
+                    "%s s (each step must start where the last one ended)", inst->name, num(inst, t), num(inst, s->time));
+        return 0;
+    }
+    if (!(isfinite(h) && h > 0)) {
+        log_message(inst, LOG_ERROR, "%s: refuses the step size %s s at t = %s s: the communication step "
+                    "must be finite and > 0", inst->name, num(inst, h), num(inst, t));
+        return 0;
+    }
+    if (!configured(inst)) {
+        (void)check_parameters(inst, 0);
+        return 0;
+    }
+    return 1;
+}
+
 static Instance *instantiate(const char *name, int logging) {
     Instance *inst = (Instance *)calloc(1, sizeof(Instance));
     if (!inst) return NULL;

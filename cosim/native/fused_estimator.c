@@ -48,7 +48,6 @@ struct State {
 #define STATE_MAGIC 0x696b6632u
 
 typedef int (*Generated)(const double **arg, double **res, long long *iw, double *w, int mem);
-typedef int (*Work)(long long *n_arg, long long *n_res, long long *n_iw, long long *n_w);
 static const Generated CYCLES[3] = IKF_CYCLES;
 static const Work CYCLE_WORK[3] = IKF_CYCLE_WORK;
 static const char *SENSOR_NAME[S] = IKF_SENSOR_NAMES;
@@ -63,8 +62,6 @@ typedef struct {
 struct Instance {
     State state;
     IKF_SHELL_FIELDS
-    int config_valid, n_problems;
-    int cycle_valid;
     double x_dr;
     Cycle out;
     /* work memory of the generated functions */
@@ -85,12 +82,6 @@ static void set_start(State *s) {
     s->phase = INSTANTIATED;
     s->err = s->p = s->x_start = NAN;
     for (i = 0; i < S; i++) s->z_last[i] = NAN;
-}
-
-static int work_fits(Work work) {
-    long long n_arg, n_res, n_iw, n_w;
-    (void)work(&n_arg, &n_res, &n_iw, &n_w);
-    return n_arg <= IKF_ARG && n_res <= IKF_RES && n_iw <= IKF_IW && n_w <= IKF_WORK;
 }
 
 static int generated_fits(void) {
@@ -132,14 +123,6 @@ static int check_parameters(Instance *inst, int quiet) {
     }
 #undef PROBLEM
     return n;
-}
-
-static int configured(Instance *inst) {
-    if (!inst->config_valid) {
-        inst->n_problems = check_parameters(inst, 1);
-        inst->config_valid = 1;
-    }
-    return inst->n_problems == 0;
 }
 
 /* ---- one filter cycle on the current inputs (generated arithmetic) --------------------- */
@@ -203,21 +186,10 @@ static void cycle(Instance *inst) {
 
 /* ---- the calling sequence -------------------------------------------------------------- */
 
-static void invalidate(Instance *inst, int parameters) {
-    inst->cycle_valid = 0;
-    if (parameters) inst->config_valid = 0;
-}
-
 static int exit_initialization(Instance *inst) {
     State *s = &inst->state;
     int i;
-    if (s->phase != INITIALIZATION) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "ExitInitializationMode %s is not allowed by the FMI calling sequence",
-                    inst->name, PHASE_TEXT[s->phase]);
-        return 0;
-    }
-    invalidate(inst, 1);
-    if (check_parameters(inst, 0)) return 0;
+    if (!exit_allowed(inst)) return 0;
     s->x_start = s->real[IKF_VR_X0];
     s->travelled = 0.0;
     s->err = s->real[IKF_VR_ERR0];
@@ -243,25 +215,7 @@ static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
     double next[2], time, horizon;
     int i, drop = 0;
-    if (s->phase != STEPPING) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep %s is not allowed by the FMI calling sequence", inst->name,
-                    PHASE_TEXT[s->phase]);
-        return 0;
-    }
-    if (!(fabs(t - s->time) <= fmax(1e-9 * fmax(fabs(t), fabs(s->time)), 1e-12))) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep at currentCommunicationPoint %s s, but the FMU is at t = "
-                    "%s s (each step must start where the last one ended)", inst->name, num(inst, t), num(inst, s->time));
-        return 0;
-    }
-    if (!(isfinite(h) && h > 0)) {
-        log_message(inst, LOG_ERROR, "%s: refuses the step size %s s at t = %s s: the communication step "
-                    "must be finite and > 0", inst->name, num(inst, h), num(inst, t));
-        return 0;
-    }
-    if (!configured(inst)) {
-        (void)check_parameters(inst, 0);
-        return 0;
-    }
+    if (!step_allowed(inst, t, h)) return 0;
     /* The history after this step: later steps look back to t - lag or later, so a sample
      * whose successor is that old is never needed again (as the Python fused FMU keeps it). */
     time = t + h;
