@@ -1,8 +1,9 @@
-"""What a build fixes inside the fused estimator FMU (:mod:`ikf.cosim.fused_estimator_slave`).
+"""What a build fixes inside the fused estimator FMU, native (:func:`ikf.cosim.native_build.build_native_fused`)
+or Python (:mod:`ikf.cosim.fused_estimator_slave`).
 
 Each sensor's name (its FMU variables are ``NAME_voltage``, ``NAME_status``, ...,
 ``NAME.lag``), curve, noise table and default lag, and the filter's default Q, start and
-prior variance, as ``ikf_fmu.json``.
+prior variance (the Python FMU carries it as ``ikf_fmu.json``).
 """
 
 from __future__ import annotations

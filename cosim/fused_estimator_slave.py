@@ -1,6 +1,8 @@
-"""The fused estimator FMU: several range sensors in one filter, a thin FMI 2.0 co-simulation shell.
+"""The Python fused estimator FMU: several range sensors in one filter, a thin FMI 2.0 co-simulation shell.
 
-Built by ``ikf fmu build estimator --sensor NAME=MODEL.json ...``: one input
+Built by ``ikf fmu build estimator_py --sensor NAME=MODEL.json ...`` (``estimator``
+builds the native one, :func:`ikf.cosim.native_build.build_native_fused`, with the same
+variables; this one needs no C compiler): one input
 ``NAME_voltage`` per sensor (V, or the sensor's own unit), named at build time, plus
 ``v_odo`` (m/s). Outputs ``x_hat``, ``err_hat``, ``P`` (after all of a step's updates) and
 ``x_dr``, and per sensor ``NAME_status`` (:data:`ikf.core.kalman.SCREEN_NAMES`),

@@ -1,8 +1,10 @@
-"""Building the native estimator FMU: generated C, the hand-written shell, compiled here.
+"""Building the native estimator FMUs: generated C, the hand-written shell, compiled here.
 
-:func:`build_native_estimator` writes an FMI 2.0 or FMI 3.0 co-simulation FMU with no
-Python inside: ``sources/`` holds the FMU shell (``native/estimator.c``, plus
-``native/estimator_fmi3.inc`` for FMI 3.0), the filter cycle CasADi generated from
+:func:`build_native_estimator` (one sensor) and :func:`build_native_fused` (several)
+write an FMI 2.0 or FMI 3.0 co-simulation FMU with no Python inside: ``sources/`` holds
+the FMU shell (``native/estimator.c`` or ``native/fused_estimator.c`` over the shared
+``native/estimator_shell.h/.inc``, plus ``native/estimator_fmi3.inc`` for FMI 3.0), the
+filter cycle CasADi generated from
 :mod:`ikf.core.kalman` and the sensor model (:func:`ikf.estimation.codegen.generate_estimator_c`)
 and ``ikf_model.h`` with the value references, start values and constants of this build
 (both written here, from :data:`variables` so the model description and the C agree);
@@ -11,7 +13,8 @@ floating-point contraction, so that it computes what the NumPy statement compute
 3.0's ``buildDescription.xml`` says how to compile the sources elsewhere.
 
 The variables, units, parameters, noise modes and outputs are those of the Python
-estimator FMU (:mod:`ikf.cosim.estimator_slave`); a bad parameter makes
+estimator FMUs (:mod:`ikf.cosim.estimator_slave`, :mod:`ikf.cosim.fused_estimator_slave`);
+a bad parameter makes
 ``ExitInitializationMode`` (or, for a tunable one set later, ``DoStep``) return Error with
 a log message naming it.
 """
@@ -99,12 +102,13 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
                 "0 used, 1 missed, 2 not observable by prediction, 3 off the branch while predicted inside, "
                 "4 fold-back resolved, 5 rejected by the gate")]
     boolean = [("observed", "output", "discrete", None, None, "whether the reading was used")]
-    out, vr = [], 0
-    for kind, rows in (("Real", real), ("Integer", integer), ("Boolean", boolean)):
-        for row in rows:
-            out.append(Variable(row[0], kind, *row[1:], vr=vr))
-            vr += 1
-    return out
+    return _numbered((("Real", real), ("Integer", integer), ("Boolean", boolean)))
+
+
+def _numbered(groups) -> list[Variable]:
+    """The variables of ``(kind, rows)`` groups numbered in order (value references unique across types)."""
+    rows = [(kind, row) for kind, group in groups for row in group]
+    return [Variable(row[0], kind, *row[1:], vr=vr) for vr, (kind, row) in enumerate(rows)]
 
 
 def _c_name(name: str) -> str:
@@ -389,12 +393,7 @@ def fused_variables(config: dict) -> list[Variable]:
                 "position lies in its span, fold-back resolved by the prediction")]
     integer += [(f"{spec['name']}_status", "output", "discrete", None, None, f"sensor {spec['name']}: "
                  f"{outputs['status'][1]}") for spec in sensors]
-    out, vr = [], 0
-    for kind, rows in (("Real", real), ("Integer", integer)):
-        for row in rows:
-            out.append(Variable(row[0], kind, *row[1:], vr=vr))
-            vr += 1
-    return out
+    return _numbered((("Real", real), ("Integer", integer)))
 
 
 def _fused_feedthrough(config: dict) -> dict:
@@ -432,6 +431,7 @@ def fused_header(config: dict, guid: str, functions: dict, modes, problems) -> s
               "#define IKF_REAL_START {" + ", ".join(repr(float(v.start)) for v in inputs) + "}",
               "#define IKF_INT_START {1, 1}",
               "#define IKF_SENSOR_NAMES {" + ", ".join(json.dumps(name) for name in names) + "}",
+              "#define IKF_LAG_NAMES {" + ", ".join(json.dumps(f"{name}.lag") for name in names) + "}",
               "#define IKF_CYCLES {" + ", ".join(f"ikf_cycle_m{m}" if m in modes else "NULL" for m in range(3)) + "}",
               "#define IKF_CYCLE_WORK {" + ", ".join(f"ikf_cycle_m{m}_work" if m in modes else "NULL"
                                                     for m in range(3)) + "}",

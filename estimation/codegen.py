@@ -30,10 +30,17 @@ time; every function is CasADi's ``int f(const double** arg, double** res, ...)`
 ``{prefix}_update(...)``
     One sensor's part of a filter cycle: its R (constant, the reading's bin, or the
     predicted position's bin by :func:`~ikf.core.kalman.step_r`), the screening and the
-    update of :func:`~ikf.core.kalman.step`; see :func:`estimator_functions`. Several
-    sensors would call it in turn, one prediction after them.
+    update of :func:`~ikf.core.kalman.step`; see :func:`estimator_functions`.
 ``{prefix}_predict(err, p, q)``
     -> ``err_next, p_next``: :func:`ikf.core.kalman.predict`.
+
+The fused estimator of several sensors (:func:`fused_functions`) is generated the same way
+from :func:`ikf.core.kalman.sensor_update` (the sequential update of
+:func:`ikf.estimation.filtering.fusion_pass`), traced whole, with the functions it calls
+(:func:`~ikf.core.kalman.sensor_screen`, :func:`~ikf.core.kalman.screen`) traced with it
+and :func:`~ikf.core.kalman.step_r` apart (its bin search would multiply the paths): one
+``{prefix}_cycle_m{mode}`` per noise mode runs every sensor's reading (its own curve's
+``observe``) and update in turn.
 """
 
 from __future__ import annotations

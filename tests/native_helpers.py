@@ -64,6 +64,53 @@ class Native:
         self.fmu.exitInitializationMode()
         return self
 
+    def refused_start(self, name, value, message):
+        """Set parameter ``name`` to ``value`` before initialisation: ExitInitializationMode
+        must return Error (FMPy raises) with a logged message matching the regex ``message``."""
+        import re
+
+        import pytest
+        from fmpy.fmi1 import FMICallException
+
+        if self.version == 2:
+            self.fmu.setupExperiment(startTime=self.start_time)
+        self.set(name, value)
+        self.enter()
+        with pytest.raises(FMICallException) as failure:
+            self.fmu.exitInitializationMode()
+        assert failure.value.status == 3  # fmi2Error / fmi3Error
+        assert any(re.search(message, m) for m in self.errors()), self.messages
+
+    def memory_growth(self, inputs: dict, cycles: int = 200) -> int:
+        """Resident memory grown (KiB) over ``cycles`` of instantiate, start, set ``inputs``,
+        step, get/serialize/free a state and free the instance (after 20 to warm up); the
+        instance is freed at the end."""
+        def rss_kib() -> int:
+            with open("/proc/self/statm") as statm:
+                return int(statm.read().split()[1]) * 4
+
+        def cycle():
+            self.instantiate()
+            self.start()
+            for name, value in inputs.items():
+                self.set(name, value)
+            self.step(0.0, 0.01)
+            state = self.get_state()
+            self.serialize(state)
+            self.free_state(state)
+            self.free_instance()
+
+        self.free_instance()
+        for _ in range(20):
+            cycle()
+        before = rss_kib()
+        for _ in range(cycles):
+            cycle()
+        grown = rss_kib() - before
+        self.instantiate()
+        self.free()
+        return grown
+
     def _calls(self, kind):
         names = {2: {"Real": "Real", "Integer": "Integer", "Boolean": "Boolean"},
                  3: {"Float64": "Float64", "Int32": "Int32", "Boolean": "Boolean"}}[self.version]

@@ -121,21 +121,27 @@ def test_fused_fmu_equals_fused_estimate_in_both_modes_with_lag_and_gate(tmp_pat
         assert np.abs(other.x_hat_m - out["x_hat"]).max() > 1e-4
 
 
+def by_reading_pass(channels, log, x0, gate):
+    """``(x_dr, FusionResult)``: the fused pass with acceptance by the reading (the paper's rule)
+    and the proposed R rule, built from its parts."""
+    x_dr = x0 + np.concatenate([[0.0], np.cumsum(np.diff(log.time_s) * log.v_odo_mps[:-1])])
+    parts = []
+    for c, model in zip(channels, fused_models(channels, "proposed")):
+        plain = observe(log.readings[c.name], c.sensor, c.table)
+        x_dr_s = delayed(log.time_s, x_dr, c.lag_s)
+        parts.append(Channel(x_dr_s - plain.distance_m, model.r_sequence(plain), (x_dr_s, *model.prediction_rule),
+                             None, gate))
+    return x_dr, fusion_pass(parts, Q_M2, 0.0, P0_M2, patience=DEFAULT_PATIENCE)
+
+
 @pytest.mark.forked
 def test_acceptance_by_the_reading_and_the_gate_off_equal_the_fused_pass(tmp_path_factory):
     channels, log = subset(*course(tmp_path_factory), SETS[2])
     names = tuple(c.name for c in channels)
     path = fused_fmu(tmp_path_factory, 2)
     x0 = float(log.x_ref_m[0])
-    x_dr = x0 + np.concatenate([[0.0], np.cumsum(np.diff(log.time_s) * log.v_odo_mps[:-1])])
     for gate in (0.0, 4.0):
-        parts = []
-        for c, model in zip(channels, fused_models(channels, "proposed")):
-            plain = observe(log.readings[c.name], c.sensor, c.table)
-            x_dr_s = delayed(log.time_s, x_dr, c.lag_s)
-            parts.append(Channel(x_dr_s - plain.distance_m, model.r_sequence(plain), (x_dr_s, *model.prediction_rule),
-                                 None, gate))
-        result = fusion_pass(parts, Q_M2, 0.0, P0_M2, patience=DEFAULT_PATIENCE)
+        x_dr, result = by_reading_pass(channels, log, x0, gate)
         out = run_fused(path, log, names, accept=0, gate=gate, x0=x0, P0=P0_M2)
         assert_equal_to_pass(out, x_dr, result, names)
 

@@ -256,14 +256,7 @@ def test_reset_restores_the_start_and_two_instances_are_independent(fmus, log, f
 ])
 def test_a_bad_parameter_is_an_error_naming_it(fmus, fmi, name, value, message):
     unit = Native(fmus[VERSIONS[fmi]], "est")
-    if unit.version == 2:
-        unit.fmu.setupExperiment(startTime=0.0)
-    unit.set(name, value)
-    unit.enter()
-    with pytest.raises(FMICallException) as failure:
-        unit.fmu.exitInitializationMode()
-    assert failure.value.status == 3
-    assert any(re.search(message, m) for m in unit.errors()), unit.messages
+    unit.refused_start(name, value, message)
     unit.free()
 
 
@@ -282,34 +275,9 @@ def test_a_bad_tunable_parameter_set_while_stepping_refuses_the_step(fmus):
     unit.free()
 
 
-def _rss_kib() -> int:
-    with open("/proc/self/statm") as statm:
-        return int(statm.read().split()[1]) * 4
-
-
 @pytest.mark.parametrize("fmi", [2, 3])
 def test_200_instantiate_free_cycles_do_not_grow_the_memory(fmus, fmi):
-    unit = Native(fmus[VERSIONS[fmi]], "cycled")
-    unit.free_instance()
-
-    def cycle(k):
-        unit.instantiate()
-        unit.start()
-        unit.set("ir_voltage", 1.0)
-        unit.step(0.0, 0.01)
-        state = unit.get_state()
-        unit.serialize(state)
-        unit.free_state(state)
-        unit.free_instance()
-
-    for k in range(20):
-        cycle(k)
-    before = _rss_kib()
-    for k in range(200):
-        cycle(k)
-    grown = _rss_kib() - before
-    unit.instantiate()
-    unit.free()
+    grown = Native(fmus[VERSIONS[fmi]], "cycled").memory_growth({"ir_voltage": 1.0})
     # One instance holds the generated code's work memory (kilobytes): 200 leaked ones
     # would be megabytes.
     assert grown < 512, f"resident memory grew by {grown} KiB over 200 cycles"

@@ -15,19 +15,15 @@ from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
 from ikf.cli.main import main
-from ikf.core.delay import delayed
-from ikf.core.kalman import DEFAULT_PATIENCE, GATED, MISSED, USED
-from ikf.core.noise import observe
+from ikf.core.kalman import GATED, MISSED, USED
 from ikf.core.noise_table import NoiseTable
 from ikf.cosim.build import build_fmu
-from ikf.estimation.filtering import Channel, fusion_pass
 from ikf.estimation.fusion import FusedLog, fused_estimate, fused_models
 from ikf.io import model_to_json
 from fmu_helpers import session_value
 from native_helpers import Native
-from test_fmu_fused import SETS, course, subset
+from test_fmu_fused import P0_M2, Q_M2, SETS, by_reading_pass, course, subset
 
-Q_M2, P0_M2 = 4e-6, 1e-4
 #: noise_mode -> the fused filter of `ikf run --sensor` it is (kind, --r-rule).
 MODES = {0: ("conventional", "per-bin"), 1: ("proposed", "per-bin"), 2: ("proposed", "continuous")}
 
@@ -65,6 +61,11 @@ def drive(unit, log, names, k0=0, k1=None):
         if k + 1 < log.n_steps:
             unit.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
     return out
+
+
+def assert_same_outputs(got, expected):
+    for name, values in expected.items():
+        np.testing.assert_array_equal(got[name], values, err_msg=name)
 
 
 def assert_same_as_pass(out, x_dr, result, names):
@@ -114,15 +115,8 @@ def test_acceptance_by_the_reading_and_the_gate_off_equal_the_fused_pass(tmp_pat
     names = tuple(c.name for c in channels)
     path = native_fused(tmp_path_factory, 2, fmi)
     x0 = float(log.x_ref_m[0])
-    x_dr = x0 + np.concatenate([[0.0], np.cumsum(np.diff(log.time_s) * log.v_odo_mps[:-1])])
     for gate in (0.0, 4.0):
-        parts = []
-        for c, model in zip(channels, fused_models(channels, "proposed")):
-            plain = observe(log.readings[c.name], c.sensor, c.table)
-            x_dr_s = delayed(log.time_s, x_dr, c.lag_s)
-            parts.append(Channel(x_dr_s - plain.distance_m, model.r_sequence(plain), (x_dr_s, *model.prediction_rule),
-                                 None, gate))
-        result = fusion_pass(parts, Q_M2, 0.0, P0_M2, patience=DEFAULT_PATIENCE)
+        x_dr, result = by_reading_pass(channels, log, x0, gate)
         unit = Native(path, "fused").start(accept=0, gate=gate, x0=x0, P0=P0_M2)
         out = drive(unit, log, names)
         unit.free()
@@ -206,9 +200,7 @@ def test_state_restores_estimate_covariance_gate_runs_and_lag_history(tmp_path_f
     blob = unit.serialize(state)
     first = drive(unit, log, names, 100, 200)
     unit.set_state(state)
-    again = drive(unit, log, names, 100, 200)
-    for name in first:
-        np.testing.assert_array_equal(again[name], first[name])
+    assert_same_outputs(drive(unit, log, names, 100, 200), first)
     unit.free_state(state)
     # Into a fresh instance started elsewhere with another history: everything travels.
     other = Native(path, "b", unzipdir=unit.unzipdir).start(x0=x0 + 0.5, P0=1.0, Q=1e-3)
@@ -216,9 +208,7 @@ def test_state_restores_estimate_covariance_gate_runs_and_lag_history(tmp_path_f
     restored = other.deserialize(blob)
     other.set_state(restored)
     assert other.get("x0") == x0 and other.get("sonar_slow.lag") == channels[5].lag_s
-    moved = drive(other, log, names, 100, 200)
-    for name in first:
-        np.testing.assert_array_equal(moved[name], first[name])
+    assert_same_outputs(drive(other, log, names, 100, 200), first)
     other.free_state(restored)
     with pytest.raises(FMICallException):
         other.deserialize(blob[:-8])
@@ -272,14 +262,7 @@ def test_reset_and_two_instances(tmp_path_factory, fmi):
 ])
 def test_a_bad_parameter_is_an_error_naming_it(tmp_path_factory, fmi, name, value, message):
     unit = Native(native_fused(tmp_path_factory, 2, fmi), "est")
-    if unit.version == 2:
-        unit.fmu.setupExperiment(startTime=0.0)
-    unit.set(name, value)
-    unit.enter()
-    with pytest.raises(FMICallException) as failure:
-        unit.fmu.exitInitializationMode()
-    assert failure.value.status == 3  # fmi2Error / fmi3Error
-    assert any(re.search(message, m) for m in unit.errors()), unit.messages
+    unit.refused_start(name, value, message)
     assert np.isnan(unit.get("x_hat")) and unit.get("sonar_status") == MISSED
     with pytest.raises(FMICallException):
         unit.step(0.0, 0.05)
@@ -311,13 +294,8 @@ def test_a_fixed_lag_a_tunable_mode_a_sensor_without_continuous_fit_and_the_hist
     for mode in (0, 1):
         Native(path, "est").start(noise_mode=mode).free()
     unit = Native(path, "est")
-    unit.fmu.setupExperiment(startTime=0.0)
-    unit.set("noise_mode", 2)
-    unit.enter()
-    with pytest.raises(FMICallException):
-        unit.fmu.exitInitializationMode()
-    assert any(f"sensor {old[0].name}: noise_mode 2 cannot run with its model: the noise table has no continuous"
-               in m for m in unit.errors()), unit.messages
+    unit.refused_start("noise_mode", 2, f"sensor {old[0].name}: noise_mode 2 cannot run with its model: the noise "
+                       "table has no continuous")
     unit.free()
     # The lag history holds a bounded number of samples: a lag of more steps is refused, naming it.
     unit = Native(native_fused(tmp_path_factory, 2, 2), "est").start()
@@ -333,6 +311,14 @@ def test_a_fixed_lag_a_tunable_mode_a_sensor_without_continuous_fit_and_the_hist
         travelled += h * 0.1
     assert k == 4095 and unit.get("x_dr") == unit.get("x0") + travelled
     unit.free()
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_200_instantiate_free_cycles_do_not_grow_the_memory(tmp_path_factory, fmi):
+    unit = Native(native_fused(tmp_path_factory, 6, fmi), "cycled")
+    grown = unit.memory_growth({f"{name}_voltage": 1.0 for name in SETS[6]})
+    # An FMU state holds the lag history (64 KiB): 200 leaked instances or states would be megabytes.
+    assert grown < 1024, f"resident memory grew by {grown} KiB over 200 cycles"
 
 
 def test_fmi3_needs_the_native_fused_estimator(tmp_path_factory, tmp_path, capsys):

@@ -28,14 +28,7 @@ enum { O_PLAIN_DISTANCE, O_PLAIN_BIN, O_BRANCH_DISTANCE, O_BRANCH_BIN, O_NEAR, N
 
 /* Everything an FMU state holds: parameters, inputs, the calling-sequence state and the filter's. */
 struct State {
-    unsigned magic;
-    double real[IKF_N_REAL_IN];   /* inputs and real parameters, by value reference */
-    int integer[IKF_N_INT_IN];    /* noise_mode, accept */
-    double time;
-    Phase phase;
-    int started;
-    double x_start, travelled;    /* x_dr = x_start + travelled */
-    double err, p;                /* the prior of the current sample */
+    IKF_STATE_FIELDS
     double run;                   /* consecutive gate rejections */
     double z_last;                /* z of the last rejected reading (NaN: none) */
     long long steps;
@@ -53,23 +46,9 @@ struct Instance {
     Config config;
     double x_dr, plain_bin, out[N_UPDATE_OUT];
     IKF_SHELL_FIELDS
-    /* work memory of the generated functions */
-    const double *arg[IKF_ARG];
-    double *res[IKF_RES];
-    long long iw[IKF_IW];
-    double w[IKF_WORK];
 };
 
-static void set_start(State *s) {
-    static const double REAL_START[IKF_N_REAL_IN] = IKF_REAL_START;
-    static const int INT_START[IKF_N_INT_IN] = IKF_INT_START;
-    memset(s, 0, sizeof *s);
-    s->magic = STATE_MAGIC;
-    memcpy(s->real, REAL_START, sizeof REAL_START);
-    memcpy(s->integer, INT_START, sizeof INT_START);
-    s->phase = INSTANTIATED;
-    s->err = s->p = s->x_start = s->z_last = NAN;
-}
+static void start_model(State *s) { s->z_last = NAN; }
 
 /* ---- the configuration: the bins as distances, each bin's R, the checks ------------------- */
 
@@ -178,25 +157,34 @@ static void cycle(Instance *inst) {
     }
 }
 
-static double output_real(Instance *inst, unsigned vr) {
-    cycle(inst);
-    switch (vr) {
-    case IKF_VR_X_HAT: return inst->x_dr - inst->out[U_ERR_POST];
-    case IKF_VR_ERR_HAT: return inst->out[U_ERR_POST];
-    case IKF_VR_P: return inst->out[U_P_POST];
-    case IKF_VR_K: return inst->out[U_GAIN];
-    case IKF_VR_INNOVATION: return inst->out[U_INNOVATION];
-    case IKF_VR_X_DR: return inst->x_dr;
-    case IKF_VR_IR_DISTANCE: return inst->out[U_DISTANCE];
-    default: return inst->out[U_R]; /* IKF_VR_R */
-    }
+/* ---- the variables the model adds to the shell's (see estimator_shell.h) ------------------ */
+
+static const char *fixed_parameter(unsigned vr) {
+    return vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : vr == IKF_VR_ERR0 ? "err0" : NULL;
 }
 
-static int output_int(Instance *inst, unsigned vr) {
+static int output_real(Instance *inst, unsigned vr, double *value) {
+    if (vr < IKF_N_REAL_IN || vr >= IKF_N_REAL) return 0;
     cycle(inst);
-    if (vr == IKF_VR_BIN) return (int)inst->out[U_BIN];
-    if (vr == IKF_VR_READING_BIN) return (int)inst->plain_bin;
-    return (int)inst->out[U_STATUS];
+    switch (vr) {
+    case IKF_VR_X_HAT: *value = inst->x_dr - inst->out[U_ERR_POST]; break;
+    case IKF_VR_ERR_HAT: *value = inst->out[U_ERR_POST]; break;
+    case IKF_VR_P: *value = inst->out[U_P_POST]; break;
+    case IKF_VR_K: *value = inst->out[U_GAIN]; break;
+    case IKF_VR_INNOVATION: *value = inst->out[U_INNOVATION]; break;
+    case IKF_VR_X_DR: *value = inst->x_dr; break;
+    case IKF_VR_IR_DISTANCE: *value = inst->out[U_DISTANCE]; break;
+    default: *value = inst->out[U_R]; /* IKF_VR_R */
+    }
+    return 1;
+}
+
+static int output_int(Instance *inst, unsigned vr, int *value) {
+    if (vr != IKF_VR_BIN && vr != IKF_VR_READING_BIN && vr != IKF_VR_STATUS) return 0;
+    cycle(inst);
+    *value = (int)(vr == IKF_VR_BIN ? inst->out[U_BIN] : vr == IKF_VR_READING_BIN ? inst->plain_bin
+                   : inst->out[U_STATUS]);
+    return 1;
 }
 
 /* ---- the calling sequence, shared by both FMI versions --------------------------------- */
@@ -233,44 +221,6 @@ static int do_step(Instance *inst, double t, double h) {
     s->steps++;
     s->time = t + h;
     invalidate(inst, 0);
-    return 1;
-}
-
-static int set_real(Instance *inst, unsigned vr, double value) {
-    State *s = &inst->state;
-    if (vr >= IKF_N_REAL_IN) {
-        log_message(inst, LOG_ERROR, "%s: variable %u is an output and cannot be set", inst->name, vr);
-        return 0;
-    }
-    if (s->phase == STEPPING && (vr == IKF_VR_X0 || vr == IKF_VR_P0 || vr == IKF_VR_ERR0)) {
-        log_message(inst, LOG_ERROR, "%s: parameter %s is fixed after initialisation", inst->name,
-                    vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : "err0");
-        return 0;
-    }
-    s->real[vr] = value;
-    invalidate(inst, vr > IKF_VR_IR_VOLTAGE);
-    return 1;
-}
-
-static int get_real(Instance *inst, unsigned vr, double *value) {
-    if (vr < IKF_N_REAL_IN) *value = inst->state.real[vr];
-    else if (vr < IKF_N_REAL) *value = output_real(inst, vr);
-    else if (vr == IKF_VR_TIME) *value = inst->state.time;
-    else return 0;
-    return 1;
-}
-
-static int set_int(Instance *inst, unsigned vr, int value) {
-    if (vr != IKF_VR_NOISE_MODE && vr != IKF_VR_ACCEPT) return 0;
-    inst->state.integer[vr - IKF_VR_NOISE_MODE] = value;
-    invalidate(inst, 1);
-    return 1;
-}
-
-static int get_int(Instance *inst, unsigned vr, int *value) {
-    if (vr == IKF_VR_NOISE_MODE || vr == IKF_VR_ACCEPT) *value = inst->state.integer[vr - IKF_VR_NOISE_MODE];
-    else if (vr == IKF_VR_BIN || vr == IKF_VR_READING_BIN || vr == IKF_VR_STATUS) *value = output_int(inst, vr);
-    else return 0;
     return 1;
 }
 

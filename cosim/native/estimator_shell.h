@@ -1,8 +1,9 @@
 /*
  * The FMI shell the native estimator FMUs share (C99): the one-sensor estimator
  * (estimator.c) and the fused estimator of several sensors (fused_estimator.c). Each
- * defines its struct State (an FMU state: flat, with members magic, phase and time) and
- * its struct Instance (members state and IKF_SHELL_FIELDS), with STATE_MAGIC, and the
+ * defines its struct State (an FMU state: flat, beginning with IKF_STATE_FIELDS) and its
+ * struct Instance (members state and IKF_SHELL_FIELDS), with STATE_MAGIC, IKF_REAL_START
+ * and IKF_INT_START, and the
  * model functions declared below; estimator_shell.inc, included at its end, writes the
  * rest: logging, instances, FMU-state copies, and the FMI 2.0 interface (or FMI 3.0's,
  * estimator_fmi3.inc, when compiled with -DIKF_FMI3).
@@ -37,7 +38,14 @@ static const char *PHASE_TEXT[] = {"before " FMI "EnterInitializationMode", "in 
  * were checked since they last changed (and found n_problems) and the outputs computed
  * since an input or a parameter last changed. */
 #define IKF_SHELL_FIELDS char *name; int logging; char numbers[8][32]; int next_number; \
-    int config_valid, n_problems, cycle_valid; IKF_HOST_FIELDS
+    int config_valid, n_problems, cycle_valid; IKF_HOST_FIELDS \
+    const double *arg[IKF_ARG]; double *res[IKF_RES]; long long iw[IKF_IW]; double w[IKF_WORK];
+/* What every State begins with: its tag, the real inputs and parameters (by value reference),
+ * the integer parameters, the calling sequence and the filter's start and prior. */
+#define IKF_STATE_FIELDS unsigned magic; double real[IKF_N_REAL_IN]; int integer[IKF_N_INT_IN]; double time; \
+    Phase phase; int started; \
+    double x_start, travelled; /* x_dr = x_start + travelled */ \
+    double err, p;             /* the prior of the current sample */
 
 typedef struct State State;       /* defined by the model: an FMU state */
 typedef struct Instance Instance; /* defined by the model */
@@ -55,16 +63,21 @@ static int configured(Instance *inst);
 static int exit_allowed(Instance *inst);
 static int step_allowed(Instance *inst, double t, double h);
 static int work_fits(Work work);
+static void set_start(State *s);
 
 /* The model's, for the shell: 1 on success, 0 on an error (already logged). */
-static void set_start(State *s);
+static void start_model(State *s); /* after the shell's start values: the model's own */
 static int check_parameters(Instance *inst, int quiet); /* how many problems; logged unless quiet */
 static int exit_initialization(Instance *inst);
 static int do_step(Instance *inst, double t, double h);
-static int set_real(Instance *inst, unsigned vr, double value);
-static int get_real(Instance *inst, unsigned vr, double *value);
-static int set_int(Instance *inst, unsigned vr, int value);
-static int get_int(Instance *inst, unsigned vr, int *value);
+/* The variables: the shell keeps the real inputs and parameters (value references 0 to
+ * IKF_N_REAL_IN - 1 in State.real, the parameters from IKF_VR_Q on) and the integer
+ * parameters (IKF_N_INT_IN from IKF_VR_NOISE_MODE on, in State.integer); the model says
+ * which parameters are fixed after initialisation (their names; NULL: not fixed) and gives
+ * the outputs (0: no output of that type has that value reference). */
+static const char *fixed_parameter(unsigned vr);
+static int output_real(Instance *inst, unsigned vr, double *value);
+static int output_int(Instance *inst, unsigned vr, int *value);
 static int get_bool(Instance *inst, unsigned vr, int *value);
 static int generated_fits(void);
 

@@ -40,6 +40,18 @@ static int problem(Instance *inst, const char *format, ...) {
     return 1;
 }
 
+static void set_start(State *s) {
+    static const double REAL_START[IKF_N_REAL_IN] = IKF_REAL_START;
+    static const int INT_START[IKF_N_INT_IN] = IKF_INT_START;
+    memset(s, 0, sizeof *s);
+    s->magic = STATE_MAGIC;
+    memcpy(s->real, REAL_START, sizeof REAL_START);
+    memcpy(s->integer, INT_START, sizeof INT_START);
+    s->phase = INSTANTIATED;
+    s->err = s->p = s->x_start = NAN;
+    start_model(s);
+}
+
 static int work_fits(Work work) {
     long long n_arg, n_res, n_iw, n_w;
     (void)work(&n_arg, &n_res, &n_iw, &n_w);
@@ -93,6 +105,42 @@ static int step_allowed(Instance *inst, double t, double h) {
         (void)check_parameters(inst, 0);
         return 0;
     }
+    return 1;
+}
+
+static int set_real(Instance *inst, unsigned vr, double value) {
+    const char *fixed;
+    if (vr >= IKF_N_REAL_IN) {
+        log_message(inst, LOG_ERROR, "%s: variable %u is an output and cannot be set", inst->name, vr);
+        return 0;
+    }
+    fixed = fixed_parameter(vr);
+    if (inst->state.phase == STEPPING && fixed) {
+        log_message(inst, LOG_ERROR, "%s: parameter %s is fixed after initialisation", inst->name, fixed);
+        return 0;
+    }
+    inst->state.real[vr] = value;
+    invalidate(inst, vr >= IKF_VR_Q);
+    return 1;
+}
+
+static int get_real(Instance *inst, unsigned vr, double *value) {
+    if (vr < IKF_N_REAL_IN) *value = inst->state.real[vr];
+    else if (vr == IKF_VR_TIME) *value = inst->state.time;
+    else return output_real(inst, vr, value);
+    return 1;
+}
+
+static int set_int(Instance *inst, unsigned vr, int value) {
+    if (vr < IKF_VR_NOISE_MODE || vr >= IKF_VR_NOISE_MODE + IKF_N_INT_IN) return 0;
+    inst->state.integer[vr - IKF_VR_NOISE_MODE] = value;
+    invalidate(inst, 1);
+    return 1;
+}
+
+static int get_int(Instance *inst, unsigned vr, int *value) {
+    if (vr < IKF_VR_NOISE_MODE || vr >= IKF_VR_NOISE_MODE + IKF_N_INT_IN) return output_int(inst, vr, value);
+    *value = inst->state.integer[vr - IKF_VR_NOISE_MODE];
     return 1;
 }
 

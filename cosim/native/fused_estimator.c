@@ -29,14 +29,7 @@
 /* Everything an FMU state holds: parameters, inputs, the calling-sequence state, the filter's
  * and the lag history (a ring of IKF_HISTORY samples, oldest at `head`). */
 struct State {
-    unsigned magic;
-    double real[IKF_N_REAL_IN];   /* inputs and real parameters, by value reference */
-    int integer[IKF_N_INT_IN];    /* noise_mode, accept */
-    double time;
-    Phase phase;
-    int started;
-    double x_start, travelled;    /* x_dr = x_start + travelled */
-    double err, p;                /* the prior of the current sample */
+    IKF_STATE_FIELDS
     double run[S];                /* each sensor's consecutive gate rejections */
     double z_last[S];             /* each sensor's z of its last rejected reading (NaN: none) */
     double max_lag;               /* the longest lag, fixed at initialisation */
@@ -64,23 +57,10 @@ struct Instance {
     IKF_SHELL_FIELDS
     double x_dr;
     Cycle out;
-    /* work memory of the generated functions */
-    const double *arg[IKF_ARG];
-    double *res[IKF_RES];
-    long long iw[IKF_IW];
-    double w[IKF_WORK];
 };
 
-static void set_start(State *s) {
-    static const double REAL_START[IKF_N_REAL_IN] = IKF_REAL_START;
-    static const int INT_START[IKF_N_INT_IN] = IKF_INT_START;
+static void start_model(State *s) {
     int i;
-    memset(s, 0, sizeof *s);
-    s->magic = STATE_MAGIC;
-    memcpy(s->real, REAL_START, sizeof REAL_START);
-    memcpy(s->integer, INT_START, sizeof INT_START);
-    s->phase = INSTANTIATED;
-    s->err = s->p = s->x_start = NAN;
     for (i = 0; i < S; i++) s->z_last[i] = NAN;
 }
 
@@ -250,32 +230,16 @@ static int do_step(Instance *inst, double t, double h) {
     return 1;
 }
 
-/* ---- the variables ----------------------------------------------------------------------- */
+/* ---- the variables the model adds to the shell's (see estimator_shell.h) ------------------ */
 
-static int set_real(Instance *inst, unsigned vr, double value) {
-    State *s = &inst->state;
-    if (vr >= IKF_N_REAL_IN) {
-        log_message(inst, LOG_ERROR, "%s: variable %u is an output and cannot be set", inst->name, vr);
-        return 0;
-    }
-    if (s->phase == STEPPING && (vr == IKF_VR_X0 || vr == IKF_VR_P0 || vr == IKF_VR_ERR0 || vr >= IKF_VR_LAG)) {
-        if (vr >= IKF_VR_LAG)
-            log_message(inst, LOG_ERROR, "%s: parameter %s.lag is fixed after initialisation", inst->name,
-                        SENSOR_NAME[vr - IKF_VR_LAG]);
-        else
-            log_message(inst, LOG_ERROR, "%s: parameter %s is fixed after initialisation", inst->name,
-                        vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : "err0");
-        return 0;
-    }
-    s->real[vr] = value;
-    invalidate(inst, vr >= IKF_VR_Q);
-    return 1;
+static const char *fixed_parameter(unsigned vr) {
+    static const char *LAG_NAME[S] = IKF_LAG_NAMES;
+    if (vr >= IKF_VR_LAG && vr < IKF_VR_LAG + S) return LAG_NAME[vr - IKF_VR_LAG];
+    return vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : vr == IKF_VR_ERR0 ? "err0" : NULL;
 }
 
-static int get_real(Instance *inst, unsigned vr, double *value) {
-    if (vr < IKF_N_REAL_IN) { *value = inst->state.real[vr]; return 1; }
-    if (vr == IKF_VR_TIME) { *value = inst->state.time; return 1; }
-    if (vr >= IKF_N_REAL) return 0;
+static int output_real(Instance *inst, unsigned vr, double *value) {
+    if (vr < IKF_N_REAL_IN || vr >= IKF_N_REAL) return 0;
     cycle(inst);
     if (vr == IKF_VR_X_HAT) *value = inst->x_dr - inst->out.err;
     else if (vr == IKF_VR_ERR_HAT) *value = inst->out.err;
@@ -287,19 +251,10 @@ static int get_real(Instance *inst, unsigned vr, double *value) {
     return 1;
 }
 
-static int set_int(Instance *inst, unsigned vr, int value) {
-    if (vr != IKF_VR_NOISE_MODE && vr != IKF_VR_ACCEPT) return 0;
-    inst->state.integer[vr - IKF_VR_NOISE_MODE] = value;
-    invalidate(inst, 1);
-    return 1;
-}
-
-static int get_int(Instance *inst, unsigned vr, int *value) {
-    if (vr == IKF_VR_NOISE_MODE || vr == IKF_VR_ACCEPT) *value = inst->state.integer[vr - IKF_VR_NOISE_MODE];
-    else if (vr >= IKF_VR_STATUS && vr < IKF_VR_STATUS + S) {
-        cycle(inst);
-        *value = (int)inst->out.status[vr - IKF_VR_STATUS];
-    } else return 0;
+static int output_int(Instance *inst, unsigned vr, int *value) {
+    if (vr < IKF_VR_STATUS || vr >= IKF_VR_STATUS + S) return 0;
+    cycle(inst);
+    *value = (int)inst->out.status[vr - IKF_VR_STATUS];
     return 1;
 }
 

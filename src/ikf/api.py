@@ -413,7 +413,8 @@ def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None =
     ``estimator_py``, ``sensor``, ``odometry``, ``rig``, ``cart_c``, ``sensor_c`` or ``odometry_c``.
 
     ``sensors``: the estimator with several sensors (``ikf fmu build estimator --sensor
-    NAME=MODEL.json ...``, a Python FMU, FMI 2), a sequence of ``(name, model)`` or ``(name,
+    NAME=MODEL.json ...``: native C, FMI 2 or 3; ``estimator_py``: a Python FMU, FMI 2), a
+    sequence of ``(name, model)`` or ``(name,
     model, lag_s)`` (``model`` a SensorModel, a model file path or None for the built-in
     one); it replaces ``model``. Its FMU has an input ``NAME_voltage`` per sensor.
     """

@@ -32,8 +32,8 @@ def register(subparsers) -> None:
                    help="FMI version (default 2; 3 for the native estimator only)")
     add_model_option(b)
     b.add_argument("--sensor", action="append", type=sensor_spec, metavar="NAME=MODEL.json",
-                   help="estimator only: a sensor of a fused estimator (repeatable; MODEL from `ikf calibrate`), "
-                        "its input named NAME_voltage; replaces --table")
+                   help="estimator or estimator_py only: a sensor of a fused estimator (repeatable; MODEL from "
+                        "`ikf calibrate`), its input named NAME_voltage; replaces --table")
     b.add_argument("--lag", action="append", type=lag_spec, default=[], metavar="NAME=S",
                    help="the sensor NAME reads the position S seconds ago (the FMU's NAME.lag; default 0)")
     b.add_argument("-o", "--output", metavar="FILE.fmu", help="where to write it (default KIND.fmu)")
