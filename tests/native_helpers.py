@@ -3,6 +3,8 @@ FMU's log captured (no Python FMU is loaded, so these tests need no fork)."""
 
 from __future__ import annotations
 
+import gc
+
 from fmpy import extract, read_model_description
 from ikf.cosim.fmi import fmi_callbacks
 
@@ -86,6 +88,7 @@ class Native:
         step, get/serialize/free a state and free the instance (after 20 to warm up); the
         instance is freed at the end."""
         def rss_kib() -> int:
+            gc.collect()  # FMPy's FMI 3.0 serialize leaves its buffer in a ctypes reference cycle
             with open("/proc/self/statm") as statm:
                 return int(statm.read().split()[1]) * 4
 
