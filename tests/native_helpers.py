@@ -9,6 +9,21 @@ from fmpy import extract, read_model_description
 from ikf.cosim.fmi import fmi_callbacks
 
 
+def interleaved(a, b, time_s, inputs: dict, steps: int, shift: float = 0.3) -> list:
+    """Two instances stepped in turn, ``b`` on other inputs (``v_odo`` raised by ``shift``, the
+    sensors' readings lowered by it): ``a``'s ``x_hat`` per step (``inputs``: arrays by name)."""
+    xs = []
+    for k in range(steps):
+        for unit, delta in ((a, 0.0), (b, shift)):
+            for name, values in inputs.items():
+                unit.set(name, float(values[k]) + (delta if name == "v_odo" else -delta))
+        xs.append(a.get("x_hat"))
+        b.get("x_hat")
+        for unit in (a, b):
+            unit.step(float(time_s[k]), float(time_s[k + 1] - time_s[k]))
+    return xs
+
+
 class Native:
     """One instance of a native FMU: ``start``, ``set``/``get`` by name, ``step``, state calls."""
 

@@ -26,7 +26,7 @@ from ikf.models.log import Log
 from ikf.models.rig import RigParams, simulate_batch
 from ikf.core.scenarios import PaperScenario
 from fmu_helpers import built_fmus
-from native_helpers import Native
+from native_helpers import Native, interleaved
 
 VERSIONS = {2: "estimator", 3: "estimator_fmi3"}
 OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "x_dr", "ir_distance", "R",
@@ -228,15 +228,7 @@ def test_reset_restores_the_start_and_two_instances_are_independent(fmus, log, f
     alone = run_native(path, log, x0=scenario.start_m)
     a = Native(path, "a").start(x0=scenario.start_m)
     b = Native(path, "b").start(x0=0.5, noise_mode=0, Q=1e-4)
-    xs = []
-    for k in range(200):
-        for u, shift in ((a, 0.0), (b, 0.3)):
-            u.set("v_odo", float(log.v_odo_mps[k]) + shift)
-            u.set("ir_voltage", float(log.voltage_v[k]) - shift)
-        xs.append(a.get("x_hat"))
-        b.get("x_hat")
-        for u in (a, b):
-            u.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
+    xs = interleaved(a, b, log.time_s, {"v_odo": log.v_odo_mps, "ir_voltage": log.voltage_v}, 200)
     np.testing.assert_array_equal(np.array(xs), alone["x_hat"][:200])
     a.free()
     b.free()

@@ -21,7 +21,7 @@ from ikf.cosim.build import build_fmu
 from ikf.estimation.fusion import FusedLog, fused_estimate, fused_models
 from ikf.io import model_to_json
 from fmu_helpers import session_value
-from native_helpers import Native
+from native_helpers import Native, interleaved
 from test_fmu_fused import P0_M2, Q_M2, SETS, by_reading_pass, course, subset
 
 #: noise_mode -> the fused filter of `ikf run --sensor` it is (kind, --r-rule).
@@ -235,17 +235,8 @@ def test_reset_and_two_instances(tmp_path_factory, fmi):
     unit.free()
     a = Native(path, "a").start(x0=x0, P0=P0_M2)
     b = Native(path, "b").start(x0=0.5, noise_mode=0, Q=1e-4)
-    xs = []
-    for k in range(120):
-        for u, shift in ((a, 0.0), (b, 0.3)):
-            u.set("v_odo", float(log.v_odo_mps[k]) + shift)
-            for s in names:
-                u.set(f"{s}_voltage", float(log.readings[s][k]) - shift)
-        xs.append(a.get("x_hat"))
-        b.get("x_hat")
-        for u in (a, b):
-            u.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
-    np.testing.assert_array_equal(np.array(xs), alone["x_hat"][:120])
+    inputs = {"v_odo": log.v_odo_mps, **{f"{s}_voltage": log.readings[s] for s in names}}
+    np.testing.assert_array_equal(np.array(interleaved(a, b, log.time_s, inputs, 120)), alone["x_hat"][:120])
     a.free()
     b.free()
 

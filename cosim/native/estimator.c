@@ -31,7 +31,6 @@ struct State {
     IKF_STATE_FIELDS
     double run;                   /* consecutive gate rejections */
     double z_last;                /* z of the last rejected reading (NaN: none) */
-    long long steps;
 };
 
 #define STATE_MAGIC 0x696b6631u
@@ -192,35 +191,19 @@ static int output_int(Instance *inst, unsigned vr, int *value) {
 static int exit_initialization(Instance *inst) {
     State *s = &inst->state;
     if (!exit_allowed(inst)) return 0;
-    s->x_start = s->real[IKF_VR_X0];
-    s->travelled = 0.0;
-    s->err = s->real[IKF_VR_ERR0];
-    s->p = s->real[IKF_VR_P0];
     s->run = 0;
     s->z_last = NAN;
-    s->steps = 0;
-    s->started = 1;
-    s->phase = STEPPING;
-    invalidate(inst, 1);
+    start_filter(inst);
     return 1;
 }
 
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
-    double next[2];
     if (!step_allowed(inst, t, h)) return 0;
     cycle(inst);
-    inst->arg[0] = &inst->out[U_ERR_POST]; inst->arg[1] = &inst->out[U_P_POST]; inst->arg[2] = &s->real[IKF_VR_Q];
-    inst->res[0] = next; inst->res[1] = next + 1;
-    (void)ikf_predict(inst->arg, inst->res, inst->iw, inst->w, 0);
-    s->travelled += h * s->real[IKF_VR_V_ODO];  /* the paper's eq. (1), as dead_reckoning sums it */
-    s->err = next[0];
-    s->p = next[1];
+    advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], t, h);
     s->run = inst->out[U_RUN];
     s->z_last = inst->out[U_Z_LAST];
-    s->steps++;
-    s->time = t + h;
-    invalidate(inst, 0);
     return 1;
 }
 

@@ -45,7 +45,8 @@ static const char *PHASE_TEXT[] = {"before " FMI "EnterInitializationMode", "in 
 #define IKF_STATE_FIELDS unsigned magic; double real[IKF_N_REAL_IN]; int integer[IKF_N_INT_IN]; double time; \
     Phase phase; int started; \
     double x_start, travelled; /* x_dr = x_start + travelled */ \
-    double err, p;             /* the prior of the current sample */
+    double err, p;             /* the prior of the current sample */ \
+    long long steps;
 
 typedef struct State State;       /* defined by the model: an FMU state */
 typedef struct Instance Instance; /* defined by the model */
@@ -64,6 +65,8 @@ static int exit_allowed(Instance *inst);
 static int step_allowed(Instance *inst, double t, double h);
 static int work_fits(Work work);
 static void set_start(State *s);
+static void start_filter(Instance *inst);
+static void advance(Instance *inst, double err_post, double p_post, double t, double h);
 
 /* The model's, for the shell: 1 on success, 0 on an error (already logged). */
 static void start_model(State *s); /* after the shell's start values: the model's own */

@@ -52,6 +52,36 @@ static void set_start(State *s) {
     start_model(s);
 }
 
+/* The filter's start from the parameters, at the end of ExitInitializationMode. */
+static void start_filter(Instance *inst) {
+    State *s = &inst->state;
+    s->x_start = s->real[IKF_VR_X0];
+    s->travelled = 0.0;
+    s->err = s->real[IKF_VR_ERR0];
+    s->p = s->real[IKF_VR_P0];
+    s->steps = 0;
+    s->started = 1;
+    s->phase = STEPPING;
+    invalidate(inst, 1);
+}
+
+/* The end of a step from t by h: the prior of the next sample is the prediction of this
+ * one's posterior (generated: ikf_predict), the dead-reckoned position moves by h v_odo
+ * (the paper's eq. (1), summed as ikf.core.odometry.dead_reckoning sums it). */
+static void advance(Instance *inst, double err_post, double p_post, double t, double h) {
+    State *s = &inst->state;
+    double next[2];
+    inst->arg[0] = &err_post; inst->arg[1] = &p_post; inst->arg[2] = &s->real[IKF_VR_Q];
+    inst->res[0] = next; inst->res[1] = next + 1;
+    (void)ikf_predict(inst->arg, inst->res, inst->iw, inst->w, 0);
+    s->travelled += h * s->real[IKF_VR_V_ODO];
+    s->err = next[0];
+    s->p = next[1];
+    s->steps++;
+    s->time = t + h;
+    invalidate(inst, 0);
+}
+
 static int work_fits(Work work) {
     long long n_arg, n_res, n_iw, n_w;
     (void)work(&n_arg, &n_res, &n_iw, &n_w);

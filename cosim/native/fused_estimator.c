@@ -35,7 +35,6 @@ struct State {
     double max_lag;               /* the longest lag, fixed at initialisation */
     int head, count;
     double history_t[IKF_HISTORY], history_x[IKF_HISTORY];
-    long long steps;
 };
 
 #define STATE_MAGIC 0x696b6632u
@@ -170,10 +169,6 @@ static int exit_initialization(Instance *inst) {
     State *s = &inst->state;
     int i;
     if (!exit_allowed(inst)) return 0;
-    s->x_start = s->real[IKF_VR_X0];
-    s->travelled = 0.0;
-    s->err = s->real[IKF_VR_ERR0];
-    s->p = s->real[IKF_VR_P0];
     s->max_lag = 0.0;
     for (i = 0; i < S; i++) {
         s->run[i] = 0;
@@ -183,17 +178,14 @@ static int exit_initialization(Instance *inst) {
     s->head = 0;
     s->count = 1;
     s->history_t[0] = s->time;
-    s->history_x[0] = s->x_start;
-    s->steps = 0;
-    s->started = 1;
-    s->phase = STEPPING;
-    invalidate(inst, 1);
+    s->history_x[0] = s->real[IKF_VR_X0];
+    start_filter(inst);
     return 1;
 }
 
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
-    double next[2], time, horizon;
+    double time, horizon;
     int i, drop = 0;
     if (!step_allowed(inst, t, h)) return 0;
     /* The history after this step: later steps look back to t - lag or later, so a sample
@@ -208,12 +200,7 @@ static int do_step(Instance *inst, double t, double h) {
         return 0;
     }
     cycle(inst);
-    inst->arg[0] = &inst->out.err; inst->arg[1] = &inst->out.p; inst->arg[2] = &s->real[IKF_VR_Q];
-    inst->res[0] = next; inst->res[1] = next + 1;
-    (void)ikf_predict(inst->arg, inst->res, inst->iw, inst->w, 0);
-    s->travelled += h * s->real[IKF_VR_V_ODO];  /* the paper's eq. (1), as dead_reckoning sums it */
-    s->err = next[0];
-    s->p = next[1];
+    advance(inst, inst->out.err, inst->out.p, t, h);
     for (i = 0; i < S; i++) { s->run[i] = inst->out.run[i]; s->z_last[i] = inst->out.z_last[i]; }
     s->head = (s->head + drop) % IKF_HISTORY;
     s->count -= drop;
@@ -224,9 +211,6 @@ static int do_step(Instance *inst, double t, double h) {
         s->head = (s->head + 1) % IKF_HISTORY;
         s->count--;
     }
-    s->steps++;
-    s->time = time;
-    invalidate(inst, 0);
     return 1;
 }
 
