@@ -437,6 +437,11 @@ FUSED_SENSOR_OUTPUTS = (("status", "Integer", None, "0 used, 1 missed, 2 not obs
                         ("innovation", "Real", "m", "z - error estimate before this reading (NaN if not used)"))
 
 
+#: The fused estimator's ``q1``: a step's Q grows with the distance dead reckoning travels in it.
+Q1_TEXT = ("speed-dependent process noise: a step of h s at v_odo has Q + q1 (v_odo h)^2 (>= 0; 0: constant Q; "
+           "ikf run's default is 3)")
+
+
 def fused_input_text(name: str, curve) -> str:
     """The description of the fused estimator's input ``NAME_voltage``."""
     return f"output of sensor {name} ({curve.name}), {curve.unit}"

@@ -18,8 +18,9 @@ by ``NAME.lag`` seconds is compared with the dead-reckoned position at ``t - lag
 from a bounded history of ``(t, x_dr)`` by :func:`ikf.core.delay.value_at`, the rule of
 :func:`ikf.core.delay.delayed`.
 
-Parameters: ``Q`` (process noise per step, m^2), ``noise_mode`` (0 conventional: each
-sensor's pooled R; 1 proposed: each sensor's R of the bin its prediction falls in; 2 the
+Parameters: ``Q`` (process noise per step, m^2), ``q1`` (a step of ``h`` s at ``v_odo``
+adds ``q1 (v_odo h)^2`` to Q, as ``ikf run``'s per-step Q; 0 by default), ``noise_mode``
+(0 conventional: each sensor's pooled R; 1 proposed: each sensor's R of the bin its prediction falls in; 2 the
 continuous noise fit at the prediction, the ``--r-rule continuous`` of ``ikf run``),
 ``gate`` (chi-square threshold, 0 = off), ``accept`` (0 by the reading, 1 by the
 prediction), ``x0``, ``P0``, ``err0`` and per sensor ``NAME.lag`` (s, fixed). The sensor
@@ -46,7 +47,7 @@ from pythonfmu.default_experiment import DefaultExperiment
 
 from ikf.cosim import fmu_support as fs
 from ikf.core.delay import value_at
-from ikf.core.kalman import DEFAULT_GATE, DEFAULT_PATIENCE, predict, sensor_update
+from ikf.core.kalman import DEFAULT_GATE, DEFAULT_PATIENCE, predict, process_noise, sensor_update
 from ikf.core.noise import branch_readings, observe
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
@@ -99,6 +100,7 @@ class IkfFusedEstimator(Fmi2Slave):
         n = len(self._sensors)
         # Parameters (start values from the build).
         self.Q = float(config["q_m2"])
+        self.q1 = 0.0
         self.noise_mode = PER_BIN_R
         self.gate = DEFAULT_GATE
         self.accept = BY_PREDICTION
@@ -135,6 +137,8 @@ class IkfFusedEstimator(Fmi2Slave):
                 self.__dict__.setdefault("_own_units", {})[f"{sensor.name}_voltage"] = unit
         reg(self, "Real", "Q", causality=P, variability=T, unit="m2", getter=lambda: self.Q,
             setter=fs.attribute_setter(self, "Q", _PARAMETER_CACHES), description="process noise variance per step (> 0)")
+        reg(self, "Real", "q1", causality=P, variability=T, getter=lambda: self.q1,
+            setter=fs.attribute_setter(self, "q1", _PARAMETER_CACHES), description=fs.Q1_TEXT)
         reg(self, "Integer", "noise_mode", causality=P, variability=T, getter=lambda: self.noise_mode,
             setter=fs.attribute_setter(self, "noise_mode", _PARAMETER_CACHES),
             description=fs.FUSED_NOISE_MODE_TEXT)
@@ -181,6 +185,8 @@ class IkfFusedEstimator(Fmi2Slave):
                                 f"noise fit), got {self.noise_mode!r}")
             if not (math.isfinite(self.gate) and self.gate >= 0):
                 problems.append(f"parameter gate must be finite and >= 0 (0 = off), got {self.gate!r}")
+            if not (math.isfinite(self.q1) and self.q1 >= 0):
+                problems.append(f"parameter q1 must be finite and >= 0, got {self.q1!r}")
             for name, positive, unit in (("Q", True, "m^2"), ("P0", True, "m^2"), ("x0", False, "m"),
                                          ("err0", False, "m")):
                 value = getattr(self, name)
@@ -265,7 +271,7 @@ class IkfFusedEstimator(Fmi2Slave):
     def _advance(self, current_time, step_size):
         x_dr, err, p, per_sensor = self._current_cycle()
         self._x_dr = x_dr + step_size * self.v_odo  # the paper's eq. (1), forward Euler
-        self._err, self._p = predict(err, p, self.Q)
+        self._err, self._p = predict(err, p, process_noise(self.v_odo * step_size, self.Q, self.q1))
         self._runs = [entry[4] for entry in per_sensor]
         self._z_last = [entry[5] for entry in per_sensor]
         self._t = current_time + step_size

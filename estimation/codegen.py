@@ -648,6 +648,13 @@ def _lag_expressions():
     return [t0, t1, x0, x1, at], [(1.0 - w) * x0 + w * x1], ["t0", "t1", "x0", "x1", "at"], ["x"]
 
 
+def _step_q_expressions():
+    """The Q of a step of ``h`` s at ``v`` m/s: :func:`ikf.core.kalman.process_noise` of ``v h``
+    (as :func:`ikf.estimation.study.speed_q` takes it per step)."""
+    v, h, q0, q1 = (ca.SX.sym(n) for n in ("v", "h", "q0", "q1"))
+    return [v, h, q0, q1], trace(kalman.process_noise, v * h, q0, q1), ["v", "h", "q0", "q1"], ["q"]
+
+
 def fused_functions(sensors, modes, prefix: str = "ikf",
                     patience: int = kalman.DEFAULT_PATIENCE) -> dict[str, ca.Function]:
     """The CasADi functions of the native fused estimator, by role.
@@ -657,7 +664,7 @@ def fused_functions(sensors, modes, prefix: str = "ikf",
     is inverted (its own ``observe``, the one-sensor estimator's), given its R and used
     by :func:`ikf.core.kalman.sensor_update` in turn, as
     :func:`ikf.estimation.filtering.fusion_pass` does. ``predict``: :func:`ikf.core.kalman.predict`;
-    ``lag``: :func:`ikf.core.delay.value_at` between two samples.
+    ``lag``: :func:`ikf.core.delay.value_at` between two samples; ``step_q``: a step's Q.
     """
     sensors = list(sensors)
     observes = []
@@ -684,7 +691,8 @@ def fused_functions(sensors, modes, prefix: str = "ikf",
             f"{prefix}_cycle_m{mode}", [err, p, voltage, x_dr, accept, gate, run, z_last],
             [state[0], state[1], *(ca.vertcat(*column) for column in per_sensor)],
             list(FUSED_CYCLE_IN), list(FUSED_CYCLE_OUT))
-    for role, (ins, outs, names_in, names_out) in (("predict", _predict_expressions()), ("lag", _lag_expressions())):
+    for role, (ins, outs, names_in, names_out) in (("predict", _predict_expressions()), ("lag", _lag_expressions()),
+                                                   ("step_q", _step_q_expressions())):
         functions[role] = ca.Function(f"{prefix}_{role}", ins, outs, names_in, names_out)
     return functions
 

@@ -189,6 +189,7 @@ def test_state_save_and_restore_reproduce_the_continuation(tmp_path_factory):
 @pytest.mark.forked
 @pytest.mark.parametrize("name, value, message", [
     ("Q", -1.0, "parameter Q must be finite and > 0"),
+    ("q1", -1.0, "parameter q1 must be finite and >= 0"),
     ("noise_mode", 3, "parameter noise_mode must be"),
     ("accept", 5, "parameter accept must be"),
     ("gate", -1.0, "parameter gate must be"),
@@ -271,7 +272,7 @@ def test_the_one_sensor_build_keeps_its_names_and_sensors_get_theirs(tmp_path, t
     md = read_model_description(str(tmp_path / "two.fmu"))
     v = {x.name: x for x in md.modelVariables}
     per_sensor = {f"{s}_{o}" for s in ("front", "back") for o in ("voltage", "status", "R", "K", "innovation")}
-    assert set(v) == {"v_odo", "Q", "noise_mode", "gate", "accept", "x0", "P0", "err0", "x_hat", "err_hat", "P",
+    assert set(v) == {"v_odo", "Q", "q1", "noise_mode", "gate", "accept", "x0", "P0", "err0", "x_hat", "err_hat", "P",
                       "x_dr", "front.lag", "back.lag"} | per_sensor
     assert (v["front_voltage"].unit, v["back_voltage"].unit, v["front_R"].unit) == ("V", "cm", "m2")
     assert float(v["back.lag"].start) == 0.25 and float(v["front.lag"].start) == 0.0

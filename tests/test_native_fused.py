@@ -19,6 +19,7 @@ from ikf.core.kalman import GATED, MISSED, USED
 from ikf.core.noise_table import NoiseTable
 from ikf.cosim.build import build_fmu
 from ikf.estimation.fusion import FusedLog, fused_estimate, fused_models
+from ikf.estimation.study import DEFAULT_Q1, speed_q
 from ikf.io import model_to_json
 from fmu_helpers import session_value
 from native_helpers import Native, interleaved
@@ -63,6 +64,13 @@ def drive(unit, log, names, k0=0, k1=None):
     return out
 
 
+def drive_default(path, log, names, x0):
+    unit = Native(path, "fused").start(x0=x0, P0=P0_M2, gate=9.0)
+    out = drive(unit, log, names)
+    unit.free()
+    return out
+
+
 def assert_same_outputs(got, expected):
     for name, values in expected.items():
         np.testing.assert_array_equal(got[name], values, err_msg=name)
@@ -102,6 +110,14 @@ def test_the_native_fused_estimator_is_bit_identical_to_the_fused_pass(tmp_path_
         assert (status == USED).any(axis=0).all() and (status[150] == MISSED).all()
         if count == 6 and mode == 1:
             assert (status == GATED).any()
+    # ikf run's per-step Q, q0 + q1 (v dt)^2 (its default has q1 = 3)
+    q = speed_q(log.v_odo_mps, log.time_s, Q_M2, DEFAULT_Q1)
+    oracle = fused_estimate(log, channels, fused_models(channels, "proposed"), q, x0, P0_M2, gate=9.0)
+    unit = Native(path, "fused").start(q1=DEFAULT_Q1, x0=x0, P0=P0_M2, gate=9.0)
+    out_q1 = drive(unit, log, names)
+    unit.free()
+    assert_same_as_pass(out_q1, oracle.x_dr_m, oracle.result, names)
+    assert np.ptp(q) > 0 and not np.array_equal(out_q1["P"], drive_default(path, log, names, x0)["P"])
     # The lags are at work: without them the same readings give another estimate.
     no_lag = [c._replace(lag_s=0.0) for c in channels]
     other = fused_estimate(log, no_lag, fused_models(no_lag, "conventional"), Q_M2, x0, P0_M2, gate=9.0)
@@ -142,8 +158,8 @@ def test_ikf_run_on_a_log_with_empty_cells_gives_the_fmus_numbers(tmp_path, tmp_
     assert main(["fmu", "build", "estimator", *sensors, *lags, "--fmi", "3", "-o", str(tmp_path / "f.fmu")]) == 0
     assert "FMI 3.0 co-simulation" in capsys.readouterr().out
     x0 = float(log.x_ref_m[0])
+    run_sensors = [a.replace("=", f"=raw_{a.split('=')[0]}:", 1) if a.endswith(".json") else a for a in sensors]
     for mode, (kind, rule) in MODES.items():
-        run_sensors = [a.replace("=", f"=raw_{a.split('=')[0]}:", 1) if a.endswith(".json") else a for a in sensors]
         out_csv = tmp_path / f"run{mode}.csv"
         assert main(["run", str(tmp_path / "log.csv"), "--time", "t", "--velocity", "v", *run_sensors, *lags,
                      "--q", repr(Q_M2), "--x0", repr(x0), "--p0", repr(P0_M2), "--gate", "9", "--r-rule", rule,
@@ -158,6 +174,16 @@ def test_ikf_run_on_a_log_with_empty_cells_gives_the_fmus_numbers(tmp_path, tmp_
             for name in names:
                 np.testing.assert_array_equal(out[f"{name}_status"], table[f"{name}_status"])
                 np.testing.assert_array_equal(out[f"{name}_K"], table[f"{name}_gain"])
+    # Without --q, ikf run's Q is q0 + q1 (v dt)^2 per step: the FMU's Q and q1.
+    assert main(["run", str(tmp_path / "log.csv"), "--time", "t", "--velocity", "v", *run_sensors, *lags,
+                 "--x0", repr(x0), "--p0", repr(P0_M2), "--gate", "9", "-o", str(tmp_path / "default.csv")]) == 0
+    capsys.readouterr()
+    table = np.genfromtxt(tmp_path / "default.csv", delimiter=",", names=True)
+    q0 = float(speed_q(log.v_odo_mps, log.time_s, None, 0.0)[0])  # its default q0 (q1 = 0: the same every step)
+    unit = Native(tmp_path / "f.fmu", "fused").start(Q=q0, q1=DEFAULT_Q1, x0=x0, P0=P0_M2, gate=9.0)
+    out = drive(unit, log, names)
+    unit.free()
+    np.testing.assert_array_equal(out["x_hat"], table["x_hat_proposed_m"])
 
 
 @pytest.mark.parametrize("fmi", [2, 3])
@@ -244,6 +270,7 @@ def test_reset_and_two_instances(tmp_path_factory, fmi):
 @pytest.mark.parametrize("fmi", [2, 3])
 @pytest.mark.parametrize("name, value, message", [
     ("Q", -1.0, r"parameter Q must be finite and > 0 m\^2, got -1"),
+    ("q1", -3.0, r"parameter q1 must be finite and >= 0, got -3"),
     ("noise_mode", 3, r"parameter noise_mode must be 0 .* got 3"),
     ("accept", 5, r"parameter accept must be 0 .* got 5"),
     ("gate", -1.0, r"parameter gate must be finite and >= 0"),

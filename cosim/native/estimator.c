@@ -201,7 +201,7 @@ static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
     if (!step_allowed(inst, t, h)) return 0;
     cycle(inst);
-    advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], t, h);
+    advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], s->real[IKF_VR_Q], t, h);
     s->run = inst->out[U_RUN];
     s->z_last = inst->out[U_Z_LAST];
     return 1;

@@ -15,7 +15,8 @@
  *
  * Timing is that of the Python fused estimator FMU (ikf.cosim.fused_estimator_slave):
  * at t_k the outputs are one filter cycle on the current inputs, and fmi*DoStep commits
- * it: the dead-reckoned position moves by h * v_odo (accumulated as x0 + sum(h v), the
+ * it (the prediction with Q + q1 (h v_odo)^2, ikf run's per-step Q): the dead-reckoned
+ * position moves by h * v_odo (accumulated as x0 + sum(h v), the
  * sum ikf.core.odometry.dead_reckoning takes) and the prior becomes the prediction. A
  * sensor that lags by L s compares its reading with the dead-reckoned position at t - L,
  * from a history of (t, x_dr) kept back to the longest lag (IKF_HISTORY samples at most).
@@ -67,7 +68,7 @@ static int generated_fits(void) {
     int m;
     for (m = 0; m < 3; m++)
         if (CYCLE_WORK[m] && !work_fits(CYCLE_WORK[m])) return 0;
-    return work_fits(ikf_predict_work) && work_fits(ikf_lag_work);
+    return work_fits(ikf_predict_work) && work_fits(ikf_lag_work) && work_fits(ikf_step_q_work);
 }
 
 /* ---- the parameter checks ------------------------------------------------------------------ */
@@ -88,6 +89,8 @@ static int check_parameters(Instance *inst, int quiet) {
         PROBLEM("parameter gate must be finite and >= 0 (0 = off), got %s", num(inst, r[IKF_VR_GATE]));
     if (!(isfinite(r[IKF_VR_Q]) && r[IKF_VR_Q] > 0))
         PROBLEM("parameter Q must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_Q]));
+    if (!(isfinite(r[IKF_VR_Q1]) && r[IKF_VR_Q1] >= 0))
+        PROBLEM("parameter q1 must be finite and >= 0, got %s", num(inst, r[IKF_VR_Q1]));
     if (!(isfinite(r[IKF_VR_P0]) && r[IKF_VR_P0] > 0))
         PROBLEM("parameter P0 must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_P0]));
     if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %s", num(inst, r[IKF_VR_X0]));
@@ -185,7 +188,7 @@ static int exit_initialization(Instance *inst) {
 
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
-    double time, horizon;
+    double time, horizon, q;
     int i, drop = 0;
     if (!step_allowed(inst, t, h)) return 0;
     /* The history after this step: later steps look back to t - lag or later, so a sample
@@ -200,7 +203,10 @@ static int do_step(Instance *inst, double t, double h) {
         return 0;
     }
     cycle(inst);
-    advance(inst, inst->out.err, inst->out.p, t, h);
+    inst->arg[0] = &s->real[IKF_VR_V_ODO]; inst->arg[1] = &h; inst->arg[2] = &s->real[IKF_VR_Q];
+    inst->arg[3] = &s->real[IKF_VR_Q1]; inst->res[0] = &q;
+    (void)ikf_step_q(inst->arg, inst->res, inst->iw, inst->w, 0);  /* Q + q1 (v h)^2 */
+    advance(inst, inst->out.err, inst->out.p, q, t, h);
     for (i = 0; i < S; i++) { s->run[i] = inst->out.run[i]; s->z_last[i] = inst->out.z_last[i]; }
     s->head = (s->head + drop) % IKF_HISTORY;
     s->count -= drop;
