@@ -20,8 +20,9 @@ from a bounded history of ``(t, x_dr)`` by :func:`ikf.core.delay.value_at`, the 
 
 Parameters: ``Q`` (process noise per step, m^2), ``q1`` (a step of ``h`` s at ``v_odo``
 adds ``q1 (v_odo h)^2`` to Q, as ``ikf run``'s per-step Q; 0 by default), ``noise_mode``
-(0 conventional: each sensor's pooled R; 1 proposed: each sensor's R of the bin its prediction falls in; 2 the
-continuous noise fit at the prediction, the ``--r-rule continuous`` of ``ikf run``),
+(0 conventional: each sensor's pooled R; 1 proposed: each sensor's R of the bin its
+prediction falls in; 2 the continuous noise fit at the prediction, the ``--r-rule
+continuous`` of ``ikf run``),
 ``gate`` (chi-square threshold, 0 = off), ``accept`` (0 by the reading, 1 by the
 prediction), ``x0``, ``P0``, ``err0`` and per sensor ``NAME.lag`` (s, fixed). The sensor
 curves and noise tables are fixed at build time (``ikf_fmu.json`` in the resources).
