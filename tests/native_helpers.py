@@ -3,8 +3,25 @@ FMU's log captured (no Python FMU is loaded, so these tests need no fork)."""
 
 from __future__ import annotations
 
+import gc
+
 from fmpy import extract, read_model_description
 from ikf.cosim.fmi import fmi_callbacks
+
+
+def interleaved(a, b, time_s, inputs: dict, steps: int, shift: float = 0.3) -> list:
+    """Two instances stepped in turn, ``b`` on other inputs (``v_odo`` raised by ``shift``, the
+    sensors' readings lowered by it): ``a``'s ``x_hat`` per step (``inputs``: arrays by name)."""
+    xs = []
+    for k in range(steps):
+        for unit, delta in ((a, 0.0), (b, shift)):
+            for name, values in inputs.items():
+                unit.set(name, float(values[k]) + (delta if name == "v_odo" else -delta))
+        xs.append(a.get("x_hat"))
+        b.get("x_hat")
+        for unit in (a, b):
+            unit.step(float(time_s[k]), float(time_s[k + 1] - time_s[k]))
+    return xs
 
 
 class Native:
@@ -63,6 +80,54 @@ class Native:
             self.fmu.enterInitializationMode(startTime=self.start_time)
         self.fmu.exitInitializationMode()
         return self
+
+    def refused_start(self, name, value, message):
+        """Set parameter ``name`` to ``value`` before initialisation: ExitInitializationMode
+        must return Error (FMPy raises) with a logged message matching the regex ``message``."""
+        import re
+
+        import pytest
+        from fmpy.fmi1 import FMICallException
+
+        if self.version == 2:
+            self.fmu.setupExperiment(startTime=self.start_time)
+        self.set(name, value)
+        self.enter()
+        with pytest.raises(FMICallException) as failure:
+            self.fmu.exitInitializationMode()
+        assert failure.value.status == 3  # fmi2Error / fmi3Error
+        assert any(re.search(message, m) for m in self.errors()), self.messages
+
+    def memory_growth(self, inputs: dict, cycles: int = 200) -> int:
+        """Resident memory grown (KiB) over ``cycles`` of instantiate, start, set ``inputs``,
+        step, get/serialize/free a state and free the instance (after 20 to warm up); the
+        instance is freed at the end."""
+        def rss_kib() -> int:
+            gc.collect()  # FMPy's FMI 3.0 serialize leaves its buffer in a ctypes reference cycle
+            with open("/proc/self/statm") as statm:
+                return int(statm.read().split()[1]) * 4
+
+        def cycle():
+            self.instantiate()
+            self.start()
+            for name, value in inputs.items():
+                self.set(name, value)
+            self.step(0.0, 0.01)
+            state = self.get_state()
+            self.serialize(state)
+            self.free_state(state)
+            self.free_instance()
+
+        self.free_instance()
+        for _ in range(20):
+            cycle()
+        before = rss_kib()
+        for _ in range(cycles):
+            cycle()
+        grown = rss_kib() - before
+        self.instantiate()
+        self.free()
+        return grown
 
     def _calls(self, kind):
         names = {2: {"Real": "Real", "Integer": "Integer", "Boolean": "Boolean"},

@@ -1,5 +1,6 @@
-"""The fused estimator FMU (``ikf fmu build estimator --sensor NAME=MODEL.json ...``): the FMU
-against the in-process fused filter, its FMI state, its parameter checks, and the CLI."""
+"""The Python fused estimator FMU (``ikf fmu build estimator_py --sensor NAME=MODEL.json ...``):
+the FMU against the in-process fused filter, its FMI state, its parameter checks, and the CLI
+(whose ``estimator --sensor`` builds the native one, tests/test_native_fused.py)."""
 
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ def fused_fmu(tmp_path_factory, count):
     """The FMU of sensor set ``count`` (Q = Q_M2), built once per test session into its base temporary folder."""
     def compute():
         channels, _ = subset(*course(tmp_path_factory), SETS[count])
-        return build_fmu("estimator", tmp_path_factory.getbasetemp() / f"fused{count}.fmu", sensors=channels,
+        return build_fmu("estimator_py", tmp_path_factory.getbasetemp() / f"fused{count}.fmu", sensors=channels,
                          q_m2=Q_M2)
     return session_value(tmp_path_factory, f"fused_fmu_{count}", compute)
 
@@ -104,14 +105,14 @@ def test_fused_fmu_equals_fused_estimate_in_both_modes_with_lag_and_gate(tmp_pat
     path = fused_fmu(tmp_path_factory, count)
     assert validate_fmu(str(path)) == []
     x0 = float(log.x_ref_m[0])
-    for mode, kind in ((1, "proposed"), (0, "conventional")):
-        oracle = fused_estimate(log, channels, fused_models(channels, kind), Q_M2, x0, P0_M2, gate=9.0)
+    for mode, kind, rule in ((1, "proposed", "per-bin"), (0, "conventional", "per-bin"), (2, "proposed", "continuous")):
+        oracle = fused_estimate(log, channels, fused_models(channels, kind, r_rule=rule), Q_M2, x0, P0_M2, gate=9.0)
         out = run_fused(path, log, names, noise_mode=mode, x0=x0, P0=P0_M2, gate=9.0)
         np.testing.assert_allclose(out["x_hat"], oracle.x_hat_m, rtol=0, atol=1e-12)
         assert_equal_to_pass(out, oracle.x_dr_m, oracle.result, names)
         status = oracle.result.status
         assert (status == USED).any(axis=0).all()  # every sensor observed somewhere
-        if count == 6 and kind == "proposed":
+        if count == 6 and mode == 1:
             assert (status == GATED).any()  # the gate was at work
     if count > 1:
         # The lags are exercised: without them the same readings give another estimate.
@@ -120,21 +121,27 @@ def test_fused_fmu_equals_fused_estimate_in_both_modes_with_lag_and_gate(tmp_pat
         assert np.abs(other.x_hat_m - out["x_hat"]).max() > 1e-4
 
 
+def by_reading_pass(channels, log, x0, gate):
+    """``(x_dr, FusionResult)``: the fused pass with acceptance by the reading (the paper's rule)
+    and the proposed R rule, built from its parts."""
+    x_dr = x0 + np.concatenate([[0.0], np.cumsum(np.diff(log.time_s) * log.v_odo_mps[:-1])])
+    parts = []
+    for c, model in zip(channels, fused_models(channels, "proposed")):
+        plain = observe(log.readings[c.name], c.sensor, c.table)
+        x_dr_s = delayed(log.time_s, x_dr, c.lag_s)
+        parts.append(Channel(x_dr_s - plain.distance_m, model.r_sequence(plain), (x_dr_s, *model.prediction_rule),
+                             None, gate))
+    return x_dr, fusion_pass(parts, Q_M2, 0.0, P0_M2, patience=DEFAULT_PATIENCE)
+
+
 @pytest.mark.forked
 def test_acceptance_by_the_reading_and_the_gate_off_equal_the_fused_pass(tmp_path_factory):
     channels, log = subset(*course(tmp_path_factory), SETS[2])
     names = tuple(c.name for c in channels)
     path = fused_fmu(tmp_path_factory, 2)
     x0 = float(log.x_ref_m[0])
-    x_dr = x0 + np.concatenate([[0.0], np.cumsum(np.diff(log.time_s) * log.v_odo_mps[:-1])])
     for gate in (0.0, 4.0):
-        parts = []
-        for c, model in zip(channels, fused_models(channels, "proposed")):
-            plain = observe(log.readings[c.name], c.sensor, c.table)
-            x_dr_s = delayed(log.time_s, x_dr, c.lag_s)
-            parts.append(Channel(x_dr_s - plain.distance_m, model.r_sequence(plain), (x_dr_s, *model.prediction_rule),
-                                 None, gate))
-        result = fusion_pass(parts, Q_M2, 0.0, P0_M2, patience=DEFAULT_PATIENCE)
+        x_dr, result = by_reading_pass(channels, log, x0, gate)
         out = run_fused(path, log, names, accept=0, gate=gate, x0=x0, P0=P0_M2)
         assert_equal_to_pass(out, x_dr, result, names)
 
@@ -182,7 +189,8 @@ def test_state_save_and_restore_reproduce_the_continuation(tmp_path_factory):
 @pytest.mark.forked
 @pytest.mark.parametrize("name, value, message", [
     ("Q", -1.0, "parameter Q must be finite and > 0"),
-    ("noise_mode", 2, "parameter noise_mode must be"),
+    ("q1", -1.0, "parameter q1 must be finite and >= 0"),
+    ("noise_mode", 3, "parameter noise_mode must be"),
     ("accept", 5, "parameter accept must be"),
     ("gate", -1.0, "parameter gate must be"),
     ("P0", 0.0, "parameter P0 must be finite and > 0"),
@@ -264,7 +272,7 @@ def test_the_one_sensor_build_keeps_its_names_and_sensors_get_theirs(tmp_path, t
     md = read_model_description(str(tmp_path / "two.fmu"))
     v = {x.name: x for x in md.modelVariables}
     per_sensor = {f"{s}_{o}" for s in ("front", "back") for o in ("voltage", "status", "R", "K", "innovation")}
-    assert set(v) == {"v_odo", "Q", "noise_mode", "gate", "accept", "x0", "P0", "err0", "x_hat", "err_hat", "P",
+    assert set(v) == {"v_odo", "Q", "q1", "noise_mode", "gate", "accept", "x0", "P0", "err0", "x_hat", "err_hat", "P",
                       "x_dr", "front.lag", "back.lag"} | per_sensor
     assert (v["front_voltage"].unit, v["back_voltage"].unit, v["front_R"].unit) == ("V", "cm", "m2")
     assert float(v["back.lag"].start) == 0.25 and float(v["front.lag"].start) == 0.0

@@ -1,13 +1,15 @@
 /*
- * The ikf estimator as a native FMU (C99): FMI 2.0 co-simulation, or FMI 3.0
+ * The ikf estimator of one sensor as a native FMU (C99): FMI 2.0 co-simulation, or FMI 3.0
  * co-simulation when compiled with -DIKF_FMI3, from this one source.
  *
- * Only the FMU shell is written here: the variables, the calling sequence, the FMU
- * state and the log. The arithmetic of a filter cycle (the reading's inverse through
- * the sensor curve, its bins, R, the screening, the update and the prediction) is
- * ikf_generated.c, which CasADi generated from ikf.core.kalman and the sensor model
- * (ikf.estimation.codegen); ikf_model.h (written by ikf.cosim.native_build) holds the
- * value references, the start values and the build's constants.
+ * Only the FMU's model side is written here: its variables, its state, its parameter
+ * checks and the calling sequence of a filter cycle; the FMI interface, the log and the
+ * FMU-state copies are the shell the estimators share (estimator_shell.h/.inc). The
+ * arithmetic of a filter cycle (the reading's inverse through the sensor curve, its bins,
+ * R, the screening, the update and the prediction) is ikf_generated.c, which CasADi
+ * generated from ikf.core.kalman and the sensor model (ikf.estimation.codegen);
+ * ikf_model.h (written by ikf.cosim.native_build) holds the value references, the start
+ * values and the build's constants.
  *
  * Timing is that of the Python estimator FMU (ikf.cosim.estimator_slave): at
  * communication point t_k the outputs are one filter cycle on the current inputs
@@ -15,30 +17,9 @@
  * position moves by h * v_odo (accumulated as x0 + sum(h v), the sum
  * ikf.core.odometry.dead_reckoning takes) and the prior becomes the prediction.
  */
-#include <math.h>
-#include <stdarg.h>
-#include <stdio.h>
-#include <stdlib.h>
-#include <string.h>
-
-#ifdef IKF_FMI3
-#include "fmi3Functions.h"
-#else
-#include "fmi2Functions.h"
-#endif
-
 #include "ikf_model.h"
 #include "ikf_generated.h"
-
-#ifdef IKF_FMI3
-#define FMI "fmi3"
-#else
-#define FMI "fmi2"
-#endif
-
-typedef enum { INSTANTIATED, INITIALIZATION, STEPPING, TERMINATED } Phase;
-static const char *PHASE_TEXT[] = {"before " FMI "EnterInitializationMode", "in initialisation mode "
-                                   "(call " FMI "ExitInitializationMode first)", "", "after " FMI "Terminate"};
+#include "estimator_shell.h"
 
 #define N_UPDATE_OUT 13
 enum { U_STATUS, U_P_ADDED, U_RUN, U_R, U_ERR_POST, U_P_POST, U_GAIN, U_INNOVATION, U_S, U_OBSERVED, U_BIN,
@@ -46,19 +27,11 @@ enum { U_STATUS, U_P_ADDED, U_RUN, U_R, U_ERR_POST, U_P_POST, U_GAIN, U_INNOVATI
 enum { O_PLAIN_DISTANCE, O_PLAIN_BIN, O_BRANCH_DISTANCE, O_BRANCH_BIN, O_NEAR, N_OBSERVE_OUT };
 
 /* Everything an FMU state holds: parameters, inputs, the calling-sequence state and the filter's. */
-typedef struct {
-    unsigned magic;
-    double real[IKF_N_REAL_IN];   /* inputs and real parameters, by value reference */
-    int integer[IKF_N_INT_IN];    /* noise_mode, accept */
-    double time;
-    Phase phase;
-    int started;
-    double x_start, travelled;    /* x_dr = x_start + travelled */
-    double err, p;                /* the prior of the current sample */
+struct State {
+    IKF_STATE_FIELDS
     double run;                   /* consecutive gate rejections */
     double z_last;                /* z of the last rejected reading (NaN: none) */
-    long long steps;
-} State;
+};
 
 #define STATE_MAGIC 0x696b6631u
 
@@ -67,88 +40,16 @@ typedef struct {
     double rule_edges[IKF_N_BINS + 1], rule_r[IKF_N_BINS], lo, hi;
 } Config;
 
-typedef struct {
+struct Instance {
     State state;
     Config config;
-    int config_valid, n_problems;
-    int cycle_valid;
     double x_dr, plain_bin, out[N_UPDATE_OUT];
-    char *name;
-    int logging;
-    char numbers[8][32];
-    int next_number;
-#ifdef IKF_FMI3
-    fmi3InstanceEnvironment env;
-    fmi3LogMessageCallback logger;
-#else
-    fmi2CallbackFunctions callbacks;
-#endif
-    /* work memory of the generated functions */
-    const double *arg[IKF_ARG];
-    double *res[IKF_RES];
-    long long iw[IKF_IW];
-    double w[IKF_WORK];
-} Instance;
+    IKF_SHELL_FIELDS
+};
 
-enum { LOG_OK, LOG_ERROR };
-
-/* The shortest "%g" form of x that reads back as x (what Python's repr shows), in one of
- * the instance's rotating buffers (a message may show several numbers). */
-static const char *num(Instance *inst, double x) {
-    char *buffer = inst->numbers[inst->next_number++ % 8];
-    int digits;
-    for (digits = 1; digits <= 17; digits++) {
-        snprintf(buffer, 32, "%.*g", digits, x);
-        if (!isfinite(x) || strtod(buffer, NULL) == x) break;
-    }
-    return buffer;
-}
-
-static void log_message(Instance *inst, int error, const char *format, ...) {
-    char buffer[1024];
-    va_list args;
-    if (!error && !inst->logging) return;
-    va_start(args, format);
-    vsnprintf(buffer, sizeof buffer, format, args);
-    va_end(args);
-#ifdef IKF_FMI3
-    if (inst->logger)
-        inst->logger(inst->env, error ? fmi3Error : fmi3OK, error ? "logStatusError" : "logAll", buffer);
-#else
-    if (inst->callbacks.logger)
-        inst->callbacks.logger(inst->callbacks.componentEnvironment, inst->name, error ? fmi2Error : fmi2OK,
-                               error ? "logStatusError" : "logAll", "%s", buffer);
-#endif
-}
-
-static void set_start(State *s) {
-    static const double REAL_START[IKF_N_REAL_IN] = IKF_REAL_START;
-    static const int INT_START[IKF_N_INT_IN] = IKF_INT_START;
-    memset(s, 0, sizeof *s);
-    s->magic = STATE_MAGIC;
-    memcpy(s->real, REAL_START, sizeof REAL_START);
-    memcpy(s->integer, INT_START, sizeof INT_START);
-    s->phase = INSTANTIATED;
-    s->err = s->p = s->x_start = s->z_last = NAN;
-}
-
-static int work_fits(int (*work)(long long *, long long *, long long *, long long *)) {
-    long long n_arg, n_res, n_iw, n_w;
-    (void)work(&n_arg, &n_res, &n_iw, &n_w);
-    return n_arg <= IKF_ARG && n_res <= IKF_RES && n_iw <= IKF_IW && n_w <= IKF_WORK;
-}
+static void start_model(State *s) { s->z_last = NAN; }
 
 /* ---- the configuration: the bins as distances, each bin's R, the checks ------------------- */
-
-static int problem(Instance *inst, const char *format, ...) {
-    char buffer[768];
-    va_list args;
-    va_start(args, format);
-    vsnprintf(buffer, sizeof buffer, format, args);
-    va_end(args);
-    log_message(inst, LOG_ERROR, "%s: %s", inst->name, buffer);
-    return 1;
-}
 
 /* Check every parameter, log each problem (naming the parameter), return how many. */
 static int check_parameters(Instance *inst, int quiet) {
@@ -218,14 +119,6 @@ static int check_parameters(Instance *inst, int quiet) {
     return n;
 }
 
-static int configured(Instance *inst) {
-    if (!inst->config_valid) {
-        inst->n_problems = check_parameters(inst, 1);
-        inst->config_valid = 1;
-    }
-    return inst->n_problems == 0;
-}
-
 /* ---- one filter cycle on the current inputs (generated arithmetic) --------------------- */
 
 static void cycle(Instance *inst) {
@@ -263,147 +156,54 @@ static void cycle(Instance *inst) {
     }
 }
 
-static double output_real(Instance *inst, unsigned vr) {
-    cycle(inst);
-    switch (vr) {
-    case IKF_VR_X_HAT: return inst->x_dr - inst->out[U_ERR_POST];
-    case IKF_VR_ERR_HAT: return inst->out[U_ERR_POST];
-    case IKF_VR_P: return inst->out[U_P_POST];
-    case IKF_VR_K: return inst->out[U_GAIN];
-    case IKF_VR_INNOVATION: return inst->out[U_INNOVATION];
-    case IKF_VR_X_DR: return inst->x_dr;
-    case IKF_VR_IR_DISTANCE: return inst->out[U_DISTANCE];
-    default: return inst->out[U_R]; /* IKF_VR_R */
-    }
+/* ---- the variables the model adds to the shell's (see estimator_shell.h) ------------------ */
+
+static const char *fixed_parameter(unsigned vr) {
+    return vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : vr == IKF_VR_ERR0 ? "err0" : NULL;
 }
 
-static int output_int(Instance *inst, unsigned vr) {
+static int output_real(Instance *inst, unsigned vr, double *value) {
+    if (vr < IKF_N_REAL_IN || vr >= IKF_N_REAL) return 0;
     cycle(inst);
-    if (vr == IKF_VR_BIN) return (int)inst->out[U_BIN];
-    if (vr == IKF_VR_READING_BIN) return (int)inst->plain_bin;
-    return (int)inst->out[U_STATUS];
+    switch (vr) {
+    case IKF_VR_X_HAT: *value = inst->x_dr - inst->out[U_ERR_POST]; break;
+    case IKF_VR_ERR_HAT: *value = inst->out[U_ERR_POST]; break;
+    case IKF_VR_P: *value = inst->out[U_P_POST]; break;
+    case IKF_VR_K: *value = inst->out[U_GAIN]; break;
+    case IKF_VR_INNOVATION: *value = inst->out[U_INNOVATION]; break;
+    case IKF_VR_X_DR: *value = inst->x_dr; break;
+    case IKF_VR_IR_DISTANCE: *value = inst->out[U_DISTANCE]; break;
+    default: *value = inst->out[U_R]; /* IKF_VR_R */
+    }
+    return 1;
+}
+
+static int output_int(Instance *inst, unsigned vr, int *value) {
+    if (vr != IKF_VR_BIN && vr != IKF_VR_READING_BIN && vr != IKF_VR_STATUS) return 0;
+    cycle(inst);
+    *value = (int)(vr == IKF_VR_BIN ? inst->out[U_BIN] : vr == IKF_VR_READING_BIN ? inst->plain_bin
+                   : inst->out[U_STATUS]);
+    return 1;
 }
 
 /* ---- the calling sequence, shared by both FMI versions --------------------------------- */
 
-static Instance *instantiate(const char *name, int logging) {
-    Instance *inst = (Instance *)calloc(1, sizeof(Instance));
-    if (!inst) return NULL;
-    inst->name = (char *)malloc(strlen(name ? name : "") + 1);
-    if (!inst->name) { free(inst); return NULL; }
-    strcpy(inst->name, name ? name : "");
-    inst->logging = logging;
-    set_start(&inst->state);
-    return inst;
-}
-
-static void free_instance(Instance *inst) {
-    if (!inst) return;
-    free(inst->name);
-    free(inst);
-}
-
-static void invalidate(Instance *inst, int parameters) {
-    inst->cycle_valid = 0;
-    if (parameters) inst->config_valid = 0;
-}
-
 static int exit_initialization(Instance *inst) {
     State *s = &inst->state;
-    int n;
-    if (s->phase != INITIALIZATION) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "ExitInitializationMode %s is not allowed by the FMI calling sequence",
-                    inst->name, PHASE_TEXT[s->phase]);
-        return 0;
-    }
-    invalidate(inst, 1);
-    n = check_parameters(inst, 0);
-    if (n) return 0;
-    s->x_start = s->real[IKF_VR_X0];
-    s->travelled = 0.0;
-    s->err = s->real[IKF_VR_ERR0];
-    s->p = s->real[IKF_VR_P0];
+    if (!exit_allowed(inst)) return 0;
     s->run = 0;
     s->z_last = NAN;
-    s->steps = 0;
-    s->started = 1;
-    s->phase = STEPPING;
-    invalidate(inst, 1);
+    start_filter(inst);
     return 1;
 }
 
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
-    double next[2];
-    if (s->phase != STEPPING) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep %s is not allowed by the FMI calling sequence", inst->name,
-                    PHASE_TEXT[s->phase]);
-        return 0;
-    }
-    if (!(fabs(t - s->time) <= fmax(1e-9 * fmax(fabs(t), fabs(s->time)), 1e-12))) {
-        log_message(inst, LOG_ERROR, "%s: " FMI "DoStep at currentCommunicationPoint %s s, but the FMU is at t = "
-                    "%s s (each step must start where the last one ended)", inst->name, num(inst, t), num(inst, s->time));
-        return 0;
-    }
-    if (!(isfinite(h) && h > 0)) {
-        log_message(inst, LOG_ERROR, "%s: refuses the step size %s s at t = %s s: the communication step "
-                    "must be finite and > 0", inst->name, num(inst, h), num(inst, t));
-        return 0;
-    }
-    if (!configured(inst)) {
-        (void)check_parameters(inst, 0);
-        return 0;
-    }
+    if (!step_allowed(inst, t, h)) return 0;
     cycle(inst);
-    inst->arg[0] = &inst->out[U_ERR_POST]; inst->arg[1] = &inst->out[U_P_POST]; inst->arg[2] = &s->real[IKF_VR_Q];
-    inst->res[0] = next; inst->res[1] = next + 1;
-    (void)ikf_predict(inst->arg, inst->res, inst->iw, inst->w, 0);
-    s->travelled += h * s->real[IKF_VR_V_ODO];  /* the paper's eq. (1), as dead_reckoning sums it */
-    s->err = next[0];
-    s->p = next[1];
+    advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], s->real[IKF_VR_Q], t, h);
     s->run = inst->out[U_RUN];
     s->z_last = inst->out[U_Z_LAST];
-    s->steps++;
-    s->time = t + h;
-    invalidate(inst, 0);
-    return 1;
-}
-
-static int set_real(Instance *inst, unsigned vr, double value) {
-    State *s = &inst->state;
-    if (vr >= IKF_N_REAL_IN) {
-        log_message(inst, LOG_ERROR, "%s: variable %u is an output and cannot be set", inst->name, vr);
-        return 0;
-    }
-    if (s->phase == STEPPING && (vr == IKF_VR_X0 || vr == IKF_VR_P0 || vr == IKF_VR_ERR0)) {
-        log_message(inst, LOG_ERROR, "%s: parameter %s is fixed after initialisation", inst->name,
-                    vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : "err0");
-        return 0;
-    }
-    s->real[vr] = value;
-    invalidate(inst, vr > IKF_VR_IR_VOLTAGE);
-    return 1;
-}
-
-static int get_real(Instance *inst, unsigned vr, double *value) {
-    if (vr < IKF_N_REAL_IN) *value = inst->state.real[vr];
-    else if (vr < IKF_N_REAL) *value = output_real(inst, vr);
-    else if (vr == IKF_VR_TIME) *value = inst->state.time;
-    else return 0;
-    return 1;
-}
-
-static int set_int(Instance *inst, unsigned vr, int value) {
-    if (vr != IKF_VR_NOISE_MODE && vr != IKF_VR_ACCEPT) return 0;
-    inst->state.integer[vr - IKF_VR_NOISE_MODE] = value;
-    invalidate(inst, 1);
-    return 1;
-}
-
-static int get_int(Instance *inst, unsigned vr, int *value) {
-    if (vr == IKF_VR_NOISE_MODE || vr == IKF_VR_ACCEPT) *value = inst->state.integer[vr - IKF_VR_NOISE_MODE];
-    else if (vr == IKF_VR_BIN || vr == IKF_VR_READING_BIN || vr == IKF_VR_STATUS) *value = output_int(inst, vr);
-    else return 0;
     return 1;
 }
 
@@ -414,272 +214,9 @@ static int get_bool(Instance *inst, unsigned vr, int *value) {
     return 1;
 }
 
-static int bad_reference(Instance *inst, const char *function, unsigned vr) {
-    log_message(inst, LOG_ERROR, "%s: %s: no variable with value reference %u of that type (or not settable)",
-                inst->name, function, vr);
-    return 0;
-}
-
-static void *get_state(Instance *inst) {
-    State *copy = (State *)malloc(sizeof(State));
-    if (copy) *copy = inst->state;
-    return copy;
-}
-
-static int set_state(Instance *inst, const void *state) {
-    const State *s = (const State *)state;
-    if (!s || s->magic != STATE_MAGIC) {
-        log_message(inst, LOG_ERROR, "%s: not a state of this FMU", inst->name);
-        return 0;
-    }
-    inst->state = *s;
-    invalidate(inst, 1);
-    return 1;
-}
-
-static void *deserialize(Instance *inst, const char *bytes, size_t size) {
-    State *copy;
-    if (size != sizeof(State) || ((const State *)(const void *)bytes)->magic != STATE_MAGIC) {
-        log_message(inst, LOG_ERROR, "%s: a serialized state of this FMU has %u bytes, got %u (or not ours)",
-                    inst->name, (unsigned)sizeof(State), (unsigned)size);
-        return NULL;
-    }
-    copy = (State *)malloc(sizeof(State));
-    if (copy) memcpy(copy, bytes, sizeof(State));
-    return copy;
-}
-
 static int generated_fits(void) {
     return work_fits(ikf_observe_work) && work_fits(ikf_update_work) && work_fits(ikf_configure_work)
         && work_fits(ikf_predict_work);
 }
 
-#ifndef IKF_FMI3
-/* ==== FMI 2.0 co-simulation ================================================================ */
-
-#define INST ((Instance *)c)
-#define STATUS(ok) ((ok) ? fmi2OK : fmi2Error)
-
-const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
-const char *fmi2GetVersion(void) { return fmi2Version; }
-
-fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t n, const fmi2String categories[]) {
-    (void)n; (void)categories;
-    INST->logging = loggingOn;
-    return fmi2OK;
-}
-
-fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String resources,
-                              const fmi2CallbackFunctions *functions, fmi2Boolean visible, fmi2Boolean loggingOn) {
-    Instance *inst;
-    (void)resources; (void)visible;
-    if (!functions || !functions->logger) return NULL;
-    if (type != fmi2CoSimulation) {
-        functions->logger(functions->componentEnvironment, name, fmi2Error, "logStatusError",
-                          "%s: this FMU supports co-simulation only", name);
-        return NULL;
-    }
-    if (!guid || strcmp(guid, IKF_GUID) != 0) {
-        functions->logger(functions->componentEnvironment, name, fmi2Error, "logStatusError",
-                          "%s: GUID %s does not match this FMU's %s", name, guid ? guid : "(null)", IKF_GUID);
-        return NULL;
-    }
-    if (!generated_fits()) {
-        functions->logger(functions->componentEnvironment, name, fmi2Error, "logStatusError",
-                          "%s: the generated code needs more work memory than the shell has", name);
-        return NULL;
-    }
-    inst = instantiate(name, loggingOn);
-    if (!inst) return NULL;
-    inst->callbacks = *functions;
-    return inst;
-}
-
-void fmi2FreeInstance(fmi2Component c) { free_instance(INST); }
-
-fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
-                               fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
-    (void)toleranceDefined; (void)tolerance; (void)stopTimeDefined; (void)stopTime;
-    if (INST->state.phase != INSTANTIATED) {
-        log_message(INST, LOG_ERROR, "%s: fmi2SetupExperiment is allowed only after fmi2Instantiate", INST->name);
-        return fmi2Error;
-    }
-    INST->state.time = startTime;
-    return fmi2OK;
-}
-
-fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
-    if (INST->state.phase != INSTANTIATED) {
-        log_message(INST, LOG_ERROR, "%s: fmi2EnterInitializationMode %s is not allowed", INST->name,
-                    PHASE_TEXT[INST->state.phase]);
-        return fmi2Error;
-    }
-    INST->state.phase = INITIALIZATION;
-    invalidate(INST, 1);
-    return fmi2OK;
-}
-
-fmi2Status fmi2ExitInitializationMode(fmi2Component c) { return STATUS(exit_initialization(INST)); }
-
-fmi2Status fmi2Terminate(fmi2Component c) {
-    INST->state.phase = TERMINATED;
-    return fmi2OK;
-}
-
-fmi2Status fmi2Reset(fmi2Component c) {
-    set_start(&INST->state);
-    invalidate(INST, 1);
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
-    size_t i;
-    for (i = 0; i < nvr; i++)
-        if (!get_real(INST, vr[i], &value[i])) return STATUS(bad_reference(INST, "fmi2GetReal", vr[i]));
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
-    size_t i;
-    for (i = 0; i < nvr; i++) {
-        int v;
-        if (!get_int(INST, vr[i], &v)) return STATUS(bad_reference(INST, "fmi2GetInteger", vr[i]));
-        value[i] = v;
-    }
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
-    size_t i;
-    for (i = 0; i < nvr; i++) {
-        int v;
-        if (!get_bool(INST, vr[i], &v)) return STATUS(bad_reference(INST, "fmi2GetBoolean", vr[i]));
-        value[i] = v;
-    }
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
-    (void)value;
-    return nvr ? STATUS(bad_reference(INST, "fmi2GetString", vr[0])) : fmi2OK;
-}
-
-fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
-    size_t i;
-    for (i = 0; i < nvr; i++)
-        if (!set_real(INST, vr[i], value[i])) return fmi2Error;
-    return fmi2OK;
-}
-
-fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
-    size_t i;
-    for (i = 0; i < nvr; i++)
-        if (!set_int(INST, vr[i], value[i])) return STATUS(bad_reference(INST, "fmi2SetInteger", vr[i]));
-    return fmi2OK;
-}
-
-fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
-    (void)value;
-    return nvr ? STATUS(bad_reference(INST, "fmi2SetBoolean", vr[0])) : fmi2OK;
-}
-
-fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
-    (void)value;
-    return nvr ? STATUS(bad_reference(INST, "fmi2SetString", vr[0])) : fmi2OK;
-}
-
-fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    *FMUstate = get_state(INST);
-    return *FMUstate ? fmi2OK : fmi2Error;
-}
-
-fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) { return STATUS(set_state(INST, FMUstate)); }
-
-fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    (void)c;
-    if (FMUstate) { free(*FMUstate); *FMUstate = NULL; }
-    return fmi2OK;
-}
-
-fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
-    (void)c; (void)FMUstate;
-    *size = sizeof(State);
-    return fmi2OK;
-}
-
-fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte bytes[], size_t size) {
-    if (size != sizeof(State) || !FMUstate) {
-        log_message(INST, LOG_ERROR, "%s: a serialized state needs %u bytes", INST->name, (unsigned)sizeof(State));
-        return fmi2Error;
-    }
-    memcpy(bytes, FMUstate, sizeof(State));
-    return fmi2OK;
-}
-
-fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte bytes[], size_t size, fmi2FMUstate *FMUstate) {
-    *FMUstate = deserialize(INST, bytes, size);
-    return *FMUstate ? fmi2OK : fmi2Error;
-}
-
-fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
-                                        const fmi2ValueReference vKnown_ref[], size_t nKnown,
-                                        const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
-    (void)vUnknown_ref; (void)nUnknown; (void)vKnown_ref; (void)nKnown; (void)dvKnown; (void)dvUnknown;
-    log_message(INST, LOG_ERROR, "%s: directional derivatives are not provided", INST->name);
-    return fmi2Error;
-}
-
-fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                                       const fmi2Integer order[], const fmi2Real value[]) {
-    (void)vr; (void)nvr; (void)order; (void)value;
-    log_message(INST, LOG_ERROR, "%s: input derivatives are not used", INST->name);
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                                        const fmi2Integer order[], fmi2Real value[]) {
-    (void)vr; (void)nvr; (void)order; (void)value;
-    log_message(INST, LOG_ERROR, "%s: output derivatives are not provided", INST->name);
-    return fmi2Error;
-}
-
-fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
-                      fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
-    (void)noSetFMUStatePriorToCurrentPoint;
-    return STATUS(do_step(INST, currentCommunicationPoint, communicationStepSize));
-}
-
-fmi2Status fmi2CancelStep(fmi2Component c) {
-    log_message(INST, LOG_ERROR, "%s: fmi2CancelStep: steps are never asynchronous", INST->name);
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
-    (void)s; (void)value;
-    log_message(INST, LOG_ERROR, "%s: fmi2GetStatus: steps are never asynchronous", INST->name);
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    if (s == fmi2LastSuccessfulTime) { *value = INST->state.time; return fmi2OK; }
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
-    (void)c; (void)s; (void)value;
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    (void)c; (void)s; (void)value;
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
-    (void)c; (void)s; (void)value;
-    return fmi2Error;
-}
-
-#else
-#include "estimator_fmi3.inc"
-#endif
+#include "estimator_shell.inc"

@@ -33,8 +33,8 @@ def register(subparsers) -> None:
                    help="FMI version (default 2; 3 for the native estimator, sensor_c and odometry_c)")
     add_model_option(b)
     b.add_argument("--sensor", action="append", type=sensor_spec, metavar="NAME=MODEL.json",
-                   help="estimator only: a sensor of a fused estimator (repeatable; MODEL from `ikf calibrate`), "
-                        "its input named NAME_voltage; replaces --table")
+                   help="estimator or estimator_py only: a sensor of a fused estimator (repeatable; MODEL from "
+                        "`ikf calibrate`), its input named NAME_voltage; replaces --table")
     b.add_argument("--lag", action="append", type=lag_spec, default=[], metavar="NAME=S",
                    help="the sensor NAME reads the position S seconds ago (the FMU's NAME.lag; default 0)")
     b.add_argument("-o", "--output", metavar="FILE.fmu", help="where to write it (default KIND.fmu)")
@@ -75,9 +75,9 @@ def fmu_build_command(args) -> int:
 
     output = args.output or f"{args.kind}.fmu"
     if args.sensor:
-        if args.fmi != 2:
-            print(f"ikf fmu build: error: --fmi {args.fmi}: the estimator with several sensors is a Python FMU, "
-                  "FMI 2.0 only", file=sys.stderr)
+        if args.fmi != 2 and args.kind != "estimator":
+            print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator is built for FMI 3.0; "
+                  f"{args.kind} is FMI 2.0 only", file=sys.stderr)
             return 2
         path = _build_fused(args, output)
     else:
@@ -114,7 +114,7 @@ def _build_fused(args, output: str):
     for name, model in args.sensor:  # read each file once, with a one-line error naming it
         models[model] = models.get(model) or load_model(model)
     return api.build_fmu(args.kind, output, sensors=[(name, models[model], given.get(name, 0.0))
-                                                     for name, model in args.sensor])
+                                                     for name, model in args.sensor], fmi=args.fmi)
 
 
 def cosim_command(args) -> int:
