@@ -870,8 +870,9 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     first-order lag before dead reckoning (:func:`~ikf.core.odometry.lagged_velocity`);
     ``r_rule`` (``--r-rule``) is the proposed filter's R rule (:data:`R_RULES`).
     """
-    # A linear ranger's readings are in its own unit (m, cm, counts): only a voltage is checked as one.
-    check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" else None, LogError)
+    # Readings in the model's own unit (a ranger's m or cm, an IR sensor's raw counts): only a
+    # model in volts has its readings checked as volts.
+    check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" and sensor.unit == "V" else None, LogError)
     if drive_lag_s:
         log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag_s), log.voltage_v, log.x_ref_m,
                   log.r_true_m2)

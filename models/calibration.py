@@ -311,6 +311,21 @@ def check_units(distance_m, voltage_v, error=CalibrationError) -> None:
             raise error(f"{name} values up to {top:g} look like {hint}: ikf expects {unit}")
 
 
+#: A linear reading whose gain per metre lies in one of these spans reports a distance in that unit.
+_DISTANCE_UNITS = (("m", 0.5, 2.0), ("cm", 50.0, 200.0), ("mm", 500.0, 2000.0))
+
+
+def reading_unit(gain: float, linear: bool, big: bool) -> str:
+    """The unit of a sensor's readings, from the fitted gain (reading per metre): a linear
+    reading that grows about one for one with distance is a distance (m, cm or mm); an IR
+    reading above 12 is not volts but the converter's counts or millivolts (``"raw"``)."""
+    if linear:
+        for unit, low, high in _DISTANCE_UNITS:
+            if low < abs(gain) < high:
+                return unit
+    return "raw" if big else "V"
+
+
 # -- noise scale and the branch ----------------------------------------------------------
 class Saturation(NamedTuple):
     """Where distance-sorted readings saturate at a rail (:func:`saturation`).
@@ -936,9 +951,9 @@ def calibrate(
     typical_d = np.quantile(distance[usable], [0.9])
     typical_v = np.quantile(np.abs(voltage[usable]), [0.9])
     check_units(typical_d, None, CalibrationError)
+    # Readings above 12 are not volts: a ranger's distance (m, cm, mm) or an IR sensor's raw
+    # ADC counts or millivolts. The model then works in the readings' own unit.
     big_readings = bool(typical_v[0] > MAX_PLAUSIBLE_VOLTAGE_V)
-    if big_readings and curve in ("sharp", "spline"):
-        check_units(None, typical_v, CalibrationError)
     _check_not_swapped(distance[usable], voltage[usable])
     order = np.argsort(distance[usable], kind="stable")
     distance, voltage = distance[usable][order], voltage[usable][order]
@@ -967,8 +982,9 @@ def calibrate(
                                f"{span[0]:.3f}-{span[1]:.3f} m; need at least 30")
 
     if curve == "auto":
-        if big_readings:
-            choice = CurveChoice("linear", "auto: readings above 12 cannot be volts; a linear sensor", {})
+        if big_readings and branch.rising:
+            choice = CurveChoice("linear", "auto: readings above 12 that grow with distance are a ranger's "
+                                 "distance; a linear sensor", {})
         else:
             choice = choose_curve(d_b, v_b, s_b, span, branch.rising)
     else:
@@ -984,7 +1000,7 @@ def calibrate(
             f"(residual {misfit:.1f} noise stds, {MAX_MISFIT:g} at most): set another --curve, or --curve auto")
     if unit is None:  # a linear reading that grows about one for one with distance is a distance
         gain = (predict(span[1]) - predict(span[0])) / (span[1] - span[0])
-        unit = "m" if big_readings or (choice.form == "linear" and 0.5 < gain < 2.0) else "V"
+        unit = reading_unit(gain, choice.form == "linear", big_readings)
     try:
         sensor = build(name, unit)
     except SensorModelError as exc:

@@ -390,14 +390,16 @@ def calibrate_command(args) -> int:
           f"far end {b.dropped_far} dropped (no significant {'rise' if b.rising else 'fall'} beyond)")
     print(f"curve: {found.curve.form} ({found.curve.reason})")
     print(f"bins: {noise.n_bins}, {found.bins_by}")
+    # Noise in millivolts (or mm) where the unit is V (or m); counts and cm as they are.
+    milli, std_unit = (1000, f"m{unit}") if unit in ("V", "m") else (1, unit)
     rows = []
     for k in range(noise.n_bins):
         low, high = noise.std_ci_v[k]
         rows.append([str(k), f"{noise.edges_v[k]:.3f}-{noise.edges_v[k + 1]:.3f}", f"{noise.mean_v[k]:.4f}",
-                     f"{1000 * noise.std_v[k]:.2f} [{1000 * low:.2f}, {1000 * high:.2f}]",
+                     f"{milli * noise.std_v[k]:.2f} [{milli * low:.2f}, {milli * high:.2f}]",
                      f"{noise.variance_v2[k]:.3e}", str(noise.count[k]), f"{100 * found.spike_fraction[k]:.1f}",
                      cm(r_bins[k] ** 0.5)])
-    print(table(["bin", unit, f"mean {unit}", f"std m{unit} [95 % CI]", f"variance {unit}^2", "count", "spikes %",
+    print(table(["bin", unit, f"mean {unit}", f"std {std_unit} [95 % CI]", f"variance {unit}^2", "count", "spikes %",
                  "sigma_L cm"], rows))
     print(f"pooled R (conventional filter's default) {pooled_r(sensor, noise):.3e} m^2")
     if args.plot is not None:
