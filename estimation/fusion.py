@@ -347,16 +347,18 @@ def summarise_fused(name: str, description: str, x_hat_m, log: FusedLog, observe
 
 
 def best_constant_factors(log: FusedLog, channels, prepared, q_m2, x0_m, p0_m2, gate: float,
-                          rounds: int = 2) -> tuple[np.ndarray, float]:
+                          rounds: int = 2, drift=None) -> tuple[np.ndarray, float]:
     """The constant R per sensor with the lowest RMSE over all runs: coordinate descent on a log grid.
 
-    Returns the multipliers of each sensor's pooled R and the RMSE they reach (m).
+    The filters searched are the fused filter's in all but R (the same Q, start, gate and
+    error model ``drift``). Returns the multipliers of each sensor's pooled R and the RMSE
+    they reach (m).
     """
     factors = np.ones(len(channels))
 
     def rmse(f) -> float:
         est = fused_estimate(log, channels, fused_models(channels, "constant", factors=f), q_m2, x0_m, p0_m2,
-                             gate=gate, prepared=prepared)
+                             gate=gate, prepared=prepared, drift=drift)
         return float(np.sqrt(np.mean((est.x_hat_m - log.x_ref_m) ** 2)))
 
     best = rmse(factors)
@@ -398,6 +400,7 @@ class FusedResult(NamedTuple):
     best_constant_r_m2: dict | None
     warnings: tuple = ()
     gate: float = DEFAULT_GATE
+    tuned: object = None
 
     def paired_difference(self, metric: str, a: str = "proposed", b: str = "conventional") -> Interval:
         """Mean over runs of ``metric(a) - metric(b)`` with its 95 % interval (paired runs)."""
@@ -411,6 +414,8 @@ class FusedResult(NamedTuple):
                "steps": self.log.n_steps, "q_m2": self.q_m2, "gate": self.gate or None,
                "counts": {name: e.counts() for name, e in self.estimates.items()},
                "contributions": fused.contributions(), "warnings": list(self.warnings)}
+        if self.tuned is not None:
+            out["tuned"] = self.tuned.to_json()
         if self.filters is not None:
             out["filters"] = {name: s.to_json() for name, s in self.filters.items()}
             out["best_constant_r_m2"] = self.best_constant_r_m2
@@ -480,9 +485,9 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
         filters = {name: summarise_fused(name, descriptions.get(name, f"{name[6:]} alone, R by predicted bin"),
                                          e.x_hat_m, log, e.observed, e.counts()) for name, e in estimates.items()}
         if search:
-            factors, _ = best_constant_factors(log, channels, prepared, q_m2, x0_m, p0_m2, gate)
+            factors, _ = best_constant_factors(log, channels, prepared, q_m2, x0_m, p0_m2, gate, drift=drift)
             best = fused_estimate(log, channels, fused_models(channels, "constant", factors=factors), q_m2, x0_m,
-                                  p0_m2, gate=gate, name="best_constant", prepared=prepared)
+                                  p0_m2, gate=gate, name="best_constant", prepared=prepared, drift=drift)
             best_r = {c.name: float(f * pooled_r(c.sensor, c.table)) for c, f in zip(channels, factors)}
             filters["best_constant"] = summarise_fused("best_constant", "fused, the best constant R per sensor "
                                                        "(searched on these runs)", best.x_hat_m, log, best.observed)
@@ -571,6 +576,42 @@ def simulate_course(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20
             variance = (model.noise_std(model.clean(seen)) / model.curve.slope(seen)) ** 2
         r_true[name] = np.where((seen >= lo) & (seen <= hi) & np.isfinite(variance), variance, np.nan)
     return FusedLog(time, np.repeat(command[:, None], runs, axis=1), readings, x, r_true)
+
+
+def course_study(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20, *, gate: float = DEFAULT_GATE,
+                 search: bool = True, tuned: bool = False, error_model: str = "random-walk",
+                 r_rule: str = "per-bin") -> FusedResult:
+    """The multi-sensor course as a Monte Carlo study (``ikf simulate --sensor ...``).
+
+    Each sensor of ``sensor_set`` is calibrated from its own simulated sweep
+    (:func:`calibrated_channels`), the course's ``runs`` are simulated
+    (:func:`simulate_course`) and every filter starts at the truth's start (prior variance
+    1e-4 m^2). By default the filters' process model is the untuned default (no drive lag,
+    ``Q = q0 + q1 (v dt)^2`` at its defaults, the sensor set's lags).
+
+    With ``tuned`` the comparison is the one a user makes: ``ikf tune`` on the runs
+    themselves (:func:`~ikf.estimation.tuning.tune_fused`, one fit over the batch, by the
+    innovation likelihood: no truth), then *every* filter (proposed, conventional, oracle,
+    each sensor alone, the best constant R per sensor) with the same fitted drive lag,
+    sensor lags, ``Q`` and R scales (:func:`~ikf.estimation.tuning.apply_fused_fit`).
+    The fitted lags start from zero, as a user's unknown ones do. ``result.tuned`` is the fit.
+    """
+    from ikf.estimation.study import speed_q
+
+    channels = calibrated_channels(sensor_set, seed)
+    log = simulate_course(sensor_set, seed, runs)
+    x0, p0 = log.x_ref_m[0], 1e-4
+    if not tuned:
+        return fuse(log, channels, q_m2=speed_q(log.v_odo_mps, log.time_s), x0_m=x0, p0_m2=p0, gate=gate,
+                    oracle=True, search=search, error_model=error_model, r_rule=r_rule)
+    from ikf.estimation.tuning import apply_fused_fit, tune_fused
+
+    unknown = tuple(c._replace(lag_s=0.0) for c in channels)
+    fit = tune_fused(log, unknown, x0, p0, gate=gate, error_model=error_model)
+    fitted = apply_fused_fit(log, unknown, fit)
+    result = fuse(fitted.log, fitted.channels, q_m2=fitted.q_m2, x0_m=x0, p0_m2=p0, gate=gate, oracle=True,
+                  search=search, error_model=error_model, r_rule=r_rule)
+    return result._replace(tuned=fit)
 
 
 def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str | None = None,

@@ -97,16 +97,28 @@ def check_std_scale(table: NoiseTable, factor: float, what: str = "the noise sca
                          "double precision)")
 
 
-def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: float, q1: float,
-                   r_scale: float = 1.0, x0_m: float | None = None, gate: float = DEFAULT_GATE) -> tuple[float, int]:
-    """``-log L`` of the log's innovations under the proposed filter, and the readings counted."""
+class _Prepared(NamedTuple):
+    """What :func:`innovation_nll` needs of a log that no parameter changes (computed once)."""
+
+    observations: object
+    branch: object
+    model: BinnedR
+    start: object
+
+
+def _prepare(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m) -> _Prepared:
     observations = observe(log.voltage_v, sensor, table)
-    branch = branch_readings(log.voltage_v, sensor, table)
-    model = BinnedR.from_table(sensor, scaled_table(table, r_scale))
+    branch = branch_readings(log.voltage_v, sensor, table, plain=observations)
+    model = BinnedR.from_table(sensor, table)
     start = None if x0_m is not None else robust_start(log, observations, model.r_sequence(observations),
                                                        branch.near_distance_m)
-    est = estimate(log, observations, model, speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m,
-                   gate=gate, branch=branch, start=start)
+    return _Prepared(observations, branch, model, start)
+
+
+def _nll(log: Log, prepared: _Prepared, q0_m2: float, q1: float, r_scale: float, x0_m, gate: float):
+    model = prepared.model._replace(r_bins=np.asarray(prepared.model.r_bins) * float(r_scale))
+    est = estimate(log, prepared.observations, model, speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m,
+                   gate=gate, branch=prepared.branch, start=prepared.start)
     res = est.result
     weighed = (res.status == USED) | (res.status == GATED)
     nu = (res.z - res.err_prior)[weighed]
@@ -117,51 +129,78 @@ def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: floa
     return float(0.5 * np.sum(np.log(2 * np.pi * s) + nis)), int(weighed.sum())
 
 
-def drive_lag_nll(log: Log, sensor: SensorCurve, table: NoiseTable, lags=None, x0_m: float | None = None,
-                  gate: float = DEFAULT_GATE, q0_m2: float | None = None, q1: float = DEFAULT_Q1) -> tuple[float, np.ndarray]:
-    """The drive lag (s) of :data:`LAG_GRID_S` whose dead reckoning gives the log's innovations the
-    highest likelihood (the other parameters fixed), and ``-log L`` of each lag tried."""
+def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: float, q1: float,
+                   r_scale: float = 1.0, x0_m: float | None = None, gate: float = DEFAULT_GATE) -> tuple[float, int]:
+    """``-log L`` of the log's innovations under the proposed filter, and the readings counted.
+
+    ``r_scale`` multiplies every bin's R (as :func:`scaled_table` would).
+    """
+    return _nll(log, _prepare(log, sensor, table, x0_m), q0_m2, q1, r_scale, x0_m, gate)
+
+
+def _with_drive_lag(log: Log, lag_s: float) -> Log:
     from ikf.core.odometry import lagged_velocity
 
+    if not lag_s:
+        return log
+    return Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, lag_s), log.voltage_v, log.x_ref_m,
+               log.r_true_m2)
+
+
+def drive_lag_nll(log: Log, sensor: SensorCurve, table: NoiseTable, lags=None, x0_m: float | None = None,
+                  gate: float = DEFAULT_GATE, q0_m2: float | None = None, q1: float = DEFAULT_Q1,
+                  r_scale: float = 1.0) -> tuple[float, np.ndarray]:
+    """The drive lag (s) of :data:`LAG_GRID_S` whose dead reckoning gives the log's innovations the
+    highest likelihood (the other parameters fixed), and ``-log L`` of each lag tried."""
     lags = np.asarray(LAG_GRID_S if lags is None else lags, dtype=float)
-    values = np.empty(lags.size)
     if q0_m2 is None:
         q0_m2 = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])
-    for i, lag in enumerate(lags):
-        lagged = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, lag), log.voltage_v, log.x_ref_m)
-        values[i] = innovation_nll(lagged, sensor, table, q0_m2, q1, 1.0, x0_m, gate)[0]
+    prepared = _prepare(log, sensor, table, x0_m)
+    values = np.array([_nll(_with_drive_lag(log, lag), prepared, q0_m2, q1, r_scale, x0_m, gate)[0]
+                       for lag in lags])
     return float(lags[int(np.argmin(values))]), values
 
 
 def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = None,
-         gate: float = DEFAULT_GATE) -> Tuned:
+         gate: float = DEFAULT_GATE, rounds: int = 2) -> Tuned:
     """Fit the drive's lag, ``q0``, ``q1`` and the R scale by maximising the innovation likelihood.
 
-    The drive lag first (:func:`drive_lag_nll`, at the default Q), then ``log q0, log q1,
-    log R scale`` by Nelder-Mead from the defaults; ``q0`` is kept above 1e-4 of its
-    default (a Q of zero at standstill would claim a perfect odometer).
+    ``rounds`` times: the drive lag over :data:`LAG_GRID_S` at the current Q and R scale
+    (the first round at the defaults), then ``log q0, log q1, log R scale`` by Nelder-Mead
+    from where they are; ``q0`` is kept above 1e-4 of its default (a Q of zero at
+    standstill would claim a perfect odometer). The lag and Q are fitted in turn because
+    each hides the other: at the default Q (large, for an untuned commanded velocity) the
+    readings are followed so closely that the lag hardly shows in the likelihood.
+    Keeps the defaults if nothing beats them.
     """
-    from ikf.core.odometry import lagged_velocity
-
     q0_default = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])  # the default q0
-    start = np.log([q0_default, DEFAULT_Q1, 1.0])
+    theta = np.log([q0_default, DEFAULT_Q1, 1.0])
     low = np.array([np.log(1e-4 * q0_default), -60.0, -60.0])
-    default_nll, _ = innovation_nll(log, sensor, table, q0_default, DEFAULT_Q1, 1.0, x0_m, gate)
-    drive_lag, values = drive_lag_nll(log, sensor, table, None, x0_m, gate)
-    if values.min() < default_nll:
-        log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag), log.voltage_v, log.x_ref_m)
-    else:
-        drive_lag = 0.0
+    cases = {}  # per drive lag: the log and what its filters need (the start depends on the travel)
 
-    def objective(theta):
-        q0, q1, scale = np.exp(np.clip(theta, low, 30))
-        return innovation_nll(log, sensor, table, q0, q1, scale, x0_m, gate)[0]
+    def case(lag: float):
+        if lag not in cases:
+            lagged = _with_drive_lag(log, lag)
+            cases[lag] = lagged, _prepare(lagged, sensor, table, x0_m)
+        return cases[lag]
 
-    found = optimize.minimize(objective, start, method="Nelder-Mead",
-                              options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400})
-    theta = np.clip(found.x, low, 30) if found.fun <= objective(start) else start
-    q0, q1, scale = (float(v) for v in np.exp(theta))
-    nll, n = innovation_nll(log, sensor, table, q0, q1, scale, x0_m, gate)
+    def objective(th, lag):
+        q0, q1, scale = np.exp(np.clip(th, low, 30))
+        return _nll(*case(lag), q0, q1, scale, x0_m, gate)[0]
+
+    default_nll = best = objective(theta, 0.0)
+    drive_lag = 0.0
+    for _ in range(int(rounds)):
+        for lag in LAG_GRID_S:
+            value = objective(theta, float(lag))
+            if value < best:
+                best, drive_lag = value, float(lag)
+        found = optimize.minimize(lambda th: objective(th, drive_lag), theta, method="Nelder-Mead",
+                                  options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400})
+        if found.fun < best:
+            best, theta = float(found.fun), np.clip(found.x, low, 30)
+    q0, q1, scale = (float(v) for v in np.exp(np.clip(theta, low, 30)))
+    nll, n = _nll(*case(drive_lag), q0, q1, scale, x0_m, gate)
     return Tuned(q0, q1, scale, nll, default_nll, n, drive_lag)
 
 
@@ -243,7 +282,7 @@ class TunedFused(NamedTuple):
 
 
 def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, x0_m, p0_m2=None,
-              gate: float = DEFAULT_GATE, models=None) -> tuple[float, int]:
+              gate: float = DEFAULT_GATE, models=None, drift=None) -> tuple[float, int]:
     """``-log L`` of a fused log's innovations under the proposed fused filter (see the module).
 
     A reading the gate rejected counts as if it sat on the gate, with the variance it
@@ -258,7 +297,7 @@ def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, 
     scaled = [m._replace(r_bins=np.asarray(m.r_bins) * float(f)) for m, f in zip(base, r_scales)]
     est = fusion.fused_estimate(log, chans, scaled,
                                 speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m, p0_m2, gate=gate,
-                                prepared=prepared)
+                                prepared=prepared, drift=drift)
     res = est.result
     used = res.status == USED
     gated = res.status == GATED
@@ -271,7 +310,7 @@ def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, 
 
 
 def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, rounds: int = 2,
-               fit: str = "all") -> TunedFused:
+               fit: str = "all", error_model: str = "random-walk") -> TunedFused:
     """Fit ``q0``, ``q1``, each sensor's R scale and lag by the innovation likelihood (no truth).
 
     Alternates a grid search of the drive's lag and of each sensor's lag over
@@ -295,10 +334,14 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
     low = np.array([np.log(1e-4 * q0_default)] + [-60.0] * (1 + n))  # q0 above 1e-4 of its default
 
     models = fusion.fused_models(channels, "proposed")
+    from ikf.estimation.study import drift_model
+
+    drift_of = lambda lg: drift_model(lg.sensor_log(channels[0].name), error_model)  # noqa: E731
+    drift = drift_of(log)
 
     def nll(th, lag):
         q0, q1, *scales = np.exp(np.clip(th, low, 30))
-        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate, models)[0]
+        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate, models, drift)[0]
 
     def nll_free(sub, lag):
         th = theta.copy()
@@ -311,9 +354,11 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
         for lag in LAG_GRID_S:  # the drive's lag: the dead reckoning changes, the readings do not
             trial_log = fusion.with_drive_lag(original, lag) if lag else original
             q0, q1, *scales = np.exp(np.clip(theta, low, 30))
-            value = fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models)[0]
+            value = fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models,
+                              drift_of(trial_log))[0]
             if value < best:
                 best, drive_lag, log = value, float(lag), trial_log
+                drift = drift_of(log)
         for s in range(n):
             for lag in LAG_GRID_S:
                 trial = lags.copy()
@@ -329,7 +374,47 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
                 theta = theta.copy()
                 theta[free] = found.x
     q0, q1, *scales = (float(v) for v in np.exp(np.clip(theta, low, 30)))  # as the objective saw them
-    final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models)
+    final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models, drift)
     names = [c.name for c in channels]
     return TunedFused(q0, q1, dict(zip(names, scales)), dict(zip(names, map(float, lags))), final, default,
                       readings, drive_lag)
+
+
+class Fitted(NamedTuple):
+    """A fused log and its channels with a fit applied: what every filter then runs on.
+
+    Attributes
+    ----------
+    log : FusedLog
+        The log, its velocity passed through the fitted drive lag.
+    channels : tuple of SensorChannel
+        Each sensor's table scaled by its fitted R scale, its lag the fitted one (or the
+        one given).
+    q_m2 : ndarray
+        The fitted ``q0 + q1 (v dt)^2`` per step on the lagged velocity, m^2.
+    """
+
+    log: object
+    channels: tuple
+    q_m2: np.ndarray
+
+
+def apply_fused_fit(log, channels, fit: TunedFused, lags_given=None, q1: float | None = None,
+                    drive_lag_s: float | None = None) -> Fitted:
+    """The process model ``ikf tune --sensor ...`` fitted, applied to a log and its sensors.
+
+    The same for every filter of a comparison: the drive lag, the sensors' lags, ``Q`` and
+    the R scale of each sensor's table (so the conventional filter's pooled R is scaled
+    alike). ``lags_given`` (lags on the command line), ``q1`` and ``drive_lag_s``, when
+    given, win over the fit's. ``Q`` is computed on the lagged velocity, as the tuner saw it.
+    """
+    from ikf.estimation import fusion
+
+    given = lags_given or {}
+    chans = tuple(c._replace(table=scaled_table(c.table, fit.r_scale.get(c.name, 1.0)),
+                             lag_s=float(given.get(c.name, fit.lag_s.get(c.name, c.lag_s))))
+                  for c in fusion.check_channels(channels))
+    lag = fit.drive_lag_s if drive_lag_s is None else drive_lag_s
+    lagged = fusion.with_drive_lag(log, lag) if lag else log
+    q = speed_q(lagged.v_odo_mps, lagged.time_s, fit.q0_m2, fit.q1 if q1 is None else q1)
+    return Fitted(lagged, chans, q)

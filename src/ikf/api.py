@@ -293,32 +293,30 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     from ikf.estimation import fusion
     from ikf.estimation.study import DEFAULT_Q1, speed_q
 
-    from ikf.estimation.tuning import TunedFused, read_tuned, scaled_table
+    from ikf.estimation.tuning import TunedFused, apply_fused_fit, read_tuned
 
     sensors = [s if isinstance(s, FusedSensor) else FusedSensor(*s) for s in sensors]
     channels = fusion.check_channels(
         fusion.SensorChannel(s.name, *_model(s.model)[:2], float(s.lag_s)) for s in sensors)
-    q0, tuned_drive_lag = None, 0.0
-    if tuned is not None:
-        fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
-        given = lags_given or {}
-        channels = tuple(c._replace(table=scaled_table(c.table, fit.r_scale.get(c.name, 1.0)),
-                                    lag_s=float(given.get(c.name, fit.lag_s.get(c.name, c.lag_s))))
-                         for c in channels)
-        q0, q1, tuned_drive_lag = fit.q0_m2, fit.q1 if q1 is None else q1, fit.drive_lag_s
     if not isinstance(log, fusion.FusedLog):
         if time is None or velocity is None:
             raise InputValueError("a log file needs the names of its time and velocity columns (time=, velocity=)")
         log = fusion.read_fused_log(log, time=time, velocity=velocity, sensors={s.name: s.column for s in sensors},
                                     truth=truth, velocity_scale=velocity_scale, check_units=check_units)
-    q = q_m2 if q_m2 is not None else speed_q(log.v_odo_mps, log.time_s, q0, DEFAULT_Q1 if q1 is None else q1)
-    return fusion.fuse(log, channels, q_m2=q, x0_m=x0_m, p0_m2=p0_m2, gate=DEFAULT_GATE if gate is None else gate,
-                       search=search, error_model=error_model,
-                       drive_lag_s=tuned_drive_lag if drive_lag_s is None else drive_lag_s, r_rule=r_rule)
+    if tuned is not None:
+        fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
+        fitted = apply_fused_fit(log, channels, fit, lags_given, q1, drive_lag_s)
+        log, channels, q, drive_lag_s = fitted.log, fitted.channels, fitted.q_m2, 0.0
+    else:
+        q = speed_q(log.v_odo_mps, log.time_s, None, DEFAULT_Q1 if q1 is None else q1)
+    return fusion.fuse(log, channels, q_m2=q if q_m2 is None else q_m2, x0_m=x0_m, p0_m2=p0_m2,
+                       gate=DEFAULT_GATE if gate is None else gate, search=search, error_model=error_model,
+                       drive_lag_s=drive_lag_s or 0.0, r_rule=r_rule)
 
 
 def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: float | None = None,
-                   search: bool = True):
+                   search: bool = True, tuned: bool = False, error_model: str = "random-walk",
+                   r_rule: str = "per-bin"):
     """The multi-sensor robot course as a Monte Carlo study (``ikf simulate --sensor NAME=KIND ...``).
 
     Parameters
@@ -329,23 +327,27 @@ def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: floa
         from its own simulated sweep with ``ikf calibrate``'s defaults.
     runs, seed : int
     gate : float, optional
+    search : bool
+        Also search the best constant R per sensor on the runs' truth.
+    tuned : bool
+        ``ikf simulate --tuned``: fit the process model on the runs first, as ``ikf tune``
+        does (no truth), and run every filter with it (see
+        :func:`ikf.estimation.fusion.course_study`).
+    error_model, r_rule : str
+        As for :func:`replay`.
 
     Returns
     -------
     ikf.estimation.fusion.FusedResult
         ``filters`` hold per-run metrics: ``conventional``, ``proposed``, ``oracle``,
-        ``best_constant``, ``alone:<name>`` and ``dead_reckoning``.
+        ``best_constant``, ``alone:<name>`` and ``dead_reckoning``; ``tuned`` the fit.
     """
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.estimation import fusion
-    from ikf.estimation.study import speed_q
 
     sensor_set = tuple(fusion.DEFAULT_SENSOR_SET if sensor_set is None else sensor_set)
-    channels = fusion.calibrated_channels(sensor_set, seed)
-    log = fusion.simulate_course(sensor_set, seed, runs)
-    q = speed_q(log.v_odo_mps, log.time_s)
-    return fusion.fuse(log, channels, q_m2=q, x0_m=log.x_ref_m[0], p0_m2=1e-4,
-                       gate=DEFAULT_GATE if gate is None else gate, oracle=True, search=search)
+    return fusion.course_study(sensor_set, seed, runs, gate=DEFAULT_GATE if gate is None else gate, search=search,
+                               tuned=tuned, error_model=error_model, r_rule=r_rule)
 
 
 class GainQ(NamedTuple):
