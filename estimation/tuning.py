@@ -165,8 +165,8 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
          gate: float = DEFAULT_GATE, rounds: int = 2) -> Tuned:
     """Fit the drive's lag, ``q0``, ``q1`` and the R scale by maximising the innovation likelihood.
 
-    ``rounds`` times: the drive lag over :data:`LAG_GRID_S` at the current Q and R scale
-    (the first round at the defaults), then ``log q0, log q1, log R scale`` by Nelder-Mead
+    ``rounds`` times: the drive lag (:data:`LAG_GRID_S`, refined between grid points) at the
+    current Q and R scale (the first round at the defaults), then ``log q0, log q1, log R scale`` by Nelder-Mead
     from where they are; ``q0`` is kept above 1e-4 of its default (a Q of zero at
     standstill would claim a perfect odometer). The lag and Q are fitted in turn because
     each hides the other: at the default Q (large, for an untuned commanded velocity) the
@@ -191,10 +191,9 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
     default_nll = best = objective(theta, 0.0)
     drive_lag = 0.0
     for _ in range(int(rounds)):
-        for lag in LAG_GRID_S:
-            value = objective(theta, float(lag))
-            if value < best:
-                best, drive_lag = value, float(lag)
+        value, lag = _lag_search(lambda x: objective(theta, x), best)
+        if lag is not None:
+            best, drive_lag = value, lag
         found = optimize.minimize(lambda th: objective(th, drive_lag), theta, method="Nelder-Mead",
                                   options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400})
         if found.fun < best:
@@ -251,6 +250,28 @@ def read_tuned(path, kind: type | None = None):
 
 #: Lags tried for each sensor by :func:`tune_fused`, s.
 LAG_GRID_S = tuple(np.round(np.arange(0.0, 0.81, 0.04), 2))
+
+
+#: The lags are refined between grid points to this tolerance, s.
+LAG_TOLERANCE_S = 0.005
+
+
+def _lag_search(objective, best: float) -> tuple[float, float | None]:
+    """The lag minimising ``objective``: :data:`LAG_GRID_S`, then a bounded scalar search
+    between the best point's neighbours (the likelihood is smooth in the lag, the grid
+    coarse for the few centimetres a lag's error costs). Returns the value and the lag, or
+    ``(best, None)`` if nothing beats ``best``."""
+    grid = np.asarray(LAG_GRID_S, dtype=float)
+    values = np.array([objective(float(lag)) for lag in grid])
+    k = int(np.argmin(values))
+    value, lag = float(values[k]), float(grid[k])
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    if hi > lo:
+        found = optimize.minimize_scalar(lambda x: objective(float(x)), bounds=(lo, hi), method="bounded",
+                                         options={"xatol": LAG_TOLERANCE_S})
+        if found.fun < value:
+            value, lag = float(found.fun), float(found.x)
+    return (value, lag) if value < best else (best, None)
 
 
 class TunedFused(NamedTuple):
@@ -313,9 +334,9 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
                fit: str = "all", error_model: str = "random-walk") -> TunedFused:
     """Fit ``q0``, ``q1``, each sensor's R scale and lag by the innovation likelihood (no truth).
 
-    Alternates a grid search of the drive's lag and of each sensor's lag over
-    :data:`LAG_GRID_S` with a Nelder-Mead fit of ``log q0, log q1`` and the log R scales,
-    from the defaults (R scale 1, the channels' own lags, no drive lag); keeps the
+    Alternates a search of the drive's lag and of each sensor's lag (over :data:`LAG_GRID_S`,
+    refined between grid points to :data:`LAG_TOLERANCE_S`) with a Nelder-Mead fit of
+    ``log q0, log q1`` and the log R scales, from the defaults (R scale 1, the channels' own lags, no drive lag); keeps the
     defaults if nothing beats them.
     """
     from ikf.estimation import fusion
@@ -348,24 +369,31 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
         th[free] = sub
         return nll(th, lag)
 
+    def drive_nll(lag):  # the drive's lag: the dead reckoning changes, the readings do not
+        trial_log = fusion.with_drive_lag(original, lag) if lag else original
+        q0, q1, *scales = np.exp(np.clip(theta, low, 30))
+        return fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models,
+                         drift_of(trial_log))[0]
+
+    def sensor_nll(s, lag):
+        trial = lags.copy()
+        trial[s] = lag
+        return nll(theta, trial)
+
     default = nll(theta, lags)
     best = default
     for _ in range(rounds):
-        for lag in LAG_GRID_S:  # the drive's lag: the dead reckoning changes, the readings do not
-            trial_log = fusion.with_drive_lag(original, lag) if lag else original
-            q0, q1, *scales = np.exp(np.clip(theta, low, 30))
-            value = fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models,
-                              drift_of(trial_log))[0]
-            if value < best:
-                best, drive_lag, log = value, float(lag), trial_log
-                drift = drift_of(log)
+        value, lag = _lag_search(drive_nll, best)
+        if lag is not None:
+            best, drive_lag = value, lag
+            log = fusion.with_drive_lag(original, lag) if lag else original
+            drift = drift_of(log)
         for s in range(n):
-            for lag in LAG_GRID_S:
-                trial = lags.copy()
-                trial[s] = lag
-                value = nll(theta, trial)
-                if value < best:
-                    best, lags = value, trial
+            value, lag = _lag_search(lambda x: sensor_nll(s, x), best)
+            if lag is not None:
+                best = value
+                lags = lags.copy()
+                lags[s] = lag
         if theta[free].size:
             found = optimize.minimize(lambda sub: nll_free(sub, lags), theta[free], method="Nelder-Mead",
                                       options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 150 * (2 + n)})

@@ -246,6 +246,9 @@ class FusedCourse(NamedTuple):
     gains : list of ikf.estimation.fusion.SpanGain
         Steady state per distance span at the study's median Q.
     lags : LagFit
+    tuned : ikf.estimation.fusion.FusedResult
+        The same study as ``ikf simulate --sensor default --tune``: the process model fitted
+        on the runs by ``ikf tune`` (no truth), every filter with it.
     """
 
     result: Any
@@ -255,6 +258,7 @@ class FusedCourse(NamedTuple):
     trace: FusedTrace
     gains: list
     lags: LagFit
+    tuned: Any = None
 
 
 class ReportContent(NamedTuple):
@@ -435,17 +439,15 @@ def lag_fit(log, channels, sensor_set) -> LagFit:
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.estimation import fusion
     from ikf.estimation.study import speed_q
-    from ikf.estimation.tuning import tune_fused
+    from ikf.estimation.tuning import apply_fused_fit, tune_fused
 
     one = run_of(log, 0)
     plain = tuple(c._replace(lag_s=0.0) for c in channels)  # `ikf run --sensor ...` without --lag
     x0, p0, _ = fusion.fused_start(one, plain, fusion.prepare(one, plain))  # as `ikf tune` starts
     fit = tune_fused(one, plain, x0, p0, gate=DEFAULT_GATE, fit="lag")
     default = fusion.fuse(one, plain, q_m2=speed_q(one.v_odo_mps, one.time_s), search=False)
-    tuned_channels = tuple(c._replace(table=scaled_table(c.table, fit.r_scale[c.name]), lag_s=fit.lag_s[c.name])
-                           for c in plain)
-    tuned = fusion.fuse(one, tuned_channels, q_m2=speed_q(one.v_odo_mps, one.time_s, fit.q0_m2, fit.q1),
-                        search=False, drive_lag_s=fit.drive_lag_s)
+    fitted = apply_fused_fit(one, plain, fit)
+    tuned = fusion.fuse(fitted.log, fitted.channels, q_m2=fitted.q_m2, search=False)
     return LagFit(fit, float(fusion.course_scenario().lag_s), {name: float(lag) for name, _, lag in sensor_set},
                   default, tuned)
 
@@ -453,24 +455,23 @@ def lag_fit(log, channels, sensor_set) -> LagFit:
 def fused_course(inputs: ReportInputs) -> FusedCourse:
     """Section 10: ``ikf simulate --sensor default`` with the report's seed and at most :data:`FUSED_RUNS` runs.
 
-    The same study as :func:`ikf.api.simulate_fused` (which the report may not import):
-    each sensor of the default set calibrated from its own simulated sweep, the course's
-    runs, the start known (the truth's, prior variance 1e-4 m^2), the oracle and the best constant R
-    per sensor.
+    The same studies as :func:`ikf.api.simulate_fused` (which the report may not import),
+    :func:`ikf.estimation.fusion.course_study`: each sensor of the default set calibrated
+    from its own simulated sweep, the course's runs, the start known (the truth's, prior
+    variance 1e-4 m^2), the oracle and the best constant R per sensor; once with the
+    default process model, once tuned on the runs (``--tune``).
     """
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.estimation import fusion
-    from ikf.estimation.study import speed_q
 
     runs = min(inputs.runs, FUSED_RUNS)
     sensor_set = fusion.DEFAULT_SENSOR_SET
     channels = fusion.calibrated_channels(sensor_set, inputs.seed)
-    log = fusion.simulate_course(sensor_set, inputs.seed, runs)
-    result = fusion.fuse(log, channels, q_m2=speed_q(log.v_odo_mps, log.time_s), x0_m=log.x_ref_m[0], p0_m2=1e-4,
-                         gate=DEFAULT_GATE, oracle=True, search=True)
+    result = fusion.course_study(sensor_set, inputs.seed, runs, gate=DEFAULT_GATE)
+    tuned = fusion.course_study(sensor_set, inputs.seed, runs, gate=DEFAULT_GATE, tuned=True)
     return FusedCourse(result, runs, inputs.seed, tuple(sensor_set), fused_trace(result),
                        fusion.span_gains(channels, result.q_m2),
-                       lag_fit(log, channels, sensor_set))
+                       lag_fit(result.log, channels, sensor_set), tuned)
 
 
 #: The computing steps, in order, with the label the progress bar shows.

@@ -191,8 +191,7 @@ def _intro(course) -> str:
             f"at the true position; Q = the speed-dependent default (median {result.q_m2:.3e} m^2 per step).")
 
 
-def _verdict(course) -> str:
-    result = course.result
+def _verdict(result) -> str:
     f = result.filters
     rmse = {name: f[name].interval("rmse_m").mean for name in f}
     alone = {name: value for name, value in rmse.items() if name.startswith("alone:")}
@@ -209,6 +208,21 @@ def _verdict(course) -> str:
             f"{'below' if rmse['proposed'] < rmse['oracle'] else 'above'} the oracle's "
             f"({'within' if rmse['proposed'] <= 1.1 * rmse['oracle'] else 'outside'} 10 % of it).")
     return text
+
+
+def _tuned_intro(course) -> str:
+    fit = course.tuned.tuned
+    lags = ", ".join(f"{name} {lag:.2f} s" for name, lag in fit.lag_s.items())
+    scales = ", ".join(f"{name} {scale:.2f}" for name, scale in fit.r_scale.items())
+    return ("Why the filters above nearly tie: their process model is wrong. The drive's lag is not modelled and "
+            "Q is the untuned default, so the error is dominated by the dead reckoning's mismatch, not by R (the "
+            "oracle, with each reading's true R, is no better than the fused proposed filter), and the best "
+            "constant R, searched on the truth, makes up for the wrong Q by scaling every sensor's R: it tunes "
+            "the Q/R ratio on the very runs it is scored on. As a user runs it: `ikf tune --sensor ...` fits, "
+            "from the log alone (the innovation likelihood; here one fit over the runs, every lag starting at 0), "
+            f"a drive lag of {fit.drive_lag_s:.2f} s (simulated {course.lags.true_drive_lag_s:g} s), sensor lags "
+            f"{lags}, q0 {fit.q0_m2:.2e} m^2, q1 {fit.q1:.3g} and R scales {scales}; then every filter below, the "
+            "best constant R per sensor too (still searched on the truth), runs with that same process model.")
 
 
 def _contribution_text(course) -> str:
@@ -276,7 +290,15 @@ def write(writer: PageWriter, content) -> None:
                  f"The multi-sensor course: error = estimate - truth, cm, mean over {course.runs} Monte Carlo runs "
                  "[95 % confidence interval], and the fused proposed filter's RMSE minus each filter's, paired over "
                  "the same runs (negative: the fused proposed filter is better).")
-    writer.paragraph(_verdict(course))
+    writer.paragraph(_verdict(result))
+    if course.tuned is not None:
+        writer.paragraph(_tuned_intro(course))
+        rows = filter_rows(course.tuned)
+        writer.table(rows.headers, rows.rows,
+                     f"The multi-sensor course as a user runs it (`ikf simulate --sensor default --tune`): the "
+                     f"process model fitted on the same {course.runs} runs by `ikf tune` (no truth), every filter "
+                     "with it; columns as above.")
+        writer.paragraph(_verdict(course.tuned))
     rows = contribution_rows(result)
     writer.table(rows.headers, rows.rows,
                  "Which sensor is useful where: per span of the fused proposed filter's estimate (steps over all "

@@ -271,3 +271,67 @@ def test_the_drive_lag_is_the_exact_first_order_step_response():
     np.testing.assert_allclose(y[after], expected, rtol=1e-12, atol=1e-15)
     assert (y[t < 0.55] == 0).all()
     np.testing.assert_array_equal(lagged_velocity(t, v, 0.0), v)
+
+
+@pytest.fixture(scope="module")
+def tuned_course():
+    """The course as a user runs it: `ikf tune` on the runs (no truth), every filter with the fit."""
+    return fusion.course_study(seed=0, runs=8, tuned=True)
+
+
+def test_tuned_fused_proposed_beats_every_baseline_within_ten_percent_of_the_oracle(tuned_course):
+    # Issue 11's criterion, as a user would run it: the fused proposed filter beats each sensor
+    # alone, the fused conventional filter and the best constant R per sensor (searched on the
+    # truth, with the same fitted process model), paired over the same runs.
+    result = tuned_course
+    others = [name for name in result.filters if name not in ("proposed", "oracle")]
+    assert {"conventional", "best_constant", "dead_reckoning"} <= set(others) and len(others) == 7
+    for other in others:
+        d = result.paired_difference("rmse_m", "proposed", other)
+        assert d.high < 0, (other, d)
+    rmse = {name: result.filters[name].interval("rmse_m").mean for name in ("proposed", "oracle")}
+    assert rmse["proposed"] <= 1.10 * rmse["oracle"], rmse
+
+
+def test_the_tuned_study_fits_without_the_truth_and_applies_one_fit_to_every_filter(tuned_course):
+    from ikf.estimation.study import speed_q
+    from ikf.estimation.tuning import tune_fused
+
+    fit = tuned_course.tuned
+    # The fit found the simulated lags (every lag started at 0): the drive's first-order lag of
+    # 0.3 s (0.33 s as the exact discretisation the filters use) and the sonar's 0.3 s.
+    assert fit.drive_lag_s == pytest.approx(0.33, abs=0.03)
+    assert fit.lag_s["sonar"] == pytest.approx(0.3, abs=0.06)
+    assert max(fit.lag_s[n] for n in ("ir_short", "ir_mid", "ir_far")) < 0.06
+    # The same fit from the log with its truth and true noise removed: the tuner never reads them.
+    log = fusion.simulate_course(seed=0, runs=2)
+    blind = fusion.FusedLog(log.time_s, log.v_odo_mps, log.readings)
+    channels = tuple(c._replace(lag_s=0.0) for c in fusion.calibrated_channels(seed=0))
+    a = tune_fused(log, channels, log.x_ref_m[0], 1e-4, rounds=1, fit="lag")
+    b = tune_fused(blind, channels, log.x_ref_m[0], 1e-4, rounds=1, fit="lag")
+    assert a == b
+    # Every filter of the study ran on the fitted process model (Q and lags alike).
+    fitted = tuned_course.channels
+    assert [c.lag_s for c in fitted] == [fit.lag_s[c.name] for c in fitted]
+    lagged = tuned_course.log
+    np.testing.assert_allclose(tuned_course.q_m2, float(np.median(speed_q(lagged.v_odo_mps, lagged.time_s, fit.q0_m2,
+                                                                          fit.q1))))
+
+
+def test_the_best_constant_search_filters_with_the_fused_filters_error_model():
+    from ikf.estimation.study import drift_model, speed_q
+
+    sensor_set = (("near", "GP2Y0A02YK0F", 0.0), ("sonar", "ultrasonic", 0.3))
+    channels = fusion.calibrated_channels(sensor_set, seed=5)
+    log = fusion.simulate_course(sensor_set, seed=5, runs=2)
+    prepared = fusion.prepare(log, channels)
+    q = speed_q(log.v_odo_mps, log.time_s, None, 0.1)
+    drift = drift_model(log.sensor_log("near"), "scale")
+    factors, rmse = fusion.best_constant_factors(log, channels, prepared, q, log.x_ref_m[0], 1e-4, 9.0, rounds=1,
+                                                 drift=drift)
+    models = fusion.fused_models(channels, "constant", factors=factors)
+    with_drift = fusion.fused_estimate(log, channels, models, q, log.x_ref_m[0], 1e-4, prepared=prepared, drift=drift)
+    plain = fusion.fused_estimate(log, channels, models, q, log.x_ref_m[0], 1e-4, prepared=prepared)
+    score = lambda e: float(np.sqrt(np.mean((e.x_hat_m - log.x_ref_m) ** 2)))  # noqa: E731
+    assert rmse == pytest.approx(score(with_drift), rel=1e-12)
+    assert abs(score(plain) - rmse) > 1e-5  # the error model matters here: the search did use it
