@@ -336,8 +336,9 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
 
     Alternates a search of the drive's lag and of each sensor's lag (over :data:`LAG_GRID_S`,
     refined between grid points to :data:`LAG_TOLERANCE_S`) with a Nelder-Mead fit of
-    ``log q0, log q1`` and the log R scales, from the defaults (R scale 1, the channels' own lags, no drive lag); keeps the
-    defaults if nothing beats them.
+    ``log q0, log q1`` and the log R scales, from the defaults (R scale 1, the channels' own
+    lags, no drive lag); keeps the defaults if nothing beats them. ``error_model``: the
+    fused filter's (:data:`ikf.estimation.study.ERROR_MODELS`).
     """
     from ikf.estimation import fusion
 

@@ -211,18 +211,28 @@ def _verdict(result) -> str:
 
 
 def _tuned_intro(course) -> str:
-    fit = course.tuned.tuned
+    from ikf.core.noise import pooled_r
+
+    result, fit = course.result, course.tuned.tuned
+    rmse = {name: result.filters[name].interval("rmse_m").mean for name in ("proposed", "oracle")}
+    factors = ", ".join(f"{c.name} {result.best_constant_r_m2[c.name] / pooled_r(c.sensor, c.table):.2g}"
+                        for c in result.channels)
+    oracle = (f"{100 * rmse['oracle']:.2f} cm, "
+              + (f"{100 * (1 - rmse['oracle'] / rmse['proposed']):.1f} % below" if rmse["oracle"] < rmse["proposed"]
+                 else f"{100 * (rmse['oracle'] / rmse['proposed'] - 1):.1f} % above"))
     lags = ", ".join(f"{name} {lag:.2f} s" for name, lag in fit.lag_s.items())
     scales = ", ".join(f"{name} {scale:.2f}" for name, scale in fit.r_scale.items())
-    return ("Why the filters above nearly tie: their process model is wrong. The drive's lag is not modelled and "
-            "Q is the untuned default, so the error is dominated by the dead reckoning's mismatch, not by R (the "
-            "oracle, with each reading's true R, is no better than the fused proposed filter), and the best "
-            "constant R, searched on the truth, makes up for the wrong Q by scaling every sensor's R: it tunes "
-            "the Q/R ratio on the very runs it is scored on. As a user runs it: `ikf tune --sensor ...` fits, "
-            "from the log alone (the innovation likelihood; here one fit over the runs, every lag starting at 0), "
-            f"a drive lag of {fit.drive_lag_s:.2f} s (simulated {course.lags.true_drive_lag_s:g} s), sensor lags "
-            f"{lags}, q0 {fit.q0_m2:.2e} m^2, q1 {fit.q1:.3g} and R scales {scales}; then every filter below, the "
-            "best constant R per sensor too (still searched on the truth), runs with that same process model.")
+    return ("What limits the filters above is their process model: the drive's lag is not modelled and Q is the "
+            "untuned default, so the error is mostly the dead reckoning's mismatch, which no R can mend. The "
+            f"oracle, with each reading's true R, reaches {oracle} the fused proposed filter's "
+            f"{100 * rmse['proposed']:.2f} cm; the best constant R per sensor, searched on the truth, is "
+            f"{factors} times each sensor's pooled R: it makes up for the wrong Q by scaling R, tuning the Q/R "
+            "ratio on the very runs it is scored on. As a user runs it: `ikf tune --sensor ...` fits, from the "
+            "log alone (the innovation likelihood; here one fit over the runs, every lag starting at 0), a drive "
+            f"lag of {fit.drive_lag_s:.2f} s (simulated {course.lags.true_drive_lag_s:g} s, a first-order lag "
+            f"discretised otherwise), sensor lags {lags}, q0 {fit.q0_m2:.2e} m^2, q1 {fit.q1:.3g} and R scales "
+            f"{scales}; then every filter below, the best constant R per sensor too (still searched on the "
+            "truth), runs with that same process model.")
 
 
 def _contribution_text(course) -> str:

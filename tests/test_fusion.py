@@ -335,3 +335,17 @@ def test_the_best_constant_search_filters_with_the_fused_filters_error_model():
     score = lambda e: float(np.sqrt(np.mean((e.x_hat_m - log.x_ref_m) ** 2)))  # noqa: E731
     assert rmse == pytest.approx(score(with_drift), rel=1e-12)
     assert abs(score(plain) - rmse) > 1e-5  # the error model matters here: the search did use it
+
+
+def test_cli_simulate_tune_fits_on_the_runs_and_says_so(tmp_path):
+    done = ikf("simulate", "--sensor", "sonar=ultrasonic", "--lag", "sonar=0.3", "--seeds", "2", "--tune", "--json",
+               cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    fit = out["tuned"]
+    assert fit["kind"] == "fused" and fit["drive_lag_s"] == pytest.approx(0.33, abs=0.05)
+    assert out["sensors"]["sonar"]["lag_s"] == fit["lag_s"]["sonar"]  # the fitted lag, not the given one
+    text = ikf("simulate", "--sensor", "sonar=ultrasonic", "--seeds", "2", "--tune", cwd=tmp_path)
+    assert text.returncode == 0 and "fitted on the runs" in text.stdout, text.stderr
+    bad = ikf("simulate", "--tune", "--seeds", "2", cwd=tmp_path)
+    assert bad.returncode == 2 and "--tune goes with --sensor" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -391,6 +391,26 @@ def _section_text(pages, index: int) -> str:
     return "\n".join(pages[start:end])
 
 
+def _assert_filter_rows(rows, study):
+    """Each filter's row of a fused study's table: RMSE, max error, paired difference, verdict."""
+    from ikf.reports.fusion_pages import filter_label
+
+    names = ["proposed", "conventional", "best_constant", "oracle", *(f"alone:{c.name}" for c in study.channels),
+             "dead_reckoning"]
+    assert set(names) == set(study.filters)
+    for name in names:
+        s = study.filters[name]
+        cells = [with_interval(s.interval("rmse_m")), with_interval(s.interval("max_abs_error_m"))]
+        if name == "proposed":
+            cells.append("-")
+        else:
+            d = study.paired_difference("rmse_m", "proposed", name)
+            cells.append(with_interval(d, sign=True))
+            cells.append("lower (significant)" if d.high < 0 else "higher (significant)" if d.low > 0
+                         else "not significantly different")
+        assert _row(rows, filter_label(name)) == " ".join([filter_label(name), *cells]), name
+
+
 @pytest.fixture(scope="module")
 def fused_study():
     from ikf import api
@@ -406,20 +426,7 @@ def test_the_fused_section_equals_ikf_simulate_sensor_default(pages, fused_study
     study = fused_study
     assert f"{study.log.v_odo_mps.shape[1]} Monte Carlo runs" in text
     rows = _block(text, "The multi-sensor course: error = estimate - truth", "The fused proposed filter reaches")
-    names = ["proposed", "conventional", "best_constant", "oracle", *(f"alone:{c.name}" for c in study.channels),
-             "dead_reckoning"]
-    assert set(names) == set(study.filters)
-    for name in names:
-        s = study.filters[name]
-        cells = [with_interval(s.interval("rmse_m")), with_interval(s.interval("max_abs_error_m"))]
-        if name == "proposed":
-            cells.append("-")
-        else:
-            d = study.paired_difference("rmse_m", "proposed", name)
-            cells.append(with_interval(d, sign=True))
-            cells.append("lower (significant)" if d.high < 0 else "higher (significant)" if d.low > 0
-                         else "not significantly different")
-        assert _row(rows, filter_label(name)) == " ".join([filter_label(name), *cells]), name
+    _assert_filter_rows(rows, study)
     # Per span: steps, each sensor's share of the information and its rejections (the same runs' counts).
     spans = study.estimates["proposed"].contributions()["spans"]
     lines = _block(text, "Which sensor is useful where", "The largest share per span")
@@ -477,3 +484,14 @@ def test_the_lag_paragraph_equals_tune_and_replay_through_the_api(pages, fused_s
     assert (f"conventional {100 * default.filters['conventional'].metrics.rmse_m:.2f} -> "
             f"{100 * tuned.filters['conventional'].metrics.rmse_m:.2f} cm") in text
     assert f"from {fit.default_neg_log_likelihood:.0f} to {fit.neg_log_likelihood:.0f}" in text
+
+
+def test_the_tuned_fused_table_equals_ikf_simulate_sensor_default_tune(pages):
+    from ikf import api
+    from ikf.reports.content import FUSED_RUNS
+
+    study = api.simulate_fused(runs=min(int(RUNS), FUSED_RUNS), seed=int(SEED), tuned=True)
+    text = _section_text(pages, 9)
+    assert f"a drive lag of {study.tuned.drive_lag_s:.2f} s" in _flat(text)
+    rows = _block(text, "The multi-sensor course as a user runs it", "The fused proposed filter reaches")
+    _assert_filter_rows(rows, study)

@@ -191,7 +191,7 @@ def simulate_fused(args) -> int:
                               "--r go with the one-sensor study")
     sensor_set = simulate_set(args)
     runs = args.seeds if args.seeds_given else 20
-    result = api.simulate_fused(sensor_set, runs=runs, seed=args.seed, gate=args.gate)
+    result = api.simulate_fused(sensor_set, runs=runs, seed=args.seed, gate=args.gate, tuned=args.tune)
     if args.json:
         out = result.to_json()
         out.update(runs=runs, seed=args.seed)
@@ -200,6 +200,11 @@ def simulate_fused(args) -> int:
     print_fused(result, f"The multi-sensor robot course: {result.log.n_steps} steps at "
                         f"{1 / (result.log.time_s[1] - result.log.time_s[0]):.0f} Hz, {runs} Monte Carlo runs, "
                         f"seed {args.seed}; sensors:")
+    if result.tuned is not None:
+        fit = result.tuned
+        print(f"Process model fitted on the runs by the innovation likelihood (no truth), used by every filter: "
+              f"drive lag {fit.drive_lag_s:.3f} s, q0 {fit.q0_m2:.3e} m^2, q1 {fit.q1:.3g}, R scale "
+              + ", ".join(f"{n} {v:.3g}" for n, v in fit.r_scale.items()))
     print()
     print("Paired over the same runs: fused proposed minus ..., RMSE cm [95 % CI]")
     print(table(["other filter", "difference cm"],

@@ -197,6 +197,9 @@ def register(subparsers) -> None:
     from ikf.cli import fusion
 
     fusion.add_options(p, fusion.SIMULATE_SENSOR_HELP)
+    p.add_argument("--tune", action="store_true",
+                   help="with --sensor: fit the process model (drive lag, sensor lags, Q, R scales) on the simulated "
+                        "runs first, as `ikf tune` does from a log (no truth), and run every filter with it")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar (shown on a terminal for a long study)")
     add_max_hours_option(p, "study")
@@ -266,6 +269,9 @@ def simulate_command(args) -> int:
     from ikf import api
 
     args.seeds_given = args.seeds is not None
+    if args.tune and not args.sensor:
+        raise InputValueError("--tune goes with --sensor (the multi-sensor course); for one sensor, run `ikf tune` "
+                              "on a log")
     if args.sensor:
         from ikf.cli.fusion import simulate_fused
 
