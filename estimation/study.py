@@ -411,6 +411,13 @@ class StudyConfig(NamedTuple):
         (``<name>_no_gate``), so that its value is measured on the same runs.
     by_prediction : bool
         Decide whether the sensor observes from the predicted position (default).
+    tune : bool
+        Fit the process model first, as ``ikf tune`` does from a log (no truth): on the
+        first :data:`TUNE_RUNS` runs, the drive's lag, ``q0``, ``q1`` and the R scale by the
+        innovation likelihood (:func:`ikf.estimation.tuning.tune`); then *every* filter,
+        the best constant R too, runs with the fitted drive lag, Q and scaled table.
+    error_model : str
+        Every filter's error model (:data:`ERROR_MODELS`).
 
     The scenario may be a :class:`~ikf.core.scenarios.RobotScenario` (commanded velocity,
     fold-back, spikes, dropouts, quantisation); its Q is then speed-dependent
@@ -427,6 +434,13 @@ class StudyConfig(NamedTuple):
     initial_std_m: float | None = 0.01
     gate: float = DEFAULT_GATE
     by_prediction: bool = True
+    tune: bool = False
+    error_model: str = "random-walk"
+
+
+#: Runs :func:`run_study` with ``tune`` fits the process model on (the first ones): as a user
+#: tunes on one log of a rig and runs the others with the fit.
+TUNE_RUNS = 4
 
 
 class StudyResult(NamedTuple):
@@ -650,6 +664,26 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
     else:
         x0 = scenario.start_m
         p0 = check_scalar("initial_std_m", config.initial_std_m, positive=True, error=ModelError) ** 2
+    if config.error_model not in ERROR_MODELS:
+        raise ModelError(f"the error model must be one of {', '.join(ERROR_MODELS)}, got {config.error_model!r}")
+
+    def simulate(first: int, stop: int) -> Log:
+        return simulate_robot(scenario, rig.sensor, rig.table, config.seed, stop - first, first=first) if robot \
+            else simulate_batch(scenario, rig, config.seed, stop - first, first=first)
+
+    fit = None
+    if config.tune:
+        from ikf.estimation.tuning import scaled_table, tune
+
+        sample = simulate(0, min(TUNE_RUNS, runs))
+        fit = tune(Log(sample.time_s, sample.v_odo_mps, sample.voltage_v), sensor, table, x0_m=x0, gate=gate,
+                   error_model=config.error_model)
+        table = scaled_table(table, fit.r_scale)
+        r_bins = bin_r(sensor, table)
+        q_source = (f"tuned on the first {min(TUNE_RUNS, runs)} runs (no truth): drive lag {fit.drive_lag_s:.3f} s, "
+                    f"q0 {fit.q0_m2:.3g} m^2, q1 {fit.q1:.3g}, R scale {fit.r_scale:.3g}")
+        if config.r_conventional_m2 is None:
+            r_conv = pooled_r(sensor, table)
 
     size = int(chunk_runs)
     if size < 1:
@@ -660,12 +694,17 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
     def chunk(first: int, stop: int) -> Chunk:
         if first == 0 and kept:
             return kept[0]
-        log = simulate_robot(scenario, rig.sensor, rig.table, config.seed, stop - first, first=first) if robot \
-            else simulate_batch(scenario, rig, config.seed, stop - first, first=first)
+        log = simulate(first, stop)
+        chunk_q = q
+        if fit is not None:
+            log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, fit.drive_lag_s), log.voltage_v,
+                      log.x_ref_m, log.r_true_m2)
+            chunk_q = speed_q(log.v_odo_mps, log.time_s, fit.q0_m2, fit.q1)
+        elif q is None:
+            chunk_q = speed_q(log.v_odo_mps, log.time_s)
         screen = {"gate": gate, "branch": branch_readings(log.voltage_v, sensor, table) if config.by_prediction
-                  else None}
-        return Chunk(log, observe(log.voltage_v, sensor, table), q if q is not None else speed_q(log.v_odo_mps, log.time_s),
-                     screen)
+                  else None, "drift": drift_model(log, config.error_model)}
+        return Chunk(log, observe(log.voltage_v, sensor, table), chunk_q, screen)
 
     def specs_for(log: Log) -> dict[str, FilterSpec]:
         specs = log_filters(sensor, table, r_conv, r_source)

@@ -24,7 +24,7 @@ from ikf.core.kalman import DEFAULT_GATE, GATED, USED
 from ikf.core.noise import BinnedR, branch_readings, observe
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
-from ikf.estimation.study import DEFAULT_Q1, estimate, robust_start, speed_q
+from ikf.estimation.study import DEFAULT_Q1, drift_model, estimate, robust_start, speed_q
 from ikf.models.log import Log
 
 
@@ -115,27 +115,38 @@ def _prepare(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m) -> _Prepare
     return _Prepared(observations, branch, model, start)
 
 
-def _nll(log: Log, prepared: _Prepared, q0_m2: float, q1: float, r_scale: float, x0_m, gate: float):
+def _nll(log: Log, prepared: _Prepared, q0_m2: float, q1: float, r_scale: float, x0_m, gate: float,
+         error_model: str = "random-walk"):
     model = prepared.model._replace(r_bins=np.asarray(prepared.model.r_bins) * float(r_scale))
     est = estimate(log, prepared.observations, model, speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m,
-                   gate=gate, branch=prepared.branch, start=prepared.start)
+                   gate=gate, branch=prepared.branch, start=prepared.start, drift=drift_model(log, error_model))
     res = est.result
-    weighed = (res.status == USED) | (res.status == GATED)
-    nu = (res.z - res.err_prior)[weighed]
-    s = (res.p_prior + res.r)[weighed]
-    nis = nu * nu / s
-    if gate > 0:
-        nis = np.minimum(nis, gate)
-    return float(0.5 * np.sum(np.log(2 * np.pi * s) + nis)), int(weighed.sum())
+    return _likelihood(res.status, res.innovation, res.innovation_variance, res.r, res.p_post, gate)
+
+
+def _likelihood(status, innovation, innovation_variance, r, p_post, gate: float) -> tuple[float, int]:
+    """``-log L`` of the readings a pass weighed (see the module) and their number.
+
+    A reading the gate rejected counts as if it sat on the gate, with the variance it would
+    have had (its R plus the step's variance, ``p_post``: no reading changed it).
+    """
+    used = status == USED
+    s = np.where(used, innovation_variance, r + p_post)
+    nis = np.where(used, innovation ** 2 / np.where(used, innovation_variance, 1.0), gate)
+    weighed = used | ((status == GATED) & np.isfinite(s))
+    value = 0.5 * np.sum((np.log(2 * np.pi * s) + np.minimum(nis, gate if gate > 0 else np.inf))[weighed])
+    return float(value), int(weighed.sum())
 
 
 def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: float, q1: float,
-                   r_scale: float = 1.0, x0_m: float | None = None, gate: float = DEFAULT_GATE) -> tuple[float, int]:
+                   r_scale: float = 1.0, x0_m: float | None = None, gate: float = DEFAULT_GATE,
+                   error_model: str = "random-walk") -> tuple[float, int]:
     """``-log L`` of the log's innovations under the proposed filter, and the readings counted.
 
-    ``r_scale`` multiplies every bin's R (as :func:`scaled_table` would).
+    ``r_scale`` multiplies every bin's R (as :func:`scaled_table` would); ``error_model``
+    is the filter's (:data:`~ikf.estimation.study.ERROR_MODELS`).
     """
-    return _nll(log, _prepare(log, sensor, table, x0_m), q0_m2, q1, r_scale, x0_m, gate)
+    return _nll(log, _prepare(log, sensor, table, x0_m), q0_m2, q1, r_scale, x0_m, gate, error_model)
 
 
 def _with_drive_lag(log: Log, lag_s: float) -> Log:
@@ -161,17 +172,27 @@ def drive_lag_nll(log: Log, sensor: SensorCurve, table: NoiseTable, lags=None, x
     return float(lags[int(np.argmin(values))]), values
 
 
+#: The second start of :func:`tune`'s speed term q1: with the default's large Q the filter
+#: follows every reading, and the drive's lag hardly shows in the likelihood (on the robot
+#: scenario the fit from the default alone stopped at 0.16 s for a true 0.3 s lag, at a far
+#: lower likelihood than the lag's own).
+SMALL_Q1_START = 0.01
+
+
 def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = None,
-         gate: float = DEFAULT_GATE, rounds: int = 2) -> Tuned:
+         gate: float = DEFAULT_GATE, rounds: int = 2, error_model: str = "random-walk") -> Tuned:
     """Fit the drive's lag, ``q0``, ``q1`` and the R scale by maximising the innovation likelihood.
 
     ``rounds`` times: the drive lag (:data:`LAG_GRID_S`, refined between grid points) at the
-    current Q and R scale (the first round at the defaults), then ``log q0, log q1, log R scale`` by Nelder-Mead
+    current Q and R scale (the first round at the start), then ``log q0, log q1, log R scale`` by Nelder-Mead
     from where they are; ``q0`` is kept above 1e-4 of its default (a Q of zero at
     standstill would claim a perfect odometer). The lag and Q are fitted in turn because
     each hides the other: at the default Q (large, for an untuned commanded velocity) the
-    readings are followed so closely that the lag hardly shows in the likelihood.
-    Keeps the defaults if nothing beats them.
+    readings are followed so closely that the lag hardly shows in the likelihood; so the
+    fit runs from two starts, the defaults and a small ``q1`` (:data:`SMALL_Q1_START`),
+    and keeps the better. Keeps the defaults if nothing beats them. ``error_model``: the filter's
+    (:data:`~ikf.estimation.study.ERROR_MODELS`; with a drift state the speed term ``q1`` is
+    what the drift does not explain).
     """
     q0_default = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])  # the default q0
     theta = np.log([q0_default, DEFAULT_Q1, 1.0])
@@ -186,20 +207,32 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
 
     def objective(th, lag):
         q0, q1, scale = np.exp(np.clip(th, low, 30))
-        return _nll(*case(lag), q0, q1, scale, x0_m, gate)[0]
+        return _nll(*case(lag), q0, q1, scale, x0_m, gate, error_model)[0]
 
-    default_nll = best = objective(theta, 0.0)
-    drive_lag = 0.0
-    for _ in range(int(rounds)):
-        value, lag = _lag_search(lambda x: objective(theta, x), best)
-        if lag is not None:
-            best, drive_lag = value, lag
-        found = optimize.minimize(lambda th: objective(th, drive_lag), theta, method="Nelder-Mead",
-                                  options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400})
-        if found.fun < best:
-            best, theta = float(found.fun), np.clip(found.x, low, 30)
+    default_nll = objective(theta, 0.0)
+
+    def alternate(theta, best):
+        drive_lag = 0.0
+        for _ in range(int(rounds)):
+            value, lag = _lag_search(lambda x: objective(theta, x), best)
+            if lag is not None:
+                best, drive_lag = value, lag
+            found = optimize.minimize(lambda th: objective(th, drive_lag), theta, method="Nelder-Mead",
+                                      options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400})
+            if found.fun < best:
+                best, theta = float(found.fun), np.clip(found.x, low, 30)
+        return best, theta, drive_lag
+
+    # Two starts: the defaults, and a small speed term, where the lag shows sharply
+    # (:data:`SMALL_Q1_START`); the better fit wins.
+    small = theta.copy()
+    small[1] = np.log(SMALL_Q1_START)
+    best, theta, drive_lag = min(alternate(theta, default_nll), alternate(small, objective(small, 0.0)),
+                                 key=lambda fit: fit[0])
+    if best >= default_nll:
+        theta, drive_lag = np.log([q0_default, DEFAULT_Q1, 1.0]), 0.0
     q0, q1, scale = (float(v) for v in np.exp(np.clip(theta, low, 30)))
-    nll, n = _nll(*case(drive_lag), q0, q1, scale, x0_m, gate)
+    nll, n = _nll(*case(drive_lag), q0, q1, scale, x0_m, gate, error_model)
     return Tuned(q0, q1, scale, nll, default_nll, n, drive_lag)
 
 
@@ -320,14 +353,8 @@ def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, 
                                 speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m, p0_m2, gate=gate,
                                 prepared=prepared, drift=drift)
     res = est.result
-    used = res.status == USED
-    gated = res.status == GATED
     p_post = res.p_post[:, None] if res.p_post.ndim == 1 else res.p_post[:, None, :]
-    s = np.where(used, res.innovation_variance, res.r + p_post)
-    nis = np.where(used, res.innovation ** 2 / np.where(used, res.innovation_variance, 1.0), gate)
-    weighed = used | (gated & np.isfinite(s))
-    value = 0.5 * np.sum((np.log(2 * np.pi * s) + np.minimum(nis, gate if gate > 0 else np.inf))[weighed])
-    return float(value), int(weighed.sum())
+    return _likelihood(res.status, res.innovation, res.innovation_variance, res.r, p_post, gate)
 
 
 def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, rounds: int = 2,

@@ -347,5 +347,3 @@ def test_cli_simulate_tune_fits_on_the_runs_and_says_so(tmp_path):
     assert out["sensors"]["sonar"]["lag_s"] == fit["lag_s"]["sonar"]  # the fitted lag, not the given one
     text = ikf("simulate", "--sensor", "sonar=ultrasonic", "--seeds", "2", "--tune", cwd=tmp_path)
     assert text.returncode == 0 and "fitted on the runs" in text.stdout, text.stderr
-    bad = ikf("simulate", "--tune", "--seeds", "2", cwd=tmp_path)
-    assert bad.returncode == 2 and "--tune goes with --sensor" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

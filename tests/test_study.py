@@ -153,3 +153,26 @@ def test_table_that_does_not_match_the_sensor_is_refused(sensor, table):
     beyond = NoiseTable(edges_v=[0.6, 1.5, 2.7], mean_v=[1.0, 2.0], std_v=[0.02, 0.01], count=[10, 10])
     with pytest.raises(ModelError, match=r"bin edge 2 at 2\.700 V lies off the sensor curve's valid branch"):
         BinnedR.from_table(sensor, beyond)
+
+
+def test_a_tuned_study_fits_on_its_first_runs_without_the_truth_and_runs_every_filter_with_the_fit(rig):
+    from ikf.core.odometry import lagged_velocity
+    from ikf.core.scenarios import RobotScenario
+    from ikf.estimation.study import simulate_robot, speed_q
+    from ikf.estimation.tuning import tune
+
+    config = StudyConfig(rig, RobotScenario(), runs=2, seed=7, tune=True, error_model="scale")
+    study = run_study(config)
+    sample = simulate_robot(config.scenario, rig.sensor, rig.table, 7, 2)
+    fit = tune(Log(sample.time_s, sample.v_odo_mps, sample.voltage_v), rig.sensor, rig.table,
+               x0_m=config.scenario.start_m, error_model="scale")
+    assert f"drive lag {fit.drive_lag_s:.3f} s" in study.q_source and "no truth" in study.q_source
+    assert 0.1 < fit.drive_lag_s < 0.5  # the simulated drive's 0.3 s, seen through a noisy IR sensor
+    # Every filter ran on the lagged command with the fitted Q and the drift state.
+    np.testing.assert_allclose(study.log.v_odo_mps, lagged_velocity(sample.time_s, sample.v_odo_mps, fit.drive_lag_s))
+    assert study.q_m2 == pytest.approx(float(np.median(speed_q(study.log.v_odo_mps, study.log.time_s, fit.q0_m2,
+                                                                fit.q1))), rel=1e-12)
+    for name in ("conventional", "proposed", "oracle", "best_constant"):
+        assert study.estimates[name].result.drift is not None, name
+    with pytest.raises(ModelError, match="error model must be one of"):
+        run_study(config._replace(error_model="wobble"))

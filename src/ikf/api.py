@@ -125,7 +125,8 @@ def save_model(path: str | PathLike, model, extra: dict | None = None) -> Path:
 
 def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: int = 0,
              q_m2: float | None = None, r_m2: float | None = None, scenario: str = "paper",
-             gate: float | None = None, noise_scale: float = 1.0, progress=None) -> StudyResult:
+             gate: float | None = None, noise_scale: float = 1.0, progress=None, tune: bool = False,
+             error_model: str = "random-walk") -> StudyResult:
     """The paper's scenario (or the robot's) as a Monte Carlo study (``ikf simulate``).
 
     Parameters
@@ -146,6 +147,11 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
         Scales the sensor's voltage noise (the table's std) for the simulation and the filters.
     progress : callable, optional
         ``progress(done, total)`` after each chunk of runs.
+    tune : bool
+        ``--tune``: fit the process model on the first runs as ``ikf tune`` does (no truth)
+        and run every filter with it (see :class:`~ikf.estimation.study.StudyConfig`).
+    error_model : {"random-walk", "scale", "bias"}
+        Every filter's error model.
 
     Returns
     -------
@@ -164,7 +170,8 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
     check_std_scale(m.table, noise_scale, "noise_scale (--noise-scale)")
     table = scaled_table(m.table, noise_scale ** 2)
     config = StudyConfig(RigParams(m.sensor, table), scenario=scenarios[scenario](), runs=runs, seed=seed, q_m2=q_m2,
-                         r_conventional_m2=r_m2, gate=DEFAULT_GATE if gate is None else gate)
+                         r_conventional_m2=r_m2, gate=DEFAULT_GATE if gate is None else gate, tune=tune,
+                         error_model=error_model)
     return run_study(config, progress=progress)
 
 

@@ -198,8 +198,8 @@ def register(subparsers) -> None:
 
     fusion.add_options(p, fusion.SIMULATE_SENSOR_HELP)
     p.add_argument("--tune", action="store_true",
-                   help="with --sensor: fit the process model (drive lag, sensor lags, Q, R scales) on the simulated "
-                        "runs first, as `ikf tune` does from a log (no truth), and run every filter with it")
+                   help="fit the process model (drive lag, Q, R scales; with --sensor each sensor's lag too) on the "
+                        "simulated runs first, as `ikf tune` does from a log (no truth), and run every filter with it")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar (shown on a terminal for a long study)")
     add_max_hours_option(p, "study")
@@ -269,9 +269,6 @@ def simulate_command(args) -> int:
     from ikf import api
 
     args.seeds_given = args.seeds is not None
-    if args.tune and not args.sensor:
-        raise InputValueError("--tune goes with --sensor (the multi-sensor course); for one sensor, run `ikf tune` "
-                              "on a log")
     if args.sensor:
         from ikf.cli.fusion import simulate_fused
 
@@ -296,7 +293,7 @@ def simulate_command(args) -> int:
     try:
         result = api.simulate(load_model(args.table), runs=args.seeds, seed=args.seed,
                               q_m2=args.q, r_m2=args.r, scenario=args.scenario, gate=args.gate,
-                              noise_scale=args.noise_scale, progress=progress)
+                              noise_scale=args.noise_scale, progress=progress, tune=args.tune)
     finally:
         bar.close()
     sensor, noise = result.config.rig.sensor, result.config.rig.table
