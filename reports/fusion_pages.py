@@ -222,7 +222,7 @@ def _tuned_intro(course) -> str:
                  else f"{100 * (rmse['oracle'] / rmse['proposed'] - 1):.1f} % above"))
     lags = ", ".join(f"{name} {lag:.2f} s" for name, lag in fit.lag_s.items())
     scales = ", ".join(f"{name} {scale:.2f}" for name, scale in fit.r_scale.items())
-    return ("What limits the filters above is their process model: the drive's lag is not modelled and Q is the "
+    return ("What limits the filters of the first table is their process model: the drive's lag is not modelled and Q is the "
             "untuned default, so the error is mostly the dead reckoning's mismatch, which no R can mend. The "
             f"oracle, with each reading's true R, reaches {oracle} the fused proposed filter's "
             f"{100 * rmse['proposed']:.2f} cm; the best constant R per sensor, searched on the truth, is "
@@ -269,8 +269,8 @@ def _lag_text(course) -> str:
     others = max((fit.lag_s[name] for name in fit.lag_s if name not in lagging), default=0.0)
     return (f"Lags from the log alone. `ikf run --sensor ...` without --lag assumes no lag anywhere. On run 0 of the "
             f"course, with no truth, tune_fused (the fit of `ikf tune --sensor ...`, here of the lags only: the "
-            "drive's and each sensor's on a grid, Q and every R scale left at their defaults, to keep the report "
-            f"short) finds a drive lag of {fit.drive_lag_s:.2f} s (simulated {lags.true_drive_lag_s:g} s) and the "
+            "drive's and each sensor's on a grid refined between its points, Q and every R scale left at their "
+            f"defaults, to keep the report short) finds a drive lag of {fit.drive_lag_s:.2f} s (simulated {lags.true_drive_lag_s:g} s) and the "
             f"{found}; the other sensors' lags at most {others:.2f} s. The innovation likelihood -log L falls from "
             f"{fit.default_neg_log_likelihood:.0f} to {fit.neg_log_likelihood:.0f} over {fit.readings:,} readings. "
             f"Replayed from the default start, the fused proposed filter's RMSE on run 0 falls from "
@@ -301,14 +301,6 @@ def write(writer: PageWriter, content) -> None:
                  "[95 % confidence interval], and the fused proposed filter's RMSE minus each filter's, paired over "
                  "the same runs (negative: the fused proposed filter is better).")
     writer.paragraph(_verdict(result))
-    if course.tuned is not None:
-        writer.paragraph(_tuned_intro(course))
-        rows = filter_rows(course.tuned)
-        writer.table(rows.headers, rows.rows,
-                     f"The multi-sensor course as a user runs it (`ikf simulate --sensor default --tune`): the "
-                     f"process model fitted on the same {course.runs} runs by `ikf tune` (no truth), every filter "
-                     "with it; columns as above.")
-        writer.paragraph(_verdict(course.tuned))
     rows = contribution_rows(result)
     writer.table(rows.headers, rows.rows,
                  "Which sensor is useful where: per span of the fused proposed filter's estimate (steps over all "
@@ -331,4 +323,12 @@ def write(writer: PageWriter, content) -> None:
                  f"({result.q_m2:.3e} m^2 per step); the total gain K and each sensor's share of it, P+ / R_s. "
                  "\"-\": the sensor does not observe there.")
     writer.paragraph(_lag_text(course))
+    if course.tuned is not None:
+        writer.paragraph(_tuned_intro(course))
+        rows = filter_rows(course.tuned)
+        writer.table(rows.headers, rows.rows,
+                     f"The multi-sensor course as a user runs it (`ikf simulate --sensor default --tune`): the "
+                     f"process model fitted on the same {course.runs} runs by `ikf tune` (no truth), every filter "
+                     "with it; columns as in the first table of this section.")
+        writer.paragraph(_verdict(course.tuned))
 
