@@ -24,7 +24,7 @@ from ikf.core.kalman import DEFAULT_GATE, GATED, USED
 from ikf.core.noise import BinnedR, branch_readings, observe
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
-from ikf.estimation.study import DEFAULT_Q1, estimate, robust_start, speed_q
+from ikf.estimation.study import DEFAULT_Q1, drift_model, estimate, robust_start, speed_q
 from ikf.models.log import Log
 
 
@@ -97,71 +97,142 @@ def check_std_scale(table: NoiseTable, factor: float, what: str = "the noise sca
                          "double precision)")
 
 
-def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: float, q1: float,
-                   r_scale: float = 1.0, x0_m: float | None = None, gate: float = DEFAULT_GATE) -> tuple[float, int]:
-    """``-log L`` of the log's innovations under the proposed filter, and the readings counted."""
+class _Prepared(NamedTuple):
+    """What :func:`innovation_nll` needs of a log that no parameter changes (computed once)."""
+
+    observations: object
+    branch: object
+    model: BinnedR
+    start: object
+
+
+def _prepare(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m) -> _Prepared:
     observations = observe(log.voltage_v, sensor, table)
-    branch = branch_readings(log.voltage_v, sensor, table)
-    model = BinnedR.from_table(sensor, scaled_table(table, r_scale))
+    branch = branch_readings(log.voltage_v, sensor, table, plain=observations)
+    model = BinnedR.from_table(sensor, table)
     start = None if x0_m is not None else robust_start(log, observations, model.r_sequence(observations),
                                                        branch.near_distance_m)
-    est = estimate(log, observations, model, speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m,
-                   gate=gate, branch=branch, start=start)
+    return _Prepared(observations, branch, model, start)
+
+
+def _nll(log: Log, prepared: _Prepared, q0_m2: float, q1: float, r_scale: float, x0_m, gate: float,
+         error_model: str = "random-walk"):
+    model = prepared.model._replace(r_bins=np.asarray(prepared.model.r_bins) * float(r_scale))
+    est = estimate(log, prepared.observations, model, speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m,
+                   gate=gate, branch=prepared.branch, start=prepared.start, drift=drift_model(log, error_model))
     res = est.result
-    weighed = (res.status == USED) | (res.status == GATED)
-    nu = (res.z - res.err_prior)[weighed]
-    s = (res.p_prior + res.r)[weighed]
-    nis = nu * nu / s
-    if gate > 0:
-        nis = np.minimum(nis, gate)
-    return float(0.5 * np.sum(np.log(2 * np.pi * s) + nis)), int(weighed.sum())
+    return _likelihood(res.status, res.innovation, res.innovation_variance, res.r, res.p_post, gate)
+
+
+def _likelihood(status, innovation, innovation_variance, r, p_post, gate: float) -> tuple[float, int]:
+    """``-log L`` of the readings a pass weighed (see the module) and their number.
+
+    A reading the gate rejected counts as if it sat on the gate, with the variance it would
+    have had (its R plus the step's variance, ``p_post``: no reading changed it).
+    """
+    used = status == USED
+    s = np.where(used, innovation_variance, r + p_post)
+    nis = np.where(used, innovation ** 2 / np.where(used, innovation_variance, 1.0), gate)
+    weighed = used | ((status == GATED) & np.isfinite(s))
+    value = 0.5 * np.sum((np.log(2 * np.pi * s) + np.minimum(nis, gate if gate > 0 else np.inf))[weighed])
+    return float(value), int(weighed.sum())
+
+
+def innovation_nll(log: Log, sensor: SensorCurve, table: NoiseTable, q0_m2: float, q1: float,
+                   r_scale: float = 1.0, x0_m: float | None = None, gate: float = DEFAULT_GATE,
+                   error_model: str = "random-walk") -> tuple[float, int]:
+    """``-log L`` of the log's innovations under the proposed filter, and the readings counted.
+
+    ``r_scale`` multiplies every bin's R (as :func:`scaled_table` would); ``error_model``
+    is the filter's (:data:`~ikf.estimation.study.ERROR_MODELS`).
+    """
+    return _nll(log, _prepare(log, sensor, table, x0_m), q0_m2, q1, r_scale, x0_m, gate, error_model)
+
+
+def _with_drive_lag(log: Log, lag_s: float) -> Log:
+    from ikf.core.odometry import lagged_velocity
+
+    if not lag_s:
+        return log
+    return Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, lag_s), log.voltage_v, log.x_ref_m,
+               log.r_true_m2)
 
 
 def drive_lag_nll(log: Log, sensor: SensorCurve, table: NoiseTable, lags=None, x0_m: float | None = None,
-                  gate: float = DEFAULT_GATE, q0_m2: float | None = None, q1: float = DEFAULT_Q1) -> tuple[float, np.ndarray]:
+                  gate: float = DEFAULT_GATE, q0_m2: float | None = None, q1: float = DEFAULT_Q1,
+                  r_scale: float = 1.0) -> tuple[float, np.ndarray]:
     """The drive lag (s) of :data:`LAG_GRID_S` whose dead reckoning gives the log's innovations the
     highest likelihood (the other parameters fixed), and ``-log L`` of each lag tried."""
-    from ikf.core.odometry import lagged_velocity
-
     lags = np.asarray(LAG_GRID_S if lags is None else lags, dtype=float)
-    values = np.empty(lags.size)
     if q0_m2 is None:
         q0_m2 = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])
-    for i, lag in enumerate(lags):
-        lagged = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, lag), log.voltage_v, log.x_ref_m)
-        values[i] = innovation_nll(lagged, sensor, table, q0_m2, q1, 1.0, x0_m, gate)[0]
+    prepared = _prepare(log, sensor, table, x0_m)
+    values = np.array([_nll(_with_drive_lag(log, lag), prepared, q0_m2, q1, r_scale, x0_m, gate)[0]
+                       for lag in lags])
     return float(lags[int(np.argmin(values))]), values
 
 
+#: The second start of :func:`tune`'s speed term q1: with the default's large Q the filter
+#: follows every reading, and the drive's lag hardly shows in the likelihood (on the robot
+#: scenario the fit from the default alone stopped at 0.16 s for a true 0.3 s lag, at a far
+#: lower likelihood than the lag's own).
+SMALL_Q1_START = 0.01
+
+
 def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = None,
-         gate: float = DEFAULT_GATE) -> Tuned:
+         gate: float = DEFAULT_GATE, rounds: int = 2, error_model: str = "random-walk") -> Tuned:
     """Fit the drive's lag, ``q0``, ``q1`` and the R scale by maximising the innovation likelihood.
 
-    The drive lag first (:func:`drive_lag_nll`, at the default Q), then ``log q0, log q1,
-    log R scale`` by Nelder-Mead from the defaults; ``q0`` is kept above 1e-4 of its
-    default (a Q of zero at standstill would claim a perfect odometer).
+    ``rounds`` times: the drive lag (:data:`LAG_GRID_S`, refined between grid points) at the
+    current Q and R scale (the first round at the start), then ``log q0, log q1, log R scale`` by Nelder-Mead
+    from where they are; ``q0`` is kept above 1e-4 of its default (a Q of zero at
+    standstill would claim a perfect odometer). The lag and Q are fitted in turn because
+    each hides the other: at the default Q (large, for an untuned commanded velocity) the
+    readings are followed so closely that the lag hardly shows in the likelihood; so the
+    fit runs from two starts, the defaults and a small ``q1`` (:data:`SMALL_Q1_START`),
+    and keeps the better. Keeps the defaults if nothing beats them. ``error_model``: the filter's
+    (:data:`~ikf.estimation.study.ERROR_MODELS`; with a drift state the speed term ``q1`` is
+    what the drift does not explain).
     """
-    from ikf.core.odometry import lagged_velocity
-
     q0_default = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])  # the default q0
-    start = np.log([q0_default, DEFAULT_Q1, 1.0])
+    theta = np.log([q0_default, DEFAULT_Q1, 1.0])
     low = np.array([np.log(1e-4 * q0_default), -60.0, -60.0])
-    default_nll, _ = innovation_nll(log, sensor, table, q0_default, DEFAULT_Q1, 1.0, x0_m, gate)
-    drive_lag, values = drive_lag_nll(log, sensor, table, None, x0_m, gate)
-    if values.min() < default_nll:
-        log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag), log.voltage_v, log.x_ref_m)
-    else:
+    cases = {}  # per drive lag: the log and what its filters need (the start depends on the travel)
+
+    def case(lag: float):
+        if lag not in cases:
+            lagged = _with_drive_lag(log, lag)
+            cases[lag] = lagged, _prepare(lagged, sensor, table, x0_m)
+        return cases[lag]
+
+    def objective(th, lag):
+        q0, q1, scale = np.exp(np.clip(th, low, 30))
+        return _nll(*case(lag), q0, q1, scale, x0_m, gate, error_model)[0]
+
+    default_nll = objective(theta, 0.0)
+
+    def alternate(theta, best):
         drive_lag = 0.0
+        for _ in range(int(rounds)):
+            value, lag = _lag_search(lambda x: objective(theta, x), best)
+            if lag is not None:
+                best, drive_lag = value, lag
+            found = optimize.minimize(lambda th: objective(th, drive_lag), theta, method="Nelder-Mead",
+                                      options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400})
+            if found.fun < best:
+                best, theta = float(found.fun), np.clip(found.x, low, 30)
+        return best, theta, drive_lag
 
-    def objective(theta):
-        q0, q1, scale = np.exp(np.clip(theta, low, 30))
-        return innovation_nll(log, sensor, table, q0, q1, scale, x0_m, gate)[0]
-
-    found = optimize.minimize(objective, start, method="Nelder-Mead",
-                              options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400})
-    theta = np.clip(found.x, low, 30) if found.fun <= objective(start) else start
-    q0, q1, scale = (float(v) for v in np.exp(theta))
-    nll, n = innovation_nll(log, sensor, table, q0, q1, scale, x0_m, gate)
+    # Two starts: the defaults, and a small speed term, where the lag shows sharply
+    # (:data:`SMALL_Q1_START`); the better fit wins.
+    small = theta.copy()
+    small[1] = np.log(SMALL_Q1_START)
+    best, theta, drive_lag = min(alternate(theta, default_nll), alternate(small, objective(small, 0.0)),
+                                 key=lambda fit: fit[0])
+    if best >= default_nll:
+        theta, drive_lag = np.log([q0_default, DEFAULT_Q1, 1.0]), 0.0
+    q0, q1, scale = (float(v) for v in np.exp(np.clip(theta, low, 30)))
+    nll, n = _nll(*case(drive_lag), q0, q1, scale, x0_m, gate, error_model)
     return Tuned(q0, q1, scale, nll, default_nll, n, drive_lag)
 
 
@@ -214,6 +285,28 @@ def read_tuned(path, kind: type | None = None):
 LAG_GRID_S = tuple(np.round(np.arange(0.0, 0.81, 0.04), 2))
 
 
+#: The lags are refined between grid points to this tolerance, s.
+LAG_TOLERANCE_S = 0.005
+
+
+def _lag_search(objective, best: float) -> tuple[float, float | None]:
+    """The lag minimising ``objective``: :data:`LAG_GRID_S`, then a bounded scalar search
+    between the best point's neighbours (the likelihood is smooth in the lag, the grid
+    coarse for the few centimetres a lag's error costs). Returns the value and the lag, or
+    ``(best, None)`` if nothing beats ``best``."""
+    grid = np.asarray(LAG_GRID_S, dtype=float)
+    values = np.array([objective(float(lag)) for lag in grid])
+    k = int(np.argmin(values))
+    value, lag = float(values[k]), float(grid[k])
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    if hi > lo:
+        found = optimize.minimize_scalar(lambda x: objective(float(x)), bounds=(lo, hi), method="bounded",
+                                         options={"xatol": LAG_TOLERANCE_S})
+        if found.fun < value:
+            value, lag = float(found.fun), float(found.x)
+    return (value, lag) if value < best else (best, None)
+
+
 class TunedFused(NamedTuple):
     """A fitted process noise, and each sensor's R scale and lag, for a fused filter.
 
@@ -243,7 +336,7 @@ class TunedFused(NamedTuple):
 
 
 def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, x0_m, p0_m2=None,
-              gate: float = DEFAULT_GATE, models=None) -> tuple[float, int]:
+              gate: float = DEFAULT_GATE, models=None, drift=None) -> tuple[float, int]:
     """``-log L`` of a fused log's innovations under the proposed fused filter (see the module).
 
     A reading the gate rejected counts as if it sat on the gate, with the variance it
@@ -258,26 +351,21 @@ def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, 
     scaled = [m._replace(r_bins=np.asarray(m.r_bins) * float(f)) for m, f in zip(base, r_scales)]
     est = fusion.fused_estimate(log, chans, scaled,
                                 speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m, p0_m2, gate=gate,
-                                prepared=prepared)
+                                prepared=prepared, drift=drift)
     res = est.result
-    used = res.status == USED
-    gated = res.status == GATED
     p_post = res.p_post[:, None] if res.p_post.ndim == 1 else res.p_post[:, None, :]
-    s = np.where(used, res.innovation_variance, res.r + p_post)
-    nis = np.where(used, res.innovation ** 2 / np.where(used, res.innovation_variance, 1.0), gate)
-    weighed = used | (gated & np.isfinite(s))
-    value = 0.5 * np.sum((np.log(2 * np.pi * s) + np.minimum(nis, gate if gate > 0 else np.inf))[weighed])
-    return float(value), int(weighed.sum())
+    return _likelihood(res.status, res.innovation, res.innovation_variance, res.r, p_post, gate)
 
 
 def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, rounds: int = 2,
-               fit: str = "all") -> TunedFused:
+               fit: str = "all", error_model: str = "random-walk") -> TunedFused:
     """Fit ``q0``, ``q1``, each sensor's R scale and lag by the innovation likelihood (no truth).
 
-    Alternates a grid search of the drive's lag and of each sensor's lag over
-    :data:`LAG_GRID_S` with a Nelder-Mead fit of ``log q0, log q1`` and the log R scales,
-    from the defaults (R scale 1, the channels' own lags, no drive lag); keeps the
-    defaults if nothing beats them.
+    Alternates a search of the drive's lag and of each sensor's lag (over :data:`LAG_GRID_S`,
+    refined between grid points to :data:`LAG_TOLERANCE_S`) with a Nelder-Mead fit of
+    ``log q0, log q1`` and the log R scales, from the defaults (R scale 1, the channels' own
+    lags, no drive lag); keeps the defaults if nothing beats them. ``error_model``: the
+    fused filter's (:data:`ikf.estimation.study.ERROR_MODELS`).
     """
     from ikf.estimation import fusion
 
@@ -295,32 +383,45 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
     low = np.array([np.log(1e-4 * q0_default)] + [-60.0] * (1 + n))  # q0 above 1e-4 of its default
 
     models = fusion.fused_models(channels, "proposed")
+    from ikf.estimation.study import drift_model
+
+    drift_of = lambda lg: drift_model(lg.sensor_log(channels[0].name), error_model)  # noqa: E731
+    drift = drift_of(log)
 
     def nll(th, lag):
         q0, q1, *scales = np.exp(np.clip(th, low, 30))
-        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate, models)[0]
+        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate, models, drift)[0]
 
     def nll_free(sub, lag):
         th = theta.copy()
         th[free] = sub
         return nll(th, lag)
 
+    def drive_nll(lag):  # the drive's lag: the dead reckoning changes, the readings do not
+        trial_log = fusion.with_drive_lag(original, lag) if lag else original
+        q0, q1, *scales = np.exp(np.clip(theta, low, 30))
+        return fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models,
+                         drift_of(trial_log))[0]
+
+    def sensor_nll(s, lag):
+        trial = lags.copy()
+        trial[s] = lag
+        return nll(theta, trial)
+
     default = nll(theta, lags)
     best = default
     for _ in range(rounds):
-        for lag in LAG_GRID_S:  # the drive's lag: the dead reckoning changes, the readings do not
-            trial_log = fusion.with_drive_lag(original, lag) if lag else original
-            q0, q1, *scales = np.exp(np.clip(theta, low, 30))
-            value = fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models)[0]
-            if value < best:
-                best, drive_lag, log = value, float(lag), trial_log
+        value, lag = _lag_search(drive_nll, best)
+        if lag is not None:
+            best, drive_lag = value, lag
+            log = fusion.with_drive_lag(original, lag) if lag else original
+            drift = drift_of(log)
         for s in range(n):
-            for lag in LAG_GRID_S:
-                trial = lags.copy()
-                trial[s] = lag
-                value = nll(theta, trial)
-                if value < best:
-                    best, lags = value, trial
+            value, lag = _lag_search(lambda x: sensor_nll(s, x), best)
+            if lag is not None:
+                best = value
+                lags = lags.copy()
+                lags[s] = lag
         if theta[free].size:
             found = optimize.minimize(lambda sub: nll_free(sub, lags), theta[free], method="Nelder-Mead",
                                       options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 150 * (2 + n)})
@@ -329,7 +430,47 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
                 theta = theta.copy()
                 theta[free] = found.x
     q0, q1, *scales = (float(v) for v in np.exp(np.clip(theta, low, 30)))  # as the objective saw them
-    final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models)
+    final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models, drift)
     names = [c.name for c in channels]
     return TunedFused(q0, q1, dict(zip(names, scales)), dict(zip(names, map(float, lags))), final, default,
                       readings, drive_lag)
+
+
+class Fitted(NamedTuple):
+    """A fused log and its channels with a fit applied: what every filter then runs on.
+
+    Attributes
+    ----------
+    log : FusedLog
+        The log, its velocity passed through the fitted drive lag.
+    channels : tuple of SensorChannel
+        Each sensor's table scaled by its fitted R scale, its lag the fitted one (or the
+        one given).
+    q_m2 : ndarray
+        The fitted ``q0 + q1 (v dt)^2`` per step on the lagged velocity, m^2.
+    """
+
+    log: object
+    channels: tuple
+    q_m2: np.ndarray
+
+
+def apply_fused_fit(log, channels, fit: TunedFused, lags_given=None, q1: float | None = None,
+                    drive_lag_s: float | None = None) -> Fitted:
+    """The process model ``ikf tune --sensor ...`` fitted, applied to a log and its sensors.
+
+    The same for every filter of a comparison: the drive lag, the sensors' lags, ``Q`` and
+    the R scale of each sensor's table (so the conventional filter's pooled R is scaled
+    alike). ``lags_given`` (lags on the command line), ``q1`` and ``drive_lag_s``, when
+    given, win over the fit's. ``Q`` is computed on the lagged velocity, as the tuner saw it.
+    """
+    from ikf.estimation import fusion
+
+    given = lags_given or {}
+    chans = tuple(c._replace(table=scaled_table(c.table, fit.r_scale.get(c.name, 1.0)),
+                             lag_s=float(given.get(c.name, fit.lag_s.get(c.name, c.lag_s))))
+                  for c in fusion.check_channels(channels))
+    lag = fit.drive_lag_s if drive_lag_s is None else drive_lag_s
+    lagged = fusion.with_drive_lag(log, lag) if lag else log
+    q = speed_q(lagged.v_odo_mps, lagged.time_s, fit.q0_m2, fit.q1 if q1 is None else q1)
+    return Fitted(lagged, chans, q)

@@ -191,8 +191,7 @@ def _intro(course) -> str:
             f"at the true position; Q = the speed-dependent default (median {result.q_m2:.3e} m^2 per step).")
 
 
-def _verdict(course) -> str:
-    result = course.result
+def _verdict(result) -> str:
     f = result.filters
     rmse = {name: f[name].interval("rmse_m").mean for name in f}
     alone = {name: value for name, value in rmse.items() if name.startswith("alone:")}
@@ -209,6 +208,31 @@ def _verdict(course) -> str:
             f"{'below' if rmse['proposed'] < rmse['oracle'] else 'above'} the oracle's "
             f"({'within' if rmse['proposed'] <= 1.1 * rmse['oracle'] else 'outside'} 10 % of it).")
     return text
+
+
+def _tuned_intro(course) -> str:
+    from ikf.core.noise import pooled_r
+
+    result, fit = course.result, course.tuned.tuned
+    rmse = {name: result.filters[name].interval("rmse_m").mean for name in ("proposed", "oracle")}
+    factors = ", ".join(f"{c.name} {result.best_constant_r_m2[c.name] / pooled_r(c.sensor, c.table):.2g}"
+                        for c in result.channels)
+    oracle = (f"{100 * rmse['oracle']:.2f} cm, "
+              + (f"{100 * (1 - rmse['oracle'] / rmse['proposed']):.1f} % below" if rmse["oracle"] < rmse["proposed"]
+                 else f"{100 * (rmse['oracle'] / rmse['proposed'] - 1):.1f} % above"))
+    lags = ", ".join(f"{name} {lag:.2f} s" for name, lag in fit.lag_s.items())
+    scales = ", ".join(f"{name} {scale:.2f}" for name, scale in fit.r_scale.items())
+    return ("What limits the filters of the first table is their process model: the drive's lag is not modelled and Q is the "
+            "untuned default, so the error is mostly the dead reckoning's mismatch, which no R can mend. The "
+            f"oracle, with each reading's true R, reaches {oracle} the fused proposed filter's "
+            f"{100 * rmse['proposed']:.2f} cm; the best constant R per sensor, searched on the truth, is "
+            f"{factors} times each sensor's pooled R: it makes up for the wrong Q by scaling R, tuning the Q/R "
+            "ratio on the very runs it is scored on. As a user runs it: `ikf tune --sensor ...` fits, from the "
+            "log alone (the innovation likelihood; here one fit over the runs, every lag starting at 0), a drive "
+            f"lag of {fit.drive_lag_s:.2f} s (simulated {course.lags.true_drive_lag_s:g} s, a first-order lag "
+            f"discretised otherwise), sensor lags {lags}, q0 {fit.q0_m2:.2e} m^2, q1 {fit.q1:.3g} and R scales "
+            f"{scales}; then every filter below, the best constant R per sensor too (still searched on the "
+            "truth), runs with that same process model.")
 
 
 def _contribution_text(course) -> str:
@@ -245,8 +269,9 @@ def _lag_text(course) -> str:
     others = max((fit.lag_s[name] for name in fit.lag_s if name not in lagging), default=0.0)
     return (f"Lags from the log alone. `ikf run --sensor ...` without --lag assumes no lag anywhere. On run 0 of the "
             f"course, with no truth, tune_fused (the fit of `ikf tune --sensor ...`, here of the lags only: the "
-            "drive's and each sensor's on a grid, Q and every R scale left at their defaults, to keep the report "
-            f"short) finds a drive lag of {fit.drive_lag_s:.2f} s (simulated {lags.true_drive_lag_s:g} s) and the "
+            "drive's and each sensor's on a grid refined between its points, Q and every R scale left at their "
+            f"defaults, to keep the report short) finds a drive lag of {fit.drive_lag_s:.2f} s (simulated "
+            f"{lags.true_drive_lag_s:g} s) and the "
             f"{found}; the other sensors' lags at most {others:.2f} s. The innovation likelihood -log L falls from "
             f"{fit.default_neg_log_likelihood:.0f} to {fit.neg_log_likelihood:.0f} over {fit.readings:,} readings. "
             f"Replayed from the default start, the fused proposed filter's RMSE on run 0 falls from "
@@ -276,7 +301,7 @@ def write(writer: PageWriter, content) -> None:
                  f"The multi-sensor course: error = estimate - truth, cm, mean over {course.runs} Monte Carlo runs "
                  "[95 % confidence interval], and the fused proposed filter's RMSE minus each filter's, paired over "
                  "the same runs (negative: the fused proposed filter is better).")
-    writer.paragraph(_verdict(course))
+    writer.paragraph(_verdict(result))
     rows = contribution_rows(result)
     writer.table(rows.headers, rows.rows,
                  "Which sensor is useful where: per span of the fused proposed filter's estimate (steps over all "
@@ -299,4 +324,12 @@ def write(writer: PageWriter, content) -> None:
                  f"({result.q_m2:.3e} m^2 per step); the total gain K and each sensor's share of it, P+ / R_s. "
                  "\"-\": the sensor does not observe there.")
     writer.paragraph(_lag_text(course))
+    if course.tuned is not None:
+        writer.paragraph(_tuned_intro(course))
+        rows = filter_rows(course.tuned)
+        writer.table(rows.headers, rows.rows,
+                     f"The multi-sensor course as a user runs it (`ikf simulate --sensor default --tune`): the "
+                     f"process model fitted on the same {course.runs} runs by `ikf tune` (no truth), every filter "
+                     "with it; columns as in the first table of this section.")
+        writer.paragraph(_verdict(course.tuned))
 

@@ -221,6 +221,9 @@ def register(subparsers) -> None:
     from ikf.cli import fusion
 
     fusion.add_options(p, fusion.SIMULATE_SENSOR_HELP)
+    p.add_argument("--tune", action="store_true",
+                   help="fit the process model (drive lag, Q, R scales; with --sensor each sensor's lag too) on the "
+                        "simulated runs first, as `ikf tune` does from a log (no truth), and run every filter with it")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar (shown on a terminal for a long study)")
     add_max_hours_option(p, "study")
@@ -316,7 +319,8 @@ def simulate_command(args) -> int:
     try:
         result = api.simulate(load_model(args.table), runs=args.seeds, seed=args.seed,
                               q_m2=args.q, r_m2=args.r, scenario=args.scenario, gate=args.gate,
-                              noise_scale=args.noise_scale, update=args.update, progress=progress)
+                              noise_scale=args.noise_scale, update=args.update, progress=progress,
+                              tune=args.tune)
     finally:
         bar.close()
     sensor, noise = result.config.rig.sensor, result.config.rig.table
