@@ -21,7 +21,7 @@ from scipy import optimize
 from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
 from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, FOLDBACK, GATED, NOT_OBSERVABLE,
-                             OFF_BRANCH, UPDATES, USED, process_noise)
+                             OFF_BRANCH, UPDATES, process_noise)
 from ikf.estimation.filtering import Acceptance, Drift, FilterResult, VoltageUpdate, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
 from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, ReadingRule, bin_r,
@@ -419,9 +419,10 @@ class StudyConfig(NamedTuple):
         (``<name>_no_gate``), so that its value is measured on the same runs.
     by_prediction : bool
         Decide whether the sensor observes from the predicted position (default).
-    update : {"distance", "voltage"}
+    update : {"distance", "voltage"}, optional
         The proposed filter's update (:data:`UPDATES`): the paper's, on the distance
-        inverted from the reading, or in the sensor's own units.
+        inverted from the reading, or in the sensor's own units (default:
+        :data:`DEFAULT_UPDATE` with the random walk, the distance form with a drift state).
     tune : bool
         Fit the process model first, as ``ikf tune`` does from a log (no truth): on the
         first :data:`TUNE_RUNS` runs, the drive's lag, ``q0``, ``q1`` and the R scale by the
@@ -445,7 +446,7 @@ class StudyConfig(NamedTuple):
     initial_std_m: float | None = 0.01
     gate: float = DEFAULT_GATE
     by_prediction: bool = True
-    update: str = DEFAULT_UPDATE
+    update: str | None = None
     tune: bool = False
     error_model: str = "random-walk"
 
@@ -663,6 +664,8 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
     runs, up to ``chunk_runs``). ``progress(done, total)``, if given, is called after each
     chunk of each pass over the runs.
     """
+    if config.update is None:  # the update in volts is the random walk's; a drift state has the distance form
+        config = config._replace(update=DEFAULT_UPDATE if config.error_model == "random-walk" else "distance")
     runs = int(config.runs)
     if runs < 1:
         raise ModelError(f"the study needs at least 1 run, got {runs}")

@@ -163,7 +163,6 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
     """
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.core.scenarios import PaperScenario, RobotScenario
-    from ikf.core.kalman import DEFAULT_UPDATE
     from ikf.estimation.study import StudyConfig, run_study
     from ikf.estimation.tuning import check_std_scale, scaled_table
     from ikf.models.rig import RigParams
@@ -176,8 +175,7 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
     table = scaled_table(m.table, noise_scale ** 2)
     config = StudyConfig(RigParams(m.sensor, table), scenario=scenarios[scenario](), runs=runs, seed=seed, q_m2=q_m2,
                          r_conventional_m2=r_m2, gate=DEFAULT_GATE if gate is None else gate,
-                         update=(DEFAULT_UPDATE if error_model == "random-walk" else "distance") if update is None
-                         else update, tune=tune, error_model=error_model)
+                         update=update, tune=tune, error_model=error_model)
     return run_study(config, progress=progress)
 
 
