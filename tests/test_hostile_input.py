@@ -375,7 +375,7 @@ def test_a_study_in_chunks_equals_one_batch_and_reports_progress(rig):
     est = estimate(batch, observations, BinnedR.from_table(rig.sensor, rig.table), whole.q_m2, 1.0 * config.scenario.start_m,
                    config.initial_std_m ** 2, gate=config.gate,
                    branch=branch_readings(batch.voltage_v, rig.sensor, rig.table),
-                   voltage=voltage_rule(rig.sensor, rig.table, config.update))  # the study's update
+                   voltage=voltage_rule(rig.sensor, rig.table, whole.config.update))  # the study's update
     direct = compute_metrics(est.x_hat_m, batch.x_ref_m, est.observations.bin, rig.table.n_bins, est.result.observed)
     for a, b in zip(whole.filters["proposed"].metrics, direct):
         np.testing.assert_array_equal(a, b)
