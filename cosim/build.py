@@ -41,8 +41,8 @@ FUSED_PARAMS = {"q_m2", "x0_m", "p0_m2"}
 
 #: Build-time parameters each kind accepts through ``**params``.
 BUILD_PARAMS = {
-    "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2"},
-    "estimator_py": {"q_m2", "r_m2", "x0_m", "p0_m2"},
+    "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2", "update"},
+    "estimator_py": {"q_m2", "r_m2", "x0_m", "p0_m2", "update"},
     "sensor": set(),
     "odometry": {"noise_std_mps", "bias_mps", "scale_error"},
     "rig": set(),
@@ -81,7 +81,9 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
     **params
         Build-time defaults: estimator ``q_m2`` (default: the odometry model's error
         growth on the paper's scenario), ``r_m2`` (default: the pooled R of the table),
-        ``x0_m`` (default: the scenario's start) and ``p0_m2`` (default (0.01 m)^2);
+        ``x0_m`` (default: the scenario's start), ``p0_m2`` (default (0.01 m)^2) and ``update``
+        (the start of its ``update`` parameter, :data:`ikf.core.kalman.UPDATES`; default
+        ``ikf run``'s, :data:`ikf.core.kalman.DEFAULT_UPDATE`);
         odometry ``noise_std_mps``, ``bias_mps``, ``scale_error``.
 
     Returns
@@ -164,6 +166,12 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
             config["q_m2"] = default_q(RigParams(sensor, table), scenario)
         if config["r_m2"] is None:
             config["r_m2"] = pooled_r(sensor, table)
+        from ikf.core.kalman import DEFAULT_UPDATE, UPDATES
+
+        config["update"] = params.get("update", DEFAULT_UPDATE)
+        if config["update"] not in UPDATES:
+            raise CosimError(f"the estimator FMU's update must be one of {', '.join(UPDATES)}, "
+                             f"got {config['update']!r}")
     elif kind in ("odometry", "odometry_c"):
         config["odometry"] = {k: float(params[k]) for k in BUILD_PARAMS["odometry"] if k in params}
     return config

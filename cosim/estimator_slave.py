@@ -50,11 +50,12 @@ from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 
 from ikf.cosim import fmu_support as fs
-from ikf.core.kalman import DEFAULT_GATE, DEFAULT_PATIENCE, USED, predicted_bin, screen, step, step_r
-from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe
+from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, UPDATES, USED, predict, predicted_bin,
+                             screen, sensor_update_voltage, step, step_r)
+from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe, reading_rule
 from ikf.core.errors import IkfError
 from ikf.core.noise_table import NoiseTable
-from ikf.core.sensor import SensorCurve
+from ikf.core.sensor import SensorCurve, branch_reading
 
 #: Values of the ``noise_mode`` parameter: constant R (the conventional filter), R of the
 #: bin the filter predicts (the proposed filter, as ``ikf simulate``), R of the reading's bin
@@ -63,6 +64,9 @@ CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING = 0, 1, 2
 #: Values of the ``accept`` parameter: a reading is used when it lies on the branch inside
 #: the table's span (the paper's rule), or when the predicted position does.
 BY_READING, BY_PREDICTION = 0, 1
+#: Values of the ``update`` parameter: the proposed filter's update in distance (the paper's)
+#: or in volts (:func:`ikf.core.kalman.sensor_update_voltage`), as ``ikf run --update``.
+UPDATE_DISTANCE, UPDATE_VOLTAGE = (UPDATES.index(u) for u in ("distance", "voltage"))
 
 #: The last reading each sensor model inverted: several estimators on one sensor (the
 #: conventional and the proposed filter side by side) then solve the inverse curve once.
@@ -116,6 +120,7 @@ class IkfEstimator(Fmi2Slave):
         self.err0 = 0.0
         self.gate = DEFAULT_GATE
         self.accept = BY_PREDICTION
+        self.update = UPDATES.index(config.get("update", DEFAULT_UPDATE))
         self.edges_v = [float(x) for x in table["edges_v"]]
         self.mean_v = [float(x) for x in table["mean_v"]]
         self.std_v = [float(x) for x in table["std_v"]]
@@ -151,6 +156,8 @@ class IkfEstimator(Fmi2Slave):
         reg(self, "Integer", "accept", causality=P, variability=T, getter=lambda: self.accept,
             setter=fs.attribute_setter(self, "accept", _PARAMETER_CACHES),
             description="0: use a reading that lies in the table's span (the paper's rule); 1: use the sensor when the predicted position lies in the span, fold-back resolved by the prediction")
+        reg(self, "Integer", "update", causality=P, variability=T, getter=lambda: self.update,
+            setter=fs.attribute_setter(self, "update", _PARAMETER_CACHES), description=fs.UPDATE_TEXT)
         reg(self, "Real", "x0", causality=P, variability=F, unit="m", getter=lambda: self.x0,
             setter=fs.attribute_setter(self, "x0", _PARAMETER_CACHES), description="start of dead reckoning (distance from the sensor)")
         reg(self, "Real", "P0", causality=P, variability=F, unit="m2", getter=lambda: self.P0,
@@ -189,6 +196,10 @@ class IkfEstimator(Fmi2Slave):
             if self.accept not in (BY_READING, BY_PREDICTION):
                 problems.append(f"parameter accept must be {BY_READING} (by the reading) or {BY_PREDICTION} "
                                 f"(by the prediction), got {self.accept!r}")
+            if self.update not in (UPDATE_DISTANCE, UPDATE_VOLTAGE):
+                problems.append(f"parameter update must be {UPDATE_DISTANCE} (distance: the paper's, on the inverted "
+                                f"reading) or {UPDATE_VOLTAGE} (voltage: in the sensor's own units, linearised at "
+                                f"the prediction), got {self.update!r}")
             if not (math.isfinite(self.gate) and self.gate >= 0):
                 problems.append(f"parameter gate must be finite and >= 0 (0 = off), got {self.gate!r}")
             for name, positive in (("Q", True), ("R_const", True), ("P0", True), ("x0", False), ("err0", False)):
@@ -219,7 +230,12 @@ class IkfEstimator(Fmi2Slave):
             self._model_key = (self._sensor_key, tuple(self.edges_v))
             model = ConstantR(self.R_const) if self.noise_mode == CONSTANT_R else binned
             rule = getattr(model, "prediction_rule", None)
-            self._config = (table, model, rule if rule is not None else (np.zeros(1), np.zeros(0)))
+            # The update in volts: the proposed filter's only (as ikf run), on the reading's own noise.
+            in_volts = None
+            if self.update == UPDATE_VOLTAGE and self.noise_mode == PER_BIN_R:
+                volts = reading_rule(self._sensor, table)
+                in_volts = (volts.distance_edges_m, volts.var_by_bin, self._sensor.branch_arrays())
+            self._config = (table, model, rule if rule is not None else (np.zeros(1), np.zeros(0)), in_volts)
         return self._config
 
     def problems(self) -> list[str]:
@@ -232,7 +248,7 @@ class IkfEstimator(Fmi2Slave):
             config = self._configuration()
             if isinstance(config, list):
                 return None
-            table, model, rule = config
+            table, model, rule, in_volts = config
             if self._started:
                 x_dr, err, p = self._x_dr, self._err, self._p
             else:  # initialisation mode: the start state from the current parameters
@@ -243,15 +259,21 @@ class IkfEstimator(Fmi2Slave):
             edges, r_by_bin = rule
             # A non-finite R (NaN: no usable reading; inf: a bin with unbounded noise) is a
             # missed observation, in step_r and step alike.
-            r = float(step_r(err, float(model.r_sequence(readings)[0]), x_dr, edges, r_by_bin))
+            r_seq = float(model.r_sequence(readings)[0])
             distance = float(readings.distance_m[0])
-            # The screening of filter_pass: by prediction and fold-back (accept 1), the gate.
             lo, hi = branch.span_m
-            status, added, run, z_last = screen(err, p, x_dr - distance, r, not math.isfinite(self.ir_voltage),
-                                                x_dr, x_dr - float(branch.near_distance_m[0]), accepting, lo, hi,
-                                                float(self.gate), self._run, DEFAULT_PATIENCE, self._z_last)
-            z = x_dr - distance if status == USED else math.nan
-            result = step(err, p + added, z, r, self.Q)
+            if in_volts is not None:
+                result, status, (run, z_last), r = self._voltage_cycle(in_volts, err, p, x_dr, distance, r_seq,
+                                                                       float(branch.near_distance_m[0]), accepting,
+                                                                       lo, hi)
+            else:
+                r = float(step_r(err, r_seq, x_dr, edges, r_by_bin))
+                # The screening of filter_pass: by prediction and fold-back (accept 1), the gate.
+                status, added, run, z_last = screen(err, p, x_dr - distance, r, not math.isfinite(self.ir_voltage),
+                                                    x_dr, x_dr - float(branch.near_distance_m[0]), accepting, lo, hi,
+                                                    float(self.gate), self._run, DEFAULT_PATIENCE, self._z_last)
+                z = x_dr - distance if status == USED else math.nan
+                result = step(err, p + added, z, r, self.Q)
             reading_bin = int(observations.bin[0])
             if not result[5]:  # missed: no R was used
                 active, r = -1, math.nan
@@ -261,6 +283,26 @@ class IkfEstimator(Fmi2Slave):
                 active = reading_bin
             self._cycle = (x_dr, active, reading_bin, distance, r, result, (run, z_last), status)
         return self._cycle
+
+    def _voltage_cycle(self, in_volts, err, p, x_dr, distance, r_seq, near, accepting, lo, hi):
+        """The cycle of the update in volts: :func:`ikf.core.kalman.sensor_update_voltage` on the curve
+        linearised at the prediction, then :func:`ikf.core.kalman.predict`, as
+        :func:`ikf.estimation.filtering.fusion_pass` runs it (without acceptance: no span, nothing dropped).
+
+        Returns ``(result, status, (run, z_last), r)`` with ``result`` shaped as :func:`ikf.core.kalman.step`'s.
+        """
+        edges, var, arrays = in_volts
+        v = float(self.ir_voltage)
+        h, slope = branch_reading(x_dr - err, arrays.form, *arrays.params, arrays.u, arrays.v, arrays.d, arrays.sign,
+                                  arrays.l_min, arrays.l_max)
+        nan = math.nan
+        (err_post, p_post, gain, innovation, s, r_lin, status, _, run, z_last) = sensor_update_voltage(
+            err, p, x_dr - distance, r_seq, accepting and not math.isfinite(v), x_dr,
+            x_dr - near if accepting else nan, lo if accepting else nan, hi if accepting else nan,
+            float(self.gate), self._run, DEFAULT_PATIENCE, self._z_last, edges, var, v, h, slope)
+        err_next, p_next = predict(err_post, p_post, self.Q)
+        observed = gain > 0.0  # as the pass counts a used reading (P > 0)
+        return (err_post, p_post, gain, innovation, s, observed, err_next, p_next), status, (run, z_last), r_lin
 
     def _output(self, name):
         try:

@@ -424,6 +424,10 @@ def element_setter(slave: Fmi2Slave, values: list, i: int, forget: tuple):
 #: filter), each sensor's R of the voltage bin its predicted position falls in (the
 #: proposed filter), each sensor's continuous noise fit at its predicted position.
 FUSED_CONSTANT_R, FUSED_PER_BIN_R, FUSED_CONTINUOUS_R = 0, 1, 2
+#: The one-sensor estimators' ``update`` parameter (:data:`ikf.core.kalman.UPDATES`, in order).
+UPDATE_TEXT = ("update of the proposed filter (noise_mode 1), as ikf run --update: 0 distance (the paper's, on the "
+               "inverted reading, R in m^2); 1 voltage (in the sensor's own units, linearised at the prediction, "
+               "R = sigma_V^2 of the predicted bin); noise modes 0 and 2 always update in distance")
 FUSED_NOISE_MODE_TEXT = ("measurement noise: 0 each sensor's pooled R (conventional); 1 each sensor's R of the bin "
                          "its predicted position falls in (proposed); 2 each sensor's continuous noise fit at its "
                          "predicted position (proposed, continuous R rule)")

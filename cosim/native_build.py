@@ -38,8 +38,8 @@ from typing import NamedTuple
 from xml.sax.saxutils import quoteattr
 
 from ikf.core.errors import CosimError
-from ikf.core.kalman import DEFAULT_GATE
-from ikf.cosim.fmu_support import UNITS
+from ikf.core.kalman import DEFAULT_GATE, DEFAULT_UPDATE, UPDATES
+from ikf.cosim.fmu_support import UNITS, UPDATE_TEXT
 
 HERE = Path(__file__).resolve().parent
 MODEL_IDENTIFIER = "IkfEstimator"
@@ -100,6 +100,8 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
                ("accept", "parameter", "tunable", None, 1,
                 "0: use a reading that lies in the table's span (the paper's rule); 1: use the sensor when the "
                 "predicted position lies in the span, fold-back resolved by the prediction"),
+               ("update", "parameter", "tunable", None, UPDATES.index(config.get("update", DEFAULT_UPDATE)),
+                UPDATE_TEXT),
                ("bin", "output", "discrete", None, None, "active voltage bin (whose R was used), -1 if missed"),
                ("reading_bin", "output", "discrete", None, None, "voltage bin of the reading, -1 if missed"),
                ("status", "output", "discrete", None, None,
@@ -136,7 +138,7 @@ def model_header(n_bins: int, config: dict, guid: str, functions: dict, sensor) 
             seen.add(c)
             lines.append(f"#define IKF_VR_{c} {v.vr}")
     lines.append(f"#define IKF_VR_TIME {len(var)}")
-    lines += ["#define IKF_INT_NOISE_MODE 0", "#define IKF_INT_ACCEPT 1",
+    lines += ["#define IKF_INT_NOISE_MODE 0", "#define IKF_INT_ACCEPT 1", "#define IKF_INT_UPDATE 2",
               "#define IKF_REAL_START {" + ", ".join(repr(float(v.start)) for v in inputs) + "}",
               "#define IKF_INT_START {" + ", ".join(str(int(v.start)) for v in ints if v.causality != "output") + "}"]
     v_lo, v_hi = sensor.voltage_span_v

@@ -56,7 +56,7 @@ import numpy as np
 from ikf.core import kalman
 from ikf.core.errors import ModelError
 from ikf.core.noise import BinnedR, ConstantR, ContinuousR, far_continuation, mean_distance_variance
-from ikf.core.sensor import SensorCurve, _hermite
+from ikf.core.sensor import SensorCurve, _hermite, branch_reading
 
 #: Largest finite double: ``|x| <= DBL_MAX`` is ``isfinite(x)`` (false for NaN and inf).
 _DBL_MAX = float(np.finfo(float).max)
@@ -64,6 +64,8 @@ _DBL_MAX = float(np.finfo(float).max)
 NEWTON_ITERATIONS = 60
 #: Noise modes of the estimator (as :mod:`ikf.cosim.estimator_slave`).
 CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING = 0, 1, 2
+#: Values of the estimator's ``update`` (:data:`ikf.core.kalman.UPDATES`, in order).
+UPDATE_DISTANCE, UPDATE_VOLTAGE = (kalman.UPDATES.index(u) for u in ("distance", "voltage"))
 
 
 def finite(x):
@@ -80,7 +82,8 @@ class _Path:
     comparisons, as :func:`ikf.core.kalman.predicted_bin` makes, costs ``n`` nodes, not ``n^2``).
     """
 
-    def __init__(self, prefix, conditions=None):
+    def __init__(self, prefix, conditions=None, keep_quotients=False):
+        self.keep_quotients = keep_quotients
         self.prefix = list(prefix)
         self.decisions: list[tuple[ca.SX, bool]] = []
         self._known: dict[str, bool] = {}
@@ -95,6 +98,10 @@ class _Path:
         self.decisions.append((condition, taken))
         self._known[key] = taken
         return taken
+
+    def quotient(self, sx: ca.SX) -> ca.SX:
+        """A quotient of the traced code, kept from CasADi's inexact simplifications if asked (:func:`_keep`)."""
+        return _keep(sx) if self.keep_quotients else sx
 
     def condition(self) -> ca.SX:
         cond, taken_so_far = ca.SX(1), ()
@@ -130,8 +137,8 @@ class Traced:
     def __rsub__(self, o): return self._wrap(_sx(o) - self.sx)
     def __mul__(self, o): return self._wrap(self.sx * _sx(o))
     def __rmul__(self, o): return self._wrap(_sx(o) * self.sx)
-    def __truediv__(self, o): return self._wrap(self.sx / _sx(o))
-    def __rtruediv__(self, o): return self._wrap(_sx(o) / self.sx)
+    def __truediv__(self, o): return self._wrap(self.path.quotient(self.sx / _sx(o)))
+    def __rtruediv__(self, o): return self._wrap(self.path.quotient(_sx(o) / self.sx))
     def __neg__(self): return self._wrap(-self.sx)
     def __abs__(self): return self._wrap(ca.fabs(self.sx))
     def __lt__(self, o): return self._wrap(self.sx < _sx(o))
@@ -212,7 +219,7 @@ def _unwrap(arg):
     return arg
 
 
-def trace(fn, *args, apart=()):
+def trace(fn, *args, apart=(), keep_quotients=False):
     """The outputs of the plain Python function ``fn`` as CasADi expressions of ``args``.
 
     Parameters
@@ -227,6 +234,10 @@ def trace(fn, *args, apart=()):
     apart : sequence of callable
         Functions of ``fn``'s module that it calls, to trace on their own (see
         :func:`_traced_apart`).
+    keep_quotients : bool
+        Put every quotient behind :func:`_keep`, so that CasADi's simplifications that are not
+        exact in floating point (``a * (1 / u) -> a / u``) cannot change it (the curve's
+        ``1 / L`` of :func:`ikf.core.sensor.branch_reading`).
 
     Returns
     -------
@@ -236,7 +247,7 @@ def trace(fn, *args, apart=()):
     fn = _rebound(fn, apart)
     stack, combined, conditions = [[]], None, {}
     while stack:
-        path = _Path(stack.pop(), conditions)
+        path = _Path(stack.pop(), conditions, keep_quotients)
         wrapped = [_wrap_arg(a, path) for a in args]
         out = fn(*wrapped)
         out = list(out) if isinstance(out, tuple) else [out]
@@ -455,25 +466,30 @@ def _configure_expressions(curve: _Curve, n_bins: int):
     rising = bool(sensor.rising)
     rule_edges = edges_m if rising else edges_m[::-1]
     rule_r = r_bins if rising else r_bins[::-1]
+    # The reading's own noise per bin in distance order (ikf.core.noise.reading_rule, per bin).
+    var_v = [std[i] * std[i] for i in range(n_bins)]
+    rule_var = var_v if rising else var_v[::-1]
     lo, hi = edges_m[0], edges_m[0]
     for x in edges_m[1:]:
         lo, hi = ca.fmin(lo, x), ca.fmax(hi, x)
     return ([edges, mean, std], [ca.vertcat(*edges_m), ca.vertcat(*mean_m), ca.vertcat(*r_bins),
-                                 ca.vertcat(*rule_edges), ca.vertcat(*rule_r), lo, hi],
-            ["edges_v", "mean_v", "std_v"], ["edges_m", "mean_m", "r_bins", "rule_edges", "rule_r", "lo", "hi"])
+                                 ca.vertcat(*rule_edges), ca.vertcat(*rule_r), lo, hi, ca.vertcat(*rule_var)],
+            ["edges_v", "mean_v", "std_v"], ["edges_m", "mean_m", "r_bins", "rule_edges", "rule_r", "lo", "hi",
+                                             "rule_var"])
 
 
 #: Inputs and outputs of the generated ``update`` (one sensor's part of a cycle).
 UPDATE_IN = ("err", "p", "x_dr", "V", "plain_distance", "plain_bin", "branch_distance", "branch_bin",
              "near_distance", "noise_mode", "accept", "r_const", "gate", "run", "r_bins", "rule_edges", "rule_r",
-             "lo", "hi", "z_last")
+             "lo", "hi", "z_last", "update", "rule_var")
 UPDATE_OUT = ("status", "p_added", "run_next", "r", "err_post", "p_post", "gain", "innovation",
               "innovation_variance", "observed", "bin", "ir_distance", "z_last_next")
 
 
-def _update_expressions(n_bins: int, patience: int):
-    sym = {name: ca.SX.sym(name, n_bins + (name == "rule_edges") if name in ("r_bins", "rule_edges", "rule_r")
-                           else 1) for name in UPDATE_IN}
+def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve):
+    sym = {name: ca.SX.sym(name, n_bins + (name == "rule_edges") if name in ("r_bins", "rule_edges", "rule_r",
+                                                                              "rule_var") else 1)
+           for name in UPDATE_IN}
     err, p, x_dr, voltage = sym["err"], sym["p"], sym["x_dr"], sym["V"]
     mode, accepting = sym["noise_mode"], sym["accept"] == 1
     rule_edges = np.array([sym["rule_edges"][i] for i in range(n_bins + 1)], dtype=object)
@@ -499,7 +515,43 @@ def _update_expressions(n_bins: int, patience: int):
     active = ca.if_else(observed, active, -1)
     r_used = ca.if_else(observed, r, np.nan)
     outs = [status, added, run, r_used, err_post, p_post, gain, innovation, s, observed, active, distance, z_last]
+    # The update in volts (update 1, the proposed filter's noise mode only, as ikf run's --update):
+    # kalman.sensor_update_voltage on the curve linearised at the prediction (sensor.branch_reading).
+    in_volts = _voltage_update(sym, n_bins, patience, sensor, distance, accepting)
+    by_volts = ca.logic_and(sym["update"] == UPDATE_VOLTAGE, mode == PER_BIN_R)
+    v_observed = in_volts["gain"] > 0.0  # as the pass counts a used reading (P > 0)
+    v_active = ca.if_else(v_observed, n_bins - 1 - predicted, -1)
+    volts = {0: in_volts["status"], 1: in_volts["p_added"], 2: in_volts["run_next"],
+             3: ca.if_else(v_observed, in_volts["r_used"], np.nan), 4: in_volts["err_post"], 5: in_volts["p_post"],
+             6: in_volts["gain"], 7: in_volts["innovation"], 8: in_volts["innovation_variance"], 9: v_observed,
+             10: v_active, 12: in_volts["z_last_next"]}
+    outs = [ca.if_else(by_volts, volts[i], o) if i in volts else o for i, o in enumerate(outs)]
     return [sym[n] for n in UPDATE_IN], outs, list(UPDATE_IN), list(UPDATE_OUT)
+
+
+def _voltage_update(sym: dict, n_bins: int, patience: int, sensor: SensorCurve, distance, accepting) -> dict:
+    """:func:`ikf.core.kalman.sensor_update_voltage` of one reading, the curve linearised at the
+    prediction by :func:`ikf.core.sensor.branch_reading` (its arrays constants of the code), as
+    :func:`ikf.estimation.filtering.fusion_pass` runs it for ``ikf run --update voltage``."""
+    err, x_dr, voltage = sym["err"], sym["x_dr"], sym["V"]
+    arrays = sensor.branch_arrays()
+    h, slope = trace(branch_reading, x_dr - err, arrays.form, *(float(a) for a in arrays.params), arrays.u,
+                     arrays.v, arrays.d, arrays.sign, arrays.l_min, arrays.l_max, keep_quotients=True)
+    rule_edges = np.array([sym["rule_edges"][i] for i in range(n_bins + 1)], dtype=object)
+    rule_var = np.array([sym["rule_var"][i] for i in range(n_bins)], dtype=object)
+    reading_bin = ca.if_else(accepting, sym["branch_bin"], sym["plain_bin"])
+    used = finite(distance)
+    # BinnedR.r_sequence: the reading's bin's R, which only marks the missed readings here.
+    r_seq = ca.if_else(used, _pick([sym["r_bins"][i] for i in range(n_bins)], ca.fmax(reading_bin, 0)), np.nan)
+    # What the pass gives a sensor without acceptance (Channel.acceptance None): no span, nothing dropped.
+    dropped = ca.if_else(accepting, ca.logic_not(finite(voltage)), 0)
+    z_near = ca.if_else(accepting, x_dr - sym["near_distance"], np.nan)
+    lo, hi = (ca.if_else(accepting, sym[k], np.nan) for k in ("lo", "hi"))
+    outs = trace(kalman.sensor_update_voltage, err, sym["p"], x_dr - distance, r_seq, dropped, x_dr, z_near, lo, hi,
+                 sym["gate"], sym["run"], int(patience), sym["z_last"], rule_edges, rule_var, voltage, h, slope,
+                 apart=(kalman.step_r,))
+    return dict(zip(("err_post", "p_post", "gain", "innovation", "innovation_variance", "r_used", "status",
+                     "p_added", "run_next", "z_last_next"), outs))
 
 
 def _predict_expressions():
@@ -512,7 +564,7 @@ def estimator_functions(sensor: SensorCurve, n_bins: int, prefix: str = "ikf",
     """The CasADi functions of the native estimator (see the module docstring), by role."""
     curve = _Curve(sensor, prefix)
     built = {"observe": _observe_expressions(curve, n_bins), "configure": _configure_expressions(curve, n_bins),
-             "update": _update_expressions(n_bins, patience), "predict": _predict_expressions()}
+             "update": _update_expressions(n_bins, patience, sensor), "predict": _predict_expressions()}
     return {role: ca.Function(f"{prefix}_{role}", ins, outs, names_in, names_out)
             for role, (ins, outs, names_in, names_out) in built.items()}
 

@@ -6,7 +6,7 @@
  * checks and the calling sequence of a filter cycle; the FMI interface, the log and the
  * FMU-state copies are the shell the estimators share (estimator_shell.h/.inc). The
  * arithmetic of a filter cycle (the reading's inverse through the sensor curve, its bins,
- * R, the screening, the update and the prediction) is ikf_generated.c, which CasADi
+ * R, the screening, the update (in distance or, with update 1, in volts) and the prediction) is ikf_generated.c, which CasADi
  * generated from ikf.core.kalman and the sensor model (ikf.estimation.codegen);
  * ikf_model.h (written by ikf.cosim.native_build) holds the value references, the start
  * values and the build's constants.
@@ -37,7 +37,7 @@ struct State {
 
 typedef struct {
     double edges_m[IKF_N_BINS + 1], mean_m[IKF_N_BINS], r_bins[IKF_N_BINS];
-    double rule_edges[IKF_N_BINS + 1], rule_r[IKF_N_BINS], lo, hi;
+    double rule_edges[IKF_N_BINS + 1], rule_r[IKF_N_BINS], lo, hi, rule_var[IKF_N_BINS];
 } Config;
 
 struct Instance {
@@ -61,6 +61,9 @@ static int check_parameters(Instance *inst, int quiet) {
     if (s->integer[IKF_INT_ACCEPT] != 0 && s->integer[IKF_INT_ACCEPT] != 1)
         PROBLEM("parameter accept must be 0 (by the reading) or 1 (by the prediction), got %d",
                 s->integer[IKF_INT_ACCEPT]);
+    if (s->integer[IKF_INT_UPDATE] != 0 && s->integer[IKF_INT_UPDATE] != 1)
+        PROBLEM("parameter update must be 0 (distance: the paper's, on the inverted reading) or 1 (voltage: in "
+                "the sensor's own units, linearised at the prediction), got %d", s->integer[IKF_INT_UPDATE]);
     if (!(isfinite(r[IKF_VR_GATE]) && r[IKF_VR_GATE] >= 0))
         PROBLEM("parameter gate must be finite and >= 0 (0 = off), got %s", num(inst, r[IKF_VR_GATE]));
     if (!(isfinite(r[IKF_VR_Q]) && r[IKF_VR_Q] > 0))
@@ -97,6 +100,7 @@ static int check_parameters(Instance *inst, int quiet) {
             inst->arg[0] = edges; inst->arg[1] = mean; inst->arg[2] = std;
             inst->res[0] = c->edges_m; inst->res[1] = c->mean_m; inst->res[2] = c->r_bins;
             inst->res[3] = c->rule_edges; inst->res[4] = c->rule_r; inst->res[5] = &c->lo; inst->res[6] = &c->hi;
+            inst->res[7] = c->rule_var;
             if (ikf_configure(inst->arg, inst->res, inst->iw, inst->w, 0)) PROBLEM("the generated configure failed");
             for (k = 0; k <= IKF_N_BINS; k++)
                 if (!isfinite(c->edges_m[k]))
@@ -123,7 +127,7 @@ static int check_parameters(Instance *inst, int quiet) {
 
 static void cycle(Instance *inst) {
     State *s = &inst->state;
-    double obs[N_OBSERVE_OUT], err, p, x_dr, mode, accept;
+    double obs[N_OBSERVE_OUT], err, p, x_dr, mode, accept, update;
     int i;
     if (inst->cycle_valid) return;
     inst->cycle_valid = 1;
@@ -142,15 +146,17 @@ static void cycle(Instance *inst) {
     inst->plain_bin = obs[O_PLAIN_BIN];
     mode = s->integer[IKF_INT_NOISE_MODE];
     accept = s->integer[IKF_INT_ACCEPT];
+    update = s->integer[IKF_INT_UPDATE];
     {
-        const double *a[20];
+        const double *a[22];
         a[0] = &err; a[1] = &p; a[2] = &x_dr; a[3] = &s->real[IKF_VR_IR_VOLTAGE];
         a[4] = obs + O_PLAIN_DISTANCE; a[5] = obs + O_PLAIN_BIN; a[6] = obs + O_BRANCH_DISTANCE;
         a[7] = obs + O_BRANCH_BIN; a[8] = obs + O_NEAR; a[9] = &mode; a[10] = &accept;
         a[11] = &s->real[IKF_VR_R_CONST]; a[12] = &s->real[IKF_VR_GATE]; a[13] = &s->run;
         a[14] = inst->config.r_bins; a[15] = inst->config.rule_edges; a[16] = inst->config.rule_r;
         a[17] = &inst->config.lo; a[18] = &inst->config.hi; a[19] = &s->z_last;
-        for (i = 0; i < 20; i++) inst->arg[i] = a[i];
+        a[20] = &update; a[21] = inst->config.rule_var;
+        for (i = 0; i < 22; i++) inst->arg[i] = a[i];
         for (i = 0; i < N_UPDATE_OUT; i++) inst->res[i] = inst->out + i;
         (void)ikf_update(inst->arg, inst->res, inst->iw, inst->w, 0);
     }

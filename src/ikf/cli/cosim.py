@@ -10,6 +10,7 @@ from ikf.cli.fusion import lag_spec, sensor_spec
 from ikf.cli.study import (add_max_hours_option, add_model_option, finite_float, fmu_seed_int, load_model,
                             notice, positive_float)
 from ikf.core.errors import InputValueError
+from ikf.core.kalman import DEFAULT_UPDATE, UPDATES
 from ikf.text import cm, table
 
 FMU_KINDS = ("estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c", "sensor_c", "odometry_c")
@@ -37,6 +38,9 @@ def register(subparsers) -> None:
                         "`ikf calibrate`), its input named NAME_voltage; replaces --table")
     b.add_argument("--lag", action="append", type=lag_spec, default=[], metavar="NAME=S",
                    help="the sensor NAME reads the position S seconds ago (the FMU's NAME.lag; default 0)")
+    b.add_argument("--update", choices=UPDATES, default=DEFAULT_UPDATE,
+                   help="estimator or estimator_py with one sensor: the start of its update parameter, the "
+                        f"proposed filter's update (as ikf run --update; default {DEFAULT_UPDATE})")
     b.add_argument("-o", "--output", metavar="FILE.fmu", help="where to write it (default KIND.fmu)")
     b.set_defaults(handler=fmu_build_command)
     # Bound now: `p` is the cosim parser by the time a handler runs.
@@ -89,7 +93,8 @@ def fmu_build_command(args) -> int:
             print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator, sensor_c and odometry_c are "
                   f"built for FMI 3.0; {args.kind} is FMI 2.0 only", file=sys.stderr)
             return 2
-        path = api.build_fmu(args.kind, output, model, fmi=args.fmi)
+        one = {"update": args.update} if args.kind in ("estimator", "estimator_py") else {}
+        path = api.build_fmu(args.kind, output, model, fmi=args.fmi, **one)
     identity = fmu_identity(path)
     problems = validate_fmu(str(path))
     print(f"wrote {path}: {identity['model_name']} (FMI {identity['fmi_version']} co-simulation, "
