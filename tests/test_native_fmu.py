@@ -16,11 +16,12 @@ from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
 from ikf.core import kalman
-from ikf.core.kalman import DEFAULT_GATE
-from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe, pooled_r
+from ikf.core.kalman import DEFAULT_GATE, DEFAULT_UPDATE, UPDATES
+from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe, pooled_r, reading_rule
+from ikf.core.sensor import branch_reading
 from ikf.core.noise_table import NoiseTable
 from ikf.cosim.build import build_fmu
-from ikf.estimation.study import default_q, estimate
+from ikf.estimation.study import default_q, estimate, replay, voltage_rule
 from ikf.models.defaults import default_noise_table, default_sensor
 from ikf.models.log import Log
 from ikf.models.rig import RigParams, simulate_batch
@@ -67,25 +68,29 @@ def run_native(path, log, **parameters):
     return out
 
 
-def in_process(log, scenario, mode, accept, gate):
-    """``estimate`` (what ``ikf run`` computes) with the FMU's parameters."""
+def in_process(log, scenario, mode, accept, gate, update="distance"):
+    """``estimate`` (what ``ikf run`` computes) with the FMU's parameters (``update``: the proposed
+    filter's, noise mode 1, as ``ikf run --update``; the other modes update in distance)."""
     sensor, table = default_sensor(), default_noise_table()
     q = default_q(RigParams(sensor, table), PaperScenario())
     model = {0: ConstantR(pooled_r(sensor, table)), 1: BinnedR.from_table(sensor, table),
              2: BinnedR.from_table(sensor, table, by="reading")}[mode]
     observations = observe(log.voltage_v, sensor, table)
     branch = branch_readings(log.voltage_v, sensor, table) if accept else None
-    return estimate(log, observations, model, q, scenario.start_m, 0.01 ** 2, gate=gate, branch=branch), \
-        observations, model, table.n_bins
+    in_volts = voltage_rule(sensor, table, update) if mode == 1 else None
+    return estimate(log, observations, model, q, scenario.start_m, 0.01 ** 2, gate=gate, branch=branch,
+                    voltage=in_volts), observations, model, table.n_bins
 
 
 @pytest.mark.parametrize("fmi", [2, 3])
+@pytest.mark.parametrize("update", UPDATES)
 @pytest.mark.parametrize("mode, accept, gate", [(0, 1, DEFAULT_GATE), (1, 1, DEFAULT_GATE), (2, 1, DEFAULT_GATE),
-                                                (0, 0, 0.0), (1, 0, 0.0), (2, 0, DEFAULT_GATE)])
-def test_the_native_estimator_is_bit_identical_to_the_in_process_filter(fmus, log, fmi, mode, accept, gate):
+                                                (0, 0, 0.0), (1, 0, 0.0), (1, 0, DEFAULT_GATE), (2, 0, DEFAULT_GATE)])
+def test_the_native_estimator_is_bit_identical_to_the_in_process_filter(fmus, log, fmi, mode, accept, gate, update):
     log, scenario = log
-    oracle, observations, model, n_bins = in_process(log, scenario, mode, accept, gate)
-    out = run_native(fmus[VERSIONS[fmi]], log, noise_mode=mode, accept=accept, gate=gate, x0=scenario.start_m)
+    oracle, observations, model, n_bins = in_process(log, scenario, mode, accept, gate, update)
+    out = run_native(fmus[VERSIONS[fmi]], log, noise_mode=mode, accept=accept, gate=gate, x0=scenario.start_m,
+                     update=UPDATES.index(update))
     result = oracle.result
     same = np.testing.assert_array_equal  # NaN where NaN, every other value to the bit
     same(out["x_dr"], oracle.x_dr_m)
@@ -94,7 +99,14 @@ def test_the_native_estimator_is_bit_identical_to_the_in_process_filter(fmus, lo
     same(out["P"], result.p_post)
     same(out["K"], result.gain)
     same(out["observed"].astype(bool), result.observed)
-    same(out["innovation"], result.innovation)
+    if update == "voltage" and mode == 1:
+        # The update's own innovation nu / H (m); the pass's result derives it as (prior + nu / H) - prior,
+        # which rounds (by a few 1e-18 m here): to the last bits of the prior, NaN where NaN.
+        np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=1e-15)
+        assert (out["K"] != 0).any() and not np.array_equal(out["P"], in_process(
+            log, scenario, mode, accept, gate)[0].result.p_post)  # the volts' update is not the distance one
+    else:
+        same(out["innovation"], result.innovation)
     same(out["R"], np.where(result.observed, result.r, np.nan))
     same(out["reading_bin"], observations.bin)
     if result.status is not None:
@@ -110,6 +122,28 @@ def test_the_native_estimator_is_bit_identical_to_the_in_process_filter(fmus, lo
                          for x, e in zip(oracle.x_dr_m, result.err_prior)])
     same(out["bin"], np.where(result.observed, bins, -1))
     assert result.observed.any() and not result.observed.all()
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_the_native_estimator_with_its_defaults_is_ikf_run_with_its_defaults(fmus, log, fmi):
+    """Built with defaults and run with its start values (noise mode 1, the update ``ikf run``
+    defaults to, accept by prediction, the gate), the FMU is ``replay``'s proposed filter (what
+    ``ikf run`` prints) given the same Q, start and prior; noise modes 0 and 2 are its
+    conventional filter and the paper's literal rule."""
+    log, scenario = log
+    path = fmus[VERSIONS[fmi]]
+    starts = {v.name: v.start for v in read_model_description(str(path)).modelVariables}
+    assert int(starts["update"]) == UPDATES.index(DEFAULT_UPDATE) and int(starts["noise_mode"]) == 1
+    q, p0 = float(starts["Q"]), float(starts["P0"])
+    run = replay(log, default_sensor(), default_noise_table(), q_m2=q, x0_m=scenario.start_m, p0_m2=p0)
+    assert run.update == DEFAULT_UPDATE
+    for mode, name in ((None, "proposed"), (0, "conventional"), (2, "proposed_by_reading")):
+        out = run_native(path, log, **({} if mode is None else {"noise_mode": mode}))
+        estimate_ = run.estimates[name]
+        np.testing.assert_array_equal(out["x_dr"], estimate_.x_dr_m)
+        np.testing.assert_array_equal(out["x_hat"], estimate_.x_hat_m)
+        np.testing.assert_array_equal(out["P"], estimate_.result.p_post)
+        np.testing.assert_array_equal(out["status"], estimate_.result.status)
 
 
 @pytest.mark.parametrize("fmi", [2, 3])
@@ -240,6 +274,8 @@ def test_reset_restores_the_start_and_two_instances_are_independent(fmus, log, f
     ("edges_v[3]", 0.5, r"parameter edges_v\[3\] = 0.5 V must be above edges_v\[2\]"),
     ("noise_mode", 7, r"parameter noise_mode must be 0 .* got 7"),
     ("accept", 3, r"parameter accept must be 0 .* got 3"),
+    ("update", 2, r"parameter update must be 0 \(distance.* or 1 \(voltage.* got 2"),
+    ("update", -1, r"parameter update must be 0 .* got -1"),
     ("gate", -2.0, r"parameter gate must be finite and >= 0"),
     ("std_v[4]", 0.0, r"parameter std_v\[4\] must be finite and > 0 V"),
     ("mean_v[2]", 3.5, r"parameter mean_v\[2\] = 3.5 V lies off the sensor curve's valid branch"),
@@ -343,8 +379,8 @@ def test_the_generated_inverse_and_bins_equal_the_sensor_model_to_the_bit(genera
     for column, expected in enumerate((plain.distance_m, plain.bin, branch.observations.distance_m,
                                        branch.observations.bin, branch.near_distance_m)):
         np.testing.assert_array_equal(got[:, column], expected)
-    edges_m, mean_m, r_bins, rule_edges, rule_r, lo, hi = functions["configure"](table.edges_v, table.mean_v,
-                                                                                   table.std_v)
+    edges_m, mean_m, r_bins, rule_edges, rule_r, lo, hi, rule_var = functions["configure"](
+        table.edges_v, table.mean_v, table.std_v)
     model = BinnedR.from_table(sensor, table)
     np.testing.assert_array_equal(edges_m, sensor.distance(table.edges_v))
     np.testing.assert_array_equal(mean_m, sensor.distance(table.mean_v))
@@ -352,6 +388,9 @@ def test_the_generated_inverse_and_bins_equal_the_sensor_model_to_the_bit(genera
     np.testing.assert_array_equal(rule_edges, model.prediction_rule[0])
     np.testing.assert_array_equal(rule_r, model.prediction_rule[1])
     assert (lo, hi) == branch.span_m
+    in_volts = reading_rule(sensor, table)  # the update in volts: the reading's own noise per bin
+    np.testing.assert_array_equal(rule_edges, in_volts.distance_edges_m)
+    np.testing.assert_array_equal(np.atleast_1d(rule_var), in_volts.var_by_bin)
 
 
 def test_the_generated_update_is_screen_and_step_of_the_kalman_module(generated, rng):
@@ -361,7 +400,8 @@ def test_the_generated_update_is_screen_and_step_of_the_kalman_module(generated,
     edges = model.prediction_rule[0]
     lo, hi = float(edges.min()), float(edges.max())
     n_bins = table.n_bins
-    seen = set()
+    seen, seen_volts = set(), set()
+    arrays = sensor.branch_arrays()
     for _ in range(3000):
         err, p = rng.normal(0, 0.05), 10 ** rng.uniform(-6, -2)
         x_dr = rng.uniform(0.1, 1.6)
@@ -377,8 +417,27 @@ def test_the_generated_update_is_screen_and_step_of_the_kalman_module(generated,
                              rng.uniform(-0.5, 0.5)])
         r_bins = np.where(rng.random(n_bins) < 0.05, np.inf, model.r_bins)
         rule_r = r_bins if sensor.rising else r_bins[::-1]
+        update = int(rng.integers(0, 2))
+        rule_var = reading_rule(sensor, table).var_by_bin * 10 ** rng.uniform(-1, 1)
         got = functions["update"](err, p, x_dr, voltage, plain_d, plain_bin, branch_d, branch_bin, near, mode,
-                                  accept, r_const, gate, run, r_bins, edges, rule_r, lo, hi, z_last)
+                                  accept, r_const, gate, run, r_bins, edges, rule_r, lo, hi, z_last, update, rule_var)
+        if update == 1 and mode == 1:  # the update in volts, as the pass runs it (no acceptance: no span)
+            distance, reading_bin = (branch_d, branch_bin) if accept else (plain_d, plain_bin)
+            r = r_bins[max(int(reading_bin), 0)] if np.isfinite(distance) else np.nan
+            h, slope = branch_reading(x_dr - err, arrays.form, *arrays.params, arrays.u, arrays.v, arrays.d,
+                                      arrays.sign, arrays.l_min, arrays.l_max)
+            nan = np.nan
+            (err_post, p_post, gain, innovation, s, r_lin, status, added, run_next,
+             z_last_next) = kalman.sensor_update_voltage(
+                err, p, x_dr - distance, r, bool(accept) and not np.isfinite(voltage), x_dr,
+                x_dr - near if accept else nan, lo if accept else nan, hi if accept else nan, gate, int(run),
+                kalman.DEFAULT_PATIENCE, z_last, edges, rule_var, voltage, h, slope)
+            expected = [status, added, run_next, r_lin if gain > 0 else nan, err_post, p_post, gain, innovation, s,
+                        float(gain > 0)]
+            np.testing.assert_array_equal(np.array(got[:10], dtype=float), np.array(expected, dtype=float))
+            assert got[12] == z_last_next or (np.isnan(got[12]) and np.isnan(z_last_next))
+            seen_volts.add(status)
+            continue
         # The NumPy statement, as the estimator FMU composes it.
         distance, reading_bin = (branch_d, branch_bin) if accept else (plain_d, plain_bin)
         used = np.isfinite(distance)
@@ -397,7 +456,7 @@ def test_the_generated_update_is_screen_and_step_of_the_kalman_module(generated,
         assert got[12] == z_last_next or (np.isnan(got[12]) and np.isnan(z_last_next))
         seen.add(status)
     if not sensor.rising:  # the ranges above are the IR curve's
-        assert seen == set(kalman.SCREEN_NAMES)
+        assert seen == set(kalman.SCREEN_NAMES) and seen_volts == set(kalman.SCREEN_NAMES)
     assert functions["predict"](0.25, 1e-4, 3e-7) == list(kalman.predict(0.25, 1e-4, 3e-7))
 
 
@@ -412,12 +471,16 @@ def test_a_table_of_another_size_builds_and_runs_and_a_rebuild_keeps_the_guid(fm
     table = default_noise_table()
     five = NoiseTable(edges_v=table.edges_v[::2], mean_v=0.5 * (table.edges_v[:-2:2] + table.edges_v[2::2]),
                       std_v=table.std_v[::2], count=table.count[::2])
-    path = build_fmu("estimator", tmp_path / "five.fmu", table=five)
+    path = build_fmu("estimator", tmp_path / "five.fmu", table=five, update="distance")
     from ikf.cosim.build import fmu_identity
+
+    starts = {v.name: v.start for v in read_model_description(str(path)).modelVariables}
+    assert int(starts["update"]) == UPDATES.index("distance")  # the build's start value
 
     identity = fmu_identity(path)
     assert identity["native"] and identity["guid"] != fmu_identity(fmus["estimator"])["guid"]
-    assert fmu_identity(build_fmu("estimator", tmp_path / "again.fmu", table=five))["guid"] == identity["guid"]
+    assert fmu_identity(build_fmu("estimator", tmp_path / "again.fmu", table=five, update="distance"))["guid"] == \
+        identity["guid"]
     unit = Native(path, "five").start(noise_mode=2, accept=0, gate=0.0)
     unit.set("ir_voltage", 1.3)
     assert unit.get("observed") and unit.get("reading_bin") == int(five.bin_index(1.3))
