@@ -11,7 +11,11 @@ reading's own bin (the paper's literal rule). A reading is missed (``observed`` 
 not finite (NaN or inf), as :func:`ikf.core.kalman.step_r` and :func:`ikf.core.kalman.step`
 decide; ``reading_bin`` still names the bin of a usable voltage. Readings are screened by
 :func:`ikf.core.kalman.screen` as :func:`ikf.estimation.filtering.filter_pass` does:
-``accept`` 1 (default) decides whether the sensor observes from the predicted position
+``update`` (the proposed filter's, noise mode 1, as ``ikf run --update``; start value from the
+build, default :data:`ikf.core.kalman.DEFAULT_UPDATE`): 0 in distance (the paper's), 1 in the
+sensor's own units (:func:`ikf.core.kalman.sensor_update_voltage` on the curve linearised at
+the prediction by :func:`ikf.core.sensor.branch_reading`, R = sigma_V^2 of the predicted bin;
+``K``, ``innovation`` and ``R`` then in the distance form's terms). ``accept`` 1 (default) decides whether the sensor observes from the predicted position
 (fold-back resolved by it; ``ir_distance`` then extrapolates beyond the curve's far end),
 0 by the reading (the paper's rule); ``gate`` > 0 (default 9) rejects a reading whose
 normalised innovation squared exceeds it, and after a run of rejections the next
@@ -29,7 +33,8 @@ of sample ``k``. The outputs at ``t_k`` are one filter cycle on the *current* in
 computed when they are read: ``z(k) = x_dr(k) - x_ir(k)`` with ``x_ir`` the inverse
 sensor curve of ``ir_voltage(k)``, R from the noise model, then
 :func:`ikf.core.kalman.step`; ``x_hat(k) = x_dr(k) - e_post(k)``. ``do_step(t_k, h)``
-commits that cycle: ``x_dr(k+1) = x_dr(k) + h v_odo(k)`` (the paper's eq. (1)) and the
+commits that cycle: ``x_dr(k+1) = x_dr(k) + h v_odo(k)`` (the paper's eq. (1), summed as
+``x0 + sum(h v)``, the sum :func:`ikf.core.odometry.dead_reckoning` takes) and the
 prior of ``k+1`` is ``step``'s prediction (Q is per step). With ``x_dr(0) = x0``, this is
 row by row what :func:`ikf.estimation.study.estimate` computes on a log.
 
@@ -130,6 +135,7 @@ class IkfEstimator(Fmi2Slave):
         # Internal state.
         self._started = False
         self._x_dr = self._err = self._p = math.nan
+        self._x_start, self._travelled = math.nan, 0.0  # x_dr = x_start + travelled (dead_reckoning's sum)
         self._steps = 0
         self._run = 0  # consecutive gate rejections
         self._z_last = math.nan  # z of the last rejected reading
@@ -324,14 +330,17 @@ class IkfEstimator(Fmi2Slave):
 
     def _start(self):
         self._x_dr, self._err, self._p = float(self.x0), float(self.err0), float(self.P0)
+        self._x_start, self._travelled = self._x_dr, 0.0
         self._steps, self._started, self._cycle, self._run, self._z_last = 0, True, None, 0, math.nan
 
     def do_step(self, current_time, step_size):
         return fs.guarded_step(self, self._advance, current_time, step_size)
 
     def _advance(self, current_time, step_size):
-        x_dr, *_, result, (run, z_last), _ = self._current_cycle()
-        self._x_dr = x_dr + step_size * self.v_odo  # the paper's eq. (1), forward Euler
+        *_, result, (run, z_last), _ = self._current_cycle()
+        # The paper's eq. (1), forward Euler, summed as ikf.core.odometry.dead_reckoning sums it.
+        self._travelled += step_size * self.v_odo
+        self._x_dr = self._x_start + self._travelled
         self._err, self._p, self._run, self._z_last = result[6], result[7], run, z_last
         self._steps += 1
         self._cycle = None
@@ -343,7 +352,8 @@ class IkfEstimator(Fmi2Slave):
 
     def _get_fmu_state(self):
         return fs.snapshot(self, {"started": self._started, "x_dr": self._x_dr, "err": self._err,
-                                  "p": self._p, "steps": self._steps, "run": self._run, "z_last": self._z_last})
+                                  "p": self._p, "steps": self._steps, "run": self._run, "z_last": self._z_last,
+                                  "x_start": self._x_start, "travelled": self._travelled})
 
     def _set_fmu_state(self, state):
         internal = fs.restore(self, state)
@@ -351,4 +361,6 @@ class IkfEstimator(Fmi2Slave):
         self._run = int(internal.get("run", 0))
         self._z_last = float(internal.get("z_last", math.nan))
         self._x_dr, self._err, self._p = (float(internal[k]) for k in ("x_dr", "err", "p"))
+        self._x_start = float(internal.get("x_start", self._x_dr))
+        self._travelled = float(internal.get("travelled", 0.0))
         self._cycle = None

@@ -13,9 +13,9 @@ from fmpy.validation import validate_fmu
 
 from ikf.cosim.build import build_fmu, fmu_identity
 from ikf.core.kalman import predicted_bin
-from ikf.core.kalman import DEFAULT_GATE
+from ikf.core.kalman import DEFAULT_GATE, DEFAULT_UPDATE, UPDATES
 from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe, pooled_r
-from ikf.estimation.study import default_q, estimate
+from ikf.estimation.study import default_q, estimate, replay, voltage_rule
 from ikf.core.errors import CosimError, IkfError
 from ikf.models.defaults import default_noise_table, default_sensor
 from ikf.models.log import Log
@@ -119,13 +119,19 @@ def assert_fmu_equals(out, oracle, observations, model, n_bins):
     np.testing.assert_allclose(out["K"], result.gain, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(out["observed"].astype(bool), result.observed)
     np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=1e-12)  # NaN where missed
+    # To the bit (in volts the pass's result derives the innovation as (prior + nu / H) - prior, which rounds).
+    for name, expected in (("x_hat", oracle.x_hat_m), ("x_dr", oracle.x_dr_m), ("P", result.p_post),
+                           ("K", result.gain)):
+        np.testing.assert_array_equal(out[name], expected, err_msg=name)
+    np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=1e-15)
     np.testing.assert_allclose(out["R"], np.where(result.observed, result.r, np.nan), rtol=1e-12, atol=0)
     np.testing.assert_array_equal(out["reading_bin"], observations.bin)
     np.testing.assert_array_equal(out["bin"], expected_bins(oracle, observations, model, n_bins))
 
 
+@pytest.mark.parametrize("update", UPDATES)
 @pytest.mark.parametrize("mode", [0, 1, 2])
-def test_estimator_fmu_equals_the_in_process_filter(fmus, log, mode):
+def test_estimator_fmu_equals_the_in_process_filter(fmus, log, mode, update):
     log, scenario = log
     sensor, table = default_sensor(), default_noise_table()
     q = default_q(RigParams(sensor, table), PaperScenario())
@@ -133,9 +139,11 @@ def test_estimator_fmu_equals_the_in_process_filter(fmus, log, mode):
               2: BinnedR.from_table(sensor, table, by="reading")}
     observations = observe(log.voltage_v, sensor, table)
     # The FMU's defaults (accept 1, gate 9) are the in-process defaults of run and simulate.
+    # (The update in volts is the proposed filter's, noise mode 1, as ikf run --update.)
     oracle = estimate(log, observations, models[mode], q, scenario.start_m, 0.01 ** 2, gate=DEFAULT_GATE,
-                      branch=branch_readings(log.voltage_v, sensor, table))
-    out = run_estimator(fmus["estimator_py"], log, noise_mode=mode, x0=scenario.start_m)
+                      branch=branch_readings(log.voltage_v, sensor, table),
+                      voltage=voltage_rule(sensor, table, update) if mode == 1 else None)
+    out = run_estimator(fmus["estimator_py"], log, noise_mode=mode, x0=scenario.start_m, update=UPDATES.index(update))
     np.testing.assert_array_equal(out["status"], oracle.result.status)
     assert not oracle.result.observed.all() and oracle.result.observed.any()
     assert_fmu_equals(out, oracle, observations, models[mode], table.n_bins)
@@ -173,6 +181,21 @@ def test_a_bin_with_infinite_r_is_a_missed_reading_as_in_process(fmus, log):
     with pytest.raises(FMICallException):
         unit.fmu.doStep(0.0, 0.01)
     unit.free()
+
+
+def test_the_estimator_fmu_with_its_defaults_is_ikf_run_with_its_defaults(fmus, log):
+    """Its start values (noise mode 1, the update ``ikf run`` defaults to, accept 1, the gate) are
+    ``replay``'s proposed filter given the same Q, start and prior."""
+    log, scenario = log
+    starts = {v.name: v.start for v in read_model_description(str(fmus["estimator_py"])).modelVariables}
+    assert int(starts["update"]) == UPDATES.index(DEFAULT_UPDATE)
+    run = replay(log, default_sensor(), default_noise_table(), q_m2=float(starts["Q"]), x0_m=scenario.start_m,
+                 p0_m2=float(starts["P0"]))
+    out = run_estimator(fmus["estimator_py"], log)
+    proposed = run.estimates["proposed"]
+    np.testing.assert_array_equal(out["x_hat"], proposed.x_hat_m)
+    np.testing.assert_array_equal(out["P"], proposed.result.p_post)
+    np.testing.assert_array_equal(out["status"], proposed.result.status)
 
 
 def test_state_get_set_and_serialize_restore_error_covariance_and_dead_reckoning(fmus, log):
@@ -257,6 +280,7 @@ def test_two_instances_in_one_process_are_independent(fmus, log):
     ("Q", -1.0, "parameter Q must be finite and > 0"),
     ("edges_v[3]", 0.5, "edges_v.*strictly increasing"),
     ("noise_mode", 7, "parameter noise_mode must be"),
+    ("update", 2, r"parameter update must be 0 \(distance.* or 1 \(voltage.* got 2"),
 ])
 def test_a_bad_parameter_is_logged_by_name_and_refuses_the_step_without_crashing(fmus, name, value, message):
     unit = Harness(fmus["estimator_py"], "est")
