@@ -412,9 +412,8 @@ def cosimulation(inputs: ReportInputs) -> Cosimulation:
             found = fmu_identity(spec.path)
             model = f"{found['model_name']} ({'native C' if found['native'] else 'Python'})"
             identities.append((spec.name, spec.path.name, model, found["fmi_version"], found["guid"]))
-    # The estimator FMU updates on the distance (the paper's form): its in-process twin is that run.
-    reference = run_study(StudyConfig(RigParams(inputs.sensor, inputs.table), runs=1, seed=inputs.seed,
-                                      update="distance"))
+    # The estimator FMUs run with their start values: the update run and simulate default to, as the twin.
+    reference = run_study(StudyConfig(RigParams(inputs.sensor, inputs.table), runs=1, seed=inputs.seed))
     return Cosimulation(result, tuple(identities), reference)
 
 

@@ -2,7 +2,7 @@
 
 Lays out :class:`~ikf.reports.content.Cosimulation` (from :mod:`ikf.cosim.setups`); imported only
 when that is installed. The in-process reference is run 0 of the section 4 study, with the
-estimator FMU's update on the distance (the paper's form; ``cosim.reference``): the
+estimator FMU's default update (``ikf run``'s, in volts; ``cosim.reference``): the
 co-simulation's units draw the same noise streams (``noise_generators(seed, 0)``).
 """
 
@@ -169,7 +169,7 @@ def write(writer: PageWriter, content) -> None:
         f"step {1000 * system.step_s:g} ms to {system.stop_s:g} s ({result.time_s.size} communication points). "
         f"The sensor and odometry units draw the noise of Monte Carlo run 0 of section 4 (seed "
         f"{study.config.seed}), so the estimator FMUs must reproduce that run of the in-process filter with "
-        f"their update on the distance (the paper's form; run and simulate default to the update in volts). "
+        f"their default update ({study.config.update}, as in run and simulate: the FMU's update parameter). "
         + _native_sentence(cosim.identities))
     writer.figure(2.5, system_diagram(system, cosim.identities),
                   "The co-simulated system: FMU instances (name, model, file) and their connections "

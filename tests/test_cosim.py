@@ -19,6 +19,7 @@ from ikf.estimation.metrics import METRIC_NAMES
 from ikf.estimation.study import StudyConfig, run_study
 from ikf.cli.main import main
 from ikf.core.errors import CosimError
+from ikf.core.kalman import DEFAULT_UPDATE
 from ikf.models.defaults import default_noise_table, default_sensor
 from ikf.models.rig import RigParams
 from ikf.core.scenarios import PaperScenario
@@ -66,9 +67,9 @@ def fmus(tmp_path_factory):
 
 def _paper(fmus):
     system = paper_system(fmus, SEED, 0, PaperScenario())
-    # The estimator FMU updates on the distance (the paper's form): its in-process twin is that form too.
-    study = run_study(StudyConfig(RigParams(default_sensor(), default_noise_table()), runs=1, seed=SEED,
-                                  update="distance"))
+    # The estimator FMU's update is the one run and simulate default to (its start value): so is its twin's.
+    study = run_study(StudyConfig(RigParams(default_sensor(), default_noise_table()), runs=1, seed=SEED))
+    assert study.config.update == DEFAULT_UPDATE
     return system, run_with_metrics(system), study
 
 
