@@ -30,7 +30,10 @@ time; every function is CasADi's ``int f(const double** arg, double** res, ...)`
 ``{prefix}_update(...)``
     One sensor's part of a filter cycle: its R (constant, the reading's bin, or the
     predicted position's bin by :func:`~ikf.core.kalman.step_r`), the screening and the
-    update of :func:`~ikf.core.kalman.step`; see :func:`estimator_functions`.
+    update of :func:`~ikf.core.kalman.step`; or, with ``update`` 1 in noise mode 1 (``ikf
+    run --update voltage``), :func:`~ikf.core.kalman.sensor_update_voltage` on the curve
+    linearised at the prediction by :func:`ikf.core.sensor.branch_reading` (traced, its
+    quotients kept from CasADi's inexact simplifications); see :func:`estimator_functions`.
 ``{prefix}_predict(err, p, q)``
     -> ``err_next, p_next``: :func:`ikf.core.kalman.predict`.
 

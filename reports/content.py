@@ -181,8 +181,8 @@ class Cosimulation(NamedTuple):
     result : ikf.cosim.master.CosimResult
     identities : tuple of (instance, file name, model name, FMI version, GUID)
     reference : StudyResult
-        Run 0 of the section 4 study in process, with the estimator FMU's update (on the
-        distance, the paper's form), for the comparison.
+        Run 0 of the section 4 study in process, with the estimator FMU's default update
+        (``ikf run``'s), for the comparison.
     """
 
     result: Any

@@ -490,9 +490,11 @@ def test_a_table_of_another_size_builds_and_runs_and_a_rebuild_keeps_the_guid(fm
 def test_fmu_build_estimator_fmi3_on_the_command_line(tmp_path, capsys):
     from ikf.cli.main import main
 
-    assert main(["fmu", "build", "estimator", "--fmi", "3", "-o", str(tmp_path / "e3.fmu")]) == 0
+    assert main(["fmu", "build", "estimator", "--fmi", "3", "--update", "distance", "-o", str(tmp_path / "e3.fmu")]) == 0
     out = capsys.readouterr().out
     assert "FMI 3.0 co-simulation" in out and "fmpy validate: ok" in out
+    starts = {v.name: v.start for v in read_model_description(str(tmp_path / "e3.fmu")).modelVariables}
+    assert int(starts["update"]) == UPDATES.index("distance")
     assert main(["fmu", "build", "sensor", "--fmi", "3", "-o", str(tmp_path / "s.fmu")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("ikf fmu build: error: --fmi 3: only the native estimator, sensor_c and odometry_c") and "Traceback" not in err
