@@ -153,7 +153,8 @@ def test_the_paper_scenario_runs_with_native_fmus_only_and_equals_the_in_process
     from ikf.cosim.estimates import run_with_metrics
     from ikf.cosim.setups import paper_system
     from ikf.cosim.system import FmuSpec, Signal
-    from ikf.estimation.study import default_q, estimate
+    from ikf.core.kalman import DEFAULT_UPDATE
+    from ikf.estimation.study import default_q, estimate, voltage_rule
     from ikf.models.log import Log
     from ikf.models.rig import RigParams
 
@@ -173,8 +174,10 @@ def test_the_paper_scenario_runs_with_native_fmus_only_and_equals_the_in_process
     q = default_q(RigParams(sensor, table), scenario)
     for name, model in (("proposed", BinnedR.from_table(sensor, table)),
                         ("conventional", ConstantR(pooled_r(sensor, table)))):
+        # The proposed estimator's update is its start value, ikf run's default (the conventional: distance).
         oracle = estimate(log, observations, model, q, scenario.start_m, 0.01 ** 2, gate=9.0,
-                          branch=branch_readings(voltage, sensor, table))
+                          branch=branch_readings(voltage, sensor, table),
+                          voltage=voltage_rule(sensor, table, DEFAULT_UPDATE) if name == "proposed" else None)
         np.testing.assert_allclose(result.values[f"{name}.x_hat"], oracle.x_hat_m, rtol=0, atol=1e-13)
         np.testing.assert_array_equal(result.values[f"{name}.status"], oracle.result.status)
         np.testing.assert_allclose(result.values[f"{name}.P"], oracle.result.p_post, rtol=1e-13, atol=0)
