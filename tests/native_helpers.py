@@ -117,6 +117,9 @@ class Native:
             self.serialize(state)
             self.free_state(state)
             self.free_instance()
+            # FMPy's FMI 3.0 serialize buffer sits in a reference cycle: collect it now, or
+            # 200 of them (64 KiB each) pile up until a collection and the heap keeps the pages.
+            gc.collect()
 
         self.free_instance()
         for _ in range(20):
