@@ -19,7 +19,8 @@ from ikf.core.checks import check_array, check_scalar
 from ikf.core.errors import ModelError
 from ikf.core.kalman import (DEFAULT_PATIENCE, USED, linearised_reading, normalised_innovation_squared, predict,
                              predict_drift, predicted_bin, screen, screen_reading, sensor_screen, sensor_update,
-                             sensor_update_voltage, step_r, update, update_drift, update_voltage)
+                             sensor_screen_voltage, sensor_update_voltage, step_r, update, update_drift,
+                             update_voltage)
 from ikf.core.sensor import SensorCurve, _hermite, branch_reading
 
 
@@ -167,11 +168,14 @@ def _fusion_loop(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_b
 
 
 def _fusion_loop_drift(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, r_by_bin, spans, gates, patience,
+                       voltage, curve_form, curve_params, curve_knots, n_knots, curve_ends,
                        g, q_drift, drift0, p_drift0, state_out, sensor_out, observed_out, status_out):
     """:func:`_fusion_loop` with the two-state error ``(e, d)``: each reading screened on ``P00``,
     updated with :func:`update_drift`, one :func:`predict_drift` per step (``g``, ``q_drift``: (T, B)).
 
-    ``state_out`` holds the posterior ``e``, ``P00``, ``d``, ``P01`` and ``P11``.
+    A sensor updated in its own units (``curve_form[s] >= 0``, as in :func:`_fusion_loop`) is
+    screened by :func:`sensor_screen_voltage` and updates with its linearised reading, which
+    is the update in volts. ``state_out`` holds the posterior ``e``, ``P00``, ``d``, ``P01`` and ``P11``.
     """
     n_sensors, n_steps, n_runs = z.shape
     no_edges, no_r = np.zeros(1), np.zeros(0)
@@ -184,7 +188,17 @@ def _fusion_loop_drift(z, r, q, err0, p0, x_dr, z_near, dropped, edges, n_bins, 
             for s in range(n_sensors):
                 n = n_bins[s]
                 z_k = z[s, k, b]
-                if n > 0:  # arrays as expressions, not variables (see _fusion_loop)
+                if curve_form[s] >= 0:  # in volts: the linearised reading is the measurement
+                    m = n_knots[s]
+                    h, slope = branch_reading(x_dr[s, k, b] - err, curve_form[s], curve_params[s, 0],
+                                              curve_params[s, 1], curve_params[s, 2], curve_knots[s, 0, :m],
+                                              curve_knots[s, 1, :m], curve_knots[s, 2, :m], curve_ends[s, 2],
+                                              curve_ends[s, 0], curve_ends[s, 1])
+                    z_k, r_used, _, status, added, runs[s], z_last[s] = sensor_screen_voltage(
+                        err, p00, z_k, r[s, k, b], dropped[s, k, b], x_dr[s, k, b], z_near[s, k, b], spans[s, 0],
+                        spans[s, 1], gates[s], runs[s], patience, z_last[s], edges[s, :n + 1], r_by_bin[s, :n],
+                        voltage[s, k, b], h, slope)
+                elif n > 0:  # arrays as expressions, not variables (see _fusion_loop)
                     r_used, status, added, runs[s], z_last[s] = sensor_screen(
                         err, p00, z_k, r[s, k, b], dropped[s, k, b], x_dr[s, k, b], z_near[s, k, b], spans[s, 0],
                         spans[s, 1], gates[s], runs[s], patience, z_last[s], edges[s, :n + 1], r_by_bin[s, :n])
@@ -257,17 +271,20 @@ def _loop(drift: bool = False):
         r_jit = _jit(numba, step_r, predicted_bin=_jit(numba, predicted_bin))
         reading_jit = _jit(numba, screen_reading, screen=_jit(numba, screen))
         screen_jit = _jit(numba, sensor_screen, step_r=r_jit, screen_reading=reading_jit)
+        screen_voltage_jit = _jit(numba, sensor_screen_voltage, step_r=r_jit, screen_reading=reading_jit,
+                                  linearised_reading=_jit(numba, linearised_reading))
         saved = numba.config.CACHE_DIR
         numba.config.CACHE_DIR = _cache_dir(numba)  # read when the dispatcher is made
         try:
             if drift:
                 _compiled_drift_loop = _jit(numba, _fusion_loop_drift, cache=True, sensor_screen=screen_jit,
+                                            sensor_screen_voltage=screen_voltage_jit,
                                             update_drift=_jit(numba, update_drift),
-                                            predict_drift=_jit(numba, predict_drift))
+                                            predict_drift=_jit(numba, predict_drift),
+                                            branch_reading=_jit(numba, branch_reading, _hermite=_jit(numba, _hermite)))
             else:
                 update_jit = _jit(numba, sensor_update, sensor_screen=screen_jit, update=_jit(numba, update))
-                voltage_jit = _jit(numba, sensor_update_voltage, step_r=r_jit, screen_reading=reading_jit,
-                                   linearised_reading=_jit(numba, linearised_reading),
+                voltage_jit = _jit(numba, sensor_update_voltage, sensor_screen_voltage=screen_voltage_jit,
                                    update_voltage=_jit(numba, update_voltage))
                 _compiled_loop = _jit(numba, _fusion_loop, cache=True, sensor_update=update_jit,
                                       sensor_update_voltage=voltage_jit, predict=_jit(numba, predict),
@@ -545,9 +562,6 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
             curve_params[s] = a.params
             curve_knots[s, :, :a.u.size] = (a.u, a.v, a.d)
             curve_ends[s] = (a.l_min, a.l_max, a.sign)
-    if drift is not None and (curve_form >= 0).any():
-        raise ModelError("the update in volts is for the random-walk error model; use the distance form "
-                         "with a drift state")
     q_in = np.asarray(q, dtype=float)
     bad_q = ~(q_in > 0) | np.isinf(q_in)
     if bad_q.any():
@@ -581,7 +595,7 @@ def fusion_pass(channels, q, err0=0.0, p0=None, *, patience: int = DEFAULT_PATIE
         pd0 = check_array("drift p_drift0", np.broadcast_to(np.asarray(drift.p_drift0, dtype=float), (n_runs,)),
                           ndim=1, positive=True, error=ModelError)
         (_loop(drift=True) if compiled else _fusion_loop_drift)(
-            *common, g, q_drift, np.ascontiguousarray(d0), np.ascontiguousarray(pd0), state, per_sensor, observed,
+            *common, voltage3, curve_form, curve_params, curve_knots, n_knots, curve_ends, g, q_drift, np.ascontiguousarray(d0), np.ascontiguousarray(pd0), state, per_sensor, observed,
             status)
     for array in (state, per_sensor, observed, status):
         array.setflags(write=False)  # results are values: read-only views of what the pass wrote
@@ -656,6 +670,10 @@ def filter_pass(z, r, q, err0=0.0, p0=None, *, r_by_prediction=None, acceptance:
     z_used = fused.z[:, 0]
     if voltage is not None:  # the linearised reading: its innovation against the prior is the pass's
         prior = np.concatenate([fused.err0[None], fused.err_post[:-1]])
+        if drift is not None:  # predict_drift: e(k) = e(k-1) + g(k-1) d(k-1)
+            g = np.broadcast_to(np.asarray(drift.g, dtype=float).reshape(fused.err_post.shape[:1] + (-1,) * (
+                fused.err_post.ndim - 1)) if np.ndim(drift.g) else drift.g, fused.err_post.shape)
+            prior[1:] = prior[1:] + g[:-1] * fused.drift_post[:-1]
         z_used = np.where(one(fused.observed), prior + one(fused.innovation), z_used)
     return FilterResult(fused.err_post, fused.p_post, one(fused.gain), one(fused.observed), z_used,
                         one(fused.r), fused.q, fused.err0, fused.p0,

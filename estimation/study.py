@@ -201,8 +201,12 @@ ERROR_MODELS = ("random-walk", "scale", "bias")
 DRIFT_PRIORS = {"scale": (1e-6, 0.2), "bias": (1e-6, 0.05)}
 
 
-def drift_model(log: Log, error_model: str) -> Drift | None:
-    """The :class:`~ikf.estimation.filtering.Drift` of ``error_model`` for a log (None: random walk)."""
+def drift_model(log: Log, error_model: str, q_per_s: float | None = None) -> Drift | None:
+    """The :class:`~ikf.estimation.filtering.Drift` of ``error_model`` for a log (None: random walk).
+
+    ``q_per_s``: the drift's random-walk variance per second (default: :data:`DRIFT_PRIORS`'s;
+    ``ikf tune --model`` fits it).
+    """
     if error_model not in ERROR_MODELS:
         raise ModelError(f"the error model must be one of {', '.join(ERROR_MODELS)}, got {error_model!r}")
     if error_model == "random-walk":
@@ -210,6 +214,8 @@ def drift_model(log: Log, error_model: str) -> Drift | None:
     dt = np.diff(log.time_s)
     dt = np.append(dt, dt[-1]).reshape((-1,) + (1,) * (log.v_odo_mps.ndim - 1))
     per_second, prior_std = DRIFT_PRIORS[error_model]
+    if q_per_s is not None:
+        per_second = check_scalar("the drift's Q per second", q_per_s, positive=True, error=ModelError)
     g = log.v_odo_mps * dt if error_model == "scale" else np.broadcast_to(dt, log.v_odo_mps.shape)
     return Drift(g, per_second * np.broadcast_to(dt, log.v_odo_mps.shape), 0.0, prior_std ** 2)
 
@@ -422,7 +428,7 @@ class StudyConfig(NamedTuple):
     update : {"distance", "voltage"}, optional
         The proposed filter's update (:data:`UPDATES`): the paper's, on the distance
         inverted from the reading, or in the sensor's own units (default:
-        :data:`DEFAULT_UPDATE` with the random walk, the distance form with a drift state).
+        :data:`DEFAULT_UPDATE`, with any error model).
     tune : bool
         Fit the process model first, as ``ikf tune`` does from a log (no truth): on the
         first :data:`TUNE_RUNS` runs, the drive's lag, ``q0``, ``q1`` and the R scale by the
@@ -664,8 +670,8 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
     runs, up to ``chunk_runs``). ``progress(done, total)``, if given, is called after each
     chunk of each pass over the runs.
     """
-    if config.update is None:  # the update in volts is the random walk's; a drift state has the distance form
-        config = config._replace(update=DEFAULT_UPDATE if config.error_model == "random-walk" else "distance")
+    if config.update is None:
+        config = config._replace(update=DEFAULT_UPDATE)
     runs = int(config.runs)
     if runs < 1:
         raise ModelError(f"the study needs at least 1 run, got {runs}")
@@ -730,7 +736,7 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
         elif q is None:
             chunk_q = speed_q(log.v_odo_mps, log.time_s)
         screen = {"gate": gate, "branch": branch_readings(log.voltage_v, sensor, table) if config.by_prediction
-                  else None, "drift": drift_model(log, config.error_model)}
+                  else None, "drift": drift_model(log, config.error_model, None if fit is None else fit.drift_q_per_s)}
         return Chunk(log, observe(log.voltage_v, sensor, table), chunk_q, screen)
 
     def specs_for(log: Log) -> dict[str, FilterSpec]:
@@ -924,7 +930,8 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
            q1: float = DEFAULT_Q1, q0_m2: float | None = None, error_model: str = "random-walk",
-           drive_lag_s: float = 0.0, r_rule: str = "per-bin", update: str | None = None) -> ReplayResult:
+           drive_lag_s: float = 0.0, r_rule: str = "per-bin", update: str | None = None,
+           drift_q_per_s: float | None = None) -> ReplayResult:
     """Run a recorded log through the conventional and proposed filters.
 
     Without a truth the odometry's error growth cannot be measured, so Q defaults to the
@@ -938,11 +945,12 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     ``drive_lag_s`` (``--drive-lag``) passes a commanded velocity through the drive's
     first-order lag before dead reckoning (:func:`~ikf.core.odometry.lagged_velocity`);
     ``r_rule`` (``--r-rule``) is the proposed filter's R rule (:data:`R_RULES`); ``update``
-    (``--update``) its update (:data:`UPDATES`; default :data:`DEFAULT_UPDATE` with the random
-    walk, the distance form with a drift state, the one the two-state model has).
+    (``--update``) its update (:data:`UPDATES`; default :data:`DEFAULT_UPDATE`, with any error
+    model); ``drift_q_per_s`` the drift state's random-walk variance per second (default:
+    :data:`DRIFT_PRIORS`'s; a fit of ``ikf tune --model`` has its own).
     """
     if update is None:
-        update = DEFAULT_UPDATE if error_model == "random-walk" else "distance"
+        update = DEFAULT_UPDATE
     # Readings in the model's own unit (a ranger's m or cm, an IR sensor's raw counts): only a
     # model in volts has its readings checked as volts.
     check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" and sensor.unit == "V" else None, LogError)
@@ -970,7 +978,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     if wrong:
         warnings.append(wrong)
     specs = log_filters(sensor, table, r_conv, r_source, r_rule, update)
-    drift = drift_model(log, error_model)
+    drift = drift_model(log, error_model, drift_q_per_s)
     in_volts = voltage_rule(sensor, table, update, r_rule)
     estimates = {name: estimate(log, observations, spec.model, q, x0_m, p0_m2, gate=gate, branch=branch,
                                 start=start, drift=drift, voltage=in_volts if name == "proposed" else None)

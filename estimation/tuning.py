@@ -24,7 +24,7 @@ from ikf.core.kalman import DEFAULT_GATE, GATED, USED
 from ikf.core.noise import BinnedR, branch_readings, observe
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
-from ikf.estimation.study import DEFAULT_Q1, drift_model, estimate, robust_start, speed_q
+from ikf.estimation.study import DEFAULT_Q1, DRIFT_PRIORS, drift_model, estimate, robust_start, speed_q
 from ikf.models.log import Log
 
 
@@ -45,6 +45,10 @@ class Tuned(NamedTuple):
         Readings in the likelihood.
     drive_lag_s : float
         The lag with which the drive follows the logged (commanded) velocity, s.
+    error_model : str
+        The filter's error model the fit is for (``ikf tune --model``).
+    drift_q_per_s : float or None
+        With a drift state: its random-walk variance per second (None: the random walk has none).
     """
 
     q0_m2: float
@@ -54,6 +58,8 @@ class Tuned(NamedTuple):
     default_neg_log_likelihood: float
     readings: int
     drive_lag_s: float = 0.0
+    error_model: str = "random-walk"
+    drift_q_per_s: float | None = None
 
     def to_json(self) -> dict:
         return self._asdict()
@@ -116,10 +122,11 @@ def _prepare(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m) -> _Prepare
 
 
 def _nll(log: Log, prepared: _Prepared, q0_m2: float, q1: float, r_scale: float, x0_m, gate: float,
-         error_model: str = "random-walk"):
+         error_model: str = "random-walk", drift_q_per_s: float | None = None):
     model = prepared.model._replace(r_bins=np.asarray(prepared.model.r_bins) * float(r_scale))
     est = estimate(log, prepared.observations, model, speed_q(log.v_odo_mps, log.time_s, q0_m2, q1), x0_m,
-                   gate=gate, branch=prepared.branch, start=prepared.start, drift=drift_model(log, error_model))
+                   gate=gate, branch=prepared.branch, start=prepared.start,
+                   drift=drift_model(log, error_model, drift_q_per_s))
     res = est.result
     return _likelihood(res.status, res.innovation, res.innovation_variance, res.r, res.p_post, gate)
 
@@ -178,6 +185,19 @@ def drive_lag_nll(log: Log, sensor: SensorCurve, table: NoiseTable, lags=None, x
 #: lower likelihood than the lag's own).
 SMALL_Q1_START = 0.01
 
+#: The third start of :func:`tune`: ``q0`` at its floor (1e-4 of the default) and this speed
+#: term. From the other two the fit stalled on the robot scenario (seed 1) at a lag of 0.295 s
+#: and a speed term 80 times too large, 160 nats short of the quiet optimum at the true lag.
+QUIET_START = (None, 1e-6)
+
+#: Decades of the drift's random-walk variance per second that :func:`tune` starts from (the
+#: best of them): Nelder-Mead from one start wandered to a Q ten times the default where the
+#: likelihood is all but flat (a scale error that stays put: flat below 1e-8).
+DRIFT_Q_GRID = (1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4)
+
+#: Lagged logs :func:`tune` keeps while it searches (each is a copy of the log's velocities).
+CASES_KEPT = 16
+
 
 def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = None,
          gate: float = DEFAULT_GATE, rounds: int = 2, error_model: str = "random-walk") -> Tuned:
@@ -190,24 +210,34 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
     each hides the other: at the default Q (large, for an untuned commanded velocity) the
     readings are followed so closely that the lag hardly shows in the likelihood; so the
     fit runs from two starts, the defaults and a small ``q1`` (:data:`SMALL_Q1_START`),
-    and keeps the better. Keeps the defaults if nothing beats them. ``error_model``: the filter's
-    (:data:`~ikf.estimation.study.ERROR_MODELS`; with a drift state the speed term ``q1`` is
-    what the drift does not explain).
+    and keeps the better; then all of them at once (:func:`_joint_refinement`). Keeps the
+    defaults if nothing beats them. ``error_model``: the filter's
+    (:data:`~ikf.estimation.study.ERROR_MODELS`); with a drift state the speed term ``q1`` is
+    what the drift does not explain, and the drift's own random-walk variance per second is
+    fitted with the others (from :data:`~ikf.estimation.study.DRIFT_PRIORS`): a scale error
+    that stays put over the log is then learnt from all of it, not from the last minute.
     """
     q0_default = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])  # the default q0
-    theta = np.log([q0_default, DEFAULT_Q1, 1.0])
-    low = np.array([np.log(1e-4 * q0_default), -60.0, -60.0])
-    cases = {}  # per drive lag: the log and what its filters need (the start depends on the travel)
+    drift = error_model != "random-walk" and error_model in DRIFT_PRIORS
+    defaults = [q0_default, DEFAULT_Q1, 1.0] + ([DRIFT_PRIORS[error_model][0]] if drift else [])
+    theta = np.log(defaults)
+    low = np.array([np.log(1e-4 * q0_default), -60.0, -60.0] + ([-60.0] if drift else []))
+    plain = _prepare(log, sensor, table, x0_m)
+    cases = {}  # per drive lag: the log and its start (the start depends on the travel; nothing else does)
 
     def case(lag: float):
         if lag not in cases:
+            if len(cases) >= CASES_KEPT:  # a continuous search tries many lags: keep the latest few
+                cases.pop(next(iter(cases)))
             lagged = _with_drive_lag(log, lag)
-            cases[lag] = lagged, _prepare(lagged, sensor, table, x0_m)
+            cases[lag] = lagged, plain if plain.start is None else plain._replace(
+                start=robust_start(lagged, plain.observations, plain.model.r_sequence(plain.observations),
+                                   plain.branch.near_distance_m))
         return cases[lag]
 
     def objective(th, lag):
-        q0, q1, scale = np.exp(np.clip(th, low, 30))
-        return _nll(*case(lag), q0, q1, scale, x0_m, gate, error_model)[0]
+        q0, q1, scale, *drift_q = np.exp(np.clip(th, low, 30))
+        return _nll(*case(lag), q0, q1, scale, x0_m, gate, error_model, *drift_q)[0]
 
     default_nll = objective(theta, 0.0)
 
@@ -223,17 +253,61 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
                 best, theta = float(found.fun), np.clip(found.x, low, 30)
         return best, theta, drive_lag
 
-    # Two starts: the defaults, and a small speed term, where the lag shows sharply
-    # (:data:`SMALL_Q1_START`); the better fit wins.
+    def drift_decade(th, lag):  # the drift's Q from a grid of decades, the rest held
+        if not drift:
+            return th
+        tries = [np.r_[th[:3], np.log(q)] for q in DRIFT_Q_GRID]
+        return min(tries, key=lambda t: objective(t, lag))
+
+    # Three starts: the defaults; a small speed term, where the lag shows sharply
+    # (:data:`SMALL_Q1_START`); and a quiet process (:data:`QUIET_START`), where a drive that
+    # only lags and misses its command by a constant factor has its optimum. The best fit wins.
     small = theta.copy()
     small[1] = np.log(SMALL_Q1_START)
+    small = drift_decade(small, 0.0)
+    quiet = drift_decade(np.r_[low[0], np.log(QUIET_START[1]), theta[2:]], 0.0)
     best, theta, drive_lag = min(alternate(theta, default_nll), alternate(small, objective(small, 0.0)),
-                                 key=lambda fit: fit[0])
+                                 alternate(quiet, objective(quiet, 0.0)), key=lambda fit: fit[0])
+    start = drift_decade(theta, drive_lag)
+    value = objective(start, drive_lag)
+    if value < best:
+        best, theta = value, start
+    best, theta, drive_lag = _joint_refinement(objective, best, theta, drive_lag, low)
     if best >= default_nll:
-        theta, drive_lag = np.log([q0_default, DEFAULT_Q1, 1.0]), 0.0
-    q0, q1, scale = (float(v) for v in np.exp(np.clip(theta, low, 30)))
-    nll, n = _nll(*case(drive_lag), q0, q1, scale, x0_m, gate, error_model)
-    return Tuned(q0, q1, scale, nll, default_nll, n, drive_lag)
+        theta, drive_lag = np.log(defaults), 0.0
+    q0, q1, scale, *drift_q = (float(v) for v in np.exp(np.clip(theta, low, 30)))
+    nll, n = _nll(*case(drive_lag), q0, q1, scale, x0_m, gate, error_model, *drift_q)
+    return Tuned(q0, q1, scale, nll, default_nll, n, drive_lag, error_model, drift_q[0] if drift_q else None)
+
+
+#: Steps of :func:`_joint_refinement`'s first simplex: ``log q0``, ``log q1``, ``log R scale``
+#: (and the drift's ``log q``), then the lag (s).
+JOINT_STEPS = (1.0, 1.0, 0.2, 0.05)
+DRIFT_STEP = 1.0
+
+
+def _joint_refinement(objective, best: float, theta: np.ndarray, drive_lag: float, low: np.ndarray):
+    """All four parameters at once by Nelder-Mead, from where the alternating fit stopped.
+
+    Fitting the lag and Q in turn stalls on the ridge where each hides the other: on the
+    robot scenario (true lag 0.31 s, as an exact first-order lag) the alternation stopped
+    at 0.28 s with a speed term 40 times too large, 190 nats below the joint optimum.
+    Returns ``(value, theta, lag)``, the alternation's own if nothing better is found.
+    """
+    top, n = LAG_GRID_S[-1], theta.size
+    steps = JOINT_STEPS[:3] + (DRIFT_STEP,) * (n - 3) + JOINT_STEPS[3:]
+    start = np.r_[theta, drive_lag]
+    simplex = np.vstack([start] + [start + step * np.eye(n + 1)[i] for i, step in enumerate(steps)])
+    simplex[:, n] = np.clip(simplex[:, n], 0.0, top)
+    if drive_lag + steps[n] > top:  # keep the lag's edge of the simplex inside the range
+        simplex[n + 1, n] = max(drive_lag - steps[n], 0.0)
+    found = optimize.minimize(lambda point: objective(point[:n], float(np.clip(point[n], 0.0, top))), start,
+                              method="Nelder-Mead",
+                              options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-3,
+                                       "maxfev": 200 * (n + 1)})
+    if found.fun < best:
+        return float(found.fun), np.clip(found.x[:n], low, 30), float(np.clip(found.x[n], 0.0, top))
+    return best, theta, drive_lag
 
 
 def read_tuned(path, kind: type | None = None):
@@ -254,7 +328,7 @@ def read_tuned(path, kind: type | None = None):
     except ValueError as exc:  # not UTF-8 text
         raise ModelError(f"{path}: not a file from `ikf tune` ({exc})") from None
     found = TunedFused if isinstance(data, dict) and data.get("kind") == "fused" else Tuned
-    needed = [name for name in found._fields if name != "drive_lag_s"]
+    needed = [name for name in found._fields if name not in found._field_defaults]  # older files lack the rest
     missing = [name for name in needed if name not in data] if isinstance(data, dict) else None
     if missing is None or missing:
         what = f"it lacks {', '.join(map(repr, missing))}" if missing else "it is not a JSON object"
@@ -264,15 +338,25 @@ def read_tuned(path, kind: type | None = None):
         raise ModelError(f"{path}: this fit was made by `ikf tune` {made}; tune again with the options of this run")
     if found is TunedFused and not all(isinstance(data[k], dict) for k in ("r_scale", "lag_s")):
         raise ModelError(f"{path}: not a file from `ikf tune --sensor` (r_scale and lag_s must map sensors to numbers)")
-    tuned = found(**{name: data[name] for name in needed}, drive_lag_s=data.get("drive_lag_s", 0.0))
+    tuned = found(**{name: data[name] for name in found._fields if name in data})
     values = [("q0_m2", tuned.q0_m2), ("q1", tuned.q1), ("drive_lag_s", tuned.drive_lag_s)]
+    if found is Tuned:
+        from ikf.estimation.study import ERROR_MODELS
+
+        if tuned.error_model not in ERROR_MODELS:
+            raise ModelError(f"{path}: error_model must be one of {', '.join(ERROR_MODELS)}, got {tuned.error_model!r}")
+        if (tuned.drift_q_per_s is None) != (tuned.error_model == "random-walk"):
+            raise ModelError(f"{path}: drift_q_per_s must be {'null' if tuned.error_model == 'random-walk' else 'a number'} "
+                             f"with the error model {tuned.error_model!r}, got {tuned.drift_q_per_s!r}")
+        if tuned.drift_q_per_s is not None:
+            values.append(("drift_q_per_s", tuned.drift_q_per_s))
     if found is TunedFused:
         values += [(f"r_scale of {k!r}", v) for k, v in tuned.r_scale.items()]
         values += [(f"lag_s of {k!r}", v) for k, v in tuned.lag_s.items()]
     else:
         values.append(("r_scale", tuned.r_scale))
     for name, value in values:
-        positive = name.startswith(("q0_m2", "r_scale"))
+        positive = name.startswith(("q0_m2", "r_scale", "drift_q_per_s"))
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0 or (
                 positive and value == 0):
             raise ModelError(f"{path}: {name} must be a finite number {'>' if positive else '>='} 0, got {value!r}")

@@ -136,11 +136,14 @@ class RobotStudy(NamedTuple):
     """Section 6: the robot scenario's Monte Carlo study and its run 0.
 
     ``result`` is the study as ``ikf simulate --scenario robot`` computes it, without the
-    time series of its runs (its ``estimates`` are left out: run 0's are in ``trace``).
+    time series of its runs (its ``estimates`` are left out: run 0's are in ``trace``);
+    ``tuned`` as ``ikf simulate --scenario robot --tune --model scale`` does (the process
+    model fitted on the first runs' readings, the scale-error state), likewise without them.
     """
 
     result: StudyResult
     trace: RunTrace
+    tuned: StudyResult | None = None
 
 
 class NoiseLevel(NamedTuple):
@@ -329,15 +332,18 @@ def calibration_demo(sensor: SensorCurve, table: NoiseTable, seed: int, per_bin:
 
 
 def study(inputs: ReportInputs, scenario: PaperScenario | RobotScenario = PaperScenario(),
-          runs: int | None = None, noise_scale: float = 1.0) -> StudyResult:
+          runs: int | None = None, noise_scale: float = 1.0, tune: bool = False,
+          error_model: str = "random-walk") -> StudyResult:
     """A Monte Carlo study exactly as ``ikf simulate`` runs it (same defaults).
 
-    ``scenario``, ``runs`` (default: the report's) and ``noise_scale`` as ``ikf simulate
-    --scenario``, ``--seeds`` and ``--noise-scale`` take them.
+    ``scenario``, ``runs`` (default: the report's), ``noise_scale``, ``tune`` and
+    ``error_model`` as ``ikf simulate --scenario``, ``--seeds``, ``--noise-scale``, ``--tune``
+    and ``--model`` take them.
     """
     table = scaled_table(inputs.table, noise_scale ** 2)
     return run_study(StudyConfig(RigParams(inputs.sensor, table), scenario=scenario,
-                                 runs=inputs.runs if runs is None else runs, seed=inputs.seed))
+                                 runs=inputs.runs if runs is None else runs, seed=inputs.seed, tune=tune,
+                                 error_model=error_model))
 
 
 def noise_levels(inputs: ReportInputs, paper: StudyResult) -> tuple[NoiseLevel, ...]:
@@ -366,8 +372,10 @@ def run_trace(result: StudyResult, names: tuple[str, ...] = ROBOT_TRACE_FILTERS)
 
 def robot_study(inputs: ReportInputs) -> RobotStudy:
     """Section 6: ``ikf simulate --scenario robot`` with the report's seed and at most :data:`ROBOT_RUNS` runs."""
-    result = study(inputs, RobotScenario(), runs=min(inputs.runs, ROBOT_RUNS))
-    return RobotStudy(result._replace(estimates={}), run_trace(result))
+    runs = min(inputs.runs, ROBOT_RUNS)
+    result = study(inputs, RobotScenario(), runs=runs)
+    tuned = study(inputs, RobotScenario(), runs=runs, tune=True, error_model="scale")
+    return RobotStudy(result._replace(estimates={}), run_trace(result), tuned._replace(estimates={}))
 
 
 def replay_log(inputs: ReportInputs) -> ReplayResult | None:
@@ -512,7 +520,7 @@ def build_content(inputs: ReportInputs, provenance: Provenance,
     result = study(inputs)
     tick(f"{STEPS[2][1]} (x{', x'.join(f'{k:g}' for k in NOISE_SCALES[1:])}, {inputs.runs} runs each)")
     levels = noise_levels(inputs, result)
-    tick(f"{STEPS[3][1]} ({min(inputs.runs, ROBOT_RUNS)} runs)")
+    tick(f"{STEPS[3][1]} ({min(inputs.runs, ROBOT_RUNS)} runs, default and tuned)")
     robot = robot_study(inputs)
     tick(STEPS[4][1])
     replayed = replay_log(inputs)

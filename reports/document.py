@@ -496,6 +496,21 @@ def robot_section(writer: PageWriter, content: ReportContent) -> None:
                  "difference, cm [95 % confidence interval] (negative: the proposed filter is better), and the "
                  "ratio of the mean RMSEs.")
     writer.paragraph(_robot_verdict(result))
+    tuned = content.robot.tuned
+    if tuned is not None:
+        writer.paragraph(
+            "Tuned as a user would tune on a log of a commanded velocity (`ikf simulate --scenario robot --tune "
+            f"--model scale --seeds {runs} --seed {cfg.seed}`, as `ikf tune --model scale` then `ikf run --tuned`): "
+            f"{tuned.q_source}; every filter, the best constant R too, runs with this fit and the scale-error state "
+            "(a second error state: the fraction of the commanded travel not travelled), the proposed filter's "
+            f"update {tuned.config.update}. The random walk above has to explain a constant speed error as noise; "
+            "the scale state carries it through the stretches the sensor cannot see.")
+        paired = tables.robot_paired_rows(tuned)
+        writer.table(paired.headers, paired.rows,
+                     "Tuned, with the scale-error state: the proposed filter with its gate against each other filter, "
+                     "paired over the same runs: RMSE difference, cm [95 % confidence interval], and the ratio of "
+                     "the mean RMSEs.")
+        writer.paragraph("Tuned: " + _robot_verdict(tuned))
     screened = tables.screening_rows({name: result.filters[name] for name in ROBOT_TABLE_FILTERS
                                       if name in result.filters and result.filters[name].counts is not None}, runs)
     writer.table(screened.headers, screened.rows,

@@ -264,6 +264,20 @@ def test_tune_then_run_with_the_tuned_noise(capsys, tmp_path):
     code, out, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
                              "--truth", "x", "--x0", repr(float(log.x_ref_m[0])), "--tuned", str(tuned))
     assert code == 0, err and "tuned" in out and "default" in out
+    # a fit for the scale-error model carries its model and its drift's Q; run takes both from it
+    scaled = tmp_path / "scale.json"
+    code, out, err = run_cli(capsys, "tune", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
+                             "--x0", repr(float(log.x_ref_m[0])), "--model", "scale", "-o", str(scaled))
+    assert code == 0, err
+    fit = json.loads(scaled.read_text())
+    assert fit["error_model"] == "scale" and fit["drift_q_per_s"] > 0 and "drift Q /s" in out
+    code, out, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
+                             "--x0", repr(float(log.x_ref_m[0])), "--tuned", str(scaled))
+    assert code == 0, err
+    assert "drift at the end (scale)" in out
+    code, _, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
+                           "--tuned", str(scaled), "--model", "bias")
+    assert code == 2 and err.count("\n") == 1 and "fitted for the error model 'scale', not 'bias'" in err
     bad = tmp_path / "bad.json"
     bad.write_text('{"q0_m2": -1}')
     code, _, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",

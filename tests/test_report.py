@@ -197,6 +197,14 @@ def test_the_robot_section_equals_ikf_simulate_scenario_robot(pages):
                                                   "foldback_resolved", "off_branch_outliers")]
         assert _row(screened, FILTER_LABELS[name]) == " ".join([FILTER_LABELS[name], *cells, f"{c['mean_nis']:.3f}"])
     assert f"{runs} Monte Carlo runs" in text.split(SECTIONS[5], 2)[-1]
+    # tuned as a user would: the process model fitted on the runs' readings, the scale-error state
+    tuned = api.simulate(runs=runs, seed=int(SEED), scenario="robot", tune=True, error_model="scale")
+    assert f"{tuned.q_source}; every filter" in " ".join(text.split())
+    block = _block(text, "Tuned, with the scale-error state", "Tuned: With its gate")
+    for other in ("dead_reckoning", "conventional", "best_constant", "oracle", "proposed_no_gate"):
+        d = tuned.paired_difference("rmse_m", "proposed", other)
+        row = _row(block, f"proposed - {FILTER_LABELS[other]}")
+        assert row.startswith(f"proposed - {FILTER_LABELS[other]} {with_interval(d, sign=True)} "), row
 
 
 def test_table2_numbers_equal_ikf_run_json(pages, log_csv, capsys):

@@ -284,3 +284,21 @@ def test_a_bin_holding_a_flat_curve_peak_is_not_trusted_as_steep():
     at_mean = (0.12 / np.abs(curve.slope(curve.distance(table.mean_v)))) ** 2
     r = bin_r(curve, table)
     assert r[-1] > 3 * at_mean[-1]  # the nearest bin reaches into the flat top
+
+
+@pytest.fixture(scope="module")
+def tuned_robot_study(rig):
+    # As a user would: the scale-error model, tuned on the first runs' own readings (no truth).
+    return run_study(StudyConfig(rig, scenario=RobotScenario(), runs=60, seed=0, tune=True, error_model="scale"))
+
+
+def test_tuned_proposed_beats_every_baseline_on_the_robot_scenario_and_the_gate_earns_it(tuned_robot_study):
+    study = tuned_robot_study
+    assert study.config.update == "voltage"  # the default, with a drift state too
+    for rival in ("best_constant", "conventional", "dead_reckoning"):
+        assert study.paired_difference("rmse_m", "proposed", rival).high < 0, rival
+    ratio = study.filters["proposed"].interval("rmse_m").mean / study.filters["oracle"].interval("rmse_m").mean
+    assert ratio < 1.10, ratio
+    # without the gate the proposed filter does not beat the best constant R: the gate's value
+    assert study.paired_difference("rmse_m", "proposed_no_gate", "best_constant").low > 0
+    assert study.paired_difference("rmse_m", "proposed", "proposed_no_gate").high < 0

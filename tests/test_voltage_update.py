@@ -13,7 +13,7 @@ from ikf.core.scenarios import PaperScenario
 from ikf.core.sensor import SensorCurve, branch_reading
 from ikf.estimation.filtering import VoltageUpdate, filter_pass
 from ikf.estimation.metrics import mean_interval
-from ikf.estimation.study import StudyConfig, estimate, replay, run_study
+from ikf.estimation.study import StudyConfig, drift_model, estimate, replay, run_study
 from ikf.estimation.tuning import scaled_table
 from ikf.core.errors import ModelError
 from ikf.models.log import Log
@@ -92,6 +92,43 @@ def test_voltage_pass_equals_a_brute_force_ekf(rig, sensor, table):
     used = est.result.observed
     assert np.all((est.result.gain[used] > 0) & (est.result.gain[used] < 1))
     np.testing.assert_allclose(est.result.innovation[used], (est.result.z - est.result.err_prior)[used])
+
+
+def test_two_state_voltage_pass_equals_a_brute_force_ekf(rig, sensor, table):
+    # The scale-error model in volts: state (e, d), e(k+1) = e(k) + v dt d(k), d a random walk;
+    # the reading V = h(x_dr - e) + w, linearised at each prediction (H = [-h', 0]).
+    log, obs = _paper_log(rig, 4)
+    rule = reading_rule(sensor, table)
+    drift = drift_model(log, "scale")
+    est = estimate(log, obs, BinnedR.from_table(sensor, table), 4e-8, 1.05, 1e-4, voltage=rule, drift=drift)
+    assert est.result.observed.sum() > 0.9 * log.n_steps
+    g = np.asarray(drift.g, dtype=float)
+    q_d = np.broadcast_to(drift.q_drift, g.shape)
+    ekf = ExtendedKalmanFilter(dim_x=2, dim_z=1)
+    ekf.x, ekf.P = np.zeros((2, 1)), np.diag([1e-4, drift.p_drift0])
+    x_dr = est.x_dr_m
+    err_post, drift_post = np.empty(log.n_steps), np.empty(log.n_steps)
+    for k in range(log.n_steps):
+        if obs.used[k]:
+            x_pred = x_dr[k] - ekf.x[0, 0]
+            ekf.R = np.array([[rule.var_by_bin[_predicted_bin(x_pred, rule.distance_edges_m)]]])
+            ekf.update(np.array([[log.voltage_v[k]]]), lambda x: np.array([[-float(sensor.slope(x_pred)), 0.0]]),
+                       lambda x: np.array([[float(sensor.voltage(x_pred))]]))
+        err_post[k], drift_post[k] = ekf.x[:, 0]
+        ekf.F = np.array([[1.0, g[k]], [0.0, 1.0]])
+        ekf.Q = np.diag([4e-8, q_d[k]])
+        ekf.predict()
+    np.testing.assert_allclose(est.result.err_post, err_post, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(est.result.drift.drift_post, drift_post, rtol=1e-9, atol=1e-12)
+    used = est.result.observed  # what the pass reports: the innovation of the linearised reading
+    np.testing.assert_allclose(est.result.innovation[used], (est.result.z - est.result.err_prior)[used], atol=1e-15)
+    np.testing.assert_array_equal(est.result.observed, obs.used)
+    # the compiled loop and plain Python agree to the bit
+    python = filter_pass(x_dr - obs.distance_m, ConstantR(1.0).r_sequence(obs), 4e-8, 0.0, 1e-4,
+                         r_by_prediction=(x_dr, rule.distance_edges_m, rule.var_by_bin),
+                         voltage=VoltageUpdate(log.voltage_v, sensor), drift=drift, compiled=False)
+    np.testing.assert_array_equal(python.err_post, est.result.err_post)
+    np.testing.assert_array_equal(python.p_post, est.result.p_post)
 
 
 def test_the_gate_in_volts_rejects_by_the_nis_in_volts(rig, sensor, table):
@@ -201,9 +238,7 @@ def test_the_voltage_update_refuses_what_it_cannot_do(rig, sensor, table):
         filter_pass(z, np.full(log.n_steps, 1e-4), 4e-8, voltage=VoltageUpdate(log.voltage_v, sensor))
     with pytest.raises(ModelError, match="the update must be one of distance, voltage, got 'volts'"):
         replay(log, sensor, table, x0_m=1.05, update="volts")
-    with pytest.raises(ModelError, match="random-walk error model"):
-        replay(log, sensor, table, x0_m=1.05, update="voltage", error_model="scale")
-    assert replay(log, sensor, table, x0_m=1.05, error_model="scale").update == "distance"  # its default there
+    assert replay(log, sensor, table, x0_m=1.05, error_model="scale").update == DEFAULT_UPDATE  # with a drift state too
 
 
 def test_cli_run_and_simulate_take_the_update(tmp_path, rig, sensor, table):

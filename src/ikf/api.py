@@ -22,7 +22,7 @@ from os import PathLike
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping, NamedTuple
 
-from ikf.core.errors import InputTypeError, InputValueError
+from ikf.core.errors import InputTypeError, InputValueError, ModelError
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
 
@@ -198,7 +198,7 @@ def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, tr
 
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
            x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
-           q1: float | None = None, tuned: str | PathLike | None = None, error_model: str = "random-walk",
+           q1: float | None = None, tuned: str | PathLike | None = None, error_model: str | None = None,
            drive_lag_s: float | None = None, r_rule: str = "per-bin", update: str | None = None,
            **columns) -> ReplayResult:
     """A recorded log through the conventional and proposed filters (``ikf run``).
@@ -216,10 +216,13 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     q1 : float, optional
         The speed term of ``Q = q0 + q1 (v dt)^2`` (``--q1``).
     tuned : path-like, optional
-        A fit from ``ikf tune`` (``--tuned``): its q0, q1 and R scale.
-    error_model : {"random-walk", "scale", "bias"}
+        A fit from ``ikf tune`` (``--tuned``): its q0, q1, R scale, drive lag and, with a
+        drift state, the drift's Q.
+    error_model : {"random-walk", "scale", "bias"}, optional
         ``--model``: the paper's random-walk error, or with a drift state (a scale error of
-        the velocity, or a velocity bias) estimated alongside.
+        the velocity, or a velocity bias) estimated alongside. Default: the ``tuned`` fit's
+        (the model it was fitted for), else the random walk; a different one than the fit's
+        is an error.
     drive_lag_s : float, optional
         ``--drive-lag``: the drive follows the logged velocity with this first-order lag, s
         (default: the tuned fit's, else 0).
@@ -229,8 +232,7 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     update : {"distance", "voltage"}, optional
         ``--update``: the proposed filter's update, on the distance inverted from the reading
         (the paper's) or in the sensor's own units (default: ``DEFAULT_UPDATE`` of
-        :mod:`ikf.core.kalman` with the random-walk error model, the distance form with a
-        drift state).
+        :mod:`ikf.core.kalman`, with any error model).
 
     Returns
     -------
@@ -252,8 +254,14 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
                    update=update)
     if tuned is not None:
         fit = read_tuned(tuned, Tuned)
+        if error_model not in (None, fit.error_model):
+            raise ModelError(f"{tuned} was fitted for the error model {fit.error_model!r}, not {error_model!r}: "
+                             f"leave --model out, or tune again with `ikf tune --model {error_model}`")
+        options["error_model"] = fit.error_model
         return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1,
-                   drive_lag_s=fit.drive_lag_s if drive_lag_s is None else drive_lag_s)
+                   drive_lag_s=fit.drive_lag_s if drive_lag_s is None else drive_lag_s,
+                   drift_q_per_s=fit.drift_q_per_s)
+    options["error_model"] = error_model or "random-walk"
     return run(log, m.sensor, m.table, **options, q1=DEFAULT_Q1 if q1 is None else q1, drive_lag_s=drive_lag_s or 0.0)
 
 

@@ -149,8 +149,8 @@ def add_update_option(parser: argparse.ArgumentParser) -> None:
                         help="the proposed filter's update: 'distance', the paper's, on the distance inverted "
                              "from the reading with R in m^2; 'voltage', in the sensor's own units, linearised at "
                              "the prediction with the table's sigma_V^2 (no inverse; default "
-                             f"{DEFAULT_UPDATE}, chosen by the Monte Carlo studies: see the README; the distance "
-                             "form with --model scale or bias); one sensor only")
+                             f"{DEFAULT_UPDATE}, with any --model, chosen by the Monte Carlo studies: see the "
+                             "README); one sensor only")
 
 
 #: How the run and simulate commands name each ``--update``.
@@ -163,6 +163,14 @@ def refuse_fused_update(args) -> None:
     if args.update is not None:
         raise InputValueError("--update is for one sensor (--voltage, or the paper's simulation); with --sensor "
                               "the fused filter updates on each sensor's distance")
+
+
+def add_error_model_option(p, default: str | None, which: str) -> None:
+    """``--model``: the filters' error model (``run``, ``simulate``, ``tune``)."""
+    p.add_argument("--model", choices=("random-walk", "scale", "bias"), default=default,
+                   help="error model: the paper's random walk, or with a drift state estimated alongside: a "
+                        "scale error of the velocity (a commanded velocity the robot does not quite reach) or a "
+                        f"velocity bias ({which})")
 
 
 def add_log_options(p: argparse.ArgumentParser, fused: bool = False) -> None:
@@ -224,6 +232,7 @@ def register(subparsers) -> None:
     p.add_argument("--tune", action="store_true",
                    help="fit the process model (drive lag, Q, R scales; with --sensor each sensor's lag too) on the "
                         "simulated runs first, as `ikf tune` does from a log (no truth), and run every filter with it")
+    add_error_model_option(p, "random-walk", "default random-walk; every filter's, the tuned fit's too")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar (shown on a terminal for a long study)")
     add_max_hours_option(p, "study")
@@ -279,10 +288,8 @@ def register(subparsers) -> None:
                         "calibration's continuous noise fit at the predicted position (model files from this "
                         "version's `ikf calibrate`)")
     add_update_option(p)
-    p.add_argument("--model", choices=("random-walk", "scale", "bias"), default="random-walk",
-                   help="error model: the paper's random walk (default; best on the robot scenario's study), "
-                        "or with a drift state estimated alongside: a scale error of the velocity (a commanded "
-                        "velocity the robot does not quite reach) or a velocity bias")
+    add_error_model_option(p, None, "default: the paper's random walk, or the --tuned fit's; tune with the same "
+                                    "--model")
     p.add_argument("--p0", type=positive_float, metavar="P0",
                    help="prior variance of the start position, m^2 (default: the first usable reading's R)")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the estimates to this CSV")
@@ -320,7 +327,7 @@ def simulate_command(args) -> int:
         result = api.simulate(load_model(args.table), runs=args.seeds, seed=args.seed,
                               q_m2=args.q, r_m2=args.r, scenario=args.scenario, gate=args.gate,
                               noise_scale=args.noise_scale, update=args.update, progress=progress,
-                              tune=args.tune)
+                              tune=args.tune, error_model=args.model)
     finally:
         bar.close()
     sensor, noise = result.config.rig.sensor, result.config.rig.table
@@ -485,8 +492,8 @@ def run_command(args) -> int:
     print(f"conventional R {result.r_conventional_m2:.3e} m^2 ({result.r_source})")
     print(f"update         proposed filter: {UPDATE_WORDS[result.update]}")
     if result.final_drift() is not None:
-        unit = "of the commanded travel not travelled" if args.model == "scale" else "m/s of velocity bias"
-        print(f"drift at the end ({args.model}): " + ", ".join(
+        unit = "of the commanded travel not travelled" if result.error_model == "scale" else "m/s of velocity bias"
+        print(f"drift at the end ({result.error_model}): " + ", ".join(
             f"{name} {value:+.4f}" for name, value in result.final_drift().items()) + f" ({unit})")
     if result.filters is None:
         print("no --truth column: estimates only" + ("" if args.output else " (use -o OUT.csv to write them)"))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
-from ikf.cli.study import add_log_options, load_model, read_run_log
+from ikf.cli.study import add_error_model_option, add_log_options, load_model, read_run_log
 from ikf.text import table
 
 
@@ -16,12 +16,15 @@ def register(subparsers) -> None:
                     "bin's R by maximising the innovation likelihood of the proposed filter on the log "
                     "(no truth needed); `ikf run --tuned T.json` uses the result.")
     add_log_options(p, fused=True)
+    add_error_model_option(p, "random-walk", "default random-walk: the model to fit for; with a drift state its "
+                                             "own Q is fitted too, and `run --tuned` takes the model from the fit")
     p.add_argument("-o", "--output", default="tuned.json", metavar="T.json",
                    help="where to write the fit (default tuned.json)")
     p.set_defaults(handler=tune_command)
 
 
 def tune_command(args) -> int:
+    from ikf.estimation.study import DRIFT_PRIORS
     from ikf.estimation.tuning import tune
     from ikf.io import atomic_write_text, check_outputs
 
@@ -36,12 +39,15 @@ def tune_command(args) -> int:
     check_outputs({"-o": args.output}, [args.log, args.table])
     sensor, noise, _ = load_model(args.table)
     log = read_run_log(args)
-    tuned = tune(log, sensor, noise, x0_m=args.x0, gate=args.gate)
+    tuned = tune(log, sensor, noise, x0_m=args.x0, gate=args.gate, error_model=args.model)
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
-    print(table(["", "q0 m^2", "q1", "R scale", "drive lag s", "-log L"],
-                [["tuned", f"{tuned.q0_m2:.3e}", f"{tuned.q1:.3g}", f"{tuned.r_scale:.3g}", f"{tuned.drive_lag_s:.2f}",
-                  f"{tuned.neg_log_likelihood:.1f}"],
-                 ["default", "", "3", "1", "0", f"{tuned.default_neg_log_likelihood:.1f}"]]))
+    drift = tuned.drift_q_per_s is not None
+    print(table(["", "q0 m^2", "q1", "R scale", "drive lag s"] + (["drift Q /s"] if drift else []) + ["-log L"],
+                [["tuned", f"{tuned.q0_m2:.3e}", f"{tuned.q1:.3g}", f"{tuned.r_scale:.3g}", f"{tuned.drive_lag_s:.2f}"]
+                 + ([f"{tuned.drift_q_per_s:.3g}"] if drift else []) + [f"{tuned.neg_log_likelihood:.1f}"],
+                 ["default", "", "3", "1", "0"] + ([f"{DRIFT_PRIORS[args.model][0]:.3g}"] if drift else [])
+                 + [f"{tuned.default_neg_log_likelihood:.1f}"]]))
+    print(f"error model {tuned.error_model}")
     print(f"{tuned.readings} readings in the likelihood; wrote {args.output}")
     return 0
 
@@ -66,7 +72,7 @@ def tune_fused_command(args) -> int:
         x0, p0, warnings = fusion.fused_start(log, channels, fusion.prepare(log, channels))
         for warning in warnings:
             print(f"warning: {warning}", file=sys.stderr)
-    tuned = tune_fused(log, channels, x0, p0, gate=args.gate)
+    tuned = tune_fused(log, channels, x0, p0, gate=args.gate, error_model=args.model)
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
     print(f"Q = q0 + q1 (v dt)^2: q0 {tuned.q0_m2:.3e} m^2, q1 {tuned.q1:.3g}; drive lag {tuned.drive_lag_s:.2f} s")
     print(table(["sensor", "R scale", "lag s"],

@@ -388,6 +388,28 @@ def linearised_reading(err: float, v: float, h: float, slope: float, r_v: float)
     return err + (v - h) / big_h, r_v / (big_h * big_h)
 
 
+def sensor_screen_voltage(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
+                          lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float,
+                          distance_edges_m, r_by_bin_v2, v: float, h: float, slope: float):
+    """The R rule and screening of :func:`sensor_update_voltage`, on the :func:`linearised_reading`.
+
+    Returns
+    -------
+    tuple
+        ``(z_lin, r_lin, r_v, status, p_added, run, z_last)``: the linearised reading (m) and its
+        R (m^2), NaN where it has none; the reading's own variance (V^2); and the screening's
+        outcome as :func:`sensor_screen` gives it. The update with ``z_lin, r_lin`` is the
+        update in volts, so the two-state error model uses it as it is.
+    """
+    r_v = step_r(err, r, x_dr_m, distance_edges_m, r_by_bin_v2)
+    z_lin, r_lin = math.nan, math.nan
+    if math.isfinite(z) and math.isfinite(v) and math.isfinite(r_v):
+        z_lin, r_lin = linearised_reading(err, v, h, slope, r_v)
+    status, added, run, z_last = screen_reading(err, p, z_lin, r_lin, dropped, x_dr_m, z_near, lo_m, hi_m, gate,
+                                                run, patience, z_last)
+    return z_lin, r_lin, r_v, status, added, run, z_last
+
+
 def sensor_update_voltage(err: float, p: float, z: float, r: float, dropped: bool, x_dr_m: float, z_near: float,
                           lo_m: float, hi_m: float, gate: float, run: int, patience: int, z_last: float,
                           distance_edges_m, r_by_bin_v2, v: float, h: float, slope: float):
@@ -416,12 +438,9 @@ def sensor_update_voltage(err: float, p: float, z: float, r: float, dropped: boo
     tuple
         As :func:`sensor_update`; ``r_used`` is the linearised reading's R (m^2).
     """
-    r_v = step_r(err, r, x_dr_m, distance_edges_m, r_by_bin_v2)
-    z_lin, r_lin = math.nan, math.nan
-    if math.isfinite(z) and math.isfinite(v) and math.isfinite(r_v):
-        z_lin, r_lin = linearised_reading(err, v, h, slope, r_v)
-    status, added, run, z_last = screen_reading(err, p, z_lin, r_lin, dropped, x_dr_m, z_near, lo_m, hi_m, gate,
-                                                run, patience, z_last)
+    z_lin, r_lin, r_v, status, added, run, z_last = sensor_screen_voltage(
+        err, p, z, r, dropped, x_dr_m, z_near, lo_m, hi_m, gate, run, patience, z_last, distance_edges_m,
+        r_by_bin_v2, v, h, slope)
     p += added
     if status == USED and math.isfinite(z_lin) and math.isfinite(r_lin):
         err, p, gain, innovation, innovation_variance = update_voltage(err, p, v, h, slope, r_v)
