@@ -182,7 +182,7 @@ def test_the_robot_section_equals_ikf_simulate_scenario_robot(pages):
                  for m in ("mean_error_m", "mean_abs_error_m", "rmse_m", "max_abs_error_m")]
         assert _row(errors, FILTER_LABELS[name]) == " ".join(
             [FILTER_LABELS[name], *cells, f"{100 * s.interval('missed_fraction').mean:.1f} %"]), name
-    paired = _block(text, "The proposed filter with its gate against", "How each filter screened")
+    paired = _block(text, "The proposed filter with its gate against", "Tuned as a user would")
     for other in ("dead_reckoning", "conventional", "best_constant", "oracle", "proposed_no_gate"):
         d = study.paired_difference("rmse_m", "proposed", other)
         ratio = summaries["proposed"].interval("rmse_m").mean / summaries[other].interval("rmse_m").mean
