@@ -278,6 +278,14 @@ def test_tune_then_run_with_the_tuned_noise(capsys, tmp_path):
     code, _, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
                            "--tuned", str(scaled), "--model", "bias")
     assert code == 2 and err.count("\n") == 1 and "fitted for the error model 'scale', not 'bias'" in err
+    for change, message in (({"drift_q_per_s": None}, "drift_q_per_s must be a number with the error model 'scale'"),
+                            ({"error_model": "drift"}, "error_model must be one of random-walk, scale, bias"),
+                            ({"drift_q_per_s": -1.0}, "drift_q_per_s must be a finite number > 0")):
+        broken = tmp_path / "broken.json"
+        broken.write_text(json.dumps(dict(fit, **change)))
+        code, _, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
+                               "--tuned", str(broken))
+        assert code == 2 and err.count("\n") == 1 and message in err, err
     bad = tmp_path / "bad.json"
     bad.write_text('{"q0_m2": -1}')
     code, _, err = run_cli(capsys, "run", str(path), "--time", "t", "--velocity", "v", "--voltage", "V",
