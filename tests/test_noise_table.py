@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from ikf.core.errors import NoiseTableError
-from ikf.core.noise_table import NoiseTable
+from ikf.core.noise_table import NoiseFit, NoiseTable
 
 
 def small_table(**changes):
@@ -65,3 +65,18 @@ def test_continuous_noise_fit_is_positive_clipped_and_round_trips(table):
     assert NoiseTable.from_dict(table.to_dict()).continuous is None
     with pytest.raises(NoiseTableError, match="'reading' or 'distance'"):
         NoiseFit((0.0,), (0.5, 2.5), "time")
+
+
+def test_the_continuous_fit_takes_the_c_librarys_exp_to_the_bit(rng):
+    """NoiseFit.std is exp(polyval) with math.exp element by element (what the native FMU's C
+    calls), whatever NumPy's vectorised exp gives on this processor; an overflow is inf."""
+    import math
+
+    fit = NoiseFit((0.3, -0.2, -3.5), (0.5, 2.5))
+    x = rng.uniform(0.0, 3.0, 5000)
+    lo, hi = fit.span
+    t = (2.0 * np.clip(x, lo, hi) - lo - hi) / (hi - lo)
+    expected = np.array([math.exp(p) for p in np.polyval(fit.coefficients, t)])
+    np.testing.assert_array_equal(fit.std(x), expected)
+    assert fit.std(np.array(1.0)).shape == () and fit.std(np.ones((2, 3))).shape == (2, 3)
+    assert np.isinf(NoiseFit((800.0,), (0.5, 2.5)).std([1.0])).all()

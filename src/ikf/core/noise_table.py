@@ -9,6 +9,7 @@ was measured on. NumPy only (the estimator FMU carries it). Units: volts.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,23 @@ def bin_of(edges_v: np.ndarray, voltage_v) -> np.ndarray:
     index = np.where(voltage == edges_v[-1], n_bins - 1, index)
     outside = ~np.isfinite(voltage) | (index < 0) | (index >= n_bins)
     return np.where(outside, -1, index).astype(np.intp)
+
+
+def _exp(x: float) -> float:
+    """:func:`math.exp`, inf where it overflows (as C's ``exp`` and NumPy's)."""
+    try:
+        return math.exp(x)
+    except OverflowError:
+        return math.inf
+
+
+_EXP = np.frompyfunc(_exp, 1, 1)
+
+
+def _libm_exp(x) -> np.ndarray:
+    """``exp`` of every element by the C library (:func:`math.exp`), as float."""
+    with np.errstate(over="ignore"):  # an overflow is inf, as intended
+        return np.asarray(_EXP(np.asarray(x, dtype=float)), dtype=float)
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,10 +80,16 @@ class NoiseFit:
         object.__setattr__(self, "span", (float(span[0]), float(span[1])))
 
     def std(self, x) -> np.ndarray:
-        """Noise std at ``x`` (same unit as the reading)."""
+        """Noise std at ``x`` (same unit as the reading).
+
+        The exponential is the C library's (:func:`math.exp`, element by element), not NumPy's
+        vectorised one, whose last bit depends on the processor's SIMD extensions: so the
+        continuous R rule is the same on every machine, and the native estimator FMU's C
+        (:mod:`ikf.estimation.codegen`, which calls ``exp``) computes the same bits.
+        """
         lo, hi = self.span
         t = (2.0 * np.clip(np.asarray(x, dtype=float), lo, hi) - lo - hi) / (hi - lo)
-        return np.exp(np.polyval(self.coefficients, t))
+        return _libm_exp(np.polyval(self.coefficients, t))
 
     def to_dict(self) -> dict:
         return {"form": "exp-polynomial", "coefficients": list(self.coefficients), "span": list(self.span),
