@@ -6,15 +6,19 @@ Inputs ``v_odo`` (m/s) and ``ir_voltage`` (V). Outputs ``x_hat``, ``err_hat``, `
 (the conventional filter), 1 R of the bin the predicted position falls in (the proposed
 filter of ``ikf simulate``: :func:`ikf.core.kalman.step_r` on
 ``BinnedR.prediction_rule``, as :func:`ikf.estimation.filtering.filter_pass` does), 2 R of the
-reading's own bin (the paper's literal rule). A reading is missed (``observed`` false,
+reading's own bin (the paper's literal rule), 3 R of the continuous noise fit at the predicted
+position (``ikf run --r-rule continuous``: :func:`ikf.core.noise.continuous_r`'s fine distance
+bins, from the parameters ``fit_coefficients[i]`` and ``fit_span[0..1]``, which a build from a
+model with a continuous fit has; ``bin`` is then the fine bin, 0 the nearest). A reading is missed (``observed`` false,
 ``bin`` -1, ``R`` NaN, the prior carried over) when its voltage is unusable or its R is
 not finite (NaN or inf), as :func:`ikf.core.kalman.step_r` and :func:`ikf.core.kalman.step`
 decide; ``reading_bin`` still names the bin of a usable voltage. Readings are screened by
 :func:`ikf.core.kalman.screen` as :func:`ikf.estimation.filtering.filter_pass` does:
-``update`` (the proposed filter's, noise mode 1, as ``ikf run --update``; start value from the
+``update`` (the proposed filter's, noise modes 1 and 3, as ``ikf run --update``; start value from the
 build, default :data:`ikf.core.kalman.DEFAULT_UPDATE`): 0 in distance (the paper's), 1 in the
 sensor's own units (:func:`ikf.core.kalman.sensor_update_voltage` on the curve linearised at
-the prediction by :func:`ikf.core.sensor.branch_reading`, R = sigma_V^2 of the predicted bin;
+the prediction by :func:`ikf.core.sensor.branch_reading`, R = sigma_V^2 of the predicted bin, or
+the continuous fit's sigma^2 there (:func:`ikf.core.noise.reading_rule`);
 ``K``, ``innovation`` and ``R`` then in the distance form's terms). ``accept`` 1 (default) decides whether the sensor observes from the predicted position
 (fold-back resolved by it; ``ir_distance`` then extrapolates beyond the curve's far end),
 0 by the reading (the paper's rule); ``gate`` > 0 (default 9) rejects a reading whose
@@ -41,8 +45,9 @@ row by row what :func:`ikf.estimation.study.estimate` computes on a log.
 The code that runs here needs NumPy only: the filter (:mod:`ikf.estimation.filtering`), the noise
 models (:mod:`ikf.core.noise`), the sensor curve and table (:mod:`ikf.core.sensor`,
 :mod:`ikf.core.noise_table`) travel in the FMU's resources. The sensor curve and the number
-of bins are fixed at build time; Q, the noise mode, the constant R, and each bin's edges,
-mean and std are parameters (tunable).
+of bins are fixed at build time (and the continuous fit's degree and variable); Q, the noise
+mode, the constant R, each bin's edges, mean and std, and the continuous fit's coefficients
+and span are parameters (tunable).
 """
 
 from __future__ import annotations
@@ -57,15 +62,16 @@ from pythonfmu.default_experiment import DefaultExperiment
 from ikf.cosim import fmu_support as fs
 from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, UPDATES, USED, predict, predicted_bin,
                              screen, sensor_update_voltage, step, step_r)
-from ikf.core.noise import BinnedR, ConstantR, branch_readings, observe, reading_rule
+from ikf.core.noise import BinnedR, ConstantR, branch_readings, continuous_r, observe, reading_rule
 from ikf.core.errors import IkfError
-from ikf.core.noise_table import NoiseTable
+from ikf.core.noise_table import NoiseFit, NoiseTable
 from ikf.core.sensor import SensorCurve, branch_reading
 
 #: Values of the ``noise_mode`` parameter: constant R (the conventional filter), R of the
 #: bin the filter predicts (the proposed filter, as ``ikf simulate``), R of the reading's bin
-#: (the paper's literal rule).
-CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING = 0, 1, 2
+#: (the paper's literal rule), R of the continuous noise fit at the prediction (``--r-rule continuous``).
+CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING, CONTINUOUS_R = (fs.CONSTANT_R, fs.PER_BIN_R, fs.PER_BIN_BY_READING,
+                                                           fs.CONTINUOUS_R)
 #: Values of the ``accept`` parameter: a reading is used when it lies on the branch inside
 #: the table's span (the paper's rule), or when the predicted position does.
 BY_READING, BY_PREDICTION = 0, 1
@@ -129,6 +135,12 @@ class IkfEstimator(Fmi2Slave):
         self.edges_v = [float(x) for x in table["edges_v"]]
         self.mean_v = [float(x) for x in table["mean_v"]]
         self.std_v = [float(x) for x in table["std_v"]]
+        # The continuous noise fit (noise mode 3), if the build's model has one: its degree and
+        # variable are the build's, its coefficients and span parameters.
+        fit = table.get("continuous_std")
+        self._fit_variable = None if fit is None else str(fit.get("variable", "reading"))
+        self.fit_coefficients = [] if fit is None else [float(c) for c in fit["coefficients"]]
+        self.fit_span = [] if fit is None else [float(x) for x in fit["span"]]
         # Inputs: 0 V is below the sensor's range, i.e. no observation until one arrives.
         self.v_odo = 0.0
         self.ir_voltage = 0.0
@@ -153,7 +165,7 @@ class IkfEstimator(Fmi2Slave):
             setter=fs.attribute_setter(self, "Q", _PARAMETER_CACHES), description="process noise variance per step (> 0)")
         reg(self, "Integer", "noise_mode", causality=P, variability=T, getter=lambda: self.noise_mode,
             setter=fs.attribute_setter(self, "noise_mode", _PARAMETER_CACHES),
-            description="measurement noise: 0 constant R_const (conventional); 1 R of the predicted position's voltage bin (proposed); 2 R of the reading's voltage bin (paper's literal rule)")
+            description=fs.NOISE_MODE_TEXT)
         reg(self, "Real", "R_const", causality=P, variability=T, unit="m2", getter=lambda: self.R_const,
             setter=fs.attribute_setter(self, "R_const", _PARAMETER_CACHES), description="constant measurement noise variance (> 0)")
         reg(self, "Real", "gate", causality=P, variability=T, getter=lambda: self.gate,
@@ -177,6 +189,11 @@ class IkfEstimator(Fmi2Slave):
                 reg(self, "Real", f"{name}[{i}]", causality=P, variability=T, unit="V",
                     getter=lambda values=values, i=i: values[i], setter=fs.element_setter(self, values, i, _PARAMETER_CACHES),
                     description=f"{what} {i}")
+        for name, unit, _, text in fs.fit_parameters(table):
+            values = self.fit_span if name.startswith("fit_span") else self.fit_coefficients
+            i = int(name[name.index("[") + 1:-1])
+            reg(self, "Real", name, causality=P, variability=T, unit=unit, getter=lambda values=values, i=i: values[i],
+                setter=fs.element_setter(self, values, i, _PARAMETER_CACHES), description=text)
         outputs = (("x_hat", "Real", "m", "corrected position x_dr - err_hat"),
                    ("err_hat", "Real", "m", "error estimate after the update"),
                    ("P", "Real", "m2", "error variance after the update"),
@@ -214,12 +231,14 @@ class IkfEstimator(Fmi2Slave):
                     unit = "m" if name in ("x0", "err0") else "m^2"
                     need = "finite and > 0" if positive else "finite"
                     problems.append(f"parameter {name} must be {need} {unit}, got {value!r}")
-            if self.noise_mode not in (CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING):
+            if self.noise_mode not in (CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING, CONTINUOUS_R):
                 problems.append(f"parameter noise_mode must be {CONSTANT_R} (constant R), {PER_BIN_R} (R of the "
-                                f"predicted bin) or {PER_BIN_BY_READING} (R of the reading's bin), got {self.noise_mode!r}")
+                                f"predicted bin), {PER_BIN_BY_READING} (R of the reading's bin) or {CONTINUOUS_R} (R of "
+                                f"the continuous noise fit), got {self.noise_mode!r}")
+            fit = self._fit(problems)
             try:
                 table = NoiseTable(edges_v=self.edges_v, mean_v=self.mean_v, std_v=self.std_v,
-                                   count=self._count, source="estimator FMU parameters")
+                                   count=self._count, source="estimator FMU parameters", continuous=fit)
                 binned = BinnedR.from_table(self._sensor, table,
                                             by="reading" if self.noise_mode == PER_BIN_BY_READING else "prediction")
             except IkfError as exc:
@@ -229,6 +248,17 @@ class IkfEstimator(Fmi2Slave):
                 k = int(np.argmin(np.isfinite(binned.r_bins)))
                 problems.append(f"parameter std_v[{k}] = {self.std_v[k]!r} V gives bin {k} an R that is not "
                                 "finite; noise_mode 1 needs a finite R in every bin")
+            if binned is not None and fit is not None and self.noise_mode == CONTINUOUS_R:
+                binned = continuous_r(self._sensor, table, name="proposed")
+                volts = reading_rule(self._sensor, table, "continuous")
+                good = np.isfinite(binned.r_bins) & (binned.r_bins > 0) & np.isfinite(volts.var_by_bin) & \
+                    (volts.var_by_bin > 0)
+                if not good.all():
+                    k = int(np.argmin(good))
+                    centre = 0.5 * (binned.distance_edges_m[k] + binned.distance_edges_m[k + 1])
+                    problems.append(f"parameters fit_coefficients and fit_span give the continuous noise fit's fine "
+                                    f"bin {k} (at {centre:.6g} m) an R that is not finite and > 0; noise_mode 3 "
+                                    "needs a finite R in every fine bin")
             if problems:
                 self._config = problems
                 return problems
@@ -238,11 +268,35 @@ class IkfEstimator(Fmi2Slave):
             rule = getattr(model, "prediction_rule", None)
             # The update in volts: the proposed filter's only (as ikf run), on the reading's own noise.
             in_volts = None
-            if self.update == UPDATE_VOLTAGE and self.noise_mode == PER_BIN_R:
-                volts = reading_rule(self._sensor, table)
+            if self.update == UPDATE_VOLTAGE and self.noise_mode in (PER_BIN_R, CONTINUOUS_R):
+                volts = reading_rule(self._sensor, table, "continuous" if self.noise_mode == CONTINUOUS_R else "per-bin")
                 in_volts = (volts.distance_edges_m, volts.var_by_bin, self._sensor.branch_arrays())
             self._config = (table, model, rule if rule is not None else (np.zeros(1), np.zeros(0)), in_volts)
         return self._config
+
+    def _fit(self, problems: list) -> NoiseFit | None:
+        """The continuous noise fit of the parameters (None: the build has none, or it is bad:
+        its problems, naming the parameters, added to ``problems``)."""
+        if self._fit_variable is None:
+            if self.noise_mode == CONTINUOUS_R:
+                problems.append(f"parameter noise_mode {CONTINUOUS_R} (R of the continuous noise fit) needs a model "
+                                "with a continuous noise fit; this FMU was built from a noise table without one "
+                                "(recalibrate with ikf calibrate)")
+            return None
+        bad = len(problems)
+        for k, c in enumerate(self.fit_coefficients):
+            if not math.isfinite(c):
+                problems.append(f"parameter fit_coefficients[{k}] must be finite, got {c!r}")
+        for k, x in enumerate(self.fit_span):
+            if not math.isfinite(x):
+                problems.append(f"parameter fit_span[{k}] must be finite, got {x!r}")
+        lo, hi = self.fit_span
+        if math.isfinite(lo) and math.isfinite(hi) and not hi > lo:
+            problems.append(f"parameter fit_span[1] = {hi!r} must be above fit_span[0] = {lo!r} (the continuous "
+                            "noise fit's span)")
+        if len(problems) > bad:
+            return None
+        return NoiseFit(tuple(self.fit_coefficients), tuple(self.fit_span), self._fit_variable)
 
     def problems(self) -> list[str]:
         config = self._configuration()
@@ -283,6 +337,8 @@ class IkfEstimator(Fmi2Slave):
             reading_bin = int(observations.bin[0])
             if not result[5]:  # missed: no R was used
                 active, r = -1, math.nan
+            elif self.noise_mode == CONTINUOUS_R:  # the continuous rule's fine bin of the predicted position
+                active = predicted_bin(x_dr - err, edges)
             elif r_by_bin.size:  # the bin whose R was used: the predicted position's
                 active = table.n_bins - 1 - predicted_bin(x_dr - err, edges)
             else:

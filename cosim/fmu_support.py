@@ -425,9 +425,36 @@ def element_setter(slave: Fmi2Slave, values: list, i: int, forget: tuple):
 #: proposed filter), each sensor's continuous noise fit at its predicted position.
 FUSED_CONSTANT_R, FUSED_PER_BIN_R, FUSED_CONTINUOUS_R = 0, 1, 2
 #: The one-sensor estimators' ``update`` parameter (:data:`ikf.core.kalman.UPDATES`, in order).
-UPDATE_TEXT = ("update of the proposed filter (noise_mode 1), as ikf run --update: 0 distance (the paper's, on the "
-               "inverted reading, R in m^2); 1 voltage (in the sensor's own units, linearised at the prediction, "
-               "R = sigma_V^2 of the predicted bin); noise modes 0 and 2 always update in distance")
+UPDATE_TEXT = ("update of the proposed filter (noise_mode 1 or 3), as ikf run --update: 0 distance (the paper's, on "
+               "the inverted reading, R in m^2); 1 voltage (in the sensor's own units, linearised at the prediction, "
+               "R = sigma_V^2 of the predicted bin, or of the continuous noise fit there); noise modes 0 and 2 always "
+               "update in distance")
+#: Values of the one-sensor estimators' ``noise_mode`` (the Python and the native FMUs alike).
+CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING, CONTINUOUS_R = 0, 1, 2, 3
+NOISE_MODE_TEXT = ("measurement noise: 0 constant R_const (conventional); 1 R of the predicted position's voltage bin "
+                   "(proposed); 2 R of the reading's voltage bin (paper's literal rule); 3 R of the continuous noise "
+                   "fit at the predicted position (proposed, ikf run --r-rule continuous; needs a model with a "
+                   "continuous fit)")
+#: The descriptions of the one-sensor estimators' continuous-fit parameters (noise mode 3; a
+#: :class:`ikf.core.noise_table.NoiseFit`: ``std(x) = exp(p(t))``, ``t`` the span mapped onto [-1, 1]).
+FIT_TEXT = ("continuous noise fit (noise_mode 3): coefficient {i} of the polynomial of the log noise std, highest "
+            "power first (finite)")
+FIT_SPAN_TEXT = ("continuous noise fit (noise_mode 3): {end} of the fitted span of the {what} (finite, "
+                 "fit_span[0] < fit_span[1]; beyond it the std stays at the nearer end's)")
+
+
+def fit_parameters(table: dict) -> list[tuple]:
+    """The one-sensor estimators' continuous-fit parameters of a build's noise table (``to_dict``'s):
+    ``(name, unit, start, description)`` each, none when the table has no continuous fit."""
+    fit = table.get("continuous_std")
+    if fit is None:
+        return []
+    reading = fit.get("variable", "reading") == "reading"
+    unit, what = ("V", "noise-free reading") if reading else ("m", "distance")
+    rows = [(f"fit_coefficients[{i}]", None, float(c), FIT_TEXT.format(i=i)) for i, c in enumerate(fit["coefficients"])]
+    rows += [(f"fit_span[{i}]", unit, float(x), FIT_SPAN_TEXT.format(end=end, what=what))
+             for i, (x, end) in enumerate(zip(fit["span"], ("lower end", "upper end")))]
+    return rows
 FUSED_NOISE_MODE_TEXT = ("measurement noise: 0 each sensor's pooled R (conventional); 1 each sensor's R of the bin "
                          "its predicted position falls in (proposed); 2 each sensor's continuous noise fit at its "
                          "predicted position (proposed, continuous R rule)")

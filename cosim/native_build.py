@@ -38,8 +38,9 @@ from typing import NamedTuple
 from xml.sax.saxutils import quoteattr
 
 from ikf.core.errors import CosimError
+from ikf.core.noise import CONTINUOUS_BINS
 from ikf.core.kalman import DEFAULT_GATE, DEFAULT_UPDATE, UPDATES
-from ikf.cosim.fmu_support import UNITS, UPDATE_TEXT
+from ikf.cosim.fmu_support import NOISE_MODE_TEXT, UNITS, UPDATE_TEXT, fit_parameters
 
 HERE = Path(__file__).resolve().parent
 MODEL_IDENTIFIER = "IkfEstimator"
@@ -86,6 +87,7 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
                                ("mean_v", table["mean_v"], "bin mean voltage"),
                                ("std_v", table["std_v"], "bin voltage noise std (> 0)")):
         real += [(f"{name}[{i}]", "parameter", "tunable", "V", float(v), f"{what} {i}") for i, v in enumerate(values)]
+    real += [(name, "parameter", "tunable", unit, start, text) for name, unit, start, text in fit_parameters(table)]
     real += [("x_hat", "output", "discrete", "m", None, "corrected position x_dr - err_hat"),
              ("err_hat", "output", "discrete", "m", None, "error estimate after the update"),
              ("P", "output", "discrete", "m2", None, "error variance after the update"),
@@ -94,9 +96,7 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
              ("x_dr", "output", "discrete", "m", None, "dead-reckoned position"),
              ("ir_distance", "output", "discrete", "m", None, "IR distance from the inverse curve (NaN if missed)"),
              ("R", "output", "discrete", "m2", None, "measurement noise variance used (NaN if missed)")]
-    integer = [("noise_mode", "parameter", "tunable", None, 1,
-                "measurement noise: 0 constant R_const (conventional); 1 R of the predicted position's voltage bin "
-                "(proposed); 2 R of the reading's voltage bin (paper's literal rule)"),
+    integer = [("noise_mode", "parameter", "tunable", None, 1, NOISE_MODE_TEXT),
                ("accept", "parameter", "tunable", None, 1,
                 "0: use a reading that lies in the table's span (the paper's rule); 1: use the sensor when the "
                 "predicted position lies in the span, fold-back resolved by the prediction"),
@@ -143,6 +143,9 @@ def model_header(n_bins: int, config: dict, guid: str, functions: dict, sensor) 
               "#define IKF_INT_START {" + ", ".join(str(int(v.start)) for v in ints if v.causality != "output") + "}"]
     v_lo, v_hi = sensor.voltage_span_v
     lines += [f"#define IKF_V_BRANCH_LO {v_lo!r}", f"#define IKF_V_BRANCH_HI {v_hi!r}"]
+    # The continuous R rule (noise mode 3): the fit's coefficients, its fine bins (0: no fit, no mode 3).
+    n_fit = sum(name.startswith("fit_coefficients[") for name, *_ in fit_parameters(config["noise_table"]))
+    lines += [f"#define IKF_N_FIT {n_fit}", f"#define IKF_N_FIT_BINS {CONTINUOUS_BINS if n_fit else 0}"]
     lines += [f"#define IKF_{k} {v}" for k, v in _work_sizes(functions.values()).items()] + ["#endif", ""]
     return "\n".join(lines)
 
@@ -311,7 +314,7 @@ def build_native_estimator(output: Path, config: dict, sensor, table, fmi: int =
     var = variables(table.n_bins, config)
     feed = {v.name: "ir_voltage" for v in var if v.causality == "output" and v.name != "x_dr"}
     return _build_estimator(output, config, fmi, MODEL_IDENTIFIER, _DESCRIPTION, "estimator.c", var, feed,
-                            lambda src: generate_estimator_c(src, sensor, table.n_bins),
+                            lambda src: generate_estimator_c(src, sensor, table.n_bins, fit=table.continuous),
                             lambda guid, functions: model_header(table.n_bins, config, guid, functions, sensor))
 
 

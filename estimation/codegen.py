@@ -36,6 +36,14 @@ time; every function is CasADi's ``int f(const double** arg, double** res, ...)`
     quotients kept from CasADi's inexact simplifications); see :func:`estimator_functions`.
 ``{prefix}_predict(err, p, q)``
     -> ``err_next, p_next``: :func:`ikf.core.kalman.predict`.
+``{prefix}_configure_fit(edges_v[n+1], fit_coefficients[m], fit_span[2])``
+    -> ``fit_edges[151], fit_r[150], fit_var[150]`` (a build from a table with a continuous
+    noise fit only): the continuous R rule's fine distance bins, each one's R
+    (:func:`~ikf.core.noise.continuous_r`) and the reading's variance
+    (:func:`~ikf.core.noise.reading_rule`), in distance order; see :func:`_fit_expressions`.
+``{prefix}_update_fit(...)``
+    ``update`` on those fine bins (noise mode 3, ``ikf run --r-rule continuous``): the same
+    inputs and outputs, the rule's arrays 150 long.
 
 The fused estimator of several sensors (:func:`fused_functions`) is generated the same way
 from :func:`ikf.core.kalman.sensor_update` (the sequential update of
@@ -58,7 +66,8 @@ import numpy as np
 
 from ikf.core import kalman
 from ikf.core.errors import ModelError
-from ikf.core.noise import BinnedR, ConstantR, ContinuousR, far_continuation, mean_distance_variance
+from ikf.core.noise import (CONTINUOUS_BINS, BinnedR, ConstantR, ContinuousR, far_continuation,
+                            mean_distance_variance)
 from ikf.core.sensor import SensorCurve, _hermite, branch_reading
 
 #: Largest finite double: ``|x| <= DBL_MAX`` is ``isfinite(x)`` (false for NaN and inf).
@@ -66,7 +75,7 @@ _DBL_MAX = float(np.finfo(float).max)
 #: Newton iterations of the curve's inverse, as :meth:`SensorCurve.distance`.
 NEWTON_ITERATIONS = 60
 #: Noise modes of the estimator (as :mod:`ikf.cosim.estimator_slave`).
-CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING = 0, 1, 2
+CONSTANT_R, PER_BIN_R, PER_BIN_BY_READING, CONTINUOUS_R = 0, 1, 2, 3
 #: Values of the estimator's ``update`` (:data:`ikf.core.kalman.UPDATES`, in order).
 UPDATE_DISTANCE, UPDATE_VOLTAGE = (kalman.UPDATES.index(u) for u in ("distance", "voltage"))
 
@@ -481,6 +490,46 @@ def _configure_expressions(curve: _Curve, n_bins: int):
                                              "rule_var"])
 
 
+#: Inputs and outputs of the generated ``configure_fit`` (the continuous R rule, noise mode 3).
+FIT_IN = ("edges_v", "fit_coefficients", "fit_span")
+FIT_OUT = ("fit_edges", "fit_r", "fit_var")
+
+
+def _fit_expressions(curve: _Curve, n_bins: int, n_coefficients: int, variable: str, bins: int = CONTINUOUS_BINS):
+    """:func:`ikf.core.noise.continuous_r` and :func:`~ikf.core.noise.reading_rule`'s continuous
+    rule of the table's span (its outer edges ``edges_v`` through the curve) and the noise fit
+    :class:`~ikf.core.noise_table.NoiseFit` of ``n_coefficients`` coefficients and ``fit_span``,
+    of ``variable`` (``"reading"`` or ``"distance"``, fixed at build time): the fine bins' edges
+    (``numpy.linspace``'s arithmetic), each bin's R (m^2) and the reading's variance, in
+    distance order."""
+    sensor = curve.sensor
+    edges, coefficients, span = (ca.MX.sym("edges_v", n_bins + 1), ca.MX.sym("fit_coefficients", n_coefficients),
+                                 ca.MX.sym("fit_span", 2))
+    outer = [curve.distance(edges[i]) for i in range(n_bins + 1)]
+    lo, hi = outer[0], outer[0]
+    for x in outer[1:]:
+        lo, hi = ca.fmin(lo, x), ca.fmax(hi, x)
+    step = (hi - lo) / bins  # numpy.linspace: i * step + start, the last edge the stop itself
+    fine = [lo] + [float(i) * step + lo for i in range(1, bins)] + [hi]
+    d = ca.SX.sym("L")
+    voltage = ca.Function(curve.distance.name().replace("distance", "voltage"), [d], [_voltage(sensor, d)], ["L"], ["V"])
+    fit_lo, fit_hi = span[0], span[1]
+    r, var = [], []
+    for k in range(bins):
+        centre = 0.5 * (fine[k + 1] + fine[k])
+        x = centre if variable == "distance" else voltage(centre)
+        t = (2.0 * _clip(x, fit_lo, fit_hi) - fit_lo - fit_hi) / (fit_hi - fit_lo)  # NoiseFit.std
+        log_std = 0.0
+        for j in range(n_coefficients):  # numpy.polyval, highest power first
+            log_std = log_std * t + coefficients[j]
+        std = ca.exp(log_std)
+        ratio = std / ca.fabs(curve.slope(centre))
+        r.append(ratio * ratio)
+        var.append(std * std)
+    return ([edges, coefficients, span], [ca.vertcat(*fine), ca.vertcat(*r), ca.vertcat(*var)], list(FIT_IN),
+            list(FIT_OUT))
+
+
 #: Inputs and outputs of the generated ``update`` (one sensor's part of a cycle).
 UPDATE_IN = ("err", "p", "x_dr", "V", "plain_distance", "plain_bin", "branch_distance", "branch_bin",
              "near_distance", "noise_mode", "accept", "r_const", "gate", "run", "r_bins", "rule_edges", "rule_r",
@@ -489,24 +538,34 @@ UPDATE_OUT = ("status", "p_added", "run_next", "r", "err_post", "p_post", "gain"
               "innovation_variance", "observed", "bin", "ir_distance", "z_last_next")
 
 
-def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve):
-    sym = {name: ca.SX.sym(name, n_bins + (name == "rule_edges") if name in ("r_bins", "rule_edges", "rule_r",
+def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve, fine: int = 0):
+    """The ``update`` function's expressions; with ``fine`` > 0 those of ``update_fit``: the
+    continuous R rule (noise mode 3) on ``fine`` distance bins, whose edges, R and reading
+    variance (:func:`_fit_expressions`) come in as ``rule_edges``, ``rule_r`` (and ``r_bins``)
+    and ``rule_var``."""
+    n_rule = fine or n_bins
+    sym = {name: ca.SX.sym(name, n_rule + (name == "rule_edges") if name in ("r_bins", "rule_edges", "rule_r",
                                                                               "rule_var") else 1)
            for name in UPDATE_IN}
     err, p, x_dr, voltage = sym["err"], sym["p"], sym["x_dr"], sym["V"]
     mode, accepting = sym["noise_mode"], sym["accept"] == 1
-    rule_edges = np.array([sym["rule_edges"][i] for i in range(n_bins + 1)], dtype=object)
-    rule_r = np.array([sym["rule_r"][i] for i in range(n_bins)], dtype=object)
+    rule_edges = np.array([sym["rule_edges"][i] for i in range(n_rule + 1)], dtype=object)
+    rule_r = np.array([sym["rule_r"][i] for i in range(n_rule)], dtype=object)
+    r_bins = [sym["r_bins"][i] for i in range(n_rule)]
     # The readings acceptance by prediction sees, or the plain ones (as estimator_slave).
     distance = ca.if_else(accepting, sym["branch_distance"], sym["plain_distance"])
     reading_bin = ca.if_else(accepting, sym["branch_bin"], sym["plain_bin"])
     used = finite(distance)
-    # NoiseModel.r_sequence: ConstantR, or BinnedR's own bin.
-    r_seq = ca.if_else(mode == CONSTANT_R, sym["r_const"],
-                       _pick([sym["r_bins"][i] for i in range(n_bins)], ca.fmax(reading_bin, 0)))
+    if fine:  # ContinuousR.r_sequence: the R of the fine bin of the reading's own distance
+        where = ca.if_else(used, distance, rule_edges[0])
+        r_seq = _pick(r_bins, _clip(_count_le(list(rule_edges), where) - 1, 0, n_rule - 1))
+        rule_mode = CONTINUOUS_R
+    else:  # NoiseModel.r_sequence: ConstantR, or BinnedR's own bin.
+        r_seq = ca.if_else(mode == CONSTANT_R, sym["r_const"], _pick(r_bins, ca.fmax(reading_bin, 0)))
+        rule_mode = PER_BIN_R
     r_seq = ca.if_else(used, r_seq, np.nan)
     (r_rule,) = trace(kalman.step_r, err, r_seq, x_dr, rule_edges, rule_r)
-    r = ca.if_else(mode == PER_BIN_R, r_rule, r_seq)
+    r = ca.if_else(mode == rule_mode, r_rule, r_seq)
     z = x_dr - distance
     status, added, run, z_last = trace(kalman.screen, err, p, z, r, ca.logic_not(finite(voltage)), x_dr,
                                        x_dr - sym["near_distance"], accepting, sym["lo"], sym["hi"], sym["gate"],
@@ -514,16 +573,19 @@ def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve):
     z = ca.if_else(status == kalman.USED, z, np.nan)
     err_post, p_post, gain, innovation, s, observed, _, _ = trace(kalman.step, err, p + added, z, r, 0.0)
     (predicted,) = trace(kalman.predicted_bin, x_dr - err, rule_edges)
-    active = ca.if_else(mode == PER_BIN_R, n_bins - 1 - predicted, sym["plain_bin"])
+    # The bin whose R was used: the predicted position's voltage bin, its fine distance bin
+    # (continuous rule), or the reading's bin.
+    by_rule = predicted if fine else n_bins - 1 - predicted
+    active = ca.if_else(mode == rule_mode, by_rule, sym["plain_bin"])
     active = ca.if_else(observed, active, -1)
     r_used = ca.if_else(observed, r, np.nan)
     outs = [status, added, run, r_used, err_post, p_post, gain, innovation, s, observed, active, distance, z_last]
-    # The update in volts (update 1, the proposed filter's noise mode only, as ikf run's --update):
+    # The update in volts (update 1, the proposed filter's noise modes only, as ikf run's --update):
     # kalman.sensor_update_voltage on the curve linearised at the prediction (sensor.branch_reading).
-    in_volts = _voltage_update(sym, n_bins, patience, sensor, distance, accepting)
-    by_volts = ca.logic_and(sym["update"] == UPDATE_VOLTAGE, mode == PER_BIN_R)
+    in_volts = _voltage_update(sym, n_rule, patience, sensor, distance, accepting, r_seq)
+    by_volts = ca.logic_and(sym["update"] == UPDATE_VOLTAGE, mode == rule_mode)
     v_observed = in_volts["gain"] > 0.0  # as the pass counts a used reading (P > 0)
-    v_active = ca.if_else(v_observed, n_bins - 1 - predicted, -1)
+    v_active = ca.if_else(v_observed, by_rule, -1)
     volts = {0: in_volts["status"], 1: in_volts["p_added"], 2: in_volts["run_next"],
              3: ca.if_else(v_observed, in_volts["r_used"], np.nan), 4: in_volts["err_post"], 5: in_volts["p_post"],
              6: in_volts["gain"], 7: in_volts["innovation"], 8: in_volts["innovation_variance"], 9: v_observed,
@@ -532,20 +594,18 @@ def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve):
     return [sym[n] for n in UPDATE_IN], outs, list(UPDATE_IN), list(UPDATE_OUT)
 
 
-def _voltage_update(sym: dict, n_bins: int, patience: int, sensor: SensorCurve, distance, accepting) -> dict:
+def _voltage_update(sym: dict, n_bins: int, patience: int, sensor: SensorCurve, distance, accepting,
+                    r_seq) -> dict:
     """:func:`ikf.core.kalman.sensor_update_voltage` of one reading, the curve linearised at the
     prediction by :func:`ikf.core.sensor.branch_reading` (its arrays constants of the code), as
-    :func:`ikf.estimation.filtering.fusion_pass` runs it for ``ikf run --update voltage``."""
+    :func:`ikf.estimation.filtering.fusion_pass` runs it for ``ikf run --update voltage``
+    (``r_seq``: the noise model's R of the reading, which only marks the missed readings here)."""
     err, x_dr, voltage = sym["err"], sym["x_dr"], sym["V"]
     arrays = sensor.branch_arrays()
     h, slope = trace(branch_reading, x_dr - err, arrays.form, *(float(a) for a in arrays.params), arrays.u,
                      arrays.v, arrays.d, arrays.sign, arrays.l_min, arrays.l_max, keep_quotients=True)
     rule_edges = np.array([sym["rule_edges"][i] for i in range(n_bins + 1)], dtype=object)
     rule_var = np.array([sym["rule_var"][i] for i in range(n_bins)], dtype=object)
-    reading_bin = ca.if_else(accepting, sym["branch_bin"], sym["plain_bin"])
-    used = finite(distance)
-    # BinnedR.r_sequence: the reading's bin's R, which only marks the missed readings here.
-    r_seq = ca.if_else(used, _pick([sym["r_bins"][i] for i in range(n_bins)], ca.fmax(reading_bin, 0)), np.nan)
     # What the pass gives a sensor without acceptance (Channel.acceptance None): no span, nothing dropped.
     dropped = ca.if_else(accepting, ca.logic_not(finite(voltage)), 0)
     z_near = ca.if_else(accepting, x_dr - sym["near_distance"], np.nan)
@@ -563,11 +623,19 @@ def _predict_expressions():
 
 
 def estimator_functions(sensor: SensorCurve, n_bins: int, prefix: str = "ikf",
-                        patience: int = kalman.DEFAULT_PATIENCE) -> dict[str, ca.Function]:
-    """The CasADi functions of the native estimator (see the module docstring), by role."""
+                        patience: int = kalman.DEFAULT_PATIENCE, fit=None) -> dict[str, ca.Function]:
+    """The CasADi functions of the native estimator (see the module docstring), by role.
+
+    With ``fit`` (the table's :class:`~ikf.core.noise_table.NoiseFit`: its number of
+    coefficients and its variable are fixed by it) also ``configure_fit``
+    (:func:`_fit_expressions`) and ``update_fit``, the update of the continuous R rule.
+    """
     curve = _Curve(sensor, prefix)
     built = {"observe": _observe_expressions(curve, n_bins), "configure": _configure_expressions(curve, n_bins),
              "update": _update_expressions(n_bins, patience, sensor), "predict": _predict_expressions()}
+    if fit is not None:
+        built["configure_fit"] = _fit_expressions(curve, n_bins, len(fit.coefficients), fit.variable)
+        built["update_fit"] = _update_expressions(n_bins, patience, sensor, fine=CONTINUOUS_BINS)
     return {role: ca.Function(f"{prefix}_{role}", ins, outs, names_in, names_out)
             for role, (ins, outs, names_in, names_out) in built.items()}
 
@@ -599,9 +667,10 @@ def _write_c(directory, name: str, functions: dict) -> GeneratedEstimator:
     return GeneratedEstimator(directory, directory / f"{name}.c", directory / f"{name}.h", functions)
 
 
-def generate_estimator_c(directory, sensor: SensorCurve, n_bins: int, prefix: str = "ikf") -> GeneratedEstimator:
+def generate_estimator_c(directory, sensor: SensorCurve, n_bins: int, prefix: str = "ikf",
+                         fit=None) -> GeneratedEstimator:
     """Write ``{prefix}_generated.c/.h``: the estimator's functions (:func:`estimator_functions`)."""
-    return _write_c(directory, f"{prefix}_generated", estimator_functions(sensor, n_bins, prefix))
+    return _write_c(directory, f"{prefix}_generated", estimator_functions(sensor, n_bins, prefix, fit=fit))
 
 
 # -- several sensors: the fused estimator --------------------------------------------------

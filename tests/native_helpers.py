@@ -3,7 +3,10 @@ FMU's log captured (no Python FMU is loaded, so these tests need no fork)."""
 
 from __future__ import annotations
 
+import ctypes
 import gc
+
+import numpy as np
 
 from fmpy import extract, read_model_description
 from ikf.cosim.fmi import fmi_callbacks
@@ -173,3 +176,24 @@ class Native:
     def free(self):
         """Free the instance (FMPy also unloads the library; :meth:`instantiate` loads it again)."""
         self.fmu.freeInstance()
+
+
+class CFunction:
+    """A CasADi-generated C function called through ctypes."""
+
+    def __init__(self, lib, fn):
+        LL, D = ctypes.c_longlong, ctypes.POINTER(ctypes.c_double)
+        self.fn, self.c = fn, getattr(lib, fn.name())
+        self.arg, self.res = (D * fn.sz_arg())(), (D * fn.sz_res())()
+        self.iw, self.w = (LL * max(1, fn.sz_iw()))(), (ctypes.c_double * max(1, fn.sz_w()))()
+        self.D = D
+
+    def __call__(self, *args):
+        ins = [np.ascontiguousarray(np.atleast_1d(np.asarray(a, dtype=float))) for a in args]
+        for k, a in enumerate(ins):
+            self.arg[k] = a.ctypes.data_as(self.D)
+        outs = [np.empty(self.fn.nnz_out(k)) for k in range(self.fn.n_out())]
+        for k, o in enumerate(outs):
+            self.res[k] = o.ctypes.data_as(self.D)
+        assert self.c(self.arg, self.res, self.iw, self.w, 0) == 0
+        return [o[0] if o.size == 1 else o for o in outs]

@@ -27,7 +27,7 @@ from ikf.models.log import Log
 from ikf.models.rig import RigParams, simulate_batch
 from ikf.core.scenarios import PaperScenario
 from fmu_helpers import built_fmus
-from native_helpers import Native, interleaved
+from native_helpers import CFunction as _CFunction, Native, interleaved
 
 VERSIONS = {2: "estimator", 3: "estimator_fmi3"}
 OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "x_dr", "ir_distance", "R",
@@ -314,27 +314,6 @@ def test_200_instantiate_free_cycles_do_not_grow_the_memory(fmus, fmi):
 # -- the generated functions alone, against the NumPy statement -----------------------------
 
 CC = shutil.which("cc") or shutil.which("gcc")
-
-
-class _CFunction:
-    """A CasADi-generated C function called through ctypes."""
-
-    def __init__(self, lib, fn):
-        LL, D = ctypes.c_longlong, ctypes.POINTER(ctypes.c_double)
-        self.fn, self.c = fn, getattr(lib, fn.name())
-        self.arg, self.res = (D * fn.sz_arg())(), (D * fn.sz_res())()
-        self.iw, self.w = (LL * max(1, fn.sz_iw()))(), (ctypes.c_double * max(1, fn.sz_w()))()
-        self.D = D
-
-    def __call__(self, *args):
-        ins = [np.ascontiguousarray(np.atleast_1d(np.asarray(a, dtype=float))) for a in args]
-        for k, a in enumerate(ins):
-            self.arg[k] = a.ctypes.data_as(self.D)
-        outs = [np.empty(self.fn.nnz_out(k)) for k in range(self.fn.n_out())]
-        for k, o in enumerate(outs):
-            self.res[k] = o.ctypes.data_as(self.D)
-        assert self.c(self.arg, self.res, self.iw, self.w, 0) == 0
-        return [o[0] if o.size == 1 else o for o in outs]
 
 
 def _other_models():

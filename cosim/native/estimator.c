@@ -6,7 +6,9 @@
  * checks and the calling sequence of a filter cycle; the FMI interface, the log and the
  * FMU-state copies are the shell the estimators share (estimator_shell.h/.inc). The
  * arithmetic of a filter cycle (the reading's inverse through the sensor curve, its bins,
- * R, the screening, the update (in distance or, with update 1, in volts) and the prediction) is ikf_generated.c, which CasADi
+ * R, the screening, the update (in distance or, with update 1, in volts) and the prediction;
+ * with noise mode 3 the continuous noise fit's fine bins and their R, ikf_configure_fit, and
+ * the update on them, ikf_update_fit) is ikf_generated.c, which CasADi
  * generated from ikf.core.kalman and the sensor model (ikf.estimation.codegen);
  * ikf_model.h (written by ikf.cosim.native_build) holds the value references, the start
  * values and the build's constants.
@@ -38,6 +40,10 @@ struct State {
 typedef struct {
     double edges_m[IKF_N_BINS + 1], mean_m[IKF_N_BINS], r_bins[IKF_N_BINS];
     double rule_edges[IKF_N_BINS + 1], rule_r[IKF_N_BINS], lo, hi, rule_var[IKF_N_BINS];
+#if IKF_N_FIT
+    /* The continuous R rule (noise mode 3): fine distance bins, each one's R and reading variance. */
+    double fit_edges[IKF_N_FIT_BINS + 1], fit_r[IKF_N_FIT_BINS], fit_var[IKF_N_FIT_BINS];
+#endif
 } Config;
 
 struct Instance {
@@ -74,9 +80,26 @@ static int check_parameters(Instance *inst, int quiet) {
         PROBLEM("parameter P0 must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_P0]));
     if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %s", num(inst, r[IKF_VR_X0]));
     if (!isfinite(r[IKF_VR_ERR0])) PROBLEM("parameter err0 must be finite m, got %s", num(inst, r[IKF_VR_ERR0]));
-    if (s->integer[IKF_INT_NOISE_MODE] < 0 || s->integer[IKF_INT_NOISE_MODE] > 2)
-        PROBLEM("parameter noise_mode must be 0 (constant R), 1 (R of the predicted bin) or 2 (R of the "
-                "reading's bin), got %d", s->integer[IKF_INT_NOISE_MODE]);
+    if (s->integer[IKF_INT_NOISE_MODE] < 0 || s->integer[IKF_INT_NOISE_MODE] > 3)
+        PROBLEM("parameter noise_mode must be 0 (constant R), 1 (R of the predicted bin), 2 (R of the "
+                "reading's bin) or 3 (R of the continuous noise fit), got %d", s->integer[IKF_INT_NOISE_MODE]);
+#if IKF_N_FIT
+    {
+        const double *coefficients = r + IKF_VR_FIT_COEFFICIENTS, *span = r + IKF_VR_FIT_SPAN;
+        for (k = 0; k < IKF_N_FIT; k++)
+            if (!isfinite(coefficients[k]))
+                PROBLEM("parameter fit_coefficients[%d] must be finite, got %s", k, num(inst, coefficients[k]));
+        for (k = 0; k < 2; k++)
+            if (!isfinite(span[k])) PROBLEM("parameter fit_span[%d] must be finite, got %s", k, num(inst, span[k]));
+        if (isfinite(span[0]) && isfinite(span[1]) && !(span[1] > span[0]))
+            PROBLEM("parameter fit_span[1] = %s must be above fit_span[0] = %s (the continuous noise fit's span)",
+                    num(inst, span[1]), num(inst, span[0]));
+    }
+#else
+    if (s->integer[IKF_INT_NOISE_MODE] == 3)
+        PROBLEM("parameter noise_mode 3 (R of the continuous noise fit) needs a model with a continuous noise fit; "
+                "this FMU was built from a noise table without one (recalibrate with ikf calibrate)");
+#endif
     {
         int table_ok = 1;
         const double *edges = r + IKF_VR_EDGES_V, *mean = r + IKF_VR_MEAN_V, *std = r + IKF_VR_STD_V;
@@ -117,6 +140,22 @@ static int check_parameters(Instance *inst, int quiet) {
                                 "needs a finite R in every bin", k, num(inst, std[k]), k);
                         break;
                     }
+#if IKF_N_FIT
+            if (n == 0) {
+                inst->arg[0] = edges; inst->arg[1] = r + IKF_VR_FIT_COEFFICIENTS; inst->arg[2] = r + IKF_VR_FIT_SPAN;
+                inst->res[0] = c->fit_edges; inst->res[1] = c->fit_r; inst->res[2] = c->fit_var;
+                if (ikf_configure_fit(inst->arg, inst->res, inst->iw, inst->w, 0))
+                    PROBLEM("the generated configure_fit failed");
+                if (n == 0 && s->integer[IKF_INT_NOISE_MODE] == 3)
+                    for (k = 0; k < IKF_N_FIT_BINS; k++)
+                        if (!(isfinite(c->fit_r[k]) && c->fit_r[k] > 0 && isfinite(c->fit_var[k]) && c->fit_var[k] > 0)) {
+                            PROBLEM("parameters fit_coefficients and fit_span give the continuous noise fit's fine "
+                                    "bin %d (at %.6g m) an R that is not finite and > 0; noise_mode 3 needs a finite "
+                                    "R in every fine bin", k, 0.5 * (c->fit_edges[k] + c->fit_edges[k + 1]));
+                            break;
+                        }
+            }
+#endif
         }
     }
 #undef PROBLEM
@@ -156,8 +195,18 @@ static void cycle(Instance *inst) {
         a[14] = inst->config.r_bins; a[15] = inst->config.rule_edges; a[16] = inst->config.rule_r;
         a[17] = &inst->config.lo; a[18] = &inst->config.hi; a[19] = &s->z_last;
         a[20] = &update; a[21] = inst->config.rule_var;
+#if IKF_N_FIT
+        if (s->integer[IKF_INT_NOISE_MODE] == 3) {  /* the continuous rule: its fine bins in the rule's place */
+            a[14] = inst->config.fit_r; a[15] = inst->config.fit_edges; a[16] = inst->config.fit_r;
+            a[21] = inst->config.fit_var;
+        }
+#endif
         for (i = 0; i < 22; i++) inst->arg[i] = a[i];
         for (i = 0; i < N_UPDATE_OUT; i++) inst->res[i] = inst->out + i;
+#if IKF_N_FIT
+        if (s->integer[IKF_INT_NOISE_MODE] == 3) (void)ikf_update_fit(inst->arg, inst->res, inst->iw, inst->w, 0);
+        else
+#endif
         (void)ikf_update(inst->arg, inst->res, inst->iw, inst->w, 0);
     }
 }
@@ -222,7 +271,11 @@ static int get_bool(Instance *inst, unsigned vr, int *value) {
 
 static int generated_fits(void) {
     return work_fits(ikf_observe_work) && work_fits(ikf_update_work) && work_fits(ikf_configure_work)
-        && work_fits(ikf_predict_work);
+        && work_fits(ikf_predict_work)
+#if IKF_N_FIT
+        && work_fits(ikf_configure_fit_work) && work_fits(ikf_update_fit_work)
+#endif
+        ;
 }
 
 #include "estimator_shell.inc"
