@@ -265,7 +265,10 @@ def test_the_one_sensor_build_keeps_its_names_and_sensors_get_theirs(tmp_path, t
     names = {v.name for v in read_model_description(str(tmp_path / "one.fmu")).modelVariables}
     n = ir.table.n_bins
     bins = {f"{k}[{i}]" for k, m in (("edges_v", n + 1), ("mean_v", n), ("std_v", n)) for i in range(m)}
-    assert names == ONE_SENSOR_NAMES | bins
+    # A calibrated model has a continuous noise fit: its parameters (noise mode 3) too.
+    fit = {f"fit_coefficients[{i}]" for i in range(len(ir.table.continuous.coefficients))} | {"fit_span[0]",
+                                                                                               "fit_span[1]"}
+    assert names == ONE_SENSOR_NAMES | bins | fit
     assert main(["fmu", "build", "estimator", "--sensor", f"front={tmp_path / 'ir.json'}", "--sensor",
                  f"back={tmp_path / 'sonar.json'}", "--lag", "back=0.25", "-o", str(tmp_path / "two.fmu")]) == 0
     assert "fmpy validate: ok" in capsys.readouterr().out
