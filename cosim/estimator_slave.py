@@ -39,7 +39,8 @@ sensor curve of ``ir_voltage(k)``, R from the noise model, then
 :func:`ikf.core.kalman.step`; ``x_hat(k) = x_dr(k) - e_post(k)``. ``do_step(t_k, h)``
 commits that cycle: ``x_dr(k+1) = x_dr(k) + h v_odo(k)`` (the paper's eq. (1), summed as
 ``x0 + sum(h v)``, the sum :func:`ikf.core.odometry.dead_reckoning` takes) and the
-prior of ``k+1`` is ``step``'s prediction (Q is per step). With ``x_dr(0) = x0``, this is
+prior of ``k+1`` is the prediction with ``Q + q1 (v_odo h)^2`` (``q1`` 0 by default: a constant Q per
+step; ``ikf run`` takes q1 = 3). With ``x_dr(0) = x0``, this is
 row by row what :func:`ikf.estimation.study.estimate` computes on a log.
 
 The code that runs here needs NumPy only: the filter (:mod:`ikf.estimation.filtering`), the noise
@@ -61,7 +62,7 @@ from pythonfmu.default_experiment import DefaultExperiment
 
 from ikf.cosim import fmu_support as fs
 from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, UPDATES, USED, predict, predicted_bin,
-                             screen, sensor_update_voltage, step, step_r)
+                             process_noise, screen, sensor_update_voltage, step, step_r)
 from ikf.core.noise import BinnedR, ConstantR, branch_readings, continuous_r, observe, reading_rule
 from ikf.core.errors import IkfError
 from ikf.core.noise_table import NoiseFit, NoiseTable
@@ -124,6 +125,7 @@ class IkfEstimator(Fmi2Slave):
         self._count = list(table["count"])
         # Parameters (start values from the build).
         self.Q = float(config["q_m2"])
+        self.q1 = 0.0
         self.R_const = float(config["r_m2"])
         self.noise_mode = PER_BIN_R
         self.x0 = float(config["x0_m"])
@@ -163,6 +165,8 @@ class IkfEstimator(Fmi2Slave):
             setter=fs.attribute_setter(self, "ir_voltage", ("_cycle",), float), description="IR sensor output voltage")
         reg(self, "Real", "Q", causality=P, variability=T, unit="m2", getter=lambda: self.Q,
             setter=fs.attribute_setter(self, "Q", _PARAMETER_CACHES), description="process noise variance per step (> 0)")
+        reg(self, "Real", "q1", causality=P, variability=T, getter=lambda: self.q1,
+            setter=fs.attribute_setter(self, "q1", _PARAMETER_CACHES), description=fs.Q1_TEXT)
         reg(self, "Integer", "noise_mode", causality=P, variability=T, getter=lambda: self.noise_mode,
             setter=fs.attribute_setter(self, "noise_mode", _PARAMETER_CACHES),
             description=fs.NOISE_MODE_TEXT)
@@ -225,6 +229,8 @@ class IkfEstimator(Fmi2Slave):
                                 f"the prediction), got {self.update!r}")
             if not (math.isfinite(self.gate) and self.gate >= 0):
                 problems.append(f"parameter gate must be finite and >= 0 (0 = off), got {self.gate!r}")
+            if not (math.isfinite(self.q1) and self.q1 >= 0):
+                problems.append(f"parameter q1 must be finite and >= 0, got {self.q1!r}")
             for name, positive in (("Q", True), ("R_const", True), ("P0", True), ("x0", False), ("err0", False)):
                 value = getattr(self, name)
                 if not math.isfinite(value) or (positive and value <= 0):
@@ -394,10 +400,12 @@ class IkfEstimator(Fmi2Slave):
 
     def _advance(self, current_time, step_size):
         *_, result, (run, z_last), _ = self._current_cycle()
+        # The prediction with this step's process noise, Q + q1 (v_odo h)^2 (ikf run's per-step Q).
+        self._err, self._p = predict(result[0], result[1], process_noise(self.v_odo * step_size, self.Q, self.q1))
         # The paper's eq. (1), forward Euler, summed as ikf.core.odometry.dead_reckoning sums it.
         self._travelled += step_size * self.v_odo
         self._x_dr = self._x_start + self._travelled
-        self._err, self._p, self._run, self._z_last = result[6], result[7], run, z_last
+        self._run, self._z_last = run, z_last
         self._steps += 1
         self._cycle = None
         return True

@@ -40,7 +40,7 @@ from xml.sax.saxutils import quoteattr
 from ikf.core.errors import CosimError
 from ikf.core.noise import CONTINUOUS_BINS
 from ikf.core.kalman import DEFAULT_GATE, DEFAULT_UPDATE, UPDATES
-from ikf.cosim.fmu_support import NOISE_MODE_TEXT, UNITS, UPDATE_TEXT, fit_parameters
+from ikf.cosim.fmu_support import NOISE_MODE_TEXT, Q1_TEXT, UNITS, UPDATE_TEXT, fit_parameters
 
 HERE = Path(__file__).resolve().parent
 MODEL_IDENTIFIER = "IkfEstimator"
@@ -74,6 +74,7 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
     real = [("v_odo", "input", "continuous", "m/s", 0.0, "odometry velocity"),
             ("ir_voltage", "input", "continuous", "V", 0.0, "IR sensor output voltage"),
             ("Q", "parameter", "tunable", "m2", float(config["q_m2"]), "process noise variance per step (> 0)"),
+            ("q1", "parameter", "tunable", None, 0.0, Q1_TEXT),
             ("R_const", "parameter", "tunable", "m2", float(config["r_m2"]),
              "constant measurement noise variance (> 0)"),
             ("gate", "parameter", "tunable", None, DEFAULT_GATE,

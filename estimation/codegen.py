@@ -36,6 +36,8 @@ time; every function is CasADi's ``int f(const double** arg, double** res, ...)`
     quotients kept from CasADi's inexact simplifications); see :func:`estimator_functions`.
 ``{prefix}_predict(err, p, q)``
     -> ``err_next, p_next``: :func:`ikf.core.kalman.predict`.
+``{prefix}_step_q(v, h, q0, q1)``
+    -> ``q``: a step's process noise ``q0 + q1 (v h)^2`` (:func:`ikf.core.kalman.process_noise`).
 ``{prefix}_configure_fit(edges_v[n+1], fit_coefficients[m], fit_span[2])``
     -> ``fit_edges[151], fit_r[150], fit_var[150]`` (a build from a table with a continuous
     noise fit only): the continuous R rule's fine distance bins, each one's R
@@ -632,7 +634,8 @@ def estimator_functions(sensor: SensorCurve, n_bins: int, prefix: str = "ikf",
     """
     curve = _Curve(sensor, prefix)
     built = {"observe": _observe_expressions(curve, n_bins), "configure": _configure_expressions(curve, n_bins),
-             "update": _update_expressions(n_bins, patience, sensor), "predict": _predict_expressions()}
+             "update": _update_expressions(n_bins, patience, sensor), "predict": _predict_expressions(),
+             "step_q": _step_q_expressions()}
     if fit is not None:
         built["configure_fit"] = _fit_expressions(curve, n_bins, len(fit.coefficients), fit.variable)
         built["update_fit"] = _update_expressions(n_bins, patience, sensor, fine=CONTINUOUS_BINS)

@@ -198,6 +198,22 @@ def test_the_estimator_fmu_with_its_defaults_is_ikf_run_with_its_defaults(fmus, 
     np.testing.assert_array_equal(out["status"], proposed.result.status)
 
 
+@pytest.mark.parametrize("update", UPDATES)
+def test_q1_is_ikf_runs_speed_dependent_q(fmus, log, update):
+    """``Q`` = q0 and ``q1`` = 3: ``replay``'s default process model ``q0 + q1 (v dt)^2`` per step."""
+    log, scenario = log
+    q0, q1 = 2.5e-7, 3.0
+    run = replay(log, default_sensor(), default_noise_table(), q0_m2=q0, q1=q1, x0_m=scenario.start_m,
+                 p0_m2=0.01 ** 2, update=update)
+    out = run_estimator(fmus["estimator_py"], log, Q=q0, q1=q1, update=UPDATES.index(update), x0=scenario.start_m)
+    proposed = run.estimates["proposed"]
+    for name, expected in (("x_hat", proposed.x_hat_m), ("x_dr", proposed.x_dr_m), ("P", proposed.result.p_post),
+                           ("K", proposed.result.gain), ("status", proposed.result.status)):
+        np.testing.assert_array_equal(out[name], expected, err_msg=name)
+    constant = run_estimator(fmus["estimator_py"], log, Q=q0, update=UPDATES.index(update), x0=scenario.start_m)
+    assert (out["P"][1:] > constant["P"][1:]).mean() > 0.5  # the speed term adds to the error growth
+
+
 def test_state_get_set_and_serialize_restore_error_covariance_and_dead_reckoning(fmus, log):
     log, scenario = log
     path = fmus["estimator_py"]
@@ -278,6 +294,7 @@ def test_two_instances_in_one_process_are_independent(fmus, log):
 
 @pytest.mark.parametrize("name, value, message", [
     ("Q", -1.0, "parameter Q must be finite and > 0"),
+    ("q1", -0.5, r"parameter q1 must be finite and >= 0, got -0.5"),
     ("edges_v[3]", 0.5, "edges_v.*strictly increasing"),
     ("noise_mode", 7, "parameter noise_mode must be"),
     ("update", 2, r"parameter update must be 0 \(distance.* or 1 \(voltage.* got 2"),

@@ -147,6 +147,28 @@ def test_the_native_estimator_with_its_defaults_is_ikf_run_with_its_defaults(fmu
 
 
 @pytest.mark.parametrize("fmi", [2, 3])
+@pytest.mark.parametrize("mode, name, update", [(1, "proposed", "voltage"), (1, "proposed", "distance"),
+                                                (0, "conventional", "voltage"), (2, "proposed_by_reading", "voltage")])
+def test_q1_is_ikf_runs_speed_dependent_q_to_the_bit(fmus, log, fmi, mode, name, update):
+    """With ``Q`` = q0 and ``q1`` = 3 the FMU is ``ikf run``'s default process model, ``q0 + q1 (v dt)^2``
+    per step (``replay`` without ``--q``)."""
+    log, scenario = log
+    q0, q1 = 2.5e-7, 3.0
+    run = replay(log, default_sensor(), default_noise_table(), q0_m2=q0, q1=q1, x0_m=scenario.start_m,
+                 p0_m2=0.01 ** 2, update=update)
+    assert run.q_source.startswith("q0 + q1 (v dt)^2")
+    out = run_native(fmus[VERSIONS[fmi]], log, Q=q0, q1=q1, noise_mode=mode, update=UPDATES.index(update),
+                     x0=scenario.start_m)
+    est = run.estimates[name]
+    for output, expected in (("x_hat", est.x_hat_m), ("x_dr", est.x_dr_m), ("P", est.result.p_post),
+                             ("K", est.result.gain), ("status", est.result.status)):
+        np.testing.assert_array_equal(out[output], expected, err_msg=output)
+    constant = run_native(fmus[VERSIONS[fmi]], log, Q=q0, noise_mode=mode, update=UPDATES.index(update),
+                          x0=scenario.start_m)
+    assert (out["P"][1:] > constant["P"][1:]).mean() > 0.5  # the speed term adds to the error growth
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
 def test_the_native_fmus_pass_fmpy_validate_with_their_sources(fmus, fmi):
     path = fmus[VERSIONS[fmi]]
     assert validate_fmu(str(path)) == []
@@ -271,6 +293,8 @@ def test_reset_restores_the_start_and_two_instances_are_independent(fmus, log, f
 @pytest.mark.parametrize("fmi", [2, 3])
 @pytest.mark.parametrize("name, value, message", [
     ("Q", -1.0, r"parameter Q must be finite and > 0 m\^2, got -1"),
+    ("q1", -0.5, r"parameter q1 must be finite and >= 0, got -0.5"),
+    ("q1", float("inf"), r"parameter q1 must be finite and >= 0, got inf"),
     ("edges_v[3]", 0.5, r"parameter edges_v\[3\] = 0.5 V must be above edges_v\[2\]"),
     ("noise_mode", 7, r"parameter noise_mode must be 0 .* got 7"),
     ("accept", 3, r"parameter accept must be 0 .* got 3"),

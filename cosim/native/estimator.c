@@ -17,7 +17,8 @@
  * communication point t_k the outputs are one filter cycle on the current inputs
  * (direct feedthrough from ir_voltage), and fmi*DoStep commits it: the dead-reckoned
  * position moves by h * v_odo (accumulated as x0 + sum(h v), the sum
- * ikf.core.odometry.dead_reckoning takes) and the prior becomes the prediction.
+ * ikf.core.odometry.dead_reckoning takes) and the prior becomes the prediction, with the
+ * process noise Q + q1 (h v_odo)^2 (ikf run's per-step Q; q1 = 0: a constant Q).
  */
 #include "ikf_model.h"
 #include "ikf_generated.h"
@@ -74,6 +75,8 @@ static int check_parameters(Instance *inst, int quiet) {
         PROBLEM("parameter gate must be finite and >= 0 (0 = off), got %s", num(inst, r[IKF_VR_GATE]));
     if (!(isfinite(r[IKF_VR_Q]) && r[IKF_VR_Q] > 0))
         PROBLEM("parameter Q must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_Q]));
+    if (!(isfinite(r[IKF_VR_Q1]) && r[IKF_VR_Q1] >= 0))
+        PROBLEM("parameter q1 must be finite and >= 0, got %s", num(inst, r[IKF_VR_Q1]));
     if (!(isfinite(r[IKF_VR_R_CONST]) && r[IKF_VR_R_CONST] > 0))
         PROBLEM("parameter R_const must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_R_CONST]));
     if (!(isfinite(r[IKF_VR_P0]) && r[IKF_VR_P0] > 0))
@@ -254,9 +257,13 @@ static int exit_initialization(Instance *inst) {
 
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
+    double q;
     if (!step_allowed(inst, t, h)) return 0;
     cycle(inst);
-    advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], s->real[IKF_VR_Q], t, h);
+    inst->arg[0] = &s->real[IKF_VR_V_ODO]; inst->arg[1] = &h; inst->arg[2] = &s->real[IKF_VR_Q];
+    inst->arg[3] = &s->real[IKF_VR_Q1]; inst->res[0] = &q;
+    (void)ikf_step_q(inst->arg, inst->res, inst->iw, inst->w, 0);  /* Q + q1 (v h)^2, ikf run's per-step Q */
+    advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], q, t, h);
     s->run = inst->out[U_RUN];
     s->z_last = inst->out[U_Z_LAST];
     return 1;
@@ -271,7 +278,7 @@ static int get_bool(Instance *inst, unsigned vr, int *value) {
 
 static int generated_fits(void) {
     return work_fits(ikf_observe_work) && work_fits(ikf_update_work) && work_fits(ikf_configure_work)
-        && work_fits(ikf_predict_work)
+        && work_fits(ikf_predict_work) && work_fits(ikf_step_q_work)
 #if IKF_N_FIT
         && work_fits(ikf_configure_fit_work) && work_fits(ikf_update_fit_work)
 #endif
