@@ -305,3 +305,27 @@ def test_the_generated_fine_bins_are_continuous_r_and_reading_rule_to_the_bit(tm
         np.testing.assert_array_equal(fine_r, rule.r_bins)
         np.testing.assert_array_equal(fine_edges, volts.distance_edges_m)
         np.testing.assert_array_equal(fine_var, volts.var_by_bin)
+
+
+@pytest.mark.parametrize("update", UPDATES)
+def test_native_noise_mode_3_is_the_ikf_run_command_line_to_the_bit(tmp_path_factory, tmp_path, capsys, update):
+    """``ikf run LOG --table MODEL --r-rule continuous -o OUT.csv``: its proposed filter's column."""
+    from ikf.cli.main import main
+    from ikf.io import model_to_json
+
+    log, scenario, sensor, table = log_of("GP2Y0A02YK0F")
+    path = fit_fmu(tmp_path_factory, "ir2")
+    starts = {v.name: v.start for v in read_model_description(str(path)).modelVariables}
+    (tmp_path / "model.json").write_text(model_to_json(sensor, table))
+    cell = lambda x: "" if np.isnan(x) else repr(float(x))  # noqa: E731 - an empty cell: a dropped sample
+    rows = ["t,v,ir"] + [f"{t!r},{v!r},{cell(u)}" for t, v, u in zip(log.time_s.tolist(), log.v_odo_mps.tolist(),
+                                                                     log.voltage_v)]
+    (tmp_path / "log.csv").write_text("\n".join(rows) + "\n")
+    assert main(["run", str(tmp_path / "log.csv"), "--time", "t", "--velocity", "v", "--voltage", "ir", "--table",
+                 str(tmp_path / "model.json"), "--r-rule", "continuous", "--update", update, "--q", starts["Q"],
+                 "--x0", repr(scenario.start_m), "--p0", starts["P0"], "-o", str(tmp_path / "out.csv")]) == 0
+    capsys.readouterr()
+    written = np.genfromtxt(tmp_path / "out.csv", delimiter=",", names=True)
+    out = run_native(path, log, noise_mode=CONTINUOUS, update=UPDATES.index(update), x0=scenario.start_m)
+    np.testing.assert_array_equal(out["x_hat"], written["x_hat_proposed_m"])
+    np.testing.assert_array_equal(out["x_dr"], written["x_dr_m"])
