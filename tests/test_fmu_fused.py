@@ -250,7 +250,7 @@ def test_lag_rule_interpolates_and_holds_at_the_ends():
 
 
 #: Today's one-sensor estimator variables (the --table build), apart from the table's bins.
-ONE_SENSOR_NAMES = {"v_odo", "ir_voltage", "Q", "noise_mode", "R_const", "gate", "accept", "update", "x0", "P0",
+ONE_SENSOR_NAMES = {"v_odo", "ir_voltage", "Q", "q1", "noise_mode", "R_const", "gate", "accept", "update", "x0", "P0",
                     "err0", "x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "x_dr",
                     "ir_distance", "R", "status"}
 
