@@ -95,10 +95,26 @@ def run_native(path, log, **parameters):
 
 
 class _Stepper(Harness):
-    """The Python FMU under FMPy's FMI 2.0 (FMPy raises on an error status)."""
+    """The Python FMU under FMPy's FMI 2.0 (FMPy raises on an error status), with
+    :class:`native_helpers.Native`'s state calls."""
 
     def step(self, t, h):
         return self.fmu.doStep(t, h)
+
+    def get_state(self):
+        return self.fmu.getFMUstate()
+
+    def set_state(self, state):
+        return self.fmu.setFMUstate(state)
+
+    def free_state(self, state):
+        return self.fmu.freeFMUstate(state)
+
+    def serialize(self, state):
+        return self.fmu.serializeFMUstate(state)
+
+    def deserialize(self, blob):
+        return self.fmu.deSerializeFMUstate(blob)
 
 
 def run_python(path, log, parameters):
@@ -242,11 +258,13 @@ def test_a_bad_fit_parameter_set_while_stepping_refuses_the_step_and_mending_it_
     unit.free()
 
 
-@pytest.mark.parametrize("name", ["ir2", "ir3"])
+@pytest.mark.forked  # the Python FMU's case
+@pytest.mark.parametrize("name", ["ir2", "ir3", "ir_py"])
 def test_state_get_set_and_serialize_restore_everything_in_noise_mode_3(tmp_path_factory, name):
     log, scenario, _, _ = log_of("GP2Y0A02YK0F")
     path = fit_fmu(tmp_path_factory, name)
-    unit = Native(path, "a").start(noise_mode=CONTINUOUS, x0=scenario.start_m)
+    Unit = _Stepper if BUILDS[name][1] == "estimator_py" else Native
+    unit = Unit(path, "a").start(noise_mode=CONTINUOUS, x0=scenario.start_m)
     drive(unit, log, 0, 380)
     state = unit.get_state()
     blob = unit.serialize(state)
@@ -259,7 +277,7 @@ def test_state_get_set_and_serialize_restore_everything_in_noise_mode_3(tmp_path
     for n in OUTPUTS:
         np.testing.assert_array_equal(again[n], first[n], err_msg=n)
     unit.free_state(state)
-    other = Native(path, "b", unzipdir=unit.unzipdir).start(noise_mode=1, x0=0.3)
+    other = Unit(path, "b", unzipdir=unit.unzipdir).start(noise_mode=1, x0=0.3)
     other.set("fit_span[0]", span - 0.1)
     restored = other.deserialize(blob)
     other.set_state(restored)
