@@ -250,7 +250,7 @@ def test_lag_rule_interpolates_and_holds_at_the_ends():
 
 
 #: Today's one-sensor estimator variables (the --table build), apart from the table's bins.
-ONE_SENSOR_NAMES = {"v_odo", "ir_voltage", "Q", "noise_mode", "R_const", "gate", "accept", "update", "x0", "P0",
+ONE_SENSOR_NAMES = {"v_odo", "ir_voltage", "Q", "q1", "noise_mode", "R_const", "gate", "accept", "update", "x0", "P0",
                     "err0", "x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "x_dr",
                     "ir_distance", "R", "status"}
 
@@ -265,7 +265,10 @@ def test_the_one_sensor_build_keeps_its_names_and_sensors_get_theirs(tmp_path, t
     names = {v.name for v in read_model_description(str(tmp_path / "one.fmu")).modelVariables}
     n = ir.table.n_bins
     bins = {f"{k}[{i}]" for k, m in (("edges_v", n + 1), ("mean_v", n), ("std_v", n)) for i in range(m)}
-    assert names == ONE_SENSOR_NAMES | bins
+    # A calibrated model has a continuous noise fit: its parameters (noise mode 3) too.
+    fit = {f"fit_coefficients[{i}]" for i in range(len(ir.table.continuous.coefficients))} | {"fit_span[0]",
+                                                                                               "fit_span[1]"}
+    assert names == ONE_SENSOR_NAMES | bins | fit
     assert main(["fmu", "build", "estimator", "--sensor", f"front={tmp_path / 'ir.json'}", "--sensor",
                  f"back={tmp_path / 'sonar.json'}", "--lag", "back=0.25", "-o", str(tmp_path / "two.fmu")]) == 0
     assert "fmpy validate: ok" in capsys.readouterr().out
