@@ -66,11 +66,16 @@ class Tuned(NamedTuple):
 
 
 def scaled_table(table: NoiseTable, r_scale: float) -> NoiseTable:
-    """The table with every bin's R multiplied by ``r_scale`` (its std by the square root)."""
+    """The table with every bin's R multiplied by ``r_scale`` (its std by the square root), and
+    its continuous noise fit alike (``std = exp(p(t))``: ``log(r_scale) / 2`` added to ``p``)."""
     if r_scale == 1.0:
         return table
     data = table.to_dict()
     data["std_v"] = [float(np.sqrt(r_scale)) * x for x in table.std_v]
+    if data.get("continuous_std") is not None:
+        fit = dict(data["continuous_std"])
+        fit["coefficients"] = [*fit["coefficients"][:-1], float(fit["coefficients"][-1]) + 0.5 * np.log(r_scale)]
+        data["continuous_std"] = fit
     data.pop("variance_v2", None)
     data.pop("std_ci_v", None)
     data["source"] = f"{table.source}; R x {r_scale:.4g}"

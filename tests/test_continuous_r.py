@@ -80,3 +80,17 @@ def test_a_table_without_a_continuous_fit_is_refused(model):
     with pytest.raises(ModelError, match="not 'voltage'"):
         continuous_r(sensor, table, by="voltage")
     assert isinstance(continuous_r(sensor, table), ContinuousR)
+
+
+def test_a_tuned_r_scale_scales_the_continuous_fit_as_it_scales_the_bins(model):
+    # ``ikf run --tuned`` with ``--r-rule continuous``: the fit's R is scaled like each bin's.
+    from ikf.estimation.tuning import scaled_table
+
+    sensor, table = model
+    scaled = scaled_table(table, 4.0)
+    lo, hi = table.continuous.span
+    x = np.random.default_rng(3).uniform(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo), 200)
+    np.testing.assert_allclose(scaled.continuous.std(x), 2.0 * table.continuous.std(x), rtol=1e-13)
+    np.testing.assert_allclose(scaled.std_v, 2.0 * table.std_v, rtol=1e-15)
+    distance = np.linspace(*sensor.distance_span_m, 50)
+    np.testing.assert_allclose(direct_r(sensor, scaled, distance), 4.0 * direct_r(sensor, table, distance), rtol=1e-12)
