@@ -77,6 +77,14 @@ def measure(kind: str, index: int, sweeps: int, samples: int, **changes) -> dict
             "forms": forms, "seconds": seconds}
 
 
+def misses(ends: np.ndarray) -> str:
+    """Which end missed the true one by more than 5 % of its length, and in which direction
+    (``ends`` in %, shape (sweeps, 2): near, far; positive = beyond the true end's distance)."""
+    near, far = ends[:, 0], ends[:, 1]
+    return (f"near end late {int(np.sum(near > 5))}, early {int(np.sum(near < -5))}; "
+            f"far end early {int(np.sum(far < -5))}, late {int(np.sum(far > 5))}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweeps", type=int, default=40)
@@ -100,6 +108,7 @@ def main():
         print(f"  branch near end {e[:, 0].mean():+.1f} % (worst {np.abs(e[:, 0]).max():.1f}), far end "
               f"{e[:, 1].mean():+.1f} % (worst {np.abs(e[:, 1]).max():.1f}); both within 5 %: {100 * within:.0f} % "
               "of sweeps")
+        print(f"  ends beyond 5 %: {misses(e)}; sd of the ends {e[:, 0].std():.1f} %, {e[:, 1].std():.1f} %")
         print(f"  curve error / noise std: RMS median {statistics.median(m['rms']):.2f}, max worst "
               f"{max(m['worst']):.2f}")
         per_bin = c.mean(axis=0)
@@ -130,7 +139,7 @@ def robustness(args):
             coverage = f"{c.mean():.3f}" if c.size else "-"
             print(f"{kind:13s} {label:22s} failed {len(m['failures']):2d}; both ends within 5 %: "
                   f"{100 * within:3.0f} %; worst near {np.abs(e[:, 0]).max():4.1f} %, far {np.abs(e[:, 1]).max():4.1f} %; "
-                  f"CI coverage {coverage}", flush=True)
+                  f"CI coverage {coverage}; {misses(e)}", flush=True)
             for message in m["failures"][:2]:
                 print(f"    failure: {message}")
 
