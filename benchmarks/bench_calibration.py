@@ -10,6 +10,8 @@ at once; beside it, what an exact 95 % interval's worst bin would read in as man
 the curve forms ``auto`` chose; and the median time per calibration. ``--robustness``
 repeats the branch and coverage figures under generator settings beyond the defaults,
 among them 8 passes of the rig and a converter floor the far end saturates at.
+``--oracle`` adds the far end the same knee fit places when told the true curve's shape
+(:func:`oracle_far_m`): how far the samples themselves let the far end be placed.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import time
 import numpy as np
 
 from ikf.core.errors import CalibrationError
-from ikf.models.calibration import calibrate
+from ikf.models.calibration import _kink, calibrate, local_noise
 from ikf.models.sweeps import sweep, sweep_models, true_bin_std
 
 
@@ -42,8 +44,23 @@ VARIANTS = {
 FLOORS = {"GP2Y0A02YK0F": 0.50, "GP2Y0A21YK": 0.45, "GP2Y0A41SK": 0.40, "GP2Y0A710K0F": 1.60}
 
 
-def measure(kind: str, index: int, sweeps: int, samples: int, **changes) -> dict:
-    ends, rms, worst, covered, forms, seconds, failures = [], [], [], [], {}, [], []
+def oracle_far_m(sw, found) -> float:
+    """The far end the branch's knee fit places when told the true curve's shape: the
+    noise-free reading (not flattened beyond the floor) as its coordinate, its offset and
+    scale fitted, the knee free beyond the middle of the detected branch, on the same
+    samples, noise weights and spike rejection. Not an estimator (real data come without
+    their curve): the spread the samples leave the far end even with the shape known."""
+    d, v = found.samples.distance_m, found.samples.reading
+    y = -v if found.branch.rising else v
+    start = int(np.searchsorted(d, found.branch.near_m))
+    middle = 0.5 * (found.branch.near_m + found.branch.far_m)
+    shape = (lambda L: -sw.model.curve.voltage(L)) if found.branch.rising else sw.model.curve.voltage
+    index = _kink(d, y, local_noise(y, d), (start, d.size), (middle, d[-1]), False, shape, 1)[0]
+    return float(d[index])
+
+
+def measure(kind: str, index: int, sweeps: int, samples: int, oracle: bool = False, **changes) -> dict:
+    ends, rms, worst, covered, forms, seconds, failures, best = [], [], [], [], {}, [], [], []
     if kind == "ultrasonic" and "noise" in changes:  # the ranger's unit is m: 2-15 mm
         changes["noise"] = tuple(0.1 * x for x in changes["noise"])
     if "floor" in changes:
@@ -63,6 +80,8 @@ def measure(kind: str, index: int, sweeps: int, samples: int, **changes) -> dict
             far = float(d[np.argmax(sw.model.clean(d) <= sw.model.floor)]) if sw.model.clean(far) <= sw.model.floor else far
         length = far - near
         ends.append([(found.branch.near_m - near) / length, (found.branch.far_m - far) / length])
+        if oracle:
+            best.append((oracle_far_m(sw, found) - far) / length)
         d = np.linspace(max(near, found.branch.near_m), min(far, found.branch.far_m), 500)
         truth = sw.model.clean(d)
         ratio = np.abs(found.sensor.voltage(d) - truth) / sw.model.noise_std(truth)
@@ -74,7 +93,7 @@ def measure(kind: str, index: int, sweeps: int, samples: int, **changes) -> dict
         forms[found.curve.form] = forms.get(found.curve.form, 0) + 1
     ends, covered = 100 * np.array(ends), np.array(covered)
     return {"failures": failures, "ends": ends, "rms": rms, "worst": worst, "covered": covered,
-            "forms": forms, "seconds": seconds}
+            "forms": forms, "seconds": seconds, "oracle": 100 * np.array(best)}
 
 
 def misses(ends: np.ndarray) -> str:
@@ -90,6 +109,8 @@ def main():
     parser.add_argument("--sweeps", type=int, default=40)
     parser.add_argument("--samples", type=int, default=3000)
     parser.add_argument("--kinds", default=",".join(sweep_models()), help="comma-separated sensor kinds")
+    parser.add_argument("--oracle", action="store_true",
+                        help="also the far end placed knowing the true curve's shape (what the samples allow)")
     parser.add_argument("--robustness", action="store_true",
                         help="instead: branch and coverage under each of VARIANTS, one line each")
     args = parser.parse_args()
@@ -100,7 +121,7 @@ def main():
     for index, kind in enumerate(sweep_models()):
         if kind not in args.kinds.split(","):
             continue
-        m = measure(kind, index, args.sweeps, args.samples)
+        m = measure(kind, index, args.sweeps, args.samples, oracle=args.oracle)
         e, c = m["ends"], m["covered"]
         within = np.mean(np.max(np.abs(e), axis=1) <= 5.0)
         print(f"{kind}: {len(m['failures'])} failed; forms {m['forms']}; "
@@ -109,6 +130,11 @@ def main():
               f"{e[:, 1].mean():+.1f} % (worst {np.abs(e[:, 1]).max():.1f}); both within 5 %: {100 * within:.0f} % "
               "of sweeps")
         print(f"  ends beyond 5 %: {misses(e)}; sd of the ends {e[:, 0].std():.1f} %, {e[:, 1].std():.1f} %")
+        if args.oracle:
+            o = m["oracle"]
+            print(f"  far end with the true curve's shape (oracle): {o.mean():+.1f} % (sd {o.std():.1f}, worst "
+                  f"{np.abs(o).max():.1f}); within 5 %: {100 * np.mean(np.abs(o) <= 5.0):.0f} % of sweeps (detected: "
+                  f"{100 * np.mean(np.abs(e[:, 1]) <= 5.0):.0f} %)")
         print(f"  curve error / noise std: RMS median {statistics.median(m['rms']):.2f}, max worst "
               f"{max(m['worst']):.2f}")
         per_bin = c.mean(axis=0)
