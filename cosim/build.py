@@ -15,6 +15,7 @@ import contextlib
 import hashlib
 import io
 import json
+import math
 import os
 import shutil
 import sys
@@ -41,8 +42,8 @@ FUSED_PARAMS = {"q_m2", "x0_m", "p0_m2"}
 
 #: Build-time parameters each kind accepts through ``**params``.
 BUILD_PARAMS = {
-    "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2", "update"},
-    "estimator_py": {"q_m2", "r_m2", "x0_m", "p0_m2", "update"},
+    "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2", "update", "q1", "drive_lag_s"},
+    "estimator_py": {"q_m2", "r_m2", "x0_m", "p0_m2", "update", "q1", "drive_lag_s"},
     "sensor": set(),
     "odometry": {"noise_std_mps", "bias_mps", "scale_error"},
     "rig": set(),
@@ -83,7 +84,8 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
         growth on the paper's scenario), ``r_m2`` (default: the pooled R of the table),
         ``x0_m`` (default: the scenario's start), ``p0_m2`` (default (0.01 m)^2) and ``update``
         (the start of its ``update`` parameter, :data:`ikf.core.kalman.UPDATES`; default
-        ``ikf run``'s, :data:`ikf.core.kalman.DEFAULT_UPDATE`);
+        ``ikf run``'s, :data:`ikf.core.kalman.DEFAULT_UPDATE`), ``q1`` (the start of its ``q1``,
+        default 0) and ``drive_lag_s`` (the start of its ``drive_lag``, s, default 0);
         odometry ``noise_std_mps``, ``bias_mps``, ``scale_error``.
 
     Returns
@@ -172,6 +174,11 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
         if config["update"] not in UPDATES:
             raise CosimError(f"the estimator FMU's update must be one of {', '.join(UPDATES)}, "
                              f"got {config['update']!r}")
+        for name in ("q1", "drive_lag_s"):
+            value = params.get(name, 0.0)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise CosimError(f"the estimator FMU's {name} must be a finite number >= 0, got {value!r}")
+            config[name] = float(value)
     elif kind in ("odometry", "odometry_c"):
         config["odometry"] = {k: float(params[k]) for k in BUILD_PARAMS["odometry"] if k in params}
     return config

@@ -40,7 +40,9 @@ sensor curve of ``ir_voltage(k)``, R from the noise model, then
 commits that cycle: ``x_dr(k+1) = x_dr(k) + h v_odo(k)`` (the paper's eq. (1), summed as
 ``x0 + sum(h v)``, the sum :func:`ikf.core.odometry.dead_reckoning` takes) and the
 prior of ``k+1`` is the prediction with ``Q + q1 (v_odo h)^2`` (``q1`` 0 by default: a constant Q per
-step; ``ikf run`` takes q1 = 3). With ``x_dr(0) = x0``, this is
+step; ``ikf run`` takes q1 = 3). With ``drive_lag`` > 0 (s; ``ikf run --drive-lag``) both take the
+drive's velocity instead of ``v_odo``: a first-order lag behind it (:func:`ikf.core.odometry.lag_step`,
+the recurrence of :func:`~ikf.core.odometry.lagged_velocity`), starting at the first command. With ``x_dr(0) = x0``, this is
 row by row what :func:`ikf.estimation.study.estimate` computes on a log.
 
 The code that runs here needs NumPy only: the filter (:mod:`ikf.estimation.filtering`), the noise
@@ -66,6 +68,7 @@ from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, UPD
 from ikf.core.noise import BinnedR, ConstantR, branch_readings, continuous_r, observe, reading_rule
 from ikf.core.errors import IkfError
 from ikf.core.noise_table import NoiseFit, NoiseTable
+from ikf.core.odometry import lag_step
 from ikf.core.sensor import SensorCurve, branch_reading
 
 #: Values of the ``noise_mode`` parameter: constant R (the conventional filter), R of the
@@ -125,7 +128,8 @@ class IkfEstimator(Fmi2Slave):
         self._count = list(table["count"])
         # Parameters (start values from the build).
         self.Q = float(config["q_m2"])
-        self.q1 = 0.0
+        self.q1 = float(config.get("q1", 0.0))
+        self.drive_lag = float(config.get("drive_lag_s", 0.0))
         self.R_const = float(config["r_m2"])
         self.noise_mode = PER_BIN_R
         self.x0 = float(config["x0_m"])
@@ -153,6 +157,7 @@ class IkfEstimator(Fmi2Slave):
         self._steps = 0
         self._run = 0  # consecutive gate rejections
         self._z_last = math.nan  # z of the last rejected reading
+        self._v_drive = math.nan  # the drive's velocity at the current sample (drive_lag > 0, after the first step)
         self._config = None  # (table, model) or a list of problems; None: to rebuild
         self._cycle = None  # the cycle of the current inputs; None: to compute
 
@@ -186,6 +191,8 @@ class IkfEstimator(Fmi2Slave):
             setter=fs.attribute_setter(self, "P0", _PARAMETER_CACHES), description="prior variance of the error at the start (> 0)")
         reg(self, "Real", "err0", causality=P, variability=F, unit="m", getter=lambda: self.err0,
             setter=fs.attribute_setter(self, "err0", _PARAMETER_CACHES), description="prior error estimate at the start")
+        reg(self, "Real", "drive_lag", causality=P, variability=F, unit="s", getter=lambda: self.drive_lag,
+            setter=fs.attribute_setter(self, "drive_lag", _PARAMETER_CACHES), description=fs.DRIVE_LAG_TEXT)
         for name, values, what in (("edges_v", self.edges_v, "bin edge (strictly increasing)"),
                                    ("mean_v", self.mean_v, "bin mean voltage"),
                                    ("std_v", self.std_v, "bin voltage noise std (> 0)")):
@@ -231,6 +238,8 @@ class IkfEstimator(Fmi2Slave):
                 problems.append(f"parameter gate must be finite and >= 0 (0 = off), got {self.gate!r}")
             if not (math.isfinite(self.q1) and self.q1 >= 0):
                 problems.append(f"parameter q1 must be finite and >= 0, got {self.q1!r}")
+            if not (math.isfinite(self.drive_lag) and self.drive_lag >= 0):
+                problems.append(f"parameter drive_lag must be finite and >= 0 s (0 = none), got {self.drive_lag!r}")
             for name, positive in (("Q", True), ("R_const", True), ("P0", True), ("x0", False), ("err0", False)):
                 value = getattr(self, name)
                 if not math.isfinite(value) or (positive and value <= 0):
@@ -394,16 +403,23 @@ class IkfEstimator(Fmi2Slave):
         self._x_dr, self._err, self._p = float(self.x0), float(self.err0), float(self.P0)
         self._x_start, self._travelled = self._x_dr, 0.0
         self._steps, self._started, self._cycle, self._run, self._z_last = 0, True, None, 0, math.nan
+        self._v_drive = math.nan
 
     def do_step(self, current_time, step_size):
         return fs.guarded_step(self, self._advance, current_time, step_size)
 
     def _advance(self, current_time, step_size):
         *_, result, (run, z_last), _ = self._current_cycle()
-        # The prediction with this step's process noise, Q + q1 (v_odo h)^2 (ikf run's per-step Q).
-        self._err, self._p = predict(result[0], result[1], process_noise(self.v_odo * step_size, self.Q, self.q1))
+        # The velocity dead reckoning takes: the odometry's, or with a drive lag the drive's, which
+        # starts at the first command (ikf.core.odometry.lagged_velocity, ikf run --drive-lag).
+        lag, v = float(self.drive_lag), float(self.v_odo)
+        v_drive = self._v_drive if lag > 0 and self._steps > 0 else v
+        # The prediction with this step's process noise, Q + q1 (v h)^2 (ikf run's per-step Q).
+        self._err, self._p = predict(result[0], result[1], process_noise(v_drive * step_size, self.Q, self.q1))
         # The paper's eq. (1), forward Euler, summed as ikf.core.odometry.dead_reckoning sums it.
-        self._travelled += step_size * self.v_odo
+        self._travelled += step_size * v_drive
+        if lag > 0:  # the drive a step later, answering this command
+            self._v_drive = lag_step(v_drive, v, float(step_size), lag)
         self._x_dr = self._x_start + self._travelled
         self._run, self._z_last = run, z_last
         self._steps += 1
@@ -417,7 +433,8 @@ class IkfEstimator(Fmi2Slave):
     def _get_fmu_state(self):
         return fs.snapshot(self, {"started": self._started, "x_dr": self._x_dr, "err": self._err,
                                   "p": self._p, "steps": self._steps, "run": self._run, "z_last": self._z_last,
-                                  "x_start": self._x_start, "travelled": self._travelled})
+                                  "x_start": self._x_start, "travelled": self._travelled,
+                                  "v_drive": self._v_drive})
 
     def _set_fmu_state(self, state):
         internal = fs.restore(self, state)
@@ -427,4 +444,5 @@ class IkfEstimator(Fmi2Slave):
         self._x_dr, self._err, self._p = (float(internal[k]) for k in ("x_dr", "err", "p"))
         self._x_start = float(internal.get("x_start", self._x_dr))
         self._travelled = float(internal.get("travelled", 0.0))
+        self._v_drive = float(internal.get("v_drive", math.nan))
         self._cycle = None

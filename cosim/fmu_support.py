@@ -468,6 +468,10 @@ FUSED_SENSOR_OUTPUTS = (("status", "Integer", None, "0 used, 1 missed, 2 not obs
                         ("innovation", "Real", "m", "z - error estimate before this reading (NaN if not used)"))
 
 
+#: The one-sensor estimator's ``drive_lag``: the drive follows the commanded ``v_odo`` (``ikf run --drive-lag``).
+DRIVE_LAG_TEXT = ("time constant of the drive's first-order lag behind the commanded v_odo, s (>= 0; 0: none); "
+                  "dead reckoning and Q's speed term take the lagged velocity, as ikf run --drive-lag")
+
 #: The fused estimator's ``q1``: a step's Q grows with the distance dead reckoning travels in it.
 Q1_TEXT = ("speed-dependent process noise: a step of h s at v_odo has Q + q1 (v_odo h)^2 (>= 0; 0: constant Q; "
            "ikf run's default is 3)")

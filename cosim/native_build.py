@@ -40,7 +40,7 @@ from xml.sax.saxutils import quoteattr
 from ikf.core.errors import CosimError
 from ikf.core.noise import CONTINUOUS_BINS
 from ikf.core.kalman import DEFAULT_GATE, DEFAULT_UPDATE, UPDATES
-from ikf.cosim.fmu_support import NOISE_MODE_TEXT, Q1_TEXT, UNITS, UPDATE_TEXT, fit_parameters
+from ikf.cosim.fmu_support import DRIVE_LAG_TEXT, NOISE_MODE_TEXT, Q1_TEXT, UNITS, UPDATE_TEXT, fit_parameters
 
 HERE = Path(__file__).resolve().parent
 MODEL_IDENTIFIER = "IkfEstimator"
@@ -74,7 +74,7 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
     real = [("v_odo", "input", "continuous", "m/s", 0.0, "odometry velocity"),
             ("ir_voltage", "input", "continuous", "V", 0.0, "IR sensor output voltage"),
             ("Q", "parameter", "tunable", "m2", float(config["q_m2"]), "process noise variance per step (> 0)"),
-            ("q1", "parameter", "tunable", None, 0.0, Q1_TEXT),
+            ("q1", "parameter", "tunable", None, float(config.get("q1", 0.0)), Q1_TEXT),
             ("R_const", "parameter", "tunable", "m2", float(config["r_m2"]),
              "constant measurement noise variance (> 0)"),
             ("gate", "parameter", "tunable", None, DEFAULT_GATE,
@@ -83,7 +83,8 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
              "start of dead reckoning (distance from the sensor)"),
             ("P0", "parameter", "fixed", "m2", float(config["p0_m2"]),
              "prior variance of the error at the start (> 0)"),
-            ("err0", "parameter", "fixed", "m", 0.0, "prior error estimate at the start")]
+            ("err0", "parameter", "fixed", "m", 0.0, "prior error estimate at the start"),
+            ("drive_lag", "parameter", "fixed", "s", float(config.get("drive_lag_s", 0.0)), DRIVE_LAG_TEXT)]
     for name, values, what in (("edges_v", table["edges_v"], "bin edge (strictly increasing)"),
                                ("mean_v", table["mean_v"], "bin mean voltage"),
                                ("std_v", table["std_v"], "bin voltage noise std (> 0)")):

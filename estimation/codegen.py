@@ -38,6 +38,9 @@ time; every function is CasADi's ``int f(const double** arg, double** res, ...)`
     -> ``err_next, p_next``: :func:`ikf.core.kalman.predict`.
 ``{prefix}_step_q(v, h, q0, q1)``
     -> ``q``: a step's process noise ``q0 + q1 (v h)^2`` (:func:`ikf.core.kalman.process_noise`).
+``{prefix}_drive_lag(y, v, h, lag)``
+    -> ``y_next``: the drive's velocity a step later (:func:`ikf.core.odometry.lag_step`, the
+    recurrence of :func:`~ikf.core.odometry.lagged_velocity`, ``ikf run --drive-lag``).
 ``{prefix}_configure_fit(edges_v[n+1], fit_coefficients[m], fit_span[2])``
     -> ``fit_edges[151], fit_r[150], fit_var[150]`` (a build from a table with a continuous
     noise fit only): the continuous R rule's fine distance bins, each one's R
@@ -70,6 +73,7 @@ from ikf.core import kalman
 from ikf.core.errors import ModelError
 from ikf.core.noise import (CONTINUOUS_BINS, BinnedR, ConstantR, ContinuousR, far_continuation,
                             mean_distance_variance)
+from ikf.core.odometry import lag_step
 from ikf.core.sensor import SensorCurve, _hermite, branch_reading
 
 #: Largest finite double: ``|x| <= DBL_MAX`` is ``isfinite(x)`` (false for NaN and inf).
@@ -182,6 +186,10 @@ class _TracedMath:
     def sqrt(x):
         return x._wrap(ca.sqrt(x.sx)) if isinstance(x, Traced) else math.sqrt(x)
 
+    @staticmethod
+    def exp(x):
+        return x._wrap(ca.exp(x.sx)) if isinstance(x, Traced) else math.exp(x)
+
 
 def _rebound(fn, apart=()):
     """``fn`` with ``math`` in its globals replaced by :class:`_TracedMath`, and so the
@@ -239,8 +247,8 @@ def trace(fn, *args, apart=(), keep_quotients=False):
     Parameters
     ----------
     fn : callable
-        Arithmetic, comparisons, ``if``/``and``/``or``/``not``, ``abs``, ``math.isfinite``
-        and ``math.sqrt`` on its arguments (and constants); it may index arrays with
+        Arithmetic, comparisons, ``if``/``and``/``or``/``not``, ``abs``, ``math.isfinite``,
+        ``math.sqrt`` and ``math.exp`` on its arguments (and constants); it may index arrays with
         integers that it computes by branching (such as :func:`ikf.core.kalman.predicted_bin`)
         and call the other functions of its module, which are traced with it.
     *args
@@ -635,7 +643,7 @@ def estimator_functions(sensor: SensorCurve, n_bins: int, prefix: str = "ikf",
     curve = _Curve(sensor, prefix)
     built = {"observe": _observe_expressions(curve, n_bins), "configure": _configure_expressions(curve, n_bins),
              "update": _update_expressions(n_bins, patience, sensor), "predict": _predict_expressions(),
-             "step_q": _step_q_expressions()}
+             "step_q": _step_q_expressions(), "drive_lag": _drive_lag_expressions()}
     if fit is not None:
         built["configure_fit"] = _fit_expressions(curve, n_bins, len(fit.coefficients), fit.variable)
         built["update_fit"] = _update_expressions(n_bins, patience, sensor, fine=CONTINUOUS_BINS)
@@ -780,6 +788,12 @@ def _step_q_expressions():
     (as :func:`ikf.estimation.study.speed_q` takes it per step)."""
     v, h, q0, q1 = (ca.SX.sym(n) for n in ("v", "h", "q0", "q1"))
     return [v, h, q0, q1], trace(kalman.process_noise, v * h, q0, q1), ["v", "h", "q0", "q1"], ["q"]
+
+
+def _drive_lag_expressions():
+    """The drive's velocity a step of ``h`` s later: :func:`ikf.core.odometry.lag_step` (time constant ``lag`` > 0)."""
+    y, v, h, lag = (ca.SX.sym(n) for n in ("y", "v", "h", "lag"))
+    return [y, v, h, lag], trace(lag_step, y, v, h, lag), ["y", "v", "h", "lag"], ["y_next"]
 
 
 def fused_functions(sensors, modes, prefix: str = "ikf",

@@ -18,7 +18,10 @@
  * (direct feedthrough from ir_voltage), and fmi*DoStep commits it: the dead-reckoned
  * position moves by h * v_odo (accumulated as x0 + sum(h v), the sum
  * ikf.core.odometry.dead_reckoning takes) and the prior becomes the prediction, with the
- * process noise Q + q1 (h v_odo)^2 (ikf run's per-step Q; q1 = 0: a constant Q).
+ * process noise Q + q1 (h v_odo)^2 (ikf run's per-step Q; q1 = 0: a constant Q). With
+ * drive_lag > 0 (ikf run --drive-lag) both take the drive's velocity instead of v_odo: a
+ * first-order lag behind it, stepped by ikf_drive_lag (generated from ikf.core.odometry.lag_step),
+ * its state (v_drive) part of the FMU state.
  */
 #include "ikf_model.h"
 #include "ikf_generated.h"
@@ -34,6 +37,7 @@ struct State {
     IKF_STATE_FIELDS
     double run;                   /* consecutive gate rejections */
     double z_last;                /* z of the last rejected reading (NaN: none) */
+    double v_drive;               /* the drive's velocity at the current sample (drive_lag > 0, after the first step) */
 };
 
 #define STATE_MAGIC 0x696b6631u
@@ -54,7 +58,7 @@ struct Instance {
     IKF_SHELL_FIELDS
 };
 
-static void start_model(State *s) { s->z_last = NAN; }
+static void start_model(State *s) { s->z_last = NAN; s->v_drive = NAN; }
 
 /* ---- the configuration: the bins as distances, each bin's R, the checks ------------------- */
 
@@ -81,6 +85,8 @@ static int check_parameters(Instance *inst, int quiet) {
         PROBLEM("parameter R_const must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_R_CONST]));
     if (!(isfinite(r[IKF_VR_P0]) && r[IKF_VR_P0] > 0))
         PROBLEM("parameter P0 must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_P0]));
+    if (!(isfinite(r[IKF_VR_DRIVE_LAG]) && r[IKF_VR_DRIVE_LAG] >= 0))
+        PROBLEM("parameter drive_lag must be finite and >= 0 s (0 = none), got %s", num(inst, r[IKF_VR_DRIVE_LAG]));
     if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %s", num(inst, r[IKF_VR_X0]));
     if (!isfinite(r[IKF_VR_ERR0])) PROBLEM("parameter err0 must be finite m, got %s", num(inst, r[IKF_VR_ERR0]));
     if (s->integer[IKF_INT_NOISE_MODE] < 0 || s->integer[IKF_INT_NOISE_MODE] > 3)
@@ -217,7 +223,8 @@ static void cycle(Instance *inst) {
 /* ---- the variables the model adds to the shell's (see estimator_shell.h) ------------------ */
 
 static const char *fixed_parameter(unsigned vr) {
-    return vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : vr == IKF_VR_ERR0 ? "err0" : NULL;
+    return vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : vr == IKF_VR_ERR0 ? "err0"
+        : vr == IKF_VR_DRIVE_LAG ? "drive_lag" : NULL;
 }
 
 static int output_real(Instance *inst, unsigned vr, double *value) {
@@ -251,19 +258,28 @@ static int exit_initialization(Instance *inst) {
     if (!exit_allowed(inst)) return 0;
     s->run = 0;
     s->z_last = NAN;
+    s->v_drive = NAN;
     start_filter(inst);
     return 1;
 }
 
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
-    double q;
+    double q, v = s->real[IKF_VR_V_ODO], lag = s->real[IKF_VR_DRIVE_LAG];
+    /* The velocity dead reckoning takes: the odometry's, or with a drive lag the drive's, which
+     * starts at the first command (ikf.core.odometry.lagged_velocity). */
+    double v_drive = lag > 0 && s->steps > 0 ? s->v_drive : v;
     if (!step_allowed(inst, t, h)) return 0;
     cycle(inst);
-    inst->arg[0] = &s->real[IKF_VR_V_ODO]; inst->arg[1] = &h; inst->arg[2] = &s->real[IKF_VR_Q];
+    inst->arg[0] = &v_drive; inst->arg[1] = &h; inst->arg[2] = &s->real[IKF_VR_Q];
     inst->arg[3] = &s->real[IKF_VR_Q1]; inst->res[0] = &q;
     (void)ikf_step_q(inst->arg, inst->res, inst->iw, inst->w, 0);  /* Q + q1 (v h)^2, ikf run's per-step Q */
-    advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], q, t, h);
+    advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], q, v_drive, t, h);
+    if (lag > 0) {  /* the drive a step later, answering this command (generated: ikf_drive_lag) */
+        inst->arg[0] = &v_drive; inst->arg[1] = &v; inst->arg[2] = &h; inst->arg[3] = &lag;
+        inst->res[0] = &s->v_drive;
+        (void)ikf_drive_lag(inst->arg, inst->res, inst->iw, inst->w, 0);
+    }
     s->run = inst->out[U_RUN];
     s->z_last = inst->out[U_Z_LAST];
     return 1;
@@ -278,7 +294,7 @@ static int get_bool(Instance *inst, unsigned vr, int *value) {
 
 static int generated_fits(void) {
     return work_fits(ikf_observe_work) && work_fits(ikf_update_work) && work_fits(ikf_configure_work)
-        && work_fits(ikf_predict_work) && work_fits(ikf_step_q_work)
+        && work_fits(ikf_predict_work) && work_fits(ikf_step_q_work) && work_fits(ikf_drive_lag_work)
 #if IKF_N_FIT
         && work_fits(ikf_configure_fit_work) && work_fits(ikf_update_fit_work)
 #endif

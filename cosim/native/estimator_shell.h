@@ -66,7 +66,7 @@ static int step_allowed(Instance *inst, double t, double h);
 static int work_fits(Work work);
 static void set_start(State *s);
 static void start_filter(Instance *inst);
-static void advance(Instance *inst, double err_post, double p_post, double q, double t, double h);
+static void advance(Instance *inst, double err_post, double p_post, double q, double v, double t, double h);
 
 /* The model's, for the shell: 1 on success, 0 on an error (already logged). */
 static void start_model(State *s); /* after the shell's start values: the model's own */

@@ -67,14 +67,15 @@ static void start_filter(Instance *inst) {
 
 /* The end of a step from t by h: the prior of the next sample is the prediction of this
  * one's posterior with process noise q (generated: ikf_predict), the dead-reckoned position
- * moves by h v_odo (the paper's eq. (1), summed as ikf.core.odometry.dead_reckoning sums it). */
-static void advance(Instance *inst, double err_post, double p_post, double q, double t, double h) {
+ * moves by h v (the paper's eq. (1), summed as ikf.core.odometry.dead_reckoning sums it; v the
+ * odometry's velocity, or the drive's when it lags behind it). */
+static void advance(Instance *inst, double err_post, double p_post, double q, double v, double t, double h) {
     State *s = &inst->state;
     double next[2];
     inst->arg[0] = &err_post; inst->arg[1] = &p_post; inst->arg[2] = &q;
     inst->res[0] = next; inst->res[1] = next + 1;
     (void)ikf_predict(inst->arg, inst->res, inst->iw, inst->w, 0);
-    s->travelled += h * s->real[IKF_VR_V_ODO];
+    s->travelled += h * v;
     s->err = next[0];
     s->p = next[1];
     s->steps++;

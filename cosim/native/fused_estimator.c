@@ -206,7 +206,7 @@ static int do_step(Instance *inst, double t, double h) {
     inst->arg[0] = &s->real[IKF_VR_V_ODO]; inst->arg[1] = &h; inst->arg[2] = &s->real[IKF_VR_Q];
     inst->arg[3] = &s->real[IKF_VR_Q1]; inst->res[0] = &q;
     (void)ikf_step_q(inst->arg, inst->res, inst->iw, inst->w, 0);  /* Q + q1 (v h)^2 */
-    advance(inst, inst->out.err, inst->out.p, q, t, h);
+    advance(inst, inst->out.err, inst->out.p, q, s->real[IKF_VR_V_ODO], t, h);
     for (i = 0; i < S; i++) { s->run[i] = inst->out.run[i]; s->z_last[i] = inst->out.z_last[i]; }
     s->head = (s->head + drop) % IKF_HISTORY;
     s->count -= drop;

@@ -7,6 +7,7 @@ the indirect Kalman filter.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -110,9 +111,31 @@ def lagged_velocity(time_s, v_odo_mps, lag_s: float) -> np.ndarray:
     if lag == 0.0:
         return v
     dt = np.diff(np.asarray(time_s, dtype=float))
-    alpha = 1.0 - np.exp(-dt / lag)
     out = np.empty_like(v)
     out[0] = v[0]
-    for k in range(1, v.shape[0]):  # y(k) = y(k-1) + alpha (v(k-1) - y(k-1)): the drive answers the last command
-        out[k] = out[k - 1] + alpha[k - 1] * (v[k - 1] - out[k - 1])
+    for k in range(1, v.shape[0]):  # the drive answers the last command
+        out[k] = lag_step(out[k - 1], v[k - 1], float(dt[k - 1]), lag)
     return out
+
+
+def lag_step(y_mps, v_mps, dt_s, lag_s):
+    """One step of the drive's first-order lag (:func:`lagged_velocity`): its velocity ``dt_s`` later.
+
+    .. math:: y(k) = y(k-1) + \\alpha\\,(v(k-1) - y(k-1)), \\qquad \\alpha = 1 - e^{-\\Delta t / \\tau}
+
+    Plain arithmetic on scalars (or arrays for ``y_mps``, ``v_mps``), so that the native
+    estimator FMU's C is generated from it (:mod:`ikf.estimation.codegen`) and gives the same bits.
+
+    Parameters
+    ----------
+    y_mps : float or ndarray
+        The drive's velocity now, m/s.
+    v_mps : float or ndarray
+        The commanded velocity now, m/s.
+    dt_s : float
+        The step, s.
+    lag_s : float
+        Time constant, s (> 0).
+    """
+    alpha = 1.0 - math.exp(-dt_s / lag_s)
+    return y_mps + alpha * (v_mps - y_mps)

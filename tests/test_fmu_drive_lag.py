@@ -1,0 +1,192 @@
+"""The one-sensor estimator FMUs' drive lag (``drive_lag``, ``ikf run --drive-lag``) and their build
+from a fit of ``ikf tune`` (``ikf fmu build estimator --tuned``): native (FMI 2.0 and 3.0) and Python.
+
+Oracles: :func:`ikf.estimation.study.replay` (what ``ikf run`` computes) with ``drive_lag_s`` on the
+same log, Q, start and prior, to the bit; :func:`ikf.api.replay` with ``tuned=`` for the FMU built
+from the same fit; the closed-form step response of a first-order lag for
+:func:`ikf.core.odometry.lag_step`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.validation import validate_fmu
+
+from ikf import api
+from ikf.core.errors import CosimError, InputValueError, ModelError
+from ikf.core.odometry import dead_reckoning, lag_step, lagged_velocity
+from ikf.core.scenarios import PaperScenario, RobotScenario
+from ikf.cosim.build import build_fmu
+from ikf.estimation.study import replay, simulate_robot
+from ikf.estimation.tuning import Tuned, scaled_table, tune
+from ikf.models.defaults import default_noise_table, default_sensor
+from ikf.models.log import Log
+from ikf.models.rig import RigParams, simulate_batch
+from fmu_helpers import session_value
+from native_helpers import Native
+from test_fmu_continuous import OUTPUTS, _Stepper, drive
+
+LAG_S, Q1 = 0.3, 3.0
+#: The builds: (FMU kind, FMI version).
+BUILDS = {"c2": ("estimator", 2), "c3": ("estimator", 3), "py": ("estimator_py", 2)}
+
+
+def unit_class(name):
+    return _Stepper if BUILDS[name][0] == "estimator_py" else Native
+
+
+def lag_fmu(tmp_path_factory, name):
+    kind, fmi = BUILDS[name]
+    return session_value(tmp_path_factory, f"drive_lag_{name}", lambda: build_fmu(
+        kind, tmp_path_factory.getbasetemp() / f"drive_lag_{name}.fmu", fmi=fmi, drive_lag_s=LAG_S, q1=Q1))
+
+
+def paper_log():
+    """A paper-scenario run (seed 5) of the built-in sensor, with dropped readings and an outlier burst."""
+    sensor, table = default_sensor(), default_noise_table()
+    scenario = PaperScenario(rest_s=0.2, dwell_s=0.2, forward_m=0.9, back_m=0.5)
+    sim = simulate_batch(scenario, RigParams(sensor, table), seed=5, runs=1).run(0)
+    reading = sim.voltage_v.copy()
+    reading[[5, 40, 41]] = np.nan
+    reading[400:420] += 0.5
+    return Log(sim.time_s, sim.v_odo_mps, reading, sim.x_ref_m), scenario.start_m
+
+
+def starts(path):
+    return {v.name: v.start for v in read_model_description(str(path)).modelVariables}
+
+
+def run_unit(name, path, log, **parameters):
+    unit = unit_class(name)(path, "estimator").start(**parameters)
+    assert not [m for status, m in unit.messages if status >= 2], unit.messages
+    out = drive(unit, log)
+    unit.free()
+    return out
+
+
+def assert_is_estimate(out, est):
+    """The FMU's outputs are ``est`` (a replay's proposed filter), to the bit (NaN where NaN)."""
+    same = np.testing.assert_array_equal
+    result = est.result
+    same(out["x_dr"], est.x_dr_m)
+    same(out["x_hat"], est.x_hat_m)
+    same(out["err_hat"], result.err_post)
+    same(out["P"], result.p_post)
+    same(out["K"], result.gain)
+    same(out["status"], result.status)
+    same(out["observed"].astype(bool), result.observed)
+    if np.array_equal(out["innovation"], result.innovation, equal_nan=True):
+        return
+    # The update in volts: the pass derives the innovation as (prior + nu / H) - prior, which rounds.
+    np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=1e-15)
+
+
+# -- the drive lag ------------------------------------------------------------------------------
+
+def test_lag_step_is_the_first_order_lags_step_response():
+    """A constant command v from y0: y(t) = v + (y0 - v) exp(-t / tau), step by step and through lagged_velocity."""
+    tau, v, y0 = 0.3, 0.2, -0.05
+    time = np.cumsum(np.r_[0.0, np.random.default_rng(7).uniform(0.005, 0.05, 200)])
+    command = np.r_[y0, np.full(time.size - 1, v)]  # lagged_velocity starts at the first command
+    lagged = lagged_velocity(time, command, tau)
+    t = time - time[1]  # the drive answers from sample 1 on (it follows the previous sample's command)
+    np.testing.assert_allclose(lagged[1:], v + (y0 - v) * np.exp(-t[1:] / tau), rtol=0, atol=1e-15)
+    assert lag_step(y0, v, 0.1, tau) == pytest.approx(v + (y0 - v) * math.exp(-0.1 / tau), abs=1e-16)
+    np.testing.assert_array_equal(lagged_velocity(time, command, 0.0), command)
+
+
+@pytest.mark.forked  # the Python FMU's case
+@pytest.mark.parametrize("name", list(BUILDS))
+def test_drive_lag_is_ikf_run_drive_lag_to_the_bit(tmp_path_factory, name):
+    log, x0 = paper_log()
+    path = lag_fmu(tmp_path_factory, name)
+    start = starts(path)
+    assert float(start["drive_lag"]) == LAG_S and float(start["q1"]) == Q1
+    out = run_unit(name, path, log, x0=x0)
+    run = replay(log, default_sensor(), default_noise_table(), q0_m2=float(start["Q"]), q1=Q1, x0_m=x0,
+                 p0_m2=float(start["P0"]), drive_lag_s=LAG_S)
+    assert_is_estimate(out, run.estimates["proposed"])
+    # The lag moved dead reckoning (by centimetres at the starts and stops), and Q's speed term with it.
+    plain = dead_reckoning(log.time_s, log.v_odo_mps, x0)
+    assert np.abs(out["x_dr"] - plain).max() > 0.01
+    unlagged = replay(log, default_sensor(), default_noise_table(), q0_m2=float(start["Q"]), q1=Q1, x0_m=x0,
+                      p0_m2=float(start["P0"])).estimates["proposed"]
+    assert not np.array_equal(out["P"], unlagged.result.p_post)
+    # drive_lag 0 is the estimator without it, to the bit.
+    out0 = run_unit(name, path, log, x0=x0, drive_lag=0.0)
+    assert_is_estimate(out0, unlagged)
+
+
+@pytest.mark.forked
+@pytest.mark.parametrize("name", list(BUILDS))
+def test_state_get_set_and_serialize_restore_the_drive_lag(tmp_path_factory, name):
+    log, x0 = paper_log()
+    path = lag_fmu(tmp_path_factory, name)
+    Unit = unit_class(name)
+    unit = Unit(path, "a").start(x0=x0)
+    drive(unit, log, 0, 150)
+    state = unit.get_state()
+    blob = unit.serialize(state)
+    first = drive(unit, log, 150, 300)  # the cart starts and stops in here: the drive's state matters
+    unit.set_state(state)
+    again = drive(unit, log, 150, 300)
+    for n in OUTPUTS:
+        np.testing.assert_array_equal(again[n], first[n], err_msg=n)
+    unit.free_state(state)
+    other = Unit(path, "b", unzipdir=unit.unzipdir).start(x0=x0)  # its drive at another velocity
+    drive(other, Log(log.time_s, log.v_odo_mps + 0.1, log.voltage_v, None), 0, 40)
+    restored = other.deserialize(blob)
+    other.set_state(restored)
+    later = drive(other, log, 150, 300)
+    for n in OUTPUTS:
+        np.testing.assert_array_equal(later[n], first[n], err_msg=n)
+    other.free_state(restored)
+    unit.free()
+    other.free()
+
+
+BAD_LAG = [(-0.1, r"parameter drive_lag must be finite and >= 0 s \(0 = none\), got -0\.1"),
+           (float("nan"), r"parameter drive_lag must be finite and >= 0 s \(0 = none\), got nan")]
+
+
+@pytest.mark.parametrize("name", ["c2", "c3"])
+@pytest.mark.parametrize("value, message", BAD_LAG)
+def test_a_bad_drive_lag_is_an_error_naming_it(tmp_path_factory, name, value, message):
+    unit = Native(lag_fmu(tmp_path_factory, name), "est")
+    unit.refused_start("drive_lag", value, message)
+    unit.free()
+
+
+@pytest.mark.forked
+@pytest.mark.parametrize("value, message", BAD_LAG)
+def test_the_python_fmu_refuses_a_bad_drive_lag_naming_it(tmp_path_factory, value, message):
+    import re
+
+    from fmpy.fmi1 import FMICallException
+
+    unit = _Stepper(lag_fmu(tmp_path_factory, "py"), "est").start(drive_lag=value)
+    assert any(re.search(message, m) for status, m in unit.messages if status == 3), unit.messages
+    with pytest.raises(FMICallException):
+        unit.step(0.0, 0.01)
+    unit.free()
+
+
+def test_the_drive_lag_is_fixed_and_described_alike_and_the_fmus_validate(tmp_path_factory):
+    described = {}
+    for name in BUILDS:
+        path = lag_fmu(tmp_path_factory, name)
+        assert validate_fmu(str(path)) == [], name
+        described[name] = {v.name: v for v in read_model_description(str(path)).modelVariables}
+    for name, v in described.items():
+        lag = v["drive_lag"]
+        assert (lag.causality, lag.variability, lag.unit, float(lag.start)) == ("parameter", "fixed", "s", LAG_S), name
+        w = described["py"]["drive_lag"]
+        assert lag.description == w.description and lag.type == {2: "Real", 3: "Float64"}[BUILDS[name][1]], name
+    with pytest.raises(CosimError, match="drive_lag_s must be a finite number >= 0, got -1"):
+        build_fmu("estimator_py", tmp_path_factory.getbasetemp() / "never.fmu", drive_lag_s=-1)
+
