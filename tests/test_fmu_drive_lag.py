@@ -190,3 +190,97 @@ def test_the_drive_lag_is_fixed_and_described_alike_and_the_fmus_validate(tmp_pa
     with pytest.raises(CosimError, match="drive_lag_s must be a finite number >= 0, got -1"):
         build_fmu("estimator_py", tmp_path_factory.getbasetemp() / "never.fmu", drive_lag_s=-1)
 
+
+# -- built from a fit of ikf tune ---------------------------------------------------------------
+
+def robot_case():
+    """A robot run (seed 3) of a calibrated IR sensor (with a continuous noise fit): the odometry
+    column is the command, which the drive follows with a lag of 0.3 s; 40 s of it."""
+    from test_fmu_continuous import calibrated
+
+    sensor, table = calibrated("GP2Y0A02YK0F")
+    full = simulate_robot(RobotScenario(), sensor, table, seed=3, runs=1)
+    n = 2000
+    log = Log(full.time_s[:n], full.v_odo_mps[:n, 0], full.voltage_v[:n, 0], full.x_ref_m[:n, 0])
+    return log, api.SensorModel(sensor, table), float(full.x_ref_m[0, 0])
+
+
+def fitted(tmp_path_factory):
+    """``ikf tune``'s fit of the robot run (its code: :func:`ikf.estimation.tuning.tune`), written as it writes it."""
+    def compute():
+        log, model, x0 = robot_case()
+        fit = tune(log, model.sensor, model.table, x0_m=x0)
+        path = tmp_path_factory.getbasetemp() / "robot_tuned.json"
+        path.write_text(json.dumps(fit.to_json(), indent=2) + "\n", encoding="utf-8")
+        return path
+    return session_value(tmp_path_factory, "robot_tuned", compute)
+
+
+def tuned_fmu(tmp_path_factory, name):
+    kind, fmi = BUILDS[name]
+    _, model, _ = robot_case()
+    return session_value(tmp_path_factory, f"tuned_{name}", lambda: api.build_fmu(
+        kind, tmp_path_factory.getbasetemp() / f"tuned_{name}.fmu", model, fmi=fmi,
+        tuned=fitted(tmp_path_factory)))
+
+
+@pytest.mark.forked
+@pytest.mark.parametrize("name", list(BUILDS))
+def test_an_fmu_built_with_a_fit_starts_at_the_fit_and_is_ikf_run_tuned_to_the_bit(tmp_path_factory, name):
+    log, model, x0 = robot_case()
+    fit_path = fitted(tmp_path_factory)
+    fit = Tuned(**json.loads(fit_path.read_text()))
+    assert fit.drive_lag_s > 0.1 and fit.r_scale != 1.0 and fit.q1 != 0.0  # a fit that moves every start value
+    path = tuned_fmu(tmp_path_factory, name)
+    assert validate_fmu(str(path)) == [], name
+    start = starts(path)
+    assert (float(start["Q"]), float(start["q1"]), float(start["drive_lag"])) == (fit.q0_m2, fit.q1, fit.drive_lag_s)
+    scaled = scaled_table(model.table, fit.r_scale)
+    assert [float(start[f"std_v[{i}]"]) for i in range(scaled.n_bins)] == list(scaled.std_v)
+    assert [float(start[f"fit_coefficients[{i}]"]) for i in range(len(scaled.continuous.coefficients))] == \
+        list(scaled.continuous.coefficients)
+    assert scaled.continuous.coefficients != model.table.continuous.coefficients
+    # Noise mode 1 (the build's start): ikf run --tuned's proposed filter; noise mode 3: with --r-rule continuous.
+    for mode, rule in ((1, "per-bin"), (3, "continuous")):
+        out = run_unit(name, path, log, x0=x0, noise_mode=mode)
+        run = api.replay(log, model, tuned=fit_path, x0_m=x0, p0_m2=float(start["P0"]), r_rule=rule)
+        assert_is_estimate(out, run.estimates["proposed"])
+        assert int((out["status"] == 0).sum()) > 500, rule  # the sensor is used all along
+
+
+def test_a_fit_for_a_drift_model_or_with_its_values_given_twice_is_refused(tmp_path_factory, tmp_path):
+    log, model, x0 = robot_case()
+    fit = Tuned(**json.loads(fitted(tmp_path_factory).read_text()))
+    drift = tmp_path / "scale.json"
+    drift.write_text(json.dumps(fit._replace(error_model="scale", drift_q_per_s=1e-6).to_json()), encoding="utf-8")
+    for kind in ("estimator", "estimator_py"):
+        with pytest.raises(ModelError, match=r"scale.json was fitted for the error model 'scale', but the estimator "
+                                             r"FMU has the random-walk error only \(no drift state\)"):
+            api.build_fmu(kind, tmp_path / "never.fmu", model, tuned=drift)
+    with pytest.raises(InputValueError, match="tuned= \\(--tuned\\) sets drive_lag_s, q_m2; give either"):
+        api.build_fmu("estimator", tmp_path / "never.fmu", model, tuned=fitted(tmp_path_factory), q_m2=1e-6,
+                      drive_lag_s=0.1)
+    with pytest.raises(InputValueError, match="goes with the estimator FMU, not the sensor FMU"):
+        api.build_fmu("sensor", tmp_path / "never.fmu", model, tuned=fitted(tmp_path_factory))
+    assert not (tmp_path / "never.fmu").exists()
+
+
+def test_ikf_fmu_build_tuned_writes_the_fits_fmu_and_refuses_a_drift_fit(tmp_path_factory, tmp_path, capsys):
+    from ikf.cli.main import main
+
+    log, model, x0 = robot_case()
+    model_path = tmp_path / "ir.json"
+    api.save_model(model_path, model)
+    fit_path = fitted(tmp_path_factory)
+    out = tmp_path / "tuned.fmu"
+    assert main(["fmu", "build", "estimator_py", "--table", str(model_path), "--tuned", str(fit_path),
+                 "-o", str(out)]) == 0
+    assert "fmpy validate: ok" in capsys.readouterr().out
+    assert starts(out) == starts(tuned_fmu(tmp_path_factory, "py"))  # the same start values as api.build_fmu's
+    fit = Tuned(**json.loads(fit_path.read_text()))
+    drift = tmp_path / "bias.json"
+    drift.write_text(json.dumps(fit._replace(error_model="bias", drift_q_per_s=1e-6).to_json()), encoding="utf-8")
+    assert main(["fmu", "build", "estimator", "--table", str(model_path), "--tuned", str(drift),
+                 "-o", str(tmp_path / "never.fmu")]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "fitted for the error model 'bias'" in err[0], err

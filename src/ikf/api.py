@@ -436,9 +436,15 @@ def gain_table(model: SensorModel | str | None = None, *, q_m2: float | None = N
 
 
 def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None = None, *, fmi: int = 2,
-              sensors=None, **params) -> Path:
+              sensors=None, tuned: str | PathLike | None = None, **params) -> Path:
     """Build an FMU (``ikf fmu build``): ``estimator`` (native C; FMI 2 or, ``fmi=3``, FMI 3),
     ``estimator_py``, ``sensor``, ``odometry``, ``rig``, ``cart_c``, ``sensor_c`` or ``odometry_c``.
+
+    ``tuned``: a fit of ``ikf tune`` for one sensor (``--tuned``; the one-sensor estimator
+    only): the FMU's start values are then the fit's, as ``ikf run --tuned`` takes them: ``Q``
+    its q0, ``q1``, ``drive_lag``, and the noise table (``std_v``, the continuous fit) with
+    every R scaled by its R scale (:func:`ikf.estimation.tuning.scaled_table`). A fit for an
+    error model with a drift state is refused: the FMU's error is the random walk.
 
     ``sensors``: the estimator with several sensors (``ikf fmu build estimator --sensor
     NAME=MODEL.json ...``: native C, FMI 2 or 3; ``estimator_py``: a Python FMU, FMI 2), a
@@ -456,9 +462,31 @@ def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None =
             raise InputValueError("give either one model or several sensors, not both")
         channels = fusion.check_channels(
             fusion.SensorChannel(name, *_model(m)[:2], float(lag[0]) if lag else 0.0) for name, m, *lag in sensors)
+        if tuned is not None:
+            raise InputValueError("tuned= (--tuned) goes with the estimator of one sensor, not with sensors=")
         return build(kind, path, sensors=channels, fmi=fmi, **params)
     m = _model(model)
-    return build(kind, path, sensor=m.sensor, table=m.table, fmi=fmi, **params)
+    table = m.table
+    if tuned is not None:
+        table, params = _tuned_build(kind, tuned, table, params)
+    return build(kind, path, sensor=m.sensor, table=table, fmi=fmi, **params)
+
+
+def _tuned_build(kind: str, tuned, table, params: dict):
+    """The noise table and build parameters of an estimator FMU built with a fit of ``ikf tune``."""
+    from ikf.estimation.tuning import Tuned, read_tuned, scaled_table
+
+    if kind not in ("estimator", "estimator_py"):
+        raise InputValueError(f"tuned= (--tuned) goes with the estimator FMU, not the {kind} FMU")
+    given = sorted(set(params) & {"q_m2", "q1", "drive_lag_s"})
+    if given:
+        raise InputValueError(f"tuned= (--tuned) sets {', '.join(given)}; give either the fit or them")
+    fit = read_tuned(tuned, Tuned)
+    if fit.error_model != "random-walk":
+        raise ModelError(f"{tuned} was fitted for the error model {fit.error_model!r}, but the estimator FMU has the "
+                         "random-walk error only (no drift state): tune again with `ikf tune` without --model")
+    return scaled_table(table, fit.r_scale), {**params, "q_m2": fit.q0_m2, "q1": fit.q1,
+                                              "drive_lag_s": fit.drive_lag_s}
 
 
 def run_system(system: System | str | PathLike, **options) -> CosimResult:

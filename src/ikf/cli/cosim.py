@@ -41,6 +41,9 @@ def register(subparsers) -> None:
     b.add_argument("--update", choices=UPDATES, default=DEFAULT_UPDATE,
                    help="estimator or estimator_py with one sensor: the start of its update parameter, the "
                         f"proposed filter's update (as ikf run --update; default {DEFAULT_UPDATE})")
+    b.add_argument("--tuned", metavar="T.json",
+                   help="estimator or estimator_py with one sensor: start values from a fit of `ikf tune` (as ikf "
+                        "run --tuned): Q = its q0, q1, drive_lag, and the table's R scaled by its R scale")
     b.add_argument("-o", "--output", metavar="FILE.fmu", help="where to write it (default KIND.fmu)")
     b.set_defaults(handler=fmu_build_command)
     # Bound now: `p` is the cosim parser by the time a handler runs.
@@ -87,13 +90,17 @@ def fmu_build_command(args) -> int:
     else:
         if args.lag:
             raise InputValueError("--lag goes with --sensor NAME=MODEL.json")
-        check_outputs({"-o": output}, [args.table])
+        if args.tuned is not None and args.kind not in ("estimator", "estimator_py"):
+            raise InputValueError(f"--tuned goes with the estimator FMU, not the {args.kind} FMU")
+        check_outputs({"-o": output}, [args.table, args.tuned])
         model = load_model(args.table)
         if args.fmi not in FMI_VERSIONS[args.kind]:
             print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator, sensor_c and odometry_c are "
                   f"built for FMI 3.0; {args.kind} is FMI 2.0 only", file=sys.stderr)
             return 2
         one = {"update": args.update} if args.kind in ("estimator", "estimator_py") else {}
+        if args.tuned is not None:
+            one["tuned"] = args.tuned
         path = api.build_fmu(args.kind, output, model, fmi=args.fmi, **one)
     identity = fmu_identity(path)
     problems = validate_fmu(str(path))
@@ -112,6 +119,8 @@ def _build_fused(args, output: str):
         raise InputValueError(f"--sensor builds the estimator FMU with several sensors, not the {args.kind} FMU")
     if args.table is not None:
         raise InputValueError("--sensor replaces --table: give every sensor as --sensor NAME=MODEL.json")
+    if args.tuned is not None:
+        raise InputValueError("--tuned goes with the estimator of one sensor, not with --sensor")
     names = [name for name, _ in args.sensor]
     given = lags(args, names)
     check_outputs({"-o": output}, [model for _, model in args.sensor])
