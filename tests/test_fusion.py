@@ -347,3 +347,83 @@ def test_cli_simulate_tune_fits_on_the_runs_and_says_so(tmp_path):
     assert out["sensors"]["sonar"]["lag_s"] == fit["lag_s"]["sonar"]  # the fitted lag, not the given one
     text = ikf("simulate", "--sensor", "sonar=ultrasonic", "--seeds", "2", "--tune", cwd=tmp_path)
     assert text.returncode == 0 and "fitted on the runs" in text.stdout, text.stderr
+
+
+def _short_course(sensor_set, seed: int, runs: int = 1):
+    """The course's first four legs (a third of it): a sample for the tuner's slower checks."""
+    import dataclasses
+
+    scenario = dataclasses.replace(fusion.course_scenario(), waypoints_m=fusion.COURSE_WAYPOINTS_M[:5])
+    return fusion.simulate_course(sensor_set, seed, runs, scenario=scenario)
+
+
+TWO_SENSORS = (("near", "GP2Y0A02YK0F", 0.0), ("sonar", "ultrasonic", 0.3))
+
+
+@pytest.mark.parametrize("error_model", ["random-walk", "scale"])
+def test_the_full_fused_fit_is_no_worse_than_the_alternation_and_reports_its_own_likelihood(error_model):
+    from ikf.estimation.study import drift_model
+    from ikf.estimation.tuning import fused_nll, tune_fused
+
+    channels = tuple(c._replace(lag_s=0.0) for c in fusion.calibrated_channels(TWO_SENSORS, seed=6))
+    log = _short_course(TWO_SENSORS, seed=6)
+    x0 = log.x_ref_m[0]
+    alternation = tune_fused(log, channels, x0, 1e-4, rounds=1, error_model=error_model, refine=False)
+    full = tune_fused(log, channels, x0, 1e-4, rounds=1, error_model=error_model)
+    assert full.default_neg_log_likelihood == alternation.default_neg_log_likelihood
+    assert full.neg_log_likelihood <= alternation.neg_log_likelihood < alternation.default_neg_log_likelihood
+    assert full.error_model == error_model and (full.drift_q_per_s is None) == (error_model == "random-walk")
+    prepared = fusion.prepare(log, channels)
+    for fit in (alternation, full):
+        # the -log L each reports is the likelihood at the parameters it reports, recomputed from them alone
+        lagged = fusion.with_drive_lag(log, fit.drive_lag_s)
+        drift = drift_model(lagged.sensor_log("near"), error_model, fit.drift_q_per_s)
+        value, readings = fused_nll(lagged, channels, prepared, fit.q0_m2, fit.q1,
+                                    [fit.r_scale[c.name] for c in channels], [fit.lag_s[c.name] for c in channels],
+                                    x0, 1e-4, drift=drift)
+        assert value == pytest.approx(fit.neg_log_likelihood, rel=1e-12) and readings == fit.readings
+
+
+def test_cli_tune_model_scale_carries_the_drift_q_into_run_tuned(tmp_path):
+    from ikf import api
+    from ikf.estimation.tuning import TunedFused, apply_fused_fit, read_tuned
+    from ikf.io import model_to_json
+
+    for c in fusion.calibrated_channels(TWO_SENSORS, seed=6):
+        (tmp_path / f"{c.name}.json").write_text(model_to_json(c.sensor, c.table))
+    log = _short_course(TWO_SENSORS, seed=6)
+    _write_course_csv(tmp_path / "log.csv", log)
+    x0 = float(log.x_ref_m[0, 0])
+    common = ["log.csv", "--time", "t", "--velocity", "v", "--x0", x0,
+              "--sensor", "near=near:near.json", "--sensor", "sonar=sonar:sonar.json"]
+    done = ikf("tune", *common, "--model", "scale", "-o", "fit.json", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "error model scale; drift Q" in done.stdout
+    written = json.loads((tmp_path / "fit.json").read_text())
+    fit = read_tuned(tmp_path / "fit.json", TunedFused)
+    assert fit.error_model == "scale" and fit.drift_q_per_s > 0
+    done = ikf("run", *common, "--truth", "truth", "--json", "--tuned", "fit.json", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert out["tuned"] == written  # the run says which fit it ran with
+    # ... and ran the fused filter with the fit's error model and its drift's Q, not the default Q
+    csv = fusion.read_fused_log(tmp_path / "log.csv", time="t", velocity="v", sensors={"near": "near", "sonar": "sonar"},
+                                truth="truth")
+    channels = [fusion.SensorChannel(n, *api.load_model(tmp_path / f"{n}.json")[:2]) for n in ("near", "sonar")]
+    fitted = apply_fused_fit(csv, channels, fit)
+
+    def proposed(error_model, drift_q):
+        result = fusion.fuse(fitted.log, fitted.channels, q_m2=fitted.q_m2, x0_m=x0, search=False,
+                             error_model=error_model, drift_q_per_s=drift_q)
+        return float(result.filters["proposed"].metrics.rmse_m)
+
+    rmse = out["filters"]["proposed"]["rmse_m"]
+    assert rmse == pytest.approx(proposed("scale", fit.drift_q_per_s), rel=1e-9)
+    assert abs(rmse - proposed("scale", None)) > 1e-3 * rmse and abs(rmse - proposed("random-walk", None)) > 1e-3 * rmse
+    # a different model than the fit's is refused; a fit file from before the drift's Q still loads
+    bad = ikf("run", *common, "--tuned", "fit.json", "--model", "bias", cwd=tmp_path)
+    assert bad.returncode == 2 and "fitted for the error model 'scale', not 'bias'" in bad.stderr, bad.stderr
+    older = {k: v for k, v in written.items() if k not in ("error_model", "drift_q_per_s")}
+    (tmp_path / "old.json").write_text(json.dumps(older))
+    old = read_tuned(tmp_path / "old.json", TunedFused)
+    assert old.error_model == "random-walk" and old.drift_q_per_s is None and old.lag_s == fit.lag_s
