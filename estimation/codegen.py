@@ -41,6 +41,13 @@ time; every function is CasADi's ``int f(const double** arg, double** res, ...)`
 ``{prefix}_drive_lag(y, v, h, lag)``
     -> ``y_next``: the drive's velocity a step later (:func:`ikf.core.odometry.lag_step`, the
     recurrence of :func:`~ikf.core.odometry.lagged_velocity`, ``ikf run --drive-lag``).
+``{prefix}_update_drift(..., drift, p01, p11)``
+    ``update`` with the two-state error model (``ikf run --model scale|bias``): the same screening
+    on ``P00`` (:func:`~ikf.core.kalman.screen`, or :func:`~ikf.core.kalman.sensor_screen_voltage`
+    with ``update`` 1), then :func:`~ikf.core.kalman.update_drift`; its outputs add
+    ``drift_post, p01_post, p11_post`` (:data:`DRIFT_IN`, :data:`DRIFT_OUT`).
+``{prefix}_predict_drift(err, drift, p00, p01, p11, g, q, q_drift)``
+    -> the two-state prior of the next step: :func:`ikf.core.kalman.predict_drift`.
 ``{prefix}_configure_fit(edges_v[n+1], fit_coefficients[m], fit_span[2])``
     -> ``fit_edges[151], fit_r[150], fit_var[150]`` (a build from a table with a continuous
     noise fit only): the continuous R rule's fine distance bins, each one's R
@@ -48,7 +55,8 @@ time; every function is CasADi's ``int f(const double** arg, double** res, ...)`
     (:func:`~ikf.core.noise.reading_rule`), in distance order; see :func:`_fit_expressions`.
 ``{prefix}_update_fit(...)``
     ``update`` on those fine bins (noise mode 3, ``ikf run --r-rule continuous``): the same
-    inputs and outputs, the rule's arrays 150 long.
+    inputs and outputs, the rule's arrays 150 long; ``{prefix}_update_drift_fit`` the same with the
+    two-state error model.
 
 The fused estimator of several sensors (:func:`fused_functions`) is generated the same way
 from :func:`ikf.core.kalman.sensor_update` (the sequential update of
@@ -546,17 +554,26 @@ UPDATE_IN = ("err", "p", "x_dr", "V", "plain_distance", "plain_bin", "branch_dis
              "lo", "hi", "z_last", "update", "rule_var")
 UPDATE_OUT = ("status", "p_added", "run_next", "r", "err_post", "p_post", "gain", "innovation",
               "innovation_variance", "observed", "bin", "ir_distance", "z_last_next")
+#: What ``update_drift`` (the two-state error model, ``ikf run --model scale|bias``) adds to
+#: ``update``'s inputs and outputs: the drift, its covariance with the position error and its variance
+#: (``p`` and ``p_post`` are then ``P00``).
+DRIFT_IN = ("drift", "p01", "p11")
+DRIFT_OUT = ("drift_post", "p01_post", "p11_post")
 
 
-def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve, fine: int = 0):
+def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve, fine: int = 0, drift: bool = False):
     """The ``update`` function's expressions; with ``fine`` > 0 those of ``update_fit``: the
     continuous R rule (noise mode 3) on ``fine`` distance bins, whose edges, R and reading
     variance (:func:`_fit_expressions`) come in as ``rule_edges``, ``rule_r`` (and ``r_bins``)
-    and ``rule_var``."""
+    and ``rule_var``. With ``drift`` those of ``update_drift`` (``update_drift_fit``): the
+    two-state error model, the same screening on ``P00`` and :func:`ikf.core.kalman.update_drift`
+    (inputs and outputs :data:`DRIFT_IN`, :data:`DRIFT_OUT` added), as
+    :func:`ikf.estimation.filtering.fusion_pass` runs it with a :class:`~ikf.estimation.filtering.Drift`."""
     n_rule = fine or n_bins
+    names_in = UPDATE_IN + (DRIFT_IN if drift else ())
     sym = {name: ca.SX.sym(name, n_rule + (name == "rule_edges") if name in ("r_bins", "rule_edges", "rule_r",
                                                                               "rule_var") else 1)
-           for name in UPDATE_IN}
+           for name in names_in}
     err, p, x_dr, voltage = sym["err"], sym["p"], sym["x_dr"], sym["V"]
     mode, accepting = sym["noise_mode"], sym["accept"] == 1
     rule_edges = np.array([sym["rule_edges"][i] for i in range(n_rule + 1)], dtype=object)
@@ -580,8 +597,14 @@ def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve, fine: i
     status, added, run, z_last = trace(kalman.screen, err, p, z, r, ca.logic_not(finite(voltage)), x_dr,
                                        x_dr - sym["near_distance"], accepting, sym["lo"], sym["hi"], sym["gate"],
                                        sym["run"], int(patience), sym["z_last"])
-    z = ca.if_else(status == kalman.USED, z, np.nan)
-    err_post, p_post, gain, innovation, s, observed, _, _ = trace(kalman.step, err, p + added, z, r, 0.0)
+    if drift:  # the drift loop's update: kalman.update_drift of a used reading
+        two = _drift_update(sym, z, r, status, added)
+        err_post, p_post, gain, innovation, s, observed = (two[k] for k in ("err_post", "p_post", "gain",
+                                                                             "innovation", "innovation_variance",
+                                                                             "observed"))
+    else:
+        z = ca.if_else(status == kalman.USED, z, np.nan)
+        err_post, p_post, gain, innovation, s, observed, _, _ = trace(kalman.step, err, p + added, z, r, 0.0)
     (predicted,) = trace(kalman.predicted_bin, x_dr - err, rule_edges)
     # The bin whose R was used: the predicted position's voltage bin, its fine distance bin
     # (continuous rule), or the reading's bin.
@@ -590,26 +613,51 @@ def _update_expressions(n_bins: int, patience: int, sensor: SensorCurve, fine: i
     active = ca.if_else(observed, active, -1)
     r_used = ca.if_else(observed, r, np.nan)
     outs = [status, added, run, r_used, err_post, p_post, gain, innovation, s, observed, active, distance, z_last]
+    if drift:
+        outs += [two[k] for k in DRIFT_OUT]
     # The update in volts (update 1, the proposed filter's noise modes only, as ikf run's --update):
     # kalman.sensor_update_voltage on the curve linearised at the prediction (sensor.branch_reading).
-    in_volts = _voltage_update(sym, n_rule, patience, sensor, distance, accepting, r_seq)
+    in_volts = _voltage_update(sym, n_rule, patience, sensor, distance, accepting, r_seq, drift)
     by_volts = ca.logic_and(sym["update"] == UPDATE_VOLTAGE, mode == rule_mode)
-    v_observed = in_volts["gain"] > 0.0  # as the pass counts a used reading (P > 0)
+    # as the pass counts a used reading (P > 0; the drift loop: its own test)
+    v_observed = in_volts["observed"] if drift else in_volts["gain"] > 0.0
     v_active = ca.if_else(v_observed, by_rule, -1)
     volts = {0: in_volts["status"], 1: in_volts["p_added"], 2: in_volts["run_next"],
              3: ca.if_else(v_observed, in_volts["r_used"], np.nan), 4: in_volts["err_post"], 5: in_volts["p_post"],
              6: in_volts["gain"], 7: in_volts["innovation"], 8: in_volts["innovation_variance"], 9: v_observed,
              10: v_active, 12: in_volts["z_last_next"]}
+    if drift:
+        volts.update({13 + i: in_volts[k] for i, k in enumerate(DRIFT_OUT)})
     outs = [ca.if_else(by_volts, volts[i], o) if i in volts else o for i, o in enumerate(outs)]
-    return [sym[n] for n in UPDATE_IN], outs, list(UPDATE_IN), list(UPDATE_OUT)
+    names_out = UPDATE_OUT + (DRIFT_OUT if drift else ())
+    return [sym[n] for n in names_in], outs, list(names_in), list(names_out)
+
+
+def _drift_update(sym: dict, z, r, status, added) -> dict:
+    """The two-state update of :func:`ikf.estimation.filtering.fusion_pass`'s drift loop: the
+    prior ``P00`` raised by the re-acquisition's ``added``, then, for a reading the screening
+    used (``status`` :data:`~ikf.core.kalman.USED`, ``z`` and ``r`` finite),
+    :func:`ikf.core.kalman.update_drift` (traced); else the prior unchanged, gain 0 and NaN
+    innovation."""
+    p00 = sym["p"] + added
+    used = ca.logic_and(status == kalman.USED, ca.logic_and(finite(z), finite(r)))
+    (err, drift, p00_post, p01, p11, gain, innovation,
+     s) = trace(kalman.update_drift, sym["err"], sym["drift"], p00, sym["p01"], sym["p11"], z, r)
+    return {"err_post": ca.if_else(used, err, sym["err"]), "drift_post": ca.if_else(used, drift, sym["drift"]),
+            "p_post": ca.if_else(used, p00_post, p00), "p01_post": ca.if_else(used, p01, sym["p01"]),
+            "p11_post": ca.if_else(used, p11, sym["p11"]), "gain": ca.if_else(used, gain, 0.0),
+            "innovation": ca.if_else(used, innovation, np.nan), "innovation_variance": ca.if_else(used, s, np.nan),
+            "observed": used}
 
 
 def _voltage_update(sym: dict, n_bins: int, patience: int, sensor: SensorCurve, distance, accepting,
-                    r_seq) -> dict:
+                    r_seq, drift: bool = False) -> dict:
     """:func:`ikf.core.kalman.sensor_update_voltage` of one reading, the curve linearised at the
     prediction by :func:`ikf.core.sensor.branch_reading` (its arrays constants of the code), as
     :func:`ikf.estimation.filtering.fusion_pass` runs it for ``ikf run --update voltage``
-    (``r_seq``: the noise model's R of the reading, which only marks the missed readings here)."""
+    (``r_seq``: the noise model's R of the reading, which only marks the missed readings here).
+    With ``drift``: :func:`ikf.core.kalman.sensor_screen_voltage` and the two-state update
+    (:func:`_drift_update`) of the linearised reading, as the pass's drift loop."""
     err, x_dr, voltage = sym["err"], sym["x_dr"], sym["V"]
     arrays = sensor.branch_arrays()
     h, slope = trace(branch_reading, x_dr - err, arrays.form, *(float(a) for a in arrays.params), arrays.u,
@@ -620,6 +668,13 @@ def _voltage_update(sym: dict, n_bins: int, patience: int, sensor: SensorCurve, 
     dropped = ca.if_else(accepting, ca.logic_not(finite(voltage)), 0)
     z_near = ca.if_else(accepting, x_dr - sym["near_distance"], np.nan)
     lo, hi = (ca.if_else(accepting, sym[k], np.nan) for k in ("lo", "hi"))
+    if drift:
+        z_lin, r_lin, _r_v, status, added, run, z_last = trace(
+            kalman.sensor_screen_voltage, err, sym["p"], x_dr - distance, r_seq, dropped, x_dr, z_near, lo, hi,
+            sym["gate"], sym["run"], int(patience), sym["z_last"], rule_edges, rule_var, voltage, h, slope,
+            apart=(kalman.step_r,))
+        two = _drift_update(sym, z_lin, r_lin, status, added)
+        return dict(two, r_used=r_lin, status=status, p_added=added, run_next=run, z_last_next=z_last)
     outs = trace(kalman.sensor_update_voltage, err, sym["p"], x_dr - distance, r_seq, dropped, x_dr, z_near, lo, hi,
                  sym["gate"], sym["run"], int(patience), sym["z_last"], rule_edges, rule_var, voltage, h, slope,
                  apart=(kalman.step_r,))
@@ -630,6 +685,16 @@ def _voltage_update(sym: dict, n_bins: int, patience: int, sensor: SensorCurve, 
 def _predict_expressions():
     err, p, q = ca.SX.sym("err"), ca.SX.sym("p"), ca.SX.sym("q")
     return [err, p, q], trace(kalman.predict, err, p, q), ["err", "p", "q"], ["err_next", "p_next"]
+
+
+#: Inputs and outputs of the generated ``predict_drift`` (:func:`ikf.core.kalman.predict_drift`).
+PREDICT_DRIFT_IN = ("err", "drift", "p00", "p01", "p11", "g", "q", "q_drift")
+PREDICT_DRIFT_OUT = ("err_next", "drift_next", "p00_next", "p01_next", "p11_next")
+
+
+def _predict_drift_expressions():
+    sym = [ca.SX.sym(n) for n in PREDICT_DRIFT_IN]
+    return sym, trace(kalman.predict_drift, *sym), list(PREDICT_DRIFT_IN), list(PREDICT_DRIFT_OUT)
 
 
 def estimator_functions(sensor: SensorCurve, n_bins: int, prefix: str = "ikf",
@@ -643,10 +708,13 @@ def estimator_functions(sensor: SensorCurve, n_bins: int, prefix: str = "ikf",
     curve = _Curve(sensor, prefix)
     built = {"observe": _observe_expressions(curve, n_bins), "configure": _configure_expressions(curve, n_bins),
              "update": _update_expressions(n_bins, patience, sensor), "predict": _predict_expressions(),
-             "step_q": _step_q_expressions(), "drive_lag": _drive_lag_expressions()}
+             "step_q": _step_q_expressions(), "drive_lag": _drive_lag_expressions(),
+             "update_drift": _update_expressions(n_bins, patience, sensor, drift=True),
+             "predict_drift": _predict_drift_expressions()}
     if fit is not None:
         built["configure_fit"] = _fit_expressions(curve, n_bins, len(fit.coefficients), fit.variable)
         built["update_fit"] = _update_expressions(n_bins, patience, sensor, fine=CONTINUOUS_BINS)
+        built["update_drift_fit"] = _update_expressions(n_bins, patience, sensor, fine=CONTINUOUS_BINS, drift=True)
     return {role: ca.Function(f"{prefix}_{role}", ins, outs, names_in, names_out)
             for role, (ins, outs, names_in, names_out) in built.items()}
 

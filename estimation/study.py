@@ -20,8 +20,8 @@ from scipy import optimize
 
 from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
-from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, FOLDBACK, GATED, NOT_OBSERVABLE,
-                             OFF_BRANCH, UPDATES, process_noise)
+from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, DRIFT_PRIORS, ERROR_MODELS, FOLDBACK,
+                             GATED, NOT_OBSERVABLE, OFF_BRANCH, UPDATES, process_noise)
 from ikf.estimation.filtering import Acceptance, Drift, FilterResult, VoltageUpdate, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
 from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, ReadingRule, bin_r,
@@ -193,12 +193,8 @@ def robust_start(log: Log, observations: Observations, r_m2: np.ndarray,
     return Start(shape(x0), shape(p0), shape(agree_frac), tuple(dict.fromkeys(warnings)))
 
 
-#: The error models of ``ikf run --model``: the paper's random walk, or the position error
-#: plus a drift of the odometry, a scale error of the (commanded) velocity or a velocity bias.
-ERROR_MODELS = ("random-walk", "scale", "bias")
-#: The drift's random-walk variance per second and its prior std: a scale error (fraction
-#: of the command not travelled) of up to some 20 %, or a bias of a few cm/s, that wander slowly.
-DRIFT_PRIORS = {"scale": (1e-6, 0.2), "bias": (1e-6, 0.05)}
+# The error models of ``ikf run --model`` (ERROR_MODELS) and the drift's priors (DRIFT_PRIORS) are
+# ikf.core.kalman's, imported here for this module's callers (the FMUs need them without this module).
 
 
 def drift_model(log: Log, error_model: str, q_per_s: float | None = None) -> Drift | None:

@@ -450,6 +450,14 @@ def sensor_update_voltage(err: float, p: float, z: float, r: float, dropped: boo
 
 # -- the two-state error model: position error and a drift of the odometry ----------------
 
+#: The error models of ``ikf run --model``: the paper's random walk, or the position error
+#: plus a drift of the odometry, a scale error of the (commanded) velocity or a velocity bias.
+ERROR_MODELS = ("random-walk", "scale", "bias")
+#: The drift's random-walk variance per second and its prior std: a scale error (fraction
+#: of the command not travelled) of up to some 20 %, or a bias of a few cm/s, that wander slowly.
+DRIFT_PRIORS = {"scale": (1e-6, 0.2), "bias": (1e-6, 0.05)}
+
+
 def update_drift(err: float, drift: float, p00: float, p01: float, p11: float, z: float, r: float):
     """Measurement update of the two-state error ``(e, d)`` with ``z = e + w``, ``var(w) = R``.
 
