@@ -42,8 +42,9 @@ FUSED_PARAMS = {"q_m2", "x0_m", "p0_m2"}
 
 #: Build-time parameters each kind accepts through ``**params``.
 BUILD_PARAMS = {
-    "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2", "update", "q1", "drive_lag_s"},
-    "estimator_py": {"q_m2", "r_m2", "x0_m", "p0_m2", "update", "q1", "drive_lag_s"},
+    "estimator": {"q_m2", "r_m2", "x0_m", "p0_m2", "update", "q1", "drive_lag_s", "error_model", "drift_q_per_s"},
+    "estimator_py": {"q_m2", "r_m2", "x0_m", "p0_m2", "update", "q1", "drive_lag_s", "error_model",
+                     "drift_q_per_s"},
     "sensor": set(),
     "odometry": {"noise_std_mps", "bias_mps", "scale_error"},
     "rig": set(),
@@ -85,7 +86,10 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
         ``x0_m`` (default: the scenario's start), ``p0_m2`` (default (0.01 m)^2) and ``update``
         (the start of its ``update`` parameter, :data:`ikf.core.kalman.UPDATES`; default
         ``ikf run``'s, :data:`ikf.core.kalman.DEFAULT_UPDATE`), ``q1`` (the start of its ``q1``,
-        default 0) and ``drive_lag_s`` (the start of its ``drive_lag``, s, default 0);
+        default 0), ``drive_lag_s`` (the start of its ``drive_lag``, s, default 0), ``error_model``
+        (the start of its ``error_model``, :data:`ikf.core.kalman.ERROR_MODELS`, default
+        ``"random-walk"``) and ``drift_q_per_s`` (the start of its ``drift_q``, > 0; default the error
+        model's :data:`~ikf.core.kalman.DRIFT_PRIORS`);
         odometry ``noise_std_mps``, ``bias_mps``, ``scale_error``.
 
     Returns
@@ -179,6 +183,17 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise CosimError(f"the estimator FMU's {name} must be a finite number >= 0, got {value!r}")
             config[name] = float(value)
+        from ikf.core.kalman import ERROR_MODELS
+
+        config["error_model"] = params.get("error_model", "random-walk")
+        if config["error_model"] not in ERROR_MODELS:
+            raise CosimError(f"the estimator FMU's error_model must be one of {', '.join(ERROR_MODELS)}, "
+                             f"got {config['error_model']!r}")
+        drift_q = params.get("drift_q_per_s")
+        if drift_q is not None:
+            if not (isinstance(drift_q, (int, float)) and math.isfinite(drift_q) and drift_q > 0):
+                raise CosimError(f"the estimator FMU's drift_q_per_s must be a finite number > 0, got {drift_q!r}")
+            config["drift_q_per_s"] = float(drift_q)
     elif kind in ("odometry", "odometry_c"):
         config["odometry"] = {k: float(params[k]) for k in BUILD_PARAMS["odometry"] if k in params}
     return config

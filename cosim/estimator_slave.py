@@ -42,7 +42,10 @@ commits that cycle: ``x_dr(k+1) = x_dr(k) + h v_odo(k)`` (the paper's eq. (1), s
 prior of ``k+1`` is the prediction with ``Q + q1 (v_odo h)^2`` (``q1`` 0 by default: a constant Q per
 step; ``ikf run`` takes q1 = 3). With ``drive_lag`` > 0 (s; ``ikf run --drive-lag``) both take the
 drive's velocity instead of ``v_odo``: a first-order lag behind it (:func:`ikf.core.odometry.lag_step`,
-the recurrence of :func:`~ikf.core.odometry.lagged_velocity`), starting at the first command. With ``x_dr(0) = x0``, this is
+the recurrence of :func:`~ikf.core.odometry.lagged_velocity`), starting at the first command. With
+``error_model`` 1 (scale) or 2 (bias), ``ikf run --model``, the error has a drift state: the same
+screening, then :func:`ikf.core.kalman.update_drift`, and :func:`ikf.core.kalman.predict_drift` with
+``g = v h`` (scale) or ``h`` (bias) and the drift's Q ``drift_q h`` (outputs ``drift``, ``P_drift``). With ``x_dr(0) = x0``, this is
 row by row what :func:`ikf.estimation.study.estimate` computes on a log.
 
 The code that runs here needs NumPy only: the filter (:mod:`ikf.estimation.filtering`), the noise
@@ -63,8 +66,9 @@ from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 
 from ikf.cosim import fmu_support as fs
-from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, UPDATES, USED, predict, predicted_bin,
-                             process_noise, screen, sensor_update_voltage, step, step_r)
+from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, ERROR_MODELS, UPDATES, USED, predict,
+                             predict_drift, predicted_bin, process_noise, screen, sensor_screen_voltage,
+                             sensor_update_voltage, step, step_r, update_drift)
 from ikf.core.noise import BinnedR, ConstantR, branch_readings, continuous_r, observe, reading_rule
 from ikf.core.errors import IkfError
 from ikf.core.noise_table import NoiseFit, NoiseTable
@@ -82,6 +86,22 @@ BY_READING, BY_PREDICTION = 0, 1
 #: Values of the ``update`` parameter: the proposed filter's update in distance (the paper's)
 #: or in volts (:func:`ikf.core.kalman.sensor_update_voltage`), as ``ikf run --update``.
 UPDATE_DISTANCE, UPDATE_VOLTAGE = (UPDATES.index(u) for u in ("distance", "voltage"))
+#: Values of the ``error_model`` parameter (:data:`ikf.core.kalman.ERROR_MODELS`, ``ikf run --model``).
+RANDOM_WALK, SCALE, BIAS = (ERROR_MODELS.index(m) for m in ("random-walk", "scale", "bias"))
+
+
+def _drift_update(err, drift, p, p01, p11, z, r, status, added):
+    """The two-state update of :func:`ikf.estimation.filtering.fusion_pass`'s drift loop: the prior
+    ``P00`` raised by the re-acquisition's ``added``, then, for a used reading (``status``
+    :data:`~ikf.core.kalman.USED`, ``z`` and ``r`` finite), :func:`ikf.core.kalman.update_drift`.
+
+    Returns ``(err, p00, gain, innovation, innovation_variance, observed, drift, p01, p11)``.
+    """
+    p += added
+    if status == USED and math.isfinite(z) and math.isfinite(r):
+        err, drift, p, p01, p11, gain, innovation, s = update_drift(err, drift, p, p01, p11, z, r)
+        return err, p, gain, innovation, s, True, drift, p01, p11
+    return err, p, 0.0, math.nan, math.nan, False, drift, p01, p11
 
 #: The last reading each sensor model inverted: several estimators on one sensor (the
 #: conventional and the proposed filter side by side) then solve the inverse curve once.
@@ -109,7 +129,7 @@ def _observe(key, voltage: float, sensor, table):
 _PARAMETER_CACHES = ("_config", "_cycle")
 #: Outputs with direct feedthrough from ``ir_voltage`` (all of them but x_dr).
 _FEEDTHROUGH = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "ir_distance", "R",
-                "status")
+                "status", "drift", "P_drift")
 
 
 @fs.follows_calling_sequence
@@ -130,6 +150,9 @@ class IkfEstimator(Fmi2Slave):
         self.Q = float(config["q_m2"])
         self.q1 = float(config.get("q1", 0.0))
         self.drive_lag = float(config.get("drive_lag_s", 0.0))
+        self.error_model = ERROR_MODELS.index(config.get("error_model", "random-walk"))
+        self.drift_q = fs.drift_q_start(config)
+        self.P_drift0 = 0.0
         self.R_const = float(config["r_m2"])
         self.noise_mode = PER_BIN_R
         self.x0 = float(config["x0_m"])
@@ -158,6 +181,7 @@ class IkfEstimator(Fmi2Slave):
         self._run = 0  # consecutive gate rejections
         self._z_last = math.nan  # z of the last rejected reading
         self._v_drive = math.nan  # the drive's velocity at the current sample (drive_lag > 0, after the first step)
+        self._drift = self._p01 = self._p11 = math.nan  # the two-state model's prior (error_model 1 or 2)
         self._config = None  # (table, model) or a list of problems; None: to rebuild
         self._cycle = None  # the cycle of the current inputs; None: to compute
 
@@ -193,6 +217,12 @@ class IkfEstimator(Fmi2Slave):
             setter=fs.attribute_setter(self, "err0", _PARAMETER_CACHES), description="prior error estimate at the start")
         reg(self, "Real", "drive_lag", causality=P, variability=F, unit="s", getter=lambda: self.drive_lag,
             setter=fs.attribute_setter(self, "drive_lag", _PARAMETER_CACHES), description=fs.DRIVE_LAG_TEXT)
+        reg(self, "Real", "drift_q", causality=P, variability=T, getter=lambda: self.drift_q,
+            setter=fs.attribute_setter(self, "drift_q", _PARAMETER_CACHES), description=fs.DRIFT_Q_TEXT)
+        reg(self, "Real", "P_drift0", causality=P, variability=F, getter=lambda: self.P_drift0,
+            setter=fs.attribute_setter(self, "P_drift0", _PARAMETER_CACHES), description=fs.P_DRIFT0_TEXT)
+        reg(self, "Integer", "error_model", causality=P, variability=F, getter=lambda: self.error_model,
+            setter=fs.attribute_setter(self, "error_model", _PARAMETER_CACHES), description=fs.ERROR_MODEL_TEXT)
         for name, values, what in (("edges_v", self.edges_v, "bin edge (strictly increasing)"),
                                    ("mean_v", self.mean_v, "bin mean voltage"),
                                    ("std_v", self.std_v, "bin voltage noise std (> 0)")):
@@ -217,7 +247,9 @@ class IkfEstimator(Fmi2Slave):
                    ("ir_distance", "Real", "m", "IR distance from the inverse curve (NaN if missed)"),
                    ("R", "Real", "m2", "measurement noise variance used (NaN if missed)"),
                    ("status", "Integer", None, "0 used, 1 missed, 2 not observable by prediction, 3 off the "
-                    "branch while predicted inside, 4 fold-back resolved, 5 rejected by the gate"))
+                    "branch while predicted inside, 4 fold-back resolved, 5 rejected by the gate"),
+                   ("drift", "Real", None, fs.DRIFT_OUTPUT_TEXT),
+                   ("P_drift", "Real", None, "the drift's variance after the update (NaN: error_model 0)"))
         for name, kind, unit, text in outputs:
             reg(self, kind, name, causality=O, variability=D, unit=unit,
                 getter=lambda name=name: self._output(name), description=text)
@@ -240,6 +272,15 @@ class IkfEstimator(Fmi2Slave):
                 problems.append(f"parameter q1 must be finite and >= 0, got {self.q1!r}")
             if not (math.isfinite(self.drive_lag) and self.drive_lag >= 0):
                 problems.append(f"parameter drive_lag must be finite and >= 0 s (0 = none), got {self.drive_lag!r}")
+            if self.error_model not in (RANDOM_WALK, SCALE, BIAS):
+                problems.append(f"parameter error_model must be {RANDOM_WALK} (random walk), {SCALE} (scale: a drift "
+                                f"of the velocity's scale) or {BIAS} (bias: a velocity bias), got {self.error_model!r}")
+            if not (math.isfinite(self.drift_q) and self.drift_q > 0):
+                problems.append(f"parameter drift_q must be finite and > 0 (the drift's variance per second), got "
+                                f"{self.drift_q!r}")
+            if not (math.isfinite(self.P_drift0) and self.P_drift0 >= 0):
+                problems.append(f"parameter P_drift0 must be finite and >= 0 (0: the error model's default), got "
+                                f"{self.P_drift0!r}")
             for name, positive in (("Q", True), ("R_const", True), ("P0", True), ("x0", False), ("err0", False)):
                 value = getattr(self, name)
                 if not math.isfinite(value) or (positive and value <= 0):
@@ -324,10 +365,13 @@ class IkfEstimator(Fmi2Slave):
             if isinstance(config, list):
                 return None
             table, model, rule, in_volts = config
+            two = self.error_model != RANDOM_WALK
             if self._started:
                 x_dr, err, p = self._x_dr, self._err, self._p
+                drift = (self._drift, self._p01, self._p11)
             else:  # initialisation mode: the start state from the current parameters
                 x_dr, err, p = self.x0, self.err0, self.P0
+                drift = (0.0, 0.0, fs.drift_prior_variance(self.error_model, self.P_drift0)) if two else None
             observations, branch = _observe(self._model_key, self.ir_voltage, self._sensor, table)
             accepting = self.accept == BY_PREDICTION
             readings = branch.observations if accepting else observations
@@ -340,15 +384,18 @@ class IkfEstimator(Fmi2Slave):
             if in_volts is not None:
                 result, status, (run, z_last), r = self._voltage_cycle(in_volts, err, p, x_dr, distance, r_seq,
                                                                        float(branch.near_distance_m[0]), accepting,
-                                                                       lo, hi)
+                                                                       lo, hi, drift if two else None)
             else:
                 r = float(step_r(err, r_seq, x_dr, edges, r_by_bin))
                 # The screening of filter_pass: by prediction and fold-back (accept 1), the gate.
                 status, added, run, z_last = screen(err, p, x_dr - distance, r, not math.isfinite(self.ir_voltage),
                                                     x_dr, x_dr - float(branch.near_distance_m[0]), accepting, lo, hi,
                                                     float(self.gate), self._run, DEFAULT_PATIENCE, self._z_last)
-                z = x_dr - distance if status == USED else math.nan
-                result = step(err, p + added, z, r, self.Q)
+                if two:  # the two-state model (ikf run --model): kalman.update_drift of a used reading
+                    result = _drift_update(err, *drift[:1], p, *drift[1:], x_dr - distance, r, status, added)
+                else:
+                    z = x_dr - distance if status == USED else math.nan
+                    result = step(err, p + added, z, r, self.Q)
             reading_bin = int(observations.bin[0])
             if not result[5]:  # missed: no R was used
                 active, r = -1, math.nan
@@ -361,18 +408,28 @@ class IkfEstimator(Fmi2Slave):
             self._cycle = (x_dr, active, reading_bin, distance, r, result, (run, z_last), status)
         return self._cycle
 
-    def _voltage_cycle(self, in_volts, err, p, x_dr, distance, r_seq, near, accepting, lo, hi):
+    def _voltage_cycle(self, in_volts, err, p, x_dr, distance, r_seq, near, accepting, lo, hi, drift=None):
         """The cycle of the update in volts: :func:`ikf.core.kalman.sensor_update_voltage` on the curve
         linearised at the prediction, then :func:`ikf.core.kalman.predict`, as
         :func:`ikf.estimation.filtering.fusion_pass` runs it (without acceptance: no span, nothing dropped).
 
         Returns ``(result, status, (run, z_last), r)`` with ``result`` shaped as :func:`ikf.core.kalman.step`'s.
+        With ``drift`` (the two-state prior ``(drift, P01, P11)``): :func:`ikf.core.kalman.sensor_screen_voltage`
+        and the two-state update of the linearised reading (``result`` as :func:`_drift_update`'s), as the
+        pass's drift loop.
         """
         edges, var, arrays = in_volts
         v = float(self.ir_voltage)
         h, slope = branch_reading(x_dr - err, arrays.form, *arrays.params, arrays.u, arrays.v, arrays.d, arrays.sign,
                                   arrays.l_min, arrays.l_max)
         nan = math.nan
+        if drift is not None:
+            z_lin, r_lin, _, status, added, run, z_last = sensor_screen_voltage(
+                err, p, x_dr - distance, r_seq, accepting and not math.isfinite(v), x_dr,
+                x_dr - near if accepting else nan, lo if accepting else nan, hi if accepting else nan,
+                float(self.gate), self._run, DEFAULT_PATIENCE, self._z_last, edges, var, v, h, slope)
+            result = _drift_update(err, drift[0], p, drift[1], drift[2], z_lin, r_lin, status, added)
+            return result, status, (run, z_last), r_lin
         (err_post, p_post, gain, innovation, s, r_lin, status, _, run, z_last) = sensor_update_voltage(
             err, p, x_dr - distance, r_seq, accepting and not math.isfinite(v), x_dr,
             x_dr - near if accepting else nan, lo if accepting else nan, hi if accepting else nan,
@@ -389,11 +446,14 @@ class IkfEstimator(Fmi2Slave):
             cycle = None
         if cycle is None:
             return {"bin": -1, "reading_bin": -1, "observed": False, "status": 1}.get(name, math.nan)
-        x_dr, bin_, reading_bin, distance, r, (err_post, p_post, gain, innovation, _, observed, _, _), _, status = cycle
+        x_dr, bin_, reading_bin, distance, r, result, _, status = cycle
+        err_post, p_post, gain, innovation, _, observed = result[:6]
+        two = self.error_model != RANDOM_WALK  # result: _drift_update's, with the drift's posterior
         return {"x_hat": x_dr - err_post, "err_hat": err_post, "P": p_post, "K": gain, "bin": bin_,
                 "reading_bin": reading_bin,
                 "innovation": innovation, "observed": observed, "x_dr": x_dr,
-                "ir_distance": distance, "R": r, "status": status}[name]
+                "ir_distance": distance, "R": r, "status": status,
+                "drift": result[6] if two else math.nan, "P_drift": result[8] if two else math.nan}[name]
 
     # -- FMI calling sequence (checked: fs.follows_calling_sequence) ------------------------
     def exit_initialization_mode(self):
@@ -404,6 +464,9 @@ class IkfEstimator(Fmi2Slave):
         self._x_start, self._travelled = self._x_dr, 0.0
         self._steps, self._started, self._cycle, self._run, self._z_last = 0, True, None, 0, math.nan
         self._v_drive = math.nan
+        if self.error_model != RANDOM_WALK:
+            self._drift, self._p01 = 0.0, 0.0
+            self._p11 = fs.drift_prior_variance(self.error_model, self.P_drift0)
 
     def do_step(self, current_time, step_size):
         return fs.guarded_step(self, self._advance, current_time, step_size)
@@ -415,7 +478,13 @@ class IkfEstimator(Fmi2Slave):
         lag, v = float(self.drive_lag), float(self.v_odo)
         v_drive = self._v_drive if lag > 0 and self._steps > 0 else v
         # The prediction with this step's process noise, Q + q1 (v h)^2 (ikf run's per-step Q).
-        self._err, self._p = predict(result[0], result[1], process_noise(v_drive * step_size, self.Q, self.q1))
+        q = process_noise(v_drive * step_size, self.Q, self.q1)
+        if self.error_model != RANDOM_WALK:  # the two-state prediction (ikf.estimation.study.drift_model's g, Q)
+            g = v_drive * step_size if self.error_model == SCALE else float(step_size)
+            self._err, self._drift, self._p, self._p01, self._p11 = predict_drift(
+                result[0], result[6], result[1], result[7], result[8], g, q, self.drift_q * step_size)
+        else:
+            self._err, self._p = predict(result[0], result[1], q)
         # The paper's eq. (1), forward Euler, summed as ikf.core.odometry.dead_reckoning sums it.
         self._travelled += step_size * v_drive
         if lag > 0:  # the drive a step later, answering this command
@@ -434,7 +503,8 @@ class IkfEstimator(Fmi2Slave):
         return fs.snapshot(self, {"started": self._started, "x_dr": self._x_dr, "err": self._err,
                                   "p": self._p, "steps": self._steps, "run": self._run, "z_last": self._z_last,
                                   "x_start": self._x_start, "travelled": self._travelled,
-                                  "v_drive": self._v_drive})
+                                  "v_drive": self._v_drive, "drift": self._drift, "p01": self._p01,
+                                  "p11": self._p11})
 
     def _set_fmu_state(self, state):
         internal = fs.restore(self, state)
@@ -445,4 +515,5 @@ class IkfEstimator(Fmi2Slave):
         self._x_start = float(internal.get("x_start", self._x_dr))
         self._travelled = float(internal.get("travelled", 0.0))
         self._v_drive = float(internal.get("v_drive", math.nan))
+        self._drift, self._p01, self._p11 = (float(internal.get(k, math.nan)) for k in ("drift", "p01", "p11"))
         self._cycle = None

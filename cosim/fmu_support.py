@@ -23,6 +23,7 @@ import traceback
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
 
+from ikf.core.kalman import DRIFT_PRIORS, ERROR_MODELS
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Initial, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
 from pythonfmu.fmi2slave import Fmi2Slave
@@ -471,6 +472,32 @@ FUSED_SENSOR_OUTPUTS = (("status", "Integer", None, "0 used, 1 missed, 2 not obs
 #: The one-sensor estimator's ``drive_lag``: the drive follows the commanded ``v_odo`` (``ikf run --drive-lag``).
 DRIVE_LAG_TEXT = ("time constant of the drive's first-order lag behind the commanded v_odo, s (>= 0; 0: none); "
                   "dead reckoning and Q's speed term take the lagged velocity, as ikf run --drive-lag")
+
+#: The one-sensor estimator's ``error_model``: its values are the indices of :data:`ikf.core.kalman.ERROR_MODELS`.
+ERROR_MODEL_TEXT = ("the error model, as ikf run --model: 0 random walk (the paper's), 1 scale (a drift d of the "
+                    "commanded velocity's scale: e' = e + v h d), 2 bias (a velocity bias d, m/s: e' = e + h d)")
+DRIFT_Q_TEXT = ("the drift's random-walk variance per second (> 0; error_model 1 or 2): a step of h s adds "
+                "drift_q h to its variance")
+P_DRIFT0_TEXT = ("prior variance of the drift at the start (>= 0; 0: the error model's default, 0.2^2 for scale, "
+                 "0.05^2 (m/s)^2 for bias)")
+DRIFT_OUTPUT_TEXT = ("the drift estimate after the update (error_model 1: the fraction of the command not travelled; "
+                     "2: m/s; NaN: error_model 0)")
+
+
+def drift_q_start(config: dict) -> float:
+    """The start value of ``drift_q``: the build's ``drift_q_per_s``, else its error model's default."""
+    if config.get("drift_q_per_s") is not None:
+        return float(config["drift_q_per_s"])
+    model = config.get("error_model", "random-walk")
+    return float(DRIFT_PRIORS["scale" if model == "random-walk" else model][0])
+
+
+def drift_prior_variance(error_model: int, p_drift0: float) -> float:
+    """The drift's prior variance: ``p_drift0``, or with 0 the error model's (1 scale, 2 bias) default."""
+    if p_drift0 > 0:
+        return p_drift0
+    return DRIFT_PRIORS[ERROR_MODELS[error_model]][1] ** 2
+
 
 #: The fused estimator's ``q1``: a step's Q grows with the distance dead reckoning travels in it.
 Q1_TEXT = ("speed-dependent process noise: a step of h s at v_odo has Q + q1 (v_odo h)^2 (>= 0; 0: constant Q; "

@@ -40,7 +40,9 @@ from xml.sax.saxutils import quoteattr
 from ikf.core.errors import CosimError
 from ikf.core.noise import CONTINUOUS_BINS
 from ikf.core.kalman import DEFAULT_GATE, DEFAULT_UPDATE, UPDATES
-from ikf.cosim.fmu_support import DRIVE_LAG_TEXT, NOISE_MODE_TEXT, Q1_TEXT, UNITS, UPDATE_TEXT, fit_parameters
+from ikf.cosim.fmu_support import (DRIFT_OUTPUT_TEXT, DRIFT_PRIORS, DRIFT_Q_TEXT, DRIVE_LAG_TEXT, ERROR_MODEL_TEXT,
+                                   ERROR_MODELS, NOISE_MODE_TEXT, P_DRIFT0_TEXT, Q1_TEXT, UNITS, UPDATE_TEXT,
+                                   drift_q_start, fit_parameters)
 
 HERE = Path(__file__).resolve().parent
 MODEL_IDENTIFIER = "IkfEstimator"
@@ -84,7 +86,9 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
             ("P0", "parameter", "fixed", "m2", float(config["p0_m2"]),
              "prior variance of the error at the start (> 0)"),
             ("err0", "parameter", "fixed", "m", 0.0, "prior error estimate at the start"),
-            ("drive_lag", "parameter", "fixed", "s", float(config.get("drive_lag_s", 0.0)), DRIVE_LAG_TEXT)]
+            ("drive_lag", "parameter", "fixed", "s", float(config.get("drive_lag_s", 0.0)), DRIVE_LAG_TEXT),
+            ("drift_q", "parameter", "tunable", None, drift_q_start(config), DRIFT_Q_TEXT),
+            ("P_drift0", "parameter", "fixed", None, 0.0, P_DRIFT0_TEXT)]
     for name, values, what in (("edges_v", table["edges_v"], "bin edge (strictly increasing)"),
                                ("mean_v", table["mean_v"], "bin mean voltage"),
                                ("std_v", table["std_v"], "bin voltage noise std (> 0)")):
@@ -97,13 +101,17 @@ def variables(n_bins: int, config: dict) -> list[Variable]:
              ("innovation", "output", "discrete", "m", None, "z - prior error (NaN if missed)"),
              ("x_dr", "output", "discrete", "m", None, "dead-reckoned position"),
              ("ir_distance", "output", "discrete", "m", None, "IR distance from the inverse curve (NaN if missed)"),
-             ("R", "output", "discrete", "m2", None, "measurement noise variance used (NaN if missed)")]
+             ("R", "output", "discrete", "m2", None, "measurement noise variance used (NaN if missed)"),
+             ("drift", "output", "discrete", None, None, DRIFT_OUTPUT_TEXT),
+             ("P_drift", "output", "discrete", None, None, "the drift's variance after the update (NaN: error_model 0)")]
     integer = [("noise_mode", "parameter", "tunable", None, 1, NOISE_MODE_TEXT),
                ("accept", "parameter", "tunable", None, 1,
                 "0: use a reading that lies in the table's span (the paper's rule); 1: use the sensor when the "
                 "predicted position lies in the span, fold-back resolved by the prediction"),
                ("update", "parameter", "tunable", None, UPDATES.index(config.get("update", DEFAULT_UPDATE)),
                 UPDATE_TEXT),
+               ("error_model", "parameter", "fixed", None, ERROR_MODELS.index(config.get("error_model", "random-walk")),
+                ERROR_MODEL_TEXT),
                ("bin", "output", "discrete", None, None, "active voltage bin (whose R was used), -1 if missed"),
                ("reading_bin", "output", "discrete", None, None, "voltage bin of the reading, -1 if missed"),
                ("status", "output", "discrete", None, None,
@@ -141,6 +149,9 @@ def model_header(n_bins: int, config: dict, guid: str, functions: dict, sensor) 
             lines.append(f"#define IKF_VR_{c} {v.vr}")
     lines.append(f"#define IKF_VR_TIME {len(var)}")
     lines += ["#define IKF_INT_NOISE_MODE 0", "#define IKF_INT_ACCEPT 1", "#define IKF_INT_UPDATE 2",
+              "#define IKF_INT_ERROR_MODEL 3",
+              f"#define IKF_DRIFT_P0_SCALE {DRIFT_PRIORS['scale'][1] ** 2!r}",
+              f"#define IKF_DRIFT_P0_BIAS {DRIFT_PRIORS['bias'][1] ** 2!r}",
               "#define IKF_REAL_START {" + ", ".join(repr(float(v.start)) for v in inputs) + "}",
               "#define IKF_INT_START {" + ", ".join(str(int(v.start)) for v in ints if v.causality != "output") + "}"]
     v_lo, v_hi = sensor.voltage_span_v

@@ -18,7 +18,7 @@ from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
 from ikf import api
-from ikf.core.errors import CosimError, InputValueError, ModelError
+from ikf.core.errors import CosimError, InputValueError
 from ikf.core.odometry import dead_reckoning, lag_step, lagged_velocity
 from ikf.core.scenarios import PaperScenario, RobotScenario
 from ikf.cosim.build import build_fmu
@@ -248,24 +248,25 @@ def test_an_fmu_built_with_a_fit_starts_at_the_fit_and_is_ikf_run_tuned_to_the_b
         assert int((out["status"] == 0).sum()) > 500, rule  # the sensor is used all along
 
 
-def test_a_fit_for_a_drift_model_or_with_its_values_given_twice_is_refused(tmp_path_factory, tmp_path):
+def test_a_fit_for_a_drift_model_starts_the_drift_and_its_values_given_twice_are_refused(tmp_path_factory, tmp_path):
     log, model, x0 = robot_case()
     fit = Tuned(**json.loads(fitted(tmp_path_factory).read_text()))
     drift = tmp_path / "scale.json"
-    drift.write_text(json.dumps(fit._replace(error_model="scale", drift_q_per_s=1e-6).to_json()), encoding="utf-8")
-    for kind in ("estimator", "estimator_py"):
-        with pytest.raises(ModelError, match=r"scale.json was fitted for the error model 'scale', but the estimator "
-                                             r"FMU has the random-walk error only \(no drift state\)"):
-            api.build_fmu(kind, tmp_path / "never.fmu", model, tuned=drift)
+    drift.write_text(json.dumps(fit._replace(error_model="scale", drift_q_per_s=2e-6).to_json()), encoding="utf-8")
+    path = api.build_fmu("estimator_py", tmp_path / "scale.fmu", model, tuned=drift)
+    start = starts(path)  # the drift state (tests/test_fmu_drift.py runs it)
+    assert (int(start["error_model"]), float(start["drift_q"]), float(start["Q"])) == (1, 2e-6, fit.q0_m2)
     with pytest.raises(InputValueError, match="tuned= \\(--tuned\\) sets drive_lag_s, q_m2; give either"):
         api.build_fmu("estimator", tmp_path / "never.fmu", model, tuned=fitted(tmp_path_factory), q_m2=1e-6,
                       drive_lag_s=0.1)
+    with pytest.raises(InputValueError, match="tuned= \\(--tuned\\) sets error_model; give either"):
+        api.build_fmu("estimator", tmp_path / "never.fmu", model, tuned=drift, error_model="bias")
     with pytest.raises(InputValueError, match="goes with the estimator FMU, not the sensor FMU"):
         api.build_fmu("sensor", tmp_path / "never.fmu", model, tuned=fitted(tmp_path_factory))
     assert not (tmp_path / "never.fmu").exists()
 
 
-def test_ikf_fmu_build_tuned_writes_the_fits_fmu_and_refuses_a_drift_fit(tmp_path_factory, tmp_path, capsys):
+def test_ikf_fmu_build_tuned_writes_the_fits_fmu_with_its_error_model(tmp_path_factory, tmp_path, capsys):
     from ikf.cli.main import main
 
     log, model, x0 = robot_case()
@@ -277,10 +278,12 @@ def test_ikf_fmu_build_tuned_writes_the_fits_fmu_and_refuses_a_drift_fit(tmp_pat
                  "-o", str(out)]) == 0
     assert "fmpy validate: ok" in capsys.readouterr().out
     assert starts(out) == starts(tuned_fmu(tmp_path_factory, "py"))  # the same start values as api.build_fmu's
+    assert int(starts(out)["error_model"]) == 0
     fit = Tuned(**json.loads(fit_path.read_text()))
     drift = tmp_path / "bias.json"
-    drift.write_text(json.dumps(fit._replace(error_model="bias", drift_q_per_s=1e-6).to_json()), encoding="utf-8")
-    assert main(["fmu", "build", "estimator", "--table", str(model_path), "--tuned", str(drift),
-                 "-o", str(tmp_path / "never.fmu")]) != 0
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "fitted for the error model 'bias'" in err[0], err
+    drift.write_text(json.dumps(fit._replace(error_model="bias", drift_q_per_s=3e-6).to_json()), encoding="utf-8")
+    biased = tmp_path / "bias.fmu"
+    assert main(["fmu", "build", "estimator_py", "--table", str(model_path), "--tuned", str(drift),
+                 "-o", str(biased)]) == 0
+    assert "fmpy validate: ok" in capsys.readouterr().out
+    assert (int(starts(biased)["error_model"]), float(starts(biased)["drift_q"])) == (2, 3e-6)

@@ -21,15 +21,22 @@
  * process noise Q + q1 (h v_odo)^2 (ikf run's per-step Q; q1 = 0: a constant Q). With
  * drive_lag > 0 (ikf run --drive-lag) both take the drive's velocity instead of v_odo: a
  * first-order lag behind it, stepped by ikf_drive_lag (generated from ikf.core.odometry.lag_step),
- * its state (v_drive) part of the FMU state.
+ * its state (v_drive) part of the FMU state. With error_model 1 (scale) or 2 (bias), ikf run --model,
+ * the error has a second state, a drift d of the odometry: the update is ikf_update_drift
+ * (ikf_update_drift_fit in noise mode 3; the same screening, then ikf.core.kalman.update_drift) and
+ * the prediction ikf_predict_drift (ikf.core.kalman.predict_drift) with g = v h (scale; v the
+ * velocity dead reckoning takes) or h (bias) and the drift's Q drift_q h; d, P01 and P11 are part
+ * of the FMU state.
  */
 #include "ikf_model.h"
 #include "ikf_generated.h"
 #include "estimator_shell.h"
 
-#define N_UPDATE_OUT 13
+#define N_UPDATE_OUT 16
 enum { U_STATUS, U_P_ADDED, U_RUN, U_R, U_ERR_POST, U_P_POST, U_GAIN, U_INNOVATION, U_S, U_OBSERVED, U_BIN,
-       U_DISTANCE, U_Z_LAST };
+       U_DISTANCE, U_Z_LAST, U_DRIFT_POST, U_P01_POST, U_P11_POST };
+#define N_UPDATE_IN 22
+#define N_UPDATE_DRIFT_IN 25
 enum { O_PLAIN_DISTANCE, O_PLAIN_BIN, O_BRANCH_DISTANCE, O_BRANCH_BIN, O_NEAR, N_OBSERVE_OUT };
 
 /* Everything an FMU state holds: parameters, inputs, the calling-sequence state and the filter's. */
@@ -38,6 +45,7 @@ struct State {
     double run;                   /* consecutive gate rejections */
     double z_last;                /* z of the last rejected reading (NaN: none) */
     double v_drive;               /* the drive's velocity at the current sample (drive_lag > 0, after the first step) */
+    double drift, p01, p11;       /* the two-state error model's prior (error_model 1 or 2): drift, P01, P11 */
 };
 
 #define STATE_MAGIC 0x696b6631u
@@ -58,7 +66,14 @@ struct Instance {
     IKF_SHELL_FIELDS
 };
 
-static void start_model(State *s) { s->z_last = NAN; s->v_drive = NAN; }
+static void start_model(State *s) { s->z_last = NAN; s->v_drive = NAN; s->drift = s->p01 = s->p11 = NAN; }
+
+/* The drift's prior variance: P_drift0, or with 0 the error model's default (ikf.core.kalman.DRIFT_PRIORS). */
+static double drift_prior(const State *s) {
+    double p = s->real[IKF_VR_P_DRIFT0];
+    if (p > 0) return p;
+    return s->integer[IKF_INT_ERROR_MODEL] == 2 ? IKF_DRIFT_P0_BIAS : IKF_DRIFT_P0_SCALE;
+}
 
 /* ---- the configuration: the bins as distances, each bin's R, the checks ------------------- */
 
@@ -87,6 +102,15 @@ static int check_parameters(Instance *inst, int quiet) {
         PROBLEM("parameter P0 must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_P0]));
     if (!(isfinite(r[IKF_VR_DRIVE_LAG]) && r[IKF_VR_DRIVE_LAG] >= 0))
         PROBLEM("parameter drive_lag must be finite and >= 0 s (0 = none), got %s", num(inst, r[IKF_VR_DRIVE_LAG]));
+    if (s->integer[IKF_INT_ERROR_MODEL] < 0 || s->integer[IKF_INT_ERROR_MODEL] > 2)
+        PROBLEM("parameter error_model must be 0 (random walk), 1 (scale: a drift of the velocity's scale) or 2 "
+                "(bias: a velocity bias), got %d", s->integer[IKF_INT_ERROR_MODEL]);
+    if (!(isfinite(r[IKF_VR_DRIFT_Q]) && r[IKF_VR_DRIFT_Q] > 0))
+        PROBLEM("parameter drift_q must be finite and > 0 (the drift's variance per second), got %s",
+                num(inst, r[IKF_VR_DRIFT_Q]));
+    if (!(isfinite(r[IKF_VR_P_DRIFT0]) && r[IKF_VR_P_DRIFT0] >= 0))
+        PROBLEM("parameter P_drift0 must be finite and >= 0 (0: the error model's default), got %s",
+                num(inst, r[IKF_VR_P_DRIFT0]));
     if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %s", num(inst, r[IKF_VR_X0]));
     if (!isfinite(r[IKF_VR_ERR0])) PROBLEM("parameter err0 must be finite m, got %s", num(inst, r[IKF_VR_ERR0]));
     if (s->integer[IKF_INT_NOISE_MODE] < 0 || s->integer[IKF_INT_NOISE_MODE] > 3)
@@ -175,8 +199,8 @@ static int check_parameters(Instance *inst, int quiet) {
 
 static void cycle(Instance *inst) {
     State *s = &inst->state;
-    double obs[N_OBSERVE_OUT], err, p, x_dr, mode, accept, update;
-    int i;
+    double obs[N_OBSERVE_OUT], err, p, drift, p01, p11, x_dr, mode, accept, update;
+    int i, two = s->integer[IKF_INT_ERROR_MODEL] != 0;
     if (inst->cycle_valid) return;
     inst->cycle_valid = 1;
     if (!configured(inst)) {
@@ -185,8 +209,11 @@ static void cycle(Instance *inst) {
         inst->out[U_STATUS] = 1; inst->out[U_OBSERVED] = 0; inst->out[U_BIN] = -1;
         return;
     }
-    if (s->started) { x_dr = s->x_start + s->travelled; err = s->err; p = s->p; }
-    else { x_dr = s->real[IKF_VR_X0]; err = s->real[IKF_VR_ERR0]; p = s->real[IKF_VR_P0]; }
+    if (s->started) { x_dr = s->x_start + s->travelled; err = s->err; p = s->p; drift = s->drift; p01 = s->p01; p11 = s->p11; }
+    else {
+        x_dr = s->real[IKF_VR_X0]; err = s->real[IKF_VR_ERR0]; p = s->real[IKF_VR_P0];
+        drift = 0.0; p01 = 0.0; p11 = drift_prior(s);
+    }
     inst->x_dr = x_dr;
     inst->arg[0] = &s->real[IKF_VR_IR_VOLTAGE]; inst->arg[1] = s->real + IKF_VR_EDGES_V; inst->arg[2] = s->real + IKF_VR_STD_V;
     for (i = 0; i < N_OBSERVE_OUT; i++) inst->res[i] = obs + i;
@@ -196,7 +223,7 @@ static void cycle(Instance *inst) {
     accept = s->integer[IKF_INT_ACCEPT];
     update = s->integer[IKF_INT_UPDATE];
     {
-        const double *a[22];
+        const double *a[N_UPDATE_DRIFT_IN];
         a[0] = &err; a[1] = &p; a[2] = &x_dr; a[3] = &s->real[IKF_VR_IR_VOLTAGE];
         a[4] = obs + O_PLAIN_DISTANCE; a[5] = obs + O_PLAIN_BIN; a[6] = obs + O_BRANCH_DISTANCE;
         a[7] = obs + O_BRANCH_BIN; a[8] = obs + O_NEAR; a[9] = &mode; a[10] = &accept;
@@ -204,19 +231,22 @@ static void cycle(Instance *inst) {
         a[14] = inst->config.r_bins; a[15] = inst->config.rule_edges; a[16] = inst->config.rule_r;
         a[17] = &inst->config.lo; a[18] = &inst->config.hi; a[19] = &s->z_last;
         a[20] = &update; a[21] = inst->config.rule_var;
+        a[22] = &drift; a[23] = &p01; a[24] = &p11;  /* update_drift only */
 #if IKF_N_FIT
         if (s->integer[IKF_INT_NOISE_MODE] == 3) {  /* the continuous rule: its fine bins in the rule's place */
             a[14] = inst->config.fit_r; a[15] = inst->config.fit_edges; a[16] = inst->config.fit_r;
             a[21] = inst->config.fit_var;
         }
 #endif
-        for (i = 0; i < 22; i++) inst->arg[i] = a[i];
+        for (i = 0; i < (two ? N_UPDATE_DRIFT_IN : N_UPDATE_IN); i++) inst->arg[i] = a[i];
         for (i = 0; i < N_UPDATE_OUT; i++) inst->res[i] = inst->out + i;
+        if (!two) inst->out[U_DRIFT_POST] = inst->out[U_P01_POST] = inst->out[U_P11_POST] = NAN;
 #if IKF_N_FIT
-        if (s->integer[IKF_INT_NOISE_MODE] == 3) (void)ikf_update_fit(inst->arg, inst->res, inst->iw, inst->w, 0);
+        if (s->integer[IKF_INT_NOISE_MODE] == 3)
+            (void)(two ? ikf_update_drift_fit : ikf_update_fit)(inst->arg, inst->res, inst->iw, inst->w, 0);
         else
 #endif
-        (void)ikf_update(inst->arg, inst->res, inst->iw, inst->w, 0);
+        (void)(two ? ikf_update_drift : ikf_update)(inst->arg, inst->res, inst->iw, inst->w, 0);
     }
 }
 
@@ -224,7 +254,8 @@ static void cycle(Instance *inst) {
 
 static const char *fixed_parameter(unsigned vr) {
     return vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : vr == IKF_VR_ERR0 ? "err0"
-        : vr == IKF_VR_DRIVE_LAG ? "drive_lag" : NULL;
+        : vr == IKF_VR_DRIVE_LAG ? "drive_lag" : vr == IKF_VR_P_DRIFT0 ? "P_drift0"
+        : vr == IKF_VR_ERROR_MODEL ? "error_model" : NULL;
 }
 
 static int output_real(Instance *inst, unsigned vr, double *value) {
@@ -238,6 +269,8 @@ static int output_real(Instance *inst, unsigned vr, double *value) {
     case IKF_VR_INNOVATION: *value = inst->out[U_INNOVATION]; break;
     case IKF_VR_X_DR: *value = inst->x_dr; break;
     case IKF_VR_IR_DISTANCE: *value = inst->out[U_DISTANCE]; break;
+    case IKF_VR_DRIFT: *value = inst->out[U_DRIFT_POST]; break;
+    case IKF_VR_P_DRIFT: *value = inst->out[U_P11_POST]; break;
     default: *value = inst->out[U_R]; /* IKF_VR_R */
     }
     return 1;
@@ -259,13 +292,15 @@ static int exit_initialization(Instance *inst) {
     s->run = 0;
     s->z_last = NAN;
     s->v_drive = NAN;
+    s->drift = 0.0; s->p01 = 0.0; s->p11 = drift_prior(s);
     start_filter(inst);
     return 1;
 }
 
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
-    double q, v = s->real[IKF_VR_V_ODO], lag = s->real[IKF_VR_DRIVE_LAG];
+    double q, v = s->real[IKF_VR_V_ODO], lag = s->real[IKF_VR_DRIVE_LAG], g, q_drift, next[5];
+    int model = s->integer[IKF_INT_ERROR_MODEL];
     /* The velocity dead reckoning takes: the odometry's, or with a drive lag the drive's, which
      * starts at the first command (ikf.core.odometry.lagged_velocity). */
     double v_drive = lag > 0 && s->steps > 0 ? s->v_drive : v;
@@ -275,6 +310,16 @@ static int do_step(Instance *inst, double t, double h) {
     inst->arg[3] = &s->real[IKF_VR_Q1]; inst->res[0] = &q;
     (void)ikf_step_q(inst->arg, inst->res, inst->iw, inst->w, 0);  /* Q + q1 (v h)^2, ikf run's per-step Q */
     advance(inst, inst->out[U_ERR_POST], inst->out[U_P_POST], q, v_drive, t, h);
+    if (model) {  /* the two-state prediction instead (generated: ikf_predict_drift), as ikf run --model */
+        g = model == 1 ? v_drive * h : h;           /* ikf.estimation.study.drift_model: v dt, or dt */
+        q_drift = s->real[IKF_VR_DRIFT_Q] * h;      /* its Q per step: q_per_s dt */
+        inst->arg[0] = &inst->out[U_ERR_POST]; inst->arg[1] = &inst->out[U_DRIFT_POST];
+        inst->arg[2] = &inst->out[U_P_POST]; inst->arg[3] = &inst->out[U_P01_POST];
+        inst->arg[4] = &inst->out[U_P11_POST]; inst->arg[5] = &g; inst->arg[6] = &q; inst->arg[7] = &q_drift;
+        for (int i = 0; i < 5; i++) inst->res[i] = next + i;
+        (void)ikf_predict_drift(inst->arg, inst->res, inst->iw, inst->w, 0);
+        s->err = next[0]; s->drift = next[1]; s->p = next[2]; s->p01 = next[3]; s->p11 = next[4];
+    }
     if (lag > 0) {  /* the drive a step later, answering this command (generated: ikf_drive_lag) */
         inst->arg[0] = &v_drive; inst->arg[1] = &v; inst->arg[2] = &h; inst->arg[3] = &lag;
         inst->res[0] = &s->v_drive;
@@ -295,8 +340,9 @@ static int get_bool(Instance *inst, unsigned vr, int *value) {
 static int generated_fits(void) {
     return work_fits(ikf_observe_work) && work_fits(ikf_update_work) && work_fits(ikf_configure_work)
         && work_fits(ikf_predict_work) && work_fits(ikf_step_q_work) && work_fits(ikf_drive_lag_work)
+        && work_fits(ikf_update_drift_work) && work_fits(ikf_predict_drift_work)
 #if IKF_N_FIT
-        && work_fits(ikf_configure_fit_work) && work_fits(ikf_update_fit_work)
+        && work_fits(ikf_configure_fit_work) && work_fits(ikf_update_fit_work) && work_fits(ikf_update_drift_fit_work)
 #endif
         ;
 }

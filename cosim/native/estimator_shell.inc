@@ -163,7 +163,13 @@ static int get_real(Instance *inst, unsigned vr, double *value) {
 }
 
 static int set_int(Instance *inst, unsigned vr, int value) {
+    const char *fixed;
     if (vr < IKF_VR_NOISE_MODE || vr >= IKF_VR_NOISE_MODE + IKF_N_INT_IN) return 0;
+    fixed = fixed_parameter(vr);
+    if (inst->state.phase == STEPPING && fixed) {
+        log_message(inst, LOG_ERROR, "%s: parameter %s is fixed after initialisation", inst->name, fixed);
+        return 0;
+    }
     inst->state.integer[vr - IKF_VR_NOISE_MODE] = value;
     invalidate(inst, 1);
     return 1;

@@ -443,8 +443,8 @@ def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None =
     ``tuned``: a fit of ``ikf tune`` for one sensor (``--tuned``; the one-sensor estimator
     only): the FMU's start values are then the fit's, as ``ikf run --tuned`` takes them: ``Q``
     its q0, ``q1``, ``drive_lag``, and the noise table (``std_v``, the continuous fit) with
-    every R scaled by its R scale (:func:`ikf.estimation.tuning.scaled_table`). A fit for an
-    error model with a drift state is refused: the FMU's error is the random walk.
+    every R scaled by its R scale (:func:`ikf.estimation.tuning.scaled_table`), and its error
+    model (``error_model``) with, for a drift state, the drift's Q (``drift_q``).
 
     ``sensors``: the estimator with several sensors (``ikf fmu build estimator --sensor
     NAME=MODEL.json ...``: native C, FMI 2 or 3; ``estimator_py``: a Python FMU, FMI 2), a
@@ -478,15 +478,14 @@ def _tuned_build(kind: str, tuned, table, params: dict):
 
     if kind not in ("estimator", "estimator_py"):
         raise InputValueError(f"tuned= (--tuned) goes with the estimator FMU, not the {kind} FMU")
-    given = sorted(set(params) & {"q_m2", "q1", "drive_lag_s"})
+    given = sorted(set(params) & {"q_m2", "q1", "drive_lag_s", "error_model", "drift_q_per_s"})
     if given:
         raise InputValueError(f"tuned= (--tuned) sets {', '.join(given)}; give either the fit or them")
     fit = read_tuned(tuned, Tuned)
-    if fit.error_model != "random-walk":
-        raise ModelError(f"{tuned} was fitted for the error model {fit.error_model!r}, but the estimator FMU has the "
-                         "random-walk error only (no drift state): tune again with `ikf tune` without --model")
+    drift = {} if fit.error_model == "random-walk" else {"drift_q_per_s": fit.drift_q_per_s}
     return scaled_table(table, fit.r_scale), {**params, "q_m2": fit.q0_m2, "q1": fit.q1,
-                                              "drive_lag_s": fit.drive_lag_s}
+                                              "drive_lag_s": fit.drive_lag_s, "error_model": fit.error_model,
+                                              **drift}
 
 
 def run_system(system: System | str | PathLike, **options) -> CosimResult:

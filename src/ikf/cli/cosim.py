@@ -10,7 +10,7 @@ from ikf.cli.fusion import lag_spec, sensor_spec
 from ikf.cli.study import (add_max_hours_option, add_model_option, finite_float, fmu_seed_int, load_model,
                             notice, positive_float)
 from ikf.core.errors import InputValueError
-from ikf.core.kalman import DEFAULT_UPDATE, UPDATES
+from ikf.core.kalman import DEFAULT_UPDATE, ERROR_MODELS, UPDATES
 from ikf.text import cm, table
 
 FMU_KINDS = ("estimator", "estimator_py", "sensor", "odometry", "rig", "cart_c", "sensor_c", "odometry_c")
@@ -41,9 +41,14 @@ def register(subparsers) -> None:
     b.add_argument("--update", choices=UPDATES, default=DEFAULT_UPDATE,
                    help="estimator or estimator_py with one sensor: the start of its update parameter, the "
                         f"proposed filter's update (as ikf run --update; default {DEFAULT_UPDATE})")
+    b.add_argument("--model", dest="error_model", choices=ERROR_MODELS, default=None,
+                   help="estimator or estimator_py with one sensor: the start of its error_model parameter (as ikf "
+                        "run --model; default random-walk): the two-state error with a drift of the velocity's "
+                        "scale or a velocity bias")
     b.add_argument("--tuned", metavar="T.json",
                    help="estimator or estimator_py with one sensor: start values from a fit of `ikf tune` (as ikf "
-                        "run --tuned): Q = its q0, q1, drive_lag, and the table's R scaled by its R scale")
+                        "run --tuned): Q = its q0, q1, drive_lag, its error model and drift Q, and the table's R "
+                        "scaled by its R scale")
     b.add_argument("-o", "--output", metavar="FILE.fmu", help="where to write it (default KIND.fmu)")
     b.set_defaults(handler=fmu_build_command)
     # Bound now: `p` is the cosim parser by the time a handler runs.
@@ -98,9 +103,13 @@ def fmu_build_command(args) -> int:
             print(f"ikf fmu build: error: --fmi {args.fmi}: only the native estimator, sensor_c and odometry_c are "
                   f"built for FMI 3.0; {args.kind} is FMI 2.0 only", file=sys.stderr)
             return 2
+        if args.error_model is not None and args.kind not in ("estimator", "estimator_py"):
+            raise InputValueError(f"--model goes with the estimator FMU, not the {args.kind} FMU")
         one = {"update": args.update} if args.kind in ("estimator", "estimator_py") else {}
         if args.tuned is not None:
             one["tuned"] = args.tuned
+        if args.error_model is not None:
+            one["error_model"] = args.error_model
         path = api.build_fmu(args.kind, output, model, fmi=args.fmi, **one)
     identity = fmu_identity(path)
     problems = validate_fmu(str(path))
@@ -121,6 +130,8 @@ def _build_fused(args, output: str):
         raise InputValueError("--sensor replaces --table: give every sensor as --sensor NAME=MODEL.json")
     if args.tuned is not None:
         raise InputValueError("--tuned goes with the estimator of one sensor, not with --sensor")
+    if args.error_model is not None:
+        raise InputValueError("--model goes with the estimator of one sensor, not with --sensor")
     names = [name for name, _ in args.sensor]
     given = lags(args, names)
     check_outputs({"-o": output}, [model for _, model in args.sensor])
