@@ -252,7 +252,8 @@ def test_lag_rule_interpolates_and_holds_at_the_ends():
 #: Today's one-sensor estimator variables (the --table build), apart from the table's bins.
 ONE_SENSOR_NAMES = {"v_odo", "ir_voltage", "Q", "q1", "noise_mode", "R_const", "gate", "accept", "update", "x0", "P0",
                     "err0", "x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "x_dr",
-                    "ir_distance", "R", "status"}
+                    "ir_distance", "R", "status", "drive_lag", "error_model", "drift_q", "P_drift0", "drift",
+                    "P_drift"}
 
 
 def test_the_one_sensor_build_keeps_its_names_and_sensors_get_theirs(tmp_path, tmp_path_factory, capsys):
