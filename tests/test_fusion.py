@@ -407,8 +407,8 @@ def test_cli_tune_model_scale_carries_the_drift_q_into_run_tuned(tmp_path):
     out = json.loads(done.stdout)
     assert out["tuned"] == written  # the run says which fit it ran with
     # ... and ran the fused filter with the fit's error model and its drift's Q, not the default Q
-    csv = fusion.read_fused_log(tmp_path / "log.csv", time="t", velocity="v",
-                                sensors={"near": "near", "sonar": "sonar"}, truth="truth")
+    csv = fusion.read_fused_log(tmp_path / "log.csv", time="t", velocity="v", sensors={"near": "near", "sonar": "sonar"},
+                                truth="truth")
     channels = [fusion.SensorChannel(n, *api.load_model(tmp_path / f"{n}.json")[:2]) for n in ("near", "sonar")]
     fitted = apply_fused_fit(csv, channels, fit)
 
