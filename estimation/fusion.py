@@ -444,15 +444,13 @@ class FusedResult(NamedTuple):
 
 def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = DEFAULT_GATE,
          oracle: bool = False, search: bool = True, error_model: str = "random-walk",
-         drive_lag_s: float = 0.0, r_rule: str = "per-bin", drift_q_per_s: float | None = None) -> FusedResult:
+         drive_lag_s: float = 0.0, r_rule: str = "per-bin") -> FusedResult:
     """Fused conventional and proposed filters (and each sensor alone) over a log.
 
     Without ``x0_m`` the start is :func:`fused_start`'s. With a truth the figures include
     dead reckoning and, with ``search``, the best constant R per sensor. ``drive_lag_s``:
     the velocity is a command the drive follows with this lag (see
-    :func:`~ikf.core.odometry.lagged_velocity`). ``drift_q_per_s``: with a drift state, its
-    random-walk variance per second (default :data:`~ikf.estimation.study.DRIFT_PRIORS`'s; a
-    fit of ``ikf tune --sensor ... --model`` has its own).
+    :func:`~ikf.core.odometry.lagged_velocity`).
     """
     channels = check_channels(channels)
     if drive_lag_s:
@@ -468,7 +466,7 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
     gate = check_scalar("gate", gate, nonnegative=True)
     from ikf.estimation.study import drift_model
 
-    drift = drift_model(log.sensor_log(channels[0].name), error_model, drift_q_per_s)
+    drift = drift_model(log.sensor_log(channels[0].name), error_model)
     kinds = ["conventional", "proposed"] + (["oracle"] if oracle else [])
     estimates = {kind: fused_estimate(log, channels, fused_models(channels, kind, log.r_true_m2, r_rule=r_rule), q_m2,
                                       x0_m, p0_m2, gate=gate, name=kind, prepared=prepared, drift=drift)
@@ -595,9 +593,8 @@ def course_study(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20, *
     themselves (:func:`~ikf.estimation.tuning.tune_fused`, one fit over the batch, by the
     innovation likelihood: no truth), then *every* filter (proposed, conventional, oracle,
     each sensor alone, the best constant R per sensor) with the same fitted drive lag,
-    sensor lags, ``Q``, R scales and, with a drift state, the drift's Q
-    (:func:`~ikf.estimation.tuning.apply_fused_fit`). The fitted lags start from zero, as a
-    user's unknown ones do. ``result.tuned`` is the fit.
+    sensor lags, ``Q`` and R scales (:func:`~ikf.estimation.tuning.apply_fused_fit`).
+    The fitted lags start from zero, as a user's unknown ones do. ``result.tuned`` is the fit.
     """
     from ikf.estimation.study import speed_q
 
@@ -613,7 +610,7 @@ def course_study(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20, *
     fit = tune_fused(log, unknown, x0, p0, gate=gate, error_model=error_model)
     fitted = apply_fused_fit(log, unknown, fit)
     result = fuse(fitted.log, fitted.channels, q_m2=fitted.q_m2, x0_m=x0, p0_m2=p0, gate=gate, oracle=True,
-                  search=search, error_model=error_model, r_rule=r_rule, drift_q_per_s=fitted.drift_q_per_s)
+                  search=search, error_model=error_model, r_rule=r_rule)
     return result._replace(tuned=fit)
 
 

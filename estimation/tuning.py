@@ -228,13 +228,17 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
     theta = np.log(defaults)
     low = np.array([np.log(1e-4 * q0_default), -60.0, -60.0] + ([-60.0] if drift else []))
     plain = _prepare(log, sensor, table, x0_m)
+    cases = {}  # per drive lag: the log and its start (the start depends on the travel; nothing else does)
 
-    @_lag_cache
-    def case(lag: float):  # per drive lag: the log and its start (the start depends on the travel; nothing else does)
-        lagged = _with_drive_lag(log, lag)
-        return lagged, plain if plain.start is None else plain._replace(
-            start=robust_start(lagged, plain.observations, plain.model.r_sequence(plain.observations),
-                               plain.branch.near_distance_m))
+    def case(lag: float):
+        if lag not in cases:
+            if len(cases) >= CASES_KEPT:  # a continuous search tries many lags: keep the latest few
+                cases.pop(next(iter(cases)))
+            lagged = _with_drive_lag(log, lag)
+            cases[lag] = lagged, plain if plain.start is None else plain._replace(
+                start=robust_start(lagged, plain.observations, plain.model.r_sequence(plain.observations),
+                                   plain.branch.near_distance_m))
+        return cases[lag]
 
     def objective(th, lag):
         q0, q1, scale, *drift_q = np.exp(np.clip(th, low, 30))
@@ -254,8 +258,11 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
                 best, theta = float(found.fun), np.clip(found.x, low, 30)
         return best, theta, drive_lag
 
-    def drift_decade(th, lag):
-        return _drift_decade(lambda t: objective(t, lag), th) if drift else th
+    def drift_decade(th, lag):  # the drift's Q from a grid of decades, the rest held
+        if not drift:
+            return th
+        tries = [np.r_[th[:3], np.log(q)] for q in DRIFT_Q_GRID]
+        return min(tries, key=lambda t: objective(t, lag))
 
     # Three starts: the defaults; a small speed term, where the lag shows sharply
     # (:data:`SMALL_Q1_START`); and a quiet process (:data:`QUIET_START`), where a drive that
@@ -270,69 +277,42 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
     value = objective(start, drive_lag)
     if value < best:
         best, theta = value, start
-    best, theta, (drive_lag,) = _joint_refinement(lambda th, lags: objective(th, float(lags[0])), best, theta,
-                                                  np.array([drive_lag]), low,
-                                                  JOINT_STEPS[:3] + (DRIFT_STEP,) * (theta.size - 3))
+    best, theta, drive_lag = _joint_refinement(objective, best, theta, drive_lag, low)
     if best >= default_nll:
         theta, drive_lag = np.log(defaults), 0.0
     q0, q1, scale, *drift_q = (float(v) for v in np.exp(np.clip(theta, low, 30)))
-    drive_lag = float(drive_lag)
     nll, n = _nll(*case(drive_lag), q0, q1, scale, x0_m, gate, error_model, *drift_q)
     return Tuned(q0, q1, scale, nll, default_nll, n, drive_lag, error_model, drift_q[0] if drift_q else None)
 
 
 #: Steps of :func:`_joint_refinement`'s first simplex: ``log q0``, ``log q1``, ``log R scale``
-#: (and the drift's ``log q``), then each lag (s).
+#: (and the drift's ``log q``), then the lag (s).
 JOINT_STEPS = (1.0, 1.0, 0.2, 0.05)
 DRIFT_STEP = 1.0
 
 
-def _lag_cache(make):
-    """``make(lag)`` kept for the latest :data:`CASES_KEPT` lags (a lagged log is a copy of its velocities)."""
-    cases = {}
-
-    def case(lag: float):
-        if lag not in cases:
-            if len(cases) >= CASES_KEPT:  # a continuous search tries many lags: keep the latest few
-                cases.pop(next(iter(cases)))
-            cases[lag] = make(lag)
-        return cases[lag]
-
-    return case
-
-
-def _drift_decade(objective, theta: np.ndarray) -> np.ndarray:
-    """``theta`` with its last entry, the drift's ``log q``, the best of :data:`DRIFT_Q_GRID` (the rest held)."""
-    return min((np.r_[theta[:-1], np.log(q)] for q in DRIFT_Q_GRID), key=objective)
-
-
-def _joint_refinement(objective, best: float, theta: np.ndarray, lags: np.ndarray, low: np.ndarray, steps):
-    """All parameters and lags at once by Nelder-Mead, from where the alternating fit stopped.
+def _joint_refinement(objective, best: float, theta: np.ndarray, drive_lag: float, low: np.ndarray):
+    """All four parameters at once by Nelder-Mead, from where the alternating fit stopped.
 
     Fitting the lag and Q in turn stalls on the ridge where each hides the other: on the
     robot scenario (true lag 0.31 s, as an exact first-order lag) the alternation stopped
     at 0.28 s with a speed term 40 times too large, 190 nats below the joint optimum.
-    ``objective(theta, lags)``; ``steps``: the first simplex's step of each of ``theta``
-    (in logarithms), each lag's is the last of :data:`JOINT_STEPS`; the lags stay within
-    :data:`LAG_GRID_S`'s range. Returns ``(value, theta, lags)``, the alternation's own if
-    nothing better is found.
+    Returns ``(value, theta, lag)``, the alternation's own if nothing better is found.
     """
-    top, n, lags = LAG_GRID_S[-1], theta.size, np.asarray(lags, dtype=float)
-    size = n + lags.size
-    steps = tuple(steps) + (JOINT_STEPS[3],) * lags.size
-    start = np.r_[theta, lags]
-    simplex = np.vstack([start] + [start + step * np.eye(size)[i] for i, step in enumerate(steps)])
-    simplex[:, n:] = np.clip(simplex[:, n:], 0.0, top)
-    for j, lag in enumerate(lags):  # keep each lag's edge of the simplex inside the range
-        if lag + steps[n + j] > top:
-            simplex[n + j + 1, n + j] = max(lag - steps[n + j], 0.0)
-    found = optimize.minimize(lambda point: objective(point[:n], np.clip(point[n:], 0.0, top)), start,
+    top, n = LAG_GRID_S[-1], theta.size
+    steps = JOINT_STEPS[:3] + (DRIFT_STEP,) * (n - 3) + JOINT_STEPS[3:]
+    start = np.r_[theta, drive_lag]
+    simplex = np.vstack([start] + [start + step * np.eye(n + 1)[i] for i, step in enumerate(steps)])
+    simplex[:, n] = np.clip(simplex[:, n], 0.0, top)
+    if drive_lag + steps[n] > top:  # keep the lag's edge of the simplex inside the range
+        simplex[n + 1, n] = max(drive_lag - steps[n], 0.0)
+    found = optimize.minimize(lambda point: objective(point[:n], float(np.clip(point[n], 0.0, top))), start,
                               method="Nelder-Mead",
                               options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-3,
-                                       "maxfev": 200 * size})
+                                       "maxfev": 200 * (n + 1)})
     if found.fun < best:
-        return float(found.fun), np.clip(found.x[:n], low, 30), np.clip(found.x[n:], 0.0, top)
-    return best, theta, lags
+        return float(found.fun), np.clip(found.x[:n], low, 30), float(np.clip(found.x[n], 0.0, top))
+    return best, theta, drive_lag
 
 
 def read_tuned(path, kind: type | None = None):
@@ -365,15 +345,16 @@ def read_tuned(path, kind: type | None = None):
         raise ModelError(f"{path}: not a file from `ikf tune --sensor` (r_scale and lag_s must map sensors to numbers)")
     tuned = found(**{name: data[name] for name in found._fields if name in data})
     values = [("q0_m2", tuned.q0_m2), ("q1", tuned.q1), ("drive_lag_s", tuned.drive_lag_s)]
-    from ikf.estimation.study import ERROR_MODELS
+    if found is Tuned:
+        from ikf.estimation.study import ERROR_MODELS
 
-    if tuned.error_model not in ERROR_MODELS:
-        raise ModelError(f"{path}: error_model must be one of {', '.join(ERROR_MODELS)}, got {tuned.error_model!r}")
-    if (tuned.drift_q_per_s is None) != (tuned.error_model == "random-walk"):
-        raise ModelError(f"{path}: drift_q_per_s must be {'null' if tuned.error_model == 'random-walk' else 'a number'} "
-                         f"with the error model {tuned.error_model!r}, got {tuned.drift_q_per_s!r}")
-    if tuned.drift_q_per_s is not None:
-        values.append(("drift_q_per_s", tuned.drift_q_per_s))
+        if tuned.error_model not in ERROR_MODELS:
+            raise ModelError(f"{path}: error_model must be one of {', '.join(ERROR_MODELS)}, got {tuned.error_model!r}")
+        if (tuned.drift_q_per_s is None) != (tuned.error_model == "random-walk"):
+            raise ModelError(f"{path}: drift_q_per_s must be {'null' if tuned.error_model == 'random-walk' else 'a number'} "
+                             f"with the error model {tuned.error_model!r}, got {tuned.drift_q_per_s!r}")
+        if tuned.drift_q_per_s is not None:
+            values.append(("drift_q_per_s", tuned.drift_q_per_s))
     if found is TunedFused:
         values += [(f"r_scale of {k!r}", v) for k, v in tuned.r_scale.items()]
         values += [(f"lag_s of {k!r}", v) for k, v in tuned.lag_s.items()]
@@ -428,11 +409,6 @@ class TunedFused(NamedTuple):
     readings : int
     drive_lag_s : float
         The lag with which the drive follows the logged (commanded) velocity, s.
-    error_model : str
-        The fused filter's error model the fit is for (``ikf tune --model``).
-    drift_q_per_s : float or None
-        With a drift state: its random-walk variance per second (None: the random walk has
-        none). Fits made before it was fitted lack both: the random walk, or the default Q.
     """
 
     q0_m2: float
@@ -443,8 +419,6 @@ class TunedFused(NamedTuple):
     default_neg_log_likelihood: float
     readings: int
     drive_lag_s: float = 0.0
-    error_model: str = "random-walk"
-    drift_q_per_s: float | None = None
 
     def to_json(self) -> dict:
         return {"kind": "fused", **self._asdict()}
@@ -473,106 +447,82 @@ def fused_nll(log, channels, prepared, q0_m2: float, q1: float, r_scales, lags, 
 
 
 def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, rounds: int = 2,
-               fit: str = "all", error_model: str = "random-walk", refine: bool = True) -> TunedFused:
+               fit: str = "all", error_model: str = "random-walk") -> TunedFused:
     """Fit ``q0``, ``q1``, each sensor's R scale and lag by the innovation likelihood (no truth).
 
-    As :func:`tune` for one sensor: ``rounds`` times, a search of the drive's lag and of each
-    sensor's lag (over :data:`LAG_GRID_S`, refined between grid points to
-    :data:`LAG_TOLERANCE_S`), then a Nelder-Mead fit of ``log q0, log q1`` and the log R
-    scales from where they are; from three starts (the defaults, R scale 1, the channels'
-    own lags and no drive lag; a small speed term, :data:`SMALL_Q1_START`; a quiet process,
-    :data:`QUIET_START`), the best kept; then all of them at once, every lag with them
-    (:func:`_joint_refinement`). Keeps the defaults if nothing beats them.
-
-    Parameters
-    ----------
-    fit : {"all", "r", "lag"}
-        What is fitted besides the lags: everything; the R scales only (Q at its default);
-        nothing (the lags alone, Q and R at their defaults). The three starts differ in Q,
-        so only ``"all"`` has them.
-    error_model : {"random-walk", "scale", "bias"}
-        The fused filter's (:data:`ikf.estimation.study.ERROR_MODELS`). With a drift state
-        and ``fit="all"`` the drift's random-walk variance per second is fitted with the
-        rest (from the best of :data:`DRIFT_Q_GRID`); otherwise it stays at its default.
-    refine : bool
-        False: the alternation from the defaults alone (no other start, no joint
-        refinement): faster, and what the full fit can only improve on.
+    Alternates a search of the drive's lag and of each sensor's lag (over :data:`LAG_GRID_S`,
+    refined between grid points to :data:`LAG_TOLERANCE_S`) with a Nelder-Mead fit of
+    ``log q0, log q1`` and the log R scales, from the defaults (R scale 1, the channels' own
+    lags, no drive lag); keeps the defaults if nothing beats them. ``error_model``: the
+    fused filter's (:data:`ikf.estimation.study.ERROR_MODELS`).
     """
     from ikf.estimation import fusion
-    from ikf.estimation.study import ERROR_MODELS
 
-    if fit not in ("all", "r", "lag"):
-        raise ModelError(f"fit must be 'all', 'r' or 'lag', got {fit!r}")
-    if error_model not in ERROR_MODELS:
-        raise ModelError(f"the error model must be one of {', '.join(ERROR_MODELS)}, got {error_model!r}")
     channels = fusion.check_channels(channels)
     prepared = fusion.prepare(log, channels)
+    original = log
+    drive_lag = 0.0
     n = len(channels)
-    drift = error_model != "random-walk"
     q0_default = float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])
-    lags0 = np.array([c.lag_s for c in channels], dtype=float)
-    defaults = np.log([q0_default, DEFAULT_Q1, *([1.0] * n)] + ([DRIFT_PRIORS[error_model][0]] if drift else []))
-    low = np.array([np.log(1e-4 * q0_default)] + [-60.0] * (defaults.size - 1))  # q0 above 1e-4 of its default
-    free = np.arange(defaults.size)[{"all": slice(0, None), "r": slice(2, 2 + n), "lag": slice(0, 0)}[fit]]
+    lags = np.array([c.lag_s for c in channels], dtype=float)
+    theta = np.log([q0_default, DEFAULT_Q1, *([1.0] * n)])
+
+    free = {"all": slice(0, None), "r": slice(2, None), "lag": slice(0, 0)}[fit]
+
+    low = np.array([np.log(1e-4 * q0_default)] + [-60.0] * (1 + n))  # q0 above 1e-4 of its default
+
     models = fusion.fused_models(channels, "proposed")
-    lagged = _lag_cache(lambda lag: fusion.with_drive_lag(log, lag) if lag else log)  # the dead reckoning changes
+    from ikf.estimation.study import drift_model
 
-    def objective(th, lags, drive_lag, counted=False):
-        q0, q1, *rest = np.exp(np.clip(th, low, 30))
-        trial = lagged(float(drive_lag))
-        value = fused_nll(trial, channels, prepared, q0, q1, rest[:n], lags, x0_m, p0_m2, gate, models,
-                          drift_model(trial.sensor_log(channels[0].name), error_model, *rest[n:]))
-        return value if counted else value[0]
+    drift_of = lambda lg: drift_model(lg.sensor_log(channels[0].name), error_model)  # noqa: E731
+    drift = drift_of(log)
 
-    def placed(th, sub):  # theta with its free parameters set
-        th = th.copy()
+    def nll(th, lag):
+        q0, q1, *scales = np.exp(np.clip(th, low, 30))
+        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate, models, drift)[0]
+
+    def nll_free(sub, lag):
+        th = theta.copy()
         th[free] = sub
-        return th
+        return nll(th, lag)
 
-    def alternate(theta, best):
-        lags, drive_lag = lags0.copy(), 0.0
-        for _ in range(int(rounds)):
-            value, lag = _lag_search(lambda x: objective(theta, lags, x), best)
+    def drive_nll(lag):  # the drive's lag: the dead reckoning changes, the readings do not
+        trial_log = fusion.with_drive_lag(original, lag) if lag else original
+        q0, q1, *scales = np.exp(np.clip(theta, low, 30))
+        return fused_nll(trial_log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models,
+                         drift_of(trial_log))[0]
+
+    def sensor_nll(s, lag):
+        trial = lags.copy()
+        trial[s] = lag
+        return nll(theta, trial)
+
+    default = nll(theta, lags)
+    best = default
+    for _ in range(rounds):
+        value, lag = _lag_search(drive_nll, best)
+        if lag is not None:
+            best, drive_lag = value, lag
+            log = fusion.with_drive_lag(original, lag) if lag else original
+            drift = drift_of(log)
+        for s in range(n):
+            value, lag = _lag_search(lambda x: sensor_nll(s, x), best)
             if lag is not None:
-                best, drive_lag = value, lag
-            for s in range(n):
-                value, lag = _lag_search(lambda x: objective(theta, np.r_[lags[:s], x, lags[s + 1:]], drive_lag), best)
-                if lag is not None:
-                    best, lags = value, np.r_[lags[:s], lag, lags[s + 1:]]
-            if free.size:
-                found = optimize.minimize(lambda sub: objective(placed(theta, sub), lags, drive_lag), theta[free],
-                                          method="Nelder-Mead",
-                                          options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 150 * (2 + n)})
-                if found.fun < best:
-                    best, theta = float(found.fun), placed(theta, np.clip(found.x, low[free], 30))
-        return best, theta, lags, drive_lag
-
-    default = objective(defaults, lags0, 0.0)
-    best, theta, lags, drive_lag = alternate(defaults, default)
-    if refine:
-        if fit == "all":  # the other two starts (see :func:`tune`)
-            decade = (lambda th: _drift_decade(lambda t: objective(t, lags0, 0.0), th)) if drift else (lambda th: th)
-            small = decade(np.r_[defaults[0], np.log(SMALL_Q1_START), defaults[2:]])
-            quiet = decade(np.r_[low[0], np.log(QUIET_START[1]), defaults[2:]])
-            best, theta, lags, drive_lag = min((best, theta, lags, drive_lag),
-                                               alternate(small, objective(small, lags0, 0.0)),
-                                               alternate(quiet, objective(quiet, lags0, 0.0)), key=lambda f: f[0])
-            if drift:
-                start = _drift_decade(lambda t: objective(t, lags, drive_lag), theta)
-                value = objective(start, lags, drive_lag)
-                if value < best:
-                    best, theta = value, start
-        steps = np.array(JOINT_STEPS[:2] + (JOINT_STEPS[2],) * n + (DRIFT_STEP,) * drift)[free]
-        best, sub, both = _joint_refinement(lambda sub, both: objective(placed(theta, sub), both[1:], both[0]), best,
-                                            theta[free], np.r_[drive_lag, lags], low[free], steps)
-        theta, drive_lag, lags = placed(theta, sub), float(both[0]), np.asarray(both[1:], dtype=float)
-    if best >= default:
-        theta, lags, drive_lag = defaults, lags0, 0.0
-    final, readings = objective(theta, lags, drive_lag, counted=True)
-    q0, q1, *rest = (float(v) for v in np.exp(np.clip(theta, low, 30)))  # as the objective saw them
+                best = value
+                lags = lags.copy()
+                lags[s] = lag
+        if theta[free].size:
+            found = optimize.minimize(lambda sub: nll_free(sub, lags), theta[free], method="Nelder-Mead",
+                                      options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 150 * (2 + n)})
+            if found.fun < best:
+                best = float(found.fun)
+                theta = theta.copy()
+                theta[free] = found.x
+    q0, q1, *scales = (float(v) for v in np.exp(np.clip(theta, low, 30)))  # as the objective saw them
+    final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models, drift)
     names = [c.name for c in channels]
-    return TunedFused(q0, q1, dict(zip(names, rest[:n])), dict(zip(names, map(float, lags))), final, default,
-                      readings, float(drive_lag), error_model, rest[n] if drift else None)
+    return TunedFused(q0, q1, dict(zip(names, scales)), dict(zip(names, map(float, lags))), final, default,
+                      readings, drive_lag)
 
 
 class Fitted(NamedTuple):
@@ -587,18 +537,11 @@ class Fitted(NamedTuple):
         one given).
     q_m2 : ndarray
         The fitted ``q0 + q1 (v dt)^2`` per step on the lagged velocity, m^2.
-    error_model : str
-        The error model the fit is for.
-    drift_q_per_s : float or None
-        The fitted drift's random-walk variance per second (None: the random walk, or the
-        default of a fit made before it was fitted).
     """
 
     log: object
     channels: tuple
     q_m2: np.ndarray
-    error_model: str = "random-walk"
-    drift_q_per_s: float | None = None
 
 
 def apply_fused_fit(log, channels, fit: TunedFused, lags_given=None, q1: float | None = None,
@@ -607,9 +550,8 @@ def apply_fused_fit(log, channels, fit: TunedFused, lags_given=None, q1: float |
 
     The same for every filter of a comparison: the drive lag, the sensors' lags, ``Q`` and
     the R scale of each sensor's table (so the conventional filter's pooled R is scaled
-    alike), the error model and its drift's Q. ``lags_given`` (lags on the command line), ``q1``
-    and ``drive_lag_s``, when given, win over the fit's. ``Q`` is computed on the lagged
-    velocity, as the tuner saw it.
+    alike). ``lags_given`` (lags on the command line), ``q1`` and ``drive_lag_s``, when
+    given, win over the fit's. ``Q`` is computed on the lagged velocity, as the tuner saw it.
     """
     from ikf.estimation import fusion
 
@@ -620,4 +562,4 @@ def apply_fused_fit(log, channels, fit: TunedFused, lags_given=None, q1: float |
     lag = fit.drive_lag_s if drive_lag_s is None else drive_lag_s
     lagged = fusion.with_drive_lag(log, lag) if lag else log
     q = speed_q(lagged.v_odo_mps, lagged.time_s, fit.q0_m2, fit.q1 if q1 is None else q1)
-    return Fitted(lagged, chans, q, fit.error_model, fit.drift_q_per_s)
+    return Fitted(lagged, chans, q)

@@ -254,21 +254,15 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
                    update=update)
     if tuned is not None:
         fit = read_tuned(tuned, Tuned)
-        options["error_model"] = _fit_error_model(tuned, fit, error_model)
+        if error_model not in (None, fit.error_model):
+            raise ModelError(f"{tuned} was fitted for the error model {fit.error_model!r}, not {error_model!r}: "
+                             f"leave --model out, or tune again with `ikf tune --model {error_model}`")
+        options["error_model"] = fit.error_model
         return run(log, m.sensor, scaled_table(m.table, fit.r_scale), **options, q0_m2=fit.q0_m2, q1=fit.q1,
                    drive_lag_s=fit.drive_lag_s if drive_lag_s is None else drive_lag_s,
                    drift_q_per_s=fit.drift_q_per_s)
     options["error_model"] = error_model or "random-walk"
     return run(log, m.sensor, m.table, **options, q1=DEFAULT_Q1 if q1 is None else q1, drive_lag_s=drive_lag_s or 0.0)
-
-
-def _fit_error_model(where, fit, error_model: str | None) -> str:
-    """The error model a tuned fit was made for; one asked for (``--model``) must be the same."""
-    if error_model not in (None, fit.error_model):
-        where = where if isinstance(where, (str, PathLike)) else "the tuned fit"
-        raise ModelError(f"{where} was fitted for the error model {fit.error_model!r}, not {error_model!r}: "
-                         f"leave --model out, or tune again with `ikf tune --model {error_model}`")
-    return fit.error_model
 
 
 class FusedSensor(NamedTuple):
@@ -294,7 +288,7 @@ class FusedSensor(NamedTuple):
 def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None = None, truth: str | None = None,
                  x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
                  q_m2: float | None = None, q1: float | None = None, velocity_scale: float = 1.0,
-                 check_units: bool = True, search: bool = True, error_model: str | None = None, tuned=None,
+                 check_units: bool = True, search: bool = True, error_model: str = "random-walk", tuned=None,
                  lags_given=None, drive_lag_s: float | None = None, r_rule: str = "per-bin"):
     """A log with several range sensors through the fused filters (``ikf run --sensor ...``).
 
@@ -308,12 +302,11 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
         As for :func:`replay`.
     search : bool
         With a truth, also search the best constant R per sensor.
-    error_model : {"random-walk", "scale", "bias"}, optional
-        As for :func:`replay`: default the ``tuned`` fit's, else the random walk.
+    error_model : {"random-walk", "scale", "bias"}
+        As for :func:`replay`.
     tuned : TunedFused or path-like, optional
         A fit from ``ikf tune --sensor ...``: its q0, q1, each sensor's R scale and lag
-        (a lag in ``lags_given``, the sensors given on the command line, wins), the drive's
-        lag and, with a drift state, the drift's Q.
+        (a lag in ``lags_given``, the sensors given on the command line, wins) and the drive's lag.
     drive_lag_s : float, optional
         The drive follows the logged velocity with this first-order lag, s (default: the
         tuned fit's, else 0).
@@ -338,16 +331,13 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
                                     truth=truth, velocity_scale=velocity_scale, check_units=check_units)
     if tuned is not None:
         fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
-        error_model = _fit_error_model(tuned, fit, error_model)
         fitted = apply_fused_fit(log, channels, fit, lags_given, q1, drive_lag_s)
-        log, channels, q, drive_lag_s, drift_q = fitted.log, fitted.channels, fitted.q_m2, 0.0, fitted.drift_q_per_s
+        log, channels, q, drive_lag_s = fitted.log, fitted.channels, fitted.q_m2, 0.0
     else:
-        q, drift_q, fit = speed_q(log.v_odo_mps, log.time_s, None, DEFAULT_Q1 if q1 is None else q1), None, None
-    result = fusion.fuse(log, channels, q_m2=q if q_m2 is None else q_m2, x0_m=x0_m, p0_m2=p0_m2,
-                         gate=DEFAULT_GATE if gate is None else gate, search=search,
-                         error_model=error_model or "random-walk", drive_lag_s=drive_lag_s or 0.0, r_rule=r_rule,
-                         drift_q_per_s=drift_q)
-    return result if fit is None else result._replace(tuned=fit)
+        q = speed_q(log.v_odo_mps, log.time_s, None, DEFAULT_Q1 if q1 is None else q1)
+    return fusion.fuse(log, channels, q_m2=q if q_m2 is None else q_m2, x0_m=x0_m, p0_m2=p0_m2,
+                       gate=DEFAULT_GATE if gate is None else gate, search=search, error_model=error_model,
+                       drive_lag_s=drive_lag_s or 0.0, r_rule=r_rule)
 
 
 def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: float | None = None,

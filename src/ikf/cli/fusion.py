@@ -166,7 +166,7 @@ def run_fused(args) -> int:
         result = api.replay_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
                                   x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q_m2=args.q, q1=args.q1,
                                   velocity_scale=args.velocity_scale, check_units=not args.trust_units,
-                                  error_model=args.model, tuned=tuned, lags_given=dict(args.lag),
+                                  error_model=args.model or "random-walk", tuned=tuned, lags_given=dict(args.lag),
                                   drive_lag_s=args.drive_lag, r_rule=args.r_rule)
     except LogError as exc:
         raise LogError(f"{args.log}: {exc}") if str(args.log) not in str(exc) else exc from None

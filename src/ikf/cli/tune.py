@@ -77,8 +77,6 @@ def tune_fused_command(args) -> int:
     print(f"Q = q0 + q1 (v dt)^2: q0 {tuned.q0_m2:.3e} m^2, q1 {tuned.q1:.3g}; drive lag {tuned.drive_lag_s:.2f} s")
     print(table(["sensor", "R scale", "lag s"],
                 [[name, f"{tuned.r_scale[name]:.3g}", f"{tuned.lag_s[name]:.2f}"] for name in tuned.r_scale]))
-    drift = "" if tuned.drift_q_per_s is None else f"; drift Q {tuned.drift_q_per_s:.3g} /s"
-    print(f"error model {tuned.error_model}{drift}")
     print(f"-log L {tuned.neg_log_likelihood:.1f} (defaults {tuned.default_neg_log_likelihood:.1f}) over "
           f"{tuned.readings} readings; wrote {args.output}")
     return 0
