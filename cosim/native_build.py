@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 import os
 import subprocess
@@ -513,6 +514,38 @@ def _copy_shell(src: Path, model: str, fmi: int) -> None:
         shutil.copy2(HERE / "native" / name, src / name)
 
 
+#: Objects compiled in this process, by :func:`_object_key`: a second FMU of the same model
+#: (FMI 2 and 3 of the same defines, or other start values) does not compile its generated
+#: code (about 1 MB of C, most of a build's time) again.
+_OBJECTS: dict[str, bytes] = {}
+
+
+def _object_key(flags: list[str], defines: list[str], src: Path, name: str) -> str:
+    """A digest of what an object depends on: the compiler and its flags, the source and every
+    file it includes with ``#include "..."`` (followed through the sources folder and the FMI
+    headers; system headers, ``<...>``, are the compiler's), and the defines whose names those
+    files mention. Not the include folders (each build's own): what they hold counts."""
+    texts, seen, pending = [], set(), [src / name]
+    while pending:
+        path = pending.pop()
+        if path in seen:
+            continue
+        seen.add(path)
+        text = path.read_bytes()
+        texts.append(path.name.encode() + b"\0" + text)
+        for included in re.findall(rb'^\s*#\s*include\s+"([^"]+)"', text, flags=re.MULTILINE):
+            for folder in (path.parent, src, _headers()):
+                candidate = folder / included.decode()
+                if candidate.is_file():
+                    pending.append(candidate)
+                    break
+    used = [d for d in defines if any(d[2:].split("=")[0].encode() in text for text in texts)]
+    digest = hashlib.sha256("\0".join([*flags, *used]).encode())
+    for text in texts:
+        digest.update(text)
+    return digest.hexdigest()
+
+
 def _compile_and_pack(root: Path, identifier: str, fmi: int, sources: list[str], defines: list[str],
                       output: Path) -> None:
     """Compile ``root/sources`` into the platform binary and zip ``root`` into ``output``."""
@@ -522,15 +555,31 @@ def _compile_and_pack(root: Path, identifier: str, fmi: int, sources: list[str],
     src = root / "sources"
     binary = root / "binaries" / PLATFORM[fmi] / f"{identifier}.so"
     binary.parent.mkdir(parents=True)
-    command = [cc, *CFLAGS, "-pipe", "-shared", *defines, f"-I{_headers()}", f"-I{src}",
-               *(str(src / f) for f in sources), "-o", str(binary), "-lm"]
+    include = [f"-I{_headers()}", f"-I{src}"]
     # The compiler's own temporary files go beside the build, never to the system's TMPDIR.
     environment = {**os.environ, "TMPDIR": str(root)}
-    try:
-        subprocess.run(command, check=True, capture_output=True, text=True, env=environment)
-    except subprocess.CalledProcessError as exc:
-        tail = " | ".join(line for line in exc.stderr.strip().splitlines()[-5:])
-        raise CosimError(f"compiling the native {identifier} FMU failed: {tail}") from None
+
+    def run(command):
+        try:
+            subprocess.run(command, check=True, capture_output=True, text=True, env=environment)
+        except subprocess.CalledProcessError as exc:
+            tail = " | ".join(line for line in exc.stderr.strip().splitlines()[-5:])
+            raise CosimError(f"compiling the native {identifier} FMU failed: {tail}") from None
+
+    objects = []
+    for name in sources:
+        obj = root / f"{Path(name).stem}.o"
+        flags = [cc, *CFLAGS, "-pipe", *defines, *include]
+        key = _object_key([cc, *CFLAGS], defines, src, name)
+        if key in _OBJECTS:  # the same source, headers, compiler and flags: the same object
+            obj.write_bytes(_OBJECTS[key])
+        else:
+            run([*flags, "-c", str(src / name), "-o", str(obj)])
+            _OBJECTS[key] = obj.read_bytes()
+        objects.append(obj)
+    run([cc, *CFLAGS, "-shared", *(str(o) for o in objects), "-o", str(binary), "-lm"])
+    for obj in objects:
+        obj.unlink()
     with zipfile.ZipFile(output, "w", zipfile.ZIP_DEFLATED) as archive:
         for path in sorted(root.rglob("*")):
             if path.is_file():
