@@ -431,10 +431,12 @@ def test_a_cosimulation_that_would_take_years_is_refused_before_any_fmu_runs(cap
 def test_a_cosimulation_projected_too_long_from_its_pace_is_refused_early(paper_setup, tmp_path):
     from ikf.cosim.estimates import run_with_metrics
 
-    # 1e5 steps: at least 1 s by the floor, far longer at the Python FMUs' measured pace.
-    long_run = dataclasses.replace(paper_setup, stop_s=1000.0)
-    with pytest.raises(CosimError, match=r"1e\+05 steps of 0.01 s from 0 s to 1000 s would take about .* \(from the "
-                                         r"pace of .* s of it\), more than the 20 s allowed: use a larger step"):
+    # 1.9e6 steps: under the 20 s the floor (5 FMUs at 2 us a step) allows, so the pace decides; at the
+    # native FMUs' pace (some 30 us a step here, 15 us on a machine twice as fast) 28-60 s or more. (1e5
+    # steps, as this test once had, took only 3 s at the native pace on a quiet machine.)
+    long_run = dataclasses.replace(paper_setup, stop_s=19000.0)
+    with pytest.raises(CosimError, match=r"1.9e\+06 steps of 0.01 s from 0 s to 19000 s would take about .* \(from "
+                                         r"the pace of .* s of it\), more than the 20 s allowed: use a larger step"):
         run_with_metrics(long_run, output=tmp_path / "out.csv", max_wall_s=20.0, record=False)
     assert list(tmp_path.iterdir()) == []  # the partial file is gone
 
