@@ -76,6 +76,9 @@ KINK_CANDIDATES = 100
 #: window's samples) is as good as the narrowest's wins.
 FAR_WINDOWS = (0.1, 0.3, 0.5, 0.7)
 BINS_BY = ("auto", "width", "count")
+#: With ``bins`` not given, a branch with too few samples for :data:`PAPER_BINS` bins of
+#: ``min_count`` each gets fewer bins, down to this many (fewer is an error that names the bins).
+MIN_AUTO_BINS = 3
 #: The readings' lowest (highest) value is a rail where the converter saturates if at least
 #: this share of the rows, and at least 10, read exactly it, :data:`RAIL_RATIO` times as many
 #: as read any of the ten values next to it.
@@ -179,6 +182,9 @@ class CalibrationResult(NamedTuple):
         ``(low, high)`` reading at which the converter saturated, NaN for none (:func:`saturation`).
     samples_at_rail : int
         Samples reading exactly a rail (counted in ``samples_off_branch``).
+    bins_note : str
+        Why there are fewer bins than :data:`PAPER_BINS` when ``bins`` was not given
+        (empty otherwise).
     """
 
     sensor: SensorCurve
@@ -195,6 +201,7 @@ class CalibrationResult(NamedTuple):
     samples: CalibrationSamples
     rails: tuple = (float("nan"), float("nan"))
     samples_at_rail: int = 0
+    bins_note: str = ""
 
     @property
     def peak_distance_m(self) -> float:
@@ -220,7 +227,8 @@ class CalibrationResult(NamedTuple):
                              "peak_distance_m": None if np.isnan(b.peak_m) else b.peak_m,
                              "samples_dropped_near": b.dropped_near, "samples_dropped_far": b.dropped_far,
                              "reading_rises_with_distance": b.rising},
-            "bins": {"count": self.table.n_bins, "by": self.bins_by, "edges": self.table.edges_v.tolist()},
+            "bins": {"count": self.table.n_bins, "by": self.bins_by, "edges": self.table.edges_v.tolist(),
+                     "note": self.bins_note},
             "spike_fraction": self.spike_fraction.tolist(),
             "samples": {"total": self.samples_total, "dropped_not_finite": self.samples_not_finite,
                         "used": self.samples_used, "rejected_as_spikes": self.outliers_rejected,
@@ -880,7 +888,7 @@ def calibrate(
     voltage_v,
     *,
     curve: str = "auto",
-    bins: int = PAPER_BINS,
+    bins: int | None = None,
     bins_by: str = "auto",
     vmin: float | None = None,
     vmax: float | None = None,
@@ -902,8 +910,11 @@ def calibrate(
     voltage_v : array_like, shape (n,)
         Sensor readings (V; a linear sensor's own unit). NaN rows are dropped.
     curve : {"auto", "sharp", "spline", "linear"}
-    bins : int
-        Number of bins over the branch's span of noise-free readings.
+    bins : int, optional
+        Number of bins over the branch's span of noise-free readings. Default
+        :data:`PAPER_BINS`, or fewer (down to :data:`MIN_AUTO_BINS`) when the branch's
+        samples cannot fill that many with ``min_count`` each: the most that they fill
+        (``bins_note`` says so). Given, a bin short of samples is an error.
     bins_by : {"auto", "width", "count"}
         Equal-width bins (the paper's way), equal numbers of samples, or ``auto``: equal
         width if every bin then holds ``min_count`` samples, else equal count.
@@ -1010,7 +1021,8 @@ def calibrate(
     # Bins over the noise-free readings of the branch.
     clean = sensor.voltage(distance)
     low, high = sensor.voltage_span_v
-    bins = int(bins)
+    adaptive = bins is None
+    bins = PAPER_BINS if adaptive else int(bins)
     if bins < 1:
         raise CalibrationError(f"bins must be at least 1, got {bins}")
     usable = int(np.count_nonzero(on_branch))
@@ -1018,6 +1030,7 @@ def calibrate(
         raise CalibrationError(f"--bins {bins} is more bins than the {usable} samples on the valid branch: set "
                                "fewer --bins")
     given = edges_v is not None or vmin is not None or vmax is not None
+    adaptive = adaptive and not given
     if given:
         bins_by = "given"
     if edges_v is None:
@@ -1028,19 +1041,32 @@ def calibrate(
         edges_v = np.linspace(lo, hi, bins + 1)
     edges = check_array("bin edges", edges_v, ndim=1, min_size=2, increasing=True, error=CalibrationError)
     x_of = distance if choice.form == "linear" else clean
-    if bins_by in ("auto", "width"):
-        stats_ = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage)
-        if not stats_.problems:
-            bins_by = "width"
-        elif bins_by == "width":
-            _too_few(stats_, edges, min_count, sensor, unit)
-    if bins_by in ("auto", "count"):
-        edges = equal_count_edges(clean[on_branch], bins, low, high)
-        bins_by = "count"
-    if bins_by in ("count", "given"):
-        stats_ = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage)
-        if stats_.problems:
-            _too_few(stats_, edges, min_count, sensor, unit)
+
+    def statistics(edges_):
+        return bin_statistics(edges_, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage)
+
+    asked, note = bins, ""
+    while True:
+        if bins_by in ("auto", "width", "given"):
+            stats_ = statistics(edges)
+            if not stats_.problems:
+                made = "width" if bins_by == "auto" else bins_by
+                break
+        if bins_by in ("auto", "count"):
+            edges = equal_count_edges(clean[on_branch], bins, low, high)
+            stats_ = statistics(edges)
+            if not stats_.problems:
+                made = "count"
+                break
+        if not adaptive or bins <= MIN_AUTO_BINS:
+            _too_few(stats_, edges, min_count, sensor, unit, by_count=bins_by in ("width", "given"))
+        # Fewer bins: at most as many as the branch's inliers fill, so that the search is short.
+        bins = max(MIN_AUTO_BINS, min(bins - 1, int(np.count_nonzero(on_branch & ~stats_.spike)) // min_count))
+        edges = np.linspace(low, high, bins + 1)
+    bins_by = made
+    if bins < asked:
+        note = (f"{bins} bins, not {asked}: the valid branch's {int(stats_.count.sum())} samples fill no more "
+                f"with --min-count {min_count} each; --bins sets the number, and then a bin short of samples is an error")
     d_lo, d_hi = sensor.distance_span_m
     count = stats_.count
     continuous = fit_continuous_std(stats_.centre_x, stats_.std_v, count,
@@ -1059,7 +1085,7 @@ def calibrate(
     samples = CalibrationSamples(distance, voltage, in_bins, stats_.spike)
     return CalibrationResult(sensor, table, branch, choice, stats_.spike_fraction, int(np.size(distance_m)),
                              not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples,
-                             saturated.rails, saturated.at_rail)
+                             saturated.rails, saturated.at_rail, note)
 
 
 def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) -> np.ndarray:
@@ -1179,7 +1205,9 @@ def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, 
     return BinStatistics(mean_v, std_v, count, spikes, centre_x, kurtosis, lost, bin_index, spike, problems)
 
 
-def _too_few(found: BinStatistics, edges, min_count, sensor: SensorCurve, unit: str):
+def _too_few(found: BinStatistics, edges, min_count, sensor: SensorCurve, unit: str, by_count: bool = True):
+    """Raise the error that names the bins short of samples and the options that help
+    (``--bins-by count`` only if equal counts were not tried)."""
     d_lo, d_hi = sensor.distance_span_m
     low, high = sensor.voltage_span_v
     named = "; ".join(f"bin {b} ({edges[b]:.3f}-{edges[b + 1]:.3f} {unit}) has {found.count[b]} samples"
@@ -1188,5 +1216,5 @@ def _too_few(found: BinStatistics, edges, min_count, sensor: SensorCurve, unit: 
         named += f"; and {len(found.problems) - 10} more bins"
     raise CalibrationError(
         f"too few samples (--min-count {min_count}): {named}. The valid branch spans {d_lo:.3f}-{d_hi:.3f} m, "
-        f"{low:.3f}-{high:.3f} {unit}: record more samples there, or set fewer --bins, --bins-by count, "
-        "or a lower --min-count")
+        f"{low:.3f}-{high:.3f} {unit}: record more samples there, or set fewer --bins, "
+        + ("--bins-by count, " if by_count else "") + "or a lower --min-count")

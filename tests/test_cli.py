@@ -293,11 +293,11 @@ def test_tune_then_run_with_the_tuned_noise(capsys, tmp_path):
     assert code == 2 and err.count("\n") == 1 and "ikf tune" in err
 
 
-def sweep_csv(tmp_path, kind, seed=0):
+def sweep_csv(tmp_path, kind, seed=(0,), **changes):
     """A synthetic sweep as a user's log: time order, empty cells where readings dropped."""
     from ikf.models.sweeps import sweep
 
-    sw = sweep(kind, np.random.default_rng([seed, len(kind)]))
+    sw = sweep(kind, np.random.default_rng([*seed, len(kind)]), **changes)
     rows = [(f"{i / 17:.3f}", f"{d:.4f}", "" if np.isnan(v) else f"{v:.4f}")
             for i, (d, v) in enumerate(zip(sw.distance_m, sw.reading))]
     return write_csv(tmp_path / f"{kind}.csv", ["t_s", "laser_m", "sensor"], rows)
@@ -322,6 +322,23 @@ def test_calibrate_with_defaults_succeeds_on_every_sensor_kind(capsys, tmp_path,
     sensor, noise = read_model(model)
     assert sensor.distance_span_m == pytest.approx((section["valid_branch"]["near_m"],
                                                     section["valid_branch"]["far_m"]))
+
+
+def test_calibrate_makes_fewer_bins_when_the_branch_is_short_of_samples(capsys, tmp_path):
+    # The course log's layout: a 4-30 cm sensor swept over 0.1-3.3 m, 3,000 rows of which
+    # about 250 lie on its branch: no 10 bins of 30. The default makes the most they fill.
+    data = sweep_csv(tmp_path, "GP2Y0A41SK", sweep_m=(0.1, 3.3))
+    model = tmp_path / "model.json"
+    code, out, err = run_cli(capsys, "calibrate", str(data), "--distance", "laser_m", "--voltage", "sensor",
+                             "-o", str(model))
+    assert code == 0, err
+    section = json.loads(model.read_text())["calibration"]
+    n = section["bins"]["count"]
+    assert 3 <= n < 10 and f"bins: {n}, count ({n} bins, not 10: the valid branch's" in out
+    assert section["bins"]["note"] in out and "--bins " not in section["command"]
+    code, _, err = run_cli(capsys, "calibrate", str(data), "--distance", "laser_m", "--voltage", "sensor",
+                           "--bins", "10", "-o", str(tmp_path / "ten.json"))
+    assert code == 2 and "too few samples (--min-count 30): bin" in err and err.count("\n") == 1
 
 
 def test_calibrate_draws_its_plot_and_the_model_runs(capsys, tmp_path, log_csv):

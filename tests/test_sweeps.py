@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ikf.core.errors import CalibrationError, InputValueError
-from ikf.models.calibration import calibrate
+from ikf.models.calibration import MIN_AUTO_BINS, calibrate
 from ikf.models.sweeps import ADC_STEP_V, sweep, sweep_models, true_bin_std
 
 KINDS = list(sweep_models())
@@ -133,10 +133,22 @@ def test_a_truly_sparse_bin_is_still_named():
     assert "--bins-by count" in str(info.value)
     # By default the bins fall back to equal counts, and say so.
     assert calibrate(distance, reading, bins=5).bins_by == "count"
-    # Too few samples in all is an error whatever the bins.
+    # Too few samples in all for 10 bins: asked for 10, an error that names the bins; by
+    # default the most bins they fill, and the result says so.
     few = np.arange(sw.reading.size) < 250
     with pytest.raises(CalibrationError, match=r"bin \d+ \(.* V\) has \d+ samples"):
-        calibrate(sw.distance_m[few], sw.reading[few])
+        calibrate(sw.distance_m[few], sw.reading[few], bins=10)
+    fewer = calibrate(sw.distance_m[few], sw.reading[few])
+    n = fewer.table.n_bins
+    assert MIN_AUTO_BINS <= n < 10 and np.all(fewer.table.count >= 30)
+    assert fewer.bins_note.startswith(f"{n} bins, not 10") and fewer.to_json()["bins"]["note"] == fewer.bins_note
+    # ... and no more than they fill: one bin more is short of samples.
+    with pytest.raises(CalibrationError, match="too few samples"):
+        calibrate(sw.distance_m[few], sw.reading[few], bins=n + 1, bins_by="count")
+    assert calibrate(sw.distance_m, sw.reading).bins_note == ""
+    # Below MIN_AUTO_BINS bins of --min-count samples it is an error again.
+    with pytest.raises(CalibrationError, match=r"too few samples \(--min-count 90\): bin"):
+        calibrate(sw.distance_m[few], sw.reading[few], min_count=90)
 
 
 def test_row_order_and_nan_cells_do_not_matter():
@@ -166,7 +178,8 @@ def test_generator_settings_beyond_the_defaults():
     ("swapped", r"changes from row to row \d+x more than the voltage column .*look swapped"),
     ("noise only", r"do not fall or rise significantly with distance anywhere in .*--distance and --voltage"),
     ("plateau only", r"do not fall or rise significantly .* the sweep covers the sensor's range"),
-    ("too few", r"too few samples \(--min-count 30\): bin \d+ \(.* V\) has \d+ samples.* --bins-by count"),
+    ("too few", r"too few samples \(--min-count 30\): bin \d+ \(.* V\) has \d+ samples.* set fewer --bins, or a "
+                r"lower --min-count$"),
 ])
 def test_deliberately_bad_sweeps_say_what_and_which_option(case, message):
     sw = sweep("GP2Y0A21YK", np.random.default_rng(12))
@@ -177,8 +190,8 @@ def test_deliberately_bad_sweeps_say_what_and_which_option(case, message):
         v = np.round(np.random.default_rng(1).normal(1.0, 0.1, d.size) / ADC_STEP_V) * ADC_STEP_V
     elif case == "plateau only":
         d, v = d[d > 0.85], v[d > 0.85]
-    else:
-        d, v = d[::8], v[::8]
+    else:  # fewer than MIN_AUTO_BINS bins of 30 on the branch
+        d, v = d[::40], v[::40]
     with pytest.raises(CalibrationError, match=message) as info:
         calibrate(d, v)
     assert "\n" not in str(info.value)

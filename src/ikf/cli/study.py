@@ -252,7 +252,9 @@ def register(subparsers) -> None:
     p.add_argument("--curve", choices=("auto", "sharp", "spline", "linear"), default="auto",
                    help="curve form: sharp V = a/(L+b)+c (IR), monotone spline, linear (ultrasonic); "
                         "default auto: the simplest whose cross-validated residual is within 1 %% of the best")
-    p.add_argument("--bins", type=positive_int, default=10, metavar="N", help="number of bins (default 10)")
+    p.add_argument("--bins", type=positive_int, metavar="N",
+                   help="number of bins (default 10, or fewer, down to 3, when the valid branch has too few samples "
+                        "for 10 bins of --min-count each; given, a bin short of samples is an error)")
     p.add_argument("--bins-by", choices=("auto", "width", "count"), default="auto",
                    help="equal-width bins (the paper's), equal sample counts, or auto (default): "
                         "equal width if every bin gets --min-count samples, else equal count")
@@ -404,9 +406,8 @@ def calibrate_command(args) -> int:
     sensor, noise = found.sensor, found.table
     r_bins = bin_r(sensor, noise)
     command = ["ikf", "calibrate", args.data, "--distance", args.distance, "--voltage", args.voltage,
-               "--curve", args.curve, "--bins", str(args.bins), "--bins-by", args.bins_by,
-               "--min-count", str(args.min_count)]
-    for option, value in (("--vmin", args.vmin), ("--vmax", args.vmax), ("--min-distance", args.min_distance),
+               "--curve", args.curve, "--bins-by", args.bins_by, "--min-count", str(args.min_count)]
+    for option, value in (("--bins", args.bins), ("--vmin", args.vmin), ("--vmax", args.vmax), ("--min-distance", args.min_distance),
                           ("--max-distance", args.max_distance), ("--plot", args.plot)):
         if value is not None:
             command += [option, str(value)]
@@ -427,7 +428,7 @@ def calibrate_command(args) -> int:
           f"{unit}), found in the data: near end {b.dropped_near} samples dropped (fold-back peak: {peak}), "
           f"far end {b.dropped_far} dropped (no significant {'rise' if b.rising else 'fall'} beyond)")
     print(f"curve: {found.curve.form} ({found.curve.reason})")
-    print(f"bins: {noise.n_bins}, {found.bins_by}")
+    print(f"bins: {noise.n_bins}, {found.bins_by}" + (f" ({found.bins_note})" if found.bins_note else ""))
     # Noise in millivolts (or mm) where the unit is V (or m); counts and cm as they are.
     milli, std_unit = (1000, f"m{unit}") if unit in ("V", "m") else (1, unit)
     rows = []
