@@ -178,8 +178,8 @@ def test_generator_settings_beyond_the_defaults():
     ("swapped", r"changes from row to row \d+x more than the voltage column .*look swapped"),
     ("noise only", r"do not fall or rise significantly with distance anywhere in .*--distance and --voltage"),
     ("plateau only", r"do not fall or rise significantly .* the sweep covers the sensor's range"),
-    ("too few", r"too few samples \(--min-count 30\): bin \d+ \(.* V\) has \d+ samples.* set fewer --bins, or a "
-                r"lower --min-count$"),
+    ("too few", (r"too few samples \(--min-count 30\): bin \d+ \(.* V\) has \d+ samples.* set fewer --bins, "
+                 r"or a lower --min-count$")),
 ])
 def test_deliberately_bad_sweeps_say_what_and_which_option(case, message):
     sw = sweep("GP2Y0A21YK", np.random.default_rng(12))
