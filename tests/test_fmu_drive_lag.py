@@ -259,7 +259,7 @@ def test_a_fit_for_a_drift_model_starts_the_drift_and_its_values_given_twice_are
     with pytest.raises(InputValueError, match="tuned= \\(--tuned\\) sets drive_lag_s, q_m2; give either"):
         api.build_fmu("estimator", tmp_path / "never.fmu", model, tuned=fitted(tmp_path_factory), q_m2=1e-6,
                       drive_lag_s=0.1)
-    with pytest.raises(InputValueError, match="tuned= \\(--tuned\\) sets error_model; give either"):
+    with pytest.raises(InputValueError, match="tuned= \\(--tuned\\) sets error_model \\(--model\\); give either"):
         api.build_fmu("estimator", tmp_path / "never.fmu", model, tuned=drift, error_model="bias")
     with pytest.raises(InputValueError, match="goes with the estimator FMU, not the sensor FMU"):
         api.build_fmu("sensor", tmp_path / "never.fmu", model, tuned=fitted(tmp_path_factory))

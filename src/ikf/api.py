@@ -480,7 +480,8 @@ def _tuned_build(kind: str, tuned, table, params: dict):
         raise InputValueError(f"tuned= (--tuned) goes with the estimator FMU, not the {kind} FMU")
     given = sorted(set(params) & {"q_m2", "q1", "drive_lag_s", "error_model", "drift_q_per_s"})
     if given:
-        raise InputValueError(f"tuned= (--tuned) sets {', '.join(given)}; give either the fit or them")
+        named = [f"{name} (--model)" if name == "error_model" else name for name in given]
+        raise InputValueError(f"tuned= (--tuned) sets {', '.join(named)}; give either the fit or them")
     fit = read_tuned(tuned, Tuned)
     drift = {} if fit.error_model == "random-walk" else {"drift_q_per_s": fit.drift_q_per_s}
     return scaled_table(table, fit.r_scale), {**params, "q_m2": fit.q0_m2, "q1": fit.q1,
