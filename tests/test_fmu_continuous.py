@@ -32,11 +32,10 @@ from ikf.models.calibration import calibrate
 from ikf.models.log import Log
 from ikf.models.rig import RigParams, simulate_batch
 from ikf.models.sweeps import sweep
-from fmu_helpers import Harness, built_fmus, session_value
+from estimator_helpers import OUTPUTS, Stepper, assert_is_estimate, drive, run_estimator
+from fmu_helpers import built_fmus, session_value
 from native_helpers import CFunction, Native
 
-OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "x_dr", "ir_distance", "R",
-           "status")
 CONTINUOUS = 3
 #: The builds: (model, FMU kind, FMI version).
 BUILDS = {"ir2": ("GP2Y0A02YK0F", "estimator", 2), "ir3": ("GP2Y0A02YK0F", "estimator", 3),
@@ -73,58 +72,6 @@ def log_of(kind):
     return Log(sim.time_s, sim.v_odo_mps, reading, sim.x_ref_m), scenario, sensor, table
 
 
-def drive(unit, log, k0=0, k1=None):
-    k1 = log.n_steps if k1 is None else k1
-    out = {name: np.empty(k1 - k0) for name in OUTPUTS}
-    for k in range(k0, k1):
-        unit.set("v_odo", float(log.v_odo_mps[k]))
-        unit.set("ir_voltage", float(log.voltage_v[k]))
-        for name in OUTPUTS:
-            out[name][k - k0] = unit.get(name)
-        if k + 1 < log.n_steps:
-            unit.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
-    return out
-
-
-def run_native(path, log, **parameters):
-    unit = Native(path, "estimator").start(**parameters)
-    assert not unit.errors(), unit.messages
-    out = drive(unit, log)
-    unit.free()
-    return out
-
-
-class _Stepper(Harness):
-    """The Python FMU under FMPy's FMI 2.0 (FMPy raises on an error status), with
-    :class:`native_helpers.Native`'s state calls."""
-
-    def step(self, t, h):
-        return self.fmu.doStep(t, h)
-
-    def get_state(self):
-        return self.fmu.getFMUstate()
-
-    def set_state(self, state):
-        return self.fmu.setFMUstate(state)
-
-    def free_state(self, state):
-        return self.fmu.freeFMUstate(state)
-
-    def serialize(self, state):
-        return self.fmu.serializeFMUstate(state)
-
-    def deserialize(self, blob):
-        return self.fmu.deSerializeFMUstate(blob)
-
-
-def run_python(path, log, parameters):
-    unit = _Stepper(path, "estimator").start(**parameters)
-    assert not [m for status, m in unit.messages if status >= 2], unit.messages
-    out = drive(unit, log)
-    unit.free()
-    return out
-
-
 def assert_is_replay(out, log, scenario, sensor, table, path, update):
     """The FMU's outputs are ``replay``'s proposed filter with ``--r-rule continuous``, to the bit."""
     starts = {v.name: v.start for v in read_model_description(str(path)).modelVariables}
@@ -132,19 +79,8 @@ def assert_is_replay(out, log, scenario, sensor, table, path, update):
                  r_rule="continuous", update=update)
     est = run.estimates["proposed"]
     result = est.result
-    same = np.testing.assert_array_equal  # NaN where NaN, every other value to the bit
-    same(out["x_dr"], est.x_dr_m)
-    same(out["x_hat"], est.x_hat_m)
-    same(out["err_hat"], result.err_post)
-    same(out["P"], result.p_post)
-    same(out["K"], result.gain)
-    same(out["status"], result.status)
-    same(out["observed"].astype(bool), result.observed)
-    same(out["R"], np.where(result.observed, result.r, np.nan))
-    if update == "voltage":  # the pass derives the innovation as (prior + nu / H) - prior, which rounds
-        np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=1e-15)
-    else:
-        same(out["innovation"], result.innovation)
+    assert_is_estimate(out, est, innovation_atol=1e-15 if update == "voltage" else 0.0)
+    same = np.testing.assert_array_equal
     # The bin whose R was used: the fine distance bin of the predicted position.
     edges = continuous_r(sensor, table).distance_edges_m
     fine = [kalman.predicted_bin(x - e, edges) for x, e in zip(est.x_dr_m, result.err_prior)]
@@ -162,7 +98,7 @@ def assert_is_replay(out, log, scenario, sensor, table, path, update):
 def test_native_noise_mode_3_is_ikf_run_r_rule_continuous_to_the_bit(tmp_path_factory, name, update):
     log, scenario, sensor, table = log_of(BUILDS[name][0])
     path = fit_fmu(tmp_path_factory, name)
-    out = run_native(path, log, noise_mode=CONTINUOUS, update=UPDATES.index(update), x0=scenario.start_m)
+    out = run_estimator(Native, path, log, noise_mode=CONTINUOUS, update=UPDATES.index(update), x0=scenario.start_m)
     assert_is_replay(out, log, scenario, sensor, table, path, update)
 
 
@@ -172,7 +108,7 @@ def test_native_noise_mode_3_is_ikf_run_r_rule_continuous_to_the_bit(tmp_path_fa
 def test_python_noise_mode_3_is_ikf_run_r_rule_continuous_to_the_bit(tmp_path_factory, name, update):
     log, scenario, sensor, table = log_of(BUILDS[name][0])
     path = fit_fmu(tmp_path_factory, name)
-    out = run_python(path, log, {"noise_mode": CONTINUOUS, "update": UPDATES.index(update), "x0": scenario.start_m})
+    out = run_estimator(Stepper, path, log, noise_mode=CONTINUOUS, update=UPDATES.index(update), x0=scenario.start_m)
     assert_is_replay(out, log, scenario, sensor, table, path, update)
 
 
@@ -232,7 +168,7 @@ def test_a_bad_fit_parameter_is_an_error_naming_it(tmp_path_factory, name, param
 def test_the_python_fmu_refuses_a_bad_fit_parameter_naming_it(tmp_path_factory, parameter, value, message):
     import re
 
-    unit = _Stepper(fit_fmu(tmp_path_factory, "ir_py"), "est").start(noise_mode=CONTINUOUS, **{parameter: value})
+    unit = Stepper(fit_fmu(tmp_path_factory, "ir_py"), "est").start(noise_mode=CONTINUOUS, **{parameter: value})
     errors = [m for status, m in unit.messages if status == 3]
     assert any(re.search(message, m) for m in errors), unit.messages
     with pytest.raises(FMICallException) as failure:
@@ -263,7 +199,7 @@ def test_a_bad_fit_parameter_set_while_stepping_refuses_the_step_and_mending_it_
 def test_state_get_set_and_serialize_restore_everything_in_noise_mode_3(tmp_path_factory, name):
     log, scenario, _, _ = log_of("GP2Y0A02YK0F")
     path = fit_fmu(tmp_path_factory, name)
-    Unit = _Stepper if BUILDS[name][1] == "estimator_py" else Native
+    Unit = Stepper if BUILDS[name][1] == "estimator_py" else Native
     unit = Unit(path, "a").start(noise_mode=CONTINUOUS, x0=scenario.start_m)
     drive(unit, log, 0, 380)
     state = unit.get_state()
@@ -344,6 +280,6 @@ def test_native_noise_mode_3_is_the_ikf_run_command_line_to_the_bit(tmp_path_fac
                  "--x0", repr(scenario.start_m), "--p0", starts["P0"], "-o", str(tmp_path / "out.csv")]) == 0
     capsys.readouterr()
     written = np.genfromtxt(tmp_path / "out.csv", delimiter=",", names=True)
-    out = run_native(path, log, noise_mode=CONTINUOUS, update=UPDATES.index(update), x0=scenario.start_m)
+    out = run_estimator(Native, path, log, noise_mode=CONTINUOUS, update=UPDATES.index(update), x0=scenario.start_m)
     np.testing.assert_array_equal(out["x_hat"], written["x_hat_proposed_m"])
     np.testing.assert_array_equal(out["x_dr"], written["x_dr_m"])

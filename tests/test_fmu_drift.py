@@ -4,7 +4,7 @@ native (FMI 2.0 and 3.0) and Python.
 Oracles: :func:`ikf.estimation.study.replay` (what ``ikf run --model`` computes, its pass
 :func:`ikf.estimation.filtering.fusion_pass` with a :class:`~ikf.estimation.filtering.Drift`) on the
 same log, Q, start and prior, to the bit (the innovation of the update in volts within 1e-15 m, as
-:func:`test_fmu_drive_lag.assert_is_estimate` allows); ``api.replay(tuned=...)`` for the FMU built
+:func:`estimator_helpers.assert_is_estimate` allows); ``api.replay(tuned=...)`` for the FMU built
 from a fit of ``ikf tune --model scale``; the closed form of one two-state prediction and update.
 """
 
@@ -26,10 +26,11 @@ from ikf.estimation.codegen import estimator_functions
 from ikf.estimation.study import replay
 from ikf.estimation.tuning import Tuned, scaled_table, tune
 from ikf.models.log import Log
+from estimator_helpers import OUTPUTS, Stepper, assert_is_estimate, run_estimator
+from estimator_helpers import drive as drive_outputs
 from fmu_helpers import session_value
 from native_helpers import Native
-from test_fmu_continuous import OUTPUTS, _Stepper
-from test_fmu_drive_lag import BUILDS, assert_is_estimate, robot_case, starts, unit_class
+from test_fmu_drive_lag import BUILDS, robot_case, starts, unit_class
 
 #: The FMU's error_model values.
 MODELS = {"scale": 1, "bias": 2}
@@ -45,24 +46,11 @@ def drift_fmu(tmp_path_factory, name):
 
 
 def drive(unit, log, k0=0, k1=None):
-    k1 = log.n_steps if k1 is None else k1
-    out = {name: np.empty(k1 - k0) for name in DRIFT_OUTPUTS}
-    for k in range(k0, k1):
-        unit.set("v_odo", float(log.v_odo_mps[k]))
-        unit.set("ir_voltage", float(log.voltage_v[k]))
-        for name in DRIFT_OUTPUTS:
-            out[name][k - k0] = unit.get(name)
-        if k + 1 < log.n_steps:
-            unit.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
-    return out
+    return drive_outputs(unit, log, k0, k1, outputs=DRIFT_OUTPUTS)
 
 
 def run_unit(name, path, log, **parameters):
-    unit = unit_class(name)(path, "estimator").start(**parameters)
-    assert not [m for status, m in unit.messages if status >= 2], unit.messages
-    out = drive(unit, log)
-    unit.free()
-    return out
+    return run_estimator(unit_class(name), path, log, outputs=DRIFT_OUTPUTS, **parameters)
 
 
 def assert_is_drift_estimate(out, est):
@@ -197,7 +185,7 @@ def test_the_python_fmu_refuses_a_bad_drift_parameter_naming_it(tmp_path_factory
 
     from fmpy.fmi1 import FMICallException
 
-    unit = _Stepper(drift_fmu(tmp_path_factory, "py"), "est").start(**{parameter: value})
+    unit = Stepper(drift_fmu(tmp_path_factory, "py"), "est").start(**{parameter: value})
     assert any(re.search(message, m) for status, m in unit.messages if status == 3), unit.messages
     with pytest.raises(FMICallException):
         unit.step(0.0, 0.01)

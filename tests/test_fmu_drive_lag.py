@@ -27,9 +27,9 @@ from ikf.estimation.tuning import Tuned, scaled_table, tune
 from ikf.models.defaults import default_noise_table, default_sensor
 from ikf.models.log import Log
 from ikf.models.rig import RigParams, simulate_batch
+from estimator_helpers import OUTPUTS, Stepper, assert_is_estimate, drive, run_estimator
 from fmu_helpers import session_value
 from native_helpers import Native
-from test_fmu_continuous import OUTPUTS, _Stepper, drive
 
 LAG_S, Q1 = 0.3, 3.0
 #: The builds: (FMU kind, FMI version).
@@ -37,7 +37,7 @@ BUILDS = {"c2": ("estimator", 2), "c3": ("estimator", 3), "py": ("estimator_py",
 
 
 def unit_class(name):
-    return _Stepper if BUILDS[name][0] == "estimator_py" else Native
+    return Stepper if BUILDS[name][0] == "estimator_py" else Native
 
 
 def lag_fmu(tmp_path_factory, name):
@@ -62,28 +62,7 @@ def starts(path):
 
 
 def run_unit(name, path, log, **parameters):
-    unit = unit_class(name)(path, "estimator").start(**parameters)
-    assert not [m for status, m in unit.messages if status >= 2], unit.messages
-    out = drive(unit, log)
-    unit.free()
-    return out
-
-
-def assert_is_estimate(out, est):
-    """The FMU's outputs are ``est`` (a replay's proposed filter), to the bit (NaN where NaN)."""
-    same = np.testing.assert_array_equal
-    result = est.result
-    same(out["x_dr"], est.x_dr_m)
-    same(out["x_hat"], est.x_hat_m)
-    same(out["err_hat"], result.err_post)
-    same(out["P"], result.p_post)
-    same(out["K"], result.gain)
-    same(out["status"], result.status)
-    same(out["observed"].astype(bool), result.observed)
-    if np.array_equal(out["innovation"], result.innovation, equal_nan=True):
-        return
-    # The update in volts: the pass derives the innovation as (prior + nu / H) - prior, which rounds.
-    np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=1e-15)
+    return run_estimator(unit_class(name), path, log, **parameters)
 
 
 # -- the drive lag ------------------------------------------------------------------------------
@@ -169,7 +148,7 @@ def test_the_python_fmu_refuses_a_bad_drive_lag_naming_it(tmp_path_factory, valu
 
     from fmpy.fmi1 import FMICallException
 
-    unit = _Stepper(lag_fmu(tmp_path_factory, "py"), "est").start(drive_lag=value)
+    unit = Stepper(lag_fmu(tmp_path_factory, "py"), "est").start(drive_lag=value)
     assert any(re.search(message, m) for status, m in unit.messages if status == 3), unit.messages
     with pytest.raises(FMICallException):
         unit.step(0.0, 0.01)

@@ -27,11 +27,10 @@ from ikf.models.log import Log
 from ikf.models.rig import RigParams, simulate_batch
 from ikf.core.scenarios import PaperScenario
 from fmu_helpers import built_fmus
+from estimator_helpers import assert_is_estimate, run_estimator
 from native_helpers import CFunction as _CFunction, Native, interleaved
 
 VERSIONS = {2: "estimator", 3: "estimator_fmi3"}
-OUTPUTS = ("x_hat", "err_hat", "P", "K", "bin", "reading_bin", "innovation", "observed", "x_dr", "ir_distance", "R",
-           "status")
 
 
 @pytest.fixture(scope="session")
@@ -53,19 +52,7 @@ def log():
 
 
 def run_native(path, log, **parameters):
-    unit = Native(path, "estimator").start(**parameters)
-    assert not unit.errors(), unit.messages
-    n = log.n_steps
-    out = {name: np.empty(n) for name in OUTPUTS}
-    for k in range(n):
-        unit.set("v_odo", float(log.v_odo_mps[k]))
-        unit.set("ir_voltage", float(log.voltage_v[k]))
-        for name in OUTPUTS:
-            out[name][k] = unit.get(name)
-        if k + 1 < n:
-            unit.step(float(log.time_s[k]), float(log.time_s[k + 1] - log.time_s[k]))
-    unit.free()
-    return out
+    return run_estimator(Native, path, log, **parameters)
 
 
 def in_process(log, scenario, mode, accept, gate, update="distance"):
@@ -91,26 +78,15 @@ def test_the_native_estimator_is_bit_identical_to_the_in_process_filter(fmus, lo
     oracle, observations, model, n_bins = in_process(log, scenario, mode, accept, gate, update)
     out = run_native(fmus[VERSIONS[fmi]], log, noise_mode=mode, accept=accept, gate=gate, x0=scenario.start_m,
                      update=UPDATES.index(update))
-    result = oracle.result
-    same = np.testing.assert_array_equal  # NaN where NaN, every other value to the bit
-    same(out["x_dr"], oracle.x_dr_m)
-    same(out["x_hat"], oracle.x_hat_m)
-    same(out["err_hat"], result.err_post)
-    same(out["P"], result.p_post)
-    same(out["K"], result.gain)
-    same(out["observed"].astype(bool), result.observed)
-    if update == "voltage" and mode == 1:
-        # The update's own innovation nu / H (m); the pass's result derives it as (prior + nu / H) - prior,
-        # which rounds (by a few 1e-18 m here): to the last bits of the prior, NaN where NaN.
-        np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=1e-15)
+    in_volts = update == "voltage" and mode == 1
+    assert_is_estimate(out, oracle, innovation_atol=1e-15 if in_volts else 0.0)
+    if in_volts:
         assert (out["K"] != 0).any() and not np.array_equal(out["P"], in_process(
             log, scenario, mode, accept, gate)[0].result.p_post)  # the volts' update is not the distance one
-    else:
-        same(out["innovation"], result.innovation)
-    same(out["R"], np.where(result.observed, result.r, np.nan))
+    result = oracle.result
+    same = np.testing.assert_array_equal
     same(out["reading_bin"], observations.bin)
     if result.status is not None:
-        same(out["status"], result.status)
         assert {kalman.USED, kalman.MISSED} <= set(result.status.tolist())
     if accept and gate:
         assert {kalman.GATED, kalman.NOT_OBSERVABLE, kalman.OFF_BRANCH} <= set(result.status.tolist())
