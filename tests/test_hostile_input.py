@@ -750,12 +750,25 @@ def test_semicolon_tab_and_spaced_csv_read_as_the_comma_file(capsys, tmp_path, l
     assert results[0] == results[1]
 
 
-def test_a_decimal_comma_is_named(capsys, tmp_path, log_text):
+@pytest.mark.parametrize("separator", [";", "\t"])
+def test_a_decimal_comma_reads_in_a_semicolon_or_tab_file_and_is_named_in_a_comma_file(capsys, tmp_path, log_text,
+                                                                                      separator):
     rows = log_text.splitlines()
-    euro = [rows[0].replace(",", ";")] + [";".join(c.replace(".", ",") for c in r.split(",")) for r in rows[1:]]
+    euro = [rows[0].replace(",", separator)] + [separator.join(c.replace(".", ",") for c in r.split(","))
+                                                 for r in rows[1:]]
     (tmp_path / "euro.csv").write_text("\n".join(euro) + "\n")
-    code, _, err = run_cli(capsys, "run", tmp_path / "euro.csv", *RUN)
-    assert_one_line_error(code, err, r"euro.csv, line 2: column 't' holds '0,0', not a number \(a decimal comma\? "
+    (tmp_path / "comma.csv").write_text(log_text)
+    results = []
+    for name in ("comma.csv", "euro.csv"):
+        code, out, err = run_cli(capsys, "run", tmp_path / name, *RUN, "--json")
+        assert code == 0, err
+        results.append(json.loads(out))
+    assert results[0] == results[1]
+    # Separated by commas, "0,0" is not one number: named, with the hint.
+    quoted = [rows[0]] + [",".join(f'"{c.replace(".", ",")}"' for c in r.split(",")) for r in rows[1:]]
+    (tmp_path / "quoted.csv").write_text("\n".join(quoted) + "\n")
+    code, _, err = run_cli(capsys, "run", tmp_path / "quoted.csv", *RUN)
+    assert_one_line_error(code, err, r"quoted.csv, line 2: column 't' holds '0,0', not a number \(a decimal comma\? "
                                      r"write numbers with a decimal point\)")
 
 

@@ -76,19 +76,24 @@ def _model(model: SensorModel | str | PathLike | None) -> SensorModel:
     raise InputTypeError(f"model must be a SensorModel, a model file path or None, got {type(model).__name__}")
 
 
-def calibrate(data, *, distance: str | None = None, voltage: str | None = None, **options) -> CalibrationResult:
+def calibrate(data, *, distance: str | None = None, voltage: str | None = None, distance_unit: str = "m",
+              **options) -> CalibrationResult:
     """Calibration samples -> sensor curve and noise table (``ikf calibrate``).
 
     Parameters
     ----------
     data : path-like or mapping
         A CSV file with the columns named by ``distance`` and ``voltage``; or a mapping
-        with arrays under ``"distance"`` (m) and ``"voltage"`` (V).
+        with arrays under ``"distance"`` (in ``distance_unit``) and ``"voltage"`` (V).
     distance, voltage : str
         Column names in the CSV (required with a file).
+    distance_unit : {"m", "cm", "mm"}
+        The unit the distances are logged in (``--distance-unit``), converted to m as they
+        are read (:func:`ikf.io.distances_in_metres`, which refuses a unit the values
+        contradict and names the one they look like).
     **options
         Passed to :func:`ikf.models.calibration.calibrate` (``bins``, ``vmin``, ``vmax``,
-        ``min_distance``, ``max_distance``, ``min_count``, ...).
+        ``min_distance``, ``max_distance`` (m, whatever ``distance_unit``), ``min_count``, ...).
 
     Returns
     -------
@@ -97,21 +102,23 @@ def calibrate(data, *, distance: str | None = None, voltage: str | None = None, 
         :func:`save_model`.
     """
     from ikf.core.errors import CalibrationError
+    from ikf.io import check_units_row, distances_in_metres, read_columns
     from ikf.models.calibration import calibrate as fit
 
     if isinstance(data, Mapping):
-        return fit(data["distance"], data["voltage"], **options)
-    from ikf.io import read_columns
-
+        return fit(distances_in_metres(data["distance"], distance_unit, CalibrationError), data["voltage"],
+                   **options)
     if distance is None or voltage is None:
         raise InputTypeError("calibrate(FILE, distance=COLUMN, voltage=COLUMN): name both columns of the file")
     # Empty cells are dropped readings; a distance must be > 0 (its line is named).
     samples = read_columns(data, {"distance": distance, "voltage": voltage}, optional=frozenset({"distance", "voltage"}),
-                           positive=frozenset({"distance"})).values
+                           positive=frozenset({"distance"}))
+    check_units_row(data, samples, {"distance": distance}, {"distance": distance_unit}, CalibrationError)
     options.setdefault("name", f"calibrated from {data}")
     options.setdefault("source", f"calibration of {data}")
     try:
-        return fit(samples["distance"], samples["voltage"], **options)
+        metres = distances_in_metres(samples.values["distance"], distance_unit, CalibrationError)
+        return fit(metres, samples.values["voltage"], **options)
     except CalibrationError as exc:  # about the samples as a whole: name the file they came from
         raise CalibrationError(f"{data}: {exc}") from None
 

@@ -18,6 +18,7 @@ import json
 import lzma
 import math
 import os
+import re
 import shutil
 import stat
 import tempfile
@@ -40,10 +41,21 @@ MODEL_VERSION = 2
 
 
 class Columns(NamedTuple):
-    """Columns read from a CSV file: ``{role: float array}`` and each data row's line number."""
+    """Columns read from a CSV file: ``{role: float array}``, each data row's line number and,
+    when a units row follows the header, ``{role: (its text for the role's column, its line)}``."""
 
     values: dict[str, np.ndarray]
     lines: np.ndarray
+    units: dict | None = None
+
+
+#: Cells that mean "no value" where a value may be missing (an optional role): what loggers,
+#: spreadsheets, R and pandas write for one, and an infinite reading (a ranger without echo).
+MISSING_CELLS = frozenset({"", "nan", "+nan", "-nan", "na", "n/a", "#n/a", "#na", "<na>", "null", "none", "-",
+                           "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"})
+
+#: A units row under the header: every cell a short unit name (``s``, ``m``, ``[V]``, ``(mm)``, ``m/s``, ``-``).
+_UNIT_CELL = re.compile(r"[\[(]?\s*[^\W\d_][\w/^*·.%° -]{0,14}\s*[\])]?|[-%°]?")
 
 
 #: Compressed CSV is read transparently, recognised by its first bytes (not its name).
@@ -119,16 +131,22 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                            f"and --{role}); give each its own column")
         named[name] = role
     handle, compression = open_text(path)
-    header, lines = None, []
+    header, lines, units = None, [], None
     values = {role: [] for role in columns}
     try:
         with handle:
             lines_in, dialect = _delimited(handle)
+            decimal_comma = dialect["delimiter"] != ","
             reader = csv.reader(lines_in, **dialect)
             for row in reader:
                 if not "".join(row).strip() or row[0].lstrip().startswith("#"):
                     continue  # blank and comment lines; reader.line_num still counts them
                 line = reader.line_num
+                if header is not None and [c.strip() for c in row] == header:
+                    continue  # the header again: the logger restarted (a time that goes back is the log's check)
+                if header is not None and not lines and units is None and _units_row(row, index.values()):
+                    units = {role: (row[col].strip(), line) for role, col in index.items() if col < len(row)}
+                    continue
                 if header is None:
                     header = [h.strip() for h in row]
                     twice = sorted({h for h in header if h and header.count(h) > 1})
@@ -147,8 +165,8 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                 lines.append(line)
                 for role, col in index.items():
                     where = f"{path}, line {line}: column {columns[role]!r}"
-                    value = _cell(row[col].strip() if col < len(row) else "", role in optional, where)
-                    if role in positive and not value > 0:
+                    value = _cell(row[col].strip() if col < len(row) else "", role in optional, where, decimal_comma)
+                    if role in positive and not (value > 0 or math.isnan(value)):  # NaN: a dropped row
                         raise LogError(f"{where} holds {row[col].strip()!r:.40}; it must be > 0")
                     values[role].append(value)
     except (UnicodeDecodeError, EOFError, OSError, lzma.LZMAError) as exc:
@@ -159,7 +177,83 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         raise LogError(f"{path}: the file is empty (expected a header row and data)")
     if not lines:
         raise LogError(f"{path}: the file has a header but no data rows")
-    return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines))
+    return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines), units)
+
+
+#: Units a distance column may be logged in (``--distance-unit``), with their size in metres.
+DISTANCE_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+#: A distance column converted from cm or mm whose typical (90th-percentile) value is below this
+#: (m) was in metres: no sensor of these kinds is calibrated with 90 % of its samples nearer.
+MIN_PLAUSIBLE_DISTANCE_M = 0.05
+
+
+def distances_in_metres(values, unit: str = "m", error: type[IkfError] = LogError) -> np.ndarray:
+    """A distance column logged in ``unit`` (a key of :data:`DISTANCE_UNITS`), in metres.
+
+    Judged, as calibration judges it, on the typical (90th-percentile) finite value: one
+    beyond :data:`ikf.models.calibration.MAX_PLAUSIBLE_DISTANCE_M` in metres is refused
+    with an ``error`` naming the ``--distance-unit`` that reads it (both, when centimetres
+    and millimetres would both give a plausible distance), and one converted from cm or mm
+    to below :data:`MIN_PLAUSIBLE_DISTANCE_M` as metres given the wrong unit.
+
+    Parameters
+    ----------
+    values : array_like, shape (n,)
+        The column as logged; NaN where a row has none.
+    unit : {"m", "cm", "mm"}
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Distances, m.
+    """
+    from ikf.models.calibration import MAX_PLAUSIBLE_DISTANCE_M
+
+    if unit not in DISTANCE_UNITS:
+        raise InputValueError(f"distance unit must be one of {', '.join(DISTANCE_UNITS)}, got {unit!r}")
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values) & (values > 0)]
+    if finite.size == 0:
+        return values * DISTANCE_UNITS[unit]
+    top = float(np.quantile(finite, 0.9))
+    if top * DISTANCE_UNITS[unit] > MAX_PLAUSIBLE_DISTANCE_M:
+        smaller = [u for u, size in DISTANCE_UNITS.items()
+                   if size < DISTANCE_UNITS[unit] and top * size <= MAX_PLAUSIBLE_DISTANCE_M]
+        names = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
+        if not smaller:
+            raise error(f"distance values up to {top:g} are beyond {MAX_PLAUSIBLE_DISTANCE_M:g} m even read as "
+                        f"millimetres: check that --distance names the reference distance column")
+        readings = " or ".join(f"{top * DISTANCE_UNITS[u]:.3g} m in {u}" for u in smaller)
+        raise error(f"distance values up to {top:g} look like {' or '.join(names[u] for u in smaller)}, not "
+                    f"{names[unit]} ({readings}): give {' or '.join(f'--distance-unit {u}' for u in smaller)}")
+    if unit != "m" and top * DISTANCE_UNITS[unit] < MIN_PLAUSIBLE_DISTANCE_M:
+        larger = [u for u, size in DISTANCE_UNITS.items() if size > DISTANCE_UNITS[unit]
+                  and MIN_PLAUSIBLE_DISTANCE_M <= top * size <= MAX_PLAUSIBLE_DISTANCE_M]
+        readings = " or ".join(f"{top * DISTANCE_UNITS[u]:.3g} m" + (f" in {u}" if u != "m" else " as metres")
+                               for u in larger)
+        fixes = " or ".join(f"--distance-unit {u}" if u != "m" else f"leave out --distance-unit {unit}"
+                            for u in larger) or "check that --distance names the reference distance column"
+        raise error(f"distance values up to {top:g} are only {top * DISTANCE_UNITS[unit]:.3g} m read as {unit}, "
+                    "nearer than a calibration sweep reaches" + (f" ({readings})" if larger else "") + f": {fixes}")
+    return values * DISTANCE_UNITS[unit]
+
+
+def check_units_row(path, data: Columns, columns: dict[str, str], units: dict[str, str],
+                    error: type[IkfError] = LogError) -> None:
+    """Refuse a units row under the header (``data.units``) that gives a column another
+    distance unit than it is read in, naming the ``--distance-unit`` that reads it.
+
+    ``columns``: ``{role: column name}``; ``units``: ``{role: unit it is read in}`` (a key of
+    :data:`DISTANCE_UNITS`). A unit row's other words (``s``, ``V``, ``[m/s]``) are not checked.
+    """
+    for role, unit in units.items():
+        if not data.units or role not in data.units:
+            continue
+        text, line = data.units[role]
+        given = text.strip("[]() ").lower()
+        if given in DISTANCE_UNITS and given != unit:
+            raise error(f"{path}, line {line}: the units row gives {text!r} for column {columns[role]!r}, but it is "
+                        f"read in {unit}: give --distance-unit {given}")
 
 
 def _delimited(handle):
@@ -173,18 +267,38 @@ def _delimited(handle):
         if line.strip() and not line.lstrip().startswith("#"):
             break
     header = head[-1] if head else ""
+    declared = re.fullmatch(r"\s*sep=(.)\s*", header)
+    if declared:  # Excel's first line "sep=;" names the separator: read the header after it
+        head[-1] = "\n"  # a blank line, still counted as a line
+        for line in handle:
+            head.append(line)
+            if line.strip() and not line.lstrip().startswith("#"):
+                break
+        return itertools.chain(head, handle), {"delimiter": declared.group(1), "skipinitialspace": True}
     delimiter = ","
     if "," not in header:
         delimiter = max(";\t", key=header.count) if any(c in header for c in ";\t") else ","
     return itertools.chain(head, handle), {"delimiter": delimiter, "skipinitialspace": True}
 
 
-def _cell(cell: str, optional: bool, where: str) -> float:
-    """One cell as a finite float; empty or NaN is NaN where ``optional``, else an error."""
-    if cell == "" or cell.lower() == "nan":
+def _units_row(row, columns) -> bool:
+    """Whether ``row`` (the first after the header) names units: every cell a short unit name
+    (never a number: a name starts with a letter), one of the read ``columns`` holding one."""
+    cells = [c.strip() for c in row]
+    return (all(_UNIT_CELL.fullmatch(c) for c in cells)
+            and any(col < len(cells) and cells[col].lower() not in MISSING_CELLS for col in columns))
+
+
+def _cell(cell: str, optional: bool, where: str, decimal_comma: bool = False) -> float:
+    """One cell as a finite float; a missing value (:data:`MISSING_CELLS`) is NaN where
+    ``optional``, else an error. ``decimal_comma``: the file is separated by semicolons or
+    tabs, so ``1,5`` is one and a half (as spreadsheets in many locales write it)."""
+    if cell.lower() in MISSING_CELLS and (optional or cell == "" or cell.lower() == "nan"):
         if not optional:
             raise LogError(f"{where} is empty or NaN")
         return math.nan
+    if decimal_comma and cell.count(",") == 1 and "." not in cell:
+        cell = cell.replace(",", ".")
     try:
         return parse_number(cell)
     except ValueError:

@@ -74,6 +74,15 @@ def add_trust_units_option(parser: argparse.ArgumentParser) -> None:
                              "otherwise refused as likely cm/s or ms, and gaps in time over 100 steps")
 
 
+def add_distance_unit_option(parser: argparse.ArgumentParser, column: str = "--distance") -> None:
+    """``--distance-unit``: the unit a log's distance column (``column``) is in, converted to m as it is read."""
+    from ikf.io import DISTANCE_UNITS
+
+    parser.add_argument("--distance-unit", choices=tuple(DISTANCE_UNITS), default="m",
+                        help=f"the unit of the {column} column (default m), converted to m as it is read; "
+                             "every other distance option stays in m")
+
+
 def check_finite_estimates(result, time_s) -> None:
     """A filter whose estimate is not finite is an error (its arithmetic overflowed), never dashes.
 
@@ -247,8 +256,10 @@ def register(subparsers) -> None:
                     "branch is found at both ends (fold-back peak, far-end noise floor), the "
                     "curve form and the bins are chosen from the data.")
     p.add_argument("data", metavar="DATA.csv")
-    p.add_argument("--distance", required=True, metavar="COL", help="column of reference distances, m")
+    p.add_argument("--distance", required=True, metavar="COL",
+                   help="column of reference distances, m (or as --distance-unit says)")
     p.add_argument("--voltage", required=True, metavar="COL", help="column of sensor readings, V (or m for a ranger)")
+    add_distance_unit_option(p)
     p.add_argument("--curve", choices=("auto", "sharp", "spline", "linear"), default="auto",
                    help="curve form: sharp V = a/(L+b)+c (IR), monotone spline, linear (ultrasonic); "
                         "default auto: the simplest whose cross-validated residual is within 1 %% of the best")
@@ -258,8 +269,10 @@ def register(subparsers) -> None:
                         "equal width if every bin gets --min-count samples, else equal count")
     p.add_argument("--vmin", type=finite_float, metavar="V", help="lowest bin edge (default: the valid branch's lowest reading)")
     p.add_argument("--vmax", type=finite_float, metavar="V", help="highest bin edge (default: the valid branch's highest reading)")
-    p.add_argument("--min-distance", type=positive_float, metavar="M", help="use samples from this distance on, m")
-    p.add_argument("--max-distance", type=positive_float, metavar="M", help="use samples up to this distance, m")
+    p.add_argument("--min-distance", type=positive_float, metavar="M",
+                   help="use samples from this distance on, m (whatever --distance-unit)")
+    p.add_argument("--max-distance", type=positive_float, metavar="M",
+                   help="use samples up to this distance, m (whatever --distance-unit)")
     p.add_argument("--min-count", type=positive_int, default=30, metavar="N",
                    help="fewest samples a bin may have (default 30)")
     p.add_argument("--plot", metavar="CAL.png", help="draw the calibration (samples, curve, branch, bins, noise) "
@@ -387,6 +400,21 @@ def rmse_rows(result) -> tuple[list[str], list[list[str]]]:
     return ["filter", "RMSE", "minus dead reckoning"], rows
 
 
+def check_distance_options_in_metres(args, *options) -> None:
+    """With ``--distance-unit`` cm or mm, refuse distance options (``(name, value)``, in m)
+    beyond any range sensor's reach: they were given in the column's unit."""
+    from ikf.io import DISTANCE_UNITS
+    from ikf.models.calibration import MAX_PLAUSIBLE_DISTANCE_M
+
+    if args.distance_unit == "m":
+        return
+    for name, value in options:
+        if value is not None and value > MAX_PLAUSIBLE_DISTANCE_M:
+            raise InputValueError(f"{name} {value:g} is in m whatever --distance-unit (at most "
+                                  f"{MAX_PLAUSIBLE_DISTANCE_M:g} m): {value:g} {args.distance_unit} is "
+                                  f"{name} {value * DISTANCE_UNITS[args.distance_unit]:g}")
+
+
 def calibrate_command(args) -> int:
     import shlex
 
@@ -398,13 +426,15 @@ def calibrate_command(args) -> int:
     if args.plot is not None and not args.plot.lower().endswith((".png", ".pdf")):
         raise InputValueError(f"--plot {args.plot}: the figure is written as .png or .pdf; name the file so")
     check_outputs({"-o": args.output, "--plot": args.plot}, [args.data])
+    check_distance_options_in_metres(args, ("--min-distance", args.min_distance), ("--max-distance", args.max_distance))
     found = api.calibrate(args.data, distance=args.distance, voltage=args.voltage, curve=args.curve, bins=args.bins,
                           bins_by=args.bins_by, vmin=args.vmin, vmax=args.vmax, min_distance=args.min_distance,
-                          max_distance=args.max_distance, min_count=args.min_count)
+                          max_distance=args.max_distance, min_count=args.min_count,
+                          distance_unit=args.distance_unit)
     sensor, noise = found.sensor, found.table
     r_bins = bin_r(sensor, noise)
     command = ["ikf", "calibrate", args.data, "--distance", args.distance, "--voltage", args.voltage,
-               "--curve", args.curve, "--bins", str(args.bins), "--bins-by", args.bins_by,
+               *(["--distance-unit", args.distance_unit] if args.distance_unit != "m" else []), "--curve", args.curve, "--bins", str(args.bins), "--bins-by", args.bins_by,
                "--min-count", str(args.min_count)]
     for option, value in (("--vmin", args.vmin), ("--vmax", args.vmax), ("--min-distance", args.min_distance),
                           ("--max-distance", args.max_distance), ("--plot", args.plot)):
@@ -419,7 +449,9 @@ def calibrate_command(args) -> int:
     atomic_write_text(args.output, model_to_json(sensor, noise, extra))
     b = found.branch
     unit = sensor.unit
-    print(f"{args.data}: {found.samples_total} rows, {found.samples_not_finite} dropped (empty, NaN or distance <= 0); "
+    converted = "" if args.distance_unit == "m" else f" (distances read in {args.distance_unit}, shown in m)"
+    print(f"{args.data}{converted}: {found.samples_total} rows, {found.samples_not_finite} dropped (empty, NaN, NA, "
+          "inf or distance <= 0); "
           f"{found.samples_used} samples used, {found.outliers_rejected} rejected as spikes, "
           f"{found.samples_off_branch} off the branch or span")
     peak = "none in the samples" if math.isnan(b.peak_m) else f"{b.peak_m:.3f} m"
