@@ -251,14 +251,15 @@ def register(subparsers) -> None:
         "calibrate", help="calibration samples -> sensor curve + noise table (JSON)",
         description="Fit the sensor's reading-distance curve on its valid branch and the "
                     "per-bin noise table (the paper's section 2.2.1) from a CSV of reference "
-                    "distances (m) and readings (V, or a linear ranger's own unit). Rows with an "
-                    "empty or NaN cell are dropped; the rows may come in any order. The valid "
+                    "distances (m; cm or mm with --distance-unit) and readings (V, or as the rig logs "
+                    "them: mV or ADC counts, a ranger's m, cm or mm). Rows with an empty, NaN, NA or "
+                    "inf cell are dropped; the rows may come in any order. The valid "
                     "branch is found at both ends (fold-back peak, far-end noise floor), the "
                     "curve form and the bins are chosen from the data.")
     p.add_argument("data", metavar="DATA.csv")
     p.add_argument("--distance", required=True, metavar="COL",
                    help="column of reference distances, m (or as --distance-unit says)")
-    p.add_argument("--voltage", required=True, metavar="COL", help="column of sensor readings, V (or m for a ranger)")
+    p.add_argument("--voltage", required=True, metavar="COL", help="column of sensor readings, V (or as logged: mV or ADC counts, a ranger's m, cm or mm)")
     add_distance_unit_option(p)
     p.add_argument("--curve", choices=("auto", "sharp", "spline", "linear"), default="auto",
                    help="curve form: sharp V = a/(L+b)+c (IR), monotone spline, linear (ultrasonic); "
