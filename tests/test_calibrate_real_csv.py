@@ -251,6 +251,10 @@ def _distances(typical: float, n: int = 201) -> str:
      r"--max-distance 150 is in m whatever --distance-unit \(at most 20 m\): 150 cm is --max-distance 1\.5$"),
     (_distances(3.3), ["--voltage", "V"], r"no column 'V'; the file has columns 'd', 'v'$"),
     ("d,v,note\n0.5,1.0,ok\n", ["--voltage", "note"], r"line 2: column 'note' holds 'ok', not a number$"),
+    ("d;v\n0,5;1,0\n1.234,5;1,0\n", [], r"line 3: column 'd' holds '1.234,5', not a number \(a thousands separator\? "
+                                        r"write numbers without one\)$"),
+    ('d,v\n0.5,1.0\n"1,5",1.0\n', [], r"line 3: column 'd' holds '1,5', not a number \(a decimal comma\? write "
+                                      r"numbers with a decimal point\)$"),
     ("", [], r"the file is empty \(expected a header row and data\)$"),
     ("d,v\r\n", [], r"the file has a header but no data rows$"),
 ])

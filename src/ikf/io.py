@@ -305,6 +305,8 @@ def _cell(cell: str, optional: bool, where: str, decimal_comma: bool = False) ->
         kind = "not a number" if NUMBER.fullmatch(cell) is None else "too large for a float"
         if NUMBER.fullmatch(cell.replace(",", ".", 1)) is not None:
             kind += " (a decimal comma? write numbers with a decimal point)"
+        elif decimal_comma and NUMBER.fullmatch(cell.replace(".", "").replace(",", ".", 1)) is not None:
+            kind += " (a thousands separator? write numbers without one)"
         raise LogError(f"{where} holds {cell!r:.40}, {kind}") from None
 
 
