@@ -435,8 +435,10 @@ def calibrate_command(args) -> int:
     sensor, noise = found.sensor, found.table
     r_bins = bin_r(sensor, noise)
     command = ["ikf", "calibrate", args.data, "--distance", args.distance, "--voltage", args.voltage,
-               *(["--distance-unit", args.distance_unit] if args.distance_unit != "m" else []), "--curve", args.curve, "--bins", str(args.bins), "--bins-by", args.bins_by,
+               "--curve", args.curve, "--bins", str(args.bins), "--bins-by", args.bins_by,
                "--min-count", str(args.min_count)]
+    if args.distance_unit != "m":
+        command += ["--distance-unit", args.distance_unit]
     for option, value in (("--vmin", args.vmin), ("--vmax", args.vmax), ("--min-distance", args.min_distance),
                           ("--max-distance", args.max_distance), ("--plot", args.plot)):
         if value is not None:
