@@ -259,7 +259,8 @@ def register(subparsers) -> None:
     p.add_argument("data", metavar="DATA.csv")
     p.add_argument("--distance", required=True, metavar="COL",
                    help="column of reference distances, m (or as --distance-unit says)")
-    p.add_argument("--voltage", required=True, metavar="COL", help="column of sensor readings, V (or as logged: mV or ADC counts, a ranger's m, cm or mm)")
+    p.add_argument("--voltage", required=True, metavar="COL",
+                   help="column of sensor readings, V (or as logged: mV or ADC counts, a ranger's m, cm or mm)")
     add_distance_unit_option(p)
     p.add_argument("--curve", choices=("auto", "sharp", "spline", "linear"), default="auto",
                    help="curve form: sharp V = a/(L+b)+c (IR), monotone spline, linear (ultrasonic); "
