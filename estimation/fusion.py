@@ -453,6 +453,10 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
     :func:`~ikf.core.odometry.lagged_velocity`).
     """
     channels = check_channels(channels)
+    if log.x_ref_m is not None:  # a truth in cm or mm would give metrics 100 or 1000 times too large
+        from ikf.models.calibration import check_units
+
+        check_units(log.x_ref_m, None, LogError)
     if drive_lag_s:
         log = with_drive_lag(log, drive_lag_s)
     missing = [c.name for c in channels if c.name not in log.readings]

@@ -84,6 +84,9 @@ MIN_AUTO_BINS = 3
 #: as read any of the ten values next to it.
 RAIL_SHARE = 0.005
 RAIL_RATIO = 5.0
+#: ... or, whatever its neighbours' counts, if it lies more than this many of the readings'
+#: median steps apart from the next reading.
+RAIL_GAP = 5.0
 #: Stretches of distance (of the :data:`CHUNKS` equal-count chunks) with more than
 #: RAIL_CORE_SHARE of their readings at a rail are saturated, and so are the chunks next to
 #: them with more than RAIL_CHUNK_SHARE: the readings there that are not at the rail are
@@ -358,7 +361,13 @@ def _rail(reading: np.ndarray, low: bool) -> float:
     (also for fewer than three distinct readings: a constant is no rail, it is no signal)."""
     values, counts = np.unique(reading, return_counts=True)
     count, neighbours = (counts[0], counts[1:11]) if low else (counts[-1], counts[-11:-1])
-    if values.size < 3 or count < max(10, RAIL_SHARE * reading.size) or count < RAIL_RATIO * neighbours.max():
+    if values.size < 3 or count < max(10, RAIL_SHARE * reading.size):
+        return float("nan")
+    # Apart from the other readings (a ranger's 0 for "no echo" below its dead zone's
+    # minimum), or far more common than its neighbours (a converter's lowest code).
+    steps = np.diff(values)
+    gap = steps[0] if low else steps[-1]
+    if gap <= RAIL_GAP * np.median(steps) and count < RAIL_RATIO * neighbours.max():
         return float("nan")
     return float(values[0] if low else values[-1])
 
@@ -602,10 +611,19 @@ def _robust_fit(residual, x0, jac, bounds=(-np.inf, np.inf), max_nfev=None) -> n
     return fit.x
 
 
+def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares ``(slope, intercept)`` of ``y`` on ``x``; slope 0 where ``x`` does not vary
+    (a stretch of one distance: the rig stood still), never numpy's RankWarning."""
+    x0 = x - x.mean()
+    denominator = float(np.dot(x0, x0))
+    slope = float(np.dot(x0, y - y.mean())) / denominator if denominator > 1e-24 * x.size else 0.0
+    return slope, float(y.mean()) - slope * float(x.mean())
+
+
 def _sharp_parameters(distance, reading, scale, span, max_nfev=None) -> np.ndarray:
     """``(a, b, c)`` of the Sharp form ``a/(L+b)+c`` fitted robustly (a > 0, L + b > 0)."""
     l_min, l_max = span
-    a0, c0 = np.polyfit(1.0 / distance, reading, 1)
+    a0, c0 = _line(1.0 / distance, reading)
     if not a0 > 0:
         raise CalibrationError("the readings do not fall with distance: the sharp curve cannot fit them; "
                                "set --curve linear or spline")
@@ -635,7 +653,7 @@ def _fit_sharp(distance, reading, scale, span, rising=False):
 
 def _fit_linear(distance, reading, scale, span, rising=False):
     """``reading = g L + o`` (either direction)."""
-    g0, o0 = np.polyfit(distance, reading, 1)
+    g0, o0 = _line(distance, reading)
     design = np.column_stack([distance, np.ones(distance.size)]) / scale[:, None]
     x = _robust_fit(lambda p: (linear_reading(distance, *p) - reading) / scale, [g0, o0], lambda p: design)
     if x[0] == 0:
@@ -858,12 +876,35 @@ def _usable(distance: np.ndarray, reading: np.ndarray):
 #: Rows in time order: a reference distance whose row-to-row change (relative to its
 #: spread) exceeds the reading's this many times is a sensor reading, not a reference.
 SWAPPED_ROUGHNESS = 4.0
+#: A reading column that moves one way in all but this share of its row-to-row changes,
+#: while the distance goes back and forth, counts the rows (a time or counter column).
+ROW_COUNTER_SHARE = 0.005
 
 
 def _roughness(values: np.ndarray) -> float:
     """Mean row-to-row change over the 10-90 % spread (0 for a constant column)."""
     spread = float(np.subtract(*np.quantile(values, [0.9, 0.1])))
     return float(np.mean(np.abs(np.diff(values)))) / spread if spread > 0 else 0.0
+
+
+def _share_falling(values: np.ndarray) -> float:
+    """Share of the nonzero row-to-row changes that are negative (NaN with fewer than 50)."""
+    step = np.diff(values)
+    step = step[step != 0]
+    return float(np.mean(step < 0)) if step.size >= 50 else float("nan")
+
+
+def _check_not_a_counter(distance: np.ndarray, reading: np.ndarray) -> None:
+    """Refuse readings that only grow (or only fall) from row to row while the rig drives back
+    and forth: no curve of distance does that; a time stamp or a sample counter does."""
+    turns = _share_falling(distance)
+    one_way = _share_falling(reading)
+    if ROW_COUNTER_SHARE * 10 < turns < 1 - ROW_COUNTER_SHARE * 10 and (
+            one_way < ROW_COUNTER_SHARE or one_way > 1 - ROW_COUNTER_SHARE):
+        raise CalibrationError(
+            f"the readings {'fall' if one_way > 0.5 else 'grow'} from row to row in "
+            f"{100 * max(one_way, 1 - one_way):.1f} % of the rows while the distance goes back and forth: "
+            "a time or counter column? check that --voltage names the sensor's column")
 
 
 def _check_not_swapped(distance: np.ndarray, reading: np.ndarray) -> None:
@@ -966,6 +1007,7 @@ def calibrate(
     # ADC counts or millivolts. The model then works in the readings' own unit.
     big_readings = bool(typical_v[0] > MAX_PLAUSIBLE_VOLTAGE_V)
     _check_not_swapped(distance[usable], voltage[usable])
+    _check_not_a_counter(distance[usable], voltage[usable])
     order = np.argsort(distance[usable], kind="stable")
     distance, voltage = distance[usable][order], voltage[usable][order]
 

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from ikf.core.errors import InputValueError, ModelError
+from ikf.core.errors import InputValueError, LogError, ModelError
 from ikf.estimation import fusion
 from ikf.estimation.filtering import Acceptance, Channel, filter_pass, fusion_pass
 
@@ -157,6 +157,14 @@ def test_cli_run_fuses_sensors_from_a_csv(tmp_path):
     assert again.filters["proposed"].metrics.rmse_m == pytest.approx(filters["proposed"]["rmse_m"], rel=1e-12)
     header = (tmp_path / "est.csv").read_text().splitlines()[0]
     assert "sonar_status" in header and "x_hat_proposed_m" in header
+    # A truth in centimetres is refused, not scored 100 times too large.
+    rows = [line.split(",") for line in (tmp_path / "log.csv").read_text().splitlines()]
+    for row in rows[1:]:
+        row[2] = f"{100 * float(row[2]):.3f}"
+    (tmp_path / "cm.csv").write_text("\n".join(",".join(row) for row in rows) + "\n")
+    with pytest.raises(LogError, match=r"distance values up to [\d.]+ look like centimetres or millimetres"):
+        api.replay_fused(tmp_path / "cm.csv", [api.FusedSensor("near", "near", tmp_path / "near.json")],
+                         time="t", velocity="v", truth="truth", x0_m=start)
 
 
 @pytest.mark.parametrize("extra, message", [

@@ -178,6 +178,8 @@ def test_generator_settings_beyond_the_defaults():
     ("swapped", r"changes from row to row \d+x more than the voltage column .*look swapped"),
     ("noise only", r"do not fall or rise significantly with distance anywhere in .*--distance and --voltage"),
     ("plateau only", r"do not fall or rise significantly .* the sweep covers the sensor's range"),
+    ("time column", r"grow from row to row in 100.0 % of the rows while the distance goes back and forth: a time or "
+                    r"counter column\? check that --voltage names the sensor's column"),
     ("too few", (r"too few samples \(--min-count 30\): bin \d+ \(.* V\) has \d+ samples.* set fewer --bins, "
                  r"or a lower --min-count$")),
 ])
@@ -190,6 +192,8 @@ def test_deliberately_bad_sweeps_say_what_and_which_option(case, message):
         v = np.round(np.random.default_rng(1).normal(1.0, 0.1, d.size) / ADC_STEP_V) * ADC_STEP_V
     elif case == "plateau only":
         d, v = d[d > 0.85], v[d > 0.85]
+    elif case == "time column":
+        v = np.arange(d.size) / 17.0
     else:  # fewer than MIN_AUTO_BINS bins of 30 on the branch
         d, v = d[::40], v[::40]
     with pytest.raises(CalibrationError, match=message) as info:
@@ -253,3 +257,16 @@ def test_defaults_handle_real_log_habits(kind, floor):
     truth = true_bin_std(sw, found.branch[:2], found.sensor, found.table)
     np.testing.assert_array_less(np.abs(np.log(found.table.std_v / truth)), np.log(1.25))
     assert found.to_json()["samples"]["at_rail"] == found.samples_at_rail
+
+
+def test_a_ranger_that_reads_0_for_no_echo_beyond_its_range_is_cut_at_that_rail():
+    """An HC-SR04-like ranger: 1 cm steps, 0 for a missed echo beyond 3 m. The 0 is a rail
+    although the dead zone's minimum reading (0.13 m) is about as common: it lies apart."""
+    sw = sweep("ultrasonic", np.random.default_rng(11))
+    reading = sw.reading.copy()
+    reading[sw.distance_m > 3.0] = 0.0
+    reading = np.round(reading / 0.01) * 0.01
+    found = calibrate(np.round(sw.distance_m, 4), reading)
+    assert found.rails[0] == 0.0 and found.samples_at_rail == np.sum(reading == 0.0)
+    near, far = sw.model.branch_m
+    assert abs(found.branch.far_m - far) < 0.05 * (far - near) and abs(found.branch.near_m - near) < 0.05 * (far - near)
