@@ -38,6 +38,10 @@ VARIANTS = {
     "6,000 samples": {"samples": 6000},
     "8 passes": {"passes": 8},
     "floor (ADC saturates)": {"floor": None},
+    # The public log the issue is built on drives every sensor over 0.1-3.3 m: up to 90 % of
+    # the samples lie on the flat stretch beyond a short branch. 5 bins of at least 5 samples:
+    # the GP2Y0A41SK's 100-400 samples on its branch cannot fill 10 bins of 30.
+    "course log 0.1-3.3 m": {"sweep_m": (0.1, 3.3), "bins": 5, "min_count": 5},
 }
 #: The ``floor`` variant: the converter's lowest reading, above each kind's far-end reading
 #: (the ranger, reporting metres, has none).
@@ -65,16 +69,18 @@ def measure(kind: str, index: int, sweeps: int, samples: int, oracle: bool = Fal
         changes["noise"] = tuple(0.1 * x for x in changes["noise"])
     if "floor" in changes:
         changes["floor"] = FLOORS.get(kind, 0.0)
+    options = {key: changes.pop(key) for key in ("bins", "min_count") if key in changes}  # calibrate()'s
     for r in range(sweeps):
         sw = sweep(kind, np.random.default_rng([2026, index, r]), samples, **changes)
         start = time.perf_counter()
         try:
-            found = calibrate(sw.distance_m, sw.reading)
+            found = calibrate(sw.distance_m, sw.reading, **options)
         except CalibrationError as exc:
             failures.append(str(exc))
             continue
         seconds.append(time.perf_counter() - start)
         near, far = sw.model.branch_m
+        near = max(near, sw.model.sweep_m[0])  # a sweep that starts on the branch: its first distance
         if sw.model.floor > 0:  # the far end is then where the noise-free reading meets the floor
             d = np.linspace(near, far, 10_000)
             far = float(d[np.argmax(sw.model.clean(d) <= sw.model.floor)]) if sw.model.clean(far) <= sw.model.floor else far

@@ -11,9 +11,12 @@ flattens into its noise, and heavy-tailed spikes. With defaults only, the fit
 1. drops rows with a non-finite or non-positive cell and sorts by distance;
 2. finds the valid branch at both ends: from the peak of the chunk medians (the fold-back
    peak, or the end of a ranger's dead zone) to the distance beyond which the readings no
-   longer fall significantly (a one-sided Kendall test on the samples beyond, at
-   :data:`BRANCH_P_VALUE`), each end placed by a profile fit of a knee into a flat stretch
-   (:func:`find_branch`); ``min_distance``/``max_distance`` restrict this further;
+   longer fall significantly compared with their noise (one-sided Kendall tests at
+   :data:`BRANCH_P_VALUE` on windows of bounded length, :data:`FAR_TEST_CHUNKS`, each
+   also falling by :data:`FAR_MIN_FALL` noise stds: a long flat stretch beyond a short
+   branch, or a slow drift there, neither hides the end nor stretches the branch), each
+   end placed by a profile fit of a knee into a flat stretch (:func:`find_branch`);
+   ``min_distance``/``max_distance`` restrict this further;
 3. fits the curve by robust nonlinear least squares (``soft_l1`` loss, residuals scaled by
    the local noise): the Sharp form ``V = a/(L + b) + c``, a monotone PCHIP spline, or a
    line; ``auto`` picks the simplest form whose 5-fold cross-validated residual is within
@@ -61,6 +64,15 @@ CV_FOLDS = 5
 MAX_MISFIT = 2.0
 #: One-sided Kendall test level for "the readings still fall" at the branch ends.
 BRANCH_P_VALUE = 1e-5
+#: The far end's test windows, in chunks: the last chunk from which the readings fall over
+#: one of these (significantly, and by at least FAR_MIN_FALL local noise stds from the
+#: window's first quarter to its last) bounds the far end's knee from below; the knee fit
+#: then sees the flat stretch up to FAR_FLAT_CHUNKS chunks from there, or as many chunks as
+#: lie between the near end and there if more (a long flat stretch, or a slow drift beyond
+#: the branch, neither hides the fall nor draws the knee outwards).
+FAR_TEST_CHUNKS = (5, 10, 20, 40)
+FAR_MIN_FALL = 1.0
+FAR_FLAT_CHUNKS = 20
 #: Number of equal-count chunks of the sorted samples the branch search works on.
 CHUNKS = 100
 #: Most samples a fit or a test uses (a deterministic stride through the sorted samples beyond).
@@ -417,13 +429,25 @@ def local_noise(reading: np.ndarray, distance: np.ndarray, chunks: int = CHUNKS)
     return np.interp(np.arange(n), np.array(centre)[positive], scale[positive])
 
 
-def _still_falls(distance: np.ndarray, y: np.ndarray) -> bool:
-    """One-sided Kendall test: does ``y`` fall with ``distance`` at :data:`BRANCH_P_VALUE`?"""
+def _still_falls(distance: np.ndarray, y: np.ndarray, scale: np.ndarray | None = None,
+                 min_fall: float = 0.0) -> bool:
+    """Does ``y`` fall with ``distance``, significantly and (given ``scale``) noticeably?
+
+    A one-sided Kendall test at :data:`BRANCH_P_VALUE`; given the local noise ``scale``
+    (shape like ``y``), also the fall from the median of the first quarter of the samples
+    to that of the last must reach ``min_fall`` times their median noise (a drift that
+    thousands of samples make significant but that is small against the noise is no fall).
+    """
     if y.size < 60:  # too few to tell a fall from chance
         return False
     stride = max(1, y.size // MAX_TEST_SAMPLES)
     test = stats.kendalltau(distance[::stride], y[::stride], alternative="less")
-    return bool(np.isfinite(test.pvalue) and test.pvalue < BRANCH_P_VALUE)
+    if not (np.isfinite(test.pvalue) and test.pvalue < BRANCH_P_VALUE):
+        return False
+    if scale is None:
+        return True
+    quarter = y.size // 4
+    return bool(np.median(y[:quarter]) - np.median(y[-quarter:]) >= min_fall * np.median(scale))
 
 
 def _kink(distance: np.ndarray, y: np.ndarray, scale: np.ndarray, window: tuple[int, int],
@@ -507,16 +531,41 @@ def _vertex(distance: np.ndarray, medians: np.ndarray, bounds: np.ndarray, p: in
 def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
     """The valid branch of distance-sorted samples: where the readings fall (or rise) significantly.
 
+    The direction is the one with the larger excursion of the chunk medians (smoothed over
+    five chunks) from their extreme to their median beyond it: a falling sensor's peak above
+    its floor, a ranger's dead zone below its maximum (not the medians' overall trend, which
+    a short branch before a long flat stretch does not set). For a sensor whose reading
+    rises with distance, "falls" means "rises" below.
+
     The near end is the knee (see :func:`_kink`) where the readings start to fall after the
-    peak of the chunk medians (smoothed over five chunks; the fold-back peak, a flat top or
-    a ranger's dead zone). The far end is the knee into the flat stretch beyond the last
-    chunk from which the readings still fall significantly (one-sided Kendall test at
-    :data:`BRANCH_P_VALUE`), fitted on the windows :data:`FAR_WINDOWS` with the curve
-    straightened by the Sharp form's ``1/(L + b)``: the widest window whose mean squared
-    residual on the narrowest window's samples is within three standard errors of the
-    narrowest's wins (a wide window pins the knee better, unless the form stops describing
-    the curve near the knee). For a sensor whose
-    reading rises with distance, "falls" means "rises".
+    peak of the smoothed chunk medians (the fold-back peak, a flat top or a ranger's dead
+    zone), fitted on the samples up to ten chunks past the first chunk that makes the fall
+    from the peak significant, and none past the chunk ``k`` below.
+
+    The far end: ``k`` is the last chunk from which the readings fall over one of the
+    windows of :data:`FAR_TEST_CHUNKS` chunks, significantly (one-sided Kendall test at
+    :data:`BRANCH_P_VALUE`) and by at least :data:`FAR_MIN_FALL` local noise stds from the
+    window's first quarter to its last (:func:`_still_falls`). Bounded windows find a fall
+    however many flat samples lie beyond it (a test "to the end" drowns a short branch in a
+    long flat stretch); the noise criterion keeps a slow drift beyond the branch, which a
+    test over thousands of samples calls significant, from counting as a fall. The knee into
+    the flat stretch beyond chunk ``k`` is then fitted on the windows :data:`FAR_WINDOWS`
+    (from the near end's side up to ``max(FAR_FLAT_CHUNKS, k - near chunk)`` chunks past
+    ``k``) with the curve straightened by the Sharp form's ``1/(L + b)``: the widest window
+    whose mean squared residual on the narrowest window's samples is within three standard
+    errors of the narrowest's wins (a wide window pins the knee better, unless the form
+    stops describing the curve near the knee).
+
+    Parameters
+    ----------
+    distance_m : ndarray, shape (n,)
+        Distances, m, sorted.
+    reading : ndarray, shape (n,)
+        The readings at them.
+
+    Returns
+    -------
+    Branch
 
     Raises
     ------
@@ -526,10 +575,14 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
     n = distance_m.size
     bounds = np.linspace(0, n, min(CHUNKS, n // 10) + 1).astype(int)
     medians = np.array([np.median(reading[a:b]) for a, b in zip(bounds[:-1], bounds[1:])])
-    rising = stats.kendalltau(np.arange(medians.size), medians).statistic > 0
+    smooth = np.array([np.median(medians[max(0, k - 2):k + 3]) for k in range(medians.size)])
+    # The direction with the larger excursion from its extreme to the typical level beyond it
+    # (not the medians' overall trend: a short branch before a long flat stretch has none).
+    top, bottom = int(np.argmax(smooth)), int(np.argmin(smooth))
+    rising = bool(np.median(smooth[bottom:]) - smooth[bottom] > smooth[top] - np.median(smooth[top:]))
     y = -reading if rising else reading
     m = -medians if rising else medians
-    smooth = np.array([np.median(m[max(0, k - 2):k + 3]) for k in range(m.size)])
+    smooth = -smooth if rising else smooth
     p = int(np.argmax(smooth))
     p = max(0, p - 2) + int(np.argmax(m[max(0, p - 2):p + 3]))  # the peak chunk itself, inside the smoothed peak
     # Past a flat start (a ranger's dead zone, a clipped peak) the first chunk that starts a fall.
@@ -543,15 +596,22 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
             "--voltage name the right columns and that the sweep covers the sensor's range")
     peak_index = _vertex(distance_m, m, bounds, p) if p else 0
     scale = local_noise(y, distance_m)
+    def falls_from(k):  # a noticeable, significant fall over one of the bounded windows from chunk k
+        windows = (slice(bounds[k], bounds[min(k + w, m.size)]) for w in FAR_TEST_CHUNKS)
+        return any(_still_falls(distance_m[s], y[s], scale[s], FAR_MIN_FALL) for s in windows)
+
+    k = m.size - 1  # the last chunk that starts a fall
+    while k > p and not falls_from(k):
+        k -= 1
     # The fall starts at the knee after the peak (a flat top, a ranger's dead zone, a
-    # clipped peak), somewhere before the first chunk that makes the fall significant.
-    near_index = _kink(distance_m, y, scale, (peak_index, bounds[min(j + 10, m.size)]),
+    # clipped peak), somewhere before the first chunk that makes the fall significant (fitted on
+    # at most ten chunks more, none beyond the last chunk that starts a fall).
+    near_index = _kink(distance_m, y, scale, (peak_index, bounds[max(j, min(j + 10, k + 1))]),
                        (distance_m[peak_index], distance_m[bounds[j] - 1]), True,
                        (lambda L: L) if rising else (lambda L: 1.0 / L), 2)[0]
     near_index = max(near_index, peak_index)
-    k = m.size - 1
-    while k > p and not _still_falls(distance_m[bounds[k]:], y[bounds[k]:]):
-        k -= 1
+    near_chunk = int(np.searchsorted(bounds, near_index, side="right")) - 1
+    stop = bounds[min(k + max(FAR_FLAT_CHUNKS, k - near_chunk), m.size)]  # the flat stretch the knee fit sees
     if k == m.size - 1:
         far_index = n - 1
     else:  # the fall goes on past chunk k: place its end by a knee fit over the far half
@@ -562,7 +622,8 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
         for fraction in FAR_WINDOWS:
             start = min(int(np.searchsorted(distance_m, d_near + fraction * (d_k - d_near))), bounds[k] - 1)
             phi = _shape(distance_m[start:bounds[k]], y[start:bounds[k]], scale[start:bounds[k]])
-            fits.append(_kink(distance_m, y, scale, (start, n), (d_k, distance_m[-1]), False, phi, 2, region))
+            fits.append(_kink(distance_m, y, scale, (start, stop), (d_k, distance_m[stop - 1]), False, phi, 2,
+                              region))
         floor = fits[-1][1]  # mean squared residual (local noise stds) near the knee, narrowest window
         far_index = next(index for index, chi2, count in fits if chi2 <= floor + 3.0 * np.sqrt(2.0 / max(count, 1)))
     far_index = max(far_index, near_index + 1)

@@ -240,3 +240,36 @@ def test_defaults_handle_real_log_habits(kind, floor):
     truth = true_bin_std(sw, found.branch[:2], found.sensor, found.table)
     np.testing.assert_array_less(np.abs(np.log(found.table.std_v / truth)), np.log(1.25))
     assert found.to_json()["samples"]["at_rail"] == found.samples_at_rail
+
+
+@pytest.mark.parametrize("kind", ["GP2Y0A02YK0F", "GP2Y0A41SK", "ultrasonic"])
+def test_a_sweep_far_longer_than_the_range_finds_the_branch(kind):
+    # The public course log drives every sensor over 0.1-3.3 m: 58 % (GP2Y0A02YK0F) to 92 %
+    # (GP2Y0A41SK) of the samples lie on the flat stretch beyond the branch (the ranger reads
+    # its maximum there). 5 bins of 5 samples: the GP2Y0A41SK's 100-400 on its branch fill no more.
+    # A slow drift beyond the branch (0.5 noise stds per metre, as a real Sharp sensor's output
+    # beyond its range) is no fall: it must not stretch the branch to the sweep's end.
+    index = KINDS.index(kind)
+    within = []
+    for r in range(3):
+        sw = sweep(kind, np.random.default_rng([33, index, r]), sweep_m=(0.1, 3.3))
+        near, far = max(sw.model.branch_m[0], 0.1), sw.model.branch_m[1]
+        reading = sw.reading
+        if r == 2:
+            drift = 0.5 * sw.model.noise[1] * np.clip(sw.distance_m - far, 0.0, None)
+            reading = reading + (drift if sw.model.curve.rising else -drift)
+        found = calibrate(sw.distance_m, reading, bins=5, min_count=5)
+        error = np.abs(np.array(found.branch[:2]) - [near, far]) / (far - near)
+        assert error.max() <= 0.10, (found.branch, near, far)
+        within.append(error.max() <= 0.05)
+    assert np.mean(within) >= 2 / 3, within
+
+
+def test_the_issues_long_sweep_of_a_short_range_sensor():
+    # The reproduction in the issue: 90 % of the samples flat beyond a 0.1-0.35 m branch; a
+    # one-sided test "does it still fall from here to the end" found no fall and the branch
+    # ran to the sweep's end (3.3 m).
+    sw = sweep("GP2Y0A41SK", np.random.default_rng([7, 2, 4]), 3000, sweep_m=(0.1, 3.3))
+    found = calibrate(sw.distance_m, sw.reading, bins=5, min_count=5)
+    error = np.abs(np.array(found.branch[:2]) - [0.1, 0.35]) / 0.25
+    assert error.max() <= 0.05, found.branch
