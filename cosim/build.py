@@ -38,7 +38,7 @@ KINDS = {"estimator": None, "estimator_py": "estimator_slave.py", "sensor": "sen
 FMI_VERSIONS = {kind: (2, 3) if kind in ("estimator", "sensor_c", "odometry_c") else (2,) for kind in KINDS}
 #: The estimator with several sensors (``sensors=``): the Python FMU's slave script, the build parameters.
 FUSED_SCRIPT = "fused_estimator_slave.py"
-FUSED_PARAMS = {"q_m2", "x0_m", "p0_m2"}
+FUSED_PARAMS = {"q_m2", "x0_m", "p0_m2", "q1", "drive_lag_s"}
 
 #: Build-time parameters each kind accepts through ``**params``.
 BUILD_PARAMS = {
@@ -79,7 +79,8 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
         named ``NAME_voltage``; replaces ``sensor`` and ``table``. ``estimator``: native C
         (:func:`ikf.cosim.native_build.build_native_fused`, FMI 2.0 or 3.0);
         ``estimator_py``: the Python FMU (:mod:`ikf.cosim.fused_estimator_slave`, FMI 2.0).
-        Build parameters ``q_m2``, ``x0_m``, ``p0_m2``.
+        Build parameters ``q_m2``, ``x0_m``, ``p0_m2``, ``q1`` and ``drive_lag_s`` (as the
+        one-sensor estimator's).
     **params
         Build-time defaults: estimator ``q_m2`` (default: the odometry model's error
         growth on the paper's scenario), ``r_m2`` (default: the pooled R of the table),
@@ -128,7 +129,7 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
     if sensors is not None:
         from ikf.cosim.fused_estimator import fused_config
 
-        config = fused_config(sensors, params)
+        config = {**fused_config(sensors, params), **_speed_starts(params)}
         if kind == "estimator":
             from ikf.cosim.native_build import build_native_fused
 
@@ -150,6 +151,18 @@ def build_fmu(kind: str, output_path, *, sensor=None, table=None, fmi: int = 2, 
         return build_native_unit(kind, output, config, SensorCurve.from_dict(config["sensor"]),
                                  NoiseTable.from_dict(config["noise_table"]), fmi)
     return _build_python(kind, output, config)
+
+
+def _speed_starts(params: dict) -> dict:
+    """The estimator FMUs' (one sensor or several) start values of ``q1`` and ``drive_lag``
+    (``q1``, ``drive_lag_s``: default 0), checked."""
+    starts = {}
+    for name in ("q1", "drive_lag_s"):
+        value = params.get(name, 0.0)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise CosimError(f"the estimator FMU's {name} must be a finite number >= 0, got {value!r}")
+        starts[name] = float(value)
+    return starts
 
 
 def _config(kind: str, sensor, table, params: dict) -> dict:
@@ -178,11 +191,7 @@ def _config(kind: str, sensor, table, params: dict) -> dict:
         if config["update"] not in UPDATES:
             raise CosimError(f"the estimator FMU's update must be one of {', '.join(UPDATES)}, "
                              f"got {config['update']!r}")
-        for name in ("q1", "drive_lag_s"):
-            value = params.get(name, 0.0)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise CosimError(f"the estimator FMU's {name} must be a finite number >= 0, got {value!r}")
-            config[name] = float(value)
+        config.update(_speed_starts(params))
         from ikf.core.kalman import ERROR_MODELS
 
         config["error_model"] = params.get("error_model", "random-walk")

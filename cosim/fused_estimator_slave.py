@@ -19,21 +19,26 @@ from a bounded history of ``(t, x_dr)`` by :func:`ikf.core.delay.value_at`, the 
 :func:`ikf.core.delay.delayed`.
 
 Parameters: ``Q`` (process noise per step, m^2), ``q1`` (a step of ``h`` s at ``v_odo``
-adds ``q1 (v_odo h)^2`` to Q, as ``ikf run``'s per-step Q; 0 by default), ``noise_mode``
+adds ``q1 (v_odo h)^2`` to Q, as ``ikf run``'s per-step Q; its start is the build's, 0 by default),
+``noise_mode``
 (0 conventional: each sensor's pooled R; 1 proposed: each sensor's R of the bin its
 prediction falls in; 2 the continuous noise fit at the prediction, the ``--r-rule
 continuous`` of ``ikf run``),
 ``gate`` (chi-square threshold, 0 = off), ``accept`` (0 by the reading, 1 by the
-prediction), ``x0``, ``P0``, ``err0`` and per sensor ``NAME.lag`` (s, fixed). The sensor
+prediction), ``x0``, ``P0``, ``err0``, per sensor ``NAME.lag`` (s, fixed) and ``drive_lag`` (s, fixed;
+0 by default: none; ``ikf run --sensor ... --drive-lag``: dead reckoning and Q's speed term take the
+drive's velocity, a first-order lag behind ``v_odo`` by :func:`ikf.core.odometry.lag_step`, as the
+one-sensor estimator FMU; its state part of the FMU state). The sensor
 curves and noise tables are fixed at build time (``ikf_fmu.json`` in the resources).
 
 Timing as the one-sensor estimator (:mod:`ikf.cosim.estimator_slave`): at ``t_k`` the
 outputs are one filter cycle on the current inputs (direct feedthrough from the sensor
-inputs), and ``do_step(t_k, h)`` commits it: ``x_dr(k+1) = x_dr(k) + h v_odo(k)``.
+inputs), and ``do_step(t_k, h)`` commits it: ``x_dr(k+1) = x_dr(k) + h v_odo(k)`` (summed as
+``x0 + sum(h v)``, the sum :func:`ikf.core.odometry.dead_reckoning` takes).
 A bad parameter is logged with status error at ``fmi2ExitInitializationMode``, naming it,
 and every ``fmi2DoStep`` then returns ``fmi2Discard`` (see :mod:`ikf.cosim.fmu_support`).
 The whole filter state (estimate, covariance, each sensor's gate run and last rejected
-reading, the lag history) travels in ``fmi2GetFMUstate`` / ``fmi2SetFMUstate``.
+reading, the lag history, the drive's velocity) travels in ``fmi2GetFMUstate`` / ``fmi2SetFMUstate``.
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ from ikf.core.delay import value_at
 from ikf.core.kalman import DEFAULT_GATE, DEFAULT_PATIENCE, predict, process_noise, sensor_update
 from ikf.core.noise import branch_readings, observe
 from ikf.core.noise_table import NoiseTable
+from ikf.core.odometry import lag_step
 from ikf.core.sensor import SensorCurve
 
 #: Values of ``noise_mode`` (see :data:`ikf.cosim.fmu_support.FUSED_NOISE_MODE_TEXT`).
@@ -101,7 +107,8 @@ class IkfFusedEstimator(Fmi2Slave):
         n = len(self._sensors)
         # Parameters (start values from the build).
         self.Q = float(config["q_m2"])
-        self.q1 = 0.0
+        self.q1 = float(config.get("q1", 0.0))
+        self.drive_lag = float(config.get("drive_lag_s", 0.0))
         self.noise_mode = PER_BIN_R
         self.gate = DEFAULT_GATE
         self.accept = BY_PREDICTION
@@ -115,6 +122,8 @@ class IkfFusedEstimator(Fmi2Slave):
         # Internal state (set by _start).
         self._started = False
         self._t = self._x_dr = self._err = self._p = math.nan
+        self._x_start, self._travelled = math.nan, 0.0  # x_dr = x_start + travelled
+        self._v_drive = math.nan  # the drive's velocity at the current sample (drive_lag > 0, after the first step)
         self._steps = 0
         self._runs = [0] * n  # consecutive gate rejections per sensor
         self._z_last = [math.nan] * n  # each sensor's last rejected z
@@ -161,6 +170,8 @@ class IkfFusedEstimator(Fmi2Slave):
             reg(self, "Real", f"{sensor.name}.lag", causality=P, variability=F, unit="s",
                 getter=lambda s=s: self._lag[s], setter=fs.element_setter(self, self._lag, s, _PARAMETER_CACHES),
                 description=f"sensor {sensor.name} reads the position this long ago, s (>= 0)")
+        reg(self, "Real", "drive_lag", causality=P, variability=F, unit="s", getter=lambda: self.drive_lag,
+            setter=fs.attribute_setter(self, "drive_lag", _PARAMETER_CACHES), description=fs.DRIVE_LAG_TEXT)
         for name, kind, unit, text in (("x_hat", "Real", "m", "corrected position x_dr - err_hat"),
                                        ("err_hat", "Real", "m", "error estimate after the step's updates"),
                                        ("P", "Real", "m2", "error variance after the step's updates"),
@@ -188,6 +199,8 @@ class IkfFusedEstimator(Fmi2Slave):
                 problems.append(f"parameter gate must be finite and >= 0 (0 = off), got {self.gate!r}")
             if not (math.isfinite(self.q1) and self.q1 >= 0):
                 problems.append(f"parameter q1 must be finite and >= 0, got {self.q1!r}")
+            if not (math.isfinite(self.drive_lag) and self.drive_lag >= 0):
+                problems.append(f"parameter drive_lag must be finite and >= 0 s (0 = none), got {self.drive_lag!r}")
             for name, positive, unit in (("Q", True, "m^2"), ("P0", True, "m^2"), ("x0", False, "m"),
                                          ("err0", False, "m")):
                 value = getattr(self, name)
@@ -261,6 +274,7 @@ class IkfFusedEstimator(Fmi2Slave):
         n = len(self._sensors)
         self._t = float(self.__dict__.get("_fmi_time", 0.0))
         self._x_dr, self._err, self._p = float(self.x0), float(self.err0), float(self.P0)
+        self._x_start, self._travelled, self._v_drive = self._x_dr, 0.0, math.nan
         self._runs, self._z_last = [0] * n, [math.nan] * n
         self._history = deque([(self._t, self._x_dr)])
         self._lag_started = list(self._lag)
@@ -270,9 +284,17 @@ class IkfFusedEstimator(Fmi2Slave):
         return fs.guarded_step(self, self._advance, current_time, step_size)
 
     def _advance(self, current_time, step_size):
-        x_dr, err, p, per_sensor = self._current_cycle()
-        self._x_dr = x_dr + step_size * self.v_odo  # the paper's eq. (1), forward Euler
-        self._err, self._p = predict(err, p, process_noise(self.v_odo * step_size, self.Q, self.q1))
+        _, err, p, per_sensor = self._current_cycle()
+        # The velocity dead reckoning takes: the odometry's, or with a drive lag the drive's, which
+        # starts at the first command (ikf.core.odometry.lagged_velocity, ikf run --drive-lag).
+        lag, v = float(self.drive_lag), float(self.v_odo)
+        v_drive = self._v_drive if lag > 0 and self._steps > 0 else v
+        # The paper's eq. (1), forward Euler, summed as ikf.core.odometry.dead_reckoning sums it.
+        self._travelled += step_size * v_drive
+        self._x_dr = self._x_start + self._travelled
+        self._err, self._p = predict(err, p, process_noise(v_drive * step_size, self.Q, self.q1))
+        if lag > 0:  # the drive a step later, answering this command
+            self._v_drive = lag_step(v_drive, v, float(step_size), lag)
         self._runs = [entry[4] for entry in per_sensor]
         self._z_last = [entry[5] for entry in per_sensor]
         self._t = current_time + step_size
@@ -307,7 +329,8 @@ class IkfFusedEstimator(Fmi2Slave):
         return fs.snapshot(self, {"started": self._started, "t": self._t, "x_dr": self._x_dr, "err": self._err,
                                   "p": self._p, "steps": self._steps, "runs": list(self._runs),
                                   "z_last": list(self._z_last), "history": [list(h) for h in self._history],
-                                  "lag_started": self._lag_started})
+                                  "lag_started": self._lag_started, "x_start": self._x_start,
+                                  "travelled": self._travelled, "v_drive": self._v_drive})
 
     def _set_fmu_state(self, state):
         internal = fs.restore(self, state)
@@ -316,6 +339,9 @@ class IkfFusedEstimator(Fmi2Slave):
         self._runs = [int(r) for r in internal["runs"]]
         self._z_last = [float(z) for z in internal["z_last"]]
         self._history = deque((float(t), float(x)) for t, x in internal["history"])
+        self._x_start = float(internal.get("x_start", self._x_dr))
+        self._travelled = float(internal.get("travelled", 0.0))
+        self._v_drive = float(internal.get("v_drive", math.nan))
         lags = internal["lag_started"]
         self._lag_started = None if lags is None else [float(x) for x in lags]
         self._problems = self._cycle = None

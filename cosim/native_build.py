@@ -395,7 +395,7 @@ def fused_variables(config: dict) -> list[Variable]:
     real += [(f"{spec['name']}_voltage", "input", "continuous", curve.unit, 0.0, fused_input_text(spec["name"], curve))
              for spec, curve in zip(sensors, curves)]
     real += [("Q", "parameter", "tunable", "m2", float(config["q_m2"]), "process noise variance per step (> 0)"),
-             ("q1", "parameter", "tunable", None, 0.0, Q1_TEXT),
+             ("q1", "parameter", "tunable", None, float(config.get("q1", 0.0)), Q1_TEXT),
              ("gate", "parameter", "tunable", None, DEFAULT_GATE,
               "innovation gate of every sensor: chi-square threshold on the normalised innovation squared (0 = off)"),
              ("x0", "parameter", "fixed", "m", float(config["x0_m"]), "start of dead reckoning (distance from the sensors)"),
@@ -403,6 +403,7 @@ def fused_variables(config: dict) -> list[Variable]:
              ("err0", "parameter", "fixed", "m", 0.0, "prior error estimate at the start")]
     real += [(f"{spec['name']}.lag", "parameter", "fixed", "s", float(spec["lag_s"]),
               f"sensor {spec['name']} reads the position this long ago, s (>= 0)") for spec in sensors]
+    real += [("drive_lag", "parameter", "fixed", "s", float(config.get("drive_lag_s", 0.0)), DRIVE_LAG_TEXT)]
     real += [("x_hat", "output", "discrete", "m", None, "corrected position x_dr - err_hat"),
              ("err_hat", "output", "discrete", "m", None, "error estimate after the step's updates"),
              ("P", "output", "discrete", "m2", None, "error variance after the step's updates"),
@@ -443,7 +444,7 @@ def fused_header(config: dict, guid: str, functions: dict, modes, problems) -> s
     real = [v for v in var if v.kind == "Real"]
     inputs = [v for v in real if v.causality != "output"]
     first = {name: next(v.vr for v in var if v.name == name) for name in
-             ("v_odo", "Q", "q1", "gate", "x0", "P0", "err0", "x_hat", "err_hat", "P", "x_dr", "noise_mode", "accept")}
+             ("v_odo", "Q", "q1", "gate", "x0", "P0", "err0", "drive_lag", "x_hat", "err_hat", "P", "x_dr", "noise_mode", "accept")}
     first.update({"voltage": first["v_odo"] + 1, "lag": first["err0"] + 1, "R": first["x_dr"] + 1,
                   "K": first["x_dr"] + 1 + n, "innovation": first["x_dr"] + 1 + 2 * n, "status": first["accept"] + 1})
     lines = ["/* Written by ikf.cosim.native_build for one build of the fused estimator FMU. */",

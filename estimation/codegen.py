@@ -873,7 +873,8 @@ def fused_functions(sensors, modes, prefix: str = "ikf",
     is inverted (its own ``observe``, the one-sensor estimator's), given its R and used
     by :func:`ikf.core.kalman.sensor_update` in turn, as
     :func:`ikf.estimation.filtering.fusion_pass` does. ``predict``: :func:`ikf.core.kalman.predict`;
-    ``lag``: :func:`ikf.core.delay.value_at` between two samples; ``step_q``: a step's Q.
+    ``lag``: :func:`ikf.core.delay.value_at` between two samples; ``step_q``: a step's Q;
+    ``drive_lag``: the drive's velocity a step later (the one-sensor estimator's, :func:`ikf.core.odometry.lag_step`).
     """
     sensors = list(sensors)
     observes = []
@@ -901,7 +902,8 @@ def fused_functions(sensors, modes, prefix: str = "ikf",
             [state[0], state[1], *(ca.vertcat(*column) for column in per_sensor)],
             list(FUSED_CYCLE_IN), list(FUSED_CYCLE_OUT))
     for role, (ins, outs, names_in, names_out) in (("predict", _predict_expressions()), ("lag", _lag_expressions()),
-                                                   ("step_q", _step_q_expressions())):
+                                                   ("step_q", _step_q_expressions()),
+                                                   ("drive_lag", _drive_lag_expressions())):
         functions[role] = ca.Function(f"{prefix}_{role}", ins, outs, names_in, names_out)
     return functions
 

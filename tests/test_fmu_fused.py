@@ -276,8 +276,8 @@ def test_the_one_sensor_build_keeps_its_names_and_sensors_get_theirs(tmp_path, t
     md = read_model_description(str(tmp_path / "two.fmu"))
     v = {x.name: x for x in md.modelVariables}
     per_sensor = {f"{s}_{o}" for s in ("front", "back") for o in ("voltage", "status", "R", "K", "innovation")}
-    assert set(v) == {"v_odo", "Q", "q1", "noise_mode", "gate", "accept", "x0", "P0", "err0", "x_hat", "err_hat", "P",
-                      "x_dr", "front.lag", "back.lag"} | per_sensor
+    assert set(v) == {"v_odo", "Q", "q1", "noise_mode", "gate", "accept", "x0", "P0", "err0", "drive_lag", "x_hat",
+                      "err_hat", "P", "x_dr", "front.lag", "back.lag"} | per_sensor
     assert (v["front_voltage"].unit, v["back_voltage"].unit, v["front_R"].unit) == ("V", "cm", "m2")
     assert float(v["back.lag"].start) == 0.25 and float(v["front.lag"].start) == 0.0
     assert v["back.lag"].variability == "fixed" and v["Q"].variability == "tunable"

@@ -44,7 +44,6 @@ struct State {
     IKF_STATE_FIELDS
     double run;                   /* consecutive gate rejections */
     double z_last;                /* z of the last rejected reading (NaN: none) */
-    double v_drive;               /* the drive's velocity at the current sample (drive_lag > 0, after the first step) */
     double drift, p01, p11;       /* the two-state error model's prior (error_model 1 or 2): drift, P01, P11 */
 };
 
@@ -66,7 +65,7 @@ struct Instance {
     IKF_SHELL_FIELDS
 };
 
-static void start_model(State *s) { s->z_last = NAN; s->v_drive = NAN; s->drift = s->p01 = s->p11 = NAN; }
+static void start_model(State *s) { s->z_last = NAN; s->drift = s->p01 = s->p11 = NAN; }
 
 /* The drift's prior variance: P_drift0, or with 0 the error model's default (ikf.core.kalman.DRIFT_PRIORS). */
 static double drift_prior(const State *s) {
@@ -100,8 +99,7 @@ static int check_parameters(Instance *inst, int quiet) {
         PROBLEM("parameter R_const must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_R_CONST]));
     if (!(isfinite(r[IKF_VR_P0]) && r[IKF_VR_P0] > 0))
         PROBLEM("parameter P0 must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_P0]));
-    if (!(isfinite(r[IKF_VR_DRIVE_LAG]) && r[IKF_VR_DRIVE_LAG] >= 0))
-        PROBLEM("parameter drive_lag must be finite and >= 0 s (0 = none), got %s", num(inst, r[IKF_VR_DRIVE_LAG]));
+    n += drive_lag_problems(inst, quiet);
     if (s->integer[IKF_INT_ERROR_MODEL] < 0 || s->integer[IKF_INT_ERROR_MODEL] > 2)
         PROBLEM("parameter error_model must be 0 (random walk), 1 (scale: a drift of the velocity's scale) or 2 "
                 "(bias: a velocity bias), got %d", s->integer[IKF_INT_ERROR_MODEL]);
@@ -291,7 +289,6 @@ static int exit_initialization(Instance *inst) {
     if (!exit_allowed(inst)) return 0;
     s->run = 0;
     s->z_last = NAN;
-    s->v_drive = NAN;
     s->drift = 0.0; s->p01 = 0.0; s->p11 = drift_prior(s);
     start_filter(inst);
     return 1;
@@ -299,11 +296,10 @@ static int exit_initialization(Instance *inst) {
 
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
-    double q, v = s->real[IKF_VR_V_ODO], lag = s->real[IKF_VR_DRIVE_LAG], g, q_drift, next[5];
+    double q, g, q_drift, next[5];
     int model = s->integer[IKF_INT_ERROR_MODEL];
-    /* The velocity dead reckoning takes: the odometry's, or with a drive lag the drive's, which
-     * starts at the first command (ikf.core.odometry.lagged_velocity). */
-    double v_drive = lag > 0 && s->steps > 0 ? s->v_drive : v;
+    /* The velocity dead reckoning takes: the odometry's, or with a drive lag the drive's. */
+    double v_drive = drive_velocity(s);
     if (!step_allowed(inst, t, h)) return 0;
     cycle(inst);
     inst->arg[0] = &v_drive; inst->arg[1] = &h; inst->arg[2] = &s->real[IKF_VR_Q];
@@ -320,11 +316,7 @@ static int do_step(Instance *inst, double t, double h) {
         (void)ikf_predict_drift(inst->arg, inst->res, inst->iw, inst->w, 0);
         s->err = next[0]; s->drift = next[1]; s->p = next[2]; s->p01 = next[3]; s->p11 = next[4];
     }
-    if (lag > 0) {  /* the drive a step later, answering this command (generated: ikf_drive_lag) */
-        inst->arg[0] = &v_drive; inst->arg[1] = &v; inst->arg[2] = &h; inst->arg[3] = &lag;
-        inst->res[0] = &s->v_drive;
-        (void)ikf_drive_lag(inst->arg, inst->res, inst->iw, inst->w, 0);
-    }
+    drive_follows(inst, v_drive, h);  /* the drive a step later, answering this command */
     s->run = inst->out[U_RUN];
     s->z_last = inst->out[U_Z_LAST];
     return 1;

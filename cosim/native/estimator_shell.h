@@ -41,11 +41,13 @@ static const char *PHASE_TEXT[] = {"before " FMI "EnterInitializationMode", "in 
     int config_valid, n_problems, cycle_valid; IKF_HOST_FIELDS \
     const double *arg[IKF_ARG]; double *res[IKF_RES]; long long iw[IKF_IW]; double w[IKF_WORK];
 /* What every State begins with: its tag, the real inputs and parameters (by value reference),
- * the integer parameters, the calling sequence and the filter's start and prior. */
+ * the integer parameters, the calling sequence, the filter's start and prior, and the drive's
+ * velocity (drive_lag > 0, after the first step; every model has v_odo and drive_lag). */
 #define IKF_STATE_FIELDS unsigned magic; double real[IKF_N_REAL_IN]; int integer[IKF_N_INT_IN]; double time; \
     Phase phase; int started; \
     double x_start, travelled; /* x_dr = x_start + travelled */ \
     double err, p;             /* the prior of the current sample */ \
+    double v_drive;            /* the drive's velocity at the current sample */ \
     long long steps;
 
 typedef struct State State;       /* defined by the model: an FMU state */
@@ -67,6 +69,9 @@ static int work_fits(Work work);
 static void set_start(State *s);
 static void start_filter(Instance *inst);
 static void advance(Instance *inst, double err_post, double p_post, double q, double v, double t, double h);
+static int drive_lag_problems(Instance *inst, int quiet);
+static double drive_velocity(const State *s);
+static void drive_follows(Instance *inst, double v_drive, double h);
 
 /* The model's, for the shell: 1 on success, 0 on an error (already logged). */
 static void start_model(State *s); /* after the shell's start values: the model's own */

@@ -48,7 +48,7 @@ static void set_start(State *s) {
     memcpy(s->real, REAL_START, sizeof REAL_START);
     memcpy(s->integer, INT_START, sizeof INT_START);
     s->phase = INSTANTIATED;
-    s->err = s->p = s->x_start = NAN;
+    s->err = s->p = s->x_start = s->v_drive = NAN;
     start_model(s);
 }
 
@@ -59,6 +59,7 @@ static void start_filter(Instance *inst) {
     s->travelled = 0.0;
     s->err = s->real[IKF_VR_ERR0];
     s->p = s->real[IKF_VR_P0];
+    s->v_drive = NAN;
     s->steps = 0;
     s->started = 1;
     s->phase = STEPPING;
@@ -81,6 +82,29 @@ static void advance(Instance *inst, double err_post, double p_post, double q, do
     s->steps++;
     s->time = t + h;
     invalidate(inst, 0);
+}
+
+/* The drive's lag behind the commanded v_odo (ikf run --drive-lag): the parameter's check (how
+ * many problems; logged unless quiet), the velocity dead reckoning and Q's speed term take in this
+ * step (v_odo, or with drive_lag > 0 the drive's, which starts at the first command, as
+ * ikf.core.odometry.lagged_velocity), and the drive a step of h later, answering this command
+ * (generated from ikf.core.odometry.lag_step: ikf_drive_lag). */
+static int drive_lag_problems(Instance *inst, int quiet) {
+    double lag = inst->state.real[IKF_VR_DRIVE_LAG];
+    if (isfinite(lag) && lag >= 0) return 0;
+    return quiet ? 1 : problem(inst, "parameter drive_lag must be finite and >= 0 s (0 = none), got %s", num(inst, lag));
+}
+
+static double drive_velocity(const State *s) {
+    return s->real[IKF_VR_DRIVE_LAG] > 0 && s->steps > 0 ? s->v_drive : s->real[IKF_VR_V_ODO];
+}
+
+static void drive_follows(Instance *inst, double v_drive, double h) {
+    State *s = &inst->state;
+    if (!(s->real[IKF_VR_DRIVE_LAG] > 0)) return;
+    inst->arg[0] = &v_drive; inst->arg[1] = &s->real[IKF_VR_V_ODO]; inst->arg[2] = &h;
+    inst->arg[3] = &s->real[IKF_VR_DRIVE_LAG]; inst->res[0] = &s->v_drive;
+    (void)ikf_drive_lag(inst->arg, inst->res, inst->iw, inst->w, 0);
 }
 
 static int work_fits(Work work) {

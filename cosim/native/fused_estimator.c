@@ -20,6 +20,10 @@
  * sum ikf.core.odometry.dead_reckoning takes) and the prior becomes the prediction. A
  * sensor that lags by L s compares its reading with the dead-reckoned position at t - L,
  * from a history of (t, x_dr) kept back to the longest lag (IKF_HISTORY samples at most).
+ * With drive_lag > 0 (ikf run --sensor ... --drive-lag) dead reckoning and Q's speed term take
+ * the drive's velocity instead of v_odo: a first-order lag behind it (the shell's
+ * drive_velocity and drive_follows, ikf_drive_lag generated from ikf.core.odometry.lag_step, as
+ * the one-sensor estimator), its state (v_drive) part of the FMU state.
  */
 #include "ikf_model.h"
 #include "ikf_generated.h"
@@ -68,7 +72,8 @@ static int generated_fits(void) {
     int m;
     for (m = 0; m < 3; m++)
         if (CYCLE_WORK[m] && !work_fits(CYCLE_WORK[m])) return 0;
-    return work_fits(ikf_predict_work) && work_fits(ikf_lag_work) && work_fits(ikf_step_q_work);
+    return work_fits(ikf_predict_work) && work_fits(ikf_lag_work) && work_fits(ikf_step_q_work)
+        && work_fits(ikf_drive_lag_work);
 }
 
 /* ---- the parameter checks ------------------------------------------------------------------ */
@@ -95,6 +100,7 @@ static int check_parameters(Instance *inst, int quiet) {
         PROBLEM("parameter P0 must be finite and > 0 m^2, got %s", num(inst, r[IKF_VR_P0]));
     if (!isfinite(r[IKF_VR_X0])) PROBLEM("parameter x0 must be finite m, got %s", num(inst, r[IKF_VR_X0]));
     if (!isfinite(r[IKF_VR_ERR0])) PROBLEM("parameter err0 must be finite m, got %s", num(inst, r[IKF_VR_ERR0]));
+    n += drive_lag_problems(inst, quiet);
     for (k = 0; k < S; k++) {
         double lag = r[IKF_VR_LAG + k];
         if (!(isfinite(lag) && lag >= 0))
@@ -189,6 +195,7 @@ static int exit_initialization(Instance *inst) {
 static int do_step(Instance *inst, double t, double h) {
     State *s = &inst->state;
     double time, horizon, q;
+    double v_drive = drive_velocity(s);  /* the odometry's velocity, or with a drive lag the drive's */
     int i, drop = 0;
     if (!step_allowed(inst, t, h)) return 0;
     /* The history after this step: later steps look back to t - lag or later, so a sample
@@ -203,10 +210,11 @@ static int do_step(Instance *inst, double t, double h) {
         return 0;
     }
     cycle(inst);
-    inst->arg[0] = &s->real[IKF_VR_V_ODO]; inst->arg[1] = &h; inst->arg[2] = &s->real[IKF_VR_Q];
+    inst->arg[0] = &v_drive; inst->arg[1] = &h; inst->arg[2] = &s->real[IKF_VR_Q];
     inst->arg[3] = &s->real[IKF_VR_Q1]; inst->res[0] = &q;
     (void)ikf_step_q(inst->arg, inst->res, inst->iw, inst->w, 0);  /* Q + q1 (v h)^2 */
-    advance(inst, inst->out.err, inst->out.p, q, s->real[IKF_VR_V_ODO], t, h);
+    advance(inst, inst->out.err, inst->out.p, q, v_drive, t, h);
+    drive_follows(inst, v_drive, h);  /* the drive a step later, answering this command */
     for (i = 0; i < S; i++) { s->run[i] = inst->out.run[i]; s->z_last[i] = inst->out.z_last[i]; }
     s->head = (s->head + drop) % IKF_HISTORY;
     s->count -= drop;
@@ -225,7 +233,8 @@ static int do_step(Instance *inst, double t, double h) {
 static const char *fixed_parameter(unsigned vr) {
     static const char *LAG_NAME[S] = IKF_LAG_NAMES;
     if (vr >= IKF_VR_LAG && vr < IKF_VR_LAG + S) return LAG_NAME[vr - IKF_VR_LAG];
-    return vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : vr == IKF_VR_ERR0 ? "err0" : NULL;
+    return vr == IKF_VR_X0 ? "x0" : vr == IKF_VR_P0 ? "P0" : vr == IKF_VR_ERR0 ? "err0"
+        : vr == IKF_VR_DRIVE_LAG ? "drive_lag" : NULL;
 }
 
 static int output_real(Instance *inst, unsigned vr, double *value) {

@@ -309,7 +309,7 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
         (a lag in ``lags_given``, the sensors given on the command line, wins) and the drive's lag.
     drive_lag_s : float, optional
         The drive follows the logged velocity with this first-order lag, s (default: the
-        tuned fit's, else 0).
+        tuned fit's, else 0); dead reckoning and Q's speed term take the drive's velocity.
 
     Returns
     -------
@@ -332,12 +332,14 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     if tuned is not None:
         fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
         fitted = apply_fused_fit(log, channels, fit, lags_given, q1, drive_lag_s)
-        log, channels, q, drive_lag_s = fitted.log, fitted.channels, fitted.q_m2, 0.0
+        log, channels, q = fitted.log, fitted.channels, fitted.q_m2
     else:
+        # Dead reckoning and Q's speed term take the drive's velocity (as ikf run's one-sensor filter does).
+        log = fusion.with_drive_lag(log, drive_lag_s) if drive_lag_s else log
         q = speed_q(log.v_odo_mps, log.time_s, None, DEFAULT_Q1 if q1 is None else q1)
     return fusion.fuse(log, channels, q_m2=q if q_m2 is None else q_m2, x0_m=x0_m, p0_m2=p0_m2,
                        gate=DEFAULT_GATE if gate is None else gate, search=search, error_model=error_model,
-                       drive_lag_s=drive_lag_s or 0.0, r_rule=r_rule)
+                       r_rule=r_rule)
 
 
 def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: float | None = None,

@@ -1,0 +1,190 @@
+"""The fused estimator FMUs' drive lag (``drive_lag``, ``ikf run --sensor ... --drive-lag``):
+native (FMI 2.0 and 3.0) and Python.
+
+Oracles: :func:`ikf.api.replay_fused` (what ``ikf run --sensor`` computes) with ``drive_lag_s`` on the
+same log, Q, start and prior, to the bit; :func:`ikf.core.odometry.dead_reckoning` of the unlagged
+velocity to show the lag at work.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.validation import validate_fmu
+
+from ikf import api
+from ikf.core.errors import CosimError
+from ikf.core.kalman import GATED, MISSED
+from ikf.core.odometry import dead_reckoning
+from ikf.cosim.build import build_fmu
+from ikf.estimation.fusion import FusedLog, calibrated_channels, simulate_course
+from ikf.estimation.study import speed_q
+from estimator_helpers import Stepper
+from fmu_helpers import session_value
+from native_helpers import Native
+from test_fmu_drive_lag import BAD_LAG
+from test_native_fused import assert_same_as_pass, drive
+
+#: Two IR models and an ultrasonic ranger (in m) that lags.
+SET = (("ir_mid", "GP2Y0A02YK0F", 0.0), ("ir_short", "GP2Y0A21YK", 0.0), ("sonar", "ultrasonic", 0.3))
+NAMES = tuple(name for name, _, _ in SET)
+LAG_S, Q1, P0_M2, STEPS = 0.3, 3.0, 1e-4, 1000
+#: The builds: (FMU kind, FMI version).
+BUILDS = {"c2": ("estimator", 2), "c3": ("estimator", 3), "py": ("estimator_py", 2)}
+
+
+def unit_class(name):
+    return Stepper if BUILDS[name][0] == "estimator_py" else Native
+
+
+def case(tmp_path_factory):
+    """The calibrated sensors and 1,000 steps of the multi-sensor course (seed 5) with readings
+    missing (a gap per sensor, one step none reads) and an outlier burst of two sensors."""
+    def compute():
+        channels = calibrated_channels(SET, seed=3)
+        full = simulate_course(SET, seed=5, runs=1)
+        readings = {}
+        for s, name in enumerate(NAMES):
+            values = full.readings[name][:STEPS, 0].copy()
+            values[60 + 45 * s: 66 + 45 * s] = np.nan
+            values[300] = np.nan
+            readings[name] = values
+        readings["ir_mid"][200:220] += 0.5  # V
+        readings["sonar"][400:412] += 0.4  # m
+        log = FusedLog(full.time_s[:STEPS], full.v_odo_mps[:STEPS, 0], readings, full.x_ref_m[:STEPS, 0])
+        return channels, log
+    return session_value(tmp_path_factory, "fused_lag_case", compute)
+
+
+def q0(log):
+    """``ikf run``'s default q0 on the log (its Q without --q is q0 + q1 (v dt)^2)."""
+    return float(speed_q(np.zeros(log.n_steps), log.time_s, None, 0.0)[0])
+
+
+def lag_fmu(tmp_path_factory, name):
+    kind, fmi = BUILDS[name]
+
+    def compute():
+        channels, log = case(tmp_path_factory)
+        return build_fmu(kind, tmp_path_factory.getbasetemp() / f"fused_lag_{name}.fmu", sensors=channels, fmi=fmi,
+                         q_m2=q0(log), q1=Q1, drive_lag_s=LAG_S)
+    return session_value(tmp_path_factory, f"fused_lag_{name}", compute)
+
+
+def sensors_of(channels, lags=True):
+    """The ``FusedSensor`` list of ``ikf run --sensor`` (the logged column is the sensor's name)."""
+    return [api.FusedSensor(c.name, c.name, api.SensorModel(c.sensor, c.table), c.lag_s if lags else 0.0)
+            for c in channels]
+
+
+def run_unit(name, path, log, **parameters):
+    unit = unit_class(name)(path, "fused").start(**parameters)
+    assert not [m for status, m in unit.messages if status >= 2], unit.messages
+    out = drive(unit, log, NAMES)
+    unit.free()
+    return out
+
+
+def starts(path):
+    return {v.name: v.start for v in read_model_description(str(path)).modelVariables}
+
+
+# -- the drive lag ------------------------------------------------------------------------------
+
+@pytest.mark.forked  # the Python FMU's case
+@pytest.mark.parametrize("name", list(BUILDS))
+def test_drive_lag_is_ikf_run_sensor_drive_lag_to_the_bit(tmp_path_factory, name):
+    channels, log = case(tmp_path_factory)
+    path = lag_fmu(tmp_path_factory, name)
+    start = starts(path)
+    assert (float(start["drive_lag"]), float(start["q1"]), float(start["Q"])) == (LAG_S, Q1, q0(log))
+    x0 = float(log.x_ref_m[0])
+    out = run_unit(name, path, log, x0=x0, P0=P0_M2)
+    run = api.replay_fused(log, sensors_of(channels), q1=Q1, x0_m=x0, p0_m2=P0_M2, drive_lag_s=LAG_S, search=False)
+    proposed = run.estimates["proposed"]
+    assert_same_as_pass(out, proposed.x_dr_m, proposed.result, NAMES)
+    status = proposed.result.status
+    assert (status[300] == MISSED).all() and (status[[60, 105, 150], [0, 1, 2]] == MISSED).all()  # the gaps
+    assert (status[200:220, 0] == GATED).any() and (status[400:412, 2] == GATED).any()  # the bursts
+    # The lag moved dead reckoning (by centimetres at the starts and stops), and Q's speed term with it.
+    assert np.abs(out["x_dr"] - dead_reckoning(log.time_s, log.v_odo_mps, x0)).max() > 0.01
+    unlagged = api.replay_fused(log, sensors_of(channels), q1=Q1, x0_m=x0, p0_m2=P0_M2, search=False)
+    assert not np.array_equal(out["P"], unlagged.estimates["proposed"].result.p_post)
+    # drive_lag 0 is the estimator without it, to the bit.
+    out0 = run_unit(name, path, log, x0=x0, P0=P0_M2, drive_lag=0.0)
+    assert_same_as_pass(out0, unlagged.estimates["proposed"].x_dr_m, unlagged.estimates["proposed"].result, NAMES)
+
+
+@pytest.mark.forked
+@pytest.mark.parametrize("name", list(BUILDS))
+def test_state_get_set_and_serialize_restore_the_drive_lag(tmp_path_factory, name):
+    channels, log = case(tmp_path_factory)
+    path = lag_fmu(tmp_path_factory, name)
+    Unit = unit_class(name)
+    x0 = float(log.x_ref_m[0])
+    unit = Unit(path, "a").start(x0=x0, P0=P0_M2)
+    drive(unit, log, NAMES, 0, 150)
+    state = unit.get_state()
+    blob = unit.serialize(state)
+    first = drive(unit, log, NAMES, 150, 300)  # the robot turns in here: the drive's state matters
+    unit.set_state(state)
+    again = drive(unit, log, NAMES, 150, 300)
+    for n, values in first.items():
+        np.testing.assert_array_equal(again[n], values, err_msg=n)
+    unit.free_state(state)
+    other = Unit(path, "b", unzipdir=unit.unzipdir).start(x0=x0, P0=P0_M2)  # its drive at another velocity
+    drive(other, FusedLog(log.time_s, log.v_odo_mps + 0.1, log.readings, None), NAMES, 0, 40)
+    restored = other.deserialize(blob)
+    other.set_state(restored)
+    later = drive(other, log, NAMES, 150, 300)
+    for n, values in first.items():
+        np.testing.assert_array_equal(later[n], values, err_msg=n)
+    other.free_state(restored)
+    unit.free()
+    other.free()
+
+
+@pytest.mark.parametrize("name", ["c2", "c3"])
+@pytest.mark.parametrize("value, message", BAD_LAG)
+def test_a_bad_drive_lag_is_an_error_naming_it(tmp_path_factory, name, value, message):
+    unit = Native(lag_fmu(tmp_path_factory, name), "est")
+    unit.refused_start("drive_lag", value, message)
+    assert np.isnan(unit.get("x_hat"))
+    with pytest.raises(FMICallException):
+        unit.step(0.0, 0.05)
+    unit.free()
+
+
+@pytest.mark.forked
+@pytest.mark.parametrize("value, message", BAD_LAG)
+def test_the_python_fmu_refuses_a_bad_drive_lag_naming_it(tmp_path_factory, value, message):
+    unit = Stepper(lag_fmu(tmp_path_factory, "py"), "est").start(drive_lag=value)
+    assert any(re.search(message, m) for status, m in unit.messages if status == 3), unit.messages
+    with pytest.raises(FMICallException):
+        unit.step(0.0, 0.05)
+    unit.free()
+
+
+def test_the_drive_lag_is_fixed_and_described_alike_and_the_fmus_validate(tmp_path_factory):
+    described = {}
+    for name in BUILDS:
+        path = lag_fmu(tmp_path_factory, name)
+        assert validate_fmu(str(path)) == [], name
+        described[name] = {v.name: v for v in read_model_description(str(path)).modelVariables}
+    for name, v in described.items():
+        lag = v["drive_lag"]
+        assert (lag.causality, lag.variability, lag.unit, float(lag.start)) == ("parameter", "fixed", "s", LAG_S), name
+        assert lag.description == described["py"]["drive_lag"].description, name
+    unit = Native(lag_fmu(tmp_path_factory, "c2"), "est").start()
+    unit.step(0.0, 0.05)
+    with pytest.raises(FMICallException):
+        unit.set("drive_lag", 0.1)
+    assert "parameter drive_lag is fixed after initialisation" in unit.errors()[-1]
+    unit.free()
+    channels, _ = case(tmp_path_factory)
+    with pytest.raises(CosimError, match="drive_lag_s must be a finite number >= 0, got -1"):
+        build_fmu("estimator_py", tmp_path_factory.getbasetemp() / "never.fmu", sensors=channels, drive_lag_s=-1)
