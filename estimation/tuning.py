@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import optimize
 
-from ikf.core.errors import ModelError
+from ikf.core.errors import InputValueError, ModelError
 from ikf.core.kalman import DEFAULT_GATE, GATED, USED
 from ikf.core.noise import BinnedR, branch_readings, observe
 from ikf.core.noise_table import NoiseTable
@@ -345,11 +345,11 @@ def read_tuned(path, kind: type | None = None):
         raise ModelError(f"{path}: not a file from `ikf tune --sensor` (r_scale and lag_s must map sensors to numbers)")
     tuned = found(**{name: data[name] for name in found._fields if name in data})
     values = [("q0_m2", tuned.q0_m2), ("q1", tuned.q1), ("drive_lag_s", tuned.drive_lag_s)]
-    if found is Tuned:
-        from ikf.estimation.study import ERROR_MODELS
+    from ikf.estimation.study import ERROR_MODELS
 
-        if tuned.error_model not in ERROR_MODELS:
-            raise ModelError(f"{path}: error_model must be one of {', '.join(ERROR_MODELS)}, got {tuned.error_model!r}")
+    if tuned.error_model not in ERROR_MODELS:
+        raise ModelError(f"{path}: error_model must be one of {', '.join(ERROR_MODELS)}, got {tuned.error_model!r}")
+    if found is Tuned:
         if (tuned.drift_q_per_s is None) != (tuned.error_model == "random-walk"):
             raise ModelError(f"{path}: drift_q_per_s must be {'null' if tuned.error_model == 'random-walk' else 'a number'} "
                              f"with the error model {tuned.error_model!r}, got {tuned.drift_q_per_s!r}")
@@ -409,6 +409,9 @@ class TunedFused(NamedTuple):
     readings : int
     drive_lag_s : float
         The lag with which the drive follows the logged (commanded) velocity, s.
+    error_model : str
+        The fused filter's error model the fit is for (``ikf tune --sensor ... --model``; a
+        file written before it was recorded: the random walk).
     """
 
     q0_m2: float
@@ -419,6 +422,7 @@ class TunedFused(NamedTuple):
     default_neg_log_likelihood: float
     readings: int
     drive_lag_s: float = 0.0
+    error_model: str = "random-walk"
 
     def to_json(self) -> dict:
         return {"kind": "fused", **self._asdict()}
@@ -522,7 +526,7 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
     final, readings = fused_nll(log, channels, prepared, q0, q1, scales, lags, x0_m, p0_m2, gate, models, drift)
     names = [c.name for c in channels]
     return TunedFused(q0, q1, dict(zip(names, scales)), dict(zip(names, map(float, lags))), final, default,
-                      readings, drive_lag)
+                      readings, drive_lag, error_model)
 
 
 class Fitted(NamedTuple):
@@ -544,6 +548,27 @@ class Fitted(NamedTuple):
     q_m2: np.ndarray
 
 
+def fitted_channels(channels, fit: TunedFused, lags_given=None) -> tuple:
+    """The sensors with a fit of ``ikf tune --sensor ...``: each table's R scaled by the sensor's
+    R scale (:func:`scaled_table`), each lag the fit's unless ``lags_given`` (name -> s) has it."""
+    from ikf.estimation import fusion
+
+    given = lags_given or {}
+    return tuple(c._replace(table=scaled_table(c.table, fit.r_scale.get(c.name, 1.0)),
+                            lag_s=float(given.get(c.name, fit.lag_s.get(c.name, c.lag_s))))
+                 for c in fusion.check_channels(channels))
+
+
+def check_fit_sensors(fit: TunedFused, names, source) -> None:
+    """Refuse a fit of ``ikf tune --sensor ...`` that has no R scale for one of the sensors
+    ``names`` (:class:`~ikf.core.errors.InputValueError`, one line naming them and ``source``,
+    the fit's file)."""
+    missing = [name for name in names if name not in fit.r_scale]
+    if missing:
+        raise InputValueError(f"{source} has no fit for sensor(s) {', '.join(map(repr, missing))} (it has "
+                              f"{', '.join(map(repr, fit.r_scale))}): run `ikf tune` with the same --sensor options")
+
+
 def apply_fused_fit(log, channels, fit: TunedFused, lags_given=None, q1: float | None = None,
                     drive_lag_s: float | None = None) -> Fitted:
     """The process model ``ikf tune --sensor ...`` fitted, applied to a log and its sensors.
@@ -555,10 +580,7 @@ def apply_fused_fit(log, channels, fit: TunedFused, lags_given=None, q1: float |
     """
     from ikf.estimation import fusion
 
-    given = lags_given or {}
-    chans = tuple(c._replace(table=scaled_table(c.table, fit.r_scale.get(c.name, 1.0)),
-                             lag_s=float(given.get(c.name, fit.lag_s.get(c.name, c.lag_s))))
-                  for c in fusion.check_channels(channels))
+    chans = fitted_channels(channels, fit, lags_given)
     lag = fit.drive_lag_s if drive_lag_s is None else drive_lag_s
     lagged = fusion.with_drive_lag(log, lag) if lag else log
     q = speed_q(lagged.v_odo_mps, lagged.time_s, fit.q0_m2, fit.q1 if q1 is None else q1)

@@ -438,15 +438,19 @@ def gain_table(model: SensorModel | str | None = None, *, q_m2: float | None = N
 
 
 def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None = None, *, fmi: int = 2,
-              sensors=None, tuned: str | PathLike | None = None, **params) -> Path:
+              sensors=None, tuned=None, **params) -> Path:
     """Build an FMU (``ikf fmu build``): ``estimator`` (native C; FMI 2 or, ``fmi=3``, FMI 3),
     ``estimator_py``, ``sensor``, ``odometry``, ``rig``, ``cart_c``, ``sensor_c`` or ``odometry_c``.
 
-    ``tuned``: a fit of ``ikf tune`` for one sensor (``--tuned``; the one-sensor estimator
-    only): the FMU's start values are then the fit's, as ``ikf run --tuned`` takes them: ``Q``
-    its q0, ``q1``, ``drive_lag``, and the noise table (``std_v``, the continuous fit) with
-    every R scaled by its R scale (:func:`ikf.estimation.tuning.scaled_table`), and its error
-    model (``error_model``) with, for a drift state, the drift's Q (``drift_q``).
+    ``tuned``: a fit of ``ikf tune`` (``--tuned``; the estimator FMUs only): the FMU's start
+    values are then the fit's, as ``ikf run --tuned`` takes them: ``Q`` its q0, ``q1``,
+    ``drive_lag``, and the noise table (``std_v``, the continuous fit) with every R scaled by
+    its R scale (:func:`ikf.estimation.tuning.scaled_table`), and its error model
+    (``error_model``) with, for a drift state, the drift's Q (``drift_q``). With ``sensors``
+    a fit of ``ikf tune --sensor ...`` (a :class:`~ikf.estimation.tuning.TunedFused` or its
+    file) for the same sensor names: each sensor's table scaled by its own R scale, and its
+    lag the fit's unless ``sensors`` gives it (``(name, model, lag_s)``); a fit for a drift
+    error model is refused (the fused FMU has no drift state).
 
     ``sensors``: the estimator with several sensors (``ikf fmu build estimator --sensor
     NAME=MODEL.json ...``: native C, FMI 2 or 3; ``estimator_py``: a Python FMU, FMI 2), a
@@ -462,10 +466,12 @@ def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None =
 
         if model is not None:
             raise InputValueError("give either one model or several sensors, not both")
+        sensors = list(sensors)
         channels = fusion.check_channels(
             fusion.SensorChannel(name, *_model(m)[:2], float(lag[0]) if lag else 0.0) for name, m, *lag in sensors)
         if tuned is not None:
-            raise InputValueError("tuned= (--tuned) goes with the estimator of one sensor, not with sensors=")
+            given = {name: float(lag[0]) for name, _, *lag in sensors if lag}
+            channels, params = _tuned_fused_build(kind, tuned, channels, given, params)
         return build(kind, path, sensors=channels, fmi=fmi, **params)
     m = _model(model)
     table = m.table
@@ -474,21 +480,41 @@ def build_fmu(kind: str, path: str | PathLike, model: SensorModel | str | None =
     return build(kind, path, sensor=m.sensor, table=table, fmi=fmi, **params)
 
 
-def _tuned_build(kind: str, tuned, table, params: dict):
-    """The noise table and build parameters of an estimator FMU built with a fit of ``ikf tune``."""
-    from ikf.estimation.tuning import Tuned, read_tuned, scaled_table
-
+def _check_tuned_build(kind: str, params: dict) -> None:
+    """Refuse a build with a fit of ``ikf tune`` of another kind than the estimator, or with values the fit sets."""
     if kind not in ("estimator", "estimator_py"):
         raise InputValueError(f"tuned= (--tuned) goes with the estimator FMU, not the {kind} FMU")
     given = sorted(set(params) & {"q_m2", "q1", "drive_lag_s", "error_model", "drift_q_per_s"})
     if given:
         named = [f"{name} (--model)" if name == "error_model" else name for name in given]
         raise InputValueError(f"tuned= (--tuned) sets {', '.join(named)}; give either the fit or them")
+
+
+def _tuned_build(kind: str, tuned, table, params: dict):
+    """The noise table and build parameters of an estimator FMU built with a fit of ``ikf tune``."""
+    from ikf.estimation.tuning import Tuned, read_tuned, scaled_table
+
+    _check_tuned_build(kind, params)
     fit = read_tuned(tuned, Tuned)
     drift = {} if fit.error_model == "random-walk" else {"drift_q_per_s": fit.drift_q_per_s}
     return scaled_table(table, fit.r_scale), {**params, "q_m2": fit.q0_m2, "q1": fit.q1,
                                               "drive_lag_s": fit.drive_lag_s, "error_model": fit.error_model,
                                               **drift}
+
+
+def _tuned_fused_build(kind: str, tuned, channels, lags_given: dict, params: dict):
+    """The sensors and build parameters of a fused estimator FMU built with a fit of ``ikf tune --sensor ...``."""
+    from ikf.estimation.tuning import TunedFused, check_fit_sensors, fitted_channels, read_tuned
+
+    _check_tuned_build(kind, params)
+    fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
+    source = "the fit (tuned=)" if isinstance(tuned, TunedFused) else tuned
+    check_fit_sensors(fit, [c.name for c in channels], source)
+    if fit.error_model != "random-walk":
+        raise InputValueError(f"{source} was fitted for the error model {fit.error_model!r}: the fused estimator FMU "
+                              "has no drift state (tune with --model random-walk)")
+    return fitted_channels(channels, fit, lags_given), {**params, "q_m2": fit.q0_m2, "q1": fit.q1,
+                                                        "drive_lag_s": fit.drive_lag_s}
 
 
 def run_system(system: System | str | PathLike, **options) -> CosimResult:

@@ -35,9 +35,12 @@ def register(subparsers) -> None:
     add_model_option(b)
     b.add_argument("--sensor", action="append", type=sensor_spec, metavar="NAME=MODEL.json",
                    help="estimator or estimator_py only: a sensor of a fused estimator (repeatable; MODEL from "
-                        "`ikf calibrate`), its input named NAME_voltage; replaces --table")
+                        "`ikf calibrate`), its input named NAME_voltage; replaces --table. The FMU's q1 and "
+                        "drive_lag parameters are ikf run --sensor's --q1 and --drive-lag (start 0, or the --tuned "
+                        "fit's)")
     b.add_argument("--lag", action="append", type=lag_spec, default=[], metavar="NAME=S",
-                   help="the sensor NAME reads the position S seconds ago (the FMU's NAME.lag; default 0)")
+                   help="the sensor NAME reads the position S seconds ago (the FMU's NAME.lag; default 0, or "
+                        "the --tuned fit's)")
     b.add_argument("--update", choices=UPDATES, default=DEFAULT_UPDATE,
                    help="estimator or estimator_py with one sensor: the start of its update parameter, the "
                         f"proposed filter's update (as ikf run --update; default {DEFAULT_UPDATE})")
@@ -46,9 +49,11 @@ def register(subparsers) -> None:
                         "run --model; default random-walk): the two-state error with a drift of the velocity's "
                         "scale or a velocity bias")
     b.add_argument("--tuned", metavar="T.json",
-                   help="estimator or estimator_py with one sensor: start values from a fit of `ikf tune` (as ikf "
-                        "run --tuned): Q = its q0, q1, drive_lag, its error model and drift Q, and the table's R "
-                        "scaled by its R scale")
+                   help="estimator or estimator_py: start values from a fit of `ikf tune` (as ikf run --tuned): "
+                        "Q = its q0, q1, drive_lag, its error model and drift Q, and the table's R scaled by its R "
+                        "scale; with --sensor, a fit of `ikf tune --sensor` for the same names: Q = its q0, q1, "
+                        "drive_lag, each sensor's R scaled by its own R scale and its NAME.lag (a random-walk fit "
+                        "only: the fused FMU has no drift state)")
     b.add_argument("-o", "--output", metavar="FILE.fmu", help="where to write it (default KIND.fmu)")
     b.set_defaults(handler=fmu_build_command)
     # Bound now: `p` is the cosim parser by the time a handler runs.
@@ -119,7 +124,7 @@ def fmu_build_command(args) -> int:
 
 
 def _build_fused(args, output: str):
-    """``ikf fmu build estimator --sensor NAME=MODEL.json ... [--lag NAME=S]``."""
+    """``ikf fmu build estimator --sensor NAME=MODEL.json ... [--lag NAME=S] [--tuned T.json]``."""
     from ikf import api
     from ikf.cli.fusion import lags
     from ikf.io import check_outputs
@@ -128,18 +133,19 @@ def _build_fused(args, output: str):
         raise InputValueError(f"--sensor builds the estimator FMU with several sensors, not the {args.kind} FMU")
     if args.table is not None:
         raise InputValueError("--sensor replaces --table: give every sensor as --sensor NAME=MODEL.json")
-    if args.tuned is not None:
-        raise InputValueError("--tuned goes with the estimator of one sensor, not with --sensor")
     if args.error_model is not None:
         raise InputValueError("--model goes with the estimator of one sensor, not with --sensor")
     names = [name for name, _ in args.sensor]
     given = lags(args, names)
-    check_outputs({"-o": output}, [model for _, model in args.sensor])
+    check_outputs({"-o": output}, [*(model for _, model in args.sensor), args.tuned])
     models = {}
     for name, model in args.sensor:  # read each file once, with a one-line error naming it
         models[model] = models.get(model) or load_model(model)
-    return api.build_fmu(args.kind, output, sensors=[(name, models[model], given.get(name, 0.0))
-                                                     for name, model in args.sensor], fmi=args.fmi)
+    # A lag given wins over the --tuned fit's; without a fit, a sensor not given lags by 0.
+    sensors = [(name, models[model], given.get(name, 0.0)) if name in given or args.tuned is None
+               else (name, models[model]) for name, model in args.sensor]
+    return api.build_fmu(args.kind, output, sensors=sensors, fmi=args.fmi,
+                         **({} if args.tuned is None else {"tuned": args.tuned}))
 
 
 def cosim_command(args) -> int:

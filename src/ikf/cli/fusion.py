@@ -155,13 +155,10 @@ def run_fused(args) -> int:
     check_outputs({"-o": args.output}, [args.log, args.tuned, *(s.model for s in sensors)])
     tuned = None
     if args.tuned is not None:
-        from ikf.estimation.tuning import TunedFused, read_tuned
+        from ikf.estimation.tuning import TunedFused, check_fit_sensors, read_tuned
 
         tuned = read_tuned(args.tuned, TunedFused)
-        missing = [s.name for s in sensors if s.name not in tuned.r_scale]
-        if missing:
-            raise InputValueError(f"{args.tuned} has no fit for sensor(s) {', '.join(map(repr, missing))}: run "
-                                  "`ikf tune` with the same --sensor options")
+        check_fit_sensors(tuned, [s.name for s in sensors], args.tuned)
     try:
         result = api.replay_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
                                   x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q_m2=args.q, q1=args.q1,
