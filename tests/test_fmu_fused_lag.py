@@ -3,8 +3,8 @@ build from a fit of ``ikf tune --sensor ...`` (``ikf fmu build estimator --senso
 native (FMI 2.0 and 3.0) and Python.
 
 Oracles: :func:`ikf.api.replay_fused` (what ``ikf run --sensor`` computes) with ``drive_lag_s``,
-and with ``tuned=`` for the FMU built from the same fit, on the same log, Q, start and prior, to the
-bit; :func:`ikf.core.odometry.dead_reckoning` of the unlagged velocity to show the lag at work.
+and with ``tuned=`` for the FMU built from the same fit (``ikf tune --sensor``'s, on the same log), on
+the same log, Q, start and prior, to the bit; :func:`ikf.core.odometry.dead_reckoning` of the unlagged velocity to show the lag at work.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from ikf.core.odometry import dead_reckoning
 from ikf.cosim.build import build_fmu
 from ikf.estimation.fusion import FusedLog, calibrated_channels, simulate_course
 from ikf.estimation.study import speed_q
-from ikf.estimation.tuning import Tuned, TunedFused
+from ikf.estimation.tuning import Tuned, TunedFused, read_tuned, tune_fused
 from ikf.io import model_to_json
 from estimator_helpers import Stepper
 from fmu_helpers import session_value
@@ -197,18 +197,24 @@ def test_the_drive_lag_is_fixed_and_described_alike_and_the_fmus_validate(tmp_pa
 
 # -- built from a fit of ikf tune --sensor ------------------------------------------------------
 
-def fit_of(channels):
-    """A fit of ``ikf tune --sensor ...`` as it writes it: every value away from the build's defaults."""
-    return TunedFused(q0_m2=2.5e-6, q1=1.7, r_scale={"ir_mid": 1.8, "ir_short": 0.55, "sonar": 2.4},
-                      lag_s={"ir_mid": 0.0, "ir_short": 0.04, "sonar": 0.28}, neg_log_likelihood=-1.0,
-                      default_neg_log_likelihood=0.0, readings=1, drive_lag_s=0.22)
+def fitted(tmp_path_factory):
+    """``ikf tune --sensor ...``'s fit of the case (its code: :func:`ikf.estimation.tuning.tune_fused`, every
+    lag starting at 0, from the true start), written as it writes it."""
+    def compute():
+        channels, log = case(tmp_path_factory)
+        unlagged = [c._replace(lag_s=0.0) for c in channels]
+        return write_fit(tmp_path_factory, tune_fused(log, unlagged, float(log.x_ref_m[0]), P0_M2), "fused_tuned")
+    return session_value(tmp_path_factory, "fused_tuned", compute)
 
 
-def fit_file(tmp_path_factory, fit=None, name="fused_tuned"):
-    channels, _ = case(tmp_path_factory)
+def write_fit(tmp_path_factory, fit, name):
     path = tmp_path_factory.getbasetemp() / f"{name}.json"
-    path.write_text(json.dumps((fit or fit_of(channels)).to_json(), indent=2) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(fit.to_json(), indent=2) + "\n", encoding="utf-8")
     return path
+
+
+def fit_of(tmp_path_factory):
+    return read_tuned(fitted(tmp_path_factory), TunedFused)
 
 
 def tuned_fmu(tmp_path_factory, name):
@@ -218,7 +224,7 @@ def tuned_fmu(tmp_path_factory, name):
         channels, _ = case(tmp_path_factory)
         return api.build_fmu(kind, tmp_path_factory.getbasetemp() / f"fused_tuned_{name}.fmu", fmi=fmi,
                              sensors=[(c.name, api.SensorModel(c.sensor, c.table)) for c in channels],
-                             tuned=fit_file(tmp_path_factory))
+                             tuned=fitted(tmp_path_factory))
     return session_value(tmp_path_factory, f"fused_tuned_{name}", compute)
 
 
@@ -226,7 +232,10 @@ def tuned_fmu(tmp_path_factory, name):
 @pytest.mark.parametrize("name", ["c2", "py"])
 def test_a_fused_fmu_built_with_a_fit_starts_at_the_fit_and_is_ikf_run_tuned_to_the_bit(tmp_path_factory, name):
     channels, log = case(tmp_path_factory)
-    fit = fit_of(channels)
+    fit = fit_of(tmp_path_factory)
+    # A fit that moves every start value: the drive's lag (the course's is 0.3 s) and the sonar's found.
+    assert abs(fit.drive_lag_s - 0.3) < 0.05 and abs(fit.lag_s["sonar"] - 0.3) < 0.05 and fit.q1 > 0
+    assert all(scale != 1.0 for scale in fit.r_scale.values()) and fit.error_model == "random-walk"
     path = tuned_fmu(tmp_path_factory, name)
     assert validate_fmu(str(path)) == [], name
     start = starts(path)
@@ -234,7 +243,7 @@ def test_a_fused_fmu_built_with_a_fit_starts_at_the_fit_and_is_ikf_run_tuned_to_
     assert {n: float(start[f"{n}.lag"]) for n in NAMES} == fit.lag_s
     x0 = float(log.x_ref_m[0])
     out = run_unit(name, path, log, x0=x0, P0=P0_M2)
-    run = api.replay_fused(log, sensors_of(channels, lags=False), tuned=fit_file(tmp_path_factory), x0_m=x0,
+    run = api.replay_fused(log, sensors_of(channels, lags=False), tuned=fitted(tmp_path_factory), x0_m=x0,
                            p0_m2=P0_M2, search=False)
     proposed = run.estimates["proposed"]
     assert_same_as_pass(out, proposed.x_dr_m, proposed.result, NAMES)
@@ -249,19 +258,19 @@ def test_a_fused_fmu_built_with_a_fit_starts_at_the_fit_and_is_ikf_run_tuned_to_
 def test_a_fit_for_other_sensors_or_a_drift_model_is_refused(tmp_path_factory, tmp_path, capsys):
     channels, _ = case(tmp_path_factory)
     sensors = [(c.name, api.SensorModel(c.sensor, c.table)) for c in channels]
-    fit = fit_of(channels)
+    fit = fit_of(tmp_path_factory)
     other = fit._replace(r_scale={"ir_mid": 1.0, "front": 1.0}, lag_s={"ir_mid": 0.0, "front": 0.0})
-    other_path = fit_file(tmp_path_factory, other, "fused_other")
+    other_path = write_fit(tmp_path_factory, other, "fused_other")
     with pytest.raises(InputValueError, match=r"has no fit for sensor\(s\) 'ir_short', 'sonar' \(it has 'ir_mid', "
                                               r"'front'\): run `ikf tune` with the same --sensor options"):
         api.build_fmu("estimator", tmp_path / "never.fmu", sensors=sensors, tuned=other_path)
-    drift_path = fit_file(tmp_path_factory, fit._replace(error_model="scale"), "fused_drift")
+    drift_path = write_fit(tmp_path_factory, fit._replace(error_model="scale"), "fused_drift")
     with pytest.raises(InputValueError, match="fitted for the error model 'scale': the fused estimator FMU has no "
                                               "drift state"):
         api.build_fmu("estimator_py", tmp_path / "never.fmu", sensors=sensors, tuned=drift_path)
     with pytest.raises(InputValueError, match=r"tuned= \(--tuned\) sets drive_lag_s, q_m2; give either"):
         api.build_fmu("estimator", tmp_path / "never.fmu", sensors=sensors, tuned=fit, q_m2=1e-6, drive_lag_s=0.1)
-    wobble = fit_file(tmp_path_factory, fit._replace(error_model="wobble"), "fused_wobble")
+    wobble = write_fit(tmp_path_factory, fit._replace(error_model="wobble"), "fused_wobble")
     with pytest.raises(ModelError, match="error_model must be one of random-walk, scale, bias, got 'wobble'"):
         api.build_fmu("estimator_py", tmp_path / "never.fmu", sensors=sensors, tuned=wobble)
     one = tmp_path / "one.json"
@@ -289,13 +298,13 @@ def test_ikf_fmu_build_sensor_tuned_writes_the_fits_fmu(tmp_path_factory, tmp_pa
         (tmp_path / f"{c.name}.json").write_text(model_to_json(c.sensor, c.table))
         args += ["--sensor", f"{c.name}={tmp_path / (c.name + '.json')}"]
     out = tmp_path / "tuned.fmu"
-    assert main(["fmu", "build", "estimator_py", *args, "--tuned", str(fit_file(tmp_path_factory)), "-o",
+    assert main(["fmu", "build", "estimator_py", *args, "--tuned", str(fitted(tmp_path_factory)), "-o",
                  str(out)]) == 0
     assert "fmpy validate: ok" in capsys.readouterr().out
     assert starts(out) == starts(tuned_fmu(tmp_path_factory, "py"))  # the same start values as api.build_fmu's
     # A lag given on the command line wins over the fit's, as ikf run --sensor --tuned takes it.
     assert main(["fmu", "build", "estimator_py", *args, "--lag", "sonar=0.5", "--tuned",
-                 str(fit_file(tmp_path_factory)), "-o", str(tmp_path / "lag.fmu")]) == 0
+                 str(fitted(tmp_path_factory)), "-o", str(tmp_path / "lag.fmu")]) == 0
     capsys.readouterr()
     start = starts(tmp_path / "lag.fmu")
-    assert (float(start["sonar.lag"]), float(start["ir_short.lag"])) == (0.5, fit_of(channels).lag_s["ir_short"])
+    assert (float(start["sonar.lag"]), float(start["ir_short.lag"])) == (0.5, fit_of(tmp_path_factory).lag_s["ir_short"])
