@@ -235,6 +235,11 @@ def test_cli_tune_finds_a_lag_and_run_tuned_uses_it(tmp_path):
         assert done.returncode == 0, done.stderr
         rmse[label] = json.loads(done.stdout)["filters"]["proposed"]["rmse_m"]
     assert rmse["tuned"] < 0.8 * rmse["default"], rmse  # the sonar's lag, found from the log alone
+    assert fit["error_model"] == "random-walk"
+    # The fit's error model is the run's; another --model is refused, as with one sensor.
+    done = ikf("run", *common, "--tuned", "fit.json", "--model", "scale", cwd=tmp_path)
+    assert done.returncode == 2 and "fitted for the error model 'random-walk', not 'scale'" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1, done.stderr
 
 
 def test_span_gains_equal_control_dlqe_with_the_stacked_sensors():

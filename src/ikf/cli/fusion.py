@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from ikf.core.errors import InputValueError
+from ikf.core.errors import InputValueError, ModelError
 from ikf.text import cm, table
 
 RUN_SENSOR_HELP = ("a sensor of a fused filter, NAME=COLUMN:MODEL.json (MODEL from `ikf calibrate`; "
@@ -159,6 +159,10 @@ def run_fused(args) -> int:
 
         tuned = read_tuned(args.tuned, TunedFused)
         check_fit_sensors(tuned, [s.name for s in sensors], args.tuned)
+        if args.model not in (None, tuned.error_model):  # as the one-sensor run: the fit's model, or an error
+            raise ModelError(f"{args.tuned} was fitted for the error model {tuned.error_model!r}, not "
+                             f"{args.model!r}: leave --model out, or tune again with `ikf tune --model {args.model}`")
+        args.model = tuned.error_model
     try:
         result = api.replay_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
                                   x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q_m2=args.q, q1=args.q1,
