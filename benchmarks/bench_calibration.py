@@ -97,7 +97,11 @@ def measure(kind: str, index: int, sweeps: int, samples: int, oracle: bool = Fal
         low, high = found.table.std_ci_v.T
         covered.append((low <= std) & (std <= high))
         forms[found.curve.form] = forms.get(found.curve.form, 0) + 1
-    ends, covered = 100 * np.array(ends), np.array(covered)
+    # Sweeps with fewer bins (a short branch: calibrate makes as many as its samples fill) are
+    # padded with NaN: per-bin figures then count the sweeps that had the bin.
+    width = max((c.size for c in covered), default=0)
+    covered = np.array([np.r_[c.astype(float), np.full(width - c.size, np.nan)] for c in covered])
+    ends = 100 * np.array(ends)
     return {"failures": failures, "ends": ends, "rms": rms, "worst": worst, "covered": covered,
             "forms": forms, "seconds": seconds, "oracle": 100 * np.array(best)}
 
@@ -143,7 +147,7 @@ def main():
                   f"{100 * np.mean(np.abs(e[:, 1]) <= 5.0):.0f} %)")
         print(f"  curve error / noise std: RMS median {statistics.median(m['rms']):.2f}, max worst "
               f"{max(m['worst']):.2f}")
-        per_bin = c.mean(axis=0)
+        per_bin = np.nanmean(c, axis=0)
         # A bin whose true coverage is 95 % falls below this in a run this long 1 time in 40.
         low = 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / c.shape[0])
         # What an exact 95 % interval would show as its worst of these bins (median over
@@ -152,7 +156,7 @@ def main():
         print(f"  an exact 95 % interval's worst bin over {c.shape[0]} sweeps: median "
               f"{np.median(exact) / c.shape[0]:.3f}, 5th percentile {np.quantile(exact, 0.05) / c.shape[0]:.3f}")
         print(f"  95 % CI covers the true bin std: per bin {np.array2string(per_bin, precision=2)}; worst bin "
-              f"{per_bin.min():.3f}, mean {c.mean():.3f}, all bins at once {c.all(axis=1).mean():.2f}; bins below "
+              f"{per_bin.min():.3f}, mean {np.nanmean(c):.3f}, all bins at once {np.all(c != 0, axis=1).mean():.2f}; bins below "
               f"{low:.3f} (95 % binomial bound at {c.shape[0]} sweeps): {int(np.sum(per_bin < low))}")
         for message in m["failures"][:3]:
             print(f"  failure: {message}")
@@ -168,7 +172,7 @@ def robustness(args):
             m = measure(kind, index, args.sweeps, changes.pop("samples", args.samples), **changes)
             e, c = m["ends"], m["covered"]
             within = np.mean(np.max(np.abs(e), axis=1) <= 5.0) if len(e) else float("nan")
-            coverage = f"{c.mean():.3f}" if c.size else "-"
+            coverage = f"{np.nanmean(c):.3f}" if c.size else "-"
             print(f"{kind:13s} {label:22s} failed {len(m['failures']):2d}; both ends within 5 %: "
                   f"{100 * within:3.0f} %; worst near {np.abs(e[:, 0]).max():4.1f} %, far {np.abs(e[:, 1]).max():4.1f} %; "
                   f"CI coverage {coverage}; {misses(e)}", flush=True)
