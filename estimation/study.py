@@ -897,6 +897,26 @@ class ReplayResult(NamedTuple):
         return pandas.DataFrame(self.to_columns()).set_index("time_s")
 
 
+#: Dead reckoning that spans more than this many times the sensors' farthest range is not a velocity.
+MAX_TRAVEL_RANGES = 10.0
+
+
+def check_travel(log, far_m: float) -> None:
+    """Refuse a velocity column whose dead reckoning spans far more than the sensors can see.
+
+    A position, an encoder count or a cumulative distance given as the velocity integrates
+    to tens or hundreds of metres on a rig whose sensor sees ``far_m`` at most.
+    """
+    travel = dead_reckoning(log.time_s, log.v_odo_mps, 0.0, 0)
+    span = float(np.max(np.ptp(travel, axis=0)))
+    limit = MAX_TRAVEL_RANGES * max(float(far_m), 1.0)
+    if span > limit:
+        raise LogError(f"the velocity integrates to a travel of {span:.3g} m, over {MAX_TRAVEL_RANGES:g} times "
+                       f"the sensor's range ({float(far_m):.3g} m): is the column a position or an encoder "
+                       "count? --velocity takes a velocity in m/s (--velocity-scale S to convert one; --trust-units "
+                       "accepts it)")
+
+
 #: A velocity whose integral correlates with the sensor's range below this points the wrong way.
 WRONG_DIRECTION_CORRELATION = -0.5
 

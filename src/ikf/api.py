@@ -336,6 +336,10 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
             raise InputValueError("a log file needs the names of its time and velocity columns (time=, velocity=)")
         log = fusion.read_fused_log(log, time=time, velocity=velocity, sensors={s.name: s.column for s in sensors},
                                     truth=truth, velocity_scale=velocity_scale, check_units=check_units)
+        if check_units:  # a position or an encoder count given as the velocity
+            from ikf.estimation.study import check_travel
+
+            check_travel(log, max(c.sensor.distance_span_m[1] for c in channels))
     if tuned is not None:
         fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
         fitted = apply_fused_fit(log, channels, fit, lags_given, q1, drive_lag_s)

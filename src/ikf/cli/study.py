@@ -502,6 +502,13 @@ def run_command(args) -> int:
     check_outputs({"-o": args.output}, [args.log, args.table, args.tuned])
     model = load_model(args.table)
     log = read_run_log(args)
+    if not args.trust_units:  # a position or an encoder count given as the velocity
+        from ikf.estimation.study import check_travel
+
+        try:
+            check_travel(log, model.sensor.distance_span_m[1])
+        except LogError as exc:
+            raise LogError(f"{args.log}: column {args.velocity!r}: {exc}") from None
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
     options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1,

@@ -1,0 +1,69 @@
+"""`ikf run` on logs written as real rigs write them: the mistakes that used to give a silent wrong answer.
+
+Each case is refused in one line naming the cause and an existing option (or fix), and the
+same log written right runs.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from ikf.cli.main import main
+from ikf.core.scenarios import PaperScenario
+from ikf.io import model_to_json
+from ikf.models.rig import simulate
+
+
+def run_cli(capsys, *args):
+    code = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(code, err, *patterns):
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    for pattern in patterns:
+        assert pattern in err, err
+
+
+@pytest.fixture(scope="module")
+def paper_log(rig):
+    return simulate(PaperScenario(), rig, seed=4)
+
+
+def write_log(path, log, velocity=None, empty_column=False):
+    """The log as a logger writes it: t, v_odo, ir_v, x_enc (and an empty sensor column)."""
+    velocity = log.v_odo_mps if velocity is None else velocity
+    lines = ["t,v_odo,ir_v,x_enc" + (",ir2" if empty_column else "")]
+    for t, v, ir, x in zip(log.time_s, velocity, log.voltage_v, log.x_ref_m):
+        reading = "" if np.isnan(ir) else repr(float(ir))
+        lines.append(f"{float(t)!r},{float(v)!r},{reading},{float(x)!r}" + ("," if empty_column else ""))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, paper_log, sensor, table):
+    folder = tmp_path_factory.mktemp("real")
+    model = folder / "model.json"
+    model.write_text(model_to_json(sensor, table))
+    return folder, model
+
+
+RUN = ("--time", "t", "--velocity", "v_odo", "--truth", "x_enc")
+
+
+def test_a_position_given_as_the_velocity_is_refused(capsys, rig, files):
+    folder, model = files
+    paper_log = simulate(PaperScenario(speed_mps=0.05), rig, seed=4)  # a slow cart: 24 s
+    # a cumulative position (m) in the velocity column: plausible values in m/s, so no unit check sees it
+    path = write_log(folder / "position.csv", paper_log, velocity=paper_log.x_ref_m)
+    travel = float(np.sum(np.diff(paper_log.time_s) * paper_log.x_ref_m[:-1]))
+    assert travel > 10 * max(paper_log.x_ref_m.max(), 1.0)  # the premise: far more than the sensor's range
+    for sensor_options in (("--voltage", "ir_v", "--table", model), ("--sensor", f"ir=ir_v:{model}")):
+        code, _, err = run_cli(capsys, "run", path, *RUN, *sensor_options, "--x0", float(paper_log.x_ref_m[0]))
+        assert_one_line_error(code, err, "is the column a position or an encoder count", "--trust-units")
+        code, _, err = run_cli(capsys, "run", path, *RUN, *sensor_options, "--trust-units", "--json")
+        assert code == 0, err
