@@ -634,6 +634,10 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
         columns["truth"] = truth
     data = read_columns(path, columns, optional=frozenset(f"sensor:{n}" for n in sensors))
     values = data.values
+    for name, column in sensors.items():  # a wrong column or a logger that never heard from the sensor
+        if not np.isfinite(values[f"sensor:{name}"]).any():
+            raise LogError(f"sensor {name!r}: column {column!r} has no reading (every cell empty or NaN): "
+                           "check the column, or leave that --sensor out", where=str(path))
     v = values["velocity"] * velocity_scale
     try:
         log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, values.get("truth"))

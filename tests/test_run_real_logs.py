@@ -67,3 +67,12 @@ def test_a_position_given_as_the_velocity_is_refused(capsys, rig, files):
         assert_one_line_error(code, err, "is the column a position or an encoder count", "--trust-units")
         code, _, err = run_cli(capsys, "run", path, *RUN, *sensor_options, "--trust-units", "--json")
         assert code == 0, err
+
+
+def test_a_sensor_column_with_no_reading_is_refused(capsys, paper_log, files):
+    folder, model = files
+    path = write_log(folder / "empty.csv", paper_log, empty_column=True)
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--sensor", f"ir2=ir2:{model}")
+    assert_one_line_error(code, err, "sensor 'ir2': column 'ir2' has no reading", "leave that --sensor out")
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--json")
+    assert code == 0, err
