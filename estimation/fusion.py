@@ -268,6 +268,28 @@ def prepare(log: FusedLog, channels) -> list:
     return [_readings(log, c) for c in check_channels(channels)]
 
 
+def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> None:
+    """Refuse a given start far from the one the most precise agreeing sensor's first readings give.
+
+    :func:`ikf.estimation.study.check_given_start` for the sensor :func:`fused_start` would pick
+    (a single run).
+    """
+    from ikf.estimation.study import check_given_start, robust_start
+
+    best = None
+    for channel, (plain, branch) in zip(channels, prepared):
+        if not plain.used.any():
+            continue
+        r = BinnedR.from_table(channel.sensor, channel.table).r_sequence(plain)
+        start = robust_start(log.sensor_log(channel.name), plain, r, branch.near_distance_m)
+        if not start.warnings and float(start.agreeing) >= 0.5 and (best is None or start.p0_m2 < best[0].p0_m2):
+            best = (start, channel, plain)
+    if best is not None:
+        start, channel, plain = best
+        check_given_start(x0_m, start, plain, log.time_s, channel.sensor.distance_span_m,
+                          source=f"the first readings of sensor {channel.name!r}")
+
+
 def fused_start(log: FusedLog, channels, prepared) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
     """The default start of a fused filter: each sensor's robust start, the most precise agreeing one.
 
@@ -467,6 +489,8 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
     if x0_m is None:
         x0_m, start_p0, warnings = fused_start(log, channels, prepared)
         p0_m2 = start_p0 if p0_m2 is None else p0_m2
+    elif np.ndim(log.v_odo_mps) == 1:
+        check_fused_start(x0_m, log, channels, prepared)
     gate = check_scalar("gate", gate, nonnegative=True)
     from ikf.estimation.study import drift_model
 

@@ -33,7 +33,9 @@ from ikf.core.odometry import OdometryParams, dead_reckoning, lagged_velocity, o
 from ikf.core.readings import ir_distance_variance, noise_generators
 from ikf.models.rig import RigParams, simulate_batch, trajectory
 from ikf.core.scenarios import PaperScenario, RobotScenario
-from ikf.core.sensor import SensorCurve
+from ikf.core.sensor import NOT_FINITE, TOO_FAR, SensorCurve
+from ikf.core.sensor import FOLDBACK as NEAR_END
+from ikf.core.noise import OUT_OF_SPAN
 
 #: The paper's Table 1 (simulation) and Table 2 (experiment), error values in cm.
 PAPER_TABLE1_CM = {"conventional": -3.1809, "proposed": -0.60322}
@@ -897,8 +899,39 @@ class ReplayResult(NamedTuple):
         return pandas.DataFrame(self.to_columns()).set_index("time_s")
 
 
+#: A given ``--x0`` this far from the start the first readings agree on (at least this many of
+#: the start's standard deviations, and at least :data:`X0_DISAGREE_MIN_M`) is refused.
+X0_DISAGREE_SIGMA = 5.0
+X0_DISAGREE_MIN_M = 0.2
 #: Dead reckoning that spans more than this many times the sensors' farthest range is not a velocity.
 MAX_TRAVEL_RANGES = 10.0
+
+
+def check_given_start(x0_m, start: Start | None, observations: Observations, time_s, span_m,
+                      source: str = "the first readings") -> None:
+    """Refuse a given start ``x0_m`` far from the start the first readings agree on.
+
+    ``start`` is :func:`robust_start`'s (None, or ambiguous: nothing is checked). A start
+    beyond :data:`X0_DISAGREE_SIGMA` of its standard deviation (and
+    :data:`X0_DISAGREE_MIN_M`) leaves the predictions off the sensor's branch or far from
+    its readings: the filter then rejects the readings and gives dead reckoning from a
+    wrong start. A start beyond the branch ``span_m`` (L_min, L_max) is not checked when
+    most of the first :data:`START_WINDOW_S` seconds' readings say so (too far, or folded
+    back): the few that fall on the branch are noise.
+    """
+    if start is None or start.warnings or np.ndim(start.x0_m) != 0 or float(start.agreeing) < 0.5:
+        return
+    x0, centre = float(x0_m), float(start.x0_m)
+    status = np.asarray(observations.status)[np.asarray(time_s) - time_s[0] <= START_WINDOW_S]
+    status = status[status != NOT_FINITE]
+    beyond = {True: (TOO_FAR, OUT_OF_SPAN), False: (NEAR_END,)}
+    if (x0 > span_m[1] or x0 < span_m[0]) and status.size and np.isin(status, beyond[x0 > span_m[1]]).mean() > 0.5:
+        return
+    limit = max(X0_DISAGREE_SIGMA * float(np.sqrt(start.p0_m2)), X0_DISAGREE_MIN_M)
+    if abs(x0 - centre) > limit:
+        hint = " (centimetres? --x0 is in m)" if x0 > 10 * max(centre, 0.1) else ""
+        raise LogError(f"--x0 {x0:g} m is {abs(x0 - centre):.2f} m from the {centre:.3f} m that "
+                       f"{source} agree on{hint}: leave out --x0 to start there, or give the true start")
 
 
 def check_travel(log, far_m: float) -> None:
@@ -990,6 +1023,11 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
         start = robust_start(log, observations, BinnedR.from_table(sensor, table).r_sequence(observations),
                              None if branch is None else branch.near_distance_m)
         warnings += start.warnings
+    elif observations.used.ndim == 1 and observations.used.any():
+        check_given_start(x0_m, robust_start(log, observations,
+                                             BinnedR.from_table(sensor, table).r_sequence(observations),
+                                             None if branch is None else branch.near_distance_m),
+                          observations, log.time_s, sensor.distance_span_m)
     wrong = direction_warning(log, observations)
     if wrong:
         warnings.append(wrong)

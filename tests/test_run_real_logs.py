@@ -55,6 +55,27 @@ def files(tmp_path_factory, paper_log, sensor, table):
 RUN = ("--time", "t", "--velocity", "v_odo", "--truth", "x_enc")
 
 
+def test_a_start_far_from_the_first_readings_is_refused(capsys, paper_log, files):
+    folder, model = files
+    path = write_log(folder / "run.csv", paper_log)
+    true_x0 = float(paper_log.x_ref_m[0])
+    code, out, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model, "--x0", true_x0,
+                             "--json")
+    assert code == 0, err
+    assert json.loads(out)["filters"]["proposed"]["rmse_m"] < 0.05
+    # x0 far off (the filter then rejects every reading and prints dead reckoning's RMSE as the filters')
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model, "--x0", true_x0 + 0.8)
+    assert_one_line_error(code, err, f"--x0 {true_x0 + 0.8:g} m is", "leave out --x0")
+    # x0 in centimetres
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model, "--x0", 100 * true_x0)
+    assert_one_line_error(code, err, "centimetres? --x0 is in m")
+    # the same for a fused run
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--x0", 100 * true_x0)
+    assert_one_line_error(code, err, "first readings of sensor 'ir'", "centimetres? --x0 is in m")
+    code, out, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--x0", true_x0, "--json")
+    assert code == 0, err
+
+
 def test_a_position_given_as_the_velocity_is_refused(capsys, rig, files):
     folder, model = files
     paper_log = simulate(PaperScenario(speed_mps=0.05), rig, seed=4)  # a slow cart: 24 s
