@@ -115,12 +115,14 @@ def check_motion_units(log: Log) -> None:
     k = int(np.argmax(speed))
     if speed[k] > MAX_PLAUSIBLE_SPEED_MPS:
         raise LogError(f"velocity {float(speed[k]):g} looks like cm/s or mm/s: ikf expects m/s "
-                       f"(at most {MAX_PLAUSIBLE_SPEED_MPS:g} m/s; --trust-units accepts it)", row=k,
-                       column="velocity")
+                       f"(at most {MAX_PLAUSIBLE_SPEED_MPS:g} m/s): give --velocity-scale 0.01 for cm/s, 0.001 for "
+                       "mm/s (--trust-units accepts it as m/s)", row=k, column="velocity")
     step = float(np.median(np.diff(log.time_s)))
     if step > MAX_PLAUSIBLE_STEP_S:
-        raise LogError(f"time steps of {step:g} (median) look like milliseconds: ikf expects s "
-                       f"(at most {MAX_PLAUSIBLE_STEP_S:g} s; --trust-units accepts them)", row=1, column="time")
+        unit, factor = ("microseconds", "1e6") if step > 1000 * MAX_PLAUSIBLE_STEP_S else ("milliseconds", "1000")
+        raise LogError(f"time steps of {step:g} (median) look like {unit}: ikf expects s "
+                       f"(at most {MAX_PLAUSIBLE_STEP_S:g} s): divide the column by {factor} (--trust-units "
+                       "accepts them as seconds)", row=1, column="time")
     steps = np.diff(log.time_s)
     k = int(np.argmax(steps))
     if steps[k] > max(MAX_GAP_STEPS * step, MAX_PLAUSIBLE_STEP_S):

@@ -97,3 +97,14 @@ def test_a_sensor_column_with_no_reading_is_refused(capsys, paper_log, files):
     assert_one_line_error(code, err, "sensor 'ir2': column 'ir2' has no reading", "leave that --sensor out")
     code, _, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--json")
     assert code == 0, err
+
+
+@pytest.mark.parametrize("factor, unit, divide", [(1e3, "milliseconds", "1000"), (1e6, "microseconds", "1e6")])
+def test_time_in_ms_or_us_is_refused_naming_its_unit(capsys, paper_log, files, factor, unit, divide):
+    folder, model = files
+    path = folder / f"t{factor:g}.csv"
+    text = write_log(path, paper_log).read_text().splitlines()
+    rows = [text[0]] + [",".join([repr(float(r.split(",")[0]) * factor)] + r.split(",")[1:]) for r in text[1:]]
+    path.write_text("\n".join(rows) + "\n")
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model)
+    assert_one_line_error(code, err, f"look like {unit}: ikf expects s", f"divide the column by {divide}")
