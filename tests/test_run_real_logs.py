@@ -99,6 +99,22 @@ def test_a_sensor_column_with_no_reading_is_refused(capsys, paper_log, files):
     assert code == 0, err
 
 
+def test_a_velocity_in_cm_per_s_runs_with_velocity_scale(capsys, paper_log, files):
+    folder, model = files
+    metres = write_log(folder / "m.csv", paper_log)
+    centimetres = write_log(folder / "cm.csv", paper_log, velocity=100 * paper_log.v_odo_mps)
+    code, _, err = run_cli(capsys, "run", centimetres, *RUN, "--voltage", "ir_v", "--table", model)
+    assert_one_line_error(code, err, "looks like cm/s or mm/s", "--velocity-scale 0.01 for cm/s")
+    results = []
+    for path, scale in ((metres, 1.0), (centimetres, 0.01)):  # the scale is applied before the units check
+        code, out, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model,
+                                 "--velocity-scale", scale, "--json")
+        assert code == 0, err
+        results.append(json.loads(out)["filters"])
+    for name in ("conventional", "proposed", "dead_reckoning"):
+        assert results[1][name]["rmse_m"] == pytest.approx(results[0][name]["rmse_m"], rel=1e-9)
+
+
 @pytest.mark.parametrize("factor, unit, divide", [(1e3, "milliseconds", "1000"), (1e6, "microseconds", "1e6")])
 def test_time_in_ms_or_us_is_refused_naming_its_unit(capsys, paper_log, files, factor, unit, divide):
     folder, model = files

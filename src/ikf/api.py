@@ -195,12 +195,10 @@ def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, tr
     values that look like the wrong unit (``--trust-units``).
     """
     from ikf.io import read_log as read
-    from ikf.models.log import Log
 
-    log = read(path, time=time, velocity=velocity, voltage=voltage, truth=truth, check_units=check_units)
-    if velocity_scale != 1.0:
-        log = Log(log.time_s, velocity_scale * log.v_odo_mps, log.voltage_v, log.x_ref_m, log.r_true_m2)
-    return log
+    # the scale first: a log in cm/s with --velocity-scale 0.01 is in m/s when its units are checked
+    return read(path, time=time, velocity=velocity, voltage=voltage, truth=truth, check_units=check_units,
+                velocity_scale=velocity_scale)
 
 
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,

@@ -311,13 +311,14 @@ def _cell(cell: str, optional: bool, where: str, decimal_comma: bool = False) ->
 
 
 def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None,
-             check_units: bool = True) -> Log:
+             check_units: bool = True, velocity_scale: float = 1.0) -> Log:
     """A recorded experiment as a :class:`~ikf.models.log.Log`.
 
     An empty or NaN voltage is a dropped sample (a missed observation, counted in the
     output); an empty or NaN time, velocity or truth is an error naming its line. With
     ``check_units``, velocities and time steps that look like cm/s or ms are refused
-    (:func:`~ikf.models.log.check_motion_units`).
+    (:func:`~ikf.models.log.check_motion_units`) after the velocity is multiplied by
+    ``velocity_scale`` (``--velocity-scale 0.01`` for a log in cm/s).
     """
     columns = {"time": time, "velocity": velocity, "voltage": voltage}
     if truth is not None:
@@ -325,7 +326,7 @@ def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None 
     data = read_columns(path, columns, optional=frozenset({"voltage"}))
     try:
         values = data.values
-        log = Log(values["time"], values["velocity"], values["voltage"], values.get("truth"))
+        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"], values.get("truth"))
         if check_units:
             check_motion_units(log)
         return log
