@@ -971,7 +971,9 @@ def direction_warning(log: Log, observations: Observations) -> str | None:
     corr = float(np.corrcoef(a, b)[0, 1])
     if corr < WRONG_DIRECTION_CORRELATION:
         return (f"the velocity points the wrong way: its integral is anti-correlated with the IR range "
-                f"(correlation {corr:.2f}); use --velocity-scale -1 if it is positive towards the sensor")
+                f"(correlation {corr:.2f}); use --velocity-scale -1 if it is positive towards the sensor, "
+                f"or check that the column is the model's sensor (a rising reading given to a falling curve, "
+                f"or the reverse, reads backwards)")
     return None
 
 
