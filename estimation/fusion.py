@@ -268,6 +268,29 @@ def prepare(log: FusedLog, channels) -> list:
     return [_readings(log, c) for c in check_channels(channels)]
 
 
+def direction_warnings(log: FusedLog, channels, prepared) -> tuple[str, ...]:
+    """:func:`ikf.estimation.study.direction_warning` for each sensor of a single run.
+
+    Every sensor with a verdict anti-correlated: the velocity points the wrong way (one
+    warning); only some: those sensors' columns or models are wrong (one warning each).
+    """
+    from ikf.estimation.study import direction_warning
+
+    if np.ndim(log.v_odo_mps) != 1:
+        return ()
+    verdicts = {}
+    for channel, (plain, _) in zip(channels, prepared):
+        if plain.used.sum() >= 10:
+            verdicts[channel.name] = direction_warning(log.sensor_log(channel.name), plain)
+    wrong = [name for name, warning in verdicts.items() if warning]
+    if not wrong:
+        return ()
+    if len(wrong) == len(verdicts):
+        return (verdicts[wrong[0]].replace("the IR range", "every sensor's range"),)
+    return tuple(f"sensor {name!r}: its range is anti-correlated with the velocity's integral, the other sensors' "
+                 "is not: check that its column is the sensor its model was calibrated for" for name in wrong)
+
+
 def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> None:
     """Refuse a given start far from the one the most precise agreeing sensor's first readings give.
 
@@ -491,6 +514,7 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
         p0_m2 = start_p0 if p0_m2 is None else p0_m2
     elif np.ndim(log.v_odo_mps) == 1:
         check_fused_start(x0_m, log, channels, prepared)
+    warnings = tuple(warnings) + direction_warnings(log, channels, prepared)
     gate = check_scalar("gate", gate, nonnegative=True)
     from ikf.estimation.study import drift_model
 

@@ -124,3 +124,20 @@ def test_time_in_ms_or_us_is_refused_naming_its_unit(capsys, paper_log, files, f
     path.write_text("\n".join(rows) + "\n")
     code, _, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model)
     assert_one_line_error(code, err, f"look like {unit}: ikf expects s", f"divide the column by {divide}")
+
+
+def test_a_fused_run_warns_of_a_reversed_velocity_or_a_sensor_read_backwards(capsys, paper_log, files):
+    folder, model = files
+    reversed_velocity = write_log(folder / "reversed.csv", paper_log, velocity=-paper_log.v_odo_mps)
+    code, _, err = run_cli(capsys, "run", reversed_velocity, *RUN, "--sensor", f"ir=ir_v:{model}")
+    assert code == 0 and "warning: the velocity points the wrong way" in err and "--velocity-scale -1" in err, err
+    code, _, err = run_cli(capsys, "run", write_log(folder / "right.csv", paper_log), *RUN, "--sensor", f"ir=ir_v:{model}")
+    assert code == 0 and "warning" not in err, err
+    # a second column whose reading rises with distance (a ranger's), given the IR sensor's falling model
+    path = folder / "ranger.csv"
+    lines = write_log(path, paper_log).read_text().splitlines()
+    ranger = paper_log.x_ref_m + np.random.default_rng(5).normal(0.0, 0.01, paper_log.n_steps)
+    path.write_text("\n".join([lines[0] + ",us"] + [f"{row},{float(r)!r}" for row, r in zip(lines[1:], ranger)]) + "\n")
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--sensor", f"us=us:{model}")
+    assert code == 0 and "warning: sensor 'us': its range is anti-correlated" in err, err
+    assert "sensor 'ir'" not in err and "velocity points" not in err, err
