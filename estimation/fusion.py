@@ -508,6 +508,10 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
     if missing:
         raise InputValueError(f"the log has no readings for sensor(s) {', '.join(missing)}")
     prepared = prepare(log, channels)
+    from ikf.estimation.study import check_readings_usable
+
+    for channel, (plain, _) in zip(channels, prepared):
+        check_readings_usable(log.readings[channel.name], plain, channel.sensor, f"sensor {channel.name!r}")
     warnings: tuple = ()
     if x0_m is None:
         x0_m, start_p0, warnings = fused_start(log, channels, prepared)

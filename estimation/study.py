@@ -907,6 +907,24 @@ X0_DISAGREE_MIN_M = 0.2
 MAX_TRAVEL_RANGES = 10.0
 
 
+def check_readings_usable(readings, observations: Observations, sensor: SensorCurve, who: str = "the log") -> None:
+    """Refuse a single run none of whose (finite) readings the model can invert.
+
+    Every reading outside the model's span on its valid branch is a model in another unit
+    (calibrated in mV or ADC counts, the log in V, or the reverse) or of another sensor, more
+    often than a target out of range for the whole log.
+    """
+    readings = np.asarray(readings, dtype=float)
+    finite = np.isfinite(readings)
+    if readings.ndim != 1 or not finite.any() or observations.used.any():
+        return
+    lo, hi = sensor.voltage_span_v
+    raise LogError(f"no reading of {who} is usable: they span {readings[finite].min():.4g} to "
+                   f"{readings[finite].max():.4g}, the model's branch {lo:.4g} to {hi:.4g} {sensor.unit}: a model "
+                   "calibrated in another unit (V, mV, ADC counts) or for another sensor? calibrate the model "
+                   "from readings in the log's unit")
+
+
 def check_given_start(x0_m, start: Start | None, observations: Observations, time_s, span_m,
                       source: str = "the first readings") -> None:
     """Refuse a given start ``x0_m`` far from the start the first readings agree on.
@@ -1019,6 +1037,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
         r_conv, r_source = check_scalar("R", r_conventional_m2, positive=True, error=ModelError), "given"
     observations = observe(log.voltage_v, sensor, table)
     branch = branch_readings(log.voltage_v, sensor, table) if by_prediction else None
+    check_readings_usable(log.voltage_v, observations, sensor)
     warnings = []
     start = None
     if x0_m is None:

@@ -141,3 +141,21 @@ def test_a_fused_run_warns_of_a_reversed_velocity_or_a_sensor_read_backwards(cap
     code, _, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--sensor", f"us=us:{model}")
     assert code == 0 and "warning: sensor 'us': its range is anti-correlated" in err, err
     assert "sensor 'ir'" not in err and "velocity points" not in err, err
+
+
+def test_a_model_in_another_unit_than_the_log_is_refused(capsys, paper_log, files, tmp_path):
+    """A model calibrated from readings in mV, given the log in V: no reading falls on its branch."""
+    import ikf
+    from ikf.models.sweeps import sweep
+
+    folder, _ = files
+    sw = sweep("GP2Y0A02YK0F", np.random.default_rng(2))
+    keep = np.isfinite(sw.reading)
+    millivolts = ikf.save_model(tmp_path / "mv.json", ikf.calibrate({"distance": sw.distance_m[keep],
+                                                                      "voltage": 1000 * sw.reading[keep]}))
+    assert ikf.load_model(millivolts).sensor.unit != "V"  # the premise: a model in raw units
+    path = write_log(folder / "volts.csv", paper_log)
+    for options in (("--voltage", "ir_v", "--table", millivolts), ("--sensor", f"ir=ir_v:{millivolts}")):
+        for x0 in ((), ("--x0", float(paper_log.x_ref_m[0]))):  # with --x0 it failed on a NaN p0
+            code, _, err = run_cli(capsys, "run", path, *RUN, *options, *x0)
+            assert_one_line_error(code, err, "is usable: they span", "a model calibrated in another unit")
