@@ -268,6 +268,51 @@ def prepare(log: FusedLog, channels) -> list:
     return [_readings(log, c) for c in check_channels(channels)]
 
 
+def direction_warnings(log: FusedLog, channels, prepared) -> tuple[str, ...]:
+    """:func:`ikf.estimation.study.direction_warning` for each sensor of a single run.
+
+    Every sensor with a verdict anti-correlated: the velocity points the wrong way (one
+    warning); only some: those sensors' columns or models are wrong (one warning each).
+    """
+    from ikf.estimation.study import direction_warning
+
+    if np.ndim(log.v_odo_mps) != 1:
+        return ()
+    verdicts = {}
+    for channel, (plain, _) in zip(channels, prepared):
+        if plain.used.sum() >= 10:
+            verdicts[channel.name] = direction_warning(log.sensor_log(channel.name), plain)
+    wrong = [name for name, warning in verdicts.items() if warning]
+    if not wrong:
+        return ()
+    if len(wrong) == len(verdicts):
+        return (verdicts[wrong[0]].replace("the IR range", "every sensor's range"),)
+    return tuple(f"sensor {name!r}: its range is anti-correlated with the velocity's integral, the other sensors' "
+                 "is not: check that its column is the sensor its model was calibrated for" for name in wrong)
+
+
+def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> None:
+    """Refuse a given start far from the one the most precise agreeing sensor's first readings give.
+
+    :func:`ikf.estimation.study.check_given_start` for the sensor :func:`fused_start` would pick
+    (a single run).
+    """
+    from ikf.estimation.study import check_given_start, robust_start
+
+    best = None
+    for channel, (plain, branch) in zip(channels, prepared):
+        if not plain.used.any():
+            continue
+        r = BinnedR.from_table(channel.sensor, channel.table).r_sequence(plain)
+        start = robust_start(log.sensor_log(channel.name), plain, r, branch.near_distance_m)
+        if not start.warnings and float(start.agreeing) >= 0.5 and (best is None or start.p0_m2 < best[0].p0_m2):
+            best = (start, channel, plain)
+    if best is not None:
+        start, channel, plain = best
+        check_given_start(x0_m, start, plain, log.time_s, channel.sensor.distance_span_m,
+                          source=f"the first readings of sensor {channel.name!r}")
+
+
 def fused_start(log: FusedLog, channels, prepared) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
     """The default start of a fused filter: each sensor's robust start, the most precise agreeing one.
 
@@ -463,10 +508,17 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
     if missing:
         raise InputValueError(f"the log has no readings for sensor(s) {', '.join(missing)}")
     prepared = prepare(log, channels)
+    from ikf.estimation.study import check_readings_usable
+
+    for channel, (plain, _) in zip(channels, prepared):
+        check_readings_usable(log.readings[channel.name], plain, channel.sensor, f"sensor {channel.name!r}")
     warnings: tuple = ()
     if x0_m is None:
         x0_m, start_p0, warnings = fused_start(log, channels, prepared)
         p0_m2 = start_p0 if p0_m2 is None else p0_m2
+    elif np.ndim(log.v_odo_mps) == 1:
+        check_fused_start(x0_m, log, channels, prepared)
+    warnings = tuple(warnings) + direction_warnings(log, channels, prepared)
     gate = check_scalar("gate", gate, nonnegative=True)
     from ikf.estimation.study import drift_model
 
@@ -634,6 +686,10 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
         columns["truth"] = truth
     data = read_columns(path, columns, optional=frozenset(f"sensor:{n}" for n in sensors))
     values = data.values
+    for name, column in sensors.items():  # a wrong column or a logger that never heard from the sensor
+        if not np.isfinite(values[f"sensor:{name}"]).any():
+            raise LogError(f"sensor {name!r}: column {column!r} has no reading (every cell empty or NaN): "
+                           "check the column, or leave that --sensor out", where=str(path))
     v = values["velocity"] * velocity_scale
     try:
         log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, values.get("truth"))

@@ -33,7 +33,9 @@ from ikf.core.odometry import OdometryParams, dead_reckoning, lagged_velocity, o
 from ikf.core.readings import ir_distance_variance, noise_generators
 from ikf.models.rig import RigParams, simulate_batch, trajectory
 from ikf.core.scenarios import PaperScenario, RobotScenario
-from ikf.core.sensor import SensorCurve
+from ikf.core.sensor import NOT_FINITE, TOO_FAR, SensorCurve
+from ikf.core.sensor import FOLDBACK as NEAR_END
+from ikf.core.noise import OUT_OF_SPAN
 
 #: The paper's Table 1 (simulation) and Table 2 (experiment), error values in cm.
 PAPER_TABLE1_CM = {"conventional": -3.1809, "proposed": -0.60322}
@@ -897,6 +899,75 @@ class ReplayResult(NamedTuple):
         return pandas.DataFrame(self.to_columns()).set_index("time_s")
 
 
+#: A given ``--x0`` this far from the start the first readings agree on (at least this many of
+#: the start's standard deviations, and at least :data:`X0_DISAGREE_MIN_M`) is refused.
+X0_DISAGREE_SIGMA = 5.0
+X0_DISAGREE_MIN_M = 0.2
+#: Dead reckoning that spans more than this many times the sensors' farthest range is not a velocity.
+MAX_TRAVEL_RANGES = 10.0
+
+
+def check_readings_usable(readings, observations: Observations, sensor: SensorCurve, who: str = "the log") -> None:
+    """Refuse a single run none of whose (finite) readings the model can invert.
+
+    Every reading outside the model's span on its valid branch is a model in another unit
+    (calibrated in mV or ADC counts, the log in V, or the reverse) or of another sensor, more
+    often than a target out of range for the whole log.
+    """
+    readings = np.asarray(readings, dtype=float)
+    finite = np.isfinite(readings)
+    if readings.ndim != 1 or not finite.any() or observations.used.any():
+        return
+    lo, hi = sensor.voltage_span_v
+    raise LogError(f"no reading of {who} is usable: they span {readings[finite].min():.4g} to "
+                   f"{readings[finite].max():.4g}, the model's branch {lo:.4g} to {hi:.4g} {sensor.unit}: a model "
+                   "calibrated in another unit (V, mV, ADC counts) or for another sensor? calibrate the model "
+                   "from readings in the log's unit")
+
+
+def check_given_start(x0_m, start: Start | None, observations: Observations, time_s, span_m,
+                      source: str = "the first readings") -> None:
+    """Refuse a given start ``x0_m`` far from the start the first readings agree on.
+
+    ``start`` is :func:`robust_start`'s (None, or ambiguous: nothing is checked). A start
+    beyond :data:`X0_DISAGREE_SIGMA` of its standard deviation (and
+    :data:`X0_DISAGREE_MIN_M`) leaves the predictions off the sensor's branch or far from
+    its readings: the filter then rejects the readings and gives dead reckoning from a
+    wrong start. A start beyond the branch ``span_m`` (L_min, L_max) is not checked when
+    most of the first :data:`START_WINDOW_S` seconds' readings say so (too far, or folded
+    back): the few that fall on the branch are noise.
+    """
+    if start is None or start.warnings or np.ndim(start.x0_m) != 0 or float(start.agreeing) < 0.5:
+        return
+    x0, centre = float(x0_m), float(start.x0_m)
+    status = np.asarray(observations.status)[np.asarray(time_s) - time_s[0] <= START_WINDOW_S]
+    status = status[status != NOT_FINITE]
+    beyond = {True: (TOO_FAR, OUT_OF_SPAN), False: (NEAR_END,)}
+    if (x0 > span_m[1] or x0 < span_m[0]) and status.size and np.isin(status, beyond[x0 > span_m[1]]).mean() > 0.5:
+        return
+    limit = max(X0_DISAGREE_SIGMA * float(np.sqrt(start.p0_m2)), X0_DISAGREE_MIN_M)
+    if abs(x0 - centre) > limit:
+        hint = " (centimetres? --x0 is in m)" if x0 > 10 * max(centre, 0.1) else ""
+        raise LogError(f"--x0 {x0:g} m is {abs(x0 - centre):.2f} m from the {centre:.3f} m that "
+                       f"{source} agree on{hint}: leave out --x0 to start there, or give the true start")
+
+
+def check_travel(log, far_m: float) -> None:
+    """Refuse a velocity column whose dead reckoning spans far more than the sensors can see.
+
+    A position, an encoder count or a cumulative distance given as the velocity integrates
+    to tens or hundreds of metres on a rig whose sensor sees ``far_m`` at most.
+    """
+    travel = dead_reckoning(log.time_s, log.v_odo_mps, 0.0, 0)
+    span = float(np.max(np.ptp(travel, axis=0)))
+    limit = MAX_TRAVEL_RANGES * max(float(far_m), 1.0)
+    if span > limit:
+        raise LogError(f"the velocity integrates to a travel of {span:.3g} m, over {MAX_TRAVEL_RANGES:g} times "
+                       f"the sensor's range ({float(far_m):.3g} m): is the column a position or an encoder "
+                       "count? --velocity takes a velocity in m/s (--velocity-scale S to convert one; --trust-units "
+                       "accepts it)")
+
+
 #: A velocity whose integral correlates with the sensor's range below this points the wrong way.
 WRONG_DIRECTION_CORRELATION = -0.5
 
@@ -918,7 +989,9 @@ def direction_warning(log: Log, observations: Observations) -> str | None:
     corr = float(np.corrcoef(a, b)[0, 1])
     if corr < WRONG_DIRECTION_CORRELATION:
         return (f"the velocity points the wrong way: its integral is anti-correlated with the IR range "
-                f"(correlation {corr:.2f}); use --velocity-scale -1 if it is positive towards the sensor")
+                f"(correlation {corr:.2f}); use --velocity-scale -1 if it is positive towards the sensor, "
+                f"or check that the column is the model's sensor (a rising reading given to a falling curve, "
+                f"or the reverse, reads backwards)")
     return None
 
 
@@ -964,12 +1037,18 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
         r_conv, r_source = check_scalar("R", r_conventional_m2, positive=True, error=ModelError), "given"
     observations = observe(log.voltage_v, sensor, table)
     branch = branch_readings(log.voltage_v, sensor, table) if by_prediction else None
+    check_readings_usable(log.voltage_v, observations, sensor)
     warnings = []
     start = None
     if x0_m is None:
         start = robust_start(log, observations, BinnedR.from_table(sensor, table).r_sequence(observations),
                              None if branch is None else branch.near_distance_m)
         warnings += start.warnings
+    elif observations.used.ndim == 1 and observations.used.any():
+        check_given_start(x0_m, robust_start(log, observations,
+                                             BinnedR.from_table(sensor, table).r_sequence(observations),
+                                             None if branch is None else branch.near_distance_m),
+                          observations, log.time_s, sensor.distance_span_m)
     wrong = direction_warning(log, observations)
     if wrong:
         warnings.append(wrong)

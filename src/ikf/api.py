@@ -195,12 +195,10 @@ def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, tr
     values that look like the wrong unit (``--trust-units``).
     """
     from ikf.io import read_log as read
-    from ikf.models.log import Log
 
-    log = read(path, time=time, velocity=velocity, voltage=voltage, truth=truth, check_units=check_units)
-    if velocity_scale != 1.0:
-        log = Log(log.time_s, velocity_scale * log.v_odo_mps, log.voltage_v, log.x_ref_m, log.r_true_m2)
-    return log
+    # the scale first: a log in cm/s with --velocity-scale 0.01 is in m/s when its units are checked
+    return read(path, time=time, velocity=velocity, voltage=voltage, truth=truth, check_units=check_units,
+                velocity_scale=velocity_scale)
 
 
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
@@ -336,6 +334,10 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
             raise InputValueError("a log file needs the names of its time and velocity columns (time=, velocity=)")
         log = fusion.read_fused_log(log, time=time, velocity=velocity, sensors={s.name: s.column for s in sensors},
                                     truth=truth, velocity_scale=velocity_scale, check_units=check_units)
+        if check_units:  # a position or an encoder count given as the velocity
+            from ikf.estimation.study import check_travel
+
+            check_travel(log, max(c.sensor.distance_span_m[1] for c in channels))
     if tuned is not None:
         fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
         fitted = apply_fused_fit(log, channels, fit, lags_given, q1, drive_lag_s)
