@@ -291,8 +291,8 @@ def direction_warnings(log: FusedLog, channels, prepared) -> tuple[str, ...]:
                  "is not: check that its column is the sensor its model was calibrated for" for name in wrong)
 
 
-def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> None:
-    """Refuse a given start far from the one the most precise agreeing sensor's first readings give.
+def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> str | None:
+    """A warning for a given start far from the one the most precise agreeing sensor's first readings give.
 
     :func:`ikf.estimation.study.check_given_start` for the sensor :func:`fused_start` would pick
     (a single run).
@@ -307,10 +307,11 @@ def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> None:
         start = robust_start(log.sensor_log(channel.name), plain, r, branch.near_distance_m)
         if not start.warnings and float(start.agreeing) >= 0.5 and (best is None or start.p0_m2 < best[0].p0_m2):
             best = (start, channel, plain)
-    if best is not None:
-        start, channel, plain = best
-        check_given_start(x0_m, start, plain, log.time_s, channel.sensor.distance_span_m,
-                          source=f"the first readings of sensor {channel.name!r}")
+    if best is None:
+        return None
+    start, channel, plain = best
+    return check_given_start(x0_m, start, plain, log.time_s, channel.sensor.distance_span_m,
+                             source=f"the first readings of sensor {channel.name!r}")
 
 
 def fused_start(log: FusedLog, channels, prepared) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
@@ -510,15 +511,25 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
     prepared = prepare(log, channels)
     from ikf.estimation.study import check_readings_usable
 
+    # A sensor none of whose readings its model can invert contributes nothing: a warning while
+    # another sensor has usable readings, the error when none has.
+    unusable = []
     for channel, (plain, _) in zip(channels, prepared):
-        check_readings_usable(log.readings[channel.name], plain, channel.sensor, f"sensor {channel.name!r}")
+        try:
+            check_readings_usable(log.readings[channel.name], plain, channel.sensor, f"sensor {channel.name!r}")
+        except LogError as exc:
+            unusable.append(str(exc))
+    if unusable and len(unusable) == len(channels):
+        raise LogError(unusable[0])
     warnings: tuple = ()
     if x0_m is None:
         x0_m, start_p0, warnings = fused_start(log, channels, prepared)
         p0_m2 = start_p0 if p0_m2 is None else p0_m2
     elif np.ndim(log.v_odo_mps) == 1:
-        check_fused_start(x0_m, log, channels, prepared)
-    warnings = tuple(warnings) + direction_warnings(log, channels, prepared)
+        given = check_fused_start(x0_m, log, channels, prepared)
+        warnings = (given,) if given else ()
+    warnings = (tuple(f"{text}; it contributes nothing" for text in unusable) + tuple(warnings)
+                + direction_warnings(log, channels, prepared))
     gate = check_scalar("gate", gate, nonnegative=True)
     from ikf.estimation.study import drift_model
 

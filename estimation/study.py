@@ -926,30 +926,43 @@ def check_readings_usable(readings, observations: Observations, sensor: SensorCu
 
 
 def check_given_start(x0_m, start: Start | None, observations: Observations, time_s, span_m,
-                      source: str = "the first readings") -> None:
-    """Refuse a given start ``x0_m`` far from the start the first readings agree on.
+                      source: str = "the first readings") -> str | None:
+    """A warning for a given start ``x0_m`` far from the start the first readings agree on.
 
     ``start`` is :func:`robust_start`'s (None, or ambiguous: nothing is checked). A start
     beyond :data:`X0_DISAGREE_SIGMA` of its standard deviation (and
     :data:`X0_DISAGREE_MIN_M`) leaves the predictions off the sensor's branch or far from
-    its readings: the filter then rejects the readings and gives dead reckoning from a
-    wrong start. A start beyond the branch ``span_m`` (L_min, L_max) is not checked when
-    most of the first :data:`START_WINDOW_S` seconds' readings say so (too far, or folded
-    back): the few that fall on the branch are noise.
+    its readings: the filter may then reject the readings and give dead reckoning from a
+    wrong start. It is a warning, not an error: the readings may be the ones at fault (the
+    target in the fold-back region at the start, another sensor's column). A start beyond
+    the branch ``span_m`` (L_min, L_max) is not checked when most of the first
+    :data:`START_WINDOW_S` seconds' readings say so (too far, or folded back): the few that
+    fall on the branch are noise.
+
+    Raises
+    ------
+    LogError
+        For a start beyond :data:`~ikf.models.calibration.MAX_PLAUSIBLE_DISTANCE_M` while the
+        readings agree on a plausible one: an ``--x0`` in centimetres or millimetres.
     """
+    from ikf.models.calibration import MAX_PLAUSIBLE_DISTANCE_M
+
     if start is None or start.warnings or np.ndim(start.x0_m) != 0 or float(start.agreeing) < 0.5:
-        return
+        return None
     x0, centre = float(x0_m), float(start.x0_m)
     status = np.asarray(observations.status)[np.asarray(time_s) - time_s[0] <= START_WINDOW_S]
     status = status[status != NOT_FINITE]
     beyond = {True: (TOO_FAR, OUT_OF_SPAN), False: (NEAR_END,)}
     if (x0 > span_m[1] or x0 < span_m[0]) and status.size and np.isin(status, beyond[x0 > span_m[1]]).mean() > 0.5:
-        return
+        return None
     limit = max(X0_DISAGREE_SIGMA * float(np.sqrt(start.p0_m2)), X0_DISAGREE_MIN_M)
-    if abs(x0 - centre) > limit:
-        hint = " (centimetres? --x0 is in m)" if x0 > 10 * max(centre, 0.1) else ""
-        raise LogError(f"--x0 {x0:g} m is {abs(x0 - centre):.2f} m from the {centre:.3f} m that "
-                       f"{source} agree on{hint}: leave out --x0 to start there, or give the true start")
+    if abs(x0 - centre) <= limit:
+        return None
+    if abs(x0) > MAX_PLAUSIBLE_DISTANCE_M:
+        raise LogError(f"--x0 {x0:g} m is {abs(x0 - centre):.2f} m from the {centre:.3f} m that {source} agree on "
+                       "(centimetres? --x0 is in m): give it in metres, or leave out --x0 to start there")
+    return (f"--x0 {x0:g} m is {abs(x0 - centre):.2f} m from the {centre:.3f} m that {source} agree on: if the "
+            "filters reject most readings, leave out --x0 to start there (or check the start and the column)")
 
 
 def check_travel(log, far_m: float) -> None:
@@ -1045,10 +1058,12 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
                              None if branch is None else branch.near_distance_m)
         warnings += start.warnings
     elif observations.used.ndim == 1 and observations.used.any():
-        check_given_start(x0_m, robust_start(log, observations,
-                                             BinnedR.from_table(sensor, table).r_sequence(observations),
-                                             None if branch is None else branch.near_distance_m),
-                          observations, log.time_s, sensor.distance_span_m)
+        given = check_given_start(x0_m, robust_start(log, observations,
+                                                     BinnedR.from_table(sensor, table).r_sequence(observations),
+                                                     None if branch is None else branch.near_distance_m),
+                                  observations, log.time_s, sensor.distance_span_m)
+        if given:
+            warnings.append(given)
     wrong = direction_warning(log, observations)
     if wrong:
         warnings.append(wrong)

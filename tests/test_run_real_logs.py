@@ -55,7 +55,7 @@ def files(tmp_path_factory, paper_log, sensor, table):
 RUN = ("--time", "t", "--velocity", "v_odo", "--truth", "x_enc")
 
 
-def test_a_start_far_from_the_first_readings_is_refused(capsys, paper_log, files):
+def test_a_start_far_from_the_first_readings_is_named(capsys, paper_log, files):
     folder, model = files
     path = write_log(folder / "run.csv", paper_log)
     true_x0 = float(paper_log.x_ref_m[0])
@@ -63,17 +63,21 @@ def test_a_start_far_from_the_first_readings_is_refused(capsys, paper_log, files
                              "--json")
     assert code == 0, err
     assert json.loads(out)["filters"]["proposed"]["rmse_m"] < 0.05
-    # x0 far off (the filter then rejects every reading and prints dead reckoning's RMSE as the filters')
-    code, _, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model, "--x0", true_x0 + 0.8)
-    assert_one_line_error(code, err, f"--x0 {true_x0 + 0.8:g} m is", "leave out --x0")
-    # x0 in centimetres
+    assert "--x0" not in err
+    # x0 far off (the filter then rejects every reading and prints dead reckoning's RMSE as the
+    # filters'): a warning, since the readings may be what is wrong (fold-back, another column)
+    for options in (("--voltage", "ir_v", "--table", model), ("--sensor", f"ir=ir_v:{model}")):
+        code, out, err = run_cli(capsys, "run", path, *RUN, *options, "--x0", true_x0 + 0.8, "--json")
+        assert code == 0, err
+        warned = [w for w in json.loads(out)["warnings"] if w.startswith(f"--x0 {true_x0 + 0.8:g} m is")]
+        assert len(warned) == 1 and "leave out --x0" in warned[0] and f"warning: {warned[0]}" in err
+    # x0 in centimetres: no sensor reads that far, an error
     code, _, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model, "--x0", 100 * true_x0)
     assert_one_line_error(code, err, "centimetres? --x0 is in m")
-    # the same for a fused run
     code, _, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--x0", 100 * true_x0)
     assert_one_line_error(code, err, "first readings of sensor 'ir'", "centimetres? --x0 is in m")
     code, out, err = run_cli(capsys, "run", path, *RUN, "--sensor", f"ir=ir_v:{model}", "--x0", true_x0, "--json")
-    assert code == 0, err
+    assert code == 0 and "--x0" not in err, err
 
 
 def test_a_position_given_as_the_velocity_is_refused(capsys, rig, files):
@@ -159,3 +163,10 @@ def test_a_model_in_another_unit_than_the_log_is_refused(capsys, paper_log, file
         for x0 in ((), ("--x0", float(paper_log.x_ref_m[0]))):  # with --x0 it failed on a NaN p0
             code, _, err = run_cli(capsys, "run", path, *RUN, *options, *x0)
             assert_one_line_error(code, err, "is usable: they span", "a model calibrated in another unit")
+    # Beside a sensor whose model reads the log, it is a warning: it contributes nothing.
+    lines = path.read_text().splitlines()  # the same readings twice, one column per sensor
+    both = folder / "both.csv"
+    both.write_text("\n".join([lines[0] + ",ir_copy"] + [f"{row},{row.split(',')[2]}" for row in lines[1:]]) + "\n")
+    code, _, err = run_cli(capsys, "run", both, *RUN, "--sensor", f"ok=ir_v:{files[1]}", "--sensor",
+                           f"mv=ir_copy:{millivolts}", "--x0", float(paper_log.x_ref_m[0]))
+    assert code == 0 and "warning: no reading of sensor 'mv' is usable" in err and "contributes nothing" in err, err

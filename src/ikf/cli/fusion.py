@@ -138,6 +138,11 @@ def print_fused(result, heading: str) -> None:
         if result.best_constant_r_m2:
             print("best constant R per sensor (m^2): " + ", ".join(
                 f"{n} {r:.3g}" for n, r in result.best_constant_r_m2.items()))
+    print_warnings(result)
+
+
+def print_warnings(result) -> None:
+    """The result's warnings on standard error (with --json too: the JSON also lists them)."""
     for warning in result.warnings:
         print(f"warning: {warning}", file=sys.stderr)
 
@@ -175,6 +180,7 @@ def run_fused(args) -> int:
         write_columns(args.output, result.to_columns())
     if args.json:
         print(json_text(result.to_json()))
+        print_warnings(result)
     else:
         print_fused(result, f"{args.log}: {result.log.n_steps} samples, {len(sensors)} sensors fused")
         if args.output:
