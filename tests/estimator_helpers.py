@@ -75,3 +75,50 @@ def assert_is_estimate(out, est, innovation_atol=1e-15):
     same(out["observed"].astype(bool), result.observed)
     same(out["R"], np.where(result.observed, result.r, np.nan))
     np.testing.assert_allclose(out["innovation"], result.innovation, rtol=0, atol=innovation_atol)
+
+
+def assert_state_restores(unit, other, run) -> None:
+    """FMU state: ``unit``, at a checkpoint, run again from its saved state, and ``other`` (another
+    instance, somewhere else in its own run) from the serialized state, give what ``unit`` gave
+    first. ``run(instance) -> {output: values}`` drives an instance over the stretch checked."""
+    state = unit.get_state()
+    blob = unit.serialize(state)
+    first = run(unit)
+    unit.set_state(state)
+    again = run(unit)
+    unit.free_state(state)
+    restored = other.deserialize(blob)
+    other.set_state(restored)
+    later = run(other)
+    other.free_state(restored)
+    for name, values in first.items():
+        np.testing.assert_array_equal(again[name], values, err_msg=name)
+        np.testing.assert_array_equal(later[name], values, err_msg=name)
+
+
+def validated_variables(paths: dict) -> dict:
+    """``{build: {variable name: ModelVariable}}`` of the FMUs ``paths`` (by build), each one clean
+    under ``fmpy validate``."""
+    from fmpy import read_model_description
+    from fmpy.validation import validate_fmu
+
+    described = {}
+    for name, path in paths.items():
+        assert validate_fmu(str(path)) == [], name
+        described[name] = {v.name: v for v in read_model_description(str(path)).modelVariables}
+    return described
+
+
+def assert_python_fmu_refuses(path, message: str, **parameters) -> Stepper:
+    """The Python FMU started with ``parameters`` logs an error matching ``message`` and refuses to
+    step (FMPy raises); returns the instance (still to be freed)."""
+    import re
+
+    import pytest
+    from fmpy.fmi1 import FMICallException
+
+    unit = Stepper(path, "est").start(**parameters)
+    assert any(re.search(message, m) for status, m in unit.messages if status == 3), unit.messages
+    with pytest.raises(FMICallException):
+        unit.step(0.0, 0.01)
+    return unit

@@ -15,7 +15,6 @@ import math
 
 import numpy as np
 import pytest
-from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
 from ikf import api
@@ -26,7 +25,8 @@ from ikf.estimation.codegen import estimator_functions
 from ikf.estimation.study import replay
 from ikf.estimation.tuning import Tuned, scaled_table, tune
 from ikf.models.log import Log
-from estimator_helpers import OUTPUTS, Stepper, assert_is_estimate, run_estimator
+from estimator_helpers import (OUTPUTS, assert_is_estimate, assert_python_fmu_refuses, assert_state_restores,
+                               run_estimator, validated_variables)
 from estimator_helpers import drive as drive_outputs
 from fmu_helpers import session_value
 from native_helpers import Native
@@ -143,22 +143,9 @@ def test_state_get_set_and_serialize_restore_the_drift(tmp_path_factory, name):
     Unit = unit_class(name)
     unit = Unit(path, "a").start(x0=x0)
     drive(unit, log, 0, 300)
-    state = unit.get_state()
-    blob = unit.serialize(state)
-    first = drive(unit, log, 300, 600)
-    unit.set_state(state)
-    again = drive(unit, log, 300, 600)
-    for n in DRIFT_OUTPUTS:
-        np.testing.assert_array_equal(again[n], first[n], err_msg=n)
-    unit.free_state(state)
     other = Unit(path, "b", unzipdir=unit.unzipdir).start(x0=x0)  # another drift
     drive(other, Log(log.time_s, log.v_odo_mps * 1.2, log.voltage_v, None), 0, 200)
-    restored = other.deserialize(blob)
-    other.set_state(restored)
-    later = drive(other, log, 300, 600)
-    for n in DRIFT_OUTPUTS:
-        np.testing.assert_array_equal(later[n], first[n], err_msg=n)
-    other.free_state(restored)
+    assert_state_restores(unit, other, lambda u: drive(u, log, 300, 600))
     unit.free()
     other.free()
 
@@ -181,15 +168,7 @@ def test_a_bad_drift_parameter_is_an_error_naming_it(tmp_path_factory, name, par
 @pytest.mark.forked
 @pytest.mark.parametrize("parameter, value, message", BAD)
 def test_the_python_fmu_refuses_a_bad_drift_parameter_naming_it(tmp_path_factory, parameter, value, message):
-    import re
-
-    from fmpy.fmi1 import FMICallException
-
-    unit = Stepper(drift_fmu(tmp_path_factory, "py"), "est").start(**{parameter: value})
-    assert any(re.search(message, m) for status, m in unit.messages if status == 3), unit.messages
-    with pytest.raises(FMICallException):
-        unit.step(0.0, 0.01)
-    unit.free()
+    assert_python_fmu_refuses(drift_fmu(tmp_path_factory, "py"), message, **{parameter: value}).free()
 
 
 @pytest.mark.parametrize("name", ["c2", "c3"])
@@ -206,11 +185,7 @@ def test_error_model_is_fixed_after_initialisation(tmp_path_factory, name):
 
 
 def test_the_drift_parameters_are_described_alike_and_the_fmus_validate(tmp_path_factory):
-    described = {}
-    for name in BUILDS:
-        path = drift_fmu(tmp_path_factory, name)
-        assert validate_fmu(str(path)) == [], name
-        described[name] = {v.name: v for v in read_model_description(str(path)).modelVariables}
+    described = validated_variables({name: drift_fmu(tmp_path_factory, name) for name in BUILDS})
     for name, v in described.items():
         for parameter, causality, variability in (("error_model", "parameter", "fixed"),
                                                   ("drift_q", "parameter", "tunable"),

@@ -27,7 +27,8 @@ from ikf.estimation.tuning import Tuned, scaled_table, tune
 from ikf.models.defaults import default_noise_table, default_sensor
 from ikf.models.log import Log
 from ikf.models.rig import RigParams, simulate_batch
-from estimator_helpers import OUTPUTS, Stepper, assert_is_estimate, drive, run_estimator
+from estimator_helpers import (Stepper, assert_is_estimate, assert_python_fmu_refuses, assert_state_restores,
+                               drive, run_estimator, validated_variables)
 from fmu_helpers import session_value
 from native_helpers import Native
 
@@ -109,22 +110,10 @@ def test_state_get_set_and_serialize_restore_the_drive_lag(tmp_path_factory, nam
     Unit = unit_class(name)
     unit = Unit(path, "a").start(x0=x0)
     drive(unit, log, 0, 150)
-    state = unit.get_state()
-    blob = unit.serialize(state)
-    first = drive(unit, log, 150, 300)  # the cart starts and stops in here: the drive's state matters
-    unit.set_state(state)
-    again = drive(unit, log, 150, 300)
-    for n in OUTPUTS:
-        np.testing.assert_array_equal(again[n], first[n], err_msg=n)
-    unit.free_state(state)
     other = Unit(path, "b", unzipdir=unit.unzipdir).start(x0=x0)  # its drive at another velocity
     drive(other, Log(log.time_s, log.v_odo_mps + 0.1, log.voltage_v, None), 0, 40)
-    restored = other.deserialize(blob)
-    other.set_state(restored)
-    later = drive(other, log, 150, 300)
-    for n in OUTPUTS:
-        np.testing.assert_array_equal(later[n], first[n], err_msg=n)
-    other.free_state(restored)
+    # The cart starts and stops in steps 150-300: the drive's state matters.
+    assert_state_restores(unit, other, lambda u: drive(u, log, 150, 300))
     unit.free()
     other.free()
 
@@ -144,23 +133,11 @@ def test_a_bad_drive_lag_is_an_error_naming_it(tmp_path_factory, name, value, me
 @pytest.mark.forked
 @pytest.mark.parametrize("value, message", BAD_LAG)
 def test_the_python_fmu_refuses_a_bad_drive_lag_naming_it(tmp_path_factory, value, message):
-    import re
-
-    from fmpy.fmi1 import FMICallException
-
-    unit = Stepper(lag_fmu(tmp_path_factory, "py"), "est").start(drive_lag=value)
-    assert any(re.search(message, m) for status, m in unit.messages if status == 3), unit.messages
-    with pytest.raises(FMICallException):
-        unit.step(0.0, 0.01)
-    unit.free()
+    assert_python_fmu_refuses(lag_fmu(tmp_path_factory, "py"), message, drive_lag=value).free()
 
 
 def test_the_drive_lag_is_fixed_and_described_alike_and_the_fmus_validate(tmp_path_factory):
-    described = {}
-    for name in BUILDS:
-        path = lag_fmu(tmp_path_factory, name)
-        assert validate_fmu(str(path)) == [], name
-        described[name] = {v.name: v for v in read_model_description(str(path)).modelVariables}
+    described = validated_variables({name: lag_fmu(tmp_path_factory, name) for name in BUILDS})
     for name, v in described.items():
         lag = v["drive_lag"]
         assert (lag.causality, lag.variability, lag.unit, float(lag.start)) == ("parameter", "fixed", "s", LAG_S), name

@@ -10,7 +10,6 @@ the same log, Q, start and prior, to the bit; :func:`ikf.core.odometry.dead_reck
 from __future__ import annotations
 
 import json
-import re
 
 import numpy as np
 import pytest
@@ -28,7 +27,7 @@ from ikf.estimation.fusion import FusedLog, calibrated_channels, simulate_course
 from ikf.estimation.study import speed_q
 from ikf.estimation.tuning import Tuned, TunedFused, read_tuned, tune_fused
 from ikf.io import model_to_json
-from estimator_helpers import Stepper
+from estimator_helpers import Stepper, assert_python_fmu_refuses, assert_state_restores, validated_variables
 from fmu_helpers import session_value
 from native_helpers import Native
 from test_fmu_drive_lag import BAD_LAG
@@ -133,22 +132,10 @@ def test_state_get_set_and_serialize_restore_the_drive_lag(tmp_path_factory, nam
     x0 = float(log.x_ref_m[0])
     unit = Unit(path, "a").start(x0=x0, P0=P0_M2)
     drive(unit, log, NAMES, 0, 150)
-    state = unit.get_state()
-    blob = unit.serialize(state)
-    first = drive(unit, log, NAMES, 150, 300)  # the robot turns in here: the drive's state matters
-    unit.set_state(state)
-    again = drive(unit, log, NAMES, 150, 300)
-    for n, values in first.items():
-        np.testing.assert_array_equal(again[n], values, err_msg=n)
-    unit.free_state(state)
     other = Unit(path, "b", unzipdir=unit.unzipdir).start(x0=x0, P0=P0_M2)  # its drive at another velocity
     drive(other, FusedLog(log.time_s, log.v_odo_mps + 0.1, log.readings, None), NAMES, 0, 40)
-    restored = other.deserialize(blob)
-    other.set_state(restored)
-    later = drive(other, log, NAMES, 150, 300)
-    for n, values in first.items():
-        np.testing.assert_array_equal(later[n], values, err_msg=n)
-    other.free_state(restored)
+    # The robot turns in steps 150-300: the drive's state matters.
+    assert_state_restores(unit, other, lambda u: drive(u, log, NAMES, 150, 300))
     unit.free()
     other.free()
 
@@ -167,19 +154,11 @@ def test_a_bad_drive_lag_is_an_error_naming_it(tmp_path_factory, name, value, me
 @pytest.mark.forked
 @pytest.mark.parametrize("value, message", BAD_LAG)
 def test_the_python_fmu_refuses_a_bad_drive_lag_naming_it(tmp_path_factory, value, message):
-    unit = Stepper(lag_fmu(tmp_path_factory, "py"), "est").start(drive_lag=value)
-    assert any(re.search(message, m) for status, m in unit.messages if status == 3), unit.messages
-    with pytest.raises(FMICallException):
-        unit.step(0.0, 0.05)
-    unit.free()
+    assert_python_fmu_refuses(lag_fmu(tmp_path_factory, "py"), message, drive_lag=value).free()
 
 
 def test_the_drive_lag_is_fixed_and_described_alike_and_the_fmus_validate(tmp_path_factory):
-    described = {}
-    for name in BUILDS:
-        path = lag_fmu(tmp_path_factory, name)
-        assert validate_fmu(str(path)) == [], name
-        described[name] = {v.name: v for v in read_model_description(str(path)).modelVariables}
+    described = validated_variables({name: lag_fmu(tmp_path_factory, name) for name in BUILDS})
     for name, v in described.items():
         lag = v["drive_lag"]
         assert (lag.causality, lag.variability, lag.unit, float(lag.start)) == ("parameter", "fixed", "s", LAG_S), name
