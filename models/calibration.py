@@ -433,9 +433,8 @@ def local_noise(reading: np.ndarray, distance: np.ndarray, chunks: int = CHUNKS)
     parts = np.array_split(np.arange(n), max(1, min(chunks, n // 20)))
     centre, scale = [], []
     for part in parts:
-        x, y = distance[part] - distance[part].mean(), reading[part]
-        slope = np.dot(x, y - y.mean()) / np.dot(x, x) if np.any(x) else 0.0
-        r = y - y.mean() - slope * x
+        slope, intercept = _line(distance[part], reading[part])
+        r = reading[part] - intercept - slope * distance[part]
         centre.append(part.mean())
         scale.append(_MAD_TO_STD * np.median(np.abs(r - np.median(r))))
     scale = np.array(scale)
