@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import graphlib
 import math
 import signal
@@ -160,7 +161,7 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
                 problems.append(f"{spec.name}: no variable {key!r} (parameters: "
                                 f"{', '.join(_names(unit, ('parameter',))) or 'none'})")
             elif var.causality not in ("parameter", "input"):
-                problems.append(f"{spec.name}.{key} is an {var.causality}, not a parameter")
+                problems.append(f"{spec.name}.{key} is {_a(var.causality)}, not a parameter")
             elif not _fits(var.type, value):
                 problems.append(f"{spec.name}.{key} is {var.type}; cannot set it to {value!r}"
                                 + (" (an FMI Integer has 32 bits)" if var.type == "Integer" and type(value) is int
@@ -173,13 +174,13 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
         if s is None:
             problems.append(f"{label}: {c.src_fmu} has no variable {src_name!r} (outputs: "
                             f"{', '.join(_names(src, ('output',))) or 'none'})")
-        elif s.causality not in ("output", "calculatedParameter", "parameter"):
-            problems.append(f"{label}: {c.src_fmu}.{src_name} is an {s.causality}, not an output")
+        elif s.causality not in READABLE:
+            problems.append(f"{label}: {c.src_fmu}.{src_name} is {_a(s.causality)}, not an output or a local variable")
         if d is None:
             problems.append(f"{label}: {c.dst_fmu} has no variable {c.dst_var!r} (inputs: "
                             f"{', '.join(_names(dst, ('input',))) or 'none'})")
         elif d.causality not in ("input", "parameter"):
-            problems.append(f"{label}: {c.dst_fmu}.{c.dst_var} is an {d.causality}, not an input")
+            problems.append(f"{label}: {c.dst_fmu}.{c.dst_var} is {_a(d.causality)}, not an input")
         if s is not None and d is not None:
             if s.type not in TYPES or d.type not in TYPES:
                 problems.append(f"{label}: {s.type} and {d.type} variables are not supported")
@@ -202,14 +203,52 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
         var = units[truth.fmu].variables.get(truth.var)
         if var is None or var.type != "Real":
             problems.append(f"truth {truth}: {truth.fmu} has no Real variable {truth.var!r}")
+        elif var.causality not in READABLE and not any(c.dst_fmu == truth.fmu and c.dst_var == truth.var
+                                                        for c in system.connections):
+            problems.append(f"truth {truth}: {truth.fmu}.{truth.var} is {_a(var.causality)}, not an output or "
+                            "a local variable")
     for item in system.record:
         fmu, var = item.split(".", 1)
         if fmu not in units or var not in units[fmu].variables:
             problems.append(f"record {item!r}: no such FMU variable")
+        elif units[fmu].variables[var].type not in TYPES:
+            problems.append(f"record {item!r}: {units[fmu].variables[var].type} variables are not supported")
     if evaluation is not None:
         problems += evaluation.problems(system, _variables(units))
     if problems:
         raise CosimError("the system does not fit its FMUs: " + "; ".join(problems))
+
+
+#: Causalities whose values a connection, the truth or ``record`` may read: an exporting
+#: tool (OpenModelica, Dymola) leaves a model's states and most of its variables ``local``,
+#: which FMI 2.0 lets fmi2GetReal read after every step.
+READABLE = ("output", "local", "calculatedParameter", "parameter")
+
+
+def _with_exported_derivatives(system: System, units: dict[str, FmuUnit]) -> System:
+    """``system`` with each ``der(x)`` source that its FMU exports under that name read as
+    that variable (:attr:`~ikf.cosim.system.Connection.exported`), not as a finite difference."""
+    connections = tuple(c._replace(exported=True) if c.difference_of is not None and c.src_fmu in units
+                        and c.src_var in units[c.src_fmu].variables else c for c in system.connections)
+    return dataclasses.replace(system, connections=connections) if connections != system.connections else system
+
+
+def _a(causality: str) -> str:
+    return f"{'an' if causality[:1] in 'aeiou' else 'a'} {causality}"
+
+
+def _read_each_step(system: System, unit: FmuUnit) -> list[str]:
+    """The variables of ``unit`` that are not outputs but that the system reads and records
+    at every communication point, in the FMU's order: the local variables connections read
+    (a parameter source is read once, when needed), and the truth and ``record``'s variables."""
+    name = unit.name
+    sources = {c.difference_of or c.src_var for c in system.connections if c.src_fmu == name}
+    wanted = {var for var in sources if getattr(unit.variables.get(var), "causality", None) == "local"}
+    if system.truth is not None and system.truth.fmu == name:
+        wanted.add(system.truth.var)
+    wanted.update(item.split(".", 1)[1] for item in system.record if item.split(".", 1)[0] == name)
+    return [v.name for v in unit.md.modelVariables
+            if v.name in wanted and v.causality != "output" and v.causality in READABLE and v.type in TYPES]
 
 
 def _derivative_unit(unit: str | None) -> str | None:
@@ -287,8 +326,9 @@ class _Plan:
         for c in system.connections:
             if c.dst_fmu == unit.name and unit.variables[c.dst_var].causality == "input":
                 self.inputs[unit.variables[c.dst_var].type].append(c)
-        self.outputs = {k: [v.name for v in unit.md.modelVariables if v.causality == "output" and v.type == k]
-                        for k in TYPES}
+        extra = set(_read_each_step(system, unit))  # read and recorded like outputs
+        self.outputs = {k: [v.name for v in unit.md.modelVariables
+                            if (v.causality == "output" or v.name in extra) and v.type == k] for k in TYPES}
         self.in_buffers, self.out_buffers = {}, {}  # kind -> (value references, values, NumPy view)
         self.index = {}  # output -> (values, position)
 
@@ -436,6 +476,7 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
         try:
             for spec in system.fmus:
                 units[spec.name] = FmuUnit(spec, unpacked)
+            system = _with_exported_derivatives(system, units)
             _check(system, units, evaluation)
             order = _order(system, units)
             n = max(len(units), 1)
@@ -517,6 +558,7 @@ def _extent(system: System) -> str:
 def _check_size(system: System, units: dict[str, FmuUnit]) -> None:
     """Refuse, before any FMU runs, a run whose recording would not fit :data:`MAX_RECORDED_VALUES`."""
     per_point = sum(1 for u in units.values() for v in u.md.modelVariables if v.causality == "output")
+    per_point += sum(len(_read_each_step(system, u)) for u in units.values())
     per_point += sum(1 for c in system.connections if units[c.dst_fmu].variables[c.dst_var].causality == "input")
     points = system.n_steps + 1
     if points * max(per_point, 1) > MAX_RECORDED_VALUES:

@@ -52,13 +52,18 @@ def paper_system(paths: dict, seed: int, run: int, scenario) -> System:
                   Signal("rig", "x_ref"), ("proposed", "conventional"))
 
 
+#: Length units a plant may declare, in metres (the quick form's --scale that converts them).
+_TO_METRES = {"mm": 1e-3, "cm": 1e-2, "dm": 0.1, "km": 1e3, "in": 0.0254, "ft": 0.3048}
+
+
 def quick_system(plant, position: str, workdir, *, velocity: str | None = None, offset: float = 0.0,
                  scale: float = 1.0, stop: float | None = None, step: float | None = None, seed: int = 0,
                  table=None, sensor=None) -> System:
     """Wire the sensor, odometry and estimator around any plant FMU with a position output.
 
     ``distance = offset + scale * position`` feeds the sensor; the velocity output (or,
-    without one, the position's backward finite difference), times ``scale``, feeds the
+    without one, the plant's ``der(position)`` if it exports one, as Modelica tools do for a
+    state, else the position's backward finite difference), times ``scale``, feeds the
     odometry; the estimator starts at the plant's initial distance and is measured
     against that same distance. Stop time and step default to the plant's
     DefaultExperiment (else 10 s and 0.01 s).
@@ -77,9 +82,11 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
     variables = {v.name: v for v in md.modelVariables}
     for option, name, unit in (("--position", position, "m"), ("--velocity", velocity, "m/s")):
         declared = getattr(variables.get(name), "unit", None) if name is not None else None
-        if declared and declared != unit:
-            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; give the plant's "
-                             f"{'position' if unit == 'm' else 'velocity'} output in {unit}")
+        if declared and declared != unit and scale == 1.0:  # a --scale given is the user's conversion
+            factor = _TO_METRES.get(declared.removesuffix("/s") if unit == "m/s" else declared)
+            fix = (f"--scale {factor:g} converts it" if factor is not None and declared.endswith("/s") == (unit == "m/s")
+                   else f"--scale converts it to {unit}")
+            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; {fix}")
     experiment = md.defaultExperiment
     if stop is None:
         stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0

@@ -64,11 +64,14 @@ class Connection(NamedTuple):
     dst_var: str
     offset: float = 0.0
     scale: float = 1.0
+    #: The source FMU has a variable named ``src_var`` even if it reads ``der(x)`` (a
+    #: Modelica tool exports a state's derivative so): read it, no finite difference.
+    exported: bool = False
 
     @property
     def difference_of(self) -> str | None:
         """The output whose finite difference is the source (``der(x)`` -> ``x``), else None."""
-        if self.src_var.startswith("der(") and self.src_var.endswith(")"):
+        if not self.exported and self.src_var.startswith("der(") and self.src_var.endswith(")"):
             return self.src_var[4:-1]
         return None
 

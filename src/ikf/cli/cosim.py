@@ -62,13 +62,15 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "cosim", help="co-simulate FMUs: a system file, or the estimator around a plant FMU",
         description="Run a co-simulation described by SYSTEM.toml, or (with --plant) wire the IR sensor, "
-                    "odometry and estimator FMUs around any plant FMU with a position output "
-                    "(distance = offset + scale * position).")
+                    "odometry and estimator FMUs around any plant FMU with a position output or local "
+                    "variable (distance = offset + scale * position).")
     p.add_argument("system", nargs="?", metavar="SYSTEM.toml", help="system description (TOML or JSON)")
     p.add_argument("--plant", metavar="PLANT.fmu", help="quick form: the plant FMU")
-    p.add_argument("--position", metavar="VAR", help="quick form: the plant's position output, m")
+    p.add_argument("--position", metavar="VAR", help="quick form: the plant's position (an output or a local variable, "
+                   "e.g. cart.s), m; a plant in mm takes --scale 0.001")
     p.add_argument("--velocity", metavar="VAR",
-                   help="quick form: the plant's velocity output, m/s (default: the position's finite difference)")
+                   help="quick form: the plant's velocity, m/s (default: the plant's der(POSITION) if it "
+                   "exports one, else the position's finite difference)")
     p.add_argument("--offset", type=finite_float, default=0.0, metavar="M", help="quick form: sensor offset, m (default 0)")
     p.add_argument("--scale", type=finite_float, default=1.0, metavar="S",
                    help="quick form: sign/scale from position to distance (default 1)")
