@@ -82,11 +82,16 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
     variables = {v.name: v for v in md.modelVariables}
     for option, name, unit in (("--position", position, "m"), ("--velocity", velocity, "m/s")):
         declared = getattr(variables.get(name), "unit", None) if name is not None else None
-        if declared and declared != unit and scale == 1.0:  # a --scale given is the user's conversion
-            factor = _TO_METRES.get(declared.removesuffix("/s") if unit == "m/s" else declared)
-            fix = (f"--scale {factor:g} converts it" if factor is not None and declared.endswith("/s") == (unit == "m/s")
-                   else f"--scale converts it to {unit}")
-            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; {fix}")
+        if not declared or declared == unit:
+            continue
+        length = declared.removesuffix("/s") if unit == "m/s" else declared
+        factor = _TO_METRES.get(length) if declared.endswith("/s") == (unit == "m/s") else None
+        if factor is None:  # another quantity: no scale makes it one
+            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; give the plant's "
+                             f"{'position' if unit == 'm' else 'velocity'} output in {unit}")
+        if scale == 1.0:  # another length unit: a --scale given is the user's conversion
+            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; "
+                             f"--scale {factor:g} converts it")
     experiment = md.defaultExperiment
     if stop is None:
         stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0
