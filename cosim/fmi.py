@@ -1,6 +1,7 @@
-"""The thin FMI 2.0 layer: one co-simulation instance behind FMPy, every status checked.
+"""The thin FMI layer: one co-simulation instance behind FMPy, every status checked.
 
-:class:`FmuUnit` wraps an :class:`fmpy.fmi2.FMU2Slave`: it reads and extracts the FMU,
+:class:`FmuUnit` wraps an :class:`fmpy.fmi2.FMU2Slave` (:class:`Fmu3Unit` an FMI 3.0
+:class:`fmpy.fmi3.FMU3Slave` behind the same calls; :func:`open_unit` picks): it reads and extracts the FMU,
 instantiates it with callbacks whose log messages it keeps, and makes the raw calls with
 preallocated value-reference and value buffers. FMPy raises on any status worse than a
 warning; :meth:`FmuUnit.call` turns that into a :class:`~ikf.core.errors.CosimError` naming
@@ -59,20 +60,40 @@ def fmi_callbacks(messages: list):
     return callbacks
 
 
+def read_description(spec: FmuSpec):
+    """The FMU's model description (FMPy's), or a CosimError naming the FMU."""
+    from fmpy import read_model_description
+
+    try:
+        return read_model_description(str(spec.path), validate=False)
+    except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
+        raise CosimError(f"{spec.name}: {spec.path} is not a readable FMU ({exc})") from None
+
+
+def open_unit(spec: FmuSpec, workdir: Path) -> FmuUnit:
+    """The unit of an FMI 2.0 or FMI 3.0 co-simulation FMU (extracted into ``workdir``)."""
+    md = read_description(spec)
+    if md.fmiVersion == "2.0":
+        return FmuUnit(spec, workdir, md)
+    if md.fmiVersion.startswith("3."):
+        return Fmu3Unit(spec, workdir, md)
+    raise CosimError(f"{spec.name}: {spec.path} is an FMI {md.fmiVersion} FMU; this master runs FMI 2.0 and 3.0")
+
+
 class FmuUnit:
     """One FMU instance behind FMPy's FMU2Slave: the raw FMI calls, each status checked."""
 
-    def __init__(self, spec: FmuSpec, workdir: Path):
-        from fmpy import extract, read_model_description
+    #: The prefix of the FMI functions' names.
+    PREFIX = "fmi2"
+
+    def __init__(self, spec: FmuSpec, workdir: Path, md=None):
+        from fmpy import extract
 
         self.name = spec.name
         self.spec = spec
-        try:
-            self.md = read_model_description(str(spec.path), validate=False)
-        except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
-            raise CosimError(f"{self.name}: {spec.path} is not a readable FMU ({exc})") from None
-        if self.md.fmiVersion != "2.0":
-            raise CosimError(f"{self.name}: {spec.path} is an FMI {self.md.fmiVersion} FMU; this master runs FMI 2.0")
+        self.md = read_description(spec) if md is None else md
+        if self.md.fmiVersion != "2.0" and type(self) is FmuUnit:
+            raise CosimError(f"{self.name}: {spec.path} is an FMI {self.md.fmiVersion} FMU; open it with open_unit")
         if self.md.coSimulation is None:
             raise CosimError(f"{self.name}: {spec.path} is not a co-simulation FMU (it offers model exchange "
                              "only); export it for co-simulation")
@@ -115,6 +136,33 @@ class FmuUnit:
         label = STATUS[status] if 0 <= status < len(STATUS) else str(status)
         raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}") from None
 
+    # -- the calls the master makes, the same for FMI 2.0 and 3.0 ---------------------------
+    def function_name(self, role: str, kind: str = "") -> str:
+        """The C name of the call ``role`` (``"Get"``, ``"Set"``, ``"DoStep"``) for ``kind``."""
+        return f"{self.PREFIX}{role}{kind}"
+
+    def raw_get(self, kind: str):
+        """``get(component, vrs, count, values) -> status`` for the values of ``kind``."""
+        return self.raw(f"fmi2Get{kind}")
+
+    def raw_set(self, kind: str):
+        """``set(component, vrs, count, values) -> status`` for the values of ``kind``."""
+        return self.raw(f"fmi2Set{kind}")
+
+    def raw_step(self):
+        """``step(component, t, h, no_set_state_prior) -> status`` (ctypes arguments)."""
+        return self.raw("fmi2DoStep")
+
+    def setup(self, start_s: float, stop_s: float) -> None:
+        """The experiment: fmi2SetupExperiment (before the parameters are set)."""
+        self.call("fmi2SetupExperiment", self.fmu.setupExperiment, None, start_s, stop_s)
+
+    def enter_initialization(self) -> None:
+        self.call("fmi2EnterInitializationMode", self.fmu.enterInitializationMode)
+
+    def exit_initialization(self) -> None:
+        self.call("fmi2ExitInitializationMode", self.fmu.exitInitializationMode)
+
     def raw(self, function: str, argtypes=None):
         """The FMU's C function ``function`` returning its status as an int, for a caller that
         checks it (``> 1``: :meth:`fail`).
@@ -145,16 +193,15 @@ class FmuUnit:
 
     def get(self, kind: str, vrs, values) -> None:
         if len(vrs):
-            function = {"Real": self.fmu.fmi2GetReal, "Integer": self.fmu.fmi2GetInteger,
-                        "Boolean": self.fmu.fmi2GetBoolean}[kind]
-            self.call(f"fmi2Get{kind}", function, self.component, vrs, len(vrs), values)
+            status = self.raw_get(kind)(ctypes.c_void_p(self.component), vrs, ctypes.c_size_t(len(vrs)), values)
+            if status > 1:
+                self.fail(self.function_name("Get", kind), status)
 
     def set(self, kind: str, vrs, values, names=None) -> None:
         if len(vrs):
-            function = {"Real": self.fmu.fmi2SetReal, "Integer": self.fmu.fmi2SetInteger,
-                        "Boolean": self.fmu.fmi2SetBoolean}[kind]
-            self.call(f"fmi2Set{kind}", function, self.component, vrs, len(vrs), values,
-                      variable=", ".join(names) if names else None)
+            status = self.raw_set(kind)(ctypes.c_void_p(self.component), vrs, ctypes.c_size_t(len(vrs)), values)
+            if status > 1:
+                self.fail(self.function_name("Set", kind), status, ", ".join(names) if names else None)
 
     def set_value(self, name: str, value) -> None:
         var = self.variables[name]
@@ -183,3 +230,92 @@ class FmuUnit:
         self.fmu.freeInstance()
         self.fmu = None
         _ROUTES.pop(id(self.messages), None)
+
+
+#: FMI 3.0's name for each of the master's kinds (an FMI 3.0 Boolean is one byte, not an int).
+FMI3_TYPES = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean"}
+
+
+class Fmu3Unit(FmuUnit):
+    """One FMI 3.0 co-simulation instance behind FMPy's FMU3Slave, making the calls of
+    :class:`FmuUnit`: its Float64, Int32 and Boolean scalars are the master's Real, Integer and
+    Boolean (the model description's types are renamed so; arrays and other types stay
+    themselves, which the master refuses to connect), values move through the same buffers
+    (Booleans converted to and from FMI 3.0's one-byte ``fmi3Boolean``), and fmi3DoStep's
+    request to end the simulation (``terminateSimulation``, an ``earlyReturn``) is an error."""
+
+    PREFIX = "fmi3"
+
+    def __init__(self, spec: FmuSpec, workdir: Path, md=None):
+        super().__init__(spec, workdir, md)
+        kinds = {fmi3: kind for kind, fmi3 in FMI3_TYPES.items()}
+        for v in self.md.modelVariables:
+            if getattr(v, "dimensions", None):
+                v.type = f"{v.type} array"
+            elif v.type in kinds:
+                v.type = kinds[v.type]
+        self._start = (0.0, None)
+
+    def function_name(self, role: str, kind: str = "") -> str:
+        return f"fmi3{role}{FMI3_TYPES.get(kind, kind)}"
+
+    def instantiate(self) -> None:
+        from fmpy.fmi3 import FMU3Slave
+
+        def log(environment, status, category, message):
+            self.messages.append((status, message.decode("utf-8", "replace") if message else ""))
+
+        self.fmu = FMU3Slave(guid=self.md.guid, unzipDirectory=str(self.unzipdir),
+                             modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=self.name)
+        try:
+            self.fmu.instantiate(loggingOn=True, logMessage=log)
+        except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when fmi3InstantiateCoSimulation returns NULL
+            self.fmu = None
+            raise CosimError(f"{self.name}: fmi3InstantiateCoSimulation failed{self._log_tail()}") from None
+        self.component = self.fmu.component
+
+    def raw_get(self, kind: str):
+        function = self.raw(self.function_name("Get", kind))
+        if kind != "Boolean":  # fmi3Get...(instance, vrs, nvr, values, nValues): scalars, nValues = nvr
+            return lambda component, vrs, count, values: function(component, vrs, count, values, count)
+
+        def get(component, vrs, count, values):
+            one_byte = (ctypes.c_bool * len(values))()
+            status = function(component, vrs, count, one_byte, count)
+            values[:] = [int(b) for b in one_byte]
+            return status
+
+        return get
+
+    def raw_set(self, kind: str):
+        function = self.raw(self.function_name("Set", kind))
+        if kind != "Boolean":
+            return lambda component, vrs, count, values: function(component, vrs, count, values, count)
+        return lambda component, vrs, count, values: function(
+            component, vrs, count, (ctypes.c_bool * len(values))(*(bool(b) for b in values)), count)
+
+    def raw_step(self):
+        function = self.raw("fmi3DoStep")
+        event, terminate, early, last = ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double()
+        outputs = (ctypes.byref(event), ctypes.byref(terminate), ctypes.byref(early), ctypes.byref(last))
+        no_prior = ctypes.c_bool(True)
+
+        def step(component, now, h, _no_set_state_prior):
+            status = function(component, now, h, no_prior, *outputs)
+            if status <= 1 and (terminate.value or early.value):
+                what = "asked to end the simulation" if terminate.value else "returned early"
+                self.messages.append((3, f"fmi3DoStep {what} at t = {last.value:.6g} s"))
+                return 3
+            return status
+
+        return step
+
+    def setup(self, start_s: float, stop_s: float) -> None:
+        self._start = (start_s, stop_s)  # FMI 3.0 takes them on entering initialisation
+
+    def enter_initialization(self) -> None:
+        start_s, stop_s = self._start
+        self.call("fmi3EnterInitializationMode", self.fmu.enterInitializationMode, None, start_s, stop_s)
+
+    def exit_initialization(self) -> None:
+        self.call("fmi3ExitInitializationMode", self.fmu.exitInitializationMode)

@@ -18,8 +18,9 @@ any FMU runs if even the fastest master step (:data:`MIN_STEP_COST_S` per FMU) w
 take that long, else after its first half second of stepping, from the measured pace
 (:class:`ikf.core.pace.Pace`).
 
-The calling sequence is FMI 2.0's: instantiate, setup experiment, set parameters, enter
-initialisation mode, initial values of parameter connections and inputs, exit
+The calling sequence is FMI 2.0's (an FMI 3.0 FMU's the same, its start and stop time given
+on entering initialisation, :class:`ikf.cosim.fmi.Fmu3Unit`): instantiate, setup experiment,
+set parameters, enter initialisation mode, initial values of parameter connections and inputs, exit
 initialisation mode; then per communication point ``t_k = start + k h``: for each FMU in
 dependency order, set its inputs from the current outputs upstream and read its
 outputs; record the row; ``doStep(t_k, h)`` on every FMU; finally terminate and free.
@@ -49,7 +50,7 @@ from typing import Callable, Mapping, Protocol
 import numpy as np
 
 from ikf.core.errors import CosimError
-from ikf.cosim.fmi import CTYPES, TYPES, FmuUnit
+from ikf.cosim.fmi import CTYPES, TYPES, FmuUnit, open_unit
 from ikf.cosim.system import System, connection_label
 from ikf.core.pace import MAX_WALL_S, Pace, check_floor
 
@@ -221,7 +222,7 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
 
 #: Causalities whose values a connection, the truth or ``record`` may read: an exporting
 #: tool (OpenModelica, Dymola) leaves a model's states and most of its variables ``local``,
-#: which FMI 2.0 lets fmi2GetReal read after every step.
+#: which FMI lets fmi2GetReal (fmi3GetFloat64) read after every step.
 READABLE = ("output", "local", "calculatedParameter", "parameter")
 
 
@@ -368,12 +369,14 @@ class _Plan:
                         plain.append((i, array, j, c.offset, c.scale))
                     else:  # a finite difference, or a parameter as the source
                         special.append((i, c, source))
-                self.sets.append((kind == "Real", plain, special, buffer, unit.raw(f"fmi2Set{kind}"), vrs,
-                                  ctypes.c_size_t(len(vrs)), f"fmi2Set{kind}", ", ".join(c.dst_var for c in connections)))
+                self.sets.append((kind == "Real", plain, special, buffer, unit.raw_set(kind), vrs,
+                                  ctypes.c_size_t(len(vrs)), unit.function_name("Set", kind),
+                                  ", ".join(c.dst_var for c in connections)))
             vrs, buffer, _ = self.out_buffers[kind]
             if len(vrs):
-                self.gets.append((unit.raw(f"fmi2Get{kind}"), vrs, ctypes.c_size_t(len(vrs)), buffer, f"fmi2Get{kind}"))
-        self.do_step = unit.raw("fmi2DoStep")
+                self.gets.append((unit.raw_get(kind), vrs, ctypes.c_size_t(len(vrs)), buffer,
+                                  unit.function_name("Get", kind)))
+        self.do_step = unit.raw_step()
 
 
 def _frame(plans: dict[str, _Plan], order: list[str]):
@@ -460,7 +463,7 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
     ------
     CosimError
         For a system that does not fit its FMUs (all problems listed), an FMU that is not
-        FMI 2.0 co-simulation, an algebraic loop, a run too long (``max_wall_s``) or too
+        FMI 2.0 or 3.0 co-simulation, an algebraic loop, a run too long (``max_wall_s``) or too
         large to record, or any FMI call that fails (naming the FMU, the call, the
         variable where there is one, and what the FMU logged).
     """
@@ -475,7 +478,7 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
     with scratch_folder(workdir, "ikf_cosim_") as unpacked:
         try:
             for spec in system.fmus:
-                units[spec.name] = FmuUnit(spec, unpacked)
+                units[spec.name] = open_unit(spec, unpacked)
             system = _with_exported_derivatives(system, units)
             _check(system, units, evaluation)
             order = _order(system, units)
@@ -604,10 +607,10 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink,
     h, t0, n = system.step_s, system.start_s, system.n_steps
     for spec in system.fmus:
         unit = units[spec.name]
-        unit.call("fmi2SetupExperiment", unit.fmu.setupExperiment, None, t0, system.stop_s)
+        unit.setup(t0, system.stop_s)
         for key, value in spec.parameters.items():
             unit.set_value(key, value)
-        unit.call("fmi2EnterInitializationMode", unit.fmu.enterInitializationMode)
+        unit.enter_initialization()
     plans = {name: _Plan(units[name], system) for name in order}
     frame, columns = _frame(plans, order)
     # Parameter connections: set once, in initialisation mode, in dependency order.
@@ -653,7 +656,7 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink,
     propagate(0)  # initial values of the inputs, in initialisation mode
     for name in order:
         unit = units[name]
-        unit.call("fmi2ExitInitializationMode", unit.fmu.exitInitializationMode)
+        unit.exit_initialization()
     # A chunk of communication points: each point a copy of the frame (all values).
     width = ctypes.sizeof(frame)
     chunk = np.zeros((CHUNK_ROWS, width), dtype=np.uint8)
@@ -683,4 +686,4 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink,
         for do_step, component, unit in steppers:
             status = do_step(component, now, step, no_set_state_prior)
             if status > 1:
-                unit.fail(f"fmi2DoStep at t = {t:.6g} s with step size {h:g} s", status)
+                unit.fail(f"{unit.function_name('DoStep')} at t = {t:.6g} s with step size {h:g} s", status)
