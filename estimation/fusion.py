@@ -269,26 +269,43 @@ def prepare(log: FusedLog, channels) -> list:
 
 
 def direction_warnings(log: FusedLog, channels, prepared) -> tuple[str, ...]:
-    """:func:`ikf.estimation.study.direction_warning` for each sensor of a single run.
+    """:func:`ikf.estimation.study.direction_warning` for each sensor of a single run, and
+    where the direction is right, :func:`ikf.estimation.study.range_rate`.
 
-    Every sensor with a verdict anti-correlated: the velocity points the wrong way (one
-    warning); only some: those sensors' columns or models are wrong (one warning each).
+    Every sensor anti-correlated: the velocity points the wrong way (one warning); only
+    some: those sensors' columns or models are wrong (one warning each). Every sensor's
+    range changing too fast or too slowly against the velocity's integral (outside
+    :data:`~ikf.estimation.study.RATE_RANGE`): the velocity's unit or scale (one warning);
+    only some: those sensors' models (one each).
     """
-    from ikf.estimation.study import direction_warning
+    from ikf.estimation.study import RATE_RANGE, direction_warning, range_rate
 
     if np.ndim(log.v_odo_mps) != 1:
         return ()
-    verdicts = {}
+    verdicts, rates = {}, {}
     for channel, (plain, _) in zip(channels, prepared):
         if plain.used.sum() >= 10:
             verdicts[channel.name] = direction_warning(log.sensor_log(channel.name), plain)
+            if not verdicts[channel.name]:
+                rates[channel.name] = range_rate(log.sensor_log(channel.name), plain)
     wrong = [name for name, warning in verdicts.items() if warning]
-    if not wrong:
-        return ()
-    if len(wrong) == len(verdicts):
+    if wrong and len(wrong) == len(verdicts):
         return (verdicts[wrong[0]].replace("the IR range", "every sensor's range"),)
-    return tuple(f"sensor {name!r}: its range is anti-correlated with the velocity's integral, the other sensors' "
-                 "is not: check that its column is the sensor its model was calibrated for" for name in wrong)
+    out = [f"sensor {name!r}: its range is anti-correlated with the velocity's integral, the other sensors' "
+           "is not: check that its column is the sensor its model was calibrated for" for name in wrong]
+    judged = {name: rate for name, rate in rates.items() if rate is not None}
+    off = [name for name, rate in judged.items() if not RATE_RANGE[0] <= rate <= RATE_RANGE[1]]
+    if off and len(off) == len(judged) >= 2 and not wrong:
+        text = ", ".join(f"{name} {judged[name]:.2f}" for name in off)
+        out.append(f"every sensor's range changes too fast or too slowly against the velocity's integral ({text} "
+                   f"times, where a drive's scale error keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}): "
+                   "is the velocity in m/s (--velocity-scale)?")
+    elif off:
+        others = ", the other sensors' does not: check that its model was calibrated for this sensor" if len(
+            judged) > 1 else ": is its model this sensor's own, and is the velocity in m/s (--velocity-scale)?"
+        out += [f"sensor {name!r}: its range changes {judged[name]:.2f} times as fast as the velocity's integral "
+                f"(a drive's scale error keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}){others}" for name in off]
+    return tuple(out)
 
 
 def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> str | None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy import optimize
+from scipy import optimize, stats
 
 from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
@@ -1008,6 +1008,45 @@ def direction_warning(log: Log, observations: Observations) -> str | None:
     return None
 
 
+#: How fast the IR range may change against the velocity's integral (the ratio of the two):
+#: a drive reaches 0.8-0.9 of its commanded speed, a measured wheel speed about 1; beyond
+#: these the model is another sensor's (a GP2Y0A02YK0F's curve read on a GP2Y0A21YK gives
+#: 1.7, the reverse 0.4) or the velocity is in another unit or scale.
+RATE_RANGE = (0.6, 1.5)
+#: Usable readings a rate needs (Theil-Sen's slope over at most RATE_SAMPLES of them).
+RATE_MIN_READINGS = 50
+RATE_SAMPLES = 1000
+#: Below this correlation of range and travel the rate says nothing (too little motion).
+RATE_MIN_CORRELATION = 0.5
+
+
+def range_rate(log: Log, observations: Observations) -> float | None:
+    """How fast the IR range changes against the velocity's integral: the Theil-Sen slope of the
+    usable readings' distances on the dead-reckoned travel (robust to spikes and misreads);
+    None for a batch, too few readings or too little motion to tell."""
+    used = observations.used
+    if used.ndim != 1 or used.sum() < RATE_MIN_READINGS:
+        return None
+    travel = dead_reckoning(log.time_s, log.v_odo_mps, 0.0, 0)[used]
+    distance = observations.distance_m[used]
+    if np.std(travel) == 0 or np.std(distance) == 0 or np.corrcoef(travel, distance)[0, 1] < RATE_MIN_CORRELATION:
+        return None
+    pick = np.linspace(0, travel.size - 1, min(travel.size, RATE_SAMPLES)).astype(int)
+    return float(stats.theilslopes(distance[pick], travel[pick])[0])
+
+
+def rate_warning(log: Log, observations: Observations) -> str | None:
+    """A warning when the IR range changes much faster or slower than the velocity's integral
+    (outside :data:`RATE_RANGE`): a model calibrated for another sensor, or a velocity in
+    another unit, both of which the filters would follow silently."""
+    rate = range_rate(log, observations)
+    if rate is None or RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
+        return None
+    return (f"the IR range changes {rate:.2f} times as fast as the velocity's integral (a drive's scale error "
+            f"keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}): is the model this sensor's own (--table: "
+            f"`ikf calibrate` it; the built-in one is a GP2Y0A02YK0F), and is the velocity in m/s (--velocity-scale)?")
+
+
 def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
@@ -1064,7 +1103,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
                                   observations, log.time_s, sensor.distance_span_m)
         if given:
             warnings.append(given)
-    wrong = direction_warning(log, observations)
+    wrong = direction_warning(log, observations) or rate_warning(log, observations)
     if wrong:
         warnings.append(wrong)
     specs = log_filters(sensor, table, r_conv, r_source, r_rule, update)
