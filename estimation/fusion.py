@@ -488,29 +488,49 @@ class FusedResult(NamedTuple):
         return columns
 
 
-def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = DEFAULT_GATE,
-         oracle: bool = False, search: bool = True, error_model: str = "random-walk",
-         drive_lag_s: float = 0.0, r_rule: str = "per-bin") -> FusedResult:
-    """Fused conventional and proposed filters (and each sensor alone) over a log.
+class FusedLogCheck(NamedTuple):
+    """What :func:`check_fused_log` found in a fused log, and the start it chose.
 
-    Without ``x0_m`` the start is :func:`fused_start`'s. With a truth the figures include
-    dead reckoning and, with ``search``, the best constant R per sensor. ``drive_lag_s``:
-    the velocity is a command the drive follows with this lag (see
-    :func:`~ikf.core.odometry.lagged_velocity`).
+    Attributes
+    ----------
+    prepared : list
+        Each channel's readings as the filters see them (:func:`prepare`).
+    x0_m, p0_m2 : float or ndarray
+        The start: the one given, else :func:`fused_start`'s (``p0_m2`` None where neither gives one).
+    warnings : tuple of str
+        Sensors without a usable reading, an ambiguous or far start, a velocity pointing the wrong way.
     """
+
+    prepared: list
+    x0_m: object
+    p0_m2: object
+    warnings: tuple[str, ...]
+
+
+def check_fused_log(log: FusedLog, channels, x0_m=None, p0_m2=None) -> FusedLogCheck:
+    """The checks of a fused log against its sensors' models that ``ikf run --sensor`` and ``ikf tune
+    --sensor`` both make (the fused counterpart of :func:`ikf.estimation.study.check_log`).
+
+    Refuses a truth in another unit than m, a log with no usable reading of any sensor (one
+    sensor without: a warning, it contributes nothing) and a given start in centimetres;
+    warns of an ambiguous start, a given one far from the first readings' and a velocity (or a
+    sensor) pointing the wrong way (:func:`direction_warnings`).
+
+    Raises
+    ------
+    LogError
+    """
+    from ikf.estimation.study import check_readings_usable
+
     channels = check_channels(channels)
     if log.x_ref_m is not None:  # a truth in cm or mm would give metrics 100 or 1000 times too large
         from ikf.models.calibration import check_units
 
         check_units(log.x_ref_m, None, LogError)
-    if drive_lag_s:
-        log = with_drive_lag(log, drive_lag_s)
     missing = [c.name for c in channels if c.name not in log.readings]
     if missing:
         raise InputValueError(f"the log has no readings for sensor(s) {', '.join(missing)}")
     prepared = prepare(log, channels)
-    from ikf.estimation.study import check_readings_usable
-
     # A sensor none of whose readings its model can invert contributes nothing: a warning while
     # another sensor has usable readings, the error when none has.
     unusable = []
@@ -530,6 +550,24 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
         warnings = (given,) if given else ()
     warnings = (tuple(f"{text}; it contributes nothing" for text in unusable) + tuple(warnings)
                 + direction_warnings(log, channels, prepared))
+    return FusedLogCheck(prepared, x0_m, p0_m2, warnings)
+
+
+def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = DEFAULT_GATE,
+         oracle: bool = False, search: bool = True, error_model: str = "random-walk",
+         drive_lag_s: float = 0.0, r_rule: str = "per-bin") -> FusedResult:
+    """Fused conventional and proposed filters (and each sensor alone) over a log.
+
+    Without ``x0_m`` the start is :func:`fused_start`'s. With a truth the figures include
+    dead reckoning and, with ``search``, the best constant R per sensor. ``drive_lag_s``:
+    the velocity is a command the drive follows with this lag (see
+    :func:`~ikf.core.odometry.lagged_velocity`).
+    """
+    channels = check_channels(channels)
+    if drive_lag_s:
+        log = with_drive_lag(log, drive_lag_s)
+    checked = check_fused_log(log, channels, x0_m, p0_m2)
+    prepared, x0_m, p0_m2, warnings = checked.prepared, checked.x0_m, checked.p0_m2, checked.warnings
     gate = check_scalar("gate", gate, nonnegative=True)
     from ikf.estimation.study import drift_model
 

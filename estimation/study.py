@@ -1008,6 +1008,66 @@ def direction_warning(log: Log, observations: Observations) -> str | None:
     return None
 
 
+class LogCheck(NamedTuple):
+    """What :func:`check_log` found in a one-sensor log, and what it computed on the way.
+
+    Attributes
+    ----------
+    observations : Observations
+        The readings as the filters see them (:func:`~ikf.core.noise.observe`).
+    branch : BranchReadings or None
+        The readings on either branch (:func:`~ikf.core.noise.branch_readings`), for the screening by
+        prediction; None without it.
+    start : Start or None
+        :func:`robust_start`'s start, without a given ``x0_m``.
+    warnings : tuple of str
+        An ambiguous start, a given start far from the readings', a velocity pointing the wrong way.
+    """
+
+    observations: Observations
+    branch: BranchReadings | None
+    start: Start | None
+    warnings: tuple[str, ...]
+
+
+def check_log(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = None,
+              by_prediction: bool = True) -> LogCheck:
+    """The checks of a one-sensor log against its model that ``ikf run`` and ``ikf tune`` both make.
+
+    Refuses a truth or readings in another unit (:func:`~ikf.models.calibration.check_units`;
+    readings in the model's own unit, a ranger's m or cm, an IR sensor's raw counts: only a model
+    in volts has its readings checked as volts), a log none of whose readings the model can
+    invert (:func:`check_readings_usable`) and an ``x0_m`` in centimetres
+    (:func:`check_given_start`); warns of an ambiguous start, a given start far from the first
+    readings' and a velocity pointing the wrong way (:func:`direction_warning`).
+
+    Raises
+    ------
+    LogError
+    """
+    check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" and sensor.unit == "V" else None, LogError)
+    observations = observe(log.voltage_v, sensor, table)
+    branch = branch_readings(log.voltage_v, sensor, table) if by_prediction else None
+    check_readings_usable(log.voltage_v, observations, sensor)
+    warnings = []
+    start = None
+    if x0_m is None:
+        start = robust_start(log, observations, BinnedR.from_table(sensor, table).r_sequence(observations),
+                             None if branch is None else branch.near_distance_m)
+        warnings += start.warnings
+    elif observations.used.ndim == 1 and observations.used.any():
+        given = check_given_start(x0_m, robust_start(log, observations,
+                                                     BinnedR.from_table(sensor, table).r_sequence(observations),
+                                                     None if branch is None else branch.near_distance_m),
+                                  observations, log.time_s, sensor.distance_span_m)
+        if given:
+            warnings.append(given)
+    wrong = direction_warning(log, observations)
+    if wrong:
+        warnings.append(wrong)
+    return LogCheck(observations, branch, start, tuple(warnings))
+
+
 def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,
            r_conventional_m2: float | None = None, x0_m: float | None = None,
            p0_m2: float | None = None, gate: float = DEFAULT_GATE, by_prediction: bool = True,
@@ -1033,12 +1093,11 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     """
     if update is None:
         update = DEFAULT_UPDATE
-    # Readings in the model's own unit (a ranger's m or cm, an IR sensor's raw counts): only a
-    # model in volts has its readings checked as volts.
-    check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" and sensor.unit == "V" else None, LogError)
     if drive_lag_s:
         log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag_s), log.voltage_v, log.x_ref_m,
                   log.r_true_m2)
+    checked = check_log(log, sensor, table, x0_m, by_prediction)
+    observations, branch, start = checked.observations, checked.branch, checked.start
     if q_m2 is None:
         q = speed_q(log.v_odo_mps, log.time_s, q0_m2, check_scalar("q1", q1, nonnegative=True, error=ModelError))
         q_source = f"q0 + q1 (v dt)^2, q0 = {float(q.min()):.3g} m^2, q1 = {q1:g}"
@@ -1048,25 +1107,6 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
         r_conv, r_source = pooled_r(sensor, table), "pooled variance of the noise table"
     else:
         r_conv, r_source = check_scalar("R", r_conventional_m2, positive=True, error=ModelError), "given"
-    observations = observe(log.voltage_v, sensor, table)
-    branch = branch_readings(log.voltage_v, sensor, table) if by_prediction else None
-    check_readings_usable(log.voltage_v, observations, sensor)
-    warnings = []
-    start = None
-    if x0_m is None:
-        start = robust_start(log, observations, BinnedR.from_table(sensor, table).r_sequence(observations),
-                             None if branch is None else branch.near_distance_m)
-        warnings += start.warnings
-    elif observations.used.ndim == 1 and observations.used.any():
-        given = check_given_start(x0_m, robust_start(log, observations,
-                                                     BinnedR.from_table(sensor, table).r_sequence(observations),
-                                                     None if branch is None else branch.near_distance_m),
-                                  observations, log.time_s, sensor.distance_span_m)
-        if given:
-            warnings.append(given)
-    wrong = direction_warning(log, observations)
-    if wrong:
-        warnings.append(wrong)
     specs = log_filters(sensor, table, r_conv, r_source, r_rule, update)
     drift = drift_model(log, error_model, drift_q_per_s)
     in_volts = voltage_rule(sensor, table, update, r_rule)
@@ -1079,4 +1119,4 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
                    for name, spec in specs.items()}
         filters["dead_reckoning"] = dead_reckoning_summary(estimates["proposed"], log, table.n_bins)
     return ReplayResult(log, float(np.median(q)), q_source, r_conv, r_source, estimates, filters,
-                        tuple(warnings), start, gate, error_model, update)
+                        checked.warnings, start, gate, error_model, update)
