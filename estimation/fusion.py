@@ -720,14 +720,14 @@ def course_study(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20, *
 
 
 def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str | None = None,
-                   velocity_scale: float = 1.0, check_units: bool = True) -> FusedLog:
+                   velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m") -> FusedLog:
     """A recorded log with several sensors: ``sensors`` maps each sensor's name to its column.
 
     Empty or NaN cells of a sensor's column are readings it did not give (missed); time,
-    velocity and truth must be complete. Velocity and time are checked for units as in
-    :func:`ikf.io.read_log`.
+    velocity and truth must be complete. Velocity and time are checked for units, and the truth
+    (in ``truth_unit``, ``--truth-unit``) converted to m, as in :func:`ikf.io.read_log`.
     """
-    from ikf.io import read_columns
+    from ikf.io import read_columns, truth_in_metres
     from ikf.models.log import check_motion_units
 
     columns = {"time": time, "velocity": velocity, **{f"sensor:{n}": c for n, c in sensors.items()}}
@@ -739,9 +739,10 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
         if not np.isfinite(values[f"sensor:{name}"]).any():
             raise LogError(f"sensor {name!r}: column {column!r} has no reading (every cell empty or NaN): "
                            "check the column, or leave that --sensor out", where=str(path))
+    reference = None if truth is None else truth_in_metres(path, data, truth, truth_unit)
     v = values["velocity"] * velocity_scale
     try:
-        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, values.get("truth"))
+        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, reference)
         if check_units:
             check_motion_units(log.sensor_log(next(iter(sensors))))
     except LogError as exc:

@@ -3,7 +3,7 @@
 One import root. The entry points an analysis script needs are here (from
 :mod:`ikf.api`, imported on first use so that ``import ikf.core`` stays NumPy-only):
 :func:`load_model`, :func:`calibrate`, :func:`save_model`, :func:`simulate`,
-:func:`read_log`, :func:`replay`, :func:`gain_table`, :func:`build_fmu`,
+:func:`read_log`, :func:`replay`, :func:`tune`, :func:`gain_table`, :func:`build_fmu`,
 :func:`run_system`, :func:`report`, and the error classes.
 
 The subpackages follow the data flow: :mod:`ikf.core` (NumPy only: errors, checks,
@@ -17,7 +17,7 @@ sensor curve, noise table, noise models, the filter step; what runs inside an FM
 from ikf.version import __version__
 
 _API = ("SensorModel", "load_model", "calibrate", "save_model", "simulate", "read_log", "replay",
-        "FusedSensor", "replay_fused", "simulate_fused",
+        "FusedSensor", "replay_fused", "simulate_fused", "check_travel", "TuneResult", "tune", "tune_fused",
         "gain_table", "default_gain_q", "build_fmu", "run_system", "report")
 _ERRORS = ("IkfError", "InputValueError", "InputTypeError", "NoiseTableError", "SensorModelError",
            "CalibrationError", "LogError", "ModelError", "CosimError", "ReportError")

@@ -18,6 +18,7 @@ also ``ValueError``/``TypeError``.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from os import PathLike
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping, NamedTuple
@@ -187,32 +188,90 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
 
 
 def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, truth: str | None = None,
-             velocity_scale: float = 1.0, check_units: bool = True) -> Log:
+             velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m") -> Log:
     """A recorded experiment from a CSV, by the names of its columns (SI units).
 
     ``velocity_scale`` multiplies the velocity column (``--velocity-scale``: -1 for a
     velocity that points the wrong way, 0.01 for cm/s); ``check_units=False`` accepts
-    values that look like the wrong unit (``--trust-units``).
+    values that look like the wrong unit (``--trust-units``). ``truth_unit`` (``--truth-unit``:
+    ``"m"``, ``"cm"`` or ``"mm"``) is the unit the truth column is logged in, converted to m as
+    it is read (as :func:`calibrate`'s ``distance_unit``; a unit the values contradict is refused).
     """
     from ikf.io import read_log as read
 
     # the scale first: a log in cm/s with --velocity-scale 0.01 is in m/s when its units are checked
     return read(path, time=time, velocity=velocity, voltage=voltage, truth=truth, check_units=check_units,
-                velocity_scale=velocity_scale)
+                velocity_scale=velocity_scale, truth_unit=truth_unit)
+
+
+def check_travel(log, far_m: float, *, check_units: bool = True, where: str | None = None) -> None:
+    """Refuse a velocity whose dead reckoning travels over ten times the sensors' range ``far_m`` (m).
+
+    A position, an encoder count or a cumulative distance given as the velocity has plausible
+    values in m/s, so no units check sees it; its integral does
+    (:func:`ikf.estimation.study.check_travel`). The one check of :func:`replay`,
+    :func:`replay_fused`, :func:`tune`, :func:`tune_fused` and :func:`report` (``ikf run``,
+    ``ikf tune`` and ``ikf report --log``); ``check_units=False`` (``--trust-units``) accepts the
+    log. ``where`` names the file and column in the message.
+
+    Raises
+    ------
+    LogError
+    """
+    from ikf.core.errors import LogError
+    from ikf.estimation.study import check_travel as check
+
+    if not check_units:
+        return
+    try:
+        check(log, far_m)
+    except LogError as exc:
+        raise LogError(exc.message, where=where) from None
+
+
+@contextmanager
+def _naming(path):
+    """Name the log's file (``path``; None: none) in a :class:`LogError` about the log as a whole."""
+    from ikf.core.errors import LogError
+
+    try:
+        yield
+    except LogError as exc:
+        if path is None or exc.where is not None:
+            raise
+        raise LogError(str(exc), where=str(path)) from None
+
+
+def _log_file(log, far_m: float, check_units: bool, columns: dict):
+    """``(log, path)``: a one-sensor :class:`~ikf.models.log.Log`, read from its file ``log`` by
+    ``columns`` (``path`` then names it, else None), its travel checked (:func:`check_travel`)."""
+    from ikf.models.log import Log
+
+    if isinstance(log, Log):
+        if columns:
+            raise InputTypeError(f"column names ({', '.join(sorted(columns))}) go with a file, not with a Log")
+        check_travel(log, far_m, check_units=check_units)
+        return log, None
+    path = log
+    log = read_log(path, **columns, check_units=check_units)
+    check_travel(log, far_m, check_units=check_units, where=f"{path}: column {columns.get('velocity')!r}")
+    return log, path
 
 
 def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = None, r_m2: float | None = None,
            x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
            q1: float | None = None, tuned: str | PathLike | None = None, error_model: str | None = None,
            drive_lag_s: float | None = None, r_rule: str = "per-bin", update: str | None = None,
-           **columns) -> ReplayResult:
+           check_units: bool = True, **columns) -> ReplayResult:
     """A recorded log through the conventional and proposed filters (``ikf run``).
 
     Parameters
     ----------
     log : Log or path-like
         A :class:`~ikf.models.log.Log`, or a CSV file whose columns are named by
-        ``time=``, ``velocity=``, ``voltage=`` and optionally ``truth=``.
+        ``time=``, ``velocity=``, ``voltage=`` and optionally ``truth=`` (with
+        ``velocity_scale=`` and ``truth_unit=`` as for :func:`read_log`); an error about
+        the log as a whole then names the file.
     model : SensorModel, path or None
     q_m2, r_m2, x0_m, p0_m2 : float, optional
         As the options of ``ikf run`` (``--q``, ``--r``, ``--x0``, ``--p0``).
@@ -238,22 +297,29 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
         ``--update``: the proposed filter's update, on the distance inverted from the reading
         (the paper's) or in the sensor's own units (default: ``DEFAULT_UPDATE`` of
         :mod:`ikf.core.kalman`, with any error model).
+    check_units : bool
+        ``False`` (``--trust-units``) accepts a log whose velocity and time look like cm/s
+        and ms (when read from a file) and a velocity that travels over ten times the
+        sensor's range (:func:`check_travel`).
 
     Returns
     -------
     ReplayResult
     """
+    m = _model(model)
+    log, path = _log_file(log, m.sensor.distance_span_m[1], check_units, columns)
+    with _naming(path):
+        return _replay(log, m, q_m2=q_m2, r_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2, gate=gate, q1=q1, tuned=tuned,
+                       error_model=error_model, drive_lag_s=drive_lag_s, r_rule=r_rule, update=update)
+
+
+def _replay(log: Log, m: SensorModel, *, q_m2, r_m2, x0_m, p0_m2, gate, q1, tuned, error_model, drive_lag_s,
+            r_rule, update) -> ReplayResult:
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.estimation.study import DEFAULT_Q1
     from ikf.estimation.study import replay as run
     from ikf.estimation.tuning import Tuned, read_tuned, scaled_table
-    from ikf.models.log import Log
 
-    if not isinstance(log, Log):
-        log = read_log(log, **columns)
-    elif columns:
-        raise InputTypeError(f"column names ({', '.join(sorted(columns))}) go with a file, not with a Log")
-    m = _model(model)
     options = dict(q_m2=q_m2, r_conventional_m2=r_m2, x0_m=x0_m, p0_m2=p0_m2,
                    gate=DEFAULT_GATE if gate is None else gate, error_model=error_model, r_rule=r_rule,
                    update=update)
@@ -294,17 +360,23 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
                  x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
                  q_m2: float | None = None, q1: float | None = None, velocity_scale: float = 1.0,
                  check_units: bool = True, search: bool = True, error_model: str = "random-walk", tuned=None,
-                 lags_given=None, drive_lag_s: float | None = None, r_rule: str = "per-bin"):
+                 lags_given=None, drive_lag_s: float | None = None, r_rule: str = "per-bin", truth_unit: str = "m"):
     """A log with several range sensors through the fused filters (``ikf run --sensor ...``).
 
     Parameters
     ----------
     log : path-like or FusedLog
-        A CSV file (with ``time=``, ``velocity=`` and optionally ``truth=`` column names),
-        or a :class:`~ikf.estimation.fusion.FusedLog`.
+        A CSV file (with ``time=``, ``velocity=`` and optionally ``truth=`` column names;
+        an error about the log as a whole then names the file), or a
+        :class:`~ikf.estimation.fusion.FusedLog`.
     sensors : sequence of FusedSensor
     x0_m, p0_m2, gate, q_m2, q1 : optional
         As for :func:`replay`.
+    velocity_scale, truth_unit : optional
+        As for :func:`read_log` (a file only).
+    check_units : bool
+        As for :func:`replay`: ``False`` (``--trust-units``) accepts a velocity and time that
+        look like cm/s and ms, and a travel over ten times the farthest sensor's range.
     search : bool
         With a truth, also search the best constant R per sensor.
     error_model : {"random-walk", "scale", "bias"}
@@ -320,24 +392,51 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     -------
     ikf.estimation.fusion.FusedResult
     """
+    sensors, channels = _fused_channels(sensors)
+    log, path = _fused_log_file(log, sensors, channels, check_units, time=time, velocity=velocity, truth=truth,
+                                velocity_scale=velocity_scale, truth_unit=truth_unit)
+    with _naming(path):
+        return _replay_fused(log, channels, x0_m=x0_m, p0_m2=p0_m2, gate=gate, q_m2=q_m2, q1=q1, search=search,
+                             error_model=error_model, tuned=tuned, lags_given=lags_given, drive_lag_s=drive_lag_s,
+                             r_rule=r_rule)
+
+
+def _fused_channels(sensors):
+    """``(sensors, channels)``: the :class:`FusedSensor` list and its checked channels."""
+    from ikf.estimation import fusion
+
+    sensors = [s if isinstance(s, FusedSensor) else FusedSensor(*s) for s in sensors]
+    return sensors, fusion.check_channels(
+        fusion.SensorChannel(s.name, *_model(s.model)[:2], float(s.lag_s)) for s in sensors)
+
+
+def _fused_log_file(log, sensors, channels, check_units: bool, *, time, velocity, truth, velocity_scale,
+                    truth_unit):
+    """``(log, path)``: a fused log, read from its file ``log`` (``path`` then names it, else None),
+    its travel checked against the farthest sensor's range (:func:`check_travel`)."""
+    from ikf.estimation import fusion
+
+    far = max(c.sensor.distance_span_m[1] for c in channels)
+    if isinstance(log, fusion.FusedLog):
+        check_travel(log, far, check_units=check_units)
+        return log, None
+    if time is None or velocity is None:
+        raise InputValueError("a log file needs the names of its time and velocity columns (time=, velocity=)")
+    path = log
+    log = fusion.read_fused_log(path, time=time, velocity=velocity, sensors={s.name: s.column for s in sensors},
+                                truth=truth, velocity_scale=velocity_scale, check_units=check_units,
+                                truth_unit=truth_unit)
+    check_travel(log, far, check_units=check_units, where=f"{path}: column {velocity!r}")
+    return log, path
+
+
+def _replay_fused(log, channels, *, x0_m, p0_m2, gate, q_m2, q1, search, error_model, tuned, lags_given,
+                  drive_lag_s, r_rule):
     from ikf.core.kalman import DEFAULT_GATE
     from ikf.estimation import fusion
     from ikf.estimation.study import DEFAULT_Q1, speed_q
-
     from ikf.estimation.tuning import TunedFused, apply_fused_fit, read_tuned
 
-    sensors = [s if isinstance(s, FusedSensor) else FusedSensor(*s) for s in sensors]
-    channels = fusion.check_channels(
-        fusion.SensorChannel(s.name, *_model(s.model)[:2], float(s.lag_s)) for s in sensors)
-    if not isinstance(log, fusion.FusedLog):
-        if time is None or velocity is None:
-            raise InputValueError("a log file needs the names of its time and velocity columns (time=, velocity=)")
-        log = fusion.read_fused_log(log, time=time, velocity=velocity, sensors={s.name: s.column for s in sensors},
-                                    truth=truth, velocity_scale=velocity_scale, check_units=check_units)
-        if check_units:  # a position or an encoder count given as the velocity
-            from ikf.estimation.study import check_travel
-
-            check_travel(log, max(c.sensor.distance_span_m[1] for c in channels))
     if tuned is not None:
         fit = tuned if isinstance(tuned, TunedFused) else read_tuned(tuned, TunedFused)
         fitted = apply_fused_fit(log, channels, fit, lags_given, q1, drive_lag_s)
@@ -349,6 +448,96 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     return fusion.fuse(log, channels, q_m2=q if q_m2 is None else q_m2, x0_m=x0_m, p0_m2=p0_m2,
                        gate=DEFAULT_GATE if gate is None else gate, search=search, error_model=error_model,
                        r_rule=r_rule)
+
+
+class TuneResult(NamedTuple):
+    """A fit of ``ikf tune`` and what the checks of its log said.
+
+    Attributes
+    ----------
+    fit : Tuned or TunedFused
+        The fit (:class:`ikf.estimation.tuning.Tuned`, or with several sensors
+        :class:`~ikf.estimation.tuning.TunedFused`); ``fit.to_json()`` is the file ``ikf tune`` writes.
+    warnings : tuple of str
+        The warnings :func:`replay` (:func:`replay_fused`) gives for the same log and start: an
+        ambiguous start, a given one far from the first readings', a velocity pointing the wrong way.
+    log : Log or FusedLog
+        The log, as read.
+    """
+
+    fit: object
+    warnings: tuple[str, ...]
+    log: object
+
+
+def tune(log, model: SensorModel | str | None = None, *, x0_m: float | None = None, gate: float | None = None,
+         error_model: str = "random-walk", check_units: bool = True, **columns) -> TuneResult:
+    """Fit the drive's lag, ``Q = q0 + q1 (v dt)^2`` and an R scale to a log by its innovation likelihood (``ikf tune``).
+
+    The log is read and checked exactly as :func:`replay` reads and checks it (the same code:
+    units, travel, usable readings, the start, the velocity's direction), and refused or
+    warned of in the same words.
+
+    Parameters
+    ----------
+    log : Log or path-like
+        As for :func:`replay` (a file's columns by ``time=``, ``velocity=``, ``voltage=``,
+        optionally ``truth=``, ``velocity_scale=``, ``truth_unit=``).
+    model : SensorModel, path or None
+    x0_m, gate, check_units : optional
+        As for :func:`replay`.
+    error_model : {"random-walk", "scale", "bias"}
+        The filter's error model to fit for (``--model``).
+
+    Returns
+    -------
+    TuneResult
+        ``fit`` a :class:`~ikf.estimation.tuning.Tuned`, for ``replay(..., tuned=FILE)`` once saved.
+    """
+    from ikf.core.kalman import DEFAULT_GATE
+    from ikf.estimation.study import check_log
+    from ikf.estimation.tuning import tune as fit
+
+    m = _model(model)
+    log, path = _log_file(log, m.sensor.distance_span_m[1], check_units, columns)
+    with _naming(path):
+        warnings = check_log(log, m.sensor, m.table, x0_m).warnings
+        found = fit(log, m.sensor, m.table, x0_m=x0_m, gate=DEFAULT_GATE if gate is None else gate,
+                    error_model=error_model)
+    return TuneResult(found, warnings, log)
+
+
+def tune_fused(log, sensors, *, time: str | None = None, velocity: str | None = None, truth: str | None = None,
+               x0_m: float | None = None, gate: float | None = None, error_model: str = "random-walk",
+               velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m") -> TuneResult:
+    """Fit q0, q1, the drive's lag and each sensor's R scale and lag to a fused log (``ikf tune --sensor ...``).
+
+    The log is read and checked exactly as :func:`replay_fused` reads and checks it (the same
+    code), and without ``x0_m`` the fit starts where the fused run would.
+
+    Parameters
+    ----------
+    log, sensors, time, velocity, truth, x0_m, gate, velocity_scale, check_units, truth_unit :
+        As for :func:`replay_fused` (each sensor's ``lag_s`` is its lag's start).
+    error_model : {"random-walk", "scale", "bias"}
+
+    Returns
+    -------
+    TuneResult
+        ``fit`` a :class:`~ikf.estimation.tuning.TunedFused`.
+    """
+    from ikf.core.kalman import DEFAULT_GATE
+    from ikf.estimation import fusion
+    from ikf.estimation.tuning import tune_fused as fit
+
+    sensors, channels = _fused_channels(sensors)
+    log, path = _fused_log_file(log, sensors, channels, check_units, time=time, velocity=velocity, truth=truth,
+                                velocity_scale=velocity_scale, truth_unit=truth_unit)
+    with _naming(path):
+        checked = fusion.check_fused_log(log, channels, x0_m)
+        found = fit(log, channels, checked.x0_m, checked.p0_m2, gate=DEFAULT_GATE if gate is None else gate,
+                    error_model=error_model)
+    return TuneResult(found, checked.warnings, log)
 
 
 def simulate_fused(sensor_set=None, *, runs: int = 20, seed: int = 0, gate: float | None = None,
@@ -542,7 +731,7 @@ def run_system(system: System | str | PathLike, **options) -> CosimResult:
 def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | None = None, *,
            log: Log | None = None, log_columns: Mapping[str, str] | None = None, log_path: str | None = None,
            runs: int | None = None, seed: int = 0, quick: bool = False, command: str | None = None,
-           progress=None) -> Path:
+           progress=None, check_units: bool = True) -> Path:
     """The whole study as a PDF (``ikf report``), written atomically to ``path``.
 
     Parameters
@@ -559,6 +748,11 @@ def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | N
         The command line recorded in the provenance (default: the equivalent ``ikf report``).
     progress : callable, optional
         Called with a label at each step.
+    check_units : bool
+        As for :func:`replay`: ``False`` (``--trust-units``) accepts a ``log`` whose velocity
+        travels over ten times the sensor's range (:func:`check_travel`). The log's other checks
+        (:func:`ikf.estimation.study.check_log`: units, usable readings, the start) refuse it
+        before any work, naming ``log_path``.
     """
     import shlex
 
@@ -567,6 +761,14 @@ def report(path: str | PathLike = "ikf-report.pdf", model: SensorModel | str | N
     from ikf.reports.content import QUICK_RUNS, LogInput, ReportInputs
 
     m = _model(model)
+    if log is not None:  # refused before any work as `ikf run` refuses it (the same checks)
+        from ikf.estimation.study import check_log
+
+        velocity = dict(log_columns or {}).get("velocity")
+        check_travel(log, m.sensor.distance_span_m[1], check_units=check_units,
+                     where=None if log_path is None else f"{log_path}" + (f": column {velocity!r}" if velocity else ""))
+        with _naming(log_path):
+            check_log(log, m.sensor, m.table)
     runs = runs if runs is not None else (QUICK_RUNS if quick else 200)
     log_input = None if log is None else LogInput(log, log_path or "log", dict(log_columns or {}))
     if command is None:

@@ -187,20 +187,27 @@ DISTANCE_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 MIN_PLAUSIBLE_DISTANCE_M = 0.05
 
 
-def distances_in_metres(values, unit: str = "m", error: type[IkfError] = LogError) -> np.ndarray:
+def distances_in_metres(values, unit: str = "m", error: type[IkfError] = LogError, option: str = "--distance-unit",
+                        column_option: str = "--distance") -> np.ndarray:
     """A distance column logged in ``unit`` (a key of :data:`DISTANCE_UNITS`), in metres.
 
     Judged, as calibration judges it, on the typical (90th-percentile) finite value: one
     beyond :data:`ikf.models.calibration.MAX_PLAUSIBLE_DISTANCE_M` in metres is refused
-    with an ``error`` naming the ``--distance-unit`` that reads it (both, when centimetres
-    and millimetres would both give a plausible distance), and one converted from cm or mm
-    to below :data:`MIN_PLAUSIBLE_DISTANCE_M` as metres given the wrong unit.
+    with an ``error`` naming the ``option`` (``--distance-unit`` of ``ikf calibrate``,
+    ``--truth-unit`` of ``ikf run``) that reads it (both, when centimetres and millimetres would
+    both give a plausible distance), and one converted from cm or mm to below
+    :data:`MIN_PLAUSIBLE_DISTANCE_M` as metres given the wrong unit. ``column_option`` is the
+    option that names the column (``--distance``, ``--truth``).
 
     Parameters
     ----------
     values : array_like, shape (n,)
         The column as logged; NaN where a row has none.
     unit : {"m", "cm", "mm"}
+    error : type
+        The exception raised.
+    option, column_option : str
+        The options the messages name.
 
     Returns
     -------
@@ -222,26 +229,26 @@ def distances_in_metres(values, unit: str = "m", error: type[IkfError] = LogErro
         names = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
         if not smaller:
             raise error(f"distance values up to {top:g} are beyond {MAX_PLAUSIBLE_DISTANCE_M:g} m even read as "
-                        f"millimetres: check that --distance names the reference distance column")
+                        f"millimetres: check that {column_option} names the reference distance column")
         readings = " or ".join(f"{top * DISTANCE_UNITS[u]:.3g} m in {u}" for u in smaller)
         raise error(f"distance values up to {top:g} look like {' or '.join(names[u] for u in smaller)}, not "
-                    f"{names[unit]} ({readings}): give {' or '.join(f'--distance-unit {u}' for u in smaller)}")
+                    f"{names[unit]} ({readings}): give {' or '.join(f'{option} {u}' for u in smaller)}")
     if unit != "m" and top * DISTANCE_UNITS[unit] < MIN_PLAUSIBLE_DISTANCE_M:
         larger = [u for u, size in DISTANCE_UNITS.items() if size > DISTANCE_UNITS[unit]
                   and MIN_PLAUSIBLE_DISTANCE_M <= top * size <= MAX_PLAUSIBLE_DISTANCE_M]
         readings = " or ".join(f"{top * DISTANCE_UNITS[u]:.3g} m" + (f" in {u}" if u != "m" else " as metres")
                                for u in larger)
-        fixes = " or ".join(f"--distance-unit {u}" if u != "m" else f"leave out --distance-unit {unit}"
-                            for u in larger) or "check that --distance names the reference distance column"
+        fixes = " or ".join(f"{option} {u}" if u != "m" else f"leave out {option} {unit}"
+                            for u in larger) or f"check that {column_option} names the reference distance column"
         raise error(f"distance values up to {top:g} are only {top * DISTANCE_UNITS[unit]:.3g} m read as {unit}, "
                     "nearer than a calibration sweep reaches" + (f" ({readings})" if larger else "") + f": {fixes}")
     return values * DISTANCE_UNITS[unit]
 
 
 def check_units_row(path, data: Columns, columns: dict[str, str], units: dict[str, str],
-                    error: type[IkfError] = LogError) -> None:
+                    error: type[IkfError] = LogError, option: str = "--distance-unit") -> None:
     """Refuse a units row under the header (``data.units``) that gives a column another
-    distance unit than it is read in, naming the ``--distance-unit`` that reads it.
+    distance unit than it is read in, naming the ``option`` (``--distance-unit``) that reads it.
 
     ``columns``: ``{role: column name}``; ``units``: ``{role: unit it is read in}`` (a key of
     :data:`DISTANCE_UNITS`). A unit row's other words (``s``, ``V``, ``[m/s]``) are not checked.
@@ -253,7 +260,7 @@ def check_units_row(path, data: Columns, columns: dict[str, str], units: dict[st
         given = text.strip("[]() ").lower()
         if given in DISTANCE_UNITS and given != unit:
             raise error(f"{path}, line {line}: the units row gives {text!r} for column {columns[role]!r}, but it is "
-                        f"read in {unit}: give --distance-unit {given}")
+                        f"read in {unit}: give {option} {given}")
 
 
 def _delimited(handle):
@@ -310,23 +317,46 @@ def _cell(cell: str, optional: bool, where: str, decimal_comma: bool = False) ->
         raise LogError(f"{where} holds {cell!r:.40}, {kind}") from None
 
 
+#: The option of ``ikf run`` (and ``tune``, ``report``) that gives the unit of the ``--truth`` column.
+TRUTH_UNIT_OPTION = "--truth-unit"
+
+
+def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> np.ndarray:
+    """A log's reference position (the ``"truth"`` role of ``data``, the column ``column`` of
+    ``path``) logged in ``unit`` (a key of :data:`DISTANCE_UNITS`, ``--truth-unit``), in metres.
+
+    The column is judged and converted as ``ikf calibrate --distance-unit`` judges its distance
+    column (:func:`distances_in_metres`, :func:`check_units_row`): a truth in cm or mm read as
+    metres, or in metres read as mm, is refused with a :class:`LogError` naming
+    :data:`TRUTH_UNIT_OPTION`.
+    """
+    check_units_row(path, data, {"truth": column}, {"truth": unit}, LogError, TRUTH_UNIT_OPTION)
+    try:
+        return distances_in_metres(data.values["truth"], unit, LogError, TRUTH_UNIT_OPTION, "--truth")
+    except LogError as exc:
+        raise LogError(exc.message, where=f"{path}: column {column!r}") from None
+
+
 def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None,
-             check_units: bool = True, velocity_scale: float = 1.0) -> Log:
+             check_units: bool = True, velocity_scale: float = 1.0, truth_unit: str = "m") -> Log:
     """A recorded experiment as a :class:`~ikf.models.log.Log`.
 
     An empty or NaN voltage is a dropped sample (a missed observation, counted in the
     output); an empty or NaN time, velocity or truth is an error naming its line. With
     ``check_units``, velocities and time steps that look like cm/s or ms are refused
     (:func:`~ikf.models.log.check_motion_units`) after the velocity is multiplied by
-    ``velocity_scale`` (``--velocity-scale 0.01`` for a log in cm/s).
+    ``velocity_scale`` (``--velocity-scale 0.01`` for a log in cm/s). The truth, logged in
+    ``truth_unit`` (``--truth-unit``: m, cm or mm), is converted to m as it is read
+    (:func:`truth_in_metres`, which refuses a unit its values contradict).
     """
     columns = {"time": time, "velocity": velocity, "voltage": voltage}
     if truth is not None:
         columns["truth"] = truth
     data = read_columns(path, columns, optional=frozenset({"voltage"}))
+    reference = None if truth is None else truth_in_metres(path, data, truth, truth_unit)
     try:
         values = data.values
-        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"], values.get("truth"))
+        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"], reference)
         if check_units:
             check_motion_units(log)
         return log

@@ -147,15 +147,19 @@ def print_warnings(result) -> None:
         print(f"warning: {warning}", file=sys.stderr)
 
 
-def run_fused(args) -> int:
-    """``ikf run LOG.csv --time T --velocity V --sensor NAME=COL:MODEL.json ...``."""
-    from ikf import api
-    from ikf.core.errors import LogError
-    from ikf.io import check_outputs, json_text, write_columns
-
+def refuse_one_sensor_options(args) -> None:
+    """``--voltage`` and ``--table`` are one sensor's: refused with ``--sensor`` (``ikf run``, ``ikf tune``)."""
     if args.voltage is not None or args.table is not None:
         raise InputValueError("--sensor replaces --voltage and --table: give every sensor as "
                               "--sensor NAME=COLUMN:MODEL.json")
+
+
+def run_fused(args) -> int:
+    """``ikf run LOG.csv --time T --velocity V --sensor NAME=COL:MODEL.json ...``."""
+    from ikf import api
+    from ikf.io import check_outputs, json_text, write_columns
+
+    refuse_one_sensor_options(args)
     sensors = run_sensors(args)
     check_outputs({"-o": args.output}, [args.log, args.tuned, *(s.model for s in sensors)])
     tuned = None
@@ -168,14 +172,12 @@ def run_fused(args) -> int:
             raise ModelError(f"{args.tuned} was fitted for the error model {tuned.error_model!r}, not "
                              f"{args.model!r}: leave --model out, or tune again with `ikf tune --model {args.model}`")
         args.model = tuned.error_model
-    try:
-        result = api.replay_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
-                                  x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q_m2=args.q, q1=args.q1,
-                                  velocity_scale=args.velocity_scale, check_units=not args.trust_units,
-                                  error_model=args.model or "random-walk", tuned=tuned, lags_given=dict(args.lag),
-                                  drive_lag_s=args.drive_lag, r_rule=args.r_rule)
-    except LogError as exc:
-        raise LogError(f"{args.log}: {exc}") if str(args.log) not in str(exc) else exc from None
+    # The API names the file in an error about the log as a whole.
+    result = api.replay_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
+                              truth_unit=args.truth_unit, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q_m2=args.q,
+                              q1=args.q1, velocity_scale=args.velocity_scale, check_units=not args.trust_units,
+                              error_model=args.model or "random-walk", tuned=tuned, lags_given=dict(args.lag),
+                              drive_lag_s=args.drive_lag, r_rule=args.r_rule)
     if args.output:
         write_columns(args.output, result.to_columns())
     if args.json:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import shlex
 from pathlib import Path
 
-from ikf.cli.study import add_model_option, add_trust_units_option, fmu_seed_int, load_model, positive_int
+from ikf.cli.study import (add_model_option, add_truth_unit_option, add_trust_units_option, fmu_seed_int, load_model,
+                           nonzero_float, positive_int)
 from ikf.core.errors import ReportError
 
 DEFAULT_OUTPUT = "ikf-report.pdf"
@@ -27,7 +28,12 @@ def register(subparsers) -> None:
     p.add_argument("--time", metavar="COL", help="the log's column of sample times, s")
     p.add_argument("--velocity", metavar="COL", help="the log's column of odometry velocity, m/s")
     p.add_argument("--voltage", metavar="COL", help="the log's column of IR voltage, V")
-    p.add_argument("--truth", metavar="COL", help="the log's column of reference position, m (enables Table 2)")
+    p.add_argument("--truth", metavar="COL",
+                   help="the log's column of reference position, m (or as --truth-unit says; enables Table 2)")
+    add_truth_unit_option(p)
+    p.add_argument("--velocity-scale", type=nonzero_float, default=1.0, metavar="S",
+                   help="multiply the log's velocity column by S (e.g. -1 for the other direction, 0.01 for cm/s), "
+                        "as `ikf run --velocity-scale`")
     p.add_argument("--seeds", type=positive_int, metavar="N",
                    help="Monte Carlo runs (default 200, or 20 with --quick)")
     p.add_argument("--seed", type=fmu_seed_int, default=0, metavar="S",
@@ -53,6 +59,11 @@ def log_columns(args) -> dict[str, str] | None:
     return given
 
 
+def log_settings(args) -> list[tuple[str, object, object]]:
+    """``(option, value, default)`` of the options that say how the log is read besides its columns."""
+    return [("--truth-unit", args.truth_unit, "m"), ("--velocity-scale", args.velocity_scale, 1.0)]
+
+
 def content_command(args, runs: int) -> str:
     """The command line that decides the report's content (no output path, no --quiet)."""
     words = ["ikf", "report", "--seed", str(args.seed), "--seeds", str(runs)]
@@ -65,6 +76,9 @@ def content_command(args, runs: int) -> str:
         for role in LOG_COLUMNS:
             if getattr(args, role) is not None:
                 words += [f"--{role}", getattr(args, role)]
+        for option, value, default in log_settings(args):
+            if value != default:
+                words += [option, f"{value:g}" if isinstance(value, float) else str(value)]
         if args.trust_units:
             words.append("--trust-units")
     return shlex.join(words)
@@ -83,12 +97,14 @@ def report_command(args) -> int:
         raise ReportError(f"{output}: the report is a PDF; give -o a name ending in .pdf")
     columns = log_columns(args)
     model = load_model(args.table)
-    log = None if columns is None else api.read_log(args.log, **columns, check_units=not args.trust_units)
+    log = None if columns is None else api.read_log(args.log, **columns, check_units=not args.trust_units,
+                                                    truth_unit=args.truth_unit, velocity_scale=args.velocity_scale)
     runs = args.seeds if args.seeds is not None else (QUICK_RUNS if args.quick else 200)
     progress = progress_for(TOTAL_STEPS, args.quiet)
     try:
         api.report(output, model, log=log, log_columns=columns, log_path=args.log, runs=runs, seed=args.seed,
-                   quick=args.quick, command=content_command(args, runs), progress=progress)
+                   quick=args.quick, command=content_command(args, runs), progress=progress,
+                   check_units=not args.trust_units)
     finally:
         progress.close()
     print(output)

@@ -74,13 +74,22 @@ def add_trust_units_option(parser: argparse.ArgumentParser) -> None:
                              "otherwise refused as likely cm/s or ms, and gaps in time over 100 steps")
 
 
-def add_distance_unit_option(parser: argparse.ArgumentParser, column: str = "--distance") -> None:
-    """``--distance-unit``: the unit a log's distance column (``column``) is in, converted to m as it is read."""
+def add_distance_unit_option(parser: argparse.ArgumentParser, column: str = "--distance",
+                             option: str = "--distance-unit") -> None:
+    """``--distance-unit`` (``option``): the unit a log's distance column (``column``) is in, converted to m as
+    it is read (``ikf calibrate --distance-unit``, ``ikf run --truth-unit``)."""
     from ikf.io import DISTANCE_UNITS
 
-    parser.add_argument("--distance-unit", choices=tuple(DISTANCE_UNITS), default="m",
+    parser.add_argument(option, choices=tuple(DISTANCE_UNITS), default="m",
                         help=f"the unit of the {column} column (default m), converted to m as it is read; "
                              "every other distance option stays in m")
+
+
+def add_truth_unit_option(parser: argparse.ArgumentParser) -> None:
+    """``--truth-unit``: the unit of a log's ``--truth`` column (``ikf run``, ``tune``, ``report``)."""
+    from ikf.io import TRUTH_UNIT_OPTION
+
+    add_distance_unit_option(parser, "--truth", TRUTH_UNIT_OPTION)
 
 
 def check_finite_estimates(result, time_s) -> None:
@@ -197,7 +206,9 @@ def add_log_options(p: argparse.ArgumentParser, fused: bool = False) -> None:
         from ikf.cli import fusion
 
         fusion.add_options(p, fusion.RUN_SENSOR_HELP)
-    p.add_argument("--truth", metavar="COL", help="column of reference position, m (enables metrics)")
+    p.add_argument("--truth", metavar="COL",
+                   help="column of reference position, m (or as --truth-unit says; enables metrics)")
+    add_truth_unit_option(p)
     add_model_option(p)
     p.add_argument("--x0", type=positive_float, metavar="M",
                    help="start position, m (default: the robust median of the first readings that agree)")
@@ -207,12 +218,11 @@ def add_log_options(p: argparse.ArgumentParser, fused: bool = False) -> None:
     add_trust_units_option(p)
 
 
-def read_run_log(args):
-    """The log of :func:`add_log_options` (:func:`ikf.api.read_log`)."""
-    from ikf.api import read_log
-
-    return read_log(args.log, time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth,
-                    velocity_scale=args.velocity_scale, check_units=not args.trust_units)
+def log_columns(args) -> dict:
+    """How :func:`ikf.api.replay` and :func:`ikf.api.tune` read the log of :func:`add_log_options`
+    (one sensor): its columns, the velocity's scale, the truth's unit, and whether to check units."""
+    return dict(time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth,
+                velocity_scale=args.velocity_scale, truth_unit=args.truth_unit, check_units=not args.trust_units)
 
 
 def register(subparsers) -> None:
@@ -486,7 +496,6 @@ def calibrate_command(args) -> int:
 
 def run_command(args) -> int:
     from ikf import api
-    from ikf.core.errors import LogError
     from ikf.estimation.study import PAPER_TABLE2_CM
     from ikf.io import check_outputs, json_text, write_columns
     from ikf.reports import tables
@@ -501,14 +510,6 @@ def run_command(args) -> int:
                               "--sensor NAME=COLUMN:MODEL.json")
     check_outputs({"-o": args.output}, [args.log, args.table, args.tuned])
     model = load_model(args.table)
-    log = read_run_log(args)
-    if not args.trust_units:  # a position or an encoder count given as the velocity
-        from ikf.estimation.study import check_travel
-
-        try:
-            check_travel(log, model.sensor.distance_span_m[1])
-        except LogError as exc:
-            raise LogError(f"{args.log}: column {args.velocity!r}: {exc}") from None
     if args.q1 is not None and not (math.isfinite(args.q1) and args.q1 >= 0):
         raise InputValueError(f"--q1 must be a finite number >= 0, got {args.q1}")
     options = dict(q_m2=args.q, r_m2=args.r, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q1=args.q1,
@@ -517,10 +518,10 @@ def run_command(args) -> int:
         from ikf.estimation.tuning import Tuned, read_tuned
 
         read_tuned(args.tuned, Tuned)
-    try:
-        result = api.replay(log, model, **options, tuned=args.tuned)
-    except LogError as exc:  # about the log as a whole (units, no usable reading): name its file
-        raise LogError(f"{args.log}: {exc}") from None
+    # Read, checked (units, travel, usable readings, start, direction) and replayed by the API, which
+    # names the file in an error about the log as a whole; `ikf tune` reads and checks it the same way.
+    result = api.replay(args.log, model, **options, tuned=args.tuned, **log_columns(args))
+    log = result.log
     check_finite_estimates(result, log.time_s)
     for warning in result.warnings:
         print(f"warning: {warning}", file=sys.stderr)
@@ -547,7 +548,7 @@ def run_command(args) -> int:
         print("Table 2 analog: error = estimate - truth, cm")
         print(table(*tables.error_rows(result.filters, PAPER_TABLE2_CM)))
         if args.tuned:
-            default = api.replay(log, model, **options)
+            default = api.replay(args.log, model, **options, **log_columns(args))
             print()
             print(f"tuned ({args.tuned}) against the default Q and R, RMSE cm")
             print(table(["filter", "tuned", "default"],

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
-from ikf.cli.study import add_error_model_option, add_log_options, load_model, read_run_log
+from ikf.cli.study import add_error_model_option, add_log_options, load_model, log_columns
 from ikf.text import table
 
 
@@ -23,9 +23,15 @@ def register(subparsers) -> None:
     p.set_defaults(handler=tune_command)
 
 
+def print_warnings(warnings) -> None:
+    """The log's warnings on standard error, as ``ikf run`` prints them."""
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+
+
 def tune_command(args) -> int:
+    from ikf import api
     from ikf.estimation.study import DRIFT_PRIORS
-    from ikf.estimation.tuning import tune
     from ikf.io import atomic_write_text, check_outputs
 
     if args.sensor:
@@ -37,9 +43,11 @@ def tune_command(args) -> int:
                               "--sensor NAME=COLUMN:MODEL.json")
 
     check_outputs({"-o": args.output}, [args.log, args.table])
-    sensor, noise, _ = load_model(args.table)
-    log = read_run_log(args)
-    tuned = tune(log, sensor, noise, x0_m=args.x0, gate=args.gate, error_model=args.model)
+    # The log read and checked as `ikf run` reads and checks it (api.tune: the same code).
+    found = api.tune(args.log, load_model(args.table), x0_m=args.x0, gate=args.gate, error_model=args.model,
+                     **log_columns(args))
+    print_warnings(found.warnings)
+    tuned = found.fit
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
     drift = tuned.drift_q_per_s is not None
     print(table(["", "q0 m^2", "q1", "R scale", "drive lag s"] + (["drift Q /s"] if drift else []) + ["-log L"],
@@ -55,24 +63,18 @@ def tune_command(args) -> int:
 def tune_fused_command(args) -> int:
     """``ikf tune LOG --sensor ...``: Q, each sensor's R scale and its lag."""
     from ikf import api
-    from ikf.cli.fusion import run_sensors
-    from ikf.estimation import fusion
-    from ikf.estimation.tuning import tune_fused
+    from ikf.cli.fusion import refuse_one_sensor_options, run_sensors
     from ikf.io import atomic_write_text, check_outputs
 
+    refuse_one_sensor_options(args)
     sensors = run_sensors(args)
     check_outputs({"-o": args.output}, [args.log, *(s.model for s in sensors)])
-    channels = fusion.check_channels(fusion.SensorChannel(s.name, *api.load_model(s.model)[:2], s.lag_s)
-                                     for s in sensors)
-    log = fusion.read_fused_log(args.log, time=args.time, velocity=args.velocity,
-                                sensors={s.name: s.column for s in sensors}, truth=args.truth,
-                                velocity_scale=args.velocity_scale, check_units=not args.trust_units)
-    x0, p0 = args.x0, None
-    if x0 is None:
-        x0, p0, warnings = fusion.fused_start(log, channels, fusion.prepare(log, channels))
-        for warning in warnings:
-            print(f"warning: {warning}", file=sys.stderr)
-    tuned = tune_fused(log, channels, x0, p0, gate=args.gate, error_model=args.model)
+    # The log read and checked as `ikf run --sensor` reads and checks it (api.tune_fused: the same code).
+    found = api.tune_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
+                           truth_unit=args.truth_unit, x0_m=args.x0, gate=args.gate, error_model=args.model,
+                           velocity_scale=args.velocity_scale, check_units=not args.trust_units)
+    print_warnings(found.warnings)
+    tuned = found.fit
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
     print(f"Q = q0 + q1 (v dt)^2: q0 {tuned.q0_m2:.3e} m^2, q1 {tuned.q1:.3g}; drive lag {tuned.drive_lag_s:.2f} s")
     print(table(["sensor", "R scale", "lag s"],
