@@ -9,39 +9,15 @@ import json
 import numpy as np
 import pytest
 
-from ikf.cli.main import main
 from ikf.core.scenarios import PaperScenario
 from ikf.io import model_to_json
 from ikf.models.rig import simulate
-
-
-def run_cli(capsys, *args):
-    code = main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def assert_one_line_error(code, err, *patterns):
-    assert code == 2, err
-    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
-    for pattern in patterns:
-        assert pattern in err, err
+from log_helpers import assert_one_line_error, run_cli, write_log
 
 
 @pytest.fixture(scope="module")
 def paper_log(rig):
     return simulate(PaperScenario(), rig, seed=4)
-
-
-def write_log(path, log, velocity=None, empty_column=False):
-    """The log as a logger writes it: t, v_odo, ir_v, x_enc (and an empty sensor column)."""
-    velocity = log.v_odo_mps if velocity is None else velocity
-    lines = ["t,v_odo,ir_v,x_enc" + (",ir2" if empty_column else "")]
-    for t, v, ir, x in zip(log.time_s, velocity, log.voltage_v, log.x_ref_m):
-        reading = "" if np.isnan(ir) else repr(float(ir))
-        lines.append(f"{float(t)!r},{float(v)!r},{reading},{float(x)!r}" + ("," if empty_column else ""))
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -170,3 +146,63 @@ def test_a_model_in_another_unit_than_the_log_is_refused(capsys, paper_log, file
     code, _, err = run_cli(capsys, "run", both, *RUN, "--sensor", f"ok=ir_v:{files[1]}", "--sensor",
                            f"mv=ir_copy:{millivolts}", "--x0", float(paper_log.x_ref_m[0]))
     assert code == 0 and "warning: no reading of sensor 'mv' is usable" in err and "contributes nothing" in err, err
+
+
+def test_replay_from_python_refuses_a_position_as_velocity_as_the_command_does(rig, files):
+    """`ikf.replay` and `ikf.replay_fused` (a file or a log) make the travel check of `ikf run`, with its opt-out."""
+    import ikf
+
+    folder, model = files
+    slow = simulate(PaperScenario(speed_mps=0.05), rig, seed=4)
+    path = write_log(folder / "position_api.csv", slow, velocity=slow.x_ref_m)
+    columns = dict(time="t", velocity="v_odo", truth="x_enc")
+    x0 = float(slow.x_ref_m[0])
+    with pytest.raises(ikf.LogError, match=r"position_api\.csv: column 'v_odo': the velocity integrates to a travel"):
+        ikf.replay(path, model, voltage="ir_v", x0_m=x0, **columns)
+    with pytest.raises(ikf.LogError, match=r"position_api\.csv: column 'v_odo': the velocity integrates to a travel"):
+        ikf.replay_fused(path, [ikf.FusedSensor("ir", "ir_v", model)], x0_m=x0, **columns)
+    log = ikf.read_log(path, voltage="ir_v", **columns)  # a Log read apart: checked all the same
+    with pytest.raises(ikf.LogError, match="is the column a position or an encoder count"):
+        ikf.replay(log, model, x0_m=x0)
+    assert ikf.replay(path, model, voltage="ir_v", x0_m=x0, check_units=False, **columns).filters is not None
+    assert ikf.replay(log, model, x0_m=x0, check_units=False).filters is not None
+    assert ikf.replay_fused(path, [ikf.FusedSensor("ir", "ir_v", model)], x0_m=x0, check_units=False,
+                            **columns).filters is not None
+
+
+def _figures(capsys, path, options, *extra):
+    code, out, err = run_cli(capsys, "run", path, *RUN, *options, *extra, "--json")
+    assert code == 0, err
+    return {name: f["rmse_m"] for name, f in json.loads(out)["filters"].items()}
+
+
+@pytest.mark.parametrize("fused", [False, True], ids=["one sensor", "fused"])
+def test_a_truth_in_cm_or_mm_runs_with_truth_unit(capsys, paper_log, files, fused):
+    folder, model = files
+    options = ("--sensor", f"ir=ir_v:{model}") if fused else ("--voltage", "ir_v", "--table", model)
+    metres = write_log(folder / "truth_m.csv", paper_log)
+    expected = _figures(capsys, metres, options)
+    for unit, factor in (("cm", 100.0), ("mm", 1000.0)):
+        path = write_log(folder / f"truth_{unit}.csv", paper_log, truth=factor * paper_log.x_ref_m)
+        code, _, err = run_cli(capsys, "run", path, *RUN, *options)
+        assert_one_line_error(code, err, f"truth_{unit}.csv: column 'x_enc'", "give --truth-unit cm or --truth-unit mm")
+        figures = _figures(capsys, path, options, "--truth-unit", unit)  # the same as the log in metres
+        assert figures.keys() == expected.keys()
+        for name, rmse in expected.items():
+            assert figures[name] == pytest.approx(rmse, rel=1e-9), name
+    # metres read as millimetres: implausibly near, refused naming the way out
+    code, _, err = run_cli(capsys, "run", metres, *RUN, *options, "--truth-unit", "mm")
+    assert_one_line_error(code, err, "column 'x_enc'", "read as mm", "leave out --truth-unit mm")
+    # a units row that says cm under a truth read in m
+    path = write_log(folder / "truth_row.csv", paper_log, truth=100 * paper_log.x_ref_m, units_row="s,m/s,V,cm")
+    code, _, err = run_cli(capsys, "run", path, *RUN, *options)
+    assert_one_line_error(code, err, "the units row gives 'cm' for column 'x_enc'", "give --truth-unit cm")
+    assert _figures(capsys, path, options, "--truth-unit", "cm").keys() == expected.keys()
+
+
+def test_the_truth_unit_option_is_documented_as_calibrates_distance_unit(capsys):
+    for command in ("run", "tune", "report"):
+        with pytest.raises(SystemExit):
+            run_cli(capsys, command, "--help")
+        out = capsys.readouterr().out
+        assert "--truth-unit {m,cm,mm}" in out and "the unit of the --truth column (default m)" in " ".join(out.split())
