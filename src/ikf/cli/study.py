@@ -218,7 +218,7 @@ def add_log_options(p: argparse.ArgumentParser, fused: bool = False) -> None:
     add_trust_units_option(p)
 
 
-def log_columns(args) -> dict:
+def log_reading(args) -> dict:
     """How :func:`ikf.api.replay` and :func:`ikf.api.tune` read the log of :func:`add_log_options`
     (one sensor): its columns, the velocity's scale, the truth's unit, and whether to check units."""
     return dict(time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth,
@@ -496,6 +496,7 @@ def calibrate_command(args) -> int:
 
 def run_command(args) -> int:
     from ikf import api
+    from ikf.cli.fusion import print_warnings
     from ikf.estimation.study import PAPER_TABLE2_CM
     from ikf.io import check_outputs, json_text, write_columns
     from ikf.reports import tables
@@ -520,11 +521,10 @@ def run_command(args) -> int:
         read_tuned(args.tuned, Tuned)
     # Read, checked (units, travel, usable readings, start, direction) and replayed by the API, which
     # names the file in an error about the log as a whole; `ikf tune` reads and checks it the same way.
-    result = api.replay(args.log, model, **options, tuned=args.tuned, **log_columns(args))
+    result = api.replay(args.log, model, **options, tuned=args.tuned, **log_reading(args))
     log = result.log
     check_finite_estimates(result, log.time_s)
-    for warning in result.warnings:
-        print(f"warning: {warning}", file=sys.stderr)
+    print_warnings(result)
     if args.output:
         write_columns(args.output, result.to_columns())
     if args.json:
@@ -548,7 +548,7 @@ def run_command(args) -> int:
         print("Table 2 analog: error = estimate - truth, cm")
         print(table(*tables.error_rows(result.filters, PAPER_TABLE2_CM)))
         if args.tuned:
-            default = api.replay(args.log, model, **options, **log_columns(args))
+            default = api.replay(args.log, model, **options, **log_reading(args))
             print()
             print(f"tuned ({args.tuned}) against the default Q and R, RMSE cm")
             print(table(["filter", "tuned", "default"],

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
-import sys
 
-from ikf.cli.study import add_error_model_option, add_log_options, load_model, log_columns
+from ikf.cli.fusion import print_warnings
+from ikf.cli.study import add_error_model_option, add_log_options, load_model, log_reading
 from ikf.text import table
 
 
@@ -21,12 +21,6 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", default="tuned.json", metavar="T.json",
                    help="where to write the fit (default tuned.json)")
     p.set_defaults(handler=tune_command)
-
-
-def print_warnings(warnings) -> None:
-    """The log's warnings on standard error, as ``ikf run`` prints them."""
-    for warning in warnings:
-        print(f"warning: {warning}", file=sys.stderr)
 
 
 def tune_command(args) -> int:
@@ -45,8 +39,8 @@ def tune_command(args) -> int:
     check_outputs({"-o": args.output}, [args.log, args.table])
     # The log read and checked as `ikf run` reads and checks it (api.tune: the same code).
     found = api.tune(args.log, load_model(args.table), x0_m=args.x0, gate=args.gate, error_model=args.model,
-                     **log_columns(args))
-    print_warnings(found.warnings)
+                     **log_reading(args))
+    print_warnings(found)  # as `ikf run` prints them
     tuned = found.fit
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
     drift = tuned.drift_q_per_s is not None
@@ -73,7 +67,7 @@ def tune_fused_command(args) -> int:
     found = api.tune_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
                            truth_unit=args.truth_unit, x0_m=args.x0, gate=args.gate, error_model=args.model,
                            velocity_scale=args.velocity_scale, check_units=not args.trust_units)
-    print_warnings(found.warnings)
+    print_warnings(found)  # as `ikf run` prints them
     tuned = found.fit
     atomic_write_text(args.output, json.dumps(tuned.to_json(), indent=2) + "\n")
     print(f"Q = q0 + q1 (v dt)^2: q0 {tuned.q0_m2:.3e} m^2, q1 {tuned.q1:.3g}; drive lag {tuned.drive_lag_s:.2f} s")
