@@ -269,43 +269,57 @@ def prepare(log: FusedLog, channels) -> list:
 
 
 def direction_warnings(log: FusedLog, channels, prepared) -> tuple[str, ...]:
-    """:func:`ikf.estimation.study.direction_warning` for each sensor of a single run, and
-    where the direction is right, :func:`ikf.estimation.study.range_rate`.
+    """:func:`ikf.estimation.study.direction_warning` for each sensor of a single run.
 
-    Every sensor anti-correlated: the velocity points the wrong way (one warning); only
-    some: those sensors' columns or models are wrong (one warning each). Every sensor's
-    range changing too fast or too slowly against the velocity's integral (outside
-    :data:`~ikf.estimation.study.RATE_RANGE`): the velocity's unit or scale (one warning);
-    only some: those sensors' models (one each).
+    Every sensor with a verdict anti-correlated: the velocity points the wrong way (one
+    warning); only some: those sensors' columns or models are wrong (one warning each).
     """
-    from ikf.estimation.study import RATE_RANGE, direction_warning, range_rate
+    from ikf.estimation.study import direction_warning
 
     if np.ndim(log.v_odo_mps) != 1:
         return ()
-    verdicts, rates = {}, {}
+    verdicts = {}
     for channel, (plain, _) in zip(channels, prepared):
         if plain.used.sum() >= 10:
             verdicts[channel.name] = direction_warning(log.sensor_log(channel.name), plain)
-            if not verdicts[channel.name]:
-                rates[channel.name] = range_rate(log.sensor_log(channel.name), plain)
     wrong = [name for name, warning in verdicts.items() if warning]
-    if wrong and len(wrong) == len(verdicts):
+    if not wrong:
+        return ()
+    if len(wrong) == len(verdicts):
         return (verdicts[wrong[0]].replace("the IR range", "every sensor's range"),)
-    out = [f"sensor {name!r}: its range is anti-correlated with the velocity's integral, the other sensors' "
-           "is not: check that its column is the sensor its model was calibrated for" for name in wrong]
+    return tuple(f"sensor {name!r}: its range is anti-correlated with the velocity's integral, the other sensors' "
+                 "is not: check that its column is the sensor its model was calibrated for" for name in wrong)
+
+
+def rate_warnings(log: FusedLog, channels, prepared, estimates) -> tuple[str, ...]:
+    """:func:`ikf.estimation.study.sensor_rate` for each sensor of a single run, in the readings
+    its filter alone used (``estimates["alone:NAME"]``; not the fused filter's, which keeps
+    only the readings that agree with the other sensors): every judged sensor's rate outside
+    :data:`~ikf.estimation.study.RATE_RANGE` (two or more): the velocity's unit or scale (one
+    warning); only some: those sensors' models (one each).
+    """
+    from ikf.estimation.study import RATE_RANGE, sensor_rate
+
+    if np.ndim(log.v_odo_mps) != 1:
+        return ()
+    rates = {}
+    for channel, (plain, _) in zip(channels, prepared):
+        alone = estimates.get(f"alone:{channel.name}", estimates["conventional"])
+        s = alone.names.index(channel.name)
+        result = alone.result
+        own = result._replace(z=result.z[:, s], observed=result.observed[:, s], status=result.status[:, s])
+        rates[channel.name] = sensor_rate(log.sensor_log(channel.name), plain, channel.sensor, channel.table, own)
     judged = {name: rate for name, rate in rates.items() if rate is not None}
     off = [name for name, rate in judged.items() if not RATE_RANGE[0] <= rate <= RATE_RANGE[1]]
-    if off and len(off) == len(judged) >= 2 and not wrong:
+    within = f"a drive's scale error keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}"
+    if off and len(off) == len(judged) >= 2:
         text = ", ".join(f"{name} {judged[name]:.2f}" for name in off)
-        out.append(f"every sensor's range changes too fast or too slowly against the velocity's integral ({text} "
-                   f"times, where a drive's scale error keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}): "
-                   "is the velocity in m/s (--velocity-scale)?")
-    elif off:
-        others = ", the other sensors' does not: check that its model was calibrated for this sensor" if len(
-            judged) > 1 else ": is its model this sensor's own, and is the velocity in m/s (--velocity-scale)?"
-        out += [f"sensor {name!r}: its range changes {judged[name]:.2f} times as fast as the velocity's integral "
-                f"(a drive's scale error keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}){others}" for name in off]
-    return tuple(out)
+        return (f"every sensor's range changes too fast or too slowly against the velocity's integral ({text} "
+                f"times, where {within}): is the velocity in m/s (--velocity-scale)?",)
+    others = (", the other sensors' does not: check that its model was calibrated for this sensor" if len(judged) > 1
+              else ": is its model this sensor's own, and is the velocity in m/s (--velocity-scale)?")
+    return tuple(f"sensor {name!r}: its range changes {judged[name]:.2f} times as fast as the velocity's integral "
+                 f"({within}){others}" for name in off)
 
 
 def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> str | None:
@@ -616,6 +630,7 @@ def fuse(log: FusedLog, channels, *, q_m2, x0_m=None, p0_m2=None, gate: float = 
         dr = estimates["proposed"].x_dr_m
         filters["dead_reckoning"] = summarise_fused("dead_reckoning", "odometry alone from the start", dr, log,
                                                     np.zeros(dr.shape, dtype=bool))
+    warnings = tuple(warnings) + rate_warnings(log, channels, prepared, estimates)
     return FusedResult(log, channels, float(np.median(q_m2)), estimates, filters, best_r, warnings, gate)
 
 

@@ -21,7 +21,7 @@ from scipy import optimize, stats
 from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
 from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, DRIFT_PRIORS, ERROR_MODELS, FOLDBACK,
-                             GATED, NOT_OBSERVABLE, OFF_BRANCH, UPDATES, process_noise)
+                             GATED, NOT_OBSERVABLE, OFF_BRANCH, UPDATES, USED, process_noise)
 from ikf.estimation.filtering import Acceptance, Drift, FilterResult, VoltageUpdate, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
 from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, ReadingRule, bin_r,
@@ -1009,10 +1009,10 @@ def direction_warning(log: Log, observations: Observations) -> str | None:
 
 
 #: How fast the IR range may change against the velocity's integral (the ratio of the two):
-#: a drive reaches 0.8-0.9 of its commanded speed, a measured wheel speed about 1; beyond
-#: these the model is another sensor's (a GP2Y0A02YK0F's curve read on a GP2Y0A21YK gives
-#: 1.7, the reverse 0.4) or the velocity is in another unit or scale.
-RATE_RANGE = (0.6, 1.5)
+#: a drive reaches 0.8-0.9 of its commanded speed, a measured wheel speed about 1 (slip makes
+#: it less, never much more); beyond these the model is another sensor's (a GP2Y0A02YK0F's
+#: curve read on a GP2Y0A21YK gives 1.7, the reverse 0.4) or the velocity is in another unit.
+RATE_RANGE = (0.6, 1.35)
 #: Usable readings a rate needs (Theil-Sen's slope over at most RATE_SAMPLES of them).
 RATE_MIN_READINGS = 50
 RATE_SAMPLES = 1000
@@ -1020,26 +1020,64 @@ RATE_SAMPLES = 1000
 RATE_MIN_CORRELATION = 0.5
 
 
-def range_rate(log: Log, observations: Observations) -> float | None:
-    """How fast the IR range changes against the velocity's integral: the Theil-Sen slope of the
-    usable readings' distances on the dead-reckoned travel (robust to spikes and misreads);
-    None for a batch, too few readings or too little motion to tell."""
-    used = observations.used
-    if used.ndim != 1 or used.sum() < RATE_MIN_READINGS:
+def range_rate(time_s, v_odo_mps, z_m, observed) -> float | None:
+    """How fast the range a sensor reads changes against the velocity's integral: the Theil-Sen
+    slope of the distances a filter used on the dead-reckoned travel, over the readings it used.
+
+    ``z_m`` are the filter's measurements of its error (dead-reckoned minus measured
+    distance) and ``observed`` where it used one (shape (T,)): the readings its screening by
+    prediction kept, so that neither fold-back misreads nor a floor beyond the far end (which
+    the readings' noise carries onto the branch's last centimetres) weigh in; the slope is
+    robust to the spikes left. None for too few used readings or too little motion to tell.
+    """
+    observed = np.asarray(observed, dtype=bool)
+    if observed.ndim != 1 or observed.sum() < RATE_MIN_READINGS:
         return None
-    travel = dead_reckoning(log.time_s, log.v_odo_mps, 0.0, 0)[used]
-    distance = observations.distance_m[used]
+    travel = dead_reckoning(time_s, v_odo_mps, 0.0, 0)[observed]
+    distance = travel - np.asarray(z_m)[observed]  # the measured distance, less the start
     if np.std(travel) == 0 or np.std(distance) == 0 or np.corrcoef(travel, distance)[0, 1] < RATE_MIN_CORRELATION:
         return None
     pick = np.linspace(0, travel.size - 1, min(travel.size, RATE_SAMPLES)).astype(int)
     return float(stats.theilslopes(distance[pick], travel[pick])[0])
 
 
-def rate_warning(log: Log, observations: Observations) -> str | None:
+#: Without a filter's used readings, readings within this many noise stds of the reading at
+#: either end of the branch are left out of the rate: beyond its far end a sensor reads its
+#: floor, which its noise carries onto the branch's last centimetres whatever the distance.
+RATE_END_MARGIN = 3.0
+
+
+def sensor_rate(log: Log, observations: Observations, sensor: SensorCurve, table: NoiseTable,
+                result: FilterResult | None = None) -> float | None:
+    """:func:`range_rate` of a sensor: in the readings a filter's pass ``result`` (in distance)
+    judged on the branch, used or rejected by the gate (not those its prediction put off the
+    branch: fold-back misreads, a floor beyond the far end; keeping the gated ones keeps a
+    wrong model's readings the filter refused), or where those are too few to tell (a
+    velocity in another unit sends the prediction off the branch), in its usable readings
+    more than :data:`RATE_END_MARGIN` noise stds inside the readings at the branch's ends.
+    ``result`` needs ``z``, ``observed`` and ``status`` of shape (T,)."""
+    if result is not None:
+        judged = result.observed if result.status is None else np.isin(result.status, (USED, GATED))
+        rate = range_rate(log.time_s, log.v_odo_mps, result.z, judged & np.isfinite(result.z))
+        if rate is not None:
+            return rate
+    used = observations.used
+    if used.ndim != 1:
+        return None
+    low, high = np.sort(sensor.voltage(np.array(sensor.distance_span_m)))
+    margin_low, margin_high = RATE_END_MARGIN * table.nearest_std(np.array([low, high]))
+    with np.errstate(invalid="ignore"):
+        inside = used & (log.voltage_v > low + margin_low) & (log.voltage_v < high - margin_high)
+    travel = dead_reckoning(log.time_s, log.v_odo_mps, 0.0, 0)
+    return range_rate(log.time_s, log.v_odo_mps, travel - np.nan_to_num(observations.distance_m), inside)
+
+
+def rate_warning(log: Log, observations: Observations, sensor: SensorCurve, table: NoiseTable,
+                 result: FilterResult | None = None) -> str | None:
     """A warning when the IR range changes much faster or slower than the velocity's integral
-    (outside :data:`RATE_RANGE`): a model calibrated for another sensor, or a velocity in
-    another unit, both of which the filters would follow silently."""
-    rate = range_rate(log, observations)
+    (outside :data:`RATE_RANGE`; :func:`sensor_rate`): a model calibrated for another sensor,
+    or a velocity in another unit, both of which the filters would follow silently."""
+    rate = sensor_rate(log, observations, sensor, table, result)
     if rate is None or RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
         return None
     return (f"the IR range changes {rate:.2f} times as fast as the velocity's integral (a drive's scale error "
@@ -1078,8 +1116,8 @@ def check_log(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | No
     in volts has its readings checked as volts), a log none of whose readings the model can
     invert (:func:`check_readings_usable`) and an ``x0_m`` in centimetres
     (:func:`check_given_start`); warns of an ambiguous start, a given start far from the first
-    readings' and a velocity pointing the wrong way (:func:`direction_warning`) or whose integral
-    the range follows too fast or too slowly (:func:`rate_warning`).
+    readings' and a velocity pointing the wrong way (:func:`direction_warning`); the filters,
+    once run, add :func:`rate_warning`.
 
     Raises
     ------
@@ -1102,7 +1140,7 @@ def check_log(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | No
                                   observations, log.time_s, sensor.distance_span_m)
         if given:
             warnings.append(given)
-    wrong = direction_warning(log, observations) or rate_warning(log, observations)
+    wrong = direction_warning(log, observations)
     if wrong:
         warnings.append(wrong)
     return LogCheck(observations, branch, start, tuple(warnings))
@@ -1158,5 +1196,8 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
         filters = {name: summarise(name, spec.description, estimates[name], log, table.n_bins, spec.r_m2)
                    for name, spec in specs.items()}
         filters["dead_reckoning"] = dead_reckoning_summary(estimates["proposed"], log, table.n_bins)
+    # How fast the readings the conventional filter used (in distance) follow the travel.
+    rate = None if direction_warning(log, observations) else rate_warning(log, observations, sensor, table,
+                                                                           estimates["conventional"].result)
     return ReplayResult(log, float(np.median(q)), q_source, r_conv, r_source, estimates, filters,
-                        checked.warnings, start, gate, error_model, update)
+                        checked.warnings + ((rate,) if rate else ()), start, gate, error_model, update)

@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ikf.core.noise import observe
 from ikf.core.scenarios import RobotScenario
 from ikf.estimation.fusion import FusedLog, SensorChannel, fuse
-from ikf.estimation.study import RATE_RANGE, dead_reckoning, range_rate, replay, simulate_robot
+from ikf.estimation.study import RATE_RANGE, dead_reckoning, range_rate, replay, simulate_robot, speed_q
 from ikf.models.calibration import calibrate
 from ikf.models.defaults import default_noise_table, default_sensor
 from ikf.models.log import Log
@@ -45,16 +44,18 @@ def test_the_rate_of_the_right_model_is_the_drives_scale(short_range):
     travel = dead_reckoning(log.time_s, log.v_odo_mps, 0.0, 0)
     truth = float(stats.theilslopes(log.x_ref_m[::5], travel[::5])[0])
     assert 0.8 <= truth <= 0.9  # the scenario's drive scale
-    rate = range_rate(log, observe(log.voltage_v, cal.sensor, cal.table))
-    assert rate == pytest.approx(truth, abs=0.03)
-    assert _rate_warnings(replay(log, cal.sensor, cal.table)) == []
+    result = replay(log, cal.sensor, cal.table)
+    used = result.estimates["conventional"].result
+    assert range_rate(log.time_s, log.v_odo_mps, used.z, used.observed) == pytest.approx(truth, abs=0.03)
+    assert _rate_warnings(result) == []
 
 
 def test_another_sensors_model_is_a_warning_that_names_the_rate(short_range):
     _, log = short_range
     result = replay(log, default_sensor(), default_noise_table())
     (warning,) = _rate_warnings(result)
-    rate = range_rate(log, observe(log.voltage_v, default_sensor(), default_noise_table()))
+    used = result.estimates["conventional"].result
+    rate = range_rate(log.time_s, log.v_odo_mps, used.z, used.observed)
     assert rate > RATE_RANGE[1] and f"changes {rate:.2f} times as fast" in warning
     assert "--table" in warning and "ikf calibrate" in warning
     # It is a warning: the filters still ran, as wrong as the model makes them.
@@ -73,7 +74,8 @@ def test_a_velocity_in_cm_per_s_below_the_units_check_is_a_warning(short_range):
 def test_too_little_motion_says_nothing(short_range):
     cal, log = short_range
     still = Log(log.time_s[:400], np.zeros(400), log.voltage_v[:400], log.x_ref_m[:400])
-    assert range_rate(still, observe(still.voltage_v, cal.sensor, cal.table)) is None
+    used = replay(still, cal.sensor, cal.table, x0_m=float(log.x_ref_m[0])).estimates["conventional"].result
+    assert range_rate(still.time_s, still.v_odo_mps, used.z, used.observed) is None
 
 
 def test_fused_names_the_sensor_whose_model_is_another_sensors(short_range):
@@ -81,8 +83,8 @@ def test_fused_names_the_sensor_whose_model_is_another_sensors(short_range):
     fused = FusedLog(log.time_s, log.v_odo_mps, {"ir": log.voltage_v, "ir_copy": log.voltage_v}, log.x_ref_m)
     right = SensorChannel("ir", cal.sensor, cal.table)
     wrong = SensorChannel("ir_copy", default_sensor(), default_noise_table())
-    result = fuse(fused, (right, wrong), q_m2=1e-6)
+    result = fuse(fused, (right, wrong), q_m2=speed_q(log.v_odo_mps, log.time_s))
     (warning,) = [w for w in result.warnings if "as fast as the velocity's integral" in w]
     assert warning.startswith("sensor 'ir_copy': its range changes") and "the other sensors' does not" in warning
-    assert not [w for w in fuse(fused, (right, right._replace(name="ir_copy")), q_m2=1e-6).warnings
+    assert not [w for w in fuse(fused, (right, right._replace(name="ir_copy")), q_m2=speed_q(log.v_odo_mps, log.time_s)).warnings
                 if "velocity's integral" in w]

@@ -18,7 +18,8 @@ from ikf.version import __version__
 from ikf.core.errors import IkfError
 
 #: Command modules, in the order their commands are listed by ``ikf --help``.
-COMMAND_MODULES = ("ikf.cli.study", "ikf.cli.tune", "ikf.cli.gains", "ikf.cli.report", "ikf.cli.cosim")
+COMMAND_MODULES = ("ikf.cli.study", "ikf.cli.tune", "ikf.cli.gains", "ikf.cli.report", "ikf.cli.cosim",
+                   "ikf.cli.example")
 
 EXIT_USAGE = 2
 
