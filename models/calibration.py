@@ -200,6 +200,15 @@ class CalibrationResult(NamedTuple):
     bins_note : str
         Why there are fewer bins than :data:`PAPER_BINS` when ``bins`` was not given
         (empty otherwise).
+    dependence : Dependence
+        How many consecutive rows share one sample of the noise (a logger faster than the
+        sensor updates its output): the confidence intervals count that many times fewer
+        samples (:func:`noise_dependence`).
+    reference_code : float
+        The reference's out-of-range code found among the distances, m (NaN for none,
+        :func:`reference_code`).
+    samples_at_code : int
+        Rows dropped for reading it (not counted in ``samples_not_finite``).
     """
 
     sensor: SensorCurve
@@ -217,6 +226,9 @@ class CalibrationResult(NamedTuple):
     rails: tuple = (float("nan"), float("nan"))
     samples_at_rail: int = 0
     bins_note: str = ""
+    dependence: "Dependence | None" = None
+    reference_code: float = float("nan")
+    samples_at_code: int = 0
 
     @property
     def peak_distance_m(self) -> float:
@@ -247,8 +259,11 @@ class CalibrationResult(NamedTuple):
             "spike_fraction": self.spike_fraction.tolist(),
             "samples": {"total": self.samples_total, "dropped_not_finite": self.samples_not_finite,
                         "used": self.samples_used, "rejected_as_spikes": self.outliers_rejected,
-                        "off_branch": self.samples_off_branch, "at_rail": self.samples_at_rail},
+                        "off_branch": self.samples_off_branch, "at_rail": self.samples_at_rail,
+                        "at_reference_code": self.samples_at_code},
+            "reference_code_m": None if np.isnan(self.reference_code) else self.reference_code,
             "rails": [None if np.isnan(r) else r for r in self.rails],
+            "noise_dependence": None if self.dependence is None else self.dependence.to_json(),
             # kept for files of version 1
             "samples_used": self.samples_used, "outliers_rejected": self.outliers_rejected,
             "samples_off_branch": self.samples_off_branch,
@@ -267,10 +282,11 @@ class CalibrationResult(NamedTuple):
         return pandas.DataFrame(columns)
 
 
-def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurtosis=None) -> np.ndarray:
+def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurtosis=None,
+                            dependence=1.0) -> np.ndarray:
     """Confidence interval on a sample standard deviation, Gaussian or not.
 
-    With ``nu = count - fitted`` degrees of freedom: for Gaussian samples (``kurtosis``
+    With ``nu = (count - fitted) / dependence`` degrees of freedom: for Gaussian samples (``kurtosis``
     not given) the exact chi-square interval
 
     .. math::
@@ -293,6 +309,10 @@ def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurt
         quadratic trend about a curve fitted to the same samples).
     kurtosis : array_like, shape (n_bins,), optional
         Sample kurtosis (3 for a Gaussian) of each bin's residuals.
+    dependence : float or array_like, shape (n_bins,)
+        Samples per independent one (1: independent samples; more for samples that share
+        their noise, :func:`noise_dependence`): the variance of the sum of squares is that
+        many times an independent sample's.
 
     Returns
     -------
@@ -300,7 +320,8 @@ def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurt
         Always containing ``std``.
     """
     std = np.asarray(std, dtype=float)
-    dof = np.maximum(np.asarray(count, dtype=float) - np.asarray(fitted, dtype=float), 1.0)
+    dof = np.maximum((np.asarray(count, dtype=float) - np.asarray(fitted, dtype=float))
+                     / np.maximum(np.asarray(dependence, dtype=float), 1.0), 1.0)
     alpha = 1.0 - confidence
     if kurtosis is None:
         low = std * np.sqrt(dof / stats.chi2.ppf(1.0 - alpha / 2.0, dof))
@@ -861,7 +882,27 @@ def _truncation_factor(k: float) -> float:
     return 1.0 - 2.0 * k * stats.norm.pdf(k) / inside
 
 
-def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_SIGMAS, curve_dof: float = 0.0):
+class ClippedStd(NamedTuple):
+    """What :func:`clipped_std` found in one bin.
+
+    Attributes
+    ----------
+    std : float
+    inlier : ndarray of bool, shape (n,)
+    kurtosis : float
+        Of the inliers' detrended residuals.
+    detrended : ndarray, shape (n,)
+        Each residual less the bin's quadratic trend.
+    """
+
+    std: float
+    inlier: np.ndarray
+    kurtosis: float
+    detrended: np.ndarray
+
+
+def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_SIGMAS,
+                curve_dof: float = 0.0) -> ClippedStd:
     """Spike-robust std of a bin's residuals about the curve.
 
     About a quadratic in distance fitted to the bin's residuals (what is left of the
@@ -873,18 +914,18 @@ def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_S
 
     Returns
     -------
-    (std, inlier mask, kurtosis of the inliers' detrended residuals)
+    ClippedStd
     """
     inlier = np.ones(residual.size, dtype=bool)
     if residual.size <= TREND_PARAMETERS + 1:
-        return 0.0, inlier, 3.0
+        return ClippedStd(0.0, inlier, 3.0, residual - residual.mean() if residual.size else residual)
     x = distance - distance.mean()
     x = x / (np.abs(x).max() or 1.0)
     design = np.column_stack([np.ones(x.size), x, x * x])
     centre = np.full(x.size, np.median(residual))
     scale = _MAD_TO_STD * np.median(np.abs(residual - centre))
     if not scale > 0:
-        return float(residual.std(ddof=1)), inlier, 3.0
+        return ClippedStd(float(residual.std(ddof=1)), inlier, 3.0, residual - residual.mean())
     factor = _truncation_factor(k)
     for _ in range(6):
         new = np.abs(residual - centre) <= k * scale
@@ -897,7 +938,87 @@ def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_S
         scale = float(np.sqrt(np.sum((residual[inlier] - centre[inlier]) ** 2) / dof / factor))
     z = residual[inlier] - centre[inlier]
     kurtosis = float(np.mean(z ** 4) / np.mean(z ** 2) ** 2) if np.any(z) else 3.0
-    return scale, inlier, kurtosis
+    return ClippedStd(scale, inlier, kurtosis, residual - centre)
+
+
+#: Most lags (rows) over which :func:`noise_dependence` looks for rows sharing their noise.
+MAX_DEPENDENCE_LAG = 200
+#: A lag's correlation counts while it exceeds this many of its standard errors.
+DEPENDENCE_SIGMAS = 2.0
+
+
+class Dependence(NamedTuple):
+    """How many rows one independent sample of the noise is worth (:func:`noise_dependence`).
+
+    Attributes
+    ----------
+    rows_per_sample : float
+        ``1 + 2 sum_k c_k`` (at least 1): the variance of a bin's sum of squared residuals
+        over that of as many independent ones.
+    lags : int
+        Lags (rows) summed: those before the first whose correlation is not significant.
+    correlation : tuple of float
+        ``c_1, ..., c_lags``: the correlation of squared residuals ``k`` rows apart.
+    row_order : bool
+        Whether the rows came in the log's time order (not sorted by distance, which
+        hides which rows were read one after the other).
+    """
+
+    rows_per_sample: float
+    lags: int
+    correlation: tuple
+    row_order: bool = True
+
+    def to_json(self) -> dict:
+        return {"rows_per_independent_sample": self.rows_per_sample, "lags": self.lags,
+                "squared_residual_correlation": list(self.correlation), "rows_in_time_order": self.row_order}
+
+
+def noise_dependence(detrended: np.ndarray, group: np.ndarray, std: np.ndarray,
+                     max_lag: int = MAX_DEPENDENCE_LAG) -> Dependence:
+    """How many consecutive rows share one noise sample, from the residuals in row order.
+
+    A logger that reads a sensor faster than it updates its output (a Sharp sensor every
+    38 ms, a 100 Hz logger) repeats one noise sample on several rows: a bin's std is then
+    still right, but its samples are fewer than its rows. With ``w_i = r_i^2 / s^2 - 1``
+    (``r`` a row's detrended residual, ``s`` its bin's std), the variance of a bin's sum of
+    squares is ``var(w) sum_ij corr(w_i, w_j)``; pooled over the bins, ``c_k`` is the mean of
+    ``w_i w_(i+k)`` over rows ``k`` apart in the same bin over the mean of ``w^2``, summed
+    over ``k = 1, 2, ...`` while ``c_k`` exceeds :data:`DEPENDENCE_SIGMAS` standard errors
+    (``1/sqrt(pairs)``). ``1 + 2 sum c_k`` is the number of rows per independent sample
+    (each sample repeated on ``h`` rows: ``h``; an AR(1) Gaussian noise of coefficient
+    ``phi``: ``(1 + phi^2) / (1 - phi^2)``).
+
+    Parameters
+    ----------
+    detrended : ndarray, shape (n_rows,)
+        Each row's residual, in the log's row order; NaN for a row not in a bin (dropped,
+        off the branch, a spike).
+    group : ndarray of int, shape (n_rows,)
+        Each row's bin (-1 for none).
+    std : ndarray, shape (n_rows,)
+        Each row's bin std.
+    max_lag : int
+
+    Returns
+    -------
+    Dependence
+    """
+    ok = np.isfinite(detrended) & (group >= 0) & (std > 0)
+    w = np.where(ok, np.square(np.where(ok, detrended, 0.0)) / np.where(ok, std, 1.0) ** 2 - 1.0, 0.0)
+    norm = float(np.mean(w[ok] ** 2)) if ok.any() else 0.0
+    correlation = []
+    if norm > 0:
+        for k in range(1, min(max_lag, ok.size - 1) + 1):
+            pair = ok[:-k] & ok[k:] & (group[:-k] == group[k:])
+            pairs = int(pair.sum())
+            if pairs < 30:
+                break
+            c = float(np.mean(w[:-k][pair] * w[k:][pair])) / norm
+            if not c > DEPENDENCE_SIGMAS / np.sqrt(pairs):
+                break
+            correlation.append(c)
+    return Dependence(max(1.0, 1.0 + 2.0 * float(np.sum(correlation))), len(correlation), tuple(correlation))
 
 
 def bin_kurtosis(kurtosis: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -984,6 +1105,44 @@ def _check_not_swapped(distance: np.ndarray, reading: np.ndarray) -> None:
             "distance moves smoothly, a sensor reading is noisy): --distance and --voltage look swapped")
 
 
+#: A reference distance that at least this many rows read exactly (and RAIL_SHARE of
+#: them, at most half), the largest in the log, is no distance but the reference's
+#: out-of-range code (a laser's 8.19 m or 65.535 m for "no echo"; the sensor saw the
+#: target wherever it was) if it lies beyond the other distances by more than their span,
+#: or its readings spread over more than CODE_SPREAD times those of as many rows just short of it.
+CODE_MIN_ROWS = 10
+CODE_SPREAD = 3.0
+
+
+def reference_code(distance: np.ndarray, reading: np.ndarray) -> float:
+    """The reference's out-of-range code among the distances (NaN for none).
+
+    The largest distance is a code when at least :data:`CODE_MIN_ROWS` rows (and
+    :data:`RAIL_SHARE` of them, at most half) read exactly it and either it lies beyond the
+    other distances by more than their span (a rig that drives over 0.1-3.6 m does not
+    also stand at 8.19 m) or their readings spread (robustly) over more than
+    :data:`CODE_SPREAD` times those of as many rows just short of it: at a true distance,
+    even one the rig stood at for long, the sensor reads its noise; on rows where the
+    reference lost the target, whatever the target's distance was.
+    """
+    top = float(np.max(distance))
+    at = distance == top
+    count = int(at.sum())
+    if count < max(CODE_MIN_ROWS, RAIL_SHARE * distance.size) or count > 0.5 * distance.size:
+        return float("nan")
+    rest = distance[~at]
+    if rest.size < CODE_MIN_ROWS:
+        return float("nan")
+    if top - rest.max() > np.ptp(rest):
+        return top
+    near = reading[~at][np.argsort(rest, kind="stable")[-count:]]
+
+    def spread(v):
+        return float(np.subtract(*np.quantile(v, [0.75, 0.25])))
+
+    return top if spread(reading[at]) > CODE_SPREAD * max(spread(near), 1e-12 * abs(top)) else float("nan")
+
+
 def calibrate(
     distance_m,
     voltage_v,
@@ -1066,9 +1225,16 @@ def calibrate(
     # Readings above 12 are not volts: a ranger's distance (m, cm, mm) or an IR sensor's raw
     # ADC counts or millivolts. The model then works in the readings' own unit.
     big_readings = bool(typical_v[0] > MAX_PLAUSIBLE_VOLTAGE_V)
+    # The reference's out-of-range code (a laser's 8.19 or 65.535 m): no distance, drop its rows.
+    code = reference_code(distance[usable], voltage[usable])
+    at_code = usable & (distance == code) if np.isfinite(code) else np.zeros(distance.size, dtype=bool)
+    usable &= ~at_code
     _check_not_swapped(distance[usable], voltage[usable])
     _check_not_a_counter(distance[usable], voltage[usable])
     order = np.argsort(distance[usable], kind="stable")
+    rows = np.flatnonzero(usable)[order]  # each sorted sample's row in the log
+    row_order = not (np.all(np.diff(distance[usable]) >= 0) or np.all(np.diff(distance[usable]) <= 0))
+    n_rows = distance.size
     distance, voltage = distance[usable][order], voltage[usable][order]
 
     saturated = saturation(distance, voltage)
@@ -1171,13 +1337,28 @@ def calibrate(
                 f"with --min-count {min_count} each; --bins sets the number, and then a bin short of samples is an error")
     d_lo, d_hi = sensor.distance_span_m
     count = stats_.count
+    # Rows that share one noise sample (a logger faster than the sensor): fewer samples than rows.
+    in_row_order = np.full(n_rows, np.nan)
+    in_row_order[rows] = stats_.detrended
+    bin_of_row = np.full(n_rows, -1)
+    bin_of_row[rows] = np.where(np.isfinite(stats_.detrended), stats_.bin_index, -1)
+    std_of_row = np.zeros(n_rows)
+    std_of_row[rows] = np.where(stats_.bin_index >= 0, stats_.std_v[np.maximum(stats_.bin_index, 0)], 0.0)
+    dependence = noise_dependence(in_row_order, bin_of_row, std_of_row)._replace(row_order=row_order)
+    if dependence.rows_per_sample > 1.0:  # the trend and the curve follow the shared noise: charge them more
+        again = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage,
+                               dependence.rows_per_sample)
+        if not again.problems:
+            stats_ = again
+            count = stats_.count
     continuous = fit_continuous_std(stats_.centre_x, stats_.std_v, count,
                                     "distance" if choice.form == "linear" else "reading")
     table = NoiseTable(
         edges_v=edges, mean_v=stats_.mean_v, std_v=stats_.std_v, count=count,
         std_ci_v=std_confidence_interval(stats_.std_v, count, confidence,
                                         fitted=TREND_PARAMETERS + stats_.curve_dof,
-                                        kurtosis=bin_kurtosis(stats_.kurtosis, count)),
+                                        kurtosis=bin_kurtosis(stats_.kurtosis, count),
+                                        dependence=dependence.rows_per_sample),
         confidence=confidence,
         source=source, distance_span_m=(d_lo, d_hi), continuous=continuous,
     )
@@ -1187,7 +1368,7 @@ def calibrate(
     samples = CalibrationSamples(distance, voltage, in_bins, stats_.spike)
     return CalibrationResult(sensor, table, branch, choice, stats_.spike_fraction, int(np.size(distance_m)),
                              not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples,
-                             saturated.rails, saturated.at_rail, note)
+                             saturated.rails, saturated.at_rail, note, dependence, code, int(at_code.sum()))
 
 
 def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) -> np.ndarray:
@@ -1216,7 +1397,8 @@ class BinStatistics(NamedTuple):
     ``bin_index`` (shape (n,)) is each sample's bin or -1, ``spike`` (shape (n,)) marks the
     rejected samples; ``centre_x`` is the mean noise-free reading (distance for a linear
     sensor) of each bin's inliers, ``kurtosis`` that of their detrended residuals and
-    ``curve_dof`` the degrees of freedom the fitted curve took from each bin (:func:`curve_dof`).
+    ``curve_dof`` the degrees of freedom the fitted curve took from each bin (:func:`curve_dof`);
+    ``detrended`` (shape (n,)) is each inlier's residual less its bin's trend (NaN for the rest).
     """
 
     mean_v: np.ndarray
@@ -1229,6 +1411,7 @@ class BinStatistics(NamedTuple):
     bin_index: np.ndarray
     spike: np.ndarray
     problems: list
+    detrended: np.ndarray | None = None
 
 
 class CurveLeverage(NamedTuple):
@@ -1277,11 +1460,15 @@ def curve_dof(leverage: CurveLeverage | None, distance: np.ndarray, scale: np.nd
 
 
 def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, scale=None,
-                   leverage: CurveLeverage | None = None) -> BinStatistics:
+                   leverage: CurveLeverage | None = None, dependence: float = 1.0) -> BinStatistics:
     """Noise statistics of the branch's samples binned by their noise-free reading.
 
     ``scale`` (shape (n,)) is the local noise and ``leverage`` the curve's (both optional:
-    without them no degrees of freedom are charged to the curve).
+    without them no degrees of freedom are charged to the curve). With ``dependence`` rows
+    per independent noise sample (:func:`noise_dependence`) a fitted parameter, which
+    follows the noise shared by neighbouring rows, takes that many rows' worth of the sum
+    of squares: each bin's trend and curve degrees of freedom are charged that many times
+    (``curve_dof`` then holds the curve's share and this excess).
     """
     n_bins = edges.size - 1
     bin_index = np.where(on_branch, bin_of(edges, clean), -1)
@@ -1290,13 +1477,16 @@ def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, 
     count, spikes, kurtosis = np.zeros(n_bins, dtype=np.int64), np.zeros(n_bins), np.full(n_bins, 3.0)
     lost = np.zeros(n_bins)
     spike = np.zeros(distance.size, dtype=bool)
+    detrended = np.full(distance.size, np.nan)
     problems = []
     for b in range(n_bins):
         members = np.flatnonzero(bin_index == b)
         if scale is not None:
             lost[b] = curve_dof(leverage, distance[members], scale[members])
-        std_b, inlier, kurtosis[b] = clipped_std(residual[members], distance[members], curve_dof=lost[b])
+        lost[b] = dependence * (TREND_PARAMETERS + lost[b]) - TREND_PARAMETERS
+        std_b, inlier, kurtosis[b], trend_free = clipped_std(residual[members], distance[members], curve_dof=lost[b])
         spike[members[~inlier]] = True
+        detrended[members[inlier]] = trend_free[inlier]
         count[b] = int(inlier.sum())
         spikes[b] = (members.size - count[b]) / members.size if members.size else 0.0
         if count[b] < max(min_count, 4) or not std_b > 0:
@@ -1304,7 +1494,8 @@ def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, 
             continue
         used = members[inlier]
         mean_v[b], std_v[b], centre_x[b] = reading[used].mean(), std_b, x_of[used].mean()
-    return BinStatistics(mean_v, std_v, count, spikes, centre_x, kurtosis, lost, bin_index, spike, problems)
+    return BinStatistics(mean_v, std_v, count, spikes, centre_x, kurtosis, lost, bin_index, spike, problems,
+                         detrended)
 
 
 def _too_few(found: BinStatistics, edges, min_count, sensor: SensorCurve, unit: str, by_count: bool = True):

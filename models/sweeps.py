@@ -109,25 +109,40 @@ class SweepModel(NamedTuple):
         """Noise-free reading at ``distance_m``: the curve, flat beyond the floor distance."""
         return self.curve.voltage(np.minimum(np.asarray(distance_m, dtype=float), self.branch_m[1]))
 
-    def read(self, clean, rng: np.random.Generator, dropout: float):
+    def read(self, clean, rng: np.random.Generator, dropout: float, hold=None, adc_noise: float = 0.0):
         """What the sensor reports for noise-free readings ``clean`` (shape (n,)): its noise,
         heavy-tailed spikes, the rails, quantisation and a share ``dropout`` of missing (NaN)
         readings, drawn from ``rng`` in that order.
 
+        ``hold`` (shape (n,), int, optional) is the sensor update each reading reads (a
+        sample-and-hold output read faster than it updates): readings with the same ``hold``
+        share one noise draw and one spike; ``adc_noise`` is the converter's own noise std,
+        drawn afresh for every reading (before the rails and the quantisation). Without
+        them the draws are those of every reading its own update.
+
         Returns
         -------
         reading, std : ndarray, shape (n,)
-            The readings, and the true noise std of each (before quantisation).
+            The readings, and the true noise std of each (before quantisation; the sensor's
+            and the converter's).
         spike : ndarray of bool, shape (n,)
         """
         n = clean.size
         std = self.noise_std(clean)
-        reading = clean + std * rng.standard_normal(n)
-        spike = rng.random(n) < self.spike_fraction
+        updates = n if hold is None else int(hold.max()) + 1
+        at = slice(None) if hold is None else hold
+        reading = clean + std * rng.standard_normal(updates)[at]
+        spike_u = rng.random(updates) < self.spike_fraction
         # Heavy-tailed spike sizes: 6 noise stds and up, with a Student-t (1.5 dof) tail.
-        size = std[spike] * (6.0 + 4.0 * np.abs(rng.standard_t(1.5, spike.sum())))
-        sign = np.where(rng.random(spike.sum()) < 0.5, -1.0, 1.0) if self.two_sided else 1.0
-        reading[spike] += sign * size
+        size_u = np.zeros(updates)
+        size_u[spike_u] = 6.0 + 4.0 * np.abs(rng.standard_t(1.5, spike_u.sum()))
+        if self.two_sided:
+            size_u[spike_u] *= np.where(rng.random(spike_u.sum()) < 0.5, -1.0, 1.0)
+        spike = spike_u[at]
+        reading[spike] += std[spike] * size_u[at][spike]
+        if adc_noise > 0:
+            reading += adc_noise * rng.standard_normal(n)
+            std = np.sqrt(std ** 2 + adc_noise ** 2)
         # The ADC clips at its rails; the ranger reports 0 to 4 m.
         reading = np.clip(reading, self.floor, 5.0 if self.step == ADC_STEP_V else 4.0)
         reading = np.round(reading / self.step) * self.step
@@ -180,19 +195,22 @@ PASSES = 3.0
 
 
 def rig_track(n: int, span_m: tuple[float, float], rng: np.random.Generator,
-              passes: float = PASSES) -> np.ndarray:
+              passes: float = PASSES, rate_hz: float = SAMPLE_RATE_HZ) -> np.ndarray:
     """Reference distances (m) of ``n`` readings at 17 Hz of a rig driving back and forth.
 
     ``passes`` one-way passes over ``span_m`` (3: 1.5 round trips); the speed changes
     every few seconds (0.2-2 times its mean) and the rig stops now and then, so the
-    density of samples along the span is far from uniform.
+    density of samples along the span is far from uniform. At another ``rate_hz`` the
+    speed changes after as many seconds (as many more readings).
     """
     lo, hi = span_m
-    dt = 1.0 / SAMPLE_RATE_HZ
+    dt = 1.0 / rate_hz
     speed = np.empty(n)
     k = 0
     while k < n:
         length = int(rng.integers(10, 80))
+        if rate_hz != SAMPLE_RATE_HZ:
+            length = max(1, int(round(length * rate_hz / SAMPLE_RATE_HZ)))
         speed[k:k + length] = 0.0 if rng.random() < 0.15 else rng.uniform(0.2, 2.0)
         k += length
     travel = np.cumsum(speed) * dt
@@ -227,7 +245,36 @@ class Sweep(NamedTuple):
     model: SweepModel
 
 
-def sweep(kind: str, rng: np.random.Generator, n: int = 3000, passes: float = PASSES, **changes) -> Sweep:
+#: A Sharp sensor's measurement cycle, s: it updates its output every 38.3 +- 9.6 ms
+#: (GP2Y0A21YK0F and GP2Y0A02YK0F datasheets, "timing chart"), holding it in between.
+SHARP_UPDATE_S = (0.0383, 0.0096)
+
+
+def hold_index(n: int, rate_hz: float, update_s: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+    """Which sensor update each of ``n`` readings logged at ``rate_hz`` reads: the sensor
+    updates its output after cycles of ``update_s = (mean, std)`` seconds (normal, at least
+    a quarter of the mean), the first at a uniform phase, and holds it in between.
+
+    Returns
+    -------
+    ndarray of int, shape (n,)
+        Consecutive update numbers from 0.
+    """
+    mean, std = update_s
+    if not (mean > 0 and std >= 0):
+        raise InputValueError(f"update_s must be (mean > 0, std >= 0) seconds, got {update_s!r}")
+    t = np.arange(n) / rate_hz
+    cycles = int(np.ceil(t[-1] / (0.25 * mean))) + 2
+    period = np.maximum(rng.normal(mean, std, cycles), 0.25 * mean)
+    starts = np.cumsum(period) - rng.uniform(0.0, period[0])
+    index = np.searchsorted(starts, t, side="right")
+    return np.unique(index, return_inverse=True)[1]
+
+
+def sweep(kind: str, rng: np.random.Generator, n: int = 3000, passes: float = PASSES, *,
+          rate_hz: float = SAMPLE_RATE_HZ, update_s: tuple[float, float] | None = None,
+          adc_noise: float = 0.0, average: int = 1, reference_noise_m: float = 0.0, lag_s: float = 0.0,
+          **changes) -> Sweep:
     """A calibration sweep of sensor ``kind`` (a key of :func:`sweep_models`).
 
     Parameters
@@ -235,9 +282,30 @@ def sweep(kind: str, rng: np.random.Generator, n: int = 3000, passes: float = PA
     kind : str
     rng : numpy.random.Generator
     n : int
-        Number of readings.
+        Number of readings (rows).
     passes : float
         One-way passes of the rig over the span (:func:`rig_track`).
+    rate_hz : float
+        Rows the logger records per second. The ``n`` rows cover the ``passes`` whatever
+        the rate: at a higher rate, pass ``n`` in proportion to keep the sweep's duration
+        (and its speed, which changes every few seconds).
+    update_s : (float, float), optional
+        The sensor's measurement cycle ``(mean, std)``, s (:data:`SHARP_UPDATE_S` for a
+        Sharp sensor): each reading reads the last update's output (:func:`hold_index`),
+        so a logger faster than the sensor repeats its noise. Default: every reading a
+        fresh draw.
+    adc_noise : float
+        The converter's own noise std per conversion, in the reading's unit.
+    average : int
+        Conversions the rig averages into each row (each quantised, read at ``average``
+        times ``rate_hz``; the row's distance is their mean): finer steps than the
+        converter's, less noise where the conversions read different updates.
+    reference_noise_m : float
+        Std of the reference distance's own noise (a laser's 1-3 mm), m: the distances
+        returned carry it; the readings are of the true distance.
+    lag_s : float
+        The sensor's reading lags the reference by this long, s (positive: the reading on
+        a row is of where the target was ``lag_s`` earlier).
     **changes
         Fields of the kind's :class:`SweepModel` to replace (``noise``, ``spike_fraction``,
         ``two_sided``, ``step``, ``sweep_m``, ``floor``), to try a calibration beyond the defaults.
@@ -245,6 +313,9 @@ def sweep(kind: str, rng: np.random.Generator, n: int = 3000, passes: float = PA
     Returns
     -------
     Sweep
+        With ``average`` above 1 the model's ``step`` is the rows' (the converter's divided
+        by ``average``) and ``std`` each row's true noise std with the quantisation the
+        averaged conversions carry beyond that step's.
     """
     models = sweep_models()
     if kind not in models:
@@ -255,9 +326,52 @@ def sweep(kind: str, rng: np.random.Generator, n: int = 3000, passes: float = PA
     model = models[kind]._replace(**changes)
     if not passes >= 1.0:
         raise InputValueError(f"passes must be at least 1 (one drive over the span), got {passes!r}")
-    distance = rig_track(n, model.sweep_m, rng, passes)
-    clean = model.clean(distance)
-    reading, std, spike = model.read(clean, rng, DROPOUT_FRACTION)
+    if not (rate_hz > 0 and int(average) == average >= 1 and adc_noise >= 0 and reference_noise_m >= 0
+            and np.isfinite(lag_s)):
+        raise InputValueError(f"sweep() needs rate_hz > 0, an integer average >= 1, adc_noise >= 0, "
+                              f"reference_noise_m >= 0 and a finite lag_s; got {rate_hz!r}, {average!r}, "
+                              f"{adc_noise!r}, {reference_noise_m!r}, {lag_s!r}")
+    average = int(average)
+    plain = (rate_hz == SAMPLE_RATE_HZ and update_s is None and adc_noise == 0 and average == 1
+             and reference_noise_m == 0 and lag_s == 0)
+    if plain:  # the generator's defaults, draw for draw
+        distance = rig_track(n, model.sweep_m, rng, passes)
+        clean = model.clean(distance)
+        reading, std, spike = model.read(clean, rng, DROPOUT_FRACTION)
+        return Sweep(distance, reading, clean, std, spike, model)
+    reads, read_rate = n * average, rate_hz * average
+    track = rig_track(reads, model.sweep_m, rng, passes, read_rate)
+    seen = track if lag_s == 0 else np.interp(np.arange(reads) - lag_s * read_rate, np.arange(reads), track)
+    clean = model.clean(seen)
+    hold = None if update_s is None else hold_index(reads, read_rate, update_s, rng)
+    reading, std, spike = model.read(clean, rng, 0.0, hold, adc_noise)
+    if average > 1:
+        rows = np.arange(reads) // average
+        count = np.bincount(rows)
+        reading = np.bincount(rows, reading) / count
+        distance = np.bincount(rows, track) / count
+        clean = np.bincount(rows, clean) / count
+        spike = np.bincount(rows, spike) > 0
+        # The row's noise: the sensor's shared by conversions of one update, the rest not.
+        sensor = std if adc_noise == 0 else np.sqrt(np.maximum(std ** 2 - adc_noise ** 2, 0.0))
+        group = rows if hold is None else rows * (hold.max() + 1) + hold  # (row, update) pairs
+        _, pair = np.unique(group, return_inverse=True) if hold is not None else (None, np.arange(reads))
+        shared = np.bincount(pair, sensor)  # sum of the sensor's stds over each pair's conversions
+        pair_row = np.zeros(shared.size, dtype=np.int64)
+        pair_row[pair] = rows
+        variance = (np.bincount(pair_row, shared ** 2) + adc_noise ** 2 * count) / count ** 2
+        fine = model.step / average
+        # Each conversion's quantisation (dithered by the noise) averages down to step^2 / (12 k);
+        # true_bin_std adds the rows' own step^2 / 12 of the finer step.
+        variance += model.step ** 2 / (12.0 * average) - fine ** 2 / 12.0
+        std = np.sqrt(variance)
+        model = model._replace(step=fine)
+    else:
+        distance = track
+    reading = reading.copy()
+    reading[rng.random(reading.size) < DROPOUT_FRACTION] = np.nan
+    if reference_noise_m > 0:
+        distance = distance + reference_noise_m * rng.standard_normal(distance.size)
     return Sweep(distance, reading, clean, std, spike, model)
 
 
