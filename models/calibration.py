@@ -209,6 +209,9 @@ class CalibrationResult(NamedTuple):
         :func:`reference_code`).
     samples_at_code : int
         Rows dropped for reading it (not counted in ``samples_not_finite``).
+    reference : ReferenceNoise
+        The reference distance's own noise and each bin's share of it, taken out of the
+        bins' stds (:func:`reference_noise`).
     """
 
     sensor: SensorCurve
@@ -229,6 +232,7 @@ class CalibrationResult(NamedTuple):
     dependence: "Dependence | None" = None
     reference_code: float = float("nan")
     samples_at_code: int = 0
+    reference: "ReferenceNoise | None" = None
 
     @property
     def peak_distance_m(self) -> float:
@@ -262,6 +266,7 @@ class CalibrationResult(NamedTuple):
                         "off_branch": self.samples_off_branch, "at_rail": self.samples_at_rail,
                         "at_reference_code": self.samples_at_code},
             "reference_code_m": None if np.isnan(self.reference_code) else self.reference_code,
+            "reference_noise": None if self.reference is None else self.reference.to_json(),
             "rails": [None if np.isnan(r) else r for r in self.rails],
             "noise_dependence": None if self.dependence is None else self.dependence.to_json(),
             # kept for files of version 1
@@ -1143,6 +1148,59 @@ def reference_code(distance: np.ndarray, reading: np.ndarray) -> float:
     return top if spread(reading[at]) > CODE_SPREAD * max(spread(near), 1e-12 * abs(top)) else float("nan")
 
 
+#: Rows of the local quadratic (in row order) the reference's noise is read against.
+REFERENCE_WINDOW = 7
+
+
+class ReferenceNoise(NamedTuple):
+    """The reference distance's own noise (:func:`reference_noise`) and what it did to the bins.
+
+    Attributes
+    ----------
+    std_m : float
+        Its std, m (NaN where the rows' order hides it: rows sorted by distance).
+    bin_std : ndarray, shape (n_bins,)
+        Each bin's share of it in the reading's unit: ``std_m`` times the curve's RMS slope
+        over the bin's samples (taken out of the bin's std in quadrature).
+    dominated : tuple of int
+        Bins where it made up more than three quarters of the spread (their std is then
+        at most the floor :func:`calibrate` keeps, half the measured one).
+    """
+
+    std_m: float
+    bin_std: np.ndarray
+    dominated: tuple
+
+    def to_json(self) -> dict:
+        return {"std_m": None if np.isnan(self.std_m) else self.std_m, "bin_std": self.bin_std.tolist(),
+                "dominated_bins": list(self.dominated)}
+
+
+def reference_noise(distance: np.ndarray) -> float:
+    """The std (m) of the reference distance's own noise, from distances in the log's row order.
+
+    A rig's reference moves smoothly from row to row; a laser's noise (1-3 mm) does not.
+    Each row's distance less a least-squares quadratic through the :data:`REFERENCE_WINDOW`
+    rows around it (a Savitzky-Golay residual: zero for any motion a quadratic follows,
+    ``sigma^2 (1 - 3/7)`` ... the centre weight's complement for white noise), 1.4826 MAD
+    over the rows (a change of speed touches few rows); for white noise of std ``sigma``
+    the residual's variance is ``sigma^2 (1 - w_0)``, ``w_0`` the quadratic's weight on the
+    centre row (1/3 over 7 rows). NaN for rows sorted by distance (sorting hides the
+    noise) or fewer than 50 rows.
+    """
+    d = np.asarray(distance, dtype=float)
+    step = np.diff(d)
+    if d.size < 50 or np.all(step >= 0) or np.all(step <= 0):
+        return float("nan")
+    half = REFERENCE_WINDOW // 2
+    t = np.arange(-half, half + 1, dtype=float)
+    design = np.column_stack([np.ones_like(t), t, t * t])
+    weights = np.linalg.pinv(design)[0]  # the quadratic's value at the centre, as weights on the window
+    windows = np.lib.stride_tricks.sliding_window_view(d, REFERENCE_WINDOW)
+    residual = d[half:-half] - windows @ weights
+    return float(_MAD_TO_STD * np.median(np.abs(residual - np.median(residual))) / np.sqrt(1.0 - weights[half]))
+
+
 def calibrate(
     distance_m,
     voltage_v,
@@ -1231,6 +1289,7 @@ def calibrate(
     usable &= ~at_code
     _check_not_swapped(distance[usable], voltage[usable])
     _check_not_a_counter(distance[usable], voltage[usable])
+    reference_std = reference_noise(distance[usable])
     order = np.argsort(distance[usable], kind="stable")
     rows = np.flatnonzero(usable)[order]  # each sorted sample's row in the log
     row_order = not (np.all(np.diff(distance[usable]) >= 0) or np.all(np.diff(distance[usable]) <= 0))
@@ -1351,14 +1410,25 @@ def calibrate(
         if not again.problems:
             stats_ = again
             count = stats_.count
-    continuous = fit_continuous_std(stats_.centre_x, stats_.std_v, count,
+    # The reference's own noise moved each sample along the curve: the bins' spread holds
+    # slope^2 sigma_ref^2 that is not the sensor's. Taken out in quadrature (at most down
+    # to half the measured std), from the std and its interval alike.
+    slope2 = sensor.slope(distance) ** 2
+    in_bin = (stats_.bin_index >= 0) & ~stats_.spike
+    share = np.array([np.sqrt(np.mean(slope2[in_bin & (stats_.bin_index == b)])) if np.any(
+        in_bin & (stats_.bin_index == b)) else 0.0 for b in range(stats_.std_v.size)])
+    share = share * (reference_std if np.isfinite(reference_std) else 0.0)
+    std_v = np.sqrt(np.maximum(stats_.std_v ** 2 - share ** 2, 0.25 * stats_.std_v ** 2))
+    dominated = tuple(int(b) for b in np.flatnonzero(stats_.std_v ** 2 - share ** 2 < 0.25 * stats_.std_v ** 2))
+    reference = ReferenceNoise(reference_std, share, dominated)
+    ci = std_confidence_interval(stats_.std_v, count, confidence, fitted=TREND_PARAMETERS + stats_.curve_dof,
+                                 kurtosis=bin_kurtosis(stats_.kurtosis, count),
+                                 dependence=dependence.rows_per_sample)
+    ci = np.sqrt(np.maximum(ci ** 2 - share[:, None] ** 2, 0.25 * ci ** 2))
+    continuous = fit_continuous_std(stats_.centre_x, std_v, count,
                                     "distance" if choice.form == "linear" else "reading")
     table = NoiseTable(
-        edges_v=edges, mean_v=stats_.mean_v, std_v=stats_.std_v, count=count,
-        std_ci_v=std_confidence_interval(stats_.std_v, count, confidence,
-                                        fitted=TREND_PARAMETERS + stats_.curve_dof,
-                                        kurtosis=bin_kurtosis(stats_.kurtosis, count),
-                                        dependence=dependence.rows_per_sample),
+        edges_v=edges, mean_v=stats_.mean_v, std_v=std_v, count=count, std_ci_v=ci,
         confidence=confidence,
         source=source, distance_span_m=(d_lo, d_hi), continuous=continuous,
     )
@@ -1368,7 +1438,8 @@ def calibrate(
     samples = CalibrationSamples(distance, voltage, in_bins, stats_.spike)
     return CalibrationResult(sensor, table, branch, choice, stats_.spike_fraction, int(np.size(distance_m)),
                              not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples,
-                             saturated.rails, saturated.at_rail, note, dependence, code, int(at_code.sum()))
+                             saturated.rails, saturated.at_rail, note, dependence, code, int(at_code.sum()),
+                             reference)
 
 
 def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) -> np.ndarray:

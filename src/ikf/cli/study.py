@@ -419,6 +419,33 @@ def check_distance_options_in_metres(args, *options) -> None:
                                   f"{name} {value * DISTANCE_UNITS[args.distance_unit]:g}")
 
 
+def calibration_notes(found) -> list[str]:
+    """Lines on what the log's habits did to a calibration: the reference's out-of-range
+    code, its own noise, rows sharing one noise sample, rows sorted by distance."""
+    lines = []
+    if found.samples_at_code:
+        lines.append(f"reference: {found.samples_at_code} rows read {found.reference_code:g} m, the reference's "
+                     "out-of-range code (no distance): dropped")
+    reference, dependence, std = found.reference, found.dependence, found.table.std_v
+    if reference is not None and math.isfinite(reference.std_m) and reference.std_m > 0:
+        measured = (std ** 2 + reference.bin_std ** 2) ** 0.5
+        worst = float((reference.bin_std / measured).max())
+        if worst > 0.05:
+            lines.append(f"reference noise {1000 * reference.std_m:.2f} mm (its row-to-row roughness): up to "
+                         f"{100 * worst:.0f} % of a bin's spread, taken out of the stds in quadrature"
+                         + (f"; it makes up most of bins {', '.join(map(str, reference.dominated))}, kept at half "
+                            "their measured std" if reference.dominated else ""))
+    if dependence is not None and dependence.rows_per_sample > 1.05:
+        lines.append(f"noise: consecutive rows share their noise, {dependence.rows_per_sample:.1f} rows per independent "
+                     "sample (a logger faster than the sensor updates): the std intervals count that many times "
+                     "fewer samples")
+    if dependence is not None and not dependence.row_order:
+        lines.append("rows sorted by distance: the reference's own noise cannot be told from the row order (none is "
+                     "taken out of the stds) and rows sharing one noise sample may be hidden; a log in time order "
+                     "tells both")
+    return lines
+
+
 def calibrate_command(args) -> int:
     import shlex
 
@@ -461,9 +488,17 @@ def calibrate_command(args) -> int:
           f"{found.samples_used} samples used, {found.outliers_rejected} rejected as spikes, "
           f"{found.samples_off_branch} off the branch or span")
     peak = "none in the samples" if math.isnan(b.peak_m) else f"{b.peak_m:.3f} m"
+    change = "rise" if b.rising else "fall"
+    near_end = (f"near end {b.dropped_near} samples dropped (fold-back peak: {peak})" if b.dropped_near or
+                not math.isnan(b.peak_m) else "near end at the sweep's first sample (no fold-back or dead zone in "
+                f"the samples: the sensor's range may start closer)")
+    far_end = (f"far end {b.dropped_far} dropped (no significant {change} beyond)" if b.dropped_far else
+               f"far end at the sweep's last sample (the readings still {change} there: the sensor's range may "
+               "reach further)")
     print(f"valid branch {b.near_m:.3f}-{b.far_m:.3f} m ({sensor.voltage_span_v[0]:.3f}-{sensor.voltage_span_v[1]:.3f} "
-          f"{unit}), found in the data: near end {b.dropped_near} samples dropped (fold-back peak: {peak}), "
-          f"far end {b.dropped_far} dropped (no significant {'rise' if b.rising else 'fall'} beyond)")
+          f"{unit}), found in the data: {near_end}, {far_end}")
+    for line in calibration_notes(found):
+        print(line)
     print(f"curve: {found.curve.form} ({found.curve.reason})")
     print(f"bins: {noise.n_bins}, {found.bins_by}" + (f" ({found.bins_note})" if found.bins_note else ""))
     # Noise in millivolts (or mm) where the unit is V (or m); counts and cm as they are.
