@@ -965,8 +965,8 @@ class Dependence(NamedTuple):
     correlation : tuple of float
         ``c_1, ..., c_lags``: the correlation of squared residuals ``k`` rows apart.
     row_order : bool
-        Whether the rows came in the log's time order (not sorted by distance, which
-        hides which rows were read one after the other).
+        Whether the rows came in the log's time order (not sorted by distance or shuffled,
+        which hides which rows were read one after the other: :func:`in_time_order`).
     """
 
     rows_per_sample: float
@@ -1176,6 +1176,23 @@ class ReferenceNoise(NamedTuple):
                 "dominated_bins": list(self.dominated)}
 
 
+#: Rows come in time order when the distance's lag-1 autocorrelation in row order is at least this.
+TIME_ORDER_CORRELATION = 0.9
+
+
+def in_time_order(distance: np.ndarray) -> bool:
+    """Whether rows of reference distances come in the rig's time order: neither sorted by
+    distance (monotone) nor shuffled (the distance then does not follow on from row to row:
+    lag-1 autocorrelation below :data:`TIME_ORDER_CORRELATION`)."""
+    d = np.asarray(distance, dtype=float)
+    step = np.diff(d)
+    if d.size < 50 or np.all(step >= 0) or np.all(step <= 0):
+        return False
+    centred = d - d.mean()
+    power = float(centred @ centred)
+    return power > 0 and float(centred[:-1] @ centred[1:]) / power >= TIME_ORDER_CORRELATION
+
+
 def reference_noise(distance: np.ndarray) -> float:
     """The std (m) of the reference distance's own noise, from distances in the log's row order.
 
@@ -1186,11 +1203,10 @@ def reference_noise(distance: np.ndarray) -> float:
     over the rows (a change of speed touches few rows); for white noise of std ``sigma``
     the residual's variance is ``sigma^2 (1 - w_0)``, ``w_0`` the quadratic's weight on the
     centre row (1/3 over 7 rows). NaN for rows sorted by distance (sorting hides the
-    noise) or fewer than 50 rows.
+    noise), rows in no order (:func:`in_time_order`) or fewer than 50 rows.
     """
     d = np.asarray(distance, dtype=float)
-    step = np.diff(d)
-    if d.size < 50 or np.all(step >= 0) or np.all(step <= 0):
+    if not in_time_order(d):
         return float("nan")
     half = REFERENCE_WINDOW // 2
     t = np.arange(-half, half + 1, dtype=float)
@@ -1292,7 +1308,7 @@ def calibrate(
     reference_std = reference_noise(distance[usable])
     order = np.argsort(distance[usable], kind="stable")
     rows = np.flatnonzero(usable)[order]  # each sorted sample's row in the log
-    row_order = not (np.all(np.diff(distance[usable]) >= 0) or np.all(np.diff(distance[usable]) <= 0))
+    row_order = in_time_order(distance[usable])
     n_rows = distance.size
     distance, voltage = distance[usable][order], voltage[usable][order]
 

@@ -440,7 +440,7 @@ def calibration_notes(found) -> list[str]:
                      "sample (a logger faster than the sensor updates): the std intervals count that many times "
                      "fewer samples")
     if dependence is not None and not dependence.row_order:
-        lines.append("rows sorted by distance: the reference's own noise cannot be told from the row order (none is "
+        lines.append("rows not in time order (sorted by distance, or shuffled): the reference's own noise cannot be told from the row order (none is "
                      "taken out of the stds) and rows sharing one noise sample may be hidden; a log in time order "
                      "tells both")
     return lines
