@@ -1,0 +1,240 @@
+"""Calibration on the habits real rigs have that the plain sweeps lack.
+
+A logger reading a Sharp sensor faster than it updates its output (every 38.3 +- 9.6 ms)
+repeats one noise sample on several rows; a laser reference carries its own 1-3 mm of
+noise and reads an out-of-range code (8.19 m, 65.535 m) where it lost the target; sweeps
+start on the branch or end inside it; processed files come sorted by distance; rigs
+average several conversions per row; logs hold a few hundred rows or a hundred thousand.
+Oracles: closed forms for the dependence of squared residuals, brute-force coverage of the
+intervals, and the generator's own truth (:func:`ikf.models.sweeps.true_bin_std`).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ikf.models.calibration import calibrate, noise_dependence, reference_noise, std_confidence_interval
+from ikf.models.sweeps import SHARP_UPDATE_S, hold_index, sweep, sweep_models, true_bin_std
+
+from test_cli import run_cli
+
+KINDS = list(sweep_models())
+#: A 100 Hz logger over the plain sweep's 176 s (3000 rows at 17 Hz).
+FAST_HZ, FAST_ROWS = 100.0, 17_647
+
+
+def branch_error(found, near, far):
+    """Both ends' error in fractions of the true branch's length."""
+    return np.abs(np.array(found.branch[:2]) - [near, far]) / (far - near)
+
+
+def coverage(found, sw):
+    truth = true_bin_std(sw, found.branch[:2], found.sensor, found.table)
+    low, high = found.table.std_ci_v.T
+    keep = np.isfinite(truth)
+    return ((low <= truth) & (truth <= high))[keep]
+
+
+# -- rows that share one noise sample ----------------------------------------------------------
+def _dependence(values):
+    return noise_dependence(values, np.zeros(values.size, dtype=int), np.full(values.size, values.std())).rows_per_sample
+
+
+@pytest.mark.parametrize("h", [2, 4, 8])
+def test_rows_per_sample_of_repeated_noise_is_the_repeat_count(h):
+    # Each draw repeated on h rows: the sum of squares varies as h times an independent one's.
+    rng = np.random.default_rng([1, h])
+    values = np.repeat(rng.standard_normal(60_000 // h), h)
+    assert _dependence(values) == pytest.approx(h, rel=0.08)
+
+
+def test_rows_per_sample_of_independent_and_ar1_noise():
+    rng = np.random.default_rng(2)
+    assert 1.0 <= _dependence(rng.standard_normal(60_000)) < 1.05
+    # AR(1) Gaussian, coefficient phi: corr(z_i^2, z_(i+k)^2) = phi^(2k), so 1 + 2 sum = (1 + phi^2)/(1 - phi^2).
+    phi, z = 0.6, rng.standard_normal(200_000)
+    x = np.empty_like(z)
+    x[0] = z[0]
+    for i in range(1, z.size):
+        x[i] = phi * x[i - 1] + np.sqrt(1 - phi ** 2) * z[i]
+    assert _dependence(x) == pytest.approx((1 + phi ** 2) / (1 - phi ** 2), rel=0.08)
+
+
+def test_the_interval_with_the_dependence_covers_repeated_samples():
+    # Brute force: 4000 bins of 400 rows, each draw held on 4 rows (100 independent samples).
+    rng = np.random.default_rng(3)
+    sigma, h, trials = 1.0, 4, 4000
+    draws = np.repeat(rng.standard_normal((trials, 100)), h, axis=1) * sigma
+    s = draws.std(axis=1, ddof=1)
+    k = np.mean((draws - draws.mean(axis=1, keepdims=True)) ** 4, axis=1) / s ** 4
+    for dependence, expected in ((h, (0.93, 0.97)), (1.0, (0.0, 0.75))):
+        ci = std_confidence_interval(s, np.full(trials, 400), 0.95, kurtosis=k, dependence=dependence)
+        covered = np.mean((ci[:, 0] <= sigma) & (sigma <= ci[:, 1]))
+        assert expected[0] <= covered <= expected[1], (dependence, covered)
+
+
+def test_hold_index_updates_at_the_sensors_cycle():
+    hold = hold_index(100_000, FAST_HZ, SHARP_UPDATE_S, np.random.default_rng(4))
+    assert np.all(np.diff(hold) >= 0) and np.all(np.diff(hold) <= 1)
+    rows = np.bincount(hold)[1:-1]  # whole updates
+    assert rows.mean() == pytest.approx(FAST_HZ * SHARP_UPDATE_S[0], rel=0.03)
+
+
+@pytest.fixture(scope="module")
+def oversampled():
+    """A 100 Hz logger on a sensor that updates every 38.3 +- 9.6 ms, two sweeps per kind."""
+    runs = []
+    for i, kind in enumerate(KINDS):
+        for r in range(2):
+            sw = sweep(kind, np.random.default_rng([40, i, r]), FAST_ROWS, rate_hz=FAST_HZ, update_s=SHARP_UPDATE_S)
+            runs.append((sw, calibrate(sw.distance_m, sw.reading)))
+    return runs
+
+
+def test_an_oversampled_sensor_keeps_its_std_and_an_honest_interval(oversampled):
+    # The oracle of rows per independent sample: E[h^2] / E[h] of the hold lengths h
+    # (a row's expected number of rows sharing its draw), simulated apart from the sweeps.
+    lengths = np.bincount(hold_index(400_000, FAST_HZ, SHARP_UPDATE_S, np.random.default_rng(41)))
+    oracle = float(np.sum(lengths ** 2) / np.sum(lengths))
+    covered, ratios = [], []
+    for sw, found in oversampled:
+        near, far = sw.model.branch_m
+        assert branch_error(found, near, far).max() <= 0.10, (sw.model.name, found.branch)
+        assert found.dependence.rows_per_sample == pytest.approx(oracle, rel=0.15), sw.model.name
+        assert found.dependence.row_order
+        covered.append(coverage(found, sw))
+        truth = true_bin_std(sw, found.branch[:2], found.sensor, found.table)
+        ratios.append(found.table.std_v / truth)
+    # Before the dependence was counted the intervals covered 50-73 % per kind (8 sweeps each).
+    assert np.mean(np.concatenate(covered)) >= 0.88, np.mean(np.concatenate(covered))
+    # No bias: the std of a bin is as right as at 17 Hz (a bin's own can be off by 30 %: the
+    # rows crossing the steep near end in one second hold some 25 independent draws).
+    assert abs(np.median(np.log(np.concatenate(ratios)))) < 0.03
+    record = oversampled[0][1].to_json()["noise_dependence"]
+    assert record["rows_per_independent_sample"] == oversampled[0][1].dependence.rows_per_sample
+    json.dumps(record)
+
+
+def test_a_logger_at_the_sensors_own_rate_counts_every_row():
+    for i, kind in enumerate(KINDS):
+        sw = sweep(kind, np.random.default_rng([42, i]))
+        assert calibrate(sw.distance_m, sw.reading).dependence.rows_per_sample < 1.15, kind
+
+
+# -- the reference distance ------------------------------------------------------------------
+@pytest.mark.parametrize("code", [8.19, 65.535])
+def test_a_reference_out_of_range_code_is_dropped_not_taken_for_swapped_columns(code):
+    # Before: "--distance and --voltage look swapped" for 5 % of 65.535 m rows on every kind.
+    for i, kind in enumerate(("GP2Y0A21YK", "GP2Y0A710K0F", "ultrasonic")):
+        rng = np.random.default_rng([43, i])
+        sw = sweep(kind, rng)
+        distance = sw.distance_m.copy()
+        lost = rng.random(distance.size) < 0.05
+        distance[lost] = code
+        found = calibrate(distance, sw.reading)
+        lost &= np.isfinite(sw.reading)  # a row with no reading is dropped for that
+        assert found.reference_code == code and found.samples_at_code == lost.sum()
+        near, far = sw.model.branch_m
+        assert branch_error(found, near, far).max() <= 0.10, (kind, found.branch)
+        assert found.to_json()["samples"]["at_reference_code"] == lost.sum()
+
+
+def test_a_far_station_of_a_stepwise_layout_is_no_code():
+    # Target held at 0.2-1.5 m every 10 cm and once at 2.0 m (beyond the branch): all distances.
+    rng = np.random.default_rng(44)
+    model = sweep_models()["GP2Y0A02YK0F"]
+    stations = np.r_[np.arange(0.2, 1.55, 0.1), 2.0]
+    distance = np.repeat(stations, 150)
+    reading = model.clean(distance) + model.noise_std(model.clean(distance)) * rng.standard_normal(distance.size)
+    found = calibrate(distance, reading)
+    assert np.isnan(found.reference_code) and found.samples_at_code == 0
+
+
+def test_the_reference_noise_is_read_from_the_row_order():
+    rng = np.random.default_rng(45)
+    sw = sweep("GP2Y0A21YK", rng, reference_noise_m=0.002)
+    assert reference_noise(sw.distance_m) == pytest.approx(0.002, rel=0.1)
+    assert reference_noise(sweep("GP2Y0A21YK", rng).distance_m) < 1e-4
+    assert np.isnan(reference_noise(np.sort(sw.distance_m)))
+    assert np.isnan(reference_noise(rng.permutation(sw.distance_m)))
+
+
+def test_a_noisy_laser_reference_is_taken_out_of_the_sensors_std():
+    # 3 mm of laser noise moves each sample along a 25-35 V/m near end by 75-105 mV, more than
+    # the sensor's own 40-60 mV: before, the intervals covered 45 % (GP2Y0A41SK), 58 %
+    # (ultrasonic), 73 % (GP2Y0A21YK) of the true stds over 8 sweeps each.
+    covered = []
+    for i, kind in enumerate(("GP2Y0A21YK", "GP2Y0A41SK", "ultrasonic")):
+        for r in range(2):
+            sw = sweep(kind, np.random.default_rng([46, i, r]), reference_noise_m=0.003)
+            found = calibrate(sw.distance_m, sw.reading)
+            assert found.reference.std_m == pytest.approx(0.003, rel=0.15)
+            near, far = sw.model.branch_m
+            assert branch_error(found, near, far).max() <= 0.10
+            covered.append(coverage(found, sw))
+    assert np.mean(np.concatenate(covered)) >= 0.85, np.mean(np.concatenate(covered))
+
+
+# -- where the sweep starts and ends; row order ------------------------------------------------
+def test_a_sweep_on_the_branch_only_takes_its_limits_from_the_data(capsys, tmp_path):
+    model = sweep_models()["GP2Y0A21YK"]
+    near, far = model.branch_m
+    start = near + 0.15 * (far - near)
+    sw = sweep("GP2Y0A21YK", np.random.default_rng(47), sweep_m=(start, 1.3))
+    found = calibrate(sw.distance_m, sw.reading)
+    assert np.isnan(found.branch.peak_m)  # no fold-back invented
+    assert abs(found.branch.near_m - start) <= 0.02 * (far - near)
+    path = tmp_path / "on_branch.csv"
+    finite = np.isfinite(sw.reading)
+    path.write_text("d,v\n" + "".join(f"{d:.5f},{v:.5f}\n" for d, v in zip(sw.distance_m[finite], sw.reading[finite])))
+    code, out, err = run_cli(capsys, "calibrate", str(path), "--distance", "d", "--voltage", "v", "-o",
+                             str(tmp_path / "m.json"))
+    assert code == 0, err
+    assert "near end at the sweep's first sample" in out
+    # A sweep that ends inside the branch: the far end is the data's (not beyond them).
+    sw = sweep("ultrasonic", np.random.default_rng(48), sweep_m=(0.05, 2.0))
+    found = calibrate(sw.distance_m, sw.reading)
+    assert found.branch.far_m == pytest.approx(sw.distance_m.max(), abs=0.01)
+    assert found.branch.dropped_far <= 0.005 * sw.distance_m.size
+
+
+@pytest.mark.parametrize("descending", [False, True])
+def test_rows_sorted_by_distance_calibrate_as_in_time_order(descending):
+    for i, kind in enumerate(("GP2Y0A02YK0F", "GP2Y0A41SK", "ultrasonic")):
+        sw = sweep(kind, np.random.default_rng([49, i]))
+        order = np.argsort(-sw.distance_m if descending else sw.distance_m, kind="stable")
+        timed = calibrate(sw.distance_m, sw.reading)
+        found = calibrate(sw.distance_m[order], sw.reading[order])
+        assert not found.dependence.row_order and np.isnan(found.reference.std_m)
+        assert found.branch.near_m == pytest.approx(timed.branch.near_m, rel=0.05)
+        assert found.branch.far_m == pytest.approx(timed.branch.far_m, rel=0.05)
+        np.testing.assert_allclose(found.table.std_v, timed.table.std_v, rtol=0.1)
+
+
+# -- averaging, few and many rows --------------------------------------------------------------
+@pytest.mark.parametrize("average", [4, 16])
+def test_a_rig_that_averages_conversions_per_row(average):
+    # Finer steps than the ADC's and a quarter (an eighth... ) of the noise; spikes, diluted in
+    # the average, are left out: a diluted spike is noise of the averaged row (the generator's
+    # truth drops the rows with one).
+    covered = []
+    for i, kind in enumerate(("GP2Y0A02YK0F", "GP2Y0A21YK", "GP2Y0A710K0F")):
+        sw = sweep(kind, np.random.default_rng([50, i, average]), average=average, spike_fraction=0.0)
+        found = calibrate(sw.distance_m, sw.reading)
+        near, far = sw.model.branch_m
+        assert branch_error(found, near, far).max() <= 0.10
+        covered.append(coverage(found, sw))
+    assert np.mean(np.concatenate(covered)) >= 0.85
+
+
+@pytest.mark.parametrize("rows", [500, 800])
+def test_a_short_log_calibrates_with_the_defaults(rows):
+    for i, kind in enumerate(KINDS):
+        sw = sweep(kind, np.random.default_rng([51, i, rows]), rows)
+        found = calibrate(sw.distance_m, sw.reading)
+        near, far = sw.model.branch_m
+        assert branch_error(found, near, far).max() <= 0.30, (kind, found.branch)
+        assert found.table.n_bins >= 3
