@@ -212,6 +212,8 @@ class CalibrationResult(NamedTuple):
     reference : ReferenceNoise
         The reference distance's own noise and each bin's share of it, taken out of the
         bins' stds (:func:`reference_noise`).
+    lag : Lag
+        The readings' lag behind the reference, taken out of the distances (:func:`reference_lag`).
     """
 
     sensor: SensorCurve
@@ -233,6 +235,7 @@ class CalibrationResult(NamedTuple):
     reference_code: float = float("nan")
     samples_at_code: int = 0
     reference: "ReferenceNoise | None" = None
+    lag: "Lag | None" = None
 
     @property
     def peak_distance_m(self) -> float:
@@ -267,6 +270,7 @@ class CalibrationResult(NamedTuple):
                         "at_reference_code": self.samples_at_code},
             "reference_code_m": None if np.isnan(self.reference_code) else self.reference_code,
             "reference_noise": None if self.reference is None else self.reference.to_json(),
+            "reading_lag": None if self.lag is None else self.lag.to_json(),
             "rails": [None if np.isnan(r) else r for r in self.rails],
             "noise_dependence": None if self.dependence is None else self.dependence.to_json(),
             # kept for files of version 1
@@ -1217,6 +1221,83 @@ def reference_noise(distance: np.ndarray) -> float:
     return float(_MAD_TO_STD * np.median(np.abs(residual - np.median(residual))) / np.sqrt(1.0 - weights[half]))
 
 
+#: A lag between the reading and the reference is taken out when its estimate exceeds this
+#: many standard errors.
+LAG_SIGMAS = 5.0
+
+
+class Lag(NamedTuple):
+    """A time offset between the sensor's reading and the reference (:func:`reference_lag`).
+
+    Attributes
+    ----------
+    rows : float
+        The readings lag the reference by this many rows (negative: the reference lags);
+        the distances were shifted by it (0 if not significant).
+    std_error : float
+        Of the estimate, rows (NaN where not estimated: rows in no time order, or given).
+    significant : bool
+        The estimate exceeded :data:`LAG_SIGMAS` standard errors (and was taken out).
+    given : bool
+        Given as ``lag_rows``, not estimated.
+    """
+
+    rows: float
+    std_error: float
+    significant: bool
+    given: bool = False
+
+    def to_json(self) -> dict:
+        return {"rows": self.rows, "std_error_rows": None if np.isnan(self.std_error) else self.std_error,
+                "significant": self.significant, "given": self.given}
+
+
+def reference_lag(distance: np.ndarray, residual: np.ndarray, slope: np.ndarray, std: np.ndarray,
+                  dependence: float = 1.0) -> Lag:
+    """The lag (rows) of the readings behind the reference, from residuals in the log's row order.
+
+    A reading taken ``tau`` rows after the reference's (a sensor's own filter or update
+    period, a laser read first) is of where the target was: ``r_i ~ -tau s_i v_i``, ``s`` the
+    curve's slope and ``v`` the reference's speed in m per row (the derivative of a
+    quadratic through the :data:`REFERENCE_WINDOW` rows around ``i``); approach and retreat
+    then disagree by ``2 tau s v``. ``tau`` is the weighted least-squares fit (weights the
+    bins' inverse variances), its standard error inflated by ``dependence``
+    (:func:`noise_dependence`).
+
+    Parameters
+    ----------
+    distance : ndarray, shape (n_rows,)
+        Reference distances in row order; NaN for a row without one.
+    residual, slope, std : ndarray, shape (n_rows,)
+        Each row's residual about the curve (NaN for a row not in a bin), the curve's
+        slope there and its bin's std.
+    dependence : float
+
+    Returns
+    -------
+    Lag
+    """
+    have = np.flatnonzero(np.isfinite(distance))
+    if have.size < 4 * REFERENCE_WINDOW:
+        return Lag(0.0, float("nan"), False)
+    half = REFERENCE_WINDOW // 2
+    t = np.arange(-half, half + 1, dtype=float)
+    weights = np.linalg.pinv(np.column_stack([np.ones_like(t), t, t * t]))[1]  # the quadratic's slope
+    d = distance[have]
+    speed = np.full(d.size, np.nan)
+    speed[half:-half] = np.lib.stride_tricks.sliding_window_view(d, REFERENCE_WINDOW) @ weights
+    x = slope[have] * speed
+    r, w = residual[have], np.where(std[have] > 0, 1.0 / np.where(std[have] > 0, std[have], 1.0) ** 2, 0.0)
+    ok = np.isfinite(x) & np.isfinite(r) & (w > 0)
+    information = float(np.sum(w[ok] * x[ok] ** 2))
+    if not information > 0:
+        return Lag(0.0, float("nan"), False)
+    tau = -float(np.sum(w[ok] * r[ok] * x[ok])) / information
+    error = float(np.sqrt(max(dependence, 1.0) / information))
+    significant = abs(tau) > LAG_SIGMAS * error
+    return Lag(tau if significant else 0.0, error, bool(significant))
+
+
 def calibrate(
     distance_m,
     voltage_v,
@@ -1234,6 +1315,7 @@ def calibrate(
     name: str = "calibrated sensor",
     source: str = "calibration samples",
     unit: str | None = None,
+    lag_rows: float | None = None,
 ) -> CalibrationResult:
     """Fit a sensor curve and a binned noise table to calibration samples.
 
@@ -1268,6 +1350,10 @@ def calibrate(
         Unit of the reading; default "V", or "m" for a linear sensor whose reading grows
         0.5-2 per metre (a ranger that reports its distance) or is larger than a voltage
         can be.
+    lag_rows : float, optional
+        The sensor's readings lag the reference distance by this many rows (negative: the
+        reference lags); the distances are shifted by it before anything else. Default:
+        found from rows in time order (:func:`reference_lag`), 0 for rows in no time order.
 
     Returns
     -------
@@ -1285,6 +1371,10 @@ def calibrate(
         raise CalibrationError(f"bins_by must be one of {', '.join(BINS_BY)}, got {bins_by!r}")
     distance = check_array("distance", distance_m, ndim=1, finite=False, error=CalibrationError)
     voltage = check_array("voltage", voltage_v, shape=(distance.size,), finite=False, error=CalibrationError)
+    distance_in_log, voltage_in_log = distance, voltage
+    asked_options = dict(curve=curve, bins=bins, bins_by=bins_by, vmin=vmin, vmax=vmax, edges_v=edges_v,
+                 min_distance=min_distance, max_distance=max_distance, min_count=min_count,
+                 confidence=confidence, name=name, source=source, unit=unit)
     if distance.size < 10:
         raise CalibrationError(f"calibration needs at least 10 samples, got {distance.size}")
     usable = _usable(distance, voltage)
@@ -1306,6 +1396,11 @@ def calibrate(
     _check_not_swapped(distance[usable], voltage[usable])
     _check_not_a_counter(distance[usable], voltage[usable])
     reference_std = reference_noise(distance[usable])
+    time_rows = np.flatnonzero(usable)  # the usable rows in the log's order
+    if lag_rows is not None and lag_rows != 0:
+        lag_rows = check_scalar("lag_rows", lag_rows, error=CalibrationError)
+        distance = distance.copy()
+        distance[time_rows] = np.interp(time_rows - lag_rows, time_rows, distance[time_rows])
     order = np.argsort(distance[usable], kind="stable")
     rows = np.flatnonzero(usable)[order]  # each sorted sample's row in the log
     row_order = in_time_order(distance[usable])
@@ -1420,6 +1515,18 @@ def calibrate(
     std_of_row = np.zeros(n_rows)
     std_of_row[rows] = np.where(stats_.bin_index >= 0, stats_.std_v[np.maximum(stats_.bin_index, 0)], 0.0)
     dependence = noise_dependence(in_row_order, bin_of_row, std_of_row)._replace(row_order=row_order)
+    if lag_rows is None and row_order:  # approach and retreat disagree: the reading lags the reference
+        slope_of_row = np.zeros(n_rows)
+        slope_of_row[rows] = sensor.slope(distance)
+        lag = reference_lag(np.where(np.isin(np.arange(n_rows), time_rows), distance_in_log, np.nan),
+                            in_row_order, slope_of_row, std_of_row, dependence.rows_per_sample)
+        if lag.significant:
+            found = calibrate(distance_in_log, voltage_in_log, **asked_options, lag_rows=lag.rows)
+            return found._replace(lag=lag)
+    if lag_rows is None:
+        lag = Lag(0.0, float("nan"), False) if not row_order else lag._replace(rows=0.0)
+    else:
+        lag = Lag(float(lag_rows), float("nan"), False, True)
     if dependence.rows_per_sample > 1.0:  # the trend and the curve follow the shared noise: charge them more
         again = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage,
                                dependence.rows_per_sample)
@@ -1455,7 +1562,7 @@ def calibrate(
     return CalibrationResult(sensor, table, branch, choice, stats_.spike_fraction, int(np.size(distance_m)),
                              not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples,
                              saturated.rails, saturated.at_rail, note, dependence, code, int(at_code.sum()),
-                             reference)
+                             reference, lag)
 
 
 def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) -> np.ndarray:

@@ -121,7 +121,32 @@ def test_an_oversampled_sensor_keeps_its_std_and_an_honest_interval(oversampled)
 def test_a_logger_at_the_sensors_own_rate_counts_every_row():
     for i, kind in enumerate(KINDS):
         sw = sweep(kind, np.random.default_rng([42, i]))
-        assert calibrate(sw.distance_m, sw.reading).dependence.rows_per_sample < 1.15, kind
+        found = calibrate(sw.distance_m, sw.reading)
+        assert found.dependence.rows_per_sample < 1.15, kind
+        assert found.lag.rows == 0 and not found.lag.significant, kind  # no lag where there is none
+
+
+def test_a_reading_that_lags_the_reference_is_shifted_back(capsys, tmp_path):
+    # The reading is of where the target was 100 ms (1.7 rows at 17 Hz) before the reference's:
+    # approach and retreat disagree by 2 s v tau. Before, the intervals covered 47 % (ultrasonic)
+    # and 77 % (GP2Y0A21YK) of the true stds at 60 ms, over 6 sweeps each.
+    covered = []
+    for i, kind in enumerate(("GP2Y0A21YK", "GP2Y0A41SK", "ultrasonic")):
+        for r in range(2):
+            sw = sweep(kind, np.random.default_rng([52, i, r]), lag_s=0.1)
+            found = calibrate(sw.distance_m, sw.reading)
+            assert found.lag.significant and found.lag.rows == pytest.approx(0.1 * 17, rel=0.25), kind
+            covered.append(coverage(found, sw))
+            given = calibrate(sw.distance_m, sw.reading, lag_rows=found.lag.rows)
+            np.testing.assert_allclose(given.table.std_v, found.table.std_v)
+    assert np.mean(np.concatenate(covered)) >= 0.85, np.mean(np.concatenate(covered))
+    assert found.to_json()["reading_lag"]["rows"] == found.lag.rows
+    finite = np.isfinite(sw.reading)
+    path = tmp_path / "lagging.csv"
+    path.write_text("d,v\n" + "".join(f"{d:.5f},{v:.4f}\n" for d, v in zip(sw.distance_m[finite], sw.reading[finite])))
+    code, out, err = run_cli(capsys, "calibrate", str(path), "--distance", "d", "--voltage", "v", "-o",
+                             str(tmp_path / "m.json"))
+    assert code == 0 and "reading lag: the readings lag the reference by +1." in out, out + err
 
 
 # -- the reference distance ------------------------------------------------------------------

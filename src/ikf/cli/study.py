@@ -435,6 +435,10 @@ def calibration_notes(found) -> list[str]:
                          f"{100 * worst:.0f} % of a bin's spread, taken out of the stds in quadrature"
                          + (f"; it makes up most of bins {', '.join(map(str, reference.dominated))}, kept at half "
                             "their measured std" if reference.dominated else ""))
+    if found.lag is not None and found.lag.rows != 0:
+        lines.append(f"reading lag: the readings lag the reference by {found.lag.rows:+.2f} rows"
+                     + (f" (+-{found.lag.std_error:.2f}; approach and retreat disagree)" if not found.lag.given else "")
+                     + ": the distances were shifted by it")
     if dependence is not None and dependence.rows_per_sample > 1.05:
         lines.append(f"noise: consecutive rows share their noise, {dependence.rows_per_sample:.1f} rows per independent "
                      "sample (a logger faster than the sensor updates): the std intervals count that many times "
