@@ -28,7 +28,13 @@ flattens into its noise, and heavy-tailed spikes. With defaults only, the fit
    after the bin's quadratic trend and the curve's own share, :func:`curve_dof`) with
    Bonett's kurtosis-adjusted confidence interval (valid for non-normal samples), variance,
    count and spike fraction; then fits a smooth std against the reading (distance for a
-   linear sensor).
+   linear sensor);
+5. reads the rig's habits from the rows' time order: rows that share one noise sample (a
+   logger faster than the sensor updates) count as fewer samples in the intervals
+   (:func:`noise_dependence`); the reference distance's own noise is taken out of the
+   bins' stds (:func:`reference_noise`); a reading that lags the reference is shifted back
+   (:func:`reference_lag`); a reference's out-of-range code is dropped first
+   (:func:`reference_code`).
 """
 
 from __future__ import annotations
@@ -106,6 +112,9 @@ RAIL_GAP = 5.0
 #: elsewhere cuts nothing.
 RAIL_CORE_SHARE = 0.1
 RAIL_CHUNK_SHARE = 0.01
+#: ... and where rail readings are scattered over most chunks (the median chunk has some),
+#: the thresholds are at least this many times that typical share, on shares smoothed over five chunks.
+SCATTERED_RAIL_RATIO = 3.0
 
 
 class Branch(NamedTuple):
@@ -434,7 +443,15 @@ def saturation(distance: np.ndarray, reading: np.ndarray) -> Saturation:
     medians = np.array([np.median(reading[a:b]) for a, b in zip(bounds[:-1], bounds[1:])])
     room = np.min([np.abs(medians - r) for r in rails if np.isfinite(r)], axis=0)
     # Saturated stretches: chunks mostly at a rail; spikes clipped at a rail are scattered.
-    free = share <= RAIL_CORE_SHARE
+    # Rail readings scattered over most chunks (a ranger's 0 or maximum for a missed echo,
+    # anywhere): a stretch is saturated where the share, over five chunks, stands above
+    # SCATTERED_RAIL_RATIO times their typical share, and censored beside it likewise.
+    scattered = float(np.median(share))
+    core, touching = RAIL_CORE_SHARE, RAIL_CHUNK_SHARE
+    if scattered > 0:
+        share = np.array([np.median(share[max(0, k - 2):k + 3]) for k in range(share.size)])
+        core, touching = max(core, SCATTERED_RAIL_RATIO * scattered), max(touching, SCATTERED_RAIL_RATIO * scattered)
+    free = share <= core
     centre = int(np.argmax(np.where(free, room, -np.inf)))
     first = last = centre
     while first > 0 and free[first - 1]:
@@ -442,9 +459,9 @@ def saturation(distance: np.ndarray, reading: np.ndarray) -> Saturation:
     while last < free.size - 1 and free[last + 1]:
         last += 1
     # Next to a saturated stretch, the censored readings: chunks still touching the rail.
-    while first < centre and first > 0 and share[first] > RAIL_CHUNK_SHARE:
+    while first < centre and first > 0 and share[first] > touching:
         first += 1
-    while last > centre and last < free.size - 1 and share[last] > RAIL_CHUNK_SHARE:
+    while last > centre and last < free.size - 1 and share[last] > touching:
         last -= 1
     keep = np.zeros(n, dtype=bool)
     keep[bounds[first]:bounds[last + 1]] = True

@@ -263,3 +263,21 @@ def test_a_short_log_calibrates_with_the_defaults(rows):
         near, far = sw.model.branch_m
         assert branch_error(found, near, far).max() <= 0.30, (kind, found.branch)
         assert found.table.n_bins >= 3
+
+
+@pytest.mark.parametrize("missed", [0.0, 4.0])
+def test_a_rangers_missed_echoes_anywhere_are_no_saturated_stretch(missed):
+    # An HC-SR04-like ranger reads 0 (or its maximum) for a missed echo, on 3 % of the rows
+    # wherever the target is: some chunks of 30 rows then hold 10 % and more of them. Before,
+    # the first such chunk ended the "stretch free of the rail": the branch ended 38-78 %
+    # short of the true far end (maximum) or began 41-92 % late (0), over 6 sweeps.
+    for r in range(3):
+        rng = np.random.default_rng([53, r])
+        sw = sweep("ultrasonic", rng)
+        reading = sw.reading.copy()
+        lost = rng.random(reading.size) < 0.03
+        reading[lost] = missed
+        found = calibrate(sw.distance_m, reading)
+        near, far = sw.model.branch_m
+        assert branch_error(found, near, far).max() <= 0.05, found.branch
+        assert found.samples_at_rail == np.sum(reading == missed)
