@@ -24,7 +24,7 @@ import numpy as np
 
 from ikf.core.errors import CalibrationError
 from ikf.models.calibration import _kink, calibrate, local_noise
-from ikf.models.sweeps import sweep, sweep_models, true_bin_std
+from ikf.models.sweeps import SHARP_UPDATE_S, sweep, sweep_models, true_bin_std
 
 
 #: Generator settings beyond each kind's defaults (``--robustness``): noise 20-150 mV (in
@@ -42,6 +42,12 @@ VARIANTS = {
     # the samples lie on the flat stretch beyond a short branch (the GP2Y0A41SK's 100-400
     # samples on its branch fill fewer than 10 bins of 30: calibrate makes fewer).
     "course log 0.1-3.3 m": {"sweep_m": (0.1, 3.3)},
+    # Real rigs' habits: a 100 Hz logger on a sensor that updates every 38.3 +- 9.6 ms (one
+    # noise sample on about 4 rows), a laser reference with 3 mm of its own noise, and a
+    # reading 60 ms (1 row) behind the reference.
+    "100 Hz logger, sensor held 38 ms": {"samples": 17_647, "rate_hz": 100.0, "update_s": SHARP_UPDATE_S},
+    "laser reference noise 3 mm": {"reference_noise_m": 0.003},
+    "reading 60 ms behind the reference": {"lag_s": 0.06},
 }
 #: The ``floor`` variant: the converter's lowest reading, above each kind's far-end reading
 #: (the ranger, reporting metres, has none).

@@ -433,8 +433,8 @@ def calibration_notes(found) -> list[str]:
         if worst > 0.05:
             lines.append(f"reference noise {1000 * reference.std_m:.2f} mm (its row-to-row roughness): up to "
                          f"{100 * worst:.0f} % of a bin's spread, taken out of the stds in quadrature"
-                         + (f"; it makes up most of bins {', '.join(map(str, reference.dominated))}, kept at half "
-                            "their measured std" if reference.dominated else ""))
+                         + (f"; it makes up most of the spread in bin {', '.join(map(str, reference.dominated))}, "
+                            "kept at half the measured std" if reference.dominated else ""))
     if found.lag is not None and found.lag.rows != 0:
         lines.append(f"reading lag: the readings lag the reference by {found.lag.rows:+.2f} rows"
                      + (f" (+-{found.lag.std_error:.2f}; approach and retreat disagree)" if not found.lag.given else "")
