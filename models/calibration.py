@@ -28,7 +28,13 @@ flattens into its noise, and heavy-tailed spikes. With defaults only, the fit
    after the bin's quadratic trend and the curve's own share, :func:`curve_dof`) with
    Bonett's kurtosis-adjusted confidence interval (valid for non-normal samples), variance,
    count and spike fraction; then fits a smooth std against the reading (distance for a
-   linear sensor).
+   linear sensor);
+5. reads the rig's habits from the rows' time order: rows that share one noise sample (a
+   logger faster than the sensor updates) count as fewer samples in the intervals
+   (:func:`noise_dependence`); the reference distance's own noise is taken out of the
+   bins' stds (:func:`reference_noise`); a reading that lags the reference is shifted back
+   (:func:`reference_lag`); a reference's out-of-range code is dropped first
+   (:func:`reference_code`).
 """
 
 from __future__ import annotations
@@ -106,6 +112,9 @@ RAIL_GAP = 5.0
 #: elsewhere cuts nothing.
 RAIL_CORE_SHARE = 0.1
 RAIL_CHUNK_SHARE = 0.01
+#: ... and where rail readings are scattered over most chunks (the median chunk has some),
+#: the thresholds are at least this many times that typical share, on shares smoothed over five chunks.
+SCATTERED_RAIL_RATIO = 3.0
 
 
 class Branch(NamedTuple):
@@ -200,6 +209,20 @@ class CalibrationResult(NamedTuple):
     bins_note : str
         Why there are fewer bins than :data:`PAPER_BINS` when ``bins`` was not given
         (empty otherwise).
+    dependence : Dependence
+        How many consecutive rows share one sample of the noise (a logger faster than the
+        sensor updates its output): the confidence intervals count that many times fewer
+        samples (:func:`noise_dependence`).
+    reference_code : float
+        The reference's out-of-range code found among the distances, m (NaN for none,
+        :func:`reference_code`).
+    samples_at_code : int
+        Rows dropped for reading it (not counted in ``samples_not_finite``).
+    reference : ReferenceNoise
+        The reference distance's own noise and each bin's share of it, taken out of the
+        bins' stds (:func:`reference_noise`).
+    lag : Lag
+        The readings' lag behind the reference, taken out of the distances (:func:`reference_lag`).
     """
 
     sensor: SensorCurve
@@ -217,6 +240,11 @@ class CalibrationResult(NamedTuple):
     rails: tuple = (float("nan"), float("nan"))
     samples_at_rail: int = 0
     bins_note: str = ""
+    dependence: "Dependence | None" = None
+    reference_code: float = float("nan")
+    samples_at_code: int = 0
+    reference: "ReferenceNoise | None" = None
+    lag: "Lag | None" = None
 
     @property
     def peak_distance_m(self) -> float:
@@ -247,8 +275,13 @@ class CalibrationResult(NamedTuple):
             "spike_fraction": self.spike_fraction.tolist(),
             "samples": {"total": self.samples_total, "dropped_not_finite": self.samples_not_finite,
                         "used": self.samples_used, "rejected_as_spikes": self.outliers_rejected,
-                        "off_branch": self.samples_off_branch, "at_rail": self.samples_at_rail},
+                        "off_branch": self.samples_off_branch, "at_rail": self.samples_at_rail,
+                        "at_reference_code": self.samples_at_code},
+            "reference_code_m": None if np.isnan(self.reference_code) else self.reference_code,
+            "reference_noise": None if self.reference is None else self.reference.to_json(),
+            "reading_lag": None if self.lag is None else self.lag.to_json(),
             "rails": [None if np.isnan(r) else r for r in self.rails],
+            "noise_dependence": None if self.dependence is None else self.dependence.to_json(),
             # kept for files of version 1
             "samples_used": self.samples_used, "outliers_rejected": self.outliers_rejected,
             "samples_off_branch": self.samples_off_branch,
@@ -267,10 +300,11 @@ class CalibrationResult(NamedTuple):
         return pandas.DataFrame(columns)
 
 
-def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurtosis=None) -> np.ndarray:
+def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurtosis=None,
+                            dependence=1.0) -> np.ndarray:
     """Confidence interval on a sample standard deviation, Gaussian or not.
 
-    With ``nu = count - fitted`` degrees of freedom: for Gaussian samples (``kurtosis``
+    With ``nu = (count - fitted) / dependence`` degrees of freedom: for Gaussian samples (``kurtosis``
     not given) the exact chi-square interval
 
     .. math::
@@ -293,6 +327,10 @@ def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurt
         quadratic trend about a curve fitted to the same samples).
     kurtosis : array_like, shape (n_bins,), optional
         Sample kurtosis (3 for a Gaussian) of each bin's residuals.
+    dependence : float or array_like, shape (n_bins,)
+        Samples per independent one (1: independent samples; more for samples that share
+        their noise, :func:`noise_dependence`): the variance of the sum of squares is that
+        many times an independent sample's.
 
     Returns
     -------
@@ -300,7 +338,8 @@ def std_confidence_interval(std, count, confidence: float = 0.95, fitted=1, kurt
         Always containing ``std``.
     """
     std = np.asarray(std, dtype=float)
-    dof = np.maximum(np.asarray(count, dtype=float) - np.asarray(fitted, dtype=float), 1.0)
+    dof = np.maximum((np.asarray(count, dtype=float) - np.asarray(fitted, dtype=float))
+                     / np.maximum(np.asarray(dependence, dtype=float), 1.0), 1.0)
     alpha = 1.0 - confidence
     if kurtosis is None:
         low = std * np.sqrt(dof / stats.chi2.ppf(1.0 - alpha / 2.0, dof))
@@ -404,7 +443,15 @@ def saturation(distance: np.ndarray, reading: np.ndarray) -> Saturation:
     medians = np.array([np.median(reading[a:b]) for a, b in zip(bounds[:-1], bounds[1:])])
     room = np.min([np.abs(medians - r) for r in rails if np.isfinite(r)], axis=0)
     # Saturated stretches: chunks mostly at a rail; spikes clipped at a rail are scattered.
-    free = share <= RAIL_CORE_SHARE
+    # Rail readings scattered over most chunks (a ranger's 0 or maximum for a missed echo,
+    # anywhere): a stretch is saturated where the share, over five chunks, stands above
+    # SCATTERED_RAIL_RATIO times their typical share, and censored beside it likewise.
+    scattered = float(np.median(share))
+    core, touching = RAIL_CORE_SHARE, RAIL_CHUNK_SHARE
+    if scattered > 0:
+        share = np.array([np.median(share[max(0, k - 2):k + 3]) for k in range(share.size)])
+        core, touching = max(core, SCATTERED_RAIL_RATIO * scattered), max(touching, SCATTERED_RAIL_RATIO * scattered)
+    free = share <= core
     centre = int(np.argmax(np.where(free, room, -np.inf)))
     first = last = centre
     while first > 0 and free[first - 1]:
@@ -412,9 +459,9 @@ def saturation(distance: np.ndarray, reading: np.ndarray) -> Saturation:
     while last < free.size - 1 and free[last + 1]:
         last += 1
     # Next to a saturated stretch, the censored readings: chunks still touching the rail.
-    while first < centre and first > 0 and share[first] > RAIL_CHUNK_SHARE:
+    while first < centre and first > 0 and share[first] > touching:
         first += 1
-    while last > centre and last < free.size - 1 and share[last] > RAIL_CHUNK_SHARE:
+    while last > centre and last < free.size - 1 and share[last] > touching:
         last -= 1
     keep = np.zeros(n, dtype=bool)
     keep[bounds[first]:bounds[last + 1]] = True
@@ -861,7 +908,27 @@ def _truncation_factor(k: float) -> float:
     return 1.0 - 2.0 * k * stats.norm.pdf(k) / inside
 
 
-def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_SIGMAS, curve_dof: float = 0.0):
+class ClippedStd(NamedTuple):
+    """What :func:`clipped_std` found in one bin.
+
+    Attributes
+    ----------
+    std : float
+    inlier : ndarray of bool, shape (n,)
+    kurtosis : float
+        Of the inliers' detrended residuals.
+    detrended : ndarray, shape (n,)
+        Each residual less the bin's quadratic trend.
+    """
+
+    std: float
+    inlier: np.ndarray
+    kurtosis: float
+    detrended: np.ndarray
+
+
+def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_SIGMAS,
+                curve_dof: float = 0.0) -> ClippedStd:
     """Spike-robust std of a bin's residuals about the curve.
 
     About a quadratic in distance fitted to the bin's residuals (what is left of the
@@ -873,18 +940,18 @@ def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_S
 
     Returns
     -------
-    (std, inlier mask, kurtosis of the inliers' detrended residuals)
+    ClippedStd
     """
     inlier = np.ones(residual.size, dtype=bool)
     if residual.size <= TREND_PARAMETERS + 1:
-        return 0.0, inlier, 3.0
+        return ClippedStd(0.0, inlier, 3.0, residual - residual.mean() if residual.size else residual)
     x = distance - distance.mean()
     x = x / (np.abs(x).max() or 1.0)
     design = np.column_stack([np.ones(x.size), x, x * x])
     centre = np.full(x.size, np.median(residual))
     scale = _MAD_TO_STD * np.median(np.abs(residual - centre))
     if not scale > 0:
-        return float(residual.std(ddof=1)), inlier, 3.0
+        return ClippedStd(float(residual.std(ddof=1)), inlier, 3.0, residual - residual.mean())
     factor = _truncation_factor(k)
     for _ in range(6):
         new = np.abs(residual - centre) <= k * scale
@@ -897,7 +964,87 @@ def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_S
         scale = float(np.sqrt(np.sum((residual[inlier] - centre[inlier]) ** 2) / dof / factor))
     z = residual[inlier] - centre[inlier]
     kurtosis = float(np.mean(z ** 4) / np.mean(z ** 2) ** 2) if np.any(z) else 3.0
-    return scale, inlier, kurtosis
+    return ClippedStd(scale, inlier, kurtosis, residual - centre)
+
+
+#: Most lags (rows) over which :func:`noise_dependence` looks for rows sharing their noise.
+MAX_DEPENDENCE_LAG = 200
+#: A lag's correlation counts while it exceeds this many of its standard errors.
+DEPENDENCE_SIGMAS = 2.0
+
+
+class Dependence(NamedTuple):
+    """How many rows one independent sample of the noise is worth (:func:`noise_dependence`).
+
+    Attributes
+    ----------
+    rows_per_sample : float
+        ``1 + 2 sum_k c_k`` (at least 1): the variance of a bin's sum of squared residuals
+        over that of as many independent ones.
+    lags : int
+        Lags (rows) summed: those before the first whose correlation is not significant.
+    correlation : tuple of float
+        ``c_1, ..., c_lags``: the correlation of squared residuals ``k`` rows apart.
+    row_order : bool
+        Whether the rows came in the log's time order (not sorted by distance or shuffled,
+        which hides which rows were read one after the other: :func:`in_time_order`).
+    """
+
+    rows_per_sample: float
+    lags: int
+    correlation: tuple
+    row_order: bool = True
+
+    def to_json(self) -> dict:
+        return {"rows_per_independent_sample": self.rows_per_sample, "lags": self.lags,
+                "squared_residual_correlation": list(self.correlation), "rows_in_time_order": self.row_order}
+
+
+def noise_dependence(detrended: np.ndarray, group: np.ndarray, std: np.ndarray,
+                     max_lag: int = MAX_DEPENDENCE_LAG) -> Dependence:
+    """How many consecutive rows share one noise sample, from the residuals in row order.
+
+    A logger that reads a sensor faster than it updates its output (a Sharp sensor every
+    38 ms, a 100 Hz logger) repeats one noise sample on several rows: a bin's std is then
+    still right, but its samples are fewer than its rows. With ``w_i = r_i^2 / s^2 - 1``
+    (``r`` a row's detrended residual, ``s`` its bin's std), the variance of a bin's sum of
+    squares is ``var(w) sum_ij corr(w_i, w_j)``; pooled over the bins, ``c_k`` is the mean of
+    ``w_i w_(i+k)`` over rows ``k`` apart in the same bin over the mean of ``w^2``, summed
+    over ``k = 1, 2, ...`` while ``c_k`` exceeds :data:`DEPENDENCE_SIGMAS` standard errors
+    (``1/sqrt(pairs)``). ``1 + 2 sum c_k`` is the number of rows per independent sample
+    (each sample repeated on ``h`` rows: ``h``; an AR(1) Gaussian noise of coefficient
+    ``phi``: ``(1 + phi^2) / (1 - phi^2)``).
+
+    Parameters
+    ----------
+    detrended : ndarray, shape (n_rows,)
+        Each row's residual, in the log's row order; NaN for a row not in a bin (dropped,
+        off the branch, a spike).
+    group : ndarray of int, shape (n_rows,)
+        Each row's bin (-1 for none).
+    std : ndarray, shape (n_rows,)
+        Each row's bin std.
+    max_lag : int
+
+    Returns
+    -------
+    Dependence
+    """
+    ok = np.isfinite(detrended) & (group >= 0) & (std > 0)
+    w = np.where(ok, np.square(np.where(ok, detrended, 0.0)) / np.where(ok, std, 1.0) ** 2 - 1.0, 0.0)
+    norm = float(np.mean(w[ok] ** 2)) if ok.any() else 0.0
+    correlation = []
+    if norm > 0:
+        for k in range(1, min(max_lag, ok.size - 1) + 1):
+            pair = ok[:-k] & ok[k:] & (group[:-k] == group[k:])
+            pairs = int(pair.sum())
+            if pairs < 30:
+                break
+            c = float(np.mean(w[:-k][pair] * w[k:][pair])) / norm
+            if not c > DEPENDENCE_SIGMAS / np.sqrt(pairs):
+                break
+            correlation.append(c)
+    return Dependence(max(1.0, 1.0 + 2.0 * float(np.sum(correlation))), len(correlation), tuple(correlation))
 
 
 def bin_kurtosis(kurtosis: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -984,6 +1131,190 @@ def _check_not_swapped(distance: np.ndarray, reading: np.ndarray) -> None:
             "distance moves smoothly, a sensor reading is noisy): --distance and --voltage look swapped")
 
 
+#: A reference distance that at least this many rows read exactly (and RAIL_SHARE of
+#: them, at most half), the largest in the log, is no distance but the reference's
+#: out-of-range code (a laser's 8.19 m or 65.535 m for "no echo"; the sensor saw the
+#: target wherever it was) if it lies beyond the other distances by more than their span,
+#: or its readings spread over more than CODE_SPREAD times those of as many rows just short of it.
+CODE_MIN_ROWS = 10
+CODE_SPREAD = 3.0
+
+
+def reference_code(distance: np.ndarray, reading: np.ndarray) -> float:
+    """The reference's out-of-range code among the distances (NaN for none).
+
+    The largest distance is a code when at least :data:`CODE_MIN_ROWS` rows (and
+    :data:`RAIL_SHARE` of them, at most half) read exactly it and either it lies beyond the
+    other distances by more than their span (a rig that drives over 0.1-3.6 m does not
+    also stand at 8.19 m) or their readings spread (robustly) over more than
+    :data:`CODE_SPREAD` times those of as many rows just short of it: at a true distance,
+    even one the rig stood at for long, the sensor reads its noise; on rows where the
+    reference lost the target, whatever the target's distance was.
+    """
+    top = float(np.max(distance))
+    at = distance == top
+    count = int(at.sum())
+    if count < max(CODE_MIN_ROWS, RAIL_SHARE * distance.size) or count > 0.5 * distance.size:
+        return float("nan")
+    rest = distance[~at]
+    if rest.size < CODE_MIN_ROWS:
+        return float("nan")
+    if top - rest.max() > np.ptp(rest):
+        return top
+    near = reading[~at][np.argsort(rest, kind="stable")[-count:]]
+
+    def spread(v):
+        return float(np.subtract(*np.quantile(v, [0.75, 0.25])))
+
+    return top if spread(reading[at]) > CODE_SPREAD * max(spread(near), 1e-12 * abs(top)) else float("nan")
+
+
+#: Rows of the local quadratic (in row order) the reference's noise is read against.
+REFERENCE_WINDOW = 7
+
+
+class ReferenceNoise(NamedTuple):
+    """The reference distance's own noise (:func:`reference_noise`) and what it did to the bins.
+
+    Attributes
+    ----------
+    std_m : float
+        Its std, m (NaN where the rows' order hides it: rows sorted by distance).
+    bin_std : ndarray, shape (n_bins,)
+        Each bin's share of it in the reading's unit: ``std_m`` times the curve's RMS slope
+        over the bin's samples (taken out of the bin's std in quadrature).
+    dominated : tuple of int
+        Bins where it made up more than three quarters of the spread (their std is then
+        at most the floor :func:`calibrate` keeps, half the measured one).
+    """
+
+    std_m: float
+    bin_std: np.ndarray
+    dominated: tuple
+
+    def to_json(self) -> dict:
+        return {"std_m": None if np.isnan(self.std_m) else self.std_m, "bin_std": self.bin_std.tolist(),
+                "dominated_bins": list(self.dominated)}
+
+
+#: Rows come in time order when the distance's lag-1 autocorrelation in row order is at least this.
+TIME_ORDER_CORRELATION = 0.9
+
+
+def in_time_order(distance: np.ndarray) -> bool:
+    """Whether rows of reference distances come in the rig's time order: neither sorted by
+    distance (monotone) nor shuffled (the distance then does not follow on from row to row:
+    lag-1 autocorrelation below :data:`TIME_ORDER_CORRELATION`)."""
+    d = np.asarray(distance, dtype=float)
+    step = np.diff(d)
+    if d.size < 50 or np.all(step >= 0) or np.all(step <= 0):
+        return False
+    centred = d - d.mean()
+    power = float(centred @ centred)
+    return power > 0 and float(centred[:-1] @ centred[1:]) / power >= TIME_ORDER_CORRELATION
+
+
+def reference_noise(distance: np.ndarray) -> float:
+    """The std (m) of the reference distance's own noise, from distances in the log's row order.
+
+    A rig's reference moves smoothly from row to row; a laser's noise (1-3 mm) does not.
+    Each row's distance less a least-squares quadratic through the :data:`REFERENCE_WINDOW`
+    rows around it (a Savitzky-Golay residual: zero for any motion a quadratic follows,
+    ``sigma^2 (1 - 3/7)`` ... the centre weight's complement for white noise), 1.4826 MAD
+    over the rows (a change of speed touches few rows); for white noise of std ``sigma``
+    the residual's variance is ``sigma^2 (1 - w_0)``, ``w_0`` the quadratic's weight on the
+    centre row (1/3 over 7 rows). NaN for rows sorted by distance (sorting hides the
+    noise), rows in no order (:func:`in_time_order`) or fewer than 50 rows.
+    """
+    d = np.asarray(distance, dtype=float)
+    if not in_time_order(d):
+        return float("nan")
+    half = REFERENCE_WINDOW // 2
+    t = np.arange(-half, half + 1, dtype=float)
+    design = np.column_stack([np.ones_like(t), t, t * t])
+    weights = np.linalg.pinv(design)[0]  # the quadratic's value at the centre, as weights on the window
+    windows = np.lib.stride_tricks.sliding_window_view(d, REFERENCE_WINDOW)
+    residual = d[half:-half] - windows @ weights
+    return float(_MAD_TO_STD * np.median(np.abs(residual - np.median(residual))) / np.sqrt(1.0 - weights[half]))
+
+
+#: A lag between the reading and the reference is taken out when its estimate exceeds this
+#: many standard errors.
+LAG_SIGMAS = 5.0
+
+
+class Lag(NamedTuple):
+    """A time offset between the sensor's reading and the reference (:func:`reference_lag`).
+
+    Attributes
+    ----------
+    rows : float
+        The readings lag the reference by this many rows (negative: the reference lags);
+        the distances were shifted by it (0 if not significant).
+    std_error : float
+        Of the estimate, rows (NaN where not estimated: rows in no time order, or given).
+    significant : bool
+        The estimate exceeded :data:`LAG_SIGMAS` standard errors (and was taken out).
+    given : bool
+        Given as ``lag_rows``, not estimated.
+    """
+
+    rows: float
+    std_error: float
+    significant: bool
+    given: bool = False
+
+    def to_json(self) -> dict:
+        return {"rows": self.rows, "std_error_rows": None if np.isnan(self.std_error) else self.std_error,
+                "significant": self.significant, "given": self.given}
+
+
+def reference_lag(distance: np.ndarray, residual: np.ndarray, slope: np.ndarray, std: np.ndarray,
+                  dependence: float = 1.0) -> Lag:
+    """The lag (rows) of the readings behind the reference, from residuals in the log's row order.
+
+    A reading taken ``tau`` rows after the reference's (a sensor's own filter or update
+    period, a laser read first) is of where the target was: ``r_i ~ -tau s_i v_i``, ``s`` the
+    curve's slope and ``v`` the reference's speed in m per row (the derivative of a
+    quadratic through the :data:`REFERENCE_WINDOW` rows around ``i``); approach and retreat
+    then disagree by ``2 tau s v``. ``tau`` is the weighted least-squares fit (weights the
+    bins' inverse variances), its standard error inflated by ``dependence``
+    (:func:`noise_dependence`).
+
+    Parameters
+    ----------
+    distance : ndarray, shape (n_rows,)
+        Reference distances in row order; NaN for a row without one.
+    residual, slope, std : ndarray, shape (n_rows,)
+        Each row's residual about the curve (NaN for a row not in a bin), the curve's
+        slope there and its bin's std.
+    dependence : float
+
+    Returns
+    -------
+    Lag
+    """
+    have = np.flatnonzero(np.isfinite(distance))
+    if have.size < 4 * REFERENCE_WINDOW:
+        return Lag(0.0, float("nan"), False)
+    half = REFERENCE_WINDOW // 2
+    t = np.arange(-half, half + 1, dtype=float)
+    weights = np.linalg.pinv(np.column_stack([np.ones_like(t), t, t * t]))[1]  # the quadratic's slope
+    d = distance[have]
+    speed = np.full(d.size, np.nan)
+    speed[half:-half] = np.lib.stride_tricks.sliding_window_view(d, REFERENCE_WINDOW) @ weights
+    x = slope[have] * speed
+    r, w = residual[have], np.where(std[have] > 0, 1.0 / np.where(std[have] > 0, std[have], 1.0) ** 2, 0.0)
+    ok = np.isfinite(x) & np.isfinite(r) & (w > 0)
+    information = float(np.sum(w[ok] * x[ok] ** 2))
+    if not information > 0:
+        return Lag(0.0, float("nan"), False)
+    tau = -float(np.sum(w[ok] * r[ok] * x[ok])) / information
+    error = float(np.sqrt(max(dependence, 1.0) / information))
+    significant = abs(tau) > LAG_SIGMAS * error
+    return Lag(tau if significant else 0.0, error, bool(significant))
+
+
 def calibrate(
     distance_m,
     voltage_v,
@@ -1001,6 +1332,7 @@ def calibrate(
     name: str = "calibrated sensor",
     source: str = "calibration samples",
     unit: str | None = None,
+    lag_rows: float | None = None,
 ) -> CalibrationResult:
     """Fit a sensor curve and a binned noise table to calibration samples.
 
@@ -1035,6 +1367,10 @@ def calibrate(
         Unit of the reading; default "V", or "m" for a linear sensor whose reading grows
         0.5-2 per metre (a ranger that reports its distance) or is larger than a voltage
         can be.
+    lag_rows : float, optional
+        The sensor's readings lag the reference distance by this many rows (negative: the
+        reference lags); the distances are shifted by it before anything else. Default:
+        found from rows in time order (:func:`reference_lag`), 0 for rows in no time order.
 
     Returns
     -------
@@ -1052,6 +1388,10 @@ def calibrate(
         raise CalibrationError(f"bins_by must be one of {', '.join(BINS_BY)}, got {bins_by!r}")
     distance = check_array("distance", distance_m, ndim=1, finite=False, error=CalibrationError)
     voltage = check_array("voltage", voltage_v, shape=(distance.size,), finite=False, error=CalibrationError)
+    distance_in_log, voltage_in_log = distance, voltage
+    asked_options = dict(curve=curve, bins=bins, bins_by=bins_by, vmin=vmin, vmax=vmax, edges_v=edges_v,
+                 min_distance=min_distance, max_distance=max_distance, min_count=min_count,
+                 confidence=confidence, name=name, source=source, unit=unit)
     if distance.size < 10:
         raise CalibrationError(f"calibration needs at least 10 samples, got {distance.size}")
     usable = _usable(distance, voltage)
@@ -1066,9 +1406,22 @@ def calibrate(
     # Readings above 12 are not volts: a ranger's distance (m, cm, mm) or an IR sensor's raw
     # ADC counts or millivolts. The model then works in the readings' own unit.
     big_readings = bool(typical_v[0] > MAX_PLAUSIBLE_VOLTAGE_V)
+    # The reference's out-of-range code (a laser's 8.19 or 65.535 m): no distance, drop its rows.
+    code = reference_code(distance[usable], voltage[usable])
+    at_code = usable & (distance == code) if np.isfinite(code) else np.zeros(distance.size, dtype=bool)
+    usable &= ~at_code
     _check_not_swapped(distance[usable], voltage[usable])
     _check_not_a_counter(distance[usable], voltage[usable])
+    reference_std = reference_noise(distance[usable])
+    time_rows = np.flatnonzero(usable)  # the usable rows in the log's order
+    if lag_rows is not None and lag_rows != 0:
+        lag_rows = check_scalar("lag_rows", lag_rows, error=CalibrationError)
+        distance = distance.copy()
+        distance[time_rows] = np.interp(time_rows - lag_rows, time_rows, distance[time_rows])
     order = np.argsort(distance[usable], kind="stable")
+    rows = np.flatnonzero(usable)[order]  # each sorted sample's row in the log
+    row_order = in_time_order(distance[usable])
+    n_rows = distance.size
     distance, voltage = distance[usable][order], voltage[usable][order]
 
     saturated = saturation(distance, voltage)
@@ -1171,13 +1524,51 @@ def calibrate(
                 f"with --min-count {min_count} each; --bins sets the number, and then a bin short of samples is an error")
     d_lo, d_hi = sensor.distance_span_m
     count = stats_.count
-    continuous = fit_continuous_std(stats_.centre_x, stats_.std_v, count,
+    # Rows that share one noise sample (a logger faster than the sensor): fewer samples than rows.
+    in_row_order = np.full(n_rows, np.nan)
+    in_row_order[rows] = stats_.detrended
+    bin_of_row = np.full(n_rows, -1)
+    bin_of_row[rows] = np.where(np.isfinite(stats_.detrended), stats_.bin_index, -1)
+    std_of_row = np.zeros(n_rows)
+    std_of_row[rows] = np.where(stats_.bin_index >= 0, stats_.std_v[np.maximum(stats_.bin_index, 0)], 0.0)
+    dependence = noise_dependence(in_row_order, bin_of_row, std_of_row)._replace(row_order=row_order)
+    if lag_rows is None and row_order:  # approach and retreat disagree: the reading lags the reference
+        slope_of_row = np.zeros(n_rows)
+        slope_of_row[rows] = sensor.slope(distance)
+        lag = reference_lag(np.where(np.isin(np.arange(n_rows), time_rows), distance_in_log, np.nan),
+                            in_row_order, slope_of_row, std_of_row, dependence.rows_per_sample)
+        if lag.significant:
+            found = calibrate(distance_in_log, voltage_in_log, **asked_options, lag_rows=lag.rows)
+            return found._replace(lag=lag)
+    if lag_rows is None:
+        lag = Lag(0.0, float("nan"), False) if not row_order else lag._replace(rows=0.0)
+    else:
+        lag = Lag(float(lag_rows), float("nan"), False, True)
+    if dependence.rows_per_sample > 1.0:  # the trend and the curve follow the shared noise: charge them more
+        again = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage,
+                               dependence.rows_per_sample)
+        if not again.problems:
+            stats_ = again
+            count = stats_.count
+    # The reference's own noise moved each sample along the curve: the bins' spread holds
+    # slope^2 sigma_ref^2 that is not the sensor's. Taken out in quadrature (at most down
+    # to half the measured std), from the std and its interval alike.
+    slope2 = sensor.slope(distance) ** 2
+    in_bin = (stats_.bin_index >= 0) & ~stats_.spike
+    share = np.array([np.sqrt(np.mean(slope2[in_bin & (stats_.bin_index == b)])) if np.any(
+        in_bin & (stats_.bin_index == b)) else 0.0 for b in range(stats_.std_v.size)])
+    share = share * (reference_std if np.isfinite(reference_std) else 0.0)
+    std_v = np.sqrt(np.maximum(stats_.std_v ** 2 - share ** 2, 0.25 * stats_.std_v ** 2))
+    dominated = tuple(int(b) for b in np.flatnonzero(stats_.std_v ** 2 - share ** 2 < 0.25 * stats_.std_v ** 2))
+    reference = ReferenceNoise(reference_std, share, dominated)
+    ci = std_confidence_interval(stats_.std_v, count, confidence, fitted=TREND_PARAMETERS + stats_.curve_dof,
+                                 kurtosis=bin_kurtosis(stats_.kurtosis, count),
+                                 dependence=dependence.rows_per_sample)
+    ci = np.sqrt(np.maximum(ci ** 2 - share[:, None] ** 2, 0.25 * ci ** 2))
+    continuous = fit_continuous_std(stats_.centre_x, std_v, count,
                                     "distance" if choice.form == "linear" else "reading")
     table = NoiseTable(
-        edges_v=edges, mean_v=stats_.mean_v, std_v=stats_.std_v, count=count,
-        std_ci_v=std_confidence_interval(stats_.std_v, count, confidence,
-                                        fitted=TREND_PARAMETERS + stats_.curve_dof,
-                                        kurtosis=bin_kurtosis(stats_.kurtosis, count)),
+        edges_v=edges, mean_v=stats_.mean_v, std_v=std_v, count=count, std_ci_v=ci,
         confidence=confidence,
         source=source, distance_span_m=(d_lo, d_hi), continuous=continuous,
     )
@@ -1187,7 +1578,8 @@ def calibrate(
     samples = CalibrationSamples(distance, voltage, in_bins, stats_.spike)
     return CalibrationResult(sensor, table, branch, choice, stats_.spike_fraction, int(np.size(distance_m)),
                              not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples,
-                             saturated.rails, saturated.at_rail, note)
+                             saturated.rails, saturated.at_rail, note, dependence, code, int(at_code.sum()),
+                             reference, lag)
 
 
 def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) -> np.ndarray:
@@ -1216,7 +1608,8 @@ class BinStatistics(NamedTuple):
     ``bin_index`` (shape (n,)) is each sample's bin or -1, ``spike`` (shape (n,)) marks the
     rejected samples; ``centre_x`` is the mean noise-free reading (distance for a linear
     sensor) of each bin's inliers, ``kurtosis`` that of their detrended residuals and
-    ``curve_dof`` the degrees of freedom the fitted curve took from each bin (:func:`curve_dof`).
+    ``curve_dof`` the degrees of freedom the fitted curve took from each bin (:func:`curve_dof`);
+    ``detrended`` (shape (n,)) is each inlier's residual less its bin's trend (NaN for the rest).
     """
 
     mean_v: np.ndarray
@@ -1229,6 +1622,7 @@ class BinStatistics(NamedTuple):
     bin_index: np.ndarray
     spike: np.ndarray
     problems: list
+    detrended: np.ndarray | None = None
 
 
 class CurveLeverage(NamedTuple):
@@ -1277,11 +1671,15 @@ def curve_dof(leverage: CurveLeverage | None, distance: np.ndarray, scale: np.nd
 
 
 def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, scale=None,
-                   leverage: CurveLeverage | None = None) -> BinStatistics:
+                   leverage: CurveLeverage | None = None, dependence: float = 1.0) -> BinStatistics:
     """Noise statistics of the branch's samples binned by their noise-free reading.
 
     ``scale`` (shape (n,)) is the local noise and ``leverage`` the curve's (both optional:
-    without them no degrees of freedom are charged to the curve).
+    without them no degrees of freedom are charged to the curve). With ``dependence`` rows
+    per independent noise sample (:func:`noise_dependence`) a fitted parameter, which
+    follows the noise shared by neighbouring rows, takes that many rows' worth of the sum
+    of squares: each bin's trend and curve degrees of freedom are charged that many times
+    (``curve_dof`` then holds the curve's share and this excess).
     """
     n_bins = edges.size - 1
     bin_index = np.where(on_branch, bin_of(edges, clean), -1)
@@ -1290,13 +1688,16 @@ def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, 
     count, spikes, kurtosis = np.zeros(n_bins, dtype=np.int64), np.zeros(n_bins), np.full(n_bins, 3.0)
     lost = np.zeros(n_bins)
     spike = np.zeros(distance.size, dtype=bool)
+    detrended = np.full(distance.size, np.nan)
     problems = []
     for b in range(n_bins):
         members = np.flatnonzero(bin_index == b)
         if scale is not None:
             lost[b] = curve_dof(leverage, distance[members], scale[members])
-        std_b, inlier, kurtosis[b] = clipped_std(residual[members], distance[members], curve_dof=lost[b])
+        lost[b] = dependence * (TREND_PARAMETERS + lost[b]) - TREND_PARAMETERS
+        std_b, inlier, kurtosis[b], trend_free = clipped_std(residual[members], distance[members], curve_dof=lost[b])
         spike[members[~inlier]] = True
+        detrended[members[inlier]] = trend_free[inlier]
         count[b] = int(inlier.sum())
         spikes[b] = (members.size - count[b]) / members.size if members.size else 0.0
         if count[b] < max(min_count, 4) or not std_b > 0:
@@ -1304,7 +1705,8 @@ def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, 
             continue
         used = members[inlier]
         mean_v[b], std_v[b], centre_x[b] = reading[used].mean(), std_b, x_of[used].mean()
-    return BinStatistics(mean_v, std_v, count, spikes, centre_x, kurtosis, lost, bin_index, spike, problems)
+    return BinStatistics(mean_v, std_v, count, spikes, centre_x, kurtosis, lost, bin_index, spike, problems,
+                         detrended)
 
 
 def _too_few(found: BinStatistics, edges, min_count, sensor: SensorCurve, unit: str, by_count: bool = True):
