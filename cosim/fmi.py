@@ -1,6 +1,8 @@
-"""The thin FMI 2.0 layer: one co-simulation instance behind FMPy, every status checked.
+"""The thin FMI 2.0 layer: one FMU instance behind FMPy, every status checked.
 
-:class:`FmuUnit` wraps an :class:`fmpy.fmi2.FMU2Slave`: it reads and extracts the FMU,
+:class:`FmuUnit` wraps an :class:`fmpy.fmi2.FMU2Slave` (co-simulation) or, for an FMU that
+offers model exchange only, an :class:`fmpy.fmi2.FMU2Model` (``kind == "me"``; integrated by
+:mod:`ikf.cosim.model_exchange`): it reads and extracts the FMU,
 instantiates it with callbacks whose log messages it keeps, and makes the raw calls with
 preallocated value-reference and value buffers. FMPy raises on any status worse than a
 warning; :meth:`FmuUnit.call` turns that into a :class:`~ikf.core.errors.CosimError` naming
@@ -60,7 +62,7 @@ def fmi_callbacks(messages: list):
 
 
 class FmuUnit:
-    """One FMU instance behind FMPy's FMU2Slave: the raw FMI calls, each status checked."""
+    """One FMU instance behind FMPy's FMU2Slave or FMU2Model: the raw FMI calls, each status checked."""
 
     def __init__(self, spec: FmuSpec, workdir: Path):
         from fmpy import extract, read_model_description
@@ -73,9 +75,10 @@ class FmuUnit:
             raise CosimError(f"{self.name}: {spec.path} is not a readable FMU ({exc})") from None
         if self.md.fmiVersion != "2.0":
             raise CosimError(f"{self.name}: {spec.path} is an FMI {self.md.fmiVersion} FMU; this master runs FMI 2.0")
-        if self.md.coSimulation is None:
-            raise CosimError(f"{self.name}: {spec.path} is not a co-simulation FMU (it offers model exchange "
-                             "only); export it for co-simulation")
+        if self.md.coSimulation is None and self.md.modelExchange is None:
+            raise CosimError(f"{self.name}: {spec.path} offers neither co-simulation nor model exchange")
+        #: "cs" (co-simulation, also when the FMU offers both) or "me" (model exchange only).
+        self.kind = "cs" if self.md.coSimulation is not None else "me"
         self.variables = {v.name: v for v in self.md.modelVariables}
         self.unzipdir = workdir / self.name
         extract(str(spec.path), str(self.unzipdir))
@@ -86,12 +89,18 @@ class FmuUnit:
 
     # -- the raw layer --------------------------------------------------------------------
     def instantiate(self) -> None:
-        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi2 import FMU2Model, FMU2Slave
 
         callbacks = fmi_callbacks(self.messages)
         self._callbacks = callbacks  # the FMU keeps a pointer: keep it alive
-        self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzipdir),
-                             modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=self.name)
+        kind, interface = (FMU2Slave, self.md.coSimulation) if self.kind == "cs" else (FMU2Model, self.md.modelExchange)
+        try:
+            self.fmu = kind(guid=self.md.guid, unzipDirectory=str(self.unzipdir),
+                            modelIdentifier=interface.modelIdentifier, instanceName=self.name)
+        except (OSError, AttributeError) as exc:  # no binary for this platform, or a function missing from it
+            what = "model-exchange" if self.kind == "me" else "co-simulation"
+            raise CosimError(f"{self.name}: {self.spec.path}'s binary cannot be loaded as the {what} FMU its "
+                             f"modelDescription.xml declares ({str(exc).splitlines()[0]})") from None
         try:
             self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
         except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when fmi2Instantiate returns NULL

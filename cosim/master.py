@@ -24,6 +24,13 @@ initialisation mode; then per communication point ``t_k = start + k h``: for eac
 dependency order, set its inputs from the current outputs upstream and read its
 outputs; record the row; ``doStep(t_k, h)`` on every FMU; finally terminate and free.
 
+An FMU that offers FMI 2.0 model exchange only (no co-simulation) runs behind the same
+loop: :class:`~ikf.cosim.model_exchange.ModelExchangeStepper` gives it a ``doStep`` of the
+same signature, which integrates its states with CVode from ``t_k`` to ``t_k + h`` with its
+inputs held (zero-order hold), handling its time, state and step events. After
+``fmi2ExitInitializationMode`` it goes through the initial event iteration into
+continuous-time mode. An FMU that offers both runs as co-simulation.
+
 Sampled units (sensor, odometry, estimator) compute their outputs from the inputs at
 ``t_k`` (direct feedthrough, declared in their ModelStructure), so row ``k`` holds one
 consistent sample: the plant at ``t_k``, the readings of the plant at ``t_k``, and the
@@ -50,6 +57,7 @@ import numpy as np
 
 from ikf.core.errors import CosimError
 from ikf.cosim.fmi import CTYPES, TYPES, FmuUnit
+from ikf.cosim.model_exchange import ModelExchangeStepper, integration_tolerance
 from ikf.cosim.system import System, connection_label
 from ikf.core.pace import MAX_WALL_S, Pace, check_floor
 
@@ -199,6 +207,12 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
                     problems.append(f"{label}: {c.src_fmu}.{what} is in {unit} but {c.dst_fmu}.{c.dst_var} takes "
                                     f"{d.unit}; connect a variable of that unit (or convert with offset and scale)")
     truth = system.truth
+    for number, c in enumerate(system.connections, start=1):
+        d = units[c.dst_fmu].variables.get(c.dst_var)
+        if units[c.dst_fmu].kind == "me" and d is not None and d.causality == "input" and d.variability != "continuous":
+            problems.append(f"{connection_label(number, c)}: {c.dst_fmu}.{c.dst_var} is a {d.variability} input of a "
+                            "model-exchange FMU; the master sets inputs in continuous-time mode, where FMI 2.0 "
+                            "allows continuous inputs only")
     if truth is not None:
         var = units[truth.fmu].variables.get(truth.var)
         if var is None or var.type != "Real":
@@ -351,8 +365,9 @@ class _Plan:
             return array[j]
         return self.unit.get_value(name)
 
-    def bind(self, plans: dict[str, _Plan]) -> None:
-        """The raw calls of the stepping loop (the FMU instantiated, every plan placed)."""
+    def bind(self, plans: dict[str, _Plan], stepper: ModelExchangeStepper | None = None) -> None:
+        """The raw calls of the stepping loop (the FMU instantiated, every plan placed); a
+        model-exchange FMU steps through its ``stepper``."""
         unit = self.unit
         self.component = ctypes.c_void_p(unit.component)
         self.sets, self.gets = [], []
@@ -373,7 +388,7 @@ class _Plan:
             vrs, buffer, _ = self.out_buffers[kind]
             if len(vrs):
                 self.gets.append((unit.raw(f"fmi2Get{kind}"), vrs, ctypes.c_size_t(len(vrs)), buffer, f"fmi2Get{kind}"))
-        self.do_step = unit.raw("fmi2DoStep")
+        self.do_step = unit.raw("fmi2DoStep") if stepper is None else stepper.do_step
 
 
 def _frame(plans: dict[str, _Plan], order: list[str]):
@@ -460,7 +475,7 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
     ------
     CosimError
         For a system that does not fit its FMUs (all problems listed), an FMU that is not
-        FMI 2.0 co-simulation, an algebraic loop, a run too long (``max_wall_s``) or too
+        FMI 2.0 (co-simulation or model exchange), an algebraic loop, a run too long (``max_wall_s``) or too
         large to record, or any FMI call that fails (naming the FMU, the call, the
         variable where there is one, and what the FMU logged).
     """
@@ -601,10 +616,20 @@ class _Interrupts:
 def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink, before_step=lambda k: None):
     """Initialise the instantiated FMUs and step them to the stop, handing ``sink(time_s, values)``
     each chunk of at most :data:`CHUNK_ROWS` communication points as it is complete."""
+    steppers: dict[str, ModelExchangeStepper] = {}
+    try:
+        _run(system, units, order, sink, before_step, steppers)
+    finally:
+        for stepper in steppers.values():
+            stepper.free()
+
+
+def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, before_step, steppers: dict) -> None:
     h, t0, n = system.step_s, system.start_s, system.n_steps
     for spec in system.fmus:
         unit = units[spec.name]
-        unit.call("fmi2SetupExperiment", unit.fmu.setupExperiment, None, t0, system.stop_s)
+        tolerance = integration_tolerance(spec.tolerance, unit.md) if unit.kind == "me" else spec.tolerance
+        unit.call("fmi2SetupExperiment", unit.fmu.setupExperiment, tolerance, t0, system.stop_s)
         for key, value in spec.parameters.items():
             unit.set_value(key, value)
         unit.call("fmi2EnterInitializationMode", unit.fmu.enterInitializationMode)
@@ -617,8 +642,14 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink,
                 value = units[c.src_fmu].get_value(c.src_var)
                 units[name].set_value(c.dst_var, c.offset + c.scale * value if units[name].variables[
                     c.dst_var].type == "Real" else value)
-    for plan in plans.values():
-        plan.bind(plans)
+    for spec in system.fmus:
+        unit = units[spec.name]
+        if unit.kind == "me":
+            plan = plans[spec.name]
+            steppers[spec.name] = ModelExchangeStepper(unit, integration_tolerance(spec.tolerance, unit.md),
+                                                       [plan.in_buffers[k][1] for k in TYPES if plan.inputs[k]])
+    for name, plan in plans.items():
+        plan.bind(plans, steppers.get(name))
     ordered = [plans[name] for name in order]
     previous: dict[tuple[str, str], float] = {}
     differences = {(c.src_fmu, c.difference_of): plans[c.src_fmu] for c in system.connections
@@ -654,6 +685,8 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink,
     for name in order:
         unit = units[name]
         unit.call("fmi2ExitInitializationMode", unit.fmu.exitInitializationMode)
+        if name in steppers:  # model exchange: the initial event iteration, then continuous-time mode
+            steppers[name].start(t0)
     # A chunk of communication points: each point a copy of the frame (all values).
     width = ctypes.sizeof(frame)
     chunk = np.zeros((CHUNK_ROWS, width), dtype=np.uint8)

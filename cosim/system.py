@@ -15,6 +15,7 @@ A TOML (or JSON) file such as::
     [fmus.sensor]
     path = "sensor.fmu"
     parameters = { seed = 3, run = 0 }
+    # tolerance = 1e-8     # relative tolerance (fmi2SetupExperiment; a model-exchange FMU's integrator)
 
     [[connections]]
     from = "rig.x"
@@ -50,7 +51,7 @@ from ikf.core.errors import CosimError
 #: The keys each table of a system description accepts (anything else is refused).
 TOP_KEYS = ("system", "fmus", "connections")
 SYSTEM_KEYS = ("name", "step", "stop", "start", "truth", "estimates", "record")
-FMU_KEYS = ("path", "parameters")
+FMU_KEYS = ("path", "parameters", "tolerance")
 CONNECTION_KEYS = ("from", "to", "offset", "scale")
 SIGNAL_KEYS = ("var", "offset", "scale")
 
@@ -83,11 +84,18 @@ class Connection(NamedTuple):
 
 
 class FmuSpec(NamedTuple):
-    """One FMU instance: its name in the system, its file, its parameter values."""
+    """One FMU instance: its name in the system, its file, its parameter values, and the
+    relative tolerance it is given (``tolerance``, None: not given).
+
+    A tolerance given is passed to ``fmi2SetupExperiment``; a model-exchange FMU is
+    integrated with it (without one: its DefaultExperiment tolerance, else
+    :data:`ikf.cosim.model_exchange.DEFAULT_TOLERANCE`).
+    """
 
     name: str
     path: Path
     parameters: dict
+    tolerance: float | None = None
 
 
 class Signal(NamedTuple):
@@ -195,7 +203,14 @@ class System:
                 if not isinstance(value, (bool, int, float, str)):
                     problems.append(f"[fmus.{fmu_name}] parameter {key!r} has value {value!r}; expected a "
                                     "number, boolean or string")
-            fmus.append(FmuSpec(fmu_name, path, dict(parameters)))
+            tolerance = None
+            if "tolerance" in entry:
+                tolerance = _number(entry, "tolerance", problems, f"[fmus.{fmu_name}] tolerance", positive=True)
+                if tolerance is not None and tolerance >= 1.0:
+                    problems.append(f"[fmus.{fmu_name}] tolerance must be a relative tolerance below 1 "
+                                    f"(e.g. 1e-6), got {entry['tolerance']!r}")
+                    tolerance = None
+            fmus.append(FmuSpec(fmu_name, path, dict(parameters), tolerance))
         names = {spec.name for spec in fmus} | set(table)
         connections = []
         raw = data.get("connections", [])
@@ -261,7 +276,8 @@ class System:
             head["record"] = list(self.record)
         return {
             "system": head,
-            "fmus": {s.name: {"path": path(s.path), "parameters": dict(s.parameters)} for s in self.fmus},
+            "fmus": {s.name: {"path": path(s.path), "parameters": dict(s.parameters),
+                              **({} if s.tolerance is None else {"tolerance": s.tolerance})} for s in self.fmus},
             "connections": [{"from": f"{c.src_fmu}.{c.src_var}", "to": f"{c.dst_fmu}.{c.dst_var}",
                              "offset": c.offset, "scale": c.scale} for c in self.connections],
         }
@@ -320,6 +336,8 @@ def to_toml(document: dict) -> str:
     for name, entry in document["fmus"].items():
         lines += ["", f"[fmus.{name}]", f"path = {value(entry['path'])}",
                   f"parameters = {value(entry['parameters'])}"]
+        if "tolerance" in entry:
+            lines.append(f"tolerance = {value(entry['tolerance'])}")
     for c in document["connections"]:
         lines += ["", "[[connections]]"] + [f"{k} = {value(v)}" for k, v in c.items()]
     return "\n".join(lines) + "\n"

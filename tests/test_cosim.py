@@ -280,7 +280,10 @@ def test_mismatched_types_are_refused(paper):
         run_with_metrics(_with(system, connections=wrong))
 
 
-def test_a_model_exchange_fmu_is_refused(paper, fmus, tmp_path):
+def test_a_model_exchange_fmu_without_its_functions_is_refused(paper, fmus, tmp_path):
+    # A model-exchange-only FMU runs (tests/test_cosim_model_exchange.py); one whose
+    # modelDescription.xml declares model exchange over a co-simulation binary is refused,
+    # naming the interface and the missing function.
     system, _, _ = paper
     source = zipfile.ZipFile(fmus["cart_c"])
     me = tmp_path / "me_only.fmu"
@@ -292,8 +295,9 @@ def test_a_model_exchange_fmu_is_refused(paper, fmus, tmp_path):
                 data = data.replace(b'canInterpolateInputs="false"', b"").replace(b'maxOutputDerivativeOrder="0"', b"")
                 data = data.replace(b'canRunAsynchronuously="false"', b"")
             out.writestr(item, data)
-    with pytest.raises(CosimError, match=r"rig: .*me_only.fmu is not a co-simulation FMU"):
-        run_with_metrics(_with(system, fmus=(FmuSpec("rig", me, {}),) + system.fmus[1:]))
+    with pytest.raises(CosimError, match=r"rig: .*me_only.fmu's binary cannot be loaded as the model-exchange FMU "
+                                         r"its modelDescription.xml declares \(.*undefined symbol: fmi2\w+\)"):
+        run_with_metrics(_with(system, fmus=(FmuSpec("rig", me, {}),) + system.fmus[1:], truth=Signal("rig", "x")))
 
 
 def test_a_refused_step_size_names_the_fmu(paper):
@@ -354,7 +358,7 @@ def test_unknown_keys_are_refused_at_every_level_all_at_once(fmus, tmp_path):
                  "did you mean 'stop'?",
                  "[system] stop is missing",
                  "[system] truth: unknown key 'ofset' (accepted: var, offset, scale)",
-                 "[fmus.rig]: unknown key 'parameter' (accepted: path, parameters); did you mean 'parameters'?",
+                 "[fmus.rig]: unknown key 'parameter' (accepted: path, parameters, tolerance); did you mean 'parameters'?",
                  "the top level: unknown key 'connection' (accepted: system, fmus, connections); "
                  "did you mean 'connections'?",
                  "no connections: the 2 FMUs would run unconnected"):
