@@ -7,8 +7,9 @@ Set-ups, each run ``R`` times (median reported, CPU seconds of this process per
 communication point, initialisation included): the native cart FMU alone (co-simulation,
 exact piecewise integration inside the FMU); the test's model-exchange oscillator
 (``tests/me_models.c``) alone, with no input (the integrator never restarts); the
-oscillator driven by the cart's velocity (an input that changes at every step: event mode
-and an integrator restart at each); and the end-stop cart (state, time and step events).
+oscillator driven by the position of a second one (an input that changes at every step:
+event mode and an integrator restart at each), less the second's cost alone; and the
+end-stop cart (state, time and step events).
 Each at the default relative tolerance (1e-6) and at 1e-9.
 """
 
@@ -57,14 +58,16 @@ def main() -> int:
         for tolerance in (None, 1e-9):
             label = "default tolerance 1e-6" if tolerance is None else f"tolerance {tolerance:g}"
             alone = System("me", (FmuSpec("plant", oscillator, {}, tolerance),), (), 0.01, 16.0)
-            driven = System("driven", (FmuSpec("cart", cart, {"mode": 1}), FmuSpec("plant", oscillator, {}, tolerance)),
-                            (Connection("cart", "v", "plant", "drive", 0.0, 5.0),), 0.01, 16.0)
+            driven = System("driven", (FmuSpec("source", oscillator, {"omega": 3.0}, tolerance),
+                                       FmuSpec("plant", oscillator, {}, tolerance)),
+                            (Connection("source", "x", "plant", "drive", -0.8, 1.0),), 0.01, 16.0)
             events = System("events", (FmuSpec("plant", end_stop, {}, tolerance),), (), 0.01, 8.0)
-            for name, system, reference in (("oscillator alone, no input", alone, 0.0),
-                                            ("oscillator driven by the cart (input changes every step), less the cart",
-                                             driven, base),
+            single = cpu_per_point(alone, args.repeat)
+            for name, system, reference in (("oscillator alone, no input", None, 0.0),
+                                            ("oscillator driven by another (its input changes every step), less "
+                                             "the other", driven, single),
                                             ("end stop (2 impacts, a time event, a step event)", events, 0.0)):
-                cost = cpu_per_point(system, args.repeat) - reference
+                cost = (single if system is None else cpu_per_point(system, args.repeat)) - reference
                 print(f"  model exchange, {label}: {name}: {cost * 1e6:.1f} us ({cost / base:.1f}x the cart)")
     return 0
 

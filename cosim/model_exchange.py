@@ -318,10 +318,11 @@ class ModelExchangeStepper:
             t = tret.value
             if stop - t <= eps:
                 t = stop
-            self._check("fmi2SetTime", self.set_time(c, t), t)
-            if self.nx:
-                self._check("fmi2SetContinuousStates", self.set_x(c, self.py, self.n_x), t)
             event = flag == _CV_ROOT_RETURN
+            if completed or event or t == stop:  # the FMU at the step's (or root's) solution
+                self._check("fmi2SetTime", self.set_time(c, t), t)
+                if self.nx:
+                    self._check("fmi2SetContinuousStates", self.set_x(c, self.py, self.n_x), t)
             if completed:
                 self._check("fmi2CompletedIntegratorStep",
                             self.completed_step(c, 1, ctypes.byref(self.enter), ctypes.byref(self.terminate)), t)
@@ -339,7 +340,7 @@ class ModelExchangeStepper:
                 raise CosimError(f"{self.name}: the integrator took more than {MAX_INTEGRATOR_STEPS} steps from "
                                  f"t = {now.value:.6g} s to {target:.6g} s (a stiff or chattering plant); "
                                  "use a larger tolerance ([fmus.NAME] tolerance) or a smaller communication step")
-        if t != target:
+        if t != target:  # within rounding of the communication point
             self._check("fmi2SetTime", self.set_time(c, target), target)
         self.t = target
         return 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import zipfile
 
 import numpy as np
@@ -118,12 +119,12 @@ def test_an_input_fed_by_another_fmu_is_held_over_each_step(me, cart):
     from scipy.linalg import expm
 
     h = 0.01
-    system = System("driven", (FmuSpec("cart", cart, {"mode": 1}), FmuSpec("plant", me["oscillator"], {}, 1e-9)),
-                    (Connection("cart", "v", "plant", "drive", 0.0, 5.0),), h, 8.0, record=("plant.v",))
+    system = System("driven", (FmuSpec("cart", cart, {"mode": 1}), FmuSpec("plant", me["oscillator"], {}, 1e-10)),
+                    (Connection("cart", "x", "plant", "drive", -5.0, 5.0),), h, 8.0, record=("plant.v",))
     result = run_system(system)
     u = result.values["plant.drive"]
-    np.testing.assert_array_equal(u, 5.0 * result.values["cart.v"])
-    assert np.count_nonzero(np.diff(u)) >= 50  # a new drive at every step of the cart's ramps
+    np.testing.assert_array_equal(u, -5.0 + 5.0 * result.values["cart.x"])
+    assert np.count_nonzero(np.diff(u)) >= 600  # a new drive at every step the cart moves
     # The exact discretisation of x' = v, v' = -w^2 (x - x_eq) - 2 zeta w v + u, u held over each step.
     w, zeta, x_eq = OSCILLATOR["omega"], OSCILLATOR["zeta"], OSCILLATOR["x_eq"]
     a = np.array([[0.0, 1.0, 0.0], [-w * w, -2 * zeta * w, 1.0], [0.0, 0.0, 0.0]])
@@ -133,8 +134,8 @@ def test_an_input_fed_by_another_fmu_is_held_over_each_step(me, cart):
     for k in range(result.points):
         expected[k] = state
         state = phi[:2, :2] @ state + phi[:2, 2] * u[k]
-    # The integrator restarts at every step whose drive changed (order 1 again): its error over
-    # the 800 steps is some hundred times the tolerance (1.4e-7 m measured at 1e-9).
+    # The integrator restarts at every step whose drive changed, and each restart's error adds
+    # up: over the 800 steps some hundred to thousand times the tolerance (1.4e-7 m/s at 1e-10).
     np.testing.assert_allclose(result.values["plant.x"], expected[:, 0] + x_eq, rtol=0, atol=1e-6)
     np.testing.assert_allclose(result.values["plant.v"], expected[:, 1], rtol=0, atol=1e-6)
     # The same input without the hold (each step's drive read at its end) would differ by far more.
@@ -220,3 +221,17 @@ def test_an_fmu_offering_both_runs_as_co_simulation(me, tmp_path):
     with pytest.raises(CosimError, match=r"plant: .*both.fmu's binary cannot be loaded as the co-simulation FMU "
                                          r".*undefined symbol: fmi2"):
         run_system(_alone(both, 0.1))
+
+
+def test_a_chattering_model_is_refused_naming_the_fmu_and_the_step(me):
+    # Pushed against the stop (0.1 m away, 1 m/s2) with a restitution e = 0.5, the cart bounces
+    # ever faster: the impacts accumulate at t = sqrt(0.2) (1 + 2 e / (1 - e)) = 1.342 s (Zeno).
+    zeno = {"a0": -1.0, "e": 0.5, "x0": 0.6, "v0": 0.0, "t_switch": 100.0}
+    accumulation = math.sqrt(0.2) * (1.0 + 0.5 * 2.0 / (1.0 - 0.5))
+    with pytest.raises(CosimError, match=r"^plant: more than 1000 events between t = (\S+) s and (\S+) s "
+                                         r"\(chattering") as failure:
+        run_system(_alone(me["end_stop"], 3.0, parameters=zeno))
+    start, end = map(float, re.search(r"between t = (\S+) s and (\S+) s", str(failure.value)).groups())
+    # Refused in the step the bounces accumulate in, or the one before (the last bounces, below
+    # the integrator's absolute tolerance, end a few milliseconds early).
+    assert end - start == pytest.approx(0.01) and start - 0.01 <= accumulation <= end + 0.01

@@ -65,7 +65,8 @@ def register(subparsers) -> None:
                     "odometry and estimator FMUs around any plant FMU with a position output or local "
                     "variable (distance = offset + scale * position).")
     p.add_argument("system", nargs="?", metavar="SYSTEM.toml", help="system description (TOML or JSON)")
-    p.add_argument("--plant", metavar="PLANT.fmu", help="quick form: the plant FMU")
+    p.add_argument("--plant", metavar="PLANT.fmu",
+                   help="quick form: the plant FMU (FMI 2.0 co-simulation, or model exchange: integrated by CVode)")
     p.add_argument("--position", metavar="VAR", help="quick form: the plant's position (an output or a local variable, "
                    "e.g. cart.s), m; a plant in mm takes --scale 0.001")
     p.add_argument("--velocity", metavar="VAR",
