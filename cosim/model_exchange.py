@@ -253,19 +253,14 @@ class ModelExchangeStepper:
 
     def _rhs(self, t, y, ydot, user_data) -> int:
         """``ydot = f(t, y)`` through fmi2SetTime, fmi2SetContinuousStates, fmi2GetDerivatives."""
-        sun, c = _SUNDIALS, self.c
-        status = self.set_time(c, t)
-        if status <= 1 and self.nx:
-            status = self.set_x(c, sun["N_VGetArrayPointer"](y), self.n_x)
-            if status <= 1:
-                status = self.get_dx(c, sun["N_VGetArrayPointer"](ydot), self.n_x)
-                what = "fmi2GetDerivatives"
-            else:
-                what = "fmi2SetContinuousStates"
+        c, data = self.c, _SUNDIALS["N_VGetArrayPointer"]
+        status, what = self.set_time(c, t), "fmi2SetTime"
+        if status <= 1 and not self.nx:
+            data(ydot)[0] = 0.0  # the dummy state of an FMU without continuous states
         elif status <= 1:
-            sun["N_VGetArrayPointer"](ydot)[0] = 0.0
-        else:
-            what = "fmi2SetTime"
+            status, what = self.set_x(c, data(y), self.n_x), "fmi2SetContinuousStates"
+            if status <= 1:
+                status, what = self.get_dx(c, data(ydot), self.n_x), "fmi2GetDerivatives"
         return 0 if status <= 1 else self._failed(what, status, t)
 
     def _roots(self, t, y, gout, user_data) -> int:

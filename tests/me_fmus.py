@@ -18,6 +18,13 @@ OSCILLATOR = {"x_eq": 0.8, "omega": 2.0, "zeta": 0.1, "x0": 1.1, "v0": 0.0}
 END_STOP = {"x_wall": 0.5, "e": 0.8, "a0": 0.0, "a1": -0.1, "t_switch": 3.3037, "x0": 1.0, "v0": -0.23,
             "step_event_after": 1.2345}
 
+#: The clock's period, s (its start value in me_models.c).
+CLOCK_PERIOD = 0.25
+_KINDS = {  # model identifier, GUID, event indicators, stop time, define
+    "oscillator": ("MeOscillator", "{0b6f3c9e-4a1d-4f0e-9a51-me-oscillator}", 0, 10.0, "-DME_OSCILLATOR"),
+    "end_stop": ("MeEndStop", "{7d2e9a40-15c3-4b8e-8f0d-me-end-stop}", 1, 8.0, "-DME_END_STOP"),
+    "clock": ("MeClock", "{c1a2b3d4-0000-4000-8000-me-clock}", 0, 2.0, "-DME_CLOCK")}
+
 _STATE_VARIABLES = [
     ("x", "output", "continuous", "m", None, None),
     ("der(x)", "local", "continuous", "m/s", None, 1),
@@ -29,6 +36,10 @@ _STATE_VARIABLES = [
 def _variables(kind: str) -> list[tuple]:
     """``(name, causality, variability, unit or None, start or None, derivative-of index or
     None, type)`` in value-reference order (Reals, then Integers), as me_models.c numbers them."""
+    if kind == "clock":  # no continuous states
+        return [("period", "parameter", "fixed", "s", CLOCK_PERIOD, None, "Real"),
+                ("t_last", "output", "discrete", "s", None, None, "Real"),
+                ("ticks", "output", "discrete", None, None, None, "Integer")]
     states = [(n, c.format(v_causality="local" if kind == "oscillator" else "output"), var, u, s, d, "Real")
               for n, c, var, u, s, d in _STATE_VARIABLES]
     if kind == "oscillator":
@@ -59,9 +70,7 @@ def _variables(kind: str) -> list[tuple]:
 
 
 def model_description(kind: str, tolerance: float | None = None) -> str:
-    identifier, guid, indicators, stop = {
-        "oscillator": ("MeOscillator", "{0b6f3c9e-4a1d-4f0e-9a51-me-oscillator}", 0, 10.0),
-        "end_stop": ("MeEndStop", "{7d2e9a40-15c3-4b8e-8f0d-me-end-stop}", 1, 8.0)}[kind]
+    identifier, guid, indicators, stop, _ = _KINDS[kind]
     variables = _variables(kind)
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
              f'<fmiModelDescription fmiVersion="2.0" modelName="{identifier}" guid="{guid}" '
@@ -91,18 +100,18 @@ def model_description(kind: str, tolerance: float | None = None) -> str:
     outputs = [v[0] for v in variables if v[1] == "output"]
     lines += ['  </ModelVariables>', '  <ModelStructure>', '    <Outputs>']
     lines += [f'      <Unknown index="{index[o]}"/>' for o in outputs]
-    lines += ['    </Outputs>', '    <Derivatives>',
-              f'      <Unknown index="{index["der(x)"]}"/>', f'      <Unknown index="{index["der(v)"]}"/>',
-              '    </Derivatives>', '    <InitialUnknowns>']
-    unknowns = sorted({index[o] for o in outputs} | {index["der(x)"], index["der(v)"]})
+    derivatives = [index[n] for n in ("der(x)", "der(v)") if n in index]
+    lines += ['    </Outputs>'] + (['    <Derivatives>'] + [f'      <Unknown index="{i}"/>' for i in derivatives]
+                                   + ['    </Derivatives>'] if derivatives else []) + ['    <InitialUnknowns>']
+    unknowns = sorted({index[o] for o in outputs} | set(derivatives))
     lines += [f'      <Unknown index="{i}"/>' for i in unknowns]
     lines += ['    </InitialUnknowns>', '  </ModelStructure>', '</fmiModelDescription>', '']
     return "\n".join(lines)
 
 
 def build_me_fmu(kind: str, output: Path, tolerance: float | None = None) -> Path:
-    """Compile ``tests/me_models.c`` as the model-exchange-only FMU ``kind`` (``oscillator`` or
-    ``end_stop``) into ``output``."""
+    """Compile ``tests/me_models.c`` as the model-exchange-only FMU ``kind`` (``oscillator``,
+    ``end_stop`` or ``clock``) into ``output``."""
     from ikf.cosim.native_build import _compile_and_pack
 
     output = Path(output)
@@ -111,8 +120,7 @@ def build_me_fmu(kind: str, output: Path, tolerance: float | None = None) -> Pat
     (root / "sources").mkdir(parents=True)
     (root / "modelDescription.xml").write_text(model_description(kind, tolerance), encoding="utf-8")
     shutil.copy2(HERE / "me_models.c", root / "sources" / "me_models.c")
-    identifier = {"oscillator": "MeOscillator", "end_stop": "MeEndStop"}[kind]
-    define = {"oscillator": "-DME_OSCILLATOR", "end_stop": "-DME_END_STOP"}[kind]
+    identifier, define = _KINDS[kind][0], _KINDS[kind][4]
     _compile_and_pack(root, identifier, 2, ["me_models.c"], [define], output)
     shutil.rmtree(root)
     return output

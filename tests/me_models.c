@@ -8,6 +8,7 @@
  *   hitting an end stop at x_wall (event indicator x - x_wall: a state event; v -> -e v),
  *   and a step event: the first fmi2CompletedIntegratorStep at or after step_event_after
  *   asks for event mode, whose event iteration notes the time.
+ * -DME_CLOCK: no continuous states, a time event every `period` s counting ticks.
  *
  * Both check FMI 2.0's state machine for model exchange: a call in a mode where the
  * standard does not allow it returns fmi2Error with a log message naming it, so a master
@@ -28,6 +29,13 @@ enum { N_INTEGER = 1 };
 #define N_STATES 2
 #define N_INDICATORS 0
 static const double REAL_START[N_REAL] = {0, 0, 0, 0, 0, 0.8, 2.0, 0.1, 1.1, 0.0, 1e300};
+#elif defined(ME_CLOCK)
+#define GUID "{c1a2b3d4-0000-4000-8000-me-clock}"
+enum { PERIOD, T_LAST, X, DX, V, DV, N_REAL };
+enum { TICKS, N_INTEGER };
+#define N_STATES 0
+#define N_INDICATORS 0
+static const double REAL_START[N_REAL] = {0.25, -1, 0, 0, 0, 0};
 #else
 #define GUID "{7d2e9a40-15c3-4b8e-8f0d-me-end-stop}"
 enum { X, DX, V, DV, X_WALL, E, A0, A1, T_SWITCH, X0, V0, T_HIT, T_SWITCHED, T_STEP_EVENT, STEP_EVENT_AFTER,
@@ -46,7 +54,10 @@ typedef struct {
     double r[N_REAL];
     int i[N_INTEGER];
     int switched, step_pending, step_done;
+    double next_tick;
 } Model;
+
+#define IS_STATE(vr) ((vr) == X || (vr) == DX || (vr) == V || (vr) == DV)
 
 static void say(Model *m, fmi2Status status, const char *text) {
     if (m->cb.logger) m->cb.logger(m->cb.componentEnvironment, m->name, status, "logError", "%s", text);
@@ -67,7 +78,7 @@ static void compute(Model *m) { /* derivatives from the states, time, inputs */
 #ifdef ME_OSCILLATOR
     double w = m->r[OMEGA];
     m->r[DV] = -w * w * (m->r[X] - m->r[X_EQ]) - 2 * m->r[ZETA] * w * m->r[V] + m->r[FORCE];
-#else
+#elif defined(ME_END_STOP)
     m->r[DV] = m->switched ? m->r[A1] : m->r[A0];
 #endif
 }
@@ -116,8 +127,13 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
 #ifdef ME_OSCILLATOR
     if (!(m->r[OMEGA] > 0)) { say(m, fmi2Error, "parameter omega must be > 0"); return fmi2Error; }
 #endif
+#ifdef ME_CLOCK
+    if (!(m->r[PERIOD] > 0)) { say(m, fmi2Error, "parameter period must be > 0"); return fmi2Error; }
+    m->next_tick = m->time + m->r[PERIOD];
+#else
     m->r[X] = m->r[X0];
     m->r[V] = m->r[V0];
+#endif
     compute(m);
     m->mode = EVENT;
     return fmi2OK;
@@ -129,11 +145,13 @@ fmi2Status fmi2Reset(fmi2Component c) { (void)c; return fmi2Error; }
 fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real value[]) {
     Model *m = c;
     size_t k;
+#ifndef ME_CLOCK
     if (m->mode == INITIALISATION) { /* the initial values, computed from the parameters as set so far */
         m->r[X] = m->r[X0];
         m->r[V] = m->r[V0];
         compute(m);
     }
+#endif
     for (k = 0; k < n; k++) {
         if (vr[k] >= N_REAL) return fmi2Error;
         value[k] = m->r[vr[k]];
@@ -167,7 +185,7 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
 #else
         int input = 0;
 #endif
-        if (vr[k] >= N_REAL || vr[k] <= DV) return misuse(m, "fmi2SetReal of a state or derivative");
+        if (vr[k] >= N_REAL || IS_STATE(vr[k])) return misuse(m, "fmi2SetReal of a state or derivative");
         if (input) ALLOW(m, "fmi2SetReal of an input", m->mode != TERMINATED);
         else ALLOW(m, "fmi2SetReal of a parameter", m->mode == INSTANTIATED || m->mode == INITIALISATION);
         m->r[vr[k]] = value[k];
@@ -227,6 +245,11 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *info) {
     if (m->step_pending) { m->step_pending = 0; m->step_done = 1; m->r[T_STEP_EVENT] = m->time; }
     if (!m->switched) { info->nextEventTimeDefined = fmi2True; info->nextEventTime = m->r[T_SWITCH]; }
 #endif
+#ifdef ME_CLOCK
+    if (m->time >= m->next_tick) { m->i[TICKS]++; m->r[T_LAST] = m->time; m->next_tick += m->r[PERIOD]; }
+    info->nextEventTimeDefined = fmi2True;
+    info->nextEventTime = m->next_tick;
+#endif
     compute(m);
     return fmi2OK;
 }
@@ -267,8 +290,7 @@ fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t n
     Model *m = c;
     ALLOW(m, "fmi2SetContinuousStates", m->mode == CONTINUOUS);
     if (nx != N_STATES) return misuse(m, "fmi2SetContinuousStates with a wrong number of states");
-    m->r[X] = x[0];
-    m->r[V] = x[1];
+    if (N_STATES) { m->r[X] = x[0]; m->r[V] = x[1]; }
     compute(m);
     return fmi2OK;
 }
@@ -285,8 +307,7 @@ fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real dx[], size_t nx) {
         return fmi2Error;
     }
 #endif
-    dx[0] = m->r[DX];
-    dx[1] = m->r[DV];
+    if (N_STATES) { dx[0] = m->r[DX]; dx[1] = m->r[DV]; }
     return fmi2OK;
 }
 
@@ -306,8 +327,7 @@ fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
     Model *m = c;
     ALLOW(m, "fmi2GetContinuousStates", m->mode != INSTANTIATED);
     if (nx != N_STATES) return misuse(m, "fmi2GetContinuousStates with a wrong number of states");
-    x[0] = m->r[X];
-    x[1] = m->r[V];
+    if (N_STATES) { x[0] = m->r[X]; x[1] = m->r[V]; }
     return fmi2OK;
 }
 
@@ -315,6 +335,6 @@ fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real nominal[]
     Model *m = c;
     ALLOW(m, "fmi2GetNominalsOfContinuousStates", m->mode != INSTANTIATED);
     if (nx != N_STATES) return misuse(m, "fmi2GetNominalsOfContinuousStates with a wrong number of states");
-    nominal[0] = nominal[1] = 1.0;
+    if (N_STATES) nominal[0] = nominal[1] = 1.0;
     return fmi2OK;
 }

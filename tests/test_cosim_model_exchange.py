@@ -23,13 +23,13 @@ from ikf.cosim.master import run_system
 from ikf.cosim.model_exchange import DEFAULT_TOLERANCE, integration_tolerance
 from ikf.cosim.system import Connection, FmuSpec, System, load_system, to_toml
 
-from me_fmus import END_STOP, OSCILLATOR, build_me_fmu, end_stop_closed_form, oscillator_closed_form
+from me_fmus import CLOCK_PERIOD, END_STOP, OSCILLATOR, build_me_fmu, end_stop_closed_form, oscillator_closed_form
 
 
 @pytest.fixture(scope="module")
 def me(tmp_path_factory):
     folder = tmp_path_factory.mktemp("me")
-    return {kind: build_me_fmu(kind, folder / f"{kind}.fmu") for kind in ("oscillator", "end_stop")}
+    return {kind: build_me_fmu(kind, folder / f"{kind}.fmu") for kind in ("oscillator", "end_stop", "clock")}
 
 
 @pytest.fixture(scope="module")
@@ -113,6 +113,17 @@ def test_state_time_and_step_events_are_located(me):
     coarse = run_system(_alone(me["end_stop"], 8.0, step=step))
     assert abs(coarse.values["plant.t_hit"][-1] - hits[1]) < 1e-5
     np.testing.assert_allclose(coarse.values["plant.x"], x, rtol=0, atol=1e-5)
+
+
+def test_an_fmu_without_continuous_states_runs_its_time_events(me):
+    # No states to integrate (the integrator runs a dummy one): only time events, every 0.25 s.
+    result = run_system(_alone(me["clock"], 2.0))
+    t = result.time_s
+    expected = np.floor(t / CLOCK_PERIOD + 1e-9)
+    np.testing.assert_array_equal(result.values["plant.ticks"], expected)
+    assert result.values["plant.ticks"][-1] == 8
+    ticked = expected > 0
+    np.testing.assert_array_equal(result.values["plant.t_last"][ticked], CLOCK_PERIOD * expected[ticked])
 
 
 def test_an_input_fed_by_another_fmu_is_held_over_each_step(me, cart):
