@@ -39,6 +39,7 @@ def _variables(kind: str) -> list[tuple]:
     if kind == "clock":  # no continuous states
         return [("period", "parameter", "fixed", "s", CLOCK_PERIOD, None, "Real"),
                 ("t_last", "output", "discrete", "s", None, None, "Real"),
+                ("terminate_at", "parameter", "fixed", "s", 1e300, None, "Real"),
                 ("ticks", "output", "discrete", None, None, None, "Integer")]
     states = [(n, c.format(v_causality="local" if kind == "oscillator" else "output"), var, u, s, d, "Real")
               for n, c, var, u, s, d in _STATE_VARIABLES]

@@ -8,7 +8,8 @@
  *   hitting an end stop at x_wall (event indicator x - x_wall: a state event; v -> -e v),
  *   and a step event: the first fmi2CompletedIntegratorStep at or after step_event_after
  *   asks for event mode, whose event iteration notes the time.
- * -DME_CLOCK: no continuous states, a time event every `period` s counting ticks.
+ * -DME_CLOCK: no continuous states, a time event every `period` s counting ticks; from
+ *   terminate_at on, the event iteration asks to terminate the simulation.
  *
  * Both check FMI 2.0's state machine for model exchange: a call in a mode where the
  * standard does not allow it returns fmi2Error with a log message naming it, so a master
@@ -31,11 +32,11 @@ enum { N_INTEGER = 1 };
 static const double REAL_START[N_REAL] = {0, 0, 0, 0, 0, 0.8, 2.0, 0.1, 1.1, 0.0, 1e300};
 #elif defined(ME_CLOCK)
 #define GUID "{c1a2b3d4-0000-4000-8000-me-clock}"
-enum { PERIOD, T_LAST, X, DX, V, DV, N_REAL };
+enum { PERIOD, T_LAST, TERMINATE_AT, X, DX, V, DV, N_REAL };
 enum { TICKS, N_INTEGER };
 #define N_STATES 0
 #define N_INDICATORS 0
-static const double REAL_START[N_REAL] = {0.25, -1, 0, 0, 0, 0};
+static const double REAL_START[N_REAL] = {0.25, -1, 1e300, 0, 0, 0, 0};
 #else
 #define GUID "{7d2e9a40-15c3-4b8e-8f0d-me-end-stop}"
 enum { X, DX, V, DV, X_WALL, E, A0, A1, T_SWITCH, X0, V0, T_HIT, T_SWITCHED, T_STEP_EVENT, STEP_EVENT_AFTER,
@@ -249,6 +250,7 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *info) {
     if (m->time >= m->next_tick) { m->i[TICKS]++; m->r[T_LAST] = m->time; m->next_tick += m->r[PERIOD]; }
     info->nextEventTimeDefined = fmi2True;
     info->nextEventTime = m->next_tick;
+    if (m->time >= m->r[TERMINATE_AT]) info->terminateSimulation = fmi2True;
 #endif
     compute(m);
     return fmi2OK;

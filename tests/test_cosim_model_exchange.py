@@ -124,6 +124,10 @@ def test_an_fmu_without_continuous_states_runs_its_time_events(me):
     assert result.values["plant.ticks"][-1] == 8
     ticked = expected > 0
     np.testing.assert_array_equal(result.values["plant.t_last"][ticked], CLOCK_PERIOD * expected[ticked])
+    # An FMU asking to terminate early is refused, naming it, the time and the call.
+    with pytest.raises(CosimError, match=r"^plant: the FMU asked to terminate the simulation at t = 1 s "
+                                         r"\(fmi2NewDiscreteStates\)"):
+        run_system(_alone(me["clock"], 2.0, parameters={"terminate_at": 1.0}))
 
 
 def test_an_input_fed_by_another_fmu_is_held_over_each_step(me, cart):
