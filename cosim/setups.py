@@ -84,8 +84,13 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
         declared = getattr(variables.get(name), "unit", None) if name is not None else None
         if declared and declared != unit and scale == 1.0:  # a --scale given is the user's conversion
             factor = _TO_METRES.get(declared.removesuffix("/s") if unit == "m/s" else declared)
-            fix = (f"--scale {factor:g} converts it" if factor is not None and declared.endswith("/s") == (unit == "m/s")
-                   else f"--scale converts it to {unit}")
+            # A speed given as the position, an acceleration as the velocity: no scale converts it.
+            if declared.count("/s") != unit.count("/s") or declared.endswith("/s2") != unit.endswith("/s2"):
+                fix = f"give the plant's {'position' if unit == 'm' else 'velocity'} output in {unit}"
+            elif factor is not None:
+                fix = f"--scale {factor:g} converts it"
+            else:
+                fix = f"--scale converts it to {unit}"
             raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; {fix}")
     experiment = md.defaultExperiment
     if stop is None:
