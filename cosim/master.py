@@ -206,13 +206,13 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
                     what = f"der({src_name})" if c.difference_of else src_name
                     problems.append(f"{label}: {c.src_fmu}.{what} is in {unit} but {c.dst_fmu}.{c.dst_var} takes "
                                     f"{d.unit}; connect a variable of that unit (or convert with offset and scale)")
-    truth = system.truth
     for number, c in enumerate(system.connections, start=1):
         d = units[c.dst_fmu].variables.get(c.dst_var)
         if units[c.dst_fmu].kind == "me" and d is not None and d.causality == "input" and d.variability != "continuous":
             problems.append(f"{connection_label(number, c)}: {c.dst_fmu}.{c.dst_var} is a {d.variability} input of a "
                             "model-exchange FMU; the master sets inputs in continuous-time mode, where FMI 2.0 "
                             "allows continuous inputs only")
+    truth = system.truth
     if truth is not None:
         var = units[truth.fmu].variables.get(truth.var)
         if var is None or var.type != "Real":
@@ -625,6 +625,7 @@ def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink,
 
 
 def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, before_step, steppers: dict) -> None:
+    """:func:`_simulate`'s work; the model-exchange FMUs' steppers it makes go into ``steppers``."""
     h, t0, n = system.step_s, system.start_s, system.n_steps
     for spec in system.fmus:
         unit = units[spec.name]
