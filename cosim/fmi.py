@@ -1,7 +1,9 @@
-"""The thin FMI layer: one co-simulation instance behind FMPy, every status checked.
+"""The thin FMI layer: one FMU instance behind FMPy, every status checked.
 
-:class:`FmuUnit` wraps an :class:`fmpy.fmi2.FMU2Slave` (:class:`Fmu3Unit` an FMI 3.0
-:class:`fmpy.fmi3.FMU3Slave` behind the same calls; :func:`open_unit` picks): it reads and extracts the FMU,
+:class:`FmuUnit` wraps an :class:`fmpy.fmi2.FMU2Slave` (co-simulation) or, for an FMI 2.0 FMU
+that offers model exchange only, an :class:`fmpy.fmi2.FMU2Model` (``kind == "me"``; integrated
+by :mod:`ikf.cosim.model_exchange`); :class:`Fmu3Unit` an FMI 3.0 :class:`fmpy.fmi3.FMU3Slave`
+behind the same calls (:func:`open_unit` picks): it reads and extracts the FMU,
 instantiates it with callbacks whose log messages it keeps, and makes the raw calls with
 preallocated value-reference and value buffers. FMPy raises on any status worse than a
 warning; :meth:`FmuUnit.call` turns that into a :class:`~ikf.core.errors.CosimError` naming
@@ -81,7 +83,7 @@ def open_unit(spec: FmuSpec, workdir: Path) -> FmuUnit:
 
 
 class FmuUnit:
-    """One FMU instance behind FMPy's FMU2Slave: the raw FMI calls, each status checked."""
+    """One FMU instance behind FMPy's FMU2Slave or FMU2Model: the raw FMI calls, each status checked."""
 
     #: The prefix of the FMI functions' names.
     PREFIX = "fmi2"
@@ -94,9 +96,14 @@ class FmuUnit:
         self.md = read_description(spec) if md is None else md
         if self.md.fmiVersion != "2.0" and type(self) is FmuUnit:
             raise CosimError(f"{self.name}: {spec.path} is an FMI {self.md.fmiVersion} FMU; open it with open_unit")
-        if self.md.coSimulation is None:
-            raise CosimError(f"{self.name}: {spec.path} is not a co-simulation FMU (it offers model exchange "
-                             "only); export it for co-simulation")
+        if self.md.coSimulation is None and self.md.modelExchange is None:
+            raise CosimError(f"{self.name}: {spec.path} offers neither co-simulation nor model exchange")
+        if self.md.coSimulation is None and self.PREFIX != "fmi2":
+            raise CosimError(f"{self.name}: {spec.path} is an FMI {self.md.fmiVersion} FMU that offers model "
+                             "exchange only; this master runs FMI 3.0 co-simulation and FMI 2.0 model exchange: "
+                             "export it for co-simulation, or as FMI 2.0")
+        #: "cs" (co-simulation, also when the FMU offers both) or "me" (model exchange only).
+        self.kind = "cs" if self.md.coSimulation is not None else "me"
         self.variables = {v.name: v for v in self.md.modelVariables}
         self.unzipdir = workdir / self.name
         extract(str(spec.path), str(self.unzipdir))
@@ -107,12 +114,18 @@ class FmuUnit:
 
     # -- the raw layer --------------------------------------------------------------------
     def instantiate(self) -> None:
-        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi2 import FMU2Model, FMU2Slave
 
         callbacks = fmi_callbacks(self.messages)
         self._callbacks = callbacks  # the FMU keeps a pointer: keep it alive
-        self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzipdir),
-                             modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=self.name)
+        kind, interface = (FMU2Slave, self.md.coSimulation) if self.kind == "cs" else (FMU2Model, self.md.modelExchange)
+        try:
+            self.fmu = kind(guid=self.md.guid, unzipDirectory=str(self.unzipdir),
+                            modelIdentifier=interface.modelIdentifier, instanceName=self.name)
+        except (OSError, AttributeError) as exc:  # no binary for this platform, or a function missing from it
+            what = "model-exchange" if self.kind == "me" else "co-simulation"
+            raise CosimError(f"{self.name}: {self.spec.path}'s binary cannot be loaded as the {what} FMU its "
+                             f"modelDescription.xml declares ({str(exc).splitlines()[0]})") from None
         try:
             self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
         except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when fmi2Instantiate returns NULL
@@ -153,9 +166,9 @@ class FmuUnit:
         """``step(component, t, h, no_set_state_prior) -> status`` (ctypes arguments)."""
         return self.raw("fmi2DoStep")
 
-    def setup(self, start_s: float, stop_s: float) -> None:
+    def setup(self, start_s: float, stop_s: float, tolerance: float | None = None) -> None:
         """The experiment: fmi2SetupExperiment (before the parameters are set)."""
-        self.call("fmi2SetupExperiment", self.fmu.setupExperiment, None, start_s, stop_s)
+        self.call("fmi2SetupExperiment", self.fmu.setupExperiment, tolerance, start_s, stop_s)
 
     def enter_initialization(self) -> None:
         self.call("fmi2EnterInitializationMode", self.fmu.enterInitializationMode)
@@ -254,7 +267,7 @@ class Fmu3Unit(FmuUnit):
                 v.type = f"{v.type} array"
             elif v.type in kinds:
                 v.type = kinds[v.type]
-        self._start = (0.0, None)
+        self._start = (None, 0.0, None)
 
     def function_name(self, role: str, kind: str = "") -> str:
         return f"fmi3{role}{FMI3_TYPES.get(kind, kind)}"
@@ -310,12 +323,11 @@ class Fmu3Unit(FmuUnit):
 
         return step
 
-    def setup(self, start_s: float, stop_s: float) -> None:
-        self._start = (start_s, stop_s)  # FMI 3.0 takes them on entering initialisation
+    def setup(self, start_s: float, stop_s: float, tolerance: float | None = None) -> None:
+        self._start = (tolerance, start_s, stop_s)  # FMI 3.0 takes them on entering initialisation
 
     def enter_initialization(self) -> None:
-        start_s, stop_s = self._start
-        self.call("fmi3EnterInitializationMode", self.fmu.enterInitializationMode, None, start_s, stop_s)
+        self.call("fmi3EnterInitializationMode", self.fmu.enterInitializationMode, *self._start)
 
     def exit_initialization(self) -> None:
         self.call("fmi3ExitInitializationMode", self.fmu.exitInitializationMode)

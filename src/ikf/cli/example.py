@@ -31,7 +31,7 @@ def register(subparsers) -> None:
 
 
 def run_example(args) -> int:
-    from ikf.models.examples import write_examples
+    from ikf.estimation.examples import write_examples
 
     files = write_examples(args.output, args.seed)
     for path in files:
