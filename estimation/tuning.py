@@ -19,13 +19,26 @@ from typing import NamedTuple
 import numpy as np
 from scipy import optimize
 
-from ikf.core.errors import InputValueError, ModelError
+from ikf.core.errors import InputValueError, LogError, ModelError
 from ikf.core.kalman import DEFAULT_GATE, GATED, USED
 from ikf.core.noise import BinnedR, branch_readings, observe
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
 from ikf.estimation.study import DEFAULT_Q1, DRIFT_PRIORS, drift_model, estimate, robust_start, speed_q
 from ikf.models.log import Log
+
+
+#: Readings the likelihood needs at the defaults before a fit means anything.
+MIN_TUNE_READINGS = 30
+
+
+def check_tune_readings(readings: int) -> None:
+    """Refuse a fit whose likelihood, at the defaults, holds fewer than :data:`MIN_TUNE_READINGS`
+    readings: it would write the defaults back as a fit."""
+    if readings < MIN_TUNE_READINGS:
+        raise LogError(f"only {readings} readings enter the likelihood at the defaults (the filter uses fewer than "
+                       f"{MIN_TUNE_READINGS}), nothing to fit: a --x0 far from where the log starts (the readings "
+                       "then lie off the predicted branch), or a model that is not this sensor's? Check with ikf run")
 
 
 class Tuned(NamedTuple):
@@ -245,6 +258,8 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
         return _nll(*case(lag), q0, q1, scale, x0_m, gate, error_model, *drift_q)[0]
 
     default_nll = objective(theta, 0.0)
+    check_tune_readings(_nll(*case(0.0), *np.exp(np.clip(theta, low, 30))[:3], x0_m, gate, error_model,
+                             *np.exp(np.clip(theta, low, 30))[3:])[1])
 
     def alternate(theta, best):
         drive_lag = 0.0
@@ -502,6 +517,8 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
         return nll(theta, trial)
 
     default = nll(theta, lags)
+    check_tune_readings(fused_nll(log, channels, prepared, *np.exp(theta[:2]), np.exp(theta[2:]), lags, x0_m, p0_m2,
+                                  gate, models, drift)[1])
     best = default
     for _ in range(rounds):
         value, lag = _lag_search(drive_nll, best)

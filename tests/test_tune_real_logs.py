@@ -141,8 +141,21 @@ def _far_x0(folder, log):
 #: (log, a warning both commands give, in each mode)
 WARNED = {
     "a reversed velocity": (_reversed, "the velocity points the wrong way"),
-    "a far --x0": (_far_x0, "m from the 1.0"),
 }
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_far_x0_is_a_warning_for_run_and_nothing_to_fit_for_tune(capsys, folder, paper_log, mode):
+    # 0.8 m from the start the readings lie off the predicted branch: run warns and dead-reckons,
+    # tune would write the defaults back as a fit from no reading at all.
+    path, extra = _far_x0(folder, paper_log)
+    options = (*COLUMNS, *MODES[mode](folder / "model.json"), *extra)
+    code, _, run_err = run_cli(capsys, "run", path, *options)
+    assert code == 0 and any("m from the 1.0" in w for w in _warnings(run_err)), run_err
+    out = folder / "far.json"
+    code, _, tune_err = run_cli(capsys, "tune", path, *options, "-o", out)
+    assert_one_line_error(code, tune_err, "only 0 readings enter the likelihood", "nothing to fit: a --x0 far from")
+    assert not out.exists()
 
 
 def _warnings(err: str) -> list[str]:
