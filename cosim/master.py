@@ -134,8 +134,9 @@ class CosimResult:
 
     def to_pandas(self):
         """:meth:`to_columns` as a :class:`pandas.DataFrame` indexed by ``time_s`` (needs pandas)."""
-        import pandas
+        from ikf.text import pandas_module
 
+        pandas = pandas_module()
         return pandas.DataFrame(self.to_columns()).set_index("time_s")
 
     def to_json(self) -> dict:

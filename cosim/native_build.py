@@ -547,12 +547,19 @@ def _object_key(flags: list[str], defines: list[str], src: Path, name: str) -> s
     return digest.hexdigest()
 
 
+def c_compiler() -> str:
+    """The C compiler the native FMUs are built with (cc, else gcc on the PATH), or a CosimError."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise CosimError("building a native FMU needs a C compiler (cc or gcc) on the PATH "
+                         "(Debian/Ubuntu: apt install gcc; macOS: xcode-select --install)")
+    return cc
+
+
 def _compile_and_pack(root: Path, identifier: str, fmi: int, sources: list[str], defines: list[str],
                       output: Path) -> None:
     """Compile ``root/sources`` into the platform binary and zip ``root`` into ``output``."""
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        raise CosimError("building a native FMU needs a C compiler (cc or gcc) on the PATH")
+    cc = c_compiler()
     src = root / "sources"
     binary = root / "binaries" / PLATFORM[fmi] / f"{identifier}.so"
     binary.parent.mkdir(parents=True)

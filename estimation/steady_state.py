@@ -529,8 +529,9 @@ class GainTable:
 
     def to_pandas(self):
         """:meth:`csv_columns` as a :class:`pandas.DataFrame`, one row per bin (needs pandas)."""
-        import pandas
+        from ikf.text import pandas_module
 
+        pandas = pandas_module()
         return pandas.DataFrame(self.csv_columns())
 
 

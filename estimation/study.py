@@ -518,8 +518,9 @@ class StudyResult(NamedTuple):
 
     def to_pandas(self):
         """:meth:`to_columns` as a :class:`pandas.DataFrame` (needs pandas)."""
-        import pandas
+        from ikf.text import pandas_module
 
+        pandas = pandas_module()
         return pandas.DataFrame(self.to_columns())
 
 
@@ -894,8 +895,9 @@ class ReplayResult(NamedTuple):
 
     def to_pandas(self):
         """:meth:`to_columns` as a :class:`pandas.DataFrame` indexed by ``time_s`` (needs pandas)."""
-        import pandas
+        from ikf.text import pandas_module
 
+        pandas = pandas_module()
         return pandas.DataFrame(self.to_columns()).set_index("time_s")
 
 

@@ -290,8 +290,9 @@ class CalibrationResult(NamedTuple):
 
     def to_pandas(self):
         """The noise table, one row per voltage bin (needs pandas)."""
-        import pandas
+        from ikf.text import pandas_module
 
+        pandas = pandas_module()
         table = self.table
         columns = {"v_low": table.edges_v[:-1], "v_high": table.edges_v[1:], "mean_v": table.mean_v,
                    "std_v": table.std_v, "variance_v2": table.variance_v2, "count": table.count}

@@ -682,10 +682,17 @@ def _check_tuned_build(kind: str, params: dict) -> None:
     """Refuse a build with a fit of ``ikf tune`` of another kind than the estimator, or with values the fit sets."""
     if kind not in ("estimator", "estimator_py"):
         raise InputValueError(f"tuned= (--tuned) goes with the estimator FMU, not the {kind} FMU")
-    given = sorted(set(params) & {"q_m2", "q1", "drive_lag_s", "error_model", "drift_q_per_s"})
+    given = [name for name in _TUNED_SETS if name in params]
     if given:
-        named = [f"{name} (--model)" if name == "error_model" else name for name in given]
-        raise InputValueError(f"tuned= (--tuned) sets {', '.join(named)}; give either the fit or them")
+        named = ", ".join(_TUNED_SETS[name] for name in given)
+        which = "it" if len(given) == 1 else "them"
+        raise InputValueError(f"--tuned (tuned=) sets {named}; give either the fit or {which}")
+
+
+#: What a fit of ``ikf tune`` sets in an estimator FMU's build: the parameter, and how a user names it.
+_TUNED_SETS = {"q_m2": "Q (q_m2=)", "q1": "q1 (q1=)", "drive_lag_s": "the drive lag (drive_lag_s=)",
+               "error_model": "the error model (--model, error_model=)",
+               "drift_q_per_s": "the drift's Q (drift_q_per_s=)"}
 
 
 def _tuned_build(kind: str, tuned, table, params: dict):

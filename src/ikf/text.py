@@ -48,3 +48,13 @@ def table(headers: list[str], rows: list[list[str]], right: set[int] | None = No
     rule = "  ".join("-" * w for w in widths)
     return "\n".join([line(headers), rule] + [line(r) for r in rows])
 
+
+
+def pandas_module():
+    """pandas, or an ImportError that says how to install it (the optional ``ikf[pandas]``)."""
+    try:
+        import pandas
+    except ImportError:
+        raise ImportError("to_pandas() needs pandas, an optional dependency: pip install 'ikf[pandas]' "
+                          "(or pip install pandas)") from None
+    return pandas

@@ -40,7 +40,8 @@ def register(subparsers) -> None:
                    help="root seed (default 0; at most 2^31-1, as it also seeds the co-simulation's FMUs)")
     add_trust_units_option(p)
     p.add_argument("--quick", action="store_true",
-                   help="a draft: 20 runs and fewer calibration samples, every section (most of its few seconds go to drawing the pages)")
+                   help="a draft: 20 runs and fewer calibration samples, every section (about a minute of CPU: "
+                        "most of it builds the native FMUs and draws the pages)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=report_command)
 
@@ -95,6 +96,9 @@ def report_command(args) -> int:
     check_outputs({"-o": output}, [args.table, args.log])
     if output.suffix.lower() != ".pdf" and not is_stream(output):  # e.g. -o run.csv: a data file, not a report
         raise ReportError(f"{output}: the report is a PDF; give -o a name ending in .pdf")
+    from ikf.cosim.native_build import c_compiler
+
+    c_compiler()  # the co-simulation section builds native FMUs: refuse now, not after minutes of work
     columns = log_columns(args)
     model = load_model(args.table)
     log = None if columns is None else api.read_log(args.log, **columns, check_units=not args.trust_units,

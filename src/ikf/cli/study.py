@@ -540,6 +540,9 @@ def run_command(args) -> int:
     from ikf.io import check_outputs, json_text, write_columns
     from ikf.reports import tables
 
+    if args.q is not None and args.q1 is not None:
+        raise InputValueError(f"--q {args.q:g} sets a constant Q per step and --q1 {args.q1:g} the speed term of the "
+                              "default Q = q0 + q1 (v dt)^2: give one of them")
     if args.sensor:
         from ikf.cli.fusion import run_fused
 

@@ -427,8 +427,8 @@ def _continuous_std(sensor: SensorCurve, table: NoiseTable, bins: int):
     """The table's span in ``bins`` equal distance bins: ``(edges, centres, the reading's std at each centre)``."""
     fit = table.continuous
     if fit is None:
-        raise ModelError("the noise table has no continuous noise fit (a model file of version 1): "
-                         "recalibrate with ikf calibrate, or use the per-bin R rule")
+        raise ModelError("the noise table has no continuous noise fit (the built-in table has none, nor has a model "
+                         "file of version 1): give a model of ikf calibrate (--table), or use the per-bin R rule")
     if int(bins) != bins or bins < 1:
         raise ModelError(f"the continuous R rule needs at least 1 fine bin, got {bins!r}")
     outer = bin_distance_edges(sensor, table)
