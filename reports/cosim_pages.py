@@ -69,7 +69,7 @@ def system_diagram(system, identities) -> callable:
     columns: dict[int, list[str]] = {}
     for spec in system.fmus:
         columns.setdefault(depth[spec.name], []).append(spec.name)
-    box_w, box_h = 1.7, 0.62
+    box_w, box_h = 1.7, 0.74
 
     def centre(name):
         col = depth[name]
@@ -83,9 +83,12 @@ def system_diagram(system, identities) -> callable:
             x, y = centre(spec.name)
             ax.add_patch(FancyBboxPatch((x - box_w / 2, y - box_h / 2), box_w, box_h,
                                         boxstyle="round,pad=0.02,rounding_size=0.08", fc="#eef3fa", ec="0.2", lw=0.8))
-            ax.text(x, y + 0.1, spec.name, ha="center", va="center", fontsize=8, weight="bold", parse_math=False)
-            ax.text(x, y - 0.14, f"{model.get(spec.name, '')} ({spec.path.name})", ha="center", va="center",
-                    fontsize=6, color="0.3", parse_math=False)
+            ax.text(x, y + 0.17, spec.name, ha="center", va="center", fontsize=8, weight="bold", parse_math=False)
+            # Model and file on lines of their own: "IkfEstimator (native C)" alone nearly fills a box.
+            ax.text(x, y - 0.06, model.get(spec.name, ""), ha="center", va="center", fontsize=5.5, color="0.3",
+                    parse_math=False)
+            ax.text(x, y - 0.22, spec.path.name, ha="center", va="center", fontsize=5.5, color="0.3",
+                    parse_math=False)
         incoming: dict[str, list] = {}
         outgoing: dict[str, list] = {}
         for c in system.connections:
@@ -174,9 +177,10 @@ def write(writer: PageWriter, content) -> None:
     writer.figure(2.5, system_diagram(system, cosim.identities),
                   "The co-simulated system: FMU instances (name, model, file) and their connections "
                   "(output → input); columns follow the direct-feedthrough order.")
-    writer.figure(4.2, cosim_against_in_process(result, study),
-                  "Co-simulated run against the in-process run 0 of section 4: the position estimates and "
-                  "their difference.")
+    writer.figure(3.8, cosim_against_in_process(result, study),
+                  "Co-simulated run against the in-process run 0 of section 4: the position estimates and their "
+                  "difference, the dead reckoning's last bits (the FMUs integrate the master's step h, the "
+                  "in-process run the log's time steps); variance and gain agree to the bit (Table 16).")
     rows = comparison_rows(result, study)
     writer.table(rows.headers, rows.rows,
                  "Co-simulation against the in-process filter (run 0): largest differences of the estimate, "

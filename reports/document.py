@@ -160,7 +160,8 @@ def setup(writer: PageWriter, content: ReportContent) -> None:
         ("valid branch", f"{100 * l_min:.0f}-{100 * l_max:.0f} cm, {v_far:.3f}-{v_near:.3f} V",
          "sensor curve; fold-back below" if sensor.foldback_distance_m.size else "sensor curve"),
         ("noise table", f"{table.n_bins} bins over {table.edges_v[0]:.2f}-{table.edges_v[-1]:.2f} V, "
-                        f"{int(table.count.min()):,}-{int(table.count.max()):,} samples per bin",
+                        + (f"{int(table.count.min()):,} samples each" if table.count.min() == table.count.max()
+                           else f"{int(table.count.min()):,}-{int(table.count.max()):,} samples per bin"),
          "paper: 10 intervals over 0.56-2.44 V, 30,000 samples each"),
         ("noise std per bin", f"{1000 * table.std_v.min():.1f}-{1000 * table.std_v.max():.1f} mV", "noise table"),
         ("reference encoder", f"resolution {1000 * rig.encoder_resolution_m:.2f} mm", "assumption"),

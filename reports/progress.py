@@ -51,6 +51,14 @@ class Progress:
         self._stream.flush()
         self._width = len(line)
 
+    def note(self, message: str) -> None:
+        """``message`` on a line of its own on the stream (the bar, if drawn, is cleared first and
+        redrawn at the next step)."""
+        self.close()
+        self._width = 0
+        self._stream.write(message + "\n")
+        self._stream.flush()
+
     def close(self) -> None:
         """Clear the bar's line."""
         if self._enabled and self._width:

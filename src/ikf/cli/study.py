@@ -344,11 +344,11 @@ def simulate_command(args) -> int:
 
     bar = progress_for(1, args.quiet, delay_s=PROGRESS_DELAY_S)
     pace = Pace(f"{args.seeds} Monte Carlo runs", args.max_hours * 3600.0, "give fewer --seeds, or raise the limit "
-                "(--max-hours)", notice("simulate"), ModelError)
+                "(--max-hours)", lambda message: bar.note(f"ikf simulate: {message}"), ModelError)
 
-    def progress(done, total):
+    def progress(done, total):  # the study counts passes over its chunks of runs, not runs
         pace.update(done, total)
-        bar.show(done, total, "Monte Carlo runs")
+        bar.show(done, total, f"passes over the {args.seeds} runs")
 
     try:
         result = api.simulate(load_model(args.table), runs=args.seeds, seed=args.seed,
