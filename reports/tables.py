@@ -50,7 +50,8 @@ def error_rows(summaries: dict[str, FilterSummary], paper_cm: dict[str, float] |
                      with_interval(s.interval("mean_abs_error_m")),
                      with_interval(s.interval("rmse_m")),
                      with_interval(s.interval("max_abs_error_m")),
-                     f"{100 * s.interval('missed_fraction').mean:.1f} %"]
+                     # Dead reckoning reads no sensor: "missed" says nothing of it.
+                     "-" if name == "dead_reckoning" else f"{100 * s.interval('missed_fraction').mean:.1f} %"]
                     + ([] if paper_cm is None else [paper_value(paper_cm.get(name))]))
     return TableRows(list(ERROR_HEADERS) if paper_cm is not None else ERROR_HEADERS[:-1], rows)
 
