@@ -212,10 +212,10 @@ def test_a_fit_for_a_drift_model_starts_the_drift_and_its_values_given_twice_are
     path = api.build_fmu("estimator_py", tmp_path / "scale.fmu", model, tuned=drift)
     start = starts(path)  # the drift state (tests/test_fmu_drift.py runs it)
     assert (int(start["error_model"]), float(start["drift_q"]), float(start["Q"])) == (1, 2e-6, fit.q0_m2)
-    with pytest.raises(InputValueError, match="tuned= \\(--tuned\\) sets drive_lag_s, q_m2; give either"):
+    with pytest.raises(InputValueError, match=r"--tuned \(tuned=\) sets Q \(q_m2=\), the drive lag \(drive_lag_s=\); give either the fit or them"):
         api.build_fmu("estimator", tmp_path / "never.fmu", model, tuned=fitted(tmp_path_factory), q_m2=1e-6,
                       drive_lag_s=0.1)
-    with pytest.raises(InputValueError, match="tuned= \\(--tuned\\) sets error_model \\(--model\\); give either"):
+    with pytest.raises(InputValueError, match=r"--tuned \(tuned=\) sets the error model \(--model, error_model=\); give either the fit or it"):
         api.build_fmu("estimator", tmp_path / "never.fmu", model, tuned=drift, error_model="bias")
     with pytest.raises(InputValueError, match="goes with the estimator FMU, not the sensor FMU"):
         api.build_fmu("sensor", tmp_path / "never.fmu", model, tuned=fitted(tmp_path_factory))

@@ -247,7 +247,7 @@ def test_a_fit_for_other_sensors_or_a_drift_model_is_refused(tmp_path_factory, t
     with pytest.raises(InputValueError, match="fitted for the error model 'scale': the fused estimator FMU has no "
                                               "drift state"):
         api.build_fmu("estimator_py", tmp_path / "never.fmu", sensors=sensors, tuned=drift_path)
-    with pytest.raises(InputValueError, match=r"tuned= \(--tuned\) sets drive_lag_s, q_m2; give either"):
+    with pytest.raises(InputValueError, match=r"--tuned \(tuned=\) sets Q \(q_m2=\), the drive lag \(drive_lag_s=\); give either the fit or them"):
         api.build_fmu("estimator", tmp_path / "never.fmu", sensors=sensors, tuned=fit, q_m2=1e-6, drive_lag_s=0.1)
     wobble = write_fit(tmp_path_factory, fit._replace(error_model="wobble"), "fused_wobble")
     with pytest.raises(ModelError, match="error_model must be one of random-walk, scale, bias, got 'wobble'"):
