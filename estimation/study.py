@@ -1017,6 +1017,9 @@ def direction_warning(log: Log, observations: Observations) -> str | None:
 RATE_RANGE = (0.6, 1.35)
 #: Usable readings a rate needs (Theil-Sen's slope over at most RATE_SAMPLES of them).
 RATE_MIN_READINGS = 50
+#: Below this share of the readings a model can read used by the filter, the rate is not
+#: measured but said: the model may fit nothing (another sensor's) or the start be wrong.
+RATE_MIN_USED_SHARE = 0.05
 RATE_SAMPLES = 1000
 #: Below this correlation of range and travel the rate says nothing (too little motion).
 RATE_MIN_CORRELATION = 0.5
@@ -1080,11 +1083,18 @@ def rate_warning(log: Log, observations: Observations, sensor: SensorCurve, tabl
     (outside :data:`RATE_RANGE`; :func:`sensor_rate`): a model calibrated for another sensor,
     or a velocity in another unit, both of which the filters would follow silently."""
     rate = sensor_rate(log, observations, sensor, table, result)
+    usable = int(np.sum(observations.used)) if observations.used.ndim == 1 else 0
+    used = 0 if result is None else int(np.sum(result.observed))
+    if rate is None and usable >= RATE_MIN_READINGS and used < RATE_MIN_USED_SHARE * usable:
+        # Nothing to measure a rate on: say so, rather than stay silent on a model that fits nothing.
+        return (f"the filters used {used} of the {usable} readings the model can read (the prediction put the rest "
+                "off its branch): a model for another sensor (--table), a wrong --x0, or a target that stayed out "
+                "of the sensor's range?")
     if rate is None or RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
         return None
     return (f"the IR range changes {rate:.2f} times as fast as the velocity's integral (a drive's scale error "
-            f"keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}): is the model this sensor's own (--table: "
-            f"`ikf calibrate` it; the built-in one is a GP2Y0A02YK0F), and is the velocity in m/s (--velocity-scale)?")
+            f"keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}): is the model this sensor's own (--table: a model "
+            f"`ikf calibrate` made of this sensor), and is the velocity in m/s (--velocity-scale)?")
 
 
 class LogCheck(NamedTuple):

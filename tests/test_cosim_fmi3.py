@@ -82,3 +82,21 @@ def test_an_unsupported_fmi3_type_is_refused_by_name(systems, tmp_path):
                                "connections": [{"from": "a.time", "to": "a.v_odo"}]})
     with pytest.raises(CosimError, match=r"a\.time is an independent, not an output or a local variable"):
         run_with_metrics(system)
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_an_fmu_without_a_binary_for_this_platform_is_one_line(tmp_path, capsys, fmi):
+    # A Windows-only export, say: its binaries/ holds nothing this platform loads.
+    import zipfile
+
+    built = build_fmu("odometry_c", tmp_path / "odometry.fmu", fmi=fmi)
+    stripped = tmp_path / "no_binary.fmu"
+    with zipfile.ZipFile(built) as src, zipfile.ZipFile(stripped, "w") as dst:
+        for item in src.infolist():
+            if not item.filename.startswith("binaries/"):
+                dst.writestr(item, src.read(item.filename))
+    (tmp_path / "s.toml").write_text(f'[system]\nstep = 0.01\nstop = 0.1\n[fmus.odo]\npath = "{stripped}"\n')
+    assert main(["cosim", str(tmp_path / "s.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert "odo: " in err and "binary cannot be loaded" in err and "Cannot find shared library" in err
