@@ -3,6 +3,7 @@ the ikf sensor, odometry and estimator FMUs (``ikf cosim --plant``)."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from ikf.core.errors import CosimError
@@ -80,18 +81,28 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
     except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
         raise CosimError(f"plant: {plant} is not a readable FMU ({exc})") from None
     variables = {v.name: v for v in md.modelVariables}
+    factors = {}  # option -> (variable, declared unit, its factor to m or m/s)
     for option, name, unit in (("--position", position, "m"), ("--velocity", velocity, "m/s")):
         declared = getattr(variables.get(name), "unit", None) if name is not None else None
-        if not declared or declared == unit:
+        if not declared:
             continue
         length = declared.removesuffix("/s") if unit == "m/s" else declared
-        factor = _TO_METRES.get(length) if declared.endswith("/s") == (unit == "m/s") else None
+        factor = ({"m": 1.0, **_TO_METRES}.get(length) if declared.endswith("/s") == (unit == "m/s")
+                  and not declared.endswith("/s2") else None)
         if factor is None:  # another quantity: no scale makes it one
             raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; give the plant's "
                              f"{'position' if unit == 'm' else 'velocity'} output in {unit}")
-        if scale == 1.0:  # another length unit: a --scale given is the user's conversion
-            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; "
-                             f"--scale {factor:g} converts it")
+        factors[option] = (name, declared, factor)
+    if len({f for _, _, f in factors.values()}) > 1:  # --scale converts both alike
+        (p_name, p_unit, _), (v_name, v_unit, _) = factors["--position"], factors["--velocity"]
+        raise CosimError(f"--position {p_name} is in {p_unit} but --velocity {v_name} in {v_unit}: --scale converts "
+                         "both alike; give a velocity in the position's unit per second")
+    for option, (name, declared, factor) in factors.items():
+        if not math.isclose(abs(scale), factor, rel_tol=1e-9):  # --scale is the conversion (and the sign)
+            unit = "m" if option == "--position" else "m/s"
+            given = "" if scale == 1.0 else f"--scale {scale:g} does not convert it; "
+            raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; {given}"
+                             f"--scale {math.copysign(factor, scale):g} converts it")
     experiment = md.defaultExperiment
     if stop is None:
         stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0

@@ -168,6 +168,10 @@ def test_a_plant_in_mm_needs_and_takes_the_scale(exported, tmp_path, capsys):
     with pytest.raises(CosimError, match=r"--position cart\.s: the plant declares it in mm, not m; "
                                          r"--scale 0\.001 converts it"):
         quick_system(plant_mm, "cart.s", tmp_path)
+    # --scale is the conversion (with the sign): one that does not convert mm to m is refused.
+    with pytest.raises(CosimError, match=r"--position cart\.s: .* in mm, not m; --scale -0\.01 does not convert it; "
+                                         r"--scale -0\.001 converts it"):
+        quick_system(plant_mm, "cart.s", tmp_path, scale=-0.01)
     (tmp_path / "mm").mkdir()
     (tmp_path / "m").mkdir()
     in_mm = run_with_metrics(quick_system(plant_mm, "cart.s", tmp_path / "mm", velocity="cart.v", scale=0.001,
