@@ -111,7 +111,8 @@ def test_table1_numbers_equal_ikf_simulate_json(pages, capsys):
         row = _table_row(text, FILTER_LABELS[name])
         cells = [with_interval(Interval(values[m], *values["ci95"][m]), sign=(m == "mean_error_m"))
                  for m in ("mean_error_m", "mean_abs_error_m", "rmse_m", "max_abs_error_m")]
-        assert row == " ".join([FILTER_LABELS[name], *cells, f"{100 * values['missed_fraction']:.1f} %"]
+        missed = "-" if name == "dead_reckoning" else f"{100 * values['missed_fraction']:.1f} %"
+        assert row == " ".join([FILTER_LABELS[name], *cells, missed]
                                + ([f"{study['paper_table1_cm'][name]:+.5g}"] if name in study["paper_table1_cm"]
                                   else [])), name
     assert "-3.1809" in text and "-0.60322" in text
@@ -181,7 +182,8 @@ def test_the_robot_section_equals_ikf_simulate_scenario_robot(pages):
         cells = [with_interval(s.interval(m), sign=(m == "mean_error_m"))
                  for m in ("mean_error_m", "mean_abs_error_m", "rmse_m", "max_abs_error_m")]
         assert _row(errors, FILTER_LABELS[name]) == " ".join(
-            [FILTER_LABELS[name], *cells, f"{100 * s.interval('missed_fraction').mean:.1f} %"]), name
+            [FILTER_LABELS[name], *cells,
+             "-" if name == "dead_reckoning" else f"{100 * s.interval('missed_fraction').mean:.1f} %"]), name
     paired = _block(text, "The proposed filter with its gate against", "Tuned as a user would")
     for other in ("dead_reckoning", "conventional", "best_constant", "oracle", "proposed_no_gate"):
         d = study.paired_difference("rmse_m", "proposed", other)

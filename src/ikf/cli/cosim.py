@@ -199,7 +199,8 @@ def cosim_command(args) -> int:
               f"{result.real_time_factor:.1f}x real time")
         if result.metrics is not None:
             rows = [[name.replace("_", " "), cm(float(m.mean_error_m), sign=True), cm(float(m.mean_abs_error_m)),
-                     cm(float(m.rmse_m)), cm(float(m.max_abs_error_m)), f"{100 * float(m.missed_fraction):.1f} %"]
+                     cm(float(m.rmse_m)), cm(float(m.max_abs_error_m)),
+                     "-" if name == "dead_reckoning" else f"{100 * float(m.missed_fraction):.1f} %"]
                     for name, m in result.metrics.items()]
             print(f"error = estimate - {system.truth}, cm")
             print(table(["filter", "mean error", "mean |error|", "RMSE", "max |error|", "missed"], rows))
