@@ -210,8 +210,11 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
                                     f"{d.unit}; connect a variable of that unit (or convert with offset and scale)")
     for number, c in enumerate(system.connections, start=1):
         d = units[c.dst_fmu].variables.get(c.dst_var)
-        if units[c.dst_fmu].kind == "me" and d is not None and d.causality == "input" and d.variability != "continuous":
-            problems.append(f"{connection_label(number, c)}: {c.dst_fmu}.{c.dst_var} is a {d.variability} input of a "
+        # FMPy reads a missing variability as "continuous", an Integer's or Boolean's too: they are discrete.
+        discrete = d is not None and (d.variability != "continuous" or d.type != "Real")
+        if units[c.dst_fmu].kind == "me" and d is not None and d.causality == "input" and discrete:
+            kind = d.variability if d.type == "Real" else f"{d.type} (discrete)"
+            problems.append(f"{connection_label(number, c)}: {c.dst_fmu}.{c.dst_var} is {_a(kind)} input of a "
                             "model-exchange FMU; the master sets inputs in continuous-time mode, where FMI 2.0 "
                             "allows continuous inputs only")
     truth = system.truth
@@ -250,7 +253,7 @@ def _with_exported_derivatives(system: System, units: dict[str, FmuUnit]) -> Sys
 
 
 def _a(causality: str) -> str:
-    return f"{'an' if causality[:1] in 'aeiou' else 'a'} {causality}"
+    return f"{'an' if causality[:1].lower() in 'aeiou' else 'a'} {causality}"
 
 
 def _read_each_step(system: System, unit: FmuUnit) -> list[str]:

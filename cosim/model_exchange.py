@@ -87,6 +87,7 @@ def _sundials() -> dict:
         "SUNContext_Create": (lib.sundials_core, [p, ctypes.POINTER(p)], i),
         "SUNContext_Free": (lib.sundials_core, [ctypes.POINTER(p)], i),
         "SUNContext_PushErrHandler": (lib.sundials_core, [p, handler, p], i),
+        "SUNContext_ClearErrHandlers": (lib.sundials_core, [p], i),
         "N_VNew_Serial": (lib.sundials_nvecserial, [ctypes.c_int64, p], p),
         "N_VDestroy": (lib.sundials_core, [p], None),
         "N_VGetArrayPointer": (lib.sundials_core, [p], real_p),
@@ -182,6 +183,8 @@ class ModelExchangeStepper:
         self.pabstol = sun["N_VGetArrayPointer"](self.abstol)
         self.message = ""
         self._handler = sun["handler"](self._sundials_error)
+        # Only ours: SUNDIALS' default handler would print its own line on stderr beside the error.
+        sun["SUNContext_ClearErrHandlers"](self.context)
         sun["SUNContext_PushErrHandler"](self.context, self._handler, None)
         self._rhs_callback, self._root_callback = sun["rhs"](self._rhs), sun["root"](self._roots)
         self._read_states()

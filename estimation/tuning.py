@@ -37,8 +37,8 @@ def check_tune_readings(readings: int) -> None:
     readings: it would write the defaults back as a fit."""
     if readings < MIN_TUNE_READINGS:
         raise LogError(f"only {readings} readings enter the likelihood at the defaults (the filter uses fewer than "
-                       f"{MIN_TUNE_READINGS}), nothing to fit: a --x0 far from where the log starts (the readings "
-                       "then lie off the predicted branch), or a model that is not this sensor's? Check with ikf run")
+                       f"{MIN_TUNE_READINGS}), nothing to fit: a start (--x0, or the one the readings suggest) far "
+                       "from where the log starts, or a model that is not this sensor's? Check with ikf run")
 
 
 class Tuned(NamedTuple):

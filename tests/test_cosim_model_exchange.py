@@ -196,10 +196,11 @@ def test_the_quick_form_runs_the_estimator_against_a_model_exchange_plant(me, tm
     np.testing.assert_allclose(table["odometry.v_true"], v, rtol=0, atol=1e-5)
 
 
-def test_a_failing_call_names_the_fmu_and_the_call(me):
+def test_a_failing_call_names_the_fmu_and_the_call(me, capfd):
     with pytest.raises(CosimError, match=r"^plant: fmi2GetDerivatives at t = 0\.5\d* s returned error: "
                                          r"the derivatives failed at t = 0\.5"):
         run_system(_alone(me["oscillator"], 2.0, parameters={"fail_after": 0.5}))
+    assert "[ERROR]" not in capfd.readouterr().err  # SUNDIALS' own handler prints nothing beside it
     with pytest.raises(CosimError, match=r"^plant: fmi2ExitInitializationMode returned error: "
                                          r"parameter omega must be > 0"):
         run_system(_alone(me["oscillator"], 1.0, parameters={"omega": -1.0}))
@@ -250,3 +251,19 @@ def test_a_chattering_model_is_refused_naming_the_fmu_and_the_step(me):
     # Refused in the step the bounces accumulate in, or the one before (the last bounces, below
     # the integrator's absolute tolerance, end a few milliseconds early).
     assert end - start == pytest.approx(0.01) and start - 0.01 <= accumulation <= end + 0.01
+
+
+def test_an_integer_input_without_a_variability_is_refused_as_discrete(me, tmp_path):
+    # FMPy reads a missing variability attribute as "continuous", an Integer's too.
+    from ikf.cosim.fmi import FmuUnit
+    from ikf.cosim.master import _check
+    from ikf.cosim.system import Connection, FmuSpec, System
+
+    plant = FmuSpec("plant", me["oscillator"], {})
+    system = System("s", (plant,), (Connection("plant", "x", "plant", "drive"),), 0.01, 1.0)
+    unit = FmuUnit(plant, tmp_path)
+    force = unit.variables["drive"]
+    assert unit.kind == "me" and force.causality == "input" and force.variability == "continuous"
+    force.type = "Integer"  # as the description of an Integer input without variability reads
+    with pytest.raises(CosimError, match=r"plant\.drive is an Integer \(discrete\) input of a model-exchange FMU"):
+        _check(system, {"plant": unit}, None)

@@ -154,7 +154,7 @@ def test_a_far_x0_is_a_warning_for_run_and_nothing_to_fit_for_tune(capsys, folde
     assert code == 0 and any("m from the 1.0" in w for w in _warnings(run_err)), run_err
     out = folder / "far.json"
     code, _, tune_err = run_cli(capsys, "tune", path, *options, "-o", out)
-    assert_one_line_error(code, tune_err, "only 0 readings enter the likelihood", "nothing to fit: a --x0 far from")
+    assert_one_line_error(code, tune_err, "only 0 readings enter the likelihood", "nothing to fit: a start (--x0, or the one the readings suggest) far")
     assert not out.exists()
 
 
