@@ -120,24 +120,25 @@ class FmuUnit:
         self._callbacks = callbacks  # the FMU keeps a pointer: keep it alive
         kind, interface = (FMU2Slave, self.md.coSimulation) if self.kind == "cs" else (FMU2Model, self.md.modelExchange)
         what = "model-exchange" if self.kind == "me" else "co-simulation"
-        self.fmu = self._load(kind, interface.modelIdentifier, what)
-        try:
-            self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
-        except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when fmi2Instantiate returns NULL
-            self.fmu = None
-            raise CosimError(f"{self.name}: fmi2Instantiate failed{self._log_tail()}") from None
-        self.component = self.fmu.component
+        self._load(kind, interface.modelIdentifier, what, "fmi2Instantiate", callbacks=callbacks, loggingOn=True)
 
-    def _load(self, kind, identifier: str, what: str):
-        """FMPy's ``kind`` (FMU2Slave, FMU2Model, FMU3Slave) on the extracted FMU, or a CosimError: no
-        binary for this platform (a Windows-only export), or a function missing from it."""
+    def _load(self, kind, identifier: str, what: str, instantiate: str, **options) -> None:
+        """FMPy's ``kind`` (FMU2Slave, FMU2Model, FMU3Slave) on the extracted FMU, instantiated with
+        ``options``; a CosimError for no binary for this platform (a Windows-only export), a
+        function missing from it, or the C call ``instantiate`` returning NULL."""
         try:
-            return kind(guid=self.md.guid, unzipDirectory=str(self.unzipdir), modelIdentifier=identifier,
-                        instanceName=self.name)
+            self.fmu = kind(guid=self.md.guid, unzipDirectory=str(self.unzipdir), modelIdentifier=identifier,
+                            instanceName=self.name)
         except Exception as exc:  # noqa: BLE001 - FMPy raises plain Exception, OSError or AttributeError here
             first = (str(exc).splitlines() or [type(exc).__name__])[0]
             raise CosimError(f"{self.name}: {self.spec.path}'s binary cannot be loaded as the {what} FMU its "
                              f"modelDescription.xml declares ({first})") from None
+        try:
+            self.fmu.instantiate(**options)
+        except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when the instantiate call returns NULL
+            self.fmu = None
+            raise CosimError(f"{self.name}: {instantiate} failed{self._log_tail()}") from None
+        self.component = self.fmu.component
 
     def call(self, what: str, function, *args, variable: str | None = None):
         """Call an FMPy method; any failing status becomes a CosimError naming FMU and variable."""
@@ -284,13 +285,8 @@ class Fmu3Unit(FmuUnit):
         def log(environment, status, category, message):
             self.messages.append((status, message.decode("utf-8", "replace") if message else ""))
 
-        self.fmu = self._load(FMU3Slave, self.md.coSimulation.modelIdentifier, "FMI 3.0 co-simulation")
-        try:
-            self.fmu.instantiate(loggingOn=True, logMessage=log)
-        except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when fmi3InstantiateCoSimulation returns NULL
-            self.fmu = None
-            raise CosimError(f"{self.name}: fmi3InstantiateCoSimulation failed{self._log_tail()}") from None
-        self.component = self.fmu.component
+        self._load(FMU3Slave, self.md.coSimulation.modelIdentifier, "FMI 3.0 co-simulation",
+                   "fmi3InstantiateCoSimulation", loggingOn=True, logMessage=log)
 
     def raw_get(self, kind: str):
         function = self.raw(self.function_name("Get", kind))

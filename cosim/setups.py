@@ -69,17 +69,13 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
     against that same distance. Stop time and step default to the plant's
     DefaultExperiment (else 10 s and 0.01 s).
     """
-    from fmpy import read_model_description
-
     from ikf.cosim.build import build_fmu
+    from ikf.cosim.fmi import read_description
 
     plant = Path(plant)
     if not plant.is_file():
         raise CosimError(f"{plant}: no such plant FMU")
-    try:
-        md = read_model_description(str(plant), validate=False)
-    except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
-        raise CosimError(f"plant: {plant} is not a readable FMU ({exc})") from None
+    md = read_description(FmuSpec("plant", plant, {}))
     variables = {v.name: v for v in md.modelVariables}
     factors = {}  # option -> (variable, declared unit, its factor to m or m/s)
     for option, name, unit in (("--position", position, "m"), ("--velocity", velocity, "m/s")):

@@ -1111,12 +1111,15 @@ class LogCheck(NamedTuple):
         :func:`robust_start`'s start, without a given ``x0_m``.
     warnings : tuple of str
         An ambiguous start, a given start far from the readings', a velocity pointing the wrong way.
+    wrong_way : bool
+        The velocity points the wrong way (:func:`direction_warning`): no rate to measure then.
     """
 
     observations: Observations
     branch: BranchReadings | None
     start: Start | None
     warnings: tuple[str, ...]
+    wrong_way: bool = False
 
 
 def check_log(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = None,
@@ -1155,7 +1158,7 @@ def check_log(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | No
     wrong = direction_warning(log, observations)
     if wrong:
         warnings.append(wrong)
-    return LogCheck(observations, branch, start, tuple(warnings))
+    return LogCheck(observations, branch, start, tuple(warnings), wrong is not None)
 
 
 def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | None = None,
@@ -1209,7 +1212,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
                    for name, spec in specs.items()}
         filters["dead_reckoning"] = dead_reckoning_summary(estimates["proposed"], log, table.n_bins)
     # How fast the readings the conventional filter used (in distance) follow the travel.
-    rate = None if direction_warning(log, observations) else rate_warning(log, observations, sensor, table,
-                                                                           estimates["conventional"].result)
+    rate = None if checked.wrong_way else rate_warning(log, observations, sensor, table,
+                                                       estimates["conventional"].result)
     return ReplayResult(log, float(np.median(q)), q_source, r_conv, r_source, estimates, filters,
                         checked.warnings + ((rate,) if rate else ()), start, gate, error_model, update)

@@ -257,9 +257,9 @@ def tune(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | None = 
         q0, q1, scale, *drift_q = np.exp(np.clip(th, low, 30))
         return _nll(*case(lag), q0, q1, scale, x0_m, gate, error_model, *drift_q)[0]
 
-    default_nll = objective(theta, 0.0)
-    check_tune_readings(_nll(*case(0.0), *np.exp(np.clip(theta, low, 30))[:3], x0_m, gate, error_model,
-                             *np.exp(np.clip(theta, low, 30))[3:])[1])
+    q0, q1, scale, *drift_q = np.exp(np.clip(theta, low, 30))
+    default_nll, readings = _nll(*case(0.0), q0, q1, scale, x0_m, gate, error_model, *drift_q)  # objective(theta, 0)
+    check_tune_readings(readings)
 
     def alternate(theta, best):
         drive_lag = 0.0
@@ -496,9 +496,12 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
     drift_of = lambda lg: drift_model(lg.sensor_log(channels[0].name), error_model)  # noqa: E731
     drift = drift_of(log)
 
-    def nll(th, lag):
+    def nll_and_readings(th, lag):
         q0, q1, *scales = np.exp(np.clip(th, low, 30))
-        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate, models, drift)[0]
+        return fused_nll(log, channels, prepared, q0, q1, scales, lag, x0_m, p0_m2, gate, models, drift)
+
+    def nll(th, lag):
+        return nll_and_readings(th, lag)[0]
 
     def nll_free(sub, lag):
         th = theta.copy()
@@ -516,9 +519,8 @@ def tune_fused(log, channels, x0_m, p0_m2=None, gate: float = DEFAULT_GATE, roun
         trial[s] = lag
         return nll(theta, trial)
 
-    default = nll(theta, lags)
-    check_tune_readings(fused_nll(log, channels, prepared, *np.exp(theta[:2]), np.exp(theta[2:]), lags, x0_m, p0_m2,
-                                  gate, models, drift)[1])
+    default, readings = nll_and_readings(theta, lags)
+    check_tune_readings(readings)
     best = default
     for _ in range(rounds):
         value, lag = _lag_search(drive_nll, best)
