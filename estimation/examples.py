@@ -35,6 +35,10 @@ COURSE_TRACK_M = (0.04, 3.4)
 COURSE_SWEEP_ROWS = 6000
 
 
+#: The files :func:`write_examples` writes, in order.
+FILE_NAMES = ("samples.csv", "experiment.csv", "course-sweep.csv", "course.csv")
+
+
 class ExampleFiles(NamedTuple):
     """The files :func:`write_examples` wrote."""
 
@@ -80,7 +84,12 @@ def write_examples(folder, seed: int = 0) -> ExampleFiles:
     from ikf.models.defaults import default_noise_table, default_sensor
     from ikf.models.sweeps import DROPOUT_FRACTION, SAMPLE_RATE_HZ, rig_track, sweep, sweep_models
 
+    from ikf.core.errors import InputValueError
+
     folder = Path(folder)
+    there = [name for name in FILE_NAMES if (folder / name).exists()]
+    if there:  # a user's own log of the same name is never overwritten
+        raise InputValueError(f"{folder / there[0]} exists; ikf example does not overwrite files: give -o a new folder")
     folder.mkdir(parents=True, exist_ok=True)
     sw = sweep("GP2Y0A02YK0F", np.random.default_rng([seed, 0]))
     t = np.arange(sw.distance_m.size) / SAMPLE_RATE_HZ

@@ -71,3 +71,13 @@ def test_a_bad_seed_is_one_line(tmp_path, capsys, argv, message):
         main(["example", "-o", str(tmp_path / "d"), *argv])
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and err.count("\n") == 1 and message in err
+
+
+def test_existing_files_are_never_overwritten(tmp_path, capsys):
+    own = tmp_path / "rig" / "experiment.csv"
+    own.parent.mkdir()
+    own.write_text("t,v,ir\n0,0,1\n")
+    assert main(["example", "-o", str(own.parent)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "experiment.csv exists; ikf example does not overwrite files" in err
+    assert own.read_text() == "t,v,ir\n0,0,1\n" and not (own.parent / "samples.csv").exists()
