@@ -62,6 +62,16 @@ def fmi_callbacks(messages: list):
     return callbacks
 
 
+#: Units that say nothing of the quantity (a tool that marks every variable so): undeclared.
+NO_UNIT = ("", "1", "-", "dimensionless", "none")
+
+
+def declared_unit(variable) -> str | None:
+    """The unit a model variable declares (FMPy's ``unit``), None for none or a unit of :data:`NO_UNIT`."""
+    unit = getattr(variable, "unit", None)
+    return None if unit is None or unit.strip().lower() in NO_UNIT else unit
+
+
 def read_description(spec: FmuSpec):
     """The FMU's model description (FMPy's), or a CosimError naming the FMU."""
     from fmpy import read_model_description

@@ -57,7 +57,7 @@ from typing import Callable, Mapping, Protocol
 import numpy as np
 
 from ikf.core.errors import CosimError
-from ikf.cosim.fmi import CTYPES, TYPES, FmuUnit, open_unit
+from ikf.cosim.fmi import CTYPES, TYPES, FmuUnit, declared_unit, open_unit
 from ikf.cosim.model_exchange import ModelExchangeStepper, integration_tolerance
 from ikf.cosim.system import System, connection_label
 from ikf.core.pace import MAX_WALL_S, Pace, check_floor
@@ -203,8 +203,8 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
             elif d.causality == "parameter" and c.difference_of:
                 problems.append(f"{label}: a parameter cannot take a finite difference")
             elif c.offset == 0.0 and c.scale == 1.0 and s.type == "Real":  # no conversion: the units must agree
-                unit = _derivative_unit(s.unit) if c.difference_of else s.unit
-                if unit and d.unit and unit != d.unit:
+                unit = _derivative_unit(declared_unit(s)) if c.difference_of else declared_unit(s)
+                if unit and declared_unit(d) and unit != d.unit:
                     what = f"der({src_name})" if c.difference_of else src_name
                     problems.append(f"{label}: {c.src_fmu}.{what} is in {unit} but {c.dst_fmu}.{c.dst_var} takes "
                                     f"{d.unit}; connect a variable of that unit (or convert with offset and scale)")

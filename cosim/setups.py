@@ -70,7 +70,7 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
     DefaultExperiment (else 10 s and 0.01 s).
     """
     from ikf.cosim.build import build_fmu
-    from ikf.cosim.fmi import read_description
+    from ikf.cosim.fmi import declared_unit, read_description
 
     plant = Path(plant)
     if not plant.is_file():
@@ -79,7 +79,7 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
     variables = {v.name: v for v in md.modelVariables}
     factors = {}  # option -> (variable, declared unit, its factor to m or m/s)
     for option, name, unit in (("--position", position, "m"), ("--velocity", velocity, "m/s")):
-        declared = getattr(variables.get(name), "unit", None) if name is not None else None
+        declared = declared_unit(variables.get(name)) if name is not None else None
         if not declared:
             continue
         length = declared.removesuffix("/s") if unit == "m/s" else declared

@@ -77,8 +77,11 @@ def _declare_mm(folder):
     from pythonfmu import FmuBuilder
 
     built = FmuBuilder.build_FMU(source, dest=folder / "cart_mm_raw.fmu")
-    out = folder / "cart_mm.fmu"
-    units = {"cart.s": "mm", "cart.v": "mm/s", "der(cart.s)": "mm/s"}
+    return _with_units(built, folder / "cart_mm.fmu", {"cart.s": "mm", "cart.v": "mm/s", "der(cart.s)": "mm/s"})
+
+
+def _with_units(built, out, units):
+    """A copy of the FMU ``built`` whose modelDescription declares ``units`` (variable -> unit)."""
     with zipfile.ZipFile(built) as src, zipfile.ZipFile(out, "w") as dst:
         for item in src.infolist():
             data = src.read(item.filename)
@@ -188,3 +191,13 @@ def test_a_plant_in_mm_needs_and_takes_the_scale(exported, tmp_path, capsys):
                  "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["steps"] == 101 and math.isfinite(out["filters"]["estimator"]["rmse_m"])
+
+
+def test_a_unit_that_says_nothing_is_no_unit(exported, tmp_path):
+    # Some tools mark every variable "dimensionless" (or "1"): that says nothing of metres, so
+    # neither the quick form nor the master's unit check refuses the plant for it.
+    plant, _ = exported
+    marked = _with_units(plant, tmp_path / "marked.fmu", {"cart.s": "dimensionless", "cart.v": "1"})
+    (tmp_path / "m").mkdir()
+    result = run_with_metrics(quick_system(marked, "cart.s", tmp_path / "m", velocity="cart.v", seed=3, stop=1.0))
+    np.testing.assert_allclose(result.values["sensor.distance"], _truth(result.time_s), rtol=0, atol=1e-12)
