@@ -242,7 +242,8 @@ def _build_native_cart(output: Path) -> Path:
 
     import subprocess
 
-    with tempfile.TemporaryDirectory(prefix=".ikf_cart_", dir=output.parent) as tmp:
+    # Absolute: CMake runs with its own working folder and reads the sources by this path.
+    with tempfile.TemporaryDirectory(prefix=".ikf_cart_", dir=output.parent.resolve()) as tmp:
         unzipped = Path(tmp) / "fmu"
         (unzipped / "sources").mkdir(parents=True)
         shutil.copy2(HERE / "native" / "modelDescription.xml", unzipped / "modelDescription.xml")

@@ -94,7 +94,8 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
         raise CosimError(f"--position {p_name} is in {p_unit} but --velocity {v_name} in {v_unit}: --scale converts "
                          "both alike; give a velocity in the position's unit per second")
     for option, (name, declared, factor) in factors.items():
-        if not math.isclose(abs(scale), factor, rel_tol=1e-9):  # --scale is the conversion (and the sign)
+        # Another length unit: --scale is then the conversion (and the sign); in m any scale stands.
+        if factor != 1.0 and not math.isclose(abs(scale), factor, rel_tol=1e-9):
             unit = "m" if option == "--position" else "m/s"
             given = "" if scale == 1.0 else f"--scale {scale:g} does not convert it; "
             raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; {given}"

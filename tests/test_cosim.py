@@ -230,6 +230,13 @@ def test_building_the_native_cart_keeps_cmake_quiet(tmp_path, capfd):
     assert out.strip().startswith("wrote ") and len(out.strip().splitlines()) == 1 and err == ""
 
 
+def test_the_native_cart_builds_to_a_relative_path(tmp_path, monkeypatch, capfd):
+    # As the README writes it, `-o cart.fmu` in the current folder (CMake reads the sources by path).
+    monkeypatch.chdir(tmp_path)
+    assert main(["fmu", "build", "cart_c", "-o", "cart.fmu"]) == 0, capfd.readouterr().err
+    assert (tmp_path / "cart.fmu").is_file()
+
+
 def test_a_failing_cmake_shows_the_end_of_its_output_in_one_line(tmp_path, capfd, monkeypatch):
     fake = tmp_path / "bin"
     fake.mkdir()
