@@ -179,3 +179,15 @@ def test_extreme_values_through_the_installed_command():
     for argv in (["--q", "1e-30"], ["--q", "1e308"], ["--r", "1e300"], ["--model", "drift", "--q", "1e30"]):
         run = subprocess.run([sys.executable, "-m", "ikf.cli.main", "gains", *argv], capture_output=True, text=True)
         assert run.returncode == 2 and "Traceback" not in run.stderr and run.stderr.count("\n") == 1, argv
+
+
+def test_bias_is_run_and_tunes_name_for_the_drift_model(capsys):
+    """``ikf run --model bias`` is the drift model's filter: ``ikf gains --model bias`` analyses it."""
+    argv = ("--q", "4e-8", "--q-bias", "2e-8", "--dt", "0.02")
+    drift, bias = _json(capsys, "--model", "drift", *argv), _json(capsys, "--model", "bias", *argv)
+    assert bias == drift and bias["model"] == "drift"
+
+
+def test_scale_model_is_refused_with_the_reason(capsys):
+    err = _error(capsys, "--model", "scale")
+    assert "steady state changes with the velocity" in err and "--model bias" in err

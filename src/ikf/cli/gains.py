@@ -7,7 +7,9 @@ import argparse
 from ikf.cli.study import add_model_option, load_model
 from ikf.text import NUMBER, cm, table
 
-MODEL_CHOICES = ("random-walk", "drift")
+MODEL_CHOICES = ("random-walk", "drift", "bias", "scale")
+#: run's and tune's names for the same error models: their ``bias`` is this command's ``drift``.
+MODEL_ALIASES = {"bias": "drift"}
 
 
 def _number(text: str) -> float:
@@ -36,7 +38,8 @@ def register(subparsers) -> None:
                         "odometry model on the paper's scenario at --dt)")
     p.add_argument("--model", choices=MODEL_CHOICES, default="random-walk",
                    help="error model: the paper's scalar random walk (default) or drift (position error + "
-                        "odometry velocity bias)")
+                        "odometry velocity bias; `bias` as ikf run and tune call it); `scale` has no single "
+                        "steady state and is refused")
     p.add_argument("--dt", type=_number, default=0.01, metavar="T", help="sampling time, s (default 0.01)")
     p.add_argument("--q-bias", type=_number, metavar="QB",
                    help="drift model: bias random-walk variance per step, (m/s)^2 "
@@ -117,9 +120,21 @@ def _defaults_note(args, q: float) -> str:
     return f" ({'; '.join(notes)})" if notes else ""
 
 
+def _error_model(name: str) -> str:
+    """The analysed error model for ``--model NAME`` (run's ``bias`` is ``drift``; ``scale`` is refused)."""
+    from ikf.core.errors import InputValueError
+
+    if name == "scale":
+        raise InputValueError("--model scale: its drift state enters the position error as v dt s, so the steady "
+                              "state changes with the velocity and there is no one gain to analyse; --model bias "
+                              "(drift) is the same filter with a velocity bias instead")
+    return MODEL_ALIASES.get(name, name)
+
+
 def gains_command(args) -> int:
     from ikf import api
 
+    args.model = _error_model(args.model)
     if args.sensor:
         return fused_gains_command(args)
     from ikf.estimation.steady_state import OutOfRange, switching_transients
