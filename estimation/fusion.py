@@ -296,30 +296,36 @@ def rate_warnings(log: FusedLog, channels, prepared, estimates) -> tuple[str, ..
     its filter alone used (``estimates["alone:NAME"]``; not the fused filter's, which keeps
     only the readings that agree with the other sensors): every judged sensor's rate outside
     :data:`~ikf.estimation.study.RATE_RANGE` (two or more): the velocity's unit or scale (one
-    warning); only some: those sensors' models (one each).
+    warning); only some: those sensors' models (one each). A sensor with no rate whose filter
+    used almost none of its readings: :func:`~ikf.estimation.study.few_used_warning`.
     """
-    from ikf.estimation.study import RATE_RANGE, sensor_rate
+    from ikf.estimation.study import RATE_RANGE, few_used_warning, sensor_rate
 
     if np.ndim(log.v_odo_mps) != 1:
         return ()
-    rates = {}
+    rates, unused = {}, []
     for channel, (plain, _) in zip(channels, prepared):
         alone = estimates.get(f"alone:{channel.name}", estimates["conventional"])
         s = alone.names.index(channel.name)
         result = alone.result
         own = result._replace(z=result.z[:, s], observed=result.observed[:, s], status=result.status[:, s])
         rates[channel.name] = sensor_rate(log.sensor_log(channel.name), plain, channel.sensor, channel.table, own)
+        if rates[channel.name] is None:
+            few = few_used_warning(plain, own, f"sensor {channel.name!r}: its filter alone",
+                                   f"--sensor {channel.name}=COLUMN:MODEL.json")
+            if few:
+                unused.append(few)
     judged = {name: rate for name, rate in rates.items() if rate is not None}
     off = [name for name, rate in judged.items() if not RATE_RANGE[0] <= rate <= RATE_RANGE[1]]
     within = f"a drive's scale error keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}"
     if off and len(off) == len(judged) >= 2:
         text = ", ".join(f"{name} {judged[name]:.2f}" for name in off)
-        return (f"every sensor's range changes too fast or too slowly against the velocity's integral ({text} "
+        return tuple(unused) + (f"every sensor's range changes too fast or too slowly against the velocity's integral ({text} "
                 f"times, where {within}): is the velocity in m/s (--velocity-scale)?",)
     others = (", the other sensors' does not: check that its model was calibrated for this sensor" if len(judged) > 1
               else ": is its model this sensor's own, and is the velocity in m/s (--velocity-scale)?")
-    return tuple(f"sensor {name!r}: its range changes {judged[name]:.2f} times as fast as the velocity's integral "
-                 f"({within}){others}" for name in off)
+    return tuple(unused) + tuple(f"sensor {name!r}: its range changes {judged[name]:.2f} times as fast as the "
+                                 f"velocity's integral ({within}){others}" for name in off)
 
 
 def check_fused_start(x0_m, log: FusedLog, channels, prepared) -> str | None:

@@ -1077,20 +1077,30 @@ def sensor_rate(log: Log, observations: Observations, sensor: SensorCurve, table
     return range_rate(log.time_s, log.v_odo_mps, travel - np.nan_to_num(observations.distance_m), inside)
 
 
+def few_used_warning(observations: Observations, result: FilterResult | None, who: str,
+                     model_option: str) -> str | None:
+    """A warning when a filter's pass ``result`` used under :data:`RATE_MIN_USED_SHARE` of the
+    (at least :data:`RATE_MIN_READINGS`) readings the model can read: nothing to measure a rate on,
+    and a model that fits nothing should not pass in silence. ``who`` names the filter in the
+    message, ``model_option`` the option that gives its model."""
+    usable = int(np.sum(observations.used)) if observations.used.ndim == 1 else 0
+    used = 0 if result is None else int(np.sum(result.observed))
+    if usable < RATE_MIN_READINGS or used >= RATE_MIN_USED_SHARE * usable:
+        return None
+    return (f"{who} used {used} of the {usable} readings the model can read (the prediction put the rest off its "
+            f"branch): a model for another sensor ({model_option}), a wrong --x0, or a target that stayed out of "
+            "the sensor's range?")
+
+
 def rate_warning(log: Log, observations: Observations, sensor: SensorCurve, table: NoiseTable,
                  result: FilterResult | None = None) -> str | None:
     """A warning when the IR range changes much faster or slower than the velocity's integral
     (outside :data:`RATE_RANGE`; :func:`sensor_rate`): a model calibrated for another sensor,
     or a velocity in another unit, both of which the filters would follow silently."""
     rate = sensor_rate(log, observations, sensor, table, result)
-    usable = int(np.sum(observations.used)) if observations.used.ndim == 1 else 0
-    used = 0 if result is None else int(np.sum(result.observed))
-    if rate is None and usable >= RATE_MIN_READINGS and used < RATE_MIN_USED_SHARE * usable:
-        # Nothing to measure a rate on: say so, rather than stay silent on a model that fits nothing.
-        return (f"the filters used {used} of the {usable} readings the model can read (the prediction put the rest "
-                "off its branch): a model for another sensor (--table), a wrong --x0, or a target that stayed out "
-                "of the sensor's range?")
-    if rate is None or RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
+    if rate is None:
+        return few_used_warning(observations, result, "the filters", "--table")
+    if RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
         return None
     return (f"the IR range changes {rate:.2f} times as fast as the velocity's integral (a drive's scale error "
             f"keeps it within {RATE_RANGE[0]:g}-{RATE_RANGE[1]:g}): is the model this sensor's own (--table: a model "

@@ -88,3 +88,41 @@ def test_fused_names_the_sensor_whose_model_is_another_sensors(short_range):
     assert warning.startswith("sensor 'ir_copy': its range changes") and "the other sensors' does not" in warning
     assert not [w for w in fuse(fused, (right, right._replace(name="ir_copy")), q_m2=speed_q(log.v_odo_mps, log.time_s)).warnings
                 if "velocity's integral" in w]
+
+
+@pytest.fixture(scope="module")
+def long_range_model():
+    """A GP2Y0A710K0F calibrated from a sweep: it reads almost nothing of a GP2Y0A21YK's log."""
+    return calibrate(*sweep("GP2Y0A710K0F", np.random.default_rng([5, 1]))[:2])
+
+
+def _few_used(warnings):
+    return [w for w in warnings if "readings the model can read" in w]
+
+
+def test_a_model_that_reads_almost_nothing_is_a_warning(short_range, long_range_model):
+    cal, log = short_range
+    result = replay(log, long_range_model.sensor, long_range_model.table, x0_m=float(log.x_ref_m[0]))
+    used = result.estimates["conventional"].result.observed.sum()
+    (warning,) = _few_used(result.warnings)
+    assert warning.startswith(f"the filters used {used} of the ") and "(--table)" in warning
+    assert not _few_used(replay(log, cal.sensor, cal.table, x0_m=float(log.x_ref_m[0])).warnings)
+
+
+def test_fused_names_the_sensor_whose_model_reads_almost_nothing(short_range, long_range_model):
+    cal, log = short_range
+    fused = FusedLog(log.time_s, log.v_odo_mps, {"ir": log.voltage_v, "ir_copy": log.voltage_v}, log.x_ref_m)
+    right = SensorChannel("ir", cal.sensor, cal.table)
+    wrong = SensorChannel("ir_copy", long_range_model.sensor, long_range_model.table)
+    result = fuse(fused, (right, wrong), q_m2=speed_q(log.v_odo_mps, log.time_s), x0_m=float(log.x_ref_m[0]))
+    alone = result.estimates["alone:ir_copy"].result
+    used = int(alone.observed[:, _alone_index(result, "ir_copy")].sum())
+    (warning,) = _few_used(result.warnings)
+    assert warning.startswith(f"sensor 'ir_copy': its filter alone used {used} of the ")
+    assert "--sensor ir_copy=COLUMN:MODEL.json" in warning
+    assert not _few_used(fuse(fused, (right, right._replace(name="ir_copy")), q_m2=speed_q(log.v_odo_mps, log.time_s),
+                              x0_m=float(log.x_ref_m[0])).warnings)
+
+
+def _alone_index(result, name):
+    return result.estimates[f"alone:{name}"].names.index(name)
