@@ -590,6 +590,8 @@ def run_command(args) -> int:
         print()
         print("Table 2 analog: error = estimate - truth, cm")
         print(table(*tables.error_rows(result.filters, PAPER_TABLE2_CM)))
+        print("(paper: the mean error of the paper's Table 2, its own experiment on its own rig; for scale, "
+              "not a figure this log should reach)")
         if args.tuned:
             default = api.replay(args.log, model, **options, **log_reading(args))
             print()
