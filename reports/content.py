@@ -490,13 +490,13 @@ def fused_course(inputs: ReportInputs) -> FusedCourse:
 
 #: The computing steps, in order, with the label the progress bar shows.
 STEPS: tuple[tuple[str, str], ...] = (
+    ("cosim", "co-simulation"),  # first: the step that can fail on a machine (FMUs, a C compiler) fails fast
     ("calibration", "synthetic calibration"),
     ("study", "Monte Carlo study"),
     ("noise", "Table 1 analog by noise level"),
     ("robot", "robot scenario"),
     ("replay", "replay of the log"),
     ("gains", "gain analysis"),
-    ("cosim", "co-simulation"),
     ("fusion", "several sensors in one filter"),
 )
 
@@ -515,19 +515,19 @@ def build_content(inputs: ReportInputs, provenance: Provenance,
     check_model(inputs.sensor, inputs.table, inputs.table_path or "the built-in sensor model")
     per_bin = QUICK_CALIBRATION_SAMPLES if inputs.quick else CALIBRATION_SAMPLES
     tick(STEPS[0][1])
-    calibration = calibration_demo(inputs.sensor, inputs.table, inputs.seed, per_bin)
-    tick(f"{STEPS[1][1]} ({inputs.runs} runs)")
-    result = study(inputs)
-    tick(f"{STEPS[2][1]} (x{', x'.join(f'{k:g}' for k in NOISE_SCALES[1:])}, {inputs.runs} runs each)")
-    levels = noise_levels(inputs, result)
-    tick(f"{STEPS[3][1]} ({min(inputs.runs, ROBOT_RUNS)} runs, default and tuned)")
-    robot = robot_study(inputs)
-    tick(STEPS[4][1])
-    replayed = replay_log(inputs)
-    tick(STEPS[5][1])
-    gains = gain_analysis(inputs, result)
-    tick(STEPS[6][1])
     cosim = cosimulation(inputs)
+    tick(STEPS[1][1])
+    calibration = calibration_demo(inputs.sensor, inputs.table, inputs.seed, per_bin)
+    tick(f"{STEPS[2][1]} ({inputs.runs} runs)")
+    result = study(inputs)
+    tick(f"{STEPS[3][1]} (x{', x'.join(f'{k:g}' for k in NOISE_SCALES[1:])}, {inputs.runs} runs each)")
+    levels = noise_levels(inputs, result)
+    tick(f"{STEPS[4][1]} ({min(inputs.runs, ROBOT_RUNS)} runs, default and tuned)")
+    robot = robot_study(inputs)
+    tick(STEPS[5][1])
+    replayed = replay_log(inputs)
+    tick(STEPS[6][1])
+    gains = gain_analysis(inputs, result)
     tick(f"{STEPS[7][1]} ({min(inputs.runs, FUSED_RUNS)} runs, lags tuned on run 0)")
     fused = fused_course(inputs)
     return ReportContent(inputs, calibration, result, levels, robot, replayed, gains, cosim, fused, provenance)

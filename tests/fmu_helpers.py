@@ -9,6 +9,12 @@ the forked tests share, and a build made by one is used by every later one.
 from __future__ import annotations
 
 import multiprocessing
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
 
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
@@ -77,6 +83,36 @@ def run_in_fork(function, *args):
     """
     with multiprocessing.get_context("fork").Pool(1) as pool:
         return pool.apply(function, args)
+
+
+class WatchedRun(NamedTuple):
+    """What :func:`run_ikf_watching` saw: exit status, stdout, stderr, names seen in the watched folder."""
+
+    code: int
+    out: str
+    err: str
+    seen: frozenset
+
+
+def run_ikf_watching(args, folder, watched, epoch: str = "1700000000") -> WatchedRun:
+    """``python -m ikf ARGS`` in ``folder`` (a fresh interpreter, as a user runs it) with
+    ``TMPDIR=watched`` and ``SOURCE_DATE_EPOCH=epoch``, polling ``watched`` every 10 ms for any
+    file the command leaves or makes outside its outputs."""
+    folder, watched = Path(folder), Path(watched)
+    out_path, err_path = watched.parent / f"{watched.name}.stdout", watched.parent / f"{watched.name}.stderr"
+    with open(out_path, "w") as out, open(err_path, "w") as err:
+        child = subprocess.Popen([sys.executable, "-m", "ikf", *map(str, args)], cwd=folder, stdout=out, stderr=err,
+                                 env=dict(os.environ, TMPDIR=str(watched), SOURCE_DATE_EPOCH=epoch))
+        seen = set()
+        try:
+            while child.poll() is None:
+                seen.update(p.name for p in watched.iterdir())
+                time.sleep(0.01)
+            seen.update(p.name for p in watched.iterdir())
+        finally:
+            child.kill()
+            child.wait()
+    return WatchedRun(child.returncode, out_path.read_text(), err_path.read_text(), frozenset(seen))
 
 
 class Harness:

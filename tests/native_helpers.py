@@ -12,6 +12,24 @@ from fmpy import extract, read_model_description
 from ikf.cosim.fmi import fmi_callbacks
 
 
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                      "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def heap_in_use() -> int:
+    """Bytes the C heap has handed out and not had back (glibc's ``mallinfo2``: allocated
+    chunks plus mmapped blocks), so a leak of one small allocation per cycle shows."""
+    libc = ctypes.CDLL(None)
+    if not hasattr(libc, "mallinfo2"):
+        import pytest
+
+        pytest.skip("the C library has no mallinfo2 (glibc 2.33 or newer)")
+    libc.mallinfo2.restype = _MallInfo2
+    info = libc.mallinfo2()
+    return int(info.uordblks + info.hblkhd)
+
+
 def interleaved(a, b, time_s, inputs: dict, steps: int, shift: float = 0.3) -> list:
     """Two instances stepped in turn, ``b`` on other inputs (``v_odo`` raised by ``shift``, the
     sensors' readings lowered by it): ``a``'s ``x_hat`` per step (``inputs``: arrays by name)."""
@@ -102,14 +120,10 @@ class Native:
         assert any(re.search(message, m) for m in self.errors()), self.messages
 
     def memory_growth(self, inputs: dict, cycles: int = 200) -> int:
-        """Resident memory grown (KiB) over ``cycles`` of instantiate, start, set ``inputs``,
+        """Heap memory in use grown (bytes) over ``cycles`` of instantiate, start, set ``inputs``,
         step, get/serialize/free a state and free the instance (after 20 to warm up); the
-        instance is freed at the end."""
-        def rss_kib() -> int:
-            gc.collect()  # FMPy's FMI 3.0 serialize leaves its buffer in a ctypes reference cycle
-            with open("/proc/self/statm") as statm:
-                return int(statm.read().split()[1]) * 4
-
+        instance is freed at the end. Counted by :func:`heap_in_use`, to the byte: resident
+        memory moves in pages and is blind to a leaked instance of a few kilobytes."""
         def cycle():
             self.instantiate()
             self.start()
@@ -122,15 +136,19 @@ class Native:
             self.free_instance()
             # FMPy's FMI 3.0 serialize buffer sits in a reference cycle: collect it now, or
             # 200 of them (64 KiB each) pile up until a collection and the heap keeps the pages.
-            gc.collect()
+            # The young generations hold it: a full collection of the test process's heap per
+            # cycle would cost a hundred times more.
+            gc.collect(1)
 
         self.free_instance()
         for _ in range(20):
             cycle()
-        before = rss_kib()
+        gc.collect()  # FMPy's FMI 3.0 serialize leaves its buffer in a ctypes reference cycle
+        before = heap_in_use()
         for _ in range(cycles):
             cycle()
-        grown = rss_kib() - before
+        gc.collect()
+        grown = heap_in_use() - before
         self.instantiate()
         self.free()
         return grown

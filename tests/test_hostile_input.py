@@ -21,7 +21,7 @@ from ikf.io import (WRITE_CHUNK_ROWS, atomic_write, json_text, loads_strict, mod
                     read_log, read_model, write_columns)
 from ikf.models.rig import simulate
 
-from fmu_helpers import built_fmus
+from fmu_helpers import built_fmus, run_ikf_watching
 
 
 def run_cli(capsys, *args):
@@ -560,41 +560,17 @@ def test_ctrl_c_during_a_cosimulation_stops_it_with_status_130_and_no_output(pap
     assert list((tmp_path / "out").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
 
 
-def _run_watching(args, folder, watched):
-    """``python -m ikf ARGS`` in ``folder`` with ``TMPDIR=watched``: (exit status, stderr,
-    every name seen in ``watched`` while it ran, polled every 10 ms)."""
-    import subprocess
-    import sys
-    import time
-
-    child = subprocess.Popen([sys.executable, "-m", "ikf", *map(str, args)], cwd=folder, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.PIPE, text=True,
-                             env=dict(os.environ, TMPDIR=str(watched), SOURCE_DATE_EPOCH="1700000000"))
-    seen = set()
-    try:
-        while child.poll() is None:
-            seen.update(p.name for p in watched.iterdir())
-            time.sleep(0.01)
-        seen.update(p.name for p in watched.iterdir())
-        return child.returncode, child.stderr.read(), seen
-    finally:
-        child.kill()
-        child.stderr.close()
-
-
-def test_cosim_and_report_make_no_file_outside_the_outputs_folder(tmp_path_factory, tmp_path):
+def test_cosim_makes_no_file_outside_the_outputs_folder(tmp_path_factory, tmp_path):
+    """(The report's own check: ``tests/test_report.py``, on its module report.)"""
     fmus = built_fmus(tmp_path_factory)
     watched, out = tmp_path / "tmp", tmp_path / "out dir"  # a space in the output's path, too
     watched.mkdir()
     out.mkdir()
-    # The quick form builds three Python FMUs and unpacks four; the report builds and unpacks its own.
-    code, err, seen = _run_watching(["cosim", "--plant", fmus["cart_c"], "--position", "x", "--stop", "1",
-                                     "-o", out / "run.csv"], tmp_path, watched)
-    assert code == 0 and not seen, (err, seen)
-    code, err, seen = _run_watching(["report", "--quick", "--quiet", "--seeds", "2", "-o", out / "r.pdf"],
-                                    tmp_path, watched)
-    assert code == 0 and not seen, (err, seen)
-    assert sorted(p.name for p in out.iterdir()) == ["r.pdf", "run.csv"]
+    # The quick form builds three Python FMUs and unpacks four.
+    run = run_ikf_watching(["cosim", "--plant", fmus["cart_c"], "--position", "x", "--stop", "1",
+                            "-o", out / "run.csv"], tmp_path, watched)
+    assert run.code == 0 and not run.seen, (run.err, run.seen)
+    assert sorted(p.name for p in out.iterdir()) == ["run.csv"]
 
 
 # -- 12: every Python FMU refuses calls out of the FMI calling sequence -----------------------

@@ -306,9 +306,9 @@ def test_a_bad_tunable_parameter_set_while_stepping_refuses_the_step(fmus):
 @pytest.mark.parametrize("fmi", [2, 3])
 def test_200_instantiate_free_cycles_do_not_grow_the_memory(fmus, fmi):
     grown = Native(fmus[VERSIONS[fmi]], "cycled").memory_growth({"ir_voltage": 1.0})
-    # One instance holds the generated code's work memory (kilobytes): 200 leaked ones
-    # would be megabytes.
-    assert grown < 512, f"resident memory grew by {grown} KiB over 200 cycles"
+    # One instance holds the generated code's work memory (about 9 KB): 200 leaked ones would be
+    # 1.8 MB, a leak of 80 bytes a cycle 16 KB.
+    assert grown < 16384, f"the heap in use grew by {grown} bytes over 200 cycles"
 
 
 # -- the generated functions alone, against the NumPy statement -----------------------------

@@ -335,8 +335,9 @@ def test_a_fixed_lag_a_tunable_mode_a_sensor_without_continuous_fit_and_the_hist
 def test_200_instantiate_free_cycles_do_not_grow_the_memory(tmp_path_factory, fmi):
     unit = Native(native_fused(tmp_path_factory, 6, fmi), "cycled")
     grown = unit.memory_growth({f"{name}_voltage": 1.0 for name in SETS[6]})
-    # An FMU state holds the lag history (64 KiB): 200 leaked instances or states would be megabytes.
-    assert grown < 1024, f"resident memory grew by {grown} KiB over 200 cycles"
+    # An FMU state holds the lag history (64 KiB): 200 leaked instances or states would be megabytes,
+    # a leak of 80 bytes a cycle 16 KB.
+    assert grown < 16384, f"the heap in use grew by {grown} bytes over 200 cycles"
 
 
 def test_fmi3_needs_the_native_fused_estimator(tmp_path_factory, tmp_path, capsys):

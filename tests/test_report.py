@@ -24,7 +24,7 @@ from ikf.reports.document import SECTIONS
 from ikf.reports.progress import Progress, progress_for
 from ikf.reports.provenance import report_date
 from ikf.reports.tables import FILTER_LABELS
-from fmu_helpers import run_in_fork
+from fmu_helpers import run_in_fork, run_ikf_watching
 
 EPOCH = "1700000000"
 RUNS = "4"
@@ -65,9 +65,22 @@ def log_csv(tmp_path_factory, rig):
 
 
 @pytest.fixture(scope="module")
-def report(tmp_path_factory, log_csv):
-    path = tmp_path_factory.mktemp("report") / "report.pdf"
-    return make_report(path, *report_log_args(log_csv))
+def report_run(tmp_path_factory, log_csv):
+    """The module's report as a user makes it: ``python -m ikf report`` without ``-o``, in a
+    folder whose name has a space, with the temporary folder watched for files left behind."""
+    base = tmp_path_factory.mktemp("report")
+    folder, watched = base / "my reports", base / "tmp"
+    folder.mkdir()
+    watched.mkdir()
+    args = ["report", "--quick", "--quiet", "--seeds", RUNS, "--seed", SEED, *report_log_args(log_csv)]
+    return folder, run_ikf_watching(args, folder, watched, epoch=EPOCH)
+
+
+@pytest.fixture(scope="module")
+def report(report_run):
+    folder, run = report_run
+    assert run.code == 0, run.err
+    return folder / "ikf-report.pdf"
 
 
 @pytest.fixture(scope="module")
@@ -254,19 +267,22 @@ def test_fonts_are_embedded_truetype(report):
 
 
 def test_same_inputs_and_seed_give_identical_bytes(report, log_csv, tmp_path):
+    # (That the seed is used at all: the Table 1 test holds the report's figures to `ikf simulate --seed`.)
     again = make_report(tmp_path / "again.pdf", *report_log_args(log_csv))
     assert again.read_bytes() == report.read_bytes()
-    assert make_report(tmp_path / "c.pdf", "--seed", "4", *report_log_args(log_csv)).read_bytes() != again.read_bytes()
 
 
-@pytest.mark.forked  # the report's co-simulation loads Python FMUs
-def test_default_output_is_ikf_report_pdf_in_the_current_folder(tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("SOURCE_DATE_EPOCH", EPOCH)
-    code, out, _ = run_cli(["report", "--quick", "--quiet", "--seeds", "2"], capsys)
-    assert code == 0
-    assert out.strip() == "ikf-report.pdf"
-    assert (tmp_path / "ikf-report.pdf").read_bytes().startswith(b"%PDF")
+def test_default_output_is_ikf_report_pdf_in_the_current_folder(report_run):
+    folder, run = report_run
+    assert run.code == 0 and run.out.strip() == "ikf-report.pdf"
+    assert sorted(p.name for p in folder.iterdir()) == ["ikf-report.pdf"]
+    assert (folder / "ikf-report.pdf").read_bytes().startswith(b"%PDF")
+
+
+def test_the_report_makes_no_file_outside_its_output(report_run):
+    """Its FMUs are built and unpacked in a scratch folder that is gone when it ends (TMPDIR watched)."""
+    _, run = report_run
+    assert run.code == 0 and not run.seen, (run.err, run.seen)
 
 
 def _bad(capsys, folder, *args):
