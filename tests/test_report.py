@@ -446,7 +446,6 @@ def fused_study():
 
 
 def test_the_fused_section_equals_ikf_simulate_sensor_default(pages, fused_study):
-    from ikf.reports.fusion_pages import filter_label
 
     text = _section_text(pages, 9)
     study = fused_study
