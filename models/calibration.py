@@ -115,6 +115,10 @@ RAIL_CHUNK_SHARE = 0.01
 #: ... and where rail readings are scattered over most chunks (the median chunk has some),
 #: the thresholds are at least this many times that typical share, on shares smoothed over five chunks.
 SCATTERED_RAIL_RATIO = 3.0
+#: Rail readings rarer than one a chunk (the median chunk has none) count as scattered too
+#: when more than this share of the unsaturated chunks that read far from the rail (over half
+#: the largest distance of a chunk's median from it) hold one; their mean share is the typical one.
+SCATTERED_RAIL_CHUNKS = 0.1
 
 
 class Branch(NamedTuple):
@@ -448,6 +452,12 @@ def saturation(distance: np.ndarray, reading: np.ndarray) -> Saturation:
     # anywhere): a stretch is saturated where the share, over five chunks, stands above
     # SCATTERED_RAIL_RATIO times their typical share, and censored beside it likewise.
     scattered = float(np.median(share))
+    # Rarer than one a chunk, yet in many chunks that read far from the rail (a 1-2 % missed
+    # echo): the median says 0, and a chunk that happens to hold four or five would end the
+    # stretch there. (Noise that clips at a rail near it is no missed echo: only far from it.)
+    far = (share < 0.5) & (room > 0.5 * room.max())
+    if scattered == 0 and far.any() and np.mean(share[far] > 0) > SCATTERED_RAIL_CHUNKS:
+        scattered = float(share[far].mean())
     core, touching = RAIL_CORE_SHARE, RAIL_CHUNK_SHARE
     if scattered > 0:
         share = np.array([np.median(share[max(0, k - 2):k + 3]) for k in range(share.size)])

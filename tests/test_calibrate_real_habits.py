@@ -266,16 +266,18 @@ def test_a_short_log_calibrates_with_the_defaults(rows):
 
 
 @pytest.mark.parametrize("missed", [0.0, 4.0])
-def test_a_rangers_missed_echoes_anywhere_are_no_saturated_stretch(missed):
-    # An HC-SR04-like ranger reads 0 (or its maximum) for a missed echo, on 3 % of the rows
+@pytest.mark.parametrize("rate", [0.01, 0.02, 0.03])
+def test_a_rangers_missed_echoes_anywhere_are_no_saturated_stretch(missed, rate):
+    # An HC-SR04-like ranger reads 0 (or its maximum) for a missed echo, on 1-3 % of the rows
     # wherever the target is: some chunks of 30 rows then hold 10 % and more of them. Before,
-    # the first such chunk ended the "stretch free of the rail": the branch ended 38-78 %
-    # short of the true far end (maximum) or began 41-92 % late (0), over 6 sweeps.
-    for r in range(3):
+    # the first such chunk ended the "stretch free of the rail": at 3 % the branch ended 38-78 %
+    # short of the true far end (maximum) or began 41-92 % late (0), over 6 sweeps. At 1-2 %
+    # the median chunk holds none, and the same happened (sweeps 6 and 7: 23-98 % off).
+    for r in range(8):
         rng = np.random.default_rng([53, r])
         sw = sweep("ultrasonic", rng)
         reading = sw.reading.copy()
-        lost = rng.random(reading.size) < 0.03
+        lost = rng.random(reading.size) < rate
         reading[lost] = missed
         found = calibrate(sw.distance_m, reading)
         near, far = sw.model.branch_m
