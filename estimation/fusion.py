@@ -102,6 +102,9 @@ class FusedLog:
         Reference position, m.
     r_true_m2 : dict of str to ndarray, optional
         True distance-noise variance of each reading (simulation only), m^2.
+    notes : tuple of str
+        What reading its file did (as :class:`~ikf.models.log.Log`'s): :func:`check_fused_log`
+        gives them as warnings.
     """
 
     time_s: np.ndarray
@@ -109,6 +112,7 @@ class FusedLog:
     readings: dict
     x_ref_m: np.ndarray | None = None
     r_true_m2: dict | None = None
+    notes: tuple = ()
 
     def __post_init__(self):
         if not self.readings:
@@ -139,7 +143,7 @@ def with_drive_lag(log: FusedLog, drive_lag_s: float) -> FusedLog:
     from ikf.core.odometry import lagged_velocity
 
     return FusedLog(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag_s), log.readings, log.x_ref_m,
-                    log.r_true_m2)
+                    log.r_true_m2, log.notes)
 
 
 class FusedEstimate(NamedTuple):
@@ -544,6 +548,7 @@ def check_fused_log(log: FusedLog, channels, x0_m=None, p0_m2=None) -> FusedLogC
 
     Refuses a truth in another unit than m, a log with no usable reading of any sensor (one
     sensor without: a warning, it contributes nothing) and a given start in centimetres;
+    passes on the log's ``notes`` (rows its file reader skipped, a clock unwrapped) as warnings;
     warns of an ambiguous start, a given one far from the first readings' and a velocity (or a
     sensor) pointing the wrong way (:func:`direction_warnings`).
 
@@ -579,7 +584,7 @@ def check_fused_log(log: FusedLog, channels, x0_m=None, p0_m2=None) -> FusedLogC
     elif np.ndim(log.v_odo_mps) == 1:
         given = check_fused_start(x0_m, log, channels, prepared)
         warnings = (given,) if given else ()
-    warnings = (tuple(f"{text}; it contributes nothing" for text in unusable) + tuple(warnings)
+    warnings = (tuple(log.notes) + tuple(f"{text}; it contributes nothing" for text in unusable) + tuple(warnings)
                 + direction_warnings(log, channels, prepared))
     return FusedLogCheck(prepared, x0_m, p0_m2, warnings)
 
@@ -752,20 +757,22 @@ def course_study(sensor_set=DEFAULT_SENSOR_SET, seed: int = 0, runs: int = 20, *
 
 
 def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str | None = None,
-                   velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m") -> FusedLog:
+                   velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m",
+                   time_unit: str = "s") -> FusedLog:
     """A recorded log with several sensors: ``sensors`` maps each sensor's name to its column.
 
     Empty or NaN cells of a sensor's column are readings it did not give (missed); time,
-    velocity and truth must be complete. Velocity and time are checked for units, and the truth
-    (in ``truth_unit``, ``--truth-unit``) converted to m, as in :func:`ikf.io.read_log`.
+    velocity and truth must be complete. The time (in ``time_unit``, ``--time-unit``) is read as
+    :func:`ikf.io.time_axis` reads it, velocity and time are checked for units, and the truth (in
+    ``truth_unit``, ``--truth-unit``) converted to m, as in :func:`ikf.io.read_log`.
     """
-    from ikf.io import read_columns, truth_in_metres
+    from ikf.io import log_columns, truth_in_metres
     from ikf.models.log import check_motion_units
 
     columns = {"time": time, "velocity": velocity, **{f"sensor:{n}": c for n, c in sensors.items()}}
     if truth is not None:
         columns["truth"] = truth
-    data = read_columns(path, columns, optional=frozenset(f"sensor:{n}" for n in sensors))
+    data = log_columns(path, columns, frozenset(f"sensor:{n}" for n in sensors), time_unit)
     values = data.values
     for name, column in sensors.items():  # a wrong column or a logger that never heard from the sensor
         if not np.isfinite(values[f"sensor:{name}"]).any():
@@ -774,7 +781,8 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
     reference = None if truth is None else truth_in_metres(path, data, truth, truth_unit)
     v = values["velocity"] * velocity_scale
     try:
-        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, reference)
+        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, reference,
+                       notes=data.notes)
         if check_units:
             check_motion_units(log.sensor_log(next(iter(sensors))))
     except LogError as exc:

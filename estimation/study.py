@@ -1130,7 +1130,8 @@ def check_log(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | No
     readings in the model's own unit, a ranger's m or cm, an IR sensor's raw counts: only a model
     in volts has its readings checked as volts), a log none of whose readings the model can
     invert (:func:`check_readings_usable`) and an ``x0_m`` in centimetres
-    (:func:`check_given_start`); warns of an ambiguous start, a given start far from the first
+    (:func:`check_given_start`); passes on the log's ``notes`` (rows its file reader skipped, a
+    clock unwrapped) as warnings; warns of an ambiguous start, a given start far from the first
     readings' and a velocity pointing the wrong way (:func:`direction_warning`); the filters,
     once run, add :func:`rate_warning`.
 
@@ -1138,11 +1139,19 @@ def check_log(log: Log, sensor: SensorCurve, table: NoiseTable, x0_m: float | No
     ------
     LogError
     """
-    check_units(log.x_ref_m, log.voltage_v if sensor.form != "linear" and sensor.unit == "V" else None, LogError)
+    check_units(log.x_ref_m, None, LogError)
+    if sensor.form != "linear" and sensor.unit == "V":
+        try:
+            check_units(None, log.voltage_v, LogError)
+        except LogError as exc:  # a rig's raw ADC counts or millivolts, given a model in volts
+            raise LogError(exc.message.replace("look like millivolts: ikf expects V", "look like millivolts or ADC "
+                           "counts, but the model (--table) reads volts: give --table a model that `ikf calibrate` "
+                           "made from readings in the log's unit (it keeps counts and millivolts as they are), or "
+                           "convert the column to V")) from None
     observations = observe(log.voltage_v, sensor, table)
     branch = branch_readings(log.voltage_v, sensor, table) if by_prediction else None
     check_readings_usable(log.voltage_v, observations, sensor)
-    warnings = []
+    warnings = list(log.notes)  # what reading the log's file did (rows skipped, a clock unwrapped)
     start = None
     if x0_m is None:
         start = robust_start(log, observations, BinnedR.from_table(sensor, table).r_sequence(observations),
@@ -1188,7 +1197,7 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
         update = DEFAULT_UPDATE
     if drive_lag_s:
         log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, drive_lag_s), log.voltage_v, log.x_ref_m,
-                  log.r_true_m2)
+                  log.r_true_m2, log.notes)
     checked = check_log(log, sensor, table, x0_m, by_prediction)
     observations, branch, start = checked.observations, checked.branch, checked.start
     if q_m2 is None:

@@ -223,6 +223,9 @@ class CalibrationResult(NamedTuple):
         bins' stds (:func:`reference_noise`).
     lag : Lag
         The readings' lag behind the reference, taken out of the distances (:func:`reference_lag`).
+    notes : tuple of str
+        What reading the samples' file did that a user should hear of (rows it could not read and
+        skipped: :attr:`ikf.io.Columns.notes`), one line each; empty for samples given as arrays.
     """
 
     sensor: SensorCurve
@@ -245,6 +248,7 @@ class CalibrationResult(NamedTuple):
     samples_at_code: int = 0
     reference: "ReferenceNoise | None" = None
     lag: "Lag | None" = None
+    notes: tuple = ()
 
     @property
     def peak_distance_m(self) -> float:

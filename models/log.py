@@ -44,6 +44,9 @@ class Log:
         Reference position (encoder on the toothed rail), m: the ground truth.
     r_true_m2 : ndarray, same shape, optional
         True variance of each reading's distance noise, m^2 (simulation only).
+    notes : tuple of str
+        What reading its file did that a user should hear of (rows skipped, a clock unwrapped),
+        one line each: :func:`ikf.estimation.study.check_log` gives them as warnings.
     """
 
     time_s: np.ndarray
@@ -51,6 +54,7 @@ class Log:
     voltage_v: np.ndarray
     x_ref_m: np.ndarray | None = None
     r_true_m2: np.ndarray | None = None
+    notes: tuple[str, ...] = ()
 
     def __post_init__(self):
         time = np.asarray(self.time_s, dtype=float)
@@ -61,8 +65,11 @@ class Log:
         if (steps <= 0).any():
             k = int(np.argmax(steps <= 0)) + 1
             kind = "duplicate" if steps[k - 1] == 0 else "decreasing"
+            why = ("two rows at one time with different values: a clock coarser than the logging rate? log a finer "
+                   "time (micros())" if kind == "duplicate" else
+                   "the clock went back (the logger restarted, a board reset?): split the log there")
             raise LogError(f"time must increase strictly, but {float(time[k])!r} s ({kind}) follows "
-                           f"{float(time[k - 1])!r} s", row=k, column="time")
+                           f"{float(time[k - 1])!r} s; {why}", row=k, column="time")
         v_odo = np.asarray(self.v_odo_mps, dtype=float)
         if v_odo.ndim not in (1, 2) or v_odo.shape[0] != time.size:
             raise LogError(f"odometry velocity has shape {v_odo.shape}, expected ({time.size},) or ({time.size}, B)")
@@ -92,7 +99,7 @@ class Log:
             raise LogError("run() needs a batch log")
         pick = lambda a: None if a is None else a[:, index]  # noqa: E731
         return Log(self.time_s, self.v_odo_mps[:, index], self.voltage_v[:, index],
-                   pick(self.x_ref_m), pick(self.r_true_m2))
+                   pick(self.x_ref_m), pick(self.r_true_m2), self.notes)
 
 
 #: Beyond these a log's numbers are almost surely cm/s and ms: a cart on a lab rail moves
@@ -103,6 +110,10 @@ MAX_PLAUSIBLE_STEP_S = 1.0
 #: in the log (two recordings joined, a clock reset): dead reckoning across it would carry
 #: one velocity sample over the whole gap.
 MAX_GAP_STEPS = 100
+#: The units a log's time may be in (``--time-unit``), with their size in s.
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+#: The units a time step too large for seconds may be in, smallest first: (name, --time-unit, size in s).
+TIME_UNIT_NAMES = (("milliseconds", "ms", 1e-3), ("microseconds", "us", 1e-6), ("nanoseconds", "ns", 1e-9))
 
 
 def check_motion_units(log: Log) -> None:
@@ -116,12 +127,15 @@ def check_motion_units(log: Log) -> None:
     if speed[k] > MAX_PLAUSIBLE_SPEED_MPS:
         raise LogError(f"velocity {float(speed[k]):g} looks like cm/s or mm/s: ikf expects m/s "
                        f"(at most {MAX_PLAUSIBLE_SPEED_MPS:g} m/s): give --velocity-scale 0.01 for cm/s, 0.001 for "
-                       "mm/s (--trust-units accepts it as m/s)", row=k, column="velocity")
+                       "mm/s, pi*D/60 for a wheel's rpm of diameter D m (--trust-units accepts it as m/s)", row=k,
+                       column="velocity")
     step = float(np.median(np.diff(log.time_s)))
     if step > MAX_PLAUSIBLE_STEP_S:
-        unit, factor = ("microseconds", "1e6") if step > 1000 * MAX_PLAUSIBLE_STEP_S else ("milliseconds", "1000")
+        # the unit that makes the step plausible (a ROS export's nanoseconds, micros(), millis())
+        unit, option = next(((name, option) for name, option, size in TIME_UNIT_NAMES
+                             if step * size <= MAX_PLAUSIBLE_STEP_S), TIME_UNIT_NAMES[-1][:2])
         raise LogError(f"time steps of {step:g} (median) look like {unit}: ikf expects s "
-                       f"(at most {MAX_PLAUSIBLE_STEP_S:g} s): divide the column by {factor} (--trust-units "
+                       f"(at most {MAX_PLAUSIBLE_STEP_S:g} s): give --time-unit {option} (--trust-units "
                        "accepts them as seconds)", row=1, column="time")
     steps = np.diff(log.time_s)
     k = int(np.argmax(steps))

@@ -95,15 +95,25 @@ def test_a_velocity_in_cm_per_s_runs_with_velocity_scale(capsys, paper_log, file
         assert results[1][name]["rmse_m"] == pytest.approx(results[0][name]["rmse_m"], rel=1e-9)
 
 
-@pytest.mark.parametrize("factor, unit, divide", [(1e3, "milliseconds", "1000"), (1e6, "microseconds", "1e6")])
-def test_time_in_ms_or_us_is_refused_naming_its_unit(capsys, paper_log, files, factor, unit, divide):
+@pytest.mark.parametrize("factor, unit, option", [(1e3, "milliseconds", "ms"), (1e6, "microseconds", "us"),
+                                                  (1e9, "nanoseconds", "ns")])
+def test_time_in_ms_or_us_is_refused_naming_its_unit(capsys, paper_log, files, factor, unit, option):
     folder, model = files
     path = folder / f"t{factor:g}.csv"
     text = write_log(path, paper_log).read_text().splitlines()
     rows = [text[0]] + [",".join([repr(float(r.split(",")[0]) * factor)] + r.split(",")[1:]) for r in text[1:]]
     path.write_text("\n".join(rows) + "\n")
     code, _, err = run_cli(capsys, "run", path, *RUN, "--voltage", "ir_v", "--table", model)
-    assert_one_line_error(code, err, f"look like {unit}: ikf expects s", f"divide the column by {divide}")
+    assert_one_line_error(code, err, f"look like {unit}: ikf expects s", f"give --time-unit {option}")
+    # the option it names reads the log as the same log in seconds
+    results = []
+    for log, unit_options in ((write_log(folder / "s.csv", paper_log), ()), (path, ("--time-unit", option))):
+        code, out, err = run_cli(capsys, "run", log, *RUN, "--voltage", "ir_v", "--table", model, *unit_options,
+                                 "--json")
+        assert code == 0, err
+        results.append(json.loads(out)["filters"])
+    for name in ("conventional", "proposed", "dead_reckoning"):
+        assert results[1][name]["rmse_m"] == pytest.approx(results[0][name]["rmse_m"], rel=1e-6)
 
 
 def test_a_fused_run_warns_of_a_reversed_velocity_or_a_sensor_read_backwards(capsys, paper_log, files):

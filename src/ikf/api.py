@@ -119,7 +119,7 @@ def calibrate(data, *, distance: str | None = None, voltage: str | None = None, 
     options.setdefault("source", f"calibration of {data}")
     try:
         metres = distances_in_metres(samples.values["distance"], distance_unit, CalibrationError)
-        return fit(metres, samples.values["voltage"], **options)
+        return fit(metres, samples.values["voltage"], **options)._replace(notes=samples.notes)
     except CalibrationError as exc:  # about the samples as a whole: name the file they came from
         raise CalibrationError(f"{data}: {exc}") from None
 
@@ -188,7 +188,8 @@ def simulate(model: SensorModel | str | None = None, *, runs: int = 200, seed: i
 
 
 def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, truth: str | None = None,
-             velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m") -> Log:
+             velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m",
+             time_unit: str = "s") -> Log:
     """A recorded experiment from a CSV, by the names of its columns (SI units).
 
     ``velocity_scale`` multiplies the velocity column (``--velocity-scale``: -1 for a
@@ -196,12 +197,16 @@ def read_log(path: str | PathLike, *, time: str, velocity: str, voltage: str, tr
     values that look like the wrong unit (``--trust-units``). ``truth_unit`` (``--truth-unit``:
     ``"m"``, ``"cm"`` or ``"mm"``) is the unit the truth column is logged in, converted to m as
     it is read (as :func:`calibrate`'s ``distance_unit``; a unit the values contradict is refused).
+    ``time_unit`` (``--time-unit``: ``"s"``, ``"ms"``, ``"us"``, ``"ns"``) is the unit of the time
+    column (a time of day or an ISO-8601 date and time is read as seconds whatever it says). Rows
+    the reader skipped and a clock it unwrapped are in the log's ``notes``
+    (:func:`ikf.io.read_log`), which :func:`replay` and :func:`tune` give as warnings.
     """
     from ikf.io import read_log as read
 
     # the scale first: a log in cm/s with --velocity-scale 0.01 is in m/s when its units are checked
     return read(path, time=time, velocity=velocity, voltage=voltage, truth=truth, check_units=check_units,
-                velocity_scale=velocity_scale, truth_unit=truth_unit)
+                velocity_scale=velocity_scale, truth_unit=truth_unit, time_unit=time_unit)
 
 
 def check_travel(log, far_m: float, *, check_units: bool = True, where: str | None = None) -> None:
@@ -360,7 +365,8 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
                  x0_m: float | None = None, p0_m2: float | None = None, gate: float | None = None,
                  q_m2: float | None = None, q1: float | None = None, velocity_scale: float = 1.0,
                  check_units: bool = True, search: bool = True, error_model: str = "random-walk", tuned=None,
-                 lags_given=None, drive_lag_s: float | None = None, r_rule: str = "per-bin", truth_unit: str = "m"):
+                 lags_given=None, drive_lag_s: float | None = None, r_rule: str = "per-bin", truth_unit: str = "m",
+                 time_unit: str = "s"):
     """A log with several range sensors through the fused filters (``ikf run --sensor ...``).
 
     Parameters
@@ -372,7 +378,7 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     sensors : sequence of FusedSensor
     x0_m, p0_m2, gate, q_m2, q1 : optional
         As for :func:`replay`.
-    velocity_scale, truth_unit : optional
+    velocity_scale, truth_unit, time_unit : optional
         As for :func:`read_log` (a file only).
     check_units : bool
         As for :func:`replay`: ``False`` (``--trust-units``) accepts a velocity and time that
@@ -394,7 +400,7 @@ def replay_fused(log, sensors, *, time: str | None = None, velocity: str | None 
     """
     sensors, channels = _fused_channels(sensors)
     log, path = _fused_log_file(log, sensors, channels, check_units, time=time, velocity=velocity, truth=truth,
-                                velocity_scale=velocity_scale, truth_unit=truth_unit)
+                                velocity_scale=velocity_scale, truth_unit=truth_unit, time_unit=time_unit)
     with _naming(path):
         return _replay_fused(log, channels, x0_m=x0_m, p0_m2=p0_m2, gate=gate, q_m2=q_m2, q1=q1, search=search,
                              error_model=error_model, tuned=tuned, lags_given=lags_given, drive_lag_s=drive_lag_s,
@@ -411,7 +417,7 @@ def _fused_channels(sensors):
 
 
 def _fused_log_file(log, sensors, channels, check_units: bool, *, time, velocity, truth, velocity_scale,
-                    truth_unit):
+                    truth_unit, time_unit="s"):
     """``(log, path)``: a fused log, read from its file ``log`` (``path`` then names it, else None),
     its travel checked against the farthest sensor's range (:func:`check_travel`)."""
     from ikf.estimation import fusion
@@ -425,7 +431,7 @@ def _fused_log_file(log, sensors, channels, check_units: bool, *, time, velocity
     path = log
     log = fusion.read_fused_log(path, time=time, velocity=velocity, sensors={s.name: s.column for s in sensors},
                                 truth=truth, velocity_scale=velocity_scale, check_units=check_units,
-                                truth_unit=truth_unit)
+                                truth_unit=truth_unit, time_unit=time_unit)
     check_travel(log, far, check_units=check_units, where=f"{path}: column {velocity!r}")
     return log, path
 
@@ -509,7 +515,8 @@ def tune(log, model: SensorModel | str | None = None, *, x0_m: float | None = No
 
 def tune_fused(log, sensors, *, time: str | None = None, velocity: str | None = None, truth: str | None = None,
                x0_m: float | None = None, gate: float | None = None, error_model: str = "random-walk",
-               velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m") -> TuneResult:
+               velocity_scale: float = 1.0, check_units: bool = True, truth_unit: str = "m",
+               time_unit: str = "s") -> TuneResult:
     """Fit q0, q1, the drive's lag and each sensor's R scale and lag to a fused log (``ikf tune --sensor ...``).
 
     The log is read and checked exactly as :func:`replay_fused` reads and checks it (the same
@@ -517,7 +524,7 @@ def tune_fused(log, sensors, *, time: str | None = None, velocity: str | None = 
 
     Parameters
     ----------
-    log, sensors, time, velocity, truth, x0_m, gate, velocity_scale, check_units, truth_unit :
+    log, sensors, time, velocity, truth, x0_m, gate, velocity_scale, check_units, truth_unit, time_unit :
         As for :func:`replay_fused` (each sensor's ``lag_s`` is its lag's start).
     error_model : {"random-walk", "scale", "bias"}
 
@@ -532,7 +539,7 @@ def tune_fused(log, sensors, *, time: str | None = None, velocity: str | None = 
 
     sensors, channels = _fused_channels(sensors)
     log, path = _fused_log_file(log, sensors, channels, check_units, time=time, velocity=velocity, truth=truth,
-                                velocity_scale=velocity_scale, truth_unit=truth_unit)
+                                velocity_scale=velocity_scale, truth_unit=truth_unit, time_unit=time_unit)
     with _naming(path):
         checked = fusion.check_fused_log(log, channels, x0_m)
         found = fit(log, channels, checked.x0_m, checked.p0_m2, gate=DEFAULT_GATE if gate is None else gate,

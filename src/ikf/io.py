@@ -42,17 +42,29 @@ MODEL_VERSION = 2
 
 class Columns(NamedTuple):
     """Columns read from a CSV file: ``{role: float array}``, each data row's line number and,
-    when a units row follows the header, ``{role: (its text for the role's column, its line)}``."""
+    when a units row follows the header, ``{role: (its text for the role's column, its line)}``;
+    ``notes``: what the reader did that a user should hear of (rows it skipped), one line each."""
 
     values: dict[str, np.ndarray]
     lines: np.ndarray
     units: dict | None = None
+    notes: tuple[str, ...] = ()
 
 
 #: Cells that mean "no value" where a value may be missing (an optional role): what loggers,
 #: spreadsheets, R and pandas write for one, and an infinite reading (a ranger without echo).
+#: ``ovf`` is what an Arduino's ``Serial.print(float)`` writes for a value beyond 4.29e9 (it writes
+#: ``nan`` and ``inf`` too).
 MISSING_CELLS = frozenset({"", "nan", "+nan", "-nan", "na", "n/a", "#n/a", "#na", "<na>", "null", "none", "-",
-                           "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"})
+                           "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity", "ovf"})
+
+#: Data rows that cannot be read (a cell in a column read that is not a number, more cells than
+#: the header, too few to hold a required column) are skipped, and named in a note, while they are
+#: at most this share of the data rows: a serial link's noise garbles a line now and then, and a
+#: logger stopped mid-line cuts the last one off. More is refused, naming the first.
+MAX_UNREADABLE_SHARE = 0.01
+#: How many lines may come before the header (a board's banner, "Starting...", "Sensor ready").
+MAX_PREAMBLE_LINES = 20
 
 #: A units row under the header: every cell a short unit name (``s``, ``m``, ``[V]``, ``(mm)``, ``m/s``, ``-``).
 _UNIT_CELL = re.compile(r"[\[(]?\s*[^\W\d_][\w/^*·.%° -]{0,14}\s*[\])]?|[-%°]?")
@@ -102,7 +114,7 @@ def decoding_problem(path, exc: Exception, compression: str | None = None) -> st
 
 
 def read_columns(path, columns: dict[str, str], optional: frozenset[str] = frozenset(),
-                 positive: frozenset[str] = frozenset()) -> Columns:
+                 positive: frozenset[str] = frozenset(), clock: frozenset[str] = frozenset()) -> Columns:
     """Read named columns of a CSV file with a header row as float arrays.
 
     Parameters
@@ -115,13 +127,22 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         Roles whose empty cells become NaN instead of an error (e.g. a dropped voltage).
     positive : set of str
         Roles whose values must be > 0 (e.g. a reference distance).
+    clock : set of str
+        Roles whose cells may also be a time of day (``12:00:03.250``) or an ISO-8601 date and
+        time (``2024-05-01T12:00:03.250``, UTC unless it says otherwise), read as seconds (since
+        midnight, or since 1970).
+
+    Lines before the header that do not name every column (a board's banner, at most
+    :data:`MAX_PREAMBLE_LINES`) are skipped. A data row that cannot be read (a cell that is not
+    a finite number, more cells than the header, too few for a required column) is skipped and
+    named in ``notes`` while such rows are at most :data:`MAX_UNREADABLE_SHARE` of the rows.
 
     Raises
     ------
     LogError
         On a missing, empty or undecodable file, a missing or duplicated column (the
-        message lists the columns the file has), a row with more cells than the header,
-        or a cell that is not a finite number (the message names line and column).
+        message lists the columns the file has), or more unreadable rows than
+        :data:`MAX_UNREADABLE_SHARE` (the message names the first one's line and column).
     """
     path = Path(path)
     named = {}
@@ -131,7 +152,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                            f"and --{role}); give each its own column")
         named[name] = role
     handle, compression = open_text(path)
-    header, lines, units = None, [], None
+    header, lines, units, preamble, unreadable = None, [], None, [], []
     values = {role: [] for role in columns}
     try:
         with handle:
@@ -144,40 +165,101 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                 line = reader.line_num
                 if header is not None and [c.strip() for c in row] == header:
                     continue  # the header again: the logger restarted (a time that goes back is the log's check)
-                if header is not None and not lines and units is None and _units_row(row, index.values()):
+                if header is not None and not lines and not unreadable and units is None \
+                        and _units_row(row, index.values()):
                     units = {role: (row[col].strip(), line) for role, col in index.items() if col < len(row)}
                     continue
                 if header is None:
-                    header = [h.strip() for h in row]
-                    twice = sorted({h for h in header if h and header.count(h) > 1})
-                    if twice:
-                        raise LogError(f"{path}, line {line}: column {', '.join(map(repr, twice))} appears "
-                                       "more than once in the header")
-                    missing = [name for name in columns.values() if name not in header]
-                    if missing:
-                        raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has "
-                                       f"columns {', '.join(map(repr, header))}")
+                    names = [h.strip() for h in row]
+                    if any(name not in names for name in columns.values()):
+                        preamble.append((names, line))  # a banner before the header, or a header without them
+                        if len(preamble) < MAX_PREAMBLE_LINES:
+                            continue
+                        _check_header(path, *_likely_header(preamble, columns), columns)
+                    header = names
+                    _check_header(path, header, line, columns)
                     index = {role: header.index(name) for role, name in columns.items()}
                     continue
-                if len(row) > len(header) and "".join(row[len(header):]).strip():
-                    raise LogError(f"{path}, line {line}: {len(row)} cells, but the header names "
-                                   f"{len(header)} columns")
+                try:
+                    cells = _data_row(path, row, line, header, index, columns, optional, positive, clock,
+                                      decimal_comma)
+                except _Unreadable as bad:
+                    unreadable.append((line, bad.args[0]))
+                    continue
                 lines.append(line)
-                for role, col in index.items():
-                    where = f"{path}, line {line}: column {columns[role]!r}"
-                    value = _cell(row[col].strip() if col < len(row) else "", role in optional, where, decimal_comma)
-                    if role in positive and not (value > 0 or math.isnan(value)):  # NaN: a dropped row
-                        raise LogError(f"{where} holds {row[col].strip()!r:.40}; it must be > 0")
+                for role, value in cells.items():
                     values[role].append(value)
     except (UnicodeDecodeError, EOFError, OSError, lzma.LZMAError) as exc:
         raise LogError(decoding_problem(path, exc, compression)) from None
     except csv.Error as exc:
         raise LogError(f"{path}, line {reader.line_num}: not readable as CSV ({exc})") from None
+    if header is None and preamble:
+        _check_header(path, *_likely_header(preamble, columns), columns)
     if header is None:
         raise LogError(f"{path}: the file is empty (expected a header row and data)")
+    notes = ()
+    if unreadable:
+        rows = len(lines) + len(unreadable)
+        if len(unreadable) > MAX_UNREADABLE_SHARE * rows:
+            line, reason = unreadable[0]
+            # In a file long enough that one such row would have been skipped, say why these are not.
+            why = "" if rows * MAX_UNREADABLE_SHARE < 1 else (
+                f" ({len(unreadable)} of the {rows} rows cannot be read; ikf skips such rows, as a serial link's "
+                f"noise, only while they are at most {MAX_UNREADABLE_SHARE:.0%} of the rows)")
+            raise LogError(f"{path}, line {line}: {reason}{why}")
+        shown = "; ".join(f"line {line}: {reason}" for line, reason in unreadable[:3])
+        more = f"; and {len(unreadable) - 3} more" if len(unreadable) > 3 else ""
+        notes = (f"{path}: skipped {len(unreadable)} of {rows} rows that cannot be read (serial noise, a line cut "
+                 f"off?): {shown}{more}",)
     if not lines:
         raise LogError(f"{path}: the file has a header but no data rows")
-    return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines), units)
+    return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines), units, notes)
+
+
+class _Unreadable(Exception):
+    """A data row that cannot be read: its reason, without file and line."""
+
+
+def _likely_header(preamble: list, columns: dict[str, str]) -> tuple[list[str], int]:
+    """Of the ``(cells, line)`` before the data, the header that lacks a column: the first with the most
+    of ``columns`` (and then the most cells that are not numbers: a banner has one, a data row none)."""
+    return max(preamble, key=lambda p: (sum(name in p[0] for name in columns.values()),
+                                        sum(NUMBER.fullmatch(c) is None for c in p[0]), -p[1]))
+
+
+def _check_header(path, header: list[str], line: int, columns: dict[str, str]) -> None:
+    """Refuse a header (on ``line``) that names a column twice or lacks one of ``columns`` (listing what
+    it has: names are matched exactly, as typed)."""
+    where = f"{path}, line {line}"
+    twice = sorted({h for h in header if h and header.count(h) > 1})
+    if twice:
+        raise LogError(f"{where}: column {', '.join(map(repr, twice))} appears more than once in the header")
+    missing = [name for name in columns.values() if name not in header]
+    if missing:
+        raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has "
+                       f"columns {', '.join(map(repr, header))}")
+
+
+def _data_row(path, row, line, header, index, columns, optional, positive, clock, decimal_comma) -> dict:
+    """``{role: value}`` of one data row; raises :class:`_Unreadable` for a row that cannot be read
+    and :class:`LogError` for a value that is readable but not allowed (a distance <= 0)."""
+    if len(row) > len(header) and "".join(row[len(header):]).strip():
+        raise _Unreadable(f"{len(row)} cells, but the header names {len(header)} columns")
+    cells = {}
+    for role, col in index.items():
+        if col >= len(row) and role not in optional:
+            count = "1 cell" if len(row) == 1 else f"{len(row)} cells"
+            raise _Unreadable(f"{count}, too few for column {columns[role]!r} (the header names {len(header)} columns)")
+        text = row[col].strip() if col < len(row) else ""
+        where = f"{path}, line {line}: column {columns[role]!r}"
+        try:
+            value = _cell(text, role in optional, where, decimal_comma, role in clock)
+        except LogError as exc:
+            raise _Unreadable(str(exc).split(f"line {line}: ", 1)[1]) from None
+        if role in positive and not (value > 0 or math.isnan(value)):  # NaN: a dropped row
+            raise LogError(f"{where} holds {text!r:.40}; it must be > 0")
+        cells[role] = value
+    return cells
 
 
 #: Units a distance column may be logged in (``--distance-unit``), with their size in metres.
@@ -265,7 +347,8 @@ def check_units_row(path, data: Columns, columns: dict[str, str], units: dict[st
 
 def _delimited(handle):
     """``(lines, dialect options)`` for :class:`csv.reader`: commas, or the semicolons or tabs
-    that the header line shows (as spreadsheets in many locales write CSV)."""
+    that the header line shows (as spreadsheets in many locales write CSV); the header is the first
+    line with a separator, after a banner without one (``Starting...``)."""
     import itertools
 
     head = []
@@ -282,6 +365,14 @@ def _delimited(handle):
             if line.strip() and not line.lstrip().startswith("#"):
                 break
         return itertools.chain(head, handle), {"delimiter": declared.group(1), "skipinitialspace": True}
+    skipped = 0  # a banner before the header ("Starting..."): the header is the first line with a separator
+    while header.strip() and not any(c in header for c in ",;\t") and skipped < MAX_PREAMBLE_LINES:
+        line = next(handle, None)
+        if line is None:
+            break
+        head.append(line)
+        if line.strip() and not line.lstrip().startswith("#"):
+            header, skipped = line, skipped + 1
     delimiter = ","
     if "," not in header:
         delimiter = max(";\t", key=header.count) if any(c in header for c in ";\t") else ","
@@ -296,14 +387,19 @@ def _units_row(row, columns) -> bool:
             and any(col < len(cells) and cells[col].lower() not in MISSING_CELLS for col in columns))
 
 
-def _cell(cell: str, optional: bool, where: str, decimal_comma: bool = False) -> float:
+def _cell(cell: str, optional: bool, where: str, decimal_comma: bool = False, clock: bool = False) -> float:
     """One cell as a finite float; a missing value (:data:`MISSING_CELLS`) is NaN where
     ``optional``, else an error. ``decimal_comma``: the file is separated by semicolons or
-    tabs, so ``1,5`` is one and a half (as spreadsheets in many locales write it)."""
+    tabs, so ``1,5`` is one and a half (as spreadsheets in many locales write it). ``clock``:
+    a time of day or an ISO-8601 date and time is read as seconds (:func:`clock_seconds`)."""
     if cell.lower() in MISSING_CELLS and (optional or cell == "" or cell.lower() == "nan"):
         if not optional:
             raise LogError(f"{where} is empty or NaN")
         return math.nan
+    if clock and not NUMBER.fullmatch(cell):
+        seconds = clock_seconds(cell)
+        if seconds is not None:
+            return seconds
     if decimal_comma and cell.count(",") == 1 and "." not in cell:
         cell = cell.replace(",", ".")
     try:
@@ -315,6 +411,32 @@ def _cell(cell: str, optional: bool, where: str, decimal_comma: bool = False) ->
         elif decimal_comma and NUMBER.fullmatch(cell.replace(".", "").replace(",", ".", 1)) is not None:
             kind += " (a thousands separator? write numbers without one)"
         raise LogError(f"{where} holds {cell!r:.40}, {kind}") from None
+
+
+_TIME_OF_DAY = re.compile(r"(\d{1,2}):([0-5]\d):([0-5]\d(?:[.,]\d+)?)", re.ASCII)
+_ISO_DATE = re.compile(r"\d{4}-\d{2}-\d{2}([T ]|$)", re.ASCII)
+
+
+def clock_seconds(text: str) -> float | None:
+    """A time of day (``HH:MM:SS``, ``HH:MM:SS.fff``) as seconds since midnight, or an ISO-8601 date
+    and time (``2024-05-01T12:00:03.250``, ``...Z``, ``...+02:00``; UTC unless it gives an offset) as
+    seconds since 1970; None for anything else. A log that passes midnight is unwrapped by
+    :func:`time_axis`."""
+    import datetime
+
+    found = _TIME_OF_DAY.fullmatch(text)
+    if found:
+        hours, minutes, seconds = int(found[1]), int(found[2]), float(found[3].replace(",", "."))
+        return hours * 3600.0 + minutes * 60.0 + seconds if hours < 24 else None
+    if _ISO_DATE.match(text):
+        try:
+            moment = datetime.datetime.fromisoformat(text.replace("Z", "+00:00"))
+        except ValueError:
+            return None
+        if moment.tzinfo is None:
+            moment = moment.replace(tzinfo=datetime.timezone.utc)
+        return moment.timestamp()
+    return None
 
 
 #: The option of ``ikf run`` (and ``tune``, ``report``) that gives the unit of the ``--truth`` column.
@@ -337,26 +459,98 @@ def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> np.nda
         raise LogError(exc.message, where=f"{path}: column {column!r}") from None
 
 
+#: Counters a logger's clock may wrap at, with their period in s and what wraps there: an Arduino's
+#: ``micros()`` (2^32 us, 71.6 min), ``millis()`` (2^32 ms) and a time of day (midnight).
+CLOCK_WRAPS = ((2.0 ** 32 * 1e-6, "micros() (2^32 us)"), (2.0 ** 32 * 1e-3, "millis() (2^32 ms)"),
+               (86400.0, "a time of day (midnight)"))
+#: A wrap is taken where the time, once a period is added, goes on within this many median steps.
+WRAP_MAX_STEPS = 10
+
+
+def log_columns(path, columns: dict[str, str], optional: frozenset[str], time_unit: str = "s") -> Columns:
+    """A log's columns (:func:`read_columns`; ``columns`` has a ``"time"`` role, which may also be
+    a time of day or an ISO-8601 date and time) with its time axis read by :func:`time_axis`."""
+    from ikf.models.log import TIME_UNITS
+
+    if time_unit not in TIME_UNITS:
+        raise InputValueError(f"time unit must be one of {', '.join(TIME_UNITS)}, got {time_unit!r}")
+    data = read_columns(path, columns, optional=optional, clock=frozenset({"time"}))
+    return time_axis(path, data, columns["time"], TIME_UNITS[time_unit])
+
+
+def time_axis(path, data: Columns, column: str, size_s: float = 1.0) -> Columns:
+    """``data`` with its ``"time"`` role in s (multiplied by ``size_s``, the size of its unit in s),
+    a row that repeats the one before it in every column dropped (a logger that wrote a line twice;
+    while such rows are at most :data:`MAX_UNREADABLE_SHARE` of the rows, as unreadable ones) and a
+    clock that wrapped (:data:`CLOCK_WRAPS`: ``micros()`` after 71.6 min, a time of day at midnight,
+    in the column's unit) unwrapped, each named in ``notes``. A time that goes back
+    otherwise (a board reset) is left for :class:`~ikf.models.log.Log` to refuse."""
+    values = {role: np.asarray(v, dtype=float) for role, v in data.values.items()}
+    lines, notes = np.asarray(data.lines), list(data.notes)
+    time = values["time"] * size_s
+    stacked = np.column_stack(list(values.values()))
+    twice = np.zeros(time.size, dtype=bool)
+    twice[1:] = np.all((stacked[1:] == stacked[:-1]) | (np.isnan(stacked[1:]) & np.isnan(stacked[:-1])), axis=1)
+    if twice.any() and twice.sum() <= MAX_UNREADABLE_SHARE * time.size:  # more: a clock coarser than the rate
+        shown = ", ".join(str(line) for line in lines[twice][:3]) + (" ..." if twice.sum() > 3 else "")
+        rows = "1 row that repeats" if twice.sum() == 1 else f"{int(twice.sum())} rows that repeat"
+        notes.append(f"{path}: skipped {rows} the row before in every column (a line written twice): "
+                     f"line {shown}")
+        keep = ~twice
+        values, lines, time = {role: v[keep] for role, v in values.items()}, lines[keep], time[keep]
+    steps = np.diff(time)
+    forward = steps[steps > 0]
+    if forward.size and (steps < 0).any():
+        step = float(np.median(forward))
+        for k in np.flatnonzero(steps < 0) + 1:
+            for period_s, what in CLOCK_WRAPS:
+                period = period_s if size_s != 1.0 else _period_in_column(period_s, step)
+                after = time[k] + period - time[k - 1]
+                if time[k - 1] <= period * (1 + 1e-12) and time[k] >= 0 and 0 < after <= WRAP_MAX_STEPS * step:
+                    time[k:] += period
+                    notes.append(f"{path}, line {lines[k]}: column {column!r} goes from {time[k - 1]:.9g} back to "
+                                 f"{time[k] - period:.9g}: the clock of {what} wrapped; unwrapped (+{period:.10g})")
+                    break
+    values["time"] = time
+    return Columns(values, lines, data.units, tuple(notes))
+
+
+def _period_in_column(period_s: float, step: float) -> float:
+    """A clock's wrap ``period_s`` in the unit of a time column read as seconds whose median step is
+    ``step``: s, or the ms, us or ns its steps say (a log whose unit the units check then refuses)."""
+    from ikf.models.log import MAX_PLAUSIBLE_STEP_S, TIME_UNIT_NAMES
+
+    if step <= MAX_PLAUSIBLE_STEP_S:
+        return period_s
+    size = next((size for _, _, size in TIME_UNIT_NAMES if step * size <= MAX_PLAUSIBLE_STEP_S), 1e-9)
+    return period_s / size
+
+
 def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None,
-             check_units: bool = True, velocity_scale: float = 1.0, truth_unit: str = "m") -> Log:
+             check_units: bool = True, velocity_scale: float = 1.0, truth_unit: str = "m",
+             time_unit: str = "s") -> Log:
     """A recorded experiment as a :class:`~ikf.models.log.Log`.
 
     An empty or NaN voltage is a dropped sample (a missed observation, counted in the
-    output); an empty or NaN time, velocity or truth is an error naming its line. With
-    ``check_units``, velocities and time steps that look like cm/s or ms are refused
-    (:func:`~ikf.models.log.check_motion_units`) after the velocity is multiplied by
-    ``velocity_scale`` (``--velocity-scale 0.01`` for a log in cm/s). The truth, logged in
-    ``truth_unit`` (``--truth-unit``: m, cm or mm), is converted to m as it is read
-    (:func:`truth_in_metres`, which refuses a unit its values contradict).
+    output); an empty or NaN time, velocity or truth makes the row unreadable (skipped while
+    such rows are rare, :func:`read_columns`). The time, in ``time_unit`` (``--time-unit``: s,
+    ms, us, ns; or a time of day, an ISO-8601 date and time), is read by :func:`time_axis` (a row
+    written twice dropped, a wrapped clock unwrapped). With ``check_units``, velocities and time
+    steps that look like cm/s or ms are refused (:func:`~ikf.models.log.check_motion_units`) after
+    the velocity is multiplied by ``velocity_scale`` (``--velocity-scale 0.01`` for a log in
+    cm/s). The truth, logged in ``truth_unit`` (``--truth-unit``: m, cm or mm), is converted to m
+    as it is read (:func:`truth_in_metres`, which refuses a unit its values contradict). What the
+    reading did is in the log's ``notes``.
     """
     columns = {"time": time, "velocity": velocity, "voltage": voltage}
     if truth is not None:
         columns["truth"] = truth
-    data = read_columns(path, columns, optional=frozenset({"voltage"}))
+    data = log_columns(path, columns, frozenset({"voltage"}), time_unit)
     reference = None if truth is None else truth_in_metres(path, data, truth, truth_unit)
     try:
         values = data.values
-        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"], reference)
+        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"], reference,
+                  notes=data.notes)
         if check_units:
             check_motion_units(log)
         return log

@@ -174,7 +174,8 @@ def run_fused(args) -> int:
         args.model = tuned.error_model
     # The API names the file in an error about the log as a whole.
     result = api.replay_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
-                              truth_unit=args.truth_unit, x0_m=args.x0, p0_m2=args.p0, gate=args.gate, q_m2=args.q,
+                              truth_unit=args.truth_unit, time_unit=args.time_unit, x0_m=args.x0, p0_m2=args.p0,
+                              gate=args.gate, q_m2=args.q,
                               q1=args.q1, velocity_scale=args.velocity_scale, check_units=not args.trust_units,
                               error_model=args.model or "random-walk", tuned=tuned, lags_given=dict(args.lag),
                               drive_lag_s=args.drive_lag, r_rule=args.r_rule)

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import shlex
+import sys
 from pathlib import Path
 
-from ikf.cli.study import (add_model_option, add_truth_unit_option, add_trust_units_option, fmu_seed_int, load_model,
-                           nonzero_float, positive_int)
+from ikf.cli.study import (add_model_option, add_time_unit_option, add_truth_unit_option, add_trust_units_option,
+                           fmu_seed_int, load_model, nonzero_float, positive_int)
 from ikf.core.errors import ReportError
 
 DEFAULT_OUTPUT = "ikf-report.pdf"
@@ -25,7 +26,8 @@ def register(subparsers) -> None:
                    help=f"where to write the report (default {DEFAULT_OUTPUT} in the current folder)")
     add_model_option(p)
     p.add_argument("--log", metavar="LOG.csv", help="a recorded experiment to replay (section 7)")
-    p.add_argument("--time", metavar="COL", help="the log's column of sample times, s")
+    p.add_argument("--time", metavar="COL", help="the log's column of sample times, s (or as --time-unit says)")
+    add_time_unit_option(p)
     p.add_argument("--velocity", metavar="COL", help="the log's column of odometry velocity, m/s")
     p.add_argument("--voltage", metavar="COL", help="the log's column of IR voltage, V")
     p.add_argument("--truth", metavar="COL",
@@ -62,7 +64,8 @@ def log_columns(args) -> dict[str, str] | None:
 
 def log_settings(args) -> list[tuple[str, object, object]]:
     """``(option, value, default)`` of the options that say how the log is read besides its columns."""
-    return [("--truth-unit", args.truth_unit, "m"), ("--velocity-scale", args.velocity_scale, 1.0)]
+    return [("--time-unit", args.time_unit, "s"), ("--truth-unit", args.truth_unit, "m"),
+            ("--velocity-scale", args.velocity_scale, 1.0)]
 
 
 def content_command(args, runs: int) -> str:
@@ -102,7 +105,10 @@ def report_command(args) -> int:
     columns = log_columns(args)
     model = load_model(args.table)
     log = None if columns is None else api.read_log(args.log, **columns, check_units=not args.trust_units,
-                                                    truth_unit=args.truth_unit, velocity_scale=args.velocity_scale)
+                                                    truth_unit=args.truth_unit, velocity_scale=args.velocity_scale,
+                                                    time_unit=args.time_unit)
+    for note in () if log is None else log.notes:  # as `ikf run` gives them
+        print(f"warning: {note}", file=sys.stderr)
     runs = args.seeds if args.seeds is not None else (QUICK_RUNS if args.quick else 200)
     progress = progress_for(TOTAL_STEPS, args.quiet)
     try:

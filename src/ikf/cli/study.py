@@ -85,6 +85,15 @@ def add_distance_unit_option(parser: argparse.ArgumentParser, column: str = "--d
                              "every other distance option stays in m")
 
 
+def add_time_unit_option(parser: argparse.ArgumentParser) -> None:
+    """``--time-unit``: the unit of a log's ``--time`` column (``ikf run``, ``tune``, ``report``)."""
+    from ikf.models.log import TIME_UNITS
+
+    parser.add_argument("--time-unit", choices=tuple(TIME_UNITS), default="s",
+                        help="the unit of the --time column (default s; ms for an Arduino's millis(), us for "
+                             "micros(), ns for a ROS export's %%time), converted to s as it is read")
+
+
 def add_truth_unit_option(parser: argparse.ArgumentParser) -> None:
     """``--truth-unit``: the unit of a log's ``--truth`` column (``ikf run``, ``tune``, ``report``)."""
     from ikf.io import TRUTH_UNIT_OPTION
@@ -197,7 +206,10 @@ def add_log_options(p: argparse.ArgumentParser, fused: bool = False) -> None:
     ``fused``: ``--voltage`` may be replaced by one ``--sensor`` per sensor (``ikf run``).
     """
     p.add_argument("log", metavar="LOG.csv")
-    p.add_argument("--time", required=True, metavar="COL", help="column of sample times, s")
+    p.add_argument("--time", required=True, metavar="COL",
+                   help="column of sample times, s (or as --time-unit says; a time of day or an ISO-8601 date and "
+                        "time is read as such)")
+    add_time_unit_option(p)
     p.add_argument("--velocity", required=True, metavar="COL",
                    help="column of odometry velocity, m/s (positive when moving away from the sensor)")
     p.add_argument("--voltage", required=not fused, metavar="COL",
@@ -222,7 +234,8 @@ def log_reading(args) -> dict:
     """How :func:`ikf.api.replay` and :func:`ikf.api.tune` read the log of :func:`add_log_options`
     (one sensor): its columns, the velocity's scale, the truth's unit, and whether to check units."""
     return dict(time=args.time, velocity=args.velocity, voltage=args.voltage, truth=args.truth,
-                velocity_scale=args.velocity_scale, truth_unit=args.truth_unit, check_units=not args.trust_units)
+                velocity_scale=args.velocity_scale, truth_unit=args.truth_unit, time_unit=args.time_unit,
+                check_units=not args.trust_units)
 
 
 def register(subparsers) -> None:
@@ -476,6 +489,8 @@ def calibrate_command(args) -> int:
                           bins_by=args.bins_by, vmin=args.vmin, vmax=args.vmax, min_distance=args.min_distance,
                           max_distance=args.max_distance, min_count=args.min_count,
                           distance_unit=args.distance_unit)
+    for note in found.notes:  # rows of the file it could not read and skipped, as `ikf run` says them
+        print(f"warning: {note}", file=sys.stderr)
     sensor, noise = found.sensor, found.table
     r_bins = bin_r(sensor, noise)
     command = ["ikf", "calibrate", args.data, "--distance", args.distance, "--voltage", args.voltage,

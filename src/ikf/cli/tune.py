@@ -65,7 +65,8 @@ def tune_fused_command(args) -> int:
     check_outputs({"-o": args.output}, [args.log, *(s.model for s in sensors)])
     # The log read and checked as `ikf run --sensor` reads and checks it (api.tune_fused: the same code).
     found = api.tune_fused(args.log, sensors, time=args.time, velocity=args.velocity, truth=args.truth,
-                           truth_unit=args.truth_unit, x0_m=args.x0, gate=args.gate, error_model=args.model,
+                           truth_unit=args.truth_unit, time_unit=args.time_unit, x0_m=args.x0, gate=args.gate,
+                           error_model=args.model,
                            velocity_scale=args.velocity_scale, check_units=not args.trust_units)
     print_warnings(found)  # as `ikf run` prints them
     tuned = found.fit

@@ -1,0 +1,353 @@
+"""Logs and sweeps written as real rigs and loggers write them (an Arduino's serial capture, a
+board's counters, a ROS export, clock times): each either reads as the same data written plainly
+(with a note for what was skipped or unwrapped) or is refused in one line naming the line, the
+value and an option that exists.
+
+The reading is tested through the functions `ikf run`, `ikf tune` and `ikf report --log` share
+(:func:`ikf.io.read_log`, :func:`ikf.estimation.fusion.read_fused_log`,
+:func:`ikf.estimation.study.check_log`, :func:`ikf.estimation.fusion.check_fused_log`), and the
+command line where its words matter.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+
+import numpy as np
+import pytest
+
+from ikf.core.errors import LogError
+from ikf.core.scenarios import PaperScenario
+from ikf.io import model_to_json, read_columns, read_log
+from ikf.models.rig import simulate
+from log_helpers import assert_one_line_error, run_cli, write_log
+
+COLUMNS = dict(time="t", velocity="v_odo", voltage="ir_v", truth="x_enc")
+RUN = ("--time", "t", "--velocity", "v_odo", "--voltage", "ir_v", "--truth", "x_enc")
+
+
+@pytest.fixture(scope="module")
+def paper_log(rig):
+    return simulate(PaperScenario(), rig, seed=4)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory, sensor, table):
+    folder = tmp_path_factory.mktemp("formats")
+    (folder / "model.json").write_text(model_to_json(sensor, table))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def plain(folder, paper_log):
+    """The log as plain text lines (header first) and as read from its plain file."""
+    path = write_log(folder / "plain.csv", paper_log)
+    return path.read_text().splitlines(), read_log(path, **COLUMNS)
+
+
+def _write(folder, name, lines, end="\n", prefix=""):
+    path = folder / name
+    path.write_bytes((prefix + end.join(lines) + end).encode("utf-8"))
+    return path
+
+
+def _same_rows(log, reference, keep=None):
+    keep = slice(None) if keep is None else keep
+    np.testing.assert_array_equal(log.time_s, reference.time_s[keep])
+    np.testing.assert_array_equal(log.v_odo_mps, reference.v_odo_mps[keep])
+    np.testing.assert_array_equal(log.voltage_v, reference.voltage_v[keep])
+    np.testing.assert_array_equal(log.x_ref_m, reference.x_ref_m[keep])
+
+
+# -- an Arduino's serial capture ---------------------------------------------------------------
+
+def test_a_banner_before_the_header_crlf_and_a_bom_read_as_the_plain_file(folder, plain):
+    lines, reference = plain
+    path = _write(folder, "banner.csv", ["Starting...", "Sensor ready", *lines], end="\r\n", prefix="\ufeff")
+    log = read_log(path, **COLUMNS)
+    _same_rows(log, reference)
+    assert log.notes == ()  # a banner is not data: nothing was skipped
+
+
+def test_a_banner_before_a_semicolon_header_with_decimal_commas_reads_as_the_plain_file(folder, plain):
+    lines, _ = plain
+    text = [line.replace(",", ";").replace(".", ",") for line in lines[:50]]
+    log = read_log(_write(folder, "banner-semicolon.csv", ["Starting...", "", "Sensor ready", *text]), **COLUMNS)
+    _same_rows(log, read_log(_write(folder, "first-50.csv", lines[:50]), **COLUMNS))
+
+
+def test_a_missing_column_after_a_banner_lists_the_headers_columns_not_the_banners(folder):
+    path = _write(folder, "banner-missing.csv", ["Starting...", "t,v,V", "0.0,0.1,1.0", "0.1,0.1,1.0"])
+    with pytest.raises(LogError, match=r"no column 'x'; the file has columns 't', 'v', 'V'$"):
+        read_log(path, time="t", velocity="v", voltage="V", truth="x")
+
+
+#: Serial noise: (what it does to a line, the words the note gives for it).
+GARBLES = {
+    "a garbled cell": (lambda line: line.replace(",", ",4.5x", 1), "holds '4.5x"),
+    "two lines run together": (lambda line: line + line, "cells, but the header names 4 columns"),
+    "one field too many": (lambda line: line + ",7", "5 cells, but the header names 4 columns"),
+    "one field too few": (lambda line: line.rsplit(",", 1)[0], "3 cells, too few for column 'x_enc'"),
+}
+
+
+@pytest.mark.parametrize("garble", GARBLES)
+def test_a_garbled_line_is_skipped_and_named_in_a_warning(folder, plain, garble):
+    lines, reference = plain
+    edit, words = GARBLES[garble]
+    k = 500  # data row k is on line k + 2
+    text = list(lines)
+    text[k + 1] = edit(text[k + 1])
+    log = read_log(_write(folder, "garbled.csv", text), **COLUMNS)
+    keep = np.ones(reference.n_steps, dtype=bool)
+    keep[k] = False
+    _same_rows(log, reference, keep)
+    assert len(log.notes) == 1 and f"line {k + 2}: " in log.notes[0] and words in log.notes[0], log.notes
+    assert f"skipped 1 of {reference.n_steps} rows that cannot be read" in log.notes[0]
+
+
+def test_a_last_line_cut_off_when_the_logger_stopped_is_skipped(folder, plain):
+    lines, reference = plain
+    text = lines[:-1] + [lines[-1][:lines[-1].rfind(",")]]  # the truth's cell never arrived
+    log = read_log(_write(folder, "cut.csv", text), **COLUMNS)
+    _same_rows(log, reference, slice(0, -1))
+    assert f"line {len(lines)}: 3 cells, too few" in log.notes[0]
+
+
+def test_a_board_banner_mid_file_is_skipped_and_the_filters_run_as_on_the_plain_file(capsys, folder, plain):
+    lines, _ = plain
+    text = list(lines)
+    text[300:300] = ["Starting...", "Sensor ready"]  # printed by a board that kept its clock
+    path = _write(folder, "midbanner.csv", text)
+    model = folder / "model.json"
+    code, out, err = run_cli(capsys, "run", path, *RUN, "--table", model, "--json")
+    assert code == 0, err
+    assert "warning:" in err and "skipped 2 of" in err and "line 301: column 't' holds 'Starting...'" in err, err
+    assert "Traceback" not in err
+    code, clean, err = run_cli(capsys, "run", folder / "plain.csv", *RUN, "--table", model, "--json")
+    assert code == 0, err
+    got, want = json.loads(out)["filters"], json.loads(clean)["filters"]
+    for name in ("conventional", "proposed", "dead_reckoning"):
+        assert got[name]["rmse_m"] == want[name]["rmse_m"]
+
+
+def test_more_garbled_rows_than_serial_noise_are_refused_naming_the_first(capsys, folder, plain):
+    lines, reference = plain
+    text = list(lines)
+    bad = range(10, len(text), 50)  # 2 % of the rows
+    for k in bad:
+        text[k] = text[k].replace(",", ",x", 1)
+    path = _write(folder, "noisy.csv", text)
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
+    assert_one_line_error(code, err, f"{path}, line 11: column 'v_odo' holds 'x",
+                          f"({len(bad)} of the {reference.n_steps} rows cannot be read", "at most 1% of the rows")
+
+
+def test_arduinos_nan_inf_and_ovf_are_missed_readings(folder, plain):
+    lines, reference = plain
+    text = list(lines)
+    words = ["nan", "inf", "ovf", "-inf", " ovf "]
+    for k, word in zip(range(100, 105), words):
+        cells = text[k + 1].split(",")
+        cells[2] = word
+        text[k + 1] = ",".join(cells)
+    log = read_log(_write(folder, "ovf.csv", text), **COLUMNS)
+    assert np.isnan(log.voltage_v[100:105]).all() and log.notes == ()
+    np.testing.assert_array_equal(log.voltage_v[105:], reference.voltage_v[105:])
+
+
+# -- the board's clock -------------------------------------------------------------------------
+
+def _with_time(lines, times):
+    return [lines[0]] + [",".join([t] + line.split(",")[1:]) for t, line in zip(times, lines[1:])]
+
+
+def test_a_micros_counter_that_wraps_is_unwrapped_and_named(folder, plain):
+    lines, reference = plain
+    start = 2 ** 32 - 5_000_000  # micros() 5 s before it wraps, 71.6 min after the board started
+    ticks = start + np.round(reference.time_s * 1e6).astype(np.int64)
+    path = _write(folder, "wrap.csv", _with_time(lines, [str(t % 2 ** 32) for t in ticks]))
+    log = read_log(path, **COLUMNS, time_unit="us")
+    np.testing.assert_allclose(log.time_s - log.time_s[0], reference.time_s - reference.time_s[0], atol=1e-9)
+    wrapped = int(np.argmax(ticks >= 2 ** 32))
+    assert len(log.notes) == 1 and f"line {wrapped + 2}: column 't'" in log.notes[0]
+    assert "micros() (2^32 us) wrapped; unwrapped" in log.notes[0]
+    # the same counter already divided into seconds
+    seconds = read_log(_write(folder, "wrap-s.csv", _with_time(lines, [f"{(t % 2 ** 32) / 1e6:.6f}" for t in ticks])),
+                       **COLUMNS)
+    np.testing.assert_allclose(np.diff(seconds.time_s), np.diff(reference.time_s), atol=1e-6)
+
+
+def test_a_board_reset_mid_file_is_refused_naming_its_line_and_the_split(capsys, folder, plain):
+    lines, reference = plain
+    times = reference.time_s.copy()
+    times[400:] -= times[400]  # the board reset: millis() starts again from 0
+    path = _write(folder, "reset.csv", _with_time(lines, [f"{t:.3f}" for t in times]))
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
+    assert_one_line_error(code, err, f"{path}, line 402: column 't': time must increase strictly",
+                          "(decreasing)", "the clock went back (the logger restarted, a board reset?): split the log")
+
+
+def test_a_line_written_twice_is_dropped_and_a_repeated_time_with_other_values_refused(folder, plain):
+    lines, reference = plain
+    text = lines[:201] + [lines[200]] + lines[201:]  # data row 199 (line 201) written twice
+    log = read_log(_write(folder, "twice.csv", text), **COLUMNS)
+    _same_rows(log, reference)
+    assert "skipped 1 row that repeats the row before in every column" in log.notes[0]
+    assert "line 202" in log.notes[0]
+    cells = lines[200].split(",")
+    cells[2] = "0.5"
+    text = lines[:201] + [",".join(cells)] + lines[201:]
+    with pytest.raises(LogError, match=r"line 202: column 't': time must increase strictly, but .* \(duplicate\) "
+                                       r"follows .*; two rows at one time with different values: a clock coarser"):
+        read_log(_write(folder, "same-time.csv", text), **COLUMNS)
+
+
+@pytest.mark.parametrize("name, header, factor, unit, start", [
+    ("millis", "t", 1e3, "ms", 0),
+    ("Unix epoch in ms", "t", 1e3, "ms", 1_700_000_000_000),
+    ("ROS %time in ns", "%time", 1e9, "ns", 1_700_000_000_000_000_000),
+])
+def test_a_time_in_ms_or_ns_is_read_with_time_unit(capsys, folder, plain, name, header, factor, unit, start):
+    lines, reference = plain
+    counts = [str(start + int(round(t * factor))) for t in reference.time_s]
+    text = _with_time(lines, counts)
+    text[0] = text[0].replace("t,", f"{header},", 1)
+    path = _write(folder, f"{unit}.csv", text)
+    columns = dict(COLUMNS, time=header)
+    with pytest.raises(LogError, match=f"give --time-unit {unit}"):
+        read_log(path, **columns)
+    log = read_log(path, **columns, time_unit=unit)
+    np.testing.assert_allclose(log.time_s - log.time_s[0], reference.time_s - reference.time_s[0], atol=1e-6)
+    model = folder / "model.json"
+    code, out, err = run_cli(capsys, "run", path, "--time", header, *RUN[2:], "--table", model, "--time-unit", unit,
+                             "--json")
+    assert code == 0, err
+    code, clean, err = run_cli(capsys, "run", folder / "plain.csv", *RUN, "--table", model, "--json")
+    for filt in ("conventional", "proposed", "dead_reckoning"):  # a float's 0.2 us at 1.7e9 s apart
+        assert json.loads(out)["filters"][filt]["rmse_m"] == pytest.approx(
+            json.loads(clean)["filters"][filt]["rmse_m"], rel=1e-4)
+
+
+@pytest.mark.parametrize("style", ["ISO-8601 T", "ISO-8601 space", "ISO-8601 Z", "ISO-8601 offset",
+                                   "time of day", "time of day over midnight"])
+def test_clock_times_read_as_seconds(folder, plain, style):
+    lines, reference = plain
+    utc = datetime.timezone.utc
+    start = datetime.datetime(2024, 5, 1, 23, 59, 50 if style.endswith("midnight") else 0)
+    moments = [start + datetime.timedelta(seconds=float(t)) for t in reference.time_s]
+    write = {
+        "ISO-8601 T": lambda m: m.isoformat(timespec="milliseconds"),
+        "ISO-8601 space": lambda m: m.isoformat(sep=" ", timespec="microseconds"),
+        "ISO-8601 Z": lambda m: m.isoformat(timespec="milliseconds") + "Z",
+        "ISO-8601 offset": lambda m: m.replace(tzinfo=utc).astimezone(
+            datetime.timezone(datetime.timedelta(hours=2))).isoformat(timespec="milliseconds"),
+        "time of day": lambda m: m.strftime("%H:%M:%S.%f")[:-3],
+        "time of day over midnight": lambda m: m.strftime("%H:%M:%S.%f")[:-3],
+    }[style]
+    log = read_log(_write(folder, "clock.csv", _with_time(lines, [write(m) for m in moments])), **COLUMNS)
+    np.testing.assert_allclose(log.time_s - log.time_s[0], reference.time_s - reference.time_s[0], atol=1e-6)
+    if style.startswith("ISO"):  # seconds since 1970, the zone taken into account
+        assert log.time_s[0] == pytest.approx(start.replace(tzinfo=utc).timestamp() + reference.time_s[0])
+    if style.endswith("midnight"):
+        assert "a time of day (midnight) wrapped; unwrapped (+86400)" in log.notes[0]
+    else:
+        assert log.notes == ()
+    # only the time column reads clock times
+    path = _write(folder, "clock-velocity.csv", ["t,v,V", "0.0,12:00:00,1.0", "0.1,0.1,1.0"])
+    with pytest.raises(LogError, match=r"line 2: column 'v' holds '12:00:00', not a number"):
+        read_log(path, time="t", velocity="v", voltage="V")
+
+
+
+
+# -- units a rig logs in -----------------------------------------------------------------------
+
+def test_raw_adc_counts_given_a_model_in_volts_name_table_and_calibrate(capsys, folder, paper_log):
+    counts = np.round(paper_log.voltage_v / 5.0 * 1023)
+    path = write_log(folder / "counts.csv", type(paper_log)(paper_log.time_s, paper_log.v_odo_mps, counts,
+                                                             paper_log.x_ref_m))
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
+    assert_one_line_error(code, err, "voltage values up to", "look like millivolts or ADC counts, but the model "
+                          "(--table) reads volts: give --table a model that `ikf calibrate` made")
+
+
+def test_a_wheel_rpm_as_velocity_names_its_conversion(capsys, folder, paper_log):
+    rpm = paper_log.v_odo_mps / (np.pi * 0.065) * 60 * 20  # a fast robot's wheel of 6.5 cm
+    path = write_log(folder / "rpm.csv", paper_log, velocity=rpm)
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
+    assert_one_line_error(code, err, "looks like cm/s or mm/s", "pi*D/60 for a wheel's rpm of diameter D m")
+
+
+# -- the shared checks carry the notes to run, tune and report --------------------------------
+
+def test_the_notes_of_reading_are_warnings_of_run_tune_and_reports_check(folder, plain, sensor, table):
+    from ikf import api
+    from ikf.estimation.study import check_log
+
+    lines, _ = plain
+    text = list(lines)
+    text[600] = text[600] + ",9"
+    path = _write(folder, "noted.csv", text)
+    log = api.read_log(path, **COLUMNS)
+    assert check_log(log, sensor, table).warnings[0] == log.notes[0]  # ikf report --log: the same check
+    replayed = api.replay(path, folder / "model.json", drive_lag_s=0.2, **COLUMNS)  # a lag re-makes the log
+    assert replayed.warnings[0] == log.notes[0]
+    tuned = api.tune(path, folder / "model.json", **COLUMNS)
+    assert tuned.warnings[0] == log.notes[0]
+
+
+def test_a_fused_log_reads_and_warns_as_one_sensors(folder, plain, sensor, table):
+    from ikf.estimation.fusion import SensorChannel, check_fused_log, read_fused_log
+
+    lines, reference = plain
+    start = 2 ** 32 - 5_000_000
+    text = _with_time(lines, [str((start + int(round(t * 1e6))) % 2 ** 32) for t in reference.time_s])
+    text[0:0] = ["Starting..."]
+    text[700] = text[700].replace(",", ",?", 1)  # data row 698
+    path = _write(folder, "fused.csv", text)
+    log = read_fused_log(path, time="t", velocity="v_odo", sensors={"ir": "ir_v"}, truth="x_enc", time_unit="us")
+    assert len(log.notes) == 2 and "skipped 1 of" in log.notes[0] and "micros() (2^32 us) wrapped" in log.notes[1]
+    keep = np.ones(reference.n_steps, dtype=bool)
+    keep[698] = False
+    np.testing.assert_array_equal(log.readings["ir"], reference.voltage_v[keep])
+    warnings = check_fused_log(log, [SensorChannel("ir", sensor, table)], x0_m=float(reference.x_ref_m[0])).warnings
+    assert warnings[:2] == log.notes
+
+
+def test_report_takes_time_unit_and_refuses_a_log_before_any_work(capsys, folder, plain):
+    from ikf.cli.main import build_parser
+    from ikf.cli.report import content_command
+
+    args = build_parser().parse_args(["report", "--log", "run.csv", *RUN, "--time-unit", "ms"])
+    assert "--time-unit ms" in content_command(args, 20)
+    lines, reference = plain
+    path = _write(folder, "report-ms.csv", _with_time(lines, [str(int(round(t * 1e3))) for t in reference.time_s]))
+    pdf = folder / "report.pdf"
+    code, _, err = run_cli(capsys, "report", "-o", pdf, "--log", path, *RUN, "--quick", "--quiet")
+    assert_one_line_error(code, err, "give --time-unit ms")
+    assert not pdf.exists()
+
+
+# -- calibration sweeps -----------------------------------------------------------------------
+
+def test_a_calibration_capture_with_serial_noise_gives_the_model_of_its_readable_rows(capsys, tmp_path):
+    from ikf import api
+    from ikf.models.sweeps import sweep
+
+    sw = sweep("GP2Y0A21YK", np.random.default_rng(9), n=1500)
+    rows = [f"{k / 17:.3f},{d:.4f}," + ("" if np.isnan(v) else f"{v:.4f}")
+            for k, (d, v) in enumerate(zip(sw.distance_m, sw.reading))]
+    bad = {100: rows[100].replace(",", ",1.2x", 1), 800: rows[800] + ",9", 1200: rows[1200] + rows[1201]}
+    noisy = [bad.get(k, row) for k, row in enumerate(rows)]
+    (tmp_path / "noisy.csv").write_text("Starting...\r\nt,d,ir\r\n" + "\r\n".join(noisy) + "\r\n")
+    (tmp_path / "clean.csv").write_text("t,d,ir\n" + "\n".join(r for k, r in enumerate(rows) if k not in bad) + "\n")
+    got = api.calibrate(tmp_path / "noisy.csv", distance="d", voltage="ir")
+    want = api.calibrate(tmp_path / "clean.csv", distance="d", voltage="ir")
+    np.testing.assert_array_equal(got.table.std_v, want.table.std_v)
+    np.testing.assert_array_equal(got.sensor.parameters, want.sensor.parameters)
+    assert len(got.notes) == 1 and "skipped 3 of 1500 rows" in got.notes[0] and "line 103: " in got.notes[0]
+    code, _, err = run_cli(capsys, "calibrate", tmp_path / "noisy.csv", "--distance", "d", "--voltage", "ir",
+                           "-o", tmp_path / "m.json")
+    assert code == 0 and f"warning: {got.notes[0]}" in err.splitlines(), err
