@@ -77,6 +77,33 @@ def test_a_banner_before_a_semicolon_header_with_decimal_commas_reads_as_the_pla
     _same_rows(log, read_log(_write(folder, "first-50.csv", lines[:50]), **COLUMNS))
 
 
+def test_an_arduino_serial_monitor_capture_with_its_timestamps_reads_as_the_plain_file(folder, plain):
+    lines, reference = plain
+    stamped = [f"12:00:{k // 100 % 60:02d}.{k % 100:02d}0 -> {line}" for k, line in
+               enumerate(["Starting...", *lines])]
+    _same_rows(read_log(_write(folder, "monitor.csv", stamped, end="\r\n"), **COLUMNS), reference)
+
+
+def test_bytes_that_are_not_utf8_from_serial_noise_are_a_banner_or_a_garbled_row(folder, plain):
+    lines, reference = plain
+    body = "\n".join(lines[1:]).encode()
+    path = folder / "bytes.csv"
+    k = 300
+    rows = body.split(b"\n")
+    rows[k] = rows[k][:5] + b"\xff\xfe" + rows[k][5:]
+    path.write_bytes(b"\xff\x00\xfeStarting...\n" + lines[0].encode() + b"\n" + b"\n".join(rows) + b"\n")
+    log = read_log(path, **COLUMNS)
+    keep = np.ones(reference.n_steps, dtype=bool)
+    keep[k] = False
+    _same_rows(log, reference, keep)
+    assert f"line {k + 3}: bytes that are not UTF-8 text (0xff)" in log.notes[0]
+    # a file in another encoding is still refused as such, naming the first line it is in
+    path.write_bytes(("t,v,V,note\n" + "".join(f"{0.1 * j:.1f},0.1,1.0,mesuré\n" for j in range(200)))
+                     .encode("latin-1"))
+    with pytest.raises(LogError, match=r"bytes.csv, line 2: not UTF-8 text \(it holds the byte 0xe9"):
+        read_log(path, time="t", velocity="v", voltage="V")
+
+
 def test_a_missing_column_after_a_banner_lists_the_headers_columns_not_the_banners(folder):
     path = _write(folder, "banner-missing.csv", ["Starting...", "t,v,V", "0.0,0.1,1.0", "0.1,0.1,1.0"])
     with pytest.raises(LogError, match=r"no column 'x'; the file has columns 't', 'v', 'V'$"):

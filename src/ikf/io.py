@@ -75,13 +75,14 @@ _COMPRESSED = ((b"\x1f\x8b", "gzip", gzip.open), (b"BZh", "bzip2", bz2.open),
                (b"\xfd7zXZ\x00", "xz", lzma.open))
 
 
-def open_text(path, error: type[IkfError] = LogError):
+def open_text(path, error: type[IkfError] = LogError, errors: str = "strict"):
     """``path`` opened as UTF-8 text (BOM allowed), decompressing gzip, bzip2 or xz.
 
     Returns ``(text stream, compression name or None)``. A pipe works too (the first bytes
     are peeked, not consumed); a device such as ``/dev/zero`` is refused. Raises ``error``
     naming the file if it cannot be opened; decoding problems surface while reading and
-    are named by :func:`decoding_problem`.
+    are named by :func:`decoding_problem` (with ``errors="surrogateescape"``, bytes that are
+    not UTF-8 are read as lone surrogates instead, for the reader to judge line by line).
     """
     path = Path(path)
     try:
@@ -98,8 +99,20 @@ def open_text(path, error: type[IkfError] = LogError):
     magic = raw.peek(6)[:6]
     found = next(((name, opener) for m, name, opener in _COMPRESSED if magic.startswith(m)), None)
     if found is None:
-        return io.TextIOWrapper(raw, encoding="utf-8-sig", newline=""), None
-    return io.TextIOWrapper(found[1](raw, "rb"), encoding="utf-8-sig", newline=""), found[0]
+        return io.TextIOWrapper(raw, encoding="utf-8-sig", errors=errors, newline=""), None
+    return io.TextIOWrapper(found[1](raw, "rb"), encoding="utf-8-sig", errors=errors, newline=""), found[0]
+
+
+#: A byte that is not UTF-8, as read with ``errors="surrogateescape"``.
+_NOT_UTF8 = re.compile("[\udc80-\udcff]")
+
+
+def _not_utf8(text: str) -> UnicodeDecodeError:
+    """The decoding error of a line read with ``errors="surrogateescape"`` (for :func:`decoding_problem`)."""
+    raw = text.encode("utf-8", "surrogateescape")
+    start = _NOT_UTF8.search(text)
+    at = len(text[:start.start()].encode("utf-8", "surrogateescape"))
+    return UnicodeDecodeError("utf-8", raw, at, at + 1, "invalid start byte")
 
 
 def decoding_problem(path, exc: Exception, compression: str | None = None) -> str:
@@ -151,8 +164,10 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
             raise LogError(f"{path}: column {name!r} is given for both {named[name]} and {role} (--{named[name]} "
                            f"and --{role}); give each its own column")
         named[name] = role
-    handle, compression = open_text(path)
-    header, lines, units, preamble, unreadable = None, [], None, [], []
+    # Bytes that are not UTF-8 make a data row unreadable (serial noise) and are skipped in a banner;
+    # in a comment or a header, or where no header is found, the file is not UTF-8 text.
+    handle, compression = open_text(path, errors="surrogateescape")
+    header, lines, units, preamble, unreadable, undecodable, first_undecodable = None, [], None, [], [], None, None
     values = {role: [] for role in columns}
     try:
         with handle:
@@ -160,7 +175,18 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
             decimal_comma = dialect["delimiter"] != ","
             reader = csv.reader(lines_in, **dialect)
             for row in reader:
-                if not "".join(row).strip() or row[0].lstrip().startswith("#"):
+                text = "".join(row)
+                if _NOT_UTF8.search(text):
+                    if header is not None and not row[0].lstrip().startswith("#"):
+                        bad = _not_utf8(text)
+                        first_undecodable = first_undecodable or (reader.line_num, bad)
+                        unreadable.append((reader.line_num, f"bytes that are not UTF-8 text "
+                                                            f"(0x{bad.object[bad.start:bad.end].hex()})"))
+                        continue
+                    undecodable = undecodable or _not_utf8(text)
+                    if row[0].lstrip().startswith("#"):
+                        raise undecodable
+                if not text.strip() or row[0].lstrip().startswith("#"):
                     continue  # blank and comment lines; reader.line_num still counts them
                 line = reader.line_num
                 if header is not None and [c.strip() for c in row] == header:
@@ -175,6 +201,8 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                         preamble.append((names, line))  # a banner before the header, or a header without them
                         if len(preamble) < MAX_PREAMBLE_LINES:
                             continue
+                        if undecodable is not None:
+                            raise undecodable
                         _check_header(path, *_likely_header(preamble, columns), columns)
                     header = names
                     _check_header(path, header, line, columns)
@@ -193,6 +221,8 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         raise LogError(decoding_problem(path, exc, compression)) from None
     except csv.Error as exc:
         raise LogError(f"{path}, line {reader.line_num}: not readable as CSV ({exc})") from None
+    if header is None and undecodable is not None:
+        raise LogError(decoding_problem(path, undecodable, compression))
     if header is None and preamble:
         _check_header(path, *_likely_header(preamble, columns), columns)
     if header is None:
@@ -202,6 +232,9 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         rows = len(lines) + len(unreadable)
         if len(unreadable) > MAX_UNREADABLE_SHARE * rows:
             line, reason = unreadable[0]
+            if first_undecodable is not None and first_undecodable[0] == line:  # a file in another encoding
+                raise LogError(f"{path}, line {line}: " + decoding_problem(path, first_undecodable[1],
+                                                                           compression).split(": ", 1)[1])
             # In a file long enough that one such row would have been skipped, say why these are not.
             why = "" if rows * MAX_UNREADABLE_SHARE < 1 else (
                 f" ({len(unreadable)} of the {rows} rows cannot be read; ikf skips such rows, as a serial link's "
@@ -345,10 +378,15 @@ def check_units_row(path, data: Columns, columns: dict[str, str], units: dict[st
                         f"read in {unit}: give {option} {given}")
 
 
+#: The Arduino IDE's serial monitor, with "Show timestamp", starts each line with the time it came.
+_MONITOR_STAMP = re.compile(r"\d\d:\d\d:\d\d\.\d\d\d -> ")
+
+
 def _delimited(handle):
     """``(lines, dialect options)`` for :class:`csv.reader`: commas, or the semicolons or tabs
     that the header line shows (as spreadsheets in many locales write CSV); the header is the first
-    line with a separator, after a banner without one (``Starting...``)."""
+    line with a separator, after a banner without one (``Starting...``). A capture of the Arduino
+    IDE's serial monitor with its timestamps (``12:00:03.250 -> ``) is read without them."""
     import itertools
 
     head = []
@@ -376,7 +414,10 @@ def _delimited(handle):
     delimiter = ","
     if "," not in header:
         delimiter = max(";\t", key=header.count) if any(c in header for c in ";\t") else ","
-    return itertools.chain(head, handle), {"delimiter": delimiter, "skipinitialspace": True}
+    lines = itertools.chain(head, handle)
+    if _MONITOR_STAMP.match(header):  # a capture of the Arduino IDE's serial monitor, with its timestamps
+        lines = (_MONITOR_STAMP.sub("", line, count=1) for line in lines)
+    return lines, {"delimiter": delimiter, "skipinitialspace": True}
 
 
 def _units_row(row, columns) -> bool:
