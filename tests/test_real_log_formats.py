@@ -171,6 +171,30 @@ def test_more_garbled_rows_than_serial_noise_are_refused_naming_the_first(capsys
                           f"({len(bad)} of the {reference.n_steps} rows cannot be read", "at most 1% of the rows")
 
 
+def test_a_truth_that_drops_out_often_is_refused_naming_truth(capsys, folder, plain):
+    lines, reference = plain
+    text = [line if k % 20 != 5 else line.rsplit(",", 1)[0] + "," for k, line in enumerate(lines)]  # 5 % empty
+    path = _write(folder, "laser-dropouts.csv", text)
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
+    assert_one_line_error(code, err, f"{path}, line 6: column 'x_enc' is empty or NaN (",
+                          "leave out --truth to run them without it")
+    code, _, err = run_cli(capsys, "run", path, *RUN[:6], "--table", folder / "model.json")
+    assert code == 0, err
+
+
+def test_a_lasers_out_of_range_code_in_the_truth_is_refused_not_scored(capsys, folder, paper_log):
+    truth = paper_log.x_ref_m.copy()
+    truth[200:230] = 8.191  # the laser lost the target
+    path = write_log(folder / "laser-code.csv", paper_log, truth=truth)
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
+    assert_one_line_error(code, err, f"{path}: column 'x_enc' reads 8.191 m on 30 rows, apart from all its other "
+                          "values", "out-of-range code", "leave out --truth")
+    truth[200:230] = paper_log.x_ref_m.max()  # a rig that stood at its farthest point: a position
+    code, _, err = run_cli(capsys, "run", write_log(folder / "stood.csv", paper_log, truth=truth), *RUN, "--table",
+                           folder / "model.json")
+    assert code == 0, err
+
+
 def test_arduinos_nan_inf_and_ovf_are_missed_readings(folder, plain):
     lines, reference = plain
     text = list(lines)

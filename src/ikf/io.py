@@ -181,7 +181,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                         bad = _not_utf8(text)
                         first_undecodable = first_undecodable or (reader.line_num, bad)
                         unreadable.append((reader.line_num, f"bytes that are not UTF-8 text "
-                                                            f"(0x{bad.object[bad.start:bad.end].hex()})"))
+                                                            f"(0x{bad.object[bad.start:bad.end].hex()})", None))
                         continue
                     undecodable = undecodable or _not_utf8(text)
                     if row[0].lstrip().startswith("#"):
@@ -212,7 +212,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                     cells = _data_row(path, row, line, header, index, columns, optional, positive, clock,
                                       decimal_comma)
                 except _Unreadable as bad:
-                    unreadable.append((line, bad.args[0]))
+                    unreadable.append((line, bad.args[0], bad.args[1] if len(bad.args) > 1 else None))
                     continue
                 lines.append(line)
                 for role, value in cells.items():
@@ -231,7 +231,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     if unreadable:
         rows = len(lines) + len(unreadable)
         if len(unreadable) > MAX_UNREADABLE_SHARE * rows:
-            line, reason = unreadable[0]
+            line, reason, role = unreadable[0]
             if first_undecodable is not None and first_undecodable[0] == line:  # a file in another encoding
                 raise LogError(f"{path}, line {line}: " + decoding_problem(path, first_undecodable[1],
                                                                            compression).split(": ", 1)[1])
@@ -239,8 +239,8 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
             why = "" if rows * MAX_UNREADABLE_SHARE < 1 else (
                 f" ({len(unreadable)} of the {rows} rows cannot be read; ikf skips such rows, as a serial link's "
                 f"noise, only while they are at most {MAX_UNREADABLE_SHARE:.0%} of the rows)")
-            raise LogError(f"{path}, line {line}: {reason}{why}")
-        shown = "; ".join(f"line {line}: {reason}" for line, reason in unreadable[:3])
+            raise LogError(f"{path}, line {line}: {reason}{why}", column=role)
+        shown = "; ".join(f"line {line}: {reason}" for line, reason, _ in unreadable[:3])
         more = f"; and {len(unreadable) - 3} more" if len(unreadable) > 3 else ""
         notes = (f"{path}: skipped {len(unreadable)} of {rows} rows that cannot be read (serial noise, a line cut "
                  f"off?): {shown}{more}",)
@@ -250,7 +250,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
 
 
 class _Unreadable(Exception):
-    """A data row that cannot be read: its reason, without file and line."""
+    """A data row that cannot be read: its reason, without file and line (and the role of the cell at fault)."""
 
 
 def _likely_header(preamble: list, columns: dict[str, str]) -> tuple[list[str], int]:
@@ -288,7 +288,7 @@ def _data_row(path, row, line, header, index, columns, optional, positive, clock
         try:
             value = _cell(text, role in optional, where, decimal_comma, role in clock)
         except LogError as exc:
-            raise _Unreadable(str(exc).split(f"line {line}: ", 1)[1]) from None
+            raise _Unreadable(str(exc).split(f"line {line}: ", 1)[1], role) from None
         if role in positive and not (value > 0 or math.isnan(value)):  # NaN: a dropped row
             raise LogError(f"{where} holds {text!r:.40}; it must be > 0")
         cells[role] = value
@@ -491,13 +491,33 @@ def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> np.nda
     The column is judged and converted as ``ikf calibrate --distance-unit`` judges its distance
     column (:func:`distances_in_metres`, :func:`check_units_row`): a truth in cm or mm read as
     metres, or in metres read as mm, is refused with a :class:`LogError` naming
-    :data:`TRUTH_UNIT_OPTION`.
+    :data:`TRUTH_UNIT_OPTION`; a truth that holds a reference's out-of-range code is refused too.
     """
     check_units_row(path, data, {"truth": column}, {"truth": unit}, LogError, TRUTH_UNIT_OPTION)
     try:
-        return distances_in_metres(data.values["truth"], unit, LogError, TRUTH_UNIT_OPTION, "--truth")
+        metres = distances_in_metres(data.values["truth"], unit, LogError, TRUTH_UNIT_OPTION, "--truth")
     except LogError as exc:
         raise LogError(exc.message, where=f"{path}: column {column!r}") from None
+    _refuse_out_of_range_code(path, column, metres)
+    return metres
+
+
+def _refuse_out_of_range_code(path, column: str, metres: np.ndarray) -> None:
+    """Refuse a truth whose largest value stands on many rows, apart from all the others by more than
+    their span: a laser reference's out-of-range code (8.19 m, 65.535 m), which ``ikf calibrate``
+    drops (:func:`ikf.models.calibration.reference_code`) but which would score the filters here."""
+    from ikf.models.calibration import CODE_MIN_ROWS
+
+    finite = metres[np.isfinite(metres)]
+    if finite.size < 2 * CODE_MIN_ROWS:
+        return
+    top = float(finite.max())
+    rest = finite[finite != top]
+    count = finite.size - rest.size
+    if count >= CODE_MIN_ROWS and rest.size >= CODE_MIN_ROWS and top - rest.max() > np.ptp(rest):
+        raise LogError(f"{path}: column {column!r} reads {top:g} m on {count} rows, apart from all its other values "
+                       f"({rest.min():.3g}-{rest.max():.3g} m): a reference's out-of-range code? The filters would be "
+                       "scored against it as a position: leave out --truth, or remove those rows")
 
 
 #: Counters a logger's clock may wrap at, with their period in s and what wraps there: an Arduino's
@@ -510,12 +530,21 @@ WRAP_MAX_STEPS = 10
 
 def log_columns(path, columns: dict[str, str], optional: frozenset[str], time_unit: str = "s") -> Columns:
     """A log's columns (:func:`read_columns`; ``columns`` has a ``"time"`` role, which may also be
-    a time of day or an ISO-8601 date and time) with its time axis read by :func:`time_axis`."""
+    a time of day or an ISO-8601 date and time) with its time axis read by :func:`time_axis`.
+
+    A truth missing on more rows than :data:`MAX_UNREADABLE_SHARE` (a reference that drops out) is
+    refused naming ``--truth``: the filters need none, the figures need it on every row."""
     from ikf.models.log import TIME_UNITS
 
     if time_unit not in TIME_UNITS:
         raise InputValueError(f"time unit must be one of {', '.join(TIME_UNITS)}, got {time_unit!r}")
-    data = read_columns(path, columns, optional=optional, clock=frozenset({"time"}))
+    try:
+        data = read_columns(path, columns, optional=optional, clock=frozenset({"time"}))
+    except LogError as exc:
+        if exc.column != "truth" or "is empty or NaN" not in exc.message:
+            raise
+        raise LogError(f"{exc.message}: the truth must be on every row to score the filters; leave out --truth to "
+                       "run them without it") from None
     return time_axis(path, data, columns["time"], TIME_UNITS[time_unit])
 
 
