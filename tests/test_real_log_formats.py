@@ -104,6 +104,23 @@ def test_bytes_that_are_not_utf8_from_serial_noise_are_a_banner_or_a_garbled_row
         read_log(path, time="t", velocity="v", voltage="V")
 
 
+@pytest.mark.parametrize("spacing", ["print(t, v, ir, x)", "aligned columns"])
+def test_columns_separated_by_spaces_read_as_the_plain_file(folder, plain, spacing):
+    lines, reference = plain
+    if spacing == "aligned columns":
+        width = 2 + max(len(cell) for line in lines for cell in line.split(","))
+        text = ["".join(f"{cell:>{width}}" for cell in line.split(",")) for line in lines]
+    else:
+        text = [line.replace(",", " ") for line in lines]
+    _same_rows(read_log(_write(folder, "spaced.csv", ["Sensor ready", *text]), **COLUMNS), reference)
+    # a row missing a cell: which one cannot be told, so it is skipped, never read shifted
+    short = list(text)
+    short[50] = " ".join(short[50].split()[:2] + short[50].split()[3:])
+    log = read_log(_write(folder, "spaced-short.csv", short), time="t", velocity="v_odo", voltage="x_enc",
+                   truth="ir_v")
+    assert log.n_steps == reference.n_steps - 1 and "line 51: 3 cells, but the header names 4" in log.notes[0]
+
+
 def test_a_missing_column_after_a_banner_lists_the_headers_columns_not_the_banners(folder):
     path = _write(folder, "banner-missing.csv", ["Starting...", "t,v,V", "0.0,0.1,1.0", "0.1,0.1,1.0"])
     with pytest.raises(LogError, match=r"no column 'x'; the file has columns 't', 'v', 'V'$"):

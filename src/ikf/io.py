@@ -210,7 +210,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                     continue
                 try:
                     cells = _data_row(path, row, line, header, index, columns, optional, positive, clock,
-                                      decimal_comma)
+                                      decimal_comma, dialect["delimiter"] == " ")
                 except _Unreadable as bad:
                     unreadable.append((line, bad.args[0], bad.args[1] if len(bad.args) > 1 else None))
                     continue
@@ -273,11 +273,16 @@ def _check_header(path, header: list[str], line: int, columns: dict[str, str]) -
                        f"columns {', '.join(map(repr, header))}")
 
 
-def _data_row(path, row, line, header, index, columns, optional, positive, clock, decimal_comma) -> dict:
+def _data_row(path, row, line, header, index, columns, optional, positive, clock, decimal_comma,
+              spaced=False) -> dict:
     """``{role: value}`` of one data row; raises :class:`_Unreadable` for a row that cannot be read
-    and :class:`LogError` for a value that is readable but not allowed (a distance <= 0)."""
+    and :class:`LogError` for a value that is readable but not allowed (a distance <= 0). ``spaced``:
+    the columns are separated by spaces, where an empty cell cannot be told, so a short row is unreadable."""
     if len(row) > len(header) and "".join(row[len(header):]).strip():
         raise _Unreadable(f"{len(row)} cells, but the header names {len(header)} columns")
+    if spaced and len(row) < len(header):
+        raise _Unreadable(f"{len(row)} cells, but the header names {len(header)} columns (separated by spaces, a "
+                          "missing cell cannot be told: write nan)")
     cells = {}
     for role, col in index.items():
         if col >= len(row) and role not in optional:
@@ -384,7 +389,8 @@ _MONITOR_STAMP = re.compile(r"\d\d:\d\d:\d\d\.\d\d\d -> ")
 
 def _delimited(handle):
     """``(lines, dialect options)`` for :class:`csv.reader`: commas, or the semicolons or tabs
-    that the header line shows (as spreadsheets in many locales write CSV); the header is the first
+    that the header line shows (as spreadsheets in many locales write CSV), or else the spaces it
+    shows (one or more: ``print(t, v, ir)``, aligned columns); the header is the first
     line with a separator, after a banner without one (``Starting...``). A capture of the Arduino
     IDE's serial monitor with its timestamps (``12:00:03.250 -> ``) is read without them."""
     import itertools
@@ -412,11 +418,16 @@ def _delimited(handle):
         if line.strip() and not line.lstrip().startswith("#"):
             header, skipped = line, skipped + 1
     delimiter = ","
-    if "," not in header:
-        delimiter = max(";\t", key=header.count) if any(c in header for c in ";\t") else ","
+    stamped = _MONITOR_STAMP.match(header) is not None  # a capture of the Arduino IDE's serial monitor
+    bare = _MONITOR_STAMP.sub("", header, count=1) if stamped else header
+    if "," not in bare:
+        delimiter = max(";\t", key=bare.count) if any(c in bare for c in ";\t") else ","
+    spaced = delimiter == "," and "," not in bare and re.search(r"\S\s+\S", bare.strip()) is not None
     lines = itertools.chain(head, handle)
-    if _MONITOR_STAMP.match(header):  # a capture of the Arduino IDE's serial monitor, with its timestamps
+    if stamped:
         lines = (_MONITOR_STAMP.sub("", line, count=1) for line in lines)
+    if spaced:  # columns separated by spaces (Python's print(t, v, ir), aligned columns)
+        lines, delimiter = (" ".join(line.split()) for line in lines), " "
     return lines, {"delimiter": delimiter, "skipinitialspace": True}
 
 
