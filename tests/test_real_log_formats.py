@@ -330,6 +330,21 @@ def test_clock_times_read_as_seconds(folder, plain, style):
 
 
 
+@pytest.mark.parametrize("cell, column, hint", [
+    ("01/05/2024 12:00:03", "t", "a date or time ikf cannot read: write it as ISO-8601"),
+    ("12.3cm", "x_enc", "a number with its unit? write the number alone"),
+    ("1234 ms", "t", "a number with its unit? write the number alone"),
+])
+def test_a_cell_ikf_cannot_read_everywhere_says_how_to_write_it(capsys, folder, cell, column, hint):
+    header = "t,v_odo,ir_v,x_enc"
+    rows = [[f"{0.02 * k:.2f}", "0.1", "1.0", "0.6"] for k in range(20)]
+    for row in rows:
+        row[header.split(",").index(column)] = cell
+    path = _write(folder, "words.csv", [header, *(",".join(r) for r in rows)])
+    code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
+    assert_one_line_error(code, err, f"line 2: column {column!r} holds {cell!r}, not a number ({hint}")
+
+
 # -- units a rig logs in -----------------------------------------------------------------------
 
 def test_raw_adc_counts_given_a_model_in_volts_name_table_and_calibrate(capsys, folder, paper_log):

@@ -462,7 +462,16 @@ def _cell(cell: str, optional: bool, where: str, decimal_comma: bool = False, cl
             kind += " (a decimal comma? write numbers with a decimal point)"
         elif decimal_comma and NUMBER.fullmatch(cell.replace(".", "").replace(",", ".", 1)) is not None:
             kind += " (a thousands separator? write numbers without one)"
+        elif clock and re.search(r"\d[:/]\d", cell):
+            kind += (" (a date or time ikf cannot read: write it as ISO-8601, 2024-05-01T12:00:03.250, as a time of "
+                     "day, 12:00:03.250, or in seconds)")
+        elif _WITH_UNIT.fullmatch(cell):
+            kind += " (a number with its unit? write the number alone)"
         raise LogError(f"{where} holds {cell!r:.40}, {kind}") from None
+
+
+#: A number followed by a unit (``12.3cm``, ``1234 ms``), which a logger may print in every cell.
+_WITH_UNIT = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*(?:[a-zA-Zµ°%]{1,3}|[a-zA-Z]{1,2}/s)")
 
 
 _TIME_OF_DAY = re.compile(r"(\d{1,2}):([0-5]\d):([0-5]\d(?:[.,]\d+)?)", re.ASCII)
