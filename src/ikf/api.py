@@ -275,7 +275,7 @@ def replay(log, model: SensorModel | str | None = None, *, q_m2: float | None = 
     log : Log or path-like
         A :class:`~ikf.models.log.Log`, or a CSV file whose columns are named by
         ``time=``, ``velocity=``, ``voltage=`` and optionally ``truth=`` (with
-        ``velocity_scale=`` and ``truth_unit=`` as for :func:`read_log`); an error about
+        ``velocity_scale=``, ``truth_unit=`` and ``time_unit=`` as for :func:`read_log`); an error about
         the log as a whole then names the file.
     model : SensorModel, path or None
     q_m2, r_m2, x0_m, p0_m2 : float, optional
@@ -488,7 +488,7 @@ def tune(log, model: SensorModel | str | None = None, *, x0_m: float | None = No
     ----------
     log : Log or path-like
         As for :func:`replay` (a file's columns by ``time=``, ``velocity=``, ``voltage=``,
-        optionally ``truth=``, ``velocity_scale=``, ``truth_unit=``).
+        optionally ``truth=``, ``velocity_scale=``, ``truth_unit=``, ``time_unit=``).
     model : SensorModel, path or None
     x0_m, gate, check_units : optional
         As for :func:`replay`.
