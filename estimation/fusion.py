@@ -446,7 +446,7 @@ def best_constant_factors(log: FusedLog, channels, prepared, q_m2, x0_m, p0_m2, 
     def rmse(f) -> float:
         est = fused_estimate(log, channels, fused_models(channels, "constant", factors=f), q_m2, x0_m, p0_m2,
                              gate=gate, prepared=prepared, drift=drift)
-        return float(np.sqrt(np.mean((est.x_hat_m - log.x_ref_m) ** 2)))
+        return float(np.sqrt(np.nanmean((est.x_hat_m - log.x_ref_m) ** 2)))  # NaN: a step without a truth
 
     best = rmse(factors)
     for _ in range(rounds):
@@ -787,8 +787,9 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
     reference = None if truth is None else truth_in_metres(path, data, truth, truth_unit)
     v = values["velocity"] * velocity_scale
     try:
-        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, reference,
-                       notes=data.notes)
+        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors},
+                       None if reference is None else reference.metres,
+                       notes=data.notes + (() if reference is None else reference.notes))
         if check_units:
             check_motion_units(log.sensor_log(next(iter(sensors))))
     except LogError as exc:

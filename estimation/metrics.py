@@ -75,6 +75,8 @@ class MetricSums(NamedTuple):
     steps : int
     error_sum_m, abs_error_sum_m, sq_error_sum_m2, max_abs_error_m, observed_count : ndarray, shape () or (B,)
     bin_sq_error_sum_m2, bin_count : ndarray, shape (n_bins,) or (n_bins, B)
+    scored_steps : ndarray, shape () or (B,)
+        Steps with a reference (a recorded truth that drops out scores fewer than ``steps``).
     """
 
     steps: int
@@ -85,14 +87,20 @@ class MetricSums(NamedTuple):
     observed_count: np.ndarray
     bin_sq_error_sum_m2: np.ndarray
     bin_count: np.ndarray
+    scored_steps: np.ndarray
 
 
 def metric_sums(x_hat_m, x_ref_m, bins, n_bins: int, observed) -> MetricSums:
-    """The sums of :class:`MetricSums` over the steps given (same arguments as :func:`compute_metrics`)."""
+    """The sums of :class:`MetricSums` over the steps given (same arguments as :func:`compute_metrics`).
+
+    A NaN reference (a recorded log whose truth drops out) leaves its step out of the error
+    sums, counted in ``scored``; the missed fraction stays over every step."""
     error = np.asarray(x_hat_m, dtype=float) - np.asarray(x_ref_m, dtype=float)
     if error.shape[0] == 0:
         raise ValueError("no steps to measure")
-    in_bin = bins[None] == np.arange(n_bins).reshape((n_bins,) + (1,) * error.ndim)
+    scored = ~np.isnan(np.asarray(x_ref_m, dtype=float)) & np.ones(error.shape, dtype=bool)
+    error = np.where(scored, error, 0.0)
+    in_bin = (bins[None] == np.arange(n_bins).reshape((n_bins,) + (1,) * error.ndim)) & scored[None]
     absolute = np.abs(error)
     return MetricSums(
         steps=int(error.shape[0]),
@@ -103,6 +111,7 @@ def metric_sums(x_hat_m, x_ref_m, bins, n_bins: int, observed) -> MetricSums:
         observed_count=np.asarray(observed, dtype=float).sum(axis=0),
         bin_sq_error_sum_m2=(in_bin * error[None] ** 2).sum(axis=1),
         bin_count=in_bin.sum(axis=1),
+        scored_steps=scored.sum(axis=0),
     )
 
 
@@ -113,16 +122,16 @@ def add_sums(a: MetricSums | None, b: MetricSums) -> MetricSums:
     return MetricSums(a.steps + b.steps, a.error_sum_m + b.error_sum_m, a.abs_error_sum_m + b.abs_error_sum_m,
                       a.sq_error_sum_m2 + b.sq_error_sum_m2, np.maximum(a.max_abs_error_m, b.max_abs_error_m),
                       a.observed_count + b.observed_count, a.bin_sq_error_sum_m2 + b.bin_sq_error_sum_m2,
-                      a.bin_count + b.bin_count)
+                      a.bin_count + b.bin_count, a.scored_steps + b.scored_steps)
 
 
 def metrics_from_sums(sums: MetricSums) -> Metrics:
     """The :class:`Metrics` of a run from its :class:`MetricSums`."""
-    n = sums.steps
+    n, scored = sums.steps, sums.scored_steps
     return _frozen(Metrics(
-        mean_error_m=sums.error_sum_m / n,
-        mean_abs_error_m=sums.abs_error_sum_m / n,
-        rmse_m=np.sqrt(sums.sq_error_sum_m2 / n),
+        mean_error_m=sums.error_sum_m / scored,
+        mean_abs_error_m=sums.abs_error_sum_m / scored,
+        rmse_m=np.sqrt(sums.sq_error_sum_m2 / scored),
         max_abs_error_m=sums.max_abs_error_m,
         missed_fraction=1.0 - sums.observed_count / n,
         bin_sq_error_sum_m2=sums.bin_sq_error_sum_m2,

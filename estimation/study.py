@@ -580,7 +580,7 @@ def default_q(rig: RigParams, scenario: PaperScenario, dt_s: float | None = None
 
 def _constant_rmse(log, observations, q, r, x0, p0, screen):
     est = estimate(log, observations, ConstantR(float(r)), q, x0, p0, **screen)
-    return float(np.sqrt(np.mean((est.x_hat_m - log.x_ref_m) ** 2)))
+    return float(np.sqrt(np.nanmean((est.x_hat_m - log.x_ref_m) ** 2)))  # NaN: a step without a truth
 
 
 def best_constant_r(log: Log, observations: Observations, q_m2: float, r_bins_m2: np.ndarray,
@@ -757,7 +757,7 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
 
     def squared_error(part: Chunk, r, name="constant") -> tuple[float, Estimate]:
         est = estimate(part.log, part.observations, ConstantR(float(r), name), part.q, x0, p0, **part.screen)
-        return np.sum((est.x_hat_m - part.log.x_ref_m) ** 2), est
+        return np.nansum((est.x_hat_m - part.log.x_ref_m) ** 2), est  # NaN: a step without a truth
 
     parts: dict[str, list[Metrics]] = {}
     estimates: dict[str, Estimate] = {}

@@ -41,7 +41,8 @@ class Log:
     voltage_v : ndarray, same shape
         IR sensor reading, V. NaN marks a dropped sample: a missed observation.
     x_ref_m : ndarray, same shape, optional
-        Reference position (encoder on the toothed rail), m: the ground truth.
+        Reference position (encoder on the toothed rail), m: the ground truth. NaN marks a step
+        without one (a reference that dropped out): the figures leave it out.
     r_true_m2 : ndarray, same shape, optional
         True variance of each reading's distance noise, m^2 (simulation only).
     notes : tuple of str
@@ -77,8 +78,12 @@ class Log:
         object.__setattr__(self, "time_s", time)
         object.__setattr__(self, "v_odo_mps", _column("velocity", v_odo, shape, allow_nan=False))
         object.__setattr__(self, "voltage_v", _column("voltage", self.voltage_v, shape, allow_nan=True))
-        if self.x_ref_m is not None:
-            object.__setattr__(self, "x_ref_m", _column("truth", self.x_ref_m, shape, allow_nan=False))
+        if self.x_ref_m is not None:  # NaN: a step without a reference, left out of the figures
+            truth = _column("truth", self.x_ref_m, shape, allow_nan=True)
+            if not np.isfinite(truth).any(axis=0).all():
+                raise LogError("no row has a value: leave out --truth to run the filters without it",
+                               column="truth")
+            object.__setattr__(self, "x_ref_m", truth)
         if self.r_true_m2 is not None:
             object.__setattr__(self, "r_true_m2", _column("true noise variance", self.r_true_m2, shape,
                                                           allow_nan=True))

@@ -188,28 +188,57 @@ def test_more_garbled_rows_than_serial_noise_are_refused_naming_the_first(capsys
                           f"({len(bad)} of the {reference.n_steps} rows cannot be read", "at most 1% of the rows")
 
 
-def test_a_truth_that_drops_out_often_is_refused_naming_truth(capsys, folder, plain):
+def _scored_rmse(capsys, path, folder):
+    """``ikf run --json`` on ``path``: each filter's RMSE and its estimates (``-o``) by column."""
+    out = folder / f"{path.stem}-estimates.csv"
+    code, text, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json", "--json", "-o", out)
+    assert code == 0, err
+    figures = json.loads(text)["filters"]
+    header, *rows = out.read_text().splitlines()
+    columns = dict(zip(header.split(","), np.array([row.split(",") for row in rows], dtype=float).T))
+    return {name: figures[name]["rmse_m"] for name in ("conventional", "proposed")}, columns, err
+
+
+def test_a_truth_that_drops_out_is_left_out_of_the_figures(capsys, folder, plain, paper_log):
+    """A laser that loses the target on 5 % of the rows: the filters run on every row (they never
+    read the truth) and are scored on the rows that have one, said in a warning."""
     lines, reference = plain
     text = [line if k % 20 != 5 else line.rsplit(",", 1)[0] + "," for k, line in enumerate(lines)]  # 5 % empty
     path = _write(folder, "laser-dropouts.csv", text)
+    figures, estimates, err = _scored_rmse(capsys, path, folder)
+    has = np.arange(reference.n_steps) % 20 != 4
+    assert f"column 'x_enc' is empty on {np.sum(~has)} of {reference.n_steps} rows" in err
+    assert "the figures are over the rows that have one" in err
+    assert np.isnan(estimates["truth_m"][~has]).all()
+    for name, rmse in figures.items():  # the oracle: NumPy over the rows with a truth
+        error = estimates[f"x_hat_{name}_m"][has] - reference.x_ref_m[has]
+        assert rmse == pytest.approx(float(np.sqrt(np.mean(error ** 2))), rel=1e-12), name
+    _, clean, _ = _scored_rmse(capsys, write_log(folder / "with-truth.csv", paper_log), folder)
+    np.testing.assert_array_equal(estimates["x_hat_proposed_m"], clean["x_hat_proposed_m"])
+
+
+def test_a_truth_with_no_value_is_refused_naming_truth(capsys, folder, plain):
+    lines, _ = plain
+    text = [lines[0]] + [line.rsplit(",", 1)[0] + "," for line in lines[1:]]
+    path = _write(folder, "laser-off.csv", text)
     code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
-    assert_one_line_error(code, err, f"{path}, line 6: column 'x_enc' is empty or NaN (",
-                          "leave out --truth to run them without it")
-    code, _, err = run_cli(capsys, "run", path, *RUN[:6], "--table", folder / "model.json")
-    assert code == 0, err
+    assert_one_line_error(code, err, f"{path}: column 'x_enc': no row has a value", "leave out --truth")
 
 
-def test_a_lasers_out_of_range_code_in_the_truth_is_refused_not_scored(capsys, folder, paper_log):
+def test_a_lasers_out_of_range_code_in_the_truth_is_not_scored(capsys, folder, paper_log):
     truth = paper_log.x_ref_m.copy()
     truth[200:230] = 8.191  # the laser lost the target
-    path = write_log(folder / "laser-code.csv", paper_log, truth=truth)
-    code, _, err = run_cli(capsys, "run", path, *RUN, "--table", folder / "model.json")
-    assert_one_line_error(code, err, f"{path}: column 'x_enc' reads 8.191 m on 30 rows, apart from all its other "
-                          "values", "out-of-range code", "leave out --truth")
+    figures, estimates, err = _scored_rmse(capsys, write_log(folder / "laser-code.csv", paper_log, truth=truth),
+                                           folder)
+    assert "column 'x_enc' reads 8.191 m on 30 rows, apart from all its other values" in err
+    assert "out-of-range code, not a position; those rows are not scored" in err
+    has = np.ones(paper_log.n_steps, dtype=bool)
+    has[200:230] = False
+    error = estimates["x_hat_proposed_m"][has] - paper_log.x_ref_m[has]
+    assert figures["proposed"] == pytest.approx(float(np.sqrt(np.mean(error ** 2))), rel=1e-12)
     truth[200:230] = paper_log.x_ref_m.max()  # a rig that stood at its farthest point: a position
-    code, _, err = run_cli(capsys, "run", write_log(folder / "stood.csv", paper_log, truth=truth), *RUN, "--table",
-                           folder / "model.json")
-    assert code == 0, err
+    _, _, err = _scored_rmse(capsys, write_log(folder / "stood.csv", paper_log, truth=truth), folder)
+    assert "out-of-range" not in err
 
 
 def test_arduinos_nan_inf_and_ovf_are_missed_readings(folder, plain):
@@ -434,3 +463,20 @@ def test_a_calibration_capture_with_serial_noise_gives_the_model_of_its_readable
     code, _, err = run_cli(capsys, "calibrate", tmp_path / "noisy.csv", "--distance", "d", "--voltage", "ir",
                            "-o", tmp_path / "m.json")
     assert code == 0 and f"warning: {got.notes[0]}" in err.splitlines(), err
+
+
+def test_a_fused_run_is_scored_on_the_rows_with_a_truth(paper_log, sensor, table):
+    from ikf.estimation.fusion import FusedLog, SensorChannel, fuse
+    from ikf.estimation.study import speed_q
+
+    truth = paper_log.x_ref_m.copy()
+    gaps = np.random.default_rng(8).random(truth.size) < 0.15
+    truth[gaps] = np.nan
+    readings = {"ir": paper_log.voltage_v, "ir_copy": paper_log.voltage_v}
+    channels = (SensorChannel("ir", sensor, table), SensorChannel("ir_copy", sensor, table))
+    q = speed_q(paper_log.v_odo_mps, paper_log.time_s)
+    gappy = fuse(FusedLog(paper_log.time_s, paper_log.v_odo_mps, readings, truth), channels, q_m2=q,
+                 x0_m=float(paper_log.x_ref_m[0]))
+    for name in ("proposed", "conventional", "alone:ir"):
+        error = gappy.estimates[name].x_hat_m[~gaps] - paper_log.x_ref_m[~gaps]
+        assert gappy.filters[name].metrics.rmse_m == pytest.approx(float(np.sqrt(np.mean(error ** 2))), rel=1e-12)

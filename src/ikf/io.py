@@ -127,7 +127,8 @@ def decoding_problem(path, exc: Exception, compression: str | None = None) -> st
 
 
 def read_columns(path, columns: dict[str, str], optional: frozenset[str] = frozenset(),
-                 positive: frozenset[str] = frozenset(), clock: frozenset[str] = frozenset()) -> Columns:
+                 positive: frozenset[str] = frozenset(), clock: frozenset[str] = frozenset(),
+                 blank: frozenset[str] = frozenset()) -> Columns:
     """Read named columns of a CSV file with a header row as float arrays.
 
     Parameters
@@ -140,6 +141,9 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         Roles whose empty cells become NaN instead of an error (e.g. a dropped voltage).
     positive : set of str
         Roles whose values must be > 0 (e.g. a reference distance).
+    blank : set of str
+        Roles whose empty cells become NaN, but whose missing cell (a row cut short) makes the row
+        unreadable, as for a required role (a truth that drops out, at the end of a row).
     clock : set of str
         Roles whose cells may also be a time of day (``12:00:03.250``) or an ISO-8601 date and
         time (``2024-05-01T12:00:03.250``, UTC unless it says otherwise), read as seconds (since
@@ -210,7 +214,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                     continue
                 try:
                     cells = _data_row(path, row, line, header, index, columns, optional, positive, clock,
-                                      decimal_comma, dialect["delimiter"] == " ")
+                                      decimal_comma, dialect["delimiter"] == " ", blank)
                 except _Unreadable as bad:
                     unreadable.append((line, bad.args[0], bad.args[1] if len(bad.args) > 1 else None))
                     continue
@@ -274,7 +278,7 @@ def _check_header(path, header: list[str], line: int, columns: dict[str, str]) -
 
 
 def _data_row(path, row, line, header, index, columns, optional, positive, clock, decimal_comma,
-              spaced=False) -> dict:
+              spaced=False, blank=frozenset()) -> dict:
     """``{role: value}`` of one data row; raises :class:`_Unreadable` for a row that cannot be read
     and :class:`LogError` for a value that is readable but not allowed (a distance <= 0). ``spaced``:
     the columns are separated by spaces, where an empty cell cannot be told, so a short row is unreadable."""
@@ -291,7 +295,7 @@ def _data_row(path, row, line, header, index, columns, optional, positive, clock
         text = row[col].strip() if col < len(row) else ""
         where = f"{path}, line {line}: column {columns[role]!r}"
         try:
-            value = _cell(text, role in optional, where, decimal_comma, role in clock)
+            value = _cell(text, role in optional or role in blank, where, decimal_comma, role in clock)
         except LogError as exc:
             raise _Unreadable(str(exc).split(f"line {line}: ", 1)[1], role) from None
         if role in positive and not (value > 0 or math.isnan(value)):  # NaN: a dropped row
@@ -504,40 +508,60 @@ def clock_seconds(text: str) -> float | None:
 TRUTH_UNIT_OPTION = "--truth-unit"
 
 
-def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> np.ndarray:
+class Truth(NamedTuple):
+    """A log's reference position in metres (NaN where it has none) and what reading it did."""
+
+    metres: np.ndarray
+    notes: tuple[str, ...]
+
+
+def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> Truth:
     """A log's reference position (the ``"truth"`` role of ``data``, the column ``column`` of
     ``path``) logged in ``unit`` (a key of :data:`DISTANCE_UNITS`, ``--truth-unit``), in metres.
 
     The column is judged and converted as ``ikf calibrate --distance-unit`` judges its distance
     column (:func:`distances_in_metres`, :func:`check_units_row`): a truth in cm or mm read as
     metres, or in metres read as mm, is refused with a :class:`LogError` naming
-    :data:`TRUTH_UNIT_OPTION`; a truth that holds a reference's out-of-range code is refused too.
+    :data:`TRUTH_UNIT_OPTION`. A reference's out-of-range code (:func:`_out_of_range_code`) and an
+    empty cell are steps without a truth (NaN): the figures leave them out, and the notes say how many.
     """
     check_units_row(path, data, {"truth": column}, {"truth": unit}, LogError, TRUTH_UNIT_OPTION)
     try:
         metres = distances_in_metres(data.values["truth"], unit, LogError, TRUTH_UNIT_OPTION, "--truth")
     except LogError as exc:
         raise LogError(exc.message, where=f"{path}: column {column!r}") from None
-    _refuse_out_of_range_code(path, column, metres)
-    return metres
+    metres = np.array(metres, dtype=float)
+    notes = []
+    code = _out_of_range_code(metres)
+    if code is not None:
+        at = metres == code
+        rest = metres[np.isfinite(metres) & ~at]
+        notes.append(f"{path}: column {column!r} reads {code:g} m on {int(at.sum())} rows, apart from all its other "
+                     f"values ({rest.min():.3g}-{rest.max():.3g} m): a reference's out-of-range code, not a "
+                     "position; those rows are not scored")
+        metres[at] = np.nan
+    missing = int(np.isnan(metres).sum()) - (0 if code is None else int(np.sum(np.isnan(metres) & at)))
+    if missing:
+        notes.append(f"{path}: column {column!r} is empty on {missing} of {metres.size} rows (a reference that "
+                     "dropped out): the figures are over the rows that have one")
+    return Truth(metres, tuple(notes))
 
 
-def _refuse_out_of_range_code(path, column: str, metres: np.ndarray) -> None:
-    """Refuse a truth whose largest value stands on many rows, apart from all the others by more than
-    their span: a laser reference's out-of-range code (8.19 m, 65.535 m), which ``ikf calibrate``
-    drops (:func:`ikf.models.calibration.reference_code`) but which would score the filters here."""
+def _out_of_range_code(metres: np.ndarray) -> float | None:
+    """The largest value of a truth if it stands on many rows, apart from all the others by more
+    than their span: a laser reference's out-of-range code (8.19 m, 65.535 m), which ``ikf
+    calibrate`` drops too (:func:`ikf.models.calibration.reference_code`); else None."""
     from ikf.models.calibration import CODE_MIN_ROWS
 
     finite = metres[np.isfinite(metres)]
     if finite.size < 2 * CODE_MIN_ROWS:
-        return
+        return None
     top = float(finite.max())
     rest = finite[finite != top]
     count = finite.size - rest.size
     if count >= CODE_MIN_ROWS and rest.size >= CODE_MIN_ROWS and top - rest.max() > np.ptp(rest):
-        raise LogError(f"{path}: column {column!r} reads {top:g} m on {count} rows, apart from all its other values "
-                       f"({rest.min():.3g}-{rest.max():.3g} m): a reference's out-of-range code? The filters would be "
-                       "scored against it as a position: leave out --truth, or remove those rows")
+        return top
+    return None
 
 
 #: Counters a logger's clock may wrap at, with their period in s and what wraps there: an Arduino's
@@ -552,19 +576,14 @@ def log_columns(path, columns: dict[str, str], optional: frozenset[str], time_un
     """A log's columns (:func:`read_columns`; ``columns`` has a ``"time"`` role, which may also be
     a time of day or an ISO-8601 date and time) with its time axis read by :func:`time_axis`.
 
-    A truth missing on more rows than :data:`MAX_UNREADABLE_SHARE` (a reference that drops out) is
-    refused naming ``--truth``: the filters need none, the figures need it on every row."""
+    An empty truth cell (a reference that drops out) is a step without a truth (NaN), as an empty
+    reading is a missed one."""
     from ikf.models.log import TIME_UNITS
 
     if time_unit not in TIME_UNITS:
         raise InputValueError(f"time unit must be one of {', '.join(TIME_UNITS)}, got {time_unit!r}")
-    try:
-        data = read_columns(path, columns, optional=optional, clock=frozenset({"time"}))
-    except LogError as exc:
-        if exc.column != "truth" or "is empty or NaN" not in exc.message:
-            raise
-        raise LogError(f"{exc.message}: the truth must be on every row to score the filters; leave out --truth to "
-                       "run them without it") from None
+    # A reference that drops out leaves those steps unscored (truth_in_metres).
+    data = read_columns(path, columns, optional=optional, clock=frozenset({"time"}), blank=frozenset({"truth"}))
     return time_axis(path, data, columns["time"], TIME_UNITS[time_unit])
 
 
@@ -622,7 +641,8 @@ def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None 
     """A recorded experiment as a :class:`~ikf.models.log.Log`.
 
     An empty or NaN voltage is a dropped sample (a missed observation, counted in the
-    output); an empty or NaN time, velocity or truth makes the row unreadable (skipped while
+    output), an empty or NaN truth a step left out of the figures; an empty or NaN time or
+    velocity makes the row unreadable (skipped while
     such rows are rare, :func:`read_columns`). The time, in ``time_unit`` (``--time-unit``: s,
     ms, us, ns; or a time of day, an ISO-8601 date and time), is read by :func:`time_axis` (a row
     written twice dropped, a wrapped clock unwrapped). With ``check_units``, velocities and time
@@ -639,8 +659,9 @@ def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None 
     reference = None if truth is None else truth_in_metres(path, data, truth, truth_unit)
     try:
         values = data.values
-        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"], reference,
-                  notes=data.notes)
+        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"],
+                  None if reference is None else reference.metres,
+                  notes=data.notes + (() if reference is None else reference.notes))
         if check_units:
             check_motion_units(log)
         return log
