@@ -13,7 +13,9 @@ systems, connections or estimates (:mod:`ikf.cosim.master` does).
 
 from __future__ import annotations
 
+import collections
 import ctypes
+import math
 from pathlib import Path
 from typing import NoReturn
 
@@ -30,6 +32,20 @@ CTYPES = {"Real": ctypes.c_double, "Integer": ctypes.c_int, "Boolean": ctypes.c_
 
 _ROUTES: dict = {}
 _LOGGER = []
+#: Log messages an instance keeps (the latest; an FMU that logs at every step would
+#: otherwise grow the master's memory with the run).
+MAX_MESSAGES = 200
+
+
+def log_text(message: bytes | None) -> str:
+    """A log message as text: UTF-8, else (a tool writing the Windows code page, e.g. a
+    degree sign from Dymola or Simulink) Windows-1252, undecodable bytes replaced."""
+    if not message:
+        return ""
+    try:
+        return message.decode("utf-8")
+    except UnicodeDecodeError:
+        return message.decode("cp1252", "replace")
 
 
 def fmi_callbacks(messages: list):
@@ -48,7 +64,7 @@ def fmi_callbacks(messages: list):
         def route(env, instance_name, status, category, message):
             target = _ROUTES.get(env or 0)
             if target is not None:
-                target.append((status, message.decode("utf-8", "replace") if message else ""))
+                target.append((status, log_text(message)))
 
         _LOGGER.append(fmi2CallbackLoggerTYPE(route))  # kept alive for the process
     key = id(messages)
@@ -67,9 +83,83 @@ NO_UNIT = ("", "1", "-", "dimensionless", "none")
 
 
 def declared_unit(variable) -> str | None:
-    """The unit a model variable declares (FMPy's ``unit``), None for none or a unit of :data:`NO_UNIT`."""
+    """The unit a model variable declares: its own ``unit``, else its declared type's.
+
+    Dymola and OpenModelica declare most units through a type (``<Real
+    declaredType="Modelica.Units.SI.Position"/>`` on a ``<SimpleType>`` with ``unit="m"``),
+    which FMPy does not copy into the variable's ``unit``. None for no unit or one of
+    :data:`NO_UNIT`.
+    """
     unit = getattr(variable, "unit", None)
+    if unit is None:
+        unit = getattr(getattr(variable, "declaredType", None), "unit", None)
     return None if unit is None or unit.strip().lower() in NO_UNIT else unit
+
+
+#: The exponents of a BaseUnit (FMI 2.0 and 3.0 UnitDefinitions), in the standard's order.
+BASE_UNITS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
+
+
+def unit_definition(md, unit: str | None):
+    """``(exponents, factor, offset)`` of ``unit`` from the model description's
+    UnitDefinitions (``value in SI = factor * value + offset``, exponents of
+    :data:`BASE_UNITS`), or None when it gives no BaseUnit for it."""
+    for definition in getattr(md, "unitDefinitions", None) or ():
+        base = getattr(definition, "baseUnit", None)
+        if definition.name == unit and base is not None:
+            return (tuple(int(getattr(base, k, 0) or 0) for k in BASE_UNITS), float(base.factor or 1.0),
+                    float(base.offset or 0.0))
+    return None
+
+
+def same_unit(unit: str, md, other: str, other_md) -> bool:
+    """Whether two declared units are one: the same name, or both defined by their FMUs
+    with the same BaseUnit (exponents, factor and offset)."""
+    if unit == other:
+        return True
+    a, b = unit_definition(md, unit), unit_definition(other_md, other)
+    return a is not None and a == b
+
+
+def experiment_value(md, key: str) -> float | None:
+    """The DefaultExperiment's ``key`` (``startTime``, ``stopTime``, ``stepSize``,
+    ``tolerance``) as a finite number, None if the FMU gives none (or an unreadable one)."""
+    text = getattr(md.defaultExperiment, key, None) if md.defaultExperiment is not None else None
+    try:
+        value = float(text) if text is not None else None
+    except ValueError:
+        return None
+    return value if value is not None and math.isfinite(value) else None
+
+
+def fixed_step(md) -> float | None:
+    """The one communication step a co-simulation FMU takes, s: its DefaultExperiment
+    ``stepSize`` when it declares ``canHandleVariableCommunicationStepSize="false"`` (a
+    fixed-step export: Simulink's FMI Kit, 20-sim); None for any other FMU."""
+    cs = md.coSimulation
+    if cs is None or getattr(cs, "canHandleVariableCommunicationStepSize", True):
+        return None
+    step = experiment_value(md, "stepSize")
+    return step if step is not None and step > 0 else None
+
+
+def sub_steps(step_s: float, fixed_s: float) -> int | None:
+    """How many steps of ``fixed_s`` make one of ``step_s`` (None: not a whole number)."""
+    ratio = step_s / fixed_s
+    n = round(ratio)
+    return n if n >= 1 and abs(ratio - n) <= 1e-9 * n else None
+
+
+def fixed_step_problem(name: str, md, step_s: float) -> str | None:
+    """Why the FMU ``name`` cannot run at the communication step ``step_s``, or None: a
+    fixed-step FMU (:func:`fixed_step`) runs at its own step or a whole multiple of it,
+    which the master takes in as many steps of the FMU's own size."""
+    fixed = fixed_step(md)
+    if fixed is None or sub_steps(step_s, fixed) is not None:
+        return None
+    return (f"{name} steps only at its own {fixed:g} s (canHandleVariableCommunicationStepSize=\"false\", "
+            f"DefaultExperiment stepSize {fixed:g} s), and {step_s:g} s is not a whole multiple of it: use a step "
+            f"of {fixed:g} s (or a whole multiple)")
 
 
 def read_description(spec: FmuSpec):
@@ -117,7 +207,8 @@ class FmuUnit:
         self.variables = {v.name: v for v in self.md.modelVariables}
         self.unzipdir = workdir / self.name
         extract(str(spec.path), str(self.unzipdir))
-        self.messages: list[tuple[int, str]] = []
+        #: ``(status, message)`` the FMU logged, the latest :data:`MAX_MESSAGES`.
+        self.messages: collections.deque = collections.deque(maxlen=MAX_MESSAGES)
         self.fmu = None
         self.component = None
         self.failed = False
@@ -142,13 +233,22 @@ class FmuUnit:
         except Exception as exc:  # noqa: BLE001 - FMPy raises plain Exception, OSError or AttributeError here
             first = (str(exc).splitlines() or [type(exc).__name__])[0]
             raise CosimError(f"{self.name}: {self.spec.path}'s binary cannot be loaded as the {what} FMU its "
-                             f"modelDescription.xml declares ({first})") from None
+                             f"modelDescription.xml declares ({first}){self._tool_note()}") from None
         try:
             self.fmu.instantiate(**options)
         except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when the instantiate call returns NULL
             self.fmu = None
-            raise CosimError(f"{self.name}: {instantiate} failed{self._log_tail()}") from None
+            raise CosimError(f"{self.name}: {instantiate} failed{self._log_tail()}{self._tool_note()}") from None
         self.component = self.fmu.component
+
+    def _tool_note(self) -> str:
+        """What to say of an FMU that needs its exporting tool (``needsExecutionTool``)."""
+        interface = self.md.coSimulation if self.kind == "cs" else self.md.modelExchange
+        if not getattr(interface, "needsExecutionTool", False):
+            return ""
+        tool = f" ({self.md.generationTool})" if getattr(self.md, "generationTool", None) else ""
+        return (f"; {self.spec.path} declares needsExecutionTool=\"true\": it runs only where the tool that "
+                f"exported it{tool} is installed and licensed, so export it without tool coupling")
 
     def call(self, what: str, function, *args, variable: str | None = None):
         """Call an FMPy method; any failing status becomes a CosimError naming FMU and variable."""
@@ -159,12 +259,13 @@ class FmuUnit:
         except FMICallException as exc:
             self.fail(what, exc.status, variable)
 
-    def fail(self, what: str, status: int, variable: str | None = None) -> NoReturn:
-        """Raise the CosimError of a call ``what`` that returned ``status`` (worse than warning)."""
+    def fail(self, what: str, status: int, variable: str | None = None, hint: str = "") -> NoReturn:
+        """Raise the CosimError of a call ``what`` that returned ``status`` (worse than warning),
+        ``hint`` (what may be the cause) after what the FMU logged."""
         self.failed = status >= 3
         where = f" ({variable})" if variable else ""
         label = STATUS[status] if 0 <= status < len(STATUS) else str(status)
-        raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}") from None
+        raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}{hint}") from None
 
     # -- the calls the master makes, the same for FMI 2.0 and 3.0 ---------------------------
     def function_name(self, role: str, kind: str = "") -> str:
@@ -208,8 +309,9 @@ class FmuUnit:
 
     def _log_tail(self) -> str:
         # The first line of each: an FMU may log a traceback (the CLI prints one line).
-        worst = [m.strip().splitlines()[0] for s, m in self.messages if s >= 1 and m.strip()][-3:]
-        return (": " + " | ".join(line.strip() for line in worst)) if worst else ""
+        worst = [m.strip().splitlines()[0].strip() for s, m in self.messages if s >= 1 and m.strip()][-3:]
+        worst = [line if len(line) <= 300 else line[:297] + "..." for line in worst]
+        return (": " + " | ".join(worst)) if worst else ""
 
     def buffers(self, names: list[str], kind: str, memory=None, offset: int = 0):
         """Value references and a value buffer (with a NumPy view) for ``names`` of ``kind``;
@@ -293,7 +395,7 @@ class Fmu3Unit(FmuUnit):
         from fmpy.fmi3 import FMU3Slave
 
         def log(environment, status, category, message):
-            self.messages.append((status, message.decode("utf-8", "replace") if message else ""))
+            self.messages.append((status, log_text(message)))
 
         self._load(FMU3Slave, self.md.coSimulation.modelIdentifier, "FMI 3.0 co-simulation",
                    "fmi3InstantiateCoSimulation", loggingOn=True, logMessage=log)

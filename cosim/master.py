@@ -57,7 +57,8 @@ from typing import Callable, Mapping, Protocol
 import numpy as np
 
 from ikf.core.errors import CosimError
-from ikf.cosim.fmi import CTYPES, TYPES, FmuUnit, declared_unit, open_unit
+from ikf.cosim.fmi import (CTYPES, TYPES, FmuUnit, declared_unit, fixed_step, fixed_step_problem, open_unit,
+                           same_unit, sub_steps)
 from ikf.cosim.model_exchange import ModelExchangeStepper, integration_tolerance
 from ikf.cosim.system import System, connection_label
 from ikf.core.pace import MAX_WALL_S, Pace, check_floor
@@ -100,6 +101,13 @@ class CosimResult:
         The last communication point, s.
     output : Path or None
         The CSV the rows were streamed to.
+    notes : tuple of str
+        One line each of what the run did not stop for but a user should know (an FMU whose
+        ``fmi2DoStep`` returned ``fmi2Warning``: how often, the first time and its log).
+    stopped : str or None
+        Why the run ended before the stop time (a co-simulation FMU's ``fmi2DoStep``
+        returned ``fmi2Discard``: it cannot go on), None if it ran to the stop; the rows up to
+        ``end_s`` are the result.
     """
 
     time_s: np.ndarray | None
@@ -111,10 +119,13 @@ class CosimResult:
     points: int
     end_s: float
     output: Path | None = None
+    notes: tuple = ()
+    stopped: str | None = None
 
     def __reduce__(self):  # picklable (e.g. back from a worker process), values stay read-only
         return (_result, (self.time_s, dict(self.values), None if self.metrics is None else dict(self.metrics),
-                          self.truth, self.system, self.wall_time_s, self.points, self.end_s, self.output))
+                          self.truth, self.system, self.wall_time_s, self.points, self.end_s, self.output,
+                          self.notes, self.stopped))
 
     @property
     def real_time_factor(self) -> float:
@@ -152,12 +163,16 @@ class CosimResult:
         return out
 
 
-def _result(time_s, values, metrics, truth, system, wall_time_s, points, end_s, output=None) -> CosimResult:
+def _result(time_s, values, metrics, truth, system, wall_time_s, points, end_s, output=None, notes=(),
+            stopped=None) -> CosimResult:
     for array in (time_s, truth, *values.values()):
         if array is not None:
             array.setflags(write=False)
+    if time_s is not None and time_s.size != points:  # a run that stopped early: the rows it has
+        time_s, truth = time_s[:points], None if truth is None else truth[:points]
+        values = {name: array[:points] for name, array in values.items()}
     return CosimResult(time_s, MappingProxyType(values), None if metrics is None else MappingProxyType(metrics),
-                       truth, system, wall_time_s, points, end_s, output)
+                       truth, system, wall_time_s, points, end_s, output, tuple(notes), stopped)
 
 
 def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | None) -> None:
@@ -204,10 +219,11 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
                 problems.append(f"{label}: a parameter cannot take a finite difference")
             elif c.offset == 0.0 and c.scale == 1.0 and s.type == "Real":  # no conversion: the units must agree
                 unit = _derivative_unit(declared_unit(s)) if c.difference_of else declared_unit(s)
-                if unit and declared_unit(d) and unit != d.unit:
+                takes = declared_unit(d)
+                if unit and takes and not same_unit(unit, src.md, takes, dst.md):
                     what = f"der({src_name})" if c.difference_of else src_name
                     problems.append(f"{label}: {c.src_fmu}.{what} is in {unit} but {c.dst_fmu}.{c.dst_var} takes "
-                                    f"{d.unit}; connect a variable of that unit (or convert with offset and scale)")
+                                    f"{takes}; connect a variable of that unit (or convert with offset and scale)")
     for number, c in enumerate(system.connections, start=1):
         d = units[c.dst_fmu].variables.get(c.dst_var)
         # FMPy reads a missing variability as "continuous", an Integer's or Boolean's too: they are discrete.
@@ -217,6 +233,10 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
             problems.append(f"{connection_label(number, c)}: {c.dst_fmu}.{c.dst_var} is {_a(kind)} input of a "
                             "model-exchange FMU; the master sets inputs in continuous-time mode, where FMI 2.0 "
                             "allows continuous inputs only")
+    for spec in system.fmus:
+        problem = fixed_step_problem(spec.name, units[spec.name].md, system.step_s)
+        if problem:
+            problems.append(f"[system] step {system.step_s:g} s: {problem}")
     truth = system.truth
     if truth is not None:
         var = units[truth.fmu].variables.get(truth.var)
@@ -524,7 +544,7 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
 
                     for spec in system.fmus:
                         units[spec.name].instantiate()
-                    _simulate(system, units, order, sink, before_step)
+                    notes, stopped = _simulate(system, units, order, sink, before_step)
                 wall = _time.perf_counter() - started
                 metrics = None if tracker is None else tracker.result()
         finally:
@@ -532,7 +552,7 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
                 unit.free()
     time_s, values, truth = sink.recorded()
     return _result(time_s, values, metrics, truth, system, wall, sink.points, sink.end_s,
-                   None if output is None else Path(output))
+                   None if output is None else Path(output), notes, stopped)
 
 
 class _Sink:
@@ -554,7 +574,7 @@ class _Sink:
             if self.csv is None:
                 from ikf.io import CsvStream
 
-                self.csv = CsvStream(self.handle, columns)
+                self.csv = CsvStream(self.handle, [_csv_name(name) for name in columns])
             self.csv.write(list(columns.values()))
         if self.record:
             if self._arrays is None:
@@ -572,6 +592,12 @@ class _Sink:
         arrays = dict(self._arrays)
         time_s, truth = arrays.pop("time_s"), arrays.pop("truth_m", None)
         return time_s, arrays, truth
+
+
+def _csv_name(name: str) -> str:
+    """A column name as a CSV header field: quoted (RFC 4180) when it holds a comma, a quote or
+    a line break (a Modelica quoted identifier, ``plant.'a, b'``), else as it is."""
+    return '"' + name.replace('"', '""') + '"' if any(ch in name for ch in ',"\r\n') else name
 
 
 def _extent(system: System) -> str:
@@ -624,16 +650,37 @@ class _Interrupts:
 
 def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink, before_step=lambda k: None):
     """Initialise the instantiated FMUs and step them to the stop, handing ``sink(time_s, values)``
-    each chunk of at most :data:`CHUNK_ROWS` communication points as it is complete."""
+    each chunk of at most :data:`CHUNK_ROWS` communication points as it is complete; return
+    ``(notes, stopped)`` (:class:`CosimResult`'s)."""
     steppers: dict[str, ModelExchangeStepper] = {}
     try:
-        _run(system, units, order, sink, before_step, steppers)
+        return _run(system, units, order, sink, before_step, steppers)
     finally:
         for stepper in steppers.values():
             stepper.free()
 
 
-def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, before_step, steppers: dict) -> None:
+class _SubSteps:
+    """The ``fmi2DoStep`` (``fmi3DoStep``) of an FMU that steps only at its own fixed size
+    (:func:`~ikf.cosim.fmi.fixed_step`) over one communication step: ``count`` steps of
+    ``fixed_s``, the same signature as the raw call; :attr:`at` is where the last one began."""
+
+    def __init__(self, raw_step, count: int, fixed_s: float):
+        self.raw, self.count, self.fixed = raw_step, count, fixed_s
+        self.size, self.at = ctypes.c_double(fixed_s), 0.0
+
+    def __call__(self, component, now, step, no_set_state_prior) -> int:
+        worst, start = 0, now.value
+        for i in range(self.count):
+            self.at = start + i * self.fixed
+            status = self.raw(component, ctypes.c_double(self.at), self.size, no_set_state_prior)
+            if status > 1:
+                return status
+            worst = max(worst, status)
+        return worst
+
+
+def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, before_step, steppers: dict):
     """:func:`_simulate`'s work; the model-exchange FMUs' steppers it makes go into ``steppers``."""
     h, t0, n = system.step_s, system.start_s, system.n_steps
     for spec in system.fmus:
@@ -710,7 +757,13 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
         sink(t0 + np.arange(first, k + 1) * h, values)
 
     previous.clear()
-    steppers = [(plan.do_step, plan.component, plan.unit) for plan in ordered]
+    calls = []  # (doStep, component, unit, its sub-steps or None)
+    for plan in ordered:
+        fixed = fixed_step(plan.unit.md) if plan.unit.kind == "cs" else None
+        count = None if fixed is None or math.isclose(fixed, h, rel_tol=1e-12) else sub_steps(h, fixed)
+        do_step = plan.do_step if count is None else _SubSteps(plan.do_step, count, fixed)
+        calls.append((do_step, plan.component, plan.unit, None if count is None else do_step))
+    warned: dict[str, list] = {}  # FMU -> [warnings, first time, its log then]
     step, no_set_state_prior = ctypes.c_double(h), ctypes.c_int(1)
     for k in range(n + 1):
         t = t0 + k * h
@@ -723,7 +776,51 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
         if k == n:
             break
         now = ctypes.c_double(t)
-        for do_step, component, unit in steppers:
+        for do_step, component, unit, sub in calls:
             status = do_step(component, now, step, no_set_state_prior)
-            if status > 1:
-                unit.fail(f"{unit.function_name('DoStep')} at t = {t:.6g} s with step size {h:g} s", status)
+            if status == 0:
+                continue
+            at = t if sub is None else sub.at
+            if status == 1:  # the step was taken: noted, and the run goes on
+                entry = warned.setdefault(unit.name, [0, at, unit._log_tail()])
+                entry[0] += 1
+                continue
+            what = (f"{unit.function_name('DoStep')} at t = {at:.6g} s with step size "
+                    + (f"{h:g} s" if sub is None else f"{sub.fixed:g} s (its fixed step, {sub.count} a "
+                       f"communication step of {h:g} s)"))
+            if status == 2 and unit.kind == "cs":  # fmi2Discard: the FMU cannot go on; the rows so far stand
+                if row != CHUNK_ROWS - 1:
+                    flush(k)
+                stopped = (f"{unit.name}: {what} returned discard{unit._log_tail()}; the run stopped at the "
+                           f"communication point t = {t:.6g} s, before the stop time {system.stop_s:g} s")
+                return _warning_notes(order, warned), stopped
+            unit.fail(what, status, hint=_first_step_hint(unit, t0, h) if k == 0 else "")
+    return _warning_notes(order, warned), None
+
+
+def _first_step_hint(unit: FmuUnit, start_s: float, step_s: float) -> str:
+    """What a co-simulation FMU failing its first step may want: the start time or the step of
+    its DefaultExperiment (an export with its clock or its step compiled in: Simulink's FMI Kit)."""
+    from ikf.cosim.fmi import experiment_value
+
+    if unit.kind != "cs":
+        return ""
+    hints = []
+    start, step = experiment_value(unit.md, "startTime"), experiment_value(unit.md, "stepSize")
+    if start is not None and not math.isclose(start, start_s, rel_tol=1e-12, abs_tol=1e-12):
+        hints.append(f"its DefaultExperiment starts at {start:g} s, not {start_s:g} s ([system] start = {start:g})")
+    if step is not None and step > 0 and fixed_step(unit.md) is None and not math.isclose(step, step_s, rel_tol=1e-12):
+        hints.append(f"its DefaultExperiment step is {step:g} s, not {step_s:g} s ([system] step = {step:g}, "
+                     f"ikf cosim --step {step:g})")
+    return f" ({'; '.join(hints)})" if hints else ""
+
+
+def _warning_notes(order: list[str], warned: dict[str, list]) -> tuple[str, ...]:
+    """One note per FMU whose doStep returned fmi2Warning: how often, first when, what it logged."""
+    notes = []
+    for name in order:
+        if name in warned:
+            count, first, tail = warned[name]
+            times = "once" if count == 1 else f"{count} times"
+            notes.append(f"{name}: its doStep returned warning {times}, first at t = {first:.6g} s{tail}")
+    return tuple(notes)

@@ -39,7 +39,7 @@ import ctypes
 import math
 
 from ikf.core.errors import CosimError
-from ikf.cosim.fmi import FmuUnit
+from ikf.cosim.fmi import FmuUnit, experiment_value
 
 #: The relative tolerance of the integration when neither the system file (``tolerance``)
 #: nor the FMU's DefaultExperiment gives one.
@@ -61,13 +61,8 @@ def integration_tolerance(spec_tolerance: float | None, md) -> float:
     FMU's DefaultExperiment tolerance, else :data:`DEFAULT_TOLERANCE`."""
     if spec_tolerance is not None:
         return float(spec_tolerance)
-    experiment = md.defaultExperiment
-    declared = getattr(experiment, "tolerance", None) if experiment is not None else None
-    try:
-        value = float(declared) if declared is not None else None
-    except ValueError:
-        value = None
-    if value is not None and math.isfinite(value) and 0.0 < value < 1.0:
+    value = experiment_value(md, "tolerance")
+    if value is not None and 0.0 < value < 1.0:
         return value
     return DEFAULT_TOLERANCE
 

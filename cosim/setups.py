@@ -12,6 +12,11 @@ from ikf.cosim.master import CosimResult
 from ikf.cosim.system import Connection, FmuSpec, Signal, System, whole_steps_problem
 
 
+def _shortest(value: float) -> str:
+    """``value`` in the fewest digits that read back as it (0.001, 0.0254, 1e-06)."""
+    return repr(float(f"{value:.12g}"))
+
+
 def paper_cosim(seed: int, workdir, *, run: int = 0, table=None, sensor=None) -> CosimResult:
     """The paper's scenario as a co-simulation: the rig, sensor, odometry and two estimators.
 
@@ -53,24 +58,50 @@ def paper_system(paths: dict, seed: int, run: int, scenario) -> System:
                   Signal("rig", "x_ref"), ("proposed", "conventional"))
 
 
-#: Length units a plant may declare, in metres (the quick form's --scale that converts them).
+#: Length units a plant may declare by name alone, in metres (the quick form's --scale that
+#: converts them); a unit the plant defines with a BaseUnit is known by its definition.
 _TO_METRES = {"mm": 1e-3, "cm": 1e-2, "dm": 0.1, "km": 1e3, "in": 0.0254, "ft": 0.3048}
+
+
+def length_factor(md, declared: str, per_second: bool = False) -> float | None:
+    """The factor from the unit ``declared`` by a plant (model description ``md``) to m (to
+    m/s with ``per_second``), or None if it is another quantity.
+
+    The plant's own UnitDefinitions decide when they define the unit with a BaseUnit
+    (``<Unit name="mm"><BaseUnit m="1" factor="0.001"/></Unit>``, whatever its name), else
+    its name: m, mm, cm, dm, km, in, ft (with ``/s`` for a velocity).
+    """
+    from ikf.cosim.fmi import BASE_UNITS, unit_definition
+
+    definition = unit_definition(md, declared)
+    if definition is not None:
+        exponents, factor, offset = definition
+        wanted = tuple(1 if k == "m" else -1 if k == "s" and per_second else 0 for k in BASE_UNITS)
+        return factor if exponents == wanted and offset == 0.0 and factor > 0 else None
+    if declared.endswith("/s") != per_second or declared.endswith("/s2"):
+        return None
+    return {"m": 1.0, **_TO_METRES}.get(declared.removesuffix("/s") if per_second else declared)
 
 
 def quick_system(plant, position: str, workdir, *, velocity: str | None = None, offset: float = 0.0,
                  scale: float = 1.0, stop: float | None = None, step: float | None = None, seed: int = 0,
-                 table=None, sensor=None) -> System:
+                 table=None, sensor=None, fmus: dict | None = None) -> System:
     """Wire the sensor, odometry and estimator around any plant FMU with a position output.
 
     ``distance = offset + scale * position`` feeds the sensor; the velocity output (or,
     without one, the plant's ``der(position)`` if it exports one, as Modelica tools do for a
     state, else the position's backward finite difference), times ``scale``, feeds the
     odometry; the estimator starts at the plant's initial distance and is measured
-    against that same distance. Stop time and step default to the plant's
-    DefaultExperiment (else 10 s and 0.01 s).
+    against that same distance. The run starts at the plant's DefaultExperiment start time
+    (else 0); stop time and step default to its DefaultExperiment (else 10 s after the start
+    and 0.01 s). A plant that steps only at its own fixed step (:func:`ikf.cosim.fmi.fixed_step`)
+    takes a step that is a whole multiple of it. ``fmus`` maps ``sensor``, ``odometry`` and
+    ``estimator`` to FMUs already built (e.g. the native ``sensor_c`` and ``odometry_c``, whose
+    variables have the same names), else they are built into ``workdir`` from ``table`` and
+    ``sensor``.
     """
     from ikf.cosim.build import build_fmu
-    from ikf.cosim.fmi import declared_unit, read_description
+    from ikf.cosim.fmi import declared_unit, experiment_value, fixed_step_problem, read_description
 
     plant = Path(plant)
     if not plant.is_file():
@@ -82,9 +113,7 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
         declared = declared_unit(variables.get(name)) if name is not None else None
         if not declared:
             continue
-        length = declared.removesuffix("/s") if unit == "m/s" else declared
-        factor = ({"m": 1.0, **_TO_METRES}.get(length) if declared.endswith("/s") == (unit == "m/s")
-                  and not declared.endswith("/s2") else None)
+        factor = length_factor(md, declared, per_second=unit == "m/s")
         if factor is None:  # another quantity: no scale makes it one
             raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; give the plant's "
                              f"{'position' if unit == 'm' else 'velocity'} output in {unit}")
@@ -99,18 +128,26 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
             unit = "m" if option == "--position" else "m/s"
             given = "" if scale == 1.0 else f"--scale {scale:g} does not convert it; "
             raise CosimError(f"{option} {name}: the plant declares it in {declared}, not {unit}; {given}"
-                             f"--scale {math.copysign(factor, scale):g} converts it")
-    experiment = md.defaultExperiment
+                             f"--scale {_shortest(math.copysign(factor, scale))} converts it")
+    start = experiment_value(md, "startTime") or 0.0
     if stop is None:
-        stop = float(experiment.stopTime) if experiment is not None and experiment.stopTime else 10.0
+        declared_stop = experiment_value(md, "stopTime")
+        stop = declared_stop if declared_stop is not None and declared_stop > start else start + 10.0
+    elif stop <= start:
+        raise CosimError(f"--stop {stop:g}: the plant's DefaultExperiment starts at {start:g} s; give a stop after it")
     if step is None:
-        step = float(experiment.stepSize) if experiment is not None and experiment.stepSize else 0.01
-    problem = whole_steps_problem(0.0, float(stop), float(step))
+        declared_step = experiment_value(md, "stepSize")
+        step = declared_step if declared_step is not None and declared_step > 0 else 0.01
+    problem = fixed_step_problem("the plant", md, float(step))
+    if problem:
+        raise CosimError(f"--step {step:g}: {problem}")
+    problem = whole_steps_problem(start, float(stop), float(step))
     if problem:
         raise CosimError(f"--stop/--step: {problem}")
     workdir = Path(workdir)
-    paths = {kind: build_fmu(kind, workdir / f"{kind}.fmu", sensor=sensor, table=table)
-             for kind in ("sensor", "odometry", "estimator")}
+    paths = dict(fmus) if fmus is not None else {
+        kind: build_fmu(kind, workdir / f"{kind}.fmu", sensor=sensor, table=table)
+        for kind in ("sensor", "odometry", "estimator")}
     fmus = (FmuSpec("plant", plant, {}),
             FmuSpec("sensor", paths["sensor"], {"seed": int(seed)}),
             FmuSpec("odometry", paths["odometry"], {"seed": int(seed)}),
@@ -121,5 +158,5 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
                    Connection("plant", position, "estimator", "x0", offset, scale),
                    Connection("odometry", "v_odo", "estimator", "v_odo"),
                    Connection("sensor", "voltage", "estimator", "ir_voltage"))
-    return System("quick", fmus, connections, float(step), float(stop), 0.0,
+    return System("quick", fmus, connections, float(step), float(stop), float(start),
                   Signal("plant", position, offset, scale), ("estimator",))

@@ -208,4 +208,10 @@ def cosim_command(args) -> int:
         print(f"wrote {args.ssp}", file=sys.stderr if args.json else sys.stdout)
     if args.output:
         print(f"wrote {args.output}", file=sys.stderr if args.json else sys.stdout)
+    for line in result.notes:  # e.g. an FMU whose doStep returned warnings: the run went on
+        notice("cosim")(line)
+    if result.stopped is not None:  # an FMU could not go on (fmi2Discard): the rows so far stand, status 1
+        kept = f"; its {result.points} rows up to there are in {args.output}" if args.output else ""
+        notice("cosim")(result.stopped + kept)
+        return 1
     return 0
