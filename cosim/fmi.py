@@ -37,6 +37,20 @@ _LOGGER = []
 MAX_MESSAGES = 200
 
 
+class Log(collections.deque):
+    """An FMU instance's latest :data:`MAX_MESSAGES` log messages, ``(status, text)``, and
+    :attr:`errors`, how many of status error or worse it logged in all."""
+
+    def __init__(self):
+        super().__init__((), MAX_MESSAGES)
+        self.errors = 0
+
+    def append(self, item) -> None:
+        if item[0] >= 3:
+            self.errors += 1
+        super().append(item)
+
+
 def log_text(message: bytes | None) -> str:
     """A log message as text: UTF-8, else (a tool writing the Windows code page, e.g. a
     degree sign from Dymola or Simulink) Windows-1252, undecodable bytes replaced."""
@@ -208,7 +222,7 @@ class FmuUnit:
         self.unzipdir = workdir / self.name
         extract(str(spec.path), str(self.unzipdir))
         #: ``(status, message)`` the FMU logged, the latest :data:`MAX_MESSAGES`.
-        self.messages: collections.deque = collections.deque(maxlen=MAX_MESSAGES)
+        self.messages = Log()
         self.fmu = None
         self.component = None
         self.failed = False
@@ -313,6 +327,17 @@ class FmuUnit:
         worst = [line if len(line) <= 300 else line[:297] + "..." for line in worst]
         return (": " + " | ".join(worst)) if worst else ""
 
+    def terminated(self) -> bool:
+        """After a doStep that returned fmi2Discard: whether the FMU asks to end the simulation
+        (``fmi2GetBooleanStatus(fmi2Terminated)`` true; an FMU that cannot say: no)."""
+        value = ctypes.c_int(0)
+        try:
+            function = self.raw("fmi2GetBooleanStatus", [ctypes.c_void_p, ctypes.c_int, ctypes.POINTER(ctypes.c_int)])
+        except AttributeError:  # an FMU without the function
+            return False
+        status = function(self.component, 3, ctypes.byref(value))  # fmi2Terminated = 3
+        return status <= 1 and bool(value.value)
+
     def buffers(self, names: list[str], kind: str, memory=None, offset: int = 0):
         """Value references and a value buffer (with a NumPy view) for ``names`` of ``kind``;
         the buffer at byte ``offset`` of the ctypes object ``memory`` if given."""
@@ -390,6 +415,9 @@ class Fmu3Unit(FmuUnit):
 
     def function_name(self, role: str, kind: str = "") -> str:
         return f"fmi3{role}{FMI3_TYPES.get(kind, kind)}"
+
+    def terminated(self) -> bool:
+        return False  # FMI 3.0 asks through fmi3DoStep's terminateSimulation (raw_step: an error)
 
     def instantiate(self) -> None:
         from fmpy.fmi3 import FMU3Slave

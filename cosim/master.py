@@ -544,12 +544,15 @@ def run_system(system: System, evaluation: Evaluation | None = None, *, output=N
 
                     for spec in system.fmus:
                         units[spec.name].instantiate()
-                    notes, stopped = _simulate(system, units, order, sink, before_step)
+                    notes, stopped, failure = _simulate(system, units, order, sink, before_step)
                 wall = _time.perf_counter() - started
                 metrics = None if tracker is None else tracker.result()
         finally:
             for unit in units.values():
                 unit.free()
+    if failure is not None:  # a step discarded: the rows up to it are written, the run failed
+        kept = f"; its {sink.points} rows up to t = {sink.end_s:g} s are in {output}" if output is not None else ""
+        raise CosimError(failure + kept)
     time_s, values, truth = sink.recorded()
     return _result(time_s, values, metrics, truth, system, wall, sink.points, sink.end_s,
                    None if output is None else Path(output), notes, stopped)
@@ -651,7 +654,8 @@ class _Interrupts:
 def _simulate(system: System, units: dict[str, FmuUnit], order: list[str], sink, before_step=lambda k: None):
     """Initialise the instantiated FMUs and step them to the stop, handing ``sink(time_s, values)``
     each chunk of at most :data:`CHUNK_ROWS` communication points as it is complete; return
-    ``(notes, stopped)`` (:class:`CosimResult`'s)."""
+    ``(notes, stopped, failure)``: :class:`CosimResult`'s notes and stopped, and the message of
+    a step an FMU discarded without asking to end the simulation (the rows before it handed on)."""
     steppers: dict[str, ModelExchangeStepper] = {}
     try:
         return _run(system, units, order, sink, before_step, steppers)
@@ -762,7 +766,7 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
         fixed = fixed_step(plan.unit.md) if plan.unit.kind == "cs" else None
         count = None if fixed is None or math.isclose(fixed, h, rel_tol=1e-12) else sub_steps(h, fixed)
         do_step = plan.do_step if count is None else _SubSteps(plan.do_step, count, fixed)
-        calls.append((do_step, plan.component, plan.unit, None if count is None else do_step))
+        calls.append((do_step, plan.component, plan.unit, None if count is None else do_step, plan.unit.messages))
     warned: dict[str, list] = {}  # FMU -> [warnings, first time, its log then]
     step, no_set_state_prior = ctypes.c_double(h), ctypes.c_int(1)
     for k in range(n + 1):
@@ -776,7 +780,8 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
         if k == n:
             break
         now = ctypes.c_double(t)
-        for do_step, component, unit, sub in calls:
+        for do_step, component, unit, sub, log in calls:
+            errors = log.errors
             status = do_step(component, now, step, no_set_state_prior)
             if status == 0:
                 continue
@@ -788,14 +793,20 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
             what = (f"{unit.function_name('DoStep')} at t = {at:.6g} s with step size "
                     + (f"{h:g} s" if sub is None else f"{sub.fixed:g} s (its fixed step, {sub.count} a "
                        f"communication step of {h:g} s)"))
+            hint = _first_step_hint(unit, t0, h) if k == 0 else ""
             if status == 2 and unit.kind == "cs":  # fmi2Discard: the FMU cannot go on; the rows so far stand
                 if row != CHUNK_ROWS - 1:
                     flush(k)
-                stopped = (f"{unit.name}: {what} returned discard{unit._log_tail()}; the run stopped at the "
-                           f"communication point t = {t:.6g} s, before the stop time {system.stop_s:g} s")
-                return _warning_notes(order, warned), stopped
-            unit.fail(what, status, hint=_first_step_hint(unit, t0, h) if k == 0 else "")
-    return _warning_notes(order, warned), None
+                message = f"{unit.name}: {what} returned discard{unit._log_tail()}"
+                # The FMU ends the simulation (a Modelica terminate()), unless it logged an error in the
+                # step (pythonfmu says fmi2Terminated after any discarded step, a failed one too).
+                if unit.terminated() and log.errors == errors:
+                    return (_warning_notes(order, warned), f"{message}, asking to end the simulation "
+                            f"(fmi2Terminated); the run stopped at t = {t:.6g} s, before the stop time "
+                            f"{system.stop_s:g} s", None)
+                return _warning_notes(order, warned), None, message + hint
+            unit.fail(what, status, hint=hint)
+    return _warning_notes(order, warned), None, None
 
 
 def _first_step_hint(unit: FmuUnit, start_s: float, step_s: float) -> str:

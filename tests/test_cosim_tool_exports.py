@@ -161,6 +161,7 @@ PLANTS = {
                                          "velocity": "cart.body.v_0[1]"}),
     "warns": (("TE_WARN_EVERY=50",), {"stop": 2.0}),
     "discards": (("TE_DISCARD_AT=1.0",), {"stop": 3.0}),
+    "ends": (("TE_DISCARD_AT=1.0", "TE_DISCARD_ENDS"), {"stop": 3.0}),
     "chatty": (("TE_LOG_EVERY_STEP",), {"stop": 2.0}),
     "renamed_v2": ((), {"identifier": "Cart_Export_Model"}),
     "needs_tool": ((), {"needs_tool": True, "guid": "{not-the-binary's-guid}", "tool": "Dymola Version 2024x"}),
@@ -370,22 +371,45 @@ def test_warnings_from_do_step_are_noted_and_the_run_goes_on(plants, tmp_path, c
     assert err == ["ikf cosim: " + result.notes[0]]
 
 
-def test_a_discard_stops_the_run_and_keeps_the_rows_so_far(plants, tmp_path, capsys):
-    result = run_system(_alone(plants["discards"], stop=3.0), output=tmp_path / "direct.csv")
+def _rows(path):
+    with open(path, newline="") as handle:
+        return list(csv.reader(handle))
+
+
+def test_a_discard_that_ends_the_simulation_stops_the_run_and_keeps_its_rows(plants, tmp_path, capsys):
+    # fmi2Discard, and fmi2GetBooleanStatus(fmi2Terminated) true: the FMU ended the simulation.
+    result = run_system(_alone(plants["ends"], stop=3.0), output=tmp_path / "direct.csv")
     assert result.points == 101 and result.end_s == pytest.approx(1.0) and result.time_s.size == 101
     np.testing.assert_allclose(result.values["plant.y"], _truth(result.time_s)[0], rtol=1e-14)
     assert result.stopped == ("plant: fmi2DoStep at t = 1 s with step size 0.01 s returned discard: the cart left "
-                              "the rail at t = 1 s (100% of its travel used, bearing at 85 \u00b0C); the run stopped "
-                              "at the communication point t = 1 s, before the stop time 3 s")
-    rows = list(csv.reader(open(tmp_path / "direct.csv", newline="")))
+                              "the rail at t = 1 s (100% of its travel used, bearing at 85 \u00b0C), asking to end "
+                              "the simulation (fmi2Terminated); the run stopped at t = 1 s, before the stop time 3 s")
+    rows = _rows(tmp_path / "direct.csv")
     assert len(rows) == 102 and float(rows[-1][0]) == pytest.approx(1.0)
-    (tmp_path / "s.toml").write_text(to_toml(_alone(plants["discards"], stop=3.0).to_dict()))
+    (tmp_path / "s.toml").write_text(to_toml(_alone(plants["ends"], stop=3.0).to_dict()))
     assert main(["cosim", str(tmp_path / "s.toml"), "-o", str(tmp_path / "out.csv"), "--json"]) == 1
     captured = capsys.readouterr()
     assert json.loads(captured.out)["steps"] == 101
-    err = captured.err.strip().splitlines()
-    assert err[-1] == f"ikf cosim: {result.stopped}; its 101 rows up to there are in {tmp_path / 'out.csv'}"
-    assert len(list(csv.reader(open(tmp_path / "out.csv", newline="")))) == 102
+    assert captured.err.strip().splitlines()[-1] == (f"ikf cosim: {result.stopped}; its 101 rows up to there are in "
+                                                     f"{tmp_path / 'out.csv'}")
+    assert _rows(tmp_path / "out.csv") == rows
+
+
+def test_a_discarded_step_is_an_error_that_keeps_the_rows_before_it(plants, tmp_path, capsys):
+    # fmi2Discard without fmi2Terminated (the Reference FMUs answer fmi2Discard to the question).
+    message = (r"^plant: fmi2DoStep at t = 1 s with step size 0\.01 s returned discard: the cart left the rail at "
+               r"t = 1 s \(100% of its travel used, bearing at 85 \u00b0C\)")
+    with pytest.raises(CosimError, match=message + "$"):
+        run_system(_alone(plants["discards"], stop=3.0))
+    with pytest.raises(CosimError, match=message + rf"; its 101 rows up to t = 1 s are in .*kept\.csv$"):
+        run_system(_alone(plants["discards"], stop=3.0), output=tmp_path / "kept.csv")
+    rows = _rows(tmp_path / "kept.csv")
+    assert len(rows) == 102 and float(rows[-1][0]) == pytest.approx(1.0)
+    (tmp_path / "s.toml").write_text(to_toml(_alone(plants["discards"], stop=3.0).to_dict()))
+    assert main(["cosim", str(tmp_path / "s.toml"), "-o", str(tmp_path / "out.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ikf cosim: error: plant: fmi2DoStep at t = 1 s")
+    assert _rows(tmp_path / "out.csv") == rows
 
 
 def test_log_messages_with_percent_signs_and_other_encodings(plants, tmp_path):

@@ -14,7 +14,9 @@
  *   TE_FIXED_STEP=H   fmi2DoStep of any other size than H returns fmi2Error (a fixed-step export)
  *   TE_WARN_EVERY=N   every N-th fmi2DoStep returns fmi2Warning, logged
  *   TE_DISCARD_AT=T   a step from t >= T returns fmi2Discard, logged (a message with % and a
- *                     Windows-1252 degree sign)
+ *                     Windows-1252 degree sign); with TE_DISCARD_ENDS, fmi2GetBooleanStatus then
+ *                     says fmi2Terminated (the FMU ends the simulation, as a Modelica terminate()),
+ *                     without it the call returns fmi2Discard (the Reference FMUs' answer)
  *   TE_LOG_EVERY_STEP every step logs a message at fmi2OK (with %, %% and a non-UTF-8 byte)
  *   TE_EXTRA=N        N more local Reals (value: their value reference)
  * Always: fmi2SetDebugLogging, fmi2GetFMUstate and friends return fmi2Error (as FMI Kit's do),
@@ -51,6 +53,7 @@ typedef struct {
     int stop_defined;
     double r[N_REAL];
     int i[N_INTEGER];
+    fmi2Boolean ended;
 } Model;
 
 static void say(Model *m, fmi2Status status, const char *category, const char *text) {
@@ -248,6 +251,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_pr
         snprintf(text, sizeof text, "the cart left the rail at t = %g s (100%% of its travel used, bearing at 85 \xb0"
                  "C)", t);
         say(m, fmi2Discard, "logStatusDiscard", text);
+        m->ended = fmi2True;
         return fmi2Discard;
     }
 #endif
@@ -281,6 +285,9 @@ fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Int
     (void)c; (void)s; (void)value; return fmi2Discard;
 }
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
+#ifdef TE_DISCARD_ENDS
+    if (s == fmi2Terminated) { *value = ((Model *)c)->ended; return fmi2OK; }
+#endif
     (void)c; (void)s; (void)value; return fmi2Discard;
 }
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
