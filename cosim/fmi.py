@@ -39,16 +39,17 @@ MAX_MESSAGES = 200
 
 class Log(collections.deque):
     """An FMU instance's latest :data:`MAX_MESSAGES` log messages, ``(status, text)``, and
-    :attr:`errors`, how many of status error or worse it logged in all."""
+    :attr:`errors`, how many of status error or worse it logged in all (counted by the
+    logger callbacks, which :meth:`note` each message)."""
 
     def __init__(self):
         super().__init__((), MAX_MESSAGES)
         self.errors = 0
 
-    def append(self, item) -> None:
-        if item[0] >= 3:
+    def note(self, status: int, text: str) -> None:
+        if status >= 3:
             self.errors += 1
-        super().append(item)
+        self.append((status, text))
 
 
 def log_text(message: bytes | None) -> str:
@@ -78,6 +79,8 @@ def fmi_callbacks(messages: list):
         def route(env, instance_name, status, category, message):
             target = _ROUTES.get(env or 0)
             if target is not None:
+                if status >= 3 and isinstance(target, Log):
+                    target.errors += 1
                 target.append((status, log_text(message)))
 
         _LOGGER.append(fmi2CallbackLoggerTYPE(route))  # kept alive for the process
@@ -423,7 +426,7 @@ class Fmu3Unit(FmuUnit):
         from fmpy.fmi3 import FMU3Slave
 
         def log(environment, status, category, message):
-            self.messages.append((status, log_text(message)))
+            self.messages.note(status, log_text(message))
 
         self._load(FMU3Slave, self.md.coSimulation.modelIdentifier, "FMI 3.0 co-simulation",
                    "fmi3InstantiateCoSimulation", loggingOn=True, logMessage=log)
@@ -458,7 +461,7 @@ class Fmu3Unit(FmuUnit):
             status = function(component, now, h, no_prior, *outputs)
             if status <= 1 and (terminate.value or early.value):
                 what = "asked to end the simulation" if terminate.value else "returned early"
-                self.messages.append((3, f"fmi3DoStep {what} at t = {last.value:.6g} s"))
+                self.messages.note(3, f"fmi3DoStep {what} at t = {last.value:.6g} s")
                 return 3
             return status
 

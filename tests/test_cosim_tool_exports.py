@@ -164,6 +164,7 @@ PLANTS = {
     "ends": (("TE_DISCARD_AT=1.0", "TE_DISCARD_ENDS"), {"stop": 3.0}),
     "chatty": (("TE_LOG_EVERY_STEP",), {"stop": 2.0}),
     "renamed_v2": ((), {"identifier": "Cart_Export_Model"}),
+    "quoted": ((), {"position": "cart.'s, \"quoted\"'"}),
     "needs_tool": ((), {"needs_tool": True, "guid": "{not-the-binary's-guid}", "tool": "Dymola Version 2024x"}),
 }
 
@@ -194,6 +195,11 @@ def _alone(plant, *, step=0.01, stop=1.0, start=0.0, record=(), parameters=None,
             "fmus": {"plant": {"path": str(plant), "parameters": dict(parameters or {})}, **(fmus or {})},
             "connections": list(connections)}
     return System.from_dict(data)
+
+
+def _rows(path):
+    with open(path, newline="") as handle:
+        return list(csv.reader(handle))
 
 
 # -- units -----------------------------------------------------------------------------------
@@ -308,6 +314,16 @@ def test_five_thousand_locals_with_long_names(plants, native, tmp_path):
     np.testing.assert_array_equal(deep.values["plant.cart.body.R.T[1667,1]"], 9 + 4998)
 
 
+def test_a_quoted_identifier_with_a_comma_and_quotes_is_one_csv_column(plants, native, tmp_path):
+    name = "cart.'s, \"quoted\"'"
+    system = _quick(plants["quoted"], tmp_path, native, position=name, stop=0.5)
+    result = run_with_metrics(system, output=tmp_path / "out.csv")
+    rows = _rows(tmp_path / "out.csv")
+    assert f"plant.{name}" in rows[0] and all(len(row) == len(rows[0]) for row in rows)
+    column = rows[0].index(f"plant.{name}")
+    np.testing.assert_allclose([float(row[column]) for row in rows[1:]], _truth(result.time_s)[0], rtol=1e-14)
+
+
 # -- the step, the start, the stop -----------------------------------------------------------
 def test_a_fixed_step_plant_takes_its_own_step_or_a_whole_multiple(plants, native, tmp_path):
     plant = plants["fixed_step"]
@@ -369,11 +385,6 @@ def test_warnings_from_do_step_are_noted_and_the_run_goes_on(plants, tmp_path, c
     assert main(["cosim", str(tmp_path / "s.toml"), "-o", str(tmp_path / "out.csv")]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["ikf cosim: " + result.notes[0]]
-
-
-def _rows(path):
-    with open(path, newline="") as handle:
-        return list(csv.reader(handle))
 
 
 def test_a_discard_that_ends_the_simulation_stops_the_run_and_keeps_its_rows(plants, tmp_path, capsys):
