@@ -23,7 +23,13 @@ on entering initialisation, :class:`ikf.cosim.fmi.Fmu3Unit`): instantiate, setup
 set parameters, enter initialisation mode, initial values of parameter connections and inputs, exit
 initialisation mode; then per communication point ``t_k = start + k h``: for each FMU in
 dependency order, set its inputs from the current outputs upstream and read its
-outputs; record the row; ``doStep(t_k, h)`` on every FMU; finally terminate and free.
+outputs; record the row; ``doStep(t_k, h)`` on every FMU (one that steps only at its own
+fixed size, :func:`~ikf.cosim.fmi.fixed_step`, as many steps of that size as make up ``h``);
+finally terminate and free. A step that returns ``fmi2Warning`` is noted
+(:attr:`CosimResult.notes`); ``fmi2Discard`` ends the run at ``t_k`` with the rows so far
+handed on, as the result (:attr:`CosimResult.stopped`) when the FMU then says it ends the
+simulation (``fmi2Terminated``) and logged no error in the step, else as an error; a worse
+status is an error.
 
 An FMU that offers FMI 2.0 model exchange only (no co-simulation) runs behind the same
 loop: :class:`~ikf.cosim.model_exchange.ModelExchangeStepper` gives it a ``doStep`` of the
@@ -57,8 +63,8 @@ from typing import Callable, Mapping, Protocol
 import numpy as np
 
 from ikf.core.errors import CosimError
-from ikf.cosim.fmi import (CTYPES, TYPES, FmuUnit, declared_unit, fixed_step, fixed_step_problem, open_unit,
-                           same_unit, sub_steps)
+from ikf.cosim.fmi import (CTYPES, TYPES, FmuUnit, declared_unit, experiment_value, fixed_step, fixed_step_problem,
+                           open_unit, same_unit, sub_steps)
 from ikf.cosim.model_exchange import ModelExchangeStepper, integration_tolerance
 from ikf.cosim.system import System, connection_label
 from ikf.core.pace import MAX_WALL_S, Pace, check_floor
@@ -105,9 +111,9 @@ class CosimResult:
         One line each of what the run did not stop for but a user should know (an FMU whose
         ``fmi2DoStep`` returned ``fmi2Warning``: how often, the first time and its log).
     stopped : str or None
-        Why the run ended before the stop time (a co-simulation FMU's ``fmi2DoStep``
-        returned ``fmi2Discard``: it cannot go on), None if it ran to the stop; the rows up to
-        ``end_s`` are the result.
+        Why the run ended before the stop time (a co-simulation FMU's ``fmi2DoStep`` returned
+        ``fmi2Discard`` and the FMU ends the simulation, ``fmi2Terminated``), None if it ran to
+        the stop; the rows up to ``end_s`` are the result.
     """
 
     time_s: np.ndarray | None
@@ -812,8 +818,6 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
 def _first_step_hint(unit: FmuUnit, start_s: float, step_s: float) -> str:
     """What a co-simulation FMU failing its first step may want: the start time or the step of
     its DefaultExperiment (an export with its clock or its step compiled in: Simulink's FMI Kit)."""
-    from ikf.cosim.fmi import experiment_value
-
     if unit.kind != "cs":
         return ""
     hints = []

@@ -44,7 +44,7 @@ def _truth(t):
 # -- the model description, as each tool writes it ---------------------------------------------
 def description(*, me=False, units="own", length="m", factor=None, position="cart.s", velocity="cart.v",
                 extra=0, identifier="CartExport", guid=GUID, can_vary=True, start=None, stop=8.0, step=0.01,
-                needs_tool=False, tool="ikf tests") -> str:
+                needs_tool=False, tool="ikf tests", vr_base=0) -> str:
     """A modelDescription.xml of ``tool_exports.c``.
 
     ``units``: ``"own"`` (``unit=`` on each variable), ``"declared"`` (a ``declaredType`` on a
@@ -53,7 +53,9 @@ def description(*, me=False, units="own", length="m", factor=None, position="car
     Variables: the position (``cart.s``) with an output alias ``y`` on its value reference; the
     velocity ``cart.v`` with the alias ``der(cart.s)``; parameters ``cart.s0`` (fixed), ``cart.A``
     (tunable), ``cart.w`` (fixed); the calculated parameter ``cart.s_max``; locals ``cart.s_neg``
-    (= -s), ``cart.time`` and ``der(cart.v)``; ``extra`` more locals, and the Integer ``cart.steps``.
+    (= -s), ``cart.time`` and ``der(cart.v)``; ``extra`` more locals, and the Integer ``cart.steps``;
+    and ``time``, the independent variable (as the Reference FMUs export it). The Reals' value
+    references start at ``vr_base`` (Dymola's have a type code in their high bits).
     """
     speed = f"{length}/s"
     types = {length: "Modelica.Units.SI.Position", speed: "Modelica.Units.SI.Velocity",
@@ -77,6 +79,8 @@ def description(*, me=False, units="own", length="m", factor=None, position="car
     ]
     rows += [(f"cart.body.frame_a.r_0[{i + 1}]" if i % 2 else f"cart.body.R.T[{i // 3 + 1},{i % 3 + 1}]",
               9 + i, "Real", "local", "continuous", None, None, None, None) for i in range(extra)]
+    rows.append(("time", 7, "Real", "independent", "continuous", None, "s", None, None))
+    rows = [(n, vr + vr_base if kind == "Real" else vr, kind, *rest) for n, vr, kind, *rest in rows]
     rows.append(("cart.steps", 0, "Integer", "local", "discrete", None, None, None, None))
     interface = "ModelExchange" if me else "CoSimulation"
     flags = "" if me else (f' canHandleVariableCommunicationStepSize="{str(can_vary).lower()}"'
@@ -150,11 +154,11 @@ def build_plant(output: Path, defines=(), **options) -> Path:
 #: The plants: file name -> (defines, description options).
 PLANTS = {
     "own": ((), {}),
-    "declared": ((), {"units": "declared", "factor": 1.0}),
-    "declared_mm": ((), {"units": "declared", "length": "mm", "factor": 0.001}),
+    "declared": ((), {"units": "declared", "factor": 1.0, "vr_base": 0x90000000}),
+    "declared_mm": ((), {"units": "declared", "length": "mm", "factor": 0.001, "vr_base": 0x14000000}),
     "millimetre": ((), {"units": "own", "length": "millimetre", "factor": 0.001}),
     "metre": ((), {"units": "own", "length": "metre", "factor": 1.0}),
-    "me_declared": ((), {"me": True, "units": "declared", "factor": 1.0}),
+    "me_declared": ((), {"me": True, "units": "declared", "factor": 1.0, "vr_base": 0x14000000}),
     "fixed_step": (("TE_FIXED_STEP=0.005",), {"can_vary": False, "step": 0.005, "stop": 2.0}),
     "clock_at_2": (("TE_START=2.0",), {"start": 2.0, "stop": 6.0, "step": 0.02}),
     "long_names": ((f"TE_EXTRA=5000",), {"extra": 5000, "position": "cart.body.r_0[1]",
@@ -207,6 +211,8 @@ def test_a_unit_given_through_a_declared_type_is_the_variables_unit(plants):
     md = read_description(FmuSpec("plant", plants["declared"], {}))
     variables = {v.name: v for v in md.modelVariables}
     assert variables["cart.s"].unit is None  # FMPy leaves it on the declared type
+    assert variables["cart.s"].valueReference == variables["y"].valueReference == 0x90000000
+    assert variables["time"].causality == "independent"
     assert declared_unit(variables["cart.s"]) == "m" and declared_unit(variables["der(cart.s)"]) == "m/s"
     assert declared_unit(variables["cart.w"]) == "rad/s" and declared_unit(variables["cart.steps"]) is None
     md_mm = read_description(FmuSpec("plant", plants["declared_mm"], {}))

@@ -19,7 +19,8 @@
  *                     without it the call returns fmi2Discard (the Reference FMUs' answer)
  *   TE_LOG_EVERY_STEP every step logs a message at fmi2OK (with %, %% and a non-UTF-8 byte)
  *   TE_EXTRA=N        N more local Reals (value: their value reference)
- * Always: fmi2SetDebugLogging, fmi2GetFMUstate and friends return fmi2Error (as FMI Kit's do),
+ * Always: a Real's index is the low 24 bits of its value reference (the high bits free for a
+ * type code, as Dymola's value references have them), fmi2SetDebugLogging, fmi2GetFMUstate and friends return fmi2Error (as FMI Kit's do),
  * value references start at 0 for Reals and Integers, the GUID is checked, a fixed parameter
  * cannot be set after initialisation, and fmi2DoStep before initialisation or past the stop
  * time given to fmi2SetupExperiment returns fmi2Error (the Reference FMUs' checks).
@@ -41,6 +42,8 @@
 #endif
 
 enum { S, V, S0, AMP, OMEGA, S_MAX, S_NEG, TIME, ACC, N_FIXED_REAL };
+/* A value reference's index: its low 24 bits (Dymola puts a type code in the high bits). */
+#define INDEX(vr) ((vr) & 0xFFFFFFu)
 #define N_REAL (N_FIXED_REAL + TE_EXTRA)
 enum { STEPS, N_INTEGER };
 enum Mode { INSTANTIATED, INITIALISATION, RUNNING, TERMINATED };
@@ -152,8 +155,8 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
     size_t k;
     if (m->mode == INITIALISATION) { closed_form(m); compute(m); } /* from the parameters as set so far */
     for (k = 0; k < n; k++) {
-        if (vr[k] >= N_REAL) return refuse(m, "fmi2GetReal: no such value reference");
-        value[k] = m->r[vr[k]];
+        if (INDEX(vr[k]) >= N_REAL) return refuse(m, "fmi2GetReal: no such value reference");
+        value[k] = m->r[INDEX(vr[k])];
     }
     return fmi2OK;
 }
@@ -179,10 +182,11 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
     Model *m = c;
     size_t k;
     for (k = 0; k < n; k++) {
-        if (vr[k] != S0 && vr[k] != AMP && vr[k] != OMEGA) return refuse(m, "fmi2SetReal: not a parameter");
-        if (vr[k] != AMP && m->mode != INSTANTIATED && m->mode != INITIALISATION)
+        unsigned i = INDEX(vr[k]);
+        if (i != S0 && i != AMP && i != OMEGA) return refuse(m, "fmi2SetReal: not a parameter");
+        if (i != AMP && m->mode != INSTANTIATED && m->mode != INITIALISATION)
             return refuse(m, "fmi2SetReal: a fixed parameter is set before fmi2ExitInitializationMode only");
-        m->r[vr[k]] = value[k];
+        m->r[i] = value[k];
     }
     return fmi2OK;
 }
