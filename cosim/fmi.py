@@ -249,14 +249,31 @@ class FmuUnit:
                             instanceName=self.name)
         except Exception as exc:  # noqa: BLE001 - FMPy raises plain Exception, OSError or AttributeError here
             first = (str(exc).splitlines() or [type(exc).__name__])[0]
+            platform = self._platform_note()
             raise CosimError(f"{self.name}: {self.spec.path}'s binary cannot be loaded as the {what} FMU its "
-                             f"modelDescription.xml declares ({first}){self._tool_note()}") from None
+                             f"modelDescription.xml declares ({first.rstrip('.')})"
+                             f"{': ' + platform if platform else ''}{self._tool_note()}") from None
         try:
             self.fmu.instantiate(**options)
         except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when the instantiate call returns NULL
             self.fmu = None
             raise CosimError(f"{self.name}: {instantiate} failed{self._log_tail()}{self._tool_note()}") from None
         self.component = self.fmu.component
+
+    def _platform_note(self) -> str:
+        """Why the FMU has no binary for this platform (binaries for others only, or sources
+        only: a source-code FMU), or "" when it has one."""
+        import fmpy
+
+        wanted = fmpy.platform if self.PREFIX == "fmi2" else fmpy.platform_tuple
+        folder = self.unzipdir / "binaries"
+        have = sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
+        if wanted in have:
+            return ""
+        what = f"it has binaries for {', '.join(have)} only, none for {wanted}" if have else "it carries no binary"
+        if (self.unzipdir / "sources").is_dir():
+            return f"{what}, but its C sources: build its {wanted} binary with `fmpy compile {self.spec.path}`"
+        return f"{what}; export it for {wanted} (or with its sources)"
 
     def _tool_note(self) -> str:
         """What to say of an FMU that needs its exporting tool (``needsExecutionTool``)."""

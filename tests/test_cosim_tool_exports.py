@@ -366,6 +366,22 @@ def test_a_plant_whose_clock_starts_at_its_default_experiment(plants, native, tm
     assert len(err) == 1 and "starts at 2 s" in err[0]
 
 
+@pytest.mark.forked  # the quick form of the command line builds and loads the Python sensor and odometry
+def test_the_command_lines_quick_form_on_tool_exports(plants, tmp_path, capsys):
+    assert main(["cosim", "--plant", str(plants["clock_at_2"]), "--position", "cart.s", "--json",
+                 "-o", str(tmp_path / "clock.csv")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["steps"] == 201 and out["stop_s"] == 6.0 and math.isfinite(out["filters"]["estimator"]["rmse_m"])
+    rows = _rows(tmp_path / "clock.csv")
+    assert float(rows[1][0]) == 2.0 and float(rows[-1][0]) == pytest.approx(6.0)
+    assert main(["cosim", "--plant", str(plants["declared_mm"]), "--position", "cart.s", "--scale", "0.001",
+                 "--stop", "1", "--json", "-o", str(tmp_path / "mm.csv")]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == 101
+    rows = _rows(tmp_path / "mm.csv")
+    distance = [float(row[rows[0].index("sensor.distance")]) for row in rows[1:]]
+    np.testing.assert_allclose(distance, _truth(0.01 * np.arange(101))[0], rtol=1e-12)
+
+
 # -- the FMU's identity and capabilities --------------------------------------------------------
 def test_a_model_identifier_other_than_the_file_name(plants):
     assert plants["renamed_v2"].name == "renamed_v2.fmu"
@@ -378,6 +394,28 @@ def test_an_fmu_that_needs_its_tool_is_refused_in_one_line_naming_it(plants):
                                          r"needsExecutionTool=\"true\": it runs only where the tool that exported "
                                          r"it \(Dymola Version 2024x\) is installed"):
         run_system(_alone(plants["needs_tool"]))
+
+
+def test_an_fmu_without_a_binary_for_this_platform_says_what_it_has(plants, tmp_path):
+    import zipfile
+
+    def repacked(name, rename):
+        out = tmp_path / f"{name}.fmu"
+        with zipfile.ZipFile(plants["own"]) as src, zipfile.ZipFile(out, "w") as dst:
+            for item in src.infolist():
+                target = rename(item.filename)
+                if target:
+                    dst.writestr(target, src.read(item.filename))
+        return out
+
+    windows = repacked("windows_only", lambda f: f.replace("linux64/CartExport.so", "win64/CartExport.dll"))
+    with pytest.raises(CosimError, match=r"^plant: .*windows_only\.fmu's binary cannot be loaded .*\(Cannot find "
+                                         r"shared library .*\): it has binaries for win64 only, none for linux64, but "
+                                         r"its C sources: build its linux64 binary with `fmpy compile .*windows_only"):
+        run_system(_alone(windows))
+    bare = repacked("no_sources", lambda f: None if f.startswith(("binaries/", "sources/")) else f)
+    with pytest.raises(CosimError, match=r"it carries no binary; export it for linux64 \(or with its sources\)$"):
+        run_system(_alone(bare))
 
 
 # -- what the FMU returns and logs -----------------------------------------------------------
