@@ -149,15 +149,36 @@ def experiment_value(md, key: str) -> float | None:
     return value if value is not None and math.isfinite(value) else None
 
 
+def compiled_clock(md) -> bool:
+    """Whether the co-simulation FMU's step and start time are compiled in, whatever it declares:
+    Simulink's FMI Kit (``generationTool="Simulink ... with FMI Kit ..."``) declares
+    ``canHandleVariableCommunicationStepSize="true"``, but its ``fmi2DoStep`` takes whole steps
+    of the model's fixed step (its DefaultExperiment ``stepSize``) from the model's own start time
+    (its ``startTime``): a shorter step stands still, a step no multiple of it drifts, another
+    start time is ignored, and none of it is reported."""
+    return md.coSimulation is not None and "fmi kit" in (getattr(md, "generationTool", None) or "").lower()
+
+
 def fixed_step(md) -> float | None:
-    """The one communication step a co-simulation FMU takes, s: its DefaultExperiment
-    ``stepSize`` when it declares ``canHandleVariableCommunicationStepSize="false"`` (a
-    fixed-step export: Simulink's FMI Kit, 20-sim); None for any other FMU."""
+    """The one step a co-simulation FMU takes, s: its DefaultExperiment ``stepSize`` when it
+    declares ``canHandleVariableCommunicationStepSize="false"`` (a fixed-step export: 20-sim;
+    FMI's default when the attribute is absent) or is a Simulink FMI Kit export
+    (:func:`compiled_clock`); None for any other FMU."""
     cs = md.coSimulation
-    if cs is None or getattr(cs, "canHandleVariableCommunicationStepSize", True):
+    if cs is None or (getattr(cs, "canHandleVariableCommunicationStepSize", True) and not compiled_clock(md)):
         return None
     step = experiment_value(md, "stepSize")
     return step if step is not None and step > 0 else None
+
+
+def start_problem(name: str, md, start_s: float) -> str | None:
+    """Why the FMU ``name`` cannot start at ``start_s``, or None: a Simulink FMI Kit export
+    (:func:`compiled_clock`) runs its clock from its DefaultExperiment ``startTime``."""
+    start = experiment_value(md, "startTime") or 0.0
+    if not compiled_clock(md) or math.isclose(start, start_s, rel_tol=1e-12, abs_tol=1e-12):
+        return None
+    return (f"{name} is a Simulink FMI Kit export, whose clock starts at its DefaultExperiment startTime "
+            f"{start:g} s whatever it is told: start the run there")
 
 
 def sub_steps(step_s: float, fixed_s: float) -> int | None:
@@ -174,9 +195,10 @@ def fixed_step_problem(name: str, md, step_s: float) -> str | None:
     fixed = fixed_step(md)
     if fixed is None or sub_steps(step_s, fixed) is not None:
         return None
-    return (f"{name} steps only at its own {fixed:g} s (canHandleVariableCommunicationStepSize=\"false\", "
-            f"DefaultExperiment stepSize {fixed:g} s), and {step_s:g} s is not a whole multiple of it: use a step "
-            f"of {fixed:g} s (or a whole multiple)")
+    why = ("a Simulink FMI Kit export" if compiled_clock(md) else
+           "canHandleVariableCommunicationStepSize=\"false\"")
+    return (f"{name} steps only at its own {fixed:g} s ({why}, DefaultExperiment stepSize {fixed:g} s), and "
+            f"{step_s:g} s is not a whole multiple of it: use a step of {fixed:g} s (or a whole multiple)")
 
 
 def read_description(spec: FmuSpec):

@@ -64,7 +64,7 @@ import numpy as np
 
 from ikf.core.errors import CosimError
 from ikf.cosim.fmi import (CTYPES, TYPES, FmuUnit, declared_unit, experiment_value, fixed_step, fixed_step_problem,
-                           open_unit, same_unit, sub_steps)
+                           open_unit, same_unit, start_problem, sub_steps)
 from ikf.cosim.model_exchange import ModelExchangeStepper, integration_tolerance
 from ikf.cosim.system import System, connection_label
 from ikf.core.pace import MAX_WALL_S, Pace, check_floor
@@ -243,6 +243,9 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
         problem = fixed_step_problem(spec.name, units[spec.name].md, system.step_s)
         if problem:
             problems.append(f"[system] step {system.step_s:g} s: {problem}")
+        problem = start_problem(spec.name, units[spec.name].md, system.start_s)
+        if problem:
+            problems.append(f"[system] start {system.start_s:g} s: {problem}")
     truth = system.truth
     if truth is not None:
         var = units[truth.fmu].variables.get(truth.var)

@@ -161,6 +161,9 @@ PLANTS = {
     "me_declared": ((), {"me": True, "units": "declared", "factor": 1.0, "vr_base": 0x14000000}),
     "fixed_step": (("TE_FIXED_STEP=0.005",), {"can_vary": False, "step": 0.005, "stop": 2.0}),
     "clock_at_2": (("TE_START=2.0",), {"start": 2.0, "stop": 6.0, "step": 0.02}),
+    "simulink": (("TE_FIXED_STEP=0.005", "TE_SIMULINK_LOOP", "TE_START=1.0"),
+                 {"start": 1.0, "stop": 3.0, "step": 0.005,
+                  "tool": "Simulink R2023b with FMI Kit 3.1 (grtfmi.tlc, FixedStepDiscrete, 0.005 s)"}),
     "long_names": ((f"TE_EXTRA=5000",), {"extra": 5000, "position": "cart.body.r_0[1]",
                                          "velocity": "cart.body.v_0[1]"}),
     "warns": (("TE_WARN_EVERY=50",), {"stop": 2.0}),
@@ -345,6 +348,27 @@ def test_a_fixed_step_plant_takes_its_own_step_or_a_whole_multiple(plants, nativ
         run_system(_alone(plant, step=0.0025))
     result = run_system(_alone(plant, step=0.05, record=["plant.cart.steps"]))
     np.testing.assert_array_equal(result.values["plant.cart.steps"], 10 * np.arange(result.points))
+
+
+def test_a_simulink_fmi_kit_export_runs_on_its_own_clock(plants, native, tmp_path):
+    # FMI Kit declares canHandleVariableCommunicationStepSize="true", but its doStep takes whole
+    # fixed steps from its own clock: another step drifts or stands still, another start is ignored,
+    # silently. The master steps it at its own step and start, and refuses others.
+    plant = plants["simulink"]
+    system = _quick(plant, tmp_path, native)
+    assert (system.start_s, system.stop_s, system.step_s) == (1.0, 3.0, 0.005)
+    result = run_system(_alone(plant, start=1.0, stop=3.0, step=0.02, record=["plant.cart.time", "plant.cart.steps"]))
+    np.testing.assert_allclose(result.values["plant.cart.time"], result.time_s, rtol=1e-12)
+    np.testing.assert_array_equal(result.values["plant.cart.steps"], 4 * np.arange(result.points))
+    np.testing.assert_allclose(result.values["plant.y"], _truth(result.time_s)[0], rtol=1e-12)
+    with pytest.raises(CosimError, match=r"\[system\] step 0\.0075 s: plant steps only at its own 0\.005 s \(a "
+                                         r"Simulink FMI Kit export, DefaultExperiment stepSize 0\.005 s\)"):
+        run_system(_alone(plant, start=1.0, stop=2.5, step=0.0075))
+    with pytest.raises(CosimError, match=r"\[system\] start 0 s: plant is a Simulink FMI Kit export, whose clock "
+                                         r"starts at its DefaultExperiment startTime 1 s whatever it is told"):
+        run_system(_alone(plant, start=0.0, stop=2.0, step=0.005))
+    with pytest.raises(CosimError, match=r"^--step 0\.0025: the plant steps only at its own 0\.005 s"):
+        _quick(plant, tmp_path, native, step=0.0025)
 
 
 def test_a_plant_whose_clock_starts_at_its_default_experiment(plants, native, tmp_path, capsys):

@@ -12,6 +12,9 @@
  *                     FMI Kit compiles the start time in), and fmi2DoStep at any other
  *                     currentCommunicationPoint than where its clock is returns fmi2Error
  *   TE_FIXED_STEP=H   fmi2DoStep of any other size than H returns fmi2Error (a fixed-step export)
+ *   TE_SIMULINK_LOOP  with TE_FIXED_STEP: fmi2DoStep as Simulink's FMI Kit (grtfmi) writes it: as many
+ *                     whole steps of H as end before t + h from its own clock, no check of t or h
+ *                     (a step that is no multiple of H drifts, a shorter one stands still)
  *   TE_WARN_EVERY=N   every N-th fmi2DoStep returns fmi2Warning, logged
  *   TE_DISCARD_AT=T   a step from t >= T returns fmi2Discard, logged (a message with % and a
  *                     Windows-1252 degree sign); with TE_DISCARD_ENDS, fmi2GetBooleanStatus then
@@ -25,6 +28,7 @@
  * cannot be set after initialisation, and fmi2DoStep before initialisation or past the stop
  * time given to fmi2SetupExperiment returns fmi2Error (the Reference FMUs' checks).
  */
+#include <float.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -235,11 +239,20 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_pr
     fmi2Status status = fmi2OK;
     (void)no_prior;
     if (m->mode != RUNNING) return refuse(m, "fmi2DoStep before fmi2ExitInitializationMode or after fmi2Terminate");
+#ifdef TE_SIMULINK_LOOP
+    { /* FMI Kit's grtfmi loop: whole fixed steps while they end before t + h, whatever t is */
+        double next = t + h, eps = (1.0 + fabs(m->time)) * 2 * DBL_EPSILON;
+        while (m->time + TE_FIXED_STEP < next + eps) { m->i[STEPS]++; m->time += TE_FIXED_STEP; }
+        closed_form(m);
+        compute(m);
+        return fmi2OK;
+    }
+#endif
     if (fabs(t - m->time) > 1e-9 * (1.0 + fabs(t))) {
         snprintf(text, sizeof text, "Expected currentCommunicationPoint = %.16g but was %.16g.", m->time, t);
         return refuse(m, text);
     }
-#ifdef TE_FIXED_STEP
+#if defined(TE_FIXED_STEP) && !defined(TE_SIMULINK_LOOP)
     if (fabs(h - TE_FIXED_STEP) > 1e-12 * TE_FIXED_STEP) {
         snprintf(text, sizeof text, "the fixed-step solver takes steps of %g s only, not %g s", TE_FIXED_STEP, h);
         return refuse(m, text);
