@@ -38,7 +38,7 @@ def export_ssp(system: System, path) -> Path:
     CosimError
         If an FMU of the system cannot be read, or the file cannot be written.
     """
-    from fmpy import read_model_description
+    from ikf.cosim.fmi import declared_unit, read_description
 
     path = Path(path)
     if path.suffix != ".ssp":
@@ -49,20 +49,18 @@ def export_ssp(system: System, path) -> Path:
     elements = SubElement(top, _q(SSD, "Elements"))
     sources = {}
     for spec in system.fmus:
-        try:
-            md = read_model_description(str(spec.path), validate=False)
-        except Exception as exc:  # noqa: BLE001 - FMPy raises plain exceptions for unreadable files
-            raise CosimError(f"{spec.name}: {spec.path} is not a readable FMU ({exc})") from None
+        md = read_description(spec)
         # Two instances of one FMU share its file in the package.
         source = sources.setdefault(Path(spec.path).resolve(), f"resources/{Path(spec.path).stem}.fmu")
         component = SubElement(elements, _q(SSD, "Component"),
                                {"name": spec.name, "type": "application/x-fmu-sharedlibrary", "source": source})
         connectors = SubElement(component, _q(SSD, "Connectors"))
         for v in md.modelVariables:
-            if v.causality in ("input", "output", "parameter"):
+            if v.causality in ("input", "output", "parameter", "calculatedParameter"):
                 kind = v.causality
                 connector = SubElement(connectors, _q(SSD, "Connector"), {"name": v.name, "kind": kind})
-                attrs = {"unit": v.unit} if getattr(v, "unit", None) and v.type == "Real" else {}
+                unit = declared_unit(v) if v.type == "Real" else None  # its own, else its declared type's
+                attrs = {"unit": unit} if unit else {}
                 SubElement(connector, _q(SSC, v.type if v.type in ("Real", "Integer", "Boolean", "String")
                                          else "Real"), attrs)
         if spec.parameters:
@@ -78,7 +76,7 @@ def export_ssp(system: System, path) -> Path:
                 text = str(value).lower() if kind == "Boolean" else repr(int(value) if kind == "Integer" else value)
                 SubElement(p, _q(SSV, kind if kind in ("Real", "Integer", "Boolean", "String") else "Real"),
                            {"value": text})
-    connections = SubElement(top, _q(SSD, "Connections"))
+    connections = SubElement(top, _q(SSD, "Connections")) if system.connections else None  # none: no element
     for c in system.connections:
         source = c.difference_of or c.src_var
         node = SubElement(connections, _q(SSD, "Connection"),

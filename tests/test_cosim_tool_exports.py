@@ -265,6 +265,20 @@ def test_the_masters_unit_check_reads_declared_types_and_base_units(plants, nati
             run_system(connect(plants[name]))
 
 
+def test_the_ssp_export_carries_declared_type_units_and_calculated_parameters(plants, tmp_path):
+    import re
+    import zipfile
+
+    from ikf.cosim.ssp import export_ssp, read_ssp
+
+    export_ssp(_alone(plants["declared"]), tmp_path / "d.ssp")  # no connections: no (invalid, empty) element
+    kinds = {c.name: c.kind for c in read_ssp(tmp_path / "d.ssp").system.elements[0].connectors}  # schema-checked
+    assert (kinds["y"], kinds["cart.A"], kinds["cart.s_max"]) == ("output", "parameter", "calculatedParameter")
+    xml = zipfile.ZipFile(tmp_path / "d.ssp").read("SystemStructure.ssd").decode()
+    assert re.search(r'<ssd:Connector name="y" kind="output"><ssc:Real unit="m" ?/>', xml)
+    assert re.search(r'<ssd:Connector name="cart.w" kind="parameter"><ssc:Real unit="rad/s" ?/>', xml)
+
+
 # -- aliases, parameters of every kind, locals ------------------------------------------------
 def test_aliases_calculated_parameters_and_fixed_and_tunable_parameters(plants):
     system = _alone(plants["declared"], stop=2.0, parameters={"cart.s0": 0.5, "cart.A": 0.2},
