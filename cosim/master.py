@@ -166,6 +166,10 @@ class CosimResult:
         if self.metrics is not None:
             out["filters"] = {name: {m: float(getattr(metrics, m)) for m in METRIC_NAMES}
                               for name, metrics in self.metrics.items()}
+        if self.notes:
+            out["notes"] = list(self.notes)
+        if self.stopped is not None:
+            out["stopped"] = self.stopped
         return out
 
 

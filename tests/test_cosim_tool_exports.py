@@ -482,7 +482,7 @@ def test_a_discard_that_ends_the_simulation_stops_the_run_and_keeps_its_rows(pla
     (tmp_path / "s.toml").write_text(to_toml(_alone(plants["ends"], stop=3.0).to_dict()))
     assert main(["cosim", str(tmp_path / "s.toml"), "-o", str(tmp_path / "out.csv"), "--json"]) == 1
     captured = capsys.readouterr()
-    assert json.loads(captured.out)["steps"] == 101
+    assert json.loads(captured.out)["steps"] == 101 and json.loads(captured.out)["stopped"] == result.stopped
     assert captured.err.strip().splitlines()[-1] == (f"ikf cosim: {result.stopped}; its 101 rows up to there are in "
                                                      f"{tmp_path / 'out.csv'}")
     assert _rows(tmp_path / "out.csv") == rows
