@@ -102,8 +102,8 @@ def description(*, me=False, units="own", length="m", factor=None, position="car
         lines.append("  </UnitDefinitions>")
     if units == "declared":
         lines.append("  <TypeDefinitions>")
-        lines += [f'    <SimpleType name="{t}"><Real quantity="{t.rsplit(".", 1)[1]}" unit={quoteattr(u)}/></SimpleType>'
-                  for u, t in types.items()]
+        lines += [f'    <SimpleType name="{t}"><Real quantity="{t.rsplit(".", 1)[1]}" unit={quoteattr(u)}/>'
+                  '</SimpleType>' for u, t in types.items()]
         lines.append("  </TypeDefinitions>")
     lines += [f"  <DefaultExperiment {experiment}/>", "  <ModelVariables>"]
     for name, vr, kind, causality, variability, initial, unit, value, derivative in rows:
@@ -127,8 +127,8 @@ def description(*, me=False, units="own", length="m", factor=None, position="car
                   f'      <Unknown index="{index[f"der({velocity})"]}"/>', "    </Derivatives>"]
     lines += ["    <InitialUnknowns>", f'      <Unknown index="{index["y"]}"/>',
               f'      <Unknown index="{index["cart.s_max"]}"/>'] + (
-        [f'      <Unknown index="{index[f"der({position})"]}"/>', f'      <Unknown index="{index[f"der({velocity})"]}"/>']
-        if me else []) + ["    </InitialUnknowns>", "  </ModelStructure>", "</fmiModelDescription>", ""]
+        [f'      <Unknown index="{index[f"der({name})"]}"/>' for name in (position, velocity)] if me else [])
+    lines += ["    </InitialUnknowns>", "  </ModelStructure>", "</fmiModelDescription>", ""]
     return "\n".join(lines)
 
 
@@ -355,8 +355,8 @@ def test_a_fixed_step_plant_takes_its_own_step_or_a_whole_multiple(plants, nativ
     coarse = run_with_metrics(_quick(plant, tmp_path, native, step=0.01))  # two of its steps a step
     np.testing.assert_allclose(coarse.values["sensor.distance"], _truth(coarse.time_s)[0], rtol=1e-14)
     assert coarse.points == 201
-    with pytest.raises(CosimError, match=r"^--step 0\.0075: the plant steps only at its own 0\.005 s "
-                                         r"\(canHandleVariableCommunicationStepSize=\"false\".* use a step of 0\.005 s"):
+    with pytest.raises(CosimError, match=r"^--step 0\.0075: the plant steps only at its own 0\.005 s \("
+                                         r"canHandleVariableCommunicationStepSize=\"false\".* use a step of 0\.005 s"):
         _quick(plant, tmp_path, native, step=0.0075)
     with pytest.raises(CosimError, match=r"\[system\] step 0\.0025 s: plant steps only at its own 0\.005 s"):
         run_system(_alone(plant, step=0.0025))
