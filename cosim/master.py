@@ -208,12 +208,13 @@ def _check(system: System, units: dict[str, FmuUnit], evaluation: Evaluation | N
         s, d = src.variables.get(src_name), dst.variables.get(c.dst_var)
         if s is None:
             problems.append(f"{label}: {c.src_fmu} has no variable {src_name!r} (outputs: "
-                            f"{', '.join(_names(src, ('output',))) or 'none'})")
+                            f"{_listing(_names(src, ('output',)))}){_close(src_name, _names(src, READABLE))}")
         elif s.causality not in READABLE:
             problems.append(f"{label}: {c.src_fmu}.{src_name} is {_a(s.causality)}, not an output or a local variable")
         if d is None:
+            settable = _names(dst, ("input", "parameter"))
             problems.append(f"{label}: {c.dst_fmu} has no variable {c.dst_var!r} (inputs: "
-                            f"{', '.join(_names(dst, ('input',))) or 'none'})")
+                            f"{_listing(_names(dst, ('input',)))}){_close(c.dst_var, settable)}")
         elif d.causality not in ("input", "parameter"):
             problems.append(f"{label}: {c.dst_fmu}.{c.dst_var} is {_a(d.causality)}, not an input")
         if s is not None and d is not None:
@@ -325,6 +326,26 @@ def _fits(kind: str, value) -> bool:
 
 def _names(unit: FmuUnit, causalities) -> list[str]:
     return [v.name for v in unit.md.modelVariables if v.causality in causalities]
+
+
+#: The most names a message lists (an export may have thousands of outputs).
+_LISTED = 12
+
+
+def _listing(names: list[str]) -> str:
+    """``names`` for a message: all of them, or the first :data:`_LISTED` and how many more."""
+    if not names:
+        return "none"
+    more = len(names) - _LISTED
+    return ", ".join(names[:_LISTED]) + (f", ... ({more} more)" if more > 0 else "")
+
+
+def _close(name: str, names: list[str]) -> str:
+    """``; did you mean 'x'?`` for the closest of ``names`` to ``name``, or ""."""
+    import difflib
+
+    close = difflib.get_close_matches(name, names, n=1, cutoff=0.75)
+    return f"; did you mean {close[0]!r}?" if close else ""
 
 
 def _order(system: System, units: dict[str, FmuUnit]) -> list[str]:

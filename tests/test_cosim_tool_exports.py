@@ -347,6 +347,17 @@ def test_a_quoted_identifier_with_a_comma_and_quotes_is_one_csv_column(plants, n
     np.testing.assert_allclose([float(row[column]) for row in rows[1:]], _truth(result.time_s)[0], rtol=1e-14)
 
 
+def test_a_misspelt_name_among_thousands_is_named_with_the_closest(plants):
+    from ikf.cosim.master import _listing
+
+    system = _alone(plants["long_names"], connections=[{"from": "plant.cart.body.r0[1]", "to": "plant.cart.A"}])
+    with pytest.raises(CosimError, match=r"plant has no variable 'cart\.body\.r0\[1\]' \(outputs: y\); did you "
+                                         r"mean 'cart\.body\.r_0\[1\]'\?"):
+        run_system(system)
+    names = [f"y[{i}]" for i in range(1, 5001)]
+    assert _listing(names) == ", ".join(names[:12]) + ", ... (4988 more)" and _listing([]) == "none"
+
+
 # -- the step, the start, the stop -----------------------------------------------------------
 def test_a_fixed_step_plant_takes_its_own_step_or_a_whole_multiple(plants, native, tmp_path):
     plant = plants["fixed_step"]
