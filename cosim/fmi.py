@@ -13,7 +13,9 @@ systems, connections or estimates (:mod:`ikf.cosim.master` does).
 
 from __future__ import annotations
 
+import collections
 import ctypes
+import math
 from pathlib import Path
 from typing import NoReturn
 
@@ -30,6 +32,35 @@ CTYPES = {"Real": ctypes.c_double, "Integer": ctypes.c_int, "Boolean": ctypes.c_
 
 _ROUTES: dict = {}
 _LOGGER = []
+#: Log messages an instance keeps (the latest; an FMU that logs at every step would
+#: otherwise grow the master's memory with the run).
+MAX_MESSAGES = 200
+
+
+class Log(collections.deque):
+    """An FMU instance's latest :data:`MAX_MESSAGES` log messages, ``(status, text)``, and
+    :attr:`errors`, how many of status error or worse it logged in all (counted by the
+    logger callbacks, which :meth:`note` each message)."""
+
+    def __init__(self):
+        super().__init__((), MAX_MESSAGES)
+        self.errors = 0
+
+    def note(self, status: int, text: str) -> None:
+        if status >= 3:
+            self.errors += 1
+        self.append((status, text))
+
+
+def log_text(message: bytes | None) -> str:
+    """A log message as text: UTF-8, else (a tool writing the Windows code page, e.g. a
+    degree sign from Dymola or Simulink) Windows-1252, undecodable bytes replaced."""
+    if not message:
+        return ""
+    try:
+        return message.decode("utf-8")
+    except UnicodeDecodeError:
+        return message.decode("cp1252", "replace")
 
 
 def fmi_callbacks(messages: list):
@@ -48,7 +79,9 @@ def fmi_callbacks(messages: list):
         def route(env, instance_name, status, category, message):
             target = _ROUTES.get(env or 0)
             if target is not None:
-                target.append((status, message.decode("utf-8", "replace") if message else ""))
+                if status >= 3 and isinstance(target, Log):
+                    target.errors += 1
+                target.append((status, log_text(message)))
 
         _LOGGER.append(fmi2CallbackLoggerTYPE(route))  # kept alive for the process
     key = id(messages)
@@ -67,9 +100,105 @@ NO_UNIT = ("", "1", "-", "dimensionless", "none")
 
 
 def declared_unit(variable) -> str | None:
-    """The unit a model variable declares (FMPy's ``unit``), None for none or a unit of :data:`NO_UNIT`."""
+    """The unit a model variable declares: its own ``unit``, else its declared type's.
+
+    Dymola and OpenModelica declare most units through a type (``<Real
+    declaredType="Modelica.Units.SI.Position"/>`` on a ``<SimpleType>`` with ``unit="m"``),
+    which FMPy does not copy into the variable's ``unit``. None for no unit or one of
+    :data:`NO_UNIT`.
+    """
     unit = getattr(variable, "unit", None)
+    if unit is None:
+        unit = getattr(getattr(variable, "declaredType", None), "unit", None)
     return None if unit is None or unit.strip().lower() in NO_UNIT else unit
+
+
+#: The exponents of a BaseUnit (FMI 2.0 and 3.0 UnitDefinitions), in the standard's order.
+BASE_UNITS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
+
+
+def unit_definition(md, unit: str | None):
+    """``(exponents, factor, offset)`` of ``unit`` from the model description's
+    UnitDefinitions (``value in SI = factor * value + offset``, exponents of
+    :data:`BASE_UNITS`), or None when it gives no BaseUnit for it."""
+    for definition in getattr(md, "unitDefinitions", None) or ():
+        base = getattr(definition, "baseUnit", None)
+        if definition.name == unit and base is not None:
+            return (tuple(int(getattr(base, k, 0) or 0) for k in BASE_UNITS), float(base.factor or 1.0),
+                    float(base.offset or 0.0))
+    return None
+
+
+def same_unit(unit: str, md, other: str, other_md) -> bool:
+    """Whether two declared units are one: the same name, or both defined by their FMUs
+    with the same BaseUnit (exponents, factor and offset)."""
+    if unit == other:
+        return True
+    a, b = unit_definition(md, unit), unit_definition(other_md, other)
+    return a is not None and a == b
+
+
+def experiment_value(md, key: str) -> float | None:
+    """The DefaultExperiment's ``key`` (``startTime``, ``stopTime``, ``stepSize``,
+    ``tolerance``) as a finite number, None if the FMU gives none (or an unreadable one)."""
+    text = getattr(md.defaultExperiment, key, None) if md.defaultExperiment is not None else None
+    try:
+        value = float(text) if text is not None else None
+    except ValueError:
+        return None
+    return value if value is not None and math.isfinite(value) else None
+
+
+def compiled_clock(md) -> bool:
+    """Whether the co-simulation FMU's step and start time are compiled in, whatever it declares:
+    Simulink's FMI Kit (``generationTool="Simulink ... with FMI Kit ..."``) declares
+    ``canHandleVariableCommunicationStepSize="true"``, but its ``fmi2DoStep`` takes whole steps
+    of the model's fixed step (its DefaultExperiment ``stepSize``) from the model's own start time
+    (its ``startTime``): a shorter step stands still, a step no multiple of it drifts, another
+    start time is ignored, and none of it is reported."""
+    return md.coSimulation is not None and "fmi kit" in (getattr(md, "generationTool", None) or "").lower()
+
+
+def fixed_step(md) -> float | None:
+    """The one step a co-simulation FMU takes, s: its DefaultExperiment ``stepSize`` when it
+    declares ``canHandleVariableCommunicationStepSize="false"`` (a fixed-step export: 20-sim;
+    FMI's default when the attribute is absent) or is a Simulink FMI Kit export
+    (:func:`compiled_clock`); None for any other FMU."""
+    cs = md.coSimulation
+    if cs is None or (getattr(cs, "canHandleVariableCommunicationStepSize", True) and not compiled_clock(md)):
+        return None
+    step = experiment_value(md, "stepSize")
+    return step if step is not None and step > 0 else None
+
+
+def start_problem(name: str, md, start_s: float) -> str | None:
+    """Why the FMU ``name`` cannot start at ``start_s``, or None: a Simulink FMI Kit export
+    (:func:`compiled_clock`) runs its clock from its DefaultExperiment ``startTime``."""
+    start = experiment_value(md, "startTime") or 0.0
+    if not compiled_clock(md) or math.isclose(start, start_s, rel_tol=1e-12, abs_tol=1e-12):
+        return None
+    return (f"{name} is a Simulink FMI Kit export, whose clock starts at its DefaultExperiment startTime "
+            f"{start:g} s whatever it is told: start the run there")
+
+
+def sub_steps(step_s: float, fixed_s: float) -> int | None:
+    """How many steps of ``fixed_s`` make one of ``step_s`` (None: not a whole number)."""
+    ratio = step_s / fixed_s
+    n = round(ratio)
+    return n if n >= 1 and abs(ratio - n) <= 1e-9 * n else None
+
+
+def fixed_step_problem(name: str, md, step_s: float) -> str | None:
+    """Why the FMU ``name`` cannot run at the communication step ``step_s``, or None: a
+    fixed-step FMU (:func:`fixed_step`) runs at its own step or a whole multiple of it,
+    which the master takes in as many steps of the FMU's own size."""
+    fixed = fixed_step(md)
+    if fixed is None or sub_steps(step_s, fixed) is not None:
+        return None
+    why = ("a Simulink FMI Kit export" if compiled_clock(md) else
+           "canHandleVariableCommunicationStepSize=\"false\"")
+    return (f"{name} steps only at its own {fixed:g} s ({why}, DefaultExperiment stepSize {fixed:g} s), and "
+            f"{step_s:g} s is not a whole multiple of it: use a step of {fixed:g} s (or a whole multiple)")
 
 
 def read_description(spec: FmuSpec):
@@ -117,7 +246,8 @@ class FmuUnit:
         self.variables = {v.name: v for v in self.md.modelVariables}
         self.unzipdir = workdir / self.name
         extract(str(spec.path), str(self.unzipdir))
-        self.messages: list[tuple[int, str]] = []
+        #: ``(status, message)`` the FMU logged, the latest :data:`MAX_MESSAGES`.
+        self.messages = Log()
         self.fmu = None
         self.component = None
         self.failed = False
@@ -141,14 +271,40 @@ class FmuUnit:
                             instanceName=self.name)
         except Exception as exc:  # noqa: BLE001 - FMPy raises plain Exception, OSError or AttributeError here
             first = (str(exc).splitlines() or [type(exc).__name__])[0]
+            platform = self._platform_note()
             raise CosimError(f"{self.name}: {self.spec.path}'s binary cannot be loaded as the {what} FMU its "
-                             f"modelDescription.xml declares ({first})") from None
+                             f"modelDescription.xml declares ({first.rstrip('.')})"
+                             f"{': ' + platform if platform else ''}{self._tool_note()}") from None
         try:
             self.fmu.instantiate(**options)
         except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when the instantiate call returns NULL
             self.fmu = None
-            raise CosimError(f"{self.name}: {instantiate} failed{self._log_tail()}") from None
+            raise CosimError(f"{self.name}: {instantiate} failed{self._log_tail()}{self._tool_note()}") from None
         self.component = self.fmu.component
+
+    def _platform_note(self) -> str:
+        """Why the FMU has no binary for this platform (binaries for others only, or sources
+        only: a source-code FMU), or "" when it has one."""
+        import fmpy
+
+        wanted = fmpy.platform if self.PREFIX == "fmi2" else fmpy.platform_tuple
+        folder = self.unzipdir / "binaries"
+        have = sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
+        if wanted in have:
+            return ""
+        what = f"it has binaries for {', '.join(have)} only, none for {wanted}" if have else "it carries no binary"
+        if (self.unzipdir / "sources").is_dir():
+            return f"{what}, but its C sources: build its {wanted} binary with `fmpy compile {self.spec.path}`"
+        return f"{what}; export it for {wanted} (or with its sources)"
+
+    def _tool_note(self) -> str:
+        """What to say of an FMU that needs its exporting tool (``needsExecutionTool``)."""
+        interface = self.md.coSimulation if self.kind == "cs" else self.md.modelExchange
+        if not getattr(interface, "needsExecutionTool", False):
+            return ""
+        tool = f" ({self.md.generationTool})" if getattr(self.md, "generationTool", None) else ""
+        return (f"; {self.spec.path} declares needsExecutionTool=\"true\": it runs only where the tool that "
+                f"exported it{tool} is installed and licensed, so export it without tool coupling")
 
     def call(self, what: str, function, *args, variable: str | None = None):
         """Call an FMPy method; any failing status becomes a CosimError naming FMU and variable."""
@@ -159,12 +315,13 @@ class FmuUnit:
         except FMICallException as exc:
             self.fail(what, exc.status, variable)
 
-    def fail(self, what: str, status: int, variable: str | None = None) -> NoReturn:
-        """Raise the CosimError of a call ``what`` that returned ``status`` (worse than warning)."""
+    def fail(self, what: str, status: int, variable: str | None = None, hint: str = "") -> NoReturn:
+        """Raise the CosimError of a call ``what`` that returned ``status`` (worse than warning),
+        ``hint`` (what may be the cause) after what the FMU logged."""
         self.failed = status >= 3
         where = f" ({variable})" if variable else ""
         label = STATUS[status] if 0 <= status < len(STATUS) else str(status)
-        raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}") from None
+        raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}{hint}") from None
 
     # -- the calls the master makes, the same for FMI 2.0 and 3.0 ---------------------------
     def function_name(self, role: str, kind: str = "") -> str:
@@ -208,8 +365,20 @@ class FmuUnit:
 
     def _log_tail(self) -> str:
         # The first line of each: an FMU may log a traceback (the CLI prints one line).
-        worst = [m.strip().splitlines()[0] for s, m in self.messages if s >= 1 and m.strip()][-3:]
-        return (": " + " | ".join(line.strip() for line in worst)) if worst else ""
+        worst = [m.strip().splitlines()[0].strip() for s, m in self.messages if s >= 1 and m.strip()][-3:]
+        worst = [line if len(line) <= 300 else line[:297] + "..." for line in worst]
+        return (": " + " | ".join(worst)) if worst else ""
+
+    def terminated(self) -> bool:
+        """After a doStep that returned fmi2Discard: whether the FMU asks to end the simulation
+        (``fmi2GetBooleanStatus(fmi2Terminated)`` true; an FMU that cannot say: no)."""
+        value = ctypes.c_int(0)
+        try:
+            function = self.raw("fmi2GetBooleanStatus", [ctypes.c_void_p, ctypes.c_int, ctypes.POINTER(ctypes.c_int)])
+        except AttributeError:  # an FMU without the function
+            return False
+        status = function(self.component, 3, ctypes.byref(value))  # fmi2Terminated = 3
+        return status <= 1 and bool(value.value)
 
     def buffers(self, names: list[str], kind: str, memory=None, offset: int = 0):
         """Value references and a value buffer (with a NumPy view) for ``names`` of ``kind``;
@@ -289,11 +458,14 @@ class Fmu3Unit(FmuUnit):
     def function_name(self, role: str, kind: str = "") -> str:
         return f"fmi3{role}{FMI3_TYPES.get(kind, kind)}"
 
+    def terminated(self) -> bool:
+        return False  # FMI 3.0 asks through fmi3DoStep's terminateSimulation (raw_step: an error)
+
     def instantiate(self) -> None:
         from fmpy.fmi3 import FMU3Slave
 
         def log(environment, status, category, message):
-            self.messages.append((status, message.decode("utf-8", "replace") if message else ""))
+            self.messages.note(status, log_text(message))
 
         self._load(FMU3Slave, self.md.coSimulation.modelIdentifier, "FMI 3.0 co-simulation",
                    "fmi3InstantiateCoSimulation", loggingOn=True, logMessage=log)
@@ -328,7 +500,7 @@ class Fmu3Unit(FmuUnit):
             status = function(component, now, h, no_prior, *outputs)
             if status <= 1 and (terminate.value or early.value):
                 what = "asked to end the simulation" if terminate.value else "returned early"
-                self.messages.append((3, f"fmi3DoStep {what} at t = {last.value:.6g} s"))
+                self.messages.note(3, f"fmi3DoStep {what} at t = {last.value:.6g} s")
                 return 3
             return status
 
