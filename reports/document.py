@@ -620,6 +620,15 @@ def _robot_screening_text(result) -> str:
 
 
 # -- 7 replay ----------------------------------------------------------------------------
+def _unscored_sentence(log) -> str:
+    """What the figures leave out of a truth that drops out (none: nothing to say)."""
+    if log.x_ref_m is None or not np.isnan(log.x_ref_m).any():
+        return ""
+    missing = int(np.isnan(log.x_ref_m).sum())
+    return (f" The truth is missing on {missing:,} of the {log.n_steps:,} rows (empty, or a reference's "
+            "out-of-range code): every error figure is over the other rows.")
+
+
 def replay_section(writer: PageWriter, content: ReportContent) -> None:
     replayed, log_input = content.replay, content.inputs.log
     writer.section(SECTIONS[6], new_page=replayed is not None)
@@ -635,7 +644,8 @@ def replay_section(writer: PageWriter, content: ReportContent) -> None:
         f"The recorded log {log_input.path} ({columns}): {log.n_steps:,} samples over "
         f"{log.time_s[-1] - log.time_s[0]:.2f} s; missed readings: "
         f"{', '.join(f'{v} {k}' for k, v in missed.items()) or 'none'}. Q = {replayed.q_m2:.3e} m^2 "
-        f"({replayed.q_source}); conventional R = {replayed.r_conventional_m2:.3e} m^2 ({replayed.r_source}).")
+        f"({replayed.q_source}); conventional R = {replayed.r_conventional_m2:.3e} m^2 ({replayed.r_source})."
+        + _unscored_sentence(log))
     writer.figure(3.6, figures.replay_distance(replayed),
                   "Replay, distance over time (the paper's Fig. 6): the IR readings, dead reckoning, "
                   + ("the truth " if log.x_ref_m is not None else "") + "and both filters' estimates.")

@@ -480,3 +480,14 @@ def test_a_fused_run_is_scored_on_the_rows_with_a_truth(paper_log, sensor, table
     for name in ("proposed", "conventional", "alone:ir"):
         error = gappy.estimates[name].x_hat_m[~gaps] - paper_log.x_ref_m[~gaps]
         assert gappy.filters[name].metrics.rmse_m == pytest.approx(float(np.sqrt(np.mean(error ** 2))), rel=1e-12)
+
+
+def test_the_reports_replay_section_says_how_many_rows_have_no_truth(paper_log):
+    from ikf.models.log import Log
+    from ikf.reports.document import _unscored_sentence
+
+    truth = paper_log.x_ref_m.copy()
+    truth[10:40] = np.nan
+    gappy = Log(paper_log.time_s, paper_log.v_odo_mps, paper_log.voltage_v, truth)
+    assert f"missing on 30 of the {paper_log.n_steps:,} rows" in _unscored_sentence(gappy)
+    assert _unscored_sentence(paper_log) == ""
