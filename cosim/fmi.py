@@ -190,15 +190,17 @@ def sub_steps(step_s: float, fixed_s: float) -> int | None:
 
 def fixed_step_problem(name: str, md, step_s: float) -> str | None:
     """Why the FMU ``name`` cannot run at the communication step ``step_s``, or None: a
-    fixed-step FMU (:func:`fixed_step`) runs at its own step or a whole multiple of it,
-    which the master takes in as many steps of the FMU's own size."""
+    Simulink FMI Kit export (:func:`compiled_clock`) runs at its own step or a whole multiple
+    of it, which the master takes in as many steps of the FMU's own size. (Another fixed-step
+    FMU, ``canHandleVariableCommunicationStepSize="false"``, is taken at its own step where
+    ``step_s`` is a whole multiple of it, else at ``step_s``: FMI asks only for a constant step,
+    and an FMU that refuses it fails its first step with a hint naming its own.)"""
     fixed = fixed_step(md)
-    if fixed is None or sub_steps(step_s, fixed) is not None:
+    if fixed is None or not compiled_clock(md) or sub_steps(step_s, fixed) is not None:
         return None
-    why = ("a Simulink FMI Kit export" if compiled_clock(md) else
-           "canHandleVariableCommunicationStepSize=\"false\"")
-    return (f"{name} steps only at its own {fixed:g} s ({why}, DefaultExperiment stepSize {fixed:g} s), and "
-            f"{step_s:g} s is not a whole multiple of it: use a step of {fixed:g} s (or a whole multiple)")
+    return (f"{name} steps only at its own {fixed:g} s (a Simulink FMI Kit export, DefaultExperiment stepSize "
+            f"{fixed:g} s), and {step_s:g} s is not a whole multiple of it: use a step of {fixed:g} s (or a whole "
+            "multiple)")
 
 
 def read_description(spec: FmuSpec):

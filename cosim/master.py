@@ -852,7 +852,8 @@ def _first_step_hint(unit: FmuUnit, start_s: float, step_s: float) -> str:
     start, step = experiment_value(unit.md, "startTime"), experiment_value(unit.md, "stepSize")
     if start is not None and not math.isclose(start, start_s, rel_tol=1e-12, abs_tol=1e-12):
         hints.append(f"its DefaultExperiment starts at {start:g} s, not {start_s:g} s ([system] start = {start:g})")
-    if step is not None and step > 0 and fixed_step(unit.md) is None and not math.isclose(step, step_s, rel_tol=1e-12):
+    taken = step if fixed_step(unit.md) is not None and sub_steps(step_s, step or 0.0) else step_s  # its own, or h
+    if step is not None and step > 0 and not math.isclose(step, taken, rel_tol=1e-12):
         hints.append(f"its DefaultExperiment step is {step:g} s, not {step_s:g} s ([system] step = {step:g}, "
                      f"ikf cosim --step {step:g})")
     return f" ({'; '.join(hints)})" if hints else ""

@@ -94,8 +94,8 @@ def quick_system(plant, position: str, workdir, *, velocity: str | None = None, 
     odometry; the estimator starts at the plant's initial distance and is measured
     against that same distance. The run starts at the plant's DefaultExperiment start time
     (else 0); stop time and step default to its DefaultExperiment (else 10 s after the start
-    and 0.01 s). A plant that steps only at its own fixed step (:func:`ikf.cosim.fmi.fixed_step`)
-    takes a step that is a whole multiple of it. ``fmus`` maps ``sensor``, ``odometry`` and
+    and 0.01 s). A Simulink FMI Kit plant, which steps only at its own fixed step
+    (:func:`ikf.cosim.fmi.fixed_step_problem`), takes a step that is a whole multiple of it. ``fmus`` maps ``sensor``, ``odometry`` and
     ``estimator`` to FMUs already built (e.g. the native ``sensor_c`` and ``odometry_c``, whose
     variables have the same names), else they are built into ``workdir`` from ``table`` and
     ``sensor``.

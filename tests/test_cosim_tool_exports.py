@@ -160,6 +160,7 @@ PLANTS = {
     "metre": ((), {"units": "own", "length": "metre", "factor": 1.0}),
     "me_declared": ((), {"me": True, "units": "declared", "factor": 1.0, "vr_base": 0x14000000}),
     "fixed_step": (("TE_FIXED_STEP=0.005",), {"can_vary": False, "step": 0.005, "stop": 2.0}),
+    "constant_step": ((), {"can_vary": False, "step": 0.005, "stop": 2.0}),  # any step, held constant
     "clock_at_2": (("TE_START=2.0",), {"start": 2.0, "stop": 6.0, "step": 0.02}),
     "simulink": (("TE_FIXED_STEP=0.005", "TE_SIMULINK_LOOP", "TE_START=1.0"),
                  {"start": 1.0, "stop": 3.0, "step": 0.005,
@@ -366,13 +367,23 @@ def test_a_fixed_step_plant_takes_its_own_step_or_a_whole_multiple(plants, nativ
     coarse = run_with_metrics(_quick(plant, tmp_path, native, step=0.01))  # two of its steps a step
     np.testing.assert_allclose(coarse.values["sensor.distance"], _truth(coarse.time_s)[0], rtol=1e-14)
     assert coarse.points == 201
-    with pytest.raises(CosimError, match=r"^--step 0\.0075: the plant steps only at its own 0\.005 s \("
-                                         r"canHandleVariableCommunicationStepSize=\"false\".* use a step of 0\.005 s"):
-        _quick(plant, tmp_path, native, step=0.0075)
-    with pytest.raises(CosimError, match=r"\[system\] step 0\.0025 s: plant steps only at its own 0\.005 s"):
+    # Not a whole multiple: stepped at the system's step (FMI asks only for a constant one); this
+    # plant refuses any other than its own, and the first step's error names the one it wants.
+    with pytest.raises(CosimError, match=r"takes steps of 0\.005 s only, not 0\.0075 s.*its DefaultExperiment step "
+                                         r"is 0\.005 s, not 0\.0075 s \(\[system\] step = 0\.005, ikf cosim --step "
+                                         r"0\.005\)"):
+        run_with_metrics(_quick(plant, tmp_path, native, step=0.0075, stop=1.5))
+    with pytest.raises(CosimError, match=r"not 0\.0025 s.*its DefaultExperiment step is 0\.005 s"):
         run_system(_alone(plant, step=0.0025))
     result = run_system(_alone(plant, step=0.05, record=["plant.cart.steps"]))
     np.testing.assert_array_equal(result.values["plant.cart.steps"], 10 * np.arange(result.points))
+
+
+def test_a_plant_that_cannot_vary_its_step_runs_at_a_constant_step_of_another_size(plants, native, tmp_path):
+    # canHandleVariableCommunicationStepSize="false" asks for a constant step, not its DefaultExperiment's.
+    result = run_with_metrics(_quick(plants["constant_step"], tmp_path, native, step=0.0075, stop=1.5))
+    assert result.points == 201 and np.allclose(np.diff(result.time_s), 0.0075, rtol=1e-12)
+    np.testing.assert_allclose(result.values["sensor.distance"], _truth(result.time_s)[0], rtol=1e-14)
 
 
 def test_a_simulink_fmi_kit_export_runs_on_its_own_clock(plants, native, tmp_path):
