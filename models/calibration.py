@@ -228,8 +228,9 @@ class CalibrationResult(NamedTuple):
     lag : Lag
         The readings' lag behind the reference, taken out of the distances (:func:`reference_lag`).
     notes : tuple of str
-        What reading the samples' file did that a user should hear of (rows it could not read and
-        skipped: :attr:`ikf.io.Columns.notes`), one line each; empty for samples given as arrays.
+        What a user should hear of, one line each: what reading the samples' file did (rows it
+        could not read and skipped: :attr:`ikf.io.Columns.notes`), and bins whose std was raised
+        to the reading's rounding, step/sqrt(12) (:func:`reading_step`).
     """
 
     sensor: SensorCurve
@@ -943,13 +944,14 @@ class ClippedStd(NamedTuple):
 
 
 def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_SIGMAS,
-                curve_dof: float = 0.0) -> ClippedStd:
+                curve_dof: float = 0.0, floor: float = 0.0) -> ClippedStd:
     """Spike-robust std of a bin's residuals about the curve.
 
     About a quadratic in distance fitted to the bin's residuals (what is left of the
     curve's misfit inside one bin is taken out, at the cost of :data:`TREND_PARAMETERS`
     degrees of freedom), iterated ``k``-sigma clipping made consistent for a Gaussian (the clipped
-    variance divided by the truncated normal's). ``curve_dof`` is what the curve, fitted to
+    variance divided by the truncated normal's), the clipping's scale never below ``floor`` (a
+    quantised reading's rounding, which no spread below it makes a spike). ``curve_dof`` is what the curve, fitted to
     the same samples, took from this bin beyond the quadratic (:func:`curve_dof`): the sum
     of squares is divided by ``count - TREND_PARAMETERS - curve_dof``.
 
@@ -964,12 +966,12 @@ def clipped_std(residual: np.ndarray, distance: np.ndarray, k: float = OUTLIER_S
     x = x / (np.abs(x).max() or 1.0)
     design = np.column_stack([np.ones(x.size), x, x * x])
     centre = np.full(x.size, np.median(residual))
-    scale = _MAD_TO_STD * np.median(np.abs(residual - centre))
+    scale = max(_MAD_TO_STD * np.median(np.abs(residual - centre)), floor)
     if not scale > 0:
         return ClippedStd(float(residual.std(ddof=1)), inlier, 3.0, residual - residual.mean())
     factor = _truncation_factor(k)
     for _ in range(6):
-        new = np.abs(residual - centre) <= k * scale
+        new = np.abs(residual - centre) <= k * max(scale, floor)
         if new.sum() <= TREND_PARAMETERS + 1:
             break
         inlier = new
@@ -1512,8 +1514,14 @@ def calibrate(
     edges = check_array("bin edges", edges_v, ndim=1, min_size=2, increasing=True, error=CalibrationError)
     x_of = distance if choice.form == "linear" else clean
 
+    # A reading quantised more coarsely than its noise (a ranger's whole centimetres, held at a
+    # few distances) can read one value per distance: its error against the distance is still
+    # the rounding's, step / sqrt(12), whatever the spread about the curve says.
+    floor = reading_step(voltage[on_branch]) / np.sqrt(12.0)
+
     def statistics(edges_):
-        return bin_statistics(edges_, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage)
+        return bin_statistics(edges_, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage,
+                              floor=floor)
 
     asked, note = bins, ""
     while True:
@@ -1561,7 +1569,7 @@ def calibrate(
         lag = Lag(float(lag_rows), float("nan"), False, True)
     if dependence.rows_per_sample > 1.0:  # the trend and the curve follow the shared noise: charge them more
         again = bin_statistics(edges, distance, voltage, clean, on_branch, x_of, min_count, scale_all, leverage,
-                               dependence.rows_per_sample)
+                               dependence.rows_per_sample, floor)
         if not again.problems:
             stats_ = again
             count = stats_.count
@@ -1580,6 +1588,13 @@ def calibrate(
                                  kurtosis=bin_kurtosis(stats_.kurtosis, count),
                                  dependence=dependence.rows_per_sample)
     ci = np.sqrt(np.maximum(ci ** 2 - share[:, None] ** 2, 0.25 * ci ** 2))
+    raised = tuple(int(b) for b in np.flatnonzero(std_v < floor))
+    notes = ()
+    if raised:
+        notes = (f"bin{'s' if len(raised) > 1 else ''} {', '.join(map(str, raised))}: the readings spread less "
+                 f"than their step of {floor * np.sqrt(12.0):.4g} {unit} (a quantised reading held at a few "
+                 f"distances): std raised to the rounding's step/sqrt(12) = {floor:.4g} {unit}",)
+        std_v, ci = np.maximum(std_v, floor), np.maximum(ci, floor)
     continuous = fit_continuous_std(stats_.centre_x, std_v, count,
                                     "distance" if choice.form == "linear" else "reading")
     table = NoiseTable(
@@ -1594,7 +1609,14 @@ def calibrate(
     return CalibrationResult(sensor, table, branch, choice, stats_.spike_fraction, int(np.size(distance_m)),
                              not_finite, used, rejected, int(distance.size - used - rejected), bins_by, samples,
                              saturated.rails, saturated.at_rail, note, dependence, code, int(at_code.sum()),
-                             reference, lag)
+                             reference, lag, notes)
+
+
+def reading_step(reading: np.ndarray) -> float:
+    """The quantisation step of ``reading``: the smallest gap between two of its distinct finite
+    values (0 for fewer than two; a reading without a grid gives a gap too small to matter)."""
+    values = np.unique(reading[np.isfinite(reading)])
+    return float(np.diff(values).min()) if values.size >= 2 else 0.0
 
 
 def equal_count_edges(values: np.ndarray, bins: int, low: float, high: float) -> np.ndarray:
@@ -1686,7 +1708,8 @@ def curve_dof(leverage: CurveLeverage | None, distance: np.ndarray, scale: np.nd
 
 
 def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, scale=None,
-                   leverage: CurveLeverage | None = None, dependence: float = 1.0) -> BinStatistics:
+                   leverage: CurveLeverage | None = None, dependence: float = 1.0,
+                   floor: float = 0.0) -> BinStatistics:
     """Noise statistics of the branch's samples binned by their noise-free reading.
 
     ``scale`` (shape (n,)) is the local noise and ``leverage`` the curve's (both optional:
@@ -1694,7 +1717,8 @@ def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, 
     per independent noise sample (:func:`noise_dependence`) a fitted parameter, which
     follows the noise shared by neighbouring rows, takes that many rows' worth of the sum
     of squares: each bin's trend and curve degrees of freedom are charged that many times
-    (``curve_dof`` then holds the curve's share and this excess).
+    (``curve_dof`` then holds the curve's share and this excess). ``floor``: the clipping's
+    least scale (:func:`clipped_std`).
     """
     n_bins = edges.size - 1
     bin_index = np.where(on_branch, bin_of(edges, clean), -1)
@@ -1710,7 +1734,8 @@ def bin_statistics(edges, distance, reading, clean, on_branch, x_of, min_count, 
         if scale is not None:
             lost[b] = curve_dof(leverage, distance[members], scale[members])
         lost[b] = dependence * (TREND_PARAMETERS + lost[b]) - TREND_PARAMETERS
-        std_b, inlier, kurtosis[b], trend_free = clipped_std(residual[members], distance[members], curve_dof=lost[b])
+        std_b, inlier, kurtosis[b], trend_free = clipped_std(residual[members], distance[members], curve_dof=lost[b],
+                                                             floor=floor)
         spike[members[~inlier]] = True
         detrended[members[inlier]] = trend_free[inlier]
         count[b] = int(inlier.sum())

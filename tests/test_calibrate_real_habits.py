@@ -283,3 +283,28 @@ def test_a_rangers_missed_echoes_anywhere_are_no_saturated_stretch(missed, rate)
         near, far = sw.model.branch_m
         assert branch_error(found, near, far).max() <= 0.05, found.branch
         assert found.samples_at_rail == np.sum(reading == missed)
+
+
+def test_a_ranger_in_whole_centimetres_held_at_fixed_distances_keeps_its_rounding_error():
+    # An HC-SR04 printing whole cm, its noise (1 mm) far below the step, the target held at 20
+    # distances: each distance reads one value, and every bin's spread about the curve was ~0
+    # (R = 0: a filter that believes every reading to the bit). The reading's error against the
+    # distance is the rounding's: uniform over a step, std 1 cm / sqrt(12).
+    rng = np.random.default_rng(3)
+    held = np.repeat(np.linspace(0.1, 2.0, 20) + rng.uniform(0.0, 0.01, 20), 100)
+    reading = np.round(100.0 * held + 0.1 * rng.standard_normal(held.size))
+    found = calibrate(held, reading)
+    floor = 1.0 / np.sqrt(12.0)
+    assert np.all(found.table.std_v >= floor - 1e-12) and np.all(found.table.std_ci_v >= floor - 1e-12)
+    raised = np.isclose(found.table.std_v, floor, rtol=1e-12)
+    assert raised.sum() >= found.table.n_bins // 2  # most bins hold distances that read one value each
+    (note,) = found.notes
+    assert "spread less than their step of 1 cm" in note and "step/sqrt(12) = 0.2887 cm" in note
+    assert note.startswith(f"bins {', '.join(str(b) for b in np.flatnonzero(raised))}:")
+    assert found.outliers_rejected == 0  # a distance that reads either of two values holds no spike
+    # The truth of the reading's error, by brute force: its spread about the true line.
+    assert float(np.std(reading - 100.0 * held)) == pytest.approx(floor, rel=0.25)  # 20 distances only
+    # Noise well above the step (every kind of the generator): the floor never binds.
+    for kind in ("GP2Y0A02YK0F", "ultrasonic"):
+        sw = sweep(kind, np.random.default_rng([61, 0]))
+        assert calibrate(sw.distance_m, sw.reading).notes == ()

@@ -119,7 +119,8 @@ def calibrate(data, *, distance: str | None = None, voltage: str | None = None, 
     options.setdefault("source", f"calibration of {data}")
     try:
         metres = distances_in_metres(samples.values["distance"], distance_unit, CalibrationError)
-        return fit(metres, samples.values["voltage"], **options)._replace(notes=samples.notes)
+        found = fit(metres, samples.values["voltage"], **options)
+        return found._replace(notes=samples.notes + found.notes)
     except CalibrationError as exc:  # about the samples as a whole: name the file they came from
         raise CalibrationError(f"{data}: {exc}") from None
 
