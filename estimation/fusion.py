@@ -767,13 +767,13 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
                    time_unit: str = "s") -> FusedLog:
     """A recorded log with several sensors: ``sensors`` maps each sensor's name to its column.
 
-    Empty or NaN cells of a sensor's column are readings it did not give (missed); time,
-    velocity and truth must be complete. The time (in ``time_unit``, ``--time-unit``) is read as
+    Empty or NaN cells of a sensor's column are readings it did not give (missed), of the truth
+    steps left out of the figures (:func:`ikf.io.truth_in_metres`); time and velocity must be
+    complete (a row without them is unreadable, :func:`ikf.io.read_columns`). The time (in ``time_unit``, ``--time-unit``) is read as
     :func:`ikf.io.time_axis` reads it, velocity and time are checked for units, and the truth (in
     ``truth_unit``, ``--truth-unit``) converted to m, as in :func:`ikf.io.read_log`.
     """
-    from ikf.io import log_columns, truth_in_metres
-    from ikf.models.log import check_motion_units
+    from ikf.io import check_clocked_motion_units, log_columns, truth_in_metres
 
     columns = {"time": time, "velocity": velocity, **{f"sensor:{n}": c for n, c in sensors.items()}}
     if truth is not None:
@@ -791,7 +791,7 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
                        None if reference is None else reference.metres,
                        notes=data.notes + (() if reference is None else reference.notes))
         if check_units:
-            check_motion_units(log.sensor_log(next(iter(sensors))))
+            check_clocked_motion_units(log.sensor_log(next(iter(sensors))), "time" in data.clocked)
     except LogError as exc:
         where = f"{path}, line {data.lines[exc.row]}" if exc.row is not None else str(path)
         if exc.column in columns:

@@ -730,7 +730,7 @@ def run_study(config: StudyConfig, progress=None, chunk_runs: int = CHUNK_RUNS) 
         chunk_q = q
         if fit is not None:
             log = Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, fit.drive_lag_s), log.voltage_v,
-                      log.x_ref_m, log.r_true_m2)
+                      log.x_ref_m, log.r_true_m2, log.notes)
             chunk_q = speed_q(log.v_odo_mps, log.time_s, fit.q0_m2, fit.q1)
         elif q is None:
             chunk_q = speed_q(log.v_odo_mps, log.time_s)

@@ -180,7 +180,7 @@ def _with_drive_lag(log: Log, lag_s: float) -> Log:
     if not lag_s:
         return log
     return Log(log.time_s, lagged_velocity(log.time_s, log.v_odo_mps, lag_s), log.voltage_v, log.x_ref_m,
-               log.r_true_m2)
+               log.r_true_m2, log.notes)
 
 
 def drive_lag_nll(log: Log, sensor: SensorCurve, table: NoiseTable, lags=None, x0_m: float | None = None,

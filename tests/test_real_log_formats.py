@@ -491,3 +491,73 @@ def test_the_reports_replay_section_says_how_many_rows_have_no_truth(paper_log):
     gappy = Log(paper_log.time_s, paper_log.v_odo_mps, paper_log.voltage_v, truth)
     assert f"missing on 30 of the {paper_log.n_steps:,} rows" in _unscored_sentence(gappy)
     assert _unscored_sentence(paper_log) == ""
+
+
+@pytest.mark.parametrize("code, rows", [(8.191, [300, 600, 900]), (8.191, [700]), (0.0, range(400, 440)), (-1.0, range(400, 440))])
+def test_a_few_rows_of_a_reference_code_are_not_scored(capsys, folder, paper_log, code, rows):
+    # Three rows of the out-of-range code (too few to stand out by count alone: each jumps 7 m and
+    # back), or a laser's 0 / -1 for "no target" (a distance from the sensor is positive).
+    truth = paper_log.x_ref_m.copy()
+    rows = [r for r in rows if r < truth.size]
+    truth[rows] = code
+    figures, estimates, err = _scored_rmse(capsys, write_log(folder / f"code-{code:g}.csv", paper_log, truth=truth),
+                                           folder)
+    assert f"on {len(rows)} rows" in err and "not scored" in err
+    has = np.ones(truth.size, dtype=bool)
+    has[rows] = False
+    error = estimates["x_hat_proposed_m"][has] - paper_log.x_ref_m[has]
+    assert figures["proposed"] == pytest.approx(float(np.sqrt(np.mean(error ** 2))), rel=1e-12)
+
+
+def test_a_code_on_a_track_long_against_it_is_found_by_its_jumps():
+    from ikf.io import _out_of_range_code
+
+    track = np.linspace(0.2, 5.0, 2000)  # 4.8 m of travel: a code of 8.191 m lies only 3.2 m beyond
+    coded = track.copy()
+    for start in (300, 900, 1500, 1800):
+        coded[start:start + 10] = 8.191
+    assert _out_of_range_code(coded) == 8.191
+    stood = np.concatenate([track, np.full(40, 5.0)])  # a rig that stood at its farthest point
+    assert _out_of_range_code(stood) is None
+
+
+def test_times_of_day_refuse_a_time_unit_and_a_sparse_log_is_not_told_to_give_one(folder, plain):
+    lines, reference = plain
+    start = datetime.datetime(2024, 5, 1, 12, 0, 0)
+    of_day = [(start + datetime.timedelta(seconds=float(t))).strftime("%H:%M:%S.%f")[:-3] for t in reference.time_s]
+    path = _write(folder, "of-day.csv", _with_time(lines, of_day))
+    with pytest.raises(LogError, match=r"column 't' holds times of day or dates, read as seconds: leave out "
+                                       r"--time-unit ms"):
+        read_log(path, **COLUMNS, time_unit="ms")
+    sparse = [(start + datetime.timedelta(seconds=2.0 * k)).strftime("%H:%M:%S") for k in range(len(of_day))]
+    with pytest.raises(LogError, match=r"time steps of 2 s \(median\) between its times of day") as refused:
+        read_log(_write(folder, "of-day-sparse.csv", _with_time(lines, sparse)), **COLUMNS)
+    assert "--time-unit" not in str(refused.value) and "--trust-units" in str(refused.value)
+
+
+def test_a_micros_counter_that_wraps_twice_is_unwrapped_twice(folder, plain):
+    from ikf.io import Columns, time_axis
+
+    ticks = (np.arange(5000, dtype=np.int64) * 2_000_000) % 2 ** 32  # rows 2 s apart over 2.8 h
+    out = time_axis("x.csv", Columns({"time": ticks.astype(float)}, np.arange(ticks.size) + 2), "t", 1e-6)
+    np.testing.assert_allclose(np.diff(out.values["time"]), 2.0, rtol=1e-9)
+    assert len(out.notes) == 2 and all("micros() (2^32 us) wrapped" in note for note in out.notes)
+
+
+@pytest.mark.parametrize("banner", ["Sharp GP2Y0A02\tready", "Ready; 50 Hz", "boot, 3 sensors"])
+def test_a_banner_holding_a_separator_does_not_choose_it(folder, plain, banner):
+    lines, reference = plain
+    _same_rows(read_log(_write(folder, "sep-banner.csv", [banner, *lines]), **COLUMNS), reference)
+    semicolons = [line.replace(",", ";") for line in lines]
+    if ";" not in banner:
+        _same_rows(read_log(_write(folder, "sep-banner-semi.csv", [banner, *semicolons]), **COLUMNS), reference)
+
+
+def test_twenty_banner_lines_are_read_and_more_refused(folder, plain):
+    from ikf.io import MAX_PREAMBLE_LINES
+
+    lines, reference = plain
+    banner = [f"boot step {k}" for k in range(MAX_PREAMBLE_LINES)]
+    _same_rows(read_log(_write(folder, "banner20.csv", [*banner, *lines]), **COLUMNS), reference)
+    with pytest.raises(LogError):
+        read_log(_write(folder, "banner21.csv", ["one more", *banner, *lines]), **COLUMNS)

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ikf.core.errors import IkfError, InputValueError, LogError, NoiseTableError
-from ikf.models.log import Log, check_motion_units
+from ikf.models.log import MAX_PLAUSIBLE_STEP_S, Log, check_motion_units
 from ikf.core.noise import bin_distance_edges, bin_r
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
@@ -43,12 +43,15 @@ MODEL_VERSION = 2
 class Columns(NamedTuple):
     """Columns read from a CSV file: ``{role: float array}``, each data row's line number and,
     when a units row follows the header, ``{role: (its text for the role's column, its line)}``;
-    ``notes``: what the reader did that a user should hear of (rows it skipped), one line each."""
+    ``notes``: what the reader did that a user should hear of (rows it skipped), one line each;
+    ``clocked``: the roles whose cells were times of day or dates (already seconds)."""
 
     values: dict[str, np.ndarray]
     lines: np.ndarray
     units: dict | None = None
     notes: tuple[str, ...] = ()
+    #: Roles (of ``clock``) that held times of day or dates, read as seconds.
+    clocked: frozenset = frozenset()
 
 
 #: Cells that mean "no value" where a value may be missing (an optional role): what loggers,
@@ -173,9 +176,10 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     handle, compression = open_text(path, errors="surrogateescape")
     header, lines, units, preamble, unreadable, undecodable, first_undecodable = None, [], None, [], [], None, None
     values = {role: [] for role in columns}
+    clocked: set = set()
     try:
         with handle:
-            lines_in, dialect = _delimited(handle)
+            lines_in, dialect = _delimited(handle, tuple(columns.values()))
             decimal_comma = dialect["delimiter"] != ","
             reader = csv.reader(lines_in, **dialect)
             for row in reader:
@@ -203,7 +207,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                     names = [h.strip() for h in row]
                     if any(name not in names for name in columns.values()):
                         preamble.append((names, line))  # a banner before the header, or a header without them
-                        if len(preamble) < MAX_PREAMBLE_LINES:
+                        if len(preamble) <= MAX_PREAMBLE_LINES:
                             continue
                         if undecodable is not None:
                             raise undecodable
@@ -214,7 +218,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                     continue
                 try:
                     cells = _data_row(path, row, line, header, index, columns, optional, positive, clock,
-                                      decimal_comma, dialect["delimiter"] == " ", blank)
+                                      decimal_comma, dialect["delimiter"] == " ", blank, clocked)
                 except _Unreadable as bad:
                     unreadable.append((line, bad.args[0], bad.args[1] if len(bad.args) > 1 else None))
                     continue
@@ -250,7 +254,8 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                  f"off?): {shown}{more}",)
     if not lines:
         raise LogError(f"{path}: the file has a header but no data rows")
-    return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines), units, notes)
+    return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines), units, notes,
+                   frozenset(clocked))
 
 
 class _Unreadable(Exception):
@@ -278,7 +283,7 @@ def _check_header(path, header: list[str], line: int, columns: dict[str, str]) -
 
 
 def _data_row(path, row, line, header, index, columns, optional, positive, clock, decimal_comma,
-              spaced=False, blank=frozenset()) -> dict:
+              spaced=False, blank=frozenset(), clocked: set | None = None) -> dict:
     """``{role: value}`` of one data row; raises :class:`_Unreadable` for a row that cannot be read
     and :class:`LogError` for a value that is readable but not allowed (a distance <= 0). ``spaced``:
     the columns are separated by spaces, where an empty cell cannot be told, so a short row is unreadable."""
@@ -300,6 +305,8 @@ def _data_row(path, row, line, header, index, columns, optional, positive, clock
             raise _Unreadable(str(exc).split(f"line {line}: ", 1)[1], role) from None
         if role in positive and not (value > 0 or math.isnan(value)):  # NaN: a dropped row
             raise LogError(f"{where} holds {text!r:.40}; it must be > 0")
+        if clocked is not None and role in clock and text and not NUMBER.fullmatch(text):
+            clocked.add(role)  # a time of day or a date, now seconds
         cells[role] = value
     return cells
 
@@ -391,14 +398,37 @@ def check_units_row(path, data: Columns, columns: dict[str, str], units: dict[st
 _MONITOR_STAMP = re.compile(r"\d\d:\d\d:\d\d\.\d\d\d -> ")
 
 
-def _delimited(handle):
+def _named_header(lines: list[str], names) -> str | None:
+    """The separator of the first of ``lines`` that, split by it, holds every column of ``names``
+    (a comma, semicolon, tab, or spaces: a banner line holding one of them is no header), or None."""
+    for line in lines:
+        bare = _MONITOR_STAMP.sub("", line, count=1).strip()
+        for delimiter in (",", ";", "\t", " "):
+            cells = [c.strip() for c in (bare.split() if delimiter == " " else bare.split(delimiter))]
+            if len(cells) > 1 and all(name in cells for name in names):
+                return delimiter
+    return None
+
+
+def _delimited(handle, names=()):
     """``(lines, dialect options)`` for :class:`csv.reader`: commas, or the semicolons or tabs
     that the header line shows (as spreadsheets in many locales write CSV), or else the spaces it
-    shows (one or more: ``print(t, v, ir)``, aligned columns); the header is the first
-    line with a separator, after a banner without one (``Starting...``). A capture of the Arduino
-    IDE's serial monitor with its timestamps (``12:00:03.250 -> ``) is read without them."""
+    shows (one or more: ``print(t, v, ir)``, aligned columns); the header is the first line
+    that holds every column of ``names`` split by its separator, else the first line with a
+    separator, after a banner without one (``Starting...``). A capture of the Arduino IDE's
+    serial monitor with its timestamps (``12:00:03.250 -> ``) is read without them."""
     import itertools
 
+    if names:  # look ahead for the header that names the columns: a banner may hold a separator
+        ahead = list(itertools.islice(handle, MAX_PREAMBLE_LINES + 2))
+        handle = itertools.chain(ahead, handle)
+        found = _named_header(ahead, names)
+        if found is not None and not re.fullmatch(r"\s*sep=(.)\s*", next((x for x in ahead if x.strip()), "")):
+            stamped = any(_MONITOR_STAMP.match(x) for x in ahead)
+            lines = (_MONITOR_STAMP.sub("", x, count=1) for x in handle) if stamped else handle
+            if found == " ":
+                return (" ".join(x.split()) for x in lines), {"delimiter": " ", "skipinitialspace": True}
+            return lines, {"delimiter": found, "skipinitialspace": True}
     head = []
     for line in handle:
         head.append(line)
@@ -532,6 +562,14 @@ def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> Truth:
         raise LogError(exc.message, where=f"{path}: column {column!r}") from None
     metres = np.array(metres, dtype=float)
     notes = []
+    missing = int(np.isnan(metres).sum())
+    with np.errstate(invalid="ignore"):
+        at_or_below_zero = metres <= 0.0
+    if at_or_below_zero.any():  # a distance from the sensor: 0 or -1 is a reference that lost the target
+        notes.append(f"{path}: column {column!r} reads 0 or less on {int(at_or_below_zero.sum())} rows (a "
+                     "reference's code for no target: a distance from the sensor is positive); those rows are "
+                     "not scored")
+        metres[at_or_below_zero] = np.nan
     code = _out_of_range_code(metres)
     if code is not None:
         at = metres == code
@@ -540,17 +578,24 @@ def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> Truth:
                      f"values ({rest.min():.3g}-{rest.max():.3g} m): a reference's out-of-range code, not a "
                      "position; those rows are not scored")
         metres[at] = np.nan
-    missing = int(np.isnan(metres).sum()) - (0 if code is None else int(np.sum(np.isnan(metres) & at)))
     if missing:
         notes.append(f"{path}: column {column!r} is empty on {missing} of {metres.size} rows (a reference that "
                      "dropped out): the figures are over the rows that have one")
     return Truth(metres, tuple(notes))
 
 
+#: A truth's largest value on a few rows is a code when every run of it starts with a jump of at
+#: least this (m) and this many of the other rows' median steps.
+CODE_MIN_JUMP_M = 0.5
+CODE_JUMP_STEPS = 50.0
+
+
 def _out_of_range_code(metres: np.ndarray) -> float | None:
-    """The largest value of a truth if it stands on many rows, apart from all the others by more
-    than their span: a laser reference's out-of-range code (8.19 m, 65.535 m), which ``ikf
-    calibrate`` drops too (:func:`ikf.models.calibration.reference_code`); else None."""
+    """The largest value of a truth if it is a laser reference's out-of-range code (8.19 m,
+    65.535 m), which ``ikf calibrate`` drops too (:func:`ikf.models.calibration.reference_code`):
+    on many rows, apart from all the others by more than their span; or on any rows, each run of
+    it entered by a jump of :data:`CODE_MIN_JUMP_M` and :data:`CODE_JUMP_STEPS` median steps (a
+    position cannot jump so); else None."""
     from ikf.models.calibration import CODE_MIN_ROWS
 
     finite = metres[np.isfinite(metres)]
@@ -561,7 +606,19 @@ def _out_of_range_code(metres: np.ndarray) -> float | None:
     count = finite.size - rest.size
     if count >= CODE_MIN_ROWS and rest.size >= CODE_MIN_ROWS and top - rest.max() > np.ptp(rest):
         return top
-    return None
+    # Fewer rows, or a track long against the code: a position sampled row by row cannot jump to
+    # one value and back by much more than its steps; a code does, every time.
+    if rest.size < CODE_MIN_ROWS:
+        return None
+    order = np.flatnonzero(np.isfinite(metres))
+    values = metres[order]
+    coded = values == top
+    before = np.flatnonzero(coded[1:] & ~coded[:-1])  # the rows just before each run of the code
+    if before.size == 0:
+        return None
+    steps = np.abs(np.diff(values[~coded]))
+    jump = float(np.min(top - values[before]))
+    return top if jump > max(CODE_MIN_JUMP_M, CODE_JUMP_STEPS * float(np.median(steps))) else None
 
 
 #: Counters a logger's clock may wrap at, with their period in s and what wraps there: an Arduino's
@@ -584,6 +641,9 @@ def log_columns(path, columns: dict[str, str], optional: frozenset[str], time_un
         raise InputValueError(f"time unit must be one of {', '.join(TIME_UNITS)}, got {time_unit!r}")
     # A reference that drops out leaves those steps unscored (truth_in_metres).
     data = read_columns(path, columns, optional=optional, clock=frozenset({"time"}), blank=frozenset({"truth"}))
+    if "time" in data.clocked and time_unit != "s":
+        raise LogError(f"{path}: column {columns['time']!r} holds times of day or dates, read as seconds: leave out "
+                       f"--time-unit {time_unit}")
     return time_axis(path, data, columns["time"], TIME_UNITS[time_unit])
 
 
@@ -611,17 +671,18 @@ def time_axis(path, data: Columns, column: str, size_s: float = 1.0) -> Columns:
     forward = steps[steps > 0]
     if forward.size and (steps < 0).any():
         step = float(np.median(forward))
+        raw = time.copy()  # the column as the clock counted, each wrap judged on it (not on the unwrapped)
         for k in np.flatnonzero(steps < 0) + 1:
             for period_s, what in CLOCK_WRAPS:
                 period = period_s if size_s != 1.0 else _period_in_column(period_s, step)
-                after = time[k] + period - time[k - 1]
-                if time[k - 1] <= period * (1 + 1e-12) and time[k] >= 0 and 0 < after <= WRAP_MAX_STEPS * step:
+                after = raw[k] + period - raw[k - 1]
+                if raw[k - 1] <= period * (1 + 1e-12) and raw[k] >= 0 and 0 < after <= WRAP_MAX_STEPS * step:
                     time[k:] += period
-                    notes.append(f"{path}, line {lines[k]}: column {column!r} goes from {time[k - 1]:.9g} back to "
-                                 f"{time[k] - period:.9g}: the clock of {what} wrapped; unwrapped (+{period:.10g})")
+                    notes.append(f"{path}, line {lines[k]}: column {column!r} goes from {raw[k - 1]:.9g} back to "
+                                 f"{raw[k]:.9g}: the clock of {what} wrapped; unwrapped (+{period:.10g})")
                     break
     values["time"] = time
-    return Columns(values, lines, data.units, tuple(notes))
+    return Columns(values, lines, data.units, tuple(notes), data.clocked)
 
 
 def _period_in_column(period_s: float, step: float) -> float:
@@ -633,6 +694,20 @@ def _period_in_column(period_s: float, step: float) -> float:
         return period_s
     size = next((size for _, _, size in TIME_UNIT_NAMES if step * size <= MAX_PLAUSIBLE_STEP_S), 1e-9)
     return period_s / size
+
+
+def check_clocked_motion_units(log: Log, clocked: bool) -> None:
+    """:func:`~ikf.models.log.check_motion_units`, for a time column of times of day or dates
+    (``clocked``) without its advice of ``--time-unit``: those are seconds already."""
+    try:
+        check_motion_units(log)
+    except LogError as exc:
+        if not (clocked and exc.column == "time" and "--time-unit" in exc.message):
+            raise
+        step = float(np.median(np.diff(log.time_s)))
+        raise LogError(f"time steps of {step:g} s (median) between its times of day: a logger this slow (over "
+                       f"{MAX_PLAUSIBLE_STEP_S:g} s a row) leaves dead reckoning alone between readings "
+                       "(--trust-units accepts them)", exc.row, exc.where, exc.column) from None
 
 
 def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None,
@@ -663,7 +738,7 @@ def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None 
                   None if reference is None else reference.metres,
                   notes=data.notes + (() if reference is None else reference.notes))
         if check_units:
-            check_motion_units(log)
+            check_clocked_motion_units(log, "time" in data.clocked)
         return log
     except LogError as exc:
         where = f"{path}, line {data.lines[exc.row]}" if exc.row is not None else str(path)

@@ -603,7 +603,9 @@ def run_command(args) -> int:
         print("no --truth column: estimates only" + ("" if args.output else " (use -o OUT.csv to write them)"))
     else:
         print()
-        print("Table 2 analog: error = estimate - truth, cm")
+        scored = int(np.isfinite(log.x_ref_m).sum())
+        over = "" if scored == log.n_steps else f" (over the {scored} of {log.n_steps} rows with a truth)"
+        print(f"Table 2 analog: error = estimate - truth, cm{over}")
         print(table(*tables.error_rows(result.filters, PAPER_TABLE2_CM)))
         print("(paper: the mean error of the paper's Table 2, its own experiment on its own rig; for scale, "
               "not a figure this log should reach)")
