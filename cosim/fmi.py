@@ -281,7 +281,7 @@ class FmuUnit:
             self.fmu.instantiate(**options)
         except Exception:  # noqa: BLE001 - FMPy raises a plain Exception when the instantiate call returns NULL
             self.fmu = None
-            raise CosimError(f"{self.name}: {instantiate} failed{self._log_tail()}{self._tool_note()}") from None
+            raise CosimError(f"{self.name}: {instantiate} failed{self.log_tail()}{self._tool_note()}") from None
         self.component = self.fmu.component
 
     def _platform_note(self) -> str:
@@ -323,7 +323,7 @@ class FmuUnit:
         self.failed = status >= 3
         where = f" ({variable})" if variable else ""
         label = STATUS[status] if 0 <= status < len(STATUS) else str(status)
-        raise CosimError(f"{self.name}: {what}{where} returned {label}{self._log_tail()}{hint}") from None
+        raise CosimError(f"{self.name}: {what}{where} returned {label}{self.log_tail()}{hint}") from None
 
     # -- the calls the master makes, the same for FMI 2.0 and 3.0 ---------------------------
     def function_name(self, role: str, kind: str = "") -> str:
@@ -365,7 +365,8 @@ class FmuUnit:
         handle.argtypes, handle.restype = argtypes, ctypes.c_int
         return handle
 
-    def _log_tail(self) -> str:
+    def log_tail(self) -> str:
+        """The last three warnings or errors the FMU logged, first lines only, as ': a | b | c' (or empty)."""
         # The first line of each: an FMU may log a traceback (the CLI prints one line).
         worst = [m.strip().splitlines()[0].strip() for s, m in self.messages if s >= 1 and m.strip()][-3:]
         worst = [line if len(line) <= 300 else line[:297] + "..." for line in worst]

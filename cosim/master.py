@@ -795,7 +795,7 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
         sink(t0 + np.arange(first, k + 1) * h, values)
 
     previous.clear()
-    calls = []  # (doStep, component, unit, its sub-steps or None)
+    calls = []  # (doStep, component, unit, its sub-steps or None, its messages)
     for plan in ordered:
         fixed = fixed_step(plan.unit.md) if plan.unit.kind == "cs" else None
         count = None if fixed is None or math.isclose(fixed, h, rel_tol=1e-12) else sub_steps(h, fixed)
@@ -821,8 +821,9 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
                 continue
             at = t if sub is None else sub.at
             if status == 1:  # the step was taken: noted, and the run goes on
-                entry = warned.setdefault(unit.name, [0, at, unit._log_tail()])
-                entry[0] += 1
+                if unit.name not in warned:  # its log then, read once (not at every warned step)
+                    warned[unit.name] = [0, at, unit.log_tail()]
+                warned[unit.name][0] += 1
                 continue
             what = (f"{unit.function_name('DoStep')} at t = {at:.6g} s with step size "
                     + (f"{h:g} s" if sub is None else f"{sub.fixed:g} s (its fixed step, {sub.count} a "
@@ -831,7 +832,7 @@ def _run(system: System, units: dict[str, FmuUnit], order: list[str], sink, befo
             if status == 2 and unit.kind == "cs":  # fmi2Discard: the FMU cannot go on; the rows so far stand
                 if row != CHUNK_ROWS - 1:
                     flush(k)
-                message = f"{unit.name}: {what} returned discard{unit._log_tail()}"
+                message = f"{unit.name}: {what} returned discard{unit.log_tail()}"
                 # The FMU ends the simulation (a Modelica terminate()), unless it logged an error in the
                 # step (pythonfmu says fmi2Terminated after any discarded step, a failed one too).
                 if unit.terminated() and log.errors == errors:

@@ -63,7 +63,7 @@ def fused_gains_command(args) -> int:
     from ikf.io import json_text, write_columns
 
     if args.table is not None or args.model != "random-walk" or args.r is not None:
-        raise InputValueError("--sensor takes each sensor's model itself; --table, --model drift and --r go with "
+        raise InputValueError("--sensor takes each sensor's model itself; --table, --model drift (bias) and --r go with "
                               "the one-sensor analysis")
     specs = []
     for text in args.sensor:
