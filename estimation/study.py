@@ -873,6 +873,7 @@ class ReplayResult(NamedTuple):
                             "agreeing": float(self.start.agreeing)}
         if self.filters is not None:
             out["filters"] = {name: s.to_json() for name, s in self.filters.items()}
+            out["scored_steps"] = int(np.isfinite(self.log.x_ref_m).sum())  # the steps with a truth
         return out
 
     def to_columns(self) -> dict[str, np.ndarray]:

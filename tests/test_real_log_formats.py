@@ -286,6 +286,15 @@ def test_a_board_reset_mid_file_is_refused_naming_its_line_and_the_split(capsys,
                           "(decreasing)", "the clock went back (the logger restarted, a board reset?): split the log")
 
 
+def test_every_line_written_twice_is_refused_as_that(folder, plain):
+    lines, _ = plain
+    doubled = [lines[0]] + [line for line in lines[1:] for _ in range(2)]
+    rows = len(lines) - 1
+    with pytest.raises(LogError, match=rf"line 3: {rows} of the {2 * rows} rows repeat the row before in every "
+                                       r"column \(a logger that writes each line twice"):
+        read_log(_write(folder, "doubled.csv", doubled), **COLUMNS)
+
+
 def test_a_line_written_twice_is_dropped_and_a_repeated_time_with_other_values_refused(folder, plain):
     lines, reference = plain
     text = lines[:201] + [lines[200]] + lines[201:]  # data row 199 (line 201) written twice
