@@ -660,12 +660,12 @@ def time_axis(path, data: Columns, column: str, size_s: float = 1.0) -> Columns:
     stacked = np.column_stack(list(values.values()))
     twice = np.zeros(time.size, dtype=bool)
     twice[1:] = np.all((stacked[1:] == stacked[:-1]) | (np.isnan(stacked[1:]) & np.isnan(stacked[:-1])), axis=1)
-    if twice.sum() > MAX_UNREADABLE_SHARE * time.size:  # not a line now and then: every line, or a coarse clock
+    if twice.sum() > max(1, MAX_UNREADABLE_SHARE * time.size):  # not a line now and then: every line, or a coarse clock
         k = int(np.argmax(twice))
         raise LogError(f"{path}, line {lines[k]}: {int(twice.sum())} of the {time.size} rows repeat the row before "
                        "in every column (a logger that writes each line twice, or a clock coarser than its rate?): "
                        "write each row once, with a time that moves")
-    if twice.any():
+    if twice.any() and twice.sum() <= MAX_UNREADABLE_SHARE * time.size:  # else Log refuses the repeated time
         shown = ", ".join(str(line) for line in lines[twice][:3]) + (" ..." if twice.sum() > 3 else "")
         rows = "1 row that repeats" if twice.sum() == 1 else f"{int(twice.sum())} rows that repeat"
         notes.append(f"{path}: skipped {rows} the row before in every column (a line written twice): "
