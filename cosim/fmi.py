@@ -37,7 +37,7 @@ _LOGGER = []
 MAX_MESSAGES = 200
 
 
-class Log(collections.deque):
+class MessageLog(collections.deque):
     """An FMU instance's latest :data:`MAX_MESSAGES` log messages, ``(status, text)``, and
     :attr:`errors`, how many of status error or worse it logged in all (counted by the
     logger callbacks, which :meth:`note` each message)."""
@@ -78,9 +78,9 @@ def fmi_callbacks(messages: list):
     if not _LOGGER:
         def route(env, instance_name, status, category, message):
             target = _ROUTES.get(env or 0)
-            if target is not None:
-                if status >= 3 and isinstance(target, Log):
-                    target.errors += 1
+            if isinstance(target, MessageLog):
+                target.note(status, log_text(message))
+            elif target is not None:  # a plain list (the tests' harness)
                 target.append((status, log_text(message)))
 
         _LOGGER.append(fmi2CallbackLoggerTYPE(route))  # kept alive for the process
@@ -249,7 +249,7 @@ class FmuUnit:
         self.unzipdir = workdir / self.name
         extract(str(spec.path), str(self.unzipdir))
         #: ``(status, message)`` the FMU logged, the latest :data:`MAX_MESSAGES`.
-        self.messages = Log()
+        self.messages = MessageLog()
         self.fmu = None
         self.component = None
         self.failed = False

@@ -773,7 +773,8 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
     :func:`ikf.io.time_axis` reads it, velocity and time are checked for units, and the truth (in
     ``truth_unit``, ``--truth-unit``) converted to m, as in :func:`ikf.io.read_log`.
     """
-    from ikf.io import check_clocked_motion_units, log_columns, truth_in_metres
+    from ikf.io import log_columns, truth_in_metres
+    from ikf.models.log import check_motion_units
 
     columns = {"time": time, "velocity": velocity, **{f"sensor:{n}": c for n, c in sensors.items()}}
     if truth is not None:
@@ -784,14 +785,13 @@ def read_fused_log(path, *, time: str, velocity: str, sensors: dict, truth: str 
         if not np.isfinite(values[f"sensor:{name}"]).any():
             raise LogError(f"sensor {name!r}: column {column!r} has no reading (every cell empty or NaN): "
                            "check the column, or leave that --sensor out", where=str(path))
-    reference = None if truth is None else truth_in_metres(path, data, truth, truth_unit)
+    reference = truth_in_metres(path, data, truth, truth_unit)
     v = values["velocity"] * velocity_scale
     try:
-        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors},
-                       None if reference is None else reference.metres,
-                       notes=data.notes + (() if reference is None else reference.notes))
+        log = FusedLog(values["time"], v, {n: values[f"sensor:{n}"] for n in sensors}, reference.metres,
+                       notes=data.notes + reference.notes)
         if check_units:
-            check_clocked_motion_units(log.sensor_log(next(iter(sensors))), "time" in data.clocked)
+            check_motion_units(log.sensor_log(next(iter(sensors))), "time" in data.clocked)
     except LogError as exc:
         where = f"{path}, line {data.lines[exc.row]}" if exc.row is not None else str(path)
         if exc.column in columns:

@@ -118,14 +118,23 @@ MAX_GAP_STEPS = 100
 #: The units a log's time may be in (``--time-unit``), with their size in s.
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 #: The units a time step too large for seconds may be in, smallest first: (name, --time-unit, size in s).
-TIME_UNIT_NAMES = (("milliseconds", "ms", 1e-3), ("microseconds", "us", 1e-6), ("nanoseconds", "ns", 1e-9))
+TIME_UNIT_NAMES = tuple((name, unit, TIME_UNITS[unit])
+                        for name, unit in (("milliseconds", "ms"), ("microseconds", "us"), ("nanoseconds", "ns")))
 
 
-def check_motion_units(log: Log) -> None:
+def plausible_time_unit(step: float) -> tuple[str, str, float]:
+    """``(name, --time-unit, size in s)`` of the smallest unit in which a median time step
+    ``step`` too large for seconds is plausible (nanoseconds, the last, if none is)."""
+    return next((unit for unit in TIME_UNIT_NAMES if step * unit[2] <= MAX_PLAUSIBLE_STEP_S), TIME_UNIT_NAMES[-1])
+
+
+def check_motion_units(log: Log, clocked: bool = False) -> None:
     """Refuse velocities and time steps whose size says they are not in m/s and s.
 
     The counterpart of :func:`ikf.models.calibration.check_units` for distance and
-    voltage; raises :class:`LogError` naming the row and column.
+    voltage; raises :class:`LogError` naming the row and column. ``clocked``: the time was
+    logged as times of day or dates (seconds already, so a large step is a slow logger,
+    not another unit).
     """
     speed = np.abs(log.v_odo_mps).max(axis=-1) if log.v_odo_mps.ndim == 2 else np.abs(log.v_odo_mps)
     k = int(np.argmax(speed))
@@ -135,10 +144,13 @@ def check_motion_units(log: Log) -> None:
                        "mm/s, pi*D/60 for a wheel's rpm of diameter D m (--trust-units accepts it as m/s)", row=k,
                        column="velocity")
     step = float(np.median(np.diff(log.time_s)))
+    if step > MAX_PLAUSIBLE_STEP_S and clocked:
+        raise LogError(f"time steps of {step:g} s (median) between its times of day: a logger this slow (over "
+                       f"{MAX_PLAUSIBLE_STEP_S:g} s a row) leaves dead reckoning alone between readings "
+                       "(--trust-units accepts them)", row=1, column="time")
     if step > MAX_PLAUSIBLE_STEP_S:
         # the unit that makes the step plausible (a ROS export's nanoseconds, micros(), millis())
-        unit, option = next(((name, option) for name, option, size in TIME_UNIT_NAMES
-                             if step * size <= MAX_PLAUSIBLE_STEP_S), TIME_UNIT_NAMES[-1][:2])
+        unit, option, _ = plausible_time_unit(step)
         raise LogError(f"time steps of {step:g} (median) look like {unit}: ikf expects s "
                        f"(at most {MAX_PLAUSIBLE_STEP_S:g} s): give --time-unit {option} (--trust-units "
                        "accepts them as seconds)", row=1, column="time")

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ikf.core.errors import IkfError, InputValueError, LogError, NoiseTableError
-from ikf.models.log import MAX_PLAUSIBLE_STEP_S, Log, check_motion_units
+from ikf.models.log import Log, check_motion_units
 from ikf.core.noise import bin_distance_edges, bin_r
 from ikf.core.noise_table import NoiseTable
 from ikf.core.sensor import SensorCurve
@@ -423,19 +423,15 @@ def _delimited(handle, names=()):
         ahead = list(itertools.islice(handle, MAX_PREAMBLE_LINES + 2))
         handle = itertools.chain(ahead, handle)
         found = _named_header(ahead, names)
-        if found is not None and not re.fullmatch(r"\s*sep=(.)\s*", next((x for x in ahead if x.strip()), "")):
-            stamped = any(_MONITOR_STAMP.match(x) for x in ahead)
-            lines = (_MONITOR_STAMP.sub("", x, count=1) for x in handle) if stamped else handle
-            if found == " ":
-                return (" ".join(x.split()) for x in lines), {"delimiter": " ", "skipinitialspace": True}
-            return lines, {"delimiter": found, "skipinitialspace": True}
+        if found is not None and not _EXCEL_SEP.fullmatch(next((x for x in ahead if x.strip()), "")):
+            return _separated(handle, found, any(_MONITOR_STAMP.match(x) for x in ahead))
     head = []
     for line in handle:
         head.append(line)
         if line.strip() and not line.lstrip().startswith("#"):
             break
     header = head[-1] if head else ""
-    declared = re.fullmatch(r"\s*sep=(.)\s*", header)
+    declared = _EXCEL_SEP.fullmatch(header)
     if declared:  # Excel's first line "sep=;" names the separator: read the header after it
         head[-1] = "\n"  # a blank line, still counted as a line
         for line in handle:
@@ -456,12 +452,22 @@ def _delimited(handle, names=()):
     bare = _MONITOR_STAMP.sub("", header, count=1) if stamped else header
     if "," not in bare:
         delimiter = max(";\t", key=bare.count) if any(c in bare for c in ";\t") else ","
-    spaced = delimiter == "," and "," not in bare and re.search(r"\S\s+\S", bare.strip()) is not None
-    lines = itertools.chain(head, handle)
+    if delimiter == "," and "," not in bare and re.search(r"\S\s+\S", bare.strip()) is not None:
+        delimiter = " "  # columns separated by spaces (Python's print(t, v, ir), aligned columns)
+    return _separated(itertools.chain(head, handle), delimiter, stamped)
+
+
+#: Excel's first line naming the separator (``sep=;``).
+_EXCEL_SEP = re.compile(r"\s*sep=(.)\s*")
+
+
+def _separated(lines, delimiter: str, stamped: bool):
+    """``(lines, dialect options)`` for lines separated by ``delimiter`` (``" "``: runs of spaces,
+    joined into one), the serial monitor's timestamps taken off each line when ``stamped``."""
     if stamped:
         lines = (_MONITOR_STAMP.sub("", line, count=1) for line in lines)
-    if spaced:  # columns separated by spaces (Python's print(t, v, ir), aligned columns)
-        lines, delimiter = (" ".join(line.split()) for line in lines), " "
+    if delimiter == " ":
+        lines = (" ".join(line.split()) for line in lines)
     return lines, {"delimiter": delimiter, "skipinitialspace": True}
 
 
@@ -541,11 +547,11 @@ TRUTH_UNIT_OPTION = "--truth-unit"
 class Truth(NamedTuple):
     """A log's reference position in metres (NaN where it has none) and what reading it did."""
 
-    metres: np.ndarray
+    metres: np.ndarray | None
     notes: tuple[str, ...]
 
 
-def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> Truth:
+def truth_in_metres(path, data: Columns, column: str | None, unit: str = "m") -> Truth:
     """A log's reference position (the ``"truth"`` role of ``data``, the column ``column`` of
     ``path``) logged in ``unit`` (a key of :data:`DISTANCE_UNITS`, ``--truth-unit``), in metres.
 
@@ -554,7 +560,10 @@ def truth_in_metres(path, data: Columns, column: str, unit: str = "m") -> Truth:
     metres, or in metres read as mm, is refused with a :class:`LogError` naming
     :data:`TRUTH_UNIT_OPTION`. A reference's out-of-range code (:func:`_out_of_range_code`) and an
     empty cell are steps without a truth (NaN): the figures leave them out, and the notes say how many.
+    ``column`` None (no ``--truth``): no truth, ``Truth(None, ())``.
     """
+    if column is None:
+        return Truth(None, ())
     check_units_row(path, data, {"truth": column}, {"truth": unit}, LogError, TRUTH_UNIT_OPTION)
     try:
         metres = distances_in_metres(data.values["truth"], unit, LogError, TRUTH_UNIT_OPTION, "--truth")
@@ -693,26 +702,11 @@ def time_axis(path, data: Columns, column: str, size_s: float = 1.0) -> Columns:
 def _period_in_column(period_s: float, step: float) -> float:
     """A clock's wrap ``period_s`` in the unit of a time column read as seconds whose median step is
     ``step``: s, or the ms, us or ns its steps say (a log whose unit the units check then refuses)."""
-    from ikf.models.log import MAX_PLAUSIBLE_STEP_S, TIME_UNIT_NAMES
+    from ikf.models.log import MAX_PLAUSIBLE_STEP_S, plausible_time_unit
 
     if step <= MAX_PLAUSIBLE_STEP_S:
         return period_s
-    size = next((size for _, _, size in TIME_UNIT_NAMES if step * size <= MAX_PLAUSIBLE_STEP_S), 1e-9)
-    return period_s / size
-
-
-def check_clocked_motion_units(log: Log, clocked: bool) -> None:
-    """:func:`~ikf.models.log.check_motion_units`, for a time column of times of day or dates
-    (``clocked``) without its advice of ``--time-unit``: those are seconds already."""
-    try:
-        check_motion_units(log)
-    except LogError as exc:
-        if not (clocked and exc.column == "time" and "--time-unit" in exc.message):
-            raise
-        step = float(np.median(np.diff(log.time_s)))
-        raise LogError(f"time steps of {step:g} s (median) between its times of day: a logger this slow (over "
-                       f"{MAX_PLAUSIBLE_STEP_S:g} s a row) leaves dead reckoning alone between readings "
-                       "(--trust-units accepts them)", exc.row, exc.where, exc.column) from None
+    return period_s / plausible_time_unit(step)[2]
 
 
 def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None = None,
@@ -736,14 +730,13 @@ def read_log(path, *, time: str, velocity: str, voltage: str, truth: str | None 
     if truth is not None:
         columns["truth"] = truth
     data = log_columns(path, columns, frozenset({"voltage"}), time_unit)
-    reference = None if truth is None else truth_in_metres(path, data, truth, truth_unit)
+    reference = truth_in_metres(path, data, truth, truth_unit)
     try:
         values = data.values
-        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"],
-                  None if reference is None else reference.metres,
-                  notes=data.notes + (() if reference is None else reference.notes))
+        log = Log(values["time"], values["velocity"] * velocity_scale, values["voltage"], reference.metres,
+                  notes=data.notes + reference.notes)
         if check_units:
-            check_clocked_motion_units(log, "time" in data.clocked)
+            check_motion_units(log, "time" in data.clocked)
         return log
     except LogError as exc:
         where = f"{path}, line {data.lines[exc.row]}" if exc.row is not None else str(path)
