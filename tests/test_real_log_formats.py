@@ -570,3 +570,68 @@ def test_twenty_banner_lines_are_read_and_more_refused(folder, plain):
     _same_rows(read_log(_write(folder, "banner20.csv", [*banner, *lines]), **COLUMNS), reference)
     with pytest.raises(LogError):
         read_log(_write(folder, "banner21.csv", ["one more", *banner, *lines]), **COLUMNS)
+
+
+# -- a file without a header ------------------------------------------------------------------
+
+BY_NUMBER = dict(time="1", velocity="2", voltage="3", truth="4")
+
+
+@pytest.mark.parametrize("separator", [",", ";", "\t", " "])
+def test_a_log_without_a_header_reads_by_column_number_as_the_plain_file(folder, plain, separator):
+    lines, reference = plain
+    body = lines[1:]
+    if separator != ",":
+        body = [line.replace(",", separator) for line in body]
+        if separator == ";":  # as a spreadsheet in a decimal-comma locale writes it
+            body = [line.replace(".", ",") for line in body]
+    _same_rows(read_log(_write(folder, f"no-header-{ord(separator)}.csv", body), **BY_NUMBER), reference)
+
+
+def test_column_numbers_also_read_a_file_with_a_header(folder, plain):
+    lines, reference = plain
+    _same_rows(read_log(_write(folder, "numbers-with-header.csv", lines), **BY_NUMBER), reference)
+
+
+def test_a_log_without_a_header_run_by_column_number_gives_the_plain_files_figures(capsys, folder, plain):
+    lines, _ = plain
+    path = _write(folder, "no-header-run.csv", lines[1:])
+    figures = []
+    for source, columns in ((folder / "plain.csv", RUN), (path, ("--time", 1, "--velocity", 2, "--voltage", 3,
+                                                                 "--truth", 4))):
+        code, out, err = run_cli(capsys, "run", source, *columns, "--table", folder / "model.json", "--json")
+        assert code == 0, err
+        figures.append(json.loads(out))
+    assert figures[0] == figures[1]
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--distance", "d", "--voltage", "v"], "the file has no header line (line 1 holds only numbers: 0.097, "
+                                            "3.201); give each column by its number, counting from 1 "
+                                            "(e.g. --distance 1 --voltage 2)"),
+    (["--distance", "1", "--voltage", "3"], "no column '3'; the file has no header and 2 columns: give numbers "
+                                            "from 1 to 2"),
+    (["--distance", "1", "--voltage", "1"], "column '1' is given for both distance and voltage"),
+])
+def test_a_file_without_a_header_given_names_or_a_number_it_lacks_is_refused_in_one_line(capsys, tmp_path,
+                                                                                          options, message):
+    path = tmp_path / "sweep.csv"
+    path.write_text("0.097,3.201\n0.098,3.1\n0.2,1.5\n")
+    code, _, err = run_cli(capsys, "calibrate", path, *options, "-o", tmp_path / "m.json")
+    assert_one_line_error(code, err, message)
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_a_sweep_without_a_header_calibrates_by_column_number_as_with_one(tmp_path):
+    from ikf import api
+    from ikf.models.sweeps import sweep
+
+    sw = sweep("GP2Y0A41SK", np.random.default_rng(12), n=2000)
+    rows = [f"{d:.4f}," + ("nan" if np.isnan(v) else f"{v:.4f}") for d, v in zip(sw.distance_m, sw.reading)]
+    (tmp_path / "bare.csv").write_text("\n".join(rows) + "\n")
+    (tmp_path / "named.csv").write_text("d,ir\n" + "\n".join(rows) + "\n")
+    got = api.calibrate(tmp_path / "bare.csv", distance="1", voltage="2")
+    want = api.calibrate(tmp_path / "named.csv", distance="d", voltage="ir")
+    np.testing.assert_array_equal(got.table.std_v, want.table.std_v)
+    np.testing.assert_array_equal(got.sensor.parameters, want.sensor.parameters)
+    assert got.branch == want.branch

@@ -165,6 +165,8 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         :data:`MAX_UNREADABLE_SHARE` (the message names the first one's line and column).
     """
     path = Path(path)
+    # Every column given by number (1, 2, ...): the file may have no header, its first line data.
+    by_number = all(_COLUMN_NUMBER.fullmatch(name) for name in columns.values())
     named = {}
     for role, name in columns.items():
         if name in named:
@@ -179,7 +181,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     clocked: set = set()
     try:
         with handle:
-            lines_in, dialect = _delimited(handle, tuple(columns.values()))
+            lines_in, dialect = _delimited(handle, () if by_number else tuple(columns.values()))
             decimal_comma = dialect["delimiter"] != ","
             reader = csv.reader(lines_in, **dialect)
             for row in reader:
@@ -203,7 +205,11 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                         and _units_row(row, index.values()):
                     units = {role: (row[col].strip(), line) for role, col in index.items() if col < len(row)}
                     continue
-                if header is None:
+                if header is None and by_number and _numbers_only(row):  # no header: this line is data
+                    header = [str(k + 1) for k in range(len(row))]
+                    _check_header(path, header, line, columns)
+                    index = {role: int(name) - 1 for role, name in columns.items()}
+                elif header is None:
                     names = [h.strip() for h in row]
                     if any(name not in names for name in columns.values()):
                         preamble.append((names, line))  # a banner before the header, or a header without them
@@ -277,9 +283,34 @@ def _check_header(path, header: list[str], line: int, columns: dict[str, str]) -
     if twice:
         raise LogError(f"{where}: column {', '.join(map(repr, twice))} appears more than once in the header")
     missing = [name for name in columns.values() if name not in header]
+    if missing and all(_COLUMN_NUMBER.fullmatch(name) for name in columns.values()):
+        if header == [str(k + 1) for k in range(len(header))]:  # no header: the columns are numbered
+            raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has no header and "
+                           f"{len(header)} columns: give numbers from 1 to {len(header)}")
+        raise LogError(f"{path}, line {line}: the header names the columns {', '.join(map(repr, header))}; give "
+                       "them by name (numbers are for a file without a header)")
+    if missing and _numbers_only(header):  # a file without a header: its first line is data
+        shown = ", ".join(header[:4]) + (", ..." if len(header) > 4 else "")
+        example = " ".join(f"--sensor {role[7:]}={k + 1}" if role.startswith("sensor:") else f"--{role} {k + 1}"
+                           for k, role in enumerate(columns))
+        raise LogError(f"{path}: the file has no header line (line {line} holds only numbers: {shown}); give "
+                       f"each column by its number, counting from 1 (e.g. {example})")
     if missing:
         raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has "
                        f"columns {', '.join(map(repr, header))}")
+
+
+#: A column given by its number, counting from 1 (for a file without a header).
+_COLUMN_NUMBER = re.compile(r"[1-9]\d{0,3}")
+
+
+def _numbers_only(cells) -> bool:
+    """Whether ``cells`` (a first line) are all numbers or missing values, two or more of them
+    numbers (with a decimal point or comma): data, not a header."""
+    cells = [c.strip() for c in cells]
+    numbers = sum(NUMBER.fullmatch(c.replace(",", ".", 1)) is not None for c in cells)
+    return numbers >= 2 and all(NUMBER.fullmatch(c.replace(",", ".", 1)) or c.lower() in MISSING_CELLS
+                                for c in cells)
 
 
 def _data_row(path, row, line, header, index, columns, optional, positive, clock, decimal_comma,
@@ -452,6 +483,9 @@ def _delimited(handle, names=()):
     bare = _MONITOR_STAMP.sub("", header, count=1) if stamped else header
     if "," not in bare:
         delimiter = max(";\t", key=bare.count) if any(c in bare for c in ";\t") else ","
+    for other in ";\t":  # a first line of data (no header) in decimal commas: 0,097;3,201
+        if _numbers_only(bare.split(other)):
+            delimiter = other
     if delimiter == "," and "," not in bare and re.search(r"\S\s+\S", bare.strip()) is not None:
         delimiter = " "  # columns separated by spaces (Python's print(t, v, ir), aligned columns)
     return _separated(itertools.chain(head, handle), delimiter, stamped)

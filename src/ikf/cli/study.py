@@ -276,7 +276,8 @@ def register(subparsers) -> None:
                     "per-bin noise table (the paper's section 2.2.1) from a CSV of reference "
                     "distances (m; cm or mm with --distance-unit) and readings (V, or as the rig logs "
                     "them: mV or ADC counts, a ranger's m, cm or mm). Rows with an empty, NaN, NA or "
-                    "inf cell are dropped; the rows may come in any order. The valid "
+                    "inf cell are dropped; the rows may come in any order; a file without a header "
+                    "names its columns by number (--distance 1 --voltage 2). The valid "
                     "branch is found at both ends (fold-back peak, far-end noise floor), the "
                     "curve form and the bins are chosen from the data.")
     p.add_argument("data", metavar="DATA.csv")
