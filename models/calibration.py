@@ -49,6 +49,9 @@ from ikf.core.errors import CalibrationError, SensorModelError
 from ikf.core.noise_table import NoiseFit, NoiseTable, bin_of
 from ikf.core.sensor import SensorCurve, linear_reading, sharp_voltage
 
+#: Fewest usable samples a calibration takes: three bins of 30 on the valid branch, and enough
+#: beside it to tell where the readings fall (a test of a fall needs 60).
+MIN_SAMPLES = 100
 #: The paper's binning: 10 equal intervals over 0.56-2.44 V (the built-in sensor's table).
 PAPER_BINS = 10
 PAPER_VMIN_V = 0.56
@@ -389,7 +392,8 @@ _DISTANCE_UNITS = (("m", 0.5, 2.0), ("cm", 50.0, 200.0), ("mm", 500.0, 2000.0))
 
 def reading_unit(gain: float, linear: bool, big: bool) -> str:
     """The unit of a sensor's readings, from the fitted gain (reading per metre): a linear
-    reading that grows about one for one with distance is a distance (m, cm or mm); an IR
+    reading (or one that rises with distance: a ranger's, whatever curve fits it best) that
+    grows about one for one with distance is a distance (m, cm or mm); an IR
     reading above 12 is not volts but the converter's counts or millivolts (``"raw"``)."""
     if linear:
         for unit, low, high in _DISTANCE_UNITS:
@@ -1409,13 +1413,14 @@ def calibrate(
     asked_options = dict(curve=curve, bins=bins, bins_by=bins_by, vmin=vmin, vmax=vmax, edges_v=edges_v,
                  min_distance=min_distance, max_distance=max_distance, min_count=min_count,
                  confidence=confidence, name=name, source=source, unit=unit)
-    if distance.size < 10:
-        raise CalibrationError(f"calibration needs at least 10 samples, got {distance.size}")
     usable = _usable(distance, voltage)
     not_finite = int(distance.size - usable.sum())
-    if usable.sum() < 10:
-        raise CalibrationError(f"only {int(usable.sum())} of {distance.size} rows have a finite voltage and a "
-                               "distance > 0 m; calibration needs at least 10")
+    if usable.sum() < MIN_SAMPLES:
+        rows = (f"{distance.size} samples" if usable.all() else
+                f"{int(usable.sum())} of {distance.size} rows with a finite reading and a distance > 0 m")
+        raise CalibrationError(f"calibration needs at least {MIN_SAMPLES} samples, got {rows}: the noise is "
+                               "estimated from the spread of many readings, so log every reading (30 or more at "
+                               "each of 10 or more distances, or a slow sweep), not one average per distance")
     # Units from the typical (90th percentile) value: a few sentinel rows must not decide.
     typical_d = np.quantile(distance[usable], [0.9])
     typical_v = np.quantile(np.abs(voltage[usable]), [0.9])
@@ -1481,9 +1486,9 @@ def calibrate(
         raise CalibrationError(
             f"the {choice.form} curve does not fit the readings on the branch {span[0]:.3f}-{span[1]:.3f} m "
             f"(residual {misfit:.1f} noise stds, {MAX_MISFIT:g} at most): set another --curve, or --curve auto")
-    if unit is None:  # a linear reading that grows about one for one with distance is a distance
+    if unit is None:  # a reading that grows about one for one with distance is a distance
         gain = (predict(span[1]) - predict(span[0])) / (span[1] - span[0])
-        unit = reading_unit(gain, choice.form == "linear", big_readings)
+        unit = reading_unit(gain, choice.form == "linear" or branch.rising, big_readings)
     try:
         sensor = build(name, unit)
     except SensorModelError as exc:

@@ -213,6 +213,8 @@ def rig_track(n: int, span_m: tuple[float, float], rng: np.random.Generator,
             length = max(1, int(round(length * rate_hz / SAMPLE_RATE_HZ)))
         speed[k:k + length] = 0.0 if rng.random() < 0.15 else rng.uniform(0.2, 2.0)
         k += length
+    if not speed.any():  # a track so short that the rig stood still throughout: one drive
+        speed[:] = 1.0
     travel = np.cumsum(speed) * dt
     travel *= passes * (hi - lo) / travel[-1]
     phase = np.mod(travel, 2.0 * (hi - lo))

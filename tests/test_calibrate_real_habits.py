@@ -308,3 +308,49 @@ def test_a_ranger_in_whole_centimetres_held_at_fixed_distances_keeps_its_roundin
     for kind in ("GP2Y0A02YK0F", "ultrasonic"):
         sw = sweep(kind, np.random.default_rng([61, 0]))
         assert calibrate(sw.distance_m, sw.reading).notes == ()
+
+
+# -- a bin's mean beyond the curve's end -------------------------------------------------------
+def test_a_top_bins_mean_above_the_curves_end_by_its_noise_still_makes_a_model_run_uses(tmp_path):
+    # As on a real GP2Y0A41SK log: the rig stands at the sweep's start, on the branch, and the
+    # noise there is skewed upwards. The robust curve follows the readings' middle, so the top
+    # bin's mean reading lies above the curve's highest value (by 2.4 mV in 66 mV of noise):
+    # the model was refused by every filter ("lies off the sensor curve's valid branch").
+    from ikf.core.errors import ModelError
+    from ikf.core.noise import bin_r
+    from ikf.core.noise_table import NoiseTable
+    from ikf.io import model_to_json, read_model
+
+    rng = np.random.default_rng([90, 1])
+    sw = sweep("GP2Y0A41SK", rng, 3000, sweep_m=(0.097, 1.0), noise=(0.07, 0.15))
+    start = sw.model.clean(np.full(150, 0.097))
+    stood = start + 0.05 * rng.standard_normal(150) + rng.exponential(0.05, 150) - 0.05
+    stood = np.round(stood / sw.model.step) * sw.model.step
+    found = calibrate(np.r_[np.full(150, 0.097), sw.distance_m], np.r_[stood, sw.reading])
+    top = found.sensor.voltage_span_v[1]
+    k = int(np.argmax(found.table.mean_v))
+    assert 0 < found.table.mean_v[k] - top < found.table.std_v[k]  # the case this test is about
+    (tmp_path / "m.json").write_text(model_to_json(found.sensor, found.table))
+    sensor, table = read_model(tmp_path / "m.json")
+    assert np.all(np.isfinite(bin_r(sensor, table)) & (bin_r(sensor, table) > 0))
+    # A mean further off than its bin's noise is still a table of another sensor.
+    mean = table.mean_v.copy()
+    mean[k] = top + 1.5 * table.std_v[k]
+    other = NoiseTable(edges_v=table.edges_v, mean_v=mean, std_v=table.std_v, count=table.count)
+    with pytest.raises(ModelError, match=rf"bin {k}'s mean voltage .* lies off the sensor curve's valid branch "
+                                         r"\(.*\) by more than its std"):
+        bin_r(sensor, other)
+
+
+def test_a_ranger_in_metres_that_a_spline_fits_best_is_still_a_model_in_metres():
+    # A real ranger's small bend (a MaxBotix over 0.3-3.3 m): auto picks the spline, and the
+    # readings, growing one for one with distance, are metres (the unit was "V" for any form
+    # but the line).
+    rng = np.random.default_rng(31)
+    d = rng.uniform(0.3, 3.3, 3000)
+    reading = np.round(0.97 * d + 0.012 * d ** 2 + 0.003 * rng.standard_normal(d.size), 3)
+    found = calibrate(d, reading)
+    assert found.curve.form == "spline"  # the case this test is about
+    assert found.sensor.unit == "m"
+    ir = sweep("GP2Y0A21YK", np.random.default_rng(31))
+    assert calibrate(ir.distance_m, ir.reading).sensor.unit == "V"  # a falling reading stays volts

@@ -133,10 +133,12 @@ def test_a_sparse_bin_is_named(sensor, table, rng):
 
 @pytest.mark.parametrize("distance, voltage, message", [
     (np.linspace(0.2, 1, 50), np.linspace(2, 1, 49), r"voltage must have shape \(50,\)"),
-    (np.r_[np.linspace(0.2, 1, 5), np.full(45, np.nan)], np.linspace(2, 1, 50),
-     "only 5 of 50 rows have a finite voltage and a distance > 0 m"),
+    (np.r_[np.linspace(0.2, 1, 95), np.full(45, np.nan)], np.linspace(2, 1, 140),
+     "got 95 of 140 rows with a finite reading and a distance > 0 m"),
     (np.linspace(-1.0, 0.1, 50), np.linspace(2, 1, 50), r"distance must be > 0 m, got -1\.0 at row 0"),
-    (np.linspace(0.2, 1, 5), np.linspace(2, 1, 5), "needs at least 10 samples, got 5"),
+    # One average per distance (a table of 21 stations): no spread to take the noise from.
+    (np.linspace(0.2, 1, 21), np.linspace(2, 1, 21), "needs at least 100 samples, got 21 samples: the noise is "
+                                                     "estimated from the spread of many readings"),
     (np.linspace(0.2, 1, 200), np.full(200, 1.0), "do not fall or rise significantly with distance anywhere"),
 ])
 def test_bad_samples_are_refused(distance, voltage, message):

@@ -195,7 +195,7 @@ def test_deliberately_bad_sweeps_say_what_and_which_option(case, message):
     elif case == "time column":
         v = np.arange(d.size) / 17.0
     else:  # fewer than MIN_AUTO_BINS bins of 30 on the branch
-        d, v = d[::40], v[::40]
+        d, v = d[::25], v[::25]  # 120 samples: over MIN_SAMPLES, under 90 on the branch
     with pytest.raises(CalibrationError, match=message) as info:
         calibrate(d, v)
     assert "\n" not in str(info.value)

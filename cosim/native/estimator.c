@@ -161,9 +161,9 @@ static int check_parameters(Instance *inst, int quiet) {
                     PROBLEM("parameter edges_v[%d] = %s V lies off the sensor curve's valid branch "
                             "(%.6g-%.6g V): the noise table does not match the sensor", k, num(inst, edges[k]), IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
             for (k = 0; k < IKF_N_BINS; k++)
-                if (!isfinite(c->mean_m[k]))
+                if (mean[k] < IKF_V_BRANCH_LO - std[k] || mean[k] > IKF_V_BRANCH_HI + std[k])  /* ikf.core.noise.bin_r's rule */
                     PROBLEM("parameter mean_v[%d] = %s V lies off the sensor curve's valid branch "
-                            "(%.6g-%.6g V): the noise table does not match the sensor", k, num(inst, mean[k]), IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
+                            "(%.6g-%.6g V) by more than its std: the noise table does not match the sensor", k, num(inst, mean[k]), IKF_V_BRANCH_LO, IKF_V_BRANCH_HI);
             if (n == 0 && s->integer[IKF_INT_NOISE_MODE] == 1)
                 for (k = 0; k < IKF_N_BINS; k++)
                     if (!isfinite(c->r_bins[k])) {

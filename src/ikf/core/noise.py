@@ -106,14 +106,15 @@ def bin_r(sensor: SensorCurve, table: NoiseTable) -> np.ndarray:
         If a bin's mean voltage or an edge lies off the sensor's valid branch (a table that
         does not match the sensor).
     """
-    distance = sensor.distance(table.mean_v)
-    off = ~np.isfinite(distance)
+    # A bin's mean reading may lie beyond the curve's end by its noise (the readings where the
+    # rig stood at the branch's end, their upward spikes clipped only beyond 4 stds).
+    v_far, v_near = sensor.voltage_span_v
+    off = (table.mean_v < v_far - table.std_v) | (table.mean_v > v_near + table.std_v)
     if off.any():
         k = int(np.argmax(off))
-        v_far, v_near = sensor.voltage_span_v
         raise ModelError(
             f"bin {k}'s mean voltage {table.mean_v[k]:.3f} V lies off the sensor curve's valid "
-            f"branch ({v_far:.3f}-{v_near:.3f} V): the noise table does not match the sensor"
+            f"branch ({v_far:.3f}-{v_near:.3f} V) by more than its std: the noise table does not match the sensor"
         )
     edges = bin_distance_edges(sensor, table)
     lo, hi = np.minimum(edges[:-1], edges[1:]), np.maximum(edges[:-1], edges[1:])
