@@ -354,3 +354,20 @@ def test_a_ranger_in_metres_that_a_spline_fits_best_is_still_a_model_in_metres()
     assert found.sensor.unit == "m"
     ir = sweep("GP2Y0A21YK", np.random.default_rng(31))
     assert calibrate(ir.distance_m, ir.reading).sensor.unit == "V"  # a falling reading stays volts
+
+
+def test_a_stepwise_sweep_starting_on_the_branch_says_so_not_a_peak_with_nothing_dropped(capsys, tmp_path):
+    # Target held at 20, 30, ... 150 cm, 50 readings each: the first station reads highest,
+    # its peak is no fold-back, and no sample lies before the branch.
+    model = sweep_models()["GP2Y0A02YK0F"]
+    rng = np.random.default_rng(0)  # a draw whose first station the branch search takes for a peak
+    d = np.repeat(np.arange(0.20, 1.501, 0.10), 50)
+    clean = model.clean(d)
+    v = np.round((clean + model.noise_std(clean) * rng.standard_normal(d.size)) / model.step) * model.step
+    (tmp_path / "stations.csv").write_text("d,v\n" + "\n".join(f"{a:.2f},{b:.4f}" for a, b in zip(d, v)) + "\n")
+    code, out, err = run_cli(capsys, "calibrate", str(tmp_path / "stations.csv"), "--distance", "d", "--voltage", "v",
+                             "-o", str(tmp_path / "m.json"))
+    assert code == 0, err
+    found = calibrate(d, v)
+    assert found.branch.dropped_near == 0 and found.branch.peak_m == pytest.approx(0.20)  # the case
+    assert "near end at the sweep's first sample" in out and "0 samples dropped" not in out, out

@@ -124,7 +124,7 @@ def print_fused(result, heading: str) -> None:
     print(heading)
     for c in result.channels:
         lo, hi = c.sensor.distance_span_m
-        print(f"  {c.name:12s} {c.sensor.form} curve, valid {lo:.3f}-{hi:.3f} m, lag {c.lag_s:g} s ({c.sensor.name})")
+        print(f"  {c.name:12s} {c.sensor.form} curve, valid {lo:.3f}-{hi:.3f} m, lag {c.lag_s:.3g} s ({c.sensor.name})")
     print(f"Q {result.q_m2:.3e} m^2 per step (median); gate {result.gate:g}")
     print()
     print(table(*count_rows(result)))

@@ -520,9 +520,10 @@ def calibrate_command(args) -> int:
     peak = "none in the samples" if math.isnan(b.peak_m) else f"{b.peak_m:.3f} m"
     change = "rise" if b.rising else "fall"
     where = "end of the dead zone" if found.sensor_kind == "linear" else "fold-back peak"
-    near_end = (f"near end {b.dropped_near} samples dropped ({where}: {peak})" if b.dropped_near or
-                not math.isnan(b.peak_m) else "near end at the sweep's first sample (no fold-back or dead zone in "
-                f"the samples: the sensor's range may start closer)")
+    # Nothing dropped: the branch starts at the first sample (a peak in the first station is no fold-back).
+    near_end = (f"near end {b.dropped_near} samples dropped ({where}: {peak})" if b.dropped_near else
+                "near end at the sweep's first sample (no fold-back or dead zone in the samples: the sensor's range "
+                "may start closer)")
     far_end = (f"far end {b.dropped_far} dropped (no significant {change} beyond)" if b.dropped_far else
                f"far end at the sweep's last sample (the readings still {change} there: the sensor's range may "
                "reach further)")
