@@ -21,7 +21,8 @@ from scipy import optimize, stats
 from ikf.core.checks import check_scalar
 from ikf.core.errors import LogError, ModelError
 from ikf.core.kalman import (DEFAULT_GATE, DEFAULT_PATIENCE, DEFAULT_UPDATE, DRIFT_PRIORS, ERROR_MODELS, FOLDBACK,
-                             GATED, NOT_OBSERVABLE, OFF_BRANCH, UPDATES, USED, process_noise)
+                             GATED, NEAR_MARGIN_SIGMA, NOT_OBSERVABLE, OFF_BRANCH, UPDATES, USED,
+                             process_noise)
 from ikf.estimation.filtering import Acceptance, Drift, FilterResult, VoltageUpdate, filter_pass
 from ikf.estimation.metrics import METRIC_NAMES, Interval, Metrics, compute_metrics, mean_interval
 from ikf.core.noise import (BinnedR, BranchReadings, ConstantR, NoiseModel, Observations, OracleR, ReadingRule, bin_r,
@@ -1093,6 +1094,36 @@ def few_used_warning(observations: Observations, result: FilterResult | None, wh
             "the sensor's range?")
 
 
+#: Share of a log's steps that a filter may spend locked out of its sensor (see
+#: :func:`locked_out_warning`) before the run warns.
+LOCKED_OUT_SHARE = 0.2
+
+
+def locked_out_warning(estimate_: Estimate, time_s: np.ndarray, span_m, default_q: bool) -> str | None:
+    """A warning when the filter could not take a reading on more than :data:`LOCKED_OUT_SHARE`
+    of the steps because its prior had grown wider than the sensor's valid range ``span_m``:
+    a prediction must lie :data:`~ikf.core.kalman.NEAR_MARGIN_SIGMA` prior stds inside the
+    range's near end, which no prediction does once that many stds exceed the range (after a
+    stretch beyond it on dead reckoning alone). The filter then follows dead reckoning to
+    the end; a smaller process noise (``default_q``: the default's, which ``ikf tune`` fits
+    from the log) lets it take the sensor again."""
+    result = estimate_.result
+    if result.status is None or result.status.ndim != 1 or result.drift is not None:
+        return None
+    wide = NEAR_MARGIN_SIGMA * np.sqrt(result.p_prior) > span_m[1] - span_m[0]
+    locked = (result.status == NOT_OBSERVABLE) & wide
+    if locked.mean() <= LOCKED_OUT_SHARE:
+        return None
+    first = int(np.argmax(locked))
+    fix = ("the default process noise (a commanded velocity's scale error) is too large for this drive: `ikf tune` "
+           "fits it from this log (no truth needed), then `ikf run --tuned`" if default_q else
+           "a smaller process noise (--q, --q1) lets it take the sensor again")
+    return (f"the {estimate_.name} filter could not take a reading on {locked.mean():.0%} of the steps (from "
+            f"{time_s[first] - time_s[0]:.1f} s on): its uncertainty ({NEAR_MARGIN_SIGMA:g} sigma up to "
+            f"{NEAR_MARGIN_SIGMA * np.sqrt(np.nanmax(result.p_prior)):.2f} m) grew wider than the sensor's range "
+            f"({span_m[0]:.3f}-{span_m[1]:.3f} m) while the target was beyond it, so it followed dead reckoning; {fix}")
+
+
 def rate_warning(log: Log, observations: Observations, sensor: SensorCurve, table: NoiseTable,
                  result: FilterResult | None = None) -> str | None:
     """A warning when the IR range changes much faster or slower than the velocity's integral
@@ -1234,5 +1265,8 @@ def replay(log: Log, sensor: SensorCurve, table: NoiseTable, *, q_m2: float | No
     # How fast the readings the conventional filter used (in distance) follow the travel.
     rate = None if checked.wrong_way else rate_warning(log, observations, sensor, table,
                                                        estimates["conventional"].result)
+    locked = locked_out_warning(estimates["proposed"], log.time_s, sensor.distance_span_m,
+                                q_m2 is None and q0_m2 is None and q1 == DEFAULT_Q1) if by_prediction else None
+    warned = tuple(w for w in (rate, locked) if w)
     return ReplayResult(log, float(np.median(q)), q_source, r_conv, r_source, estimates, filters,
-                        checked.warnings + ((rate,) if rate else ()), start, gate, error_model, update)
+                        checked.warnings + warned, start, gate, error_model, update)

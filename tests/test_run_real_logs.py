@@ -216,3 +216,36 @@ def test_the_truth_unit_option_is_documented_as_calibrates_distance_unit(capsys)
             run_cli(capsys, command, "--help")
         out = capsys.readouterr().out
         assert "--truth-unit {m,cm,mm}" in out and "the unit of the --truth column (default m)" in " ".join(out.split())
+
+
+def test_a_filter_locked_out_of_a_short_range_sensor_by_its_own_spread_is_told_to_tune(capsys, tmp_path):
+    # As on a real course log with a GP2Y0A02YK0F: the robot drives far beyond a short range
+    # sensor's branch on a commanded velocity; with the default process noise the spread grows
+    # wider than the range, no prediction then lies far enough inside it, and the filter rides
+    # dead reckoning to the end, though the robot comes back into range.
+    from ikf.estimation.study import NOT_OBSERVABLE, replay
+    from ikf.models.calibration import calibrate
+    from ikf.models.log import Log
+    from ikf.models.sweeps import sweep
+
+    rng = np.random.default_rng(3)
+    sw = sweep("GP2Y0A41SK", rng)
+    found = calibrate(sw.distance_m, sw.reading)
+    t = np.arange(0.0, 80.0, 1 / 17)
+    x = 1.6 - 1.45 * np.cos(2 * np.pi * t / 80.0)  # from 0.15 m out to 3.05 m and back
+    v_true = np.gradient(x, t)
+    clean = sw.model.clean(x)
+    noisy = clean + sw.model.noise_std(clean) * rng.standard_normal(t.size)
+    voltage = np.round(noisy / sw.model.step) * sw.model.step
+    log = Log(t, 0.85 * v_true, voltage, x)
+    default = replay(log, found.sensor, found.table)
+    locked = [w for w in default.warnings if "could not take a reading" in w]
+    assert len(locked) == 1 and "`ikf tune`" in locked[0], default.warnings
+    status = default.estimates["proposed"].result.status
+    back = (t > 60.0) & (x < found.branch.far_m - 0.05)  # the robot back inside the branch, its last 6 s
+    assert back.sum() > 80 and np.all(status[back] == NOT_OBSERVABLE)
+    small = replay(log, found.sensor, found.table, q1=0.01)  # a process noise of the drive's size
+    assert not any("could not take a reading" in w for w in small.warnings)
+    assert np.mean(small.estimates["proposed"].result.status[back] == 0) > 0.5
+    errors = [np.abs(r.estimates["proposed"].x_hat_m[back] - x[back]).mean() for r in (small, default)]
+    assert errors[0] < errors[1], errors
