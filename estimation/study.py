@@ -1105,8 +1105,9 @@ def locked_out_warning(estimate_: Estimate, time_s: np.ndarray, span_m, default_
     a prediction must lie :data:`~ikf.core.kalman.NEAR_MARGIN_SIGMA` prior stds inside the
     range's near end, which no prediction does once that many stds exceed the range (after a
     stretch beyond it on dead reckoning alone). The filter then follows dead reckoning to
-    the end; a smaller process noise (``default_q``: the default's, which ``ikf tune`` fits
-    from the log) lets it take the sensor again."""
+    the end. A smaller process noise (``default_q``: the default's, which ``ikf tune`` fits
+    from the log) lets it take readings again, which helps only where the readings beyond the
+    range do not pass for readings near its far end."""
     result = estimate_.result
     if result.status is None or result.status.ndim != 1 or result.drift is not None:
         return None
@@ -1115,13 +1116,13 @@ def locked_out_warning(estimate_: Estimate, time_s: np.ndarray, span_m, default_
     if locked.mean() <= LOCKED_OUT_SHARE:
         return None
     first = int(np.argmax(locked))
-    fix = ("the default process noise (a commanded velocity's scale error) is too large for this drive: `ikf tune` "
-           "fits it from this log (no truth needed), then `ikf run --tuned`" if default_q else
-           "a smaller process noise (--q, --q1) lets it take the sensor again")
-    return (f"the {estimate_.name} filter could not take a reading on {locked.mean():.0%} of the steps (from "
+    tune = "`ikf tune`, then `ikf run --tuned`" if default_q else "--q, --q1"
+    return (f"the {estimate_.name} filter took no reading on {locked.mean():.0%} of the steps (from "
             f"{time_s[first] - time_s[0]:.1f} s on): its uncertainty ({NEAR_MARGIN_SIGMA:g} sigma up to "
             f"{NEAR_MARGIN_SIGMA * np.sqrt(np.nanmax(result.p_prior)):.2f} m) grew wider than the sensor's range "
-            f"({span_m[0]:.3f}-{span_m[1]:.3f} m) while the target was beyond it, so it followed dead reckoning; {fix}")
+            f"({span_m[0]:.3f}-{span_m[1]:.3f} m) while the target was beyond it, and it followed dead reckoning; "
+            f"a smaller process noise ({tune}) lets it take readings again, but beyond its range the sensor reads "
+            "as near its far end: on a course much longer than the range, fuse a longer-range sensor (--sensor)")
 
 
 def rate_warning(log: Log, observations: Observations, sensor: SensorCurve, table: NoiseTable,

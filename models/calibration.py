@@ -1420,7 +1420,8 @@ def calibrate(
                 f"{int(usable.sum())} of {distance.size} rows with a finite reading and a distance > 0 m")
         raise CalibrationError(f"calibration needs at least {MIN_SAMPLES} samples, got {rows}: the noise is "
                                "estimated from the spread of many readings, so log every reading (30 or more at "
-                               "each of 10 or more distances, or a slow sweep), not one average per distance")
+                               "each of 10 or more distances, or a slow sweep; one average per distance has no "
+                               "spread)")
     # Units from the typical (90th percentile) value: a few sentinel rows must not decide.
     typical_d = np.quantile(distance[usable], [0.9])
     typical_v = np.quantile(np.abs(voltage[usable]), [0.9])

@@ -608,7 +608,9 @@ def test_a_log_without_a_header_run_by_column_number_gives_the_plain_files_figur
 @pytest.mark.parametrize("options, message", [
     (["--distance", "d", "--voltage", "v"], "the file has no header line (line 1 holds only numbers: 0.097, "
                                             "3.201); give each column by its number, counting from 1 "
-                                            "(e.g. --distance 1 --voltage 2)"),
+                                            "(e.g. --distance 1 for the first)"),
+    (["--distance", "0", "--voltage", "2"], "its columns are numbered from 1 to 2, got '0'"),
+    (["--distance", "d", "--voltage", "2"], "give every column by its number, counting from 1 (not 'd' by name)"),
     (["--distance", "1", "--voltage", "3"], "no column '3'; the file has no header and 2 columns: give numbers "
                                             "from 1 to 2"),
     (["--distance", "1", "--voltage", "1"], "column '1' is given for both distance and voltage"),
@@ -635,3 +637,39 @@ def test_a_sweep_without_a_header_calibrates_by_column_number_as_with_one(tmp_pa
     np.testing.assert_array_equal(got.table.std_v, want.table.std_v)
     np.testing.assert_array_equal(got.sensor.parameters, want.sensor.parameters)
     assert got.branch == want.branch
+
+
+@pytest.mark.parametrize("header, names", [("0,1,2", ("1", "2")), ("1,2,3", ("2", "3")), (",0,1", ("0", "1"))])
+def test_a_header_of_column_numbers_is_a_header_named_by_them(tmp_path, header, names):
+    # pandas' to_csv of unnamed columns writes 0,1,2 (",0,1" with its index): names, not a sample.
+    rows = [f"{k},{0.2 + 0.001 * k:.4f},{2.0 - 0.0005 * k:.4f}" for k in range(300)]
+    if header.startswith(","):
+        rows = [row.split(",", 1)[1] for row in rows]
+        rows = [f"{k},{row}" for k, row in enumerate(rows)]
+    (tmp_path / "numbered.csv").write_text(header + "\n" + "\n".join(rows) + "\n")
+    data = read_columns(tmp_path / "numbered.csv", {"distance": names[0], "voltage": names[1]})
+    assert data.values["distance"].size == 300 and data.values["distance"][0] == 0.2
+
+
+def test_a_log_without_a_header_by_number_reads_past_a_cut_first_line_a_banner_and_clock_times(folder, plain):
+    lines, reference = plain
+    body = lines[1:]
+    cut = _write(folder, "cut-first.csv", [body[0][-12:], *body])  # a capture that began mid-line
+    log = read_log(cut, **BY_NUMBER)
+    _same_rows(log, reference)
+    assert len(log.notes) == 1 and "line 1" in log.notes[0]
+    semicolons = [line.replace(",", ";").replace(".", ",") for line in lines[:50]]
+    banner = _write(folder, "banner-comma.csv", ["IR rig v2, 115200 baud", *semicolons])
+    _same_rows(read_log(banner, **BY_NUMBER), read_log(_write(folder, "first-50b.csv", lines[:50]), **COLUMNS))
+    stamped = [f"12:{int(t // 60):02d}:{t % 60:06.3f}," + line.split(",", 1)[1]
+               for t, line in zip(reference.time_s, body[:200])]
+    log = read_log(_write(folder, "clock-no-header.csv", stamped), **BY_NUMBER)
+    np.testing.assert_allclose(log.time_s - log.time_s[0], reference.time_s[:200] - reference.time_s[0], atol=1e-9)
+
+
+def test_a_units_row_under_a_header_still_counts_when_columns_are_given_by_number(capsys, tmp_path):
+    rows = [f"{0.1 + 0.001 * k:.4f},{2.5 - 0.0015 * k:.4f}" for k in range(300)]
+    (tmp_path / "mm.csv").write_text("enc,ir\nmm,V\n" + "\n".join(rows) + "\n")
+    code, _, err = run_cli(capsys, "calibrate", tmp_path / "mm.csv", "--distance", "1", "--voltage", "2",
+                           "-o", tmp_path / "m.json")
+    assert_one_line_error(code, err, "the units row gives 'mm' for column '1'", "--distance-unit mm")

@@ -239,13 +239,13 @@ def test_a_filter_locked_out_of_a_short_range_sensor_by_its_own_spread_is_told_t
     voltage = np.round(noisy / sw.model.step) * sw.model.step
     log = Log(t, 0.85 * v_true, voltage, x)
     default = replay(log, found.sensor, found.table)
-    locked = [w for w in default.warnings if "could not take a reading" in w]
+    locked = [w for w in default.warnings if "took no reading" in w]
     assert len(locked) == 1 and "`ikf tune`" in locked[0], default.warnings
     status = default.estimates["proposed"].result.status
     back = (t > 60.0) & (x < found.branch.far_m - 0.05)  # the robot back inside the branch, its last 6 s
     assert back.sum() > 80 and np.all(status[back] == NOT_OBSERVABLE)
     small = replay(log, found.sensor, found.table, q1=0.01)  # a process noise of the drive's size
-    assert not any("could not take a reading" in w for w in small.warnings)
+    assert not any("took no reading" in w for w in small.warnings)
     assert np.mean(small.estimates["proposed"].result.status[back] == 0) > 0.5
     errors = [np.abs(r.estimates["proposed"].x_hat_m[back] - x[back]).mean() for r in (small, default)]
     assert errors[0] < errors[1], errors

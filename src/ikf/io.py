@@ -179,9 +179,10 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     header, lines, units, preamble, unreadable, undecodable, first_undecodable = None, [], None, [], [], None, None
     values = {role: [] for role in columns}
     clocked: set = set()
+    widest = 0  # the most cells of a data row read
     try:
         with handle:
-            lines_in, dialect = _delimited(handle, () if by_number else tuple(columns.values()))
+            lines_in, dialect = _delimited(handle, () if by_number else tuple(columns.values()), by_number)
             decimal_comma = dialect["delimiter"] != ","
             reader = csv.reader(lines_in, **dialect)
             for row in reader:
@@ -205,10 +206,15 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                         and _units_row(row, index.values()):
                     units = {role: (row[col].strip(), line) for role, col in index.items() if col < len(row)}
                     continue
-                if header is None and by_number and _numbers_only(row):  # no header: this line is data
-                    header = [str(k + 1) for k in range(len(row))]
-                    _check_header(path, header, line, columns)
+                if header is None and by_number and _numbers_only(row) and not _numbered_header(row):
+                    # No header (or one skipped before, as a banner): this line is data. Rows are
+                    # read as wide as the largest number asked for; a row short of it is unreadable.
+                    header = [str(k + 1) for k in range(max(int(name) for name in columns.values()))]
                     index = {role: int(name) - 1 for role, name in columns.items()}
+                    if (len(preamble) >= 2 and len(preamble[-1][0]) == len(preamble[-2][0]) > 1
+                            and _units_row(preamble[-1][0], index.values())):  # a header, then its units row
+                        cells, at = preamble[-1]
+                        units = {role: (cells[col], at) for role, col in index.items() if col < len(cells)}
                 elif header is None:
                     names = [h.strip() for h in row]
                     if any(name not in names for name in columns.values()):
@@ -229,6 +235,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                     unreadable.append((line, bad.args[0], bad.args[1] if len(bad.args) > 1 else None))
                     continue
                 lines.append(line)
+                widest = max(widest, len(row))
                 for role, value in cells.items():
                     values[role].append(value)
     except (UnicodeDecodeError, EOFError, OSError, lzma.LZMAError) as exc:
@@ -258,6 +265,11 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         more = f"; and {len(unreadable) - 3} more" if len(unreadable) > 3 else ""
         notes = (f"{path}: skipped {len(unreadable)} of {rows} rows that cannot be read (serial noise, a line cut "
                  f"off?): {shown}{more}",)
+    beyond = [name for name in columns.values() if by_number and header == [str(k + 1) for k in range(len(header))]
+              and lines and int(name) > widest]
+    if beyond:
+        raise LogError(f"{path}: no column {', '.join(map(repr, beyond))}; the file has no header and {widest} "
+                       f"columns: give numbers from 1 to {widest}")
     if not lines:
         raise LogError(f"{path}: the file has a header but no data rows")
     return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines), units, notes,
@@ -272,7 +284,8 @@ def _likely_header(preamble: list, columns: dict[str, str]) -> tuple[list[str], 
     """Of the ``(cells, line)`` before the data, the header that lacks a column: the first with the most
     of ``columns`` (and then the most cells that are not numbers: a banner has one, a data row none)."""
     return max(preamble, key=lambda p: (sum(name in p[0] for name in columns.values()),
-                                        sum(NUMBER.fullmatch(c) is None for c in p[0]), -p[1]))
+                                        sum(NUMBER.fullmatch(c) is None and c.lower() not in MISSING_CELLS
+                                            for c in p[0]), -p[1]))
 
 
 def _check_header(path, header: list[str], line: int, columns: dict[str, str]) -> None:
@@ -284,17 +297,23 @@ def _check_header(path, header: list[str], line: int, columns: dict[str, str]) -
         raise LogError(f"{where}: column {', '.join(map(repr, twice))} appears more than once in the header")
     missing = [name for name in columns.values() if name not in header]
     if missing and all(_COLUMN_NUMBER.fullmatch(name) for name in columns.values()):
-        if header == [str(k + 1) for k in range(len(header))]:  # no header: the columns are numbered
-            raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has no header and "
-                           f"{len(header)} columns: give numbers from 1 to {len(header)}")
-        raise LogError(f"{path}, line {line}: the header names the columns {', '.join(map(repr, header))}; give "
-                       "them by name (numbers are for a file without a header)")
+        raise LogError(f"{path}, line {line}: the header names the columns {', '.join(map(repr, header))}, and "
+                       "no data line follows within the lines read: give the columns by name")
     if missing and _numbers_only(header):  # a file without a header: its first line is data
         shown = ", ".join(header[:4]) + (", ..." if len(header) > 4 else "")
-        example = " ".join(f"--sensor {role[7:]}={k + 1}" if role.startswith("sensor:") else f"--{role} {k + 1}"
-                           for k, role in enumerate(columns))
+        numbers = [name for name in columns.values() if re.fullmatch(r"[+-]?\d+", name.strip())]
+        wrong = [name for name in numbers if not _COLUMN_NUMBER.fullmatch(name)]
+        if wrong:
+            raise LogError(f"{path}: the file has no header line (line {line} holds only numbers: {shown}); its "
+                           f"columns are numbered from 1 to {len(header)}, got {wrong[0]!r}")
+        if numbers:
+            named = [name for name in columns.values() if name not in numbers]
+            raise LogError(f"{path}: the file has no header line (line {line} holds only numbers: {shown}); give "
+                           f"every column by its number, counting from 1 (not {', '.join(map(repr, named))} by name)")
+        first = next(iter(columns))
+        option = f"--sensor {first[7:]}=1:MODEL.json" if first.startswith("sensor:") else f"--{first} 1"
         raise LogError(f"{path}: the file has no header line (line {line} holds only numbers: {shown}); give "
-                       f"each column by its number, counting from 1 (e.g. {example})")
+                       f"each column by its number, counting from 1 (e.g. {option} for the first)")
     if missing:
         raise LogError(f"{path}: no column {', '.join(map(repr, missing))}; the file has "
                        f"columns {', '.join(map(repr, header))}")
@@ -305,12 +324,22 @@ _COLUMN_NUMBER = re.compile(r"[1-9]\d{0,3}")
 
 
 def _numbers_only(cells) -> bool:
-    """Whether ``cells`` (a first line) are all numbers or missing values, two or more of them
-    numbers (with a decimal point or comma): data, not a header."""
+    """Whether ``cells`` (a line) are all numbers (a decimal comma allowed), times of day or
+    dates, or missing values, at least one of them a value: data, not a header."""
     cells = [c.strip() for c in cells]
-    numbers = sum(NUMBER.fullmatch(c.replace(",", ".", 1)) is not None for c in cells)
-    return numbers >= 2 and all(NUMBER.fullmatch(c.replace(",", ".", 1)) or c.lower() in MISSING_CELLS
-                                for c in cells)
+    values = [c for c in cells if c.lower() not in MISSING_CELLS]
+    return bool(values) and all(NUMBER.fullmatch(c.replace(",", ".", 1)) or clock_seconds(c) is not None
+                                for c in values)
+
+
+def _numbered_header(cells) -> bool:
+    """Whether ``cells`` are a header of column numbers: 0, 1, 2, ... or 1, 2, 3, ... (pandas'
+    ``to_csv`` of unnamed columns, its index column's header empty), not data."""
+    cells = [c.strip() for c in cells]
+    if len(cells) > 1 and cells[0] == "":
+        cells = cells[1:]
+    return len(cells) > 1 and all(c.isdigit() for c in cells) and [int(c) for c in cells] in (
+        list(range(len(cells))), list(range(1, len(cells) + 1)))
 
 
 def _data_row(path, row, line, header, index, columns, optional, positive, clock, decimal_comma,
@@ -318,7 +347,8 @@ def _data_row(path, row, line, header, index, columns, optional, positive, clock
     """``{role: value}`` of one data row; raises :class:`_Unreadable` for a row that cannot be read
     and :class:`LogError` for a value that is readable but not allowed (a distance <= 0). ``spaced``:
     the columns are separated by spaces, where an empty cell cannot be told, so a short row is unreadable."""
-    if len(row) > len(header) and "".join(row[len(header):]).strip():
+    numbered = header == [str(k + 1) for k in range(len(header))]  # no header: columns by number, more are fine
+    if not numbered and len(row) > len(header) and "".join(row[len(header):]).strip():
         raise _Unreadable(f"{len(row)} cells, but the header names {len(header)} columns")
     if spaced and len(row) < len(header):
         raise _Unreadable(f"{len(row)} cells, but the header names {len(header)} columns (separated by spaces, a "
@@ -327,7 +357,9 @@ def _data_row(path, row, line, header, index, columns, optional, positive, clock
     for role, col in index.items():
         if col >= len(row) and role not in optional:
             count = "1 cell" if len(row) == 1 else f"{len(row)} cells"
-            raise _Unreadable(f"{count}, too few for column {columns[role]!r} (the header names {len(header)} columns)")
+            where_from = ("the file has no header: columns count from 1" if numbered else
+                          f"the header names {len(header)} columns")
+            raise _Unreadable(f"{count}, too few for column {columns[role]!r} ({where_from})")
         text = row[col].strip() if col < len(row) else ""
         where = f"{path}, line {line}: column {columns[role]!r}"
         try:
@@ -441,14 +473,29 @@ def _named_header(lines: list[str], names) -> str | None:
     return None
 
 
-def _delimited(handle, names=()):
+def _delimited(handle, names=(), by_number: bool = False):
     """``(lines, dialect options)`` for :class:`csv.reader`: commas, or the semicolons or tabs
     that the header line shows (as spreadsheets in many locales write CSV), or else the spaces it
     shows (one or more: ``print(t, v, ir)``, aligned columns); the header is the first line
     that holds every column of ``names`` split by its separator, else the first line with a
-    separator, after a banner without one (``Starting...``). A capture of the Arduino IDE's
+    separator, after a banner without one (``Starting...``). ``by_number``: the columns are
+    given by number, and the separator is the one that splits the first line of data into
+    numbers (a banner or header before it may hold another). A capture of the Arduino IDE's
     serial monitor with its timestamps (``12:00:03.250 -> ``) is read without them."""
     import itertools
+
+    if by_number:
+        ahead = list(itertools.islice(handle, MAX_PREAMBLE_LINES + 2))
+        handle = itertools.chain(ahead, handle)
+        stamped = any(_MONITOR_STAMP.match(x) for x in ahead)
+        for line in ahead:
+            bare = _MONITOR_STAMP.sub("", line, count=1).strip()
+            if not bare or bare.startswith("#") or _EXCEL_SEP.fullmatch(bare):
+                continue
+            for delimiter in (";", "\t", ",", " "):
+                cells = bare.split() if delimiter == " " else bare.split(delimiter)
+                if len(cells) > 1 and _numbers_only(cells):
+                    return _separated(handle, delimiter, stamped)
 
     if names:  # look ahead for the header that names the columns: a banner may hold a separator
         ahead = list(itertools.islice(handle, MAX_PREAMBLE_LINES + 2))

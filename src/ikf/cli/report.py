@@ -26,7 +26,8 @@ def register(subparsers) -> None:
                    help=f"where to write the report (default {DEFAULT_OUTPUT} in the current folder)")
     add_model_option(p)
     p.add_argument("--log", metavar="LOG.csv", help="a recorded experiment to replay (section 7)")
-    p.add_argument("--time", metavar="COL", help="the log's column of sample times, s (or as --time-unit says)")
+    p.add_argument("--time", metavar="COL", help="the log's column of sample times, s (or as --time-unit says; "
+                                                  "a COL is a name in the header, or its number counting from 1)")
     add_time_unit_option(p)
     p.add_argument("--velocity", metavar="COL", help="the log's column of odometry velocity, m/s")
     p.add_argument("--voltage", metavar="COL", help="the log's column of IR voltage, V")

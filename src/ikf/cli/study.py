@@ -208,7 +208,8 @@ def add_log_options(p: argparse.ArgumentParser, fused: bool = False) -> None:
     p.add_argument("log", metavar="LOG.csv")
     p.add_argument("--time", required=True, metavar="COL",
                    help="column of sample times, s (or as --time-unit says; a time of day or an ISO-8601 date and "
-                        "time is read as such)")
+                        "time is read as such); every COL is a name in the header, or, in a file without one, "
+                        "the column's number counting from 1")
     add_time_unit_option(p)
     p.add_argument("--velocity", required=True, metavar="COL",
                    help="column of odometry velocity, m/s (positive when moving away from the sensor)")
@@ -522,8 +523,7 @@ def calibrate_command(args) -> int:
     where = "end of the dead zone" if found.sensor_kind == "linear" else "fold-back peak"
     # Nothing dropped: the branch starts at the first sample (a peak in the first station is no fold-back).
     near_end = (f"near end {b.dropped_near} samples dropped ({where}: {peak})" if b.dropped_near else
-                "near end at the sweep's first sample (no fold-back or dead zone in the samples: the sensor's range "
-                "may start closer)")
+                "near end at the sweep's first sample (no sample before it: the sensor's range may start closer)")
     far_end = (f"far end {b.dropped_far} dropped (no significant {change} beyond)" if b.dropped_far else
                f"far end at the sweep's last sample (the readings still {change} there: the sensor's range may "
                "reach further)")
