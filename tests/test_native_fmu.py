@@ -288,6 +288,22 @@ def test_a_bad_parameter_is_an_error_naming_it(fmus, fmi, name, value, message):
     unit.free()
 
 
+def test_a_bin_mean_beyond_the_branch_by_less_than_its_std_starts_and_by_more_is_refused(fmus, sensor, table):
+    # ikf.core.noise.bin_r's rule, in C: a calibrated top bin's mean reading may lie beyond the
+    # curve's highest value by its noise (the rig stood at the sweep's start), not by more.
+    k = int(np.argmax(table.mean_v))
+    top, std = sensor.voltage_span_v[1], float(table.std_v[k])
+    unit = Native(fmus["estimator"], "est").start(**{f"mean_v[{k}]": top + 0.5 * std})
+    unit.set("ir_voltage", 1.0)
+    unit.step(0.0, 0.01)
+    assert np.isfinite(unit.get("x_hat"))
+    unit.free()
+    unit = Native(fmus["estimator"], "est")
+    unit.refused_start(f"mean_v[{k}]", top + 1.5 * std, rf"parameter mean_v\[{k}\] = .* V lies off the sensor "
+                                                        r"curve's valid branch .* by more than its std")
+    unit.free()
+
+
 def test_a_bad_tunable_parameter_set_while_stepping_refuses_the_step(fmus):
     unit = Native(fmus["estimator"], "est").start()
     unit.set("ir_voltage", 1.0)
