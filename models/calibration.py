@@ -96,6 +96,11 @@ KINK_CANDIDATES = 100
 #: last significant fall; the widest window whose fit near the knee (on the narrowest
 #: window's samples) is as good as the narrowest's wins.
 FAR_WINDOWS = (0.1, 0.3, 0.5, 0.7)
+#: A near knee this close to the sweep's first sample, as a share of the sweep's span, is the
+#: branch's start there: the samples before it are the rig standing at its start on the branch
+#: (a cluster at one distance fits a knee, or a peak, anywhere beside it), not a flat top or a
+#: fold-back (a sweep that starts inside the fold-back spans more before its peak).
+NEAR_CLUSTER_SHARE = 0.002
 BINS_BY = ("auto", "width", "count")
 #: With ``bins`` not given, a branch with too few samples for :data:`PAPER_BINS` bins of
 #: ``min_count`` each gets fewer bins, down to this many (fewer is an error that names the bins).
@@ -693,6 +698,8 @@ def find_branch(distance_m: np.ndarray, reading: np.ndarray) -> Branch:
                        (distance_m[peak_index], distance_m[bounds[j] - 1]), True,
                        (lambda L: L) if rising else (lambda L: 1.0 / L), 2)[0]
     near_index = max(near_index, peak_index)
+    if distance_m[near_index] - distance_m[0] <= NEAR_CLUSTER_SHARE * (distance_m[-1] - distance_m[0]):
+        near_index = 0  # what lies before the knee is where the rig stood at its start: no flat top, no fold-back
     near_chunk = int(np.searchsorted(bounds, near_index, side="right")) - 1
     stop = bounds[min(k + max(FAR_FLAT_CHUNKS, k - near_chunk), m.size)]  # the flat stretch the knee fit sees
     if k == m.size - 1:

@@ -371,3 +371,20 @@ def test_a_stepwise_sweep_starting_on_the_branch_says_so_not_a_peak_with_nothing
     found = calibrate(d, v)
     assert found.branch.dropped_near == 0 and found.branch.peak_m == pytest.approx(0.20)  # the case
     assert "near end at the sweep's first sample" in out and "0 samples dropped" not in out, out
+
+
+def test_a_rig_standing_at_a_start_on_the_branch_keeps_those_samples():
+    # The real course rig stood 100 rows at 9.7-9.9 cm before driving off. A cluster at one
+    # distance fits a knee (or a peak) anywhere beside it, and they were dropped as a flat top.
+    model = sweep_models()["GP2Y0A21YK"]
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        sw = sweep("GP2Y0A21YK", rng, sweep_m=(0.10, 1.30))
+        clean = model.clean(np.full(100, 0.10))
+        stood = np.round((clean + model.noise_std(clean) * rng.standard_normal(100)) / model.step) * model.step
+        found = calibrate(np.r_[np.full(100, 0.10), sw.distance_m], np.r_[stood, sw.reading])
+        assert found.branch.dropped_near == 0 and found.branch.near_m == pytest.approx(0.10), (seed, found.branch)
+    # A sweep that starts inside the fold-back still drops it (the generator's: 3 cm, peak 5.7 cm).
+    sw = sweep("GP2Y0A21YK", np.random.default_rng(4))
+    branch = calibrate(sw.distance_m, sw.reading).branch
+    assert branch.dropped_near >= 30 and branch.near_m > 0.055, branch
