@@ -1,3 +1,3 @@
 """The version of ikf (a leaf module: anything may import it)."""
 
-__version__ = "0.5.0"
+__version__ = "0.6.0"
