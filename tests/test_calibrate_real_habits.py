@@ -388,3 +388,16 @@ def test_a_rig_standing_at_a_start_on_the_branch_keeps_those_samples():
     sw = sweep("GP2Y0A21YK", np.random.default_rng(4))
     branch = calibrate(sw.distance_m, sw.reading).branch
     assert branch.dropped_near >= 30 and branch.near_m > 0.055, branch
+
+
+def test_a_few_reference_distances_of_0_are_dropped_and_named(capsys, tmp_path):
+    # A laser that lost the target reads 0 on a few rows: those rows go, the rest calibrate.
+    sw = sweep("GP2Y0A21YK", np.random.default_rng(21))
+    d = sw.distance_m.copy()
+    d[[100, 500, 900]] = 0.0
+    rows = "\n".join(f"{a:.4f}," + ("nan" if np.isnan(b) else f"{b:.4f}") for a, b in zip(d, sw.reading))
+    (tmp_path / "zeros.csv").write_text("d,v\n" + rows + "\n")
+    code, out, err = run_cli(capsys, "calibrate", str(tmp_path / "zeros.csv"), "--distance", "d", "--voltage", "v",
+                             "-o", str(tmp_path / "m.json"))
+    assert code == 0, err
+    assert "dropped 3 rows whose distance is <= 0 (a reference that lost the target?): line 102, 502, 902" in err

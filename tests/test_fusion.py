@@ -172,6 +172,7 @@ def test_cli_run_fuses_sensors_from_a_csv(tmp_path):
     (["--sensor", "near=nosuch:near.json"], "no column 'nosuch'"),
     (["--sensor", "near=near:near.json", "--voltage", "near"], "--sensor replaces --voltage"),
     (["--sensor", "near"], "expected NAME=..."),
+    (["--sensor", "near=near.json:near"], "the column first, then the model: near=near:near.json?"),
     (["--lag", "near=-1", "--sensor", "near=near:near.json"], "lag must be a finite number"),
     ([], "give the sensor's column with --voltage COL"),
 ])

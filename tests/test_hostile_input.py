@@ -634,10 +634,12 @@ def test_every_python_fmu_refuses_steps_out_of_the_calling_sequence(tmp_path_fac
 
 def test_calibration_and_replay_problems_name_the_file_and_line(capsys, tmp_path, log_text):
     samples = tmp_path / "cal.csv"
-    samples.write_text("d,v\n" + "".join(f"{0.2 + 0.001 * k},{1.0 + 0.001 * k}\n" for k in range(50))
-                       + "-0.5,1.0\n")
+    # Most distances <= 0: refused (a few are dropped and named, tests/test_calibrate_real_habits.py).
+    samples.write_text("d,v\n" + "".join(f"{-0.2 - 0.001 * k},{1.0 + 0.001 * k}\n" for k in range(150))
+                       + "0.5,1.0\n")
     code, _, err = run_cli(capsys, "calibrate", samples, "--distance", "d", "--voltage", "v", "-o", tmp_path / "m.json")
-    assert_one_line_error(code, err, re.escape(f"{samples}, line 52: column 'd' holds '-0.5'; it must be > 0"))
+    assert_one_line_error(code, err, re.escape(f"{samples}: distance must be > 0 m, got -0.2 at row 0 (and in 150 of "
+                                               "151 rows)"))
     samples.write_text("d,v\n" + "".join(f"{20 + 0.1 * k},{1.0 + 0.001 * k}\n" for k in range(50)))
     code, _, err = run_cli(capsys, "calibrate", samples, "--distance", "d", "--voltage", "v", "-o", tmp_path / "m.json")
     # (judged on the typical, 90th-percentile value: a few sentinel rows must not decide)

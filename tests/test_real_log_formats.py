@@ -611,8 +611,7 @@ def test_a_log_without_a_header_run_by_column_number_gives_the_plain_files_figur
                                             "(e.g. --distance 1 for the first)"),
     (["--distance", "0", "--voltage", "2"], "its columns are numbered from 1 to 2, got '0'"),
     (["--distance", "d", "--voltage", "2"], "give every column by its number, counting from 1 (not 'd' by name)"),
-    (["--distance", "1", "--voltage", "3"], "no column '3'; the file has no header and 2 columns: give numbers "
-                                            "from 1 to 2"),
+    (["--distance", "1", "--voltage", "3"], "no column '3'; its rows have 2 columns: give numbers from 1 to 2"),
     (["--distance", "1", "--voltage", "1"], "column '1' is given for both distance and voltage"),
 ])
 def test_a_file_without_a_header_given_names_or_a_number_it_lacks_is_refused_in_one_line(capsys, tmp_path,
@@ -673,3 +672,22 @@ def test_a_units_row_under_a_header_still_counts_when_columns_are_given_by_numbe
     code, _, err = run_cli(capsys, "calibrate", tmp_path / "mm.csv", "--distance", "1", "--voltage", "2",
                            "-o", tmp_path / "m.json")
     assert_one_line_error(code, err, "the units row gives 'mm' for column '1'", "--distance-unit mm")
+
+
+def test_a_required_column_number_beyond_the_rows_names_the_columns_the_rows_have(capsys, folder, plain):
+    lines, _ = plain
+    for source in (_write(folder, "no-header-beyond.csv", lines[1:]), folder / "plain.csv"):  # header or none
+        code, _, err = run_cli(capsys, "run", source, "--time", 1, "--velocity", 2, "--voltage", 3, "--truth", 9,
+                               "--table", folder / "model.json")
+        assert_one_line_error(code, err, "no column '9'; its rows have 4 columns: give numbers from 1 to 4")
+
+
+def test_a_header_of_column_labels_is_read_by_its_labels_whatever_is_asked(capsys, tmp_path):
+    rows = [f"{0.2 + 0.001 * k:.4f},{2.0 - 0.0005 * k:.4f},{k}" for k in range(300)]
+    (tmp_path / "pandas.csv").write_text("0,1,2\n" + "\n".join(rows) + "\n")
+    data = read_columns(tmp_path / "pandas.csv", {"distance": "0", "voltage": "1"})
+    assert data.values["distance"][0] == 0.2 and data.values["voltage"][0] == 2.0
+    code, _, err = run_cli(capsys, "calibrate", tmp_path / "pandas.csv", "--distance", "1", "--voltage", "3",
+                           "-o", tmp_path / "m.json")
+    assert_one_line_error(code, err, "the header labels the columns '0', '1', '2' (as pandas' to_csv does): give "
+                                     "those labels, which '3' is none of")

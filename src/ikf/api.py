@@ -102,6 +102,8 @@ def calibrate(data, *, distance: str | None = None, voltage: str | None = None, 
         ``.sensor`` and ``.table`` make a :class:`SensorModel`; save it with
         :func:`save_model`.
     """
+    import numpy as np
+
     from ikf.core.errors import CalibrationError
     from ikf.io import check_units_row, distances_in_metres, read_columns
     from ikf.models.calibration import calibrate as fit
@@ -111,9 +113,15 @@ def calibrate(data, *, distance: str | None = None, voltage: str | None = None, 
                    **options)
     if distance is None or voltage is None:
         raise InputTypeError("calibrate(FILE, distance=COLUMN, voltage=COLUMN): name both columns of the file")
-    # Empty cells are dropped readings; a distance must be > 0 (its line is named).
-    samples = read_columns(data, {"distance": distance, "voltage": voltage}, optional=frozenset({"distance", "voltage"}),
-                           positive=frozenset({"distance"}))
+    # Empty cells are dropped readings; so are a few distances <= 0 (a reference's "no target"),
+    # named in a note (most of them: calibrate's error).
+    samples = read_columns(data, {"distance": distance, "voltage": voltage}, optional=frozenset({"distance", "voltage"}))
+    not_positive = np.flatnonzero(samples.values["distance"] <= 0)
+    if 0 < not_positive.size <= 0.5 * np.isfinite(samples.values["distance"]).sum():
+        lines = ", ".join(str(int(samples.lines[k])) for k in not_positive[:3])
+        samples = samples._replace(notes=samples.notes + (
+            f"{data}: dropped {not_positive.size} rows whose distance is <= 0 (a reference that lost the target?): "
+            f"line {lines}" + (", ..." if not_positive.size > 3 else ""),))
     check_units_row(data, samples, {"distance": distance}, {"distance": distance_unit}, CalibrationError)
     options.setdefault("name", f"calibrated from {data}")
     options.setdefault("source", f"calibration of {data}")

@@ -179,7 +179,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     header, lines, units, preamble, unreadable, undecodable, first_undecodable = None, [], None, [], [], None, None
     values = {role: [] for role in columns}
     clocked: set = set()
-    widest = 0  # the most cells of a data row read
+    widest, too_short = 0, []  # the most cells of a data row read; the first unreadable rows, by number
     try:
         with handle:
             lines_in, dialect = _delimited(handle, () if by_number else tuple(columns.values()), by_number)
@@ -206,7 +206,12 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                         and _units_row(row, index.values()):
                     units = {role: (row[col].strip(), line) for role, col in index.items() if col < len(row)}
                     continue
-                if header is None and by_number and _numbers_only(row) and not _numbered_header(row):
+                if header is None and by_number and _numbered_header(row):  # labels, not positions: by them
+                    header = [c.strip() for c in row]
+                    _check_header(path, header, line, columns)
+                    index = {role: header.index(name) for role, name in columns.items()}
+                    continue
+                if header is None and by_number and _numbers_only(row):
                     # No header (or one skipped before, as a banner): this line is data. Rows are
                     # read as wide as the largest number asked for; a row short of it is unreadable.
                     header = [str(k + 1) for k in range(max(int(name) for name in columns.values()))]
@@ -233,6 +238,8 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                                       decimal_comma, dialect["delimiter"] == " ", blank, clocked)
                 except _Unreadable as bad:
                     unreadable.append((line, bad.args[0], bad.args[1] if len(bad.args) > 1 else None))
+                    if by_number and len(too_short) < MAX_PREAMBLE_LINES:
+                        too_short.append(row)
                     continue
                 lines.append(line)
                 widest = max(widest, len(row))
@@ -248,6 +255,12 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         _check_header(path, *_likely_header(preamble, columns), columns)
     if header is None:
         raise LogError(f"{path}: the file is empty (expected a header row and data)")
+    numbered = header is not None and header == [str(k + 1) for k in range(len(header))]
+    widest = max([widest] + [len(cells) for cells in too_short])
+    beyond = [name for name in columns.values() if by_number and numbered and int(name) > widest]
+    if beyond and widest:
+        raise LogError(f"{path}: no column {', '.join(map(repr, beyond))}; its rows have {widest} columns: give "
+                       f"numbers from 1 to {widest}")
     notes = ()
     if unreadable:
         rows = len(lines) + len(unreadable)
@@ -265,11 +278,6 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         more = f"; and {len(unreadable) - 3} more" if len(unreadable) > 3 else ""
         notes = (f"{path}: skipped {len(unreadable)} of {rows} rows that cannot be read (serial noise, a line cut "
                  f"off?): {shown}{more}",)
-    beyond = [name for name in columns.values() if by_number and header == [str(k + 1) for k in range(len(header))]
-              and lines and int(name) > widest]
-    if beyond:
-        raise LogError(f"{path}: no column {', '.join(map(repr, beyond))}; the file has no header and {widest} "
-                       f"columns: give numbers from 1 to {widest}")
     if not lines:
         raise LogError(f"{path}: the file has a header but no data rows")
     return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines), units, notes,
@@ -296,6 +304,9 @@ def _check_header(path, header: list[str], line: int, columns: dict[str, str]) -
     if twice:
         raise LogError(f"{where}: column {', '.join(map(repr, twice))} appears more than once in the header")
     missing = [name for name in columns.values() if name not in header]
+    if missing and _numbered_header(header):
+        raise LogError(f"{path}, line {line}: the header labels the columns {', '.join(map(repr, header))} (as "
+                       f"pandas' to_csv does): give those labels, which {', '.join(map(repr, missing))} is none of")
     if missing and all(_COLUMN_NUMBER.fullmatch(name) for name in columns.values()):
         raise LogError(f"{path}, line {line}: the header names the columns {', '.join(map(repr, header))}, and "
                        "no data line follows within the lines read: give the columns by name")
@@ -357,8 +368,7 @@ def _data_row(path, row, line, header, index, columns, optional, positive, clock
     for role, col in index.items():
         if col >= len(row) and role not in optional:
             count = "1 cell" if len(row) == 1 else f"{len(row)} cells"
-            where_from = ("the file has no header: columns count from 1" if numbered else
-                          f"the header names {len(header)} columns")
+            where_from = "columns count from 1" if numbered else f"the header names {len(header)} columns"
             raise _Unreadable(f"{count}, too few for column {columns[role]!r} ({where_from})")
         text = row[col].strip() if col < len(row) else ""
         where = f"{path}, line {line}: column {columns[role]!r}"

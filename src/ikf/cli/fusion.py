@@ -64,6 +64,9 @@ def run_sensors(args):
         column, sep, model = rest.partition(":")
         if not column:
             raise InputValueError(f"--sensor {name}={rest}: expected NAME=COLUMN:MODEL.json")
+        if column.lower().endswith(".json") and not model.lower().endswith(".json"):
+            raise InputValueError(f"--sensor {name}={rest}: expected NAME=COLUMN:MODEL.json (the column first, then "
+                                  f"the model: {name}={model}:{column}?)")
         out.append(FusedSensor(name, column, model or None))
     given = lags(args, [s.name for s in out])
     return [s._replace(lag_s=given.get(s.name, 0.0)) for s in out]
