@@ -52,6 +52,9 @@ from ikf.core.sensor import SensorCurve, linear_reading, sharp_voltage
 #: Fewest usable samples a calibration takes: three bins of 30 on the valid branch, and enough
 #: beside it to tell where the readings fall (a test of a fall needs 60).
 MIN_SAMPLES = 100
+#: Rows with a distance <= 0 (a reference that lost the target) are dropped while they are at
+#: most this share of the rows; more, and the column is no distance from the sensor.
+MAX_NOT_POSITIVE_SHARE = 0.5
 #: The paper's binning: 10 equal intervals over 0.56-2.44 V (the built-in sensor's table).
 PAPER_BINS = 10
 PAPER_VMIN_V = 0.56
@@ -395,12 +398,12 @@ def check_units(distance_m, voltage_v, error=CalibrationError) -> None:
 _DISTANCE_UNITS = (("m", 0.5, 2.0), ("cm", 50.0, 200.0), ("mm", 500.0, 2000.0))
 
 
-def reading_unit(gain: float, linear: bool, big: bool) -> str:
-    """The unit of a sensor's readings, from the fitted gain (reading per metre): a linear
-    reading (or one that rises with distance: a ranger's, whatever curve fits it best) that
-    grows about one for one with distance is a distance (m, cm or mm); an IR
+def reading_unit(gain: float, ranger: bool, big: bool) -> str:
+    """The unit of a sensor's readings, from the mean gain over the branch (reading per metre):
+    a ``ranger``'s reading (fitted by a line, or rising with distance whatever curve fits it
+    best) that grows about one for one with distance is a distance (m, cm or mm); an IR
     reading above 12 is not volts but the converter's counts or millivolts (``"raw"``)."""
-    if linear:
+    if ranger:
         for unit, low, high in _DISTANCE_UNITS:
             if low < abs(gain) < high:
                 return unit
@@ -1101,7 +1104,7 @@ def _usable(distance: np.ndarray, reading: np.ndarray):
     """Rows with finite cells and a positive distance; an error if most distances are not positive."""
     finite = np.isfinite(distance) & np.isfinite(reading)
     bad_sign = finite & (distance <= 0)
-    if bad_sign.sum() > 0.5 * finite.sum():
+    if bad_sign.sum() > MAX_NOT_POSITIVE_SHARE * finite.sum():
         k = int(np.argmax(bad_sign))
         raise CalibrationError(f"distance must be > 0 m, got {float(distance[k])!r} at row {k} "
                                f"(and in {int(bad_sign.sum())} of {distance.size} rows)")

@@ -105,7 +105,8 @@ def calibrate(data, *, distance: str | None = None, voltage: str | None = None, 
     import numpy as np
 
     from ikf.core.errors import CalibrationError
-    from ikf.io import check_units_row, distances_in_metres, read_columns
+    from ikf.io import check_units_row, distances_in_metres, first_lines, read_columns
+    from ikf.models.calibration import MAX_NOT_POSITIVE_SHARE
     from ikf.models.calibration import calibrate as fit
 
     if isinstance(data, Mapping):
@@ -116,12 +117,11 @@ def calibrate(data, *, distance: str | None = None, voltage: str | None = None, 
     # Empty cells are dropped readings; so are a few distances <= 0 (a reference's "no target"),
     # named in a note (most of them: calibrate's error).
     samples = read_columns(data, {"distance": distance, "voltage": voltage}, optional=frozenset({"distance", "voltage"}))
-    not_positive = np.flatnonzero(samples.values["distance"] <= 0)
-    if 0 < not_positive.size <= 0.5 * np.isfinite(samples.values["distance"]).sum():
-        lines = ", ".join(str(int(samples.lines[k])) for k in not_positive[:3])
+    not_positive = samples.values["distance"] <= 0
+    if 0 < not_positive.sum() <= MAX_NOT_POSITIVE_SHARE * np.isfinite(samples.values["distance"]).sum():
         samples = samples._replace(notes=samples.notes + (
-            f"{data}: dropped {not_positive.size} rows whose distance is <= 0 (a reference that lost the target?): "
-            f"line {lines}" + (", ..." if not_positive.size > 3 else ""),))
+            f"{data}: dropped {int(not_positive.sum())} rows whose distance is <= 0 (a reference that lost the "
+            f"target?): line {first_lines(samples.lines[not_positive])}",))
     check_units_row(data, samples, {"distance": distance}, {"distance": distance_unit}, CalibrationError)
     options.setdefault("name", f"calibrated from {data}")
     options.setdefault("source", f"calibration of {data}")

@@ -179,7 +179,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
     header, lines, units, preamble, unreadable, undecodable, first_undecodable = None, [], None, [], [], None, None
     values = {role: [] for role in columns}
     clocked: set = set()
-    widest, too_short = 0, []  # the most cells of a data row read; the first unreadable rows, by number
+    numbered, widest = False, 0  # a header made up of the column numbers (no header); the most cells of a data row
     try:
         with handle:
             lines_in, dialect = _delimited(handle, () if by_number else tuple(columns.values()), by_number)
@@ -215,7 +215,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                     # No header (or one skipped before, as a banner): this line is data. Rows are
                     # read as wide as the largest number asked for; a row short of it is unreadable.
                     header = [str(k + 1) for k in range(max(int(name) for name in columns.values()))]
-                    index = {role: int(name) - 1 for role, name in columns.items()}
+                    numbered, index = True, {role: int(name) - 1 for role, name in columns.items()}
                     if (len(preamble) >= 2 and len(preamble[-1][0]) == len(preamble[-2][0]) > 1
                             and _units_row(preamble[-1][0], index.values())):  # a header, then its units row
                         cells, at = preamble[-1]
@@ -233,16 +233,14 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
                     _check_header(path, header, line, columns)
                     index = {role: header.index(name) for role, name in columns.items()}
                     continue
+                widest = max(widest, len(row))
                 try:
                     cells = _data_row(path, row, line, header, index, columns, optional, positive, clock,
-                                      decimal_comma, dialect["delimiter"] == " ", blank, clocked)
+                                      decimal_comma, dialect["delimiter"] == " ", blank, clocked, numbered)
                 except _Unreadable as bad:
                     unreadable.append((line, bad.args[0], bad.args[1] if len(bad.args) > 1 else None))
-                    if by_number and len(too_short) < MAX_PREAMBLE_LINES:
-                        too_short.append(row)
                     continue
                 lines.append(line)
-                widest = max(widest, len(row))
                 for role, value in cells.items():
                     values[role].append(value)
     except (UnicodeDecodeError, EOFError, OSError, lzma.LZMAError) as exc:
@@ -255,9 +253,7 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         _check_header(path, *_likely_header(preamble, columns), columns)
     if header is None:
         raise LogError(f"{path}: the file is empty (expected a header row and data)")
-    numbered = header is not None and header == [str(k + 1) for k in range(len(header))]
-    widest = max([widest] + [len(cells) for cells in too_short])
-    beyond = [name for name in columns.values() if by_number and numbered and int(name) > widest]
+    beyond = [name for name in columns.values() if numbered and int(name) > widest]
     if beyond and widest:
         raise LogError(f"{path}: no column {', '.join(map(repr, beyond))}; its rows have {widest} columns: give "
                        f"numbers from 1 to {widest}")
@@ -282,6 +278,11 @@ def read_columns(path, columns: dict[str, str], optional: frozenset[str] = froze
         raise LogError(f"{path}: the file has a header but no data rows")
     return Columns({role: np.array(v) for role, v in values.items()}, np.array(lines), units, notes,
                    frozenset(clocked))
+
+
+def first_lines(lines) -> str:
+    """The first three of the file ``lines`` a note names (``102, 502, 902 ...``)."""
+    return ", ".join(str(int(line)) for line in lines[:3]) + (" ..." if len(lines) > 3 else "")
 
 
 class _Unreadable(Exception):
@@ -354,11 +355,11 @@ def _numbered_header(cells) -> bool:
 
 
 def _data_row(path, row, line, header, index, columns, optional, positive, clock, decimal_comma,
-              spaced=False, blank=frozenset(), clocked: set | None = None) -> dict:
+              spaced=False, blank=frozenset(), clocked: set | None = None, numbered: bool = False) -> dict:
     """``{role: value}`` of one data row; raises :class:`_Unreadable` for a row that cannot be read
     and :class:`LogError` for a value that is readable but not allowed (a distance <= 0). ``spaced``:
-    the columns are separated by spaces, where an empty cell cannot be told, so a short row is unreadable."""
-    numbered = header == [str(k + 1) for k in range(len(header))]  # no header: columns by number, more are fine
+    the columns are separated by spaces, where an empty cell cannot be told, so a short row is unreadable.
+    ``numbered``: the file has no header, its columns given by number (cells beyond them are fine)."""
     if not numbered and len(row) > len(header) and "".join(row[len(header):]).strip():
         raise _Unreadable(f"{len(row)} cells, but the header names {len(header)} columns")
     if spaced and len(row) < len(header):
@@ -494,23 +495,13 @@ def _delimited(handle, names=(), by_number: bool = False):
     serial monitor with its timestamps (``12:00:03.250 -> ``) is read without them."""
     import itertools
 
-    if by_number:
+    if names or by_number:  # look ahead for the header, or the first line of data: a banner may hold a separator
         ahead = list(itertools.islice(handle, MAX_PREAMBLE_LINES + 2))
         handle = itertools.chain(ahead, handle)
-        stamped = any(_MONITOR_STAMP.match(x) for x in ahead)
-        for line in ahead:
-            bare = _MONITOR_STAMP.sub("", line, count=1).strip()
-            if not bare or bare.startswith("#") or _EXCEL_SEP.fullmatch(bare):
-                continue
-            for delimiter in (";", "\t", ",", " "):
-                cells = bare.split() if delimiter == " " else bare.split(delimiter)
-                if len(cells) > 1 and _numbers_only(cells):
-                    return _separated(handle, delimiter, stamped)
-
-    if names:  # look ahead for the header that names the columns: a banner may hold a separator
-        ahead = list(itertools.islice(handle, MAX_PREAMBLE_LINES + 2))
-        handle = itertools.chain(ahead, handle)
-        found = _named_header(ahead, names)
+        if by_number:
+            found = next((sep for sep in map(_data_separator, ahead) if sep is not None), None)
+        else:
+            found = _named_header(ahead, names)
         if found is not None and not _EXCEL_SEP.fullmatch(next((x for x in ahead if x.strip()), "")):
             return _separated(handle, found, any(_MONITOR_STAMP.match(x) for x in ahead))
     head = []
@@ -540,12 +531,24 @@ def _delimited(handle, names=(), by_number: bool = False):
     bare = _MONITOR_STAMP.sub("", header, count=1) if stamped else header
     if "," not in bare:
         delimiter = max(";\t", key=bare.count) if any(c in bare for c in ";\t") else ","
-    for other in ";\t":  # a first line of data (no header) in decimal commas: 0,097;3,201
-        if _numbers_only(bare.split(other)):
-            delimiter = other
+    delimiter = _data_separator(bare) or delimiter  # a first line of data (no header): 0,097;3,201
     if delimiter == "," and "," not in bare and re.search(r"\S\s+\S", bare.strip()) is not None:
         delimiter = " "  # columns separated by spaces (Python's print(t, v, ir), aligned columns)
     return _separated(itertools.chain(head, handle), delimiter, stamped)
+
+
+def _data_separator(line: str) -> str | None:
+    """The separator that splits ``line`` (a serial monitor's timestamp taken off) into two or more
+    numbers: semicolons or tabs first (their cells may hold decimal commas), then commas, then
+    spaces; None for a line that is not data (a header, a banner, a comment)."""
+    bare = _MONITOR_STAMP.sub("", line, count=1).strip()
+    if bare.startswith("#"):
+        return None
+    for delimiter in (";", "\t", ",", " "):
+        cells = bare.split() if delimiter == " " else bare.split(delimiter)
+        if len(cells) > 1 and _numbers_only(cells):
+            return delimiter
+    return None
 
 
 #: Excel's first line naming the separator (``sep=;``).
@@ -766,10 +769,9 @@ def time_axis(path, data: Columns, column: str, size_s: float = 1.0) -> Columns:
                        "in every column (a logger that writes each line twice, or a clock coarser than its rate?): "
                        "write each row once, with a time that moves")
     if twice.any() and twice.sum() <= MAX_UNREADABLE_SHARE * time.size:  # else Log refuses the repeated time
-        shown = ", ".join(str(line) for line in lines[twice][:3]) + (" ..." if twice.sum() > 3 else "")
         rows = "1 row that repeats" if twice.sum() == 1 else f"{int(twice.sum())} rows that repeat"
         notes.append(f"{path}: skipped {rows} the row before in every column (a line written twice): "
-                     f"line {shown}")
+                     f"line {first_lines(lines[twice])}")
         keep = ~twice
         values, lines, time = {role: v[keep] for role, v in values.items()}, lines[keep], time[keep]
     steps = np.diff(time)
